@@ -1,0 +1,1 @@
+"""dashboard package of swarmemu."""

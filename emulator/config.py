@@ -1,0 +1,431 @@
+"""Scenario configuration: TOML -> frozen, validated dataclasses.
+
+Every field has a default (the thesis's Table 2 where it has one). Each field's
+accepted range or choices live in its metadata, so validation, error messages and
+``docs/configuration.md`` share one source. Nothing below the CLI sees a raw dict.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from emulator.errors import ConfigError
+
+INF = math.inf
+
+
+def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
+       choices: Sequence[Any] | None = None, unit: str = "", lo_open: bool = False) -> Any:
+    meta = {"doc": doc, "lo": lo, "hi": hi, "choices": tuple(choices) if choices else None,
+            "unit": unit, "lo_open": lo_open}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: default, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    duration_s: float = _f(240.0, "swarming time after the hover (thesis T)", lo=0.0, hi=1e6,
+                           unit="s", lo_open=True)
+    hover_s: float = _f(10.0, "hover after take-off before swarming starts", lo=0.0, hi=1e4, unit="s")
+    clock: str = _f("lockstep", "clock mode", choices=("lockstep", "realtime"))
+    seed: int = _f(1, "run seed; every random stream is spawned from it", lo=0, hi=2**63 - 1)
+    frame_s: float = _f(0.1, "world frame: odometry/truth period and lockstep step", lo=0.01,
+                        hi=1.0, unit="s")
+    physics_dt_s: float = _f(0.01, "physics integration step", lo=0.001, hi=0.1, unit="s")
+    barrier_timeout_s: float = _f(10.0, "lockstep: an agent silent this long (wall time) is "
+                                  "dropped from the barrier (frozen process)", lo=0.5, hi=600.0,
+                                  unit="s")
+    join_timeout_s: float = _f(60.0, "how long the world waits for all agents to join",
+                               lo=1.0, hi=3600.0, unit="s")
+    name: str = _f("swarm", "scenario name, shown in reports")
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    n: int = _f(4, "number of UAVs", lo=1, hi=1000)
+    placement: str = _f("grid", "initial placement", choices=("grid", "random"))
+    spacing_m: float = _f(0.0, "grid spacing; 0 = midway between d_des and D_p/sqrt(2)",
+                          lo=0.0, hi=1000.0, unit="m")
+    jitter_m: float = _f(0.4, "grid: uniform jitter of each position (+-)", lo=0.0, hi=100.0,
+                         unit="m")
+
+
+@dataclass(frozen=True)
+class FlockingConfig:
+    d_des_m: float = _f(6.0, "desired inter-UAV distance d_des", lo=0.5, hi=100.0, unit="m",
+                        lo_open=True)
+    eps: float = _f(6.0, "Lennard-Jones strength epsilon", lo=0.0, hi=1e4, lo_open=True)
+    alpha: float = _f(2.0, "Lennard-Jones steepness alpha", lo=0.1, hi=20.0)
+    lambda_: float = _f(1.8, "interaction range gain lambda: D_p = lambda * d_des", lo=1.0, hi=10.0)
+    k1: float = _f(0.5, "MDMC linear gain K1", lo=0.0, hi=100.0)
+    k2: float = _f(0.2, "MDMC angular gain K2", lo=0.0, hi=100.0)
+    bias_speed: float = _f(0.3, "forward bias B_s", lo=0.0, hi=20.0, unit="m/s")
+    gamma: float = _f(0.95, "SLERP heading interpolation coefficient", lo=0.0, hi=1.0)
+    height_m: float = _f(2.5, "flight height z_coeff", lo=0.0, hi=500.0, unit="m")
+    stale_s: float = _f(2.0, "drop a neighbour not refreshed for this long", lo=0.0, hi=600.0,
+                        unit="s", lo_open=True)
+    control_hz: float = _f(5.0, "flocking control rate (also the pose broadcast rate)", lo=0.1,
+                           hi=100.0, unit="Hz")
+    smoothing: str = _f("thesis", "heading smoothing form (REFERENCE.md 1.4)",
+                        choices=("thesis", "code"))
+    virtual_heading: bool = _f(False, "UVDAR 'virtual heading' variant (heading reference held)")
+
+    @property
+    def d_p_m(self) -> float:
+        """Maximum interaction range D_p = lambda * d_des (m)."""
+        return self.lambda_ * self.d_des_m
+
+
+@dataclass(frozen=True)
+class SensingConfig:
+    mode: str = _f("exchange", "relative sensing", choices=("exchange", "uvdar"))
+
+
+VEHICLE_PRESETS: dict[str, dict[str, float]] = {
+    # MRS constraint sets (REFERENCE.md section 2); we take the upper value of each range.
+    "slow": {"max_speed_mps": 2.0, "max_accel_mps2": 1.0, "max_jerk_mps3": 20.0,
+             "heading_rate_radps": 0.5},
+    "medium": {"max_speed_mps": 5.0, "max_accel_mps2": 2.5, "max_jerk_mps3": 20.0,
+               "heading_rate_radps": 1.0},
+}
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    constraints: str = _f("medium", "MRS constraint set; explicit limits below override it",
+                          choices=("slow", "medium", "custom"))
+    max_speed_mps: float = _f(0.0, "horizontal speed limit (0 = from the preset)", lo=0.0,
+                              hi=50.0, unit="m/s")
+    max_accel_mps2: float = _f(0.0, "acceleration limit (0 = from the preset)", lo=0.0, hi=50.0,
+                               unit="m/s^2")
+    max_jerk_mps3: float = _f(0.0, "jerk limit (0 = from the preset)", lo=0.0, hi=1000.0,
+                              unit="m/s^3")
+    heading_rate_radps: float = _f(0.0, "heading rate limit (0 = from the preset)", lo=0.0,
+                                   hi=20.0, unit="rad/s")
+    position_gain: float = _f(1.0, "tracker: commanded speed per metre of position error",
+                              lo=0.01, hi=20.0, unit="1/s")
+    heading_gain: float = _f(2.0, "tracker: commanded heading rate per rad of heading error",
+                             lo=0.01, hi=50.0, unit="1/s")
+    drag_per_s: float = _f(0.1, "linear aerodynamic drag coefficient (acceleration per m/s)",
+                           lo=0.0, hi=10.0, unit="1/s")
+    mass_kg: float = _f(1.8, "vehicle mass (f450)", lo=0.1, hi=100.0, unit="kg", lo_open=True)
+    radius_m: float = _f(0.25, "collision radius (arm tips)", lo=0.01, hi=5.0, unit="m")
+
+    def limits(self) -> dict[str, float]:
+        """Effective limits: preset values overridden by explicit non-zero ones."""
+        base = dict(VEHICLE_PRESETS.get(self.constraints, VEHICLE_PRESETS["medium"]))
+        for key in base:
+            value = getattr(self, key)
+            if value > 0:
+                base[key] = value
+        return base
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    position_noise_m: float = _f(0.0, "white GNSS position noise (std per axis)", lo=0.0,
+                                 hi=100.0, unit="m")
+    position_bias_m: float = _f(0.0, "constant GNSS bias per UAV, drawn once (std per axis)",
+                                lo=0.0, hi=100.0, unit="m")
+    heading_noise_rad: float = _f(0.0, "compass noise (std)", lo=0.0, hi=math.pi, unit="rad")
+    velocity_noise_mps: float = _f(0.0, "velocity noise (std per axis)", lo=0.0, hi=10.0,
+                                   unit="m/s")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    rate_hz: float = _f(2.0, "per-source throttle, newest wins (netem: none; thesis 2 Hz); 0 = off",
+                        lo=0.0, hi=1000.0, unit="Hz")
+    delay_s: float = _f(0.0, "constant one-way delay (netem: delay TIME)", lo=0.0, hi=60.0,
+                        unit="s")
+    jitter_s: float = _f(0.0, "delay jitter (netem: delay TIME JITTER)", lo=0.0, hi=60.0, unit="s")
+    jitter_corr: float = _f(0.0, "jitter correlation (netem: delay TIME JITTER CORR)", lo=0.0,
+                            hi=1.0)
+    jitter_dist: str = _f("uniform", "jitter distribution (netem: distribution)",
+                          choices=("uniform", "normal", "pareto", "paretonormal"))
+    loss: float = _f(0.0, "Bernoulli loss probability (netem: loss random P)", lo=0.0, hi=1.0)
+    loss_corr: float = _f(0.0, "loss correlation (netem: loss random P CORR)", lo=0.0, hi=1.0)
+    ge_p: float = _f(0.0, "Gilbert-Elliott good->bad probability (netem: gemodel p); 0 = off",
+                     lo=0.0, hi=1.0)
+    ge_r: float = _f(1.0, "Gilbert-Elliott bad->good probability (gemodel r)", lo=0.0, hi=1.0)
+    ge_1h: float = _f(1.0, "Gilbert-Elliott loss probability in bad state (gemodel 1-h)",
+                      lo=0.0, hi=1.0)
+    ge_1k: float = _f(0.0, "Gilbert-Elliott loss probability in good state (gemodel 1-k)",
+                      lo=0.0, hi=1.0)
+    distance_loss_p: float = _f(0.0, "distance loss P_loss * (d / d_loss)^2 (robotsim)", lo=0.0,
+                                hi=1.0)
+    distance_loss_d_m: float = _f(100.0, "d_loss of the distance loss model", lo=0.001,
+                                  hi=1e6, unit="m")
+    range_m: float = _f(0.0, "radio range cut-off; 0 = unlimited", lo=0.0, hi=1e6, unit="m")
+    line_of_sight: bool = _f(False, "obstacles block links")
+    duplicate: float = _f(0.0, "duplicate probability (netem: duplicate P)", lo=0.0, hi=1.0)
+    reorder: float = _f(0.0, "reorder probability (netem: reorder P); 0 keeps FIFO per link",
+                        lo=0.0, hi=1.0)
+    reorder_gap: int = _f(1, "reorder gap (netem: reorder P gap N)", lo=1, hi=1000)
+    corrupt: float = _f(0.0, "payload corruption probability (netem: corrupt P)", lo=0.0, hi=1.0)
+    bandwidth_Bps: float = _f(0.0, "per-sender bandwidth, token bucket (netem: rate); 0 = off",
+                              lo=0.0, hi=1e12, unit="B/s")
+    medium_bandwidth_Bps: float = _f(0.0, "shared-medium bandwidth; 0 = off", lo=0.0, hi=1e12,
+                                     unit="B/s")
+    queue_limit: int = _f(100, "packets queued per sender before drops (netem: limit)", lo=1,
+                          hi=1_000_000)
+    partitions: list = _f([], "groups of agent ids that hear only each other, e.g. [[0,1],[2,3]]")
+
+
+CAMERA_PRESETS: dict[str, list[list[float]]] = {
+    # (yaw deg, horizontal FOV deg, vertical FOV deg) -- REFERENCE.md section 4
+    "two_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0]],
+    "three_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0], [180.0, 180.0, 110.0]],
+}
+
+
+@dataclass(frozen=True)
+class UvdarConfig:
+    cameras: Any = _f("two_sided", "preset name or list of [yaw_deg, hfov_deg, vfov_deg]")
+    rate_hz: float = _f(10.0, "detection rate (filteredPoses)", lo=0.1, hi=100.0, unit="Hz")
+    pixel_noise_px: float = _f(1.0, "marker pixel noise (std)", lo=0.0, hi=100.0, unit="px")
+    rad_per_px: float = _f(math.radians(0.22), "angular size of one pixel near the centre",
+                           lo=1e-6, hi=0.1, unit="rad")
+    baseline_m: float = _f(0.35, "apparent marker baseline for ranging", lo=0.01, hi=5.0, unit="m")
+    led_radius_m: float = _f(0.245, "LED (arm-tip) radius", lo=0.01, hi=5.0, unit="m")
+    min_range_m: float = _f(1.5, "estimates closer than this are discarded", lo=0.0, hi=100.0,
+                            unit="m")
+    intensity_threshold: float = _f(0.1, "a marker is visible if its intensity exceeds this",
+                                    lo=0.0, hi=1e6)
+    filter: bool = _f(False, "emulate the tracker: confirm after N updates, coast after loss")
+    confirm_updates: int = _f(10, "updates before a track is reported", lo=1, hi=1000)
+    coast_s: float = _f(5.0, "a track is kept this long without measurements", lo=0.0, hi=600.0,
+                        unit="s")
+    frequencies_hz: list = _f([], "per UAV [left, right] blink frequencies; empty = distinct")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    obstacles: list = _f([], "list of {circle=[x, y, r]} or {polygon=[[x, y], ...]}")
+    wind_mps: list = _f([0.0, 0.0], "constant wind velocity [x, y]", unit="m/s")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    run: RunConfig = field(default_factory=RunConfig)
+    swarm: SwarmConfig = field(default_factory=SwarmConfig)
+    flocking: FlockingConfig = field(default_factory=FlockingConfig)
+    sensing: SensingConfig = field(default_factory=SensingConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    uvdar: UvdarConfig = field(default_factory=UvdarConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    faults: tuple = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (TOML/JSON-able) of every section, for logs and the MCAP header."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else list(value)
+        return out
+
+
+SECTIONS: dict[str, type] = {"run": RunConfig, "swarm": SwarmConfig, "flocking": FlockingConfig,
+            "sensing": SensingConfig, "vehicle": VehicleConfig, "odometry": OdometryConfig,
+            "network": NetworkConfig, "uvdar": UvdarConfig, "world": WorldConfig}
+
+
+def _accepted(meta: Mapping[str, Any]) -> str:
+    if meta.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is None and hi is None:
+        return "any value"
+    left = "(" if meta.get("lo_open") else "["
+    return f"{left}{lo}, {hi}]"
+
+
+def _check_value(path: str, f: dataclasses.Field, value: Any) -> Any:
+    meta = f.metadata
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    kind = type(default)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected an integer in {_accepted(meta)}, got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}: expected a number in {_accepted(meta)}, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: expected a finite number in {_accepted(meta)}, got {value!r}")
+    elif f.name == "cameras":
+        pass  # a preset name or a list; checked in _validate_cross
+    elif kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, {_accepted(meta)}; got {value!r}")
+    elif kind is list and not isinstance(value, list):
+        raise ConfigError(f"{path}: expected a list, got {value!r}")
+    if meta.get("choices") and value not in meta["choices"]:
+        raise ConfigError(f"{path}: {value!r} is not accepted; expected {_accepted(meta)}")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        lo, hi = meta.get("lo"), meta.get("hi")
+        too_low = lo is not None and (value <= lo if meta.get("lo_open") else value < lo)
+        if too_low or (hi is not None and value > hi):
+            raise ConfigError(f"{path}: {value!r} is out of range; accepted {_accepted(meta)}")
+    return value
+
+
+def _build_section(name: str, cls: type, raw: Any) -> Any:
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{name}: expected a table, got {raw!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in raw.items():
+        if key not in fields:
+            raise ConfigError(f"{name}.{key}: unknown key; accepted keys of [{name}]: "
+                              + ", ".join(sorted(fields)))
+        kwargs[key] = _check_value(f"{name}.{key}", fields[key], value)
+    return cls(**kwargs)
+
+
+def _validate_cross(s: Scenario) -> None:
+    ratio = s.run.frame_s / s.run.physics_dt_s
+    if abs(ratio - round(ratio)) > 1e-6:
+        raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
+                          f"run.physics_dt_s ({s.run.physics_dt_s})")
+    cams = s.uvdar.cameras
+    if isinstance(cams, str):
+        if cams not in CAMERA_PRESETS:
+            raise ConfigError(f"uvdar.cameras: {cams!r} is not accepted; expected one of "
+                              + ", ".join(repr(c) for c in CAMERA_PRESETS)
+                              + " or a list of [yaw_deg, hfov_deg, vfov_deg]")
+    elif isinstance(cams, list) and cams:
+        for i, cam in enumerate(cams):
+            ok = (isinstance(cam, list) and len(cam) == 3
+                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in cam))
+            if not ok or not (0 < cam[1] <= 360 and 0 < cam[2] <= 180):
+                raise ConfigError(f"uvdar.cameras[{i}]: expected [yaw_deg, hfov_deg in (0, 360], "
+                                  f"vfov_deg in (0, 180]], got {cam!r}")
+    else:
+        raise ConfigError(f"uvdar.cameras: expected a preset name or a non-empty list, got {cams!r}")
+    for i, pair in enumerate(s.uvdar.frequencies_hz):
+        if not (isinstance(pair, list) and len(pair) == 2
+                and all(isinstance(v, (int, float)) and v > 0 for v in pair)):
+            raise ConfigError(f"uvdar.frequencies_hz[{i}]: expected [left_hz, right_hz] > 0, "
+                              f"got {pair!r}")
+    seen: set[int] = set()
+    for i, group in enumerate(s.network.partitions):
+        if not (isinstance(group, list) and all(isinstance(a, int) and not isinstance(a, bool)
+                                                 for a in group)):
+            raise ConfigError(f"network.partitions[{i}]: expected a list of agent ids, got {group!r}")
+        for a in group:
+            if not 0 <= a < s.swarm.n:
+                raise ConfigError(f"network.partitions[{i}]: agent id {a} out of range "
+                                  f"[0, {s.swarm.n - 1}]")
+            if a in seen:
+                raise ConfigError(f"network.partitions[{i}]: agent {a} is in two groups")
+            seen.add(a)
+    for i, obs in enumerate(s.world.obstacles):
+        _check_obstacle(f"world.obstacles[{i}]", obs)
+    wind = s.world.wind_mps
+    if not (len(wind) == 2 and all(isinstance(v, (int, float)) for v in wind)):
+        raise ConfigError(f"world.wind_mps: expected [x, y] in m/s, got {wind!r}")
+
+
+def _check_obstacle(path: str, obs: Any) -> None:
+    if not isinstance(obs, Mapping) or len(obs) != 1 or next(iter(obs)) not in ("circle", "polygon"):
+        raise ConfigError(f"{path}: expected {{circle=[x, y, r]}} or {{polygon=[[x, y], ...]}}, "
+                          f"got {obs!r}")
+    kind, val = next(iter(obs.items()))
+    if kind == "circle":
+        if not (isinstance(val, list) and len(val) == 3 and all(isinstance(v, (int, float))
+                                                                  for v in val) and val[2] > 0):
+            raise ConfigError(f"{path}.circle: expected [x, y, r] with r > 0, got {val!r}")
+    else:
+        if not (isinstance(val, list) and len(val) >= 3 and all(
+                isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) for v in p)
+                for p in val)):
+            raise ConfigError(f"{path}.polygon: expected at least 3 [x, y] points, got {val!r}")
+
+
+def from_dict(raw: Mapping[str, Any]) -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario`."""
+    sections = {}
+    for name, value in raw.items():
+        if name == "faults":
+            continue
+        if name not in SECTIONS:
+            raise ConfigError(f"{name}: unknown section; accepted sections: "
+                              + ", ".join(sorted([*SECTIONS, "faults"])))
+        sections[name] = _build_section(name, SECTIONS[name], value)
+    faults = raw.get("faults", [])
+    if not isinstance(faults, list) or not all(isinstance(f, Mapping) for f in faults):
+        raise ConfigError("faults: expected an array of tables ([[faults]])")
+    scenario = Scenario(**sections, faults=tuple(dict(f) for f in faults))
+    _validate_cross(scenario)
+    return scenario
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse ``section.key=value``; the value is read as TOML, else taken as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    path, value_text = text.split("=", 1)
+    parts = path.strip().split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"--set {text!r}: expected section.key=value (e.g. run.seed=3)")
+    try:
+        value = tomllib.loads(f"v = {value_text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = value_text.strip()
+    return parts, value
+
+
+def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in raw.items()}
+    for text in overrides:
+        (section, key), value = parse_override(text)
+        table = out.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"--set {text!r}: {section} is not a table")
+        table[key] = value
+    return out
+
+
+def load(path: str | Path | None, overrides: Sequence[str] = ()) -> Scenario:
+    """Read a scenario file (or the defaults when ``path`` is None) and apply ``--set`` overrides."""
+    raw: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            raw = tomllib.loads(p.read_text())
+        except FileNotFoundError as e:
+            raise ConfigError(f"scenario file not found: {p}") from e
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: not valid TOML: {e}") from e
+    return from_dict(apply_overrides(raw, overrides))
+
+
+def replace(s: Scenario, section: str, **changes: Any) -> Scenario:
+    """A copy of ``s`` with fields of one section changed (validated again)."""
+    d = s.to_dict()
+    d[section].update(changes)
+    return from_dict(d)
+
+
+def field_docs() -> list[tuple[str, str, Any, str, str]]:
+    """(key path, unit, default, accepted, doc) for every key: the source of configuration.md."""
+    rows = []
+    for name, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            rows.append((f"{name}.{f.name}", f.metadata.get("unit", ""), default,
+                         _accepted(f.metadata), f.metadata.get("doc", "")))
+    return rows

@@ -1,0 +1,118 @@
+"""Key expressions: the one module that spells them (DESIGN.md "Key expressions").
+
+Everything of a run lives under ``swarm/<run>/``; processes ignore other runs.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from emulator.errors import ConfigError
+
+_RUN_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+# key suffix pattern -> message type name; the recorder and report use it to decode.
+_AGENT_CHANNELS = ("odom", "uvdar", "ref", "tx", "rx")
+
+
+def check_run_id(run: str) -> str:
+    if not _RUN_ID.match(run):
+        raise ConfigError(f"run id {run!r}: expected 1-64 characters of A-Z a-z 0-9 _ -")
+    return run
+
+
+@dataclass(frozen=True)
+class Keys:
+    """All key expressions of one run."""
+
+    run: str
+
+    def __post_init__(self) -> None:
+        check_run_id(self.run)
+
+    @property
+    def prefix(self) -> str:
+        return f"swarm/{self.run}"
+
+    def all(self) -> str:
+        return f"{self.prefix}/**"
+
+    def agent(self, agent_id: int | str, channel: str) -> str:
+        if channel not in _AGENT_CHANNELS:
+            raise ValueError(f"unknown agent channel {channel!r}")
+        return f"{self.prefix}/agent/{agent_id}/{channel}"
+
+    def agents(self, channel: str) -> str:
+        return self.agent("*", channel)
+
+    @property
+    def truth(self) -> str:
+        return f"{self.prefix}/truth"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.prefix}/clock"
+
+    @property
+    def mission(self) -> str:
+        return f"{self.prefix}/mission"
+
+    @property
+    def mission_plan(self) -> str:
+        return f"{self.prefix}/mission/plan"
+
+    @property
+    def join(self) -> str:
+        return f"{self.prefix}/join"
+
+    @property
+    def events(self) -> str:
+        return f"{self.prefix}/event"
+
+    @property
+    def summary(self) -> str:
+        return f"{self.prefix}/summary"
+
+    @property
+    def netem_stats(self) -> str:
+        return f"{self.prefix}/netem/stats"
+
+    @property
+    def netem_set(self) -> str:
+        return f"{self.prefix}/netem/set"
+
+    def fault(self, target: str = "**") -> str:
+        return f"{self.prefix}/fault/{target}"
+
+    def alive(self, role: str, ident: int | str = "") -> str:
+        """Liveliness token of a process: ``alive/agent/<id>``, ``alive/world``, ..."""
+        return f"{self.prefix}/alive/{role}" + (f"/{ident}" if ident != "" else "")
+
+    def alive_agents(self) -> str:
+        return f"{self.prefix}/alive/agent/*"
+
+    def message_type(self, key: str) -> str | None:
+        """Message type carried on ``key`` (None when the key is not of this run or unknown)."""
+        if not key.startswith(self.prefix + "/"):
+            return None
+        rest = key[len(self.prefix) + 1:].split("/")
+        if rest[0] == "agent" and len(rest) == 3 and rest[2] in _AGENT_CHANNELS:
+            return rest[2]
+        return {
+            ("truth",): "truth", ("clock",): "clock", ("mission",): "mission",
+            ("event",): "event", ("summary",): "summary", ("netem", "stats"): "netem_stats",
+            ("netem", "set"): "netem_set",
+        }.get(tuple(rest))
+
+    @staticmethod
+    def agent_id(key: str) -> int | None:
+        """The agent id in ``.../agent/<id>/...`` or ``.../alive/agent/<id>``."""
+        parts = key.split("/")
+        for i, p in enumerate(parts[:-1]):
+            if p == "agent":
+                try:
+                    return int(parts[i + 1])
+                except ValueError:
+                    return None
+        return None

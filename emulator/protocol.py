@@ -1,0 +1,447 @@
+"""Wire protocol: one frozen dataclass per message type, MessagePack on the wire.
+
+Every message is a msgpack *map* whose keys are the dataclass field names, with
+``v`` (protocol version) first. ``decode()`` never trusts the wire: bytes that do
+not unpack, a missing/extra field, a wrong type, NaN/inf, an out-of-range value
+or a wrong version raise :class:`ProtocolError`. Receivers catch it, count the
+drop in a :class:`DropCounter` and go on. ``docs/protocol.md`` documents this.
+
+Units: metres, seconds, radians; world frame ENU (x east, y north, z up), headings
+counter-clockwise from +x; body frame x forward, y left, z up.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+
+from emulator.errors import ProtocolError
+
+PROTOCOL_VERSION = 1
+_LOG = logging.getLogger("swarmemu.protocol")
+
+# Field kinds: how a field is validated, and its JSON Schema.
+_JSON_SCHEMA = {
+    "int": {"type": "integer"},
+    "float": {"type": "number"},
+    "str": {"type": "string"},
+    "bool": {"type": "boolean"},
+    "floats": {"type": "array", "items": {"type": "number"}},
+    "ints": {"type": "array", "items": {"type": "integer"}},
+    "strs": {"type": "array", "items": {"type": "string"}},
+    "blobs": {"type": "array", "items": {"type": "string", "contentEncoding": "base64"}},
+    "detections": {"type": "array", "items": {
+        "type": "object", "required": ["id", "x", "y", "z", "cov"],
+        "properties": {"id": {"type": "integer"}, "x": {"type": "number"},
+                       "y": {"type": "number"}, "z": {"type": "number"},
+                       "cov": {"type": "array", "items": {"type": "number"},
+                               "minItems": 9, "maxItems": 9}}}},
+    "json": {"type": "object"},
+}
+
+_MAX_LIST = 100_000
+
+
+def _f(kind: str, doc: str, *, lo: float | None = None, hi: float | None = None,
+       default: Any = dataclasses.MISSING) -> Any:
+    meta = {"kind": kind, "doc": doc, "lo": lo, "hi": hi}
+    if default is dataclasses.MISSING:
+        return field(metadata=meta)
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _finite(x: Any, path: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise ProtocolError(f"{path}: expected a number, got {type(x).__name__}")
+    v = float(x)
+    if not math.isfinite(v):
+        raise ProtocolError(f"{path}: not finite ({v})")
+    return v
+
+
+def _check(kind: str, value: Any, path: str, lo: float | None, hi: float | None) -> Any:
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProtocolError(f"{path}: expected an integer, got {type(value).__name__}")
+        out: Any = value
+    elif kind == "float":
+        out = _finite(value, path)
+    elif kind == "str":
+        if not isinstance(value, str):
+            raise ProtocolError(f"{path}: expected a string, got {type(value).__name__}")
+        return value
+    elif kind == "bool":
+        if not isinstance(value, bool):
+            raise ProtocolError(f"{path}: expected a boolean, got {type(value).__name__}")
+        return value
+    elif kind in ("floats", "ints", "strs", "blobs", "detections"):
+        if not isinstance(value, (list, tuple)) or len(value) > _MAX_LIST:
+            raise ProtocolError(f"{path}: expected a list")
+        if kind == "floats":
+            out = tuple(_finite(x, f"{path}[{i}]") for i, x in enumerate(value))
+            for i, x in enumerate(out):
+                _range(x, f"{path}[{i}]", lo, hi)
+            return out
+        if kind == "ints":
+            return tuple(_check("int", x, f"{path}[{i}]", lo, hi) for i, x in enumerate(value))
+        if kind == "strs":
+            return tuple(_check("str", x, f"{path}[{i}]", None, None) for i, x in enumerate(value))
+        if kind == "blobs":
+            for i, x in enumerate(value):
+                if not isinstance(x, bytes):
+                    raise ProtocolError(f"{path}[{i}]: expected bytes")
+            return tuple(value)
+        return tuple(_detection(d, f"{path}[{i}]") for i, d in enumerate(value))
+    elif kind == "json":
+        if not isinstance(value, dict):
+            raise ProtocolError(f"{path}: expected a map")
+        _json_finite(value, path)
+        return value
+    else:  # pragma: no cover - programming error
+        raise ProtocolError(f"{path}: unknown kind {kind}")
+    _range(out, path, lo, hi)
+    return out
+
+
+def _range(v: float, path: str, lo: float | None, hi: float | None) -> None:
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise ProtocolError(f"{path}: {v} out of range [{lo}, {hi}]")
+
+
+def _json_finite(value: Any, path: str) -> None:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ProtocolError(f"{path}: map keys must be strings")
+            _json_finite(v, f"{path}.{k}")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _json_finite(v, f"{path}[{i}]")
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise ProtocolError(f"{path}: not finite")
+    elif not isinstance(value, (str, int, float, bool)) and value is not None:
+        raise ProtocolError(f"{path}: unsupported type {type(value).__name__}")
+
+
+def _detection(d: Any, path: str) -> dict[str, Any]:
+    if not isinstance(d, dict) or set(d) != {"id", "x", "y", "z", "cov"}:
+        raise ProtocolError(f"{path}: expected a map with id, x, y, z, cov")
+    cov = d["cov"]
+    if not isinstance(cov, (list, tuple)) or len(cov) != 9:
+        raise ProtocolError(f"{path}.cov: expected 9 numbers (row-major 3x3)")
+    return {"id": _check("int", d["id"], f"{path}.id", 0, None),
+            "x": _finite(d["x"], f"{path}.x"), "y": _finite(d["y"], f"{path}.y"),
+            "z": _finite(d["z"], f"{path}.z"),
+            "cov": tuple(_finite(c, f"{path}.cov[{i}]") for i, c in enumerate(cov))}
+
+
+class Message:
+    """Base of every wire message: ``encode()``, validating ``decode()``, JSON form."""
+
+    TYPE: ClassVar[str] = ""
+
+    def encode(self) -> bytes:
+        body: dict[str, Any] = {"v": PROTOCOL_VERSION}
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            body[f.name] = list(value) if isinstance(value, tuple) else value
+        return msgpack.packb(body, use_bin_type=True)
+
+    @classmethod
+    def decode(cls, data: bytes | bytearray | memoryview) -> Any:
+        try:
+            body = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
+        except Exception as e:  # msgpack raises several unrelated types on garbage
+            raise ProtocolError(f"{cls.TYPE}: not MessagePack ({type(e).__name__})") from e
+        return cls.from_body(body)
+
+    @classmethod
+    def from_body(cls, body: Any) -> Any:
+        if not isinstance(body, dict):
+            raise ProtocolError(f"{cls.TYPE}: expected a map, got {type(body).__name__}")
+        version = body.get("v")
+        if version != PROTOCOL_VERSION:
+            raise ProtocolError(f"{cls.TYPE}: protocol version {version!r}, "
+                                f"expected {PROTOCOL_VERSION}")
+        fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+        names = {f.name for f in fields}
+        extra = set(body) - names - {"v"}
+        if extra:
+            raise ProtocolError(f"{cls.TYPE}: unexpected fields {sorted(map(str, extra))}")
+        kwargs = {}
+        for f in fields:
+            if f.name not in body:
+                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                    continue
+                raise ProtocolError(f"{cls.TYPE}: missing field {f.name!r}")
+            m = f.metadata
+            kwargs[f.name] = _check(m["kind"], body[f.name], f"{cls.TYPE}.{f.name}",
+                                    m["lo"], m["hi"])
+        try:
+            return cls(**kwargs)
+        except (TypeError, ValueError) as e:
+            raise ProtocolError(f"{cls.TYPE}: {e}") from e
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-able dict (bytes as base64) -- the MCAP record form."""
+        out: dict[str, Any] = {"v": PROTOCOL_VERSION}
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            if f.metadata["kind"] == "blobs":
+                value = [base64.b64encode(b).decode("ascii") for b in value]
+            elif f.metadata["kind"] == "detections":
+                value = [dict(d, cov=list(d["cov"])) for d in value]
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[f.name] = value
+        return out
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> Any:
+        body = dict(obj)
+        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+            if f.metadata["kind"] == "blobs" and f.name in body:
+                body[f.name] = [base64.b64decode(s) for s in body[f.name]]
+        return cls.from_body(body)
+
+    @classmethod
+    def json_schema(cls) -> dict[str, Any]:
+        props: dict[str, Any] = {"v": {"type": "integer", "const": PROTOCOL_VERSION}}
+        required = ["v"]
+        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+            schema = dict(_JSON_SCHEMA[f.metadata["kind"]])
+            schema["description"] = f.metadata["doc"]
+            props[f.name] = schema
+            required.append(f.name)
+        return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": cls.TYPE,
+                "type": "object", "properties": props, "required": required}
+
+
+def _frozen(cls: type) -> type:
+    return dataclass(frozen=True, slots=True)(cls)
+
+
+@_frozen
+class Odom(Message):
+    """world -> agent, every frame: the agent's own state estimate (GNSS-noisy), world frame."""
+
+    TYPE: ClassVar[str] = "odom"
+    k: int = _f("int", "frame index", lo=0)
+    t: float = _f("float", "sim time (s)", lo=0)
+    id: int = _f("int", "agent id", lo=0)
+    x: float = _f("float", "position x (m, world ENU)")
+    y: float = _f("float", "position y (m)")
+    z: float = _f("float", "position z (m)")
+    yaw: float = _f("float", "heading eta, CCW from +x (rad)")
+    vx: float = _f("float", "velocity x (m/s)")
+    vy: float = _f("float", "velocity y (m/s)")
+    uvdar: bool = _f("bool", "an uvdar message stamped k follows for this agent", default=False)
+
+
+@_frozen
+class Uvdar(Message):
+    """world -> agent: UVDAR detections of neighbours, observer body frame (x fwd, y left)."""
+
+    TYPE: ClassVar[str] = "uvdar"
+    k: int = _f("int", "frame index", lo=0)
+    t: float = _f("float", "sim time (s)", lo=0)
+    id: int = _f("int", "observer id", lo=0)
+    detections: tuple = _f("detections", "list of {id, x, y, z (m), cov (row-major 3x3, m^2)}")
+
+
+@_frozen
+class Ref(Message):
+    """agent -> world, exactly once per frame: the position/heading reference (eq. 4.11)."""
+
+    TYPE: ClassVar[str] = "ref"
+    k: int = _f("int", "frame index this answers", lo=0)
+    t: float = _f("float", "sim time (s)", lo=0)
+    id: int = _f("int", "agent id", lo=0)
+    x: float = _f("float", "reference x_d (m, world)")
+    y: float = _f("float", "reference y_d (m)")
+    z: float = _f("float", "reference z_d (m)")
+    yaw: float = _f("float", "reference heading eta_d (rad)")
+    state: str = _f("str", "mission state: idle, takeoff, hover, swarming, stopped, landing, landed")
+    neighbours: int = _f("int", "neighbours perceived in the last control step", lo=0)
+    input_age_s: float = _f("float", "age of the newest neighbour input (s); -1 = none",
+                            lo=-1)
+    invalid: int = _f("int", "invalid messages this agent dropped so far", lo=0)
+
+
+@_frozen
+class Pose(Message):
+    """One pose broadcast (agent -> netem -> neighbours), carried as bytes in tx/rx."""
+
+    TYPE: ClassVar[str] = "pose"
+    src: int = _f("int", "sender id", lo=0)
+    seq: int = _f("int", "sender sequence number", lo=0)
+    t: float = _f("float", "sim time of the pose (s)", lo=0)
+    x: float = _f("float", "position x (m, world)")
+    y: float = _f("float", "position y (m)")
+    z: float = _f("float", "position z (m)")
+    yaw: float = _f("float", "heading (rad)")
+
+
+@_frozen
+class Tx(Message):
+    """agent -> netem, exactly once per frame: the radio transmissions of this frame."""
+
+    TYPE: ClassVar[str] = "tx"
+    k: int = _f("int", "frame index", lo=0)
+    t: float = _f("float", "sim time (s)", lo=0)
+    id: int = _f("int", "sender id", lo=0)
+    payloads: tuple = _f("blobs", "encoded pose messages (possibly none)")
+
+
+@_frozen
+class Rx(Message):
+    """netem -> agent, once per frame: payloads delivered to this agent by frame k."""
+
+    TYPE: ClassVar[str] = "rx"
+    k: int = _f("int", "frame index", lo=0)
+    t: float = _f("float", "sim time (s)", lo=0)
+    id: int = _f("int", "receiver id", lo=0)
+    payloads: tuple = _f("blobs", "delivered payloads, in delivery order (may be corrupted)")
+
+
+@_frozen
+class Truth(Message):
+    """world -> all, every frame: ground truth of every UAV (arrays indexed like ``ids``)."""
+
+    TYPE: ClassVar[str] = "truth"
+    k: int = _f("int", "frame index", lo=0)
+    t: float = _f("float", "sim time (s)", lo=0)
+    ids: tuple = _f("ints", "agent ids", lo=0)
+    x: tuple = _f("floats", "x (m, world)")
+    y: tuple = _f("floats", "y (m)")
+    z: tuple = _f("floats", "z (m)")
+    yaw: tuple = _f("floats", "heading (rad)")
+    vx: tuple = _f("floats", "velocity x (m/s)")
+    vy: tuple = _f("floats", "velocity y (m/s)")
+    phase: str = _f("str", "mission phase: idle, takeoff, hover, swarming, stopped, landing")
+    alive: tuple = _f("ints", "ids currently in the barrier / alive", lo=0, default=())
+
+
+@_frozen
+class Clock(Message):
+    """world -> all, every frame: time, pacing and liveness."""
+
+    TYPE: ClassVar[str] = "clock"
+    k: int = _f("int", "frame index", lo=0)
+    t: float = _f("float", "sim time (s)", lo=0)
+    mode: str = _f("str", "lockstep or realtime")
+    frame_s: float = _f("float", "frame period (s)", lo=0)
+    wall_s: float = _f("float", "wall seconds since the world started", lo=0)
+    rtf: float = _f("float", "real-time factor so far (sim s per wall s)", lo=0)
+    overruns: int = _f("int", "realtime: frames that missed their wall deadline", lo=0)
+    expected: int = _f("int", "agents expected", lo=0)
+    alive: int = _f("int", "agents alive", lo=0)
+    duration_s: float = _f("float", "total sim time of the run (s)", lo=0)
+
+
+@_frozen
+class Mission(Message):
+    """launcher -> agents: a mission command effective at sim time ``at_s``."""
+
+    TYPE: ClassVar[str] = "mission"
+    seq: int = _f("int", "command sequence number", lo=0)
+    cmd: str = _f("str", "takeoff, start, stop or land")
+    at_s: float = _f("float", "sim time at which it takes effect (s)", lo=0)
+
+
+@_frozen
+class MissionPlan(Message):
+    """launcher -> agents (queryable reply): the whole mission, in order."""
+
+    TYPE: ClassVar[str] = "mission_plan"
+    cmds: tuple = _f("strs", "commands")
+    at_s: tuple = _f("floats", "their effective sim times (s)", lo=0)
+
+
+@_frozen
+class Join(Message):
+    """world -> agent (queryable reply): the id assigned to a joining agent."""
+
+    TYPE: ClassVar[str] = "join"
+    id: int = _f("int", "assigned agent id", lo=0)
+    n: int = _f("int", "swarm size", lo=1)
+
+
+@_frozen
+class Event(Message):
+    """anyone -> all: something happened (join, death, fault, collision, invalid message)."""
+
+    TYPE: ClassVar[str] = "event"
+    t: float = _f("float", "sim time (s)", lo=0)
+    kind: str = _f("str", "join, lost, collision, invalid, fault, info")
+    id: int = _f("int", "agent concerned, -1 = none", lo=-1)
+    text: str = _f("str", "human-readable detail")
+
+
+@_frozen
+class NetemStats(Message):
+    """netem -> all, 1 Hz: per-link and total counters (see docs/protocol.md)."""
+
+    TYPE: ClassVar[str] = "netem_stats"
+    t: float = _f("float", "sim time (s)", lo=0)
+    totals: dict = _f("json", "sent, delivered, lost_* by cause, duplicated, corrupted, latency")
+    links: dict = _f("json", "'src->dst' -> the same counters")
+
+
+@_frozen
+class Summary(Message):
+    """world -> all, once at the end: what only the world knows."""
+
+    TYPE: ClassVar[str] = "summary"
+    t: float = _f("float", "sim time at the end (s)", lo=0)
+    wall_s: float = _f("float", "wall seconds from first to last frame", lo=0)
+    frames: int = _f("int", "frames stepped", lo=0)
+    lost: tuple = _f("ints", "agents dropped from the barrier", lo=0)
+    lost_why: tuple = _f("strs", "why each was dropped (liveliness or frozen)")
+    invalid: int = _f("int", "invalid messages the world dropped", lo=0)
+    contacts: int = _f("int", "body contacts the physics engine saw (100 Hz)", lo=0)
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.TYPE: cls for cls in (Odom, Uvdar, Ref, Pose, Tx, Rx, Truth, Clock, Mission, MissionPlan,
+                              Join, Event, NetemStats, Summary)
+}
+
+
+class DropCounter:
+    """Counts messages dropped as invalid, per source and reason; logs once per source per 10 s."""
+
+    def __init__(self, logger: logging.Logger | None = None, log_every_s: float = 10.0) -> None:
+        self.total = 0
+        self.by_source: dict[str, int] = {}
+        self._last_log: dict[str, float] = {}
+        self._log = logger or _LOG
+        self._every = log_every_s
+
+    def drop(self, source: str, err: Exception) -> None:
+        self.total += 1
+        self.by_source[source] = self.by_source.get(source, 0) + 1
+        now = time.monotonic()  # rate limiting only; never feeds the simulation
+        if now - self._last_log.get(source, -1e9) >= self._every:
+            self._last_log[source] = now
+            self._log.warning("dropped invalid message from %s (%d so far): %s", source,
+                              self.by_source[source], err)
+
+
+def try_decode(cls: type[Message], data: bytes | bytearray | memoryview, source: str,
+               drops: DropCounter) -> Any:
+    """Decode or count the drop and return None."""
+    try:
+        return cls.decode(data)
+    except ProtocolError as e:
+        drops.drop(source, e)
+        return None

@@ -1,0 +1,19 @@
+# Sourced by scripts/run-swarm and scripts/test: make sure .venv exists and holds
+# this checkout's dependencies (re-installs when pyproject.toml changes).
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$ROOT/.venv"
+PY="${PYTHON:-python3}"
+if [ ! -x "$VENV/bin/python" ]; then
+    echo "swarmemu: creating virtual environment in $VENV" >&2
+    "$PY" -m venv "$VENV"
+fi
+STAMP="$VENV/.swarmemu-installed"
+if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ]; then
+    echo "swarmemu: installing dependencies (first run only)" >&2
+    "$VENV/bin/python" -m pip install --quiet --upgrade pip
+    "$VENV/bin/python" -m pip install --quiet -e "$ROOT[test]"
+    touch "$STAMP"
+fi
+export PATH="$VENV/bin:$PATH"
+cd "$ROOT"

@@ -1,0 +1,1 @@
+"""world package of swarmemu."""
