@@ -8,6 +8,7 @@ accepted range or choices live in its metadata, so validation, error messages an
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -25,7 +26,7 @@ def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = No
     meta = {"doc": doc, "lo": lo, "hi": hi, "choices": tuple(choices) if choices else None,
             "unit": unit, "lo_open": lo_open}
     if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: default, metadata=meta)
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -295,6 +296,11 @@ def _build_section(name: str, cls: type, raw: Any) -> Any:
     return cls(**kwargs)
 
 
+def _number(v: Any) -> bool:
+    """A finite int or float (not a bool): list entries get no per-key type check."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _validate_cross(s: Scenario) -> None:
     ratio = s.run.frame_s / s.run.physics_dt_s
     if abs(ratio - round(ratio)) > 1e-6:
@@ -309,7 +315,7 @@ def _validate_cross(s: Scenario) -> None:
     elif isinstance(cams, list) and cams:
         for i, cam in enumerate(cams):
             ok = (isinstance(cam, list) and len(cam) == 3
-                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in cam))
+                  and all(_number(v) for v in cam))
             if not ok or not (0 < cam[1] <= 360 and 0 < cam[2] <= 180):
                 raise ConfigError(f"uvdar.cameras[{i}]: expected [yaw_deg, hfov_deg in (0, 360], "
                                   f"vfov_deg in (0, 180]], got {cam!r}")
@@ -317,7 +323,7 @@ def _validate_cross(s: Scenario) -> None:
         raise ConfigError(f"uvdar.cameras: expected a preset name or a non-empty list, got {cams!r}")
     for i, pair in enumerate(s.uvdar.frequencies_hz):
         if not (isinstance(pair, list) and len(pair) == 2
-                and all(isinstance(v, (int, float)) and v > 0 for v in pair)):
+                and all(_number(v) and v > 0 for v in pair)):
             raise ConfigError(f"uvdar.frequencies_hz[{i}]: expected [left_hz, right_hz] > 0, "
                               f"got {pair!r}")
     seen: set[int] = set()
@@ -335,7 +341,7 @@ def _validate_cross(s: Scenario) -> None:
     for i, obs in enumerate(s.world.obstacles):
         _check_obstacle(f"world.obstacles[{i}]", obs)
     wind = s.world.wind_mps
-    if not (len(wind) == 2 and all(isinstance(v, (int, float)) for v in wind)):
+    if not (len(wind) == 2 and all(_number(v) for v in wind)):
         raise ConfigError(f"world.wind_mps: expected [x, y] in m/s, got {wind!r}")
 
 
@@ -345,12 +351,12 @@ def _check_obstacle(path: str, obs: Any) -> None:
                           f"got {obs!r}")
     kind, val = next(iter(obs.items()))
     if kind == "circle":
-        if not (isinstance(val, list) and len(val) == 3 and all(isinstance(v, (int, float))
-                                                                  for v in val) and val[2] > 0):
+        if not (isinstance(val, list) and len(val) == 3 and all(_number(v) for v in val)
+                and val[2] > 0):
             raise ConfigError(f"{path}.circle: expected [x, y, r] with r > 0, got {val!r}")
     else:
         if not (isinstance(val, list) and len(val) >= 3 and all(
-                isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) for v in p)
+                isinstance(p, list) and len(p) == 2 and all(_number(v) for v in p)
                 for p in val)):
             raise ConfigError(f"{path}.polygon: expected at least 3 [x, y] points, got {val!r}")
 
@@ -405,11 +411,14 @@ def load(path: str | Path | None, overrides: Sequence[str] = ()) -> Scenario:
     if path is not None:
         p = Path(path)
         try:
-            raw = tomllib.loads(p.read_text())
+            text = p.read_text()
         except FileNotFoundError as e:
             raise ConfigError(f"scenario file not found: {p}") from e
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p}: not valid TOML: {e}") from e
+        try:
+            # a resolved scenario (what `swarmemu run` hands its processes) is JSON
+            raw = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+            raise ConfigError(f"{p}: not valid {'JSON' if p.suffix == '.json' else 'TOML'}: {e}") from e
     return from_dict(apply_overrides(raw, overrides))
 
 

@@ -110,6 +110,9 @@ class RunMetrics:
     link_range_m: float
     collision_distance_m: float
     start_phase: str = "swarming"
+    #: swarming time of the run: the frame at exactly t_start + duration_s (where ``stop``
+    #: takes effect) still closes the series, so 240 s give 241 samples (k = 0..240)
+    duration_s: float | None = None
     digest: TruthDigest = field(default_factory=TruthDigest)
     order_series: list[list[float]] = field(default_factory=list)
     min_distance_m: float = math.inf
@@ -136,7 +139,9 @@ class RunMetrics:
         now_contact = {(f.ids[i], f.ids[j]) for i, j in zip(*iu) if dist[i, j] < self.collision_distance_m}
         self.collisions += len(now_contact - self._contact)
         self._contact = now_contact
-        swarming = f.phase == self.start_phase
+        swarming = f.phase == self.start_phase or (
+            self.duration_s is not None and self._t_start is not None
+            and f.t <= self._t_start + self.duration_s + 1e-9)
         if swarming:
             if self._t_start is None:
                 self._t_start = f.t
@@ -144,7 +149,11 @@ class RunMetrics:
                 self.min_distance_m = min(self.min_distance_m, float(dist[iu].min()))
             # psi at 1 Hz from the start of swarming, zero-order hold of the latest frame
             while self._t_start + self._next_sample <= f.t + 1e-9:
-                self.order_series.append([float(self._next_sample), order_parameter(f.yaw)])
+                # a sample time that fell between frames (missing frames) holds the previous one
+                sample_t = self._t_start + self._next_sample
+                held = (self._last_swarm if sample_t < f.t - 1e-9 and self._last_swarm is not None
+                        else f)
+                self.order_series.append([float(self._next_sample), order_parameter(held.yaw)])
                 self._next_sample += 1
             self._last_swarm = f
             self._t_end = f.t

@@ -47,6 +47,7 @@ _JSON_SCHEMA = {
 }
 
 _MAX_LIST = 100_000
+_MAX_DEPTH = 32  # nesting of "json" fields; deeper input would hit RecursionError
 
 
 def _f(kind: str, doc: str, *, lo: float | None = None, hi: float | None = None,
@@ -62,7 +63,10 @@ def _f(kind: str, doc: str, *, lo: float | None = None, hi: float | None = None,
 def _finite(x: Any, path: str) -> float:
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         raise ProtocolError(f"{path}: expected a number, got {type(x).__name__}")
-    v = float(x)
+    try:
+        v = float(x)
+    except OverflowError as e:  # a Python int beyond float range (from_json input)
+        raise ProtocolError(f"{path}: not finite ({x})") from e
     if not math.isfinite(v):
         raise ProtocolError(f"{path}: not finite ({v})")
     return v
@@ -117,15 +121,17 @@ def _range(v: float, path: str, lo: float | None, hi: float | None) -> None:
         raise ProtocolError(f"{path}: {v} out of range [{lo}, {hi}]")
 
 
-def _json_finite(value: Any, path: str) -> None:
+def _json_finite(value: Any, path: str, depth: int = 0) -> None:
+    if depth > _MAX_DEPTH:
+        raise ProtocolError(f"{path}: nested deeper than {_MAX_DEPTH}")
     if isinstance(value, dict):
         for k, v in value.items():
             if not isinstance(k, str):
                 raise ProtocolError(f"{path}: map keys must be strings")
-            _json_finite(v, f"{path}.{k}")
+            _json_finite(v, f"{path}.{k}", depth + 1)
     elif isinstance(value, (list, tuple)):
         for i, v in enumerate(value):
-            _json_finite(v, f"{path}[{i}]")
+            _json_finite(v, f"{path}[{i}]", depth + 1)
     elif isinstance(value, float) and not math.isfinite(value):
         raise ProtocolError(f"{path}: not finite")
     elif not isinstance(value, (str, int, float, bool)) and value is not None:
@@ -169,7 +175,7 @@ class Message:
         if not isinstance(body, dict):
             raise ProtocolError(f"{cls.TYPE}: expected a map, got {type(body).__name__}")
         version = body.get("v")
-        if version != PROTOCOL_VERSION:
+        if type(version) is not int or version != PROTOCOL_VERSION:  # True == 1, 1.0 == 1
             raise ProtocolError(f"{cls.TYPE}: protocol version {version!r}, "
                                 f"expected {PROTOCOL_VERSION}")
         fields = dataclasses.fields(cls)  # type: ignore[arg-type]
@@ -207,10 +213,19 @@ class Message:
 
     @classmethod
     def from_json(cls, obj: dict[str, Any]) -> Any:
+        if not isinstance(obj, dict):
+            raise ProtocolError(f"{cls.TYPE}: expected a JSON object, got {type(obj).__name__}")
         body = dict(obj)
         for f in dataclasses.fields(cls):  # type: ignore[arg-type]
             if f.metadata["kind"] == "blobs" and f.name in body:
-                body[f.name] = [base64.b64decode(s) for s in body[f.name]]
+                blobs = body[f.name]
+                if not (isinstance(blobs, (list, tuple))
+                        and all(isinstance(s, str) for s in blobs)):
+                    raise ProtocolError(f"{cls.TYPE}.{f.name}: expected a list of base64 strings")
+                try:
+                    body[f.name] = [base64.b64decode(s, validate=True) for s in blobs]
+                except ValueError as e:  # binascii.Error
+                    raise ProtocolError(f"{cls.TYPE}.{f.name}: invalid base64 ({e})") from e
         return cls.from_body(body)
 
     @classmethod
@@ -244,7 +259,9 @@ class Odom(Message):
     yaw: float = _f("float", "heading eta, CCW from +x (rad)")
     vx: float = _f("float", "velocity x (m/s)")
     vy: float = _f("float", "velocity y (m/s)")
-    uvdar: bool = _f("bool", "an uvdar message stamped k follows for this agent", default=False)
+    mission: str = _f("str", "mission command in effect: none, takeoff, start, stop, land")
+    rx: bool = _f("bool", "an rx bundle stamped k follows for this agent (pose exchange)")
+    uvdar: bool = _f("bool", "an uvdar message stamped k follows for this agent")
 
 
 @_frozen
@@ -330,6 +347,12 @@ class Truth(Message):
     phase: str = _f("str", "mission phase: idle, takeoff, hover, swarming, stopped, landing")
     alive: tuple = _f("ints", "ids currently in the barrier / alive", lo=0, default=())
 
+    def __post_init__(self) -> None:
+        n = len(self.ids)
+        for name in ("x", "y", "z", "yaw", "vx", "vy"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name} has {len(getattr(self, name))} values for {n} ids")
+
 
 @_frozen
 class Clock(Message):
@@ -356,15 +379,6 @@ class Mission(Message):
     seq: int = _f("int", "command sequence number", lo=0)
     cmd: str = _f("str", "takeoff, start, stop or land")
     at_s: float = _f("float", "sim time at which it takes effect (s)", lo=0)
-
-
-@_frozen
-class MissionPlan(Message):
-    """launcher -> agents (queryable reply): the whole mission, in order."""
-
-    TYPE: ClassVar[str] = "mission_plan"
-    cmds: tuple = _f("strs", "commands")
-    at_s: tuple = _f("floats", "their effective sim times (s)", lo=0)
 
 
 @_frozen
@@ -412,7 +426,7 @@ class Summary(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls for cls in (Odom, Uvdar, Ref, Pose, Tx, Rx, Truth, Clock, Mission, MissionPlan,
+    cls.TYPE: cls for cls in (Odom, Uvdar, Ref, Pose, Tx, Rx, Truth, Clock, Mission,
                               Join, Event, NetemStats, Summary)
 }
 

@@ -1,0 +1,140 @@
+"""`swarmemu agent`: one UAV's stack wired to Zenoh (a thin shell around AgentStack).
+
+Inputs are buffered by frame index; frame k is stepped once its odometry, and the rx
+bundle / UVDAR detections that the odometry announces, have arrived -- or as soon as a
+newer odometry exists (late inputs are then stepped without). In lockstep the world
+never sends k+1 before every agent answered k, so this is exact; in realtime it keeps
+the agent current. Exactly one ref and one tx are published per stepped frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any
+
+import zenoh
+
+from agent.stack import AgentStack
+from emulator import bus
+from emulator.config import Scenario
+from emulator.errors import ProcessError
+from emulator.keys import Keys
+from emulator.protocol import DropCounter, Join, Odom, Rx, Summary, Uvdar
+
+_LOG = logging.getLogger("swarmemu.agent")
+
+
+class AgentNode:
+    def __init__(self, scenario: Scenario, run_id: str, connect: str, agent_id: int | None,
+                 stop: threading.Event) -> None:
+        self.sc = scenario
+        self.keys = Keys(run_id)
+        self.connect = connect
+        self.agent_id = agent_id
+        self.stop = stop
+        self.drops = DropCounter(_LOG)
+        self._cond = threading.Condition()
+        self._odom: dict[int, Odom] = {}
+        self._rx: dict[int, Rx] = {}
+        self._uvdar: dict[int, Uvdar] = {}
+        self._finished = False
+
+    def _decode(self, cls: Any, sample: zenoh.Sample) -> Any:
+        key = str(sample.key_expr)
+        try:
+            return cls.decode(sample.payload.to_bytes())
+        except Exception as e:  # ProtocolError or unreadable payload
+            self.drops.drop(key, e)
+            return None
+
+    def _store(self, box: dict[int, Any], cls: Any, sample: zenoh.Sample) -> None:
+        msg = self._decode(cls, sample)
+        if msg is None:
+            return
+        if msg.id != self.agent_id:
+            self.drops.drop(str(sample.key_expr), ValueError(f"message for agent {msg.id}"))
+            return
+        with self._cond:
+            box[msg.k] = msg
+            self._cond.notify_all()
+
+    def _on_summary(self, sample: zenoh.Sample) -> None:
+        if self._decode(Summary, sample) is not None:
+            with self._cond:
+                self._finished = True
+                self._cond.notify_all()
+
+    def _join(self, session: zenoh.Session) -> int:
+        """Ask the world's join queryable for an id (so compose --scale works)."""
+        waited = 0.0
+        while not self.stop.is_set() and waited < self.sc.run.join_timeout_s:
+            for reply in session.get(self.keys.join, timeout=1.0):
+                if reply.ok is not None:
+                    try:
+                        return Join.decode(reply.ok.payload.to_bytes()).id
+                    except Exception as e:
+                        self.drops.drop(self.keys.join, e)
+                else:
+                    raise ProcessError(f"agent: join refused: {reply.err.payload.to_string()}")
+            waited += 1.0
+            self.stop.wait(0.2)
+        raise ProcessError(f"agent: no world answered {self.keys.join} within "
+                           f"{self.sc.run.join_timeout_s} s")
+
+    def _next(self, k: int) -> tuple[Odom, Rx | None, Uvdar | None] | None:
+        """Wait for the inputs of the oldest steppable frame >= k."""
+        with self._cond:
+            while not self.stop.is_set() and not self._finished:
+                ready = sorted(kk for kk in self._odom if kk >= k)
+                if ready:
+                    kk = ready[0]
+                    odom = self._odom[kk]
+                    newer = len(ready) > 1
+                    complete = ((not odom.rx or kk in self._rx)
+                                and (not odom.uvdar or kk in self._uvdar))
+                    if complete or newer:
+                        rx, uv = self._rx.get(kk), self._uvdar.get(kk)
+                        for box in (self._odom, self._rx, self._uvdar):
+                            for old in [x for x in box if x <= kk]:
+                                del box[old]
+                        return odom, rx, uv
+                self._cond.wait(0.5)
+        return None
+
+    def run(self) -> int:
+        with zenoh.open(bus.client_config(self.connect)) as session:
+            if self.agent_id is None:
+                self.agent_id = self._join(session)
+            aid = self.agent_id
+            stack = AgentStack(aid, self.sc, drops=self.drops)
+            keys = self.keys
+            session.declare_subscriber(keys.agent(aid, "odom"),
+                                       lambda s: self._store(self._odom, Odom, s))
+            session.declare_subscriber(keys.agent(aid, "rx"),
+                                       lambda s: self._store(self._rx, Rx, s))
+            session.declare_subscriber(keys.agent(aid, "uvdar"),
+                                       lambda s: self._store(self._uvdar, Uvdar, s))
+            session.declare_subscriber(keys.summary, self._on_summary)
+            ref_pub = session.declare_publisher(keys.agent(aid, "ref"))
+            tx_pub = session.declare_publisher(keys.agent(aid, "tx"))
+            token = session.liveliness().declare_token(keys.alive("agent", aid))
+            k = 0
+            try:
+                while True:
+                    inputs = self._next(k)
+                    if inputs is None:
+                        break
+                    odom, rx, uv = inputs
+                    ref, tx = stack.step(odom, rx.payloads if rx else (), uv)
+                    tx_pub.put(tx.encode())
+                    ref_pub.put(ref.encode())
+                    k = odom.k + 1
+            finally:
+                token.undeclare()
+        return 0
+
+
+def main(scenario: Scenario, run_id: str, connect: str, agent_id: int | None,
+         stop: threading.Event) -> int:
+    return AgentNode(scenario, run_id, connect, agent_id, stop).run()

@@ -1,0 +1,383 @@
+"""The dashboard process: attach read-only to a running swarm, show it live.
+
+Threads and hand-offs (it must never slow the swarm down):
+
+- Zenoh callback threads decode each sample (counting undecodable ones) and hand it
+  to a :class:`MessageBuffer`: a dict per key for state-like messages (clock, each
+  agent's latest ref/uvdar, netem stats, summary; newest wins) and a bounded deque for
+  the ordered ones (truth frames, events, liveliness changes; the oldest fall off
+  when the UI is slow). The callbacks take a lock for a dict/deque store only: they
+  never wait on the UI.
+- The UI thread, at ``refresh_hz`` (5 Hz), drains the buffer into a
+  :class:`~dashboard.snapshot.SnapshotBuilder`, freezes a snapshot and renders it
+  with :func:`dashboard.render.render` in a rich ``Live`` on the alternate screen.
+- A key thread (only when stdin is a terminal) reads stdin in cbreak mode: ``q``
+  quits the dashboard (status 0; the swarm keeps running), ``l`` toggles links.
+
+It publishes nothing and declares no liveliness token: attaching or leaving never
+changes the run. ``time.monotonic`` paces the screen only; it never feeds the sim.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import select
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import zenoh
+from rich.console import Console
+from rich.live import Live
+
+from dashboard.render import render
+from dashboard.snapshot import Obstacle, Snapshot, SnapshotBuilder
+from emulator.bus import DEFAULT_ENDPOINT, open_client
+from emulator.config import Scenario
+from emulator.errors import ConfigError
+from emulator.keys import Keys, check_run_id
+from emulator.protocol import MESSAGE_TYPES, DropCounter, try_decode
+
+_LOG = logging.getLogger("swarmemu.dashboard")
+
+REFRESH_HZ = 5.0
+ORDERED_KEPT = 256
+"""Truth frames, events and liveliness changes buffered between two refreshes."""
+
+_ORDERED_TYPES = ("truth", "event")
+"""Kept in arrival order; every other type is newest-wins per key."""
+
+
+def _valid_run_id(run: str) -> bool:
+    try:
+        check_run_id(run)
+    except ConfigError:
+        return False
+    return True
+
+
+class MessageBuffer:
+    """Bounded hand-off from Zenoh callback threads to the UI thread (newest wins)."""
+
+    def __init__(self, ordered_kept: int = ORDERED_KEPT) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, Any] = {}
+        self._ordered: deque[Any] = deque(maxlen=ordered_kept)
+        self.overflowed = 0
+        """Ordered items that fell off because the UI did not drain in time."""
+
+    def put_latest(self, key: str, item: Any) -> None:
+        with self._lock:
+            self._latest[key] = item
+
+    def put_ordered(self, item: Any) -> None:
+        with self._lock:
+            if len(self._ordered) == self._ordered.maxlen:
+                self.overflowed += 1
+            self._ordered.append(item)
+
+    def drain(self) -> list[Any]:
+        """Everything buffered, ordered items first (in arrival order), then the latest."""
+        with self._lock:
+            ordered, self._ordered = list(self._ordered), deque(maxlen=self._ordered.maxlen)
+            latest, self._latest = self._latest, {}
+        return ordered + list(latest.values())
+
+
+class _Liveliness:
+    """A liveliness change of ``alive/agent/<id>``, as queued for the builder."""
+
+    __slots__ = ("agent_id", "alive")
+
+    def __init__(self, agent_id: int, alive: bool) -> None:
+        self.agent_id, self.alive = agent_id, alive
+
+
+class Feed:
+    """Read-only attachment of one session to one run; :meth:`poll` gives snapshots.
+
+    With ``run_id`` None it first listens to ``swarm/*/clock`` and attaches to the
+    first run heard. The launcher can use it on its own session for
+    :func:`status_line`. Closing undeclares the subscribers, never the session."""
+
+    def __init__(self, session: zenoh.Session, run_id: str | None = None, *,
+                 sensing: str | None = None, d_p_m: float | None = None,
+                 obstacles: tuple[Obstacle, ...] = (),
+                 drops: DropCounter | None = None) -> None:
+        self._session = session
+        self._builder_args: dict[str, Any] = {"sensing": sensing, "d_p_m": d_p_m,
+                                              "obstacles": obstacles}
+        self._drops = drops or DropCounter(_LOG)
+        self._buffer = MessageBuffer()
+        self._subscribers: list[Any] = []
+        self._discovered: str | None = None
+        self._discovery: Any = None
+        self.builder = SnapshotBuilder(None, **self._builder_args)
+        self.keys: Keys | None = None
+        if run_id is not None:
+            self._attach(check_run_id(run_id))
+        else:
+            self._discovery = session.declare_subscriber("swarm/*/clock", self._on_discovery)
+
+    @classmethod
+    def for_scenario(cls, session: zenoh.Session, run_id: str | None,
+                     scenario: Scenario | None) -> Feed:
+        """A feed that knows the scenario's sensing mode, D_p and obstacles."""
+        if scenario is None:
+            return cls(session, run_id)
+        return cls(session, run_id, sensing=scenario.sensing.mode,
+                   d_p_m=scenario.flocking.d_p_m,
+                   obstacles=tuple(Obstacle.from_config(o) for o in scenario.world.obstacles))
+
+    # Zenoh callbacks: decode, store, return. Never block, never raise.
+
+    def _on_discovery(self, sample: zenoh.Sample) -> None:
+        if self._discovered is None:
+            parts = str(sample.key_expr).split("/")
+            if len(parts) == 3 and _valid_run_id(parts[1]):
+                self._discovered = parts[1]
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        keys = self.keys
+        if keys is None:
+            return
+        key = str(sample.key_expr)
+        kind = keys.message_type(key)
+        cls = MESSAGE_TYPES.get(kind or "")
+        if cls is None:
+            return
+        msg = try_decode(cls, sample.payload.to_bytes(), key, self._drops)
+        if msg is None:
+            return
+        if kind in _ORDERED_TYPES:
+            self._buffer.put_ordered(msg)
+        else:
+            self._buffer.put_latest(key, msg)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        agent_id = Keys.agent_id(str(sample.key_expr))
+        if agent_id is not None:
+            self._buffer.put_ordered(_Liveliness(agent_id,
+                                                 sample.kind == zenoh.SampleKind.PUT))
+
+    def _attach(self, run: str) -> None:
+        self.keys = keys = Keys(run)
+        self.builder = SnapshotBuilder(run, **self._builder_args)
+        # Only what the screen uses: odom/tx/rx would be most of the traffic for nothing.
+        for key in (keys.clock, keys.truth, keys.events, keys.netem_stats, keys.summary,
+                    keys.agents("ref"), keys.agents("uvdar")):
+            self._subscribers.append(self._session.declare_subscriber(key, self._on_sample))
+        self._subscribers.append(self._session.liveliness().declare_subscriber(
+            keys.alive_agents(), self._on_alive, history=True))
+
+    @property
+    def run(self) -> str | None:
+        return self.keys.run if self.keys is not None else None
+
+    def poll(self) -> Snapshot:
+        """Take in everything received since the last poll; the current snapshot."""
+        if self.keys is None and self._discovered is not None:
+            with contextlib.suppress(zenoh.ZError):
+                self._discovery.undeclare()
+            self._discovery = None
+            self._attach(self._discovered)
+        b = self.builder
+        for item in self._buffer.drain():
+            if isinstance(item, _Liveliness):
+                b.ingest_liveliness(item.agent_id, item.alive)
+            else:
+                b.ingest(item)
+        b.invalid_dashboard = self._drops.total
+        return b.snapshot()
+
+    def close(self) -> None:
+        subs = self._subscribers + ([self._discovery] if self._discovery is not None else [])
+        self._subscribers, self._discovery = [], None
+        for sub in subs:
+            with contextlib.suppress(zenoh.ZError):
+                sub.undeclare()
+
+    def __enter__(self) -> Feed:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def status_line(s: Snapshot) -> str:
+    """One line for logs and non-terminal output, e.g.
+
+    ``run r1 lockstep t=12.3/250.0s rtf=3.20 agents=4/4 phase=swarming psi=0.98 mu=0.97
+    t*=9s net=92.1% invalid=0``."""
+    if s.run is None:
+        return "dashboard: waiting for a run to publish swarm/*/clock"
+    parts = [f"run {s.run}", s.mode or "?"]
+    parts.append(f"t={s.t_s:.1f}/{s.duration_s:.1f}s" if s.duration_s else f"t={s.t_s:.1f}s")
+    parts.append(f"rtf={s.rtf:.2f}")
+    parts.append(f"agents={s.alive}/{s.expected}")
+    dead = [str(a.id) for a in s.dead]
+    if dead:
+        parts.append("lost=" + ",".join(dead[:10]) + ("…" if len(dead) > 10 else ""))
+    parts.append(f"phase={s.phase or '?'}")
+    if s.psi_now is not None:
+        parts.append(f"psi={s.psi_now:.2f}")
+    if s.mu is not None:
+        parts.append(f"mu={s.mu:.2f}")
+    if s.t_star_s is not None:
+        parts.append(f"t*={s.t_star_s:.0f}s")
+    if s.network is not None:
+        parts.append(f"net={100 * s.network.delivery_ratio:.1f}%")
+    parts.append(f"invalid={s.invalid_total}")
+    if s.finished:
+        parts.append("finished")
+    return " ".join(parts)
+
+
+class _KeyReader:
+    """Reads single keys from a terminal stdin in cbreak mode, in a daemon thread."""
+
+    def __init__(self, on_key: Callable[[str], None]) -> None:
+        self._on_key = on_key
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._saved: Any = None
+        self._fd = -1
+
+    def __enter__(self) -> _KeyReader:
+        try:
+            fd = sys.stdin.fileno()
+        except (AttributeError, OSError, ValueError):
+            return self
+        if not os.isatty(fd):
+            return self
+        import termios
+        import tty
+
+        self._fd = fd
+        self._saved = termios.tcgetattr(fd)
+        tty.setcbreak(fd)
+        self._thread = threading.Thread(target=self._run, name="dashboard-keys", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self._fd], [], [], 0.1)
+            if not ready:
+                continue
+            try:
+                data = os.read(self._fd, 32)
+            except OSError:
+                return
+            if not data:
+                return
+            for ch in data.decode("utf-8", "ignore"):
+                self._on_key(ch)
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        if self._saved is not None:
+            import termios
+
+            termios.tcsetattr(self._fd, termios.TCSADRAIN, self._saved)
+
+
+@contextlib.contextmanager
+def _sigterm_quits(quit_event: threading.Event) -> Iterator[None]:
+    """SIGTERM ends the dashboard like ``q`` (terminal restored) when we own the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda *_: quit_event.set())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_live(feed: Feed, console: Console, *, refresh_hz: float = REFRESH_HZ,
+             show_links: bool = True, max_wall_s: float | None = None) -> int:
+    """The interactive screen until ``q`` (or SIGTERM, or ``max_wall_s``). Returns 0."""
+    quit_event = threading.Event()
+    links = [show_links]
+
+    def on_key(ch: str) -> None:
+        if ch in "qQ":
+            quit_event.set()
+        elif ch in "lL":
+            links[0] = not links[0]
+
+    period_s = 1.0 / refresh_hz
+    start = time.monotonic()
+    with _sigterm_quits(quit_event), _KeyReader(on_key), \
+            Live(console=console, screen=True, auto_refresh=False,
+                 redirect_stdout=False, redirect_stderr=False) as live:
+        while not quit_event.is_set():
+            tick = time.monotonic()
+            size = (console.size.width, console.size.height)
+            live.update(render(feed.poll(), size, links[0]), refresh=True)
+            if max_wall_s is not None and tick - start >= max_wall_s:
+                break
+            quit_event.wait(max(0.0, period_s - (time.monotonic() - tick)))
+    return 0
+
+
+def run_status(feed: Feed, console: Console, *, every_s: float = 5.0,
+               max_wall_s: float | None = None) -> int:
+    """Non-terminal output: a status line every ``every_s`` until the run finishes."""
+    quit_event = threading.Event()
+    start = time.monotonic()
+    with _sigterm_quits(quit_event):
+        while not quit_event.is_set():
+            snap = feed.poll()
+            console.print(status_line(snap), markup=False, highlight=False, soft_wrap=True)
+            if snap.finished or (max_wall_s is not None
+                                 and time.monotonic() - start >= max_wall_s):
+                break
+            quit_event.wait(every_s)
+    return 0
+
+
+def main(endpoint: str = DEFAULT_ENDPOINT, run_id: str | None = None, *,
+         scenario: Scenario | None = None, refresh_hz: float = REFRESH_HZ,
+         show_links: bool = True, status_every_s: float = 5.0,
+         max_wall_s: float | None = None, console: Console | None = None) -> int:
+    """Attach to the swarm behind the router at ``endpoint`` and show it; the exit status.
+
+    ``run_id`` None attaches to the first run heard on ``swarm/*/clock``. ``scenario``
+    (optional) supplies the sensing mode, D_p for the exchange-mode links and the
+    obstacles. On a terminal: the live screen (``q`` quits with 0); otherwise a
+    :func:`status_line` every ``status_every_s`` until the run's summary arrives.
+    ``max_wall_s`` bounds the wall time (tests, scripted captures). Returns 1 when the
+    router cannot be reached, 130 on Ctrl-C.
+    """
+    if run_id is not None:
+        check_run_id(run_id)
+    console = console or Console()
+    interactive = console.is_terminal and not console.is_dumb_terminal
+    if interactive:
+        # Warnings would tear the full-screen display; counts show in the header instead.
+        _LOG.addHandler(logging.NullHandler())
+        _LOG.propagate = False
+    try:
+        session = open_client(endpoint)
+    except zenoh.ZError as e:
+        console.print(f"dashboard: cannot reach a Zenoh router at {endpoint} ({e}); "
+                      "start a swarm with `swarmemu run` or pass --connect", markup=False)
+        return 1
+    try:
+        with session, Feed.for_scenario(session, run_id, scenario) as feed:
+            if interactive:
+                return run_live(feed, console, refresh_hz=refresh_hz, show_links=show_links,
+                                max_wall_s=max_wall_s)
+            return run_status(feed, console, every_s=status_every_s, max_wall_s=max_wall_s)
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,524 @@
+"""What the dashboard knows about a swarm at one instant, and how it is built from messages.
+
+:class:`SnapshotBuilder` is fed decoded wire messages (``emulator.protocol``) in the
+order they arrived and hands out immutable :class:`Snapshot` values. It does no I/O,
+reads no clock and imports no Zenoh: the app (``dashboard/app.py``) owns the
+subscriptions and passes every message in; the renderer (``dashboard/render.py``) is
+a pure function of a snapshot. Times in a snapshot are sim seconds unless a name
+says ``wall``.
+
+Sources of each field (docs/dashboard.md repeats this for users):
+
+- time, mode, RTF, agents alive/expected: the world's ``clock``;
+- positions, headings, speeds, mission phase, the psi series: the world's ``truth``;
+- mission state, neighbours perceived, age of the newest neighbour input, invalid
+  messages an agent dropped: each agent's latest ``ref``;
+- who perceives whom: each observer's latest ``uvdar`` detections (UVDAR mode); in
+  pose-exchange mode, when the builder is given ``d_p_m``, every pair of live UAVs
+  within D_p of each other in the ground truth (the agents do not publish whom they
+  heard, only how many -- the ``neighbours`` column);
+- dead agents: a liveliness DELETE of ``alive/agent/<id>``, a world ``lost`` event,
+  or an id that the truth lists but its ``alive`` field no longer does;
+- network totals and the worst links (lowest delivery ratio): netem's ``netem_stats``;
+- active faults: ``fault`` events naming an agent (an event whose text starts with
+  ``end``, ``clear`` or ``restore`` clears that agent's faults).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from emulator.metrics import order_parameter, settling_time, steady_state
+from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar
+
+EVENTS_KEPT = 200
+"""Events kept (newest first); older ones fall off."""
+
+PSI_KEPT = 86_400
+"""psi samples kept (one per sim second, a day); t* stays right after trimming."""
+
+MU_WINDOW = 100
+"""Samples averaged into mu (thesis eq. 5.3, last 100 s)."""
+
+SWARMING_PHASE = "swarming"
+
+UVDAR_LINK_TTL_S = 1.0
+"""An observer's detections older than this (sim s) no longer count as links."""
+
+STALE_REF_S = 1.0
+"""An agent whose latest ref is this much older than the clock is shown as stale."""
+
+_CLEARS_FAULT = ("end", "clear", "restore")
+
+
+@dataclass(frozen=True, slots=True)
+class Obstacle:
+    """An obstacle of the world, top view (world frame, metres).
+
+    ``kind`` is ``"circle"`` (``points`` holds the centre, ``radius_m`` the radius) or
+    ``"polygon"`` (``points`` holds the vertices in order)."""
+
+    kind: str
+    points: tuple[tuple[float, float], ...]
+    radius_m: float = 0.0
+
+    @staticmethod
+    def from_config(raw: Mapping[str, Any]) -> Obstacle:
+        """From one ``world.obstacles`` entry of a validated scenario."""
+        if "circle" in raw:
+            x, y, r = raw["circle"]
+            return Obstacle("circle", ((float(x), float(y)),), float(r))
+        return Obstacle("polygon", tuple((float(x), float(y)) for x, y in raw["polygon"]))
+
+
+@dataclass(frozen=True, slots=True)
+class AgentView:
+    """One UAV as the dashboard sees it. ``None`` means not heard yet."""
+
+    id: int
+    alive: bool
+    """False once the agent is known dead (liveliness gone, world dropped it)."""
+    state: str | None
+    """Mission state from its latest ref (idle, takeoff, hover, swarming, ...)."""
+    x_m: float | None
+    y_m: float | None
+    z_m: float | None
+    """Ground-truth position (world ENU)."""
+    yaw_rad: float | None
+    """Ground-truth heading, counter-clockwise from +x."""
+    speed_mps: float | None
+    """Ground-truth horizontal speed."""
+    neighbours: int | None
+    """Neighbours its flocking law used in its last control step (from its ref)."""
+    input_age_s: float | None
+    """Age, at the snapshot's time, of its newest neighbour input; None = it has none."""
+    ref_age_s: float | None
+    """Sim seconds since its latest ref; large means frozen or cut off."""
+    invalid: int
+    """Invalid messages the agent reports having dropped."""
+    faults: tuple[str, ...]
+    """Active faults (texts of fault events naming it)."""
+
+    @property
+    def stale(self) -> bool:
+        """Alive but its ref is older than :data:`STALE_REF_S`."""
+        return self.alive and self.ref_age_s is not None and self.ref_age_s > STALE_REF_S
+
+
+@dataclass(frozen=True, slots=True)
+class LinkStats:
+    """Counters of one directed netem link ``src -> dst``."""
+
+    src: int
+    dst: int
+    sent: int
+    delivered: int
+    lost: int
+    latency_s: float | None
+
+    @property
+    def delivery_ratio(self) -> float:
+        """delivered / sent (1.0 when nothing was sent)."""
+        return self.delivered / self.sent if self.sent > 0 else 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class NetworkView:
+    """netem's latest totals and its worst links."""
+
+    t_s: float
+    sent: int
+    delivered: int
+    lost: int
+    lost_by_cause: tuple[tuple[str, int], ...]
+    """(cause, count) for each ``lost_<cause>`` counter, largest first."""
+    duplicated: int
+    corrupted: int
+    latency_s: float | None
+    """Mean one-way latency of delivered messages, if netem reports it."""
+    links: int
+    """Links netem reports."""
+    worst_links: tuple[LinkStats, ...]
+    """Links with the lowest delivery ratio, worst first (only links that sent)."""
+
+    @property
+    def delivery_ratio(self) -> float:
+        return self.delivered / self.sent if self.sent > 0 else 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class EventView:
+    """One event (from the swarm, or noticed by the dashboard itself when ``local``)."""
+
+    t_s: float
+    kind: str
+    id: int
+    text: str
+    local: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """Everything the dashboard shows, at one instant. Immutable; safe to hand to a thread."""
+
+    run: str | None
+    """Run id, None while no run has been seen."""
+    mode: str | None
+    """Clock mode: lockstep or realtime."""
+    sensing: str | None
+    """Relative sensing: exchange or uvdar (configured, or inferred: ``sensing_inferred``)."""
+    sensing_inferred: bool
+    t_s: float
+    """Sim time of the latest clock (or truth)."""
+    duration_s: float
+    frame: int
+    rtf: float
+    overruns: int
+    expected: int
+    alive: int
+    """Agents alive: the world's clock count, lowered by deaths the dashboard already saw."""
+    phase: str | None
+    """Mission phase from the truth."""
+    finished: bool
+    """The world published its summary: the run is over."""
+    agents: tuple[AgentView, ...]
+    """Sorted by id."""
+    links: tuple[tuple[int, int], ...]
+    """Who perceives whom: (observer, observed) for UVDAR, (i, j) with i < j for range links."""
+    links_source: str
+    """``uvdar``, ``range`` (pairs within ``d_p_m``) or ``none``."""
+    d_p_m: float | None
+    obstacles: tuple[Obstacle, ...]
+    psi_series: tuple[float, ...]
+    """Order psi sampled at 1 Hz of sim time since swarming started (the tail kept)."""
+    psi_now: float | None
+    """Order of the latest truth while swarming; None before."""
+    mu: float | None
+    """Mean of the last :data:`MU_WINDOW` psi samples (of those that exist)."""
+    t_star_s: float | None
+    """Settling time t* (emulator.metrics.settling_time) of the series so far."""
+    network: NetworkView | None
+    events: tuple[EventView, ...]
+    """Newest first, at most :data:`EVENTS_KEPT`."""
+    invalid_agents: int
+    """Invalid messages dropped by the agents (sum of their latest refs)."""
+    invalid_world: int
+    """Invalid messages the world dropped (from its summary, at the end)."""
+    invalid_dashboard: int
+    """Messages the dashboard itself could not decode."""
+    messages: int
+    """Messages ingested so far."""
+
+    @property
+    def dead(self) -> tuple[AgentView, ...]:
+        return tuple(a for a in self.agents if not a.alive)
+
+    @property
+    def invalid_total(self) -> int:
+        return self.invalid_agents + self.invalid_world + self.invalid_dashboard
+
+
+def empty_snapshot(run: str | None = None) -> Snapshot:
+    """What is shown before any message arrived."""
+    return SnapshotBuilder(run).snapshot()
+
+
+@dataclass
+class _AgentState:
+    ref: Ref | None = None
+    uvdar: Uvdar | None = None
+    alive: bool = True
+    lost_reported: bool = False
+    faults: list[str] = field(default_factory=list)
+
+
+class SnapshotBuilder:
+    """Accumulates decoded messages of one run; :meth:`snapshot` freezes the current view.
+
+    ``sensing``, ``d_p_m`` and ``obstacles`` come from the scenario when the caller knows
+    it (the launcher does; a dashboard attached to a foreign swarm may not): without
+    ``sensing`` it is inferred (uvdar once a detection message arrives, else exchange
+    once refs arrive); without ``d_p_m`` there are no range links in exchange mode.
+    """
+
+    def __init__(self, run: str | None = None, *, sensing: str | None = None,
+                 d_p_m: float | None = None, obstacles: Iterable[Obstacle] = (),
+                 max_events: int = EVENTS_KEPT) -> None:
+        self.run = run
+        self._sensing = sensing
+        self._d_p_m = d_p_m
+        self._obstacles = tuple(obstacles)
+        self._clock: Clock | None = None
+        self._truth: Truth | None = None
+        self._netem: NetemStats | None = None
+        self._summary: Summary | None = None
+        self._agents: dict[int, _AgentState] = {}
+        self._events: deque[EventView] = deque(maxlen=max_events)
+        self._psi: deque[float] = deque(maxlen=PSI_KEPT)
+        self._psi_trimmed = 0
+        self._swarm_start_s: float | None = None
+        self._next_sample = 0
+        self._truth_alive: set[int] = set()
+        self._seen_uvdar = False
+        self._messages = 0
+        self.invalid_dashboard = 0
+
+    # -- ingestion -------------------------------------------------------------------
+
+    def ingest(self, msg: Any) -> None:
+        """Take one decoded message of any type the dashboard uses (others are ignored)."""
+        handler = self._HANDLERS.get(type(msg))
+        if handler is not None:
+            self._messages += 1
+            handler(self, msg)
+
+    def ingest_clock(self, msg: Clock) -> None:
+        self._clock = msg
+
+    def ingest_truth(self, msg: Truth) -> None:
+        if self._truth is not None and msg.t < self._truth.t:
+            return  # a late frame never overrides a newer one
+        self._truth = msg
+        for i in msg.ids:
+            self._agent(i)
+        if msg.alive:
+            # "alive" lists who is still in the world's barrier; an id in the truth but
+            # not in it was dropped (an empty list means the world does not say).
+            now_alive = set(msg.alive)
+            for i in msg.ids:
+                if i not in now_alive:
+                    self._mark_dead(i, msg.t, "no longer alive in the world's truth")
+                elif i not in self._truth_alive and self._truth_alive:
+                    a = self._agents[i]  # back in the barrier: restarted
+                    a.alive, a.lost_reported = True, False
+            self._truth_alive = now_alive
+        self._sample_order(msg)
+
+    def ingest_ref(self, msg: Ref) -> None:
+        a = self._agent(msg.id)
+        if a.ref is None or msg.t >= a.ref.t:
+            a.ref = msg
+
+    def ingest_uvdar(self, msg: Uvdar) -> None:
+        self._seen_uvdar = True
+        a = self._agent(msg.id)
+        if a.uvdar is None or msg.t >= a.uvdar.t:
+            a.uvdar = msg
+
+    def ingest_event(self, msg: Event) -> None:
+        self._events.appendleft(EventView(msg.t, msg.kind, msg.id, msg.text))
+        if msg.id < 0:
+            return
+        if msg.kind == "lost":
+            a = self._agent(msg.id)
+            a.alive = False
+            a.lost_reported = True
+        elif msg.kind == "join":
+            a = self._agent(msg.id)
+            a.alive, a.lost_reported = True, False
+        elif msg.kind == "fault":
+            a = self._agent(msg.id)
+            if msg.text.strip().lower().startswith(_CLEARS_FAULT):
+                a.faults.clear()
+            elif msg.text not in a.faults:
+                a.faults.append(msg.text)
+
+    def ingest_netem_stats(self, msg: NetemStats) -> None:
+        if self._netem is None or msg.t >= self._netem.t:
+            self._netem = msg
+
+    def ingest_summary(self, msg: Summary) -> None:
+        self._summary = msg
+
+    def ingest_liveliness(self, agent_id: int, alive: bool) -> None:
+        """A liveliness token ``alive/agent/<id>`` appeared (True) or vanished (False)."""
+        a = self._agent(agent_id)
+        if alive:
+            a.alive, a.lost_reported = True, False
+        else:
+            self._mark_dead(agent_id, self._now(), "liveliness token gone")
+
+    def count_invalid(self, n: int = 1) -> None:
+        """The app dropped ``n`` messages it could not decode."""
+        self.invalid_dashboard += n
+
+    _HANDLERS: dict[type, Any] = {
+        Clock: ingest_clock, Truth: ingest_truth, Ref: ingest_ref, Uvdar: ingest_uvdar,
+        Event: ingest_event, NetemStats: ingest_netem_stats, Summary: ingest_summary,
+    }
+
+    # -- helpers ---------------------------------------------------------------------
+
+    def _agent(self, agent_id: int) -> _AgentState:
+        a = self._agents.get(agent_id)
+        if a is None:
+            a = self._agents[agent_id] = _AgentState()
+        return a
+
+    def _now(self) -> float:
+        t = self._clock.t if self._clock is not None else 0.0
+        return max(t, self._truth.t) if self._truth is not None else t
+
+    def _mark_dead(self, agent_id: int, t: float, why: str) -> None:
+        a = self._agent(agent_id)
+        a.alive = False
+        if not a.lost_reported:
+            a.lost_reported = True
+            self._events.appendleft(EventView(t, "lost", agent_id, why, local=True))
+
+    def _sample_order(self, f: Truth) -> None:
+        # Same sampling as emulator.metrics.RunMetrics: 1 Hz from the first swarming
+        # frame, zero-order hold of the latest frame, so the dashboard agrees with the report.
+        if f.phase != SWARMING_PHASE:
+            return
+        if self._swarm_start_s is None:
+            self._swarm_start_s = f.t
+        psi = order_parameter(f.yaw)
+        while self._swarm_start_s + self._next_sample <= f.t + 1e-9:
+            if len(self._psi) == self._psi.maxlen:
+                self._psi_trimmed += 1
+            self._psi.append(psi)
+            self._next_sample += 1
+
+    def _links(self, now: float,
+               views: dict[int, AgentView]) -> tuple[tuple[tuple[int, int], ...], str]:
+        if self._seen_uvdar:
+            pairs = []
+            for i, a in sorted(self._agents.items()):
+                if a.alive and a.uvdar is not None and now - a.uvdar.t <= UVDAR_LINK_TTL_S:
+                    pairs.extend((i, int(d["id"])) for d in a.uvdar.detections
+                                 if d["id"] != i)
+            return tuple(sorted(set(pairs))), "uvdar"
+        if self._d_p_m is None:
+            return (), "none"
+        placed = [v for v in views.values() if v.alive and v.x_m is not None]
+        if len(placed) < 2:
+            return (), "range"
+        ids = [v.id for v in placed]
+        xy = np.array([[v.x_m, v.y_m] for v in placed], dtype=float)
+        diff = xy[:, None, :] - xy[None, :, :]
+        within = np.hypot(diff[..., 0], diff[..., 1]) <= self._d_p_m
+        iu, ju = np.nonzero(np.triu(within, 1))
+        return tuple((ids[i], ids[j]) for i, j in zip(iu, ju, strict=True)), "range"
+
+    def _network(self) -> NetworkView | None:
+        s = self._netem
+        if s is None:
+            return None
+        sent, delivered, lost, causes, dup, cor, lat = _counters(s.totals)
+        links = []
+        for name, counters in s.links.items():
+            src_dst = _parse_link(name)
+            if src_dst is None or not isinstance(counters, Mapping):
+                continue
+            l_sent, l_deliv, l_lost, _, _, _, l_lat = _counters(counters)
+            if l_sent > 0:
+                links.append(LinkStats(src_dst[0], src_dst[1], l_sent, l_deliv, l_lost, l_lat))
+        links.sort(key=lambda k: (k.delivery_ratio, -k.sent, k.src, k.dst))
+        return NetworkView(t_s=s.t, sent=sent, delivered=delivered, lost=lost,
+                           lost_by_cause=causes, duplicated=dup, corrupted=cor, latency_s=lat,
+                           links=len(s.links), worst_links=tuple(links[:8]))
+
+    # -- output ----------------------------------------------------------------------
+
+    def snapshot(self) -> Snapshot:
+        """The current view, frozen."""
+        now = self._now()
+        truth = self._truth
+        pos: dict[int, tuple[float, float, float, float, float]] = {}
+        if truth is not None:
+            for n, i in enumerate(truth.ids):
+                pos[i] = (truth.x[n], truth.y[n], truth.z[n], truth.yaw[n],
+                          math.hypot(truth.vx[n], truth.vy[n]))
+        views: dict[int, AgentView] = {}
+        for i, a in sorted(self._agents.items()):
+            p = pos.get(i)
+            ref = a.ref
+            age = None
+            if ref is not None and ref.input_age_s >= 0:
+                age = ref.input_age_s + max(0.0, now - ref.t)
+            views[i] = AgentView(
+                id=i, alive=a.alive, state=ref.state if ref is not None else None,
+                x_m=p[0] if p else None, y_m=p[1] if p else None, z_m=p[2] if p else None,
+                yaw_rad=p[3] if p else None, speed_mps=p[4] if p else None,
+                neighbours=ref.neighbours if ref is not None else None,
+                input_age_s=age, ref_age_s=max(0.0, now - ref.t) if ref is not None else None,
+                invalid=ref.invalid if ref is not None else 0, faults=tuple(a.faults))
+        links, links_source = self._links(now, views)
+        psi = tuple(self._psi)
+        mu = steady_state(psi, MU_WINDOW) if psi else None
+        t_star = settling_time(psi, mu) + self._psi_trimmed if psi and mu is not None else None
+        swarming = truth is not None and truth.phase == SWARMING_PHASE
+        sensing, inferred = self._sensing, False
+        if sensing is None:
+            inferred = True
+            if self._seen_uvdar:
+                sensing = "uvdar"
+            elif any(a.ref is not None for a in self._agents.values()):
+                sensing = "exchange"
+        c = self._clock
+        n_alive = sum(1 for v in views.values() if v.alive)
+        return Snapshot(
+            run=self.run, mode=c.mode if c else None, sensing=sensing, sensing_inferred=inferred,
+            t_s=now, duration_s=c.duration_s if c else 0.0, frame=c.k if c else 0,
+            rtf=c.rtf if c else 0.0, overruns=c.overruns if c else 0,
+            expected=c.expected if c else len(views),
+            alive=min(c.alive, n_alive) if c else n_alive,
+            phase=truth.phase if truth else None, finished=self._summary is not None,
+            agents=tuple(views.values()), links=links, links_source=links_source,
+            d_p_m=self._d_p_m, obstacles=self._obstacles, psi_series=psi,
+            psi_now=order_parameter(truth.yaw) if swarming and truth else None,
+            mu=mu, t_star_s=t_star, network=self._network(), events=tuple(self._events),
+            invalid_agents=sum(v.invalid for v in views.values()),
+            invalid_world=self._summary.invalid if self._summary else 0,
+            invalid_dashboard=self.invalid_dashboard, messages=self._messages)
+
+
+def _parse_link(name: str) -> tuple[int, int] | None:
+    src, sep, dst = name.partition("->")
+    if not sep:
+        return None
+    try:
+        return int(src), int(dst)
+    except ValueError:
+        return None
+
+
+def _int(v: Any) -> int:
+    return int(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else 0
+
+
+def _latency(c: Mapping[str, Any]) -> float | None:
+    """netem reports latency as ``latency_mean_s``/``latency_s`` or ``latency: {mean_s}``."""
+    for key in ("latency_mean_s", "latency_s", "mean_latency_s"):
+        v = c.get(key)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v)
+    v = c.get("latency")
+    if isinstance(v, Mapping):
+        for key in ("mean_s", "mean", "avg_s"):
+            m = v.get(key)
+            if isinstance(m, (int, float)) and not isinstance(m, bool):
+                return float(m)
+    elif isinstance(v, (int, float)) and not isinstance(v, bool):
+        return float(v)
+    return None
+
+
+def _counters(c: Mapping[str, Any]) -> tuple[int, int, int, tuple[tuple[str, int], ...], int, int,
+                                             float | None]:
+    """(sent, delivered, lost, lost by cause, duplicated, corrupted, latency) of a counter map.
+
+    ``lost`` is the ``lost`` counter when present, else the sum of the ``lost_<cause>`` ones."""
+    causes = tuple(sorted(((k[5:], _int(v)) for k, v in c.items()
+                           if k.startswith("lost_") and _int(v) > 0),
+                          key=lambda kv: (-kv[1], kv[0])))
+    lost = _int(c["lost"]) if "lost" in c else sum(n for _, n in causes)
+    return (_int(c.get("sent")), _int(c.get("delivered")), lost, causes,
+            _int(c.get("duplicated")), _int(c.get("corrupted")), _latency(c))

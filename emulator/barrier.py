@@ -1,0 +1,89 @@
+"""Lockstep barrier: wait until every live member has answered frame k (DESIGN.md "Time").
+
+Zenoh callbacks only ``put``/``remove`` under a lock; the stepping thread ``wait``s.
+A member that dies (liveliness token gone) is removed at once; one that stays silent
+for ``timeout_s`` wall seconds (frozen: SIGSTOP keeps its token for ~10 s) is dropped.
+"""
+
+from __future__ import annotations
+
+import threading
+from emulator import clock as _clock
+from typing import Any
+
+
+class FrameBarrier:
+    def __init__(self, members: set[int] | None = None) -> None:
+        self._cond = threading.Condition()
+        self._inbox: dict[int, dict[int, Any]] = {}
+        self.members: set[int] = set(members or ())
+        self.dropped: dict[int, str] = {}
+        self._pending_drops: list[tuple[int, str]] = []
+        self._latest: dict[int, Any] = {}
+
+    def add(self, member: int) -> None:
+        with self._cond:
+            if member not in self.dropped:
+                self.members.add(member)
+            self._cond.notify_all()
+
+    def remove(self, member: int, why: str) -> None:
+        with self._cond:
+            if member in self.members:
+                self.members.discard(member)
+                self.dropped[member] = why
+                self._pending_drops.append((member, why))
+            self._cond.notify_all()
+
+    def put(self, k: int, member: int, msg: Any) -> None:
+        with self._cond:
+            self._inbox.setdefault(k, {})[member] = msg
+            self._latest[member] = msg
+            self._cond.notify_all()
+
+    def wait(self, k: int, timeout_s: float) -> tuple[dict[int, Any], list[tuple[int, str]]]:
+        """Block until every member has put frame ``k`` (or was dropped). Returns the
+        messages of frame k by member and the members dropped since the last call."""
+        deadline = _clock.monotonic() + timeout_s  # wall timeout for frozen members only
+        with self._cond:
+            while True:
+                got = self._inbox.get(k, {})
+                missing = self.members - set(got)
+                if not missing:
+                    break
+                remaining = deadline - _clock.monotonic()
+                if remaining <= 0:
+                    for m in sorted(missing):
+                        self.members.discard(m)
+                        self.dropped[m] = "frozen"
+                        self._pending_drops.append((m, "frozen"))
+                    break
+                self._cond.wait(remaining)
+            return self._collect(k)
+
+    def take(self, k: int) -> tuple[dict[int, Any], list[tuple[int, str]]]:
+        """Realtime: whatever has arrived for frames <= k, newest per member, no waiting."""
+        with self._cond:
+            return self._collect(k, latest=True)
+
+    def _collect(self, k: int, latest: bool = False) -> tuple[dict[int, Any], list[tuple[int, str]]]:
+        if latest:
+            msgs = {m: v for m, v in self._latest.items() if m in self.members}
+            self._latest.clear()
+        else:
+            msgs = {m: v for m, v in self._inbox.get(k, {}).items() if m in self.members}
+        for old in [kk for kk in self._inbox if kk <= k]:
+            del self._inbox[old]
+        drops, self._pending_drops = self._pending_drops, []
+        return msgs, drops
+
+    def wait_members(self, count: int, timeout_s: float) -> bool:
+        """Block until at least ``count`` members joined."""
+        deadline = _clock.monotonic() + timeout_s
+        with self._cond:
+            while len(self.members) < count:
+                remaining = deadline - _clock.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+            return True

@@ -1,0 +1,222 @@
+"""`swarmemu` command line: argparse lives here only; below it everything is dataclasses."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from emulator import __version__, bus, config
+from emulator.errors import EmulatorError
+
+ENV_CONNECT = "SWARMEMU_CONNECT"
+ENV_RUN = "SWARMEMU_RUN"
+ENV_SCENARIO = "SWARMEMU_SCENARIO"
+
+
+def _scenario_args(p: argparse.ArgumentParser, positional: bool = False) -> None:
+    if positional:
+        p.add_argument("scenario", help="scenario TOML file (see docs/configuration.md)")
+    else:
+        p.add_argument("--scenario", default=os.environ.get(ENV_SCENARIO),
+                       help=f"scenario TOML or resolved JSON (env {ENV_SCENARIO}; "
+                       "default: built-in defaults)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one scenario key (repeatable), e.g. --set network.loss=0.2")
+    p.add_argument("--seed", type=int, help="run seed (same as --set run.seed=K)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode")
+    p.add_argument("--duration", type=float, metavar="S", help="swarming time in s (run.duration_s)")
+
+
+def _process_args(p: argparse.ArgumentParser) -> None:
+    _scenario_args(p)
+    p.add_argument("--run", default=os.environ.get(ENV_RUN), required=ENV_RUN not in os.environ,
+                   help=f"run id: every key lives under swarm/<run>/ (env {ENV_RUN})")
+    p.add_argument("--connect", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
+                   metavar="ENDPOINT",
+                   help=f"Zenoh router to connect to (env {ENV_CONNECT}; default %(default)s)")
+
+
+def load_scenario(args: argparse.Namespace) -> config.Scenario:
+    overrides = list(args.overrides)
+    if args.seed is not None:
+        overrides.append(f"run.seed={args.seed}")
+    if args.clock is not None:
+        overrides.append(f'run.clock="{args.clock}"')
+    if args.duration is not None:
+        overrides.append(f"run.duration_s={args.duration}")
+    return config.load(args.scenario, overrides)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="swarmemu", description="Distributed multi-process emulator for UAV swarms: "
+        "one process per UAV, a pymunk world, an emulated Wi-Fi, over Zenoh, logged to MCAP.")
+    parser.add_argument("--version", action="version", version=f"swarmemu {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="launch a whole swarm, supervise it, write the outputs")
+    _scenario_args(p, positional=True)
+    p.add_argument("--out", type=Path, help="output folder (default: a new folder under runs/)")
+    p.add_argument("--connect", metavar="ENDPOINT",
+                   help="use this external Zenoh router instead of starting one")
+    p.add_argument("--run-id", help="run id (default: <name>-<date>-<time>-<hex>)")
+    p.add_argument("--no-dashboard", action="store_true",
+                   help="no live dashboard: a one-line status every few seconds")
+    p.add_argument("--quiet", action="store_true", help="print only the final summary")
+    p.add_argument("--json", action="store_true", help="print the report as JSON at the end")
+
+    p = sub.add_parser("router", help="embedded Zenoh router (loopback by default)")
+    p.add_argument("--listen", default=bus.DEFAULT_ENDPOINT, metavar="ENDPOINT",
+                   help="endpoint to listen on (default %(default)s)")
+
+    p = sub.add_parser("world", help="world server: physics, odometry, UVDAR, truth, clock")
+    _process_args(p)
+    p.add_argument("--wait", default="", metavar="ROLES",
+                   help="comma-separated roles to wait for before frame 0 (e.g. recorder,netem)")
+
+    p = sub.add_parser("agent", help="one UAV's flocking stack")
+    _process_args(p)
+    p.add_argument("--id", type=int, help="agent id (default: ask the world's join queryable)")
+
+    p = sub.add_parser("netem", help="network emulator relay, or `netem set KEY=VALUE ...`")
+    _process_args(p)
+    p.add_argument("action", nargs="?", choices=("relay", "set"), default="relay",
+                   help="relay (default) or set: change a running swarm's network live")
+    p.add_argument("assignments", nargs="*", metavar="KEY=VALUE",
+                   help="with set: [network] keys, e.g. loss=0.3 'partitions=[[0,1],[2,3]]'")
+
+    p = sub.add_parser("record", help="record every message of a run to MCAP")
+    _process_args(p)
+    p.add_argument("--out", type=Path, required=True, help="MCAP file to write")
+
+    p = sub.add_parser("report", help="recompute a run's report and figures from its MCAP log")
+    p.add_argument("mcap", type=Path, help="run.mcap")
+    p.add_argument("--out", type=Path, help="folder for report.json/order.png/trajectories.png "
+                   "(default: beside the log)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+    p = sub.add_parser("dashboard", help="live terminal dashboard, attached read-only")
+    p.add_argument("--connect", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
+                   metavar="ENDPOINT", help="Zenoh router (default %(default)s)")
+    p.add_argument("--run", default=os.environ.get(ENV_RUN),
+                   help="run id (default: the first run seen)")
+
+    p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
+    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep",),
+                   help="lockstep: wall time and RTF of thesis_exchange, memory, frame budget")
+    p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
+    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    return parser
+
+
+def _print_summary(report: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"swarmemu run {report.get('run_id')}", show_header=False)
+    def fmt(v: Any) -> str:
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+    for key in ("n_agents", "sensing", "clock", "seed", "sim_duration_s", "wall_duration_s", "rtf",
+                "order_steady_state", "settling_time_s", "min_distance_m", "collisions",
+                "groups_final", "lost_agents", "invalid_dropped", "truth_digest", "out_dir"):
+        if key in report:
+            t.add_row(key, fmt(report[key]))
+    Console().print(t)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except EmulatorError as e:
+        print(f"swarmemu {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    from emulator.proc import setup_logging, stop_event
+
+    cmd = args.command
+    if cmd == "run":
+        from emulator import launcher
+        from emulator.keys import check_run_id
+
+        scenario = load_scenario(args)
+        run_id = check_run_id(args.run_id or launcher.new_run_id(scenario.run.name))
+        out = args.out or Path("runs") / run_id
+        stop = stop_event()
+        show = "quiet" if args.quiet else ("lines" if args.no_dashboard else "auto")
+        report = launcher.run(scenario, out, run_id, connect=args.connect, show=show, stop=stop)
+        if args.json:
+            print(json.dumps(report, indent=2))
+        else:
+            _print_summary(report)
+        return 130 if report.get("interrupted") else 0
+    if cmd == "router":
+        import zenoh
+
+        stop = stop_event()
+        setup_logging("router")
+        with zenoh.open(bus.router_config(args.listen)):
+            print(f"swarmemu router listening on {args.listen}", flush=True)
+            stop.wait()
+        return 0
+    if cmd == "report":
+        from emulator.report import report_from_mcap, write_outputs
+
+        report, builder = report_from_mcap(args.mcap)
+        out = args.out or args.mcap.parent
+        write_outputs(report, builder, out)
+        if args.json:
+            print(json.dumps(report, indent=2))
+        else:
+            report["out_dir"] = str(out)
+            _print_summary(report)
+        return 0
+    if cmd == "dashboard":
+        from dashboard import app
+
+        return int(app.main(args.connect, args.run) or 0)
+    if cmd == "bench":
+        from emulator import bench
+
+        return bench.main(args.what, args.scenario, args.repeat, args.overrides)
+
+    scenario = load_scenario(args)
+    stop = stop_event()
+    setup_logging(cmd)
+    if cmd == "world":
+        from world import server
+
+        roles = tuple(r for r in args.wait.split(",") if r)
+        return server.main(scenario, args.run, args.connect, roles, stop)
+    if cmd == "agent":
+        from agent import node
+
+        return node.main(scenario, args.run, args.connect, args.id, stop)
+    if cmd == "netem":
+        from netem import relay
+
+        if args.action == "set":
+            changes = relay.send_set(args.connect, args.run, args.assignments)
+            print(f"swarmemu netem set: sent {json.dumps(changes)} to run {args.run}")
+            return 0
+        return relay.main(scenario, args.run, args.connect, stop)
+    if cmd == "record":
+        from emulator import recorder
+
+        return recorder.main(scenario, args.run, args.connect, args.out, stop)
+    raise EmulatorError(f"unknown command {cmd}")  # pragma: no cover - argparse prevents it
+
+
+if __name__ == "__main__":
+    threading.current_thread().name = "main"
+    sys.exit(main())

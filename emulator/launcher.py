@@ -1,0 +1,260 @@
+"""`swarmemu run`: start router, recorder, netem, world and N agents; supervise; report.
+
+Children run in their own process group (so a terminal Ctrl-C reaches only the
+launcher, which then stops them in order: agents, world/netem, recorder, router) and
+get SIGTERM if the launcher itself dies (PR_SET_PDEATHSIG), so none is orphaned.
+Stopping escalates SIGTERM -> SIGKILL after a grace period.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from emulator import bus
+from emulator.config import Scenario
+from emulator.errors import ProcessError
+from emulator.keys import Keys
+from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
+from emulator.report import ReportBuilder, write_outputs
+
+GRACE_S = 3.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _pdeathsig() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log: Path
+    expected_exit: bool = False
+
+
+@dataclass
+class Supervisor:
+    """Owns every child process; ``stop_all`` is idempotent."""
+
+    log_dir: Path
+    children: list[Child] = field(default_factory=list)
+
+    def spawn(self, name: str, args: list[str], env: dict[str, str] | None = None) -> Child:
+        log = self.log_dir / f"{name}.log"
+        fh = open(log, "wb")  # noqa: SIM115 - the child owns it; closed when we reap
+        cmd = [sys.executable, "-m", "emulator.cli", *args]
+        popen = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                                 start_new_session=True, preexec_fn=_pdeathsig,
+                                 env={**os.environ, **(env or {})})
+        fh.close()
+        child = Child(name, popen, log)
+        self.children.append(child)
+        return child
+
+    def get(self, name: str) -> Child | None:
+        return next((c for c in self.children if c.name == name), None)
+
+    def stop(self, names: list[str], grace_s: float = GRACE_S) -> None:
+        targets = [c for c in self.children if c.name in names and c.popen.poll() is None]
+        for c in targets:
+            _signal_group(c.popen, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for c in targets:
+            try:
+                c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _signal_group(c.popen, signal.SIGKILL)
+                c.popen.wait(timeout=5)
+
+    def stop_all(self) -> None:
+        order = [[c.name for c in self.children if c.name.startswith("agent")],
+                 ["world", "netem", "dashboard"], ["recorder"], ["router"]]
+        for names in order:
+            self.stop(names)
+
+    def wait(self, name: str, timeout_s: float) -> int | None:
+        c = self.get(name)
+        if c is None:
+            return None
+        try:
+            return c.popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+
+def _signal_group(p: subprocess.Popen[bytes], sig: int) -> None:
+    try:
+        os.killpg(p.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def new_run_id(name: str) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return f"{name}-{stamp}-{secrets.token_hex(2)}"
+
+
+class LiveView:
+    """What the launcher hears: the live report and the latest clock (for progress)."""
+
+    def __init__(self, scenario: Scenario, run_id: str) -> None:
+        self.keys = Keys(run_id)
+        self.builder = ReportBuilder(scenario, run_id=run_id)
+        self.lock = threading.Lock()
+        self.clock: Clock | None = None
+        self.summary_seen = threading.Event()
+        self.events: list[str] = []
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        type_name = self.keys.message_type(key)
+        if type_name is None:
+            return
+        payload = sample.payload.to_bytes()
+        with self.lock:
+            if type_name == "netem_set":
+                self.builder.messages["netem_set"] = self.builder.messages.get("netem_set", 0) + 1
+                return
+            try:
+                msg = MESSAGE_TYPES[type_name].decode(payload)
+            except ProtocolError:
+                self.builder.ingest_invalid()
+                return
+            self.builder.ingest(type_name, msg)
+            if type_name == "clock":
+                self.clock = msg
+            elif type_name == "event":
+                self.events.append(f"t={msg.t:.1f}s {msg.kind}: {msg.text}")
+            elif type_name == "summary":
+                self.summary_seen.set()
+
+
+def _process_args(scenario_file: Path, run_id: str, connect: str) -> list[str]:
+    return ["--scenario", str(scenario_file), "--run", run_id, "--connect", connect]
+
+
+def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = None,
+        show: str = "auto", stop: threading.Event | None = None) -> dict[str, Any]:
+    """Run one swarm to the end (or until ``stop``); returns the live report."""
+    from emulator.progress import Progress
+
+    stop = stop or threading.Event()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = out_dir / "logs"
+    log_dir.mkdir(exist_ok=True)
+    scenario_file = out_dir / "scenario.json"
+    scenario_file.write_text(json.dumps(scenario.to_dict(), indent=2) + "\n")
+    sup = Supervisor(log_dir)
+    endpoint = connect or f"tcp/127.0.0.1:{free_port()}"
+    view = LiveView(scenario, run_id)
+    progress = Progress(scenario, run_id, show)
+    interrupted = False
+    try:
+        if connect is None:
+            sup.spawn("router", ["router", "--listen", endpoint])
+        session = _open_when_ready(endpoint, sup, timeout_s=20.0)
+        with session:
+            session.declare_subscriber(view.keys.all(), view.on_sample)
+            common = _process_args(scenario_file, run_id, endpoint)
+            wait_roles = ["recorder"]
+            sup.spawn("recorder", ["record", *common, "--out", str(out_dir / "run.mcap")])
+            if scenario.sensing.mode == "exchange":
+                sup.spawn("netem", ["netem", *common])
+                wait_roles.append("netem")
+            sup.spawn("world", ["world", *common, "--wait", ",".join(wait_roles)])
+            for i in range(scenario.swarm.n):
+                sup.spawn(f"agent{i}", ["agent", *common, "--id", str(i)])
+            progress.start()
+            world = sup.get("world")
+            assert world is not None
+            while True:
+                if stop.wait(0.2):
+                    interrupted = True
+                    break
+                with view.lock:
+                    clock = view.clock
+                    events = list(view.events)
+                    view.events.clear()
+                progress.update(clock, events)
+                if world.popen.poll() is not None:
+                    break
+                for name in ("router", "recorder", "netem"):
+                    c = sup.get(name)
+                    if c is not None and c.popen.poll() not in (None, 0):
+                        raise ProcessError(f"{name} exited with status {c.popen.returncode}; "
+                                           f"see {c.log}:\n" + _tail(c.log))
+            progress.stop()
+            if not interrupted:
+                view.summary_seen.wait(5.0)
+                code = world.popen.returncode
+                if code not in (0, None):
+                    raise ProcessError(f"world exited with status {code}; see {world.log}:\n"
+                                       + _tail(world.log))
+                # agents, netem and the recorder end by themselves on the world's summary
+                for c in sup.children:
+                    if c.name != "router":
+                        sup.wait(c.name, 10.0)
+            else:
+                sup.stop([c.name for c in sup.children if c.name.startswith("agent")])
+                sup.stop(["world", "netem"])
+            sup.stop(["recorder"], grace_s=10.0)
+            time.sleep(0.1)
+            with view.lock:
+                report = view.builder.result("live")
+                builder = view.builder
+    finally:
+        progress.stop()
+        sup.stop_all()
+    report["interrupted"] = interrupted
+    report["out_dir"] = str(out_dir)
+    write_outputs(report, builder, out_dir)
+    return report
+
+
+def _tail(path: Path, lines: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+def _open_when_ready(endpoint: str, sup: Supervisor, timeout_s: float) -> zenoh.Session:
+    """Open a client session once the router accepts connections."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.5):
+                break
+        except OSError as e:
+            router = sup.get("router")
+            if router is not None and router.popen.poll() is not None:
+                raise ProcessError(f"router failed to start: {_tail(router.log)}") from e
+            if time.monotonic() > deadline:
+                raise ProcessError(f"no Zenoh router answered at {endpoint}") from e
+            time.sleep(0.05)
+    return bus.open_client(endpoint)

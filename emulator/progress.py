@@ -1,0 +1,70 @@
+"""What `swarmemu run` shows while it runs: a rich progress bar of sim time on a terminal,
+a one-line status every few seconds otherwise (logs, CI), nothing when quiet."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
+
+from emulator.config import Scenario
+from emulator.protocol import Clock
+
+STATUS_EVERY_S = 5.0
+
+
+class Progress:
+    def __init__(self, scenario: Scenario, run_id: str, show: str = "auto") -> None:
+        self.sc = scenario
+        self.run_id = run_id
+        if show == "auto":
+            show = "bar" if sys.stdout.isatty() else "lines"
+        self.show = show
+        self.console = Console(stderr=False)
+        self.total = scenario.run.hover_s + scenario.run.duration_s
+        self._bar: RichProgress | None = None
+        self._task = None
+        self._last_line = 0.0
+
+    def start(self) -> None:
+        if self.show == "bar":
+            self._bar = RichProgress(
+                TextColumn("[bold]{task.description}"), BarColumn(),
+                TextColumn("{task.completed:.1f}/{task.total:.0f} s sim"),
+                TextColumn("RTF {task.fields[rtf]:.1f}x"), TextColumn("{task.fields[alive]}"),
+                TimeElapsedColumn(), console=self.console, transient=False)
+            self._bar.start()
+            self._task = self._bar.add_task(f"{self.sc.run.name} ({self.sc.run.clock})",
+                                            total=self.total, rtf=0.0, alive="joining")
+        elif self.show == "lines":
+            print(f"swarmemu: run {self.run_id}: {self.sc.swarm.n} UAVs, {self.sc.sensing.mode}, "
+                  f"{self.sc.run.clock}, {self.total:.0f} s sim", flush=True)
+
+    def update(self, clock: Clock | None, events: list[str]) -> None:
+        for e in events:
+            if "lost" in e or "collision" in e or "rejected" in e:
+                self._print(f"  event {e}")
+        if clock is None:
+            return
+        alive = f"{clock.alive}/{clock.expected} alive"
+        if self._bar is not None and self._task is not None:
+            self._bar.update(self._task, completed=clock.t, rtf=clock.rtf, alive=alive)
+        elif self.show == "lines":
+            now = time.monotonic()
+            if now - self._last_line >= STATUS_EVERY_S:
+                self._last_line = now
+                print(f"swarmemu: t={clock.t:7.1f}/{self.total:.0f} s  RTF {clock.rtf:5.1f}x  "
+                      f"{alive}", flush=True)
+
+    def _print(self, text: str) -> None:
+        if self._bar is not None:
+            self._bar.console.print(text)
+        elif self.show == "lines":
+            print(text, flush=True)
+
+    def stop(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+            self._bar = None

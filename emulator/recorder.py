@@ -1,0 +1,149 @@
+"""`swarmemu record`: every message of a run into one MCAP file.
+
+One channel per key expression, JSON-encoded, with a JSON Schema per message type (any
+MCAP tool and Foxglove read it). The header metadata record ``swarmemu`` holds the
+scenario, seed, run id and version. ``log_time`` is the message's sim time (ns) so
+playback follows simulated time; ``publish_time`` is the wall time it was received.
+The writer flushes (closes its chunk) at least once a second, so a recorder killed
+with SIGKILL loses at most its last second. Invalid payloads are counted and kept,
+base64, on the ``_invalid`` channel.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from emulator import __version__, bus
+from emulator.config import Scenario
+from emulator.keys import Keys
+from emulator.protocol import MESSAGE_TYPES, ProtocolError
+
+_LOG = logging.getLogger("swarmemu.record")
+FLUSH_EVERY_S = 1.0
+INVALID_TOPIC = "_invalid"
+
+
+class McapRecorder:
+    """Writes decoded messages to MCAP; callable from one thread."""
+
+    def __init__(self, path: Path, scenario: Scenario, run_id: str) -> None:
+        self.path = path
+        self.keys = Keys(run_id)
+        self._file = open(path, "wb")  # noqa: SIM115 - closed in finish()
+        self.writer = Writer(self._file, compression=CompressionType.NONE, chunk_size=256 * 1024)
+        self.writer.start(profile="", library=f"swarmemu/{__version__}")
+        self.writer.add_metadata("swarmemu", {
+            "version": __version__, "run_id": run_id, "seed": str(scenario.run.seed),
+            "scenario": json.dumps(scenario.to_dict()), "created_unix_s": f"{time.time():.3f}",
+        })
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self.counts: dict[str, int] = {}
+        self.invalid = 0
+        self.sim_ns = 0
+        self._last_flush = time.monotonic()
+        self.finished = False
+
+    def _schema(self, type_name: str) -> int:
+        if type_name not in self._schemas:
+            if type_name in MESSAGE_TYPES:
+                schema = MESSAGE_TYPES[type_name].json_schema()
+            else:
+                schema = {"type": "object", "title": type_name}
+            self._schemas[type_name] = self.writer.register_schema(
+                name=f"swarmemu.{type_name}", encoding="jsonschema",
+                data=json.dumps(schema).encode())
+        return self._schemas[type_name]
+
+    def _channel(self, topic: str, type_name: str) -> int:
+        if topic not in self._channels:
+            self._channels[topic] = self.writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=self._schema(type_name),
+                metadata={"type": type_name})
+        return self._channels[topic]
+
+    def write(self, key: str, payload: bytes, wall_ns: int) -> None:
+        type_name = self.keys.message_type(key)
+        obj: dict[str, Any]
+        try:
+            if type_name is None:
+                raise ProtocolError(f"no message type is carried on {key}")
+            if type_name == "netem_set":
+                obj = {"v": 1, "text": payload.decode("utf-8")}
+            else:
+                msg = MESSAGE_TYPES[type_name].decode(payload)
+                obj = msg.to_json()
+                t = obj.get("t", obj.get("at_s"))
+                if isinstance(t, (int, float)):
+                    self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
+        except (ProtocolError, UnicodeDecodeError) as e:
+            self.invalid += 1
+            obj = {"key": key, "error": str(e), "payload_b64": base64.b64encode(payload).decode()}
+            key, type_name = INVALID_TOPIC, "invalid"
+        channel = self._channel(key, type_name)
+        seq = self._seq.get(channel, 0)
+        self._seq[channel] = seq + 1
+        self.writer.add_message(channel_id=channel, log_time=self.sim_ns, publish_time=wall_ns,
+                                data=json.dumps(obj, separators=(",", ":")).encode(),
+                                sequence=seq)
+        self.counts[type_name] = self.counts.get(type_name, 0) + 1
+        now = time.monotonic()
+        if now - self._last_flush >= FLUSH_EVERY_S:
+            self.writer.flush()
+            self._last_flush = now
+
+    def finish(self) -> None:
+        if not self.finished:
+            self.finished = True
+            self.writer.finish()
+            self._file.close()
+
+
+def main(scenario: Scenario, run_id: str, connect: str, out: Path,
+         stop: threading.Event, linger_s: float = 0.5) -> int:
+    """Record until the world's summary (plus ``linger_s``) or SIGINT/SIGTERM."""
+    keys = Keys(run_id)
+    q: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
+    rec = McapRecorder(out, scenario, run_id)
+    done_at: list[float] = []
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        q.put((key, sample.payload.to_bytes(), time.time_ns()))
+        if key == keys.summary and not done_at:
+            done_at.append(time.monotonic() + linger_s)
+
+    try:
+        with zenoh.open(bus.client_config(connect)) as session:
+            session.declare_subscriber(keys.all(), on_sample)
+            token = session.liveliness().declare_token(keys.alive("recorder"))
+            try:
+                while not stop.is_set():
+                    if done_at and time.monotonic() >= done_at[0] and q.empty():
+                        break
+                    try:
+                        key, payload, wall_ns = q.get(timeout=0.1)
+                    except queue.Empty:
+                        continue
+                    rec.write(key, payload, wall_ns)
+                while True:  # drain what already arrived
+                    try:
+                        rec.write(*q.get_nowait())
+                    except queue.Empty:
+                        break
+            finally:
+                token.undeclare()
+    finally:
+        rec.finish()
+    return 0

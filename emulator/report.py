@@ -1,0 +1,184 @@
+"""Reports: the same accumulator fed live (launcher) or from an MCAP file (`swarmemu report`).
+
+``ReportBuilder.ingest(type, message)`` takes decoded protocol messages; the live path
+decodes Zenoh payloads, the offline path decodes the MCAP's JSON records. A log whose
+writer was killed is read up to its last complete record.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from emulator import __version__
+from emulator.config import Scenario, from_dict
+from emulator.errors import EmulatorError, ProtocolError
+from emulator.metrics import RunMetrics, TruthFrame
+from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
+
+#: report fields that depend on when a report was made, not on the run
+VOLATILE = ("report_source", "interrupted", "out_dir")
+
+
+@dataclass
+class ReportBuilder:
+    scenario: Scenario
+    run_id: str = ""
+    metrics: RunMetrics = field(init=False)
+    messages: dict[str, int] = field(default_factory=dict)
+    invalid_seen: int = 0
+    summary: Summary | None = None
+    last_clock: Clock | None = None
+    last_netem: NetemStats | None = None
+    agent_invalid: dict[int, int] = field(default_factory=dict)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    trajectories: dict[int, list[tuple[float, float, float, float]]] = field(default_factory=dict)
+    _traj_every: int = 10
+
+    def __post_init__(self) -> None:
+        sc = self.scenario
+        self.metrics = RunMetrics(link_range_m=sc.flocking.d_p_m,
+                                  collision_distance_m=2.0 * sc.vehicle.radius_m,
+                                  duration_s=sc.run.duration_s)
+
+    def ingest_invalid(self) -> None:
+        self.invalid_seen += 1
+
+    def ingest(self, type_name: str, msg: Any) -> None:
+        self.messages[type_name] = self.messages.get(type_name, 0) + 1
+        if isinstance(msg, Truth):
+            self.metrics.add(TruthFrame(msg.k, msg.t, msg.ids, msg.x, msg.y, msg.z, msg.yaw,
+                                        msg.vx, msg.vy, msg.phase))
+            if msg.k % self._traj_every == 0:
+                for j, i in enumerate(msg.ids):
+                    self.trajectories.setdefault(i, []).append((msg.t, msg.x[j], msg.y[j],
+                                                                msg.yaw[j]))
+        elif isinstance(msg, Ref):
+            self.agent_invalid[msg.id] = max(self.agent_invalid.get(msg.id, 0), msg.invalid)
+        elif isinstance(msg, Clock):
+            self.last_clock = msg
+        elif isinstance(msg, NetemStats):
+            self.last_netem = msg
+        elif isinstance(msg, Summary):
+            self.summary = msg
+        elif isinstance(msg, Event):
+            self.events.append({"t": msg.t, "kind": msg.kind, "id": msg.id, "text": msg.text})
+
+    def result(self, source: str) -> dict[str, Any]:
+        sc = self.scenario
+        m = self.metrics.result()
+        s = self.summary
+        wall = s.wall_s if s else (self.last_clock.wall_s if self.last_clock else 0.0)
+        sim = self.metrics.last_t
+        netem_invalid = 0
+        network: dict[str, Any] | None = None
+        if self.last_netem is not None:
+            netem_invalid = int(self.last_netem.totals.get("invalid_dropped", 0))
+            network = {"totals": self.last_netem.totals, "links": self.last_netem.links}
+        lost = list(s.lost) if s else []
+        report: dict[str, Any] = {
+            "swarmemu_version": __version__,
+            "run_id": self.run_id,
+            "scenario": sc.run.name,
+            "n_agents": sc.swarm.n,
+            "sensing": sc.sensing.mode,
+            "clock": sc.run.clock,
+            "seed": sc.run.seed,
+            "smoothing": sc.flocking.smoothing,
+            "completed": s is not None,
+            "sim_duration_s": sim,
+            "wall_duration_s": wall,
+            "rtf": (sim / wall) if wall > 0 else None,
+            "realtime_overruns": self.last_clock.overruns if self.last_clock else 0,
+            **m,
+            "lost_agents": lost,
+            "lost_why": dict(zip((str(i) for i in lost), s.lost_why)) if s else {},
+            "body_contacts": s.contacts if s else None,
+            "messages": dict(sorted(self.messages.items())),
+            "invalid_dropped": (self.invalid_seen + (s.invalid if s else 0) + netem_invalid
+                                + sum(self.agent_invalid.values())),
+            "network": network,
+            "events": self.events[-200:],
+            "report_source": source,
+        }
+        return _finite(report)
+
+
+def _finite(obj: Any) -> Any:
+    """JSON has no NaN/inf: map them to None."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+# --- reading an MCAP file -----------------------------------------------------------------------
+def read_mcap(path: Path) -> tuple[dict[str, str], list[tuple[str, str, dict[str, Any]]], bool]:
+    """(header metadata, [(topic, type, json object)], complete?) -- tolerant of truncation."""
+    from mcap.records import Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    meta: dict[str, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+    out: list[tuple[str, str, dict[str, Any]]] = []
+    complete = True
+    try:
+        with open(path, "rb") as f:
+            reader = StreamReader(f, skip_magic=False)
+            try:
+                for rec in reader.records:
+                    if isinstance(rec, Metadata) and rec.name == "swarmemu":
+                        meta = dict(rec.metadata)
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = (rec.topic, rec.metadata.get("type", ""))
+                    elif isinstance(rec, Message) and rec.channel_id in channels:
+                        topic, type_name = channels[rec.channel_id]
+                        out.append((topic, type_name, json.loads(rec.data)))
+            except Exception:  # a truncated tail (writer killed): keep what was complete
+                complete = False
+    except FileNotFoundError as e:
+        raise EmulatorError(f"no such MCAP file: {path}") from e
+    return meta, out, complete
+
+
+def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
+    meta, records, complete = read_mcap(path)
+    if "scenario" not in meta:
+        raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
+    scenario = from_dict(json.loads(meta["scenario"]))
+    builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
+    for _topic, type_name, obj in records:
+        if type_name == "invalid":
+            builder.ingest_invalid()
+            continue
+        cls = MESSAGE_TYPES.get(type_name)
+        if cls is None:
+            builder.messages[type_name] = builder.messages.get(type_name, 0) + 1
+            continue
+        try:
+            builder.ingest(type_name, cls.from_json(obj))
+        except ProtocolError:
+            builder.ingest_invalid()
+    report = builder.result("mcap" if complete else "mcap (truncated log)")
+    report["log_complete"] = complete
+    return report, builder
+
+
+def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    from emulator import plots
+
+    plots.order_plot(report, out_dir / "order.png")
+    plots.trajectories_plot(builder.trajectories, report, out_dir / "trajectories.png")
+
+
+def comparable(report: dict[str, Any]) -> dict[str, Any]:
+    """The fields a live report and its MCAP recomputation must agree on."""
+    return {k: v for k, v in report.items() if k not in (*VOLATILE, "log_complete")}

@@ -1,0 +1,838 @@
+"""The network emulator's pure core: netem-grade impairments per directed link.
+
+``Netem`` sits on the Wi-Fi pose exchange (REFERENCE.md section 3, DESIGN.md "netem").
+The relay process feeds it every pose broadcast (:meth:`Netem.send`) and asks it,
+once per frame or at due times, what each receiver hears (:meth:`Netem.step`).
+Linux netem (``man tc-netem``, ``net/sched/sch_netem.c``) is the reference for the
+vocabulary and the draw-by-draw semantics; ``docs/netem.md`` lists every key, the
+choices made where netem is silent or quirky, and the statistics.
+
+Pure (STYLE.md rule 1): no Zenoh, msgpack, clock, logging or global random state.
+Time is injected as sim seconds; every stochastic part of every link draws from its
+own ``numpy.random.Generator`` whose seed is derived from the given
+``SeedSequence`` and the link's (src, dst), so the same seed and the same calls give
+the same delivery sequence, whatever order agents joined in.
+
+Pipeline of one broadcast from ``src`` (times in s, sizes in bytes)::
+
+    send(t) -> throttle (rate_hz, newest wins, released at ticks k / rate_hz)
+            -> per link: partition -> range -> line of sight -> loss models
+            -> sender's transmit queue (queue_limit) -> bandwidth / shared medium
+            -> per link: duplicate -> corrupt (per copy) -> reorder | delay + jitter
+            -> FIFO per link -> delivered by step(t) once due
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import math
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from statistics import NormalDist
+from typing import Any, ClassVar, NamedTuple, Protocol
+
+import numpy as np
+
+from emulator import config as config_mod
+from emulator.config import NetworkConfig
+from emulator.errors import ConfigError, EmulatorError
+from netem.stats import LinkStats, SourceStats, summarise
+
+#: Times closer than this (s) are equal: a packet stamped ``0.1 * 15`` is on the 1.5 s tick.
+TIME_EPS_S = 1e-9
+
+#: Largest |offset| of netem's distribution tables, in units of the jitter: the tables
+#: hold s16 values scaled by NETEM_DIST_SCALE = 8192 (so pareto is clipped at ~4 sigma).
+TABLE_MAX = 32767 / 8192
+
+#: Marks this module's streams inside the run's seed tree ("netm").
+SEED_TAG = 0x6E65746D
+
+#: One random stream per (link, stochastic part); the index is part of its seed.
+STREAMS: dict[str, int] = {"random": 0, "gemodel": 1, "distance": 2, "duplicate": 3,
+                           "corrupt": 4, "delay": 5, "reorder": 6}
+
+Point = tuple[float, float]
+Blockers = Callable[[Point, Point], bool]
+
+
+class NetemError(EmulatorError):
+    """The relay called the emulator wrongly (unknown agent, time going backwards, ...)."""
+
+
+# --- random streams -----------------------------------------------------------------
+
+
+def stream_seed(seed: np.random.SeedSequence, src: int, dst: int,
+                part: str) -> np.random.SeedSequence:
+    """Seed of link ``src -> dst``'s stream for ``part`` (a key of :data:`STREAMS`).
+
+    A child of ``seed`` in SeedSequence's own spawn-key scheme, keyed by
+    ``(SEED_TAG, src, dst, part)`` rather than by spawn order, so a link's draws do
+    not depend on which other links exist or when they were created.
+    """
+    return np.random.SeedSequence(seed.entropy, pool_size=seed.pool_size,
+                                  spawn_key=(*seed.spawn_key, SEED_TAG, src, dst, STREAMS[part]))
+
+
+class Uniforms:
+    """Uniform draws on [0, 1) from one private Generator (PCG64), buffered."""
+
+    __slots__ = ("_rng", "_buf", "_i")
+    _BLOCK: ClassVar[int] = 64
+
+    def __init__(self, seed: np.random.SeedSequence) -> None:
+        self._rng = np.random.Generator(np.random.PCG64(seed))
+        self._buf: list[float] = []
+        self._i = 0
+
+    def next(self) -> float:
+        """One uniform draw on [0, 1)."""
+        if self._i >= len(self._buf):
+            self._buf = self._rng.random(self._BLOCK).tolist()
+            self._i = 0
+        value = self._buf[self._i]
+        self._i += 1
+        return value
+
+
+class CorrelatedUniform:
+    """netem's "correlated random" (``get_crandom``): ``next = (1 - c) U + c last``.
+
+    With ``c = 0`` it is the plain uniform. With ``c > 0`` it is an AR(1) sequence
+    with lag-1 correlation ``c`` whose marginal is no longer uniform (it narrows
+    around 0.5): netem's documented flaw, reproduced on purpose so the knobs mean
+    what they mean in ``tc``. ``last`` starts as a random draw, as netem's init does.
+    """
+
+    __slots__ = ("_u", "_last")
+
+    def __init__(self, uniforms: Uniforms) -> None:
+        self._u = uniforms
+        self._last: float | None = None
+
+    def next(self, corr: float) -> float:
+        """Next value on [0, 1) with correlation ``corr`` in [0, 1] to the previous one."""
+        if corr <= 0.0:
+            return self._u.next()
+        if self._last is None:
+            self._last = self._u.next()
+        value = (1.0 - corr) * self._u.next() + corr * self._last
+        self._last = value
+        return value
+
+
+# --- delay distributions --------------------------------------------------------------
+
+_NORMAL = NormalDist()
+_U_MIN = 2.0**-53
+
+
+def _normal(u: float) -> float:
+    return _NORMAL.inv_cdf(min(max(u, _U_MIN), 1.0 - _U_MIN))
+
+
+def _pareto(u: float) -> float:
+    # iproute2 netem/pareto.c: Pareto with shape a = 3 and x_m = 1 (mean 1.5), minus its
+    # mean, times 4/3, clipped at the table's maximum.
+    return min(((1.0 - u) ** (-1.0 / 3.0) - 1.5) * (4.0 / 3.0), TABLE_MAX)
+
+
+def _paretonormal(u: float) -> float:
+    # iproute2 netem/paretonormal.c: 0.25 * normal + 0.75 * pareto quantiles at the
+    # *same* uniform (a comonotonic sum of the two inverse CDFs, not a probability mix).
+    return max(-TABLE_MAX, min(0.25 * _normal(u) + 0.75 * _pareto(u), TABLE_MAX))
+
+
+#: Standardised delay offset Q(u) per distribution: delay = delay_s + jitter_s * Q(u),
+#: u from the link's correlated uniform (netem's table lookup, done analytically).
+JITTER_DISTRIBUTIONS: dict[str, Callable[[float], float]] = {
+    "uniform": lambda u: 2.0 * u - 1.0,  # netem's default: [delay - jitter, delay + jitter)
+    "normal": _normal,
+    "pareto": _pareto,
+    "paretonormal": _paretonormal,
+}
+
+
+@lru_cache(maxsize=None)
+def jitter_moments(dist: str) -> tuple[float, float]:
+    """(mean, std) of the offset ``Q(U)``, U uniform, in units of ``jitter_s``.
+
+    delay has mean ``delay_s + jitter_s * mean`` and std ``jitter_s * std`` (with
+    ``jitter_corr = 0`` and before the clamp at 0). uniform: (0, 1/sqrt(3));
+    normal: (0, 1); pareto (closed form, X = Pareto(3, 1) capped at
+    c = 1.5 + 0.75 * TABLE_MAX): mean = 4/3 (E[min(X, c)] - 1.5) with
+    E[min(X, c)] = 1.5 - 0.5 c^-2, var = (4/3)^2 (3 - 2/c - E[min(X, c)]^2), i.e.
+    (-0.0329, 0.8209); paretonormal by quadrature over the normal variable, (-0.0247, 0.8349).
+    """
+    if dist == "uniform":
+        return 0.0, 1.0 / math.sqrt(3.0)
+    if dist == "normal":
+        return 0.0, 1.0
+    if dist == "pareto":
+        c = 1.5 + 0.75 * TABLE_MAX
+        m = 1.5 - 0.5 / c**2
+        return (m - 1.5) * 4.0 / 3.0, math.sqrt(3.0 - 2.0 / c - m * m) * 4.0 / 3.0
+    if dist == "paretonormal":
+        z = np.linspace(-9.0, 9.0, 180_001)
+        tail = np.array([0.5 * math.erfc(v / math.sqrt(2.0)) for v in z])  # 1 - Phi(z)
+        with np.errstate(divide="ignore"):
+            par = np.minimum((np.power(tail, -1.0 / 3.0) - 1.5) * (4.0 / 3.0), TABLE_MAX)
+        y = np.clip(0.25 * z + 0.75 * par, -TABLE_MAX, TABLE_MAX)
+        w = np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi) * (z[1] - z[0])
+        mean = float(np.sum(w * y))
+        return mean, math.sqrt(float(np.sum(w * y * y)) - mean * mean)
+    raise ConfigError(f"network.jitter_dist: {dist!r} is not accepted; expected one of "
+                      + ", ".join(repr(d) for d in JITTER_DISTRIBUTIONS))
+
+
+# --- loss models ----------------------------------------------------------------------
+
+
+class LossModel(Protocol):
+    """One loss model of a link; ``drop`` is called once per packet reaching the loss stage."""
+
+    @staticmethod
+    def enabled(cfg: NetworkConfig) -> bool: ...
+
+    def drop(self, cfg: NetworkConfig, distance_m: float | None) -> bool: ...
+
+    def reset(self) -> None: ...
+
+
+class RandomLoss:
+    """netem ``loss random P [CORR]``: lost when the correlated uniform is below P."""
+
+    def __init__(self, uniforms: Uniforms) -> None:
+        self._u = CorrelatedUniform(uniforms)
+
+    @staticmethod
+    def enabled(cfg: NetworkConfig) -> bool:
+        return cfg.loss > 0.0
+
+    def drop(self, cfg: NetworkConfig, distance_m: float | None) -> bool:
+        return self._u.next(cfg.loss_corr) < cfg.loss
+
+    def reset(self) -> None:
+        """Nothing to reset: the correlation memory is kept across live changes."""
+
+
+class GilbertElliott:
+    """netem ``loss gemodel p r 1-h 1-k`` (``loss_gilb_ell``), two states.
+
+    Per packet, in the current state: draw the transition (good -> bad with p, bad ->
+    good with r), then draw the loss with the probability of the state the packet
+    *arrived in* (1-k in good, 1-h in bad). Starts good. Mean burst length of losses
+    with 1-h = 1, 1-k = 0 is 1/r; stationary loss is (p (1-h) + r (1-k)) / (p + r).
+    """
+
+    def __init__(self, uniforms: Uniforms) -> None:
+        self._u = uniforms
+        self.bad = False
+
+    @staticmethod
+    def enabled(cfg: NetworkConfig) -> bool:
+        return cfg.ge_p > 0.0
+
+    def drop(self, cfg: NetworkConfig, distance_m: float | None) -> bool:
+        if not self.bad:
+            if self._u.next() < cfg.ge_p:
+                self.bad = True
+            return self._u.next() < cfg.ge_1k
+        if self._u.next() < cfg.ge_r:
+            self.bad = False
+        return self._u.next() < cfg.ge_1h
+
+    def reset(self) -> None:
+        """Back to the good state (netem does this whenever gemodel is set)."""
+        self.bad = False
+
+
+class DistanceLoss:
+    """robotsim's radio model: lost with ``min(1, P_loss * (d / d_loss)^2)``, d in metres.
+
+    Skipped (never drops) when either end's position is unknown.
+    """
+
+    def __init__(self, uniforms: Uniforms) -> None:
+        self._u = uniforms
+
+    @staticmethod
+    def enabled(cfg: NetworkConfig) -> bool:
+        return cfg.distance_loss_p > 0.0
+
+    def drop(self, cfg: NetworkConfig, distance_m: float | None) -> bool:
+        if distance_m is None:
+            return False
+        p = min(1.0, cfg.distance_loss_p * (distance_m / cfg.distance_loss_d_m) ** 2)
+        return self._u.next() < p
+
+    def reset(self) -> None:
+        """Stateless."""
+
+
+#: The loss models, evaluated in this order; the key names the link's stream.
+LOSS_MODELS: dict[str, type[RandomLoss] | type[GilbertElliott] | type[DistanceLoss]] = {
+    "random": RandomLoss, "gemodel": GilbertElliott, "distance": DistanceLoss}
+
+
+# --- one directed link ------------------------------------------------------------------
+
+
+class Link:
+    """State of the directed link ``src -> dst``: its random streams (created on first
+    use), loss-model state, reorder counter, FIFO tail and counters (:class:`LinkStats`)."""
+
+    def __init__(self, src: int, dst: int, seed: np.random.SeedSequence) -> None:
+        self.src = src
+        self.dst = dst
+        self._seed = seed
+        self._streams: dict[str, Uniforms] = {}
+        self.loss_models: dict[str, LossModel] = {}
+        self._delay_u: CorrelatedUniform | None = None
+        self.reorder_counter = 0
+        self.fifo_tail_s = -math.inf
+        self.stats = LinkStats()
+
+    def stream(self, part: str) -> Uniforms:
+        """The link's private stream for ``part`` (see :data:`STREAMS`)."""
+        u = self._streams.get(part)
+        if u is None:
+            u = self._streams[part] = Uniforms(stream_seed(self._seed, self.src, self.dst, part))
+        return u
+
+    def lost_to_models(self, cfg: NetworkConfig, distance_m: float | None) -> bool:
+        """Whether any enabled loss model drops this packet.
+
+        Every enabled model draws for every packet (no short cut), so each keeps its
+        own statistics when combined: P(lost) = 1 - prod(1 - P_model).
+        """
+        lost = False
+        for name, cls in LOSS_MODELS.items():
+            if cls.enabled(cfg):
+                model = self.loss_models.get(name)
+                if model is None:
+                    model = self.loss_models[name] = cls(self.stream(name))
+                lost = model.drop(cfg, distance_m) or lost
+        return lost
+
+    def duplicates(self, cfg: NetworkConfig) -> bool:
+        """netem ``duplicate P``: whether this packet gets one extra copy."""
+        return cfg.duplicate > 0.0 and self.stream("duplicate").next() < cfg.duplicate
+
+    def corrupt(self, cfg: NetworkConfig, payload: bytes) -> bytes | None:
+        """netem ``corrupt P``: with probability P, the payload with one uniformly chosen
+        bit flipped; None when left intact (or empty: no bit to flip)."""
+        if cfg.corrupt <= 0.0 or not payload:
+            return None
+        u = self.stream("corrupt")
+        if u.next() >= cfg.corrupt:
+            return None
+        index = min(int(u.next() * len(payload)), len(payload) - 1)
+        bit = min(int(u.next() * 8), 7)
+        flipped = bytearray(payload)
+        flipped[index] ^= 1 << bit
+        return bytes(flipped)
+
+    def delay_s(self, cfg: NetworkConfig) -> float:
+        """netem ``delay TIME JITTER CORR distribution D``: one delay draw (s, >= 0)."""
+        if cfg.jitter_s <= 0.0:
+            return cfg.delay_s  # netem's tabledist returns mu without drawing when sigma = 0
+        if self._delay_u is None:
+            self._delay_u = CorrelatedUniform(self.stream("delay"))
+        u = self._delay_u.next(cfg.jitter_corr)
+        return max(0.0, cfg.delay_s + cfg.jitter_s * JITTER_DISTRIBUTIONS[cfg.jitter_dist](u))
+
+    def schedule(self, cfg: NetworkConfig, tx_done_s: float) -> tuple[float, bool]:
+        """Due time (s) of one copy whose transmission ends at ``tx_done_s``, and whether
+        ``reorder`` sent it immediately.
+
+        netem ``reorder P gap N``: after a reordered packet, the next N-1 are delayed;
+        from then on each is sent immediately (no delay, ahead of the queue) with
+        probability P. Delayed copies stay FIFO on the link: due = max(tx_done + delay,
+        previous delayed due), as netem behaves with ``rate``; jitter alone never reorders.
+        """
+        if cfg.reorder > 0.0 and self.reorder_counter >= cfg.reorder_gap - 1 \
+                and self.stream("reorder").next() < cfg.reorder:
+            self.reorder_counter = 0
+            return tx_done_s, True
+        self.reorder_counter += 1
+        due = max(tx_done_s + self.delay_s(cfg), self.fifo_tail_s)
+        self.fifo_tail_s = due
+        return due, False
+
+
+# --- the emulator -----------------------------------------------------------------------
+
+
+class Delivery(NamedTuple):
+    """One copy handed to a receiver (times in sim seconds)."""
+
+    src: int
+    dst: int
+    seq: int  # index of the broadcast among src's send() calls, from 0
+    payload: bytes  # as delivered (one bit flipped when ``corrupted``)
+    sent_s: float  # time given to send()
+    release_s: float  # time the throttle let it out (== sent_s without rate_hz)
+    due_s: float  # time it reaches the receiver
+    duplicate: bool  # the extra copy made by ``duplicate``
+    corrupted: bool
+    reordered: bool  # sent immediately by ``reorder``
+
+    @property
+    def latency_s(self) -> float:
+        """Link latency (s): due - release (queueing + transmission + delay), the
+        latency the statistics report; the throttle's wait is not included."""
+        return self.due_s - self.release_s
+
+
+@dataclass
+class _Packet:
+    src: int
+    seq: int
+    sent_s: float
+    payload: bytes
+    tick_s: float = math.nan  # throttle tick it waits for
+    release_s: float = math.nan
+    receivers: list[int] = field(default_factory=list)  # links it survived before the queue
+
+
+@dataclass
+class _Source:
+    stats: SourceStats = field(default_factory=SourceStats)
+    next_seq: int = 0
+    pending: _Packet | None = None  # the throttle's slot (newest wins)
+    queue: deque[_Packet] = field(default_factory=deque)  # accepted, not yet transmitting
+    busy_until_s: float = -math.inf  # end of its last transmission
+
+
+def _time(t: Any, what: str) -> float:
+    try:
+        value = float(t)
+    except (TypeError, ValueError) as e:
+        raise NetemError(f"{what}: time must be a number of sim seconds, got {t!r}") from e
+    if not math.isfinite(value):
+        raise NetemError(f"{what}: time must be finite, got {t!r}")
+    return value
+
+
+def _agent_id(agent_id: Any, what: str) -> int:
+    if isinstance(agent_id, bool) or not isinstance(agent_id, (int, np.integer)) or agent_id < 0:
+        raise NetemError(f"{what}: agent id must be an integer >= 0, got {agent_id!r}")
+    return int(agent_id)
+
+
+def check_partitions(partitions: Any) -> list[list[int]]:
+    """Validate ``network.partitions``: a list of disjoint groups of agent ids (>= 0).
+
+    Ids need not belong to current agents (an agent may join later). Returns the
+    groups as lists of ints; raises :class:`ConfigError` naming the bad group.
+    """
+    if not isinstance(partitions, (list, tuple)):
+        raise ConfigError(f"network.partitions: expected a list of groups of agent ids, "
+                          f"e.g. [[0, 1], [2, 3]], got {partitions!r}")
+    seen: set[int] = set()
+    groups: list[list[int]] = []
+    for i, group in enumerate(partitions):
+        if not (isinstance(group, (list, tuple)) and all(
+                isinstance(a, int) and not isinstance(a, bool) and a >= 0 for a in group)):
+            raise ConfigError(f"network.partitions[{i}]: expected a list of agent ids >= 0, "
+                              f"got {group!r}")
+        for a in group:
+            if a in seen:
+                raise ConfigError(f"network.partitions[{i}]: agent {a} is in two groups")
+            seen.add(a)
+        groups.append([int(a) for a in group])
+    return groups
+
+
+def validate_network(cfg: NetworkConfig, changes: Mapping[str, Any]) -> NetworkConfig:
+    """``cfg`` with ``changes`` applied, validated by the scenario validator
+    (``emulator.config.from_dict``: key names, types, ranges) and :func:`check_partitions`.
+    Raises :class:`ConfigError` naming ``network.KEY`` and what is accepted."""
+    merged = dataclasses.asdict(cfg)
+    merged.update(changes)
+    partitions = check_partitions(merged.pop("partitions"))
+    scenario = config_mod.from_dict({"network": merged})
+    return dataclasses.replace(scenario.network, partitions=partitions)
+
+
+class Netem:
+    """The network emulator for one swarm: every directed link between ``agent_ids``.
+
+    Args:
+        cfg: the ``[network]`` section (validated).
+        agent_ids: initial agents (ids >= 0); more join with :meth:`add_agent`.
+        seed: root of every random stream here (one per link and stochastic part,
+            see :func:`stream_seed`); spawn it from the run seed.
+        blockers: ``blockers(p_src, p_dst) -> True`` when obstacles block the straight
+            line between two points (m, world frame); used when ``line_of_sight``.
+
+    Call :meth:`send` for every broadcast with its sim time, then :meth:`step` with
+    the current sim time and ground-truth positions; times never go backwards for
+    ``step`` (sends may be late: they are handled at the next step). In realtime,
+    :meth:`next_event_s` tells when the next step has something to do.
+    """
+
+    def __init__(self, cfg: NetworkConfig, agent_ids: Sequence[int], seed: np.random.SeedSequence,
+                 blockers: Blockers | None = None) -> None:
+        if not isinstance(cfg, NetworkConfig):
+            raise NetemError(f"Netem: cfg must be a NetworkConfig, got {type(cfg).__name__}")
+        if not isinstance(seed, np.random.SeedSequence):
+            raise NetemError(f"Netem: seed must be a numpy SeedSequence, got {seed!r}")
+        self._cfg = cfg
+        self._seed = seed
+        self._blockers = blockers
+        self._groups = self._group_map(check_partitions(cfg.partitions))
+        self._agents: list[int] = []  # sorted
+        self._sources: dict[int, _Source] = {}  # kept after an agent leaves (its stats)
+        self._links: dict[tuple[int, int], Link] = {}
+        self._released: list[_Packet] = []  # out of the throttle, not yet through a step
+        self._backlogged: set[int] = set()  # sources with packets waiting to transmit
+        self._medium_busy_until_s = -math.inf
+        self._heap: list[tuple[float, int, Delivery]] = []  # (due, order, copy)
+        self._order = 0
+        self._now_s = -math.inf
+        for agent_id in agent_ids:
+            self.add_agent(agent_id)
+
+    # -- configuration and membership ---------------------------------------------------
+
+    @property
+    def config(self) -> NetworkConfig:
+        """The current ``[network]`` configuration."""
+        return self._cfg
+
+    @property
+    def agents(self) -> tuple[int, ...]:
+        """Current agent ids, ascending."""
+        return tuple(self._agents)
+
+    def update(self, **changes: Any) -> NetworkConfig:
+        """Live change of ``[network]`` keys (e.g. ``loss=0.3, partitions=[[0, 1], [2, 3]]``).
+
+        Validated as the scenario file is (a bad key or value raises ConfigError and
+        changes nothing). Applies to packets released from now on; packets already
+        queued or in flight keep their fate. As netem on a change: the GE state goes
+        back to good when a ``ge_*`` key changes, and the reorder gap counter restarts
+        when ``reorder`` or ``reorder_gap`` changes. A changed ``rate_hz`` re-times the
+        waiting packet on the new tick grid (``0`` releases it at its send time).
+        Returns the new configuration.
+        """
+        new = validate_network(self._cfg, changes)
+        old, self._cfg = self._cfg, new
+        changed = {f.name for f in dataclasses.fields(new)
+                   if getattr(old, f.name) != getattr(new, f.name)}
+        if changed & {"ge_p", "ge_r", "ge_1h", "ge_1k"}:
+            for link in self._links.values():
+                if "gemodel" in link.loss_models:
+                    link.loss_models["gemodel"].reset()
+        if changed & {"reorder", "reorder_gap"}:
+            for link in self._links.values():
+                link.reorder_counter = 0
+        if "partitions" in changed:
+            self._groups = self._group_map(new.partitions)
+        if "rate_hz" in changed:
+            for source in self._sources.values():
+                p = source.pending
+                if p is None:
+                    continue
+                if new.rate_hz <= 0.0:
+                    source.pending = None
+                    self._release(p, p.sent_s)
+                else:
+                    p.tick_s = self._tick(p.sent_s)
+        return new
+
+    def add_agent(self, agent_id: int) -> None:
+        """Add an agent (sender and receiver); adding a present agent does nothing."""
+        agent_id = _agent_id(agent_id, "add_agent")
+        if agent_id in self._agents:
+            return
+        self._agents.append(agent_id)
+        self._agents.sort()
+        self._sources.setdefault(agent_id, _Source())
+
+    def remove_agent(self, agent_id: int) -> None:
+        """Remove an agent; removing an absent one does nothing.
+
+        Its packets still at the source (throttle, not yet stepped) count as
+        ``pending_discarded``; those queued at its radio and every copy still on its
+        way to it count as ``discarded``. Copies it already transmitted still arrive.
+        Its counters stay in :meth:`stats`.
+        """
+        agent_id = _agent_id(agent_id, "remove_agent")
+        if agent_id not in self._agents:
+            return
+        self._agents.remove(agent_id)
+        source = self._sources[agent_id]
+        held = [p for p in self._released if p.src == agent_id]
+        if source.pending is not None:
+            held.append(source.pending)
+            source.pending = None
+        self._released = [p for p in self._released if p.src != agent_id]
+        source.stats.pending -= len(held)
+        source.stats.pending_discarded += len(held)
+        for p in source.queue:
+            for dst in p.receivers:
+                self._discard(self._links[(agent_id, dst)])
+        source.queue.clear()
+        self._backlogged.discard(agent_id)
+        kept = []
+        for entry in self._heap:
+            if entry[2].dst == agent_id:
+                self._discard(self._links[(entry[2].src, agent_id)])
+            else:
+                kept.append(entry)
+        heapq.heapify(kept)
+        self._heap = kept
+
+    # -- traffic --------------------------------------------------------------------------
+
+    def send(self, t: float, src: int, payload: bytes) -> None:
+        """A pose broadcast from ``src`` at sim time ``t`` (s) to every other agent.
+
+        With ``rate_hz > 0`` it waits in ``src``'s throttle slot for the next tick
+        ``k / rate_hz >= t`` and is replaced by any newer send before that tick.
+        """
+        t = _time(t, "send")
+        src = _agent_id(src, "send")
+        if src not in self._agents:
+            raise NetemError(f"send: agent {src} is not in the swarm (agents: {self._agents})")
+        source = self._sources[src]
+        packet = _Packet(src, source.next_seq, t, bytes(payload))
+        source.next_seq += 1
+        source.stats.offered += 1
+        source.stats.pending += 1
+        if self._cfg.rate_hz <= 0.0:
+            self._release(packet, t)
+            return
+        packet.tick_s = self._tick(t)
+        old = source.pending
+        source.pending = packet
+        if old is None:
+            return
+        if packet.tick_s > old.tick_s + TIME_EPS_S:
+            self._release(old, old.tick_s)  # its tick passed before this send: it went out
+        elif t >= old.sent_s:
+            self._supersede(source)  # same tick, newer: newest wins
+        else:
+            source.pending = old  # older than the one waiting: stale
+            self._supersede(source)
+
+    def step(self, t: float, positions: Mapping[int, tuple[float, float]]
+             ) -> dict[int, list[bytes]]:
+        """Advance to sim time t: release throttled packets whose tick is <= t, apply every
+        link model (range from positions at release time, partitions, loss, duplicate,
+        corrupt, delay/jitter/reorder, bandwidth/queue), and return the payloads due at
+        receivers by t, per receiver id, in delivery order. Receivers with nothing get no
+        entry.
+
+        ``positions``: agent id -> (x, y) in metres (world frame), the ground truth at
+        ``t``; used for every packet released since the previous step. See
+        :meth:`step_deliveries` for the full records.
+        """
+        out: dict[int, list[bytes]] = {}
+        for d in self.step_deliveries(t, positions):
+            out.setdefault(d.dst, []).append(d.payload)
+        return dict(sorted(out.items()))
+
+    def step_deliveries(self, t: float, positions: Mapping[int, tuple[float, float]]
+                        ) -> list[Delivery]:
+        """As :meth:`step`, returning every :class:`Delivery` due by ``t`` in delivery
+        order (due time, ties in scheduling order)."""
+        t = _time(t, "step")
+        if t < self._now_s - TIME_EPS_S:
+            raise NetemError(f"step: time went backwards, {t!r} s after {self._now_s!r} s")
+        self._now_s = max(self._now_s, t)
+        horizon = t + TIME_EPS_S
+        for src in self._agents:
+            source = self._sources[src]
+            p = source.pending
+            if p is not None and p.tick_s <= horizon:
+                source.pending = None
+                self._release(p, p.tick_s)
+        pos = {int(k): (float(v[0]), float(v[1])) for k, v in positions.items()}
+        self._released.sort(key=lambda p: (p.release_s, p.src, p.seq))
+        releases, self._released = self._released, []
+        i = 0
+        los_cache: dict[tuple[int, int], bool] = {}
+        while True:
+            release = releases[i] if i < len(releases) and releases[i].release_s <= horizon \
+                else None
+            tx = self._next_transmission()
+            if tx is not None and tx[0] <= horizon and (release is None
+                                                         or tx[0] <= release.release_s):
+                self._transmit(*tx)
+            elif release is not None:
+                self._admit(release, pos, los_cache)
+                i += 1
+            else:
+                break
+        self._released = releases[i:]  # stamped after t: a later step takes them
+        out: list[Delivery] = []
+        while self._heap and self._heap[0][0] <= horizon:
+            d = heapq.heappop(self._heap)[2]
+            stats = self._links[(d.src, d.dst)].stats
+            stats.in_flight -= 1
+            stats.delivered += 1
+            stats.delivered_unique += not d.duplicate
+            stats.latency.add(d.latency_s)
+            out.append(d)
+        return out
+
+    def next_event_s(self) -> float | None:
+        """Earliest sim time (s) at which a :meth:`step` would release, transmit or
+        deliver something; None when nothing is waiting. For the realtime relay's timer."""
+        times = [p.tick_s for s in self._sources.values() if (p := s.pending) is not None]
+        times += [p.release_s for p in self._released]
+        tx = self._next_transmission()
+        if tx is not None:
+            times.append(tx[0])
+        if self._heap:
+            times.append(self._heap[0][0])
+        return min(times) if times else None
+
+    def stats(self) -> dict[str, Any]:
+        """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``.
+
+        Per link (and summed in totals): sent, delivered, lost_partition, lost_range,
+        lost_los, lost_loss, lost_queue, duplicated, corrupted, reordered, discarded,
+        in_flight, latency_p50_s, latency_p95_s, latency_max_s, latency_mean_s,
+        delivery_ratio; totals add the source counters (offered, throttled, released,
+        queue_dropped, pending, pending_discarded). JSON-able, None when undefined.
+        Invariants: see :mod:`netem.stats`.
+        """
+        return summarise({k: link.stats for k, link in self._links.items()},
+                         {s: source.stats for s, source in self._sources.items()})
+
+    # -- internals --------------------------------------------------------------------------
+
+    @staticmethod
+    def _group_map(partitions: Sequence[Sequence[int]]) -> dict[int, int]:
+        # Unlisted agents all share the implicit group -1.
+        return {a: i for i, group in enumerate(partitions) for a in group}
+
+    def _tick(self, t: float) -> float:
+        """First throttle tick k / rate_hz at or after t (s)."""
+        rate = self._cfg.rate_hz
+        return math.ceil((t - TIME_EPS_S) * rate) / rate
+
+    def _release(self, packet: _Packet, release_s: float) -> None:
+        packet.release_s = release_s
+        self._released.append(packet)
+
+    def _supersede(self, source: _Source) -> None:
+        source.stats.pending -= 1
+        source.stats.throttled += 1
+
+    def _link(self, src: int, dst: int) -> Link:
+        link = self._links.get((src, dst))
+        if link is None:
+            link = self._links[(src, dst)] = Link(src, dst, self._seed)
+        return link
+
+    def _discard(self, link: Link) -> None:
+        link.stats.in_flight -= 1
+        link.stats.discarded += 1
+
+    def _admit(self, p: _Packet, pos: Mapping[int, Point],
+               los_cache: dict[tuple[int, int], bool]) -> None:
+        """Per-link stages before the radio, then the sender's transmit queue."""
+        cfg = self._cfg
+        source = self._sources[p.src]
+        source.stats.pending -= 1
+        source.stats.released += 1
+        group = self._groups.get(p.src, -1)
+        p_src = pos.get(p.src)
+        receivers = []
+        for dst in self._agents:
+            if dst == p.src:
+                continue
+            link = self._link(p.src, dst)
+            link.stats.sent += 1
+            p_dst = pos.get(dst)
+            distance_m = None if p_src is None or p_dst is None else math.dist(p_src, p_dst)
+            if self._groups.get(dst, -1) != group:
+                link.stats.lost_partition += 1
+            elif cfg.range_m > 0.0 and distance_m is not None and distance_m > cfg.range_m:
+                link.stats.lost_range += 1
+            elif self._blocked(p.src, dst, p_src, p_dst, los_cache):
+                link.stats.lost_los += 1
+            elif link.lost_to_models(cfg, distance_m):
+                link.stats.lost_loss += 1
+            else:
+                receivers.append(dst)
+        waiting = len(source.queue) + (source.busy_until_s > p.release_s + TIME_EPS_S)
+        if waiting >= cfg.queue_limit:
+            source.stats.queue_dropped += 1
+            for dst in receivers:
+                self._links[(p.src, dst)].stats.lost_queue += 1
+            return
+        p.receivers = receivers
+        for dst in receivers:
+            self._links[(p.src, dst)].stats.in_flight += 1
+        source.queue.append(p)
+        self._backlogged.add(p.src)
+
+    def _blocked(self, src: int, dst: int, p_src: Point | None, p_dst: Point | None,
+                 cache: dict[tuple[int, int], bool]) -> bool:
+        if not self._cfg.line_of_sight or self._blockers is None or p_src is None \
+                or p_dst is None:
+            return False
+        blocked = cache.get((src, dst))
+        if blocked is None:  # positions are fixed within a step
+            blocked = cache[(src, dst)] = bool(self._blockers(p_src, p_dst))
+        return blocked
+
+    def _next_transmission(self) -> tuple[float, int] | None:
+        """(start time s, source) of the next transmission: the source whose head packet
+        can start first (ties: released first, then lower id)."""
+        medium = self._medium_busy_until_s if self._cfg.medium_bandwidth_Bps > 0.0 else -math.inf
+        best: tuple[float, float, int] | None = None
+        for src in self._backlogged:
+            source = self._sources[src]
+            head = source.queue[0]
+            key = (max(head.release_s, source.busy_until_s, medium), head.release_s, src)
+            if best is None or key < best:
+                best = key
+        return None if best is None else (best[0], best[2])
+
+    def _transmit(self, start_s: float, src: int) -> None:
+        """One radio transmission of src's head packet, then the per-link stages after it."""
+        cfg = self._cfg
+        source = self._sources[src]
+        p = source.queue.popleft()
+        if not source.queue:
+            self._backlogged.discard(src)
+        rates = [r for r in (cfg.bandwidth_Bps, cfg.medium_bandwidth_Bps) if r > 0.0]
+        done_s = start_s + (len(p.payload) / min(rates) if rates else 0.0)
+        source.busy_until_s = done_s
+        if cfg.medium_bandwidth_Bps > 0.0:
+            self._medium_busy_until_s = done_s
+        for dst in p.receivers:
+            link = self._links[(src, dst)]
+            stats = link.stats
+            if dst not in self._agents:
+                self._discard(link)
+                continue
+            copies = [False]
+            if link.duplicates(cfg):
+                copies.append(True)
+                stats.duplicated += 1
+                stats.in_flight += 1
+            for is_duplicate in copies:
+                payload = p.payload
+                flipped = link.corrupt(cfg, payload)
+                if flipped is not None:
+                    payload = flipped
+                    stats.corrupted += 1
+                due_s, reordered = link.schedule(cfg, done_s)
+                stats.reordered += reordered
+                d = Delivery(src, dst, p.seq, payload, p.sent_s, p.release_s, due_s,
+                             is_duplicate, flipped is not None, reordered)
+                heapq.heappush(self._heap, (due_s, self._order, d))
+                self._order += 1

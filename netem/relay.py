@@ -1,0 +1,182 @@
+"""`swarmemu netem`: relays pose broadcasts between agents through the link models.
+
+Per world frame k (announced by the truth message): in lockstep, wait for the tx of
+frame k-1 of every live agent (truth k lists them), feed them to :class:`netem.links.Netem`
+at their send time, advance the models to t_k with the positions of frame k, and
+publish one rx bundle stamped k to every live agent (empty when nothing is due).
+In realtime, take whatever tx arrived and never wait. Stats go out at 1 Hz sim time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+from typing import Any
+
+import zenoh
+
+from emulator import bus
+from emulator.barrier import FrameBarrier
+from emulator.config import Scenario
+from emulator.errors import ConfigError
+from emulator.keys import Keys
+from emulator.proc import seed_streams
+from emulator.protocol import DropCounter, Event, NetemStats, Rx, Summary, Truth, Tx
+from netem.links import Netem
+
+_LOG = logging.getLogger("swarmemu.netem")
+
+
+def parse_assignments(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings (values read as TOML) -> changes for ``Netem.update``."""
+    from emulator.config import parse_override
+
+    changes: dict[str, Any] = {}
+    for item in items:
+        (_, key), value = parse_override(f"network.{item}" if not item.startswith("network.")
+                                         else item)
+        changes[key] = value
+    return changes
+
+
+class NetemRelay:
+    def __init__(self, scenario: Scenario, run_id: str, connect: str,
+                 stop: threading.Event) -> None:
+        self.sc = scenario
+        self.keys = Keys(run_id)
+        self.connect = connect
+        self.stop = stop
+        ids = list(range(scenario.swarm.n))
+        self.model = Netem(scenario.network, ids, seed_streams(scenario.run.seed)["netem"],
+                           blockers=None)
+        self.barrier = FrameBarrier(set(ids))
+        self.drops = DropCounter(_LOG)
+        self.frames: queue.Queue[Truth | None] = queue.Queue()
+        self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
+
+    # --- callbacks ---------------------------------------------------------------------------
+    def _on_tx(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = Tx.decode(sample.payload.to_bytes())
+        except Exception as e:  # ProtocolError or unreadable payload
+            self.drops.drop(key, e)
+            return
+        if Keys.agent_id(key) != msg.id:
+            self.drops.drop(key, ValueError(f"tx of {msg.id} on {key}"))
+            return
+        self.barrier.put(msg.k, msg.id, msg)
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        try:
+            self.frames.put(Truth.decode(sample.payload.to_bytes()))
+        except Exception as e:
+            self.drops.drop(str(sample.key_expr), e)
+
+    def _on_summary(self, sample: zenoh.Sample) -> None:
+        self.frames.put(None)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        agent = Keys.agent_id(str(sample.key_expr))
+        if agent is not None and sample.kind == zenoh.SampleKind.DELETE:
+            self.barrier.remove(agent, "liveliness lost")
+
+    def _on_set(self, sample: zenoh.Sample) -> None:
+        """Live change: a JSON object {key: value} or 'key=value key=value' text."""
+        try:
+            text = sample.payload.to_string()
+            changes = (json.loads(text) if text.lstrip().startswith("{")
+                       else parse_assignments(text.split()))
+            if not isinstance(changes, dict):
+                raise ConfigError("netem set: expected an object of key: value")
+        except (ValueError, ConfigError) as e:
+            self.drops.drop(str(sample.key_expr), e)
+            return
+        self.changes.put((changes, text))
+
+    # --- loop --------------------------------------------------------------------------------
+    def run(self) -> int:
+        keys = self.keys
+        with zenoh.open(bus.client_config(self.connect)) as session:
+            session.declare_subscriber(keys.agents("tx"), self._on_tx)
+            session.declare_subscriber(keys.truth, self._on_truth)
+            session.declare_subscriber(keys.summary, self._on_summary)
+            session.declare_subscriber(keys.netem_set, self._on_set)
+            session.liveliness().declare_subscriber(keys.alive_agents(), self._on_alive)
+            self.rx_pub = {i: session.declare_publisher(keys.agent(i, "rx"))
+                           for i in range(self.sc.swarm.n)}
+            self.stats_pub = session.declare_publisher(keys.netem_stats)
+            self.event_pub = session.declare_publisher(keys.events)
+            token = session.liveliness().declare_token(keys.alive("netem"))
+            try:
+                self._loop()
+            finally:
+                token.undeclare()
+        return 0
+
+    def _apply_changes(self, t: float) -> None:
+        while True:
+            try:
+                changes, text = self.changes.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                self.model.update(**changes)
+                msg = f"netem set {text.strip()}"
+            except ConfigError as e:
+                msg = f"netem set rejected: {e}"
+            self.event_pub.put(Event(t=t, kind="netem", id=-1, text=msg).encode())
+
+    def _loop(self) -> None:
+        lockstep = self.sc.run.clock == "lockstep"
+        next_stats = 0.0
+        while not self.stop.is_set():
+            try:
+                truth = self.frames.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if truth is None:
+                break
+            k, t = truth.k, truth.t
+            live = set(truth.alive)
+            for gone in self.barrier.members - live:
+                self.barrier.remove(gone, "not alive in truth")
+                self.model.remove_agent(gone)
+            self._apply_changes(t)
+            if k > 0:
+                if lockstep:
+                    txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
+                else:
+                    txs, _ = self.barrier.take(k - 1)
+                for agent in sorted(txs):
+                    tx = txs[agent]
+                    for payload in tx.payloads:
+                        self.model.send(tx.t, agent, payload)
+            positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
+            deliveries = self.model.step(t, positions)
+            for agent in sorted(live):
+                self.rx_pub[agent].put(Rx(k=k, t=t, id=agent,
+                                          payloads=tuple(deliveries.get(agent, ()))).encode())
+            if t + 1e-9 >= next_stats:
+                self._publish_stats(t)
+                next_stats = t + 1.0
+        self._publish_stats(next_stats)
+
+    def _publish_stats(self, t: float) -> None:
+        st = self.model.stats()
+        totals = dict(st["totals"], invalid_dropped=self.drops.total)
+        self.stats_pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())
+
+
+def main(scenario: Scenario, run_id: str, connect: str, stop: threading.Event) -> int:
+    return NetemRelay(scenario, run_id, connect, stop).run()
+
+
+def send_set(connect: str, run_id: str, assignments: list[str]) -> dict[str, Any]:
+    """`swarmemu netem set KEY=VALUE ...`: validate locally, publish to a running swarm."""
+    changes = parse_assignments(assignments)
+    with zenoh.open(bus.client_config(connect)) as session:
+        session.put(Keys(run_id).netem_set, json.dumps(changes))
+    return changes

@@ -1,0 +1,197 @@
+"""Counters and latency summaries of the network emulator, pure and JSON-able.
+
+One :class:`LinkStats` per directed link (sender -> receiver) and one
+:class:`SourceStats` per sender; :func:`summarise` turns them into the dict that
+``Netem.stats()`` returns. No clock, no I/O: the emulator core feeds them.
+
+Invariants the core guarantees (``docs/netem.md``, tested in
+``tests/test_netem_links.py``), at every instant, per link and in the totals::
+
+    sent + duplicated == delivered + lost_partition + lost_range + lost_los
+                         + lost_loss + lost_queue + discarded + in_flight
+
+and per source::
+
+    offered == released + throttled + pending + pending_discarded
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+#: Loss causes in the order they are checked; a packet counts under the first that drops it.
+LOSS_CAUSES = ("partition", "range", "los", "loss", "queue")
+
+#: Integer counters of a link, in the order they appear in ``stats()``.
+LINK_COUNTERS = ("sent", "delivered", "lost_partition", "lost_range", "lost_los", "lost_loss",
+                 "lost_queue", "duplicated", "corrupted", "reordered", "discarded", "in_flight")
+
+#: Integer counters of a source (the throttle in front of every link of that sender).
+SOURCE_COUNTERS = ("offered", "throttled", "released", "queue_dropped", "pending",
+                   "pending_discarded")
+
+_BIN_RATIO = 1.01  # relative width of a latency bin: percentiles within +-0.5 %
+_LOG_RATIO = math.log(_BIN_RATIO)
+_BIN_FLOOR_S = 1e-6  # latencies below 1 us share bin 0 ("no delay")
+
+
+@dataclass
+class LatencyHistogram:
+    """Latencies (s) in log-spaced bins 1 % wide: bounded memory, deterministic.
+
+    Percentiles are nearest-rank on the bins, reported at the bin's geometric
+    centre and clamped to the exact [min, max], so a constant latency is exact
+    and any other is within 0.5 % of the true sample percentile.
+    """
+
+    counts: dict[int, int] = field(default_factory=dict)
+    n: int = 0
+    total_s: float = 0.0
+    min_s: float = math.inf
+    max_s: float = -math.inf
+
+    def add(self, latency_s: float) -> None:
+        """Record one latency (s, >= 0)."""
+        k = 0 if latency_s < _BIN_FLOOR_S else 1 + int(math.log(latency_s / _BIN_FLOOR_S)
+                                                         / _LOG_RATIO)
+        self.counts[k] = self.counts.get(k, 0) + 1
+        self.n += 1
+        self.total_s += latency_s
+        self.min_s = min(self.min_s, latency_s)
+        self.max_s = max(self.max_s, latency_s)
+
+    def merge(self, other: LatencyHistogram) -> None:
+        """Add every sample of ``other`` to this histogram."""
+        for k, c in other.counts.items():
+            self.counts[k] = self.counts.get(k, 0) + c
+        self.n += other.n
+        self.total_s += other.total_s
+        self.min_s = min(self.min_s, other.min_s)
+        self.max_s = max(self.max_s, other.max_s)
+
+    def percentile(self, q: float) -> float | None:
+        """Nearest-rank ``q``-quantile (0 < q <= 1) in seconds; None when empty."""
+        if self.n == 0:
+            return None
+        rank = max(1, math.ceil(q * self.n))
+        seen = 0
+        for k in sorted(self.counts):
+            seen += self.counts[k]
+            if seen >= rank:
+                centre = 0.0 if k == 0 else _BIN_FLOOR_S * _BIN_RATIO ** (k - 0.5)
+                return min(max(centre, self.min_s), self.max_s)
+        return self.max_s  # not reached: the counts sum to n
+
+    def summary(self) -> dict[str, float | None]:
+        """``latency_{p50,p95,max,mean}_s``; None when nothing was delivered."""
+        empty = self.n == 0
+        return {"latency_p50_s": self.percentile(0.50), "latency_p95_s": self.percentile(0.95),
+                "latency_max_s": None if empty else self.max_s,
+                "latency_mean_s": None if empty else self.total_s / self.n}
+
+
+@dataclass
+class LinkStats:
+    """Counters of one directed link (all counts are packets, or copies for duplicates).
+
+    ``sent``: broadcasts of the source offered to this link (after the throttle);
+    ``delivered``: copies handed to the receiver (duplicates included);
+    ``delivered_unique``: delivered copies that are not the extra copy of a duplicate;
+    ``lost_*``: dropped, by the first cause in :data:`LOSS_CAUSES`;
+    ``duplicated``: extra copies made; ``corrupted``: copies with one bit flipped;
+    ``reordered``: copies sent immediately by ``reorder`` (skipping the delay queue);
+    ``discarded``: copies dropped because the receiver or sender left the swarm;
+    ``in_flight``: copies queued at the sender or in propagation, not delivered yet.
+    """
+
+    sent: int = 0
+    delivered: int = 0
+    delivered_unique: int = 0
+    lost_partition: int = 0
+    lost_range: int = 0
+    lost_los: int = 0
+    lost_loss: int = 0
+    lost_queue: int = 0
+    duplicated: int = 0
+    corrupted: int = 0
+    reordered: int = 0
+    discarded: int = 0
+    in_flight: int = 0
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)
+
+    def lose(self, cause: str) -> None:
+        """Count one packet lost to ``cause`` (one of :data:`LOSS_CAUSES`)."""
+        name = "lost_" + cause
+        setattr(self, name, getattr(self, name) + 1)
+
+    def merge(self, other: LinkStats) -> None:
+        """Add ``other``'s counters and latencies into this one (for totals)."""
+        for name in (*LINK_COUNTERS, "delivered_unique"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        self.latency.merge(other.latency)
+
+    def as_dict(self) -> dict[str, int | float | None]:
+        """JSON-able counters, latency summary and ``delivery_ratio`` (unique delivered /
+        sent; None when nothing was sent)."""
+        out: dict[str, int | float | None] = {name: getattr(self, name) for name in LINK_COUNTERS}
+        out.update(self.latency.summary())
+        out["delivery_ratio"] = self.delivered_unique / self.sent if self.sent else None
+        return out
+
+
+@dataclass
+class SourceStats:
+    """Counters of one sender's throttle and transmit queue (packets).
+
+    ``offered``: ``send()`` calls; ``throttled``: superseded by a newer packet before
+    their tick (rate_hz), or older than the one already waiting; ``released``: handed
+    to the links (by a ``step()``); ``queue_dropped``: broadcasts refused by the full
+    transmit queue (each also counts ``lost_queue`` on every link it survived so far);
+    ``pending``: held at the source, waiting for their tick or for the next ``step()``;
+    ``pending_discarded``: held at the source when the sender left the swarm.
+    """
+
+    offered: int = 0
+    throttled: int = 0
+    released: int = 0
+    queue_dropped: int = 0
+    pending: int = 0
+    pending_discarded: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in SOURCE_COUNTERS}
+
+
+def link_key(src: int, dst: int) -> str:
+    """The ``"src->dst"`` key of a link in ``stats()``."""
+    return f"{src}->{dst}"
+
+
+def summarise(links: Mapping[tuple[int, int], LinkStats],
+              sources: Mapping[int, SourceStats]) -> dict[str, object]:
+    """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``.
+
+    Totals sum every link counter (latency percentiles over all delivered copies)
+    and every source counter. Plain ints, floats and None only: ``json.dumps(...,
+    allow_nan=False)`` accepts it.
+    """
+    total = LinkStats()
+    out_links: dict[str, object] = {}
+    for (src, dst) in sorted(links):
+        stats = links[(src, dst)]
+        total.merge(stats)
+        out_links[link_key(src, dst)] = stats.as_dict()
+    totals: dict[str, object] = dict(total.as_dict())
+    totals.update(_sum_sources(sources.values()))
+    return {"totals": totals, "links": out_links,
+            "sources": {str(s): sources[s].as_dict() for s in sorted(sources)}}
+
+
+def _sum_sources(sources: Iterable[SourceStats]) -> dict[str, int]:
+    out = dict.fromkeys(SOURCE_COUNTERS, 0)
+    for s in sources:
+        for name in SOURCE_COUNTERS:
+            out[name] += getattr(s, name)
+    return out

@@ -1,0 +1,539 @@
+"""Dashboard: snapshot building, pure rendering on a fixed-size console, the Zenoh feed,
+and the live screen in a real pseudo-terminal (tmux)."""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from rich.console import Console
+
+from dashboard.app import Feed, MessageBuffer, status_line
+from dashboard.render import (
+    DEAD_GLYPH,
+    HEADING_GLYPHS,
+    AgentTable,
+    MapProjection,
+    SwarmMap,
+    heading_glyph,
+    render,
+)
+from dashboard.snapshot import EVENTS_KEPT, Obstacle, Snapshot, SnapshotBuilder
+from emulator.metrics import settling_time, steady_state
+from emulator.protocol import Clock, Event, NetemStats, Ref, Truth, Uvdar
+
+ROOT = Path(__file__).resolve().parents[1]
+WIDTH, HEIGHT = 120, 40
+
+
+# -- helpers -----------------------------------------------------------------------------
+
+
+def clock(t: float, n: int, alive: int | None = None, k: int | None = None) -> Clock:
+    return Clock(k=round(t * 10) if k is None else k, t=t, mode="lockstep", frame_s=0.1,
+                 wall_s=t / 4, rtf=4.0, overruns=0, expected=n,
+                 alive=n if alive is None else alive, duration_s=250.0)
+
+
+def grid_xy(n: int, spacing_m: float = 6.0) -> list[tuple[float, float]]:
+    side = math.ceil(math.sqrt(n))
+    return [(spacing_m * (i % side), spacing_m * (i // side)) for i in range(n)]
+
+
+def truth(t: float, xy: list[tuple[float, float]], yaw: list[float], *, phase: str = "swarming",
+          alive: tuple[int, ...] | None = None, speed_mps: float = 0.3) -> Truth:
+    n = len(xy)
+    ids = tuple(range(n))
+    return Truth(k=round(t * 10), t=t, ids=ids, x=tuple(p[0] for p in xy),
+                 y=tuple(p[1] for p in xy), z=(2.5,) * n, yaw=tuple(yaw),
+                 vx=tuple(speed_mps * math.cos(h) for h in yaw),
+                 vy=tuple(speed_mps * math.sin(h) for h in yaw), phase=phase,
+                 alive=ids if alive is None else alive)
+
+
+def ref(t: float, i: int, *, state: str = "swarming", neighbours: int = 3,
+        input_age_s: float = 0.2, invalid: int = 0) -> Ref:
+    return Ref(k=round(t * 10), t=t, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state=state,
+               neighbours=neighbours, input_age_s=input_age_s, invalid=invalid)
+
+
+def flock(n: int, *, yaw_rad: float = 0.5, t_end_s: float = 30.0, spacing_m: float = 6.0,
+          **builder_args: object) -> SnapshotBuilder:
+    """A builder fed an ordered flock: n UAVs on a grid, all with the same heading."""
+    b = SnapshotBuilder("r1", **builder_args)  # type: ignore[arg-type]
+    xy = grid_xy(n, spacing_m)
+    for k in range(round(t_end_s * 10) + 1):
+        t = k / 10
+        b.ingest(clock(t, n))
+        b.ingest(truth(t, xy, [yaw_rad] * n))
+        for i in range(n):
+            b.ingest(ref(t, i))
+    return b
+
+
+def screen(s: Snapshot, show_links: bool = True) -> str:
+    console = Console(record=True, width=WIDTH, height=HEIGHT, color_system=None,
+                      file=io.StringIO())
+    console.print(render(s, (WIDTH, HEIGHT), show_links))
+    return console.export_text()
+
+
+def agent_rows(text: str) -> dict[int, str]:
+    """Agent-table rows: id -> the row's text (the table is the right-hand panel)."""
+    rows = {}
+    for line in text.splitlines():
+        m = re.search(r"││(\d+) +(\S+)", line)
+        if m:
+            rows[int(m.group(1))] = m.group(2)
+    return rows
+
+
+def glyphs(text: str) -> int:
+    """Heading arrows drawn (the scale bar's north mark 'N↑' is not a UAV)."""
+    return sum(text.count(g) for g in HEADING_GLYPHS) - text.count("N↑")
+
+
+# -- rendering: the four screens of the issue --------------------------------------------
+
+
+def test_ordered_flock_screen() -> None:
+    s = flock(4).snapshot()
+    text = screen(s)
+    assert agent_rows(text) == {0: "swarming", 1: "swarming", 2: "swarming", 3: "swarming"}
+    assert "agents (4)" in text
+    assert "psi 1.00" in text and "mu 1.00" in text and "t* 0 s" in text
+    assert "run r1 · lockstep · t 30.0 / 250.0 s · RTF 4.00× · agents 4/4 alive" in text
+    # heading 0.5 rad (29 deg) -> north-east arrow, one per UAV, in the map only
+    assert text.count("↗") == 4 and glyphs(text) == 4
+    assert "  29 " in text  # heading column in degrees
+    assert s.psi_now == pytest.approx(1.0) and len(s.psi_series) == 31
+
+
+def test_dead_agent_marked_in_table_map_and_events() -> None:
+    b = flock(4)
+    b.ingest_liveliness(2, alive=False)
+    text = screen(b.snapshot())
+    rows = agent_rows(text)
+    assert rows[2] == "LOST" and [rows[i] for i in (0, 1, 3)] == ["swarming"] * 3
+    assert "lost      #2 liveliness token gone" in text
+    assert "agents 3/4 alive" in text
+    assert text.count(DEAD_GLYPH) == 1 and glyphs(text) == 3
+    # problem agents first, so truncation can never hide the dead one
+    first_row = next(line for line in text.splitlines() if re.search(r"││\d+ ", line))
+    assert re.search(r"││2 +LOST", first_row)
+
+
+def test_empty_swarm_screen() -> None:
+    text = screen(SnapshotBuilder("r1").snapshot())
+    assert text.count("no agents") == 2  # map and table
+    assert "agents (0)" in text and "no events yet" in text and "no netem stats yet" in text
+    assert "psi —" in text
+    waiting = screen(SnapshotBuilder(None).snapshot())
+    assert "waiting for a run to publish swarm/*/clock" in waiting
+
+
+def test_hundred_agents_table_truncates_and_map_holds_all() -> None:
+    s = flock(100, t_end_s=3.0).snapshot()
+    text = screen(s, show_links=False)
+    rows = agent_rows(text)
+    m = re.search(r"… (\d+) more \((\d+) alive, 0 lost\)", text)
+    assert m is not None
+    assert len(rows) + int(m.group(1)) == 100 and int(m.group(2)) == int(m.group(1))
+    assert sorted(rows) == list(range(len(rows))) and len(rows) >= 15
+    assert "agents (100)" in text and "map · 100 UAVs · links off" in text
+    # a 10 x 10 grid 6 m apart: every UAV gets its own cell inside the map
+    assert glyphs(text) == 100
+    assert re.search(r"├─+┤ \d+ m", text)
+
+
+def test_all_uavs_stay_inside_a_small_map() -> None:
+    # 100 UAVs on a 54 m grid in a 30 x 10 map: overlap is allowed, clipping is not
+    s = flock(100, t_end_s=0.0).snapshot()
+    grid, proj, hidden = SwarmMap(s, show_links=False).layout_grid(30, 10)
+    drawn = sum(1 for row in grid for ch, _ in row if ch in HEADING_GLYPHS)
+    assert drawn + hidden == 100 and drawn > 0
+    assert all(proj.inside(*proj.cell(a.x_m, a.y_m)) for a in s.agents)  # type: ignore[arg-type]
+
+
+@given(st.lists(st.tuples(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4)), min_size=1,
+                max_size=50),
+       st.integers(2, 200), st.integers(2, 60))
+def test_projection_keeps_every_point_inside(xy: list[tuple[float, float]], cols: int,
+                                             rows: int) -> None:
+    proj = MapProjection(xy, cols, rows)
+    assert all(proj.inside(*proj.cell(x, y)) for x, y in xy)
+
+
+def test_links_drawn_only_when_shown() -> None:
+    s = flock(4, d_p_m=10.8).snapshot()  # 2 x 2 grid, 6 m apart: all 6 pairs within D_p
+    assert s.links_source == "range" and len(s.links) == 6
+    with_links, without = screen(s, True), screen(s, False)
+    assert "6 links (≤ D_p 10.8 m)" in with_links and "links off" in without
+    assert with_links.count("·") > without.count("·") + 20
+
+
+def test_obstacles_and_scale_bar() -> None:
+    s = flock(4, obstacles=[Obstacle.from_config({"circle": [3.0, 3.0, 1.0]})]).snapshot()
+    text = screen(s)
+    assert "░" in text
+    m = re.search(r"├(─+)┤ (\d+) m {3}1 col = ([\d.]+) m", text)
+    assert m is not None
+    bar_cols = len(m.group(1)) + 2
+    assert bar_cols * float(m.group(3)) == pytest.approx(float(m.group(2)), rel=0.15)
+
+
+@pytest.mark.parametrize(("yaw", "glyph"), [
+    (0.0, "→"), (math.pi / 4, "↗"), (math.pi / 2, "↑"), (3 * math.pi / 4, "↖"),
+    (math.pi, "←"), (-3 * math.pi / 4, "↙"), (-math.pi / 2, "↓"), (-math.pi / 4, "↘"),
+    (2 * math.pi + 0.1, "→"), (0.39, "→"), (0.40, "↗"),
+])
+def test_heading_glyph(yaw: float, glyph: str) -> None:
+    assert heading_glyph(yaw) == glyph
+
+
+def test_agent_table_rows_fit() -> None:
+    assert AgentTable.rows_that_fit(height=23, n_agents=4) == 4
+    assert AgentTable.rows_that_fit(height=23, n_agents=21) == 21
+    assert AgentTable.rows_that_fit(height=23, n_agents=22) == 20  # 20 rows + '… 2 more'
+
+
+def test_small_terminals_render() -> None:
+    s = flock(10).snapshot()
+    for width, height in ((80, 24), (60, 15), (200, 60)):
+        console = Console(record=True, width=width, height=height, color_system=None,
+                          file=io.StringIO())
+        console.print(render(s, (width, height), True))
+        lines = console.export_text().splitlines()
+        assert len(lines) == height and "run r1" in lines[1]
+
+
+# -- the snapshot builder ----------------------------------------------------------------
+
+
+def test_psi_series_mu_and_settling_time() -> None:
+    b = SnapshotBuilder("r1")
+    xy = grid_xy(4)
+    b.ingest(truth(0.0, xy, [0.0] * 4, phase="hover"))
+    assert b.snapshot().psi_series == () and b.snapshot().psi_now is None
+    disordered = [0.0, math.pi / 2, math.pi, -math.pi / 2]  # psi 0
+    for k in range(10, 251):  # swarming from t=1.0 s to t=25.0 s, aligned from t=11 s
+        t = k / 10
+        b.ingest(truth(t, xy, disordered if t < 11.0 else [0.3] * 4))
+    s = b.snapshot()
+    assert len(s.psi_series) == 25  # samples at 0, 1, ..., 24 s after the start
+    assert s.psi_series[:10] == pytest.approx([0.0] * 10, abs=1e-12)
+    assert s.psi_series[10:] == pytest.approx([1.0] * 15)
+    assert s.mu == pytest.approx(steady_state(list(s.psi_series)))
+    assert s.mu == pytest.approx(15 / 25)
+    assert s.t_star_s == settling_time(list(s.psi_series), s.mu) == 10.0
+
+
+def test_late_truth_frame_is_ignored() -> None:
+    b = SnapshotBuilder("r1")
+    b.ingest(truth(5.0, [(1.0, 2.0)], [0.0]))
+    b.ingest(truth(4.0, [(9.0, 9.0)], [0.0]))
+    assert b.snapshot().agents[0].x_m == 1.0
+
+
+def test_truth_alive_marks_dead_once_and_world_event_is_not_duplicated() -> None:
+    b = SnapshotBuilder("r1")
+    xy = grid_xy(3)
+    b.ingest(truth(1.0, xy, [0.0] * 3))
+    b.ingest(truth(1.1, xy, [0.0] * 3, alive=(0, 2)))
+    b.ingest(truth(1.2, xy, [0.0] * 3, alive=(0, 2)))
+    b.ingest_liveliness(1, alive=False)
+    s = b.snapshot()
+    assert [a.alive for a in s.agents] == [True, False, True]
+    assert [(e.kind, e.id, e.local) for e in s.events] == [("lost", 1, True)]
+    # a world 'lost' event first: the dashboard adds none of its own
+    b2 = SnapshotBuilder("r1")
+    b2.ingest(Event(t=2.0, kind="lost", id=0, text="frozen (barrier timeout)"))
+    b2.ingest_liveliness(0, alive=False)
+    assert [(e.kind, e.text) for e in b2.snapshot().events] == [
+        ("lost", "frozen (barrier timeout)")]
+    b2.ingest_liveliness(0, alive=True)  # restarted
+    assert b2.snapshot().agents[0].alive
+
+
+def test_events_newest_first_and_bounded() -> None:
+    b = SnapshotBuilder("r1")
+    for i in range(EVENTS_KEPT + 50):
+        b.ingest(Event(t=float(i), kind="info", id=-1, text=f"e{i}"))
+    events = b.snapshot().events
+    assert len(events) == EVENTS_KEPT
+    assert events[0].text == f"e{EVENTS_KEPT + 49}" and events[-1].text == "e50"
+
+
+def test_faults_set_and_cleared_by_events() -> None:
+    b = flock(2, t_end_s=1.0)
+    b.ingest(Event(t=1.0, kind="fault", id=1, text="gnss bias 2 m"))
+    b.ingest(Event(t=1.0, kind="fault", id=1, text="uvdar blackout"))
+    assert b.snapshot().agents[1].faults == ("gnss bias 2 m", "uvdar blackout")
+    assert "gnss bias 2 m +1" in screen(b.snapshot())  # the first, and how many more
+    b.ingest(Event(t=5.0, kind="fault", id=1, text="end of uvdar blackout"))
+    assert b.snapshot().agents[1].faults == ()
+
+
+def test_stale_agent_and_input_age() -> None:
+    b = flock(2, t_end_s=1.0)
+    b.ingest(ref(1.0, 0, input_age_s=0.5))
+    b.ingest(ref(4.0, 1))
+    b.ingest(clock(4.0, 2))
+    s = b.snapshot()
+    assert s.agents[0].ref_age_s == pytest.approx(3.0) and s.agents[0].stale
+    assert s.agents[0].input_age_s == pytest.approx(3.5)  # as reported, plus its ref's age
+    assert not s.agents[1].stale
+    assert "silent 3.0 s" in screen(s)
+
+
+def test_uvdar_links_and_inferred_sensing() -> None:
+    b = flock(3, t_end_s=1.0)
+    det = {"x": 5.0, "y": 0.0, "z": 0.0, "cov": (0.1,) * 9}
+    b.ingest(Uvdar(k=10, t=1.0, id=0, detections=({"id": 1, **det}, {"id": 2, **det})))
+    b.ingest(Uvdar(k=10, t=1.0, id=2, detections=({"id": 0, **det},)))
+    b.ingest(Uvdar(k=5, t=0.5, id=1, detections=({"id": 0, **det},)))
+    b.ingest(clock(1.6, 3))  # now 1's detections are 1.1 s old: no longer links
+    s = b.snapshot()
+    assert s.sensing == "uvdar" and s.sensing_inferred
+    assert s.links_source == "uvdar" and s.links == ((0, 1), (0, 2), (2, 0))
+    assert flock(3, t_end_s=0.0, sensing="exchange").snapshot().sensing_inferred is False
+
+
+def test_range_links_within_d_p() -> None:
+    b = SnapshotBuilder("r1", d_p_m=10.8)
+    b.ingest(truth(1.0, [(0.0, 0.0), (5.0, 0.0), (20.0, 0.0)], [0.0] * 3))
+    assert b.snapshot().links == ((0, 1),)
+    assert SnapshotBuilder("r1").snapshot().links_source == "none"
+
+
+def test_network_totals_and_worst_links() -> None:
+    b = flock(2, t_end_s=0.0)
+    b.ingest(NetemStats(t=3.0, totals={"sent": 200, "delivered": 150, "lost_range": 30,
+                                       "lost_random": 20, "duplicated": 1, "corrupted": 2,
+                                       "latency": {"mean_s": 0.0125}},
+                        links={"0->1": {"sent": 100, "delivered": 90, "lost_random": 10},
+                               "1->0": {"sent": 100, "delivered": 60, "lost_range": 40},
+                               "junk": {"sent": 1}, "2->0": {"sent": 0}}))
+    n = b.snapshot().network
+    assert n is not None
+    assert (n.sent, n.delivered, n.lost, n.duplicated, n.corrupted) == (200, 150, 50, 1, 2)
+    assert n.lost_by_cause == (("range", 30), ("random", 20)) and n.latency_s == 0.0125
+    assert [(k.src, k.dst) for k in n.worst_links] == [(1, 0), (0, 1)]
+    text = screen(b.snapshot())
+    assert "delivered 150 (75.0%)" in text and "lost 50: range 30, random 20" in text
+    assert "1->0    60.0% of 100" in text and "latency 12.5 ms" in text
+
+
+def test_invalid_counts_summed() -> None:
+    b = flock(2, t_end_s=0.0)
+    b.ingest(ref(0.0, 0, invalid=3))
+    b.count_invalid(2)
+    s = b.snapshot()
+    assert (s.invalid_agents, s.invalid_dashboard, s.invalid_total) == (3, 2, 5)
+    assert "invalid 5" in screen(s)
+
+
+def test_status_line() -> None:
+    b = flock(4)
+    b.ingest_liveliness(3, alive=False)
+    line = status_line(b.snapshot())
+    assert line == ("run r1 lockstep t=30.0/250.0s rtf=4.00 agents=3/4 lost=3 "
+                    "phase=swarming psi=1.00 mu=1.00 t*=0s invalid=0")
+    assert status_line(SnapshotBuilder(None).snapshot()).startswith("dashboard: waiting")
+
+
+def test_message_buffer_newest_wins_and_bounded() -> None:
+    buf = MessageBuffer(ordered_kept=3)
+    buf.put_latest("a", 1)
+    buf.put_latest("a", 2)
+    buf.put_latest("b", 3)
+    for i in range(5):
+        buf.put_ordered(f"e{i}")
+    assert buf.drain() == ["e2", "e3", "e4", 2, 3]
+    assert buf.overflowed == 2 and buf.drain() == []
+
+
+# -- against a real Zenoh router ---------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class FakeSwarm:
+    """A router plus a world-like publisher of clock/truth/ref at 10 Hz (4 UAVs) and one
+    liveliness token per agent. Stands in for `swarmemu run` in these tests."""
+
+    def __init__(self, run: str, n: int = 4) -> None:
+        import zenoh
+
+        from emulator.bus import open_client, router_config
+        from emulator.keys import Keys
+
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router = zenoh.open(router_config(self.endpoint))
+        self.client = open_client(self.endpoint)
+        self.keys = Keys(run)
+        self.n = n
+        self.frames = 0
+        self.tokens = {i: self.client.liveliness().declare_token(self.keys.alive("agent", i))
+                       for i in range(n)}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        xy = grid_xy(self.n)
+        while not self._stop.is_set():
+            t = self.frames / 10
+            c = self.client
+            c.put(self.keys.clock, clock(t, self.n, alive=len(self.tokens), k=self.frames).encode())
+            c.put(self.keys.truth, truth(t, xy, [0.2] * self.n, phase="swarming").encode())
+            for i in range(self.n):
+                c.put(self.keys.agent(i, "ref"), ref(t, i).encode())
+            self.frames += 1
+            self._stop.wait(0.1)
+
+    def kill_agent(self, i: int) -> None:
+        self.tokens.pop(i).undeclare()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        for tok in self.tokens.values():
+            tok.undeclare()
+        self.client.close()
+        self.router.close()
+
+
+@pytest.fixture
+def fake_swarm() -> Iterator[FakeSwarm]:
+    swarm = FakeSwarm(f"t{uuid.uuid4().hex[:8]}")
+    try:
+        yield swarm
+    finally:
+        swarm.close()
+
+
+def poll_until(feed: Feed, cond, timeout_s: float = 10.0) -> Snapshot:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout_s
+    while True:
+        s = feed.poll()
+        if cond(s) or time.monotonic() > deadline:
+            return s
+        time.sleep(0.05)
+
+
+@pytest.mark.integration
+def test_feed_discovers_run_and_sees_agents_die(fake_swarm: FakeSwarm) -> None:
+    from emulator.bus import open_client
+
+    with open_client(fake_swarm.endpoint) as session, Feed(session, None) as feed:
+        s = poll_until(feed, lambda s: len(s.agents) == 4 and len(s.psi_series) >= 2)
+        assert s.run == fake_swarm.keys.run and s.mode == "lockstep"
+        assert [a.state for a in s.agents] == ["swarming"] * 4
+        assert s.psi_now == pytest.approx(1.0)
+        session.put(fake_swarm.keys.truth, b"\xc1 not msgpack")
+        fake_swarm.kill_agent(1)
+        s = poll_until(feed, lambda s: s.dead and s.invalid_dashboard)
+        assert [a.id for a in s.dead] == [1] and s.invalid_dashboard == 1
+        assert any(e.kind == "lost" and e.id == 1 for e in s.events)
+
+
+@pytest.mark.integration
+def test_feed_ignores_other_runs(fake_swarm: FakeSwarm) -> None:
+    from emulator.bus import open_client
+
+    with open_client(fake_swarm.endpoint) as session, Feed(session, "someone_else") as feed:
+        time.sleep(0.6)
+        s = feed.poll()
+        assert s.run == "someone_else" and s.agents == () and s.messages == 0
+
+
+# -- end to end in a real pseudo-terminal -------------------------------------------------
+
+
+def tmux(sock: str, *args: str) -> str:
+    out = subprocess.run(["tmux", "-L", sock, *args], capture_output=True, text=True,
+                         timeout=10, check=False)
+    return out.stdout
+
+
+def wait_screen(sock: str, pattern: str, timeout_s: float = 20.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    text = ""
+    while time.monotonic() < deadline:
+        text = tmux(sock, "capture-pane", "-p", "-t", "dash")
+        if re.search(pattern, text):
+            return text
+        time.sleep(0.2)
+    raise AssertionError(f"{pattern!r} never appeared on the screen:\n{text}")
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+def test_dashboard_in_a_terminal(fake_swarm: FakeSwarm, tmp_path: Path) -> None:
+    """Attach the real dashboard process in tmux, read the screen twice, quit with q."""
+    sock = f"swarmemu-test-{uuid.uuid4().hex[:8]}"
+    status = tmp_path / "status"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TERM": "xterm-256color"}
+    cmd = (f"cd {ROOT} && {sys.executable} -m dashboard --connect {fake_swarm.endpoint} "
+           f"--run {fake_swarm.keys.run}; echo $? > {status}")
+    subprocess.run(["tmux", "-L", sock, "new-session", "-d", "-s", "dash", "-x", "120",
+                    "-y", "40", cmd], env=env, check=True, timeout=10)
+    try:
+        first = wait_screen(sock, r"psi \d\.\d\d")
+        assert len(agent_rows(first)) == 4
+        t1 = float(re.search(r" t ([\d.]+) / 250\.0 s", first).group(1))  # type: ignore[union-attr]
+        time.sleep(1.5)
+        second = wait_screen(sock, r"psi \d\.\d\d")
+        t2 = float(re.search(r" t ([\d.]+) / 250\.0 s", second).group(1))  # type: ignore[union-attr]
+        assert t2 > t1
+        tmux(sock, "send-keys", "-t", "dash", "l")
+        wait_screen(sock, r"links off")
+        frames = fake_swarm.frames
+        tmux(sock, "send-keys", "-t", "dash", "q")
+        deadline = time.monotonic() + 15
+        while not status.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert status.read_text().strip() == "0"
+        time.sleep(0.5)
+        assert fake_swarm.frames > frames  # the swarm keeps running
+    finally:
+        tmux(sock, "kill-server")
+
+
+@pytest.mark.integration
+def test_status_lines_when_not_a_terminal(fake_swarm: FakeSwarm) -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-m", "dashboard", "--connect", fake_swarm.endpoint,
+                          "--max-wall", "2.5"], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=60, check=False)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines and re.search(rf"^run {fake_swarm.keys.run} lockstep t=[\d.]+/250\.0s "
+                               r"rtf=4\.00 agents=4/4 phase=swarming psi=1\.00", lines[-1])
+
+
+def test_no_router_is_a_clear_error() -> None:
+    from dashboard.app import main
+
+    console = Console(file=io.StringIO(), width=200)
+    assert main(f"tcp/127.0.0.1:{free_port()}", "r1", console=console) == 1
+    assert "cannot reach a Zenoh router" in console.file.getvalue()  # type: ignore[attr-defined]

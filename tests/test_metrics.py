@@ -1,0 +1,349 @@
+"""Tests of emulator/metrics.py: order, steady state, settling time, groups, RunMetrics
+(REFERENCE.md section 5). Golden vectors: shared/vectors/metrics.json."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from emulator.metrics import (
+    RunMetrics,
+    TruthDigest,
+    TruthFrame,
+    groups,
+    metrics_from_frames,
+    order_parameter,
+    pairwise_distances,
+    settling_time,
+    steady_state,
+    thesis_steady_state,
+)
+
+TOL = 1e-9
+FRAME_S = 0.1  # 10 Hz truth frames
+
+
+def _vectors_dir() -> Path:
+    """shared/vectors beside the clone (../shared from the repo root), else $SWARMEMU_VECTORS."""
+    candidates = [Path(__file__).resolve().parents[2] / "shared" / "vectors"]
+    if os.environ.get("SWARMEMU_VECTORS"):
+        candidates.append(Path(os.environ["SWARMEMU_VECTORS"]))
+    for c in candidates:
+        if (c / "metrics.json").is_file():
+            return c
+    raise FileNotFoundError(
+        f"golden vectors not found in {[str(c) for c in candidates]}; put shared/ beside the "
+        "clone or set SWARMEMU_VECTORS")
+
+
+GOLDEN = json.loads((_vectors_dir() / "metrics.json").read_text())
+
+
+# ---------------------------------------------------------------- golden vectors
+
+
+@pytest.mark.parametrize("case", GOLDEN["order_cases"], ids=lambda c: str(c["headings"]))
+def test_golden_order_parameter(case: dict) -> None:
+    assert order_parameter(case["headings"]) == pytest.approx(case["psi"], abs=TOL)
+
+
+@pytest.mark.parametrize("case", GOLDEN["series_cases"], ids=lambda c: c["kind"])
+def test_golden_series(case: dict) -> None:
+    psi = case["psi"]
+    assert len(psi) == 241
+    mu = steady_state(psi)
+    assert mu == pytest.approx(case["mu"], abs=TOL)
+    assert settling_time(psi, mu) == pytest.approx(case["settling_time_s"], abs=TOL)
+    assert thesis_steady_state(psi) == pytest.approx(case["thesis_formula_value"], abs=TOL)
+
+
+# ---------------------------------------------------------------- order parameter
+
+
+@pytest.mark.parametrize(("headings", "psi"), [
+    ([], 0.0),
+    ([1.234], 1.0),
+    ([0.0, math.pi / 2], math.sqrt(2.0) / 2),
+    ([0.0, 2 * math.pi, -2 * math.pi], 1.0),
+    ([0.0, 0.0, math.pi], 1.0 / 3.0),
+])
+def test_order_parameter_table(headings: list[float], psi: float) -> None:
+    assert order_parameter(headings) == pytest.approx(psi, abs=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(h=st.lists(st.floats(min_value=-10, max_value=10), min_size=1, max_size=20),
+       shift=st.floats(min_value=-10, max_value=10))
+def test_order_parameter_bounded_and_rotation_invariant(h: list[float], shift: float) -> None:
+    psi = order_parameter(h)
+    assert -1e-12 <= psi <= 1.0 + 1e-12
+    assert order_parameter([a + shift for a in h]) == pytest.approx(psi, abs=1e-9)
+    assert order_parameter([a + 2 * math.pi for a in h]) == pytest.approx(psi, abs=1e-9)
+
+
+# ---------------------------------------------------------------- steady state, t*
+
+
+def test_step_series_hand_computed() -> None:
+    psi = [0.5] * 50 + [1.0] * 191
+    mu = steady_state(psi)
+    assert mu == 1.0
+    assert settling_time(psi, mu) == 50.0
+    assert thesis_steady_state(psi) == pytest.approx(101.0 / 100.0, abs=1e-12)
+
+
+def test_late_single_dip() -> None:
+    psi = [1.0] * 241
+    psi[230] = 0.5
+    mu = steady_state(psi)
+    assert mu == pytest.approx((99 * 1.0 + 0.5) / 100, abs=1e-12)
+    # one dip below 0.95 mu resets the settling time to just after it
+    assert settling_time(psi, mu) == 231.0
+    # a dip before the window changes t* but not mu
+    psi2 = [1.0] * 241
+    psi2[100] = 0.5
+    assert steady_state(psi2) == 1.0
+    assert settling_time(psi2, 1.0) == 101.0
+
+
+def test_dip_in_the_last_sample() -> None:
+    psi = [1.0] * 240 + [0.0]
+    mu = steady_state(psi)
+    assert mu == pytest.approx(0.99, abs=1e-12)
+    assert settling_time(psi, mu) == 241.0  # never settles: t* is the end
+
+
+@pytest.mark.parametrize(("psi", "mu", "kwargs", "expected"), [
+    ([1.0] * 10, 1.0, {}, 0.0),                          # all at or above: 0
+    ([0.95, 1.0], 1.0, {}, 0.0),                         # exactly 0.95 mu counts as settled
+    ([0.9, 1.0, 1.0], 1.0, {"dt_s": 0.5}, 0.5),          # sample k at k * dt_s
+    ([0.8, 0.85, 1.0], 1.0, {"fraction": 0.8}, 0.0),
+    ([0.8, 0.85, 1.0], 1.0, {"fraction": 0.9}, 2.0),
+    ([], 0.0, {}, 0.0),
+])
+def test_settling_time_table(psi, mu, kwargs, expected) -> None:
+    assert settling_time(psi, mu, **kwargs) == expected
+
+
+def test_steady_state_window() -> None:
+    assert steady_state([0.2, 0.4]) == pytest.approx(0.3, abs=1e-12)   # short: all samples
+    assert steady_state([]) == 0.0
+    assert steady_state([0.0] * 5 + [1.0] * 3, window=3) == 1.0
+    assert steady_state(list(range(200))) == pytest.approx(149.5, abs=1e-12)  # 100..199
+    # thesis formula: 101 samples / 100
+    assert thesis_steady_state(list(range(200))) == pytest.approx(
+        sum(range(99, 200)) / 100, abs=1e-12)
+
+
+# ---------------------------------------------------------------- groups
+
+
+@pytest.mark.parametrize(("xy", "link", "expected"), [
+    (np.zeros((0, 2)), 10.8, 0),
+    ([[0.0, 0.0]], 10.8, 1),
+    ([[0.0, 0.0], [5.0, 0.0]], 10.8, 1),
+    ([[0.0, 0.0], [11.0, 0.0]], 10.8, 2),
+    ([[0.0, 0.0], [10.8, 0.0]], 10.8, 1),                          # exactly at range: linked
+    ([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 0.0]], 10.8, 1),  # chain: transitive
+    ([[0.0, 0.0], [6.0, 0.0], [100.0, 0.0], [100.0, 6.0]], 10.8, 2),
+    ([[0.0, 0.0], [0.0, 50.0], [50.0, 0.0], [50.0, 50.0]], 10.8, 4),
+    ([[0.0, 0.0], [3.0, 4.0], [0.0, 50.0]], 5.0, 2),
+])
+def test_groups_table(xy, link: float, expected: int) -> None:
+    assert groups(xy, link) == expected
+
+
+@settings(max_examples=100, deadline=None)
+@given(pts=st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50)), min_size=1, max_size=12),
+       seed=st.integers(0, 2**32 - 1))
+def test_groups_bounds_and_permutation_invariance(pts, seed: int) -> None:
+    xy = np.array(pts)
+    g = groups(xy, 10.8)
+    assert 1 <= g <= len(pts)
+    perm = np.random.default_rng(seed).permutation(len(pts))
+    assert groups(xy[perm], 10.8) == g
+    assert groups(xy, 1e6) == 1
+
+
+def test_pairwise_distances() -> None:
+    d = pairwise_distances([[0.0, 0.0], [3.0, 4.0], [0.0, -1.0]])
+    np.testing.assert_allclose(d, [[0, 5, 1], [5, 0, math.sqrt(34)], [1, math.sqrt(34), 0]],
+                               atol=1e-12)
+
+
+# ---------------------------------------------------------------- RunMetrics
+
+
+def frame(k: int, yaw, xy=None, phase: str = "swarming", v=(0.0, 0.0)) -> TruthFrame:
+    """A 10 Hz truth frame of len(yaw) UAVs; default positions 5 m apart on the x axis."""
+    n = len(yaw)
+    if xy is None:
+        xy = [(5.0 * i, 0.0) for i in range(n)]
+    return TruthFrame(k=k, t=k * FRAME_S, ids=tuple(range(n)),
+                      x=tuple(float(p[0]) for p in xy), y=tuple(float(p[1]) for p in xy),
+                      z=(2.5,) * n, yaw=tuple(float(a) for a in yaw),
+                      vx=(v[0],) * n, vy=(v[1],) * n, phase=phase)
+
+
+def psi_of_spread(theta: float) -> float:
+    """psi of two headings theta apart."""
+    return abs(math.cos(theta / 2.0))
+
+
+def test_order_series_sampled_at_1hz_from_swarming_start() -> None:
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=0.5)
+    for k in range(0, 100):                      # 10 s hover: not sampled
+        m.add(frame(k, [0.0, math.pi], phase="hover"))
+    for k in range(100, 151):                    # swarming 10.0 .. 15.0 s
+        m.add(frame(k, [0.0, 0.01 * k]))
+    times = [t for t, _ in m.order_series]
+    assert times == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    for n, (_, psi) in enumerate(m.order_series):
+        # sample n is the frame at 10 + n seconds
+        assert psi == pytest.approx(psi_of_spread(0.01 * (100 + 10 * n)), abs=1e-12)
+    r = m.result()
+    assert r["swarming_start_s"] == pytest.approx(10.0, abs=1e-9)
+    assert r["swarming_end_s"] == pytest.approx(15.0, abs=1e-9)
+    assert r["truth_frames"] == 151
+    assert r["order_final"] == pytest.approx(psi_of_spread(1.5), abs=1e-12)
+
+
+def test_order_series_zero_order_hold_over_missing_frames() -> None:
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=0.5)
+    aligned, opposite = [0.0, 0.0], [0.0, math.pi]
+    for k in range(0, 141):
+        if 120 <= k <= 133:        # frames 12.0 .. 13.3 s lost
+            continue
+        m.add(frame(k, aligned if k < 120 else opposite))
+    psi = [p for _, p in m.order_series]
+    assert [t for t, _ in m.order_series] == [float(n) for n in range(15)]
+    # samples at 12 s and 13 s hold the last frame before them (11.9 s: aligned)
+    assert psi[12] == pytest.approx(1.0, abs=1e-12)
+    assert psi[13] == pytest.approx(1.0, abs=1e-12)
+    assert psi[14] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_order_series_full_run_reproduces_golden_step() -> None:
+    # 240 s of swarming at 10 Hz after a 10 s hover; psi held constant within each second
+    case = next(c for c in GOLDEN["series_cases"] if c["kind"] == "step")
+    target = case["psi"]
+    frames = [frame(k, [0.0, 0.0], phase="hover") for k in range(100)]
+    for k in range(100, 100 + 2401):
+        n = (k - 100) // 10
+        frames.append(frame(k, [0.0, 2.0 * math.acos(target[n])]))
+    r = metrics_from_frames(frames, link_range_m=10.8, collision_distance_m=0.5)
+    series = r["order_series"]
+    assert len(series) == 241
+    np.testing.assert_allclose([p for _, p in series], target, atol=1e-12)
+    assert r["order_steady_state"] == pytest.approx(case["mu"], abs=TOL)
+    assert r["settling_time_s"] == pytest.approx(case["settling_time_s"], abs=TOL)
+    assert r["order_steady_state_thesis_formula"] == pytest.approx(
+        case["thesis_formula_value"], abs=TOL)
+
+
+def test_collisions_count_pair_onsets() -> None:
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=1.0)
+    # distance between the two UAVs frame by frame: two separate contacts
+    for k, dist in enumerate([2.0, 0.5, 0.4, 0.8, 2.0, 1.0, 2.0, 0.9, 0.9, 3.0]):
+        m.add(frame(k, [0.0, 0.0], xy=[(0.0, 0.0), (dist, 0.0)]))
+    assert m.collisions == 2           # 1.0 exactly is not a collision
+
+
+def test_collisions_count_each_pair() -> None:
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=1.0)
+    far = [(0.0, 0.0), (5.0, 0.0), (10.0, 0.0)]
+    m.add(frame(0, [0.0] * 3, xy=far))
+    m.add(frame(1, [0.0] * 3, xy=[(0.0, 0.0), (0.5, 0.0), (1.0, 0.0)]))   # (0,1) and (1,2)
+    m.add(frame(2, [0.0] * 3, xy=[(0.0, 0.0), (0.5, 0.0), (0.7, 0.0)]))   # + (0,2) new
+    m.add(frame(3, [0.0] * 3, xy=far))
+    assert m.collisions == 3
+
+
+def test_collisions_counted_in_every_phase() -> None:
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=1.0)
+    m.add(frame(0, [0.0, 0.0], xy=[(0.0, 0.0), (0.3, 0.0)], phase="takeoff"))
+    m.add(frame(1, [0.0, 0.0], xy=[(0.0, 0.0), (5.0, 0.0)], phase="takeoff"))
+    assert m.collisions == 1
+    assert m.result()["min_distance_m"] is None   # no swarming frame
+
+
+def test_min_distance_only_during_swarming() -> None:
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=0.5)
+    m.add(frame(0, [0.0, 0.0], xy=[(0.0, 0.0), (0.2, 0.0)], phase="hover"))
+    for k, dist in enumerate([4.0, 3.0, 5.0], start=1):
+        m.add(frame(k, [0.0, 0.0], xy=[(0.0, 0.0), (0.0, dist)]))
+    m.add(frame(4, [0.0, 0.0], xy=[(0.0, 0.0), (0.1, 0.0)], phase="landing"))
+    r = m.result()
+    assert r["min_distance_m"] == pytest.approx(3.0, abs=1e-12)
+    assert r["collisions"] == 2
+
+
+def test_min_distance_none_for_single_uav() -> None:
+    r = metrics_from_frames([frame(k, [0.0]) for k in range(20)], 10.8, 0.5)
+    assert r["min_distance_m"] is None
+    assert r["order_steady_state"] == 1.0
+    assert r["groups_final"] == 1
+
+
+def test_result_groups_and_speed_from_last_swarming_frame() -> None:
+    xy_split = [(0.0, 0.0), (6.0, 0.0), (100.0, 0.0), (106.0, 0.0)]
+    frames = [frame(0, [0.0] * 4, v=(0.3, 0.4)),
+              frame(1, [0.0] * 4, xy=xy_split, v=(0.6, 0.8)),
+              frame(2, [0.0] * 4, phase="landing", v=(0.0, 0.0))]
+    r = metrics_from_frames(frames, link_range_m=10.8, collision_distance_m=0.5)
+    assert r["groups_final"] == 2
+    assert r["flock_speed_mps"] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_empty_run() -> None:
+    r = metrics_from_frames([], 10.8, 0.5)
+    assert r["order_series"] == [] and r["order_steady_state"] == 0.0
+    assert r["settling_time_s"] == 0.0 and r["groups_final"] == 0
+    assert r["truth_frames"] == 0 and r["swarming_start_s"] is None
+    assert r["truth_digest"] == TruthDigest().hexdigest()
+
+
+# ---------------------------------------------------------------- truth digest
+
+
+def _frames() -> list[TruthFrame]:
+    return [frame(k, [0.1 * k, -0.2 * k, 0.3], xy=[(k, 0.0), (0.0, k), (k, k)])
+            for k in range(30)]
+
+
+def test_same_frames_same_digest() -> None:
+    a = metrics_from_frames(_frames(), 10.8, 0.5)["truth_digest"]
+    b = metrics_from_frames(_frames(), 10.8, 0.5)["truth_digest"]
+    assert a == b
+    assert len(a) == 64 and int(a, 16) >= 0
+
+
+@pytest.mark.parametrize("field", ["x", "y", "z", "yaw", "vx", "vy"])
+def test_perturbed_frame_changes_digest(field: str) -> None:
+    ref = metrics_from_frames(_frames(), 10.8, 0.5)["truth_digest"]
+    frames = _frames()
+    f = frames[17]
+    values = list(getattr(f, field))
+    values[1] = float(np.nextafter(values[1], np.inf))   # one ulp
+    setattr(f, field, tuple(values))
+    assert metrics_from_frames(frames, 10.8, 0.5)["truth_digest"] != ref
+
+
+def test_digest_depends_on_frame_index_ids_and_order() -> None:
+    ref = metrics_from_frames(_frames(), 10.8, 0.5)["truth_digest"]
+    frames = _frames()
+    frames[3].k = 99
+    assert metrics_from_frames(frames, 10.8, 0.5)["truth_digest"] != ref
+    frames = _frames()
+    frames[3].ids = (0, 1, 7)
+    assert metrics_from_frames(frames, 10.8, 0.5)["truth_digest"] != ref
+    frames = _frames()
+    frames[3], frames[4] = frames[4], frames[3]
+    assert metrics_from_frames(frames, 10.8, 0.5)["truth_digest"] != ref

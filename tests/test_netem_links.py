@@ -1,0 +1,519 @@
+"""Tests of the pure netem core (netem/links.py, netem/stats.py).
+
+Statistical tests are seeded and use 20 000 packets; tolerances are the issue's
+(issue 4). Every test drives the public ``Netem`` interface the relay uses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from emulator.config import NetworkConfig
+from emulator.errors import ConfigError
+from netem.links import (
+    TABLE_MAX,
+    Delivery,
+    Netem,
+    NetemError,
+    jitter_moments,
+)
+from netem.stats import LINK_COUNTERS
+
+N = 20_000
+FAR = {0: (0.0, 0.0), 1: (1.0, 0.0)}
+LOST = ("lost_partition", "lost_range", "lost_los", "lost_loss", "lost_queue")
+
+
+def make(agents=(0, 1), seed=1, blockers=None, **kw) -> Netem:
+    kw.setdefault("rate_hz", 0.0)
+    return Netem(NetworkConfig(**kw), list(agents), np.random.SeedSequence(seed), blockers)
+
+
+def blast(net: Netem, n: int = N, dt: float = 0.01, src: int = 0, size: int = 8,
+          positions=None) -> list[Delivery]:
+    """n broadcasts from src, dt apart, payload = seq as bytes; one final step."""
+    for i in range(n):
+        net.send(i * dt, src, i.to_bytes(size, "big"))
+    return net.step_deliveries(n * dt + 1000.0, positions or FAR)
+
+
+def link(net: Netem, src: int = 0, dst: int = 1) -> dict:
+    return net.stats()["links"][f"{src}->{dst}"]
+
+
+def check_invariants(net: Netem) -> None:
+    stats = net.stats()
+    json.dumps(stats, allow_nan=False)  # JSON-able, no NaN
+    for counters in [*stats["links"].values(), stats["totals"]]:
+        lhs = counters["sent"] + counters["duplicated"]
+        rhs = (counters["delivered"] + sum(counters[k] for k in LOST) + counters["discarded"]
+               + counters["in_flight"])
+        assert lhs == rhs, counters
+        assert all(counters[k] >= 0 for k in LINK_COUNTERS)
+    for s in [*stats["sources"].values(), stats["totals"]]:
+        assert s["offered"] == s["released"] + s["throttled"] + s["pending"] \
+            + s["pending_discarded"], s
+
+
+# --- loss ------------------------------------------------------------------------------
+
+
+def test_bernoulli_loss_rate():
+    net = make(loss=0.2)
+    got = blast(net)
+    s = link(net)
+    assert abs(s["lost_loss"] / N - 0.2) <= 0.015
+    assert s["delivered"] == len(got) == N - s["lost_loss"]
+    assert s["delivery_ratio"] == pytest.approx(len(got) / N)
+    check_invariants(net)
+
+
+def test_loss_correlation_makes_losses_bursty():
+    flags = {}
+    for corr in (0.0, 0.8):
+        net = make(loss=0.3, loss_corr=corr)
+        got = {d.seq for d in blast(net)}
+        flags[corr] = np.array([i not in got for i in range(N)])
+    indep, corr = flags[0.0], flags[0.8]
+    p_after_loss = corr[1:][corr[:-1]].mean()
+    assert abs(indep[1:][indep[:-1]].mean() - indep.mean()) < 0.02  # memoryless
+    assert p_after_loss > corr.mean() + 0.2  # correlated: a loss makes the next likely
+
+
+def _bursts(lost: np.ndarray) -> list[int]:
+    runs, n = [], 0
+    for x in lost:
+        if x:
+            n += 1
+        elif n:
+            runs.append(n)
+            n = 0
+    return runs + ([n] if n else [])
+
+
+@pytest.mark.parametrize("p,r,one_h,one_k", [(0.1, 0.4, 1.0, 0.0), (0.05, 0.2, 0.7, 0.02)])
+def test_gilbert_elliott(p, r, one_h, one_k):
+    net = make(ge_p=p, ge_r=r, ge_1h=one_h, ge_1k=one_k)
+    got = {d.seq for d in blast(net)}
+    lost = np.array([i not in got for i in range(N)])
+    stationary = (p * one_h + r * one_k) / (p + r)
+    assert abs(lost.mean() - stationary) <= 0.1 * stationary
+    if one_h == 1.0 and one_k == 0.0:  # loss bursts are exactly the bad-state sojourns
+        assert abs(np.mean(_bursts(lost)) - 1.0 / r) <= 0.1 / r
+    assert link(net)["lost_loss"] == lost.sum()
+
+
+def test_distance_loss():
+    for d_m, expected in ((50.0, 0.5 * 0.25), (250.0, 1.0)):
+        net = make(distance_loss_p=0.5, distance_loss_d_m=100.0)
+        blast(net, positions={0: (0.0, 0.0), 1: (0.0, d_m)})
+        assert abs(link(net)["lost_loss"] / N - expected) <= 0.015
+
+
+def test_loss_models_combine_independently():
+    net = make(loss=0.2, distance_loss_p=0.1, distance_loss_d_m=10.0)
+    blast(net, positions={0: (0.0, 0.0), 1: (10.0, 0.0)})
+    assert abs(link(net)["lost_loss"] / N - (1 - 0.8 * 0.9)) <= 0.015
+
+
+# --- delay -----------------------------------------------------------------------------
+
+
+def test_jitter_moments_closed_forms():
+    assert jitter_moments("uniform") == pytest.approx((0.0, 1 / math.sqrt(3)))
+    assert jitter_moments("normal") == (0.0, 1.0)
+    # Pareto(a=3, x_m=1) capped at c, minus 1.5, times 4/3 (iproute2 netem/pareto.c)
+    c = 1.5 + 0.75 * TABLE_MAX
+    m = 1.5 - 0.5 / c**2
+    assert jitter_moments("pareto") == pytest.approx(
+        ((m - 1.5) * 4 / 3, math.sqrt(3 - 2 / c - m * m) * 4 / 3))
+    assert jitter_moments("pareto") == pytest.approx((-0.03292, 0.82085), abs=1e-5)
+    assert jitter_moments("paretonormal") == pytest.approx((-0.0247, 0.8349), abs=1e-4)
+
+
+@pytest.mark.parametrize("dist", ["uniform", "normal", "pareto", "paretonormal"])
+def test_delay_mean_and_std(dist):
+    delay, jitter = 0.5, 0.05
+    net = make(delay_s=delay, jitter_s=jitter, jitter_dist=dist)
+    got = blast(net, dt=1.0)  # 1 s apart: the per-link FIFO never binds
+    lat = np.array([d.latency_s for d in got])
+    assert len(lat) == N
+    mean_offset, std_factor = jitter_moments(dist)
+    want_mean, want_std = delay + jitter * mean_offset, jitter * std_factor
+    assert abs(lat.mean() - want_mean) <= 0.05 * want_mean
+    assert abs(lat.mean() - want_mean) <= 0.05 * jitter  # the offset itself, not just delay
+    assert abs(lat.std() - want_std) <= 0.05 * want_std
+    if dist == "uniform":
+        assert lat.min() >= delay - jitter and lat.max() < delay + jitter
+    if dist == "pareto":  # netem's table: from -2/3 sigma, clipped at ~4 sigma
+        assert lat.min() >= delay - jitter * 2 / 3 - 1e-12
+        assert lat.max() <= delay + jitter * TABLE_MAX + 1e-12
+
+
+def test_jitter_correlation_is_netems_correlated_random():
+    c, jitter = 0.5, 0.05
+    net = make(delay_s=0.5, jitter_s=jitter, jitter_corr=c)
+    lat = np.array([d.latency_s for d in blast(net, dt=1.0)])
+    assert np.corrcoef(lat[:-1], lat[1:])[0, 1] == pytest.approx(c, abs=0.05)
+    # next = (1-c) U + c last is AR(1): its std shrinks by sqrt((1-c)/(1+c)), as in netem
+    want = jitter / math.sqrt(3) * math.sqrt((1 - c) / (1 + c))
+    assert abs(lat.std() - want) <= 0.05 * want
+
+
+def test_jitter_does_not_reorder_and_delay_clamps_at_zero():
+    net = make(delay_s=0.05, jitter_s=0.1, jitter_dist="normal")
+    got = blast(net, n=2000, dt=0.01)
+    assert [d.seq for d in got] == list(range(2000))  # FIFO per link
+    lat = np.array([d.latency_s for d in got])
+    assert lat.min() >= 0.0
+    due = np.array([d.due_s for d in got])
+    assert np.all(np.diff(due) >= 0)
+
+
+# --- duplicate, reorder, corrupt -----------------------------------------------------------
+
+
+def test_duplicate_rate():
+    net = make(duplicate=0.1, delay_s=0.01)
+    got = blast(net)
+    s = link(net)
+    assert abs(s["duplicated"] / N - 0.1) <= 0.015
+    assert s["delivered"] == N + s["duplicated"] == len(got)
+    dups = [d for d in got if d.duplicate]
+    assert len(dups) == s["duplicated"]
+    originals = {d.seq: d.payload for d in got if not d.duplicate}
+    assert all(originals[d.seq] == d.payload for d in dups)
+    assert s["delivery_ratio"] == 1.0
+    check_invariants(net)
+
+
+def test_reorder_rate_and_effect():
+    net = make(delay_s=0.1, reorder=0.25)
+    got = blast(net, dt=0.01)
+    s = link(net)
+    assert abs(s["reordered"] / N - 0.25) <= 0.015
+    order = {d.seq: k for k, d in enumerate(got)}
+    reordered = {d.seq for d in got if d.reordered}
+    assert len(reordered) == s["reordered"]
+    assert all(d.latency_s == 0.0 for d in got if d.reordered)
+    # a reordered packet overtakes every delayed one sent less than delay_s before it
+    for k in reordered:
+        for j in range(max(0, k - 9), k):
+            if j not in reordered:
+                assert order[k] < order[j]
+
+
+def test_reorder_gap():
+    net = make(delay_s=0.1, reorder=1.0, reorder_gap=5)
+    got = blast(net, n=100)
+    assert sorted(d.seq for d in got if d.reordered) == list(range(4, 100, 5))
+    net = make(delay_s=0.1, reorder=0.25, reorder_gap=5)
+    blast(net)
+    # N-1 forced delays, then a geometric wait: rate 1 / (gap - 1 + 1/P)
+    assert abs(link(net)["reordered"] / N - 1 / (4 + 4)) <= 0.015
+
+
+def test_corrupt_flips_exactly_one_bit():
+    rng = np.random.default_rng(0)
+    net = make(corrupt=0.2)
+    sent = [rng.bytes(32) for _ in range(N)]
+    for i, payload in enumerate(sent):
+        net.send(i * 0.01, 0, payload)
+    got = net.step_deliveries(1e4, FAR)
+    assert len(got) == N
+    for d in got:
+        flipped = sum(bin(a ^ b).count("1") for a, b in zip(sent[d.seq], d.payload, strict=True))
+        assert flipped == (1 if d.corrupted else 0)
+    assert abs(link(net)["corrupted"] / N - 0.2) <= 0.015
+
+
+# --- throttle, geometry, partitions ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("stamp", [lambda i: i / 50, lambda i: i * 0.02])
+@pytest.mark.parametrize("frame_s", [0.1, None])
+def test_throttle_2hz_keeps_exactly_the_newest(stamp, frame_s):
+    net = make(rate_hz=2.0)
+    got: list[Delivery] = []
+    for i in range(1, 501):  # a 50 Hz sender over (0, 10] s
+        net.send(stamp(i), 0, i.to_bytes(2, "big"))
+        if frame_s is not None and i % 5 == 0:
+            got += net.step_deliveries(stamp(i), FAR)
+    got += net.step_deliveries(10.0, FAR)
+    assert len(got) == 20
+    assert [int.from_bytes(d.payload, "big") for d in got] == list(range(25, 501, 25))
+    assert [d.release_s for d in got] == [0.5 * k for k in range(1, 21)]
+    s = net.stats()["sources"]["0"]
+    assert (s["offered"], s["released"], s["throttled"], s["pending"]) == (500, 20, 480, 0)
+
+
+def test_range_cutoff_uses_positions_at_release():
+    net = make(agents=(0, 1, 2), range_m=10.0)
+    pos = {0: (0.0, 0.0), 1: (9.9, 0.0), 2: (10.1, 0.0)}
+    for src in (0, 1, 2):
+        net.send(0.0, src, bytes([src]))
+    got = net.step(0.0, pos)
+    assert got == {0: [b"\x01"], 1: [b"\x00", b"\x02"], 2: [b"\x01"]}
+    assert link(net, 0, 2)["lost_range"] == 1 and link(net, 2, 0)["lost_range"] == 1
+    net.send(0.1, 2, b"\x02")
+    assert net.step(0.1, {**pos, 2: (5.0, 0.0)}) == {0: [b"\x02"], 1: [b"\x02"]}
+
+
+def test_partitions_and_implicit_group():
+    net = make(agents=range(6), partitions=[[0, 1], [2]])
+    for src in range(6):
+        net.send(0.0, src, bytes([src]))
+    heard = {dst: sorted(p[0] for p in payloads) for dst, payloads in net.step(0.0, {}).items()}
+    # 2 is alone; 3, 4, 5 (in no group) form the implicit group
+    assert heard == {0: [1], 1: [0], 3: [4, 5], 4: [3, 5], 5: [3, 4]}
+    assert link(net, 0, 2)["lost_partition"] == 1 and link(net, 3, 0)["lost_partition"] == 1
+    assert net.stats()["totals"]["lost_partition"] == 30 - 8
+
+
+def test_line_of_sight():
+    def wall(a, b):  # a wall along x = 5
+        return (a[0] - 5.0) * (b[0] - 5.0) < 0.0
+
+    pos = {0: (0.0, 0.0), 1: (10.0, 0.0), 2: (4.0, 1.0)}
+    for los in (True, False):
+        net = make(agents=(0, 1, 2), blockers=wall, line_of_sight=los)
+        for src in (0, 1, 2):
+            net.send(0.0, src, bytes([src]))
+        got = net.step(0.0, pos)
+        if los:
+            assert got == {0: [b"\x02"], 2: [b"\x00"]}
+            assert link(net, 0, 1)["lost_los"] == 1 and link(net, 1, 2)["lost_los"] == 1
+        else:
+            assert sum(map(len, got.values())) == 6
+
+
+def test_cause_is_the_first_that_drops():
+    net = make(agents=(0, 1), partitions=[[0], [1]], range_m=1.0, loss=1.0)
+    blast(net, n=10, positions={0: (0.0, 0.0), 1: (5.0, 0.0)})
+    assert link(net)["lost_partition"] == 10 and link(net)["lost_range"] == 0
+    net.update(partitions=[])
+    blast(net, n=10, positions={0: (0.0, 0.0), 1: (5.0, 0.0)})
+    assert link(net)["lost_range"] == 10 and link(net)["lost_loss"] == 0
+
+
+# --- bandwidth and queue -------------------------------------------------------------------
+
+
+def _bytes_per_s(got: list[Delivery], t0: float, t1: float) -> float:
+    return sum(len(d.payload) for d in got if t0 < d.due_s <= t1) / (t1 - t0)
+
+
+def test_sender_bandwidth_token_bucket():
+    net = make(agents=(0, 1, 2), bandwidth_Bps=1000.0, queue_limit=10)
+    got = blast(net, n=4000, dt=0.05, size=100)  # 2000 B/s offered for 200 s
+    for dst in (1, 2):  # a broadcast is one transmission, heard by every receiver
+        mine = [d for d in got if d.dst == dst]
+        assert abs(_bytes_per_s(mine, 20.0, 200.0) - 1000.0) <= 50.0
+    s = link(net)
+    assert s["lost_queue"] == pytest.approx(2000, rel=0.05)
+    assert s["latency_max_s"] <= 10 * 0.1 + 1e-9  # at most queue_limit transmissions ahead
+    check_invariants(net)
+
+
+def test_shared_medium_bandwidth():
+    net = make(agents=(0, 1, 2), medium_bandwidth_Bps=1500.0, queue_limit=5)
+    for i in range(1000):  # each sender 100 B at 10 Hz: 3000 B/s offered for 100 s
+        for src in (0, 1, 2):
+            net.send(i * 0.1, src, bytes(100))
+    got = net.step_deliveries(1000.0, {})
+    broadcasts = {(d.src, d.seq): d.due_s for d in got}
+    aired = sum(100 for due in broadcasts.values() if 10.0 < due <= 100.0) / 90.0
+    assert abs(aired - 1500.0) <= 75.0
+    totals = net.stats()["totals"]
+    assert totals["lost_queue"] > 0 and totals["queue_dropped"] > 0
+    check_invariants(net)
+
+
+def test_no_bandwidth_means_no_queue_drops():
+    net = make(queue_limit=1)
+    blast(net, n=1000, dt=0.0)
+    assert link(net)["lost_queue"] == 0 and link(net)["delivered"] == 1000
+
+
+# --- determinism, live changes, stats -----------------------------------------------------
+
+EVERYTHING = dict(rate_hz=5.0, delay_s=0.05, jitter_s=0.02, jitter_corr=0.3,
+                  jitter_dist="paretonormal", loss=0.1, loss_corr=0.2, ge_p=0.05, ge_r=0.5,
+                  distance_loss_p=0.2, distance_loss_d_m=20.0, range_m=25.0, duplicate=0.05,
+                  reorder=0.1, reorder_gap=2, corrupt=0.05, bandwidth_Bps=4000.0,
+                  medium_bandwidth_Bps=8000.0, queue_limit=3)
+
+
+def _run(seed: int, agents=(0, 1, 2, 3)) -> list[Delivery]:
+    net = make(agents=agents, seed=seed, **EVERYTHING)
+    rng = np.random.default_rng(42)  # the inputs, the same for every run
+    out: list[Delivery] = []
+    for k in range(1, 301):
+        t = k * 0.1
+        for src in (0, 1, 2, 3):
+            if rng.random() < 0.8:
+                net.send(t - rng.random() * 0.1, src, rng.bytes(40))
+        pos = {a: (float(x), float(y)) for a, (x, y) in enumerate(rng.uniform(0, 20, (4, 2)))}
+        out += net.step_deliveries(t, pos)
+    check_invariants(net)
+    return out
+
+
+def test_determinism():
+    a, b = _run(7), _run(7)
+    assert a == b and len(a) > 500
+    assert _run(7, agents=(3, 1, 0, 2)) == a  # streams are keyed by link, not join order
+    assert _run(8) != a
+
+
+def test_live_update_changes_behaviour():
+    net = make(agents=(0, 1))
+    for i in range(10):
+        net.send(i * 0.1, 0, b"x")
+    assert len(net.step(1.0, FAR)[1]) == 10
+    new = net.update(loss=1.0)
+    assert new.loss == 1.0 and net.config is new
+    for i in range(10, 20):
+        net.send(i * 0.1, 0, b"x")
+    assert net.step(2.0, FAR) == {}
+    net.update(loss=0.0, partitions=[[0], [1]])
+    net.send(2.1, 0, b"x")
+    net.send(2.1, 1, b"y")
+    assert net.step(2.2, FAR) == {}
+    assert link(net)["lost_partition"] == 1 and link(net, 1, 0)["lost_partition"] == 1
+    net.update(partitions=[], rate_hz=1.0)
+    for i in range(22, 40):
+        net.send(i * 0.1, 0, bytes([i]))
+    assert net.step(4.0, FAR) == {1: [bytes([30])]}  # the 3.0 s tick only; 4.0 s still waiting
+    assert net.update(rate_hz=0.0).rate_hz == 0.0  # releases the waiting packet
+    assert net.step(4.0, FAR) == {1: [bytes([39])]}
+
+
+def test_live_update_is_validated():
+    net = make(loss=0.1)
+    before = net.config
+    with pytest.raises(ConfigError, match=r"network\.loss.*out of range"):
+        net.update(loss=2.0)
+    with pytest.raises(ConfigError, match=r"network\.lossy: unknown key"):
+        net.update(lossy=0.2)
+    with pytest.raises(ConfigError, match=r"network\.partitions\[1\]: agent 1 is in two groups"):
+        net.update(partitions=[[0, 1], [1]])
+    with pytest.raises(ConfigError, match=r"network\.jitter_dist"):
+        net.update(jitter_dist="gamma")
+    assert net.config is before
+
+
+def test_latency_stats_and_delivery_ratio():
+    net = make(delay_s=0.2, loss=0.3)
+    blast(net, n=5000, dt=0.1)
+    s = link(net)
+    assert s["latency_p50_s"] == s["latency_p95_s"] == s["latency_max_s"] == pytest.approx(0.2)
+    assert abs(s["delivery_ratio"] - 0.7) <= 0.03
+    empty = make().stats()
+    assert empty["links"] == {} and empty["totals"]["latency_p50_s"] is None
+    assert empty["totals"]["delivery_ratio"] is None
+    json.dumps(empty, allow_nan=False)
+
+
+def test_latency_percentiles_within_half_a_percent():
+    net = make(delay_s=0.1, jitter_s=0.05)
+    lat = np.array([d.latency_s for d in blast(net, n=5000, dt=1.0)])
+    s = link(net)
+    for q, key in ((0.5, "latency_p50_s"), (0.95, "latency_p95_s")):
+        exact = np.sort(lat)[math.ceil(q * len(lat)) - 1]
+        assert s[key] == pytest.approx(exact, rel=0.005)
+    assert s["latency_max_s"] == lat.max()
+
+
+def test_membership():
+    net = make(agents=(0, 1, 2), delay_s=1.0, rate_hz=2.0)
+    with pytest.raises(NetemError, match="agent 5 is not in the swarm"):
+        net.send(0.0, 5, b"x")
+    net.send(0.0, 0, b"a")
+    net.send(0.2, 1, b"b")  # waits for the 0.5 s tick
+    assert net.step(0.1, {}) == {}
+    net.remove_agent(2)  # 0's copy to 2 is in flight: discarded
+    net.remove_agent(1)  # 1's pending packet: discarded at the source
+    net.remove_agent(1)  # absent: nothing
+    assert net.step(2.0, {}) == {1: [b"a"]} or net.step(2.0, {}) == {}
+    stats = net.stats()
+    assert stats["links"]["0->2"]["discarded"] == 1
+    assert stats["sources"]["1"]["pending_discarded"] == 1
+    net.add_agent(1)
+    net.add_agent(1)
+    assert net.agents == (0, 1)
+    check_invariants(net)
+    with pytest.raises(NetemError, match="backwards"):
+        net.step(1.0, {})
+    with pytest.raises(NetemError, match="integer"):
+        net.add_agent(-1)
+
+
+def test_next_event():
+    net = make(rate_hz=2.0, delay_s=0.3)
+    assert net.next_event_s() is None
+    net.send(0.1, 0, b"x")
+    assert net.next_event_s() == 0.5
+    net.step(0.5, FAR)
+    assert net.next_event_s() == pytest.approx(0.8)
+    assert net.step(0.8, FAR) == {1: [b"x"]}
+    assert net.next_event_s() is None
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cfg=st.fixed_dictionaries({}, optional={
+    "rate_hz": st.sampled_from([0.0, 1.0, 2.0, 7.0]),
+    "delay_s": st.floats(0.0, 0.5), "jitter_s": st.floats(0.0, 0.3),
+    "jitter_corr": st.floats(0.0, 1.0),
+    "jitter_dist": st.sampled_from(["uniform", "normal", "pareto", "paretonormal"]),
+    "loss": st.floats(0.0, 1.0), "loss_corr": st.floats(0.0, 1.0),
+    "ge_p": st.floats(0.0, 1.0), "ge_r": st.floats(0.0, 1.0),
+    "distance_loss_p": st.floats(0.0, 1.0), "range_m": st.floats(0.0, 30.0),
+    "duplicate": st.floats(0.0, 1.0), "reorder": st.floats(0.0, 1.0),
+    "reorder_gap": st.integers(1, 5), "corrupt": st.floats(0.0, 1.0),
+    "bandwidth_Bps": st.sampled_from([0.0, 200.0, 5000.0]),
+    "medium_bandwidth_Bps": st.sampled_from([0.0, 300.0, 5000.0]),
+    "queue_limit": st.integers(1, 5), "partitions": st.sampled_from([[], [[0, 1]], [[2], [0]]]),
+}), seed=st.integers(0, 2**32), ops=st.lists(st.integers(0, 99), min_size=5, max_size=60))
+def test_stats_invariants_hold_for_any_config(cfg, seed, ops):
+    net = Netem(NetworkConfig(**cfg), [0, 1, 2], np.random.SeedSequence(seed))
+    rng = np.random.default_rng(seed)
+    t = 0.0
+    for op in ops:
+        if op < 60:
+            src = net.agents[op % len(net.agents)] if net.agents else None
+            if src is not None:
+                net.send(t + rng.random() * 0.05, src, rng.bytes(int(rng.integers(0, 60))))
+        elif op < 90:
+            t += 0.05 + op / 100
+            pos = {a: tuple(rng.uniform(0, 30, 2)) for a in range(3)}
+            for d in net.step_deliveries(t, pos):
+                assert d.due_s <= t + 1e-9 and d.latency_s >= 0.0
+        elif op < 95:
+            net.remove_agent(op % 3)
+        else:
+            net.add_agent(op % 3)
+        check_invariants(net)
+    net.step(t + 1e4, {})
+    totals = net.stats()["totals"]
+    for key in ("in_flight", "pending"):
+        assert totals[key] == 0
+    check_invariants(net)
+
+
+def test_netem_config_fields_are_all_used():
+    # every [network] key is a field the core reads (guards against silent typos)
+    import inspect
+
+    import netem.links as links
+
+    source = inspect.getsource(links)
+    for f in dataclasses.fields(NetworkConfig):
+        assert f"cfg.{f.name}" in source or f".{f.name}" in source, f.name

@@ -1,0 +1,484 @@
+"""Tests of emulator/protocol.py: round trips, validation of untrusted bytes, drop counting,
+JSON Schema."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+from typing import Any
+
+import msgpack
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from emulator.errors import EmulatorError, ProtocolError
+from emulator.protocol import (
+    MESSAGE_TYPES,
+    PROTOCOL_VERSION,
+    DropCounter,
+    Message,
+    Pose,
+    Tx,
+    try_decode,
+)
+
+TYPES = sorted(MESSAGE_TYPES)
+
+DETECTION = {"id": 2, "x": 4.0, "y": -1.5, "z": 0.25, "cov": tuple(float(i) for i in range(9))}
+
+
+def _valid_value(f: dataclasses.Field, i: int) -> Any:
+    """A valid, non-default value for field ``f`` (the ``i``-th field), from its metadata."""
+    kind, lo, hi = f.metadata["kind"], f.metadata["lo"], f.metadata["hi"]
+    base = 0.0 if lo is None else float(lo)
+    num = base + 1.25 + i if hi is None else (base + float(hi)) / 2
+    return {
+        "int": lambda: int(math.ceil(num)),
+        "float": lambda: num,
+        "str": lambda: f"text {i}",
+        "bool": lambda: True,
+        "floats": lambda: (num, num + 0.5 if hi is None else num),
+        "ints": lambda: (int(math.ceil(num)), int(math.ceil(num)) + 1),
+        "strs": lambda: ("a", f"b{i}"),
+        "blobs": lambda: (b"\x00\x01", b"", bytes(range(256))),
+        "detections": lambda: (DETECTION, dict(DETECTION, id=5, x=-3.0)),
+        "json": lambda: {"sent": 10, "latency": {"mean_s": 0.01, "p99_s": None},
+                         "lost": [1, 2.5, "x", True]},
+    }[kind]()
+
+
+# one valid instance per type, every field set explicitly (also the defaulted ones)
+EXAMPLES: dict[str, dict[str, Any]] = {
+    name: {f.name: _valid_value(f, i) for i, f in enumerate(dataclasses.fields(cls))}
+    for name, cls in MESSAGE_TYPES.items()
+}
+
+
+def example(name: str) -> Message:
+    return MESSAGE_TYPES[name](**EXAMPLES[name])
+
+
+def body_of(name: str) -> dict[str, Any]:
+    return msgpack.unpackb(example(name).encode(), raw=False)
+
+
+def fields_of(cls: type) -> list[dataclasses.Field]:
+    return list(dataclasses.fields(cls))
+
+
+def fields_where(pred) -> list[tuple[str, str]]:
+    return [(name, f.name) for name, cls in MESSAGE_TYPES.items() for f in fields_of(cls)
+            if pred(f)]
+
+
+DETECTION_FIELDS = fields_where(lambda f: f.metadata["kind"] == "detections")
+JSON_FIELDS = fields_where(lambda f: f.metadata["kind"] == "json")
+
+
+# ---------------------------------------------------------------- registry
+
+
+def test_registry_lists_every_type() -> None:
+    # the core types of the wire protocol (others may be added)
+    assert {"odom", "ref", "pose", "tx", "rx", "truth", "clock", "event"} <= set(MESSAGE_TYPES)
+    for name, cls in MESSAGE_TYPES.items():
+        assert cls.TYPE == name
+        assert issubclass(cls, Message) and dataclasses.is_dataclass(cls)
+        first = fields_of(cls)[0].name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(example(name), first, EXAMPLES[name][first])
+
+
+# ---------------------------------------------------------------- round trips
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_encode_decode_round_trip(name: str) -> None:
+    msg = example(name)
+    data = msg.encode()
+    assert isinstance(data, bytes)
+    out = MESSAGE_TYPES[name].decode(data)
+    assert out == msg
+    assert MESSAGE_TYPES[name].decode(bytearray(data)) == msg
+    assert MESSAGE_TYPES[name].decode(memoryview(data)) == msg
+    assert next(iter(msgpack.unpackb(data, raw=False))) == "v"   # version first on the wire
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_json_round_trip(name: str) -> None:
+    msg = example(name)
+    obj = msg.to_json()
+    text = json.dumps(obj, allow_nan=False)         # JSON-able, strictly
+    assert obj["v"] == PROTOCOL_VERSION
+    assert MESSAGE_TYPES[name].from_json(json.loads(text)) == msg
+
+
+DEFAULTED = fields_where(lambda f: f.default is not dataclasses.MISSING
+                         or f.default_factory is not dataclasses.MISSING)
+
+
+@pytest.mark.parametrize(("name", "key"), DEFAULTED)
+def test_decode_fills_defaults(name: str, key: str) -> None:
+    cls = MESSAGE_TYPES[name]
+    f = next(f for f in fields_of(cls) if f.name == key)
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    body = body_of(name)
+    del body[key]
+    assert getattr(cls.decode(msgpack.packb(body)), key) == default
+
+
+def test_float_fields_accept_integers() -> None:
+    body = body_of("pose")
+    body["x"] = 3
+    out = Pose.decode(msgpack.packb(body))
+    assert out.x == 3.0 and isinstance(out.x, float)
+
+
+# Strategies built from the field metadata: every generated instance is valid.
+_I64 = (-(2**63), 2**63 - 1)
+_finite = dict(allow_nan=False, allow_infinity=False)
+
+
+def _float(f: dataclasses.Field) -> st.SearchStrategy:
+    lo, hi = f.metadata["lo"], f.metadata["hi"]
+    return st.floats(min_value=lo, max_value=hi, **_finite)
+
+
+def _int(f: dataclasses.Field) -> st.SearchStrategy:
+    lo = f.metadata["lo"]
+    return st.integers(min_value=_I64[0] if lo is None else int(lo), max_value=_I64[1])
+
+
+_json_leaf = (st.none() | st.booleans() | st.integers(*_I64) | st.floats(**_finite)
+              | st.text(max_size=8))
+_json_value = st.recursive(
+    _json_leaf, lambda inner: st.lists(inner, max_size=3)
+    | st.dictionaries(st.text(max_size=6), inner, max_size=3), max_leaves=12)
+_detection = st.fixed_dictionaries({
+    "id": st.integers(0, _I64[1]), "x": st.floats(**_finite), "y": st.floats(**_finite),
+    "z": st.floats(**_finite),
+    "cov": st.lists(st.floats(**_finite), min_size=9, max_size=9).map(tuple)})
+
+
+def _strategy(f: dataclasses.Field) -> st.SearchStrategy:
+    kind = f.metadata["kind"]
+    tuples = lambda s: st.lists(s, max_size=5).map(tuple)  # noqa: E731
+    return {
+        "int": lambda: _int(f),
+        "float": lambda: _float(f),
+        "str": lambda: st.text(max_size=20),
+        "bool": st.booleans,
+        "floats": lambda: tuples(_float(f)),
+        "ints": lambda: tuples(_int(f)),
+        "strs": lambda: tuples(st.text(max_size=8)),
+        "blobs": lambda: tuples(st.binary(max_size=16)),
+        "detections": lambda: tuples(_detection),
+        "json": lambda: st.dictionaries(st.text(max_size=6), _json_value, max_size=4),
+    }[kind]()
+
+
+_TRUTH_ARRAYS = ("ids", "x", "y", "z", "yaw", "vx", "vy")
+
+
+@st.composite
+def _truth(draw: Any) -> Message:
+    # Truth's per-UAV arrays must all be as long as ids
+    cls = MESSAGE_TYPES["truth"]
+    n = draw(st.integers(0, 5))
+    kwargs = {}
+    for f in fields_of(cls):
+        if f.name in _TRUTH_ARRAYS:
+            elem = _int(f) if f.metadata["kind"] == "ints" else _float(f)
+            kwargs[f.name] = tuple(draw(st.lists(elem, min_size=n, max_size=n)))
+        else:
+            kwargs[f.name] = draw(_strategy(f))
+    return cls(**kwargs)
+
+
+def messages() -> st.SearchStrategy:
+    return st.one_of([_truth() if name == "truth" else
+                      st.builds(cls, **{f.name: _strategy(f) for f in fields_of(cls)})
+                      for name, cls in sorted(MESSAGE_TYPES.items())])
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(msg=messages())
+def test_round_trips_hypothesis(msg: Message) -> None:
+    cls = type(msg)
+    assert cls.decode(msg.encode()) == msg
+    assert cls.from_json(json.loads(json.dumps(msg.to_json(), allow_nan=False))) == msg
+
+
+# ---------------------------------------------------------------- untrusted bytes
+
+
+@settings(max_examples=500, deadline=None)
+@given(data=st.binary(max_size=300), name=st.sampled_from(TYPES))
+def test_random_bytes_decode_or_protocol_error(data: bytes, name: str) -> None:
+    cls = MESSAGE_TYPES[name]
+    try:
+        out = cls.decode(data)
+    except ProtocolError:
+        return
+    assert isinstance(out, cls)
+
+
+_any_msgpack = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats()
+    | st.text(max_size=6) | st.binary(max_size=6),
+    lambda inner: st.lists(inner, max_size=4)
+    | st.dictionaries(st.text(max_size=4) | st.binary(max_size=4), inner, max_size=4),
+    max_leaves=15)
+
+
+@settings(max_examples=500, deadline=None)
+@given(name=st.sampled_from(TYPES), data=st.data(), value=_any_msgpack)
+def test_mutated_field_decodes_or_protocol_error(name: str, data, value: Any) -> None:
+    # valid message, one field replaced by any msgpack value: valid or ProtocolError only
+    body = body_of(name)
+    key = data.draw(st.sampled_from(sorted(body)))
+    body[key] = value
+    cls = MESSAGE_TYPES[name]
+    try:
+        out = cls.decode(msgpack.packb(body, use_bin_type=True))
+    except ProtocolError:
+        return
+    assert isinstance(out, cls)
+    assert out.encode() == cls.decode(out.encode()).encode()   # what decodes re-encodes
+
+
+@pytest.mark.parametrize("depth", [100, 500, 1000])
+@pytest.mark.parametrize(("name", "key"), JSON_FIELDS)
+def test_deeply_nested_json_field_is_a_protocol_error(name: str, key: str, depth: int) -> None:
+    # msgpack itself allows ~1024 levels; validation must not hit RecursionError
+    nested: Any = 0
+    for _ in range(depth):
+        nested = [nested]
+    body = body_of(name)
+    body[key] = {"a": nested}
+    with pytest.raises(ProtocolError, match=f"{name}.{key}"):
+        MESSAGE_TYPES[name].decode(msgpack.packb(body))
+
+
+@pytest.mark.parametrize("data", [b"", b"\xc1", b"\x92\x01", msgpack.packb([1, 2]),
+                                  msgpack.packb(5), msgpack.packb("odom"),
+                                  msgpack.packb({1: 2}), msgpack.packb({"v": 1}) + b"\x00"])
+@pytest.mark.parametrize("name", TYPES)
+def test_garbage_is_a_protocol_error(name: str, data: bytes) -> None:
+    with pytest.raises(ProtocolError, match=f"^{name}: "):
+        MESSAGE_TYPES[name].decode(data)
+
+
+def test_protocol_error_is_an_emulator_error() -> None:
+    assert issubclass(ProtocolError, EmulatorError)
+
+
+# ---------------------------------------------------------------- field validation
+
+_BAD_DETECTIONS = [
+    [dict(DETECTION, cov=[0.0] * 8)], [dict(DETECTION, extra=1)],
+    [{k: v for k, v in DETECTION.items() if k != "z"}], [dict(DETECTION, id=-1)],
+    [dict(DETECTION, id=1.0)], [dict(DETECTION, x="1")], [dict(DETECTION, cov=[True] * 9)],
+    [[1, 2, 3]], {"a": 1}, "detections",
+]
+WRONG_TYPES: dict[str, list[Any]] = {
+    "int": ["1", 1.5, True, None, [1]],
+    "float": ["1.0", True, None, [1.0], {"x": 1.0}],
+    "str": [5, b"swarming", None, ["a"]],
+    "bool": [1, 0, "true", None],
+    "floats": [1.0, "abc", [1.0, "a"], [True], [None], {"a": 1.0}],
+    "ints": [1, [True], [1.0], ["1"], [None]],
+    "strs": ["frozen", ["a", 1], [b"a"]],
+    "blobs": ["str", b"abc", ["str"], [[1]], [1]],
+    "detections": _BAD_DETECTIONS,
+    "json": [[1], "x", 5, {"a": b"x"}, {"a": {"b": [1, {"c": b""}]}}],
+}
+
+
+def _bad_values() -> list[tuple[str, str, Any]]:
+    out = []
+    for name, cls in sorted(MESSAGE_TYPES.items()):
+        for f in fields_of(cls):
+            kind, lo, hi = f.metadata["kind"], f.metadata["lo"], f.metadata["hi"]
+            values = list(WRONG_TYPES[kind])
+            for bound, step in ((lo, -1), (hi, +1)):   # just outside the accepted range
+                if bound is None:
+                    continue
+                if kind in ("int", "float"):
+                    values.append(float(bound) + step if kind == "float" else int(bound) + step)
+                elif kind == "floats":
+                    values.append([float(bound), float(bound) + 0.5 * step])
+                elif kind == "ints":
+                    values.append([int(bound), int(bound) + step])
+            out += [(name, f.name, v) for v in values]
+    return out
+
+
+BAD_VALUES = _bad_values()
+
+
+@pytest.mark.parametrize(("name", "key", "value"), BAD_VALUES)
+def test_wrong_type_or_range_is_a_protocol_error(name: str, key: str, value: Any) -> None:
+    body = body_of(name)
+    body[key] = value
+    with pytest.raises(ProtocolError, match=f"{name}.{key}"):
+        MESSAGE_TYPES[name].decode(msgpack.packb(body, use_bin_type=True))
+
+
+FLOAT_FIELDS = fields_where(lambda f: f.metadata["kind"] == "float")
+FLOATS_FIELDS = fields_where(lambda f: f.metadata["kind"] == "floats")
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize(("name", "key"), FLOAT_FIELDS)
+def test_non_finite_float_field(name: str, key: str, bad: float) -> None:
+    body = body_of(name)
+    body[key] = bad
+    with pytest.raises(ProtocolError, match="not finite"):
+        MESSAGE_TYPES[name].decode(msgpack.packb(body))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize(("name", "key"), FLOATS_FIELDS)
+def test_non_finite_inside_float_list(name: str, key: str, bad: float) -> None:
+    body = body_of(name)
+    body[key] = [body[key][0], bad]
+    with pytest.raises(ProtocolError, match=rf"{name}\.{key}\[1\]: not finite"):
+        MESSAGE_TYPES[name].decode(msgpack.packb(body))
+
+
+@pytest.mark.parametrize("where", ["x", "cov"])
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_inside_detection(where: str, bad: float) -> None:
+    det = dict(DETECTION, cov=list(DETECTION["cov"]))
+    if where == "x":
+        det["x"] = bad
+    else:
+        det["cov"][4] = bad
+    for name, key in DETECTION_FIELDS:
+        body = body_of(name)
+        body[key] = [det]
+        with pytest.raises(ProtocolError, match="not finite"):
+            MESSAGE_TYPES[name].decode(msgpack.packb(body))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+@pytest.mark.parametrize(("name", "key"), JSON_FIELDS)
+def test_non_finite_inside_json_field(name: str, key: str, bad: float) -> None:
+    body = body_of(name)
+    body[key] = {"0->1": {"latency": [0.1, bad]}}
+    with pytest.raises(ProtocolError, match="not finite"):
+        MESSAGE_TYPES[name].decode(msgpack.packb(body))
+
+
+REQUIRED = fields_where(lambda f: f.default is dataclasses.MISSING
+                        and f.default_factory is dataclasses.MISSING)
+
+
+@pytest.mark.parametrize(("name", "key"), REQUIRED)
+def test_missing_field(name: str, key: str) -> None:
+    body = body_of(name)
+    del body[key]
+    with pytest.raises(ProtocolError, match=f"missing field '{key}'"):
+        MESSAGE_TYPES[name].decode(msgpack.packb(body))
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_extra_field(name: str) -> None:
+    body = body_of(name)
+    body["surprise"] = 1
+    with pytest.raises(ProtocolError, match="unexpected fields.*surprise"):
+        MESSAGE_TYPES[name].decode(msgpack.packb(body))
+
+
+@pytest.mark.parametrize("version", [0, 2, -1, "1", 1.0, True, None, [1]])
+@pytest.mark.parametrize("name", ["odom", "truth", "netem_stats"])
+def test_wrong_version(name: str, version: Any) -> None:
+    body = body_of(name)
+    body["v"] = version
+    with pytest.raises(ProtocolError, match="protocol version"):
+        MESSAGE_TYPES[name].decode(msgpack.packb(body))
+
+
+def test_missing_version() -> None:
+    body = body_of("pose")
+    del body["v"]
+    with pytest.raises(ProtocolError, match="protocol version None"):
+        Pose.decode(msgpack.packb(body))
+
+
+@pytest.mark.parametrize("obj", [
+    [1, 2], "text", None,
+    {"v": 1, "k": 0, "t": 0.0, "id": 0, "payloads": "AAAA"},        # not a list
+    {"v": 1, "k": 0, "t": 0.0, "id": 0, "payloads": [5]},           # not a string
+    {"v": 1, "k": 0, "t": 0.0, "id": 0, "payloads": ["a"]},         # bad base64
+    {"v": 1, "k": 0, "t": 0.0, "id": 0, "payloads": ["!!!!"]},      # not base64 at all
+    {"v": 1, "k": 0, "t": 10**400, "id": 0, "payloads": []},        # beyond float range
+    {"v": 1, "k": 0, "t": 0.0, "id": 0},                            # missing field
+])
+def test_from_json_rejects_bad_records(obj: Any) -> None:
+    with pytest.raises(ProtocolError):
+        Tx.from_json(obj)
+
+
+# ---------------------------------------------------------------- drops
+
+
+def test_try_decode_counts_drops(caplog: pytest.LogCaptureFixture) -> None:
+    drops = DropCounter()
+    good = example("pose").encode()
+    with caplog.at_level(logging.WARNING, logger="swarmemu.protocol"):
+        assert try_decode(Pose, b"\xc1garbage", "agent/3", drops) is None
+        assert try_decode(Pose, example("odom").encode(), "agent/3", drops) is None  # wrong type
+        assert try_decode(Pose, msgpack.packb({"v": 1}), "netem", drops) is None
+        assert try_decode(Pose, good, "agent/3", drops) == example("pose")
+    assert drops.total == 3
+    assert drops.by_source == {"agent/3": 2, "netem": 1}
+    # rate-limited: one warning per source per 10 s
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 2
+    assert {r.args[0] for r in warnings} == {"agent/3", "netem"}
+
+
+def test_drop_counter_custom_logger_and_interval(caplog: pytest.LogCaptureFixture) -> None:
+    log = logging.getLogger("test.drops")
+    drops = DropCounter(logger=log, log_every_s=0.0)
+    with caplog.at_level(logging.WARNING, logger="test.drops"):
+        for _ in range(3):
+            drops.drop("x", ProtocolError("bad"))
+    assert drops.total == 3 and drops.by_source == {"x": 3}
+    assert len([r for r in caplog.records if r.name == "test.drops"]) == 3
+
+
+# ---------------------------------------------------------------- JSON Schema
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_json_schema_lists_every_field_as_required(name: str) -> None:
+    cls = MESSAGE_TYPES[name]
+    schema = cls.json_schema()
+    names = [f.name for f in fields_of(cls)]
+    assert schema["title"] == name
+    assert schema["type"] == "object"
+    assert schema["required"] == ["v", *names]
+    assert set(schema["properties"]) == {"v", *names}
+    assert schema["properties"]["v"]["const"] == PROTOCOL_VERSION
+    assert set(example(name).to_json()) == set(schema["required"])
+    kind_type = {"int": "integer", "float": "number", "str": "string", "bool": "boolean",
+                 "floats": "array", "ints": "array", "strs": "array", "blobs": "array",
+                 "detections": "array", "json": "object"}
+    for f in fields_of(cls):
+        prop = schema["properties"][f.name]
+        assert prop["type"] == kind_type[f.metadata["kind"]]
+        assert prop["description"] == f.metadata["doc"]
+    json.dumps(schema)  # serialisable
+
+
+def test_truth_arrays_must_match_ids() -> None:
+    body = body_of("truth")
+    body["ids"] = [0, 1, 2]  # x, y, ... keep their two values
+    with pytest.raises(ProtocolError, match="values for 3 ids"):
+        MESSAGE_TYPES["truth"].decode(msgpack.packb(body, use_bin_type=True))

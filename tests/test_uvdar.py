@@ -1,0 +1,333 @@
+"""Tests of the UVDAR sensor model (world/uvdar.py; REFERENCE.md section 4)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import world.uvdar as uv
+from emulator.config import UvdarConfig
+from emulator.errors import ConfigError
+from world.uvdar import (
+    FrequencyClassifier,
+    SensorInputError,
+    UvdarSensor,
+    camera_table,
+    in_fov,
+    pairs_within,
+)
+
+Z = 2.5  # flight height (m)
+
+
+def make(n: int = 2, seed: int = 1, **cfg: object) -> UvdarSensor:
+    return UvdarSensor(UvdarConfig(**cfg), list(range(n)), np.random.default_rng(seed))
+
+
+def scene(*xy_yaw: tuple[float, float, float]) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """ids, xyz, yaw of UAVs given as (x, y, yaw_deg), all at flight height."""
+    ids = list(range(len(xy_yaw)))
+    xyz = np.array([[x, y, Z] for x, y, _ in xy_yaw], dtype=float)
+    yaw = np.radians([a for _, _, a in xy_yaw])
+    return ids, xyz, yaw
+
+
+def seen_by(out: dict[int, list[dict]], observer: int) -> list[int]:
+    return sorted(d["id"] for d in out[observer])
+
+
+# --- geometry -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("cameras, visible", [("two_sided", False), ("three_sided", True)])
+def test_neighbour_straight_behind(cameras: str, visible: bool) -> None:
+    ids, xyz, yaw = scene((0, 0, 0), (-5, 0, 0))
+    out = make(cameras=cameras).observe(0.0, ids, xyz, yaw)
+    assert seen_by(out, 0) == ([1] if visible else [])
+
+
+def test_blind_sector_of_two_cameras_is_160_to_200_deg() -> None:
+    cams = camera_table("two_sided")
+    az = np.radians([0, 90, 159, 161, 180, 199, 201, -90])
+    assert in_fov(az, np.zeros_like(az), cams).tolist() == [True, True, True, False, False,
+                                                             False, True, True]
+
+
+def test_front_neighbour_in_both_cameras_is_reported_once() -> None:
+    cams = camera_table("two_sided")
+    for c in cams:  # each front-facing camera on its own sees the centre
+        assert in_fov(np.array(0.0), np.array(0.0), c[None, :])
+    ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0))
+    out = make().observe(0.0, ids, xyz, yaw)
+    assert len(out[0]) == 1 and out[0][0]["id"] == 1
+    d = out[0][0]
+    assert d["x"] == pytest.approx(5.0, abs=1.5) and abs(d["y"]) < 0.2
+
+
+@pytest.mark.parametrize("distance, detected", [(15.0, True), (20.0, True), (21.0, False),
+                                                (30.0, False)])
+def test_useful_range_is_cut_by_marker_separation(distance: float, detected: bool) -> None:
+    sensor = make()
+    assert sensor.max_range_m == pytest.approx(0.35 / (4.5 * math.radians(0.22)))
+    ids, xyz, yaw = scene((0, 0, 0), (distance, 0, 0))
+    assert bool(sensor.measure(ids, xyz, yaw).source.size) is detected
+
+
+def test_intensity_alone_would_not_cut_at_30_m() -> None:
+    # the MRS intensity model tends to 1.34 * cos(theta): a LED facing the camera stays lit
+    c0, c1, c2 = uv.INTENSITY_COEFS
+    assert round(1.0 * (c0 + c1 / (30.0 + c2) ** 2)) > 0.1
+
+
+def test_nothing_under_min_range() -> None:
+    ids, xyz, yaw = scene((0, 0, 0), (1.0, 0, 0))
+    assert make(pixel_noise_px=0.0).observe(0.0, ids, xyz, yaw)[0] == []
+    ids, xyz, yaw = scene((0, 0, 0), (2.0, 0, 0))
+    assert seen_by(make(pixel_noise_px=0.0).observe(0.0, ids, xyz, yaw), 0) == [1]
+
+
+def test_output_frame_is_body_x_forward_y_left() -> None:
+    # observer heading +y (90 deg); a neighbour 6 m north-west-ish is ahead-left
+    ids, xyz, yaw = scene((0, 0, 90), (-3, 6, 0))
+    (d,) = make(pixel_noise_px=0.0).observe(0.0, ids, xyz, yaw)[0]
+    assert (d["x"], d["y"], d["z"]) == pytest.approx((6.0, 3.0, 0.0), abs=1e-9)
+
+
+# --- occlusion ----------------------------------------------------------------------------
+
+def test_blocker_on_the_line_hides_target_and_moving_it_aside_reveals_it() -> None:
+    ids, xyz, yaw = scene((0, 0, 0), (2.5, 0, 30), (5, 0, 0))
+    sensor = make(3)
+    assert seen_by(sensor.observe(0.0, ids, xyz, yaw), 0) == [1]
+    xyz[1, 1] = 1.0  # 1 m aside
+    assert seen_by(sensor.observe(0.1, ids, xyz, yaw), 0) == [1, 2]
+
+
+@pytest.mark.parametrize("obstacle", [{"circle": [2.5, 0.0, 0.5]},
+                                      {"polygon": [[2, -1], [3, -1], [3, 1], [2, 1]]},
+                                      {"polygon": [[2, -1], [3, 0], [2, 1], [2.5, 0]]}])
+def test_obstacle_hides_target(obstacle: dict) -> None:
+    ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0))
+    sensor = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), obstacles=[obstacle])
+    assert sensor.observe(0.0, ids, xyz, yaw)[0] == []
+    xyz[1, 1] = 3.0  # the line of sight now passes beside the obstacle
+    assert seen_by(sensor.observe(0.1, ids, xyz, yaw), 0) == [1]
+
+
+def test_windowed_blocker_search_equals_exhaustive_search(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(7)
+    n = 60
+    ids = list(range(n))
+    xyz = np.column_stack([rng.uniform(0, 25, n), rng.uniform(0, 25, n),
+                           rng.uniform(2.0, 3.0, n)])
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    obstacles = [{"circle": [10.0, 10.0, 1.0]}, {"polygon": [[15, 3], [18, 3], [16, 6]]}]
+    fast = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), obstacles=obstacles)
+    a = fast.measure(ids, xyz, yaw)
+    monkeypatch.setattr(uv, "BLOCKER_NEAR_M", 1e9)  # every blocker tested against every ray
+    slow = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), obstacles=obstacles)
+    b = slow.measure(ids, xyz, yaw)
+    no_occ = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), body_radius_m=0.0)
+    c = no_occ.measure(ids, xyz, yaw)
+    key = lambda d: list(zip(d.observer.tolist(), d.source.tolist(), d.n_points.tolist(),
+                             strict=True))  # noqa: E731
+    assert key(a) == key(b)
+    assert np.array_equal(a.xyz, b.xyz)
+    assert len(c.source) > len(a.source)  # occlusion did hide something in this crowd
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 40), st.floats(0.5, 30.0), st.integers(0, 2**32 - 1))
+def test_pairs_within_equals_brute_force(n: int, radius: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-40, 40, (n, 3))
+    i, j = pairs_within(xyz, radius)
+    d = np.linalg.norm(xyz[:, None, :] - xyz[None, :, :], axis=2)
+    bi, bj = np.nonzero((d <= radius) & ~np.eye(n, dtype=bool))
+    assert i.tolist() == bi.tolist() and j.tolist() == bj.tolist()
+
+
+# --- noise --------------------------------------------------------------------------------
+
+def draws(distance: float, n: int = 2000, az_deg: float = 0.0):
+    """n seeded measurements of one neighbour at ``distance`` and azimuth ``az_deg``."""
+    a = math.radians(az_deg)
+    ids, xyz, yaw = scene((0, 0, 0), (distance * math.cos(a), distance * math.sin(a), 40))
+    sensor = make(seed=int(distance * 10))
+    out = [sensor.measure(ids, xyz, yaw) for _ in range(n)]
+    rows = [np.flatnonzero(o.observer == 0) for o in out]
+    assert all(len(r) == 1 for r in rows)
+    pts = np.array([o.xyz[r[0]] for o, r in zip(out, rows, strict=True)])
+    cov = np.array([o.cov[r[0]] for o, r in zip(out, rows, strict=True)])
+    m = {int(o.n_points[r[0]]) for o, r in zip(out, rows, strict=True)}
+    assert len(m) == 1
+    return sensor, pts, cov, m.pop()
+
+
+@pytest.fixture(scope="module")
+def noise_runs():
+    return {d: draws(d) for d in (5.0, 10.0, 15.0)}
+
+
+def test_range_std_matches_model_and_grows_with_d_squared(noise_runs) -> None:
+    stds = {}
+    for d, (sensor, pts, _, _) in noise_runs.items():
+        model = d * d * sensor.sigma_theta_rad / sensor.cfg.baseline_m
+        stds[d] = np.linalg.norm(pts, axis=1).std()
+        assert stds[d] == pytest.approx(model, rel=0.2), d
+    # REFERENCE.md: about 0.3 m at 5 m, 1.1 m at 10 m, 2.5 m at 15 m
+    assert [round(stds[d], 1) for d in (5.0, 10.0, 15.0)] == pytest.approx([0.3, 1.1, 2.5],
+                                                                            abs=0.15)
+    assert stds[10.0] / stds[5.0] == pytest.approx(4.0, rel=0.2)
+    assert stds[15.0] / stds[5.0] == pytest.approx(9.0, rel=0.2)
+
+
+def test_bearing_std_matches_model(noise_runs) -> None:
+    for d, (sensor, pts, _, m) in noise_runs.items():
+        model = sensor.sigma_theta_rad / math.sqrt(m)
+        assert np.arctan2(pts[:, 1], pts[:, 0]).std() == pytest.approx(model, rel=0.2), d
+        elev = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
+        assert elev.std() == pytest.approx(model, rel=0.2), d
+
+
+@pytest.mark.parametrize("distance, az_deg", [(5.0, 30.0), (10.0, -50.0), (15.0, 120.0)])
+def test_reported_covariance_matches_empirical(distance: float, az_deg: float) -> None:
+    _, pts, cov, _ = draws(distance, az_deg=az_deg)
+    emp = np.cov(pts.T)
+    rep = cov.mean(axis=0)
+    assert np.linalg.norm(emp - rep) / np.linalg.norm(rep) < 0.25
+    # each principal axis of the reported covariance separately (radial, tangential, z)
+    vals, vecs = np.linalg.eigh(rep)
+    for k in range(3):
+        v = vecs[:, k]
+        assert v @ emp @ v == pytest.approx(vals[k], rel=0.25)
+
+
+def test_single_point_detection_has_no_range() -> None:
+    # a 2-degree camera sees only the middle one of the three lit arm tips
+    ids, xyz, yaw = scene((0, 0, 0), (5, 0, 45))
+    sensor = make(cameras=[[0.0, 2.0, 110.0]])
+    det = sensor.measure(ids, xyz, yaw)
+    assert det.n_points.tolist() == [1] and det.ranged.tolist() == [False]
+    assert np.linalg.norm(det.xyz[0]) == pytest.approx(sensor.bearing_only_range_m)
+    vals, vecs = np.linalg.eigh(det.cov[0])
+    assert math.sqrt(vals[-1]) == pytest.approx(sensor.bearing_only_sigma_m)
+    assert abs(vecs[:, -1] @ det.xyz[0]) / np.linalg.norm(det.xyz[0]) > 0.999  # along the ray
+    assert math.sqrt(vals[0]) < 0.1
+
+
+# --- identities ---------------------------------------------------------------------------
+
+def test_classifier_bands_of_the_real_frequency_set() -> None:
+    fc = FrequencyClassifier(uv.REAL_FREQUENCIES_HZ)
+    got = fc.band([5.0, 5.3, 6.0, 8.0, 10.0, 15.0, 30.0, 2.0, 40.0]).tolist()
+    assert got == [0, 0, 1, 2, 3, 4, 5, -1, -1]
+    assert fc.target([5.0, 6.0, 8.0, 30.0]).tolist() == [0, 0, 1, 2]
+
+
+def test_default_identities_are_distinct_and_true() -> None:
+    for n in (3, 10, 100):
+        sensor = make(n)
+        assert [sensor.identity(k) for k in range(n)] == [(k, k) for k in range(n)]
+
+
+def test_frequencies_sharing_a_band_give_the_same_id() -> None:
+    cfg = UvdarConfig(frequencies_hz=[[5.0, 6.0], [5.2, 6.1], [15.0, 30.0]])
+    ids, xyz, yaw = scene((5, 2, 0), (5, -2, 0), (0, 0, 0))
+    sensor = UvdarSensor(cfg, ids, np.random.default_rng(0))
+    assert sensor.identity(0) == sensor.identity(1) == (0, 0)
+    out = sensor.observe(0.0, ids, xyz, yaw)
+    assert seen_by(out, 2) == [0, 0]
+
+
+def test_sides_in_bands_of_different_uavs_split_into_two_detections() -> None:
+    cfg = UvdarConfig(frequencies_hz=[[5.0, 6.0], [8.0, 30.0], [15.0, 30.0]])
+    sensor = UvdarSensor(cfg, [0, 1, 2], np.random.default_rng(0))
+    assert sensor.identity(1) == (1, 2)
+    ids, xyz, yaw = scene((0, 0, 0), (6, 0, 180), (-6, 0, 0))  # UAV 1 faces the observer
+    out = sensor.observe(0.0, ids, xyz, yaw)
+    assert seen_by(out, 0) == [1, 2]
+
+
+def test_frequencies_for_too_few_uavs_is_an_error() -> None:
+    with pytest.raises(ConfigError, match="frequencies_hz"):
+        UvdarSensor(UvdarConfig(frequencies_hz=[[5.0, 6.0]]), [0, 1], np.random.default_rng(0))
+
+
+# --- determinism, inputs ------------------------------------------------------------------
+
+def test_same_seed_same_detections_bit_for_bit() -> None:
+    ids, xyz, yaw = uv.grid_swarm(49)
+    runs = []
+    for seed in (3, 3, 4):
+        sensor = make(49, seed=seed)
+        runs.append([sensor.observe(0.1 * k, ids, xyz, yaw) for k in range(3)])
+    assert runs[0] == runs[1]
+    assert runs[0] != runs[2]
+
+
+def test_unknown_id_and_bad_shapes_are_rejected() -> None:
+    sensor = make()
+    with pytest.raises(SensorInputError, match="unknown agent id 7"):
+        sensor.observe(0.0, [0, 7], np.zeros((2, 3)), np.zeros(2))
+    with pytest.raises(SensorInputError, match="expected xyz"):
+        sensor.observe(0.0, [0, 1], np.zeros((2, 2)), np.zeros(2))
+    with pytest.raises(ConfigError, match="uvdar.cameras"):
+        make(cameras="fisheye")
+
+
+def test_blind_pairs_counts_neighbours_in_the_blind_sector() -> None:
+    ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0), (-5, 0, 0))
+    # behind 0: UAV 2; behind 1: UAVs 0 and 2; 2 sees both ahead
+    assert make(3).blind_pairs(ids, xyz, yaw, 12.0) == 3
+    assert make(3, cameras="three_sided").blind_pairs(ids, xyz, yaw, 12.0) == 0
+    assert make(3).blind_pairs(ids, xyz, yaw, 6.0) == 2
+
+
+# --- filter emulation ---------------------------------------------------------------------
+
+def test_filter_confirms_after_10_updates_and_coasts_5_s() -> None:
+    sensor = make(filter=True)
+    ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0))
+    t = 0.0
+    for k in range(9):
+        assert sensor.observe(t, ids, xyz, yaw)[0] == [], k
+        t += 0.1
+    (d,) = sensor.observe(t, ids, xyz, yaw)[0]  # 10th update
+    last_t, last = t, d
+    # the neighbour moves into the blind spot: the track coasts at its last world position
+    xyz[1] = [0.0, -5.0, Z]
+    yaw[0] = math.radians(90)  # (the observer turns left: the neighbour is now behind it)
+    t += 0.1
+    traces = []
+    while t <= last_t + 5.0 + 1e-9:
+        (c,) = sensor.observe(t, ids, xyz, yaw)[0]
+        # the stale estimate stays put in the world, so it turns right in the body frame
+        assert (c["x"], c["y"]) == pytest.approx((last["y"], -last["x"]), abs=1e-9)
+        traces.append(np.trace(np.reshape(c["cov"], (3, 3))))
+        t = round(t + 0.1, 10)
+    assert traces[0] > np.trace(np.reshape(last["cov"], (3, 3)))
+    assert np.all(np.diff(traces) > 0)
+    assert sensor.observe(t, ids, xyz, yaw)[0] == []  # > 5 s: dropped
+
+
+def test_filter_off_reports_every_measurement() -> None:
+    sensor = make()
+    ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0))
+    assert seen_by(sensor.observe(0.0, ids, xyz, yaw), 0) == [1]
+
+
+def test_config_fields_used_exist() -> None:
+    names = {f.name for f in dataclasses.fields(UvdarConfig)}
+    assert {"cameras", "rate_hz", "pixel_noise_px", "rad_per_px", "baseline_m", "led_radius_m",
+            "min_range_m", "intensity_threshold", "filter", "confirm_updates", "coast_s",
+            "frequencies_hz"} <= names
+
+
+def test_benchmark_returns_seconds_per_frame() -> None:
+    s = uv.bench_uvdar(9, frames=2)
+    assert 0.0 < s < 1.0

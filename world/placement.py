@@ -1,0 +1,66 @@
+"""Initial placement (thesis section 5.3.2), pure and seeded.
+
+Every UAV has at least one neighbour within D_p, every initial distance exceeds
+d_des, headings are random. ``grid``: a compact jittered grid with spacing between
+d_des and D_p/sqrt(2) (REFERENCE.md "How robust is it?"); ``random``: sequential
+rejection sampling around the already placed UAVs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from emulator.errors import ConfigError
+
+
+def default_spacing(d_des_m: float, d_p_m: float) -> float:
+    """Midway between d_des and D_p/sqrt(2): diagonal neighbours are within D_p too."""
+    return 0.5 * (d_des_m + d_p_m / math.sqrt(2.0))
+
+
+def _valid(xy: NDArray[np.float64], d_des_m: float, d_p_m: float) -> bool:
+    if len(xy) < 2:
+        return True
+    diff = xy[:, None, :] - xy[None, :, :]
+    d = np.hypot(diff[..., 0], diff[..., 1])
+    np.fill_diagonal(d, np.inf)
+    return bool((d > d_des_m).all() and (d.min(axis=1) <= d_p_m).all())
+
+
+def place(n: int, kind: str, d_des_m: float, d_p_m: float, rng: np.random.Generator,
+          spacing_m: float = 0.0, jitter_m: float = 0.4
+          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Return (xy (n, 2) in m, headings (n,) in rad, uniform in [-pi, pi))."""
+    if kind == "grid":
+        s = spacing_m or default_spacing(d_des_m, d_p_m)
+        if s <= d_des_m or s > d_p_m:
+            raise ConfigError(f"swarm.spacing_m: {s} must be in (d_des={d_des_m}, D_p={d_p_m}]")
+        jitter = min(jitter_m, 0.49 * (s - d_des_m))  # keeps every distance above d_des
+        cols = math.ceil(math.sqrt(n))
+        idx = np.arange(n)
+        base = np.column_stack([(idx % cols) * s, (idx // cols) * s]).astype(float)
+        base -= base.mean(axis=0)
+        xy = base + rng.uniform(-jitter, jitter, size=(n, 2))
+    elif kind == "random":
+        xy = np.zeros((n, 2))
+        for i in range(1, n):
+            for _ in range(10_000):
+                anchor = xy[rng.integers(0, i)]
+                r = rng.uniform(d_des_m * 1.05, d_p_m * 0.95)
+                a = rng.uniform(-math.pi, math.pi)
+                cand = anchor + r * np.array([math.cos(a), math.sin(a)])
+                if np.hypot(*(xy[:i] - cand).T).min() > d_des_m * 1.05:
+                    xy[i] = cand
+                    break
+            else:
+                raise ConfigError(f"swarm.placement: could not place {n} UAVs at random")
+        xy -= xy.mean(axis=0)
+    else:
+        raise ConfigError(f"swarm.placement: {kind!r}; expected 'grid' or 'random'")
+    headings = rng.uniform(-math.pi, math.pi, size=n)
+    if not _valid(xy, d_des_m, d_p_m):
+        raise ConfigError("swarm.placement: produced an invalid layout; widen swarm.spacing_m")
+    return xy, headings

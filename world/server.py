@@ -1,0 +1,246 @@
+"""`swarmemu world`: the only source of truth and, in lockstep, of time.
+
+Per frame k (t = k * frame_s): publish every agent's odometry (and UVDAR detections
+when due) stamped k, the ground truth and the clock; then, in lockstep, wait for the
+reference stamped k of every live agent (a :class:`FrameBarrier`); in realtime, take
+the newest references and keep the wall-clock pace. Then integrate the physics.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from emulator import bus, mission
+from emulator.barrier import FrameBarrier
+from emulator.clock import WallClock
+from emulator.config import Scenario
+from emulator.errors import ProcessError
+from emulator.keys import Keys
+from emulator.proc import seed_streams
+from emulator.protocol import Clock, DropCounter, Event, Mission, Odom, Ref, Summary, Truth, Uvdar
+from world.model import WorldModel
+
+_LOG = logging.getLogger("swarmemu.world")
+
+
+@dataclass
+class WorldOptions:
+    run_id: str
+    connect: str = bus.DEFAULT_ENDPOINT
+    wait_roles: tuple[str, ...] = ()
+
+
+class WorldServer:
+    def __init__(self, scenario: Scenario, opts: WorldOptions, stop: threading.Event) -> None:
+        self.sc = scenario
+        self.opts = opts
+        self.keys = Keys(opts.run_id)
+        self.stop = stop
+        streams = seed_streams(scenario.run.seed)
+        self.model = WorldModel(scenario, streams["world"])
+        self.sensor: Any = None
+        if scenario.sensing.mode == "uvdar":
+            from world.uvdar import UvdarSensor
+
+            self.sensor = UvdarSensor(scenario.uvdar, self.model.ids,
+                                      np.random.default_rng(streams["uvdar"]),
+                                      body_radius_m=scenario.vehicle.radius_m,
+                                      obstacles=scenario.world.obstacles)
+        self.barrier = FrameBarrier()
+        self.drops = DropCounter(_LOG)
+        self.roles_alive: set[str] = set()
+        self._assigned: set[int] = set()
+        self._lock = threading.Lock()
+        self.lost: dict[int, str] = {}
+        self.timeline = mission.plan(scenario.run)
+
+    # --- Zenoh callbacks: decode, hand over, never block ------------------------------------
+    def _on_ref(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = Ref.decode(sample.payload.to_bytes())
+        except Exception as e:  # ProtocolError, or bytes we cannot even read
+            self.drops.drop(key, e)
+            return
+        if Keys.agent_id(key) != msg.id:
+            self.drops.drop(key, ValueError(f"id {msg.id} published on {key}"))
+            return
+        self.barrier.put(msg.k, msg.id, msg)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        agent = Keys.agent_id(key)
+        if agent is None:
+            role = key.rsplit("/", 1)[-1]
+            with self._lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.roles_alive.add(role)
+                else:
+                    self.roles_alive.discard(role)
+            return
+        if not 0 <= agent < self.sc.swarm.n:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._lock:
+                self._assigned.add(agent)
+            self.barrier.add(agent)
+        else:
+            self.barrier.remove(agent, "liveliness lost")
+
+    def _on_join(self, query: zenoh.Query) -> None:
+        from emulator.protocol import Join
+
+        with self._lock:
+            free = [i for i in range(self.sc.swarm.n) if i not in self._assigned]
+            if not free:
+                query.reply_err(b"swarm full")
+                return
+            agent = free[0]
+            self._assigned.add(agent)
+        query.reply(self.keys.join, Join(id=agent, n=self.sc.swarm.n).encode())
+
+    # --- main loop ---------------------------------------------------------------------------
+    def run(self) -> int:
+        sc, keys = self.sc, self.keys
+        with zenoh.open(bus.client_config(self.opts.connect)) as session:
+            session.declare_subscriber(keys.agents("ref"), self._on_ref)
+            session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", self._on_alive,
+                                                    history=True)
+            session.declare_queryable(keys.join, self._on_join)
+            token = session.liveliness().declare_token(keys.alive("world"))
+            self.pub = {name: session.declare_publisher(key) for name, key in (
+                ("truth", keys.truth), ("clock", keys.clock), ("event", keys.events),
+                ("mission", keys.mission), ("summary", keys.summary))}
+            self.odom_pub = {i: session.declare_publisher(keys.agent(i, "odom"))
+                             for i in self.model.ids}
+            self.uvdar_pub = {i: session.declare_publisher(keys.agent(i, "uvdar"))
+                              for i in self.model.ids}
+            try:
+                self._wait_for_swarm()
+                if self.stop.is_set():
+                    return 130
+                code = self._loop()
+            finally:
+                token.undeclare()
+        return code
+
+    def _wait_for_swarm(self) -> None:
+        clock = WallClock()
+        need_roles = set(self.opts.wait_roles)
+        while not self.stop.is_set():
+            with self._lock:
+                roles_ok = need_roles <= self.roles_alive
+            if roles_ok and self.barrier.wait_members(self.sc.swarm.n, 0.05):
+                return
+            if clock.elapsed() > self.sc.run.join_timeout_s:
+                with self._lock:
+                    missing = sorted(need_roles - self.roles_alive)
+                raise ProcessError(
+                    f"world: only {len(self.barrier.members)}/{self.sc.swarm.n} agents"
+                    + (f" and not {missing}" if missing else "")
+                    + f" joined within run.join_timeout_s={self.sc.run.join_timeout_s} s")
+
+    def _event(self, t: float, kind: str, agent: int, text: str) -> None:
+        self.pub["event"].put(Event(t=t, kind=kind, id=agent, text=text).encode())
+
+    def _loop(self) -> int:
+        sc, model = self.sc, self.model
+        frame_s, dt = sc.run.frame_s, sc.run.physics_dt_s
+        substeps = round(frame_s / dt)
+        last_k = round((sc.run.hover_s + sc.run.duration_s) / frame_s)
+        lockstep = sc.run.clock == "lockstep"
+        uvdar_every = (max(1, round(1.0 / (sc.uvdar.rate_hz * frame_s)))
+                       if self.sensor is not None else 0)
+        wall = WallClock()
+        overruns, last_cmd, contacts_seen, k, t = 0, "none", 0, 0, 0.0
+        for i in model.ids:
+            self._event(0.0, "join", i, f"agent {i} joined")
+        first_wall = 0.0
+        while True:
+            t = k * frame_s
+            if not lockstep and not wall.sleep_until(t) and k > 0:
+                overruns += 1
+            if k == 0:
+                first_wall = wall.elapsed()
+            cmd = mission.command_at(self.timeline, t)
+            if cmd != last_cmd:
+                seq = [c for _, c in self.timeline].index(cmd)
+                self.pub["mission"].put(Mission(seq=seq, cmd=cmd, at_s=t).encode())
+                last_cmd = cmd
+            self._publish_frame(k, t, cmd, uvdar_every)
+            elapsed = wall.elapsed() - first_wall
+            alive = model.alive_ids()
+            self.pub["clock"].put(Clock(
+                k=k, t=t, mode=sc.run.clock, frame_s=frame_s, wall_s=elapsed,
+                rtf=(t / elapsed) if elapsed > 0 else 0.0, overruns=overruns,
+                expected=sc.swarm.n, alive=len(alive),
+                duration_s=sc.run.hover_s + sc.run.duration_s).encode())
+            if k >= last_k or self.stop.is_set():
+                break
+            if lockstep:
+                refs, dropped = self.barrier.wait(k, sc.run.barrier_timeout_s)
+            else:
+                refs, dropped = self.barrier.take(k)
+            for agent, why in dropped:
+                if agent not in self.lost:
+                    self.lost[agent] = why
+                    model.remove(agent)
+                    self._event(t, "lost", agent, f"agent {agent} lost ({why}); dropped from "
+                                "the barrier, the run goes on")
+            for agent in sorted(refs):
+                r = refs[agent]
+                if model.alive[agent]:
+                    model.set_reference(agent, r.x, r.y, r.z, r.yaw)
+            for _ in range(substeps):
+                model.step(dt)
+            if model.contacts > contacts_seen:
+                self._event(t + frame_s, "collision", -1,
+                            f"{model.contacts - contacts_seen} new body contact(s)")
+                contacts_seen = model.contacts
+            k += 1
+        wall_s = wall.elapsed() - first_wall
+        lost = sorted(self.lost)
+        self.pub["summary"].put(Summary(
+            t=t, wall_s=wall_s, frames=k + 1, lost=tuple(lost),
+            lost_why=tuple(self.lost[i] for i in lost), invalid=self.drops.total,
+            contacts=model.contacts).encode())
+        return 130 if self.stop.is_set() and k < last_k else 0
+
+    def _publish_frame(self, k: int, t: float, cmd: str, uvdar_every: int) -> None:
+        model = self.model
+        alive = model.alive_ids()
+        exchange = self.sc.sensing.mode == "exchange"
+        uvdar_due = uvdar_every > 0 and k % uvdar_every == 0
+        pos = model.positions()
+        vel = model.velocities()
+        detections: dict[int, list[dict]] = {}
+        if uvdar_due and alive:
+            ids = alive
+            xyz = np.column_stack([pos[ids], model.z[ids]])
+            detections = self.sensor.observe(t, ids, xyz, model.yaw[ids])
+        for i in alive:
+            o = model.odometry(i)
+            self.odom_pub[i].put(Odom(k=k, t=t, id=i, x=o.x, y=o.y, z=o.z, yaw=o.yaw, vx=o.vx,
+                                      vy=o.vy, mission=cmd, rx=exchange,
+                                      uvdar=uvdar_due).encode())
+            if uvdar_due:
+                self.uvdar_pub[i].put(Uvdar(k=k, t=t, id=i,
+                                            detections=tuple(detections.get(i, ()))).encode())
+        self.pub["truth"].put(Truth(
+            k=k, t=t, ids=tuple(alive), x=tuple(float(pos[i, 0]) for i in alive),
+            y=tuple(float(pos[i, 1]) for i in alive), z=tuple(float(model.z[i]) for i in alive),
+            yaw=tuple(float(model.yaw[i]) for i in alive),
+            vx=tuple(float(vel[i, 0]) for i in alive), vy=tuple(float(vel[i, 1]) for i in alive),
+            phase=mission.PHASE_OF[cmd], alive=tuple(alive)).encode())
+
+
+def main(scenario: Scenario, run_id: str, connect: str, wait_roles: tuple[str, ...],
+         stop: threading.Event) -> int:
+    server = WorldServer(scenario, WorldOptions(run_id, connect, wait_roles), stop)
+    return server.run()

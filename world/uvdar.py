@@ -1,0 +1,859 @@
+"""UVDAR sensor model: UV LED markers seen by fisheye cameras (REFERENCE.md section 4).
+
+Pure and vectorised (STYLE.md rule 1): numpy arrays, one injected
+``numpy.random.Generator``, time passed in as ``t``. No Zenoh, msgpack, clock or logging.
+The full model, its parameters and the choices made are in ``docs/uvdar.md``.
+
+Frames: world ENU (x east, y north, z up), headings counter-clockwise from +x (rad).
+Detections are in the *observer's body frame*: x forward, y left, z up (m).
+
+Per frame and observer the model does, for every neighbour within the useful range:
+
+1. the 8 markers (2 LEDs on each of the 4 arm tips) are placed from the target's pose;
+2. a LED is lit for the observer if the MRS simulator's intensity model
+   ``round(max(0, cos theta) * (1.3398 + 31.4704 / (d + 0.0154)**2)) > threshold`` passes;
+3. an arm tip (one image point) is seen if one of its LEDs is lit, the tip lies in some
+   camera's field of view, and the ray camera -> tip hits no other UAV body (sphere of
+   ``body_radius_m``) and no obstacle (vertical prism of a circle or polygon);
+4. the visible points of one blinking identity give one detection: bearing with the
+   averaged pixel noise, range from the apparent marker separation
+   (``sigma_d = d**2 * sigma_theta / baseline``), or, with a single point, a bearing-only
+   detection on the ray; a covariance is reported that matches the noise applied.
+
+Spatial queries (a uniform grid hash over UAVs, an azimuth-free segment prefilter for
+blockers, a pymunk bounding-box query for obstacles) keep the cost about linear in N at
+constant density; there is no Python loop over pairs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import pymunk
+from numpy.typing import ArrayLike, NDArray
+
+from emulator.config import CAMERA_PRESETS, UvdarConfig
+from emulator.errors import ConfigError, EmulatorError
+
+# --- constants of the model (docs/uvdar.md explains each) -------------------------------
+
+#: MRS simulator LED intensity model ``c0 + c1 / (d + c2)**2`` [code].
+INTENSITY_COEFS: tuple[float, float, float] = (1.3398, 31.4704, 0.0154)
+#: Arm directions of the quadrotor in its body frame (x fwd, y left), rad.
+ARM_ANGLES_RAD: NDArray[np.float64] = np.radians([45.0, 135.0, 225.0, 315.0])
+#: Each arm tip carries 2 LEDs whose horizontal axes point at arm angle -45 and +45 deg,
+#: as in the MRS ``quadrotor_twosided`` marker model (axes along body x and y).
+LED_SPLAY_RAD: float = math.radians(45.0)
+#: Side of each arm: 0 = left (y > 0, first frequency), 1 = right (second frequency).
+ARM_SIDE: NDArray[np.int64] = np.array([0, 0, 1, 1])
+#: The target's marker constellation must span at least this many pixels (cfg.baseline_m
+#: seen at cfg.rad_per_px), else its left and right points merge into one blob whose
+#: blinking mixes two frequencies and cannot be decoded: this sets the maximum range
+#: (baseline 0.35 m, 0.22 deg/px -> 20.3 m). The real pose calculator merges image points
+#: closer than 3 px [code]; 4.5 px = 3 px + about one sigma of the 1-px point noise of a
+#: separation.
+MIN_BASELINE_PX: float = 4.5
+#: The real system's default frequency set (uvdar_core's pose calculator) [code];
+#: 2 frequencies per target: target k blinks (f[2k], f[2k+1]).
+REAL_FREQUENCIES_HZ: tuple[float, ...] = (5.0, 6.0, 8.0, 10.0, 15.0, 30.0)
+#: Frequency span of generated tables when more than 3 UAVs need distinct identities.
+GENERATED_SPAN_HZ: tuple[float, float] = (5.0, 30.0)
+#: Frequency classifier of uvdar_core [code]: bands in period space between neighbouring
+#: known periods at this ratio, overall limits 3 .. 36 Hz.
+CLASSIFIER_MIN_HZ: float = 3.0
+CLASSIFIER_MAX_HZ: float = 36.0
+BOUNDARY_RATIO: float = 0.7
+#: Filter emulation: a coasting track's covariance grows as (COAST_SPEED_MPS * age)**2
+#: per axis (the neighbour may move at about this speed relative to its last estimate).
+COAST_SPEED_MPS: float = 1.0
+#: Filter emulation: a detection joins the nearest track of the same id within this gate.
+TRACK_GATE_M: float = 3.0
+
+#: Occlusion search: blockers nearer than this are tested against all of the observer's
+#: targets, farther ones only inside an azimuth window (a cost trade-off, not physics).
+BLOCKER_NEAR_M: float = 2.0
+
+FREQUENCIES_PER_TARGET = 2
+N_ARMS = 4
+
+
+class SensorInputError(EmulatorError):
+    """observe() got inputs it cannot use (unknown ids, wrong shapes, NaN)."""
+
+
+# --- small geometry helpers -------------------------------------------------------------
+
+def wrap(angle: ArrayLike) -> NDArray[np.float64]:
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(angle, dtype=float) + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def camera_table(cameras: Any) -> NDArray[np.float64]:
+    """Cameras as an array (C, 3): yaw, horizontal FOV, vertical FOV (rad).
+
+    ``cameras`` is a preset name of ``CAMERA_PRESETS`` or a list of
+    ``[yaw_deg, hfov_deg, vfov_deg]``."""
+    if isinstance(cameras, str):
+        if cameras not in CAMERA_PRESETS:
+            raise ConfigError(f"uvdar.cameras: {cameras!r} is not accepted; expected one of "
+                              + ", ".join(repr(c) for c in CAMERA_PRESETS)
+                              + " or a list of [yaw_deg, hfov_deg, vfov_deg]")
+        cameras = CAMERA_PRESETS[cameras]
+    try:
+        table = np.asarray(cameras, dtype=float).reshape(-1, 3)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"uvdar.cameras: expected [yaw_deg, hfov_deg, vfov_deg] triples, "
+                          f"got {cameras!r}") from e
+    if len(table) == 0 or not np.all(np.isfinite(table)) or np.any(table[:, 1] <= 0) \
+            or np.any(table[:, 1] > 360) or np.any(table[:, 2] <= 0) or np.any(table[:, 2] > 180):
+        raise ConfigError(f"uvdar.cameras: expected a non-empty list of [yaw_deg, hfov_deg in "
+                          f"(0, 360], vfov_deg in (0, 180]], got {cameras!r}")
+    return np.radians(table)
+
+
+def in_fov(az: NDArray[np.float64], el: NDArray[np.float64],
+           cameras: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """True where body-frame direction (azimuth ``az``, elevation ``el``, rad, any shape)
+    lies in the field of some camera of ``cameras`` (C, 3). Each camera's field is an
+    azimuth/elevation box around its optical axis (horizontal, at yaw)."""
+    az = np.asarray(az)[..., None]
+    el = np.asarray(el)[..., None]
+    ok = (np.abs(wrap(az - cameras[:, 0])) <= cameras[:, 1] / 2) & (np.abs(el) <= cameras[:, 2] / 2)
+    return np.asarray(ok.any(axis=-1))
+
+
+def pairs_within(xyz: NDArray[np.float64], radius: float
+                 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """All ordered pairs (i, j), i != j, with ``|xyz[j] - xyz[i]| <= radius``.
+
+    A uniform grid hash in x, y with cells of ``radius`` (each point looks at its 3 x 3
+    cells), so the cost is linear in N at constant density. Returns (i, j) sorted by i,
+    then j."""
+    n = len(xyz)
+    if n < 2 or radius <= 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty
+    cell = np.floor(xyz[:, :2] / radius).astype(np.int64)
+    cell -= cell.min(axis=0) - 1  # >= 1, so the -1 neighbour is still >= 0
+    width = int(cell[:, 1].max()) + 2
+    key = cell[:, 0] * width + cell[:, 1]
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    firsts, lasts, idx_i = [], [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            nk = key + dx * width + dy
+            firsts.append(np.searchsorted(sorted_key, nk, side="left"))
+            lasts.append(np.searchsorted(sorted_key, nk, side="right"))
+            idx_i.append(np.arange(n))
+    first = np.concatenate(firsts)
+    count = np.concatenate(lasts) - first
+    owner = np.concatenate(idx_i)
+    total = int(count.sum())
+    i = np.repeat(owner, count)
+    offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+    j = order[np.repeat(first, count) + offset]
+    d2 = np.einsum("ij,ij->i", xyz[j] - xyz[i], xyz[j] - xyz[i])
+    keep = (i != j) & (d2 <= radius * radius)
+    i, j = i[keep], j[keep]
+    sort = np.argsort(i * n + j, kind="stable")
+    return i[sort], j[sort]
+
+
+def _expand(starts: NDArray[np.int64], counts: NDArray[np.int64]
+            ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """For rows r with ranges [starts[r], starts[r] + counts[r]): (row of each element,
+    element index), concatenated in row order."""
+    total = int(counts.sum())
+    row = np.repeat(np.arange(len(counts)), counts)
+    offset = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    return row, np.repeat(starts, counts) + offset
+
+
+def _rotate_z(v: NDArray[np.float64], yaw: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotate vectors v (k, 3) about z by yaw (k,) (counter-clockwise)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.empty_like(v)
+    out[:, 0] = c * v[:, 0] - s * v[:, 1]
+    out[:, 1] = s * v[:, 0] + c * v[:, 1]
+    out[:, 2] = v[:, 2]
+    return out
+
+
+def _rotate_cov_z(cov: NDArray[np.float64], yaw: NDArray[np.float64]) -> NDArray[np.float64]:
+    """R(yaw) cov R(yaw)^T for covariances (k, 3, 3)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.zeros((len(yaw), 3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+    return np.einsum("kij,kjl,kml->kim", rot, cov, rot)
+
+
+def _spherical_basis(u: NDArray[np.float64]
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Unit radial, azimuth and elevation directions (each (k, 3)) of vectors u (k, 3)."""
+    az = np.arctan2(u[:, 1], u[:, 0])
+    el = np.arctan2(u[:, 2], np.hypot(u[:, 0], u[:, 1]))
+    ca, sa, ce, se = np.cos(az), np.sin(az), np.cos(el), np.sin(el)
+    e_r = np.stack([ce * ca, ce * sa, se], axis=1)
+    e_az = np.stack([-sa, ca, np.zeros_like(az)], axis=1)
+    e_el = np.stack([-se * ca, -se * sa, ce], axis=1)
+    return e_r, e_az, e_el
+
+
+# --- identities -------------------------------------------------------------------------
+
+def default_frequency_table(n: int) -> NDArray[np.float64]:
+    """The classifier's known frequencies for ``n`` UAVs (2 per UAV, Hz): the real
+    system's set (5, 6, 8, 10, 15, 30 Hz) when it suffices (n <= 3), else ``2 n``
+    frequencies evenly spaced in period over 5 .. 30 Hz (an emulator convenience: the
+    real system cannot separate that many, see docs/uvdar.md)."""
+    if n < 1:
+        raise ConfigError(f"uvdar: need at least one UAV for a frequency table, got {n}")
+    if FREQUENCIES_PER_TARGET * n <= len(REAL_FREQUENCIES_HZ):
+        return np.array(REAL_FREQUENCIES_HZ[: FREQUENCIES_PER_TARGET * n])
+    lo, hi = GENERATED_SPAN_HZ
+    return 1.0 / np.linspace(1.0 / lo, 1.0 / hi, FREQUENCIES_PER_TARGET * n)
+
+
+class FrequencyClassifier:
+    """uvdar_core's frequency classifier [code]: the known frequencies, sorted by period,
+    split period space into contiguous bands (boundary at ``BOUNDARY_RATIO`` between
+    neighbouring periods, outer limits 3 and 36 Hz). A blink frequency maps to the index
+    (in the given order) of the band it falls in, or -1 outside all bands. Two
+    frequencies in one band are indistinguishable: that is the aliasing of the real
+    system."""
+
+    def __init__(self, frequencies_hz: ArrayLike) -> None:
+        f = np.asarray(frequencies_hz, dtype=float).reshape(-1)
+        if len(f) == 0 or not np.all(np.isfinite(f)) or np.any(f <= 0):
+            raise ConfigError(f"uvdar: classifier frequencies must be positive, got {f.tolist()}")
+        if len(np.unique(f)) != len(f):
+            raise ConfigError(f"uvdar: classifier frequencies must be distinct, got {f.tolist()}")
+        self.frequencies_hz = f
+        order = np.argsort(-1.0 / f, kind="stable")  # longest period first
+        period = 1.0 / f[order]
+        bottoms = np.empty(len(f))
+        bottoms[:-1] = period[:-1] * (1.0 - BOUNDARY_RATIO) + period[1:] * BOUNDARY_RATIO
+        bottoms[-1] = 1.0 / CLASSIFIER_MAX_HZ
+        # edges, descending in period: band i of the sorted list is (edges[i+1], edges[i])
+        self._edges = np.concatenate([[1.0 / CLASSIFIER_MIN_HZ], bottoms])
+        self._order = order
+
+    def band(self, frequency_hz: ArrayLike) -> NDArray[np.int64]:
+        """Band index (position in the known list) of each frequency, -1 if none."""
+        q = -1.0 / np.asarray(frequency_hz, dtype=float)
+        neg_edges = -self._edges  # ascending
+        pos = np.searchsorted(neg_edges, q, side="right") - 1
+        ok = (pos >= 0) & (pos < len(self._order)) & (q > neg_edges[np.clip(pos, 0, None)])
+        return np.where(ok, self._order[np.clip(pos, 0, len(self._order) - 1)], -1)
+
+    def target(self, frequency_hz: ArrayLike) -> NDArray[np.int64]:
+        """Target index (band // 2, two frequencies per target) or -1."""
+        b = self.band(frequency_hz)
+        return np.where(b >= 0, b // FREQUENCIES_PER_TARGET, -1)
+
+
+# --- obstacles --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Obstacles:
+    """Static obstacles, flattened for vectorised tests (all 2D, infinite height)."""
+
+    centre: NDArray[np.float64]  # (M, 2) bounding-circle centre
+    bound_r: NDArray[np.float64]  # (M,) bounding-circle radius
+    circle_r: NDArray[np.float64]  # (M,) circle radius, 0 for polygons
+    edge_start: NDArray[np.int64]  # (M,) first edge of obstacle m in edges (polygons)
+    edge_count: NDArray[np.int64]  # (M,) number of edges (0 for circles)
+    edges: NDArray[np.float64]  # (E, 4) x1, y1, x2, y2
+    space: pymunk.Space  # static shapes, only for bounding-box queries
+
+
+def _build_obstacles(obstacles: Sequence[Mapping[str, Any]]) -> _Obstacles:
+    centre, bound_r, circle_r, e_start, e_count, edges = [], [], [], [], [], []
+    space = pymunk.Space()
+    for i, obs in enumerate(obstacles):
+        if not isinstance(obs, Mapping) or len(obs) != 1 or next(iter(obs)) not in ("circle",
+                                                                                  "polygon"):
+            raise ConfigError(f"world.obstacles[{i}]: expected {{circle=[x, y, r]}} or "
+                              f"{{polygon=[[x, y], ...]}}, got {obs!r}")
+        kind, val = next(iter(obs.items()))
+        try:
+            arr = np.asarray(val, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"world.obstacles[{i}].{kind}: not numbers: {val!r}") from e
+        if kind == "circle":
+            if arr.shape != (3,) or not np.all(np.isfinite(arr)) or arr[2] <= 0:
+                raise ConfigError(f"world.obstacles[{i}].circle: expected [x, y, r] with r > 0, "
+                                  f"got {val!r}")
+            centre.append(arr[:2])
+            bound_r.append(arr[2])
+            circle_r.append(arr[2])
+            e_start.append(len(edges))
+            e_count.append(0)
+            shape: pymunk.Shape = pymunk.Circle(space.static_body, float(arr[2]),
+                                                (float(arr[0]), float(arr[1])))
+        else:
+            if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.all(np.isfinite(arr)):
+                raise ConfigError(f"world.obstacles[{i}].polygon: expected at least 3 [x, y] "
+                                  f"points, got {val!r}")
+            c = arr.mean(axis=0)
+            centre.append(c)
+            bound_r.append(float(np.max(np.hypot(*(arr - c).T))))
+            circle_r.append(0.0)
+            e_start.append(len(edges))
+            e_count.append(len(arr))
+            nxt = np.roll(arr, -1, axis=0)
+            edges.extend(np.hstack([arr, nxt]).tolist())
+            # pymunk takes the convex hull; it only serves the bounding-box index here
+            shape = pymunk.Poly(space.static_body, [tuple(p) for p in arr.tolist()])
+        shape.obstacle_index = i  # type: ignore[attr-defined]
+        space.add(shape)
+    return _Obstacles(np.asarray(centre, dtype=float).reshape(-1, 2),
+                      np.asarray(bound_r, dtype=float), np.asarray(circle_r, dtype=float),
+                      np.asarray(e_start, dtype=np.int64), np.asarray(e_count, dtype=np.int64),
+                      np.asarray(edges, dtype=float).reshape(-1, 4), space)
+
+
+# --- results ----------------------------------------------------------------------------
+
+class UvdarDetections(NamedTuple):
+    """One frame of raw detections (before the optional filter), k rows.
+
+    observer: observer ids (k,); id: reported (classified) ids (k,), which alias;
+    source: the true id of the UAV that produced the detection (k,), for diagnostics
+    only, never for the agent; xyz: position in the observer's body frame (k, 3), m;
+    cov: covariance (k, 3, 3), m^2; n_points: visible image points used (k,);
+    ranged: False for a single-point, bearing-only detection (k,)."""
+
+    observer: NDArray[np.int64]
+    id: NDArray[np.int64]
+    source: NDArray[np.int64]
+    xyz: NDArray[np.float64]
+    cov: NDArray[np.float64]
+    n_points: NDArray[np.int64]
+    ranged: NDArray[np.bool_]
+
+
+def _empty_detections() -> UvdarDetections:
+    z = np.zeros(0, dtype=np.int64)
+    return UvdarDetections(z, z, z, np.zeros((0, 3)), np.zeros((0, 3, 3)), z,
+                           np.zeros(0, dtype=bool))
+
+
+# --- the sensor -------------------------------------------------------------------------
+
+class UvdarSensor:
+    """The UVDAR model for a whole swarm: every observer's detections of its neighbours.
+
+    cfg: the ``[uvdar]`` section; agent_ids: every UAV that may appear (their order is
+    the order of ``cfg.frequencies_hz`` and of the default frequency table); rng: the
+    sensor's own random stream; body_radius_m: radius of the sphere that stands for a
+    UAV body when it occludes; obstacles: ``[world] obstacles`` (circles, polygons),
+    which occlude as vertical prisms."""
+
+    def __init__(self, cfg: UvdarConfig, agent_ids: Sequence[int], rng: np.random.Generator,
+                 body_radius_m: float = 0.25, obstacles: Sequence[Mapping[str, Any]] = ()
+                 ) -> None:
+        self.cfg = cfg
+        self._rng = rng
+        ids = np.asarray(list(agent_ids), dtype=np.int64).reshape(-1)
+        if len(ids) == 0 or len(np.unique(ids)) != len(ids) or np.any(ids < 0):
+            raise ConfigError(f"uvdar: agent ids must be distinct and >= 0, got {ids.tolist()}")
+        if not (math.isfinite(body_radius_m) and body_radius_m >= 0):
+            raise ConfigError(f"vehicle.radius_m: expected a radius >= 0, got {body_radius_m!r}")
+        self.agent_ids = ids
+        self._index = {int(a): k for k, a in enumerate(ids)}
+        self.body_radius_m = float(body_radius_m)
+        self.cameras = camera_table(cfg.cameras)
+        self.sigma_theta_rad = cfg.pixel_noise_px * cfg.rad_per_px
+        self.max_range_m = cfg.baseline_m / (MIN_BASELINE_PX * cfg.rad_per_px)
+        lo = cfg.min_range_m
+        #: bearing-only detections sit at the middle of the useful range, +- its length
+        self.bearing_only_range_m = 0.5 * (lo + self.max_range_m)
+        self.bearing_only_sigma_m = max(self.max_range_m - lo, 1.0)
+
+        n = len(ids)
+        self.classifier = FrequencyClassifier(default_frequency_table(n))
+        if cfg.frequencies_hz:
+            if len(cfg.frequencies_hz) < n:
+                raise ConfigError(f"uvdar.frequencies_hz: {len(cfg.frequencies_hz)} pairs for "
+                                  f"{n} UAVs; give one [left_hz, right_hz] per UAV or none")
+            led_hz = np.asarray(cfg.frequencies_hz[:n], dtype=float).reshape(n, 2)
+        else:
+            led_hz = self.classifier.frequencies_hz.reshape(n, 2)
+        if not np.all(np.isfinite(led_hz)) or np.any(led_hz <= 0):
+            raise ConfigError(f"uvdar.frequencies_hz: expected positive [left_hz, right_hz] "
+                              f"pairs, got {led_hz.tolist()}")
+        self.led_frequencies_hz = led_hz
+        side_target = self.classifier.target(led_hz)  # (n, 2): left, right
+        same = side_target[:, 0] == side_target[:, 1]
+        # image points of one identity form one detection: both sides share group 0 when
+        # they classify to the same target, else the right side is group 1
+        self._arm_group = np.where(same[:, None], 0, ARM_SIDE[None, :])  # (n, 4)
+        self._arm_valid = side_target[:, ARM_SIDE] >= 0  # (n, 4): decodable frequency
+        group_target = np.stack([side_target[:, 0], np.where(same, -1, side_target[:, 1])], 1)
+        #: reported id of each identity group (n, 2), -1 = none
+        self.group_id = np.where(group_target >= 0, ids[np.clip(group_target, 0, None)], -1)
+        self._obstacles = _build_obstacles(obstacles)
+        self._tracks = _Tracks.empty()
+
+    # -- public helpers --
+
+    @property
+    def period_s(self) -> float:
+        """Detection period 1 / rate_hz (s); the caller calls observe() at this rate."""
+        return 1.0 / self.cfg.rate_hz
+
+    def identity(self, agent_id: int) -> tuple[int, int]:
+        """The ids the classifier gives agent ``agent_id``'s left and right markers
+        (-1: undecodable); equal unless its two frequencies alias to different UAVs."""
+        k = self._index[int(agent_id)]
+        left, right = self.group_id[k]
+        return int(left), int(right if right >= 0 else left)
+
+    def blind_pairs(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike,
+                    max_range_m: float) -> int:
+        """Number of ordered (observer, neighbour) pairs within ``max_range_m`` (3D)
+        whose neighbour centre is in no camera's field of view (the blind spot), ignoring
+        occlusion and intensity."""
+        _, pos, psi = self._check_inputs(ids, xyz, yaw)
+        o, t = pairs_within(pos, float(max_range_m))
+        if len(o) == 0:
+            return 0
+        u = _rotate_z(pos[t] - pos[o], -psi[o])
+        az = np.arctan2(u[:, 1], u[:, 0])
+        el = np.arctan2(u[:, 2], np.hypot(u[:, 0], u[:, 1]))
+        return int(np.count_nonzero(~in_fov(az, el, self.cameras)))
+
+    # -- the model --
+
+    def observe(self, t: float, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike
+                ) -> dict[int, list[dict[str, Any]]]:
+        """Detections for every observer at time ``t`` (s).
+
+        ids (n,) UAVs present; xyz (n, 3) true positions (m, world); yaw (n,) true
+        headings (rad). Returns ``{observer_id: [{"id", "x", "y", "z", "cov"}]}`` with
+        positions in the observer's body frame (m) and ``cov`` a row-major 3x3 (m^2) as a
+        tuple of 9 floats; every observer in ``ids`` has an entry (possibly empty).
+        With ``cfg.filter`` the tracker emulation applies (confirmation, coasting)."""
+        det = self.measure(ids, xyz, yaw)
+        if self.cfg.filter:
+            _, pos, psi = self._check_inputs(ids, xyz, yaw)
+            det = self._filter(float(t), ids, pos, psi, det)
+        out: dict[int, list[dict[str, Any]]] = {int(i): [] for i in ids}
+        covs = det.cov.reshape(-1, 9).tolist()
+        for o, i, (x, y, z), c in zip(det.observer.tolist(), det.id.tolist(), det.xyz.tolist(),
+                                      covs, strict=True):
+            out[o].append({"id": i, "x": x, "y": y, "z": z, "cov": tuple(c)})
+        return out
+
+    def measure(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike) -> UvdarDetections:
+        """Raw detections of one frame as arrays (no filter); see :class:`UvdarDetections`.
+        Draws from the sensor's generator, so it advances the random stream."""
+        cidx, pos, psi = self._check_inputs(ids, xyz, yaw)
+        ids_arr = self.agent_ids[cidx]
+        cfg = self.cfg
+        big_r = self.body_radius_m
+        led_r = cfg.led_radius_m
+        reach = self.max_range_m + big_r + led_r
+        po, pt = pairs_within(pos, reach)
+        if len(po) == 0:
+            return _empty_detections()
+        rel = pos[pt] - pos[po]  # (P, 3) world frame, observer -> neighbour
+        dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        tgt = np.flatnonzero((dist <= self.max_range_m) & (dist > 0))
+        if len(tgt) == 0:
+            return _empty_detections()
+        to, tt = po[tgt], pt[tgt]
+
+        # markers: arm tips (n, 4, 3) and LED axes (n, 4, 2 leds, 2 xy)
+        arm_yaw = psi[:, None] + ARM_ANGLES_RAD[None, :]
+        tips = pos[:, None, :] + led_r * np.stack(
+            [np.cos(arm_yaw), np.sin(arm_yaw), np.zeros_like(arm_yaw)], axis=2)
+        led_yaw = arm_yaw[:, :, None] + np.array([-LED_SPLAY_RAD, LED_SPLAY_RAD])
+        w = tips[tt] - pos[to][:, None, :]  # (T, 4, 3) camera -> tip
+        r = np.sqrt(np.einsum("tkj,tkj->tk", w, w))
+        # cos of the angle between a LED's axis and the ray LED -> camera (= -w)
+        ly = led_yaw[tt]
+        cos_t = -(np.cos(ly) * w[:, :, None, 0] + np.sin(ly) * w[:, :, None, 1]) / r[:, :, None]
+        c0, c1, c2 = INTENSITY_COEFS
+        intensity = np.round(np.maximum(cos_t, 0.0) * (c0 + c1 / (r[:, :, None] + c2) ** 2))
+        lit = (intensity > cfg.intensity_threshold).any(axis=2)  # (T, 4)
+
+        az = wrap(np.arctan2(w[..., 1], w[..., 0]) - psi[to][:, None])
+        el = np.arctan2(w[..., 2], np.hypot(w[..., 0], w[..., 1]))
+        seen = lit & in_fov(az, el, self.cameras) & self._arm_valid[cidx[tt]]
+        seen &= ~self._occluded_by_bodies(po, pt, rel, tgt, w, seen)
+        if len(self._obstacles.bound_r):
+            seen &= ~self._occluded_by_obstacles(pos, to, rel[tgt], w, seen)
+
+        # one detection per (target pair, identity group) with >= 1 visible point
+        group = self._arm_group[cidx[tt]]  # (T, 4)
+        m = np.stack([(seen & (group == 0)).sum(1), (seen & (group == 1)).sum(1)], 1)
+        gid = self.group_id[cidx[tt]]  # (T, 2)
+        has = (m >= 1) & (gid >= 0)
+        drow, dgrp = np.nonzero(has)  # row-major: by observer, target, group
+        if len(drow) == 0:
+            return _empty_detections()
+        npts = m[drow, dgrp]
+        return self._measurements(ids_arr[to[drow]], gid[drow, dgrp], ids_arr[tt[drow]],
+                                  _rotate_z(rel[tgt][drow], -psi[to[drow]]), npts)
+
+    # -- internals --
+
+    def _check_inputs(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike
+                      ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        try:
+            cidx = np.array([self._index[int(i)] for i in ids], dtype=np.int64)
+        except KeyError as e:
+            raise SensorInputError(f"uvdar: unknown agent id {e.args[0]}; known ids: "
+                                   f"{self.agent_ids.tolist()}") from e
+        pos = np.asarray(xyz, dtype=float)
+        psi = np.asarray(yaw, dtype=float).reshape(-1)
+        n = len(cidx)
+        if pos.shape != (n, 3) or psi.shape != (n,):
+            raise SensorInputError(f"uvdar: expected xyz ({n}, 3) and yaw ({n},) for {n} ids, "
+                                   f"got {pos.shape} and {psi.shape}")
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(psi))):
+            raise SensorInputError("uvdar: xyz and yaw must be finite")
+        if len(np.unique(cidx)) != n:
+            raise SensorInputError(f"uvdar: ids must be distinct, got {list(ids)}")
+        return cidx, pos, psi
+
+    def _occluded_by_bodies(self, po: NDArray[np.int64], pt: NDArray[np.int64],
+                            rel: NDArray[np.float64], tgt: NDArray[np.int64],
+                            w: NDArray[np.float64], seen: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """(T, 4): the ray camera -> tip passes through another UAV's body sphere.
+
+        Candidate blockers of a target pair are the observer's other neighbours (all
+        within ``reach``) whose 2D distance to the bundle of rays (the centre segment
+        widened by the LED radius, ``R + r_led``) is small. A blocker at distance
+        ``d_q >= BLOCKER_NEAR_M`` can only be that close if its azimuth is within
+        ``asin((R + r_led) / BLOCKER_NEAR_M)`` of the target's, so those are found by a
+        window search in each observer's azimuth-sorted neighbour list; the (rare)
+        nearer ones are paired with all of the observer's targets."""
+        big_r = self.body_radius_m
+        occ = np.zeros(seen.shape, dtype=bool)
+        rows = np.flatnonzero(seen.any(axis=1))  # target pairs with something to hide
+        if big_r <= 0 or len(rows) == 0:
+            return occ
+        spread = big_r + self.cfg.led_radius_m
+        n = int(po.max()) + 1
+        dist2d = np.hypot(rel[:, 0], rel[:, 1])
+        azim = np.arctan2(rel[:, 1], rel[:, 0]) + math.pi  # [0, 2 pi]
+        obs_t = po[tgt[rows]]
+        parts_row, parts_blk = [], []
+        # far blockers: azimuth window, 3 shifted copies so windows never wrap
+        far = np.flatnonzero(dist2d >= BLOCKER_NEAR_M)
+        if len(far):
+            half = math.asin(min(1.0, spread / BLOCKER_NEAR_M))
+            span = 6.0 * math.pi + 1.0
+            key = np.concatenate([po[far] * span + azim[far] + k * 2.0 * math.pi
+                                  for k in range(3)])
+            member = np.tile(far, 3)
+            order = np.argsort(key, kind="stable")
+            key, member = key[order], member[order]
+            centre = obs_t * span + azim[tgt[rows]] + 2.0 * math.pi
+            lo = np.searchsorted(key, centre - half, side="left")
+            hi = np.searchsorted(key, centre + half, side="right")
+            row_of, idx = _expand(lo, hi - lo)
+            parts_row.append(rows[row_of])
+            parts_blk.append(member[idx])
+        # near blockers: every target of the same observer
+        near_p = np.flatnonzero(dist2d < BLOCKER_NEAR_M)
+        if len(near_p):
+            count = np.bincount(po[near_p], minlength=n)
+            start = np.cumsum(count) - count
+            row_of, idx = _expand(start[obs_t], count[obs_t])
+            parts_row.append(rows[row_of])
+            parts_blk.append(near_p[idx])
+        trow = np.concatenate(parts_row) if parts_row else np.zeros(0, dtype=np.int64)
+        blk = np.concatenate(parts_blk) if parts_blk else np.zeros(0, dtype=np.int64)
+        a = rel[tgt[trow], :2]  # observer -> target centre
+        b = rel[blk, :2]  # observer -> candidate blocker
+        s = np.clip(np.einsum("ij,ij->i", a, b) / np.einsum("ij,ij->i", a, a), 0.0, 1.0)
+        off = b - s[:, None] * a
+        close = np.einsum("ij,ij->i", off, off) < spread * spread
+        close &= pt[blk] != pt[tgt[trow]]
+        trow, blk = trow[close], blk[close]
+        if len(trow) == 0:
+            return occ
+        # exact: sphere (centre c, radius R) vs segment 0 -> w for each arm tip, in 3D
+        c = rel[blk][:, None, :]  # (K, 1, 3)
+        ww = w[trow]  # (K, 4, 3)
+        s = np.clip(np.einsum("kaj,kaj->ka", np.broadcast_to(c, ww.shape), ww)
+                    / np.einsum("kaj,kaj->ka", ww, ww), 0.0, 1.0)
+        off3 = c - s[..., None] * ww
+        hit = np.einsum("kaj,kaj->ka", off3, off3) < big_r * big_r
+        k_idx, arm = np.nonzero(hit)
+        occ[trow[k_idx], arm] = True
+        return occ
+
+    def _occluded_by_obstacles(self, pos: NDArray[np.float64], to: NDArray[np.int64],
+                               rel_t: NDArray[np.float64], w: NDArray[np.float64],
+                               seen: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """(T, 4): the ray camera -> tip crosses an obstacle (2D, obstacles are prisms).
+
+        Candidates per observer come from pymunk's bounding-box index (one query per
+        observer); exact tests are vectorised."""
+        ob = self._obstacles
+        occ = np.zeros(seen.shape, dtype=bool)
+        rows = np.flatnonzero(seen.any(axis=1))
+        if len(rows) == 0:
+            return occ
+        reach = self.max_range_m + self.cfg.led_radius_m
+        observers = np.unique(to[rows])
+        cand_start = np.zeros(int(to.max()) + 1, dtype=np.int64)
+        cand_count = np.zeros(int(to.max()) + 1, dtype=np.int64)
+        flat: list[int] = []
+        no_filter = pymunk.ShapeFilter()
+        for o in observers.tolist():
+            x, y = float(pos[o, 0]), float(pos[o, 1])
+            shapes = ob.space.bb_query(pymunk.BB(x - reach, y - reach, x + reach, y + reach),
+                                       no_filter)
+            cand_start[o] = len(flat)
+            cand_count[o] = len(shapes)
+            flat.extend(sorted(s.obstacle_index for s in shapes))  # type: ignore[attr-defined]
+        if not flat:
+            return occ
+        flat_arr = np.asarray(flat, dtype=np.int64)
+        obs = to[rows]
+        row_of, ci = _expand(cand_start[obs], cand_count[obs])
+        trow, oi = rows[row_of], flat_arr[ci]
+        # prefilter: obstacle bounding circle vs the ray bundle around the centre segment
+        a = rel_t[trow, :2]
+        b = ob.centre[oi] - pos[to[trow], :2]
+        s = np.clip(np.einsum("ij,ij->i", a, b) / np.einsum("ij,ij->i", a, a), 0.0, 1.0)
+        off = b - s[:, None] * a
+        near = np.einsum("ij,ij->i", off, off) < (ob.bound_r[oi] + self.cfg.led_radius_m) ** 2
+        trow, oi = trow[near], oi[near]
+        if len(trow) == 0:
+            return occ
+        # circles: segment 0 -> w (2D) closer than r to the centre
+        is_c = ob.circle_r[oi] > 0
+        if np.any(is_c):
+            cr, co = trow[is_c], oi[is_c]
+            ww = w[cr][..., :2]  # (K, 4, 2)
+            c = (ob.centre[co] - pos[to[cr], :2])[:, None, :]
+            s = np.clip(np.einsum("kaj,kaj->ka", np.broadcast_to(c, ww.shape), ww)
+                        / np.einsum("kaj,kaj->ka", ww, ww), 0.0, 1.0)
+            off2 = c - s[..., None] * ww
+            hit = np.einsum("kaj,kaj->ka", off2, off2) < ob.circle_r[co][:, None] ** 2
+            k_idx, arm = np.nonzero(hit)
+            occ[cr[k_idx], arm] = True
+        # polygons: segment 0 -> w properly crosses one of the edges
+        if np.any(~is_c):
+            pr, po_ = trow[~is_c], oi[~is_c]
+            row_of, ei = _expand(ob.edge_start[po_], ob.edge_count[po_])
+            er = pr[row_of]
+            origin = pos[to[er], :2]
+            e1 = ob.edges[ei, 0:2] - origin
+            e2 = ob.edges[ei, 2:4] - origin
+            ww = w[er][..., :2]  # (K, 4, 2)
+
+            def cross(u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+                return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+            d1 = cross(ww, e1[:, None, :])
+            d2 = cross(ww, e2[:, None, :])
+            edge = (e2 - e1)[:, None, :]
+            d3 = cross(edge, -e1[:, None, :])
+            d4 = cross(edge, ww - e1[:, None, :])
+            hit = (d1 * d2 < 0) & (d3 * d4 < 0)
+            k_idx, arm = np.nonzero(hit)
+            occ[er[k_idx], arm] = True
+        return occ
+
+    def _measurements(self, observer: NDArray[np.int64], rid: NDArray[np.int64],
+                      source: NDArray[np.int64], u: NDArray[np.float64],
+                      npts: NDArray[np.int64]) -> UvdarDetections:
+        """Noisy estimates from true body-frame centres u (k, 3) seen as npts points.
+
+        Bearing: the pose fit knows the marker model, so it recovers the centre's
+        direction; what remains is the pixel noise of the points, averaged:
+        sigma_b = sigma_theta / sqrt(npts) per angular axis. Range (npts >= 2): first-order
+        error of the apparent separation, sigma_d = d**2 * sigma_theta / baseline. One point:
+        no range; the detection sits on the measured ray at ``bearing_only_range_m`` with
+        sigma ``bearing_only_sigma_m`` along the ray."""
+        cfg = self.cfg
+        sig = self.sigma_theta_rad
+        d = np.sqrt(np.einsum("ij,ij->i", u, u))
+        e_r, e_az, e_el = _spherical_basis(u)
+        noise = self._rng.standard_normal((len(d), 3))
+        sig_b = sig / np.sqrt(npts)
+        direction = e_r + sig_b[:, None] * (noise[:, 1:2] * e_az + noise[:, 2:3] * e_el)
+        direction /= np.linalg.norm(direction, axis=1)[:, None]
+        ranged = npts >= 2
+        d_meas = np.where(ranged, d + d * d * sig / cfg.baseline_m * noise[:, 0],
+                          self.bearing_only_range_m)
+        keep = (~ranged | (d_meas >= cfg.min_range_m)) & (d_meas > 0)
+        direction, d_meas, ranged, sig_b = direction[keep], d_meas[keep], ranged[keep], sig_b[keep]
+        # the covariance the estimator can compute: from its own estimate, not the truth
+        m_r, m_az, m_el = _spherical_basis(direction)
+        var_r = np.where(ranged, (d_meas * d_meas * sig / cfg.baseline_m) ** 2,
+                         self.bearing_only_sigma_m ** 2)
+        var_t = (d_meas * sig_b) ** 2
+        cov = (var_r[:, None, None] * np.einsum("ki,kj->kij", m_r, m_r)
+               + var_t[:, None, None] * (np.einsum("ki,kj->kij", m_az, m_az)
+                                         + np.einsum("ki,kj->kij", m_el, m_el)))
+        return UvdarDetections(observer[keep], rid[keep], source[keep],
+                               d_meas[:, None] * direction, cov, npts[keep], ranged)
+
+    def _filter(self, t: float, ids: Sequence[int], pos: NDArray[np.float64],
+                psi: NDArray[np.float64], det: UvdarDetections) -> UvdarDetections:
+        """Tracker emulation of the real pipeline (uvdar_kalman) [code]: a track is
+        published after ``confirm_updates`` measurements and coasts ``coast_s`` after its
+        last one. Tracks live in the world frame (the real filter uses the observer's
+        odometry; here its true pose), so a coasting neighbour stays where it was last
+        seen while the observer moves; its covariance grows by (COAST_SPEED_MPS * age)**2."""
+        cfg = self.cfg
+        row = {int(i): k for k, i in enumerate(ids)}
+        orow = np.array([row[o] for o in det.observer.tolist()], dtype=np.int64)
+        pos_w = pos[orow] + _rotate_z(det.xyz, psi[orow])
+        cov_w = _rotate_cov_z(det.cov, psi[orow])
+        tr = self._tracks.update(t, det.observer, det.id, det.source, pos_w, cov_w,
+                                 det.n_points, cfg.coast_s)
+        self._tracks = tr
+        present = np.isin(tr.observer, np.asarray(list(ids), dtype=np.int64))
+        show = present & (tr.updates >= cfg.confirm_updates) & (t - tr.last_t <= cfg.coast_s)
+        k = np.flatnonzero(show)
+        if len(k) == 0:
+            return _empty_detections()
+        okr = np.array([row[o] for o in tr.observer[k].tolist()], dtype=np.int64)
+        age = t - tr.last_t[k]
+        cov = tr.cov[k] + ((COAST_SPEED_MPS * age) ** 2)[:, None, None] * np.eye(3)
+        xyz = _rotate_z(tr.pos[k] - pos[okr], -psi[okr])
+        cov_b = _rotate_cov_z(cov, -psi[okr])
+        order = np.lexsort((tr.id[k], okr))
+        k, xyz, cov_b = k[order], xyz[order], cov_b[order]
+        return UvdarDetections(tr.observer[k], tr.id[k], tr.source[k], xyz, cov_b,
+                               tr.n_points[k], tr.n_points[k] >= 2)
+
+
+@dataclass(frozen=True)
+class _Tracks:
+    """Filter state: one row per track (world frame)."""
+
+    observer: NDArray[np.int64]
+    id: NDArray[np.int64]
+    source: NDArray[np.int64]
+    pos: NDArray[np.float64]  # (K, 3)
+    cov: NDArray[np.float64]  # (K, 3, 3)
+    updates: NDArray[np.int64]
+    last_t: NDArray[np.float64]
+    n_points: NDArray[np.int64]
+
+    @staticmethod
+    def empty() -> _Tracks:
+        z = np.zeros(0, dtype=np.int64)
+        return _Tracks(z, z, z, np.zeros((0, 3)), np.zeros((0, 3, 3)), z, np.zeros(0), z)
+
+    def update(self, t: float, observer: NDArray[np.int64], rid: NDArray[np.int64],
+               source: NDArray[np.int64], pos: NDArray[np.float64], cov: NDArray[np.float64],
+               n_points: NDArray[np.int64], coast_s: float) -> _Tracks:
+        """Associate this frame's detections to tracks and return the new state.
+
+        A detection joins the nearest live track of the same (observer, id) within
+        TRACK_GATE_M (each track takes at most one detection per frame); otherwise it
+        starts a new track. Tracks older than ``coast_s`` are dropped."""
+        alive = (t - self.last_t) <= coast_s
+        old = _Tracks(*(getattr(self, f)[alive] for f in _TRACK_FIELDS))
+        k_old, k_new = len(old.observer), len(observer)
+        match = np.full(k_new, -1, dtype=np.int64)
+        if k_old and k_new:
+            # candidate (detection, track) pairs with the same key, nearest first
+            key_old = old.observer * (1 << 31) + old.id
+            key_new = observer * (1 << 31) + rid
+            order = np.argsort(key_old, kind="stable")
+            lo = np.searchsorted(key_old[order], key_new, side="left")
+            hi = np.searchsorted(key_old[order], key_new, side="right")
+            drow, ti = _expand(lo, hi - lo)
+            ti = order[ti]
+            gap = np.linalg.norm(old.pos[ti] - pos[drow], axis=1)
+            ok = gap <= TRACK_GATE_M
+            drow, ti, gap = drow[ok], ti[ok], gap[ok]
+            # greedy by distance; ties broken by detection then track order (deterministic)
+            taken_track = np.zeros(k_old, dtype=bool)
+            for k in np.lexsort((ti, drow, gap)).tolist():
+                dr, tk = int(drow[k]), int(ti[k])
+                if match[dr] < 0 and not taken_track[tk]:
+                    match[dr] = tk
+                    taken_track[tk] = True
+        updates = old.updates.copy()
+        last_t = old.last_t.copy()
+        tpos, tcov, tsrc = old.pos.copy(), old.cov.copy(), old.source.copy()
+        tpts = old.n_points.copy()
+        m = match >= 0
+        mt = match[m]
+        updates[mt] += 1
+        last_t[mt] = t
+        tpos[mt] = pos[m]
+        tcov[mt] = cov[m]
+        tsrc[mt] = source[m]
+        tpts[mt] = n_points[m]
+        new = ~m
+        n_new = int(new.sum())
+        return _Tracks(np.concatenate([old.observer, observer[new]]),
+                       np.concatenate([old.id, rid[new]]),
+                       np.concatenate([tsrc, source[new]]),
+                       np.concatenate([tpos, pos[new]]), np.concatenate([tcov, cov[new]]),
+                       np.concatenate([updates, np.ones(n_new, dtype=np.int64)]),
+                       np.concatenate([last_t, np.full(n_new, t)]),
+                       np.concatenate([tpts, n_points[new]]))
+
+
+_TRACK_FIELDS = ("observer", "id", "source", "pos", "cov", "updates", "last_t", "n_points")
+
+
+# --- benchmark --------------------------------------------------------------------------
+
+def grid_swarm(n: int, spacing_m: float = 5.0, height_m: float = 2.5, seed: int = 0
+               ) -> tuple[list[int], NDArray[np.float64], NDArray[np.float64]]:
+    """n UAVs on a square grid (row-major) at ``spacing_m``, random headings (seeded):
+    (ids, xyz (n, 3), yaw (n,))."""
+    side = math.ceil(math.sqrt(n))
+    k = np.arange(n)
+    xyz = np.stack([(k % side) * spacing_m, (k // side) * spacing_m,
+                    np.full(n, height_m)], axis=1).astype(float)
+    yaw = np.random.default_rng(seed).uniform(-math.pi, math.pi, n)
+    return list(range(n)), xyz, yaw
+
+
+def bench_uvdar(n: int, frames: int = 20, cfg: UvdarConfig | None = None, seed: int = 0,
+                arrays_only: bool = False) -> float:
+    """Wall seconds per observe() frame (all observers) for n UAVs on a 5 m grid
+    (d_des of the thesis's UVDAR runs). ``arrays_only`` times measure() instead (no
+    dict building). A measurement tool, not part of the model: it reads a clock."""
+    import time
+
+    cfg = cfg or UvdarConfig()
+    ids, xyz, yaw = grid_swarm(n, seed=seed)
+    sensor = UvdarSensor(cfg, ids, np.random.default_rng(seed))
+    call = (lambda k: sensor.measure(ids, xyz, yaw)) if arrays_only else \
+        (lambda k: sensor.observe(k * sensor.period_s, ids, xyz, yaw))
+    call(0)  # warm-up
+    best = math.inf
+    for _ in range(3):  # best of 3 runs of ``frames`` frames: the machine is shared
+        t0 = time.perf_counter()
+        for k in range(frames):
+            call(k + 1)
+        best = min(best, (time.perf_counter() - t0) / frames)
+    return best
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="UVDAR model cost per frame")
+    parser.add_argument("--n", type=int, nargs="+", default=[10, 100, 1000])
+    parser.add_argument("--frames", type=int, default=20)
+    args = parser.parse_args()
+    for n_uav in args.n:
+        full = bench_uvdar(n_uav, args.frames)
+        raw = bench_uvdar(n_uav, args.frames, arrays_only=True)
+        print(f"N={n_uav:5d}: observe {full * 1e3:8.2f} ms/frame, "
+              f"measure (arrays) {raw * 1e3:8.2f} ms/frame")
