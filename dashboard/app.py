@@ -331,19 +331,25 @@ def run_live(feed: Feed, console: Console, *, refresh_hz: float = REFRESH_HZ,
 
 
 def run_status(feed: Feed, console: Console, *, every_s: float = 5.0,
-               max_wall_s: float | None = None) -> int:
-    """Non-terminal output: a status line every ``every_s`` until the run finishes."""
+               refresh_hz: float = REFRESH_HZ, max_wall_s: float | None = None) -> int:
+    """Non-terminal output: a :func:`status_line` every ``every_s`` (and a last one) until
+    the run finishes, SIGTERM, or ``max_wall_s``. Drains the feed at ``refresh_hz``
+    meanwhile so no truth frame falls off the buffer. Returns 0."""
     quit_event = threading.Event()
     start = time.monotonic()
+    next_line = start
     with _sigterm_quits(quit_event):
-        while not quit_event.is_set():
+        while True:
             snap = feed.poll()
-            console.print(status_line(snap), markup=False, highlight=False, soft_wrap=True)
-            if snap.finished or (max_wall_s is not None
-                                 and time.monotonic() - start >= max_wall_s):
-                break
-            quit_event.wait(every_s)
-    return 0
+            now = time.monotonic()
+            done = (snap.finished or quit_event.is_set()
+                    or (max_wall_s is not None and now - start >= max_wall_s))
+            if now >= next_line or done:
+                console.print(status_line(snap), markup=False, highlight=False, soft_wrap=True)
+                next_line = now + every_s
+            if done:
+                return 0
+            quit_event.wait(1.0 / refresh_hz)
 
 
 def main(endpoint: str = DEFAULT_ENDPOINT, run_id: str | None = None, *,
@@ -378,6 +384,7 @@ def main(endpoint: str = DEFAULT_ENDPOINT, run_id: str | None = None, *,
             if interactive:
                 return run_live(feed, console, refresh_hz=refresh_hz, show_links=show_links,
                                 max_wall_s=max_wall_s)
-            return run_status(feed, console, every_s=status_every_s, max_wall_s=max_wall_s)
+            return run_status(feed, console, every_s=status_every_s, refresh_hz=refresh_hz,
+                              max_wall_s=max_wall_s)
     except KeyboardInterrupt:
         return 130

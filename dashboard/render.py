@@ -274,8 +274,10 @@ class SwarmMap:
         elif s.links_source == "none":
             links = "no link data"
         else:
-            src = "UVDAR" if s.links_source == "uvdar" else f"≤ D_p {s.d_p_m:g} m"
-            links = f"{len(s.links)} links ({src})"
+            d_p = f" ≤ {s.d_p_m:g} m" if s.d_p_m is not None else ""
+            src = {"uvdar": "UVDAR", "radio": "radio" + d_p,
+                   "range": "D_p" + d_p}.get(s.links_source, s.links_source)
+            links = f"{len(s.links)} links: {src}"
         return f"map · {n} UAVs · {links}"
 
 
@@ -431,7 +433,11 @@ def network_panel_body(s: Snapshot, max_links: int = 5) -> RenderableType:
         lines.append(": " + ", ".join(f"{c} {k:,}" for c, k in n.lost_by_cause[:4]))
     lines.append("\n")
     lines.append(f"dup {n.duplicated:,}  corrupt {n.corrupted:,}  latency "
-                 f"{_fmt(None if n.latency_s is None else n.latency_s * 1e3, '.1f')} ms\n")
+                 f"{_fmt(None if n.latency_s is None else n.latency_s * 1e3, '.1f')}")
+    if n.latency_p95_s is not None:
+        lines.append(f" p95 {n.latency_p95_s * 1e3:.1f}")
+    lines.append(" ms")
+    lines.append("\n")
     if n.worst_links:
         lines.append(f"worst links (of {n.links}):\n", style="bold")
         for link in n.worst_links[:max_links]:

@@ -14,9 +14,11 @@ Sources of each field (docs/dashboard.md repeats this for users):
 - mission state, neighbours perceived, age of the newest neighbour input, invalid
   messages an agent dropped: each agent's latest ``ref``;
 - who perceives whom: each observer's latest ``uvdar`` detections (UVDAR mode); in
-  pose-exchange mode, when the builder is given ``d_p_m``, every pair of live UAVs
-  within D_p of each other in the ground truth (the agents do not publish whom they
-  heard, only how many -- the ``neighbours`` column);
+  pose-exchange mode the agents publish only how many neighbours they used (the
+  ``neighbours`` column), not which, so a link ``dst <- src`` is drawn when netem
+  delivered a pose on it between its last two stats messages, and only if the two are
+  within D_p of each other when the builder is given ``d_p_m`` (the flocking law ignores
+  farther ones); with ``d_p_m`` but no netem stats yet, every pair within D_p;
 - dead agents: a liveliness DELETE of ``alive/agent/<id>``, a world ``lost`` event,
   or an id that the truth lists but its ``alive`` field no longer does;
 - network totals and the worst links (lowest delivery ratio): netem's ``netem_stats``;
@@ -119,13 +121,13 @@ class LinkStats:
     dst: int
     sent: int
     delivered: int
+    """Copies handed to the receiver (duplicates included)."""
     lost: int
     latency_s: float | None
-
-    @property
-    def delivery_ratio(self) -> float:
-        """delivered / sent (1.0 when nothing was sent)."""
-        return self.delivered / self.sent if self.sent > 0 else 1.0
+    """Mean one-way latency of its deliveries."""
+    delivery_ratio: float
+    """netem's ``delivery_ratio`` (unique deliveries / sent) when it reports one, else
+    delivered / sent capped at 1; 1.0 when nothing was sent."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,14 +144,13 @@ class NetworkView:
     corrupted: int
     latency_s: float | None
     """Mean one-way latency of delivered messages, if netem reports it."""
+    latency_p95_s: float | None
+    delivery_ratio: float
+    """As :attr:`LinkStats.delivery_ratio`, over all links."""
     links: int
     """Links netem reports."""
     worst_links: tuple[LinkStats, ...]
     """Links with the lowest delivery ratio, worst first (only links that sent)."""
-
-    @property
-    def delivery_ratio(self) -> float:
-        return self.delivered / self.sent if self.sent > 0 else 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,9 +191,12 @@ class Snapshot:
     agents: tuple[AgentView, ...]
     """Sorted by id."""
     links: tuple[tuple[int, int], ...]
-    """Who perceives whom: (observer, observed) for UVDAR, (i, j) with i < j for range links."""
+    """Who perceives whom: (observer, observed) for ``uvdar`` and ``radio`` links, (i, j)
+    with i < j for ``range`` links."""
     links_source: str
-    """``uvdar``, ``range`` (pairs within ``d_p_m``) or ``none``."""
+    """``uvdar`` (fresh detections), ``radio`` (netem delivered src -> dst since its previous
+    stats, within D_p when ``d_p_m`` is known), ``range`` (pairs within ``d_p_m``, before
+    netem stats) or ``none``."""
     d_p_m: float | None
     obstacles: tuple[Obstacle, ...]
     psi_series: tuple[float, ...]
@@ -257,6 +261,7 @@ class SnapshotBuilder:
         self._clock: Clock | None = None
         self._truth: Truth | None = None
         self._netem: NetemStats | None = None
+        self._netem_prev: NetemStats | None = None
         self._summary: Summary | None = None
         self._agents: dict[int, _AgentState] = {}
         self._events: deque[EventView] = deque(maxlen=max_events)
@@ -330,7 +335,9 @@ class SnapshotBuilder:
                 a.faults.append(msg.text)
 
     def ingest_netem_stats(self, msg: NetemStats) -> None:
-        if self._netem is None or msg.t >= self._netem.t:
+        if self._netem is None or msg.t > self._netem.t:
+            self._netem_prev, self._netem = self._netem, msg
+        elif msg.t == self._netem.t:
             self._netem = msg
 
     def ingest_summary(self, msg: Summary) -> None:
@@ -395,17 +402,48 @@ class SnapshotBuilder:
                     pairs.extend((i, int(d["id"])) for d in a.uvdar.detections
                                  if d["id"] != i)
             return tuple(sorted(set(pairs))), "uvdar"
+        within = self._within_d_p(views)
+        heard = self._heard()
+        if heard is not None:
+            alive = {i for i, v in views.items() if v.alive}
+            pairs = {(obs, src) for obs, src in heard if obs in alive and src in alive}
+            if within is not None:
+                pairs = {p for p in pairs if (min(p), max(p)) in within}
+            return tuple(sorted(pairs)), "radio"
+        if within is not None:
+            return tuple(sorted(within)), "range"
+        return (), "none"
+
+    def _within_d_p(self, views: dict[int, AgentView]) -> set[tuple[int, int]] | None:
+        """Pairs (i < j) of live UAVs within D_p in the truth; None without ``d_p_m``."""
         if self._d_p_m is None:
-            return (), "none"
+            return None
         placed = [v for v in views.values() if v.alive and v.x_m is not None]
         if len(placed) < 2:
-            return (), "range"
+            return set()
         ids = [v.id for v in placed]
         xy = np.array([[v.x_m, v.y_m] for v in placed], dtype=float)
         diff = xy[:, None, :] - xy[None, :, :]
-        within = np.hypot(diff[..., 0], diff[..., 1]) <= self._d_p_m
-        iu, ju = np.nonzero(np.triu(within, 1))
-        return tuple((ids[i], ids[j]) for i, j in zip(iu, ju, strict=True)), "range"
+        close = np.hypot(diff[..., 0], diff[..., 1]) <= self._d_p_m
+        iu, ju = np.nonzero(np.triu(close, 1))
+        return {(ids[i], ids[j]) for i, j in zip(iu, ju, strict=True)}
+
+    def _heard(self) -> set[tuple[int, int]] | None:
+        """(receiver, sender) of every netem link that delivered between its last two
+        stats messages; None before two have arrived."""
+        cur, prev = self._netem, self._netem_prev
+        if cur is None or prev is None:
+            return None
+        out = set()
+        for name, counters in cur.links.items():
+            link = _parse_link(name)
+            before = prev.links.get(name)
+            if link is None or not isinstance(counters, Mapping):
+                continue
+            delivered_before = _int(before.get("delivered")) if isinstance(before, Mapping) else 0
+            if _int(counters.get("delivered")) > delivered_before:
+                out.add((link[1], link[0]))
+        return out
 
     def _network(self) -> NetworkView | None:
         s = self._netem
@@ -419,10 +457,14 @@ class SnapshotBuilder:
                 continue
             l_sent, l_deliv, l_lost, _, _, _, l_lat = _counters(counters)
             if l_sent > 0:
-                links.append(LinkStats(src_dst[0], src_dst[1], l_sent, l_deliv, l_lost, l_lat))
+                links.append(LinkStats(src_dst[0], src_dst[1], l_sent, l_deliv, l_lost, l_lat,
+                                       _ratio(counters, l_sent, l_deliv)))
         links.sort(key=lambda k: (k.delivery_ratio, -k.sent, k.src, k.dst))
+        p95 = s.totals.get("latency_p95_s")
         return NetworkView(t_s=s.t, sent=sent, delivered=delivered, lost=lost,
                            lost_by_cause=causes, duplicated=dup, corrupted=cor, latency_s=lat,
+                           latency_p95_s=float(p95) if _is_number(p95) else None,
+                           delivery_ratio=_ratio(s.totals, sent, delivered),
                            links=len(s.links), worst_links=tuple(links[:8]))
 
     # -- output ----------------------------------------------------------------------
@@ -490,8 +532,20 @@ def _parse_link(name: str) -> tuple[int, int] | None:
         return None
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _int(v: Any) -> int:
-    return int(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else 0
+    return int(v) if _is_number(v) else 0
+
+
+def _ratio(c: Mapping[str, Any], sent: int, delivered: int) -> float:
+    """netem's own ``delivery_ratio`` (unique copies / sent) if given, else delivered / sent."""
+    r = c.get("delivery_ratio")
+    if _is_number(r):
+        return float(r)
+    return min(delivered / sent, 1.0) if sent > 0 else 1.0
 
 
 def _latency(c: Mapping[str, Any]) -> float | None:

@@ -423,6 +423,8 @@ class Summary(Message):
     lost_why: tuple = _f("strs", "why each was dropped (liveliness or frozen)")
     invalid: int = _f("int", "invalid messages the world dropped", lo=0)
     contacts: int = _f("int", "body contacts the physics engine saw (100 Hz)", lo=0)
+    completed: bool = _f("bool", "the run reached its end (false: stopped early)")
+    timing: dict = _f("json", "world's wall-time budget per frame by phase (s)", default={})
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

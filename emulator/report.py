@@ -88,7 +88,7 @@ class ReportBuilder:
             "clock": sc.run.clock,
             "seed": sc.run.seed,
             "smoothing": sc.flocking.smoothing,
-            "completed": s is not None,
+            "completed": bool(s and s.completed),
             "sim_duration_s": sim,
             "wall_duration_s": wall,
             "rtf": (sim / wall) if wall > 0 else None,

@@ -30,7 +30,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from statistics import NormalDist
 from typing import Any, ClassVar, NamedTuple, Protocol
 
@@ -82,7 +82,7 @@ class Uniforms:
     """Uniform draws on [0, 1) from one private Generator (PCG64), buffered."""
 
     __slots__ = ("_rng", "_buf", "_i")
-    _BLOCK: ClassVar[int] = 64
+    _BLOCK: ClassVar[int] = 16  # small: one stream per link and part, 10^4 links at N = 100
 
     def __init__(self, seed: np.random.SeedSequence) -> None:
         self._rng = np.random.Generator(np.random.PCG64(seed))
@@ -157,7 +157,7 @@ JITTER_DISTRIBUTIONS: dict[str, Callable[[float], float]] = {
 }
 
 
-@lru_cache(maxsize=None)
+@cache
 def jitter_moments(dist: str) -> tuple[float, float]:
     """(mean, std) of the offset ``Q(U)``, U uniform, in units of ``jitter_s``.
 
@@ -279,6 +279,11 @@ LOSS_MODELS: dict[str, type[RandomLoss] | type[GilbertElliott] | type[DistanceLo
     "random": RandomLoss, "gemodel": GilbertElliott, "distance": DistanceLoss}
 
 
+def enabled_loss_models(cfg: NetworkConfig) -> tuple[str, ...]:
+    """Names of the loss models ``cfg`` turns on, in evaluation order."""
+    return tuple(name for name, cls in LOSS_MODELS.items() if cls.enabled(cfg))
+
+
 # --- one directed link ------------------------------------------------------------------
 
 
@@ -304,19 +309,22 @@ class Link:
             u = self._streams[part] = Uniforms(stream_seed(self._seed, self.src, self.dst, part))
         return u
 
-    def lost_to_models(self, cfg: NetworkConfig, distance_m: float | None) -> bool:
-        """Whether any enabled loss model drops this packet.
+    def lost_to_models(self, cfg: NetworkConfig, distance_m: float | None,
+                       names: Sequence[str] | None = None) -> bool:
+        """Whether any enabled loss model drops this packet (``names``: the enabled
+        models of ``cfg``, in :data:`LOSS_MODELS` order, when the caller knows them).
 
         Every enabled model draws for every packet (no short cut), so each keeps its
         own statistics when combined: P(lost) = 1 - prod(1 - P_model).
         """
+        if names is None:
+            names = enabled_loss_models(cfg)
         lost = False
-        for name, cls in LOSS_MODELS.items():
-            if cls.enabled(cfg):
-                model = self.loss_models.get(name)
-                if model is None:
-                    model = self.loss_models[name] = cls(self.stream(name))
-                lost = model.drop(cfg, distance_m) or lost
+        for name in names:
+            model = self.loss_models.get(name)
+            if model is None:
+                model = self.loss_models[name] = LOSS_MODELS[name](self.stream(name))
+            lost = model.drop(cfg, distance_m) or lost
         return lost
 
     def duplicates(self, cfg: NetworkConfig) -> bool:
@@ -397,7 +405,7 @@ class _Packet:
     payload: bytes
     tick_s: float = math.nan  # throttle tick it waits for
     release_s: float = math.nan
-    receivers: list[int] = field(default_factory=list)  # links it survived before the queue
+    receivers: list[Link] = field(default_factory=list)  # links it survived before the queue
 
 
 @dataclass
@@ -488,12 +496,14 @@ class Netem:
         self._blockers = blockers
         self._groups = self._group_map(check_partitions(cfg.partitions))
         self._agents: list[int] = []  # sorted
+        self._agent_set: set[int] = set()
+        self._loss_names = enabled_loss_models(cfg)
         self._sources: dict[int, _Source] = {}  # kept after an agent leaves (its stats)
         self._links: dict[tuple[int, int], Link] = {}
         self._released: list[_Packet] = []  # out of the throttle, not yet through a step
         self._backlogged: set[int] = set()  # sources with packets waiting to transmit
         self._medium_busy_until_s = -math.inf
-        self._heap: list[tuple[float, int, Delivery]] = []  # (due, order, copy)
+        self._heap: list[tuple[float, int, Delivery, Link]] = []  # (due, order, copy, link)
         self._order = 0
         self._now_s = -math.inf
         for agent_id in agent_ids:
@@ -535,6 +545,7 @@ class Netem:
                 link.reorder_counter = 0
         if "partitions" in changed:
             self._groups = self._group_map(new.partitions)
+        self._loss_names = enabled_loss_models(new)
         if "rate_hz" in changed:
             for source in self._sources.values():
                 p = source.pending
@@ -550,10 +561,10 @@ class Netem:
     def add_agent(self, agent_id: int) -> None:
         """Add an agent (sender and receiver); adding a present agent does nothing."""
         agent_id = _agent_id(agent_id, "add_agent")
-        if agent_id in self._agents:
+        if agent_id in self._agent_set:
             return
-        self._agents.append(agent_id)
-        self._agents.sort()
+        self._agent_set.add(agent_id)
+        self._agents = sorted(self._agent_set)
         self._sources.setdefault(agent_id, _Source())
 
     def remove_agent(self, agent_id: int) -> None:
@@ -565,9 +576,10 @@ class Netem:
         Its counters stay in :meth:`stats`.
         """
         agent_id = _agent_id(agent_id, "remove_agent")
-        if agent_id not in self._agents:
+        if agent_id not in self._agent_set:
             return
-        self._agents.remove(agent_id)
+        self._agent_set.discard(agent_id)
+        self._agents = sorted(self._agent_set)
         source = self._sources[agent_id]
         held = [p for p in self._released if p.src == agent_id]
         if source.pending is not None:
@@ -577,14 +589,14 @@ class Netem:
         source.stats.pending -= len(held)
         source.stats.pending_discarded += len(held)
         for p in source.queue:
-            for dst in p.receivers:
-                self._discard(self._links[(agent_id, dst)])
+            for link in p.receivers:
+                self._discard(link)
         source.queue.clear()
         self._backlogged.discard(agent_id)
         kept = []
         for entry in self._heap:
             if entry[2].dst == agent_id:
-                self._discard(self._links[(entry[2].src, agent_id)])
+                self._discard(entry[3])
             else:
                 kept.append(entry)
         heapq.heapify(kept)
@@ -600,7 +612,7 @@ class Netem:
         """
         t = _time(t, "send")
         src = _agent_id(src, "send")
-        if src not in self._agents:
+        if src not in self._agent_set:
             raise NetemError(f"send: agent {src} is not in the swarm (agents: {self._agents})")
         source = self._sources[src]
         packet = _Packet(src, source.next_seq, t, bytes(payload))
@@ -675,8 +687,8 @@ class Netem:
         self._released = releases[i:]  # stamped after t: a later step takes them
         out: list[Delivery] = []
         while self._heap and self._heap[0][0] <= horizon:
-            d = heapq.heappop(self._heap)[2]
-            stats = self._links[(d.src, d.dst)].stats
+            _, _, d, link = heapq.heappop(self._heap)
+            stats = link.stats
             stats.in_flight -= 1
             stats.delivered += 1
             stats.delivered_unique += not d.duplicate
@@ -743,45 +755,57 @@ class Netem:
                los_cache: dict[tuple[int, int], bool]) -> None:
         """Per-link stages before the radio, then the sender's transmit queue."""
         cfg = self._cfg
-        source = self._sources[p.src]
+        src = p.src
+        source = self._sources[src]
         source.stats.pending -= 1
         source.stats.released += 1
-        group = self._groups.get(p.src, -1)
-        p_src = pos.get(p.src)
+        groups = self._groups
+        group = groups.get(src, -1)
+        range_m = cfg.range_m
+        loss_names = self._loss_names
+        geometry = range_m > 0.0 or cfg.distance_loss_p > 0.0 or cfg.line_of_sight
+        p_src = pos.get(src) if geometry else None
+        links = self._links
         receivers = []
         for dst in self._agents:
-            if dst == p.src:
+            if dst == src:
                 continue
-            link = self._link(p.src, dst)
-            link.stats.sent += 1
-            p_dst = pos.get(dst)
-            distance_m = None if p_src is None or p_dst is None else math.dist(p_src, p_dst)
-            if self._groups.get(dst, -1) != group:
-                link.stats.lost_partition += 1
-            elif cfg.range_m > 0.0 and distance_m is not None and distance_m > cfg.range_m:
-                link.stats.lost_range += 1
-            elif self._blocked(p.src, dst, p_src, p_dst, los_cache):
-                link.stats.lost_los += 1
-            elif link.lost_to_models(cfg, distance_m):
-                link.stats.lost_loss += 1
-            else:
-                receivers.append(dst)
+            link = links.get((src, dst)) or self._link(src, dst)
+            stats = link.stats
+            stats.sent += 1
+            if groups and groups.get(dst, -1) != group:
+                stats.lost_partition += 1
+                continue
+            distance_m = None
+            if p_src is not None:
+                p_dst = pos.get(dst)
+                if p_dst is not None:
+                    distance_m = math.dist(p_src, p_dst)
+                    if range_m > 0.0 and distance_m > range_m:
+                        stats.lost_range += 1
+                        continue
+                    if self._blocked(src, dst, p_src, p_dst, los_cache):
+                        stats.lost_los += 1
+                        continue
+            if loss_names and link.lost_to_models(cfg, distance_m, loss_names):
+                stats.lost_loss += 1
+                continue
+            receivers.append(link)
         waiting = len(source.queue) + (source.busy_until_s > p.release_s + TIME_EPS_S)
         if waiting >= cfg.queue_limit:
             source.stats.queue_dropped += 1
-            for dst in receivers:
-                self._links[(p.src, dst)].stats.lost_queue += 1
+            for link in receivers:
+                link.stats.lost_queue += 1
             return
         p.receivers = receivers
-        for dst in receivers:
-            self._links[(p.src, dst)].stats.in_flight += 1
+        for link in receivers:
+            link.stats.in_flight += 1
         source.queue.append(p)
-        self._backlogged.add(p.src)
+        self._backlogged.add(src)
 
-    def _blocked(self, src: int, dst: int, p_src: Point | None, p_dst: Point | None,
+    def _blocked(self, src: int, dst: int, p_src: Point, p_dst: Point,
                  cache: dict[tuple[int, int], bool]) -> bool:
-        if not self._cfg.line_of_sight or self._blockers is None or p_src is None \
-                or p_dst is None:
+        if not self._cfg.line_of_sight or self._blockers is None:
             return False
         blocked = cache.get((src, dst))
         if blocked is None:  # positions are fixed within a step
@@ -813,18 +837,21 @@ class Netem:
         source.busy_until_s = done_s
         if cfg.medium_bandwidth_Bps > 0.0:
             self._medium_busy_until_s = done_s
-        for dst in p.receivers:
-            link = self._links[(src, dst)]
+        agents = self._agent_set
+        heap = self._heap
+        duplicate = cfg.duplicate > 0.0
+        for link in p.receivers:
             stats = link.stats
-            if dst not in self._agents:
+            dst = link.dst
+            if dst not in agents:
                 self._discard(link)
                 continue
-            copies = [False]
-            if link.duplicates(cfg):
-                copies.append(True)
+            copies = 1
+            if duplicate and link.duplicates(cfg):
+                copies = 2
                 stats.duplicated += 1
                 stats.in_flight += 1
-            for is_duplicate in copies:
+            for copy in range(copies):
                 payload = p.payload
                 flipped = link.corrupt(cfg, payload)
                 if flipped is not None:
@@ -833,6 +860,6 @@ class Netem:
                 due_s, reordered = link.schedule(cfg, done_s)
                 stats.reordered += reordered
                 d = Delivery(src, dst, p.seq, payload, p.sent_s, p.release_s, due_s,
-                             is_duplicate, flipped is not None, reordered)
-                heapq.heappush(self._heap, (due_s, self._order, d))
+                             copy == 1, flipped is not None, reordered)
+                heapq.heappush(heap, (due_s, self._order, d, link))
                 self._order += 1

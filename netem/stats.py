@@ -20,6 +20,9 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
 
 #: Loss causes in the order they are checked; a packet counts under the first that drops it.
 LOSS_CAUSES = ("partition", "range", "los", "loss", "queue")
@@ -43,7 +46,8 @@ class LatencyHistogram:
 
     Percentiles are nearest-rank on the bins, reported at the bin's geometric
     centre and clamped to the exact [min, max], so a constant latency is exact
-    and any other is within 0.5 % of the true sample percentile.
+    and any other is within 0.5 % of the true sample percentile. Samples are
+    buffered and binned in batches (numpy), which keeps :meth:`add` cheap.
     """
 
     counts: dict[int, int] = field(default_factory=dict)
@@ -51,19 +55,37 @@ class LatencyHistogram:
     total_s: float = 0.0
     min_s: float = math.inf
     max_s: float = -math.inf
+    _buffer: list[float] = field(default_factory=list, repr=False)
+
+    _FOLD_AT: ClassVar[int] = 4096
 
     def add(self, latency_s: float) -> None:
         """Record one latency (s, >= 0)."""
-        k = 0 if latency_s < _BIN_FLOOR_S else 1 + int(math.log(latency_s / _BIN_FLOOR_S)
-                                                         / _LOG_RATIO)
-        self.counts[k] = self.counts.get(k, 0) + 1
-        self.n += 1
-        self.total_s += latency_s
-        self.min_s = min(self.min_s, latency_s)
-        self.max_s = max(self.max_s, latency_s)
+        self._buffer.append(latency_s)
+        if len(self._buffer) >= self._FOLD_AT:
+            self._fold()
+
+    def _fold(self) -> None:
+        if not self._buffer:
+            return
+        lat = np.asarray(self._buffer, dtype=float)
+        self._buffer = []
+        with np.errstate(divide="ignore"):
+            k = np.where(lat < _BIN_FLOOR_S, 0,
+                         1 + np.floor(np.log(np.maximum(lat, _BIN_FLOOR_S) / _BIN_FLOOR_S)
+                                      / _LOG_RATIO)).astype(np.int64)
+        keys, counts = np.unique(k, return_counts=True)
+        for key, c in zip(keys.tolist(), counts.tolist(), strict=True):
+            self.counts[key] = self.counts.get(key, 0) + c
+        self.n += lat.size
+        self.total_s += float(lat.sum())
+        self.min_s = min(self.min_s, float(lat.min()))
+        self.max_s = max(self.max_s, float(lat.max()))
 
     def merge(self, other: LatencyHistogram) -> None:
         """Add every sample of ``other`` to this histogram."""
+        self._fold()
+        other._fold()
         for k, c in other.counts.items():
             self.counts[k] = self.counts.get(k, 0) + c
         self.n += other.n
@@ -73,6 +95,7 @@ class LatencyHistogram:
 
     def percentile(self, q: float) -> float | None:
         """Nearest-rank ``q``-quantile (0 < q <= 1) in seconds; None when empty."""
+        self._fold()
         if self.n == 0:
             return None
         rank = max(1, math.ceil(q * self.n))
@@ -86,6 +109,7 @@ class LatencyHistogram:
 
     def summary(self) -> dict[str, float | None]:
         """``latency_{p50,p95,max,mean}_s``; None when nothing was delivered."""
+        self._fold()
         empty = self.n == 0
         return {"latency_p50_s": self.percentile(0.50), "latency_p95_s": self.percentile(0.95),
                 "latency_max_s": None if empty else self.max_s,

@@ -182,7 +182,7 @@ def test_links_drawn_only_when_shown() -> None:
     s = flock(4, d_p_m=10.8).snapshot()  # 2 x 2 grid, 6 m apart: all 6 pairs within D_p
     assert s.links_source == "range" and len(s.links) == 6
     with_links, without = screen(s, True), screen(s, False)
-    assert "6 links (≤ D_p 10.8 m)" in with_links and "links off" in without
+    assert "6 links: D_p ≤ 10.8 m" in with_links and "links off" in without
     assert with_links.count("·") > without.count("·") + 20
 
 
@@ -537,3 +537,81 @@ def test_no_router_is_a_clear_error() -> None:
     console = Console(file=io.StringIO(), width=200)
     assert main(f"tcp/127.0.0.1:{free_port()}", "r1", console=console) == 1
     assert "cannot reach a Zenoh router" in console.file.getvalue()  # type: ignore[attr-defined]
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+def test_dashboard_attached_to_a_real_run(tmp_path: Path) -> None:
+    """The issue's end-to-end check: a real 4-UAV realtime `swarmemu run`, the dashboard
+    attached in a tmux pseudo-terminal: four agent rows, a psi value, sim time advancing
+    between two captures; `q` exits with status 0 and the swarm keeps running."""
+    import signal
+
+    import zenoh
+
+    from emulator.bus import open_client, router_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_id = f"dash{uuid.uuid4().hex[:8]}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TERM": "xterm-256color"}
+    sock = f"swarmemu-test-{uuid.uuid4().hex[:8]}"
+    status = tmp_path / "status"
+    with zenoh.open(router_config(endpoint)):
+        run = subprocess.Popen(
+            [sys.executable, "-m", "emulator", "run", str(ROOT / "scenarios/thesis_exchange.toml"),
+             "--set", "swarm.n=4", "--clock", "realtime", "--set", "run.hover_s=2",
+             "--duration", "120", "--no-dashboard", "--connect", endpoint, "--run-id", run_id,
+             "--out", str(tmp_path / "out")],
+            cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            start_new_session=True)
+        try:
+            cmd = (f"cd {ROOT} && {sys.executable} -m dashboard --connect {endpoint} "
+                   f"--run {run_id}; echo $? > {status}")
+            subprocess.run(["tmux", "-L", sock, "new-session", "-d", "-s", "dash", "-x", "120",
+                            "-y", "40", cmd], env=env, check=True, timeout=10)
+            first = wait_screen(sock, r"psi \d\.\d\d", timeout_s=60)
+            rows = agent_rows(wait_screen(sock, r"││3 +"))
+            assert sorted(rows) == [0, 1, 2, 3]
+            t1 = float(re.search(r" t ([\d.]+) / [\d.]+ s", first).group(1))  # type: ignore[union-attr]
+            time.sleep(2.0)
+            second = wait_screen(sock, r"psi \d\.\d\d")
+            t2 = float(re.search(r" t ([\d.]+) / [\d.]+ s", second).group(1))  # type: ignore[union-attr]
+            assert t2 > t1 + 1.0
+            assert "agents 4/4 alive" in second
+            tmux(sock, "send-keys", "-t", "dash", "q")
+            deadline = time.monotonic() + 15
+            while not status.exists() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert status.read_text().strip() == "0"
+            # the swarm keeps running: its clock still advances after the dashboard left
+            with open_client(endpoint) as session, Feed(session, run_id) as feed:
+                s1 = poll_until(feed, lambda s: s.t_s > 0)
+                s2 = poll_until(feed, lambda s: s.t_s > s1.t_s + 1.0)
+                assert s2.t_s > s1.t_s + 1.0 and s2.alive == 4
+            assert run.poll() is None
+        finally:
+            tmux(sock, "kill-server")
+            if run.poll() is None:
+                os.killpg(run.pid, signal.SIGINT)  # the launcher stops its swarm on Ctrl-C
+                try:
+                    run.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    os.killpg(run.pid, signal.SIGKILL)
+                    run.wait(timeout=10)
+
+
+def test_radio_links_from_netem_deliveries() -> None:
+    b = SnapshotBuilder("r1", d_p_m=10.8)
+    b.ingest(truth(1.0, [(0.0, 0.0), (5.0, 0.0), (20.0, 0.0)], [0.0] * 3))
+
+    def stats(t: float, delivered: dict[str, int]) -> NetemStats:
+        return NetemStats(t=t, totals={}, links={k: {"sent": 10, "delivered": v}
+                                                 for k, v in delivered.items()})
+
+    b.ingest(stats(1.0, {"0->1": 2, "1->0": 2, "0->2": 2, "2->1": 2}))
+    assert b.snapshot().links_source == "range"  # one stats message: nothing to compare yet
+    b.ingest(stats(2.0, {"0->1": 4, "1->0": 2, "0->2": 4, "2->1": 2}))
+    s = b.snapshot()
+    # 1 heard 0 (delivered 2 -> 4); 0 did not hear 1; 2 heard 0, but 20 m > D_p
+    assert s.links_source == "radio" and s.links == ((1, 0),)
+    assert "1 links: radio ≤ 10.8 m" in screen(s)

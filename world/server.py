@@ -59,6 +59,13 @@ class WorldServer:
         self._lock = threading.Lock()
         self.lost: dict[int, str] = {}
         self.timeline = mission.plan(scenario.run)
+        self._acc = {"publish_s": 0.0, "wait_agents_s": 0.0, "physics_s": 0.0}
+
+    def _timing(self, frames: int) -> dict[str, float]:
+        """Mean wall seconds per frame spent publishing inputs (incl. sensing), waiting
+        for the agents' answers (their compute + the Zenoh round trips), and in physics."""
+        n = max(1, frames)
+        return {k.replace("_s", "_per_frame_s"): v / n for k, v in self._acc.items()}
 
     # --- Zenoh callbacks: decode, hand over, never block ------------------------------------
     def _on_ref(self, sample: zenoh.Sample) -> None:
@@ -173,7 +180,9 @@ class WorldServer:
                 seq = [c for _, c in self.timeline].index(cmd)
                 self.pub["mission"].put(Mission(seq=seq, cmd=cmd, at_s=t).encode())
                 last_cmd = cmd
+            t0 = wall.elapsed()
             self._publish_frame(k, t, cmd, uvdar_every)
+            self._acc["publish_s"] += wall.elapsed() - t0
             elapsed = wall.elapsed() - first_wall
             alive = model.alive_ids()
             self.pub["clock"].put(Clock(
@@ -183,10 +192,13 @@ class WorldServer:
                 duration_s=sc.run.hover_s + sc.run.duration_s).encode())
             if k >= last_k or self.stop.is_set():
                 break
+            t0 = wall.elapsed()
             if lockstep:
                 refs, dropped = self.barrier.wait(k, sc.run.barrier_timeout_s)
             else:
                 refs, dropped = self.barrier.take(k)
+            t1 = wall.elapsed()
+            self._acc["wait_agents_s"] += t1 - t0
             for agent, why in dropped:
                 if agent not in self.lost:
                     self.lost[agent] = why
@@ -199,6 +211,7 @@ class WorldServer:
                     model.set_reference(agent, r.x, r.y, r.z, r.yaw)
             for _ in range(substeps):
                 model.step(dt)
+            self._acc["physics_s"] += wall.elapsed() - t1
             if model.contacts > contacts_seen:
                 self._event(t + frame_s, "collision", -1,
                             f"{model.contacts - contacts_seen} new body contact(s)")
@@ -209,7 +222,7 @@ class WorldServer:
         self.pub["summary"].put(Summary(
             t=t, wall_s=wall_s, frames=k + 1, lost=tuple(lost),
             lost_why=tuple(self.lost[i] for i in lost), invalid=self.drops.total,
-            contacts=model.contacts).encode())
+            contacts=model.contacts, completed=k >= last_k, timing=self._timing(k)).encode())
         return 130 if self.stop.is_set() and k < last_k else 0
 
     def _publish_frame(self, k: int, t: float, cmd: str, uvdar_every: int) -> None:

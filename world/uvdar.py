@@ -77,6 +77,9 @@ TRACK_GATE_M: float = 3.0
 #: targets, farther ones only inside an azimuth window (a cost trade-off, not physics).
 BLOCKER_NEAR_M: float = 2.0
 
+#: Neighbour-list skin: the pair list is reused until some UAV has moved half of it.
+VERLET_SKIN_M: float = 2.0
+
 FREQUENCIES_PER_TARGET = 2
 N_ARMS = 4
 
@@ -119,11 +122,27 @@ def in_fov(az: NDArray[np.float64], el: NDArray[np.float64],
            cameras: NDArray[np.float64]) -> NDArray[np.bool_]:
     """True where body-frame direction (azimuth ``az``, elevation ``el``, rad, any shape)
     lies in the field of some camera of ``cameras`` (C, 3). Each camera's field is an
-    azimuth/elevation box around its optical axis (horizontal, at yaw)."""
-    az = np.asarray(az)[..., None]
-    el = np.asarray(el)[..., None]
-    ok = (np.abs(wrap(az - cameras[:, 0])) <= cameras[:, 1] / 2) & (np.abs(el) <= cameras[:, 2] / 2)
-    return np.asarray(ok.any(axis=-1))
+    azimuth/elevation box around its optical axis (horizontal, at yaw): ``|az - yaw| <=
+    hfov / 2`` and ``|el| <= vfov / 2``."""
+    az = np.asarray(az, dtype=float)
+    el = np.asarray(el, dtype=float)
+    ce = np.cos(el)
+    return in_fov_xyz(ce * np.cos(az), ce * np.sin(az), np.sin(el), cameras)
+
+
+def in_fov_xyz(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64],
+               cameras: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """:func:`in_fov` for body-frame direction vectors (x, y, z), any shape, not
+    necessarily unit: the same test without trigonometry (``cos(az - yaw) >= cos(hfov/2)``
+    and ``|z| <= tan(vfov / 2) * hypot(x, y)``)."""
+    h = np.hypot(x, y)
+    ok = np.zeros(np.shape(h), dtype=bool)
+    for yaw_c, hfov, vfov in cameras.tolist():
+        in_az = (x * math.cos(yaw_c) + y * math.sin(yaw_c)) >= math.cos(hfov / 2) * h
+        if vfov < math.pi:
+            in_az &= np.abs(z) <= math.tan(vfov / 2) * h
+        ok |= in_az
+    return ok
 
 
 def pairs_within(xyz: NDArray[np.float64], radius: float
@@ -400,6 +419,8 @@ class UvdarSensor:
         self.group_id = np.where(group_target >= 0, ids[np.clip(group_target, 0, None)], -1)
         self._obstacles = _build_obstacles(obstacles)
         self._tracks = _Tracks.empty()
+        self._verlet: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64],
+                            NDArray[np.int64]] | None = None
 
     # -- public helpers --
 
@@ -425,9 +446,7 @@ class UvdarSensor:
         if len(o) == 0:
             return 0
         u = _rotate_z(pos[t] - pos[o], -psi[o])
-        az = np.arctan2(u[:, 1], u[:, 0])
-        el = np.arctan2(u[:, 2], np.hypot(u[:, 0], u[:, 1]))
-        return int(np.count_nonzero(~in_fov(az, el, self.cameras)))
+        return int(np.count_nonzero(~in_fov_xyz(u[:, 0], u[:, 1], u[:, 2], self.cameras)))
 
     # -- the model --
 
@@ -460,33 +479,37 @@ class UvdarSensor:
         big_r = self.body_radius_m
         led_r = cfg.led_radius_m
         reach = self.max_range_m + big_r + led_r
-        po, pt = pairs_within(pos, reach)
-        if len(po) == 0:
-            return _empty_detections()
+        po, pt = self._neighbour_list(cidx, pos, reach)
         rel = pos[pt] - pos[po]  # (P, 3) world frame, observer -> neighbour
         dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        near = dist <= reach
+        po, pt, rel, dist = po[near], pt[near], rel[near], dist[near]
+        if len(po) == 0:
+            return _empty_detections()
         tgt = np.flatnonzero((dist <= self.max_range_m) & (dist > 0))
         if len(tgt) == 0:
             return _empty_detections()
         to, tt = po[tgt], pt[tgt]
 
-        # markers: arm tips (n, 4, 3) and LED axes (n, 4, 2 leds, 2 xy)
+        # markers: arm tips (n, 4, 3) and the unit axes of their LEDs (n, 4, 2 leds, 2 xy)
         arm_yaw = psi[:, None] + ARM_ANGLES_RAD[None, :]
         tips = pos[:, None, :] + led_r * np.stack(
             [np.cos(arm_yaw), np.sin(arm_yaw), np.zeros_like(arm_yaw)], axis=2)
         led_yaw = arm_yaw[:, :, None] + np.array([-LED_SPLAY_RAD, LED_SPLAY_RAD])
-        w = tips[tt] - pos[to][:, None, :]  # (T, 4, 3) camera -> tip
+        led_axis = np.stack([np.cos(led_yaw), np.sin(led_yaw)], axis=3)
+        w = tips[tt] - pos[to][:, None, :]  # (T, 4, 3) camera -> tip, world frame
         r = np.sqrt(np.einsum("tkj,tkj->tk", w, w))
         # cos of the angle between a LED's axis and the ray LED -> camera (= -w)
-        ly = led_yaw[tt]
-        cos_t = -(np.cos(ly) * w[:, :, None, 0] + np.sin(ly) * w[:, :, None, 1]) / r[:, :, None]
+        cos_t = -np.einsum("tkli,tki->tkl", led_axis[tt], w[..., :2]) / r[:, :, None]
         c0, c1, c2 = INTENSITY_COEFS
-        intensity = np.round(np.maximum(cos_t, 0.0) * (c0 + c1 / (r[:, :, None] + c2) ** 2))
+        gain = c0 + c1 / (r + c2) ** 2
+        intensity = np.round(np.maximum(cos_t, 0.0) * gain[:, :, None])
         lit = (intensity > cfg.intensity_threshold).any(axis=2)  # (T, 4)
-
-        az = wrap(np.arctan2(w[..., 1], w[..., 0]) - psi[to][:, None])
-        el = np.arctan2(w[..., 2], np.hypot(w[..., 0], w[..., 1]))
-        seen = lit & in_fov(az, el, self.cameras) & self._arm_valid[cidx[tt]]
+        # field of view, in the observer's body frame
+        co, so = np.cos(psi[to])[:, None], np.sin(psi[to])[:, None]
+        wx = co * w[..., 0] + so * w[..., 1]
+        wy = co * w[..., 1] - so * w[..., 0]
+        seen = lit & in_fov_xyz(wx, wy, w[..., 2], self.cameras) & self._arm_valid[cidx[tt]]
         seen &= ~self._occluded_by_bodies(po, pt, rel, tgt, w, seen)
         if len(self._obstacles.bound_r):
             seen &= ~self._occluded_by_obstacles(pos, to, rel[tgt], w, seen)
@@ -524,6 +547,21 @@ class UvdarSensor:
             raise SensorInputError(f"uvdar: ids must be distinct, got {list(ids)}")
         return cidx, pos, psi
 
+    def _neighbour_list(self, cidx: NDArray[np.int64], pos: NDArray[np.float64], reach: float
+                        ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Candidate pairs (i, j) that include every pair within ``reach``, sorted by i
+        then j: a Verlet list with a skin of VERLET_SKIN_M, rebuilt when the set of UAVs
+        changes or one has moved more than half the skin. Only a cost saving: the caller
+        filters by the exact distance, so the result does not depend on the cache."""
+        v = self._verlet
+        if v is not None and np.array_equal(v[0], cidx):
+            moved = pos - v[1]
+            if float(np.max(np.einsum("ij,ij->i", moved, moved))) <= (VERLET_SKIN_M / 2) ** 2:
+                return v[2], v[3]
+        i, j = pairs_within(pos, reach + VERLET_SKIN_M)
+        self._verlet = (cidx.copy(), pos.copy(), i, j)
+        return i, j
+
     def _occluded_by_bodies(self, po: NDArray[np.int64], pt: NDArray[np.int64],
                             rel: NDArray[np.float64], tgt: NDArray[np.int64],
                             w: NDArray[np.float64], seen: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -547,17 +585,21 @@ class UvdarSensor:
         azim = np.arctan2(rel[:, 1], rel[:, 0]) + math.pi  # [0, 2 pi]
         obs_t = po[tgt[rows]]
         parts_row, parts_blk = [], []
-        # far blockers: azimuth window, 3 shifted copies so windows never wrap
+        # far blockers: window search in azimuth; entries within ``half`` of the 0 / 2 pi
+        # seam are repeated on the other side so that no window wraps
         far = np.flatnonzero(dist2d >= BLOCKER_NEAR_M)
         if len(far):
             half = math.asin(min(1.0, spread / BLOCKER_NEAR_M))
-            span = 6.0 * math.pi + 1.0
-            key = np.concatenate([po[far] * span + azim[far] + k * 2.0 * math.pi
-                                  for k in range(3)])
-            member = np.tile(far, 3)
+            a_far = azim[far]
+            low = np.flatnonzero(a_far < half)
+            high = np.flatnonzero(a_far > 2.0 * math.pi - half)
+            span = 2.0 * math.pi + 4.0 * half + 1.0  # one observer's key range
+            member = np.concatenate([far, far[low], far[high]])
+            key = po[member] * span + np.concatenate(
+                [a_far, a_far[low] + 2.0 * math.pi, a_far[high] - 2.0 * math.pi])
             order = np.argsort(key, kind="stable")
             key, member = key[order], member[order]
-            centre = obs_t * span + azim[tgt[rows]] + 2.0 * math.pi
+            centre = obs_t * span + azim[tgt[rows]]
             lo = np.searchsorted(key, centre - half, side="left")
             hi = np.searchsorted(key, centre + half, side="right")
             row_of, idx = _expand(lo, hi - lo)
@@ -692,14 +734,13 @@ class UvdarSensor:
                           self.bearing_only_range_m)
         keep = (~ranged | (d_meas >= cfg.min_range_m)) & (d_meas > 0)
         direction, d_meas, ranged, sig_b = direction[keep], d_meas[keep], ranged[keep], sig_b[keep]
-        # the covariance the estimator can compute: from its own estimate, not the truth
-        m_r, m_az, m_el = _spherical_basis(direction)
+        # the covariance the estimator can compute: from its own estimate, not the truth;
+        # var_r along the measured ray, var_t across it (e_az e_az' + e_el e_el' = I - e_r e_r')
         var_r = np.where(ranged, (d_meas * d_meas * sig / cfg.baseline_m) ** 2,
                          self.bearing_only_sigma_m ** 2)
         var_t = (d_meas * sig_b) ** 2
-        cov = (var_r[:, None, None] * np.einsum("ki,kj->kij", m_r, m_r)
-               + var_t[:, None, None] * (np.einsum("ki,kj->kij", m_az, m_az)
-                                         + np.einsum("ki,kj->kij", m_el, m_el)))
+        cov = ((var_r - var_t)[:, None, None] * (direction[:, :, None] * direction[:, None, :])
+               + var_t[:, None, None] * np.eye(3))
         return UvdarDetections(observer[keep], rid[keep], source[keep],
                                d_meas[:, None] * direction, cov, npts[keep], ranged)
 

@@ -1,0 +1,74 @@
+"""Shared helpers: start real `swarmemu` processes and inspect what they leave behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+
+
+def swarmemu_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "emulator.cli", *args]
+
+
+def processes_with(text: str) -> list[int]:
+    """PIDs whose command line contains ``text`` (excluding this test process)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (entry / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if text in cmdline and state != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+def wait_gone(text: str, timeout_s: float) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        left = processes_with(text)
+        if not left:
+            return []
+        time.sleep(0.1)
+    return processes_with(text)
+
+
+def kill_all(text: str) -> None:
+    for pid in processes_with(text):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def run_swarm(out: Path, scenario: str, *extra: str, run_id: str, timeout_s: float = 240.0
+              ) -> dict[str, Any]:
+    """`swarmemu run` to the end; returns the printed JSON report."""
+    cmd = swarmemu_cmd("run", str(SCENARIOS / scenario), "--out", str(out), "--run-id", run_id,
+                       "--quiet", "--json", *extra)
+    try:
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
+    finally:
+        kill_all(run_id)
+    assert proc.returncode == 0, f"swarmemu run failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
+    return json.loads(proc.stdout)
+
+
+@pytest.fixture
+def run_id(request: pytest.FixtureRequest) -> str:
+    name = request.node.name.replace("[", "-").replace("]", "").replace("_", "-")[:40]
+    return f"t-{name}-{os.getpid()}-{time.monotonic_ns() % 100000}"

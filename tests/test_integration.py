@@ -1,0 +1,144 @@
+"""Real processes, a real Zenoh router on loopback, the real MCAP file read back."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, SCENARIOS, kill_all, processes_with, run_swarm, swarmemu_cmd, wait_gone
+from emulator.report import comparable, read_mcap, report_from_mcap
+
+pytestmark = pytest.mark.integration
+
+
+def test_thesis_exchange_flocks_and_mcap_report_matches(tmp_path: Path, run_id: str) -> None:
+    """The thesis's pose-exchange run, lockstep, 240 s, default seed."""
+    report = run_swarm(tmp_path, "thesis_exchange.toml", run_id=run_id)
+    assert report["completed"] is True
+    assert report["sim_duration_s"] == pytest.approx(250.0)
+    assert len(report["order_series"]) == 241  # psi at 1 Hz, t = 0..240 s of swarming
+    assert report["order_steady_state"] >= 0.95
+    assert report["collisions"] == 0
+    assert report["min_distance_m"] > 1.0
+    assert report["groups_final"] == 1
+    assert report["lost_agents"] == []
+    assert report["invalid_dropped"] == 0
+    frames = 2501  # k = 0..2500 at 0.1 s
+    assert report["messages"]["truth"] == frames
+    assert report["messages"]["odom"] == 4 * frames
+    assert report["messages"]["ref"] == 4 * (frames - 1)  # the last frame is not answered
+    for name in ("run.mcap", "report.json", "order.png", "trajectories.png"):
+        assert (tmp_path / name).stat().st_size > 1000, name
+    recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert recomputed["log_complete"] is True
+    assert comparable(recomputed) == comparable(report)
+    meta, _, _ = read_mcap(tmp_path / "run.mcap")
+    assert meta["seed"] == "1" and json.loads(meta["scenario"])["flocking"]["d_des_m"] == 6.0
+
+
+def test_same_seed_same_truth_other_seed_different(tmp_path: Path, run_id: str) -> None:
+    short = ("--duration", "20", "--set", "run.hover_s=3")
+    a = run_swarm(tmp_path / "a", "thesis_exchange.toml", *short, "--seed", "7", run_id=run_id + "a")
+    b = run_swarm(tmp_path / "b", "thesis_exchange.toml", *short, "--seed", "7", run_id=run_id + "b")
+    c = run_swarm(tmp_path / "c", "thesis_exchange.toml", *short, "--seed", "8", run_id=run_id + "c")
+    assert a["truth_frames"] == b["truth_frames"] == 231
+    assert a["truth_digest"] == b["truth_digest"]
+    assert a["order_series"] == b["order_series"]
+    assert c["truth_digest"] != a["truth_digest"]
+
+
+def _start(tmp_path: Path, run_id: str, *extra: str) -> subprocess.Popen[str]:
+    cmd = swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(tmp_path),
+                       "--run-id", run_id, "--quiet", "--json", *extra)
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _wait_for_sim_time(mcap: Path, proc: subprocess.Popen[str], min_bytes: int,
+                       timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        if mcap.exists() and mcap.stat().st_size >= min_bytes:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{mcap} did not grow to {min_bytes} bytes")
+
+
+def test_sigint_stops_everything_and_leaves_readable_mcap(tmp_path: Path, run_id: str) -> None:
+    proc = _start(tmp_path, run_id)
+    try:
+        _wait_for_sim_time(tmp_path / "run.mcap", proc, 300_000)
+        assert len(processes_with(run_id)) >= 7  # launcher, recorder, netem, world, 4 agents
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        proc.wait(timeout=10)
+        left = wait_gone(run_id, 5.0 - (time.monotonic() - t0))
+        assert left == [], f"processes left behind: {left}"
+        assert proc.returncode == 130
+    finally:
+        kill_all(run_id)
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["log_complete"] is True  # the recorder finalized the file
+    assert 10 < report["truth_frames"] < 2501
+    assert report["completed"] is False
+
+
+def test_sigkill_of_one_agent_run_goes_on_and_report_names_it(tmp_path: Path, run_id: str) -> None:
+    proc = _start(tmp_path, run_id, "--duration", "40")
+    try:
+        _wait_for_sim_time(tmp_path / "run.mcap", proc, 200_000)
+        victims = [p for p in processes_with(run_id) if p in processes_with("--id 2")]
+        assert len(victims) == 1
+        import os
+
+        os.kill(victims[0], signal.SIGKILL)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        kill_all(run_id)
+    assert proc.returncode == 0, err[-2000:]
+    report = json.loads(out)
+    assert report["completed"] is True
+    assert report["lost_agents"] == [2]
+    assert "liveliness" in report["lost_why"]["2"]
+    assert report["sim_duration_s"] == pytest.approx(50.0)
+    assert any(e["kind"] == "lost" and e["id"] == 2 for e in report["events"])
+    recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert recomputed["lost_agents"] == [2]
+
+
+def test_report_reads_log_of_a_sigkilled_recorder(tmp_path: Path, run_id: str) -> None:
+    proc = _start(tmp_path, run_id)
+    try:
+        _wait_for_sim_time(tmp_path / "run.mcap", proc, 400_000)
+        recorders = [p for p in processes_with(run_id) if p in processes_with(" record ")]
+        assert len(recorders) == 1
+        import os
+
+        os.kill(recorders[0], signal.SIGKILL)
+        proc.communicate(timeout=30)
+    finally:
+        kill_all(run_id)
+    assert proc.returncode == 2  # the launcher reports the dead recorder and stops the swarm
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["log_complete"] is False
+    assert report["truth_frames"] > 50
+    assert len(report["order_series"]) > 0 or report["truth_frames"] < 100
+    cli = subprocess.run(swarmemu_cmd("report", str(tmp_path / "run.mcap"), "--json"), cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert cli.returncode == 0, cli.stderr
+    assert json.loads(cli.stdout)["truth_frames"] == report["truth_frames"]
+
+
+def test_realtime_run_keeps_real_time(tmp_path: Path, run_id: str) -> None:
+    report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime", "--duration",
+                       "18", "--set", "run.hover_s=2", run_id=run_id, timeout_s=90)
+    assert report["clock"] == "realtime"
+    assert report["sim_duration_s"] == pytest.approx(20.0)
+    assert 0.95 <= report["rtf"] <= 1.05
+    assert report["lost_agents"] == []
