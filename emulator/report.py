@@ -97,6 +97,7 @@ class ReportBuilder:
             "lost_agents": lost,
             "lost_why": dict(zip((str(i) for i in lost), s.lost_why)) if s else {},
             "body_contacts": s.contacts if s else None,
+            "frame_timing": dict(s.timing) if s else {},
             "messages": dict(sorted(self.messages.items())),
             "invalid_dropped": (self.invalid_seen + (s.invalid if s else 0) + netem_invalid
                                 + sum(self.agent_invalid.values())),

@@ -614,6 +614,8 @@ class Netem:
         src = _agent_id(src, "send")
         if src not in self._agent_set:
             raise NetemError(f"send: agent {src} is not in the swarm (agents: {self._agents})")
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            raise NetemError(f"send: payload must be bytes, got {type(payload).__name__}")
         source = self._sources[src]
         packet = _Packet(src, source.next_seq, t, bytes(payload))
         source.next_seq += 1

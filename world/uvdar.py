@@ -73,10 +73,6 @@ COAST_SPEED_MPS: float = 1.0
 #: Filter emulation: a detection joins the nearest track of the same id within this gate.
 TRACK_GATE_M: float = 3.0
 
-#: Occlusion search: blockers nearer than this are tested against all of the observer's
-#: targets, farther ones only inside an azimuth window (a cost trade-off, not physics).
-BLOCKER_NEAR_M: float = 2.0
-
 #: Neighbour-list skin: the pair list is reused until some UAV has moved half of it.
 VERLET_SKIN_M: float = 2.0
 
@@ -491,20 +487,23 @@ class UvdarSensor:
             return _empty_detections()
         to, tt = po[tgt], pt[tgt]
 
-        # markers: arm tips (n, 4, 3) and the unit axes of their LEDs (n, 4, 2 leds, 2 xy)
+        # markers: arm-tip directions (n, 4, 2); the rays camera -> tip w (T, 4, 3)
         arm_yaw = psi[:, None] + ARM_ANGLES_RAD[None, :]
-        tips = pos[:, None, :] + led_r * np.stack(
-            [np.cos(arm_yaw), np.sin(arm_yaw), np.zeros_like(arm_yaw)], axis=2)
-        led_yaw = arm_yaw[:, :, None] + np.array([-LED_SPLAY_RAD, LED_SPLAY_RAD])
-        led_axis = np.stack([np.cos(led_yaw), np.sin(led_yaw)], axis=3)
-        w = tips[tt] - pos[to][:, None, :]  # (T, 4, 3) camera -> tip, world frame
+        arm = np.stack([np.cos(arm_yaw), np.sin(arm_yaw)], axis=2)[tt]  # (T, 4, 2)
+        rel_t = rel[tgt]
+        w = np.empty((len(tgt), N_ARMS, 3))
+        w[..., :2] = rel_t[:, None, :2] + led_r * arm
+        w[..., 2] = rel_t[:, 2:3]
         r = np.sqrt(np.einsum("tkj,tkj->tk", w, w))
-        # cos of the angle between a LED's axis and the ray LED -> camera (= -w)
-        cos_t = -np.einsum("tkli,tki->tkl", led_axis[tt], w[..., :2]) / r[:, :, None]
+        # intensity: LED axes at arm +- LED_SPLAY_RAD; with A = cos(arm, ray to camera) and
+        # B = the cross component, the two LEDs have cos(theta) = cos(s) A -+ sin(s) B, so
+        # the brighter one has cos(s) A + sin(s) |B|
+        along = -(arm[..., 0] * w[..., 0] + arm[..., 1] * w[..., 1]) / r
+        across = (arm[..., 1] * w[..., 0] - arm[..., 0] * w[..., 1]) / r
+        cos_best = math.cos(LED_SPLAY_RAD) * along + math.sin(LED_SPLAY_RAD) * np.abs(across)
         c0, c1, c2 = INTENSITY_COEFS
-        gain = c0 + c1 / (r + c2) ** 2
-        intensity = np.round(np.maximum(cos_t, 0.0) * gain[:, :, None])
-        lit = (intensity > cfg.intensity_threshold).any(axis=2)  # (T, 4)
+        intensity = np.round(np.maximum(cos_best, 0.0) * (c0 + c1 / (r + c2) ** 2))
+        lit = intensity > cfg.intensity_threshold  # (T, 4): some LED of the tip is lit
         # field of view, in the observer's body frame
         co, so = np.cos(psi[to])[:, None], np.sin(psi[to])[:, None]
         wx = co * w[..., 0] + so * w[..., 1]
@@ -512,7 +511,7 @@ class UvdarSensor:
         seen = lit & in_fov_xyz(wx, wy, w[..., 2], self.cameras) & self._arm_valid[cidx[tt]]
         seen &= ~self._occluded_by_bodies(po, pt, rel, tgt, w, seen)
         if len(self._obstacles.bound_r):
-            seen &= ~self._occluded_by_obstacles(pos, to, rel[tgt], w, seen)
+            seen &= ~self._occluded_by_obstacles(pos, to, rel_t, w, seen)
 
         # one detection per (target pair, identity group) with >= 1 visible point
         group = self._arm_group[cidx[tt]]  # (T, 4)
@@ -524,7 +523,7 @@ class UvdarSensor:
             return _empty_detections()
         npts = m[drow, dgrp]
         return self._measurements(ids_arr[to[drow]], gid[drow, dgrp], ids_arr[tt[drow]],
-                                  _rotate_z(rel[tgt][drow], -psi[to[drow]]), npts)
+                                  _rotate_z(rel_t[drow], -psi[to[drow]]), npts)
 
     # -- internals --
 
@@ -569,52 +568,40 @@ class UvdarSensor:
 
         Candidate blockers of a target pair are the observer's other neighbours (all
         within ``reach``) whose 2D distance to the bundle of rays (the centre segment
-        widened by the LED radius, ``R + r_led``) is small. A blocker at distance
-        ``d_q >= BLOCKER_NEAR_M`` can only be that close if its azimuth is within
-        ``asin((R + r_led) / BLOCKER_NEAR_M)`` of the target's, so those are found by a
-        window search in each observer's azimuth-sorted neighbour list; the (rare)
-        nearer ones are paired with all of the observer's targets."""
+        widened by the LED radius, ``s = R + r_led``) is under ``s``. A blocker at 2D
+        distance ``d_q`` can only be that close if the target's azimuth is within
+        ``asin(s / d_q)`` of its own (any, if ``d_q < s``), so each blocker looks up its window in the
+        observer's azimuth-sorted list of targets (searchsorted): a few candidates per
+        blocker instead of all pairs of neighbours."""
         big_r = self.body_radius_m
         occ = np.zeros(seen.shape, dtype=bool)
         rows = np.flatnonzero(seen.any(axis=1))  # target pairs with something to hide
         if big_r <= 0 or len(rows) == 0:
             return occ
         spread = big_r + self.cfg.led_radius_m
-        n = int(po.max()) + 1
+        two_pi = 2.0 * math.pi
         dist2d = np.hypot(rel[:, 0], rel[:, 1])
         azim = np.arctan2(rel[:, 1], rel[:, 0]) + math.pi  # [0, 2 pi]
-        obs_t = po[tgt[rows]]
-        parts_row, parts_blk = [], []
-        # far blockers: window search in azimuth; entries within ``half`` of the 0 / 2 pi
-        # seam are repeated on the other side so that no window wraps
-        far = np.flatnonzero(dist2d >= BLOCKER_NEAR_M)
-        if len(far):
-            half = math.asin(min(1.0, spread / BLOCKER_NEAR_M))
-            a_far = azim[far]
-            low = np.flatnonzero(a_far < half)
-            high = np.flatnonzero(a_far > 2.0 * math.pi - half)
-            span = 2.0 * math.pi + 4.0 * half + 1.0  # one observer's key range
-            member = np.concatenate([far, far[low], far[high]])
-            key = po[member] * span + np.concatenate(
-                [a_far, a_far[low] + 2.0 * math.pi, a_far[high] - 2.0 * math.pi])
-            order = np.argsort(key, kind="stable")
-            key, member = key[order], member[order]
-            centre = obs_t * span + azim[tgt[rows]]
-            lo = np.searchsorted(key, centre - half, side="left")
-            hi = np.searchsorted(key, centre + half, side="right")
-            row_of, idx = _expand(lo, hi - lo)
-            parts_row.append(rows[row_of])
-            parts_blk.append(member[idx])
-        # near blockers: every target of the same observer
-        near_p = np.flatnonzero(dist2d < BLOCKER_NEAR_M)
-        if len(near_p):
-            count = np.bincount(po[near_p], minlength=n)
-            start = np.cumsum(count) - count
-            row_of, idx = _expand(start[obs_t], count[obs_t])
-            parts_row.append(rows[row_of])
-            parts_blk.append(near_p[idx])
-        trow = np.concatenate(parts_row) if parts_row else np.zeros(0, dtype=np.int64)
-        blk = np.concatenate(parts_blk) if parts_blk else np.zeros(0, dtype=np.int64)
+        # (a blocker overlapping the observer, d_q < s, may hide anything: whole circle)
+        half = np.where(dist2d > spread, np.arcsin(np.minimum(1.0, spread / np.maximum(
+            dist2d, spread))), math.pi)
+        h_max = float(half.max())
+        # targets sorted by (observer, azimuth); entries near the seam repeated across it
+        t_pair = tgt[rows]
+        a_t = azim[t_pair]
+        low = np.flatnonzero(a_t < h_max)
+        high = np.flatnonzero(a_t > two_pi - h_max)
+        member = np.concatenate([rows, rows[low], rows[high]])
+        span = two_pi + 2.0 * h_max + 1.0  # key range of one observer
+        key = po[tgt[member]] * span + np.concatenate([a_t, a_t[low] + two_pi,
+                                                       a_t[high] - two_pi])
+        order = np.argsort(key, kind="stable")
+        key, member = key[order], member[order]
+        centre = po * span + azim
+        lo = np.searchsorted(key, centre - half, side="left")
+        hi = np.searchsorted(key, centre + half, side="right")
+        blk, idx = _expand(lo, hi - lo)
+        trow = member[idx]
         a = rel[tgt[trow], :2]  # observer -> target centre
         b = rel[blk, :2]  # observer -> candidate blocker
         s = np.clip(np.einsum("ij,ij->i", a, b) / np.einsum("ij,ij->i", a, a), 0.0, 1.0)
