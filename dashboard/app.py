@@ -2,15 +2,19 @@
 
 Threads and hand-offs (it must never slow the swarm down):
 
-- Zenoh callback threads decode each sample (counting undecodable ones) and hand it
-  to a :class:`MessageBuffer`: a dict per key for state-like messages (clock, each
-  agent's latest ref/uvdar, netem stats, summary; newest wins) and a bounded deque for
-  the ordered ones (truth frames, events, liveliness changes; the oldest fall off
-  when the UI is slow). The callbacks take a lock for a dict/deque store only: they
-  never wait on the UI.
-- The UI thread, at ``refresh_hz`` (5 Hz), drains the buffer into a
-  :class:`~dashboard.snapshot.SnapshotBuilder`, freezes a snapshot and renders it
-  with :func:`dashboard.render.render` in a rich ``Live`` on the alternate screen.
+- Zenoh callback threads only copy each sample's bytes into a :class:`MessageBuffer`
+  (a short lock around one dict/deque store; they never decode, render or wait on
+  the UI): a dict per key for state-like messages (clock, each agent's ref/uvdar,
+  netem stats, summary: newest wins) and a bounded deque for the ordered ones (truth
+  frames, events, liveliness changes: the oldest fall off when the UI is slow).
+- The UI thread, at ``refresh_hz`` (5 Hz), drains the buffer and decodes (validating
+  and counting invalid messages, emulator.protocol) only what it will use: the newest
+  message of each key, every event, and of the truth frames the newest plus each one a
+  1 Hz psi sample needs (found by a cheap msgpack peek at ``t``/``phase``). Decoding
+  after the newest-wins step is what keeps the dashboard cheap when a lockstep run
+  goes several times faster than real time. It then freezes a
+  :class:`~dashboard.snapshot.Snapshot` and renders it with
+  :func:`dashboard.render.render` in a rich ``Live`` on the alternate screen.
 - A key thread (only when stdin is a terminal) reads stdin in cbreak mode: ``q``
   quits the dashboard (status 0; the swarm keeps running), ``l`` toggles links.
 
@@ -32,6 +36,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import msgpack
 import zenoh
 from rich.console import Console
 from rich.live import Live
@@ -42,9 +47,10 @@ from emulator.bus import DEFAULT_ENDPOINT, open_client
 from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys, check_run_id
-from emulator.protocol import MESSAGE_TYPES, DropCounter, try_decode
+from emulator.protocol import MESSAGE_TYPES, DropCounter, Truth, try_decode
 
 _LOG = logging.getLogger("swarmemu.dashboard")
+_LOG.addHandler(logging.NullHandler())  # no stderr fallback when propagation is off
 
 REFRESH_HZ = 5.0
 ORDERED_KEPT = 256
@@ -82,12 +88,12 @@ class MessageBuffer:
                 self.overflowed += 1
             self._ordered.append(item)
 
-    def drain(self) -> list[Any]:
-        """Everything buffered, ordered items first (in arrival order), then the latest."""
+    def drain(self) -> tuple[list[Any], dict[str, Any]]:
+        """(ordered items in arrival order, newest item per key); empties the buffer."""
         with self._lock:
             ordered, self._ordered = list(self._ordered), deque(maxlen=self._ordered.maxlen)
             latest, self._latest = self._latest, {}
-        return ordered + list(latest.values())
+        return ordered, latest
 
 
 class _Liveliness:
@@ -152,13 +158,11 @@ class Feed:
         cls = MESSAGE_TYPES.get(kind or "")
         if cls is None:
             return
-        msg = try_decode(cls, sample.payload.to_bytes(), key, self._drops)
-        if msg is None:
-            return
+        raw = sample.payload.to_bytes()
         if kind in _ORDERED_TYPES:
-            self._buffer.put_ordered(msg)
+            self._buffer.put_ordered((key, cls, raw))
         else:
-            self._buffer.put_latest(key, msg)
+            self._buffer.put_latest(key, (cls, raw))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent_id = Keys.agent_id(str(sample.key_expr))
@@ -188,13 +192,38 @@ class Feed:
             self._discovery = None
             self._attach(self._discovered)
         b = self.builder
-        for item in self._buffer.drain():
+        ordered, latest = self._buffer.drain()
+        newest_truth = max((n for n, item in enumerate(ordered)
+                            if not isinstance(item, _Liveliness) and item[1] is Truth),
+                           default=-1)
+        for n, item in enumerate(ordered):
             if isinstance(item, _Liveliness):
                 b.ingest_liveliness(item.agent_id, item.alive)
-            else:
-                b.ingest(item)
+                continue
+            key, cls, raw = item
+            if cls is Truth and n != newest_truth and not self._truth_needed(raw):
+                continue
+            msg = try_decode(cls, raw, key, self._drops)
+            if msg is not None:
+                b.ingest(msg)
+        for key, (cls, raw) in latest.items():
+            msg = try_decode(cls, raw, key, self._drops)
+            if msg is not None:
+                b.ingest(msg)
         b.invalid_dashboard = self._drops.total
         return b.snapshot()
+
+    def _truth_needed(self, raw: bytes) -> bool:
+        """Whether an older truth frame of this batch matters (a psi sample or a phase
+        change); only a msgpack peek, validation happens in the decode if it does."""
+        try:
+            body = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+            t, phase = body["t"], body["phase"]
+        except Exception:  # undecodable or not a truth: let the decode count the drop
+            return True
+        if not isinstance(t, (int, float)) or not isinstance(phase, str):
+            return True
+        return self.builder.wants_truth(float(t), phase)
 
     def close(self) -> None:
         subs = self._subscribers + ([self._discovery] if self._discovery is not None else [])
@@ -369,16 +398,15 @@ def main(endpoint: str = DEFAULT_ENDPOINT, run_id: str | None = None, *,
         check_run_id(run_id)
     console = console or Console()
     interactive = console.is_terminal and not console.is_dumb_terminal
-    if interactive:
-        # Warnings would tear the full-screen display; counts show in the header instead.
-        _LOG.addHandler(logging.NullHandler())
-        _LOG.propagate = False
     try:
         session = open_client(endpoint)
     except zenoh.ZError as e:
         console.print(f"dashboard: cannot reach a Zenoh router at {endpoint} ({e}); "
                       "start a swarm with `swarmemu run` or pass --connect", markup=False)
         return 1
+    # Drop warnings would tear the full-screen display; their count is in the header.
+    propagate = _LOG.propagate
+    _LOG.propagate = not interactive
     try:
         with session, Feed.for_scenario(session, run_id, scenario) as feed:
             if interactive:
@@ -388,3 +416,5 @@ def main(endpoint: str = DEFAULT_ENDPOINT, run_id: str | None = None, *,
                               max_wall_s=max_wall_s)
     except KeyboardInterrupt:
         return 130
+    finally:
+        _LOG.propagate = propagate

@@ -34,9 +34,10 @@ LINK_GLYPH = "·"
 SPARK_BLOCKS = " ▁▂▃▄▅▆▇█"
 
 PALETTE = ("bright_cyan", "bright_magenta", "bright_yellow", "bright_green", "bright_blue",
-           "bright_red", "cyan", "magenta", "yellow", "green", "blue", "orange1",
-           "deep_pink2", "spring_green2", "medium_purple1", "gold1")
-"""Colour per agent id (cycled); the table's id column uses the same colour."""
+           "cyan", "magenta", "yellow", "green", "blue", "orange1", "spring_green2",
+           "medium_purple1", "gold1", "turquoise2", "orchid")
+"""Colour per agent id (cycled); the table's id column uses the same colour. No reds:
+red means dead, lost or faulted."""
 
 CELL_ASPECT = 2.0
 """Height of a terminal cell over its width."""

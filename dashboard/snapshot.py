@@ -305,6 +305,19 @@ class SnapshotBuilder:
             self._truth_alive = now_alive
         self._sample_order(msg)
 
+    def wants_truth(self, t: float, phase: str) -> bool:
+        """Whether a truth frame stamped ``t`` in ``phase`` would change more than the
+        positions (a psi sample or a phase change), so a reader that keeps only the
+        newest frame of a burst knows which older ones to decode as well."""
+        last = self._truth
+        if last is None or phase != last.phase:
+            return True
+        if phase != SWARMING_PHASE:
+            return False
+        if self._swarm_start_s is None:  # not reached: the last (swarming) frame set it
+            return True
+        return self._swarm_start_s + self._next_sample <= t + 1e-9
+
     def ingest_ref(self, msg: Ref) -> None:
         a = self._agent(msg.id)
         if a.ref is None or msg.t >= a.ref.t:

@@ -23,7 +23,8 @@ from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
-from emulator.protocol import DropCounter, Event, NetemStats, Rx, Summary, Truth, Tx
+from emulator.protocol import DropCounter, Event, NetemStats, Rx, Truth, Tx
+from netem.geometry import obstacle_blocker
 from netem.links import Netem
 
 _LOG = logging.getLogger("swarmemu.netem")
@@ -50,7 +51,7 @@ class NetemRelay:
         self.stop = stop
         ids = list(range(scenario.swarm.n))
         self.model = Netem(scenario.network, ids, seed_streams(scenario.run.seed)["netem"],
-                           blockers=None)
+                           blockers=obstacle_blocker(scenario.world.obstacles))
         self.barrier = FrameBarrier(set(ids))
         self.drops = DropCounter(_LOG)
         self.frames: queue.Queue[Truth | None] = queue.Queue()

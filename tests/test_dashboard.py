@@ -363,8 +363,62 @@ def test_message_buffer_newest_wins_and_bounded() -> None:
     buf.put_latest("b", 3)
     for i in range(5):
         buf.put_ordered(f"e{i}")
-    assert buf.drain() == ["e2", "e3", "e4", 2, 3]
-    assert buf.overflowed == 2 and buf.drain() == []
+    assert buf.drain() == (["e2", "e3", "e4"], {"a": 2, "b": 3})
+    assert buf.overflowed == 2 and buf.drain() == ([], {})
+
+
+class _StubSession:
+    """Enough of a zenoh.Session for a Feed: subscribers that are never called."""
+
+    class _Sub:
+        def undeclare(self) -> None:
+            pass
+
+    def declare_subscriber(self, key: str, callback: object, **_: object) -> _Sub:
+        return self._Sub()
+
+    def liveliness(self) -> _StubSession:
+        return self
+
+
+class _Sample:
+    def __init__(self, key: str, data: bytes) -> None:
+        self.key_expr = key
+        self.payload = self
+
+        def to_bytes() -> bytes:
+            return data
+
+        self.to_bytes = to_bytes
+
+
+def test_feed_decodes_only_what_it_needs_and_matches_the_report_series() -> None:
+    """A burst of truth frames between two refreshes (a fast lockstep run): the feed
+    decodes the newest plus the frames psi samples need, and its series is exactly
+    emulator.metrics.RunMetrics' (what the report says)."""
+    from emulator.keys import Keys
+    from emulator.metrics import RunMetrics, TruthFrame
+
+    feed = Feed(_StubSession(), "r1")  # type: ignore[arg-type]
+    keys = Keys("r1")
+    xy = grid_xy(4)
+    metrics = RunMetrics(link_range_m=10.8, collision_distance_m=0.5)
+    for k in range(0, 200):
+        t = k / 10
+        yaw = [0.05 * k * i for i in range(4)]
+        msg = truth(t, xy, yaw, phase="hover" if t < 3.05 else "swarming")
+        metrics.add(TruthFrame(msg.k, msg.t, msg.ids, msg.x, msg.y, msg.z, msg.yaw, msg.vx,
+                               msg.vy, msg.phase))
+        feed._on_sample(_Sample(keys.truth, msg.encode()))
+        if k == 150:
+            feed._on_sample(_Sample(keys.agent(2, "ref"), b"garbage"))
+        if k % 50 == 49:
+            s = feed.poll()
+    s = feed.poll()
+    assert list(s.psi_series) == [p for _, p in metrics.order_series]
+    assert len(s.psi_series) == 17 and s.t_s == pytest.approx(19.9)
+    assert s.invalid_dashboard == 1
+    assert 17 < s.messages < 40  # far fewer decodes than the 200 frames received
 
 
 # -- against a real Zenoh router ---------------------------------------------------------

@@ -506,3 +506,16 @@ def test_stats_invariants_hold_for_any_config(cfg, seed, ops):
     for key in ("in_flight", "pending"):
         assert totals[key] == 0
     check_invariants(net)
+
+
+def test_obstacle_blocker_geometry() -> None:
+    from netem.geometry import obstacle_blocker
+
+    assert obstacle_blocker([]) is None
+    blocked = obstacle_blocker([{"circle": [5.0, 0.0, 1.0]},
+                                {"polygon": [[0.0, 10.0], [2.0, 10.0], [2.0, 12.0], [0.0, 12.0]]}])
+    assert blocked((0.0, 0.0), (10.0, 0.0)) is True  # through the circle
+    assert blocked((0.0, 1.5), (10.0, 1.5)) is False  # passes 0.5 m above it
+    assert blocked((-5.0, 11.0), (5.0, 11.0)) is True  # through the square
+    assert blocked((-5.0, 13.0), (5.0, 13.0)) is False
+    assert blocked((1.0, 11.0), (1.0, 20.0)) is True  # starts inside the square

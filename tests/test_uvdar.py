@@ -37,6 +37,11 @@ def scene(*xy_yaw: tuple[float, float, float]) -> tuple[list[int], np.ndarray, n
     return ids, xyz, yaw
 
 
+def det_key(d: uv.UvdarDetections) -> list[tuple[int, int, int]]:
+    """(observer, true source, visible points) of each detection, in order."""
+    return list(zip(d.observer.tolist(), d.source.tolist(), d.n_points.tolist(), strict=True))
+
+
 def seen_by(out: dict[int, list[dict]], observer: int) -> list[int]:
     return sorted(d["id"] for d in out[observer])
 
@@ -55,6 +60,12 @@ def test_blind_sector_of_two_cameras_is_160_to_200_deg() -> None:
     az = np.radians([0, 90, 159, 161, 180, 199, 201, -90])
     assert in_fov(az, np.zeros_like(az), cams).tolist() == [True, True, True, False, False,
                                                              False, True, True]
+
+
+def test_all_round_camera_sees_every_direction() -> None:
+    az = np.radians(np.arange(-180.0, 181.0, 15.0))
+    el = np.radians(np.linspace(-90.0, 90.0, len(az)))
+    assert in_fov(az, el, camera_table([[0.0, 360.0, 180.0]])).all()
 
 
 def test_front_neighbour_in_both_cameras_is_reported_once() -> None:
@@ -124,20 +135,70 @@ def test_windowed_blocker_search_equals_exhaustive_search(monkeypatch: pytest.Mo
     ids = list(range(n))
     xyz = np.column_stack([rng.uniform(0, 25, n), rng.uniform(0, 25, n),
                            rng.uniform(2.0, 3.0, n)])
+    xyz[1] = xyz[0] + [0.3, 0.0, 0.0]  # one colliding couple: blocker overlaps the observer
     yaw = rng.uniform(-math.pi, math.pi, n)
-    obstacles = [{"circle": [10.0, 10.0, 1.0]}, {"polygon": [[15, 3], [18, 3], [16, 6]]}]
+
+    def exhaustive(self, po, pt, rel, tgt, w, seen):
+        """Every ray against every other UAV body (the model's definition, no search)."""
+        o, t = po[tgt], pt[tgt]
+        c = xyz[None, None, :, :] - xyz[o][:, None, None, :]  # (T, 1, n, 3) from observer
+        ww = w[:, :, None, :]  # (T, 4, 1, 3)
+        s = np.clip((c * ww).sum(-1) / (ww * ww).sum(-1), 0.0, 1.0)
+        d2 = ((c - s[..., None] * ww) ** 2).sum(-1)  # (T, 4, n)
+        others = (np.arange(n)[None, :] != o[:, None]) & (np.arange(n)[None, :] != t[:, None])
+        return ((d2 < self.body_radius_m ** 2) & others[:, None, :]).any(-1)
+
+    fast = make(n, seed=0).measure(ids, xyz, yaw)
+    with monkeypatch.context() as mp:
+        mp.setattr(UvdarSensor, "_occluded_by_bodies", exhaustive)
+        slow = make(n, seed=0).measure(ids, xyz, yaw)
+    none = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), body_radius_m=0.0)
+    unblocked = none.measure(ids, xyz, yaw)
+    assert det_key(fast) == det_key(slow)
+    assert np.array_equal(fast.xyz, slow.xyz)
+    assert len(unblocked.source) > len(fast.source)  # occlusion did hide something here
+
+
+def test_obstacle_search_equals_exhaustive_search(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(8)
+    n = 40
+    ids = list(range(n))
+    xyz = np.column_stack([rng.uniform(0, 30, n), rng.uniform(0, 30, n), np.full(n, Z)])
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    circles = [(10.0, 10.0, 1.0), (25.0, 20.0, 0.5)]
+    polygons = [[[15, 3], [18, 3], [16, 6]], [[5, 20], [9, 20], [9, 21], [5, 21]],
+                [[20, 8], [24, 8], [24, 12], [22, 9], [20, 12]]]  # the last is concave
+    obstacles = [{"circle": list(c)} for c in circles] + [{"polygon": p} for p in polygons]
+
+    def cross(u, v):
+        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+    def exhaustive(self, pos, to, rel_t, w, seen):
+        """Every ray against every circle and every polygon edge."""
+        occ = np.zeros(seen.shape, dtype=bool)
+        o = pos[to, :2][:, None, :]  # (T, 1, 2)
+        ww = w[..., :2]
+        for cx, cy, r in circles:
+            c = np.array([cx, cy]) - o
+            s = np.clip((c * ww).sum(-1) / (ww * ww).sum(-1), 0.0, 1.0)
+            occ |= ((c - s[..., None] * ww) ** 2).sum(-1) < r * r
+        for poly in polygons:
+            p = np.asarray(poly, dtype=float)
+            for e1, e2 in zip(p, np.roll(p, -1, axis=0), strict=True):
+                a, b = e1 - o, e2 - o
+                occ |= ((cross(ww, a) * cross(ww, b) < 0)
+                        & (cross(b - a, -a) * cross(b - a, ww - a) < 0))
+        return occ
+
     fast = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), obstacles=obstacles)
     a = fast.measure(ids, xyz, yaw)
-    monkeypatch.setattr(uv, "BLOCKER_NEAR_M", 1e9)  # every blocker tested against every ray
-    slow = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), obstacles=obstacles)
-    b = slow.measure(ids, xyz, yaw)
-    no_occ = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), body_radius_m=0.0)
-    c = no_occ.measure(ids, xyz, yaw)
-    key = lambda d: list(zip(d.observer.tolist(), d.source.tolist(), d.n_points.tolist(),
-                             strict=True))  # noqa: E731
-    assert key(a) == key(b)
-    assert np.array_equal(a.xyz, b.xyz)
-    assert len(c.source) > len(a.source)  # occlusion did hide something in this crowd
+    with monkeypatch.context() as mp:
+        mp.setattr(UvdarSensor, "_occluded_by_obstacles", exhaustive)
+        slow = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0), obstacles=obstacles)
+        b = slow.measure(ids, xyz, yaw)
+    c = UvdarSensor(UvdarConfig(), ids, np.random.default_rng(0)).measure(ids, xyz, yaw)
+    assert det_key(a) == det_key(b)
+    assert len(c.source) > len(a.source)  # the obstacles did hide something
 
 
 @settings(max_examples=30, deadline=None)
@@ -313,6 +374,17 @@ def test_filter_confirms_after_10_updates_and_coasts_5_s() -> None:
     assert traces[0] > np.trace(np.reshape(last["cov"], (3, 3)))
     assert np.all(np.diff(traces) > 0)
     assert sensor.observe(t, ids, xyz, yaw)[0] == []  # > 5 s: dropped
+
+
+def test_filter_keeps_aliased_neighbours_as_two_tracks() -> None:
+    cfg = UvdarConfig(filter=True, frequencies_hz=[[5.0, 6.0], [5.2, 6.1], [15.0, 30.0]])
+    ids, xyz, yaw = scene((5, 2, 0), (5, -2, 0), (0, 0, 0))
+    sensor = UvdarSensor(cfg, ids, np.random.default_rng(0))
+    for k in range(10):
+        out = sensor.observe(0.1 * k, ids, xyz, yaw)
+    dets = out[2]
+    assert [d["id"] for d in dets] == [0, 0]
+    assert sorted(round(d["y"]) for d in dets) == [-2, 2]
 
 
 def test_filter_off_reports_every_measurement() -> None:

@@ -134,7 +134,10 @@ def in_fov_xyz(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.flo
     h = np.hypot(x, y)
     ok = np.zeros(np.shape(h), dtype=bool)
     for yaw_c, hfov, vfov in cameras.tolist():
-        in_az = (x * math.cos(yaw_c) + y * math.sin(yaw_c)) >= math.cos(hfov / 2) * h
+        if hfov < 2.0 * math.pi:
+            in_az = (x * math.cos(yaw_c) + y * math.sin(yaw_c)) >= math.cos(hfov / 2) * h
+        else:  # all around (no rounding at the seam)
+            in_az = np.ones(np.shape(h), dtype=bool)
         if vfov < math.pi:
             in_az &= np.abs(z) <= math.tan(vfov / 2) * h
         ok |= in_az
@@ -288,7 +291,12 @@ class _Obstacles:
 
 
 def _build_obstacles(obstacles: Sequence[Mapping[str, Any]]) -> _Obstacles:
-    centre, bound_r, circle_r, e_start, e_count, edges = [], [], [], [], [], []
+    centre: list[NDArray[np.float64]] = []
+    bound_r: list[float] = []
+    circle_r: list[float] = []
+    e_start: list[int] = []
+    e_count: list[int] = []
+    edges: list[list[float]] = []
     space = pymunk.Space()
     for i, obs in enumerate(obstacles):
         if not isinstance(obs, Mapping) or len(obs) != 1 or next(iter(obs)) not in ("circle",
@@ -325,7 +333,7 @@ def _build_obstacles(obstacles: Sequence[Mapping[str, Any]]) -> _Obstacles:
             edges.extend(np.hstack([arr, nxt]).tolist())
             # pymunk takes the convex hull; it only serves the bounding-box index here
             shape = pymunk.Poly(space.static_body, [tuple(p) for p in arr.tolist()])
-        shape.obstacle_index = i  # type: ignore[attr-defined]
+        shape.obstacle_index = i
         space.add(shape)
     return _Obstacles(np.asarray(centre, dtype=float).reshape(-1, 2),
                       np.asarray(bound_r, dtype=float), np.asarray(circle_r, dtype=float),
@@ -570,9 +578,9 @@ class UvdarSensor:
         within ``reach``) whose 2D distance to the bundle of rays (the centre segment
         widened by the LED radius, ``s = R + r_led``) is under ``s``. A blocker at 2D
         distance ``d_q`` can only be that close if the target's azimuth is within
-        ``asin(s / d_q)`` of its own (any, if ``d_q < s``), so each blocker looks up its window in the
-        observer's azimuth-sorted list of targets (searchsorted): a few candidates per
-        blocker instead of all pairs of neighbours."""
+        ``asin(s / d_q)`` of its own (anywhere if ``d_q < s``), so each blocker looks up
+        its window in the observer's azimuth-sorted list of targets (searchsorted): a few
+        candidates per blocker instead of all pairs of neighbours."""
         big_r = self.body_radius_m
         occ = np.zeros(seen.shape, dtype=bool)
         rows = np.flatnonzero(seen.any(axis=1))  # target pairs with something to hide
@@ -646,7 +654,7 @@ class UvdarSensor:
                                        no_filter)
             cand_start[o] = len(flat)
             cand_count[o] = len(shapes)
-            flat.extend(sorted(s.obstacle_index for s in shapes))  # type: ignore[attr-defined]
+            flat.extend(sorted(s.obstacle_index for s in shapes))
         if not flat:
             return occ
         flat_arr = np.asarray(flat, dtype=np.int64)

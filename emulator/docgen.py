@@ -1,0 +1,78 @@
+"""Generate the tables of docs/configuration.md and docs/protocol.md from the code,
+so the docs cannot drift (tests/test_docs.py checks they are current).
+
+    python -m emulator.docgen        # rewrite the generated parts in place
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+from emulator import config
+from emulator.keys import Keys
+from emulator.protocol import MESSAGE_TYPES
+
+BEGIN = "<!-- BEGIN GENERATED: do not edit, run `python -m emulator.docgen` -->"
+END = "<!-- END GENERATED -->"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def config_tables() -> str:
+    lines = []
+    current = None
+    for path, unit, default, accepted, doc in config.field_docs():
+        section = path.split(".")[0]
+        if section != current:
+            current = section
+            lines += ["", f"### [{section}]", "", "| key | default | unit | accepted | meaning |",
+                      "|---|---|---|---|---|"]
+        shown = repr(default) if isinstance(default, str) else str(default).lower() \
+            if isinstance(default, bool) else str(default)
+        lines.append(f"| `{path.split('.', 1)[1]}` | `{shown}` | {unit} | {accepted} | {doc} |")
+    return "\n".join(lines).strip() + "\n"
+
+
+def protocol_tables() -> str:
+    k = Keys("RUN")
+    where = {
+        "odom": k.agent("ID", "odom"), "uvdar": k.agent("ID", "uvdar"), "ref": k.agent("ID", "ref"),
+        "tx": k.agent("ID", "tx"), "rx": k.agent("ID", "rx"), "pose": "inside tx/rx payloads",
+        "truth": k.truth, "clock": k.clock, "mission": k.mission, "join": k.join + " (query reply)",
+        "event": k.events, "netem_stats": k.netem_stats, "summary": k.summary,
+    }
+    lines = []
+    for name, cls in MESSAGE_TYPES.items():
+        doc = (cls.__doc__ or "").strip().splitlines()[0]
+        lines += ["", f"### `{name}`", "", f"{doc}", "", f"Key: `{where.get(name, '?')}`", "",
+                  "| field | type | range | meaning |", "|---|---|---|---|",
+                  "| `v` | int | = 1 | protocol version |"]
+        for f in dataclasses.fields(cls):
+            m = f.metadata
+            rng = "" if m["lo"] is None and m["hi"] is None else f"[{m['lo']}, {m['hi']}]"
+            opt = " (optional)" if (f.default is not dataclasses.MISSING
+                                    or f.default_factory is not dataclasses.MISSING) else ""
+            lines.append(f"| `{f.name}` | {m['kind']}{opt} | {rng} | {m['doc']} |")
+    return "\n".join(lines).strip() + "\n"
+
+
+def splice(text: str, generated: str) -> str:
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    return f"{head}{BEGIN}\n{generated}{END}{tail}"
+
+
+TARGETS = {"docs/configuration.md": config_tables, "docs/protocol.md": protocol_tables}
+
+
+def main() -> int:
+    for rel, fn in TARGETS.items():
+        path = ROOT / rel
+        path.write_text(splice(path.read_text(), fn()))
+        print(f"updated {rel}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

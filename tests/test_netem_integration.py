@@ -1,0 +1,66 @@
+"""netem with real processes: impairments measured end to end, and a live `netem set`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, SCENARIOS, kill_all, run_swarm, swarmemu_cmd
+from emulator.launcher import free_port
+from emulator.report import read_mcap, report_from_mcap
+
+pytestmark = pytest.mark.integration
+
+
+def test_loss_and_delay_measured_per_link(tmp_path: Path, run_id: str) -> None:
+    report = run_swarm(tmp_path, "thesis_exchange.toml", "--set", "network.loss=0.3",
+                       "--set", "network.delay_s=0.2", run_id=run_id)
+    links = report["network"]["links"]
+    assert len(links) == 12  # 4 agents, every directed pair
+    for name, link in links.items():
+        assert link["sent"] > 400, name  # 2 Hz for ~245 s
+        assert abs(link["delivery_ratio"] - 0.7) <= 0.05, (name, link["delivery_ratio"])
+        assert abs(link["latency_p50_s"] - 0.2) <= 0.02, (name, link["latency_p50_s"])
+        assert link["lost_loss"] == link["sent"] - link["delivered"] - link["in_flight"]
+    recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert recomputed["network"] == report["network"]
+
+
+def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id: str) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint), cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        run = subprocess.Popen(
+            swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(tmp_path),
+                         "--run-id", run_id, "--connect", endpoint, "--quiet", "--json",
+                         "--clock", "realtime", "--duration", "12", "--set", "run.hover_s=2"),
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(7.0)
+        cli = subprocess.run(swarmemu_cmd("netem", "set", "partitions=[[0,1],[2,3]]",
+                                          "--run", run_id, "--connect", endpoint),
+                             cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert cli.returncode == 0, cli.stderr
+        assert "partitions" in cli.stdout
+        out, err = run.communicate(timeout=60)
+        assert run.returncode == 0, err[-2000:]
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+        kill_all(run_id)
+    report = json.loads(out)
+    links = report["network"]["links"]
+    for cut in ("0->2", "0->3", "1->2", "1->3", "2->0", "3->1"):
+        assert links[cut]["lost_partition"] > 0, cut
+    for kept in ("0->1", "1->0", "2->3", "3->2"):
+        assert links[kept]["lost_partition"] == 0, kept
+    assert any(e["kind"] == "netem" and "partitions" in e["text"] for e in report["events"])
+    _, records, _ = read_mcap(tmp_path / "run.mcap")
+    sets = [obj for topic, kind, obj in records if kind == "netem_set"]
+    assert len(sets) == 1 and json.loads(sets[0]["text"]) == {"partitions": [[0, 1], [2, 3]]}
