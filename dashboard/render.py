@@ -45,7 +45,7 @@ CELL_ASPECT = 2.0
 MIN_SPAN_M = 10.0
 """The map never zooms in further than this many metres across."""
 
-EVENT_STYLES = {"lost": "bold red", "collision": "bold red", "fault": "yellow",
+EVENT_STYLES = {"lost": "bold red", "collision": "bold red", "fault": "yellow", "netem": "cyan",
                 "invalid": "magenta", "join": "green", "info": "dim"}
 
 KEYS_HINT = "q quit · l links"

@@ -8,8 +8,9 @@ for ``timeout_s`` wall seconds (frozen: SIGSTOP keeps its token for ~10 s) is dr
 from __future__ import annotations
 
 import threading
-from emulator import clock as _clock
 from typing import Any
+
+from emulator import clock as _clock
 
 
 class FrameBarrier:

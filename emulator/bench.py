@@ -47,7 +47,8 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1) -> dict[str, Any]
         peak: dict[str, int] = {}
         done = threading.Event()
 
-        def sample(rid: str = run_id) -> None:
+        def sample(rid: str = run_id, done: threading.Event = done,
+                   peak: dict[str, int] = peak) -> None:
             while not done.wait(0.5):
                 for role, rss in _rss_by_role(rid).items():
                     peak[role] = max(peak.get(role, 0), rss)

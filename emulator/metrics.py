@@ -136,7 +136,9 @@ class RunMetrics:
         xy = np.column_stack([f.x, f.y]) if f.ids else np.zeros((0, 2))
         dist = pairwise_distances(xy)
         iu = np.triu_indices(len(f.ids), 1)
-        now_contact = {(f.ids[i], f.ids[j]) for i, j in zip(*iu) if dist[i, j] < self.collision_distance_m}
+        # pairs keyed (lower id, higher id), so a reordered ids list is the same contact
+        now_contact = {tuple(sorted((f.ids[i], f.ids[j]))) for i, j in zip(*iu, strict=True)
+                       if dist[i, j] < self.collision_distance_m}
         self.collisions += len(now_contact - self._contact)
         self._contact = now_contact
         swarming = f.phase == self.start_phase or (

@@ -17,7 +17,7 @@ SEED_STREAMS = ("world", "uvdar", "netem", "agents")
 def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:
     """One SeedSequence per component, spawned from the run seed (DESIGN.md "Randomness")."""
     children = np.random.SeedSequence(seed).spawn(len(SEED_STREAMS))
-    return dict(zip(SEED_STREAMS, children))
+    return dict(zip(SEED_STREAMS, children, strict=True))
 
 
 def stop_event() -> threading.Event:

@@ -7,7 +7,8 @@ import sys
 import time
 
 from rich.console import Console
-from rich.progress import BarColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
+from rich.progress import Progress as RichProgress
 
 from emulator.config import Scenario
 from emulator.protocol import Clock

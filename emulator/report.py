@@ -95,12 +95,18 @@ class ReportBuilder:
             "realtime_overruns": self.last_clock.overruns if self.last_clock else 0,
             **m,
             "lost_agents": lost,
-            "lost_why": dict(zip((str(i) for i in lost), s.lost_why)) if s else {},
+            "lost_why": dict(zip((str(i) for i in lost), s.lost_why, strict=False)) if s else {},
             "body_contacts": s.contacts if s else None,
             "frame_timing": dict(s.timing) if s else {},
             "messages": dict(sorted(self.messages.items())),
-            "invalid_dropped": (self.invalid_seen + (s.invalid if s else 0) + netem_invalid
+            # dropped by the processes that received them (world, netem, agents) ...
+            "invalid_dropped": ((s.invalid if s else 0) + netem_invalid
                                 + sum(self.agent_invalid.values())),
+            "invalid_by": {"world": s.invalid if s else 0, "netem": netem_invalid,
+                           "agents": {str(k): v for k, v in sorted(self.agent_invalid.items())}},
+            # ... and every payload on the run's keys that failed validation (as the
+            # recorder and the launcher saw them: the log keeps them on _invalid)
+            "invalid_on_wire": self.invalid_seen,
             "network": network,
             "events": self.events[-200:],
             "report_source": source,

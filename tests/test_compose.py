@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from conftest import ROOT, kill_all, wait_gone
+
 from emulator.report import report_from_mcap
 
 pytestmark = pytest.mark.integration

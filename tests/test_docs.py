@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 from conftest import ROOT
+
 from emulator import config, docgen
 from emulator.cli import build_parser
 

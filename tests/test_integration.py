@@ -9,8 +9,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from conftest import ROOT, SCENARIOS, kill_all, processes_with, run_swarm, swarmemu_cmd, wait_gone
+
 from emulator.report import comparable, read_mcap, report_from_mcap
 
 pytestmark = pytest.mark.integration
@@ -142,3 +142,46 @@ def test_realtime_run_keeps_real_time(tmp_path: Path, run_id: str) -> None:
     assert report["sim_duration_s"] == pytest.approx(20.0)
     assert 0.95 <= report["rtf"] <= 1.05
     assert report["lost_agents"] == []
+
+
+def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str) -> None:
+    """Random bytes, wrong types and NaN on live keys: nobody crashes, every drop counted."""
+    import math
+
+    import msgpack
+    import zenoh
+
+    from emulator import bus
+    from emulator.launcher import free_port
+    from emulator.protocol import Ref
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint), cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        proc = _start(tmp_path, run_id, "--connect", endpoint, "--duration", "30")
+        _wait_for_sim_time(tmp_path / "run.mcap", proc, 100_000)
+        bad_ref = Ref(k=5, t=0.5, id=1, x=0, y=0, z=0, yaw=0, state="x", neighbours=0,
+                      input_age_s=0, invalid=0).to_json()
+        bad_ref["x"] = math.nan
+        with zenoh.open(bus.client_config(endpoint)) as s:
+            s.put(f"swarm/{run_id}/agent/0/odom", b"\xc1\xff garbage")
+            s.put(f"swarm/{run_id}/agent/1/ref", msgpack.packb(bad_ref))
+            s.put(f"swarm/{run_id}/agent/2/rx", msgpack.packb({"v": 1, "k": "no"}))
+            s.put(f"swarm/{run_id}/agent/3/tx", msgpack.packb({"v": 99}))
+        out, err = proc.communicate(timeout=120)
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+        kill_all(run_id)
+    assert proc.returncode == 0, err[-2000:]
+    report = json.loads(out)
+    assert report["completed"] is True and report["lost_agents"] == []
+    assert report["invalid_on_wire"] == 4
+    assert report["invalid_by"]["world"] == 1  # the NaN reference
+    assert report["invalid_by"]["netem"] == 1  # the wrong-version tx
+    assert report["invalid_by"]["agents"]["0"] == 1 and report["invalid_by"]["agents"]["2"] == 1
+    assert report["invalid_dropped"] == 4
+    recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert comparable(recomputed) == comparable(report)

@@ -8,8 +8,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from conftest import ROOT, SCENARIOS, kill_all, run_swarm, swarmemu_cmd
+
 from emulator.launcher import free_port
 from emulator.report import read_mcap, report_from_mcap
 

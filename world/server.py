@@ -114,7 +114,7 @@ class WorldServer:
 
     # --- main loop ---------------------------------------------------------------------------
     def run(self) -> int:
-        sc, keys = self.sc, self.keys
+        keys = self.keys
         with zenoh.open(bus.client_config(self.opts.connect)) as session:
             session.declare_subscriber(keys.agents("ref"), self._on_ref)
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", self._on_alive,

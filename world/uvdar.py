@@ -860,23 +860,30 @@ def grid_swarm(n: int, spacing_m: float = 5.0, height_m: float = 2.5, seed: int 
 
 
 def bench_uvdar(n: int, frames: int = 20, cfg: UvdarConfig | None = None, seed: int = 0,
-                arrays_only: bool = False) -> float:
-    """Wall seconds per observe() frame (all observers) for n UAVs on a 5 m grid
-    (d_des of the thesis's UVDAR runs). ``arrays_only`` times measure() instead (no
-    dict building). A measurement tool, not part of the model: it reads a clock."""
+                arrays_only: bool = False, speed_mps: float = 1.0) -> float:
+    """Wall seconds per frame of observe() (all observers) for n UAVs on a 5 m grid (the
+    d_des of the thesis's UVDAR runs), each flying straight at ``speed_mps`` along its
+    random heading, frames 1 / rate_hz apart (so the neighbour list is rebuilt as it
+    would be in a run). ``arrays_only`` times measure() instead (no dict building).
+    Best of 3 runs (the machine may be shared). A measurement tool, not part of the
+    model: it reads a clock."""
     import time
 
     cfg = cfg or UvdarConfig()
     ids, xyz, yaw = grid_swarm(n, seed=seed)
     sensor = UvdarSensor(cfg, ids, np.random.default_rng(seed))
-    call = (lambda k: sensor.measure(ids, xyz, yaw)) if arrays_only else \
-        (lambda k: sensor.observe(k * sensor.period_s, ids, xyz, yaw))
-    call(0)  # warm-up
+    step = speed_mps * sensor.period_s * np.column_stack([np.cos(yaw), np.sin(yaw),
+                                                          np.zeros(n)])
+    poses = [xyz + k * step for k in range(frames + 1)]
     best = math.inf
-    for _ in range(3):  # best of 3 runs of ``frames`` frames: the machine is shared
+    for _ in range(3):
+        sensor.measure(ids, poses[0], yaw)  # warm-up, and a fresh neighbour list
         t0 = time.perf_counter()
-        for k in range(frames):
-            call(k + 1)
+        for k in range(1, frames + 1):
+            if arrays_only:
+                sensor.measure(ids, poses[k], yaw)
+            else:
+                sensor.observe(k * sensor.period_s, ids, poses[k], yaw)
         best = min(best, (time.perf_counter() - t0) / frames)
     return best
 
