@@ -1,0 +1,133 @@
+"""World model: placement, vehicle tracker, pymunk contacts, odometry noise."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from emulator import config
+from emulator.errors import ConfigError
+from emulator.metrics import pairwise_distances
+from world import vehicle
+from world.model import WorldModel
+from world.placement import default_spacing, place
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32), n=st.integers(2, 30), kind=st.sampled_from(["grid", "random"]))
+def test_placement_respects_the_thesis_constraints(seed: int, n: int, kind: str) -> None:
+    xy, headings = place(n, kind, 6.0, 10.8, np.random.default_rng(seed))
+    d = pairwise_distances(xy)
+    np.fill_diagonal(d, np.inf)
+    assert d.min() > 6.0  # every initial distance above d_des
+    assert (d.min(axis=1) <= 10.8).all()  # everyone has a neighbour within D_p
+    assert headings.shape == (n,) and (np.abs(headings) <= math.pi).all()
+
+
+def test_grid_spacing_default_and_bad_spacing() -> None:
+    assert default_spacing(6.0, 10.8) == pytest.approx(0.5 * (6.0 + 10.8 / math.sqrt(2)))
+    with pytest.raises(ConfigError, match="swarm.spacing_m"):
+        place(4, "grid", 6.0, 10.8, np.random.default_rng(0), spacing_m=5.0)
+
+
+def test_placement_is_seeded() -> None:
+    a = place(4, "grid", 6.0, 10.8, np.random.default_rng(3))
+    b = place(4, "grid", 6.0, 10.8, np.random.default_rng(3))
+    c = place(4, "grid", 6.0, 10.8, np.random.default_rng(4))
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert not np.array_equal(a[1], c[1])
+
+
+def _model(**sets: str) -> WorldModel:
+    overrides = [f"{k}={v}" for k, v in sets.items()]
+    return WorldModel(config.load(None, overrides), np.random.SeedSequence(0))
+
+
+def _fly(m: WorldModel, seconds: float, ref_fn) -> None:
+    for step in range(round(seconds / 0.01)):
+        for i in m.alive_ids():
+            m.set_reference(i, *ref_fn(m, i))
+        m.step(0.01)
+
+
+def test_tracker_flies_a_reference_u_ahead_at_about_u_mps() -> None:
+    m = _model(**{"swarm.n": "1"})
+    m.z[:] = 2.5
+    u = 0.3
+    _fly(m, 20.0, lambda m, i: (m.positions()[i, 0] + u, m.positions()[i, 1], 2.5, 0.0))
+    speed = float(np.hypot(*m.velocities()[0]))
+    assert speed == pytest.approx(u, rel=0.15)  # thesis: ~0.3 m/s forward flocking speed
+
+
+@pytest.mark.parametrize("preset,vmax,amax,rate", [("slow", 2.0, 1.0, 0.5), ("medium", 5.0, 2.5, 1.0)])
+def test_tracker_limits(preset: str, vmax: float, amax: float, rate: float) -> None:
+    m = _model(**{"swarm.n": "1", "vehicle.constraints": f'"{preset}"', "vehicle.drag_per_s": "0"})
+    m.z[:] = 2.5
+    yaw0 = float(m.yaw[0])
+    speeds, accels, prev = [], [], np.zeros(2)
+    for _ in range(1000):
+        p = m.positions()[0]
+        m.set_reference(0, p[0] + 100.0, p[1], 2.5, yaw0 + math.pi / 2)
+        m.step(0.01)
+        v = m.velocities()[0]
+        speeds.append(float(np.hypot(*v)))
+        accels.append(float(np.hypot(*(v - prev))) / 0.01)
+        prev = v
+    assert max(speeds) <= vmax + 1e-6 and max(speeds) > 0.95 * vmax
+    assert max(accels) <= amax * 1.001
+    turned = abs(float(vehicle.wrap(np.array(m.yaw[0] - yaw0))))
+    assert turned == pytest.approx(math.pi / 2, abs=0.01)  # done in 10 s at <= rate
+    m2 = _model(**{"swarm.n": "1", "vehicle.constraints": f'"{preset}"'})
+    m2.z[:] = 2.5
+    y0 = float(m2.yaw[0])
+    for _ in range(100):  # 1 s
+        m2.set_reference(0, *m2.positions()[0], 2.5, y0 + 3.0)
+        m2.step(0.01)
+    assert abs(float(vehicle.wrap(np.array(m2.yaw[0] - y0)))) == pytest.approx(rate * 1.0, rel=0.02)
+
+
+def test_bodies_collide_and_are_counted() -> None:
+    m = _model(**{"swarm.n": "2"})
+    m.z[:] = 2.5
+    mid = m.positions().mean(axis=0)
+    _fly(m, 10.0, lambda m, i: (mid[0], mid[1], 2.5, 0.0))
+    d = float(np.hypot(*(m.positions()[0] - m.positions()[1])))
+    assert m.contacts >= 1
+    # in contact, and pymunk keeps them from passing through each other (the trackers
+    # keep pushing, so the soft contact overlaps a few cm)
+    assert 0.35 < d < 0.5
+
+
+def test_grounded_uav_does_not_move_and_climbs_at_the_climb_rate() -> None:
+    m = _model(**{"swarm.n": "1"})
+    p0 = m.positions()[0].copy()
+    _fly(m, 0.15, lambda m, i: (p0[0] + 5, p0[1], 2.5, 0.0))
+    assert float(np.hypot(*(m.positions()[0] - p0))) == 0.0  # on the ground (z <= 0.2 m)
+    _fly(m, 0.85, lambda m, i: (p0[0] + 5, p0[1], 2.5, 0.0))
+    assert m.z[0] == pytest.approx(1.0, abs=0.02)  # 1 m/s climb
+    moved = float(np.hypot(*(m.positions()[0] - p0)))
+    assert 0.3 < moved < 0.5 * 2.5 * 0.8**2 + 0.01  # airborne from 0.2 s, a <= 2.5 m/s^2
+
+
+def test_odometry_noise_matches_config() -> None:
+    m = _model(**{"swarm.n": "1", "odometry.position_noise_m": "0.5",
+                  "odometry.heading_noise_rad": "0.1"})
+    samples = np.array([[o.x, o.y, o.yaw] for o in (m.odometry(0) for _ in range(4000))])
+    p = m.positions()[0]
+    assert np.std(samples[:, 0] - p[0]) == pytest.approx(0.5, rel=0.05)
+    assert np.std(samples[:, 1] - p[1]) == pytest.approx(0.5, rel=0.05)
+    assert np.std(vehicle.wrap(samples[:, 2] - m.yaw[0])) == pytest.approx(0.1, rel=0.05)
+    clean = _model(**{"swarm.n": "1"}).odometry(0)
+    assert (clean.x, clean.y) == tuple(_model(**{"swarm.n": "1"}).positions()[0])
+
+
+def test_removed_uav_leaves_the_world() -> None:
+    m = _model()
+    m.remove(2)
+    assert m.alive_ids() == [0, 1, 3]
+    assert len(m.space.bodies) == 3
+    m.step(0.01)  # still steps
