@@ -433,18 +433,17 @@ def network_panel_body(s: Snapshot, max_links: int = 5) -> RenderableType:
     if n.lost_by_cause:
         lines.append(": " + ", ".join(f"{c} {k:,}" for c, k in n.lost_by_cause[:4]))
     lines.append("\n")
-    lines.append(f"dup {n.duplicated:,}  corrupt {n.corrupted:,}  latency "
-                 f"{_fmt(None if n.latency_s is None else n.latency_s * 1e3, '.1f')}")
+    lines.append(f"dup {n.duplicated:,}  corrupt {n.corrupted:,}\n")
+    lines.append(f"latency {_fmt(None if n.latency_s is None else n.latency_s * 1e3, '.1f')} ms")
     if n.latency_p95_s is not None:
-        lines.append(f" p95 {n.latency_p95_s * 1e3:.1f}")
-    lines.append(" ms")
+        lines.append(f" (p95 {n.latency_p95_s * 1e3:.1f} ms)")
     lines.append("\n")
     if n.worst_links:
         lines.append(f"worst links (of {n.links}):\n", style="bold")
         for link in n.worst_links[:max_links]:
             lines.append(f" {link.src:>3}->{link.dst:<3} {100 * link.delivery_ratio:5.1f}% "
                          f"of {link.sent:,}"
-                         + (f"  {link.latency_s * 1e3:.0f} ms" if link.latency_s is not None
+                         + (f"  {link.latency_s * 1e3:.1f} ms" if link.latency_s is not None
                             else "") + "\n")
     lines.rstrip()
     lines.no_wrap = True
@@ -489,7 +488,7 @@ def render(snapshot: Snapshot, size: tuple[int, int] = (120, 40),
     agents_panel = Panel(AgentTable(s), title=f"agents ({n_agents})", title_align="left",
                          padding=(0, 0))
     if width >= 100:
-        table_w = 72 if width < 150 else width // 2
+        table_w = max(58, min(72, width - 44)) if width < 150 else width // 2
         root["middle"].split_row(Layout(map_panel, name="map"),
                                  Layout(agents_panel, name="agents", size=table_w))
     else:
@@ -497,7 +496,7 @@ def render(snapshot: Snapshot, size: tuple[int, int] = (120, 40),
                                     Layout(agents_panel, name="agents"))
     if bottom_h:
         order = Panel(OrderChart(s), title="order", title_align="left")
-        network = Panel(network_panel_body(s, max_links=max(bottom_h - 6, 1)),
+        network = Panel(network_panel_body(s, max_links=max(bottom_h - 7, 1)),
                         title="network", title_align="left")
         events = Panel(events_panel_body(s), title="events (newest first)", title_align="left")
         if width >= 100:

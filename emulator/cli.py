@@ -104,7 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
                    metavar="ENDPOINT", help="Zenoh router (default %(default)s)")
     p.add_argument("--run", default=os.environ.get(ENV_RUN),
-                   help="run id (default: the first run seen)")
+                   help="run id (default: the first run heard on swarm/*/clock)")
+    p.add_argument("--scenario", default=os.environ.get(ENV_SCENARIO),
+                   help="scenario of the run: sensing mode, D_p for links, obstacles")
+    p.add_argument("--no-links", action="store_true", help="start with neighbour links hidden")
+    p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
 
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
     p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep",),
@@ -154,7 +158,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         out = args.out or Path("runs") / run_id
         stop = stop_event()
         show = "quiet" if args.quiet else ("lines" if args.no_dashboard else "auto")
-        report = launcher.run(scenario, out, run_id, connect=args.connect, show=show, stop=stop)
+        dashboard = show == "auto" and sys.stdout.isatty() and sys.stdin.isatty()
+        report = launcher.run(scenario, out, run_id, connect=args.connect, show=show, stop=stop,
+                              dashboard=dashboard)
         if args.json:
             print(json.dumps(report, indent=2))
         else:
@@ -184,7 +190,9 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "dashboard":
         from dashboard import app
 
-        return int(app.main(args.connect, args.run) or 0)
+        scenario = config.load(args.scenario) if args.scenario else None
+        return int(app.main(args.connect, args.run, scenario=scenario,
+                            show_links=not args.no_links, max_wall_s=args.max_wall) or 0)
     if cmd == "bench":
         from emulator import bench
 

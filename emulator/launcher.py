@@ -63,14 +63,20 @@ class Supervisor:
     log_dir: Path
     children: list[Child] = field(default_factory=list)
 
-    def spawn(self, name: str, args: list[str], env: dict[str, str] | None = None) -> Child:
+    def spawn(self, name: str, args: list[str], env: dict[str, str] | None = None,
+              terminal: bool = False) -> Child:
+        """Start ``swarmemu ARGS`` logging to logs/NAME.log in its own process group;
+        with ``terminal`` it keeps our terminal and process group (the dashboard)."""
         log = self.log_dir / f"{name}.log"
-        fh = open(log, "wb")  # noqa: SIM115 - the child owns it; closed when we reap
         cmd = [sys.executable, "-m", "emulator.cli", *args]
-        popen = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                                 start_new_session=True, preexec_fn=_pdeathsig,
-                                 env={**os.environ, **(env or {})})
-        fh.close()
+        full_env = {**os.environ, **(env or {})}
+        if terminal:
+            popen = subprocess.Popen(cmd, preexec_fn=_pdeathsig, env=full_env)
+        else:
+            with open(log, "wb") as fh:
+                popen = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh,
+                                         stderr=subprocess.STDOUT, start_new_session=True,
+                                         preexec_fn=_pdeathsig, env=full_env)
         child = Child(name, popen, log)
         self.children.append(child)
         return child
@@ -108,7 +114,10 @@ class Supervisor:
 
 def _signal_group(p: subprocess.Popen[bytes], sig: int) -> None:
     try:
-        os.killpg(p.pid, sig)
+        if os.getpgid(p.pid) == p.pid:
+            os.killpg(p.pid, sig)
+        else:  # shares our process group (the dashboard): signal it alone
+            os.kill(p.pid, sig)
     except (ProcessLookupError, PermissionError):
         pass
 
@@ -158,8 +167,11 @@ def _process_args(scenario_file: Path, run_id: str, connect: str) -> list[str]:
 
 
 def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = None,
-        show: str = "auto", stop: threading.Event | None = None) -> dict[str, Any]:
-    """Run one swarm to the end (or until ``stop``); returns the live report."""
+        show: str = "auto", stop: threading.Event | None = None,
+        dashboard: bool = False) -> dict[str, Any]:
+    """Run one swarm to the end (or until ``stop``); returns the live report. With
+    ``dashboard`` the live dashboard takes the terminal (``q`` closes it, the run goes on
+    with status lines)."""
     from emulator.progress import Progress
 
     stop = stop or threading.Event()
@@ -171,7 +183,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     sup = Supervisor(log_dir)
     endpoint = connect or f"tcp/127.0.0.1:{free_port()}"
     view = LiveView(scenario, run_id)
-    progress = Progress(scenario, run_id, show)
+    progress = Progress(scenario, run_id, "quiet" if dashboard else show)
     interrupted = False
     try:
         if connect is None:
@@ -188,10 +200,17 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             sup.spawn("world", ["world", *common, "--wait", ",".join(wait_roles)])
             for i in range(scenario.swarm.n):
                 sup.spawn(f"agent{i}", ["agent", *common, "--id", str(i)])
+            if dashboard:
+                sup.spawn("dashboard", ["dashboard", "--connect", endpoint, "--run", run_id,
+                                        "--scenario", str(scenario_file)], terminal=True)
             progress.start()
             world = sup.get("world")
             assert world is not None
             while True:
+                dash = sup.get("dashboard")
+                if dash is not None and dash.popen.poll() is not None and not dash.expected_exit:
+                    dash.expected_exit = True  # closed with q: go on with status lines
+                    progress.show = "lines"
                 if stop.wait(0.2):
                     interrupted = True
                     break
@@ -208,6 +227,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                         raise ProcessError(f"{name} exited with status {c.popen.returncode}; "
                                            f"see {c.log}:\n" + _tail(c.log))
             progress.stop()
+            sup.stop(["dashboard"])
             if not interrupted:
                 view.summary_seen.wait(5.0)
                 code = world.popen.returncode

@@ -76,6 +76,9 @@ def test_front_neighbour_in_both_cameras_is_reported_once() -> None:
     out = make().observe(0.0, ids, xyz, yaw)
     assert len(out[0]) == 1 and out[0][0]["id"] == 1
     d = out[0][0]
+    assert set(d) == {"id", "x", "y", "z", "cov"} and type(d["id"]) is int
+    assert type(d["cov"]) is tuple and len(d["cov"]) == 9
+    assert all(type(v) is float for v in (d["x"], d["y"], d["z"], *d["cov"]))
     assert d["x"] == pytest.approx(5.0, abs=1.5) and abs(d["y"]) < 0.2
 
 
@@ -106,6 +109,15 @@ def test_output_frame_is_body_x_forward_y_left() -> None:
     ids, xyz, yaw = scene((0, 0, 90), (-3, 6, 0))
     (d,) = make(pixel_noise_px=0.0).observe(0.0, ids, xyz, yaw)[0]
     assert (d["x"], d["y"], d["z"]) == pytest.approx((6.0, 3.0, 0.0), abs=1e-9)
+
+
+def test_neighbour_straight_overhead_is_not_seen_the_leds_face_outward() -> None:
+    ids, xyz, yaw = scene((0, 0, 0), (0, 0, 0))
+    xyz[1, 2] += 2.0
+    assert len(make(cameras=[[0.0, 360.0, 180.0]]).measure(ids, xyz, yaw).source) == 0
+    e_r, e_az, e_el = uv._spherical_basis(np.array([[0.0, 0.0, 2.0], [3.0, 4.0, 0.0]]))
+    basis = np.stack([e_r, e_az, e_el], axis=1)  # orthonormal even straight up
+    assert np.einsum("kij,klj->kil", basis, basis) == pytest.approx(np.stack([np.eye(3)] * 2))
 
 
 # --- occlusion ----------------------------------------------------------------------------
@@ -339,6 +351,13 @@ def test_unknown_id_and_bad_shapes_are_rejected() -> None:
         sensor.observe(0.0, [0, 1], np.zeros((2, 2)), np.zeros(2))
     with pytest.raises(ConfigError, match="uvdar.cameras"):
         make(cameras="fisheye")
+
+
+def test_zero_or_one_uav_gives_empty_entries() -> None:
+    sensor = make(2)
+    for _ in range(2):
+        assert sensor.observe(0.0, [], np.zeros((0, 3)), np.zeros(0)) == {}
+        assert sensor.observe(0.1, [1], np.array([[0.0, 0.0, Z]]), np.zeros(1)) == {1: []}
 
 
 def test_blind_pairs_counts_neighbours_in_the_blind_sector() -> None:

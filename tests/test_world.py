@@ -48,7 +48,7 @@ def _model(**sets: str) -> WorldModel:
 
 
 def _fly(m: WorldModel, seconds: float, ref_fn) -> None:
-    for step in range(round(seconds / 0.01)):
+    for _ in range(round(seconds / 0.01)):
         for i in m.alive_ids():
             m.set_reference(i, *ref_fn(m, i))
         m.step(0.01)

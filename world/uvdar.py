@@ -212,12 +212,17 @@ def _rotate_cov_z(cov: NDArray[np.float64], yaw: NDArray[np.float64]) -> NDArray
 
 def _spherical_basis(u: NDArray[np.float64]
                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Unit radial, azimuth and elevation directions (each (k, 3)) of vectors u (k, 3)."""
-    az = np.arctan2(u[:, 1], u[:, 0])
-    el = np.arctan2(u[:, 2], np.hypot(u[:, 0], u[:, 1]))
-    ca, sa, ce, se = np.cos(az), np.sin(az), np.cos(el), np.sin(el)
-    e_r = np.stack([ce * ca, ce * sa, se], axis=1)
-    e_az = np.stack([-sa, ca, np.zeros_like(az)], axis=1)
+    """Unit radial, azimuth and elevation directions (each (k, 3)) of non-zero vectors
+    u (k, 3) (straight up or down: azimuth taken as 0)."""
+    h = np.hypot(u[:, 0], u[:, 1])
+    d = np.sqrt(h * h + u[:, 2] * u[:, 2])
+    flat = h > 0
+    h_safe = np.where(flat, h, 1.0)
+    ca = np.where(flat, u[:, 0] / h_safe, 1.0)  # cos, sin of azimuth
+    sa = np.where(flat, u[:, 1] / h_safe, 0.0)
+    ce, se = h / d, u[:, 2] / d  # cos, sin of elevation
+    e_r = u / d[:, None]
+    e_az = np.stack([-sa, ca, np.zeros_like(h)], axis=1)
     e_el = np.stack([-se * ca, -se * sa, ce], axis=1)
     return e_r, e_az, e_el
 
@@ -468,10 +473,14 @@ class UvdarSensor:
             _, pos, psi = self._check_inputs(ids, xyz, yaw)
             det = self._filter(float(t), ids, pos, psi, det)
         out: dict[int, list[dict[str, Any]]] = {int(i): [] for i in ids}
-        covs = det.cov.reshape(-1, 9).tolist()
-        for o, i, (x, y, z), c in zip(det.observer.tolist(), det.id.tolist(), det.xyz.tolist(),
-                                      covs, strict=True):
-            out[o].append({"id": i, "x": x, "y": y, "z": z, "cov": tuple(c)})
+        # few container allocations per detection (one dict, one tuple): with tens of
+        # thousands of detections the garbage collector's passes dominate otherwise
+        flat = iter(det.cov.reshape(-1).tolist())
+        covs = zip(*([flat] * 9), strict=True)
+        xs, ys, zs = det.xyz.T.tolist() if len(det.id) else ([], [], [])
+        for o, i, x, y, z, c in zip(det.observer.tolist(), det.id.tolist(), xs, ys, zs, covs,
+                                    strict=True):
+            out[o].append({"id": i, "x": x, "y": y, "z": z, "cov": c})
         return out
 
     def measure(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike) -> UvdarDetections:
@@ -561,6 +570,9 @@ class UvdarSensor:
         changes or one has moved more than half the skin. Only a cost saving: the caller
         filters by the exact distance, so the result does not depend on the cache."""
         v = self._verlet
+        if len(cidx) < 2:
+            empty = np.zeros(0, dtype=np.int64)
+            return empty, empty
         if v is not None and np.array_equal(v[0], cidx):
             moved = pos - v[1]
             if float(np.max(np.einsum("ij,ij->i", moved, moved))) <= (VERLET_SKIN_M / 2) ** 2:
