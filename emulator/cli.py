@@ -66,7 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="use this external Zenoh router instead of starting one")
     p.add_argument("--run-id", help="run id (default: <name>-<date>-<time>-<hex>)")
     p.add_argument("--no-dashboard", action="store_true",
-                   help="no live dashboard: a one-line status every few seconds")
+                   help="no live dashboard: a one-line progress bar of sim time on a terminal, "
+                   "a status line every 5 s otherwise")
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
     p.add_argument("--json", action="store_true", help="print the report as JSON at the end")
 
@@ -157,8 +158,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         run_id = check_run_id(args.run_id or launcher.new_run_id(scenario.run.name))
         out = args.out or Path("runs") / run_id
         stop = stop_event()
-        show = "quiet" if args.quiet else ("lines" if args.no_dashboard else "auto")
-        dashboard = show == "auto" and sys.stdout.isatty() and sys.stdin.isatty()
+        # on a terminal: the dashboard, or with --no-dashboard a one-line progress bar of
+        # sim time; otherwise (pipes, CI) a status line every 5 s
+        show = "quiet" if args.quiet else "auto"
+        dashboard = (not args.quiet and not args.no_dashboard and sys.stdout.isatty()
+                     and sys.stdin.isatty())
         report = launcher.run(scenario, out, run_id, connect=args.connect, show=show, stop=stop,
                               dashboard=dashboard)
         if args.json:
