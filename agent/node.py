@@ -56,6 +56,9 @@ class AgentNode:
             self.drops.drop(str(sample.key_expr), ValueError(f"message for agent {msg.id}"))
             return
         with self._cond:
+            if box is self._rx and msg.k in box:  # realtime: several deliveries per frame
+                old = box[msg.k]
+                msg = Rx(k=msg.k, t=msg.t, id=msg.id, payloads=old.payloads + msg.payloads)
             box[msg.k] = msg
             self._cond.notify_all()
 
@@ -94,7 +97,11 @@ class AgentNode:
                     complete = ((not odom.rx or kk in self._rx)
                                 and (not odom.uvdar or kk in self._uvdar))
                     if complete or newer:
-                        rx, uv = self._rx.get(kk), self._uvdar.get(kk)
+                        # every delivery stamped up to this frame (realtime may have several)
+                        payloads = tuple(p for x in sorted(self._rx) if x <= kk
+                                         for p in self._rx[x].payloads)
+                        rx = Rx(k=kk, t=odom.t, id=odom.id, payloads=payloads)
+                        uv = self._uvdar.get(kk)
                         for box in (self._odom, self._rx, self._uvdar):
                             for old in [x for x in box if x <= kk]:
                                 del box[old]

@@ -1,10 +1,11 @@
 """`swarmemu netem`: relays pose broadcasts between agents through the link models.
 
-Per world frame k (announced by the truth message): in lockstep, wait for the tx of
-frame k-1 of every live agent (truth k lists them), feed them to :class:`netem.links.Netem`
-at their send time, advance the models to t_k with the positions of frame k, and
-publish one rx bundle stamped k to every live agent (empty when nothing is due).
-In realtime, take whatever tx arrived and never wait. Stats go out at 1 Hz sim time.
+Lockstep, per world frame k (announced by the truth message): wait for the tx of frame
+k-1 of every live agent (truth k lists them), feed them to :class:`netem.links.Netem` at
+their send time, advance the models to t_k with the positions of frame k, and publish
+one rx bundle stamped k to every live agent (empty when nothing is due).
+Realtime: packets enter the models when they arrive and leave at their wall-clock due
+time; rx messages carry only deliveries. Stats go out at 1 Hz sim time.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import zenoh
 
 from emulator import bus
 from emulator.barrier import FrameBarrier
+from emulator.clock import WallClock
 from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
@@ -56,6 +58,7 @@ class NetemRelay:
         self.drops = DropCounter(_LOG)
         self.frames: queue.Queue[Truth | None] = queue.Queue()
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
+        self._last_sim = 0.0
 
     # --- callbacks ---------------------------------------------------------------------------
     def _on_tx(self, sample: zenoh.Sample) -> None:
@@ -131,7 +134,28 @@ class NetemRelay:
             self.event_pub.put(Event(t=t, kind="netem", id=-1, text=msg).encode())
 
     def _loop(self) -> None:
-        lockstep = self.sc.run.clock == "lockstep"
+        if self.sc.run.clock == "lockstep":
+            self._loop_lockstep()
+        else:
+            self._loop_realtime()
+
+    def _sync_alive(self, truth: Truth) -> set[int]:
+        live = set(truth.alive)
+        for gone in self.barrier.members - live:
+            self.barrier.remove(gone, "not alive in truth")
+            self.model.remove_agent(gone)
+        return live
+
+    def _publish(self, k: int, t: float, deliveries: dict[int, list[bytes]], live: set[int],
+                 empty_too: bool) -> None:
+        for agent in sorted(live):
+            payloads = tuple(deliveries.get(agent, ()))
+            if payloads or empty_too:
+                self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=payloads).encode())
+
+    def _loop_lockstep(self) -> None:
+        """Frame k: the tx of k-1 from every live agent, models advanced to t_k, one rx
+        bundle per live agent (empty when nothing is due). Deterministic."""
         next_stats = 0.0
         while not self.stop.is_set():
             try:
@@ -141,28 +165,59 @@ class NetemRelay:
             if truth is None:
                 break
             k, t = truth.k, truth.t
-            live = set(truth.alive)
-            for gone in self.barrier.members - live:
-                self.barrier.remove(gone, "not alive in truth")
-                self.model.remove_agent(gone)
+            live = self._sync_alive(truth)
             self._apply_changes(t)
             if k > 0:
-                if lockstep:
-                    txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
-                else:
-                    txs, _ = self.barrier.take(k - 1)
+                txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
                 for agent in sorted(txs):
-                    tx = txs[agent]
-                    for payload in tx.payloads:
-                        self.model.send(tx.t, agent, payload)
+                    for payload in txs[agent].payloads:
+                        self.model.send(txs[agent].t, agent, payload)
             positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
-            deliveries = self.model.step(t, positions)
-            for agent in sorted(live):
-                self.rx_pub[agent].put(Rx(k=k, t=t, id=agent,
-                                          payloads=tuple(deliveries.get(agent, ()))).encode())
+            self._publish(k, t, self.model.step(t, positions), live, empty_too=True)
             if t + 1e-9 >= next_stats:
                 self._publish_stats(t)
                 next_stats = t + 1.0
+        self._publish_stats(next_stats)
+
+    def _loop_realtime(self) -> None:
+        """Packets go on the air when they arrive and are delivered at their wall-clock
+        due time (a timer on ``Netem.next_event_s``), not on frame ticks. Sim time is the
+        latest truth's t plus the wall time since it arrived (realtime runs at 1x)."""
+        clock = WallClock()
+        truth: Truth | None = None
+        truth_wall = 0.0
+        next_stats = 0.0
+        live: set[int] = set()
+        positions: dict[int, tuple[float, float]] = {}
+        while not self.stop.is_set():
+            now_sim = truth.t + (clock.elapsed() - truth_wall) if truth is not None else 0.0
+            due = self.model.next_event_s()
+            wait_s = 0.05 if due is None else min(0.05, max(0.0, due - now_sim))
+            try:
+                item = self.frames.get(timeout=wait_s) if wait_s > 0 else self.frames.get_nowait()
+            except queue.Empty:
+                item = False
+            if item is None:
+                break
+            if item:
+                truth, truth_wall = item, clock.elapsed()
+                live = self._sync_alive(truth)
+                positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
+                self._apply_changes(truth.t)
+            if truth is None:
+                continue
+            now_sim = max(self._last_sim, truth.t + (clock.elapsed() - truth_wall))
+            self._last_sim = now_sim
+            txs, _ = self.barrier.take_all()
+            for tx in txs:
+                if tx.id in live:
+                    for payload in tx.payloads:
+                        self.model.send(now_sim, tx.id, payload)
+            self._publish(truth.k, now_sim, self.model.step(now_sim, positions), live,
+                          empty_too=False)
+            if now_sim + 1e-9 >= next_stats:
+                self._publish_stats(now_sim)
+                next_stats = now_sim + 1.0
         self._publish_stats(next_stats)
 
     def _publish_stats(self, t: float) -> None:

@@ -228,7 +228,9 @@ class WorldServer:
     def _publish_frame(self, k: int, t: float, cmd: str, uvdar_every: int) -> None:
         model = self.model
         alive = model.alive_ids()
-        exchange = self.sc.sensing.mode == "exchange"
+        # in lockstep netem sends one rx bundle per frame; in realtime it delivers packets
+        # at their due times, so the agent must not wait for a bundle
+        rx_bundle = self.sc.sensing.mode == "exchange" and self.sc.run.clock == "lockstep"
         uvdar_due = uvdar_every > 0 and k % uvdar_every == 0
         pos = model.positions()
         vel = model.velocities()
@@ -240,7 +242,7 @@ class WorldServer:
         for i in alive:
             o = model.odometry(i)
             self.odom_pub[i].put(Odom(k=k, t=t, id=i, x=o.x, y=o.y, z=o.z, yaw=o.yaw, vx=o.vx,
-                                      vy=o.vy, mission=cmd, rx=exchange,
+                                      vy=o.vy, mission=cmd, rx=rx_bundle,
                                       uvdar=uvdar_due).encode())
             if uvdar_due:
                 self.uvdar_pub[i].put(Uvdar(k=k, t=t, id=i,

@@ -20,9 +20,9 @@ Per frame and observer the model does, for every neighbour within the useful ran
    (``sigma_d = d**2 * sigma_theta / baseline``), or, with a single point, a bearing-only
    detection on the ray; a covariance is reported that matches the noise applied.
 
-Spatial queries (a uniform grid hash over UAVs, an azimuth-free segment prefilter for
-blockers, a pymunk bounding-box query for obstacles) keep the cost about linear in N at
-constant density; there is no Python loop over pairs.
+Spatial queries keep the cost about linear in N at constant density, with no Python loop
+over pairs: a uniform grid hash (inside a Verlet list) for neighbour pairs, an azimuth
+window search for blocking bodies, a pymunk bounding-box query for obstacles.
 """
 
 from __future__ import annotations
@@ -410,7 +410,11 @@ class UvdarSensor:
             if len(cfg.frequencies_hz) < n:
                 raise ConfigError(f"uvdar.frequencies_hz: {len(cfg.frequencies_hz)} pairs for "
                                   f"{n} UAVs; give one [left_hz, right_hz] per UAV or none")
-            led_hz = np.asarray(cfg.frequencies_hz[:n], dtype=float).reshape(n, 2)
+            try:
+                led_hz = np.asarray(cfg.frequencies_hz[:n], dtype=float).reshape(n, 2)
+            except (TypeError, ValueError) as e:
+                raise ConfigError(f"uvdar.frequencies_hz: expected [left_hz, right_hz] pairs, "
+                                  f"got {cfg.frequencies_hz!r}") from e
         else:
             led_hz = self.classifier.frequencies_hz.reshape(n, 2)
         if not np.all(np.isfinite(led_hz)) or np.any(led_hz <= 0):
@@ -441,8 +445,10 @@ class UvdarSensor:
     def identity(self, agent_id: int) -> tuple[int, int]:
         """The ids the classifier gives agent ``agent_id``'s left and right markers
         (-1: undecodable); equal unless its two frequencies alias to different UAVs."""
-        k = self._index[int(agent_id)]
-        left, right = self.group_id[k]
+        if int(agent_id) not in self._index:
+            raise SensorInputError(f"uvdar: unknown agent id {agent_id}; known ids: "
+                                   f"{self.agent_ids.tolist()}")
+        left, right = self.group_id[self._index[int(agent_id)]]
         return int(left), int(right if right >= 0 else left)
 
     def blind_pairs(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike,
