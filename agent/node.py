@@ -1,8 +1,9 @@
 """`swarmemu agent`: one UAV's stack wired to Zenoh (a thin shell around AgentStack).
 
-Inputs are buffered by frame index; frame k is stepped once its odometry, and the rx
-bundle / UVDAR detections that the odometry announces, have arrived -- or as soon as a
-newer odometry exists (late inputs are then stepped without). In lockstep the world
+Inputs are buffered by frame index; frame k is stepped, in the Zenoh callback that
+completes it, once its odometry and the rx bundle / UVDAR detections that the odometry
+announces have arrived -- or as soon as a newer odometry exists (late inputs are then
+stepped without). In lockstep the world
 never sends k+1 before every agent answered k, so this is exact; in realtime it keeps
 the agent current. Exactly one ref and one tx are published per stepped frame.
 """
@@ -39,6 +40,11 @@ class AgentNode:
         self._rx: dict[int, Rx] = {}
         self._uvdar: dict[int, Uvdar] = {}
         self._finished = False
+        self._ready = False  # publishers declared: callbacks may step
+        self._k = 0  # next frame to step
+        self._stack: AgentStack | None = None
+        self._ref_pub: Any = None
+        self._tx_pub: Any = None
 
     def _decode(self, cls: Any, sample: zenoh.Sample) -> Any:
         key = str(sample.key_expr)
@@ -60,7 +66,7 @@ class AgentNode:
                 old = box[msg.k]
                 msg = Rx(k=msg.k, t=msg.t, id=msg.id, payloads=old.payloads + msg.payloads)
             box[msg.k] = msg
-            self._cond.notify_all()
+            self._step_ready()
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
         if self._decode(Summary, sample) is not None:
@@ -85,37 +91,42 @@ class AgentNode:
         raise ProcessError(f"agent: no world answered {self.keys.join} within "
                            f"{self.sc.run.join_timeout_s} s")
 
-    def _next(self, k: int) -> tuple[Odom, Rx | None, Uvdar | None] | None:
-        """Wait for the inputs of the oldest steppable frame >= k."""
-        with self._cond:
-            while not self.stop.is_set() and not self._finished:
-                ready = sorted(kk for kk in self._odom if kk >= k)
-                if ready:
-                    kk = ready[0]
-                    odom = self._odom[kk]
-                    newer = len(ready) > 1
-                    complete = ((not odom.rx or kk in self._rx)
-                                and (not odom.uvdar or kk in self._uvdar))
-                    if complete or newer:
-                        # every delivery stamped up to this frame (realtime may have several)
-                        payloads = tuple(p for x in sorted(self._rx) if x <= kk
-                                         for p in self._rx[x].payloads)
-                        rx = Rx(k=kk, t=odom.t, id=odom.id, payloads=payloads)
-                        uv = self._uvdar.get(kk)
-                        for box in (self._odom, self._rx, self._uvdar):
-                            for old in [x for x in box if x <= kk]:
-                                del box[old]
-                        return odom, rx, uv
-                self._cond.wait(0.5)
-        return None
+    def _step_ready(self) -> None:
+        """Step every frame whose inputs are complete (or late). Called with the lock held,
+        from the Zenoh callback that completed them: no thread hand-off on the frame's
+        critical path. Stepping is ~0.1 ms, well within what a callback may take."""
+        while self._ready and not self._finished:
+            ready = sorted(kk for kk in self._odom if kk >= self._k)
+            if not ready:
+                return
+            kk = ready[0]
+            odom = self._odom[kk]
+            newer = len(ready) > 1
+            complete = ((not odom.rx or kk in self._rx)
+                        and (not odom.uvdar or kk in self._uvdar))
+            if not (complete or newer):
+                return
+            # every delivery stamped up to this frame (realtime may bring several)
+            payloads = tuple(p for x in sorted(self._rx) if x <= kk
+                             for p in self._rx[x].payloads)
+            uv = self._uvdar.get(kk)
+            for box in (self._odom, self._rx, self._uvdar):
+                for old in [x for x in box if x <= kk]:
+                    del box[old]
+            ref, tx = self._stack.step(odom, payloads, uv)
+            self._tx_pub.put(tx.encode())
+            self._ref_pub.put(ref.encode())
+            self._k = kk + 1
 
     def run(self) -> int:
         with zenoh.open(bus.client_config(self.connect)) as session:
             if self.agent_id is None:
                 self.agent_id = self._join(session)
             aid = self.agent_id
-            stack = AgentStack(aid, self.sc, drops=self.drops)
+            self._stack = AgentStack(aid, self.sc, drops=self.drops)
             keys = self.keys
+            self._ref_pub = session.declare_publisher(keys.agent(aid, "ref"))
+            self._tx_pub = session.declare_publisher(keys.agent(aid, "tx"))
             session.declare_subscriber(keys.agent(aid, "odom"),
                                        lambda s: self._store(self._odom, Odom, s))
             session.declare_subscriber(keys.agent(aid, "rx"),
@@ -123,20 +134,14 @@ class AgentNode:
             session.declare_subscriber(keys.agent(aid, "uvdar"),
                                        lambda s: self._store(self._uvdar, Uvdar, s))
             session.declare_subscriber(keys.summary, self._on_summary)
-            ref_pub = session.declare_publisher(keys.agent(aid, "ref"))
-            tx_pub = session.declare_publisher(keys.agent(aid, "tx"))
+            with self._cond:
+                self._ready = True
+                self._step_ready()
             token = session.liveliness().declare_token(keys.alive("agent", aid))
-            k = 0
             try:
-                while True:
-                    inputs = self._next(k)
-                    if inputs is None:
-                        break
-                    odom, rx, uv = inputs
-                    ref, tx = stack.step(odom, rx.payloads if rx else (), uv)
-                    tx_pub.put(tx.encode())
-                    ref_pub.put(ref.encode())
-                    k = odom.k + 1
+                with self._cond:
+                    while not self.stop.is_set() and not self._finished:
+                        self._cond.wait(0.5)
             finally:
                 token.undeclare()
         return 0

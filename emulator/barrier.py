@@ -21,6 +21,13 @@ class FrameBarrier:
         self.dropped: dict[int, str] = {}
         self._pending_drops: list[tuple[int, str]] = []
         self._latest: dict[int, Any] = {}
+        self.aborted = False
+
+    def abort(self) -> None:
+        """End every wait now (the run is over)."""
+        with self._cond:
+            self.aborted = True
+            self._cond.notify_all()
 
     def add(self, member: int) -> None:
         with self._cond:
@@ -50,7 +57,7 @@ class FrameBarrier:
             while True:
                 got = self._inbox.get(k, {})
                 missing = self.members - set(got)
-                if not missing:
+                if not missing or self.aborted:
                     break
                 remaining = deadline - _clock.monotonic()
                 if remaining <= 0:

@@ -6,6 +6,7 @@ memory (RSS) per process role, and the world's per-frame time budget.
 
 from __future__ import annotations
 
+import os
 import statistics
 import tempfile
 import threading
@@ -17,9 +18,11 @@ from emulator import config
 from emulator.launcher import new_run_id, run
 
 
-def _rss_by_role(run_id: str) -> dict[str, int]:
-    """Current RSS (bytes) of each process of the run, keyed by role (agent0, world, ...)."""
+def _rss_by_role(run_id: str, cpu: dict[str, float] | None = None) -> dict[str, int]:
+    """Current RSS (bytes) of each process of the run, keyed by role (agent0, world, ...);
+    fills ``cpu`` with each one's CPU seconds so far (user + system)."""
     out: dict[str, int] = {}
+    tick = os.sysconf("SC_CLK_TCK")
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -37,6 +40,12 @@ def _rss_by_role(run_id: str) -> dict[str, int]:
         rss = next((int(line.split()[1]) * 1024 for line in status.splitlines()
                     if line.startswith("VmRSS:")), 0)
         out[role] = max(out.get(role, 0), rss)
+        if cpu is not None:
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                cpu[role] = (int(fields[11]) + int(fields[12])) / tick
+            except (OSError, IndexError, ValueError):
+                pass
     return out
 
 
@@ -45,12 +54,13 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1) -> dict[str, Any]
     for _ in range(repeat):
         run_id = new_run_id("bench")
         peak: dict[str, int] = {}
+        cpu: dict[str, float] = {}
         done = threading.Event()
 
         def sample(rid: str = run_id, done: threading.Event = done,
-                   peak: dict[str, int] = peak) -> None:
-            while not done.wait(0.5):
-                for role, rss in _rss_by_role(rid).items():
+                   peak: dict[str, int] = peak, cpu: dict[str, float] = cpu) -> None:
+            while not done.wait(0.25):
+                for role, rss in _rss_by_role(rid, cpu).items():
                     peak[role] = max(peak.get(role, 0), rss)
 
         sampler = threading.Thread(target=sample, daemon=True)
@@ -62,6 +72,7 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1) -> dict[str, Any]
         done.set()
         sampler.join()
         results.append((report, total, dict(peak)))
+        last_cpu = dict(cpu)
     reports = [r for r, _, _ in results]
     agents = [v for _, _, p in results for k, v in p.items() if k.startswith("agent")]
     return {
@@ -74,6 +85,7 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1) -> dict[str, Any]
         "rss_mb": {k: v / 2**20 for k, v in sorted(results[-1][2].items())},
         "frame_budget_ms": {k: 1000 * v for k, v in (reports[-1].get("frame_timing") or {}).items()},
         "order_steady_state": [r["order_steady_state"] for r in reports],
+        "cpu_s": last_cpu,
     }
 
 
@@ -91,6 +103,8 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str]) -> in
     for role, mb in res["rss_mb"].items():
         if not role.startswith("agent"):
             print(f"| peak RSS {role} | {mb:.0f} MB |")
+    for role, sec in sorted(res["cpu_s"].items()):
+        print(f"| CPU time {role} (last run, sampled every 0.25 s) | {sec:.1f} s |")
     for k, v in res["frame_budget_ms"].items():
         print(f"| world per frame: {k.replace('_per_frame_s', '')} | {v:.3f} ms |")
     return 0

@@ -29,7 +29,7 @@ from emulator.config import Scenario
 from emulator.errors import ProcessError
 from emulator.keys import Keys
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
-from emulator.report import ReportBuilder, write_outputs
+from emulator.report import NEEDED, ReportBuilder, write_outputs
 
 GRACE_S = 3.0
 
@@ -139,20 +139,17 @@ class LiveView:
         self.events: list[str] = []
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        type_name = self.keys.message_type(key)
+        type_name = self.keys.message_type(str(sample.key_expr))
         if type_name is None:
             return
-        payload = sample.payload.to_bytes()
         with self.lock:
-            if type_name == "netem_set":
-                self.builder.messages["netem_set"] = self.builder.messages.get("netem_set", 0) + 1
+            self.builder.count(type_name)
+            if type_name not in NEEDED:  # odom, rx, tx, ...: counted, not decoded
                 return
             try:
-                msg = MESSAGE_TYPES[type_name].decode(payload)
+                msg = MESSAGE_TYPES[type_name].decode(sample.payload.to_bytes())
             except ProtocolError:
-                self.builder.ingest_invalid()
-                return
+                return  # the receivers count it; the recorder keeps it on _invalid
             self.builder.ingest(type_name, msg)
             if type_name == "clock":
                 self.clock = msg

@@ -21,6 +21,10 @@ from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summ
 
 #: report fields that depend on when a report was made, not on the run
 VOLATILE = ("report_source", "interrupted", "out_dir")
+#: fields only the log can give (what the recorder kept on its _invalid channel)
+OFFLINE_ONLY = ("invalid_logged", "log_complete")
+#: message types the report reads; every other type is only counted (never decoded)
+NEEDED = frozenset({"truth", "clock", "summary", "event", "netem_stats", "ref"})
 
 
 @dataclass
@@ -29,7 +33,7 @@ class ReportBuilder:
     run_id: str = ""
     metrics: RunMetrics = field(init=False)
     messages: dict[str, int] = field(default_factory=dict)
-    invalid_seen: int = 0
+    invalid_logged: int | None = None
     summary: Summary | None = None
     last_clock: Clock | None = None
     last_netem: NetemStats | None = None
@@ -44,11 +48,12 @@ class ReportBuilder:
                                   collision_distance_m=2.0 * sc.vehicle.radius_m,
                                   duration_s=sc.run.duration_s)
 
-    def ingest_invalid(self) -> None:
-        self.invalid_seen += 1
+    def count(self, type_name: str) -> None:
+        """Every payload on a key of this type, valid or not."""
+        self.messages[type_name] = self.messages.get(type_name, 0) + 1
 
     def ingest(self, type_name: str, msg: Any) -> None:
-        self.messages[type_name] = self.messages.get(type_name, 0) + 1
+        """A decoded message of a NEEDED type."""
         if isinstance(msg, Truth):
             self.metrics.add(TruthFrame(msg.k, msg.t, msg.ids, msg.x, msg.y, msg.z, msg.yaw,
                                         msg.vx, msg.vy, msg.phase))
@@ -104,9 +109,8 @@ class ReportBuilder:
                                 + sum(self.agent_invalid.values())),
             "invalid_by": {"world": s.invalid if s else 0, "netem": netem_invalid,
                            "agents": {str(k): v for k, v in sorted(self.agent_invalid.items())}},
-            # ... and every payload on the run's keys that failed validation (as the
-            # recorder and the launcher saw them: the log keeps them on _invalid)
-            "invalid_on_wire": self.invalid_seen,
+            # ... and, from the log only, every payload the recorder could not validate
+            "invalid_logged": self.invalid_logged,
             "network": network,
             "events": self.events[-200:],
             "report_source": source,
@@ -160,21 +164,34 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
     scenario = from_dict(json.loads(meta["scenario"]))
     builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
+    builder.invalid_logged = 0
     for _topic, type_name, obj in records:
-        if type_name == "invalid":
-            builder.ingest_invalid()
+        if type_name == "invalid":  # counted under the type its key carries
+            builder.invalid_logged += 1
+            original = builder_keys_type(obj.get("key", ""), builder.run_id)
+            if original is not None:
+                builder.count(original)
             continue
+        builder.count(type_name)
         cls = MESSAGE_TYPES.get(type_name)
-        if cls is None:
-            builder.messages[type_name] = builder.messages.get(type_name, 0) + 1
+        if type_name not in NEEDED or cls is None:
             continue
         try:
             builder.ingest(type_name, cls.from_json(obj))
         except ProtocolError:
-            builder.ingest_invalid()
+            builder.invalid_logged += 1
     report = builder.result("mcap" if complete else "mcap (truncated log)")
     report["log_complete"] = complete
     return report, builder
+
+
+def builder_keys_type(key: str, run_id: str) -> str | None:
+    from emulator.keys import Keys
+
+    try:
+        return Keys(run_id).message_type(key)
+    except Exception:  # a run id that is not valid cannot own the key
+        return None
 
 
 def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path) -> None:
@@ -188,4 +205,4 @@ def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path)
 
 def comparable(report: dict[str, Any]) -> dict[str, Any]:
     """The fields a live report and its MCAP recomputation must agree on."""
-    return {k: v for k, v in report.items() if k not in (*VOLATILE, "log_complete")}
+    return {k: v for k, v in report.items() if k not in (*VOLATILE, *OFFLINE_ONLY)}

@@ -81,6 +81,7 @@ class NetemRelay:
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
         self.frames.put(None)
+        self.barrier.abort()  # the last frame's tx will never all come
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent = Keys.agent_id(str(sample.key_expr))
@@ -154,29 +155,47 @@ class NetemRelay:
                 self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=payloads).encode())
 
     def _loop_lockstep(self) -> None:
-        """Frame k: the tx of k-1 from every live agent, models advanced to t_k, one rx
-        bundle per live agent (empty when nothing is due). Deterministic."""
-        next_stats = 0.0
+        """rx k (deliveries due by t_k) goes out as soon as every agent alive in truth k-1
+        has sent its tx k-1, with the positions of frame k-1: netem works while the world
+        integrates frame k-1, off the critical path. rx 0 is empty. Deterministic."""
+        truths: dict[int, Truth] = {}
+        k, next_stats = 0, 0.0
+        frame_s = self.sc.run.frame_s
         while not self.stop.is_set():
-            try:
-                truth = self.frames.get(timeout=0.5)
-            except queue.Empty:
-                continue
-            if truth is None:
+            while k - 1 not in truths and not self.stop.is_set():
+                try:
+                    truth = self.frames.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                if truth is None:
+                    return self._publish_stats(next_stats)
+                truths[truth.k] = truth
+                if k == 0 and truth.k == 0:
+                    break
+            if self.stop.is_set():
                 break
-            k, t = truth.k, truth.t
-            live = self._sync_alive(truth)
-            self._apply_changes(t)
-            if k > 0:
-                txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
-                for agent in sorted(txs):
-                    for payload in txs[agent].payloads:
-                        self.model.send(txs[agent].t, agent, payload)
-            positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
+            if k == 0:
+                prev = truths[0]
+                live = self._sync_alive(prev)
+                self._publish(0, 0.0, self.model.step(0.0, {}), live, empty_too=True)
+                k = 1
+                continue
+            prev = truths.pop(k - 1)
+            live = self._sync_alive(prev)
+            self._apply_changes(prev.t)
+            txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
+            if self.barrier.aborted:
+                break
+            for agent in sorted(txs):
+                for payload in txs[agent].payloads:
+                    self.model.send(txs[agent].t, agent, payload)
+            t = k * frame_s
+            positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
             self._publish(k, t, self.model.step(t, positions), live, empty_too=True)
-            if t + 1e-9 >= next_stats:
-                self._publish_stats(t)
-                next_stats = t + 1.0
+            if prev.t + 1e-9 >= next_stats:
+                self._publish_stats(prev.t)
+                next_stats = prev.t + 1.0
+            k += 1
         self._publish_stats(next_stats)
 
     def _loop_realtime(self) -> None:

@@ -30,8 +30,9 @@ def test_thesis_exchange_flocks_and_mcap_report_matches(tmp_path: Path, run_id: 
     assert report["invalid_dropped"] == 0
     frames = 2501  # k = 0..2500 at 0.1 s
     assert report["messages"]["truth"] == frames
-    assert report["messages"]["odom"] == 4 * frames
-    assert report["messages"]["ref"] == 4 * (frames - 1)  # the last frame is not answered
+    assert report["messages"]["odom"] == 4 * (frames - 1)  # the last frame asks no answer
+    assert report["messages"]["ref"] == 4 * (frames - 1)
+    assert report["messages"]["rx"] == 4 * frames
     for name in ("run.mcap", "report.json", "order.png", "trajectories.png"):
         assert (tmp_path / name).stat().st_size > 1000, name
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
@@ -178,10 +179,11 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str)
     assert proc.returncode == 0, err[-2000:]
     report = json.loads(out)
     assert report["completed"] is True and report["lost_agents"] == []
-    assert report["invalid_on_wire"] == 4
+    assert report["invalid_logged"] is None  # only the log knows
     assert report["invalid_by"]["world"] == 1  # the NaN reference
     assert report["invalid_by"]["netem"] == 1  # the wrong-version tx
     assert report["invalid_by"]["agents"]["0"] == 1 and report["invalid_by"]["agents"]["2"] == 1
     assert report["invalid_dropped"] == 4
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert recomputed["invalid_logged"] == 4  # kept on the log's _invalid channel
     assert comparable(recomputed) == comparable(report)

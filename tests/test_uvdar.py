@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -115,9 +114,8 @@ def test_neighbour_straight_overhead_is_not_seen_the_leds_face_outward() -> None
     ids, xyz, yaw = scene((0, 0, 0), (0, 0, 0))
     xyz[1, 2] += 2.0
     assert len(make(cameras=[[0.0, 360.0, 180.0]]).measure(ids, xyz, yaw).source) == 0
-    e_r, e_az, e_el = uv._spherical_basis(np.array([[0.0, 0.0, 2.0], [3.0, 4.0, 0.0]]))
-    basis = np.stack([e_r, e_az, e_el], axis=1)  # orthonormal even straight up
-    assert np.einsum("kij,klj->kil", basis, basis) == pytest.approx(np.stack([np.eye(3)] * 2))
+    xyz[1, 0] += 1.5  # off to the side, its near tips face the camera
+    assert len(make(cameras=[[0.0, 360.0, 180.0]]).measure(ids, xyz, yaw).source) == 2
 
 
 # --- occlusion ----------------------------------------------------------------------------
@@ -410,13 +408,6 @@ def test_filter_off_reports_every_measurement() -> None:
     sensor = make()
     ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0))
     assert seen_by(sensor.observe(0.0, ids, xyz, yaw), 0) == [1]
-
-
-def test_config_fields_used_exist() -> None:
-    names = {f.name for f in dataclasses.fields(UvdarConfig)}
-    assert {"cameras", "rate_hz", "pixel_noise_px", "rad_per_px", "baseline_m", "led_radius_m",
-            "min_range_m", "intensity_threshold", "filter", "confirm_updates", "coast_s",
-            "frequencies_hz"} <= names
 
 
 def test_benchmark_returns_seconds_per_frame() -> None:

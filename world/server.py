@@ -181,7 +181,8 @@ class WorldServer:
                 self.pub["mission"].put(Mission(seq=seq, cmd=cmd, at_s=t).encode())
                 last_cmd = cmd
             t0 = wall.elapsed()
-            self._publish_frame(k, t, cmd, uvdar_every)
+            # the last frame closes the record (truth, clock) and asks nobody for an answer
+            self._publish_frame(k, t, cmd, uvdar_every, inputs=k < last_k)
             self._acc["publish_s"] += wall.elapsed() - t0
             elapsed = wall.elapsed() - first_wall
             alive = model.alive_ids()
@@ -225,13 +226,14 @@ class WorldServer:
             contacts=model.contacts, completed=k >= last_k, timing=self._timing(k)).encode())
         return 130 if self.stop.is_set() and k < last_k else 0
 
-    def _publish_frame(self, k: int, t: float, cmd: str, uvdar_every: int) -> None:
+    def _publish_frame(self, k: int, t: float, cmd: str, uvdar_every: int,
+                       inputs: bool = True) -> None:
         model = self.model
         alive = model.alive_ids()
         # in lockstep netem sends one rx bundle per frame; in realtime it delivers packets
         # at their due times, so the agent must not wait for a bundle
         rx_bundle = self.sc.sensing.mode == "exchange" and self.sc.run.clock == "lockstep"
-        uvdar_due = uvdar_every > 0 and k % uvdar_every == 0
+        uvdar_due = inputs and uvdar_every > 0 and k % uvdar_every == 0
         pos = model.positions()
         vel = model.velocities()
         detections: dict[int, list[dict]] = {}
@@ -239,7 +241,7 @@ class WorldServer:
             ids = alive
             xyz = np.column_stack([pos[ids], model.z[ids]])
             detections = self.sensor.observe(t, ids, xyz, model.yaw[ids])
-        for i in alive:
+        for i in alive if inputs else ():
             o = model.odometry(i)
             self.odom_pub[i].put(Odom(k=k, t=t, id=i, x=o.x, y=o.y, z=o.z, yaw=o.yaw, vx=o.vx,
                                       vy=o.vy, mission=cmd, rx=rx_bundle,

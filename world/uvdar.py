@@ -210,23 +210,6 @@ def _rotate_cov_z(cov: NDArray[np.float64], yaw: NDArray[np.float64]) -> NDArray
     return np.einsum("kij,kjl,kml->kim", rot, cov, rot)
 
 
-def _spherical_basis(u: NDArray[np.float64]
-                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Unit radial, azimuth and elevation directions (each (k, 3)) of non-zero vectors
-    u (k, 3) (straight up or down: azimuth taken as 0)."""
-    h = np.hypot(u[:, 0], u[:, 1])
-    d = np.sqrt(h * h + u[:, 2] * u[:, 2])
-    flat = h > 0
-    h_safe = np.where(flat, h, 1.0)
-    ca = np.where(flat, u[:, 0] / h_safe, 1.0)  # cos, sin of azimuth
-    sa = np.where(flat, u[:, 1] / h_safe, 0.0)
-    ce, se = h / d, u[:, 2] / d  # cos, sin of elevation
-    e_r = u / d[:, None]
-    e_az = np.stack([-sa, ca, np.zeros_like(h)], axis=1)
-    e_el = np.stack([-se * ca, -se * sa, ce], axis=1)
-    return e_r, e_az, e_el
-
-
 # --- identities -------------------------------------------------------------------------
 
 def default_frequency_table(n: int) -> NDArray[np.float64]:
@@ -479,14 +462,18 @@ class UvdarSensor:
             _, pos, psi = self._check_inputs(ids, xyz, yaw)
             det = self._filter(float(t), ids, pos, psi, det)
         out: dict[int, list[dict[str, Any]]] = {int(i): [] for i in ids}
+        if len(det.id) == 0:
+            return out
         # few container allocations per detection (one dict, one tuple): with tens of
         # thousands of detections the garbage collector's passes dominate otherwise
         flat = iter(det.cov.reshape(-1).tolist())
-        covs = zip(*([flat] * 9), strict=True)
-        xs, ys, zs = det.xyz.T.tolist() if len(det.id) else ([], [], [])
-        for o, i, x, y, z, c in zip(det.observer.tolist(), det.id.tolist(), xs, ys, zs, covs,
-                                    strict=True):
-            out[o].append({"id": i, "x": x, "y": y, "z": z, "cov": c})
+        xs, ys, zs = det.xyz.T.tolist()
+        rows = [{"id": i, "x": x, "y": y, "z": z, "cov": c} for i, x, y, z, c in
+                zip(det.id.tolist(), xs, ys, zs, zip(*([flat] * 9), strict=True), strict=True)]
+        cut = (np.flatnonzero(det.observer[1:] != det.observer[:-1]) + 1).tolist()
+        starts, ends = [0, *cut], [*cut, len(rows)]
+        for o, a, b in zip(det.observer[starts].tolist(), starts, ends, strict=True):
+            out[o] = rows[a:b]
         return out
 
     def measure(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike) -> UvdarDetections:
@@ -737,16 +724,22 @@ class UvdarSensor:
         cfg = self.cfg
         sig = self.sigma_theta_rad
         d = np.sqrt(np.einsum("ij,ij->i", u, u))
-        e_r, e_az, e_el = _spherical_basis(u)
-        noise = self._rng.standard_normal((len(d), 3))
+        e_r = u / d[:, None]
+        noise = self._rng.standard_normal((len(d), 4))
+        # transverse noise: a 3D Gaussian projected on the plane across the ray, i.e. an
+        # isotropic 2D Gaussian of sigma_b on the azimuth and elevation axes
+        across = noise[:, 1:] - np.einsum("ij,ij->i", noise[:, 1:], e_r)[:, None] * e_r
         sig_b = sig / np.sqrt(npts)
-        direction = e_r + sig_b[:, None] * (noise[:, 1:2] * e_az + noise[:, 2:3] * e_el)
-        direction /= np.linalg.norm(direction, axis=1)[:, None]
+        direction = e_r + sig_b[:, None] * across
+        direction /= np.sqrt(np.einsum("ij,ij->i", direction, direction))[:, None]
         ranged = npts >= 2
         d_meas = np.where(ranged, d + d * d * sig / cfg.baseline_m * noise[:, 0],
                           self.bearing_only_range_m)
         keep = (~ranged | (d_meas >= cfg.min_range_m)) & (d_meas > 0)
-        direction, d_meas, ranged, sig_b = direction[keep], d_meas[keep], ranged[keep], sig_b[keep]
+        if not keep.all():
+            direction, d_meas, ranged, sig_b = (direction[keep], d_meas[keep], ranged[keep],
+                                                sig_b[keep])
+            observer, rid, source, npts = observer[keep], rid[keep], source[keep], npts[keep]
         # the covariance the estimator can compute: from its own estimate, not the truth;
         # var_r along the measured ray, var_t across it (e_az e_az' + e_el e_el' = I - e_r e_r')
         var_r = np.where(ranged, (d_meas * d_meas * sig / cfg.baseline_m) ** 2,
@@ -754,8 +747,8 @@ class UvdarSensor:
         var_t = (d_meas * sig_b) ** 2
         cov = ((var_r - var_t)[:, None, None] * (direction[:, :, None] * direction[:, None, :])
                + var_t[:, None, None] * np.eye(3))
-        return UvdarDetections(observer[keep], rid[keep], source[keep],
-                               d_meas[:, None] * direction, cov, npts[keep], ranged)
+        return UvdarDetections(observer, rid, source, d_meas[:, None] * direction, cov, npts,
+                               ranged)
 
     def _filter(self, t: float, ids: Sequence[int], pos: NDArray[np.float64],
                 psi: NDArray[np.float64], det: UvdarDetections) -> UvdarDetections:
