@@ -90,6 +90,8 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1) -> dict[str, Any]
 
 
 def main(what: str, scenario_path: str, repeat: int, overrides: list[str]) -> int:
+    if what == "relay":
+        return main_relay()
     sc = config.load(scenario_path, [*overrides, 'run.clock="lockstep"'])
     res = bench_lockstep(sc, repeat)
     print(f"## swarmemu bench lockstep: {scenario_path}, {sc.swarm.n} agents, {res['runs']} run(s)\n")
@@ -107,4 +109,103 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str]) -> in
         print(f"| CPU time {role} (last run, sampled every 0.25 s) | {sec:.1f} s |")
     for k, v in res["frame_budget_ms"].items():
         print(f"| world per frame: {k.replace('_per_frame_s', '')} | {v:.3f} ms |")
+    return 0
+
+
+def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
+                delay_s: float = 0.05) -> dict[str, Any]:
+    """Realtime netem relay under load: ``n`` agents (played by this process) each
+    broadcast one pose at ``rate_hz``; a real router and a real `swarmemu netem` relay
+    deliver them with a constant ``delay_s``. Measures, per delivered payload, the wall
+    latency beyond ``delay_s`` (Zenoh hops + relay), and the relay's CPU."""
+    import numpy as np
+    import zenoh
+
+    from emulator import bus
+    from emulator.keys import Keys
+    from emulator.launcher import Supervisor, free_port
+    from emulator.protocol import Pose, Rx, Truth, Tx
+
+    run_id = new_run_id("benchrelay")
+    keys = Keys(run_id)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    latencies: list[float] = []
+    sent_at: dict[bytes, float] = {}  # payload bytes are unique per (src, seq)
+    lock = threading.Lock()
+    with tempfile.TemporaryDirectory() as tmp:
+        sup = Supervisor(Path(tmp))
+        scenario = Path(tmp) / "scenario.json"
+        sc = config.load(None, [f"swarm.n={n}", 'run.clock="realtime"', "network.rate_hz=0",
+                                f"network.delay_s={delay_s}"])
+        import json
+
+        scenario.write_text(json.dumps(sc.to_dict()))
+        try:
+            sup.spawn("router", ["router", "--listen", endpoint])
+            time.sleep(1.0)
+            sup.spawn("netem", ["netem", "--scenario", str(scenario), "--run", run_id,
+                                "--connect", endpoint])
+            with zenoh.open(bus.client_config(endpoint)) as s:
+                def on_rx(sample: zenoh.Sample) -> None:
+                    now = time.perf_counter()
+                    rx = Rx.decode(sample.payload.to_bytes())
+                    with lock:
+                        for p in rx.payloads:
+                            t0 = sent_at.get(p)
+                            if t0 is not None:
+                                latencies.append(now - t0 - delay_s)
+
+                s.declare_subscriber(keys.agents("rx"), on_rx)
+                tx_pub = {i: s.declare_publisher(keys.agent(i, "tx")) for i in range(n)}
+                truth_pub = s.declare_publisher(keys.truth)
+                time.sleep(1.0)
+                ids = tuple(range(n))
+                xs = tuple(float(i % 10) * 5 for i in ids)
+                ys = tuple(float(i // 10) * 5 for i in ids)
+                zeros = tuple(0.0 for _ in ids)
+                start = time.perf_counter()
+                frame = 1.0 / rate_hz
+                cpu0 = _cpu_of(sup.get("netem").popen.pid)  # type: ignore[union-attr]
+                k = 0
+                while time.perf_counter() - start < seconds:
+                    t = k * frame
+                    truth_pub.put(Truth(k=k, t=t, ids=ids, x=xs, y=ys, z=zeros, yaw=zeros,
+                                        vx=zeros, vy=zeros, phase="swarming", alive=ids).encode())
+                    for i in ids:
+                        payload = Pose(src=i, seq=k, t=t, x=xs[i], y=ys[i], z=0.0, yaw=0.0).encode()
+                        with lock:
+                            sent_at[payload] = time.perf_counter()
+                        tx_pub[i].put(Tx(k=k, t=t, id=i, payloads=(payload,)).encode())
+                    k += 1
+                    time.sleep(max(0.0, start + k * frame - time.perf_counter()))
+                time.sleep(delay_s + 0.5)
+                cpu1 = _cpu_of(sup.get("netem").popen.pid)  # type: ignore[union-attr]
+                wall = time.perf_counter() - start
+        finally:
+            sup.stop_all()
+    lat = np.array(latencies)
+    expected = k * n * (n - 1)
+    return {"agents": n, "rate_hz": rate_hz, "seconds": wall, "deliveries": int(lat.size),
+            "expected": expected,
+            "extra_latency_p50_ms": float(np.percentile(lat, 50) * 1e3) if lat.size else None,
+            "extra_latency_p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else None,
+            "extra_latency_max_ms": float(lat.max() * 1e3) if lat.size else None,
+            "relay_cpu_fraction": (cpu1 - cpu0) / wall}
+
+
+def _cpu_of(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main_relay() -> int:
+    res = bench_relay()
+    print(f"## swarmemu bench relay: {res['agents']} agents at {res['rate_hz']:.0f} Hz, realtime, "
+          f"{res['seconds']:.1f} s\n")
+    print("| metric | value |\n|---|---|")
+    print(f"| payloads delivered / expected | {res['deliveries']} / {res['expected']} |")
+    for q in ("p50", "p99", "max"):
+        v = res[f"extra_latency_{q}_ms"]
+        print(f"| latency beyond the configured delay, {q} | {v:.2f} ms |" if v is not None else "")
+    print(f"| relay CPU | {100 * res['relay_cpu_fraction']:.0f}% of one core |")
     return 0

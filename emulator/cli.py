@@ -112,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
 
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
-    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep",),
-                   help="lockstep: wall time and RTF of thesis_exchange, memory, frame budget")
+    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "relay"),
+                   help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
+                   "relay: netem under 100 agents at 10 Hz, realtime")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--set", dest="overrides", action="append", default=[])

@@ -30,6 +30,7 @@ from netem.geometry import obstacle_blocker
 from netem.links import Netem
 
 _LOG = logging.getLogger("swarmemu.netem")
+COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
 
 
 def parse_assignments(items: list[str]) -> dict[str, Any]:
@@ -56,9 +57,13 @@ class NetemRelay:
                            blockers=obstacle_blocker(scenario.world.obstacles))
         self.barrier = FrameBarrier(set(ids))
         self.drops = DropCounter(_LOG)
-        self.frames: queue.Queue[Truth | None] = queue.Queue()
+        # lockstep: Truth frames; realtime: ("truth" | "tx", message, arrival wall s);
+        # None when the run is over
+        self.frames: queue.Queue[Any] = queue.Queue()
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
         self._last_sim = 0.0
+        self.realtime = scenario.run.clock == "realtime"
+        self.clock = WallClock()
 
     # --- callbacks ---------------------------------------------------------------------------
     def _on_tx(self, sample: zenoh.Sample) -> None:
@@ -71,11 +76,15 @@ class NetemRelay:
         if Keys.agent_id(key) != msg.id:
             self.drops.drop(key, ValueError(f"tx of {msg.id} on {key}"))
             return
-        self.barrier.put(msg.k, msg.id, msg)
+        if self.realtime:  # straight to the loop, stamped with its arrival
+            self.frames.put(("tx", msg, self.clock.elapsed()))
+        else:
+            self.barrier.put(msg.k, msg.id, msg)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         try:
-            self.frames.put(Truth.decode(sample.payload.to_bytes()))
+            truth = Truth.decode(sample.payload.to_bytes())
+            self.frames.put(("truth", truth, self.clock.elapsed()) if self.realtime else truth)
         except Exception as e:
             self.drops.drop(str(sample.key_expr), e)
 
@@ -202,41 +211,51 @@ class NetemRelay:
         """Packets go on the air when they arrive and are delivered at their wall-clock
         due time (a timer on ``Netem.next_event_s``), not on frame ticks. Sim time is the
         latest truth's t plus the wall time since it arrived (realtime runs at 1x)."""
-        clock = WallClock()
         truth: Truth | None = None
         truth_wall = 0.0
         next_stats = 0.0
         live: set[int] = set()
         positions: dict[int, tuple[float, float]] = {}
+
+        def sim_at(wall: float) -> float:
+            t = truth.t + (wall - truth_wall) if truth is not None else 0.0
+            self._last_sim = max(self._last_sim, t)  # the models need monotonic time
+            return self._last_sim
+
         while not self.stop.is_set():
-            now_sim = truth.t + (clock.elapsed() - truth_wall) if truth is not None else 0.0
             due = self.model.next_event_s()
-            wait_s = 0.05 if due is None else min(0.05, max(0.0, due - now_sim))
+            now = sim_at(self.clock.elapsed())
+            # wake at the due time plus a little slack, so packets due within the same
+            # millisecond go out in one rx per receiver instead of one each
+            wait_s = 0.05 if due is None else min(0.05, max(0.0, due + COALESCE_S - now))
             try:
                 item = self.frames.get(timeout=wait_s) if wait_s > 0 else self.frames.get_nowait()
             except queue.Empty:
                 item = False
-            if item is None:
-                break
-            if item:
-                truth, truth_wall = item, clock.elapsed()
-                live = self._sync_alive(truth)
-                positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
-                self._apply_changes(truth.t)
+            while item:  # drain everything that arrived, in order
+                if item is None:
+                    return self._publish_stats(next_stats)
+                kind, msg, wall = item
+                if kind == "truth":
+                    truth, truth_wall = msg, wall
+                    live = self._sync_alive(truth)
+                    positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
+                    self._apply_changes(truth.t)
+                elif truth is not None and msg.id in live:
+                    t_air = sim_at(wall)
+                    for payload in msg.payloads:
+                        self.model.send(t_air, msg.id, payload)
+                try:
+                    item = self.frames.get_nowait()
+                except queue.Empty:
+                    item = False
             if truth is None:
                 continue
-            now_sim = max(self._last_sim, truth.t + (clock.elapsed() - truth_wall))
-            self._last_sim = now_sim
-            txs, _ = self.barrier.take_all()
-            for tx in txs:
-                if tx.id in live:
-                    for payload in tx.payloads:
-                        self.model.send(now_sim, tx.id, payload)
-            self._publish(truth.k, now_sim, self.model.step(now_sim, positions), live,
-                          empty_too=False)
-            if now_sim + 1e-9 >= next_stats:
-                self._publish_stats(now_sim)
-                next_stats = now_sim + 1.0
+            now = sim_at(self.clock.elapsed())
+            self._publish(truth.k, now, self.model.step(now, positions), live, empty_too=False)
+            if now + 1e-9 >= next_stats:
+                self._publish_stats(now)
+                next_stats = now + 1.0
         self._publish_stats(next_stats)
 
     def _publish_stats(self, t: float) -> None:
