@@ -187,3 +187,25 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str)
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
     assert recomputed["invalid_logged"] == 4  # kept on the log's _invalid channel
     assert comparable(recomputed) == comparable(report)
+
+
+def test_frozen_agent_is_dropped_after_the_barrier_timeout(tmp_path: Path, run_id: str) -> None:
+    """SIGSTOP keeps the liveliness token for the ~10 s lease: the barrier's own timeout
+    must drop the agent, and the run goes on."""
+    import os
+
+    proc = _start(tmp_path, run_id, "--duration", "30", "--set", "run.barrier_timeout_s=2")
+    try:
+        _wait_for_sim_time(tmp_path / "run.mcap", proc, 200_000)
+        victims = [p for p in processes_with(run_id) if p in processes_with("--id 1")]
+        assert len(victims) == 1
+        os.kill(victims[0], signal.SIGSTOP)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        kill_all(run_id)
+    assert proc.returncode == 0, err[-2000:]
+    report = json.loads(out)
+    assert report["completed"] is True
+    assert report["lost_agents"] == [1]
+    assert report["lost_why"]["1"] == "frozen"
+    assert report["messages"]["truth"] == 401
