@@ -72,3 +72,35 @@ def run_swarm(out: Path, scenario: str, *extra: str, run_id: str, timeout_s: flo
 def run_id(request: pytest.FixtureRequest) -> str:
     name = request.node.name.replace("[", "-").replace("]", "").replace("_", "-")[:40]
     return f"t-{name}-{os.getpid()}-{time.monotonic_ns() % 100000}"
+
+
+def golden(name: str) -> Any:
+    """A golden vector file: shared/vectors beside the clone (../shared from the repo
+    root, as CI lays it), else $SWARMEMU_VECTORS."""
+    candidates = [ROOT.parent / "shared" / "vectors"]
+    if os.environ.get("SWARMEMU_VECTORS"):
+        candidates.append(Path(os.environ["SWARMEMU_VECTORS"]))
+    for c in candidates:
+        if (c / name).is_file():
+            return json.loads((c / name).read_text())
+    raise FileNotFoundError(f"golden vectors {name} not found in {[str(c) for c in candidates]}; "
+                            "put shared/ beside the clone or set SWARMEMU_VECTORS")
+
+
+@pytest.fixture
+def router_endpoint() -> Any:
+    """A real `swarmemu router` on a fresh loopback port, for tests that talk to a run."""
+    from emulator.launcher import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint), cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(1.0)
+    try:
+        yield endpoint
+    finally:
+        router.terminate()
+        try:
+            router.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            router.kill()

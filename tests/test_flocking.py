@@ -5,13 +5,11 @@ Golden vectors come from an independent implementation (shared/vectors/flocking_
 
 from __future__ import annotations
 
-import json
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import golden
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
@@ -34,20 +32,7 @@ TOL = 1e-9
 TABLE2 = FlockingParams()  # thesis Table 2 defaults
 
 
-def _vectors_dir() -> Path:
-    """shared/vectors beside the clone (../shared from the repo root), else $SWARMEMU_VECTORS."""
-    candidates = [Path(__file__).resolve().parents[2] / "shared" / "vectors"]
-    if os.environ.get("SWARMEMU_VECTORS"):
-        candidates.append(Path(os.environ["SWARMEMU_VECTORS"]))
-    for c in candidates:
-        if (c / "flocking_law.json").is_file():
-            return c
-    raise FileNotFoundError(
-        f"golden vectors not found in {[str(c) for c in candidates]}; put shared/ beside the "
-        "clone or set SWARMEMU_VECTORS")
-
-
-GOLDEN = json.loads((_vectors_dir() / "flocking_law.json").read_text())
+GOLDEN = golden("flocking_law.json")
 CASES = GOLDEN["cases"]
 
 

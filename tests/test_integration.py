@@ -145,7 +145,8 @@ def test_realtime_run_keeps_real_time(tmp_path: Path, run_id: str) -> None:
     assert report["lost_agents"] == []
 
 
-def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str) -> None:
+def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str,
+                                                     router_endpoint: str) -> None:
     """Random bytes, wrong types and NaN on live keys: nobody crashes, every drop counted."""
     import math
 
@@ -153,14 +154,10 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str)
     import zenoh
 
     from emulator import bus
-    from emulator.launcher import free_port
     from emulator.protocol import Ref
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint), cwd=ROOT,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    endpoint = router_endpoint
     try:
-        time.sleep(1.0)
         proc = _start(tmp_path, run_id, "--connect", endpoint, "--duration", "30")
         _wait_for_sim_time(tmp_path / "run.mcap", proc, 100_000)
         bad_ref = Ref(k=5, t=0.5, id=1, x=0, y=0, z=0, yaw=0, state="x", neighbours=0,
@@ -173,8 +170,6 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str)
             s.put(f"swarm/{run_id}/agent/3/tx", msgpack.packb({"v": 99}))
         out, err = proc.communicate(timeout=120)
     finally:
-        router.terminate()
-        router.wait(timeout=10)
         kill_all(run_id)
     assert proc.returncode == 0, err[-2000:]
     report = json.loads(out)

@@ -3,13 +3,11 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import golden
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -30,20 +28,7 @@ TOL = 1e-9
 FRAME_S = 0.1  # 10 Hz truth frames
 
 
-def _vectors_dir() -> Path:
-    """shared/vectors beside the clone (../shared from the repo root), else $SWARMEMU_VECTORS."""
-    candidates = [Path(__file__).resolve().parents[2] / "shared" / "vectors"]
-    if os.environ.get("SWARMEMU_VECTORS"):
-        candidates.append(Path(os.environ["SWARMEMU_VECTORS"]))
-    for c in candidates:
-        if (c / "metrics.json").is_file():
-            return c
-    raise FileNotFoundError(
-        f"golden vectors not found in {[str(c) for c in candidates]}; put shared/ beside the "
-        "clone or set SWARMEMU_VECTORS")
-
-
-GOLDEN = json.loads((_vectors_dir() / "metrics.json").read_text())
+GOLDEN = golden("metrics.json")
 
 
 # ---------------------------------------------------------------- golden vectors

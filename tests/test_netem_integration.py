@@ -10,7 +10,6 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, SCENARIOS, kill_all, run_swarm, swarmemu_cmd
 
-from emulator.launcher import free_port
 from emulator.report import read_mcap, report_from_mcap
 
 pytestmark = pytest.mark.integration
@@ -30,13 +29,10 @@ def test_loss_and_delay_measured_per_link(tmp_path: Path, run_id: str) -> None:
     assert recomputed["network"] == report["network"]
 
 
-def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id: str) -> None:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint), cwd=ROOT,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id: str,
+                                                          router_endpoint: str) -> None:
+    endpoint = router_endpoint
     try:
-        time.sleep(1.0)
         run = subprocess.Popen(
             swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(tmp_path),
                          "--run-id", run_id, "--connect", endpoint, "--quiet", "--json",
@@ -51,8 +47,6 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
         out, err = run.communicate(timeout=60)
         assert run.returncode == 0, err[-2000:]
     finally:
-        router.terminate()
-        router.wait(timeout=10)
         kill_all(run_id)
     report = json.loads(out)
     links = report["network"]["links"]

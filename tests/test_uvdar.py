@@ -329,6 +329,18 @@ def test_frequencies_for_too_few_uavs_is_an_error() -> None:
         UvdarSensor(UvdarConfig(frequencies_hz=[[5.0, 6.0]]), [0, 1], np.random.default_rng(0))
 
 
+def test_undecodable_side_is_ignored() -> None:
+    # UAV 1's right LEDs blink at 50 Hz, outside the classifier's 3..36 Hz: only its
+    # left points count, so seen from its left it is detected, from its right it is not
+    cfg = UvdarConfig(frequencies_hz=[[5.0, 6.0], [8.0, 50.0]])
+    sensor = UvdarSensor(cfg, [0, 1], np.random.default_rng(0))
+    assert sensor.identity(1) == (1, -1)
+    ids, xyz, yaw = scene((0, 0, 0), (6, 0, 90))  # UAV 1 shows its left side
+    assert seen_by(sensor.observe(0.0, ids, xyz, yaw), 0) == [1]
+    yaw[1] = math.radians(-90)  # now its right side
+    assert seen_by(sensor.observe(0.1, ids, xyz, yaw), 0) == []
+
+
 # --- determinism, inputs ------------------------------------------------------------------
 
 def test_same_seed_same_detections_bit_for_bit() -> None:
