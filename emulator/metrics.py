@@ -86,6 +86,7 @@ class TruthFrame:
     vx: tuple[float, ...]
     vy: tuple[float, ...]
     phase: str
+    blind_pairs: int = 0
 
 
 class TruthDigest:
@@ -125,6 +126,8 @@ class RunMetrics:
     _last_swarm: TruthFrame | None = None
     _contact: set[tuple[int, int]] = field(default_factory=set)
     _next_sample: int = 0
+    blind_frames: int = 0
+    swarm_frames: int = 0
     _prev: TruthFrame | None = None
 
     def add(self, f: TruthFrame) -> None:
@@ -145,6 +148,8 @@ class RunMetrics:
             self.duration_s is not None and self._t_start is not None
             and f.t <= self._t_start + self.duration_s + 1e-9)
         if swarming:
+            self.swarm_frames += 1
+            self.blind_frames += f.blind_pairs > 0
             if self._t_start is None:
                 self._t_start = f.t
             if len(iu[0]):
@@ -177,6 +182,8 @@ class RunMetrics:
             "swarming_start_s": self._t_start,
             "swarming_end_s": self._t_end,
             "truth_frames": self.frames,
+            "blind_spot_frames": self.blind_frames,
+            "blind_spot_fraction": self.blind_frames / self.swarm_frames if self.swarm_frames else 0.0,
             "truth_digest": self.digest.hexdigest(),
             "flock_speed_mps": (float(np.mean(np.hypot(last.vx, last.vy)))
                                 if last is not None and last.ids else 0.0),

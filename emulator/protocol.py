@@ -346,6 +346,8 @@ class Truth(Message):
     vy: tuple = _f("floats", "velocity y (m/s)")
     phase: str = _f("str", "mission phase: idle, takeoff, hover, swarming, stopped, landing")
     alive: tuple = _f("ints", "ids currently in the barrier / alive", lo=0, default=())
+    blind_pairs: int = _f("int", "UVDAR: (observer, neighbour within D_p) pairs in no camera's "
+                          "field of view", lo=0, default=0)
 
     def __post_init__(self) -> None:
         n = len(self.ids)

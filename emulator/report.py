@@ -56,7 +56,7 @@ class ReportBuilder:
         """A decoded message of a NEEDED type."""
         if isinstance(msg, Truth):
             self.metrics.add(TruthFrame(msg.k, msg.t, msg.ids, msg.x, msg.y, msg.z, msg.yaw,
-                                        msg.vx, msg.vy, msg.phase))
+                                        msg.vx, msg.vy, msg.phase, msg.blind_pairs))
             if msg.k % self._traj_every == 0:
                 for j, i in enumerate(msg.ids):
                     self.trajectories.setdefault(i, []).append((msg.t, msg.x[j], msg.y[j],

@@ -237,10 +237,13 @@ class WorldServer:
         pos = model.positions()
         vel = model.velocities()
         detections: dict[int, list[dict]] = {}
-        if uvdar_due and alive:
+        blind = 0
+        if self.sensor is not None and alive:
             ids = alive
             xyz = np.column_stack([pos[ids], model.z[ids]])
-            detections = self.sensor.observe(t, ids, xyz, model.yaw[ids])
+            if uvdar_due:
+                detections = self.sensor.observe(t, ids, xyz, model.yaw[ids])
+            blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids], self.sc.flocking.d_p_m)
         for i in alive if inputs else ():
             o = model.odometry(i)
             self.odom_pub[i].put(Odom(k=k, t=t, id=i, x=o.x, y=o.y, z=o.z, yaw=o.yaw, vx=o.vx,
@@ -254,7 +257,7 @@ class WorldServer:
             y=tuple(float(pos[i, 1]) for i in alive), z=tuple(float(model.z[i]) for i in alive),
             yaw=tuple(float(model.yaw[i]) for i in alive),
             vx=tuple(float(vel[i, 0]) for i in alive), vy=tuple(float(vel[i, 1]) for i in alive),
-            phase=mission.PHASE_OF[cmd], alive=tuple(alive)).encode())
+            phase=mission.PHASE_OF[cmd], alive=tuple(alive), blind_pairs=int(blind)).encode())
 
 
 def main(scenario: Scenario, run_id: str, connect: str, wait_roles: tuple[str, ...],

@@ -355,6 +355,27 @@ def _empty_detections() -> UvdarDetections:
                            np.zeros(0, dtype=bool))
 
 
+def detections_by_observer(det: UvdarDetections, ids: Sequence[int]
+                           ) -> dict[int, list[dict[str, Any]]]:
+    """``{observer_id: [{"id", "x", "y", "z", "cov"}]}`` from detections whose rows are
+    grouped by observer; every id of ``ids`` gets an entry, possibly empty. ``cov`` is a
+    tuple of 9 floats (row-major 3x3)."""
+    out: dict[int, list[dict[str, Any]]] = {int(i): [] for i in ids}
+    if len(det.id) == 0:
+        return out
+    # few container allocations per detection (one dict, one tuple): with tens of
+    # thousands of detections the garbage collector's passes dominate otherwise
+    flat = iter(det.cov.reshape(-1).tolist())
+    xs, ys, zs = det.xyz.T.tolist()
+    rows = [{"id": i, "x": x, "y": y, "z": z, "cov": c} for i, x, y, z, c in
+            zip(det.id.tolist(), xs, ys, zs, zip(*([flat] * 9), strict=True), strict=True)]
+    cut = (np.flatnonzero(det.observer[1:] != det.observer[:-1]) + 1).tolist()
+    starts, ends = [0, *cut], [*cut, len(rows)]
+    for o, a, b in zip(det.observer[starts].tolist(), starts, ends, strict=True):
+        out[o] = rows[a:b]
+    return out
+
+
 # --- the sensor -------------------------------------------------------------------------
 
 class UvdarSensor:
@@ -405,6 +426,7 @@ class UvdarSensor:
                               f"pairs, got {led_hz.tolist()}")
         self.led_frequencies_hz = led_hz
         side_target = self.classifier.target(led_hz)  # (n, 2): left, right
+        self._side_id = np.where(side_target >= 0, ids[np.clip(side_target, 0, None)], -1)
         same = side_target[:, 0] == side_target[:, 1]
         # image points of one identity form one detection: both sides share group 0 when
         # they classify to the same target, else the right side is group 1
@@ -431,8 +453,8 @@ class UvdarSensor:
         if int(agent_id) not in self._index:
             raise SensorInputError(f"uvdar: unknown agent id {agent_id}; known ids: "
                                    f"{self.agent_ids.tolist()}")
-        left, right = self.group_id[self._index[int(agent_id)]]
-        return int(left), int(right if right >= 0 else left)
+        left, right = self._side_id[self._index[int(agent_id)]]
+        return int(left), int(right)
 
     def blind_pairs(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike,
                     max_range_m: float) -> int:
@@ -457,24 +479,17 @@ class UvdarSensor:
         positions in the observer's body frame (m) and ``cov`` a row-major 3x3 (m^2) as a
         tuple of 9 floats; every observer in ``ids`` has an entry (possibly empty).
         With ``cfg.filter`` the tracker emulation applies (confirmation, coasting)."""
+        return detections_by_observer(self.observe_arrays(t, ids, xyz, yaw), ids)
+
+    def observe_arrays(self, t: float, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike
+                       ) -> UvdarDetections:
+        """:meth:`observe` as arrays (rows grouped by observer, in ``ids`` order), for a
+        caller that encodes without building per-detection dicts."""
         det = self.measure(ids, xyz, yaw)
         if self.cfg.filter:
             _, pos, psi = self._check_inputs(ids, xyz, yaw)
             det = self._filter(float(t), ids, pos, psi, det)
-        out: dict[int, list[dict[str, Any]]] = {int(i): [] for i in ids}
-        if len(det.id) == 0:
-            return out
-        # few container allocations per detection (one dict, one tuple): with tens of
-        # thousands of detections the garbage collector's passes dominate otherwise
-        flat = iter(det.cov.reshape(-1).tolist())
-        xs, ys, zs = det.xyz.T.tolist()
-        rows = [{"id": i, "x": x, "y": y, "z": z, "cov": c} for i, x, y, z, c in
-                zip(det.id.tolist(), xs, ys, zs, zip(*([flat] * 9), strict=True), strict=True)]
-        cut = (np.flatnonzero(det.observer[1:] != det.observer[:-1]) + 1).tolist()
-        starts, ends = [0, *cut], [*cut, len(rows)]
-        for o, a, b in zip(det.observer[starts].tolist(), starts, ends, strict=True):
-            out[o] = rows[a:b]
-        return out
+        return det
 
     def measure(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike) -> UvdarDetections:
         """Raw detections of one frame as arrays (no filter); see :class:`UvdarDetections`.
@@ -598,23 +613,33 @@ class UvdarSensor:
         # (a blocker overlapping the observer, d_q < s, may hide anything: whole circle)
         half = np.where(dist2d > spread, np.arcsin(np.minimum(1.0, spread / np.maximum(
             dist2d, spread))), math.pi)
-        h_max = float(half.max())
-        # targets sorted by (observer, azimuth); entries near the seam repeated across it
-        t_pair = tgt[rows]
-        a_t = azim[t_pair]
-        low = np.flatnonzero(a_t < h_max)
-        high = np.flatnonzero(a_t > two_pi - h_max)
-        member = np.concatenate([rows, rows[low], rows[high]])
-        span = two_pi + 2.0 * h_max + 1.0  # key range of one observer
-        key = po[tgt[member]] * span + np.concatenate([a_t, a_t[low] + two_pi,
-                                                       a_t[high] - two_pi])
+        # every pair sorted by (observer, azimuth); observers' key ranges are 2 pi + 1 wide
+        # and 2 pi + 1 apart, so no window (half <= pi) reaches another observer's range
+        span = 4.0 * math.pi + 2.0
+        key = po * span + azim
         order = np.argsort(key, kind="stable")
-        key, member = key[order], member[order]
-        centre = po * span + azim
-        lo = np.searchsorted(key, centre - half, side="left")
-        hi = np.searchsorted(key, centre + half, side="right")
-        blk, idx = _expand(lo, hi - lo)
-        trow = member[idx]
+        row_of_pair = np.full(len(po), -1, dtype=np.int64)
+        row_of_pair[tgt[rows]] = rows
+        targets = order[row_of_pair[order] >= 0]  # target pairs, in key order
+        t_key = key[targets]
+        # blockers queried in key order too: searchsorted is much faster on sorted queries
+        q_key, q_half = key[order], half[order]
+        lo = np.searchsorted(t_key, q_key - q_half, side="left")
+        hi = np.searchsorted(t_key, q_key + q_half, side="right")
+        q_az = azim[order]
+        base = po[order] * span
+        wrap_lo = np.flatnonzero(q_az - q_half < 0)  # the window continues below 2 pi
+        wrap_hi = np.flatnonzero(q_az + q_half > two_pi)  # ... and above 0
+        lo = np.concatenate([lo, np.searchsorted(
+            t_key, base[wrap_lo] + q_az[wrap_lo] - q_half[wrap_lo] + two_pi, side="left"),
+            np.searchsorted(t_key, base[wrap_hi], side="left")])
+        hi = np.concatenate([hi, np.searchsorted(t_key, base[wrap_lo] + two_pi, side="right"),
+                             np.searchsorted(t_key, base[wrap_hi] + q_az[wrap_hi] + q_half[wrap_hi]
+                                             - two_pi, side="right")])
+        query = np.concatenate([order, order[wrap_lo], order[wrap_hi]])
+        q_row, idx = _expand(lo, np.maximum(hi - lo, 0))
+        blk = query[q_row]
+        trow = row_of_pair[targets[idx]]
         a = rel[tgt[trow], :2]  # observer -> target centre
         b = rel[blk, :2]  # observer -> candidate blocker
         s = np.clip(np.einsum("ij,ij->i", a, b) / np.einsum("ij,ij->i", a, a), 0.0, 1.0)
@@ -745,8 +770,8 @@ class UvdarSensor:
         var_r = np.where(ranged, (d_meas * d_meas * sig / cfg.baseline_m) ** 2,
                          self.bearing_only_sigma_m ** 2)
         var_t = (d_meas * sig_b) ** 2
-        cov = ((var_r - var_t)[:, None, None] * (direction[:, :, None] * direction[:, None, :])
-               + var_t[:, None, None] * np.eye(3))
+        cov = np.einsum("ki,kj->kij", direction * (var_r - var_t)[:, None], direction)
+        cov.reshape(-1, 9)[:, ::4] += var_t[:, None]  # the diagonal
         return UvdarDetections(observer, rid, source, d_meas[:, None] * direction, cov, npts,
                                ranged)
 

@@ -1,0 +1,40 @@
+"""UVDAR end to end: real processes, the cameras as the only source of neighbours."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from conftest import run_swarm
+from emulator.report import comparable, read_mcap, report_from_mcap
+
+pytestmark = pytest.mark.integration
+
+
+def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
+    report = run_swarm(tmp_path, "thesis_uvdar_3cam.toml", run_id=run_id)
+    assert report["sensing"] == "uvdar" and report["n_agents"] == 3
+    assert report["completed"] is True
+    assert report["order_steady_state"] >= 0.9
+    assert report["collisions"] == 0
+    assert report["blind_spot_frames"] == 0  # the back camera closes the blind sector
+    assert "rx" not in report["messages"] and "netem_stats" not in report["messages"]
+    assert report["messages"]["uvdar"] == 3 * 2500  # 10 Hz per observer
+    _, records, _ = read_mcap(tmp_path / "run.mcap")
+    detections = [d for _, kind, obj in records if kind == "uvdar" for d in obj["detections"]]
+    assert len(detections) > 2 * 3 * 2000  # each UAV sees its 2 neighbours nearly always
+    assert all(len(d["cov"]) == 9 and d["cov"][0] > 0 for d in detections)
+    recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert comparable(recomputed) == comparable(report)
+
+
+def test_two_cameras_run_to_the_end_and_count_blind_spot_frames(tmp_path: Path,
+                                                                 run_id: str) -> None:
+    report = run_swarm(tmp_path, "thesis_uvdar.toml", run_id=run_id)
+    assert report["completed"] is True and report["sim_duration_s"] == pytest.approx(250.0)
+    assert report["lost_agents"] == []
+    swarm_frames = 2401  # 240 s of swarming at 10 Hz, both ends included
+    assert 0 < report["blind_spot_frames"] <= swarm_frames
+    assert report["blind_spot_fraction"] == pytest.approx(
+        report["blind_spot_frames"] / swarm_frames)
