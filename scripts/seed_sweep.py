@@ -46,7 +46,9 @@ def main() -> int:
             row = {"smoothing": form, "seed": seed, "mu": r["order_steady_state"],
                    "t_star": r["settling_time_s"], "groups": r["groups_final"],
                    "min_distance_m": r["min_distance_m"], "collisions": r["collisions"],
-                   "rtf": r["rtf"], "flock_speed_mps": r["flock_speed_mps"]}
+                   "rtf": r["rtf"], "flock_speed_mps": r["flock_speed_mps"],
+                   "blind_spot_fraction": r.get("blind_spot_fraction", 0.0),
+                   "delivery_ratio": ((r.get("network") or {}).get("totals") or {}).get("delivery_ratio")}
             rows.append(row)
             print(json.dumps(row), flush=True)
     args.out.mkdir(parents=True, exist_ok=True)

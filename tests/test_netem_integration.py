@@ -58,3 +58,21 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
     _, records, _ = read_mcap(tmp_path / "run.mcap")
     sets = [obj for topic, kind, obj in records if kind == "netem_set"]
     assert len(sets) == 1 and json.loads(sets[0]["text"]) == {"partitions": [[0, 1], [2, 3]]}
+
+
+def test_impaired_lockstep_runs_are_deterministic(tmp_path: Path, run_id: str) -> None:
+    """Every impairment on, lockstep: same seed, same deliveries, same truth."""
+    impaired = ("--duration", "20", "--set", "run.hover_s=3", "--set", "network.loss=0.2",
+                "--set", "network.delay_s=0.3", "--set", "network.jitter_s=0.1",
+                "--set", 'network.jitter_dist="pareto"', "--set", "network.duplicate=0.1",
+                "--set", "network.reorder=0.1", "--set", "network.corrupt=0.05",
+                "--set", "network.ge_p=0.05", "--set", "network.ge_r=0.3")
+    a = run_swarm(tmp_path / "a", "thesis_exchange.toml", *impaired, run_id=run_id + "a")
+    b = run_swarm(tmp_path / "b", "thesis_exchange.toml", *impaired, run_id=run_id + "b")
+    assert a["truth_digest"] == b["truth_digest"]
+    assert a["network"] == b["network"]
+    totals = a["network"]["totals"]
+    assert totals["corrupted"] > 0 and totals["duplicated"] > 0 and totals["lost_loss"] > 0
+    # corrupted payloads reach the agents, whose validation drops and counts them
+    assert a["invalid_by"]["netem"] == 0
+    assert sum(a["invalid_by"]["agents"].values()) > 0
