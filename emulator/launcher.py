@@ -1,7 +1,7 @@
 """`swarmemu run`: start router, recorder, netem, world and N agents; supervise; report.
 
 Children run in their own process group (so a terminal Ctrl-C reaches only the
-launcher, which then stops them in order: agents, world/netem, recorder, router) and
+launcher, which then stops them in order: world, agents, netem, recorder, router) and
 get SIGTERM if the launcher itself dies (PR_SET_PDEATHSIG), so none is orphaned.
 Stopping escalates SIGTERM -> SIGKILL after a grace period.
 """
@@ -97,8 +97,8 @@ class Supervisor:
                 c.popen.wait(timeout=5)
 
     def stop_all(self) -> None:
-        order = [[c.name for c in self.children if c.name.startswith("agent")],
-                 ["world", "netem", "dashboard"], ["recorder"], ["router"]]
+        order = [["world"], [c.name for c in self.children if c.name.startswith("agent")],
+                 ["netem", "dashboard"], ["recorder"], ["router"]]
         for names in order:
             self.stop(names)
 
@@ -236,8 +236,10 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     if c.name != "router":
                         sup.wait(c.name, 10.0)
             else:
-                sup.stop([c.name for c in sup.children if c.name.startswith("agent")])
-                sup.stop(["world", "netem"])
+                # the world first: it ends the frame loop and publishes a summary that says
+                # the run did not complete (stopping agents first would let it race on alone)
+                sup.stop(["world"])
+                sup.stop([c.name for c in sup.children if c.name.startswith("agent")] + ["netem"])
             sup.stop(["recorder"], grace_s=10.0)
             time.sleep(0.1)
             with view.lock:

@@ -232,8 +232,8 @@ class NetemRelay:
                 item = self.frames.get(timeout=wait_s) if wait_s > 0 else self.frames.get_nowait()
             except queue.Empty:
                 item = False
-            while item:  # drain everything that arrived, in order
-                if item is None:
+            while item is not False:  # drain everything that arrived, in order
+                if item is None:  # the run is over
                     return self._publish_stats(next_stats)
                 kind, msg, wall = item
                 if kind == "truth":
