@@ -218,6 +218,12 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 progress.update(clock, events)
                 if world.popen.poll() is not None:
                     break
+                if clock is None:  # not started yet: an agent that died will never join
+                    for c in sup.children:
+                        if c.name.startswith("agent") and c.popen.poll() not in (None, 0):
+                            raise ProcessError(f"{c.name} exited with status "
+                                               f"{c.popen.returncode} before the run started; "
+                                               f"see {c.log}:\n" + _tail(c.log))
                 for name in ("router", "recorder", "netem"):
                     c = sup.get(name)
                     if c is not None and c.popen.poll() not in (None, 0):

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
 from conftest import run_swarm
+
 from emulator.report import comparable, read_mcap, report_from_mcap
 
 pytestmark = pytest.mark.integration
