@@ -5,7 +5,8 @@ completes it, once its odometry and the rx bundle / UVDAR detections that the od
 announces have arrived -- or as soon as a newer odometry exists (late inputs are then
 stepped without). In lockstep the world
 never sends k+1 before every agent answered k, so this is exact; in realtime it keeps
-the agent current. Exactly one ref and one tx are published per stepped frame.
+the agent current. Exactly one ref (reference + radio transmissions) is published per
+stepped frame.
 """
 
 from __future__ import annotations
@@ -44,7 +45,6 @@ class AgentNode:
         self._k = 0  # next frame to step
         self._stack: AgentStack | None = None
         self._ref_pub: Any = None
-        self._tx_pub: Any = None
 
     def _decode(self, cls: Any, sample: zenoh.Sample) -> Any:
         key = str(sample.key_expr)
@@ -113,9 +113,7 @@ class AgentNode:
             for box in (self._odom, self._rx, self._uvdar):
                 for old in [x for x in box if x <= kk]:
                     del box[old]
-            ref, tx = self._stack.step(odom, payloads, uv)
-            self._tx_pub.put(tx.encode())
-            self._ref_pub.put(ref.encode())
+            self._ref_pub.put(self._stack.step(odom, payloads, uv).encode())
             self._k = kk + 1
 
     def run(self) -> int:
@@ -126,7 +124,6 @@ class AgentNode:
             self._stack = AgentStack(aid, self.sc, drops=self.drops)
             keys = self.keys
             self._ref_pub = session.declare_publisher(keys.agent(aid, "ref"))
-            self._tx_pub = session.declare_publisher(keys.agent(aid, "tx"))
             session.declare_subscriber(keys.agent(aid, "odom"),
                                        lambda s: self._store(self._odom, Odom, s))
             session.declare_subscriber(keys.agent(aid, "rx"),

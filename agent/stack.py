@@ -1,8 +1,9 @@
 """The per-UAV stack without I/O: mission state machine, neighbour table, 5 Hz control.
 
 ``AgentStack.step(odom, rx_payloads, uvdar)`` is called once per world frame with the
-inputs stamped for that frame and returns the reference and the radio transmissions
-of that frame. It does not know whether the run is lockstep or realtime.
+inputs stamped for that frame and returns the frame's one output message: the
+reference and the radio transmissions (``Ref.payloads``). It does not know whether the
+run is lockstep or realtime.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numpy as np
 
 from agent import flocking
 from emulator.config import Scenario
-from emulator.protocol import DropCounter, Odom, Pose, Ref, Tx, Uvdar, try_decode
+from emulator.protocol import DropCounter, Odom, Pose, Ref, Uvdar, try_decode
 
 
 @dataclass
@@ -77,7 +78,7 @@ class AgentStack:
 
     # --- the step ---------------------------------------------------------------------------
     def step(self, odom: Odom, rx: tuple[bytes, ...] = (), uvdar: Uvdar | None = None
-             ) -> tuple[Ref, Tx]:
+             ) -> Ref:
         t = odom.t
         self.receive(t, rx)
         if uvdar is not None:
@@ -113,10 +114,10 @@ class AgentStack:
         ages = [t - nb.received_t for nb in self.neighbours.values()]
         if self.scenario.sensing.mode == "uvdar" and self.detections_t >= 0:
             ages = [t - self.detections_t]
-        ref = Ref(k=odom.k, t=t, id=self.agent_id, x=self.ref[0], y=self.ref[1], z=self.ref[2],
+        return Ref(k=odom.k, t=t, id=self.agent_id, x=self.ref[0], y=self.ref[1], z=self.ref[2],
                   yaw=self.ref[3], state=self.state, neighbours=self.last_used,
-                  input_age_s=min(ages) if ages else -1.0, invalid=self.drops.total)
-        return ref, Tx(k=odom.k, t=t, id=self.agent_id, payloads=payloads)
+                  input_age_s=min(ages) if ages else -1.0, invalid=self.drops.total,
+                  payloads=payloads)
 
     def _mission(self, odom: Odom) -> None:
         """Mission state machine: idle -> hover (takeoff) -> swarming (start) -> stopped -> landing."""

@@ -49,10 +49,35 @@ def _rss_by_role(run_id: str, cpu: dict[str, float] | None = None) -> dict[str, 
     return out
 
 
-def bench_lockstep(scenario: config.Scenario, repeat: int = 1) -> dict[str, Any]:
+_DASHBOARD_CHILD = """
+import os, sys
+from rich.console import Console
+from dashboard import app
+console = Console(file=open(os.devnull, "w"), force_terminal=True, width=140, height=45)
+sys.exit(app.main(sys.argv[1], sys.argv[2], console=console))
+"""
+
+
+def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
+                   dashboard: bool = False) -> dict[str, Any]:
+    """``dashboard``: also attach a live dashboard process, rendering at 5 Hz into a
+    forced terminal (to /dev/null), and report its CPU."""
+    import subprocess
+    import sys
+
+    from emulator.launcher import Supervisor, free_port
+
     results = []
+    dash_cpu: list[float] = []
     for _ in range(repeat):
         run_id = new_run_id("bench")
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        router_sup = Supervisor(Path(tempfile.mkdtemp()))
+        router_sup.spawn("router", ["router", "--listen", endpoint])
+        time.sleep(1.0)
+        dash = (subprocess.Popen([sys.executable, "-c", _DASHBOARD_CHILD, endpoint, run_id],
+                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+                if dashboard else None)
         peak: dict[str, int] = {}
         cpu: dict[str, float] = {}
         done = threading.Event()
@@ -67,8 +92,18 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1) -> dict[str, Any]
         sampler.start()
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            report = run(scenario, Path(tmp) / "out", run_id, show="quiet")
+            self_cpu0 = time.process_time()
+            router_pid = router_sup.get("router").popen.pid  # type: ignore[union-attr]
+            router_cpu0 = _cpu_of(router_pid)
+            report = run(scenario, Path(tmp) / "out", run_id, connect=endpoint, show="quiet")
             total = time.perf_counter() - t0
+            cpu["launcher"] = time.process_time() - self_cpu0
+            cpu["router"] = _cpu_of(router_pid) - router_cpu0
+        if dash is not None:
+            dash_cpu.append(_cpu_of(dash.pid) / total)
+            dash.terminate()
+            dash.wait(timeout=10)
+        router_sup.stop_all()
         done.set()
         sampler.join()
         results.append((report, total, dict(peak)))
@@ -86,14 +121,19 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1) -> dict[str, Any]
         "frame_budget_ms": {k: 1000 * v for k, v in (reports[-1].get("frame_timing") or {}).items()},
         "order_steady_state": [r["order_steady_state"] for r in reports],
         "cpu_s": last_cpu,
+        "dashboard_cpu_fraction": statistics.median(dash_cpu) if dash_cpu else None,
     }
 
 
-def main(what: str, scenario_path: str, repeat: int, overrides: list[str]) -> int:
+def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
+         dashboard: bool = False) -> int:
     if what == "relay":
         return main_relay()
     sc = config.load(scenario_path, [*overrides, 'run.clock="lockstep"'])
-    res = bench_lockstep(sc, repeat)
+    res = bench_lockstep(sc, repeat, dashboard=dashboard)
+    if res["dashboard_cpu_fraction"] is not None:
+        print(f"(a live dashboard was attached: {100 * res['dashboard_cpu_fraction']:.1f}% of "
+              "one core over the run)\n")
     print(f"## swarmemu bench lockstep: {scenario_path}, {sc.swarm.n} agents, {res['runs']} run(s)\n")
     print("| metric | value |\n|---|---|")
     print(f"| sim time | {res['sim_s']:.1f} s |")
@@ -124,7 +164,7 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
     from emulator import bus
     from emulator.keys import Keys
     from emulator.launcher import Supervisor, free_port
-    from emulator.protocol import Pose, Rx, Truth, Tx
+    from emulator.protocol import Pose, Ref, Rx, Truth
 
     run_id = new_run_id("benchrelay")
     keys = Keys(run_id)
@@ -156,7 +196,7 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
                                 latencies.append(now - t0 - delay_s)
 
                 s.declare_subscriber(keys.agents("rx"), on_rx)
-                tx_pub = {i: s.declare_publisher(keys.agent(i, "tx")) for i in range(n)}
+                tx_pub = {i: s.declare_publisher(keys.agent(i, "ref")) for i in range(n)}
                 truth_pub = s.declare_publisher(keys.truth)
                 time.sleep(1.0)
                 ids = tuple(range(n))
@@ -175,7 +215,9 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
                         payload = Pose(src=i, seq=k, t=t, x=xs[i], y=ys[i], z=0.0, yaw=0.0).encode()
                         with lock:
                             sent_at[payload] = time.perf_counter()
-                        tx_pub[i].put(Tx(k=k, t=t, id=i, payloads=(payload,)).encode())
+                        tx_pub[i].put(Ref(k=k, t=t, id=i, x=0, y=0, z=0, yaw=0,
+                                          state="swarming", neighbours=0, input_age_s=-1,
+                                          invalid=0, payloads=(payload,)).encode())
                     k += 1
                     time.sleep(max(0.0, start + k * frame - time.perf_counter()))
                 time.sleep(delay_s + 0.5)

@@ -118,6 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--dashboard", action="store_true",
+                   help="lockstep: attach a live dashboard (rendering to /dev/null) during the runs")
     return parser
 
 
@@ -201,7 +203,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "bench":
         from emulator import bench
 
-        return bench.main(args.what, args.scenario, args.repeat, args.overrides)
+        return bench.main(args.what, args.scenario, args.repeat, args.overrides,
+                          dashboard=args.dashboard)
 
     scenario = load_scenario(args)
     stop = stop_event()

@@ -38,7 +38,7 @@ def protocol_tables() -> str:
     k = Keys("RUN")
     where = {
         "odom": k.agent("ID", "odom"), "uvdar": k.agent("ID", "uvdar"), "ref": k.agent("ID", "ref"),
-        "tx": k.agent("ID", "tx"), "rx": k.agent("ID", "rx"), "pose": "inside tx/rx payloads",
+        "rx": k.agent("ID", "rx"), "pose": "inside ref/rx payloads",
         "truth": k.truth, "clock": k.clock, "mission": k.mission, "join": k.join + " (query reply)",
         "event": k.events, "netem_stats": k.netem_stats, "summary": k.summary,
     }

@@ -13,7 +13,7 @@ from emulator.errors import ConfigError
 _RUN_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
 # key suffix pattern -> message type name; the recorder and report use it to decode.
-_AGENT_CHANNELS = ("odom", "uvdar", "ref", "tx", "rx")
+_AGENT_CHANNELS = ("odom", "uvdar", "ref", "rx")
 
 
 def check_run_id(run: str) -> str:

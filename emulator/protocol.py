@@ -277,7 +277,8 @@ class Uvdar(Message):
 
 @_frozen
 class Ref(Message):
-    """agent -> world, exactly once per frame: the position/heading reference (eq. 4.11)."""
+    """agent -> world and netem, exactly once per frame: the position/heading reference
+    (eq. 4.11) and the radio transmissions of that frame (DESIGN.md: one output message)."""
 
     TYPE: ClassVar[str] = "ref"
     k: int = _f("int", "frame index this answers", lo=0)
@@ -292,11 +293,13 @@ class Ref(Message):
     input_age_s: float = _f("float", "age of the newest neighbour input (s); -1 = none",
                             lo=-1)
     invalid: int = _f("int", "invalid messages this agent dropped so far", lo=0)
+    payloads: tuple = _f("blobs", "radio transmissions of this frame: encoded pose messages "
+                         "(possibly none)", default=())
 
 
 @_frozen
 class Pose(Message):
-    """One pose broadcast (agent -> netem -> neighbours), carried as bytes in tx/rx."""
+    """One pose broadcast (agent -> netem -> neighbours), carried as bytes in ref/rx."""
 
     TYPE: ClassVar[str] = "pose"
     src: int = _f("int", "sender id", lo=0)
@@ -306,17 +309,6 @@ class Pose(Message):
     y: float = _f("float", "position y (m)")
     z: float = _f("float", "position z (m)")
     yaw: float = _f("float", "heading (rad)")
-
-
-@_frozen
-class Tx(Message):
-    """agent -> netem, exactly once per frame: the radio transmissions of this frame."""
-
-    TYPE: ClassVar[str] = "tx"
-    k: int = _f("int", "frame index", lo=0)
-    t: float = _f("float", "sim time (s)", lo=0)
-    id: int = _f("int", "sender id", lo=0)
-    payloads: tuple = _f("blobs", "encoded pose messages (possibly none)")
 
 
 @_frozen
@@ -430,7 +422,7 @@ class Summary(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls for cls in (Odom, Uvdar, Ref, Pose, Tx, Rx, Truth, Clock, Mission,
+    cls.TYPE: cls for cls in (Odom, Uvdar, Ref, Pose, Rx, Truth, Clock, Mission,
                               Join, Event, NetemStats, Summary)
 }
 

@@ -1,8 +1,8 @@
 """`swarmemu netem`: relays pose broadcasts between agents through the link models.
 
-Lockstep, per world frame k (announced by the truth message): wait for the tx of frame
-k-1 of every live agent (truth k lists them), feed them to :class:`netem.links.Netem` at
-their send time, advance the models to t_k with the positions of frame k, and publish
+Lockstep, per world frame k: as soon as every agent alive in truth k-1 has sent its ref
+k-1 (which carries its radio transmissions), feed them to :class:`netem.links.Netem` at
+their send time, advance the models to t_k with the positions of frame k-1, and publish
 one rx bundle stamped k to every live agent (empty when nothing is due).
 Realtime: packets enter the models when they arrive and leave at their wall-clock due
 time; rx messages carry only deliveries. Stats go out at 1 Hz sim time.
@@ -25,7 +25,7 @@ from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
-from emulator.protocol import DropCounter, Event, NetemStats, Rx, Truth, Tx
+from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Truth
 from netem.geometry import obstacle_blocker
 from netem.links import Netem
 
@@ -69,12 +69,12 @@ class NetemRelay:
     def _on_tx(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = Tx.decode(sample.payload.to_bytes())
+            msg = Ref.decode(sample.payload.to_bytes())
         except Exception as e:  # ProtocolError or unreadable payload
             self.drops.drop(key, e)
             return
         if Keys.agent_id(key) != msg.id:
-            self.drops.drop(key, ValueError(f"tx of {msg.id} on {key}"))
+            self.drops.drop(key, ValueError(f"ref of {msg.id} on {key}"))
             return
         if self.realtime:  # straight to the loop, stamped with its arrival
             self.frames.put(("tx", msg, self.clock.elapsed()))
@@ -114,7 +114,7 @@ class NetemRelay:
     def run(self) -> int:
         keys = self.keys
         with zenoh.open(bus.client_config(self.connect)) as session:
-            session.declare_subscriber(keys.agents("tx"), self._on_tx)
+            session.declare_subscriber(keys.agents("ref"), self._on_tx)
             session.declare_subscriber(keys.truth, self._on_truth)
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.netem_set, self._on_set)
@@ -165,7 +165,7 @@ class NetemRelay:
 
     def _loop_lockstep(self) -> None:
         """rx k (deliveries due by t_k) goes out as soon as every agent alive in truth k-1
-        has sent its tx k-1, with the positions of frame k-1: netem works while the world
+        has sent its ref k-1, with the positions of frame k-1: netem works while the world
         integrates frame k-1, off the critical path. rx 0 is empty. Deterministic."""
         truths: dict[int, Truth] = {}
         k, next_stats = 0, 0.0

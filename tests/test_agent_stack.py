@@ -20,14 +20,14 @@ def _pose(src: int, t: float, x: float, y: float) -> bytes:
 
 def test_mission_states_and_hold() -> None:
     st = AgentStack(0, config.load(None))
-    ref, tx = st.step(_odom(0, "none"))
+    ref = tx = st.step(_odom(0, "none"))
     assert ref.state == "idle" and tx.payloads == ()
-    ref, tx = st.step(_odom(1, "takeoff", x=1.0, y=2.0, yaw=0.5))
+    ref = tx = st.step(_odom(1, "takeoff", x=1.0, y=2.0, yaw=0.5))
     assert ref.state == "hover" and (ref.x, ref.y, ref.z, ref.yaw) == (1.0, 2.0, 2.5, 0.5)
-    ref, _ = st.step(_odom(2, "start", x=1.0, y=2.0, yaw=0.5))
+    ref = st.step(_odom(2, "start", x=1.0, y=2.0, yaw=0.5))
     assert ref.state == "swarming"
     assert ref.x == pytest.approx(1.0 + 0.3 * 0.8775825618903728)  # u = B_s along yaw 0.5
-    ref, _ = st.step(_odom(4, "stop", x=3.0, y=2.0))
+    ref = st.step(_odom(4, "stop", x=3.0, y=2.0))
     assert ref.state == "stopped" and (ref.x, ref.y) == (3.0, 2.0)
 
 
@@ -36,31 +36,31 @@ def test_control_runs_at_5_hz_and_broadcasts_on_control_steps() -> None:
     st.step(_odom(0, "takeoff"))
     refs, sent = [], []
     for k in range(1, 11):
-        ref, tx = st.step(_odom(k, "start", x=0.01 * k))
+        ref = tx = st.step(_odom(k, "start", x=0.01 * k))
         refs.append(ref.x)
         sent.append(len(tx.payloads))
     assert sent == [0, 1] * 5  # every other 0.1 s frame: 5 Hz
     assert refs[1] != refs[0] and refs[2] == refs[1]  # reference held between control steps
-    assert Pose.decode(st.step(_odom(12, "start"))[1].payloads[0]).src == 0
+    assert Pose.decode(st.step(_odom(12, "start")).payloads[0]).src == 0
 
 
 def test_neighbour_attracts_and_goes_stale_after_2_s() -> None:
     st = AgentStack(0, config.load(None))
     st.step(_odom(0, "takeoff"))
     st.step(_odom(1, "start"))
-    ref, _ = st.step(_odom(2, "start"), rx=(_pose(1, 0.2, 0.0, 8.0),))  # 8 m to the left
+    ref = st.step(_odom(2, "start"), rx=(_pose(1, 0.2, 0.0, 8.0),))  # 8 m to the left
     assert ref.neighbours == 1
     assert ref.yaw > 0  # turns toward attraction (code's bearing sign)
-    ref, _ = st.step(_odom(22, "start"))  # 2.0 s later: still fresh (> 2 s drops)
+    ref = st.step(_odom(22, "start"))  # 2.0 s later: still fresh (> 2 s drops)
     assert ref.neighbours == 1
-    ref, _ = st.step(_odom(24, "start"))
+    ref = st.step(_odom(24, "start"))
     assert ref.neighbours == 0 and ref.input_age_s == -1.0
 
 
 def test_bad_payloads_are_counted_not_fatal() -> None:
     st = AgentStack(0, config.load(None))
     st.step(_odom(0, "takeoff"))
-    ref, _ = st.step(_odom(2, "start"), rx=(b"\x00garbage", _pose(1, 0.2, 0.0, 8.0)[:-3]))
+    ref = st.step(_odom(2, "start"), rx=(b"\x00garbage", _pose(1, 0.2, 0.0, 8.0)[:-3]))
     assert ref.invalid == 2 and ref.neighbours == 0
     assert st.drops.by_source == {"rx": 2}
 

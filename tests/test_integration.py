@@ -167,7 +167,7 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str,
             s.put(f"swarm/{run_id}/agent/0/odom", b"\xc1\xff garbage")
             s.put(f"swarm/{run_id}/agent/1/ref", msgpack.packb(bad_ref))
             s.put(f"swarm/{run_id}/agent/2/rx", msgpack.packb({"v": 1, "k": "no"}))
-            s.put(f"swarm/{run_id}/agent/3/tx", msgpack.packb({"v": 99}))
+            s.put(f"swarm/{run_id}/agent/3/rx", msgpack.packb({"v": 99}))
         out, err = proc.communicate(timeout=120)
     finally:
         kill_all(run_id)
@@ -176,9 +176,10 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str,
     assert report["completed"] is True and report["lost_agents"] == []
     assert report["invalid_logged"] is None  # only the log knows
     assert report["invalid_by"]["world"] == 1  # the NaN reference
-    assert report["invalid_by"]["netem"] == 1  # the wrong-version tx
-    assert report["invalid_by"]["agents"]["0"] == 1 and report["invalid_by"]["agents"]["2"] == 1
-    assert report["invalid_dropped"] == 4
+    assert report["invalid_by"]["netem"] == 1  # the NaN reference (netem reads refs too)
+    agents = report["invalid_by"]["agents"]
+    assert agents["0"] == 1 and agents["2"] == 1 and agents["3"] == 1  # odom, rx, rx
+    assert report["invalid_dropped"] == 5
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
     assert recomputed["invalid_logged"] == 4  # kept on the log's _invalid channel
     assert comparable(recomputed) == comparable(report)

@@ -21,7 +21,7 @@ from emulator.protocol import (
     DropCounter,
     Message,
     Pose,
-    Tx,
+    Rx,
     try_decode,
 )
 
@@ -83,7 +83,7 @@ JSON_FIELDS = fields_where(lambda f: f.metadata["kind"] == "json")
 
 def test_registry_lists_every_type() -> None:
     # the core types of the wire protocol (others may be added)
-    assert {"odom", "ref", "pose", "tx", "rx", "truth", "clock", "event"} <= set(MESSAGE_TYPES)
+    assert {"odom", "ref", "pose", "rx", "truth", "clock", "event"} <= set(MESSAGE_TYPES)
     for name, cls in MESSAGE_TYPES.items():
         assert cls.TYPE == name
         assert issubclass(cls, Message) and dataclasses.is_dataclass(cls)
@@ -421,7 +421,7 @@ def test_missing_version() -> None:
 ])
 def test_from_json_rejects_bad_records(obj: Any) -> None:
     with pytest.raises(ProtocolError):
-        Tx.from_json(obj)
+        Rx.from_json(obj)
 
 
 # ---------------------------------------------------------------- drops
