@@ -22,6 +22,7 @@ class FrameBarrier:
         self._pending_drops: list[tuple[int, str]] = []
         self._latest: dict[int, Any] = {}
         self.aborted = False
+        self._waiting_k: int | None = None
 
     def abort(self) -> None:
         """End every wait now (the run is over)."""
@@ -45,15 +46,19 @@ class FrameBarrier:
 
     def put(self, k: int, member: int, msg: Any) -> None:
         with self._cond:
-            self._inbox.setdefault(k, {})[member] = msg
+            got = self._inbox.setdefault(k, {})
+            got[member] = msg
             self._latest[member] = msg
-            self._cond.notify_all()
+            # wake the waiter only when its frame is complete: one wake-up per frame
+            if k == self._waiting_k and self.members <= got.keys():
+                self._cond.notify_all()
 
     def wait(self, k: int, timeout_s: float) -> tuple[dict[int, Any], list[tuple[int, str]]]:
         """Block until every member has put frame ``k`` (or was dropped). Returns the
         messages of frame k by member and the members dropped since the last call."""
         deadline = _clock.monotonic() + timeout_s  # wall timeout for frozen members only
         with self._cond:
+            self._waiting_k = k
             while True:
                 got = self._inbox.get(k, {})
                 missing = self.members - set(got)
@@ -67,6 +72,7 @@ class FrameBarrier:
                         self._pending_drops.append((m, "frozen"))
                     break
                 self._cond.wait(remaining)
+            self._waiting_k = None
             return self._collect(k)
 
     def take(self, k: int) -> tuple[dict[int, Any], list[tuple[int, str]]]:

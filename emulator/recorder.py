@@ -14,7 +14,6 @@ from __future__ import annotations
 import base64
 import json
 import logging
-import queue
 import threading
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ from emulator.protocol import MESSAGE_TYPES, ProtocolError
 
 _LOG = logging.getLogger("swarmemu.record")
 FLUSH_EVERY_S = 1.0
+PRODUCERS_GRACE_S = 5.0
 INVALID_TOPIC = "_invalid"
 
 
@@ -98,6 +98,9 @@ class McapRecorder:
                                 data=json.dumps(obj, separators=(",", ":")).encode(),
                                 sequence=seq)
         self.counts[type_name] = self.counts.get(type_name, 0) + 1
+        self.flush_if_due()
+
+    def flush_if_due(self) -> None:
         now = time.monotonic()
         if now - self._last_flush >= FLUSH_EVERY_S:
             self.writer.flush()
@@ -112,38 +115,59 @@ class McapRecorder:
 
 def main(scenario: Scenario, run_id: str, connect: str, out: Path,
          stop: threading.Event, linger_s: float = 0.5) -> int:
-    """Record until the world's summary (plus ``linger_s``) or SIGINT/SIGTERM."""
+    """Record until the world's summary, and world and netem have left (plus
+    ``linger_s``), or SIGINT/SIGTERM.
+
+    Each sample is written in the Zenoh callback that delivers it, under a lock (no
+    hand-off to another thread per message); the main thread only waits for the end."""
     keys = Keys(run_id)
-    q: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
     rec = McapRecorder(out, scenario, run_id)
-    done_at: list[float] = []
+    lock = threading.Lock()
+    done = threading.Event()
+    producers: set[str] = set()  # world and netem while alive: they publish after the summary
+    producers_gone = threading.Event()
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        role = str(sample.key_expr).rsplit("/", 1)[-1]
+        if role not in ("world", "netem"):
+            return
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                producers.add(role)
+            else:
+                producers.discard(role)
+            if not producers:
+                producers_gone.set()
 
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        q.put((key, sample.payload.to_bytes(), time.time_ns()))
-        if key == keys.summary and not done_at:
-            done_at.append(time.monotonic() + linger_s)
+        with lock:
+            if not rec.finished:
+                rec.write(key, sample.payload.to_bytes(), time.time_ns())
+        if key == keys.summary:
+            done.set()
 
     try:
         with zenoh.open(bus.client_config(connect)) as session:
-            session.declare_subscriber(keys.all(), on_sample)
+            sub = session.declare_subscriber(keys.all(), on_sample)
+            alive = session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", on_alive,
+                                                            history=True)
             token = session.liveliness().declare_token(keys.alive("recorder"))
             try:
-                while not stop.is_set():
-                    if done_at and time.monotonic() >= done_at[0] and q.empty():
-                        break
-                    try:
-                        key, payload, wall_ns = q.get(timeout=0.1)
-                    except queue.Empty:
-                        continue
-                    rec.write(key, payload, wall_ns)
-                while True:  # drain what already arrived
-                    try:
-                        rec.write(*q.get_nowait())
-                    except queue.Empty:
-                        break
+                while not stop.is_set() and not done.wait(0.2):
+                    with lock:  # a quiet second still flushes what came in
+                        if not rec.finished:
+                            rec.flush_if_due()
+                if done.is_set():
+                    # netem's last statistics follow the world's summary: wait for the
+                    # world and netem to leave (bounded), then for their last samples
+                    producers_gone.wait(PRODUCERS_GRACE_S)
+                    stop.wait(linger_s)
+                alive.undeclare()
             finally:
                 token.undeclare()
+                sub.undeclare()
     finally:
-        rec.finish()
+        with lock:
+            rec.finish()
     return 0
