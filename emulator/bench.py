@@ -125,8 +125,20 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
     }
 
 
+def cpu_reference_s() -> float:
+    """Seconds for a fixed pure-Python loop (best of 3): the machine's speed right now.
+    Shared machines drift; quote it beside every number."""
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        sum(range(30_000_000))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
          dashboard: bool = False) -> int:
+    print(f"CPU reference: sum(range(3e7)) takes {cpu_reference_s():.3f} s (best of 3)\n")
     if what == "relay":
         return main_relay()
     sc = config.load(scenario_path, [*overrides, 'run.clock="lockstep"'])
