@@ -162,6 +162,9 @@ class WorldServer:
         substeps = round(frame_s / dt)
         last_k = round((sc.run.hover_s + sc.run.duration_s) / frame_s)
         lockstep = sc.run.clock == "lockstep"
+        # clock: every frame in realtime; every 0.5 s of sim time in lockstep, where it
+        # only feeds progress displays (truth carries every frame's time)
+        clock_every = max(1, round(0.5 / frame_s)) if lockstep else 1
         uvdar_every = (max(1, round(1.0 / (sc.uvdar.rate_hz * frame_s)))
                        if self.sensor is not None else 0)
         wall = WallClock()
@@ -186,11 +189,12 @@ class WorldServer:
             self._acc["publish_s"] += wall.elapsed() - t0
             elapsed = wall.elapsed() - first_wall
             alive = model.alive_ids()
-            self.pub["clock"].put(Clock(
-                k=k, t=t, mode=sc.run.clock, frame_s=frame_s, wall_s=elapsed,
-                rtf=(t / elapsed) if elapsed > 0 else 0.0, overruns=overruns,
-                expected=sc.swarm.n, alive=len(alive),
-                duration_s=sc.run.hover_s + sc.run.duration_s).encode())
+            if k % clock_every == 0 or k >= last_k or self.stop.is_set():
+                self.pub["clock"].put(Clock(
+                    k=k, t=t, mode=sc.run.clock, frame_s=frame_s, wall_s=elapsed,
+                    rtf=(t / elapsed) if elapsed > 0 else 0.0, overruns=overruns,
+                    expected=sc.swarm.n, alive=len(alive),
+                    duration_s=sc.run.hover_s + sc.run.duration_s).encode())
             if k >= last_k or self.stop.is_set():
                 break
             t0 = wall.elapsed()
