@@ -123,7 +123,8 @@ class AgentNode:
             aid = self.agent_id
             self._stack = AgentStack(aid, self.sc, drops=self.drops)
             keys = self.keys
-            self._ref_pub = session.declare_publisher(keys.agent(aid, "ref"))
+            self._ref_pub = bus.declare_publisher(session, keys.agent(aid, "ref"),
+                                                  self.sc.run.clock == "lockstep")
             session.declare_subscriber(keys.agent(aid, "odom"),
                                        lambda s: self._store(self._odom, Odom, s))
             session.declare_subscriber(keys.agent(aid, "rx"),

@@ -43,3 +43,12 @@ def router_config(listen: str = DEFAULT_ENDPOINT, extra: dict[str, Any] | None =
 
 def open_client(connect: str = DEFAULT_ENDPOINT) -> zenoh.Session:
     return zenoh.open(client_config(connect))
+
+
+def declare_publisher(session: zenoh.Session, key: str, lockstep: bool) -> zenoh.Publisher:
+    """Lockstep publishers block when a queue is full (Zenoh's default for puts is to
+    drop): a lost frame input would stall the barrier or leave a hole in the log.
+    Realtime keeps the default: late data is worth less than a stalled swarm."""
+    if lockstep:
+        return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    return session.declare_publisher(key)

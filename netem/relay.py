@@ -119,7 +119,8 @@ class NetemRelay:
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.netem_set, self._on_set)
             session.liveliness().declare_subscriber(keys.alive_agents(), self._on_alive)
-            self.rx_pub = {i: session.declare_publisher(keys.agent(i, "rx"))
+            lock = not self.realtime
+            self.rx_pub = {i: bus.declare_publisher(session, keys.agent(i, "rx"), lock)
                            for i in range(self.sc.swarm.n)}
             self.stats_pub = session.declare_publisher(keys.netem_stats)
             self.event_pub = session.declare_publisher(keys.events)

@@ -121,12 +121,13 @@ class WorldServer:
                                                     history=True)
             session.declare_queryable(keys.join, self._on_join)
             token = session.liveliness().declare_token(keys.alive("world"))
-            self.pub = {name: session.declare_publisher(key) for name, key in (
+            lock = self.sc.run.clock == "lockstep"
+            self.pub = {name: bus.declare_publisher(session, key, lock) for name, key in (
                 ("truth", keys.truth), ("clock", keys.clock), ("event", keys.events),
                 ("mission", keys.mission), ("summary", keys.summary))}
-            self.odom_pub = {i: session.declare_publisher(keys.agent(i, "odom"))
+            self.odom_pub = {i: bus.declare_publisher(session, keys.agent(i, "odom"), lock)
                              for i in self.model.ids}
-            self.uvdar_pub = {i: session.declare_publisher(keys.agent(i, "uvdar"))
+            self.uvdar_pub = {i: bus.declare_publisher(session, keys.agent(i, "uvdar"), lock)
                               for i in self.model.ids}
             try:
                 self._wait_for_swarm()
