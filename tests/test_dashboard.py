@@ -1,5 +1,5 @@
 """Dashboard: snapshot building, pure rendering on a fixed-size console, the Zenoh feed,
-and the live screen in a real pseudo-terminal (tmux)."""
+and the live screen in a real pseudo-terminal (stdlib pty, rendered by pyte)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import io
 import math
 import os
 import re
-import shutil
 import socket
 import subprocess
 import sys
@@ -523,17 +522,65 @@ def test_feed_ignores_other_runs(fake_swarm: FakeSwarm) -> None:
 # -- end to end in a real pseudo-terminal -------------------------------------------------
 
 
-def tmux(sock: str, *args: str) -> str:
-    out = subprocess.run(["tmux", "-L", sock, *args], capture_output=True, text=True,
-                         timeout=10, check=False)
-    return out.stdout
+class PtyScreen:
+    """A real pseudo-terminal (the stdlib's pty) running a command, rendered by pyte,
+    a VT100 emulator: what a person would see in a 120x40 terminal."""
+
+    def __init__(self, cmd: list[str], env: dict[str, str], cols: int = 120, rows: int = 40,
+                 cwd: Path = ROOT) -> None:
+        import fcntl
+        import pty
+        import struct
+        import termios
+        import threading
+
+        import pyte
+
+        self.screen = pyte.Screen(cols, rows)
+        self.stream = pyte.ByteStream(self.screen)
+        master, slave = pty.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, cols, 0, 0))
+        self.master = master
+        self.proc = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=slave, env=env,
+                                     cwd=cwd, start_new_session=True)
+        os.close(slave)
+        self.lock = threading.Lock()
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                data = os.read(self.master, 65536)
+            except OSError:
+                return
+            if not data:
+                return
+            with self.lock:
+                self.stream.feed(data)
+
+    def text(self) -> str:
+        with self.lock:
+            return "\n".join(line.rstrip() for line in self.screen.display)
+
+    def send(self, keys: str) -> None:
+        os.write(self.master, keys.encode())
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        try:
+            os.close(self.master)
+        except OSError:
+            pass
 
 
-def wait_screen(sock: str, pattern: str, timeout_s: float = 20.0) -> str:
+def wait_screen(term: PtyScreen, pattern: str, timeout_s: float = 20.0) -> str:
     deadline = time.monotonic() + timeout_s
     text = ""
     while time.monotonic() < deadline:
-        text = tmux(sock, "capture-pane", "-p", "-t", "dash")
+        text = term.text()
         if re.search(pattern, text):
             return text
         time.sleep(0.2)
@@ -541,36 +588,29 @@ def wait_screen(sock: str, pattern: str, timeout_s: float = 20.0) -> str:
 
 
 @pytest.mark.integration
-@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
 def test_dashboard_in_a_terminal(fake_swarm: FakeSwarm, tmp_path: Path) -> None:
-    """Attach the real dashboard process in tmux, read the screen twice, quit with q."""
-    sock = f"swarmemu-test-{uuid.uuid4().hex[:8]}"
-    status = tmp_path / "status"
+    """Attach the real dashboard process in a pseudo-terminal, read the screen twice,
+    toggle links, quit with q."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TERM": "xterm-256color"}
-    cmd = (f"cd {ROOT} && {sys.executable} -m dashboard --connect {fake_swarm.endpoint} "
-           f"--run {fake_swarm.keys.run}; echo $? > {status}")
-    subprocess.run(["tmux", "-L", sock, "new-session", "-d", "-s", "dash", "-x", "120",
-                    "-y", "40", cmd], env=env, check=True, timeout=10)
+    term = PtyScreen([sys.executable, "-m", "dashboard", "--connect", fake_swarm.endpoint,
+                      "--run", fake_swarm.keys.run], env)
     try:
-        first = wait_screen(sock, r"psi \d\.\d\d")
+        first = wait_screen(term, r"psi \d\.\d\d")
         assert len(agent_rows(first)) == 4
         t1 = float(re.search(r" t ([\d.]+) / 250\.0 s", first).group(1))  # type: ignore[union-attr]
         time.sleep(1.5)
-        second = wait_screen(sock, r"psi \d\.\d\d")
+        second = wait_screen(term, r"psi \d\.\d\d")
         t2 = float(re.search(r" t ([\d.]+) / 250\.0 s", second).group(1))  # type: ignore[union-attr]
         assert t2 > t1
-        tmux(sock, "send-keys", "-t", "dash", "l")
-        wait_screen(sock, r"links off")
+        term.send("l")
+        wait_screen(term, r"links off")
         frames = fake_swarm.frames
-        tmux(sock, "send-keys", "-t", "dash", "q")
-        deadline = time.monotonic() + 15
-        while not status.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert status.read_text().strip() == "0"
+        term.send("q")
+        assert term.proc.wait(timeout=15) == 0
         time.sleep(0.5)
         assert fake_swarm.frames > frames  # the swarm keeps running
     finally:
-        tmux(sock, "kill-server")
+        term.close()
 
 
 @pytest.mark.integration
@@ -594,10 +634,9 @@ def test_no_router_is_a_clear_error() -> None:
 
 
 @pytest.mark.integration
-@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
 def test_dashboard_attached_to_a_real_run(tmp_path: Path) -> None:
     """The issue's end-to-end check: a real 4-UAV realtime `swarmemu run`, the dashboard
-    attached in a tmux pseudo-terminal: four agent rows, a psi value, sim time advancing
+    attached in a pseudo-terminal: four agent rows, a psi value, sim time advancing
     between two captures; `q` exits with status 0 and the swarm keeps running."""
     import signal
 
@@ -608,8 +647,6 @@ def test_dashboard_attached_to_a_real_run(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_id = f"dash{uuid.uuid4().hex[:8]}"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TERM": "xterm-256color"}
-    sock = f"swarmemu-test-{uuid.uuid4().hex[:8]}"
-    status = tmp_path / "status"
     with zenoh.open(router_config(endpoint)):
         run = subprocess.Popen(
             [sys.executable, "-m", "emulator", "run", str(ROOT / "scenarios/thesis_exchange.toml"),
@@ -618,25 +655,20 @@ def test_dashboard_attached_to_a_real_run(tmp_path: Path) -> None:
              "--out", str(tmp_path / "out")],
             cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             start_new_session=True)
+        term = PtyScreen([sys.executable, "-m", "dashboard", "--connect", endpoint,
+                          "--run", run_id], env)
         try:
-            cmd = (f"cd {ROOT} && {sys.executable} -m dashboard --connect {endpoint} "
-                   f"--run {run_id}; echo $? > {status}")
-            subprocess.run(["tmux", "-L", sock, "new-session", "-d", "-s", "dash", "-x", "120",
-                            "-y", "40", cmd], env=env, check=True, timeout=10)
-            first = wait_screen(sock, r"psi \d\.\d\d", timeout_s=60)
-            rows = agent_rows(wait_screen(sock, r"││3 +"))
+            first = wait_screen(term, r"psi \d\.\d\d", timeout_s=60)
+            rows = agent_rows(wait_screen(term, r"││3 +"))
             assert sorted(rows) == [0, 1, 2, 3]
             t1 = float(re.search(r" t ([\d.]+) / [\d.]+ s", first).group(1))  # type: ignore[union-attr]
             time.sleep(2.0)
-            second = wait_screen(sock, r"psi \d\.\d\d")
+            second = wait_screen(term, r"psi \d\.\d\d")
             t2 = float(re.search(r" t ([\d.]+) / [\d.]+ s", second).group(1))  # type: ignore[union-attr]
             assert t2 > t1 + 1.0
             assert "agents 4/4 alive" in second
-            tmux(sock, "send-keys", "-t", "dash", "q")
-            deadline = time.monotonic() + 15
-            while not status.exists() and time.monotonic() < deadline:
-                time.sleep(0.1)
-            assert status.read_text().strip() == "0"
+            term.send("q")
+            assert term.proc.wait(timeout=15) == 0
             # the swarm keeps running: its clock still advances after the dashboard left
             with open_client(endpoint) as session, Feed(session, run_id) as feed:
                 s1 = poll_until(feed, lambda s: s.t_s > 0)
@@ -644,7 +676,7 @@ def test_dashboard_attached_to_a_real_run(tmp_path: Path) -> None:
                 assert s2.t_s > s1.t_s + 1.0 and s2.alive == 4
             assert run.poll() is None
         finally:
-            tmux(sock, "kill-server")
+            term.close()
             if run.poll() is None:
                 os.killpg(run.pid, signal.SIGINT)  # the launcher stops its swarm on Ctrl-C
                 try:
