@@ -131,3 +131,16 @@ def test_removed_uav_leaves_the_world() -> None:
     assert m.alive_ids() == [0, 1, 3]
     assert len(m.space.bodies) == 3
     m.step(0.01)  # still steps
+
+
+def test_obstacles_collide() -> None:
+    """A UAV driven through a circular obstacle stops at its surface."""
+    m = _model(**{"swarm.n": "1", "world.obstacles": "[{circle=[0.0, 0.0, 1.0]}]"})
+    m.bodies[0].position = (-5.0, 0.0)
+    m.z[:] = 2.5
+    _fly(m, 15.0, lambda m, i: (5.0, 0.0, 2.5, 0.0))
+    x, y = m.positions()[0]
+    # stopped at the surface (1 m + 0.25 m body), not through it; the tracker keeps
+    # pushing at full speed, so the soft contact overlaps about 0.1 m
+    assert x < 0 and 1.25 - 0.15 <= math.hypot(x, y) <= 1.25 + 0.05
+    assert float(np.hypot(*m.velocities()[0])) < 0.2
