@@ -90,21 +90,28 @@ def test_sigint_stops_everything_and_leaves_readable_mcap(tmp_path: Path, run_id
     assert report["completed"] is False
 
 
-def test_sigkill_of_one_agent_run_goes_on_and_report_names_it(tmp_path: Path, run_id: str) -> None:
-    proc = _start(tmp_path, run_id, "--duration", "40")
+def _signal_agent_mid_run(tmp_path: Path, run_id: str, agent: int, sig: int,
+                          *extra: str) -> dict:
+    """Start a run, send ``sig`` to one agent process mid-run, return the final report."""
+    import os
+
+    proc = _start(tmp_path, run_id, *extra)
     try:
         _wait_for_sim_time(tmp_path / "run.mcap", proc, 200_000)
-        victims = [p for p in processes_with(run_id) if p in processes_with("--id 2")]
+        victims = [p for p in processes_with(run_id) if p in processes_with(f"--id {agent}")]
         assert len(victims) == 1
-        import os
-
-        os.kill(victims[0], signal.SIGKILL)
+        os.kill(victims[0], sig)
         out, err = proc.communicate(timeout=120)
     finally:
         kill_all(run_id)
     assert proc.returncode == 0, err[-2000:]
     report = json.loads(out)
     assert report["completed"] is True
+    return report
+
+
+def test_sigkill_of_one_agent_run_goes_on_and_report_names_it(tmp_path: Path, run_id: str) -> None:
+    report = _signal_agent_mid_run(tmp_path, run_id, 2, signal.SIGKILL, "--duration", "40")
     assert report["lost_agents"] == [2]
     assert "liveliness" in report["lost_why"]["2"]
     assert report["sim_duration_s"] == pytest.approx(50.0)
@@ -188,20 +195,8 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str,
 def test_frozen_agent_is_dropped_after_the_barrier_timeout(tmp_path: Path, run_id: str) -> None:
     """SIGSTOP keeps the liveliness token for the ~10 s lease: the barrier's own timeout
     must drop the agent, and the run goes on."""
-    import os
-
-    proc = _start(tmp_path, run_id, "--duration", "30", "--set", "run.barrier_timeout_s=2")
-    try:
-        _wait_for_sim_time(tmp_path / "run.mcap", proc, 200_000)
-        victims = [p for p in processes_with(run_id) if p in processes_with("--id 1")]
-        assert len(victims) == 1
-        os.kill(victims[0], signal.SIGSTOP)
-        out, err = proc.communicate(timeout=120)
-    finally:
-        kill_all(run_id)
-    assert proc.returncode == 0, err[-2000:]
-    report = json.loads(out)
-    assert report["completed"] is True
+    report = _signal_agent_mid_run(tmp_path, run_id, 1, signal.SIGSTOP, "--duration", "30",
+                                   "--set", "run.barrier_timeout_s=2")
     assert report["lost_agents"] == [1]
     assert report["lost_why"]["1"] == "frozen"
     assert report["messages"]["truth"] == 401
