@@ -23,12 +23,18 @@ class FrameBarrier:
         self._latest: dict[int, Any] = {}
         self.aborted = False
         self._waiting_k: int | None = None
+        self._abort_after: int | None = None
 
-    def abort(self) -> None:
-        """End every wait now (the run is over)."""
+    def abort(self, after: int | None = None) -> None:
+        """End waits now: every wait (``after`` None), or only waits for frames after
+        ``after`` (a run that completed: frames up to it will all be answered)."""
         with self._cond:
-            self.aborted = True
+            self._abort_after = after
+            self.aborted = after is None
             self._cond.notify_all()
+
+    def _aborts(self, k: int) -> bool:
+        return self.aborted or (self._abort_after is not None and k > self._abort_after)
 
     def add(self, member: int) -> None:
         with self._cond:
@@ -62,7 +68,7 @@ class FrameBarrier:
             while True:
                 got = self._inbox.get(k, {})
                 missing = self.members - set(got)
-                if not missing or self.aborted:
+                if not missing or self._aborts(k):
                     break
                 remaining = deadline - _clock.monotonic()
                 if remaining <= 0:

@@ -25,7 +25,7 @@ from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
-from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Truth
+from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Summary, Truth
 from netem.geometry import obstacle_blocker
 from netem.links import Netem
 
@@ -62,6 +62,7 @@ class NetemRelay:
         self.frames: queue.Queue[Any] = queue.Queue()
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
         self._last_sim = 0.0
+        self.final_k: int | None = None  # lockstep: the world's last frame, once known
         self.realtime = scenario.run.clock == "realtime"
         self.clock = WallClock()
 
@@ -89,8 +90,19 @@ class NetemRelay:
             self.drops.drop(str(sample.key_expr), e)
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
+        try:
+            summary = Summary.decode(sample.payload.to_bytes())
+        except Exception as e:  # ProtocolError or unreadable payload
+            self.drops.drop(str(sample.key_expr), e)
+            return
+        if summary.completed and not self.realtime:
+            # deterministic end: every answer up to the frame before the last is coming
+            # (the world had them all); nothing after it will
+            self.final_k = summary.frames - 1
+            self.barrier.abort(after=self.final_k - 1)
+        else:
+            self.barrier.abort()
         self.frames.put(None)
-        self.barrier.abort()  # the last frame's tx will never all come
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent = Keys.agent_id(str(sample.key_expr))
@@ -171,13 +183,21 @@ class NetemRelay:
         truths: dict[int, Truth] = {}
         k, next_stats = 0, 0.0
         frame_s = self.sc.run.frame_s
+        ended = False  # the summary came; truths up to the last frame precede it
         while not self.stop.is_set():
+            if self.final_k is not None and k > self.final_k:
+                break  # rx of the last frame is out: the run is over
             while k - 1 not in truths and not self.stop.is_set():
                 try:
                     truth = self.frames.get(timeout=0.5)
                 except queue.Empty:
+                    if ended:
+                        return self._publish_stats(next_stats)
                     continue
                 if truth is None:
+                    ended = True
+                    if self.final_k is not None and k <= self.final_k:
+                        continue
                     return self._publish_stats(next_stats)
                 truths[truth.k] = truth
                 if k == 0 and truth.k == 0:
@@ -194,7 +214,7 @@ class NetemRelay:
             live = self._sync_alive(prev)
             self._apply_changes(prev.t)
             txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
-            if self.barrier.aborted:
+            if self.barrier.aborted or (self.final_k is not None and k > self.final_k):
                 break
             for agent in sorted(txs):
                 for payload in txs[agent].payloads:
