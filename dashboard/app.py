@@ -173,7 +173,7 @@ class Feed:
     def _attach(self, run: str) -> None:
         self.keys = keys = Keys(run)
         self.builder = SnapshotBuilder(run, **self._builder_args)
-        # Only what the screen uses: odom/tx/rx would be most of the traffic for nothing.
+        # Only what the screen uses: odom and rx would be most of the traffic for nothing.
         for key in (keys.clock, keys.truth, keys.events, keys.netem_stats, keys.summary,
                     keys.agents("ref"), keys.agents("uvdar")):
             self._subscribers.append(self._session.declare_subscriber(key, self._on_sample))
