@@ -40,6 +40,24 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+ENV_FRESH_PORT = "SWARMEMU_FRESH_PORT"
+
+
+def local_endpoint() -> str:
+    """The embedded router's endpoint: the default 7447 when it is free (so `swarmemu
+    dashboard` and `swarmemu netem set` find the swarm without options), else a free
+    port; always a fresh port when SWARMEMU_FRESH_PORT=1 (tests)."""
+    default_port = int(bus.DEFAULT_ENDPOINT.rsplit(":", 1)[1])
+    if os.environ.get(ENV_FRESH_PORT) != "1":
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", default_port))
+                return bus.DEFAULT_ENDPOINT
+            except OSError:
+                pass
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
 def _pdeathsig() -> None:  # runs in the child between fork and exec
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
@@ -178,9 +196,9 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     scenario_file = out_dir / "scenario.json"
     scenario_file.write_text(json.dumps(scenario.to_dict(), indent=2) + "\n")
     sup = Supervisor(log_dir)
-    endpoint = connect or f"tcp/127.0.0.1:{free_port()}"
+    endpoint = connect or local_endpoint()
     view = LiveView(scenario, run_id)
-    progress = Progress(scenario, run_id, "quiet" if dashboard else show)
+    progress = Progress(scenario, run_id, "quiet" if dashboard else show, endpoint=endpoint)
     interrupted = False
     try:
         if connect is None:

@@ -17,9 +17,11 @@ STATUS_EVERY_S = 5.0
 
 
 class Progress:
-    def __init__(self, scenario: Scenario, run_id: str, show: str = "auto") -> None:
+    def __init__(self, scenario: Scenario, run_id: str, show: str = "auto",
+                 endpoint: str = "") -> None:
         self.sc = scenario
         self.run_id = run_id
+        self.endpoint = endpoint
         if show == "auto":
             show = "bar" if sys.stdout.isatty() else "lines"
         self.show = show
@@ -29,7 +31,13 @@ class Progress:
         self._task = None
         self._last_line = 0.0
 
+    def _attach_hint(self) -> str:
+        return (f"swarmemu: run {self.run_id} on router {self.endpoint}; attach with "
+                f"`swarmemu dashboard --connect {self.endpoint} --run {self.run_id}`")
+
     def start(self) -> None:
+        if self.show in ("bar", "lines"):
+            print(self._attach_hint(), flush=True)
         if self.show == "bar":
             self._bar = RichProgress(
                 TextColumn("[bold]{task.description}"), BarColumn(),
@@ -40,7 +48,7 @@ class Progress:
             self._task = self._bar.add_task(f"{self.sc.run.name} ({self.sc.run.clock})",
                                             total=self.total, rtf=0.0, alive="joining")
         elif self.show == "lines":
-            print(f"swarmemu: run {self.run_id}: {self.sc.swarm.n} UAVs, {self.sc.sensing.mode}, "
+            print(f"swarmemu: {self.sc.swarm.n} UAVs, {self.sc.sensing.mode}, "
                   f"{self.sc.run.clock}, {self.total:.0f} s sim", flush=True)
 
     def update(self, clock: Clock | None, events: list[str]) -> None:

@@ -14,6 +14,8 @@ from typing import Any
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# every `swarmemu run` a test starts gets a fresh router port (DESIGN.md: never reuse one)
+os.environ["SWARMEMU_FRESH_PORT"] = "1"
 SCENARIOS = ROOT / "scenarios"
 
 
