@@ -30,7 +30,3 @@ class WallClock:
 
 def monotonic() -> float:
     return time.monotonic()
-
-
-def sleep(seconds: float) -> None:
-    time.sleep(seconds)

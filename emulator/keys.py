@@ -59,10 +59,6 @@ class Keys:
         return f"{self.prefix}/mission"
 
     @property
-    def mission_plan(self) -> str:
-        return f"{self.prefix}/mission/plan"
-
-    @property
     def join(self) -> str:
         return f"{self.prefix}/join"
 
