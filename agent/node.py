@@ -46,20 +46,9 @@ class AgentNode:
         self._stack: AgentStack | None = None
         self._ref_pub: Any = None
 
-    def _decode(self, cls: Any, sample: zenoh.Sample) -> Any:
-        key = str(sample.key_expr)
-        try:
-            return cls.decode(sample.payload.to_bytes())
-        except Exception as e:  # ProtocolError or unreadable payload
-            self.drops.drop(key, e)
-            return None
-
     def _store(self, box: dict[int, Any], cls: Any, sample: zenoh.Sample) -> None:
-        msg = self._decode(cls, sample)
+        msg = bus.decode_sample(sample, cls, self.drops, owner_in_key=True)
         if msg is None:
-            return
-        if msg.id != self.agent_id:
-            self.drops.drop(str(sample.key_expr), ValueError(f"message for agent {msg.id}"))
             return
         with self._cond:
             if box is self._rx and msg.k in box:  # realtime: several deliveries per frame
@@ -69,7 +58,7 @@ class AgentNode:
             self._step_ready()
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
-        if self._decode(Summary, sample) is not None:
+        if bus.decode_sample(sample, Summary, self.drops) is not None:
             with self._cond:
                 self._finished = True
                 self._cond.notify_all()

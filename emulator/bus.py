@@ -11,6 +11,10 @@ from typing import Any
 
 import zenoh
 
+from emulator.errors import ProtocolError
+from emulator.keys import Keys
+from emulator.protocol import DropCounter, Message, try_decode
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
@@ -52,3 +56,15 @@ def declare_publisher(session: zenoh.Session, key: str, lockstep: bool) -> zenoh
     if lockstep:
         return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     return session.declare_publisher(key)
+
+
+def decode_sample(sample: zenoh.Sample, cls: type[Message], drops: DropCounter,
+                  owner_in_key: bool = False) -> Any:
+    """The message in a sample, or None after counting the drop (``try_decode``).
+    ``owner_in_key``: its ``id`` must also be the agent id in ``.../agent/<id>/...``."""
+    key = str(sample.key_expr)
+    msg = try_decode(cls, sample.payload.to_bytes(), key, drops)
+    if msg is not None and owner_in_key and Keys.agent_id(key) != msg.id:
+        drops.drop(key, ProtocolError(f"{cls.TYPE} of agent {msg.id} published on {key}"))
+        return None
+    return msg

@@ -128,7 +128,6 @@ class RunMetrics:
     _next_sample: int = 0
     blind_frames: int = 0
     swarm_frames: int = 0
-    _prev: TruthFrame | None = None
 
     def add(self, f: TruthFrame) -> None:
         self.frames += 1

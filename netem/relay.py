@@ -68,14 +68,8 @@ class NetemRelay:
 
     # --- callbacks ---------------------------------------------------------------------------
     def _on_tx(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            msg = Ref.decode(sample.payload.to_bytes())
-        except Exception as e:  # ProtocolError or unreadable payload
-            self.drops.drop(key, e)
-            return
-        if Keys.agent_id(key) != msg.id:
-            self.drops.drop(key, ValueError(f"ref of {msg.id} on {key}"))
+        msg = bus.decode_sample(sample, Ref, self.drops, owner_in_key=True)
+        if msg is None:
             return
         if self.realtime:  # straight to the loop, stamped with its arrival
             self.frames.put(("tx", msg, self.clock.elapsed()))
@@ -83,17 +77,13 @@ class NetemRelay:
             self.barrier.put(msg.k, msg.id, msg)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
-        try:
-            truth = Truth.decode(sample.payload.to_bytes())
+        truth = bus.decode_sample(sample, Truth, self.drops)
+        if truth is not None:
             self.frames.put(("truth", truth, self.clock.elapsed()) if self.realtime else truth)
-        except Exception as e:
-            self.drops.drop(str(sample.key_expr), e)
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
-        try:
-            summary = Summary.decode(sample.payload.to_bytes())
-        except Exception as e:  # ProtocolError or unreadable payload
-            self.drops.drop(str(sample.key_expr), e)
+        summary = bus.decode_sample(sample, Summary, self.drops)
+        if summary is None:
             return
         if summary.completed and not self.realtime:
             # deterministic end: every answer up to the frame before the last is coming

@@ -23,7 +23,7 @@ from emulator.config import Scenario
 from emulator.errors import ProcessError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
-from emulator.protocol import Clock, DropCounter, Event, Mission, Odom, Ref, Summary, Truth, Uvdar
+from emulator.protocol import Clock, DropCounter, Event, Join, Mission, Odom, Ref, Summary, Truth, Uvdar
 from world.model import WorldModel
 
 _LOG = logging.getLogger("swarmemu.world")
@@ -69,16 +69,9 @@ class WorldServer:
 
     # --- Zenoh callbacks: decode, hand over, never block ------------------------------------
     def _on_ref(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            msg = Ref.decode(sample.payload.to_bytes())
-        except Exception as e:  # ProtocolError, or bytes we cannot even read
-            self.drops.drop(key, e)
-            return
-        if Keys.agent_id(key) != msg.id:
-            self.drops.drop(key, ValueError(f"id {msg.id} published on {key}"))
-            return
-        self.barrier.put(msg.k, msg.id, msg)
+        msg = bus.decode_sample(sample, Ref, self.drops, owner_in_key=True)
+        if msg is not None:
+            self.barrier.put(msg.k, msg.id, msg)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -101,8 +94,6 @@ class WorldServer:
             self.barrier.remove(agent, "liveliness lost")
 
     def _on_join(self, query: zenoh.Query) -> None:
-        from emulator.protocol import Join
-
         with self._lock:
             free = [i for i in range(self.sc.swarm.n) if i not in self._assigned]
             if not free:
