@@ -106,7 +106,7 @@ class AgentNode:
             self._k = kk + 1
 
     def run(self) -> int:
-        with zenoh.open(bus.client_config(self.connect)) as session:
+        with bus.open_client(self.connect, self.sc.run.connect_timeout_s, self.stop) as session:
             if self.agent_id is None:
                 self.agent_id = self._join(session)
             aid = self.agent_id

@@ -45,7 +45,7 @@ from dashboard.render import render
 from dashboard.snapshot import Obstacle, Snapshot, SnapshotBuilder
 from emulator.bus import DEFAULT_ENDPOINT, open_client
 from emulator.config import Scenario
-from emulator.errors import ConfigError
+from emulator.errors import ConfigError, EmulatorError
 from emulator.keys import Keys, check_run_id
 from emulator.protocol import MESSAGE_TYPES, DropCounter, Truth, try_decode
 
@@ -399,8 +399,8 @@ def main(endpoint: str = DEFAULT_ENDPOINT, run_id: str | None = None, *,
     console = console or Console()
     interactive = console.is_terminal and not console.is_dumb_terminal
     try:
-        session = open_client(endpoint)
-    except zenoh.ZError as e:
+        session = open_client(endpoint, timeout_s=0.0)
+    except (zenoh.ZError, EmulatorError) as e:
         console.print(f"dashboard: cannot reach a Zenoh router at {endpoint} ({e}); "
                       "start a swarm with `swarmemu run` or pass --connect", markup=False)
         return 1

@@ -7,46 +7,104 @@ sessions on explicit loopback endpoints with multicast scouting off (STYLE.md).
 from __future__ import annotations
 
 import json
+import logging
+import threading
+import time
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from emulator.errors import ProtocolError
+from emulator.errors import ProcessError, ProtocolError
 from emulator.keys import Keys
 from emulator.protocol import DropCounter, Message, try_decode
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_CONNECT_TIMEOUT_S = 30.0  # run.connect_timeout_s's default, for processes without a scenario
+_LOG = logging.getLogger("swarmemu.bus")
+
+#: base Zenoh config file of this process (credentials of `swarmemu run --secure`), set once
+#: by the CLI from --zenoh-config / SWARMEMU_ZENOH_CONFIG; None: Zenoh's defaults
+_config_file: Path | None = None
 
 
-def _base_config(mode: str) -> zenoh.Config:
-    conf = zenoh.Config()
+def use_config_file(path: Path | str | None) -> None:
+    """Every session this process opens starts from the Zenoh config in ``path``."""
+    global _config_file
+    _config_file = Path(path) if path else None
+
+
+def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
+    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false" if mode == "client" else "true")
     return conf
 
 
-def client_config(connect: str = DEFAULT_ENDPOINT) -> zenoh.Config:
-    """A client that talks only to the router at ``connect``."""
-    conf = _base_config("client")
+def client_config(connect: str = DEFAULT_ENDPOINT, config_file: Path | None = None) -> zenoh.Config:
+    """A client that talks only to the router at ``connect`` (credentials, if any, from
+    ``config_file`` or the process's --zenoh-config)."""
+    conf = _base_config("client", config_file or _config_file)
     conf.insert_json5("connect/endpoints", json.dumps([connect]))
     conf.insert_json5("listen/endpoints", "[]")
     return conf
 
 
-def router_config(listen: str = DEFAULT_ENDPOINT, extra: dict[str, Any] | None = None) -> zenoh.Config:
-    """An embedded router listening on ``listen`` (loopback by default)."""
-    conf = _base_config("router")
-    conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    conf.insert_json5("connect/endpoints", "[]")
+def router_config(listen: str | list[str] = DEFAULT_ENDPOINT, extra: dict[str, Any] | None = None,
+                  peers: list[str] | None = None, config_file: Path | None = None) -> zenoh.Config:
+    """An embedded router listening on ``listen`` (loopback by default), linked to the
+    routers at ``peers`` (router-to-router: a swarm across hosts; each side retries until
+    the other is up). ``config_file``: a base config (the ACL and credentials of
+    ``--secure``)."""
+    conf = _base_config("router", config_file)
+    listens = [listen] if isinstance(listen, str) else list(listen)
+    conf.insert_json5("listen/endpoints", json.dumps(listens))
+    conf.insert_json5("connect/endpoints", json.dumps(list(peers or [])))
     conf.insert_json5("adminspace/enabled", "false")
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf
 
 
-def open_client(connect: str = DEFAULT_ENDPOINT) -> zenoh.Session:
-    return zenoh.open(client_config(connect))
+def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
+                stop: threading.Event | None = None, config_file: Path | None = None,
+                retry_s: float = 0.5, warn: bool = True) -> zenoh.Session:
+    """A client session to the router at ``connect``, retrying for ``timeout_s``
+    (run.connect_timeout_s) while the router is not up yet (compose starts containers in
+    any order); then a ProcessError that says where and how long it tried."""
+    deadline = time.monotonic() + timeout_s
+    warned = not warn
+    while True:
+        try:
+            return zenoh.open(client_config(connect, config_file))
+        except zenoh.ZError as e:
+            left = deadline - time.monotonic()
+            if left <= 0 or (stop is not None and stop.is_set()):
+                raise ProcessError(
+                    f"no Zenoh router accepted a connection at {connect} within "
+                    f"run.connect_timeout_s={timeout_s:g} s (accepted range [0, 3600]); start "
+                    "`swarmemu router` there, check the address, or (with --secure) this "
+                    f"process's credentials. Last error: {str(e).split(' at ')[0]}") from e
+            if not warned:
+                _LOG.warning("waiting for the Zenoh router at %s (retrying for up to %g s, "
+                             "run.connect_timeout_s)", connect, timeout_s)
+                warned = True
+            if stop is not None:
+                stop.wait(min(retry_s, left))
+            else:
+                time.sleep(min(retry_s, left))
+
+
+def check_router(connect: str, timeout_s: float = 2.0, config_file: Path | None = None) -> str:
+    """Readiness probe: open a client session to ``connect`` and see a router there.
+    Returns the router's id; ProcessError when none answers within ``timeout_s``."""
+    with open_client(connect, timeout_s=timeout_s, config_file=config_file, retry_s=0.2,
+                     warn=False) as session:
+        routers = [str(z) for z in session.info.routers_zid()]
+    if not routers:
+        raise ProcessError(f"{connect} answered but no Zenoh router is behind it")
+    return routers[0]
 
 
 def declare_publisher(session: zenoh.Session, key: str, lockstep: bool) -> zenoh.Publisher:
@@ -68,3 +126,38 @@ def decode_sample(sample: zenoh.Sample, cls: type[Message], drops: DropCounter,
         drops.drop(key, ProtocolError(f"{cls.TYPE} of agent {msg.id} published on {key}"))
         return None
     return msg
+
+
+RUN_END_GRACE_S = 30.0
+
+
+def watch_run_end(session: zenoh.Session, run_id: str,
+                  grace_s: float = RUN_END_GRACE_S) -> threading.Event:
+    """An event set once run ``run_id``'s summary has been published and its recorder's
+    liveliness token is gone (the recorder has written the log); if no recorder is alive,
+    ``grace_s`` after the summary. The subscribers live as long as ``session``."""
+    keys = Keys(run_id)
+    done = threading.Event()
+    lock = threading.Lock()
+    state = {"summary": False, "recorder": False}
+
+    def settle() -> None:
+        if state["summary"] and not state["recorder"]:
+            done.set()
+
+    def on_summary(sample: zenoh.Sample) -> None:
+        with lock:
+            state["summary"] = True
+            settle()
+        timer = threading.Timer(grace_s, done.set)
+        timer.daemon = True
+        timer.start()
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        with lock:
+            state["recorder"] = sample.kind == zenoh.SampleKind.PUT
+            settle()
+
+    session.declare_subscriber(keys.summary, on_summary)
+    session.liveliness().declare_subscriber(keys.alive("recorder"), on_alive, history=True)
+    return done

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import threading
 from pathlib import Path
@@ -16,6 +17,15 @@ from emulator.errors import EmulatorError
 ENV_CONNECT = "SWARMEMU_CONNECT"
 ENV_RUN = "SWARMEMU_RUN"
 ENV_SCENARIO = "SWARMEMU_SCENARIO"
+ENV_ZENOH_CONFIG = "SWARMEMU_ZENOH_CONFIG"
+ENV_SECURE = "SWARMEMU_SECURE"
+ENV_SET = "SWARMEMU_SET"
+
+
+def _zenoh_config_arg(p: argparse.ArgumentParser, what: str = "this process's") -> None:
+    p.add_argument("--zenoh-config", type=Path, default=os.environ.get(ENV_ZENOH_CONFIG) or None,
+                   metavar="FILE", help=f"{what} base Zenoh config (JSON5), e.g. the credentials "
+                   f"`swarmemu run --secure` writes to OUT/secrets/ (env {ENV_ZENOH_CONFIG})")
 
 
 def _scenario_args(p: argparse.ArgumentParser, positional: bool = False) -> None:
@@ -26,7 +36,8 @@ def _scenario_args(p: argparse.ArgumentParser, positional: bool = False) -> None
                        help=f"scenario TOML or resolved JSON (env {ENV_SCENARIO}; "
                        "default: built-in defaults)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one scenario key (repeatable), e.g. --set network.loss=0.2")
+                   help="override one scenario key (repeatable), e.g. --set network.loss=0.2; "
+                   f"env {ENV_SET}='KEY=VALUE KEY=VALUE' comes first")
     p.add_argument("--seed", type=int, help="run seed (same as --set run.seed=K)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode")
     p.add_argument("--duration", type=float, metavar="S", help="swarming time in s (run.duration_s)")
@@ -39,10 +50,13 @@ def _process_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
                    metavar="ENDPOINT",
                    help=f"Zenoh router to connect to (env {ENV_CONNECT}; default %(default)s)")
+    _zenoh_config_arg(p)
 
 
 def load_scenario(args: argparse.Namespace) -> config.Scenario:
-    overrides = list(args.overrides)
+    # SWARMEMU_SET="run.duration_s=30 run.hover_s=5": overrides for every process (compose);
+    # --set on the command line comes later, so it wins
+    overrides = shlex.split(os.environ.get(ENV_SET, "")) + list(args.overrides)
     if args.seed is not None:
         overrides.append(f"run.seed={args.seed}")
     if args.clock is not None:
@@ -70,10 +84,27 @@ def build_parser() -> argparse.ArgumentParser:
                    "a status line every 5 s otherwise")
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
     p.add_argument("--json", action="store_true", help="print the report as JSON at the end")
+    p.add_argument("--secure", action="store_true",
+                   default=os.environ.get(ENV_SECURE, "") not in ("", "0"),
+                   help="per-process Zenoh credentials and a router ACL: agent K may publish "
+                   f"only its own keys (docs/deploy.md; env {ENV_SECURE}=1)")
 
-    p = sub.add_parser("router", help="embedded Zenoh router (loopback by default)")
-    p.add_argument("--listen", default=bus.DEFAULT_ENDPOINT, metavar="ENDPOINT",
-                   help="endpoint to listen on (default %(default)s)")
+    p = sub.add_parser("router", help="embedded Zenoh router (loopback by default), or a "
+                       "readiness probe with --check")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help=f"endpoint to listen on (repeatable; default {bus.DEFAULT_ENDPOINT})")
+    p.add_argument("--peer", action="append", default=[], metavar="ENDPOINT",
+                   help="another host's router to link to, e.g. tcp/10.0.0.2:7447 (repeatable; "
+                   "retried until it is up): a swarm across hosts")
+    p.add_argument("--check", metavar="ENDPOINT",
+                   help="do not serve: exit 0 when a Zenoh router accepts a session at ENDPOINT "
+                   "within --timeout, else 1 (a compose healthcheck)")
+    p.add_argument("--timeout", type=float, default=2.0, metavar="S",
+                   help="with --check: how long to try (default %(default)s s)")
+    p.add_argument("--until-done", metavar="RUN",
+                   help="exit once run RUN's summary is out and its recorder has left "
+                   "(so `docker compose up` returns at the end of the run)")
+    _zenoh_config_arg(p, "the router's (or with --check, the probe's)")
 
     p = sub.add_parser("world", help="world server: physics, odometry, UVDAR, truth, clock")
     _process_args(p)
@@ -94,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="record every message of a run to MCAP")
     _process_args(p)
     p.add_argument("--out", type=Path, required=True, help="MCAP file to write")
+    p.add_argument("--report", action="store_true",
+                   help="at the end, also write report.json and the figures beside the MCAP "
+                   "(as `swarmemu report` would; compose uses it)")
 
     p = sub.add_parser("report", help="recompute a run's report and figures from its MCAP log")
     p.add_argument("mcap", type=Path, help="run.mcap")
@@ -110,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario of the run: sensing mode, D_p for links, obstacles")
     p.add_argument("--no-links", action="store_true", help="start with neighbour links hidden")
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
+    _zenoh_config_arg(p, "the dashboard's")
 
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
     p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "relay"),
@@ -153,6 +188,11 @@ def _dispatch(args: argparse.Namespace) -> int:
     from emulator.proc import setup_logging, stop_event
 
     cmd = args.command
+    zenoh_config = getattr(args, "zenoh_config", None)
+    if zenoh_config is not None and cmd != "router":
+        if not Path(zenoh_config).is_file():
+            raise EmulatorError(f"--zenoh-config {zenoh_config}: no such file")
+        bus.use_config_file(zenoh_config)
     if cmd == "run":
         from emulator import launcher
         from emulator.keys import check_run_id
@@ -167,7 +207,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         dashboard = (not args.quiet and not args.no_dashboard and sys.stdout.isatty()
                      and sys.stdin.isatty())
         report = launcher.run(scenario, out, run_id, connect=args.connect, show=show, stop=stop,
-                              dashboard=dashboard)
+                              dashboard=dashboard, secure=args.secure)
         if args.json:
             print(json.dumps(report, indent=2))
         else:
@@ -176,11 +216,31 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "router":
         import zenoh
 
+        if args.check:
+            try:
+                zid = bus.check_router(args.check, args.timeout, args.zenoh_config)
+            except EmulatorError as e:
+                print(f"swarmemu router --check: {e}", file=sys.stderr)
+                return 1
+            print(f"swarmemu router --check: router {zid} answers at {args.check}", flush=True)
+            return 0
         stop = stop_event()
         setup_logging("router")
-        with zenoh.open(bus.router_config(args.listen)):
-            print(f"swarmemu router listening on {args.listen}", flush=True)
-            stop.wait()
+        listen = args.listen or [bus.DEFAULT_ENDPOINT]
+        conf = bus.router_config(listen, peers=args.peer, config_file=args.zenoh_config)
+        with zenoh.open(conf) as session:
+            peers = f", linked to {', '.join(args.peer)}" if args.peer else ""
+            print(f"swarmemu router listening on {', '.join(listen)}{peers}", flush=True)
+            if args.until_done:
+                from emulator.keys import check_run_id
+
+                done = bus.watch_run_end(session, check_run_id(args.until_done))
+                while not stop.is_set() and not done.wait(0.5):
+                    pass
+                if done.is_set():
+                    print(f"swarmemu router: run {args.until_done} is over", flush=True)
+            else:
+                stop.wait()
         return 0
     if cmd == "report":
         from emulator.report import report_from_mcap, write_outputs
@@ -229,7 +289,14 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "record":
         from emulator import recorder
 
-        return recorder.main(scenario, args.run, args.connect, args.out, stop)
+        code = recorder.main(scenario, args.run, args.connect, args.out, stop)
+        if args.report and args.out.is_file():
+            from emulator.report import report_from_mcap, write_outputs
+
+            report, builder = report_from_mcap(args.out)
+            write_outputs(report, builder, args.out.parent)
+            print(f"swarmemu record: report and figures in {args.out.parent}", flush=True)
+        return code
     raise EmulatorError(f"unknown command {cmd}")  # pragma: no cover - argparse prevents it
 
 

@@ -45,6 +45,9 @@ class RunConfig:
                                   unit="s")
     join_timeout_s: float = _f(60.0, "how long the world waits for all agents to join",
                                lo=1.0, hi=3600.0, unit="s")
+    connect_timeout_s: float = _f(30.0, "how long a process retries connecting to its Zenoh "
+                                  "router before giving up (start-up ordering, compose)",
+                                  lo=0.0, hi=3600.0, unit="s")
     name: str = _f("swarm", "scenario name, shown in reports")
 
 

@@ -148,7 +148,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             done.set()
 
     try:
-        with zenoh.open(bus.client_config(connect)) as session:
+        with bus.open_client(connect, scenario.run.connect_timeout_s, stop) as session:
             sub = session.declare_subscriber(keys.all(), on_sample)
             alive = session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", on_alive,
                                                             history=True)

@@ -115,7 +115,7 @@ class NetemRelay:
     # --- loop --------------------------------------------------------------------------------
     def run(self) -> int:
         keys = self.keys
-        with zenoh.open(bus.client_config(self.connect)) as session:
+        with bus.open_client(self.connect, self.sc.run.connect_timeout_s, self.stop) as session:
             session.declare_subscriber(keys.agents("ref"), self._on_tx)
             session.declare_subscriber(keys.truth, self._on_truth)
             session.declare_subscriber(keys.summary, self._on_summary)
@@ -282,6 +282,6 @@ def main(scenario: Scenario, run_id: str, connect: str, stop: threading.Event) -
 def send_set(connect: str, run_id: str, assignments: list[str]) -> dict[str, Any]:
     """`swarmemu netem set KEY=VALUE ...`: validate locally, publish to a running swarm."""
     changes = parse_assignments(assignments)
-    with zenoh.open(bus.client_config(connect)) as session:
+    with bus.open_client(connect, timeout_s=5.0) as session:
         session.put(Keys(run_id).netem_set, json.dumps(changes))
     return changes

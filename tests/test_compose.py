@@ -40,9 +40,13 @@ def test_compose_file_shape() -> None:
         assert env["SWARMEMU_SCENARIO"] == "/app/scenarios/thesis_exchange.toml"
         assert (ROOT / "scenarios" / "thesis_exchange.toml").exists()
         assert "--id" not in services[name]["command"]
+    assert services["router"]["build"]["args"]["BASE_IMAGE"] == "python:3.11-slim"
+    assert "healthcheck" in services["router"]
+    for name in ("world", "netem", "recorder", "agent"):
+        assert services[name]["depends_on"] == {"router": {"condition": "service_healthy"}}
     dockerfile = (ROOT / "Dockerfile").read_text()
-    for pkg in ("emulator", "agent", "world", "netem", "dashboard", "scenarios"):
-        assert f"COPY {pkg} ./{pkg}" in dockerfile
+    assert dockerfile.count("FROM ${BASE_IMAGE}") == 2  # multi-stage, same base
+    assert "--no-index" in dockerfile and "COPY scenarios ./scenarios" in dockerfile
     assert 'ENTRYPOINT ["swarmemu"]' in dockerfile
 
 
@@ -67,8 +71,7 @@ def test_compose_commands_run_a_swarm_natively(tmp_path: Path, run_id: str) -> N
         # the run id is in argv too, so leftovers can be found and cleaned up
         p = subprocess.Popen([sys.executable, "-m", "emulator.cli", *args, "--run", run_id]
                              if name != "router" else
-                             [sys.executable, "-m", "emulator.cli", *args, "--listen",
-                              f"tcp/127.0.0.1:{port}"],
+                             [sys.executable, "-m", "emulator.cli", *args],
                              cwd=ROOT, env={**os.environ, **env}, stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE)
         procs.append(p)

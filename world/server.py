@@ -106,7 +106,7 @@ class WorldServer:
     # --- main loop ---------------------------------------------------------------------------
     def run(self) -> int:
         keys = self.keys
-        with zenoh.open(bus.client_config(self.opts.connect)) as session:
+        with bus.open_client(self.opts.connect, self.sc.run.connect_timeout_s, self.stop) as session:
             session.declare_subscriber(keys.agents("ref"), self._on_ref)
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", self._on_alive,
                                                     history=True)
