@@ -26,7 +26,7 @@ import zenoh
 
 from emulator import bus
 from emulator.config import Scenario
-from emulator.errors import ProcessError
+from emulator.errors import ConfigError, ProcessError
 from emulator.keys import Keys
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
 from emulator.report import NEEDED, ReportBuilder, write_outputs
@@ -183,11 +183,18 @@ def _process_args(scenario_file: Path, run_id: str, connect: str) -> list[str]:
 
 def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = None,
         show: str = "auto", stop: threading.Event | None = None,
-        dashboard: bool = False) -> dict[str, Any]:
+        dashboard: bool = False, secure: bool = False) -> dict[str, Any]:
     """Run one swarm to the end (or until ``stop``); returns the live report. With
     ``dashboard`` the live dashboard takes the terminal (``q`` closes it, the run goes on
-    with status lines)."""
+    with status lines). With ``secure`` every process gets its own credentials and the
+    router an ACL (emulator/secure.py; files in OUT/secrets/)."""
+    from emulator import secure as sec
     from emulator.progress import Progress
+
+    if secure and connect is not None:
+        raise ConfigError("--secure starts its own router with the run's ACL, so it does not "
+                          "take --connect; across hosts, start each router with "
+                          "--zenoh-config OUT/secrets/router.json5 (docs/deploy.md)")
 
     stop = stop or threading.Event()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -197,27 +204,37 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     scenario_file.write_text(json.dumps(scenario.to_dict(), indent=2) + "\n")
     sup = Supervisor(log_dir)
     endpoint = connect or local_endpoint()
+    secrets = sec.write(out_dir / "secrets", run_id, scenario.swarm.n, endpoint) if secure else None
+
+    def creds(role: str) -> list[str]:
+        """--zenoh-config of a role: the path only, never a secret on a command line."""
+        return ["--zenoh-config", str(secrets.client(role))] if secrets else []
+
     view = LiveView(scenario, run_id)
     progress = Progress(scenario, run_id, "quiet" if dashboard else show, endpoint=endpoint)
     interrupted = False
     try:
         if connect is None:
-            sup.spawn("router", ["router", "--listen", endpoint])
-        session = _open_when_ready(endpoint, sup, timeout_s=20.0)
+            sup.spawn("router", ["router", "--listen", endpoint]
+                      + (["--zenoh-config", str(secrets.router)] if secrets else []))
+        session = _open_when_ready(endpoint, sup, timeout_s=20.0,
+                                   config_file=secrets.client("launcher") if secrets else None)
         with session:
             session.declare_subscriber(view.keys.all(), view.on_sample)
             common = _process_args(scenario_file, run_id, endpoint)
             wait_roles = ["recorder"]
-            sup.spawn("recorder", ["record", *common, "--out", str(out_dir / "run.mcap")])
+            sup.spawn("recorder", ["record", *common, *creds("recorder"),
+                                   "--out", str(out_dir / "run.mcap")])
             if scenario.sensing.mode == "exchange":
-                sup.spawn("netem", ["netem", *common])
+                sup.spawn("netem", ["netem", *common, *creds("netem")])
                 wait_roles.append("netem")
-            sup.spawn("world", ["world", *common, "--wait", ",".join(wait_roles)])
+            sup.spawn("world", ["world", *common, *creds("world"), "--wait", ",".join(wait_roles)])
             for i in range(scenario.swarm.n):
-                sup.spawn(f"agent{i}", ["agent", *common, "--id", str(i)])
+                sup.spawn(f"agent{i}", ["agent", *common, *creds(sec.agent_role(i)), "--id", str(i)])
             if dashboard:
                 sup.spawn("dashboard", ["dashboard", "--connect", endpoint, "--run", run_id,
-                                        "--scenario", str(scenario_file)], terminal=True)
+                                        "--scenario", str(scenario_file), *creds("dashboard")],
+                          terminal=True)
             progress.start()
             world = sup.get("world")
             assert world is not None
@@ -285,7 +302,8 @@ def _tail(path: Path, lines: int = 15) -> str:
         return ""
 
 
-def _open_when_ready(endpoint: str, sup: Supervisor, timeout_s: float) -> zenoh.Session:
+def _open_when_ready(endpoint: str, sup: Supervisor, timeout_s: float,
+                     config_file: Path | None = None) -> zenoh.Session:
     """Open a client session once the router accepts connections."""
     host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
     deadline = time.monotonic() + timeout_s
@@ -300,4 +318,4 @@ def _open_when_ready(endpoint: str, sup: Supervisor, timeout_s: float) -> zenoh.
             if time.monotonic() > deadline:
                 raise ProcessError(f"no Zenoh router answered at {endpoint}") from e
             time.sleep(0.05)
-    return bus.open_client(endpoint)
+    return bus.open_client(endpoint, config_file=config_file)
