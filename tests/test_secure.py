@@ -1,0 +1,221 @@
+"""`swarmemu run --secure`: per-process credentials and the router ACL, with real
+processes (a real `swarmemu router` with the generated config; real swarms)."""
+
+from __future__ import annotations
+
+import json
+import stat
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import ROOT, SCENARIOS, kill_all, run_swarm, swarmemu_cmd
+
+from emulator import bus, secure
+from emulator.errors import ProcessError
+from emulator.keys import Keys
+from emulator.launcher import free_port
+from emulator.report import report_from_mcap
+
+pytestmark = pytest.mark.integration
+N = 3
+ROLES = {"agent0", "agent1", "agent2", "world", "netem", "recorder", "dashboard", "launcher"}
+
+
+def test_secret_files_are_private_and_loadable(tmp_path: Path) -> None:
+    s = secure.write(tmp_path / "secrets", "r1", N, "tcp/127.0.0.1:7447")
+    assert set(s.roles) == ROLES
+    assert stat.S_IMODE(s.folder.stat().st_mode) == 0o700
+    names = {p.name for p in s.folder.iterdir()}
+    assert names == {f"{r}.json5" for r in ROLES} | {"router.json5", "credentials.txt"}
+    passwords = set()
+    for p in s.folder.iterdir():
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
+        if p.suffix == ".json5":
+            conf = zenoh.Config.from_file(str(p))  # what every process loads
+            if p.name != "router.json5":
+                auth = json.loads(conf.get_json("transport/auth/usrpwd"))
+                assert auth["user"] == p.stem
+                assert len(auth["password"]) >= 24
+                passwords.add(auth["password"])
+                assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert len(passwords) == len(ROLES)  # one secret per process
+    with pytest.raises(KeyError, match="roles: agent0"):
+        s.client("agent7")
+
+
+def test_agent_policy_is_its_own_keys_only() -> None:
+    uses = secure.role_uses(Keys("r1"), N)
+    assert uses["agent1"]["pub"] == ["swarm/r1/agent/1/ref"]
+    assert uses["agent1"]["sub"] == ["swarm/r1/agent/1/odom", "swarm/r1/agent/1/rx",
+                                     "swarm/r1/agent/1/uvdar", "swarm/r1/summary"]
+    assert uses["agent1"]["token"] == ["swarm/r1/alive/agent/1"]
+    assert "pub" not in uses["dashboard"] and "token" not in uses["dashboard"]
+    acl = secure.acl(Keys("r1"), N)
+    assert acl["default_permission"] == "deny"
+    assert {s["id"] for s in acl["subjects"]} == ROLES
+
+
+@pytest.fixture
+def secure_router(tmp_path: Path):
+    """A real `swarmemu router` with the ACL and credentials of run ``sec``."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    s = secure.write(tmp_path / "secrets", "sec", N, endpoint)
+    router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint, "--zenoh-config",
+                                           str(s.router)), cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT)
+    try:
+        bus.check_router(endpoint, timeout_s=20.0, config_file=s.client("dashboard")).strip()
+        yield endpoint, s
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+class Inbox:
+    def __init__(self, session: zenoh.Session, expr: str) -> None:
+        self.keys: list[str] = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(expr, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.keys.append(str(sample.key_expr))
+
+    def got(self) -> list[str]:
+        with self.lock:
+            return list(self.keys)
+
+
+def test_without_credentials_a_client_cannot_connect(secure_router) -> None:
+    endpoint, s = secure_router
+    with pytest.raises(ProcessError, match="no Zenoh router accepted"):
+        bus.open_client(endpoint, timeout_s=1.0)
+    wrong = s.folder / "wrong.json5"
+    conf = json.loads(s.client("agent1").read_text())
+    conf["transport"]["auth"]["usrpwd"]["password"] = "not-the-password"
+    wrong.write_text(json.dumps(conf))
+    with pytest.raises(ProcessError):
+        bus.open_client(endpoint, timeout_s=1.0, config_file=wrong)
+    # the probe with valid credentials works
+    assert bus.check_router(endpoint, 5.0, s.client("dashboard"))
+
+
+def test_agent1_cannot_speak_for_agent2_or_the_world(secure_router) -> None:
+    endpoint, s = secure_router
+    keys = Keys("sec")
+    world = bus.open_client(endpoint, 10.0, config_file=s.client("world"))
+    recorder = bus.open_client(endpoint, 10.0, config_file=s.client("recorder"))
+    agent2 = bus.open_client(endpoint, 10.0, config_file=s.client("agent2"))
+    agent1 = bus.open_client(endpoint, 10.0, config_file=s.client("agent1"))
+    # a second session with agent 1's credentials (a session hears its own puts locally)
+    agent1b = bus.open_client(endpoint, 10.0, config_file=s.client("agent1"))
+    try:
+        at_world = Inbox(world, keys.agents("ref"))
+        at_recorder = Inbox(recorder, keys.all())
+        at_agent2 = Inbox(agent2, keys.agent(2, "odom"))
+        # agent 1 may not even subscribe to another agent's inputs
+        snoop = Inbox(agent1b, keys.agent(2, "odom"))
+        time.sleep(1.0)
+        payload, odom = b"own", b"spoof"  # the ACL never looks inside
+        pubs = {key: agent1.declare_publisher(key) for key in (
+            keys.agent(1, "ref"),                      # its own: passes
+            keys.agent(2, "ref"),                      # another UAV's answer
+            keys.agent(1, "odom"), keys.agent(2, "odom"),  # the world's odometry
+            keys.truth, keys.clock, keys.summary, keys.join)}
+        time.sleep(0.5)
+        for _ in range(5):
+            for key, pub in pubs.items():
+                pub.put(payload if key.endswith("ref") else odom)
+            agent1.put(keys.agent(2, "ref"), payload)  # session.put too, not only publishers
+            time.sleep(0.1)
+        world.put(keys.agent(2, "odom"), odom)  # the real world's odometry does reach agent 2
+        time.sleep(1.0)
+        assert at_world.got() == [keys.agent(1, "ref")] * 5
+        assert at_recorder.got() == [keys.agent(1, "ref")] * 5 + [keys.agent(2, "odom")]
+        assert at_agent2.got() == [keys.agent(2, "odom")]
+        assert snoop.got() == []
+    finally:
+        for session in (agent1b, agent1, agent2, recorder, world):
+            session.close()
+
+
+def test_dashboard_credentials_are_read_only(secure_router) -> None:
+    endpoint, s = secure_router
+    keys = Keys("sec")
+    recorder = bus.open_client(endpoint, 10.0, config_file=s.client("recorder"))
+    dash = bus.open_client(endpoint, 10.0, config_file=s.client("dashboard"))
+    try:
+        at_recorder = Inbox(recorder, keys.all())
+        at_dash = Inbox(dash, keys.all())
+        time.sleep(1.0)
+        for key in (keys.netem_set, keys.agent(0, "ref"), keys.clock, keys.mission):
+            dash.put(key, b"{}")
+        bus_world = bus.open_client(endpoint, 10.0, config_file=s.client("world"))
+        try:
+            bus_world.put(keys.clock, b"tick")
+            time.sleep(1.0)
+        finally:
+            bus_world.close()
+        assert at_recorder.got() == [keys.clock]
+        # it still hears the run (after its own puts, which a session hears locally)
+        assert at_dash.got()[-1] == keys.clock
+    finally:
+        dash.close()
+        recorder.close()
+
+
+def test_secure_run_flocks_exactly_as_a_normal_one(tmp_path: Path, run_id: str) -> None:
+    """Lockstep: same digest and report with --secure; the secrets stay in OUT/secrets
+    (nothing secret in the logs or on stdout); agent 1's credentials injected mid-run
+    change nothing."""
+    short = ["--set", "run.duration_s=12", "--set", "run.hover_s=1", "--set", f"swarm.n={N}"]
+    normal = run_swarm(tmp_path / "normal", "thesis_exchange.toml", *short, run_id=run_id + "-n")
+
+    out = tmp_path / "secure"
+    rid = run_id + "-s"
+    cmd = swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(out),
+                       "--run-id", rid, "--quiet", "--json", "--secure", *short)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    injected = 0
+    try:
+        creds = out / "secrets" / "agent1.json5"
+        deadline = time.monotonic() + 60
+        while not creds.is_file() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)  # the launcher writes every file before it starts the router
+        keys = Keys(rid)
+        endpoint = json.loads(creds.read_text())["connect"]["endpoints"][0]
+        with bus.open_client(endpoint, 30.0, config_file=creds) as spoofer:
+            while proc.poll() is None and injected < 400:
+                for key in (keys.agent(2, "ref"), keys.agent(0, "odom"), keys.agent(1, "odom"),
+                            keys.truth, keys.summary, keys.clock):
+                    spoofer.put(key, b"SPOOF")
+                injected += 1
+                time.sleep(0.01)
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        kill_all(rid)
+    assert proc.returncode == 0, stderr[-3000:]
+    assert injected > 20
+    live = json.loads(stdout)
+    assert live["truth_digest"] == normal["truth_digest"]
+    assert live["completed"] is True and live["lost_agents"] == []
+    assert live["invalid_dropped"] == 0  # no spoofed byte reached a process
+    offline, _ = report_from_mcap(out / "run.mcap")
+    assert offline["invalid_logged"] == 0  # nor the recorder
+    assert offline["messages"] == report_from_mcap(tmp_path / "normal" / "run.mcap")[0]["messages"]
+    passwords = [line.split(":", 1)[1].strip()
+                 for line in (out / "secrets" / "credentials.txt").read_text().splitlines()]
+    assert len(passwords) == N + 5
+    seen = stdout + stderr + "".join(p.read_text(errors="replace")
+                                     for p in (out / "logs").glob("*.log"))
+    seen += (out / "report.json").read_text()
+    for pw in passwords:
+        assert pw not in seen
