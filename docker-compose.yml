@@ -4,6 +4,7 @@
 #   SWARM_N=6 docker compose up --scale agent=6   # the same: --scale needs SWARM_N to match
 #   SWARMEMU_SET="run.duration_s=30 run.hover_s=5" docker compose up   # overrides, every service
 #   BASE_IMAGE=swarmemu-base:local ...          # no Docker Hub here: scripts/docker-base
+#   SWARMEMU_SECURE=1 docker compose up         # per-process credentials + router ACL
 # The world takes swarm.n = SWARM_N agents (default 4); agents ask its join queryable for
 # their id. Outputs: ./runs/<SWARMEMU_RUN>/ (run.mcap, report.json, order.png,
 # trajectories.png), written by the recorder at the end. docs/deploy.md has the rest.
@@ -15,12 +16,22 @@ x-swarmemu: &swarmemu
     SWARMEMU_RUN: ${SWARMEMU_RUN:-compose}
     SWARMEMU_SCENARIO: /app/scenarios/${SCENARIO:-thesis_exchange}.toml
     SWARMEMU_SET: "${SWARMEMU_SET:-}"
+  volumes: &secrets ["secrets:/secrets:ro"]
   depends_on:
     router:
       condition: service_healthy
   stop_grace_period: 5s
 
 services:
+  # SWARMEMU_SECURE=1: writes every role's credentials and the router's ACL to the
+  # `secrets` volume (else empties it) and exits; nothing secret is printed
+  secrets:
+    <<: *swarmemu
+    command: ["secrets", "--out", "/secrets", "--set", "swarm.n=${SWARM_N:-4}",
+              "--endpoint", "tcp/router:7447", "--secure=${SWARMEMU_SECURE:-}"]
+    volumes: ["secrets:/secrets"]
+    depends_on: {}
+
   router:
     <<: *swarmemu
     build:
@@ -31,10 +42,15 @@ services:
     # serves until the run's summary is out and its recorder has finished, so that
     # `docker compose up` returns when the run is over
     command: ["router", "--listen", "tcp/0.0.0.0:7447", "--until-done", "${SWARMEMU_RUN:-compose}"]
-    depends_on: {}
+    environment:
+      <<: *env
+      SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/router.json5}"
+    depends_on:
+      secrets:
+        condition: service_completed_successfully
     healthcheck:
-      # a real Zenoh session to the router, not a port probe
-      test: ["CMD", "swarmemu", "router", "--check", "tcp/127.0.0.1:7447", "--timeout", "2"]
+      # a real Zenoh session to the router (with --secure, as the read-only dashboard)
+      test: ["CMD-SHELL", "swarmemu router --check tcp/127.0.0.1:7447 --timeout 2 ${SWARMEMU_SECURE:+--zenoh-config /secrets/dashboard.json5}"]
       interval: 2s
       timeout: 5s
       retries: 30
@@ -43,28 +59,49 @@ services:
 
   recorder:
     <<: *swarmemu
+    environment:
+      <<: *env
+      SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/recorder.json5}"
     command: ["record", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}",
               "--out", "/out/run.mcap", "--report"]
-    volumes: ["${SWARMEMU_OUT:-./runs}/${SWARMEMU_RUN:-compose}:/out"]
+    volumes: ["${SWARMEMU_OUT:-./runs}/${SWARMEMU_RUN:-compose}:/out", "secrets:/secrets:ro"]
 
   netem:
     <<: *swarmemu
+    environment:
+      <<: *env
+      SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/netem.json5}"
     command: ["netem", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}"]
 
   world:
     <<: *swarmemu
+    environment:
+      <<: *env
+      SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/world.json5}"
     command: ["world", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}",
               "--wait", "recorder,netem"]
 
   agent:
     <<: *swarmemu
+    environment:
+      <<: *env
+      # with SWARMEMU_SECURE=1 an agent joins with a join-only identity, then reconnects
+      # with its own agentK credentials
+      SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/joiner.json5}"
+      SWARMEMU_SECRETS: "${SWARMEMU_SECURE:+/secrets}"
     command: ["agent", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}"]
     deploy:
       replicas: ${SWARM_N:-4}
 
   dashboard:
     <<: *swarmemu
+    environment:
+      <<: *env
+      SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/dashboard.json5}"
     command: ["dashboard"]
     profiles: ["dashboard"]
     stdin_open: true
     tty: true
+
+volumes:
+  secrets:

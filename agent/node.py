@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Any
 
 import zenoh
@@ -25,6 +26,7 @@ from emulator.keys import Keys
 from emulator.protocol import DropCounter, Join, Odom, Rx, Summary, Uvdar
 
 _LOG = logging.getLogger("swarmemu.agent")
+JOIN_QUERY_TIMEOUT_S = 5.0
 
 
 class AgentNode:
@@ -65,17 +67,23 @@ class AgentNode:
 
     def _join(self, session: zenoh.Session) -> int:
         """Ask the world's join queryable for an id (so compose --scale works)."""
-        waited = 0.0
-        while not self.stop.is_set() and waited < self.sc.run.join_timeout_s:
-            for reply in session.get(self.keys.join, timeout=1.0):
+        deadline = time.monotonic() + self.sc.run.join_timeout_s
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            # a generous query timeout: a world busy starting up (or a loaded machine) may
+            # answer late, and an answer that comes after the timeout assigns an id nobody takes
+            for reply in session.get(self.keys.join, timeout=JOIN_QUERY_TIMEOUT_S):
                 if reply.ok is not None:
                     try:
                         return Join.decode(reply.ok.payload.to_bytes()).id
                     except Exception as e:
                         self.drops.drop(self.keys.join, e)
                 else:
-                    raise ProcessError(f"agent: join refused: {reply.err.payload.to_string()}")
-            waited += 1.0
+                    why = reply.err.payload.to_string()
+                    if why.strip().lower() == "timeout":  # Zenoh's own: ask again
+                        continue
+                    raise ProcessError(f"agent: join refused: {why} (the world takes swarm.n="
+                                       f"{self.sc.swarm.n} agents; with compose --scale, set "
+                                       "SWARM_N to the same count)")
             self.stop.wait(0.2)
         raise ProcessError(f"agent: no world answered {self.keys.join} within "
                            f"{self.sc.run.join_timeout_s} s")
@@ -105,11 +113,27 @@ class AgentNode:
             self._ref_pub.put(self._stack.step(odom, payloads, uv).encode())
             self._k = kk + 1
 
-    def run(self) -> int:
-        with bus.open_client(self.connect, self.sc.run.connect_timeout_s, self.stop) as session:
-            if self.agent_id is None:
+    def _open(self) -> zenoh.Session:
+        """A session as this agent; without --id, the world's join first gives the id (and
+        in compose --secure, a join-only identity is swapped for agent K's own)."""
+        session = bus.open_client(self.connect, self.sc.run.connect_timeout_s, self.stop)
+        if self.agent_id is None:
+            try:
                 self.agent_id = self._join(session)
+            except BaseException:
+                session.close()
+                raise
+            own = bus.role_config_file(f"agent{self.agent_id}")
+            if own is not None:
+                session.close()
+                session = bus.open_client(self.connect, self.sc.run.connect_timeout_s, self.stop,
+                                          config_file=own)
+        return session
+
+    def run(self) -> int:
+        with self._open() as session:
             aid = self.agent_id
+            assert aid is not None
             self._stack = AgentStack(aid, self.sc, drops=self.drops)
             keys = self.keys
             self._ref_pub = bus.declare_publisher(session, keys.agent(aid, "ref"),

@@ -34,6 +34,26 @@ def use_config_file(path: Path | str | None) -> None:
     _config_file = Path(path) if path else None
 
 
+_secrets_dir: Path | None = None
+
+
+def use_secrets_dir(path: Path | str | None) -> None:
+    """Where this process finds role configs it may switch to (compose --secure agents)."""
+    global _secrets_dir
+    _secrets_dir = Path(path) if path else None
+
+
+def role_config_file(role: str) -> Path | None:
+    """``<secrets dir>/<role>.json5`` when a secrets folder was given, else None."""
+    if _secrets_dir is None:
+        return None
+    path = _secrets_dir / f"{role}.json5"
+    if not path.is_file():
+        raise ProcessError(f"no credentials for {role} in {_secrets_dir} (SWARMEMU_SECRETS); "
+                           "are SWARM_N and the agent count equal?")
+    return path
+
+
 def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))

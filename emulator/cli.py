@@ -20,6 +20,7 @@ ENV_SCENARIO = "SWARMEMU_SCENARIO"
 ENV_ZENOH_CONFIG = "SWARMEMU_ZENOH_CONFIG"
 ENV_SECURE = "SWARMEMU_SECURE"
 ENV_SET = "SWARMEMU_SET"
+ENV_SECRETS = "SWARMEMU_SECRETS"
 
 
 def _zenoh_config_arg(p: argparse.ArgumentParser, what: str = "this process's") -> None:
@@ -114,6 +115,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("agent", help="one UAV's flocking stack")
     _process_args(p)
     p.add_argument("--id", type=int, help="agent id (default: ask the world's join queryable)")
+    p.add_argument("--secrets", type=Path, default=os.environ.get(ENV_SECRETS) or None,
+                   metavar="DIR", help="without --id: after joining as K, reconnect with "
+                   f"DIR/agentK.json5 (compose with SWARMEMU_SECURE=1; env {ENV_SECRETS})")
+
+    p = sub.add_parser("secrets", help="write the credentials and router ACL of a --secure "
+                       "run (compose's secrets service)")
+    _scenario_args(p)
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write")
+    p.add_argument("--run", default=os.environ.get(ENV_RUN), required=ENV_RUN not in os.environ,
+                   help=f"run id (env {ENV_RUN})")
+    p.add_argument("--endpoint", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
+                   help="router endpoint written into the client configs (default %(default)s)")
+    p.add_argument("--secure", default="1", metavar="FLAG",
+                   help="1 (default) writes; empty or 0 only empties DIR of a previous run's "
+                   "secrets (compose passes $SWARMEMU_SECURE)")
 
     p = sub.add_parser("netem", help="network emulator relay, or `netem set KEY=VALUE ...`")
     _process_args(p)
@@ -193,6 +209,21 @@ def _dispatch(args: argparse.Namespace) -> int:
         if not Path(zenoh_config).is_file():
             raise EmulatorError(f"--zenoh-config {zenoh_config}: no such file")
         bus.use_config_file(zenoh_config)
+    if getattr(args, "secrets", None) is not None:
+        bus.use_secrets_dir(args.secrets)
+    if cmd == "secrets":
+        from emulator import secure
+        from emulator.keys import check_run_id
+
+        scenario = load_scenario(args)
+        if args.secure in ("", "0"):
+            removed = secure.clear(args.out)
+            print(f"swarmemu secrets: not secure; {removed} old files removed from {args.out}")
+            return 0
+        written = secure.write(args.out, check_run_id(args.run), scenario.swarm.n, args.endpoint)
+        print(f"swarmemu secrets: credentials for {len(written.roles)} roles in {args.out} "
+              "(files 0600)")
+        return 0
     if cmd == "run":
         from emulator import launcher
         from emulator.keys import check_run_id

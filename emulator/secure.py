@@ -8,7 +8,8 @@ lets each role do exactly what its process does and nothing else:
   liveliness token ``alive/agent/K`` and may ask the world's ``join`` queryable;
 - ``world``, ``netem`` and ``recorder`` get their roles (DESIGN.md "Key expressions");
 - ``dashboard`` and ``launcher`` (the supervising `swarmemu run`) only subscribe; the
-  launcher may also put ``netem/set`` (`swarmemu netem set` with its credentials).
+  launcher may also put ``netem/set`` (`swarmemu netem set` with its credentials);
+- ``joiner`` may only ask ``join`` (compose: an agent replica before it has an id).
 
 The tables below are the one place that says who may do what (pure: no I/O); ``write``
 puts the files under ``OUT/secrets/`` (folder 0700, files 0600): ``router.json5`` (ACL +
@@ -73,6 +74,9 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
             _TOKEN: [keys.alive("agent", k)],
             _QUERY: [keys.join],
         }
+    # compose --secure: an agent replica has no id before it joins; it asks the world with
+    # this join-only identity, then reconnects with agent K's own credentials
+    uses["joiner"] = {_QUERY: [keys.join]}
     uses["world"] = {
         _PUB: [keys.agents("odom"), keys.agents("uvdar"), keys.truth, keys.clock, keys.events,
                keys.mission, keys.summary],
@@ -172,3 +176,14 @@ def write(folder: Path, run_id: str, n_agents: int, endpoint: str,
     for role, pw in passwords.items():
         put(folder / f"{role}.json5", json.dumps(client_config(endpoint, role, pw), indent=1) + "\n")
     return Secrets(folder, roles)
+
+
+def clear(folder: Path) -> int:
+    """Remove a previous run's secret files from ``folder``; returns how many."""
+    removed = 0
+    if folder.is_dir():
+        for path in folder.iterdir():
+            if path.is_file() and (path.suffix == ".json5" or path.name == "credentials.txt"):
+                path.unlink()
+                removed += 1
+    return removed

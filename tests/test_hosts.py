@@ -9,11 +9,13 @@ addresses exist only inside the two namespaces this test makes; nothing else is 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -34,17 +36,12 @@ def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
     return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=20)
 
 
-@pytest.fixture
-def two_hosts() -> tuple[str, str]:
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("two-host test needs root and iproute2 (ip netns)")
-    tag = f"{os.getpid() % 100000}"
+@contextlib.contextmanager
+def netns_pair(tag: str) -> Iterator[tuple[str, str]]:
+    """Two network namespaces (hosts A and B) joined by a veth pair, ADDR_A <-> ADDR_B."""
     ns_a, ns_b = f"swe-a-{tag}", f"swe-b-{tag}"
     veth_a, veth_b = f"swa{tag}", f"swb{tag}"
-    try:
-        _ip("netns", "add", ns_a)
-    except subprocess.CalledProcessError as e:
-        pytest.skip(f"cannot create a network namespace: {e.stderr.strip()}")
+    _ip("netns", "add", ns_a)
     try:
         _ip("netns", "add", ns_b)
         _ip("link", "add", veth_a, "type", "veth", "peer", "name", veth_b)
@@ -60,14 +57,29 @@ def two_hosts() -> tuple[str, str]:
             _ip("netns", "del", ns, check=False)  # deletes the veth pair with it
 
 
+@pytest.fixture
+def two_hosts() -> Iterator[tuple[str, str]]:
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("two-host test needs root and iproute2 (ip netns)")
+    try:
+        with netns_pair(f"{os.getpid() % 100000}") as pair:
+            yield pair
+    except subprocess.CalledProcessError as e:
+        if "netns" in " ".join(e.cmd[:3]) and "add" in e.cmd:
+            pytest.skip(f"cannot create a network namespace: {e.stderr.strip()}")
+        raise
+
+
 def _in(ns: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
     with open(log, "wb") as fh:
         return subprocess.Popen(["ip", "netns", "exec", ns, *swarmemu_cmd(*args)], cwd=ROOT,
                                 stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def _two_host_run(ns_a: str, ns_b: str, out: Path, run_id: str, extra: list[str]) -> Path:
-    """The documented per-host commands; returns the MCAP."""
+def two_host_run(ns_a: str, ns_b: str, out: Path, run_id: str, extra: list[str],
+                 on_b: tuple[int, ...] = (2, 3)) -> Path:
+    """The documented per-host commands; agents ``on_b`` run on host B, the others on A
+    (``on_b=()``: everything on host A, one router hop). Returns the MCAP."""
     out.mkdir(parents=True, exist_ok=True)
     local = f"tcp/127.0.0.1:{PORT}"
     common = ["--scenario", SCENARIO, "--run", run_id, "--connect", local, *SHORT, *extra]
@@ -85,8 +97,8 @@ def _two_host_run(ns_a: str, ns_b: str, out: Path, run_id: str, extra: list[str]
         start(ns_a, "recorder", "record", *common, "--out", str(out / "run.mcap"))
         start(ns_a, "netem", "netem", *common)
         world = start(ns_a, "world", "world", *common, "--wait", "recorder,netem")
-        for k, ns in ((0, ns_a), (1, ns_a), (2, ns_b), (3, ns_b)):
-            start(ns, f"agent{k}", "agent", *common, "--id", str(k))
+        for k in range(4):
+            start(ns_b if k in on_b else ns_a, f"agent{k}", "agent", *common, "--id", str(k))
         assert world.wait(timeout=180) == 0, (out / "world.log").read_text()[-3000:]
         for p, name in zip(procs[2:], ["recorder", "netem", "world", "agent0", "agent1",
                                         "agent2", "agent3"], strict=True):
@@ -114,7 +126,7 @@ def _same(report: dict) -> dict:
 def test_two_hosts_lockstep_equals_one_host(two_hosts: tuple[str, str], tmp_path: Path,
                                             run_id: str) -> None:
     ns_a, ns_b = two_hosts
-    mcap = _two_host_run(ns_a, ns_b, tmp_path / "two", run_id + "-2h", [])
+    mcap = two_host_run(ns_a, ns_b, tmp_path / "two", run_id + "-2h", [])
     two, _ = report_from_mcap(mcap)
     one_live = run_swarm(tmp_path / "one", "thesis_exchange.toml", *SHORT, run_id=run_id + "-1h")
     one, _ = report_from_mcap(tmp_path / "one" / "run.mcap")
