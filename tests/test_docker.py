@@ -20,6 +20,8 @@ from pathlib import Path
 import pytest
 from conftest import ROOT
 
+from emulator import bus
+from emulator.errors import ProcessError
 from emulator.launcher import free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.docker]
@@ -59,6 +61,9 @@ def engine() -> str:
     if base == "swarmemu-base:local":
         _sh(str(ROOT / "scripts" / "docker-base"), timeout=900)
     _sh(str(ROOT / "scripts" / "docker-wheels"), timeout=900)
+    t0 = time.monotonic()
+    _sh("docker", "compose", "build", timeout=900, env={"BASE_IMAGE": base})
+    print(f"\ncompose build: {time.monotonic() - t0:.1f} s (base {base})")
     return base
 
 
@@ -75,9 +80,6 @@ def test_compose_up_five_agents_in_containers(engine: str, tmp_path: Path, run_i
            "SWARMEMU_OUT": str(tmp_path), "SWARMEMU_PORT": str(free_port()),
            "SWARMEMU_SET": "run.duration_s=20 run.hover_s=2", "COMPOSE_PROJECT_NAME": project}
     try:
-        t0 = time.monotonic()
-        _sh("docker", "compose", "build", timeout=900, env=env)
-        build_s = time.monotonic() - t0
         # attached: `up` returns once every container has exited (the router leaves at the
         # end of the run), with the exit code of the first one that failed
         t0 = time.monotonic()
@@ -89,7 +91,7 @@ def test_compose_up_five_agents_in_containers(engine: str, tmp_path: Path, run_i
         rows = [json.loads(line) for line in states.splitlines() if line.strip()] \
             if not states.lstrip().startswith("[") else json.loads(states)
         assert sorted(r["Service"] for r in rows) == sorted(
-            ["router", "recorder", "netem", "world"] + ["agent"] * 5)
+            ["secrets", "router", "recorder", "netem", "world"] + ["agent"] * 5)
         assert {r["ExitCode"] for r in rows} == {0}, rows
     finally:
         down = _sh("docker", "compose", "down", "--remove-orphans", "-t", "5", timeout=120, env=env,
@@ -112,4 +114,48 @@ def test_compose_up_five_agents_in_containers(engine: str, tmp_path: Path, run_i
     assert report["messages"]["ref"] > 5 * 5 * 20 * 0.8  # 5 agents x 5 Hz x 20 s, most arrive
     for fig in ("order.png", "trajectories.png"):
         assert (out / fig).stat().st_size > 10_000
-    print(f"compose: build {build_s:.1f} s, up->down {up_s:.1f} s (base {engine})")
+    print(f"compose up (5 agents, 22 s of sim time): {up_s:.1f} s")
+
+
+def test_compose_secure_run(engine: str, tmp_path: Path) -> None:
+    """SWARMEMU_SECURE=1: credentials in the secrets volume, the router's ACL; a client
+    without credentials cannot connect to the published port while the run goes on; the
+    run completes; `docker compose down -v` also removes the secrets."""
+    project = f"swts{os.getpid()}"
+    run = f"compose-secure-{os.getpid()}"
+    port = free_port()
+    env = {"BASE_IMAGE": engine, "SWARM_N": "3", "SWARMEMU_RUN": run, "SWARMEMU_SECURE": "1",
+           "SWARMEMU_OUT": str(tmp_path), "SWARMEMU_PORT": str(port),
+           "SWARMEMU_SET": "run.duration_s=10 run.hover_s=2", "COMPOSE_PROJECT_NAME": project}
+    up = subprocess.Popen(["docker", "compose", "up", "--no-build"], cwd=ROOT,
+                          env={**os.environ, **env}, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and up.poll() is None:
+            ps = _sh("docker", "compose", "ps", "--services", "--status", "running", timeout=30,
+                     env=env).stdout.split()
+            if "world" in ps:  # started after the router was healthy
+                break
+            time.sleep(0.5)
+        else:
+            raise AssertionError("the world never started")
+        with pytest.raises(ProcessError, match="no Zenoh router accepted"):
+            bus.open_client(f"tcp/127.0.0.1:{port}", timeout_s=2.0)
+        out, _ = up.communicate(timeout=300)
+        assert up.returncode == 0, out[-4000:]
+        assert "password" not in out.lower()
+    finally:
+        if up.poll() is None:
+            up.kill()
+        down = _sh("docker", "compose", "down", "-v", "--remove-orphans", "-t", "5", timeout=120,
+                   env=env, check=False)
+    assert down.returncode == 0, down.stderr
+    assert _project_containers(project) == []
+    vols = _sh("docker", "volume", "ls", "-q", "--filter", f"name={project}_secrets",
+               timeout=30).stdout
+    assert vols.split() == []
+    report = json.loads((tmp_path / run / "report.json").read_text())
+    assert report["n_agents"] == 3 and report["completed"] is True
+    assert report["lost_agents"] == []
+    assert sorted(e["id"] for e in report["events"] if e["kind"] == "join") == [0, 1, 2]
