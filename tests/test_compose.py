@@ -18,11 +18,17 @@ from conftest import ROOT, kill_all, wait_gone
 from emulator.report import report_from_mcap
 
 pytestmark = pytest.mark.integration
-_VAR = re.compile(r"\$\{(\w+):-([^}]*)\}")
+_VAR = re.compile(r"\$\{(\w+):([-+])([^}]*)\}")
 
 
 def _interpolate(text: str, env: dict[str, str]) -> str:
-    return _VAR.sub(lambda m: env.get(m.group(1), m.group(2)), text)
+    """compose's ${VAR:-default} and ${VAR:+set} (the only forms the file uses)."""
+    def one(m: re.Match[str]) -> str:
+        value = env.get(m.group(1), "")
+        if m.group(2) == "-":
+            return value or m.group(3)
+        return m.group(3) if value else ""
+    return _VAR.sub(one, text)
 
 
 def load_compose(env: dict[str, str]) -> dict:
@@ -78,16 +84,22 @@ def test_compose_commands_run_a_swarm_natively(tmp_path: Path, run_id: str) -> N
         return p
 
     try:
-        start("router")
-        time.sleep(1.0)
+        # every client first, the router 2 s later: they retry for run.connect_timeout_s
+        # (compose's healthcheck orders them too, but a client must not depend on it)
         start("recorder")
         start("netem")
         world = start("world")
         for _ in range(int(services["agent"]["deploy"]["replicas"])):
             start("agent")
+        time.sleep(2.0)
+        assert all(p.poll() is None for p in procs), "a client gave up before the router came"
+        router = start("router")
         assert world.wait(timeout=60) == 0, world.stderr.read().decode()[-2000:]
-        for p in procs[1:]:
-            assert p.wait(timeout=15) == 0, p.stderr.read().decode()[-2000:]
+        for p in procs:
+            if p is not router:  # the recorder also writes the report and figures
+                assert p.wait(timeout=90) == 0, p.stderr.read().decode()[-2000:]
+        # the router leaves by itself once the run is over (--until-done)
+        assert router.wait(timeout=15) == 0, router.stderr.read().decode()[-2000:]
     finally:
         for p in procs:
             if p.poll() is None:
@@ -106,3 +118,63 @@ def test_compose_commands_run_a_swarm_natively(tmp_path: Path, run_id: str) -> N
     assert report["lost_agents"] == []
     assert sorted(e["id"] for e in report["events"] if e["kind"] == "join") == [0, 1, 2]
     assert report["messages"]["ref"] > 3 * 40
+
+
+def test_a_client_gives_up_after_connect_timeout_with_a_clear_message(run_id: str) -> None:
+    from emulator.launcher import free_port
+
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "emulator.cli", "agent", "--run", run_id,
+                           "--connect", f"tcp/127.0.0.1:{free_port()}", "--set",
+                           "run.connect_timeout_s=1.5"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2
+    assert time.monotonic() - t0 < 30
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "no Zenoh router accepted a connection at tcp/127.0.0.1:" in last
+    assert "run.connect_timeout_s=1.5 s" in last
+    assert "Traceback" not in proc.stderr
+
+
+def test_router_check_is_a_real_readiness_probe(router_endpoint: str) -> None:
+    from emulator.launcher import free_port
+
+    ok = subprocess.run([sys.executable, "-m", "emulator.cli", "router", "--check",
+                         router_endpoint], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0 and "answers at" in ok.stdout
+    # a port that accepts TCP but speaks no Zenoh is not a router
+    import socket
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen()
+        fake = f"tcp/127.0.0.1:{srv.getsockname()[1]}"
+        bad = subprocess.run([sys.executable, "-m", "emulator.cli", "router", "--check", fake,
+                              "--timeout", "1"], cwd=ROOT, capture_output=True, text=True,
+                             timeout=60)
+    assert bad.returncode == 1
+    none = subprocess.run([sys.executable, "-m", "emulator.cli", "router", "--check",
+                           f"tcp/127.0.0.1:{free_port()}", "--timeout", "1"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert none.returncode == 1 and "no Zenoh router accepted" in none.stderr
+
+
+def test_swarmemu_set_reaches_every_process() -> None:
+    import argparse
+
+    from emulator.cli import load_scenario
+
+    args = argparse.Namespace(scenario=None, overrides=["run.hover_s=3"], seed=None, clock=None,
+                              duration=None)
+    old = os.environ.get("SWARMEMU_SET")
+    os.environ["SWARMEMU_SET"] = "run.duration_s=30 run.hover_s=5 'network.loss=0.25'"
+    try:
+        sc = load_scenario(args)
+    finally:
+        if old is None:
+            del os.environ["SWARMEMU_SET"]
+        else:
+            os.environ["SWARMEMU_SET"] = old
+    assert sc.run.duration_s == 30.0
+    assert sc.network.loss == 0.25
+    assert sc.run.hover_s == 3.0  # --set on the command line wins
