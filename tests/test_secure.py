@@ -22,7 +22,8 @@ from emulator.report import report_from_mcap
 
 pytestmark = pytest.mark.integration
 N = 3
-ROLES = {"agent0", "agent1", "agent2", "world", "netem", "recorder", "dashboard", "launcher"}
+ROLES = {"agent0", "agent1", "agent2", "world", "netem", "recorder", "dashboard", "launcher",
+         "joiner"}
 
 
 def test_secret_files_are_private_and_loadable(tmp_path: Path) -> None:
@@ -54,6 +55,7 @@ def test_agent_policy_is_its_own_keys_only() -> None:
                                      "swarm/r1/agent/1/uvdar", "swarm/r1/summary"]
     assert uses["agent1"]["token"] == ["swarm/r1/alive/agent/1"]
     assert "pub" not in uses["dashboard"] and "token" not in uses["dashboard"]
+    assert uses["joiner"] == {"query": ["swarm/r1/join"]}
     acl = secure.acl(Keys("r1"), N)
     assert acl["default_permission"] == "deny"
     assert {s["id"] for s in acl["subjects"]} == ROLES
@@ -213,7 +215,7 @@ def test_secure_run_flocks_exactly_as_a_normal_one(tmp_path: Path, run_id: str) 
     assert offline["messages"] == report_from_mcap(tmp_path / "normal" / "run.mcap")[0]["messages"]
     passwords = [line.split(":", 1)[1].strip()
                  for line in (out / "secrets" / "credentials.txt").read_text().splitlines()]
-    assert len(passwords) == N + 5
+    assert len(passwords) == N + 6
     seen = stdout + stderr + "".join(p.read_text(errors="replace")
                                      for p in (out / "logs").glob("*.log"))
     seen += (out / "report.json").read_text()
