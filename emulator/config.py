@@ -144,6 +144,9 @@ class OdometryConfig:
 class NetworkConfig:
     rate_hz: float = _f(2.0, "per-source throttle, newest wins (netem: none; thesis 2 Hz); 0 = off",
                         lo=0.0, hi=1000.0, unit="Hz")
+    rate_phase: str = _f("random", "throttle ticks: 'random' = each source its own seeded "
+                         "phase, as independent timers; 'aligned' = every source on k / rate_hz",
+                         choices=("random", "aligned"))
     delay_s: float = _f(0.0, "constant one-way delay (netem: delay TIME)", lo=0.0, hi=60.0,
                         unit="s")
     jitter_s: float = _f(0.0, "delay jitter (netem: delay TIME JITTER)", lo=0.0, hi=60.0, unit="s")

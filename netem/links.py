@@ -15,7 +15,7 @@ the same delivery sequence, whatever order agents joined in.
 
 Pipeline of one broadcast from ``src`` (times in s, sizes in bytes)::
 
-    send(t) -> throttle (rate_hz, newest wins, released at ticks k / rate_hz)
+    send(t) -> throttle (rate_hz, newest wins, released at src's ticks (k + phase) / rate_hz)
             -> per link: partition -> range -> line of sight -> loss models
             -> sender's transmit queue (queue_limit) -> bandwidth / shared medium
             -> per link: duplicate -> corrupt (per copy) -> reorder | delay + jitter
@@ -54,6 +54,8 @@ SEED_TAG = 0x6E65746D
 #: One random stream per (link, stochastic part); the index is part of its seed.
 STREAMS: dict[str, int] = {"random": 0, "gemodel": 1, "distance": 2, "duplicate": 3,
                            "corrupt": 4, "delay": 5, "reorder": 6}
+#: Stream index of a source's throttle phase (its "link" is src -> src).
+PHASE_STREAM = 7
 
 Point = tuple[float, float]
 Blockers = Callable[[Point, Point], bool]
@@ -76,6 +78,15 @@ def stream_seed(seed: np.random.SeedSequence, src: int, dst: int,
     """
     return np.random.SeedSequence(seed.entropy, pool_size=seed.pool_size,
                                   spawn_key=(*seed.spawn_key, SEED_TAG, src, dst, STREAMS[part]))
+
+
+def rate_phase(seed: np.random.SeedSequence, src: int) -> float:
+    """Source ``src``'s throttle phase, a fraction of the period in [0, 1): its ticks are
+    at ``(k + phase) / rate_hz``, as an independent node's timer started at a random
+    moment. Drawn from its own stream, so it depends on the seed and src only."""
+    ss = np.random.SeedSequence(seed.entropy, pool_size=seed.pool_size,
+                                spawn_key=(*seed.spawn_key, SEED_TAG, src, src, PHASE_STREAM))
+    return float(np.random.Generator(np.random.PCG64(ss)).random())
 
 
 class Uniforms:
@@ -410,6 +421,7 @@ class _Packet:
 
 @dataclass
 class _Source:
+    phase: float = 0.0  # throttle phase, fraction of the period (network.rate_phase)
     stats: SourceStats = field(default_factory=SourceStats)
     next_seq: int = 0
     pending: _Packet | None = None  # the throttle's slot (newest wins)
@@ -555,7 +567,12 @@ class Netem:
                     source.pending = None
                     self._release(p, p.sent_s)
                 else:
-                    p.tick_s = self._tick(p.sent_s)
+                    p.tick_s = self._tick(p.sent_s, source)
+        if "rate_phase" in changed:
+            for src, source in self._sources.items():
+                source.phase = self._phase(src)
+                if source.pending is not None:
+                    source.pending.tick_s = self._tick(source.pending.sent_s, source)
         return new
 
     def add_agent(self, agent_id: int) -> None:
@@ -565,7 +582,7 @@ class Netem:
             return
         self._agent_set.add(agent_id)
         self._agents = sorted(self._agent_set)
-        self._sources.setdefault(agent_id, _Source())
+        self._sources.setdefault(agent_id, _Source(phase=self._phase(agent_id)))
 
     def remove_agent(self, agent_id: int) -> None:
         """Remove an agent; removing an absent one does nothing.
@@ -607,8 +624,10 @@ class Netem:
     def send(self, t: float, src: int, payload: bytes) -> None:
         """A pose broadcast from ``src`` at sim time ``t`` (s) to every other agent.
 
-        With ``rate_hz > 0`` it waits in ``src``'s throttle slot for the next tick
-        ``k / rate_hz >= t`` and is replaced by any newer send before that tick.
+        With ``rate_hz > 0`` it waits in ``src``'s throttle slot for its next tick
+        ``(k + phase) / rate_hz > t`` (strictly after: a tick sends what was sent before
+        it, so a send stamped on a tick goes out on the next one, in lockstep as in
+        realtime) and is replaced by any newer send before that tick.
         """
         t = _time(t, "send")
         src = _agent_id(src, "send")
@@ -624,7 +643,7 @@ class Netem:
         if self._cfg.rate_hz <= 0.0:
             self._release(packet, t)
             return
-        packet.tick_s = self._tick(t)
+        packet.tick_s = self._tick(t, source)
         old = source.pending
         source.pending = packet
         if old is None:
@@ -730,10 +749,15 @@ class Netem:
         # Unlisted agents all share the implicit group -1.
         return {a: i for i, group in enumerate(partitions) for a in group}
 
-    def _tick(self, t: float) -> float:
-        """First throttle tick k / rate_hz at or after t (s)."""
+    def _phase(self, src: int) -> float:
+        return rate_phase(self._seed, src) if self._cfg.rate_phase == "random" else 0.0
+
+    def _tick(self, t: float, source: _Source) -> float:
+        """Source's first throttle tick (k + phase) / rate_hz strictly after t (s); times
+        within TIME_EPS_S of a tick count as on it."""
         rate = self._cfg.rate_hz
-        return math.ceil((t - TIME_EPS_S) * rate) / rate
+        k = math.floor(t * rate - source.phase + TIME_EPS_S * rate) + 1
+        return (k + source.phase) / rate
 
     def _release(self, packet: _Packet, release_s: float) -> None:
         packet.release_s = release_s

@@ -32,6 +32,7 @@ LOST = ("lost_partition", "lost_range", "lost_los", "lost_loss", "lost_queue")
 
 def make(agents=(0, 1), seed=1, blockers=None, **kw) -> Netem:
     kw.setdefault("rate_hz", 0.0)
+    kw.setdefault("rate_phase", "aligned")  # ticks on k / rate_hz unless a test says otherwise
     return Netem(NetworkConfig(**kw), list(agents), np.random.SeedSequence(seed), blockers)
 
 
@@ -241,13 +242,13 @@ def test_corrupt_flips_exactly_one_bit():
 def test_throttle_2hz_keeps_exactly_the_newest(stamp, frame_s):
     net = make(rate_hz=2.0)
     got: list[Delivery] = []
-    for i in range(1, 501):  # a 50 Hz sender over (0, 10] s
+    for i in range(500):  # a 50 Hz sender over [0, 10) s
         net.send(stamp(i), 0, i.to_bytes(2, "big"))
         if frame_s is not None and i % 5 == 0:
             got += net.step_deliveries(stamp(i), FAR)
     got += net.step_deliveries(10.0, FAR)
-    assert len(got) == 20
-    assert [int.from_bytes(d.payload, "big") for d in got] == list(range(25, 501, 25))
+    assert len(got) == 20  # each tick sends the newest sent strictly before it
+    assert [int.from_bytes(d.payload, "big") for d in got] == list(range(24, 500, 25))
     assert [d.release_s for d in got] == [0.5 * k for k in range(1, 21)]
     s = net.stats()["sources"]["0"]
     assert (s["offered"], s["released"], s["throttled"], s["pending"]) == (500, 20, 480, 0)
@@ -390,7 +391,7 @@ def test_live_update_changes_behaviour():
     net.update(partitions=[], rate_hz=1.0)
     for i in range(22, 40):
         net.send(i * 0.1, 0, bytes([i]))
-    assert net.step(3.95, FAR) == {1: [bytes([30])]}  # the 3 s tick; 3.9 s waits for 4 s
+    assert net.step(3.95, FAR) == {1: [bytes([29])]}  # the 3 s tick; 3.0 s waits for 4 s
     assert net.update(rate_hz=0.0).rate_hz == 0.0  # releases the waiting packet
     assert net.step(3.95, FAR) == {1: [bytes([39])]}
 
@@ -436,9 +437,9 @@ def test_membership():
     net = make(agents=(0, 1, 2), delay_s=1.0, rate_hz=2.0)
     with pytest.raises(NetemError, match="agent 5 is not in the swarm"):
         net.send(0.0, 5, b"x")
-    net.send(0.0, 0, b"a")
-    net.send(0.2, 1, b"b")  # waits for the 0.5 s tick
-    assert net.step(0.1, {}) == {}
+    net.send(0.0, 0, b"a")  # goes out on the 0.5 s tick
+    net.send(0.5, 1, b"b")  # waits for the 1 s tick
+    assert net.step(0.6, {}) == {}
     net.remove_agent(2)  # 0's copy to 2 is in flight: discarded
     net.remove_agent(1)  # 1's pending packet: discarded at the source
     net.remove_agent(1)  # absent: nothing

@@ -1,0 +1,106 @@
+"""Timing: the throttle releases the same sequence in lockstep and realtime, each source on
+its own seeded phase (network.rate_phase)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from emulator import config
+from emulator.config import NetworkConfig
+from emulator.errors import ConfigError
+from netem.links import Netem, rate_phase
+
+FRAME_S = 0.1
+CONTROL_EVERY = 2  # agents broadcast at 5 Hz: every other 10 Hz frame
+IDS = (0, 1, 2, 3)
+POS = {i: (float(i), 0.0) for i in IDS}
+
+
+def _net(phase: str = "random", seed: int = 1) -> Netem:
+    return Netem(NetworkConfig(rate_hz=2.0, rate_phase=phase), list(IDS),
+                 np.random.SeedSequence(seed))
+
+
+def _sends(frames: int) -> list[tuple[float, int, bytes]]:
+    """(t, src, payload) of 5 Hz senders stamped on frame times k * 0.1 s, in frame order."""
+    return [(k * FRAME_S, src, f"{src}:{k}".encode())
+            for k in range(frames) if k % CONTROL_EVERY == 0 for src in IDS]
+
+
+def lockstep_path(net: Netem, sends, frames: int) -> list[tuple[int, float, bytes]]:
+    """As the lockstep relay: the sends of frame k-1, then step(t_k)."""
+    by_frame: dict[int, list] = {}
+    for t, src, payload in sends:
+        by_frame.setdefault(round(t / FRAME_S), []).append((t, src, payload))
+    out = []
+    for k in range(1, frames + 1):
+        for t, src, payload in by_frame.get(k - 1, []):
+            net.send(t, src, payload)
+        out += net.step_deliveries(k * FRAME_S, POS)
+    return sorted((d.src, d.release_s, d.payload) for d in out if d.dst == (d.src + 1) % 4)
+
+
+def realtime_path(net: Netem, sends, frames: int, late_s: np.ndarray
+                  ) -> list[tuple[int, float, bytes]]:
+    """As the realtime relay: each send when it comes, a step at every due time
+    (``Netem.next_event_s``) but late by a random amount, and at the end."""
+    out, i, end = [], 0, frames * FRAME_S
+    queue = list(sends)
+    while True:
+        due = net.next_event_s()
+        wake = None if due is None else due + late_s[i % len(late_s)]
+        i += 1
+        if queue and (wake is None or queue[0][0] <= wake):
+            net.send(*queue.pop(0))
+            continue
+        if wake is None or wake > end:
+            break
+        out += net.step_deliveries(wake, POS)
+    out += net.step_deliveries(end, POS)
+    return sorted((d.src, d.release_s, d.payload) for d in out if d.dst == (d.src + 1) % 4)
+
+
+@pytest.mark.parametrize("phase", ["random", "aligned"])
+def test_lockstep_and_realtime_release_the_same_sequence(phase):
+    frames = 200  # 20 s
+    sends = _sends(frames)
+    lock = lockstep_path(_net(phase), sends, frames)
+    late = np.random.default_rng(7).uniform(0.0, 0.03, 97)
+    real = realtime_path(_net(phase), sends, frames, late)
+    assert lock == real
+    for src in IDS:
+        ticks = [t for s, t, _ in lock if s == src]
+        assert len(ticks) == 40  # 2 Hz x 20 s, not 3 Hz
+        assert np.allclose(np.diff(ticks), 0.5, atol=1e-9)
+        # each tick carries the newest broadcast sent strictly before it
+        for s, t, payload in lock:
+            if s == src:
+                k = int(payload.decode().split(":")[1])
+                assert t - 0.2 - 1e-9 < k * FRAME_S < t
+
+
+def test_phases_are_seeded_per_source_and_aligned_is_on_the_grid():
+    seed = np.random.SeedSequence(1)
+    phases = [rate_phase(seed, src) for src in range(100)]
+    assert phases == [rate_phase(np.random.SeedSequence(1), src) for src in range(100)]
+    assert len(set(phases)) == 100 and 0.0 <= min(phases) and max(phases) < 1.0
+    assert 0.35 < float(np.mean(phases)) < 0.65  # uniform on [0, 1)
+    assert phases != [rate_phase(np.random.SeedSequence(2), src) for src in range(100)]
+    frames = 100
+    for phase in ("random", "aligned"):
+        got = lockstep_path(_net(phase), _sends(frames), frames)
+        firsts = {src: min(t for s, t, _ in got if s == src) for src in IDS}
+        if phase == "aligned":
+            assert set(firsts.values()) == {0.5}
+        else:
+            expected = {src: (rate_phase(np.random.SeedSequence(1), src)) / 2.0 for src in IDS}
+            expected = {s: v if v > 1e-9 else v + 0.5 for s, v in expected.items()}
+            assert firsts == pytest.approx(expected, abs=1e-12)
+            assert len(set(firsts.values())) == len(IDS)
+
+
+def test_rate_phase_is_validated():
+    with pytest.raises(ConfigError, match=r"network\.rate_phase.*aligned"):
+        config.from_dict({"network": {"rate_phase": "shared"}})
+    assert config.from_dict({}).network.rate_phase == "random"
