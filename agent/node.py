@@ -27,6 +27,13 @@ from emulator.protocol import DropCounter, Join, Odom, Rx, Summary, Uvdar
 _LOG = logging.getLogger("swarmemu.agent")
 
 
+def _tx_times(rx: Rx) -> tuple[float, ...]:
+    """rx's on-air times, one per payload (NaN-free; -1 where netem gave none)."""
+    if len(rx.tx_s) == len(rx.payloads):
+        return rx.tx_s
+    return tuple(rx.tx_s[:len(rx.payloads)]) + (-1.0,) * (len(rx.payloads) - len(rx.tx_s))
+
+
 class AgentNode:
     def __init__(self, scenario: Scenario, run_id: str, connect: str, agent_id: int | None,
                  stop: threading.Event) -> None:
@@ -53,7 +60,8 @@ class AgentNode:
         with self._cond:
             if box is self._rx and msg.k in box:  # realtime: several deliveries per frame
                 old = box[msg.k]
-                msg = Rx(k=msg.k, t=msg.t, id=msg.id, payloads=old.payloads + msg.payloads)
+                msg = Rx(k=msg.k, t=msg.t, id=msg.id, payloads=old.payloads + msg.payloads,
+                         tx_s=_tx_times(old) + _tx_times(msg))
             box[msg.k] = msg
             self._step_ready()
 
@@ -96,13 +104,18 @@ class AgentNode:
             if not (complete or newer):
                 return
             # every delivery stamped up to this frame (realtime may bring several)
-            payloads = tuple(p for x in sorted(self._rx) if x <= kk
-                             for p in self._rx[x].payloads)
+            rxs = [self._rx[x] for x in sorted(self._rx) if x <= kk]
+            payloads = tuple(p for rx in rxs for p in rx.payloads)
+            tx_s = tuple(t for rx in rxs for t in _tx_times(rx))
             uv = self._uvdar.get(kk)
             for box in (self._odom, self._rx, self._uvdar):
                 for old in [x for x in box if x <= kk]:
                     del box[old]
-            self._ref_pub.put(self._stack.step(odom, payloads, uv).encode())
+            stack = self._stack
+            every = stack.control_every
+            stack.late_steps += not complete
+            stack.skipped_steps += sum(1 for x in range(self._k, kk) if x % every == 0)
+            self._ref_pub.put(stack.step(odom, payloads, uv, tx_s).encode())
             self._k = kk + 1
 
     def run(self) -> int:

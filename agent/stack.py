@@ -39,7 +39,10 @@ class AgentStack:
     ref: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     seq: int = 0
     last_used: int = 0
+    late_steps: int = 0  # set by the node: frames stepped without an announced input
+    skipped_steps: int = 0  # set by the node: control frames never stepped
     _control_every: int = 0
+    _rx_used: list[tuple[int, int, float]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         fl = self.scenario.flocking
@@ -50,12 +53,21 @@ class AgentStack:
         self._control_every = max(1, round(1.0 / (fl.control_hz * self.scenario.run.frame_s)))
 
     # --- inputs ---------------------------------------------------------------------------
-    def receive(self, t: float, payloads: tuple[bytes, ...]) -> None:
-        """Pose broadcasts delivered by netem; invalid ones are dropped and counted."""
-        for raw in payloads:
+    @property
+    def control_every(self) -> int:
+        """Frames per control step."""
+        return self._control_every
+
+    def receive(self, t: float, payloads: tuple[bytes, ...], tx_s: tuple[float, ...] = ()
+                ) -> None:
+        """Pose broadcasts delivered by netem (``tx_s``: when each went on the air);
+        invalid ones are dropped and counted."""
+        for i, raw in enumerate(payloads):
             pose = try_decode(Pose, raw, "rx", self.drops)
             if pose is None or pose.src == self.agent_id:
                 continue
+            on_air = tx_s[i] if i < len(tx_s) and tx_s[i] >= 0.0 else pose.t
+            self._rx_used.append((pose.src, pose.seq, on_air))
             old = self.neighbours.get(pose.src)
             if old is None or pose.t >= old.pose.t:  # never go back in time on reordering
                 self.neighbours[pose.src] = Neighbour(pose, t)
@@ -77,10 +89,11 @@ class AgentStack:
         return flocking.range_bearing_exchange((odom.x, odom.y), odom.yaw, xy)
 
     # --- the step ---------------------------------------------------------------------------
-    def step(self, odom: Odom, rx: tuple[bytes, ...] = (), uvdar: Uvdar | None = None
-             ) -> Ref:
+    def step(self, odom: Odom, rx: tuple[bytes, ...] = (), uvdar: Uvdar | None = None,
+             rx_tx_s: tuple[float, ...] = ()) -> Ref:
         t = odom.t
-        self.receive(t, rx)
+        self.receive(t, rx, rx_tx_s)
+        input_age_max_s = -1.0
         if uvdar is not None:
             self.detections, self.detections_t = uvdar.detections, t
         self._expire(t)
@@ -96,6 +109,7 @@ class AgentStack:
             self.ref = (self.hold_xy[0], self.hold_xy[1], 0.0, self.eta_hold)
         elif self.state == "swarming" and control_due:
             d, phi = self._relative(odom)
+            input_age_max_s = self._input_age_max(t)
             if self.scenario.flocking.virtual_heading:
                 out, self.h_v = flocking.virtual_heading_step(
                     self.params, odom.x, odom.y, odom.yaw, self.h_v, self.eta_hold, d, phi)
@@ -114,10 +128,22 @@ class AgentStack:
         ages = [t - nb.received_t for nb in self.neighbours.values()]
         if self.scenario.sensing.mode == "uvdar" and self.detections_t >= 0:
             ages = [t - self.detections_t]
+        used, self._rx_used = self._rx_used, []
         return Ref(k=odom.k, t=t, id=self.agent_id, x=self.ref[0], y=self.ref[1], z=self.ref[2],
                   yaw=self.ref[3], state=self.state, neighbours=self.last_used,
                   input_age_s=min(ages) if ages else -1.0, invalid=self.drops.total,
-                  payloads=payloads)
+                  payloads=payloads, rx_src=tuple(u[0] for u in used),
+                  rx_seq=tuple(u[1] for u in used), rx_tx_s=tuple(u[2] for u in used),
+                  input_age_max_s=input_age_max_s, late_steps=self.late_steps,
+                  skipped_steps=self.skipped_steps)
+
+    def _input_age_max(self, t: float) -> float:
+        """Age (s) of the oldest input this control step used; -1 when none."""
+        if self.scenario.sensing.mode == "uvdar":
+            return max(0.0, t - self.detections_t) if self.detections else -1.0
+        if not self.neighbours:
+            return -1.0
+        return max(0.0, max(t - nb.pose.t for nb in self.neighbours.values()))
 
     def _mission(self, odom: Odom) -> None:
         """Mission state machine: idle -> hover (takeoff) -> swarming (start) -> stopped -> landing."""

@@ -135,6 +135,10 @@ def _print_summary(report: dict[str, Any]) -> None:
                 "groups_final", "lost_agents", "invalid_dropped", "truth_digest", "out_dir"):
         if key in report:
             t.add_row(key, fmt(report[key]))
+    if "fidelity" in report:
+        from emulator.fidelity import summary_line
+
+        t.add_row("fidelity", summary_line(report["fidelity"]).removeprefix("fidelity "))
     Console().print(t)
 
 

@@ -295,6 +295,17 @@ class Ref(Message):
     invalid: int = _f("int", "invalid messages this agent dropped so far", lo=0)
     payloads: tuple = _f("blobs", "radio transmissions of this frame: encoded pose messages "
                          "(possibly none)", default=())
+    rx_src: tuple = _f("ints", "poses this step received: sender of each", lo=0, default=())
+    rx_seq: tuple = _f("ints", "... its sequence number", lo=0, default=())
+    rx_tx_s: tuple = _f("floats", "... the sim time it went on the air (rx tx_s; the pose's "
+                        "own t when netem gave none)", default=())
+    input_age_max_s: float = _f("float", "control step: age of the oldest input it used (s; "
+                                "t - pose t, or t - detection time); -1 = no control step "
+                                "or no input", lo=-1, default=-1.0)
+    late_steps: int = _f("int", "frames this agent stepped so far without an input their "
+                         "odometry announced (a newer frame had come)", lo=0, default=0)
+    skipped_steps: int = _f("int", "control frames this agent never stepped so far (a newer "
+                            "frame had come first)", lo=0, default=0)
 
 
 @_frozen
@@ -320,6 +331,8 @@ class Rx(Message):
     t: float = _f("float", "sim time (s)", lo=0)
     id: int = _f("int", "receiver id", lo=0)
     payloads: tuple = _f("blobs", "delivered payloads, in delivery order (may be corrupted)")
+    tx_s: tuple = _f("floats", "sim time each payload went on the air (the source's throttle "
+                     "tick)", lo=0, default=())
 
 
 @_frozen

@@ -16,6 +16,7 @@ from typing import Any
 from emulator import __version__
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
+from emulator.fidelity_log import FidelityLog
 from emulator.metrics import RunMetrics, TruthFrame
 from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
 
@@ -32,6 +33,7 @@ class ReportBuilder:
     scenario: Scenario
     run_id: str = ""
     metrics: RunMetrics = field(init=False)
+    fidelity: FidelityLog = field(init=False)
     messages: dict[str, int] = field(default_factory=dict)
     invalid_logged: int | None = None
     summary: Summary | None = None
@@ -47,6 +49,7 @@ class ReportBuilder:
         self.metrics = RunMetrics(link_range_m=sc.flocking.d_p_m,
                                   collision_distance_m=2.0 * sc.vehicle.radius_m,
                                   duration_s=sc.run.duration_s)
+        self.fidelity = FidelityLog(sc)
 
     def count(self, type_name: str) -> None:
         """Every payload on a key of this type, valid or not."""
@@ -63,6 +66,7 @@ class ReportBuilder:
                                                                 msg.yaw[j]))
         elif isinstance(msg, Ref):
             self.agent_invalid[msg.id] = max(self.agent_invalid.get(msg.id, 0), msg.invalid)
+            self.fidelity.add_ref(msg)
         elif isinstance(msg, Clock):
             self.last_clock = msg
         elif isinstance(msg, NetemStats):
@@ -84,6 +88,8 @@ class ReportBuilder:
             netem_invalid = int(self.last_netem.totals.get("invalid_dropped", 0))
             network = {"totals": self.last_netem.totals, "links": self.last_netem.links}
         lost = list(s.lost) if s else []
+        rtf = (sim / wall) if wall > 0 else None
+        fidelity = self.fidelity.result(sim, self.last_clock, s, self.last_netem, rtf)
         report: dict[str, Any] = {
             "swarmemu_version": __version__,
             "run_id": self.run_id,
@@ -96,7 +102,7 @@ class ReportBuilder:
             "completed": bool(s and s.completed),
             "sim_duration_s": sim,
             "wall_duration_s": wall,
-            "rtf": (sim / wall) if wall > 0 else None,
+            "rtf": rtf,
             "realtime_overruns": self.last_clock.overruns if self.last_clock else 0,
             **m,
             "lost_agents": lost,
@@ -112,6 +118,7 @@ class ReportBuilder:
             # ... and, from the log only, every payload the recorder could not validate
             "invalid_logged": self.invalid_logged,
             "network": network,
+            "fidelity": fidelity,
             "events": self.events[-200:],
             "report_source": source,
         }

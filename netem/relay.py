@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
+from collections import Counter
 from typing import Any
 
 import zenoh
@@ -65,6 +67,7 @@ class NetemRelay:
         self.final_k: int | None = None  # lockstep: the world's last frame, once known
         self.realtime = scenario.run.clock == "realtime"
         self.clock = WallClock()
+        self.late_hist: Counter[int] = Counter()  # realtime: lateness behind due, 0.1 ms bins
 
     # --- callbacks ---------------------------------------------------------------------------
     def _on_tx(self, sample: zenoh.Sample) -> None:
@@ -159,12 +162,27 @@ class NetemRelay:
             self.model.remove_agent(gone)
         return live
 
-    def _publish(self, k: int, t: float, deliveries: dict[int, list[bytes]], live: set[int],
-                 empty_too: bool) -> None:
+    def _deliver(self, t: float, positions: dict[int, tuple[float, float]]
+                 ) -> dict[int, tuple[list[bytes], list[float]]]:
+        """Step the models to t: per receiver, the payloads due and when each went on the
+        air. Realtime: also how late (s) each went out after its due time."""
+        out: dict[int, tuple[list[bytes], list[float]]] = {}
+        late = self.late_hist
+        for d in self.model.step_deliveries(t, positions):
+            payloads, tx_s = out.setdefault(d.dst, ([], []))
+            payloads.append(d.payload)
+            tx_s.append(d.release_s)
+            if self.realtime:
+                late[max(0, round((t - d.due_s) * 1e4))] += 1  # 0.1 ms bins
+        return out
+
+    def _publish(self, k: int, t: float, deliveries: dict[int, tuple[list[bytes], list[float]]],
+                 live: set[int], empty_too: bool) -> None:
         for agent in sorted(live):
-            payloads = tuple(deliveries.get(agent, ()))
+            payloads, tx_s = deliveries.get(agent, ((), ()))
             if payloads or empty_too:
-                self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=payloads).encode())
+                self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=tuple(payloads),
+                                          tx_s=tuple(tx_s)).encode())
 
     def _loop_lockstep(self) -> None:
         """rx k (deliveries due by t_k) goes out as soon as every agent alive in truth k-1
@@ -197,7 +215,7 @@ class NetemRelay:
             if k == 0:
                 prev = truths[0]
                 live = self._sync_alive(prev)
-                self._publish(0, 0.0, self.model.step(0.0, {}), live, empty_too=True)
+                self._publish(0, 0.0, self._deliver(0.0, {}), live, empty_too=True)
                 k = 1
                 continue
             prev = truths.pop(k - 1)
@@ -211,7 +229,7 @@ class NetemRelay:
                     self.model.send(txs[agent].t, agent, payload)
             t = k * frame_s
             positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
-            self._publish(k, t, self.model.step(t, positions), live, empty_too=True)
+            self._publish(k, t, self._deliver(t, positions), live, empty_too=True)
             if prev.t + 1e-9 >= next_stats:
                 self._publish_stats(prev.t)
                 next_stats = prev.t + 1.0
@@ -263,7 +281,7 @@ class NetemRelay:
             if truth is None:
                 continue
             now = sim_at(self.clock.elapsed())
-            self._publish(truth.k, now, self.model.step(now, positions), live, empty_too=False)
+            self._publish(truth.k, now, self._deliver(now, positions), live, empty_too=False)
             if now + 1e-9 >= next_stats:
                 self._publish_stats(now)
                 next_stats = now + 1.0
@@ -272,7 +290,27 @@ class NetemRelay:
     def _publish_stats(self, t: float) -> None:
         st = self.model.stats()
         totals = dict(st["totals"], invalid_dropped=self.drops.total)
+        if self.realtime:
+            totals.update(relay_lateness(self.late_hist))
         self.stats_pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())
+
+
+def relay_lateness(hist: Counter[int]) -> dict[str, Any]:
+    """relay_late_p50_s / _p99_s / _max_s (how long after its due time a delivery went
+    out, 0.1 ms resolution; None before any) and relay_deliveries."""
+    n = sum(hist.values())
+    out: dict[str, Any] = {"relay_deliveries": n}
+    keys = sorted(hist)
+    for name, q in (("relay_late_p50_s", 0.50), ("relay_late_p99_s", 0.99)):
+        value, seen, rank = None, 0, max(1, math.ceil(q * n))
+        for key in keys:
+            seen += hist[key]
+            if seen >= rank:
+                value = round(key * 1e-4, 4)
+                break
+        out[name] = value
+    out["relay_late_max_s"] = round(keys[-1] * 1e-4, 4) if keys else None
+    return out
 
 
 def main(scenario: Scenario, run_id: str, connect: str, stop: threading.Event) -> int:

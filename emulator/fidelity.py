@@ -1,0 +1,295 @@
+"""Fidelity: what a run promised (its scenario) against what it did (its log). Pure.
+
+Works on plain records, whatever log they came from (``emulator.fidelity_log`` pulls
+them out of today's MCAP / live stream):
+
+- :class:`Delivery`: one pose a receiver got (src, receiver, seq, the time it went on
+  the air, the time it was handed over, the time the receiver's stack used it);
+- :class:`Step`: one stepped frame of one agent (the age of the oldest input its control
+  step used, its cumulative late / skipped control steps);
+- :class:`World` and :class:`Relay`: the world's pacing (overruns, RTF) and the relay's
+  lateness behind its own due times (realtime).
+
+:class:`FidelityAccumulator` takes the records one at a time (memory: one counter per
+link and a histogram of latencies, not the records) and :meth:`FidelityAccumulator.result`
+returns the ``fidelity`` section of ``report.json`` (docs/decisions.md, "Fidelity").
+Lockstep values are exact; in realtime a run that cannot keep up says ``degraded``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+#: pose-exchange rate per link below this fraction of the promise (at its 5th
+#: percentile over links; median: RATE_MEDIAN_MIN) is degraded
+RATE_P5_MIN = 0.9
+RATE_MEDIAN_MIN = 0.95
+#: realtime: the relay may hand a packet over this late (s) beyond its due time (p99)
+RELAY_LATE_P99_MAX_S = 0.020
+#: realtime: overruns above this fraction of the frames is degraded
+OVERRUN_FRACTION_MAX = 0.01
+#: realtime: real-time factor below this is degraded (a 1x run that fell behind)
+RTF_MIN = 0.98
+#: jitter's largest offset in units of jitter_s, per distribution (netem's tables clip
+#: at 32767 / 8192 ~ 4 sigma)
+JITTER_SPAN = {"uniform": 1.0, "normal": 4.0, "pareto": 4.0, "paretonormal": 4.0}
+#: time resolution of the latency and age histograms (s): 1 us
+RESOLUTION_S = 1e-6
+PERCENTILES = (5, 50, 95, 99)
+#: duplicate filter: sequence numbers remembered per (receiver, source)
+SEEN_KEEP = 256
+
+
+@dataclass(frozen=True)
+class Promise:
+    """What the scenario promised (times in s, rates in Hz)."""
+
+    clock: str  # lockstep | realtime
+    sensing: str  # exchange | uvdar
+    frame_s: float
+    control_hz: float
+    rate_hz: float  # network.rate_hz; 0 = unthrottled (every control step's pose)
+    delay_s: float
+    jitter_s: float
+    jitter_dist: str = "uniform"
+    bandwidth_limited: bool = False  # bandwidth or shared medium on: queueing adds latency
+    window_s: tuple[float, float] = (0.0, math.inf)  # [t0, t1): where rates are counted
+    excluded: frozenset[int] = frozenset()  # agents lost during the run
+
+    @property
+    def exchange_hz(self) -> float:
+        """Poses per second a source puts on the air (the throttle, or every control step)."""
+        return min(self.rate_hz, self.control_hz) if self.rate_hz > 0 else self.control_hz
+
+    @property
+    def latency_bound_s(self) -> float | None:
+        """Largest transmission-to-use latency the promise allows: the delay, the jitter's
+        span, and up to one frame until the receiver's next step. None when a bandwidth
+        limit makes it depend on the load (reported, not judged)."""
+        if self.bandwidth_limited:
+            return None
+        return self.delay_s + JITTER_SPAN.get(self.jitter_dist, 4.0) * self.jitter_s + self.frame_s
+
+
+@dataclass(frozen=True)
+class Delivery:
+    src: int
+    receiver: int
+    seq: int
+    t_sent: float  # the time it went on the air (the throttle's tick), sim s
+    t_used: float  # the receiver's step that used it, sim s
+    t_delivered: float | None = None  # handed to the receiver, sim s (None: unknown)
+
+
+@dataclass(frozen=True)
+class Step:
+    agent: int
+    k: int
+    t: float
+    input_age_max_s: float  # oldest input the control step used (s); < 0: none / no control
+    late_steps: int  # cumulative: frames stepped without inputs they announced
+    skipped_steps: int  # cumulative: control frames never stepped (a newer frame came)
+
+
+@dataclass(frozen=True)
+class World:
+    frames: int = 0
+    overruns: int = 0
+    rtf: float | None = None
+
+
+@dataclass(frozen=True)
+class Relay:
+    """Realtime relay lateness: how long after its due time a delivery went out (s)."""
+
+    late_p50_s: float | None = None
+    late_p99_s: float | None = None
+    late_max_s: float | None = None
+    deliveries: int = 0
+
+
+def _key(x: float) -> int:
+    return int(round(x / RESOLUTION_S))
+
+
+def percentiles(hist: Mapping[int, int], qs: Iterable[int] = PERCENTILES) -> dict[str, float]:
+    """Nearest-rank percentiles (``p5``, ``p50`` ...) and ``max`` of a histogram
+    {value / RESOLUTION_S: count}; {} when empty."""
+    n = sum(hist.values())
+    if n == 0:
+        return {}
+    keys = sorted(hist)
+    out: dict[str, float] = {}
+    for q in qs:
+        rank = max(1, math.ceil(q / 100 * n))
+        seen = 0
+        for key in keys:
+            seen += hist[key]
+            if seen >= rank:
+                out[f"p{q}"] = round(key * RESOLUTION_S, 6)
+                break
+    out["max"] = round(keys[-1] * RESOLUTION_S, 6)
+    return out
+
+
+def _values_percentiles(values: list[float]) -> dict[str, float]:
+    return percentiles(Counter(_key(v) for v in values))
+
+
+@dataclass
+class FidelityAccumulator:
+    promise: Promise
+    _pair_counts: Counter[tuple[int, int]] = field(default_factory=Counter)
+    _seen: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # recent seqs
+    _latency: Counter[int] = field(default_factory=Counter)
+    _ages: Counter[int] = field(default_factory=Counter)
+    _late: dict[int, int] = field(default_factory=dict)
+    _skipped: dict[int, int] = field(default_factory=dict)
+    _sources: set[int] = field(default_factory=set)
+    _receivers: set[int] = field(default_factory=set)
+    deliveries: int = 0
+
+    def add_delivery(self, d: Delivery) -> None:
+        seen = self._seen.setdefault((d.receiver, d.src), set())
+        if d.seq in seen:  # a duplicate copy: the pose was already had
+            return
+        seen.add(d.seq)
+        if len(seen) > 2 * SEEN_KEEP:  # copies of one pose arrive close together
+            newest = max(seen)
+            seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
+        self.deliveries += 1
+        self._latency[_key(d.t_used - d.t_sent)] += 1
+        t = d.t_delivered if d.t_delivered is not None else d.t_used
+        t0, t1 = self.promise.window_s
+        if t0 <= t < t1:
+            self._pair_counts[(d.src, d.receiver)] += 1
+
+    def add_step(self, s: Step) -> None:
+        if s.input_age_max_s >= 0.0:
+            self._ages[_key(s.input_age_max_s)] += 1
+        self._late[s.agent] = max(self._late.get(s.agent, 0), s.late_steps)
+        self._skipped[s.agent] = max(self._skipped.get(s.agent, 0), s.skipped_steps)
+        self._receivers.add(s.agent)
+
+    def result(self, world: World = World(), relay: Relay | None = None,
+               link_ratio: Mapping[tuple[int, int], float | None] | None = None
+               ) -> dict[str, Any]:
+        """The ``fidelity`` section. ``link_ratio``: netem's delivery ratio per (src, dst)
+        (the losses the network model itself promised); None = every link 1.0."""
+        p = self.promise
+        reasons: list[str] = []
+        out: dict[str, Any] = {"clock": p.clock}
+        out["exchange"] = (self._exchange(link_ratio, reasons) if p.sensing == "exchange"
+                           else None)
+        late = sum(self._late.values())
+        skipped = sum(self._skipped.values())
+        out["control"] = {"late_steps": late, "skipped_steps": skipped,
+                          "input_age_max_s": percentiles(self._ages) or None}
+        if late or skipped:
+            reasons.append(f"control steps: {late} late, {skipped} skipped")
+        out["world"] = {"frames": world.frames, "overruns": world.overruns, "rtf": world.rtf}
+        if p.clock == "realtime":
+            if world.frames and world.overruns > OVERRUN_FRACTION_MAX * world.frames:
+                reasons.append(f"world overran {world.overruns} of {world.frames} frames")
+            if world.rtf is not None and world.rtf < RTF_MIN:
+                reasons.append(f"world RTF {world.rtf:.3f} < {RTF_MIN}")
+        elif world.overruns:
+            reasons.append(f"world overran {world.overruns} frames")
+        if relay is not None and p.clock == "realtime":
+            out["relay"] = {"late_p50_s": relay.late_p50_s, "late_p99_s": relay.late_p99_s,
+                            "late_max_s": relay.late_max_s, "deliveries": relay.deliveries,
+                            "promised_p99_max_s": RELAY_LATE_P99_MAX_S}
+            if relay.late_p99_s is not None and relay.late_p99_s > RELAY_LATE_P99_MAX_S:
+                reasons.append(f"relay late by {1e3 * relay.late_p99_s:.1f} ms at p99 "
+                               f"(> {1e3 * RELAY_LATE_P99_MAX_S:.0f} ms)")
+        else:
+            out["relay"] = None
+        out["verdict"] = "degraded" if reasons else "ok"
+        out["reasons"] = reasons
+        return out
+
+    def _exchange(self, link_ratio: Mapping[tuple[int, int], float | None] | None,
+                  reasons: list[str]) -> dict[str, Any]:
+        p = self.promise
+        t0, t1 = p.window_s
+        span = t1 - t0
+        ids = sorted((self._receivers | {s for s, _ in self._pair_counts}) - p.excluded)
+        rates: list[float] = []
+        ratios: list[float] = []
+        for src in ids:
+            for dst in ids:
+                if src == dst:
+                    continue
+                ratio = 1.0 if link_ratio is None else link_ratio.get((src, dst), 1.0)
+                if ratio is None:
+                    ratio = 1.0
+                rate = self._pair_counts.get((src, dst), 0) / span if span > 0 else 0.0
+                rates.append(rate)
+                expected = p.exchange_hz * ratio
+                if expected > 0.0:
+                    ratios.append(rate / expected)
+        rate_pct = _values_percentiles(rates)
+        ratio_pct = _values_percentiles(ratios)
+        latency = percentiles(self._latency)
+        bound = p.latency_bound_s
+        out = {
+            "rate_hz_promised": p.exchange_hz,
+            "window_s": [t0, t1],
+            "links": len(rates),
+            "rate_hz": rate_pct or None,
+            "rate_vs_promised": ratio_pct or None,
+            "latency_s": latency or None,
+            "delay_s_promised": p.delay_s,
+            "latency_bound_s": bound,
+            "poses_used": self.deliveries,
+        }
+        if ratio_pct:
+            if ratio_pct["p5"] < RATE_P5_MIN or ratio_pct["p50"] < RATE_MEDIAN_MIN:
+                reasons.append(
+                    f"exchange rate {rate_pct['p50']:.2f} Hz median, {rate_pct['p5']:.2f} Hz "
+                    f"p5 per link, promised {p.exchange_hz:g} Hz")
+        if bound is not None and latency and latency["p99"] > bound + 1e-9:
+            reasons.append(f"latency to use {latency['p99']:.3f} s at p99 > "
+                           f"{bound:.3f} s (delay {p.delay_s:g} s + jitter + one frame)")
+        return out
+
+
+def assess(promise: Promise, deliveries: Iterable[Delivery], steps: Iterable[Step],
+           world: World = World(), relay: Relay | None = None,
+           link_ratio: Mapping[tuple[int, int], float | None] | None = None) -> dict[str, Any]:
+    """The ``fidelity`` section from whole lists of records."""
+    acc = FidelityAccumulator(promise)
+    for d in deliveries:
+        acc.add_delivery(d)
+    for s in steps:
+        acc.add_step(s)
+    return acc.result(world, relay, link_ratio)
+
+
+def summary_line(f: Mapping[str, Any] | None) -> str:
+    """One line for the printed summary and the dashboard header."""
+    if not f:
+        return "fidelity: n/a"
+    parts = [f"fidelity {f['verdict']}"]
+    ex = f.get("exchange")
+    if ex and ex.get("rate_hz"):
+        parts.append(f"exchange {ex['rate_hz']['p50']:.2f} Hz p50 "
+                     f"({ex['rate_hz']['p5']:.2f} p5) of {ex['rate_hz_promised']:g} Hz")
+    if ex and ex.get("latency_s"):
+        parts.append(f"latency p99 {ex['latency_s']['p99']:.3f} s (delay {ex['delay_s_promised']:g} s)")
+    ctl = f.get("control") or {}
+    if ctl.get("late_steps") or ctl.get("skipped_steps"):
+        parts.append(f"late/skipped steps {ctl['late_steps']}/{ctl['skipped_steps']}")
+    relay = f.get("relay")
+    if relay and relay.get("late_p99_s") is not None:
+        parts.append(f"relay late p99 {1e3 * relay['late_p99_s']:.1f} ms")
+    world = f.get("world") or {}
+    if world.get("overruns"):
+        parts.append(f"overruns {world['overruns']}")
+    if f.get("reasons"):
+        parts.append("; ".join(f["reasons"]))
+    return " | ".join(parts)

@@ -1,0 +1,69 @@
+"""Adapter: today's log messages -> the plain records of :mod:`emulator.fidelity`.
+
+Kept apart from the science so that a change of how deliveries are logged changes only
+this file. Today an agent's ``ref`` lists the poses its step received (sender, sequence
+number, on-air time: netem's ``rx.tx_s``), so the ref alone gives each delivery's
+transmission and use; ``clock`` / ``summary`` give the world's pacing and the last
+``netem_stats`` the relay's lateness (realtime) and each link's delivery ratio.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from emulator.config import Scenario
+from emulator.fidelity import Delivery, FidelityAccumulator, Promise, Relay, Step, World
+from emulator.protocol import Clock, NetemStats, Ref, Summary
+
+
+def promise_of(sc: Scenario) -> Promise:
+    net = sc.network
+    start = sc.run.hover_s
+    return Promise(clock=sc.run.clock, sensing=sc.sensing.mode, frame_s=sc.run.frame_s,
+                   control_hz=sc.flocking.control_hz, rate_hz=net.rate_hz,
+                   delay_s=net.delay_s, jitter_s=net.jitter_s, jitter_dist=net.jitter_dist,
+                   bandwidth_limited=net.bandwidth_Bps > 0 or net.medium_bandwidth_Bps > 0,
+                   window_s=(start, start + sc.run.duration_s))
+
+
+class FidelityLog:
+    """Feed it the messages of a run (live or from the MCAP file) in log order."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.acc = FidelityAccumulator(promise_of(scenario))
+
+    def add_ref(self, ref: Ref) -> None:
+        acc = self.acc
+        for src, seq, tx in zip(ref.rx_src, ref.rx_seq, ref.rx_tx_s, strict=False):
+            acc.add_delivery(Delivery(src=src, receiver=ref.id, seq=seq, t_sent=tx,
+                                      t_used=ref.t))
+        acc.add_step(Step(agent=ref.id, k=ref.k, t=ref.t, input_age_max_s=ref.input_age_max_s,
+                          late_steps=ref.late_steps, skipped_steps=ref.skipped_steps))
+
+    def result(self, last_t: float, clock: Clock | None, summary: Summary | None,
+               netem: NetemStats | None, rtf: float | None) -> dict[str, Any]:
+        p = self.acc.promise
+        t0, t1 = p.window_s
+        lost = frozenset(summary.lost) if summary else frozenset()
+        self.acc.promise = dataclasses.replace(
+            p, window_s=(t0, max(t0, min(t1, last_t + p.frame_s))), excluded=lost)
+        frames = summary.frames if summary else (clock.k + 1 if clock else 0)
+        world = World(frames=frames, overruns=clock.overruns if clock else 0, rtf=rtf)
+        relay = None
+        ratios = None
+        if netem is not None:
+            tot = netem.totals
+            if "relay_late_p99_s" in tot:
+                relay = Relay(late_p50_s=tot.get("relay_late_p50_s"),
+                              late_p99_s=tot.get("relay_late_p99_s"),
+                              late_max_s=tot.get("relay_late_max_s"),
+                              deliveries=int(tot.get("relay_deliveries", 0)))
+            ratios = {}
+            for key, link in netem.links.items():
+                src, _, dst = key.partition("->")
+                ratios[(int(src), int(dst))] = link.get("delivery_ratio")
+        try:
+            return self.acc.result(world, relay, ratios)
+        finally:
+            self.acc.promise = p
