@@ -73,7 +73,8 @@ def _deg(yaw_rad: float) -> float:
 
 
 def header(s: Snapshot) -> Panel:
-    """Run id, clock mode, sim time / duration, RTF, agents alive / expected, sensing."""
+    """Run id, clock mode, sim time / duration, RTF, agents alive / expected, sensing,
+    and whether the run keeps its timing promises (fidelity)."""
     t = Text(no_wrap=True, overflow="ellipsis")
     if s.run is None:
         t.append("waiting for a run to publish swarm/*/clock …", style="bold yellow")
@@ -92,6 +93,11 @@ def header(s: Snapshot) -> Panel:
         t.append(f" · phase {s.phase or '?'}")
         if s.invalid_total:
             t.append(f" · invalid {s.invalid_total}", style="magenta")
+        if s.fidelity_reasons is not None:  # timing promises kept? (docs/dashboard.md)
+            if s.fidelity_reasons:
+                t.append(" · DEGRADED " + ", ".join(s.fidelity_reasons), style="bold red")
+            else:
+                t.append(" · timing ok", style="green")
         if s.finished:
             t.append(" · FINISHED", style="bold cyan")
     return Panel(t, title="swarmemu", title_align="left", subtitle=KEYS_HINT,

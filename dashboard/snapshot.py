@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from emulator.fidelity import live_reasons
 from emulator.metrics import order_parameter, settling_time, steady_state
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar
 
@@ -218,6 +219,10 @@ class Snapshot:
     """Messages the dashboard itself could not decode."""
     messages: int
     """Messages ingested so far."""
+    fidelity_reasons: tuple[str, ...] | None = None
+    """Why the run is not keeping its timing promises, as far as the newest clock, refs
+    and netem statistics tell (emulator.fidelity.live_reasons); () = keeping them,
+    None = no clock yet."""
 
     @property
     def dead(self) -> tuple[AgentView, ...]:
@@ -532,7 +537,19 @@ class SnapshotBuilder:
             mu=mu, t_star_s=t_star, network=self._network(), events=tuple(self._events),
             invalid_agents=sum(v.invalid for v in views.values()),
             invalid_world=self._summary.invalid if self._summary else 0,
-            invalid_dashboard=self.invalid_dashboard, messages=self._messages)
+            invalid_dashboard=self.invalid_dashboard, messages=self._messages,
+            fidelity_reasons=self._fidelity(c))
+
+    def _fidelity(self, c: Clock | None) -> tuple[str, ...] | None:
+        if c is None:
+            return None
+        refs = [a.ref for a in self._agents.values() if a.ref is not None]
+        totals = self._netem.totals if self._netem is not None else {}
+        late = totals.get("relay_late_p99_s")
+        return tuple(live_reasons(c.mode, c.k, c.overruns, c.rtf,
+                                  sum(r.late_steps for r in refs),
+                                  sum(r.skipped_steps for r in refs),
+                                  float(late) if _is_number(late) else None))
 
 
 def _parse_link(name: str) -> tuple[int, int] | None:

@@ -68,11 +68,14 @@ class Promise:
     @property
     def latency_bound_s(self) -> float | None:
         """Largest transmission-to-use latency the promise allows: the delay, the jitter's
-        span, and up to one frame until the receiver's next step. None when a bandwidth
-        limit makes it depend on the load (reported, not judged)."""
+        span, up to one frame until the receiver's next step and, in realtime, the relay's
+        allowed lateness. None when a bandwidth limit makes it depend on the load
+        (reported, not judged)."""
         if self.bandwidth_limited:
             return None
-        return self.delay_s + JITTER_SPAN.get(self.jitter_dist, 4.0) * self.jitter_s + self.frame_s
+        slack = RELAY_LATE_P99_MAX_S if self.clock == "realtime" else 0.0
+        return (self.delay_s + JITTER_SPAN.get(self.jitter_dist, 4.0) * self.jitter_s
+                + self.frame_s + slack)
 
 
 @dataclass(frozen=True)
@@ -254,7 +257,8 @@ class FidelityAccumulator:
                     f"p5 per link, promised {p.exchange_hz:g} Hz")
         if bound is not None and latency and latency["p99"] > bound + 1e-9:
             reasons.append(f"latency to use {latency['p99']:.3f} s at p99 > "
-                           f"{bound:.3f} s (delay {p.delay_s:g} s + jitter + one frame)")
+                           f"{bound:.3f} s (delay {p.delay_s:g} s + jitter + one frame"
+                           f"{' + relay allowance' if p.clock == 'realtime' else ''})")
         return out
 
 
@@ -268,6 +272,25 @@ def assess(promise: Promise, deliveries: Iterable[Delivery], steps: Iterable[Ste
     for s in steps:
         acc.add_step(s)
     return acc.result(world, relay, link_ratio)
+
+
+def live_reasons(clock: str, frames: int, overruns: int, rtf: float | None, late_steps: int,
+                 skipped_steps: int, relay_late_p99_s: float | None) -> list[str]:
+    """The part of the verdict a live view can tell from the newest clock, refs and
+    netem statistics (the dashboard header); the report's section has the rest."""
+    reasons = []
+    if late_steps or skipped_steps:
+        reasons.append(f"steps {late_steps} late, {skipped_steps} skipped")
+    if clock == "realtime":
+        if frames and overruns > OVERRUN_FRACTION_MAX * frames:
+            reasons.append(f"{overruns} overruns")
+        if rtf is not None and frames > 10 and rtf < RTF_MIN:
+            reasons.append(f"RTF {rtf:.2f}")
+        if relay_late_p99_s is not None and relay_late_p99_s > RELAY_LATE_P99_MAX_S:
+            reasons.append(f"relay late {1e3 * relay_late_p99_s:.0f} ms p99")
+    elif overruns:
+        reasons.append(f"{overruns} overruns")
+    return reasons
 
 
 def summary_line(f: Mapping[str, Any] | None) -> str:

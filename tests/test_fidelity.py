@@ -1,0 +1,143 @@
+"""emulator.fidelity on synthetic records: promised against achieved, with numbers."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from emulator.fidelity import (Delivery, Promise, Relay, Step, World, assess, percentiles,
+                               summary_line)
+
+IDS = (0, 1, 2, 3)
+FRAME_S = 0.1
+
+
+def promise(**kw) -> Promise:
+    base = dict(clock="lockstep", sensing="exchange", frame_s=FRAME_S, control_hz=5.0,
+                rate_hz=2.0, delay_s=0.0, jitter_s=0.0, window_s=(10.0, 40.0))
+    base.update(kw)
+    return Promise(**base)
+
+
+def exchange(rate_of=lambda src: 2.0, delay_s=0.0, end_s=41.0, dup=False, skip=()):
+    """Each source on its own 2 Hz phase; each copy used at the first frame after
+    its due time (as the lockstep relay and agents do)."""
+    out = []
+    for src in IDS:
+        period = 1.0 / rate_of(src)
+        phase = 0.1 * src + 0.037
+        n = 0
+        while (t := phase + n * period) < end_s:
+            for dst in IDS:
+                if dst == src or (src, dst) in skip:
+                    continue
+                used = math.ceil((t + delay_s) / FRAME_S - 1e-9) * FRAME_S
+                out.append(Delivery(src, dst, n, t, used))
+                if dup:
+                    out.append(Delivery(src, dst, n, t, used + FRAME_S))
+            n += 1
+    return out
+
+
+def steps(late=0, skipped=0, age=0.4):
+    return [Step(a, k, k * FRAME_S, age if k % 2 == 0 else -1.0, late, skipped)
+            for a in IDS for k in range(400)]
+
+
+def test_exact_exchange_is_ok_with_rate_two_and_latency_under_a_frame():
+    f = assess(promise(), exchange(), steps(), World(frames=400))
+    assert f["verdict"] == "ok" and f["reasons"] == []
+    ex = f["exchange"]
+    assert ex["links"] == 12
+    assert ex["rate_hz"] == {"p5": 2.0, "p50": 2.0, "p95": 2.0, "p99": 2.0, "max": 2.0}
+    assert ex["rate_vs_promised"]["p5"] == 1.0
+    assert 0.0 < ex["latency_s"]["max"] <= FRAME_S
+    assert ex["latency_bound_s"] == pytest.approx(0.1)
+    assert f["control"] == {"late_steps": 0, "skipped_steps": 0,
+                            "input_age_max_s": {"p5": 0.4, "p50": 0.4, "p95": 0.4, "p99": 0.4,
+                                                "max": 0.4}}
+    assert "fidelity ok" in summary_line(f) and "2.00 Hz p50" in summary_line(f)
+
+
+def test_duplicates_count_once_and_delay_is_within_its_promise():
+    f = assess(promise(delay_s=0.3), exchange(delay_s=0.3, dup=True), steps())
+    assert f["exchange"]["rate_hz"]["max"] == 2.0
+    assert 0.3 < f["exchange"]["latency_s"]["max"] <= 0.4 + 1e-9
+    assert f["verdict"] == "ok"
+
+
+def test_a_slow_source_is_degraded_with_its_numbers():
+    f = assess(promise(), exchange(rate_of=lambda s: 0.7 if s == 1 else 2.0), steps())
+    assert f["verdict"] == "degraded"
+    assert f["exchange"]["rate_hz"]["p5"] == pytest.approx(0.7, abs=0.04)
+    assert f["exchange"]["rate_hz"]["p50"] == 2.0
+    assert any("exchange rate 2.00 Hz median, 0.70 Hz p5" in r for r in f["reasons"])
+
+
+def test_model_losses_are_part_of_the_promise():
+    # link 0->1 loses half by the network model: 1 Hz there is what was promised
+    f = assess(promise(), exchange(rate_of=lambda s: 2.0), steps(),
+               link_ratio={(0, 1): 1.0})
+    assert f["verdict"] == "ok"
+    delivered = [d for d in exchange() if not (d.src == 0 and d.receiver == 1 and d.seq % 2)]
+    lossy = {(0, 1): 0.5}
+    assert assess(promise(), delivered, steps(), link_ratio=lossy)["verdict"] == "ok"
+    # without the model's loss in the promise, that link's 1 Hz is a shortfall
+    assert assess(promise(), delivered, steps())["verdict"] == "degraded"
+    few = [d for d in exchange() if d.seq % 2 == 0]  # every link at 1 Hz
+    assert assess(promise(), few, steps(), link_ratio={k: 0.5 for k in
+                  [(s, r) for s in IDS for r in IDS if s != r]})["verdict"] == "ok"
+    assert assess(promise(), few, steps())["verdict"] == "degraded"
+
+
+def test_late_latency_late_steps_overruns_and_relay_lateness_degrade():
+    late_use = [Delivery(d.src, d.receiver, d.seq, d.t_sent, d.t_used + 0.25)
+                for d in exchange()]
+    f = assess(promise(), late_use, steps())
+    assert f["verdict"] == "degraded"
+    assert any(r.startswith("latency to use 0.3") for r in f["reasons"])
+    f = assess(promise(), exchange(), steps(late=3, skipped=2))
+    assert f["control"]["late_steps"] == 12 and f["control"]["skipped_steps"] == 8
+    assert f["reasons"] == ["control steps: 12 late, 8 skipped"]
+    rt = promise(clock="realtime")
+    f = assess(rt, exchange(), steps(), World(frames=400, overruns=4, rtf=1.0),
+               Relay(0.002, 0.004, 0.006, 1000))
+    assert f["verdict"] == "ok" and f["relay"]["late_p99_s"] == 0.004  # 1% overruns allowed
+    f = assess(rt, exchange(), steps(), World(frames=400, overruns=48, rtf=0.9),
+               Relay(0.030, 0.250, 0.4, 1000))
+    assert f["verdict"] == "degraded"
+    assert f["reasons"] == ["world overran 48 of 400 frames", "world RTF 0.900 < 0.98",
+                            "relay late by 250.0 ms at p99 (> 20 ms)"]
+
+
+def test_uvdar_has_no_exchange_and_percentiles_are_nearest_rank():
+    f = assess(promise(sensing="uvdar"), [], steps(age=0.1))
+    assert f["exchange"] is None and f["verdict"] == "ok"
+    hist = {k: 1 for k in range(1, 101)}  # 1..100 us
+    p = percentiles(hist)
+    assert (p["p5"], p["p50"], p["p99"], p["max"]) == (5e-6, 50e-6, 99e-6, 100e-6)
+    assert percentiles({}) == {}
+
+
+def test_dashboard_header_says_whether_timing_promises_hold():
+    from rich.console import Console
+
+    from dashboard.render import header
+    from dashboard.snapshot import SnapshotBuilder
+    from emulator.protocol import Clock, NetemStats
+
+    def shown(builder) -> str:
+        console = Console(width=400, record=True, file=open("/dev/null", "w"))  # noqa: SIM115
+        console.print(header(builder.snapshot()))
+        return console.export_text()
+
+    b = SnapshotBuilder("r1")
+    b.ingest(Clock(k=100, t=10.0, mode="realtime", frame_s=0.1, wall_s=10.0, rtf=1.0,
+                   overruns=0, expected=4, alive=4, duration_s=20.0))
+    assert "timing ok" in shown(b)
+    b.ingest(NetemStats(t=10.0, totals={"relay_late_p99_s": 0.25}, links={}))
+    b.ingest(Clock(k=200, t=20.0, mode="realtime", frame_s=0.1, wall_s=22.0, rtf=0.91,
+                   overruns=48, expected=4, alive=4, duration_s=20.0))
+    text = shown(b)
+    assert "DEGRADED 48 overruns, RTF 0.91, relay late 250 ms p99" in text
