@@ -1,0 +1,69 @@
+"""Timing end to end: real processes, a real router, the real MCAP file read back."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, run_swarm, swarmemu_cmd
+
+from emulator.protocol import Pose, Rx
+from emulator.report import read_mcap
+
+pytestmark = pytest.mark.integration
+
+
+def receptions(mcap: Path, receiver: int, t0: float, t1: float) -> Counter[int]:
+    """Poses per source in the rx messages stamped in [t0, t1) to ``receiver``."""
+    got: Counter[int] = Counter()
+    for topic, type_name, obj in read_mcap(mcap)[1]:
+        if type_name != "rx" or not topic.endswith(f"/agent/{receiver}/rx"):
+            continue
+        rx = Rx.from_json(obj)
+        if t0 - 1e-9 <= rx.t < t1 - 1e-9:
+            for payload in rx.payloads:
+                got[Pose.decode(payload).src] += 1
+    return got
+
+
+def test_lockstep_exchange_is_2hz_and_fidelity_ok_live_and_from_the_log(tmp_path: Path,
+                                                                          run_id: str) -> None:
+    report = run_swarm(tmp_path, "thesis_exchange.toml", "--duration", "20",
+                       "--set", "run.hover_s=3", run_id=run_id)
+    # per source at receiver 0, 10 s: 20 poses (2 Hz), not 30 (the old 3 Hz)
+    got = receptions(tmp_path / "run.mcap", 0, 10.0, 20.0)
+    assert set(got) == {1, 2, 3}
+    assert all(abs(n - 20) <= 1 for n in got.values()), got
+    assert report["network"]["totals"]["released"] in range(4 * 2 * 23 - 4, 4 * 2 * 23 + 1)
+    f = report["fidelity"]
+    assert f["verdict"] == "ok", f["reasons"]
+    ex = f["exchange"]
+    assert ex["links"] == 12 and ex["window_s"] == [3.0, 23.0]
+    assert ex["rate_hz"]["p5"] == ex["rate_hz"]["max"] == 2.0  # exact: 40 poses in 20 s
+    assert 0.0 <= ex["latency_s"]["max"] <= 0.1 + 1e-9  # no delay: used by the next frame
+    assert f["control"]["late_steps"] == f["control"]["skipped_steps"] == 0
+    assert f["world"]["overruns"] == 0 and f["relay"] is None
+    on_disk = json.loads((tmp_path / "report.json").read_text())
+    assert on_disk["fidelity"] == f
+    proc = subprocess.run(swarmemu_cmd("report", str(tmp_path / "run.mcap"), "--out",
+                                       str(tmp_path / "again"), "--json"),
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads(proc.stdout)["fidelity"] == f
+
+
+def test_realtime_that_cannot_keep_up_says_degraded(tmp_path: Path, run_id: str) -> None:
+    # 10 UAVs on 10 ms frames with 1 ms physics: ~1000 agent answers per second of
+    # sim time, more than this machine's ~600/s (docs/performance.md)
+    report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime",
+                       "--duration", "4", "--set", "run.hover_s=1", "--set", "swarm.n=10",
+                       "--set", "run.frame_s=0.01", "--set", "run.physics_dt_s=0.001",
+                       run_id=run_id)
+    f = report["fidelity"]
+    assert f["verdict"] == "degraded"
+    assert f["reasons"], f
+    assert f["world"]["overruns"] > 0.01 * f["world"]["frames"]
+    assert any(r.startswith("world overran") for r in f["reasons"])
