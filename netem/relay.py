@@ -246,9 +246,11 @@ class NetemRelay:
         live: set[int] = set()
         positions: dict[int, tuple[float, float]] = {}
 
+        def arrival_sim(wall: float) -> float:
+            return max(0.0, truth.t + (wall - truth_wall)) if truth is not None else 0.0
+
         def sim_at(wall: float) -> float:
-            t = truth.t + (wall - truth_wall) if truth is not None else 0.0
-            self._last_sim = max(self._last_sim, t)  # the models need monotonic time
+            self._last_sim = max(self._last_sim, arrival_sim(wall))  # steps need monotonic time
             return self._last_sim
 
         while not self.stop.is_set():
@@ -271,7 +273,10 @@ class NetemRelay:
                     positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
                     self._apply_changes(truth.t)
                 elif truth is not None and msg.id in live:
-                    t_air = sim_at(wall)
+                    # stamped with its arrival even when the loop is behind (a backlog must
+                    # not collapse onto one throttle tick); late sends are handled by the
+                    # next step, and their lateness shows in relay_late_*
+                    t_air = arrival_sim(wall)
                     for payload in msg.payloads:
                         self.model.send(t_air, msg.id, payload)
                 try:
