@@ -104,3 +104,15 @@ def test_rate_phase_is_validated():
     with pytest.raises(ConfigError, match=r"network\.rate_phase.*aligned"):
         config.from_dict({"network": {"rate_phase": "shared"}})
     assert config.from_dict({}).network.rate_phase == "random"
+
+
+def test_relay_lateness_percentiles():
+    from collections import Counter
+
+    from netem.relay import relay_lateness
+
+    assert relay_lateness(Counter()) == {"relay_deliveries": 0, "relay_late_p50_s": None,
+                                         "relay_late_p99_s": None, "relay_late_max_s": None}
+    got = relay_lateness(Counter({3: 98, 100: 1, 500: 1}))  # 0.1 ms bins
+    assert got == {"relay_deliveries": 100, "relay_late_p50_s": 0.0003,
+                   "relay_late_p99_s": 0.01, "relay_late_max_s": 0.05}
