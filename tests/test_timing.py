@@ -116,3 +116,26 @@ def test_relay_lateness_percentiles():
     got = relay_lateness(Counter({3: 98, 100: 1, 500: 1}))  # 0.1 ms bins
     assert got == {"relay_deliveries": 100, "relay_late_p50_s": 0.0003,
                    "relay_late_p99_s": 0.01, "relay_late_max_s": 0.05}
+
+
+def test_agent_reports_what_it_received_and_its_input_age():
+    from agent.stack import AgentStack
+    from emulator.protocol import Odom, Pose
+
+    stack = AgentStack(0, config.from_dict({}))
+
+    def odom(k: int) -> Odom:
+        return Odom(k=k, t=k * 0.1, id=0, x=0.0, y=0.0, z=2.5, yaw=0.0, vx=0.0, vy=0.0,
+                    mission="start", rx=True, uvdar=False)
+
+    poses = tuple(Pose(src=s, seq=7, t=0.3, x=5.0 * s, y=0.0, z=2.5, yaw=0.0).encode()
+                  for s in (1, 2))
+    own = Pose(src=0, seq=1, t=0.3, x=0.0, y=0.0, z=2.5, yaw=0.0).encode()
+    ref = stack.step(odom(4), poses + (own, b"\x00junk"), None, (0.35, 0.36, 0.37, 0.38))
+    assert (ref.rx_src, ref.rx_seq, ref.rx_tx_s) == ((1, 2), (7, 7), (0.35, 0.36))
+    assert ref.input_age_max_s == pytest.approx(0.4 - 0.3)  # control frame: oldest pose
+    assert ref.late_steps == ref.skipped_steps == 0
+    ref = stack.step(odom(5))
+    assert ref.rx_src == () and ref.input_age_max_s == -1.0  # no control step at k = 5
+    legacy = stack.step(odom(6), poses[:1])  # netem gave no tx_s: the pose's own time
+    assert legacy.rx_tx_s == (0.3,)
