@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 
 import pytest
@@ -128,7 +129,7 @@ def test_dashboard_header_says_whether_timing_promises_hold():
     from emulator.protocol import Clock, NetemStats
 
     def shown(builder) -> str:
-        console = Console(width=400, record=True, file=open("/dev/null", "w"))  # noqa: SIM115
+        console = Console(width=400, record=True, file=io.StringIO())
         console.print(header(builder.snapshot()))
         return console.export_text()
 
