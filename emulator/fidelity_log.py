@@ -32,9 +32,11 @@ class FidelityLog:
 
     def __init__(self, scenario: Scenario) -> None:
         self.acc = FidelityAccumulator(promise_of(scenario))
+        self.lists_rx = False  # some ref listed its receptions (logs before issue 8 do not)
 
     def add_ref(self, ref: Ref) -> None:
         acc = self.acc
+        self.lists_rx = self.lists_rx or bool(ref.rx_src)
         for src, seq, tx in zip(ref.rx_src, ref.rx_seq, ref.rx_tx_s, strict=False):
             acc.add_delivery(Delivery(src=src, receiver=ref.id, seq=seq, t_sent=tx,
                                       t_used=ref.t))
@@ -64,6 +66,15 @@ class FidelityLog:
                 src, _, dst = key.partition("->")
                 ratios[(int(src), int(dst))] = link.get("delivery_ratio")
         try:
-            return self.acc.result(world, relay, ratios)
+            out = self.acc.result(world, relay, ratios)
         finally:
             self.acc.promise = p
+        delivered = int(netem.totals.get("delivered", 0)) if netem is not None else 0
+        if out["exchange"] is not None and not self.lists_rx and delivered > 0:
+            # netem delivered poses but no ref lists any: a log from before refs did
+            out["exchange"] = None
+            out["reasons"] = [r for r in out["reasons"] if not r.startswith(("exchange", "latency"))]
+            out["reasons"].append("exchange not measurable: the refs in this log do not list "
+                                  "their receptions")
+            out["verdict"] = "unknown" if len(out["reasons"]) == 1 else "degraded"
+        return out

@@ -142,3 +142,30 @@ def test_dashboard_header_says_whether_timing_promises_hold():
                    overruns=48, expected=4, alive=4, duration_s=20.0))
     text = shown(b)
     assert "DEGRADED 48 overruns, RTF 0.91, relay late 250 ms p99" in text
+
+
+def test_a_log_whose_refs_do_not_list_receptions_is_unknown_not_degraded():
+    from emulator import config
+    from emulator.fidelity_log import FidelityLog
+    from emulator.protocol import NetemStats, Ref
+
+    def ref(k: int, listed: bool) -> Ref:
+        return Ref(k=k, t=k * 0.1, id=k % 2, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                   neighbours=1, input_age_s=0.1, invalid=0,
+                   rx_src=(1 - k % 2,) if listed else (), rx_seq=(k,) if listed else (),
+                   rx_tx_s=(k * 0.1 - 0.05,) if listed else ())
+
+    sc = config.from_dict({"swarm": {"n": 2}, "run": {"hover_s": 0.0, "duration_s": 10.0}})
+    stats = NetemStats(t=10.0, totals={"delivered": 40}, links={})
+    old = FidelityLog(sc)
+    for k in range(100):
+        old.add_ref(ref(k, listed=False))
+    f = old.result(9.9, None, None, stats, None)
+    assert f["verdict"] == "unknown" and f["exchange"] is None
+    assert f["reasons"] == ["exchange not measurable: the refs in this log do not list "
+                            "their receptions"]
+    new = FidelityLog(sc)
+    for k in range(100):
+        new.add_ref(ref(k, listed=k % 10 < 2))  # 1 Hz per link of the 2 Hz promised
+    f = new.result(9.9, None, None, stats, None)
+    assert f["verdict"] == "degraded" and f["exchange"]["rate_hz"]["p50"] == 1.0
