@@ -14,7 +14,8 @@ from typing import Any
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-# every `swarmemu run` a test starts gets a fresh router port (DESIGN.md: never reuse one)
+# every `swarmemu run` a test starts gets a fresh router port (docs/architecture.md: a
+# test never reuses one)
 os.environ["SWARMEMU_FRESH_PORT"] = "1"
 SCENARIOS = ROOT / "scenarios"
 
@@ -76,17 +77,12 @@ def run_id(request: pytest.FixtureRequest) -> str:
     return f"t-{name}-{os.getpid()}-{time.monotonic_ns() % 100000}"
 
 
+DATA = Path(__file__).resolve().parent / "data"
+
+
 def golden(name: str) -> Any:
-    """A golden vector file: shared/vectors beside the clone (../shared from the repo
-    root, as CI lays it), else $SWARMEMU_VECTORS."""
-    candidates = [ROOT.parent / "shared" / "vectors"]
-    if os.environ.get("SWARMEMU_VECTORS"):
-        candidates.append(Path(os.environ["SWARMEMU_VECTORS"]))
-    for c in candidates:
-        if (c / name).is_file():
-            return json.loads((c / name).read_text())
-    raise FileNotFoundError(f"golden vectors {name} not found in {[str(c) for c in candidates]}; "
-                            "put shared/ beside the clone or set SWARMEMU_VECTORS")
+    """A golden vector file from tests/data (provenance in tests/data/README.md)."""
+    return json.loads((DATA / name).read_text())
 
 
 @pytest.fixture

@@ -1,6 +1,7 @@
 """Tests of agent/flocking.py: the thesis's flocking law (REFERENCE.md section 1).
 
-Golden vectors come from an independent implementation (shared/vectors/flocking_law.json).
+Golden vectors come from an independent implementation (tests/data/flocking_law.json,
+provenance in tests/data/README.md).
 """
 
 from __future__ import annotations
