@@ -46,3 +46,15 @@ def test_cli_help_lists_every_command_in_the_readme() -> None:
     readme = (ROOT / "README.md").read_text()
     for cmd in parser_cmds:
         assert f"swarmemu {cmd}" in readme, cmd
+
+
+def test_pure_cores_import_no_zenoh_or_msgpack() -> None:
+    # docs/architecture.md "Import rules": the science runs without the bus or the wire format
+    cores = ["agent.flocking", "world.vehicle", "world.uvdar", "world.placement", "netem.links",
+             "netem.geometry", "netem.stats", "emulator.metrics"]
+    code = ("import importlib, sys\n"
+            f"for m in {cores!r}: importlib.import_module(m)\n"
+            "print(sorted(m for m in ('zenoh', 'msgpack') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
