@@ -1,12 +1,12 @@
 """The flocking law of the thesis (chapter 4), pure: numpy arrays and dataclasses only.
 
-No Zenoh, msgpack, clock, logging or global state here (STYLE.md rule 1).
+No Zenoh, msgpack, clock, logging or global state here (docs/architecture.md "Import rules").
 Conventions: world frame ENU, headings counter-clockwise from +x, radians, metres.
 
 Bearing sign: the thesis's eq. 4.13 writes ``phi = eta_p - atan2(dy, dx)``; the
 authors' code computes ``phi = wrap(atan2(dy, dx) - eta_p)`` (counter-clockwise
 positive). Only the code's sign makes ``v`` turn the UAV towards attraction, so we
-use the code's convention throughout (REFERENCE.md section 1).
+use the code's convention throughout (docs/reference.md 1.6).
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ def flocking_step(params: FlockingParams, x: float, y: float, eta_p: float, eta_
 def virtual_heading_step(params: FlockingParams, x: float, y: float, eta_p: float,
                          h_v_prev: float, eta_hold: float, d: ArrayLike,
                          phi: ArrayLike) -> tuple[FlockingOutput, float]:
-    """The "virtual heading" variant of the original UVDAR runs (REFERENCE.md section 1):
+    """The "virtual heading" variant of the original UVDAR runs (docs/reference.md 1.7):
     the heading reference is held at ``eta_hold`` and the UAV moves along a virtual
     heading ``h_v <- interp(h_v, eta_p, gamma) + v`` (the code's interp). Bearings are
     measured in the body frame, so they are rotated into the virtual frame first.

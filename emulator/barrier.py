@@ -1,4 +1,4 @@
-"""Lockstep barrier: wait until every live member has answered frame k (DESIGN.md "Time").
+"""Lockstep barrier: wait until every live member has answered frame k (docs/architecture.md "Clocks").
 
 Zenoh callbacks only ``put``/``remove`` under a lock; the stepping thread ``wait``s.
 A member that dies (liveliness token gone) is removed at once; one that stays silent

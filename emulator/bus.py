@@ -1,7 +1,8 @@
 """Thin Zenoh shell: session configs for the router and its clients.
 
 Only I/O lives here; nothing in the pure cores imports it. Tests and processes open
-sessions on explicit loopback endpoints with multicast scouting off (STYLE.md).
+sessions on explicit loopback endpoints with multicast scouting off, so nothing joins
+another run's router by discovery (docs/architecture.md "Keys").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The only module that reads the wall clock (STYLE.md rule 3).
+"""The only module that reads the wall clock (docs/architecture.md "Clocks").
 
 Simulated time is always passed around explicitly (frame index k, sim seconds t);
 this module paces realtime runs and measures wall durations.

@@ -74,7 +74,7 @@ class FlockingConfig:
                         unit="s", lo_open=True)
     control_hz: float = _f(5.0, "flocking control rate (also the pose broadcast rate)", lo=0.1,
                            hi=100.0, unit="Hz")
-    smoothing: str = _f("thesis", "heading smoothing form (REFERENCE.md 1.4)",
+    smoothing: str = _f("thesis", "heading smoothing form (docs/reference.md 1.4)",
                         choices=("thesis", "code"))
     virtual_heading: bool = _f(False, "UVDAR 'virtual heading' variant (heading reference held)")
 
@@ -90,7 +90,7 @@ class SensingConfig:
 
 
 VEHICLE_PRESETS: dict[str, dict[str, float]] = {
-    # MRS constraint sets (REFERENCE.md section 2); we take the upper value of each range.
+    # MRS constraint sets (docs/reference.md section 2); we take the upper value of each range.
     "slow": {"max_speed_mps": 2.0, "max_accel_mps2": 1.0, "max_jerk_mps3": 20.0,
              "heading_rate_radps": 0.5},
     "medium": {"max_speed_mps": 5.0, "max_accel_mps2": 2.5, "max_jerk_mps3": 20.0,
@@ -181,7 +181,7 @@ class NetworkConfig:
 
 
 CAMERA_PRESETS: dict[str, list[list[float]]] = {
-    # (yaw deg, horizontal FOV deg, vertical FOV deg) -- REFERENCE.md section 4
+    # (yaw deg, horizontal FOV deg, vertical FOV deg) -- docs/reference.md section 4
     "two_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0]],
     "three_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0], [180.0, 180.0, 110.0]],
 }

@@ -1,4 +1,4 @@
-"""The one exception hierarchy of swarmemu (STYLE.md rule 6)."""
+"""The one exception hierarchy of swarmemu (docs/architecture.md "Import rules")."""
 
 from __future__ import annotations
 

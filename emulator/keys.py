@@ -1,4 +1,4 @@
-"""Key expressions: the one module that spells them (DESIGN.md "Key expressions").
+"""Key expressions: the one module that spells them (docs/architecture.md "Keys").
 
 Everything of a run lives under ``swarm/<run>/``; processes ignore other runs.
 """

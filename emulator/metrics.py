@@ -1,4 +1,4 @@
-"""Metrics of a run (REFERENCE.md section 5; thesis section 5.2), pure functions.
+"""Metrics of a run (docs/reference.md section 5; thesis section 5.2), pure functions.
 
 The same functions serve the live report (from the truth stream the launcher hears)
 and ``swarmemu report`` (from the MCAP file alone), so both agree by construction.

@@ -15,7 +15,8 @@ SEED_STREAMS = ("world", "uvdar", "netem", "agents")
 
 
 def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:
-    """One SeedSequence per component, spawned from the run seed (DESIGN.md "Randomness")."""
+    """One SeedSequence per component, spawned from the run seed
+    (docs/architecture.md "Determinism and seeding")."""
     children = np.random.SeedSequence(seed).spawn(len(SEED_STREAMS))
     return dict(zip(SEED_STREAMS, children, strict=True))
 

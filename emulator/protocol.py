@@ -278,7 +278,8 @@ class Uvdar(Message):
 @_frozen
 class Ref(Message):
     """agent -> world and netem, exactly once per frame: the position/heading reference
-    (eq. 4.11) and the radio transmissions of that frame (DESIGN.md: one output message)."""
+    (eq. 4.11) and the radio transmissions of that frame (one output message a frame:
+    docs/architecture.md "Clocks")."""
 
     TYPE: ClassVar[str] = "ref"
     k: int = _f("int", "frame index this answers", lo=0)

@@ -1,13 +1,13 @@
 """The network emulator's pure core: netem-grade impairments per directed link.
 
-``Netem`` sits on the Wi-Fi pose exchange (REFERENCE.md section 3, DESIGN.md "netem").
+``Netem`` sits on the Wi-Fi pose exchange (docs/reference.md section 3, docs/architecture.md).
 The relay process feeds it every pose broadcast (:meth:`Netem.send`) and asks it,
 once per frame or at due times, what each receiver hears (:meth:`Netem.step`).
 Linux netem (``man tc-netem``, ``net/sched/sch_netem.c``) is the reference for the
 vocabulary and the draw-by-draw semantics; ``docs/netem.md`` lists every key, the
 choices made where netem is silent or quirky, and the statistics.
 
-Pure (STYLE.md rule 1): no Zenoh, msgpack, clock, logging or global random state.
+Pure (docs/architecture.md "Import rules"): no Zenoh, msgpack, clock, logging or global random state.
 Time is injected as sim seconds; every stochastic part of every link draws from its
 own ``numpy.random.Generator`` whose seed is derived from the given
 ``SeedSequence`` and the link's (src, dst), so the same seed and the same calls give

@@ -1,4 +1,4 @@
-"""Tests of agent/flocking.py: the thesis's flocking law (REFERENCE.md section 1).
+"""Tests of agent/flocking.py: the thesis's flocking law (docs/reference.md section 1).
 
 Golden vectors come from an independent implementation (tests/data/flocking_law.json,
 provenance in tests/data/README.md).
@@ -108,7 +108,7 @@ def test_golden_smoothing_forms_differ() -> None:
 @pytest.mark.parametrize(("d", "expected", "places"), [
     (6.0, 0.0, 12),      # p(d_des) = 0 by eq. 2.4
     (3.0, -96.0, 9),     # strong repulsion
-    (7.75, 0.744, 3),    # maximum attraction (REFERENCE.md force scale)
+    (7.75, 0.744, 3),    # maximum attraction (docs/reference.md 1.1)
     (7.5, 0.737, 3),
     (4.5, -7.374, 3),
     (10.8, 0.474, 3),    # at D_p

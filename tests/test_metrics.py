@@ -1,5 +1,5 @@
 """Tests of emulator/metrics.py: order, steady state, settling time, groups, RunMetrics
-(REFERENCE.md section 5). Golden vectors: tests/data/metrics.json."""
+(docs/reference.md section 5). Golden vectors: tests/data/metrics.json."""
 
 from __future__ import annotations
 

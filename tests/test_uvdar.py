@@ -1,4 +1,4 @@
-"""Tests of the UVDAR sensor model (world/uvdar.py; REFERENCE.md section 4)."""
+"""Tests of the UVDAR sensor model (world/uvdar.py; docs/reference.md section 4)."""
 
 from __future__ import annotations
 
@@ -250,7 +250,7 @@ def test_range_std_matches_model_and_grows_with_d_squared(noise_runs) -> None:
         model = d * d * sensor.sigma_theta_rad / sensor.cfg.baseline_m
         stds[d] = np.linalg.norm(pts, axis=1).std()
         assert stds[d] == pytest.approx(model, rel=0.2), d
-    # REFERENCE.md: about 0.3 m at 5 m, 1.1 m at 10 m, 2.5 m at 15 m
+    # docs/reference.md section 4: about 0.3 m at 5 m, 1.1 m at 10 m, 2.5 m at 15 m
     assert [round(stds[d], 1) for d in (5.0, 10.0, 15.0)] == pytest.approx([0.3, 1.1, 2.5],
                                                                             abs=0.15)
     assert stds[10.0] / stds[5.0] == pytest.approx(4.0, rel=0.2)

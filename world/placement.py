@@ -2,7 +2,7 @@
 
 Every UAV has at least one neighbour within D_p, every initial distance exceeds
 d_des, headings are random. ``grid``: a compact jittered grid with spacing between
-d_des and D_p/sqrt(2) (REFERENCE.md "How robust is it?"); ``random``: sequential
+d_des and D_p/sqrt(2) (docs/reference.md 1.9); ``random``: sequential
 rejection sampling around the already placed UAVs.
 """
 

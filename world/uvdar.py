@@ -1,6 +1,6 @@
-"""UVDAR sensor model: UV LED markers seen by fisheye cameras (REFERENCE.md section 4).
+"""UVDAR sensor model: UV LED markers seen by fisheye cameras (docs/reference.md section 4).
 
-Pure and vectorised (STYLE.md rule 1): numpy arrays, one injected
+Pure and vectorised (docs/architecture.md "Import rules"): numpy arrays, one injected
 ``numpy.random.Generator``, time passed in as ``t``. No Zenoh, msgpack, clock or logging.
 The full model, its parameters and the choices made are in ``docs/uvdar.md``.
 

@@ -1,4 +1,4 @@
-"""Vehicle tracker model below the flocking controller (REFERENCE.md section 2), pure.
+"""Vehicle tracker model below the flocking controller (docs/reference.md section 2), pure.
 
 Per horizontal axis pair: a velocity/acceleration/jerk-limited tracker driving toward
 the latest position reference (the MPC tracker penalises only position error, so
