@@ -14,6 +14,7 @@ import numpy as np
 
 from agent import flocking
 from emulator.config import Scenario
+from emulator.mission import PHASE_OF
 from emulator.protocol import DropCounter, Odom, Pose, Ref, Uvdar, try_decode
 
 
@@ -121,8 +122,7 @@ class AgentStack:
 
     def _mission(self, odom: Odom) -> None:
         """Mission state machine: idle -> hover (takeoff) -> swarming (start) -> stopped -> landing."""
-        target = {"none": "idle", "takeoff": "hover", "start": "swarming", "stop": "stopped",
-                  "land": "landing"}.get(odom.mission, self.state)
+        target = PHASE_OF.get(odom.mission, self.state)
         if target == self.state:
             return
         if target in ("hover", "stopped", "landing"):

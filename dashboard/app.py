@@ -105,6 +105,19 @@ class _Liveliness:
         self.agent_id, self.alive = agent_id, alive
 
 
+def _peek_truth(raw: bytes) -> tuple[float, str] | None:
+    """(t, phase) of a truth payload by a msgpack peek, None when it does not look like
+    one (the decode then validates and counts the drop)."""
+    try:
+        body = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+        t, phase = body["t"], body["phase"]
+    except Exception:  # undecodable or not a truth
+        return None
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not isinstance(phase, str):
+        return None
+    return float(t), phase
+
+
 class Feed:
     """Read-only attachment of one session to one run; :meth:`poll` gives snapshots.
 
@@ -114,11 +127,11 @@ class Feed:
 
     def __init__(self, session: zenoh.Session, run_id: str | None = None, *,
                  sensing: str | None = None, d_p_m: float | None = None,
-                 obstacles: tuple[Obstacle, ...] = (),
+                 obstacles: tuple[Obstacle, ...] = (), duration_s: float | None = None,
                  drops: DropCounter | None = None) -> None:
         self._session = session
         self._builder_args: dict[str, Any] = {"sensing": sensing, "d_p_m": d_p_m,
-                                              "obstacles": obstacles}
+                                              "obstacles": obstacles, "duration_s": duration_s}
         self._drops = drops or DropCounter(_LOG)
         self._buffer = MessageBuffer()
         self._subscribers: list[Any] = []
@@ -138,7 +151,7 @@ class Feed:
         if scenario is None:
             return cls(session, run_id)
         return cls(session, run_id, sensing=scenario.sensing.mode,
-                   d_p_m=scenario.flocking.d_p_m,
+                   d_p_m=scenario.flocking.d_p_m, duration_s=scenario.run.duration_s,
                    obstacles=tuple(Obstacle.from_config(o) for o in scenario.world.obstacles))
 
     # Zenoh callbacks: decode, store, return. Never block, never raise.
@@ -196,13 +209,27 @@ class Feed:
         newest_truth = max((n for n, item in enumerate(ordered)
                             if not isinstance(item, _Liveliness) and item[1] is Truth),
                            default=-1)
+        # the newest truth frame skipped since the last one taken: taken after all when
+        # the psi series may hold it (a sample between it and the next frame taken), or
+        # when the next frame taken is older (the skipped one makes that one late)
+        pending: tuple[str, bytes, float] | None = None
         for n, item in enumerate(ordered):
             if isinstance(item, _Liveliness):
                 b.ingest_liveliness(item.agent_id, item.alive)
                 continue
             key, cls, raw = item
-            if cls is Truth and n != newest_truth and not self._truth_needed(raw):
-                continue
+            if cls is Truth:
+                peek = _peek_truth(raw)
+                if n != newest_truth and peek is not None and not b.wants_truth(*peek):
+                    if pending is None or peek[0] >= pending[2]:
+                        pending = (key, raw, peek[0])
+                    continue
+                if pending is not None and (peek is None or peek[0] < pending[2]
+                                            or b.needs_skipped_before(*peek)):
+                    held = try_decode(Truth, pending[1], pending[0], self._drops)
+                    if held is not None:
+                        b.ingest(held)
+                pending = None
             msg = try_decode(cls, raw, key, self._drops)
             if msg is not None:
                 b.ingest(msg)
@@ -212,18 +239,6 @@ class Feed:
                 b.ingest(msg)
         b.invalid_dashboard = self._drops.total
         return b.snapshot()
-
-    def _truth_needed(self, raw: bytes) -> bool:
-        """Whether an older truth frame of this batch matters (a psi sample or a phase
-        change); only a msgpack peek, validation happens in the decode if it does."""
-        try:
-            body = msgpack.unpackb(raw, raw=False, strict_map_key=True)
-            t, phase = body["t"], body["phase"]
-        except Exception:  # undecodable or not a truth: let the decode count the drop
-            return True
-        if not isinstance(t, (int, float)) or not isinstance(phase, str):
-            return True
-        return self.builder.wants_truth(float(t), phase)
 
     def close(self) -> None:
         subs = self._subscribers + ([self._discovery] if self._discovery is not None else [])

@@ -36,7 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from emulator.metrics import order_parameter, settling_time, steady_state
+from emulator.metrics import OrderSampler, order_parameter
+from emulator.mission import SWARMING_PHASE
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar
 
 EVENTS_KEPT = 200
@@ -44,11 +45,6 @@ EVENTS_KEPT = 200
 
 PSI_KEPT = 86_400
 """psi samples kept (one per sim second, a day); t* stays right after trimming."""
-
-MU_WINDOW = 100
-"""Samples averaged into mu (thesis eq. 5.3, last 100 s)."""
-
-SWARMING_PHASE = "swarming"
 
 UVDAR_LINK_TTL_S = 1.0
 """An observer's detections older than this (sim s) no longer count as links."""
@@ -204,7 +200,7 @@ class Snapshot:
     psi_now: float | None
     """Order of the latest truth while swarming; None before."""
     mu: float | None
-    """Mean of the last :data:`MU_WINDOW` psi samples (of those that exist)."""
+    """Mean of the last :data:`emulator.metrics.MU_WINDOW` psi samples (of those that exist)."""
     t_star_s: float | None
     """Settling time t* (emulator.metrics.settling_time) of the series so far."""
     network: NetworkView | None
@@ -249,11 +245,13 @@ class SnapshotBuilder:
     it (the launcher does; a dashboard attached to a foreign swarm may not): without
     ``sensing`` it is inferred (uvdar once a detection message arrives, else exchange
     once refs arrive); without ``d_p_m`` there are no range links in exchange mode.
+    ``duration_s`` is the scenario's swarming time (``run.duration_s``); without it, it is
+    read from the world's ``clock`` (the run's end minus the start of swarming).
     """
 
     def __init__(self, run: str | None = None, *, sensing: str | None = None,
                  d_p_m: float | None = None, obstacles: Iterable[Obstacle] = (),
-                 max_events: int = EVENTS_KEPT) -> None:
+                 duration_s: float | None = None, max_events: int = EVENTS_KEPT) -> None:
         self.run = run
         self._sensing = sensing
         self._d_p_m = d_p_m
@@ -265,10 +263,9 @@ class SnapshotBuilder:
         self._summary: Summary | None = None
         self._agents: dict[int, _AgentState] = {}
         self._events: deque[EventView] = deque(maxlen=max_events)
-        self._psi: deque[float] = deque(maxlen=PSI_KEPT)
-        self._psi_trimmed = 0
-        self._swarm_start_s: float | None = None
-        self._next_sample = 0
+        # the report's order series, sampled by the report's code
+        self._order = OrderSampler(duration_s, keep=PSI_KEPT)
+        self._duration_known = duration_s is not None
         self._truth_alive: set[int] = set()
         self._seen_uvdar = False
         self._messages = 0
@@ -285,6 +282,8 @@ class SnapshotBuilder:
 
     def ingest_clock(self, msg: Clock) -> None:
         self._clock = msg
+        if not self._duration_known and self._order.start_t is not None:
+            self._order.duration_s = max(0.0, msg.duration_s - self._order.start_t)
 
     def ingest_truth(self, msg: Truth) -> None:
         if self._truth is not None and msg.t < self._truth.t:
@@ -312,11 +311,12 @@ class SnapshotBuilder:
         last = self._truth
         if last is None or phase != last.phase:
             return True
-        if phase != SWARMING_PHASE:
-            return False
-        if self._swarm_start_s is None:  # not reached: the last (swarming) frame set it
-            return True
-        return self._swarm_start_s + self._next_sample <= t + 1e-9
+        return self._order.in_series(t, phase) and self._order.due(t)
+
+    def needs_skipped_before(self, t: float, phase: str) -> bool:
+        """Whether a reader that skipped truth frames must hand in the newest one it
+        skipped before the frame stamped ``t`` (the psi series may hold it)."""
+        return self._order.needs_previous(t, phase)
 
     def ingest_ref(self, msg: Ref) -> None:
         a = self._agent(msg.id)
@@ -393,18 +393,7 @@ class SnapshotBuilder:
             self._events.appendleft(EventView(t, "lost", agent_id, why, local=True))
 
     def _sample_order(self, f: Truth) -> None:
-        # Same sampling as emulator.metrics.RunMetrics: 1 Hz from the first swarming
-        # frame, zero-order hold of the latest frame, so the dashboard agrees with the report.
-        if f.phase != SWARMING_PHASE:
-            return
-        if self._swarm_start_s is None:
-            self._swarm_start_s = f.t
-        psi = order_parameter(f.yaw)
-        while self._swarm_start_s + self._next_sample <= f.t + 1e-9:
-            if len(self._psi) == self._psi.maxlen:
-                self._psi_trimmed += 1
-            self._psi.append(psi)
-            self._next_sample += 1
+        self._order.add(f.t, f.phase, f.yaw)
 
     def _links(self, now: float,
                views: dict[int, AgentView]) -> tuple[tuple[tuple[int, int], ...], str]:
@@ -506,9 +495,9 @@ class SnapshotBuilder:
                 input_age_s=age, ref_age_s=max(0.0, now - ref.t) if ref is not None else None,
                 invalid=ref.invalid if ref is not None else 0, faults=tuple(a.faults))
         links, links_source = self._links(now, views)
-        psi = tuple(self._psi)
-        mu = steady_state(psi, MU_WINDOW) if psi else None
-        t_star = settling_time(psi, mu) + self._psi_trimmed if psi and mu is not None else None
+        psi = tuple(self._order.samples)
+        mu = self._order.steady_state()
+        t_star = self._order.settling_time_s()
         swarming = truth is not None and truth.phase == SWARMING_PHASE
         sensing, inferred = self._sensing, False
         if sensing is None:

@@ -8,11 +8,17 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
+
+from emulator.mission import SWARMING_PHASE
+
+#: psi samples averaged into mu (thesis eq. 5.3: the last 100 s at 1 Hz)
+MU_WINDOW = 100
 
 
 def order_parameter(headings: ArrayLike) -> float:
@@ -104,30 +110,114 @@ class TruthDigest:
         return self._h.hexdigest()
 
 
+class OrderSampler:
+    """The order series: psi at 1 Hz from the start of swarming, a zero-order hold of the
+    truth frames (docs/reference.md section 5). The one implementation the report
+    (:class:`RunMetrics`) and the live dashboard (``dashboard/snapshot.py``) share.
+
+    Sample k, at ``start_t + k`` s, is the order of the latest frame at or before that
+    time: when frames are missing around a sample time, the sample holds the previous
+    frame, never a later one. A frame is in the series while its phase is swarming, and
+    also (with ``duration_s``) up to ``start_t + duration_s``, the frame where ``stop``
+    takes effect, so 240 s of swarming give 241 samples. A frame older than the newest one
+    taken (in any phase) changes nothing. ``keep`` bounds the samples kept (the oldest
+    fall off; the sample indices and t* stay right)."""
+
+    def __init__(self, duration_s: float | None = None, keep: int | None = None) -> None:
+        self.duration_s = duration_s
+        self.start_t: float | None = None
+        self.trimmed = 0
+        self.samples: deque[float] = deque(maxlen=keep)
+        self._next = 0
+        self._newest_t: float | None = None  # of any frame taken
+        self._last_t: float | None = None  # of the last frame in the series
+        self._last_yaw: Sequence[float] = ()
+
+    def in_series(self, t: float, phase: str) -> bool:
+        """Whether a frame stamped ``t`` in ``phase`` belongs to the series."""
+        return phase == SWARMING_PHASE or (
+            self.duration_s is not None and self.start_t is not None
+            and t <= self.start_t + self.duration_s + 1e-9)
+
+    def due(self, t: float) -> bool:
+        """Whether a frame in the series stamped ``t`` would produce a sample."""
+        return self.start_t is None or self.start_t + self._next <= t + 1e-9
+
+    def needs_previous(self, t: float, phase: str) -> bool:
+        """Whether a reader that skipped frames must hand in the newest one it skipped
+        before a frame stamped ``t``: that frame makes a sample which holds the previous
+        one (a sample time before ``t``), or it leaves the series, so a later sample may
+        hold the skipped frame."""
+        if not self.in_series(t, phase):
+            return True
+        return (self.start_t is not None and self._newest_t is not None
+                and t >= self._newest_t and self.start_t + self._next < t - 1e-9)
+
+    def add(self, t: float, phase: str, yaw: Sequence[float]) -> bool:
+        """Take one truth frame; returns whether it is in the series."""
+        in_series = self.in_series(t, phase)
+        if self._newest_t is not None and t < self._newest_t:
+            return in_series  # a late frame never rewrites the series
+        self._newest_t = t
+        if not in_series:
+            return False
+        if self.start_t is None:
+            self.start_t = t
+        while self.start_t + self._next <= t + 1e-9:
+            held = self._last_t is not None and self.start_t + self._next < t - 1e-9
+            if self.samples.maxlen is not None and len(self.samples) == self.samples.maxlen:
+                self.trimmed += 1
+            self.samples.append(order_parameter(self._last_yaw if held else yaw))
+            self._next += 1
+        self._last_t, self._last_yaw = t, yaw
+        return True
+
+    @property
+    def series(self) -> list[list[float]]:
+        """[[t since the start of swarming (s), psi], ...] of the samples kept."""
+        return [[float(self.trimmed + i), p] for i, p in enumerate(self.samples)]
+
+    def steady_state(self) -> float | None:
+        """mu over the last :data:`MU_WINDOW` samples (None before the first sample)."""
+        return steady_state(list(self.samples), MU_WINDOW) if self.samples else None
+
+    def settling_time_s(self) -> float | None:
+        """t* of the series so far (None before the first sample)."""
+        mu = self.steady_state()
+        if mu is None:
+            return None
+        return settling_time(list(self.samples), mu) + self.trimmed
+
+
 @dataclass
 class RunMetrics:
     """Accumulates the science metrics frame by frame (streaming: works on any log length)."""
 
     link_range_m: float
     collision_distance_m: float
-    start_phase: str = "swarming"
     #: swarming time of the run: the frame at exactly t_start + duration_s (where ``stop``
     #: takes effect) still closes the series, so 240 s give 241 samples (k = 0..240)
     duration_s: float | None = None
     digest: TruthDigest = field(default_factory=TruthDigest)
-    order_series: list[list[float]] = field(default_factory=list)
+    order: OrderSampler = field(init=False)
     min_distance_m: float = math.inf
     collisions: int = 0
     frames: int = 0
     first_t: float | None = None
     last_t: float = 0.0
-    _t_start: float | None = None
     _t_end: float | None = None
     _last_swarm: TruthFrame | None = None
     _contact: set[tuple[int, int]] = field(default_factory=set)
-    _next_sample: int = 0
     blind_frames: int = 0
     swarm_frames: int = 0
+
+    def __post_init__(self) -> None:
+        self.order = OrderSampler(self.duration_s)
+
+    @property
+    def order_series(self) -> list[list[float]]:
+        """[[t since the start of swarming (s), psi], ...] at 1 Hz."""
+        return self.order.series
 
     def add(self, f: TruthFrame) -> None:
         self.frames += 1
@@ -143,24 +233,11 @@ class RunMetrics:
                        if dist[i, j] < self.collision_distance_m}
         self.collisions += len(now_contact - self._contact)
         self._contact = now_contact
-        swarming = f.phase == self.start_phase or (
-            self.duration_s is not None and self._t_start is not None
-            and f.t <= self._t_start + self.duration_s + 1e-9)
-        if swarming:
+        if self.order.add(f.t, f.phase, f.yaw):
             self.swarm_frames += 1
             self.blind_frames += f.blind_pairs > 0
-            if self._t_start is None:
-                self._t_start = f.t
             if len(iu[0]):
                 self.min_distance_m = min(self.min_distance_m, float(dist[iu].min()))
-            # psi at 1 Hz from the start of swarming, zero-order hold of the latest frame
-            while self._t_start + self._next_sample <= f.t + 1e-9:
-                # a sample time that fell between frames (missing frames) holds the previous one
-                sample_t = self._t_start + self._next_sample
-                held = (self._last_swarm if sample_t < f.t - 1e-9 and self._last_swarm is not None
-                        else f)
-                self.order_series.append([float(self._next_sample), order_parameter(held.yaw)])
-                self._next_sample += 1
             self._last_swarm = f
             self._t_end = f.t
 
@@ -178,7 +255,7 @@ class RunMetrics:
             "collisions": self.collisions,
             "groups_final": (groups(np.column_stack([last.x, last.y]), self.link_range_m)
                              if last is not None and last.ids else 0),
-            "swarming_start_s": self._t_start,
+            "swarming_start_s": self.order.start_t,
             "swarming_end_s": self._t_end,
             "truth_frames": self.frames,
             "blind_spot_frames": self.blind_frames,

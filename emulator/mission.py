@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from emulator.config import RunConfig
 
-#: mission command -> the phase it starts
+#: mission command -> the phase it starts (the world stamps it into ``truth.phase``; the
+#: agent's state machine takes the same names)
 PHASE_OF = {"none": "idle", "takeoff": "hover", "start": "swarming", "stop": "stopped",
             "land": "landing"}
+
+#: the phase the flocking law runs in and the order series is sampled in
+SWARMING_PHASE = PHASE_OF["start"]
 
 
 def plan(run: RunConfig) -> list[tuple[float, str]]:

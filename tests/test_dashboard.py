@@ -17,7 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from rich.console import Console
 
@@ -418,6 +418,92 @@ def test_feed_decodes_only_what_it_needs_and_matches_the_report_series() -> None
     assert len(s.psi_series) == 17 and s.t_s == pytest.approx(19.9)
     assert s.invalid_dashboard == 1
     assert 17 < s.messages < 40  # far fewer decodes than the 200 frames received
+
+
+# -- the dashboard and the report agree ---------------------------------------------------
+
+_ANGLES = [0.0, math.pi / 2, math.pi, 1.0, -2.0]
+
+
+def _report_order(frames: list[Truth], duration_s: float | None) -> dict:
+    from emulator.metrics import RunMetrics, TruthFrame
+
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=0.5, duration_s=duration_s)
+    for f in frames:
+        m.add(TruthFrame(f.k, f.t, f.ids, f.x, f.y, f.z, f.yaw, f.vx, f.vy, f.phase))
+    r = m.result()
+    return {"psi": [p for _, p in m.order_series], "t": [t for t, _ in m.order_series],
+            "mu": r["order_steady_state"], "t_star": r["settling_time_s"]}
+
+
+def _assert_agree(s: Snapshot, report: dict) -> None:
+    assert list(s.psi_series) == report["psi"]
+    if report["psi"]:
+        assert s.mu == report["mu"]
+        assert s.t_star_s == report["t_star"]
+    else:
+        assert s.mu is None and s.t_star_s is None
+
+
+def test_order_series_holds_the_previous_frame_across_a_gap() -> None:
+    # the issue's case: frames at 0, 0.5 and 3.2 s; samples at 1, 2 and 3 s fall in the gap
+    # and hold the frame at 0.5 s (psi 0.707), not the later one at 3.2 s (psi 1)
+    xy = grid_xy(2)
+    frames = [truth(0.0, xy, [0.0, 0.0]), truth(0.5, xy, [0.0, math.pi / 2]),
+              truth(3.2, xy, [1.0, 1.0])]
+    b = SnapshotBuilder("r1")
+    for f in frames:
+        b.ingest(f)
+    s = b.snapshot()
+    assert s.psi_series == pytest.approx([1.0, math.sqrt(0.5), math.sqrt(0.5), math.sqrt(0.5)])
+    _assert_agree(s, _report_order(frames, None))
+
+
+_frame_steps = st.lists(
+    st.tuples(st.integers(min_value=-3, max_value=30),  # frames to the next one (< 0: late)
+              st.sampled_from(["hover", "swarming", "swarming", "stopped"]),
+              st.lists(st.sampled_from(_ANGLES), min_size=3, max_size=3),
+              st.booleans()),  # a dashboard refresh after this frame
+    min_size=1, max_size=60)
+
+
+def _frames(steps: list) -> list[Truth]:
+    xy, k, out = grid_xy(3), 0, []
+    for dk, phase, yaw, _ in steps:
+        k = max(0, k + dk)
+        out.append(truth(k / 10, xy, yaw, phase=phase))
+    return out
+
+
+@settings(max_examples=100, deadline=None)
+@given(steps=_frame_steps, duration_s=st.sampled_from([None, 2.0, 5.0]))
+def test_dashboard_and_report_agree_on_any_frame_sequence(steps: list,
+                                                          duration_s: float | None) -> None:
+    """psi series, mu and t* of the snapshot builder equal the report's (RunMetrics) for
+    any truth frames: gaps, repeated and late frames, phases in any order."""
+    frames = _frames(steps)
+    b = SnapshotBuilder("r1", duration_s=duration_s)
+    for f in frames:
+        b.ingest(f)
+    _assert_agree(b.snapshot(), _report_order(frames, duration_s))
+
+
+@settings(max_examples=100, deadline=None)
+@given(steps=_frame_steps, duration_s=st.sampled_from([None, 2.0, 5.0]))
+def test_feed_that_skips_frames_agrees_with_the_report(steps: list,
+                                                       duration_s: float | None) -> None:
+    """The same through the Feed, which decodes only the frames the series needs between
+    refreshes (refreshes at random frames)."""
+    from emulator.keys import Keys
+
+    frames = _frames(steps)
+    feed = Feed(_StubSession(), "r1", duration_s=duration_s)  # type: ignore[arg-type]
+    key = Keys("r1").truth
+    for f, (_, _, _, refresh) in zip(frames, steps, strict=True):
+        feed._on_sample(_Sample(key, f.encode()))
+        if refresh:
+            feed.poll()
+    _assert_agree(feed.poll(), _report_order(frames, duration_s))
 
 
 # -- against a real Zenoh router ---------------------------------------------------------
