@@ -21,13 +21,13 @@ import zenoh
 from emulator import bus
 from emulator.barrier import FrameBarrier
 from emulator.clock import WallClock
-from emulator.config import Scenario
+from emulator.config import NetworkConfig, Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
 from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Summary, Truth
 from netem.geometry import obstacle_blocker
-from netem.links import Netem
+from netem.links import Netem, validate_network
 
 _LOG = logging.getLogger("swarmemu.netem")
 COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
@@ -280,8 +280,13 @@ def main(scenario: Scenario, run_id: str, connect: str, stop: threading.Event) -
 
 
 def send_set(connect: str, run_id: str, assignments: list[str]) -> dict[str, Any]:
-    """`swarmemu netem set KEY=VALUE ...`: validate locally, publish to a running swarm."""
+    """`swarmemu netem set KEY=VALUE ...`: validate locally against the ``[network]``
+    schema (as ``--set`` is: key names, types, ranges; ConfigError naming the key), then
+    publish to a running swarm. Nothing is sent when a change is invalid."""
     changes = parse_assignments(assignments)
+    if not changes:
+        raise ConfigError("netem set: expected at least one KEY=VALUE, e.g. loss=0.3")
+    validate_network(NetworkConfig(), changes)
     with zenoh.open(bus.client_config(connect)) as session:
         session.put(Keys(run_id).netem_set, json.dumps(changes))
     return changes

@@ -39,6 +39,11 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
                          "--clock", "realtime", "--duration", "12", "--set", "run.hover_s=2"),
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         time.sleep(7.0)
+        bogus = subprocess.run(swarmemu_cmd("netem", "set", "bogus_key=3", "--run", run_id,
+                                            "--connect", endpoint),
+                               cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert bogus.returncode == 2 and bogus.stdout == ""
+        assert bogus.stderr.startswith("swarmemu netem: error: network.bogus_key: unknown key")
         cli = subprocess.run(swarmemu_cmd("netem", "set", "partitions=[[0,1],[2,3]]",
                                           "--run", run_id, "--connect", endpoint),
                              cwd=ROOT, capture_output=True, text=True, timeout=30)
@@ -58,6 +63,25 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
     _, records, _ = read_mcap(tmp_path / "run.mcap")
     sets = [obj for topic, kind, obj in records if kind == "netem_set"]
     assert len(sets) == 1 and json.loads(sets[0]["text"]) == {"partitions": [[0, 1], [2, 3]]}
+
+
+@pytest.mark.parametrize(("assignment", "message"), [
+    ("bogus_key=3", "network.bogus_key: unknown key; accepted keys of [network]: "),
+    ("loss=2", "network.loss: 2.0 is out of range; accepted [0.0, 1.0]"),
+    ("jitter_dist=\"cauchy\"", "network.jitter_dist: 'cauchy' is not accepted; expected one of"),
+    ("partitions=[[0,1],[1,2]]", "network.partitions[1]: agent 1 is in two groups"),
+])
+def test_netem_set_is_validated_against_the_schema_before_sending(assignment: str,
+                                                                  message: str) -> None:
+    # validated before any session opens: nothing listens on this endpoint
+    from emulator.launcher import free_port
+
+    cli = subprocess.run(swarmemu_cmd("netem", "set", assignment, "--run", "r1", "--connect",
+                                      f"tcp/127.0.0.1:{free_port()}"),
+                         cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert cli.returncode == 2 and cli.stdout == ""
+    lines = cli.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"swarmemu netem: error: {message}")
 
 
 def test_impaired_lockstep_runs_are_deterministic(tmp_path: Path, run_id: str) -> None:
