@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -131,7 +132,13 @@ def _finite(obj: Any) -> Any:
 
 # --- reading an MCAP file -----------------------------------------------------------------------
 def read_mcap(path: Path) -> tuple[dict[str, str], list[tuple[str, str, dict[str, Any]]], bool]:
-    """(header metadata, [(topic, type, json object)], complete?) -- tolerant of truncation."""
+    """(header metadata, [(topic, type, json object)], complete?) -- tolerant of truncation.
+
+    A file that ends inside a record (its writer was killed) gives every complete record
+    before the cut and ``complete = False``; anything else that cannot be read (not an
+    MCAP file, a corrupt record, a message that is not JSON) is an :class:`EmulatorError`
+    saying so."""
+    from mcap.exceptions import EndOfFile
     from mcap.records import Channel, Message, Metadata
     from mcap.stream_reader import StreamReader
 
@@ -151,10 +158,12 @@ def read_mcap(path: Path) -> tuple[dict[str, str], list[tuple[str, str, dict[str
                     elif isinstance(rec, Message) and rec.channel_id in channels:
                         topic, type_name = channels[rec.channel_id]
                         out.append((topic, type_name, json.loads(rec.data)))
-            except Exception:  # a truncated tail (writer killed): keep what was complete
+            except (EndOfFile, struct.error):  # the file ends inside a record: truncated
                 complete = False
     except FileNotFoundError as e:
         raise EmulatorError(f"no such MCAP file: {path}") from e
+    except Exception as e:  # the mcap reader's and json's many error types: one clear error
+        raise EmulatorError(f"{path}: not a readable MCAP log ({type(e).__name__}: {e})") from e
     return meta, out, complete
 
 

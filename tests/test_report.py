@@ -1,0 +1,85 @@
+"""Tests of emulator/report.py reading a log: a truncated file is reported as truncated,
+anything else unreadable is a clear error, never a "truncated log"."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, swarmemu_cmd
+
+from emulator import config
+from emulator.errors import EmulatorError
+from emulator.keys import Keys
+from emulator.protocol import Truth
+from emulator.recorder import McapRecorder
+from emulator.report import report_from_mcap
+
+FRAMES = 300  # 30 s of sim time at 10 Hz: hover 10 s, then swarming
+
+
+def _write_log(path: Path) -> None:
+    sc = config.load(None, ["swarm.n=2"])
+    rec = McapRecorder(path, sc, "r1")
+    key = Keys("r1").truth
+    for k in range(FRAMES):
+        t = k / 10
+        msg = Truth(k=k, t=t, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0), z=(2.5, 2.5),
+                    yaw=(0.0, 0.0), vx=(0.0, 0.0), vy=(0.0, 0.0),
+                    phase="swarming" if t >= 10.0 else "hover", alive=(0, 1))
+        rec.write(key, msg.encode(), wall_ns=k)
+        if k % 50 == 49:
+            rec.writer.flush()  # what the recorder does every second: one chunk each
+    rec.finish()
+
+
+@pytest.fixture
+def log(tmp_path: Path) -> Path:
+    path = tmp_path / "run.mcap"
+    _write_log(path)
+    return path
+
+
+def test_complete_log_reads_whole(log: Path) -> None:
+    report, _ = report_from_mcap(log)
+    assert report["log_complete"] is True and report["report_source"] == "mcap"
+    assert report["truth_frames"] == FRAMES
+    assert len(report["order_series"]) == 20  # swarming from 10.0 s to 29.9 s
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.8, 0.99])
+def test_truncated_log_keeps_the_complete_records(log: Path, keep: float) -> None:
+    data = log.read_bytes()
+    cut = log.with_name("cut.mcap")
+    cut.write_bytes(data[:int(len(data) * keep)])
+    report, _ = report_from_mcap(cut)
+    assert report["log_complete"] is False
+    assert report["report_source"] == "mcap (truncated log)"
+    # every flushed chunk before the cut is read, the cut one is lost
+    assert report["truth_frames"] % 50 == 0
+    assert FRAMES * keep - 100 <= report["truth_frames"] <= FRAMES
+
+
+def test_a_corrupt_message_is_an_error_not_a_truncation(log: Path) -> None:
+    data = log.read_bytes()
+    frame = b'"k":150,'  # a message of the uncompressed log, made into invalid JSON
+    at = data.index(frame)
+    bad = log.with_name("bad.mcap")
+    bad.write_bytes(data[:at] + b'"k"#150,' + data[at + len(frame):])
+    with pytest.raises(EmulatorError, match=r"bad\.mcap: not a readable MCAP log "
+                                            r"\(JSONDecodeError: "):
+        report_from_mcap(bad)
+
+
+def test_not_an_mcap_file_is_a_clear_error_on_the_command_line(tmp_path: Path) -> None:
+    path = tmp_path / "notes.mcap"
+    path.write_text("these are not the logs you are looking for\n" * 20)
+    with pytest.raises(EmulatorError, match=r"not a readable MCAP log \(InvalidMagic: "):
+        report_from_mcap(path)
+    cli = subprocess.run(swarmemu_cmd("report", str(path)), cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert cli.returncode == 2 and cli.stdout == ""
+    lines = cli.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert lines[0].startswith("swarmemu report: error: ") and "truncated" not in lines[0]
