@@ -224,11 +224,6 @@ class Snapshot:
         return self.invalid_agents + self.invalid_world + self.invalid_dashboard
 
 
-def empty_snapshot(run: str | None = None) -> Snapshot:
-    """What is shown before any message arrived."""
-    return SnapshotBuilder(run).snapshot()
-
-
 @dataclass
 class _AgentState:
     ref: Ref | None = None

@@ -86,15 +86,6 @@ class FrameBarrier:
         with self._cond:
             return self._collect(k, latest=True)
 
-    def take_all(self) -> tuple[list[Any], list[tuple[int, str]]]:
-        """Realtime relay: every message put since the last call, in arrival order."""
-        with self._cond:
-            msgs = [m for k in sorted(self._inbox) for _, m in sorted(self._inbox[k].items())]
-            self._inbox.clear()
-            self._latest.clear()
-            drops, self._pending_drops = self._pending_drops, []
-            return msgs, drops
-
     def _collect(self, k: int, latest: bool = False) -> tuple[dict[int, Any], list[tuple[int, str]]]:
         if latest:
             msgs = {m: v for m, v in self._latest.items() if m in self.members}

@@ -78,9 +78,6 @@ class Keys:
     def netem_set(self) -> str:
         return f"{self.prefix}/netem/set"
 
-    def fault(self, target: str = "**") -> str:
-        return f"{self.prefix}/fault/{target}"
-
     def alive(self, role: str, ident: int | str = "") -> str:
         """Liveliness token of a process: ``alive/agent/<id>``, ``alive/world``, ..."""
         return f"{self.prefix}/alive/{role}" + (f"/{ident}" if ident != "" else "")

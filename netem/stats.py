@@ -145,11 +145,6 @@ class LinkStats:
     in_flight: int = 0
     latency: LatencyHistogram = field(default_factory=LatencyHistogram)
 
-    def lose(self, cause: str) -> None:
-        """Count one packet lost to ``cause`` (one of :data:`LOSS_CAUSES`)."""
-        name = "lost_" + cause
-        setattr(self, name, getattr(self, name) + 1)
-
     def merge(self, other: LinkStats) -> None:
         """Add ``other``'s counters and latencies into this one (for totals)."""
         for name in (*LINK_COUNTERS, "delivered_unique"):
