@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -307,7 +309,15 @@ def test_same_frames_same_digest() -> None:
     a = metrics_from_frames(_frames(), 10.8, 0.5)["truth_digest"]
     b = metrics_from_frames(_frames(), 10.8, 0.5)["truth_digest"]
     assert a == b
-    assert len(a) == 64 and int(a, 16) >= 0
+    # the documented layout (docs/decisions.md "truth_digest"): per frame, in order, int64
+    # frame index, int64 ids, then float64 x, y, z, yaw, vx, vy (each over the UAVs)
+    h = hashlib.sha256()
+    for f in _frames():
+        h.update(struct.pack("<q", f.k))
+        h.update(struct.pack(f"<{len(f.ids)}q", *f.ids))
+        for field in (f.x, f.y, f.z, f.yaw, f.vx, f.vy):
+            h.update(struct.pack(f"<{len(field)}d", *field))
+    assert a == h.hexdigest()
 
 
 @pytest.mark.parametrize("field", ["x", "y", "z", "yaw", "vx", "vy"])

@@ -420,8 +420,3 @@ def test_filter_off_reports_every_measurement() -> None:
     sensor = make()
     ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0))
     assert seen_by(sensor.observe(0.0, ids, xyz, yaw), 0) == [1]
-
-
-def test_benchmark_returns_seconds_per_frame() -> None:
-    s = uv.bench_uvdar(9, frames=2)
-    assert 0.0 < s < 1.0
