@@ -29,21 +29,28 @@ def load_compose(env: dict[str, str]) -> dict:
     return yaml.safe_load(_interpolate((ROOT / "docker-compose.yml").read_text(), env))
 
 
-def test_compose_file_shape() -> None:
-    compose = load_compose({})
-    services = compose["services"]
-    assert set(services) >= {"router", "world", "netem", "recorder", "agent", "dashboard"}
-    assert int(services["agent"]["deploy"]["replicas"]) == 4
-    for name in ("world", "netem", "recorder", "agent"):
-        env = services[name]["environment"]
-        assert env["SWARMEMU_CONNECT"] == "tcp/router:7447"
-        assert env["SWARMEMU_SCENARIO"] == "/app/scenarios/thesis_exchange.toml"
-        assert (ROOT / "scenarios" / "thesis_exchange.toml").exists()
-        assert "--id" not in services[name]["command"]
-    dockerfile = (ROOT / "Dockerfile").read_text()
-    for pkg in ("emulator", "agent", "world", "netem", "dashboard", "scenarios"):
-        assert f"COPY {pkg} ./{pkg}" in dockerfile
-    assert 'ENTRYPOINT ["swarmemu"]' in dockerfile
+@pytest.mark.parametrize("swarm_n", ["4", "6"])
+def test_every_compose_command_parses_with_the_real_cli(monkeypatch: pytest.MonkeyPatch,
+                                                         swarm_n: str) -> None:
+    """Each service's command and environment, as compose hands them over, are accepted by
+    `swarmemu`'s own parser and scenario loader, and agree on the swarm."""
+    from emulator.cli import build_parser, load_scenario
+
+    services = load_compose({"SWARM_N": swarm_n})["services"]
+    router = build_parser().parse_args(services["router"]["command"])
+    router_port = router.listen.rsplit(":", 1)[1]
+    for name, svc in services.items():
+        for key, value in svc.get("environment", {}).items():
+            monkeypatch.setenv(key, str(value).replace("/app/", f"{ROOT}/"))
+        args = build_parser().parse_args(svc["command"])  # exits (SystemExit) if rejected
+        if name in ("router", "dashboard"):
+            continue
+        assert args.run == "compose" and args.connect.endswith(f":{router_port}"), name
+        scenario = load_scenario(args)  # raises ConfigError on a bad key or value
+        assert scenario.swarm.n == int(swarm_n), name
+        assert scenario.run.clock == "realtime", name  # no launcher: nothing paces lockstep
+    assert build_parser().parse_args(services["agent"]["command"]).id is None  # join queryable
+    assert int(services["agent"]["deploy"]["replicas"]) == int(swarm_n)
 
 
 def test_compose_commands_run_a_swarm_natively(tmp_path: Path, run_id: str) -> None:
