@@ -1,4 +1,4 @@
-"""Lockstep barrier: wait until every live member has answered frame k (DESIGN.md "Time").
+"""Lockstep barrier: wait until every live member has answered frame k (docs/architecture.md "Clocks").
 
 Zenoh callbacks only ``put``/``remove`` under a lock; the stepping thread ``wait``s.
 A member that dies (liveliness token gone) is removed at once; one that stays silent
@@ -85,15 +85,6 @@ class FrameBarrier:
         """Realtime: whatever has arrived for frames <= k, newest per member, no waiting."""
         with self._cond:
             return self._collect(k, latest=True)
-
-    def take_all(self) -> tuple[list[Any], list[tuple[int, str]]]:
-        """Realtime relay: every message put since the last call, in arrival order."""
-        with self._cond:
-            msgs = [m for k in sorted(self._inbox) for _, m in sorted(self._inbox[k].items())]
-            self._inbox.clear()
-            self._latest.clear()
-            drops, self._pending_drops = self._pending_drops, []
-            return msgs, drops
 
     def _collect(self, k: int, latest: bool = False) -> tuple[dict[int, Any], list[tuple[int, str]]]:
         if latest:

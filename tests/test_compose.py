@@ -56,6 +56,30 @@ def test_compose_file_shape() -> None:
     assert 'ENTRYPOINT ["swarmemu"]' in dockerfile
 
 
+@pytest.mark.parametrize("swarm_n", ["4", "6"])
+def test_every_compose_command_parses_with_the_real_cli(monkeypatch: pytest.MonkeyPatch,
+                                                         swarm_n: str) -> None:
+    """Each service's command and environment, as compose hands them over, are accepted by
+    `swarmemu`'s own parser and scenario loader, and agree on the swarm."""
+    from emulator.cli import build_parser, load_scenario
+
+    services = load_compose({"SWARM_N": swarm_n})["services"]
+    router = build_parser().parse_args(services["router"]["command"])
+    router_port = router.listen[0].rsplit(":", 1)[1]
+    for name, svc in services.items():
+        for key, value in svc.get("environment", {}).items():
+            monkeypatch.setenv(key, str(value).replace("/app/", f"{ROOT}/"))
+        args = build_parser().parse_args(svc["command"])  # exits (SystemExit) if rejected
+        if name in ("router", "dashboard", "secrets"):
+            continue
+        assert args.run == "compose" and args.connect.endswith(f":{router_port}"), name
+        scenario = load_scenario(args)  # raises ConfigError on a bad key or value
+        assert scenario.swarm.n == int(swarm_n), name
+        assert scenario.run.clock == "realtime", name  # no launcher: nothing paces lockstep
+    assert build_parser().parse_args(services["agent"]["command"]).id is None  # join queryable
+    assert int(services["agent"]["deploy"]["replicas"]) == int(swarm_n)
+
+
 def test_compose_commands_run_a_swarm_natively(tmp_path: Path, run_id: str) -> None:
     from emulator.launcher import free_port
 

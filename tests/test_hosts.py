@@ -120,7 +120,10 @@ def two_host_run(ns_a: str, ns_b: str, out: Path, run_id: str, extra: list[str],
 def _same(report: dict) -> dict:
     drop = set(VOLATILE) | {"run_id", "wall_duration_s", "rtf", "frame_timing", "events",
                             "messages", "netem"}
-    return {k: v for k, v in report.items() if k not in drop}
+    same = {k: v for k, v in report.items() if k not in drop}
+    if isinstance(same.get("fidelity"), dict):  # its world part holds the wall-clock rtf
+        same["fidelity"] = {k: v for k, v in same["fidelity"].items() if k != "world"}
+    return same
 
 
 def test_two_hosts_lockstep_equals_one_host(two_hosts: tuple[str, str], tmp_path: Path,
