@@ -20,11 +20,35 @@ import zenoh
 from agent.stack import AgentStack
 from emulator import bus
 from emulator.config import Scenario
-from emulator.errors import ProcessError
+from emulator.errors import ProcessError, ProtocolError
 from emulator.keys import Keys
 from emulator.protocol import DropCounter, Join, Odom, Rx, Summary, Uvdar
 
 _LOG = logging.getLogger("swarmemu.agent")
+#: inputs further ahead of the next frame to step than this (sim s) are not plausible
+AHEAD_S = 5.0
+#: realtime rx bundles are stamped with netem's sim time, up to this much after frame k
+RX_SLACK_S = 5.0
+
+
+def implausible(msg: Odom | Rx | Uvdar, next_k: int | None, sc: Scenario) -> str | None:
+    """Why an input (valid on the wire) cannot belong to this run now, or None.
+
+    Its frame must lie within the run (0 .. last frame), its time must be its frame's
+    time (rx in realtime: up to RX_SLACK_S later), and once the agent has stepped a frame
+    (``next_k`` not None) it must not be more than AHEAD_S ahead of the next one. Late
+    inputs are fine (realtime delivers them with the next step)."""
+    frame_s = sc.run.frame_s
+    last_k = round((sc.run.hover_s + sc.run.duration_s) / frame_s)
+    if not 0 <= msg.k <= last_k:
+        return f"frame {msg.k} is outside the run (0..{last_k})"
+    lo = msg.k * frame_s - 1e-6
+    hi = lo + 2e-6 + (RX_SLACK_S + frame_s if isinstance(msg, Rx) else 0.0)
+    if not lo <= msg.t <= hi:
+        return f"t={msg.t} s is not the time of frame {msg.k}"
+    if next_k is not None and msg.k > next_k + max(2, round(AHEAD_S / frame_s)):
+        return f"frame {msg.k} is too far ahead of frame {next_k}"
+    return None
 
 
 class AgentNode:
@@ -43,6 +67,7 @@ class AgentNode:
         self._finished = False
         self._ready = False  # publishers declared: callbacks may step
         self._k = 0  # next frame to step
+        self._stepped = False
         self._stack: AgentStack | None = None
         self._ref_pub: Any = None
 
@@ -51,6 +76,10 @@ class AgentNode:
         if msg is None:
             return
         with self._cond:
+            why = implausible(msg, self._k if self._stepped else None, self.sc)
+            if why is not None:
+                self.drops.drop(str(sample.key_expr), ProtocolError(f"{cls.TYPE}: {why}"))
+                return
             if box is self._rx and msg.k in box:  # realtime: several deliveries per frame
                 old = box[msg.k]
                 msg = Rx(k=msg.k, t=msg.t, id=msg.id, payloads=old.payloads + msg.payloads)
@@ -104,6 +133,7 @@ class AgentNode:
                     del box[old]
             self._ref_pub.put(self._stack.step(odom, payloads, uv).encode())
             self._k = kk + 1
+            self._stepped = True
 
     def run(self) -> int:
         with zenoh.open(bus.client_config(self.connect)) as session:

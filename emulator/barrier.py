@@ -1,8 +1,16 @@
 """Lockstep barrier: wait until every live member has answered frame k (DESIGN.md "Time").
 
-Zenoh callbacks only ``put``/``remove`` under a lock; the stepping thread ``wait``s.
-A member that dies (liveliness token gone) is removed at once; one that stays silent
-for ``timeout_s`` wall seconds (frozen: SIGSTOP keeps its token for ~10 s) is dropped.
+Zenoh callbacks only ``put``/``remove``/``input`` under a lock; the stepping thread
+``wait``s. A member that dies (liveliness token gone) is removed at once; one that stays
+silent for ``timeout_s`` wall seconds (frozen: SIGSTOP keeps its token for the Zenoh
+lease) is dropped.
+
+An agent is never blamed for a stall upstream of it: with ``parts`` set, the frozen
+timeout of member m for frame k runs only once every input part of frame k has gone out
+to m (``input(k, m, part)``: e.g. the world's own odometry and netem's rx bundle), so a
+stalled netem pauses the run instead of dropping the agents. And time during which this
+process itself was stopped (SIGSTOP, suspend: a gap of more than ``STALL_GAP_S`` between
+two looks at the clock) does not count either.
 """
 
 from __future__ import annotations
@@ -12,10 +20,48 @@ from typing import Any
 
 from emulator import clock as _clock
 
+#: a wait never sleeps longer than this between looks at the clock
+SLICE_S = 0.25
+#: a gap this much longer than asked for between two looks means we were stopped
+STALL_GAP_S = 1.0
+
+
+class StallClock:
+    """Monotonic seconds minus the time this process spent stopped (a look at the clock
+    that comes more than STALL_GAP_S later than the caller meant to sleep)."""
+
+    def __init__(self) -> None:
+        self._last: float | None = None
+        self._expect = 0.0
+        self.stalled_s = 0.0
+
+    def now(self, then_sleep_s: float = 0.0) -> float:
+        """The clock now; ``then_sleep_s``: how long the caller will sleep before the next
+        look (anything beyond it plus STALL_GAP_S is counted as a stall)."""
+        t = _clock.monotonic()
+        if self._last is not None:
+            gap = t - self._last - self._expect
+            if gap > STALL_GAP_S:
+                self.stalled_s += gap
+        self._last, self._expect = t, then_sleep_s
+        return t - self.stalled_s
+
+    def forget(self) -> None:
+        """The caller goes off to do something else (no gap until the next look counts)."""
+        self._last = None
+
 
 class FrameBarrier:
-    def __init__(self, members: set[int] | None = None) -> None:
+    def __init__(self, members: set[int] | None = None,
+                 parts: frozenset[str] | None = None) -> None:
+        """``parts``: the inputs of a frame that must have gone out to a member before
+        its frozen timeout starts (None: the timeout starts when the wait starts)."""
         self._cond = threading.Condition()
+        self.parts = parts
+        self._inputs: dict[int, dict[int, set[str]]] = {}
+        self._armed: dict[int, dict[int, float]] = {}  # k -> member -> stall-clock time
+        self._clock = StallClock()
+        self._heard: dict[int, float] = {}  # realtime: member -> last answer or first input
         self._inbox: dict[int, dict[int, Any]] = {}
         self.members: set[int] = set(members or ())
         self.dropped: dict[int, str] = {}
@@ -50,8 +96,27 @@ class FrameBarrier:
                 self._pending_drops.append((member, why))
             self._cond.notify_all()
 
+    def input(self, k: int, member: int, part: str) -> None:
+        """Input ``part`` of frame ``k`` has gone out to ``member``."""
+        with self._cond:
+            if self.parts is None or k in self._inbox and member in self._inbox[k]:
+                return
+            if self._waiting_k is not None and k < self._waiting_k:
+                return
+            got = self._inputs.setdefault(k, {}).setdefault(member, set())
+            got.add(part)
+            if got >= self.parts:
+                self._armed.setdefault(k, {}).setdefault(member, self._clock_now())
+                self._heard.setdefault(member, self._clock_now())
+                self._cond.notify_all()
+
+    def _clock_now(self) -> float:
+        # a peek from a callback: stall detection belongs to the waiting thread
+        return _clock.monotonic() - self._clock.stalled_s
+
     def put(self, k: int, member: int, msg: Any) -> None:
         with self._cond:
+            self._heard[member] = self._clock_now()
             got = self._inbox.setdefault(k, {})
             got[member] = msg
             self._latest[member] = msg
@@ -61,29 +126,55 @@ class FrameBarrier:
 
     def wait(self, k: int, timeout_s: float) -> tuple[dict[int, Any], list[tuple[int, str]]]:
         """Block until every member has put frame ``k`` (or was dropped). Returns the
-        messages of frame k by member and the members dropped since the last call."""
-        deadline = _clock.monotonic() + timeout_s  # wall timeout for frozen members only
+        messages of frame k by member and the members dropped since the last call. A
+        member is dropped as frozen ``timeout_s`` wall seconds after the later of: the wait
+        started, all its ``parts`` of frame k went out; time this process was stopped
+        does not count."""
         with self._cond:
             self._waiting_k = k
+            started = self._clock.now(SLICE_S)
             while True:
                 got = self._inbox.get(k, {})
                 missing = self.members - set(got)
                 if not missing or self._aborts(k):
                     break
-                remaining = deadline - _clock.monotonic()
-                if remaining <= 0:
-                    for m in sorted(missing):
+                now = self._clock.now(SLICE_S)
+                armed = self._armed.get(k, {})
+                frozen, next_due = [], None
+                for m in missing:
+                    if self.parts is not None and m not in armed:
+                        continue  # its inputs are not all out: upstream is slow, not m
+                    due = max(started, armed.get(m, started)) + timeout_s
+                    if due <= now:
+                        frozen.append(m)
+                    else:
+                        next_due = due if next_due is None else min(next_due, due)
+                if frozen:
+                    for m in sorted(frozen):
                         self.members.discard(m)
                         self.dropped[m] = "frozen"
                         self._pending_drops.append((m, "frozen"))
-                    break
-                self._cond.wait(remaining)
+                    continue
+                wait_s = SLICE_S if next_due is None else min(SLICE_S, next_due - now)
+                self._cond.wait(max(0.001, wait_s))
             self._waiting_k = None
+            self._clock.forget()
             return self._collect(k)
 
-    def take(self, k: int) -> tuple[dict[int, Any], list[tuple[int, str]]]:
-        """Realtime: whatever has arrived for frames <= k, newest per member, no waiting."""
+    def take(self, k: int, timeout_s: float | None = None
+             ) -> tuple[dict[int, Any], list[tuple[int, str]]]:
+        """Realtime: whatever has arrived for frames <= k, newest per member, no waiting.
+        With ``timeout_s``: a member that had its inputs but answered nothing for that
+        long (wall s, minus time this process was stopped) is dropped as frozen."""
         with self._cond:
+            now = self._clock.now(SLICE_S)  # called once a frame
+            if timeout_s is not None:
+                for m in sorted(self.members):
+                    heard = self._heard.get(m)
+                    if heard is not None and now - heard > timeout_s:
+                        self.members.discard(m)
+                        self.dropped[m] = "frozen"
+                        self._pending_drops.append((m, "frozen"))
             return self._collect(k, latest=True)
 
     def take_all(self) -> tuple[list[Any], list[tuple[int, str]]]:
@@ -101,8 +192,9 @@ class FrameBarrier:
             self._latest.clear()
         else:
             msgs = {m: v for m, v in self._inbox.get(k, {}).items() if m in self.members}
-        for old in [kk for kk in self._inbox if kk <= k]:
-            del self._inbox[old]
+        for box in (self._inbox, self._inputs, self._armed):
+            for old in [kk for kk in box if kk <= k]:
+                del box[old]
         drops, self._pending_drops = self._pending_drops, []
         return msgs, drops
 

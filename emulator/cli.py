@@ -41,6 +41,13 @@ def _process_args(p: argparse.ArgumentParser) -> None:
                    help=f"Zenoh router to connect to (env {ENV_CONNECT}; default %(default)s)")
 
 
+def check_endpoints(args: argparse.Namespace) -> None:
+    for option in ("connect", "listen"):
+        value = getattr(args, option, None)
+        if value is not None:
+            bus.check_endpoint(value, f"--{option}")
+
+
 def load_scenario(args: argparse.Namespace) -> config.Scenario:
     overrides = list(args.overrides)
     if args.seed is not None:
@@ -65,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", metavar="ENDPOINT",
                    help="use this external Zenoh router instead of starting one")
     p.add_argument("--run-id", help="run id (default: <name>-<date>-<time>-<hex>)")
+    p.add_argument("--force", action="store_true",
+                   help="--out may hold a previous run: replace it (default: refuse)")
     p.add_argument("--no-dashboard", action="store_true",
                    help="no live dashboard: a one-line progress bar of sim time on a terminal, "
                    "a status line every 5 s otherwise")
@@ -135,6 +144,9 @@ def _print_summary(report: dict[str, Any]) -> None:
                 "groups_final", "lost_agents", "invalid_dropped", "truth_digest", "out_dir"):
         if key in report:
             t.add_row(key, fmt(report[key]))
+    if report.get("failure"):
+        t.add_row("completed", "false")
+        t.add_row("failure", report["failure"]["text"])
     Console().print(t)
 
 
@@ -153,13 +165,16 @@ def _dispatch(args: argparse.Namespace) -> int:
     from emulator.proc import setup_logging, stop_event
 
     cmd = args.command
+    check_endpoints(args)
     if cmd == "run":
         from emulator import launcher
         from emulator.keys import check_run_id
 
         scenario = load_scenario(args)
-        run_id = check_run_id(args.run_id or launcher.new_run_id(scenario.run.name))
+        run_id = (check_run_id(args.run_id, "--run-id") if args.run_id
+                  else launcher.new_run_id(scenario.run.name))
         out = args.out or Path("runs") / run_id
+        launcher.prepare_out(out, force=args.force)
         stop = stop_event()
         # on a terminal: the dashboard, or with --no-dashboard a one-line progress bar of
         # sim time; otherwise (pipes, CI) a status line every 5 s
@@ -172,6 +187,10 @@ def _dispatch(args: argparse.Namespace) -> int:
             print(json.dumps(report, indent=2))
         else:
             _print_summary(report)
+        if report.get("failure"):
+            print(f"swarmemu run: error: {report['failure']['text']}; the report and figures "
+                  f"in {out} are from what was logged (completed: false)", file=sys.stderr)
+            return 2
         return 130 if report.get("interrupted") else 0
     if cmd == "router":
         import zenoh
@@ -207,6 +226,10 @@ def _dispatch(args: argparse.Namespace) -> int:
                           dashboard=args.dashboard)
 
     scenario = load_scenario(args)
+    if getattr(args, "run", None) is not None:
+        from emulator.keys import check_run_id
+
+        check_run_id(args.run, "--run")
     stop = stop_event()
     setup_logging(cmd)
     if cmd == "world":

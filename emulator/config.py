@@ -45,7 +45,8 @@ class RunConfig:
                                   unit="s")
     join_timeout_s: float = _f(60.0, "how long the world waits for all agents to join",
                                lo=1.0, hi=3600.0, unit="s")
-    name: str = _f("swarm", "scenario name, shown in reports")
+    name: str = _f("swarm", "scenario name, shown in reports; the default run id starts "
+                   "with it (other characters than A-Z a-z 0-9 _ - become -)")
 
 
 @dataclass(frozen=True)
@@ -301,7 +302,14 @@ def _number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+RUN_NAME_MAX = 100
+
+
 def _validate_cross(s: Scenario) -> None:
+    name = s.run.name
+    if not (0 < len(name.strip()) and len(name) <= RUN_NAME_MAX and name.isprintable()):
+        raise ConfigError(f"run.name: {name!r} is not accepted; expected 1-{RUN_NAME_MAX} "
+                          "printable characters")
     ratio = s.run.frame_s / s.run.physics_dt_s
     if abs(ratio - round(ratio)) > 1e-6:
         raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
@@ -414,6 +422,12 @@ def load(path: str | Path | None, overrides: Sequence[str] = ()) -> Scenario:
             text = p.read_text()
         except FileNotFoundError as e:
             raise ConfigError(f"scenario file not found: {p}") from e
+        except IsADirectoryError as e:
+            raise ConfigError(f"scenario {p}: is a folder, expected a TOML file") from e
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"scenario {p}: not a text file (expected TOML)") from e
+        except OSError as e:
+            raise ConfigError(f"scenario {p}: cannot read it ({e.strerror})") from e
         try:
             # a resolved scenario (what `swarmemu run` hands its processes) is JSON
             raw = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)

@@ -16,10 +16,18 @@ _RUN_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 _AGENT_CHANNELS = ("odom", "uvdar", "ref", "rx")
 
 
-def check_run_id(run: str) -> str:
-    if not _RUN_ID.match(run):
-        raise ConfigError(f"run id {run!r}: expected 1-64 characters of A-Z a-z 0-9 _ -")
+def check_run_id(run: str, what: str = "run id") -> str:
+    """``what``: how the user gave it (``--run-id``, ``--run``), named in the error."""
+    if not _RUN_ID.fullmatch(run):
+        raise ConfigError(f"{what} {run!r}: expected 1-64 characters of A-Z a-z 0-9 _ -")
     return run
+
+
+def run_id_stem(name: str) -> str:
+    """The start of a default run id from ``run.name``: A-Z a-z 0-9 _ - kept, every other
+    run of characters a single -, at most 43 characters (run ids are at most 64)."""
+    stem = re.sub(r"[^A-Za-z0-9_\-]+", "-", name).strip("-")[:43].strip("-")
+    return stem or "run"
 
 
 @dataclass(frozen=True)

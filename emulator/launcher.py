@@ -26,10 +26,10 @@ import zenoh
 
 from emulator import bus
 from emulator.config import Scenario
-from emulator.errors import ProcessError
+from emulator.errors import ConfigError, EmulatorError, ProcessError
 from emulator.keys import Keys
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
-from emulator.report import NEEDED, ReportBuilder, write_outputs
+from emulator.report import NEEDED, ReportBuilder, report_from_mcap, write_outputs
 
 GRACE_S = 3.0
 
@@ -41,21 +41,76 @@ def free_port() -> int:
 
 
 ENV_FRESH_PORT = "SWARMEMU_FRESH_PORT"
+#: the port `swarmemu run` tries first for its router (default: the one of bus.DEFAULT_ENDPOINT)
+ENV_PORT = "SWARMEMU_PORT"
+ROUTER_TRIES = 5
 
 
-def local_endpoint() -> str:
-    """The embedded router's endpoint: the default 7447 when it is free (so `swarmemu
-    dashboard` and `swarmemu netem set` find the swarm without options), else a free
-    port; always a fresh port when SWARMEMU_FRESH_PORT=1 (tests)."""
-    default_port = int(bus.DEFAULT_ENDPOINT.rsplit(":", 1)[1])
-    if os.environ.get(ENV_FRESH_PORT) != "1":
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", default_port))
-                return bus.DEFAULT_ENDPOINT
-            except OSError:
-                pass
+def preferred_port() -> int:
+    value = os.environ.get(ENV_PORT)
+    if value:
+        try:
+            port = int(value)
+        except ValueError:
+            port = -1
+        if not 1 <= port <= 65535:
+            raise ConfigError(f"{ENV_PORT}={value!r}: expected a TCP port 1-65535")
+        return port
+    return int(bus.DEFAULT_ENDPOINT.rsplit(":", 1)[1])
+
+
+def port_free(port: int) -> bool:
+    """Can a router listen on ``port`` now? Probed as the router binds (SO_REUSEADDR), so
+    a socket of a finished run in TIME_WAIT does not count as taken."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def local_endpoint(first_try: bool = True) -> str:
+    """The embedded router's endpoint: the preferred port (7447, so `swarmemu dashboard`
+    and `swarmemu netem set` find the swarm without options) when it is free, else a free
+    port; always a fresh port when SWARMEMU_FRESH_PORT=1 (tests) or ``first_try`` is False
+    (the router could not listen on the first choice: another run took it meanwhile)."""
+    if first_try and os.environ.get(ENV_FRESH_PORT) != "1":
+        port = preferred_port()
+        if port_free(port):
+            return f"tcp/127.0.0.1:{port}"
     return f"tcp/127.0.0.1:{free_port()}"
+
+
+RUN_OUTPUTS = ("run.mcap", "report.json", "order.png", "trajectories.png", "scenario.json",
+               "logs")
+
+
+def prepare_out(out: Path, force: bool = False) -> None:
+    """Check (and with ``force`` clear) the output folder before anything starts: a
+    folder that already holds files is refused, so two runs are never mixed."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file, expected a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise ConfigError(f"--out {out}: folder is not empty (a previous run?); choose "
+                              "a new folder or add --force to replace the run in it")
+        import shutil
+
+        for name in RUN_OUTPUTS:
+            target = out / name
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)
+            elif target.exists() or target.is_symlink():
+                target.unlink()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".swarmemu-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ConfigError(f"--out {out}: cannot write there ({e.strerror})") from e
 
 
 def _pdeathsig() -> None:  # runs in the child between fork and exec
@@ -81,13 +136,15 @@ class Supervisor:
     log_dir: Path
     children: list[Child] = field(default_factory=list)
 
+    env: dict[str, str] = field(default_factory=dict)  # for every child (the run secret)
+
     def spawn(self, name: str, args: list[str], env: dict[str, str] | None = None,
               terminal: bool = False) -> Child:
         """Start ``swarmemu ARGS`` logging to logs/NAME.log in its own process group;
         with ``terminal`` it keeps our terminal and process group (the dashboard)."""
         log = self.log_dir / f"{name}.log"
         cmd = [sys.executable, "-m", "emulator.cli", *args]
-        full_env = {**os.environ, **(env or {})}
+        full_env = {**os.environ, **self.env, **(env or {})}
         if terminal:
             popen = subprocess.Popen(cmd, preexec_fn=_pdeathsig, env=full_env)
         else:
@@ -141,20 +198,27 @@ def _signal_group(p: subprocess.Popen[bytes], sig: int) -> None:
 
 
 def new_run_id(name: str) -> str:
+    """``<run.name as a key-safe stem>-<date>-<time>-<4 hex>``."""
+    from emulator.keys import run_id_stem
+
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return f"{name}-{stamp}-{secrets.token_hex(2)}"
+    return f"{run_id_stem(name)}-{stamp}-{secrets.token_hex(2)}"
 
 
 class LiveView:
-    """What the launcher hears: the live report and the latest clock (for progress)."""
+    """What the launcher hears: the live report, the latest clock (for progress) and the
+    agents that joined (start-up progress). Samples not signed by this run are counted
+    (like the recorder, which keeps them on _invalid) but never believed."""
 
-    def __init__(self, scenario: Scenario, run_id: str) -> None:
+    def __init__(self, scenario: Scenario, run_id: str, run_signer: bus.RunSigner) -> None:
         self.keys = Keys(run_id)
         self.builder = ReportBuilder(scenario, run_id=run_id)
+        self.signer = run_signer
         self.lock = threading.Lock()
         self.clock: Clock | None = None
         self.summary_seen = threading.Event()
         self.events: list[str] = []
+        self.joined: set[int] = set()
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         type_name = self.keys.message_type(str(sample.key_expr))
@@ -164,6 +228,8 @@ class LiveView:
             self.builder.count(type_name)
             if type_name not in NEEDED:  # odom, rx, tx, ...: counted, not decoded
                 return
+            if not self.signer.check_sample(sample):
+                return  # an outside client's: the log keeps it on _invalid
             try:
                 msg = MESSAGE_TYPES[type_name].decode(sample.payload.to_bytes())
             except ProtocolError:
@@ -176,36 +242,95 @@ class LiveView:
             elif type_name == "summary":
                 self.summary_seen.set()
 
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        agent = Keys.agent_id(str(sample.key_expr))
+        if agent is None:
+            return
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.joined.add(agent)
+            else:
+                self.joined.discard(agent)
+
 
 def _process_args(scenario_file: Path, run_id: str, connect: str) -> list[str]:
     return ["--scenario", str(scenario_file), "--run", run_id, "--connect", connect]
 
 
+@dataclass
+class Failure:
+    """A process the run cannot do without that ended before the run did."""
+
+    process: str
+    status: int | None
+    wall_s: float  # since the launcher started
+    sim_t_s: float | None  # the last sim time the launcher heard of
+    log: Path
+    detail: str = ""
+
+    def line(self) -> str:
+        when = (f"at t={self.sim_t_s:.1f} s sim, " if self.sim_t_s is not None else
+                "before the run started, ")
+        status = f"exited with status {self.status}" if self.status is not None else self.detail
+        return f"{self.process} {status} {when}{self.wall_s:.1f} s after start; see {self.log}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"process": self.process, "status": self.status, "wall_s": round(self.wall_s, 3),
+                "sim_t_s": self.sim_t_s, "log": str(self.log), "text": self.line()}
+
+
+#: processes the run cannot go on without (an agent that dies is dropped; the run goes on)
+ESSENTIAL = ("router", "recorder", "netem", "world")
+STARTUP_EVERY_S = 1.0
+
+
 def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = None,
         show: str = "auto", stop: threading.Event | None = None,
         dashboard: bool = False) -> dict[str, Any]:
-    """Run one swarm to the end (or until ``stop``); returns the live report. With
+    """Run one swarm to the end (or until ``stop``); returns the report. With
     ``dashboard`` the live dashboard takes the terminal (``q`` closes it, the run goes on
-    with status lines)."""
+    with status lines).
+
+    When a process the run needs dies (router, recorder, netem, world; or an agent before
+    the run started) everything is stopped and the report and figures are still written,
+    from the log, with ``completed: false`` and ``failure`` naming the process, its exit
+    status and when (docs/reliability.md)."""
     from emulator.progress import Progress
 
     stop = stop or threading.Event()
+    t_start = time.monotonic()
     out_dir.mkdir(parents=True, exist_ok=True)
     log_dir = out_dir / "logs"
     log_dir.mkdir(exist_ok=True)
     scenario_file = out_dir / "scenario.json"
     scenario_file.write_text(json.dumps(scenario.to_dict(), indent=2) + "\n")
-    sup = Supervisor(log_dir)
-    endpoint = connect or local_endpoint()
-    view = LiveView(scenario, run_id)
-    progress = Progress(scenario, run_id, "quiet" if dashboard else show, endpoint=endpoint)
+    secret = secrets.token_hex(16)  # only the processes of this run know it
+    run_signer = bus.RunSigner(secret)
+    sup = Supervisor(log_dir, env={bus.ENV_RUN_SECRET: secret})
+    view = LiveView(scenario, run_id, run_signer)
+    progress = Progress(scenario, run_id, "quiet" if dashboard else show)
     interrupted = False
+    failure: Failure | None = None
+    endpoint = connect or ""
+
+    def fail(name: str, status: int | None, detail: str = "") -> Failure:
+        with view.lock:
+            t = view.clock.t if view.clock is not None else None
+        c = sup.get(name)
+        return Failure(name, status, time.monotonic() - t_start, t,
+                       c.log if c is not None else log_dir, detail)
+
     try:
-        if connect is None:
-            sup.spawn("router", ["router", "--listen", endpoint])
-        session = _open_when_ready(endpoint, sup, timeout_s=20.0)
+        endpoint = connect or _start_router(sup, stop)
+        if not endpoint:  # interrupted while the router started
+            interrupted = True
+            raise _Interrupted()
+        progress.endpoint = endpoint
+        session = _open_when_ready(endpoint, sup, stop, timeout_s=20.0)
         with session:
             session.declare_subscriber(view.keys.all(), view.on_sample)
+            session.liveliness().declare_subscriber(view.keys.alive_agents(), view.on_alive,
+                                                    history=True)
             common = _process_args(scenario_file, run_id, endpoint)
             wait_roles = ["recorder"]
             sup.spawn("recorder", ["record", *common, "--out", str(out_dir / "run.mcap")])
@@ -213,15 +338,24 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 sup.spawn("netem", ["netem", *common])
                 wait_roles.append("netem")
             sup.spawn("world", ["world", *common, "--wait", ",".join(wait_roles)])
+            total = len(sup.children) + scenario.swarm.n
+            last_line = time.monotonic()
             for i in range(scenario.swarm.n):
+                if stop.is_set():
+                    interrupted = True
+                    break
                 sup.spawn(f"agent{i}", ["agent", *common, "--id", str(i)])
-            if dashboard:
+                if time.monotonic() - last_line >= STARTUP_EVERY_S:
+                    last_line = time.monotonic()
+                    progress.startup(len(sup.children), total, len(view.joined), scenario.swarm.n)
+            if dashboard and not interrupted:
                 sup.spawn("dashboard", ["dashboard", "--connect", endpoint, "--run", run_id,
                                         "--scenario", str(scenario_file)], terminal=True)
-            progress.start()
+            if not interrupted:
+                progress.start()
             world = sup.get("world")
             assert world is not None
-            while True:
+            while not interrupted:
                 dash = sup.get("dashboard")
                 if dash is not None and dash.popen.poll() is not None and not dash.expected_exit:
                     dash.expected_exit = True  # closed with q: go on with status lines
@@ -233,28 +367,34 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     clock = view.clock
                     events = list(view.events)
                     view.events.clear()
+                    joined = len(view.joined)
                 progress.update(clock, events)
+                if clock is None and time.monotonic() - last_line >= STARTUP_EVERY_S:
+                    last_line = time.monotonic()
+                    progress.startup(len(sup.children), total, joined, scenario.swarm.n)
                 if world.popen.poll() is not None:
                     break
                 if clock is None:  # not started yet: an agent that died will never join
-                    for c in sup.children:
-                        if c.name.startswith("agent") and c.popen.poll() not in (None, 0):
-                            raise ProcessError(f"{c.name} exited with status "
-                                               f"{c.popen.returncode} before the run started; "
-                                               f"see {c.log}:\n" + _tail(c.log))
-                for name in ("router", "recorder", "netem"):
-                    c = sup.get(name)
-                    if c is not None and c.popen.poll() not in (None, 0):
-                        raise ProcessError(f"{name} exited with status {c.popen.returncode}; "
-                                           f"see {c.log}:\n" + _tail(c.log))
+                    dead = next((c for c in sup.children if c.name.startswith("agent")
+                                 and c.popen.poll() not in (None, 0)), None)
+                    if dead is not None:
+                        failure = fail(dead.name, dead.popen.returncode)
+                        break
+                dead = next((c for c in sup.children if c.name in ESSENTIAL
+                             and c.popen.poll() not in (None, 0)), None)
+                if dead is not None:
+                    failure = fail(dead.name, dead.popen.returncode)
+                    break
             progress.stop()
             sup.stop(["dashboard"])
-            if not interrupted:
+            if failure is None and not interrupted:
                 view.summary_seen.wait(5.0)
                 code = world.popen.returncode
                 if code not in (0, None):
-                    raise ProcessError(f"world exited with status {code}; see {world.log}:\n"
-                                       + _tail(world.log))
+                    failure = fail("world", code)
+                elif not view.summary_seen.is_set():
+                    failure = fail("world", code, detail="ended without a summary")
+            if failure is None and not interrupted:
                 # agents, netem and the recorder end by themselves on the world's summary
                 for c in sup.children:
                     if c.name != "router":
@@ -266,16 +406,63 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 sup.stop([c.name for c in sup.children if c.name.startswith("agent")] + ["netem"])
             sup.stop(["recorder"], grace_s=10.0)
             time.sleep(0.1)
-            with view.lock:
-                report = view.builder.result("live")
-                builder = view.builder
+    except _Interrupted:
+        interrupted = True
     finally:
         progress.stop()
         sup.stop_all()
+    with view.lock:
+        report = view.builder.result("live")
+        builder = view.builder
+    mcap = out_dir / "run.mcap"
+    if failure is not None and mcap.exists():
+        try:  # what was logged: the log outlives the processes (and the live view)
+            report, builder = report_from_mcap(mcap)
+        except EmulatorError as e:
+            report["log_error"] = str(e)
+    if failure is not None:
+        report["completed"] = False
+        report["failure"] = failure.to_dict()
     report["interrupted"] = interrupted
     report["out_dir"] = str(out_dir)
+    report["router"] = endpoint
     write_outputs(report, builder, out_dir)
     return report
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _start_router(sup: Supervisor, stop: threading.Event) -> str:
+    """Start the embedded router; when its port was taken meanwhile (another run started
+    at the same instant) try again on a fresh port. Returns its endpoint ('' when
+    interrupted)."""
+    for attempt in range(ROUTER_TRIES):
+        endpoint = local_endpoint(first_try=attempt == 0)
+        child = sup.spawn("router" if attempt == 0 else f"router{attempt}",
+                          ["router", "--listen", endpoint])
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:
+            if stop.is_set():
+                return ""
+            if child.popen.poll() is not None:
+                break  # could not listen (taken meanwhile?): try another port
+            try:
+                if "listening on" in child.log.read_text(errors="replace"):
+                    child.name = "router"
+                    for old in [c for c in sup.children if c is not child
+                                and c.name.startswith("router")]:
+                        sup.children.remove(old)
+                    return endpoint
+            except OSError:
+                pass
+            time.sleep(0.05)
+        else:
+            raise ProcessError(f"the router did not start listening on {endpoint} within "
+                               f"20 s; see {child.log}")
+    raise ProcessError(f"the router could not listen on any of {ROUTER_TRIES} ports; see "
+                       f"{child.log}:\n" + _tail(child.log))
 
 
 def _tail(path: Path, lines: int = 15) -> str:
@@ -285,7 +472,8 @@ def _tail(path: Path, lines: int = 15) -> str:
         return ""
 
 
-def _open_when_ready(endpoint: str, sup: Supervisor, timeout_s: float) -> zenoh.Session:
+def _open_when_ready(endpoint: str, sup: Supervisor, stop: threading.Event,
+                     timeout_s: float) -> zenoh.Session:
     """Open a client session once the router accepts connections."""
     host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
     deadline = time.monotonic() + timeout_s
@@ -299,5 +487,7 @@ def _open_when_ready(endpoint: str, sup: Supervisor, timeout_s: float) -> zenoh.
                 raise ProcessError(f"router failed to start: {_tail(router.log)}") from e
             if time.monotonic() > deadline:
                 raise ProcessError(f"no Zenoh router answered at {endpoint}") from e
+            if stop.is_set():
+                raise _Interrupted() from e
             time.sleep(0.05)
     return bus.open_client(endpoint)

@@ -51,6 +51,12 @@ class Progress:
             print(f"swarmemu: {self.sc.swarm.n} UAVs, {self.sc.sensing.mode}, "
                   f"{self.sc.run.clock}, {self.total:.0f} s sim", flush=True)
 
+    def startup(self, started: int, total: int, joined: int, n: int) -> None:
+        """Start-up progress (before frame 0): processes started, agents joined."""
+        if self.show in ("bar", "lines"):
+            print(f"swarmemu: starting: {started}/{total} processes started, {joined}/{n} "
+                  "agents joined", flush=True)
+
     def update(self, clock: Clock | None, events: list[str]) -> None:
         for e in events:
             if "lost" in e or "collision" in e or "rejected" in e:

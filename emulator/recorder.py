@@ -2,11 +2,13 @@
 
 One channel per key expression, JSON-encoded, with a JSON Schema per message type (any
 MCAP tool and Foxglove read it). The header metadata record ``swarmemu`` holds the
-scenario, seed, run id and version. ``log_time`` is the message's sim time (ns) so
-playback follows simulated time; ``publish_time`` is the wall time it was received.
-The writer flushes (closes its chunk) at least once a second, so a recorder killed
-with SIGKILL loses at most its last second. Invalid payloads are counted and kept,
-base64, on the ``_invalid`` channel.
+scenario, seed, run id and version. ``log_time`` is the world's sim time (ns) when the
+message was received -- taken from the world's own truth and clock, never from a
+sender's claim -- so playback follows simulated time; ``publish_time`` is the wall time
+it was received. The writer flushes (closes its chunk) at least once a second, so a
+recorder killed with SIGKILL loses at most its last second. Invalid payloads (not
+decodable, or not signed by this run: docs/reliability.md) are counted and kept, base64,
+on the ``_invalid`` channel; nothing a sender puts can make the recorder lose a message.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ _LOG = logging.getLogger("swarmemu.record")
 FLUSH_EVERY_S = 1.0
 PRODUCERS_GRACE_S = 5.0
 INVALID_TOPIC = "_invalid"
+_MAX_NS = 2**63 - 1
 
 
 class McapRecorder:
@@ -52,6 +55,7 @@ class McapRecorder:
         self.counts: dict[str, int] = {}
         self.invalid = 0
         self.sim_ns = 0
+        self._max_t = scenario.run.hover_s + scenario.run.duration_s + scenario.run.frame_s
         self._last_flush = time.monotonic()
         self.finished = False
 
@@ -73,32 +77,46 @@ class McapRecorder:
                 metadata={"type": type_name})
         return self._channels[topic]
 
-    def write(self, key: str, payload: bytes, wall_ns: int) -> None:
+    def write(self, key: str, payload: bytes, wall_ns: int, signed: bool = True) -> str | None:
+        """Log one sample; returns its message type when it was valid (else None: it went
+        to ``_invalid``). ``signed``: it carries this run's signature (bus.RunSigner)."""
         type_name = self.keys.message_type(key)
         obj: dict[str, Any]
+        valid: str | None = None
         try:
             if type_name is None:
                 raise ProtocolError(f"no message type is carried on {key}")
+            if not signed:
+                raise ProtocolError(f"{type_name} on {key} is not signed by this run")
             if type_name == "netem_set":
                 obj = {"v": 1, "text": payload.decode("utf-8")}
             else:
                 msg = MESSAGE_TYPES[type_name].decode(payload)
                 obj = msg.to_json()
-                t = obj.get("t", obj.get("at_s"))
-                if isinstance(t, (int, float)):
-                    self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
-        except (ProtocolError, UnicodeDecodeError) as e:
+                if type_name in ("truth", "clock"):  # the world's clock, and only it
+                    self._advance(msg.t)
+            data = json.dumps(obj, separators=(",", ":")).encode()
+            valid = type_name
+        except (ProtocolError, UnicodeDecodeError, ValueError, OverflowError) as e:
             self.invalid += 1
             obj = {"key": key, "error": str(e), "payload_b64": base64.b64encode(payload).decode()}
             key, type_name = INVALID_TOPIC, "invalid"
+            data = json.dumps(obj, separators=(",", ":")).encode()
         channel = self._channel(key, type_name)
         seq = self._seq.get(channel, 0)
         self._seq[channel] = seq + 1
-        self.writer.add_message(channel_id=channel, log_time=self.sim_ns, publish_time=wall_ns,
-                                data=json.dumps(obj, separators=(",", ":")).encode(),
-                                sequence=seq)
+        self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
+                                publish_time=max(0, min(wall_ns, _MAX_NS)),
+                                data=data, sequence=seq)
         self.counts[type_name] = self.counts.get(type_name, 0) + 1
         self.flush_if_due()
+        return valid
+
+    def _advance(self, t: float) -> None:
+        """Move the log clock to the world's sim time ``t`` (never back, never past the
+        run's end by more than a frame: a lie cannot push it out of the run)."""
+        if 0.0 <= t <= self._max_t:
+            self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
 
     def flush_if_due(self) -> None:
         now = time.monotonic()
@@ -139,12 +157,22 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             if not producers:
                 producers_gone.set()
 
+    run_signer = bus.signer()
+
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        signed = run_signer.check_sample(sample)
         with lock:
-            if not rec.finished:
-                rec.write(key, sample.payload.to_bytes(), time.time_ns())
-        if key == keys.summary:
+            if rec.finished:
+                return
+            try:
+                valid = rec.write(key, sample.payload.to_bytes(), time.time_ns(), signed)
+            except Exception:  # never lose the callback; count it
+                _LOG.exception("could not log a sample on %s", key)
+                rec.invalid += 1
+                return
+        # only the world's own summary ends the recording: a bad one is kept on _invalid
+        if valid == "summary" and key == keys.summary:
             done.set()
 
     try:

@@ -20,7 +20,9 @@ from emulator.metrics import RunMetrics, TruthFrame
 from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
 
 #: report fields that depend on when a report was made, not on the run
-VOLATILE = ("report_source", "interrupted", "out_dir")
+VOLATILE = ("report_source", "interrupted", "out_dir", "router")
+#: fields only the launcher can give (it saw the process die); absent from a log's report
+LAUNCHER_ONLY = ("failure", "log_error")
 #: fields only the log can give (what the recorder kept on its _invalid channel)
 OFFLINE_ONLY = ("invalid_logged", "log_complete")
 #: message types the report reads; every other type is only counted (never decoded)
@@ -155,6 +157,10 @@ def read_mcap(path: Path) -> tuple[dict[str, str], list[tuple[str, str, dict[str
                 complete = False
     except FileNotFoundError as e:
         raise EmulatorError(f"no such MCAP file: {path}") from e
+    except IsADirectoryError as e:
+        raise EmulatorError(f"{path}: is a folder, expected an MCAP file (run.mcap)") from e
+    except OSError as e:
+        raise EmulatorError(f"{path}: cannot read it ({e.strerror})") from e
     return meta, out, complete
 
 
@@ -162,7 +168,13 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
     meta, records, complete = read_mcap(path)
     if "scenario" not in meta:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
-    scenario = from_dict(json.loads(meta["scenario"]))
+    try:
+        scenario = from_dict(json.loads(meta["scenario"]))
+    except (json.JSONDecodeError, TypeError) as e:
+        raise EmulatorError(f"{path}: the 'swarmemu' metadata record's scenario is not "
+                            f"JSON ({e})") from e
+    except EmulatorError as e:
+        raise EmulatorError(f"{path}: the scenario in its metadata is not valid: {e}") from e
     builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
     builder.invalid_logged = 0
     for _topic, type_name, obj in records:
@@ -205,4 +217,5 @@ def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path)
 
 def comparable(report: dict[str, Any]) -> dict[str, Any]:
     """The fields a live report and its MCAP recomputation must agree on."""
-    return {k: v for k, v in report.items() if k not in (*VOLATILE, *OFFLINE_ONLY)}
+    return {k: v for k, v in report.items()
+            if k not in (*VOLATILE, *OFFLINE_ONLY, *LAUNCHER_ONLY)}

@@ -25,7 +25,7 @@ from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
-from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Summary, Truth
+from emulator.protocol import DropCounter, Event, NetemStats, Odom, Ref, Rx, Summary, Truth
 from netem.geometry import obstacle_blocker
 from netem.links import Netem
 
@@ -55,7 +55,9 @@ class NetemRelay:
         ids = list(range(scenario.swarm.n))
         self.model = Netem(scenario.network, ids, seed_streams(scenario.run.seed)["netem"],
                            blockers=obstacle_blocker(scenario.world.obstacles))
-        self.barrier = FrameBarrier(set(ids))
+        # an agent's frozen timeout runs only once its odometry of the frame is out (netem's
+        # own rx bundle went out before): a stalled world pauses netem, it drops nobody
+        self.barrier = FrameBarrier(set(ids), parts=frozenset({"odom"}))
         self.drops = DropCounter(_LOG)
         # lockstep: Truth frames; realtime: ("truth" | "tx", message, arrival wall s);
         # None when the run is over
@@ -75,6 +77,11 @@ class NetemRelay:
             self.frames.put(("tx", msg, self.clock.elapsed()))
         else:
             self.barrier.put(msg.k, msg.id, msg)
+
+    def _on_odom(self, sample: zenoh.Sample) -> None:
+        msg = bus.decode_sample(sample, Odom, self.drops, owner_in_key=True)
+        if msg is not None:
+            self.barrier.input(msg.k, msg.id, "odom")
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         truth = bus.decode_sample(sample, Truth, self.drops)
@@ -118,14 +125,16 @@ class NetemRelay:
         with zenoh.open(bus.client_config(self.connect)) as session:
             session.declare_subscriber(keys.agents("ref"), self._on_tx)
             session.declare_subscriber(keys.truth, self._on_truth)
+            if not self.realtime:
+                session.declare_subscriber(keys.agents("odom"), self._on_odom)
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.netem_set, self._on_set)
             session.liveliness().declare_subscriber(keys.alive_agents(), self._on_alive)
             lock = not self.realtime
             self.rx_pub = {i: bus.declare_publisher(session, keys.agent(i, "rx"), lock)
                            for i in range(self.sc.swarm.n)}
-            self.stats_pub = session.declare_publisher(keys.netem_stats)
-            self.event_pub = session.declare_publisher(keys.events)
+            self.stats_pub = bus.declare_publisher(session, keys.netem_stats, False)
+            self.event_pub = bus.declare_publisher(session, keys.events, False)
             token = session.liveliness().declare_token(keys.alive("netem"))
             try:
                 self._loop()

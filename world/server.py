@@ -23,7 +23,8 @@ from emulator.config import Scenario
 from emulator.errors import ProcessError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
-from emulator.protocol import Clock, DropCounter, Event, Join, Mission, Odom, Ref, Summary, Truth, Uvdar
+from emulator.protocol import (Clock, DropCounter, Event, Join, Mission, Odom, Ref, Rx, Summary,
+                               Truth, Uvdar)
 from world.model import WorldModel
 
 _LOG = logging.getLogger("swarmemu.world")
@@ -52,7 +53,10 @@ class WorldServer:
                                       np.random.default_rng(streams["uvdar"]),
                                       body_radius_m=scenario.vehicle.radius_m,
                                       obstacles=scenario.world.obstacles)
-        self.barrier = FrameBarrier()
+        # an agent's frozen timeout runs only once all its inputs of the frame are out:
+        # the world's odometry and, in lockstep pose exchange, netem's rx bundle
+        rx_bundle = scenario.sensing.mode == "exchange" and scenario.run.clock == "lockstep"
+        self.barrier = FrameBarrier(parts=frozenset({"odom", "rx"} if rx_bundle else {"odom"}))
         self.drops = DropCounter(_LOG)
         self.roles_alive: set[str] = set()
         self._assigned: set[int] = set()
@@ -72,6 +76,11 @@ class WorldServer:
         msg = bus.decode_sample(sample, Ref, self.drops, owner_in_key=True)
         if msg is not None:
             self.barrier.put(msg.k, msg.id, msg)
+
+    def _on_rx(self, sample: zenoh.Sample) -> None:
+        msg = bus.decode_sample(sample, Rx, self.drops, owner_in_key=True)
+        if msg is not None:
+            self.barrier.input(msg.k, msg.id, "rx")
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -108,6 +117,8 @@ class WorldServer:
         keys = self.keys
         with zenoh.open(bus.client_config(self.opts.connect)) as session:
             session.declare_subscriber(keys.agents("ref"), self._on_ref)
+            if self.barrier.parts and "rx" in self.barrier.parts:
+                session.declare_subscriber(keys.agents("rx"), self._on_rx)
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", self._on_alive,
                                                     history=True)
             session.declare_queryable(keys.join, self._on_join)
@@ -193,7 +204,7 @@ class WorldServer:
             if lockstep:
                 refs, dropped = self.barrier.wait(k, sc.run.barrier_timeout_s)
             else:
-                refs, dropped = self.barrier.take(k)
+                refs, dropped = self.barrier.take(k, sc.run.barrier_timeout_s)
             t1 = wall.elapsed()
             self._acc["wait_agents_s"] += t1 - t0
             for agent, why in dropped:
@@ -245,6 +256,7 @@ class WorldServer:
             self.odom_pub[i].put(Odom(k=k, t=t, id=i, x=o.x, y=o.y, z=o.z, yaw=o.yaw, vx=o.vx,
                                       vy=o.vy, mission=cmd, rx=rx_bundle,
                                       uvdar=uvdar_due).encode())
+            self.barrier.input(k, i, "odom")
             if uvdar_due:
                 self.uvdar_pub[i].put(Uvdar(k=k, t=t, id=i,
                                             detections=tuple(detections.get(i, ()))).encode())
