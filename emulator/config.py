@@ -40,9 +40,10 @@ class RunConfig:
     frame_s: float = _f(0.1, "world frame: odometry/truth period and lockstep step", lo=0.01,
                         hi=1.0, unit="s")
     physics_dt_s: float = _f(0.01, "physics integration step", lo=0.001, hi=0.1, unit="s")
-    barrier_timeout_s: float = _f(10.0, "lockstep: an agent silent this long (wall time) is "
-                                  "dropped from the barrier (frozen process)", lo=0.5, hi=600.0,
-                                  unit="s")
+    barrier_timeout_s: float = _f(10.0, "an agent silent this long (wall time) once all its "
+                                  "inputs of a frame are out is dropped as frozen (a stall "
+                                  "upstream of it does not count); realtime: one that answers "
+                                  "nothing for this long", lo=0.5, hi=600.0, unit="s")
     join_timeout_s: float = _f(60.0, "how long the world waits for all agents to join",
                                lo=1.0, hi=3600.0, unit="s")
     name: str = _f("swarm", "scenario name, shown in reports; the default run id starts "

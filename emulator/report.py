@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from emulator import __version__
+from emulator import __version__, mcapread
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.metrics import RunMetrics, TruthFrame
@@ -24,7 +24,7 @@ VOLATILE = ("report_source", "interrupted", "out_dir", "router")
 #: fields only the launcher can give (it saw the process die); absent from a log's report
 LAUNCHER_ONLY = ("failure", "log_error")
 #: fields only the log can give (what the recorder kept on its _invalid channel)
-OFFLINE_ONLY = ("invalid_logged", "log_complete")
+OFFLINE_ONLY = ("invalid_logged", "log_complete", "log_damage")
 #: message types the report reads; every other type is only counted (never decoded)
 NEEDED = frozenset({"truth", "clock", "summary", "event", "netem_stats", "ref"})
 
@@ -133,39 +133,15 @@ def _finite(obj: Any) -> Any:
 
 # --- reading an MCAP file -----------------------------------------------------------------------
 def read_mcap(path: Path) -> tuple[dict[str, str], list[tuple[str, str, dict[str, Any]]], bool]:
-    """(header metadata, [(topic, type, json object)], complete?) -- tolerant of truncation."""
-    from mcap.records import Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
-
-    meta: dict[str, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
-    out: list[tuple[str, str, dict[str, Any]]] = []
-    complete = True
-    try:
-        with open(path, "rb") as f:
-            reader = StreamReader(f, skip_magic=False)
-            try:
-                for rec in reader.records:
-                    if isinstance(rec, Metadata) and rec.name == "swarmemu":
-                        meta = dict(rec.metadata)
-                    elif isinstance(rec, Channel):
-                        channels[rec.id] = (rec.topic, rec.metadata.get("type", ""))
-                    elif isinstance(rec, Message) and rec.channel_id in channels:
-                        topic, type_name = channels[rec.channel_id]
-                        out.append((topic, type_name, json.loads(rec.data)))
-            except Exception:  # a truncated tail (writer killed): keep what was complete
-                complete = False
-    except FileNotFoundError as e:
-        raise EmulatorError(f"no such MCAP file: {path}") from e
-    except IsADirectoryError as e:
-        raise EmulatorError(f"{path}: is a folder, expected an MCAP file (run.mcap)") from e
-    except OSError as e:
-        raise EmulatorError(f"{path}: cannot read it ({e.strerror})") from e
-    return meta, out, complete
+    """(header metadata, [(topic, type, json object)], complete?) -- tolerant of a
+    truncated tail and of damaged chunks (emulator.mcapread)."""
+    content = mcapread.read(path)
+    return content.meta, content.records, content.complete
 
 
 def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
-    meta, records, complete = read_mcap(path)
+    content = mcapread.read(path)
+    meta, records, complete = content.meta, content.records, content.complete
     if "scenario" not in meta:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
     try:
@@ -192,8 +168,17 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
             builder.ingest(type_name, cls.from_json(obj))
         except ProtocolError:
             builder.invalid_logged += 1
-    report = builder.result("mcap" if complete else "mcap (truncated log)")
+    damage = content.damage_report()
+    source = "mcap"
+    if damage is not None:
+        lost = [] if not damage["chunks_skipped"] else [f"{damage['chunks_skipped']} damaged "
+                                                         "chunk(s) skipped"]
+        if damage["truncated_tail"]:
+            lost.append("truncated log")
+        source = f"mcap ({', '.join(lost) or 'damaged'}; {damage['bytes_skipped']} bytes lost)"
+    report = builder.result(source)
     report["log_complete"] = complete
+    report["log_damage"] = damage
     return report, builder
 
 

@@ -182,11 +182,12 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str,
     report = json.loads(out)
     assert report["completed"] is True and report["lost_agents"] == []
     assert report["invalid_logged"] is None  # only the log knows
-    assert report["invalid_by"]["world"] == 1  # the NaN reference
-    assert report["invalid_by"]["netem"] == 1  # the NaN reference (netem reads refs too)
+    # none of it is signed by the run: every receiver drops and counts what it receives
+    assert report["invalid_by"]["world"] == 3  # the NaN reference, the two rx (barrier inputs)
+    assert report["invalid_by"]["netem"] == 2  # the NaN reference and the odom garbage
     agents = report["invalid_by"]["agents"]
     assert agents["0"] == 1 and agents["2"] == 1 and agents["3"] == 1  # odom, rx, rx
-    assert report["invalid_dropped"] == 5
+    assert report["invalid_dropped"] == 8
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
     assert recomputed["invalid_logged"] == 4  # kept on the log's _invalid channel
     assert comparable(recomputed) == comparable(report)

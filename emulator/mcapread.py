@@ -1,0 +1,175 @@
+"""Reading a run's MCAP log whatever happened to it (docs/reliability.md).
+
+A log whose writer was killed ends in a torn record; a log damaged on disk has a chunk
+whose bytes no longer match its CRC (or whose record lengths are garbage). Both are read
+record by record at the top level of the file: a damaged chunk is skipped, the reader
+finds the next intact chunk (chunks start with opcode 0x06 and carry a CRC, and the JSON
+the recorder writes never contains that byte), and everything intact is kept. What was
+lost is said in bytes, chunks and the sim-time window between the intact records on
+either side.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, field
+from io import BytesIO
+from pathlib import Path
+from typing import Any
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Message, Metadata
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from emulator.errors import EmulatorError
+
+MAGIC = b"\x89MCAP0\r\n"
+_KNOWN = {int(op) for op in Opcode}
+
+
+@dataclass
+class Damage:
+    offset: int  # byte offset of the first unreadable byte
+    length: int  # bytes skipped
+    what: str  # "damaged chunk", "unreadable bytes", "truncated tail"
+    after_s: float | None = None  # sim time of the last intact message before it
+    before_s: float | None = None  # ... and of the first intact one after it
+
+
+@dataclass
+class McapContent:
+    meta: dict[str, str] = field(default_factory=dict)
+    records: list[tuple[str, str, dict[str, Any]]] = field(default_factory=list)
+    damage: list[Damage] = field(default_factory=list)
+    unknown_channel: int = 0  # messages whose channel record was lost with a damaged chunk
+
+    @property
+    def complete(self) -> bool:
+        return not self.damage
+
+    def damage_report(self) -> dict[str, Any] | None:
+        """What was lost, for the report (None when the log is intact)."""
+        if not self.damage:
+            return None
+        return {
+            "bytes_skipped": sum(d.length for d in self.damage),
+            "chunks_skipped": sum(1 for d in self.damage if d.what == "damaged chunk"),
+            "truncated_tail": any(d.what == "truncated tail" for d in self.damage),
+            "messages_without_channel": self.unknown_channel,
+            "gaps": [{"what": d.what, "offset": d.offset, "bytes": d.length,
+                      "sim_from_s": d.after_s, "sim_to_s": d.before_s} for d in self.damage],
+        }
+
+
+def _chunk_records(seg: bytes) -> list[Any]:
+    """The records of a chunk record (opcode + length + content), CRC checked."""
+    chunk = Chunk.read(ReadDataStream(BytesIO(seg[9:])))
+    return breakup_chunk(chunk, validate_crc=True)
+
+
+def _plain_records(seg: bytes) -> list[Any]:
+    reader = StreamReader(BytesIO(seg), skip_magic=True)
+    out = []
+    it = iter(reader.records)
+    try:
+        out.append(next(it))
+    except StopIteration:
+        pass
+    return out
+
+
+def _parse(data: bytes, pos: int) -> tuple[int, list[Any]] | None:
+    """The record at ``pos``: (end offset, its records), or None if it is not intact."""
+    if pos + 9 > len(data):
+        return None
+    op = data[pos]
+    (length,) = struct.unpack_from("<Q", data, pos + 1)
+    end = pos + 9 + length
+    if op not in _KNOWN or end > len(data):
+        return None
+    seg = data[pos:end]
+    try:
+        if op == Opcode.CHUNK:
+            return end, _chunk_records(seg)
+        if op in (Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, Opcode.METADATA):
+            return end, _plain_records(seg)
+        return end, []  # indexes, statistics, footer...: nothing the report reads
+    except Exception:  # noqa: BLE001 - any parse error means: not intact
+        return None
+
+
+def _resync(data: bytes, start: int) -> int | None:
+    """The offset of the next intact chunk at or after ``start``."""
+    j = data.find(bytes([Opcode.CHUNK]), start)
+    while j != -1:
+        if _parse(data, j) is not None:
+            return j
+        j = data.find(bytes([Opcode.CHUNK]), j + 1)
+    return None
+
+
+def read(path: Path) -> McapContent:
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError as e:
+        raise EmulatorError(f"no such MCAP file: {path}") from e
+    except IsADirectoryError as e:
+        raise EmulatorError(f"{path}: is a folder, expected an MCAP file (run.mcap)") from e
+    except OSError as e:
+        raise EmulatorError(f"{path}: cannot read it ({e.strerror})") from e
+    if not data.startswith(MAGIC):
+        raise EmulatorError(f"{path}: not an MCAP file")
+    out = McapContent()
+    channels: dict[int, tuple[str, str]] = {}
+    messages: list[tuple[int, int, bytes]] = []  # channel id, log time, data
+    last_t: float | None = None
+    open_gaps: list[Damage] = []
+    pos = len(MAGIC)
+    footer = False
+    while pos < len(data):
+        if data[pos] == Opcode.FOOTER and _parse(data, pos) is not None:
+            footer = True
+            break
+        parsed = _parse(data, pos)
+        if parsed is None:
+            nxt = _resync(data, pos + 1)
+            chunkish = data[pos] == Opcode.CHUNK
+            if nxt is None:
+                d = Damage(pos, len(data) - pos, "truncated tail", after_s=last_t)
+                out.damage.append(d)
+                break
+            d = Damage(pos, nxt - pos, "damaged chunk" if chunkish else "unreadable bytes",
+                       after_s=last_t)
+            out.damage.append(d)
+            open_gaps.append(d)
+            pos = nxt
+            continue
+        end, records = parsed
+        for rec in records:
+            if isinstance(rec, Metadata) and rec.name == "swarmemu":
+                out.meta = dict(rec.metadata)
+            elif isinstance(rec, Channel):
+                channels[rec.id] = (rec.topic, rec.metadata.get("type", ""))
+            elif isinstance(rec, Message):
+                messages.append((rec.channel_id, rec.log_time, rec.data))
+                last_t = rec.log_time / 1e9
+                for gap in open_gaps:
+                    gap.before_s = last_t
+                open_gaps.clear()
+        pos = end
+    if not footer and not any(d.what == "truncated tail" for d in out.damage):
+        out.damage.append(Damage(pos, len(data) - pos, "truncated tail", after_s=last_t))
+    # channels may be defined after their first use (the summary section repeats them)
+    for cid, _t, raw in messages:
+        if cid not in channels:
+            out.unknown_channel += 1
+            continue
+        topic, type_name = channels[cid]
+        try:
+            obj = json.loads(raw)
+        except ValueError:
+            continue  # a record that passed its CRC is the recorder's own JSON
+        out.records.append((topic, type_name, obj))
+    return out
