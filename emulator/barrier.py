@@ -124,19 +124,20 @@ class FrameBarrier:
             if k == self._waiting_k and self.members <= got.keys():
                 self._cond.notify_all()
 
-    def wait(self, k: int, timeout_s: float) -> tuple[dict[int, Any], list[tuple[int, str]]]:
+    def wait(self, k: int, timeout_s: float, stop: threading.Event | None = None
+             ) -> tuple[dict[int, Any], list[tuple[int, str]]]:
         """Block until every member has put frame ``k`` (or was dropped). Returns the
         messages of frame k by member and the members dropped since the last call. A
         member is dropped as frozen ``timeout_s`` wall seconds after the later of: the wait
         started, all its ``parts`` of frame k went out; time this process was stopped
-        does not count."""
+        does not count. Returns early (incomplete) once ``stop`` is set."""
         with self._cond:
             self._waiting_k = k
             started = self._clock.now(SLICE_S)
             while True:
                 got = self._inbox.get(k, {})
                 missing = self.members - set(got)
-                if not missing or self._aborts(k):
+                if not missing or self._aborts(k) or (stop is not None and stop.is_set()):
                     break
                 now = self._clock.now(SLICE_S)
                 armed = self._armed.get(k, {})

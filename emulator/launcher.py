@@ -372,7 +372,15 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 if clock is None and time.monotonic() - last_line >= STARTUP_EVERY_S:
                     last_line = time.monotonic()
                     progress.startup(len(sup.children), total, joined, scenario.swarm.n)
+                dead = _dead_essential(sup, view.summary_seen.is_set())
+                if dead is not None:  # before the world's end: it may end because of it
+                    failure = fail(dead.name, dead.popen.returncode)
+                    break
                 if world.popen.poll() is not None:
+                    time.sleep(0.2)  # did it end because another one died just before?
+                    dead = _dead_essential(sup, view.summary_seen.is_set())
+                    if dead is not None:
+                        failure = fail(dead.name, dead.popen.returncode)
                     break
                 if clock is None:  # not started yet: an agent that died will never join
                     dead = next((c for c in sup.children if c.name.startswith("agent")
@@ -380,11 +388,6 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     if dead is not None:
                         failure = fail(dead.name, dead.popen.returncode)
                         break
-                dead = next((c for c in sup.children if c.name in ESSENTIAL
-                             and c.popen.poll() not in (None, 0)), None)
-                if dead is not None:
-                    failure = fail(dead.name, dead.popen.returncode)
-                    break
             progress.stop()
             sup.stop(["dashboard"])
             if failure is None and not interrupted:
@@ -432,6 +435,19 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
 
 class _Interrupted(Exception):
     pass
+
+
+def _dead_essential(sup: Supervisor, summary_seen: bool, but: str = "world") -> Child | None:
+    """The first process the run needs (router first) that ended with an error, or at all
+    before the world's summary; the world is judged by its summary instead (``but``)."""
+    for name in ESSENTIAL:
+        c = sup.get(name)
+        if name == but or c is None:
+            continue
+        code = c.popen.poll()
+        if code is not None and (code != 0 or not summary_seen):
+            return c
+    return None
 
 
 def _start_router(sup: Supervisor, stop: threading.Event) -> str:

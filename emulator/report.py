@@ -194,6 +194,8 @@ def builder_keys_type(key: str, run_id: str) -> str | None:
 def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    if not report.get("truth_frames"):
+        return  # stopped before frame 0: nothing to draw (and no matplotlib start-up to wait for)
     from emulator import plots
 
     plots.order_plot(report, out_dir / "order.png")

@@ -212,7 +212,7 @@ class NetemRelay:
             prev = truths.pop(k - 1)
             live = self._sync_alive(prev)
             self._apply_changes(prev.t)
-            txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
+            txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s, self.stop)
             if self.barrier.aborted or (self.final_k is not None and k > self.final_k):
                 break
             for agent in sorted(txs):

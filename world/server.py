@@ -202,7 +202,7 @@ class WorldServer:
                 break
             t0 = wall.elapsed()
             if lockstep:
-                refs, dropped = self.barrier.wait(k, sc.run.barrier_timeout_s)
+                refs, dropped = self.barrier.wait(k, sc.run.barrier_timeout_s, self.stop)
             else:
                 refs, dropped = self.barrier.take(k, sc.run.barrier_timeout_s)
             t1 = wall.elapsed()

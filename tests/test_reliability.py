@@ -1,0 +1,454 @@
+"""A run never lies (issue 15): it survives or reports every failure of its own processes,
+and no input can corrupt it. Real processes, a real router, the real MCAP read back;
+one test per row of the issue's table, then the fault and fuzz harness (tests/harness.py).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import ROOT, SCENARIOS, kill_all, run_swarm, swarmemu_cmd, wait_gone
+from harness import Fuzzer, LiveRun, check_truthful, kill_frame
+
+from emulator.protocol import Event, Odom, Rx, Summary
+from emulator.report import report_from_mcap
+
+pytestmark = pytest.mark.integration
+
+SHORT = ("--duration", "30", "--set", "run.hover_s=3", "--seed", "7")
+LAST_K = 330  # (3 + 30) s / 0.1 s
+FRAMES = LAST_K + 1
+SEED = int(os.environ.get("SWARMEMU_FAULT_SEED", "15"))
+
+
+def _id(tag: str) -> str:
+    return f"t-rel-{tag}-{os.getpid()}-{time.monotonic_ns() % 100000}"
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The undisturbed run every disturbed one is compared with."""
+    out = tmp_path_factory.mktemp("reference")
+    report = run_swarm(out, "thesis_exchange.toml", *SHORT, run_id=_id("ref"))
+    assert report["completed"] is True and report["truth_frames"] == FRAMES
+    report["mcap"] = str(out / "run.mcap")
+    return report
+
+
+def _cli(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(swarmemu_cmd(*args), cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout_s)
+
+
+# --- rows 1, 2, 5, 6: an outside client lies to a running swarm -----------------------------
+@pytest.fixture(scope="module")
+def hostile(tmp_path_factory: pytest.TempPathFactory, reference: dict[str, Any]
+            ) -> dict[str, Any]:
+    import zenoh
+
+    from emulator import bus
+
+    out = tmp_path_factory.mktemp("hostile")
+    run_id = _id("hostile")
+    live = LiveRun(out, run_id, *SHORT)
+    try:
+        live.watch()
+        live.wait_frame(80)
+        pre = f"swarm/{run_id}"
+        with zenoh.open(bus.client_config(live.endpoint())) as s:
+            s.put(f"{pre}/summary", b"\x00garbage")  # row 1: 8 bytes of garbage
+            s.put(f"{pre}/summary", Summary(t=8.0, wall_s=1.0, frames=81, lost=(), lost_why=(),
+                                            invalid=0, contacts=0, completed=True).encode())  # 2
+            s.put(f"{pre}/agent/0/odom", Odom(k=10**9, t=1e8, id=0, x=0, y=0, z=2.5, yaw=0,
+                                              vx=0, vy=0, mission="start", rx=False,
+                                              uvdar=False).encode())  # row 5
+            s.put(f"{pre}/event", Event(t=1e9, kind="info", id=-1, text="from afar").encode())
+            s.put(f"{pre}/agent/1/rx", Rx(k=85, t=1e308, id=1, payloads=()).encode())  # row 6
+            time.sleep(0.3)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert code == 0, live.stderr[-3000:]
+    assert report is not None
+    return {"report": report, "mcap": out / "run.mcap", "reference": reference}
+
+
+def test_row1_garbage_summary_does_not_end_the_log(hostile: dict[str, Any]) -> None:
+    report = hostile["report"]
+    assert report["completed"] is True and report["truth_frames"] == FRAMES
+    cli = _cli("report", str(hostile["mcap"]), "--json")
+    assert cli.returncode == 0, cli.stderr
+    logged = json.loads(cli.stdout)
+    assert logged["truth_frames"] == FRAMES  # the recorder went on to the real end
+    assert logged["sim_duration_s"] == pytest.approx(33.0)
+    assert logged["completed"] is True
+
+
+def test_row2_well_formed_outside_summary_ends_nothing(hostile: dict[str, Any]) -> None:
+    report = hostile["report"]
+    assert report["lost_agents"] == []
+    assert report["messages"]["ref"] == 4 * LAST_K  # every agent answered to the end
+    assert report["truth_digest"] == hostile["reference"]["truth_digest"]
+    # each receiver of the summary key dropped both outside summaries and counted them
+    agents = report["invalid_by"]["agents"]
+    assert agents["2"] == agents["3"] == 2
+    assert report["invalid_by"]["netem"] == 3  # 2 summaries + the odom lie
+
+
+def test_row5_implausible_input_is_dropped_and_counted(hostile: dict[str, Any]) -> None:
+    report = hostile["report"]
+    assert report["invalid_by"]["agents"]["0"] == 3  # 2 summaries + odom k=10^9
+    logged, _ = report_from_mcap(hostile["mcap"])
+    assert logged["messages"]["ref"] == 4 * LAST_K
+
+
+def test_row6_log_time_is_the_worlds_and_nothing_is_lost(hostile: dict[str, Any]) -> None:
+    from mcap.reader import make_reader
+
+    with open(hostile["mcap"], "rb") as f:
+        reader = make_reader(f)
+        times = []
+        invalid = []
+        for _schema, channel, message in reader.iter_messages():
+            times.append(message.log_time)
+            if channel.topic == "_invalid":
+                invalid.append(json.loads(message.data))
+    assert max(times) <= int(33.0e9)  # never a sender's claim (t = 1e9, 1e308)
+    assert len(invalid) == 5  # garbage, summary, odom, event, rx: all kept
+    assert sorted(r["key"].rsplit("/", 1)[-1] for r in invalid) == sorted(
+        ["summary", "summary", "odom", "event", "rx"])
+    logged, _ = report_from_mcap(hostile["mcap"])
+    assert logged["invalid_logged"] == 5
+    assert logged["truth_frames"] == FRAMES
+
+
+def test_row5_plausibility_window_of_agent_inputs() -> None:
+    """Without a run secret (hand-started processes) the agent's own window still holds."""
+    from agent.node import implausible
+    from emulator import config
+
+    sc = config.load(None, ["run.duration_s=30", "run.hover_s=3"])
+
+    def odom(k: int, t: float) -> Odom:
+        return Odom(k=k, t=t, id=0, x=0, y=0, z=2.5, yaw=0, vx=0, vy=0, mission="start",
+                    rx=False, uvdar=False)
+
+    assert implausible(odom(12, 1.2), 12, sc) is None
+    assert implausible(odom(10**9, 1e8), 12, sc) is not None  # beyond the run
+    assert implausible(odom(40, 4.0), 12, sc) is None  # 2.8 s ahead: realtime may lag
+    assert implausible(odom(90, 9.0), 12, sc) is not None  # > 5 s ahead of frame 12
+    assert implausible(odom(12, 5.0), 12, sc) is not None  # not the time of frame 12
+    assert implausible(odom(300, 30.0), None, sc) is None  # a late joiner takes any frame
+    assert implausible(Rx(k=12, t=1.5, id=0, payloads=()), 12, sc) is None  # realtime stamp
+    assert implausible(Rx(k=12, t=1e308, id=0, payloads=()), 12, sc) is not None
+
+
+def test_row5_realtime_agent_that_stops_answering_is_reported(tmp_path: Path) -> None:
+    live = LiveRun(tmp_path, _id("rtsilent"), "--clock", "realtime", "--duration", "8",
+                   "--set", "run.hover_s=2", "--set", "run.barrier_timeout_s=2")
+    try:
+        live.watch()
+        live.wait_frame(25)
+        live.signal("agent", signal.SIGSTOP, agent=1)
+        code, report = live.finish(timeout_s=60)
+    finally:
+        live.close()
+    assert code == 0, live.stderr[-2000:]
+    assert report is not None and report["completed"] is True
+    assert report["lost_agents"] == [1] and report["lost_why"]["1"] == "frozen"
+    assert any(e["kind"] == "lost" and e["id"] == 1 for e in report["events"])
+
+
+# --- row 3: an infrastructure stall in lockstep is invisible --------------------------------
+def test_row3_lockstep_stall_of_netem_and_world_changes_nothing(
+        tmp_path: Path, reference: dict[str, Any]) -> None:
+    live = LiveRun(tmp_path, _id("stall"), *SHORT, "--set", "run.barrier_timeout_s=2")
+    try:
+        live.watch()
+        for role, frame in (("netem", 60), ("world", 160)):
+            live.wait_frame(frame)
+            live.signal(role, signal.SIGSTOP)
+            time.sleep(4.0)  # twice the agents' barrier timeout
+            live.signal(role, signal.SIGCONT)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert code == 0, live.stderr[-2000:]
+    assert report is not None
+    assert report["lost_agents"] == [] and report["completed"] is True
+    assert report["truth_digest"] == reference["truth_digest"]
+    assert report["order_series"] == reference["order_series"]
+
+
+# --- row 4 and the fault harness: every role killed at a seeded random frame -----------------
+@pytest.mark.parametrize("role", ["router", "world", "netem", "recorder", "agent"])
+def test_row4_every_role_killed_at_a_random_frame(tmp_path: Path, role: str) -> None:
+    frame = kill_frame(role, LAST_K, SEED)
+    agent = frame % 4 if role == "agent" else None
+    run_id = _id(f"kill-{role}")
+    live = LiveRun(tmp_path, run_id, *SHORT)
+    try:
+        live.watch()
+        live.wait_frame(frame)
+        live.signal(role, signal.SIGKILL, agent=agent)
+        t_kill = time.monotonic()
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert wait_gone(run_id, 5.0) == [], "processes left behind"
+    where = f"{role} killed at frame {frame} (SWARMEMU_FAULT_SEED={SEED})"
+    assert report is not None, f"{where}: no JSON report; stderr:\n{live.stderr[-2000:]}"
+    written = json.loads((tmp_path / "report.json").read_text())
+    for name in ("order.png", "trajectories.png"):
+        assert (tmp_path / name).stat().st_size > 1000, (where, name)
+    if role == "agent":
+        assert code == 0, where
+        assert report["completed"] is True and report["lost_agents"] == [agent], where
+        assert "liveliness" in report["lost_why"][str(agent)]
+        check_truthful(report, tmp_path / "run.mcap")
+        return
+    assert code == 2, where
+    assert time.monotonic() - t_kill < 30.0
+    for r in (report, written):
+        assert r["completed"] is False, where
+        assert r["failure"]["process"] == role, (where, r["failure"])
+        assert r["failure"]["status"] == -signal.SIGKILL
+        # it died about when we killed it (the frame the launcher last heard of)
+        assert r["failure"]["sim_t_s"] is not None
+        assert r["failure"]["sim_t_s"] <= frame * 0.1 + 10.0
+    assert 0 < report["truth_frames"] < FRAMES, where  # what was logged, up to the death
+    assert f"{role} exited with status -9" in live.stderr
+    check_truthful(report, tmp_path / "run.mcap")
+
+
+# --- row 7: never mix runs -------------------------------------------------------------------
+def _run_args(out: Path) -> list[str]:
+    return ["run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(out), "--quiet",
+            "--json", "--duration", "3", "--set", "run.hover_s=1"]
+
+
+def test_row7_out_onto_an_existing_run_is_refused(tmp_path: Path) -> None:
+    old = tmp_path / "run"
+    (old / "logs").mkdir(parents=True)
+    (old / "run.mcap").write_bytes(b"old run")
+    refused = _cli(*_run_args(old))
+    assert refused.returncode == 2
+    assert "--out" in refused.stderr and "--force" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
+    assert (old / "run.mcap").read_bytes() == b"old run"  # untouched
+    assert sorted(p.name for p in old.iterdir()) == ["logs", "run.mcap"]  # nothing started
+
+
+# --- rows 8, 9 (and 7 with --force): each run gets a working router --------------------------
+def _port_env(port: int) -> dict[str, str]:
+    return {**os.environ, "SWARMEMU_FRESH_PORT": "0", "SWARMEMU_PORT": str(port)}
+
+
+def _quick_run(out: Path, run_id: str, env: dict[str, str], *extra: str
+               ) -> subprocess.Popen[str]:
+    return subprocess.Popen(swarmemu_cmd(*_run_args(out), "--run-id", run_id, *extra),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+
+
+def test_rows8_9_simultaneous_runs_both_work_and_the_next_reuses_the_port(
+        tmp_path: Path) -> None:
+    """Row 8: two runs started at the same instant both get a working router (one retries
+    on a fresh port). Row 9: a run started right after them gets the preferred port back
+    (the probe binds as the router does: a TIME_WAIT socket does not count). Row 7: that
+    run goes --force into the first run's folder, and nothing of the old run is left."""
+    from emulator.launcher import free_port
+
+    port = free_port()
+    ids = [_id("twin-a"), _id("twin-b")]
+    procs = [_quick_run(tmp_path / str(i), rid, _port_env(port)) for i, rid in enumerate(ids)]
+    try:
+        results = [p.communicate(timeout=120) for p in procs]
+    finally:
+        for rid in ids:
+            kill_all(rid)
+    for p, (_out, err) in zip(procs, results, strict=True):
+        assert p.returncode == 0, err[-2000:]
+    routers = [json.loads(out)["router"] for out, _ in results]
+    assert routers[0] != routers[1]
+    assert f"tcp/127.0.0.1:{port}" in routers  # one got the preferred port, one moved
+
+    first = tmp_path / str(routers.index(f"tcp/127.0.0.1:{port}"))
+    (first / "logs" / "agent9.log").write_text("a stale agent of the old run")
+    rid = _id("again")
+    p = _quick_run(first, rid, _port_env(port), "--force")
+    try:
+        out, err = p.communicate(timeout=120)
+    finally:
+        kill_all(rid)
+    assert p.returncode == 0, err[-2000:]
+    report = json.loads(out)
+    assert report["router"] == f"tcp/127.0.0.1:{port}"  # row 9
+    assert report["run_id"] == rid and report["completed"] is True
+    assert not (first / "logs" / "agent9.log").exists()  # row 7: nothing of the old run
+    assert sorted(q.name for q in (first / "logs").iterdir()) == sorted(
+        ["router.log", "recorder.log", "netem.log", "world.log"]
+        + [f"agent{i}.log" for i in range(4)])
+    assert report_from_mcap(first / "run.mcap")[0]["run_id"] == rid
+
+
+# --- row 10: start-up progress, Ctrl-C honoured at any stage ---------------------------------
+def test_row10_startup_progress_and_ctrl_c_during_startup(tmp_path: Path) -> None:
+    run_id = _id("big")
+    proc = subprocess.Popen(swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out",
+                                         str(tmp_path), "--run-id", run_id, "--no-dashboard",
+                                         "--set", "swarm.n=40"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        deadline = time.monotonic() + 60
+        while "starting:" not in line:
+            assert time.monotonic() < deadline and proc.poll() is None
+            line = proc.stdout.readline()  # type: ignore[union-attr]
+        assert "processes started" in line and "agents joined" in line
+        assert "/44 processes" in line and "/40 agents" in line  # router, recorder, netem, world
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        left = wait_gone(f"--run {run_id}", 5.0)  # every child of the launcher
+        stopped = time.monotonic() - t0
+        proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        kill_all(run_id)
+    assert proc.returncode == 130
+    assert left == [] and stopped < 5.0, f"processes still there after {stopped:.1f} s"
+    assert took < 10.0, f"Ctrl-C took {took:.1f} s"
+    assert json.loads((tmp_path / "report.json").read_text())["completed"] is False
+
+
+# --- row 11: bad input is a one-line error, rc 2 ---------------------------------------------
+def _bad_inputs(tmp: Path) -> list[tuple[list[str], str]]:
+    binary = tmp / "binary.toml"
+    binary.write_bytes(bytes(range(256)) * 4)
+    a_file = tmp / "a_file"
+    a_file.write_text("x")
+    not_json = tmp / "meta.mcap"
+    from mcap.writer import Writer
+
+    with open(not_json, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("swarmemu", {"run_id": "x", "scenario": "{not json"})
+        w.finish()
+    scen = str(SCENARIOS / "thesis_exchange.toml")
+    return [
+        (["run", str(binary)], "scenario"),
+        (["run", str(tmp)], "folder"),
+        (["run", scen, "--connect", "notanendpoint"], "--connect"),
+        (["agent", "--run", "x", "--connect", "notanendpoint"], "--connect"),
+        (["run", scen, "--out", str(a_file)], "--out"),
+        (["run", scen, "--out", "/proc/1/no-such-place/out"], "--out"),
+        (["report", str(tmp)], "folder"),
+        (["report", str(not_json)], "not JSON"),
+        (["report", str(a_file)], "not an MCAP"),
+    ]
+
+
+def test_row11_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
+    for args, says in _bad_inputs(tmp_path):
+        r = _cli(*args)
+        assert r.returncode == 2, (args, r.stderr[-2000:])
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in r.stderr, (args, r.stderr[-2000:])
+        assert says in lines[0], (args, lines[0])
+
+
+# --- row 12: a damaged chunk is skipped, the rest kept, the loss said ------------------------
+def test_row12_damaged_mcap_chunk_is_skipped_and_the_loss_reported(
+        tmp_path: Path, reference: dict[str, Any]) -> None:
+    data = bytearray(Path(reference["mcap"]).read_bytes())
+    at = len(data) // 3
+    data[at:at + 4] = b"\xde\xad\xbe\xef"
+    damaged = tmp_path / "run.mcap"
+    damaged.write_bytes(bytes(data))
+    r = _cli("report", str(damaged), "--json")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["log_complete"] is False
+    loss = report["log_damage"]
+    assert loss["chunks_skipped"] == 1 and 0 < loss["bytes_skipped"] < len(data) // 3
+    gap = loss["gaps"][0]
+    assert gap["sim_from_s"] < at / len(data) * 33.0 + 5 and gap["sim_to_s"] > gap["sim_from_s"]
+    assert "damaged chunk" in report["report_source"]
+    # everything after the damaged chunk is kept: only the chunk's frames are missing
+    assert 0.6 * FRAMES < report["truth_frames"] < FRAMES
+    assert report["sim_duration_s"] == pytest.approx(33.0)
+
+
+# --- row 13: errors name the key the user set ------------------------------------------------
+def test_row13_errors_name_the_key_the_user_set(tmp_path: Path) -> None:
+    scen = str(SCENARIOS / "thesis_exchange.toml")
+    r = _cli("run", scen, "--set", 'run.name=""', "--out", str(tmp_path / "a"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert "run.name" in r.stderr and "run id" not in r.stderr
+    r = _cli("run", scen, "--run-id", "bad id!", "--out", str(tmp_path / "b"))
+    assert r.returncode == 2 and "--run-id 'bad id!'" in r.stderr
+    from emulator.keys import check_run_id
+    from emulator.launcher import new_run_id
+
+    assert check_run_id(new_run_id("four in a row / v2")).startswith("four-in-a-row-v2-")
+
+
+# --- the fuzz harness ------------------------------------------------------------------------
+def _fuzzed_run(tmp: Path, per_key: int, reference: dict[str, Any] | None, duration: str
+                ) -> None:
+    args = ("--duration", duration, "--set", "run.hover_s=3", "--seed", "7")
+    last_k = round((3 + float(duration)) / 0.1)
+    run_id = _id(f"fuzz{per_key}")
+    live = LiveRun(tmp, run_id, *args)
+    try:
+        live.watch()
+        live.wait_frame(20)
+        fuzzer = Fuzzer(live.endpoint(), run_id, n=4, per_key=per_key, seed=SEED)
+        fuzzer.run(k_near=live.frame)
+        # the agents report what they dropped in their next answers: the run must go on
+        assert live.frame < last_k - 20, "the fuzz outlasted the run: make the run longer"
+        code, report = live.finish(timeout_s=600)
+    finally:
+        live.close()
+    assert code == 0, live.stderr[-3000:]
+    assert report is not None and report["completed"] is True
+    assert report["lost_agents"] == []
+    assert set(fuzzer.by_kind) == {"random_bytes", "wrong_shape", "extreme", "oversized", "lie"}
+    check_truthful(report, tmp / "run.mcap",
+                   reference["truth_digest"] if reference is not None else None, fuzzer)
+
+
+def test_fuzz_every_key_a_few_hundred_messages(tmp_path: Path, reference: dict[str, Any]) -> None:
+    _fuzzed_run(tmp_path, 200, reference, "30")
+
+
+@pytest.mark.nightly
+def test_fuzz_every_key_ten_thousand_messages(tmp_path: Path) -> None:
+    _fuzzed_run(tmp_path, 10_000, None, "3000")
+
+
+@pytest.mark.nightly
+@pytest.mark.parametrize("seed", range(5))
+def test_nightly_kills_at_more_random_frames(tmp_path: Path, seed: int) -> None:
+    for role in ("router", "world", "netem", "recorder", "agent"):
+        frame = kill_frame(role, LAST_K, SEED + 1000 * (seed + 1))
+        run_id = _id(f"nk-{role}")
+        live = LiveRun(tmp_path / role, run_id, *SHORT)
+        try:
+            live.watch()
+            live.wait_frame(frame)
+            live.signal(role, signal.SIGKILL, agent=frame % 4 if role == "agent" else None)
+            code, report = live.finish()
+        finally:
+            live.close()
+        assert report is not None and code == (0 if role == "agent" else 2), (role, frame)
+        check_truthful(report, tmp_path / role / "run.mcap")
+
