@@ -391,11 +391,10 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             progress.stop()
             sup.stop(["dashboard"])
             if failure is None and not interrupted:
-                view.summary_seen.wait(5.0)
                 code = world.popen.returncode
                 if code not in (0, None):
                     failure = fail("world", code)
-                elif not view.summary_seen.is_set():
+                elif not view.summary_seen.wait(5.0):
                     failure = fail("world", code, detail="ended without a summary")
             if failure is None and not interrupted:
                 # agents, netem and the recorder end by themselves on the world's summary

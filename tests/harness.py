@@ -115,7 +115,12 @@ class LiveRun:
                 self._cond.wait(min(left, 0.2))
 
     def pid(self, role: str, agent: int | None = None) -> int:
-        pids = set(processes_with(self.run_id)) & set(processes_with(f"emulator.cli {role} "))
+        if role == "router":  # its command line names its endpoint, not the run
+            pids = set(processes_with(f"emulator.cli router --listen {self.endpoint()}"))
+            assert len(pids) == 1, f"router: {pids}"
+            return pids.pop()
+        command = {"recorder": "record"}.get(role, role)
+        pids = set(processes_with(self.run_id)) & set(processes_with(f"emulator.cli {command} "))
         if agent is not None:
             pids &= set(processes_with(f"--id {agent}"))
         assert len(pids) == 1, f"{role}: {pids}"
