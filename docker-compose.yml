@@ -10,6 +10,9 @@ x-swarmemu: &swarmemu
     SWARMEMU_CONNECT: tcp/router:7447
     SWARMEMU_RUN: ${SWARMEMU_RUN:-compose}
     SWARMEMU_SCENARIO: /app/scenarios/${SCENARIO:-thesis_exchange}.toml
+    # the same secret for every process signs the run's messages (docs/reliability.md);
+    # empty: nothing is signed or checked
+    SWARMEMU_RUN_SECRET: ${SWARMEMU_RUN_SECRET:-}
   depends_on: [router]
   stop_grace_period: 5s
 

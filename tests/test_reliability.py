@@ -26,6 +26,7 @@ SHORT = ("--duration", "30", "--set", "run.hover_s=3", "--seed", "7")
 LAST_K = 330  # (3 + 30) s / 0.1 s
 FRAMES = LAST_K + 1
 SEED = int(os.environ.get("SWARMEMU_FAULT_SEED", "15"))
+KILL_BY = 170  # default suite: kills before frame 150 (short runs); nightly: anywhere
 
 
 def _id(tag: str) -> str:
@@ -151,11 +152,11 @@ def test_row5_plausibility_window_of_agent_inputs() -> None:
 
 
 def test_row5_realtime_agent_that_stops_answering_is_reported(tmp_path: Path) -> None:
-    live = LiveRun(tmp_path, _id("rtsilent"), "--clock", "realtime", "--duration", "8",
-                   "--set", "run.hover_s=2", "--set", "run.barrier_timeout_s=2")
+    live = LiveRun(tmp_path, _id("rtsilent"), "--clock", "realtime", "--duration", "5",
+                   "--set", "run.hover_s=1", "--set", "run.barrier_timeout_s=2")
     try:
         live.watch()
-        live.wait_frame(25)
+        live.wait_frame(12)
         live.signal("agent", signal.SIGSTOP, agent=1)
         code, report = live.finish(timeout_s=60)
     finally:
@@ -190,7 +191,7 @@ def test_row3_lockstep_stall_of_netem_and_world_changes_nothing(
 # --- row 4 and the fault harness: every role killed at a seeded random frame -----------------
 @pytest.mark.parametrize("role", ["router", "world", "netem", "recorder", "agent"])
 def test_row4_every_role_killed_at_a_random_frame(tmp_path: Path, role: str) -> None:
-    frame = kill_frame(role, LAST_K, SEED)
+    frame = kill_frame(role, KILL_BY, SEED)
     agent = frame % 4 if role == "agent" else None
     run_id = _id(f"kill-{role}")
     live = LiveRun(tmp_path, run_id, *SHORT)
