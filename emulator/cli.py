@@ -188,8 +188,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         else:
             _print_summary(report)
         if report.get("failure"):
-            print(f"swarmemu run: error: {report['failure']['text']}; the report and figures "
+            failure = report["failure"]
+            print(f"swarmemu run: error: {failure['text']}; the report and figures "
                   f"in {out} are from what was logged (completed: false)", file=sys.stderr)
+            if failure.get("log_tail"):
+                print(failure["log_tail"], file=sys.stderr)
             return 2
         return 130 if report.get("interrupted") else 0
     if cmd == "router":

@@ -276,7 +276,8 @@ class Failure:
 
     def to_dict(self) -> dict[str, Any]:
         return {"process": self.process, "status": self.status, "wall_s": round(self.wall_s, 3),
-                "sim_t_s": self.sim_t_s, "log": str(self.log), "text": self.line()}
+                "sim_t_s": self.sim_t_s, "log": str(self.log), "text": self.line(),
+                "log_tail": _tail(self.log, 5) if self.log.is_file() else ""}
 
 
 #: processes the run cannot go on without (an agent that dies is dropped; the run goes on)
