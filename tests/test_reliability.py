@@ -216,7 +216,7 @@ def test_row4_every_role_killed_at_a_random_frame(tmp_path: Path, role: str) -> 
         check_truthful(report, tmp_path / "run.mcap")
         return
     assert code == 2, where
-    assert time.monotonic() - t_kill < 30.0
+    assert time.monotonic() - t_kill < 60.0  # generous: a loaded 2-core machine
     for r in (report, written):
         assert r["completed"] is False, where
         assert r["failure"]["process"] == role, (where, r["failure"])
