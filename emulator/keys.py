@@ -1,4 +1,4 @@
-"""Key expressions: the one module that spells them (DESIGN.md "Key expressions").
+"""Key expressions: the one module that spells them (docs/architecture.md "Keys").
 
 Everything of a run lives under ``swarm/<run>/``; processes ignore other runs.
 """
@@ -85,9 +85,6 @@ class Keys:
     @property
     def netem_set(self) -> str:
         return f"{self.prefix}/netem/set"
-
-    def fault(self, target: str = "**") -> str:
-        return f"{self.prefix}/fault/{target}"
 
     def alive(self, role: str, ident: int | str = "") -> str:
         """Liveliness token of a process: ``alive/agent/<id>``, ``alive/world``, ..."""

@@ -120,7 +120,8 @@ def read(path: Path) -> McapContent:
     except OSError as e:
         raise EmulatorError(f"{path}: cannot read it ({e.strerror})") from e
     if not data.startswith(MAGIC):
-        raise EmulatorError(f"{path}: not an MCAP file")
+        raise EmulatorError(f"{path}: not a readable MCAP log (InvalidMagic: it does not "
+                            "start with the MCAP magic bytes)")
     out = McapContent()
     channels: dict[int, tuple[str, str]] = {}
     messages: list[tuple[int, int, bytes]] = []  # channel id, log time, data

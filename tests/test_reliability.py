@@ -353,7 +353,7 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], str]]:
         (["run", scen, "--out", "/proc/1/no-such-place/out"], "--out"),
         (["report", str(tmp)], "folder"),
         (["report", str(not_json)], "not JSON"),
-        (["report", str(a_file)], "not an MCAP"),
+        (["report", str(a_file)], "not a readable MCAP log"),
     ]
 
 
