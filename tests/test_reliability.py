@@ -92,6 +92,31 @@ def test_row1_garbage_summary_does_not_end_the_log(hostile: dict[str, Any]) -> N
     assert logged["completed"] is True
 
 
+def test_row1_realtime_garbage_summary_does_not_stop_the_recorder(tmp_path: Path) -> None:
+    """As the issue saw it: realtime, garbage on the summary key early in the run; the log
+    must still hold the whole run (the recorder used to stop ~5 s later)."""
+    import zenoh
+
+    from emulator import bus
+
+    live = LiveRun(tmp_path, _id("rtsummary"), "--clock", "realtime", "--duration", "9",
+                   "--set", "run.hover_s=1")
+    try:
+        live.watch()
+        live.wait_frame(15)
+        with zenoh.open(bus.client_config(live.endpoint())) as s:
+            s.put(f"swarm/{live.run_id}/summary", b"\x00garbage")
+            time.sleep(0.2)
+        code, report = live.finish(timeout_s=90)
+    finally:
+        live.close()
+    assert code == 0, live.stderr[-2000:]
+    assert report is not None and report["completed"] is True
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert logged["truth_frames"] == 101 and logged["sim_duration_s"] == pytest.approx(10.0)
+    assert logged["completed"] is True and logged["invalid_logged"] == 1
+
+
 def test_row2_well_formed_outside_summary_ends_nothing(hostile: dict[str, Any]) -> None:
     report = hostile["report"]
     assert report["lost_agents"] == []
