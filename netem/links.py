@@ -1,5 +1,10 @@
 """The network emulator's pure core: netem-grade impairments per directed link.
 
+Its parts have their own modules: ``netem/streams.py`` (random streams),
+``netem/jitter.py`` (delay distributions), ``netem/loss.py`` (loss models),
+``netem/link.py`` (one directed link); this module is the network (:class:`Netem`) and
+re-exports their public names.
+
 ``Netem`` sits on the Wi-Fi pose exchange (REFERENCE.md section 3, DESIGN.md "netem").
 The relay process feeds it every pose broadcast (:meth:`Netem.send`) and asks it,
 once per frame or at due times, what each receiver hears (:meth:`Netem.step`).
@@ -30,30 +35,35 @@ import math
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import cache
-from statistics import NormalDist
-from typing import Any, ClassVar, NamedTuple, Protocol
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from emulator import config as config_mod
 from emulator.config import NetworkConfig
 from emulator.errors import ConfigError, EmulatorError
-from netem.stats import LinkStats, SourceStats, summarise
+from netem.jitter import JITTER_DISTRIBUTIONS, TABLE_MAX, jitter_moments
+from netem.link import Link
+from netem.loss import (
+    LOSS_MODELS,
+    DistanceLoss,
+    GilbertElliott,
+    LossModel,
+    RandomLoss,
+    enabled_loss_models,
+)
+from netem.stats import SourceStats, summarise
+from netem.streams import SEED_TAG, STREAMS, CorrelatedUniform, Uniforms, stream_seed
+
+__all__ = [  # the network, and the names of its parts re-exported from their modules
+    "JITTER_DISTRIBUTIONS", "LOSS_MODELS", "SEED_TAG", "STREAMS", "TABLE_MAX", "TIME_EPS_S",
+    "CorrelatedUniform", "Delivery", "DistanceLoss", "GilbertElliott", "Link", "LossModel",
+    "Netem", "NetemError", "RandomLoss", "Uniforms", "check_partitions", "enabled_loss_models",
+    "jitter_moments", "stream_seed", "validate_network",
+]
 
 #: Times closer than this (s) are equal: a packet stamped ``0.1 * 15`` is on the 1.5 s tick.
 TIME_EPS_S = 1e-9
-
-#: Largest |offset| of netem's distribution tables, in units of the jitter: the tables
-#: hold s16 values scaled by NETEM_DIST_SCALE = 8192 (so pareto is clipped at ~4 sigma).
-TABLE_MAX = 32767 / 8192
-
-#: Marks this module's streams inside the run's seed tree ("netm").
-SEED_TAG = 0x6E65746D
-
-#: One random stream per (link, stochastic part); the index is part of its seed.
-STREAMS: dict[str, int] = {"random": 0, "gemodel": 1, "distance": 2, "duplicate": 3,
-                           "corrupt": 4, "delay": 5, "reorder": 6}
 
 Point = tuple[float, float]
 Blockers = Callable[[Point, Point], bool]
@@ -61,316 +71,6 @@ Blockers = Callable[[Point, Point], bool]
 
 class NetemError(EmulatorError):
     """The relay called the emulator wrongly (unknown agent, time going backwards, ...)."""
-
-
-# --- random streams -----------------------------------------------------------------
-
-
-def stream_seed(seed: np.random.SeedSequence, src: int, dst: int,
-                part: str) -> np.random.SeedSequence:
-    """Seed of link ``src -> dst``'s stream for ``part`` (a key of :data:`STREAMS`).
-
-    A child of ``seed`` in SeedSequence's own spawn-key scheme, keyed by
-    ``(SEED_TAG, src, dst, part)`` rather than by spawn order, so a link's draws do
-    not depend on which other links exist or when they were created.
-    """
-    return np.random.SeedSequence(seed.entropy, pool_size=seed.pool_size,
-                                  spawn_key=(*seed.spawn_key, SEED_TAG, src, dst, STREAMS[part]))
-
-
-class Uniforms:
-    """Uniform draws on [0, 1) from one private Generator (PCG64), buffered."""
-
-    __slots__ = ("_rng", "_buf", "_i")
-    _BLOCK: ClassVar[int] = 16  # small: one stream per link and part, 10^4 links at N = 100
-
-    def __init__(self, seed: np.random.SeedSequence) -> None:
-        self._rng = np.random.Generator(np.random.PCG64(seed))
-        self._buf: list[float] = []
-        self._i = 0
-
-    def next(self) -> float:
-        """One uniform draw on [0, 1)."""
-        if self._i >= len(self._buf):
-            self._buf = self._rng.random(self._BLOCK).tolist()
-            self._i = 0
-        value = self._buf[self._i]
-        self._i += 1
-        return value
-
-
-class CorrelatedUniform:
-    """netem's "correlated random" (``get_crandom``): ``next = (1 - c) U + c last``.
-
-    With ``c = 0`` it is the plain uniform. With ``c > 0`` it is an AR(1) sequence
-    with lag-1 correlation ``c`` whose marginal is no longer uniform (it narrows
-    around 0.5): netem's documented flaw, reproduced on purpose so the knobs mean
-    what they mean in ``tc``. ``last`` starts as a random draw, as netem's init does.
-    """
-
-    __slots__ = ("_u", "_last")
-
-    def __init__(self, uniforms: Uniforms) -> None:
-        self._u = uniforms
-        self._last: float | None = None
-
-    def next(self, corr: float) -> float:
-        """Next value on [0, 1) with correlation ``corr`` in [0, 1] to the previous one."""
-        if corr <= 0.0:
-            return self._u.next()
-        if self._last is None:
-            self._last = self._u.next()
-        value = (1.0 - corr) * self._u.next() + corr * self._last
-        self._last = value
-        return value
-
-
-# --- delay distributions --------------------------------------------------------------
-
-_NORMAL = NormalDist()
-_U_MIN = 2.0**-53
-
-
-def _normal(u: float) -> float:
-    return _NORMAL.inv_cdf(min(max(u, _U_MIN), 1.0 - _U_MIN))
-
-
-def _pareto(u: float) -> float:
-    # iproute2 netem/pareto.c: Pareto with shape a = 3 and x_m = 1 (mean 1.5), minus its
-    # mean, times 4/3, clipped at the table's maximum.
-    return min(((1.0 - u) ** (-1.0 / 3.0) - 1.5) * (4.0 / 3.0), TABLE_MAX)
-
-
-def _paretonormal(u: float) -> float:
-    # iproute2 netem/paretonormal.c: 0.25 * normal + 0.75 * pareto quantiles at the
-    # *same* uniform (a comonotonic sum of the two inverse CDFs, not a probability mix).
-    return max(-TABLE_MAX, min(0.25 * _normal(u) + 0.75 * _pareto(u), TABLE_MAX))
-
-
-#: Standardised delay offset Q(u) per distribution: delay = delay_s + jitter_s * Q(u),
-#: u from the link's correlated uniform (netem's table lookup, done analytically).
-JITTER_DISTRIBUTIONS: dict[str, Callable[[float], float]] = {
-    "uniform": lambda u: 2.0 * u - 1.0,  # netem's default: [delay - jitter, delay + jitter)
-    "normal": _normal,
-    "pareto": _pareto,
-    "paretonormal": _paretonormal,
-}
-
-
-@cache
-def jitter_moments(dist: str) -> tuple[float, float]:
-    """(mean, std) of the offset ``Q(U)``, U uniform, in units of ``jitter_s``.
-
-    delay has mean ``delay_s + jitter_s * mean`` and std ``jitter_s * std`` (with
-    ``jitter_corr = 0`` and before the clamp at 0). uniform: (0, 1/sqrt(3));
-    normal: (0, 1); pareto (closed form, X = Pareto(3, 1) capped at
-    c = 1.5 + 0.75 * TABLE_MAX): mean = 4/3 (E[min(X, c)] - 1.5) with
-    E[min(X, c)] = 1.5 - 0.5 c^-2, var = (4/3)^2 (3 - 2/c - E[min(X, c)]^2), i.e.
-    (-0.0329, 0.8209); paretonormal by quadrature over the normal variable, (-0.0247, 0.8349).
-    """
-    if dist == "uniform":
-        return 0.0, 1.0 / math.sqrt(3.0)
-    if dist == "normal":
-        return 0.0, 1.0
-    if dist == "pareto":
-        c = 1.5 + 0.75 * TABLE_MAX
-        m = 1.5 - 0.5 / c**2
-        return (m - 1.5) * 4.0 / 3.0, math.sqrt(3.0 - 2.0 / c - m * m) * 4.0 / 3.0
-    if dist == "paretonormal":
-        z = np.linspace(-9.0, 9.0, 180_001)
-        tail = np.array([0.5 * math.erfc(v / math.sqrt(2.0)) for v in z])  # 1 - Phi(z)
-        with np.errstate(divide="ignore"):
-            par = np.minimum((np.power(tail, -1.0 / 3.0) - 1.5) * (4.0 / 3.0), TABLE_MAX)
-        y = np.clip(0.25 * z + 0.75 * par, -TABLE_MAX, TABLE_MAX)
-        w = np.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi) * (z[1] - z[0])
-        mean = float(np.sum(w * y))
-        return mean, math.sqrt(float(np.sum(w * y * y)) - mean * mean)
-    raise ConfigError(f"network.jitter_dist: {dist!r} is not accepted; expected one of "
-                      + ", ".join(repr(d) for d in JITTER_DISTRIBUTIONS))
-
-
-# --- loss models ----------------------------------------------------------------------
-
-
-class LossModel(Protocol):
-    """One loss model of a link; ``drop`` is called once per packet reaching the loss stage."""
-
-    @staticmethod
-    def enabled(cfg: NetworkConfig) -> bool: ...
-
-    def drop(self, cfg: NetworkConfig, distance_m: float | None) -> bool: ...
-
-    def reset(self) -> None: ...
-
-
-class RandomLoss:
-    """netem ``loss random P [CORR]``: lost when the correlated uniform is below P."""
-
-    def __init__(self, uniforms: Uniforms) -> None:
-        self._u = CorrelatedUniform(uniforms)
-
-    @staticmethod
-    def enabled(cfg: NetworkConfig) -> bool:
-        return cfg.loss > 0.0
-
-    def drop(self, cfg: NetworkConfig, distance_m: float | None) -> bool:
-        return self._u.next(cfg.loss_corr) < cfg.loss
-
-    def reset(self) -> None:
-        """Nothing to reset: the correlation memory is kept across live changes."""
-
-
-class GilbertElliott:
-    """netem ``loss gemodel p r 1-h 1-k`` (``loss_gilb_ell``), two states.
-
-    Per packet, in the current state: draw the transition (good -> bad with p, bad ->
-    good with r), then draw the loss with the probability of the state the packet
-    *arrived in* (1-k in good, 1-h in bad). Starts good. Mean burst length of losses
-    with 1-h = 1, 1-k = 0 is 1/r; stationary loss is (p (1-h) + r (1-k)) / (p + r).
-    """
-
-    def __init__(self, uniforms: Uniforms) -> None:
-        self._u = uniforms
-        self.bad = False
-
-    @staticmethod
-    def enabled(cfg: NetworkConfig) -> bool:
-        return cfg.ge_p > 0.0
-
-    def drop(self, cfg: NetworkConfig, distance_m: float | None) -> bool:
-        if not self.bad:
-            if self._u.next() < cfg.ge_p:
-                self.bad = True
-            return self._u.next() < cfg.ge_1k
-        if self._u.next() < cfg.ge_r:
-            self.bad = False
-        return self._u.next() < cfg.ge_1h
-
-    def reset(self) -> None:
-        """Back to the good state (netem does this whenever gemodel is set)."""
-        self.bad = False
-
-
-class DistanceLoss:
-    """robotsim's radio model: lost with ``min(1, P_loss * (d / d_loss)^2)``, d in metres.
-
-    Skipped (never drops) when either end's position is unknown.
-    """
-
-    def __init__(self, uniforms: Uniforms) -> None:
-        self._u = uniforms
-
-    @staticmethod
-    def enabled(cfg: NetworkConfig) -> bool:
-        return cfg.distance_loss_p > 0.0
-
-    def drop(self, cfg: NetworkConfig, distance_m: float | None) -> bool:
-        if distance_m is None:
-            return False
-        p = min(1.0, cfg.distance_loss_p * (distance_m / cfg.distance_loss_d_m) ** 2)
-        return self._u.next() < p
-
-    def reset(self) -> None:
-        """Stateless."""
-
-
-#: The loss models, evaluated in this order; the key names the link's stream.
-LOSS_MODELS: dict[str, type[RandomLoss] | type[GilbertElliott] | type[DistanceLoss]] = {
-    "random": RandomLoss, "gemodel": GilbertElliott, "distance": DistanceLoss}
-
-
-def enabled_loss_models(cfg: NetworkConfig) -> tuple[str, ...]:
-    """Names of the loss models ``cfg`` turns on, in evaluation order."""
-    return tuple(name for name, cls in LOSS_MODELS.items() if cls.enabled(cfg))
-
-
-# --- one directed link ------------------------------------------------------------------
-
-
-class Link:
-    """State of the directed link ``src -> dst``: its random streams (created on first
-    use), loss-model state, reorder counter, FIFO tail and counters (:class:`LinkStats`)."""
-
-    def __init__(self, src: int, dst: int, seed: np.random.SeedSequence) -> None:
-        self.src = src
-        self.dst = dst
-        self._seed = seed
-        self._streams: dict[str, Uniforms] = {}
-        self.loss_models: dict[str, LossModel] = {}
-        self._delay_u: CorrelatedUniform | None = None
-        self.reorder_counter = 0
-        self.fifo_tail_s = -math.inf
-        self.stats = LinkStats()
-
-    def stream(self, part: str) -> Uniforms:
-        """The link's private stream for ``part`` (see :data:`STREAMS`)."""
-        u = self._streams.get(part)
-        if u is None:
-            u = self._streams[part] = Uniforms(stream_seed(self._seed, self.src, self.dst, part))
-        return u
-
-    def lost_to_models(self, cfg: NetworkConfig, distance_m: float | None,
-                       names: Sequence[str] | None = None) -> bool:
-        """Whether any enabled loss model drops this packet (``names``: the enabled
-        models of ``cfg``, in :data:`LOSS_MODELS` order, when the caller knows them).
-
-        Every enabled model draws for every packet (no short cut), so each keeps its
-        own statistics when combined: P(lost) = 1 - prod(1 - P_model).
-        """
-        if names is None:
-            names = enabled_loss_models(cfg)
-        lost = False
-        for name in names:
-            model = self.loss_models.get(name)
-            if model is None:
-                model = self.loss_models[name] = LOSS_MODELS[name](self.stream(name))
-            lost = model.drop(cfg, distance_m) or lost
-        return lost
-
-    def duplicates(self, cfg: NetworkConfig) -> bool:
-        """netem ``duplicate P``: whether this packet gets one extra copy."""
-        return cfg.duplicate > 0.0 and self.stream("duplicate").next() < cfg.duplicate
-
-    def corrupt(self, cfg: NetworkConfig, payload: bytes) -> bytes | None:
-        """netem ``corrupt P``: with probability P, the payload with one uniformly chosen
-        bit flipped; None when left intact (or empty: no bit to flip)."""
-        if cfg.corrupt <= 0.0 or not payload:
-            return None
-        u = self.stream("corrupt")
-        if u.next() >= cfg.corrupt:
-            return None
-        index = min(int(u.next() * len(payload)), len(payload) - 1)
-        bit = min(int(u.next() * 8), 7)
-        flipped = bytearray(payload)
-        flipped[index] ^= 1 << bit
-        return bytes(flipped)
-
-    def delay_s(self, cfg: NetworkConfig) -> float:
-        """netem ``delay TIME JITTER CORR distribution D``: one delay draw (s, >= 0)."""
-        if cfg.jitter_s <= 0.0:
-            return cfg.delay_s  # netem's tabledist returns mu without drawing when sigma = 0
-        if self._delay_u is None:
-            self._delay_u = CorrelatedUniform(self.stream("delay"))
-        u = self._delay_u.next(cfg.jitter_corr)
-        return max(0.0, cfg.delay_s + cfg.jitter_s * JITTER_DISTRIBUTIONS[cfg.jitter_dist](u))
-
-    def schedule(self, cfg: NetworkConfig, tx_done_s: float) -> tuple[float, bool]:
-        """Due time (s) of one copy whose transmission ends at ``tx_done_s``, and whether
-        ``reorder`` sent it immediately.
-
-        netem ``reorder P gap N``: after a reordered packet, the next N-1 are delayed;
-        from then on each is sent immediately (no delay, ahead of the queue) with
-        probability P. Delayed copies stay FIFO on the link: due = max(tx_done + delay,
-        previous delayed due), as netem behaves with ``rate``; jitter alone never reorders.
-        """
-        if cfg.reorder > 0.0 and self.reorder_counter >= cfg.reorder_gap - 1 \
-                and self.stream("reorder").next() < cfg.reorder:
-            self.reorder_counter = 0
-            return tx_done_s, True
-        self.reorder_counter += 1
-        due = max(tx_done_s + self.delay_s(cfg), self.fifo_tail_s)
-        self.fifo_tail_s = due
-        return due, False
 
 
 # --- the emulator -----------------------------------------------------------------------

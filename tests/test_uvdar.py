@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 import world.uvdar as uv
 from emulator.config import UvdarConfig
 from emulator.errors import ConfigError
+from world import uvdar_bench
 from world.uvdar import (
     FrequencyClassifier,
     SensorInputError,
@@ -344,7 +345,7 @@ def test_undecodable_side_is_ignored() -> None:
 # --- determinism, inputs ------------------------------------------------------------------
 
 def test_same_seed_same_detections_bit_for_bit() -> None:
-    ids, xyz, yaw = uv.grid_swarm(49)
+    ids, xyz, yaw = uvdar_bench.grid_swarm(49)
     runs = []
     for seed in (3, 3, 4):
         sensor = make(49, seed=seed)
@@ -423,5 +424,5 @@ def test_filter_off_reports_every_measurement() -> None:
 
 
 def test_benchmark_returns_seconds_per_frame() -> None:
-    s = uv.bench_uvdar(9, frames=2)
+    s = uvdar_bench.bench_uvdar(9, frames=2)
     assert 0.0 < s < 1.0

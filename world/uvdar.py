@@ -29,15 +29,38 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import pymunk
 from numpy.typing import ArrayLike, NDArray
 
-from emulator.config import CAMERA_PRESETS, UvdarConfig
+from emulator.config import UvdarConfig
 from emulator.errors import ConfigError, EmulatorError
+from world.cameras import camera_table, in_fov, in_fov_xyz
+from world.detections import UvdarDetections, detections_by_observer, empty_detections
+from world.identity import (
+    BOUNDARY_RATIO,
+    CLASSIFIER_MAX_HZ,
+    CLASSIFIER_MIN_HZ,
+    FREQUENCIES_PER_TARGET,
+    GENERATED_SPAN_HZ,
+    REAL_FREQUENCIES_HZ,
+    FrequencyClassifier,
+    default_frequency_table,
+)
+from world.obstacles import build_obstacles
+from world.spatial import expand, pairs_within, rotate_z
+from world.tracker import COAST_SPEED_MPS, TRACK_GATE_M, Tracks, filter_frame
+
+__all__ = [  # the sensor, and the names of its parts re-exported from their modules
+    "ARM_ANGLES_RAD", "ARM_SIDE", "BOUNDARY_RATIO", "CLASSIFIER_MAX_HZ", "CLASSIFIER_MIN_HZ",
+    "COAST_SPEED_MPS", "FREQUENCIES_PER_TARGET", "GENERATED_SPAN_HZ", "INTENSITY_COEFS",
+    "LED_SPLAY_RAD", "MIN_BASELINE_PX", "N_ARMS", "REAL_FREQUENCIES_HZ", "TRACK_GATE_M",
+    "VERLET_SKIN_M", "FrequencyClassifier", "SensorInputError", "UvdarDetections",
+    "UvdarSensor", "camera_table", "default_frequency_table", "detections_by_observer",
+    "in_fov", "in_fov_xyz", "pairs_within",
+]
 
 # --- constants of the model (docs/uvdar.md explains each) -------------------------------
 
@@ -57,323 +80,14 @@ ARM_SIDE: NDArray[np.int64] = np.array([0, 0, 1, 1])
 #: closer than 3 px [code]; 4.5 px = 3 px + about one sigma of the 1-px point noise of a
 #: separation.
 MIN_BASELINE_PX: float = 4.5
-#: The real system's default frequency set (uvdar_core's pose calculator) [code];
-#: 2 frequencies per target: target k blinks (f[2k], f[2k+1]).
-REAL_FREQUENCIES_HZ: tuple[float, ...] = (5.0, 6.0, 8.0, 10.0, 15.0, 30.0)
-#: Frequency span of generated tables when more than 3 UAVs need distinct identities.
-GENERATED_SPAN_HZ: tuple[float, float] = (5.0, 30.0)
-#: Frequency classifier of uvdar_core [code]: bands in period space between neighbouring
-#: known periods at this ratio, overall limits 3 .. 36 Hz.
-CLASSIFIER_MIN_HZ: float = 3.0
-CLASSIFIER_MAX_HZ: float = 36.0
-BOUNDARY_RATIO: float = 0.7
-#: Filter emulation: a coasting track's covariance grows as (COAST_SPEED_MPS * age)**2
-#: per axis (the neighbour may move at about this speed relative to its last estimate).
-COAST_SPEED_MPS: float = 1.0
-#: Filter emulation: a detection joins the nearest track of the same id within this gate.
-TRACK_GATE_M: float = 3.0
-
 #: Neighbour-list skin: the pair list is reused until some UAV has moved half of it.
 VERLET_SKIN_M: float = 2.0
 
-FREQUENCIES_PER_TARGET = 2
 N_ARMS = 4
 
 
 class SensorInputError(EmulatorError):
     """observe() got inputs it cannot use (unknown ids, wrong shapes, NaN)."""
-
-
-# --- small geometry helpers -------------------------------------------------------------
-
-def wrap(angle: ArrayLike) -> NDArray[np.float64]:
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(angle, dtype=float) + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def camera_table(cameras: Any) -> NDArray[np.float64]:
-    """Cameras as an array (C, 3): yaw, horizontal FOV, vertical FOV (rad).
-
-    ``cameras`` is a preset name of ``CAMERA_PRESETS`` or a list of
-    ``[yaw_deg, hfov_deg, vfov_deg]``."""
-    if isinstance(cameras, str):
-        if cameras not in CAMERA_PRESETS:
-            raise ConfigError(f"uvdar.cameras: {cameras!r} is not accepted; expected one of "
-                              + ", ".join(repr(c) for c in CAMERA_PRESETS)
-                              + " or a list of [yaw_deg, hfov_deg, vfov_deg]")
-        cameras = CAMERA_PRESETS[cameras]
-    try:
-        table = np.asarray(cameras, dtype=float).reshape(-1, 3)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"uvdar.cameras: expected [yaw_deg, hfov_deg, vfov_deg] triples, "
-                          f"got {cameras!r}") from e
-    if len(table) == 0 or not np.all(np.isfinite(table)) or np.any(table[:, 1] <= 0) \
-            or np.any(table[:, 1] > 360) or np.any(table[:, 2] <= 0) or np.any(table[:, 2] > 180):
-        raise ConfigError(f"uvdar.cameras: expected a non-empty list of [yaw_deg, hfov_deg in "
-                          f"(0, 360], vfov_deg in (0, 180]], got {cameras!r}")
-    return np.radians(table)
-
-
-def in_fov(az: NDArray[np.float64], el: NDArray[np.float64],
-           cameras: NDArray[np.float64]) -> NDArray[np.bool_]:
-    """True where body-frame direction (azimuth ``az``, elevation ``el``, rad, any shape)
-    lies in the field of some camera of ``cameras`` (C, 3). Each camera's field is an
-    azimuth/elevation box around its optical axis (horizontal, at yaw): ``|az - yaw| <=
-    hfov / 2`` and ``|el| <= vfov / 2``."""
-    az = np.asarray(az, dtype=float)
-    el = np.asarray(el, dtype=float)
-    ce = np.cos(el)
-    return in_fov_xyz(ce * np.cos(az), ce * np.sin(az), np.sin(el), cameras)
-
-
-def in_fov_xyz(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64],
-               cameras: NDArray[np.float64]) -> NDArray[np.bool_]:
-    """:func:`in_fov` for body-frame direction vectors (x, y, z), any shape, not
-    necessarily unit: the same test without trigonometry (``cos(az - yaw) >= cos(hfov/2)``
-    and ``|z| <= tan(vfov / 2) * hypot(x, y)``)."""
-    h = np.hypot(x, y)
-    ok = np.zeros(np.shape(h), dtype=bool)
-    for yaw_c, hfov, vfov in cameras.tolist():
-        if hfov < 2.0 * math.pi:
-            in_az = (x * math.cos(yaw_c) + y * math.sin(yaw_c)) >= math.cos(hfov / 2) * h
-        else:  # all around (no rounding at the seam)
-            in_az = np.ones(np.shape(h), dtype=bool)
-        if vfov < math.pi:
-            in_az &= np.abs(z) <= math.tan(vfov / 2) * h
-        ok |= in_az
-    return ok
-
-
-def pairs_within(xyz: NDArray[np.float64], radius: float
-                 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """All ordered pairs (i, j), i != j, with ``|xyz[j] - xyz[i]| <= radius``.
-
-    A uniform grid hash in x, y with cells of ``radius`` (each point looks at its 3 x 3
-    cells), so the cost is linear in N at constant density. Returns (i, j) sorted by i,
-    then j."""
-    n = len(xyz)
-    if n < 2 or radius <= 0:
-        empty = np.zeros(0, dtype=np.int64)
-        return empty, empty
-    cell = np.floor(xyz[:, :2] / radius).astype(np.int64)
-    cell -= cell.min(axis=0) - 1  # >= 1, so the -1 neighbour is still >= 0
-    width = int(cell[:, 1].max()) + 2
-    key = cell[:, 0] * width + cell[:, 1]
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    firsts, lasts, idx_i = [], [], []
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            nk = key + dx * width + dy
-            firsts.append(np.searchsorted(sorted_key, nk, side="left"))
-            lasts.append(np.searchsorted(sorted_key, nk, side="right"))
-            idx_i.append(np.arange(n))
-    first = np.concatenate(firsts)
-    count = np.concatenate(lasts) - first
-    owner = np.concatenate(idx_i)
-    total = int(count.sum())
-    i = np.repeat(owner, count)
-    offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
-    j = order[np.repeat(first, count) + offset]
-    d2 = np.einsum("ij,ij->i", xyz[j] - xyz[i], xyz[j] - xyz[i])
-    keep = (i != j) & (d2 <= radius * radius)
-    i, j = i[keep], j[keep]
-    sort = np.argsort(i * n + j, kind="stable")
-    return i[sort], j[sort]
-
-
-def _expand(starts: NDArray[np.int64], counts: NDArray[np.int64]
-            ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """For rows r with ranges [starts[r], starts[r] + counts[r]): (row of each element,
-    element index), concatenated in row order."""
-    total = int(counts.sum())
-    row = np.repeat(np.arange(len(counts)), counts)
-    offset = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-    return row, np.repeat(starts, counts) + offset
-
-
-def _rotate_z(v: NDArray[np.float64], yaw: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Rotate vectors v (k, 3) about z by yaw (k,) (counter-clockwise)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    out = np.empty_like(v)
-    out[:, 0] = c * v[:, 0] - s * v[:, 1]
-    out[:, 1] = s * v[:, 0] + c * v[:, 1]
-    out[:, 2] = v[:, 2]
-    return out
-
-
-def _rotate_cov_z(cov: NDArray[np.float64], yaw: NDArray[np.float64]) -> NDArray[np.float64]:
-    """R(yaw) cov R(yaw)^T for covariances (k, 3, 3)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    rot = np.zeros((len(yaw), 3, 3))
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
-    return np.einsum("kij,kjl,kml->kim", rot, cov, rot)
-
-
-# --- identities -------------------------------------------------------------------------
-
-def default_frequency_table(n: int) -> NDArray[np.float64]:
-    """The classifier's known frequencies for ``n`` UAVs (2 per UAV, Hz): the real
-    system's set (5, 6, 8, 10, 15, 30 Hz) when it suffices (n <= 3), else ``2 n``
-    frequencies evenly spaced in period over 5 .. 30 Hz (an emulator convenience: the
-    real system cannot separate that many, see docs/uvdar.md)."""
-    if n < 1:
-        raise ConfigError(f"uvdar: need at least one UAV for a frequency table, got {n}")
-    if FREQUENCIES_PER_TARGET * n <= len(REAL_FREQUENCIES_HZ):
-        return np.array(REAL_FREQUENCIES_HZ[: FREQUENCIES_PER_TARGET * n])
-    lo, hi = GENERATED_SPAN_HZ
-    return 1.0 / np.linspace(1.0 / lo, 1.0 / hi, FREQUENCIES_PER_TARGET * n)
-
-
-class FrequencyClassifier:
-    """uvdar_core's frequency classifier [code]: the known frequencies, sorted by period,
-    split period space into contiguous bands (boundary at ``BOUNDARY_RATIO`` between
-    neighbouring periods, outer limits 3 and 36 Hz). A blink frequency maps to the index
-    (in the given order) of the band it falls in, or -1 outside all bands. Two
-    frequencies in one band are indistinguishable: that is the aliasing of the real
-    system."""
-
-    def __init__(self, frequencies_hz: ArrayLike) -> None:
-        f = np.asarray(frequencies_hz, dtype=float).reshape(-1)
-        if len(f) == 0 or not np.all(np.isfinite(f)) or np.any(f <= 0):
-            raise ConfigError(f"uvdar: classifier frequencies must be positive, got {f.tolist()}")
-        if len(np.unique(f)) != len(f):
-            raise ConfigError(f"uvdar: classifier frequencies must be distinct, got {f.tolist()}")
-        self.frequencies_hz = f
-        order = np.argsort(-1.0 / f, kind="stable")  # longest period first
-        period = 1.0 / f[order]
-        bottoms = np.empty(len(f))
-        bottoms[:-1] = period[:-1] * (1.0 - BOUNDARY_RATIO) + period[1:] * BOUNDARY_RATIO
-        bottoms[-1] = 1.0 / CLASSIFIER_MAX_HZ
-        # edges, descending in period: band i of the sorted list is (edges[i+1], edges[i])
-        self._edges = np.concatenate([[1.0 / CLASSIFIER_MIN_HZ], bottoms])
-        self._order = order
-
-    def band(self, frequency_hz: ArrayLike) -> NDArray[np.int64]:
-        """Band index (position in the known list) of each frequency, -1 if none."""
-        q = -1.0 / np.asarray(frequency_hz, dtype=float)
-        neg_edges = -self._edges  # ascending
-        pos = np.searchsorted(neg_edges, q, side="right") - 1
-        ok = (pos >= 0) & (pos < len(self._order)) & (q > neg_edges[np.clip(pos, 0, None)])
-        return np.where(ok, self._order[np.clip(pos, 0, len(self._order) - 1)], -1)
-
-    def target(self, frequency_hz: ArrayLike) -> NDArray[np.int64]:
-        """Target index (band // 2, two frequencies per target) or -1."""
-        b = self.band(frequency_hz)
-        return np.where(b >= 0, b // FREQUENCIES_PER_TARGET, -1)
-
-
-# --- obstacles --------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class _Obstacles:
-    """Static obstacles, flattened for vectorised tests (all 2D, infinite height)."""
-
-    centre: NDArray[np.float64]  # (M, 2) bounding-circle centre
-    bound_r: NDArray[np.float64]  # (M,) bounding-circle radius
-    circle_r: NDArray[np.float64]  # (M,) circle radius, 0 for polygons
-    edge_start: NDArray[np.int64]  # (M,) first edge of obstacle m in edges (polygons)
-    edge_count: NDArray[np.int64]  # (M,) number of edges (0 for circles)
-    edges: NDArray[np.float64]  # (E, 4) x1, y1, x2, y2
-    space: pymunk.Space  # static shapes, only for bounding-box queries
-
-
-def _build_obstacles(obstacles: Sequence[Mapping[str, Any]]) -> _Obstacles:
-    centre: list[NDArray[np.float64]] = []
-    bound_r: list[float] = []
-    circle_r: list[float] = []
-    e_start: list[int] = []
-    e_count: list[int] = []
-    edges: list[list[float]] = []
-    space = pymunk.Space()
-    for i, obs in enumerate(obstacles):
-        if not isinstance(obs, Mapping) or len(obs) != 1 or next(iter(obs)) not in ("circle",
-                                                                                  "polygon"):
-            raise ConfigError(f"world.obstacles[{i}]: expected {{circle=[x, y, r]}} or "
-                              f"{{polygon=[[x, y], ...]}}, got {obs!r}")
-        kind, val = next(iter(obs.items()))
-        try:
-            arr = np.asarray(val, dtype=float)
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"world.obstacles[{i}].{kind}: not numbers: {val!r}") from e
-        if kind == "circle":
-            if arr.shape != (3,) or not np.all(np.isfinite(arr)) or arr[2] <= 0:
-                raise ConfigError(f"world.obstacles[{i}].circle: expected [x, y, r] with r > 0, "
-                                  f"got {val!r}")
-            centre.append(arr[:2])
-            bound_r.append(arr[2])
-            circle_r.append(arr[2])
-            e_start.append(len(edges))
-            e_count.append(0)
-            shape: pymunk.Shape = pymunk.Circle(space.static_body, float(arr[2]),
-                                                (float(arr[0]), float(arr[1])))
-        else:
-            if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.all(np.isfinite(arr)):
-                raise ConfigError(f"world.obstacles[{i}].polygon: expected at least 3 [x, y] "
-                                  f"points, got {val!r}")
-            c = arr.mean(axis=0)
-            centre.append(c)
-            bound_r.append(float(np.max(np.hypot(*(arr - c).T))))
-            circle_r.append(0.0)
-            e_start.append(len(edges))
-            e_count.append(len(arr))
-            nxt = np.roll(arr, -1, axis=0)
-            edges.extend(np.hstack([arr, nxt]).tolist())
-            # pymunk takes the convex hull; it only serves the bounding-box index here
-            shape = pymunk.Poly(space.static_body, [tuple(p) for p in arr.tolist()])
-        shape.obstacle_index = i
-        space.add(shape)
-    return _Obstacles(np.asarray(centre, dtype=float).reshape(-1, 2),
-                      np.asarray(bound_r, dtype=float), np.asarray(circle_r, dtype=float),
-                      np.asarray(e_start, dtype=np.int64), np.asarray(e_count, dtype=np.int64),
-                      np.asarray(edges, dtype=float).reshape(-1, 4), space)
-
-
-# --- results ----------------------------------------------------------------------------
-
-class UvdarDetections(NamedTuple):
-    """One frame of raw detections (before the optional filter), k rows.
-
-    observer: observer ids (k,); id: reported (classified) ids (k,), which alias;
-    source: the true id of the UAV that produced the detection (k,), for diagnostics
-    only, never for the agent; xyz: position in the observer's body frame (k, 3), m;
-    cov: covariance (k, 3, 3), m^2; n_points: visible image points used (k,);
-    ranged: False for a single-point, bearing-only detection (k,)."""
-
-    observer: NDArray[np.int64]
-    id: NDArray[np.int64]
-    source: NDArray[np.int64]
-    xyz: NDArray[np.float64]
-    cov: NDArray[np.float64]
-    n_points: NDArray[np.int64]
-    ranged: NDArray[np.bool_]
-
-
-def _empty_detections() -> UvdarDetections:
-    z = np.zeros(0, dtype=np.int64)
-    return UvdarDetections(z, z, z, np.zeros((0, 3)), np.zeros((0, 3, 3)), z,
-                           np.zeros(0, dtype=bool))
-
-
-def detections_by_observer(det: UvdarDetections, ids: Sequence[int]
-                           ) -> dict[int, list[dict[str, Any]]]:
-    """``{observer_id: [{"id", "x", "y", "z", "cov"}]}`` from detections whose rows are
-    grouped by observer; every id of ``ids`` gets an entry, possibly empty. ``cov`` is a
-    tuple of 9 floats (row-major 3x3)."""
-    out: dict[int, list[dict[str, Any]]] = {int(i): [] for i in ids}
-    if len(det.id) == 0:
-        return out
-    # few container allocations per detection (one dict, one tuple): with tens of
-    # thousands of detections the garbage collector's passes dominate otherwise
-    flat = iter(det.cov.reshape(-1).tolist())
-    xs, ys, zs = det.xyz.T.tolist()
-    rows = [{"id": i, "x": x, "y": y, "z": z, "cov": c} for i, x, y, z, c in
-            zip(det.id.tolist(), xs, ys, zs, zip(*([flat] * 9), strict=True), strict=True)]
-    cut = (np.flatnonzero(det.observer[1:] != det.observer[:-1]) + 1).tolist()
-    starts, ends = [0, *cut], [*cut, len(rows)]
-    for o, a, b in zip(det.observer[starts].tolist(), starts, ends, strict=True):
-        out[o] = rows[a:b]
-    return out
 
 
 # --- the sensor -------------------------------------------------------------------------
@@ -435,8 +149,8 @@ class UvdarSensor:
         group_target = np.stack([side_target[:, 0], np.where(same, -1, side_target[:, 1])], 1)
         #: reported id of each identity group (n, 2), -1 = none
         self.group_id = np.where(group_target >= 0, ids[np.clip(group_target, 0, None)], -1)
-        self._obstacles = _build_obstacles(obstacles)
-        self._tracks = _Tracks.empty()
+        self._obstacles = build_obstacles(obstacles)
+        self._tracks = Tracks.empty()
         self._verlet: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64],
                             NDArray[np.int64]] | None = None
 
@@ -465,7 +179,7 @@ class UvdarSensor:
         o, t = pairs_within(pos, float(max_range_m))
         if len(o) == 0:
             return 0
-        u = _rotate_z(pos[t] - pos[o], -psi[o])
+        u = rotate_z(pos[t] - pos[o], -psi[o])
         return int(np.count_nonzero(~in_fov_xyz(u[:, 0], u[:, 1], u[:, 2], self.cameras)))
 
     # -- the model --
@@ -506,10 +220,10 @@ class UvdarSensor:
         near = dist <= reach
         po, pt, rel, dist = po[near], pt[near], rel[near], dist[near]
         if len(po) == 0:
-            return _empty_detections()
+            return empty_detections()
         tgt = np.flatnonzero((dist <= self.max_range_m) & (dist > 0))
         if len(tgt) == 0:
-            return _empty_detections()
+            return empty_detections()
         to, tt = po[tgt], pt[tgt]
 
         # markers: arm-tip directions (n, 4, 2); the rays camera -> tip w (T, 4, 3)
@@ -545,10 +259,10 @@ class UvdarSensor:
         has = (m >= 1) & (gid >= 0)
         drow, dgrp = np.nonzero(has)  # row-major: by observer, target, group
         if len(drow) == 0:
-            return _empty_detections()
+            return empty_detections()
         npts = m[drow, dgrp]
         return self._measurements(ids_arr[to[drow]], gid[drow, dgrp], ids_arr[tt[drow]],
-                                  _rotate_z(rel_t[drow], -psi[to[drow]]), npts)
+                                  rotate_z(rel_t[drow], -psi[to[drow]]), npts)
 
     # -- internals --
 
@@ -637,7 +351,7 @@ class UvdarSensor:
                              np.searchsorted(t_key, base[wrap_hi] + q_az[wrap_hi] + q_half[wrap_hi]
                                              - two_pi, side="right")])
         query = np.concatenate([order, order[wrap_lo], order[wrap_hi]])
-        q_row, idx = _expand(lo, np.maximum(hi - lo, 0))
+        q_row, idx = expand(lo, np.maximum(hi - lo, 0))
         blk = query[q_row]
         trow = row_of_pair[targets[idx]]
         a = rel[tgt[trow], :2]  # observer -> target centre
@@ -689,7 +403,7 @@ class UvdarSensor:
             return occ
         flat_arr = np.asarray(flat, dtype=np.int64)
         obs = to[rows]
-        row_of, ci = _expand(cand_start[obs], cand_count[obs])
+        row_of, ci = expand(cand_start[obs], cand_count[obs])
         trow, oi = rows[row_of], flat_arr[ci]
         # prefilter: obstacle bounding circle vs the ray bundle around the centre segment
         a = rel_t[trow, :2]
@@ -715,7 +429,7 @@ class UvdarSensor:
         # polygons: segment 0 -> w properly crosses one of the edges
         if np.any(~is_c):
             pr, po_ = trow[~is_c], oi[~is_c]
-            row_of, ei = _expand(ob.edge_start[po_], ob.edge_count[po_])
+            row_of, ei = expand(ob.edge_start[po_], ob.edge_count[po_])
             er = pr[row_of]
             origin = pos[to[er], :2]
             e1 = ob.edges[ei, 0:2] - origin
@@ -777,162 +491,6 @@ class UvdarSensor:
 
     def _filter(self, t: float, ids: Sequence[int], pos: NDArray[np.float64],
                 psi: NDArray[np.float64], det: UvdarDetections) -> UvdarDetections:
-        """Tracker emulation of the real pipeline (uvdar_kalman) [code]: a track is
-        published after ``confirm_updates`` measurements and coasts ``coast_s`` after its
-        last one. Tracks live in the world frame (the real filter uses the observer's
-        odometry; here its true pose), so a coasting neighbour stays where it was last
-        seen while the observer moves; its covariance grows by (COAST_SPEED_MPS * age)**2."""
-        cfg = self.cfg
-        row = {int(i): k for k, i in enumerate(ids)}
-        orow = np.array([row[o] for o in det.observer.tolist()], dtype=np.int64)
-        pos_w = pos[orow] + _rotate_z(det.xyz, psi[orow])
-        cov_w = _rotate_cov_z(det.cov, psi[orow])
-        tr = self._tracks.update(t, det.observer, det.id, det.source, pos_w, cov_w,
-                                 det.n_points, cfg.coast_s)
-        self._tracks = tr
-        present = np.isin(tr.observer, np.asarray(list(ids), dtype=np.int64))
-        show = present & (tr.updates >= cfg.confirm_updates) & (t - tr.last_t <= cfg.coast_s)
-        k = np.flatnonzero(show)
-        if len(k) == 0:
-            return _empty_detections()
-        okr = np.array([row[o] for o in tr.observer[k].tolist()], dtype=np.int64)
-        age = t - tr.last_t[k]
-        cov = tr.cov[k] + ((COAST_SPEED_MPS * age) ** 2)[:, None, None] * np.eye(3)
-        xyz = _rotate_z(tr.pos[k] - pos[okr], -psi[okr])
-        cov_b = _rotate_cov_z(cov, -psi[okr])
-        order = np.lexsort((tr.id[k], okr))
-        k, xyz, cov_b = k[order], xyz[order], cov_b[order]
-        return UvdarDetections(tr.observer[k], tr.id[k], tr.source[k], xyz, cov_b,
-                               tr.n_points[k], tr.n_points[k] >= 2)
-
-
-@dataclass(frozen=True)
-class _Tracks:
-    """Filter state: one row per track (world frame)."""
-
-    observer: NDArray[np.int64]
-    id: NDArray[np.int64]
-    source: NDArray[np.int64]
-    pos: NDArray[np.float64]  # (K, 3)
-    cov: NDArray[np.float64]  # (K, 3, 3)
-    updates: NDArray[np.int64]
-    last_t: NDArray[np.float64]
-    n_points: NDArray[np.int64]
-
-    @staticmethod
-    def empty() -> _Tracks:
-        z = np.zeros(0, dtype=np.int64)
-        return _Tracks(z, z, z, np.zeros((0, 3)), np.zeros((0, 3, 3)), z, np.zeros(0), z)
-
-    def update(self, t: float, observer: NDArray[np.int64], rid: NDArray[np.int64],
-               source: NDArray[np.int64], pos: NDArray[np.float64], cov: NDArray[np.float64],
-               n_points: NDArray[np.int64], coast_s: float) -> _Tracks:
-        """Associate this frame's detections to tracks and return the new state.
-
-        A detection joins the nearest live track of the same (observer, id) within
-        TRACK_GATE_M (each track takes at most one detection per frame); otherwise it
-        starts a new track. Tracks older than ``coast_s`` are dropped."""
-        alive = (t - self.last_t) <= coast_s
-        old = _Tracks(*(getattr(self, f)[alive] for f in _TRACK_FIELDS))
-        k_old, k_new = len(old.observer), len(observer)
-        match = np.full(k_new, -1, dtype=np.int64)
-        if k_old and k_new:
-            # candidate (detection, track) pairs with the same key, nearest first
-            key_old = old.observer * (1 << 31) + old.id
-            key_new = observer * (1 << 31) + rid
-            order = np.argsort(key_old, kind="stable")
-            lo = np.searchsorted(key_old[order], key_new, side="left")
-            hi = np.searchsorted(key_old[order], key_new, side="right")
-            drow, ti = _expand(lo, hi - lo)
-            ti = order[ti]
-            gap = np.linalg.norm(old.pos[ti] - pos[drow], axis=1)
-            ok = gap <= TRACK_GATE_M
-            drow, ti, gap = drow[ok], ti[ok], gap[ok]
-            # greedy by distance; ties broken by detection then track order (deterministic)
-            taken_track = np.zeros(k_old, dtype=bool)
-            for k in np.lexsort((ti, drow, gap)).tolist():
-                dr, tk = int(drow[k]), int(ti[k])
-                if match[dr] < 0 and not taken_track[tk]:
-                    match[dr] = tk
-                    taken_track[tk] = True
-        updates = old.updates.copy()
-        last_t = old.last_t.copy()
-        tpos, tcov, tsrc = old.pos.copy(), old.cov.copy(), old.source.copy()
-        tpts = old.n_points.copy()
-        m = match >= 0
-        mt = match[m]
-        updates[mt] += 1
-        last_t[mt] = t
-        tpos[mt] = pos[m]
-        tcov[mt] = cov[m]
-        tsrc[mt] = source[m]
-        tpts[mt] = n_points[m]
-        new = ~m
-        n_new = int(new.sum())
-        return _Tracks(np.concatenate([old.observer, observer[new]]),
-                       np.concatenate([old.id, rid[new]]),
-                       np.concatenate([tsrc, source[new]]),
-                       np.concatenate([tpos, pos[new]]), np.concatenate([tcov, cov[new]]),
-                       np.concatenate([updates, np.ones(n_new, dtype=np.int64)]),
-                       np.concatenate([last_t, np.full(n_new, t)]),
-                       np.concatenate([tpts, n_points[new]]))
-
-
-_TRACK_FIELDS = ("observer", "id", "source", "pos", "cov", "updates", "last_t", "n_points")
-
-
-# --- benchmark --------------------------------------------------------------------------
-
-def grid_swarm(n: int, spacing_m: float = 5.0, height_m: float = 2.5, seed: int = 0
-               ) -> tuple[list[int], NDArray[np.float64], NDArray[np.float64]]:
-    """n UAVs on a square grid (row-major) at ``spacing_m``, random headings (seeded):
-    (ids, xyz (n, 3), yaw (n,))."""
-    side = math.ceil(math.sqrt(n))
-    k = np.arange(n)
-    xyz = np.stack([(k % side) * spacing_m, (k // side) * spacing_m,
-                    np.full(n, height_m)], axis=1).astype(float)
-    yaw = np.random.default_rng(seed).uniform(-math.pi, math.pi, n)
-    return list(range(n)), xyz, yaw
-
-
-def bench_uvdar(n: int, frames: int = 20, cfg: UvdarConfig | None = None, seed: int = 0,
-                arrays_only: bool = False, speed_mps: float = 1.0) -> float:
-    """Wall seconds per frame of observe() (all observers) for n UAVs on a 5 m grid (the
-    d_des of the thesis's UVDAR runs), each flying straight at ``speed_mps`` along its
-    random heading, frames 1 / rate_hz apart (so the neighbour list is rebuilt as it
-    would be in a run). ``arrays_only`` times measure() instead (no dict building).
-    Best of 3 runs (the machine may be shared). A measurement tool, not part of the
-    model: it reads a clock."""
-    import time
-
-    cfg = cfg or UvdarConfig()
-    ids, xyz, yaw = grid_swarm(n, seed=seed)
-    sensor = UvdarSensor(cfg, ids, np.random.default_rng(seed))
-    step = speed_mps * sensor.period_s * np.column_stack([np.cos(yaw), np.sin(yaw),
-                                                          np.zeros(n)])
-    poses = [xyz + k * step for k in range(frames + 1)]
-    best = math.inf
-    for _ in range(3):
-        sensor.measure(ids, poses[0], yaw)  # warm-up, and a fresh neighbour list
-        t0 = time.perf_counter()
-        for k in range(1, frames + 1):
-            if arrays_only:
-                sensor.measure(ids, poses[k], yaw)
-            else:
-                sensor.observe(k * sensor.period_s, ids, poses[k], yaw)
-        best = min(best, (time.perf_counter() - t0) / frames)
-    return best
-
-
-if __name__ == "__main__":
-    import argparse
-
-    parser = argparse.ArgumentParser(description="UVDAR model cost per frame")
-    parser.add_argument("--n", type=int, nargs="+", default=[10, 100, 1000])
-    parser.add_argument("--frames", type=int, default=20)
-    args = parser.parse_args()
-    for n_uav in args.n:
-        full = bench_uvdar(n_uav, args.frames)
-        raw = bench_uvdar(n_uav, args.frames, arrays_only=True)
-        print(f"N={n_uav:5d}: observe {full * 1e3:8.2f} ms/frame, "
-              f"measure (arrays) {raw * 1e3:8.2f} ms/frame")
+        """The tracker emulation (:func:`world.tracker.filter_frame`) on this frame."""
+        self._tracks, out = filter_frame(self._tracks, self.cfg, t, ids, pos, psi, det)
+        return out
