@@ -17,14 +17,19 @@ from pathlib import Path
 from typing import Any
 
 from emulator.errors import ConfigError
+from emulator.registry import RegisteredNames
 
 INF = math.inf
 
 
 def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
-       choices: Sequence[Any] | None = None, unit: str = "", lo_open: bool = False) -> Any:
-    meta = {"doc": doc, "lo": lo, "hi": hi, "choices": tuple(choices) if choices else None,
-            "unit": unit, "lo_open": lo_open}
+       choices: Sequence[Any] | RegisteredNames | None = None, unit: str = "",
+       lo_open: bool = False) -> Any:
+    # a registry's names are read when validating, so a part registered later is accepted
+    if not isinstance(choices, RegisteredNames):
+        choices = tuple(choices) if choices else None
+    meta = {"doc": doc, "lo": lo, "hi": hi, "choices": choices, "unit": unit,
+            "lo_open": lo_open}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -150,7 +155,7 @@ class NetworkConfig:
     jitter_corr: float = _f(0.0, "jitter correlation (netem: delay TIME JITTER CORR)", lo=0.0,
                             hi=1.0)
     jitter_dist: str = _f("uniform", "jitter distribution (netem: distribution)",
-                          choices=("uniform", "normal", "pareto", "paretonormal"))
+                          choices=RegisteredNames("netem.jitter", "DELAY_DISTRIBUTIONS"))
     loss: float = _f(0.0, "Bernoulli loss probability (netem: loss random P)", lo=0.0, hi=1.0)
     loss_corr: float = _f(0.0, "loss correlation (netem: loss random P CORR)", lo=0.0, hi=1.0)
     ge_p: float = _f(0.0, "Gilbert-Elliott good->bad probability (netem: gemodel p); 0 = off",
@@ -241,7 +246,7 @@ SECTIONS: dict[str, type] = {"run": RunConfig, "swarm": SwarmConfig, "flocking":
 
 
 def _accepted(meta: Mapping[str, Any]) -> str:
-    if meta.get("choices"):
+    if meta.get("choices") is not None:
         return "one of " + ", ".join(repr(c) for c in meta["choices"])
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is None and hi is None:
@@ -273,7 +278,7 @@ def _check_value(path: str, f: dataclasses.Field, value: Any) -> Any:
             raise ConfigError(f"{path}: expected a string, {_accepted(meta)}; got {value!r}")
     elif kind is list and not isinstance(value, list):
         raise ConfigError(f"{path}: expected a list, got {value!r}")
-    if meta.get("choices") and value not in meta["choices"]:
+    if meta.get("choices") is not None and value not in meta["choices"]:
         raise ConfigError(f"{path}: {value!r} is not accepted; expected {_accepted(meta)}")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         lo, hi = meta.get("lo"), meta.get("hi")

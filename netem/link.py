@@ -9,7 +9,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from emulator.config import NetworkConfig
-from netem.jitter import JITTER_DISTRIBUTIONS
+from netem.jitter import DELAY_DISTRIBUTIONS
 from netem.loss import LOSS_MODELS, LossModel, enabled_loss_models
 from netem.stats import LinkStats
 from netem.streams import CorrelatedUniform, Uniforms, stream_seed
@@ -82,7 +82,7 @@ class Link:
         if self._delay_u is None:
             self._delay_u = CorrelatedUniform(self.stream("delay"))
         u = self._delay_u.next(cfg.jitter_corr)
-        return max(0.0, cfg.delay_s + cfg.jitter_s * JITTER_DISTRIBUTIONS[cfg.jitter_dist](u))
+        return max(0.0, cfg.delay_s + cfg.jitter_s * DELAY_DISTRIBUTIONS.get(cfg.jitter_dist).offset(u))
 
     def schedule(self, cfg: NetworkConfig, tx_done_s: float) -> tuple[float, bool]:
         """Due time (s) of one copy whose transmission ends at ``tx_done_s``, and whether

@@ -42,7 +42,7 @@ import numpy as np
 from emulator import config as config_mod
 from emulator.config import NetworkConfig
 from emulator.errors import ConfigError, EmulatorError
-from netem.jitter import JITTER_DISTRIBUTIONS, TABLE_MAX, jitter_moments
+from netem.jitter import DELAY_DISTRIBUTIONS, TABLE_MAX, jitter_moments
 from netem.link import Link
 from netem.loss import (
     LOSS_MODELS,
@@ -56,7 +56,7 @@ from netem.stats import SourceStats, summarise
 from netem.streams import SEED_TAG, STREAMS, CorrelatedUniform, Uniforms, stream_seed
 
 __all__ = [  # the network, and the names of its parts re-exported from their modules
-    "JITTER_DISTRIBUTIONS", "LOSS_MODELS", "SEED_TAG", "STREAMS", "TABLE_MAX", "TIME_EPS_S",
+    "DELAY_DISTRIBUTIONS", "LOSS_MODELS", "SEED_TAG", "STREAMS", "TABLE_MAX", "TIME_EPS_S",
     "CorrelatedUniform", "Delivery", "DistanceLoss", "GilbertElliott", "Link", "LossModel",
     "Netem", "NetemError", "RandomLoss", "Uniforms", "check_partitions", "enabled_loss_models",
     "jitter_moments", "stream_seed", "validate_network",
@@ -236,10 +236,10 @@ class Netem:
         old, self._cfg = self._cfg, new
         changed = {f.name for f in dataclasses.fields(new)
                    if getattr(old, f.name) != getattr(new, f.name)}
-        if changed & {"ge_p", "ge_r", "ge_1h", "ge_1k"}:
-            for link in self._links.values():
-                if "gemodel" in link.loss_models:
-                    link.loss_models["gemodel"].reset()
+        for link in self._links.values():
+            for name, model in link.loss_models.items():
+                if changed & LOSS_MODELS.get(name).RESET_ON:
+                    model.reset()
         if changed & {"reorder", "reorder_gap"}:
             for link in self._links.values():
                 link.reorder_counter = 0

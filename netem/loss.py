@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 from emulator.config import NetworkConfig
+from emulator.registry import Registry
 from netem.streams import CorrelatedUniform, Uniforms
 
 # --- loss models ----------------------------------------------------------------------
 
 
 class LossModel(Protocol):
-    """One loss model of a link; ``drop`` is called once per packet reaching the loss stage."""
+    """One loss model of a link; ``drop`` is called once per packet reaching the loss stage.
+
+    Built per link with the link's own random stream for the model; ``enabled`` says
+    whether a ``[network]`` configuration turns it on; ``reset`` is called on a live
+    change of one of the keys in ``RESET_ON``."""
+
+    RESET_ON: ClassVar[frozenset[str]]
+
+    def __init__(self, uniforms: Uniforms) -> None: ...
 
     @staticmethod
     def enabled(cfg: NetworkConfig) -> bool: ...
@@ -23,6 +32,8 @@ class LossModel(Protocol):
 
 class RandomLoss:
     """netem ``loss random P [CORR]``: lost when the correlated uniform is below P."""
+
+    RESET_ON: ClassVar[frozenset[str]] = frozenset()
 
     def __init__(self, uniforms: Uniforms) -> None:
         self._u = CorrelatedUniform(uniforms)
@@ -46,6 +57,8 @@ class GilbertElliott:
     *arrived in* (1-k in good, 1-h in bad). Starts good. Mean burst length of losses
     with 1-h = 1, 1-k = 0 is 1/r; stationary loss is (p (1-h) + r (1-k)) / (p + r).
     """
+
+    RESET_ON: ClassVar[frozenset[str]] = frozenset({"ge_p", "ge_r", "ge_1h", "ge_1k"})
 
     def __init__(self, uniforms: Uniforms) -> None:
         self._u = uniforms
@@ -75,6 +88,8 @@ class DistanceLoss:
     Skipped (never drops) when either end's position is unknown.
     """
 
+    RESET_ON: ClassVar[frozenset[str]] = frozenset()
+
     def __init__(self, uniforms: Uniforms) -> None:
         self._u = uniforms
 
@@ -92,9 +107,12 @@ class DistanceLoss:
         """Stateless."""
 
 
-#: The loss models, evaluated in this order; the key names the link's stream.
-LOSS_MODELS: dict[str, type[RandomLoss] | type[GilbertElliott] | type[DistanceLoss]] = {
-    "random": RandomLoss, "gemodel": GilbertElliott, "distance": DistanceLoss}
+#: The loss models, evaluated in registration order; the name also names the link's
+#: random stream for the model (:func:`netem.streams.stream_seed`).
+LOSS_MODELS: Registry[type[LossModel]] = Registry("netem loss model")
+LOSS_MODELS.register("random", RandomLoss)
+LOSS_MODELS.register("gemodel", GilbertElliott)
+LOSS_MODELS.register("distance", DistanceLoss)
 
 
 def enabled_loss_models(cfg: NetworkConfig) -> tuple[str, ...]:

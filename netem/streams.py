@@ -4,6 +4,7 @@ correlated uniform on top of it."""
 
 from __future__ import annotations
 
+import zlib
 from typing import ClassVar
 
 import numpy as np
@@ -11,23 +12,32 @@ import numpy as np
 #: Marks this module's streams inside the run's seed tree ("netm").
 SEED_TAG = 0x6E65746D
 
-#: One random stream per (link, stochastic part); the index is part of its seed.
+#: One random stream per (link, stochastic part); the index is part of its seed. A part
+#: not listed (a loss model registered later) gets ``stream_index(part)``.
 STREAMS: dict[str, int] = {"random": 0, "gemodel": 1, "distance": 2, "duplicate": 3,
                            "corrupt": 4, "delay": 5, "reorder": 6}
+
+
+def stream_index(part: str) -> int:
+    """The index of ``part`` in a stream's seed: :data:`STREAMS`, else a stable hash of the
+    name (CRC-32, offset past the listed ones) so a new loss model needs no entry here."""
+    index = STREAMS.get(part)
+    return index if index is not None else 1024 + zlib.crc32(part.encode())
 
 # --- random streams -----------------------------------------------------------------
 
 
 def stream_seed(seed: np.random.SeedSequence, src: int, dst: int,
                 part: str) -> np.random.SeedSequence:
-    """Seed of link ``src -> dst``'s stream for ``part`` (a key of :data:`STREAMS`).
+    """Seed of link ``src -> dst``'s stream for ``part`` (see :func:`stream_index`).
 
     A child of ``seed`` in SeedSequence's own spawn-key scheme, keyed by
     ``(SEED_TAG, src, dst, part)`` rather than by spawn order, so a link's draws do
     not depend on which other links exist or when they were created.
     """
     return np.random.SeedSequence(seed.entropy, pool_size=seed.pool_size,
-                                  spawn_key=(*seed.spawn_key, SEED_TAG, src, dst, STREAMS[part]))
+                                  spawn_key=(*seed.spawn_key, SEED_TAG, src, dst,
+                                                         stream_index(part)))
 
 
 class Uniforms:
