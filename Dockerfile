@@ -8,6 +8,7 @@ COPY agent ./agent
 COPY world ./world
 COPY netem ./netem
 COPY dashboard ./dashboard
+COPY sensing ./sensing
 COPY scenarios ./scenarios
 RUN pip install --no-cache-dir .
 # SIGTERM is how compose stops a container: every swarmemu process finishes cleanly on it

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from agent import flocking
 from emulator.config import Scenario
 from emulator.protocol import DropCounter, Odom, Pose, Ref, Uvdar, try_decode
+from sensing import sensing_mode
 
 
 @dataclass
@@ -48,6 +47,7 @@ class AgentStack:
             k2=fl.k2, bias_speed=fl.bias_speed, gamma=fl.gamma, height_m=fl.height_m,
             smoothing=fl.smoothing)
         self._control_every = max(1, round(1.0 / (fl.control_hz * self.scenario.run.frame_s)))
+        self.sensing = sensing_mode(self.scenario)
 
     # --- inputs ---------------------------------------------------------------------------
     def receive(self, t: float, payloads: tuple[bytes, ...]) -> None:
@@ -64,17 +64,6 @@ class AgentStack:
         stale = self.scenario.flocking.stale_s
         for src in [s for s, nb in self.neighbours.items() if t - nb.received_t > stale]:
             del self.neighbours[src]
-
-    def _relative(self, odom: Odom) -> tuple[np.ndarray, np.ndarray]:
-        if self.scenario.sensing.mode == "uvdar":
-            if not self.detections or odom.t - self.detections_t > self.scenario.flocking.stale_s:
-                return np.zeros(0), np.zeros(0)
-            body = np.array([[d["x"], d["y"]] for d in self.detections], dtype=float)
-            return flocking.range_bearing_body(body)
-        if not self.neighbours:
-            return np.zeros(0), np.zeros(0)
-        xy = np.array([[nb.pose.x, nb.pose.y] for _, nb in sorted(self.neighbours.items())])
-        return flocking.range_bearing_exchange((odom.x, odom.y), odom.yaw, xy)
 
     # --- the step ---------------------------------------------------------------------------
     def step(self, odom: Odom, rx: tuple[bytes, ...] = (), uvdar: Uvdar | None = None
@@ -95,7 +84,7 @@ class AgentStack:
         elif self.state == "landing":
             self.ref = (self.hold_xy[0], self.hold_xy[1], 0.0, self.eta_hold)
         elif self.state == "swarming" and control_due:
-            d, phi = self._relative(odom)
+            d, phi = self.sensing.relative(self, odom)
             if self.scenario.flocking.virtual_heading:
                 out, self.h_v = flocking.virtual_heading_step(
                     self.params, odom.x, odom.y, odom.yaw, self.h_v, self.eta_hold, d, phi)
@@ -106,14 +95,12 @@ class AgentStack:
             self.last_used = int(out.used.sum())
             self.ref = (out.x_d, out.y_d, out.z_d, out.eta_d)
         airborne = self.state in ("hover", "swarming", "stopped")
-        if airborne and control_due and self.scenario.sensing.mode == "exchange":
+        if airborne and control_due and self.sensing.uses_radio:
             pose = Pose(src=self.agent_id, seq=self.seq, t=t, x=odom.x, y=odom.y, z=odom.z,
                         yaw=odom.yaw)
             self.seq += 1
             payloads = (pose.encode(),)
-        ages = [t - nb.received_t for nb in self.neighbours.values()]
-        if self.scenario.sensing.mode == "uvdar" and self.detections_t >= 0:
-            ages = [t - self.detections_t]
+        ages = self.sensing.input_ages(self, t)
         return Ref(k=odom.k, t=t, id=self.agent_id, x=self.ref[0], y=self.ref[1], z=self.ref[2],
                   yaw=self.ref[3], state=self.state, neighbours=self.last_used,
                   input_age_s=min(ages) if ages else -1.0, invalid=self.drops.total,

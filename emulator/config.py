@@ -91,7 +91,8 @@ class FlockingConfig:
 
 @dataclass(frozen=True)
 class SensingConfig:
-    mode: str = _f("exchange", "relative sensing", choices=("exchange", "uvdar"))
+    mode: str = _f("exchange", "relative sensing (a mode of sensing/)",
+                   choices=RegisteredNames("sensing", "SENSING_MODES"))
 
 
 VEHICLE_PRESETS: dict[str, dict[str, float]] = {

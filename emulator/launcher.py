@@ -30,6 +30,7 @@ from emulator.errors import ProcessError
 from emulator.keys import Keys
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
 from emulator.report import NEEDED, ReportBuilder, write_outputs
+from sensing import sensing_mode
 
 GRACE_S = 3.0
 
@@ -209,7 +210,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             common = _process_args(scenario_file, run_id, endpoint)
             wait_roles = ["recorder"]
             sup.spawn("recorder", ["record", *common, "--out", str(out_dir / "run.mcap")])
-            if scenario.sensing.mode == "exchange":
+            if sensing_mode(scenario).uses_radio:
                 sup.spawn("netem", ["netem", *common])
                 wait_roles.append("netem")
             sup.spawn("world", ["world", *common, "--wait", ",".join(wait_roles)])

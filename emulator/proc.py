@@ -10,8 +10,9 @@ import threading
 
 import numpy as np
 
-#: order in which the run seed's streams are spawned (never reorder: it changes results)
-SEED_STREAMS = ("world", "uvdar", "netem", "agents")
+#: order in which the run seed's streams are spawned (never reorder: it changes results);
+#: "sensor" is the world-side sensor of the sensing mode (UVDAR)
+SEED_STREAMS = ("world", "sensor", "netem", "agents")
 
 
 def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:

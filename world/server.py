@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import zenoh
@@ -24,6 +23,7 @@ from emulator.errors import ProcessError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
 from emulator.protocol import Clock, DropCounter, Event, Join, Mission, Odom, Ref, Summary, Truth, Uvdar
+from sensing import WorldSensor, sensing_mode
 from world.model import WorldModel
 
 _LOG = logging.getLogger("swarmemu.world")
@@ -44,14 +44,9 @@ class WorldServer:
         self.stop = stop
         streams = seed_streams(scenario.run.seed)
         self.model = WorldModel(scenario, streams["world"])
-        self.sensor: Any = None
-        if scenario.sensing.mode == "uvdar":
-            from world.uvdar import UvdarSensor
-
-            self.sensor = UvdarSensor(scenario.uvdar, self.model.ids,
-                                      np.random.default_rng(streams["uvdar"]),
-                                      body_radius_m=scenario.vehicle.radius_m,
-                                      obstacles=scenario.world.obstacles)
+        self.sensing = sensing_mode(scenario)
+        self.sensor: WorldSensor | None = self.sensing.world_sensor(
+            scenario, self.model.ids, np.random.default_rng(streams["sensor"]))
         self.barrier = FrameBarrier()
         self.drops = DropCounter(_LOG)
         self.roles_alive: set[str] = set()
@@ -157,7 +152,7 @@ class WorldServer:
         # clock: every frame in realtime; every 0.5 s of sim time in lockstep, where it
         # only feeds progress displays (truth carries every frame's time)
         clock_every = max(1, round(0.5 / frame_s)) if lockstep else 1
-        uvdar_every = (max(1, round(1.0 / (sc.uvdar.rate_hz * frame_s)))
+        uvdar_every = (max(1, round(1.0 / (self.sensor.rate_hz * frame_s)))
                        if self.sensor is not None else 0)
         wall = WallClock()
         overruns, last_cmd, contacts_seen, k, t = 0, "none", 0, 0, 0.0
@@ -228,7 +223,7 @@ class WorldServer:
         alive = model.alive_ids()
         # in lockstep netem sends one rx bundle per frame; in realtime it delivers packets
         # at their due times, so the agent must not wait for a bundle
-        rx_bundle = self.sc.sensing.mode == "exchange" and self.sc.run.clock == "lockstep"
+        rx_bundle = self.sensing.uses_radio and self.sc.run.clock == "lockstep"
         uvdar_due = inputs and uvdar_every > 0 and k % uvdar_every == 0
         pos = model.positions()
         vel = model.velocities()

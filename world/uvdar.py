@@ -157,6 +157,11 @@ class UvdarSensor:
     # -- public helpers --
 
     @property
+    def rate_hz(self) -> float:
+        """Detection rate (``cfg.rate_hz``)."""
+        return self.cfg.rate_hz
+
+    @property
     def period_s(self) -> float:
         """Detection period 1 / rate_hz (s); the caller calls observe() at this rate."""
         return 1.0 / self.cfg.rate_hz

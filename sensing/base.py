@@ -1,0 +1,84 @@
+"""What a relative-sensing mode is, and the registry of modes (``sensing.mode``).
+
+A mode owns the three places where sensing differs between runs:
+
+- the **world side**: :meth:`SensingMode.world_sensor` builds the world server's sensor
+  (or None), which turns true poses into per-agent detections at its own rate (carried
+  by the ``uvdar`` detections message: body-frame positions with covariance) and counts
+  the blind pairs the report shows;
+- the **agent side**: :meth:`SensingMode.relative` turns what the agent stack holds
+  (neighbours heard on the radio, the latest detections) into range and bearing for the
+  flocking law, and :meth:`SensingMode.input_ages` says how old that input is;
+- the **radio**: :attr:`SensingMode.uses_radio` says whether agents broadcast their pose
+  and the network emulator (netem) relays it.
+
+Adding a mode is one module that subclasses :class:`SensingMode` and registers an
+instance in :data:`SENSING_MODES` (see ``docs/extending.md``), imported by
+``sensing/__init__.py``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from emulator.registry import Registry
+
+if TYPE_CHECKING:
+    from agent.stack import AgentStack
+    from emulator.config import Scenario
+    from emulator.protocol import Odom
+
+
+class WorldSensor(Protocol):
+    """The world server's side of a mode (e.g. :class:`world.uvdar.UvdarSensor`)."""
+
+    @property
+    def rate_hz(self) -> float:
+        """Detection rate; the world publishes detections every round(1 / (rate * frame)) frames."""
+        ...
+
+    def observe(self, t: float, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike
+                ) -> Mapping[int, Sequence[Mapping[str, Any]]]:
+        """Detections ``{observer: [{"id", "x", "y", "z", "cov"}]}`` (observer body frame)."""
+        ...
+
+    def blind_pairs(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike,
+                    max_range_m: float) -> int:
+        """Ordered pairs within ``max_range_m`` the sensor cannot see (for the report)."""
+        ...
+
+
+class SensingMode(ABC):
+    """One relative-sensing mode; instances are stateless (state lives in the stack)."""
+
+    #: Agents broadcast their pose on the radio, relayed by netem.
+    uses_radio: ClassVar[bool]
+
+    @abstractmethod
+    def world_sensor(self, scenario: Scenario, ids: Sequence[int],
+                     rng: np.random.Generator) -> WorldSensor | None:
+        """The world's sensor for ``ids`` with its own random stream, or None."""
+
+    @abstractmethod
+    def relative(self, stack: AgentStack, odom: Odom
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(range m, bearing rad counter-clockwise from the body x axis) of each
+        neighbour the agent senses at ``odom.t``; empty arrays when none."""
+
+    def input_ages(self, stack: AgentStack, t: float) -> list[float]:
+        """Ages (s) of the inputs the agent used; the smallest is reported."""
+        return [t - nb.received_t for nb in stack.neighbours.values()]
+
+
+#: The sensing modes by ``sensing.mode`` name (the config's accepted values).
+SENSING_MODES: Registry[SensingMode] = Registry("sensing.mode")
+
+
+def sensing_mode(scenario: Scenario) -> SensingMode:
+    """The registered mode of ``scenario.sensing.mode``."""
+    return SENSING_MODES.get(scenario.sensing.mode)
