@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-TWO_PI = 2.0 * math.pi
+from emulator.angles import wrap
 
 
 @dataclass(frozen=True)
@@ -56,13 +56,6 @@ class FlockingOutput:
     eta_d: float
     used: NDArray[np.bool_]
     force: NDArray[np.float64]
-
-
-def wrap(angle: ArrayLike) -> NDArray[np.float64] | float:
-    """Wrap to [-pi, pi)."""
-    a = np.asarray(angle, dtype=float)
-    out = (a + math.pi) % TWO_PI - math.pi
-    return float(out) if out.ndim == 0 else out
 
 
 def lj_magnitude(d: ArrayLike, d_des: float, eps: float, alpha: float) -> NDArray[np.float64]:

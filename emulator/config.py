@@ -104,9 +104,17 @@ VEHICLE_PRESETS: dict[str, dict[str, float]] = {
 }
 
 
+#: The limits a preset sets (and ``custom`` requires).
+VEHICLE_LIMIT_KEYS: tuple[str, ...] = ("max_speed_mps", "max_accel_mps2", "max_jerk_mps3",
+                                       "heading_rate_radps")
+
+
 @dataclass(frozen=True)
 class VehicleConfig:
-    constraints: str = _f("medium", "MRS constraint set; explicit limits below override it",
+    model: str = _f("tracker", "vehicle model below the controller (a model of world/vehicle.py)",
+                    choices=RegisteredNames("world.vehicle", "VEHICLE_MODELS"))
+    constraints: str = _f("medium", "MRS constraint set; explicit limits below override it; "
+                          "'custom' takes all four limits from the keys below",
                           choices=("slow", "medium", "custom"))
     max_speed_mps: float = _f(0.0, "horizontal speed limit (0 = from the preset)", lo=0.0,
                               hi=50.0, unit="m/s")
@@ -126,8 +134,16 @@ class VehicleConfig:
     radius_m: float = _f(0.25, "collision radius (arm tips)", lo=0.01, hi=5.0, unit="m")
 
     def limits(self) -> dict[str, float]:
-        """Effective limits: preset values overridden by explicit non-zero ones."""
-        base = dict(VEHICLE_PRESETS.get(self.constraints, VEHICLE_PRESETS["medium"]))
+        """Effective limits: preset values overridden by explicit non-zero ones; with
+        ``custom``, the four explicit limits, each required (ConfigError names the missing)."""
+        if self.constraints == "custom":
+            missing = [k for k in VEHICLE_LIMIT_KEYS if not getattr(self, k) > 0]
+            if missing:
+                raise ConfigError("vehicle.constraints: 'custom' takes every limit from its key; "
+                                  "set " + ", ".join(f"vehicle.{k}" for k in missing)
+                                  + " to a value > 0 (or pick a preset: 'slow', 'medium')")
+            return {k: float(getattr(self, k)) for k in VEHICLE_LIMIT_KEYS}
+        base = dict(VEHICLE_PRESETS[self.constraints])
         for key in base:
             value = getattr(self, key)
             if value > 0:
@@ -312,6 +328,7 @@ def _validate_cross(s: Scenario) -> None:
     if abs(ratio - round(ratio)) > 1e-6:
         raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
                           f"run.physics_dt_s ({s.run.physics_dt_s})")
+    s.vehicle.limits()  # 'custom' needs its four limits
     cams = s.uvdar.cameras
     if isinstance(cams, str):
         if cams not in CAMERA_PRESETS:

@@ -431,3 +431,28 @@ def test_vehicle_explicit_limit_overrides_preset() -> None:
                            max_jerk_mps3=5.0, heading_rate_radps=0.25)
     assert custom.limits() == {"max_speed_mps": 1.0, "max_accel_mps2": 0.5,
                                "max_jerk_mps3": 5.0, "heading_rate_radps": 0.25}
+
+
+def test_custom_vehicle_needs_every_limit_and_names_the_missing_keys() -> None:
+    with pytest.raises(ConfigError) as e:
+        load(None, ["vehicle.constraints=custom", "vehicle.max_speed_mps=1.0",
+                    "vehicle.max_jerk_mps3=5.0"])
+    msg = str(e.value)
+    assert "vehicle.max_accel_mps2" in msg and "vehicle.heading_rate_radps" in msg
+    assert "vehicle.max_speed_mps" not in msg  # given
+    s = load(None, ["vehicle.constraints=custom", "vehicle.max_speed_mps=1.0",
+                    "vehicle.max_accel_mps2=0.5", "vehicle.max_jerk_mps3=5.0",
+                    "vehicle.heading_rate_radps=0.25"])
+    assert s.vehicle.limits() == {"max_speed_mps": 1.0, "max_accel_mps2": 0.5,
+                                  "max_jerk_mps3": 5.0, "heading_rate_radps": 0.25}
+
+
+def test_registered_names_are_the_accepted_values() -> None:
+    with pytest.raises(ConfigError, match=r"sensing.mode: 'uwb' is not accepted; expected one "
+                                          r"of 'exchange', 'uvdar'"):
+        load(None, ["sensing.mode=uwb"])
+    with pytest.raises(ConfigError, match=r"'uniform', 'normal', 'pareto', 'paretonormal'"):
+        load(None, ["network.jitter_dist=cauchy"])
+    with pytest.raises(ConfigError, match=r"vehicle.model: 'rotor' is not accepted; expected "
+                                          r"one of 'tracker'"):
+        load(None, ["vehicle.model=rotor"])

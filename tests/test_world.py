@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from emulator import config
+from emulator.angles import wrap
 from emulator.errors import ConfigError
 from emulator.metrics import pairwise_distances
-from world import vehicle
 from world.model import WorldModel
 from world.placement import default_spacing, place
 
@@ -79,7 +79,7 @@ def test_tracker_limits(preset: str, vmax: float, amax: float, rate: float) -> N
         prev = v
     assert max(speeds) <= vmax + 1e-6 and max(speeds) > 0.95 * vmax
     assert max(accels) <= amax * 1.001
-    turned = abs(float(vehicle.wrap(np.array(m.yaw[0] - yaw0))))
+    turned = abs(float(wrap(np.array(m.yaw[0] - yaw0))))
     assert turned == pytest.approx(math.pi / 2, abs=0.01)  # done in 10 s at <= rate
     m2 = _model(**{"swarm.n": "1", "vehicle.constraints": f'"{preset}"'})
     m2.z[:] = 2.5
@@ -87,7 +87,7 @@ def test_tracker_limits(preset: str, vmax: float, amax: float, rate: float) -> N
     for _ in range(100):  # 1 s
         m2.set_reference(0, *m2.positions()[0], 2.5, y0 + 3.0)
         m2.step(0.01)
-    assert abs(float(vehicle.wrap(np.array(m2.yaw[0] - y0)))) == pytest.approx(rate * 1.0, rel=0.02)
+    assert abs(float(wrap(np.array(m2.yaw[0] - y0)))) == pytest.approx(rate * 1.0, rel=0.02)
 
 
 def test_bodies_collide_and_are_counted() -> None:
@@ -120,7 +120,7 @@ def test_odometry_noise_matches_config() -> None:
     p = m.positions()[0]
     assert np.std(samples[:, 0] - p[0]) == pytest.approx(0.5, rel=0.05)
     assert np.std(samples[:, 1] - p[1]) == pytest.approx(0.5, rel=0.05)
-    assert np.std(vehicle.wrap(samples[:, 2] - m.yaw[0])) == pytest.approx(0.1, rel=0.05)
+    assert np.std(wrap(samples[:, 2] - m.yaw[0])) == pytest.approx(0.1, rel=0.05)
     clean = _model(**{"swarm.n": "1"}).odometry(0)
     assert (clean.x, clean.y) == tuple(_model(**{"swarm.n": "1"}).positions()[0])
 

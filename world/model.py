@@ -1,7 +1,7 @@
 """The world model: pymunk bodies + vehicle trackers + odometry noise, no I/O.
 
-One circle body (radius 0.25 m) per UAV; pymunk resolves contacts, the tracker
-(world/vehicle.py) sets the velocity each physics step. Heading and altitude are
+One circle body (radius 0.25 m) per UAV; pymunk resolves contacts, the vehicle model
+(``vehicle.model``, world/vehicle.py) sets the velocity each physics step. Heading and altitude are
 integrated here (pymunk works in the plane). Time is injected: ``step(dt)``.
 """
 
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 
+from emulator.angles import wrap
 from emulator.config import Scenario
 from world import vehicle
 from world.placement import place
@@ -40,12 +41,8 @@ class WorldModel:
         n = scenario.swarm.n
         s_place, s_odom = seed.spawn(2)
         self.ids: list[int] = list(range(n))
-        lim = scenario.vehicle.limits()
         v = scenario.vehicle
-        self.limits = vehicle.TrackerLimits(
-            max_speed_mps=lim["max_speed_mps"], max_accel_mps2=lim["max_accel_mps2"],
-            max_jerk_mps3=lim["max_jerk_mps3"], heading_rate_radps=lim["heading_rate_radps"],
-            position_gain=v.position_gain, heading_gain=v.heading_gain, drag_per_s=v.drag_per_s)
+        self.vehicle = vehicle.VEHICLE_MODELS.get(v.model).from_config(v)
         fl = scenario.flocking
         xy, yaw = place(n, scenario.swarm.placement, fl.d_des_m, fl.d_p_m,
                         np.random.default_rng(s_place), scenario.swarm.spacing_m,
@@ -123,18 +120,13 @@ class WorldModel:
         if idx.size:
             pos = self.positions()[idx]
             vel = self.velocities()[idx]
-            airborne = self.z[idx] > 0.2  # on the ground the tracker holds still
-            a_cmd = vehicle.tracker_acceleration(pos, vel, self.acc[idx], self.ref_xy[idx],
-                                                 self.wind, self.limits, dt)
-            a_cmd[~airborne] = 0.0
-            acc = vehicle.net_acceleration(a_cmd, vel, self.wind, self.limits)
-            acc[~airborne] = -vel[~airborne] / dt
-            new_vel = vel + acc * dt
-            self.acc[idx] = a_cmd
-            rate = vehicle.heading_rate(self.yaw[idx], self.ref_yaw[idx], self.limits)
-            rate[~airborne] = 0.0
-            self.yaw[idx] = vehicle.wrap(self.yaw[idx] + rate * dt)
-            self.z[idx] = vehicle.climb(self.z[idx], self.ref_z[idx], self.limits, dt)
+            new = self.vehicle.step(pos, vel, self.acc[idx], self.yaw[idx], self.z[idx],
+                                    self.ref_xy[idx], self.ref_yaw[idx], self.ref_z[idx],
+                                    self.wind, dt)
+            new_vel = new.vel
+            self.acc[idx] = new.acc
+            self.yaw[idx] = new.yaw
+            self.z[idx] = new.z
             for j, i in enumerate(idx):
                 self.bodies[i].velocity = (float(new_vel[j, 0]), float(new_vel[j, 1]))
         self.space.step(dt)
@@ -151,5 +143,5 @@ class WorldModel:
         v_n = rng.normal(0.0, o.velocity_noise_mps, 2) if o.velocity_noise_mps > 0 else (0.0, 0.0)
         bias = self.gnss_bias[agent_id]
         return OdomSample(x + bias[0] + noise[0], y + bias[1] + noise[1], float(self.z[agent_id]),
-                          float(vehicle.wrap(np.array(self.yaw[agent_id] + yaw_n))),
+                          float(wrap(np.array(self.yaw[agent_id] + yaw_n))),
                           vx + v_n[0], vy + v_n[1])

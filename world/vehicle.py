@@ -1,18 +1,27 @@
-"""Vehicle tracker model below the flocking controller (REFERENCE.md section 2), pure.
+"""Vehicle models below the flocking controller, pure, and their registry (``vehicle.model``).
 
-Per horizontal axis pair: a velocity/acceleration/jerk-limited tracker driving toward
-the latest position reference (the MPC tracker penalises only position error, so
-we command a speed proportional to it), linear drag against the air (wind), and a
+A vehicle model advances the airborne state of every live UAV by one physics step
+toward its reference (:class:`VehicleModel`); the world model (world/model.py) owns
+the bodies, pymunk resolves contacts. The built-in ``tracker`` (REFERENCE.md section
+2): per horizontal axis pair, a velocity/acceleration/jerk-limited tracker driving
+toward the latest position reference (the MPC tracker penalises only position error,
+so we command a speed proportional to it), linear drag against the air (wind), and a
 rate-limited heading. Vectorised over all UAVs; arrays are (n, 2) or (n,).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+
+from emulator.angles import wrap
+from emulator.registry import Registry
+
+if TYPE_CHECKING:
+    from emulator.config import VehicleConfig
 
 Array = NDArray[np.float64]
 
@@ -36,10 +45,6 @@ def _clip_norm(v: Array, limit: float) -> Array:
     norm = np.hypot(v[:, 0], v[:, 1])
     scale = np.where(norm > limit, limit / np.maximum(norm, 1e-12), 1.0)
     return v * scale[:, None]
-
-
-def wrap(a: Array) -> Array:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def tracker_acceleration(pos: Array, vel: Array, acc_prev: Array, ref: Array, wind: Array,
@@ -73,3 +78,63 @@ def climb(z: Array, z_ref: Array, lim: TrackerLimits, dt: float) -> Array:
     """New altitude (n,): move toward z_ref at most climb_rate_mps * dt."""
     step = lim.climb_rate_mps * dt
     return z + np.clip(z_ref - z, -step, step)
+
+
+class VehicleStep(NamedTuple):
+    """New state of the stepped UAVs (rows as given): horizontal velocity (k, 2) m/s set
+    on the bodies, the model's acceleration memory (k, 2) m/s^2 (passed back as
+    ``acc_prev`` next step), heading (k,) rad in [-pi, pi), altitude (k,) m."""
+
+    vel: Array
+    acc: Array
+    yaw: Array
+    z: Array
+
+
+class VehicleModel(Protocol):
+    """One vehicle model: built once from ``[vehicle]``, stepped every physics step."""
+
+    @classmethod
+    def from_config(cls, cfg: VehicleConfig) -> VehicleModel: ...
+
+    def step(self, pos: Array, vel: Array, acc_prev: Array, yaw: Array, z: Array,
+             ref_xy: Array, ref_yaw: Array, ref_z: Array, wind: Array, dt: float
+             ) -> VehicleStep:
+        """Advance the live UAVs (rows) by ``dt`` s; ``wind`` (2,) m/s."""
+        ...
+
+
+@dataclass(frozen=True)
+class TrackerModel:
+    """The MRS-like tracker: the functions above, with the ground rule that a UAV below
+    0.2 m holds still (no horizontal command, no turning) while it climbs."""
+
+    limits: TrackerLimits
+
+    @classmethod
+    def from_config(cls, cfg: VehicleConfig) -> TrackerModel:
+        lim = cfg.limits()
+        return cls(TrackerLimits(
+            max_speed_mps=lim["max_speed_mps"], max_accel_mps2=lim["max_accel_mps2"],
+            max_jerk_mps3=lim["max_jerk_mps3"], heading_rate_radps=lim["heading_rate_radps"],
+            position_gain=cfg.position_gain, heading_gain=cfg.heading_gain,
+            drag_per_s=cfg.drag_per_s))
+
+    def step(self, pos: Array, vel: Array, acc_prev: Array, yaw: Array, z: Array,
+             ref_xy: Array, ref_yaw: Array, ref_z: Array, wind: Array, dt: float
+             ) -> VehicleStep:
+        lim = self.limits
+        airborne = z > 0.2  # on the ground the tracker holds still
+        a_cmd = tracker_acceleration(pos, vel, acc_prev, ref_xy, wind, lim, dt)
+        a_cmd[~airborne] = 0.0
+        acc = net_acceleration(a_cmd, vel, wind, lim)
+        acc[~airborne] = -vel[~airborne] / dt
+        new_vel = vel + acc * dt
+        rate = heading_rate(yaw, ref_yaw, lim)
+        rate[~airborne] = 0.0
+        return VehicleStep(new_vel, a_cmd, wrap(yaw + rate * dt), climb(z, ref_z, lim, dt))
+
+
+#: The vehicle models by ``vehicle.model`` name (the config's accepted values).
+VEHICLE_MODELS: Registry[type[VehicleModel]] = Registry("vehicle.model")
+VEHICLE_MODELS.register("tracker", TrackerModel)
