@@ -42,10 +42,7 @@ class AgentStack:
 
     def __post_init__(self) -> None:
         fl = self.scenario.flocking
-        self.params = flocking.FlockingParams(
-            d_des_m=fl.d_des_m, eps=fl.eps, alpha=fl.alpha, lambda_=fl.lambda_, k1=fl.k1,
-            k2=fl.k2, bias_speed=fl.bias_speed, gamma=fl.gamma, height_m=fl.height_m,
-            smoothing=fl.smoothing)
+        self.params = fl.law_params()
         self._control_every = max(1, round(1.0 / (fl.control_hz * self.scenario.run.frame_s)))
         self.sensing = sensing_mode(self.scenario)
 

@@ -16,10 +16,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agent.flocking import FlockingParams
 from emulator.errors import ConfigError
 from emulator.registry import RegisteredNames
 
 INF = math.inf
+
+#: The flocking law's defaults (thesis Table 2) live with the law; [flocking] adds ranges.
+_LAW = FlockingParams()
 
 
 def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
@@ -65,21 +69,21 @@ class SwarmConfig:
 
 @dataclass(frozen=True)
 class FlockingConfig:
-    d_des_m: float = _f(6.0, "desired inter-UAV distance d_des", lo=0.5, hi=100.0, unit="m",
+    d_des_m: float = _f(_LAW.d_des_m, "desired inter-UAV distance d_des", lo=0.5, hi=100.0, unit="m",
                         lo_open=True)
-    eps: float = _f(6.0, "Lennard-Jones strength epsilon", lo=0.0, hi=1e4, lo_open=True)
-    alpha: float = _f(2.0, "Lennard-Jones steepness alpha", lo=0.1, hi=20.0)
-    lambda_: float = _f(1.8, "interaction range gain lambda: D_p = lambda * d_des", lo=1.0, hi=10.0)
-    k1: float = _f(0.5, "MDMC linear gain K1", lo=0.0, hi=100.0)
-    k2: float = _f(0.2, "MDMC angular gain K2", lo=0.0, hi=100.0)
-    bias_speed: float = _f(0.3, "forward bias B_s", lo=0.0, hi=20.0, unit="m/s")
-    gamma: float = _f(0.95, "SLERP heading interpolation coefficient", lo=0.0, hi=1.0)
-    height_m: float = _f(2.5, "flight height z_coeff", lo=0.0, hi=500.0, unit="m")
+    eps: float = _f(_LAW.eps, "Lennard-Jones strength epsilon", lo=0.0, hi=1e4, lo_open=True)
+    alpha: float = _f(_LAW.alpha, "Lennard-Jones steepness alpha", lo=0.1, hi=20.0)
+    lambda_: float = _f(_LAW.lambda_, "interaction range gain lambda: D_p = lambda * d_des", lo=1.0, hi=10.0)
+    k1: float = _f(_LAW.k1, "MDMC linear gain K1", lo=0.0, hi=100.0)
+    k2: float = _f(_LAW.k2, "MDMC angular gain K2", lo=0.0, hi=100.0)
+    bias_speed: float = _f(_LAW.bias_speed, "forward bias B_s", lo=0.0, hi=20.0, unit="m/s")
+    gamma: float = _f(_LAW.gamma, "SLERP heading interpolation coefficient", lo=0.0, hi=1.0)
+    height_m: float = _f(_LAW.height_m, "flight height z_coeff", lo=0.0, hi=500.0, unit="m")
     stale_s: float = _f(2.0, "drop a neighbour not refreshed for this long", lo=0.0, hi=600.0,
                         unit="s", lo_open=True)
     control_hz: float = _f(5.0, "flocking control rate (also the pose broadcast rate)", lo=0.1,
                            hi=100.0, unit="Hz")
-    smoothing: str = _f("thesis", "heading smoothing form (REFERENCE.md 1.4)",
+    smoothing: str = _f(_LAW.smoothing, "heading smoothing form (REFERENCE.md 1.4)",
                         choices=("thesis", "code"))
     virtual_heading: bool = _f(False, "UVDAR 'virtual heading' variant (heading reference held)")
 
@@ -87,6 +91,11 @@ class FlockingConfig:
     def d_p_m(self) -> float:
         """Maximum interaction range D_p = lambda * d_des (m)."""
         return self.lambda_ * self.d_des_m
+
+    def law_params(self) -> FlockingParams:
+        """The law's parameters (:class:`agent.flocking.FlockingParams`) from this section."""
+        return FlockingParams(**{f.name: getattr(self, f.name)
+                                 for f in dataclasses.fields(FlockingParams)})
 
 
 @dataclass(frozen=True)
