@@ -139,7 +139,7 @@ class Feed:
             return cls(session, run_id)
         return cls(session, run_id, sensing=scenario.sensing.mode,
                    d_p_m=scenario.flocking.d_p_m,
-                   obstacles=tuple(Obstacle.from_config(o) for o in scenario.world.obstacles))
+                   obstacles=scenario.world.obstacles)
 
     # Zenoh callbacks: decode, store, return. Never block, never raise.
 

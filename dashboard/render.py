@@ -23,7 +23,7 @@ from rich.segment import Segment
 from rich.style import Style
 from rich.text import Text
 
-from dashboard.snapshot import AgentView, Obstacle, Snapshot
+from dashboard.snapshot import AgentView, Snapshot
 
 HEADING_GLYPHS = "→↗↑↖←↙↓↘"
 """Glyph per 45-degree sector of the heading, counter-clockwise from east (+x)."""
@@ -152,18 +152,6 @@ class MapProjection:
                 self.cy - (row - (self.rows - 1) / 2) * self.m_per_row)
 
 
-def _in_obstacle(o: Obstacle, x: float, y: float, pad_m: float) -> bool:
-    if o.kind == "circle":
-        cx, cy = o.points[0]
-        return math.hypot(x - cx, y - cy) <= o.radius_m + pad_m
-    inside = False
-    pts = o.points
-    for (x1, y1), (x2, y2) in zip(pts, pts[1:] + pts[:1], strict=True):
-        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
-            inside = not inside
-    return inside
-
-
 def _line(c0: int, r0: int, c1: int, r1: int) -> Iterator[tuple[int, int]]:
     """Cells of a Bresenham line, endpoints excluded."""
     dc, dr = abs(c1 - c0), -abs(r1 - r0)
@@ -205,7 +193,7 @@ class SwarmMap:
             for r in range(rows):
                 for c in range(cols):
                     x, y = proj.world(c, r)
-                    if any(_in_obstacle(o, x, y, pad) for o in s.obstacles):
+                    if any(o.contains(x, y, pad) for o in s.obstacles):
                         grid[r][c] = (OBSTACLE_GLYPH, shade)
         cells = {a.id: proj.cell(a.x_m, a.y_m) for a in placed}  # type: ignore[arg-type]
         if self.show_links:

@@ -38,6 +38,7 @@ import numpy as np
 
 from emulator.metrics import order_parameter, settling_time, steady_state
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar
+from emulator.scene import Obstacle  # noqa: F401  (re-exported: the dashboard API names it)
 
 EVENTS_KEPT = 200
 """Events kept (newest first); older ones fall off."""
@@ -57,26 +58,6 @@ STALE_REF_S = 1.0
 """An agent whose latest ref is this much older than the clock is shown as stale."""
 
 _CLEARS_FAULT = ("end", "clear", "restore")
-
-
-@dataclass(frozen=True, slots=True)
-class Obstacle:
-    """An obstacle of the world, top view (world frame, metres).
-
-    ``kind`` is ``"circle"`` (``points`` holds the centre, ``radius_m`` the radius) or
-    ``"polygon"`` (``points`` holds the vertices in order)."""
-
-    kind: str
-    points: tuple[tuple[float, float], ...]
-    radius_m: float = 0.0
-
-    @staticmethod
-    def from_config(raw: Mapping[str, Any]) -> Obstacle:
-        """From one ``world.obstacles`` entry of a validated scenario."""
-        if "circle" in raw:
-            x, y, r = raw["circle"]
-            return Obstacle("circle", ((float(x), float(y)),), float(r))
-        return Obstacle("polygon", tuple((float(x), float(y)) for x, y in raw["polygon"]))
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,7 +11,7 @@ import dataclasses
 import json
 import math
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +19,12 @@ from typing import Any
 from agent.flocking import FlockingParams
 from emulator.errors import ConfigError
 from emulator.registry import RegisteredNames
+from emulator.scene import (
+    CameraSet,
+    Obstacle,
+    parse_obstacles,
+    parse_partitions,
+)
 
 INF = math.inf
 
@@ -28,15 +34,27 @@ _LAW = FlockingParams()
 
 def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
        choices: Sequence[Any] | RegisteredNames | None = None, unit: str = "",
-       lo_open: bool = False) -> Any:
+       lo_open: bool = False, parse: Callable[[Any], Any] | None = None) -> Any:
     # a registry's names are read when validating, so a part registered later is accepted
     if not isinstance(choices, RegisteredNames):
         choices = tuple(choices) if choices else None
+    # parse: a key holding a structured value is parsed by it into a typed frozen value
+    # (emulator/scene.py) when the section is built (_Typed.__post_init__)
     meta = {"doc": doc, "lo": lo, "hi": hi, "choices": choices, "unit": unit,
-            "lo_open": lo_open}
+            "lo_open": lo_open, "parse": parse}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
+
+
+class _Typed:
+    """Sections with structured keys: each such key is parsed once, at construction."""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            parse = f.metadata.get("parse")
+            if parse is not None:
+                object.__setattr__(self, f.name, parse(getattr(self, f.name)))
 
 
 @dataclass(frozen=True)
@@ -172,7 +190,7 @@ class OdometryConfig:
 
 
 @dataclass(frozen=True)
-class NetworkConfig:
+class NetworkConfig(_Typed):
     rate_hz: float = _f(2.0, "per-source throttle, newest wins (netem: none; thesis 2 Hz); 0 = off",
                         lo=0.0, hi=1000.0, unit="Hz")
     delay_s: float = _f(0.0, "constant one-way delay (netem: delay TIME)", lo=0.0, hi=60.0,
@@ -208,19 +226,15 @@ class NetworkConfig:
                                      unit="B/s")
     queue_limit: int = _f(100, "packets queued per sender before drops (netem: limit)", lo=1,
                           hi=1_000_000)
-    partitions: list = _f([], "groups of agent ids that hear only each other, e.g. [[0,1],[2,3]]")
-
-
-CAMERA_PRESETS: dict[str, list[list[float]]] = {
-    # (yaw deg, horizontal FOV deg, vertical FOV deg) -- REFERENCE.md section 4
-    "two_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0]],
-    "three_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0], [180.0, 180.0, 110.0]],
-}
+    partitions: tuple[tuple[int, ...], ...] = _f(
+        [], "groups of agent ids that hear only each other, e.g. [[0,1],[2,3]]",
+        parse=parse_partitions)
 
 
 @dataclass(frozen=True)
-class UvdarConfig:
-    cameras: Any = _f("two_sided", "preset name or list of [yaw_deg, hfov_deg, vfov_deg]")
+class UvdarConfig(_Typed):
+    cameras: CameraSet = _f("two_sided", "preset name or list of [yaw_deg, hfov_deg, vfov_deg]",
+                            parse=CameraSet.parse)
     rate_hz: float = _f(10.0, "detection rate (filteredPoses)", lo=0.1, hi=100.0, unit="Hz")
     pixel_noise_px: float = _f(1.0, "marker pixel noise (std)", lo=0.0, hi=100.0, unit="px")
     rad_per_px: float = _f(math.radians(0.22), "angular size of one pixel near the centre",
@@ -239,8 +253,9 @@ class UvdarConfig:
 
 
 @dataclass(frozen=True)
-class WorldConfig:
-    obstacles: list = _f([], "list of {circle=[x, y, r]} or {polygon=[[x, y], ...]}")
+class WorldConfig(_Typed):
+    obstacles: tuple[Obstacle, ...] = _f([], "list of {circle=[x, y, r]} or "
+                                         "{polygon=[[x, y], ...]}", parse=parse_obstacles)
     wind_mps: list = _f([0.0, 0.0], "constant wind velocity [x, y]", unit="m/s")
 
 
@@ -262,8 +277,23 @@ class Scenario:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            out[f.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else list(value)
+            if dataclasses.is_dataclass(value):
+                out[f.name] = {k.name: _plain(getattr(value, k.name))
+                               for k in dataclasses.fields(value)}
+            else:
+                out[f.name] = [_plain(v) for v in value]
         return out
+
+
+def _plain(value: Any) -> Any:
+    """A config value in its TOML/JSON form (typed values back to lists and tables)."""
+    if hasattr(value, "to_config"):
+        return value.to_config()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
 
 
 SECTIONS: dict[str, type] = {"run": RunConfig, "swarm": SwarmConfig, "flocking": FlockingConfig,
@@ -283,6 +313,8 @@ def _accepted(meta: Mapping[str, Any]) -> str:
 
 def _check_value(path: str, f: dataclasses.Field, value: Any) -> Any:
     meta = f.metadata
+    if meta.get("parse") is not None:
+        return value  # a structured key: parsed (and checked) when the section is built
     default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
     kind = type(default)
     if kind is bool:
@@ -297,8 +329,6 @@ def _check_value(path: str, f: dataclasses.Field, value: Any) -> Any:
         value = float(value)
         if not math.isfinite(value):
             raise ConfigError(f"{path}: expected a finite number in {_accepted(meta)}, got {value!r}")
-    elif f.name == "cameras":
-        pass  # a preset name or a list; checked in _validate_cross
     elif kind is str:
         if not isinstance(value, str):
             raise ConfigError(f"{path}: expected a string, {_accepted(meta)}; got {value!r}")
@@ -338,59 +368,19 @@ def _validate_cross(s: Scenario) -> None:
         raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
                           f"run.physics_dt_s ({s.run.physics_dt_s})")
     s.vehicle.limits()  # 'custom' needs its four limits
-    cams = s.uvdar.cameras
-    if isinstance(cams, str):
-        if cams not in CAMERA_PRESETS:
-            raise ConfigError(f"uvdar.cameras: {cams!r} is not accepted; expected one of "
-                              + ", ".join(repr(c) for c in CAMERA_PRESETS)
-                              + " or a list of [yaw_deg, hfov_deg, vfov_deg]")
-    elif isinstance(cams, list) and cams:
-        for i, cam in enumerate(cams):
-            ok = (isinstance(cam, list) and len(cam) == 3
-                  and all(_number(v) for v in cam))
-            if not ok or not (0 < cam[1] <= 360 and 0 < cam[2] <= 180):
-                raise ConfigError(f"uvdar.cameras[{i}]: expected [yaw_deg, hfov_deg in (0, 360], "
-                                  f"vfov_deg in (0, 180]], got {cam!r}")
-    else:
-        raise ConfigError(f"uvdar.cameras: expected a preset name or a non-empty list, got {cams!r}")
     for i, pair in enumerate(s.uvdar.frequencies_hz):
         if not (isinstance(pair, list) and len(pair) == 2
                 and all(_number(v) and v > 0 for v in pair)):
             raise ConfigError(f"uvdar.frequencies_hz[{i}]: expected [left_hz, right_hz] > 0, "
                               f"got {pair!r}")
-    seen: set[int] = set()
     for i, group in enumerate(s.network.partitions):
-        if not (isinstance(group, list) and all(isinstance(a, int) and not isinstance(a, bool)
-                                                 for a in group)):
-            raise ConfigError(f"network.partitions[{i}]: expected a list of agent ids, got {group!r}")
         for a in group:
             if not 0 <= a < s.swarm.n:
                 raise ConfigError(f"network.partitions[{i}]: agent id {a} out of range "
                                   f"[0, {s.swarm.n - 1}]")
-            if a in seen:
-                raise ConfigError(f"network.partitions[{i}]: agent {a} is in two groups")
-            seen.add(a)
-    for i, obs in enumerate(s.world.obstacles):
-        _check_obstacle(f"world.obstacles[{i}]", obs)
     wind = s.world.wind_mps
     if not (len(wind) == 2 and all(_number(v) for v in wind)):
         raise ConfigError(f"world.wind_mps: expected [x, y] in m/s, got {wind!r}")
-
-
-def _check_obstacle(path: str, obs: Any) -> None:
-    if not isinstance(obs, Mapping) or len(obs) != 1 or next(iter(obs)) not in ("circle", "polygon"):
-        raise ConfigError(f"{path}: expected {{circle=[x, y, r]}} or {{polygon=[[x, y], ...]}}, "
-                          f"got {obs!r}")
-    kind, val = next(iter(obs.items()))
-    if kind == "circle":
-        if not (isinstance(val, list) and len(val) == 3 and all(_number(v) for v in val)
-                and val[2] > 0):
-            raise ConfigError(f"{path}.circle: expected [x, y, r] with r > 0, got {val!r}")
-    else:
-        if not (isinstance(val, list) and len(val) >= 3 and all(
-                isinstance(p, list) and len(p) == 2 and all(_number(v) for v in p)
-                for p in val)):
-            raise ConfigError(f"{path}.polygon: expected at least 3 [x, y] points, got {val!r}")
 
 
 def from_dict(raw: Mapping[str, Any]) -> Scenario:

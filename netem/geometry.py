@@ -1,11 +1,14 @@
-"""Line-of-sight blocking of radio links by the scenario's obstacles. Pure geometry."""
+"""Line-of-sight blocking of radio links by the scenario's obstacles. Pure geometry over
+the typed obstacles of ``emulator/scene.py``."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+
+from emulator.scene import Obstacle, parse_obstacles
 
 Point = tuple[float, float]
 
@@ -27,32 +30,23 @@ def _segments_cross(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) 
     return (d1 * d2 < 0) and (d3 * d4 < 0)
 
 
-def _inside(p: np.ndarray, poly: np.ndarray) -> bool:
-    inside = False
-    n = len(poly)
-    for i in range(n):
-        a, b = poly[i], poly[(i + 1) % n]
-        if (a[1] > p[1]) != (b[1] > p[1]):
-            x = a[0] + (p[1] - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
-            inside ^= bool(p[0] < x)
-    return inside
-
-
-def obstacle_blocker(obstacles: Sequence[dict[str, Any]]) -> Callable[[Point, Point], bool] | None:
+def obstacle_blocker(obstacles: Sequence[Obstacle | Mapping[str, Any]]
+                     ) -> Callable[[Point, Point], bool] | None:
     """``blocked(p, q)``: True when the segment p-q crosses any obstacle (circles and
-    polygons of ``[world] obstacles``). None when there are no obstacles."""
+    polygons of the parsed ``[world] obstacles``, or entries to parse). None when there
+    are no obstacles."""
     if not obstacles:
         return None
-    circles = [(np.array(o["circle"][:2], float), float(o["circle"][2])) for o in obstacles
-               if "circle" in o]
-    polys = [np.array(o["polygon"], float) for o in obstacles if "polygon" in o]
+    obstacles = parse_obstacles(obstacles)
+    circles = [(np.array(o.points[0], float), o.radius_m) for o in obstacles if o.is_circle]
+    polys = [(o, np.array(o.points, float)) for o in obstacles if not o.is_circle]
 
     def blocked(p: Point, q: Point) -> bool:
         a, b = np.asarray(p, float), np.asarray(q, float)
         if any(_segment_hits_circle(a, b, c, r) for c, r in circles):
             return True
-        for poly in polys:
-            if _inside(a, poly) or _inside(b, poly):
+        for o, poly in polys:
+            if o.contains(float(a[0]), float(a[1])) or o.contains(float(b[0]), float(b[1])):
                 return True
             if any(_segments_cross(a, b, poly[i], poly[(i + 1) % len(poly)])
                    for i in range(len(poly))):

@@ -41,7 +41,8 @@ import numpy as np
 
 from emulator import config as config_mod
 from emulator.config import NetworkConfig
-from emulator.errors import ConfigError, EmulatorError
+from emulator.errors import EmulatorError
+from emulator.scene import parse_partitions
 from netem.jitter import DELAY_DISTRIBUTIONS, TABLE_MAX, jitter_moments
 from netem.link import Link
 from netem.loss import (
@@ -133,28 +134,10 @@ def _agent_id(agent_id: Any, what: str) -> int:
     return int(agent_id)
 
 
-def check_partitions(partitions: Any) -> list[list[int]]:
-    """Validate ``network.partitions``: a list of disjoint groups of agent ids (>= 0).
-
-    Ids need not belong to current agents (an agent may join later). Returns the
-    groups as lists of ints; raises :class:`ConfigError` naming the bad group.
-    """
-    if not isinstance(partitions, (list, tuple)):
-        raise ConfigError(f"network.partitions: expected a list of groups of agent ids, "
-                          f"e.g. [[0, 1], [2, 3]], got {partitions!r}")
-    seen: set[int] = set()
-    groups: list[list[int]] = []
-    for i, group in enumerate(partitions):
-        if not (isinstance(group, (list, tuple)) and all(
-                isinstance(a, int) and not isinstance(a, bool) and a >= 0 for a in group)):
-            raise ConfigError(f"network.partitions[{i}]: expected a list of agent ids >= 0, "
-                              f"got {group!r}")
-        for a in group:
-            if a in seen:
-                raise ConfigError(f"network.partitions[{i}]: agent {a} is in two groups")
-            seen.add(a)
-        groups.append([int(a) for a in group])
-    return groups
+def check_partitions(partitions: Any) -> tuple[tuple[int, ...], ...]:
+    """Validate ``network.partitions`` (:func:`emulator.scene.parse_partitions`): disjoint
+    groups of agent ids >= 0, which need not belong to current agents (one may join later)."""
+    return parse_partitions(partitions)
 
 
 def validate_network(cfg: NetworkConfig, changes: Mapping[str, Any]) -> NetworkConfig:

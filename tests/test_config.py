@@ -30,6 +30,7 @@ from emulator.config import (
     replace,
 )
 from emulator.errors import EmulatorError
+from emulator.scene import Obstacle
 
 # ---------------------------------------------------------------- defaults
 
@@ -73,7 +74,7 @@ def test_mutable_defaults_are_not_shared() -> None:
     assert a.wind_mps is not b.wind_mps
     a.wind_mps.append(1.0)
     assert WorldConfig().wind_mps == [0.0, 0.0]
-    assert NetworkConfig().partitions is not NetworkConfig().partitions
+    assert NetworkConfig().partitions == ()  # parsed into an immutable tuple
 
 
 def test_to_dict_round_trip() -> None:
@@ -215,7 +216,7 @@ def test_valid_edge_scenarios_load(raw: dict) -> None:
             assert s.faults == tuple(values)
             continue
         for key, value in values.items():
-            assert getattr(getattr(s, section), key) == value
+            assert s.to_dict()[section][key] == value  # typed values give back their TOML form
 
 
 def test_int_for_float_key_is_stored_as_float() -> None:
@@ -249,7 +250,7 @@ def test_set_overrides_typed(tmp_path: Path) -> None:
     ("vehicle.constraints=slow", "vehicle", "constraints", "slow"),
 ])
 def test_set_override_values(text: str, section: str, key: str, expected: Any) -> None:
-    value = getattr(getattr(load(None, [text]), section), key)
+    value = load(None, [text]).to_dict()[section][key]  # typed values in their TOML form
     assert value == expected
     assert type(value) is type(expected)
 
@@ -344,8 +345,8 @@ at_s = 30.0
     assert (s.swarm.n, s.swarm.placement) == (3, "random")
     assert s.flocking.d_des_m == 5.0 and s.flocking.d_p_m == pytest.approx(9.0, abs=1e-12)
     assert s.flocking.smoothing == "code"
-    assert s.network.loss == 0.25 and s.network.partitions == [[0], [1, 2]]
-    assert s.world.obstacles == [{"circle": [10.0, 0.0, 1.5]}]
+    assert s.network.loss == 0.25 and s.network.partitions == ((0,), (1, 2))
+    assert s.world.obstacles == (Obstacle("circle", ((10.0, 0.0),), 1.5),)
     assert s.world.wind_mps == [0.5, -0.5]
     assert s.faults == ({"kind": "kill", "id": 2, "at_s": 30.0},)
     assert s.run.hover_s == 10.0                      # unset keys keep Table 2 defaults
@@ -456,3 +457,20 @@ def test_registered_names_are_the_accepted_values() -> None:
     with pytest.raises(ConfigError, match=r"vehicle.model: 'rotor' is not accepted; expected "
                                           r"one of 'tracker'"):
         load(None, ["vehicle.model=rotor"])
+
+
+def test_structured_keys_are_parsed_once_into_typed_values() -> None:
+    s = from_dict({"world": {"obstacles": [{"circle": [1, 2, 0.5]},
+                                           {"polygon": [[0, 0], [4, 0], [0, 3]]}]},
+                   "uvdar": {"cameras": [[0, 90, 60]]},
+                   "network": {"partitions": [[0, 1], [3]]}})
+    circle, poly = s.world.obstacles
+    assert (circle.kind, circle.points, circle.radius_m) == ("circle", ((1.0, 2.0),), 0.5)
+    assert poly.edges()[2] == ((0.0, 3.0), (0.0, 0.0))
+    assert poly.contains(1.0, 1.0) and not poly.contains(3.0, 2.9)
+    assert circle.contains(1.0, 2.4) and not circle.contains(1.0, 2.6)
+    assert s.uvdar.cameras.cameras[0].hfov_deg == 90.0 and s.uvdar.cameras.preset is None
+    assert Scenario().uvdar.cameras.preset == "two_sided"
+    assert len(Scenario().uvdar.cameras.cameras) == 2
+    assert s.network.partitions == ((0, 1), (3,))
+    assert from_dict(s.to_dict()) == s

@@ -9,31 +9,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from emulator.config import CAMERA_PRESETS
-from emulator.errors import ConfigError
+from emulator.scene import CameraSet
 
 
 def camera_table(cameras: Any) -> NDArray[np.float64]:
     """Cameras as an array (C, 3): yaw, horizontal FOV, vertical FOV (rad).
 
-    ``cameras`` is a preset name of ``CAMERA_PRESETS`` or a list of
+    ``cameras`` is the parsed ``uvdar.cameras`` (:class:`emulator.scene.CameraSet`), or
+    what it parses from: a preset name of ``CAMERA_PRESETS`` or a list of
     ``[yaw_deg, hfov_deg, vfov_deg]``."""
-    if isinstance(cameras, str):
-        if cameras not in CAMERA_PRESETS:
-            raise ConfigError(f"uvdar.cameras: {cameras!r} is not accepted; expected one of "
-                              + ", ".join(repr(c) for c in CAMERA_PRESETS)
-                              + " or a list of [yaw_deg, hfov_deg, vfov_deg]")
-        cameras = CAMERA_PRESETS[cameras]
-    try:
-        table = np.asarray(cameras, dtype=float).reshape(-1, 3)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"uvdar.cameras: expected [yaw_deg, hfov_deg, vfov_deg] triples, "
-                          f"got {cameras!r}") from e
-    if len(table) == 0 or not np.all(np.isfinite(table)) or np.any(table[:, 1] <= 0) \
-            or np.any(table[:, 1] > 360) or np.any(table[:, 2] <= 0) or np.any(table[:, 2] > 180):
-        raise ConfigError(f"uvdar.cameras: expected a non-empty list of [yaw_deg, hfov_deg in "
-                          f"(0, 360], vfov_deg in (0, 180]], got {cameras!r}")
-    return np.radians(table)
+    cams = CameraSet.parse(cameras).cameras
+    return np.radians(np.array([[c.yaw_deg, c.hfov_deg, c.vfov_deg] for c in cams],
+                               dtype=float).reshape(-1, 3))
 
 
 def in_fov(az: NDArray[np.float64], el: NDArray[np.float64],

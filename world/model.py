@@ -15,6 +15,7 @@ import pymunk
 
 from emulator.angles import wrap
 from emulator.config import Scenario
+from emulator.scene import Obstacle
 from world import vehicle
 from world.placement import place
 
@@ -81,13 +82,12 @@ class WorldModel:
     def _on_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
         self.contacts += 1
 
-    def _add_obstacle(self, obs: dict) -> None:
+    def _add_obstacle(self, obs: Obstacle) -> None:
         static = self.space.static_body
-        if "circle" in obs:
-            x, y, r = obs["circle"]
-            shape: pymunk.Shape = pymunk.Circle(static, float(r), (float(x), float(y)))
+        if obs.is_circle:
+            shape: pymunk.Shape = pymunk.Circle(static, obs.radius_m, obs.points[0])
         else:
-            shape = pymunk.Poly(static, [(float(px), float(py)) for px, py in obs["polygon"]])
+            shape = pymunk.Poly(static, list(obs.points))
         shape.elasticity = 0.2
         self.space.add(shape)
 

@@ -11,7 +11,7 @@ import numpy as np
 import pymunk
 from numpy.typing import NDArray
 
-from emulator.errors import ConfigError
+from emulator.scene import Obstacle
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,8 @@ class ObstacleArrays:
     space: pymunk.Space  # static shapes, only for bounding-box queries
 
 
-def build_obstacles(obstacles: Sequence[Mapping[str, Any]]) -> ObstacleArrays:
+def build_obstacles(obstacles: Sequence[Obstacle | Mapping[str, Any]]) -> ObstacleArrays:
+    """The arrays of ``obstacles`` (parsed ``world.obstacles``, or entries to parse)."""
     centre: list[NDArray[np.float64]] = []
     bound_r: list[float] = []
     circle_r: list[float] = []
@@ -35,31 +36,17 @@ def build_obstacles(obstacles: Sequence[Mapping[str, Any]]) -> ObstacleArrays:
     e_count: list[int] = []
     edges: list[list[float]] = []
     space = pymunk.Space()
-    for i, obs in enumerate(obstacles):
-        if not isinstance(obs, Mapping) or len(obs) != 1 or next(iter(obs)) not in ("circle",
-                                                                                  "polygon"):
-            raise ConfigError(f"world.obstacles[{i}]: expected {{circle=[x, y, r]}} or "
-                              f"{{polygon=[[x, y], ...]}}, got {obs!r}")
-        kind, val = next(iter(obs.items()))
-        try:
-            arr = np.asarray(val, dtype=float)
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"world.obstacles[{i}].{kind}: not numbers: {val!r}") from e
-        if kind == "circle":
-            if arr.shape != (3,) or not np.all(np.isfinite(arr)) or arr[2] <= 0:
-                raise ConfigError(f"world.obstacles[{i}].circle: expected [x, y, r] with r > 0, "
-                                  f"got {val!r}")
-            centre.append(arr[:2])
-            bound_r.append(arr[2])
-            circle_r.append(arr[2])
+    for i, raw in enumerate(obstacles):
+        obs = Obstacle.parse(raw, f"world.obstacles[{i}]")
+        arr = np.asarray(obs.points, dtype=float)
+        if obs.is_circle:
+            centre.append(arr[0])
+            bound_r.append(obs.radius_m)
+            circle_r.append(obs.radius_m)
             e_start.append(len(edges))
             e_count.append(0)
-            shape: pymunk.Shape = pymunk.Circle(space.static_body, float(arr[2]),
-                                                (float(arr[0]), float(arr[1])))
+            shape: pymunk.Shape = pymunk.Circle(space.static_body, obs.radius_m, obs.points[0])
         else:
-            if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.all(np.isfinite(arr)):
-                raise ConfigError(f"world.obstacles[{i}].polygon: expected at least 3 [x, y] "
-                                  f"points, got {val!r}")
             c = arr.mean(axis=0)
             centre.append(c)
             bound_r.append(float(np.max(np.hypot(*(arr - c).T))))
@@ -69,11 +56,11 @@ def build_obstacles(obstacles: Sequence[Mapping[str, Any]]) -> ObstacleArrays:
             nxt = np.roll(arr, -1, axis=0)
             edges.extend(np.hstack([arr, nxt]).tolist())
             # pymunk takes the convex hull; it only serves the bounding-box index here
-            shape = pymunk.Poly(space.static_body, [tuple(p) for p in arr.tolist()])
+            shape = pymunk.Poly(space.static_body, list(obs.points))
         shape.obstacle_index = i
         space.add(shape)
     return ObstacleArrays(np.asarray(centre, dtype=float).reshape(-1, 2),
-                      np.asarray(bound_r, dtype=float), np.asarray(circle_r, dtype=float),
-                      np.asarray(e_start, dtype=np.int64), np.asarray(e_count, dtype=np.int64),
-                      np.asarray(edges, dtype=float).reshape(-1, 4), space)
-
+                          np.asarray(bound_r, dtype=float), np.asarray(circle_r, dtype=float),
+                          np.asarray(e_start, dtype=np.int64),
+                          np.asarray(e_count, dtype=np.int64),
+                          np.asarray(edges, dtype=float).reshape(-1, 4), space)

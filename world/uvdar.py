@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from emulator.config import UvdarConfig
 from emulator.errors import ConfigError, EmulatorError
+from emulator.scene import Obstacle
 from world.cameras import camera_table, in_fov, in_fov_xyz
 from world.detections import UvdarDetections, detections_by_observer, empty_detections
 from world.identity import (
@@ -102,7 +103,8 @@ class UvdarSensor:
     which occlude as vertical prisms."""
 
     def __init__(self, cfg: UvdarConfig, agent_ids: Sequence[int], rng: np.random.Generator,
-                 body_radius_m: float = 0.25, obstacles: Sequence[Mapping[str, Any]] = ()
+                 body_radius_m: float = 0.25,
+                 obstacles: Sequence[Obstacle | Mapping[str, Any]] = ()
                  ) -> None:
         self.cfg = cfg
         self._rng = rng
