@@ -1,11 +1,11 @@
 """`swarmemu netem`: relays pose broadcasts between agents through the link models.
 
-Lockstep, per world frame k: as soon as every agent alive in truth k-1 has sent its ref
-k-1 (which carries its radio transmissions), feed them to :class:`netem.links.Netem` at
-their send time, advance the models to t_k with the positions of frame k-1, and publish
-one rx bundle stamped k to every live agent (empty when nothing is due).
-Realtime: packets enter the models when they arrive and leave at their wall-clock due
-time; rx messages carry only deliveries. Stats go out at 1 Hz sim time.
+The relay is a thin Zenoh shell around :class:`netem.links.Netem` plus a few
+time-agnostic steps (follow truth's live agents, apply live changes, publish rx and
+stats); when those steps run, and at which sim time, is the clock mode's pacer
+(netem/pacing.py). Lockstep: rx k goes out once every agent's ref k-1 is in, one
+bundle per agent per frame. Realtime: packets enter the models when they arrive and
+leave at their wall-clock due time. Stats go out at 1 Hz sim time.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import zenoh
 
 from emulator import bus
 from emulator.barrier import FrameBarrier
-from emulator.clock import WallClock
 from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
@@ -28,9 +27,9 @@ from emulator.proc import seed_streams
 from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Summary, Truth
 from netem.geometry import obstacle_blocker
 from netem.links import Netem
+from netem.pacing import relay_pacer
 
 _LOG = logging.getLogger("swarmemu.netem")
-COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
 
 
 def parse_assignments(items: list[str]) -> dict[str, Any]:
@@ -61,38 +60,24 @@ class NetemRelay:
         # None when the run is over
         self.frames: queue.Queue[Any] = queue.Queue()
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
-        self._last_sim = 0.0
-        self.final_k: int | None = None  # lockstep: the world's last frame, once known
-        self.realtime = scenario.run.clock == "realtime"
-        self.clock = WallClock()
+        self.pacer = relay_pacer(self)
 
     # --- callbacks ---------------------------------------------------------------------------
     def _on_tx(self, sample: zenoh.Sample) -> None:
         msg = bus.decode_sample(sample, Ref, self.drops, owner_in_key=True)
-        if msg is None:
-            return
-        if self.realtime:  # straight to the loop, stamped with its arrival
-            self.frames.put(("tx", msg, self.clock.elapsed()))
-        else:
-            self.barrier.put(msg.k, msg.id, msg)
+        if msg is not None:
+            self.pacer.on_tx(msg)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         truth = bus.decode_sample(sample, Truth, self.drops)
         if truth is not None:
-            self.frames.put(("truth", truth, self.clock.elapsed()) if self.realtime else truth)
+            self.pacer.on_truth(truth)
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
         summary = bus.decode_sample(sample, Summary, self.drops)
-        if summary is None:
-            return
-        if summary.completed and not self.realtime:
-            # deterministic end: every answer up to the frame before the last is coming
-            # (the world had them all); nothing after it will
-            self.final_k = summary.frames - 1
-            self.barrier.abort(after=self.final_k - 1)
-        else:
-            self.barrier.abort()
-        self.frames.put(None)
+        if summary is not None:
+            self.pacer.on_summary(summary)
+            self.frames.put(None)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent = Keys.agent_id(str(sample.key_expr))
@@ -121,19 +106,19 @@ class NetemRelay:
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.netem_set, self._on_set)
             session.liveliness().declare_subscriber(keys.alive_agents(), self._on_alive)
-            lock = not self.realtime
+            lock = self.pacer.blocking
             self.rx_pub = {i: bus.declare_publisher(session, keys.agent(i, "rx"), lock)
                            for i in range(self.sc.swarm.n)}
             self.stats_pub = session.declare_publisher(keys.netem_stats)
             self.event_pub = session.declare_publisher(keys.events)
             token = session.liveliness().declare_token(keys.alive("netem"))
             try:
-                self._loop()
+                self.pacer.run()
             finally:
                 token.undeclare()
         return 0
 
-    def _apply_changes(self, t: float) -> None:
+    def apply_changes(self, t: float) -> None:
         while True:
             try:
                 changes, text = self.changes.get_nowait()
@@ -146,130 +131,22 @@ class NetemRelay:
                 msg = f"netem set rejected: {e}"
             self.event_pub.put(Event(t=t, kind="netem", id=-1, text=msg).encode())
 
-    def _loop(self) -> None:
-        if self.sc.run.clock == "lockstep":
-            self._loop_lockstep()
-        else:
-            self._loop_realtime()
-
-    def _sync_alive(self, truth: Truth) -> set[int]:
+    # --- the time-agnostic core the pacers drive ------------------------------------------
+    def sync_alive(self, truth: Truth) -> set[int]:
         live = set(truth.alive)
         for gone in self.barrier.members - live:
             self.barrier.remove(gone, "not alive in truth")
             self.model.remove_agent(gone)
         return live
 
-    def _publish(self, k: int, t: float, deliveries: dict[int, list[bytes]], live: set[int],
+    def publish_rx(self, k: int, t: float, deliveries: dict[int, list[bytes]], live: set[int],
                  empty_too: bool) -> None:
         for agent in sorted(live):
             payloads = tuple(deliveries.get(agent, ()))
             if payloads or empty_too:
                 self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=payloads).encode())
 
-    def _loop_lockstep(self) -> None:
-        """rx k (deliveries due by t_k) goes out as soon as every agent alive in truth k-1
-        has sent its ref k-1, with the positions of frame k-1: netem works while the world
-        integrates frame k-1, off the critical path. rx 0 is empty. Deterministic."""
-        truths: dict[int, Truth] = {}
-        k, next_stats = 0, 0.0
-        frame_s = self.sc.run.frame_s
-        ended = False  # the summary came; truths up to the last frame precede it
-        while not self.stop.is_set():
-            if self.final_k is not None and k > self.final_k:
-                break  # rx of the last frame is out: the run is over
-            while k - 1 not in truths and not self.stop.is_set():
-                try:
-                    truth = self.frames.get(timeout=0.5)
-                except queue.Empty:
-                    if ended:
-                        return self._publish_stats(next_stats)
-                    continue
-                if truth is None:
-                    ended = True
-                    if self.final_k is not None and k <= self.final_k:
-                        continue
-                    return self._publish_stats(next_stats)
-                truths[truth.k] = truth
-                if k == 0 and truth.k == 0:
-                    break
-            if self.stop.is_set():
-                break
-            if k == 0:
-                prev = truths[0]
-                live = self._sync_alive(prev)
-                self._publish(0, 0.0, self.model.step(0.0, {}), live, empty_too=True)
-                k = 1
-                continue
-            prev = truths.pop(k - 1)
-            live = self._sync_alive(prev)
-            self._apply_changes(prev.t)
-            txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
-            if self.barrier.aborted or (self.final_k is not None and k > self.final_k):
-                break
-            for agent in sorted(txs):
-                for payload in txs[agent].payloads:
-                    self.model.send(txs[agent].t, agent, payload)
-            t = k * frame_s
-            positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
-            self._publish(k, t, self.model.step(t, positions), live, empty_too=True)
-            if prev.t + 1e-9 >= next_stats:
-                self._publish_stats(prev.t)
-                next_stats = prev.t + 1.0
-            k += 1
-        self._publish_stats(next_stats)
-
-    def _loop_realtime(self) -> None:
-        """Packets go on the air when they arrive and are delivered at their wall-clock
-        due time (a timer on ``Netem.next_event_s``), not on frame ticks. Sim time is the
-        latest truth's t plus the wall time since it arrived (realtime runs at 1x)."""
-        truth: Truth | None = None
-        truth_wall = 0.0
-        next_stats = 0.0
-        live: set[int] = set()
-        positions: dict[int, tuple[float, float]] = {}
-
-        def sim_at(wall: float) -> float:
-            t = truth.t + (wall - truth_wall) if truth is not None else 0.0
-            self._last_sim = max(self._last_sim, t)  # the models need monotonic time
-            return self._last_sim
-
-        while not self.stop.is_set():
-            due = self.model.next_event_s()
-            now = sim_at(self.clock.elapsed())
-            # wake at the due time plus a little slack, so packets due within the same
-            # millisecond go out in one rx per receiver instead of one each
-            wait_s = 0.05 if due is None else min(0.05, max(0.0, due + COALESCE_S - now))
-            try:
-                item = self.frames.get(timeout=wait_s) if wait_s > 0 else self.frames.get_nowait()
-            except queue.Empty:
-                item = False
-            while item is not False:  # drain everything that arrived, in order
-                if item is None:  # the run is over
-                    return self._publish_stats(next_stats)
-                kind, msg, wall = item
-                if kind == "truth":
-                    truth, truth_wall = msg, wall
-                    live = self._sync_alive(truth)
-                    positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
-                    self._apply_changes(truth.t)
-                elif truth is not None and msg.id in live:
-                    t_air = sim_at(wall)
-                    for payload in msg.payloads:
-                        self.model.send(t_air, msg.id, payload)
-                try:
-                    item = self.frames.get_nowait()
-                except queue.Empty:
-                    item = False
-            if truth is None:
-                continue
-            now = sim_at(self.clock.elapsed())
-            self._publish(truth.k, now, self.model.step(now, positions), live, empty_too=False)
-            if now + 1e-9 >= next_stats:
-                self._publish_stats(now)
-                next_stats = now + 1.0
-        self._publish_stats(next_stats)
-
-    def _publish_stats(self, t: float) -> None:
+    def publish_stats(self, t: float) -> None:
         st = self.model.stats()
         totals = dict(st["totals"], invalid_dropped=self.drops.total)
         self.stats_pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())

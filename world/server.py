@@ -1,9 +1,10 @@
 """`swarmemu world`: the only source of truth and, in lockstep, of time.
 
-Per frame k (t = k * frame_s): publish every agent's odometry (and UVDAR detections
-when due) stamped k, the ground truth and the clock; then, in lockstep, wait for the
-reference stamped k of every live agent (a :class:`FrameBarrier`); in realtime, take
-the newest references and keep the wall-clock pace. Then integrate the physics.
+Per frame k (t = k * frame_s): publish every agent's odometry (and the sensing mode's
+detections when due) stamped k, the ground truth and the clock; then take the agents'
+references stamped k from the clock mode's pacer (world/pacing.py: lockstep waits for
+every live agent, realtime keeps the wall-clock pace and takes the newest). Then
+integrate the physics.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from emulator.proc import seed_streams
 from emulator.protocol import Clock, DropCounter, Event, Join, Mission, Odom, Ref, Summary, Truth, Uvdar
 from sensing import WorldSensor, sensing_mode
 from world.model import WorldModel
+from world.pacing import world_pacer
 
 _LOG = logging.getLogger("swarmemu.world")
 
@@ -47,6 +49,7 @@ class WorldServer:
         self.sensing = sensing_mode(scenario)
         self.sensor: WorldSensor | None = self.sensing.world_sensor(
             scenario, self.model.ids, np.random.default_rng(streams["sensor"]))
+        self.pacer = world_pacer(scenario.run)
         self.barrier = FrameBarrier()
         self.drops = DropCounter(_LOG)
         self.roles_alive: set[str] = set()
@@ -107,7 +110,7 @@ class WorldServer:
                                                     history=True)
             session.declare_queryable(keys.join, self._on_join)
             token = session.liveliness().declare_token(keys.alive("world"))
-            lock = self.sc.run.clock == "lockstep"
+            lock = self.pacer.blocking
             self.pub = {name: bus.declare_publisher(session, key, lock) for name, key in (
                 ("truth", keys.truth), ("clock", keys.clock), ("event", keys.events),
                 ("mission", keys.mission), ("summary", keys.summary))}
@@ -148,10 +151,8 @@ class WorldServer:
         frame_s, dt = sc.run.frame_s, sc.run.physics_dt_s
         substeps = round(frame_s / dt)
         last_k = round((sc.run.hover_s + sc.run.duration_s) / frame_s)
-        lockstep = sc.run.clock == "lockstep"
-        # clock: every frame in realtime; every 0.5 s of sim time in lockstep, where it
-        # only feeds progress displays (truth carries every frame's time)
-        clock_every = max(1, round(0.5 / frame_s)) if lockstep else 1
+        pacer = self.pacer
+        clock_every = max(1, round(pacer.clock_period_s / frame_s))
         uvdar_every = (max(1, round(1.0 / (self.sensor.rate_hz * frame_s)))
                        if self.sensor is not None else 0)
         wall = WallClock()
@@ -161,7 +162,7 @@ class WorldServer:
         first_wall = 0.0
         while True:
             t = k * frame_s
-            if not lockstep and not wall.sleep_until(t) and k > 0:
+            if not pacer.start_frame(t, wall) and k > 0:
                 overruns += 1
             if k == 0:
                 first_wall = wall.elapsed()
@@ -185,10 +186,7 @@ class WorldServer:
             if k >= last_k or self.stop.is_set():
                 break
             t0 = wall.elapsed()
-            if lockstep:
-                refs, dropped = self.barrier.wait(k, sc.run.barrier_timeout_s)
-            else:
-                refs, dropped = self.barrier.take(k)
+            refs, dropped = pacer.answers(self.barrier, k)
             t1 = wall.elapsed()
             self._acc["wait_agents_s"] += t1 - t0
             for agent, why in dropped:
@@ -221,9 +219,9 @@ class WorldServer:
                        inputs: bool = True) -> None:
         model = self.model
         alive = model.alive_ids()
-        # in lockstep netem sends one rx bundle per frame; in realtime it delivers packets
-        # at their due times, so the agent must not wait for a bundle
-        rx_bundle = self.sensing.uses_radio and self.sc.run.clock == "lockstep"
+        # with rx bundles (lockstep) the agent waits for netem's one bundle per frame; else
+        # (realtime) netem delivers packets at their due times and the agent must not wait
+        rx_bundle = self.sensing.uses_radio and self.pacer.rx_bundles
         uvdar_due = inputs and uvdar_every > 0 and k % uvdar_every == 0
         pos = model.positions()
         vel = model.velocities()

@@ -1,0 +1,205 @@
+"""How the netem relay meets time: one pacer per clock mode (``run.clock``).
+
+The relay (netem/relay.py) is a Zenoh shell with time-agnostic steps: follow truth's
+live agents, apply live changes, step :class:`netem.links.Netem` to a sim time, publish
+rx and stats. A pacer (as SimPy's ``rt.py`` wraps a time-agnostic ``step()``) decides
+when those steps run and at which sim time; it also receives the relay's inputs:
+
+- ``lockstep``: per world frame k, as soon as every agent alive in truth k-1 has sent
+  its ref k-1 (which carries its radio transmissions), feed them to the models at their
+  send time, advance the models to t_k with the positions of frame k-1, and publish one
+  rx bundle stamped k to every live agent (empty when nothing is due). Deterministic.
+- ``realtime``: packets enter the models when they arrive and leave at their wall-clock
+  due time (a timer on ``Netem.next_event_s``); rx messages carry only deliveries.
+"""
+
+from __future__ import annotations
+
+import queue
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+from emulator.clock import WallClock
+from emulator.protocol import Ref, Summary, Truth
+from emulator.registry import Registry
+
+if TYPE_CHECKING:
+    from netem.relay import NetemRelay
+
+COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
+
+
+class RelayPacer(Protocol):
+    #: rx publishers block rather than drop under congestion (every bundle must arrive).
+    blocking: ClassVar[bool]
+
+    def on_tx(self, msg: Ref) -> None:
+        """A ref carrying an agent's radio transmissions arrived (Zenoh callback)."""
+        ...
+
+    def on_truth(self, truth: Truth) -> None:
+        """A truth frame arrived (Zenoh callback)."""
+        ...
+
+    def on_summary(self, summary: Summary) -> None:
+        """The world's summary arrived: the run is over (Zenoh callback)."""
+        ...
+
+    def run(self) -> None:
+        """The relay's loop, until the run ends or the process is stopped."""
+        ...
+
+
+class LockstepRelayPacer:
+    blocking = True
+
+    def __init__(self, relay: NetemRelay) -> None:
+        self.relay = relay
+        self.final_k: int | None = None  # the world's last frame, once known
+
+    def on_tx(self, msg: Ref) -> None:
+        self.relay.barrier.put(msg.k, msg.id, msg)
+
+    def on_truth(self, truth: Truth) -> None:
+        self.relay.frames.put(truth)
+
+    def on_summary(self, summary: Summary) -> None:
+        if summary.completed:
+            # deterministic end: every answer up to the frame before the last is coming
+            # (the world had them all); nothing after it will
+            self.final_k = summary.frames - 1
+            self.relay.barrier.abort(after=self.final_k - 1)
+        else:
+            self.relay.barrier.abort()
+
+    def run(self) -> None:
+        """rx k (deliveries due by t_k) goes out as soon as every agent alive in truth k-1
+        has sent its ref k-1, with the positions of frame k-1: netem works while the world
+        integrates frame k-1, off the critical path. rx 0 is empty. Deterministic."""
+        relay = self.relay
+        truths: dict[int, Truth] = {}
+        k, next_stats = 0, 0.0
+        frame_s = relay.sc.run.frame_s
+        ended = False  # the summary came; truths up to the last frame precede it
+        while not relay.stop.is_set():
+            if self.final_k is not None and k > self.final_k:
+                break  # rx of the last frame is out: the run is over
+            while k - 1 not in truths and not relay.stop.is_set():
+                try:
+                    truth = relay.frames.get(timeout=0.5)
+                except queue.Empty:
+                    if ended:
+                        return relay.publish_stats(next_stats)
+                    continue
+                if truth is None:
+                    ended = True
+                    if self.final_k is not None and k <= self.final_k:
+                        continue
+                    return relay.publish_stats(next_stats)
+                truths[truth.k] = truth
+                if k == 0 and truth.k == 0:
+                    break
+            if relay.stop.is_set():
+                break
+            if k == 0:
+                prev = truths[0]
+                live = relay.sync_alive(prev)
+                relay.publish_rx(0, 0.0, relay.model.step(0.0, {}), live, empty_too=True)
+                k = 1
+                continue
+            prev = truths.pop(k - 1)
+            live = relay.sync_alive(prev)
+            relay.apply_changes(prev.t)
+            txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s)
+            if relay.barrier.aborted or (self.final_k is not None and k > self.final_k):
+                break
+            for agent in sorted(txs):
+                for payload in txs[agent].payloads:
+                    relay.model.send(txs[agent].t, agent, payload)
+            t = k * frame_s
+            positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
+            relay.publish_rx(k, t, relay.model.step(t, positions), live, empty_too=True)
+            if prev.t + 1e-9 >= next_stats:
+                relay.publish_stats(prev.t)
+                next_stats = prev.t + 1.0
+            k += 1
+        relay.publish_stats(next_stats)
+
+
+class RealtimeRelayPacer:
+    blocking = False
+
+    def __init__(self, relay: NetemRelay) -> None:
+        self.relay = relay
+        self.clock = WallClock()
+        self._last_sim = 0.0
+
+    def on_tx(self, msg: Ref) -> None:  # straight to the loop, stamped with its arrival
+        self.relay.frames.put(("tx", msg, self.clock.elapsed()))
+
+    def on_truth(self, truth: Truth) -> None:
+        self.relay.frames.put(("truth", truth, self.clock.elapsed()))
+
+    def on_summary(self, summary: Summary) -> None:
+        self.relay.barrier.abort()
+
+    def run(self) -> None:
+        """Packets go on the air when they arrive and are delivered at their wall-clock
+        due time (a timer on ``Netem.next_event_s``), not on frame ticks. Sim time is the
+        latest truth's t plus the wall time since it arrived (realtime runs at 1x)."""
+        relay = self.relay
+        truth: Truth | None = None
+        truth_wall = 0.0
+        next_stats = 0.0
+        live: set[int] = set()
+        positions: dict[int, tuple[float, float]] = {}
+
+        def sim_at(wall: float) -> float:
+            t = truth.t + (wall - truth_wall) if truth is not None else 0.0
+            self._last_sim = max(self._last_sim, t)  # the models need monotonic time
+            return self._last_sim
+
+        while not relay.stop.is_set():
+            due = relay.model.next_event_s()
+            now = sim_at(self.clock.elapsed())
+            # wake at the due time plus a little slack, so packets due within the same
+            # millisecond go out in one rx per receiver instead of one each
+            wait_s = 0.05 if due is None else min(0.05, max(0.0, due + COALESCE_S - now))
+            try:
+                item = relay.frames.get(timeout=wait_s) if wait_s > 0 else relay.frames.get_nowait()
+            except queue.Empty:
+                item = False
+            while item is not False:  # drain everything that arrived, in order
+                if item is None:  # the run is over
+                    return relay.publish_stats(next_stats)
+                kind, msg, wall = item
+                if kind == "truth":
+                    truth, truth_wall = msg, wall
+                    live = relay.sync_alive(truth)
+                    positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
+                    relay.apply_changes(truth.t)
+                elif truth is not None and msg.id in live:
+                    t_air = sim_at(wall)
+                    for payload in msg.payloads:
+                        relay.model.send(t_air, msg.id, payload)
+                try:
+                    item = relay.frames.get_nowait()
+                except queue.Empty:
+                    item = False
+            if truth is None:
+                continue
+            now = sim_at(self.clock.elapsed())
+            relay.publish_rx(truth.k, now, relay.model.step(now, positions), live, empty_too=False)
+            if now + 1e-9 >= next_stats:
+                relay.publish_stats(now)
+                next_stats = now + 1.0
+        relay.publish_stats(next_stats)
+
+
+#: The relay's pacer of each clock mode.
+RELAY_PACERS: Registry[Any] = Registry("run.clock")
+RELAY_PACERS.register("lockstep", LockstepRelayPacer)
+RELAY_PACERS.register("realtime", RealtimeRelayPacer)
+
+
+def relay_pacer(relay: NetemRelay) -> RelayPacer:
+    return RELAY_PACERS.get(relay.sc.run.clock)(relay)

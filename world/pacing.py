@@ -1,0 +1,81 @@
+"""How the world server's frame loop meets time: one pacer per clock mode (``run.clock``).
+
+The loop in world/server.py is time-agnostic: per frame k it publishes the inputs,
+asks its pacer for the agents' answers, and integrates the physics. As in SimPy's
+``rt.py`` (real time as a thin wrapper around a time-agnostic ``step()``), the pacer is
+the only part that differs between clock modes:
+
+- ``lockstep``: frames run as fast as the slowest agent answers; the answers of frame k
+  are awaited (a barrier, with a wall timeout for frozen agents); deterministic.
+- ``realtime``: frame k starts at wall time k * frame_s (late frames count as overruns)
+  and takes whatever answers have arrived, newest per agent.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Protocol
+
+from emulator.barrier import FrameBarrier
+from emulator.clock import WallClock
+from emulator.config import RunConfig
+from emulator.registry import Registry
+
+Answers = tuple[dict[int, Any], list[tuple[int, str]]]
+
+
+class WorldPacer(Protocol):
+    #: Publishers block rather than drop under congestion (every message must arrive).
+    blocking: ClassVar[bool]
+    #: netem sends one rx bundle per frame (agents wait for it) instead of deliveries
+    #: at their due times.
+    rx_bundles: ClassVar[bool]
+    #: Sim seconds between clock messages (they feed progress displays).
+    clock_period_s: ClassVar[float]
+
+    def start_frame(self, t: float, wall: WallClock) -> bool:
+        """Called before frame at sim time ``t``; False when it starts late (an overrun)."""
+        ...
+
+    def answers(self, barrier: FrameBarrier, k: int) -> Answers:
+        """The agents' references for frame k, and the agents dropped meanwhile."""
+        ...
+
+
+class LockstepPacer:
+    blocking = True
+    rx_bundles = True
+    clock_period_s = 0.5  # truth carries every frame's time; the clock only shows progress
+
+    def __init__(self, run: RunConfig) -> None:
+        self.timeout_s = run.barrier_timeout_s
+
+    def start_frame(self, t: float, wall: WallClock) -> bool:
+        return True
+
+    def answers(self, barrier: FrameBarrier, k: int) -> Answers:
+        return barrier.wait(k, self.timeout_s)
+
+
+class RealtimePacer:
+    blocking = False
+    rx_bundles = False
+    clock_period_s = 0.0  # every frame
+
+    def __init__(self, run: RunConfig) -> None:
+        pass
+
+    def start_frame(self, t: float, wall: WallClock) -> bool:
+        return wall.sleep_until(t)
+
+    def answers(self, barrier: FrameBarrier, k: int) -> Answers:
+        return barrier.take(k)
+
+
+#: The world's pacer of each clock mode.
+WORLD_PACERS: Registry[type[LockstepPacer] | type[RealtimePacer]] = Registry("run.clock")
+WORLD_PACERS.register("lockstep", LockstepPacer)
+WORLD_PACERS.register("realtime", RealtimePacer)
+
+
+def world_pacer(run: RunConfig) -> WorldPacer:
+    return WORLD_PACERS.get(run.clock)(run)
