@@ -16,7 +16,7 @@ when those steps run and at which sim time; it also receives the relay's inputs:
 from __future__ import annotations
 
 import queue
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from emulator.clock import WallClock
 from emulator.protocol import Ref, Summary, Truth
@@ -30,7 +30,7 @@ COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
 
 class RelayPacer(Protocol):
     #: rx publishers block rather than drop under congestion (every bundle must arrive).
-    blocking: ClassVar[bool]
+    blocking: bool
 
     def on_tx(self, msg: Ref) -> None:
         """A ref carrying an agent's radio transmissions arrived (Zenoh callback)."""

@@ -13,7 +13,8 @@ the only part that differs between clock modes:
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 from emulator.barrier import FrameBarrier
 from emulator.clock import WallClock
@@ -25,12 +26,12 @@ Answers = tuple[dict[int, Any], list[tuple[int, str]]]
 
 class WorldPacer(Protocol):
     #: Publishers block rather than drop under congestion (every message must arrive).
-    blocking: ClassVar[bool]
+    blocking: bool
     #: netem sends one rx bundle per frame (agents wait for it) instead of deliveries
     #: at their due times.
-    rx_bundles: ClassVar[bool]
+    rx_bundles: bool
     #: Sim seconds between clock messages (they feed progress displays).
-    clock_period_s: ClassVar[float]
+    clock_period_s: float
 
     def start_frame(self, t: float, wall: WallClock) -> bool:
         """Called before frame at sim time ``t``; False when it starts late (an overrun)."""
@@ -72,7 +73,7 @@ class RealtimePacer:
 
 
 #: The world's pacer of each clock mode.
-WORLD_PACERS: Registry[type[LockstepPacer] | type[RealtimePacer]] = Registry("run.clock")
+WORLD_PACERS: Registry[Callable[[RunConfig], WorldPacer]] = Registry("run.clock")
 WORLD_PACERS.register("lockstep", LockstepPacer)
 WORLD_PACERS.register("realtime", RealtimePacer)
 

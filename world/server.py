@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -225,7 +227,7 @@ class WorldServer:
         uvdar_due = inputs and uvdar_every > 0 and k % uvdar_every == 0
         pos = model.positions()
         vel = model.velocities()
-        detections: dict[int, list[dict]] = {}
+        detections: Mapping[int, Sequence[Mapping[str, Any]]] = {}
         blind = 0
         if self.sensor is not None and alive:
             ids = alive

@@ -132,7 +132,8 @@ class TrackerModel:
         new_vel = vel + acc * dt
         rate = heading_rate(yaw, ref_yaw, lim)
         rate[~airborne] = 0.0
-        return VehicleStep(new_vel, a_cmd, wrap(yaw + rate * dt), climb(z, ref_z, lim, dt))
+        return VehicleStep(new_vel, a_cmd, np.asarray(wrap(yaw + rate * dt)),
+                           climb(z, ref_z, lim, dt))
 
 
 #: The vehicle models by ``vehicle.model`` name (the config's accepted values).
