@@ -1,16 +1,17 @@
 """The flocking law of the thesis (chapter 4), pure: numpy arrays and dataclasses only.
 
-No Zenoh, msgpack, clock, logging or global state here (STYLE.md rule 1).
+No Zenoh, msgpack, clock, logging or global state here (docs/architecture.md "Import rules").
 Conventions: world frame ENU, headings counter-clockwise from +x, radians, metres.
 
 Bearing sign: the thesis's eq. 4.13 writes ``phi = eta_p - atan2(dy, dx)``; the
 authors' code computes ``phi = wrap(atan2(dy, dx) - eta_p)`` (counter-clockwise
 positive). Only the code's sign makes ``v`` turn the UAV towards attraction, so we
-use the code's convention throughout (REFERENCE.md section 1).
+use the code's convention throughout (docs/reference.md 1.6).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -18,22 +19,31 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from emulator.angles import wrap
+from emulator.config import FlockingConfig
+
+#: The law's defaults (thesis Table 2) have one source: the [flocking] schema.
+_CFG = FlockingConfig()
 
 
 @dataclass(frozen=True)
 class FlockingParams:
-    """Parameters of the law (thesis Table 2 defaults)."""
+    """Parameters of the law (defaults: thesis Table 2, from :class:`FlockingConfig`)."""
 
-    d_des_m: float = 6.0
-    eps: float = 6.0
-    alpha: float = 2.0
-    lambda_: float = 1.8
-    k1: float = 0.5
-    k2: float = 0.2
-    bias_speed: float = 0.3
-    gamma: float = 0.95
-    height_m: float = 2.5
-    smoothing: str = "thesis"  # "thesis" (eq. 4.10) or "code" (authors' interp)
+    d_des_m: float = _CFG.d_des_m
+    eps: float = _CFG.eps
+    alpha: float = _CFG.alpha
+    lambda_: float = _CFG.lambda_
+    k1: float = _CFG.k1
+    k2: float = _CFG.k2
+    bias_speed: float = _CFG.bias_speed
+    gamma: float = _CFG.gamma
+    height_m: float = _CFG.height_m
+    smoothing: str = _CFG.smoothing  # "thesis" (eq. 4.10) or "code" (authors' interp)
+
+    @classmethod
+    def from_config(cls, cfg: FlockingConfig) -> FlockingParams:
+        """The law's parameters from a validated ``[flocking]`` section."""
+        return cls(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cls)})
 
     @property
     def d_p_m(self) -> float:
@@ -163,7 +173,7 @@ def flocking_step(params: FlockingParams, x: float, y: float, eta_p: float, eta_
 def virtual_heading_step(params: FlockingParams, x: float, y: float, eta_p: float,
                          h_v_prev: float, eta_hold: float, d: ArrayLike,
                          phi: ArrayLike) -> tuple[FlockingOutput, float]:
-    """The "virtual heading" variant of the original UVDAR runs (REFERENCE.md section 1):
+    """The "virtual heading" variant of the original UVDAR runs (docs/reference.md 1.7):
     the heading reference is held at ``eta_hold`` and the UAV moves along a virtual
     heading ``h_v <- interp(h_v, eta_p, gamma) + v`` (the code's interp). Bearings are
     measured in the body frame, so they are rotated into the virtual frame first.

@@ -98,7 +98,8 @@ def parse_obstacles(raw: Any, path: str = "world.obstacles") -> tuple[Obstacle, 
 
 # --- cameras ------------------------------------------------------------------------------
 
-#: (yaw deg, horizontal FOV deg, vertical FOV deg) of the camera presets (docs/uvdar.md).
+#: (yaw deg, horizontal FOV deg, vertical FOV deg) of the camera presets (docs/reference.md
+#: section 4, docs/uvdar.md).
 CAMERA_PRESETS: dict[str, list[list[float]]] = {
     "two_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0]],
     "three_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0], [180.0, 180.0, 110.0]],

@@ -31,6 +31,8 @@ COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
 class RelayPacer(Protocol):
     #: rx publishers block rather than drop under congestion (every bundle must arrive).
     blocking: bool
+    #: The relay measures how late deliveries go out after their due time (relay_late_*).
+    reports_lateness: bool
 
     def on_tx(self, msg: Ref) -> None:
         """A ref carrying an agent's radio transmissions arrived (Zenoh callback)."""
@@ -51,6 +53,7 @@ class RelayPacer(Protocol):
 
 class LockstepRelayPacer:
     blocking = True
+    reports_lateness = False
 
     def __init__(self, relay: NetemRelay) -> None:
         self.relay = relay
@@ -103,7 +106,7 @@ class LockstepRelayPacer:
             if k == 0:
                 prev = truths[0]
                 live = relay.sync_alive(prev)
-                relay.publish_rx(0, 0.0, relay.model.step(0.0, {}), live, empty_too=True)
+                relay.publish_rx(0, 0.0, relay.deliver(0.0, {}), live, empty_too=True)
                 k = 1
                 continue
             prev = truths.pop(k - 1)
@@ -117,7 +120,7 @@ class LockstepRelayPacer:
                     relay.model.send(txs[agent].t, agent, payload)
             t = k * frame_s
             positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
-            relay.publish_rx(k, t, relay.model.step(t, positions), live, empty_too=True)
+            relay.publish_rx(k, t, relay.deliver(t, positions), live, empty_too=True)
             if prev.t + 1e-9 >= next_stats:
                 relay.publish_stats(prev.t)
                 next_stats = prev.t + 1.0
@@ -127,6 +130,7 @@ class LockstepRelayPacer:
 
 class RealtimeRelayPacer:
     blocking = False
+    reports_lateness = True  # netem_stats carry relay_late_* (deliveries behind their due)
 
     def __init__(self, relay: NetemRelay) -> None:
         self.relay = relay
@@ -153,9 +157,11 @@ class RealtimeRelayPacer:
         live: set[int] = set()
         positions: dict[int, tuple[float, float]] = {}
 
+        def arrival_sim(wall: float) -> float:
+            return max(0.0, truth.t + (wall - truth_wall)) if truth is not None else 0.0
+
         def sim_at(wall: float) -> float:
-            t = truth.t + (wall - truth_wall) if truth is not None else 0.0
-            self._last_sim = max(self._last_sim, t)  # the models need monotonic time
+            self._last_sim = max(self._last_sim, arrival_sim(wall))  # steps need monotonic time
             return self._last_sim
 
         while not relay.stop.is_set():
@@ -178,7 +184,10 @@ class RealtimeRelayPacer:
                     positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
                     relay.apply_changes(truth.t)
                 elif truth is not None and msg.id in live:
-                    t_air = sim_at(wall)
+                    # stamped with its arrival even when the loop is behind (a backlog must
+                    # not collapse onto one throttle tick); late sends are handled by the
+                    # next step, and their lateness shows in relay_late_*
+                    t_air = arrival_sim(wall)
                     for payload in msg.payloads:
                         relay.model.send(t_air, msg.id, payload)
                 try:
@@ -188,7 +197,7 @@ class RealtimeRelayPacer:
             if truth is None:
                 continue
             now = sim_at(self.clock.elapsed())
-            relay.publish_rx(truth.k, now, relay.model.step(now, positions), live, empty_too=False)
+            relay.publish_rx(truth.k, now, relay.deliver(now, positions), live, empty_too=False)
             if now + 1e-9 >= next_stats:
                 relay.publish_stats(now)
                 next_stats = now + 1.0

@@ -12,21 +12,23 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
+from collections import Counter
 from typing import Any
 
 import zenoh
 
 from emulator import bus
 from emulator.barrier import FrameBarrier
-from emulator.config import Scenario
+from emulator.config import NetworkConfig, Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
 from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Summary, Truth
 from netem.geometry import obstacle_blocker
-from netem.links import Netem
+from netem.links import Netem, validate_network
 from netem.pacing import relay_pacer
 
 _LOG = logging.getLogger("swarmemu.netem")
@@ -60,6 +62,7 @@ class NetemRelay:
         # None when the run is over
         self.frames: queue.Queue[Any] = queue.Queue()
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
+        self.late_hist: Counter[int] = Counter()  # realtime: lateness behind due, 0.1 ms bins
         self.pacer = relay_pacer(self)
 
     # --- callbacks ---------------------------------------------------------------------------
@@ -139,17 +142,54 @@ class NetemRelay:
             self.model.remove_agent(gone)
         return live
 
-    def publish_rx(self, k: int, t: float, deliveries: dict[int, list[bytes]], live: set[int],
-                 empty_too: bool) -> None:
+    def deliver(self, t: float, positions: dict[int, tuple[float, float]]
+                ) -> dict[int, tuple[list[bytes], list[float]]]:
+        """Step the models to t: per receiver, the payloads due and when each went on the
+        air. With a pacer that reports lateness (realtime): also how late (s) each went
+        out after its due time."""
+        out: dict[int, tuple[list[bytes], list[float]]] = {}
+        late = self.late_hist if self.pacer.reports_lateness else None
+        for d in self.model.step_deliveries(t, positions):
+            payloads, tx_s = out.setdefault(d.dst, ([], []))
+            payloads.append(d.payload)
+            tx_s.append(d.release_s)
+            if late is not None:
+                late[max(0, round((t - d.due_s) * 1e4))] += 1  # 0.1 ms bins
+        return out
+
+    def publish_rx(self, k: int, t: float,
+                   deliveries: dict[int, tuple[list[bytes], list[float]]], live: set[int],
+                   empty_too: bool) -> None:
         for agent in sorted(live):
-            payloads = tuple(deliveries.get(agent, ()))
+            payloads, tx_s = deliveries.get(agent, ((), ()))
             if payloads or empty_too:
-                self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=payloads).encode())
+                self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=tuple(payloads),
+                                          tx_s=tuple(tx_s)).encode())
 
     def publish_stats(self, t: float) -> None:
         st = self.model.stats()
         totals = dict(st["totals"], invalid_dropped=self.drops.total)
+        if self.pacer.reports_lateness:
+            totals.update(relay_lateness(self.late_hist))
         self.stats_pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())
+
+
+def relay_lateness(hist: Counter[int]) -> dict[str, Any]:
+    """relay_late_p50_s / _p99_s / _max_s (how long after its due time a delivery went
+    out, 0.1 ms resolution; None before any) and relay_deliveries."""
+    n = sum(hist.values())
+    out: dict[str, Any] = {"relay_deliveries": n}
+    keys = sorted(hist)
+    for name, q in (("relay_late_p50_s", 0.50), ("relay_late_p99_s", 0.99)):
+        value, seen, rank = None, 0, max(1, math.ceil(q * n))
+        for key in keys:
+            seen += hist[key]
+            if seen >= rank:
+                value = round(key * 1e-4, 4)
+                break
+        out[name] = value
+    out["relay_late_max_s"] = round(keys[-1] * 1e-4, 4) if keys else None
+    return out
 
 
 def main(scenario: Scenario, run_id: str, connect: str, stop: threading.Event) -> int:
@@ -157,8 +197,13 @@ def main(scenario: Scenario, run_id: str, connect: str, stop: threading.Event) -
 
 
 def send_set(connect: str, run_id: str, assignments: list[str]) -> dict[str, Any]:
-    """`swarmemu netem set KEY=VALUE ...`: validate locally, publish to a running swarm."""
+    """`swarmemu netem set KEY=VALUE ...`: validate locally against the ``[network]``
+    schema (as ``--set`` is: key names, types, ranges; ConfigError naming the key), then
+    publish to a running swarm. Nothing is sent when a change is invalid."""
     changes = parse_assignments(assignments)
+    if not changes:
+        raise ConfigError("netem set: expected at least one KEY=VALUE, e.g. loss=0.3")
+    validate_network(NetworkConfig(), changes)
     with zenoh.open(bus.client_config(connect)) as session:
         session.put(Keys(run_id).netem_set, json.dumps(changes))
     return changes

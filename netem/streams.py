@@ -16,12 +16,14 @@ SEED_TAG = 0x6E65746D
 #: not listed (a loss model registered later) gets ``stream_index(part)``.
 STREAMS: dict[str, int] = {"random": 0, "gemodel": 1, "distance": 2, "duplicate": 3,
                            "corrupt": 4, "delay": 5, "reorder": 6}
+#: Stream index of a source's throttle phase (its "link" is src -> src).
+PHASE_STREAM = 7
 
 
 def stream_index(part: str) -> int:
     """The index of ``part`` in a stream's seed: :data:`STREAMS`, else a stable hash of the
     name (CRC-32, offset past the listed ones) so a new loss model needs no entry here."""
-    index = STREAMS.get(part)
+    index = STREAMS.get(part)  # (a hash never collides with PHASE_STREAM: it is >= 1024)
     return index if index is not None else 1024 + zlib.crc32(part.encode())
 
 # --- random streams -----------------------------------------------------------------
@@ -38,6 +40,15 @@ def stream_seed(seed: np.random.SeedSequence, src: int, dst: int,
     return np.random.SeedSequence(seed.entropy, pool_size=seed.pool_size,
                                   spawn_key=(*seed.spawn_key, SEED_TAG, src, dst,
                                                          stream_index(part)))
+
+
+def rate_phase(seed: np.random.SeedSequence, src: int) -> float:
+    """Source ``src``'s throttle phase, a fraction of the period in [0, 1): its ticks are
+    at ``(k + phase) / rate_hz``, as an independent node's timer started at a random
+    moment. Drawn from its own stream, so it depends on the seed and src only."""
+    ss = np.random.SeedSequence(seed.entropy, pool_size=seed.pool_size,
+                                spawn_key=(*seed.spawn_key, SEED_TAG, src, src, PHASE_STREAM))
+    return float(np.random.Generator(np.random.PCG64(ss)).random())
 
 
 class Uniforms:

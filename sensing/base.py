@@ -8,7 +8,8 @@ A mode owns the three places where sensing differs between runs:
   the blind pairs the report shows;
 - the **agent side**: :meth:`SensingMode.relative` turns what the agent stack holds
   (neighbours heard on the radio, the latest detections) into range and bearing for the
-  flocking law, and :meth:`SensingMode.input_ages` says how old that input is;
+  flocking law, and :meth:`SensingMode.input_ages` / :meth:`SensingMode.input_age_max`
+  say how old that input is;
 - the **radio**: :attr:`SensingMode.uses_radio` says whether agents broadcast their pose
   and the network emulator (netem) relays it.
 
@@ -71,8 +72,14 @@ class SensingMode(ABC):
         neighbour the agent senses at ``odom.t``; empty arrays when none."""
 
     def input_ages(self, stack: AgentStack, t: float) -> list[float]:
-        """Ages (s) of the inputs the agent used; the smallest is reported."""
+        """Ages (s) of the inputs the agent holds; the smallest is reported."""
         return [t - nb.received_t for nb in stack.neighbours.values()]
+
+    def input_age_max(self, stack: AgentStack, t: float) -> float:
+        """Age (s) of the oldest input a control step at ``t`` uses; -1 when none."""
+        if not stack.neighbours:
+            return -1.0
+        return max(0.0, max(t - nb.pose.t for nb in stack.neighbours.values()))
 
 
 #: The sensing modes by ``sensing.mode`` name (the config's accepted values).

@@ -41,5 +41,8 @@ class UvdarSensing(SensingMode):
             return [t - stack.detections_t]
         return super().input_ages(stack, t)
 
+    def input_age_max(self, stack: AgentStack, t: float) -> float:
+        return max(0.0, t - stack.detections_t) if stack.detections else -1.0
+
 
 SENSING_MODES.register("uvdar", UvdarSensing())

@@ -2,8 +2,8 @@
 
 A vehicle model advances the airborne state of every live UAV by one physics step
 toward its reference (:class:`VehicleModel`); the world model (world/model.py) owns
-the bodies, pymunk resolves contacts. The built-in ``tracker`` (REFERENCE.md section
-2): per horizontal axis pair, a velocity/acceleration/jerk-limited tracker driving
+the bodies, pymunk resolves contacts. The built-in ``tracker`` (docs/reference.md
+section 2): per horizontal axis pair, a velocity/acceleration/jerk-limited tracker driving
 toward the latest position reference (the MPC tracker penalises only position error,
 so we command a speed proportional to it), linear drag against the air (wind), and a
 rate-limited heading. Vectorised over all UAVs; arrays are (n, 2) or (n,).
