@@ -11,29 +11,39 @@ use the code's convention throughout (docs/reference.md 1.6).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-TWO_PI = 2.0 * math.pi
+from emulator.angles import wrap
+from emulator.config import FlockingConfig
+
+#: The law's defaults (thesis Table 2) have one source: the [flocking] schema.
+_CFG = FlockingConfig()
 
 
 @dataclass(frozen=True)
 class FlockingParams:
-    """Parameters of the law (thesis Table 2 defaults)."""
+    """Parameters of the law (defaults: thesis Table 2, from :class:`FlockingConfig`)."""
 
-    d_des_m: float = 6.0
-    eps: float = 6.0
-    alpha: float = 2.0
-    lambda_: float = 1.8
-    k1: float = 0.5
-    k2: float = 0.2
-    bias_speed: float = 0.3
-    gamma: float = 0.95
-    height_m: float = 2.5
-    smoothing: str = "thesis"  # "thesis" (eq. 4.10) or "code" (authors' interp)
+    d_des_m: float = _CFG.d_des_m
+    eps: float = _CFG.eps
+    alpha: float = _CFG.alpha
+    lambda_: float = _CFG.lambda_
+    k1: float = _CFG.k1
+    k2: float = _CFG.k2
+    bias_speed: float = _CFG.bias_speed
+    gamma: float = _CFG.gamma
+    height_m: float = _CFG.height_m
+    smoothing: str = _CFG.smoothing  # "thesis" (eq. 4.10) or "code" (authors' interp)
+
+    @classmethod
+    def from_config(cls, cfg: FlockingConfig) -> FlockingParams:
+        """The law's parameters from a validated ``[flocking]`` section."""
+        return cls(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cls)})
 
     @property
     def d_p_m(self) -> float:
@@ -56,13 +66,6 @@ class FlockingOutput:
     eta_d: float
     used: NDArray[np.bool_]
     force: NDArray[np.float64]
-
-
-def wrap(angle: ArrayLike) -> NDArray[np.float64] | float:
-    """Wrap to [-pi, pi)."""
-    a = np.asarray(angle, dtype=float)
-    out = (a + math.pi) % TWO_PI - math.pi
-    return float(out) if out.ndim == 0 else out
 
 
 def lj_magnitude(d: ArrayLike, d_des: float, eps: float, alpha: float) -> NDArray[np.float64]:
