@@ -16,6 +16,9 @@ x-swarmemu: &swarmemu
     SWARMEMU_RUN: ${SWARMEMU_RUN:-compose}
     SWARMEMU_SCENARIO: /app/scenarios/${SCENARIO:-thesis_exchange}.toml
     SWARMEMU_SET: "${SWARMEMU_SET:-}"
+    # the same secret for every process signs the run's messages (docs/reliability.md);
+    # empty: nothing is signed or checked
+    SWARMEMU_RUN_SECRET: "${SWARMEMU_RUN_SECRET:-}"
   volumes: &secrets ["secrets:/secrets:ro"]
   depends_on:
     router:

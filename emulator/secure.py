@@ -187,3 +187,14 @@ def clear(folder: Path) -> int:
                 path.unlink()
                 removed += 1
     return removed
+
+
+def set_endpoint(secrets: Secrets, endpoint: str) -> None:
+    """Point every client config at ``endpoint`` (known once the router listens)."""
+    for role in secrets.roles:
+        path = secrets.client(role)
+        conf = json.loads(path.read_text())
+        conf["connect"]["endpoints"] = [endpoint]
+        fd = os.open(path, os.O_WRONLY | os.O_TRUNC)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(json.dumps(conf, indent=1) + "\n")

@@ -1,5 +1,5 @@
 """Tests of emulator/report.py reading a log: a truncated file is reported as truncated,
-anything else unreadable is a clear error, never a "truncated log"."""
+a damaged chunk is skipped and said, a file that is not MCAP is a clear error."""
 
 from __future__ import annotations
 
@@ -61,15 +61,21 @@ def test_truncated_log_keeps_the_complete_records(log: Path, keep: float) -> Non
     assert FRAMES * keep - 100 <= report["truth_frames"] <= FRAMES
 
 
-def test_a_corrupt_message_is_an_error_not_a_truncation(log: Path) -> None:
+def test_a_corrupt_chunk_is_skipped_and_the_rest_kept(log: Path) -> None:
+    """Issue 15 row 12: a damaged chunk (its CRC fails) is skipped, every intact chunk
+    before and after it is kept, and the report says what was lost."""
     data = log.read_bytes()
     frame = b'"k":150,'  # a message of the uncompressed log, made into invalid JSON
     at = data.index(frame)
     bad = log.with_name("bad.mcap")
     bad.write_bytes(data[:at] + b'"k"#150,' + data[at + len(frame):])
-    with pytest.raises(EmulatorError, match=r"bad\.mcap: not a readable MCAP log "
-                                            r"\(JSONDecodeError: "):
-        report_from_mcap(bad)
+    report, _ = report_from_mcap(bad)
+    assert report["log_complete"] is False
+    assert report["report_source"] == "mcap (1 damaged chunk(s) skipped)"
+    assert report["truth_frames"] == FRAMES - 50  # the chunk of frames 150..199 only
+    gap = report["log_damage"]["gaps"][0]
+    assert (gap["sim_from_s"], gap["sim_to_s"]) == (14.9, 20.0)
+    assert report["log_damage"]["chunks_skipped"] == 1
 
 
 def test_not_an_mcap_file_is_a_clear_error_on_the_command_line(tmp_path: Path) -> None:

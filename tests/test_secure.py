@@ -189,9 +189,15 @@ def test_secure_run_flocks_exactly_as_a_normal_one(tmp_path: Path, run_id: str) 
         deadline = time.monotonic() + 60
         while not creds.is_file() and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(0.2)  # the launcher writes every file before it starts the router
         keys = Keys(rid)
-        endpoint = json.loads(creds.read_text())["connect"]["endpoints"][0]
+        # the launcher points the files at the router once it listens (tests: a fresh port)
+        endpoint = bus.DEFAULT_ENDPOINT
+        while endpoint == bus.DEFAULT_ENDPOINT and time.monotonic() < deadline:
+            time.sleep(0.1)
+            try:
+                endpoint = json.loads(creds.read_text())["connect"]["endpoints"][0]
+            except (ValueError, OSError):
+                pass
         with bus.open_client(endpoint, 30.0, config_file=creds) as spoofer:
             while proc.poll() is None and injected < 400:
                 for key in (keys.agent(2, "ref"), keys.agent(0, "odom"), keys.agent(1, "odom"),
