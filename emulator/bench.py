@@ -2,6 +2,7 @@
 
 lockstep: wall time and RTF of a scenario (default thesis_exchange) run in lockstep, peak
 memory (RSS) per process role, and the world's per-frame time budget.
+log: the size of ``run.mcap`` per UAV-second of sim time and the recorder's CPU seconds.
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
 
     results = []
     dash_cpu: list[float] = []
+    mcap_bytes: list[int] = []
     for _ in range(repeat):
         run_id = new_run_id("bench")
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -97,6 +99,7 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
             router_cpu0 = _cpu_of(router_pid)
             report = run(scenario, Path(tmp) / "out", run_id, connect=endpoint, show="quiet")
             total = time.perf_counter() - t0
+            mcap_bytes.append((Path(tmp) / "out" / "run.mcap").stat().st_size)
             cpu["launcher"] = time.process_time() - self_cpu0
             cpu["router"] = _cpu_of(router_pid) - router_cpu0
         if dash is not None:
@@ -121,6 +124,8 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
         "frame_budget_ms": {k: 1000 * v for k, v in (reports[-1].get("frame_timing") or {}).items()},
         "order_steady_state": [r["order_steady_state"] for r in reports],
         "cpu_s": last_cpu,
+        "mcap_bytes": mcap_bytes,
+        "n": scenario.swarm.n,
         "dashboard_cpu_fraction": statistics.median(dash_cpu) if dash_cpu else None,
     }
 
@@ -143,6 +148,8 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
         return main_relay()
     sc = config.load(scenario_path, [*overrides, 'run.clock="lockstep"'])
     res = bench_lockstep(sc, repeat, dashboard=dashboard)
+    if what == "log":
+        return print_log(scenario_path, res)
     if res["dashboard_cpu_fraction"] is not None:
         print(f"(a live dashboard was attached: {100 * res['dashboard_cpu_fraction']:.1f}% of "
               "one core over the run)\n")
@@ -161,6 +168,19 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
         print(f"| CPU time {role} (last run, sampled every 0.25 s) | {sec:.1f} s |")
     for k, v in res["frame_budget_ms"].items():
         print(f"| world per frame: {k.replace('_per_frame_s', '')} | {v:.3f} ms |")
+    return 0
+
+
+def print_log(scenario_path: str, res: dict[str, Any]) -> int:
+    """One table row per run: log size per UAV-second of sim time, recorder CPU."""
+    load = os.getloadavg()[0]
+    print(f"## swarmemu bench log: {scenario_path}, {res['n']} agents, {res['sim_s']:.1f} s sim\n")
+    print("| N | run.mcap | per UAV-second | recorder CPU | RTF | load (1 min) |")
+    print("|---|---|---|---|---|---|")
+    for size in res["mcap_bytes"]:
+        per = size / (res["n"] * res["sim_s"])
+        print(f"| {res['n']} | {size / 1e6:.2f} MB | {per / 1e3:.2f} KB | "
+              f"{res['cpu_s'].get('record', float('nan')):.2f} s | {res['rtf']:.1f}x | {load:.1f} |")
     return 0
 
 

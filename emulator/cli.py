@@ -112,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
 
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
-    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "relay"),
+    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "log", "relay"),
                    help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
+                   "log: run.mcap bytes per UAV-second and the recorder's CPU; "
                    "relay: netem under 100 agents at 10 Hz, realtime")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
