@@ -214,6 +214,12 @@ class WorldConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    compression: str = _f("zstd", "run.mcap chunk compression (every MCAP reader opens each)",
+                          choices=("zstd", "lz4", "none"))
+
+
+@dataclass(frozen=True)
 class Scenario:
     run: RunConfig = field(default_factory=RunConfig)
     swarm: SwarmConfig = field(default_factory=SwarmConfig)
@@ -224,6 +230,7 @@ class Scenario:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     uvdar: UvdarConfig = field(default_factory=UvdarConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
     faults: tuple = ()
 
     def to_dict(self) -> dict[str, Any]:
@@ -237,7 +244,8 @@ class Scenario:
 
 SECTIONS: dict[str, type] = {"run": RunConfig, "swarm": SwarmConfig, "flocking": FlockingConfig,
             "sensing": SensingConfig, "vehicle": VehicleConfig, "odometry": OdometryConfig,
-            "network": NetworkConfig, "uvdar": UvdarConfig, "world": WorldConfig}
+            "network": NetworkConfig, "uvdar": UvdarConfig, "world": WorldConfig,
+            "record": RecordConfig}
 
 
 def _accepted(meta: Mapping[str, Any]) -> str:

@@ -57,13 +57,34 @@ def protocol_tables() -> str:
     return "\n".join(lines).strip() + "\n"
 
 
+def log_tables() -> str:
+    """docs/logs.md: every record type of the MCAP log, from emulator.logformat."""
+    from emulator.logformat import RECORD_TYPES
+
+    lines = []
+    for name, rt in RECORD_TYPES.items():
+        counts = f"counts as one `{rt.counts_as}` message" if rt.counts_as else \
+            "derived by the recorder (not a wire message)"
+        lines += ["", f"### `{name}` (schema `swarmemu.{name}`)", "", f"{rt.doc}; {counts}.", "",
+                  "| field | type | meaning |", "|---|---|---|"]
+        required = set(rt.schema.get("required", ()))
+        for field_name, prop in rt.schema["properties"].items():
+            kind = prop.get("type", "")
+            if kind == "array":
+                kind = f"array of {prop.get('items', {}).get('type', '?')}"
+            opt = "" if field_name in required else " (optional)"
+            lines.append(f"| `{field_name}` | {kind}{opt} | {prop.get('description', 'protocol version' if field_name == 'v' else '')} |")
+    return "\n".join(lines).strip() + "\n"
+
+
 def splice(text: str, generated: str) -> str:
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
     return f"{head}{BEGIN}\n{generated}{END}{tail}"
 
 
-TARGETS = {"docs/configuration.md": config_tables, "docs/protocol.md": protocol_tables}
+TARGETS = {"docs/configuration.md": config_tables, "docs/protocol.md": protocol_tables,
+           "docs/logs.md": log_tables}
 
 
 def main() -> int:

@@ -1,17 +1,18 @@
 """`swarmemu record`: every message of a run into one MCAP file.
 
-One channel per key expression, JSON-encoded, with a JSON Schema per message type (any
-MCAP tool and Foxglove read it). The header metadata record ``swarmemu`` holds the
-scenario, seed, run id and version. ``log_time`` is the message's sim time (ns) so
-playback follows simulated time; ``publish_time`` is the wall time it was received.
-The writer flushes (closes its chunk) at least once a second, so a recorder killed
-with SIGKILL loses at most its last second. Invalid payloads are counted and kept,
-base64, on the ``_invalid`` channel.
+One channel per key expression (plus one ``tx`` channel per agent), JSON-encoded, with a
+JSON Schema per record type (any MCAP tool and Foxglove read it); what each message
+becomes is emulator.logformat's (docs/logs.md). Chunks are compressed
+(``record.compression``, zstd by default). The header metadata record ``swarmemu`` holds
+the scenario, seed, run id, version and log format. ``log_time`` is the message's sim
+time (ns) so playback follows simulated time; ``publish_time`` is the wall time it was
+received. The writer flushes (closes its chunk) at least once a second, so a recorder
+killed with SIGKILL loses at most its last second. Invalid payloads are counted and
+kept, base64, on the ``_invalid`` channel.
 """
 
 from __future__ import annotations
 
-import base64
 import json
 import logging
 import threading
@@ -25,45 +26,53 @@ from mcap.writer import CompressionType, Writer
 from emulator import __version__, bus
 from emulator.config import Scenario
 from emulator.keys import Keys
-from emulator.protocol import MESSAGE_TYPES, ProtocolError
+from emulator.logformat import LOG_FORMAT, RECORD_TYPES, LogTransform
 
 _LOG = logging.getLogger("swarmemu.record")
 FLUSH_EVERY_S = 1.0
 PRODUCERS_GRACE_S = 5.0
-INVALID_TOPIC = "_invalid"
+
+
+COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+               "none": CompressionType.NONE}
+#: chunk size before compression (docs/performance.md: larger chunks compress no better)
+CHUNK_BYTES = 1024 * 1024
 
 
 class McapRecorder:
-    """Writes decoded messages to MCAP; callable from one thread."""
+    """Writes the log records of each message (emulator.logformat) to MCAP; callable
+    from one thread."""
 
     def __init__(self, path: Path, scenario: Scenario, run_id: str) -> None:
         self.path = path
         self.keys = Keys(run_id)
+        self.transform = LogTransform(run_id)
         self._file = open(path, "wb")  # noqa: SIM115 - closed in finish()
-        self.writer = Writer(self._file, compression=CompressionType.NONE, chunk_size=256 * 1024)
+        self.writer = Writer(self._file, compression=COMPRESSION[scenario.record.compression],
+                             chunk_size=CHUNK_BYTES)
         self.writer.start(profile="", library=f"swarmemu/{__version__}")
         self.writer.add_metadata("swarmemu", {
             "version": __version__, "run_id": run_id, "seed": str(scenario.run.seed),
             "scenario": json.dumps(scenario.to_dict()), "created_unix_s": f"{time.time():.3f}",
+            "log_format": LOG_FORMAT,
         })
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
-        self.invalid = 0
         self.sim_ns = 0
         self._last_flush = time.monotonic()
         self.finished = False
 
+    @property
+    def invalid(self) -> int:
+        return self.transform.invalid
+
     def _schema(self, type_name: str) -> int:
         if type_name not in self._schemas:
-            if type_name in MESSAGE_TYPES:
-                schema = MESSAGE_TYPES[type_name].json_schema()
-            else:
-                schema = {"type": "object", "title": type_name}
             self._schemas[type_name] = self.writer.register_schema(
                 name=f"swarmemu.{type_name}", encoding="jsonschema",
-                data=json.dumps(schema).encode())
+                data=json.dumps(RECORD_TYPES[type_name].schema).encode())
         return self._schemas[type_name]
 
     def _channel(self, topic: str, type_name: str) -> int:
@@ -74,30 +83,18 @@ class McapRecorder:
         return self._channels[topic]
 
     def write(self, key: str, payload: bytes, wall_ns: int) -> None:
-        type_name = self.keys.message_type(key)
-        obj: dict[str, Any]
-        try:
-            if type_name is None:
-                raise ProtocolError(f"no message type is carried on {key}")
-            if type_name == "netem_set":
-                obj = {"v": 1, "text": payload.decode("utf-8")}
-            else:
-                msg = MESSAGE_TYPES[type_name].decode(payload)
-                obj = msg.to_json()
-                t = obj.get("t", obj.get("at_s"))
-                if isinstance(t, (int, float)):
-                    self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
-        except (ProtocolError, UnicodeDecodeError) as e:
-            self.invalid += 1
-            obj = {"key": key, "error": str(e), "payload_b64": base64.b64encode(payload).decode()}
-            key, type_name = INVALID_TOPIC, "invalid"
-        channel = self._channel(key, type_name)
-        seq = self._seq.get(channel, 0)
-        self._seq[channel] = seq + 1
-        self.writer.add_message(channel_id=channel, log_time=self.sim_ns, publish_time=wall_ns,
-                                data=json.dumps(obj, separators=(",", ":")).encode(),
-                                sequence=seq)
-        self.counts[type_name] = self.counts.get(type_name, 0) + 1
+        for rec in self.transform.records(key, payload):
+            t = rec.obj.get("t", rec.obj.get("at_s"))
+            if isinstance(t, (int, float)) and rec.type_name != "invalid":
+                self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
+            channel = self._channel(rec.topic, rec.type_name)
+            seq = self._seq.get(channel, 0)
+            self._seq[channel] = seq + 1
+            self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
+                                    publish_time=wall_ns,
+                                    data=json.dumps(rec.obj, separators=(",", ":")).encode(),
+                                    sequence=seq)
+            self.counts[rec.type_name] = self.counts.get(rec.type_name, 0) + 1
         self.flush_if_due()
 
     def flush_if_due(self) -> None:

@@ -1,8 +1,9 @@
 """Reports: the same accumulator fed live (launcher) or from an MCAP file (`swarmemu report`).
 
 ``ReportBuilder.ingest(type, message)`` takes decoded protocol messages; the live path
-decodes Zenoh payloads, the offline path decodes the MCAP's JSON records. A log whose
-writer was killed is read up to its last complete record.
+decodes Zenoh payloads, the offline path decodes the MCAP's JSON records (their layout:
+emulator.logformat). A log whose writer was killed is read up to its last complete
+record; a log of an older format is refused with one line.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any
 from emulator import __version__
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
+from emulator.logformat import LOG_FORMAT, RECORD_TYPES
 from emulator.metrics import RunMetrics, TruthFrame
 from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
 
@@ -162,17 +164,27 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
     meta, records, complete = read_mcap(path)
     if "scenario" not in meta:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
+    if meta.get("log_format") != LOG_FORMAT:
+        raise EmulatorError(
+            f"{path}: log format {meta.get('log_format', '1')!r} (swarmemu "
+            f"{meta.get('version', '?')}); this swarmemu reads log format {LOG_FORMAT!r} only: "
+            "run the scenario again to get a log it can read")
     scenario = from_dict(json.loads(meta["scenario"]))
     builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
     builder.invalid_logged = 0
     for _topic, type_name, obj in records:
-        if type_name == "invalid":  # counted under the type its key carries
-            builder.invalid_logged += 1
+        if type_name == "invalid":
+            if "within" in obj:  # a payload inside a valid ref/rx, not a message of its own
+                continue
+            builder.invalid_logged += 1  # counted under the type its key carries
             original = builder_keys_type(obj.get("key", ""), builder.run_id)
             if original is not None:
                 builder.count(original)
             continue
-        builder.count(type_name)
+        rtype = RECORD_TYPES.get(type_name)
+        if rtype is None or rtype.counts_as is None:  # derived records (tx) or unknown
+            continue
+        builder.count(rtype.counts_as)
         cls = MESSAGE_TYPES.get(type_name)
         if type_name not in NEEDED or cls is None:
             continue

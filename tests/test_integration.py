@@ -60,21 +60,24 @@ def _start(tmp_path: Path, run_id: str, *extra: str) -> subprocess.Popen[str]:
                             text=True)
 
 
-def _wait_for_sim_time(mcap: Path, proc: subprocess.Popen[str], min_bytes: int,
-                       timeout_s: float = 60.0) -> None:
+def _wait_for_frames(mcap: Path, proc: subprocess.Popen[str], frames: int,
+                     timeout_s: float = 60.0) -> None:
+    """Until the log on disk (its closed chunks) holds ``frames`` truth records."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-        if mcap.exists() and mcap.stat().st_size >= min_bytes:
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"{mcap} did not grow to {min_bytes} bytes")
+        if mcap.exists():
+            _, records, _ = read_mcap(mcap)
+            if sum(1 for _, kind, _ in records if kind == "truth") >= frames:
+                return
+        time.sleep(0.3)
+    raise AssertionError(f"{mcap} did not reach {frames} frames")
 
 
 def test_sigint_stops_everything_and_leaves_readable_mcap(tmp_path: Path, run_id: str) -> None:
     proc = _start(tmp_path, run_id)
     try:
-        _wait_for_sim_time(tmp_path / "run.mcap", proc, 300_000)
+        _wait_for_frames(tmp_path / "run.mcap", proc, 75)
         assert len(processes_with(run_id)) >= 7  # launcher, recorder, netem, world, 4 agents
         proc.send_signal(signal.SIGINT)
         t0 = time.monotonic()
@@ -97,7 +100,7 @@ def _signal_agent_mid_run(tmp_path: Path, run_id: str, agent: int, sig: int,
 
     proc = _start(tmp_path, run_id, *extra)
     try:
-        _wait_for_sim_time(tmp_path / "run.mcap", proc, 200_000)
+        _wait_for_frames(tmp_path / "run.mcap", proc, 50)
         victims = [p for p in processes_with(run_id) if p in processes_with(f"--id {agent}")]
         assert len(victims) == 1
         os.kill(victims[0], sig)
@@ -120,10 +123,13 @@ def test_sigkill_of_one_agent_run_goes_on_and_report_names_it(tmp_path: Path, ru
     assert recomputed["lost_agents"] == [2]
 
 
-def test_report_reads_log_of_a_sigkilled_recorder(tmp_path: Path, run_id: str) -> None:
-    proc = _start(tmp_path, run_id)
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_report_reads_log_of_a_sigkilled_recorder(tmp_path: Path, run_id: str,
+                                                  compression: str) -> None:
+    """Every chunk the recorder closed before SIGKILL is read back, compressed or not."""
+    proc = _start(tmp_path, run_id, "--set", f'record.compression="{compression}"')
     try:
-        _wait_for_sim_time(tmp_path / "run.mcap", proc, 400_000)
+        _wait_for_frames(tmp_path / "run.mcap", proc, 100)
         recorders = [p for p in processes_with(run_id) if p in processes_with(" record ")]
         assert len(recorders) == 1
         import os
@@ -135,7 +141,7 @@ def test_report_reads_log_of_a_sigkilled_recorder(tmp_path: Path, run_id: str) -
     assert proc.returncode == 2  # the launcher reports the dead recorder and stops the swarm
     report, _ = report_from_mcap(tmp_path / "run.mcap")
     assert report["log_complete"] is False
-    assert report["truth_frames"] > 50
+    assert report["truth_frames"] >= 100  # what was on disk before the kill
     assert len(report["order_series"]) > 0 or report["truth_frames"] < 100
     cli = subprocess.run(swarmemu_cmd("report", str(tmp_path / "run.mcap"), "--json"), cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
@@ -166,7 +172,7 @@ def test_garbage_on_the_wire_is_dropped_and_counted(tmp_path: Path, run_id: str,
     endpoint = router_endpoint
     try:
         proc = _start(tmp_path, run_id, "--connect", endpoint, "--duration", "30")
-        _wait_for_sim_time(tmp_path / "run.mcap", proc, 100_000)
+        _wait_for_frames(tmp_path / "run.mcap", proc, 25)
         bad_ref = Ref(k=5, t=0.5, id=1, x=0, y=0, z=0, yaw=0, state="x", neighbours=0,
                       input_age_s=0, invalid=0).to_json()
         bad_ref["x"] = math.nan

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 from conftest import run_swarm
 
+from emulator.logformat import uvdar_from_record
 from emulator.report import comparable, read_mcap, report_from_mcap
 
 pytestmark = pytest.mark.integration
@@ -22,7 +23,8 @@ def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
     assert "rx" not in report["messages"] and "netem_stats" not in report["messages"]
     assert report["messages"]["uvdar"] == 3 * 2500  # 10 Hz per observer
     _, records, _ = read_mcap(tmp_path / "run.mcap")
-    detections = [d for _, kind, obj in records if kind == "uvdar" for d in obj["detections"]]
+    uvdar = [uvdar_from_record(obj) for _, kind, obj in records if kind == "uvdar"]
+    detections = [d for msg in uvdar for d in msg.detections]
     assert len(detections) > 2 * 3 * 2000  # each UAV sees its 2 neighbours nearly always
     assert all(len(d["cov"]) == 9 and d["cov"][0] > 0 for d in detections)
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")

@@ -1,0 +1,274 @@
+"""The MCAP log's layout: every record type, its JSON Schema, and the message -> record step.
+
+Pure (no I/O, no clock): the recorder feeds it ``(key, payload)`` as they come off the bus
+and writes what it returns; ``swarmemu report`` reads the records back through
+:func:`deliveries` and the record types below. ``docs/logs.md`` documents the layout.
+
+Most wire messages are logged as they are (their JSON form). Three are not, so the log
+grows with the traffic and not with N^2 copies of it:
+
+- ``ref``: logged without its ``payloads``; each radio transmission in it is logged once,
+  decoded, as a ``tx`` record on ``swarm/<run>/agent/<id>/tx``.
+- ``rx``: one compact ``rx`` record per bundle -- receiver, delivered time, and per
+  delivery the source, sequence number and fate -- instead of a copy of each payload.
+  A delivered payload whose bytes are not those of a logged transmission (corrupted by
+  netem, or its transmission is unknown) is kept raw, once, on ``_invalid``.
+- ``uvdar``: detections as arrays (struct of arrays), not a map per detection.
+
+Adding a record type (e.g. a scene channel) means one entry in :data:`RECORD_TYPES`.
+"""
+
+from __future__ import annotations
+
+import base64
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from emulator.errors import ProtocolError
+from emulator.keys import Keys
+from emulator.protocol import MESSAGE_TYPES, PROTOCOL_VERSION, Pose, Ref, Rx, Uvdar
+
+#: the ``log_format`` entry of the ``swarmemu`` metadata record; logs without it are older
+LOG_FORMAT = "2"
+INVALID_TOPIC = "_invalid"
+
+#: fate of one delivery in an ``rx`` record
+FATE_OK = 0  # the bytes of the logged transmission (src, seq)
+FATE_CORRUPT = 1  # other bytes (netem corrupted them): raw on _invalid
+FATE_UNMATCHED = 2  # valid pose, but its transmission is not in the log (yet): raw on _invalid
+FATES = {FATE_OK: "ok", FATE_CORRUPT: "corrupt", FATE_UNMATCHED: "unmatched"}
+
+#: sim seconds a transmission is remembered to match deliveries (beyond the netem delays)
+TX_MEMORY_S = 60.0
+
+
+def _schema(title: str, doc: str, props: dict[str, Any]) -> dict[str, Any]:
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title,
+            "description": doc, "type": "object", "properties": props,
+            "required": list(props)}
+
+
+def _num(doc: str) -> dict[str, Any]:
+    return {"type": "number", "description": doc}
+
+
+def _int(doc: str) -> dict[str, Any]:
+    return {"type": "integer", "description": doc}
+
+
+def _arr(kind: str, doc: str) -> dict[str, Any]:
+    return {"type": "array", "items": {"type": kind}, "description": doc}
+
+
+_V = {"type": "integer", "const": PROTOCOL_VERSION, "description": "protocol version"}
+
+
+def _without(schema: dict[str, Any], *fields: str) -> dict[str, Any]:
+    out = dict(schema, properties={k: v for k, v in schema["properties"].items()
+                                   if k not in fields})
+    out["required"] = [r for r in schema["required"] if r not in fields]
+    return out
+
+
+@dataclass(frozen=True)
+class RecordType:
+    """One record type of the log: its JSON Schema and the wire message it stands for
+    (``counts_as``: the report counts one such message per record; None for records the
+    recorder derived from another message)."""
+
+    name: str
+    schema: dict[str, Any]
+    counts_as: str | None
+    doc: str
+
+
+def _record_types() -> dict[str, RecordType]:
+    types: dict[str, RecordType] = {}
+    for name, cls in MESSAGE_TYPES.items():
+        if name in ("pose", "join"):  # never on a key of their own
+            continue
+        types[name] = RecordType(name, cls.json_schema(), name, "the wire message as JSON")
+    types["ref"] = RecordType("ref", _without(Ref.json_schema(), "payloads"), "ref",
+                              "the wire message without `payloads` (each is a `tx` record)")
+    tx_props = {"v": _V, "k": _int("frame of the ref that carried it"),
+                **{k: v for k, v in Pose.json_schema()["properties"].items() if k != "v"}}
+    types["tx"] = RecordType("tx", _schema(
+        "tx", "one radio transmission (a pose broadcast), logged once", tx_props), None,
+        "one radio transmission, decoded (from a `ref`'s payloads)")
+    types["rx"] = RecordType("rx", _schema("rx", "deliveries of one rx bundle", {
+        "v": _V, "k": _int("frame index"), "t": _num("sim time the bundle delivered them (s)"),
+        "id": _int("receiver id"),
+        "src": _arr("integer", "per delivery: sender id (-1: unknown, corrupted)"),
+        "seq": _arr("integer", "per delivery: sender sequence number (-1: unknown)"),
+        "fate": _arr("integer", "per delivery: 0 ok (the logged transmission's bytes), "
+                     "1 corrupt, 2 unmatched (both kept raw on _invalid)")}), "rx",
+        "deliveries of one bundle, in delivery order: `src`, `seq`, `fate` arrays")
+    types["uvdar"] = RecordType("uvdar", _schema("uvdar", "UVDAR detections, struct of arrays", {
+        "v": _V, "k": _int("frame index"), "t": _num("sim time (s)"), "id": _int("observer id"),
+        "ids": _arr("integer", "detected neighbour ids"),
+        "x": _arr("number", "x (m, observer body frame, forward)"),
+        "y": _arr("number", "y (m, left)"), "z": _arr("number", "z (m, up)"),
+        "cov": _arr("number", "covariances, 9 per detection (row-major 3x3, m^2)")}), "uvdar",
+        "detections as arrays `ids`, `x`, `y`, `z`, `cov` (9 per detection)")
+    types["netem_set"] = RecordType("netem_set", _schema("netem_set", "a runtime netem change", {
+        "v": _V, "text": {"type": "string", "description": "the JSON text as published"}}),
+        "netem_set", "the JSON text as published")
+    types["invalid"] = RecordType("invalid", _schema("invalid", "a payload that failed validation", {
+        "key": {"type": "string", "description": "key it was published on"},
+        "error": {"type": "string", "description": "why it was not valid"},
+        "payload_b64": {"type": "string", "contentEncoding": "base64",
+                        "description": "the payload's bytes"},
+        "within": {"type": "object", "description": "only for a payload inside a valid message: "
+                   "{k, id, index} of the ref/rx that carried it"}}), None,
+        "raw bytes of what did not validate; `within` marks a payload inside a valid ref/rx")
+    types["invalid"].schema["required"] = ["key", "error", "payload_b64"]
+    return types
+
+
+RECORD_TYPES: dict[str, RecordType] = _record_types()
+
+
+@dataclass(frozen=True)
+class Record:
+    topic: str
+    type_name: str
+    obj: dict[str, Any]
+
+
+def _invalid(key: str, error: str, payload: bytes, within: dict[str, int] | None = None) -> Record:
+    obj: dict[str, Any] = {"key": key, "error": error,
+                           "payload_b64": base64.b64encode(payload).decode()}
+    if within is not None:
+        obj["within"] = within
+    return Record(INVALID_TOPIC, "invalid", obj)
+
+
+class LogTransform:
+    """Wire message -> log records. Remembers the transmissions of the last
+    :data:`TX_MEMORY_S` sim seconds by their bytes, so a delivery is matched with one
+    dict lookup (no decoding)."""
+
+    def __init__(self, run_id: str) -> None:
+        self.keys = Keys(run_id)
+        self._tx: dict[bytes, tuple[int, int, float]] = {}  # payload -> (src, seq, t)
+        self.invalid = 0  # payloads of a key that failed validation (not those inside one)
+        self.corrupt_deliveries = 0
+
+    def records(self, key: str, payload: bytes) -> list[Record]:
+        type_name = self.keys.message_type(key)
+        try:
+            if type_name is None:
+                raise ProtocolError(f"no message type is carried on {key}")
+            if type_name == "netem_set":
+                return [Record(key, type_name, {"v": PROTOCOL_VERSION,
+                                                "text": payload.decode("utf-8")})]
+            msg = MESSAGE_TYPES[type_name].decode(payload)
+        except (ProtocolError, UnicodeDecodeError) as e:
+            self.invalid += 1
+            return [_invalid(key, str(e), payload)]
+        if isinstance(msg, Ref):
+            return self._ref(key, msg)
+        if isinstance(msg, Rx):
+            return self._rx(key, msg)
+        if isinstance(msg, Uvdar):
+            return [Record(key, "uvdar", uvdar_record(msg))]
+        return [Record(key, type_name, msg.to_json())]
+
+    def _ref(self, key: str, ref: Ref) -> list[Record]:
+        obj = ref.to_json()
+        del obj["payloads"]
+        out = [Record(key, "ref", obj)]
+        tx_topic = key.rsplit("/", 1)[0] + "/tx"
+        for i, payload in enumerate(ref.payloads):
+            try:
+                pose = Pose.decode(payload)
+            except ProtocolError as e:
+                out.append(_invalid(key, str(e), payload, {"k": ref.k, "id": ref.id, "index": i}))
+                continue
+            self._remember(payload, pose)
+            out.append(Record(tx_topic, "tx", {"v": PROTOCOL_VERSION, "k": ref.k,
+                                               **{k: v for k, v in pose.to_json().items()
+                                                  if k != "v"}}))
+        return out
+
+    def _remember(self, payload: bytes, pose: Pose) -> None:
+        self._tx[payload] = (pose.src, pose.seq, pose.t)
+        cutoff = pose.t - TX_MEMORY_S
+        while self._tx:  # oldest first (insertion order); transmissions come in time order
+            first = next(iter(self._tx))
+            if self._tx[first][2] >= cutoff:
+                break
+            del self._tx[first]
+
+    def _rx(self, key: str, rx: Rx) -> list[Record]:
+        src: list[int] = []
+        seq: list[int] = []
+        fate: list[int] = []
+        raw: list[Record] = []
+        for i, payload in enumerate(rx.payloads):
+            known = self._tx.get(payload)
+            if known is not None:
+                src.append(known[0])
+                seq.append(known[1])
+                fate.append(FATE_OK)
+                continue
+            try:
+                pose = Pose.decode(payload)
+                s, q, f, err = pose.src, pose.seq, FATE_UNMATCHED, "no logged transmission has these bytes"
+            except ProtocolError as e:
+                s, q, f, err = -1, -1, FATE_CORRUPT, str(e)
+            self.corrupt_deliveries += 1
+            src.append(s)
+            seq.append(q)
+            fate.append(f)
+            raw.append(_invalid(key, err, payload, {"k": rx.k, "id": rx.id, "index": i}))
+        obj = {"v": PROTOCOL_VERSION, "k": rx.k, "t": rx.t, "id": rx.id, "src": src, "seq": seq,
+               "fate": fate}
+        return [Record(key, "rx", obj), *raw]
+
+
+def uvdar_record(msg: Uvdar) -> dict[str, Any]:
+    dets = msg.detections
+    cov: list[float] = []
+    for d in dets:
+        cov.extend(d["cov"])
+    return {"v": PROTOCOL_VERSION, "k": msg.k, "t": msg.t, "id": msg.id,
+            "ids": [d["id"] for d in dets], "x": [d["x"] for d in dets],
+            "y": [d["y"] for d in dets], "z": [d["z"] for d in dets], "cov": cov}
+
+
+def uvdar_from_record(obj: dict[str, Any]) -> Uvdar:
+    """The ``uvdar`` message a record stands for (validated)."""
+    try:
+        ids, xs, ys, zs, cov = obj["ids"], obj["x"], obj["y"], obj["z"], obj["cov"]
+        if not (len(ids) == len(xs) == len(ys) == len(zs) and len(cov) == 9 * len(ids)):
+            raise ProtocolError("uvdar record: arrays of different lengths")
+        dets = [{"id": i, "x": x, "y": y, "z": z, "cov": cov[9 * j:9 * j + 9]}
+                for j, (i, x, y, z) in enumerate(zip(ids, xs, ys, zs, strict=True))]
+        return Uvdar.from_json({"v": obj["v"], "k": obj["k"], "t": obj["t"], "id": obj["id"],
+                                "detections": dets})
+    except (KeyError, TypeError) as e:
+        raise ProtocolError(f"uvdar record: {e}") from e
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """One payload handed to a receiver: what the ``rx`` records hold, one per row."""
+
+    src: int
+    seq: int
+    receiver: int
+    k: int
+    t: float
+    fate: str
+
+
+def deliveries(records: Iterable[tuple[str, str, dict[str, Any]]]) -> Iterator[Delivery]:
+    """Every delivery in the log's ``rx`` records, in log order (a repeated
+    ``(src, seq, receiver)`` is a duplicate netem made)."""
+    for _topic, type_name, obj in records:
+        if type_name != "rx":
+            continue
+        for s, q, f in zip(obj["src"], obj["seq"], obj["fate"], strict=True):
+            yield Delivery(s, q, obj["id"], obj["k"], obj["t"], FATES.get(f, str(f)))

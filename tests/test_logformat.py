@@ -1,0 +1,192 @@
+"""The log layout (emulator.logformat) and the recorder's MCAP writer, without a swarm:
+messages in, the real MCAP file read back by the standard Python reader and by the report."""
+
+from __future__ import annotations
+
+import base64
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, swarmemu_cmd
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from emulator import config
+from emulator.errors import EmulatorError
+from emulator.logformat import (
+    FATE_CORRUPT,
+    FATE_OK,
+    FATE_UNMATCHED,
+    LOG_FORMAT,
+    RECORD_TYPES,
+    TX_MEMORY_S,
+    LogTransform,
+    deliveries,
+    uvdar_from_record,
+)
+from emulator.protocol import Pose, Ref, Rx, Summary, Truth, Uvdar
+from emulator.recorder import McapRecorder
+from emulator.report import read_mcap, report_from_mcap
+
+RUN = "logs1"
+KEY = f"swarm/{RUN}"
+
+
+def _pose(src: int, seq: int, t: float) -> bytes:
+    return Pose(src=src, seq=seq, t=t, x=1.0 + src, y=2.0, z=2.5, yaw=0.1).encode()
+
+
+def _ref(i: int, k: int, payloads: tuple[bytes, ...]) -> bytes:
+    return Ref(k=k, t=k / 10, id=i, x=0.5, y=0.25, z=2.5, yaw=0.0, state="swarming",
+               neighbours=1, input_age_s=0.1, invalid=0, payloads=payloads).encode()
+
+
+def test_transmission_logged_once_and_each_delivery_as_a_row() -> None:
+    lt = LogTransform(RUN)
+    p0 = _pose(0, 7, 0.5)
+    recs = lt.records(f"{KEY}/agent/0/ref", _ref(0, 5, (p0,)))
+    assert [(r.topic, r.type_name) for r in recs] == [(f"{KEY}/agent/0/ref", "ref"),
+                                                       (f"{KEY}/agent/0/tx", "tx")]
+    assert "payloads" not in recs[0].obj and recs[0].obj["neighbours"] == 1
+    assert recs[1].obj == {"v": 1, "k": 5, "src": 0, "seq": 7, "t": 0.5, "x": 1.0, "y": 2.0,
+                           "z": 2.5, "yaw": 0.1}
+    corrupt = bytes([p0[0] ^ 0xFF]) + p0[1:]  # no longer a msgpack map
+    stranger = _pose(3, 9, 0.4)  # valid, but never transmitted in this log
+    rx = Rx(k=6, t=0.6, id=2, payloads=(p0, corrupt, p0, stranger)).encode()
+    recs = lt.records(f"{KEY}/agent/2/rx", rx)
+    assert recs[0].type_name == "rx"
+    assert recs[0].obj == {"v": 1, "k": 6, "t": 0.6, "id": 2, "src": [0, -1, 0, 3],
+                           "seq": [7, -1, 7, 9],
+                           "fate": [FATE_OK, FATE_CORRUPT, FATE_OK, FATE_UNMATCHED]}
+    raw = [r for r in recs[1:]]
+    assert [r.type_name for r in raw] == ["invalid", "invalid"]
+    assert base64.b64decode(raw[0].obj["payload_b64"]) == corrupt
+    assert raw[0].obj["within"] == {"k": 6, "id": 2, "index": 1}
+    assert base64.b64decode(raw[1].obj["payload_b64"]) == stranger
+    assert lt.corrupt_deliveries == 2 and lt.invalid == 0
+    rows = list(deliveries([(r.topic, r.type_name, r.obj) for r in recs]))
+    assert [(d.src, d.seq, d.receiver, d.t, d.fate) for d in rows] == [
+        (0, 7, 2, 0.6, "ok"), (-1, -1, 2, 0.6, "corrupt"), (0, 7, 2, 0.6, "ok"),
+        (3, 9, 2, 0.6, "unmatched")]
+
+
+def test_transmissions_are_forgotten_after_the_memory_window() -> None:
+    lt = LogTransform(RUN)
+    old = _pose(0, 0, 1.0)
+    lt.records(f"{KEY}/agent/0/ref", _ref(0, 10, (old,)))
+    late = 1.0 + TX_MEMORY_S + 1.0
+    lt.records(f"{KEY}/agent/1/ref", _ref(1, int(late * 10), (_pose(1, 0, late),)))
+    assert len(lt._tx) == 1  # the first one is gone: memory stays bounded
+    rec = lt.records(f"{KEY}/agent/1/rx", Rx(k=700, t=70.0, id=1, payloads=(old,)).encode())
+    assert rec[0].obj["fate"] == [FATE_UNMATCHED] and len(rec) == 2  # still kept, raw
+
+
+def test_invalid_payloads_stay_raw_and_are_counted() -> None:
+    lt = LogTransform(RUN)
+    recs = lt.records(f"{KEY}/agent/1/odom", b"\xc1\xff garbage")
+    assert [r.topic for r in recs] == ["_invalid"] and "within" not in recs[0].obj
+    assert base64.b64decode(recs[0].obj["payload_b64"]) == b"\xc1\xff garbage"
+    bad_tx = lt.records(f"{KEY}/agent/1/ref", _ref(1, 3, (b"\x01\x02",)))
+    assert [r.type_name for r in bad_tx] == ["ref", "invalid"]
+    assert bad_tx[1].obj["within"] == {"k": 3, "id": 1, "index": 0}
+    assert lt.invalid == 1
+
+
+def test_uvdar_as_arrays_round_trips() -> None:
+    dets = tuple({"id": j, "x": 1.0 + j, "y": -0.5 * j, "z": 0.125, "cov": tuple(
+        float(9 * j + c) for c in range(9))} for j in range(3))
+    msg = Uvdar(k=4, t=0.4, id=1, detections=dets)
+    recs = LogTransform(RUN).records(f"{KEY}/agent/1/uvdar", msg.encode())
+    obj = recs[0].obj
+    assert obj["ids"] == [0, 1, 2] and obj["x"] == [1.0, 2.0, 3.0]
+    assert obj["cov"] == [float(c) for c in range(27)]
+    assert uvdar_from_record(json.loads(json.dumps(obj))) == msg
+
+
+def test_every_record_type_has_a_schema_naming_its_fields() -> None:
+    for name, rt in RECORD_TYPES.items():
+        assert rt.schema["type"] == "object" and rt.schema["properties"], name
+        assert set(rt.schema["required"]) <= set(rt.schema["properties"]), name
+    assert "payloads" not in RECORD_TYPES["ref"].schema["properties"]
+    assert RECORD_TYPES["tx"].counts_as is None and RECORD_TYPES["rx"].counts_as == "rx"
+
+
+def _write_log(path: Path, compression: str, frames: int = 50) -> McapRecorder:
+    sc = config.load(None, ["swarm.n=2", f'record.compression="{compression}"'])
+    rec = McapRecorder(path, sc, RUN)
+    for k in range(frames):
+        t = k / 10
+        rec.write(f"{KEY}/truth", Truth(k=k, t=t, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0),
+                                       z=(2.5, 2.5), yaw=(0.0, 0.0), vx=(0.1, 0.1),
+                                       vy=(0.0, 0.0), phase="swarming").encode(), 1000 + k)
+        for i in (0, 1):
+            rec.write(f"{KEY}/agent/{i}/ref", _ref(i, k, (_pose(i, k, t),)), 1000 + k)
+        for i in (0, 1):
+            rec.write(f"{KEY}/agent/{i}/rx", Rx(k=k + 1, t=t + 0.1, id=i,
+                                                payloads=(_pose(1 - i, k, t),)).encode(), 1000 + k)
+    rec.write(f"{KEY}/summary", Summary(t=frames / 10, wall_s=1.0, frames=frames, lost=(),
+                                        lost_why=(), invalid=0, contacts=0,
+                                        completed=True).encode(), 2000)
+    rec.finish()
+    return rec
+
+
+@pytest.mark.parametrize("compression, chunk", [("zstd", "zstd"), ("lz4", "lz4"), ("none", "")])
+def test_standard_reader_opens_each_compression(tmp_path: Path, compression: str,
+                                                chunk: str) -> None:
+    path = tmp_path / "run.mcap"
+    _write_log(path, compression)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        assert {ci.compression for ci in summary.chunk_indexes} == {chunk}
+        topics = {}
+        for schema, channel, message in reader.iter_messages():
+            topics[channel.topic] = topics.get(channel.topic, 0) + 1
+            json.loads(message.data)
+            assert schema is not None and schema.encoding == "jsonschema"
+    assert topics[f"{KEY}/truth"] == 50 and topics[f"{KEY}/agent/1/tx"] == 50
+    assert topics[f"{KEY}/agent/0/rx"] == 50 and f"{KEY}/agent/0/ref" in topics
+    assert "_invalid" not in topics  # every delivery matched its transmission
+    report, _ = report_from_mcap(path)
+    assert report["truth_frames"] == 50 and report["completed"] is True
+    assert report["messages"] == {"ref": 100, "rx": 100, "summary": 1, "truth": 50}
+    _, records, complete = read_mcap(path)
+    assert complete
+    assert sum(1 for d in deliveries(records) if d.fate == "ok") == 100
+
+
+def test_compression_shrinks_the_log(tmp_path: Path) -> None:
+    sizes = {c: _write_log(tmp_path / f"{c}.mcap", c, frames=400).path.stat().st_size
+             for c in ("zstd", "lz4", "none")}
+    assert sizes["zstd"] < sizes["lz4"] < sizes["none"]
+    assert sizes["zstd"] * 4 < sizes["none"]
+
+
+def _old_log(path: Path) -> None:
+    """A log as swarmemu wrote it before log format 2: no ``log_format`` entry."""
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.NONE)
+        w.start()
+        w.add_metadata("swarmemu", {"version": "0.1.0", "run_id": RUN, "seed": "1",
+                                    "scenario": json.dumps(config.load(None).to_dict())})
+        w.finish()
+
+
+def test_old_log_is_refused_with_one_line(tmp_path: Path) -> None:
+    _old_log(tmp_path / "old.mcap")
+    with pytest.raises(EmulatorError, match=f"log format '1'.*reads log format '{LOG_FORMAT}'"):
+        report_from_mcap(tmp_path / "old.mcap")
+    cli = subprocess.run(swarmemu_cmd("report", str(tmp_path / "old.mcap")), cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert cli.returncode == 2
+    assert len(cli.stderr.strip().splitlines()) == 1 and "Traceback" not in cli.stderr
+    assert "run the scenario again" in cli.stderr
+
+
+def test_unknown_compression_is_a_config_error() -> None:
+    with pytest.raises(EmulatorError, match="record.compression.*'zstd', 'lz4', 'none'"):
+        config.load(None, ['record.compression="gzip"'])
