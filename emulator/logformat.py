@@ -21,6 +21,7 @@ Adding a record type (e.g. a scene channel) means one entry in :data:`RECORD_TYP
 from __future__ import annotations
 
 import base64
+import dataclasses
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -144,6 +145,24 @@ def _invalid(key: str, error: str, payload: bytes, within: dict[str, int] | None
     return Record(INVALID_TOPIC, "invalid", obj)
 
 
+#: per message type, the fields its record holds as they are (json.dumps writes a tuple
+#: as an array); bytes and detection maps need the special forms below
+_FIELDS = {name: tuple(f.name for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+                       if f.metadata["kind"] not in ("blobs", "detections"))
+           for name, cls in MESSAGE_TYPES.items()}
+_REF_FIELDS = _FIELDS["ref"]
+_POSE_FIELDS = _FIELDS["pose"]
+
+
+def _plain(msg: Any, names: tuple[str, ...]) -> dict[str, Any]:
+    """``msg.to_json()`` restricted to ``names``, without its per-call introspection
+    (the recorder's hot path: one call per message)."""
+    obj: dict[str, Any] = {"v": PROTOCOL_VERSION}
+    for name in names:
+        obj[name] = getattr(msg, name)
+    return obj
+
+
 class LogTransform:
     """Wire message -> log records. Remembers the transmissions of the last
     :data:`TX_MEMORY_S` sim seconds by their bytes, so a delivery is matched with one
@@ -173,12 +192,13 @@ class LogTransform:
             return self._rx(key, msg)
         if isinstance(msg, Uvdar):
             return [Record(key, "uvdar", uvdar_record(msg))]
-        return [Record(key, type_name, msg.to_json())]
+        return [Record(key, type_name, _plain(msg, _FIELDS[type_name]))]
 
     def _ref(self, key: str, ref: Ref) -> list[Record]:
-        obj = ref.to_json()
-        del obj["payloads"]
+        obj = _plain(ref, _REF_FIELDS)
         out = [Record(key, "ref", obj)]
+        if not ref.payloads:
+            return out
         tx_topic = key.rsplit("/", 1)[0] + "/tx"
         for i, payload in enumerate(ref.payloads):
             try:
@@ -187,9 +207,9 @@ class LogTransform:
                 out.append(_invalid(key, str(e), payload, {"k": ref.k, "id": ref.id, "index": i}))
                 continue
             self._remember(payload, pose)
-            out.append(Record(tx_topic, "tx", {"v": PROTOCOL_VERSION, "k": ref.k,
-                                               **{k: v for k, v in pose.to_json().items()
-                                                  if k != "v"}}))
+            tx = _plain(pose, _POSE_FIELDS)
+            tx["k"] = ref.k
+            out.append(Record(tx_topic, "tx", tx))
         return out
 
     def _remember(self, payload: bytes, pose: Pose) -> None:

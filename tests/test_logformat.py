@@ -50,6 +50,8 @@ def test_transmission_logged_once_and_each_delivery_as_a_row() -> None:
     assert [(r.topic, r.type_name) for r in recs] == [(f"{KEY}/agent/0/ref", "ref"),
                                                        (f"{KEY}/agent/0/tx", "tx")]
     assert "payloads" not in recs[0].obj and recs[0].obj["neighbours"] == 1
+    for rec in recs:  # every field its schema names, and no other
+        assert set(rec.obj) == set(RECORD_TYPES[rec.type_name].schema["properties"])
     assert recs[1].obj == {"v": 1, "k": 5, "src": 0, "seq": 7, "t": 0.5, "x": 1.0, "y": 2.0,
                            "z": 2.5, "yaw": 0.1}
     corrupt = bytes([p0[0] ^ 0xFF]) + p0[1:]  # no longer a msgpack map
@@ -103,6 +105,20 @@ def test_uvdar_as_arrays_round_trips() -> None:
     assert obj["ids"] == [0, 1, 2] and obj["x"] == [1.0, 2.0, 3.0]
     assert obj["cov"] == [float(c) for c in range(27)]
     assert uvdar_from_record(json.loads(json.dumps(obj))) == msg
+
+
+def test_plain_records_are_the_messages_json_form() -> None:
+    from test_protocol import example
+
+    lt = LogTransform(RUN)
+    keys = {"odom": f"{KEY}/agent/1/odom", "truth": f"{KEY}/truth", "clock": f"{KEY}/clock",
+            "mission": f"{KEY}/mission", "event": f"{KEY}/event",
+            "netem_stats": f"{KEY}/netem/stats", "summary": f"{KEY}/summary"}
+    for name, key in keys.items():
+        msg = example(name)
+        (rec,) = lt.records(key, msg.encode())
+        assert rec.type_name == name
+        assert json.loads(json.dumps(rec.obj)) == json.loads(json.dumps(msg.to_json())), name
 
 
 def test_every_record_type_has_a_schema_naming_its_fields() -> None:
