@@ -60,7 +60,7 @@ sys.exit(app.main(sys.argv[1], sys.argv[2], console=console))
 
 
 def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
-                   dashboard: bool = False) -> dict[str, Any]:
+                   dashboard: bool = False, keep: Path | None = None) -> dict[str, Any]:
     """``dashboard``: also attach a live dashboard process, rendering at 5 Hz into a
     forced terminal (to /dev/null), and report its CPU."""
     import subprocess
@@ -100,6 +100,11 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
             report = run(scenario, Path(tmp) / "out", run_id, connect=endpoint, show="quiet")
             total = time.perf_counter() - t0
             mcap_bytes.append((Path(tmp) / "out" / "run.mcap").stat().st_size)
+            if keep is not None:  # the last run's log, e.g. for scripts/replay_recorder.py
+                import shutil
+
+                keep.mkdir(parents=True, exist_ok=True)
+                shutil.copy(Path(tmp) / "out" / "run.mcap", keep / "run.mcap")
             cpu["launcher"] = time.process_time() - self_cpu0
             cpu["router"] = _cpu_of(router_pid) - router_cpu0
         if dash is not None:
@@ -125,6 +130,7 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
         "order_steady_state": [r["order_steady_state"] for r in reports],
         "cpu_s": last_cpu,
         "mcap_bytes": mcap_bytes,
+        "lost_agents": [len(r["lost_agents"]) for r in reports],
         "n": scenario.swarm.n,
         "dashboard_cpu_fraction": statistics.median(dash_cpu) if dash_cpu else None,
     }
@@ -142,12 +148,12 @@ def cpu_reference_s() -> float:
 
 
 def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
-         dashboard: bool = False) -> int:
+         dashboard: bool = False, keep: Path | None = None) -> int:
     print(f"CPU reference: sum(range(3e7)) takes {cpu_reference_s():.3f} s (best of 3)\n")
     if what == "relay":
         return main_relay()
     sc = config.load(scenario_path, [*overrides, 'run.clock="lockstep"'])
-    res = bench_lockstep(sc, repeat, dashboard=dashboard)
+    res = bench_lockstep(sc, repeat, dashboard=dashboard, keep=keep)
     if what == "log":
         return print_log(scenario_path, res)
     if res["dashboard_cpu_fraction"] is not None:
@@ -175,12 +181,13 @@ def print_log(scenario_path: str, res: dict[str, Any]) -> int:
     """One table row per run: log size per UAV-second of sim time, recorder CPU."""
     load = os.getloadavg()[0]
     print(f"## swarmemu bench log: {scenario_path}, {res['n']} agents, {res['sim_s']:.1f} s sim\n")
-    print("| N | run.mcap | per UAV-second | recorder CPU | RTF | load (1 min) |")
-    print("|---|---|---|---|---|---|")
-    for size in res["mcap_bytes"]:
+    print("| N | run.mcap | per UAV-second | recorder CPU | RTF | agents lost | load (1 min) |")
+    print("|---|---|---|---|---|---|---|")
+    for size, lost in zip(res["mcap_bytes"], res["lost_agents"], strict=True):
         per = size / (res["n"] * res["sim_s"])
         print(f"| {res['n']} | {size / 1e6:.2f} MB | {per / 1e3:.2f} KB | "
-              f"{res['cpu_s'].get('record', float('nan')):.2f} s | {res['rtf']:.1f}x | {load:.1f} |")
+              f"{res['cpu_s'].get('record', float('nan')):.2f} s | {res['rtf']:.1f}x | {lost} | "
+              f"{load:.1f} |")
     return 0
 
 

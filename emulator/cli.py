@@ -121,6 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--dashboard", action="store_true",
                    help="lockstep: attach a live dashboard (rendering to /dev/null) during the runs")
+    p.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                   help="lockstep, log: keep the last run's run.mcap in DIR")
     return parser
 
 
@@ -205,7 +207,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         from emulator import bench
 
         return bench.main(args.what, args.scenario, args.repeat, args.overrides,
-                          dashboard=args.dashboard)
+                          dashboard=args.dashboard, keep=args.keep)
 
     scenario = load_scenario(args)
     stop = stop_event()

@@ -7,8 +7,8 @@ and writes what it returns; ``swarmemu report`` reads the records back through
 Most wire messages are logged as they are (their JSON form). Three are not, so the log
 grows with the traffic and not with N^2 copies of it:
 
-- ``ref``: logged without its ``payloads``; each radio transmission in it is logged once,
-  decoded, as a ``tx`` record on ``swarm/<run>/agent/<id>/tx``.
+- ``ref``: its ``payloads`` -- the radio transmissions -- are logged once, decoded, as
+  the record's ``tx`` list (no further message per transmission).
 - ``rx``: one compact ``rx`` record per bundle -- receiver, delivered time, and per
   delivery the source, sequence number and fate -- instead of a copy of each payload.
   A delivered payload whose bytes are not those of a logged transmission (corrupted by
@@ -90,13 +90,15 @@ def _record_types() -> dict[str, RecordType]:
         if name in ("pose", "join"):  # never on a key of their own
             continue
         types[name] = RecordType(name, cls.json_schema(), name, "the wire message as JSON")
-    types["ref"] = RecordType("ref", _without(Ref.json_schema(), "payloads"), "ref",
-                              "the wire message without `payloads` (each is a `tx` record)")
-    tx_props = {"v": _V, "k": _int("frame of the ref that carried it"),
-                **{k: v for k, v in Pose.json_schema()["properties"].items() if k != "v"}}
-    types["tx"] = RecordType("tx", _schema(
-        "tx", "one radio transmission (a pose broadcast), logged once", tx_props), None,
-        "one radio transmission, decoded (from a `ref`'s payloads)")
+    pose_props = {k: v for k, v in Pose.json_schema()["properties"].items() if k != "v"}
+    ref_schema = _without(Ref.json_schema(), "payloads")
+    ref_schema["properties"]["tx"] = {
+        "type": "array", "description": "the radio transmissions of this frame, decoded (valid "
+        "pose broadcasts, in order; an invalid one is kept raw on _invalid)",
+        "items": {"type": "object", "properties": pose_props, "required": list(pose_props)}}
+    ref_schema["required"].append("tx")
+    types["ref"] = RecordType("ref", ref_schema, "ref",
+                              "the wire message with its `payloads` decoded as `tx`")
     types["rx"] = RecordType("rx", _schema("rx", "deliveries of one rx bundle", {
         "v": _V, "k": _int("frame index"), "t": _num("sim time the bundle delivered them (s)"),
         "id": _int("receiver id"),
@@ -151,7 +153,7 @@ _FIELDS = {name: tuple(f.name for f in dataclasses.fields(cls)  # type: ignore[a
                        if f.metadata["kind"] not in ("blobs", "detections"))
            for name, cls in MESSAGE_TYPES.items()}
 _REF_FIELDS = _FIELDS["ref"]
-_POSE_FIELDS = _FIELDS["pose"]
+_POSE_FIELDS = _FIELDS["pose"]  # "v" is the ref's
 
 
 def _plain(msg: Any, names: tuple[str, ...]) -> dict[str, Any]:
@@ -196,10 +198,9 @@ class LogTransform:
 
     def _ref(self, key: str, ref: Ref) -> list[Record]:
         obj = _plain(ref, _REF_FIELDS)
+        tx: list[dict[str, Any]] = []
+        obj["tx"] = tx
         out = [Record(key, "ref", obj)]
-        if not ref.payloads:
-            return out
-        tx_topic = key.rsplit("/", 1)[0] + "/tx"
         for i, payload in enumerate(ref.payloads):
             try:
                 pose = Pose.decode(payload)
@@ -207,9 +208,7 @@ class LogTransform:
                 out.append(_invalid(key, str(e), payload, {"k": ref.k, "id": ref.id, "index": i}))
                 continue
             self._remember(payload, pose)
-            tx = _plain(pose, _POSE_FIELDS)
-            tx["k"] = ref.k
-            out.append(Record(tx_topic, "tx", tx))
+            tx.append({name: getattr(pose, name) for name in _POSE_FIELDS})
         return out
 
     def _remember(self, payload: bytes, pose: Pose) -> None:

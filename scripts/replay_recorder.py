@@ -52,19 +52,23 @@ def wire_messages(path: Path) -> tuple[dict[str, str], list[tuple[str, bytes]]]:
                         for s, q, f in zip(obj["src"], obj["seq"], obj["fate"], strict=True)]
             out.append((key, Rx(k=obj["k"], t=obj["t"], id=obj["id"],
                                 payloads=tuple(payloads)).encode()))
-        else:  # ref: its payloads are the tx (and raw) records that followed it
-            ref = dataclasses.replace(Ref.from_json(obj), payloads=tuple(parts))
+        else:  # ref: its tx list, with the raw invalid ones (that followed) at their index
+            payloads: list[bytes] = []
+            for pose in obj["tx"]:
+                payload = Pose.from_json({"v": obj["v"], **pose}).encode()
+                tx[(pose["src"], pose["seq"])] = payload
+                payloads.append(payload)
+            for index, raw_payload in parts:
+                payloads.insert(index, raw_payload)
+            ref = dataclasses.replace(Ref.from_json({k: v for k, v in obj.items() if k != "tx"}),
+                                      payloads=tuple(payloads))
             out.append((key, ref.encode()))
         pending = None
 
     for topic, kind, obj in records:
-        if kind == "tx" and pending is not None:
-            payload = Pose.from_json({k: v for k, v in obj.items() if k != "k"}).encode()
-            tx[(obj["src"], obj["seq"])] = payload
-            pending[2].append(payload)
-            continue
         if kind == "invalid" and "within" in obj and pending is not None:
-            pending[2].append(base64.b64decode(obj["payload_b64"]))
+            raw = base64.b64decode(obj["payload_b64"])
+            pending[2].append(raw if "fate" in pending[1] else (obj["within"]["index"], raw))
             continue
         close()
         if kind in ("ref", "rx"):

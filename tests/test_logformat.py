@@ -47,13 +47,13 @@ def test_transmission_logged_once_and_each_delivery_as_a_row() -> None:
     lt = LogTransform(RUN)
     p0 = _pose(0, 7, 0.5)
     recs = lt.records(f"{KEY}/agent/0/ref", _ref(0, 5, (p0,)))
-    assert [(r.topic, r.type_name) for r in recs] == [(f"{KEY}/agent/0/ref", "ref"),
-                                                       (f"{KEY}/agent/0/tx", "tx")]
+    assert [(r.topic, r.type_name) for r in recs] == [(f"{KEY}/agent/0/ref", "ref")]
     assert "payloads" not in recs[0].obj and recs[0].obj["neighbours"] == 1
-    for rec in recs:  # every field its schema names, and no other
-        assert set(rec.obj) == set(RECORD_TYPES[rec.type_name].schema["properties"])
-    assert recs[1].obj == {"v": 1, "k": 5, "src": 0, "seq": 7, "t": 0.5, "x": 1.0, "y": 2.0,
-                           "z": 2.5, "yaw": 0.1}
+    assert recs[0].obj["tx"] == [{"src": 0, "seq": 7, "t": 0.5, "x": 1.0, "y": 2.0, "z": 2.5,
+                                  "yaw": 0.1}]
+    schema = RECORD_TYPES["ref"].schema  # every field its schema names, and no other
+    assert set(recs[0].obj) == set(schema["properties"])
+    assert set(recs[0].obj["tx"][0]) == set(schema["properties"]["tx"]["items"]["properties"])
     corrupt = bytes([p0[0] ^ 0xFF]) + p0[1:]  # no longer a msgpack map
     stranger = _pose(3, 9, 0.4)  # valid, but never transmitted in this log
     rx = Rx(k=6, t=0.6, id=2, payloads=(p0, corrupt, p0, stranger)).encode()
@@ -91,7 +91,7 @@ def test_invalid_payloads_stay_raw_and_are_counted() -> None:
     assert [r.topic for r in recs] == ["_invalid"] and "within" not in recs[0].obj
     assert base64.b64decode(recs[0].obj["payload_b64"]) == b"\xc1\xff garbage"
     bad_tx = lt.records(f"{KEY}/agent/1/ref", _ref(1, 3, (b"\x01\x02",)))
-    assert [r.type_name for r in bad_tx] == ["ref", "invalid"]
+    assert [r.type_name for r in bad_tx] == ["ref", "invalid"] and bad_tx[0].obj["tx"] == []
     assert bad_tx[1].obj["within"] == {"k": 3, "id": 1, "index": 0}
     assert lt.invalid == 1
 
@@ -126,7 +126,7 @@ def test_every_record_type_has_a_schema_naming_its_fields() -> None:
         assert rt.schema["type"] == "object" and rt.schema["properties"], name
         assert set(rt.schema["required"]) <= set(rt.schema["properties"]), name
     assert "payloads" not in RECORD_TYPES["ref"].schema["properties"]
-    assert RECORD_TYPES["tx"].counts_as is None and RECORD_TYPES["rx"].counts_as == "rx"
+    assert RECORD_TYPES["invalid"].counts_as is None and RECORD_TYPES["rx"].counts_as == "rx"
 
 
 def _write_log(path: Path, compression: str, frames: int = 50) -> McapRecorder:
@@ -164,7 +164,7 @@ def test_standard_reader_opens_each_compression(tmp_path: Path, compression: str
             topics[channel.topic] = topics.get(channel.topic, 0) + 1
             json.loads(message.data)
             assert schema is not None and schema.encoding == "jsonschema"
-    assert topics[f"{KEY}/truth"] == 50 and topics[f"{KEY}/agent/1/tx"] == 50
+    assert topics[f"{KEY}/truth"] == 50 and topics[f"{KEY}/agent/1/ref"] == 50
     assert topics[f"{KEY}/agent/0/rx"] == 50 and f"{KEY}/agent/0/ref" in topics
     assert "_invalid" not in topics  # every delivery matched its transmission
     report, _ = report_from_mcap(path)
