@@ -37,6 +37,8 @@ COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                "none": CompressionType.NONE}
 #: chunk size before compression (docs/performance.md: larger chunks compress no better)
 CHUNK_BYTES = 1024 * 1024
+#: one encoder for every record (json.dumps with options builds a new one per call)
+_JSON = json.JSONEncoder(separators=(",", ":"), check_circular=False)
 
 
 class McapRecorder:
@@ -92,7 +94,7 @@ class McapRecorder:
             self._seq[channel] = seq + 1
             self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
                                     publish_time=wall_ns,
-                                    data=json.dumps(rec.obj, separators=(",", ":")).encode(),
+                                    data=_JSON.encode(rec.obj).encode(),
                                     sequence=seq)
             self.counts[rec.type_name] = self.counts.get(rec.type_name, 0) + 1
         self.flush_if_due()
