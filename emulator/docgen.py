@@ -73,7 +73,8 @@ def log_tables() -> str:
             if kind == "array":
                 kind = f"array of {prop.get('items', {}).get('type', '?')}"
             opt = "" if field_name in required else " (optional)"
-            lines.append(f"| `{field_name}` | {kind}{opt} | {prop.get('description', 'protocol version' if field_name == 'v' else '')} |")
+            doc = prop.get("description", "protocol version" if field_name == "v" else "")
+            lines.append(f"| `{field_name}` | {kind}{opt} | {doc} |")
     return "\n".join(lines).strip() + "\n"
 
 

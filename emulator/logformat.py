@@ -247,6 +247,21 @@ class LogTransform:
         return [Record(key, "rx", obj), *raw]
 
 
+def message_from_record(type_name: str, obj: dict[str, Any]) -> Any:
+    """The wire message a record of a type the report reads stands for (validated):
+    ``ref`` without its ``tx`` (their bytes are not kept), ``uvdar`` from its arrays,
+    others as they are. ``rx`` records have no such form (their payloads are not kept)."""
+    if type_name == "uvdar":
+        return uvdar_from_record(obj)
+    if type_name == "ref":
+        if not isinstance(obj, dict):
+            raise ProtocolError(f"ref record: expected a JSON object, got {type(obj).__name__}")
+        return Ref.from_json({k: v for k, v in obj.items() if k != "tx"})
+    if type_name == "rx":
+        raise ProtocolError("rx records hold deliveries, not payloads: read them with deliveries()")
+    return MESSAGE_TYPES[type_name].from_json(obj)
+
+
 def uvdar_record(msg: Uvdar) -> dict[str, Any]:
     dets = msg.detections
     cov: list[float] = []

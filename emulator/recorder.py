@@ -18,7 +18,6 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import zenoh
 from mcap.writer import CompressionType, Writer

@@ -17,9 +17,9 @@ from typing import Any
 from emulator import __version__
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
-from emulator.logformat import LOG_FORMAT, RECORD_TYPES
+from emulator.logformat import LOG_FORMAT, RECORD_TYPES, message_from_record
 from emulator.metrics import RunMetrics, TruthFrame
-from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
+from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth
 
 #: report fields that depend on when a report was made, not on the run
 VOLATILE = ("report_source", "interrupted", "out_dir")
@@ -185,11 +185,10 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
         if rtype is None or rtype.counts_as is None:  # derived records (tx) or unknown
             continue
         builder.count(rtype.counts_as)
-        cls = MESSAGE_TYPES.get(type_name)
-        if type_name not in NEEDED or cls is None:
+        if type_name not in NEEDED:
             continue
         try:
-            builder.ingest(type_name, cls.from_json(obj))
+            builder.ingest(type_name, message_from_record(type_name, obj))
         except ProtocolError:
             builder.invalid_logged += 1
     report = builder.result("mcap" if complete else "mcap (truncated log)")

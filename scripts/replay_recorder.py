@@ -128,7 +128,7 @@ def main() -> int:
     n_uav_s = scenario.swarm.n * (scenario.run.duration_s + scenario.run.hover_s)
     print(f"{args.mcap}: {len(msgs)} wire messages, {sum(len(p) for _, p in msgs) / 1e6:.1f} MB "
           f"of payloads, N = {scenario.swarm.n}\n")
-    print("| recorder | CPU (best of {}) | run.mcap | per UAV-second |".format(args.repeat))
+    print(f"| recorder | CPU (best of {args.repeat}) | run.mcap | per UAV-second |")
     print("|---|---|---|---|")
     runs = ((f"before ({args.old_rev})", _load_recorder(args.old_rev)),
             ("after (this checkout)", _load_recorder(None)))

@@ -4,6 +4,7 @@ messages in, the real MCAP file read back by the standard Python reader and by t
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import subprocess
 from pathlib import Path
@@ -24,6 +25,7 @@ from emulator.logformat import (
     TX_MEMORY_S,
     LogTransform,
     deliveries,
+    message_from_record,
     uvdar_from_record,
 )
 from emulator.protocol import Pose, Ref, Rx, Summary, Truth, Uvdar
@@ -72,6 +74,14 @@ def test_transmission_logged_once_and_each_delivery_as_a_row() -> None:
     assert [(d.src, d.seq, d.receiver, d.t, d.fate) for d in rows] == [
         (0, 7, 2, 0.6, "ok"), (-1, -1, 2, 0.6, "corrupt"), (0, 7, 2, 0.6, "ok"),
         (3, 9, 2, 0.6, "unmatched")]
+
+
+def test_ref_record_reads_back_as_the_ref_without_payloads() -> None:
+    ref = Ref(k=3, t=0.3, id=1, x=0.5, y=0.25, z=2.5, yaw=0.0, state="swarming", neighbours=2,
+              input_age_s=0.1, invalid=3, payloads=(_pose(1, 3, 0.3),))
+    (rec,) = LogTransform(RUN).records(f"{KEY}/agent/1/ref", ref.encode())
+    back = message_from_record("ref", json.loads(json.dumps(rec.obj)))
+    assert back == dataclasses.replace(ref, payloads=())
 
 
 def test_transmissions_are_forgotten_after_the_memory_window() -> None:
@@ -170,6 +180,8 @@ def test_standard_reader_opens_each_compression(tmp_path: Path, compression: str
     report, _ = report_from_mcap(path)
     assert report["truth_frames"] == 50 and report["completed"] is True
     assert report["messages"] == {"ref": 100, "rx": 100, "summary": 1, "truth": 50}
+    assert report["invalid_logged"] == 0  # every record read back as its message
+    assert report["invalid_by"]["agents"] == {"0": 0, "1": 0}
     _, records, complete = read_mcap(path)
     assert complete
     assert sum(1 for d in deliveries(records) if d.fate == "ok") == 100
