@@ -23,7 +23,7 @@ from rich.segment import Segment
 from rich.style import Style
 from rich.text import Text
 
-from dashboard.snapshot import AgentView, Obstacle, Snapshot
+from dashboard.snapshot import AgentView, Snapshot
 
 HEADING_GLYPHS = "→↗↑↖←↙↓↘"
 """Glyph per 45-degree sector of the heading, counter-clockwise from east (+x)."""
@@ -73,7 +73,8 @@ def _deg(yaw_rad: float) -> float:
 
 
 def header(s: Snapshot) -> Panel:
-    """Run id, clock mode, sim time / duration, RTF, agents alive / expected, sensing."""
+    """Run id, clock mode, sim time / duration, RTF, agents alive / expected, sensing,
+    and whether the run keeps its timing promises (fidelity)."""
     t = Text(no_wrap=True, overflow="ellipsis")
     if s.run is None:
         t.append("waiting for a run to publish swarm/*/clock …", style="bold yellow")
@@ -92,6 +93,11 @@ def header(s: Snapshot) -> Panel:
         t.append(f" · phase {s.phase or '?'}")
         if s.invalid_total:
             t.append(f" · invalid {s.invalid_total}", style="magenta")
+        if s.fidelity_reasons is not None:  # timing promises kept? (docs/dashboard.md)
+            if s.fidelity_reasons:
+                t.append(" · DEGRADED " + ", ".join(s.fidelity_reasons), style="bold red")
+            else:
+                t.append(" · timing ok", style="green")
         if s.finished:
             t.append(" · FINISHED", style="bold cyan")
     return Panel(t, title="swarmemu", title_align="left", subtitle=KEYS_HINT,
@@ -152,18 +158,6 @@ class MapProjection:
                 self.cy - (row - (self.rows - 1) / 2) * self.m_per_row)
 
 
-def _in_obstacle(o: Obstacle, x: float, y: float, pad_m: float) -> bool:
-    if o.kind == "circle":
-        cx, cy = o.points[0]
-        return math.hypot(x - cx, y - cy) <= o.radius_m + pad_m
-    inside = False
-    pts = o.points
-    for (x1, y1), (x2, y2) in zip(pts, pts[1:] + pts[:1], strict=True):
-        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
-            inside = not inside
-    return inside
-
-
 def _line(c0: int, r0: int, c1: int, r1: int) -> Iterator[tuple[int, int]]:
     """Cells of a Bresenham line, endpoints excluded."""
     dc, dr = abs(c1 - c0), -abs(r1 - r0)
@@ -205,7 +199,7 @@ class SwarmMap:
             for r in range(rows):
                 for c in range(cols):
                     x, y = proj.world(c, r)
-                    if any(_in_obstacle(o, x, y, pad) for o in s.obstacles):
+                    if any(o.contains(x, y, pad) for o in s.obstacles):
                         grid[r][c] = (OBSTACLE_GLYPH, shade)
         cells = {a.id: proj.cell(a.x_m, a.y_m) for a in placed}  # type: ignore[arg-type]
         if self.show_links:

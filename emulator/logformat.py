@@ -99,13 +99,15 @@ def _record_types() -> dict[str, RecordType]:
     ref_schema["required"].append("tx")
     types["ref"] = RecordType("ref", ref_schema, "ref",
                               "the wire message with its `payloads` decoded as `tx`")
-    types["rx"] = RecordType("rx", _schema("rx", "deliveries of one rx bundle", {
-        "v": _V, "k": _int("frame index"), "t": _num("sim time the bundle delivered them (s)"),
-        "id": _int("receiver id"),
+    rx_schema = _without(Rx.json_schema(), "payloads")
+    rx_schema["description"] = "deliveries of one rx bundle"
+    rx_schema["properties"].update({
         "src": _arr("integer", "per delivery: sender id (-1: unknown, corrupted)"),
         "seq": _arr("integer", "per delivery: sender sequence number (-1: unknown)"),
         "fate": _arr("integer", "per delivery: 0 ok (the logged transmission's bytes), "
-                     "1 corrupt, 2 unmatched (both kept raw on _invalid)")}), "rx",
+                     "1 corrupt, 2 unmatched (both kept raw on _invalid)")})
+    rx_schema["required"] += ["src", "seq", "fate"]
+    types["rx"] = RecordType("rx", rx_schema, "rx",
         "deliveries of one bundle, in delivery order: `src`, `seq`, `fate` arrays")
     types["uvdar"] = RecordType("uvdar", _schema("uvdar", "UVDAR detections, struct of arrays", {
         "v": _V, "k": _int("frame index"), "t": _num("sim time (s)"), "id": _int("observer id"),
@@ -242,8 +244,8 @@ class LogTransform:
             seq.append(q)
             fate.append(f)
             raw.append(_invalid(key, err, payload, {"k": rx.k, "id": rx.id, "index": i}))
-        obj = {"v": PROTOCOL_VERSION, "k": rx.k, "t": rx.t, "id": rx.id, "src": src, "seq": seq,
-               "fate": fate}
+        obj = _plain(rx, _FIELDS["rx"])  # k, t, id and the bundle's other fields (tx_s)
+        obj["src"], obj["seq"], obj["fate"] = src, seq, fate
         return [Record(key, "rx", obj), *raw]
 
 

@@ -10,12 +10,14 @@ import threading
 
 import numpy as np
 
-#: order in which the run seed's streams are spawned (never reorder: it changes results)
-SEED_STREAMS = ("world", "uvdar", "netem", "agents")
+#: order in which the run seed's streams are spawned (never reorder: it changes results);
+#: "sensor" is the world-side sensor of the sensing mode (UVDAR)
+SEED_STREAMS = ("world", "sensor", "netem", "agents")
 
 
 def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:
-    """One SeedSequence per component, spawned from the run seed (DESIGN.md "Randomness")."""
+    """One SeedSequence per component, spawned from the run seed
+    (docs/architecture.md "Determinism and seeding")."""
     children = np.random.SeedSequence(seed).spawn(len(SEED_STREAMS))
     return dict(zip(SEED_STREAMS, children, strict=True))
 

@@ -50,8 +50,10 @@ def wire_messages(path: Path) -> tuple[dict[str, str], list[tuple[str, bytes]]]:
             raw = iter(parts)
             payloads = [tx[(s, q)] if f == FATE_OK else next(raw)
                         for s, q, f in zip(obj["src"], obj["seq"], obj["fate"], strict=True)]
-            out.append((key, Rx(k=obj["k"], t=obj["t"], id=obj["id"],
-                                payloads=tuple(payloads)).encode()))
+            fields = {k: v for k, v in obj.items() if k not in ("src", "seq", "fate")}
+            rx = dataclasses.replace(Rx.from_json({**fields, "payloads": []}),
+                                     payloads=tuple(payloads))
+            out.append((key, rx.encode()))
         else:  # ref: its tx list, with the raw invalid ones (that followed) at their index
             payloads: list[bytes] = []
             for pose in obj["tx"]:

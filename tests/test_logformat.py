@@ -58,10 +58,13 @@ def test_transmission_logged_once_and_each_delivery_as_a_row() -> None:
     assert set(recs[0].obj["tx"][0]) == set(schema["properties"]["tx"]["items"]["properties"])
     corrupt = bytes([p0[0] ^ 0xFF]) + p0[1:]  # no longer a msgpack map
     stranger = _pose(3, 9, 0.4)  # valid, but never transmitted in this log
-    rx = Rx(k=6, t=0.6, id=2, payloads=(p0, corrupt, p0, stranger)).encode()
+    rx = Rx(k=6, t=0.6, id=2, payloads=(p0, corrupt, p0, stranger),
+            tx_s=(0.5, 0.5, 0.5, 0.4)).encode()
     recs = lt.records(f"{KEY}/agent/2/rx", rx)
     assert recs[0].type_name == "rx"
-    assert recs[0].obj == {"v": 1, "k": 6, "t": 0.6, "id": 2, "src": [0, -1, 0, 3],
+    assert json.loads(json.dumps(recs[0].obj)) == {
+                           "v": 1, "k": 6, "t": 0.6, "id": 2, "tx_s": [0.5, 0.5, 0.5, 0.4],
+                           "src": [0, -1, 0, 3],
                            "seq": [7, -1, 7, 9],
                            "fate": [FATE_OK, FATE_CORRUPT, FATE_OK, FATE_UNMATCHED]}
     raw = [r for r in recs[1:]]
