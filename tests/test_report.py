@@ -19,8 +19,8 @@ from emulator.report import report_from_mcap
 FRAMES = 300  # 30 s of sim time at 10 Hz: hover 10 s, then swarming
 
 
-def _write_log(path: Path) -> None:
-    sc = config.load(None, ["swarm.n=2"])
+def _write_log(path: Path, compression: str = "none") -> None:
+    sc = config.load(None, ["swarm.n=2", f'record.compression="{compression}"'])
     rec = McapRecorder(path, sc, "r1")
     key = Keys("r1").truth
     for k in range(FRAMES):
@@ -48,8 +48,11 @@ def test_complete_log_reads_whole(log: Path) -> None:
     assert len(report["order_series"]) == 20  # swarming from 10.0 s to 29.9 s
 
 
+@pytest.mark.parametrize("compression", ["none", "zstd"])
 @pytest.mark.parametrize("keep", [0.5, 0.8, 0.99])
-def test_truncated_log_keeps_the_complete_records(log: Path, keep: float) -> None:
+def test_truncated_log_keeps_the_complete_records(log: Path, keep: float,
+                                                  compression: str) -> None:
+    _write_log(log, compression)
     data = log.read_bytes()
     cut = log.with_name("cut.mcap")
     cut.write_bytes(data[:int(len(data) * keep)])

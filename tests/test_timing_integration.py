@@ -10,22 +10,18 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, run_swarm, swarmemu_cmd
 
-from emulator.protocol import Pose, Rx
+from emulator.logformat import deliveries
 from emulator.report import read_mcap
 
 pytestmark = pytest.mark.integration
 
 
 def receptions(mcap: Path, receiver: int, t0: float, t1: float) -> Counter[int]:
-    """Poses per source in the rx messages stamped in [t0, t1) to ``receiver``."""
+    """Poses per source in the rx bundles stamped in [t0, t1) to ``receiver``."""
     got: Counter[int] = Counter()
-    for topic, type_name, obj in read_mcap(mcap)[1]:
-        if type_name != "rx" or not topic.endswith(f"/agent/{receiver}/rx"):
-            continue
-        rx = Rx.from_json(obj)
-        if t0 - 1e-9 <= rx.t < t1 - 1e-9:
-            for payload in rx.payloads:
-                got[Pose.decode(payload).src] += 1
+    for d in deliveries(read_mcap(mcap)[1]):
+        if d.receiver == receiver and t0 - 1e-9 <= d.t < t1 - 1e-9:
+            got[d.src] += 1
     return got
 
 
