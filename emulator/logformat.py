@@ -178,16 +178,20 @@ class LogTransform:
         self.invalid = 0  # payloads of a key that failed validation (not those inside one)
         self.corrupt_deliveries = 0
 
-    def records(self, key: str, payload: bytes) -> list[Record]:
+    def records(self, key: str, payload: bytes, signed: bool = True) -> list[Record]:
+        """The records of one sample; the first stands for the sample itself (``invalid``
+        when it did not validate). ``signed``: it carries this run's signature."""
         type_name = self.keys.message_type(key)
         try:
             if type_name is None:
                 raise ProtocolError(f"no message type is carried on {key}")
+            if not signed:
+                raise ProtocolError(f"{type_name} on {key} is not signed by this run")
             if type_name == "netem_set":
                 return [Record(key, type_name, {"v": PROTOCOL_VERSION,
                                                 "text": payload.decode("utf-8")})]
             msg = MESSAGE_TYPES[type_name].decode(payload)
-        except (ProtocolError, UnicodeDecodeError) as e:
+        except (ProtocolError, UnicodeDecodeError, ValueError, OverflowError) as e:
             self.invalid += 1
             return [_invalid(key, str(e), payload)]
         if isinstance(msg, Ref):

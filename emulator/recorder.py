@@ -1,14 +1,16 @@
 """`swarmemu record`: every message of a run into one MCAP file.
 
-One channel per key expression (plus one ``tx`` channel per agent), JSON-encoded, with a
-JSON Schema per record type (any MCAP tool and Foxglove read it); what each message
-becomes is emulator.logformat's (docs/logs.md). Chunks are compressed
-(``record.compression``, zstd by default). The header metadata record ``swarmemu`` holds
-the scenario, seed, run id, version and log format. ``log_time`` is the message's sim
-time (ns) so playback follows simulated time; ``publish_time`` is the wall time it was
-received. The writer flushes (closes its chunk) at least once a second, so a recorder
-killed with SIGKILL loses at most its last second. Invalid payloads are counted and
-kept, base64, on the ``_invalid`` channel.
+One channel per key expression, JSON-encoded, with a JSON Schema per record type (any
+MCAP tool and Foxglove read it); what each message becomes is emulator.logformat's
+(docs/logs.md). Chunks are compressed (``record.compression``, zstd by default). The
+header metadata record ``swarmemu`` holds the scenario, seed, run id, version and log
+format. ``log_time`` is the world's sim time (ns) when the message was received -- taken
+from the world's own truth and clock, never from a sender's claim -- so playback follows
+simulated time; ``publish_time`` is the wall time it was received. The writer flushes
+(closes its chunk) at least once a second, so a recorder killed with SIGKILL loses at
+most its last second. Invalid payloads (not decodable, or not signed by this run:
+docs/reliability.md) are counted and kept, base64, on the ``_invalid`` channel; nothing a
+sender puts can make the recorder lose a message.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
 CHUNK_BYTES = 1024 * 1024
 #: one encoder for every record (json.dumps with options builds a new one per call)
 _JSON = json.JSONEncoder(separators=(",", ":"), check_circular=False)
+_MAX_NS = 2**63 - 1
 
 
 class McapRecorder:
@@ -62,6 +65,7 @@ class McapRecorder:
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
         self.sim_ns = 0
+        self._max_t = scenario.run.hover_s + scenario.run.duration_s + scenario.run.frame_s
         self._last_flush = time.monotonic()
         self.finished = False
 
@@ -83,20 +87,30 @@ class McapRecorder:
                 metadata={"type": type_name})
         return self._channels[topic]
 
-    def write(self, key: str, payload: bytes, wall_ns: int) -> None:
-        for rec in self.transform.records(key, payload):
-            t = rec.obj.get("t", rec.obj.get("at_s"))
-            if isinstance(t, (int, float)) and rec.type_name != "invalid":
-                self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
+    def write(self, key: str, payload: bytes, wall_ns: int, signed: bool = True) -> str | None:
+        """Log one sample; returns its message type when it was valid (else None: it went
+        to ``_invalid``). ``signed``: it carries this run's signature (bus.RunSigner)."""
+        records = self.transform.records(key, payload, signed=signed)
+        valid = None if records[0].type_name == "invalid" else records[0].type_name
+        for rec in records:
+            if rec.type_name in ("truth", "clock"):  # the world's clock, and only it
+                self._advance(rec.obj["t"])
             channel = self._channel(rec.topic, rec.type_name)
             seq = self._seq.get(channel, 0)
             self._seq[channel] = seq + 1
             self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
-                                    publish_time=wall_ns,
+                                    publish_time=max(0, min(wall_ns, _MAX_NS)),
                                     data=_JSON.encode(rec.obj).encode(),
                                     sequence=seq)
             self.counts[rec.type_name] = self.counts.get(rec.type_name, 0) + 1
         self.flush_if_due()
+        return valid
+
+    def _advance(self, t: float) -> None:
+        """Move the log clock to the world's sim time ``t`` (never back, never past the
+        run's end by more than a frame: a lie cannot push it out of the run)."""
+        if 0.0 <= t <= self._max_t:
+            self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
 
     def flush_if_due(self) -> None:
         now = time.monotonic()
@@ -137,12 +151,22 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             if not producers:
                 producers_gone.set()
 
+    run_signer = bus.signer()
+
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        signed = run_signer.check_sample(sample)
         with lock:
-            if not rec.finished:
-                rec.write(key, sample.payload.to_bytes(), time.time_ns())
-        if key == keys.summary:
+            if rec.finished:
+                return
+            try:
+                valid = rec.write(key, sample.payload.to_bytes(), time.time_ns(), signed)
+            except Exception:  # never lose the callback; count it
+                _LOG.exception("could not log a sample on %s", key)
+                rec.invalid += 1
+                return
+        # only the world's own summary ends the recording: a bad one is kept on _invalid
+        if valid == "summary" and key == keys.summary:
             done.set()
 
     try:

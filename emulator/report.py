@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from emulator import __version__
+from emulator import __version__, mcapread
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.fidelity_log import FidelityLog
@@ -24,9 +23,11 @@ from emulator.metrics import RunMetrics, TruthFrame
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth
 
 #: report fields that depend on when a report was made, not on the run
-VOLATILE = ("report_source", "interrupted", "out_dir")
+VOLATILE = ("report_source", "interrupted", "out_dir", "router")
+#: fields only the launcher can give (it saw the process die); absent from a log's report
+LAUNCHER_ONLY = ("failure", "log_error")
 #: fields only the log can give (what the recorder kept on its _invalid channel)
-OFFLINE_ONLY = ("invalid_logged", "log_complete")
+OFFLINE_ONLY = ("invalid_logged", "log_complete", "log_damage")
 #: message types the report reads; every other type is only counted (never decoded)
 NEEDED = frozenset({"truth", "clock", "summary", "event", "netem_stats", "ref"})
 
@@ -141,43 +142,15 @@ def _finite(obj: Any) -> Any:
 
 # --- reading an MCAP file -----------------------------------------------------------------------
 def read_mcap(path: Path) -> tuple[dict[str, str], list[tuple[str, str, dict[str, Any]]], bool]:
-    """(header metadata, [(topic, type, json object)], complete?) -- tolerant of truncation.
-
-    A file that ends inside a record (its writer was killed) gives every complete record
-    before the cut and ``complete = False``; anything else that cannot be read (not an
-    MCAP file, a corrupt record, a message that is not JSON) is an :class:`EmulatorError`
-    saying so."""
-    from mcap.exceptions import EndOfFile
-    from mcap.records import Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
-
-    meta: dict[str, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
-    out: list[tuple[str, str, dict[str, Any]]] = []
-    complete = True
-    try:
-        with open(path, "rb") as f:
-            reader = StreamReader(f, skip_magic=False)
-            try:
-                for rec in reader.records:
-                    if isinstance(rec, Metadata) and rec.name == "swarmemu":
-                        meta = dict(rec.metadata)
-                    elif isinstance(rec, Channel):
-                        channels[rec.id] = (rec.topic, rec.metadata.get("type", ""))
-                    elif isinstance(rec, Message) and rec.channel_id in channels:
-                        topic, type_name = channels[rec.channel_id]
-                        out.append((topic, type_name, json.loads(rec.data)))
-            except (EndOfFile, struct.error):  # the file ends inside a record: truncated
-                complete = False
-    except FileNotFoundError as e:
-        raise EmulatorError(f"no such MCAP file: {path}") from e
-    except Exception as e:  # the mcap reader's and json's many error types: one clear error
-        raise EmulatorError(f"{path}: not a readable MCAP log ({type(e).__name__}: {e})") from e
-    return meta, out, complete
+    """(header metadata, [(topic, type, json object)], complete?) -- tolerant of a
+    truncated tail and of damaged chunks (emulator.mcapread)."""
+    content = mcapread.read(path)
+    return content.meta, content.records, content.complete
 
 
 def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
-    meta, records, complete = read_mcap(path)
+    content = mcapread.read(path)
+    meta, records, complete = content.meta, content.records, content.complete
     if "scenario" not in meta:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
     if meta.get("log_format") != LOG_FORMAT:
@@ -185,7 +158,13 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
             f"{path}: log format {meta.get('log_format', '1')!r} (swarmemu "
             f"{meta.get('version', '?')}); this swarmemu reads log format {LOG_FORMAT!r} only: "
             "run the scenario again to get a log it can read")
-    scenario = from_dict(json.loads(meta["scenario"]))
+    try:
+        scenario = from_dict(json.loads(meta["scenario"]))
+    except (json.JSONDecodeError, TypeError) as e:
+        raise EmulatorError(f"{path}: the 'swarmemu' metadata record's scenario is not "
+                            f"JSON ({e})") from e
+    except EmulatorError as e:
+        raise EmulatorError(f"{path}: the scenario in its metadata is not valid: {e}") from e
     builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
     builder.invalid_logged = 0
     for _topic, type_name, obj in records:
@@ -207,8 +186,17 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
             builder.ingest(type_name, message_from_record(type_name, obj))
         except ProtocolError:
             builder.invalid_logged += 1
-    report = builder.result("mcap" if complete else "mcap (truncated log)")
+    damage = content.damage_report()
+    source = "mcap"
+    if damage is not None:  # how much: log_damage
+        lost = [] if not damage["chunks_skipped"] else [f"{damage['chunks_skipped']} damaged "
+                                                         "chunk(s) skipped"]
+        if damage["truncated_tail"]:
+            lost.append("truncated log")
+        source = f"mcap ({', '.join(lost) or 'damaged'})"
+    report = builder.result(source)
     report["log_complete"] = complete
+    report["log_damage"] = damage
     return report, builder
 
 
@@ -224,6 +212,8 @@ def builder_keys_type(key: str, run_id: str) -> str | None:
 def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    if not report.get("truth_frames"):
+        return  # stopped before frame 0: nothing to draw (and no matplotlib start-up to wait for)
     from emulator import plots
 
     plots.order_plot(report, out_dir / "order.png")
@@ -232,4 +222,5 @@ def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path)
 
 def comparable(report: dict[str, Any]) -> dict[str, Any]:
     """The fields a live report and its MCAP recomputation must agree on."""
-    return {k: v for k, v in report.items() if k not in (*VOLATILE, *OFFLINE_ONLY)}
+    return {k: v for k, v in report.items()
+            if k not in (*VOLATILE, *OFFLINE_ONLY, *LAUNCHER_ONLY)}

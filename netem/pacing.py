@@ -112,7 +112,7 @@ class LockstepRelayPacer:
             prev = truths.pop(k - 1)
             live = relay.sync_alive(prev)
             relay.apply_changes(prev.t)
-            txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s)
+            txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, relay.stop)
             if relay.barrier.aborted or (self.final_k is not None and k > self.final_k):
                 break
             for agent in sorted(txs):

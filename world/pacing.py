@@ -13,6 +13,8 @@ the only part that differs between clock modes:
 
 from __future__ import annotations
 
+import threading
+
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -37,8 +39,11 @@ class WorldPacer(Protocol):
         """Called before frame at sim time ``t``; False when it starts late (an overrun)."""
         ...
 
-    def answers(self, barrier: FrameBarrier, k: int) -> Answers:
-        """The agents' references for frame k, and the agents dropped meanwhile."""
+    def answers(self, barrier: FrameBarrier, k: int,
+                stop: threading.Event | None = None) -> Answers:
+        """The agents' references for frame k, and the agents dropped meanwhile (an
+        agent that had its inputs and stayed silent run.barrier_timeout_s: frozen).
+        Returns early once ``stop`` is set."""
         ...
 
 
@@ -53,8 +58,9 @@ class LockstepPacer:
     def start_frame(self, t: float, wall: WallClock) -> bool:
         return True
 
-    def answers(self, barrier: FrameBarrier, k: int) -> Answers:
-        return barrier.wait(k, self.timeout_s)
+    def answers(self, barrier: FrameBarrier, k: int,
+                stop: threading.Event | None = None) -> Answers:
+        return barrier.wait(k, self.timeout_s, stop)
 
 
 class RealtimePacer:
@@ -63,13 +69,14 @@ class RealtimePacer:
     clock_period_s = 0.0  # every frame
 
     def __init__(self, run: RunConfig) -> None:
-        pass
+        self.timeout_s = run.barrier_timeout_s
 
     def start_frame(self, t: float, wall: WallClock) -> bool:
         return wall.sleep_until(t)
 
-    def answers(self, barrier: FrameBarrier, k: int) -> Answers:
-        return barrier.take(k)
+    def answers(self, barrier: FrameBarrier, k: int,
+                stop: threading.Event | None = None) -> Answers:
+        return barrier.take(k, self.timeout_s)
 
 
 #: The world's pacer of each clock mode.
