@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, SCENARIOS, kill_all, processes_with, run_swarm, swarmemu_cmd, wait_gone
 
+from emulator.errors import EmulatorError
 from emulator.report import comparable, read_mcap, report_from_mcap
 
 pytestmark = pytest.mark.integration
@@ -66,10 +67,12 @@ def _wait_for_frames(mcap: Path, proc: subprocess.Popen[str], frames: int,
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-        if mcap.exists():
+        try:
             _, records, _ = read_mcap(mcap)
-            if sum(1 for _, kind, _ in records if kind == "truth") >= frames:
-                return
+        except EmulatorError:  # not there yet, or its magic bytes not yet written
+            records = []
+        if sum(1 for _, kind, _ in records if kind == "truth") >= frames:
+            return
         time.sleep(0.3)
     raise AssertionError(f"{mcap} did not reach {frames} frames")
 
