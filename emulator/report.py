@@ -1,8 +1,9 @@
 """Reports: the same accumulator fed live (launcher) or from an MCAP file (`swarmemu report`).
 
 ``ReportBuilder.ingest(type, message)`` takes decoded protocol messages; the live path
-decodes Zenoh payloads, the offline path decodes the MCAP's JSON records. A log whose
-writer was killed is read up to its last complete record.
+decodes Zenoh payloads, the offline path decodes the MCAP's JSON records (their layout:
+emulator.logformat). A log whose writer was killed is read up to its last complete
+record; a log of an older format is refused with one line.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ from emulator import __version__, mcapread
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.fidelity_log import FidelityLog
+from emulator.logformat import LOG_FORMAT, RECORD_TYPES, message_from_record
 from emulator.metrics import RunMetrics, TruthFrame
-from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
+from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth
 
 #: report fields that depend on when a report was made, not on the run
 VOLATILE = ("report_source", "interrupted", "out_dir", "router")
@@ -151,6 +153,11 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
     meta, records, complete = content.meta, content.records, content.complete
     if "scenario" not in meta:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
+    if meta.get("log_format") != LOG_FORMAT:
+        raise EmulatorError(
+            f"{path}: log format {meta.get('log_format', '1')!r} (swarmemu "
+            f"{meta.get('version', '?')}); this swarmemu reads log format {LOG_FORMAT!r} only: "
+            "run the scenario again to get a log it can read")
     try:
         scenario = from_dict(json.loads(meta["scenario"]))
     except (json.JSONDecodeError, TypeError) as e:
@@ -161,18 +168,22 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
     builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
     builder.invalid_logged = 0
     for _topic, type_name, obj in records:
-        if type_name == "invalid":  # counted under the type its key carries
-            builder.invalid_logged += 1
+        if type_name == "invalid":
+            if "within" in obj:  # a payload inside a valid ref/rx, not a message of its own
+                continue
+            builder.invalid_logged += 1  # counted under the type its key carries
             original = builder_keys_type(obj.get("key", ""), builder.run_id)
             if original is not None:
                 builder.count(original)
             continue
-        builder.count(type_name)
-        cls = MESSAGE_TYPES.get(type_name)
-        if type_name not in NEEDED or cls is None:
+        rtype = RECORD_TYPES.get(type_name)
+        if rtype is None or rtype.counts_as is None:  # derived records (tx) or unknown
+            continue
+        builder.count(rtype.counts_as)
+        if type_name not in NEEDED:
             continue
         try:
-            builder.ingest(type_name, cls.from_json(obj))
+            builder.ingest(type_name, message_from_record(type_name, obj))
         except ProtocolError:
             builder.invalid_logged += 1
     damage = content.damage_report()
