@@ -71,6 +71,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
     p.add_argument("--json", action="store_true", help="print the report as JSON at the end")
 
+    p = sub.add_parser("experiment", help="run a grid of conditions x seeds (each a full swarm), "
+                       "resumably, in parallel; tables and plots (docs/experiments.md)")
+    p.add_argument("file", type=Path, help="experiment TOML: [experiment], [experiment.set], [grid], "
+                   "[[variants]]")
+    p.add_argument("--out", type=Path, help="output folder (default: runs/<experiment name>)")
+    p.add_argument("--jobs", type=int, metavar="K", help="runs at a time (default: experiment.jobs, "
+                   "else the number of cores; with dask: a cap on runs in flight)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with OUT: skip runs whose report.json is complete")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode of every run")
+    p.add_argument("--executor", default="local", metavar="local|dask",
+                   help="local: a process pool on this machine (default); dask: each run a task "
+                   "on a Dask distributed cluster (needs --scheduler)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="Dask scheduler address")
+    p.add_argument("--engine", default="processes", metavar="processes",
+                   help="how a run simulates the swarm: processes (one OS process per UAV)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, only the final line")
+
     p = sub.add_parser("router", help="embedded Zenoh router (loopback by default)")
     p.add_argument("--listen", default=bus.DEFAULT_ENDPOINT, metavar="ENDPOINT",
                    help="endpoint to listen on (default %(default)s)")
@@ -173,6 +191,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         else:
             _print_summary(report)
         return 130 if report.get("interrupted") else 0
+    if cmd == "experiment":
+        from emulator.experiment import runner
+
+        return runner.run(runner.Options(
+            file=args.file, out=args.out, jobs=args.jobs, resume=args.resume, clock=args.clock,
+            executor=args.executor, scheduler=args.scheduler, engine=args.engine,
+            show="quiet" if args.quiet else "auto"), stop=stop_event())
     if cmd == "router":
         import zenoh
 

@@ -1,0 +1,241 @@
+"""`swarmemu experiment FILE`: run every (cell x seed), then write the tables and plots.
+
+OUT/
+  experiment.json          the header: file, resolved cells, seeds, version, sessions
+  runs/<cell>/<seed>/      each run's own outputs (report.json, run.mcap, logs, ...)
+                           + outcome.json (status, error, wall time); error.txt if it failed
+  results.csv, summary.json, summary.md, plots/*.png
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from emulator import __version__
+from emulator.errors import ConfigError
+from emulator.experiment import executors, spec, tables
+from emulator.experiment.executors import RunOutcome, RunTask
+
+
+@dataclass(frozen=True)
+class Options:
+    file: Path
+    out: Path | None = None
+    jobs: int | None = None
+    resume: bool = False
+    clock: str | None = None
+    executor: str = "local"
+    scheduler: str | None = None
+    engine: str = "processes"
+    show: str = "auto"  # auto | bar | lines | quiet
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def run_dir(out: Path, cell: str, seed: int) -> Path:
+    return out / "runs" / cell / str(seed)
+
+
+def _same_scenario(run: Path, scenario: dict[str, Any]) -> bool:
+    try:
+        return json.loads((run / "scenario.json").read_text()) == json.loads(json.dumps(scenario))
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+class ProgressView:
+    """One rich bar (runs done / total, failures, ETA) on a terminal, else a line per run."""
+
+    def __init__(self, show: str, total: int, label: str) -> None:
+        if show == "auto":
+            show = "bar" if sys.stderr.isatty() else "lines"
+        self.show, self.total, self.label = show, total, label
+        self.done = self.failed = 0
+        self._bar: Any = None
+        self._task: Any = None
+        self._t0 = time.monotonic()
+
+    def start(self) -> None:
+        if self.show != "bar":
+            if self.show == "lines":
+                print(f"swarmemu experiment: {self.label}: {self.total} runs to do", flush=True)
+            return
+        from rich.console import Console
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                   TimeElapsedColumn, TimeRemainingColumn)
+
+        self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                             MofNCompleteColumn(), TextColumn("runs"),
+                             TextColumn("[red]{task.fields[failed]} failed"),
+                             TextColumn("ETA"), TimeRemainingColumn(), TimeElapsedColumn(),
+                             console=Console(stderr=True))
+        self._bar.start()
+        self._task = self._bar.add_task(self.label, total=self.total, failed=0)
+
+    def update(self, o: RunOutcome) -> None:
+        if o.status == "interrupted":
+            return
+        self.done += 1
+        self.failed += o.status == "failed"
+        if self._bar is not None:
+            self._bar.update(self._task, advance=1, failed=self.failed)
+            if o.status == "failed":
+                self._bar.console.print(f"  failed: {o.cell} seed {o.seed}: {o.error}")
+        elif self.show == "lines":
+            el = time.monotonic() - self._t0
+            eta = el / self.done * (self.total - self.done)
+            print(f"swarmemu experiment: {self.done}/{self.total} runs, {self.failed} failed, "
+                  f"ETA {eta:.0f} s; {o.cell} seed {o.seed}: {o.status}"
+                  + (f" ({o.error})" if o.error else ""), flush=True)
+
+    def stop(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+            self._bar = None
+
+
+def run(opts: Options, stop: threading.Event | None = None) -> int:
+    """Run the experiment; 0 when every run succeeded, 1 when some failed, 130 if stopped."""
+    stop = stop or threading.Event()
+    executors.check_engine(opts.engine)
+    if opts.executor not in executors.EXECUTORS:
+        raise ConfigError(f"--executor: unknown executor {opts.executor!r}; accepted: "
+                          + ", ".join(executors.EXECUTORS))
+    exp = spec.load(opts.file, clock=opts.clock)
+    out = opts.out or Path("runs") / exp.name
+    header_file = out / "experiment.json"
+    previous: dict[str, Any] = {}
+    if header_file.exists():
+        if not opts.resume:
+            raise ConfigError(f"--out {out}: already holds an experiment; pass --resume to go on "
+                              "with it, or choose another --out")
+        previous = json.loads(header_file.read_text())
+    jobs = opts.jobs if opts.jobs is not None else (exp.jobs or spec.default_jobs())
+    if not 1 <= jobs <= 1024:
+        raise ConfigError(f"--jobs: expected an integer in [1, 1024], got {jobs}")
+    executor = executors.make_executor(opts.executor, jobs, opts.scheduler,
+                                       jobs_given=opts.jobs is not None or exp.jobs is not None)
+    out.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_hex(3)
+    tasks: list[RunTask] = []
+    skipped = 0
+    for cell in exp.cells:
+        for seed in exp.seeds:
+            scenario = cell.scenario_for(seed)
+            d = scenario.to_dict()
+            rd = run_dir(out, cell.name, seed)
+            if opts.resume and executors.is_complete(rd) and _same_scenario(rd, d):
+                skipped += 1
+                continue
+            tasks.append(RunTask(cell.name, seed, f"x{token}-c{cell.index}-s{seed}", d,
+                                 exp.timeout_for(scenario), opts.engine))
+    sessions = list(previous.get("sessions", []))
+    session: dict[str, Any] = {"started": _now(), "finished": None, "to_run": len(tasks),
+                               "resumed": skipped, "executor": opts.executor, "jobs": jobs,
+                               "scheduler": opts.scheduler, "engine": opts.engine,
+                               "argv": sys.argv[1:]}
+    sessions.append(session)
+    header = {"swarmemu_version": __version__, **exp.header(), "clock": _clocks(exp),
+              "seeds_text": _seeds_text(exp.seeds), "n_cells": len(exp.cells),
+              "n_runs": exp.n_runs, "started": previous.get("started", session["started"]),
+              "finished": None, "interrupted": None, "sessions": sessions}
+    _write_json(header_file, header)
+
+    label = f"{exp.name}" + (f" ({skipped} resumed)" if skipped else "")
+    progress = ProgressView(opts.show, len(tasks), label)
+    outcomes: dict[tuple[str, int], RunOutcome] = {}
+    progress.start()
+    try:
+        for o in executor.run(tasks, lambda t: run_dir(out, t.cell, t.seed), stop):
+            outcomes[(o.cell, o.seed)] = o
+            _record(run_dir(out, o.cell, o.seed), o)
+            progress.update(o)
+    finally:
+        progress.stop()
+    interrupted = stop.is_set() or any(o.status == "interrupted" for o in outcomes.values())
+    rows = collect_rows(exp, out)
+    write_outputs(exp, out, rows, header)
+    session["finished"] = _now()
+    header.update(finished=session["finished"], interrupted=interrupted,
+                  status={s: sum(r.status == s for r in rows) for s in tables.STATUSES})
+    _write_json(header_file, header)
+    n_failed = sum(r.status == "failed" for r in rows)
+    if opts.show != "quiet":
+        print(f"swarmemu experiment: {exp.name}: {sum(r.status == 'ok' for r in rows)}/{len(rows)} "
+              f"runs ok, {n_failed} failed" + (", interrupted (go on with --resume)" if interrupted else "")
+              + f"; {out / 'summary.md'}", flush=True)
+    if interrupted:
+        return 130
+    return 1 if n_failed else 0
+
+
+def _clocks(exp: spec.Experiment) -> str:
+    return ",".join(sorted({c.scenario.run.clock for c in exp.cells}))
+
+
+def _seeds_text(seeds: tuple[int, ...]) -> str:
+    if list(seeds) == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}-{seeds[-1]} ({len(seeds)})"
+    return ", ".join(map(str, seeds)) + f" ({len(seeds)})"
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str) + "\n")
+    tmp.replace(path)
+
+
+def _record(rd: Path, o: RunOutcome) -> None:
+    rd.mkdir(parents=True, exist_ok=True)
+    _write_json(rd / "outcome.json", {"status": o.status, "error": o.error, "wall_s": o.wall_s})
+    if o.status == "failed":
+        (rd / "error.txt").write_text(o.error + "\n")
+
+
+def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
+    """Every planned run, in cell then seed order, read back from OUT (so a resumed
+    experiment's table holds the runs of every session)."""
+    rows = []
+    for cell in exp.cells:
+        for seed in exp.seeds:
+            rd = run_dir(out, cell.name, seed)
+            try:
+                o = json.loads((rd / "outcome.json").read_text())
+            except (OSError, json.JSONDecodeError):
+                o = {"status": "pending", "error": "", "wall_s": None}
+            status = o.get("status", "pending")
+            metrics: dict[str, Any] = {}
+            if status == "ok":
+                report = executors.read_report(rd)
+                if report is None or not executors.is_complete(rd):
+                    status, o["error"] = "failed", "report.json missing or incomplete"
+                else:
+                    metrics = tables.metric_values(report, exp.metrics)
+            rows.append(tables.Row(cell.name, cell.index, cell.variant, cell.grid, seed, status,
+                                   metrics, o.get("wall_s"), o.get("error") or ""))
+    return rows
+
+
+def write_outputs(exp: spec.Experiment, out: Path, rows: list[tables.Row],
+                  header: dict[str, Any]) -> None:
+    with_variant = bool(exp.variants)
+    (out / "results.csv").write_text(tables.results_csv(rows, exp.grid_keys, exp.metrics, with_variant))
+    summary = tables.summarize(rows, exp.metrics, exp.success_mu, exp.bootstrap_seed,
+                               exp.bootstrap_resamples)
+    _write_json(out / "summary.json", {"experiment": exp.name, "metrics": list(exp.metrics),
+                                        "grid_keys": list(exp.grid_keys), "cells": summary})
+    from emulator.experiment import plots
+
+    names = plots.write_all(exp, rows, summary, out / "plots")
+    (out / "summary.md").write_text(tables.summary_markdown(
+        summary, header, exp.metrics, exp.grid_keys, with_variant,
+        [f"plots/{n}" for n in names]))

@@ -1,0 +1,379 @@
+"""The experiment file: ``[experiment]``, ``[experiment.set]``, ``[grid]``, ``[[variants]]``.
+
+Parsed once into a frozen :class:`Experiment`; every override (fixed, grid value, variant)
+is validated against the real scenario schema (:func:`emulator.config.from_dict`), first
+alone and then as the whole cell, and an error names where in the file the value is.
+Cells are the variants crossed with the cartesian product of the grid (file order, last
+key fastest); every cell runs once per seed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import re
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from emulator import config
+from emulator.config import Scenario
+from emulator.errors import ConfigError
+
+#: keys of [experiment] and what they accept (the error for an unknown key lists them)
+EXPERIMENT_KEYS = ("scenario", "name", "seeds", "jobs", "metrics", "success_mu", "run_timeout_s",
+                   "bootstrap_resamples", "bootstrap_seed", "set")
+DEFAULT_METRICS = ("order_steady_state", "settling_time_s", "groups_final", "collisions",
+                   "min_distance_m")
+#: a run is a success (it flocked) when its steady-state order reaches this
+SUCCESS_MU = 0.9
+SEED_MAX = 2**63 - 1
+TOP_LEVEL_KEYS = ("faults",)  # scenario keys that are not section.key
+RESERVED = {"run.seed": "seeds go in [experiment] seeds"}
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,39}$")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One condition: a variant (or none) and one value per grid key, resolved."""
+
+    index: int
+    name: str  # its folder under OUT/runs/
+    variant: str | None
+    grid: tuple[tuple[str, Any], ...]  # (grid key, value as the scenario holds it)
+    overrides: tuple[tuple[str, Any], ...]  # everything applied over the base scenario
+    scenario: Scenario = field(compare=False)
+
+    def scenario_for(self, seed: int) -> Scenario:
+        return config.from_dict(with_overrides(self.scenario.to_dict(), [("run.seed", seed)]))
+
+
+@dataclass(frozen=True)
+class Experiment:
+    file: Path
+    name: str
+    scenario_file: Path
+    seeds: tuple[int, ...]
+    jobs: int | None
+    metrics: tuple[str, ...]
+    success_mu: float
+    run_timeout_s: float | None
+    bootstrap_resamples: int
+    bootstrap_seed: int
+    fixed: tuple[tuple[str, Any], ...]
+    grid: tuple[tuple[str, tuple[Any, ...]], ...]
+    variants: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]
+    cells: tuple[Cell, ...]
+    raw: Mapping[str, Any] = field(compare=False, repr=False)
+
+    @property
+    def grid_keys(self) -> tuple[str, ...]:
+        return tuple(k for k, _ in self.grid)
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.cells) * len(self.seeds)
+
+    def timeout_for(self, scenario: Scenario) -> float:
+        """Wall seconds a run may take before it is stopped and recorded as failed."""
+        if self.run_timeout_s is not None:
+            return self.run_timeout_s
+        sim_s = scenario.run.hover_s + scenario.run.duration_s
+        return 300.0 + 3.0 * sim_s  # realtime takes sim_s; lockstep far less
+
+    def header(self) -> dict[str, Any]:
+        """What experiment.json records about the design (cells resolved)."""
+        return {
+            "file": str(self.file), "name": self.name, "scenario": str(self.scenario_file),
+            "seeds": list(self.seeds), "metrics": list(self.metrics),
+            "success_mu": self.success_mu,
+            "set": dict(self.fixed), "grid": {k: list(v) for k, v in self.grid},
+            "variants": {n: dict(o) for n, o in self.variants},
+            "cells": [{"index": c.index, "name": c.name, "variant": c.variant,
+                       "grid": dict(c.grid), "overrides": dict(c.overrides),
+                       "scenario": c.scenario.to_dict()} for c in self.cells],
+            "experiment_file": _jsonable(self.raw),
+        }
+
+
+def _jsonable(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
+
+
+# --- parsing --------------------------------------------------------------------------------------
+def parse_seeds(value: Any, where: str = "experiment.seeds") -> tuple[int, ...]:
+    """``"1-20"``, ``"1-5,9,12-14"``, a list of integers or one integer."""
+    seeds: list[int] = []
+    if isinstance(value, bool):
+        raise ConfigError(f"{where}: expected \"A-B\", a list of integers or an integer, got {value!r}")
+    if isinstance(value, int):
+        seeds = [value]
+    elif isinstance(value, str):
+        for part in value.split(","):
+            part = part.strip()
+            m = re.fullmatch(r"(\d+)\s*-\s*(\d+)", part)
+            if m:
+                a, b = int(m.group(1)), int(m.group(2))
+                if b < a:
+                    raise ConfigError(f"{where}: range {part!r} is empty (end before start)")
+                seeds.extend(range(a, b + 1))
+            elif part.isdigit():
+                seeds.append(int(part))
+            else:
+                raise ConfigError(f"{where}: {part!r} is not a seed or a range A-B "
+                                  "(expected e.g. \"1-20\" or \"1-5,9\")")
+    elif isinstance(value, list):
+        for s in value:
+            if isinstance(s, bool) or not isinstance(s, int):
+                raise ConfigError(f"{where}: expected integers in [0, {SEED_MAX}], got {s!r}")
+            seeds.append(s)
+    else:
+        raise ConfigError(f"{where}: expected \"A-B\", a list of integers or an integer, got {value!r}")
+    if not seeds:
+        raise ConfigError(f"{where}: no seeds")
+    for s in seeds:
+        if not 0 <= s <= SEED_MAX:
+            raise ConfigError(f"{where}: seed {s} out of range; accepted [0, {SEED_MAX}]")
+    if len(set(seeds)) != len(seeds):
+        dup = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise ConfigError(f"{where}: seeds repeated: {dup}")
+    return tuple(seeds)
+
+
+def flatten(table: Mapping[str, Any], where: str) -> list[tuple[str, Any]]:
+    """``{"network.loss": v}`` and ``{network = {loss = v}}`` both give ``("network.loss", v)``."""
+    out: list[tuple[str, Any]] = []
+    for key, value in table.items():
+        if key in TOP_LEVEL_KEYS:
+            out.append((key, value))
+        elif isinstance(value, Mapping) and "." not in key:
+            for sub, v in value.items():
+                out.append((f"{key}.{sub}", v))
+        else:
+            out.append((key, value))
+    for key, _ in out:
+        check_key(key, where)
+    return out
+
+
+def check_key(key: str, where: str) -> None:
+    if key in RESERVED:
+        raise ConfigError(f"{where} \"{key}\": not allowed here; {RESERVED[key]}")
+    if key in TOP_LEVEL_KEYS:
+        return
+    parts = key.split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"{where} \"{key}\": expected a scenario key section.key "
+                          "(e.g. \"network.loss\") or one of " + ", ".join(TOP_LEVEL_KEYS))
+    section, name = parts
+    if section not in config.SECTIONS:
+        raise ConfigError(f"{where} \"{key}\": unknown section {section!r}; accepted sections: "
+                          + ", ".join(sorted([*config.SECTIONS, *TOP_LEVEL_KEYS])))
+    fields = config.SECTIONS[section].__dataclass_fields__
+    if name not in fields:
+        raise ConfigError(f"{where} \"{key}\": unknown key; accepted keys of [{section}]: "
+                          + ", ".join(sorted(fields)))
+
+
+def with_overrides(raw: Mapping[str, Any], overrides: Sequence[tuple[str, Any]]) -> dict[str, Any]:
+    """A copy of a raw scenario document with typed overrides applied (not validated)."""
+    out: dict[str, Any] = {k: dict(v) if isinstance(v, Mapping) else v for k, v in raw.items()}
+    for key, value in overrides:
+        if key in TOP_LEVEL_KEYS:
+            out[key] = value
+            continue
+        section, name = key.split(".")
+        table = out.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{section}: expected a table in the scenario, got {table!r}")
+        table[name] = value
+    return out
+
+
+def _validate(base: Mapping[str, Any], overrides: Sequence[tuple[str, Any]], where: str) -> Scenario:
+    try:
+        return config.from_dict(with_overrides(base, overrides))
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from e
+
+
+def _read_scenario(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"experiment.scenario: cannot read {path}: {e.strerror}") from e
+    try:
+        return dict(json.loads(text) if path.suffix == ".json" else tomllib.loads(text))
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path}: not a valid scenario file: {e}") from e
+
+
+def _resolve_scenario_path(text: Any, exp_file: Path) -> Path:
+    if not isinstance(text, str) or not text:
+        raise ConfigError(f"experiment.scenario: expected a scenario file path, got {text!r}")
+    p = Path(text)
+    if p.is_absolute():
+        return p
+    # beside the experiment file first (like any config that names files), else from here
+    for cand in (exp_file.parent / p, Path.cwd() / p):
+        if cand.is_file():
+            return cand.resolve()
+    raise ConfigError(f"experiment.scenario: {text!r} not found beside {exp_file} nor in {Path.cwd()}")
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        text = repr(value)
+        return text[:-2] if text.endswith(".0") else text
+    if isinstance(value, (list, dict)):
+        return json.dumps(value, separators=(",", ""), sort_keys=True)
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def cell_name(index: int, variant: str | None, grid: Sequence[tuple[str, Any]],
+              grid_keys: Sequence[str]) -> str:
+    """``c03_crash_loss=0.3_bias_speed=0.2``: index first (unique, ordered), then readable."""
+    last = [k.split(".")[-1] for k in grid_keys]
+    short = {k: (s if last.count(s) == 1 else k) for k, s in zip(grid_keys, last, strict=True)}
+    parts = [f"c{index:02d}"] + ([variant] if variant else [])
+    parts += [f"{short[k]}={_fmt(v)}" for k, v in grid]
+    name = re.sub(r"[^A-Za-z0-9_.=+-]", "", "_".join(parts))
+    return name[:120]
+
+
+def load(path: str | Path, clock: str | None = None) -> Experiment:
+    """Read and validate an experiment file; ``clock`` overrides run.clock of every cell."""
+    exp_file = Path(path)
+    try:
+        doc = tomllib.loads(exp_file.read_text())
+    except FileNotFoundError as e:
+        raise ConfigError(f"experiment file not found: {exp_file}") from e
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{exp_file}: not valid TOML: {e}") from e
+    return from_document(doc, exp_file, clock)
+
+
+def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = None) -> Experiment:
+    for key in doc:
+        if key not in ("experiment", "grid", "variants"):
+            raise ConfigError(f"{key}: unknown table; accepted: [experiment], [experiment.set], "
+                              "[grid], [[variants]]")
+    ex = doc.get("experiment")
+    if not isinstance(ex, Mapping):
+        raise ConfigError("experiment: missing [experiment] table (with at least scenario = ...)")
+    for key in ex:
+        if key not in EXPERIMENT_KEYS:
+            raise ConfigError(f"experiment.{key}: unknown key; accepted keys of [experiment]: "
+                              + ", ".join(sorted(EXPERIMENT_KEYS)))
+    if "scenario" not in ex:
+        raise ConfigError("experiment.scenario: missing; the scenario file every run starts from")
+    scenario_file = _resolve_scenario_path(ex["scenario"], exp_file)
+    base = _read_scenario(scenario_file)
+    name = ex.get("name", exp_file.stem)
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise ConfigError(f"experiment.name: expected 1-40 characters of A-Z a-z 0-9 _ . -, got {name!r}")
+    seeds = parse_seeds(ex.get("seeds", "1-10"))
+    jobs = ex.get("jobs")
+    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or not 1 <= jobs <= 1024):
+        raise ConfigError(f"experiment.jobs: expected an integer in [1, 1024], got {jobs!r}")
+    from emulator.experiment.tables import check_metrics
+
+    metrics = check_metrics(ex.get("metrics", list(DEFAULT_METRICS)))
+    success_mu = _number(ex, "success_mu", SUCCESS_MU, 0.0, 1.0)
+    timeout = ex.get("run_timeout_s")
+    if timeout is not None:
+        timeout = _number(ex, "run_timeout_s", 0.0, 1.0, 1e7)
+    resamples = _integer(ex, "bootstrap_resamples", 10000, 100, 1_000_000)
+    boot_seed = _integer(ex, "bootstrap_seed", 0, 0, SEED_MAX)
+
+    fixed_raw = ex.get("set", {})
+    if not isinstance(fixed_raw, Mapping):
+        raise ConfigError(f"experiment.set: expected a table of scenario keys, got {fixed_raw!r}")
+    fixed = flatten(fixed_raw, "[experiment.set]")
+    if clock is not None:
+        fixed.append(("run.clock", clock))
+    for key, value in fixed:
+        _validate(base, [(key, value)], f"[experiment.set] \"{key}\"")
+    base_fixed = with_overrides(base, fixed)
+
+    grid_raw = doc.get("grid", {})
+    if not isinstance(grid_raw, Mapping):
+        raise ConfigError("grid: expected a table of scenario keys -> lists of values")
+    grid: list[tuple[str, tuple[Any, ...]]] = []
+    for key, values in flatten(grid_raw, "[grid]"):
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"[grid] \"{key}\": expected a non-empty list of values, got {values!r}")
+        if clock is not None and key == "run.clock":
+            raise ConfigError("[grid] \"run.clock\": conflicts with --clock")
+        for i, v in enumerate(values):
+            _validate(base_fixed, [(key, v)], f"[grid] \"{key}\"[{i}] = {v!r}")
+        grid.append((key, tuple(values)))
+    if len({k for k, _ in grid}) != len(grid):
+        raise ConfigError("[grid]: a key is given twice (as \"a.b\" and as a.b?)")
+
+    variants: list[tuple[str, tuple[tuple[str, Any], ...]]] = []
+    vraw = doc.get("variants", [])
+    if not isinstance(vraw, list) or not all(isinstance(v, Mapping) for v in vraw):
+        raise ConfigError("variants: expected an array of tables ([[variants]] with name = ...)")
+    for i, v in enumerate(vraw):
+        vname = v.get("name")
+        if not isinstance(vname, str) or not _NAME.match(vname):
+            raise ConfigError(f"variants[{i}].name: expected 1-40 characters of A-Z a-z 0-9 _ . -, "
+                              f"got {vname!r}")
+        if any(vname == n for n, _ in variants):
+            raise ConfigError(f"variants[{i}].name: {vname!r} is used twice")
+        body = {k: val for k, val in v.items() if k != "name"}
+        ov = flatten(body, f"[[variants]] {vname!r}")
+        for key, value in ov:
+            if key in dict(grid):
+                raise ConfigError(f"[[variants]] {vname!r} \"{key}\": also a [grid] key")
+            _validate(base_fixed, [(key, value)], f"[[variants]] {vname!r} \"{key}\"")
+        variants.append((vname, tuple(ov)))
+
+    keys = [k for k, _ in grid]
+    cells: list[Cell] = []
+    for vname, vov in variants or [(None, ())]:  # type: ignore[list-item]
+        for combo in itertools.product(*(vals for _, vals in grid)):
+            overrides = [*fixed, *vov, *zip(keys, combo, strict=True)]
+            idx = len(cells)
+            where = "cell " + ", ".join([f"variant {vname!r}"] * bool(vname)
+                                        + [f"{k}={_fmt(v)}" for k, v in zip(keys, combo, strict=True)])
+            scenario = _validate(base, overrides, where if keys or vname else "[experiment.set]")
+            typed = scenario.to_dict()
+            resolved = tuple((k, _lookup(typed, k)) for k in keys)
+            cells.append(Cell(idx, cell_name(idx, vname, resolved, keys), vname, resolved,
+                              tuple(overrides), scenario))
+    return Experiment(
+        file=exp_file.resolve(), name=name, scenario_file=scenario_file, seeds=seeds, jobs=jobs,
+        metrics=metrics, success_mu=success_mu, run_timeout_s=timeout,
+        bootstrap_resamples=resamples, bootstrap_seed=boot_seed, fixed=tuple(fixed),
+        grid=tuple(grid), variants=tuple(variants), cells=tuple(cells), raw=doc)
+
+
+def _lookup(typed: Mapping[str, Any], key: str) -> Any:
+    if key in TOP_LEVEL_KEYS:
+        return typed.get(key)
+    section, name = key.split(".")
+    return typed[section][name]
+
+
+def _number(ex: Mapping[str, Any], key: str, default: float, lo: float, hi: float) -> float:
+    v = ex.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+        raise ConfigError(f"experiment.{key}: expected a number in [{lo}, {hi}], got {v!r}")
+    return float(v)
+
+
+def _integer(ex: Mapping[str, Any], key: str, default: int, lo: int, hi: int) -> int:
+    v = ex.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ConfigError(f"experiment.{key}: expected an integer in [{lo}, {hi}], got {v!r}")
+    return v
+
+
+def default_jobs() -> int:
+    return max(1, os.cpu_count() or 1)

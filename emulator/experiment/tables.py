@@ -1,0 +1,190 @@
+"""From per-run reports to results.csv, summary.json and summary.md (no I/O but the writers).
+
+A row is one (cell, seed): every grid key, the seed, every metric, status, wall time and
+the error of a failed run. Metrics come from a run's report.json through the registry
+:data:`METRICS` (name -> how to read it), so an unknown metric name lists the valid ones.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from emulator.errors import ConfigError
+from emulator.experiment.stats import describe, rng_for
+
+
+def _top(key: str) -> Callable[[Mapping[str, Any]], Any]:
+    return lambda r: r.get(key)
+
+
+def _delivery_ratio(r: Mapping[str, Any]) -> Any:
+    return ((r.get("network") or {}).get("totals") or {}).get("delivery_ratio")
+
+
+#: metric name -> (reader of a report, meaning)
+METRICS: dict[str, tuple[Callable[[Mapping[str, Any]], Any], str]] = {
+    "order_steady_state": (_top("order_steady_state"), "mean order over the last 100 s (mu)"),
+    "order_steady_state_thesis_formula": (_top("order_steady_state_thesis_formula"),
+                                          "mu by the thesis's printed formula"),
+    "order_final": (_top("order_final"), "order at the last sample"),
+    "settling_time_s": (_top("settling_time_s"), "t*: order stays above 0.95 mu from then on"),
+    "groups_final": (_top("groups_final"), "connected groups at D_p at the end"),
+    "collisions": (_top("collisions"), "pair contact onsets"),
+    "min_distance_m": (_top("min_distance_m"), "smallest inter-UAV distance while swarming"),
+    "flock_speed_mps": (_top("flock_speed_mps"), "mean speed at the end"),
+    "blind_spot_fraction": (_top("blind_spot_fraction"), "frames with a neighbour in a blind spot"),
+    "delivery_ratio": (_delivery_ratio, "netem delivered / offered"),
+    "lost_agents": (lambda r: len(r.get("lost_agents") or []), "UAVs lost during the run"),
+    "invalid_dropped": (_top("invalid_dropped"), "malformed messages dropped"),
+    "rtf": (_top("rtf"), "real-time factor (wall-clock dependent)"),
+    "sim_duration_s": (_top("sim_duration_s"), "simulated time"),
+}
+MU = "order_steady_state"
+STATUSES = ("ok", "failed", "interrupted", "pending")
+
+
+def check_metrics(value: Any) -> tuple[str, ...]:
+    if not isinstance(value, list) or not value or not all(isinstance(m, str) for m in value):
+        raise ConfigError(f"experiment.metrics: expected a non-empty list of metric names, got {value!r}")
+    for m in value:
+        if m not in METRICS:
+            raise ConfigError(f"experiment.metrics: unknown metric {m!r}; accepted: "
+                              + ", ".join(METRICS))
+    if len(set(value)) != len(value):
+        raise ConfigError(f"experiment.metrics: a metric is listed twice: {value!r}")
+    # the success rate is read from mu, so mu is always a column
+    return tuple(value) if MU in value else (MU, *value)
+
+
+def metric_values(report: Mapping[str, Any], metrics: Sequence[str]) -> dict[str, Any]:
+    out = {}
+    for m in metrics:
+        v = METRICS[m][0](report)
+        out[m] = None if isinstance(v, float) and not math.isfinite(v) else v
+    return out
+
+
+@dataclass(frozen=True)
+class Row:
+    cell: str
+    cell_index: int
+    variant: str | None
+    grid: tuple[tuple[str, Any], ...]
+    seed: int
+    status: str
+    metrics: Mapping[str, Any]
+    wall_s: float | None
+    error: str = ""
+
+
+def _csv_value(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, dict)):
+        return json.dumps(v, separators=(",", ":"))
+    return str(v)
+
+
+def results_csv(rows: Sequence[Row], grid_keys: Sequence[str], metrics: Sequence[str],
+                with_variant: bool) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["cell", *(["variant"] if with_variant else []), *grid_keys, "seed", *metrics,
+                "status", "wall_s", "error"])
+    for r in rows:
+        g = dict(r.grid)
+        w.writerow([r.cell, *([r.variant or ""] if with_variant else []),
+                    *(_csv_value(g[k]) for k in grid_keys), r.seed,
+                    *(_csv_value(r.metrics.get(m)) for m in metrics), r.status,
+                    "" if r.wall_s is None else f"{r.wall_s:.2f}", r.error.replace("\n", " ")[:500]])
+    return buf.getvalue()
+
+
+def summarize(rows: Sequence[Row], metrics: Sequence[str], success_mu: float,
+              bootstrap_seed: int = 0, resamples: int = 10000) -> list[dict[str, Any]]:
+    """Per cell, in cell order: runs, outcomes, success rate, and each metric's distribution."""
+    cells: dict[int, list[Row]] = {}
+    for r in rows:
+        cells.setdefault(r.cell_index, []).append(r)
+    out = []
+    for idx in sorted(cells):
+        rs = cells[idx]
+        ok = [r for r in rs if r.status == "ok"]
+        flock = [r.seed for r in ok if r.metrics.get(MU) is not None and r.metrics[MU] >= success_mu]
+        no_flock = [r.seed for r in ok if r.seed not in flock]
+        first = rs[0]
+        out.append({
+            "cell": first.cell, "index": idx, "variant": first.variant, "grid": dict(first.grid),
+            "runs": len(rs), "ok": len(ok),
+            "failed": sum(r.status == "failed" for r in rs),
+            "not_run": sum(r.status in ("interrupted", "pending") for r in rs),
+            "success": len(flock), "success_rate": (len(flock) / len(ok)) if ok else None,
+            "success_mu": success_mu, "seeds_success": flock, "seeds_no_success": no_flock,
+            "seeds_failed": [r.seed for r in rs if r.status == "failed"],
+            "metrics": {m: describe([r.metrics.get(m) for r in ok],
+                                    rng_for(bootstrap_seed, first.cell, m), resamples).to_dict()
+                        for m in metrics},
+        })
+    return out
+
+
+def _num(v: Any, digits: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float) and abs(v) >= 100:
+        return f"{v:.0f}"
+    return f"{v:.{digits}g}" if isinstance(v, float) else str(v)
+
+
+def _seed_list(seeds: Sequence[int]) -> str:
+    return ", ".join(str(s) for s in seeds) if seeds else "none"
+
+
+def summary_markdown(summary: Sequence[Mapping[str, Any]], header: Mapping[str, Any],
+                     metrics: Sequence[str], grid_keys: Sequence[str], with_variant: bool,
+                     plots: Sequence[str] = ()) -> str:
+    lines = [f"# Experiment `{header.get('name')}`", "",
+             f"- file: `{header.get('file')}`; scenario: `{header.get('scenario')}`",
+             f"- seeds: {header.get('seeds_text')}; cells: {len(summary)}; "
+             f"runs: {sum(c['runs'] for c in summary)} "
+             f"(ok {sum(c['ok'] for c in summary)}, failed {sum(c['failed'] for c in summary)}, "
+             f"not run {sum(c['not_run'] for c in summary)})",
+             f"- clock: {header.get('clock')}; swarmemu {header.get('swarmemu_version')}",
+             f"- success: mu >= {summary[0]['success_mu'] if summary else 0.9}; each metric: "
+             "median [IQR] (bootstrap 95% CI of the median), over the runs that completed", ""]
+    cols = ["cell", *(["variant"] if with_variant else []), *grid_keys, "runs", "success",
+            *metrics, "seeds without success"]
+    lines.append("| " + " | ".join(cols) + " |")
+    lines.append("|" + "---|" * len(cols))
+    for c in summary:
+        rate = "-" if c["success_rate"] is None else f"{c['success']}/{c['ok']} ({c['success_rate']:.0%})"
+        runs = f"{c['ok']}/{c['runs']}" + (f", {c['failed']} failed" if c["failed"] else "")
+        cells = [c["cell"], *([c["variant"] or ""] if with_variant else []),
+                 *(_csv_value(c["grid"][k]) for k in grid_keys), runs, rate]
+        for m in metrics:
+            d = c["metrics"][m]
+            if d["n"] == 0:
+                cells.append("-")
+            else:
+                lo, hi = d["ci95"]
+                cells.append(f"{_num(d['median'])} [{_num(d['q1'])}, {_num(d['q3'])}] "
+                             f"({_num(lo)}-{_num(hi)})")
+        cells.append(_seed_list(c["seeds_no_success"]))
+        lines.append("| " + " | ".join(cells) + " |")
+    failed = [(c["cell"], s) for c in summary for s in c["seeds_failed"]]
+    if failed:
+        lines += ["", "Failed runs (error in `runs/<cell>/<seed>/error.txt` and results.csv): "
+                  + ", ".join(f"{cell} seed {s}" for cell, s in failed)]
+    if plots:
+        lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
+    return "\n".join(lines) + "\n"
