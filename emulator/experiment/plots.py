@@ -92,7 +92,7 @@ def write_all(exp: Experiment, rows: Sequence[Row], summary: Sequence[Mapping[st
 def _heatmap(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str | None,
              folder: Path) -> str:
     (kx, xs), (ky, ys) = exp.grid  # first key across, second key up
-    grids = {"success rate (mu >= %.2g)" % exp.success_mu: np.full((len(ys), len(xs)), np.nan),
+    grids = {f"success rate (mu >= {exp.success_mu:.2g})": np.full((len(ys), len(xs)), np.nan),
              "median mu": np.full((len(ys), len(xs)), np.nan)}
     resolved_x = list(dict.fromkeys(_label(c["grid"][kx]) for c in cells))
     resolved_y = list(dict.fromkeys(_label(c["grid"][ky]) for c in cells))

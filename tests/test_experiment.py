@@ -1,0 +1,218 @@
+"""`swarmemu experiment` without swarms: the file, the grid, the statistics, the tables."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from math import comb
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from emulator.errors import ConfigError
+from emulator.experiment import executors, runner, spec, tables
+from emulator.experiment.stats import bootstrap_median_ci, describe, rng_for
+
+SCENARIO = str(ROOT / "scenarios" / "thesis_exchange.toml")
+
+
+def write(tmp_path: Path, body: str, name: str = "exp.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(f'[experiment]\nscenario = "{SCENARIO}"\n' + body)
+    return p
+
+
+# --- the file and the grid ------------------------------------------------------------------------
+def test_grid_is_the_cartesian_product_in_file_order_with_typed_values(tmp_path: Path) -> None:
+    exp = spec.load(write(tmp_path, 'seeds = "1-3,7"\n[experiment.set]\n"swarm.n" = 6\n'
+                                    '[grid]\n"network.loss" = [0, 0.3, 0.6]\n'
+                                    'flocking.bias_speed = [0.2, 0.3]\n'))
+    assert exp.seeds == (1, 2, 3, 7)
+    assert exp.grid_keys == ("network.loss", "flocking.bias_speed")  # quoted and dotted keys alike
+    assert len(exp.cells) == 6 and exp.n_runs == 24
+    assert [dict(c.grid) for c in exp.cells[:3]] == [
+        {"network.loss": 0.0, "flocking.bias_speed": 0.2},
+        {"network.loss": 0.0, "flocking.bias_speed": 0.3},
+        {"network.loss": 0.3, "flocking.bias_speed": 0.2}]
+    # the integer 0 of a float key is the float 0.0 the scenario holds
+    assert isinstance(dict(exp.cells[0].grid)["network.loss"], float)
+    c = exp.cells[5]
+    assert c.name == "c05_loss=0.6_bias_speed=0.3"
+    assert (c.scenario.swarm.n, c.scenario.network.loss, c.scenario.flocking.bias_speed) == (6, 0.6, 0.3)
+    assert c.scenario_for(7).run.seed == 7 and c.scenario.run.seed == 1
+    assert len({c.name for c in exp.cells}) == 6
+
+
+def test_variants_cross_the_grid_and_the_header_resolves_every_cell(tmp_path: Path) -> None:
+    exp = spec.load(write(tmp_path, 'seeds = [4, 5]\n[grid]\n"network.loss" = [0.0, 0.5]\n'
+                                    '[[variants]]\nname = "clean"\n'
+                                    '[[variants]]\nname = "late"\n"network.delay_s" = 1.5\n'),
+                    clock="realtime")
+    assert [(c.variant, dict(c.grid)["network.loss"]) for c in exp.cells] == [
+        ("clean", 0.0), ("clean", 0.5), ("late", 0.0), ("late", 0.5)]
+    assert [c.scenario.network.delay_s for c in exp.cells] == [0.0, 0.0, 1.5, 1.5]
+    assert all(c.scenario.run.clock == "realtime" for c in exp.cells)
+    assert exp.cells[3].name == "c03_late_loss=0.5"
+    h = json.loads(json.dumps(exp.header()))
+    assert h["seeds"] == [4, 5] and len(h["cells"]) == 4
+    assert h["cells"][3]["scenario"]["network"]["delay_s"] == 1.5
+
+
+@pytest.mark.parametrize("body, message", [
+    ('[grid]\n"network.los" = [0.1]\n', '[grid] "network.los": unknown key; accepted keys of [network]'),
+    ('[grid]\n"netwrk.loss" = [0.1]\n', 'unknown section \'netwrk\''),
+    ('[grid]\n"network.loss" = [0.1, 1.5]\n', '[grid] "network.loss"[1] = 1.5'),
+    ('[grid]\n"network.loss" = [0.1, 1.5]\n', "out of range; accepted [0.0, 1.0]"),
+    ('[grid]\n"swarm.n" = [4, 8.0]\n', "swarm.n: expected an integer"),
+    ('[grid]\n"flocking.bias_speed" = ["0.3"]\n', "flocking.bias_speed: expected a number"),
+    ('[grid]\n"network.loss" = 0.3\n', '[grid] "network.loss": expected a non-empty list'),
+    ('[grid]\n"run.seed" = [1, 2]\n', "seeds go in [experiment] seeds"),
+    ('[experiment.set]\n"swarm.placement" = "circle"\n', '[experiment.set] "swarm.placement"'),
+    ('[[variants]]\nname = "a"\n"network.jitter_dist" = "cauchy"\n',
+     "[[variants]] 'a' \"network.jitter_dist\""),
+    ('[[variants]]\n"network.loss" = 0.1\n', "variants[0].name"),
+    ('seeds = "5-1"\n', "experiment.seeds: range '5-1' is empty"),
+    ('seeds = [1, 1]\n', "experiment.seeds: seeds repeated: [1]"),
+    ('metrics = ["mu"]\n', "experiment.metrics: unknown metric 'mu'; accepted: order_steady_state"),
+    ('jobs = 0\n', "experiment.jobs: expected an integer in [1, 1024]"),
+    ('jbos = 2\n', "experiment.jbos: unknown key; accepted keys of [experiment]"),
+])
+def test_bad_experiment_files_name_the_key(tmp_path: Path, body: str, message: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        spec.load(write(tmp_path, body))
+    assert message in str(e.value)
+
+
+def test_a_cell_that_fails_cross_validation_is_named(tmp_path: Path) -> None:
+    # each value is valid alone; the combination (agent 3 in a 2-UAV swarm) is not
+    body = '[grid]\n"swarm.n" = [4, 2]\n"network.partitions" = [[[0, 1], [2, 3]]]\n'
+    with pytest.raises(ConfigError) as e:
+        spec.load(write(tmp_path, body))
+    assert "cell swarm.n=2" in str(e.value) and "network.partitions[1]" in str(e.value)
+
+
+def test_scenario_path_is_beside_the_file_then_from_the_current_folder(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "s.toml").write_text('[swarm]\nn = 5\n')
+    (tmp_path / "e.toml").write_text('[experiment]\nscenario = "s.toml"\n')
+    assert spec.load(tmp_path / "e.toml").cells[0].scenario.swarm.n == 5
+    monkeypatch.chdir(ROOT)
+    (tmp_path / "f.toml").write_text('[experiment]\nscenario = "scenarios/thesis_exchange.toml"\n')
+    assert spec.load(tmp_path / "f.toml").cells[0].scenario.flocking.d_des_m == 6.0
+    (tmp_path / "g.toml").write_text('[experiment]\nscenario = "nope.toml"\n')
+    with pytest.raises(ConfigError, match="experiment.scenario: 'nope.toml' not found"):
+        spec.load(tmp_path / "g.toml")
+
+
+def test_engines_and_executors_are_registries_with_clear_errors() -> None:
+    assert executors.check_engine("processes") == "processes"
+    with pytest.raises(ConfigError, match="'inprocess' .* not available yet; accepted engines: processes"):
+        executors.check_engine("inprocess")
+    with pytest.raises(ConfigError, match="unknown engine 'gpu'; accepted engines: processes"):
+        executors.check_engine("gpu")
+    with pytest.raises(ConfigError, match="unknown executor 'slurm'; accepted: local, dask"):
+        executors.make_executor("slurm", 2, None, False)
+    with pytest.raises(ConfigError, match="--scheduler: required"):
+        executors.make_executor("dask", 2, None, False)
+
+
+# --- statistics -----------------------------------------------------------------------------------
+def test_bootstrap_ci_of_the_median_matches_the_exact_bootstrap_distribution() -> None:
+    """For odd n the resampled median is the m-th order statistic (m = (n+1)/2) of n draws,
+    so P(median* <= x_(j)) = P(Binomial(n, j/n) >= m). n = 7: the 2.5% point falls on x_(2),
+    the 97.5% point on x_(6), each far from the next jump."""
+    x = [3.0, 1.0, 4.0, 1.5, 9.0, 2.6, 5.0]  # sorted: 1, 1.5, 2.6, 3, 4, 5, 9
+    n, m = 7, 4
+    cdf = [sum(comb(n, k) * (j / n) ** k * (1 - j / n) ** (n - k) for k in range(m, n + 1))
+           for j in range(1, n + 1)]
+    assert [round(c, 4) for c in cdf] == [0.0102, 0.1083, 0.3469, 0.6531, 0.8917, 0.9898, 1.0]
+    s = sorted(x)
+    lo_exact = s[next(j for j, c in enumerate(cdf) if c >= 0.025)]
+    hi_exact = s[next(j for j, c in enumerate(cdf) if c >= 0.975)]
+    assert (lo_exact, hi_exact) == (1.5, 5.0)
+    assert bootstrap_median_ci(x, np.random.default_rng(0)) == (lo_exact, hi_exact)
+    d = describe(x, np.random.default_rng(1))
+    assert (d.n, d.median, d.q1, d.q3) == (7, 3.0, 2.05, 4.5)  # numpy's linear quartiles
+    assert (d.ci_low, d.ci_high) == (1.5, 5.0)
+    assert bootstrap_median_ci([2.5], np.random.default_rng(0)) == (2.5, 2.5)
+    assert describe([None, float("nan")], np.random.default_rng(0)).median is None
+
+
+def test_bootstrap_is_seeded_per_cell_and_metric() -> None:
+    x = list(np.linspace(0.0, 1.0, 8) ** 2)
+    a = bootstrap_median_ci(x, rng_for(0, "c00", "mu"), 500)
+    assert a == bootstrap_median_ci(x, rng_for(0, "c00", "mu"), 500)
+    others = {bootstrap_median_ci(x, rng_for(s, c, "mu"), 500) for s, c in ((1, "c00"), (0, "c01"))}
+    assert others != {a}
+
+
+# --- tables on synthetic reports ------------------------------------------------------------------
+def _synthetic(tmp_path: Path) -> tuple[spec.Experiment, Path]:
+    exp = spec.load(write(tmp_path, 'seeds = "1-4"\nmetrics = ["groups_final", "delivery_ratio"]\n'
+                                    '[grid]\n"network.loss" = [0.0, 0.5]\n'))
+    out = tmp_path / "out"
+    mus = {0: [1.0, 0.95, 0.3, 0.99], 1: [0.92, 0.5, 0.6, None]}
+    for cell in exp.cells:
+        for i, seed in enumerate(exp.seeds):
+            rd = runner.run_dir(out, cell.name, seed)
+            rd.mkdir(parents=True)
+            mu = mus[cell.index][i]
+            if mu is None:  # a failed run: no report
+                runner._record(rd, executors.RunOutcome(cell.name, seed, "failed", "world exited 1", 3.0))
+                continue
+            report = {"completed": True, "interrupted": False, "order_steady_state": mu,
+                      "groups_final": 1 if mu > 0.9 else 2,
+                      "network": {"totals": {"delivery_ratio": 1.0 - dict(cell.grid)["network.loss"]}}}
+            (rd / "report.json").write_text(json.dumps(report))
+            runner._record(rd, executors.RunOutcome(cell.name, seed, "ok", "", 10.0 + seed))
+    return exp, out
+
+
+def test_results_csv_and_summary_from_synthetic_reports(tmp_path: Path) -> None:
+    exp, out = _synthetic(tmp_path)
+    rows = runner.collect_rows(exp, out)
+    header = {"name": exp.name, "seeds_text": "1-4 (4)"}
+    runner.write_outputs(exp, out, rows, header)
+    table = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert list(table[0]) == ["cell", "network.loss", "seed", "order_steady_state", "groups_final",
+                              "delivery_ratio", "status", "wall_s", "error"]
+    assert len(table) == 8
+    assert table[2] == {"cell": "c00_loss=0", "network.loss": "0.0", "seed": "3",
+                        "order_steady_state": "0.3", "groups_final": "2", "delivery_ratio": "1.0",
+                        "status": "ok", "wall_s": "13.00", "error": ""}
+    assert table[7]["status"] == "failed" and table[7]["error"] == "world exited 1"
+    assert table[7]["order_steady_state"] == ""
+    summary = json.loads((out / "summary.json").read_text())["cells"]
+    c0, c1 = summary
+    assert (c0["runs"], c0["ok"], c0["success"], c0["success_rate"]) == (4, 4, 3, 0.75)
+    assert c0["seeds_no_success"] == [3]
+    assert c0["metrics"]["order_steady_state"]["median"] == pytest.approx(0.97)
+    assert c0["metrics"]["order_steady_state"]["q1"] == pytest.approx(0.7875)
+    assert (c1["ok"], c1["failed"], c1["success"]) == (3, 1, 1)
+    assert c1["success_rate"] == pytest.approx(1 / 3) and c1["seeds_failed"] == [4]
+    assert c1["metrics"]["delivery_ratio"]["median"] == 0.5
+    md = (out / "summary.md").read_text()
+    assert "| c00_loss=0 | 0.0 | 4/4 | 3/4 (75%) | 0.97 [0.787, 0.992]" in md
+    assert "| c01_loss=0.5 | 0.5 | 3/4, 1 failed | 1/3 (33%) |" in md
+    assert "c01_loss=0.5 seed 4" in md
+    assert (out / "plots" / "order_steady_state_vs_network.loss.png").stat().st_size > 5000
+
+
+def test_two_key_grid_gets_heatmaps_and_per_key_plots(tmp_path: Path) -> None:
+    exp = spec.load(write(tmp_path, 'seeds = [1, 2]\n[grid]\n"flocking.k2" = [1.0, 2.0]\n'
+                                    '"flocking.bias_speed" = [0.2, 0.3, 0.4]\n'))
+    rows = [tables.Row(c.name, c.index, None, c.grid, s, "ok",
+                       {"order_steady_state": 0.5 + 0.1 * c.index + 0.01 * s, "settling_time_s": 10.0 * s},
+                       1.0) for c in exp.cells for s in exp.seeds]
+    summary = tables.summarize(rows, exp.metrics, 0.9)
+    assert [c["success"] for c in summary] == [0, 0, 0, 0, 2, 2]
+    from emulator.experiment import plots
+
+    names = plots.write_all(exp, rows, summary, tmp_path / "plots")
+    assert "heatmap.png" in names
+    assert "order_steady_state_vs_flocking.k2.png" in names
+    assert "order_steady_state_vs_flocking.bias_speed.png" in names
+    assert len(names) == 2 * len(exp.metrics) + 1
