@@ -226,7 +226,7 @@ class DaskExecutor(Executor):
     def run(self, tasks: Sequence[RunTask], out_dir_of: Callable[[RunTask], Path],
             stop: threading.Event) -> Iterator[RunOutcome]:
         try:
-            from distributed import Client, Event, as_completed
+            from distributed import Client, Event
         except ImportError as e:
             raise EmulatorError("--executor dask needs the `distributed` package: "
                                 "pip install 'swarmemu[dask]'") from e
@@ -241,27 +241,23 @@ class DaskExecutor(Executor):
         queue = list(tasks)
         futures: dict[Any, RunTask] = {}
         try:
-            ac = as_completed()
-            def submit() -> None:
-                t = queue.pop(0)
-                f = client.submit(remote_run, t, name, pure=False, key=f"swarmemu-{t.run_id}")
-                futures[f] = t
-                ac.add(f)
-            while queue and len(futures) < cap:
-                submit()
             stopping = False
-            while futures:
+            while queue or futures:
                 if stop.is_set() and not stopping:
                     stopping = True
-                    event.set()
+                    event.set()  # the tasks in flight stop their swarms
                     for t in queue:
                         yield RunOutcome(t.cell, t.seed, "interrupted", "not started")
                     queue.clear()
-                batch = ac.next_batch(block=False) if ac.count() else []
-                if not batch:
+                while queue and len(futures) < cap:
+                    t = queue.pop(0)
+                    f = client.submit(remote_run, t, name, pure=False, key=f"swarmemu-{t.run_id}")
+                    futures[f] = t
+                done = [f for f in futures if f.done()]
+                if not done:
                     time.sleep(0.2)
                     continue
-                for f in batch:
+                for f in done:
                     t = futures.pop(f)
                     try:
                         outcome = f.result()
@@ -269,8 +265,6 @@ class DaskExecutor(Executor):
                         outcome = RunOutcome(t.cell, t.seed, "failed", f"dask task failed: {e!r}")
                     _write_files(out_dir_of(t), outcome)
                     yield outcome
-                    if queue and not stop.is_set():
-                        submit()
         finally:
             if futures:
                 event.set()

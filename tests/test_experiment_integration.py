@@ -1,0 +1,189 @@
+"""`swarmemu experiment` with real swarms: every run a real `swarmemu run` (its own router
+on loopback, its MCAP read back into report.json); a real Dask scheduler and workers."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, processes_with, swarmemu_cmd, wait_gone
+
+from emulator.launcher import free_port
+
+pytestmark = pytest.mark.integration
+
+# 2 cells x 2 seeds of 3 UAVs, 2 s hover + 20 s swarming, lockstep
+TINY = f"""
+[experiment]
+scenario = "{ROOT / 'scenarios' / 'thesis_exchange.toml'}"
+seeds = "1-2"
+metrics = ["order_steady_state", "settling_time_s", "groups_final", "min_distance_m", "delivery_ratio"]
+[experiment.set]
+"swarm.n" = 3
+"run.duration_s" = 20.0
+"run.hover_s" = 2.0
+[grid]
+"network.loss" = [0.0, 0.5]
+"""
+METRIC_COLS = ["cell", "network.loss", "seed", "order_steady_state", "settling_time_s",
+               "groups_final", "min_distance_m", "delivery_ratio", "status"]
+
+
+def experiment(out: Path, exp_file: Path, *extra: str, timeout_s: float = 300.0
+               ) -> subprocess.CompletedProcess[str]:
+    try:
+        return subprocess.run(swarmemu_cmd("experiment", str(exp_file), "--out", str(out), *extra),
+                              cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
+    finally:
+        assert wait_gone(str(out), 30.0) == []
+
+
+def metric_columns(out: Path) -> list[dict[str, str]]:
+    rows = csv.DictReader(io.StringIO((out / "results.csv").read_text()))
+    return [{k: r[k] for k in METRIC_COLS} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny experiment run once, start to end, 2 runs at a time."""
+    d = tmp_path_factory.mktemp("straight")
+    (d / "tiny.toml").write_text(TINY)
+    proc = experiment(d / "out", d / "tiny.toml", "--jobs", "2")
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-2000:]
+    return d / "out"
+
+
+def test_every_cell_and_seed_runs_once_and_the_tables_are_written(straight: Path) -> None:
+    rows = metric_columns(straight)
+    assert [(r["cell"], r["seed"], r["status"]) for r in rows] == [
+        ("c00_loss=0", "1", "ok"), ("c00_loss=0", "2", "ok"),
+        ("c01_loss=0.5", "1", "ok"), ("c01_loss=0.5", "2", "ok")]
+    for r in rows:  # each row is that run's own report
+        report = json.loads((straight / "runs" / r["cell"] / r["seed"] / "report.json").read_text())
+        assert report["seed"] == int(r["seed"]) and report["n_agents"] == 3
+        assert report["completed"] is True and report["sim_duration_s"] == pytest.approx(22.0)
+        assert float(r["order_steady_state"]) == report["order_steady_state"]
+        assert (straight / "runs" / r["cell"] / r["seed"] / "run.mcap").stat().st_size > 100_000
+    # the radio's loss is what the cell asked for
+    assert float(rows[0]["delivery_ratio"]) == 1.0
+    assert 0.4 < float(rows[2]["delivery_ratio"]) < 0.6
+    header = json.loads((straight / "experiment.json").read_text())
+    assert header["seeds"] == [1, 2] and header["n_runs"] == 4
+    assert [c["grid"] for c in header["cells"]] == [{"network.loss": 0.0}, {"network.loss": 0.5}]
+    assert header["cells"][1]["scenario"]["network"]["loss"] == 0.5
+    assert header["started"] and header["finished"] and header["interrupted"] is False
+    assert header["status"] == {"ok": 4, "failed": 0, "interrupted": 0, "pending": 0}
+    summary = json.loads((straight / "summary.json").read_text())["cells"]
+    assert [c["ok"] for c in summary] == [2, 2]
+    assert "| c00_loss=0 | 0.0 | 2/2 |" in (straight / "summary.md").read_text()
+    assert (straight / "plots" / "order_steady_state_vs_network.loss.png").stat().st_size > 5000
+
+
+def test_interrupted_experiment_resumes_to_the_same_results(straight: Path, tmp_path: Path) -> None:
+    """Ctrl-C after the first run: the swarm in flight stops cleanly, nothing is left
+    running; --resume keeps the finished run and gives the straight run's results.csv."""
+    exp_file = tmp_path / "tiny.toml"
+    exp_file.write_text(TINY)
+    out = tmp_path / "out"
+    proc = subprocess.Popen(swarmemu_cmd("experiment", str(exp_file), "--out", str(out), "--jobs", "1"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = out / "runs" / "c00_loss=0" / "1"
+    try:
+        deadline = time.monotonic() + 120
+        while not (first / "outcome.json").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
+            time.sleep(0.2)
+        # the second run's swarm is up: launcher, router, recorder, netem, world, 3 agents
+        while len(processes_with(str(out))) < 7:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert wait_gone(str(out), 20.0) == []
+    header = json.loads((out / "experiment.json").read_text())
+    assert header["interrupted"] is True
+    assert header["status"]["ok"] == 1 and header["status"]["failed"] == 0
+    assert "go on with --resume" in stdout
+    done_mtime = (first / "report.json").stat().st_mtime_ns
+
+    again = experiment(out, exp_file, "--jobs", "2")  # without --resume: refused
+    assert again.returncode == 2 and "pass --resume" in again.stderr
+
+    resumed = experiment(out, exp_file, "--jobs", "2", "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert (first / "report.json").stat().st_mtime_ns == done_mtime  # skipped, not re-run
+    header = json.loads((out / "experiment.json").read_text())
+    assert [s["to_run"] for s in header["sessions"]] == [4, 3]
+    assert header["sessions"][1]["resumed"] == 1 and header["interrupted"] is False
+    # lockstep: the same experiment gives the same metric columns, interrupted or not
+    assert metric_columns(out) == metric_columns(straight)
+
+
+def test_a_failed_run_is_recorded_and_the_rest_go_on(tmp_path: Path) -> None:
+    """The first cell cannot finish within run_timeout_s: it is stopped and recorded as
+    failed with its error; the next cell still runs."""
+    exp_file = tmp_path / "fail.toml"
+    exp_file.write_text(TINY.replace('seeds = "1-2"', 'seeds = [3]\nrun_timeout_s = 25.0')
+                        .replace('"network.loss" = [0.0, 0.5]', '"run.duration_s" = [100000.0, 20.0]')
+                        .replace('"run.duration_s" = 20.0\n', ""))
+    out = tmp_path / "out"
+    proc = experiment(out, exp_file, "--jobs", "1")
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert [(r["run.duration_s"], r["status"]) for r in rows] == [("100000.0", "failed"), ("20.0", "ok")]
+    assert "timed out after 25 s" in rows[0]["error"] and rows[0]["order_steady_state"] == ""
+    assert "timed out" in (out / "runs" / rows[0]["cell"] / "3" / "error.txt").read_text()
+    assert float(rows[1]["order_steady_state"]) > 0
+    summary = json.loads((out / "summary.json").read_text())["cells"]
+    assert [(c["failed"], c["ok"]) for c in summary] == [(1, 0), (0, 1)]
+    assert "1 failed" in proc.stdout
+
+
+def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) -> None:
+    """A real scheduler and two single-thread workers on loopback; outputs gathered into OUT."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    py = sys.executable
+    procs = [subprocess.Popen([py, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                               "--port", str(port), "--no-dashboard"], cwd=tmp_path,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [py, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                 "--no-dashboard", "--host", "127.0.0.1", "--no-nanny"], cwd=tmp_path,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        from distributed import Client
+
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=60)
+        exp_file = tmp_path / "tiny.toml"
+        exp_file.write_text(TINY)
+        out = tmp_path / "out"
+        proc = experiment(out, exp_file, "--executor", "dask", "--scheduler", address)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    assert metric_columns(out) == metric_columns(straight)
+    for cell, seed in (("c00_loss=0", 1), ("c01_loss=0.5", 2)):
+        rd = out / "runs" / cell / str(seed)
+        assert json.loads((rd / "report.json").read_text())["completed"] is True
+        assert (rd / "run.mcap").stat().st_size > 100_000 and (rd / "logs" / "world.log").exists()
+    assert json.loads((out / "experiment.json").read_text())["sessions"][0]["executor"] == "dask"
