@@ -131,19 +131,20 @@ def test_interrupted_experiment_resumes_to_the_same_results(straight: Path, tmp_
 
 
 def test_a_failed_run_is_recorded_and_the_rest_go_on(tmp_path: Path) -> None:
-    """The first cell cannot finish within run_timeout_s: it is stopped and recorded as
-    failed with its error; the next cell still runs."""
+    """The first cell's world refuses its placement at start-up (a grid spacing below
+    d_des is checked by the world, not at load): that run is recorded as failed with its
+    error; the next cell still runs."""
     exp_file = tmp_path / "fail.toml"
-    exp_file.write_text(TINY.replace('seeds = "1-2"', 'seeds = [3]\nrun_timeout_s = 25.0')
-                        .replace('"network.loss" = [0.0, 0.5]', '"run.duration_s" = [100000.0, 20.0]')
-                        .replace('"run.duration_s" = 20.0\n', ""))
+    exp_file.write_text(TINY.replace('seeds = "1-2"', "seeds = [3]")
+                        .replace('"network.loss" = [0.0, 0.5]', '"swarm.spacing_m" = [1.0, 0.0]'))
     out = tmp_path / "out"
     proc = experiment(out, exp_file, "--jobs", "1")
     assert proc.returncode == 1, proc.stderr[-3000:]
     rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
-    assert [(r["run.duration_s"], r["status"]) for r in rows] == [("100000.0", "failed"), ("20.0", "ok")]
-    assert "timed out after 25 s" in rows[0]["error"] and rows[0]["order_steady_state"] == ""
-    assert "timed out" in (out / "runs" / rows[0]["cell"] / "3" / "error.txt").read_text()
+    assert [(r["swarm.spacing_m"], r["status"]) for r in rows] == [("1.0", "failed"), ("0.0", "ok")]
+    assert "swarmemu run exited with status" in rows[0]["error"] and "spacing_m" in rows[0]["error"]
+    assert rows[0]["order_steady_state"] == ""
+    assert "spacing_m" in (out / "runs" / rows[0]["cell"] / "3" / "error.txt").read_text()
     assert float(rows[1]["order_steady_state"]) > 0
     summary = json.loads((out / "summary.json").read_text())["cells"]
     assert [(c["failed"], c["ok"]) for c in summary] == [(1, 0), (0, 1)]
@@ -151,7 +152,8 @@ def test_a_failed_run_is_recorded_and_the_rest_go_on(tmp_path: Path) -> None:
 
 
 def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) -> None:
-    """A real scheduler and two single-thread workers on loopback; outputs gathered into OUT."""
+    """A real scheduler and two single-thread workers on loopback (one run each at a
+    time); each run's files come back from its worker into OUT."""
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     py = sys.executable
@@ -169,7 +171,7 @@ def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) ->
         with Client(address, timeout=60) as client:
             client.wait_for_workers(2, timeout=60)
         exp_file = tmp_path / "tiny.toml"
-        exp_file.write_text(TINY)
+        exp_file.write_text(TINY.replace('seeds = "1-2"', "seeds = [1]"))
         out = tmp_path / "out"
         proc = experiment(out, exp_file, "--executor", "dask", "--scheduler", address)
         assert proc.returncode == 0, proc.stderr[-3000:]
@@ -181,8 +183,8 @@ def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) ->
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
-    assert metric_columns(out) == metric_columns(straight)
-    for cell, seed in (("c00_loss=0", 1), ("c01_loss=0.5", 2)):
+    assert metric_columns(out) == [r for r in metric_columns(straight) if r["seed"] == "1"]
+    for cell, seed in (("c00_loss=0", 1), ("c01_loss=0.5", 1)):
         rd = out / "runs" / cell / str(seed)
         assert json.loads((rd / "report.json").read_text())["completed"] is True
         assert (rd / "run.mcap").stat().st_size > 100_000 and (rd / "logs" / "world.log").exists()

@@ -86,14 +86,17 @@ def _error_line(log: Path) -> str:
 
 
 def execute(task: RunTask, out_dir: Path, should_stop: Callable[[], bool]) -> RunOutcome:
-    """Run one swarm into ``out_dir`` (emptied first); never raises for a failed run."""
+    """Run one swarm into ``out_dir`` (replaced); never raises for a failed run.
+
+    The launcher gets an empty ``out_dir``; its input scenario and its console log live
+    beside it while it runs, and the log moves in as ``launcher.log`` at the end."""
     t0 = time.monotonic()
     if out_dir.exists():
         shutil.rmtree(out_dir)
-    out_dir.mkdir(parents=True)
-    scenario_file = out_dir / "scenario.json"
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    scenario_file = out_dir.parent / f".{out_dir.name}.scenario.json"
     scenario_file.write_text(json.dumps(task.scenario, indent=2) + "\n")
-    log = out_dir / "launcher.log"
+    log = out_dir.parent / f".{out_dir.name}.launcher.log"
     cmd = [sys.executable, "-m", "emulator.cli", "run", str(scenario_file), "--out", str(out_dir),
            "--run-id", task.run_id, "--no-dashboard", "--quiet"]
     # a fresh router port per run: parallel runs never share a router
@@ -116,13 +119,17 @@ def execute(task: RunTask, out_dir: Path, should_stop: Callable[[], bool]) -> Ru
             _stop(proc)
             break
     wall = time.monotonic() - t0
+    out_dir.mkdir(parents=True, exist_ok=True)
+    error = _error_line(log)
+    shutil.move(log, out_dir / "launcher.log")
+    scenario_file.unlink(missing_ok=True)
     if why == "interrupted":
         return RunOutcome(task.cell, task.seed, "interrupted", "stopped by the user", wall)
     if why:
         return RunOutcome(task.cell, task.seed, "failed", why, wall)
     if proc.returncode != 0:
         return RunOutcome(task.cell, task.seed, "failed",
-                          f"swarmemu run exited with status {proc.returncode}: {_error_line(log)}", wall)
+                          f"swarmemu run exited with status {proc.returncode}: {error}", wall)
     report = read_report(out_dir)
     if report is None:
         return RunOutcome(task.cell, task.seed, "failed", "no readable report.json", wall)
