@@ -216,3 +216,12 @@ def test_two_key_grid_gets_heatmaps_and_per_key_plots(tmp_path: Path) -> None:
     assert "order_steady_state_vs_flocking.k2.png" in names
     assert "order_steady_state_vs_flocking.bias_speed.png" in names
     assert len(names) == 2 * len(exp.metrics) + 1
+
+
+def test_every_experiment_file_of_the_project_loads() -> None:
+    files = sorted((ROOT / "experiments").glob("*.toml"))
+    assert len(files) >= 6
+    sizes = {f.stem: spec.load(f).n_runs for f in files}
+    assert sizes["thesis_table"] == 4 * 20
+    assert sizes["phase_bias_k2"] == 25 * 10 and sizes["phase_n_eps"] == 16 * 10
+    assert sizes["radio_loss_delay"] == 16 * 10

@@ -87,8 +87,9 @@ def test_every_cell_and_seed_runs_once_and_the_tables_are_written(straight: Path
 
 
 def test_interrupted_experiment_resumes_to_the_same_results(straight: Path, tmp_path: Path) -> None:
-    """Ctrl-C after the first run: the swarm in flight stops cleanly, nothing is left
-    running; --resume keeps the finished run and gives the straight run's results.csv."""
+    """Ctrl-C after the first run: the swarm in flight (the second cell's seed 1: runs go
+    seed-major) stops cleanly, nothing is left running; --resume keeps the finished run and
+    gives the straight run's results.csv."""
     exp_file = tmp_path / "tiny.toml"
     exp_file.write_text(TINY)
     out = tmp_path / "out"

@@ -134,8 +134,9 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
     token = secrets.token_hex(3)
     tasks: list[RunTask] = []
     skipped = 0
-    for cell in exp.cells:
-        for seed in exp.seeds:
+    # seed-major: an experiment stopped half-way has the first seeds of every cell
+    for seed in exp.seeds:
+        for cell in exp.cells:
             scenario = cell.scenario_for(seed)
             d = scenario.to_dict()
             rd = run_dir(out, cell.name, seed)
