@@ -56,7 +56,7 @@ def write_all(exp: Experiment, rows: Sequence[Row], summary: Sequence[Mapping[st
             numeric = _numeric(xs)
             pos = {_label(x): (float(x) if numeric else float(i)) for i, x in enumerate(xs)}
             fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
-            for gi, (gkey, grs) in enumerate(sorted(groups.items())):
+            for gi, (gkey, grs) in enumerate(groups.items()):  # in cell order
                 px, med, q1, q3 = [], [], [], []
                 for x in xs:
                     vals = [r.metrics.get(metric) for r in grs if _label(value(r, key)) == _label(x)]

@@ -74,30 +74,42 @@ class ProgressView:
             BarColumn,
             MofNCompleteColumn,
             Progress,
+            ProgressColumn,
             TextColumn,
             TimeElapsedColumn,
-            TimeRemainingColumn,
         )
+        from rich.text import Text
+
+        class Eta(ProgressColumn):
+            """Counts down to the finish that the mean time per finished run predicts (runs
+            take tens of seconds each: too few for rich's own rate estimate)."""
+
+            def render(self, task: Any) -> Text:
+                finish = task.fields.get("finish_at")
+                if finish is None:
+                    return Text("ETA -:--:--", style="cyan")
+                left = max(0, int(finish - time.monotonic()))
+                return Text(f"ETA {left // 3600}:{left // 60 % 60:02d}:{left % 60:02d}", style="cyan")
 
         self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                              MofNCompleteColumn(), TextColumn("runs"),
-                             TextColumn("[red]{task.fields[failed]} failed"),
-                             TextColumn("ETA"), TimeRemainingColumn(), TimeElapsedColumn(),
-                             console=Console(stderr=True))
+                             TextColumn("[red]{task.fields[failed]} failed"), Eta(),
+                             TextColumn("elapsed"), TimeElapsedColumn(), console=Console(stderr=True))
         self._bar.start()
-        self._task = self._bar.add_task(self.label, total=self.total, failed=0)
+        self._task = self._bar.add_task(self.label, total=self.total, failed=0, finish_at=None)
 
     def update(self, o: RunOutcome) -> None:
         if o.status == "interrupted":
             return
         self.done += 1
         self.failed += o.status == "failed"
+        el = time.monotonic() - self._t0
         if self._bar is not None:
-            self._bar.update(self._task, advance=1, failed=self.failed)
+            self._bar.update(self._task, advance=1, failed=self.failed,
+                             finish_at=self._t0 + el / self.done * self.total)
             if o.status == "failed":
                 self._bar.console.print(f"  failed: {o.cell} seed {o.seed}: {o.error}")
         elif self.show == "lines":
-            el = time.monotonic() - self._t0
             eta = el / self.done * (self.total - self.done)
             print(f"swarmemu experiment: {self.done}/{self.total} runs, {self.failed} failed, "
                   f"ETA {eta:.0f} s; {o.cell} seed {o.seed}: {o.status}"
