@@ -81,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="go on with OUT: skip runs whose report.json is complete")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode of every run")
+    p.add_argument("--seeds", metavar="A-B", help="run these seeds instead of experiment.seeds "
+                   "(e.g. 1-5 for a first look; --resume later with more)")
     p.add_argument("--executor", default="local", metavar="local|dask",
                    help="local: a process pool on this machine (default); dask: each run a task "
                    "on a Dask distributed cluster (needs --scheduler)")
@@ -196,7 +198,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         return runner.run(runner.Options(
             file=args.file, out=args.out, jobs=args.jobs, resume=args.resume, clock=args.clock,
-            executor=args.executor, scheduler=args.scheduler, engine=args.engine,
+            seeds=args.seeds, executor=args.executor, scheduler=args.scheduler, engine=args.engine,
             show="quiet" if args.quiet else "auto"), stop=stop_event())
     if cmd == "router":
         import zenoh

@@ -43,6 +43,9 @@ def test_grid_is_the_cartesian_product_in_file_order_with_typed_values(tmp_path:
     assert c.name == "c05_loss=0.6_bias_speed=0.3"
     assert (c.scenario.swarm.n, c.scenario.network.loss, c.scenario.flocking.bias_speed) == (6, 0.6, 0.3)
     assert c.scenario_for(7).run.seed == 7 and c.scenario.run.seed == 1
+    assert spec.load(exp.file, seeds="2-3").seeds == (2, 3)
+    with pytest.raises(ConfigError, match="--seeds: 'x' is not a seed"):
+        spec.load(exp.file, seeds="x")
     assert len({c.name for c in exp.cells}) == 6
 
 

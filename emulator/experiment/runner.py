@@ -31,6 +31,7 @@ class Options:
     jobs: int | None = None
     resume: bool = False
     clock: str | None = None
+    seeds: str | None = None
     executor: str = "local"
     scheduler: str | None = None
     engine: str = "processes"
@@ -128,7 +129,7 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
     if opts.executor not in executors.EXECUTORS:
         raise ConfigError(f"--executor: unknown executor {opts.executor!r}; accepted: "
                           + ", ".join(executors.EXECUTORS))
-    exp = spec.load(opts.file, clock=opts.clock)
+    exp = spec.load(opts.file, clock=opts.clock, seeds=opts.seeds)
     out = opts.out or Path("runs") / exp.name
     header_file = out / "experiment.json"
     previous: dict[str, Any] = {}

@@ -245,8 +245,9 @@ def cell_name(index: int, variant: str | None, grid: Sequence[tuple[str, Any]],
     return name[:120]
 
 
-def load(path: str | Path, clock: str | None = None) -> Experiment:
-    """Read and validate an experiment file; ``clock`` overrides run.clock of every cell."""
+def load(path: str | Path, clock: str | None = None, seeds: str | None = None) -> Experiment:
+    """Read and validate an experiment file; ``clock`` overrides run.clock of every cell,
+    ``seeds`` (same syntax as the file's) its seeds."""
     exp_file = Path(path)
     try:
         doc = tomllib.loads(exp_file.read_text())
@@ -254,10 +255,11 @@ def load(path: str | Path, clock: str | None = None) -> Experiment:
         raise ConfigError(f"experiment file not found: {exp_file}") from e
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{exp_file}: not valid TOML: {e}") from e
-    return from_document(doc, exp_file, clock)
+    return from_document(doc, exp_file, clock, seeds)
 
 
-def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = None) -> Experiment:
+def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = None,
+                  seeds_override: str | None = None) -> Experiment:
     for key in doc:
         if key not in ("experiment", "grid", "variants"):
             raise ConfigError(f"{key}: unknown table; accepted: [experiment], [experiment.set], "
@@ -276,7 +278,8 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
     name = ex.get("name", exp_file.stem)
     if not isinstance(name, str) or not _NAME.match(name):
         raise ConfigError(f"experiment.name: expected 1-40 characters of A-Z a-z 0-9 _ . -, got {name!r}")
-    seeds = parse_seeds(ex.get("seeds", "1-10"))
+    seeds = (parse_seeds(seeds_override, "--seeds") if seeds_override is not None
+             else parse_seeds(ex.get("seeds", "1-10")))
     jobs = ex.get("jobs")
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or not 1 <= jobs <= 1024):
         raise ConfigError(f"experiment.jobs: expected an integer in [1, 1024], got {jobs!r}")
