@@ -17,7 +17,8 @@ from conftest import ROOT, processes_with, swarmemu_cmd, wait_gone
 
 from emulator.launcher import free_port
 
-pytestmark = pytest.mark.integration
+# whole experiments: generous under a loaded machine (each is about a minute on 2 idle cores)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(900)]
 
 # 2 cells x 2 seeds of 3 UAVs, 2 s hover + 20 s swarming, lockstep
 TINY = f"""
