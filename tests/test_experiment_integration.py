@@ -17,7 +17,7 @@ from conftest import ROOT, processes_with, swarmemu_cmd, wait_gone
 
 from emulator.launcher import free_port
 
-# whole experiments: generous under a loaded machine (each is about a minute on 2 idle cores)
+# whole experiments: generous, for a loaded machine (the resume test took 190 s at load 30)
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(900)]
 
 # 2 cells x 2 seeds of 3 UAVs, 2 s hover + 20 s swarming, lockstep
