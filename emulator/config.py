@@ -74,7 +74,7 @@ class FlockingConfig:
                         unit="s", lo_open=True)
     control_hz: float = _f(5.0, "flocking control rate (also the pose broadcast rate)", lo=0.1,
                            hi=100.0, unit="Hz")
-    smoothing: str = _f("thesis", "heading smoothing form (REFERENCE.md 1.4)",
+    smoothing: str = _f("thesis", "heading smoothing form (docs/reference.md 1.4)",
                         choices=("thesis", "code"))
     virtual_heading: bool = _f(False, "UVDAR 'virtual heading' variant (heading reference held)")
 
@@ -90,7 +90,7 @@ class SensingConfig:
 
 
 VEHICLE_PRESETS: dict[str, dict[str, float]] = {
-    # MRS constraint sets (REFERENCE.md section 2); we take the upper value of each range.
+    # MRS constraint sets (docs/reference.md section 2); we take the upper value of each range.
     "slow": {"max_speed_mps": 2.0, "max_accel_mps2": 1.0, "max_jerk_mps3": 20.0,
              "heading_rate_radps": 0.5},
     "medium": {"max_speed_mps": 5.0, "max_accel_mps2": 2.5, "max_jerk_mps3": 20.0,
@@ -144,6 +144,9 @@ class OdometryConfig:
 class NetworkConfig:
     rate_hz: float = _f(2.0, "per-source throttle, newest wins (netem: none; thesis 2 Hz); 0 = off",
                         lo=0.0, hi=1000.0, unit="Hz")
+    rate_phase: str = _f("random", "throttle ticks: 'random' = each source its own seeded "
+                         "phase, as independent timers; 'aligned' = every source on k / rate_hz",
+                         choices=("random", "aligned"))
     delay_s: float = _f(0.0, "constant one-way delay (netem: delay TIME)", lo=0.0, hi=60.0,
                         unit="s")
     jitter_s: float = _f(0.0, "delay jitter (netem: delay TIME JITTER)", lo=0.0, hi=60.0, unit="s")
@@ -181,7 +184,7 @@ class NetworkConfig:
 
 
 CAMERA_PRESETS: dict[str, list[list[float]]] = {
-    # (yaw deg, horizontal FOV deg, vertical FOV deg) -- REFERENCE.md section 4
+    # (yaw deg, horizontal FOV deg, vertical FOV deg) -- docs/reference.md section 4
     "two_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0]],
     "three_sided": [[70.0, 180.0, 110.0], [-70.0, 180.0, 110.0], [180.0, 180.0, 110.0]],
 }
