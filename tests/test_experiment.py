@@ -162,6 +162,7 @@ def _synthetic(tmp_path: Path) -> tuple[spec.Experiment, Path]:
         for i, seed in enumerate(exp.seeds):
             rd = runner.run_dir(out, cell.name, seed)
             rd.mkdir(parents=True)
+            (rd / "scenario.json").write_text(json.dumps(cell.scenario_for(seed).to_dict()))
             mu = mus[cell.index][i]
             if mu is None:  # a failed run: no report
                 runner._record(rd, executors.RunOutcome(cell.name, seed, "failed", "world exited 1", 3.0))
@@ -202,6 +203,10 @@ def test_results_csv_and_summary_from_synthetic_reports(tmp_path: Path) -> None:
     assert "| c01_loss=0.5 | 0.5 | 3/4, 1 failed | 1/3 (33%) |" in md
     assert "c01_loss=0.5 seed 4" in md
     assert (out / "plots" / "order_steady_state_vs_network.loss.png").stat().st_size > 5000
+    # a run made with an earlier version of the file is not counted as this cell's
+    stale = runner.run_dir(out, exp.cells[0].name, 1) / "scenario.json"
+    stale.write_text(json.dumps(exp.cells[1].scenario_for(1).to_dict()))
+    assert [r.status for r in runner.collect_rows(exp, out)][:2] == ["pending", "ok"]
 
 
 def test_two_key_grid_gets_heatmaps_and_per_key_plots(tmp_path: Path) -> None:

@@ -234,6 +234,9 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
                 o = {"status": "pending", "error": "", "wall_s": None}
             status = o.get("status", "pending")
             metrics: dict[str, Any] = {}
+            if status != "pending" and not _same_scenario(rd, cell.scenario_for(seed).to_dict()):
+                # a run of an earlier version of the file (not yet re-run): not this cell's
+                status, o = "pending", {"status": "pending", "error": "", "wall_s": None}
             if status == "ok":
                 report = executors.read_report(rd)
                 if report is None or not executors.is_complete(rd):
