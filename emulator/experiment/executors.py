@@ -123,11 +123,11 @@ def execute(task: RunTask, out_dir: Path, should_stop: Callable[[], bool]) -> Ru
     error = _error_line(log)
     shutil.move(log, out_dir / "launcher.log")
     scenario_file.unlink(missing_ok=True)
-    if why == "interrupted":
+    if why == "interrupted" and not is_complete(out_dir):  # (it may have just finished)
         return RunOutcome(task.cell, task.seed, "interrupted", "stopped by the user", wall)
-    if why:
+    if why and why != "interrupted":
         return RunOutcome(task.cell, task.seed, "failed", why, wall)
-    if proc.returncode != 0:
+    if proc.returncode != 0 and why != "interrupted":
         return RunOutcome(task.cell, task.seed, "failed",
                           f"swarmemu run exited with status {proc.returncode}: {error}", wall)
     report = read_report(out_dir)

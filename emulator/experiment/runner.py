@@ -237,6 +237,8 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
             if status != "pending" and not _same_scenario(rd, cell.scenario_for(seed).to_dict()):
                 # a run of an earlier version of the file (not yet re-run): not this cell's
                 status, o = "pending", {"status": "pending", "error": "", "wall_s": None}
+            if status == "interrupted" and executors.is_complete(rd):
+                status = "ok"  # it finished as the stop came: its report is complete
             if status == "ok":
                 report = executors.read_report(rd)
                 if report is None or not executors.is_complete(rd):
