@@ -10,12 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from agent import flocking
 from emulator.config import Scenario
 from emulator.mission import PHASE_OF
 from emulator.protocol import DropCounter, Odom, Pose, Ref, Uvdar, try_decode
+from sensing import sensing_mode
 
 
 @dataclass
@@ -47,11 +46,9 @@ class AgentStack:
 
     def __post_init__(self) -> None:
         fl = self.scenario.flocking
-        self.params = flocking.FlockingParams(
-            d_des_m=fl.d_des_m, eps=fl.eps, alpha=fl.alpha, lambda_=fl.lambda_, k1=fl.k1,
-            k2=fl.k2, bias_speed=fl.bias_speed, gamma=fl.gamma, height_m=fl.height_m,
-            smoothing=fl.smoothing)
+        self.params = flocking.FlockingParams.from_config(fl)
         self._control_every = max(1, round(1.0 / (fl.control_hz * self.scenario.run.frame_s)))
+        self.sensing = sensing_mode(self.scenario)
 
     # --- inputs ---------------------------------------------------------------------------
     @property
@@ -78,17 +75,6 @@ class AgentStack:
         for src in [s for s, nb in self.neighbours.items() if t - nb.received_t > stale]:
             del self.neighbours[src]
 
-    def _relative(self, odom: Odom) -> tuple[np.ndarray, np.ndarray]:
-        if self.scenario.sensing.mode == "uvdar":
-            if not self.detections or odom.t - self.detections_t > self.scenario.flocking.stale_s:
-                return np.zeros(0), np.zeros(0)
-            body = np.array([[d["x"], d["y"]] for d in self.detections], dtype=float)
-            return flocking.range_bearing_body(body)
-        if not self.neighbours:
-            return np.zeros(0), np.zeros(0)
-        xy = np.array([[nb.pose.x, nb.pose.y] for _, nb in sorted(self.neighbours.items())])
-        return flocking.range_bearing_exchange((odom.x, odom.y), odom.yaw, xy)
-
     # --- the step ---------------------------------------------------------------------------
     def step(self, odom: Odom, rx: tuple[bytes, ...] = (), uvdar: Uvdar | None = None,
              rx_tx_s: tuple[float, ...] = ()) -> Ref:
@@ -109,8 +95,8 @@ class AgentStack:
         elif self.state == "landing":
             self.ref = (self.hold_xy[0], self.hold_xy[1], 0.0, self.eta_hold)
         elif self.state == "swarming" and control_due:
-            d, phi = self._relative(odom)
-            input_age_max_s = self._input_age_max(t)
+            d, phi = self.sensing.relative(self, odom)
+            input_age_max_s = self.sensing.input_age_max(self, t)
             if self.scenario.flocking.virtual_heading:
                 out, self.h_v = flocking.virtual_heading_step(
                     self.params, odom.x, odom.y, odom.yaw, self.h_v, self.eta_hold, d, phi)
@@ -121,14 +107,12 @@ class AgentStack:
             self.last_used = int(out.used.sum())
             self.ref = (out.x_d, out.y_d, out.z_d, out.eta_d)
         airborne = self.state in ("hover", "swarming", "stopped")
-        if airborne and control_due and self.scenario.sensing.mode == "exchange":
+        if airborne and control_due and self.sensing.uses_radio:
             pose = Pose(src=self.agent_id, seq=self.seq, t=t, x=odom.x, y=odom.y, z=odom.z,
                         yaw=odom.yaw)
             self.seq += 1
             payloads = (pose.encode(),)
-        ages = [t - nb.received_t for nb in self.neighbours.values()]
-        if self.scenario.sensing.mode == "uvdar" and self.detections_t >= 0:
-            ages = [t - self.detections_t]
+        ages = self.sensing.input_ages(self, t)
         used, self._rx_used = self._rx_used, []
         return Ref(k=odom.k, t=t, id=self.agent_id, x=self.ref[0], y=self.ref[1], z=self.ref[2],
                   yaw=self.ref[3], state=self.state, neighbours=self.last_used,
@@ -137,14 +121,6 @@ class AgentStack:
                   rx_seq=tuple(u[1] for u in used), rx_tx_s=tuple(u[2] for u in used),
                   input_age_max_s=input_age_max_s, late_steps=self.late_steps,
                   skipped_steps=self.skipped_steps)
-
-    def _input_age_max(self, t: float) -> float:
-        """Age (s) of the oldest input this control step used; -1 when none."""
-        if self.scenario.sensing.mode == "uvdar":
-            return max(0.0, t - self.detections_t) if self.detections else -1.0
-        if not self.neighbours:
-            return -1.0
-        return max(0.0, max(t - nb.pose.t for nb in self.neighbours.values()))
 
     def _mission(self, odom: Odom) -> None:
         """Mission state machine: idle -> hover (takeoff) -> swarming (start) -> stopped -> landing."""
