@@ -99,6 +99,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-process Zenoh credentials and a router ACL: agent K may publish "
                    f"only its own keys (docs/deploy.md; env {ENV_SECURE}=1)")
 
+    p = sub.add_parser("experiment", help="run a grid of conditions x seeds (each a full swarm), "
+                       "resumably, in parallel; tables and plots (docs/experiments.md)")
+    p.add_argument("file", type=Path, help="experiment TOML: [experiment], [experiment.set], [grid], "
+                   "[[variants]]")
+    p.add_argument("--out", type=Path, help="output folder (default: runs/<experiment name>)")
+    p.add_argument("--jobs", type=int, metavar="K", help="runs at a time (default: experiment.jobs, "
+                   "else the number of cores; with dask: a cap on runs in flight)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with OUT: skip runs whose report.json is complete")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode of every run")
+    p.add_argument("--seeds", metavar="A-B", help="run these seeds instead of experiment.seeds "
+                   "(e.g. 1-5 for a first look; --resume later with more)")
+    p.add_argument("--executor", default="local", metavar="local|dask",
+                   help="local: a process pool on this machine (default); dask: each run a task "
+                   "on a Dask distributed cluster (needs --scheduler)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="Dask scheduler address")
+    p.add_argument("--engine", default="processes", metavar="processes",
+                   help="how a run simulates the swarm: processes (one OS process per UAV)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, only the final line")
+
     p = sub.add_parser("router", help="embedded Zenoh router (loopback by default), or a "
                        "readiness probe with --check")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -273,6 +293,13 @@ def _dispatch(args: argparse.Namespace) -> int:
                 print(failure["log_tail"], file=sys.stderr)
             return 2
         return 130 if report.get("interrupted") else 0
+    if cmd == "experiment":
+        from emulator.experiment import runner
+
+        return runner.run(runner.Options(
+            file=args.file, out=args.out, jobs=args.jobs, resume=args.resume, clock=args.clock,
+            seeds=args.seeds, executor=args.executor, scheduler=args.scheduler, engine=args.engine,
+            show="quiet" if args.quiet else "auto"), stop=stop_event())
     if cmd == "router":
         import zenoh
 

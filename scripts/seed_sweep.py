@@ -2,7 +2,11 @@
 """Run a scenario over many seeds (and both smoothing forms) and tabulate the outcomes.
 
 Example: .venv/bin/python scripts/seed_sweep.py scenarios/thesis_exchange.toml --seeds 1-20
-Writes OUT/sweep.json and prints a markdown table (docs/experiments.md uses it).
+Writes OUT/sweep.json and prints a markdown table (docs/experiments.md sections 1-3 used it).
+
+Superseded by `swarmemu experiment` (parallel, resumable, with CIs and plots), e.g.
+`swarmemu experiment experiments/smoothing.toml`; kept because
+scripts/netem_sweep_report.py reads the folder layout this script writes.
 """
 
 from __future__ import annotations
