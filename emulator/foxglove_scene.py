@@ -1,0 +1,316 @@
+"""Foxglove views of a run: pure functions from swarm messages to Foxglove messages.
+
+:class:`FoxgloveFeed` takes the messages of a run in order (``truth``, ``ref``, ``event``)
+and returns the Foxglove messages they produce, as ``(topic, json-able dict)`` pairs:
+
+- ``/scene`` ``foxglove.SceneUpdate`` at 10 Hz of sim time: one entity ``uav/<K>`` per live
+  UAV (arrow at its pose and heading, id label, coloured by mission state), ``dp/<K>`` its
+  D_p circle (a separate entity, so the 3D panel toggles it), ``links/<K>`` the neighbour
+  links its last control step used (senders of the poses it received; pose exchange
+  only), ``fov/<K>`` the UVDAR cameras' fields of view and the blind sector (UVDAR only),
+  ``obstacles`` once per frame; entities of a UAV that left the truth are deleted;
+- ``/tf`` ``foxglove.FrameTransforms``: ``world -> uav_<K>`` with the same timing;
+- ``/events`` ``foxglove.Log``: every event;
+- ``/order`` a plain JSON object (psi, neighbour counts) for the Plot panel.
+
+Schemas are Foxglove's published JSON schemas, vendored by ``scripts/update-foxglove-schemas``
+from the pinned npm package (``emulator/foxglove_schemas/VERSION``). No I/O here except
+reading those files; time comes from the messages.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from typing import Any
+
+from emulator.config import CAMERA_PRESETS, Scenario
+from emulator.metrics import order_parameter
+from emulator.protocol import Event, Message, Ref, Truth
+
+SCENE_TOPIC, TF_TOPIC, EVENTS_TOPIC, ORDER_TOPIC = "/scene", "/tf", "/events", "/order"
+SCENE_PERIOD_S = 0.1  # 10 Hz of sim time
+WORLD_FRAME = "world"
+
+# topic -> (schema name, vendored file or None for our own plain JSON schema)
+CHANNELS: dict[str, tuple[str, str | None]] = {
+    SCENE_TOPIC: ("foxglove.SceneUpdate", "SceneUpdate.json"),
+    TF_TOPIC: ("foxglove.FrameTransforms", "FrameTransforms.json"),
+    EVENTS_TOPIC: ("foxglove.Log", "Log.json"),
+    ORDER_TOPIC: ("swarmemu.order", None),
+}
+
+ORDER_SCHEMA: dict[str, Any] = {
+    "title": "swarmemu.order", "type": "object",
+    "required": ["t", "psi", "alive", "neighbours", "neighbours_mean", "neighbours_min"],
+    "properties": {
+        "t": {"type": "number", "description": "sim time (s)"},
+        "psi": {"type": "number", "description": "order parameter of the live UAVs' headings"},
+        "alive": {"type": "integer", "description": "live UAVs"},
+        "neighbours": {"type": "object", "description": "'<K>' -> neighbours perceived in its "
+                       "last control step", "additionalProperties": {"type": "integer"}},
+        "neighbours_mean": {"type": "number"},
+        "neighbours_min": {"type": "integer"},
+    },
+}
+
+# RGBA by mission state (a fault, when the event says so, overrides it)
+STATE_COLOURS: dict[str, tuple[float, float, float, float]] = {
+    "idle": (0.6, 0.6, 0.6, 1.0), "takeoff": (0.2, 0.6, 1.0, 1.0),
+    "hover": (0.2, 0.8, 0.8, 1.0), "swarming": (0.1, 0.8, 0.2, 1.0),
+    "stopped": (1.0, 0.8, 0.1, 1.0), "landing": (0.8, 0.5, 0.1, 1.0),
+    "landed": (0.4, 0.4, 0.4, 1.0),
+}
+FAULT_COLOUR = (1.0, 0.1, 0.1, 1.0)
+UNKNOWN_COLOUR = (0.9, 0.9, 0.9, 1.0)
+
+_LOG_LEVELS = {"info": 2, "join": 2, "fault": 3, "collision": 3, "invalid": 3, "lost": 4}
+
+
+@cache
+def schema(topic: str) -> dict[str, Any]:
+    """The JSON schema written for ``topic`` (Foxglove's own for its types)."""
+    _, filename = CHANNELS[topic]
+    if filename is None:
+        return ORDER_SCHEMA
+    text = resources.files("emulator.foxglove_schemas").joinpath(filename).read_text()
+    return json.loads(text)
+
+
+def schema_version() -> str:
+    """``@foxglove/schemas@X.Y.Z`` of the vendored schemas."""
+    text = resources.files("emulator.foxglove_schemas").joinpath("VERSION").read_text()
+    return text.splitlines()[0]
+
+
+def stamp(t_s: float) -> dict[str, int]:
+    ns = max(0, int(round(t_s * 1e9)))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _colour(rgba: Sequence[float]) -> dict[str, float]:
+    return {"r": rgba[0], "g": rgba[1], "b": rgba[2], "a": rgba[3]}
+
+
+def _quat_yaw(yaw_rad: float) -> dict[str, float]:
+    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw_rad / 2.0), "w": math.cos(yaw_rad / 2.0)}
+
+
+def _pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
+    return {"position": {"x": x, "y": y, "z": z}, "orientation": _quat_yaw(yaw)}
+
+
+def _point(x: float, y: float, z: float) -> dict[str, float]:
+    return {"x": x, "y": y, "z": z}
+
+
+def _line(points: list[dict[str, float]], rgba: Sequence[float], kind: int,
+          thickness_m: float = 0.05) -> dict[str, Any]:
+    return {"type": kind, "pose": _pose(), "thickness": thickness_m, "scale_invariant": False,
+            "points": points, "color": _colour(rgba), "colors": [], "indices": []}
+
+
+LINE_STRIP, LINE_LOOP, LINE_LIST = 0, 1, 2
+
+
+def _entity(t_s: float, frame_id: str, ident: str, **prims: list[dict[str, Any]]) -> dict[str, Any]:
+    ent: dict[str, Any] = {"timestamp": stamp(t_s), "frame_id": frame_id, "id": ident,
+                           "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+                           "metadata": [], "arrows": [], "cubes": [], "spheres": [],
+                           "cylinders": [], "lines": [], "triangles": [], "texts": [],
+                           "models": []}
+    ent.update(prims)
+    return ent
+
+
+def _arc(radius_m: float, start_rad: float, end_rad: float, z_m: float, segments: int,
+         centre: bool) -> list[dict[str, float]]:
+    pts = [_point(0.0, 0.0, z_m)] if centre else []
+    for i in range(segments + 1):
+        a = start_rad + (end_rad - start_rad) * i / segments
+        pts.append(_point(radius_m * math.cos(a), radius_m * math.sin(a), z_m))
+    if centre:
+        pts.append(_point(0.0, 0.0, z_m))
+    return pts
+
+
+@dataclass(frozen=True)
+class SceneSetup:
+    """What the scene draws from the scenario (validated config)."""
+
+    d_p_m: float
+    obstacles: tuple  # ({"circle": [x, y, r]} | {"polygon": [[x, y], ...]}, ...)
+    cameras_rad: tuple[tuple[float, float], ...]  # (yaw, horizontal FOV); empty: no UVDAR
+    body_m: float = 0.5  # arrow length of a UAV
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> SceneSetup:
+        cams: tuple[tuple[float, float], ...] = ()
+        if sc.sensing.mode == "uvdar":
+            table = sc.uvdar.cameras
+            if isinstance(table, str):
+                table = CAMERA_PRESETS[table]
+            cams = tuple((math.radians(c[0]), math.radians(c[1])) for c in table)
+        return cls(d_p_m=sc.flocking.d_p_m, obstacles=tuple(sc.world.obstacles), cameras_rad=cams)
+
+
+def blind_sectors(cameras_rad: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Body-frame bearing intervals (start, end) in rad, start in [-pi, pi), covered by no
+    camera's horizontal field of view."""
+    step = math.radians(0.5)
+    n = int(round(2 * math.pi / step))
+
+    def seen(a: float) -> bool:
+        for yaw, hfov in cameras_rad:
+            d = (a - yaw + math.pi) % (2 * math.pi) - math.pi
+            if abs(d) <= hfov / 2 + 1e-9:
+                return True
+        return False
+
+    flags = [seen(-math.pi + i * step) for i in range(n)]
+    if all(flags):
+        return []
+    if not any(flags):
+        return [(-math.pi, math.pi)]
+    start = next(i for i in range(n) if flags[i] and not flags[(i + 1) % n]) + 1
+    out: list[tuple[float, float]] = []
+    i = 0
+    while i < n:
+        j = (start + i) % n
+        if not flags[j]:
+            k = i
+            while k < n and not flags[(start + k) % n]:
+                k += 1
+            a0 = -math.pi + j * step - step / 2
+            out.append((a0, a0 + (k - i) * step))
+            i = k
+        else:
+            i += 1
+    return out
+
+
+def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[int, str],
+                 links: Mapping[int, Sequence[int]], faulty: Mapping[int, str],
+                 gone: Sequence[int]) -> dict[str, Any]:
+    """One ``foxglove.SceneUpdate``: every live UAV of ``truth`` and the static scene; the
+    entities of the UAVs in ``gone`` deleted."""
+    ents: list[dict[str, Any]] = []
+    pos = {i: (truth.x[n], truth.y[n], truth.z[n]) for n, i in enumerate(truth.ids)}
+    blind = blind_sectors(setup.cameras_rad) if setup.cameras_rad else []
+    for n, i in enumerate(truth.ids):
+        x, y, z, yaw = truth.x[n], truth.y[n], truth.z[n], truth.yaw[n]
+        state = states.get(i, "")
+        rgba = FAULT_COLOUR if i in faulty else STATE_COLOURS.get(state, UNKNOWN_COLOUR)
+        label = f"{i}" + (f" {state}" if state else "") + (f" FAULT {faulty[i]}" if i in faulty else "")
+        arrow = {"pose": _pose(x, y, z, yaw), "shaft_length": setup.body_m * 0.6,
+                 "shaft_diameter": 0.08, "head_length": setup.body_m * 0.4,
+                 "head_diameter": 0.2, "color": _colour(rgba)}
+        text = {"pose": _pose(x, y, z + 0.5), "billboard": True, "font_size": 14.0,
+                "scale_invariant": True, "color": _colour(rgba), "text": label}
+        ents.append(_entity(t_s, WORLD_FRAME, f"uav/{i}", arrows=[arrow], texts=[text],
+                            metadata=[{"key": "state", "value": state},
+                                      {"key": "fault", "value": faulty.get(i, "")}]))
+        ents.append(_entity(t_s, f"uav_{i}", f"dp/{i}", lines=[_line(
+            _arc(setup.d_p_m, 0.0, 2 * math.pi, 0.0, 72, False)[:-1],
+            (rgba[0], rgba[1], rgba[2], 0.35), LINE_LOOP, 0.03)]))
+        used = [j for j in links.get(i, ()) if j in pos and j != i]
+        pts: list[dict[str, float]] = []
+        for j in used:
+            pts += [_point(x, y, z), _point(*pos[j])]
+        ents.append(_entity(t_s, WORLD_FRAME, f"links/{i}",
+                            lines=[_line(pts, (0.3, 0.7, 1.0, 0.6), LINE_LIST, 0.03)] if pts else []))
+        if setup.cameras_rad:
+            r = min(setup.d_p_m, 3.0)
+            lines = [_line(_arc(r, cy - hf / 2, cy + hf / 2, 0.0, 24, True),
+                           (0.6, 0.3, 1.0, 0.7), LINE_STRIP, 0.02)
+                     for cy, hf in setup.cameras_rad]
+            lines += [_line(_arc(setup.d_p_m, a0, a1, 0.0, 12, True), (1.0, 0.2, 0.2, 0.8),
+                            LINE_STRIP, 0.03) for a0, a1 in blind]
+            ents.append(_entity(t_s, f"uav_{i}", f"fov/{i}", lines=lines))
+    obstacles: list[dict[str, Any]] = []
+    for obs in setup.obstacles:
+        if "circle" in obs:
+            cx, cy, cr = obs["circle"]
+            obstacles.append({"pose": _pose(cx, cy, 1.5), "size": _point(2 * cr, 2 * cr, 3.0),
+                              "bottom_scale": 1.0, "top_scale": 1.0,
+                              "color": _colour((0.55, 0.45, 0.35, 0.8))})
+    polys = [_line([_point(float(px), float(py), 0.0) for px, py in obs["polygon"]],
+                   (0.55, 0.45, 0.35, 1.0), LINE_LOOP, 0.1)
+             for obs in setup.obstacles if "polygon" in obs]
+    ents.append(_entity(t_s, WORLD_FRAME, "obstacles", cylinders=obstacles, lines=polys))
+    deletions = [{"timestamp": stamp(t_s), "type": 0, "id": f"{p}/{i}"}
+                 for i in gone for p in ("uav", "dp", "links", "fov")]
+    return {"deletions": deletions, "entities": ents}
+
+
+def frame_transforms(t_s: float, truth: Truth) -> dict[str, Any]:
+    return {"transforms": [
+        {"timestamp": stamp(t_s), "parent_frame_id": WORLD_FRAME, "child_frame_id": f"uav_{i}",
+         "translation": _point(truth.x[n], truth.y[n], truth.z[n]),
+         "rotation": _quat_yaw(truth.yaw[n])}
+        for n, i in enumerate(truth.ids)]}
+
+
+def log_message(ev: Event) -> dict[str, Any]:
+    return {"timestamp": stamp(ev.t), "level": _LOG_LEVELS.get(ev.kind, 2),
+            "message": ev.text, "name": f"{ev.kind}" + (f"/uav{ev.id}" if ev.id >= 0 else ""),
+            "file": "", "line": 0}
+
+
+def order_message(t_s: float, truth: Truth, neighbours: Mapping[int, int]) -> dict[str, Any]:
+    counts = {str(i): int(neighbours.get(i, 0)) for i in truth.ids}
+    vals = list(counts.values())
+    return {"t": t_s, "psi": order_parameter(truth.yaw) if truth.ids else 0.0,
+            "alive": len(truth.ids), "neighbours": counts,
+            "neighbours_mean": sum(vals) / len(vals) if vals else 0.0,
+            "neighbours_min": min(vals) if vals else 0}
+
+
+class FoxgloveFeed:
+    """Messages of a run in, Foxglove messages out (10 Hz of sim time for the scene)."""
+
+    def __init__(self, setup: SceneSetup, period_s: float = SCENE_PERIOD_S) -> None:
+        self.setup = setup
+        self.period_s = period_s
+        self.states: dict[int, str] = {}
+        self.links: dict[int, tuple[int, ...]] = {}
+        self.neighbours: dict[int, int] = {}
+        self.faulty: dict[int, str] = {}
+        self.drawn: set[int] = set()
+        self.next_t: float | None = None
+
+    def feed(self, msg: Message) -> list[tuple[str, dict[str, Any]]]:
+        if isinstance(msg, Ref):
+            self.states[msg.id] = msg.state
+            self.links[msg.id] = tuple(sorted(set(msg.rx_src)))
+            self.neighbours[msg.id] = msg.neighbours
+            return []
+        if isinstance(msg, Event):
+            if msg.kind == "fault" and msg.id >= 0:
+                if msg.text.startswith(("cleared", "end")):
+                    self.faulty.pop(msg.id, None)
+                else:
+                    self.faulty[msg.id] = msg.text.split(":")[0][:40]
+            return [(EVENTS_TOPIC, log_message(msg))]
+        if isinstance(msg, Truth):
+            return self.frame(msg)
+        return []
+
+    def frame(self, truth: Truth) -> list[tuple[str, dict[str, Any]]]:
+        live = set(truth.ids)
+        gone = sorted(self.drawn - live)
+        due = self.next_t is None or truth.t >= self.next_t - 1e-9
+        if not due and not gone:
+            return []
+        if due:
+            self.next_t = truth.t + self.period_s if self.next_t is None else \
+                max(self.next_t + self.period_s, truth.t + self.period_s / 2)
+        self.drawn = live
+        return [(SCENE_TOPIC, scene_update(truth.t, truth, self.setup, self.states, self.links,
+                                           self.faulty, gone)),
+                (TF_TOPIC, frame_transforms(truth.t, truth)),
+                (ORDER_TOPIC, order_message(truth.t, truth, self.neighbours))]

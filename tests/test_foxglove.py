@@ -1,0 +1,127 @@
+"""Foxglove scene channels: messages validate against Foxglove's published JSON schemas."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+
+import jsonschema
+import pytest
+from conftest import ROOT
+
+from emulator.config import Scenario, load
+from emulator.foxglove_scene import (
+    CHANNELS,
+    EVENTS_TOPIC,
+    ORDER_TOPIC,
+    SCENE_TOPIC,
+    TF_TOPIC,
+    FoxgloveFeed,
+    SceneSetup,
+    blind_sectors,
+    schema,
+    schema_version,
+)
+from emulator.protocol import Event, Ref, Truth
+
+
+def _truth(k: int, ids: tuple[int, ...], yaw: float = 0.3) -> Truth:
+    n = len(ids)
+    return Truth(k=k, t=k * 0.1, ids=ids, x=tuple(float(i) * 4 for i in ids), y=(1.0,) * n,
+                 z=(2.5,) * n, yaw=(yaw,) * n, vx=(0.0,) * n, vy=(0.0,) * n, phase="swarming",
+                 alive=ids)
+
+
+def _ref(i: int, rx_src: tuple[int, ...]) -> Ref:
+    return Ref(k=1, t=0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+               neighbours=len(rx_src), input_age_s=0.1, invalid=0, rx_src=rx_src,
+               rx_seq=(0,) * len(rx_src), rx_tx_s=(0.0,) * len(rx_src))
+
+
+def _validate(topic: str, obj: dict) -> None:
+    jsonschema.validate(obj, schema(topic))
+
+
+def test_schema_names_are_foxgloves_and_files_carry_them() -> None:
+    for topic, (name, filename) in CHANNELS.items():
+        assert schema(topic)["title"] == name, topic
+    assert CHANNELS[SCENE_TOPIC][0] == "foxglove.SceneUpdate"
+    assert CHANNELS[TF_TOPIC][0] == "foxglove.FrameTransforms"
+    assert CHANNELS[EVENTS_TOPIC][0] == "foxglove.Log"
+    assert schema_version() == "@foxglove/schemas@2.1.0"
+
+
+@pytest.mark.skipif(shutil.which("npm") is None or shutil.which("node") is None,
+                    reason="npm and node are needed to fetch the pinned @foxglove/schemas")
+def test_vendored_schemas_equal_the_pinned_package() -> None:
+    proc = subprocess.run([str(ROOT / "scripts" / "update-foxglove-schemas"), "--check"],
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_feed_scene_validates_one_entity_per_live_uav_and_deletes_the_lost() -> None:
+    setup = SceneSetup(d_p_m=10.8, obstacles=({"circle": [5.0, 5.0, 1.0]},
+                                              {"polygon": [[0, 0], [1, 0], [1, 1]]}),
+                       cameras_rad=((math.radians(70), math.pi), (math.radians(-70), math.pi)))
+    feed = FoxgloveFeed(setup)
+    assert feed.feed(_ref(0, (1, 2, 3))) == []
+    out = dict(feed.feed(_truth(0, (0, 1, 2, 3))))
+    assert set(out) == {SCENE_TOPIC, TF_TOPIC, ORDER_TOPIC}
+    for topic, obj in out.items():
+        _validate(topic, obj)
+    ents = {e["id"]: e for e in out[SCENE_TOPIC]["entities"]}
+    assert sorted(i for i in ents if i.startswith("uav/")) == ["uav/0", "uav/1", "uav/2", "uav/3"]
+    arrow = ents["uav/2"]["arrows"][0]["pose"]
+    assert arrow["position"] == {"x": 8.0, "y": 1.0, "z": 2.5}
+    assert 2 * math.atan2(arrow["orientation"]["z"], arrow["orientation"]["w"]) == pytest.approx(0.3)
+    assert len(ents["links/0"]["lines"][0]["points"]) == 6  # three links, two points each
+    assert ents["links/1"]["lines"] == []
+    assert "fov/0" in ents and len(ents["fov/0"]["lines"]) == 3  # two cameras, one blind sector
+    assert len(ents["obstacles"]["cylinders"]) == 1 and len(ents["obstacles"]["lines"]) == 1
+    tf = out[TF_TOPIC]["transforms"]
+    assert [t["child_frame_id"] for t in tf] == ["uav_0", "uav_1", "uav_2", "uav_3"]
+    assert out[ORDER_TOPIC]["psi"] == pytest.approx(1.0)
+    assert out[ORDER_TOPIC]["neighbours"] == {"0": 3, "1": 0, "2": 0, "3": 0}
+    # the next truth frame is inside the 10 Hz period only when it is 0.1 s later
+    assert feed.feed(_truth(0, (0, 1, 2, 3))) == []
+    # agent 2 lost: its entities go away in the next update, even between periods
+    out = dict(feed.feed(_truth(1, (0, 1, 3))))
+    _validate(SCENE_TOPIC, out[SCENE_TOPIC])
+    dels = {d["id"] for d in out[SCENE_TOPIC]["deletions"]}
+    assert {"uav/2", "dp/2", "links/2", "fov/2"} <= dels
+    assert "uav/2" not in {e["id"] for e in out[SCENE_TOPIC]["entities"]}
+    out = dict(feed.feed(_truth(2, (0, 1, 3))))
+    assert out[SCENE_TOPIC]["deletions"] == []
+
+
+def test_events_become_foxglove_logs_with_levels() -> None:
+    feed = FoxgloveFeed(SceneSetup(d_p_m=10.8, obstacles=(), cameras_rad=()))
+    [(topic, log)] = feed.feed(Event(t=12.5, kind="lost", id=2, text="agent 2 lost"))
+    assert topic == EVENTS_TOPIC
+    _validate(EVENTS_TOPIC, log)
+    assert log["timestamp"] == {"sec": 12, "nsec": 500_000_000}
+    assert log["level"] == 4 and log["name"] == "lost/uav2"
+    [(_, log)] = feed.feed(Event(t=1.0, kind="fault", id=1, text="gps_drift: 0.5 m/s"))
+    assert log["level"] == 3
+    out = dict(feed.feed(_truth(0, (0, 1))))
+    ents = {e["id"]: e for e in out[SCENE_TOPIC]["entities"]}
+    assert ents["uav/1"]["arrows"][0]["color"]["r"] == 1.0  # red: faulty
+    assert "FAULT gps_drift" in ents["uav/1"]["texts"][0]["text"]
+
+
+def test_blind_sector_of_the_two_sided_cameras_is_behind() -> None:
+    [(a0, a1)] = blind_sectors([(math.radians(70), math.pi), (math.radians(-70), math.pi)])
+    # cameras at +-70 deg with 180 deg FOV see [-160, 160]: blind 20 deg each side of 180
+    width = (a1 - a0) % (2 * math.pi)
+    assert math.degrees(width) == pytest.approx(40.0, abs=1.0)
+    assert math.degrees(a0) % 360 == pytest.approx(160.0, abs=1.0)
+    assert blind_sectors([(0.0, 2 * math.pi)]) == []
+
+
+def test_setup_from_scenario_uvdar() -> None:
+    sc: Scenario = load(ROOT / "scenarios" / "thesis_uvdar_3cam.toml")
+    setup = SceneSetup.from_scenario(sc)
+    assert setup.d_p_m == pytest.approx(sc.flocking.d_p_m)
+    assert len(setup.cameras_rad) == 3
+    assert blind_sectors(setup.cameras_rad) == []  # three 180 deg cameras cover the circle
