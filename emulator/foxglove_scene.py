@@ -5,9 +5,9 @@ and returns the Foxglove messages they produce, as ``(topic, json-able dict)`` p
 
 - ``/scene`` ``foxglove.SceneUpdate`` at 10 Hz of sim time: one entity ``uav/<K>`` per live
   UAV (arrow at its pose and heading, id label, coloured by mission state), ``dp/<K>`` its
-  D_p circle (a separate entity, so the 3D panel toggles it), ``links/<K>`` the neighbour
-  links its last control step used (senders of the poses it received; pose exchange
-  only), ``fov/<K>`` the UVDAR cameras' fields of view and the blind sector (UVDAR only),
+  D_p disc (a flat transparent cylinder; a separate entity, so the 3D panel toggles it),
+  ``links/<K>`` the neighbour links its last control step used (senders of the poses it received;
+  pose exchange only), ``fov/<K>`` the UVDAR cameras' fields of view and the blind sector (UVDAR only),
   ``obstacles`` once per frame; entities of a UAV that left the truth are deleted;
 - ``/tf`` ``foxglove.FrameTransforms``: ``world -> uav_<K>`` with the same timing;
 - ``/events`` ``foxglove.Log``: every event;
@@ -214,9 +214,9 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
         ents.append(_entity(t_s, WORLD_FRAME, f"uav/{i}", arrows=[arrow], texts=[text],
                             metadata=[{"key": "state", "value": state},
                                       {"key": "fault", "value": faulty.get(i, "")}]))
-        ents.append(_entity(t_s, f"uav_{i}", f"dp/{i}", lines=[_line(
-            _arc(setup.d_p_m, 0.0, 2 * math.pi, 0.0, 72, False)[:-1],
-            (rgba[0], rgba[1], rgba[2], 0.35), LINE_LOOP, 0.03)]))
+        disc = {"pose": _pose(), "size": _point(2 * setup.d_p_m, 2 * setup.d_p_m, 0.01),
+                "bottom_scale": 1.0, "top_scale": 1.0, "color": _colour((rgba[0], rgba[1], rgba[2], 0.12))}
+        ents.append(_entity(t_s, f"uav_{i}", f"dp/{i}", cylinders=[disc]))
         used = [j for j in links.get(i, ()) if j in pos and j != i]
         pts: list[dict[str, float]] = []
         for j in used:
@@ -225,10 +225,10 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
                             lines=[_line(pts, (0.3, 0.7, 1.0, 0.6), LINE_LIST, 0.03)] if pts else []))
         if setup.cameras_rad:
             r = min(setup.d_p_m, 3.0)
-            lines = [_line(_arc(r, cy - hf / 2, cy + hf / 2, 0.0, 24, True),
+            lines = [_line(_arc(r, cy - hf / 2, cy + hf / 2, 0.0, 12, True),
                            (0.6, 0.3, 1.0, 0.7), LINE_STRIP, 0.02)
                      for cy, hf in setup.cameras_rad]
-            lines += [_line(_arc(setup.d_p_m, a0, a1, 0.0, 12, True), (1.0, 0.2, 0.2, 0.8),
+            lines += [_line(_arc(setup.d_p_m, a0, a1, 0.0, 4, True), (1.0, 0.2, 0.2, 0.8),
                             LINE_STRIP, 0.03) for a0, a1 in blind]
             ents.append(_entity(t_s, f"uav_{i}", f"fov/{i}", lines=lines))
     obstacles: list[dict[str, Any]] = []

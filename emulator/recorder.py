@@ -22,7 +22,7 @@ from typing import Any
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from emulator import __version__, bus
+from emulator import __version__, bus, foxglove_scene
 from emulator.config import Scenario
 from emulator.keys import Keys
 from emulator.protocol import MESSAGE_TYPES, ProtocolError
@@ -54,6 +54,7 @@ class McapRecorder:
         self.sim_ns = 0
         self._last_flush = time.monotonic()
         self.finished = False
+        self.foxglove = foxglove_scene.FoxgloveFeed(foxglove_scene.SceneSetup.from_scenario(scenario))
 
     def _schema(self, type_name: str) -> int:
         if type_name not in self._schemas:
@@ -87,6 +88,7 @@ class McapRecorder:
                 t = obj.get("t", obj.get("at_s"))
                 if isinstance(t, (int, float)):
                     self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
+                self.write_foxglove(msg, wall_ns)
         except (ProtocolError, UnicodeDecodeError) as e:
             self.invalid += 1
             obj = {"key": key, "error": str(e), "payload_b64": base64.b64encode(payload).decode()}
@@ -99,6 +101,25 @@ class McapRecorder:
                                 sequence=seq)
         self.counts[type_name] = self.counts.get(type_name, 0) + 1
         self.flush_if_due()
+
+    def write_foxglove(self, msg: Any, wall_ns: int) -> None:
+        """The Foxglove channels (/scene, /tf, /events, /order) derived from ``msg``
+        (emulator.foxglove_scene), logged at the sim time of the message that made them."""
+        for topic, obj in self.foxglove.feed(msg):
+            if topic not in self._channels:
+                name, _ = foxglove_scene.CHANNELS[topic]
+                schema_id = self.writer.register_schema(
+                    name=name, encoding="jsonschema",
+                    data=json.dumps(foxglove_scene.schema(topic)).encode())
+                self._channels[topic] = self.writer.register_channel(
+                    topic=topic, message_encoding="json", schema_id=schema_id,
+                    metadata={"derived": "foxglove"})
+            channel = self._channels[topic]
+            seq = self._seq.get(channel, 0)
+            self._seq[channel] = seq + 1
+            self.writer.add_message(channel_id=channel, log_time=self.sim_ns, publish_time=wall_ns,
+                                    data=json.dumps(obj, separators=(",", ":")).encode(),
+                                    sequence=seq)
 
     def flush_if_due(self) -> None:
         now = time.monotonic()

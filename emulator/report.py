@@ -18,6 +18,7 @@ from emulator import __version__
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.fidelity_log import FidelityLog
+from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
 from emulator.metrics import RunMetrics, TruthFrame
 from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
 
@@ -181,7 +182,9 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
     scenario = from_dict(json.loads(meta["scenario"]))
     builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
     builder.invalid_logged = 0
-    for _topic, type_name, obj in records:
+    for topic, type_name, obj in records:
+        if topic in FOXGLOVE_TOPICS:  # derived from the truth, refs and events (scene views)
+            continue
         if type_name == "invalid":  # counted under the type its key carries
             builder.invalid_logged += 1
             original = builder_keys_type(obj.get("key", ""), builder.run_id)

@@ -44,7 +44,7 @@ def _validate(topic: str, obj: dict) -> None:
 
 
 def test_schema_names_are_foxgloves_and_files_carry_them() -> None:
-    for topic, (name, filename) in CHANNELS.items():
+    for topic, (name, _filename) in CHANNELS.items():
         assert schema(topic)["title"] == name, topic
     assert CHANNELS[SCENE_TOPIC][0] == "foxglove.SceneUpdate"
     assert CHANNELS[TF_TOPIC][0] == "foxglove.FrameTransforms"
