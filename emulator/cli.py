@@ -111,6 +111,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-links", action="store_true", help="start with neighbour links hidden")
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
 
+    p = sub.add_parser("foxglove", help="serve a running swarm's scene to Foxglove (WebSocket), "
+                       "read-only")
+    p.add_argument("--connect", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
+                   metavar="ENDPOINT", help="Zenoh router (default %(default)s)")
+    p.add_argument("--run", default=os.environ.get(ENV_RUN),
+                   help="run id (default: the first run heard on swarm/*/clock)")
+    p.add_argument("--scenario", default=os.environ.get(ENV_SCENARIO),
+                   help="scenario of the run: D_p, obstacles, UVDAR cameras (default: built-in)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override one scenario key (repeatable)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to serve on (default %(default)s; 0.0.0.0 in a container)")
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default %(default)s)")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
     p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "relay"),
                    help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
@@ -204,6 +217,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         scenario = config.load(args.scenario) if args.scenario else None
         return int(app.main(args.connect, args.run, scenario=scenario,
                             show_links=not args.no_links, max_wall_s=args.max_wall) or 0)
+    if cmd == "foxglove":
+        from emulator import foxglove_bridge
+        if not 0 <= args.port <= 65535:
+            raise EmulatorError(f"--port: expected 0..65535 (0 = any free port), got {args.port}")
+        setup_logging("foxglove")
+        return foxglove_bridge.main(config.load(args.scenario, args.overrides), args.connect,
+                                    args.run, args.host, args.port, stop_event())
     if cmd == "bench":
         from emulator import bench
 
