@@ -3,6 +3,7 @@
 #   SWARM_N=6 docker compose up --scale agent=6
 # Agents ask the world's join queryable for their id, so --scale just works.
 # The log lands in ./runs/compose/run.mcap; then: swarmemu report runs/compose/run.mcap
+# Live 3D view: docker compose --profile foxglove up ... and open ws://localhost:8765 in Foxglove.
 x-swarmemu: &swarmemu
   build: .
   image: swarmemu:latest
@@ -47,3 +48,10 @@ services:
     profiles: ["dashboard"]
     stdin_open: true
     tty: true
+
+  foxglove:
+    <<: *swarmemu
+    command: ["foxglove", "--clock", "realtime", "--host", "0.0.0.0", "--port", "8765",
+              "--set", "swarm.n=${SWARM_N:-4}"]
+    profiles: ["foxglove"]
+    ports: ["127.0.0.1:8765:8765"]

@@ -117,10 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="ENDPOINT", help="Zenoh router (default %(default)s)")
     p.add_argument("--run", default=os.environ.get(ENV_RUN),
                    help="run id (default: the first run heard on swarm/*/clock)")
-    p.add_argument("--scenario", default=os.environ.get(ENV_SCENARIO),
-                   help="scenario of the run: D_p, obstacles, UVDAR cameras (default: built-in)")
-    p.add_argument("--set", dest="overrides", action="append", default=[],
-                   metavar="SECTION.KEY=VALUE", help="override one scenario key (repeatable)")
+    _scenario_args(p)  # the run's scenario: D_p, obstacles, UVDAR cameras
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default %(default)s; 0.0.0.0 in a container)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default %(default)s)")
@@ -222,7 +219,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         if not 0 <= args.port <= 65535:
             raise EmulatorError(f"--port: expected 0..65535 (0 = any free port), got {args.port}")
         setup_logging("foxglove")
-        return foxglove_bridge.main(config.load(args.scenario, args.overrides), args.connect,
+        return foxglove_bridge.main(load_scenario(args), args.connect,
                                     args.run, args.host, args.port, stop_event())
     if cmd == "bench":
         from emulator import bench
