@@ -121,6 +121,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default %(default)s; 0.0.0.0 in a container)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default %(default)s)")
+    p = sub.add_parser("replay", help="play a finished run's MCAP back into the dashboard "
+                       "or the Foxglove bridge")
+    p.add_argument("mcap", type=Path, help="run.mcap")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="sim seconds per wall second (default %(default)s)")
+    view = p.add_mutually_exclusive_group()
+    view.add_argument("--dashboard", action="store_true", help="terminal dashboard (default)")
+    view.add_argument("--foxglove", action="store_true",
+                      help="serve the scene over the Foxglove WebSocket protocol")
+    p.add_argument("--host", default="127.0.0.1", help="with --foxglove (default %(default)s)")
+    p.add_argument("--port", type=int, default=8765,
+                   help="with --foxglove: WebSocket port (default %(default)s)")
+    p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
     p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "relay"),
                    help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
@@ -221,6 +234,14 @@ def _dispatch(args: argparse.Namespace) -> int:
         setup_logging("foxglove")
         return foxglove_bridge.main(load_scenario(args), args.connect,
                                     args.run, args.host, args.port, stop_event())
+    if cmd == "replay":
+        from emulator import replay
+        replay.check_speed(args.speed)
+        log = replay.load_log(args.mcap)
+        if args.foxglove:
+            return replay.replay_foxglove(log, args.speed, args.host, args.port, stop_event(),
+                                          max_wall_s=args.max_wall)
+        return replay.replay_dashboard(log, args.speed, max_wall_s=args.max_wall)
     if cmd == "bench":
         from emulator import bench
 

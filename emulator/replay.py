@@ -1,0 +1,169 @@
+"""`swarmemu replay RUN.mcap`: a finished run played back at any speed into the terminal
+dashboard or the Foxglove bridge.
+
+The log's messages are replayed in log order, paced by their sim time: sim time advances
+``speed`` times as fast as the wall clock (time is injected: ``clock``). The dashboard
+reads them through :class:`ReplayFeed`, which has the live feed's interface (``poll``);
+``--foxglove`` derives the scene channels again with the recorder's own code and serves
+them like `swarmemu foxglove`.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from emulator.config import Scenario, from_dict
+from emulator.errors import EmulatorError, ProtocolError
+from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
+from emulator.protocol import MESSAGE_TYPES, Message, Truth
+
+SPEED_MAX = 1e6
+
+
+@dataclass(frozen=True)
+class Log:
+    """What a run's MCAP holds for replay: scenario, run id and its messages in log order
+    with the sim time each was logged at."""
+
+    scenario: Scenario
+    run_id: str
+    messages: tuple[tuple[float, Message], ...]
+
+
+def load_log(path: Path) -> Log:
+    from emulator.report import read_mcap
+
+    meta, records, _complete = read_mcap(path)
+    if "scenario" not in meta:
+        raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
+    out: list[tuple[float, Message]] = []
+    t = 0.0
+    for topic, type_name, obj in records:
+        cls = MESSAGE_TYPES.get(type_name)
+        if topic in FOXGLOVE_TOPICS or cls is None:
+            continue
+        try:
+            msg = cls.from_json(obj)
+        except ProtocolError:
+            continue  # the report counts it; a replay shows what can be shown
+        stamp = obj.get("t", obj.get("at_s"))
+        if isinstance(stamp, (int, float)):
+            t = max(t, float(stamp))
+        out.append((t, msg))
+    return Log(from_dict(json.loads(meta["scenario"])), meta.get("run_id", ""), tuple(out))
+
+
+def check_speed(speed: float) -> float:
+    if not (0 < speed <= SPEED_MAX):
+        raise EmulatorError(f"--speed: expected a number in (0, {SPEED_MAX:g}] (sim seconds "
+                            f"per wall second), got {speed:g}")
+    return speed
+
+
+class Pacer:
+    """Hands out the messages whose sim time is due at ``speed`` x the wall clock."""
+
+    def __init__(self, messages: Sequence[tuple[float, Message]], speed: float,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.messages = messages
+        self.speed = check_speed(speed)
+        self.clock = clock
+        self.next = 0
+        self.t0 = messages[0][0] if messages else 0.0
+        self.wall0: float | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.next >= len(self.messages)
+
+    def due(self) -> list[Message]:
+        now = self.clock()
+        if self.wall0 is None:
+            self.wall0 = now
+        horizon = self.t0 + (now - self.wall0) * self.speed
+        start = self.next
+        while self.next < len(self.messages) and self.messages[self.next][0] <= horizon:
+            self.next += 1
+        return [m for _, m in self.messages[start:self.next]]
+
+
+class ReplayFeed:
+    """The dashboard's feed interface over a log (``poll`` -> snapshot)."""
+
+    def __init__(self, log: Log, speed: float, clock: Callable[[], float] = time.monotonic
+                 ) -> None:
+        from dashboard.snapshot import Obstacle, SnapshotBuilder
+
+        sc = log.scenario
+        self.run = log.run_id
+        self.pacer = Pacer(log.messages, speed, clock)
+        self.builder = SnapshotBuilder(
+            log.run_id, sensing=sc.sensing.mode, d_p_m=sc.flocking.d_p_m,
+            duration_s=sc.run.duration_s,
+            obstacles=tuple(Obstacle.from_config(o) for o in sc.world.obstacles))
+
+        self._ended = False
+        self._agents = sorted({i for _, m in log.messages if isinstance(m, Truth) for i in m.ids})
+
+    def poll(self) -> Any:
+        for msg in self.pacer.due():
+            self.builder.ingest(msg)
+        if self.pacer.done and not self._ended:
+            # the end of the log: the run's processes have exited, as a live dashboard sees
+            # them leave (their liveliness tokens go) once the run is over
+            self._ended = True
+            for i in self._agents:
+                self.builder.ingest_liveliness(i, False)
+        return self.builder.snapshot()
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> ReplayFeed:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def replay_dashboard(log: Log, speed: float, max_wall_s: float | None = None) -> int:
+    from rich.console import Console
+
+    from dashboard.app import run_live, run_status
+
+    console = Console()
+    with ReplayFeed(log, speed) as feed:
+        if console.is_terminal and not console.is_dumb_terminal:
+            return run_live(feed, console, max_wall_s=max_wall_s)
+        return run_status(feed, console, max_wall_s=max_wall_s)
+
+
+def replay_foxglove(log: Log, speed: float, host: str, port: int, stop: threading.Event,
+                    max_wall_s: float | None = None) -> int:
+    from emulator.foxglove_bridge import FoxgloveServer
+    from emulator.foxglove_scene import FoxgloveFeed, SceneSetup
+
+    server = FoxgloveServer(host, port, name=f"swarmemu replay {log.run_id}")
+    feed = FoxgloveFeed(SceneSetup.from_scenario(log.scenario))
+    pacer = Pacer(log.messages, speed)
+    start = time.monotonic()
+    print(f"swarmemu replay: run {log.run_id} on ws://{host}:{server.port} at {speed:g}x",
+          flush=True)
+    try:
+        while not stop.is_set():
+            for msg in pacer.due():
+                t_ns = int(round(getattr(msg, "t", 0.0) * 1e9))
+                for topic, obj in feed.feed(msg):
+                    server.publish(topic, obj, t_ns)
+            if max_wall_s is not None and time.monotonic() - start >= max_wall_s:
+                break
+            stop.wait(0.02 if not pacer.done else 0.5)  # at the end: serve until Ctrl-C
+    finally:
+        server.stop()
+    return 0

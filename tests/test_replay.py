@@ -1,0 +1,94 @@
+"""`swarmemu replay`: a finished run's log played back gives the live dashboard's view."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from conftest import ROOT
+
+from emulator.errors import EmulatorError
+from emulator.replay import Pacer, ReplayFeed, check_speed, load_log
+
+pytestmark = pytest.mark.integration
+
+# differ by construction: the live feed keeps only the latest of some message types and
+# counts what its subscribers heard; wall-time fields are not in the log
+_NOT_COMPARED = {"messages", "invalid_dashboard"}
+
+
+def test_speed_out_of_range_is_a_clear_error() -> None:
+    with pytest.raises(EmulatorError, match=r"--speed: expected a number in \(0, 1e\+06\]"):
+        check_speed(0.0)
+
+
+def test_pacer_releases_sim_time_at_speed_times_the_wall_clock() -> None:
+    now = [100.0]
+    msgs = [(t / 10, object()) for t in range(100)]  # 0.0 .. 9.9 s
+    p = Pacer(msgs, speed=4.0, clock=lambda: now[0])  # type: ignore[arg-type]
+    assert len(p.due()) == 1  # t = 0 at the first call
+    now[0] += 0.5  # 2 s of sim time
+    assert len(p.due()) == 20  # 0.1 .. 2.0
+    now[0] += 10
+    assert len(p.due()) == 79 and p.done
+
+
+def test_replay_of_a_finished_run_reproduces_the_live_dashboards_final_snapshot(
+        tmp_path: Path) -> None:
+    import zenoh
+
+    from dashboard.app import Feed
+    from emulator.bus import open_client, router_config
+    from emulator.config import load
+    from emulator.launcher import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_id = f"rep{uuid.uuid4().hex[:8]}"
+    scenario_path = ROOT / "scenarios/thesis_exchange.toml"
+    args = ["--set", "run.hover_s=2", "--duration", "15"]
+    with zenoh.open(router_config(endpoint)), open_client(endpoint) as session, \
+            Feed.for_scenario(session, run_id, load(scenario_path, ["run.hover_s=2",
+                                                                    "run.duration_s=15"])) as feed:
+        run = subprocess.Popen(
+            [sys.executable, "-m", "emulator", "run", str(scenario_path), *args,
+             "--no-dashboard", "--quiet", "--connect", endpoint, "--run-id", run_id,
+             "--out", str(tmp_path)],
+            cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE, start_new_session=True)
+        try:
+            deadline = time.monotonic() + 180
+            live = feed.poll()
+            while not live.finished:  # the world's summary: the dashboard's final view
+                assert time.monotonic() < deadline and run.poll() is None, "no summary"
+                time.sleep(0.05)
+                live = feed.poll()
+            assert run.wait(timeout=60) == 0, run.stderr.read() if run.stderr else ""
+        finally:
+            if run.poll() is None:
+                os.killpg(run.pid, signal.SIGKILL)
+                run.wait(timeout=10)
+    assert live.finished and live.psi_series
+    log = load_log(tmp_path / "run.mcap")
+    assert log.run_id == run_id
+    now = [0.0]
+    replayed = ReplayFeed(log, speed=1e6, clock=lambda: now[0])
+    first = replayed.poll()
+    assert not first.finished  # only t = 0 so far
+    now[0] = 1.0
+    snap = replayed.poll()
+    assert replayed.pacer.done
+    a, b = dataclasses.asdict(live), dataclasses.asdict(snap)
+    for key in _NOT_COMPARED:
+        a.pop(key, None), b.pop(key, None)
+    # agents leave at the end in no particular order: their liveliness events as a set
+    a["events"], b["events"] = (sorted(e, key=lambda v: (v["t_s"], v["kind"], v["id"]))
+                                for e in (a["events"], b["events"]))
+    differing = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+    assert differing == {}, "\n".join(f"{k}: live {v[0]!r}\n   replay {v[1]!r}" for k, v in differing.items())
