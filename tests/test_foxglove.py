@@ -125,3 +125,18 @@ def test_setup_from_scenario_uvdar() -> None:
     assert setup.d_p_m == pytest.approx(sc.flocking.d_p_m)
     assert len(setup.cameras_rad) == 3
     assert blind_sectors(setup.cameras_rad) == []  # three 180 deg cameras cover the circle
+
+
+def test_layout_file_is_the_generated_one_and_names_only_our_topics() -> None:
+    import json
+    import re
+
+    from emulator.foxglove_layout import layout_text
+
+    text = (ROOT / "docs" / "foxglove-layout.json").read_text()
+    assert text == layout_text(), "regenerate: python -m emulator.foxglove_layout > docs/..."
+    panels = re.findall(r'"panelType": "(\w+)"', text)
+    assert sorted(panels) == ["Log", "Plot", "Table", "ThreeDee"]
+    topics = set(re.findall(r'"(/[a-z]+)[."]', text))
+    assert topics == set(CHANNELS), topics
+    json.loads(text)
