@@ -96,16 +96,22 @@ def _colour(rgba: Sequence[float]) -> dict[str, float]:
     return {"r": rgba[0], "g": rgba[1], "b": rgba[2], "a": rgba[3]}
 
 
+POSITION_DECIMALS = 4  # 0.1 mm: the scene's numbers are rounded, to keep the log small
+QUAT_DECIMALS = 6
+
+
 def _quat_yaw(yaw_rad: float) -> dict[str, float]:
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw_rad / 2.0), "w": math.cos(yaw_rad / 2.0)}
+    return {"x": 0.0, "y": 0.0, "z": round(math.sin(yaw_rad / 2.0), QUAT_DECIMALS),
+            "w": round(math.cos(yaw_rad / 2.0), QUAT_DECIMALS)}
 
 
 def _pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
-    return {"position": {"x": x, "y": y, "z": z}, "orientation": _quat_yaw(yaw)}
+    return {"position": _point(x, y, z), "orientation": _quat_yaw(yaw)}
 
 
 def _point(x: float, y: float, z: float) -> dict[str, float]:
-    return {"x": x, "y": y, "z": z}
+    return {"x": round(x, POSITION_DECIMALS), "y": round(y, POSITION_DECIMALS),
+            "z": round(z, POSITION_DECIMALS)}
 
 
 def _line(points: list[dict[str, float]], rgba: Sequence[float], kind: int,
@@ -264,7 +270,7 @@ def log_message(ev: Event) -> dict[str, Any]:
 def order_message(t_s: float, truth: Truth, neighbours: Mapping[int, int]) -> dict[str, Any]:
     counts = {str(i): int(neighbours.get(i, 0)) for i in truth.ids}
     vals = list(counts.values())
-    return {"t": t_s, "psi": order_parameter(truth.yaw) if truth.ids else 0.0,
+    return {"t": t_s, "psi": round(order_parameter(truth.yaw), 6) if truth.ids else 0.0,
             "alive": len(truth.ids), "neighbours": counts,
             "neighbours_mean": sum(vals) / len(vals) if vals else 0.0,
             "neighbours_min": min(vals) if vals else 0}

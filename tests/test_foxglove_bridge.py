@@ -117,9 +117,9 @@ def test_bridge_serves_scene_poses_that_match_the_truth(tmp_path: Path) -> None:
                     continue  # sent before this test's subscriber was declared
                 for n, i in enumerate(truth.ids):
                     pos = uavs[f"uav/{i}"]["arrows"][0]["pose"]["position"]
-                    assert pos["x"] == pytest.approx(truth.x[n], abs=1e-9)
-                    assert pos["y"] == pytest.approx(truth.y[n], abs=1e-9)
-                    assert pos["z"] == pytest.approx(truth.z[n], abs=1e-9)
+                    assert pos["x"] == pytest.approx(truth.x[n], abs=1e-4)
+                    assert pos["y"] == pytest.approx(truth.y[n], abs=1e-4)
+                    assert pos["z"] == pytest.approx(truth.z[n], abs=1e-4)
                 matched += 1
             assert matched >= 15, f"only {matched} of {len(scenes)} scenes matched a truth frame"
             bridge.send_signal(signal.SIGINT)
