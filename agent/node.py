@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Any
 
 import zenoh
@@ -20,11 +21,36 @@ import zenoh
 from agent.stack import AgentStack
 from emulator import bus
 from emulator.config import Scenario
-from emulator.errors import ProcessError
+from emulator.errors import ProcessError, ProtocolError
 from emulator.keys import Keys
 from emulator.protocol import DropCounter, Join, Odom, Rx, Summary, Uvdar
 
 _LOG = logging.getLogger("swarmemu.agent")
+JOIN_QUERY_TIMEOUT_S = 5.0
+#: inputs further ahead of the next frame to step than this (sim s) are not plausible
+AHEAD_S = 5.0
+#: realtime rx bundles are stamped with netem's sim time, up to this much after frame k
+RX_SLACK_S = 5.0
+
+
+def implausible(msg: Odom | Rx | Uvdar, next_k: int | None, sc: Scenario) -> str | None:
+    """Why an input (valid on the wire) cannot belong to this run now, or None.
+
+    Its frame must lie within the run (0 .. last frame), its time must be its frame's
+    time (rx in realtime: up to RX_SLACK_S later), and once the agent has stepped a frame
+    (``next_k`` not None) it must not be more than AHEAD_S ahead of the next one. Late
+    inputs are fine (realtime delivers them with the next step)."""
+    frame_s = sc.run.frame_s
+    last_k = round((sc.run.hover_s + sc.run.duration_s) / frame_s)
+    if not 0 <= msg.k <= last_k:
+        return f"frame {msg.k} is outside the run (0..{last_k})"
+    lo = msg.k * frame_s - 1e-6
+    hi = lo + 2e-6 + (RX_SLACK_S + frame_s if isinstance(msg, Rx) else 0.0)
+    if not lo <= msg.t <= hi:
+        return f"t={msg.t} s is not the time of frame {msg.k}"
+    if next_k is not None and msg.k > next_k + max(2, round(AHEAD_S / frame_s)):
+        return f"frame {msg.k} is too far ahead of frame {next_k}"
+    return None
 
 
 def _tx_times(rx: Rx) -> tuple[float, ...]:
@@ -50,6 +76,7 @@ class AgentNode:
         self._finished = False
         self._ready = False  # publishers declared: callbacks may step
         self._k = 0  # next frame to step
+        self._stepped = False
         self._stack: AgentStack | None = None
         self._ref_pub: Any = None
 
@@ -58,6 +85,10 @@ class AgentNode:
         if msg is None:
             return
         with self._cond:
+            why = implausible(msg, self._k if self._stepped else None, self.sc)
+            if why is not None:
+                self.drops.drop(str(sample.key_expr), ProtocolError(f"{cls.TYPE}: {why}"))
+                return
             if box is self._rx and msg.k in box:  # realtime: several deliveries per frame
                 old = box[msg.k]
                 msg = Rx(k=msg.k, t=msg.t, id=msg.id, payloads=old.payloads + msg.payloads,
@@ -73,17 +104,23 @@ class AgentNode:
 
     def _join(self, session: zenoh.Session) -> int:
         """Ask the world's join queryable for an id (so compose --scale works)."""
-        waited = 0.0
-        while not self.stop.is_set() and waited < self.sc.run.join_timeout_s:
-            for reply in session.get(self.keys.join, timeout=1.0):
+        deadline = time.monotonic() + self.sc.run.join_timeout_s
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            # a generous query timeout: a world busy starting up (or a loaded machine) may
+            # answer late, and an answer that comes after the timeout assigns an id nobody takes
+            for reply in session.get(self.keys.join, timeout=JOIN_QUERY_TIMEOUT_S):
                 if reply.ok is not None:
                     try:
                         return Join.decode(reply.ok.payload.to_bytes()).id
                     except Exception as e:
                         self.drops.drop(self.keys.join, e)
                 else:
-                    raise ProcessError(f"agent: join refused: {reply.err.payload.to_string()}")
-            waited += 1.0
+                    why = reply.err.payload.to_string()
+                    if why.strip().lower() == "timeout":  # Zenoh's own: ask again
+                        continue
+                    raise ProcessError(f"agent: join refused: {why} (the world takes swarm.n="
+                                       f"{self.sc.swarm.n} agents; with compose --scale, set "
+                                       "SWARM_N to the same count)")
             self.stop.wait(0.2)
         raise ProcessError(f"agent: no world answered {self.keys.join} within "
                            f"{self.sc.run.join_timeout_s} s")
@@ -117,12 +154,29 @@ class AgentNode:
             stack.skipped_steps += sum(1 for x in range(self._k, kk) if x % every == 0)
             self._ref_pub.put(stack.step(odom, payloads, uv, tx_s).encode())
             self._k = kk + 1
+            self._stepped = True
+
+    def _open(self) -> zenoh.Session:
+        """A session as this agent; without --id, the world's join first gives the id (and
+        in compose --secure, a join-only identity is swapped for agent K's own)."""
+        session = bus.open_client(self.connect, self.sc.run.connect_timeout_s, self.stop)
+        if self.agent_id is None:
+            try:
+                self.agent_id = self._join(session)
+            except BaseException:
+                session.close()
+                raise
+            own = bus.role_config_file(f"agent{self.agent_id}")
+            if own is not None:
+                session.close()
+                session = bus.open_client(self.connect, self.sc.run.connect_timeout_s, self.stop,
+                                          config_file=own)
+        return session
 
     def run(self) -> int:
-        with zenoh.open(bus.client_config(self.connect)) as session:
-            if self.agent_id is None:
-                self.agent_id = self._join(session)
+        with self._open() as session:
             aid = self.agent_id
+            assert aid is not None
             self._stack = AgentStack(aid, self.sc, drops=self.drops)
             keys = self.keys
             self._ref_pub = bus.declare_publisher(session, keys.agent(aid, "ref"),

@@ -7,65 +7,291 @@ another run's router by discovery (docs/architecture.md "Keys").
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
+import logging
+import threading
+import time
+from pathlib import Path
+import os
+import re
 from typing import Any
 
 import zenoh
 
-from emulator.errors import ProtocolError
+from emulator.errors import ConfigError, ProcessError, ProtocolError
 from emulator.keys import Keys
 from emulator.protocol import DropCounter, Message, try_decode
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_CONNECT_TIMEOUT_S = 30.0  # run.connect_timeout_s's default, for processes without a scenario
+_LOG = logging.getLogger("swarmemu.bus")
+
+#: base Zenoh config file of this process (credentials of `swarmemu run --secure`), set once
+#: by the CLI from --zenoh-config / SWARMEMU_ZENOH_CONFIG; None: Zenoh's defaults
+_config_file: Path | None = None
+#: the per-run secret `swarmemu run` gives every process it starts (docs/reliability.md)
+ENV_RUN_SECRET = "SWARMEMU_RUN_SECRET"
+#: Zenoh lease (ms): a peer silent this long is disconnected. Long, so that a stalled
+#: (SIGSTOPped, swapped-out) process keeps its session and its liveliness tokens: a dead
+#: process still leaves at once (its socket closes), a frozen agent is dropped by the
+#: barrier's own timeout, and an infrastructure stall just pauses a lockstep run.
+LEASE_MS = 60_000
+MAC_BYTES = 16
+#: keys operators write from outside a run (validated on their own): never signed
+UNSIGNED_SUFFIXES = ("/netem/set",)
+UNSIGNED_PARTS = ("/fault/",)
 
 
-def _base_config(mode: str) -> zenoh.Config:
-    conf = zenoh.Config()
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})"
+                       r"(#.*)?$|^unixsock-stream/.+$")
+
+
+def check_endpoint(value: str, option: str = "--connect") -> str:
+    """A Zenoh endpoint such as tcp/127.0.0.1:7447 (ConfigError naming ``option``)."""
+    m = _ENDPOINT.match(value)
+    if not m or (m.group(3) is not None and not 1 <= int(m.group(3)) <= 65535):
+        raise ConfigError(f"{option} {value!r}: expected a Zenoh endpoint like "
+                          "tcp/127.0.0.1:7447 (tcp|udp|tls|quic|ws/<host>:<port 1-65535>)")
+    return value
+
+
+def use_config_file(path: Path | str | None) -> None:
+    """Every session this process opens starts from the Zenoh config in ``path``."""
+    global _config_file
+    _config_file = Path(path) if path else None
+
+
+_secrets_dir: Path | None = None
+
+
+def use_secrets_dir(path: Path | str | None) -> None:
+    """Where this process finds role configs it may switch to (compose --secure agents)."""
+    global _secrets_dir
+    _secrets_dir = Path(path) if path else None
+
+
+def role_config_file(role: str) -> Path | None:
+    """``<secrets dir>/<role>.json5`` when a secrets folder was given, else None."""
+    if _secrets_dir is None:
+        return None
+    path = _secrets_dir / f"{role}.json5"
+    if not path.is_file():
+        raise ProcessError(f"no credentials for {role} in {_secrets_dir} (SWARMEMU_SECRETS); "
+                           "are SWARM_N and the agent count equal?")
+    return path
+
+
+def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
+    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false" if mode == "client" else "true")
+    conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
     return conf
 
 
-def client_config(connect: str = DEFAULT_ENDPOINT) -> zenoh.Config:
-    """A client that talks only to the router at ``connect``."""
-    conf = _base_config("client")
+def client_config(connect: str = DEFAULT_ENDPOINT, config_file: Path | None = None) -> zenoh.Config:
+    """A client that talks only to the router at ``connect`` (credentials, if any, from
+    ``config_file`` or the process's --zenoh-config)."""
+    conf = _base_config("client", config_file or _config_file)
     conf.insert_json5("connect/endpoints", json.dumps([connect]))
     conf.insert_json5("listen/endpoints", "[]")
     return conf
 
 
-def router_config(listen: str = DEFAULT_ENDPOINT, extra: dict[str, Any] | None = None) -> zenoh.Config:
-    """An embedded router listening on ``listen`` (loopback by default)."""
-    conf = _base_config("router")
-    conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    conf.insert_json5("connect/endpoints", "[]")
+def router_config(listen: str | list[str] = DEFAULT_ENDPOINT, extra: dict[str, Any] | None = None,
+                  peers: list[str] | None = None, config_file: Path | None = None) -> zenoh.Config:
+    """An embedded router listening on ``listen`` (loopback by default), linked to the
+    routers at ``peers`` (router-to-router: a swarm across hosts; each side retries until
+    the other is up). ``config_file``: a base config (the ACL and credentials of
+    ``--secure``)."""
+    conf = _base_config("router", config_file)
+    listens = [listen] if isinstance(listen, str) else list(listen)
+    conf.insert_json5("listen/endpoints", json.dumps(listens))
+    conf.insert_json5("connect/endpoints", json.dumps(list(peers or [])))
     conf.insert_json5("adminspace/enabled", "false")
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf
 
 
-def open_client(connect: str = DEFAULT_ENDPOINT) -> zenoh.Session:
-    return zenoh.open(client_config(connect))
+def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
+                stop: threading.Event | None = None, config_file: Path | None = None,
+                retry_s: float = 0.5, warn: bool = True) -> zenoh.Session:
+    """A client session to the router at ``connect``, retrying for ``timeout_s``
+    (run.connect_timeout_s) while the router is not up yet (compose starts containers in
+    any order); then a ProcessError that says where and how long it tried."""
+    deadline = time.monotonic() + timeout_s
+    warned = not warn
+    while True:
+        try:
+            return zenoh.open(client_config(connect, config_file))
+        except zenoh.ZError as e:
+            left = deadline - time.monotonic()
+            if left <= 0 or (stop is not None and stop.is_set()):
+                raise ProcessError(
+                    f"no Zenoh router accepted a connection at {connect} within "
+                    f"run.connect_timeout_s={timeout_s:g} s (accepted range [0, 3600]); start "
+                    "`swarmemu router` there, check the address, or (with --secure) this "
+                    f"process's credentials. Last error: {str(e).split(' at ')[0]}") from e
+            if not warned:
+                _LOG.warning("waiting for the Zenoh router at %s (retrying for up to %g s, "
+                             "run.connect_timeout_s)", connect, timeout_s)
+                warned = True
+            if stop is not None:
+                stop.wait(min(retry_s, left))
+            else:
+                time.sleep(min(retry_s, left))
 
 
-def declare_publisher(session: zenoh.Session, key: str, lockstep: bool) -> zenoh.Publisher:
+def check_router(connect: str, timeout_s: float = 2.0, config_file: Path | None = None) -> str:
+    """Readiness probe: open a client session to ``connect`` and see a router there.
+    Returns the router's id; ProcessError when none answers within ``timeout_s``."""
+    with open_client(connect, timeout_s=timeout_s, config_file=config_file, retry_s=0.2,
+                     warn=False) as session:
+        routers = [str(z) for z in session.info.routers_zid()]
+    if not routers:
+        raise ProcessError(f"{connect} answered but no Zenoh router is behind it")
+    return routers[0]
+
+
+class RunSigner:
+    """Signs and checks the samples of one run: an HMAC-SHA256 (truncated to 16 bytes) of
+    key and payload with the run's secret, carried as the sample's attachment.
+
+    Every process of a run holds the secret (`swarmemu run` passes it in the environment,
+    never on a command line or the wire); an outside client does not, so nothing it puts
+    on a run's keys -- garbage or a well-formed lie -- is taken for a run's own message.
+    Without a secret (processes started by hand or by compose without one) nothing is
+    signed or checked. Operator keys (``netem/set``, ``fault/...``) are never signed."""
+
+    def __init__(self, secret: str | None) -> None:
+        self.secret = secret.encode() if secret else None
+
+    @classmethod
+    def from_env(cls) -> RunSigner:
+        return cls(os.environ.get(ENV_RUN_SECRET) or None)
+
+    @property
+    def enabled(self) -> bool:
+        return self.secret is not None
+
+    @staticmethod
+    def exempt(key: str) -> bool:
+        return key.endswith(UNSIGNED_SUFFIXES) or any(p in key for p in UNSIGNED_PARTS)
+
+    def mac(self, key: str, payload: bytes) -> bytes | None:
+        if self.secret is None or self.exempt(key):
+            return None
+        return hmac.new(self.secret, key.encode() + b"\0" + payload,
+                        hashlib.sha256).digest()[:MAC_BYTES]
+
+    def check(self, key: str, payload: bytes, attachment: bytes | None) -> bool:
+        """True when the sample is the run's own (or nothing is checked)."""
+        want = self.mac(key, payload)
+        return want is None or (attachment is not None and hmac.compare_digest(want, attachment))
+
+    def check_sample(self, sample: zenoh.Sample) -> bool:
+        if self.secret is None:
+            return True
+        att = sample.attachment
+        return self.check(str(sample.key_expr), sample.payload.to_bytes(),
+                          att.to_bytes() if att is not None else None)
+
+
+_SIGNER: RunSigner | None = None
+
+
+def signer() -> RunSigner:
+    """This process's signer (from SWARMEMU_RUN_SECRET, read once)."""
+    global _SIGNER
+    if _SIGNER is None:
+        _SIGNER = RunSigner.from_env()
+    return _SIGNER
+
+
+class SignedPublisher:
+    """A Zenoh publisher whose ``put`` signs each payload (when the run has a secret)."""
+
+    def __init__(self, pub: zenoh.Publisher, key: str, run_signer: RunSigner) -> None:
+        self._pub = pub
+        self.key = key
+        self._signer = run_signer
+
+    def put(self, payload: bytes) -> None:
+        mac = self._signer.mac(self.key, payload)
+        if mac is None:
+            self._pub.put(payload)
+        else:
+            self._pub.put(payload, attachment=mac)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+def declare_publisher(session: zenoh.Session, key: str, lockstep: bool) -> SignedPublisher:
     """Lockstep publishers block when a queue is full (Zenoh's default for puts is to
     drop): a lost frame input would stall the barrier or leave a hole in the log.
     Realtime keeps the default: late data is worth less than a stalled swarm."""
     if lockstep:
-        return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-    return session.declare_publisher(key)
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    else:
+        pub = session.declare_publisher(key)
+    return SignedPublisher(pub, key, signer())
+
+
+class Unsigned(ProtocolError):
+    """A sample on a run's key without that run's signature (an outside client)."""
 
 
 def decode_sample(sample: zenoh.Sample, cls: type[Message], drops: DropCounter,
                   owner_in_key: bool = False) -> Any:
-    """The message in a sample, or None after counting the drop (``try_decode``).
-    ``owner_in_key``: its ``id`` must also be the agent id in ``.../agent/<id>/...``."""
+    """The message in a sample, or None after counting the drop (``try_decode``): not
+    signed by this run, not decodable, or (``owner_in_key``) its ``id`` is not the agent
+    id in ``.../agent/<id>/...``."""
     key = str(sample.key_expr)
+    if not signer().check_sample(sample):
+        drops.drop(key, Unsigned(f"{cls.TYPE} on {key} is not signed by this run"))
+        return None
     msg = try_decode(cls, sample.payload.to_bytes(), key, drops)
     if msg is not None and owner_in_key and Keys.agent_id(key) != msg.id:
         drops.drop(key, ProtocolError(f"{cls.TYPE} of agent {msg.id} published on {key}"))
         return None
     return msg
+
+
+RUN_END_GRACE_S = 30.0
+
+
+def watch_run_end(session: zenoh.Session, run_id: str,
+                  grace_s: float = RUN_END_GRACE_S) -> threading.Event:
+    """An event set once run ``run_id``'s summary has been published and its recorder's
+    liveliness token is gone (the recorder has written the log); if no recorder is alive,
+    ``grace_s`` after the summary. The subscribers live as long as ``session``."""
+    keys = Keys(run_id)
+    done = threading.Event()
+    lock = threading.Lock()
+    state = {"summary": False, "recorder": False}
+
+    def settle() -> None:
+        if state["summary"] and not state["recorder"]:
+            done.set()
+
+    def on_summary(sample: zenoh.Sample) -> None:
+        with lock:
+            state["summary"] = True
+            settle()
+        timer = threading.Timer(grace_s, done.set)
+        timer.daemon = True
+        timer.start()
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        with lock:
+            state["recorder"] = sample.kind == zenoh.SampleKind.PUT
+            settle()
+
+    session.declare_subscriber(keys.summary, on_summary)
+    session.liveliness().declare_subscriber(keys.alive("recorder"), on_alive, history=True)
+    return done

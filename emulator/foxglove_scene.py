@@ -28,7 +28,7 @@ from functools import cache
 from importlib import resources
 from typing import Any
 
-from emulator.config import CAMERA_PRESETS, Scenario
+from emulator.config import Scenario
 from emulator.metrics import order_parameter
 from emulator.protocol import Event, Message, Ref, Truth
 
@@ -157,11 +157,10 @@ class SceneSetup:
     def from_scenario(cls, sc: Scenario) -> SceneSetup:
         cams: tuple[tuple[float, float], ...] = ()
         if sc.sensing.mode == "uvdar":
-            table = sc.uvdar.cameras
-            if isinstance(table, str):
-                table = CAMERA_PRESETS[table]
-            cams = tuple((math.radians(c[0]), math.radians(c[1])) for c in table)
-        return cls(d_p_m=sc.flocking.d_p_m, obstacles=tuple(sc.world.obstacles), cameras_rad=cams)
+            cams = tuple((math.radians(c.yaw_deg), math.radians(c.hfov_deg))
+                         for c in sc.uvdar.cameras.cameras)
+        return cls(d_p_m=sc.flocking.d_p_m, cameras_rad=cams,
+                   obstacles=tuple(o.to_config() for o in sc.world.obstacles))
 
 
 def blind_sectors(cameras_rad: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
