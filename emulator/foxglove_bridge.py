@@ -20,7 +20,7 @@ from emulator import bus, foxglove_scene
 from emulator.config import Scenario
 from emulator.errors import EmulatorError
 from emulator.keys import Keys, check_run_id
-from emulator.protocol import MESSAGE_TYPES, DropCounter, ProtocolError
+from emulator.protocol import MESSAGE_TYPES, DropCounter
 
 _LOG = logging.getLogger("swarmemu.foxglove")
 DEFAULT_PORT = 8765
@@ -74,10 +74,10 @@ class LiveScene:
         cls = MESSAGE_TYPES.get(kind or "")
         if cls is None:
             return
-        try:
-            msg = cls.decode(sample.payload.to_bytes())
-        except ProtocolError as e:
-            self.drops.drop(key, e)
+        # not signed by this run (when it is signed), malformed, or a ref of another agent
+        # than its key names: dropped and counted
+        msg = bus.decode_sample(sample, cls, self.drops, owner_in_key=kind == "ref")
+        if msg is None:
             return
         with self.lock:
             for topic, obj in self.feed.feed(msg):
