@@ -65,16 +65,18 @@ def test_replay_of_a_finished_run_reproduces_the_live_dashboards_final_snapshot(
         try:
             deadline = time.monotonic() + 180
             live = feed.poll()
-            while not live.finished:  # the world's summary: the dashboard's final view
-                assert time.monotonic() < deadline and run.poll() is None, "no summary"
+            while run.poll() is None:  # the swarm ends: its processes leave
+                assert time.monotonic() < deadline, "the run did not finish"
                 time.sleep(0.05)
                 live = feed.poll()
-            assert run.wait(timeout=60) == 0, run.stderr.read() if run.stderr else ""
+            time.sleep(1.0)
+            live = feed.poll()  # the dashboard's final view: summary in, every agent gone
+            assert run.returncode == 0, run.stderr.read() if run.stderr else ""
         finally:
             if run.poll() is None:
                 os.killpg(run.pid, signal.SIGKILL)
                 run.wait(timeout=10)
-    assert live.finished and live.psi_series
+    assert live.finished and live.psi_series and live.alive == 0
     log = load_log(tmp_path / "run.mcap")
     assert log.run_id == run_id
     now = [0.0]
