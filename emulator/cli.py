@@ -195,14 +195,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --foxglove: WebSocket port (default %(default)s)")
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
-    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "relay"),
+    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "log", "relay"),
                    help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
+                   "log: run.mcap bytes per UAV-second and the recorder's CPU; "
                    "relay: netem under 100 agents at 10 Hz, realtime")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--dashboard", action="store_true",
                    help="lockstep: attach a live dashboard (rendering to /dev/null) during the runs")
+    p.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                   help="lockstep, log: keep the last run's run.mcap in DIR")
     return parser
 
 
@@ -359,7 +362,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         from emulator import bench
 
         return bench.main(args.what, args.scenario, args.repeat, args.overrides,
-                          dashboard=args.dashboard)
+                          dashboard=args.dashboard, keep=args.keep)
 
     scenario = load_scenario(args)
     if getattr(args, "run", None) is not None:

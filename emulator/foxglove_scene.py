@@ -33,6 +33,7 @@ from emulator.metrics import order_parameter
 from emulator.protocol import Event, Message, Ref, Truth
 
 SCENE_TOPIC, TF_TOPIC, EVENTS_TOPIC, ORDER_TOPIC = "/scene", "/tf", "/events", "/order"
+INPUT_TYPES = ("truth", "ref", "event")  # the message types the feed reads
 SCENE_PERIOD_S = 0.1  # 10 Hz of sim time
 WORLD_FRAME = "world"
 

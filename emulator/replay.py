@@ -21,9 +21,13 @@ from typing import Any
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
-from emulator.protocol import MESSAGE_TYPES, Message, Truth
+from emulator.logformat import message_from_record
+from emulator.protocol import Message, Truth
 
 SPEED_MAX = 1e6
+#: record types played back: what the dashboard and the scene read (rx records hold no
+#: payloads, transmissions are inside the refs)
+REPLAYED = ("truth", "clock", "ref", "uvdar", "event", "netem_stats", "summary", "mission")
 
 
 @dataclass(frozen=True)
@@ -45,11 +49,10 @@ def load_log(path: Path) -> Log:
     out: list[tuple[float, Message]] = []
     t = 0.0
     for topic, type_name, obj in records:
-        cls = MESSAGE_TYPES.get(type_name)
-        if topic in FOXGLOVE_TOPICS or cls is None:
+        if topic in FOXGLOVE_TOPICS or type_name not in REPLAYED:
             continue
         try:
-            msg = cls.from_json(obj)
+            msg = message_from_record(type_name, obj)
         except ProtocolError:
             continue  # the report counts it; a replay shows what can be shown
         stamp = obj.get("t", obj.get("at_s"))
