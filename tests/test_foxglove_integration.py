@@ -31,7 +31,7 @@ def test_run_mcap_carries_the_scene_and_a_sigkilled_uav_is_deleted(tmp_path: Pat
     mcap = tmp_path / "run.mcap"
     try:
         deadline = time.monotonic() + 60
-        while not (mcap.exists() and mcap.stat().st_size > 400_000):
+        while not (mcap.exists() and mcap.stat().st_size > 30_000):  # zstd: a few sim seconds
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.1)
         victims = [p for p in processes_with(run_id) if p in processes_with("--id 2")]
