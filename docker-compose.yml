@@ -106,5 +106,17 @@ services:
     stdin_open: true
     tty: true
 
+  # live 3D view: `docker compose --profile foxglove up`, then in Foxglove open the
+  # Foxglove WebSocket connection ws://localhost:8765 (docs/foxglove.md); read-only
+  foxglove:
+    <<: *swarmemu
+    environment:
+      <<: *env
+      SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/dashboard.json5}"
+    command: ["foxglove", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}",
+              "--host", "0.0.0.0", "--port", "8765"]
+    profiles: ["foxglove"]
+    ports: ["127.0.0.1:${SWARMEMU_FOXGLOVE_PORT:-8765}:8765"]
+
 volumes:
   secrets:

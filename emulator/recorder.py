@@ -20,14 +20,16 @@ import logging
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import zenoh
 from mcap.writer import CompressionType, Writer
 
-from emulator import __version__, bus
+from emulator import __version__, bus, foxglove_scene
 from emulator.config import Scenario
 from emulator.keys import Keys
 from emulator.logformat import LOG_FORMAT, RECORD_TYPES, LogTransform
+from emulator.protocol import MESSAGE_TYPES
 
 _LOG = logging.getLogger("swarmemu.record")
 FLUSH_EVERY_S = 1.0
@@ -68,6 +70,7 @@ class McapRecorder:
         self._max_t = scenario.run.hover_s + scenario.run.duration_s + scenario.run.frame_s
         self._last_flush = time.monotonic()
         self.finished = False
+        self.foxglove = foxglove_scene.FoxgloveFeed(foxglove_scene.SceneSetup.from_scenario(scenario))
 
     @property
     def invalid(self) -> int:
@@ -103,6 +106,8 @@ class McapRecorder:
                                     data=_JSON.encode(rec.obj).encode(),
                                     sequence=seq)
             self.counts[rec.type_name] = self.counts.get(rec.type_name, 0) + 1
+        if valid in foxglove_scene.INPUT_TYPES:  # the scene channels follow the raw record
+            self.write_foxglove(MESSAGE_TYPES[valid].decode(payload), wall_ns)
         self.flush_if_due()
         return valid
 
@@ -111,6 +116,26 @@ class McapRecorder:
         run's end by more than a frame: a lie cannot push it out of the run)."""
         if 0.0 <= t <= self._max_t:
             self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
+
+    def write_foxglove(self, msg: Any, wall_ns: int) -> None:
+        """The Foxglove channels (/scene, /tf, /events, /order) derived from ``msg``
+        (emulator.foxglove_scene), logged at the sim time of the message that made them."""
+        for topic, obj in self.foxglove.feed(msg):
+            if topic not in self._channels:
+                name, _ = foxglove_scene.CHANNELS[topic]
+                schema_id = self.writer.register_schema(
+                    name=name, encoding="jsonschema",
+                    data=json.dumps(foxglove_scene.schema(topic)).encode())
+                self._channels[topic] = self.writer.register_channel(
+                    topic=topic, message_encoding="json", schema_id=schema_id,
+                    metadata={"derived": "foxglove"})
+            channel = self._channels[topic]
+            seq = self._seq.get(channel, 0)
+            self._seq[channel] = seq + 1
+            self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
+                                    publish_time=max(0, min(wall_ns, _MAX_NS)),
+                                    data=json.dumps(obj, separators=(",", ":")).encode(),
+                                    sequence=seq)
 
     def flush_if_due(self) -> None:
         now = time.monotonic()

@@ -18,6 +18,7 @@ from emulator import __version__, mcapread
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.fidelity_log import FidelityLog
+from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
 from emulator.logformat import LOG_FORMAT, RECORD_TYPES, message_from_record
 from emulator.metrics import RunMetrics, TruthFrame
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth
@@ -167,7 +168,9 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
         raise EmulatorError(f"{path}: the scenario in its metadata is not valid: {e}") from e
     builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
     builder.invalid_logged = 0
-    for _topic, type_name, obj in records:
+    for topic, type_name, obj in records:
+        if topic in FOXGLOVE_TOPICS:  # derived from the truth, refs and events (scene views)
+            continue
         if type_name == "invalid":
             if "within" in obj:  # a payload inside a valid ref/rx, not a message of its own
                 continue
