@@ -24,6 +24,7 @@ class FrameBarrier:
         self.aborted = False
         self._waiting_k: int | None = None
         self._abort_after: int | None = None
+        self._expect: set[int] | None = None
 
     def abort(self, after: int | None = None) -> None:
         """End waits now: every wait (``after`` None), or only waits for frames after
@@ -56,18 +57,25 @@ class FrameBarrier:
             got[member] = msg
             self._latest[member] = msg
             # wake the waiter only when its frame is complete: one wake-up per frame
-            if k == self._waiting_k and self.members <= got.keys():
+            need = self.members if self._expect is None else self.members & self._expect
+            if k == self._waiting_k and need <= got.keys():
                 self._cond.notify_all()
 
-    def wait(self, k: int, timeout_s: float) -> tuple[dict[int, Any], list[tuple[int, str]]]:
+    def wait(self, k: int, timeout_s: float, expect: set[int] | None = None
+             ) -> tuple[dict[int, Any], list[tuple[int, str]]]:
         """Block until every member has put frame ``k`` (or was dropped). Returns the
-        messages of frame k by member and the members dropped since the last call."""
+        messages of frame k by member and the members dropped since the last call.
+        ``expect``: wait only for these members this frame (the others are silent by a
+        fault: not waited for, not dropped)."""
         deadline = _clock.monotonic() + timeout_s  # wall timeout for frozen members only
         with self._cond:
             self._waiting_k = k
+            self._expect = expect
             while True:
                 got = self._inbox.get(k, {})
                 missing = self.members - set(got)
+                if expect is not None:
+                    missing &= expect
                 if not missing or self._aborts(k):
                     break
                 remaining = deadline - _clock.monotonic()
@@ -79,6 +87,7 @@ class FrameBarrier:
                     break
                 self._cond.wait(remaining)
             self._waiting_k = None
+            self._expect = None
             return self._collect(k)
 
     def take(self, k: int) -> tuple[dict[int, Any], list[tuple[int, str]]]:

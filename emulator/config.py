@@ -118,6 +118,9 @@ class VehicleConfig:
                            lo=0.0, hi=10.0, unit="1/s")
     mass_kg: float = _f(1.8, "vehicle mass (f450)", lo=0.1, hi=100.0, unit="kg", lo_open=True)
     radius_m: float = _f(0.25, "collision radius (arm tips)", lo=0.01, hi=5.0, unit="m")
+    on_crash: str = _f("fall", "what a crashed UAV's body does: fall (descends and leaves the "
+                       "world at touch-down) or hover (stays at its last reference)",
+                       choices=("fall", "hover"))
 
     def limits(self) -> dict[str, float]:
         """Effective limits: preset values overridden by explicit non-zero ones."""
@@ -231,7 +234,10 @@ class Scenario:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            out[f.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else list(value)
+            if f.name == "faults":
+                out[f.name] = [spec.to_dict() for spec in value]
+            else:
+                out[f.name] = dataclasses.asdict(value)
         return out
 
 
@@ -371,12 +377,15 @@ def from_dict(raw: Mapping[str, Any]) -> Scenario:
             raise ConfigError(f"{name}: unknown section; accepted sections: "
                               + ", ".join(sorted([*SECTIONS, "faults"])))
         sections[name] = _build_section(name, SECTIONS[name], value)
-    faults = raw.get("faults", [])
-    if not isinstance(faults, list) or not all(isinstance(f, Mapping) for f in faults):
-        raise ConfigError("faults: expected an array of tables ([[faults]])")
-    scenario = Scenario(**sections, faults=tuple(dict(f) for f in faults))
+    scenario = Scenario(**sections)
     _validate_cross(scenario)
-    return scenario
+    from emulator.faults import camera_names, parse_faults
+
+    run = scenario.run
+    faults = parse_faults(raw.get("faults", []), scenario.swarm.n, run.seed,
+                          run_end_s=run.hover_s + run.duration_s,
+                          cameras=camera_names(scenario.uvdar.cameras))
+    return dataclasses.replace(scenario, faults=faults)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

@@ -57,13 +57,39 @@ def protocol_tables() -> str:
     return "\n".join(lines).strip() + "\n"
 
 
+def fault_tables() -> str:
+    from emulator.faults import COMMON_KEYS, FAULT_KINDS, kind_fields
+
+    lines = ["| kind | owner | key | unit | default; accepted | meaning |",
+             "|---|---|---|---|---|---|"]
+    for kind, cls in FAULT_KINDS.items():
+        dur = {True: "duration_s > 0", False: "duration_s = 0", None: "duration_s >= 0"}[
+            cls.NEEDS_DURATION]
+        lines.append(f"| `{kind}` | {cls.OWNER} | | | {dur}"
+                     f"{'' if cls.TARGETED else '; no target'} | {cls.SUMMARY} |")
+        for f in kind_fields(cls):
+            default = f.default
+            shown = (list(default) if isinstance(default, tuple) else default)
+            shown = str(shown).lower() if isinstance(shown, bool) else repr(shown)
+            m = f.metadata
+            acc = ("one of " + ", ".join(repr(c) for c in m["choices"]) if m.get("choices")
+                   else f"[{m['lo']}, {m['hi']}]" if m.get("lo") is not None else
+                   {"xy": "[x, y]", "names": "list of camera names",
+                    "groups": "list of lists of agent ids"}.get(m.get("shape", ""), ""))
+            lines.append(f"| | | `{f.name}` | {m.get('unit', '')} | `{shown}`; {acc} | "
+                         f"{m['doc']} |")
+    lines += ["", "Every kind also takes " + ", ".join(f"`{k}`" for k in COMMON_KEYS) + "."]
+    return "\n".join(lines) + "\n"
+
+
 def splice(text: str, generated: str) -> str:
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
     return f"{head}{BEGIN}\n{generated}{END}{tail}"
 
 
-TARGETS = {"docs/configuration.md": config_tables, "docs/protocol.md": protocol_tables}
+TARGETS = {"docs/configuration.md": config_tables, "docs/protocol.md": protocol_tables,
+           "docs/faults.md": fault_tables}
 
 
 def main() -> int:

@@ -81,6 +81,11 @@ class Keys:
     def fault(self, target: str = "**") -> str:
         return f"{self.prefix}/fault/{target}"
 
+    @property
+    def fault_request(self) -> str:
+        """`swarmemu fault` -> world: a live fault table (JSON)."""
+        return f"{self.prefix}/fault/request"
+
     def alive(self, role: str, ident: int | str = "") -> str:
         """Liveliness token of a process: ``alive/agent/<id>``, ``alive/world``, ..."""
         return f"{self.prefix}/alive/{role}" + (f"/{ident}" if ident != "" else "")
@@ -98,7 +103,7 @@ class Keys:
         return {
             ("truth",): "truth", ("clock",): "clock", ("mission",): "mission",
             ("event",): "event", ("summary",): "summary", ("netem", "stats"): "netem_stats",
-            ("netem", "set"): "netem_set",
+            ("netem", "set"): "netem_set", ("fault", "request"): "fault_request",
         }.get(tuple(rest))
 
     @staticmethod

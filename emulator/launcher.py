@@ -28,6 +28,7 @@ from emulator import bus
 from emulator.config import Scenario
 from emulator.errors import ProcessError
 from emulator.keys import Keys
+from emulator.procfaults import ProcessFaults
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
 from emulator.report import NEEDED, ReportBuilder, write_outputs
 
@@ -155,6 +156,7 @@ class LiveView:
         self.clock: Clock | None = None
         self.summary_seen = threading.Event()
         self.events: list[str] = []
+        self.on_event: Any = None  # process faults (emulator/procfaults.py)
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         type_name = self.keys.message_type(str(sample.key_expr))
@@ -173,6 +175,8 @@ class LiveView:
                 self.clock = msg
             elif type_name == "event":
                 self.events.append(f"t={msg.t:.1f}s {msg.kind}: {msg.text}")
+                if self.on_event is not None:
+                    self.on_event(msg)
             elif type_name == "summary":
                 self.summary_seen.set()
 
@@ -200,6 +204,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     view = LiveView(scenario, run_id)
     progress = Progress(scenario, run_id, "quiet" if dashboard else show, endpoint=endpoint)
     interrupted = False
+    procfaults: ProcessFaults | None = None
     try:
         if connect is None:
             sup.spawn("router", ["router", "--listen", endpoint])
@@ -213,8 +218,11 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 sup.spawn("netem", ["netem", *common])
                 wait_roles.append("netem")
             sup.spawn("world", ["world", *common, "--wait", ",".join(wait_roles)])
-            for i in range(scenario.swarm.n):
-                sup.spawn(f"agent{i}", ["agent", *common, "--id", str(i)])
+            agents = {i: sup.spawn(f"agent{i}", ["agent", *common, "--id", str(i)])
+                      for i in range(scenario.swarm.n)}
+            procfaults = ProcessFaults(agents, lambda i, n: sup.spawn(
+                f"agent{i}.r{n}", ["agent", *common, "--id", str(i)]))
+            view.on_event = procfaults.on_event
             if dashboard:
                 sup.spawn("dashboard", ["dashboard", "--connect", endpoint, "--run", run_id,
                                         "--scenario", str(scenario_file)], terminal=True)
@@ -234,6 +242,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     events = list(view.events)
                     view.events.clear()
                 progress.update(clock, events)
+                procfaults.poll()
                 if world.popen.poll() is not None:
                     break
                 if clock is None:  # not started yet: an agent that died will never join
@@ -248,6 +257,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                         raise ProcessError(f"{name} exited with status {c.popen.returncode}; "
                                            f"see {c.log}:\n" + _tail(c.log))
             progress.stop()
+            procfaults.release()  # a frozen agent must run to end or be stopped
             sup.stop(["dashboard"])
             if not interrupted:
                 view.summary_seen.wait(5.0)
@@ -271,6 +281,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 builder = view.builder
     finally:
         progress.stop()
+        if procfaults is not None:
+            procfaults.release()
         sup.stop_all()
     report["interrupted"] = interrupted
     report["out_dir"] = str(out_dir)

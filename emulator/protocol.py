@@ -393,6 +393,9 @@ class Event(Message):
     kind: str = _f("str", "join, lost, collision, invalid, fault, info")
     id: int = _f("int", "agent concerned, -1 = none", lo=-1)
     text: str = _f("str", "human-readable detail")
+    data: dict = _f("json", "machine-readable detail; for kind fault: fault id, phase "
+                    "(start or end), kind, targets, at_s, duration_s, k, t, live, params",
+                    default={})
 
 
 @_frozen

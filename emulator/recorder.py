@@ -79,7 +79,7 @@ class McapRecorder:
         try:
             if type_name is None:
                 raise ProtocolError(f"no message type is carried on {key}")
-            if type_name == "netem_set":
+            if type_name in ("netem_set", "fault_request"):
                 obj = {"v": 1, "text": payload.decode("utf-8")}
             else:
                 msg = MESSAGE_TYPES[type_name].decode(payload)

@@ -26,6 +26,7 @@ from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
 from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Summary, Truth
+from netem.faults import NetemFaults
 from netem.geometry import obstacle_blocker
 from netem.links import Netem
 
@@ -56,6 +57,7 @@ class NetemRelay:
         self.model = Netem(scenario.network, ids, seed_streams(scenario.run.seed)["netem"],
                            blockers=obstacle_blocker(scenario.world.obstacles))
         self.barrier = FrameBarrier(set(ids))
+        self.faults = NetemFaults(scenario, self.model)
         self.drops = DropCounter(_LOG)
         # lockstep: Truth frames; realtime: ("truth" | "tx", message, arrival wall s);
         # None when the run is over
@@ -96,8 +98,14 @@ class NetemRelay:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent = Keys.agent_id(str(sample.key_expr))
-        if agent is not None and sample.kind == zenoh.SampleKind.DELETE:
+        if (agent is not None and sample.kind == zenoh.SampleKind.DELETE
+                and not self.faults.process_target(agent)):  # the world's truth says
             self.barrier.remove(agent, "liveliness lost")
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        event = bus.decode_sample(sample, Event, self.drops)
+        if event is not None and event.kind == "fault":
+            self.faults.on_event(event.data)
 
     def _on_set(self, sample: zenoh.Sample) -> None:
         """Live change: a JSON object {key: value} or 'key=value key=value' text."""
@@ -120,6 +128,7 @@ class NetemRelay:
             session.declare_subscriber(keys.truth, self._on_truth)
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.netem_set, self._on_set)
+            session.declare_subscriber(keys.events, self._on_event)
             session.liveliness().declare_subscriber(keys.alive_agents(), self._on_alive)
             lock = not self.realtime
             self.rx_pub = {i: bus.declare_publisher(session, keys.agent(i, "rx"), lock)
@@ -153,10 +162,14 @@ class NetemRelay:
             self._loop_realtime()
 
     def _sync_alive(self, truth: Truth) -> set[int]:
+        """The agents that answer this frame (truth.alive): the others' radios are off
+        (crashed, frozen, without odometry); a restarted one comes back."""
         live = set(truth.alive)
-        for gone in self.barrier.members - live:
-            self.barrier.remove(gone, "not alive in truth")
+        radios = set(self.model.agents) - self.faults.spoofer_ids()
+        for gone in sorted(radios - live):
             self.model.remove_agent(gone)
+        for back in sorted(live - radios):
+            self.model.add_agent(back)
         return live
 
     def _publish(self, k: int, t: float, deliveries: dict[int, list[bytes]], live: set[int],
@@ -203,15 +216,18 @@ class NetemRelay:
             prev = truths.pop(k - 1)
             live = self._sync_alive(prev)
             self._apply_changes(prev.t)
-            txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s)
+            self.faults.frame(prev)
+            txs, _ = self.barrier.wait(k - 1, self.sc.run.barrier_timeout_s, expect=live)
             if self.barrier.aborted or (self.final_k is not None and k > self.final_k):
                 break
             for agent in sorted(txs):
-                for payload in txs[agent].payloads:
-                    self.model.send(txs[agent].t, agent, payload)
+                if agent in live and self.faults.may_send(agent, txs[agent].k):
+                    for payload in txs[agent].payloads:
+                        self.model.send(txs[agent].t, agent, payload)
             t = k * frame_s
             positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
-            self._publish(k, t, self.model.step(t, positions), live, empty_too=True)
+            due = self.model.step_deliveries(t, self.faults.positions(prev, positions))
+            self._publish(k, t, self.faults.deliver(due, t, k), live, empty_too=True)
             if prev.t + 1e-9 >= next_stats:
                 self._publish_stats(prev.t)
                 next_stats = prev.t + 1.0
@@ -252,7 +268,9 @@ class NetemRelay:
                     live = self._sync_alive(truth)
                     positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
                     self._apply_changes(truth.t)
-                elif truth is not None and msg.id in live:
+                    self.faults.frame(truth)
+                elif (truth is not None and msg.id in live
+                      and self.faults.may_send(msg.id, msg.k)):
                     t_air = sim_at(wall)
                     for payload in msg.payloads:
                         self.model.send(t_air, msg.id, payload)
@@ -263,7 +281,9 @@ class NetemRelay:
             if truth is None:
                 continue
             now = sim_at(self.clock.elapsed())
-            self._publish(truth.k, now, self.model.step(now, positions), live, empty_too=False)
+            due = self.model.step_deliveries(now, self.faults.positions(truth, positions))
+            self._publish(truth.k, now, self.faults.deliver(due, now, truth.k), live,
+                          empty_too=False)
             if now + 1e-9 >= next_stats:
                 self._publish_stats(now)
                 next_stats = now + 1.0
@@ -271,7 +291,7 @@ class NetemRelay:
 
     def _publish_stats(self, t: float) -> None:
         st = self.model.stats()
-        totals = dict(st["totals"], invalid_dropped=self.drops.total)
+        totals = dict(st["totals"], invalid_dropped=self.drops.total, **self.faults.counts)
         self.stats_pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())
 
 

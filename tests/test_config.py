@@ -206,13 +206,14 @@ def test_error_says_what_is_accepted(raw: dict, accepted: str) -> None:
     {"uvdar": {"cameras": [[0, 360, 180]]}},
     {"network": {"partitions": [[0, 1], [2, 3]]}},
     {"world": {"obstacles": [{"circle": [1, 2, 0.5]}, {"polygon": [[0, 0], [1, 0], [0, 1]]}]}},
-    {"faults": [{"kind": "kill", "id": 1, "at_s": 30.0}]},
+    {"faults": [{"kind": "crash", "target": 1, "at_s": 30.0}]},
 ])
 def test_valid_edge_scenarios_load(raw: dict) -> None:
     s = from_dict(raw)
     for section, values in raw.items():
         if section == "faults":
-            assert s.faults == tuple(values)
+            assert [f.to_dict() for f in s.faults] == [
+                {"kind": "crash", "at_s": 30.0, "duration_s": 0.0, "target": [1]}]
             continue
         for key, value in values.items():
             assert getattr(getattr(s, section), key) == value
@@ -277,7 +278,7 @@ def test_bad_set_text(text: str, match: str) -> None:
 
 def test_set_on_a_non_table_section(tmp_path: Path) -> None:
     path = tmp_path / "f.toml"
-    path.write_text('[[faults]]\nkind = "kill"\nid = 1\n')
+    path.write_text('[[faults]]\nkind = "crash"\ntarget = 1\nat_s = 1.0\n')
     with pytest.raises(ConfigError, match="faults is not a table"):
         load(path, ["faults.kind=x"])
 
@@ -334,8 +335,8 @@ obstacles = [{circle = [10.0, 0.0, 1.5]}]
 wind_mps = [0.5, -0.5]
 
 [[faults]]
-kind = "kill"
-id = 2
+kind = "crash"
+target = 2
 at_s = 30.0
 """)
     s = load(path)
@@ -347,7 +348,7 @@ at_s = 30.0
     assert s.network.loss == 0.25 and s.network.partitions == [[0], [1, 2]]
     assert s.world.obstacles == [{"circle": [10.0, 0.0, 1.5]}]
     assert s.world.wind_mps == [0.5, -0.5]
-    assert s.faults == ({"kind": "kill", "id": 2, "at_s": 30.0},)
+    assert [(f.KIND, f.targets, f.at_s) for f in s.faults] == [("crash", (2,), 30.0)]
     assert s.run.hover_s == 10.0                      # unset keys keep Table 2 defaults
     assert load(str(path)) == s                       # str paths too
 

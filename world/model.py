@@ -58,6 +58,7 @@ class WorldModel:
         self.ref_z = np.zeros(n)
         self.ref_yaw = yaw.astype(float).copy()
         self.wind = np.array(scenario.world.wind_mps, dtype=float)
+        self.gust = np.zeros((n, 2))  # per-UAV wind on top (wind faults, world/faults.py)
         self.odom_rngs = [np.random.default_rng(s) for s in s_odom.spawn(n)]
         o = scenario.odometry
         self.gnss_bias = np.array([r.normal(0.0, o.position_bias_m, 2) if o.position_bias_m > 0
@@ -127,7 +128,7 @@ class WorldModel:
             a_cmd = vehicle.tracker_acceleration(pos, vel, self.acc[idx], self.ref_xy[idx],
                                                  self.wind, self.limits, dt)
             a_cmd[~airborne] = 0.0
-            acc = vehicle.net_acceleration(a_cmd, vel, self.wind, self.limits)
+            acc = vehicle.net_acceleration(a_cmd, vel, self.wind + self.gust[idx], self.limits)
             acc[~airborne] = -vel[~airborne] / dt
             new_vel = vel + acc * dt
             self.acc[idx] = a_cmd

@@ -24,6 +24,7 @@ from emulator.errors import ProcessError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
 from emulator.protocol import Clock, DropCounter, Event, Join, Mission, Odom, Ref, Summary, Truth, Uvdar
+from world.faults import WorldFaults
 from world.model import WorldModel
 
 _LOG = logging.getLogger("swarmemu.world")
@@ -60,6 +61,8 @@ class WorldServer:
         self.lost: dict[int, str] = {}
         self.timeline = mission.plan(scenario.run)
         self._acc = {"publish_s": 0.0, "wait_agents_s": 0.0, "physics_s": 0.0}
+        self.faults = WorldFaults(scenario, self.model, self._event, stop)
+        self._silent_before: set[int] = set()
 
     def _timing(self, frames: int) -> dict[str, float]:
         """Mean wall seconds per frame spent publishing inputs (incl. sensing), waiting
@@ -89,8 +92,9 @@ class WorldServer:
         if sample.kind == zenoh.SampleKind.PUT:
             with self._lock:
                 self._assigned.add(agent)
+            self.faults.liveliness(agent, put=True)
             self.barrier.add(agent)
-        else:
+        elif not self.faults.liveliness(agent, put=False):  # a fault's victim: ours to judge
             self.barrier.remove(agent, "liveliness lost")
 
     def _on_join(self, query: zenoh.Query) -> None:
@@ -111,6 +115,8 @@ class WorldServer:
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", self._on_alive,
                                                     history=True)
             session.declare_queryable(keys.join, self._on_join)
+            session.declare_subscriber(keys.fault_request,
+                                       lambda s: self.faults.request(s.payload.to_string()))
             token = session.liveliness().declare_token(keys.alive("world"))
             lock = self.sc.run.clock == "lockstep"
             self.pub = {name: bus.declare_publisher(session, key, lock) for name, key in (
@@ -145,8 +151,10 @@ class WorldServer:
                     + (f" and not {missing}" if missing else "")
                     + f" joined within run.join_timeout_s={self.sc.run.join_timeout_s} s")
 
-    def _event(self, t: float, kind: str, agent: int, text: str) -> None:
-        self.pub["event"].put(Event(t=t, kind=kind, id=agent, text=text).encode())
+    def _event(self, t: float, kind: str, agent: int, text: str,
+               data: dict[str, Any] | None = None) -> None:
+        self.pub["event"].put(Event(t=t, kind=kind, id=agent, text=text,
+                                    data=data or {}).encode())
 
     def _loop(self) -> int:
         sc, model = self.sc, self.model
@@ -175,12 +183,16 @@ class WorldServer:
                 seq = [c for _, c in self.timeline].index(cmd)
                 self.pub["mission"].put(Mission(seq=seq, cmd=cmd, at_s=t).encode())
                 last_cmd = cmd
+            # faults decide who answers this frame (world/faults.py), before its inputs
+            silent = self.faults.begin_frame(k, t)
+            for agent, why in self.faults.lost.items():
+                self.lost.setdefault(agent, why)
             t0 = wall.elapsed()
             # the last frame closes the record (truth, clock) and asks nobody for an answer
-            self._publish_frame(k, t, cmd, uvdar_every, inputs=k < last_k)
+            self._publish_frame(k, t, cmd, uvdar_every, inputs=k < last_k, silent=silent)
             self._acc["publish_s"] += wall.elapsed() - t0
             elapsed = wall.elapsed() - first_wall
-            alive = model.alive_ids()
+            alive = [i for i in model.alive_ids() if i not in silent]
             if k % clock_every == 0 or k >= last_k or self.stop.is_set():
                 self.pub["clock"].put(Clock(
                     k=k, t=t, mode=sc.run.clock, frame_s=frame_s, wall_s=elapsed,
@@ -191,7 +203,7 @@ class WorldServer:
                 break
             t0 = wall.elapsed()
             if lockstep:
-                refs, dropped = self.barrier.wait(k, sc.run.barrier_timeout_s)
+                refs, dropped = self.barrier.wait(k, sc.run.barrier_timeout_s, expect=set(alive))
             else:
                 refs, dropped = self.barrier.take(k)
             t1 = wall.elapsed()
@@ -204,7 +216,7 @@ class WorldServer:
                                 "the barrier, the run goes on")
             for agent in sorted(refs):
                 r = refs[agent]
-                if model.alive[agent]:
+                if model.alive[agent] and agent not in silent:
                     model.set_reference(agent, r.x, r.y, r.z, r.yaw)
             for _ in range(substeps):
                 model.step(dt)
@@ -223,9 +235,12 @@ class WorldServer:
         return 130 if self.stop.is_set() and k < last_k else 0
 
     def _publish_frame(self, k: int, t: float, cmd: str, uvdar_every: int,
-                       inputs: bool = True) -> None:
+                       inputs: bool = True, silent: set[int] | frozenset[int] = frozenset()
+                       ) -> None:
+        """``silent``: agents that get no inputs this frame (faults)."""
         model = self.model
         alive = model.alive_ids()
+        answering = [i for i in alive if i not in silent]
         # in lockstep netem sends one rx bundle per frame; in realtime it delivers packets
         # at their due times, so the agent must not wait for a bundle
         rx_bundle = self.sc.sensing.mode == "exchange" and self.sc.run.clock == "lockstep"
@@ -238,12 +253,16 @@ class WorldServer:
             ids = alive
             xyz = np.column_stack([pos[ids], model.z[ids]])
             if uvdar_due:
-                detections = self.sensor.observe(t, ids, xyz, model.yaw[ids])
+                detections = self.faults.detections(
+                    k, self.sensor.observe(t, ids, xyz, model.yaw[ids]))
             blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids], self.sc.flocking.d_p_m)
-        for i in alive if inputs else ():
-            o = model.odometry(i)
+        for i in answering if inputs else ():
+            o = self.faults.odometry(i, k, model.odometry(i))
+            # netem bundles rx k for the agents that answered k-1: one back from a
+            # fault's silence gets none this frame
             self.odom_pub[i].put(Odom(k=k, t=t, id=i, x=o.x, y=o.y, z=o.z, yaw=o.yaw, vx=o.vx,
-                                      vy=o.vy, mission=cmd, rx=rx_bundle,
+                                      vy=o.vy, mission=cmd,
+                                      rx=rx_bundle and i not in self._silent_before,
                                       uvdar=uvdar_due).encode())
             if uvdar_due:
                 self.uvdar_pub[i].put(Uvdar(k=k, t=t, id=i,
@@ -253,7 +272,8 @@ class WorldServer:
             y=tuple(float(pos[i, 1]) for i in alive), z=tuple(float(model.z[i]) for i in alive),
             yaw=tuple(float(model.yaw[i]) for i in alive),
             vx=tuple(float(vel[i, 0]) for i in alive), vy=tuple(float(vel[i, 1]) for i in alive),
-            phase=mission.PHASE_OF[cmd], alive=tuple(alive), blind_pairs=int(blind)).encode())
+            phase=mission.PHASE_OF[cmd], alive=tuple(answering), blind_pairs=int(blind)).encode())
+        self._silent_before = set(silent)
 
 
 def main(scenario: Scenario, run_id: str, connect: str, wait_roles: tuple[str, ...],

@@ -1,0 +1,490 @@
+"""Fault kinds: the ``[[faults]]`` table -> typed, frozen specs, and their schedule (pure).
+
+One class per kind in :data:`FAULT_KINDS` (name -> class). Each spec is validated once,
+at load (``emulator.config.from_dict``) or when a live ``swarmemu fault`` request
+reaches the world, and names its owner: the launcher (OS process faults), the world
+(sensors, wind, what a crashed body does) or netem (radio, partition, spoofer).
+
+Timing (docs/faults.md): a fault starts at the first frame at or after ``at_s`` and
+ends at the first frame at or after ``at_s + duration_s`` (``duration_s = 0``: it lasts
+to the end of the run). Frames are ``k * frame_s`` from the start of the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from emulator.errors import ConfigError
+
+#: owners of fault kinds
+LAUNCHER, WORLD, NETEM = "launcher", "world", "netem"
+#: kinds that stop an agent's process from answering (the world decides the frame)
+PROCESS_KINDS = ("crash", "restart", "freeze")
+_EPS = 1e-9
+
+
+def _k(doc: str, *, lo: float | None = None, hi: float | None = None, unit: str = "",
+       choices: Sequence[Any] | None = None, default: Any = None, shape: str = "") -> Any:
+    """A kind-specific key: its doc, accepted range/choices and value shape."""
+    meta = {"doc": doc, "lo": lo, "hi": hi, "unit": unit, "shape": shape,
+            "choices": tuple(choices) if choices else None}
+    if isinstance(default, (list, tuple)):
+        return field(default=tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _accepted(meta: Mapping[str, Any]) -> str:
+    if meta.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    if meta.get("lo") is not None or meta.get("hi") is not None:
+        return f"[{meta.get('lo')}, {meta.get('hi')}]"
+    return "any value"
+
+
+@dataclass(frozen=True)
+class Fault:
+    """What every fault has. ``targets`` are resolved agent ids (``"random"`` drawn from
+    the run seed at load); ``fault_id`` numbers the faults of a run (scripted ones by
+    their place in the table, live ones after them)."""
+
+    KIND: ClassVar[str] = ""
+    OWNER: ClassVar[str] = ""
+    SUMMARY: ClassVar[str] = ""
+    #: None: duration_s may be 0 (until the end) or more; True: must be > 0; False: must be 0
+    NEEDS_DURATION: ClassVar[bool | None] = None
+    TARGETED: ClassVar[bool] = True
+
+    at_s: float = 0.0
+    duration_s: float = 0.0
+    targets: tuple[int, ...] = ()
+    fault_id: int = 0
+    live: bool = False
+
+    # --- schedule --------------------------------------------------------------------
+    def start_k(self, frame_s: float) -> int:
+        return math.ceil(self.at_s / frame_s - _EPS)
+
+    def end_k(self, frame_s: float) -> int | None:
+        """First frame the fault is over; None = never (until the end of the run)."""
+        if self.duration_s <= 0:
+            return None
+        return math.ceil((self.at_s + self.duration_s) / frame_s - _EPS)
+
+    def active(self, k: int, frame_s: float) -> bool:
+        end = self.end_k(frame_s)
+        return self.start_k(frame_s) <= k and (end is None or k < end)
+
+    # --- forms -----------------------------------------------------------------------
+    def params(self) -> dict[str, Any]:
+        """Kind-specific keys and values (JSON-able)."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            if f.name in _COMMON:
+                continue
+            v = getattr(self, f.name)
+            out[f.name] = _plain(v)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """The table form (targets resolved): what the resolved scenario JSON holds."""
+        return {"kind": self.KIND, "at_s": self.at_s, "duration_s": self.duration_s,
+                "target": list(self.targets), **self.params()}
+
+    def describe(self) -> str:
+        extra = " ".join(f"{k}={v}" for k, v in self.params().items()
+                         if v not in ((), [], None, False, ""))
+        who = (f"agent{'s' if len(self.targets) > 1 else ''} "
+               + ",".join(str(t) for t in self.targets)) if self.TARGETED else "swarm"
+        until = f"for {self.duration_s:g} s" if self.duration_s > 0 else "until the end"
+        return f"{self.KIND} on {who} {until}" + (f" ({extra})" if extra else "")
+
+    def check(self, path: str) -> None:
+        """Cross-key rules of the kind (overridden)."""
+
+
+_COMMON = {f.name for f in dataclasses.fields(Fault)}
+#: table keys every kind accepts
+COMMON_KEYS = ("at_s", "kind", "target", "duration_s")
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+FAULT_KINDS: dict[str, type[Fault]] = {}
+
+
+def register(cls: type[Fault]) -> type[Fault]:
+    FAULT_KINDS[cls.KIND] = cls
+    return cls
+
+
+@register
+@dataclass(frozen=True)
+class Crash(Fault):
+    KIND: ClassVar[str] = "crash"
+    OWNER: ClassVar[str] = LAUNCHER
+    SUMMARY: ClassVar[str] = ("SIGKILL the agent process; its body falls or hovers per "
+                              "vehicle.on_crash")
+    NEEDS_DURATION: ClassVar[bool | None] = False
+
+
+@register
+@dataclass(frozen=True)
+class Restart(Fault):
+    KIND: ClassVar[str] = "restart"
+    OWNER: ClassVar[str] = LAUNCHER
+    SUMMARY: ClassVar[str] = ("crash, then after duration_s a new process with the same id "
+                              "and a fresh stack rejoins")
+    NEEDS_DURATION: ClassVar[bool | None] = True
+
+
+@register
+@dataclass(frozen=True)
+class Freeze(Fault):
+    KIND: ClassVar[str] = "freeze"
+    OWNER: ClassVar[str] = LAUNCHER
+    SUMMARY: ClassVar[str] = ("SIGSTOP the agent process, SIGCONT after duration_s; the vehicle "
+                              "keeps its last reference")
+
+
+@register
+@dataclass(frozen=True)
+class Gnss(Fault):
+    KIND: ClassVar[str] = "gnss"
+    OWNER: ClassVar[str] = WORLD
+    SUMMARY: ClassVar[str] = "degraded odometry: extra noise, bias, drift, or none at all"
+    noise_m: float = _k("extra white position noise (std per axis)", lo=0.0, hi=100.0,
+                        unit="m", default=0.0)
+    bias_m: tuple = _k("constant position offset [x, y]", unit="m", default=(0.0, 0.0),
+                       shape="xy")
+    drift_mps: tuple = _k("offset growing from the fault's start, [vx, vy]", unit="m/s",
+                          default=(0.0, 0.0), shape="xy")
+    dropout: bool = _k("no odometry at all: the agent gets no input and its vehicle holds "
+                       "its last reference", default=False)
+
+    def check(self, path: str) -> None:
+        if not (self.noise_m > 0 or any(self.bias_m) or any(self.drift_mps) or self.dropout):
+            raise ConfigError(f"{path}: a gnss fault needs noise_m > 0, bias_m, drift_mps "
+                              "or dropout = true")
+
+
+@register
+@dataclass(frozen=True)
+class UvdarFault(Fault):
+    KIND: ClassVar[str] = "uvdar"
+    OWNER: ClassVar[str] = WORLD
+    SUMMARY: ClassVar[str] = "camera failure: the named cameras (or all) see nothing"
+    cameras: tuple = _k("dead cameras by name (left, right, back for the presets; cam0, "
+                        "cam1, ... for a list); empty = all", default=(), shape="names")
+    blind: bool = _k("no detections at all (same as every camera dead)", default=False)
+
+
+@register
+@dataclass(frozen=True)
+class Radio(Fault):
+    KIND: ClassVar[str] = "radio"
+    OWNER: ClassVar[str] = NETEM
+    SUMMARY: ClassVar[str] = "the agent's radio: muted, or loss/delay on its links only"
+    mute: str = _k("mute the transmitter, the receiver or both; '' = not muted",
+                   choices=("", "tx", "rx", "both"), default="")
+    loss: float = _k("extra loss probability on every link from or to it", lo=0.0, hi=1.0,
+                     default=0.0)
+    delay_s: float = _k("extra delay on every link from or to it", lo=0.0, hi=60.0, unit="s",
+                        default=0.0)
+
+    def check(self, path: str) -> None:
+        if not (self.mute or self.loss > 0 or self.delay_s > 0):
+            raise ConfigError(f"{path}: a radio fault needs mute = 'tx'|'rx'|'both', "
+                              "loss > 0 or delay_s > 0")
+
+
+@register
+@dataclass(frozen=True)
+class Partition(Fault):
+    KIND: ClassVar[str] = "partition"
+    OWNER: ClassVar[str] = NETEM
+    SUMMARY: ClassVar[str] = "the swarm splits into groups that hear only each other"
+    TARGETED: ClassVar[bool] = False
+    groups: tuple = _k("disjoint groups of agent ids, e.g. [[0, 1], [2, 3]]", default=(),
+                       shape="groups")
+
+
+@register
+@dataclass(frozen=True)
+class Wind(Fault):
+    KIND: ClassVar[str] = "wind"
+    OWNER: ClassVar[str] = WORLD
+    SUMMARY: ClassVar[str] = "a gust on the targets, added to [world] wind_mps"
+    velocity_mps: tuple = _k("gust velocity [vx, vy]", unit="m/s", default=(0.0, 0.0),
+                             shape="xy")
+
+    def check(self, path: str) -> None:
+        if not any(self.velocity_mps):
+            raise ConfigError(f"{path}.velocity_mps: expected a non-zero [vx, vy] in m/s")
+
+
+@register
+@dataclass(frozen=True)
+class Spoof(Fault):
+    KIND: ClassVar[str] = "spoof"
+    OWNER: ClassVar[str] = NETEM
+    SUMMARY: ClassVar[str] = ("a rogue transmitter broadcasts well-formed poses claiming to be "
+                              "the target, offset by offset_m, through netem")
+    offset_m: tuple = _k("offset of the claimed position from the target's true one [dx, dy]",
+                         unit="m", default=(5.0, 0.0), shape="xy")
+    rate_hz: float = _k("broadcast rate of the spoofer", lo=0.1, hi=100.0, unit="Hz",
+                        default=5.0)
+
+
+# --- parsing -------------------------------------------------------------------------------
+def kind_fields(cls: type[Fault]) -> list[dataclasses.Field]:
+    return [f for f in dataclasses.fields(cls) if f.name not in _COMMON]
+
+
+def _check_key(path: str, f: dataclasses.Field, value: Any) -> Any:
+    meta = f.metadata
+    shape = meta.get("shape", "")
+    if shape == "xy":
+        if not (isinstance(value, (list, tuple)) and len(value) == 2
+                and all(_number(v) for v in value)):
+            raise ConfigError(f"{path}: expected [x, y] (two numbers, {meta.get('unit')}), "
+                              f"got {value!r}")
+        return (float(value[0]), float(value[1]))
+    if shape == "names":
+        if not (isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)):
+            raise ConfigError(f"{path}: expected a list of camera names, got {value!r}")
+        return tuple(value)
+    if shape == "groups":
+        if not (isinstance(value, (list, tuple)) and value and all(
+                isinstance(g, (list, tuple)) and all(isinstance(a, int) and not isinstance(a, bool)
+                                                     for a in g) for g in value)):
+            raise ConfigError(f"{path}: expected a non-empty list of groups of agent ids, "
+                              f"e.g. [[0, 1], [2, 3]], got {value!r}")
+        return tuple(tuple(int(a) for a in g) for g in value)
+    if isinstance(f.default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}")
+        return value
+    if isinstance(f.default, str):
+        if not isinstance(value, str) or (meta.get("choices") and value not in meta["choices"]):
+            raise ConfigError(f"{path}: {value!r} is not accepted; expected {_accepted(meta)}")
+        return value
+    if not _number(value):
+        raise ConfigError(f"{path}: expected a number in {_accepted(meta)}, got {value!r}")
+    value = float(value)
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{path}: {value!r} is out of range; accepted {_accepted(meta)}")
+    return value
+
+
+def _time_key(path: str, value: Any, lo_open: bool = False) -> float:
+    if not _number(value) or value < 0 or value > 1e6 or (lo_open and value <= 0):
+        rng = "(0, 1000000.0]" if lo_open else "[0, 1000000.0]"
+        raise ConfigError(f"{path}: expected a number of seconds in {rng}, got {value!r}")
+    return float(value)
+
+
+def _targets(path: str, value: Any, n: int, rng: np.random.Generator) -> tuple[int, ...]:
+    if value == "random":
+        return (int(rng.integers(0, n)),)
+    ids = value if isinstance(value, list) else [value]
+    if not ids or not all(isinstance(a, int) and not isinstance(a, bool) for a in ids):
+        raise ConfigError(f"{path}: expected an agent id, a list of ids or \"random\", "
+                          f"got {value!r}")
+    for a in ids:
+        if not 0 <= a < n:
+            raise ConfigError(f"{path}: agent id {a} out of range [0, {n - 1}]")
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"{path}: agent ids repeat in {value!r}")
+    return tuple(int(a) for a in ids)
+
+
+def target_rng(seed: int, index: int) -> np.random.Generator:
+    """The stream that resolves ``target = "random"`` of fault ``index`` (its own
+    stream: adding a fault never changes any other random draw of the run)."""
+    return np.random.default_rng(np.random.SeedSequence([seed, 0xFA17, index]))
+
+
+def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
+                run_end_s: float = math.inf, cameras: Sequence[str] = (),
+                live: bool = False) -> Fault:
+    """One ``[[faults]]`` table -> its spec. Raises ConfigError naming ``path.key``."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{path}: expected a table, got {raw!r}")
+    kind = raw.get("kind")
+    if kind not in FAULT_KINDS:
+        raise ConfigError(f"{path}.kind: {kind!r} is not a fault kind; accepted: "
+                          + ", ".join(FAULT_KINDS))
+    cls = FAULT_KINDS[kind]
+    fields = {f.name: f for f in kind_fields(cls)}
+    for key in raw:
+        if key not in fields and key not in COMMON_KEYS:
+            raise ConfigError(f"{path}.{key}: unknown key for kind {kind!r}; accepted keys: "
+                              + ", ".join([*COMMON_KEYS, *fields]))
+    if "at_s" not in raw:
+        raise ConfigError(f"{path}.at_s: missing; the sim time (s) at which the fault starts")
+    at_s = _time_key(f"{path}.at_s", raw["at_s"])
+    if at_s >= run_end_s:
+        raise ConfigError(f"{path}.at_s: {at_s} is not before the end of the run "
+                          f"({run_end_s:g} s = run.hover_s + run.duration_s)")
+    duration = _time_key(f"{path}.duration_s", raw.get("duration_s", 0.0))
+    if cls.NEEDS_DURATION is True and duration <= 0:
+        raise ConfigError(f"{path}.duration_s: a {kind} fault needs duration_s > 0 "
+                          "(seconds until it ends)")
+    if cls.NEEDS_DURATION is False and duration > 0:
+        raise ConfigError(f"{path}.duration_s: a crash does not end (accepted: 0); use "
+                          "kind = \"restart\" for a process that comes back")
+    if cls.TARGETED:
+        if "target" not in raw:
+            raise ConfigError(f"{path}.target: missing; an agent id, a list of ids or "
+                              "\"random\"")
+        targets = _targets(f"{path}.target", raw["target"], n, target_rng(seed, index))
+    else:
+        targets = ()
+    kwargs = {name: _check_key(f"{path}.{name}", f, raw[name])
+              for name, f in fields.items() if name in raw}
+    spec = cls(at_s=at_s, duration_s=duration, targets=targets, fault_id=index, live=live,
+               **kwargs)
+    spec.check(path)
+    if isinstance(spec, Partition):
+        seen: set[int] = set()
+        for gi, group in enumerate(spec.groups):
+            for a in group:
+                if not 0 <= a < n:
+                    raise ConfigError(f"{path}.groups[{gi}]: agent id {a} out of range "
+                                      f"[0, {n - 1}]")
+                if a in seen:
+                    raise ConfigError(f"{path}.groups[{gi}]: agent {a} is in two groups")
+                seen.add(a)
+        spec = dataclasses.replace(spec, targets=tuple(sorted(seen)))
+    if isinstance(spec, UvdarFault) and cameras:
+        for name in spec.cameras:
+            if name not in cameras:
+                raise ConfigError(f"{path}.cameras: {name!r} is not a camera of [uvdar]; "
+                                  "accepted: " + ", ".join(cameras))
+    return spec
+
+
+def parse_faults(raw: Any, n: int, seed: int, *, run_end_s: float = math.inf,
+                 cameras: Sequence[str] = ()) -> tuple[Fault, ...]:
+    """The ``[[faults]]`` array -> specs, numbered by their place in the table."""
+    if not isinstance(raw, list):
+        raise ConfigError("faults: expected an array of tables ([[faults]])")
+    return tuple(parse_fault(item, f"faults[{i}]", n, seed, i, run_end_s=run_end_s,
+                             cameras=cameras) for i, item in enumerate(raw))
+
+
+def camera_names(cameras: Any) -> tuple[str, ...]:
+    """Names of the [uvdar] cameras, in table order."""
+    if cameras == "two_sided":
+        return ("left", "right")
+    if cameras == "three_sided":
+        return ("left", "right", "back")
+    return tuple(f"cam{i}" for i in range(len(cameras) if isinstance(cameras, list) else 0))
+
+
+def parse_live_args(kind: str, target: str, for_s: float | None,
+                    assignments: Sequence[str]) -> dict[str, Any]:
+    """``swarmemu fault KIND --target K [--for S] [KEY=VALUE ...]`` -> a fault table
+    (without ``at_s``: the world sets it to its next frame). Values are read as TOML."""
+    import tomllib
+
+    def value(text: str) -> Any:
+        try:
+            return tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            return text.strip()
+
+    table: dict[str, Any] = {"kind": kind}
+    if target is not None:
+        table["target"] = value(target)
+    if for_s is not None:
+        table["duration_s"] = for_s
+    for item in assignments:
+        if "=" not in item:
+            raise ConfigError(f"fault {item!r}: expected KEY=VALUE")
+        key, text = item.split("=", 1)
+        table[key.strip()] = value(text)
+    return table
+
+
+def check_live_table(table: Mapping[str, Any]) -> None:
+    """Validate a live table as far as possible without the run's scenario (any swarm
+    size): kind, keys and values. The world checks the target ids again."""
+    parse_fault({"at_s": 0.0, **table}, "fault", 10**6, 0, 0)
+
+
+# --- schedule --------------------------------------------------------------------------------
+@dataclass
+class Schedule:
+    """Faults of a run by frame: which start, end, or are active at frame k."""
+
+    frame_s: float
+    faults: list[Fault] = field(default_factory=list)
+
+    def add(self, spec: Fault) -> None:
+        self.faults.append(spec)
+
+    def starting(self, k: int) -> list[Fault]:
+        return [f for f in self.faults if f.start_k(self.frame_s) == k]
+
+    def ending(self, k: int) -> list[Fault]:
+        return [f for f in self.faults if f.end_k(self.frame_s) == k]
+
+    def active(self, k: int, kinds: Sequence[str] | None = None) -> list[Fault]:
+        return [f for f in self.faults if f.active(k, self.frame_s)
+                and (kinds is None or f.KIND in kinds)]
+
+    def next_id(self) -> int:
+        return max((f.fault_id for f in self.faults), default=-1) + 1
+
+
+def event_data(spec: Fault, phase: str, k: int, t: float) -> dict[str, Any]:
+    """The ``data`` of a fault event: everything the report needs, from the log alone."""
+    return {"fault": spec.fault_id, "phase": phase, "kind": spec.KIND,
+            "targets": list(spec.targets), "at_s": spec.at_s, "duration_s": spec.duration_s,
+            "k": k, "t": t, "live": spec.live, "params": spec.params()}
+
+
+def spec_from_event(data: Mapping[str, Any]) -> Fault:
+    """Rebuild the spec announced in a fault event (netem and the launcher learn live
+    faults this way)."""
+    cls = FAULT_KINDS[data["kind"]]
+    params = {}
+    for f in kind_fields(cls):
+        if f.name in data.get("params", {}):
+            v = data["params"][f.name]
+            if f.metadata.get("shape") == "groups":
+                v = tuple(tuple(g) for g in v)
+            elif isinstance(v, list):
+                v = tuple(v)
+            params[f.name] = v
+    return cls(at_s=float(data["at_s"]), duration_s=float(data["duration_s"]),
+               targets=tuple(int(a) for a in data["targets"]), fault_id=int(data["fault"]),
+               live=bool(data.get("live", False)), **params)
+
+
+def table_docs() -> list[tuple[str, str, str, str, str, str]]:
+    """(kind, owner, key, unit, default/accepted, doc) rows: the source of docs/faults.md."""
+    rows = []
+    for kind, cls in FAULT_KINDS.items():
+        rows.append((kind, cls.OWNER, "", "", "", cls.SUMMARY))
+        for f in kind_fields(cls):
+            d = _plain(f.default)
+            rows.append((kind, cls.OWNER, f.name, f.metadata.get("unit", ""),
+                         f"{d!r}; {_accepted(f.metadata)}", f.metadata.get("doc", "")))
+    return rows

@@ -1,0 +1,179 @@
+"""netem's share of fault injection (docs/faults.md): ``radio``, ``partition``, ``spoof``.
+
+Frame-indexed like the world: a fault is active in netem frame k when the world's
+schedule says so (scripted faults from the scenario; live ones from the world's
+``fault`` start event, which carries the frame). Pure on top of :class:`netem.links.Netem`:
+the relay calls :meth:`NetemFaults.frame` once per frame, asks :meth:`may_send` before
+each transmission enters the link models and passes every due delivery through
+:meth:`deliver`.
+
+- ``radio mute=tx``: the agent's transmissions never reach the air; ``rx``: nothing is
+  delivered to it; ``both``. ``loss``: each copy on a link from or to it is lost with
+  that probability (its own random stream); ``delay_s``: each such copy arrives that
+  much later.
+- ``partition``: ``network.partitions`` is replaced by the fault's groups while it is
+  active (the scenario's partitions come back at its end).
+- ``spoof``: a rogue radio (netem agent id ``n + j``, j = 0, 1, ... in order of first
+  use) sits at the target's true position plus ``offset_m`` and broadcasts, at
+  ``rate_hz``, well-formed poses that claim to come from the target (``src`` = the
+  target's id) at that position with the target's true heading. They go through every
+  link model (throttle, range, loss, delay) like any radio's; what it hears is dropped.
+"""
+
+from __future__ import annotations
+
+import heapq
+import queue
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from emulator.config import Scenario
+from emulator.faults import (PROCESS_KINDS, Fault, Partition, Radio, Schedule, Spoof,
+                             spec_from_event)
+from emulator.protocol import Pose, Truth
+from netem.links import Delivery, Netem
+
+
+class NetemFaults:
+    def __init__(self, scenario: Scenario, model: Netem) -> None:
+        self.sc = scenario
+        self.model = model
+        self.n = scenario.swarm.n
+        self.frame_s = scenario.run.frame_s
+        self.schedule = Schedule(self.frame_s, list(scenario.faults))
+        self.rng = np.random.default_rng(np.random.SeedSequence([scenario.run.seed, 0xFA17,
+                                                                 0x4E7]))
+        self.live: queue.Queue[Fault] = queue.Queue()
+        self._base_partitions = [list(g) for g in scenario.network.partitions]
+        self._partition: int | None = None  # fault id of the partition in force
+        self._spoofers: dict[tuple[int, int], int] = {}  # (fault id, target) -> radio id
+        self._spoof_next: dict[tuple[int, int], float] = {}
+        self._spoof_seq: dict[tuple[int, int], int] = {}
+        self._held: list[tuple[float, int, int, bytes]] = []  # delayed: (due, order, dst, payload)
+        self._order = 0
+        self.k = 0
+        self._process_targets = {a for f in self.schedule.faults if f.KIND in PROCESS_KINDS
+                                 for a in f.targets}
+        self.counts = {"fault_muted_tx": 0, "fault_muted_rx": 0, "fault_lost": 0,
+                       "fault_delayed": 0, "spoofed_sent": 0}
+
+    # --- membership ------------------------------------------------------------------------
+    def on_event(self, data: Mapping[str, Any]) -> None:
+        """A world ``fault`` event: live faults become known here (scripted ones are in
+        the scenario already)."""
+        if data.get("phase") == "start" and data.get("live"):
+            try:
+                spec = spec_from_event(data)
+            except (KeyError, TypeError, ValueError):
+                return
+            if spec.KIND in PROCESS_KINDS:
+                self._process_targets.update(spec.targets)
+            self.live.put(spec)
+
+    def process_target(self, agent: int) -> bool:
+        """The agent's process is killed or stopped by a fault: its liveliness is not
+        news (the world's truth says when it answers)."""
+        return agent in self._process_targets
+
+    def spoofer_ids(self) -> set[int]:
+        return set(self._spoofers.values())
+
+    # --- per frame -------------------------------------------------------------------------
+    def frame(self, truth: Truth) -> None:
+        """Start/stop what netem faults do at the frame of ``truth`` (its k and t)."""
+        k, t = truth.k, truth.t
+        self.k = k
+        while True:
+            try:
+                spec = self.live.get_nowait()
+            except queue.Empty:
+                break
+            if all(f.fault_id != spec.fault_id for f in self.schedule.faults):
+                self.schedule.add(spec)
+        parts = [f for f in self.schedule.active(k, ("partition",))]
+        want = parts[-1].fault_id if parts else None
+        if want != self._partition:
+            groups = ([list(g) for g in parts[-1].groups] if parts and isinstance(
+                parts[-1], Partition) else self._base_partitions)
+            self.model.update(partitions=groups)
+            self._partition = want
+        active = {(f.fault_id, a): f for f in self.schedule.active(k, ("spoof",))
+                  for a in f.targets}
+        for key in [key for key in self._spoofers if key not in active]:
+            self.model.remove_agent(self._spoofers[key])
+        for key, f in sorted(active.items()):
+            assert isinstance(f, Spoof)
+            target = key[1]
+            if target not in truth.ids:
+                continue
+            if key not in self._spoofers:
+                self._spoofers[key] = self.n + len(self._spoofers)
+                self._spoof_next[key] = t
+                self._spoof_seq[key] = 0
+            self.model.add_agent(self._spoofers[key])
+            if t + 1e-9 >= self._spoof_next[key]:
+                j = truth.ids.index(target)
+                pose = Pose(src=target, seq=self._spoof_seq[key], t=t,
+                            x=truth.x[j] + f.offset_m[0], y=truth.y[j] + f.offset_m[1],
+                            z=truth.z[j], yaw=truth.yaw[j])
+                self._spoof_seq[key] += 1
+                self._spoof_next[key] += 1.0 / f.rate_hz
+                self.model.send(t, self._spoofers[key], pose.encode())
+                self.counts["spoofed_sent"] += 1
+
+    def positions(self, truth: Truth, positions: dict[int, tuple[float, float]]
+                  ) -> dict[int, tuple[float, float]]:
+        """Ground-truth positions plus those of the active spoofers (where they claim)."""
+        out = dict(positions)
+        for (fid, target), radio in self._spoofers.items():
+            f = next(f for f in self.schedule.faults if f.fault_id == fid)
+            if target in truth.ids and isinstance(f, Spoof):
+                j = truth.ids.index(target)
+                out[radio] = (truth.x[j] + f.offset_m[0], truth.y[j] + f.offset_m[1])
+        return out
+
+    def _radio(self, agent: int, k: int) -> list[Radio]:
+        return [f for f in self.schedule.active(k, ("radio",))
+                if agent in f.targets and isinstance(f, Radio)]
+
+    def may_send(self, agent: int, k: int) -> bool:
+        """False when the agent's transmitter is muted in frame ``k`` (the frame its ref
+        answers)."""
+        if any(f.mute in ("tx", "both") for f in self._radio(agent, k)):
+            self.counts["fault_muted_tx"] += 1
+            return False
+        return True
+
+    def deliver(self, deliveries: Sequence[Delivery], t: float, k: int
+                ) -> dict[int, list[bytes]]:
+        """Deliveries due by ``t`` (for the rx of frame ``k``) after the radio faults,
+        per receiver in delivery order (delayed copies join when due)."""
+        spoofers = self.spoofer_ids()
+        out: dict[int, list[bytes]] = {}
+        for d in deliveries:
+            if d.dst in spoofers:
+                continue
+            src_f, dst_f = self._radio(d.src, k), self._radio(d.dst, k)
+            if any(f.mute in ("rx", "both") for f in dst_f):
+                self.counts["fault_muted_rx"] += 1
+                continue
+            lost = False
+            for f in src_f + dst_f:
+                if f.loss > 0 and self.rng.random() < f.loss:
+                    lost = True
+            if lost:
+                self.counts["fault_lost"] += 1
+                continue
+            extra = sum(f.delay_s for f in src_f + dst_f)
+            if extra > 0:
+                self.counts["fault_delayed"] += 1
+                heapq.heappush(self._held, (t + extra, self._order, d.dst, d.payload))
+                self._order += 1
+                continue
+            out.setdefault(d.dst, []).append(d.payload)
+        while self._held and self._held[0][0] <= t + 1e-9:
+            _, _, dst, payload = heapq.heappop(self._held)
+            out.setdefault(dst, []).append(payload)
+        return dict(sorted(out.items()))

@@ -1,0 +1,237 @@
+"""The world's share of fault injection (docs/faults.md).
+
+The world is the clock of the run, so it decides, frame by frame, who answers: an
+agent crashed, restarting, frozen or without odometry gets no inputs and is not
+waited for from the fault's first frame on, whatever the OS does with the signal the
+launcher sends after reading the world's ``fault`` event. That keeps lockstep
+deterministic with process faults. It also executes its own kinds: ``gnss``
+(odometry), ``uvdar`` (detections), ``wind`` (gusts) and what a crashed body does
+(``vehicle.on_crash``), and it announces every fault's start and end as an ``event``
+of kind ``fault`` (live ones included: it is where live requests are scheduled).
+
+No Zenoh here: the server calls :meth:`WorldFaults.begin_frame` once per frame and
+passes odometry and detections through it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from emulator import clock as _clock
+from emulator.config import Scenario
+from emulator.errors import ConfigError
+from emulator.faults import (Crash, Fault, Freeze, Gnss, Restart, Schedule, UvdarFault, Wind,
+                             camera_names, event_data, parse_fault)
+from world.model import OdomSample, WorldModel
+
+_LOG = logging.getLogger("swarmemu.world")
+#: a falling body leaves the world when it is this low (m)
+TOUCHDOWN_M = 0.05
+
+#: (t, kind, agent id, text, data) -> publish an event
+EventSink = Callable[[float, str, int, str, dict[str, Any]], None]
+
+
+class WorldFaults:
+    def __init__(self, scenario: Scenario, model: WorldModel, emit: EventSink,
+                 stop: threading.Event | None = None) -> None:
+        self.sc = scenario
+        self.model = model
+        self.emit = emit
+        self.stop = stop or threading.Event()
+        self.frame_s = scenario.run.frame_s
+        self.schedule = Schedule(self.frame_s, list(scenario.faults))
+        # gnss noise: its own stream, so faults never shift the run's other draws
+        self.rng = np.random.default_rng(np.random.SeedSequence([scenario.run.seed, 0xFA17,
+                                                                 0x6E55]))
+        self.requests: queue.Queue[str] = queue.Queue()
+        self._lock = threading.Lock()
+        self.down: set[int] = set()  # process gone (crash, restart until it rejoins)
+        self.frozen: set[int] = set()
+        self.dropout: set[int] = set()
+        self.falling: set[int] = set()
+        self.lost: dict[int, str] = {}  # crashed (or failed to rejoin): read by the server
+        self._incarnation: dict[int, int] = {}  # liveliness PUTs seen per agent
+        self._rejoin_after: dict[int, int] = {}
+        self.gust = model.gust  # per-UAV wind added to [world] wind_mps
+        self._cams = None
+        self._cam_names = camera_names(scenario.uvdar.cameras)
+        if scenario.sensing.mode == "uvdar":
+            from world.uvdar import camera_table
+
+            self._cams = camera_table(scenario.uvdar.cameras)
+
+    # --- called from Zenoh callbacks -----------------------------------------------------
+    def request(self, text: str) -> None:
+        """A live ``swarmemu fault`` table (JSON); scheduled at the next frame."""
+        self.requests.put(text)
+
+    def liveliness(self, agent: int, put: bool) -> bool:
+        """Track an agent's tokens; True when the world owns what a DELETE means (the
+        agent is down or frozen by a fault: the barrier must not drop it)."""
+        with self._lock:
+            if put:
+                self._incarnation[agent] = self._incarnation.get(agent, 0) + 1
+                return False
+            return agent in self.down or agent in self.frozen or agent in self._rejoin_after
+
+    # --- the frame -----------------------------------------------------------------------
+    def begin_frame(self, k: int, t: float) -> set[int]:
+        """Schedule live requests, end and start the faults of frame ``k`` (sim time
+        ``t``); returns the agents that get no inputs and are not waited for."""
+        self._take_requests(k, t)
+        for spec in self.schedule.ending(k):
+            self._end(spec, k, t)
+        for spec in self.schedule.starting(k):
+            self._start(spec, k, t)
+        for i in sorted(self.falling):
+            if self.model.z[i] <= TOUCHDOWN_M:
+                self.falling.discard(i)
+                self.model.remove(i)
+        with self._lock:
+            return self.down | self.frozen | self.dropout
+
+    def _take_requests(self, k: int, t: float) -> None:
+        while True:
+            try:
+                text = self.requests.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                table = json.loads(text)
+                if not isinstance(table, dict):
+                    raise ConfigError("fault: expected a JSON object (a fault table)")
+                table["at_s"] = t  # effective at this frame, the next one published
+                spec = parse_fault(table, "fault", self.sc.swarm.n, self.sc.run.seed,
+                                   self.schedule.next_id(), cameras=self._cam_names, live=True)
+            except (ValueError, ConfigError) as e:
+                self.emit(t, "fault", -1, f"live fault rejected: {e}",
+                          {"phase": "rejected", "request": text[:500]})
+                continue
+            self.schedule.add(spec)
+
+    def _announce(self, spec: Fault, phase: str, k: int, t: float, text: str) -> None:
+        data = event_data(spec, phase, k, t)
+        for agent in spec.targets if spec.TARGETED else (-1,):
+            self.emit(t, "fault", agent, text, data)
+
+    def _start(self, spec: Fault, k: int, t: float) -> None:
+        model = self.model
+        live = [i for i in spec.targets if model.alive[i]]
+        if isinstance(spec, (Crash, Restart)):
+            with self._lock:
+                self.down.update(live)
+                if isinstance(spec, Restart):
+                    for i in live:
+                        self._rejoin_after[i] = self._incarnation.get(i, 0)
+            if isinstance(spec, Crash):
+                for i in live:
+                    self.lost[i] = "crash fault"
+                    if self.sc.vehicle.on_crash == "fall":
+                        # motors off: the body sinks to the ground (at the vehicle's climb
+                        # rate) and leaves the world at touch-down
+                        pos = model.positions()[i]
+                        model.set_reference(i, float(pos[0]), float(pos[1]), 0.0,
+                                            float(model.yaw[i]))
+                        self.falling.add(i)
+        elif isinstance(spec, Freeze):
+            with self._lock:
+                self.frozen.update(live)
+        elif isinstance(spec, Gnss) and spec.dropout:
+            with self._lock:
+                self.dropout.update(live)
+        elif isinstance(spec, Wind):
+            for i in spec.targets:
+                self.gust[i] += spec.velocity_mps
+        self._announce(spec, "start", k, t, f"fault {spec.fault_id}: {spec.describe()}")
+        if isinstance(spec, Crash):
+            for i in live:
+                self.emit(t, "lost", i, f"agent {i} lost (crash fault {spec.fault_id})", {})
+
+    def _end(self, spec: Fault, k: int, t: float) -> None:
+        if isinstance(spec, Restart):
+            for i in spec.targets:
+                if i in self._rejoin_after:
+                    self._rejoin(i, spec, t)
+        elif isinstance(spec, Freeze):
+            with self._lock:
+                self.frozen.difference_update(spec.targets)
+        elif isinstance(spec, Gnss) and spec.dropout:
+            still = {i for f in self.schedule.active(k, ("gnss",)) if f is not spec
+                     and getattr(f, "dropout", False) for i in f.targets}
+            with self._lock:
+                self.dropout.difference_update(set(spec.targets) - still)
+        elif isinstance(spec, Wind):
+            for i in spec.targets:
+                self.gust[i] -= spec.velocity_mps
+        self._announce(spec, "end", k, t, f"end of fault {spec.fault_id} ({spec.KIND})")
+
+    def _rejoin(self, agent: int, spec: Fault, t: float) -> None:
+        """Hold the frame until the new process of ``agent`` is up (its liveliness
+        token, declared after its subscribers): a wall-clock wait that sim time never
+        sees, so the rejoin frame is exactly the fault's end frame."""
+        deadline = _clock.monotonic() + self.sc.run.join_timeout_s
+        while not self.stop.is_set():
+            with self._lock:
+                if self._incarnation.get(agent, 0) > self._rejoin_after[agent]:
+                    del self._rejoin_after[agent]
+                    self.down.discard(agent)
+                    return
+            if _clock.monotonic() > deadline:
+                break
+            self.stop.wait(0.01)
+        with self._lock:
+            self._rejoin_after.pop(agent, None)
+        self.lost[agent] = "did not restart"
+        self.model.remove(agent)
+        self.emit(t, "lost", agent, f"agent {agent} lost (no new process within "
+                  f"run.join_timeout_s={self.sc.run.join_timeout_s} s of restart fault "
+                  f"{spec.fault_id}'s end)", {})
+
+    # --- sensing -------------------------------------------------------------------------
+    def odometry(self, agent: int, k: int, sample: OdomSample) -> OdomSample:
+        specs = [f for f in self.schedule.active(k, ("gnss",)) if agent in f.targets]
+        if not specs:
+            return sample
+        x, y = sample.x, sample.y
+        for f in specs:
+            assert isinstance(f, Gnss)
+            since = (k - f.start_k(self.frame_s)) * self.frame_s
+            x += f.bias_m[0] + f.drift_mps[0] * since
+            y += f.bias_m[1] + f.drift_mps[1] * since
+            if f.noise_m > 0:
+                n = self.rng.normal(0.0, f.noise_m, 2)
+                x, y = x + float(n[0]), y + float(n[1])
+        return OdomSample(x, y, sample.z, sample.yaw, sample.vx, sample.vy)
+
+    def detections(self, k: int, detections: dict[int, list[dict]]) -> dict[int, list[dict]]:
+        specs = self.schedule.active(k, ("uvdar",))
+        if not specs or self._cams is None:
+            return detections
+        from world.uvdar import in_fov_xyz
+
+        out = dict(detections)
+        for f in specs:
+            assert isinstance(f, UvdarFault)
+            dead = (np.ones(len(self._cams), dtype=bool) if f.blind or not f.cameras else
+                    np.array([name in f.cameras for name in self._cam_names]))
+            for i in f.targets:
+                dets = out.get(i)
+                if not dets:
+                    continue
+                if dead.all():
+                    out[i] = []
+                    continue
+                xyz = np.array([[d["x"], d["y"], d["z"]] for d in dets], dtype=float)
+                in_dead = in_fov_xyz(xyz[:, 0], xyz[:, 1], xyz[:, 2], self._cams[dead])
+                in_live = in_fov_xyz(xyz[:, 0], xyz[:, 1], xyz[:, 2], self._cams[~dead])
+                out[i] = [d for d, gone in zip(dets, in_dead & ~in_live, strict=True)
+                          if not gone]
+        return out
