@@ -91,6 +91,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("assignments", nargs="*", metavar="KEY=VALUE",
                    help="with set: [network] keys, e.g. loss=0.3 'partitions=[[0,1],[2,3]]'")
 
+    from emulator.faults import FAULT_KINDS
+
+    p = sub.add_parser("fault", help="inject a fault into a running swarm, effective at its "
+                       "next frame (docs/faults.md)")
+    p.add_argument("kind", choices=list(FAULT_KINDS), help="fault kind")
+    p.add_argument("--target", metavar="K",
+                   help="agent id, a list such as '[0, 2]', or random (not for partition)")
+    p.add_argument("--for", dest="for_s", type=float, metavar="S",
+                   help="duration_s: seconds until it ends (default 0 = until the end of the run)")
+    p.add_argument("assignments", nargs="*", metavar="KEY=VALUE",
+                   help="kind-specific keys, values as TOML, e.g. 'bias_m=[2, 0]' mute=\"tx\"")
+    p.add_argument("--run", default=os.environ.get(ENV_RUN), required=ENV_RUN not in os.environ,
+                   help=f"run id (env {ENV_RUN})")
+    p.add_argument("--connect", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
+                   metavar="ENDPOINT",
+                   help=f"Zenoh router of the run (env {ENV_CONNECT}; default %(default)s)")
+
     p = sub.add_parser("record", help="record every message of a run to MCAP")
     _process_args(p)
     p.add_argument("--out", type=Path, required=True, help="MCAP file to write")
@@ -139,7 +156,12 @@ def _print_summary(report: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "fault":  # KEY=VALUE may follow --target/--for (argparse keeps one run)
+        args.assignments = [*args.assignments, *extra]
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return _dispatch(args)
     except EmulatorError as e:
@@ -200,6 +222,14 @@ def _dispatch(args: argparse.Namespace) -> int:
         scenario = config.load(args.scenario) if args.scenario else None
         return int(app.main(args.connect, args.run, scenario=scenario,
                             show_links=not args.no_links, max_wall_s=args.max_wall) or 0)
+    if cmd == "fault":
+        from emulator import faults
+
+        table = faults.parse_live_args(args.kind, args.target, args.for_s, args.assignments)
+        faults.check_live_table(table)
+        faults.send_live(args.connect, args.run, table)
+        print(f"swarmemu fault: sent {json.dumps(table)} to run {args.run}")
+        return 0
     if cmd == "bench":
         from emulator import bench
 

@@ -164,6 +164,10 @@ class RunMetrics:
             self._last_swarm = f
             self._t_end = f.t
 
+    def result_start_s(self) -> float | None:
+        """Sim time of the first swarming frame (order sample 0), None before it."""
+        return self._t_start
+
     def result(self) -> dict[str, object]:
         psi = [p for _, p in self.order_series]
         mu = steady_state(psi)

@@ -16,7 +16,8 @@ from typing import Any
 from emulator import __version__
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
-from emulator.metrics import RunMetrics, TruthFrame
+from emulator.faultreport import fault_entries
+from emulator.metrics import RunMetrics, TruthFrame, groups
 from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
 
 #: report fields that depend on when a report was made, not on the run
@@ -41,6 +42,11 @@ class ReportBuilder:
     events: list[dict[str, Any]] = field(default_factory=list)
     trajectories: dict[int, list[tuple[float, float, float, float]]] = field(default_factory=dict)
     _traj_every: int = 10
+    # for report["faults"] (emulator/faultreport.py)
+    fault_events: list[dict[str, Any]] = field(default_factory=list)
+    collision_times: list[tuple[float, int]] = field(default_factory=list)
+    groups_1hz: list[tuple[float, int]] = field(default_factory=list)
+    lost_times: list[tuple[float, int]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         sc = self.scenario
@@ -55,8 +61,14 @@ class ReportBuilder:
     def ingest(self, type_name: str, msg: Any) -> None:
         """A decoded message of a NEEDED type."""
         if isinstance(msg, Truth):
+            before = self.metrics.collisions
             self.metrics.add(TruthFrame(msg.k, msg.t, msg.ids, msg.x, msg.y, msg.z, msg.yaw,
                                         msg.vx, msg.vy, msg.phase, msg.blind_pairs))
+            if self.metrics.collisions > before:
+                self.collision_times.append((msg.t, self.metrics.collisions - before))
+            if self.scenario.faults and msg.k % max(1, round(1.0 / self.scenario.run.frame_s)) == 0:
+                self.groups_1hz.append((msg.t, groups(list(zip(msg.x, msg.y, strict=True)),
+                                                      self.metrics.link_range_m)))
             if msg.k % self._traj_every == 0:
                 for j, i in enumerate(msg.ids):
                     self.trajectories.setdefault(i, []).append((msg.t, msg.x[j], msg.y[j],
@@ -71,6 +83,16 @@ class ReportBuilder:
             self.summary = msg
         elif isinstance(msg, Event):
             self.events.append({"t": msg.t, "kind": msg.kind, "id": msg.id, "text": msg.text})
+            if msg.kind == "fault" and msg.data:
+                self.fault_events.append(dict(msg.data))
+            elif msg.kind == "lost":
+                self.lost_times.append((msg.t, msg.id))
+
+    def _faults(self) -> list[dict[str, Any]]:
+        t0 = self.metrics.result_start_s()
+        order = [(t0 + t, p) for t, p in self.metrics.order_series] if t0 is not None else []
+        return fault_entries(self.fault_events, order, self.collision_times, self.groups_1hz,
+                             self.lost_times, self.metrics.last_t)
 
     def result(self, source: str) -> dict[str, Any]:
         sc = self.scenario
@@ -113,6 +135,7 @@ class ReportBuilder:
             "invalid_logged": self.invalid_logged,
             "network": network,
             "events": self.events[-200:],
+            "faults": self._faults(),
             "report_source": source,
         }
         return _finite(report)

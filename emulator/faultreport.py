@@ -1,0 +1,89 @@
+"""``report.json`` ``faults``: one entry per fault, from the log alone (pure).
+
+Inputs are what the report builder collects from the truth stream and the events:
+the 1 Hz order series, new collisions by time, groups at 1 Hz, ``lost`` events and the
+world's ``fault`` events (whose ``data`` carry fault id, phase, kind, targets, t).
+
+Definitions (docs/faults.md):
+- ``order_before``: mean psi over the samples in [start - 10 s, start);
+- ``order_min``: min psi over [start, end + 30 s] (end = the run's end for a fault
+  that does not end);
+- ``recovered``: psi back to >= 0.9 x order_before and held for 10 s, counted from
+  the fault's end (its start for a crash or a fault without end); ``recovery_s`` is
+  the time from that reference to the first sample of the held stretch;
+- ``order_after``: mean psi over the 10 s up to ``t_after`` = reference + 30 s (or the
+  run's last sample);
+- ``groups_after``: connected groups (links within D_p) at ``t_after``;
+- ``collisions_during``: new UAV-UAV contacts between start and end;
+- ``lost_agents``: agents lost from start to end + 30 s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+BEFORE_S = 10.0
+AFTER_S = 30.0
+HOLD_S = 10.0
+RECOVER_FRACTION = 0.9
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    return sum(values) / len(values) if values else None
+
+
+def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tuple[float, float]],
+                  collisions: Sequence[tuple[float, int]], groups: Sequence[tuple[float, int]],
+                  lost: Sequence[tuple[float, int]], last_t: float) -> list[dict[str, Any]]:
+    """``order``: (absolute sim time, psi) at 1 Hz; ``collisions``: (t, new contacts);
+    ``groups``: (t, groups); ``lost``: (t, agent id); ``last_t``: the run's last frame."""
+    starts: dict[int, Mapping[str, Any]] = {}
+    ends: dict[int, float] = {}
+    for d in fault_events:
+        fid = d.get("fault")
+        if not isinstance(fid, int):
+            continue
+        if d.get("phase") == "start":
+            starts.setdefault(fid, d)
+        elif d.get("phase") == "end":
+            ends.setdefault(fid, float(d["t"]))
+    out = []
+    for fid in sorted(starts):
+        d = starts[fid]
+        start = float(d["t"])
+        end = ends.get(fid)
+        stop = end if end is not None else last_t
+        ref = start if (d["kind"] == "crash" or end is None) else end
+        t_after = min(ref + AFTER_S, last_t)
+        before = _mean([p for t, p in order if start - BEFORE_S - 1e-9 <= t < start - 1e-9])
+        during = [p for t, p in order if start - 1e-9 <= t <= stop + AFTER_S + 1e-9]
+        recovered: bool | None = None
+        recovery_s: float | None = None
+        if before is not None:
+            recovered = False
+            level = RECOVER_FRACTION * before
+            series = [(t, p) for t, p in order if t >= ref - 1e-9]
+            for i, (t0, _) in enumerate(series):
+                held = [p for t, p in series[i:] if t <= t0 + HOLD_S + 1e-9]
+                if series[-1][0] < t0 + HOLD_S - 1e-9:
+                    break  # not enough run left to hold
+                if all(p >= level for p in held):
+                    recovered, recovery_s = True, t0 - ref
+                    break
+        g_after = [g for t, g in groups if t <= t_after + 1e-9]
+        out.append({
+            "fault": fid, "kind": d["kind"], "targets": list(d.get("targets", [])),
+            "live": bool(d.get("live", False)), "params": dict(d.get("params", {})),
+            "start_s": start, "end_s": end,
+            "order_before": before,
+            "order_min": min(during) if during else None,
+            "order_after": _mean([p for t, p in order
+                                  if t_after - HOLD_S - 1e-9 <= t <= t_after + 1e-9]),
+            "recovered": recovered, "recovery_s": recovery_s,
+            "groups_after": g_after[-1] if g_after else None,
+            "collisions_during": sum(c for t, c in collisions if start - 1e-9 <= t <= stop + 1e-9),
+            "lost_agents": sorted({a for t, a in lost
+                                   if start - 1e-9 <= t <= stop + AFTER_S + 1e-9}),
+        })
+    return out
