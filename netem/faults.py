@@ -77,6 +77,21 @@ class NetemFaults:
         news (the world's truth says when it answers)."""
         return agent in self._process_targets
 
+    def silent(self, k: int) -> set[int]:
+        """Agents that get no inputs in frame ``k`` (the world's rule, world/faults.py):
+        crashed, restarting, frozen, without odometry. Their rx k is not sent (a hung or
+        dead process hears nothing), so nothing from before the silence waits in an
+        agent's inbox for its first frame back."""
+        out: set[int] = set()
+        for f in self.schedule.faults:
+            start, end = f.start_k(self.frame_s), f.end_k(self.frame_s)
+            if f.KIND == "crash" and k >= start:
+                out.update(f.targets)
+            elif (f.KIND in ("restart", "freeze") or getattr(f, "dropout", False)) and \
+                    start <= k and (end is None or k < end):
+                out.update(f.targets)
+        return out
+
     def spoofer_ids(self) -> set[int]:
         return set(self._spoofers.values())
 

@@ -227,7 +227,8 @@ class NetemRelay:
             t = k * frame_s
             positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
             due = self.model.step_deliveries(t, self.faults.positions(prev, positions))
-            self._publish(k, t, self.faults.deliver(due, t, k), live, empty_too=True)
+            self._publish(k, t, self.faults.deliver(due, t, k), live - self.faults.silent(k),
+                          empty_too=True)
             if prev.t + 1e-9 >= next_stats:
                 self._publish_stats(prev.t)
                 next_stats = prev.t + 1.0

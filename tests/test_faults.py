@@ -1,0 +1,433 @@
+"""Fault injection (docs/faults.md): the table, the schedule, the report's entries, and
+every kind's effect in a real run (real processes, a real router, the MCAP read back)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import ROOT, kill_all, processes_with, run_swarm, swarmemu_cmd, wait_gone
+
+from emulator.config import from_dict
+from emulator.errors import ConfigError
+from emulator.faultreport import fault_entries
+from emulator.faults import FAULT_KINDS, Crash, Gnss, Partition, parse_live_args
+from emulator.protocol import Pose
+from emulator.report import comparable, read_mcap, report_from_mcap
+
+
+# ---------------------------------------------------------------- the table (unit)
+def _load(*faults: dict, n: int = 4, **sections: Any) -> Any:
+    return from_dict({"swarm": {"n": n}, "run": {"duration_s": 60.0, "hover_s": 10.0},
+                      **sections, "faults": list(faults)})
+
+
+def test_registry_has_the_nine_kinds_and_tables_become_typed_specs() -> None:
+    assert list(FAULT_KINDS) == ["crash", "restart", "freeze", "gnss", "uvdar", "radio",
+                                 "partition", "wind", "spoof"]
+    s = _load({"kind": "crash", "at_s": 30, "target": 2},
+              {"kind": "gnss", "at_s": 12.5, "duration_s": 4, "target": [0, 1],
+               "bias_m": [2, -1]},
+              {"kind": "partition", "at_s": 20, "duration_s": 5, "groups": [[0, 1], [2, 3]]})
+    crash, gnss, part = s.faults
+    assert isinstance(crash, Crash) and crash.targets == (2,) and crash.end_k(0.1) is None
+    assert isinstance(gnss, Gnss) and gnss.bias_m == (2.0, -1.0) and gnss.targets == (0, 1)
+    assert (gnss.start_k(0.1), gnss.end_k(0.1)) == (125, 165)
+    assert isinstance(part, Partition) and part.groups == ((0, 1), (2, 3))
+    assert [f.fault_id for f in s.faults] == [0, 1, 2]
+    assert from_dict(s.to_dict()) == s  # the resolved JSON the processes load
+
+
+def test_first_frame_at_or_after_at_s() -> None:
+    f = _load({"kind": "freeze", "at_s": 12.01, "duration_s": 1.0, "target": 0}).faults[0]
+    assert (f.start_k(0.1), f.end_k(0.1)) == (121, 131)
+    assert not f.active(120, 0.1) and f.active(121, 0.1) and f.active(130, 0.1)
+    assert not f.active(131, 0.1)
+
+
+def test_random_target_comes_from_the_run_seed() -> None:
+    def pick(seed: int) -> tuple[int, ...]:
+        return _load({"kind": "crash", "at_s": 20, "target": "random"}, n=50,
+                     run={"seed": seed, "duration_s": 60.0}).faults[0].targets
+    assert pick(3) == pick(3)
+    assert len({pick(s) for s in range(1, 12)}) > 3
+    assert 0 <= pick(3)[0] < 50
+
+
+@pytest.mark.parametrize("fault, message", [
+    ({"kind": "crsh", "at_s": 1, "target": 0}, r"faults\[0\]\.kind: 'crsh' is not a fault kind; "
+     r"accepted: crash, restart, freeze, gnss, uvdar, radio, partition, wind, spoof"),
+    ({"kind": "gnss", "at_s": 1, "target": 0, "bias": [1, 0]},
+     r"faults\[0\]\.bias: unknown key for kind 'gnss'; accepted keys: .*bias_m"),
+    ({"kind": "radio", "at_s": 1, "target": 0, "loss": 1.5},
+     r"faults\[0\]\.loss: 1\.5 is out of range; accepted \[0\.0, 1\.0\]"),
+    ({"kind": "radio", "at_s": 1, "target": 0, "mute": "yes"},
+     r"faults\[0\]\.mute: 'yes' is not accepted; expected one of '', 'tx', 'rx', 'both'"),
+    ({"kind": "crash", "at_s": 1, "target": 4}, r"faults\[0\]\.target: agent id 4 out of range \[0, 3\]"),
+    ({"kind": "crash", "at_s": 1, "target": "two"}, r"faults\[0\]\.target: expected an agent id"),
+    ({"kind": "crash", "at_s": 1}, r"faults\[0\]\.target: missing"),
+    ({"kind": "crash", "target": 1}, r"faults\[0\]\.at_s: missing"),
+    ({"kind": "crash", "at_s": -1, "target": 1}, r"faults\[0\]\.at_s: expected a number of seconds"),
+    ({"kind": "crash", "at_s": 70, "target": 1}, r"faults\[0\]\.at_s: 70\.0 is not before the end "
+     r"of the run \(70 s"),
+    ({"kind": "crash", "at_s": 1, "target": 1, "duration_s": 5}, r"faults\[0\]\.duration_s: a "
+     r"crash does not end"),
+    ({"kind": "restart", "at_s": 1, "target": 1}, r"faults\[0\]\.duration_s: a restart fault "
+     r"needs duration_s > 0"),
+    ({"kind": "gnss", "at_s": 1, "target": 1, "bias_m": [1]}, r"faults\[0\]\.bias_m: expected "
+     r"\[x, y\]"),
+    ({"kind": "gnss", "at_s": 1, "target": 1}, r"faults\[0\]: a gnss fault needs"),
+    ({"kind": "radio", "at_s": 1, "target": 1}, r"faults\[0\]: a radio fault needs"),
+    ({"kind": "wind", "at_s": 1, "target": 1}, r"faults\[0\]\.velocity_mps: expected a non-zero"),
+    ({"kind": "partition", "at_s": 1, "groups": [[0, 1], [1, 2]]},
+     r"faults\[0\]\.groups\[1\]: agent 1 is in two groups"),
+    ({"kind": "partition", "at_s": 1, "groups": [[0, 9]]},
+     r"faults\[0\]\.groups\[0\]: agent id 9 out of range"),
+    ({"kind": "uvdar", "at_s": 1, "target": 0, "cameras": ["top"]},
+     r"faults\[0\]\.cameras: 'top' is not a camera of \[uvdar\]; accepted: left, right"),
+    ({"kind": "spoof", "at_s": 1, "target": 0, "rate_hz": 0},
+     r"faults\[0\]\.rate_hz: 0\.0 is out of range"),
+])
+def test_bad_fault_tables_fail_at_load_naming_the_key(fault: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        _load(fault)
+
+
+def test_faults_must_be_an_array_of_tables() -> None:
+    with pytest.raises(ConfigError, match=r"faults: expected an array of tables"):
+        from_dict({"faults": {"kind": "crash"}})
+    with pytest.raises(ConfigError, match=r"faults\[0\]: expected a table"):
+        from_dict({"faults": [3]})
+
+
+def test_live_arguments_parse_like_the_table() -> None:
+    table = parse_live_args("gnss", "2", 5.0, ["bias_m=[1.5, 0]", "noise_m=0.2"])
+    assert table == {"kind": "gnss", "target": 2, "duration_s": 5.0, "bias_m": [1.5, 0],
+                     "noise_m": 0.2}
+    assert parse_live_args("radio", "[0, 1]", None, ["mute=tx"])["mute"] == "tx"  # bare word
+
+
+def test_bad_fault_table_stops_swarmemu_run_with_one_line(tmp_path: Path) -> None:
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text('[[faults]]\nkind = "freeze"\nat_s = 5.0\ntarget = 1\nduraton_s = 3\n')
+    proc = subprocess.run(swarmemu_cmd("run", str(scenario), "--out", str(tmp_path / "o"),
+                                       "--quiet"), cwd=ROOT, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "swarmemu run: error: faults[0].duraton_s: unknown key for kind 'freeze'; accepted "
+        "keys: at_s, kind, target, duration_s"]
+
+
+# ---------------------------------------------------------------- report entries (unit)
+def test_fault_entry_numbers() -> None:
+    order = [(float(t), 1.0 if t < 20 or t >= 33 else 0.5) for t in range(0, 60)]
+    events = [{"fault": 0, "phase": "start", "kind": "freeze", "targets": [1], "t": 20.0},
+              {"fault": 0, "phase": "end", "kind": "freeze", "targets": [1], "t": 30.0},
+              {"fault": 1, "phase": "start", "kind": "crash", "targets": [2], "t": 40.0}]
+    e0, e1 = fault_entries(events, order, collisions=[(25.0, 2), (35.0, 1)],
+                           groups=[(float(t), 2 if 20 <= t < 33 else 1) for t in range(60)],
+                           lost=[(40.0, 2)], last_t=59.0)
+    assert (e0["start_s"], e0["end_s"], e0["order_before"], e0["order_min"]) == (20.0, 30.0,
+                                                                                  1.0, 0.5)
+    assert e0["recovered"] is True and e0["recovery_s"] == 3.0  # psi back at t = 33 s
+    assert e0["groups_after"] == 1 and e0["collisions_during"] == 2 and e0["lost_agents"] == [2]
+    assert e1["kind"] == "crash" and e1["end_s"] is None and e1["recovery_s"] == 0.0
+    assert e1["lost_agents"] == [2]
+
+
+# ---------------------------------------------------------------- real runs
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "scenario.toml"
+    path.write_text(text)
+    return path
+
+
+def _records(mcap: Path) -> dict[str, list[dict]]:
+    _, recs, complete = read_mcap(mcap)
+    assert complete
+    out: dict[str, list[dict]] = {}
+    for _topic, type_name, obj in recs:
+        out.setdefault(type_name, []).append(obj)
+    return out
+
+
+def _poses(rx: dict) -> list[Pose]:
+    return [Pose.decode(base64.b64decode(p)) for p in rx["payloads"]]
+
+
+PROCESS_FAULTS = """
+[run]
+name = "process_faults"
+duration_s = 12.0
+hover_s = 3.0
+seed = 4
+[swarm]
+n = 4
+[[faults]]
+kind = "crash"
+at_s = 5.0
+target = 1
+[[faults]]
+kind = "freeze"
+at_s = 6.0
+duration_s = 2.0
+target = 2
+[[faults]]
+kind = "restart"
+at_s = 7.0
+duration_s = 3.0
+target = 3
+"""
+
+
+@pytest.mark.integration
+def test_crash_restart_freeze_lockstep_effects_and_determinism(tmp_path: Path,
+                                                               run_id: str) -> None:
+    scenario = _write(tmp_path, PROCESS_FAULTS)
+    a = run_swarm(tmp_path / "a", str(scenario), run_id=run_id + "a")
+    b = run_swarm(tmp_path / "b", str(scenario), run_id=run_id + "b")
+    assert a["completed"] and b["completed"]
+    assert a["truth_digest"] == b["truth_digest"]  # the world decides, not the OS
+    assert a["lost_agents"] == [1] and a["lost_why"] == {"1": "crash fault"}
+    recs = _records(tmp_path / "a" / "run.mcap")
+    answered = {i: sorted(r["k"] for r in recs["ref"] if r["id"] == i) for i in range(4)}
+    frames = set(range(150))  # k = 0..149 ask for an answer (15 s at 0.1 s)
+    assert set(answered[0]) == frames
+    assert set(answered[1]) == set(range(50))                      # crashed at 5.0 s
+    assert set(answered[2]) == frames - set(range(60, 80))         # frozen 6.0-8.0 s exactly
+    assert set(answered[3]) == frames - set(range(70, 100))        # restarted at 10.0 s
+    # the new process has a fresh stack: its pose sequence numbers start again at 0
+    seqs = [Pose.decode(base64.b64decode(p)).seq for r in recs["ref"] if r["id"] == 3
+            for p in r["payloads"]]
+    assert seqs.index(0, 1) > 0 and seqs[seqs.index(0, 1) - 1] > 10
+    assert (tmp_path / "a" / "logs" / "agent3.r1.log").exists()
+    # the crashed body fell and left the world; the restarted one stayed in it
+    truth = {t["k"]: t for t in recs["truth"]}
+    assert 1 in truth[50]["ids"] and 1 not in truth[50]["alive"]
+    assert 1 not in truth[149]["ids"] and 3 in truth[149]["alive"]
+    starts = [e for e in recs["event"] if e["kind"] == "fault" and e["data"]["phase"] == "start"]
+    assert [(e["data"]["kind"], e["id"], e["t"]) for e in starts] == [
+        ("crash", 1, 5.0), ("freeze", 2, 6.0), ("restart", 3, 7.0)]
+    faults = {f["kind"]: f for f in a["faults"]}
+    assert faults["crash"]["lost_agents"] == [1] and faults["crash"]["end_s"] is None
+    assert (faults["freeze"]["start_s"], faults["freeze"]["end_s"]) == (6.0, 8.0)
+    assert faults["restart"]["lost_agents"] == []
+    recomputed, _ = report_from_mcap(tmp_path / "a" / "run.mcap")
+    assert comparable(recomputed) == comparable(a)
+
+
+WORLD_NETEM_FAULTS = """
+[run]
+name = "world_netem_faults"
+duration_s = 12.0
+hover_s = 6.0
+seed = 2
+[swarm]
+n = 4
+[[faults]]
+kind = "wind"
+at_s = 2.5
+duration_s = 3.5
+target = 2
+velocity_mps = [10.0, 0.0]
+[[faults]]
+kind = "gnss"
+at_s = 8.0
+duration_s = 3.0
+target = 0
+bias_m = [2.0, -1.0]
+[[faults]]
+kind = "radio"
+at_s = 9.0
+duration_s = 3.0
+target = 1
+mute = "tx"
+[[faults]]
+kind = "spoof"
+at_s = 9.0
+duration_s = 4.0
+target = 3
+offset_m = [4.0, 0.0]
+[[faults]]
+kind = "partition"
+at_s = 13.0
+duration_s = 3.0
+groups = [[0, 1], [2, 3]]
+"""
+
+
+@pytest.mark.integration
+def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) -> None:
+    report = run_swarm(tmp_path, str(_write(tmp_path, WORLD_NETEM_FAULTS)), run_id=run_id)
+    assert report["completed"] and report["lost_agents"] == []
+    recs = _records(tmp_path / "run.mcap")
+    truth = {t["k"]: t for t in recs["truth"]}
+
+    def pos(k: int, i: int) -> tuple[float, float]:
+        j = truth[k]["ids"].index(i)
+        return truth[k]["x"][j], truth[k]["y"][j]
+
+    odom = {(o["id"], o["k"]): o for o in recs["odom"]}
+    ref = {(r["id"], r["k"]): r for r in recs["ref"]}
+    # gnss: odometry = truth + bias, exactly, in frames 80..109 and only there
+    for k in (79, 80, 95, 109, 110):
+        x, y = pos(k, 0)
+        dx, dy = odom[(0, k)]["x"] - x, odom[(0, k)]["y"] - y
+        expect = (2.0, -1.0) if 80 <= k < 110 else (0.0, 0.0)
+        assert (dx, dy) == pytest.approx(expect, abs=1e-9), k
+    # wind, during the hover (fixed reference): the tracker has no wind feed-forward, so a
+    # 10 m/s gust against drag 0.1/s and gain 1/s holds the body 0.5 m downwind
+    off = {i: pos(59, i)[0] - ref[(i, 58)]["x"] for i in range(4)}
+    assert off[2] == pytest.approx(0.5, abs=0.05)
+    assert all(abs(off[i]) < 0.02 for i in (0, 1, 3))
+    # radio mute tx: nothing agent 1 sent in 9-12 s reached anyone; before, it did
+    sent_by_1 = [p.t for r in recs["rx"] for p in _poses(r) if p.src == 1]
+    assert not [t for t in sent_by_1 if 9.0 <= t < 12.0]
+    assert [t for t in sent_by_1 if 7.0 <= t < 9.0]
+    assert report["network"]["totals"]["fault_muted_tx"] > 0
+    # spoof: poses claiming to be agent 3 at its true position + (4, 0) reached the others
+    spoofed = [(r["id"], p) for r in recs["rx"] for p in _poses(r) if p.src == 3
+               and abs(p.x - pos(round(p.t / 0.1), 3)[0] - 4.0) < 1e-9
+               and abs(p.y - pos(round(p.t / 0.1), 3)[1]) < 1e-9]
+    assert {dst for dst, _ in spoofed} == {0, 1, 2}
+    assert all(9.0 <= p.t < 13.0 for _, p in spoofed)
+    assert report["network"]["totals"]["spoofed_sent"] >= 10
+    # partition: 13-16 s no pose crosses between {0, 1} and {2, 3}; after it, they do
+    def crossing(t0: float, t1: float) -> int:
+        return sum(1 for r in recs["rx"] if t0 <= r["t"] < t1 for p in _poses(r)
+                   if (r["id"] in (0, 1)) != (p.src in (0, 1)) and p.src < 4)
+    assert crossing(13.1, 16.0) == 0 and crossing(16.5, 18.0) > 0 and crossing(11.0, 13.0) > 0
+    kinds = [f["kind"] for f in report["faults"]]
+    assert kinds == ["wind", "gnss", "radio", "spoof", "partition"]
+    recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert recomputed["faults"] == report["faults"]
+
+
+UVDAR_FAULTS = """
+[run]
+name = "uvdar_faults"
+duration_s = 8.0
+hover_s = 3.0
+seed = 1
+[swarm]
+n = 4
+[sensing]
+mode = "uvdar"
+[[faults]]
+kind = "uvdar"
+at_s = 4.0
+duration_s = 4.0
+target = 0
+cameras = ["left"]
+[[faults]]
+kind = "uvdar"
+at_s = 4.0
+duration_s = 4.0
+target = 1
+blind = true
+[[faults]]
+kind = "gnss"
+at_s = 5.0
+duration_s = 1.0
+target = 2
+dropout = true
+"""
+
+
+@pytest.mark.integration
+def test_dead_camera_blind_sensor_and_gnss_dropout(tmp_path: Path, run_id: str) -> None:
+    report = run_swarm(tmp_path, str(_write(tmp_path, UVDAR_FAULTS)), run_id=run_id)
+    assert report["completed"] and report["lost_agents"] == []
+    recs = _records(tmp_path / "run.mcap")
+
+    def left_only(d: dict) -> bool:  # in the left camera's sector (yaw 70, 180 deg) only
+        az = math.degrees(math.atan2(d["y"], d["x"]))
+        return 20.0 < az <= 160.0
+
+    def during(u: dict) -> bool:
+        return 4.0 <= u["t"] < 8.0
+    obs0 = [u for u in recs["uvdar"] if u["id"] == 0]
+    assert not [d for u in obs0 if during(u) for d in u["detections"] if left_only(d)]
+    assert [d for u in obs0 if during(u) for d in u["detections"]]  # the right one still sees
+    assert [d for u in obs0 if not during(u) for d in u["detections"] if left_only(d)]
+    obs1 = [u for u in recs["uvdar"] if u["id"] == 1]
+    assert all(u["detections"] == [] for u in obs1 if during(u))
+    assert [d for u in obs1 if not during(u) for d in u["detections"]]
+    # dropout: no odometry for agent 2 in frames 50..59, so no answer either
+    ks = {o["k"] for o in recs["odom"] if o["id"] == 2}
+    assert not ks & set(range(50, 60)) and {49, 60} <= ks
+    assert not {r["k"] for r in recs["ref"] if r["id"] == 2} & set(range(50, 60))
+
+
+@pytest.mark.integration
+def test_live_faults_on_a_realtime_run(tmp_path: Path, run_id: str, router_endpoint: str) -> None:
+    cmd = swarmemu_cmd("run", str(_write(tmp_path, "[run]\nhover_s = 2.0\nduration_s = 14.0\n"
+                                         "clock = \"realtime\"\n[swarm]\nn = 3\n")),
+                       "--out", str(tmp_path / "o"), "--run-id", run_id, "--quiet", "--json",
+                       "--connect", router_endpoint)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        mcap = tmp_path / "o" / "run.mcap"
+        deadline = time.monotonic() + 60
+        while not (mcap.exists() and mcap.stat().st_size > 50_000):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        victim = [p for p in processes_with(run_id) if p in processes_with("--id 1")]
+        assert len(victim) == 1
+
+        def fault(*args: str) -> None:
+            out = subprocess.run(swarmemu_cmd("fault", *args, "--run", run_id, "--connect",
+                                              router_endpoint),
+                                 cwd=ROOT, capture_output=True, text=True, timeout=30)
+            assert out.returncode == 0, out.stderr
+        fault("crash", "--target", "1")
+        fault("gnss", "--target", "0", "--for", "3", "bias_m=[3.0, 0.0]")
+        fault("radio", "--target", "9", "mute=both")  # a swarm of 3: rejected by the world
+        deadline = time.monotonic() + 20
+        while victim[0] in processes_with(run_id):  # the launcher killed it
+            assert time.monotonic() < deadline, "crashed agent's process still runs"
+            time.sleep(0.1)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        kill_all(run_id)
+    assert proc.returncode == 0, err[-2000:]
+    report = json.loads(out)
+    assert report["lost_agents"] == [1]
+    entries = {f["kind"]: f for f in report["faults"]}
+    assert set(entries) == {"crash", "gnss"} and all(f["live"] for f in entries.values())
+    assert entries["gnss"]["end_s"] == pytest.approx(entries["gnss"]["start_s"] + 3.0, abs=0.11)
+    recs = _records(tmp_path / "o" / "run.mcap")
+    assert [e for e in recs["event"] if e["text"].startswith("live fault rejected")
+            and "agent id 9 out of range [0, 2]" in e["text"]]
+    truth = {t["k"]: t for t in recs["truth"]}
+    start_k = round(entries["gnss"]["start_s"] / 0.1)
+    o = next(o for o in recs["odom"] if o["id"] == 0 and o["k"] == start_k + 5)
+    j = truth[start_k + 5]["ids"].index(0)
+    assert o["x"] - truth[start_k + 5]["x"][j] == pytest.approx(3.0, abs=1e-9)
+    assert recs["fault_request"]  # the requests themselves are in the log
+    assert wait_gone(run_id, 5.0) == []
+
+
+def test_dashboard_lists_active_faults_from_the_world_events() -> None:
+    from dashboard.snapshot import SnapshotBuilder
+    from emulator.faults import event_data
+    from emulator.protocol import Event
+
+    spec = _load({"kind": "freeze", "at_s": 12, "duration_s": 3, "target": 1}).faults[0]
+    b = SnapshotBuilder(run="r")
+    b.ingest(Event(t=12.0, kind="fault", id=1, text=f"fault 0: {spec.describe()}",
+                   data=event_data(spec, "start", 120, 12.0)))
+    agent = next(a for a in b.snapshot().agents if a.id == 1)
+    assert agent.faults == ("fault 0: freeze on agent 1 for 3 s",)
+    b.ingest(Event(t=15.0, kind="fault", id=1, text="end of fault 0 (freeze)",
+                   data=event_data(spec, "end", 150, 15.0)))
+    assert next(a for a in b.snapshot().agents if a.id == 1).faults == ()
+    assert [e.kind for e in b.snapshot().events] == ["fault", "fault"]
