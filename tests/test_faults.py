@@ -296,7 +296,7 @@ def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) ->
     spoofed = [(r["id"], p) for r in recs["rx"] for p in _poses(r) if p.src == 3
                and abs(p.x - pos(round(p.t / 0.1), 3)[0] - 4.0) < 1e-9
                and abs(p.y - pos(round(p.t / 0.1), 3)[1]) < 1e-9]
-    assert {dst for dst, _ in spoofed} == {0, 1, 2}
+    assert {dst for dst, _ in spoofed} >= {0, 1, 2}  # (3 hears it too, and ignores its own id)
     assert all(9.0 <= p.t < 13.0 for _, p in spoofed)
     assert report["network"]["totals"]["spoofed_sent"] >= 10
     # partition: 13-16 s no pose crosses between {0, 1} and {2, 3}; after it, they do
@@ -324,7 +324,7 @@ mode = "uvdar"
 kind = "uvdar"
 at_s = 4.0
 duration_s = 4.0
-target = 0
+target = [0, 2, 3]
 cameras = ["left"]
 [[faults]]
 kind = "uvdar"
@@ -353,10 +353,10 @@ def test_dead_camera_blind_sensor_and_gnss_dropout(tmp_path: Path, run_id: str) 
 
     def during(u: dict) -> bool:
         return 4.0 <= u["t"] < 8.0
-    obs0 = [u for u in recs["uvdar"] if u["id"] == 0]
-    assert not [d for u in obs0 if during(u) for d in u["detections"] if left_only(d)]
-    assert [d for u in obs0 if during(u) for d in u["detections"]]  # the right one still sees
-    assert [d for u in obs0 if not during(u) for d in u["detections"] if left_only(d)]
+    obs = [u for u in recs["uvdar"] if u["id"] in (0, 2, 3)]
+    assert not [d for u in obs if during(u) for d in u["detections"] if left_only(d)]
+    assert [d for u in obs if during(u) for d in u["detections"]]  # the right ones still see
+    assert [d for u in obs if not during(u) for d in u["detections"] if left_only(d)]
     obs1 = [u for u in recs["uvdar"] if u["id"] == 1]
     assert all(u["detections"] == [] for u in obs1 if during(u))
     assert [d for u in obs1 if not during(u) for d in u["detections"]]
