@@ -3,8 +3,8 @@
 
 Example: .venv/bin/python scripts/fault_sweep.py --seeds 1-10 --jobs 2
 Runs scenarios/thesis_exchange.toml with swarm.n = 6 and one fault per run (crash,
-10 s freeze, 20 s radio mute, 30 s partition into halves, 30 s spoofer) at t = 80 s
-(70 s into swarming), the target drawn from the run seed; a fault-free baseline too.
+10 s freeze, 20 s radio mute, 30 s partition into halves, 30 s spoofer) at t = 160 s
+(150 s into swarming), the target drawn from the run seed; a fault-free baseline too.
 Writes OUT/fault_sweep.json and prints a markdown table.
 """
 
@@ -19,7 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-AT_S = 80.0
+AT_S = 160.0
 FAULTS = {
     "none": "",
     "crash": 'kind = "crash"\ntarget = "random"\n',
@@ -73,7 +73,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--seeds", default="1-10")
     p.add_argument("--kinds", default=",".join(FAULTS))
-    p.add_argument("--duration", type=float, default=160.0, help="swarming time (s)")
+    p.add_argument("--duration", type=float, default=240.0, help="swarming time (s)")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", type=Path, default=Path("runs/fault_sweep"))
     args = p.parse_args()
