@@ -298,7 +298,8 @@ class SnapshotBuilder:
             now_alive = set(msg.alive)
             for i in msg.ids:
                 if i not in now_alive:
-                    self._mark_dead(i, msg.t, "no longer alive in the world's truth")
+                    if not self._agents[i].faults:  # else silent by a fault (frozen, ...)
+                        self._mark_dead(i, msg.t, "no longer alive in the world's truth")
                 elif i not in self._truth_alive and self._truth_alive:
                     a = self._agents[i]  # back in the barrier: restarted
                     a.alive, a.lost_reported = True, False

@@ -419,7 +419,7 @@ def test_live_faults_on_a_realtime_run(tmp_path: Path, run_id: str, router_endpo
 def test_dashboard_lists_active_faults_from_the_world_events() -> None:
     from dashboard.snapshot import SnapshotBuilder
     from emulator.faults import event_data
-    from emulator.protocol import Event
+    from emulator.protocol import Event, Truth
 
     spec = _load({"kind": "freeze", "at_s": 12, "duration_s": 3, "target": 1}).faults[0]
     b = SnapshotBuilder(run="r")
@@ -427,6 +427,11 @@ def test_dashboard_lists_active_faults_from_the_world_events() -> None:
                    data=event_data(spec, "start", 120, 12.0)))
     agent = next(a for a in b.snapshot().agents if a.id == 1)
     assert agent.faults == ("fault 0: freeze on agent 1 for 3 s",)
+    zeros = (0.0, 0.0, 0.0)
+    b.ingest(Truth(k=121, t=12.1, ids=(0, 1, 2), x=zeros, y=zeros, z=zeros, yaw=zeros,
+                   vx=zeros, vy=zeros, phase="swarming", alive=(0, 2)))
+    agent = next(a for a in b.snapshot().agents if a.id == 1)
+    assert agent.alive  # silent by the freeze, not dead
     b.ingest(Event(t=15.0, kind="fault", id=1, text="end of fault 0 (freeze)",
                    data=event_data(spec, "end", 150, 15.0)))
     assert next(a for a in b.snapshot().agents if a.id == 1).faults == ()
