@@ -20,7 +20,8 @@ Sources of each field (docs/dashboard.md repeats this for users):
   within D_p of each other when the builder is given ``d_p_m`` (the flocking law ignores
   farther ones); with ``d_p_m`` but no netem stats yet, every pair within D_p;
 - dead agents: a liveliness DELETE of ``alive/agent/<id>``, a world ``lost`` event,
-  or an id that the truth lists but its ``alive`` field no longer does;
+  or an id that the truth lists but its ``alive`` field no longer does (unless a fault
+  of its own is active: a frozen or restarting agent is silent, not dead);
 - network totals and the worst links (lowest delivery ratio): netem's ``netem_stats``;
 - active faults: ``fault`` events naming an agent (an event whose text starts with
   ``end``, ``clear`` or ``restore`` clears that agent's faults).
