@@ -69,6 +69,32 @@ def one(kind: str, seed: int, out: Path, duration_s: float) -> dict | None:
     return row
 
 
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for kind in FAULTS:
+        series = [r["psi"] for r in rows if r["kind"] == kind]
+        if not series:
+            continue
+        n = min(len(x) for x in series)
+        med = np.median(np.array([x[:n] for x in series]), axis=0)
+        t = np.arange(n) - 20.0  # the slice starts 20 s before the fault
+        ax.plot(t, med, label=f"{kind} ({len(series)} seeds)")
+    ax.axvline(0.0, color="k", lw=0.8, ls=":")
+    ax.set_xlabel("time from the fault's start (s)")
+    ax.set_ylabel("median order psi over seeds")
+    ax.set_title("thesis_exchange, 6 UAVs: the flock around one fault at t = 160 s")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--seeds", default="1-10")
@@ -76,13 +102,21 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=240.0, help="swarming time (s)")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", type=Path, default=Path("runs/fault_sweep"))
+    p.add_argument("--analyse", type=Path, metavar="JSON",
+                   help="only tabulate (and plot, with --plot) an earlier fault_sweep.json")
+    p.add_argument("--plot", type=Path, metavar="PNG", help="median psi around the fault")
     args = p.parse_args()
-    jobs = [(k, s) for k in args.kinds.split(",") for s in parse_seeds(args.seeds)]
-    with ThreadPoolExecutor(args.jobs) as pool:
-        rows = [r for r in pool.map(lambda ks: one(ks[0], ks[1], args.out, args.duration), jobs)
-                if r is not None]
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "fault_sweep.json").write_text(json.dumps(rows, indent=1))
+    if args.analyse:
+        rows = json.loads(args.analyse.read_text())
+    else:
+        jobs = [(k, s) for k in args.kinds.split(",") for s in parse_seeds(args.seeds)]
+        with ThreadPoolExecutor(args.jobs) as pool:
+            rows = [r for r in pool.map(lambda ks: one(ks[0], ks[1], args.out, args.duration),
+                                        jobs) if r is not None]
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "fault_sweep.json").write_text(json.dumps(rows, indent=1))
+    if args.plot:
+        plot(rows, args.plot)
 
     def med(v: list) -> str:
         v = [x for x in v if x is not None]
