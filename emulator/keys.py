@@ -1,4 +1,4 @@
-"""Key expressions: the one module that spells them (DESIGN.md "Key expressions").
+"""Key expressions: the one module that spells them (docs/architecture.md "Keys").
 
 Everything of a run lives under ``swarm/<run>/``; processes ignore other runs.
 """
@@ -77,9 +77,6 @@ class Keys:
     @property
     def netem_set(self) -> str:
         return f"{self.prefix}/netem/set"
-
-    def fault(self, target: str = "**") -> str:
-        return f"{self.prefix}/fault/{target}"
 
     @property
     def fault_request(self) -> str:

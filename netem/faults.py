@@ -51,7 +51,8 @@ class NetemFaults:
         self._spoofers: dict[tuple[int, int], int] = {}  # (fault id, target) -> radio id
         self._spoof_next: dict[tuple[int, int], float] = {}
         self._spoof_seq: dict[tuple[int, int], int] = {}
-        self._held: list[tuple[float, int, int, bytes]] = []  # delayed: (due, order, dst, payload)
+        # delayed copies: (due, order, dst, payload, time it went on the air)
+        self._held: list[tuple[float, int, int, bytes, float]] = []
         self._order = 0
         self.k = 0
         self._process_targets = {a for f in self.schedule.faults if f.KIND in PROCESS_KINDS
@@ -162,11 +163,18 @@ class NetemFaults:
         return True
 
     def deliver(self, deliveries: Sequence[Delivery], t: float, k: int
-                ) -> dict[int, list[bytes]]:
+                ) -> dict[int, tuple[list[bytes], list[float]]]:
         """Deliveries due by ``t`` (for the rx of frame ``k``) after the radio faults,
-        per receiver in delivery order (delayed copies join when due)."""
+        per receiver in delivery order (delayed copies join when due): (payloads, the
+        time each went on the air)."""
         spoofers = self.spoofer_ids()
-        out: dict[int, list[bytes]] = {}
+        out: dict[int, tuple[list[bytes], list[float]]] = {}
+
+        def put(dst: int, payload: bytes, tx_s: float) -> None:
+            payloads, times = out.setdefault(dst, ([], []))
+            payloads.append(payload)
+            times.append(tx_s)
+
         for d in deliveries:
             if d.dst in spoofers:
                 continue
@@ -184,11 +192,12 @@ class NetemFaults:
             extra = sum(f.delay_s for f in src_f + dst_f)
             if extra > 0:
                 self.counts["fault_delayed"] += 1
-                heapq.heappush(self._held, (t + extra, self._order, d.dst, d.payload))
+                heapq.heappush(self._held, (t + extra, self._order, d.dst, d.payload,
+                                            d.release_s))
                 self._order += 1
                 continue
-            out.setdefault(d.dst, []).append(d.payload)
+            put(d.dst, d.payload, d.release_s)
         while self._held and self._held[0][0] <= t + 1e-9:
-            _, _, dst, payload = heapq.heappop(self._held)
-            out.setdefault(dst, []).append(payload)
+            _, _, dst, payload, tx_s = heapq.heappop(self._held)
+            put(dst, payload, tx_s)
         return dict(sorted(out.items()))
