@@ -226,7 +226,7 @@ class NetemRelay:
             if k == 0:
                 prev = truths[0]
                 live = self._sync_alive(prev)
-                self._publish(0, 0.0, self._deliver(0.0, {}), live, empty_too=True)
+                self._publish(0, 0.0, self._deliver(0.0, {}, 0), live, empty_too=True)
                 k = 1
                 continue
             prev = truths.pop(k - 1)
