@@ -389,7 +389,10 @@ def parse_faults(raw: Any, n: int, seed: int, *, run_end_s: float = math.inf,
 
 
 def camera_names(cameras: Any) -> tuple[str, ...]:
-    """Names of the [uvdar] cameras, in table order."""
+    """Names of the [uvdar] cameras, in table order (a preset name, a list, or the parsed
+    ``emulator.scene.CameraSet``)."""
+    if hasattr(cameras, "cameras"):  # CameraSet
+        cameras = cameras.preset if cameras.preset else list(cameras.cameras)
     if cameras == "two_sided":
         return ("left", "right")
     if cameras == "three_sided":
