@@ -113,7 +113,8 @@ class LockstepRelayPacer:
             live = relay.sync_alive(prev)
             relay.apply_changes(prev.t)
             relay.faults.frame(prev)
-            txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, expect=live)
+            txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, relay.stop,
+                                        expect=live)
             if relay.barrier.aborted or (self.final_k is not None and k > self.final_k):
                 break
             for agent in sorted(txs):

@@ -26,7 +26,7 @@ from emulator.config import NetworkConfig, Scenario
 from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
-from emulator.protocol import DropCounter, Event, NetemStats, Ref, Rx, Summary, Truth
+from emulator.protocol import DropCounter, Event, NetemStats, Odom, Ref, Rx, Summary, Truth
 from netem.faults import NetemFaults
 from netem.geometry import obstacle_blocker
 from netem.links import Netem, validate_network
@@ -57,7 +57,9 @@ class NetemRelay:
         ids = list(range(scenario.swarm.n))
         self.model = Netem(scenario.network, ids, seed_streams(scenario.run.seed)["netem"],
                            blockers=obstacle_blocker(scenario.world.obstacles))
-        self.barrier = FrameBarrier(set(ids))
+        # an agent's frozen timeout runs only once its odometry of the frame is out (netem's
+        # own rx bundle went out before): a stalled world pauses netem, it drops nobody
+        self.barrier = FrameBarrier(set(ids), parts=frozenset({"odom"}))
         self.faults = NetemFaults(scenario, self.model)
         self.drops = DropCounter(_LOG)
         # lockstep: Truth frames; realtime: ("truth" | "tx", message, arrival wall s);
@@ -72,6 +74,11 @@ class NetemRelay:
         msg = bus.decode_sample(sample, Ref, self.drops, owner_in_key=True)
         if msg is not None:
             self.pacer.on_tx(msg)
+
+    def _on_odom(self, sample: zenoh.Sample) -> None:
+        msg = bus.decode_sample(sample, Odom, self.drops, owner_in_key=True)
+        if msg is not None:
+            self.barrier.input(msg.k, msg.id, "odom")
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         truth = bus.decode_sample(sample, Truth, self.drops)
@@ -114,6 +121,8 @@ class NetemRelay:
         with zenoh.open(bus.client_config(self.connect)) as session:
             session.declare_subscriber(keys.agents("ref"), self._on_tx)
             session.declare_subscriber(keys.truth, self._on_truth)
+            if self.pacer.blocking:  # lockstep: the agents' odometry starts their timeouts
+                session.declare_subscriber(keys.agents("odom"), self._on_odom)
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.netem_set, self._on_set)
             session.declare_subscriber(keys.events, self._on_event)
@@ -121,8 +130,8 @@ class NetemRelay:
             lock = self.pacer.blocking
             self.rx_pub = {i: bus.declare_publisher(session, keys.agent(i, "rx"), lock)
                            for i in range(self.sc.swarm.n)}
-            self.stats_pub = session.declare_publisher(keys.netem_stats)
-            self.event_pub = session.declare_publisher(keys.events)
+            self.stats_pub = bus.declare_publisher(session, keys.netem_stats, False)
+            self.event_pub = bus.declare_publisher(session, keys.events, False)
             token = session.liveliness().declare_token(keys.alive("netem"))
             try:
                 self.pacer.run()

@@ -41,8 +41,11 @@ EventSink = Callable[[float, str, int, str, dict[str, Any]], None]
 
 class WorldFaults:
     def __init__(self, scenario: Scenario, model: WorldModel, emit: EventSink,
-                 stop: threading.Event | None = None) -> None:
+                 stop: threading.Event | None = None,
+                 on_reject: Callable[[Exception], None] | None = None) -> None:
+        """``on_reject``: counts a live request that was rejected (a malformed message)."""
         self.sc = scenario
+        self.on_reject = on_reject
         self.model = model
         self.emit = emit
         self.stop = stop or threading.Event()
@@ -112,6 +115,8 @@ class WorldFaults:
                 spec = parse_fault(table, "fault", self.sc.swarm.n, self.sc.run.seed,
                                    self.schedule.next_id(), cameras=self._cam_names, live=True)
             except (ValueError, ConfigError) as e:
+                if self.on_reject is not None:
+                    self.on_reject(e)
                 self.emit(t, "fault", -1, f"live fault rejected: {e}",
                           {"phase": "rejected", "request": text[:500]})
                 continue

@@ -13,6 +13,8 @@ the only part that differs between clock modes:
 
 from __future__ import annotations
 
+import threading
+
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -37,10 +39,13 @@ class WorldPacer(Protocol):
         """Called before frame at sim time ``t``; False when it starts late (an overrun)."""
         ...
 
-    def answers(self, barrier: FrameBarrier, k: int, expect: set[int] | None = None
+    def answers(self, barrier: FrameBarrier, k: int,
+                stop: threading.Event | None = None, expect: set[int] | None = None
                 ) -> Answers:
-        """The agents' references for frame k, and the agents dropped meanwhile;
-        ``expect``: the agents that answer this frame (the others are silent by a fault)."""
+        """The agents' references for frame k, and the agents dropped meanwhile (an
+        agent that had its inputs and stayed silent run.barrier_timeout_s: frozen).
+        Returns early once ``stop`` is set. ``expect``: the agents that answer this
+        frame (the others are silent by a fault: not waited for, never frozen)."""
         ...
 
 
@@ -55,9 +60,10 @@ class LockstepPacer:
     def start_frame(self, t: float, wall: WallClock) -> bool:
         return True
 
-    def answers(self, barrier: FrameBarrier, k: int, expect: set[int] | None = None
+    def answers(self, barrier: FrameBarrier, k: int,
+                stop: threading.Event | None = None, expect: set[int] | None = None
                 ) -> Answers:
-        return barrier.wait(k, self.timeout_s, expect=expect)
+        return barrier.wait(k, self.timeout_s, stop, expect=expect)
 
 
 class RealtimePacer:
@@ -66,14 +72,15 @@ class RealtimePacer:
     clock_period_s = 0.0  # every frame
 
     def __init__(self, run: RunConfig) -> None:
-        pass
+        self.timeout_s = run.barrier_timeout_s
 
     def start_frame(self, t: float, wall: WallClock) -> bool:
         return wall.sleep_until(t)
 
-    def answers(self, barrier: FrameBarrier, k: int, expect: set[int] | None = None
+    def answers(self, barrier: FrameBarrier, k: int,
+                stop: threading.Event | None = None, expect: set[int] | None = None
                 ) -> Answers:
-        return barrier.take(k)
+        return barrier.take(k, self.timeout_s, expect=expect)
 
 
 #: The world's pacer of each clock mode.

@@ -25,7 +25,8 @@ from emulator.config import Scenario
 from emulator.errors import ProcessError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
-from emulator.protocol import Clock, DropCounter, Event, Join, Mission, Odom, Ref, Summary, Truth, Uvdar
+from emulator.protocol import (Clock, DropCounter, Event, Join, Mission, Odom, Ref, Rx, Summary,
+                               Truth, Uvdar)
 from sensing import WorldSensor, sensing_mode
 from world.faults import WorldFaults
 from world.model import WorldModel
@@ -53,7 +54,10 @@ class WorldServer:
         self.sensor: WorldSensor | None = self.sensing.world_sensor(
             scenario, self.model.ids, np.random.default_rng(streams["sensor"]))
         self.pacer = world_pacer(scenario.run)
-        self.barrier = FrameBarrier()
+        # an agent's frozen timeout runs only once all its inputs of the frame are out:
+        # the world's odometry and, with rx bundles (lockstep radio), netem's bundle
+        rx_bundle = self.sensing.uses_radio and self.pacer.rx_bundles
+        self.barrier = FrameBarrier(parts=frozenset({"odom", "rx"} if rx_bundle else {"odom"}))
         self.drops = DropCounter(_LOG)
         self.roles_alive: set[str] = set()
         self._assigned: set[int] = set()
@@ -61,7 +65,10 @@ class WorldServer:
         self.lost: dict[int, str] = {}
         self.timeline = mission.plan(scenario.run)
         self._acc = {"publish_s": 0.0, "wait_agents_s": 0.0, "physics_s": 0.0}
-        self.faults = WorldFaults(scenario, self.model, self._event, stop)
+        # a live `swarmemu fault` request comes from outside (never signed, like netem
+        # set): validated by WorldFaults, a rejected one counted with the malformed ones
+        self.faults = WorldFaults(scenario, self.model, self._event, stop,
+                                  on_reject=lambda e: self.drops.drop(self.keys.fault_request, e))
         self._silent_before: set[int] = set()
 
     def _timing(self, frames: int) -> dict[str, float]:
@@ -75,6 +82,19 @@ class WorldServer:
         msg = bus.decode_sample(sample, Ref, self.drops, owner_in_key=True)
         if msg is not None:
             self.barrier.put(msg.k, msg.id, msg)
+
+    def _on_rx(self, sample: zenoh.Sample) -> None:
+        msg = bus.decode_sample(sample, Rx, self.drops, owner_in_key=True)
+        if msg is not None:
+            self.barrier.input(msg.k, msg.id, "rx")
+
+    def _on_fault_request(self, sample: zenoh.Sample) -> None:
+        try:
+            text = sample.payload.to_bytes().decode("utf-8")
+        except UnicodeDecodeError as e:
+            self.drops.drop(str(sample.key_expr), e)
+            return
+        self.faults.request(text)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -112,11 +132,12 @@ class WorldServer:
         keys = self.keys
         with zenoh.open(bus.client_config(self.opts.connect)) as session:
             session.declare_subscriber(keys.agents("ref"), self._on_ref)
+            if self.barrier.parts and "rx" in self.barrier.parts:
+                session.declare_subscriber(keys.agents("rx"), self._on_rx)
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", self._on_alive,
                                                     history=True)
             session.declare_queryable(keys.join, self._on_join)
-            session.declare_subscriber(keys.fault_request,
-                                       lambda s: self.faults.request(s.payload.to_string()))
+            session.declare_subscriber(keys.fault_request, self._on_fault_request)
             token = session.liveliness().declare_token(keys.alive("world"))
             lock = self.pacer.blocking
             self.pub = {name: bus.declare_publisher(session, key, lock) for name, key in (
@@ -200,7 +221,7 @@ class WorldServer:
             if k >= last_k or self.stop.is_set():
                 break
             t0 = wall.elapsed()
-            refs, dropped = pacer.answers(self.barrier, k, expect=set(alive))
+            refs, dropped = pacer.answers(self.barrier, k, self.stop, expect=set(alive))
             t1 = wall.elapsed()
             self._acc["wait_agents_s"] += t1 - t0
             for agent, why in dropped:
@@ -259,6 +280,9 @@ class WorldServer:
                                       vy=o.vy, mission=cmd,
                                       rx=rx_bundle and i not in self._silent_before,
                                       uvdar=uvdar_due).encode())
+            self.barrier.input(k, i, "odom")
+            if rx_bundle and i in self._silent_before:
+                self.barrier.input(k, i, "rx")  # none is coming: its inputs are all out
             if uvdar_due:
                 self.uvdar_pub[i].put(Uvdar(k=k, t=t, id=i,
                                             detections=tuple(detections.get(i, ()))).encode())
