@@ -265,9 +265,9 @@ groups = [[0, 1], [2, 3]]
 
 @pytest.mark.integration
 def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) -> None:
-    report = run_swarm(tmp_path, str(_write(tmp_path, WORLD_NETEM_FAULTS)), run_id=run_id)
+    report = run_swarm(tmp_path / "o", str(_write(tmp_path, WORLD_NETEM_FAULTS)), run_id=run_id)
     assert report["completed"] and report["lost_agents"] == []
-    recs = _records(tmp_path / "run.mcap")
+    recs = _records(tmp_path / "o" / "run.mcap")
     truth = {t["k"]: t for t in recs["truth"]}
 
     def pos(k: int, i: int) -> tuple[float, float]:
@@ -306,7 +306,7 @@ def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) ->
     assert crossing(13.1, 16.0) == 0 and crossing(16.5, 18.0) > 0 and crossing(11.0, 13.0) > 0
     kinds = [f["kind"] for f in report["faults"]]
     assert kinds == ["wind", "gnss", "radio", "spoof", "partition"]
-    recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
+    recomputed, _ = report_from_mcap(tmp_path / "o" / "run.mcap")
     assert recomputed["faults"] == report["faults"]
 
 
@@ -343,9 +343,9 @@ dropout = true
 
 @pytest.mark.integration
 def test_dead_camera_blind_sensor_and_gnss_dropout(tmp_path: Path, run_id: str) -> None:
-    report = run_swarm(tmp_path, str(_write(tmp_path, UVDAR_FAULTS)), run_id=run_id)
+    report = run_swarm(tmp_path / "o", str(_write(tmp_path, UVDAR_FAULTS)), run_id=run_id)
     assert report["completed"] and report["lost_agents"] == []
-    recs = _records(tmp_path / "run.mcap")
+    recs = _records(tmp_path / "o" / "run.mcap")
 
     def left_only(d: dict) -> bool:  # in the left camera's sector (yaw 70, 180 deg) only
         az = math.degrees(math.atan2(d["y"], d["x"]))
@@ -436,3 +436,32 @@ def test_dashboard_lists_active_faults_from_the_world_events() -> None:
                    data=event_data(spec, "end", 150, 15.0)))
     assert next(a for a in b.snapshot().agents if a.id == 1).faults == ()
     assert [e.kind for e in b.snapshot().events] == ["fault", "fault"]
+
+
+LONG_FREEZE = """
+[run]
+name = "long_freeze"
+duration_s = 9.0
+hover_s = 1.0
+seed = 5
+[swarm]
+n = 3
+[[faults]]
+kind = "freeze"
+at_s = 2.0
+duration_s = 6.5
+target = 1
+"""
+
+
+@pytest.mark.integration
+def test_freeze_longer_than_the_plausibility_window_rejoins(tmp_path: Path,
+                                                            run_id: str) -> None:
+    """A freeze of 6.5 s: the first odometry after it is 65 frames past the agent's last
+    step, beyond its 5 s plausibility window (agent/node.py); the fault's end event tells
+    the agent to take it, so it answers again from frame 85 and is never blamed."""
+    a = run_swarm(tmp_path / "a", str(_write(tmp_path, LONG_FREEZE)), run_id=run_id)
+    assert a["completed"] and a["lost_agents"] == []
+    recs = _records(tmp_path / "a" / "run.mcap")
+    answered = {r["k"] for r in recs["ref"] if r["id"] == 1}
+    assert answered == set(range(100)) - set(range(20, 85))
