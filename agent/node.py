@@ -22,7 +22,7 @@ from emulator import bus
 from emulator.config import Scenario
 from emulator.errors import ProcessError, ProtocolError
 from emulator.keys import Keys
-from emulator.protocol import DropCounter, Join, Odom, Rx, Summary, Uvdar
+from emulator.protocol import DropCounter, Event, Join, Odom, Rx, Summary, Uvdar
 
 _LOG = logging.getLogger("swarmemu.agent")
 #: inputs further ahead of the next frame to step than this (sim s) are not plausible
@@ -75,6 +75,7 @@ class AgentNode:
         self._ready = False  # publishers declared: callbacks may step
         self._k = 0  # next frame to step
         self._stepped = False
+        self._event_drops = DropCounter()  # events are judged elsewhere: not ours to count
         self._stack: AgentStack | None = None
         self._ref_pub: Any = None
 
@@ -83,7 +84,10 @@ class AgentNode:
         if msg is None:
             return
         with self._cond:
-            why = implausible(msg, self._k if self._stepped else None, self.sc)
+            # a signed input is the world's own: one far ahead follows a fault's silence
+            # (freeze, gnss dropout), it is not a lie; the window holds without a secret
+            ahead_of = self._k if self._stepped and not bus.signer().enabled else None
+            why = implausible(msg, ahead_of, self.sc)
             if why is not None:
                 self.drops.drop(str(sample.key_expr), ProtocolError(f"{cls.TYPE}: {why}"))
                 return
@@ -93,6 +97,18 @@ class AgentNode:
                          tx_s=_tx_times(old) + _tx_times(msg))
             box[msg.k] = msg
             self._step_ready()
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        """The end of a fault that silenced this agent (freeze, gnss dropout, ...): the
+        world's next input is as far ahead as the silence lasted, and it is plausible
+        (matters without a run secret; with one, signed inputs skip the ahead window).
+        Other events are not this agent's business (not counted: netem and the recorder
+        judge the event key)."""
+        msg = bus.decode_sample(sample, Event, self._event_drops)
+        if (msg is not None and msg.kind == "fault" and msg.id == self.agent_id
+                and msg.data.get("phase") == "end"):
+            with self._cond:
+                self._stepped = False  # like a late joiner: take the next frame given
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
         if bus.decode_sample(sample, Summary, self.drops) is not None:
@@ -164,6 +180,7 @@ class AgentNode:
             session.declare_subscriber(keys.agent(aid, "uvdar"),
                                        lambda s: self._store(self._uvdar, Uvdar, s))
             session.declare_subscriber(keys.summary, self._on_summary)
+            session.declare_subscriber(keys.events, self._on_event)
             with self._cond:
                 self._ready = True
                 self._step_ready()
