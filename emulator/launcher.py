@@ -385,6 +385,9 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     last_line = time.monotonic()
                     progress.startup(len(sup.children), total, joined, scenario.swarm.n)
                 dead = _dead_essential(sup, view.summary_seen.is_set())
+                if (dead is not None and dead.popen.returncode == 0
+                        and view.summary_seen.wait(2.0)):
+                    dead = None  # it ended on the summary that our view had not read yet
                 if dead is not None:  # before the world's end: it may end because of it
                     failure = fail(dead.name, dead.popen.returncode)
                     break
