@@ -308,7 +308,9 @@ def expected_drops(f: Fuzzer, lockstep_exchange: bool = True) -> dict[str, Any]:
     c = f.count
     rid = f.run_id
     world = c(rid, "ref") + (c(rid, "rx") if lockstep_exchange else 0)
+    # netem also listens to the world's events (fault events, netem/faults.py)
     netem = (c(rid, "ref") + c(rid, "truth") + c(rid, "summary") + c(rid, "netem_set")
+             + c(rid, "event")
              + (c(rid, "odom") if lockstep_exchange else 0))
     agents = {str(i): c(rid, "odom", i) + c(rid, "rx", i) + c(rid, "uvdar", i) + c(rid, "summary")
               for i in range(f.n)}

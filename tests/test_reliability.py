@@ -125,7 +125,8 @@ def test_row2_well_formed_outside_summary_ends_nothing(hostile: dict[str, Any]) 
     # each receiver of the summary key dropped both outside summaries and counted them
     agents = report["invalid_by"]["agents"]
     assert agents["2"] == agents["3"] == 2
-    assert report["invalid_by"]["netem"] == 3  # 2 summaries + the odom lie
+    # 2 summaries + the odom lie + the event (netem reads the world's fault events)
+    assert report["invalid_by"]["netem"] == 4
 
 
 def test_row5_implausible_input_is_dropped_and_counted(hostile: dict[str, Any]) -> None:
