@@ -70,6 +70,7 @@ class FrameBarrier:
         self.aborted = False
         self._waiting_k: int | None = None
         self._abort_after: int | None = None
+        self._expect: set[int] | None = None
 
     def abort(self, after: int | None = None) -> None:
         """End waits now: every wait (``after`` None), or only waits for frames after
@@ -121,22 +122,29 @@ class FrameBarrier:
             got[member] = msg
             self._latest[member] = msg
             # wake the waiter only when its frame is complete: one wake-up per frame
-            if k == self._waiting_k and self.members <= got.keys():
+            need = self.members if self._expect is None else self.members & self._expect
+            if k == self._waiting_k and need <= got.keys():
                 self._cond.notify_all()
 
-    def wait(self, k: int, timeout_s: float, stop: threading.Event | None = None
+    def wait(self, k: int, timeout_s: float, stop: threading.Event | None = None,
+             expect: set[int] | None = None
              ) -> tuple[dict[int, Any], list[tuple[int, str]]]:
         """Block until every member has put frame ``k`` (or was dropped). Returns the
         messages of frame k by member and the members dropped since the last call. A
         member is dropped as frozen ``timeout_s`` wall seconds after the later of: the wait
         started, all its ``parts`` of frame k went out; time this process was stopped
-        does not count. Returns early (incomplete) once ``stop`` is set."""
+        does not count. Returns early (incomplete) once ``stop`` is set.
+        ``expect``: wait only for these members this frame (the others are silent by a
+        fault: not waited for, not dropped)."""
         with self._cond:
             self._waiting_k = k
+            self._expect = expect
             started = self._clock.now(SLICE_S)
             while True:
                 got = self._inbox.get(k, {})
                 missing = self.members - set(got)
+                if expect is not None:
+                    missing &= expect
                 if not missing or self._aborts(k) or (stop is not None and stop.is_set()):
                     break
                 now = self._clock.now(SLICE_S)
@@ -159,16 +167,22 @@ class FrameBarrier:
                 wait_s = SLICE_S if next_due is None else min(SLICE_S, next_due - now)
                 self._cond.wait(max(0.001, wait_s))
             self._waiting_k = None
+            self._expect = None
             self._clock.forget()
             return self._collect(k)
 
-    def take(self, k: int, timeout_s: float | None = None
+    def take(self, k: int, timeout_s: float | None = None, expect: set[int] | None = None
              ) -> tuple[dict[int, Any], list[tuple[int, str]]]:
         """Realtime: whatever has arrived for frames <= k, newest per member, no waiting.
         With ``timeout_s``: a member that had its inputs but answered nothing for that
-        long (wall s, minus time this process was stopped) is dropped as frozen."""
+        long (wall s, minus time this process was stopped) is dropped as frozen.
+        ``expect``: the members that answer this frame; the others are silent by a fault
+        (never dropped as frozen; their timeout starts afresh when they answer again)."""
         with self._cond:
             now = self._clock.now(SLICE_S)  # called once a frame
+            if expect is not None:
+                for m in self.members - expect:
+                    self._heard.pop(m, None)  # silenced: no inputs, nothing to answer
             if timeout_s is not None:
                 for m in sorted(self.members):
                     heard = self._heard.get(m)

@@ -86,6 +86,11 @@ class Keys:
     def netem_set(self) -> str:
         return f"{self.prefix}/netem/set"
 
+    @property
+    def fault_request(self) -> str:
+        """`swarmemu fault` -> world: a live fault table (JSON)."""
+        return f"{self.prefix}/fault/request"
+
     def alive(self, role: str, ident: int | str = "") -> str:
         """Liveliness token of a process: ``alive/agent/<id>``, ``alive/world``, ..."""
         return f"{self.prefix}/alive/{role}" + (f"/{ident}" if ident != "" else "")
@@ -103,7 +108,7 @@ class Keys:
         return {
             ("truth",): "truth", ("clock",): "clock", ("mission",): "mission",
             ("event",): "event", ("summary",): "summary", ("netem", "stats"): "netem_stats",
-            ("netem", "set"): "netem_set",
+            ("netem", "set"): "netem_set", ("fault", "request"): "fault_request",
         }.get(tuple(rest))
 
     @staticmethod

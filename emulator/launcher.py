@@ -28,6 +28,7 @@ from emulator import bus
 from emulator.config import Scenario
 from emulator.errors import ConfigError, EmulatorError, ProcessError
 from emulator.keys import Keys
+from emulator.procfaults import ProcessFaults
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
 from emulator.report import NEEDED, ReportBuilder, report_from_mcap, write_outputs
 from sensing import sensing_mode
@@ -219,6 +220,7 @@ class LiveView:
         self.clock: Clock | None = None
         self.summary_seen = threading.Event()
         self.events: list[str] = []
+        self.on_event: Any = None  # process faults (emulator/procfaults.py)
         self.joined: set[int] = set()
 
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -240,6 +242,8 @@ class LiveView:
                 self.clock = msg
             elif type_name == "event":
                 self.events.append(f"t={msg.t:.1f}s {msg.kind}: {msg.text}")
+                if self.on_event is not None:
+                    self.on_event(msg)
             elif type_name == "summary":
                 self.summary_seen.set()
 
@@ -326,6 +330,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
         return ["--zenoh-config", str(secret_files.client(role))] if secret_files else []
 
     interrupted = False
+    procfaults: ProcessFaults | None = None
     failure: Failure | None = None
     endpoint = connect or ""
 
@@ -360,14 +365,19 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             sup.spawn("world", ["world", *common, *creds("world"), "--wait", ",".join(wait_roles)])
             total = len(sup.children) + scenario.swarm.n
             last_line = time.monotonic()
+            agents = {}
             for i in range(scenario.swarm.n):
                 if stop.is_set():
                     interrupted = True
                     break
-                sup.spawn(f"agent{i}", ["agent", *common, *creds(sec.agent_role(i)), "--id", str(i)])
+                agents[i] = sup.spawn(f"agent{i}", ["agent", *common, *creds(sec.agent_role(i)),
+                                                    "--id", str(i)])
                 if time.monotonic() - last_line >= STARTUP_EVERY_S:
                     last_line = time.monotonic()
                     progress.startup(len(sup.children), total, len(view.joined), scenario.swarm.n)
+            procfaults = ProcessFaults(agents, lambda i, n: sup.spawn(
+                f"agent{i}.r{n}", ["agent", *common, *creds(sec.agent_role(i)), "--id", str(i)]))
+            view.on_event = procfaults.on_event
             if dashboard and not interrupted:
                 sup.spawn("dashboard", ["dashboard", "--connect", endpoint, "--run", run_id,
                                         "--scenario", str(scenario_file), *creds("dashboard")],
@@ -390,10 +400,14 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     view.events.clear()
                     joined = len(view.joined)
                 progress.update(clock, events)
+                procfaults.poll()
                 if clock is None and time.monotonic() - last_line >= STARTUP_EVERY_S:
                     last_line = time.monotonic()
                     progress.startup(len(sup.children), total, joined, scenario.swarm.n)
                 dead = _dead_essential(sup, view.summary_seen.is_set())
+                if (dead is not None and dead.popen.returncode == 0
+                        and view.summary_seen.wait(2.0)):
+                    dead = None  # it ended on the summary that our view had not read yet
                 if dead is not None:  # before the world's end: it may end because of it
                     failure = fail(dead.name, dead.popen.returncode)
                     break
@@ -404,12 +418,15 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                         failure = fail(dead.name, dead.popen.returncode)
                     break
                 if clock is None:  # not started yet: an agent that died will never join
+                    # (one a crash/restart fault killed is expected: not a failure)
                     dead = next((c for c in sup.children if c.name.startswith("agent")
+                                 and not c.expected_exit
                                  and c.popen.poll() not in (None, 0)), None)
                     if dead is not None:
                         failure = fail(dead.name, dead.popen.returncode)
                         break
             progress.stop()
+            procfaults.release()  # a frozen agent must run to end or be stopped
             sup.stop(["dashboard"])
             if failure is None and not interrupted:
                 code = world.popen.returncode
@@ -433,6 +450,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
         interrupted = True
     finally:
         progress.stop()
+        if procfaults is not None:
+            procfaults.release()
         sup.stop_all()
     with view.lock:
         report = view.builder.result("live")

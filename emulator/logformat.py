@@ -119,6 +119,10 @@ def _record_types() -> dict[str, RecordType]:
     types["netem_set"] = RecordType("netem_set", _schema("netem_set", "a runtime netem change", {
         "v": _V, "text": {"type": "string", "description": "the JSON text as published"}}),
         "netem_set", "the JSON text as published")
+    types["fault_request"] = RecordType("fault_request", _schema(
+        "fault_request", "a live fault request (`swarmemu fault`), as published", {
+            "v": _V, "text": {"type": "string", "description": "the JSON text as published"}}),
+        "fault_request", "the JSON text as published")
     types["invalid"] = RecordType("invalid", _schema("invalid", "a payload that failed validation", {
         "key": {"type": "string", "description": "key it was published on"},
         "error": {"type": "string", "description": "why it was not valid"},
@@ -187,7 +191,7 @@ class LogTransform:
                 raise ProtocolError(f"no message type is carried on {key}")
             if not signed:
                 raise ProtocolError(f"{type_name} on {key} is not signed by this run")
-            if type_name == "netem_set":
+            if type_name in ("netem_set", "fault_request"):  # operator text (never signed)
                 return [Record(key, type_name, {"v": PROTOCOL_VERSION,
                                                 "text": payload.decode("utf-8")})]
             msg = MESSAGE_TYPES[type_name].decode(payload)

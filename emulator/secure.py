@@ -70,7 +70,7 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
         uses[agent_role(k)] = {
             _PUB: [keys.agent(k, "ref")],
             _SUB: [keys.agent(k, "odom"), keys.agent(k, "rx"), keys.agent(k, "uvdar"),
-                   keys.summary],
+                   keys.summary, keys.events],
             _TOKEN: [keys.alive("agent", k)],
             _QUERY: [keys.join],
         }
@@ -80,14 +80,17 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
     uses["world"] = {
         _PUB: [keys.agents("odom"), keys.agents("uvdar"), keys.truth, keys.clock, keys.events,
                keys.mission, keys.summary],
-        _SUB: [keys.agents("ref")],
+        # rx: the stall-proof barrier (an agent's inputs are out); fault/request: live faults
+        _SUB: [keys.agents("ref"), keys.agents("rx"), keys.fault_request],
         _TOKEN: [keys.alive("world")],
         _WATCH: [f"{p}/alive/**"],
         _SERVE: [keys.join],
     }
     uses["netem"] = {
         _PUB: [keys.agents("rx"), keys.netem_stats, keys.events],
-        _SUB: [keys.agents("ref"), keys.truth, keys.summary, keys.netem_set],
+        # odom: the stall-proof barrier; events: the world's fault events (radio, spoof, ...)
+        _SUB: [keys.agents("ref"), keys.agents("odom"), keys.truth, keys.summary,
+               keys.netem_set, keys.events],
         _TOKEN: [keys.alive("netem")],
         _WATCH: [keys.alive_agents()],
     }
@@ -97,7 +100,8 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
         _WATCH: [f"{p}/alive/**"],
     }
     uses["dashboard"] = {_SUB: [keys.all()], _WATCH: [f"{p}/alive/**"]}
-    uses["launcher"] = {_SUB: [keys.all()], _WATCH: [f"{p}/alive/**"], _PUB: [keys.netem_set]}
+    uses["launcher"] = {_SUB: [keys.all()], _WATCH: [f"{p}/alive/**"],
+                        _PUB: [keys.netem_set, keys.fault_request]}
     return uses
 
 

@@ -112,15 +112,19 @@ class LockstepRelayPacer:
             prev = truths.pop(k - 1)
             live = relay.sync_alive(prev)
             relay.apply_changes(prev.t)
-            txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, relay.stop)
+            relay.faults.frame(prev)
+            txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, relay.stop,
+                                        expect=live)
             if relay.barrier.aborted or (self.final_k is not None and k > self.final_k):
                 break
             for agent in sorted(txs):
-                for payload in txs[agent].payloads:
-                    relay.model.send(txs[agent].t, agent, payload)
+                if agent in live and relay.faults.may_send(agent, txs[agent].k):
+                    for payload in txs[agent].payloads:
+                        relay.model.send(txs[agent].t, agent, payload)
             t = k * frame_s
             positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
-            relay.publish_rx(k, t, relay.deliver(t, positions), live, empty_too=True)
+            relay.publish_rx(k, t, relay.deliver(t, positions, k, prev),
+                             live - relay.faults.silent(k), empty_too=True)
             if prev.t + 1e-9 >= next_stats:
                 relay.publish_stats(prev.t)
                 next_stats = prev.t + 1.0
@@ -183,7 +187,9 @@ class RealtimeRelayPacer:
                     live = relay.sync_alive(truth)
                     positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
                     relay.apply_changes(truth.t)
-                elif truth is not None and msg.id in live:
+                    relay.faults.frame(truth)
+                elif (truth is not None and msg.id in live
+                      and relay.faults.may_send(msg.id, msg.k)):
                     # stamped with its arrival even when the loop is behind (a backlog must
                     # not collapse onto one throttle tick); late sends are handled by the
                     # next step, and their lateness shows in relay_late_*
@@ -197,7 +203,8 @@ class RealtimeRelayPacer:
             if truth is None:
                 continue
             now = sim_at(self.clock.elapsed())
-            relay.publish_rx(truth.k, now, relay.deliver(now, positions), live, empty_too=False)
+            relay.publish_rx(truth.k, now, relay.deliver(now, positions, truth.k, truth), live,
+                             empty_too=False)
             if now + 1e-9 >= next_stats:
                 relay.publish_stats(now)
                 next_stats = now + 1.0

@@ -27,6 +27,7 @@ from emulator.errors import ConfigError
 from emulator.keys import Keys
 from emulator.proc import seed_streams
 from emulator.protocol import DropCounter, Event, NetemStats, Odom, Ref, Rx, Summary, Truth
+from netem.faults import NetemFaults
 from netem.geometry import obstacle_blocker
 from netem.links import Netem, validate_network
 from netem.pacing import relay_pacer
@@ -59,6 +60,7 @@ class NetemRelay:
         # an agent's frozen timeout runs only once its odometry of the frame is out (netem's
         # own rx bundle went out before): a stalled world pauses netem, it drops nobody
         self.barrier = FrameBarrier(set(ids), parts=frozenset({"odom"}))
+        self.faults = NetemFaults(scenario, self.model)
         self.drops = DropCounter(_LOG)
         # lockstep: Truth frames; realtime: ("truth" | "tx", message, arrival wall s);
         # None when the run is over
@@ -91,8 +93,14 @@ class NetemRelay:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent = Keys.agent_id(str(sample.key_expr))
-        if agent is not None and sample.kind == zenoh.SampleKind.DELETE:
+        if (agent is not None and sample.kind == zenoh.SampleKind.DELETE
+                and not self.faults.process_target(agent)):  # the world's truth says
             self.barrier.remove(agent, "liveliness lost")
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        event = bus.decode_sample(sample, Event, self.drops)
+        if event is not None and event.kind == "fault":
+            self.faults.on_event(event.data)
 
     def _on_set(self, sample: zenoh.Sample) -> None:
         """Live change: a JSON object {key: value} or 'key=value key=value' text."""
@@ -117,6 +125,7 @@ class NetemRelay:
                 session.declare_subscriber(keys.agents("odom"), self._on_odom)
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.netem_set, self._on_set)
+            session.declare_subscriber(keys.events, self._on_event)
             session.liveliness().declare_subscriber(keys.alive_agents(), self._on_alive)
             lock = self.pacer.blocking
             self.rx_pub = {i: bus.declare_publisher(session, keys.agent(i, "rx"), lock)
@@ -145,26 +154,30 @@ class NetemRelay:
 
     # --- the time-agnostic core the pacers drive ------------------------------------------
     def sync_alive(self, truth: Truth) -> set[int]:
+        """The agents that answer this frame (truth.alive): the others' radios are off
+        (crashed, frozen, without odometry); a restarted one comes back."""
         live = set(truth.alive)
-        for gone in self.barrier.members - live:
-            self.barrier.remove(gone, "not alive in truth")
+        radios = set(self.model.agents) - self.faults.spoofer_ids()
+        for gone in sorted(radios - live):
             self.model.remove_agent(gone)
+        for back in sorted(live - radios):
+            self.model.add_agent(back)
         return live
 
-    def deliver(self, t: float, positions: dict[int, tuple[float, float]]
-                ) -> dict[int, tuple[list[bytes], list[float]]]:
+    def deliver(self, t: float, positions: dict[int, tuple[float, float]], k: int = 0,
+                truth: Truth | None = None) -> dict[int, tuple[list[bytes], list[float]]]:
         """Step the models to t: per receiver, the payloads due and when each went on the
-        air. With a pacer that reports lateness (realtime): also how late (s) each went
-        out after its due time."""
-        out: dict[int, tuple[list[bytes], list[float]]] = {}
+        air, after the radio faults of frame k (netem/faults.py; ``truth`` places the
+        spoofers). With a pacer that reports lateness (realtime): also how late (s) each
+        went out after its due time."""
         late = self.late_hist if self.pacer.reports_lateness else None
-        for d in self.model.step_deliveries(t, positions):
-            payloads, tx_s = out.setdefault(d.dst, ([], []))
-            payloads.append(d.payload)
-            tx_s.append(d.release_s)
-            if late is not None:
+        if truth is not None:
+            positions = self.faults.positions(truth, positions)
+        due = self.model.step_deliveries(t, positions)
+        if late is not None:
+            for d in due:
                 late[max(0, round((t - d.due_s) * 1e4))] += 1  # 0.1 ms bins
-        return out
+        return self.faults.deliver(due, t, k)
 
     def publish_rx(self, k: int, t: float,
                    deliveries: dict[int, tuple[list[bytes], list[float]]], live: set[int],
@@ -177,7 +190,7 @@ class NetemRelay:
 
     def publish_stats(self, t: float) -> None:
         st = self.model.stats()
-        totals = dict(st["totals"], invalid_dropped=self.drops.total)
+        totals = dict(st["totals"], invalid_dropped=self.drops.total, **self.faults.counts)
         if self.pacer.reports_lateness:
             totals.update(relay_lateness(self.late_hist))
         self.stats_pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())

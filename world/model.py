@@ -56,6 +56,7 @@ class WorldModel:
         self.ref_z = np.zeros(n)
         self.ref_yaw = yaw.astype(float).copy()
         self.wind = np.array(scenario.world.wind_mps, dtype=float)
+        self.gust = np.zeros((n, 2))  # per-UAV wind on top (wind faults, world/faults.py)
         self.odom_rngs = [np.random.default_rng(s) for s in s_odom.spawn(n)]
         o = scenario.odometry
         self.gnss_bias = np.array([r.normal(0.0, o.position_bias_m, 2) if o.position_bias_m > 0
@@ -122,7 +123,7 @@ class WorldModel:
             vel = self.velocities()[idx]
             new = self.vehicle.step(pos, vel, self.acc[idx], self.yaw[idx], self.z[idx],
                                     self.ref_xy[idx], self.ref_yaw[idx], self.ref_z[idx],
-                                    self.wind, dt)
+                                    self.wind + self.gust[idx], dt)
             new_vel = new.vel
             self.acc[idx] = new.acc
             self.yaw[idx] = new.yaw

@@ -40,10 +40,12 @@ class WorldPacer(Protocol):
         ...
 
     def answers(self, barrier: FrameBarrier, k: int,
-                stop: threading.Event | None = None) -> Answers:
+                stop: threading.Event | None = None, expect: set[int] | None = None
+                ) -> Answers:
         """The agents' references for frame k, and the agents dropped meanwhile (an
         agent that had its inputs and stayed silent run.barrier_timeout_s: frozen).
-        Returns early once ``stop`` is set."""
+        Returns early once ``stop`` is set. ``expect``: the agents that answer this
+        frame (the others are silent by a fault: not waited for, never frozen)."""
         ...
 
 
@@ -59,8 +61,9 @@ class LockstepPacer:
         return True
 
     def answers(self, barrier: FrameBarrier, k: int,
-                stop: threading.Event | None = None) -> Answers:
-        return barrier.wait(k, self.timeout_s, stop)
+                stop: threading.Event | None = None, expect: set[int] | None = None
+                ) -> Answers:
+        return barrier.wait(k, self.timeout_s, stop, expect=expect)
 
 
 class RealtimePacer:
@@ -75,8 +78,9 @@ class RealtimePacer:
         return wall.sleep_until(t)
 
     def answers(self, barrier: FrameBarrier, k: int,
-                stop: threading.Event | None = None) -> Answers:
-        return barrier.take(k, self.timeout_s)
+                stop: threading.Event | None = None, expect: set[int] | None = None
+                ) -> Answers:
+        return barrier.take(k, self.timeout_s, expect=expect)
 
 
 #: The world's pacer of each clock mode.

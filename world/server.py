@@ -28,6 +28,7 @@ from emulator.proc import seed_streams
 from emulator.protocol import (Clock, DropCounter, Event, Join, Mission, Odom, Ref, Rx, Summary,
                                Truth, Uvdar)
 from sensing import WorldSensor, sensing_mode
+from world.faults import WorldFaults
 from world.model import WorldModel
 from world.pacing import world_pacer
 
@@ -64,6 +65,11 @@ class WorldServer:
         self.lost: dict[int, str] = {}
         self.timeline = mission.plan(scenario.run)
         self._acc = {"publish_s": 0.0, "wait_agents_s": 0.0, "physics_s": 0.0}
+        # a live `swarmemu fault` request comes from outside (never signed, like netem
+        # set): validated by WorldFaults, a rejected one counted with the malformed ones
+        self.faults = WorldFaults(scenario, self.model, self._event, stop,
+                                  on_reject=lambda e: self.drops.drop(self.keys.fault_request, e))
+        self._silent_before: set[int] = set()
 
     def _timing(self, frames: int) -> dict[str, float]:
         """Mean wall seconds per frame spent publishing inputs (incl. sensing), waiting
@@ -82,6 +88,14 @@ class WorldServer:
         if msg is not None:
             self.barrier.input(msg.k, msg.id, "rx")
 
+    def _on_fault_request(self, sample: zenoh.Sample) -> None:
+        try:
+            text = sample.payload.to_bytes().decode("utf-8")
+        except UnicodeDecodeError as e:
+            self.drops.drop(str(sample.key_expr), e)
+            return
+        self.faults.request(text)
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         agent = Keys.agent_id(key)
@@ -98,8 +112,9 @@ class WorldServer:
         if sample.kind == zenoh.SampleKind.PUT:
             with self._lock:
                 self._assigned.add(agent)
+            self.faults.liveliness(agent, put=True)
             self.barrier.add(agent)
-        else:
+        elif not self.faults.liveliness(agent, put=False):  # a fault's victim: ours to judge
             self.barrier.remove(agent, "liveliness lost")
 
     def _on_join(self, query: zenoh.Query) -> None:
@@ -122,6 +137,7 @@ class WorldServer:
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", self._on_alive,
                                                     history=True)
             session.declare_queryable(keys.join, self._on_join)
+            session.declare_subscriber(keys.fault_request, self._on_fault_request)
             token = session.liveliness().declare_token(keys.alive("world"))
             lock = self.pacer.blocking
             self.pub = {name: bus.declare_publisher(session, key, lock) for name, key in (
@@ -156,8 +172,10 @@ class WorldServer:
                     + (f" and not {missing}" if missing else "")
                     + f" joined within run.join_timeout_s={self.sc.run.join_timeout_s} s")
 
-    def _event(self, t: float, kind: str, agent: int, text: str) -> None:
-        self.pub["event"].put(Event(t=t, kind=kind, id=agent, text=text).encode())
+    def _event(self, t: float, kind: str, agent: int, text: str,
+               data: dict[str, Any] | None = None) -> None:
+        self.pub["event"].put(Event(t=t, kind=kind, id=agent, text=text,
+                                    data=data or {}).encode())
 
     def _loop(self) -> int:
         sc, model = self.sc, self.model
@@ -184,12 +202,16 @@ class WorldServer:
                 seq = [c for _, c in self.timeline].index(cmd)
                 self.pub["mission"].put(Mission(seq=seq, cmd=cmd, at_s=t).encode())
                 last_cmd = cmd
+            # faults decide who answers this frame (world/faults.py), before its inputs
+            silent = self.faults.begin_frame(k, t)
+            for agent, why in self.faults.lost.items():
+                self.lost.setdefault(agent, why)
             t0 = wall.elapsed()
             # the last frame closes the record (truth, clock) and asks nobody for an answer
-            self._publish_frame(k, t, cmd, uvdar_every, inputs=k < last_k)
+            self._publish_frame(k, t, cmd, uvdar_every, inputs=k < last_k, silent=silent)
             self._acc["publish_s"] += wall.elapsed() - t0
             elapsed = wall.elapsed() - first_wall
-            alive = model.alive_ids()
+            alive = [i for i in model.alive_ids() if i not in silent]
             if k % clock_every == 0 or k >= last_k or self.stop.is_set():
                 self.pub["clock"].put(Clock(
                     k=k, t=t, mode=sc.run.clock, frame_s=frame_s, wall_s=elapsed,
@@ -199,7 +221,7 @@ class WorldServer:
             if k >= last_k or self.stop.is_set():
                 break
             t0 = wall.elapsed()
-            refs, dropped = pacer.answers(self.barrier, k, self.stop)
+            refs, dropped = pacer.answers(self.barrier, k, self.stop, expect=set(alive))
             t1 = wall.elapsed()
             self._acc["wait_agents_s"] += t1 - t0
             for agent, why in dropped:
@@ -210,7 +232,7 @@ class WorldServer:
                                 "the barrier, the run goes on")
             for agent in sorted(refs):
                 r = refs[agent]
-                if model.alive[agent]:
+                if model.alive[agent] and agent not in silent:
                     model.set_reference(agent, r.x, r.y, r.z, r.yaw)
             for _ in range(substeps):
                 model.step(dt)
@@ -229,9 +251,12 @@ class WorldServer:
         return 130 if self.stop.is_set() and k < last_k else 0
 
     def _publish_frame(self, k: int, t: float, cmd: str, uvdar_every: int,
-                       inputs: bool = True) -> None:
+                       inputs: bool = True, silent: set[int] | frozenset[int] = frozenset()
+                       ) -> None:
+        """``silent``: agents that get no inputs this frame (faults)."""
         model = self.model
         alive = model.alive_ids()
+        answering = [i for i in alive if i not in silent]
         # with rx bundles (lockstep) the agent waits for netem's one bundle per frame; else
         # (realtime) netem delivers packets at their due times and the agent must not wait
         rx_bundle = self.sensing.uses_radio and self.pacer.rx_bundles
@@ -244,14 +269,20 @@ class WorldServer:
             ids = alive
             xyz = np.column_stack([pos[ids], model.z[ids]])
             if uvdar_due:
-                detections = self.sensor.observe(t, ids, xyz, model.yaw[ids])
+                detections = self.faults.detections(
+                    k, self.sensor.observe(t, ids, xyz, model.yaw[ids]))
             blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids], self.sc.flocking.d_p_m)
-        for i in alive if inputs else ():
-            o = model.odometry(i)
+        for i in answering if inputs else ():
+            o = self.faults.odometry(i, k, model.odometry(i))
+            # netem bundles rx k for the agents that answered k-1: one back from a
+            # fault's silence gets none this frame
             self.odom_pub[i].put(Odom(k=k, t=t, id=i, x=o.x, y=o.y, z=o.z, yaw=o.yaw, vx=o.vx,
-                                      vy=o.vy, mission=cmd, rx=rx_bundle,
+                                      vy=o.vy, mission=cmd,
+                                      rx=rx_bundle and i not in self._silent_before,
                                       uvdar=uvdar_due).encode())
             self.barrier.input(k, i, "odom")
+            if rx_bundle and i in self._silent_before:
+                self.barrier.input(k, i, "rx")  # none is coming: its inputs are all out
             if uvdar_due:
                 self.uvdar_pub[i].put(Uvdar(k=k, t=t, id=i,
                                             detections=tuple(detections.get(i, ()))).encode())
@@ -260,7 +291,8 @@ class WorldServer:
             y=tuple(float(pos[i, 1]) for i in alive), z=tuple(float(model.z[i]) for i in alive),
             yaw=tuple(float(model.yaw[i]) for i in alive),
             vx=tuple(float(vel[i, 0]) for i in alive), vy=tuple(float(vel[i, 1]) for i in alive),
-            phase=mission.PHASE_OF[cmd], alive=tuple(alive), blind_pairs=int(blind)).encode())
+            phase=mission.PHASE_OF[cmd], alive=tuple(answering), blind_pairs=int(blind)).encode())
+        self._silent_before = set(silent)
 
 
 def main(scenario: Scenario, run_id: str, connect: str, wait_roles: tuple[str, ...],
