@@ -18,7 +18,7 @@ from emulator.config import from_dict
 from emulator.errors import ConfigError
 from emulator.faultreport import fault_entries
 from emulator.faults import FAULT_KINDS, Crash, Gnss, Partition, parse_live_args
-from emulator.protocol import Pose
+from emulator.protocol import PROTOCOL_VERSION, Pose
 from emulator.report import comparable, read_mcap, report_from_mcap
 
 
@@ -158,8 +158,23 @@ def _records(mcap: Path) -> dict[str, list[dict]]:
     return out
 
 
-def _poses(rx: dict) -> list[Pose]:
-    return [Pose.decode(base64.b64decode(p)) for p in rx["payloads"]]
+def _delivered(recs: dict[str, list[dict]]) -> list[tuple[int, float, Pose]]:
+    """(receiver, delivery time, pose) for every delivery in the log (log format 2): a
+    delivery matched to a logged transmission is that transmission (its ref record's
+    ``tx``); one that matches none (e.g. a spoofer's) is kept raw on ``_invalid``."""
+    sent = {(tx["src"], tx["seq"]): Pose.from_json({"v": PROTOCOL_VERSION, **tx})
+            for r in recs.get("ref", []) for tx in r["tx"]}
+    raw = {(w["k"], w["id"], w["index"]): Pose.decode(base64.b64decode(o["payload_b64"]))
+           for o in recs.get("invalid", []) if (w := o.get("within")) is not None
+           and o["key"].endswith("/rx")}
+    out = []
+    for r in recs.get("rx", []):
+        for i, (src, seq, fate) in enumerate(zip(r["src"], r["seq"], r["fate"], strict=True)):
+            if fate == 0:
+                out.append((r["id"], r["t"], sent[(src, seq)]))
+            elif (r["k"], r["id"], i) in raw:
+                out.append((r["id"], r["t"], raw[(r["k"], r["id"], i)]))
+    return out
 
 
 PROCESS_FAULTS = """
@@ -204,8 +219,7 @@ def test_crash_restart_freeze_lockstep_effects_and_determinism(tmp_path: Path,
     assert set(answered[2]) == frames - set(range(60, 80))         # frozen 6.0-8.0 s exactly
     assert set(answered[3]) == frames - set(range(70, 100))        # restarted at 10.0 s
     # the new process has a fresh stack: its pose sequence numbers start again at 0
-    seqs = [Pose.decode(base64.b64decode(p)).seq for r in recs["ref"] if r["id"] == 3
-            for p in r["payloads"]]
+    seqs = [tx["seq"] for r in recs["ref"] if r["id"] == 3 for tx in r["tx"]]
     assert seqs.index(0, 1) > 0 and seqs[seqs.index(0, 1) - 1] > 10
     assert (tmp_path / "a" / "logs" / "agent3.r1.log").exists()
     # the crashed body fell and left the world; the restarted one stayed in it
@@ -288,12 +302,13 @@ def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) ->
     assert off[2] == pytest.approx(0.5, abs=0.05)
     assert all(abs(off[i]) < 0.02 for i in (0, 1, 3))
     # radio mute tx: nothing agent 1 sent in 9-12 s reached anyone; before, it did
-    sent_by_1 = [p.t for r in recs["rx"] for p in _poses(r) if p.src == 1]
+    delivered = _delivered(recs)
+    sent_by_1 = [p.t for _, _, p in delivered if p.src == 1]
     assert not [t for t in sent_by_1 if 9.0 <= t < 12.0]
     assert [t for t in sent_by_1 if 7.0 <= t < 9.0]
     assert report["network"]["totals"]["fault_muted_tx"] > 0
     # spoof: poses claiming to be agent 3 at its true position + (4, 0) reached the others
-    spoofed = [(r["id"], p) for r in recs["rx"] for p in _poses(r) if p.src == 3
+    spoofed = [(dst, p) for dst, _, p in delivered if p.src == 3
                and abs(p.x - pos(round(p.t / 0.1), 3)[0] - 4.0) < 1e-9
                and abs(p.y - pos(round(p.t / 0.1), 3)[1]) < 1e-9]
     assert {dst for dst, _ in spoofed} >= {0, 1, 2}  # (3 hears it too, and ignores its own id)
@@ -301,8 +316,8 @@ def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) ->
     assert report["network"]["totals"]["spoofed_sent"] >= 10
     # partition: 13-16 s no pose crosses between {0, 1} and {2, 3}; after it, they do
     def crossing(t0: float, t1: float) -> int:
-        return sum(1 for r in recs["rx"] if t0 <= r["t"] < t1 for p in _poses(r)
-                   if (r["id"] in (0, 1)) != (p.src in (0, 1)) and p.src < 4)
+        return sum(1 for dst, t, p in delivered if t0 <= t < t1
+                   if (dst in (0, 1)) != (p.src in (0, 1)) and p.src < 4)
     assert crossing(13.1, 16.0) == 0 and crossing(16.5, 18.0) > 0 and crossing(11.0, 13.0) > 0
     kinds = [f["kind"] for f in report["faults"]]
     assert kinds == ["wind", "gnss", "radio", "spoof", "partition"]
@@ -353,6 +368,9 @@ def test_dead_camera_blind_sensor_and_gnss_dropout(tmp_path: Path, run_id: str) 
 
     def during(u: dict) -> bool:
         return 4.0 <= u["t"] < 8.0
+    for u in recs["uvdar"]:  # log format 2 keeps detections as arrays
+        u["detections"] = [{"id": i, "x": x, "y": y} for i, x, y in
+                           zip(u["ids"], u["x"], u["y"], strict=True)]
     obs = [u for u in recs["uvdar"] if u["id"] in (0, 2, 3)]
     assert not [d for u in obs if during(u) for d in u["detections"] if left_only(d)]
     assert [d for u in obs if during(u) for d in u["detections"]]  # the right ones still see
