@@ -62,6 +62,9 @@ class McapRecorder:
             "scenario": json.dumps(scenario.to_dict()), "created_unix_s": f"{time.time():.3f}",
             "log_format": LOG_FORMAT,
         })
+        # header and metadata on disk at once: a recorder killed in its first second still
+        # leaves a readable (empty) log, not a file without its magic bytes
+        self.writer.flush()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}

@@ -458,6 +458,7 @@ def test_fuzz_every_key_a_few_hundred_messages(tmp_path: Path, reference: dict[s
 
 
 @pytest.mark.nightly
+@pytest.mark.timeout(3600)  # 230 000 messages: far longer than the default suite's 300 s
 def test_fuzz_every_key_ten_thousand_messages(tmp_path: Path) -> None:
     _fuzzed_run(tmp_path, 10_000, None, "3000")
 
