@@ -438,9 +438,8 @@ def send_live(connect: str, run_id: str, table: Mapping[str, Any]) -> None:
     import zenoh
 
     from emulator import bus
-    from emulator.keys import Keys
-
     from emulator.errors import ProcessError
+    from emulator.keys import Keys
 
     key = Keys(run_id).fault_request
     try:
@@ -452,26 +451,6 @@ def send_live(connect: str, run_id: str, table: Mapping[str, Any]) -> None:
 
 
 # --- schedule --------------------------------------------------------------------------------
-def send_live(connect: str, run_id: str, table: Mapping[str, Any]) -> None:
-    """Publish a live fault table to a running swarm's world (JSON)."""
-    import json
-
-    import zenoh
-
-    from emulator import bus
-    from emulator.keys import Keys
-
-    from emulator.errors import ProcessError
-
-    key = Keys(run_id).fault_request
-    try:
-        session = zenoh.open(bus.client_config(connect))
-    except zenoh.ZError as e:
-        raise ProcessError(f"--connect {connect}: no Zenoh router answered ({e})") from e
-    with session:
-        session.put(key, json.dumps(dict(table)))
-
-
 @dataclass
 class Schedule:
     """Faults of a run by frame: which start, end, or are active at frame k."""
