@@ -459,9 +459,16 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     mcap = out_dir / "run.mcap"
     if failure is not None and mcap.exists():
         try:  # what was logged: the log outlives the processes (and the live view)
-            report, builder = report_from_mcap(mcap)
+            logged, logged_builder = report_from_mcap(mcap)
         except EmulatorError as e:
             report["log_error"] = str(e)
+        else:
+            # a recorder killed before its first flush leaves fewer frames on disk than
+            # the launcher saw live: then the fuller record (the live one) is the report
+            if logged.get("truth_frames", 0) >= report.get("truth_frames", 0):
+                report, builder = logged, logged_builder
+            else:
+                report["log_truth_frames"] = logged.get("truth_frames", 0)
     if failure is not None:
         report["completed"] = False
         report["failure"] = failure.to_dict()

@@ -364,10 +364,13 @@ def _bad_inputs(tmp: Path) -> list[tuple[list[str], str]]:
     not_json = tmp / "meta.mcap"
     from mcap.writer import Writer
 
+    from emulator.logformat import LOG_FORMAT
+
     with open(not_json, "wb") as f:
         w = Writer(f)
         w.start()
-        w.add_metadata("swarmemu", {"run_id": "x", "scenario": "{not json"})
+        w.add_metadata("swarmemu", {"run_id": "x", "scenario": "{not json",
+                                    "log_format": LOG_FORMAT})
         w.finish()
     scen = str(SCENARIOS / "thesis_exchange.toml")
     return [
