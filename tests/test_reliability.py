@@ -399,7 +399,18 @@ def test_row11_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
 def test_row12_damaged_mcap_chunk_is_skipped_and_the_loss_reported(
         tmp_path: Path, reference: dict[str, Any]) -> None:
     data = bytearray(Path(reference["mcap"]).read_bytes())
-    at = len(data) // 3
+    # 4 bytes inside the chunk nearest to one third of the file (walking the records:
+    # opcode u8, length u64 le), so the damage hits chunk data, not an index record
+    chunks, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        if op == 0x06:
+            chunks.append((pos, length))
+        if op == 0x0F or length <= 0:  # footer
+            break
+        pos += 9 + length
+    start, length = min(chunks, key=lambda c: abs(c[0] - len(data) // 3))
+    at = start + 9 + length // 2
     data[at:at + 4] = b"\xde\xad\xbe\xef"
     damaged = tmp_path / "run.mcap"
     damaged.write_bytes(bytes(data))
