@@ -23,7 +23,9 @@ from emulator import bus
 from emulator.config import Scenario
 from emulator.errors import ProcessError, ProtocolError
 from emulator.keys import Keys
-from emulator.protocol import DropCounter, Event, Join, Odom, Rx, Summary, Uvdar
+from emulator.hello import Greetings
+from emulator.protocol import DropCounter, Event, Hello, Join, Odom, Rx, Summary, Uvdar
+from sensing import sensing_mode
 
 _LOG = logging.getLogger("swarmemu.agent")
 JOIN_QUERY_TIMEOUT_S = 5.0
@@ -111,6 +113,11 @@ class AgentNode:
                 and msg.data.get("phase") == "end"):
             with self._cond:
                 self._stepped = False  # like a late joiner: take the next frame given
+
+    def _on_hello(self, greetings: Greetings, sample: zenoh.Sample) -> None:
+        msg = bus.decode_sample(sample, Hello, self.drops, owner_in_key=True)
+        if msg is not None:
+            greetings.heard_from(msg)
 
     def _on_summary(self, sample: zenoh.Sample) -> None:
         if bus.decode_sample(sample, Summary, self.drops) is not None:
@@ -205,9 +212,15 @@ class AgentNode:
                                        lambda s: self._store(self._uvdar, Uvdar, s))
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.events, self._on_event)
+            # last: a hello heard on it means the inputs above are routed too (emulator/hello.py)
+            greetings = Greetings(aid, {"world", "netem"} if sensing_mode(self.sc).uses_radio
+                                  else {"world"})
+            session.declare_subscriber(keys.hello(aid), lambda s: self._on_hello(greetings, s))
             with self._cond:
                 self._ready = True
                 self._step_ready()
+            if not greetings.wait(self.stop, ended=lambda: self._finished):
+                return 0
             token = session.liveliness().declare_token(keys.alive("agent", aid))
             try:
                 with self._cond:

@@ -40,6 +40,7 @@ def protocol_tables() -> str:
         "odom": k.agent("ID", "odom"), "uvdar": k.agent("ID", "uvdar"), "ref": k.agent("ID", "ref"),
         "rx": k.agent("ID", "rx"), "pose": "inside ref/rx payloads",
         "truth": k.truth, "clock": k.clock, "mission": k.mission, "join": k.join + " (query reply)",
+        "hello": k.hello("ID") + " (not logged)",
         "event": k.events, "netem_stats": k.netem_stats, "summary": k.summary,
     }
     lines = []

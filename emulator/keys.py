@@ -54,6 +54,15 @@ class Keys:
     def agents(self, channel: str) -> str:
         return self.agent("*", channel)
 
+    def hello(self, agent_id: int | str) -> str:
+        """Where the world and netem greet an agent before its token is up (protocol.Hello);
+        not a logged channel: ``message_type`` knows nothing of it."""
+        return f"{self.prefix}/agent/{agent_id}/hello"
+
+    def is_hello(self, key: str) -> bool:
+        rest = key[len(self.prefix) + 1:].split("/") if key.startswith(self.prefix + "/") else []
+        return len(rest) == 3 and rest[0] == "agent" and rest[2] == "hello"
+
     @property
     def truth(self) -> str:
         return f"{self.prefix}/truth"

@@ -87,7 +87,7 @@ class RecordType:
 def _record_types() -> dict[str, RecordType]:
     types: dict[str, RecordType] = {}
     for name, cls in MESSAGE_TYPES.items():
-        if name in ("pose", "join"):  # never on a key of their own
+        if name in ("pose", "join", "hello"):  # never logged on a key of their own
             continue
         types[name] = RecordType(name, cls.json_schema(), name, "the wire message as JSON")
     pose_props = {k: v for k, v in Pose.json_schema()["properties"].items() if k != "v"}

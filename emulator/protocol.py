@@ -399,6 +399,19 @@ class Join(Message):
 
 
 @_frozen
+class Hello(Message):
+    """world or netem -> one agent, until that agent's token is up: "I reach you on your
+    keys". An agent declares its token only once it has heard every process that feeds it
+    (the world, and netem when the sensing mode uses the radio), so frame 0 never goes
+    to an agent whose subscriptions have not reached its publishers yet (a swarm across
+    routers). Not logged: plumbing, not the run."""
+
+    TYPE: ClassVar[str] = "hello"
+    role: str = _f("str", "who greets: world or netem")
+    id: int = _f("int", "agent greeted", lo=0)
+
+
+@_frozen
 class Event(Message):
     """anyone -> all: something happened (join, death, fault, collision, invalid message)."""
 
@@ -440,7 +453,7 @@ class Summary(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE: cls for cls in (Odom, Uvdar, Ref, Pose, Rx, Truth, Clock, Mission,
-                              Join, Event, NetemStats, Summary)
+                              Join, Hello, Event, NetemStats, Summary)
 }
 
 

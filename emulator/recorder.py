@@ -183,6 +183,8 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
 
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        if keys.is_hello(key):  # greetings before an agent's token: plumbing (emulator/hello.py)
+            return
         signed = run_signer.check_sample(sample)
         with lock:
             if rec.finished:

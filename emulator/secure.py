@@ -4,7 +4,7 @@ Each role gets its own user name and a random password; the router's ACL (defaul
 lets each role do exactly what its process does and nothing else:
 
 - ``agentK`` puts only its ``ref`` (under ``swarm/<run>/agent/K/``), subscribes only to its
-  own inputs (``odom``, ``rx``, ``uvdar``) and the run's ``summary``, holds only the
+  own inputs (``odom``, ``rx``, ``uvdar``, ``hello``) and the run's ``summary``, holds only the
   liveliness token ``alive/agent/K`` and may ask the world's ``join`` queryable;
 - ``world``, ``netem`` and ``recorder`` get their roles (DESIGN.md "Key expressions");
 - ``dashboard`` and ``launcher`` (the supervising `swarmemu run`) only subscribe; the
@@ -70,7 +70,7 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
         uses[agent_role(k)] = {
             _PUB: [keys.agent(k, "ref")],
             _SUB: [keys.agent(k, "odom"), keys.agent(k, "rx"), keys.agent(k, "uvdar"),
-                   keys.summary, keys.events],
+                   keys.summary, keys.events, keys.hello(k)],
             _TOKEN: [keys.alive("agent", k)],
             _QUERY: [keys.join],
         }
@@ -79,7 +79,7 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
     uses["joiner"] = {_QUERY: [keys.join]}
     uses["world"] = {
         _PUB: [keys.agents("odom"), keys.agents("uvdar"), keys.truth, keys.clock, keys.events,
-               keys.mission, keys.summary],
+               keys.mission, keys.summary, keys.hello("*")],
         # rx: the stall-proof barrier (an agent's inputs are out); fault/request: live faults
         _SUB: [keys.agents("ref"), keys.agents("rx"), keys.fault_request],
         _TOKEN: [keys.alive("world")],
@@ -87,7 +87,7 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
         _SERVE: [keys.join],
     }
     uses["netem"] = {
-        _PUB: [keys.agents("rx"), keys.netem_stats, keys.events],
+        _PUB: [keys.agents("rx"), keys.netem_stats, keys.events, keys.hello("*")],
         # odom: the stall-proof barrier; events: the world's fault events (radio, spoof, ...)
         _SUB: [keys.agents("ref"), keys.agents("odom"), keys.truth, keys.summary,
                keys.netem_set, keys.events],

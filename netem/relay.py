@@ -24,6 +24,7 @@ from emulator import bus
 from emulator.barrier import FrameBarrier
 from emulator.config import NetworkConfig, Scenario
 from emulator.errors import ConfigError
+from emulator.hello import Greeter
 from emulator.keys import Keys
 from emulator.proc import seed_streams
 from emulator.protocol import DropCounter, Event, NetemStats, Odom, Ref, Rx, Summary, Truth
@@ -93,6 +94,8 @@ class NetemRelay:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent = Keys.agent_id(str(sample.key_expr))
+        if agent is not None:
+            self.greeter.alive(agent, sample.kind == zenoh.SampleKind.PUT)
         if (agent is not None and sample.kind == zenoh.SampleKind.DELETE
                 and not self.faults.process_target(agent)):  # the world's truth says
             self.barrier.remove(agent, "liveliness lost")
@@ -119,6 +122,10 @@ class NetemRelay:
     def run(self) -> int:
         keys = self.keys
         with bus.open_client(self.connect, self.sc.run.connect_timeout_s, self.stop) as session:
+            # greets every agent whose token is not up (emulator/hello.py): its rx is routed
+            self.greeter = Greeter("netem", keys, self.sc.swarm.n,
+                                   lambda key: bus.declare_publisher(session, key, False),
+                                   self.stop)
             session.declare_subscriber(keys.agents("ref"), self._on_tx)
             session.declare_subscriber(keys.truth, self._on_truth)
             if self.pacer.blocking:  # lockstep: the agents' odometry starts their timeouts
@@ -126,7 +133,8 @@ class NetemRelay:
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.netem_set, self._on_set)
             session.declare_subscriber(keys.events, self._on_event)
-            session.liveliness().declare_subscriber(keys.alive_agents(), self._on_alive)
+            session.liveliness().declare_subscriber(keys.alive_agents(), self._on_alive,
+                                                    history=True)
             lock = self.pacer.blocking
             self.rx_pub = {i: bus.declare_publisher(session, keys.agent(i, "rx"), lock)
                            for i in range(self.sc.swarm.n)}
@@ -134,7 +142,8 @@ class NetemRelay:
             self.event_pub = bus.declare_publisher(session, keys.events, False)
             token = session.liveliness().declare_token(keys.alive("netem"))
             try:
-                self.pacer.run()
+                with self.greeter:
+                    self.pacer.run()
             finally:
                 token.undeclare()
         return 0

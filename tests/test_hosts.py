@@ -134,7 +134,8 @@ def test_two_hosts_lockstep_equals_one_host(two_hosts: tuple[str, str], tmp_path
     one_live = run_swarm(tmp_path / "one", "thesis_exchange.toml", *SHORT, run_id=run_id + "-1h")
     one, _ = report_from_mcap(tmp_path / "one" / "run.mcap")
 
-    assert two["completed"] is True and two["lost_agents"] == []
+    lost = [(e["id"], e["text"]) for e in two["events"] if e["kind"] == "lost"]
+    assert two["completed"] is True and two["lost_agents"] == [], lost
     assert two["n_agents"] == 4
     assert sorted(e["id"] for e in two["events"] if e["kind"] == "join") == [0, 1, 2, 3]
     assert two["truth_digest"] == one["truth_digest"] == one_live["truth_digest"]

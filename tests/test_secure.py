@@ -53,7 +53,7 @@ def test_agent_policy_is_its_own_keys_only() -> None:
     assert uses["agent1"]["pub"] == ["swarm/r1/agent/1/ref"]
     assert uses["agent1"]["sub"] == ["swarm/r1/agent/1/odom", "swarm/r1/agent/1/rx",
                                      "swarm/r1/agent/1/uvdar", "swarm/r1/summary",
-                                     "swarm/r1/event"]
+                                     "swarm/r1/event", "swarm/r1/agent/1/hello"]
     assert uses["agent1"]["token"] == ["swarm/r1/alive/agent/1"]
     assert "pub" not in uses["dashboard"] and "token" not in uses["dashboard"]
     assert uses["joiner"] == {"query": ["swarm/r1/join"]}

@@ -23,6 +23,7 @@ from emulator.barrier import FrameBarrier
 from emulator.clock import WallClock
 from emulator.config import Scenario
 from emulator.errors import ProcessError
+from emulator.hello import Greeter
 from emulator.keys import Keys
 from emulator.proc import seed_streams
 from emulator.protocol import (Clock, DropCounter, Event, Join, Mission, Odom, Ref, Rx, Summary,
@@ -109,6 +110,7 @@ class WorldServer:
             return
         if not 0 <= agent < self.sc.swarm.n:
             return
+        self.greeter.alive(agent, sample.kind == zenoh.SampleKind.PUT)
         if sample.kind == zenoh.SampleKind.PUT:
             with self._lock:
                 self._assigned.add(agent)
@@ -131,6 +133,11 @@ class WorldServer:
     def run(self) -> int:
         keys = self.keys
         with bus.open_client(self.opts.connect, self.sc.run.connect_timeout_s, self.stop) as session:
+            # greets every agent whose token is not up (emulator/hello.py), all run long:
+            # a restarted agent needs it too
+            self.greeter = Greeter("world", keys, self.sc.swarm.n,
+                                   lambda key: bus.declare_publisher(session, key, False),
+                                   self.stop)
             session.declare_subscriber(keys.agents("ref"), self._on_ref)
             if self.barrier.parts and "rx" in self.barrier.parts:
                 session.declare_subscriber(keys.agents("rx"), self._on_rx)
@@ -148,11 +155,13 @@ class WorldServer:
             self.uvdar_pub = {i: bus.declare_publisher(session, keys.agent(i, "uvdar"), lock)
                               for i in self.model.ids}
             try:
+                self.greeter.start()
                 self._wait_for_swarm()
                 if self.stop.is_set():
                     return 130
                 code = self._loop()
             finally:
+                self.greeter.close()
                 token.undeclare()
         return code
 
