@@ -144,3 +144,41 @@ def test_obstacles_collide() -> None:
     # pushing at full speed, so the soft contact overlaps about 0.1 m
     assert x < 0 and 1.25 - 0.15 <= math.hypot(x, y) <= 1.25 + 0.05
     assert float(np.hypot(*m.velocities()[0])) < 0.2
+
+
+def _fly_on_odometry(m: WorldModel, seconds: float, ahead_mps: float) -> None:
+    """An agent's loop at 10 Hz: read odometry, send a reference ``ahead_mps`` x 1 s ahead
+    of where the odometry says it is (the flocking law's displacement form)."""
+    for _ in range(round(seconds / 0.1)):
+        for i in m.alive_ids():
+            o = m.odometry(i)
+            m.note_odometry(i, o)
+            m.set_reference(i, o.x + ahead_mps, o.y, 2.5, 0.0)
+        for _ in range(10):
+            m.step(0.01)
+
+
+def test_a_gnss_bias_shifts_the_frame_it_does_not_make_the_uav_drift() -> None:
+    """Each UAV steers its *estimate* onto its reference: with a 3 m GNSS bias, holding
+    where the odometry says it is keeps the body where it was (the bias does not become
+    a 3 m-per-step drift), and a displacement ahead flies at the commanded speed."""
+    m = _model(**{"swarm.n": "3", "odometry.position_bias_m": "3.0"})
+    m.z[:] = 2.5
+    assert np.abs(m.gnss_bias).max() > 1.0  # the bias is there
+    start = m.positions().copy()
+    _fly_on_odometry(m, 5.0, 0.0)
+    assert np.abs(m.positions() - start).max() < 0.05
+    _fly_on_odometry(m, 10.0, 0.3)
+    moved = m.positions()[:, 0] - start[:, 0]
+    assert np.allclose(moved, 0.3 * 10.0, atol=0.6)  # ~3 m in 10 s, not 10 x 3 m per step
+    assert np.abs(m.positions()[:, 1] - start[:, 1]).max() < 0.05
+
+
+def test_a_world_frame_reference_ignores_the_estimate_error() -> None:
+    m = _model(**{"swarm.n": "1", "odometry.position_bias_m": "3.0"})
+    m.note_odometry(0, m.odometry(0))
+    p = m.positions()[0]
+    m.set_reference(0, float(p[0]), float(p[1]), 0.0, 0.0, world_frame=True)
+    assert np.allclose(m.ref_xy[0], p)
+    m.set_reference(0, float(p[0]), float(p[1]), 0.0, 0.0)
+    assert np.allclose(m.ref_xy[0], p - m.gnss_bias[0])

@@ -144,7 +144,7 @@ class WorldFaults:
                         # rate) and leaves the world at touch-down
                         pos = model.positions()[i]
                         model.set_reference(i, float(pos[0]), float(pos[1]), 0.0,
-                                            float(model.yaw[i]))
+                                            float(model.yaw[i]), world_frame=True)
                         self.falling.add(i)
         elif isinstance(spec, Freeze):
             with self._lock:

@@ -61,6 +61,9 @@ class WorldModel:
         o = scenario.odometry
         self.gnss_bias = np.array([r.normal(0.0, o.position_bias_m, 2) if o.position_bias_m > 0
                                    else np.zeros(2) for r in self.odom_rngs])
+        # how far each UAV's last published odometry was from the truth (GNSS bias, noise,
+        # faults): its autopilot steers that estimate, not the truth, onto the reference
+        self.est_err = np.zeros((n, 2))
         self.alive = np.ones(n, dtype=bool)
         self.contacts = 0
 
@@ -109,8 +112,21 @@ class WorldModel:
             body = self.bodies[agent_id]
             self.space.remove(body, *body.shapes)
 
-    def set_reference(self, agent_id: int, x: float, y: float, z: float, yaw: float) -> None:
-        self.ref_xy[agent_id] = (x, y)
+    def note_odometry(self, agent_id: int, sample: OdomSample) -> None:
+        """The odometry the agent was given this frame (after faults): its error is the
+        offset between the agent's frame and the world's until the next one."""
+        x, y = self.bodies[agent_id].position
+        self.est_err[agent_id] = (sample.x - x, sample.y - y)
+
+    def set_reference(self, agent_id: int, x: float, y: float, z: float, yaw: float,
+                      world_frame: bool = False) -> None:
+        """A reference in the agent's own frame (its odometry's). Its position controller
+        brings its *estimate* there, so the body goes to the reference minus the estimate's
+        error: a biased GNSS shifts where the UAV flies, it does not make it drift (a
+        reference applied in the world frame would re-add the bias at every control step).
+        ``world_frame``: a reference in the world's frame (the world's own, e.g. a crash)."""
+        err = self.est_err[agent_id] if not world_frame else (0.0, 0.0)
+        self.ref_xy[agent_id] = (x - err[0], y - err[1])
         self.ref_z[agent_id] = z
         self.ref_yaw[agent_id] = yaw
 

@@ -283,6 +283,7 @@ class WorldServer:
             blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids], self.sc.flocking.d_p_m)
         for i in answering if inputs else ():
             o = self.faults.odometry(i, k, model.odometry(i))
+            model.note_odometry(i, o)
             # netem bundles rx k for the agents that answered k-1: one back from a
             # fault's silence gets none this frame
             self.odom_pub[i].put(Odom(k=k, t=t, id=i, x=o.x, y=o.y, z=o.z, yaw=o.yaw, vx=o.vx,
