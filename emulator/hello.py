@@ -43,7 +43,6 @@ class Greeter:
         self._up: set[int] = set()
         self._pubs = {i: declare(keys.hello(i)) for i in range(n)}
         self._msgs = {i: Hello(role=role, id=i).encode() for i in range(n)}
-        self.sent = 0
         self._thread = threading.Thread(target=self._run, name=f"{role}-greeter", daemon=True)
 
     def alive(self, agent: int, put: bool) -> None:
@@ -77,7 +76,6 @@ class Greeter:
             for i in due:
                 try:
                     self._pubs[i].put(self._msgs[i])
-                    self.sent += 1
                 except Exception as e:  # a closing session: the loop ends with it
                     _LOG.debug("%s: hello to agent %d not sent: %s", self.role, i, e)
             self._done.wait(self.period_s)
