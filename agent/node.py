@@ -43,7 +43,7 @@ def implausible(msg: Odom | Rx | Uvdar, next_k: int | None, sc: Scenario) -> str
     (``next_k`` not None) it must not be more than AHEAD_S ahead of the next one. Late
     inputs are fine (realtime delivers them with the next step)."""
     frame_s = sc.run.frame_s
-    last_k = round((sc.run.hover_s + sc.run.duration_s) / frame_s)
+    last_k = sc.run.last_frame
     if not 0 <= msg.k <= last_k:
         return f"frame {msg.k} is outside the run (0..{last_k})"
     lo = msg.k * frame_s - 1e-6

@@ -75,6 +75,13 @@ class RunConfig:
     name: str = _f("swarm", "scenario name, shown in reports; the default run id starts "
                    "with it (other characters than A-Z a-z 0-9 _ - become -)")
 
+    @property
+    def last_frame(self) -> int:
+        """Index of the run's last frame (frames 0 .. last_frame; the world asks no answer
+        to the last one). Every process computes it the same way, so the end of a
+        lockstep run does not depend on when the world's summary arrives."""
+        return round((self.hover_s + self.duration_s) / self.frame_s)
+
 
 @dataclass(frozen=True)
 class SwarmConfig:

@@ -57,7 +57,9 @@ class LockstepRelayPacer:
 
     def __init__(self, relay: NetemRelay) -> None:
         self.relay = relay
-        self.final_k: int | None = None  # the world's last frame, once known
+        # the world's last frame: from the scenario, not from the summary's arrival (its
+        # agents may leave, emptying the barrier, before the summary is heard)
+        self.final_k: int = relay.sc.run.last_frame
 
     def on_tx(self, msg: Ref) -> None:
         self.relay.barrier.put(msg.k, msg.id, msg)
@@ -69,7 +71,6 @@ class LockstepRelayPacer:
         if summary.completed:
             # deterministic end: every answer up to the frame before the last is coming
             # (the world had them all); nothing after it will
-            self.final_k = summary.frames - 1
             self.relay.barrier.abort(after=self.final_k - 1)
         else:
             self.relay.barrier.abort()
@@ -84,7 +85,7 @@ class LockstepRelayPacer:
         frame_s = relay.sc.run.frame_s
         ended = False  # the summary came; truths up to the last frame precede it
         while not relay.stop.is_set():
-            if self.final_k is not None and k > self.final_k:
+            if k > self.final_k:
                 break  # rx of the last frame is out: the run is over
             while k - 1 not in truths and not relay.stop.is_set():
                 try:
@@ -95,7 +96,7 @@ class LockstepRelayPacer:
                     continue
                 if truth is None:
                     ended = True
-                    if self.final_k is not None and k <= self.final_k:
+                    if k <= self.final_k:
                         continue
                     return relay.publish_stats(next_stats)
                 truths[truth.k] = truth
@@ -115,7 +116,7 @@ class LockstepRelayPacer:
             relay.faults.frame(prev)
             txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, relay.stop,
                                         expect=live)
-            if relay.barrier.aborted or (self.final_k is not None and k > self.final_k):
+            if relay.barrier.aborted:
                 break
             for agent in sorted(txs):
                 if agent in live and relay.faults.may_send(agent, txs[agent].k):

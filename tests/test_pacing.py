@@ -52,3 +52,41 @@ def test_realtime_keeps_the_wall_pace_and_takes_what_has_arrived() -> None:
     barrier.put(3, 0, "new")
     refs, dropped = pacer.answers(barrier, 3)
     assert refs == {0: "new"} and dropped == []  # agent 1 has not answered: not awaited
+
+
+def test_lockstep_relay_ends_at_the_scenarios_last_frame_whenever_the_summary_comes() -> None:
+    """CI found it: the agents left (netem's barrier emptied) before netem heard the
+    world's summary, so the relay ran one frame past the end (an extra rx per agent and an
+    extra netem_stats). The last frame comes from the scenario, not from that race."""
+    from emulator.config import from_dict
+    from emulator.protocol import Ref, Truth
+    from netem.relay import NetemRelay
+
+    sc = from_dict({"run": {"duration_s": 0.4, "hover_s": 0.1},
+                             "swarm": {"n": 2}})
+    assert sc.run.last_frame == 5
+    relay = NetemRelay(sc, "t", "tcp/127.0.0.1:1", threading.Event())
+    rx: list[tuple[int, int]] = []
+    stats: list[float] = []
+    relay.publish_rx = lambda k, t, d, live, empty_too: rx.extend((k, a) for a in sorted(live))
+    relay.publish_stats = stats.append
+    zeros = (0.0, 0.0)
+    for k in range(sc.run.last_frame + 1):  # the world's truths, up to its last frame
+        relay.frames.put(Truth(k=k, t=k * 0.1, ids=(0, 1), x=zeros, y=(0.0, 6.0), z=zeros,
+                               yaw=zeros, vx=zeros, vy=zeros, phase="swarming", alive=(0, 1)))
+        if k < sc.run.last_frame:  # the last frame asks no answer
+            for a in (0, 1):
+                relay.barrier.put(k, a, Ref(k=k, t=k * 0.1, id=a, x=0.0, y=0.0, z=2.5, yaw=0.0,
+                                                  state="swarming", neighbours=1, input_age_s=-1.0, invalid=0))
+    for a in (0, 1):  # both agents leave after the last frame; no summary heard yet
+        relay.barrier.remove(a, "liveliness lost")
+    done = threading.Thread(target=relay.pacer.run)
+    done.start()
+    done.join(5.0)
+    if done.is_alive():  # the world's end (truth None) frees it at the latest
+        relay.frames.put(None)
+        done.join(5.0)
+    assert not done.is_alive()
+    assert [k for k, a in rx if a == 0] == list(range(sc.run.last_frame + 1))  # rx 0..5
+    assert len(rx) == 2 * (sc.run.last_frame + 1)
+    assert stats == [0.0, 1.0]  # one per sim second begun (the last one closes the run)

@@ -190,7 +190,7 @@ class WorldServer:
         sc, model = self.sc, self.model
         frame_s, dt = sc.run.frame_s, sc.run.physics_dt_s
         substeps = round(frame_s / dt)
-        last_k = round((sc.run.hover_s + sc.run.duration_s) / frame_s)
+        last_k = sc.run.last_frame
         pacer = self.pacer
         clock_every = max(1, round(pacer.clock_period_s / frame_s))
         uvdar_every = (max(1, round(1.0 / (self.sensor.rate_hz * frame_s)))
