@@ -231,5 +231,24 @@ def test_every_experiment_file_of_the_project_loads() -> None:
     assert len(files) >= 6
     sizes = {f.stem: spec.load(f).n_runs for f in files}
     assert sizes["thesis_table"] == 4 * 20
-    assert sizes["phase_bias_k2"] == 25 * 10 and sizes["phase_n_eps"] == 16 * 10
+    assert sizes["phase_bias_k2"] == 25 * 10 and sizes["phase_n_eps"] == 4 * 3 * 10
     assert sizes["radio_loss_delay"] == 16 * 10
+    assert sizes["faults"] == 6 * 10 and sizes["thesis_flight_bias"] == 20
+
+
+def test_fault_metrics_read_the_first_fault_entry() -> None:
+    from emulator.experiment.tables import check_metrics, metric_values
+
+    names = check_metrics(["fault_order_min", "fault_recovered", "fault_recovery_s",
+                           "fault_groups_after"])
+    entry = {"fault": 0, "kind": "freeze", "order_before": 0.97, "order_min": 0.81,
+             "order_after": 0.95, "recovered": True, "recovery_s": 6.0, "groups_after": 2}
+    later = dict(entry, order_min=0.1, recovered=False)
+    got = metric_values({"order_steady_state": 0.96, "faults": [entry, later]}, names)
+    assert got == {"order_steady_state": 0.96, "fault_order_min": 0.81, "fault_recovered": 1,
+                   "fault_recovery_s": 6.0, "fault_groups_after": 2}
+    assert metric_values({"faults": [dict(entry, recovered=False, recovery_s=None)]},
+                         names)["fault_recovered"] == 0
+    # a run without a fault has none of them (the "none" variant of experiments/faults.toml)
+    none = metric_values({"order_steady_state": 0.9, "faults": []}, names)
+    assert [none[m] for m in names[1:]] == [None] * 4

@@ -27,6 +27,18 @@ def _delivery_ratio(r: Mapping[str, Any]) -> Any:
     return ((r.get("network") or {}).get("totals") or {}).get("delivery_ratio")
 
 
+def _fault(key: str) -> Callable[[Mapping[str, Any]], Any]:
+    """A field of the run's first fault entry (report ``faults``, docs/faults.md); None in
+    a run without a fault. ``recovered`` reads as 1/0 so that its median is a rate."""
+    def read(r: Mapping[str, Any]) -> Any:
+        faults = r.get("faults") or []
+        if not faults:
+            return None
+        v = faults[0].get(key)
+        return int(v) if isinstance(v, bool) else v
+    return read
+
+
 #: metric name -> (reader of a report, meaning)
 METRICS: dict[str, tuple[Callable[[Mapping[str, Any]], Any], str]] = {
     "order_steady_state": (_top("order_steady_state"), "mean order over the last 100 s (mu)"),
@@ -44,6 +56,13 @@ METRICS: dict[str, tuple[Callable[[Mapping[str, Any]], Any], str]] = {
     "invalid_dropped": (_top("invalid_dropped"), "malformed messages dropped"),
     "rtf": (_top("rtf"), "real-time factor (wall-clock dependent)"),
     "sim_duration_s": (_top("sim_duration_s"), "simulated time"),
+    # the run's first fault (report "faults"; docs/faults.md has the windows)
+    "fault_order_before": (_fault("order_before"), "first fault: mean psi over the 10 s before it"),
+    "fault_order_min": (_fault("order_min"), "first fault: min psi from its start to 30 s after its end"),
+    "fault_order_after": (_fault("order_after"), "first fault: mean psi over the 10 s up to 30 s after it"),
+    "fault_recovered": (_fault("recovered"), "first fault: psi back to 0.9 x before and held 10 s (1 yes, 0 no)"),
+    "fault_recovery_s": (_fault("recovery_s"), "first fault: time to that recovery"),
+    "fault_groups_after": (_fault("groups_after"), "first fault: groups 30 s after it"),
 }
 MU = "order_steady_state"
 STATUSES = ("ok", "failed", "interrupted", "pending")
