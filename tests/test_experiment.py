@@ -233,7 +233,7 @@ def test_every_experiment_file_of_the_project_loads() -> None:
     assert sizes["thesis_table"] == 4 * 20
     assert sizes["phase_bias_k2"] == 25 * 10 and sizes["phase_n_eps"] == 4 * 3 * 10
     assert sizes["radio_loss_delay"] == 16 * 10
-    assert sizes["faults"] == 6 * 10 and sizes["thesis_flight_bias"] == 20
+    assert sizes["faults"] == 6 * 10 and sizes["thesis_flight_bias"] == 2 * 20
 
 
 def test_fault_metrics_read_the_first_fault_entry() -> None:
