@@ -252,3 +252,27 @@ def test_fault_metrics_read_the_first_fault_entry() -> None:
     # a run without a fault has none of them (the "none" variant of experiments/faults.toml)
     none = metric_values({"order_steady_state": 0.9, "faults": []}, names)
     assert [none[m] for m in names[1:]] == [None] * 4
+
+
+def test_a_random_fault_target_is_drawn_for_each_seed_as_swarmemu_run_draws_it(
+        tmp_path: Path) -> None:
+    """Found in our own fault experiment: every seed got the target seed 1 drew (the cell's
+    resolved scenario was re-seeded instead of re-resolved)."""
+    from emulator import config
+
+    (tmp_path / "e.toml").write_text(
+        f'[experiment]\nscenario = "{ROOT / "scenarios" / "thesis_exchange.toml"}"\n'
+        'seeds = "1-12"\n[experiment.set]\n"swarm.n" = 6\n'
+        '[[variants]]\nname = "crash"\n'
+        'faults = [{ at_s = 100.0, kind = "crash", target = "random" }]\n')
+    exp = spec.load(tmp_path / "e.toml")
+    cell = exp.cells[0]
+    drawn = [cell.scenario_for(seed).faults[0].targets for seed in exp.seeds]
+    assert len(set(drawn)) > 1  # not one target for every seed
+    for seed, targets in zip(exp.seeds, drawn, strict=True):
+        run = config.load(ROOT / "scenarios" / "thesis_exchange.toml",
+                          ["swarm.n=6", f"run.seed={seed}"])
+        run = config.from_dict(spec.with_overrides(run.to_dict(), []) | {
+            "faults": [{"at_s": 100.0, "kind": "crash", "target": "random"}]})
+        assert targets == run.faults[0].targets, seed
+        assert cell.scenario_for(seed).run.seed == seed

@@ -46,10 +46,14 @@ class Cell:
     variant: str | None
     grid: tuple[tuple[str, Any], ...]  # (grid key, value as the scenario holds it)
     overrides: tuple[tuple[str, Any], ...]  # everything applied over the base scenario
-    scenario: Scenario = field(compare=False)
+    scenario: Scenario = field(compare=False)  # resolved with the base scenario's seed
+    base: Mapping[str, Any] = field(default_factory=dict, compare=False)  # the raw base
 
     def scenario_for(self, seed: int) -> Scenario:
-        return config.from_dict(with_overrides(self.scenario.to_dict(), [("run.seed", seed)]))
+        """The cell's scenario for one seed, resolved from the raw documents again: what
+        the seed draws at load (a fault's ``target = "random"``) is drawn for this seed,
+        not inherited from the base seed's resolution."""
+        return config.from_dict(with_overrides(self.base, [*self.overrides, ("run.seed", seed)]))
 
 
 @dataclass(frozen=True)
@@ -349,7 +353,7 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
             typed = scenario.to_dict()
             resolved = tuple((k, _lookup(typed, k)) for k in keys)
             cells.append(Cell(idx, cell_name(idx, vname, resolved, keys), vname, resolved,
-                              tuple(overrides), scenario))
+                              tuple(overrides), scenario, base))
     return Experiment(
         file=exp_file.resolve(), name=name, scenario_file=scenario_file, seeds=seeds, jobs=jobs,
         metrics=metrics, success_mu=success_mu, run_timeout_s=timeout,
