@@ -29,7 +29,8 @@ def _delivery_ratio(r: Mapping[str, Any]) -> Any:
 
 def _fault(key: str) -> Callable[[Mapping[str, Any]], Any]:
     """A field of the run's first fault entry (report ``faults``, docs/faults.md); None in
-    a run without a fault. ``recovered`` reads as 1/0 so that its median is a rate."""
+    a run without a fault. ``recovered`` reads as 1 (yes) or 0 (no), a number the summary
+    can describe."""
     def read(r: Mapping[str, Any]) -> Any:
         faults = r.get("faults") or []
         if not faults:
