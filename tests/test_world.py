@@ -174,7 +174,7 @@ def test_a_gnss_bias_shifts_the_frame_it_does_not_make_the_uav_drift() -> None:
     assert np.abs(m.positions()[:, 1] - start[:, 1]).max() < 0.05
 
 
-def test_a_world_frame_reference_ignores_the_estimate_error() -> None:
+def test_a_world_frame_reference_ignores_the_estimate_offset() -> None:
     m = _model(**{"swarm.n": "1", "odometry.position_bias_m": "3.0"})
     m.note_odometry(0, m.odometry(0))
     p = m.positions()[0]
