@@ -13,7 +13,9 @@ grows with the traffic and not with N^2 copies of it:
   delivery the source, sequence number and fate -- instead of a copy of each payload.
   A delivered payload whose bytes are not those of a logged transmission (corrupted by
   netem, or its transmission is unknown) is kept raw, once, on ``_invalid``.
-- ``uvdar``: detections as arrays (struct of arrays), not a map per detection.
+- ``uvdar``: detections as arrays (struct of arrays), not a map per detection, without
+  their covariances when those are the model's function of the other fields
+  (emulator.uvdar_cov): the reader recomputes them bit for bit.
 
 Adding a record type (e.g. a scene channel) means one entry in :data:`RECORD_TYPES`.
 """
@@ -26,12 +28,18 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
+from emulator.config import UvdarConfig
 from emulator.errors import ProtocolError
 from emulator.keys import Keys
 from emulator.protocol import MESSAGE_TYPES, PROTOCOL_VERSION, Pose, Ref, Rx, Uvdar
+from emulator.uvdar_cov import CovModel
 
 #: the ``log_format`` entry of the ``swarmemu`` metadata record; logs without it are older
-LOG_FORMAT = "2"
+LOG_FORMAT = "3"
+#: formats this version reads: 2 differs only in keeping every UVDAR covariance
+READ_FORMATS = ("2", "3")
 INVALID_TOPIC = "_invalid"
 
 #: fate of one delivery in an ``rx`` record
@@ -42,6 +50,10 @@ FATES = {FATE_OK: "ok", FATE_CORRUPT: "corrupt", FATE_UNMATCHED: "unmatched"}
 
 #: sim seconds a transmission is remembered to match deliveries (beyond the netem delays)
 TX_MEMORY_S = 60.0
+#: sim seconds an rx bundle with a valid pose of no logged transmission waits for the ref
+#: that carries it: the recorder hears the sender's ref and netem's rx from two processes,
+#: and on a loaded machine the rx can come first
+HOLD_S = 1.0
 
 
 def _schema(title: str, doc: str, props: dict[str, Any]) -> dict[str, Any]:
@@ -114,8 +126,14 @@ def _record_types() -> dict[str, RecordType]:
         "ids": _arr("integer", "detected neighbour ids"),
         "x": _arr("number", "x (m, observer body frame, forward)"),
         "y": _arr("number", "y (m, left)"), "z": _arr("number", "z (m, up)"),
-        "cov": _arr("number", "covariances, 9 per detection (row-major 3x3, m^2)")}), "uvdar",
-        "detections as arrays `ids`, `x`, `y`, `z`, `cov` (9 per detection)")
+        "n": _arr("integer", "image points of each estimate (-1: the wire gave none)"),
+        "age": _arr("number", "s since measured (-1: the wire gave none)"),
+        "cov": _arr("number", "only when a covariance is not the model's function of x, y, z, "
+                    "n, age (emulator.uvdar_cov): all of them, 9 per detection (row-major "
+                    "3x3, m^2)")}), "uvdar",
+        "detections as arrays `ids`, `x`, `y`, `z`, `n`, `age` (`cov` recomputed, or kept "
+        "when it is not the model's)")
+    types["uvdar"].schema["required"].remove("cov")
     types["netem_set"] = RecordType("netem_set", _schema("netem_set", "a runtime netem change", {
         "v": _V, "text": {"type": "string", "description": "the JSON text as published"}}),
         "netem_set", "the JSON text as published")
@@ -143,6 +161,14 @@ class Record:
     topic: str
     type_name: str
     obj: dict[str, Any]
+
+    @property
+    def held(self) -> bool:
+        """It stands for an rx bundle held back (:meth:`LogTransform.release` gives it)."""
+        return self.obj is _HELD
+
+
+_HELD: dict[str, Any] = {}
 
 
 def _invalid(key: str, error: str, payload: bytes, within: dict[str, int] | None = None) -> Record:
@@ -176,11 +202,14 @@ class LogTransform:
     :data:`TX_MEMORY_S` sim seconds by their bytes, so a delivery is matched with one
     dict lookup (no decoding)."""
 
-    def __init__(self, run_id: str) -> None:
+    def __init__(self, run_id: str, uvdar: UvdarConfig | None = None) -> None:
         self.keys = Keys(run_id)
+        #: recomputes a detection's covariance, so the log need not keep it (docs/logs.md)
+        self.cov_model = CovModel.from_config(uvdar) if uvdar is not None else None
         self._tx: dict[bytes, tuple[int, int, float]] = {}  # payload -> (src, seq, t)
         self.invalid = 0  # payloads of a key that failed validation (not those inside one)
         self.corrupt_deliveries = 0
+        self._held: list[tuple[str, Rx]] = []  # rx bundles waiting for their transmissions
 
     def records(self, key: str, payload: bytes, signed: bool = True) -> list[Record]:
         """The records of one sample; the first stands for the sample itself (``invalid``
@@ -201,9 +230,12 @@ class LogTransform:
         if isinstance(msg, Ref):
             return self._ref(key, msg)
         if isinstance(msg, Rx):
+            if self._waits(msg):
+                self._held.append((key, msg))
+                return [Record(key, "rx", _HELD)]
             return self._rx(key, msg)
         if isinstance(msg, Uvdar):
-            return [Record(key, "uvdar", uvdar_record(msg))]
+            return [Record(key, "uvdar", uvdar_record(msg, self.cov_model))]
         return [Record(key, type_name, _plain(msg, _FIELDS[type_name]))]
 
     def _ref(self, key: str, ref: Ref) -> list[Record]:
@@ -229,6 +261,35 @@ class LogTransform:
             if self._tx[first][2] >= cutoff:
                 break
             del self._tx[first]
+
+    def _waits(self, rx: Rx) -> bool:
+        """Some delivery is a valid pose of no transmission logged yet."""
+        for payload in rx.payloads:
+            if payload not in self._tx:
+                try:
+                    Pose.decode(payload)
+                except ProtocolError:
+                    continue
+                return True
+        return False
+
+    @property
+    def held(self) -> int:
+        return len(self._held)
+
+    def release(self, now_t: float | None) -> list[Record]:
+        """The records of held rx bundles whose transmissions are now logged, or that
+        waited :data:`HOLD_S` of sim time (``now_t``; None: all, at the end of the log):
+        those keep their unmatched deliveries (fate 2, raw on ``_invalid``)."""
+        out: list[Record] = []
+        keep: list[tuple[str, Rx]] = []
+        for key, rx in self._held:
+            if now_t is None or rx.t <= now_t - HOLD_S or not self._waits(rx):
+                out += self._rx(key, rx)
+            else:
+                keep.append((key, rx))
+        self._held = keep
+        return out
 
     def _rx(self, key: str, rx: Rx) -> list[Record]:
         src: list[int] = []
@@ -257,12 +318,14 @@ class LogTransform:
         return [Record(key, "rx", obj), *raw]
 
 
-def message_from_record(type_name: str, obj: dict[str, Any]) -> Any:
+def message_from_record(type_name: str, obj: dict[str, Any],
+                        uvdar: UvdarConfig | CovModel | None = None) -> Any:
     """The wire message a record of a type the report reads stands for (validated):
-    ``ref`` without its ``tx`` (their bytes are not kept), ``uvdar`` from its arrays,
-    others as they are. ``rx`` records have no such form (their payloads are not kept)."""
+    ``ref`` without its ``tx`` (their bytes are not kept), ``uvdar`` from its arrays (its
+    covariances recomputed with ``uvdar``, the run's ``[uvdar]`` table), others as they
+    are. ``rx`` records have no such form (their payloads are not kept)."""
     if type_name == "uvdar":
-        return uvdar_from_record(obj)
+        return uvdar_from_record(obj, uvdar)
     if type_name == "ref":
         if not isinstance(obj, dict):
             raise ProtocolError(f"ref record: expected a JSON object, got {type(obj).__name__}")
@@ -272,27 +335,68 @@ def message_from_record(type_name: str, obj: dict[str, Any]) -> Any:
     return MESSAGE_TYPES[type_name].from_json(obj)
 
 
-def uvdar_record(msg: Uvdar) -> dict[str, Any]:
+def uvdar_record(msg: Uvdar, model: CovModel | None = None) -> dict[str, Any]:
+    """The log record of a ``uvdar`` message: arrays, and ``cov`` only when some detection's
+    covariance is not ``model``'s function of its other fields (or there is no model)."""
     dets = msg.detections
+    n = [d.get("n", -1) for d in dets]
+    age = [d.get("age", -1.0) for d in dets]
+    obj = {"v": PROTOCOL_VERSION, "k": msg.k, "t": msg.t, "id": msg.id,
+           "ids": [d["id"] for d in dets], "x": [d["x"] for d in dets],
+           "y": [d["y"] for d in dets], "z": [d["z"] for d in dets], "n": n, "age": age}
     cov: list[float] = []
     for d in dets:
         cov.extend(d["cov"])
-    return {"v": PROTOCOL_VERSION, "k": msg.k, "t": msg.t, "id": msg.id,
-            "ids": [d["id"] for d in dets], "x": [d["x"] for d in dets],
-            "y": [d["y"] for d in dets], "z": [d["z"] for d in dets], "cov": cov}
+    if model is None or (dets and (min(n) < 1 or min(age) < 0 or
+                                   _model_cov(model, obj) != cov)):
+        obj["cov"] = cov
+    return obj
 
 
-def uvdar_from_record(obj: dict[str, Any]) -> Uvdar:
-    """The ``uvdar`` message a record stands for (validated)."""
+def _model_cov(model: CovModel, obj: dict[str, Any]) -> list[float]:
+    xyz = np.column_stack([np.asarray(obj["x"], dtype=np.float64),
+                           np.asarray(obj["y"], dtype=np.float64),
+                           np.asarray(obj["z"], dtype=np.float64)])
+    cov: list[float] = model.covariance(xyz, np.asarray(obj["n"], dtype=np.int64),
+                                        np.asarray(obj["age"], dtype=np.float64)
+                                        ).reshape(-1).tolist()
+    return cov
+
+
+def uvdar_from_record(obj: dict[str, Any], uvdar: UvdarConfig | CovModel | None = None
+                      ) -> Uvdar:
+    """The ``uvdar`` message a record stands for (validated), exactly: a record without
+    ``cov`` needs the run's ``[uvdar]`` table (the scenario in the log's metadata) to
+    recompute it."""
+    model = CovModel.from_config(uvdar) if isinstance(uvdar, UvdarConfig) else uvdar
     try:
-        ids, xs, ys, zs, cov = obj["ids"], obj["x"], obj["y"], obj["z"], obj["cov"]
-        if not (len(ids) == len(xs) == len(ys) == len(zs) and len(cov) == 9 * len(ids)):
+        ids, xs, ys, zs = obj["ids"], obj["x"], obj["y"], obj["z"]
+        k = len(ids)
+        ns, ages = obj.get("n", [-1] * k), obj.get("age", [-1.0] * k)
+        if not (k == len(xs) == len(ys) == len(zs) == len(ns) == len(ages)):
             raise ProtocolError("uvdar record: arrays of different lengths")
-        dets = [{"id": i, "x": x, "y": y, "z": z, "cov": cov[9 * j:9 * j + 9]}
-                for j, (i, x, y, z) in enumerate(zip(ids, xs, ys, zs, strict=True))]
+        if "cov" in obj:
+            cov = obj["cov"]
+        elif model is None:
+            raise ProtocolError("uvdar record without cov: its covariances are recomputed "
+                                "from the scenario's [uvdar] table, and none was given")
+        elif k and (min(ns) < 1 or min(ages) < 0):
+            raise ProtocolError("uvdar record without cov has detections without n or age")
+        else:
+            cov = _model_cov(model, obj) if k else []
+        if len(cov) != 9 * k:
+            raise ProtocolError("uvdar record: arrays of different lengths")
+        dets = []
+        for j, (i, x, y, z, n, a) in enumerate(zip(ids, xs, ys, zs, ns, ages, strict=True)):
+            d = {"id": i, "x": x, "y": y, "z": z, "cov": cov[9 * j:9 * j + 9]}
+            if n != -1:
+                d["n"] = n
+            if a != -1:
+                d["age"] = a
+            dets.append(d)
         return Uvdar.from_json({"v": obj["v"], "k": obj["k"], "t": obj["t"], "id": obj["id"],
                                 "detections": dets})
-    except (KeyError, TypeError) as e:
+    except (KeyError, TypeError, ValueError) as e:
         raise ProtocolError(f"uvdar record: {e}") from e
 
 

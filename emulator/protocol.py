@@ -42,7 +42,9 @@ _JSON_SCHEMA = {
         "properties": {"id": {"type": "integer"}, "x": {"type": "number"},
                        "y": {"type": "number"}, "z": {"type": "number"},
                        "cov": {"type": "array", "items": {"type": "number"},
-                               "minItems": 9, "maxItems": 9}}}},
+                               "minItems": 9, "maxItems": 9},
+                       "n": {"type": "integer", "minimum": 1},
+                       "age": {"type": "number", "minimum": 0}}}},
     "json": {"type": "object"},
 }
 
@@ -138,16 +140,28 @@ def _json_finite(value: Any, path: str, depth: int = 0) -> None:
         raise ProtocolError(f"{path}: unsupported type {type(value).__name__}")
 
 
+_DETECTION_KEYS = {"id", "x", "y", "z", "cov"}
+_DETECTION_OPTIONAL = {"n", "age"}
+
+
 def _detection(d: Any, path: str) -> dict[str, Any]:
-    if not isinstance(d, dict) or set(d) != {"id", "x", "y", "z", "cov"}:
-        raise ProtocolError(f"{path}: expected a map with id, x, y, z, cov")
+    if (not isinstance(d, dict) or not _DETECTION_KEYS <= set(d)
+            or not set(d) <= _DETECTION_KEYS | _DETECTION_OPTIONAL):
+        raise ProtocolError(f"{path}: expected a map with id, x, y, z, cov (and optionally "
+                            f"n, age)")
     cov = d["cov"]
     if not isinstance(cov, (list, tuple)) or len(cov) != 9:
         raise ProtocolError(f"{path}.cov: expected 9 numbers (row-major 3x3)")
-    return {"id": _check("int", d["id"], f"{path}.id", 0, None),
-            "x": _finite(d["x"], f"{path}.x"), "y": _finite(d["y"], f"{path}.y"),
-            "z": _finite(d["z"], f"{path}.z"),
-            "cov": tuple(_finite(c, f"{path}.cov[{i}]") for i, c in enumerate(cov))}
+    out = {"id": _check("int", d["id"], f"{path}.id", 0, None),
+           "x": _finite(d["x"], f"{path}.x"), "y": _finite(d["y"], f"{path}.y"),
+           "z": _finite(d["z"], f"{path}.z"),
+           "cov": tuple(_finite(c, f"{path}.cov[{i}]") for i, c in enumerate(cov))}
+    if "n" in d:
+        out["n"] = _check("int", d["n"], f"{path}.n", 1, None)
+    if "age" in d:
+        out["age"] = _finite(d["age"], f"{path}.age")
+        _range(out["age"], f"{path}.age", 0, None)
+    return out
 
 
 class Message:
@@ -272,7 +286,9 @@ class Uvdar(Message):
     k: int = _f("int", "frame index", lo=0)
     t: float = _f("float", "sim time (s)", lo=0)
     id: int = _f("int", "observer id", lo=0)
-    detections: tuple = _f("detections", "list of {id, x, y, z (m), cov (row-major 3x3, m^2)}")
+    detections: tuple = _f("detections", "list of {id, x, y, z (m, on a 1 mm grid), cov "
+                           "(row-major 3x3, m^2), n (image points), age (s since measured)}; "
+                           "cov is emulator.uvdar_cov's function of the others")
 
 
 @_frozen

@@ -6,7 +6,8 @@ MCAP tool and Foxglove read it); what each message becomes is emulator.logformat
 header metadata record ``swarmemu`` holds the scenario, seed, run id, version and log
 format. ``log_time`` is the world's sim time (ns) when the message was received -- taken
 from the world's own truth and clock, never from a sender's claim -- so playback follows
-simulated time; ``publish_time`` is the wall time it was received. The writer flushes
+simulated time; ``publish_time`` is the wall time it was received, to the millisecond
+(finer digits are scheduling noise, and cost about 5 bytes a message). The writer flushes
 (closes its chunk) at least once a second, so a recorder killed with SIGKILL loses at
 most its last second. Invalid payloads (not decodable, or not signed by this run:
 docs/reliability.md) are counted and kept, base64, on the ``_invalid`` channel; nothing a
@@ -43,6 +44,16 @@ CHUNK_BYTES = 1024 * 1024
 #: one encoder for every record (json.dumps with options builds a new one per call)
 _JSON = json.JSONEncoder(separators=(",", ":"), check_circular=False)
 _MAX_NS = 2**63 - 1
+PUBLISH_TIME_NS = 1_000_000  # publish_time resolution: 1 ms
+
+
+def _publish_ns(wall_ns: int) -> int:
+    return max(0, min(wall_ns, _MAX_NS)) // PUBLISH_TIME_NS * PUBLISH_TIME_NS
+
+
+def _compact(schema: dict) -> bytes:
+    """A JSON schema as compact JSON (the summary repeats every schema uncompressed)."""
+    return json.dumps(schema, separators=(",", ":")).encode()
 
 
 class McapRecorder:
@@ -52,7 +63,7 @@ class McapRecorder:
     def __init__(self, path: Path, scenario: Scenario, run_id: str) -> None:
         self.path = path
         self.keys = Keys(run_id)
-        self.transform = LogTransform(run_id)
+        self.transform = LogTransform(run_id, scenario.uvdar)
         self._file = open(path, "wb")  # noqa: SIM115 - closed in finish()
         self.writer = Writer(self._file, compression=COMPRESSION[scenario.record.compression],
                              chunk_size=CHUNK_BYTES)
@@ -83,7 +94,7 @@ class McapRecorder:
         if type_name not in self._schemas:
             self._schemas[type_name] = self.writer.register_schema(
                 name=f"swarmemu.{type_name}", encoding="jsonschema",
-                data=json.dumps(RECORD_TYPES[type_name].schema).encode())
+                data=_compact(RECORD_TYPES[type_name].schema))
         return self._schemas[type_name]
 
     def _channel(self, topic: str, type_name: str) -> int:
@@ -98,21 +109,28 @@ class McapRecorder:
         to ``_invalid``). ``signed``: it carries this run's signature (bus.RunSigner)."""
         records = self.transform.records(key, payload, signed=signed)
         valid = None if records[0].type_name == "invalid" else records[0].type_name
+        if self.transform.held and not records[0].held:
+            records += self.transform.release(self.sim_ns / 1e9)
+        self._write_records(records, wall_ns)
+        if valid in foxglove_scene.INPUT_TYPES:  # the scene channels follow the raw record
+            self.write_foxglove(MESSAGE_TYPES[valid].decode(payload), wall_ns)
+        self.flush_if_due()
+        return valid
+
+    def _write_records(self, records: list[Any], wall_ns: int) -> None:
         for rec in records:
+            if rec.held:  # an rx waiting for its transmissions' ref: written on release
+                continue
             if rec.type_name in ("truth", "clock"):  # the world's clock, and only it
                 self._advance(rec.obj["t"])
             channel = self._channel(rec.topic, rec.type_name)
             seq = self._seq.get(channel, 0)
             self._seq[channel] = seq + 1
             self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
-                                    publish_time=max(0, min(wall_ns, _MAX_NS)),
+                                    publish_time=_publish_ns(wall_ns),
                                     data=_JSON.encode(rec.obj).encode(),
                                     sequence=seq)
             self.counts[rec.type_name] = self.counts.get(rec.type_name, 0) + 1
-        if valid in foxglove_scene.INPUT_TYPES:  # the scene channels follow the raw record
-            self.write_foxglove(MESSAGE_TYPES[valid].decode(payload), wall_ns)
-        self.flush_if_due()
-        return valid
 
     def _advance(self, t: float) -> None:
         """Move the log clock to the world's sim time ``t`` (never back, never past the
@@ -128,7 +146,7 @@ class McapRecorder:
                 name, _ = foxglove_scene.CHANNELS[topic]
                 schema_id = self.writer.register_schema(
                     name=name, encoding="jsonschema",
-                    data=json.dumps(foxglove_scene.schema(topic)).encode())
+                    data=_compact(foxglove_scene.schema(topic)))
                 self._channels[topic] = self.writer.register_channel(
                     topic=topic, message_encoding="json", schema_id=schema_id,
                     metadata={"derived": "foxglove"})
@@ -136,7 +154,7 @@ class McapRecorder:
             seq = self._seq.get(channel, 0)
             self._seq[channel] = seq + 1
             self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
-                                    publish_time=max(0, min(wall_ns, _MAX_NS)),
+                                    publish_time=_publish_ns(wall_ns),
                                     data=json.dumps(obj, separators=(",", ":")).encode(),
                                     sequence=seq)
 
@@ -148,6 +166,7 @@ class McapRecorder:
 
     def finish(self) -> None:
         if not self.finished:
+            self._write_records(self.transform.release(None), time.time_ns())
             self.finished = True
             self.writer.finish()
             self._file.close()

@@ -46,20 +46,21 @@ def load_log(path: Path) -> Log:
     meta, records, _complete = read_mcap(path)
     if "scenario" not in meta:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
+    scenario = from_dict(json.loads(meta["scenario"]))
     out: list[tuple[float, Message]] = []
     t = 0.0
     for topic, type_name, obj in records:
         if topic in FOXGLOVE_TOPICS or type_name not in REPLAYED:
             continue
         try:
-            msg = message_from_record(type_name, obj)
+            msg = message_from_record(type_name, obj, scenario.uvdar)
         except ProtocolError:
             continue  # the report counts it; a replay shows what can be shown
         stamp = obj.get("t", obj.get("at_s"))
         if isinstance(stamp, (int, float)):
             t = max(t, float(stamp))
         out.append((t, msg))
-    return Log(from_dict(json.loads(meta["scenario"])), meta.get("run_id", ""), tuple(out))
+    return Log(scenario, meta.get("run_id", ""), tuple(out))
 
 
 def check_speed(speed: float) -> float:

@@ -20,7 +20,7 @@ from emulator.errors import EmulatorError, ProtocolError
 from emulator.faultreport import fault_entries
 from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
-from emulator.logformat import LOG_FORMAT, RECORD_TYPES, message_from_record
+from emulator.logformat import LOG_FORMAT, READ_FORMATS, RECORD_TYPES, message_from_record
 from emulator.metrics import RunMetrics, TruthFrame, groups
 from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
 
@@ -177,10 +177,11 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
     meta, records, complete = content.meta, content.records, content.complete
     if "scenario" not in meta:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
-    if meta.get("log_format") != LOG_FORMAT:
+    if meta.get("log_format") not in READ_FORMATS:
         raise EmulatorError(
             f"{path}: log format {meta.get('log_format', '1')!r} (swarmemu "
-            f"{meta.get('version', '?')}); this swarmemu reads log format {LOG_FORMAT!r} only: "
+            f"{meta.get('version', '?')}); this swarmemu reads log formats "
+            f"{', '.join(repr(f) for f in READ_FORMATS)} (it writes {LOG_FORMAT!r}): "
             "run the scenario again to get a log it can read")
     try:
         scenario = from_dict(json.loads(meta["scenario"]))
@@ -209,7 +210,7 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
         if type_name not in NEEDED:
             continue
         try:
-            builder.ingest(type_name, message_from_record(type_name, obj))
+            builder.ingest(type_name, message_from_record(type_name, obj, scenario.uvdar))
         except ProtocolError:
             builder.invalid_logged += 1
     damage = content.damage_report()

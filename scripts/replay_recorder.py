@@ -35,8 +35,9 @@ OLD_REV = "0e72565"
 
 
 def wire_messages(path: Path) -> tuple[dict[str, str], list[tuple[str, bytes]]]:
-    """(header metadata, [(key, payload)]) in log order, from a log of format 2."""
+    """(header metadata, [(key, payload)]) in log order, from a log of format 2 or 3."""
     meta, records, _ = read_mcap(path)
+    uvdar = config.from_dict(json.loads(meta["scenario"])).uvdar
     tx: dict[tuple[int, int], bytes] = {}
     out: list[tuple[str, bytes]] = []
     pending: tuple[str, dict[str, Any], list[Any]] | None = None  # ref or rx awaiting parts
@@ -76,7 +77,7 @@ def wire_messages(path: Path) -> tuple[dict[str, str], list[tuple[str, bytes]]]:
         if kind in ("ref", "rx"):
             pending = (topic, obj, [])
         elif kind == "uvdar":
-            out.append((topic, uvdar_from_record(obj).encode()))
+            out.append((topic, uvdar_from_record(obj, uvdar).encode()))
         elif kind == "invalid":
             out.append((obj["key"], base64.b64decode(obj["payload_b64"])))
         elif kind == "netem_set":

@@ -9,17 +9,20 @@ import json
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import ROOT, swarmemu_cmd
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from emulator import config
-from emulator.errors import EmulatorError
+from emulator.config import UvdarConfig
+from emulator.errors import EmulatorError, ProtocolError
 from emulator.logformat import (
     FATE_CORRUPT,
     FATE_OK,
     FATE_UNMATCHED,
+    HOLD_S,
     LOG_FORMAT,
     RECORD_TYPES,
     TX_MEMORY_S,
@@ -60,8 +63,10 @@ def test_transmission_logged_once_and_each_delivery_as_a_row() -> None:
     stranger = _pose(3, 9, 0.4)  # valid, but never transmitted in this log
     rx = Rx(k=6, t=0.6, id=2, payloads=(p0, corrupt, p0, stranger),
             tx_s=(0.5, 0.5, 0.5, 0.4)).encode()
-    recs = lt.records(f"{KEY}/agent/2/rx", rx)
-    assert recs[0].type_name == "rx"
+    held = lt.records(f"{KEY}/agent/2/rx", rx)
+    assert [r.held for r in held] == [True] and lt.held == 1  # the stranger's ref may follow
+    recs = lt.release(None)  # the end of the log: it never came
+    assert recs[0].type_name == "rx" and lt.held == 0
     assert json.loads(json.dumps(recs[0].obj)) == {
                            "v": 1, "k": 6, "t": 0.6, "id": 2, "tx_s": [0.5, 0.5, 0.5, 0.4],
                            "src": [0, -1, 0, 3],
@@ -94,8 +99,40 @@ def test_transmissions_are_forgotten_after_the_memory_window() -> None:
     late = 1.0 + TX_MEMORY_S + 1.0
     lt.records(f"{KEY}/agent/1/ref", _ref(1, int(late * 10), (_pose(1, 0, late),)))
     assert len(lt._tx) == 1  # the first one is gone: memory stays bounded
-    rec = lt.records(f"{KEY}/agent/1/rx", Rx(k=700, t=70.0, id=1, payloads=(old,)).encode())
+    assert lt.records(f"{KEY}/agent/1/rx", Rx(k=700, t=70.0, id=1, payloads=(old,)).encode()
+                      )[0].held
+    assert lt.release(70.0 + HOLD_S / 2) == []  # waits HOLD_S of sim time for a ref
+    rec = lt.release(70.0 + HOLD_S)
     assert rec[0].obj["fate"] == [FATE_UNMATCHED] and len(rec) == 2  # still kept, raw
+
+
+def test_an_rx_heard_before_the_ref_of_its_poses_is_matched() -> None:
+    """The recorder hears the sender's ref and netem's rx from two processes: on a loaded
+    machine the rx can come first. It waits for the ref, then logs every delivery ok."""
+    lt = LogTransform(RUN)
+    p0, p1 = _pose(0, 4, 0.4), _pose(1, 4, 0.4)
+    lt.records(f"{KEY}/agent/1/ref", _ref(1, 4, (p1,)))
+    rx = Rx(k=5, t=0.5, id=2, payloads=(p1, p0), tx_s=(0.4, 0.4)).encode()
+    assert lt.records(f"{KEY}/agent/2/rx", rx)[0].held
+    assert lt.release(0.5) == []  # p0's ref not heard yet
+    recs = lt.records(f"{KEY}/agent/0/ref", _ref(0, 4, (p0,)))
+    assert [r.type_name for r in recs] == ["ref"]
+    (out,) = lt.release(0.5)
+    assert out.type_name == "rx" and out.obj["fate"] == [FATE_OK, FATE_OK]
+    assert out.obj["src"] == [1, 0] and lt.corrupt_deliveries == 0 and lt.held == 0
+
+
+def test_the_recorder_writes_a_held_rx_after_its_ref(tmp_path: Path) -> None:
+    sc = config.from_dict({"swarm": {"n": 2}})
+    rec = McapRecorder(tmp_path / "run.mcap", sc, RUN)
+    p0 = _pose(0, 1, 0.1)
+    assert rec.write(f"{KEY}/agent/1/rx", Rx(k=2, t=0.2, id=1, payloads=(p0,),
+                                             tx_s=(0.1,)).encode(), 1) == "rx"
+    rec.write(f"{KEY}/agent/0/ref", _ref(0, 1, (p0,)), 2)
+    rec.finish()
+    _, records, _ = read_mcap(tmp_path / "run.mcap")
+    kinds = [(kind, obj.get("fate")) for _, kind, obj in records if kind in ("ref", "rx", "invalid")]
+    assert kinds == [("ref", None), ("rx", [FATE_OK])]
 
 
 def test_invalid_payloads_stay_raw_and_are_counted() -> None:
@@ -118,6 +155,53 @@ def test_uvdar_as_arrays_round_trips() -> None:
     assert obj["ids"] == [0, 1, 2] and obj["x"] == [1.0, 2.0, 3.0]
     assert obj["cov"] == [float(c) for c in range(27)]
     assert uvdar_from_record(json.loads(json.dumps(obj))) == msg
+
+
+def _sensor_message(filter_on: bool) -> tuple[Uvdar, UvdarConfig]:
+    """A real sensor's detections of 6 UAVs over 30 frames (the last, with coasting tracks
+    when ``filter_on``): what the world publishes."""
+    from world.uvdar import UvdarSensor
+
+    cfg = UvdarConfig(filter=filter_on)
+    rng = np.random.default_rng(7)
+    sensor = UvdarSensor(cfg, range(6), np.random.default_rng(3))
+    xyz = np.column_stack([rng.uniform(-6, 6, (6, 2)), np.full(6, 2.0)])
+    yaw = rng.uniform(-np.pi, np.pi, 6)
+    msgs = []
+    for k in range(30):
+        out = sensor.observe(k * 0.1, range(6), xyz + 0.05 * k, yaw + 0.02 * k)
+        msgs.append(Uvdar(k=k, t=k * 0.1, id=0, detections=tuple(out[0])))
+    return max(msgs, key=lambda m: len(m.detections)), cfg
+
+
+@pytest.mark.parametrize("filter_on", [False, True])
+def test_uvdar_covariances_are_recomputed_exactly(filter_on: bool) -> None:
+    msg, cfg = _sensor_message(filter_on)
+    assert len(msg.detections) >= 3
+    wire = Uvdar.decode(msg.encode())
+    (rec,) = LogTransform(RUN, cfg).records(f"{KEY}/agent/0/uvdar", msg.encode())
+    assert "cov" not in rec.obj  # the model's: not kept
+    back = uvdar_from_record(json.loads(json.dumps(rec.obj)), cfg)
+    assert back == wire  # every double of every covariance, bit for bit
+    # a reader without the scenario's [uvdar] table says so rather than guess
+    with pytest.raises(ProtocolError, match=r"\[uvdar\] table"):
+        uvdar_from_record(rec.obj)
+
+
+def test_a_covariance_not_from_the_model_is_kept() -> None:
+    msg, cfg = _sensor_message(True)
+    dets = list(msg.detections)
+    other = dict(dets[1])
+    other["cov"] = tuple(c * (1 + 1e-15) + 1e-18 for c in other["cov"])  # a last-bit change
+    dets[1] = other
+    odd = dataclasses.replace(msg, detections=tuple(dets))
+    (rec,) = LogTransform(RUN, cfg).records(f"{KEY}/agent/0/uvdar", odd.encode())
+    assert len(rec.obj["cov"]) == 9 * len(dets)
+    assert uvdar_from_record(json.loads(json.dumps(rec.obj)), cfg) == Uvdar.decode(odd.encode())
+    # another [uvdar] table (another pixel noise): its covariances are kept too
+    (rec2,) = LogTransform(RUN, UvdarConfig(pixel_noise_px=2.0)).records(
+        f"{KEY}/agent/0/uvdar", msg.encode())
+    assert "cov" in rec2.obj
 
 
 def test_plain_records_are_the_messages_json_form() -> None:
@@ -209,7 +293,7 @@ def _old_log(path: Path) -> None:
 
 def test_old_log_is_refused_with_one_line(tmp_path: Path) -> None:
     _old_log(tmp_path / "old.mcap")
-    with pytest.raises(EmulatorError, match=f"log format '1'.*reads log format '{LOG_FORMAT}'"):
+    with pytest.raises(EmulatorError, match=f"log format '1'.*reads log formats '2', '3' \\(it writes '{LOG_FORMAT}'\\)"):
         report_from_mcap(tmp_path / "old.mcap")
     cli = subprocess.run(swarmemu_cmd("report", str(tmp_path / "old.mcap")), cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

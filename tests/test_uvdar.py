@@ -76,9 +76,10 @@ def test_front_neighbour_in_both_cameras_is_reported_once() -> None:
     out = make().observe(0.0, ids, xyz, yaw)
     assert len(out[0]) == 1 and out[0][0]["id"] == 1
     d = out[0][0]
-    assert set(d) == {"id", "x", "y", "z", "cov"} and type(d["id"]) is int
+    assert set(d) == {"id", "x", "y", "z", "cov", "n", "age"} and type(d["id"]) is int
     assert type(d["cov"]) is tuple and len(d["cov"]) == 9
-    assert all(type(v) is float for v in (d["x"], d["y"], d["z"], *d["cov"]))
+    assert all(type(v) is float for v in (d["x"], d["y"], d["z"], *d["cov"], d["age"]))
+    assert d["n"] >= 2 and d["age"] == 0.0  # ranged (two or more LEDs seen), fresh
     assert d["x"] == pytest.approx(5.0, abs=1.5) and abs(d["y"]) < 0.2
 
 
@@ -285,7 +286,8 @@ def test_single_point_detection_has_no_range() -> None:
     sensor = make(cameras=[[0.0, 2.0, 110.0]])
     det = sensor.measure(ids, xyz, yaw)
     assert det.n_points.tolist() == [1] and det.ranged.tolist() == [False]
-    assert np.linalg.norm(det.xyz[0]) == pytest.approx(sensor.bearing_only_range_m)
+    # on the ray at the bearing-only range, to the 1 mm grid of the published positions
+    assert np.linalg.norm(det.xyz[0]) == pytest.approx(sensor.bearing_only_range_m, abs=1e-3)
     vals, vecs = np.linalg.eigh(det.cov[0])
     assert math.sqrt(vals[-1]) == pytest.approx(sensor.bearing_only_sigma_m)
     assert abs(vecs[:, -1] @ det.xyz[0]) / np.linalg.norm(det.xyz[0]) > 0.999  # along the ray

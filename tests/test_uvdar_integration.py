@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 from conftest import run_swarm
 
+from emulator.config import from_dict
 from emulator.logformat import uvdar_from_record
 from emulator.report import comparable, read_mcap, report_from_mcap
 
@@ -22,11 +24,18 @@ def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
     assert report["blind_spot_frames"] == 0  # the back camera closes the blind sector
     assert "rx" not in report["messages"] and "netem_stats" not in report["messages"]
     assert report["messages"]["uvdar"] == 3 * 2500  # 10 Hz per observer
-    _, records, _ = read_mcap(tmp_path / "run.mcap")
-    uvdar = [uvdar_from_record(obj) for _, kind, obj in records if kind == "uvdar"]
+    meta, records, _ = read_mcap(tmp_path / "run.mcap")
+    scenario = from_dict(json.loads(meta["scenario"]))
+    objs = [obj for _, kind, obj in records if kind == "uvdar"]
+    # every covariance is the model's: the log keeps none of them, and recomputes them
+    assert sum("cov" in obj for obj in objs) == 0
+    uvdar = [uvdar_from_record(obj, scenario.uvdar) for obj in objs]
     detections = [d for msg in uvdar for d in msg.detections]
     assert len(detections) > 2 * 3 * 2000  # each UAV sees its 2 neighbours nearly always
-    assert all(len(d["cov"]) == 9 and d["cov"][0] > 0 for d in detections)
+    assert all(len(d["cov"]) == 9 and d["cov"][0] > 0 and d["n"] >= 1 for d in detections)
+    # positions on the 1 mm grid: the shortest decimal form has at most 3 decimals
+    assert all(round(d["x"] * 1000) / 1000 == d["x"] for d in detections)
+    assert not scenario.uvdar.filter and all(d["age"] == 0.0 for d in detections)
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
     assert comparable(recomputed) == comparable(report)
 

@@ -10,12 +10,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from emulator.config import UvdarConfig
+from emulator.uvdar_cov import CovModel, quantize_age, quantize_position
 from world.detections import UvdarDetections, empty_detections
-from world.spatial import expand, rotate_cov_z, rotate_z
+from world.spatial import expand, rotate_z
 
-#: Filter emulation: a coasting track's covariance grows as (COAST_SPEED_MPS * age)**2
-#: per axis (the neighbour may move at about this speed relative to its last estimate).
-COAST_SPEED_MPS: float = 1.0
 #: Filter emulation: a detection joins the nearest track of the same id within this gate.
 TRACK_GATE_M: float = 3.0
 
@@ -28,7 +26,6 @@ class Tracks:
     id: NDArray[np.int64]
     source: NDArray[np.int64]
     pos: NDArray[np.float64]  # (K, 3)
-    cov: NDArray[np.float64]  # (K, 3, 3)
     updates: NDArray[np.int64]
     last_t: NDArray[np.float64]
     n_points: NDArray[np.int64]
@@ -36,11 +33,10 @@ class Tracks:
     @staticmethod
     def empty() -> Tracks:
         z = np.zeros(0, dtype=np.int64)
-        return Tracks(z, z, z, np.zeros((0, 3)), np.zeros((0, 3, 3)), z, np.zeros(0), z)
+        return Tracks(z, z, z, np.zeros((0, 3)), z, np.zeros(0), z)
 
     def update(self, t: float, observer: NDArray[np.int64], rid: NDArray[np.int64],
-               source: NDArray[np.int64], pos: NDArray[np.float64], cov: NDArray[np.float64],
-               n_points: NDArray[np.int64], coast_s: float) -> Tracks:
+               source: NDArray[np.int64], pos: NDArray[np.float64], n_points: NDArray[np.int64], coast_s: float) -> Tracks:
         """Associate this frame's detections to tracks and return the new state.
 
         A detection joins the nearest live track of the same (observer, id) within
@@ -71,14 +67,13 @@ class Tracks:
                     taken_track[tk] = True
         updates = old.updates.copy()
         last_t = old.last_t.copy()
-        tpos, tcov, tsrc = old.pos.copy(), old.cov.copy(), old.source.copy()
+        tpos, tsrc = old.pos.copy(), old.source.copy()
         tpts = old.n_points.copy()
         m = match >= 0
         mt = match[m]
         updates[mt] += 1
         last_t[mt] = t
         tpos[mt] = pos[m]
-        tcov[mt] = cov[m]
         tsrc[mt] = source[m]
         tpts[mt] = n_points[m]
         new = ~m
@@ -86,13 +81,13 @@ class Tracks:
         return Tracks(np.concatenate([old.observer, observer[new]]),
                       np.concatenate([old.id, rid[new]]),
                       np.concatenate([tsrc, source[new]]),
-                      np.concatenate([tpos, pos[new]]), np.concatenate([tcov, cov[new]]),
+                      np.concatenate([tpos, pos[new]]),
                       np.concatenate([updates, np.ones(n_new, dtype=np.int64)]),
                       np.concatenate([last_t, np.full(n_new, t)]),
                       np.concatenate([tpts, n_points[new]]))
 
 
-TRACK_FIELDS = ("observer", "id", "source", "pos", "cov", "updates", "last_t", "n_points")
+TRACK_FIELDS = ("observer", "id", "source", "pos", "updates", "last_t", "n_points")
 
 
 def filter_frame(tracks: Tracks, cfg: UvdarConfig, t: float, ids: Sequence[int],
@@ -104,12 +99,12 @@ def filter_frame(tracks: Tracks, cfg: UvdarConfig, t: float, ids: Sequence[int],
     published after ``confirm_updates`` measurements and coasts ``coast_s`` after its
     last one. Tracks live in the world frame (the real filter uses the observer's
     odometry; here its true pose), so a coasting neighbour stays where it was last
-    seen while the observer moves; its covariance grows by (COAST_SPEED_MPS * age)**2."""
+    seen while the observer moves; its published covariance is that of a detection at its
+    current body-frame position grown by (COAST_SPEED_MPS * age)**2 (emulator.uvdar_cov)."""
     row = {int(i): k for k, i in enumerate(ids)}
     orow = np.array([row[o] for o in det.observer.tolist()], dtype=np.int64)
     pos_w = pos[orow] + rotate_z(det.xyz, psi[orow])
-    cov_w = rotate_cov_z(det.cov, psi[orow])
-    tr = tracks.update(t, det.observer, det.id, det.source, pos_w, cov_w, det.n_points,
+    tr = tracks.update(t, det.observer, det.id, det.source, pos_w, det.n_points,
                        cfg.coast_s)
     present = np.isin(tr.observer, np.asarray(list(ids), dtype=np.int64))
     show = present & (tr.updates >= cfg.confirm_updates) & (t - tr.last_t <= cfg.coast_s)
@@ -117,12 +112,12 @@ def filter_frame(tracks: Tracks, cfg: UvdarConfig, t: float, ids: Sequence[int],
     if len(k) == 0:
         return tr, empty_detections()
     okr = np.array([row[o] for o in tr.observer[k].tolist()], dtype=np.int64)
-    age = t - tr.last_t[k]
-    cov = tr.cov[k] + ((COAST_SPEED_MPS * age) ** 2)[:, None, None] * np.eye(3)
-    xyz = rotate_z(tr.pos[k] - pos[okr], -psi[okr])
-    cov_b = rotate_cov_z(cov, -psi[okr])
+    age = quantize_age(t - tr.last_t[k])
+    xyz = quantize_position(rotate_z(tr.pos[k] - pos[okr], -psi[okr]))
     order = np.lexsort((tr.id[k], okr))
-    k, xyz, cov_b = k[order], xyz[order], cov_b[order]
-    return tr, UvdarDetections(tr.observer[k], tr.id[k], tr.source[k], xyz, cov_b,
-                               tr.n_points[k], tr.n_points[k] >= 2)
+    k, xyz, age = k[order], xyz[order], age[order]
+    npts = tr.n_points[k]
+    cov = CovModel.from_config(cfg).covariance(xyz, npts, age)
+    return tr, UvdarDetections(tr.observer[k], tr.id[k], tr.source[k], xyz, cov, npts,
+                               npts >= 2, age)
 

@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 from emulator.config import UvdarConfig
 from emulator.errors import ConfigError, EmulatorError
 from emulator.scene import Obstacle
+from emulator.uvdar_cov import COAST_SPEED_MPS, MIN_BASELINE_PX, CovModel, max_range_m, quantize_position
 from world.cameras import camera_table, in_fov, in_fov_xyz
 from world.detections import UvdarDetections, detections_by_observer, empty_detections
 from world.identity import (
@@ -52,7 +53,7 @@ from world.identity import (
 )
 from world.obstacles import build_obstacles
 from world.spatial import expand, pairs_within, rotate_z
-from world.tracker import COAST_SPEED_MPS, TRACK_GATE_M, Tracks, filter_frame
+from world.tracker import TRACK_GATE_M, Tracks, filter_frame
 
 __all__ = [  # the sensor, and the names of its parts re-exported from their modules
     "ARM_ANGLES_RAD", "ARM_SIDE", "BOUNDARY_RATIO", "CLASSIFIER_MAX_HZ", "CLASSIFIER_MIN_HZ",
@@ -74,13 +75,6 @@ ARM_ANGLES_RAD: NDArray[np.float64] = np.radians([45.0, 135.0, 225.0, 315.0])
 LED_SPLAY_RAD: float = math.radians(45.0)
 #: Side of each arm: 0 = left (y > 0, first frequency), 1 = right (second frequency).
 ARM_SIDE: NDArray[np.int64] = np.array([0, 0, 1, 1])
-#: The target's marker constellation must span at least this many pixels (cfg.baseline_m
-#: seen at cfg.rad_per_px), else its left and right points merge into one blob whose
-#: blinking mixes two frequencies and cannot be decoded: this sets the maximum range
-#: (baseline 0.35 m, 0.22 deg/px -> 20.3 m). The real pose calculator merges image points
-#: closer than 3 px [code]; 4.5 px = 3 px + about one sigma of the 1-px point noise of a
-#: separation.
-MIN_BASELINE_PX: float = 4.5
 #: Neighbour-list skin: the pair list is reused until some UAV has moved half of it.
 VERLET_SKIN_M: float = 2.0
 
@@ -118,11 +112,12 @@ class UvdarSensor:
         self.body_radius_m = float(body_radius_m)
         self.cameras = camera_table(cfg.cameras)
         self.sigma_theta_rad = cfg.pixel_noise_px * cfg.rad_per_px
-        self.max_range_m = cfg.baseline_m / (MIN_BASELINE_PX * cfg.rad_per_px)
+        self.max_range_m = max_range_m(cfg)
         lo = cfg.min_range_m
         #: bearing-only detections sit at the middle of the useful range, +- its length
         self.bearing_only_range_m = 0.5 * (lo + self.max_range_m)
-        self.bearing_only_sigma_m = max(self.max_range_m - lo, 1.0)
+        self.cov_model = CovModel.from_config(cfg)
+        self.bearing_only_sigma_m = self.cov_model.bearing_only_sigma_m
 
         n = len(ids)
         self.classifier = FrequencyClassifier(default_frequency_table(n))
@@ -486,15 +481,12 @@ class UvdarSensor:
             direction, d_meas, ranged, sig_b = (direction[keep], d_meas[keep], ranged[keep],
                                                 sig_b[keep])
             observer, rid, source, npts = observer[keep], rid[keep], source[keep], npts[keep]
-        # the covariance the estimator can compute: from its own estimate, not the truth;
-        # var_r along the measured ray, var_t across it (e_az e_az' + e_el e_el' = I - e_r e_r')
-        var_r = np.where(ranged, (d_meas * d_meas * sig / cfg.baseline_m) ** 2,
-                         self.bearing_only_sigma_m ** 2)
-        var_t = (d_meas * sig_b) ** 2
-        cov = np.einsum("ki,kj->kij", direction * (var_r - var_t)[:, None], direction)
-        cov.reshape(-1, 9)[:, ::4] += var_t[:, None]  # the diagonal
-        return UvdarDetections(observer, rid, source, d_meas[:, None] * direction, cov, npts,
-                               ranged)
+        # published on the 1 mm grid, with the covariance the estimator can compute from its
+        # own estimate (not the truth): emulator.uvdar_cov, which the log reader calls too
+        xyz = quantize_position(d_meas[:, None] * direction)
+        age = np.zeros(len(xyz))
+        return UvdarDetections(observer, rid, source, xyz,
+                               self.cov_model.covariance(xyz, npts, age), npts, ranged, age)
 
     def _filter(self, t: float, ids: Sequence[int], pos: NDArray[np.float64],
                 psi: NDArray[np.float64], det: UvdarDetections) -> UvdarDetections:
