@@ -8,8 +8,8 @@ format. ``log_time`` is the world's sim time (ns) when the message was received 
 from the world's own truth and clock, never from a sender's claim -- so playback follows
 simulated time; ``publish_time`` is the wall time it was received, to the millisecond
 (finer digits are scheduling noise, and cost about 5 bytes a message). The writer flushes
-(closes its chunk) at least once a second, so a recorder killed with SIGKILL loses at
-most its last second. Invalid payloads (not decodable, or not signed by this run:
+(closes its chunk) at least every FLUSH_EVERY_S (5) wall seconds, so a recorder killed
+with SIGKILL loses at most its last 5 seconds. Invalid payloads (not decodable, or not signed by this run:
 docs/reliability.md) are counted and kept, base64, on the ``_invalid`` channel; nothing a
 sender puts can make the recorder lose a message.
 """
@@ -33,7 +33,10 @@ from emulator.logformat import LOG_FORMAT, RECORD_TYPES, LogTransform
 from emulator.protocol import MESSAGE_TYPES
 
 _LOG = logging.getLogger("swarmemu.record")
-FLUSH_EVERY_S = 1.0
+#: a chunk closes at least this often (wall s): what a SIGKILLed recorder can lose. Each
+#: chunk costs its indexes and a fresh compression window: closing one every second made
+#: a realtime 4-UAV log 15% larger than 5 s does (docs/performance.md)
+FLUSH_EVERY_S = 5.0
 PRODUCERS_GRACE_S = 5.0
 
 
