@@ -15,8 +15,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from emulator import config
 from emulator.launcher import new_run_id, run
+from emulator.protocol import Pose
 
 
 def _rss_by_role(run_id: str, cpu: dict[str, float] | None = None) -> dict[str, int]:
@@ -152,6 +155,9 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
     print(f"CPU reference: sum(range(3e7)) takes {cpu_reference_s():.3f} s (best of 3)\n")
     if what == "relay":
         return main_relay()
+    if what == "netem":
+        sc = config.load(scenario_path, overrides)
+        return main_netem(sc, repeat)
     sc = config.load(scenario_path, [*overrides, 'run.clock="lockstep"'])
     res = bench_lockstep(sc, repeat, dashboard=dashboard, keep=keep)
     if what == "log":
@@ -289,4 +295,53 @@ def main_relay() -> int:
         v = res[f"extra_latency_{q}_ms"]
         print(f"| latency beyond the configured delay, {q} | {v:.2f} ms |" if v is not None else "")
     print(f"| relay CPU | {100 * res['relay_cpu_fraction']:.0f}% of one core |")
+    return 0
+
+
+def bench_netem(network: config.NetworkConfig, n: int, seconds: float = 20.0
+                ) -> dict[str, float]:
+    """netem's link models alone (no Zenoh, no relay), as the lockstep relay drives them:
+    every agent sends a pose every 0.2 s (throttled by the links' rate), deliveries are
+    stepped every 0.1 s frame, statistics summarised every 1 s, agents on a 3 m grid.
+    Process CPU seconds per simulated second of each part; load-independent as far as
+    process CPU is (best of ``repeat`` in :func:`main_netem`)."""
+    from netem.links import Netem
+
+    model = Netem(network, list(range(n)), np.random.SeedSequence(7))
+    side = int(np.ceil(np.sqrt(n)))
+    pos = {i: (3.0 * (i % side), 3.0 * (i // side)) for i in range(n)}
+    cpu = {"send": 0.0, "deliver": 0.0, "stats": 0.0}
+    frames = int(round(seconds / 0.1))
+    for k in range(frames + 1):
+        t = k * 0.1
+        if k % 2 == 0:
+            t0 = time.process_time()
+            for i in range(n):
+                model.send(t, i, Pose(src=i, seq=k // 2, t=t, x=pos[i][0], y=pos[i][1], z=2.0,
+                                      yaw=0.0).encode())
+            cpu["send"] += time.process_time() - t0
+        t0 = time.process_time()
+        model.step_deliveries(t, pos)
+        cpu["deliver"] += time.process_time() - t0
+        if k % 10 == 0:
+            t0 = time.process_time()
+            model.stats()
+            cpu["stats"] += time.process_time() - t0
+    return {part: sec / seconds for part, sec in cpu.items()}
+
+
+def main_netem(sc: config.Scenario, repeat: int) -> int:
+    print(f"## swarmemu bench netem: link models alone, [network] of the scenario, "
+          f"best of {max(1, repeat)}\n")
+    print("| agents | links | send | deliver | stats (1 Hz) | total: CPU per sim second |")
+    print("|---|---|---|---|---|---|")
+    for n in (10, 30, 100):
+        best: dict[str, float] | None = None
+        for _ in range(max(1, repeat)):
+            cpu = bench_netem(sc.network, n)
+            best = cpu if best is None else {k: min(best[k], v) for k, v in cpu.items()}
+        assert best is not None
+        print(f"| {n} | {n * (n - 1)} | {1e3 * best['send']:.1f} ms | "
+              f"{1e3 * best['deliver']:.1f} ms | {1e3 * best['stats']:.1f} ms | "
+              f"{1e3 * sum(best.values()):.0f} ms |")
     return 0

@@ -232,10 +232,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --foxglove: WebSocket port (default %(default)s)")
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
-    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "log", "relay"),
+    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "log", "relay", "netem"),
                    help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
                    "log: run.mcap bytes per UAV-second and the recorder's CPU; "
-                   "relay: netem under 100 agents at 10 Hz, realtime")
+                   "relay: netem under 100 agents at 10 Hz, realtime; "
+                   "netem: CPU of the link models alone at 10, 30, 100 agents")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--set", dest="overrides", action="append", default=[])

@@ -18,6 +18,7 @@ and per source::
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -34,6 +35,8 @@ LINK_COUNTERS = ("sent", "delivered", "lost_partition", "lost_range", "lost_los"
 #: Integer counters of a source (the throttle in front of every link of that sender).
 SOURCE_COUNTERS = ("offered", "throttled", "released", "queue_dropped", "pending",
                    "pending_discarded")
+
+_LINK_GET = operator.attrgetter(*LINK_COUNTERS)
 
 _BIN_RATIO = 1.01  # relative width of a latency bin: percentiles within +-0.5 %
 _LOG_RATIO = math.log(_BIN_RATIO)
@@ -66,21 +69,8 @@ class LatencyHistogram:
             self._fold()
 
     def _fold(self) -> None:
-        if not self._buffer:
-            return
-        lat = np.asarray(self._buffer, dtype=float)
-        self._buffer = []
-        with np.errstate(divide="ignore"):
-            k = np.where(lat < _BIN_FLOOR_S, 0,
-                         1 + np.floor(np.log(np.maximum(lat, _BIN_FLOOR_S) / _BIN_FLOOR_S)
-                                      / _LOG_RATIO)).astype(np.int64)
-        keys, counts = np.unique(k, return_counts=True)
-        for key, c in zip(keys.tolist(), counts.tolist(), strict=True):
-            self.counts[key] = self.counts.get(key, 0) + c
-        self.n += lat.size
-        self.total_s += float(lat.sum())
-        self.min_s = min(self.min_s, float(lat.min()))
-        self.max_s = max(self.max_s, float(lat.max()))
+        if self._buffer:
+            fold_all((self,))
 
     def merge(self, other: LatencyHistogram) -> None:
         """Add every sample of ``other`` to this histogram."""
@@ -95,25 +85,66 @@ class LatencyHistogram:
 
     def percentile(self, q: float) -> float | None:
         """Nearest-rank ``q``-quantile (0 < q <= 1) in seconds; None when empty."""
+        return self.percentiles((q,))[0]
+
+    def percentiles(self, qs: Iterable[float]) -> list[float | None]:
+        """:meth:`percentile` of each of ``qs`` (ascending), in one pass over the bins."""
         self._fold()
+        qs = list(qs)
         if self.n == 0:
-            return None
-        rank = max(1, math.ceil(q * self.n))
-        seen = 0
+            return [None] * len(qs)
+        ranks = [max(1, math.ceil(q * self.n)) for q in qs]
+        out: list[float | None] = []
+        seen, i = 0, 0
         for k in sorted(self.counts):
             seen += self.counts[k]
-            if seen >= rank:
+            while i < len(ranks) and seen >= ranks[i]:
                 centre = 0.0 if k == 0 else _BIN_FLOOR_S * _BIN_RATIO ** (k - 0.5)
-                return min(max(centre, self.min_s), self.max_s)
-        return self.max_s  # not reached: the counts sum to n
+                out.append(min(max(centre, self.min_s), self.max_s))
+                i += 1
+            if i == len(ranks):
+                return out
+        return out + [self.max_s] * (len(ranks) - i)  # not reached: the counts sum to n
 
     def summary(self) -> dict[str, float | None]:
         """``latency_{p50,p95,max,mean}_s``; None when nothing was delivered."""
-        self._fold()
+        p50, p95 = self.percentiles((0.50, 0.95))
         empty = self.n == 0
-        return {"latency_p50_s": self.percentile(0.50), "latency_p95_s": self.percentile(0.95),
+        return {"latency_p50_s": p50, "latency_p95_s": p95,
                 "latency_max_s": None if empty else self.max_s,
                 "latency_mean_s": None if empty else self.total_s / self.n}
+
+
+def _bins(lat: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return np.where(lat < _BIN_FLOOR_S, 0,
+                        1 + np.floor(np.log(np.maximum(lat, _BIN_FLOOR_S) / _BIN_FLOOR_S)
+                                     / _LOG_RATIO)).astype(np.int64)
+
+
+def fold_all(hists: Iterable[LatencyHistogram]) -> None:
+    """Bin the buffered samples of many histograms in one numpy pass: at thousands of
+    links, the fixed cost of a numpy call per small buffer was most of netem's time."""
+    todo = [h for h in hists if h._buffer]
+    if not todo:
+        return
+    lens = [len(h._buffer) for h in todo]
+    lat = np.fromiter((x for h in todo for x in h._buffer), dtype=float, count=sum(lens))
+    keys = _bins(lat).tolist()
+    starts = np.cumsum([0, *lens[:-1]])
+    sums = np.add.reduceat(lat, starts).tolist()
+    mins = np.minimum.reduceat(lat, starts).tolist()
+    maxs = np.maximum.reduceat(lat, starts).tolist()
+    for h, a, n, total, lo, hi in zip(todo, starts.tolist(), lens, sums, mins, maxs,
+                                      strict=True):
+        counts = h.counts
+        for key in keys[a:a + n]:
+            counts[key] = counts.get(key, 0) + 1
+        h.n += n
+        h.total_s += total
+        h.min_s = min(h.min_s, lo)
+        h.max_s = max(h.max_s, hi)
+        h._buffer = []
 
 
 @dataclass
@@ -154,7 +185,8 @@ class LinkStats:
     def as_dict(self) -> dict[str, int | float | None]:
         """JSON-able counters, latency summary and ``delivery_ratio`` (unique delivered /
         sent; None when nothing was sent)."""
-        out: dict[str, int | float | None] = {name: getattr(self, name) for name in LINK_COUNTERS}
+        out: dict[str, int | float | None] = dict(zip(LINK_COUNTERS, _LINK_GET(self),
+                                                       strict=True))
         out.update(self.latency.summary())
         out["delivery_ratio"] = self.delivered_unique / self.sent if self.sent else None
         return out
@@ -198,10 +230,28 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
     """
     total = LinkStats()
     out_links: dict[str, object] = {}
+    fold_all(stats.latency for stats in links.values())
+    # the totals, as LinkStats.merge of every link in key order, without its per-link
+    # attribute loops (at 100 agents, 9 900 links a second)
+    sums = [0] * len(LINK_COUNTERS)
+    unique = 0
+    th = total.latency
+    tcounts = th.counts
     for (src, dst) in sorted(links):
         stats = links[(src, dst)]
-        total.merge(stats)
+        sums = list(map(operator.add, sums, _LINK_GET(stats)))
+        unique += stats.delivered_unique
+        h = stats.latency
+        for key, c in h.counts.items():
+            tcounts[key] = tcounts.get(key, 0) + c
+        th.n += h.n
+        th.total_s += h.total_s
+        th.min_s = min(th.min_s, h.min_s)
+        th.max_s = max(th.max_s, h.max_s)
         out_links[link_key(src, dst)] = stats.as_dict()
+    for name, value in zip(LINK_COUNTERS, sums, strict=True):
+        setattr(total, name, value)
+    total.delivered_unique = unique
     totals: dict[str, object] = dict(total.as_dict())
     totals.update(_sum_sources(sources.values()))
     return {"totals": totals, "links": out_links,
