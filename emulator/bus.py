@@ -89,6 +89,11 @@ def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false" if mode == "client" else "true")
     conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    # a link whose blocking (lockstep) messages cannot be pushed is closed after this long:
+    # Zenoh's 5 s default closed a starved recorder's link under load, and the frames
+    # published until it reconnected were lost from the log; wait a full lease instead
+    conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                      str(LEASE_MS * 1000))  # us
     return conf
 
 

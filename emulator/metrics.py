@@ -210,6 +210,9 @@ class RunMetrics:
     _contact: set[tuple[int, int]] = field(default_factory=set)
     blind_frames: int = 0
     swarm_frames: int = 0
+    #: [first, last] frame indices missing between frames seen (a log that lost frames)
+    gaps: list[list[int]] = field(default_factory=list)
+    _last_k: int | None = None
 
     def __post_init__(self) -> None:
         self.order = OrderSampler(self.duration_s)
@@ -221,6 +224,9 @@ class RunMetrics:
 
     def add(self, f: TruthFrame) -> None:
         self.frames += 1
+        if self._last_k is not None and f.k > self._last_k + 1:
+            self.gaps.append([self._last_k + 1, f.k - 1])
+        self._last_k = f.k if self._last_k is None else max(self._last_k, f.k)
         self.digest.update(f)
         if self.first_t is None:
             self.first_t = f.t
@@ -262,6 +268,7 @@ class RunMetrics:
             "swarming_start_s": self.order.start_t,
             "swarming_end_s": self._t_end,
             "truth_frames": self.frames,
+            "truth_gaps": [list(g) for g in self.gaps],
             "blind_spot_frames": self.blind_frames,
             "blind_spot_fraction": self.blind_frames / self.swarm_frames if self.swarm_frames else 0.0,
             "truth_digest": self.digest.hexdigest(),

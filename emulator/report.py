@@ -117,6 +117,12 @@ class ReportBuilder:
         lost = list(s.lost) if s else []
         rtf = (sim / wall) if wall > 0 else None
         fidelity = self.fidelity.result(sim, self.last_clock, s, self.last_netem, rtf)
+        gaps = self.metrics.gaps
+        if gaps:  # frames that ran but are not here: nothing computed from them is whole
+            missing = sum(b - a + 1 for a, b in gaps)
+            fidelity["verdict"] = "degraded"
+            fidelity.setdefault("reasons", []).append(
+                f"{missing} frames missing in {len(gaps)} gap(s), first {gaps[0][0]}-{gaps[0][1]}")
         report: dict[str, Any] = {
             "swarmemu_version": __version__,
             "run_id": self.run_id,

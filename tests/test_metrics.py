@@ -342,3 +342,15 @@ def test_digest_depends_on_frame_index_ids_and_order() -> None:
     frames = _frames()
     frames[3], frames[4] = frames[4], frames[3]
     assert metrics_from_frames(frames, 10.8, 0.5)["truth_digest"] != ref
+
+
+def test_frames_missing_from_a_log_are_listed_as_gaps() -> None:
+    m = RunMetrics(link_range_m=10.0, collision_distance_m=0.5)
+    for k in (0, 1, 2, 5, 6, 9, 10):
+        m.add(frame(k, (0.0, 0.1)))
+    out = m.result()
+    assert out["truth_frames"] == 7 and out["truth_gaps"] == [[3, 4], [7, 8]]
+    whole = RunMetrics(link_range_m=10.0, collision_distance_m=0.5)
+    for k in range(11):
+        whole.add(frame(k, (0.0, 0.1)))
+    assert whole.result()["truth_gaps"] == []

@@ -81,6 +81,27 @@ def test_a_corrupt_chunk_is_skipped_and_the_rest_kept(log: Path) -> None:
     assert report["log_damage"]["chunks_skipped"] == 1
 
 
+    assert report["truth_gaps"] == [[150, 199]]
+    assert report["fidelity"]["verdict"] == "degraded"
+    assert "50 frames missing in 1 gap(s), first 150-199" in report["fidelity"]["reasons"]
+
+
+def test_frames_the_recorder_never_heard_make_the_report_degraded(tmp_path: Path) -> None:
+    """A recorder whose link was closed misses frames without any damage in the file:
+    the report lists them and says degraded (docs/reliability.md)."""
+    sc = config.load(None, ["swarm.n=2"])
+    rec = McapRecorder(tmp_path / "run.mcap", sc, "r1")
+    for k in [*range(0, 40), *range(70, 100)]:
+        msg = Truth(k=k, t=k / 10, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0), z=(2.5, 2.5),
+                    yaw=(0.0, 0.0), vx=(0.0, 0.0), vy=(0.0, 0.0), phase="hover", alive=(0, 1))
+        rec.write(Keys("r1").truth, msg.encode(), wall_ns=k)
+    rec.finish()
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["log_complete"] is True and report["truth_frames"] == 70
+    assert report["truth_gaps"] == [[40, 69]]
+    assert report["fidelity"]["verdict"] == "degraded"
+
+
 def test_not_an_mcap_file_is_a_clear_error_on_the_command_line(tmp_path: Path) -> None:
     path = tmp_path / "notes.mcap"
     path.write_text("these are not the logs you are looking for\n" * 20)
