@@ -224,11 +224,12 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
                 "bottom_scale": 1.0, "top_scale": 1.0, "color": _colour((rgba[0], rgba[1], rgba[2], 0.12))}
         ents.append(_entity(t_s, f"uav_{i}", f"dp/{i}", cylinders=[disc]))
         used = [j for j in links.get(i, ()) if j in pos and j != i]
-        pts: list[dict[str, float]] = []
-        for j in used:
-            pts += [_point(x, y, z), _point(*pos[j])]
-        ents.append(_entity(t_s, WORLD_FRAME, f"links/{i}",
-                            lines=[_line(pts, (0.3, 0.7, 1.0, 0.6), LINE_LIST, 0.03)] if pts else []))
+        # a line list through indices: the UAV's point once, then each neighbour's (the
+        # neighbour count squared is the scene's largest term at 100 UAVs)
+        pts = [_point(x, y, z), *(_point(*pos[j]) for j in used)]
+        line = _line(pts, (0.3, 0.7, 1.0, 0.6), LINE_LIST, 0.03)
+        line["indices"] = [v for n in range(1, len(pts)) for v in (0, n)]
+        ents.append(_entity(t_s, WORLD_FRAME, f"links/{i}", lines=[line] if used else []))
         if setup.cameras_rad:
             r = min(setup.d_p_m, 3.0)
             lines = [_line(_arc(r, cy - hf / 2, cy + hf / 2, 0.0, 12, True),

@@ -16,6 +16,7 @@ import argparse
 import base64
 import dataclasses
 import importlib.util
+import json
 import subprocess
 import sys
 import tempfile
@@ -69,6 +70,8 @@ def wire_messages(path: Path) -> tuple[dict[str, str], list[tuple[str, bytes]]]:
         pending = None
 
     for topic, kind, obj in records:
+        if topic.startswith("/"):  # the Foxglove channels: the recorder derives them again
+            continue
         if kind == "invalid" and "within" in obj and pending is not None:
             raw = base64.b64decode(obj["payload_b64"])
             pending[2].append(raw if "fate" in pending[1] else (obj["within"]["index"], raw))

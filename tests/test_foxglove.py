@@ -75,7 +75,10 @@ def test_feed_scene_validates_one_entity_per_live_uav_and_deletes_the_lost() -> 
     arrow = ents["uav/2"]["arrows"][0]["pose"]
     assert arrow["position"] == {"x": 8.0, "y": 1.0, "z": 2.5}
     assert 2 * math.atan2(arrow["orientation"]["z"], arrow["orientation"]["w"]) == pytest.approx(0.3)
-    assert len(ents["links/0"]["lines"][0]["points"]) == 6  # three links, two points each
+    line = ents["links/0"]["lines"][0]
+    assert len(line["points"]) == 4 and line["indices"] == [0, 1, 0, 2, 0, 3]  # three links
+    ends = [line["points"][v] for v in line["indices"][1::2]]
+    assert [p["x"] for p in ends] == [4.0, 8.0, 12.0]  # to each neighbour (x = 4 id)
     assert ents["links/1"]["lines"] == []
     assert "fov/0" in ents and len(ents["fov/0"]["lines"]) == 3  # two cameras, one blind sector
     assert len(ents["obstacles"]["cylinders"]) == 1 and len(ents["obstacles"]["lines"]) == 1
