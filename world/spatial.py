@@ -63,12 +63,3 @@ def rotate_z(v: NDArray[np.float64], yaw: NDArray[np.float64]) -> NDArray[np.flo
     out[:, 1] = s * v[:, 0] + c * v[:, 1]
     out[:, 2] = v[:, 2]
     return out
-
-
-def rotate_cov_z(cov: NDArray[np.float64], yaw: NDArray[np.float64]) -> NDArray[np.float64]:
-    """R(yaw) cov R(yaw)^T for covariances (k, 3, 3)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    rot = np.zeros((len(yaw), 3, 3))
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
-    return np.einsum("kij,kjl,kml->kim", rot, cov, rot)
-
