@@ -97,8 +97,10 @@ def _colour(rgba: Sequence[float]) -> dict[str, float]:
     return {"r": rgba[0], "g": rgba[1], "b": rgba[2], "a": rgba[3]}
 
 
-POSITION_DECIMALS = 4  # 0.1 mm: the scene's numbers are rounded, to keep the log small
-QUAT_DECIMALS = 6
+#: the scene is a view of the truth (which the log keeps in full): its positions are drawn
+#: to the centimetre and its headings to about 0.01 degree, to keep the log small
+POSITION_DECIMALS = 2
+QUAT_DECIMALS = 4
 
 
 def _quat_yaw(yaw_rad: float) -> dict[str, float]:

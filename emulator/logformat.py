@@ -17,6 +17,11 @@ grows with the traffic and not with N^2 copies of it:
   their covariances when those are the model's function of the other fields
   (emulator.uvdar_cov): the reader recomputes them bit for bit.
 
+The records of the per-agent types in :data:`BATCHED` are written a frame at a time: one
+``batch`` record per type holds the frame's records of every agent as columns (a message
+per agent costs its MCAP header and index entry, 20 to 40 bytes, more than most records
+compress to). :func:`unbatch` gives the records back exactly, each with its agent's key.
+
 Adding a record type (e.g. a scene channel) means one entry in :data:`RECORD_TYPES`.
 """
 
@@ -37,9 +42,10 @@ from emulator.protocol import MESSAGE_TYPES, PROTOCOL_VERSION, Pose, Ref, Rx, Uv
 from emulator.uvdar_cov import CovModel
 
 #: the ``log_format`` entry of the ``swarmemu`` metadata record; logs without it are older
-LOG_FORMAT = "3"
-#: formats this version reads: 2 differs only in keeping every UVDAR covariance
-READ_FORMATS = ("2", "3")
+LOG_FORMAT = "4"
+#: formats this version reads: 3 writes a record per agent per frame (no ``batch``), 2
+#: also keeps every UVDAR covariance
+READ_FORMATS = ("2", "3", "4")
 INVALID_TOPIC = "_invalid"
 
 #: fate of one delivery in an ``rx`` record
@@ -150,9 +156,26 @@ def _record_types() -> dict[str, RecordType]:
                    "{k, id, index} of the ref/rx that carried it"}}), None,
         "raw bytes of what did not validate; `within` marks a payload inside a valid ref/rx")
     types["invalid"].schema["required"] = ["key", "error", "payload_b64"]
+
+
+    types["batch"] = RecordType("batch", _schema(
+        "batch", "one frame's records of one per-agent type, every agent's, as columns", {
+            "v": _V, "of": {"type": "string", "enum": list(BATCHED),
+                            "description": "the record type of the rows"},
+            "rows": _int("records in the batch (each on its agent's key "
+                         "swarm/<run>/agent/<id>/<of>)"),
+            "mm": _arr("string", "columns of arrays written in whole millimetres (integers; "
+                       "the record's value is the integer / 1000)"),
+            "cols": {"type": "object", "description": "per field of the rows (in their "
+                     "order), its value in each row"}}), None,
+        "one frame of a per-agent type: `of`, `rows`, `cols` (field -> per-row values)")
     return types
 
 
+#: per-agent record types written a frame at a time as ``batch`` records
+BATCHED = ("odom", "uvdar", "ref", "rx")
+#: columns whose values are arrays on the 1 mm grid (the world rounds detections to it)
+_MM_COLUMNS = {"uvdar": ("x", "y", "z")}
 RECORD_TYPES: dict[str, RecordType] = _record_types()
 
 
@@ -210,11 +233,16 @@ class LogTransform:
         self.invalid = 0  # payloads of a key that failed validation (not those inside one)
         self.corrupt_deliveries = 0
         self._held: list[tuple[str, Rx]] = []  # rx bundles waiting for their transmissions
+        self.last: Any = None  # the message of the last sample given to records()
 
-    def records(self, key: str, payload: bytes, signed: bool = True) -> list[Record]:
+    def records(self, key: str, payload: bytes, signed: bool = True,
+                msg: Any = None) -> list[Record]:
         """The records of one sample; the first stands for the sample itself (``invalid``
-        when it did not validate). ``signed``: it carries this run's signature."""
+        when it did not validate). ``signed``: it carries this run's signature. ``msg``:
+        the payload already decoded (and validated) as its key's type, if at hand; the
+        decoded message is left in :attr:`last` either way (None when invalid)."""
         type_name = self.keys.message_type(key)
+        self.last = None
         try:
             if type_name is None:
                 raise ProtocolError(f"no message type is carried on {key}")
@@ -223,7 +251,9 @@ class LogTransform:
             if type_name in ("netem_set", "fault_request"):  # operator text (never signed)
                 return [Record(key, type_name, {"v": PROTOCOL_VERSION,
                                                 "text": payload.decode("utf-8")})]
-            msg = MESSAGE_TYPES[type_name].decode(payload)
+            if msg is None or type(msg) is not MESSAGE_TYPES[type_name]:
+                msg = MESSAGE_TYPES[type_name].decode(payload)
+            self.last = msg
         except (ProtocolError, UnicodeDecodeError, ValueError, OverflowError) as e:
             self.invalid += 1
             return [_invalid(key, str(e), payload)]
@@ -398,6 +428,79 @@ def uvdar_from_record(obj: dict[str, Any], uvdar: UvdarConfig | CovModel | None 
                                 "detections": dets})
     except (KeyError, TypeError, ValueError) as e:
         raise ProtocolError(f"uvdar record: {e}") from e
+
+
+def batch_topic(keys: Keys, type_name: str) -> str:
+    return f"{keys.prefix}/batch/{type_name}"
+
+
+def batchable(rec: Record, keys: Keys) -> bool:
+    """``rec`` can go into a batch: a per-agent type on its agent's own key (a record on
+    another key is written alone, so the log keeps where it came from)."""
+    if rec.type_name not in BATCHED or rec.held:
+        return False
+    ident = rec.obj.get("id")
+    return type(ident) is int and rec.topic == keys.agent(ident, rec.type_name)
+
+
+def _on_mm_grid(rows: list[list[Any]]) -> list[list[int]] | None:
+    """``rows`` in whole millimetres when every value is a float that is exactly one
+    (the nearest double to a multiple of 0.001, not -0.0), else None."""
+    out = []
+    for vals in rows:
+        if type(vals) is not list:
+            return None
+        ints = []
+        for v in vals:
+            if type(v) is not float or abs(v) > 1e12:
+                return None
+            m = round(v * 1000)
+            if m / 1000 != v or (m == 0 and str(v)[0] == "-"):
+                return None
+            ints.append(m)
+        out.append(ints)
+    return out
+
+
+def batch_record(type_name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The ``batch`` record of ``rows`` (records of ``type_name`` with the same fields in
+    the same order)."""
+    names = list(rows[0])
+    cols: dict[str, list[Any]] = {name: [r[name] for r in rows] for name in names}
+    mm = []
+    for name in _MM_COLUMNS.get(type_name, ()):
+        if name in cols:
+            ints = _on_mm_grid(cols[name])
+            if ints is not None:
+                cols[name] = ints
+                mm.append(name)
+    return {"v": PROTOCOL_VERSION, "of": type_name, "rows": len(rows), "mm": mm, "cols": cols}
+
+
+def unbatch(obj: Any) -> tuple[str, list[dict[str, Any]]]:
+    """(record type, its records) of a ``batch`` record, exactly as they were batched."""
+    if not isinstance(obj, dict):
+        raise ProtocolError(f"batch record: expected a JSON object, got {type(obj).__name__}")
+    of, n, mm, cols = obj.get("of"), obj.get("rows"), obj.get("mm", []), obj.get("cols")
+    if of not in BATCHED:
+        raise ProtocolError(f"batch record: 'of' must be one of {', '.join(BATCHED)}, got {of!r}")
+    if type(n) is not int or n < 1:
+        raise ProtocolError(f"batch record: 'rows' must be a positive integer, got {n!r}")
+    if not isinstance(cols, dict) or "id" not in cols or not all(
+            isinstance(c, list) and len(c) == n for c in cols.values()):
+        raise ProtocolError(f"batch record: 'cols' must map each field (id among them) to "
+                            f"{n} values")
+    if not isinstance(mm, list) or not all(isinstance(c, str) and c in cols for c in mm):
+        raise ProtocolError("batch record: 'mm' must name columns of the batch")
+    cols = dict(cols)
+    try:
+        for name in mm:
+            cols[name] = [[m / 1000 for m in vals] for vals in cols[name]]
+    except TypeError as e:
+        raise ProtocolError(f"batch record: millimetre column: {e}") from e
+    names = list(cols)
+    columns = [cols[name] for name in names]
+    return of, [dict(zip(names, vals, strict=True)) for vals in zip(*columns, strict=True)]
 
 
 @dataclass(frozen=True)

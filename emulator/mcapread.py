@@ -23,7 +23,8 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from emulator.errors import EmulatorError
+from emulator.errors import EmulatorError, ProtocolError
+from emulator.logformat import unbatch
 
 MAGIC = b"\x89MCAP0\r\n"
 _KNOWN = {int(op) for op in Opcode}
@@ -44,20 +45,22 @@ class McapContent:
     records: list[tuple[str, str, dict[str, Any]]] = field(default_factory=list)
     damage: list[Damage] = field(default_factory=list)
     unknown_channel: int = 0  # messages whose channel record was lost with a damaged chunk
+    bad_batches: int = 0  # batch records that did not hold rows (not the recorder's)
 
     @property
     def complete(self) -> bool:
-        return not self.damage
+        return not self.damage and not self.bad_batches
 
     def damage_report(self) -> dict[str, Any] | None:
         """What was lost, for the report (None when the log is intact)."""
-        if not self.damage:
+        if self.complete:
             return None
         return {
             "bytes_skipped": sum(d.length for d in self.damage),
             "chunks_skipped": sum(1 for d in self.damage if d.what == "damaged chunk"),
             "truncated_tail": any(d.what == "truncated tail" for d in self.damage),
             "messages_without_channel": self.unknown_channel,
+            "unreadable_batches": self.bad_batches,
             "gaps": [{"what": d.what, "offset": d.offset, "bytes": d.length,
                       "sim_from_s": d.after_s, "sim_to_s": d.before_s} for d in self.damage],
         }
@@ -172,5 +175,15 @@ def read(path: Path) -> McapContent:
             obj = json.loads(raw)
         except ValueError:
             continue  # a record that passed its CRC is the recorder's own JSON
+        if type_name == "batch":  # a frame of per-agent records: each on its agent's key
+            try:
+                of, rows = unbatch(obj)
+            except ProtocolError:
+                out.bad_batches += 1
+                continue
+            prefix = topic.rsplit("/batch/", 1)[0]
+            out.records.extend((f"{prefix}/agent/{row.get('id')}/{of}", of, row)
+                               for row in rows)
+            continue
         out.records.append((topic, type_name, obj))
     return out

@@ -29,8 +29,14 @@ from mcap.writer import CompressionType, Writer
 from emulator import __version__, bus, foxglove_scene
 from emulator.config import Scenario
 from emulator.keys import Keys
-from emulator.logformat import LOG_FORMAT, RECORD_TYPES, LogTransform
-from emulator.protocol import MESSAGE_TYPES
+from emulator.logformat import (
+    LOG_FORMAT,
+    RECORD_TYPES,
+    LogTransform,
+    batch_record,
+    batch_topic,
+    batchable,
+)
 
 _LOG = logging.getLogger("swarmemu.record")
 #: a chunk closes at least this often (wall s): what a SIGKILLed recorder can lose. Each
@@ -84,6 +90,10 @@ class McapRecorder:
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
         self.sim_ns = 0
+        #: per batched type, the rows of the current frame (written as one ``batch`` record
+        #: when the world's clock moves on, a quiet second flushes, or the log ends)
+        self._batch: dict[str, list[dict[str, Any]]] = {}
+        self._batch_wall_ns = 0
         self._max_t = scenario.run.hover_s + scenario.run.duration_s + scenario.run.frame_s
         self._last_flush = time.monotonic()
         self.finished = False
@@ -107,16 +117,19 @@ class McapRecorder:
                 metadata={"type": type_name})
         return self._channels[topic]
 
-    def write(self, key: str, payload: bytes, wall_ns: int, signed: bool = True) -> str | None:
+    def write(self, key: str, payload: bytes, wall_ns: int, signed: bool = True,
+              msg: Any = None) -> str | None:
         """Log one sample; returns its message type when it was valid (else None: it went
-        to ``_invalid``). ``signed``: it carries this run's signature (bus.RunSigner)."""
-        records = self.transform.records(key, payload, signed=signed)
+        to ``_invalid``). ``signed``: it carries this run's signature (bus.RunSigner).
+        ``msg``: the payload already decoded as its key's type (the in-process engine)."""
+        records = self.transform.records(key, payload, signed=signed, msg=msg)
+        decoded = self.transform.last
         valid = None if records[0].type_name == "invalid" else records[0].type_name
         if self.transform.held and not records[0].held:
             records += self.transform.release(self.sim_ns / 1e9)
         self._write_records(records, wall_ns)
-        if valid in foxglove_scene.INPUT_TYPES:  # the scene channels follow the raw record
-            self.write_foxglove(MESSAGE_TYPES[valid].decode(payload), wall_ns)
+        if valid in foxglove_scene.INPUT_TYPES and decoded is not None:
+            self.write_foxglove(decoded, wall_ns)  # the scene channels follow the raw record
         self.flush_if_due()
         return valid
 
@@ -124,22 +137,44 @@ class McapRecorder:
         for rec in records:
             if rec.held:  # an rx waiting for its transmissions' ref: written on release
                 continue
+            self.counts[rec.type_name] = self.counts.get(rec.type_name, 0) + 1
             if rec.type_name in ("truth", "clock"):  # the world's clock, and only it
                 self._advance(rec.obj["t"])
-            channel = self._channel(rec.topic, rec.type_name)
-            seq = self._seq.get(channel, 0)
-            self._seq[channel] = seq + 1
-            self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
-                                    publish_time=_publish_ns(wall_ns),
-                                    data=_JSON.encode(rec.obj).encode(),
-                                    sequence=seq)
-            self.counts[rec.type_name] = self.counts.get(rec.type_name, 0) + 1
+            elif batchable(rec, self.keys):
+                rows = self._batch.setdefault(rec.type_name, [])
+                if rows and rows[0].keys() != rec.obj.keys():  # other fields: a new batch
+                    self._write_batch(rec.type_name)
+                    rows = self._batch.setdefault(rec.type_name, [])
+                rows.append(rec.obj)
+                self._batch_wall_ns = wall_ns
+                continue
+            self._add(rec.topic, rec.type_name, _JSON.encode(rec.obj).encode(), wall_ns)
+
+    def _add(self, topic: str, type_name: str, data: bytes, wall_ns: int) -> None:
+        channel = self._channel(topic, type_name)
+        seq = self._seq.get(channel, 0)
+        self._seq[channel] = seq + 1
+        self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
+                                publish_time=_publish_ns(wall_ns), data=data, sequence=seq)
+
+    def _write_batch(self, type_name: str) -> None:
+        rows = self._batch.pop(type_name)
+        self._add(batch_topic(self.keys, type_name), "batch",
+                  _JSON.encode(batch_record(type_name, rows)).encode(), self._batch_wall_ns)
+
+    def _write_batches(self) -> None:
+        for type_name in list(self._batch):  # in the order the frame's first rows came
+            self._write_batch(type_name)
 
     def _advance(self, t: float) -> None:
         """Move the log clock to the world's sim time ``t`` (never back, never past the
-        run's end by more than a frame: a lie cannot push it out of the run)."""
+        run's end by more than a frame: a lie cannot push it out of the run); the frame's
+        batches are written first, at the frame's time."""
         if 0.0 <= t <= self._max_t:
-            self.sim_ns = max(self.sim_ns, int(round(t * 1e9)))
+            new = max(self.sim_ns, int(round(t * 1e9)))
+            if new != self.sim_ns:
+                self._write_batches()
+                self.sim_ns = new
 
     def write_foxglove(self, msg: Any, wall_ns: int) -> None:
         """The Foxglove channels (/scene, /tf, /events, /order) derived from ``msg``
@@ -164,12 +199,14 @@ class McapRecorder:
     def flush_if_due(self) -> None:
         now = time.monotonic()
         if now - self._last_flush >= FLUSH_EVERY_S:
+            self._write_batches()
             self.writer.flush()
             self._last_flush = now
 
     def finish(self) -> None:
         if not self.finished:
             self._write_records(self.transform.release(None), time.time_ns())
+            self._write_batches()
             self.finished = True
             self.writer.finish()
             self._file.close()

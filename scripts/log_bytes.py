@@ -37,6 +37,8 @@ def breakdown(path: Path) -> None:
         for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
             kind = channel.topic if channel.topic.startswith("/") else channel.metadata.get(
                 "type", channel.topic)
+            if kind == "batch":  # a frame of one per-agent type (log format 4)
+                kind = "batch/" + channel.topic.rsplit("/", 1)[1]
             groups[kind].append(message.data)
     sc = from_dict(json.loads(meta["scenario"]))
     uav_s = sc.swarm.n * (sc.run.hover_s + sc.run.duration_s)

@@ -36,58 +36,56 @@ OLD_REV = "0e72565"
 
 
 def wire_messages(path: Path) -> tuple[dict[str, str], list[tuple[str, bytes]]]:
-    """(header metadata, [(key, payload)]) in log order, from a log of format 2 or 3."""
+    """(header metadata, [(key, payload)]) in log order, from a log of format 2, 3 or 4."""
     meta, records, _ = read_mcap(path)
     uvdar = config.from_dict(json.loads(meta["scenario"])).uvdar
     tx: dict[tuple[int, int], bytes] = {}
     out: list[tuple[str, bytes]] = []
-    pending: tuple[str, dict[str, Any], list[Any]] | None = None  # ref or rx awaiting parts
+    # payloads kept raw inside a ref/rx, by (key, k, id) of the record that carried them
+    # (format 4 writes them before the frame's batch, format 3 after their record)
+    inside: dict[tuple[str, int, int], list[tuple[int, bytes]]] = {}
+    for _topic, kind, obj in records:
+        if kind == "invalid" and "within" in obj:
+            w = obj["within"]
+            inside.setdefault((obj["key"], w["k"], w["id"]), []).append(
+                (w["index"], base64.b64decode(obj["payload_b64"])))
 
-    def close() -> None:
-        nonlocal pending
-        if pending is None:
-            return
-        key, obj, parts = pending
+    def rebuilt(key: str, obj: dict[str, Any]) -> bytes:
+        parts = inside.pop((key, obj["k"], obj["id"]), [])
         if "fate" in obj:  # rx: rebuild the payloads in delivery order
-            raw = iter(parts)
+            raw = iter(p for _, p in parts)
             payloads = [tx[(s, q)] if f == FATE_OK else next(raw)
                         for s, q, f in zip(obj["src"], obj["seq"], obj["fate"], strict=True)]
             fields = {k: v for k, v in obj.items() if k not in ("src", "seq", "fate")}
             rx = dataclasses.replace(Rx.from_json({**fields, "payloads": []}),
                                      payloads=tuple(payloads))
-            out.append((key, rx.encode()))
-        else:  # ref: its tx list, with the raw invalid ones (that followed) at their index
-            payloads: list[bytes] = []
-            for pose in obj["tx"]:
-                payload = Pose.from_json({"v": obj["v"], **pose}).encode()
-                tx[(pose["src"], pose["seq"])] = payload
-                payloads.append(payload)
-            for index, raw_payload in parts:
-                payloads.insert(index, raw_payload)
-            ref = dataclasses.replace(Ref.from_json({k: v for k, v in obj.items() if k != "tx"}),
-                                      payloads=tuple(payloads))
-            out.append((key, ref.encode()))
-        pending = None
+            return rx.encode()
+        payloads = []  # ref: its tx list, with the raw invalid ones at their index
+        for pose in obj["tx"]:
+            payload = Pose.from_json({"v": obj["v"], **pose}).encode()
+            tx[(pose["src"], pose["seq"])] = payload
+            payloads.append(payload)
+        for index, raw_payload in parts:
+            payloads.insert(index, raw_payload)
+        ref = dataclasses.replace(Ref.from_json({k: v for k, v in obj.items() if k != "tx"}),
+                                  payloads=tuple(payloads))
+        return ref.encode()
 
     for topic, kind, obj in records:
         if topic.startswith("/"):  # the Foxglove channels: the recorder derives them again
             continue
-        if kind == "invalid" and "within" in obj and pending is not None:
-            raw = base64.b64decode(obj["payload_b64"])
-            pending[2].append(raw if "fate" in pending[1] else (obj["within"]["index"], raw))
+        if kind == "invalid" and "within" in obj:
             continue
-        close()
         if kind in ("ref", "rx"):
-            pending = (topic, obj, [])
+            out.append((topic, rebuilt(topic, obj)))
         elif kind == "uvdar":
             out.append((topic, uvdar_from_record(obj, uvdar).encode()))
         elif kind == "invalid":
             out.append((obj["key"], base64.b64decode(obj["payload_b64"])))
-        elif kind == "netem_set":
+        elif kind in ("netem_set", "fault_request"):  # operator text, logged as it came
             out.append((topic, obj["text"].encode()))
         else:
             out.append((topic, MESSAGE_TYPES[kind].from_json(obj).encode()))
-    close()
     return meta, out
 
 

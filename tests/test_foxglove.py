@@ -74,7 +74,8 @@ def test_feed_scene_validates_one_entity_per_live_uav_and_deletes_the_lost() -> 
     assert sorted(i for i in ents if i.startswith("uav/")) == ["uav/0", "uav/1", "uav/2", "uav/3"]
     arrow = ents["uav/2"]["arrows"][0]["pose"]
     assert arrow["position"] == {"x": 8.0, "y": 1.0, "z": 2.5}
-    assert 2 * math.atan2(arrow["orientation"]["z"], arrow["orientation"]["w"]) == pytest.approx(0.3)
+    yaw = 2 * math.atan2(arrow["orientation"]["z"], arrow["orientation"]["w"])
+    assert yaw == pytest.approx(0.3, abs=2e-4)  # headings to about 0.01 degree
     line = ents["links/0"]["lines"][0]
     assert len(line["points"]) == 4 and line["indices"] == [0, 1, 0, 2, 0, 3]  # three links
     ends = [line["points"][v] for v in line["indices"][1::2]]

@@ -27,11 +27,13 @@ from emulator.logformat import (
     RECORD_TYPES,
     TX_MEMORY_S,
     LogTransform,
+    batch_record,
     deliveries,
     message_from_record,
+    unbatch,
     uvdar_from_record,
 )
-from emulator.protocol import Pose, Ref, Rx, Summary, Truth, Uvdar
+from emulator.protocol import Odom, Pose, Ref, Rx, Summary, Truth, Uvdar
 from emulator.recorder import McapRecorder
 from emulator.report import read_mcap, report_from_mcap
 
@@ -256,13 +258,19 @@ def test_standard_reader_opens_each_compression(tmp_path: Path, compression: str
         summary = reader.get_summary()
         assert summary is not None
         assert {ci.compression for ci in summary.chunk_indexes} == {chunk}
-        topics = {}
+        topics: dict[str, int] = {}
+        rows: dict[str, int] = {}
         for schema, channel, message in reader.iter_messages():
             topics[channel.topic] = topics.get(channel.topic, 0) + 1
-            json.loads(message.data)
+            obj = json.loads(message.data)
             assert schema is not None and schema.encoding == "jsonschema"
-    assert topics[f"{KEY}/truth"] == 50 and topics[f"{KEY}/agent/1/ref"] == 50
-    assert topics[f"{KEY}/agent/0/rx"] == 50 and f"{KEY}/agent/0/ref" in topics
+            if channel.metadata.get("type") == "batch":  # a frame of both agents' records
+                assert obj["of"] == channel.topic.rsplit("/", 1)[1]
+                rows[obj["of"]] = rows.get(obj["of"], 0) + obj["rows"]
+                assert sorted(obj["cols"]["id"]) == [0, 1]
+    assert topics[f"{KEY}/truth"] == 50 and topics[f"{KEY}/batch/ref"] == 50
+    assert topics[f"{KEY}/batch/rx"] == 50 and rows == {"ref": 100, "rx": 100}
+    assert not any("/agent/" in t for t in topics)  # every record went into its frame's batch
     assert "_invalid" not in topics  # every delivery matched its transmission
     report, _ = report_from_mcap(path)
     assert report["truth_frames"] == 50 and report["completed"] is True
@@ -281,6 +289,120 @@ def test_compression_shrinks_the_log(tmp_path: Path) -> None:
     assert sizes["zstd"] * 4 < sizes["none"]
 
 
+def _det(j: int, x: float, y: float, z: float) -> dict:
+    return {"id": j, "x": x, "y": y, "z": z, "cov": tuple(0.01 * (c % 4 == 0) for c in range(9)),
+            "n": 2, "age": 0.0}
+
+
+def _batch_inputs() -> list[tuple[str, bytes]]:
+    """Two frames of three agents: odom, uvdar on the mm grid (with a -0.0), uvdar off it,
+    ref and rx; one ref on another agent's key, and a garbage odom."""
+    out: list[tuple[str, bytes]] = []
+    for k in range(2):
+        t = k / 10
+        out.append((f"{KEY}/truth", Truth(k=k, t=t, ids=(0, 1, 2), x=(0.0, 6.0, 3.0),
+                                          y=(0.0, 0.0, 4.0), z=(2.5,) * 3, yaw=(0.0,) * 3,
+                                          vx=(0.1,) * 3, vy=(0.0,) * 3,
+                                          phase="swarming").encode()))
+        for i in range(3):
+            out.append((f"{KEY}/agent/{i}/odom", Odom(
+                k=k, t=t, id=i, x=0.1 * i + 1 / 3, y=-2.0, z=2.5, yaw=0.25, vx=0.0, vy=-0.0,
+                mission="start", rx=True, uvdar=True).encode()))
+        grid = (_det(1, 6.001, -0.0, 0.012), _det(2, -3.25, 4.0, -0.004))
+        off = (_det(0, 6.0001, 0.0, 0.0),)  # a tenth of a mm: not on the grid
+        out.append((f"{KEY}/agent/0/uvdar", Uvdar(k=k, t=t, id=0, detections=grid).encode()))
+        out.append((f"{KEY}/agent/1/uvdar", Uvdar(k=k, t=t, id=1, detections=()).encode()))
+        out.append((f"{KEY}/agent/2/uvdar", Uvdar(k=k, t=t, id=2, detections=off).encode()))
+        for i in range(3):
+            out.append((f"{KEY}/agent/{i}/ref", _ref(i, k, (_pose(i, k, t),))))
+        out.append((f"{KEY}/agent/1/ref", _ref(2, k, ())))  # agent 2's ref on agent 1's key
+        out.append((f"{KEY}/agent/1/odom", b"\xc1 not msgpack"))
+        for i in range(3):
+            out.append((f"{KEY}/agent/{i}/rx", Rx(k=k, t=t, id=i, payloads=(
+                _pose((i + 1) % 3, k, t),), tx_s=(t,)).encode()))
+    return out
+
+
+def test_batched_log_reads_back_every_record_exactly(tmp_path: Path) -> None:
+    """The recorder writes per-agent records a frame at a time; the reader gives back the
+    records the transform made, in order per agent, each on the key it came on."""
+    sc = config.from_dict({"swarm": {"n": 3}})
+    expected = []
+    lt = LogTransform(RUN, sc.uvdar)
+    rec = McapRecorder(tmp_path / "run.mcap", sc, RUN)
+    for i, (key, payload) in enumerate(_batch_inputs()):
+        expected += [(r.topic, r.type_name, json.loads(json.dumps(r.obj)))
+                     for r in lt.records(key, payload)]
+        rec.write(key, payload, 1000 + i)
+    rec.finish()
+    _, records, complete = read_mcap(tmp_path / "run.mcap")
+    assert complete
+
+    def per_topic(rows: list) -> dict:  # in order per key and per agent the record names
+        out: dict = {}
+        for topic, kind, obj in rows:
+            if not topic.startswith("/"):  # not the Foxglove channels derived from them
+                out.setdefault((topic, kind, obj.get("id")), []).append(obj)
+        return out
+
+    got = per_topic(records)
+    assert got == per_topic(expected) and len(got) == 15  # truth, _invalid, 13 per agent
+    got = {k[:2]: v for k, v in got.items()}
+    odom = got[(f"{KEY}/agent/0/odom", "odom")][0]
+    assert str(odom["vy"]) == "-0.0" and odom["x"] == 1 / 3  # doubles as they were
+    uv = got[(f"{KEY}/agent/0/uvdar", "uvdar")][0]
+    assert uv["x"] == [6.001, -3.25] and str(uv["y"][0]) == "-0.0"
+    assert got[(f"{KEY}/agent/2/uvdar", "uvdar")][0]["x"] == [6.0001]
+    assert [o["k"] for o in got[(f"{KEY}/agent/1/ref", "ref")]] == [0, 1]
+    with open(tmp_path / "run.mcap", "rb") as f:
+        topics = {c.topic for _, c, _ in make_reader(f).iter_messages()}
+    # the foreign-key ref stays a message of its own; the rest are batches
+    assert {t for t in topics if "/agent/" in t} == {f"{KEY}/agent/1/ref"}
+    assert {f"{KEY}/batch/{t}" for t in ("odom", "uvdar", "ref", "rx")} <= topics
+
+
+def test_a_batch_keeps_values_off_the_mm_grid_as_they_are() -> None:
+    rows = [{"id": 0, "x": [0.001, -0.0]}, {"id": 1, "x": [2.0]}]
+    assert batch_record("uvdar", rows)["mm"] == []  # -0.0 has no integer form
+    rows[0]["x"] = [0.001, 1e-4]
+    assert batch_record("uvdar", rows)["mm"] == []
+    rows[0]["x"] = [0.001, -7.25]
+    b = batch_record("uvdar", rows)
+    assert b["mm"] == ["x"] and b["cols"]["x"] == [[1, -7250], [2000]]
+    assert unbatch(json.loads(json.dumps(b))) == ("uvdar", rows)
+
+
+@pytest.mark.parametrize("bad, why", [
+    ({"of": "truth", "rows": 1, "cols": {"id": [0]}}, "'of' must be one of"),
+    ({"of": "odom", "rows": 0, "cols": {}}, "'rows' must be a positive"),
+    ({"of": "odom", "rows": 2, "cols": {"id": [0]}}, "map each field .* to 2 values"),
+    ({"of": "odom", "rows": 1, "cols": {"x": [0.5]}}, r"\(id among them\)"),
+    ({"of": "odom", "rows": 1, "mm": ["x"], "cols": {"id": [0]}}, "'mm' must name"),
+    ({"of": "uvdar", "rows": 1, "mm": ["x"], "cols": {"id": [0], "x": [5]}}, "millimetre column"),
+    ([1, 2], "expected a JSON object"),
+])
+def test_a_malformed_batch_is_refused_with_its_reason(bad: object, why: str) -> None:
+    with pytest.raises(ProtocolError, match=why):
+        unbatch(bad)
+
+
+def test_the_reader_counts_a_batch_it_cannot_read(tmp_path: Path) -> None:
+    """A batch record that is intact on disk but holds no rows (another writer's) is
+    counted, and the log is not called complete."""
+    sc = config.from_dict({"swarm": {"n": 2}})
+    rec = McapRecorder(tmp_path / "run.mcap", sc, RUN)
+    for i in (0, 1):
+        rec.write(f"{KEY}/agent/{i}/ref", _ref(i, 0, ()), 1)
+    rec._add(f"{KEY}/batch/rx", "batch", b'{"v":1,"of":"rx","rows":7,"mm":[],"cols":{}}', 2)
+    rec.finish()
+    from emulator import mcapread
+
+    content = mcapread.read(tmp_path / "run.mcap")
+    assert content.bad_batches == 1 and not content.complete and not content.damage
+    assert content.damage_report()["unreadable_batches"] == 1
+    assert [kind for _, kind, _ in content.records if kind in ("ref", "rx")] == ["ref", "ref"]
+
+
 def _old_log(path: Path) -> None:
     """A log as swarmemu wrote it before log format 2: no ``log_format`` entry."""
     with open(path, "wb") as f:
@@ -293,7 +415,7 @@ def _old_log(path: Path) -> None:
 
 def test_old_log_is_refused_with_one_line(tmp_path: Path) -> None:
     _old_log(tmp_path / "old.mcap")
-    with pytest.raises(EmulatorError, match=f"log format '1'.*reads log formats '2', '3' \\(it writes '{LOG_FORMAT}'\\)"):
+    with pytest.raises(EmulatorError, match=f"log format '1'.*reads log formats '2', '3', '4' \\(it writes '{LOG_FORMAT}'\\)"):
         report_from_mcap(tmp_path / "old.mcap")
     cli = subprocess.run(swarmemu_cmd("report", str(tmp_path / "old.mcap")), cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
