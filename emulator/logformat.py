@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -166,9 +167,12 @@ def _record_types() -> dict[str, RecordType]:
                          "swarm/<run>/agent/<id>/<of>)"),
             "mm": _arr("string", "columns of arrays written in whole millimetres (integers; "
                        "the record's value is the integer / 1000)"),
+            "neg0": {"type": "object", "description": "only when some are: per millimetre "
+                     "column, the flat indices (row by row) of its values that are -0.0"},
             "cols": {"type": "object", "description": "per field of the rows (in their "
                      "order), its value in each row"}}), None,
         "one frame of a per-agent type: `of`, `rows`, `cols` (field -> per-row values)")
+    types["batch"].schema["required"].remove("neg0")
     return types
 
 
@@ -443,10 +447,13 @@ def batchable(rec: Record, keys: Keys) -> bool:
     return type(ident) is int and rec.topic == keys.agent(ident, rec.type_name)
 
 
-def _on_mm_grid(rows: list[list[Any]]) -> list[list[int]] | None:
-    """``rows`` in whole millimetres when every value is a float that is exactly one
-    (the nearest double to a multiple of 0.001, not -0.0), else None."""
+def _on_mm_grid(rows: list[list[Any]]) -> tuple[list[list[int]], list[int]] | None:
+    """``rows`` in whole millimetres, and the flat indices of its -0.0s (0 here), when
+    every value is a float that is exactly one (the nearest double to a multiple of
+    0.001); else None."""
     out = []
+    negative_zeros = []
+    flat = 0
     for vals in rows:
         if type(vals) is not list:
             return None
@@ -455,11 +462,14 @@ def _on_mm_grid(rows: list[list[Any]]) -> list[list[int]] | None:
             if type(v) is not float or abs(v) > 1e12:
                 return None
             m = round(v * 1000)
-            if m / 1000 != v or (m == 0 and str(v)[0] == "-"):
+            if m / 1000 != v:
                 return None
+            if m == 0 and math.copysign(1.0, v) < 0:
+                negative_zeros.append(flat)
             ints.append(m)
+            flat += 1
         out.append(ints)
-    return out
+    return out, negative_zeros
 
 
 def batch_record(type_name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -468,13 +478,19 @@ def batch_record(type_name: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
     names = list(rows[0])
     cols: dict[str, list[Any]] = {name: [r[name] for r in rows] for name in names}
     mm = []
+    neg0: dict[str, list[int]] = {}
     for name in _MM_COLUMNS.get(type_name, ()):
         if name in cols:
-            ints = _on_mm_grid(cols[name])
-            if ints is not None:
-                cols[name] = ints
+            grid = _on_mm_grid(cols[name])
+            if grid is not None:
+                cols[name] = grid[0]
                 mm.append(name)
-    return {"v": PROTOCOL_VERSION, "of": type_name, "rows": len(rows), "mm": mm, "cols": cols}
+                if grid[1]:
+                    neg0[name] = grid[1]
+    out = {"v": PROTOCOL_VERSION, "of": type_name, "rows": len(rows), "mm": mm, "cols": cols}
+    if neg0:
+        out["neg0"] = neg0
+    return out
 
 
 def unbatch(obj: Any) -> tuple[str, list[dict[str, Any]]]:
@@ -492,10 +508,21 @@ def unbatch(obj: Any) -> tuple[str, list[dict[str, Any]]]:
                             f"{n} values")
     if not isinstance(mm, list) or not all(isinstance(c, str) and c in cols for c in mm):
         raise ProtocolError("batch record: 'mm' must name columns of the batch")
+    neg0 = obj.get("neg0", {})
+    if not isinstance(neg0, dict) or not set(neg0) <= set(mm):
+        raise ProtocolError("batch record: 'neg0' must name millimetre columns")
     cols = dict(cols)
     try:
         for name in mm:
             cols[name] = [[m / 1000 for m in vals] for vals in cols[name]]
+            zeros = set(neg0.get(name, ()))
+            if zeros:
+                flat = 0
+                for vals in cols[name]:
+                    for j in range(len(vals)):
+                        if flat in zeros:
+                            vals[j] = -0.0
+                        flat += 1
     except TypeError as e:
         raise ProtocolError(f"batch record: millimetre column: {e}") from e
     names = list(cols)

@@ -23,7 +23,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+import mcap.writer
 import zenoh
+import zstandard
 from mcap.writer import CompressionType, Writer
 
 from emulator import __version__, bus, foxglove_scene
@@ -50,6 +52,23 @@ COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                "none": CompressionType.NONE}
 #: chunk size before compression (docs/performance.md: larger chunks compress no better)
 CHUNK_BYTES = 1024 * 1024
+#: zstd level of the chunks: 6 writes a 100-UAV log 5% smaller than the library's 3 for
+#: 2% more recorder CPU (docs/performance.md); any zstd reader reads any level
+ZSTD_LEVEL = 6
+
+
+class _Zstd:
+    """What ``mcap.writer`` calls as ``zstandard`` (it compresses each chunk with
+    ``zstandard.compress(data)``, the library's default level): the same, at ZSTD_LEVEL."""
+
+    def __init__(self, level: int) -> None:
+        self.level = level
+
+    def compress(self, data: bytes) -> bytes:
+        return zstandard.compress(data, self.level)  # a compressor per chunk: thread-safe
+
+
+mcap.writer.zstandard = _Zstd(ZSTD_LEVEL)  # type: ignore[attr-defined]
 #: one encoder for every record (json.dumps with options builds a new one per call)
 _JSON = json.JSONEncoder(separators=(",", ":"), check_circular=False)
 _MAX_NS = 2**63 - 1

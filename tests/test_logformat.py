@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
+import math
 import subprocess
 from pathlib import Path
 
@@ -282,6 +283,25 @@ def test_standard_reader_opens_each_compression(tmp_path: Path, compression: str
     assert sum(1 for d in deliveries(records) if d.fate == "ok") == 100
 
 
+def test_zstd_chunks_are_written_at_the_recorders_level(tmp_path: Path) -> None:
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from emulator.recorder import ZSTD_LEVEL
+
+    _write_log(tmp_path / "run.mcap", "zstd", frames=200)
+    with open(tmp_path / "run.mcap", "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records
+                  if isinstance(r, Chunk)]
+    assert chunks and ZSTD_LEVEL == 6
+    for chunk in chunks:
+        raw = zstandard.ZstdDecompressor().decompress(chunk.data,
+                                                      max_output_size=chunk.uncompressed_size)
+        assert zstandard.compress(raw, ZSTD_LEVEL) == chunk.data  # bit for bit: level 6
+        assert zstandard.compress(raw, 3) != chunk.data
+
+
 def test_compression_shrinks_the_log(tmp_path: Path) -> None:
     sizes = {c: _write_log(tmp_path / f"{c}.mcap", c, frames=400).path.stat().st_size
              for c in ("zstd", "lz4", "none")}
@@ -362,13 +382,17 @@ def test_batched_log_reads_back_every_record_exactly(tmp_path: Path) -> None:
 
 
 def test_a_batch_keeps_values_off_the_mm_grid_as_they_are() -> None:
-    rows = [{"id": 0, "x": [0.001, -0.0]}, {"id": 1, "x": [2.0]}]
-    assert batch_record("uvdar", rows)["mm"] == []  # -0.0 has no integer form
+    rows = [{"id": 0, "x": [0.001, -0.0]}, {"id": 1, "x": [2.0, -0.0, 0.0]}]
+    b = batch_record("uvdar", rows)  # -0.0 has no integer form: its places are kept
+    assert b["mm"] == ["x"] and b["neg0"] == {"x": [1, 3]}
+    back = unbatch(json.loads(json.dumps(b)))[1]
+    assert [[math.copysign(1, v) for v in r["x"]] for r in back] == [[1, -1], [1, -1, 1]]
+    assert back == rows
     rows[0]["x"] = [0.001, 1e-4]
     assert batch_record("uvdar", rows)["mm"] == []
     rows[0]["x"] = [0.001, -7.25]
     b = batch_record("uvdar", rows)
-    assert b["mm"] == ["x"] and b["cols"]["x"] == [[1, -7250], [2000]]
+    assert b["mm"] == ["x"] and b["cols"]["x"] == [[1, -7250], [2000, 0, 0]] and "neg0" in b
     assert unbatch(json.loads(json.dumps(b))) == ("uvdar", rows)
 
 
@@ -379,6 +403,8 @@ def test_a_batch_keeps_values_off_the_mm_grid_as_they_are() -> None:
     ({"of": "odom", "rows": 1, "cols": {"x": [0.5]}}, r"\(id among them\)"),
     ({"of": "odom", "rows": 1, "mm": ["x"], "cols": {"id": [0]}}, "'mm' must name"),
     ({"of": "uvdar", "rows": 1, "mm": ["x"], "cols": {"id": [0], "x": [5]}}, "millimetre column"),
+    ({"of": "uvdar", "rows": 1, "mm": [], "neg0": {"x": [0]}, "cols": {"id": [0], "x": [[1]]}},
+     "'neg0' must name millimetre columns"),
     ([1, 2], "expected a JSON object"),
 ])
 def test_a_malformed_batch_is_refused_with_its_reason(bad: object, why: str) -> None:
