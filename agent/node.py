@@ -62,6 +62,11 @@ def _tx_times(rx: Rx) -> tuple[float, ...]:
     return tuple(rx.tx_s[:len(rx.payloads)]) + (-1.0,) * (len(rx.payloads) - len(rx.tx_s))
 
 
+class _Put:
+    def __init__(self, put: Any) -> None:
+        self.put = put
+
+
 class AgentNode:
     def __init__(self, scenario: Scenario, run_id: str, connect: str, agent_id: int | None,
                  stop: threading.Event) -> None:
@@ -85,15 +90,19 @@ class AgentNode:
 
     def _store(self, box: dict[int, Any], cls: Any, sample: zenoh.Sample) -> None:
         msg = bus.decode_sample(sample, cls, self.drops, owner_in_key=True)
-        if msg is None:
-            return
+        if msg is not None:
+            self.store(box, msg, str(sample.key_expr))
+
+    def store(self, box: dict[int, Any], msg: Any, key: str) -> None:
+        """Buffer one decoded input heard on ``key`` and step what it completes."""
+        cls = type(msg)
         with self._cond:
             # a signed input is the world's own: one far ahead follows a fault's silence
             # (freeze, gnss dropout), it is not a lie; the window holds without a secret
             ahead_of = self._k if self._stepped and not bus.signer().enabled else None
             why = implausible(msg, ahead_of, self.sc)
             if why is not None:
-                self.drops.drop(str(sample.key_expr), ProtocolError(f"{cls.TYPE}: {why}"))
+                self.drops.drop(key, ProtocolError(f"{cls.TYPE}: {why}"))
                 return
             if box is self._rx and msg.k in box:  # realtime: several deliveries per frame
                 old = box[msg.k]
@@ -109,8 +118,11 @@ class AgentNode:
         Other events are not this agent's business (not counted: netem and the recorder
         judge the event key)."""
         msg = bus.decode_sample(sample, Event, self._event_drops)
-        if (msg is not None and msg.kind == "fault" and msg.id == self.agent_id
-                and msg.data.get("phase") == "end"):
+        if msg is not None:
+            self.event(msg)
+
+    def event(self, msg: Event) -> None:
+        if msg.kind == "fault" and msg.id == self.agent_id and msg.data.get("phase") == "end":
             with self._cond:
                 self._stepped = False  # like a late joiner: take the next frame given
 
@@ -178,6 +190,15 @@ class AgentNode:
             self._ref_pub.put(stack.step(odom, payloads, uv, tx_s).encode())
             self._k = kk + 1
             self._stepped = True
+
+    def start_local(self, ref_put: Any) -> None:
+        """Step without a session (the in-process engine, emulator/inprocess.py): inputs
+        come through :meth:`store`, each ref goes to ``ref_put(bytes)``."""
+        assert self.agent_id is not None
+        self._stack = AgentStack(self.agent_id, self.sc, drops=self.drops)
+        self._ref_pub = _Put(ref_put)
+        with self._cond:
+            self._ready = True
 
     def _open(self) -> zenoh.Session:
         """A session as this agent; without --id, the world's join first gives the id (and

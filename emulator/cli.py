@@ -98,6 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
                    default=os.environ.get(ENV_SECURE, "") not in ("", "0"),
                    help="per-process Zenoh credentials and a router ACL: agent K may publish "
                    f"only its own keys (docs/deploy.md; env {ENV_SECURE}=1)")
+    p.add_argument("--engine", default="processes", choices=("processes", "inprocess"),
+                   help="processes: one OS process per UAV through a Zenoh router (default); "
+                   "inprocess: the same world, netem, agent stacks and recorder stepped in "
+                   "this one process with no middleware, same outputs, lockstep only "
+                   "(docs/inprocess.md)")
 
     p = sub.add_parser("experiment", help="run a grid of conditions x seeds (each a full swarm), "
                        "resumably, in parallel; tables and plots (docs/experiments.md)")
@@ -115,8 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local: a process pool on this machine (default); dask: each run a task "
                    "on a Dask distributed cluster (needs --scheduler)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="Dask scheduler address")
-    p.add_argument("--engine", default="processes", metavar="processes",
-                   help="how a run simulates the swarm: processes (one OS process per UAV)")
+    p.add_argument("--engine", default="processes", choices=("processes", "inprocess"),
+                   help="how each run simulates the swarm: processes (one OS process per UAV, "
+                   "default) or inprocess (the same parts in one process, lockstep only)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, only the final line")
 
     p = sub.add_parser("router", help="embedded Zenoh router (loopback by default), or a "
@@ -318,6 +324,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         run_id = (check_run_id(args.run_id, "--run-id") if args.run_id
                   else launcher.new_run_id(scenario.run.name))
         out = args.out or Path("runs") / run_id
+        if args.engine == "inprocess":
+            from emulator import inprocess
+
+            inprocess.check(scenario, connect=args.connect, secure=args.secure)
         launcher.prepare_out(out, force=args.force)
         stop = stop_event()
         # on a terminal: the dashboard, or with --no-dashboard a one-line progress bar of
@@ -325,8 +335,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         show = "quiet" if args.quiet else "auto"
         dashboard = (not args.quiet and not args.no_dashboard and sys.stdout.isatty()
                      and sys.stdin.isatty())
-        report = launcher.run(scenario, out, run_id, connect=args.connect, show=show, stop=stop,
-                              dashboard=dashboard, secure=args.secure)
+        if args.engine == "inprocess":  # no bus to watch: the progress bar, not the dashboard
+            report = inprocess.run(scenario, out, run_id, stop=stop, show=show)
+        else:
+            report = launcher.run(scenario, out, run_id, connect=args.connect, show=show,
+                                  stop=stop, dashboard=dashboard, secure=args.secure)
         if args.json:
             print(json.dumps(report, indent=2))
         else:

@@ -32,6 +32,9 @@ class Progress:
         self._last_line = 0.0
 
     def _attach_hint(self) -> str:
+        if not self.endpoint:
+            return (f"swarmemu: run {self.run_id} in one process (--engine inprocess: no "
+                    "router, nothing to attach to)")
         return (f"swarmemu: run {self.run_id} on router {self.endpoint}; attach with "
                 f"`swarmemu dashboard --connect {self.endpoint} --run {self.run_id}`")
 

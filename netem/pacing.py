@@ -60,6 +60,7 @@ class LockstepRelayPacer:
         # the world's last frame: from the scenario, not from the summary's arrival (its
         # agents may leave, emptying the barrier, before the summary is heard)
         self.final_k: int = relay.sc.run.last_frame
+        self.next_stats = 0.0  # sim time of the next 1 Hz statistics
 
     def on_tx(self, msg: Ref) -> None:
         self.relay.barrier.put(msg.k, msg.id, msg)
@@ -81,8 +82,7 @@ class LockstepRelayPacer:
         integrates frame k-1, off the critical path. rx 0 is empty. Deterministic."""
         relay = self.relay
         truths: dict[int, Truth] = {}
-        k, next_stats = 0, 0.0
-        frame_s = relay.sc.run.frame_s
+        k = 0
         ended = False  # the summary came; truths up to the last frame precede it
         while not relay.stop.is_set():
             if k > self.final_k:
@@ -92,45 +92,61 @@ class LockstepRelayPacer:
                     truth = relay.frames.get(timeout=0.5)
                 except queue.Empty:
                     if ended:
-                        return relay.publish_stats(next_stats)
+                        return self.finish()
                     continue
                 if truth is None:
                     ended = True
                     if k <= self.final_k:
                         continue
-                    return relay.publish_stats(next_stats)
+                    return self.finish()
                 truths[truth.k] = truth
                 if k == 0 and truth.k == 0:
                     break
             if relay.stop.is_set():
                 break
             if k == 0:
-                prev = truths[0]
-                live = relay.sync_alive(prev)
-                relay.publish_rx(0, 0.0, relay.deliver(0.0, {}), live, empty_too=True)
+                self.frame_zero(truths[0])
                 k = 1
                 continue
-            prev = truths.pop(k - 1)
-            live = relay.sync_alive(prev)
-            relay.apply_changes(prev.t)
-            relay.faults.frame(prev)
-            txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, relay.stop,
-                                        expect=live)
-            if relay.barrier.aborted:
+            if not self.frame(k, truths.pop(k - 1)):
                 break
-            for agent in sorted(txs):
-                if agent in live and relay.faults.may_send(agent, txs[agent].k):
-                    for payload in txs[agent].payloads:
-                        relay.model.send(txs[agent].t, agent, payload)
-            t = k * frame_s
-            positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
-            relay.publish_rx(k, t, relay.deliver(t, positions, k, prev),
-                             live - relay.faults.silent(k), empty_too=True)
-            if prev.t + 1e-9 >= next_stats:
-                relay.publish_stats(prev.t)
-                next_stats = prev.t + 1.0
             k += 1
-        relay.publish_stats(next_stats)
+        self.finish()
+
+    # the frame steps, also driven by the in-process engine (emulator/inprocess.py)
+    def frame_zero(self, truth: Truth) -> None:
+        """rx 0, empty, once truth 0 is out."""
+        relay = self.relay
+        live = relay.sync_alive(truth)
+        relay.publish_rx(0, 0.0, relay.deliver(0.0, {}), live, empty_too=True)
+
+    def frame(self, k: int, prev: Truth) -> bool:
+        """rx k from the refs k-1 (waited for) and truth k-1 (``prev``); False when the
+        run ended meanwhile."""
+        relay = self.relay
+        live = relay.sync_alive(prev)
+        relay.apply_changes(prev.t)
+        relay.faults.frame(prev)
+        txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, relay.stop,
+                                    expect=live)
+        if relay.barrier.aborted:
+            return False
+        for agent in sorted(txs):
+            if agent in live and relay.faults.may_send(agent, txs[agent].k):
+                for payload in txs[agent].payloads:
+                    relay.model.send(txs[agent].t, agent, payload)
+        t = k * relay.sc.run.frame_s
+        positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
+        relay.publish_rx(k, t, relay.deliver(t, positions, k, prev),
+                         live - relay.faults.silent(k), empty_too=True)
+        if prev.t + 1e-9 >= self.next_stats:
+            relay.publish_stats(prev.t)
+            self.next_stats = prev.t + 1.0
+        return True
+
+    def finish(self) -> None:
+        """The last statistics, after the run."""
+        self.relay.publish_stats(self.next_stats)
 
 
 class RealtimeRelayPacer:

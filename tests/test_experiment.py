@@ -112,8 +112,9 @@ def test_scenario_path_is_beside_the_file_then_from_the_current_folder(
 
 def test_engines_and_executors_are_registries_with_clear_errors() -> None:
     assert executors.check_engine("processes") == "processes"
-    with pytest.raises(ConfigError, match="'inprocess' .* not available yet; accepted engines: processes"):
-        executors.check_engine("inprocess")
+    assert executors.check_engine("inprocess") == "inprocess"
+    with pytest.raises(ConfigError, match="unknown engine 'threads'; accepted engines: processes, inprocess"):
+        executors.check_engine("threads")
     with pytest.raises(ConfigError, match="unknown engine 'gpu'; accepted engines: processes"):
         executors.check_engine("gpu")
     with pytest.raises(ConfigError, match="unknown executor 'slurm'; accepted: local, dask"):

@@ -8,8 +8,9 @@ from the experiment, and a stop is the launcher's own clean SIGTERM path.
   temporary folder on the worker host and returns its files, which are written into OUT.
   A stop sets a distributed Event the tasks poll.
 
-Engines (how a run simulates the swarm) are a registry too: ``processes`` (one OS
-process per UAV, the launcher) today.
+Engines (how a run simulates the swarm): ``processes`` (one OS process per UAV, the
+launcher) and ``inprocess`` (the whole swarm in the run's one process, lockstep only,
+emulator/inprocess.py); either is the ``swarmemu run --engine`` of the run's subprocess.
 """
 
 from __future__ import annotations
@@ -34,16 +35,13 @@ from emulator.errors import ConfigError, EmulatorError
 
 #: after SIGTERM a run's launcher stops its swarm in order; past this it is killed
 STOP_GRACE_S = 45.0
-ENGINES = {"processes": "one OS process per UAV through `swarmemu run` (the launcher)"}
-PLANNED_ENGINES = {"inprocess": "the in-process engine of the \"Scale\" issue"}
+ENGINES = {"processes": "one OS process per UAV through `swarmemu run` (the launcher)",
+           "inprocess": "the whole swarm in one process, no middleware (lockstep only)"}
 
 
 def check_engine(name: str) -> str:
     if name in ENGINES:
         return name
-    if name in PLANNED_ENGINES:
-        raise ConfigError(f"--engine: {name!r} ({PLANNED_ENGINES[name]}) is not available yet; "
-                          "accepted engines: " + ", ".join(ENGINES))
     raise ConfigError(f"--engine: unknown engine {name!r}; accepted engines: " + ", ".join(ENGINES))
 
 
@@ -98,7 +96,7 @@ def execute(task: RunTask, out_dir: Path, should_stop: Callable[[], bool]) -> Ru
     scenario_file.write_text(json.dumps(task.scenario, indent=2) + "\n")
     log = out_dir.parent / f".{out_dir.name}.launcher.log"
     cmd = [sys.executable, "-m", "emulator.cli", "run", str(scenario_file), "--out", str(out_dir),
-           "--run-id", task.run_id, "--no-dashboard", "--quiet"]
+           "--run-id", task.run_id, "--no-dashboard", "--quiet", "--engine", task.engine]
     # a fresh router port per run: parallel runs never share a router
     env = {**os.environ, "SWARMEMU_FRESH_PORT": "1"}
     with open(log, "wb") as fh:

@@ -130,6 +130,10 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
         raise ConfigError(f"--executor: unknown executor {opts.executor!r}; accepted: "
                           + ", ".join(executors.EXECUTORS))
     exp = spec.load(opts.file, clock=opts.clock, seeds=opts.seeds)
+    if opts.engine == "inprocess" and _clocks(exp) != "lockstep":
+        raise ConfigError(f"--engine inprocess runs lockstep only, and this experiment's runs "
+                          f"use run.clock = {_clocks(exp)}: pass --clock lockstep, or "
+                          "--engine processes")
     out = opts.out or Path("runs") / exp.name
     header_file = out / "experiment.json"
     previous: dict[str, Any] = {}

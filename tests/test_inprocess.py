@@ -1,0 +1,219 @@
+"""The in-process engine (emulator/inprocess.py) against the distributed one: the same
+scenario and seed, in lockstep, must give the same run -- the same truth bit for bit
+(``truth_digest``), the same report but for wall times, the same log channels."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import ROOT, run_swarm, swarmemu_cmd
+from mcap.reader import make_reader
+
+from emulator import config
+from emulator.errors import ConfigError
+from emulator.inprocess import LocalBus, _matches, check
+from emulator.report import VOLATILE, report_from_mcap
+
+#: what depends on the wall clock or on the engine, not on the run
+WALL = ("run_id", "wall_duration_s", "rtf", "frame_timing", "engine", "engine_wall_s",
+        "process_faults", *VOLATILE)
+
+IMPAIRED_EXCHANGE = """
+[run]
+name = "ip_exchange"
+duration_s = 25.0
+hover_s = 5.0
+seed = 3
+[swarm]
+n = 6
+[network]
+delay_s = 0.03
+jitter_s = 0.02
+loss = 0.15
+[[faults]]
+kind = "crash"
+at_s = 9.0
+target = 1
+[[faults]]
+kind = "restart"
+at_s = 11.0
+duration_s = 3.0
+target = 4
+[[faults]]
+kind = "freeze"
+at_s = 12.0
+duration_s = 2.0
+target = 2
+[[faults]]
+kind = "radio"
+at_s = 15.0
+duration_s = 5.0
+target = 3
+loss = 0.5
+[[faults]]
+kind = "gnss"
+at_s = 18.0
+duration_s = 4.0
+target = 0
+bias_m = [1.5, -1.0]
+"""
+
+UVDAR_FAULTS = """
+[run]
+name = "ip_uvdar"
+duration_s = 25.0
+hover_s = 5.0
+seed = 5
+[swarm]
+n = 6
+[sensing]
+mode = "uvdar"
+[[faults]]
+kind = "uvdar"
+at_s = 10.0
+duration_s = 6.0
+target = 2
+cameras = ["left"]
+[[faults]]
+kind = "restart"
+at_s = 14.0
+duration_s = 2.0
+target = 5
+"""
+
+
+def _same_run(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    def strip(r: dict[str, Any]) -> dict[str, Any]:
+        out = {k: v for k, v in r.items() if k not in WALL}
+        fid = dict(out["fidelity"])
+        fid["world"] = {k: v for k, v in fid["world"].items() if k != "rtf"}
+        out["fidelity"] = fid
+        return out
+
+    sa, sb = strip(a), strip(b)
+    return {k: (sa.get(k), sb.get(k)) for k in set(sa) | set(sb) if sa.get(k) != sb.get(k)}
+
+
+def _channels(mcap: Path) -> dict[str, int]:
+    out: dict[str, int] = {}
+    with open(mcap, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    for cid, count in summary.statistics.channel_message_counts.items():
+        topic = summary.channels[cid].topic
+        out[topic.split("/", 2)[-1] if topic.startswith("swarm/") else topic] = count
+    return out
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("name, text", [("exchange", IMPAIRED_EXCHANGE), ("uvdar", UVDAR_FAULTS)])
+def test_inprocess_gives_the_distributed_run_bit_for_bit(tmp_path: Path, run_id: str,
+                                                          name: str, text: str) -> None:
+    scenario = tmp_path / f"{name}.toml"
+    scenario.write_text(text)
+    dist = run_swarm(tmp_path / "dist", str(scenario), run_id=run_id + "d")
+    inproc = run_swarm(tmp_path / "inproc", str(scenario), "--engine", "inprocess",
+                       run_id=run_id + "i")
+    assert dist["completed"] and inproc["completed"]
+    assert inproc["engine"] == "inprocess" and inproc["report_source"] == "inprocess"
+    assert inproc["truth_digest"] == dist["truth_digest"]
+    assert _same_run(dist, inproc) == {}
+    # the faults did happen (a digest of a run where nothing happened proves little)
+    kinds = {f["kind"] for f in inproc["faults"]}
+    assert kinds == {k["kind"] for k in config.load(scenario).to_dict()["faults"]}
+    assert inproc["sim_duration_s"] == 30.0 and inproc["truth_frames"] == 301
+    if name == "exchange":
+        assert inproc["lost_agents"] == [1]
+        totals = inproc["network"]["totals"]  # the impairments and the radio fault applied
+        assert totals["lost_loss"] > 0 and totals["fault_lost"] > 0
+        assert totals["latency_p50_s"] > 0.02  # delay 0.03 s, jitter 0.02 s
+    # the same log: the same channels, with the same number of messages each (the
+    # per-agent batches may split differently; their rows may not)
+    ch_d, ch_i = _channels(tmp_path / "dist" / "run.mcap"), _channels(tmp_path / "inproc" / "run.mcap")
+    assert set(ch_d) == set(ch_i)
+    for topic in ch_d:
+        if not topic.startswith("batch/") and topic not in ("clock", "netem/stats"):
+            assert ch_d[topic] == ch_i[topic], topic
+    # and the report recomputed from the in-process log is the one it printed
+    recomputed, _ = report_from_mcap(tmp_path / "inproc" / "run.mcap")
+    assert recomputed["truth_digest"] == inproc["truth_digest"]
+    assert _same_run(recomputed, inproc).keys() <= {"invalid_logged", "log_complete",
+                                                     "log_damage"}
+    for out in ("report.json", "order.png", "trajectories.png"):
+        assert (tmp_path / "inproc" / out).stat().st_size > 0
+
+
+def test_local_bus_delivers_in_order_with_zenoh_key_expressions() -> None:
+    bus = LocalBus()
+    heard: list[tuple[str, str, bytes]] = []
+    bus.subscribe("swarm/r/**", lambda k, p: heard.append(("all", k, p)))
+    bus.subscribe("swarm/r/agent/*/ref", lambda k, p: heard.append(("ref", k, p)))
+
+    def answer(k: str, p: bytes) -> None:  # a callback that puts: queued behind the rest
+        heard.append(("odom", k, p))
+        bus.put("swarm/r/agent/0/ref", b"r" + p)
+
+    bus.subscribe("swarm/r/agent/0/odom", answer)
+    bus.put("swarm/r/agent/0/odom", b"1")
+    bus.put("swarm/r/truth", b"t")
+    assert heard == []  # nothing before the pump
+    bus.pump()
+    assert heard == [("all", "swarm/r/agent/0/odom", b"1"), ("odom", "swarm/r/agent/0/odom", b"1"),
+                     ("all", "swarm/r/truth", b"t"), ("all", "swarm/r/agent/0/ref", b"r1"),
+                     ("ref", "swarm/r/agent/0/ref", b"r1")]
+    assert bus.samples == 3
+    assert _matches(("a", "**"), ("a",)) and _matches(("**",), ("a", "b"))
+    assert not _matches(("a", "*"), ("a",)) and not _matches(("a", "*", "c"), ("a", "b", "d"))
+
+
+def test_decode_once_per_sample() -> None:
+    from emulator.protocol import Truth
+
+    bus = LocalBus()
+    payload = Truth(k=1, t=0.1, ids=(0,), x=(1.0,), y=(2.0,), z=(2.5,), yaw=(0.0,), vx=(0.0,),
+                    vy=(0.0,), phase="swarming").encode()
+    first = bus.decode(Truth, payload)
+    assert bus.decode(Truth, payload) is first  # the same sample: decoded once
+    assert bus.decode(Truth, bytes(bytearray(payload))) is not first  # another sample, decoded again
+    assert bus.decode(Truth, bytes(bytearray(payload))) == first
+
+
+@pytest.mark.parametrize("over, extra, why", [
+    (["run.clock=\"realtime\""], {}, r"run.clock = 'realtime': --engine inprocess runs lockstep only"),
+    ([], {"connect": "tcp/127.0.0.1:7447"}, r"--connect: --engine inprocess uses no router"),
+    ([], {"secure": True}, r"--secure: --engine inprocess has no bus to secure"),
+])
+def test_what_the_engine_cannot_do_is_refused_up_front(over: list[str], extra: dict,
+                                                       why: str) -> None:
+    with pytest.raises(ConfigError, match=why):
+        check(config.load(None, over), **extra)
+
+
+def test_cli_refuses_realtime_inprocess_with_one_line(tmp_path: Path) -> None:
+    proc = subprocess.run(swarmemu_cmd("run", "scenarios/thesis_exchange.toml", "--clock",
+                                       "realtime", "--engine", "inprocess",
+                                       "--out", str(tmp_path / "o"), "--quiet"),
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "--engine inprocess runs lockstep only" in proc.stderr
+    assert not (tmp_path / "o").exists()  # nothing written for a run that cannot start
+
+
+def test_inprocess_run_writes_a_log_the_report_reads(tmp_path: Path) -> None:
+    """A short run through the Python API: the log's truth is every frame, the report's
+    numbers come back from the log."""
+    from emulator import inprocess
+
+    sc = config.load(None, ["swarm.n=3", "run.duration_s=4", "run.hover_s=1"])
+    out = tmp_path / "run"
+    out.mkdir()
+    report = inprocess.run(sc, out, "ip-api")
+    assert report["completed"] and report["truth_frames"] == 51
+    recomputed, _ = report_from_mcap(out / "run.mcap")
+    assert recomputed["truth_digest"] == report["truth_digest"]
+    assert recomputed["messages"] == report["messages"]
+    assert json.loads((out / "report.json").read_text())["engine"] == "inprocess"
