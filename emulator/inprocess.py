@@ -15,6 +15,7 @@ needs nothing (the world sends a silent agent no inputs).
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -149,6 +150,8 @@ class InProcessEngine:
         self.stop = stop
         self.bus = bus = LocalBus()
         self.out_dir = out_dir
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "scenario.json").write_text(json.dumps(scenario.to_dict(), indent=2) + "\n")
         # the log and the report first: they hear each sample before what it causes
         self.recorder = McapRecorder(out_dir / "run.mcap", scenario, run_id)
         bus.subscribe(keys.all(), self._record)

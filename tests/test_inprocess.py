@@ -143,8 +143,10 @@ def test_inprocess_gives_the_distributed_run_bit_for_bit(tmp_path: Path, run_id:
     assert recomputed["truth_digest"] == inproc["truth_digest"]
     assert _same_run(recomputed, inproc).keys() <= {"invalid_logged", "log_complete",
                                                      "log_damage"}
-    for out in ("report.json", "order.png", "trajectories.png"):
+    for out in ("report.json", "order.png", "trajectories.png", "scenario.json"):
         assert (tmp_path / "inproc" / out).stat().st_size > 0
+    assert (json.loads((tmp_path / "inproc" / "scenario.json").read_text())
+            == json.loads((tmp_path / "dist" / "scenario.json").read_text()))
 
 
 def test_local_bus_delivers_in_order_with_zenoh_key_expressions() -> None:
