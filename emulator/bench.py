@@ -345,3 +345,221 @@ def main_netem(sc: config.Scenario, repeat: int) -> int:
               f"{1e3 * best['deliver']:.1f} ms | {1e3 * best['stats']:.1f} ms | "
               f"{1e3 * sum(best.values()):.0f} ms |")
     return 0
+
+
+# --- scale: RTF, CPU and memory against N, both engines, with the middleware floor -------------
+_FLOOR_CLIENT = """
+import sys, threading, zenoh
+from emulator import bus
+endpoint, prefix, first, count = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+done = threading.Event()
+with zenoh.open(bus.client_config(endpoint)) as s:
+    pubs = {i: s.declare_publisher(f"{prefix}/out/{i}") for i in range(first, first + count)}
+    def answer(sample, pubs=pubs):
+        i = int(str(sample.key_expr).rsplit("/", 1)[1])
+        pubs[i].put(sample.payload.to_bytes())  # no work: the answer is the input
+    subs = [s.declare_subscriber(f"{prefix}/in/{i}", answer) for i in pubs]
+    s.declare_subscriber(f"{prefix}/stop", lambda _s: done.set())
+    for i in pubs:
+        s.put(f"{prefix}/ready/{i}", b"1")
+    done.wait(600)
+"""
+
+
+def bench_floor(n: int, rounds: int = 200, payload_bytes: int = 160) -> dict[str, float]:
+    """The middleware's own floor for a lockstep frame of ``n`` agents: ``n`` client
+    processes on a real router, each answering its input at once with no work; a round
+    publishes ``n`` inputs (about an odometry's size) and waits for the ``n`` answers.
+    Returns ms per round (median, p90) and the RTF it allows at 0.1 s frames."""
+    import subprocess
+    import sys
+
+    import zenoh
+
+    from emulator import bus
+    from emulator.launcher import Supervisor, free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    prefix = f"floor/{os.getpid()}"
+    with tempfile.TemporaryDirectory() as tmp:
+        sup = Supervisor(Path(tmp))
+        sup.spawn("router", ["router", "--listen", endpoint])
+        time.sleep(1.0)
+        clients = [subprocess.Popen([sys.executable, "-c", _FLOOR_CLIENT, endpoint, prefix,
+                                     str(i), "1"], stdin=subprocess.DEVNULL)
+                   for i in range(n)]
+        try:
+            with zenoh.open(bus.client_config(endpoint)) as s:
+                ready: set[str] = set()
+                got: list[int] = []
+                cond = threading.Condition()
+
+                def on_ready(sample: zenoh.Sample) -> None:
+                    with cond:
+                        ready.add(str(sample.key_expr))
+                        cond.notify_all()
+
+                def on_out(sample: zenoh.Sample) -> None:
+                    with cond:
+                        got.append(1)
+                        cond.notify_all()
+
+                s.declare_subscriber(f"{prefix}/ready/*", on_ready)
+                s.declare_subscriber(f"{prefix}/out/*", on_out)
+                pubs = [s.declare_publisher(f"{prefix}/in/{i}") for i in range(n)]
+                with cond:
+                    cond.wait_for(lambda: len(ready) >= n, timeout=120 + n)
+                time.sleep(1.0)
+                payload = bytes(payload_bytes)
+                times = []
+                for _ in range(rounds + 10):
+                    t0 = time.perf_counter()
+                    with cond:
+                        got.clear()
+                    for p in pubs:
+                        p.put(payload)
+                    with cond:
+                        if not cond.wait_for(lambda: len(got) >= n, timeout=30):
+                            break
+                    times.append(time.perf_counter() - t0)
+                s.put(f"{prefix}/stop", b"")
+        finally:
+            for c in clients:
+                try:
+                    c.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    c.kill()
+            sup.stop_all()
+    times = sorted(times[10:])  # the first rounds warm the routes up
+    if not times:
+        return {"n": n, "round_ms": float("nan"), "round_p90_ms": float("nan"), "rtf": float("nan")}
+    med = statistics.median(times)
+    return {"n": n, "round_ms": 1e3 * med, "round_p90_ms": 1e3 * times[int(0.9 * (len(times) - 1))],
+            "rtf": 0.1 / med}
+
+
+def _inprocess_child(scenario: config.Scenario) -> dict[str, Any]:
+    """One `swarmemu run --engine inprocess` in a child process: its report, and the
+    child's CPU seconds and peak RSS (os.wait4)."""
+    import json
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory() as tmp:
+        scen = Path(tmp) / "scenario.json"
+        scen.write_text(json.dumps(scenario.to_dict()))
+        proc = subprocess.Popen([sys.executable, "-m", "emulator.cli", "run", str(scen), "--out",
+                                 str(Path(tmp) / "out"), "--engine", "inprocess", "--quiet",
+                                 "--json"], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        assert proc.stdout is not None
+        out = proc.stdout.read()
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            raise RuntimeError(f"inprocess run exited with {proc.returncode}")
+        report = json.loads(out)
+    return {"report": report, "cpu_s": usage.ru_utime + usage.ru_stime,
+            "rss_mb": usage.ru_maxrss / 1024}
+
+
+SCALE_SCENARIOS = {"exchange": "scenarios/thesis_exchange.toml",
+                   "uvdar": "scenarios/thesis_uvdar.toml"}
+
+
+def bench_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: float,
+                floor: bool = True, overrides: list[str] | None = None,
+                progress: Any = print) -> list[dict[str, Any]]:
+    """Per (mode, N, engine): RTF (world loop), wall of the whole run, CPU seconds per
+    role (processes) or of the one process (inprocess), memory per agent (processes:
+    median peak RSS of an agent process; inprocess: the process's peak RSS / N); per N
+    the middleware floor (:func:`bench_floor`)."""
+    rows: list[dict[str, Any]] = []
+    hover = min(5.0, sim_s / 4)
+    for mode in modes:
+        for n in ns:
+            sc = config.load(SCALE_SCENARIOS[mode], [
+                *(overrides or []), 'run.clock="lockstep"', f"swarm.n={n}",
+                f"run.hover_s={hover}", f"run.duration_s={sim_s - hover}",
+                f"run.barrier_timeout_s={max(60, 3 * n)}",
+                f"run.join_timeout_s={max(120, 3 * n)}"])
+            for engine in engines:
+                t0 = time.perf_counter()
+                if engine == "inprocess":
+                    res = _inprocess_child(sc)
+                    rep = res["report"]
+                    row = {"cpu_s": {"inprocess": res["cpu_s"]},
+                           "agent_mb": res["rss_mb"] / n, "rss_mb": res["rss_mb"]}
+                else:
+                    lock = bench_lockstep(sc)
+                    rep = {"rtf": lock["rtf"], "completed": not any(lock["lost_agents"]),
+                           "truth_digest": None, "lost_agents": []}
+                    row = {"cpu_s": lock["cpu_s"], "agent_mb": lock["agent_rss_mb"],
+                           "rss_mb": sum(lock["rss_mb"].values())}
+                row.update({"mode": mode, "n": n, "engine": engine, "rtf": rep["rtf"],
+                            "wall_s": time.perf_counter() - t0, "sim_s": sim_s,
+                            "lost": len(rep.get("lost_agents", []))})
+                rows.append(row)
+                progress(_scale_line(row))
+            if floor and "processes" in engines and mode == modes[0]:
+                f = bench_floor(n)
+                rows.append({"mode": "floor", "n": n, "engine": "middleware floor",
+                             "rtf": f["rtf"], "round_ms": f["round_ms"],
+                             "round_p90_ms": f["round_p90_ms"]})
+                progress(_scale_line(rows[-1]))
+    return rows
+
+
+def _scale_line(row: dict[str, Any]) -> str:
+    if row["mode"] == "floor":
+        return (f"| floor | {row['n']} | middleware | {row['rtf']:.1f}x | "
+                f"{row['round_ms']:.1f} ms a round (p90 {row['round_p90_ms']:.1f}) | | |")
+    cpu = row["cpu_s"]
+    agents = sum(v for k, v in cpu.items() if k.startswith("agent"))
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in sorted(cpu.items()) if not k.startswith("agent"))
+    if agents:
+        parts = f"agents {agents:.1f}, " + parts
+    mem = f"{row['agent_mb']:.1f} MB" if row.get("agent_mb") is not None else "-"
+    return (f"| {row['mode']} | {row['n']} | {row['engine']} | {row['rtf']:.2f}x | "
+            f"{row['wall_s']:.0f} s | {parts} | {mem} |")
+
+
+def scale_plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    series: dict[str, list[tuple[int, float]]] = {}
+    for r in rows:
+        label = ("middleware floor (no work)" if r["mode"] == "floor"
+                 else f"{r['engine']}, {r['mode']}")
+        series.setdefault(label, []).append((r["n"], r["rtf"]))
+    for label, pts in series.items():
+        pts.sort()
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-" if "floor" not in label else "k--",
+                label=label)
+    ax.axhline(1.0, color="grey", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("UAVs (N)")
+    ax.set_ylabel("real-time factor (lockstep)")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: float,
+               overrides: list[str], plot: Path | None) -> int:
+    print(f"## swarmemu bench scale: lockstep, {sim_s:.0f} s sim per run, N = "
+          f"{', '.join(map(str, ns))}\n")
+    print("| mode | N | engine | RTF | wall of the run | CPU s (per role) | memory per agent |")
+    print("|---|---|---|---|---|---|---|", flush=True)
+    rows = bench_scale(ns, engines, modes, sim_s, overrides=overrides,
+                       progress=lambda line: print(line, flush=True))
+    if plot is not None:
+        scale_plot(rows, plot)
+        print(f"\nplot: {plot}")
+    return 0

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from emulator import __version__, bus, config
-from emulator.errors import EmulatorError
+from emulator.errors import ConfigError, EmulatorError
 
 ENV_CONNECT = "SWARMEMU_CONNECT"
 ENV_RUN = "SWARMEMU_RUN"
@@ -238,11 +238,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --foxglove: WebSocket port (default %(default)s)")
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
-    p.add_argument("what", nargs="?", default="lockstep", choices=("lockstep", "log", "relay", "netem"),
+    p.add_argument("what", nargs="?", default="lockstep",
+                   choices=("lockstep", "log", "relay", "netem", "scale"),
                    help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
                    "log: run.mcap bytes per UAV-second and the recorder's CPU; "
                    "relay: netem under 100 agents at 10 Hz, realtime; "
-                   "netem: CPU of the link models alone at 10, 30, 100 agents")
+                   "netem: CPU of the link models alone at 10, 30, 100 agents; "
+                   "scale: RTF, CPU and memory against N, both engines and sensing modes, "
+                   "beside the middleware floor")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--set", dest="overrides", action="append", default=[])
@@ -250,6 +253,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: attach a live dashboard (rendering to /dev/null) during the runs")
     p.add_argument("--keep", type=Path, default=None, metavar="DIR",
                    help="lockstep, log: keep the last run's run.mcap in DIR")
+    p.add_argument("--ns", default="4,10,30,50,100,200", metavar="N,N,...",
+                   help="scale: swarm sizes (default %(default)s)")
+    p.add_argument("--engines", default="processes,inprocess", metavar="E,E",
+                   help="scale: engines (default %(default)s)")
+    p.add_argument("--modes", default="exchange,uvdar", metavar="M,M",
+                   help="scale: sensing modes, each from its thesis scenario (default %(default)s)")
+    p.add_argument("--sim", type=float, default=20.0, metavar="S",
+                   help="scale: sim seconds per run, hover included (default %(default)s)")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="scale: write the RTF-against-N plot there")
     return parser
 
 
@@ -432,6 +445,26 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "bench":
         from emulator import bench
 
+        if args.what == "scale":
+            def _list(text: str, kind: Any = str) -> list[Any]:
+                return [kind(x) for x in text.split(",") if x.strip()]
+
+            engines, modes = _list(args.engines), _list(args.modes)
+            for name, given, known in (("--engines", engines, ("processes", "inprocess")),
+                                       ("--modes", modes, tuple(bench.SCALE_SCENARIOS))):
+                bad = [g for g in given if g not in known]
+                if bad or not given:
+                    raise ConfigError(f"{name}: {', '.join(bad) or 'none given'}; accepted: "
+                                      + ", ".join(known))
+            try:
+                ns = _list(args.ns, int)
+            except ValueError as e:
+                raise ConfigError(f"--ns: expected sizes like 4,10,30 ({e})") from e
+            if not ns or min(ns) < 1:
+                raise ConfigError("--ns: expected sizes >= 1, like 4,10,30")
+            print(f"CPU reference: sum(range(3e7)) takes {bench.cpu_reference_s():.3f} s "
+                  "(best of 3)\n")
+            return bench.main_scale(ns, engines, modes, args.sim, args.overrides, args.plot)
         return bench.main(args.what, args.scenario, args.repeat, args.overrides,
                           dashboard=args.dashboard, keep=args.keep)
 

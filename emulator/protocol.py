@@ -74,7 +74,26 @@ def _finite(x: Any, path: str) -> float:
     return v
 
 
+_isfinite = math.isfinite
+
+
 def _check(kind: str, value: Any, path: str, lo: float | None, hi: float | None) -> Any:
+    # fast paths for what valid messages hold (exact types, finite, in range); anything
+    # else takes the full checks below, which say what is wrong
+    vt = type(value)
+    if kind == "float" or kind == "int":
+        if ((vt is float and kind == "float" and _isfinite(value)) or (vt is int and kind == "int")
+                ) and (lo is None or value >= lo) and (hi is None or value <= hi):
+            return value
+    if kind == "floats" and (vt is list or vt is tuple) and len(value) <= _MAX_LIST:
+        if (all(type(x) is float for x in value) and all(map(_isfinite, value))
+                and (not value or ((lo is None or min(value) >= lo)
+                                   and (hi is None or max(value) <= hi)))):
+            return tuple(value)
+    elif kind == "ints" and (vt is list or vt is tuple) and len(value) <= _MAX_LIST:
+        if all(type(x) is int for x in value) and (
+                not value or ((lo is None or min(value) >= lo) and (hi is None or max(value) <= hi))):
+            return tuple(value)
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise ProtocolError(f"{path}: expected an integer, got {type(value).__name__}")
@@ -192,20 +211,24 @@ class Message:
         if type(version) is not int or version != PROTOCOL_VERSION:  # True == 1, 1.0 == 1
             raise ProtocolError(f"{cls.TYPE}: protocol version {version!r}, "
                                 f"expected {PROTOCOL_VERSION}")
-        fields = dataclasses.fields(cls)  # type: ignore[arg-type]
-        names = {f.name for f in fields}
-        extra = set(body) - names - {"v"}
-        if extra:
+        spec = cls.__dict__.get("_spec")
+        if spec is None:  # per class, once: (name, kind, path, lo, hi, optional)
+            spec = tuple((f.name, f.metadata["kind"], f"{cls.TYPE}.{f.name}", f.metadata["lo"],
+                          f.metadata["hi"], f.default is not dataclasses.MISSING
+                          or f.default_factory is not dataclasses.MISSING)
+                         for f in dataclasses.fields(cls))  # type: ignore[arg-type]
+            cls._spec = spec  # type: ignore[attr-defined]
+            cls._names = frozenset(s[0] for s in spec) | {"v"}  # type: ignore[attr-defined]
+        if not cls._names.issuperset(body):  # type: ignore[attr-defined]
+            extra = set(body) - cls._names  # type: ignore[attr-defined]
             raise ProtocolError(f"{cls.TYPE}: unexpected fields {sorted(map(str, extra))}")
         kwargs = {}
-        for f in fields:
-            if f.name not in body:
-                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+        for name, kind, path, lo, hi, optional in spec:
+            if name not in body:
+                if optional:
                     continue
-                raise ProtocolError(f"{cls.TYPE}: missing field {f.name!r}")
-            m = f.metadata
-            kwargs[f.name] = _check(m["kind"], body[f.name], f"{cls.TYPE}.{f.name}",
-                                    m["lo"], m["hi"])
+                raise ProtocolError(f"{cls.TYPE}: missing field {name!r}")
+            kwargs[name] = _check(kind, body[name], path, lo, hi)
         try:
             return cls(**kwargs)
         except (TypeError, ValueError) as e:
