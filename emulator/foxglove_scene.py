@@ -214,14 +214,18 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
         state = states.get(i, "")
         rgba = FAULT_COLOUR if i in faulty else STATE_COLOURS.get(state, UNKNOWN_COLOUR)
         label = f"{i}" + (f" {state}" if state else "") + (f" FAULT {faulty[i]}" if i in faulty else "")
-        arrow = {"pose": _pose(x, y, z, yaw), "shaft_length": setup.body_m * 0.6,
+        # drawn in the UAV's own frame (placed by /tf): the scene does not repeat the pose
+        arrow = {"pose": _pose(), "shaft_length": setup.body_m * 0.6,
                  "shaft_diameter": 0.08, "head_length": setup.body_m * 0.4,
                  "head_diameter": 0.2, "color": _colour(rgba)}
-        text = {"pose": _pose(x, y, z + 0.5), "billboard": True, "font_size": 14.0,
+        text = {"pose": _pose(0.0, 0.0, 0.5), "billboard": True, "font_size": 14.0,
                 "scale_invariant": True, "color": _colour(rgba), "text": label}
-        ents.append(_entity(t_s, WORLD_FRAME, f"uav/{i}", arrows=[arrow], texts=[text],
-                            metadata=[{"key": "state", "value": state},
-                                      {"key": "fault", "value": faulty.get(i, "")}]))
+        meta = [{"key": "state", "value": state}, {"key": "fault", "value": faulty.get(i, "")}]
+        uav = _entity(t_s, f"uav_{i}", f"uav/{i}", arrows=[arrow], texts=[text], metadata=meta)
+        uav["frame_locked"] = True
+        ents.append(uav)
+        # the same state in the world frame, for a table of the UAVs (docs/foxglove-layout.json)
+        ents.append(_entity(t_s, WORLD_FRAME, f"state/{i}", metadata=meta))
         disc = {"pose": _pose(), "size": _point(2 * setup.d_p_m, 2 * setup.d_p_m, 0.01),
                 "bottom_scale": 1.0, "top_scale": 1.0, "color": _colour((rgba[0], rgba[1], rgba[2], 0.12))}
         ents.append(_entity(t_s, f"uav_{i}", f"dp/{i}", cylinders=[disc]))
@@ -252,7 +256,7 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
              for obs in setup.obstacles if "polygon" in obs]
     ents.append(_entity(t_s, WORLD_FRAME, "obstacles", cylinders=obstacles, lines=polys))
     deletions = [{"timestamp": stamp(t_s), "type": 0, "id": f"{p}/{i}"}
-                 for i in gone for p in ("uav", "dp", "links", "fov")]
+                 for i in gone for p in ("uav", "state", "dp", "links", "fov")]
     return {"deletions": deletions, "entities": ents}
 
 

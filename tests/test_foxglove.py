@@ -72,10 +72,20 @@ def test_feed_scene_validates_one_entity_per_live_uav_and_deletes_the_lost() -> 
         _validate(topic, obj)
     ents = {e["id"]: e for e in out[SCENE_TOPIC]["entities"]}
     assert sorted(i for i in ents if i.startswith("uav/")) == ["uav/0", "uav/1", "uav/2", "uav/3"]
+    # the UAV is drawn in its own frame, which /tf places at its pose and heading
+    assert ents["uav/2"]["frame_id"] == "uav_2" and ents["uav/2"]["frame_locked"] is True
     arrow = ents["uav/2"]["arrows"][0]["pose"]
-    assert arrow["position"] == {"x": 8.0, "y": 1.0, "z": 2.5}
-    yaw = 2 * math.atan2(arrow["orientation"]["z"], arrow["orientation"]["w"])
+    assert arrow["position"] == {"x": 0.0, "y": 0.0, "z": 0.0}
+    assert arrow["orientation"] == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+    assert ents["uav/2"]["texts"][0]["pose"]["position"] == {"x": 0.0, "y": 0.0, "z": 0.5}
+    tf2 = {t["child_frame_id"]: t for t in out[TF_TOPIC]["transforms"]}["uav_2"]
+    assert tf2["parent_frame_id"] == "world"
+    assert tf2["translation"] == {"x": 8.0, "y": 1.0, "z": 2.5}
+    yaw = 2 * math.atan2(tf2["rotation"]["z"], tf2["rotation"]["w"])
     assert yaw == pytest.approx(0.3, abs=2e-4)  # headings to about 0.01 degree
+    # its state, also in the world frame: what the layout's table lists
+    assert ents["state/2"]["frame_id"] == "world" and ents["state/2"]["arrows"] == []
+    assert ents["state/2"]["metadata"] == ents["uav/2"]["metadata"]
     line = ents["links/0"]["lines"][0]
     assert len(line["points"]) == 4 and line["indices"] == [0, 1, 0, 2, 0, 3]  # three links
     ends = [line["points"][v] for v in line["indices"][1::2]]
@@ -93,7 +103,7 @@ def test_feed_scene_validates_one_entity_per_live_uav_and_deletes_the_lost() -> 
     out = dict(feed.feed(_truth(1, (0, 1, 3))))
     _validate(SCENE_TOPIC, out[SCENE_TOPIC])
     dels = {d["id"] for d in out[SCENE_TOPIC]["deletions"]}
-    assert {"uav/2", "dp/2", "links/2", "fov/2"} <= dels
+    assert {"uav/2", "state/2", "dp/2", "links/2", "fov/2"} <= dels
     assert "uav/2" not in {e["id"] for e in out[SCENE_TOPIC]["entities"]}
     out = dict(feed.feed(_truth(2, (0, 1, 3))))
     assert out[SCENE_TOPIC]["deletions"] == []

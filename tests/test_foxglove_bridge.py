@@ -29,10 +29,12 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def _scene_messages(url: str, want: int, timeout_s: float) -> tuple[list[dict], dict]:
+async def _scene_messages(url: str, want: int, timeout_s: float
+                          ) -> tuple[list[dict], dict, list[dict]]:
     """Speak the Foxglove WebSocket protocol (subprotocol foxglove.sdk.v1, the one the
-    sdk serves): wait for the advertisement, subscribe to /scene, return ``want`` decoded
-    SceneUpdate messages and the advertised channel."""
+    sdk serves): wait for the advertisement, subscribe to /scene and /tf, return ``want``
+    decoded SceneUpdate messages, the advertised /scene channel and the FrameTransforms
+    heard meanwhile."""
     import websockets
 
     async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"],
@@ -40,6 +42,8 @@ async def _scene_messages(url: str, want: int, timeout_s: float) -> tuple[list[d
         assert ws.subprotocol == "foxglove.sdk.v1"
         channels: dict[str, dict] = {}
         out: list[dict] = []
+        tfs: list[dict] = []
+        subscribed = False
         deadline = time.monotonic() + timeout_s
         while len(out) < want:
             raw = await asyncio.wait_for(ws.recv(), timeout=max(0.1, deadline - time.monotonic()))
@@ -48,14 +52,16 @@ async def _scene_messages(url: str, want: int, timeout_s: float) -> tuple[list[d
                 if msg["op"] == "advertise":
                     for ch in msg["channels"]:
                         channels[ch["topic"]] = ch
-                    if "/scene" in channels:
+                    if not subscribed and "/scene" in channels and "/tf" in channels:
+                        subscribed = True
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": 7, "channelId": channels["/scene"]["id"]}]}))
+                            {"id": 7, "channelId": channels["/scene"]["id"]},
+                            {"id": 8, "channelId": channels["/tf"]["id"]}]}))
             else:
                 op, sub_id, _log_ns = struct.unpack_from("<BIQ", raw)
-                assert op == 1 and sub_id == 7
-                out.append(json.loads(raw[13:]))
-        return out, channels["/scene"]
+                assert op == 1 and sub_id in (7, 8)
+                (out if sub_id == 7 else tfs).append(json.loads(raw[13:]))
+        return out, channels["/scene"], tfs
 
 
 def test_bridge_serves_scene_poses_that_match_the_truth(tmp_path: Path) -> None:
@@ -100,7 +106,8 @@ def test_bridge_serves_scene_poses_that_match_the_truth(tmp_path: Path) -> None:
                     except OSError:
                         assert time.monotonic() < deadline, "the bridge never listened"
                         time.sleep(0.2)
-                scenes, channel = asyncio.run(_scene_messages(f"ws://127.0.0.1:{port}", 20, 90))
+                scenes, channel, tfs = asyncio.run(_scene_messages(f"ws://127.0.0.1:{port}", 20,
+                                                                   90))
                 time.sleep(0.3)
                 sub.undeclare()
             assert channel["schemaName"] == "foxglove.SceneUpdate"
@@ -115,13 +122,27 @@ def test_bridge_serves_scene_poses_that_match_the_truth(tmp_path: Path) -> None:
                     truth = truths.get(t)
                 if truth is None:
                     continue  # sent before this test's subscriber was declared
-                for n, i in enumerate(truth.ids):
-                    pos = uavs[f"uav/{i}"]["arrows"][0]["pose"]["position"]
-                    assert pos["x"] == pytest.approx(truth.x[n], abs=1e-4)
-                    assert pos["y"] == pytest.approx(truth.y[n], abs=1e-4)
-                    assert pos["z"] == pytest.approx(truth.z[n], abs=1e-4)
+                for i in truth.ids:  # each drawn in its own frame, which /tf places
+                    assert uavs[f"uav/{i}"]["frame_id"] == f"uav_{i}"
+                    assert uavs[f"uav/{i}"]["arrows"][0]["pose"]["position"]["x"] == 0.0
+                states = {e["id"] for e in scene["entities"] if e["id"].startswith("state/")}
+                assert states == {f"state/{i}" for i in truth.ids}
                 matched += 1
             assert matched >= 15, f"only {matched} of {len(scenes)} scenes matched a truth frame"
+            placed = 0  # where each UAV's frame is: the truth's pose (to the centimetre)
+            for tf in tfs:
+                first = tf["transforms"][0]["timestamp"]
+                with lock:
+                    truth = truths.get(round(first["sec"] + first["nsec"] * 1e-9, 6))
+                if truth is None:
+                    continue
+                by = {t["child_frame_id"]: t["translation"] for t in tf["transforms"]}
+                for n, i in enumerate(truth.ids):
+                    assert by[f"uav_{i}"]["x"] == pytest.approx(truth.x[n], abs=0.005)
+                    assert by[f"uav_{i}"]["y"] == pytest.approx(truth.y[n], abs=0.005)
+                    assert by[f"uav_{i}"]["z"] == pytest.approx(truth.z[n], abs=0.005)
+                placed += 1
+            assert placed >= 10, f"only {placed} of {len(tfs)} transforms matched a truth frame"
             bridge.send_signal(signal.SIGINT)
             assert bridge.wait(timeout=15) == 0
             assert run.poll() is None  # the swarm was not disturbed

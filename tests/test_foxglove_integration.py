@@ -69,7 +69,7 @@ def test_run_mcap_carries_the_scene_and_a_sigkilled_uav_is_deleted(tmp_path: Pat
     last_tf = by_topic[TF_TOPIC][-1]["transforms"]
     assert [tf["child_frame_id"] for tf in last_tf] == [f"uav_{i}" for i in last_truth["ids"]]
     for n, tf in enumerate(last_tf):
-        assert tf["translation"]["x"] == pytest.approx(last_truth["x"][n], abs=1e-4)
-        assert tf["translation"]["y"] == pytest.approx(last_truth["y"][n], abs=1e-4)
+        assert tf["translation"]["x"] == pytest.approx(last_truth["x"][n], abs=0.005)  # drawn to the cm
+        assert tf["translation"]["y"] == pytest.approx(last_truth["y"][n], abs=0.005)
     assert any(log["name"] == "lost/uav2" and log["level"] == 4 for log in by_topic[EVENTS_TOPIC])
     assert [o["alive"] for o in by_topic[ORDER_TOPIC]][-1] == 3
