@@ -219,3 +219,27 @@ def test_inprocess_run_writes_a_log_the_report_reads(tmp_path: Path) -> None:
     assert recomputed["truth_digest"] == report["truth_digest"]
     assert recomputed["messages"] == report["messages"]
     assert json.loads((out / "report.json").read_text())["engine"] == "inprocess"
+
+
+@pytest.mark.integration
+def test_sigint_stops_an_inprocess_run_cleanly_with_its_outputs(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(swarmemu_cmd("run", "scenarios/thesis_exchange.toml", "--engine",
+                                         "inprocess", "--out", str(out), "--no-dashboard",
+                                         "--json", "--quiet"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 90
+    while not (out / "run.mcap").exists() or (out / "run.mcap").stat().st_size < 200_000:
+        assert proc.poll() is None and time.monotonic() < deadline, "the run did not get going"
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    stdout, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    report = json.loads(stdout)
+    assert report["interrupted"] is True and report["completed"] is False
+    assert 0 < report["truth_frames"] < 2501  # stopped mid-run (250 s is 2 501 frames)
+    logged, _ = report_from_mcap(out / "run.mcap")  # finalized: intact, with every frame
+    assert logged["log_complete"] is True and logged["truth_frames"] == report["truth_frames"]
