@@ -210,7 +210,7 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
     pos = {i: (truth.x[n], truth.y[n], truth.z[n]) for n, i in enumerate(truth.ids)}
     blind = blind_sectors(setup.cameras_rad) if setup.cameras_rad else []
     for n, i in enumerate(truth.ids):
-        x, y, z, yaw = truth.x[n], truth.y[n], truth.z[n], truth.yaw[n]
+        x, y, z = truth.x[n], truth.y[n], truth.z[n]
         state = states.get(i, "")
         rgba = FAULT_COLOUR if i in faulty else STATE_COLOURS.get(state, UNKNOWN_COLOUR)
         label = f"{i}" + (f" {state}" if state else "") + (f" FAULT {faulty[i]}" if i in faulty else "")
