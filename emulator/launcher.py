@@ -277,6 +277,8 @@ class Failure:
         when = (f"at t={self.sim_t_s:.1f} s sim, " if self.sim_t_s is not None else
                 "before the run started, ")
         status = f"exited with status {self.status}" if self.status is not None else self.detail
+        if self.status is not None and self.detail:
+            status += f" ({self.detail})"
         return f"{self.process} {status} {when}{self.wall_s:.1f} s after start; see {self.log}"
 
     def to_dict(self) -> dict[str, Any]:
@@ -285,6 +287,9 @@ class Failure:
                 "log_tail": _tail(self.log, 5) if self.log.is_file() else ""}
 
 
+#: wall seconds the launcher waits for the world's summary once a process ended cleanly
+#: (a loaded machine delivers it late: the view decodes every sample before it)
+SUMMARY_GRACE_S = 15.0
 #: processes the run cannot go on without (an agent that dies is dropped; the run goes on)
 ESSENTIAL = ("router", "recorder", "netem", "world")
 STARTUP_EVERY_S = 1.0
@@ -406,7 +411,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     progress.startup(len(sup.children), total, joined, scenario.swarm.n)
                 dead = _dead_essential(sup, view.summary_seen.is_set())
                 if (dead is not None and dead.popen.returncode == 0
-                        and view.summary_seen.wait(2.0)):
+                        and view.summary_seen.wait(SUMMARY_GRACE_S)):
                     dead = None  # it ended on the summary that our view had not read yet
                 if dead is not None:  # before the world's end: it may end because of it
                     failure = fail(dead.name, dead.popen.returncode)
@@ -432,7 +437,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 code = world.popen.returncode
                 if code not in (0, None):
                     failure = fail("world", code)
-                elif not view.summary_seen.wait(5.0):
+                elif not view.summary_seen.wait(SUMMARY_GRACE_S):
                     failure = fail("world", code, detail="ended without a summary")
             if failure is None and not interrupted:
                 # agents, netem and the recorder end by themselves on the world's summary

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -34,6 +35,10 @@ from world.model import WorldModel
 from world.pacing import world_pacer
 
 _LOG = logging.getLogger("swarmemu.world")
+#: published with blocking congestion control in every clock mode
+RELIABLE = frozenset({"event", "mission", "summary"})
+#: wall seconds the world waits after its summary before closing its session
+DRAIN_S = 0.5
 
 
 @dataclass
@@ -147,7 +152,11 @@ class WorldServer:
             session.declare_subscriber(keys.fault_request, self._on_fault_request)
             token = session.liveliness().declare_token(keys.alive("world"))
             lock = self.pacer.blocking
-            self.pub = {name: bus.declare_publisher(session, key, lock) for name, key in (
+            # the run's rare, must-arrive messages block in every clock mode: a realtime
+            # world that cannot keep up must not drop its own summary (the launcher and
+            # the recorder would call the run failed)
+            self.pub = {name: bus.declare_publisher(session, key, lock or name in RELIABLE)
+                        for name, key in (
                 ("truth", keys.truth), ("clock", keys.clock), ("event", keys.events),
                 ("mission", keys.mission), ("summary", keys.summary))}
             self.odom_pub = {i: bus.declare_publisher(session, keys.agent(i, "odom"), lock)
@@ -160,6 +169,9 @@ class WorldServer:
                 if self.stop.is_set():
                     return 130
                 code = self._loop()
+                # let the summary and the last frames leave before the session closes (a
+                # closing session may drop what is still queued)
+                time.sleep(DRAIN_S)
             finally:
                 self.greeter.close()
                 token.undeclare()
