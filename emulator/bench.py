@@ -491,8 +491,7 @@ def bench_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: floa
                            "agent_mb": res["rss_mb"] / n, "rss_mb": res["rss_mb"]}
                 else:
                     lock = bench_lockstep(sc)
-                    rep = {"rtf": lock["rtf"], "completed": not any(lock["lost_agents"]),
-                           "truth_digest": None, "lost_agents": []}
+                    rep = {"rtf": lock["rtf"], "lost_agents": range(lock["lost_agents"][0])}
                     row = {"cpu_s": lock["cpu_s"], "agent_mb": lock["agent_rss_mb"],
                            "rss_mb": sum(lock["rss_mb"].values())}
                 row.update({"mode": mode, "n": n, "engine": engine, "rtf": rep["rtf"],
@@ -519,7 +518,8 @@ def _scale_line(row: dict[str, Any]) -> str:
     if agents:
         parts = f"agents {agents:.1f}, " + parts
     mem = f"{row['agent_mb']:.1f} MB" if row.get("agent_mb") is not None else "-"
-    return (f"| {row['mode']} | {row['n']} | {row['engine']} | {row['rtf']:.2f}x | "
+    lost = f" ({row['lost']} agents lost)" if row.get("lost") else ""
+    return (f"| {row['mode']} | {row['n']} | {row['engine']} | {row['rtf']:.2f}x{lost} | "
             f"{row['wall_s']:.0f} s | {parts} | {mem} |")
 
 
@@ -552,12 +552,12 @@ def scale_plot(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def main_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: float,
-               overrides: list[str], plot: Path | None) -> int:
+               overrides: list[str], plot: Path | None, floor: bool = True) -> int:
     print(f"## swarmemu bench scale: lockstep, {sim_s:.0f} s sim per run, N = "
           f"{', '.join(map(str, ns))}\n")
     print("| mode | N | engine | RTF | wall of the run | CPU s (per role) | memory per agent |")
     print("|---|---|---|---|---|---|---|", flush=True)
-    rows = bench_scale(ns, engines, modes, sim_s, overrides=overrides,
+    rows = bench_scale(ns, engines, modes, sim_s, floor=floor, overrides=overrides,
                        progress=lambda line: print(line, flush=True))
     if plot is not None:
         scale_plot(rows, plot)

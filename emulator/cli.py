@@ -263,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scale: sim seconds per run, hover included (default %(default)s)")
     p.add_argument("--plot", type=Path, default=None, metavar="PNG",
                    help="scale: write the RTF-against-N plot there")
+    p.add_argument("--no-floor", action="store_true",
+                   help="scale: skip the middleware floor (N client processes per size)")
     return parser
 
 
@@ -464,7 +466,8 @@ def _dispatch(args: argparse.Namespace) -> int:
                 raise ConfigError("--ns: expected sizes >= 1, like 4,10,30")
             print(f"CPU reference: sum(range(3e7)) takes {bench.cpu_reference_s():.3f} s "
                   "(best of 3)\n")
-            return bench.main_scale(ns, engines, modes, args.sim, args.overrides, args.plot)
+            return bench.main_scale(ns, engines, modes, args.sim, args.overrides, args.plot,
+                                    floor=not args.no_floor)
         return bench.main(args.what, args.scenario, args.repeat, args.overrides,
                           dashboard=args.dashboard, keep=args.keep)
 
