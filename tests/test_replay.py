@@ -89,8 +89,14 @@ def test_replay_of_a_finished_run_reproduces_the_live_dashboards_final_snapshot(
     a, b = dataclasses.asdict(live), dataclasses.asdict(snap)
     for key in _NOT_COMPARED:
         a.pop(key, None), b.pop(key, None)
-    # agents leave at the end in no particular order: their liveliness events as a set
-    a["events"], b["events"] = (sorted(e, key=lambda v: (v["t_s"], v["kind"], v["id"]))
-                                for e in (a["events"], b["events"]))
+    # agents leave at the end in no particular order: their liveliness events as a set,
+    # and without their times: the live view stamps a vanished token with the sim time it
+    # has read so far, which on a loaded machine can be a frame or two behind the end
+    def _events(evs: list) -> list:
+        evs = [dict(e, t_s=None) if e["local"] and e["text"] == "liveliness token gone" else e
+               for e in evs]
+        return sorted(evs, key=lambda v: (v["t_s"] is None, v["t_s"] or 0.0, v["kind"], v["id"]))
+
+    a["events"], b["events"] = _events(a["events"]), _events(b["events"])
     differing = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
     assert differing == {}, "\n".join(f"{k}: live {v[0]!r}\n   replay {v[1]!r}" for k, v in differing.items())
