@@ -16,7 +16,6 @@ needs nothing (the world sends a silent agent no inputs).
 from __future__ import annotations
 
 import json
-import logging
 import threading
 import time
 from collections import deque
@@ -39,7 +38,6 @@ from sensing import sensing_mode
 from world.pacing import LockstepPacer
 from world.server import WorldOptions, WorldServer
 
-_LOG = logging.getLogger("swarmemu.inprocess")
 Handler = Callable[[str, bytes], None]
 
 
