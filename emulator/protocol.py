@@ -183,6 +183,58 @@ def _detection(d: Any, path: str) -> dict[str, Any]:
     return out
 
 
+_MISSING = object()
+_TYPE_SETS = {"floats": frozenset({float}), "ints": frozenset({int}),
+              "strs": frozenset({str}), "blobs": frozenset({bytes})}
+
+
+def _compile_fast(cls: type, spec: tuple) -> Any:
+    """A decoder of ``cls`` for bodies that hold exactly what a valid message holds (exact
+    types, finite, in range), written once per class as straight-line code: it returns
+    the message, or None for anything else, which then takes :meth:`Message.from_body`'s
+    checks that name what is wrong (so results and errors are the same either way). A
+    field it cannot check cheaply ("detections", "json") goes through ``_check``, which
+    raises the same error the slow path would, every earlier field having passed."""
+    env: dict[str, Any] = {"cls": cls, "names": cls._names, "_M": _MISSING,  # type: ignore[attr-defined]
+                           "isfinite": math.isfinite, "_check": _check, "MAXL": _MAX_LIST}
+    lines = ["def fast(body):", "    if not names.issuperset(body):", "        return None",
+             "    kw = {}"]
+    for j, (name, kind, path, lo, hi, optional) in enumerate(spec):
+        env[f"lo{j}"], env[f"hi{j}"], env[f"path{j}"] = lo, hi, path
+        x = f"x{j}"
+        if kind in ("int", "float"):
+            cond = f"type({x}) is {kind}" + (f" and isfinite({x})" if kind == "float" else "")
+            cond += (f" and {x} >= lo{j}" if lo is not None else "")
+            cond += (f" and {x} <= hi{j}" if hi is not None else "")
+            conv = x
+        elif kind in ("str", "bool"):
+            cond, conv = f"type({x}) is {kind}", x
+        elif kind in _TYPE_SETS:
+            env[f"ts{j}"] = _TYPE_SETS[kind]
+            cond = (f"(type({x}) is list or type({x}) is tuple) and len({x}) <= MAXL "
+                    f"and ts{j}.issuperset(map(type, {x}))")
+            if kind == "floats":  # a sum of finite floats is finite unless it overflows
+                cond += f" and isfinite(sum({x}))"
+            if kind in ("floats", "ints") and lo is not None:
+                cond += f" and (not {x} or min({x}) >= lo{j})"
+            if kind in ("floats", "ints") and hi is not None:
+                cond += f" and (not {x} or max({x}) <= hi{j})"
+            conv = f"tuple({x})"
+        else:
+            cond, conv = "True", f"_check({kind!r}, {x}, path{j}, lo{j}, hi{j})"
+        lines += [f"    {x} = body.get({name!r}, _M)",
+                  f"    if {x} is _M:",
+                  "        pass" if optional else "        return None",
+                  f"    elif {cond}:",
+                  f"        kw[{name!r}] = {conv}",
+                  "    else:",
+                  "        return None"]
+    lines += ["    try:", "        return cls(**kw)", "    except (TypeError, ValueError):",
+              "        return None"]
+    exec("\n".join(lines), env)  # noqa: S102 - code built above from the class's own spec
+    return env["fast"]
+
+
 class Message:
     """Base of every wire message: ``encode()``, validating ``decode()``, JSON form."""
 
@@ -219,6 +271,13 @@ class Message:
                          for f in dataclasses.fields(cls))  # type: ignore[arg-type]
             cls._spec = spec  # type: ignore[attr-defined]
             cls._names = frozenset(s[0] for s in spec) | {"v"}  # type: ignore[attr-defined]
+        fast = cls.__dict__.get("_fast")
+        if fast is None:
+            fast = _compile_fast(cls, spec)
+            cls._fast = fast  # type: ignore[attr-defined]
+        msg = fast(body)
+        if msg is not None:
+            return msg
         if not cls._names.issuperset(body):  # type: ignore[attr-defined]
             extra = set(body) - cls._names  # type: ignore[attr-defined]
             raise ProtocolError(f"{cls.TYPE}: unexpected fields {sorted(map(str, extra))}")

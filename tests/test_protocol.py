@@ -250,6 +250,69 @@ def test_mutated_field_decodes_or_protocol_error(name: str, data, value: Any) ->
     assert out.encode() == cls.decode(out.encode()).encode()   # what decodes re-encodes
 
 
+def _decode_both(cls: type, data: bytes) -> tuple[Any, Any]:
+    """(result or error text) of decode with the class's fast path, and with its full
+    checks only (the fast path switched off for the second call)."""
+    def one() -> Any:
+        try:
+            return cls.decode(data)
+        except ProtocolError as e:
+            return f"error: {e}"
+    fast = one()
+    saved = cls.__dict__.get("_fast")
+    cls._fast = lambda body: None
+    try:
+        slow = one()
+    finally:
+        cls._fast = saved
+    return fast, slow
+
+
+@settings(max_examples=400, deadline=None)
+@given(name=st.sampled_from(TYPES), data=st.data(), value=_any_msgpack,
+       mutate=st.booleans())
+def test_fast_decoder_agrees_with_the_full_checks(name: str, data, value: Any,
+                                                  mutate: bool) -> None:
+    # valid bodies and bodies with one field replaced by any msgpack value: the straight-
+    # line decoder gives the same message, or the same error, as the field-by-field checks
+    body = body_of(name)
+    if mutate:
+        body[data.draw(st.sampled_from(sorted(body)))] = value
+    cls = MESSAGE_TYPES[name]
+    fast, slow = _decode_both(cls, msgpack.packb(body, use_bin_type=True))
+    assert fast == slow
+    if not mutate:
+        assert isinstance(fast, cls)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(msg=messages())
+def test_fast_decoder_agrees_on_generated_messages(msg: Message) -> None:
+    fast, slow = _decode_both(type(msg), msg.encode())
+    assert fast == slow == msg
+
+
+@pytest.mark.parametrize(("value", "ok"), [
+    ((1.0, float("inf")), False), ((1e308, 1e308), True), ((float("nan"),), False),
+    ((1, 2.0), True), ((), True), ((True,), False)])
+def test_fast_decoder_float_lists_edge_cases(value: tuple, ok: bool) -> None:
+    # an overflowing sum of finite floats, or an int in a float list, takes the full
+    # checks (and passes, the int made a float); a NaN, inf or bool is refused by both,
+    # with the same error
+    body = body_of("truth")
+    n = len(value)
+    for k in _TRUTH_ARRAYS:
+        body[k] = list(range(n)) if k == "ids" else [0.5] * n
+    body["x"] = list(value)
+    cls = MESSAGE_TYPES["truth"]
+    fast, slow = _decode_both(cls, msgpack.packb(body, use_bin_type=True))
+    assert fast == slow
+    assert isinstance(fast, cls) is ok
+    if ok:
+        assert fast.x == tuple(float(v) for v in value)
+        assert all(type(v) is float for v in fast.x)
+
+
 @pytest.mark.parametrize("depth", [100, 500, 1000])
 @pytest.mark.parametrize(("name", "key"), JSON_FIELDS)
 def test_deeply_nested_json_field_is_a_protocol_error(name: str, key: str, depth: int) -> None:
