@@ -53,6 +53,32 @@ def _rss_by_role(run_id: str, cpu: dict[str, float] | None = None) -> dict[str, 
     return out
 
 
+def _private_by_role(run_id: str) -> dict[str, int]:
+    """Private memory (bytes: Private_Clean + Private_Dirty of /proc/PID/smaps_rollup, the
+    unique set size) of each process of the run, keyed by role as in :func:`_rss_by_role`:
+    what one more such process costs the machine. RSS also counts the pages it shares
+    with the others (Python, numpy and Zenoh's libraries, Zenoh's shared-memory pools)."""
+    out: dict[str, int] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            args = [c.decode(errors="replace")
+                    for c in (entry / "cmdline").read_bytes().split(b"\0") if c]
+            if run_id not in args or "emulator.cli" not in args:
+                continue
+            rollup = (entry / "smaps_rollup").read_text()
+        except OSError:
+            continue
+        role = args[args.index("emulator.cli") + 1]
+        if role == "agent" and "--id" in args:
+            role = f"agent{args[args.index('--id') + 1]}"
+        private = sum(int(line.split()[1]) * 1024 for line in rollup.splitlines()
+                      if line.startswith(("Private_Clean:", "Private_Dirty:")))
+        out[role] = max(out.get(role, 0), private)
+    return out
+
+
 _DASHBOARD_CHILD = """
 import os, sys
 from rich.console import Console
@@ -72,6 +98,7 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
     from emulator.launcher import Supervisor, free_port
 
     results = []
+    privates: list[dict[str, int]] = []
     dash_cpu: list[float] = []
     mcap_bytes: list[int] = []
     for _ in range(repeat):
@@ -84,14 +111,20 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
                                  stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
                 if dashboard else None)
         peak: dict[str, int] = {}
+        private: dict[str, int] = {}
         cpu: dict[str, float] = {}
         done = threading.Event()
 
-        def sample(rid: str = run_id, done: threading.Event = done,
-                   peak: dict[str, int] = peak, cpu: dict[str, float] = cpu) -> None:
+        def sample(rid: str = run_id, done: threading.Event = done, peak: dict[str, int] = peak,
+                   private: dict[str, int] = private, cpu: dict[str, float] = cpu) -> None:
+            n = 0
             while not done.wait(0.25):
                 for role, rss in _rss_by_role(rid, cpu).items():
                     peak[role] = max(peak.get(role, 0), rss)
+                n += 1
+                if n % 8 == 1:  # smaps_rollup walks every mapping: every 2 s is enough
+                    for role, b in _private_by_role(rid).items():
+                        private[role] = max(private.get(role, 0), b)
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
@@ -118,9 +151,11 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
         done.set()
         sampler.join()
         results.append((report, total, dict(peak)))
+        privates.append(dict(private))
         last_cpu = dict(cpu)
     reports = [r for r, _, _ in results]
     agents = [v for _, _, p in results for k, v in p.items() if k.startswith("agent")]
+    agents_private = [v for p in privates for k, v in p.items() if k.startswith("agent")]
     return {
         "runs": len(results),
         "sim_s": reports[0]["sim_duration_s"],
@@ -128,6 +163,8 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
         "rtf": statistics.median(r["rtf"] for r in reports),
         "wall_total_s": statistics.median(t for _, t, _ in results),
         "agent_rss_mb": statistics.median(agents) / 2**20 if agents else None,
+        "agent_private_mb": (statistics.median(agents_private) / 2**20
+                             if agents_private else None),
         "rss_mb": {k: v / 2**20 for k, v in sorted(results[-1][2].items())},
         "frame_budget_ms": {k: 1000 * v for k, v in (reports[-1].get("frame_timing") or {}).items()},
         "order_steady_state": [r["order_steady_state"] for r in reports],
@@ -173,6 +210,9 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
     print(f"| wall time of `swarmemu run`, start-up and outputs included | {res['wall_total_s']:.2f} s |")
     if res["agent_rss_mb"] is not None:
         print(f"| memory per agent process (peak RSS, median) | {res['agent_rss_mb']:.0f} MB |")
+    if res.get("agent_private_mb") is not None:
+        print(f"| memory per agent process (peak private memory, median) | "
+              f"{res['agent_private_mb']:.0f} MB |")
     for role, mb in res["rss_mb"].items():
         if not role.startswith("agent"):
             print(f"| peak RSS {role} | {mb:.0f} MB |")
@@ -471,7 +511,8 @@ def bench_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: floa
                 progress: Any = print) -> list[dict[str, Any]]:
     """Per (mode, N, engine): RTF (world loop), wall of the whole run, CPU seconds per
     role (processes) or of the one process (inprocess), memory per agent (processes:
-    median peak RSS of an agent process; inprocess: the process's peak RSS / N); per N
+    median peak RSS of an agent process, and its peak private memory; inprocess: the
+    process's peak RSS / N); per N
     the middleware floor (:func:`bench_floor`)."""
     rows: list[dict[str, Any]] = []
     hover = min(5.0, sim_s / 4)
@@ -493,6 +534,7 @@ def bench_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: floa
                     lock = bench_lockstep(sc)
                     rep = {"rtf": lock["rtf"], "lost_agents": range(lock["lost_agents"][0])}
                     row = {"cpu_s": lock["cpu_s"], "agent_mb": lock["agent_rss_mb"],
+                           "agent_private_mb": lock["agent_private_mb"],
                            "rss_mb": sum(lock["rss_mb"].values())}
                 row.update({"mode": mode, "n": n, "engine": engine, "rtf": rep["rtf"],
                             "wall_s": time.perf_counter() - t0, "sim_s": sim_s,
@@ -518,6 +560,8 @@ def _scale_line(row: dict[str, Any]) -> str:
     if agents:
         parts = f"agents {agents:.1f}, " + parts
     mem = f"{row['agent_mb']:.1f} MB" if row.get("agent_mb") is not None else "-"
+    if row.get("agent_private_mb") is not None:
+        mem += f" ({row['agent_private_mb']:.1f} private)"
     lost = f" ({row['lost']} agents lost)" if row.get("lost") else ""
     return (f"| {row['mode']} | {row['n']} | {row['engine']} | {row['rtf']:.2f}x{lost} | "
             f"{row['wall_s']:.0f} s | {parts} | {mem} |")
@@ -555,7 +599,8 @@ def main_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: float
                overrides: list[str], plot: Path | None, floor: bool = True) -> int:
     print(f"## swarmemu bench scale: lockstep, {sim_s:.0f} s sim per run, N = "
           f"{', '.join(map(str, ns))}\n")
-    print("| mode | N | engine | RTF | wall of the run | CPU s (per role) | memory per agent |")
+    print("| mode | N | engine | RTF | wall of the run | CPU s (per role) | memory per agent "
+          "(RSS (private)) |")
     print("|---|---|---|---|---|---|---|", flush=True)
     rows = bench_scale(ns, engines, modes, sim_s, floor=floor, overrides=overrides,
                        progress=lambda line: print(line, flush=True))

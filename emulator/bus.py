@@ -94,6 +94,11 @@ def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
     # published until it reconnected were lost from the log; wait a full lease instead
     conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
                       str(LEASE_MS * 1000))  # us
+    # no shared-memory transport: Zenoh would put every message over 3 KB (a truth, an rx
+    # bundle or a UVDAR frame of a large swarm) into a 16 MB pool of the publisher that
+    # every receiver maps, which made an agent's RSS 70-90 MB at N = 100 instead of 50
+    # (docs/performance.md, "Memory per agent"); our messages are small, the copies cheap
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 
