@@ -171,6 +171,30 @@ class FidelityAccumulator:
         if t0 <= t < t1:
             self._pair_counts[(d.src, d.receiver)] += 1
 
+    def add_deliveries(self, receiver: int, srcs: Iterable[int], seqs: Iterable[int],
+                       sent: Iterable[float], t_used: float) -> None:
+        """:meth:`add_delivery` of each (src, seq, t_sent) that ``receiver`` used at
+        ``t_used`` (delivered then too), in order: one call per control step, without a
+        Delivery object per pose (a 100-UAV step lists ~20 of them, every frame)."""
+        seen_of = self._seen
+        latency = self._latency
+        t0, t1 = self.promise.window_s
+        in_window = t0 <= t_used < t1
+        for src, seq, tx in zip(srcs, seqs, sent, strict=False):
+            seen = seen_of.get((receiver, src))
+            if seen is None:
+                seen = seen_of[(receiver, src)] = set()
+            elif seq in seen:  # a duplicate copy: the pose was already had
+                continue
+            seen.add(seq)
+            if len(seen) > 2 * SEEN_KEEP:
+                newest = max(seen)
+                seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
+            self.deliveries += 1
+            latency[int(round((t_used - tx) / RESOLUTION_S))] += 1
+            if in_window:
+                self._pair_counts[(src, receiver)] += 1
+
     def add_step(self, s: Step) -> None:
         if s.input_age_max_s >= 0.0:
             self._ages[_key(s.input_age_max_s)] += 1

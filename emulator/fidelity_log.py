@@ -13,7 +13,7 @@ import dataclasses
 from typing import Any
 
 from emulator.config import Scenario
-from emulator.fidelity import Delivery, FidelityAccumulator, Promise, Relay, Step, World
+from emulator.fidelity import FidelityAccumulator, Promise, Relay, Step, World
 from emulator.protocol import Clock, NetemStats, Ref, Summary
 
 
@@ -37,9 +37,7 @@ class FidelityLog:
     def add_ref(self, ref: Ref) -> None:
         acc = self.acc
         self.lists_rx = self.lists_rx or bool(ref.rx_src)
-        for src, seq, tx in zip(ref.rx_src, ref.rx_seq, ref.rx_tx_s, strict=False):
-            acc.add_delivery(Delivery(src=src, receiver=ref.id, seq=seq, t_sent=tx,
-                                      t_used=ref.t))
+        acc.add_deliveries(ref.id, ref.rx_src, ref.rx_seq, ref.rx_tx_s, ref.t)
         acc.add_step(Step(agent=ref.id, k=ref.k, t=ref.t, input_age_max_s=ref.input_age_max_s,
                           late_steps=ref.late_steps, skipped_steps=ref.skipped_steps))
 

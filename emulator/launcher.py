@@ -8,6 +8,7 @@ Stopping escalates SIGTERM -> SIGKILL after a grace period.
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import json
 import os
@@ -222,6 +223,20 @@ class LiveView:
         self.events: list[str] = []
         self.on_event: Any = None  # process faults (emulator/procfaults.py)
         self.joined: set[int] = set()
+        # netem's statistics (1 Hz; ~1 MB of JSON a second at N = 100) are read only for the
+        # report, which keeps the last valid one: kept as bytes, decoded at the end
+        self._netem_raw: collections.deque[bytes] = collections.deque(maxlen=4)
+
+    def report(self) -> dict[str, Any]:
+        """The live report (call with the lock held, once the run is over)."""
+        for raw in reversed(self._netem_raw):
+            try:
+                self.builder.ingest("netem_stats", MESSAGE_TYPES["netem_stats"].decode(raw))
+            except ProtocolError:
+                continue
+            break
+        self._netem_raw.clear()
+        return self.builder.result("live")
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         type_name = self.keys.message_type(str(sample.key_expr))
@@ -233,6 +248,9 @@ class LiveView:
                 return
             if not self.signer.check_sample(sample):
                 return  # an outside client's: the log keeps it on _invalid
+            if type_name == "netem_stats":
+                self._netem_raw.append(sample.payload.to_bytes())
+                return
             try:
                 msg = MESSAGE_TYPES[type_name].decode(sample.payload.to_bytes())
             except ProtocolError:
@@ -459,7 +477,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             procfaults.release()
         sup.stop_all()
     with view.lock:
-        report = view.builder.result("live")
+        report = view.report()
         builder = view.builder
     mcap = out_dir / "run.mcap"
     if failure is not None and mcap.exists():

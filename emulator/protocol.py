@@ -142,7 +142,53 @@ def _range(v: float, path: str, lo: float | None, hi: float | None) -> None:
         raise ProtocolError(f"{path}: {v} out of range [{lo}, {hi}]")
 
 
+_JSON_LEAVES = (str, int, bool, type(None))
+_JSON_NUMBERS = frozenset({int, float, bool})
+
+
+def _json_ok(value: Any) -> bool:
+    """True when ``value`` is what :func:`_json_finite` accepts, checked without building
+    a path per element (a netem_stats of 100 UAVs holds ~100 000 values); False sends the
+    caller to :func:`_json_finite`, which names what is wrong."""
+    isfinite = math.isfinite
+    if type(value) not in (dict, list, tuple):
+        return False
+    stack = [(value, 0)]
+    while stack:
+        v, depth = stack.pop()
+        if type(v) is dict:
+            if not all(type(k) is str for k in v):
+                return False
+            items = v.values()
+        elif type(v) is list or type(v) is tuple:
+            items = v
+        else:
+            return False
+        if depth >= _MAX_DEPTH and len(v):  # its elements would be nested too deep
+            return False
+        kinds = set(map(type, items))
+        if kinds <= _JSON_NUMBERS:  # the usual case: a map or list of numbers, one C loop
+            try:
+                if not all(map(isfinite, items)):
+                    return False
+            except OverflowError:  # an int beyond float range: the full walk decides
+                return False
+            continue
+        for x in items:
+            tx = type(x)
+            if tx is float:
+                if not isfinite(x):
+                    return False
+            elif tx in _JSON_LEAVES:
+                continue
+            else:
+                stack.append((x, depth + 1))
+    return True
+
+
 def _json_finite(value: Any, path: str, depth: int = 0) -> None:
+    if depth == 0 and _json_ok(value):
+        return
     if depth > _MAX_DEPTH:
         raise ProtocolError(f"{path}: nested deeper than {_MAX_DEPTH}")
     if isinstance(value, dict):

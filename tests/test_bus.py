@@ -27,7 +27,8 @@ with zenoh.open(conf()) as sub_s, zenoh.open(conf()) as pub_s:
             done.set()
     sub_s.declare_subscriber("t/shm/big", on)
     time.sleep(1.0)
-    pub = pub_s.declare_publisher("t/shm/big")
+    pub = pub_s.declare_publisher("t/shm/big", congestion_control=zenoh.CongestionControl.BLOCK,
+                                  reliability=zenoh.Reliability.RELIABLE)
     for _ in range(10):
         pub.put(bytes(20_000))  # a large truth or UVDAR frame's size
     done.wait(10)

@@ -6,6 +6,8 @@ import io
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from emulator.fidelity import (Delivery, Promise, Relay, Step, World, assess, percentiles,
                                summary_line)
@@ -169,3 +171,45 @@ def test_a_log_whose_refs_do_not_list_receptions_is_unknown_not_degraded():
         new.add_ref(ref(k, listed=k % 10 < 2))  # 1 Hz per link of the 2 Hz promised
     f = new.result(9.9, None, None, stats, None)
     assert f["verdict"] == "degraded" and f["exchange"]["rate_hz"]["p50"] == 1.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(steps=st.lists(st.tuples(
+    st.integers(0, 3), st.floats(0, 30, allow_nan=False),
+    st.lists(st.tuples(st.integers(0, 4), st.integers(0, 60), st.floats(-1, 30)),
+             max_size=12)), max_size=25))
+def test_add_deliveries_is_add_delivery_pose_by_pose(steps: list) -> None:
+    # one call per control step gives the accumulator exactly what a Delivery per pose
+    # gives: duplicates, the seen-window pruning, latencies and the window's pair counts
+    from emulator.fidelity import FidelityAccumulator
+
+    one, batch = (FidelityAccumulator(promise(window_s=(5.0, 20.0))) for _ in range(2))
+    for receiver, t_used, rx in steps:
+        for src, seq, tx in rx:
+            one.add_delivery(Delivery(src=src, receiver=receiver, seq=seq, t_sent=tx,
+                                      t_used=t_used))
+        batch.add_deliveries(receiver, [r[0] for r in rx], [r[1] for r in rx],
+                             [r[2] for r in rx], t_used)
+    assert (batch.deliveries, batch._latency, batch._pair_counts, batch._seen) == (
+        one.deliveries, one._latency, one._pair_counts, one._seen)
+    assert batch.result() == one.result()
+
+
+def test_add_deliveries_prunes_the_seen_window_as_add_delivery_does() -> None:
+    # 1 200 poses of one sender, 40 a step, each step repeating 5 of the previous one's
+    # and one from long ago: the seen set is pruned (SEEN_KEEP) the same way both ways
+    from emulator.fidelity import SEEN_KEEP, FidelityAccumulator
+
+    one, batch = (FidelityAccumulator(promise(window_s=(0.0, 100.0))) for _ in range(2))
+    for step in range(30):
+        seqs = [*range(step * 40 - 5, step * 40 + 40), max(0, step * 40 - 700)]
+        seqs = [q for q in seqs if q >= 0]
+        t = 0.5 * step
+        for q in seqs:
+            one.add_delivery(Delivery(src=1, receiver=0, seq=q, t_sent=t - 0.05, t_used=t))
+        batch.add_deliveries(0, [1] * len(seqs), seqs, [t - 0.05] * len(seqs), t)
+    assert len(one._seen[(0, 1)]) <= 2 * SEEN_KEEP + 1
+    assert batch._seen == one._seen
+    assert batch.deliveries == one.deliveries > 1200
+    assert batch._pair_counts == one._pair_counts
+    assert batch.result() == one.result()

@@ -313,6 +313,52 @@ def test_fast_decoder_float_lists_edge_cases(value: tuple, ok: bool) -> None:
         assert all(type(v) is float for v in fast.x)
 
 
+_json_like = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats()
+    | st.text(max_size=4) | st.binary(max_size=3),
+    lambda inner: st.lists(inner, max_size=4)
+    | st.dictionaries(st.text(max_size=3) | st.integers(0, 3), inner, max_size=4),
+    max_leaves=25)
+
+
+def _full_walk_accepts(value: Any) -> bool:
+    """_json_finite's own element-by-element walk (its fast check switched off)."""
+    from emulator import protocol
+
+    saved = protocol._json_ok
+    protocol._json_ok = lambda v: False
+    try:
+        protocol._json_finite(value, "p")
+        return True
+    except ProtocolError:
+        return False
+    finally:
+        protocol._json_ok = saved
+
+
+@settings(max_examples=500, deadline=None)
+@given(value=st.dictionaries(st.text(max_size=3), _json_like, max_size=4))
+def test_json_fast_check_agrees_with_the_full_walk(value: Any) -> None:
+    from emulator.protocol import _json_ok
+
+    assert _json_ok(value) is _full_walk_accepts(value)
+
+
+@pytest.mark.parametrize("depth", [31, 32, 33])
+def test_json_fast_check_depth_limit_is_the_full_walks(depth: int) -> None:
+    from emulator.protocol import _json_ok
+
+    verdicts = []
+    for leaf in (0, [], {}):
+        nested: Any = leaf
+        for _ in range(depth):
+            nested = [nested]
+        value = {"a": nested}
+        verdicts.append(_full_walk_accepts(value))
+        assert _json_ok(value) is verdicts[-1], (depth, leaf)
+    assert verdicts == [depth <= 31] * 3  # the leaf sits at depth + 1; 32 levels at most
+
+
 @pytest.mark.parametrize("depth", [100, 500, 1000])
 @pytest.mark.parametrize(("name", "key"), JSON_FIELDS)
 def test_deeply_nested_json_field_is_a_protocol_error(name: str, key: str, depth: int) -> None:
