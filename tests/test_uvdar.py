@@ -423,3 +423,59 @@ def test_filter_off_reports_every_measurement() -> None:
     sensor = make()
     ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0))
     assert seen_by(sensor.observe(0.0, ids, xyz, yaw), 0) == [1]
+
+
+# ---------------------------------------------------------------- the wire form
+
+
+def _dict_messages(det, ids, k, t):
+    from emulator.protocol import Uvdar
+    from world.detections import detections_by_observer
+
+    d = detections_by_observer(det, ids)
+    return {i: Uvdar(k=k, t=t, id=i, detections=tuple(d[i])).encode() for i in ids}
+
+
+@pytest.mark.parametrize(("n", "spacing", "filt"), [(2, 50.0, False), (9, 3.0, False),
+                                                   (40, 4.0, False), (40, 4.0, True)])
+def test_packed_messages_are_the_dict_encodings_byte_for_byte(n: int, spacing: float,
+                                                              filt: bool) -> None:
+    # observers with no detection (2 UAVs 50 m apart), with fewer and more than 15 (a
+    # msgpack fixarray and an array16), the tracker's coasted detections (age > 0)
+    from emulator.protocol import Uvdar
+    from world.detections import packed_messages
+
+    ids, xyz, yaw = uvdar_bench.grid_swarm(n, spacing_m=spacing, seed=3)
+    sensor = UvdarSensor(UvdarConfig(filter=filt), ids, np.random.default_rng(5))
+    sizes, ages = set(), 0
+    for k in range(1, 12):
+        xyz = xyz + 0.3 * np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros(n)])
+        det = sensor.observe_arrays(0.1 * k, ids, xyz, yaw)
+        packed = packed_messages(det, ids, k, 0.1 * k)
+        assert packed == _dict_messages(det, ids, k, 0.1 * k)
+        for i in ids:
+            sizes.add(len(Uvdar.decode(packed[i]).detections))
+        ages += int(np.count_nonzero(det.age > 0))
+    if n == 2:
+        assert sizes == {0}
+    else:
+        assert max(sizes) > 0
+    if n == 40 and not filt:
+        assert max(sizes) >= 16 and min(sizes) < 16
+    assert (ages > 0) is filt
+
+
+def test_packed_messages_negative_zero_and_the_fallback() -> None:
+    # -0.0 is packed as msgpack packs it; an id or n past 127 leaves it to the dicts
+    from world.detections import UvdarDetections, packed_messages
+
+    def det(ids, npts):
+        m = len(ids)
+        xyz = np.tile([-0.0, 1.5, 0.0], (m, 1))
+        cov = np.tile(np.diag([0.01, -0.0, 1e300]), (m, 1, 1))
+        return UvdarDetections(np.zeros(m, dtype=np.int64), np.array(ids), np.array(ids),
+                               xyz, cov, np.array(npts), np.ones(m, bool), np.zeros(m))
+    ok = det([1, 2, 127], [1, 4, 127])
+    assert packed_messages(ok, [0, 9], 3, 0.5) == _dict_messages(ok, [0, 9], 3, 0.5)
+    assert packed_messages(det([1, 128], [1, 2]), [0], 3, 0.5) is None
+    assert packed_messages(det([1, 2], [1, 128]), [0], 3, 0.5) is None

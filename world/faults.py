@@ -216,6 +216,11 @@ class WorldFaults:
                 x, y = x + float(n[0]), y + float(n[1])
         return OdomSample(x, y, sample.z, sample.yaw, sample.vx, sample.vy)
 
+    def changes_detections(self, k: int) -> bool:
+        """True when :meth:`detections` would change frame ``k``'s detections (a camera
+        fault is active): the caller then needs them as dicts."""
+        return bool(self.schedule.active(k, ("uvdar",))) and self._cams is not None
+
     def detections(self, k: int, detections: dict[int, list[dict]]) -> dict[int, list[dict]]:
         specs = self.schedule.active(k, ("uvdar",))
         if not specs or self._cams is None:

@@ -30,6 +30,7 @@ from emulator.proc import seed_streams
 from emulator.protocol import (Clock, DropCounter, Event, Join, Mission, Odom, Ref, Rx, Summary,
                                Truth, Uvdar)
 from sensing import WorldSensor, sensing_mode
+from world.detections import detections_by_observer, packed_messages
 from world.faults import WorldFaults
 from world.model import WorldModel
 from world.pacing import world_pacer
@@ -285,13 +286,23 @@ class WorldServer:
         pos = model.positions()
         vel = model.velocities()
         detections: Mapping[int, Sequence[Mapping[str, Any]]] = {}
+        packed: dict[int, bytes] | None = None
         blind = 0
         if self.sensor is not None and alive:
             ids = alive
             xyz = np.column_stack([pos[ids], model.z[ids]])
-            if uvdar_due:
+            arrays = getattr(self.sensor, "observe_arrays", None)  # UvdarSensor's
+            if uvdar_due and arrays is None:  # a sensor of the WorldSensor protocol only
                 detections = self.faults.detections(
                     k, self.sensor.observe(t, ids, xyz, model.yaw[ids]))
+            elif uvdar_due:
+                det = arrays(t, ids, xyz, model.yaw[ids])
+                if self.faults.changes_detections(k):
+                    detections = self.faults.detections(k, detections_by_observer(det, ids))
+                else:  # the messages straight from the arrays: the same bytes, ~10x less CPU
+                    packed = packed_messages(det, ids, k, t)
+                    if packed is None:
+                        detections = detections_by_observer(det, ids)
             blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids], self.sc.flocking.d_p_m)
         for i in answering if inputs else ():
             o = self.faults.odometry(i, k, model.odometry(i))
@@ -306,8 +317,8 @@ class WorldServer:
             if rx_bundle and i in self._silent_before:
                 self.barrier.input(k, i, "rx")  # none is coming: its inputs are all out
             if uvdar_due:
-                self.uvdar_pub[i].put(Uvdar(k=k, t=t, id=i,
-                                            detections=tuple(detections.get(i, ()))).encode())
+                self.uvdar_pub[i].put(packed[i] if packed is not None else Uvdar(
+                    k=k, t=t, id=i, detections=tuple(detections.get(i, ()))).encode())
         self.pub["truth"].put(Truth(
             k=k, t=t, ids=tuple(alive), x=tuple(float(pos[i, 0]) for i in alive),
             y=tuple(float(pos[i, 1]) for i in alive), z=tuple(float(model.z[i]) for i in alive),

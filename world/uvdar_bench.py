@@ -9,6 +9,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from emulator.config import UvdarConfig
+from emulator.protocol import Uvdar
+from world.detections import packed_messages
 from world.uvdar import UvdarSensor
 
 
@@ -25,11 +27,14 @@ def grid_swarm(n: int, spacing_m: float = 5.0, height_m: float = 2.5, seed: int 
 
 
 def bench_uvdar(n: int, frames: int = 20, cfg: UvdarConfig | None = None, seed: int = 0,
-                arrays_only: bool = False, speed_mps: float = 1.0) -> float:
+                arrays_only: bool = False, speed_mps: float = 1.0, wire: str = "") -> float:
     """Wall seconds per frame of observe() (all observers) for n UAVs on a 5 m grid (the
     d_des of the thesis's UVDAR runs), each flying straight at ``speed_mps`` along its
     random heading, frames 1 / rate_hz apart (so the neighbour list is rebuilt as it
     would be in a run). ``arrays_only`` times measure() instead (no dict building).
+    ``wire``: also make every observer's encoded ``uvdar`` message, ``"packed"`` as the
+    world does (observe_arrays() and world.detections.packed_messages()) or ``"dicts"``
+    (observe() and Uvdar(...).encode(), the world before 17 Dec).
     Best of 3 runs (the machine may be shared). A measurement tool, not part of the
     model: it reads a clock."""
     import time
@@ -45,10 +50,17 @@ def bench_uvdar(n: int, frames: int = 20, cfg: UvdarConfig | None = None, seed: 
         sensor.measure(ids, poses[0], yaw)  # warm-up, and a fresh neighbour list
         t0 = time.perf_counter()
         for k in range(1, frames + 1):
+            t = k * sensor.period_s
             if arrays_only:
                 sensor.measure(ids, poses[k], yaw)
+            elif wire == "packed":
+                packed_messages(sensor.observe_arrays(t, ids, poses[k], yaw), ids, k, t)
+            elif wire == "dicts":
+                dets = sensor.observe(t, ids, poses[k], yaw)
+                for i in ids:
+                    Uvdar(k=k, t=t, id=i, detections=tuple(dets[i])).encode()
             else:
-                sensor.observe(k * sensor.period_s, ids, poses[k], yaw)
+                sensor.observe(t, ids, poses[k], yaw)
         best = min(best, (time.perf_counter() - t0) / frames)
     return best
 
@@ -63,5 +75,8 @@ if __name__ == "__main__":
     for n_uav in args.n:
         full = bench_uvdar(n_uav, args.frames)
         raw = bench_uvdar(n_uav, args.frames, arrays_only=True)
-        print(f"N={n_uav:5d}: observe {full * 1e3:8.2f} ms/frame, "
-              f"measure (arrays) {raw * 1e3:8.2f} ms/frame")
+        old = bench_uvdar(n_uav, args.frames, wire="dicts")
+        new = bench_uvdar(n_uav, args.frames, wire="packed")
+        print(f"N={n_uav:5d}: measure (arrays) {raw * 1e3:8.2f} ms/frame, observe (dicts) "
+              f"{full * 1e3:8.2f}, with the wire: dicts encoded {old * 1e3:8.2f}, packed "
+              f"(the world's) {new * 1e3:8.2f}")
