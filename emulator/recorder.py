@@ -212,7 +212,7 @@ class McapRecorder:
             self._seq[channel] = seq + 1
             self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
                                     publish_time=_publish_ns(wall_ns),
-                                    data=json.dumps(obj, separators=(",", ":")).encode(),
+                                    data=_JSON.encode(obj).encode(),
                                     sequence=seq)
 
     def flush_if_due(self) -> None:
