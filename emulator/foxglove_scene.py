@@ -208,6 +208,9 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
     entities of the UAVs in ``gone`` deleted."""
     ents: list[dict[str, Any]] = []
     pos = {i: (truth.x[n], truth.y[n], truth.z[n]) for n, i in enumerate(truth.ids)}
+    # each UAV's point, rounded once: it recurs in every neighbour's link lines (the same
+    # dict in several lists; nothing mutates it)
+    point = {i: _point(*p) for i, p in pos.items()}
     blind = blind_sectors(setup.cameras_rad) if setup.cameras_rad else []
     for n, i in enumerate(truth.ids):
         x, y, z = truth.x[n], truth.y[n], truth.z[n]
@@ -232,7 +235,7 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
         used = [j for j in links.get(i, ()) if j in pos and j != i]
         # a line list through indices: the UAV's point once, then each neighbour's (the
         # neighbour count squared is the scene's largest term at 100 UAVs)
-        pts = [_point(x, y, z), *(_point(*pos[j]) for j in used)]
+        pts = [point[i], *(point[j] for j in used)]
         line = _line(pts, (0.3, 0.7, 1.0, 0.6), LINE_LIST, 0.03)
         line["indices"] = [v for n in range(1, len(pts)) for v in (0, n)]
         ents.append(_entity(t_s, WORLD_FRAME, f"links/{i}", lines=[line] if used else []))
