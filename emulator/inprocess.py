@@ -170,7 +170,7 @@ class InProcessEngine:
             relay = self.relay = NetemRelay(scenario, run_id, "", stop)
             assert isinstance(relay.pacer, LockstepRelayPacer)
             relay.rx_pub = {i: bus.publisher(keys.agent(i, "rx")) for i in range(scenario.swarm.n)}
-            relay.stats_pub = bus.publisher(keys.netem_stats)
+            relay.stats_pub = relay.final_stats_pub = bus.publisher(keys.netem_stats)
             relay.event_pub = bus.publisher(keys.events)
             bus.subscribe(keys.agents("ref"), self._netem_ref)
             bus.subscribe(keys.agents("odom"), self._netem_odom)

@@ -146,7 +146,7 @@ class LockstepRelayPacer:
 
     def finish(self) -> None:
         """The last statistics, after the run."""
-        self.relay.publish_stats(self.next_stats)
+        self.relay.publish_stats(self.next_stats, final=True)
 
 
 class RealtimeRelayPacer:
@@ -197,7 +197,7 @@ class RealtimeRelayPacer:
                 item = False
             while item is not False:  # drain everything that arrived, in order
                 if item is None:  # the run is over
-                    return relay.publish_stats(next_stats)
+                    return relay.publish_stats(next_stats, final=True)
                 kind, msg, wall = item
                 if kind == "truth":
                     truth, truth_wall = msg, wall
@@ -225,7 +225,7 @@ class RealtimeRelayPacer:
             if now + 1e-9 >= next_stats:
                 relay.publish_stats(now)
                 next_stats = now + 1.0
-        relay.publish_stats(next_stats)
+        relay.publish_stats(next_stats, final=True)
 
 
 #: The relay's pacer of each clock mode.

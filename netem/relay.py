@@ -138,8 +138,12 @@ class NetemRelay:
             lock = self.pacer.blocking
             self.rx_pub = {i: bus.declare_publisher(session, keys.agent(i, "rx"), lock)
                            for i in range(self.sc.swarm.n)}
-            self.stats_pub = bus.declare_publisher(session, keys.netem_stats, False)
-            self.event_pub = bus.declare_publisher(session, keys.events, False)
+            # statistics block in lockstep like every other message of the run (a slow
+            # recorder slows the run, it does not lose them from the log); the last one, and
+            # the rare events, block in realtime too: the report reads them
+            self.stats_pub = bus.declare_publisher(session, keys.netem_stats, lock)
+            self.final_stats_pub = bus.declare_publisher(session, keys.netem_stats, True)
+            self.event_pub = bus.declare_publisher(session, keys.events, True)
             token = session.liveliness().declare_token(keys.alive("netem"))
             try:
                 with self.greeter:
@@ -197,12 +201,13 @@ class NetemRelay:
                 self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=tuple(payloads),
                                           tx_s=tuple(tx_s)).encode())
 
-    def publish_stats(self, t: float) -> None:
+    def publish_stats(self, t: float, final: bool = False) -> None:
         st = self.model.stats()
         totals = dict(st["totals"], invalid_dropped=self.drops.total, **self.faults.counts)
         if self.pacer.reports_lateness:
             totals.update(relay_lateness(self.late_hist))
-        self.stats_pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())
+        pub = self.final_stats_pub if final else self.stats_pub
+        pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())
 
 
 def relay_lateness(hist: Counter[int]) -> dict[str, Any]:

@@ -494,3 +494,33 @@ def test_nightly_kills_at_more_random_frames(tmp_path: Path, seed: int) -> None:
         assert report is not None and code == (0 if role == "agent" else 2), (role, frame)
         check_truthful(report, tmp_path / role / "run.mcap")
 
+
+
+def test_row3_lockstep_stall_of_the_recorder_loses_nothing_from_the_log(tmp_path: Path) -> None:
+    # 30 UAVs, a recorder that stops for 4 s twice and then runs at half pace: the run
+    # waits for it (lockstep), and its log holds every message the live view heard,
+    # netem's 1 Hz statistics included (they used to be dropped when the recorder's queue
+    # was full: 31 of 33 logged here before netem's statistics blocked), so the report
+    # read back from the log is the live one
+    live = LiveRun(tmp_path, _id("recstall"), *SHORT, "--set", "swarm.n=30")
+    try:
+        live.watch()
+        for frame in (60, 160):
+            live.wait_frame(frame)
+            live.signal("recorder", signal.SIGSTOP)
+            time.sleep(4.0)
+            live.signal("recorder", signal.SIGCONT)
+        while live.frame < 300 and live.proc.poll() is None:  # then a recorder at half pace
+            live.signal("recorder", signal.SIGSTOP)
+            time.sleep(0.2)
+            live.signal("recorder", signal.SIGCONT)
+            time.sleep(0.2)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert code == 0, live.stderr[-2000:]
+    assert report is not None and report["completed"] is True
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert logged["messages"] == report["messages"]
+    assert logged["messages"]["netem_stats"] >= 33  # one a second of 33 s, and the last
+    assert logged["network"] == report["network"]
