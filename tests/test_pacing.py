@@ -67,9 +67,9 @@ def test_lockstep_relay_ends_at_the_scenarios_last_frame_whenever_the_summary_co
     assert sc.run.last_frame == 5
     relay = NetemRelay(sc, "t", "tcp/127.0.0.1:1", threading.Event())
     rx: list[tuple[int, int]] = []
-    stats: list[float] = []
+    stats: list[tuple[float, bool]] = []
     relay.publish_rx = lambda k, t, d, live, empty_too: rx.extend((k, a) for a in sorted(live))
-    relay.publish_stats = stats.append
+    relay.publish_stats = lambda t, final=False: stats.append((t, final))
     zeros = (0.0, 0.0)
     for k in range(sc.run.last_frame + 1):  # the world's truths, up to its last frame
         relay.frames.put(Truth(k=k, t=k * 0.1, ids=(0, 1), x=zeros, y=(0.0, 6.0), z=zeros,
@@ -89,4 +89,5 @@ def test_lockstep_relay_ends_at_the_scenarios_last_frame_whenever_the_summary_co
     assert not done.is_alive()
     assert [k for k, a in rx if a == 0] == list(range(sc.run.last_frame + 1))  # rx 0..5
     assert len(rx) == 2 * (sc.run.last_frame + 1)
-    assert stats == [0.0, 1.0]  # one per sim second begun (the last one closes the run)
+    # one per sim second begun; the last one closes the run, published as the final one
+    assert stats == [(0.0, False), (1.0, True)]
