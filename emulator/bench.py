@@ -22,25 +22,35 @@ from emulator.launcher import new_run_id, run
 from emulator.protocol import Pose
 
 
-def _rss_by_role(run_id: str, cpu: dict[str, float] | None = None) -> dict[str, int]:
-    """Current RSS (bytes) of each process of the run, keyed by role (agent0, world, ...);
-    fills ``cpu`` with each one's CPU seconds so far (user + system)."""
-    out: dict[str, int] = {}
-    tick = os.sysconf("SC_CLK_TCK")
+def _run_processes(run_id: str) -> Any:
+    """(``/proc/PID`` path, role) of each process of the run; role as the CLI names it
+    (world, netem, record, ...), ``agent<K>`` for an agent started with ``--id K``."""
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
         try:
-            cmd = (entry / "cmdline").read_bytes().split(b"\0")
-            status = (entry / "status").read_text()
+            args = [c.decode(errors="replace")
+                    for c in (entry / "cmdline").read_bytes().split(b"\0") if c]
         except OSError:
             continue
-        args = [c.decode(errors="replace") for c in cmd if c]
         if run_id not in args or "emulator.cli" not in args:
             continue
         role = args[args.index("emulator.cli") + 1]
         if role == "agent" and "--id" in args:
             role = f"agent{args[args.index('--id') + 1]}"
+        yield entry, role
+
+
+def _rss_by_role(run_id: str, cpu: dict[str, float] | None = None) -> dict[str, int]:
+    """Current RSS (bytes) of each process of the run, keyed by role (agent0, world, ...);
+    fills ``cpu`` with each one's CPU seconds so far (user + system)."""
+    out: dict[str, int] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for entry, role in _run_processes(run_id):
+        try:
+            status = (entry / "status").read_text()
+        except OSError:
+            continue
         rss = next((int(line.split()[1]) * 1024 for line in status.splitlines()
                     if line.startswith("VmRSS:")), 0)
         out[role] = max(out.get(role, 0), rss)
@@ -59,20 +69,11 @@ def _private_by_role(run_id: str) -> dict[str, int]:
     what one more such process costs the machine. RSS also counts the pages it shares
     with the others (Python, numpy and Zenoh's libraries, Zenoh's shared-memory pools)."""
     out: dict[str, int] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
+    for entry, role in _run_processes(run_id):
         try:
-            args = [c.decode(errors="replace")
-                    for c in (entry / "cmdline").read_bytes().split(b"\0") if c]
-            if run_id not in args or "emulator.cli" not in args:
-                continue
             rollup = (entry / "smaps_rollup").read_text()
         except OSError:
             continue
-        role = args[args.index("emulator.cli") + 1]
-        if role == "agent" and "--id" in args:
-            role = f"agent{args[args.index('--id') + 1]}"
         private = sum(int(line.split()[1]) * 1024 for line in rollup.splitlines()
                       if line.startswith(("Private_Clean:", "Private_Dirty:")))
         out[role] = max(out.get(role, 0), private)

@@ -5,8 +5,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+import msgpack
 import numpy as np
 from numpy.typing import NDArray
+
+from emulator.protocol import PROTOCOL_VERSION
 
 
 class UvdarDetections(NamedTuple):
@@ -85,10 +88,6 @@ def packed_messages(det: UvdarDetections, ids: Sequence[int], k: int, t: float
     ``t``), byte for byte what ``Uvdar(k, t, id, detections).encode()`` gives for the
     dicts of :func:`detections_by_observer`; None when some id or n is outside 0-127 (the
     caller then encodes the dicts)."""
-    import msgpack
-
-    from emulator.protocol import PROTOCOL_VERSION
-
     rows = len(det.id)
     if rows and (int(det.id.min()) < 0 or int(det.id.max()) > 127
                  or int(det.n_points.min()) < 0 or int(det.n_points.max()) > 127):
