@@ -443,7 +443,7 @@ def test_packed_messages_are_the_dict_encodings_byte_for_byte(n: int, spacing: f
     # observers with no detection (2 UAVs 50 m apart), with fewer and more than 15 (a
     # msgpack fixarray and an array16), the tracker's coasted detections (age > 0)
     from emulator.protocol import Uvdar
-    from world.detections import packed_messages
+    from world.uvdar_wire import packed_messages
 
     ids, xyz, yaw = uvdar_bench.grid_swarm(n, spacing_m=spacing, seed=3)
     sensor = UvdarSensor(UvdarConfig(filter=filt), ids, np.random.default_rng(5))
@@ -467,7 +467,8 @@ def test_packed_messages_are_the_dict_encodings_byte_for_byte(n: int, spacing: f
 
 def test_packed_messages_negative_zero_and_the_fallback() -> None:
     # -0.0 is packed as msgpack packs it; an id or n past 127 leaves it to the dicts
-    from world.detections import UvdarDetections, packed_messages
+    from world.detections import UvdarDetections
+    from world.uvdar_wire import packed_messages
 
     def det(ids, npts):
         m = len(ids)

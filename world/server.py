@@ -30,7 +30,8 @@ from emulator.proc import seed_streams
 from emulator.protocol import (Clock, DropCounter, Event, Join, Mission, Odom, Ref, Rx, Summary,
                                Truth, Uvdar)
 from sensing import WorldSensor, sensing_mode
-from world.detections import detections_by_observer, packed_messages
+from world.detections import detections_by_observer
+from world.uvdar_wire import packed_messages
 from world.faults import WorldFaults
 from world.model import WorldModel
 from world.pacing import world_pacer

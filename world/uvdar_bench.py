@@ -10,8 +10,8 @@ from numpy.typing import NDArray
 
 from emulator.config import UvdarConfig
 from emulator.protocol import Uvdar
-from world.detections import packed_messages
 from world.uvdar import UvdarSensor
+from world.uvdar_wire import packed_messages
 
 
 def grid_swarm(n: int, spacing_m: float = 5.0, height_m: float = 2.5, seed: int = 0
