@@ -37,8 +37,19 @@ def order_plot(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+LEGEND_MAX = 10  # UAVs named (tab10's colours: one each) in the trajectories' legend; more get one line of text
+
+
 def trajectories_plot(trajectories: dict[int, list[tuple[float, float, float, float]]],
                       report: dict[str, Any], path: Path, arrow_every_s: float = 20.0) -> None:
+    fig = trajectories_figure(trajectories, arrow_every_s)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def trajectories_figure(trajectories: dict[int, list[tuple[float, float, float, float]]],
+                        arrow_every_s: float = 20.0) -> Any:
+    """The XY paths figure (not saved): a legend naming each UAV up to LEGEND_MAX of them."""
     fig, ax = plt.subplots(figsize=(6, 6), dpi=110)
     cmap = plt.get_cmap("tab10")
     for idx, (agent, points) in enumerate(sorted(trajectories.items())):
@@ -60,8 +71,10 @@ def trajectories_plot(trajectories: dict[int, list[tuple[float, float, float, fl
     ax.set_ylabel("y (m)")
     ax.set_title("trajectories (arrows: heading every 20 s)")
     ax.grid(alpha=0.3)
-    if trajectories:
+    if 0 < len(trajectories) <= LEGEND_MAX:
         ax.legend(fontsize=8)
+    elif trajectories:  # a legend of 100 lines in 10 colours says nothing and costs seconds
+        ax.text(0.01, 0.01, f"{len(trajectories)} UAVs (colours repeat every 10; "
+                "o: start)", transform=ax.transAxes, fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return fig

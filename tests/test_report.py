@@ -113,3 +113,19 @@ def test_not_an_mcap_file_is_a_clear_error_on_the_command_line(tmp_path: Path) -
     lines = cli.stderr.strip().splitlines()
     assert len(lines) == 1
     assert lines[0].startswith("swarmemu report: error: ") and "truncated" not in lines[0]
+
+
+@pytest.mark.parametrize("n, named", [(4, 4), (10, 10), (11, 0), (100, 0)])
+def test_trajectories_legend_names_each_uav_only_while_each_has_its_own_colour(
+        n: int, named: int) -> None:
+    from emulator import plots
+
+    paths = {i: [(0.1 * k, float(i), 0.5 * k, 0.0) for k in range(5)] for i in range(n)}
+    fig = plots.trajectories_figure(paths)
+    ax = fig.axes[0]
+    legend = ax.get_legend()
+    assert (len(legend.get_texts()) if legend is not None else 0) == named
+    notes = [t.get_text() for t in ax.texts]
+    assert notes == ([] if named else [f"{n} UAVs (colours repeat every 10; o: start)"])
+    assert len(ax.lines) == 2 * n  # a path and a start marker each
+    plots.plt.close(fig)
