@@ -466,6 +466,25 @@ class Pose(Message):
     z: float = _f("float", "position z (m)")
     yaw: float = _f("float", "heading (rad)")
 
+    @classmethod
+    def decode(cls, data: bytes | bytearray | memoryview) -> Any:
+        """:meth:`Message.decode`, remembered by value for the last few thousand poses: a
+        broadcast reaches every neighbour, and where they share a process (``--engine
+        inprocess``) each would validate the same bytes again. A pose is immutable, so
+        the one decoded message stands for all; what fails is never remembered."""
+        key = bytes(data)
+        msg = _POSE_MEMO.get(key)
+        if msg is None:
+            msg = Message.decode.__func__(cls, key)  # type: ignore[attr-defined]
+            if len(_POSE_MEMO) >= _POSE_MEMO_MAX:
+                _POSE_MEMO.clear()
+            _POSE_MEMO[key] = msg
+        return msg
+
+
+_POSE_MEMO: dict[bytes, Pose] = {}
+_POSE_MEMO_MAX = 4096  # poses: 20 exchanges of 200 UAVs; cleared whole when full
+
 
 @_frozen
 class Rx(Message):

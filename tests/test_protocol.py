@@ -591,3 +591,26 @@ def test_truth_arrays_must_match_ids() -> None:
     body["ids"] = [0, 1, 2]  # x, y, ... keep their two values
     with pytest.raises(ProtocolError, match="values for 3 ids"):
         MESSAGE_TYPES["truth"].decode(msgpack.packb(body, use_bin_type=True))
+
+
+def test_pose_memo_gives_the_same_pose_remembers_no_failure_and_stays_bounded() -> None:
+    from emulator import protocol
+
+    pose = Pose(src=3, seq=7, t=1.5, x=1.0, y=-2.0, z=1.2, yaw=0.25)
+    raw = pose.encode()
+    assert Pose.decode(raw) == pose
+    assert Pose.decode(bytearray(raw)) is Pose.decode(memoryview(raw))  # by value, once
+    body = msgpack.unpackb(raw)
+    body["x"] = float("nan")
+    bad = msgpack.packb(body)
+    for _ in range(3):  # each time it fails: a failure is never remembered
+        with pytest.raises(ProtocolError, match="pose.x"):
+            Pose.decode(bad)
+    assert bad not in protocol._POSE_MEMO
+    for seq in range(protocol._POSE_MEMO_MAX + 10):
+        Pose.decode(dataclasses.replace(pose, seq=seq).encode())
+        assert len(protocol._POSE_MEMO) <= protocol._POSE_MEMO_MAX
+    # -0.0 and 0.0 are other bytes: each decodes to its own value
+    neg = Pose.decode(dataclasses.replace(pose, yaw=-0.0).encode())
+    assert math.copysign(1.0, neg.yaw) == -1.0
+    assert math.copysign(1.0, Pose.decode(dataclasses.replace(pose, yaw=0.0).encode()).yaw) == 1.0
