@@ -28,6 +28,9 @@ from typing import Any
 #: percentile over links; median: RATE_MEDIAN_MIN) is degraded
 RATE_P5_MIN = 0.9
 RATE_MEDIAN_MIN = 0.95
+#: a link's count in a window can be off by one pose from where the window's ends fall
+#: (a run stopped soon after hover has a short one): both thresholds are lowered by one
+#: pose's share of the promised count, 1 / (window * promised rate)
 #: realtime: the relay may hand a packet over this late (s) beyond its due time (p99)
 RELAY_LATE_P99_MAX_S = 0.020
 #: realtime: overruns above this fraction of the frames is degraded
@@ -274,8 +277,11 @@ class FidelityAccumulator:
             "latency_bound_s": bound,
             "poses_used": self.deliveries,
         }
+        promised = span * p.exchange_hz
+        edge = 1.0 / promised if promised > 0 else 1.0
+        out["rate_edge_allowance"] = edge
         if ratio_pct:
-            if ratio_pct["p5"] < RATE_P5_MIN or ratio_pct["p50"] < RATE_MEDIAN_MIN:
+            if ratio_pct["p5"] < RATE_P5_MIN - edge or ratio_pct["p50"] < RATE_MEDIAN_MIN - edge:
                 reasons.append(
                     f"exchange rate {rate_pct['p50']:.2f} Hz median, {rate_pct['p5']:.2f} Hz "
                     f"p5 per link, promised {p.exchange_hz:g} Hz")
@@ -296,6 +302,23 @@ def assess(promise: Promise, deliveries: Iterable[Delivery], steps: Iterable[Ste
     for s in steps:
         acc.add_step(s)
     return acc.result(world, relay, link_ratio)
+
+
+INCOMPLETE_REASON = "the run did not complete"
+
+
+def mark_incomplete(fidelity: dict[str, Any], sim_s: float, planned_s: float) -> None:
+    """A run that did not complete: its timing verdict can speak only for the frames that
+    ran, so an ``ok`` becomes ``incomplete`` (``degraded`` and ``unknown`` stay) and the
+    reasons say how far it got (once per section)."""
+    reasons = fidelity.setdefault("reasons", [])
+    if any(r.startswith(INCOMPLETE_REASON) for r in reasons):
+        return
+    if fidelity.get("verdict") == "ok":
+        fidelity["verdict"] = "incomplete"
+    reasons.append(
+        f"{INCOMPLETE_REASON} (sim time {sim_s:.1f} of {planned_s:.1f} s): the "
+        "verdict covers only the frames that ran")
 
 
 def live_reasons(clock: str, frames: int, overruns: int, rtf: float | None, late_steps: int,

@@ -28,6 +28,7 @@ import zenoh
 from emulator import bus
 from emulator.config import Scenario
 from emulator.errors import ConfigError, EmulatorError, ProcessError
+from emulator.fidelity import mark_incomplete
 from emulator.keys import Keys
 from emulator.procfaults import ProcessFaults
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
@@ -495,6 +496,10 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     if failure is not None:
         report["completed"] = False
         report["failure"] = failure.to_dict()
+        if report.get("fidelity"):
+            run = scenario.run
+            mark_incomplete(report["fidelity"], report.get("sim_duration_s") or 0.0,
+                            run.hover_s + run.duration_s)
     report["interrupted"] = interrupted
     report["out_dir"] = str(out_dir)
     report["router"] = endpoint

@@ -18,6 +18,7 @@ from emulator import __version__, mcapread
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.faultreport import fault_entries
+from emulator.fidelity import mark_incomplete
 from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
 from emulator.logformat import LOG_FORMAT, READ_FORMATS, RECORD_TYPES, message_from_record
@@ -123,6 +124,9 @@ class ReportBuilder:
             fidelity["verdict"] = "degraded"
             fidelity.setdefault("reasons", []).append(
                 f"{missing} frames missing in {len(gaps)} gap(s), first {gaps[0][0]}-{gaps[0][1]}")
+        completed = bool(s and s.completed)
+        if not completed:
+            mark_incomplete(fidelity, sim, sc.run.hover_s + sc.run.duration_s)
         report: dict[str, Any] = {
             "swarmemu_version": __version__,
             "run_id": self.run_id,
@@ -132,7 +136,7 @@ class ReportBuilder:
             "clock": sc.run.clock,
             "seed": sc.run.seed,
             "smoothing": sc.flocking.smoothing,
-            "completed": bool(s and s.completed),
+            "completed": completed,
             "sim_duration_s": sim,
             "wall_duration_s": wall,
             "rtf": rtf,

@@ -213,3 +213,39 @@ def test_add_deliveries_prunes_the_seen_window_as_add_delivery_does() -> None:
     assert batch.deliveries == one.deliveries > 1200
     assert batch._pair_counts == one._pair_counts
     assert batch.result() == one.result()
+
+
+def test_a_run_that_did_not_complete_is_never_ok_and_says_how_far_it_got():
+    from emulator.fidelity import mark_incomplete
+
+    ok = assess(promise(), exchange(), steps(), World(frames=400))
+    assert ok["verdict"] == "ok"
+    mark_incomplete(ok, 39.95, 250.0)
+    mark_incomplete(ok, 39.95, 250.0)  # the launcher and the report may both say it: once
+    assert ok["verdict"] == "incomplete"
+    assert ok["reasons"] == ["the run did not complete (sim time 40.0 of 250.0 s): the "
+                             "verdict covers only the frames that ran"]
+    assert summary_line(ok).startswith("fidelity incomplete")
+    bad = assess(promise(), exchange(), steps(late=2), World(frames=400))
+    mark_incomplete(bad, 12.0, 40.0)
+    assert bad["verdict"] == "degraded" and len(bad["reasons"]) == 2  # degraded stays so
+
+
+def test_the_rate_thresholds_allow_one_pose_a_link_for_the_windows_ends():
+    full = exchange()
+    long = assess(promise(), full, steps(), World(frames=400))
+    assert long["exchange"]["rate_edge_allowance"] == pytest.approx(1 / 60)  # 30 s at 2 Hz
+    # a run stopped 0.6 s into swarming: one pose of 1.2 promised a link is not a fault
+    short = assess(promise(window_s=(10.0, 10.6)), full, steps(), World(frames=400))
+    assert short["exchange"]["rate_hz"]["p50"] < 0.9 * 2.0
+    assert short["exchange"]["rate_edge_allowance"] == pytest.approx(1 / 1.2)
+    assert short["verdict"] == "ok", short["reasons"]
+    # half the promised rate is still degraded over 9.5 s (allowance 1/19) and over 30 s
+    half = exchange(rate_of=lambda src: 1.0)
+    for window in ((10.0, 19.5), (10.0, 40.0)):
+        f = assess(promise(window_s=window), half, steps(), World(frames=400))
+        assert f["verdict"] == "degraded", window
+        assert f["reasons"][0].startswith("exchange rate 1.0"), f["reasons"]
+    # 15% short over 30 s: degraded (p5 0.85 < 0.9 - 1/60)
+    lossy = [d for d in full if d.seq % 20 not in (0, 7, 14)]
+    assert assess(promise(), lossy, steps(), World(frames=400))["verdict"] == "degraded"

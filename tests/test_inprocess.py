@@ -240,6 +240,8 @@ def test_sigint_stops_an_inprocess_run_cleanly_with_its_outputs(tmp_path: Path) 
     assert proc.returncode == 130
     report = json.loads(stdout)
     assert report["interrupted"] is True and report["completed"] is False
+    assert report["fidelity"]["verdict"] == "incomplete"
+    assert sum(r.startswith("the run did not complete") for r in report["fidelity"]["reasons"]) == 1
     assert 0 < report["truth_frames"] < 2501  # stopped mid-run (250 s is 2 501 frames)
     logged, _ = report_from_mcap(out / "run.mcap")  # finalized: intact, with every frame
     assert logged["log_complete"] is True and logged["truth_frames"] == report["truth_frames"]

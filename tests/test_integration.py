@@ -94,6 +94,11 @@ def test_sigint_stops_everything_and_leaves_readable_mcap(tmp_path: Path, run_id
     assert report["log_complete"] is True  # the recorder finalized the file
     assert 10 < report["truth_frames"] < 2501
     assert report["completed"] is False
+    # the frames that ran kept their timing, but the verdict does not speak for a whole run
+    fid = report["fidelity"]
+    assert fid["verdict"] == "incomplete", fid["reasons"]
+    assert fid["reasons"][-1].startswith(
+        f"the run did not complete (sim time {report['sim_duration_s']:.1f} of 250.0 s)")
 
 
 def _signal_agent_mid_run(tmp_path: Path, run_id: str, agent: int, sig: int,
