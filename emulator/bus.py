@@ -11,11 +11,11 @@ import hashlib
 import hmac
 import json
 import logging
+import os
+import re
 import threading
 import time
 from pathlib import Path
-import os
-import re
 from typing import Any
 
 import zenoh

@@ -212,8 +212,7 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
     # dict in several lists; nothing mutates it)
     point = {i: _point(*p) for i, p in pos.items()}
     blind = blind_sectors(setup.cameras_rad) if setup.cameras_rad else []
-    for n, i in enumerate(truth.ids):
-        x, y, z = truth.x[n], truth.y[n], truth.z[n]
+    for i in truth.ids:
         state = states.get(i, "")
         rgba = FAULT_COLOUR if i in faulty else STATE_COLOURS.get(state, UNKNOWN_COLOUR)
         label = f"{i}" + (f" {state}" if state else "") + (f" FAULT {faulty[i]}" if i in faulty else "")

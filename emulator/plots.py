@@ -37,7 +37,8 @@ def order_plot(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-LEGEND_MAX = 10  # UAVs named (tab10's colours: one each) in the trajectories' legend; more get one line of text
+#: UAVs named in the trajectories' legend (tab10: a colour each); more get one line of text
+LEGEND_MAX = 10
 
 
 def trajectories_plot(trajectories: dict[int, list[tuple[float, float, float, float]]],

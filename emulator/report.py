@@ -23,7 +23,7 @@ from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
 from emulator.logformat import LOG_FORMAT, READ_FORMATS, RECORD_TYPES, message_from_record
 from emulator.metrics import RunMetrics, TruthFrame, groups
-from emulator.protocol import MESSAGE_TYPES, Clock, Event, NetemStats, Ref, Summary, Truth
+from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth
 
 #: report fields that depend on when a report was made, not on the run
 VOLATILE = ("report_source", "interrupted", "out_dir", "router")

@@ -9,8 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from emulator.fidelity import (Delivery, Promise, Relay, Step, World, assess, percentiles,
-                               summary_line)
+from emulator.fidelity import Delivery, Promise, Relay, Step, World, assess, percentiles, summary_line
 
 IDS = (0, 1, 2, 3)
 FRAME_S = 0.1
