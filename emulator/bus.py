@@ -168,8 +168,10 @@ def check_router(connect: str, timeout_s: float = 2.0, config_file: Path | None 
 
 
 class RunSigner:
-    """Signs and checks the samples of one run: an HMAC-SHA256 (truncated to 16 bytes) of
-    key and payload with the run's secret, carried as the sample's attachment.
+    """Signs and checks the samples of one run: a keyed BLAKE2b MAC (16 bytes) of key and
+    payload with the run's secret, carried as the sample's attachment (BLAKE2b's own keyed
+    mode, RFC 7693: a MAC as strong as HMAC-SHA256 at a quarter of its cost per sample;
+    a secret over 64 bytes is hashed to 64 first).
 
     Every process of a run holds the secret (`swarmemu run` passes it in the environment,
     never on a command line or the wire); an outside client does not, so nothing it puts
@@ -178,7 +180,11 @@ class RunSigner:
     signed or checked. Operator keys (``netem/set``, ``fault/...``) are never signed."""
 
     def __init__(self, secret: str | None) -> None:
-        self.secret = secret.encode() if secret else None
+        raw = secret.encode() if secret else None
+        if raw is not None and len(raw) > 64:  # BLAKE2b takes a key of 64 bytes at most
+            raw = hashlib.blake2b(raw).digest()
+        self.secret = raw
+        self._exempt: dict[str, bool] = {}  # per key: a run has a few hundred
 
     @classmethod
     def from_env(cls) -> RunSigner:
@@ -193,10 +199,17 @@ class RunSigner:
         return key.endswith(UNSIGNED_SUFFIXES) or any(p in key for p in UNSIGNED_PARTS)
 
     def mac(self, key: str, payload: bytes) -> bytes | None:
-        if self.secret is None or self.exempt(key):
+        if self.secret is None:
             return None
-        return hmac.new(self.secret, key.encode() + b"\0" + payload,
-                        hashlib.sha256).digest()[:MAC_BYTES]
+        exempt = self._exempt.get(key)
+        if exempt is None:
+            if len(self._exempt) >= 4096:  # keys an outside client made up: stay bounded
+                self._exempt.clear()
+            exempt = self._exempt[key] = self.exempt(key)
+        if exempt:
+            return None
+        return hashlib.blake2b(key.encode() + b"\0" + payload, key=self.secret,
+                               digest_size=MAC_BYTES).digest()
 
     def check(self, key: str, payload: bytes, attachment: bytes | None) -> bool:
         """True when the sample is the run's own (or nothing is checked)."""

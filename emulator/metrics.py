@@ -6,6 +6,7 @@ and ``swarmemu report`` (from the MCAP file alone), so both agree by constructio
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from collections import deque
@@ -53,6 +54,15 @@ def pairwise_distances(xy: ArrayLike) -> np.ndarray:
     p = np.asarray(xy, dtype=float).reshape(-1, 2)
     diff = p[:, None, :] - p[None, :, :]
     return np.hypot(diff[..., 0], diff[..., 1])
+
+
+@functools.lru_cache(maxsize=8)
+def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(n, 1)``, made once per swarm size (read-only)."""
+    iu = np.triu_indices(n, 1)
+    for a in iu:
+        a.flags.writeable = False
+    return iu
 
 
 def groups(xy: ArrayLike, link_range_m: float) -> int:
@@ -233,17 +243,22 @@ class RunMetrics:
         self.last_t = f.t
         xy = np.column_stack([f.x, f.y]) if f.ids else np.zeros((0, 2))
         dist = pairwise_distances(xy)
-        iu = np.triu_indices(len(f.ids), 1)
-        # pairs keyed (lower id, higher id), so a reordered ids list is the same contact
-        now_contact = {tuple(sorted((f.ids[i], f.ids[j]))) for i, j in zip(*iu, strict=True)
-                       if dist[i, j] < self.collision_distance_m}
+        iu = _upper_pairs(len(f.ids))
+        pair_d = dist[iu]
+        # pairs keyed (lower id, higher id), so a reordered ids list is the same contact;
+        # only the close pairs reach Python (4 950 pairs a frame at 100 UAVs)
+        close = np.nonzero(pair_d < self.collision_distance_m)[0]
+        ids = f.ids
+        now_contact = {(a, b) if a < b else (b, a)
+                       for a, b in ((ids[i], ids[j]) for i, j in
+                                    zip(iu[0][close].tolist(), iu[1][close].tolist(), strict=True))}
         self.collisions += len(now_contact - self._contact)
         self._contact = now_contact
         if self.order.add(f.t, f.phase, f.yaw):
             self.swarm_frames += 1
             self.blind_frames += f.blind_pairs > 0
-            if len(iu[0]):
-                self.min_distance_m = min(self.min_distance_m, float(dist[iu].min()))
+            if len(pair_d):
+                self.min_distance_m = min(self.min_distance_m, float(pair_d.min()))
             self._last_swarm = f
             self._t_end = f.t
 

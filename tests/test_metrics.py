@@ -354,3 +354,36 @@ def test_frames_missing_from_a_log_are_listed_as_gaps() -> None:
     for k in range(11):
         whole.add(frame(k, (0.0, 0.1)))
     assert whole.result()["truth_gaps"] == []
+
+
+def _contacts_by_every_pair(ids, xy, limit):
+    out = set()
+    for a in range(len(ids)):
+        for b in range(a + 1, len(ids)):
+            if math.dist(xy[a], xy[b]) < limit:
+                out.add(tuple(sorted((ids[a], ids[b]))))
+    return out
+
+
+def test_collisions_and_min_distance_equal_a_loop_over_every_pair() -> None:
+    rng = np.random.default_rng(7)
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=1.0)
+    contact: set = set()
+    onsets, dmin = 0, math.inf
+    for k in range(60):
+        n = int(rng.integers(0, 9))
+        ids = tuple(int(i) for i in rng.permutation(12)[:n])  # any order, ids not 0..n-1
+        xy = [tuple(p) for p in rng.uniform(0.0, 3.0, (n, 2))]
+        f = TruthFrame(k=k, t=k * FRAME_S, ids=ids, x=tuple(float(p[0]) for p in xy),
+                       y=tuple(float(p[1]) for p in xy), z=(2.5,) * n, yaw=(0.0,) * n,
+                       vx=(0.0,) * n, vy=(0.0,) * n, phase="swarming")
+        m.add(f)
+        now = _contacts_by_every_pair(ids, xy, 1.0)
+        onsets += len(now - contact)
+        contact = now
+        if n >= 2:
+            dmin = min(dmin, min(math.dist(xy[a], xy[b]) for a in range(n)
+                                 for b in range(a + 1, n)))
+    assert onsets > 20  # the case exercises many contacts
+    assert m.collisions == onsets
+    assert m.result()["min_distance_m"] == pytest.approx(dmin, abs=1e-12)
