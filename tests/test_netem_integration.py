@@ -16,15 +16,22 @@ pytestmark = pytest.mark.integration
 
 
 def test_loss_and_delay_measured_per_link(tmp_path: Path, run_id: str) -> None:
+    # 100 s of swarming after the 10 s hover: ~220 broadcasts a link. A link's delivery
+    # ratio then has a standard deviation of sqrt(0.7 * 0.3 / 220) = 0.031, all 12 links'
+    # together 0.009: per link within 0.1, pooled within 0.03 (both over 3 sigma)
     report = run_swarm(tmp_path, "thesis_exchange.toml", "--set", "network.loss=0.3",
-                       "--set", "network.delay_s=0.2", run_id=run_id)
+                       "--set", "network.delay_s=0.2", "--duration", "100", run_id=run_id)
     links = report["network"]["links"]
     assert len(links) == 12  # 4 agents, every directed pair
     for name, link in links.items():
-        assert link["sent"] > 400, name  # 2 Hz for ~245 s
-        assert abs(link["delivery_ratio"] - 0.7) <= 0.05, (name, link["delivery_ratio"])
+        assert 200 < link["sent"] <= 221, name  # 2 Hz for 110 s, from the first tick
+        assert abs(link["delivery_ratio"] - 0.7) <= 0.1, (name, link["delivery_ratio"])
         assert abs(link["latency_p50_s"] - 0.2) <= 0.02, (name, link["latency_p50_s"])
         assert link["lost_loss"] == link["sent"] - link["delivered"] - link["in_flight"]
+    assert all(link["duplicated"] == 0 for link in links.values())  # delivered = unique
+    sent = sum(link["sent"] for link in links.values())
+    delivered = sum(link["delivered"] + link["in_flight"] for link in links.values())
+    assert abs(delivered / sent - 0.7) <= 0.03, delivered / sent
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
     assert recomputed["network"] == report["network"]
 

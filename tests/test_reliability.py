@@ -501,12 +501,13 @@ def test_nightly_kills_at_more_random_frames(tmp_path: Path, seed: int) -> None:
 
 
 def test_row3_lockstep_stall_of_the_recorder_loses_nothing_from_the_log(tmp_path: Path) -> None:
-    # 30 UAVs, a recorder that stops for 4 s twice and then runs at half pace: the run
+    # 20 UAVs, a recorder that stops for 4 s twice and then runs at half pace: the run
     # waits for it (lockstep), and its log holds every message the live view heard,
     # netem's 1 Hz statistics included (they used to be dropped when the recorder's queue
-    # was full: 31 of 33 logged here before netem's statistics blocked), so the report
-    # read back from the log is the live one
-    live = LiveRun(tmp_path, _id("recstall"), *SHORT, "--set", "swarm.n=30")
+    # was full: with netem's statistics published without blocking again, 27 of 31 were
+    # logged here, twice in two runs; at 12 UAVs nothing was lost, so 12 would not tell),
+    # so the report read back from the log is the live one
+    live = LiveRun(tmp_path, _id("recstall"), *SHORT, "--set", "swarm.n=20")
     try:
         live.watch()
         for frame in (60, 160):

@@ -42,10 +42,11 @@ def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
 
 def test_two_cameras_run_to_the_end_and_count_blind_spot_frames(tmp_path: Path,
                                                                  run_id: str) -> None:
-    report = run_swarm(tmp_path, "thesis_uvdar.toml", run_id=run_id)
-    assert report["completed"] is True and report["sim_duration_s"] == pytest.approx(250.0)
+    # 90 s of swarming (the three-camera test above flies the whole 240 s)
+    report = run_swarm(tmp_path, "thesis_uvdar.toml", "--duration", "90", run_id=run_id)
+    assert report["completed"] is True and report["sim_duration_s"] == pytest.approx(100.0)
     assert report["lost_agents"] == []
-    swarm_frames = 2401  # 240 s of swarming at 10 Hz, both ends included
+    swarm_frames = 901  # 90 s of swarming at 10 Hz, both ends included
     assert 0 < report["blind_spot_frames"] <= swarm_frames
     assert report["blind_spot_fraction"] == pytest.approx(
         report["blind_spot_frames"] / swarm_frames)
