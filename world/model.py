@@ -144,8 +144,9 @@ class WorldModel:
             self.acc[idx] = new.acc
             self.yaw[idx] = new.yaw
             self.z[idx] = new.z
-            for j, i in enumerate(idx):
-                self.bodies[i].velocity = (float(new_vel[j, 0]), float(new_vel[j, 1]))
+            bodies = self.bodies
+            for i, v in zip(idx.tolist(), new_vel.tolist(), strict=True):
+                bodies[i].velocity = v
         self.space.step(dt)
 
     # --- sensing -----------------------------------------------------------------------

@@ -70,14 +70,15 @@ def net_acceleration(a_cmd: Array, vel: Array, wind: Array, lim: TrackerLimits) 
 
 def heading_rate(yaw: Array, yaw_ref: Array, lim: TrackerLimits) -> Array:
     """Heading rate (n,) in rad/s: proportional to the shortest-arc error, rate-limited."""
-    return np.clip(lim.heading_gain * wrap(yaw_ref - yaw), -lim.heading_rate_radps,
-                   lim.heading_rate_radps)
+    # np.minimum(np.maximum(.)) is np.clip's own definition (NaN kept), without its wrapper
+    return np.minimum(np.maximum(lim.heading_gain * wrap(yaw_ref - yaw),
+                                 -lim.heading_rate_radps), lim.heading_rate_radps)
 
 
 def climb(z: Array, z_ref: Array, lim: TrackerLimits, dt: float) -> Array:
     """New altitude (n,): move toward z_ref at most climb_rate_mps * dt."""
     step = lim.climb_rate_mps * dt
-    return z + np.clip(z_ref - z, -step, step)
+    return z + np.minimum(np.maximum(z_ref - z, -step), step)
 
 
 class VehicleStep(NamedTuple):
@@ -124,14 +125,18 @@ class TrackerModel:
              ref_xy: Array, ref_yaw: Array, ref_z: Array, wind: Array, dt: float
              ) -> VehicleStep:
         lim = self.limits
-        airborne = z > 0.2  # on the ground the tracker holds still
+        grounded = z <= 0.2  # on the ground the tracker holds still
+        held = bool(grounded.any())  # (the masked writes below only then: most steps none)
         a_cmd = tracker_acceleration(pos, vel, acc_prev, ref_xy, wind, lim, dt)
-        a_cmd[~airborne] = 0.0
+        if held:
+            a_cmd[grounded] = 0.0
         acc = net_acceleration(a_cmd, vel, wind, lim)
-        acc[~airborne] = -vel[~airborne] / dt
+        if held:
+            acc[grounded] = -vel[grounded] / dt
         new_vel = vel + acc * dt
         rate = heading_rate(yaw, ref_yaw, lim)
-        rate[~airborne] = 0.0
+        if held:
+            rate[grounded] = 0.0
         return VehicleStep(new_vel, a_cmd, np.asarray(wrap(yaw + rate * dt)),
                            climb(z, ref_z, lim, dt))
 
