@@ -28,9 +28,9 @@ from typing import Any
 #: percentile over links; median: RATE_MEDIAN_MIN) is degraded
 RATE_P5_MIN = 0.9
 RATE_MEDIAN_MIN = 0.95
-#: a link's count in a window can be off by one pose from where the window's ends fall
-#: (a run stopped soon after hover has a short one): both thresholds are lowered by one
-#: pose's share of the promised count, 1 / (window * promised rate)
+# (a link's count in a window can be off by one pose from where the window's ends fall,
+# and a run stopped soon after hover has a short one: both thresholds are lowered by one
+# pose's share of the promised count, ``rate_edge_allowance`` = 1 / (window * rate))
 #: realtime: the relay may hand a packet over this late (s) beyond its due time (p99)
 RELAY_LATE_P99_MAX_S = 0.020
 #: realtime: overruns above this fraction of the frames is degraded
