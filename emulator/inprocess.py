@@ -29,7 +29,8 @@ from emulator.errors import ConfigError, ProtocolError
 from emulator.faults import PROCESS_KINDS
 from emulator.keys import Keys
 from emulator.progress import Progress
-from emulator.protocol import MESSAGE_TYPES, Clock, Event, Odom, Ref, Rx, Summary, Truth, Uvdar
+from emulator.protocol import (MESSAGE_TYPES, Clock, Event, Odom, Ref, Rx, Summary, Truth, Uvdar,
+                               remember_poses)
 from emulator.recorder import McapRecorder
 from emulator.report import NEEDED, ReportBuilder, write_outputs
 from netem.pacing import LockstepRelayPacer
@@ -142,6 +143,7 @@ class InProcessEngine:
     def __init__(self, scenario: Scenario, out_dir: Path, run_id: str,
                  stop: threading.Event, show: str = "quiet") -> None:
         check(scenario)
+        remember_poses()  # every agent stack here decodes the same broadcasts
         self.sc = scenario
         self.run_id = run_id
         self.keys = keys = Keys(run_id)

@@ -468,10 +468,13 @@ class Pose(Message):
 
     @classmethod
     def decode(cls, data: bytes | bytearray | memoryview) -> Any:
-        """:meth:`Message.decode`, remembered by value for the last few thousand poses: a
-        broadcast reaches every neighbour, and where they share a process (``--engine
-        inprocess``) each would validate the same bytes again. A pose is immutable, so
-        the one decoded message stands for all; what fails is never remembered."""
+        """:meth:`Message.decode`; once :func:`remember_poses` is on, remembered by value
+        for the last few thousand poses: a broadcast reaches every neighbour, and where
+        they share a process (``--engine inprocess``) each would validate the same bytes
+        again. A pose is immutable, so the one decoded message stands for all; what fails
+        is never remembered."""
+        if not _POSE_MEMO_MAX:
+            return Message.decode.__func__(cls, data)  # type: ignore[attr-defined]
         key = bytes(data)
         msg = _POSE_MEMO.get(key)
         if msg is None:
@@ -483,7 +486,16 @@ class Pose(Message):
 
 
 _POSE_MEMO: dict[bytes, Pose] = {}
-_POSE_MEMO_MAX = 4096  # poses: 20 exchanges of 200 UAVs; cleared whole when full
+_POSE_MEMO_MAX = 0  # off: an agent process sees each pose once (the memo would be ~1.5 MB)
+
+
+def remember_poses(n: int = 4096) -> None:
+    """Remember the last ``n`` decoded poses (0: none) in this process: for the in-process
+    engine, whose agents all decode the same broadcasts (4 096: 20 exchanges of 200
+    UAVs; cleared whole when full)."""
+    global _POSE_MEMO_MAX
+    _POSE_MEMO.clear()
+    _POSE_MEMO_MAX = max(0, int(n))
 
 
 @_frozen

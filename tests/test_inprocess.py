@@ -208,12 +208,18 @@ def test_cli_refuses_realtime_inprocess_with_one_line(tmp_path: Path) -> None:
 def test_inprocess_run_writes_a_log_the_report_reads(tmp_path: Path) -> None:
     """A short run through the Python API: the log's truth is every frame, the report's
     numbers come back from the log."""
-    from emulator import inprocess
+    from emulator import inprocess, protocol
 
     sc = config.load(None, ["swarm.n=3", "run.duration_s=4", "run.hover_s=1"])
     out = tmp_path / "run"
     out.mkdir()
-    report = inprocess.run(sc, out, "ip-api")
+    protocol.remember_poses(0)
+    try:
+        report = inprocess.run(sc, out, "ip-api")
+        # the engine remembers decoded poses (its 3 stacks decode the same broadcasts)
+        assert protocol._POSE_MEMO_MAX == 4096 and 0 < len(protocol._POSE_MEMO) <= 4096
+    finally:
+        protocol.remember_poses(0)
     assert report["completed"] and report["truth_frames"] == 51
     recomputed, _ = report_from_mcap(out / "run.mcap")
     assert recomputed["truth_digest"] == report["truth_digest"]

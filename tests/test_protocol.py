@@ -7,6 +7,8 @@ import dataclasses
 import json
 import logging
 import math
+import subprocess
+import sys
 from typing import Any
 
 import msgpack
@@ -598,6 +600,21 @@ def test_pose_memo_gives_the_same_pose_remembers_no_failure_and_stays_bounded() 
 
     pose = Pose(src=3, seq=7, t=1.5, x=1.0, y=-2.0, z=1.2, yaw=0.25)
     raw = pose.encode()
+    off = subprocess.run([sys.executable, "-c", "from emulator import protocol; "
+                          "print(protocol._POSE_MEMO_MAX)"], capture_output=True, text=True)
+    assert off.stdout.strip() == "0", off.stderr  # a process starts without the memo
+    protocol.remember_poses(0)
+    assert Pose.decode(raw) == pose and Pose.decode(raw) is not Pose.decode(raw)
+    assert protocol._POSE_MEMO == {}
+    protocol.remember_poses()
+    try:
+        _pose_memo_case(protocol, pose, raw)
+    finally:
+        protocol.remember_poses(0)
+    assert protocol._POSE_MEMO == {} and Pose.decode(raw) is not Pose.decode(raw)
+
+
+def _pose_memo_case(protocol: Any, pose: Pose, raw: bytes) -> None:
     assert Pose.decode(raw) == pose
     assert Pose.decode(bytearray(raw)) is Pose.decode(memoryview(raw))  # by value, once
     body = msgpack.unpackb(raw)
