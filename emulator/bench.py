@@ -12,6 +12,7 @@ import statistics
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from emulator.launcher import new_run_id, run
 from emulator.protocol import Pose
 
 
-def _run_processes(run_id: str) -> Any:
+def _run_processes(run_id: str) -> Iterator[tuple[Path, str]]:
     """(``/proc/PID`` path, role) of each process of the run; role as the CLI names it
     (world, netem, record, ...), ``agent<K>`` for an agent started with ``--id K``."""
     for entry in Path("/proc").iterdir():

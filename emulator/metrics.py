@@ -248,10 +248,8 @@ class RunMetrics:
         # pairs keyed (lower id, higher id), so a reordered ids list is the same contact;
         # only the close pairs reach Python (4 950 pairs a frame at 100 UAVs)
         close = np.nonzero(pair_d < self.collision_distance_m)[0]
-        ids = f.ids
-        now_contact = {(a, b) if a < b else (b, a)
-                       for a, b in ((ids[i], ids[j]) for i, j in
-                                    zip(iu[0][close].tolist(), iu[1][close].tolist(), strict=True))}
+        now_contact = {tuple(sorted((f.ids[i], f.ids[j]))) for i, j in
+                       zip(iu[0][close].tolist(), iu[1][close].tolist(), strict=True)}
         self.collisions += len(now_contact - self._contact)
         self._contact = now_contact
         if self.order.add(f.t, f.phase, f.yaw):

@@ -19,7 +19,7 @@ from world.detections import UvdarDetections
 # its header's bytes and a slice of it. Anything else (an id or n of 128 or more) takes
 # the dict form through msgpack.
 _KEY = {name: bytes([0xA0 | len(name)]) + name.encode() for name in
-        ("id", "x", "y", "z", "cov", "n", "age", "detections")}
+        ("id", "x", "y", "z", "cov", "n", "age")}
 _RECORD = np.dtype([("map", "u1"), ("k_id", "S3"), ("id", "u1"),
                     ("k_x", "S2"), ("t_x", "u1"), ("x", ">f8"),
                     ("k_y", "S2"), ("t_y", "u1"), ("y", ">f8"),
