@@ -15,5 +15,9 @@ if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ]; then
     "$VENV/bin/python" -m pip install --quiet -e "$ROOT[test]"
     touch "$STAMP"
 fi
+# the project's bytecode, once per change of a file: with PYTHONDONTWRITEBYTECODE set (as
+# in many CI images) every process of every run would compile every module again
+"$VENV/bin/python" -m compileall -q "$ROOT/emulator" "$ROOT/agent" "$ROOT/world" \
+    "$ROOT/netem" "$ROOT/dashboard" "$ROOT/sensing" >/dev/null || true
 export PATH="$VENV/bin:$PATH"
 cd "$ROOT"
