@@ -33,6 +33,10 @@ _LOG = logging.getLogger("swarmemu.bus")
 _config_file: Path | None = None
 #: the per-run secret `swarmemu run` gives every process it starts (docs/reliability.md)
 ENV_RUN_SECRET = "SWARMEMU_RUN_SECRET"
+#: set by `swarmemu run` for the processes it starts while its router starts up
+ENV_ROUTER_STARTING = "SWARMEMU_ROUTER_STARTING"
+#: how long such a process retries before it warns that no router answers (s)
+ROUTER_STARTING_QUIET_S = 10.0
 #: Zenoh lease (ms): a peer silent this long is disconnected. Long, so that a stalled
 #: (SIGSTOPped, swapped-out) process keeps its session and its liveliness tokens: a dead
 #: process still leaves at once (its socket closes), a frozen agent is dropped by the
@@ -132,9 +136,16 @@ def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONN
                 retry_s: float = 0.5, warn: bool = True) -> zenoh.Session:
     """A client session to the router at ``connect``, retrying for ``timeout_s``
     (run.connect_timeout_s) while the router is not up yet (compose starts containers in
-    any order); then a ProcessError that says where and how long it tried."""
-    deadline = time.monotonic() + timeout_s
+    any order); then a ProcessError that says where and how long it tried. A process that
+    `swarmemu run` starts beside its router (ENV_ROUTER_STARTING) retries after 20 ms,
+    then twice as long each time up to 0.2 s, and warns only after
+    ROUTER_STARTING_QUIET_S."""
+    now = time.monotonic()
+    deadline = now + timeout_s
     warned = not warn
+    quiet_until, wait_s = 0.0, retry_s
+    if os.environ.get(ENV_ROUTER_STARTING) == "1":
+        quiet_until, wait_s, retry_s = now + ROUTER_STARTING_QUIET_S, 0.02, min(0.2, retry_s)
     while True:
         try:
             return zenoh.open(client_config(connect, config_file))
@@ -146,14 +157,15 @@ def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONN
                     f"run.connect_timeout_s={timeout_s:g} s (accepted range [0, 3600]); start "
                     "`swarmemu router` there, check the address, or (with --secure) this "
                     f"process's credentials. Last error: {str(e).split(' at ')[0]}") from e
-            if not warned:
+            if not warned and time.monotonic() >= quiet_until:
                 _LOG.warning("waiting for the Zenoh router at %s (retrying for up to %g s, "
                              "run.connect_timeout_s)", connect, timeout_s)
                 warned = True
             if stop is not None:
-                stop.wait(min(retry_s, left))
+                stop.wait(min(wait_s, left))
             else:
-                time.sleep(min(retry_s, left))
+                time.sleep(min(wait_s, left))
+            wait_s = min(2 * wait_s, retry_s)
 
 
 def check_router(connect: str, timeout_s: float = 2.0, config_file: Path | None = None) -> str:

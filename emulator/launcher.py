@@ -224,6 +224,7 @@ class LiveView:
         self.events: list[str] = []
         self.on_event: Any = None  # process faults (emulator/procfaults.py)
         self.joined: set[int] = set()
+        self.warm: threading.Thread | None = None  # figures' import (prewarm_figures)
         # netem's statistics (1 Hz; ~1 MB of JSON a second at N = 100) are read only for the
         # report, which keeps the last valid one: kept as bytes, decoded at the end
         self._netem_raw: collections.deque[bytes] = collections.deque(maxlen=4)
@@ -265,6 +266,8 @@ class LiveView:
                     self.on_event(msg)
             elif type_name == "summary":
                 self.summary_seen.set()
+                if self.warm is None and self.clock is not None:
+                    self.warm = prewarm_figures()  # the processes shut down now
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         agent = Keys.agent_id(str(sample.key_expr))
@@ -312,6 +315,9 @@ SUMMARY_GRACE_S = 15.0
 #: processes the run cannot go on without (an agent that dies is dropped; the run goes on)
 ESSENTIAL = ("router", "recorder", "netem", "world")
 STARTUP_EVERY_S = 1.0
+#: processes (router included) started before the router listens: enough to keep the cores
+#: busy for its start-up (~1 s); the rest of a large swarm starts once it listens
+EARLY_PROCESSES = 2 * (os.cpu_count() or 2) + 4
 
 
 def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = None,
@@ -365,12 +371,61 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
         return Failure(name, status, time.monotonic() - t_start, t,
                        c.log if c is not None else log_dir, detail)
 
+    def spawn_swarm(endpoint: str, early: bool, agents: dict[int, Child]) -> bool:
+        """Recorder, netem and world (unless already started), then the agents not yet in
+        ``agents``; ``early``: before the router listens, at most EARLY_PROCESSES of them
+        (their imports overlap its start-up, they retry quietly until it listens; more
+        would only take the CPU the router needs to start). The world waits for the
+        launcher's token, declared once it subscribes: no frame is missed. Returns True
+        when interrupted."""
+        env = {bus.ENV_ROUTER_STARTING: "1"} if early else None
+        common = _process_args(scenario_file, run_id, endpoint)
+        if sup.get("world") is None:
+            wait_roles = ["recorder", "launcher"]
+            sup.spawn("recorder", ["record", *common, *creds("recorder"), "--out",
+                                   str(out_dir / "run.mcap")], env=env)
+            if sensing_mode(scenario).uses_radio:
+                sup.spawn("netem", ["netem", *common, *creds("netem")], env=env)
+                wait_roles.append("netem")
+            sup.spawn("world", ["world", *common, *creds("world"), "--wait",
+                                ",".join(wait_roles)], env=env)
+        total = len(sup.children) + scenario.swarm.n - len(agents)
+        last_line = time.monotonic()
+        for i in range(len(agents), scenario.swarm.n):
+            if stop.is_set():
+                return True
+            if early and len(sup.children) >= EARLY_PROCESSES:
+                return False
+            agents[i] = sup.spawn(f"agent{i}", ["agent", *common, *creds(sec.agent_role(i)),
+                                                "--id", str(i)], env=env)
+            if time.monotonic() - last_line >= STARTUP_EVERY_S:
+                last_line = time.monotonic()
+                progress.startup(len(sup.children), total, len(view.joined), scenario.swarm.n)
+        return False
+
+    agents: dict[int, Child] = {}
     try:
-        endpoint = connect or _start_router(sup, stop, creds_router=(
-            ["--zenoh-config", str(secret_files.router)] if secret_files else []))
-        if not endpoint:  # interrupted while the router started
-            interrupted = True
-            raise _Interrupted()
+        router_creds = ["--zenoh-config", str(secret_files.router)] if secret_files else []
+        if connect:
+            endpoint = connect
+        else:  # the router on the preferred port, and the swarm beside it
+            router, endpoint = _spawn_router(sup, 0, router_creds)
+            if secret_files is not None:
+                sec.set_endpoint(secret_files, endpoint)
+            if spawn_swarm(endpoint, True, agents):
+                raise _Interrupted()
+            listening = _wait_listening(sup, router, endpoint, stop)
+            if listening is None:  # interrupted while the router started
+                raise _Interrupted()
+            if not listening:  # its port was taken meanwhile: the swarm goes, then a new port
+                early_names = ["recorder", "netem", "world", *(f"agent{i}" for i in agents)]
+                sup.stop(early_names)
+                sup.children = [c for c in sup.children if c.name not in early_names]
+                agents = {}
+                endpoint = _start_router(sup, stop, router_creds, first_attempt=1)
+                if not endpoint:
+                    interrupted = True
+                    raise _Interrupted()
         progress.endpoint = endpoint
         if secret_files is not None:
             sec.set_endpoint(secret_files, endpoint)
@@ -380,25 +435,12 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             session.declare_subscriber(view.keys.all(), view.on_sample)
             session.liveliness().declare_subscriber(view.keys.alive_agents(), view.on_alive,
                                                     history=True)
+            # the world starts frame 0 once it sees this (kept: a dropped token is undeclared)
+            token = session.liveliness().declare_token(view.keys.alive("launcher"))
+            interrupted = spawn_swarm(endpoint, False, agents)  # those not started yet
             common = _process_args(scenario_file, run_id, endpoint)
-            wait_roles = ["recorder"]
-            sup.spawn("recorder", ["record", *common, *creds("recorder"), "--out", str(out_dir / "run.mcap")])
-            if sensing_mode(scenario).uses_radio:
-                sup.spawn("netem", ["netem", *common, *creds("netem")])
-                wait_roles.append("netem")
-            sup.spawn("world", ["world", *common, *creds("world"), "--wait", ",".join(wait_roles)])
             total = len(sup.children) + scenario.swarm.n
             last_line = time.monotonic()
-            agents = {}
-            for i in range(scenario.swarm.n):
-                if stop.is_set():
-                    interrupted = True
-                    break
-                agents[i] = sup.spawn(f"agent{i}", ["agent", *common, *creds(sec.agent_role(i)),
-                                                    "--id", str(i)])
-                if time.monotonic() - last_line >= STARTUP_EVERY_S:
-                    last_line = time.monotonic()
-                    progress.startup(len(sup.children), total, len(view.joined), scenario.swarm.n)
             procfaults = ProcessFaults(agents, lambda i, n: sup.spawn(
                 f"agent{i}.r{n}", ["agent", *common, *creds(sec.agent_role(i)), "--id", str(i)]))
             view.on_event = procfaults.on_event
@@ -450,6 +492,9 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                         failure = fail(dead.name, dead.popen.returncode)
                         break
             progress.stop()
+            with view.lock:  # frames ran: figures follow (prewarm_figures)
+                if view.warm is None and view.clock is not None:
+                    view.warm = prewarm_figures()
             procfaults.release()  # a frozen agent must run to end or be stopped
             sup.stop(["dashboard"])
             if failure is None and not interrupted:
@@ -470,6 +515,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 sup.stop([c.name for c in sup.children if c.name.startswith("agent")] + ["netem"])
             sup.stop(["recorder"], grace_s=10.0)
             time.sleep(0.1)
+            token.undeclare()
     except _Interrupted:
         interrupted = True
     finally:
@@ -504,11 +550,30 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     report["out_dir"] = str(out_dir)
     report["router"] = endpoint
     write_outputs(report, builder, out_dir)
+    if view.warm is not None:  # never left importing while the interpreter exits
+        view.warm.join(30.0)
     return report
 
 
 class _Interrupted(Exception):
     pass
+
+
+def prewarm_figures() -> threading.Thread:
+    """Import matplotlib (~1-1.5 s of CPU, more than both figures take to draw) in a
+    thread while the processes shut down (the world's drain, the recorder's last chunk):
+    the launcher mostly waits then. ``write_outputs`` imports the same module and, when the
+    import is still under way, waits for it (Python's import lock)."""
+
+    def work() -> None:
+        try:
+            import emulator.plots  # noqa: F401
+        except Exception:  # write_outputs imports it again and reports what is wrong
+            pass
+
+    t = threading.Thread(target=work, name="prewarm-figures", daemon=True)
+    t.start()
+    return t
 
 
 def _dead_essential(sup: Supervisor, summary_seen: bool, but: str = "world") -> Child | None:
@@ -524,36 +589,52 @@ def _dead_essential(sup: Supervisor, summary_seen: bool, but: str = "world") -> 
     return None
 
 
-def _start_router(sup: Supervisor, stop: threading.Event, creds_router: list[str] | None = None
-                  ) -> str:
-    """Start the embedded router; when its port was taken meanwhile (another run started
-    at the same instant) try again on a fresh port. Returns its endpoint ('' when
-    interrupted)."""
-    for attempt in range(ROUTER_TRIES):
-        endpoint = local_endpoint(first_try=attempt == 0)
-        child = sup.spawn("router" if attempt == 0 else f"router{attempt}",
-                          ["router", "--listen", endpoint, *(creds_router or [])])
-        deadline = time.monotonic() + 20.0
-        while time.monotonic() < deadline:
-            if stop.is_set():
-                return ""
-            if child.popen.poll() is not None:
-                break  # could not listen (taken meanwhile?): try another port
-            try:
-                if "listening on" in child.log.read_text(errors="replace"):
-                    child.name = "router"
-                    for old in [c for c in sup.children if c is not child
-                                and c.name.startswith("router")]:
-                        sup.children.remove(old)
-                    return endpoint
-            except OSError:
-                pass
-            time.sleep(0.05)
-        else:
-            raise ProcessError(f"the router did not start listening on {endpoint} within "
-                               f"20 s; see {child.log}")
+def _spawn_router(sup: Supervisor, attempt: int, creds_router: list[str]) -> tuple[Child, str]:
+    endpoint = local_endpoint(first_try=attempt == 0)
+    child = sup.spawn("router" if attempt == 0 else f"router{attempt}",
+                      ["router", "--listen", endpoint, *creds_router])
+    return child, endpoint
+
+
+def _wait_listening(sup: Supervisor, child: Child, endpoint: str, stop: threading.Event
+                    ) -> bool | None:
+    """True once the router says it listens, False when it ended (its port was taken
+    meanwhile: another run started at the same instant), None when interrupted."""
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:
+        if stop.is_set():
+            return None
+        if child.popen.poll() is not None:
+            return False
+        try:
+            if "listening on" in child.log.read_text(errors="replace"):
+                child.name = "router"
+                for old in [c for c in sup.children if c is not child
+                            and c.name.startswith("router")]:
+                    sup.children.remove(old)
+                return True
+        except OSError:
+            pass
+        time.sleep(0.02)
+    raise ProcessError(f"the router did not start listening on {endpoint} within 20 s; "
+                       f"see {child.log}")
+
+
+def _start_router(sup: Supervisor, stop: threading.Event, creds_router: list[str],
+                  first_attempt: int = 0) -> str:
+    """Start the embedded router; when its port was taken meanwhile try again on a fresh
+    port. Returns its endpoint ('' when interrupted)."""
+    child = None
+    for attempt in range(first_attempt, ROUTER_TRIES):
+        child, endpoint = _spawn_router(sup, attempt, creds_router)
+        listening = _wait_listening(sup, child, endpoint, stop)
+        if listening is None:
+            return ""
+        if listening:
+            return endpoint
+    log = child.log if child is not None else sup.log_dir
     raise ProcessError(f"the router could not listen on any of {ROUTER_TRIES} ports; see "
-                       f"{child.log}:\n" + _tail(child.log))
+                       f"{log}:\n" + _tail(log))
 
 
 def _tail(path: Path, lines: int = 15) -> str:

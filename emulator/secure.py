@@ -101,6 +101,7 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
     }
     uses["dashboard"] = {_SUB: [keys.all()], _WATCH: [f"{p}/alive/**"]}
     uses["launcher"] = {_SUB: [keys.all()], _WATCH: [f"{p}/alive/**"],
+                        _TOKEN: [keys.alive("launcher")],
                         _PUB: [keys.netem_set, keys.fault_request]}
     return uses
 

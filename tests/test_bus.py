@@ -86,3 +86,47 @@ def test_run_signer_macs_are_keyed_blake2b_of_key_and_payload_and_operator_keys_
         assert s.mac(f"swarmemu/r1/x{i}", payload) is not None
     assert len(s._exempt) <= 4096
     assert RunSigner(None).mac(key, payload) is None and RunSigner(None).check(key, b"", None)
+
+
+def test_a_process_started_beside_its_router_retries_soon_and_quietly(
+        monkeypatch, caplog) -> None:  # type: ignore[no-untyped-def]
+    """SWARMEMU_ROUTER_STARTING (set by `swarmemu run` for the processes it starts while
+    its router starts): retries after 20 ms, doubling up to 0.2 s, no warning for 10 s;
+    without it, every 0.5 s with a warning at once. The attempts are counted on a port
+    where nothing listens (the real zenoh.open, wrapped)."""
+    import logging
+    import time
+
+    import pytest
+
+    from emulator import bus
+    from emulator.errors import ProcessError
+    from emulator.launcher import free_port
+
+    real_open = bus.zenoh.open
+    times: list[float] = []
+
+    def counting_open(conf):  # type: ignore[no-untyped-def]
+        times.append(time.monotonic())
+        return real_open(conf)
+
+    monkeypatch.setattr(bus.zenoh, "open", counting_open)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    for starting in (True, False):
+        times.clear()
+        caplog.clear()
+        if starting:
+            monkeypatch.setenv(bus.ENV_ROUTER_STARTING, "1")
+        else:
+            monkeypatch.delenv(bus.ENV_ROUTER_STARTING, raising=False)
+        with caplog.at_level(logging.WARNING, logger="swarmemu"), pytest.raises(ProcessError):
+            bus.open_client(endpoint, timeout_s=1.2)
+        gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+        warned = any("waiting for the Zenoh router" in r.getMessage() for r in caplog.records)
+        if starting:
+            assert 7 <= len(times) <= 10, gaps  # 0, .02, .06, .14, .30, .50, .70, .90, 1.1
+            assert gaps[0] < 0.1 and max(gaps) < 0.3, gaps
+            assert not warned
+        else:
+            assert 2 <= len(times) <= 4 and gaps[0] > 0.4 and gaps[1] > 0.4, gaps  # last: what is left
+            assert warned

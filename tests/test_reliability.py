@@ -330,6 +330,46 @@ def test_rows8_9_simultaneous_runs_both_work_and_the_next_reuses_the_port(
     assert report_from_mcap(first / "run.mcap")[0]["run_id"] == rid
 
 
+def test_row8_port_taken_after_the_probe_moves_router_and_swarm_and_loses_no_frame(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Row 8, the other order: the swarm starts beside its router (docs/decisions.md,
+    "Start-up"); when the router then cannot listen (the port was taken after the probe)
+    the swarm started for it is stopped, and router and swarm start again on a fresh port.
+    Nothing of the first attempt reaches the run: every frame is in the live report and
+    the log, and no process is left."""
+    import socket
+    import threading
+
+    from emulator import config, launcher
+
+    holder = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    port = holder.getsockname()[1]
+    monkeypatch.setenv("SWARMEMU_FRESH_PORT", "0")
+    monkeypatch.setenv("SWARMEMU_PORT", str(port))
+    monkeypatch.setattr(launcher, "port_free", lambda p: True)  # the probe saw it free
+    scenario = config.load(SCENARIOS / "thesis_exchange.toml",
+                           ["run.duration_s=3", "run.hover_s=1"])
+    rid = _id("moved")
+    try:
+        report = launcher.run(scenario, tmp_path, rid, show="quiet", stop=threading.Event())
+    finally:
+        holder.close()
+        kill_all(rid)
+    assert report["completed"] is True, report.get("failure")
+    assert report["router"] != f"tcp/127.0.0.1:{port}"
+    frames = 41  # 4 s at 0.1 s, both ends
+    assert report["truth_frames"] == report["messages"]["truth"] == frames
+    assert report["messages"]["odom"] == 4 * (frames - 1)
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert logged["truth_frames"] == frames and logged["run_id"] == rid
+    # the first router could not listen and said so; its replacement did
+    assert "listening on" not in (tmp_path / "logs" / "router.log").read_text()
+    assert "listening on" in (tmp_path / "logs" / "router1.log").read_text()
+    assert wait_gone(rid, 10.0) == []
+
+
 # --- row 10: start-up progress, Ctrl-C honoured at any stage ---------------------------------
 def test_row10_startup_progress_and_ctrl_c_during_startup(tmp_path: Path) -> None:
     run_id = _id("big")
