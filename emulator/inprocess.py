@@ -29,8 +29,18 @@ from emulator.errors import ConfigError, ProtocolError
 from emulator.faults import PROCESS_KINDS
 from emulator.keys import Keys
 from emulator.progress import Progress
-from emulator.protocol import (MESSAGE_TYPES, Clock, Event, Odom, Ref, Rx, Summary, Truth, Uvdar,
-                               remember_poses)
+from emulator.protocol import (
+    MESSAGE_TYPES,
+    Clock,
+    Event,
+    Odom,
+    Ref,
+    Rx,
+    Summary,
+    Truth,
+    Uvdar,
+    remember_poses,
+)
 from emulator.recorder import McapRecorder
 from emulator.report import NEEDED, ReportBuilder, write_outputs
 from netem.pacing import LockstepRelayPacer
