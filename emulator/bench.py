@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from emulator import config
+from emulator.errors import EmulatorError
 from emulator.launcher import new_run_id, run
 from emulator.protocol import Pose
 
@@ -192,6 +193,8 @@ def cpu_reference_s() -> float:
 def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
          dashboard: bool = False, keep: Path | None = None) -> int:
     print(f"CPU reference: sum(range(3e7)) takes {cpu_reference_s():.3f} s (best of 3)\n")
+    if what == "startup":
+        return main_startup(scenario_path, repeat, overrides)
     if what == "relay":
         return main_relay()
     if what == "netem":
@@ -222,6 +225,47 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
         print(f"| CPU time {role} (last run, sampled every 0.25 s) | {sec:.1f} s |")
     for k, v in res["frame_budget_ms"].items():
         print(f"| world per frame: {k.replace('_per_frame_s', '')} | {v:.3f} ms |")
+    return 0
+
+
+def bench_startup(scenario_path: str, repeat: int, overrides: list[str]) -> dict[str, Any]:
+    """``swarmemu run`` as a user starts it (a child process: its own imports, the embedded
+    router, the outputs), ``repeat`` times: wall time from the command to its exit, and
+    the frames' part of it (the report's ``wall_duration_s``)."""
+    import json
+    import subprocess
+    import sys
+
+    totals, frames = [], []
+    for i in range(repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            cmd = [sys.executable, "-m", "emulator.cli", "run", scenario_path, "--out",
+                   str(Path(tmp) / "out"), "--quiet", "--json", "--run-id",
+                   f"bench-startup-{os.getpid()}-{i}"]
+            for o in overrides:
+                cmd += ["--set", o]
+            t0 = time.monotonic()
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+            totals.append(time.monotonic() - t0)
+            if proc.returncode != 0:
+                raise EmulatorError(f"bench startup: swarmemu run exited with status "
+                                    f"{proc.returncode}:\n{proc.stderr[-2000:]}")
+            frames.append(json.loads(proc.stdout)["wall_duration_s"])
+        print(f"run {i + 1}/{repeat}: {totals[-1]:.2f} s, frames {frames[-1]:.2f} s", flush=True)
+    return {"total_s": statistics.median(totals), "frames_s": statistics.median(frames),
+            "totals": totals, "frames": frames}
+
+
+def main_startup(scenario_path: str, repeat: int, overrides: list[str]) -> int:
+    res = bench_startup(scenario_path, repeat, overrides)
+    print(f"\n## swarmemu bench startup: {scenario_path} {' '.join(overrides)}, "
+          f"{repeat} run(s)\n")
+    print("| metric | median | runs |\n|---|---|---|")
+    print(f"| wall time of `swarmemu run`, command to exit | {res['total_s']:.2f} s | "
+          + ", ".join(f"{t:.2f}" for t in res["totals"]) + " |")
+    print(f"| of it, frame 0 to the end | {res['frames_s']:.2f} s | "
+          + ", ".join(f"{t:.2f}" for t in res["frames"]) + " |")
+    print(f"| start-up, shutdown and outputs | {res['total_s'] - res['frames_s']:.2f} s | |")
     return 0
 
 

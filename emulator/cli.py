@@ -239,13 +239,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
     p.add_argument("what", nargs="?", default="lockstep",
-                   choices=("lockstep", "log", "relay", "netem", "scale"),
+                   choices=("lockstep", "log", "relay", "netem", "scale", "startup"),
                    help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
                    "log: run.mcap bytes per UAV-second and the recorder's CPU; "
                    "relay: netem under 100 agents at 10 Hz, realtime; "
                    "netem: CPU of the link models alone at 10, 30, 100 agents; "
                    "scale: RTF, CPU and memory against N, both engines and sensing modes, "
-                   "beside the middleware floor")
+                   "beside the middleware floor; startup: wall time of `swarmemu run` from "
+                   "the command to its exit, against its frames' part (e.g. --repeat 5 --set "
+                   "run.duration_s=1 --set run.hover_s=1)")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--set", dest="overrides", action="append", default=[])
