@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -71,6 +72,15 @@ def run_swarm(out: Path, scenario: str, *extra: str, run_id: str, timeout_s: flo
     return json.loads(proc.stdout)
 
 
+@pytest.fixture(scope="session")
+def thesis_exchange_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    """The thesis's pose-exchange run (lockstep, 240 s of swarming, default seed), run once
+    for every test that reads it: (its output folder, its printed report). Read-only."""
+    out = tmp_path_factory.mktemp("thesis_exchange")
+    run_id = f"t-thesis-exchange-{os.getpid()}-{time.monotonic_ns() % 100000}"
+    return out, run_swarm(out, "thesis_exchange.toml", run_id=run_id)
+
+
 @pytest.fixture
 def run_id(request: pytest.FixtureRequest) -> str:
     name = request.node.name.replace("[", "-").replace("]", "").replace("_", "-")[:40]
@@ -93,7 +103,14 @@ def router_endpoint() -> Any:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint), cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(1.0)
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:  # until it accepts connections (as the launcher waits)
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                break
+        except OSError:
+            time.sleep(0.05)
     try:
         yield endpoint
     finally:

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from conftest import ROOT, SCENARIOS, kill_all, processes_with, run_swarm, swarmemu_cmd, wait_gone
@@ -17,9 +18,10 @@ from emulator.report import comparable, read_mcap, report_from_mcap
 pytestmark = pytest.mark.integration
 
 
-def test_thesis_exchange_flocks_and_mcap_report_matches(tmp_path: Path, run_id: str) -> None:
+def test_thesis_exchange_flocks_and_mcap_report_matches(
+        thesis_exchange_run: tuple[Path, dict[str, Any]]) -> None:
     """The thesis's pose-exchange run, lockstep, 240 s, default seed."""
-    report = run_swarm(tmp_path, "thesis_exchange.toml", run_id=run_id)
+    tmp_path, report = thesis_exchange_run
     assert report["completed"] is True
     assert report["sim_duration_s"] == pytest.approx(250.0)
     assert len(report["order_series"]) == 241  # psi at 1 Hz, t = 0..240 s of swarming

@@ -6,6 +6,7 @@ import json
 import subprocess
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import pytest
 from conftest import ROOT, run_swarm, swarmemu_cmd
@@ -25,26 +26,25 @@ def receptions(mcap: Path, receiver: int, t0: float, t1: float) -> Counter[int]:
     return got
 
 
-def test_lockstep_exchange_is_2hz_and_fidelity_ok_live_and_from_the_log(tmp_path: Path,
-                                                                          run_id: str) -> None:
-    report = run_swarm(tmp_path, "thesis_exchange.toml", "--duration", "20",
-                       "--set", "run.hover_s=3", run_id=run_id)
+def test_lockstep_exchange_is_2hz_and_fidelity_ok_live_and_from_the_log(
+        thesis_exchange_run: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    run_dir, report = thesis_exchange_run  # 10 s hover + 240 s swarming (tests/conftest.py)
     # per source at receiver 0, 10 s: 20 poses (2 Hz), not 30 (the old 3 Hz)
-    got = receptions(tmp_path / "run.mcap", 0, 10.0, 20.0)
+    got = receptions(run_dir / "run.mcap", 0, 20.0, 30.0)
     assert set(got) == {1, 2, 3}
     assert all(abs(n - 20) <= 1 for n in got.values()), got
-    assert report["network"]["totals"]["released"] in range(4 * 2 * 23 - 4, 4 * 2 * 23 + 1)
+    assert report["network"]["totals"]["released"] in range(4 * 2 * 250 - 4, 4 * 2 * 250 + 1)
     f = report["fidelity"]
     assert f["verdict"] == "ok", f["reasons"]
     ex = f["exchange"]
-    assert ex["links"] == 12 and ex["window_s"] == [3.0, 23.0]
-    assert ex["rate_hz"]["p5"] == ex["rate_hz"]["max"] == 2.0  # exact: 40 poses in 20 s
+    assert ex["links"] == 12 and ex["window_s"] == [10.0, 250.0]
+    assert ex["rate_hz"]["p5"] == ex["rate_hz"]["max"] == 2.0  # exact: 480 poses in 240 s
     assert 0.0 <= ex["latency_s"]["max"] <= 0.1 + 1e-9  # no delay: used by the next frame
     assert f["control"]["late_steps"] == f["control"]["skipped_steps"] == 0
     assert f["world"]["overruns"] == 0 and f["relay"] is None
-    on_disk = json.loads((tmp_path / "report.json").read_text())
+    on_disk = json.loads((run_dir / "report.json").read_text())
     assert on_disk["fidelity"] == f
-    proc = subprocess.run(swarmemu_cmd("report", str(tmp_path / "run.mcap"), "--out",
+    proc = subprocess.run(swarmemu_cmd("report", str(run_dir / "run.mcap"), "--out",
                                        str(tmp_path / "again"), "--json"),
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
