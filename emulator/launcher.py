@@ -266,8 +266,13 @@ class LiveView:
                     self.on_event(msg)
             elif type_name == "summary":
                 self.summary_seen.set()
-                if self.warm is None and self.clock is not None:
-                    self.warm = prewarm_figures()  # the processes shut down now
+                self.prewarm_figures()  # the processes shut down now
+
+    def prewarm_figures(self) -> None:
+        """Once frames ran (figures will follow): import matplotlib in a thread
+        (emulator.launcher.prewarm_figures). Call with the lock held."""
+        if self.warm is None and self.clock is not None:
+            self.warm = prewarm_figures()
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         agent = Keys.agent_id(str(sample.key_expr))
@@ -439,7 +444,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             token = session.liveliness().declare_token(view.keys.alive("launcher"))
             interrupted = spawn_swarm(endpoint, False, agents)  # those not started yet
             common = _process_args(scenario_file, run_id, endpoint)
-            total = len(sup.children) + scenario.swarm.n
+            total = len(sup.children)  # every process of the run is started by now
             last_line = time.monotonic()
             procfaults = ProcessFaults(agents, lambda i, n: sup.spawn(
                 f"agent{i}.r{n}", ["agent", *common, *creds(sec.agent_role(i)), "--id", str(i)]))
@@ -492,9 +497,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                         failure = fail(dead.name, dead.popen.returncode)
                         break
             progress.stop()
-            with view.lock:  # frames ran: figures follow (prewarm_figures)
-                if view.warm is None and view.clock is not None:
-                    view.warm = prewarm_figures()
+            with view.lock:  # the run ended without a summary, too
+                view.prewarm_figures()
             procfaults.release()  # a frozen agent must run to end or be stopped
             sup.stop(["dashboard"])
             if failure is None and not interrupted:

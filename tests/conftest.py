@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -98,20 +97,14 @@ def golden(name: str) -> Any:
 @pytest.fixture
 def router_endpoint() -> Any:
     """A real `swarmemu router` on a fresh loopback port, for tests that talk to a run."""
+    from emulator import bus
     from emulator.launcher import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint), cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + 20.0
-    while time.monotonic() < deadline:  # until it accepts connections (as the launcher waits)
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.5):
-                break
-        except OSError:
-            time.sleep(0.05)
     try:
+        bus.check_router(endpoint, timeout_s=20.0)  # `swarmemu router --check`'s probe
         yield endpoint
     finally:
         router.terminate()
