@@ -67,8 +67,11 @@ class CovModel:
         age = np.asarray(age_s, dtype=np.float64).reshape(-1)
         x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
         d = np.sqrt(x * x + y * y + z * z)
-        safe = np.where(d > 0, d, 1.0)
-        e = np.where((d > 0)[:, None], xyz / safe[:, None], np.array([1.0, 0.0, 0.0]))
+        if len(d) and d.min() > 0:  # the usual case: every detection away from the origin
+            e = xyz / d[:, None]
+        else:
+            safe = np.where(d > 0, d, 1.0)
+            e = np.where((d > 0)[:, None], xyz / safe[:, None], np.array([1.0, 0.0, 0.0]))
         sig = self.sigma_theta_rad
         ranged = n >= 2
         var_r = np.where(ranged, (d * d * sig / self.baseline_m) ** 2,
@@ -76,10 +79,18 @@ class CovModel:
         var_t = (d * (sig / np.sqrt(np.maximum(n, 1)))) ** 2
         grow = (self.coast_speed_mps * age) ** 2
         a = var_r - var_t
-        cov = (a[:, None, None] * e[:, :, None]) * e[:, None, :]
-        idx = np.arange(3)
-        cov[:, idx, idx] += (var_t + grow)[:, None]
-        return cov
+        # cov[:, i, j] = (a e_i) e_j, written per element (numpy's broadcast over two
+        # trailing axes of 3 costs more than the 9 products)
+        k = len(d)
+        cov = np.empty((k, 9))
+        ex, ey, ez = e[:, 0], e[:, 1], e[:, 2]
+        for i, ae in enumerate((a * ex, a * ey, a * ez)):
+            cov[:, 3 * i], cov[:, 3 * i + 1], cov[:, 3 * i + 2] = ae * ex, ae * ey, ae * ez
+        diag = var_t + grow
+        cov[:, 0] += diag
+        cov[:, 4] += diag
+        cov[:, 8] += diag
+        return cov.reshape(k, 3, 3)
 
 
 def max_range_m(cfg: UvdarConfig) -> float:

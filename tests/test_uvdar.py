@@ -154,7 +154,8 @@ def test_windowed_blocker_search_equals_exhaustive_search(monkeypatch: pytest.Mo
         """Every ray against every other UAV body (the model's definition, no search)."""
         o, t = po[tgt], pt[tgt]
         c = xyz[None, None, :, :] - xyz[o][:, None, None, :]  # (T, 1, n, 3) from observer
-        ww = w[:, :, None, :]  # (T, 4, 1, 3)
+        wx, wy, wz = w  # the rays camera -> tip, one array per axis
+        ww = np.stack([wx, wy, np.broadcast_to(wz, wx.shape)], axis=2)[:, :, None, :]
         s = np.clip((c * ww).sum(-1) / (ww * ww).sum(-1), 0.0, 1.0)
         d2 = ((c - s[..., None] * ww) ** 2).sum(-1)  # (T, 4, n)
         others = (np.arange(n)[None, :] != o[:, None]) & (np.arange(n)[None, :] != t[:, None])

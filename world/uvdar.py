@@ -148,6 +148,8 @@ class UvdarSensor:
         self.group_id = np.where(group_target >= 0, ids[np.clip(group_target, 0, None)], -1)
         self._obstacles = build_obstacles(obstacles)
         self._tracks = Tracks.empty()
+        self._ids_key: tuple[Any, ...] | None = None  # the last ids checked, and their rows
+        self._ids_cidx = np.zeros(0, dtype=np.int64)
         self._verlet: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64],
                             NDArray[np.int64]] | None = None
 
@@ -177,8 +179,17 @@ class UvdarSensor:
         """Number of ordered (observer, neighbour) pairs within ``max_range_m`` (3D)
         whose neighbour centre is in no camera's field of view (the blind spot), ignoring
         occlusion and intensity."""
-        _, pos, psi = self._check_inputs(ids, xyz, yaw)
-        o, t = pairs_within(pos, float(max_range_m))
+        cidx, pos, psi = self._check_inputs(ids, xyz, yaw)
+        radius = float(max_range_m)
+        reach = self.max_range_m + self.body_radius_m + self.cfg.led_radius_m
+        if radius <= reach:  # the sensor's neighbour list holds every such pair: filter it
+            o, t = self._neighbour_list(cidx, pos, reach)
+            rel = pos[t] - pos[o]
+            x, y, z = rel[:, 0], rel[:, 1], rel[:, 2]
+            within = np.flatnonzero((x * x + z * z) + y * y <= radius * radius)
+            o, t = o[within], t[within]
+        else:
+            o, t = pairs_within(pos, radius)
         if len(o) == 0:
             return 0
         u = rotate_z(pos[t] - pos[o], -psi[o])
@@ -217,64 +228,85 @@ class UvdarSensor:
         led_r = cfg.led_radius_m
         reach = self.max_range_m + big_r + led_r
         po, pt = self._neighbour_list(cidx, pos, reach)
-        rel = pos[pt] - pos[po]  # (P, 3) world frame, observer -> neighbour
-        dist = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-        near = dist <= reach
-        po, pt, rel, dist = po[near], pt[near], rel[near], dist[near]
-        if len(po) == 0:
+        # Vectors are kept as one array per axis ("structure of arrays"): numpy's loops over
+        # a trailing axis of 2 or 3 cost more than the arithmetic. Every value is the same
+        # IEEE operation, in the same order, as the (k, 3) form (einsum's 3-term dot product
+        # adds x, then z, then y: written out here as (x x + z z) + y y).
+        px, py, pz = pos[:, 0], pos[:, 1], pos[:, 2]
+        rx, ry, rz = px[pt] - px[po], py[pt] - py[po], pz[pt] - pz[po]  # observer -> neighbour
+        dist = np.sqrt((rx * rx + rz * rz) + ry * ry)
+        near = np.flatnonzero(dist <= reach)
+        if len(near) == 0:
             return empty_detections()
+        if len(near) < len(po):
+            po, pt, rx, ry, rz, dist = (po[near], pt[near], rx[near], ry[near], rz[near],
+                                        dist[near])
         tgt = np.flatnonzero((dist <= self.max_range_m) & (dist > 0))
         if len(tgt) == 0:
             return empty_detections()
         to, tt = po[tgt], pt[tgt]
 
-        # markers: arm-tip directions (n, 4, 2); the rays camera -> tip w (T, 4, 3)
+        # markers: arm-tip directions (T, 4); the rays camera -> tip w (T, 4), z (T, 1)
         arm_yaw = psi[:, None] + ARM_ANGLES_RAD[None, :]
-        arm = np.stack([np.cos(arm_yaw), np.sin(arm_yaw)], axis=2)[tt]  # (T, 4, 2)
-        rel_t = rel[tgt]
-        w = np.empty((len(tgt), N_ARMS, 3))
-        w[..., :2] = rel_t[:, None, :2] + led_r * arm
-        w[..., 2] = rel_t[:, 2:3]
-        r = np.sqrt(np.einsum("tkj,tkj->tk", w, w))
+        ax, ay = np.cos(arm_yaw)[tt], np.sin(arm_yaw)[tt]
+        tx, ty, tz = rx[tgt], ry[tgt], rz[tgt]
+        wx = tx[:, None] + led_r * ax
+        wy = ty[:, None] + led_r * ay
+        wz = tz[:, None]
+        r = np.sqrt((wx * wx + wz * wz) + wy * wy)
         # intensity: LED axes at arm +- LED_SPLAY_RAD; with A = cos(arm, ray to camera) and
         # B = the cross component, the two LEDs have cos(theta) = cos(s) A -+ sin(s) B, so
         # the brighter one has cos(s) A + sin(s) |B|
-        along = -(arm[..., 0] * w[..., 0] + arm[..., 1] * w[..., 1]) / r
-        across = (arm[..., 1] * w[..., 0] - arm[..., 0] * w[..., 1]) / r
+        along = -(ax * wx + ay * wy) / r
+        across = (ay * wx - ax * wy) / r
         cos_best = math.cos(LED_SPLAY_RAD) * along + math.sin(LED_SPLAY_RAD) * np.abs(across)
         c0, c1, c2 = INTENSITY_COEFS
         intensity = np.round(np.maximum(cos_best, 0.0) * (c0 + c1 / (r + c2) ** 2))
         lit = intensity > cfg.intensity_threshold  # (T, 4): some LED of the tip is lit
         # field of view, in the observer's body frame
         co, so = np.cos(psi[to])[:, None], np.sin(psi[to])[:, None]
-        wx = co * w[..., 0] + so * w[..., 1]
-        wy = co * w[..., 1] - so * w[..., 0]
-        seen = lit & in_fov_xyz(wx, wy, w[..., 2], self.cameras) & self._arm_valid[cidx[tt]]
-        seen &= ~self._occluded_by_bodies(po, pt, rel, tgt, w, seen)
+        bx = co * wx + so * wy
+        by = co * wy - so * wx
+        seen = lit & in_fov_xyz(bx, by, wz, self.cameras) & self._arm_valid[cidx[tt]]
+        seen &= ~self._occluded_by_bodies(po, pt, (rx, ry, rz), tgt, (wx, wy, wz), seen)
         if len(self._obstacles.bound_r):
+            rel_t = np.column_stack([tx, ty, tz])
+            w = np.stack([wx, wy, np.broadcast_to(wz, wx.shape)], axis=2)
             seen &= ~self._occluded_by_obstacles(pos, to, rel_t, w, seen)
 
         # one detection per (target pair, identity group) with >= 1 visible point
-        group = self._arm_group[cidx[tt]]  # (T, 4)
-        m = np.stack([(seen & (group == 0)).sum(1), (seen & (group == 1)).sum(1)], 1)
+        group = self._arm_group[cidx[tt]]  # (T, 4), 0 or 1
+        m0 = np.count_nonzero(seen & (group == 0), axis=1)
+        m = np.stack([m0, np.count_nonzero(seen, axis=1) - m0], 1)
         gid = self.group_id[cidx[tt]]  # (T, 2)
         has = (m >= 1) & (gid >= 0)
         drow, dgrp = np.nonzero(has)  # row-major: by observer, target, group
         if len(drow) == 0:
             return empty_detections()
         npts = m[drow, dgrp]
-        return self._measurements(ids_arr[to[drow]], gid[drow, dgrp], ids_arr[tt[drow]],
-                                  rotate_z(rel_t[drow], -psi[to[drow]]), npts)
+        # the centres in the observer's body frame (rotate_z by -yaw)
+        od = to[drow]
+        c, s = np.cos(-psi[od]), np.sin(-psi[od])
+        vx, vy = tx[drow], ty[drow]
+        return self._measurements(ids_arr[od], gid[drow, dgrp], ids_arr[tt[drow]],
+                                  (c * vx - s * vy, s * vx + c * vy, tz[drow]), npts)
 
     # -- internals --
 
     def _check_inputs(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike
                       ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-        try:
-            cidx = np.array([self._index[int(i)] for i in ids], dtype=np.int64)
-        except KeyError as e:
-            raise SensorInputError(f"uvdar: unknown agent id {e.args[0]}; known ids: "
-                                   f"{self.agent_ids.tolist()}") from e
+        key = tuple(ids)
+        if key == self._ids_key:  # the same UAVs as last call (every frame but a change)
+            cidx = self._ids_cidx
+        else:
+            try:
+                cidx = np.array([self._index[int(i)] for i in ids], dtype=np.int64)
+            except KeyError as e:
+                raise SensorInputError(f"uvdar: unknown agent id {e.args[0]}; known ids: "
+                                       f"{self.agent_ids.tolist()}") from e
+            if len(np.unique(cidx)) != len(cidx):
+                raise SensorInputError(f"uvdar: ids must be distinct, got {list(ids)}")
+            self._ids_key, self._ids_cidx = key, cidx
         pos = np.asarray(xyz, dtype=float)
         psi = np.asarray(yaw, dtype=float).reshape(-1)
         n = len(cidx)
@@ -283,8 +315,6 @@ class UvdarSensor:
                                    f"got {pos.shape} and {psi.shape}")
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(psi))):
             raise SensorInputError("uvdar: xyz and yaw must be finite")
-        if len(np.unique(cidx)) != n:
-            raise SensorInputError(f"uvdar: ids must be distinct, got {list(ids)}")
         return cidx, pos, psi
 
     def _neighbour_list(self, cidx: NDArray[np.int64], pos: NDArray[np.float64], reach: float
@@ -306,9 +336,13 @@ class UvdarSensor:
         return i, j
 
     def _occluded_by_bodies(self, po: NDArray[np.int64], pt: NDArray[np.int64],
-                            rel: NDArray[np.float64], tgt: NDArray[np.int64],
-                            w: NDArray[np.float64], seen: NDArray[np.bool_]) -> NDArray[np.bool_]:
+                            rel: tuple[NDArray[np.float64], ...], tgt: NDArray[np.int64],
+                            w: tuple[NDArray[np.float64], ...], seen: NDArray[np.bool_]
+                            ) -> NDArray[np.bool_]:
         """(T, 4): the ray camera -> tip passes through another UAV's body sphere.
+
+        rel: (x, y, z) of every pair's observer -> neighbour vector (P,) each; w: (x, y, z)
+        of the rays camera -> tip of the target pairs, (T, 4), (T, 4), (T, 1).
 
         Candidate blockers of a target pair are the observer's other neighbours (all
         within ``reach``) whose 2D distance to the bundle of rays (the centre segment
@@ -324,8 +358,9 @@ class UvdarSensor:
             return occ
         spread = big_r + self.cfg.led_radius_m
         two_pi = 2.0 * math.pi
-        dist2d = np.hypot(rel[:, 0], rel[:, 1])
-        azim = np.arctan2(rel[:, 1], rel[:, 0]) + math.pi  # [0, 2 pi]
+        rx, ry, rz = rel
+        dist2d = np.hypot(rx, ry)
+        azim = np.arctan2(ry, rx) + math.pi  # [0, 2 pi]
         # (a blocker overlapping the observer, d_q < s, may hide anything: whole circle)
         half = np.where(dist2d > spread, np.arcsin(np.minimum(1.0, spread / np.maximum(
             dist2d, spread))), math.pi)
@@ -356,22 +391,22 @@ class UvdarSensor:
         q_row, idx = expand(lo, np.maximum(hi - lo, 0))
         blk = query[q_row]
         trow = row_of_pair[targets[idx]]
-        a = rel[tgt[trow], :2]  # observer -> target centre
-        b = rel[blk, :2]  # observer -> candidate blocker
-        s = np.clip(np.einsum("ij,ij->i", a, b) / np.einsum("ij,ij->i", a, a), 0.0, 1.0)
-        off = b - s[:, None] * a
-        close = np.einsum("ij,ij->i", off, off) < spread * spread
-        close &= pt[blk] != pt[tgt[trow]]
+        pair = tgt[trow]
+        ax, ay = rx[pair], ry[pair]  # observer -> target centre
+        bx, by = rx[blk], ry[blk]  # observer -> candidate blocker
+        s = np.clip((ax * bx + ay * by) / (ax * ax + ay * ay), 0.0, 1.0)
+        ox, oy = bx - s * ax, by - s * ay
+        close = ox * ox + oy * oy < spread * spread
+        close &= pt[blk] != pt[pair]
         trow, blk = trow[close], blk[close]
         if len(trow) == 0:
             return occ
         # exact: sphere (centre c, radius R) vs segment 0 -> w for each arm tip, in 3D
-        c = rel[blk][:, None, :]  # (K, 1, 3)
-        ww = w[trow]  # (K, 4, 3)
-        s = np.clip(np.einsum("kaj,kaj->ka", np.broadcast_to(c, ww.shape), ww)
-                    / np.einsum("kaj,kaj->ka", ww, ww), 0.0, 1.0)
-        off3 = c - s[..., None] * ww
-        hit = np.einsum("kaj,kaj->ka", off3, off3) < big_r * big_r
+        cx, cy, cz = rx[blk][:, None], ry[blk][:, None], rz[blk][:, None]  # (K, 1)
+        wx, wy, wz = w[0][trow], w[1][trow], w[2][trow]  # (K, 4), (K, 4), (K, 1)
+        s = np.clip(((cx * wx + cz * wz) + cy * wy) / ((wx * wx + wz * wz) + wy * wy), 0.0, 1.0)
+        ox, oy, oz = cx - s * wx, cy - s * wy, cz - s * wz
+        hit = (ox * ox + oz * oz) + oy * oy < big_r * big_r
         k_idx, arm = np.nonzero(hit)
         occ[trow[k_idx], arm] = True
         return occ
@@ -452,9 +487,10 @@ class UvdarSensor:
         return occ
 
     def _measurements(self, observer: NDArray[np.int64], rid: NDArray[np.int64],
-                      source: NDArray[np.int64], u: NDArray[np.float64],
+                      source: NDArray[np.int64], u: tuple[NDArray[np.float64], ...],
                       npts: NDArray[np.int64]) -> UvdarDetections:
-        """Noisy estimates from true body-frame centres u (k, 3) seen as npts points.
+        """Noisy estimates from true body-frame centres u (x, y, z, each (k,)) seen as
+        npts points.
 
         Bearing: the pose fit knows the marker model, so it recovers the centre's
         direction; what remains is the pixel noise of the points, averaged:
@@ -464,15 +500,21 @@ class UvdarSensor:
         sigma ``bearing_only_sigma_m`` along the ray."""
         cfg = self.cfg
         sig = self.sigma_theta_rad
-        d = np.sqrt(np.einsum("ij,ij->i", u, u))
-        e_r = u / d[:, None]
+        ux, uy, uz = u
+        d = np.sqrt((ux * ux + uz * uz) + uy * uy)
+        ex, ey, ez = ux / d, uy / d, uz / d
         noise = self._rng.standard_normal((len(d), 4))
+        n1, n2, n3 = noise[:, 1], noise[:, 2], noise[:, 3]
         # transverse noise: a 3D Gaussian projected on the plane across the ray, i.e. an
         # isotropic 2D Gaussian of sigma_b on the azimuth and elevation axes
-        across = noise[:, 1:] - np.einsum("ij,ij->i", noise[:, 1:], e_r)[:, None] * e_r
+        dot = (n1 * ex + n3 * ez) + n2 * ey
         sig_b = sig / np.sqrt(npts)
-        direction = e_r + sig_b[:, None] * across
-        direction /= np.sqrt(np.einsum("ij,ij->i", direction, direction))[:, None]
+        fx = ex + sig_b * (n1 - dot * ex)
+        fy = ey + sig_b * (n2 - dot * ey)
+        fz = ez + sig_b * (n3 - dot * ez)
+        norm = np.sqrt((fx * fx + fz * fz) + fy * fy)
+        direction = np.empty((len(d), 3))
+        direction[:, 0], direction[:, 1], direction[:, 2] = fx / norm, fy / norm, fz / norm
         ranged = npts >= 2
         d_meas = np.where(ranged, d + d * d * sig / cfg.baseline_m * noise[:, 0],
                           self.bearing_only_range_m)

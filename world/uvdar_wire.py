@@ -29,6 +29,7 @@ _RECORD = np.dtype([("map", "u1"), ("k_id", "S3"), ("id", "u1"),
                     ("k_age", "S4"), ("t_age", "u1"), ("age", ">f8")])
 _SIZE = _RECORD.itemsize  # 140 bytes; a double is 0xcb and its 8 bytes big-endian
 assert _SIZE == 140
+_DETECTIONS = b"\xaadetections"  # the key, a fixstr of 10
 
 
 def packed_messages(det: UvdarDetections, ids: Sequence[int], k: int, t: float
@@ -58,12 +59,17 @@ def packed_messages(det: UvdarDetections, ids: Sequence[int], k: int, t: float
         for o, a, b in zip(det.observer[[0, *cut]].tolist(), [0, *cut], [*cut, rows],
                            strict=True):
             starts[o] = (a, b)
+    # the header {"v", "k", "t", "id", "detections": [...]}: a map of 5 whose first three
+    # entries are this frame's; each observer adds its id and its slice of the records
+    prefix = b"\x85" + msgpack.packb({"v": PROTOCOL_VERSION, "k": k, "t": t},
+                                      use_bin_type=True)[1:] + b"\xa2id"
+    view = memoryview(data)
     out: dict[int, bytes] = {}
-    for i in ids:
-        head = msgpack.packb({"v": PROTOCOL_VERSION, "k": k, "t": t, "id": int(i),
-                              "detections": []}, use_bin_type=True)
-        a, b = starts.get(int(i), (0, 0))
+    for observer in map(int, ids):
+        a, b = starts.get(observer, (0, 0))
         n = b - a
-        arr = bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
-        out[int(i)] = head[:-1] + arr + data[a * _SIZE:b * _SIZE]
+        out[observer] = b"".join((
+            prefix, bytes((observer,)) if 0 <= observer < 128 else msgpack.packb(observer),
+            _DETECTIONS, bytes((0x90 | n,)) if n < 16 else b"\xdc" + n.to_bytes(2, "big"),
+            view[a * _SIZE:b * _SIZE]))
     return out
