@@ -42,13 +42,18 @@ def in_fov_xyz(x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.flo
     and ``|z| <= tan(vfov / 2) * hypot(x, y)``)."""
     h = np.hypot(x, y)
     ok = np.zeros(np.shape(h), dtype=bool)
+    # cameras of one vertical field share its test: (az_1 & v) | (az_2 & v) = (az_1 | az_2) & v
+    by_vfov: dict[float, list[tuple[float, float]]] = {}
     for yaw_c, hfov, vfov in cameras.tolist():
-        if hfov < 2.0 * math.pi:
-            in_az = (x * math.cos(yaw_c) + y * math.sin(yaw_c)) >= math.cos(hfov / 2) * h
-        else:  # all around (no rounding at the seam)
-            in_az = np.ones(np.shape(h), dtype=bool)
+        by_vfov.setdefault(vfov, []).append((yaw_c, hfov))
+    for vfov, group in by_vfov.items():
+        in_az = np.zeros(np.shape(h), dtype=bool)
+        for yaw_c, hfov in group:
+            if hfov < 2.0 * math.pi:
+                in_az |= (x * math.cos(yaw_c) + y * math.sin(yaw_c)) >= math.cos(hfov / 2) * h
+            else:  # all around (no rounding at the seam)
+                in_az[...] = True
         if vfov < math.pi:
             in_az &= np.abs(z) <= math.tan(vfov / 2) * h
         ok |= in_az
     return ok
-
