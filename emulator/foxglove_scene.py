@@ -213,39 +213,67 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
     point = {i: _point(*p) for i, p in pos.items()}
     blind = blind_sectors(setup.cameras_rad) if setup.cameras_rad else []
     for i in truth.ids:
-        state = states.get(i, "")
-        rgba = FAULT_COLOUR if i in faulty else STATE_COLOURS.get(state, UNKNOWN_COLOUR)
-        label = f"{i}" + (f" {state}" if state else "") + (f" FAULT {faulty[i]}" if i in faulty else "")
-        # drawn in the UAV's own frame (placed by /tf): the scene does not repeat the pose
-        arrow = {"pose": _pose(), "shaft_length": setup.body_m * 0.6,
-                 "shaft_diameter": 0.08, "head_length": setup.body_m * 0.4,
-                 "head_diameter": 0.2, "color": _colour(rgba)}
-        text = {"pose": _pose(0.0, 0.0, 0.5), "billboard": True, "font_size": 14.0,
-                "scale_invariant": True, "color": _colour(rgba), "text": label}
-        meta = [{"key": "state", "value": state}, {"key": "fault", "value": faulty.get(i, "")}]
-        uav = _entity(t_s, f"uav_{i}", f"uav/{i}", arrows=[arrow], texts=[text], metadata=meta)
-        uav["frame_locked"] = True
-        ents.append(uav)
-        # the same state in the world frame, for a table of the UAVs (docs/foxglove-layout.json)
-        ents.append(_entity(t_s, WORLD_FRAME, f"state/{i}", metadata=meta))
-        disc = {"pose": _pose(), "size": _point(2 * setup.d_p_m, 2 * setup.d_p_m, 0.01),
-                "bottom_scale": 1.0, "top_scale": 1.0, "color": _colour((rgba[0], rgba[1], rgba[2], 0.12))}
-        ents.append(_entity(t_s, f"uav_{i}", f"dp/{i}", cylinders=[disc]))
+        ents.extend(_uav_entities(t_s, i, states.get(i, ""), faulty, setup))
         used = [j for j in links.get(i, ()) if j in pos and j != i]
-        # a line list through indices: the UAV's point once, then each neighbour's (the
-        # neighbour count squared is the scene's largest term at 100 UAVs)
         pts = [point[i], *(point[j] for j in used)]
-        line = _line(pts, (0.3, 0.7, 1.0, 0.6), LINE_LIST, 0.03)
-        line["indices"] = [v for n in range(1, len(pts)) for v in (0, n)]
-        ents.append(_entity(t_s, WORLD_FRAME, f"links/{i}", lines=[line] if used else []))
+        ents.append(_links_entity(t_s, i, _link_line(pts, _link_indices(len(pts)))
+                                  if used else None))
         if setup.cameras_rad:
-            r = min(setup.d_p_m, 3.0)
-            lines = [_line(_arc(r, cy - hf / 2, cy + hf / 2, 0.0, 12, True),
-                           (0.6, 0.3, 1.0, 0.7), LINE_STRIP, 0.02)
-                     for cy, hf in setup.cameras_rad]
-            lines += [_line(_arc(setup.d_p_m, a0, a1, 0.0, 4, True), (1.0, 0.2, 0.2, 0.8),
-                            LINE_STRIP, 0.03) for a0, a1 in blind]
-            ents.append(_entity(t_s, f"uav_{i}", f"fov/{i}", lines=lines))
+            ents.append(_fov_entity(t_s, i, setup, blind))
+    ents.append(_obstacles_entity(t_s, setup))
+    return {"deletions": _deletions(t_s, gone), "entities": ents}
+
+
+def _uav_entities(t_s: float, i: int, state: str, faulty: Mapping[int, str],
+                  setup: SceneSetup) -> list[dict[str, Any]]:
+    """UAV ``i``'s arrow and label (``uav/<i>``), its state row (``state/<i>``) and its
+    D_p disc (``dp/<i>``): they change only with its state or fault."""
+    rgba = FAULT_COLOUR if i in faulty else STATE_COLOURS.get(state, UNKNOWN_COLOUR)
+    label = f"{i}" + (f" {state}" if state else "") + (f" FAULT {faulty[i]}" if i in faulty else "")
+    # drawn in the UAV's own frame (placed by /tf): the scene does not repeat the pose
+    arrow = {"pose": _pose(), "shaft_length": setup.body_m * 0.6,
+             "shaft_diameter": 0.08, "head_length": setup.body_m * 0.4,
+             "head_diameter": 0.2, "color": _colour(rgba)}
+    text = {"pose": _pose(0.0, 0.0, 0.5), "billboard": True, "font_size": 14.0,
+            "scale_invariant": True, "color": _colour(rgba), "text": label}
+    meta = [{"key": "state", "value": state}, {"key": "fault", "value": faulty.get(i, "")}]
+    uav = _entity(t_s, f"uav_{i}", f"uav/{i}", arrows=[arrow], texts=[text], metadata=meta)
+    uav["frame_locked"] = True
+    # the same state in the world frame, for a table of the UAVs (docs/foxglove-layout.json)
+    state_row = _entity(t_s, WORLD_FRAME, f"state/{i}", metadata=meta)
+    disc = {"pose": _pose(), "size": _point(2 * setup.d_p_m, 2 * setup.d_p_m, 0.01),
+            "bottom_scale": 1.0, "top_scale": 1.0, "color": _colour((rgba[0], rgba[1], rgba[2], 0.12))}
+    return [uav, state_row, _entity(t_s, f"uav_{i}", f"dp/{i}", cylinders=[disc])]
+
+
+def _link_indices(n_points: int) -> list[int]:
+    """A line list through indices: the UAV's point (0) to each neighbour's (the neighbour
+    count squared is the scene's largest term at 100 UAVs)."""
+    return [v for n in range(1, n_points) for v in (0, n)]
+
+
+def _link_line(points: Any, indices: Any) -> dict[str, Any]:
+    line = _line(points, (0.3, 0.7, 1.0, 0.6), LINE_LIST, 0.03)
+    line["indices"] = indices
+    return line
+
+
+def _links_entity(t_s: float, i: int, line: dict[str, Any] | None) -> dict[str, Any]:
+    return _entity(t_s, WORLD_FRAME, f"links/{i}", lines=[line] if line is not None else [])
+
+
+def _fov_entity(t_s: float, i: int, setup: SceneSetup, blind: Sequence[tuple[float, float]]
+                ) -> dict[str, Any]:
+    r = min(setup.d_p_m, 3.0)
+    lines = [_line(_arc(r, cy - hf / 2, cy + hf / 2, 0.0, 12, True),
+                   (0.6, 0.3, 1.0, 0.7), LINE_STRIP, 0.02)
+             for cy, hf in setup.cameras_rad]
+    lines += [_line(_arc(setup.d_p_m, a0, a1, 0.0, 4, True), (1.0, 0.2, 0.2, 0.8),
+                    LINE_STRIP, 0.03) for a0, a1 in blind]
+    return _entity(t_s, f"uav_{i}", f"fov/{i}", lines=lines)
+
+
+def _obstacles_entity(t_s: float, setup: SceneSetup) -> dict[str, Any]:
     obstacles: list[dict[str, Any]] = []
     for obs in setup.obstacles:
         if "circle" in obs:
@@ -256,10 +284,95 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
     polys = [_line([_point(float(px), float(py), 0.0) for px, py in obs["polygon"]],
                    (0.55, 0.45, 0.35, 1.0), LINE_LOOP, 0.1)
              for obs in setup.obstacles if "polygon" in obs]
-    ents.append(_entity(t_s, WORLD_FRAME, "obstacles", cylinders=obstacles, lines=polys))
-    deletions = [{"timestamp": stamp(t_s), "type": 0, "id": f"{p}/{i}"}
-                 for i in gone for p in ("uav", "state", "dp", "links", "fov")]
-    return {"deletions": deletions, "entities": ents}
+    return _entity(t_s, WORLD_FRAME, "obstacles", cylinders=obstacles, lines=polys)
+
+
+def _deletions(t_s: float, gone: Sequence[int]) -> list[dict[str, Any]]:
+    return [{"timestamp": stamp(t_s), "type": 0, "id": f"{p}/{i}"}
+            for i in gone for p in ("uav", "state", "dp", "links", "fov")]
+
+
+#: the JSON every Foxglove channel of the log is written in (compact, ASCII)
+JSON = json.JSONEncoder(separators=(",", ":"), check_circular=False)
+_AT_ZERO = '{"timestamp":{"sec":0,"nsec":0}'  # how an entity made at t = 0 starts
+_POINTS, _INDICES = JSON.encode("\x00points"), JSON.encode("\x00indices")  # placeholders
+
+
+class SceneEncoder:
+    """:func:`scene_update` as JSON text, character for character ``JSON.encode`` of it,
+    without building it: an entity's text after its timestamp is kept per UAV (and per
+    state and fault) and the link lines are filled into a kept template, so a frame
+    costs its positions and its links, not ~400 entities' dicts (at 100 UAVs: ~240 kB of
+    JSON a frame, ~38 ms to build and encode as dicts on this project's machine)."""
+
+    def __init__(self, setup: SceneSetup) -> None:
+        self.setup = setup
+        self.blind = blind_sectors(setup.cameras_rad) if setup.cameras_rad else []
+        self._uav: dict[tuple[int, str, bool, str], list[str]] = {}
+        self._links: dict[int, tuple[str, str, str, str]] = {}
+        self._fov: dict[int, str] = {}
+        self._indices: dict[int, str] = {}
+        self._obstacles = self._after_stamp(_obstacles_entity(0.0, setup))
+
+    @staticmethod
+    def _after_stamp(entity: dict[str, Any]) -> str:
+        text = JSON.encode(entity)
+        if not text.startswith(_AT_ZERO):  # the entity's first key is its timestamp
+            raise ValueError(f"not an entity at t = 0: {text[:60]}")
+        return text[len(_AT_ZERO):]
+
+    def _link_template(self, i: int) -> tuple[str, str, str, str]:
+        text = self._after_stamp(_links_entity(0.0, i, _link_line(
+            "\x00points", "\x00indices")))
+        head, rest = text.split(_POINTS)
+        mid, tail = rest.split(_INDICES)
+        return head, mid, tail, self._after_stamp(_links_entity(0.0, i, None))
+
+    def encode(self, t_s: float, truth: Truth, states: Mapping[int, str],
+               links: Mapping[int, Sequence[int]], faulty: Mapping[int, str],
+               gone: Sequence[int]) -> str:
+        stamp_text = '{"timestamp":' + JSON.encode(stamp(t_s))
+        pos = {i: (truth.x[n], truth.y[n], truth.z[n]) for n, i in enumerate(truth.ids)}
+        points: dict[int, str] = {}
+
+        def point(i: int) -> str:
+            text = points.get(i)
+            if text is None:
+                text = points[i] = JSON.encode(_point(*pos[i]))
+            return text
+
+        parts: list[str] = []
+        for i in truth.ids:
+            state = states.get(i, "")
+            key = (i, state, i in faulty, faulty.get(i, ""))
+            rests = self._uav.get(key)
+            if rests is None:
+                rests = self._uav[key] = [self._after_stamp(e) for e in
+                                          _uav_entities(0.0, i, state, faulty, self.setup)]
+            parts.extend(stamp_text + r for r in rests)
+            template = self._links.get(i)
+            if template is None:
+                template = self._links[i] = self._link_template(i)
+            used = [j for j in links.get(i, ()) if j in pos and j != i]
+            if used:
+                n = len(used) + 1
+                indices = self._indices.get(n)
+                if indices is None:
+                    indices = self._indices[n] = JSON.encode(_link_indices(n))
+                head, mid, tail, _ = template
+                parts.append(stamp_text + head + "[" + ",".join([point(i), *map(point, used)])
+                             + "]" + mid + indices + tail)
+            else:
+                parts.append(stamp_text + template[3])
+            if self.setup.cameras_rad:
+                fov = self._fov.get(i)
+                if fov is None:
+                    fov = self._fov[i] = self._after_stamp(
+                        _fov_entity(0.0, i, self.setup, self.blind))
+                parts.append(stamp_text + fov)
+        parts.append(stamp_text + self._obstacles)
+        return ('{"deletions":' + JSON.encode(_deletions(t_s, gone)) + ',"entities":['
+                + ",".join(parts) + "]}")
 
 
 def frame_transforms(t_s: float, truth: Truth) -> dict[str, Any]:
@@ -297,6 +410,7 @@ class FoxgloveFeed:
         self.faulty: dict[int, str] = {}
         self.drawn: set[int] = set()
         self.next_t: float | None = None
+        self._encoder: SceneEncoder | None = None
 
     def feed(self, msg: Message) -> list[tuple[str, dict[str, Any]]]:
         if isinstance(msg, Ref):
@@ -315,7 +429,17 @@ class FoxgloveFeed:
             return self.frame(msg)
         return []
 
+    def feed_encoded(self, msg: Message) -> list[tuple[str, bytes]]:
+        """:meth:`feed` with each message as its ``JSON`` bytes (what the log writes); the
+        scene from a :class:`SceneEncoder`, the same bytes without its dicts."""
+        if isinstance(msg, Truth):
+            return self._frame(msg, encoded=True)
+        return [(topic, JSON.encode(obj).encode()) for topic, obj in self.feed(msg)]
+
     def frame(self, truth: Truth) -> list[tuple[str, dict[str, Any]]]:
+        return self._frame(truth, encoded=False)
+
+    def _frame(self, truth: Truth, encoded: bool) -> list[tuple[str, Any]]:
         live = set(truth.ids)
         gone = sorted(self.drawn - live)
         due = self.next_t is None or truth.t >= self.next_t - 1e-9
@@ -325,7 +449,15 @@ class FoxgloveFeed:
             self.next_t = truth.t + self.period_s if self.next_t is None else \
                 max(self.next_t + self.period_s, truth.t + self.period_s / 2)
         self.drawn = live
+        tf = frame_transforms(truth.t, truth)
+        order = order_message(truth.t, truth, self.neighbours)
+        if encoded:
+            if self._encoder is None:
+                self._encoder = SceneEncoder(self.setup)
+            scene = self._encoder.encode(truth.t, truth, self.states, self.links, self.faulty,
+                                         gone)
+            return [(SCENE_TOPIC, scene.encode()), (TF_TOPIC, JSON.encode(tf).encode()),
+                    (ORDER_TOPIC, JSON.encode(order).encode())]
         return [(SCENE_TOPIC, scene_update(truth.t, truth, self.setup, self.states, self.links,
                                            self.faulty, gone)),
-                (TF_TOPIC, frame_transforms(truth.t, truth)),
-                (ORDER_TOPIC, order_message(truth.t, truth, self.neighbours))]
+                (TF_TOPIC, tf), (ORDER_TOPIC, order)]

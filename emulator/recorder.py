@@ -198,7 +198,7 @@ class McapRecorder:
     def write_foxglove(self, msg: Any, wall_ns: int) -> None:
         """The Foxglove channels (/scene, /tf, /events, /order) derived from ``msg``
         (emulator.foxglove_scene), logged at the sim time of the message that made them."""
-        for topic, obj in self.foxglove.feed(msg):
+        for topic, data in self.foxglove.feed_encoded(msg):
             if topic not in self._channels:
                 name, _ = foxglove_scene.CHANNELS[topic]
                 schema_id = self.writer.register_schema(
@@ -212,8 +212,7 @@ class McapRecorder:
             self._seq[channel] = seq + 1
             self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
                                     publish_time=_publish_ns(wall_ns),
-                                    data=_JSON.encode(obj).encode(),
-                                    sequence=seq)
+                                    data=data, sequence=seq)
 
     def flush_if_due(self) -> None:
         now = time.monotonic()

@@ -154,3 +154,55 @@ def test_layout_file_is_the_generated_one_and_names_only_our_topics() -> None:
     topics = set(re.findall(r'"(/[a-z]+)[."]', text))
     assert topics == set(CHANNELS), topics
     json.loads(text)
+
+
+@pytest.mark.parametrize("uvdar", [False, True])
+def test_encoded_feed_is_the_json_of_the_dict_feed_byte_for_byte(uvdar: bool) -> None:
+    """The recorder writes feed_encoded (the scene from SceneEncoder's kept fragments):
+    over a random run of joins, departures, state changes, faults and links, every
+    message is the compact JSON of what feed() gives, and a scene changes with them."""
+    import json
+    import random
+
+    rng = random.Random(11 + uvdar)
+    setup = SceneSetup(d_p_m=10.8, obstacles=({"circle": [5.0, 5.0, 1.0]},
+                                              {"polygon": [[0, 0], [1, 0], [1, 1]]}),
+                       cameras_rad=((math.radians(70), math.pi), (math.radians(-70), math.pi))
+                       if uvdar else ())
+    plain, fast = FoxgloveFeed(setup), FoxgloveFeed(setup)
+    compact = json.JSONEncoder(separators=(",", ":"), check_circular=False)
+    ids = list(range(8))
+    scenes = set()
+    states = ("", "hover", "swarming", "stopped", "mystery")
+    for k in range(60):
+        msgs: list = []
+        if k % 7 == 3 and len(ids) > 3:
+            ids.remove(rng.choice(ids))  # a UAV leaves: its entities are deleted
+        if k % 11 == 5:
+            ids.append(max(ids) + 1)
+        for i in ids:
+            if rng.random() < 0.5:
+                src = tuple(rng.sample(range(12), rng.randint(0, 6)))  # may name absent ones
+                msgs.append(Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0,
+                                state=rng.choice(states), neighbours=len(src),
+                                input_age_s=0.1, invalid=0, rx_src=src,
+                                rx_seq=(0,) * len(src), rx_tx_s=(0.0,) * len(src)))
+        if k % 9 == 2:
+            msgs.append(Event(t=k * 0.1, kind="fault", id=rng.choice(ids),
+                              text=rng.choice(["gps_drift: 0.5 m/s", "freeze", ":odd"])))
+        if k % 13 == 6:
+            msgs.append(Event(t=k * 0.1, kind="fault", id=rng.choice(ids), text="cleared"))
+        n = len(ids)
+        msgs.append(Truth(k=k, t=k * 0.05, ids=tuple(ids),
+                          x=tuple(rng.uniform(-30, 30) for _ in ids),
+                          y=tuple(rng.uniform(-30, 30) for _ in ids), z=(2.5,) * n,
+                          yaw=tuple(rng.uniform(-3.2, 3.2) for _ in ids), vx=(0.0,) * n,
+                          vy=(0.0,) * n, phase="swarming", alive=tuple(ids)))
+        for msg in msgs:
+            want = [(topic, compact.encode(obj).encode()) for topic, obj in plain.feed(msg)]
+            got = fast.feed_encoded(msg)
+            assert got == want, (k, type(msg).__name__)
+            scenes.update(data for topic, data in got if topic == SCENE_TOPIC)
+    assert len(scenes) >= 25  # every due frame's scene differs (positions move)
+    assert any(b'"deletions":[{' in s for s in scenes)  # departures were drawn
+    assert any(b"FAULT" in s for s in scenes)
