@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import operator
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -226,29 +226,41 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
 
     Totals sum every link counter (latency percentiles over all delivered copies)
     and every source counter. Plain ints, floats and None only: ``json.dumps(...,
-    allow_nan=False)`` accepts it.
+    allow_nan=False)`` accepts it. Each link's entry is :meth:`LinkStats.as_dict`; the
+    links' percentiles are found in one numpy pass (:func:`_link_percentiles`).
     """
     total = LinkStats()
     out_links: dict[str, object] = {}
-    fold_all(stats.latency for stats in links.values())
+    keys = sorted(links)
+    stats_of = [links[key] for key in keys]
+    hists = [stats.latency for stats in stats_of]
+    fold_all(hists)
+    p50, p95 = _link_percentiles(hists, (0.50, 0.95))
     # the totals, as LinkStats.merge of every link in key order, without its per-link
     # attribute loops (at 100 agents, 9 900 links a second)
     sums = [0] * len(LINK_COUNTERS)
     unique = 0
     th = total.latency
     tcounts = th.counts
-    for (src, dst) in sorted(links):
-        stats = links[(src, dst)]
-        sums = list(map(operator.add, sums, _LINK_GET(stats)))
+    for (src, dst), stats, h, lat50, lat95 in zip(keys, stats_of, hists, p50, p95,
+                                                  strict=True):
+        counters = _LINK_GET(stats)
+        sums = list(map(operator.add, sums, counters))
         unique += stats.delivered_unique
-        h = stats.latency
         for key, c in h.counts.items():
             tcounts[key] = tcounts.get(key, 0) + c
         th.n += h.n
         th.total_s += h.total_s
         th.min_s = min(th.min_s, h.min_s)
         th.max_s = max(th.max_s, h.max_s)
-        out_links[link_key(src, dst)] = stats.as_dict()
+        entry: dict[str, int | float | None] = dict(zip(LINK_COUNTERS, counters, strict=True))
+        empty = h.n == 0  # what LinkStats.as_dict and LatencyHistogram.summary give
+        entry["latency_p50_s"] = lat50
+        entry["latency_p95_s"] = lat95
+        entry["latency_max_s"] = None if empty else h.max_s
+        entry["latency_mean_s"] = None if empty else h.total_s / h.n
+        entry["delivery_ratio"] = stats.delivered_unique / stats.sent if stats.sent else None
+        out_links[link_key(src, dst)] = entry
     for name, value in zip(LINK_COUNTERS, sums, strict=True):
         setattr(total, name, value)
     total.delivered_unique = unique
@@ -256,6 +268,40 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
     totals.update(_sum_sources(sources.values()))
     return {"totals": totals, "links": out_links,
             "sources": {str(s): sources[s].as_dict() for s in sorted(sources)}}
+
+
+def _link_percentiles(hists: Sequence[LatencyHistogram], qs: Sequence[float]
+                      ) -> list[list[float | None]]:
+    """``[h.percentile(q) for h in hists]`` for each q of ``qs``, the same values: the bin
+    of each rank is found for every histogram at once (numpy, on folded histograms); the
+    value of a bin and its clamping to [min, max] stay Python's arithmetic."""
+    out: list[list[float | None]] = [[None] * len(hists) for _ in qs]
+    lens = [len(h.counts) for h in hists]
+    total = sum(lens)
+    if total == 0:
+        return out
+    bin_key = np.fromiter((k for h in hists for k in h.counts), dtype=np.int64, count=total)
+    count = np.fromiter((c for h in hists for c in h.counts.values()), dtype=np.int64,
+                        count=total)
+    owner = np.repeat(np.arange(len(hists)), lens)
+    order = np.lexsort((bin_key, owner))  # by histogram, then by bin (sorted(h.counts))
+    bin_key, cum = bin_key[order], np.cumsum(count[order])
+    starts = np.cumsum(lens) - lens
+    n = np.array([h.n for h in hists], dtype=np.int64)
+    used = np.flatnonzero(n > 0)
+    before = np.concatenate([[0], cum])[starts[used]]  # copies of the histograms before
+    centre: dict[int, float] = {}
+    for row, q in zip(out, qs, strict=True):
+        ranks = np.maximum(1, np.ceil(q * n[used].astype(float))).astype(np.int64)
+        # the first bin whose running count reaches the rank (the loop of percentiles())
+        keys = bin_key[np.searchsorted(cum, before + ranks, side="left")].tolist()
+        for i, k in zip(used.tolist(), keys, strict=True):
+            c = centre.get(k)
+            if c is None:
+                c = centre[k] = 0.0 if k == 0 else _BIN_FLOOR_S * _BIN_RATIO ** (k - 0.5)
+            h = hists[i]
+            row[i] = min(max(c, h.min_s), h.max_s)
+    return out
 
 
 def _sum_sources(sources: Iterable[SourceStats]) -> dict[str, int]:

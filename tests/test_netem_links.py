@@ -520,3 +520,27 @@ def test_obstacle_blocker_geometry() -> None:
     assert blocked((-5.0, 11.0), (5.0, 11.0)) is True  # through the square
     assert blocked((-5.0, 13.0), (5.0, 13.0)) is False
     assert blocked((1.0, 11.0), (1.0, 20.0)) is True  # starts inside the square
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.lists(st.one_of(st.just(0.0), st.floats(1e-7, 5.0)), max_size=30),
+                min_size=1, max_size=25))
+def test_summarise_link_percentiles_are_each_histograms_own(samples):
+    """summarise() finds every link's p50 and p95 in one numpy pass: the same floats, bit
+    for bit, as LatencyHistogram.summary() of each link (empty links, one bin, many)."""
+    from netem.stats import LinkStats, SourceStats, summarise
+
+    links = {}
+    for n, lats in enumerate(samples):
+        stats = LinkStats(sent=len(lats), delivered=len(lats), delivered_unique=len(lats))
+        for x in lats:
+            stats.latency.add(x)
+        links[(n % 5, n // 5 + 5)] = stats
+    out = summarise(links, {0: SourceStats()})["links"]
+    for (src, dst), stats in links.items():
+        got = out[f"{src}->{dst}"]
+        want = stats.as_dict()
+        assert list(got) == list(want)
+        assert [math.copysign(1, v) if isinstance(v, float) else v for v in got.values()] == \
+            [math.copysign(1, v) if isinstance(v, float) else v for v in want.values()]
+        assert got == want
