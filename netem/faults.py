@@ -59,6 +59,12 @@ class NetemFaults:
                                  for a in f.targets}
         self.counts = {"fault_muted_tx": 0, "fault_muted_rx": 0, "fault_lost": 0,
                        "fault_delayed": 0, "spoofed_sent": 0}
+        # the radio faults active in a frame, and per agent, kept for the frame (a frame
+        # asks for each of its ~2 000 deliveries at 100 UAVs); keyed by the number of
+        # faults too, as a live fault may join the schedule
+        self._radio_key: tuple[int, int] | None = None
+        self._radio_now: list[Radio] = []
+        self._radio_of: dict[int, list[Radio]] = {}
 
     # --- membership ------------------------------------------------------------------------
     def on_event(self, data: Mapping[str, Any]) -> None:
@@ -150,9 +156,25 @@ class NetemFaults:
                 out[radio] = (truth.x[j] + f.offset_m[0], truth.y[j] + f.offset_m[1])
         return out
 
+    def _radio_faults(self, k: int) -> list[Radio]:
+        """The radio faults active in frame ``k``, in schedule order."""
+        key = (k, len(self.schedule.faults))
+        if key != self._radio_key:
+            self._radio_key = key
+            self._radio_now = [f for f in self.schedule.active(k, ("radio",))
+                               if isinstance(f, Radio)]
+            self._radio_of = {}
+        return self._radio_now
+
     def _radio(self, agent: int, k: int) -> list[Radio]:
-        return [f for f in self.schedule.active(k, ("radio",))
-                if agent in f.targets and isinstance(f, Radio)]
+        """The radio faults on ``agent`` in frame ``k``, in schedule order (not to mutate)."""
+        now = self._radio_faults(k)
+        if not now:
+            return now
+        mine = self._radio_of.get(agent)
+        if mine is None:
+            mine = self._radio_of[agent] = [f for f in now if agent in f.targets]
+        return mine
 
     def may_send(self, agent: int, k: int) -> bool:
         """False when the agent's transmitter is muted in frame ``k`` (the frame its ref
@@ -175,7 +197,11 @@ class NetemFaults:
             payloads.append(payload)
             times.append(tx_s)
 
-        for d in deliveries:
+        if not self._radio_faults(k):  # no radio fault in this frame: every copy as it came
+            for d in deliveries:
+                if d.dst not in spoofers:
+                    put(d.dst, d.payload, d.release_s)
+        for d in deliveries if self._radio_faults(k) else ():
             if d.dst in spoofers:
                 continue
             src_f, dst_f = self._radio(d.src, k), self._radio(d.dst, k)
