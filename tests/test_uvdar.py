@@ -481,3 +481,22 @@ def test_packed_messages_negative_zero_and_the_fallback() -> None:
     assert packed_messages(ok, [0, 9], 3, 0.5) == _dict_messages(ok, [0, 9], 3, 0.5)
     assert packed_messages(det([1, 128], [1, 2]), [0], 3, 0.5) is None
     assert packed_messages(det([1, 2], [1, 128]), [0], 3, 0.5) is None
+
+
+def test_row_counts_of_arm_masks_with_and_without_popcount(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The (T, 4) arm-tip masks are counted per row by a popcount of their 4 bytes (numpy
+    >= 2) or by count_nonzero: the same counts, and "any" the same rows, either way."""
+    import world.uvdar as model
+
+    rng = np.random.default_rng(5)
+    mask = rng.random((257, 4)) < 0.4
+    mask[:3] = [[True] * 4, [False] * 4, [True, False, False, True]]
+    want = np.count_nonzero(mask, axis=1)
+    for popcount in (model._POPCOUNT, None):
+        monkeypatch.setattr(model, "_POPCOUNT", popcount)
+        got = model._per_row(mask)
+        assert got.dtype == np.int64 and np.array_equal(got, want)
+        assert np.array_equal(model._per_row(mask[::2]), want[::2])  # a strided view
+    assert np.array_equal(model._any_per_row(mask), mask.any(axis=1))
+    assert np.array_equal(model._any_per_row(mask[1::3]), mask[1::3].any(axis=1))
+    assert want[:3].tolist() == [4, 0, 2]

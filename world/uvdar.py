@@ -85,6 +85,25 @@ class SensorInputError(EmulatorError):
     """observe() got inputs it cannot use (unknown ids, wrong shapes, NaN)."""
 
 
+# A (T, 4) mask of the arm tips is 4 bytes a row: one uint32 each, so a row's count is a
+# popcount and "any" a comparison (numpy >= 2; an axis-1 reduction over 4 costs ~10x more)
+_POPCOUNT = getattr(np, "bitwise_count", None)
+
+
+def _per_row(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """The True values in each row of a (T, N_ARMS) mask."""
+    if _POPCOUNT is None or mask.shape[1:] != (N_ARMS,):
+        return np.count_nonzero(mask, axis=1)
+    return _POPCOUNT(np.ascontiguousarray(mask).view(np.uint32)).reshape(-1).astype(np.int64)
+
+
+def _any_per_row(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Rows of a (T, N_ARMS) mask with some True value."""
+    if mask.shape[1:] != (N_ARMS,):
+        return mask.any(axis=1)
+    return np.ascontiguousarray(mask).view(np.uint32).reshape(-1) != 0
+
+
 # --- the sensor -------------------------------------------------------------------------
 
 class UvdarSensor:
@@ -142,6 +161,7 @@ class UvdarSensor:
         # image points of one identity form one detection: both sides share group 0 when
         # they classify to the same target, else the right side is group 1
         self._arm_group = np.where(same[:, None], 0, ARM_SIDE[None, :])  # (n, 4)
+        self._arm_group0 = self._arm_group == 0
         self._arm_valid = side_target[:, ARM_SIDE] >= 0  # (n, 4): decodable frequency
         group_target = np.stack([side_target[:, 0], np.where(same, -1, side_target[:, 1])], 1)
         #: reported id of each identity group (n, 2), -1 = none
@@ -264,10 +284,12 @@ class UvdarSensor:
         intensity = np.round(np.maximum(cos_best, 0.0) * (c0 + c1 / (r + c2) ** 2))
         lit = intensity > cfg.intensity_threshold  # (T, 4): some LED of the tip is lit
         # field of view, in the observer's body frame
-        co, so = np.cos(psi[to])[:, None], np.sin(psi[to])[:, None]
+        cos_psi, sin_psi = np.cos(psi), np.sin(psi)  # per UAV, then per pair (the same values)
+        co, so = cos_psi[to][:, None], sin_psi[to][:, None]
         bx = co * wx + so * wy
         by = co * wy - so * wx
-        seen = lit & in_fov_xyz(bx, by, wz, self.cameras) & self._arm_valid[cidx[tt]]
+        ct = cidx[tt]  # the targets' rows in the sensor's tables
+        seen = lit & in_fov_xyz(bx, by, wz, self.cameras) & self._arm_valid[ct]
         seen &= ~self._occluded_by_bodies(po, pt, (rx, ry, rz), tgt, (wx, wy, wz), seen)
         if len(self._obstacles.bound_r):
             rel_t = np.column_stack([tx, ty, tz])
@@ -275,10 +297,9 @@ class UvdarSensor:
             seen &= ~self._occluded_by_obstacles(pos, to, rel_t, w, seen)
 
         # one detection per (target pair, identity group) with >= 1 visible point
-        group = self._arm_group[cidx[tt]]  # (T, 4), 0 or 1
-        m0 = np.count_nonzero(seen & (group == 0), axis=1)
-        m = np.stack([m0, np.count_nonzero(seen, axis=1) - m0], 1)
-        gid = self.group_id[cidx[tt]]  # (T, 2)
+        m0 = _per_row(seen & self._arm_group0[ct])  # groups are 0 or 1
+        m = np.stack([m0, _per_row(seen) - m0], 1)
+        gid = self.group_id[ct]  # (T, 2)
         has = (m >= 1) & (gid >= 0)
         drow, dgrp = np.nonzero(has)  # row-major: by observer, target, group
         if len(drow) == 0:
@@ -286,7 +307,7 @@ class UvdarSensor:
         npts = m[drow, dgrp]
         # the centres in the observer's body frame (rotate_z by -yaw)
         od = to[drow]
-        c, s = np.cos(-psi[od]), np.sin(-psi[od])
+        c, s = cos_psi[od], -sin_psi[od]  # cos(-a) = cos(a), sin(-a) = -sin(a): exact
         vx, vy = tx[drow], ty[drow]
         return self._measurements(ids_arr[od], gid[drow, dgrp], ids_arr[tt[drow]],
                                   (c * vx - s * vy, s * vx + c * vy, tz[drow]), npts)
@@ -353,7 +374,7 @@ class UvdarSensor:
         candidates per blocker instead of all pairs of neighbours."""
         big_r = self.body_radius_m
         occ = np.zeros(seen.shape, dtype=bool)
-        rows = np.flatnonzero(seen.any(axis=1))  # target pairs with something to hide
+        rows = np.flatnonzero(_any_per_row(seen))  # target pairs with something to hide
         if big_r <= 0 or len(rows) == 0:
             return occ
         spread = big_r + self.cfg.led_radius_m
@@ -420,7 +441,7 @@ class UvdarSensor:
         observer); exact tests are vectorised."""
         ob = self._obstacles
         occ = np.zeros(seen.shape, dtype=bool)
-        rows = np.flatnonzero(seen.any(axis=1))
+        rows = np.flatnonzero(_any_per_row(seen))
         if len(rows) == 0:
             return occ
         reach = self.max_range_m + self.cfg.led_radius_m
