@@ -416,6 +416,23 @@ def bench_netem(network: config.NetworkConfig, n: int, seconds: float = 20.0
     return {part: sec / seconds for part, sec in cpu.items()}
 
 
+def main_uvdar(sc: config.Scenario, ns: list[int], repeat: int) -> int:
+    """The world's UVDAR frame (model, packed messages, blind pairs) against N, with the
+    scenario's ``[uvdar]``, vehicle radius and D_p."""
+    from world.uvdar_bench import bench_world_frame
+
+    print(f"## swarmemu bench uvdar: the world's UVDAR frame (observe_arrays, packed uvdar "
+          f"messages, blind_pairs), UAVs on a 5 m grid, process CPU per frame, best of "
+          f"{max(1, repeat)} x 20 frames\n")
+    print("| N | detections per frame | CPU per frame |")
+    print("|---|---|---|")
+    for n in ns:
+        res = bench_world_frame(n, cfg=sc.uvdar, body_radius_m=sc.vehicle.radius_m,
+                                d_p_m=sc.flocking.d_p_m, repeat=max(1, repeat))
+        print(f"| {n} | {res['detections']:.0f} | {1e3 * res['cpu_s']:.2f} ms |", flush=True)
+    return 0
+
+
 def main_netem(sc: config.Scenario, repeat: int) -> int:
     print(f"## swarmemu bench netem: link models alone, [network] of the scenario, "
           f"best of {max(1, repeat)}\n")

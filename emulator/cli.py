@@ -239,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
     p.add_argument("what", nargs="?", default="lockstep",
-                   choices=("lockstep", "log", "relay", "netem", "scale", "startup"),
+                   choices=("lockstep", "log", "relay", "netem", "scale", "startup", "uvdar"),
                    help="lockstep: wall time and RTF of a scenario, memory, frame budget; "
                    "log: run.mcap bytes per UAV-second and the recorder's CPU; "
                    "relay: netem under 100 agents at 10 Hz, realtime; "
@@ -247,7 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "scale: RTF, CPU and memory against N, both engines and sensing modes, "
                    "beside the middleware floor; startup: wall time of `swarmemu run` from "
                    "the command to its exit, against its frames' part (e.g. --repeat 5 --set "
-                   "run.duration_s=1 --set run.hover_s=1)")
+                   "run.duration_s=1 --set run.hover_s=1); uvdar: CPU of the world's UVDAR "
+                   "frame (model, messages, blind pairs) against N (--ns, default 10,100,1000)")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--set", dest="overrides", action="append", default=[])
@@ -255,8 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: attach a live dashboard (rendering to /dev/null) during the runs")
     p.add_argument("--keep", type=Path, default=None, metavar="DIR",
                    help="lockstep, log: keep the last run's run.mcap in DIR")
-    p.add_argument("--ns", default="4,10,30,50,100,200", metavar="N,N,...",
-                   help="scale: swarm sizes (default %(default)s)")
+    p.add_argument("--ns", default=None, metavar="N,N,...",
+                   help="scale: swarm sizes (default 4,10,30,50,100,200); uvdar: (default "
+                   "10,100,1000)")
     p.add_argument("--engines", default="processes,inprocess", metavar="E,E",
                    help="scale: engines (default %(default)s)")
     p.add_argument("--modes", default="exchange,uvdar", metavar="M,M",
@@ -449,9 +451,24 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "bench":
         from emulator import bench
 
+        def _list(text: str, kind: Any = str) -> list[Any]:
+            return [kind(x) for x in text.split(",") if x.strip()]
+
+        def _sizes(default: str) -> list[int]:
+            try:
+                ns = _list(args.ns or default, int)
+            except ValueError as e:
+                raise ConfigError(f"--ns: expected sizes like 4,10,30 ({e})") from e
+            if not ns or min(ns) < 1:
+                raise ConfigError("--ns: expected sizes >= 1, like 4,10,30")
+            return ns
+
+        if args.what == "uvdar":
+            print(f"CPU reference: sum(range(3e7)) takes {bench.cpu_reference_s():.3f} s "
+                  "(best of 3)\n")
+            return bench.main_uvdar(config.load(args.scenario, args.overrides), _sizes("10,100,1000"),
+                                    max(3, args.repeat))
         if args.what == "scale":
-            def _list(text: str, kind: Any = str) -> list[Any]:
-                return [kind(x) for x in text.split(",") if x.strip()]
 
             engines, modes = _list(args.engines), _list(args.modes)
             for name, given, known in (("--engines", engines, ("processes", "inprocess")),
@@ -460,12 +477,7 @@ def _dispatch(args: argparse.Namespace) -> int:
                 if bad or not given:
                     raise ConfigError(f"{name}: {', '.join(bad) or 'none given'}; accepted: "
                                       + ", ".join(known))
-            try:
-                ns = _list(args.ns, int)
-            except ValueError as e:
-                raise ConfigError(f"--ns: expected sizes like 4,10,30 ({e})") from e
-            if not ns or min(ns) < 1:
-                raise ConfigError("--ns: expected sizes >= 1, like 4,10,30")
+            ns = _sizes("4,10,30,50,100,200")
             print(f"CPU reference: sum(range(3e7)) takes {bench.cpu_reference_s():.3f} s "
                   "(best of 3)\n")
             return bench.main_scale(ns, engines, modes, args.sim, args.overrides, args.plot,

@@ -65,6 +65,37 @@ def bench_uvdar(n: int, frames: int = 20, cfg: UvdarConfig | None = None, seed: 
     return best
 
 
+def bench_world_frame(n: int, frames: int = 20, cfg: UvdarConfig | None = None,
+                      body_radius_m: float = 0.25, d_p_m: float = 10.8, repeat: int = 3,
+                      seed: int = 0, speed_mps: float = 1.0) -> dict[str, float]:
+    """Process CPU seconds per frame of what the world server does each UVDAR frame
+    (``observe_arrays``, the packed ``uvdar`` messages, ``blind_pairs`` within ``d_p_m``)
+    for n UAVs on the 5 m grid of :func:`bench_uvdar`, best of ``repeat``; and the
+    detections per frame. A measurement tool, not part of the model: it reads a clock."""
+    import time
+
+    cfg = cfg or UvdarConfig()
+    ids, xyz, yaw = grid_swarm(n, seed=seed)
+    best, dets = math.inf, 0.0
+    for _ in range(max(1, repeat)):
+        sensor = UvdarSensor(cfg, ids, np.random.default_rng(seed), body_radius_m=body_radius_m)
+        step = speed_mps * sensor.period_s * np.column_stack([np.cos(yaw), np.sin(yaw),
+                                                              np.zeros(n)])
+        poses = [xyz + k * step for k in range(frames + 1)]
+        sensor.measure(ids, poses[0], yaw)  # warm-up, and a fresh neighbour list
+        count = 0
+        t0 = time.process_time()
+        for k in range(1, frames + 1):
+            t = k * sensor.period_s
+            det = sensor.observe_arrays(t, ids, poses[k], yaw)
+            packed_messages(det, ids, k, t)
+            sensor.blind_pairs(ids, poses[k], yaw, d_p_m)
+            count += len(det.id)
+        best = min(best, (time.process_time() - t0) / frames)
+        dets = count / frames
+    return {"cpu_s": best, "detections": dets}
+
+
 if __name__ == "__main__":
     import argparse
 
