@@ -456,7 +456,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         def _sizes(default: str) -> list[int]:
             try:
-                ns = _list(args.ns or default, int)
+                ns = _list(default if args.ns is None else args.ns, int)
             except ValueError as e:
                 raise ConfigError(f"--ns: expected sizes like 4,10,30 ({e})") from e
             if not ns or min(ns) < 1:
@@ -464,10 +464,10 @@ def _dispatch(args: argparse.Namespace) -> int:
             return ns
 
         if args.what == "uvdar":
+            sizes, sc = _sizes("10,100,1000"), config.load(args.scenario, args.overrides)
             print(f"CPU reference: sum(range(3e7)) takes {bench.cpu_reference_s():.3f} s "
                   "(best of 3)\n")
-            return bench.main_uvdar(config.load(args.scenario, args.overrides), _sizes("10,100,1000"),
-                                    max(3, args.repeat))
+            return bench.main_uvdar(sc, sizes, max(3, args.repeat))
         if args.what == "scale":
 
             engines, modes = _list(args.engines), _list(args.modes)

@@ -500,3 +500,24 @@ def test_row_counts_of_arm_masks_with_and_without_popcount(monkeypatch: pytest.M
     assert np.array_equal(model._any_per_row(mask), mask.any(axis=1))
     assert np.array_equal(model._any_per_row(mask[1::3]), mask[1::3].any(axis=1))
     assert want[:3].tolist() == [4, 0, 2]
+
+
+def test_inputs_checked_the_same_with_the_ids_remembered() -> None:
+    """The sensor remembers the last ids' rows; what it accepts and refuses, and in which
+    order it says so, is as without (found in review)."""
+    s = make(3)
+    xyz = np.array([[0.0, 0.0, 2.5], [-3.0, 0.0, 2.5], [4.0, 0.0, 2.5]])
+    yaw = np.zeros(3)
+    first = s.measure([0, 1, 2], xyz, yaw)  # remembered now
+    assert s.blind_pairs([0, 1, 2], xyz, yaw, 5.0) == 2  # 1 behind 0, 0 behind 2 (2 m blind sector)
+    assert s.blind_pairs([0, 1, 2], xyz, yaw, 0.0) == 0
+    assert s.blind_pairs([0, 1, 2], xyz, yaw, -5.0) == 0  # as pairs_within: none
+    again = s.measure(iter([0, 1, 2]), xyz, yaw)  # an iterator is read once
+    assert det_key(again) == det_key(first)
+    with pytest.raises(SensorInputError, match=r"expected xyz \(3, 3\)"):
+        s.measure([0, 0, 1], xyz[:2], yaw[:2])  # the shape is named before the duplicate
+    with pytest.raises(SensorInputError, match=r"ids must be distinct, got \[0, 0, 1\]"):
+        s.measure([0, 0, 1], xyz, yaw)
+    with pytest.raises(SensorInputError, match="unknown agent id 7"):
+        s.measure([0, 1, 7], xyz, yaw)
+    assert det_key(s.measure([0, 1, 2], xyz, yaw)) == det_key(first)  # still the same rows

@@ -168,7 +168,7 @@ class UvdarSensor:
         self.group_id = np.where(group_target >= 0, ids[np.clip(group_target, 0, None)], -1)
         self._obstacles = build_obstacles(obstacles)
         self._tracks = Tracks.empty()
-        self._ids_key: tuple[Any, ...] | None = None  # the last ids checked, and their rows
+        self._ids_key: tuple[int, ...] | None = None  # the last ids checked, and their rows
         self._ids_cidx = np.zeros(0, dtype=np.int64)
         self._verlet: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64],
                             NDArray[np.int64]] | None = None
@@ -202,7 +202,7 @@ class UvdarSensor:
         cidx, pos, psi = self._check_inputs(ids, xyz, yaw)
         radius = float(max_range_m)
         reach = self.max_range_m + self.body_radius_m + self.cfg.led_radius_m
-        if radius <= reach:  # the sensor's neighbour list holds every such pair: filter it
+        if 0 < radius <= reach:  # the sensor's neighbour list holds every such pair: filter it
             o, t = self._neighbour_list(cidx, pos, reach)
             rel = pos[t] - pos[o]
             x, y, z = rel[:, 0], rel[:, 1], rel[:, 2]
@@ -316,18 +316,16 @@ class UvdarSensor:
 
     def _check_inputs(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike
                       ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-        key = tuple(ids)
-        if key == self._ids_key:  # the same UAVs as last call (every frame but a change)
+        key = tuple(int(i) for i in ids)
+        cached = key == self._ids_key  # the same UAVs as last call (every frame but a change)
+        if cached:
             cidx = self._ids_cidx
         else:
             try:
-                cidx = np.array([self._index[int(i)] for i in ids], dtype=np.int64)
+                cidx = np.array([self._index[i] for i in key], dtype=np.int64)
             except KeyError as e:
                 raise SensorInputError(f"uvdar: unknown agent id {e.args[0]}; known ids: "
                                        f"{self.agent_ids.tolist()}") from e
-            if len(np.unique(cidx)) != len(cidx):
-                raise SensorInputError(f"uvdar: ids must be distinct, got {list(ids)}")
-            self._ids_key, self._ids_cidx = key, cidx
         pos = np.asarray(xyz, dtype=float)
         psi = np.asarray(yaw, dtype=float).reshape(-1)
         n = len(cidx)
@@ -336,6 +334,10 @@ class UvdarSensor:
                                    f"got {pos.shape} and {psi.shape}")
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(psi))):
             raise SensorInputError("uvdar: xyz and yaw must be finite")
+        if not cached:
+            if len(np.unique(cidx)) != n:
+                raise SensorInputError(f"uvdar: ids must be distinct, got {list(key)}")
+            self._ids_key, self._ids_cidx = key, cidx
         return cidx, pos, psi
 
     def _neighbour_list(self, cidx: NDArray[np.int64], pos: NDArray[np.float64], reach: float
