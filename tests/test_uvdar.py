@@ -509,7 +509,7 @@ def test_inputs_checked_the_same_with_the_ids_remembered() -> None:
     xyz = np.array([[0.0, 0.0, 2.5], [-3.0, 0.0, 2.5], [4.0, 0.0, 2.5]])
     yaw = np.zeros(3)
     first = s.measure([0, 1, 2], xyz, yaw)  # remembered now
-    assert s.blind_pairs([0, 1, 2], xyz, yaw, 5.0) == 2  # 1 behind 0, 0 behind 2 (2 m blind sector)
+    assert s.blind_pairs([0, 1, 2], xyz, yaw, 5.0) == 2  # 1 behind 0, and 0 behind 2
     assert s.blind_pairs([0, 1, 2], xyz, yaw, 0.0) == 0
     assert s.blind_pairs([0, 1, 2], xyz, yaw, -5.0) == 0  # as pairs_within: none
     again = s.measure(iter([0, 1, 2]), xyz, yaw)  # an iterator is read once
