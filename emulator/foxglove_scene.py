@@ -1,7 +1,9 @@
 """Foxglove views of a run: pure functions from swarm messages to Foxglove messages.
 
 :class:`FoxgloveFeed` takes the messages of a run in order (``truth``, ``ref``, ``event``)
-and returns the Foxglove messages they produce, as ``(topic, json-able dict)`` pairs:
+and returns the Foxglove messages they produce, as ``(topic, json-able dict)`` pairs
+(``feed``) or as their compact JSON bytes (``feed_encoded``, what the log writes; the
+scene then comes from :class:`SceneEncoder`'s kept fragments, the same bytes):
 
 - ``/scene`` ``foxglove.SceneUpdate`` at 10 Hz of sim time: one entity ``uav/<K>`` per live
   UAV (arrow at its pose and heading, id label, coloured by mission state), ``dp/<K>`` its
