@@ -280,8 +280,11 @@ def _link_percentiles(hists: Sequence[LatencyHistogram], qs: Sequence[float]
     total = sum(lens)
     if total == 0:
         return out
-    if sum(h.n for h in hists) >= 2 ** 62:  # past int64's running counts: one at a time
+    def one_at_a_time() -> list[list[float | None]]:
         return [list(col) for col in zip(*(h.percentiles(qs) for h in hists), strict=True)]
+
+    if sum(h.n for h in hists) >= 2 ** 62:  # past int64's running counts
+        return one_at_a_time()
     bin_key = np.fromiter((k for h in hists for k in h.counts), dtype=np.int64, count=total)
     count = np.fromiter((c for h in hists for c in h.counts.values()), dtype=np.int64,
                         count=total)
@@ -291,10 +294,10 @@ def _link_percentiles(hists: Sequence[LatencyHistogram], qs: Sequence[float]
     starts = np.cumsum(lens) - lens
     n = np.array([h.n for h in hists], dtype=np.int64)
     used = np.flatnonzero(n > 0)
-    before = np.concatenate([[0], cum])[starts[used]]  # copies of the histograms before
-    if not np.array_equal(np.concatenate([[0], cum])[(starts + lens)[used]] - before, n[used]):
-        # some histogram's n is not the sum of its counts (never made so): its own way
-        return [list(col) for col in zip(*(h.percentiles(qs) for h in hists), strict=True)]
+    running = np.concatenate([[0], cum])
+    before = running[starts[used]]  # copies of the histograms before each
+    if not np.array_equal(running[(starts + lens)[used]] - before, n[used]):
+        return one_at_a_time()  # some histogram's n is not its counts' sum (never made so)
     centre: dict[int, float] = {}
     for row, q in zip(out, qs, strict=True):
         ranks = np.maximum(1, np.ceil(q * n[used].astype(float))).astype(np.int64)
