@@ -69,8 +69,9 @@ class _Zstd:
 
 
 mcap.writer.zstandard = _Zstd(ZSTD_LEVEL)  # type: ignore[attr-defined]
-#: one encoder for every record (json.dumps with options builds a new one per call)
-_JSON = json.JSONEncoder(separators=(",", ":"), check_circular=False)
+#: one encoder for every record (json.dumps with options builds a new one per call): the
+#: Foxglove channels' own, so the scene's kept fragments and the records are one JSON
+_JSON = foxglove_scene.JSON
 _MAX_NS = 2**63 - 1
 PUBLISH_TIME_NS = 1_000_000  # publish_time resolution: 1 ms
 
