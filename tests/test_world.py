@@ -182,3 +182,69 @@ def test_a_world_frame_reference_ignores_the_estimate_offset() -> None:
     assert np.allclose(m.ref_xy[0], p)
     m.set_reference(0, float(p[0]), float(p[1]), 0.0, 0.0)
     assert np.allclose(m.ref_xy[0], p - m.gnss_bias[0])
+
+
+def _state_digest(m: WorldModel, frames: int, rng: np.random.Generator, remove_at: int) -> str:
+    """sha256 of the bodies' state, trackers' memory and odometry over ``frames`` frames of
+    random references about the origin (contacts among the bodies and with an obstacle
+    there; one UAV removed at ``remove_at``)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in range(frames):
+        if f % 5 == 0:
+            for i in m.alive_ids():
+                x, y = rng.normal(0.0, 1.5, 2)  # all about the obstacle: contacts
+                m.set_reference(i, float(x), float(y), 2.0, float(rng.uniform(-3, 3)))
+        if f == remove_at:
+            m.remove(1)
+        for _ in range(10):
+            m.step(0.01)
+        for i in m.alive_ids():
+            o = m.odometry(i)
+            m.note_odometry(i, o)
+            h.update(np.array([o.x, o.y, o.yaw, o.vx, o.vy]).tobytes())
+        for a in (m.positions(), m.velocities(), m.acc, m.yaw, m.z, m.est_err):
+            h.update(a.tobytes())
+    h.update(str(m.contacts).encode())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("n", [3, 40])
+def test_the_batched_body_state_is_the_per_body_state_bit_for_bit(n: int, monkeypatch) -> None:
+    """The bodies read and written in one pymunk.batch call give the same run, to the bit,
+    as pymunk's per-body accessors (the path taken when the batch API is missing or
+    disagrees), with contacts, an obstacle, odometry noise and a UAV removed mid-run."""
+    from world import model as world_model
+
+    sets = {"swarm.n": str(n), "odometry.position_noise_m": "0.1",
+            "world.obstacles": "[{circle=[0.0, 0.0, 0.5]}]"}
+    fast = _model(**sets)
+    assert fast._batch is not None  # the installed pymunk's batch API passed its check
+    want = _state_digest(fast, 150, np.random.default_rng(5), remove_at=75)
+    monkeypatch.setattr(world_model._BatchIO, "make", classmethod(lambda cls, *a: None))
+    slow = _model(**sets)
+    assert slow._batch is None
+    assert _state_digest(slow, 150, np.random.default_rng(5), remove_at=75) == want
+    assert fast.contacts > 0  # the digest covers contacts
+
+
+def test_a_batch_api_that_disagrees_is_not_used(monkeypatch) -> None:
+    """_BatchIO.make compares the batch API with the per-body accessors and refuses one
+    whose order, positions or velocity writes differ (pymunk.batch is experimental)."""
+    from world import model as world_model
+
+    m = _model(**{"swarm.n": "5"})
+    read = world_model._BatchIO.read
+
+    def shuffled(self):
+        rows, state = read(self)
+        return rows, state[::-1].copy()
+
+    monkeypatch.setattr(world_model._BatchIO, "read", shuffled)
+    assert world_model._BatchIO.make(m.space, m.bodies) is None
+    monkeypatch.setattr(world_model._BatchIO, "read", read)
+    monkeypatch.setattr(world_model._BatchIO, "set_velocities", lambda self, vel: None)
+    assert world_model._BatchIO.make(m.space, m.bodies) is None
+    monkeypatch.undo()
+    assert world_model._BatchIO.make(m.space, m.bodies) is not None

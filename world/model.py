@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pymunk
@@ -20,6 +21,84 @@ from world import vehicle
 from world.placement import place
 
 UAV_COLLISION_TYPE = 1
+
+
+class _BatchIO:
+    """Every live body's position and velocity read in one call, and their velocities set
+    in one (``pymunk.batch``). Per body, pymunk's accessors cost 3-4 us each (a Vec2d and
+    a property each way); at 100 UAVs that was 0.8 ms of every 10 ms physics step.
+    ``pymunk.batch`` is marked experimental, so :meth:`make` checks it against the
+    per-body accessors, bit for bit, and gives None (the per-body path) if it is missing
+    or disagrees. The space may hold bodies that are not UAVs (pymunk adds its static
+    body once an obstacle is attached to it): their records are kept as read."""
+
+    def __init__(self, space: pymunk.Space, bodies: list[pymunk.Body]) -> None:
+        from pymunk import batch
+
+        self._batch = batch
+        self.space = space
+        self._get = batch.Buffer()
+        self._get_fields = (batch.BodyFields.BODY_ID | batch.BodyFields.POSITION
+                            | batch.BodyFields.VELOCITY)
+        self._set_fields = batch.BodyFields.VELOCITY
+        self._row_of = {b.id: i for i, b in enumerate(bodies)}
+        self._ids = b""
+        self._ours = np.zeros(0, dtype=bool)  # which records are UAVs
+        self._rows = np.zeros(0, dtype=np.intp)  # their body indices, in record order
+        self._out: Any = None  # a buffer given our array (never read into), and the array
+        self._out_vel = np.zeros((0, 2))
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, state): the UAVs' body indices in the space's own record order (it
+        changes when a body is removed), and their (x, y, vx, vy) in a (m, 4) array."""
+        buf = self._get
+        buf.clear()
+        self._batch.get_space_bodies(self.space, self._get_fields, buf)
+        ids = bytes(buf.int_buf())
+        if ids != self._ids:
+            row_of = self._row_of
+            rows = [row_of.get(i, -1) for i in np.frombuffer(ids, dtype=np.uintp).tolist()]
+            self._ours = np.array([r >= 0 for r in rows], dtype=bool)
+            self._rows = np.array([r for r in rows if r >= 0], dtype=np.intp)
+            self._out_vel = np.zeros((len(rows), 2), dtype=np.float64)
+            self._out = self._batch.Buffer()
+            self._out.set_float_buf(self._out_vel.reshape(-1))
+            self._ids = ids
+        state = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 4)
+        self._out_vel[:] = state[:, 2:]  # what a record not ours is set back to
+        return self._rows, state[self._ours]
+
+    def set_velocities(self, vel: np.ndarray) -> None:
+        """Set the UAVs' velocities from ``vel`` (m, 2), rows in :meth:`read`'s order; the
+        other records get the velocities last read."""
+        self._out_vel[self._ours] = vel
+        self._batch.set_space_bodies(self.space, self._set_fields, self._out)
+
+    @classmethod
+    def make(cls, space: pymunk.Space, bodies: list[pymunk.Body]) -> _BatchIO | None:
+        """A checked batch reader/writer of ``bodies`` (all in ``space``), or None."""
+        try:
+            io = cls(space, bodies)
+            rows, state = io.read()
+            if sorted(rows.tolist()) != list(range(len(bodies))):
+                return None
+            want = np.array([(*b.position, *b.velocity) for b in bodies], dtype=float)
+            if want[rows].tobytes() != state.tobytes():
+                return None
+            old = [tuple(b.velocity) for b in bodies]
+            theirs = io._out_vel[~io._ours].tobytes()  # records not ours (a static body)
+            probe = np.column_stack([rows + 0.5, -(rows + 0.25)]).astype(float)
+            io.set_velocities(probe)
+            got = np.array([tuple(bodies[r].velocity) for r in rows.tolist()], dtype=float)
+            io.read()
+            kept = io._out_vel[~io._ours].tobytes() == theirs
+            for b, v in zip(bodies, old, strict=True):
+                b.velocity = v
+            if got.tobytes() != probe.tobytes() or not kept:
+                return None
+            return io
+        except Exception:  # an API that moved (pymunk.batch is experimental): per body
+            return None
 
 
 @dataclass(frozen=True)
@@ -82,6 +161,13 @@ class WorldModel:
         for obs in scenario.world.obstacles:
             self._add_obstacle(obs)
         self.space.on_collision(UAV_COLLISION_TYPE, UAV_COLLISION_TYPE, begin=self._on_contact)
+        # every body's (x, y, vx, vy): read at each physics step, and once between steps
+        # when first asked (positions, velocities, odometry)
+        self._state = np.array([(*b.position, *b.velocity) for b in self.bodies],
+                               dtype=float).reshape(-1, 4)
+        self._fresh = False
+        self._rows = np.arange(n, dtype=np.intp)  # the batch's record order (body indices)
+        self._batch = _BatchIO.make(self.space, self.bodies)
 
     def _on_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
         self.contacts += 1
@@ -96,11 +182,25 @@ class WorldModel:
         self.space.add(shape)
 
     # --- state -------------------------------------------------------------------------
+    def _refresh(self) -> np.ndarray:
+        """``_state`` as the bodies hold it now (a removed body keeps its last values)."""
+        if not self._fresh:
+            if self._batch is not None:
+                self._rows, state = self._batch.read()
+                self._state[self._rows] = state
+            else:
+                st, bodies = self._state, self.bodies
+                for i in np.nonzero(self.alive)[0].tolist():
+                    b = bodies[i]
+                    st[i] = (*b.position, *b.velocity)
+            self._fresh = True
+        return self._state
+
     def positions(self) -> np.ndarray:
-        return np.array([tuple(b.position) for b in self.bodies], dtype=float).reshape(-1, 2)
+        return self._refresh()[:, :2].copy()
 
     def velocities(self) -> np.ndarray:
-        return np.array([tuple(b.velocity) for b in self.bodies], dtype=float).reshape(-1, 2)
+        return self._refresh()[:, 2:].copy()
 
     def alive_ids(self) -> list[int]:
         return [i for i in self.ids if self.alive[i]]
@@ -108,14 +208,16 @@ class WorldModel:
     def remove(self, agent_id: int) -> None:
         """A lost UAV leaves the world (its body is removed from the space)."""
         if self.alive[agent_id]:
+            self._refresh()  # its row keeps what the body holds as it leaves
             self.alive[agent_id] = False
+            self._fresh = False  # the space's record order changes
             body = self.bodies[agent_id]
             self.space.remove(body, *body.shapes)
 
     def note_odometry(self, agent_id: int, sample: OdomSample) -> None:
         """The odometry the agent was given this frame (after faults): its error is the
         offset between the agent's frame and the world's until the next one."""
-        x, y = self.bodies[agent_id].position
+        x, y = self._refresh()[agent_id, :2].tolist()
         self.est_err[agent_id] = (sample.x - x, sample.y - y)
 
     def set_reference(self, agent_id: int, x: float, y: float, z: float, yaw: float,
@@ -134,9 +236,11 @@ class WorldModel:
     def step(self, dt: float) -> None:
         """Advance physics by ``dt`` seconds (one tracker + pymunk step)."""
         idx = np.nonzero(self.alive)[0]
+        self._fresh = False  # a step reads the bodies as they are (a body set from outside)
         if idx.size:
-            pos = self.positions()[idx]
-            vel = self.velocities()[idx]
+            state = self._refresh()[idx]
+            pos = state[:, :2]
+            vel = state[:, 2:]
             new = self.vehicle.step(pos, vel, self.acc[idx], self.yaw[idx], self.z[idx],
                                     self.ref_xy[idx], self.ref_yaw[idx], self.ref_z[idx],
                                     self.wind + self.gust[idx], dt)
@@ -144,18 +248,22 @@ class WorldModel:
             self.acc[idx] = new.acc
             self.yaw[idx] = new.yaw
             self.z[idx] = new.z
-            bodies = self.bodies
-            for i, v in zip(idx.tolist(), new_vel.tolist(), strict=True):
-                bodies[i].velocity = v
+            if self._batch is not None:
+                by_row = np.empty_like(self._state[:, 2:])
+                by_row[idx] = new_vel
+                self._batch.set_velocities(by_row[self._rows])
+            else:
+                bodies = self.bodies
+                for i, v in zip(idx.tolist(), new_vel.tolist(), strict=True):
+                    bodies[i].velocity = v
         self.space.step(dt)
+        self._fresh = False
 
     # --- sensing -----------------------------------------------------------------------
     def odometry(self, agent_id: int) -> OdomSample:
         o = self.scenario.odometry
         rng = self.odom_rngs[agent_id]
-        b = self.bodies[agent_id]
-        x, y = b.position
-        vx, vy = b.velocity
+        x, y, vx, vy = self._refresh()[agent_id].tolist()
         noise = rng.normal(0.0, o.position_noise_m, 2) if o.position_noise_m > 0 else (0.0, 0.0)
         yaw_n = rng.normal(0.0, o.heading_noise_rad) if o.heading_noise_rad > 0 else 0.0
         v_n = rng.normal(0.0, o.velocity_noise_mps, 2) if o.velocity_noise_mps > 0 else (0.0, 0.0)
