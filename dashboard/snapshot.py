@@ -40,7 +40,7 @@ import numpy as np
 from emulator.fidelity import live_reasons
 from emulator.metrics import OrderSampler, order_parameter
 from emulator.mission import SWARMING_PHASE
-from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar
+from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar, carry_links
 from emulator.scene import Obstacle  # noqa: F401  (re-exported: the dashboard API names it)
 
 EVENTS_KEPT = 200
@@ -240,8 +240,10 @@ class SnapshotBuilder:
         self._obstacles = tuple(obstacles)
         self._clock: Clock | None = None
         self._truth: Truth | None = None
-        self._netem: NetemStats | None = None
-        self._netem_prev: NetemStats | None = None
+        self._netem: NetemStats | None = None  # the latest, its links carried when omitted
+        # the last two messages with their links (a large swarm's come every few seconds)
+        self._netem_full: NetemStats | None = None
+        self._netem_full_prev: NetemStats | None = None
         self._summary: Summary | None = None
         self._agents: dict[int, _AgentState] = {}
         self._events: deque[EventView] = deque(maxlen=max_events)
@@ -331,10 +333,14 @@ class SnapshotBuilder:
                 a.faults.append(msg.text)
 
     def ingest_netem_stats(self, msg: NetemStats) -> None:
-        if self._netem is None or msg.t > self._netem.t:
-            self._netem_prev, self._netem = self._netem, msg
-        elif msg.t == self._netem.t:
-            self._netem = msg
+        if self._netem is None or msg.t >= self._netem.t:
+            self._netem = carry_links(msg, self._netem)
+        if not msg.links_omitted:
+            full = self._netem_full
+            if full is not None and msg.t == full.t:
+                self._netem_full = msg
+            elif full is None or msg.t > full.t:
+                self._netem_full_prev, self._netem_full = full, msg
 
     def ingest_summary(self, msg: Summary) -> None:
         self._summary = msg
@@ -415,8 +421,8 @@ class SnapshotBuilder:
 
     def _heard(self) -> set[tuple[int, int]] | None:
         """(receiver, sender) of every netem link that delivered between its last two
-        stats messages; None before two have arrived."""
-        cur, prev = self._netem, self._netem_prev
+        stats messages with links; None before two have arrived."""
+        cur, prev = self._netem_full, self._netem_full_prev
         if cur is None or prev is None:
             return None
         out = set()

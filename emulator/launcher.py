@@ -33,6 +33,7 @@ from emulator.keys import Keys
 from emulator.procfaults import ProcessFaults
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
 from emulator.report import NEEDED, ReportBuilder, report_from_mcap, write_outputs
+from netem.stats import links_every
 from sensing import sensing_mode
 
 GRACE_S = 3.0
@@ -226,17 +227,25 @@ class LiveView:
         self.joined: set[int] = set()
         self.warm: threading.Thread | None = None  # figures' import (prewarm_figures)
         # netem's statistics (1 Hz; ~1 MB of JSON a second at N = 100) are read only for the
-        # report, which keeps the last valid one: kept as bytes, decoded at the end
-        self._netem_raw: collections.deque[bytes] = collections.deque(maxlen=4)
+        # report, which keeps the last valid one: kept as bytes, decoded at the end. Enough
+        # are kept to reach back to the last with links (a large swarm's every few seconds)
+        n = scenario.swarm.n
+        self._netem_raw: collections.deque[bytes] = collections.deque(
+            maxlen=links_every(n * (n - 1)) + 3)
 
     def report(self) -> dict[str, Any]:
         """The live report (call with the lock held, once the run is over)."""
+        last: list[Any] = []  # the last valid message, back to the last with links
         for raw in reversed(self._netem_raw):
             try:
-                self.builder.ingest("netem_stats", MESSAGE_TYPES["netem_stats"].decode(raw))
+                msg = MESSAGE_TYPES["netem_stats"].decode(raw)
             except ProtocolError:
                 continue
-            break
+            last.append(msg)
+            if not msg.links_omitted:
+                break
+        for msg in reversed(last):
+            self.builder.ingest("netem_stats", msg)
         self._netem_raw.clear()
         return self.builder.result("live")
 

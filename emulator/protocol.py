@@ -608,6 +608,17 @@ class NetemStats(Message):
     t: float = _f("float", "sim time (s)", lo=0)
     totals: dict = _f("json", "sent, delivered, lost_* by cause, duplicated, corrupted, latency")
     links: dict = _f("json", "'src->dst' -> the same counters")
+    links_omitted: bool = _f("bool", "links left out of this message (a large swarm: see "
+                             "docs/netem.md); the last message without it holds them",
+                             default=False)
+
+
+def carry_links(msg: NetemStats, last: NetemStats | None) -> NetemStats:
+    """``msg``, with the links of ``last`` (the previous message, itself carried) when it
+    left them out: the latest totals beside the latest per-link counters."""
+    if msg.links_omitted and last is not None:
+        return dataclasses.replace(msg, links=last.links)
+    return msg
 
 
 @_frozen

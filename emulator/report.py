@@ -23,7 +23,7 @@ from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
 from emulator.logformat import LOG_FORMAT, READ_FORMATS, RECORD_TYPES, message_from_record
 from emulator.metrics import RunMetrics, TruthFrame, groups
-from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth
+from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, carry_links
 
 #: report fields that depend on when a report was made, not on the run
 VOLATILE = ("report_source", "interrupted", "out_dir", "router")
@@ -87,8 +87,8 @@ class ReportBuilder:
             self.fidelity.add_ref(msg)
         elif isinstance(msg, Clock):
             self.last_clock = msg
-        elif isinstance(msg, NetemStats):
-            self.last_netem = msg
+        elif isinstance(msg, NetemStats):  # its links may be an earlier message's
+            self.last_netem = carry_links(msg, self.last_netem)
         elif isinstance(msg, Summary):
             self.summary = msg
         elif isinstance(msg, Event):

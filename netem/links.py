@@ -409,8 +409,14 @@ class Netem:
             times.append(self._heap[0][0])
         return min(times) if times else None
 
-    def stats(self) -> dict[str, Any]:
-        """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``.
+    @property
+    def link_count(self) -> int:
+        """Links between the agents now in the swarm (n (n - 1))."""
+        return len(self._links)
+
+    def stats(self, with_links: bool = True) -> dict[str, Any]:
+        """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``
+        (``links`` empty without ``with_links``).
 
         Per link (and summed in totals): sent, delivered, lost_partition, lost_range,
         lost_los, lost_loss, lost_queue, duplicated, corrupted, reordered, discarded,
@@ -420,7 +426,7 @@ class Netem:
         Invariants: see :mod:`netem.stats`.
         """
         return summarise({k: link.stats for k, link in self._links.items()},
-                         {s: source.stats for s, source in self._sources.items()})
+                         {s: source.stats for s, source in self._sources.items()}, with_links)
 
     # -- internals --------------------------------------------------------------------------
 

@@ -32,6 +32,7 @@ from netem.faults import NetemFaults
 from netem.geometry import obstacle_blocker
 from netem.links import Netem, validate_network
 from netem.pacing import relay_pacer
+from netem.stats import links_every
 
 _LOG = logging.getLogger("swarmemu.netem")
 
@@ -68,6 +69,7 @@ class NetemRelay:
         self.frames: queue.Queue[Any] = queue.Queue()
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
         self.late_hist: Counter[int] = Counter()  # realtime: lateness behind due, 0.1 ms bins
+        self._stats_sent = 0  # statistics messages so far (every links_every-th has links)
         self.pacer = relay_pacer(self)
 
     # --- callbacks ---------------------------------------------------------------------------
@@ -202,12 +204,18 @@ class NetemRelay:
                                           tx_s=tuple(tx_s)).encode())
 
     def publish_stats(self, t: float, final: bool = False) -> None:
-        st = self.model.stats()
+        """Statistics at sim time ``t``: the totals every time; the per-link entries in
+        the first message, then in one of every ``links_every`` (1 up to 32 agents), and
+        always in the final one (docs/netem.md, "Statistics")."""
+        with_links = final or self._stats_sent % links_every(self.model.link_count) == 0
+        self._stats_sent += 1
+        st = self.model.stats(with_links=with_links)
         totals = dict(st["totals"], invalid_dropped=self.drops.total, **self.faults.counts)
         if self.pacer.reports_lateness:
             totals.update(relay_lateness(self.late_hist))
         pub = self.final_stats_pub if final else self.stats_pub
-        pub.put(NetemStats(t=t, totals=totals, links=st["links"]).encode())
+        pub.put(NetemStats(t=t, totals=totals, links=st["links"],
+                           links_omitted=not with_links).encode())
 
 
 def relay_lateness(hist: Counter[int]) -> dict[str, Any]:

@@ -17,6 +17,8 @@ and per source::
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 import operator
 from collections.abc import Iterable, Mapping, Sequence
@@ -37,6 +39,9 @@ SOURCE_COUNTERS = ("offered", "throttled", "released", "queue_dropped", "pending
                    "pending_discarded")
 
 _LINK_GET = operator.attrgetter(*LINK_COUNTERS)
+_UNIQUE = operator.attrgetter("delivered_unique")
+_N, _TOTAL_S = operator.attrgetter("n"), operator.attrgetter("total_s")
+_MIN_S, _MAX_S = operator.attrgetter("min_s"), operator.attrgetter("max_s")
 
 _BIN_RATIO = 1.01  # relative width of a latency bin: percentiles within +-0.5 %
 _LOG_RATIO = math.log(_BIN_RATIO)
@@ -220,9 +225,21 @@ def link_key(src: int, dst: int) -> str:
     return f"{src}->{dst}"
 
 
+def links_every(n_links: int) -> int:
+    """How many statistics messages in a row carry one with every link's entries: 1 up
+    to LINK_ENTRIES_PER_MESSAGE links (a swarm of 32), then enough that no more than
+    that many entries are published per message on average (10 at 100 UAVs: 9 900
+    links, 2.6 MB of entries, ~0.2 s of netem's CPU to make, in a message a second)."""
+    return max(1, -(-n_links // LINK_ENTRIES_PER_MESSAGE))
+
+
+LINK_ENTRIES_PER_MESSAGE = 1000
+
+
 def summarise(links: Mapping[tuple[int, int], LinkStats],
-              sources: Mapping[int, SourceStats]) -> dict[str, object]:
-    """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``.
+              sources: Mapping[int, SourceStats], with_links: bool = True) -> dict[str, object]:
+    """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``
+    (``links`` empty without ``with_links``: the totals are the same).
 
     Totals sum every link counter (latency percentiles over all delivered copies)
     and every source counter. Plain ints, floats and None only: ``json.dumps(...,
@@ -235,35 +252,34 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
     stats_of = [links[key] for key in keys]
     hists = [stats.latency for stats in stats_of]
     fold_all(hists)
-    p50, p95 = _link_percentiles(hists, (0.50, 0.95))
-    # the totals, as LinkStats.merge of every link in key order, without its per-link
-    # attribute loops (at 100 agents, 9 900 links a second)
-    sums = [0] * len(LINK_COUNTERS)
-    unique = 0
+    # the totals, as LinkStats.merge of every link in key order (the same sums, the float
+    # ones added left to right), a few passes over the links instead of one per link
+    for name in LINK_COUNTERS:
+        setattr(total, name, sum(map(operator.attrgetter(name), stats_of)))
+    total.delivered_unique = sum(map(_UNIQUE, stats_of))
     th = total.latency
     tcounts = th.counts
-    for (src, dst), stats, h, lat50, lat95 in zip(keys, stats_of, hists, p50, p95,
-                                                  strict=True):
-        counters = _LINK_GET(stats)
-        sums = list(map(operator.add, sums, counters))
-        unique += stats.delivered_unique
+    for h in hists:
         for key, c in h.counts.items():
             tcounts[key] = tcounts.get(key, 0) + c
-        th.n += h.n
-        th.total_s += h.total_s
-        th.min_s = min(th.min_s, h.min_s)
-        th.max_s = max(th.max_s, h.max_s)
-        entry: dict[str, int | float | None] = dict(zip(LINK_COUNTERS, counters, strict=True))
-        empty = h.n == 0  # what LinkStats.as_dict and LatencyHistogram.summary give
-        entry["latency_p50_s"] = lat50
-        entry["latency_p95_s"] = lat95
-        entry["latency_max_s"] = None if empty else h.max_s
-        entry["latency_mean_s"] = None if empty else h.total_s / h.n
-        entry["delivery_ratio"] = stats.delivered_unique / stats.sent if stats.sent else None
-        out_links[link_key(src, dst)] = entry
-    for name, value in zip(LINK_COUNTERS, sums, strict=True):
-        setattr(total, name, value)
-    total.delivered_unique = unique
+    th.n = sum(map(_N, hists))
+    th.total_s = functools.reduce(operator.add, map(_TOTAL_S, hists), th.total_s)
+    th.min_s = min(itertools.chain((th.min_s,), map(_MIN_S, hists)))
+    th.max_s = max(itertools.chain((th.max_s,), map(_MAX_S, hists)))
+    if with_links:
+        p50, p95 = _link_percentiles(hists, (0.50, 0.95))
+        for (src, dst), stats, h, lat50, lat95 in zip(keys, stats_of, hists, p50, p95,
+                                                      strict=True):
+            entry: dict[str, int | float | None] = dict(zip(LINK_COUNTERS, _LINK_GET(stats),
+                                                            strict=True))
+            empty = h.n == 0  # what LinkStats.as_dict and LatencyHistogram.summary give
+            entry["latency_p50_s"] = lat50
+            entry["latency_p95_s"] = lat95
+            entry["latency_max_s"] = None if empty else h.max_s
+            entry["latency_mean_s"] = None if empty else h.total_s / h.n
+            entry["delivery_ratio"] = (stats.delivered_unique / stats.sent if stats.sent
+                                       else None)
+            out_links[link_key(src, dst)] = entry
     totals: dict[str, object] = dict(total.as_dict())
     totals.update(_sum_sources(sources.values()))
     return {"totals": totals, "links": out_links,

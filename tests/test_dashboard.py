@@ -787,3 +787,30 @@ def test_radio_links_from_netem_deliveries() -> None:
     # 1 heard 0 (delivered 2 -> 4); 0 did not hear 1; 2 heard 0, but 20 m > D_p
     assert s.links_source == "radio" and s.links == ((1, 0),)
     assert "1 links: radio ≤ 10.8 m" in screen(s)
+
+
+def test_a_large_swarms_links_come_from_its_last_messages_that_have_them() -> None:
+    """netem leaves a large swarm's links out of most statistics messages (docs/netem.md):
+    the totals are the latest message's, the worst links and who-heard-whom come from the
+    last two messages that have links."""
+    b = SnapshotBuilder("r1", d_p_m=10.8)
+    b.ingest(truth(1.0, [(0.0, 0.0), (5.0, 0.0)], [0.0] * 2))
+
+    def stats(t: float, sent: int, links: dict[str, int] | None) -> NetemStats:
+        return NetemStats(t=t, totals={"sent": sent, "delivered": sent},
+                          links={k: {"sent": 10 * t, "delivered": v}
+                                 for k, v in (links or {}).items()},
+                          links_omitted=links is None)
+
+    b.ingest(stats(1.0, 10, {"0->1": 2, "1->0": 2}))
+    b.ingest(stats(2.0, 20, None))
+    s = b.snapshot()
+    assert s.links_source == "range"  # one message with links: nothing to compare yet
+    assert s.network is not None and s.network.sent == 20 and s.network.links == 2
+    b.ingest(stats(3.0, 30, {"0->1": 2, "1->0": 9}))
+    b.ingest(stats(4.0, 40, None))
+    s = b.snapshot()
+    # 0 heard 1 between t = 1 and t = 3 (2 -> 9); 1 did not hear 0
+    assert s.links_source == "radio" and s.links == ((0, 1),)
+    assert s.network is not None and s.network.sent == 40
+    assert [(k.src, k.dst, k.delivered) for k in s.network.worst_links] == [(0, 1, 2), (1, 0, 9)]

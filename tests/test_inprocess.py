@@ -251,3 +251,43 @@ def test_sigint_stops_an_inprocess_run_cleanly_with_its_outputs(tmp_path: Path) 
     assert 0 < report["truth_frames"] < 2501  # stopped mid-run (250 s is 2 501 frames)
     logged, _ = report_from_mcap(out / "run.mcap")  # finalized: intact, with every frame
     assert logged["log_complete"] is True and logged["truth_frames"] == report["truth_frames"]
+
+
+def test_a_large_swarms_statistics_carry_links_every_few_seconds(tmp_path: Path,
+                                                                monkeypatch) -> None:
+    """Past LINK_ENTRIES_PER_MESSAGE links netem leaves the per-link entries out of most
+    statistics messages (here 12 links at 5 per message: one in 3 has them, and the final
+    one). The log shows it; the run is the same, and its report has every link, as the
+    same run's with links in every message."""
+    from emulator import inprocess
+    from netem import stats as netem_stats
+
+    sc = config.load(None, ["swarm.n=4", "run.duration_s=6", "run.hover_s=1",
+                            "network.loss=0.2"])
+    plain = tmp_path / "plain"
+    sparse = tmp_path / "sparse"
+    plain.mkdir()
+    sparse.mkdir()
+    want = inprocess.run(sc, plain, "ip-links-a")
+    monkeypatch.setattr(netem_stats, "LINK_ENTRIES_PER_MESSAGE", 5)
+    got = inprocess.run(sc, sparse, "ip-links-b")
+
+    def logged(out: Path) -> list[dict[str, Any]]:
+        with open(out / "run.mcap", "rb") as f:
+            return [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages()
+                    if ch.topic.endswith("/netem/stats")]
+
+    before, after = logged(plain), logged(sparse)
+    assert len(before) == len(after) >= 8
+    assert [m.get("links_omitted", False) for m in before] == [False] * len(before)
+    omitted = [m["links_omitted"] for m in after]
+    assert omitted[:-1] == [i % 3 != 0 for i in range(len(after) - 1)] and not omitted[-1]
+    assert all(m["links"] == {} for m in after if m["links_omitted"])
+    assert [m["totals"] for m in after] == [m["totals"] for m in before]
+    assert after[-1]["links"] == before[-1]["links"] and len(after[-1]["links"]) == 12
+    assert got["truth_digest"] == want["truth_digest"]
+    assert got["network"] == want["network"] and len(got["network"]["links"]) == 12
+    recomputed, _ = report_from_mcap(sparse / "run.mcap")
+    assert recomputed["network"] == want["network"]
+    same = {k: v for k, v in want["fidelity"].items() if k != "world"}  # world: its RTF
+    assert {k: v for k, v in recomputed["fidelity"].items() if k in same} == same

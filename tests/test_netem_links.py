@@ -544,3 +544,43 @@ def test_summarise_link_percentiles_are_each_histograms_own(samples):
         assert [math.copysign(1, v) if isinstance(v, float) else v for v in got.values()] == \
             [math.copysign(1, v) if isinstance(v, float) else v for v in want.values()]
         assert got == want
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.lists(st.one_of(st.just(0.0), st.floats(1e-7, 5.0)), max_size=20),
+                          st.integers(0, 50), st.integers(0, 5)),
+                min_size=1, max_size=25))
+def test_summarise_totals_are_the_merge_of_every_link_with_or_without_links(rows):
+    """summarise() sums the links in a few passes: its totals are, bit for bit, LinkStats.merge
+    of every link in key order, and the same when the links' entries are left out."""
+    import msgpack
+
+    from netem.stats import LinkStats, SourceStats, summarise
+
+    links = {}
+    for n, (lats, lost, dup) in enumerate(rows):
+        stats = LinkStats(sent=len(lats) + lost, delivered=len(lats) + dup,
+                          delivered_unique=len(lats), lost_loss=lost, duplicated=dup)
+        for x in lats:
+            stats.latency.add(x)
+        links[(n % 4, n // 4 + 4)] = stats
+    merged = LinkStats()
+    for key in sorted(links):
+        merged.merge(links[key])
+    want = msgpack.packb(merged.as_dict())
+    full = summarise(links, {0: SourceStats(offered=3)})
+    bare = summarise(links, {0: SourceStats(offered=3)}, with_links=False)
+    totals = {k: v for k, v in full["totals"].items() if k in merged.as_dict()}
+    assert msgpack.packb(totals) == want
+    assert msgpack.packb(bare["totals"]) == msgpack.packb(full["totals"])
+    assert bare["links"] == {} and len(full["links"]) == len(links)
+    assert bare["sources"] == full["sources"]
+
+
+def test_links_every() -> None:
+    """Every statistics message has its links up to 1 000 (a 32-UAV swarm); past that,
+    one in every ceil(links / 1 000)."""
+    from netem.stats import links_every
+
+    assert [links_every(n * (n - 1)) for n in (1, 2, 4, 32, 33, 50, 100, 200)] == \
+        [1, 1, 1, 1, 2, 3, 10, 40]

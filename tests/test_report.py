@@ -129,3 +129,34 @@ def test_trajectories_legend_names_each_uav_only_while_each_has_its_own_colour(
     assert notes == ([] if named else [f"{n} UAVs (colours repeat every 10; o: start)"])
     assert len(ax.lines) == 2 * n  # a path and a start marker each
     plots.plt.close(fig)
+
+
+def test_the_live_report_reaches_back_to_netems_last_statistics_with_links() -> None:
+    """The launcher decodes netem's statistics only at the end: when the last valid ones
+    leave the links out (a large swarm whose netem stopped before its final message), the
+    report takes the latest totals and the links of the last message that has them."""
+    from emulator import bus
+    from emulator.keys import Keys
+    from emulator.launcher import LiveView
+    from emulator.protocol import NetemStats
+
+    class Payload:
+        def __init__(self, data: bytes) -> None:
+            self.data = data
+
+        def to_bytes(self) -> bytes:
+            return self.data
+
+    class Sample:  # what LiveView reads of a zenoh.Sample
+        def __init__(self, key: str, data: bytes) -> None:
+            self.key_expr, self.payload, self.attachment = key, Payload(data), None
+
+    view = LiveView(config.load(None, ["swarm.n=40"]), "lv", bus.RunSigner(None))
+    key = Keys("lv").netem_stats
+    links = {"0->1": {"sent": 3, "delivered": 2}}
+    for t, omitted in [(1.0, False), (2.0, True), (3.0, True)]:
+        view.on_sample(Sample(key, NetemStats(t=t, totals={"sent": int(t)},
+                                              links={} if omitted else links,
+                                              links_omitted=omitted).encode()))
+    view.on_sample(Sample(key, b"\x93garbage"))  # an invalid last one is passed over
+    assert view.report()["network"] == {"totals": {"sent": 3}, "links": links}
