@@ -8,6 +8,7 @@ log: the size of ``run.mcap`` per UAV-second of sim time and the recorder's CPU 
 from __future__ import annotations
 
 import os
+import re
 import statistics
 import tempfile
 import threading
@@ -91,10 +92,169 @@ sys.exit(app.main(sys.argv[1], sys.argv[2], console=console))
 """
 
 
+#: agents profiled by ``bench --profile`` (each py-spy costs a few % of a core)
+PROFILED_AGENTS = 2
+PROFILE_RATE_HZ = 100
+#: a process is profiled from this many seconds after it started (past its imports)
+PROFILE_AFTER_S = 3.0
+
+
+def _age_s(entry: Path) -> float:
+    """Seconds since the process ``/proc/PID`` started (0 if unreadable)."""
+    try:
+        start = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+    except (OSError, IndexError, ValueError):
+        return 0.0
+    return uptime - start / os.sysconf("SC_CLK_TCK")
+
+
+def find_py_spy() -> str:
+    """py-spy's executable: beside this Python (a virtualenv's bin) or on PATH."""
+    import shutil
+    import sys
+
+    beside = Path(sys.executable).with_name("py-spy")
+    found = str(beside) if beside.exists() else shutil.which("py-spy")
+    if found is None:
+        raise EmulatorError("bench --profile needs py-spy: pip install 'swarmemu[profile]' "
+                            "(or put py-spy on PATH)")
+    return found
+
+
+class RunProfiler:
+    """py-spy attached to each process of a run from PROFILE_AFTER_S after it started
+    (past its imports) until it exits: the world, netem, recorder, the first
+    PROFILED_AGENTS agents, and from the start the router and the launcher (``pids``; the
+    launcher's spy is stopped by :meth:`finish`). Non-blocking sampling (the processes
+    are not paused) at PROFILE_RATE_HZ, active threads only; the shutdown is included, so
+    a long run shows the steady state. Each role's samples go to ``out/<role>.txt`` as
+    collapsed stacks (``frame;frame;... count``, what flamegraph.pl and speedscope read),
+    py-spy's messages to ``out/<role>.log``."""
+
+    def __init__(self, out: Path, run_id: str, pids: dict[str, int]) -> None:
+        self.out = out
+        self.run_id = run_id
+        self.exe = find_py_spy()
+        out.mkdir(parents=True, exist_ok=True)
+        self._given = dict(pids)  # role -> pid known up front (router, launcher)
+        self._spies: dict[str, Any] = {}
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+
+    def start(self) -> None:
+        for role, pid in self._given.items():
+            self._attach(role, pid)
+        self._thread.start()
+
+    def _attach(self, role: str, pid: int) -> None:
+        import subprocess
+
+        log = open(self.out / f"{role}.log", "wb")  # noqa: SIM115 - the child holds it
+        self._spies[role] = subprocess.Popen(
+            [self.exe, "record", "--nonblocking", "--rate", str(PROFILE_RATE_HZ), "--format",
+             "raw", "--output", str(self.out / f"{role}.txt"), "--pid", str(pid)],
+            stdin=subprocess.DEVNULL, stdout=log, stderr=log)
+        log.close()
+
+    def _watch(self) -> None:
+        """Attach to the run's processes as they appear, until the world, the recorder
+        and the first agents are in (netem starts with the world, before any agent)."""
+        agents = {f"agent{k}" for k in range(PROFILED_AGENTS)}
+        while not self._done.wait(0.1):
+            for entry, role in _run_processes(self.run_id):
+                if role in self._spies or (role.startswith("agent") and role not in agents):
+                    continue
+                if _age_s(entry) >= PROFILE_AFTER_S:
+                    self._attach(role, int(entry.name))
+            seen = set(self._spies)
+            if {"world", "record"} <= seen and (agents & seen or not agents):
+                if agents <= seen or self._done.wait(2.0):  # a swarm of one: agent0 only
+                    return
+
+    def finish(self, timeout_s: float = 30.0) -> dict[str, dict[str, Any]]:
+        """Stop watching, stop the spies still sampling (the launcher's: SIGINT, which
+        makes py-spy write what it has) and summarise each role's samples."""
+        import signal
+        import subprocess
+
+        self._done.set()
+        self._thread.join(timeout=5)
+        for spy in self._spies.values():
+            if spy.poll() is None:
+                spy.send_signal(signal.SIGINT)
+        for spy in self._spies.values():
+            try:
+                spy.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                spy.kill()
+                spy.wait()
+        # the launcher's process is this one: its samples of the bench's own threads (the
+        # memory sampler, this watcher) are left out
+        return {role: summarise_profile(self.out / f"{role}.txt", self.out / f"{role}.log",
+                                        skip=_BENCH_THREADS if role == "launcher" else ())
+                for role in sorted(self._spies)}
+
+
+_BENCH_THREADS = ("bench_lockstep.<locals>.sample (", "RunProfiler._watch (")
+
+
+def summarise_profile(raw: Path, log: Path | None = None, top: int = 6,
+                      skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Samples in a collapsed-stack file and its ``top`` leaf functions by share of the
+    samples (self time; a function's lines counted together), leaving out stacks with a
+    frame that starts with one of ``skip``. Without samples, why: the first line of
+    py-spy's own messages that says what went wrong, or that the process ran no Python
+    code py-spy saw (the router's work is in Zenoh's native threads)."""
+    leaves: dict[str, int] = {}
+    total = 0
+    try:
+        lines = raw.read_text(errors="replace").splitlines()
+    except OSError:
+        lines = []
+    for line in lines:
+        stack, _, count = line.rpartition(" ")
+        if not stack or not count.isdigit() or (skip and any(
+                f.startswith(skip) for f in stack.split(";"))):
+            continue
+        n = int(count)
+        total += n
+        leaf = stack.rsplit(";", 1)[-1]
+        name, _, where = leaf.partition(" (")
+        file = where.rsplit(":", 1)[0].rstrip(")")
+        key = f"{name} ({file})" if file else name
+        leaves[key] = leaves.get(key, 0) + n
+    out: dict[str, Any] = {"samples": total, "file": str(raw),
+                           "top": [(k, v / total) for k, v in
+                                   sorted(leaves.items(), key=lambda kv: -kv[1])[:top]]
+                           if total else []}
+    if not total:
+        text = log.read_text(errors="replace") if log is not None and log.exists() else ""
+        why = [ln.strip() for ln in text.splitlines() if ln.strip()
+               and (not ln.startswith("py-spy> ")
+                    or re.search(r"[Ee]rror(?!s: 0)|[Pp]ermission", ln))]
+        out["error"] = why[0] if why else (
+            "no Python code running while sampled (native threads only, as the router's "
+            f"Zenoh; or it ended within {PROFILE_AFTER_S:g} s of its start)")
+    return out
+
+
+def print_profiles(profiles: dict[str, dict[str, Any]], out: Path) -> None:
+    print(f"\n## py-spy, every process of the last run ({PROFILE_RATE_HZ} Hz, active threads, "
+          f"whole run; collapsed stacks in {out}/<role>.txt)\n")
+    print("| role | samples | where its samples were (self, share of its samples) |\n|---|---|---|")
+    for role, p in profiles.items():
+        where = (", ".join(f"`{name}` {100 * share:.0f}%" for name, share in p["top"])
+                 if p["samples"] else f"none: {p.get('error', '')}")
+        print(f"| {role} | {p['samples']} | {where} |")
+
+
 def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
-                   dashboard: bool = False, keep: Path | None = None) -> dict[str, Any]:
+                   dashboard: bool = False, keep: Path | None = None,
+                   profile: Path | None = None) -> dict[str, Any]:
     """``dashboard``: also attach a live dashboard process, rendering at 5 Hz into a
-    forced terminal (to /dev/null), and report its CPU."""
+    forced terminal (to /dev/null), and report its CPU. ``profile``: attach py-spy to
+    every process of the last run (:class:`RunProfiler`), summaries under "profiles"."""
     import subprocess
     import sys
 
@@ -104,7 +264,10 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
     privates: list[dict[str, int]] = []
     dash_cpu: list[float] = []
     mcap_bytes: list[int] = []
-    for _ in range(repeat):
+    profiles: dict[str, dict[str, Any]] = {}
+    if profile is not None:
+        find_py_spy()  # missing: say so before any run
+    for i in range(repeat):
         run_id = new_run_id("bench")
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         router_sup = Supervisor(Path(tempfile.mkdtemp()))
@@ -136,7 +299,15 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
             self_cpu0 = time.process_time()
             router_pid = router_sup.get("router").popen.pid  # type: ignore[union-attr]
             router_cpu0 = _cpu_of(router_pid)
-            report = run(scenario, Path(tmp) / "out", run_id, connect=endpoint, show="quiet")
+            spies = (RunProfiler(profile, run_id, {"router": router_pid, "launcher": os.getpid()})
+                     if profile is not None and i == repeat - 1 else None)
+            if spies is not None:
+                spies.start()
+            try:
+                report = run(scenario, Path(tmp) / "out", run_id, connect=endpoint, show="quiet")
+            finally:
+                if spies is not None:
+                    profiles = spies.finish()
             total = time.perf_counter() - t0
             mcap_bytes.append((Path(tmp) / "out" / "run.mcap").stat().st_size)
             if keep is not None:  # the last run's log, e.g. for scripts/replay_recorder.py
@@ -176,6 +347,7 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
         "lost_agents": [len(r["lost_agents"]) for r in reports],
         "n": scenario.swarm.n,
         "dashboard_cpu_fraction": statistics.median(dash_cpu) if dash_cpu else None,
+        "profiles": profiles,
     }
 
 
@@ -191,7 +363,7 @@ def cpu_reference_s() -> float:
 
 
 def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
-         dashboard: bool = False, keep: Path | None = None) -> int:
+         dashboard: bool = False, keep: Path | None = None, profile: Path | None = None) -> int:
     print(f"CPU reference: sum(range(3e7)) takes {cpu_reference_s():.3f} s (best of 3)\n")
     if what == "startup":
         return main_startup(scenario_path, repeat, overrides)
@@ -201,9 +373,12 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
         sc = config.load(scenario_path, overrides)
         return main_netem(sc, repeat)
     sc = config.load(scenario_path, [*overrides, 'run.clock="lockstep"'])
-    res = bench_lockstep(sc, repeat, dashboard=dashboard, keep=keep)
+    res = bench_lockstep(sc, repeat, dashboard=dashboard, keep=keep, profile=profile)
     if what == "log":
-        return print_log(scenario_path, res)
+        code = print_log(scenario_path, res)
+        if profile is not None:
+            print_profiles(res["profiles"], profile)
+        return code
     if res["dashboard_cpu_fraction"] is not None:
         print(f"(a live dashboard was attached: {100 * res['dashboard_cpu_fraction']:.1f}% of "
               "one core over the run)\n")
@@ -225,6 +400,8 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
         print(f"| CPU time {role} (last run, sampled every 0.25 s) | {sec:.1f} s |")
     for k, v in res["frame_budget_ms"].items():
         print(f"| world per frame: {k.replace('_per_frame_s', '')} | {v:.3f} ms |")
+    if profile is not None:
+        print_profiles(res["profiles"], profile)
     return 0
 
 

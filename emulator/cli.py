@@ -256,6 +256,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: attach a live dashboard (rendering to /dev/null) during the runs")
     p.add_argument("--keep", type=Path, default=None, metavar="DIR",
                    help="lockstep, log: keep the last run's run.mcap in DIR")
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help="lockstep, log: attach py-spy to every process of the last run "
+                   "(router, world, netem, recorder, launcher, agents 0 and 1), write each "
+                   "one's collapsed stacks to DIR/<role>.txt and print where its samples "
+                   "were (needs py-spy: pip install 'swarmemu[profile]')")
     p.add_argument("--ns", default=None, metavar="N,N,...",
                    help="scale: swarm sizes (default 4,10,30,50,100,200); uvdar: (default "
                    "10,100,1000)")
@@ -451,6 +456,9 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "bench":
         from emulator import bench
 
+        if args.profile is not None and args.what not in ("lockstep", "log"):
+            raise ConfigError(f"--profile: bench lockstep and bench log only, not {args.what}")
+
         def _list(text: str, kind: Any = str) -> list[Any]:
             return [kind(x) for x in text.split(",") if x.strip()]
 
@@ -483,7 +491,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             return bench.main_scale(ns, engines, modes, args.sim, args.overrides, args.plot,
                                     floor=not args.no_floor)
         return bench.main(args.what, args.scenario, args.repeat, args.overrides,
-                          dashboard=args.dashboard, keep=args.keep)
+                          dashboard=args.dashboard, keep=args.keep, profile=args.profile)
 
     scenario = load_scenario(args)
     if getattr(args, "run", None) is not None:

@@ -1,0 +1,72 @@
+"""`swarmemu bench --profile`: py-spy attached to every process of a real run."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, swarmemu_cmd
+
+from emulator import bench
+from emulator.errors import EmulatorError
+
+
+def test_summarise_profile_counts_leaf_functions_and_leaves_out_skipped_stacks(tmp_path: Path
+                                                                              ) -> None:
+    raw = tmp_path / "world.txt"
+    raw.write_text(
+        "Thread._bootstrap (threading.py:1002);WorldModel.step (world/model.py:240) 30\n"
+        "main (world/server.py:10);WorldModel.step (world/model.py:251) 10\n"
+        "main (world/server.py:10);SignedPublisher.put (emulator/bus.py:258) 50\n"
+        "bench_lockstep.<locals>.sample (emulator/bench.py:9);Path.open (pathlib.py:1) 100\n"
+        "garbage line\n")
+    p = bench.summarise_profile(raw, skip=("bench_lockstep.<locals>.sample (",))
+    assert p["samples"] == 90
+    assert p["top"] == [("SignedPublisher.put (emulator/bus.py)", pytest.approx(50 / 90)),
+                        ("WorldModel.step (world/model.py)", pytest.approx(40 / 90))]
+    assert bench.summarise_profile(raw)["samples"] == 190
+    empty, log = tmp_path / "router.txt", tmp_path / "router.log"
+    empty.write_text("")
+    log.write_text("py-spy> Sampling process 100 times a second. Press Control-C to exit.\n"
+                   "py-spy> Wrote raw flamegraph data to 'x'. Samples: 0 Errors: 0\n")
+    assert "native threads only" in bench.summarise_profile(empty, log)["error"]
+    log.write_text("Error: Permission Denied: Try running again with elevated permissions\n")
+    assert bench.summarise_profile(empty, log)["error"].startswith("Error: Permission Denied")
+
+
+def test_profile_without_py_spy_says_how_to_get_it(monkeypatch, tmp_path: Path) -> None:
+    monkeypatch.setattr("sys.executable", str(tmp_path / "python"))
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(EmulatorError, match=r"pip install 'swarmemu\[profile\]'"):
+        bench.find_py_spy()
+
+
+def test_profile_is_for_lockstep_and_log_benches() -> None:
+    proc = subprocess.run(swarmemu_cmd("bench", "scale", "--profile", "/tmp/x"), cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert "--profile: bench lockstep and bench log only, not scale" in proc.stderr
+
+
+@pytest.mark.integration
+def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: Path) -> None:
+    """A real 2-UAV lockstep run through a real router: every role's py-spy samples are
+    written as collapsed stacks of that role's own code, and the summary table names them."""
+    out = tmp_path / "prof"
+    proc = subprocess.run(
+        swarmemu_cmd("bench", "lockstep", "--set", "swarm.n=2", "--set", "run.duration_s=40",
+                     "--set", "run.hover_s=2", "--profile", str(out)),
+        cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    own = {"world": "world/server.py", "netem": "netem/", "record": "emulator/recorder.py",
+           "launcher": "emulator/launcher.py", "agent0": "agent/node.py",
+           "agent1": "agent/node.py"}
+    for role, code in own.items():
+        p = bench.summarise_profile(out / f"{role}.txt",
+                                    skip=bench._BENCH_THREADS if role == "launcher" else ())
+        assert p["samples"] >= 10, (role, (out / f"{role}.log").read_text()[-500:])
+        assert code in (out / f"{role}.txt").read_text(), role
+        assert f"| {role} | {p['samples']} | `" in proc.stdout
+    assert "| router | 0 | none: no Python code running" in proc.stdout  # Zenoh's own threads
+    assert not list(out.glob("agent2*"))  # two agents are profiled, not every one
