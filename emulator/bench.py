@@ -241,7 +241,12 @@ def summarise_profile(raw: Path, log: Path | None = None, top: int = 6,
 
 def print_profiles(profiles: dict[str, dict[str, Any]], out: Path) -> None:
     print(f"\n## py-spy, every process of the last run ({PROFILE_RATE_HZ} Hz, active threads, "
-          f"whole run; collapsed stacks in {out}/<role>.txt)\n")
+          f"from {PROFILE_AFTER_S:g} s after each started; collapsed stacks in "
+          f"{out}/<role>.txt)\n")
+    print("(`Thread.run` on top: a Zenoh callback thread inside Zenoh's native code; "
+          "`SignedPublisher.put`: Zenoh's put. py-spy cannot always tell a thread waiting in "
+          "native code, or in `Condition.wait`, from a working one: read those as upper "
+          "bounds.)\n")
     print("| role | samples | where its samples were (self, share of its samples) |\n|---|---|---|")
     for role, p in profiles.items():
         where = (", ".join(f"`{name}` {100 * share:.0f}%" for name, share in p["top"])
