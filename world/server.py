@@ -230,8 +230,11 @@ class WorldServer:
             for agent, why in self.faults.lost.items():
                 self.lost.setdefault(agent, why)
             t0 = wall.elapsed()
-            # the last frame closes the record (truth, clock) and asks nobody for an answer
-            self._publish_frame(k, t, cmd, uvdar_every, inputs=k < last_k, silent=silent)
+            # the last frame closes the record (truth, clock) and asks nobody for an answer;
+            # so does the frame a stop (SIGINT, SIGTERM) ends on: inputs of a frame nobody
+            # will wait for would make agents step the one before without its rx (late)
+            self._publish_frame(k, t, cmd, uvdar_every,
+                                inputs=k < last_k and not self.stop.is_set(), silent=silent)
             self._acc["publish_s"] += wall.elapsed() - t0
             elapsed = wall.elapsed() - first_wall
             alive = [i for i in model.alive_ids() if i not in silent]
