@@ -55,7 +55,7 @@ def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: 
     written as collapsed stacks of that role's own code, and the summary table names them."""
     out = tmp_path / "prof"
     proc = subprocess.run(
-        swarmemu_cmd("bench", "lockstep", "--set", "swarm.n=2", "--set", "run.duration_s=40",
+        swarmemu_cmd("bench", "lockstep", "--set", "swarm.n=2", "--set", "run.duration_s=120",
                      "--set", "run.hover_s=2", "--profile", str(out)),
         cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -65,7 +65,8 @@ def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: 
     for role, code in own.items():
         p = bench.summarise_profile(out / f"{role}.txt",
                                     skip=bench._BENCH_THREADS if role == "launcher" else ())
-        assert p["samples"] >= 10, (role, (out / f"{role}.log").read_text()[-500:])
+        # active threads only: a 2-UAV netem is busy a few % of a core (~15 s of frames)
+        assert p["samples"] >= 5, (role, (out / f"{role}.log").read_text()[-500:])
         assert code in (out / f"{role}.txt").read_text(), role
         assert f"| {role} | {p['samples']} | `" in proc.stdout
     assert "| router | 0 | none: no Python code running" in proc.stdout  # Zenoh's own threads
