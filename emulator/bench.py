@@ -13,7 +13,6 @@ import statistics
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -25,56 +24,88 @@ from emulator.launcher import new_run_id, run
 from emulator.protocol import Pose
 
 
-def _run_processes(run_id: str) -> Iterator[tuple[Path, str]]:
-    """(``/proc/PID`` path, role) of each process of the run; role as the CLI names it
-    (world, netem, record, ...), ``agent<K>`` for an agent started with ``--id K``."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            args = [c.decode(errors="replace")
-                    for c in (entry / "cmdline").read_bytes().split(b"\0") if c]
-        except OSError:
-            continue
-        if run_id not in args or "emulator.cli" not in args:
-            continue
-        role = args[args.index("emulator.cli") + 1]
-        if role == "agent" and "--id" in args:
-            role = f"agent{args[args.index('--id') + 1]}"
-        yield entry, role
+def _read(path: str) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
 
 
-def _rss_by_role(run_id: str, cpu: dict[str, float] | None = None) -> dict[str, int]:
+def _role_of(pid: int, run_id: str) -> str | None:
+    """The role of process ``pid`` in run ``run_id`` as the CLI names it (world, netem,
+    record, ...; ``agent<K>`` for an agent started with ``--id K``), or None."""
+    try:
+        args = [c.decode(errors="replace") for c in _read(f"/proc/{pid}/cmdline").split(b"\0")
+                if c]
+    except OSError:
+        return None
+    if run_id not in args or "emulator.cli" not in args:
+        return None
+    role = args[args.index("emulator.cli") + 1]
+    if role == "agent" and "--id" in args:
+        role = f"agent{args[args.index('--id') + 1]}"
+    return role
+
+
+class RunProcesses:
+    """The processes of one run, found in /proc. Each PID's command line is read once:
+    a scan of a large swarm every 0.25 s read thousands of files, and the bench's own
+    sampling took CPU from the run it measured. A PID that was not the run's is looked at
+    again every RECHECK_EVERY scans (a child caught between fork and exec still shows its
+    parent's command line)."""
+
+    RECHECK_EVERY = 8
+
+    def __init__(self, run_id: str) -> None:
+        self.run_id = run_id
+        self._roles: dict[int, str | None] = {}
+        self._scans = 0
+
+    def scan(self) -> list[tuple[int, str]]:
+        """(pid, role) of each live process of the run."""
+        self._scans += 1
+        recheck = self._scans % self.RECHECK_EVERY == 0
+        pids = [int(p) for p in os.listdir("/proc") if p.isdigit()]
+        roles = self._roles
+        live = set(pids)
+        for pid in [p for p in roles if p not in live]:
+            del roles[pid]
+        out = []
+        for pid in pids:
+            role = roles.get(pid, "")
+            if role == "" or (role is None and recheck):
+                role = roles[pid] = _role_of(pid, self.run_id)
+            if role is not None:
+                out.append((pid, role))
+        return out
+
+
+def _rss_by_role(procs: RunProcesses, cpu: dict[str, float] | None = None) -> dict[str, int]:
     """Current RSS (bytes) of each process of the run, keyed by role (agent0, world, ...);
-    fills ``cpu`` with each one's CPU seconds so far (user + system)."""
+    fills ``cpu`` with each one's CPU seconds so far (user + system). One read of
+    /proc/PID/stat each (its rss field is status's VmRSS, in pages)."""
     out: dict[str, int] = {}
     tick = os.sysconf("SC_CLK_TCK")
-    for entry, role in _run_processes(run_id):
+    page = os.sysconf("SC_PAGE_SIZE")
+    for pid, role in procs.scan():
         try:
-            status = (entry / "status").read_text()
-        except OSError:
+            fields = _read(f"/proc/{pid}/stat").rsplit(b")", 1)[1].split()
+            rss, used = int(fields[21]) * page, (int(fields[11]) + int(fields[12])) / tick
+        except (OSError, IndexError, ValueError):
             continue
-        rss = next((int(line.split()[1]) * 1024 for line in status.splitlines()
-                    if line.startswith("VmRSS:")), 0)
         out[role] = max(out.get(role, 0), rss)
         if cpu is not None:
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-                cpu[role] = (int(fields[11]) + int(fields[12])) / tick
-            except (OSError, IndexError, ValueError):
-                pass
+            cpu[role] = used
     return out
 
 
-def _private_by_role(run_id: str) -> dict[str, int]:
+def _private_by_role(procs: RunProcesses) -> dict[str, int]:
     """Private memory (bytes: Private_Clean + Private_Dirty of /proc/PID/smaps_rollup, the
     unique set size) of each process of the run, keyed by role as in :func:`_rss_by_role`:
     what one more such process costs the machine. RSS also counts the pages it shares
     with the others (Python, numpy and Zenoh's libraries, Zenoh's shared-memory pools)."""
     out: dict[str, int] = {}
-    for entry, role in _run_processes(run_id):
+    for pid, role in procs.scan():
         try:
-            rollup = (entry / "smaps_rollup").read_text()
+            rollup = _read(f"/proc/{pid}/smaps_rollup").decode()
         except OSError:
             continue
         private = sum(int(line.split()[1]) * 1024 for line in rollup.splitlines()
@@ -82,6 +113,11 @@ def _private_by_role(run_id: str) -> dict[str, int]:
         out[role] = max(out.get(role, 0), private)
     return out
 
+
+#: the bench's memory sampler: RSS and CPU of every process of the run every SAMPLE_S,
+#: private memory (smaps_rollup, ~1 ms a process) every PRIVATE_EVERY samples
+SAMPLE_S = 0.25
+PRIVATE_EVERY = 16
 
 _DASHBOARD_CHILD = """
 import os, sys
@@ -99,11 +135,11 @@ PROFILE_RATE_HZ = 100
 PROFILE_AFTER_S = 3.0
 
 
-def _age_s(entry: Path) -> float:
-    """Seconds since the process ``/proc/PID`` started (0 if unreadable)."""
+def _age_s(pid: int) -> float:
+    """Seconds since process ``pid`` started (0 if unreadable)."""
     try:
-        start = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[19])
-        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        start = int(_read(f"/proc/{pid}/stat").rsplit(b")", 1)[1].split()[19])
+        uptime = float(_read("/proc/uptime").split()[0])
     except (OSError, IndexError, ValueError):
         return 0.0
     return uptime - start / os.sysconf("SC_CLK_TCK")
@@ -161,12 +197,13 @@ class RunProfiler:
         """Attach to the run's processes as they appear, until the world, the recorder
         and the first agents are in (netem starts with the world, before any agent)."""
         agents = {f"agent{k}" for k in range(PROFILED_AGENTS)}
+        procs = RunProcesses(self.run_id)
         while not self._done.wait(0.1):
-            for entry, role in _run_processes(self.run_id):
+            for pid, role in procs.scan():
                 if role in self._spies or (role.startswith("agent") and role not in agents):
                     continue
-                if _age_s(entry) >= PROFILE_AFTER_S:
-                    self._attach(role, int(entry.name))
+                if _age_s(pid) >= PROFILE_AFTER_S:
+                    self._attach(role, pid)
             seen = set(self._spies)
             if {"world", "record"} <= seen and (agents & seen or not agents):
                 if agents <= seen or self._done.wait(2.0):  # a swarm of one: agent0 only
@@ -286,22 +323,28 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
         cpu: dict[str, float] = {}
         done = threading.Event()
 
+        sampler_cpu = [0.0]  # the sampler's own CPU: the bench's, not the launcher's
+
         def sample(rid: str = run_id, done: threading.Event = done, peak: dict[str, int] = peak,
-                   private: dict[str, int] = private, cpu: dict[str, float] = cpu) -> None:
+                   private: dict[str, int] = private, cpu: dict[str, float] = cpu,
+                   own: list[float] = sampler_cpu) -> None:
             n = 0
-            while not done.wait(0.25):
-                for role, rss in _rss_by_role(rid, cpu).items():
+            procs = RunProcesses(rid)
+            while not done.wait(SAMPLE_S):
+                for role, rss in _rss_by_role(procs, cpu).items():
                     peak[role] = max(peak.get(role, 0), rss)
                 n += 1
-                if n % 8 == 1:  # smaps_rollup walks every mapping: every 2 s is enough
-                    for role, b in _private_by_role(rid).items():
+                if n % PRIVATE_EVERY == 1:  # smaps_rollup walks every mapping (~1 ms each)
+                    for role, b in _private_by_role(procs).items():
                         private[role] = max(private.get(role, 0), b)
+                own[0] = time.thread_time()
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             self_cpu0 = time.process_time()
+            sampler_cpu0 = sampler_cpu[0]
             router_pid = router_sup.get("router").popen.pid  # type: ignore[union-attr]
             router_cpu0 = _cpu_of(router_pid)
             spies = (RunProfiler(profile, run_id, {"router": router_pid, "launcher": os.getpid()})
@@ -320,7 +363,9 @@ def bench_lockstep(scenario: config.Scenario, repeat: int = 1,
 
                 keep.mkdir(parents=True, exist_ok=True)
                 shutil.copy(Path(tmp) / "out" / "run.mcap", keep / "run.mcap")
-            cpu["launcher"] = time.process_time() - self_cpu0
+            sampler_during = sampler_cpu[0] - sampler_cpu0
+            cpu["launcher"] = time.process_time() - self_cpu0 - sampler_during
+            cpu["bench sampler"] = sampler_during
             cpu["router"] = _cpu_of(router_pid) - router_cpu0
         if dash is not None:
             dash_cpu.append(_cpu_of(dash.pid) / total)

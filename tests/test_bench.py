@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -71,3 +73,43 @@ def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: 
         assert f"| {role} | {p['samples']} | `" in proc.stdout
     assert "| router | 0 | none: no Python code running" in proc.stdout  # Zenoh's own threads
     assert not list(out.glob("agent2*"))  # two agents are profiled, not every one
+    # the bench's own memory sampling is counted apart from the launcher's CPU
+    rows = dict(line.split(" | ")[:2] for line in proc.stdout.splitlines()
+                if line.startswith("| CPU time "))
+    assert {"| CPU time launcher (last run, sampled every 0.25 s)",
+            "| CPU time bench sampler (last run, sampled every 0.25 s)"} <= rows.keys()
+    sampler_s = float(rows["| CPU time bench sampler (last run, sampled every 0.25 s)"].split()[0])
+    assert 0.0 < sampler_s < 2.0
+
+
+def _fake(run_id: str, role: str, *extra: str) -> subprocess.Popen:
+    """A sleeping process whose command line reads like a run's ``role``."""
+    return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "-m",
+                             "emulator.cli", role, "--run", run_id, *extra])
+
+
+def test_run_processes_reads_each_command_line_once_and_rechecks_strangers() -> None:
+    run_id = "bench-test-procs"
+    world, agent = _fake(run_id, "world"), _fake(run_id, "agent", "--id", "7")
+    other = _fake("another-run", "world")
+    try:
+        procs = bench.RunProcesses(run_id)
+        deadline = time.monotonic() + 10
+        while len(found := dict(procs.scan())) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)  # a child between fork and exec shows this interpreter's line
+        assert found == {world.pid: "world", agent.pid: "agent7"}
+        assert procs._roles[other.pid] is None
+        # a PID taken for a stranger (caught before its exec) is looked at again in time
+        procs._roles[world.pid] = None
+        seen = [dict(procs.scan()).get(world.pid) for _ in range(procs.RECHECK_EVERY)]
+        assert seen.count("world") >= 1 and seen[-1] == "world"
+        rss = bench._rss_by_role(procs, cpu := {})
+        assert set(rss) == {"world", "agent7"} and all(v > 1_000_000 for v in rss.values())
+        assert set(cpu) == {"world", "agent7"} and all(v >= 0.0 for v in cpu.values())
+        world.kill()
+        world.wait()
+        assert dict(procs.scan()) == {agent.pid: "agent7"} and world.pid not in procs._roles
+    finally:
+        for p in (world, agent, other):
+            p.kill()
+            p.wait()
