@@ -248,3 +248,63 @@ def test_a_batch_api_that_disagrees_is_not_used(monkeypatch) -> None:
     assert world_model._BatchIO.make(m.space, m.bodies) is None
     monkeypatch.undo()
     assert world_model._BatchIO.make(m.space, m.bodies) is not None
+
+
+@pytest.mark.parametrize("n", [3, 16])
+def test_a_small_swarm_is_stepped_on_floats_to_the_same_bits(n: int, monkeypatch) -> None:
+    """Up to vehicle.SCALAR_MAX_N UAVs the tracker steps on Python floats: the same run,
+    to the bit, as its numpy path, through take-off (grounded rows), contacts, an
+    obstacle, odometry noise and a removal."""
+    from world import vehicle
+
+    calls = []
+    scalar = vehicle._step_scalar
+    monkeypatch.setattr(vehicle, "_step_scalar", lambda *a: calls.append(1) or scalar(*a))
+    sets = {"swarm.n": str(n), "odometry.position_noise_m": "0.1",
+            "world.obstacles": "[{circle=[0.0, 0.0, 0.5]}]"}
+    floats = _model(**sets)
+    want = _state_digest(floats, 150, np.random.default_rng(7), remove_at=75)
+    assert len(calls) == 1500 and n <= vehicle.SCALAR_MAX_N  # every step took the float path
+    monkeypatch.setattr(vehicle, "SCALAR_MAX_N", 0)
+    arrays = _model(**sets)
+    assert _state_digest(arrays, 150, np.random.default_rng(7), remove_at=75) == want
+    assert len(calls) == 1500 and floats.contacts > 0
+
+
+def test_the_tracker_float_path_is_its_numpy_path_on_any_state(monkeypatch) -> None:
+    """Random states, limits and gains, with the jerk limit on and off, grounded rows,
+    zero vectors and norms at their limits: the float path's outputs are the numpy
+    path's, bit for bit."""
+    from world import vehicle
+
+    rng = np.random.default_rng(11)
+    for trial in range(3000):
+        n = int(rng.integers(1, vehicle.SCALAR_MAX_N + 1))
+        lim = vehicle.TrackerLimits(
+            max_speed_mps=float(rng.uniform(0.5, 5)), max_accel_mps2=float(rng.uniform(0.5, 5)),
+            max_jerk_mps3=float(rng.choice([0.0, rng.uniform(1, 30)])),
+            heading_rate_radps=float(rng.uniform(0.1, 3)), position_gain=float(rng.uniform(0.2, 2)),
+            heading_gain=float(rng.uniform(0.5, 3)), drag_per_s=float(rng.uniform(0, 0.5)),
+            velocity_time_constant_s=float(rng.uniform(0.2, 1)),
+            climb_rate_mps=float(rng.uniform(0.2, 2)))
+        scale = 10.0 ** rng.uniform(-3, 2)
+        pos = rng.normal(0, 20, (n, 2))
+        ref = pos + rng.normal(0, scale, (n, 2))
+        vel = rng.normal(0, scale, (n, 2))
+        acc = rng.normal(0, scale, (n, 2))
+        if trial % 7 == 0:  # exact zeros and a norm right at the speed limit
+            ref[0] = pos[0]
+            vel[0] = acc[0] = 0.0
+            ref[-1] = pos[-1] + (lim.max_speed_mps / lim.position_gain, 0.0)
+        args = (pos, vel, acc, rng.uniform(-4, 4, n), rng.choice([0.0, 0.2, 0.2000001, 2.0], n),
+                ref, rng.uniform(-4, 4, n), rng.uniform(0, 3, n),
+                np.broadcast_to(rng.normal(0, 1, 2), (n, 2)) + rng.normal(0, 0.1, (n, 2)),
+                float(rng.choice([0.01, 0.005, 0.1])))
+        model = vehicle.TrackerModel(lim)
+        got = model.step(*args)
+        monkeypatch.setattr(vehicle, "SCALAR_MAX_N", 0)
+        want = model.step(*args)
+        monkeypatch.undo()
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape, trial
+            assert a.tobytes() == b.tobytes(), trial

@@ -6,11 +6,16 @@ the bodies, pymunk resolves contacts. The built-in ``tracker`` (docs/reference.m
 section 2): per horizontal axis pair, a velocity/acceleration/jerk-limited tracker driving
 toward the latest position reference (the MPC tracker penalises only position error,
 so we command a speed proportional to it), linear drag against the air (wind), and a
-rate-limited heading. Vectorised over all UAVs; arrays are (n, 2) or (n,).
+rate-limited heading. Vectorised over all UAVs; arrays are (n, 2) or (n,). A small swarm
+(up to SCALAR_MAX_N UAVs) is stepped with Python floats instead: numpy's per-call cost
+on arrays of a few rows was most of a step. Both paths do the same IEEE operations in
+the same order (a norm is sqrt(x*x + y*y), correctly rounded in both), so they give the
+same bits, and a UAV's arithmetic does not depend on the size of its swarm.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
@@ -41,10 +46,40 @@ class TrackerLimits:
     climb_rate_mps: float = 1.0
 
 
+#: swarms up to this size are stepped with Python floats (:func:`_step_scalar`)
+SCALAR_MAX_N = 16
+
+
 def _clip_norm(v: Array, limit: float) -> Array:
-    norm = np.hypot(v[:, 0], v[:, 1])
+    sq = v * v
+    norm = np.sqrt(sq[:, 0] + sq[:, 1])  # not np.hypot: the scalar path has no libm hypot
     scale = np.where(norm > limit, limit / np.maximum(norm, 1e-12), 1.0)
     return v * scale[:, None]
+
+
+def _clip_norm2(x: float, y: float, limit: float) -> tuple[float, float]:
+    """:func:`_clip_norm` of one vector, the same operations on floats."""
+    norm = math.sqrt(x * x + y * y)
+    if norm > limit:
+        scale = limit / (norm if norm > 1e-12 else 1e-12)
+        return x * scale, y * scale
+    return x * 1.0, y * 1.0
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``np.minimum(np.maximum(x, lo), hi)`` on floats (NaN kept, as numpy's)."""
+    x = lo if x < lo else x
+    return hi if x > hi else x
+
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap(a: float) -> float:
+    """emulator.angles.wrap of a float: numpy's float remainder and Python's ``%`` are
+    both fmod corrected toward the divisor's sign."""
+    return (a + _PI) % _TWO_PI - _PI
 
 
 def tracker_acceleration(pos: Array, vel: Array, acc_prev: Array, ref: Array, wind: Array,
@@ -124,6 +159,9 @@ class TrackerModel:
     def step(self, pos: Array, vel: Array, acc_prev: Array, yaw: Array, z: Array,
              ref_xy: Array, ref_yaw: Array, ref_z: Array, wind: Array, dt: float
              ) -> VehicleStep:
+        if len(z) <= SCALAR_MAX_N:
+            return _step_scalar(self.limits, pos, vel, acc_prev, yaw, z, ref_xy, ref_yaw,
+                                ref_z, wind, dt)
         lim = self.limits
         grounded = z <= 0.2  # on the ground the tracker holds still
         held = bool(grounded.any())  # (the masked writes below only then: most steps none)
@@ -139,6 +177,45 @@ class TrackerModel:
             rate[grounded] = 0.0
         return VehicleStep(new_vel, a_cmd, np.asarray(wrap(yaw + rate * dt)),
                            climb(z, ref_z, lim, dt))
+
+
+def _step_scalar(lim: TrackerLimits, pos: Array, vel: Array, acc_prev: Array, yaw: Array,
+                 z: Array, ref_xy: Array, ref_yaw: Array, ref_z: Array, wind: Array,
+                 dt: float) -> VehicleStep:
+    """:meth:`TrackerModel.step` row by row on Python floats: each line is the numpy
+    path's operation on one UAV, in the same order (tests/test_world.py compares them
+    bit for bit)."""
+    kp, vmax, amax = lim.position_gain, lim.max_speed_mps, lim.max_accel_mps2
+    tau, drag = lim.velocity_time_constant_s, lim.drag_per_s
+    jerk = lim.max_jerk_mps3 * dt if lim.max_jerk_mps3 > 0 else None
+    hg, hr = lim.heading_gain, lim.heading_rate_radps
+    climb_step = lim.climb_rate_mps * dt
+    vel_out: list[tuple[float, float]] = []
+    acc_out: list[tuple[float, float]] = []
+    yaw_out: list[float] = []
+    z_out: list[float] = []
+    for (px, py), (vx, vy), (apx, apy), psi, h, (rx, ry), psi_ref, h_ref, (wx, wy) in zip(
+            pos.tolist(), vel.tolist(), acc_prev.tolist(), yaw.tolist(), z.tolist(),
+            ref_xy.tolist(), ref_yaw.tolist(), ref_z.tolist(), wind.tolist(), strict=True):
+        if h <= 0.2:  # on the ground the tracker holds still
+            ax = ay = 0.0
+            nx, ny = -vx / dt, -vy / dt
+            rate = 0.0
+        else:
+            dx, dy = _clip_norm2(kp * (rx - px), kp * (ry - py), vmax)
+            ax, ay = _clip_norm2((dx - vx) / tau + drag * vx, (dy - vy) / tau + drag * vy, amax)
+            if jerk is not None:
+                jx, jy = _clip_norm2(ax - apx, ay - apy, jerk)
+                ax, ay = apx + jx, apy + jy
+            nx, ny = ax - drag * (vx - wx), ay - drag * (vy - wy)
+            rate = _clip(hg * _wrap(psi_ref - psi), -hr, hr)
+        vel_out.append((vx + nx * dt, vy + ny * dt))
+        acc_out.append((ax, ay))
+        yaw_out.append(_wrap(psi + rate * dt))
+        z_out.append(h + _clip(h_ref - h, -climb_step, climb_step))
+    return VehicleStep(np.array(vel_out, dtype=float).reshape(-1, 2),
+                       np.array(acc_out, dtype=float).reshape(-1, 2),
+                       np.array(yaw_out, dtype=float), np.array(z_out, dtype=float))
 
 
 #: The vehicle models by ``vehicle.model`` name (the config's accepted values).
