@@ -15,3 +15,10 @@ def wrap(angle: ArrayLike) -> NDArray[np.float64] | float:
     a = np.asarray(angle, dtype=float)
     out = (a + math.pi) % TWO_PI - math.pi
     return float(out) if out.ndim == 0 else out
+
+
+def wrap_float(angle: float) -> float:
+    """:func:`wrap` of a Python float, without numpy's per-call cost; the same bits
+    (numpy's float remainder and Python's ``%`` are both fmod corrected toward the
+    divisor's sign)."""
+    return (angle + math.pi) % TWO_PI - math.pi

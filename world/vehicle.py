@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, NamedTuple, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from emulator.angles import wrap
+from emulator.angles import wrap, wrap_float
 from emulator.registry import Registry
 
 if TYPE_CHECKING:
@@ -70,16 +70,6 @@ def _clip(x: float, lo: float, hi: float) -> float:
     """``np.minimum(np.maximum(x, lo), hi)`` on floats (NaN kept, as numpy's)."""
     x = lo if x < lo else x
     return hi if x > hi else x
-
-
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
-
-
-def _wrap(a: float) -> float:
-    """emulator.angles.wrap of a float: numpy's float remainder and Python's ``%`` are
-    both fmod corrected toward the divisor's sign."""
-    return (a + _PI) % _TWO_PI - _PI
 
 
 def tracker_acceleration(pos: Array, vel: Array, acc_prev: Array, ref: Array, wind: Array,
@@ -208,10 +198,10 @@ def _step_scalar(lim: TrackerLimits, pos: Array, vel: Array, acc_prev: Array, ya
                 jx, jy = _clip_norm2(ax - apx, ay - apy, jerk)
                 ax, ay = apx + jx, apy + jy
             nx, ny = ax - drag * (vx - wx), ay - drag * (vy - wy)
-            rate = _clip(hg * _wrap(psi_ref - psi), -hr, hr)
+            rate = _clip(hg * wrap_float(psi_ref - psi), -hr, hr)
         vel_out.append((vx + nx * dt, vy + ny * dt))
         acc_out.append((ax, ay))
-        yaw_out.append(_wrap(psi + rate * dt))
+        yaw_out.append(wrap_float(psi + rate * dt))
         z_out.append(h + _clip(h_ref - h, -climb_step, climb_step))
     return VehicleStep(np.array(vel_out, dtype=float).reshape(-1, 2),
                        np.array(acc_out, dtype=float).reshape(-1, 2),
