@@ -51,6 +51,11 @@ def test_profile_is_for_lockstep_and_log_benches() -> None:
     assert "--profile: bench lockstep and bench log only, not scale" in proc.stderr
 
 
+#: per role, code that only that role's process runs (not merely imports)
+_MAIN_CODE = {"world": "WorldServer.", "netem": "NetemRelay.", "record": "McapRecorder.",
+              "launcher": "LiveView.", "agent": "AgentNode."}
+
+
 @pytest.mark.integration
 def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: Path) -> None:
     """A real 2-UAV lockstep run through a real router: every role's py-spy samples are
@@ -69,8 +74,16 @@ def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: 
                                     skip=bench._BENCH_THREADS if role == "launcher" else ())
         # active threads only: a 2-UAV netem is busy a few % of a core (~15 s of frames)
         assert p["samples"] >= 5, (role, (out / f"{role}.log").read_text()[-500:])
-        assert code in (out / f"{role}.txt").read_text(), role
+        text = (out / f"{role}.txt").read_text()
+        # never another role's running code: each spy is on its own process
+        mine = role.rstrip("0123456789")
+        assert not [c for r, c in _MAIN_CODE.items() if r != mine and c in text], role
+        if not role.startswith("agent"):
+            assert code in text, role
         assert f"| {role} | {p['samples']} | `" in proc.stdout
+    # an agent's Python is ~0.25 ms a frame, inside Zenoh's callback thread: one agent's
+    # samples can all fall in the native part (seen once in CI), not both agents'
+    assert any("agent/node.py" in (out / f"agent{k}.txt").read_text() for k in (0, 1))
     assert "| router | 0 | none: no Python code running" in proc.stdout  # Zenoh's own threads
     assert not list(out.glob("agent2*"))  # two agents are profiled, not every one
     # the bench's own memory sampling is counted apart from the launcher's CPU
