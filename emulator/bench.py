@@ -29,6 +29,11 @@ def _read(path: str) -> bytes:
         return f.read()
 
 
+def _stat(pid: int) -> list[bytes]:
+    """The fields of /proc/PID/stat after the command name (field 3, the state, first)."""
+    return _read(f"/proc/{pid}/stat").rsplit(b")", 1)[1].split()
+
+
 def _role_of(pid: int, run_id: str) -> str | None:
     """The role of process ``pid`` in run ``run_id`` as the CLI names it (world, netem,
     record, ...; ``agent<K>`` for an agent started with ``--id K``), or None."""
@@ -87,7 +92,7 @@ def _rss_by_role(procs: RunProcesses, cpu: dict[str, float] | None = None) -> di
     page = os.sysconf("SC_PAGE_SIZE")
     for pid, role in procs.scan():
         try:
-            fields = _read(f"/proc/{pid}/stat").rsplit(b")", 1)[1].split()
+            fields = _stat(pid)
             rss, used = int(fields[21]) * page, (int(fields[11]) + int(fields[12])) / tick
         except (OSError, IndexError, ValueError):
             continue
@@ -138,7 +143,7 @@ PROFILE_AFTER_S = 3.0
 def _age_s(pid: int) -> float:
     """Seconds since process ``pid`` started (0 if unreadable)."""
     try:
-        start = int(_read(f"/proc/{pid}/stat").rsplit(b")", 1)[1].split()[19])
+        start = int(_stat(pid)[19])
         uptime = float(_read("/proc/uptime").split()[0])
     except (OSError, IndexError, ValueError):
         return 0.0
@@ -594,7 +599,7 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
 
 
 def _cpu_of(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    fields = _stat(pid)
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
