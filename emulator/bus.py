@@ -126,6 +126,10 @@ def router_config(listen: str | list[str] = DEFAULT_ENDPOINT, extra: dict[str, A
     conf.insert_json5("listen/endpoints", json.dumps(listens))
     conf.insert_json5("connect/endpoints", json.dumps(list(peers or [])))
     conf.insert_json5("adminspace/enabled", "false")
+    # open returns at once, not after Zenoh's default 0.5 s "scouting delay" (time for
+    # scouting that is off here: peer routers are connected, and retried, in the
+    # background either way); half of a router's start-up was this wait
+    conf.insert_json5("scouting/delay", "0")
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf

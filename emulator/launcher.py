@@ -471,7 +471,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 if dash is not None and dash.popen.poll() is not None and not dash.expected_exit:
                     dash.expected_exit = True  # closed with q: go on with status lines
                     progress.show = "lines"
-                if stop.wait(0.2):
+                # once the summary is in, the world is about to end: look more often
+                if stop.wait(0.02 if view.summary_seen.is_set() else 0.2):
                     interrupted = True
                     break
                 with view.lock:
@@ -492,7 +493,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     failure = fail(dead.name, dead.popen.returncode)
                     break
                 if world.popen.poll() is not None:
-                    time.sleep(0.2)  # did it end because another one died just before?
+                    if world.popen.returncode != 0 or not view.summary_seen.is_set():
+                        time.sleep(0.2)  # did it end because another one died just before?
                     dead = _dead_essential(sup, view.summary_seen.is_set())
                     if dead is not None:
                         failure = fail(dead.name, dead.popen.returncode)

@@ -611,6 +611,9 @@ class NetemStats(Message):
     links_omitted: bool = _f("bool", "links left out of this message (a large swarm: see "
                              "docs/netem.md); the last message without it holds them",
                              default=False)
+    final: bool = _f("bool", "netem's last message of the run (it follows the world's "
+                     "summary): the recorder's log is complete once both are in",
+                     default=False)
 
 
 def carry_links(msg: NetemStats, last: NetemStats | None) -> NetemStats:

@@ -231,10 +231,27 @@ class McapRecorder:
             self._file.close()
 
 
+def wait_for_the_last(final: threading.Event, producers_gone: threading.Event,
+                      stop: threading.Event, grace_s: float, linger_s: float) -> bool:
+    """After the world's summary: until netem's final statistics are in (``final``: they
+    follow the summary, so the log is complete), or else until world and netem have left
+    (at most ``grace_s``) and ``linger_s`` more for their last samples (a departure can
+    overtake data). True when netem's final statistics ended the wait."""
+    end_by = time.monotonic() + grace_s
+    while not (final.is_set() or producers_gone.is_set() or stop.is_set()):
+        if time.monotonic() >= end_by:
+            break
+        final.wait(0.02)
+    if not (final.is_set() or stop.is_set()):
+        final.wait(linger_s)
+    return final.is_set()
+
+
 def main(scenario: Scenario, run_id: str, connect: str, out: Path,
          stop: threading.Event, linger_s: float = 0.5) -> int:
-    """Record until the world's summary, and world and netem have left (plus
-    ``linger_s``), or SIGINT/SIGTERM.
+    """Record until the world's summary and netem's final statistics are in, or SIGINT/
+    SIGTERM; without netem's (it died, or the run has none), until world and netem have
+    left, plus ``linger_s``.
 
     Each sample is written in the Zenoh callback that delivers it, under a lock (no
     hand-off to another thread per message); the main thread only waits for the end."""
@@ -242,6 +259,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
     rec = McapRecorder(out, scenario, run_id)
     lock = threading.Lock()
     done = threading.Event()
+    final = threading.Event()  # netem's last statistics are in
     producers: set[str] = set()  # world and netem while alive: they publish after the summary
     producers_gone = threading.Event()
 
@@ -271,11 +289,14 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
                 valid = rec.write(key, sample.payload.to_bytes(), time.time_ns(), signed)
             except Exception:  # never lose the callback; count it
                 _LOG.exception("could not log a sample on %s", key)
-                rec.invalid += 1
+                rec.transform.invalid += 1  # (rec.invalid reads this count)
                 return
+            last_stats = valid == "netem_stats" and rec.transform.last.final
         # only the world's own summary ends the recording: a bad one is kept on _invalid
         if valid == "summary" and key == keys.summary:
             done.set()
+        elif last_stats and key == keys.netem_stats:
+            final.set()
 
     try:
         with bus.open_client(connect, scenario.run.connect_timeout_s, stop) as session:
@@ -289,10 +310,8 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
                         if not rec.finished:
                             rec.flush_if_due()
                 if done.is_set():
-                    # netem's last statistics follow the world's summary: wait for the
-                    # world and netem to leave (bounded), then for their last samples
-                    producers_gone.wait(PRODUCERS_GRACE_S)
-                    stop.wait(linger_s)
+                    wait_for_the_last(final, producers_gone, stop, PRODUCERS_GRACE_S,
+                                      linger_s)
                 alive.undeclare()
             finally:
                 token.undeclare()

@@ -215,7 +215,7 @@ class NetemRelay:
             totals.update(relay_lateness(self.late_hist))
         pub = self.final_stats_pub if final else self.stats_pub
         pub.put(NetemStats(t=t, totals=totals, links=st["links"],
-                           links_omitted=not with_links).encode())
+                           links_omitted=not with_links, final=final).encode())
 
 
 def relay_lateness(hist: Counter[int]) -> dict[str, Any]:

@@ -56,6 +56,46 @@ def test_same_seed_same_truth_other_seed_different(tmp_path: Path, run_id: str) 
     assert c["truth_digest"] != a["truth_digest"]
 
 
+def test_the_log_ends_on_netems_final_statistics_and_the_world_leaves_after_the_recorder(
+        tmp_path: Path, run_id: str) -> None:
+    """The recorder's log is complete once the world's summary and netem's last statistics
+    (the only ones marked final) are in: it leaves then, and the world, which waits for
+    it, after it (before, the recorder waited for the world to leave, then 0.5 s more)."""
+    import zenoh
+    from harness import LiveRun
+
+    from emulator import bus
+
+    live = LiveRun(tmp_path, run_id, "--duration", "6", "--set", "run.hover_s=1")
+    left: list[str] = []
+    try:
+        with zenoh.open(bus.client_config(live.endpoint())) as session:
+            def on_alive(sample: zenoh.Sample) -> None:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    left.append(str(sample.key_expr).rsplit("/", 1)[-1])
+
+            session.liveliness().declare_subscriber(f"swarm/{run_id}/alive/*", on_alive,
+                                                    history=True)
+            live.watch()
+            live.wait_frame(1)  # our subscriber was up while the run was
+            code, report = live.finish()
+    finally:
+        live.close()
+    assert code == 0 and report is not None and report["completed"] is True
+    assert left.index("recorder") < left.index("world"), left
+    frames = 71
+    _, records, _ = read_mcap(tmp_path / "run.mcap")
+    stats = [obj for _, kind, obj in records if kind == "netem_stats"]
+    assert [s.get("final", False) for s in stats] == [False] * (len(stats) - 1) + [True]
+    assert sum(1 for _, kind, _ in records if kind == "summary") == 1
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert logged["log_complete"] is True
+    assert logged["messages"]["truth"] == frames
+    assert logged["messages"]["ref"] == logged["messages"]["odom"] == 4 * (frames - 1)
+    assert logged["messages"]["rx"] == 4 * frames
+    assert comparable(logged) == comparable(report)
+
+
 def _start(tmp_path: Path, run_id: str, *extra: str) -> subprocess.Popen[str]:
     cmd = swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(tmp_path),
                        "--run-id", run_id, "--quiet", "--json", *extra)
@@ -105,21 +145,21 @@ def test_sigint_stops_everything_and_leaves_readable_mcap(tmp_path: Path, run_id
 
 def _signal_agent_mid_run(tmp_path: Path, run_id: str, agent: int, sig: int,
                           *extra: str) -> dict:
-    """Start a run, send ``sig`` to one agent process mid-run, return the final report."""
-    import os
+    """Start a run, send ``sig`` to one agent process at frame 50 (seen live, from an
+    outside client: the log on disk closes a chunk only every 5 s, and a 4-UAV run can be
+    over by then), return the final report."""
+    from harness import LiveRun
 
-    proc = _start(tmp_path, run_id, *extra)
+    live = LiveRun(tmp_path, run_id, *extra)
     try:
-        _wait_for_frames(tmp_path / "run.mcap", proc, 50)
-        victims = [p for p in processes_with(run_id) if p in processes_with(f"--id {agent}")]
-        assert len(victims) == 1
-        os.kill(victims[0], sig)
-        out, err = proc.communicate(timeout=120)
+        live.watch()
+        live.wait_frame(50)
+        live.signal("agent", sig, agent=agent)
+        code, report = live.finish()
     finally:
-        kill_all(run_id)
-    assert proc.returncode == 0, err[-2000:]
-    report = json.loads(out)
-    assert report["completed"] is True
+        live.close()
+    assert code == 0, live.stderr[-2000:]
+    assert report is not None and report["completed"] is True
     return report
 
 

@@ -453,3 +453,41 @@ def test_old_log_is_refused_with_one_line(tmp_path: Path) -> None:
 def test_unknown_compression_is_a_config_error() -> None:
     with pytest.raises(EmulatorError, match="record.compression.*'zstd', 'lz4', 'none'"):
         config.load(None, ['record.compression="gzip"'])
+
+
+# --- the recorder's end: the world's summary, then netem's final statistics ------------------
+def _waiter(final: bool = False, gone: bool = False, linger_s: float = 30.0,
+            set_final_after_s: float | None = None) -> tuple[bool, float]:
+    import threading
+    import time
+
+    from emulator.recorder import wait_for_the_last
+
+    fin, producers_gone, stop = threading.Event(), threading.Event(), threading.Event()
+    if final:
+        fin.set()
+    if gone:
+        producers_gone.set()
+    if set_final_after_s is not None:
+        threading.Timer(set_final_after_s, fin.set).start()
+    t0 = time.monotonic()
+    ended_on_final = wait_for_the_last(fin, producers_gone, stop, grace_s=30.0,
+                                       linger_s=linger_s)
+    return ended_on_final, time.monotonic() - t0
+
+
+def test_the_recorder_ends_once_netems_final_statistics_are_in() -> None:
+    """No linger when netem's last statistics are in (they follow the world's summary),
+    whether or not world and netem have left yet; one that comes during the wait, or
+    during the linger after the producers left, ends it as it arrives."""
+    assert _waiter(final=True)[0] is True
+    ended, waited = _waiter(set_final_after_s=0.05)  # producers still up, grace 30 s
+    assert ended is True and waited < 10.0
+    ended, waited = _waiter(gone=True, set_final_after_s=0.05)  # lingering 30 s
+    assert ended is True and waited < 10.0
+
+
+def test_without_netems_final_statistics_the_recorder_lingers_after_the_producers() -> None:
+    """netem died (or the run has none): the old rule, producers gone plus the linger."""
+    ended, waited = _waiter(gone=True, linger_s=0.3)
+    assert ended is False and waited >= 0.3

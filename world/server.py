@@ -39,7 +39,8 @@ from world.pacing import world_pacer
 _LOG = logging.getLogger("swarmemu.world")
 #: published with blocking congestion control in every clock mode
 RELIABLE = frozenset({"event", "mission", "summary"})
-#: wall seconds the world waits after its summary before closing its session
+#: wall seconds, at most, the world waits after its summary for the recorder to leave
+#: (then the log holds the summary and every frame) before it closes its session
 DRAIN_S = 0.5
 
 
@@ -68,6 +69,7 @@ class WorldServer:
         self.barrier = FrameBarrier(parts=frozenset({"odom", "rx"} if rx_bundle else {"odom"}))
         self.drops = DropCounter(_LOG)
         self.roles_alive: set[str] = set()
+        self.recorder_gone = threading.Event()
         self._assigned: set[int] = set()
         self._lock = threading.Lock()
         self.lost: dict[int, str] = {}
@@ -114,6 +116,8 @@ class WorldServer:
                     self.roles_alive.add(role)
                 else:
                     self.roles_alive.discard(role)
+                    if role == "recorder":
+                        self.recorder_gone.set()
             return
         if not 0 <= agent < self.sc.swarm.n:
             return
@@ -171,13 +175,22 @@ class WorldServer:
                 if self.stop.is_set():
                     return 130
                 code = self._loop()
-                # let the summary and the last frames leave before the session closes (a
-                # closing session may drop what is still queued)
-                time.sleep(DRAIN_S)
+                self._drain()
             finally:
                 self.greeter.close()
                 token.undeclare()
         return code
+
+    def _drain(self) -> None:
+        """After the summary: wait (at most DRAIN_S) for the recorder to leave, which it
+        does once it holds the summary and netem's final statistics. Closing the session
+        flushes what is still queued (Zenoh drains a link's queue when it closes it), so
+        this only keeps the world's token up for as long as the log is being completed;
+        without a recorder in the run there is nothing to wait for."""
+        with self._lock:
+            recording = "recorder" in self.roles_alive
+        if recording:
+            self.recorder_gone.wait(DRAIN_S)
 
     def _wait_for_swarm(self) -> None:
         clock = WallClock()
