@@ -452,7 +452,7 @@ def main(what: str, scenario_path: str, repeat: int, overrides: list[str],
         if not role.startswith("agent"):
             print(f"| peak RSS {role} | {mb:.0f} MB |")
     for role, sec in sorted(res["cpu_s"].items()):
-        print(f"| CPU time {role} (last run, sampled every 0.25 s) | {sec:.1f} s |")
+        print(f"| CPU time {role} (last run, sampled every 0.25 s) | {sec:.2f} s |")
     for k, v in res["frame_budget_ms"].items():
         print(f"| world per frame: {k.replace('_per_frame_s', '')} | {v:.3f} ms |")
     if profile is not None:

@@ -69,11 +69,17 @@ def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: 
     own = {"world": "world/server.py", "netem": "netem/", "record": "emulator/recorder.py",
            "launcher": "emulator/launcher.py", "agent0": "agent/node.py",
            "agent1": "agent/node.py"}
+    samples: dict[str, int] = {}
     for role, code in own.items():
         p = bench.summarise_profile(out / f"{role}.txt",
                                     skip=bench._BENCH_THREADS if role == "launcher" else ())
-        # active threads only: a 2-UAV netem is busy a few % of a core (~15 s of frames)
-        assert p["samples"] >= 5, (role, (out / f"{role}.log").read_text()[-500:])
+        # active threads only: a 2-UAV netem is busy a few % of a core (~15 s of frames);
+        # an agent's Python is ~0.25 ms a frame, so under load one agent may show only a
+        # few active samples (3 seen once, beside another profiled run): the two together
+        # must show 5
+        least = 1 if role.startswith("agent") else 5
+        assert p["samples"] >= least, (role, (out / f"{role}.log").read_text()[-500:])
+        samples[role] = p["samples"]
         text = (out / f"{role}.txt").read_text()
         # never another role's running code: each spy is on its own process
         mine = role.rstrip("0123456789")
@@ -84,6 +90,7 @@ def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: 
     # an agent's Python is ~0.25 ms a frame, inside Zenoh's callback thread: one agent's
     # samples can all fall in the native part (seen once in CI), not both agents'
     assert any("agent/node.py" in (out / f"agent{k}.txt").read_text() for k in (0, 1))
+    assert samples["agent0"] + samples["agent1"] >= 5, samples
     assert "| router | 0 | none: no Python code running" in proc.stdout  # Zenoh's own threads
     assert not list(out.glob("agent2*"))  # two agents are profiled, not every one
     # the bench's own memory sampling is counted apart from the launcher's CPU
