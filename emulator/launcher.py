@@ -269,6 +269,7 @@ class LiveView:
             self.builder.ingest(type_name, msg)
             if type_name == "clock":
                 self.clock = msg
+                self.prewarm_figures()  # frames run: the import overlaps them
             elif type_name == "event":
                 self.events.append(f"t={msg.t:.1f}s {msg.kind}: {msg.text}")
                 if self.on_event is not None:
@@ -278,7 +279,7 @@ class LiveView:
                 self.prewarm_figures()  # the processes shut down now
 
     def prewarm_figures(self) -> None:
-        """Once frames ran (figures will follow): import matplotlib in a thread
+        """Once frames run (figures will follow): import matplotlib in a thread
         (emulator.launcher.prewarm_figures). Call with the lock held."""
         if self.warm is None and self.clock is not None:
             self.warm = prewarm_figures()
@@ -575,10 +576,11 @@ class _Interrupted(Exception):
 
 
 def prewarm_figures() -> threading.Thread:
-    """Import matplotlib (~1-1.5 s of CPU, more than both figures take to draw) in a
-    thread while the processes shut down (the world's drain, the recorder's last chunk):
-    the launcher mostly waits then. ``write_outputs`` imports the same module and, when the
-    import is still under way, waits for it (Python's import lock)."""
+    """Import matplotlib (0.4-1.5 s of CPU, more than both figures take to draw) in a
+    thread from the run's first frame on: the launcher mostly waits then, and the run's
+    end is too short to hide it (docs/decisions.md, "Shutdown"). ``write_outputs``
+    imports the same module and, when the import is still under way, waits for it
+    (Python's import lock)."""
 
     def work() -> None:
         try:
