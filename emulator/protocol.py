@@ -125,7 +125,11 @@ def _check(kind: str, value: Any, path: str, lo: float | None, hi: float | None)
                 if not isinstance(x, bytes):
                     raise ProtocolError(f"{path}[{i}]: expected bytes")
             return tuple(value)
-        return tuple(_detection(d, f"{path}[{i}]") for i, d in enumerate(value))
+        out = []
+        for i, d in enumerate(value):
+            checked = _detection_fast(d)
+            out.append(checked if checked is not None else _detection(d, f"{path}[{i}]"))
+        return tuple(out)
     elif kind == "json":
         if not isinstance(value, dict):
             raise ProtocolError(f"{path}: expected a map")
@@ -207,6 +211,39 @@ def _json_finite(value: Any, path: str, depth: int = 0) -> None:
 
 _DETECTION_KEYS = {"id", "x", "y", "z", "cov"}
 _DETECTION_OPTIONAL = {"n", "age"}
+
+
+_DETECTION_FULL = _DETECTION_KEYS | _DETECTION_OPTIONAL
+
+
+def _detection_fast(d: Any) -> dict[str, Any] | None:
+    """:func:`_detection` of a detection holding exactly what a valid one holds (a map of
+    id, x, y, z, cov and both or neither of n, age; exact types, finite, in range), or None
+    for anything else, which then takes :func:`_detection`'s checks (so results and
+    errors are the same either way). Finiteness of several floats is one check of their
+    sum: finite only when each is (a sum too large for a float falls back)."""
+    if type(d) is not dict:
+        return None
+    full = len(d) == 7
+    if not (d.keys() == _DETECTION_FULL if full else d.keys() == _DETECTION_KEYS):
+        return None
+    i, x, y, z, cov = d["id"], d["x"], d["y"], d["z"], d["cov"]
+    if not (type(i) is int and i >= 0 and type(x) is float and type(y) is float
+            and type(z) is float and _isfinite(x + y + z)
+            and (type(cov) is list or type(cov) is tuple) and len(cov) == 9):
+        return None
+    for c in cov:
+        if type(c) is not float:
+            return None
+    if not _isfinite(sum(cov)):
+        return None
+    if not full:
+        return {"id": i, "x": x, "y": y, "z": z, "cov": tuple(cov)}
+    n, age = d["n"], d["age"]
+    if not (type(n) is int and n >= 1 and type(age) is float and _isfinite(age)
+            and age >= 0):
+        return None
+    return {"id": i, "x": x, "y": y, "z": z, "cov": tuple(cov), "n": n, "age": age}
 
 
 def _detection(d: Any, path: str) -> dict[str, Any]:

@@ -631,3 +631,79 @@ def _pose_memo_case(protocol: Any, pose: Pose, raw: bytes) -> None:
     neg = Pose.decode(dataclasses.replace(pose, yaw=-0.0).encode())
     assert math.copysign(1.0, neg.yaw) == -1.0
     assert math.copysign(1.0, Pose.decode(dataclasses.replace(pose, yaw=0.0).encode()).yaw) == 1.0
+
+
+# --- a detection's fast check (every UVDAR message holds tens of them) -----------------------
+_ANY = st.one_of(st.none(), st.booleans(), st.integers(-3, 3), st.floats(allow_nan=True),
+                 st.sampled_from([1e308, -1e308, -0.0, 2**70]), st.text(max_size=2),
+                 st.lists(st.floats(allow_nan=True), max_size=10))
+
+
+def _a_detection(full: bool) -> dict[str, Any]:
+    d: dict[str, Any] = {"id": 3, "x": 1.5, "y": -2.0, "z": 0.25,
+                         "cov": [0.1, 0.0, 0.0, 0.0, 0.2, 0.0, 0.0, 0.0, 0.3]}
+    if full:
+        d.update(n=4, age=0.0)
+    return d
+
+
+def _both_checks(d: Any) -> tuple[Any, Any]:
+    from emulator.protocol import _detection, _detection_fast
+
+    try:
+        slow: Any = _detection(d, "detections[0]")
+    except ProtocolError as e:
+        slow = e
+    return _detection_fast(d), slow
+
+
+@settings(max_examples=400, deadline=None)
+@given(full=st.booleans(), data=st.data(), value=_ANY, drop=st.booleans(),
+       extra=st.booleans())
+def test_fast_detection_check_agrees_with_the_full_one(full: bool, data, value: Any,
+                                                       drop: bool, extra: bool) -> None:
+    """A detection with one field replaced by anything (or dropped, or an unknown key
+    added): the fast check gives the full check's result, key order included, or None,
+    and None whenever the full check refuses it."""
+    d = _a_detection(full)
+    key = data.draw(st.sampled_from([*sorted(d), "cov_item"]))
+    if key == "cov_item":
+        d["cov"][data.draw(st.integers(0, 8))] = value
+    elif drop:
+        del d[key]
+    else:
+        d[key] = value
+    if extra:
+        d["w"] = 1.0
+    fast, slow = _both_checks(d)
+    if isinstance(slow, ProtocolError):
+        assert fast is None
+    elif fast is not None:
+        assert list(fast.items()) == list(slow.items())
+        assert all(type(c) is float for c in fast["cov"]) and type(fast["cov"]) is tuple
+
+
+@pytest.mark.parametrize(("change", "fast_ok", "slow_ok"), [
+    ({}, True, True),
+    ({"x": 1}, False, True),  # an int: the full check makes it a float
+    ({"cov": [1e308] * 9}, False, True),  # finite, but their sum is not: the full check
+    ({"x": 1e308, "y": 1e308}, False, True),
+    ({"cov": [math.inf] + [0.0] * 8}, False, False),
+    ({"x": math.nan}, False, False),
+    ({"id": True}, False, False),
+    ({"id": -1}, False, False),
+    ({"age": -0.0}, True, True),
+    ({"age": -1e-9}, False, False),
+    ({"n": 0}, False, False),
+])
+def test_fast_detection_check_edge_cases(change: dict[str, Any], fast_ok: bool,
+                                         slow_ok: bool) -> None:
+    d = {**_a_detection(True), **change}
+    fast, slow = _both_checks(d)
+    assert (fast is not None) is fast_ok
+    assert (not isinstance(slow, ProtocolError)) is slow_ok
+    if fast is not None:
+        assert list(fast.items()) == list(slow.items())
+    six = {k: v for k, v in _a_detection(True).items() if k != "age"}  # n without age
+    fast6, slow6 = _both_checks(six)
+    assert fast6 is None and slow6["n"] == 4
