@@ -103,9 +103,15 @@ def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: 
 
 
 def _fake(run_id: str, role: str, *extra: str) -> subprocess.Popen:
-    """A sleeping process whose command line reads like a run's ``role``."""
-    return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "-m",
-                             "emulator.cli", role, "--run", run_id, *extra])
+    """A sleeping process whose command line reads like a run's ``role``, returned once its
+    interpreter is up (just after its exec its RSS is a few hundred kB: seen once in CI,
+    on a loaded machine)."""
+    proc = subprocess.Popen([sys.executable, "-c",
+                             "import time; print('up', flush=True); time.sleep(60)", "-m",
+                             "emulator.cli", role, "--run", run_id, *extra],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline() == "up\n"
+    return proc
 
 
 def test_run_processes_reads_each_command_line_once_and_rechecks_strangers() -> None:

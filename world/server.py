@@ -40,8 +40,10 @@ _LOG = logging.getLogger("swarmemu.world")
 #: published with blocking congestion control in every clock mode
 RELIABLE = frozenset({"event", "mission", "summary"})
 #: wall seconds, at most, the world waits after its summary for the recorder to leave
-#: (then the log holds the summary and every frame) before it closes its session
-DRAIN_S = 0.5
+#: (then the log holds the summary and every frame) before it closes its session: the
+#: recorder leaves 0.004-0.16 s after the summary here; the bound only matters when it is
+#: stopped or hung, and a loaded machine must not have the world leave first
+DRAIN_S = 2.0
 
 
 @dataclass
