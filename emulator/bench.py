@@ -203,6 +203,7 @@ class RunProfiler:
         and the first agents are in (netem starts with the world, before any agent)."""
         agents = {f"agent{k}" for k in range(PROFILED_AGENTS)}
         procs = RunProcesses(self.run_id)
+        rest_until = None  # the first agent is in: the others get 2 s more (a swarm of one)
         while not self._done.wait(0.1):
             for pid, role in procs.scan():
                 if role in self._spies or (role.startswith("agent") and role not in agents):
@@ -211,7 +212,13 @@ class RunProfiler:
                     self._attach(role, pid)
             seen = set(self._spies)
             if {"world", "record"} <= seen and (agents & seen or not agents):
-                if agents <= seen or self._done.wait(2.0):  # a swarm of one: agent0 only
+                if agents <= seen:
+                    return
+                # scanning on meanwhile: a short run can be over within those 2 s (a second
+                # agent a scan behind the first was missed so, once in CI)
+                if rest_until is None:
+                    rest_until = time.monotonic() + 2.0
+                elif time.monotonic() >= rest_until:
                     return
 
     def finish(self, timeout_s: float = 30.0) -> dict[str, dict[str, Any]]:
