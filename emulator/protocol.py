@@ -211,8 +211,6 @@ def _json_finite(value: Any, path: str, depth: int = 0) -> None:
 
 _DETECTION_KEYS = {"id", "x", "y", "z", "cov"}
 _DETECTION_OPTIONAL = {"n", "age"}
-
-
 _DETECTION_FULL = _DETECTION_KEYS | _DETECTION_OPTIONAL
 
 
@@ -248,7 +246,7 @@ def _detection_fast(d: Any) -> dict[str, Any] | None:
 
 def _detection(d: Any, path: str) -> dict[str, Any]:
     if (not isinstance(d, dict) or not _DETECTION_KEYS <= set(d)
-            or not set(d) <= _DETECTION_KEYS | _DETECTION_OPTIONAL):
+            or not set(d) <= _DETECTION_FULL):
         raise ProtocolError(f"{path}: expected a map with id, x, y, z, cov (and optionally "
                             f"n, age)")
     cov = d["cov"]
