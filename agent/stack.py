@@ -43,6 +43,9 @@ class AgentStack:
     skipped_steps: int = 0  # set by the node: control frames never stepped
     _control_every: int = 0
     _rx_used: list[tuple[int, int, float]] = field(default_factory=list)
+    # whether the neighbour table is in arrival order (oldest received_t first; see
+    # :meth:`receive`): the stale entries are then a prefix, the newest the last
+    _arrival_order: bool = True
 
     def __post_init__(self) -> None:
         fl = self.scenario.flocking
@@ -66,14 +69,34 @@ class AgentStack:
                 continue
             on_air = tx_s[i] if i < len(tx_s) and tx_s[i] >= 0.0 else pose.t
             self._rx_used.append((pose.src, pose.seq, on_air))
-            old = self.neighbours.get(pose.src)
+            table = self.neighbours
+            old = table.get(pose.src)
             if old is None or pose.t >= old.pose.t:  # never go back in time on reordering
-                self.neighbours[pose.src] = Neighbour(pose, t)
+                if old is not None:  # moved to the end: the table stays in arrival order
+                    del table[pose.src]
+                if table and t < self.newest_received_t():
+                    self._arrival_order = False  # stepped back in time: scan from now on
+                table[pose.src] = Neighbour(pose, t)
+
+    def newest_received_t(self) -> float:
+        """The latest ``received_t`` in the (non-empty) neighbour table."""
+        if self._arrival_order:
+            return next(reversed(self.neighbours.values())).received_t
+        return max(nb.received_t for nb in self.neighbours.values())
 
     def _expire(self, t: float) -> None:
         stale = self.scenario.flocking.stale_s
-        for src in [s for s, nb in self.neighbours.items() if t - nb.received_t > stale]:
-            del self.neighbours[src]
+        table = self.neighbours
+        if self._arrival_order:  # oldest first: the stale ones are a prefix
+            gone = []
+            for s, nb in table.items():
+                if t - nb.received_t <= stale:
+                    break
+                gone.append(s)
+        else:
+            gone = [s for s, nb in table.items() if t - nb.received_t > stale]
+        for src in gone:
+            del table[src]
 
     # --- the step ---------------------------------------------------------------------------
     def step(self, odom: Odom, rx: tuple[bytes, ...] = (), uvdar: Uvdar | None = None,
@@ -112,11 +135,11 @@ class AgentStack:
                         yaw=odom.yaw)
             self.seq += 1
             payloads = (pose.encode(),)
-        ages = self.sensing.input_ages(self, t)
+        input_age_s = self.sensing.input_age_min(self, t)
         used, self._rx_used = self._rx_used, []
         return Ref(k=odom.k, t=t, id=self.agent_id, x=self.ref[0], y=self.ref[1], z=self.ref[2],
                   yaw=self.ref[3], state=self.state, neighbours=self.last_used,
-                  input_age_s=min(ages) if ages else -1.0, invalid=self.drops.total,
+                  input_age_s=input_age_s, invalid=self.drops.total,
                   payloads=payloads, rx_src=tuple(u[0] for u in used),
                   rx_seq=tuple(u[1] for u in used), rx_tx_s=tuple(u[2] for u in used),
                   input_age_max_s=input_age_max_s, late_steps=self.late_steps,

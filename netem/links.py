@@ -537,6 +537,30 @@ class Netem:
                 best = key
         return None if best is None else (best[0], best[2])
 
+    def _transmit_plain(self, p: _Packet, done_s: float, delay_s: float) -> None:
+        """The per-link stages of :meth:`_transmit` when no duplicate, corrupt, reorder or
+        jitter is set: each copy is due at ``done_s`` + the fixed delay, FIFO on its link
+        (what :meth:`Link.schedule` and :meth:`Link.delay_s` give then, without drawing)."""
+        agents = self._agent_set
+        heap = self._heap
+        order = self._order
+        src, seq, payload, sent_s, release_s = p.src, p.seq, p.payload, p.sent_s, p.release_s
+        due = done_s + delay_s
+        push = heapq.heappush
+        for link in p.receivers:
+            dst = link.dst
+            if dst not in agents:
+                self._discard(link)
+                continue
+            link.reorder_counter += 1
+            tail = link.fifo_tail_s
+            due_s = due if due >= tail else tail  # max(due, tail), as schedule()
+            link.fifo_tail_s = due_s
+            push(heap, (due_s, order, Delivery(src, dst, seq, payload, sent_s, release_s, due_s,
+                                               False, False, False), link))
+            order += 1
+        self._order = order
+
     def _transmit(self, start_s: float, src: int) -> None:
         """One radio transmission of src's head packet, then the per-link stages after it."""
         cfg = self._cfg
@@ -552,6 +576,9 @@ class Netem:
         agents = self._agent_set
         heap = self._heap
         duplicate = cfg.duplicate > 0.0
+        if not duplicate and cfg.corrupt <= 0.0 and cfg.reorder <= 0.0 and cfg.jitter_s <= 0.0:
+            self._transmit_plain(p, done_s, cfg.delay_s)
+            return
         for link in p.receivers:
             stats = link.stats
             dst = link.dst

@@ -75,11 +75,23 @@ class SensingMode(ABC):
         """Ages (s) of the inputs the agent holds; the smallest is reported."""
         return [t - nb.received_t for nb in stack.neighbours.values()]
 
+    def input_age_min(self, stack: AgentStack, t: float) -> float:
+        """The smallest of :meth:`input_ages` (what the ref reports); -1 when none.
+
+        For the radio's table (a mode that keeps the default :meth:`input_ages`) this is
+        the age of the newest arrival, without a list: ``t - r`` only falls as ``r``
+        grows, in floating point too, so it is the same number."""
+        if type(self).input_ages is SensingMode.input_ages:
+            return t - stack.newest_received_t() if stack.neighbours else -1.0
+        ages = self.input_ages(stack, t)
+        return min(ages) if ages else -1.0
+
     def input_age_max(self, stack: AgentStack, t: float) -> float:
         """Age (s) of the oldest input a control step at ``t`` uses; -1 when none."""
         if not stack.neighbours:
             return -1.0
-        return max(0.0, max(t - nb.pose.t for nb in stack.neighbours.values()))
+        oldest = min(nb.pose.t for nb in stack.neighbours.values())
+        return max(0.0, t - oldest)  # the max of t - pose.t, as in input_age_min
 
 
 #: The sensing modes by ``sensing.mode`` name (the config's accepted values).

@@ -29,7 +29,11 @@ class ExchangeSensing(SensingMode):
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if not stack.neighbours:
             return np.zeros(0), np.zeros(0)
-        xy = np.array([[nb.pose.x, nb.pose.y] for _, nb in sorted(stack.neighbours.items())])
+        table = stack.neighbours
+        poses = [table[src].pose for src in sorted(table)]
+        xy = np.empty((len(poses), 2))  # by id; two columns filled from lists: no row objects
+        xy[:, 0] = [p.x for p in poses]
+        xy[:, 1] = [p.y for p in poses]
         return flocking.range_bearing_exchange((odom.x, odom.y), odom.yaw, xy)
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies
 
 from agent.stack import AgentStack
 from emulator import config
@@ -69,3 +71,54 @@ def test_own_and_older_poses_are_ignored() -> None:
     st = AgentStack(0, config.load(None))
     st.receive(1.0, (_pose(0, 1.0, 5.0, 5.0), _pose(1, 1.0, 7.0, 0.0), _pose(1, 0.5, 99.0, 0.0)))
     assert list(st.neighbours) == [1] and st.neighbours[1].pose.x == 7.0
+
+
+def _reference_table(events: list[tuple[float, int, float]], stale_s: float, t_end: float
+                     ) -> dict[int, tuple[float, float]]:
+    """The neighbour table by the plain rules (keep the newest pose of each source, drop
+    one heard more than stale_s ago), scanning everything: src -> (pose t, received t)."""
+    table: dict[int, tuple[float, float]] = {}
+    for t, src, pose_t in events:
+        for s in [s for s, (_, r) in table.items() if t - r > stale_s]:
+            del table[s]
+        old = table.get(src)
+        if old is None or pose_t >= old[0]:
+            table[src] = (pose_t, t)
+    return {s: v for s, v in table.items() if t_end - v[1] <= stale_s}
+
+
+@settings(max_examples=200, deadline=None)
+@given(strategies.lists(strategies.tuples(strategies.integers(0, 60), strategies.integers(1, 6),
+                                          strategies.integers(-30, 30)), max_size=40),
+       strategies.booleans())
+def test_the_table_in_arrival_order_expires_and_ages_as_a_full_scan(
+        arrivals: list[tuple[int, int, int]], back_in_time: bool) -> None:
+    """The table kept in arrival order (stale ones a prefix, the newest last) gives the
+    same entries, smallest input age and oldest pose age as scanning every entry; also
+    when a caller steps back in time, which turns the ordered short cuts off."""
+    sc = config.load(None)
+    stale = sc.flocking.stale_s
+    stack = AgentStack(0, sc)
+    frames = sorted(arrivals) if not back_in_time else arrivals
+    events = []
+    for k, src, dt in frames:
+        t = k * 0.1
+        pose_t = max(0.0, t + dt * 0.01)
+        stack._expire(t)
+        stack.receive(t, (_pose(src, pose_t, float(src), 0.0),))
+        events.append((t, src, pose_t))
+    t_end = (max((k for k, _, _ in frames), default=0) + 25) * 0.1
+    edges = [t + stale for t, _, _ in events[-3:]]  # on the boundary: kept (> stale drops)
+    for t_check in sorted({*edges, t_end - 2.4, t_end}):
+        stack._expire(t_check)
+        want = _reference_table(events, stale, t_check)
+        assert {s: (nb.pose.t, nb.received_t) for s, nb in stack.neighbours.items()} == want
+        ages = [t_check - nb.received_t for nb in stack.neighbours.values()]
+        assert stack.sensing.input_age_min(stack, t_check) == (min(ages) if ages else -1.0)
+        oldest = [t_check - nb.pose.t for nb in stack.neighbours.values()]
+        assert stack.sensing.input_age_max(stack, t_check) == (
+            max(0.0, max(oldest)) if oldest else -1.0)
+    if not back_in_time:
+        assert stack._arrival_order
+        received = [nb.received_t for nb in stack.neighbours.values()]
+        assert received == sorted(received)

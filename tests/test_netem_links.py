@@ -584,3 +584,35 @@ def test_links_every() -> None:
 
     assert [links_every(n * (n - 1)) for n in (1, 2, 4, 32, 33, 50, 100, 200)] == \
         [1, 1, 1, 1, 2, 3, 10, 40]
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(2, 5), seed=st.integers(0, 2**31), delay=st.sampled_from([0.0, 0.02, 0.15]),
+       bandwidth=st.sampled_from([0.0, 400.0, 4000.0]), medium=st.sampled_from([0.0, 2000.0]),
+       queue=st.integers(1, 4), rate=st.sampled_from([0.0, 2.0]), loss=st.sampled_from([0.0, 0.3]))
+def test_the_plain_links_path_gives_what_the_general_one_does(n, seed, delay, bandwidth,
+                                                               medium, queue, rate, loss):
+    """With no duplicate, corrupt, reorder or jitter, _transmit schedules each copy in one
+    loop of its own (no draws, none to make). The same run through the general loop (reorder
+    on, with a gap it never reaches, which draws nothing either) gives the same deliveries,
+    in the same order, and the same statistics."""
+    def run(**extra) -> tuple[list[Delivery], dict]:
+        net = make(agents=range(n), seed=seed, delay_s=delay, bandwidth_Bps=bandwidth,
+                   medium_bandwidth_Bps=medium, queue_limit=queue, rate_hz=rate, loss=loss,
+                   **extra)
+        rng = np.random.default_rng(seed)  # the inputs, the same for both
+        out: list[Delivery] = []
+        for k in range(1, 61):
+            t = k * 0.1
+            for src in range(n):
+                if rng.random() < 0.7:
+                    net.send(t - rng.random() * 0.1, src, rng.bytes(int(rng.integers(1, 60))))
+            out += net.step_deliveries(t, FAR)
+        out += net.step_deliveries(100.0, FAR)
+        check_invariants(net)
+        return out, net.stats()
+
+    plain, plain_stats = run()
+    general, general_stats = run(reorder=0.5, reorder_gap=1000)
+    assert plain == general and plain_stats == general_stats
+    assert len(plain) > 0 or loss > 0 or n * 60 * 0.7 < 1
