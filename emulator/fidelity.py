@@ -150,7 +150,8 @@ def _values_percentiles(values: list[float]) -> dict[str, float]:
 class FidelityAccumulator:
     promise: Promise
     _pair_counts: Counter[tuple[int, int]] = field(default_factory=Counter)
-    _seen: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # recent seqs
+    # receiver -> src -> the recent seqs it had
+    _seen: dict[int, dict[int, set[int]]] = field(default_factory=dict)
     _latency: Counter[int] = field(default_factory=Counter)
     _ages: Counter[int] = field(default_factory=Counter)
     _late: dict[int, int] = field(default_factory=dict)
@@ -160,7 +161,7 @@ class FidelityAccumulator:
     deliveries: int = 0
 
     def add_delivery(self, d: Delivery) -> None:
-        seen = self._seen.setdefault((d.receiver, d.src), set())
+        seen = self._seen.setdefault(d.receiver, {}).setdefault(d.src, set())
         if d.seq in seen:  # a duplicate copy: the pose was already had
             return
         seen.add(d.seq)
@@ -179,24 +180,33 @@ class FidelityAccumulator:
         """:meth:`add_delivery` of each (src, seq, t_sent) that ``receiver`` used at
         ``t_used`` (delivered then too), in order: one call per control step, without a
         Delivery object per pose (a 100-UAV step lists ~20 of them, every frame)."""
-        seen_of = self._seen
+        seen_of = self._seen.get(receiver)
+        fresh = seen_of is None
+        if seen_of is None:
+            seen_of = {}  # kept once it holds something (as add_delivery would)
         latency = self._latency
+        pairs = self._pair_counts
         t0, t1 = self.promise.window_s
         in_window = t0 <= t_used < t1
+        new = 0
         for src, seq, tx in zip(srcs, seqs, sent, strict=False):
-            seen = seen_of.get((receiver, src))
+            seen = seen_of.get(src)
             if seen is None:
-                seen = seen_of[(receiver, src)] = set()
+                seen = seen_of[src] = {seq}
             elif seq in seen:  # a duplicate copy: the pose was already had
                 continue
-            seen.add(seq)
-            if len(seen) > 2 * SEEN_KEEP:
-                newest = max(seen)
-                seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
-            self.deliveries += 1
-            latency[int(round((t_used - tx) / RESOLUTION_S))] += 1
+            else:
+                seen.add(seq)
+                if len(seen) > 2 * SEEN_KEEP:
+                    newest = max(seen)
+                    seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
+            new += 1
+            latency[round((t_used - tx) / RESOLUTION_S)] += 1  # round() of a float: an int
             if in_window:
-                self._pair_counts[(src, receiver)] += 1
+                pairs[(src, receiver)] += 1
+        self.deliveries += new
+        if fresh and seen_of:
+            self._seen[receiver] = seen_of
 
     def add_step(self, s: Step) -> None:
         if s.input_age_max_s >= 0.0:

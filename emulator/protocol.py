@@ -16,6 +16,7 @@ import base64
 import dataclasses
 import logging
 import math
+import operator
 import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -322,10 +323,16 @@ class Message:
     TYPE: ClassVar[str] = ""
 
     def encode(self) -> bytes:
+        cls = type(self)
+        fields = cls.__dict__.get("_encode_fields")
+        if fields is None:  # per class, once: the field names and one getter of them all
+            names = tuple(f.name for f in dataclasses.fields(cls))  # type: ignore[arg-type]
+            fields = (names, operator.attrgetter(*names) if len(names) > 1
+                      else (lambda m: tuple(getattr(m, n) for n in names)))
+            cls._encode_fields = fields  # type: ignore[attr-defined]
         body: dict[str, Any] = {"v": PROTOCOL_VERSION}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            value = getattr(self, f.name)
-            body[f.name] = list(value) if isinstance(value, tuple) else value
+        for name, value in zip(fields[0], fields[1](self)):  # in field order, as the spec
+            body[name] = list(value) if isinstance(value, tuple) else value
         return msgpack.packb(body, use_bin_type=True)
 
     @classmethod

@@ -207,7 +207,7 @@ def test_add_deliveries_prunes_the_seen_window_as_add_delivery_does() -> None:
         for q in seqs:
             one.add_delivery(Delivery(src=1, receiver=0, seq=q, t_sent=t - 0.05, t_used=t))
         batch.add_deliveries(0, [1] * len(seqs), seqs, [t - 0.05] * len(seqs), t)
-    assert len(one._seen[(0, 1)]) <= 2 * SEEN_KEEP + 1
+    assert len(one._seen[0][1]) <= 2 * SEEN_KEEP + 1  # receiver 0, sender 1
     assert batch._seen == one._seen
     assert batch.deliveries == one.deliveries > 1200
     assert batch._pair_counts == one._pair_counts

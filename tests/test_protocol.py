@@ -214,6 +214,23 @@ def test_round_trips_hypothesis(msg: Message) -> None:
     assert cls.from_json(json.loads(json.dumps(msg.to_json(), allow_nan=False))) == msg
 
 
+def _encode_field_by_field(msg: Message) -> bytes:
+    """What encode() gives, spelled out: "v", then every field in order, tuples as lists."""
+    body: dict[str, Any] = {"v": PROTOCOL_VERSION}
+    for f in dataclasses.fields(msg):  # type: ignore[arg-type]
+        value = getattr(msg, f.name)
+        body[f.name] = list(value) if isinstance(value, tuple) else value
+    return msgpack.packb(body, use_bin_type=True)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(msg=messages())
+def test_encode_is_the_fields_in_order(msg: Message) -> None:
+    """encode() (one getter of every field, kept per class) gives the same bytes as
+    reading the fields one by one, for every type."""
+    assert msg.encode() == _encode_field_by_field(msg)
+
+
 # ---------------------------------------------------------------- untrusted bytes
 
 
