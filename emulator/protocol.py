@@ -18,6 +18,7 @@ import logging
 import math
 import operator
 import time
+import types
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -279,10 +280,19 @@ def _compile_fast(cls: type, spec: tuple) -> Any:
     raises the same error the slow path would, every earlier field having passed."""
     env: dict[str, Any] = {"cls": cls, "names": cls._names, "_M": _MISSING,  # type: ignore[attr-defined]
                            "isfinite": math.isfinite, "_check": _check, "MAXL": _MAX_LIST}
-    lines = ["def fast(body):", "    if not names.issuperset(body):", "        return None",
-             "    kw = {}"]
+    lines = ["def fast(body):", "    if not names.issuperset(body):", "        return None"]
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     for j, (name, kind, path, lo, hi, optional) in enumerate(spec):
         env[f"lo{j}"], env[f"hi{j}"], env[f"path{j}"] = lo, hi, path
+        slot = cls.__dict__.get(name)  # the slot's own setter (frozen or not)
+        env[f"set{j}"] = slot.__set__ if isinstance(slot, types.MemberDescriptorType) else None
+        f = fields[name]
+        if f.default is not dataclasses.MISSING:
+            env[f"default{j}"], default = f.default, f"default{j}"
+        elif f.default_factory is not dataclasses.MISSING:
+            env[f"factory{j}"], default = f.default_factory, f"factory{j}()"
+        else:
+            default = "None"  # never used: a required field missing returns None
         x = f"x{j}"
         if kind in ("int", "float"):
             cond = f"type({x}) is {kind}" + (f" and isfinite({x})" if kind == "float" else "")
@@ -306,13 +316,26 @@ def _compile_fast(cls: type, spec: tuple) -> Any:
             cond, conv = "True", f"_check({kind!r}, {x}, path{j}, lo{j}, hi{j})"
         lines += [f"    {x} = body.get({name!r}, _M)",
                   f"    if {x} is _M:",
-                  "        pass" if optional else "        return None",
+                  f"        v{j} = {default}" if optional else "        return None",
                   f"    elif {cond}:",
-                  f"        kw[{name!r}] = {conv}",
+                  f"        v{j} = {conv}",
                   "    else:",
                   "        return None"]
-    lines += ["    try:", "        return cls(**kw)", "    except (TypeError, ValueError):",
-              "        return None"]
+    # what the dataclass's __init__ does (each field set, then __post_init__), without its
+    # keyword arguments and frozen __setattr__: the slots are set by their descriptors
+    env["new"] = object.__new__
+    if not all(isinstance(cls.__dict__.get(s[0]), types.MemberDescriptorType) for s in spec):
+        kw = ", ".join(f"{s[0]}=v{j}" for j, s in enumerate(spec))  # no slots: its __init__
+        lines += ["    try:", f"        return cls({kw})", "    except (TypeError, ValueError):",
+                  "        return None"]
+        exec("\n".join(lines), env)  # noqa: S102 - code built above from the class's own spec
+        return env["fast"]
+    lines += ["    msg = new(cls)"]
+    lines += [f"    set{j}(msg, v{j})" for j in range(len(spec))]
+    if hasattr(cls, "__post_init__"):
+        lines += ["    try:", "        msg.__post_init__()", "    except (TypeError, ValueError):",
+                  "        return None"]
+    lines += ["    return msg"]
     exec("\n".join(lines), env)  # noqa: S102 - code built above from the class's own spec
     return env["fast"]
 

@@ -9,7 +9,7 @@ import logging
 import math
 import subprocess
 import sys
-from typing import Any
+from typing import Any, ClassVar
 
 import msgpack
 import pytest
@@ -724,3 +724,45 @@ def test_fast_detection_check_edge_cases(change: dict[str, Any], fast_ok: bool,
     six = {k: v for k, v in _a_detection(True).items() if k != "age"}  # n without age
     fast6, slow6 = _both_checks(six)
     assert fast6 is None and slow6["n"] == 4
+
+
+def test_the_fast_decoder_builds_what_init_builds_with_slots_or_without() -> None:
+    """The fast decoder sets a slotted message's fields by their descriptors (no __init__),
+    defaults and default factories included, then runs __post_init__; a message without
+    slots goes through its __init__. Either way: the object __init__ would build, of the
+    same types; and a __post_init__ that refuses leaves the error to the full checks."""
+    from emulator.protocol import _f
+
+    class Base(Message):
+        TYPE: ClassVar[str] = "test_fast"
+        a: int = _f("int", "a", lo=0)
+        b: tuple = _f("floats", "b", default=())
+        c: dict = _f("json", "c", default={})
+        d: str = _f("str", "d", default="x")
+
+        def __post_init__(self) -> None:
+            if self.a == 13:
+                raise ValueError("a is 13")
+
+    slotted = dataclasses.dataclass(frozen=True, slots=True)(
+        type("Slotted", (Base,), {"__annotations__": dict(Base.__annotations__),
+                                  **{k: Base.__dict__[k] for k in "abcd"}}))
+    plain = dataclasses.dataclass(frozen=True)(
+        type("Plain", (Base,), {"__annotations__": dict(Base.__annotations__),
+                                **{k: Base.__dict__[k] for k in "abcd"}}))
+    for cls in (slotted, plain):
+        for body, want in (({"a": 1}, cls(a=1)),
+                           ({"a": 2, "b": [1.5, 2.0], "d": "y"}, cls(a=2, b=(1.5, 2.0), d="y")),
+                           ({"a": 3, "c": {"k": [1]}}, cls(a=3, c={"k": [1]}))):
+            got = cls.decode(msgpack.packb({"v": PROTOCOL_VERSION, **body}))
+            assert got == want and type(got) is cls
+            assert [type(getattr(got, n)) for n in "abcd"] == [type(getattr(want, n))
+                                                              for n in "abcd"]
+        assert cls.decode(msgpack.packb({"v": PROTOCOL_VERSION, "a": 1})).c == {}
+        first = cls.decode(msgpack.packb({"v": PROTOCOL_VERSION, "a": 1}))
+        second = cls.decode(msgpack.packb({"v": PROTOCOL_VERSION, "a": 1}))
+        assert first.c is not second.c  # a fresh default from the factory each time
+        with pytest.raises(ProtocolError, match="a is 13"):
+            cls.decode(msgpack.packb({"v": PROTOCOL_VERSION, "a": 13}))
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            first.a = 2  # type: ignore[misc]
