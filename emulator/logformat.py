@@ -29,8 +29,9 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import itertools
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -238,6 +239,9 @@ class LogTransform:
         self.corrupt_deliveries = 0
         self._held: list[tuple[str, Rx]] = []  # rx bundles waiting for their transmissions
         self.last: Any = None  # the message of the last sample given to records()
+        #: uvdar records keep ``cov`` until :func:`settle_uvdar_cov` decides, for many at
+        #: once (the recorder: a frame's records together), whether the model gives it
+        self.defer_uvdar_cov = False
 
     def records(self, key: str, payload: bytes, signed: bool = True,
                 msg: Any = None) -> list[Record]:
@@ -269,6 +273,11 @@ class LogTransform:
                 return [Record(key, "rx", _HELD)]
             return self._rx(key, msg)
         if isinstance(msg, Uvdar):
+            if self.defer_uvdar_cov:
+                obj = uvdar_record(msg, None)  # with cov, settled later
+                if self.cov_model is not None and not msg.detections:
+                    del obj["cov"]  # nothing to compute: as uvdar_record(msg, model)
+                return [Record(key, "uvdar", obj)]
             return [Record(key, "uvdar", uvdar_record(msg, self.cov_model))]
         return [Record(key, type_name, _plain(msg, _FIELDS[type_name]))]
 
@@ -385,6 +394,38 @@ def uvdar_record(msg: Uvdar, model: CovModel | None = None) -> dict[str, Any]:
                                    _model_cov(model, obj) != cov)):
         obj["cov"] = cov
     return obj
+
+
+def settle_uvdar_cov(objs: Sequence[dict[str, Any]], model: CovModel | None) -> None:
+    """Drop ``cov`` from each uvdar record of ``objs`` whose covariances are ``model``'s
+    function of its other fields: what :func:`uvdar_record` with the model gives, decided
+    for all of them in one computation. The same bits as record by record: the model is
+    elementwise IEEE arithmetic (+, -, *, /, sqrt), which gives each row the same result
+    in an array of any length."""
+    if model is None:
+        return
+    todo = [o for o in objs if "cov" in o and o["ids"] and min(o["n"]) >= 1
+            and min(o["age"]) >= 0]
+    if not todo:
+        return
+    try:
+        xyz = np.column_stack([np.fromiter(itertools.chain.from_iterable(o[c] for o in todo),
+                                           dtype=np.float64) for c in ("x", "y", "z")])
+        n = np.fromiter(itertools.chain.from_iterable(o["n"] for o in todo), dtype=np.int64)
+        age = np.fromiter(itertools.chain.from_iterable(o["age"] for o in todo),
+                          dtype=np.float64)
+        cov = model.covariance(xyz, n, age).reshape(-1).tolist()
+    except (OverflowError, ValueError):  # e.g. an n past int64: one by one, and those keep cov
+        if len(todo) > 1:
+            for o in todo:
+                settle_uvdar_cov([o], model)
+        return
+    at = 0
+    for o in todo:
+        end = at + 9 * len(o["ids"])
+        if cov[at:end] == o["cov"]:
+            del o["cov"]
+        at = end
 
 
 def _model_cov(model: CovModel, obj: dict[str, Any]) -> list[float]:

@@ -38,6 +38,7 @@ from emulator.logformat import (
     batch_record,
     batch_topic,
     batchable,
+    settle_uvdar_cov,
 )
 
 _LOG = logging.getLogger("swarmemu.record")
@@ -93,6 +94,9 @@ class McapRecorder:
         self.path = path
         self.keys = Keys(run_id)
         self.transform = LogTransform(run_id, scenario.uvdar)
+        # a frame's uvdar records are checked against the covariance model together, when
+        # their batch is written (one computation for the swarm instead of one per agent)
+        self.transform.defer_uvdar_cov = True
         self._file = open(path, "wb")  # noqa: SIM115 - closed in finish()
         self.writer = Writer(self._file, compression=COMPRESSION[scenario.record.compression],
                              chunk_size=CHUNK_BYTES)
@@ -162,12 +166,16 @@ class McapRecorder:
                 self._advance(rec.obj["t"])
             elif batchable(rec, self.keys):
                 rows = self._batch.setdefault(rec.type_name, [])
-                if rows and rows[0].keys() != rec.obj.keys():  # other fields: a new batch
+                # other fields: a new batch (uvdar's fields are known once settled, when
+                # the batch is written: it is split there)
+                if rows and rec.type_name != "uvdar" and rows[0].keys() != rec.obj.keys():
                     self._write_batch(rec.type_name)
                     rows = self._batch.setdefault(rec.type_name, [])
                 rows.append(rec.obj)
                 self._batch_wall_ns = wall_ns
                 continue
+            if rec.type_name == "uvdar":
+                settle_uvdar_cov([rec.obj], self.transform.cov_model)
             self._add(rec.topic, rec.type_name, _JSON.encode(rec.obj).encode(), wall_ns)
 
     def _add(self, topic: str, type_name: str, data: bytes, wall_ns: int) -> None:
@@ -179,8 +187,15 @@ class McapRecorder:
 
     def _write_batch(self, type_name: str) -> None:
         rows = self._batch.pop(type_name)
-        self._add(batch_topic(self.keys, type_name), "batch",
-                  _JSON.encode(batch_record(type_name, rows)).encode(), self._batch_wall_ns)
+        if type_name == "uvdar":
+            settle_uvdar_cov(rows, self.transform.cov_model)
+        topic = batch_topic(self.keys, type_name)
+        start = 0
+        for end in range(1, len(rows) + 1):  # runs of rows with the same fields, in order
+            if end == len(rows) or rows[end].keys() != rows[start].keys():
+                self._add(topic, "batch", _JSON.encode(
+                    batch_record(type_name, rows[start:end])).encode(), self._batch_wall_ns)
+                start = end
 
     def _write_batches(self) -> None:
         for type_name in list(self._batch):  # in the order the frame's first rows came

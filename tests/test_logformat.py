@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from conftest import ROOT, swarmemu_cmd
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
@@ -31,8 +33,10 @@ from emulator.logformat import (
     batch_record,
     deliveries,
     message_from_record,
+    settle_uvdar_cov,
     unbatch,
     uvdar_from_record,
+    uvdar_record,
 )
 from emulator.protocol import Odom, Pose, Ref, Rx, Summary, Truth, Uvdar
 from emulator.recorder import McapRecorder
@@ -491,3 +495,96 @@ def test_without_netems_final_statistics_the_recorder_lingers_after_the_producer
     """netem died (or the run has none): the old rule, producers gone plus the linger."""
     ended, waited = _waiter(gone=True, linger_s=0.3)
     assert ended is False and waited >= 0.3
+
+
+def _sensor_frame(cfg: UvdarConfig, k: int = 12) -> list[Uvdar]:
+    """Frame k of a real sensor watching 6 UAVs: every observer's uvdar message."""
+    from world.uvdar import UvdarSensor
+
+    rng = np.random.default_rng(11)
+    sensor = UvdarSensor(cfg, range(6), np.random.default_rng(5))
+    xyz = np.column_stack([rng.uniform(-6, 6, (6, 2)), np.full(6, 2.0)])
+    yaw = rng.uniform(-np.pi, np.pi, 6)
+    for j in range(k + 1):
+        out = sensor.observe(j * 0.1, range(6), xyz + 0.05 * j, yaw + 0.02 * j)
+    return [Uvdar(k=k, t=k * 0.1, id=i, detections=tuple(out[i])) for i in range(6)]
+
+
+def test_the_recorder_checks_a_frames_covariances_together_as_one_by_one(tmp_path: Path
+                                                                         ) -> None:
+    """The recorder decides which uvdar records keep ``cov`` for a frame's records at
+    once, when their batch is written. The log holds what the record-by-record transform
+    gives: the model's covariances dropped, a changed one kept (its batch split there),
+    an empty message, one on another agent's key; and each reads back bit for bit."""
+    cfg = UvdarConfig(filter=True)
+    sc = config.from_dict({"swarm": {"n": 6}, "sensing": {"mode": "uvdar"},
+                           "uvdar": {"filter": True}})
+    msgs = _sensor_frame(cfg)
+    assert sum(len(m.detections) for m in msgs) >= 10
+    dets = list(msgs[2].detections)
+    dets[0] = dict(dets[0], cov=tuple(c * (1 + 1e-15) + 1e-18 for c in dets[0]["cov"]))
+    msgs[2] = dataclasses.replace(msgs[2], detections=tuple(dets))  # not the model's
+    msgs[4] = dataclasses.replace(msgs[4], detections=())
+    inputs = [(f"{KEY}/truth", Truth(k=12, t=1.2, ids=tuple(range(6)), x=(0.0,) * 6,
+                                     y=(0.0,) * 6, z=(2.0,) * 6, yaw=(0.0,) * 6,
+                                     vx=(0.0,) * 6, vy=(0.0,) * 6, phase="swarming").encode())]
+    inputs += [(f"{KEY}/agent/{m.id}/uvdar", m.encode()) for m in msgs]
+    inputs.append((f"{KEY}/agent/0/uvdar", msgs[1].encode()))  # agent 1's, on 0's key
+    lt = LogTransform(RUN, sc.uvdar)  # record by record
+    expected = [(r.topic, r.type_name, json.loads(json.dumps(r.obj)))
+                for key, payload in inputs for r in lt.records(key, payload)]
+    kept = [obj["id"] for _, kind, obj in expected if kind == "uvdar" and "cov" in obj]
+    assert kept == [2]  # only the changed one keeps its covariances
+    rec = McapRecorder(tmp_path / "run.mcap", sc, RUN)
+    for i, (key, payload) in enumerate(inputs):
+        rec.write(key, payload, 1000 + i)
+    rec.finish()
+    _, records, complete = read_mcap(tmp_path / "run.mcap")
+    got = [r for r in records if not r[0].startswith("/")]
+    assert complete and sorted(got, key=str) == sorted(expected, key=str)
+    for topic, kind, obj in got:
+        if kind == "uvdar":
+            want = next(m for m in msgs if m.id == obj["id"])
+            assert uvdar_from_record(obj, cfg) == Uvdar.decode(want.encode())
+    with open(tmp_path / "run.mcap", "rb") as f:
+        batches = [json.loads(m.data) for _, c, m in make_reader(f).iter_messages()
+                   if c.topic == f"{KEY}/batch/uvdar"]
+    # agents 0, 1 | 2 (with cov) | 3, 4, 5: three runs of rows with the same fields
+    assert [b["cols"]["id"] for b in batches] == [[0, 1], [2], [3, 4, 5]]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), changed=st.sets(st.integers(0, 5), max_size=3),
+       drop_n=st.sets(st.integers(0, 5), max_size=2))
+def test_settling_a_frames_covariances_at_once_is_record_by_record(seed: int, changed: set,
+                                                                   drop_n: set) -> None:
+    """settle_uvdar_cov on a frame's records (kept cov, decided together) gives each the
+    record uvdar_record(msg, model) gives alone: some covariances changed in the last bit,
+    some detections without n."""
+    from emulator.uvdar_cov import CovModel
+
+    cfg = UvdarConfig(filter=True)
+    model = CovModel.from_config(cfg)
+    msgs = _sensor_frame(cfg, k=5 + seed % 20)
+    rng = np.random.default_rng(seed)
+    for i in changed | drop_n:
+        if not msgs[i].detections:
+            continue
+        dets = list(msgs[i].detections)
+        j = int(rng.integers(len(dets)))
+        d = dict(dets[j])
+        if i in changed:
+            d["cov"] = tuple(c + 1e-17 * (q == 4) for q, c in enumerate(d["cov"]))
+        if i in drop_n:
+            d.pop("n", None)
+            d.pop("age", None)
+        dets[j] = d
+        msgs[i] = dataclasses.replace(msgs[i], detections=tuple(dets))
+    msgs = [Uvdar.decode(m.encode()) for m in msgs]
+    one_by_one = [uvdar_record(m, model) for m in msgs]
+    together = [uvdar_record(m, None) for m in msgs]
+    for obj, m in zip(together, msgs, strict=True):
+        if not m.detections:
+            del obj["cov"]  # what the deferring transform does for an empty message
+    settle_uvdar_cov(together, model)
+    assert together == one_by_one
