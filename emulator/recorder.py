@@ -187,9 +187,12 @@ class McapRecorder:
 
     def _write_batch(self, type_name: str) -> None:
         rows = self._batch.pop(type_name)
-        if type_name == "uvdar":
-            settle_uvdar_cov(rows, self.transform.cov_model)
         topic = batch_topic(self.keys, type_name)
+        if type_name != "uvdar":  # split as they came (a record with other fields)
+            self._add(topic, "batch", _JSON.encode(batch_record(type_name, rows)).encode(),
+                      self._batch_wall_ns)
+            return
+        settle_uvdar_cov(rows, self.transform.cov_model)
         start = 0
         for end in range(1, len(rows) + 1):  # runs of rows with the same fields, in order
             if end == len(rows) or rows[end].keys() != rows[start].keys():
