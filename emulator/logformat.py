@@ -273,12 +273,8 @@ class LogTransform:
                 return [Record(key, "rx", _HELD)]
             return self._rx(key, msg)
         if isinstance(msg, Uvdar):
-            if self.defer_uvdar_cov:
-                obj = uvdar_record(msg, None)  # with cov, settled later
-                if self.cov_model is not None and not msg.detections:
-                    del obj["cov"]  # nothing to compute: as uvdar_record(msg, model)
-                return [Record(key, "uvdar", obj)]
-            return [Record(key, "uvdar", uvdar_record(msg, self.cov_model))]
+            return [Record(key, "uvdar", uvdar_record(msg, self.cov_model,
+                                                      defer=self.defer_uvdar_cov))]
         return [Record(key, type_name, _plain(msg, _FIELDS[type_name]))]
 
     def _ref(self, key: str, ref: Ref) -> list[Record]:
@@ -378,21 +374,24 @@ def message_from_record(type_name: str, obj: dict[str, Any],
     return MESSAGE_TYPES[type_name].from_json(obj)
 
 
-def uvdar_record(msg: Uvdar, model: CovModel | None = None) -> dict[str, Any]:
+def uvdar_record(msg: Uvdar, model: CovModel | None = None, defer: bool = False
+                 ) -> dict[str, Any]:
     """The log record of a ``uvdar`` message: arrays, and ``cov`` only when some detection's
-    covariance is not ``model``'s function of its other fields (or there is no model)."""
+    covariance is not ``model``'s function of its other fields (or there is no model).
+    ``defer``: keep ``cov`` for :func:`settle_uvdar_cov` to decide later (with others)."""
     dets = msg.detections
-    n = [d.get("n", -1) for d in dets]
-    age = [d.get("age", -1.0) for d in dets]
     obj = {"v": PROTOCOL_VERSION, "k": msg.k, "t": msg.t, "id": msg.id,
            "ids": [d["id"] for d in dets], "x": [d["x"] for d in dets],
-           "y": [d["y"] for d in dets], "z": [d["z"] for d in dets], "n": n, "age": age}
+           "y": [d["y"] for d in dets], "z": [d["z"] for d in dets],
+           "n": [d.get("n", -1) for d in dets], "age": [d.get("age", -1.0) for d in dets]}
     cov: list[float] = []
     for d in dets:
         cov.extend(d["cov"])
-    if model is None or (dets and (min(n) < 1 or min(age) < 0 or
-                                   _model_cov(model, obj) != cov)):
-        obj["cov"] = cov
+    obj["cov"] = cov
+    if model is not None and not dets:
+        del obj["cov"]  # nothing to keep
+    elif not defer:
+        settle_uvdar_cov([obj], model)
     return obj
 
 

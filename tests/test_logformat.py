@@ -582,9 +582,14 @@ def test_settling_a_frames_covariances_at_once_is_record_by_record(seed: int, ch
         msgs[i] = dataclasses.replace(msgs[i], detections=tuple(dets))
     msgs = [Uvdar.decode(m.encode()) for m in msgs]
     one_by_one = [uvdar_record(m, model) for m in msgs]
-    together = [uvdar_record(m, None) for m in msgs]
-    for obj, m in zip(together, msgs, strict=True):
-        if not m.detections:
-            del obj["cov"]  # what the deferring transform does for an empty message
+    together = [uvdar_record(m, model, defer=True) for m in msgs]
+    assert all("cov" in obj for obj, m in zip(together, msgs, strict=True) if m.detections)
     settle_uvdar_cov(together, model)
     assert together == one_by_one
+    # and one by one as the record was made before: every covariance is the model's, or kept
+    for obj, m in zip(one_by_one, msgs, strict=True):
+        cov = [c for d in m.detections for c in d["cov"]]
+        ok = bool(m.detections) and min(obj["n"]) >= 1 and min(obj["age"]) >= 0 and \
+            model.covariance(np.column_stack([obj["x"], obj["y"], obj["z"]]), obj["n"],
+                             obj["age"]).reshape(-1).tolist() == cov
+        assert ("cov" in obj) == (bool(m.detections) and not ok)
