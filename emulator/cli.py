@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "a status line every 5 s otherwise")
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
     p.add_argument("--json", action="store_true", help="print the report as JSON at the end")
+    p.add_argument("--no-figures", action="store_true",
+                   help="write no order.png and trajectories.png (report.json and the log as "
+                   "always; `swarmemu report OUT/run.mcap` draws them later). Saves ~1.5 s "
+                   "of CPU a run")
     p.add_argument("--secure", action="store_true",
                    default=os.environ.get(ENV_SECURE, "") not in ("", "0"),
                    help="per-process Zenoh credentials and a router ACL: agent K may publish "
@@ -123,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", default="processes", choices=("processes", "inprocess"),
                    help="how each run simulates the swarm: processes (one OS process per UAV, "
                    "default) or inprocess (the same parts in one process, lockstep only)")
+    p.add_argument("--no-run-figures", action="store_true",
+                   help="runs draw no order.png and trajectories.png of their own (the "
+                   "experiment's tables and plots as always; `swarmemu report` draws a run's "
+                   "later): a small swarm's run then costs about half the CPU")
     p.add_argument("--quiet", action="store_true", help="no progress bar, only the final line")
 
     p = sub.add_parser("router", help="embedded Zenoh router (loopback by default), or a "
@@ -360,10 +368,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         dashboard = (not args.quiet and not args.no_dashboard and sys.stdout.isatty()
                      and sys.stdin.isatty())
         if args.engine == "inprocess":  # no bus to watch: the progress bar, not the dashboard
-            report = inprocess.run(scenario, out, run_id, stop=stop, show=show)
+            report = inprocess.run(scenario, out, run_id, stop=stop, show=show,
+                                   figures=not args.no_figures)
         else:
             report = launcher.run(scenario, out, run_id, connect=args.connect, show=show,
-                                  stop=stop, dashboard=dashboard, secure=args.secure)
+                                  stop=stop, dashboard=dashboard, secure=args.secure,
+                                  figures=not args.no_figures)
         if args.json:
             print(json.dumps(report, indent=2))
         else:
@@ -382,7 +392,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         return runner.run(runner.Options(
             file=args.file, out=args.out, jobs=args.jobs, resume=args.resume, clock=args.clock,
             seeds=args.seeds, executor=args.executor, scheduler=args.scheduler, engine=args.engine,
-            show="quiet" if args.quiet else "auto"), stop=stop_event())
+            run_figures=not args.no_run_figures, show="quiet" if args.quiet else "auto"),
+            stop=stop_event())
     if cmd == "router":
         import zenoh
 

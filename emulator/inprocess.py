@@ -151,8 +151,9 @@ def check(scenario: Scenario, connect: str | None = None, secure: bool = False) 
 
 class InProcessEngine:
     def __init__(self, scenario: Scenario, out_dir: Path, run_id: str,
-                 stop: threading.Event, show: str = "quiet") -> None:
+                 stop: threading.Event, show: str = "quiet", figures: bool = True) -> None:
         check(scenario)
+        self.figures = figures
         remember_poses()  # every agent stack here decodes the same broadcasts
         self.sc = scenario
         self.run_id = run_id
@@ -329,15 +330,16 @@ class InProcessEngine:
         report["engine_wall_s"] = round(time.monotonic() - wall0, 3)
         if self.process_log:
             report["process_faults"] = self.process_log
-        write_outputs(report, self.builder, self.out_dir)
+        write_outputs(report, self.builder, self.out_dir, figures=self.figures)
         return report
 
 
 def run(scenario: Scenario, out_dir: Path, run_id: str, stop: threading.Event | None = None,
-        show: str = "quiet") -> dict[str, Any]:
+        show: str = "quiet", figures: bool = True) -> dict[str, Any]:
     """One swarm in this process, to the end (or until ``stop``); returns the report.
-    ``show``: progress as emulator.progress (auto, bar, lines, quiet)."""
+    ``show``: progress as emulator.progress (auto, bar, lines, quiet); ``figures``: draw
+    order.png and trajectories.png."""
     stop = stop or threading.Event()
-    return InProcessEngine(scenario, out_dir, run_id, stop, show).run()
+    return InProcessEngine(scenario, out_dir, run_id, stop, show, figures).run()
 
 

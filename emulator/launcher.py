@@ -226,6 +226,7 @@ class LiveView:
         self.on_event: Any = None  # process faults (emulator/procfaults.py)
         self.joined: set[int] = set()
         self.warm: threading.Thread | None = None  # figures' import (prewarm_figures)
+        self.figures = True  # the run draws its figures (else nothing to prewarm)
         # netem's statistics (1 Hz; ~1 MB of JSON a second at N = 100) are read only for the
         # report, which keeps the last valid one: kept as bytes, decoded at the end. Enough
         # are kept to reach back to the last with links (a large swarm's every few seconds)
@@ -281,7 +282,7 @@ class LiveView:
     def prewarm_figures(self) -> None:
         """Once frames run (figures will follow): import matplotlib in a thread
         (emulator.launcher.prewarm_figures). Call with the lock held."""
-        if self.warm is None and self.clock is not None:
+        if self.warm is None and self.clock is not None and self.figures:
             self.warm = prewarm_figures()
 
     def on_alive(self, sample: zenoh.Sample) -> None:
@@ -337,10 +338,11 @@ EARLY_PROCESSES = 2 * (os.cpu_count() or 2) + 4
 
 def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = None,
         show: str = "auto", stop: threading.Event | None = None,
-        dashboard: bool = False, secure: bool = False) -> dict[str, Any]:
+        dashboard: bool = False, secure: bool = False, figures: bool = True) -> dict[str, Any]:
     """Run one swarm to the end (or until ``stop``); returns the report. With
     ``dashboard`` the live dashboard takes the terminal (``q`` closes it, the run goes on
-    with status lines).
+    with status lines). Without ``figures`` no order.png and trajectories.png are drawn
+    (and matplotlib is not imported).
 
     When a process the run needs dies (router, recorder, netem, world; or an agent before
     the run started) everything is stopped and the report and figures are still written,
@@ -366,6 +368,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     run_signer = bus.RunSigner(secret)
     sup = Supervisor(log_dir, env={bus.ENV_RUN_SECRET: secret})
     view = LiveView(scenario, run_id, run_signer)
+    view.figures = figures
     progress = Progress(scenario, run_id, "quiet" if dashboard else show)
     secret_files = sec.write(out_dir / "secrets", run_id, scenario.swarm.n,
                              connect or bus.DEFAULT_ENDPOINT) if secure else None
@@ -565,7 +568,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     report["interrupted"] = interrupted
     report["out_dir"] = str(out_dir)
     report["router"] = endpoint
-    write_outputs(report, builder, out_dir)
+    write_outputs(report, builder, out_dir, figures=figures)
     if view.warm is not None:  # never left importing while the interpreter exits
         view.warm.join(30.0)
     return report

@@ -246,11 +246,14 @@ def builder_keys_type(key: str, run_id: str) -> str | None:
         return None
 
 
-def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path) -> None:
+def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path,
+                  figures: bool = True) -> None:
+    """report.json and, with ``figures``, order.png and trajectories.png (drawn later from
+    the log by ``swarmemu report RUN.mcap`` when skipped)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    if not report.get("truth_frames"):
-        return  # stopped before frame 0: nothing to draw (and no matplotlib start-up to wait for)
+    if not figures or not report.get("truth_frames"):
+        return  # none asked for, or stopped before frame 0: nothing to draw
     from emulator import plots
 
     plots.order_plot(report, out_dir / "order.png")

@@ -191,3 +191,37 @@ def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) ->
         assert json.loads((rd / "report.json").read_text())["completed"] is True
         assert (rd / "run.mcap").stat().st_size > 100_000 and (rd / "logs" / "world.log").exists()
     assert json.loads((out / "experiment.json").read_text())["sessions"][0]["executor"] == "dask"
+
+
+def test_runs_without_their_own_figures_give_the_same_results(straight: Path,
+                                                              tmp_path: Path) -> None:
+    """--no-run-figures: each run writes report.json and run.mcap but no order.png or
+    trajectories.png (no matplotlib in it); the results are those of runs that drew them,
+    whichever engine ran them (in-process here: lockstep gives the same runs); and a run's
+    figures are drawn later from its log by `swarmemu report`."""
+    (tmp_path / "tiny.toml").write_text(TINY)
+    out = tmp_path / "out"
+    proc = experiment(out, tmp_path / "tiny.toml", "--jobs", "2", "--engine", "inprocess",
+                      "--no-run-figures")
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-2000:]
+    assert metric_columns(out) == metric_columns(straight)
+    for cell in ("c00_loss=0", "c01_loss=0.5"):
+        for seed in ("1", "2"):
+            run = out / "runs" / cell / seed
+            assert (run / "report.json").is_file() and (run / "run.mcap").stat().st_size > 100_000
+            assert not list(run.glob("*.png"))
+            drew = straight / "runs" / cell / seed
+            assert {p.name for p in drew.glob("*.png")} == {"order.png", "trajectories.png"}
+            want = json.loads((drew / "report.json").read_text())["truth_digest"]
+            assert json.loads((run / "report.json").read_text())["truth_digest"] == want
+    header = json.loads((out / "experiment.json").read_text())
+    assert header["sessions"][-1]["run_figures"] is False
+    assert (out / "plots" / "order_steady_state_vs_network.loss.png").stat().st_size > 5000
+    # drawn later, from the log
+    run = out / "runs" / "c00_loss=0" / "1"
+    later = subprocess.run(swarmemu_cmd("report", str(run / "run.mcap"), "--out",
+                                        str(tmp_path / "later")),
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert later.returncode == 0, later.stderr[-2000:]
+    assert (tmp_path / "later" / "order.png").stat().st_size > 5000
+    assert (tmp_path / "later" / "trajectories.png").stat().st_size > 5000

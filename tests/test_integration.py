@@ -46,14 +46,18 @@ def test_thesis_exchange_flocks_and_mcap_report_matches(
 
 
 def test_same_seed_same_truth_other_seed_different(tmp_path: Path, run_id: str) -> None:
+    """Also: --no-figures writes the same run without order.png and trajectories.png."""
     short = ("--duration", "20", "--set", "run.hover_s=3")
     a = run_swarm(tmp_path / "a", "thesis_exchange.toml", *short, "--seed", "7", run_id=run_id + "a")
-    b = run_swarm(tmp_path / "b", "thesis_exchange.toml", *short, "--seed", "7", run_id=run_id + "b")
+    b = run_swarm(tmp_path / "b", "thesis_exchange.toml", *short, "--seed", "7", "--no-figures",
+                  run_id=run_id + "b")
     c = run_swarm(tmp_path / "c", "thesis_exchange.toml", *short, "--seed", "8", run_id=run_id + "c")
     assert a["truth_frames"] == b["truth_frames"] == 231
     assert a["truth_digest"] == b["truth_digest"]
     assert a["order_series"] == b["order_series"]
     assert c["truth_digest"] != a["truth_digest"]
+    assert {p.name for p in (tmp_path / "a").glob("*.png")} == {"order.png", "trajectories.png"}
+    assert not list((tmp_path / "b").glob("*.png")) and (tmp_path / "b" / "report.json").is_file()
 
 
 def test_the_log_ends_on_netems_final_statistics_and_the_world_leaves_after_the_recorder(

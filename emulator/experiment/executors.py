@@ -53,6 +53,7 @@ class RunTask:
     scenario: dict[str, Any]  # resolved scenario (seed and clock applied)
     timeout_s: float
     engine: str = "processes"
+    figures: bool = True  # the run draws its own order.png and trajectories.png
 
 
 @dataclass
@@ -97,6 +98,8 @@ def execute(task: RunTask, out_dir: Path, should_stop: Callable[[], bool]) -> Ru
     log = out_dir.parent / f".{out_dir.name}.launcher.log"
     cmd = [sys.executable, "-m", "emulator.cli", "run", str(scenario_file), "--out", str(out_dir),
            "--run-id", task.run_id, "--no-dashboard", "--quiet", "--engine", task.engine]
+    if not task.figures:
+        cmd.append("--no-figures")
     # a fresh router port per run: parallel runs never share a router
     env = {**os.environ, "SWARMEMU_FRESH_PORT": "1"}
     with open(log, "wb") as fh:

@@ -35,6 +35,7 @@ class Options:
     executor: str = "local"
     scheduler: str | None = None
     engine: str = "processes"
+    run_figures: bool = True  # each run draws its order.png and trajectories.png
     show: str = "auto"  # auto | bar | lines | quiet
 
 
@@ -161,12 +162,12 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
                 skipped += 1
                 continue
             tasks.append(RunTask(cell.name, seed, f"x{token}-c{cell.index}-s{seed}", d,
-                                 exp.timeout_for(scenario), opts.engine))
+                                 exp.timeout_for(scenario), opts.engine, opts.run_figures))
     sessions = list(previous.get("sessions", []))
     session: dict[str, Any] = {"started": _now(), "finished": None, "to_run": len(tasks),
                                "resumed": skipped, "executor": opts.executor, "jobs": jobs,
                                "scheduler": opts.scheduler, "engine": opts.engine,
-                               "argv": sys.argv[1:]}
+                               "run_figures": opts.run_figures, "argv": sys.argv[1:]}
     sessions.append(session)
     header = {"swarmemu_version": __version__, **exp.header(), "clock": _clocks(exp),
               "seeds_text": _seeds_text(exp.seeds), "n_cells": len(exp.cells),
