@@ -96,8 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON at the end")
     p.add_argument("--no-figures", action="store_true",
                    help="write no order.png and trajectories.png (report.json and the log as "
-                   "always; `swarmemu report OUT/run.mcap` draws them later). Saves ~1.5 s "
-                   "of CPU a run")
+                   "always; `swarmemu report OUT/run.mcap` draws them later). Saves ~0.8 s "
+                   "of CPU a run (docs/performance.md)")
     p.add_argument("--secure", action="store_true",
                    default=os.environ.get(ENV_SECURE, "") not in ("", "0"),
                    help="per-process Zenoh credentials and a router ACL: agent K may publish "
@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-run-figures", action="store_true",
                    help="runs draw no order.png and trajectories.png of their own (the "
                    "experiment's tables and plots as always; `swarmemu report` draws a run's "
-                   "later): a small swarm's run then costs about half the CPU")
+                   "later): a small swarm's in-process run then costs up to ~40%% less CPU")
     p.add_argument("--quiet", action="store_true", help="no progress bar, only the final line")
 
     p = sub.add_parser("router", help="embedded Zenoh router (loopback by default), or a "

@@ -215,7 +215,8 @@ class LiveView:
     agents that joined (start-up progress). Samples not signed by this run are counted
     (like the recorder, which keeps them on _invalid) but never believed."""
 
-    def __init__(self, scenario: Scenario, run_id: str, run_signer: bus.RunSigner) -> None:
+    def __init__(self, scenario: Scenario, run_id: str, run_signer: bus.RunSigner,
+                 figures: bool = True) -> None:
         self.keys = Keys(run_id)
         self.builder = ReportBuilder(scenario, run_id=run_id)
         self.signer = run_signer
@@ -226,7 +227,7 @@ class LiveView:
         self.on_event: Any = None  # process faults (emulator/procfaults.py)
         self.joined: set[int] = set()
         self.warm: threading.Thread | None = None  # figures' import (prewarm_figures)
-        self.figures = True  # the run draws its figures (else nothing to prewarm)
+        self.figures = figures  # the run draws its figures (else nothing to prewarm)
         # netem's statistics (1 Hz; ~1 MB of JSON a second at N = 100) are read only for the
         # report, which keeps the last valid one: kept as bytes, decoded at the end. Enough
         # are kept to reach back to the last with links (a large swarm's every few seconds)
@@ -367,8 +368,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     secret = secrets.token_hex(16)  # only the processes of this run know it
     run_signer = bus.RunSigner(secret)
     sup = Supervisor(log_dir, env={bus.ENV_RUN_SECRET: secret})
-    view = LiveView(scenario, run_id, run_signer)
-    view.figures = figures
+    view = LiveView(scenario, run_id, run_signer, figures)
     progress = Progress(scenario, run_id, "quiet" if dashboard else show)
     secret_files = sec.write(out_dir / "secrets", run_id, scenario.swarm.n,
                              connect or bus.DEFAULT_ENDPOINT) if secure else None
