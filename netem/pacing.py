@@ -16,6 +16,7 @@ when those steps run and at which sim time; it also receives the relay's inputs:
 from __future__ import annotations
 
 import queue
+from collections import deque
 from typing import TYPE_CHECKING, Any, Protocol
 
 from emulator.clock import WallClock
@@ -26,6 +27,9 @@ if TYPE_CHECKING:
     from netem.relay import NetemRelay
 
 COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
+#: realtime: the relay's sim clock takes the best of the truths heard over this many
+#: frames of wall time (TruthClock)
+TRUTH_CLOCK_FRAMES = 10
 
 
 class RelayPacer(Protocol):
@@ -149,6 +153,36 @@ class LockstepRelayPacer:
         self.relay.publish_stats(self.next_stats, final=True)
 
 
+class TruthClock:
+    """The world's sim time as the realtime relay knows it, from truths as they arrive.
+
+    A truth of sim time ``t`` heard at wall ``w`` (the relay's own clock) says that sim
+    time at wall ``u`` is at least ``t + (u - w)``: it was published no earlier than its
+    frame, and both clocks run at 1x. The later it arrived, the looser that bound. The
+    estimate is the tightest bound over the truths of the last ``window_s`` of wall (the
+    one that came soonest), so a truth delayed by a busy moment does not set the relay's
+    clock back by its delay; the window lets the clock follow a world that fell behind
+    its schedule (it then holds the earlier bounds at most ``window_s``). No clock is
+    shared between the processes: they may be on different hosts."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._marks: deque[tuple[float, float]] = deque()  # (wall, t - wall), offsets falling
+
+    def heard(self, t: float, wall: float) -> None:
+        offset = t - wall
+        marks = self._marks
+        while marks and marks[-1][1] <= offset:
+            marks.pop()  # older and no tighter: never the best again
+        marks.append((wall, offset))
+        while marks[0][0] < wall - self.window_s:
+            marks.popleft()
+
+    def at(self, wall: float) -> float:
+        """Sim time at ``wall`` (0 before any truth; never below 0)."""
+        return max(0.0, wall + self._marks[0][1]) if self._marks else 0.0
+
+
 class RealtimeRelayPacer:
     blocking = False
     reports_lateness = True  # netem_stats carry relay_late_* (deliveries behind their due)
@@ -157,6 +191,7 @@ class RealtimeRelayPacer:
         self.relay = relay
         self.clock = WallClock()
         self._last_sim = 0.0
+        self.truth_clock = TruthClock(TRUTH_CLOCK_FRAMES * relay.sc.run.frame_s)
 
     def on_tx(self, msg: Ref) -> None:  # straight to the loop, stamped with its arrival
         self.relay.frames.put(("tx", msg, self.clock.elapsed()))
@@ -170,19 +205,17 @@ class RealtimeRelayPacer:
     def run(self) -> None:
         """Packets go on the air when they arrive and are delivered at their wall-clock
         due time (a timer on ``Netem.next_event_s``), not on frame ticks. Sim time is the
-        latest truth's t plus the wall time since it arrived (realtime runs at 1x)."""
+        world's as the truths tell it (:class:`TruthClock`: the soonest-arrived of the last
+        frames' truths, plus the wall time since it arrived; realtime runs at 1x)."""
         relay = self.relay
         truth: Truth | None = None
-        truth_wall = 0.0
+        clock = self.truth_clock
         next_stats = 0.0
         live: set[int] = set()
         positions: dict[int, tuple[float, float]] = {}
 
-        def arrival_sim(wall: float) -> float:
-            return max(0.0, truth.t + (wall - truth_wall)) if truth is not None else 0.0
-
         def sim_at(wall: float) -> float:
-            self._last_sim = max(self._last_sim, arrival_sim(wall))  # steps need monotonic time
+            self._last_sim = max(self._last_sim, clock.at(wall))  # steps need monotonic time
             return self._last_sim
 
         while not relay.stop.is_set():
@@ -200,7 +233,8 @@ class RealtimeRelayPacer:
                     return relay.publish_stats(next_stats, final=True)
                 kind, msg, wall = item
                 if kind == "truth":
-                    truth, truth_wall = msg, wall
+                    truth = msg
+                    clock.heard(truth.t, wall)
                     live = relay.sync_alive(truth)
                     positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
                     relay.apply_changes(truth.t)
@@ -210,7 +244,7 @@ class RealtimeRelayPacer:
                     # stamped with its arrival even when the loop is behind (a backlog must
                     # not collapse onto one throttle tick); late sends are handled by the
                     # next step, and their lateness shows in relay_late_*
-                    t_air = arrival_sim(wall)
+                    t_air = clock.at(wall)
                     for payload in msg.payloads:
                         relay.model.send(t_air, msg.id, payload)
                 try:

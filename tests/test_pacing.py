@@ -6,12 +6,14 @@ from __future__ import annotations
 import threading
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from emulator.barrier import FrameBarrier
 from emulator.clock import WallClock
 from emulator.config import RunConfig
 from emulator.errors import ConfigError
-from netem.pacing import RELAY_PACERS, LockstepRelayPacer, RealtimeRelayPacer
+from netem.pacing import RELAY_PACERS, LockstepRelayPacer, RealtimeRelayPacer, TruthClock
 from world.pacing import WORLD_PACERS, LockstepPacer, RealtimePacer, world_pacer
 
 
@@ -91,3 +93,51 @@ def test_lockstep_relay_ends_at_the_scenarios_last_frame_whenever_the_summary_co
     assert len(rx) == 2 * (sc.run.last_frame + 1)
     # one per sim second begun; the last one closes the run, published as the final one
     assert stats == [(0.0, False), (1.0, True)]
+
+
+def test_the_realtime_relays_clock_keeps_the_truth_that_came_soonest() -> None:
+    """The relay's sim clock (realtime) from truths as they arrive. Before, the latest
+    truth set it, so a truth that came 15 ms late (the world still publishing, the relay's
+    core busy) held the relay's clock 15 ms behind the world's: at 25 UAVs its 2 Hz ticks
+    went out 16 ms late at the median, and 1% of the poses missed the receiver's next step
+    (latency to use p99 0.124 s > 0.120 s)."""
+    clock = TruthClock(window_s=1.0)
+    assert clock.at(5.0) == 0.0  # nothing heard yet
+    clock.heard(0.0, wall=10.002)  # frame 0, 2 ms after it was published
+    assert clock.at(10.05) == pytest.approx(0.048)
+    clock.heard(0.1, wall=10.117)  # frame 1, 17 ms late: the first truth is the tighter
+    assert clock.at(10.15) == pytest.approx(0.148)
+    clock.heard(0.2, wall=10.201)  # frame 2, 1 ms: tighter still
+    assert clock.at(10.25) == pytest.approx(0.249)
+    # the world fell behind its schedule (frames 80 ms late from frame 3 on): the tighter
+    # bounds hold for the window, then the clock follows the world's frames
+    for k in range(3, 40):
+        clock.heard(0.1 * k, wall=10.0 + 0.1 * k + 0.08)
+        # frame 2's bound (heard at 10.201) is in the window up to frame 11 (heard 11.18)
+        expected = 0.1 * k + (0.089 if k <= 11 else 0.01)
+        assert clock.at(10.0 + 0.1 * k + 0.09) == pytest.approx(expected), k
+    assert clock.at(14.0) == pytest.approx(4.0 - 0.08)
+    assert TruthClock(1.0).at(0.0) == 0.0
+    early = TruthClock(1.0)
+    early.heard(0.0, wall=3.0)
+    assert early.at(2.5) == 0.0  # never below 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.3), st.floats(0.0, 0.05)), min_size=1, max_size=60),
+       st.floats(0.05, 2.0), st.floats(0.0, 0.2))
+def test_truth_clock_is_the_tightest_bound_of_its_window(
+        frames: list[tuple[float, float]], window_s: float, ahead: float) -> None:
+    """Against every bound in the window, recomputed: t_j + (u - w_j), its maximum over the
+    truths heard within ``window_s`` of the last one (walls only grow; sim times too)."""
+    clock = TruthClock(window_s)
+    heard: list[tuple[float, float]] = []
+    wall, t = 100.0, 0.0
+    for step, delay in frames:
+        wall, t = wall + step, t + step
+        w = max(wall + delay, heard[-1][0] if heard else 0.0)  # arrivals keep their order
+        clock.heard(t, w)
+        heard.append((w, t))
+        u = w + ahead
+        bounds = [tj + (u - wj) for wj, tj in heard if wj >= w - window_s]
+        assert clock.at(u) == pytest.approx(max(0.0, max(bounds)), abs=1e-12)
