@@ -112,3 +112,17 @@ def router_endpoint() -> Any:
             router.wait(timeout=10)
         except subprocess.TimeoutExpired:
             router.kill()
+
+
+def batch_frames(mcap_path: Path, type_name: str, frame_s: float = 0.1) -> list[tuple[int, list[int]]]:
+    """Each ``batch/<type_name>`` message of a log: (the frame of its log_time, the k of
+    its rows)."""
+    from mcap.reader import make_reader
+
+    out = []
+    with open(mcap_path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic.endswith(f"/batch/{type_name}"):
+                rows = json.loads(message.data)["cols"]["k"]
+                out.append((round(message.log_time / 1e9 / frame_s), rows))
+    return out

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ROOT, run_swarm, swarmemu_cmd
+from conftest import ROOT, batch_frames, run_swarm, swarmemu_cmd
 from mcap.reader import make_reader
 
 from emulator import config
@@ -225,6 +225,8 @@ def test_inprocess_run_writes_a_log_the_report_reads(tmp_path: Path) -> None:
     assert recomputed["truth_digest"] == report["truth_digest"]
     assert recomputed["messages"] == report["messages"]
     assert json.loads((out / "report.json").read_text())["engine"] == "inprocess"
+    odom = batch_frames(out / "run.mcap", "odom")  # at its frame's time (truth comes first)
+    assert [f for f, _ in odom] == list(range(50)) and all(rows == [f] * 3 for f, rows in odom)
 
 
 @pytest.mark.integration

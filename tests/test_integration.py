@@ -10,7 +10,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ROOT, SCENARIOS, kill_all, processes_with, run_swarm, swarmemu_cmd, wait_gone
+from conftest import (ROOT, SCENARIOS, batch_frames, kill_all, processes_with, run_swarm,
+                      swarmemu_cmd, wait_gone)
 
 from emulator.errors import EmulatorError
 from emulator.report import comparable, read_mcap, report_from_mcap
@@ -43,6 +44,11 @@ def test_thesis_exchange_flocks_and_mcap_report_matches(
     assert comparable(recomputed) == comparable(report)
     meta, _, _ = read_mcap(tmp_path / "run.mcap")
     assert meta["seed"] == "1" and json.loads(meta["scenario"])["flocking"]["d_des_m"] == 6.0
+    # the world publishes a frame's truth before its odometry: each odometry is logged at
+    # its own frame's time (it was the frame before's when truth came last)
+    odom = batch_frames(tmp_path / "run.mcap", "odom")
+    assert sum(len(rows) for _, rows in odom) == 4 * (frames - 1)
+    assert all(rows == [f] * len(rows) for f, rows in odom), odom[:3]
 
 
 def test_same_seed_same_truth_other_seed_different(tmp_path: Path, run_id: str) -> None:

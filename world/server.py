@@ -323,6 +323,13 @@ class WorldServer:
                     if packed is None:
                         detections = detections_by_observer(det, ids)
             blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids], self.sc.flocking.d_p_m)
+        # truth first: the realtime relay's clock follows it (netem/pacing.py, TruthClock)
+        self.pub["truth"].put(Truth(
+            k=k, t=t, ids=tuple(alive), x=tuple(float(pos[i, 0]) for i in alive),
+            y=tuple(float(pos[i, 1]) for i in alive), z=tuple(float(model.z[i]) for i in alive),
+            yaw=tuple(float(model.yaw[i]) for i in alive),
+            vx=tuple(float(vel[i, 0]) for i in alive), vy=tuple(float(vel[i, 1]) for i in alive),
+            phase=mission.PHASE_OF[cmd], alive=tuple(answering), blind_pairs=int(blind)).encode())
         for i in answering if inputs else ():
             o = self.faults.odometry(i, k, model.odometry(i))
             model.note_odometry(i, o)
@@ -338,12 +345,6 @@ class WorldServer:
             if uvdar_due:
                 self.uvdar_pub[i].put(packed[i] if packed is not None else Uvdar(
                     k=k, t=t, id=i, detections=tuple(detections.get(i, ()))).encode())
-        self.pub["truth"].put(Truth(
-            k=k, t=t, ids=tuple(alive), x=tuple(float(pos[i, 0]) for i in alive),
-            y=tuple(float(pos[i, 1]) for i in alive), z=tuple(float(model.z[i]) for i in alive),
-            yaw=tuple(float(model.yaw[i]) for i in alive),
-            vx=tuple(float(vel[i, 0]) for i in alive), vy=tuple(float(vel[i, 1]) for i in alive),
-            phase=mission.PHASE_OF[cmd], alive=tuple(answering), blind_pairs=int(blind)).encode())
         self._silent_before = set(silent)
 
 
