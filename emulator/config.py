@@ -72,6 +72,10 @@ class RunConfig:
     connect_timeout_s: float = _f(30.0, "how long a process retries connecting to its Zenoh "
                                   "router before giving up (start-up ordering, compose)",
                                   lo=0.0, hi=3600.0, unit="s")
+    realtime_nice: int = _f(-10, "realtime: the world and netem ask the OS for this nice "
+                            "value, ahead of the agents (needs root, CAP_SYS_NICE or "
+                            "RLIMIT_NICE; without, they keep theirs); 0 = leave it",
+                            lo=-20, hi=0)
     name: str = _f("swarm", "scenario name, shown in reports; the default run id starts "
                    "with it (other characters than A-Z a-z 0-9 _ - become -)")
 

@@ -106,6 +106,7 @@ class World:
     frames: int = 0
     overruns: int = 0
     rtf: float | None = None
+    nice: int | None = None  # the world's scheduling nice (None: not in the log)
 
 
 @dataclass(frozen=True)
@@ -116,6 +117,7 @@ class Relay:
     late_p99_s: float | None = None
     late_max_s: float | None = None
     deliveries: int = 0
+    nice: int | None = None  # the relay's scheduling nice (None: not in the log)
 
 
 def _key(x: float) -> int:
@@ -231,7 +233,8 @@ class FidelityAccumulator:
                           "input_age_max_s": percentiles(self._ages) or None}
         if late or skipped:
             reasons.append(f"control steps: {late} late, {skipped} skipped")
-        out["world"] = {"frames": world.frames, "overruns": world.overruns, "rtf": world.rtf}
+        out["world"] = {"frames": world.frames, "overruns": world.overruns, "rtf": world.rtf,
+                        "nice": world.nice}
         if p.clock == "realtime":
             if world.frames and world.overruns > OVERRUN_FRACTION_MAX * world.frames:
                 reasons.append(f"world overran {world.overruns} of {world.frames} frames")
@@ -242,6 +245,7 @@ class FidelityAccumulator:
         if relay is not None and p.clock == "realtime":
             out["relay"] = {"late_p50_s": relay.late_p50_s, "late_p99_s": relay.late_p99_s,
                             "late_max_s": relay.late_max_s, "deliveries": relay.deliveries,
+                            "nice": relay.nice,
                             "promised_p99_max_s": RELAY_LATE_P99_MAX_S}
             if relay.late_p99_s is not None and relay.late_p99_s > RELAY_LATE_P99_MAX_S:
                 reasons.append(f"relay late by {1e3 * relay.late_p99_s:.1f} ms at p99 "

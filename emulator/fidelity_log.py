@@ -49,7 +49,8 @@ class FidelityLog:
         self.acc.promise = dataclasses.replace(
             p, window_s=(t0, max(t0, min(t1, last_t + p.frame_s))), excluded=lost)
         frames = summary.frames if summary else (clock.k + 1 if clock else 0)
-        world = World(frames=frames, overruns=clock.overruns if clock else 0, rtf=rtf)
+        world = World(frames=frames, overruns=clock.overruns if clock else 0, rtf=rtf,
+                      nice=summary.nice if summary else None)
         relay = None
         ratios = None
         if netem is not None:
@@ -58,7 +59,8 @@ class FidelityLog:
                 relay = Relay(late_p50_s=tot.get("relay_late_p50_s"),
                               late_p99_s=tot.get("relay_late_p99_s"),
                               late_max_s=tot.get("relay_late_max_s"),
-                              deliveries=int(tot.get("relay_deliveries", 0)))
+                              deliveries=int(tot.get("relay_deliveries", 0)),
+                              nice=_int_or_none(tot.get("nice")))
             ratios = {}
             for key, link in netem.links.items():
                 src, _, dst = key.partition("->")
@@ -76,3 +78,7 @@ class FidelityLog:
                                   "their receptions")
             out["verdict"] = "unknown" if len(out["reasons"]) == 1 else "degraded"
         return out
+
+
+def _int_or_none(x: Any) -> int | None:
+    return x if type(x) is int else None

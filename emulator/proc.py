@@ -22,6 +22,35 @@ def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:
     return dict(zip(SEED_STREAMS, children, strict=True))
 
 
+def raise_priority(nice: int, log: logging.Logger | None = None) -> int:
+    """Ask the OS to schedule this process at ``nice`` (lower is sooner; < 0 needs root,
+    CAP_SYS_NICE or an RLIMIT_NICE that allows it). Call it before starting threads: they
+    inherit the calling thread's nice. A session leader (as `swarmemu run` starts every
+    process) also sets its session's autogroup, which is what the kernel weighs between
+    sessions when autogrouping is on; a process sharing a session (a shell's) leaves the
+    autogroup alone, it is not its own. Returns the nice in effect; one warning when it
+    could not be had. ``nice`` >= 0 changes nothing."""
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    if nice >= 0 or before <= nice:
+        return before
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError:
+        pass
+    if os.getsid(0) == os.getpid():
+        try:
+            with open("/proc/self/autogroup", "w") as fh:
+                fh.write(str(nice))
+        except OSError:
+            pass
+    now = os.getpriority(os.PRIO_PROCESS, 0)
+    if now != nice and log is not None:
+        log.warning("realtime: could not raise this process's scheduling priority to nice "
+                    "%d (needs root, CAP_SYS_NICE or RLIMIT_NICE); running at nice %d "
+                    "(run.realtime_nice, docs/performance.md)", nice, now)
+    return now
+
+
 def stop_event() -> threading.Event:
     """An event set by SIGINT or SIGTERM (the process then finishes cleanly)."""
     ev = threading.Event()

@@ -703,6 +703,8 @@ class Summary(Message):
     contacts: int = _f("int", "body contacts the physics engine saw (100 Hz)", lo=0)
     completed: bool = _f("bool", "the run reached its end (false: stopped early)")
     timing: dict = _f("json", "world's wall-time budget per frame by phase (s)", default={})
+    nice: int = _f("int", "the world's scheduling nice value (realtime asks for "
+                   "run.realtime_nice)", lo=-20, hi=19, default=0)
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

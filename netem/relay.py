@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import queue
 import threading
 from collections import Counter
@@ -26,7 +27,7 @@ from emulator.config import NetworkConfig, Scenario
 from emulator.errors import ConfigError
 from emulator.hello import Greeter
 from emulator.keys import Keys
-from emulator.proc import seed_streams
+from emulator.proc import raise_priority, seed_streams
 from emulator.protocol import DropCounter, Event, NetemStats, Odom, Ref, Rx, Summary, Truth
 from netem.faults import NetemFaults
 from netem.geometry import obstacle_blocker
@@ -56,6 +57,7 @@ class NetemRelay:
         self.keys = Keys(run_id)
         self.connect = connect
         self.stop = stop
+        self.nice = os.getpriority(os.PRIO_PROCESS, 0)  # what the OS schedules us at
         ids = list(range(scenario.swarm.n))
         self.model = Netem(scenario.network, ids, seed_streams(scenario.run.seed)["netem"],
                            blockers=obstacle_blocker(scenario.world.obstacles))
@@ -212,7 +214,7 @@ class NetemRelay:
         st = self.model.stats(with_links=with_links)
         totals = dict(st["totals"], invalid_dropped=self.drops.total, **self.faults.counts)
         if self.pacer.reports_lateness:
-            totals.update(relay_lateness(self.late_hist))
+            totals.update(relay_lateness(self.late_hist), nice=self.nice)
         pub = self.final_stats_pub if final else self.stats_pub
         pub.put(NetemStats(t=t, totals=totals, links=st["links"],
                            links_omitted=not with_links, final=final).encode())
@@ -237,6 +239,8 @@ def relay_lateness(hist: Counter[int]) -> dict[str, Any]:
 
 
 def main(scenario: Scenario, run_id: str, connect: str, stop: threading.Event) -> int:
+    if scenario.run.clock == "realtime":  # before any thread starts: they inherit it
+        raise_priority(scenario.run.realtime_nice, _LOG)
     return NetemRelay(scenario, run_id, connect, stop).run()
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import time
@@ -42,6 +43,8 @@ def test_thesis_exchange_flocks_and_mcap_report_matches(
     recomputed, _ = report_from_mcap(tmp_path / "run.mcap")
     assert recomputed["log_complete"] is True
     assert comparable(recomputed) == comparable(report)
+    # lockstep asks for no priority: the world runs at the nice it was started with
+    assert report["fidelity"]["world"]["nice"] == os.getpriority(os.PRIO_PROCESS, 0)
     meta, _, _ = read_mcap(tmp_path / "run.mcap")
     assert meta["seed"] == "1" and json.loads(meta["scenario"])["flocking"]["d_des_m"] == 6.0
     # the world publishes a frame's truth before its odometry: each odometry is logged at

@@ -3,7 +3,9 @@ lockstep and realtime, with the frame loops themselves time-agnostic."""
 
 from __future__ import annotations
 
+import os
 import threading
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
@@ -141,3 +143,48 @@ def test_truth_clock_is_the_tightest_bound_of_its_window(
         u = w + ahead
         bounds = [tj + (u - wj) for wj, tj in heard if wj >= w - window_s]
         assert clock.at(u) == pytest.approx(max(0.0, max(bounds)), abs=1e-12)
+
+
+_PRIORITY_CHILD = """
+import logging, os, sys
+logging.basicConfig(level=logging.WARNING, format="%(message)s")
+from emulator.proc import raise_priority
+if sys.argv[2:] == ["user"]:  # as a user without CAP_SYS_NICE (started as root)
+    os.setgid(65534)
+    os.setuid(65534)
+got = raise_priority(int(sys.argv[1]), logging.getLogger("t"))
+print(got, os.getpriority(os.PRIO_PROCESS, 0), open("/proc/self/autogroup").read().split()[-1])
+"""
+
+
+def _priority_child(nice: int, *extra: str, **popen: Any) -> tuple[list[int], str]:
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+    proc = subprocess.run([sys.executable, "-c", _PRIORITY_CHILD, str(nice), *extra], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60, **popen)
+    assert proc.returncode == 0, proc.stderr
+    return [int(x) for x in proc.stdout.split()], proc.stderr
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"), reason="no autogroups")
+def test_raise_priority_takes_what_the_os_allows_and_says_when_it_cannot() -> None:
+    """emulator.proc.raise_priority: the process's nice, and its session's autogroup only
+    when it leads its session (as every process `swarmemu run` starts does)."""
+    inherited = os.getpriority(os.PRIO_PROCESS, 0)
+    mine = int(open("/proc/self/autogroup").read().split()[-1])
+    if os.geteuid() != 0:
+        got, err = _priority_child(-10, start_new_session=True)
+        assert got == [inherited, inherited, mine] and "could not raise" in err
+        return
+    got, err = _priority_child(-10, start_new_session=True)  # a session leader: both
+    assert got == [-10, -10, -10] and err == ""
+    got, err = _priority_child(-10)  # in our session: its autogroup is ours, left alone
+    assert got == [-10, -10, mine] and err == ""
+    got, err = _priority_child(0, start_new_session=True)  # 0: nothing asked
+    assert got == [inherited, inherited, 0] and err == ""
+    # a user without CAP_SYS_NICE: it keeps its nice, and one warning says why
+    got, err = _priority_child(-10, "user", start_new_session=True)
+    assert got == [inherited, inherited, 0]
+    assert "could not raise this process's scheduling priority to nice -10" in err

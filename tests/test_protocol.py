@@ -150,8 +150,9 @@ def _float(f: dataclasses.Field) -> st.SearchStrategy:
 
 
 def _int(f: dataclasses.Field) -> st.SearchStrategy:
-    lo = f.metadata["lo"]
-    return st.integers(min_value=_I64[0] if lo is None else int(lo), max_value=_I64[1])
+    lo, hi = f.metadata["lo"], f.metadata["hi"]
+    return st.integers(min_value=_I64[0] if lo is None else int(lo),
+                       max_value=_I64[1] if hi is None else int(hi))
 
 
 _json_leaf = (st.none() | st.booleans() | st.integers(*_I64) | st.floats(**_finite)

@@ -64,3 +64,21 @@ def test_realtime_that_cannot_keep_up_says_degraded(tmp_path: Path, run_id: str)
     assert f["reasons"], f
     assert f["world"]["overruns"] > 0.01 * f["world"]["frames"]
     assert any(r.startswith("world overran") for r in f["reasons"])
+
+
+def test_realtime_world_and_netem_run_ahead_of_the_agents_as_the_os_allows(
+        tmp_path: Path, run_id: str) -> None:
+    """run.realtime_nice (-10): in realtime the world and netem ask for it before their
+    threads start; the log says what they got (summary.nice, netem's totals.nice), and
+    the report's fidelity shows it. Root (as here) gets it; a user without CAP_SYS_NICE
+    keeps the nice it was started with, and the world's log says so."""
+    import os
+
+    report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime",
+                       "--duration", "2", "--set", "run.hover_s=1", run_id=run_id)
+    inherited = os.getpriority(os.PRIO_PROCESS, 0)
+    expected = min(-10, inherited) if os.geteuid() == 0 else inherited
+    f = report["fidelity"]
+    assert f["world"]["nice"] == expected and f["relay"]["nice"] == expected, f
+    world_log = (tmp_path / "logs" / "world.log").read_text()
+    assert ("could not raise" in world_log) == (expected != -10 and inherited > -10)

@@ -10,6 +10,7 @@ integrate the physics.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -26,7 +27,7 @@ from emulator.config import Scenario
 from emulator.errors import ProcessError
 from emulator.hello import Greeter
 from emulator.keys import Keys
-from emulator.proc import seed_streams
+from emulator.proc import raise_priority, seed_streams
 from emulator.protocol import (Clock, DropCounter, Event, Join, Mission, Odom, Ref, Rx, Summary,
                                Truth, Uvdar)
 from sensing import WorldSensor, sensing_mode
@@ -59,6 +60,7 @@ class WorldServer:
         self.opts = opts
         self.keys = Keys(opts.run_id)
         self.stop = stop
+        self.nice = os.getpriority(os.PRIO_PROCESS, 0)  # what the OS schedules us at
         streams = seed_streams(scenario.run.seed)
         self.model = WorldModel(scenario, streams["world"])
         self.sensing = sensing_mode(scenario)
@@ -288,7 +290,8 @@ class WorldServer:
         self.pub["summary"].put(Summary(
             t=t, wall_s=wall_s, frames=k + 1, lost=tuple(lost),
             lost_why=tuple(self.lost[i] for i in lost), invalid=self.drops.total,
-            contacts=model.contacts, completed=k >= last_k, timing=self._timing(k)).encode())
+            contacts=model.contacts, completed=k >= last_k, timing=self._timing(k),
+            nice=self.nice).encode())
         return 130 if self.stop.is_set() and k < last_k else 0
 
     def _publish_frame(self, k: int, t: float, cmd: str, uvdar_every: int,
@@ -350,5 +353,7 @@ class WorldServer:
 
 def main(scenario: Scenario, run_id: str, connect: str, wait_roles: tuple[str, ...],
          stop: threading.Event) -> int:
+    if scenario.run.clock == "realtime":  # before any thread starts: they inherit it
+        raise_priority(scenario.run.realtime_nice, _LOG)
     server = WorldServer(scenario, WorldOptions(run_id, connect, wait_roles), stop)
     return server.run()
