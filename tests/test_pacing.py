@@ -175,8 +175,8 @@ def test_raise_priority_takes_what_the_os_allows_and_says_when_it_cannot() -> No
     inherited = os.getpriority(os.PRIO_PROCESS, 0)
     mine = int(open("/proc/self/autogroup").read().split()[-1])
     if os.geteuid() != 0:
-        got, err = _priority_child(-10, start_new_session=True)
-        assert got == [inherited, inherited, mine] and "could not raise" in err
+        got, err = _priority_child(-10, start_new_session=True)  # a new autogroup: nice 0
+        assert got == [inherited, inherited, 0] and "could not raise" in err
         return
     got, err = _priority_child(-10, start_new_session=True)  # a session leader: both
     assert got == [-10, -10, -10] and err == ""
