@@ -126,3 +126,15 @@ def batch_frames(mcap_path: Path, type_name: str, frame_s: float = 0.1) -> list[
                 rows = json.loads(message.data)["cols"]["k"]
                 out.append((round(message.log_time / 1e9 / frame_s), rows))
     return out
+
+
+def may_raise_priority(nice: int) -> bool:
+    """Whether this process may lower its nice to ``nice``: CAP_SYS_NICE in its effective
+    set (root has it on a host; a container's root may not), or an RLIMIT_NICE that
+    allows it (ceiling 20 - limit)."""
+    import resource
+    for line in open("/proc/self/status"):
+        if line.startswith("CapEff:") and int(line.split()[1], 16) >> 23 & 1:
+            return True
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)
+    return soft == resource.RLIM_INFINITY or 20 - soft <= nice

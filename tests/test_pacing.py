@@ -153,11 +153,20 @@ if sys.argv[2:] == ["user"]:  # as a user without CAP_SYS_NICE (started as root)
     os.setgid(65534)
     os.setuid(65534)
 got = raise_priority(int(sys.argv[1]), logging.getLogger("t"))
-print(got, os.getpriority(os.PRIO_PROCESS, 0), open("/proc/self/autogroup").read().split()[-1])
+# the file is empty where the process is in a cgroup of its own (a container): no autogroup
+print(got, os.getpriority(os.PRIO_PROCESS, 0), (open("/proc/self/autogroup").read().split()
+                                                or ["none"])[-1])
 """
 
 
-def _priority_child(nice: int, *extra: str, **popen: Any) -> tuple[list[int], str]:
+def _autogroup_nice() -> int | None:
+    """This process's autogroup nice; None where it is in no autogroup (the file is empty
+    when its cgroup is not the root one, as in a container)."""
+    words = open("/proc/self/autogroup").read().split()
+    return int(words[-1]) if words else None
+
+
+def _priority_child(nice: int, *extra: str, **popen: Any) -> tuple[list[int | None], str]:
     import subprocess
     import sys
 
@@ -165,7 +174,7 @@ def _priority_child(nice: int, *extra: str, **popen: Any) -> tuple[list[int], st
     proc = subprocess.run([sys.executable, "-c", _PRIORITY_CHILD, str(nice), *extra], cwd=ROOT,
                           capture_output=True, text=True, timeout=60, **popen)
     assert proc.returncode == 0, proc.stderr
-    return [int(x) for x in proc.stdout.split()], proc.stderr
+    return [None if x == "none" else int(x) for x in proc.stdout.split()], proc.stderr
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"), reason="no autogroups")
@@ -173,18 +182,24 @@ def test_raise_priority_takes_what_the_os_allows_and_says_when_it_cannot() -> No
     """emulator.proc.raise_priority: the process's nice, and its session's autogroup only
     when it leads its session (as every process `swarmemu run` starts does)."""
     inherited = os.getpriority(os.PRIO_PROCESS, 0)
-    mine = int(open("/proc/self/autogroup").read().split()[-1])
-    if os.geteuid() != 0:
-        got, err = _priority_child(-10, start_new_session=True)  # a new autogroup: nice 0
-        assert got == [inherited, inherited, 0] and "could not raise" in err
+    mine = _autogroup_nice()
+    # 0 asks nothing; it also shows what a new session's autogroup is here: nice 0, or none
+    # at all where the kernel shows none (in a container's cgroup)
+    got, err = _priority_child(0, start_new_session=True)
+    fresh = got[2]
+    assert got[:2] == [inherited, inherited] and fresh in (0, None) and err == ""
+    from conftest import may_raise_priority
+    if not may_raise_priority(-10):
+        got, err = _priority_child(-10, start_new_session=True)
+        assert got == [inherited, inherited, fresh] and "could not raise" in err
         return
     got, err = _priority_child(-10, start_new_session=True)  # a session leader: both
-    assert got == [-10, -10, -10] and err == ""
+    assert got == [-10, -10, None if fresh is None else -10] and err == ""
     got, err = _priority_child(-10)  # in our session: its autogroup is ours, left alone
     assert got == [-10, -10, mine] and err == ""
-    got, err = _priority_child(0, start_new_session=True)  # 0: nothing asked
-    assert got == [inherited, inherited, 0] and err == ""
+    if os.geteuid() != 0:
+        return
     # a user without CAP_SYS_NICE: it keeps its nice, and one warning says why
     got, err = _priority_child(-10, "user", start_new_session=True)
-    assert got == [inherited, inherited, 0]
+    assert got == [inherited, inherited, fresh]
     assert "could not raise this process's scheduling priority to nice -10" in err

@@ -74,10 +74,11 @@ def test_realtime_world_and_netem_run_ahead_of_the_agents_as_the_os_allows(
     keeps the nice it was started with, and the world's log says so."""
     import os
 
+    from conftest import may_raise_priority
     report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime",
                        "--duration", "2", "--set", "run.hover_s=1", run_id=run_id)
     inherited = os.getpriority(os.PRIO_PROCESS, 0)
-    expected = min(-10, inherited) if os.geteuid() == 0 else inherited
+    expected = min(-10, inherited) if may_raise_priority(-10) else inherited
     f = report["fidelity"]
     assert f["world"]["nice"] == expected and f["relay"]["nice"] == expected, f
     world_log = (tmp_path / "logs" / "world.log").read_text()
