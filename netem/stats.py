@@ -227,13 +227,15 @@ def link_key(src: int, dst: int) -> str:
 
 def links_every(n_links: int) -> int:
     """How many statistics messages in a row carry one with every link's entries: 1 up
-    to LINK_ENTRIES_PER_MESSAGE links (a swarm of 32), then enough that no more than
-    that many entries are published per message on average (10 at 100 UAVs: 9 900
-    links, 2.6 MB of entries, ~0.2 s of netem's CPU to make, in a message a second)."""
+    to LINK_ENTRIES_PER_MESSAGE links (a swarm of 16), then enough that no more than
+    that many entries are published per message on average (8 at 45 UAVs, 40 at 100:
+    9 900 links, 2.6 MB of entries, ~0.06 s of netem's CPU to make and as much to read).
+    In realtime a message with every link holds netem's loop: at 45 UAVs, 1 in 2 of them
+    (1 000 entries a message) made the relay's p99 lateness 19-39 ms, 1 in 8 15-16 ms."""
     return max(1, -(-n_links // LINK_ENTRIES_PER_MESSAGE))
 
 
-LINK_ENTRIES_PER_MESSAGE = 1000
+LINK_ENTRIES_PER_MESSAGE = 250
 
 
 def summarise(links: Mapping[tuple[int, int], LinkStats],

@@ -578,12 +578,12 @@ def test_summarise_totals_are_the_merge_of_every_link_with_or_without_links(rows
 
 
 def test_links_every() -> None:
-    """Every statistics message has its links up to 1 000 (a 32-UAV swarm); past that,
-    one in every ceil(links / 1 000)."""
+    """Every statistics message has its links up to 250 (a 16-UAV swarm); past that,
+    one in every ceil(links / 250)."""
     from netem.stats import links_every
 
-    assert [links_every(n * (n - 1)) for n in (1, 2, 4, 32, 33, 50, 100, 200)] == \
-        [1, 1, 1, 1, 2, 3, 10, 40]
+    assert [links_every(n * (n - 1)) for n in (1, 2, 4, 16, 17, 32, 45, 100, 200)] == \
+        [1, 1, 1, 1, 2, 4, 8, 40, 160]
 
 
 @settings(max_examples=60, deadline=None)
