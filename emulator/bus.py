@@ -87,6 +87,10 @@ def role_config_file(role: str) -> Path | None:
     return path
 
 
+#: batches of Zenoh's data-priority tx queue per link (Zenoh's default: 2)
+TX_QUEUE_BATCHES = 16
+
+
 def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
@@ -103,6 +107,14 @@ def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
     # every receiver maps, which made an agent's RSS 70-90 MB at N = 100 instead of 50
     # (docs/performance.md, "Memory per agent"); our messages are small, the copies cheap
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    # room for a frame's burst: a realtime world publishes a frame's truth, odometry and
+    # UVDAR at once (~300 KB at 50 UAVs, UVDAR) and a subscriber (the launcher, the
+    # recorder) takes every message of the run; with Zenoh's 2 batches of 64 KB, what did
+    # not fit within 1 ms was dropped (realtime publishers drop rather than block): at 50
+    # UAVs the launcher heard 19 273-19 470 of 20 000 odometries and agents missed frames
+    # (skipped control steps). 16 dropped none. Batches are allocated
+    # when used (allocation lazy), so an idle queue costs nothing.
+    conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
     return conf
 
 

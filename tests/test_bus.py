@@ -130,3 +130,15 @@ def test_a_process_started_beside_its_router_retries_soon_and_quietly(
         else:
             assert 2 <= len(times) <= 4 and gaps[0] > 0.4 and gaps[1] > 0.4, gaps  # last: what is left
             assert warned
+
+
+def test_every_session_has_room_for_a_frames_burst() -> None:
+    """Zenoh's data queue per link: 16 batches instead of its default 2, in clients and
+    routers alike. With 2, a realtime run of 50 UAVs (UVDAR) dropped 2-4% of the
+    odometries on their way to the launcher, and agents skipped control steps
+    (docs/decisions.md, "Room for a frame's burst")."""
+    from emulator import bus
+    assert bus.TX_QUEUE_BATCHES == 16
+    for conf in (bus.client_config("tcp/127.0.0.1:7447"), bus.router_config("tcp/127.0.0.1:7447")):
+        assert conf.get_json("transport/link/tx/queue/size/data") == "16"
+        assert conf.get_json("transport/link/tx/queue/size/data_high") == "2"  # the rest: Zenoh's
