@@ -237,7 +237,11 @@ class LogTransform:
         self._tx: dict[bytes, tuple[int, int, float]] = {}  # payload -> (src, seq, t)
         self.invalid = 0  # payloads of a key that failed validation (not those inside one)
         self.corrupt_deliveries = 0
-        self._held: list[tuple[str, Rx]] = []  # rx bundles waiting for their transmissions
+        #: rx bundles waiting for their transmissions, each with its deliveries that are
+        #: valid poses (decoded once, when it was held: release only looks them up)
+        self._held: list[tuple[str, Rx, tuple[bytes, ...]]] = []
+        self._changes = 0  # transmissions remembered and bundles held so far (for release)
+        self._released_at: tuple[int, float | None] = (-1, None)
         self.last: Any = None  # the message of the last sample given to records()
         #: uvdar records keep ``cov`` until :func:`settle_uvdar_cov` decides, for many at
         #: once (the recorder: a frame's records together), whether the model gives it
@@ -268,8 +272,10 @@ class LogTransform:
         if isinstance(msg, Ref):
             return self._ref(key, msg)
         if isinstance(msg, Rx):
-            if self._waits(msg):
-                self._held.append((key, msg))
+            poses = self._waiting_poses(msg)
+            if poses is not None:
+                self._held.append((key, msg, poses))
+                self._changes += 1
                 return [Record(key, "rx", _HELD)]
             return self._rx(key, msg)
         if isinstance(msg, Uvdar):
@@ -294,6 +300,7 @@ class LogTransform:
 
     def _remember(self, payload: bytes, pose: Pose) -> None:
         self._tx[payload] = (pose.src, pose.seq, pose.t)
+        self._changes += 1
         cutoff = pose.t - TX_MEMORY_S
         while self._tx:  # oldest first (insertion order); transmissions come in time order
             first = next(iter(self._tx))
@@ -301,16 +308,23 @@ class LogTransform:
                 break
             del self._tx[first]
 
-    def _waits(self, rx: Rx) -> bool:
-        """Some delivery is a valid pose of no transmission logged yet."""
+    def _waiting_poses(self, rx: Rx) -> tuple[bytes, ...] | None:
+        """None when no delivery is a valid pose of no transmission logged yet; else every
+        delivery that is a valid pose (those remembered are: only poses are), which
+        :meth:`release` looks up in the remembered ones instead of decoding them again.
+        The bundle waits while one of them is not remembered: the same test as decoding
+        each delivery not remembered, since what a pose's bytes decode to never changes."""
+        poses: list[bytes] = []
+        waits = False
         for payload in rx.payloads:
             if payload not in self._tx:
                 try:
                     Pose.decode(payload)
                 except ProtocolError:
                     continue
-                return True
-        return False
+                waits = True
+            poses.append(payload)
+        return tuple(poses) if waits else None
 
     @property
     def held(self) -> int:
@@ -320,13 +334,18 @@ class LogTransform:
         """The records of held rx bundles whose transmissions are now logged, or that
         waited :data:`HOLD_S` of sim time (``now_t``; None: all, at the end of the log):
         those keep their unmatched deliveries (fate 2, raw on ``_invalid``)."""
+        if now_t is not None and self._released_at == (self._changes, now_t):
+            return []  # nothing remembered or held, and no time passed, since the last look
+        self._released_at = (self._changes, now_t)
         out: list[Record] = []
-        keep: list[tuple[str, Rx]] = []
-        for key, rx in self._held:
-            if now_t is None or rx.t <= now_t - HOLD_S or not self._waits(rx):
+        keep: list[tuple[str, Rx, tuple[bytes, ...]]] = []
+        tx = self._tx
+        for held in self._held:
+            key, rx, poses = held
+            if now_t is None or rx.t <= now_t - HOLD_S or all(p in tx for p in poses):
                 out += self._rx(key, rx)
             else:
-                keep.append((key, rx))
+                keep.append(held)
         self._held = keep
         return out
 

@@ -91,6 +91,75 @@ def test_transmission_logged_once_and_each_delivery_as_a_row() -> None:
         (3, 9, 2, 0.6, "unmatched")]
 
 
+class _DecodingEveryTime(LogTransform):
+    """release as it was before 24 Dec: every held bundle's deliveries not remembered are
+    decoded again at every call (at 60 UAVs in realtime that was two thirds of the
+    recorder's CPU, and the recorder fell 15 s behind)."""
+
+    def release(self, now_t: float | None) -> list:
+        def waits(rx: Rx) -> bool:
+            for payload in rx.payloads:
+                if payload not in self._tx:
+                    try:
+                        Pose.decode(payload)
+                    except ProtocolError:
+                        continue
+                    return True
+            return False
+        out, keep = [], []
+        for held in self._held:
+            key, rx = held[0], held[1]
+            if now_t is None or rx.t <= now_t - HOLD_S or not waits(rx):
+                out += self._rx(key, rx)
+            else:
+                keep.append(held)
+        self._held = keep
+        return out
+
+
+_STEP = st.one_of(
+    st.tuples(st.just("ref"), st.integers(0, 3), st.integers(0, 11)),  # sender, pose number
+    st.tuples(st.just("rx"), st.integers(0, 3),  # receiver; deliveries: pose numbers, -1 corrupt
+              st.lists(st.integers(-1, 11), min_size=1, max_size=4),
+              st.sampled_from([0.0, 1.5])),  # stamped now, or longer ago than HOLD_S
+    st.tuples(st.just("release"), st.integers(0, 2)),  # 0: the same time again, else later
+    st.tuples(st.just("far"), st.integers(0, 3)),  # a ref far ahead: older ones forgotten
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_STEP, max_size=40))
+def test_held_bundles_release_as_when_they_were_decoded_every_time(steps: list) -> None:
+    """LogTransform.release looks a held bundle's poses up instead of decoding them again,
+    and skips a look when nothing was remembered or held and no time passed: the same
+    records, in the same order, as decoding every time."""
+    ours, theirs = LogTransform(RUN), _DecodingEveryTime(RUN)
+    now = 1.0
+    for step in steps:
+        kind = step[0]
+        if kind == "ref" or kind == "far":
+            src = step[1]
+            pose_t = 0.1 * step[2] if kind == "ref" else now + TX_MEMORY_S + 1.0
+            if kind == "far":
+                now = pose_t
+            args = (f"{KEY}/agent/{src}/ref", _ref(src, 1, (_pose(src, round(pose_t * 10), pose_t),)))
+        elif kind == "rx":
+            payloads = tuple(b"\xff" if n < 0 else _pose(n % 4, n, 0.1 * n) for n in step[2])
+            args = (f"{KEY}/agent/{step[1]}/rx",
+                    Rx(k=round(now * 10), t=round(max(0.0, now - step[3]), 1), id=step[1],
+                       payloads=payloads).encode())
+        if kind != "release":
+            a, b = ours.records(*args), theirs.records(*args)
+        else:
+            now += 0.5 * step[1]
+            a, b = ours.release(now), theirs.release(now)
+        assert [(r.topic, r.type_name, r.obj) for r in a] == \
+            [(r.topic, r.type_name, r.obj) for r in b]
+        assert ours.held == theirs.held
+    a, b = ours.release(None), theirs.release(None)
+    assert [(r.topic, r.obj) for r in a] == [(r.topic, r.obj) for r in b]
+
+
 def test_ref_record_reads_back_as_the_ref_without_payloads() -> None:
     ref = Ref(k=3, t=0.3, id=1, x=0.5, y=0.25, z=2.5, yaw=0.0, state="swarming", neighbours=2,
               input_age_s=0.1, invalid=3, payloads=(_pose(1, 3, 0.3),))
