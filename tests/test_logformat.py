@@ -97,15 +97,15 @@ class _DecodingEveryTime(LogTransform):
     recorder's CPU, and the recorder fell 15 s behind)."""
 
     def release(self, now_t: float | None) -> list:
+        def is_pose(payload: bytes) -> bool:
+            try:
+                return Pose.decode(payload) is not None
+            except ProtocolError:
+                return False
+
         def waits(rx: Rx) -> bool:
-            for payload in rx.payloads:
-                if payload not in self._tx:
-                    try:
-                        Pose.decode(payload)
-                    except ProtocolError:
-                        continue
-                    return True
-            return False
+            return any(p not in self._tx and is_pose(p) for p in rx.payloads)
+
         out, keep = [], []
         for held in self._held:
             key, rx = held[0], held[1]
