@@ -52,11 +52,13 @@ def test_lockstep_exchange_is_2hz_and_fidelity_ok_live_and_from_the_log(
 
 
 def test_realtime_that_cannot_keep_up_says_degraded(tmp_path: Path, run_id: str) -> None:
-    # 20 UAVs on 10 ms frames with 1 ms physics: ~2000 agent answers per second of
-    # sim time, more than this machine's ~600-1000/s (docs/performance.md; 10 UAVs kept up
-    # at its fastest, 18 Dec: 0-6% of frames overran, against 19-30% with 20)
+    # 40 UAVs on 10 ms frames with 1 ms physics: ~4000 agent answers per second of
+    # sim time, far more than this machine's ~600-1000/s (docs/performance.md; 10 UAVs
+    # kept up at its fastest, 18 Dec: 0-6% of frames overran, against 19-30% with 20; on
+    # 24 Dec, with the world ahead of the agents and room in Zenoh's queues, 20 kept up
+    # once in CI: `ok`)
     report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime",
-                       "--duration", "4", "--set", "run.hover_s=1", "--set", "swarm.n=20",
+                       "--duration", "4", "--set", "run.hover_s=1", "--set", "swarm.n=40",
                        "--set", "run.frame_s=0.01", "--set", "run.physics_dt_s=0.001",
                        run_id=run_id)
     f = report["fidelity"]
