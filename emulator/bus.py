@@ -112,8 +112,8 @@ def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
     # recorder) takes every message of the run; with Zenoh's 2 batches of 64 KB, what did
     # not fit within 1 ms was dropped (realtime publishers drop rather than block): at 50
     # UAVs the launcher heard 19 273-19 470 of 20 000 odometries and agents missed frames
-    # (skipped control steps). 16 dropped none. Batches are allocated
-    # when used (allocation lazy), so an idle queue costs nothing.
+    # (skipped control steps). 16 dropped none. Batches are allocated when used
+    # (allocation lazy), so an idle queue costs nothing.
     conf.insert_json5("transport/link/tx/queue/size/data", str(TX_QUEUE_BATCHES))
     return conf
 
