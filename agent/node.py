@@ -225,12 +225,12 @@ class AgentNode:
             keys = self.keys
             self._ref_pub = bus.declare_publisher(session, keys.agent(aid, "ref"),
                                                   self.sc.run.clock == "lockstep")
-            session.declare_subscriber(keys.agent(aid, "odom"),
-                                       lambda s: self._store(self._odom, Odom, s))
-            session.declare_subscriber(keys.agent(aid, "rx"),
-                                       lambda s: self._store(self._rx, Rx, s))
-            session.declare_subscriber(keys.agent(aid, "uvdar"),
-                                       lambda s: self._store(self._uvdar, Uvdar, s))
+            for channel, box, cls in (("odom", self._odom, Odom), ("rx", self._rx, Rx),
+                                      ("uvdar", self._uvdar, Uvdar)):
+                # in arrival order across the three: odometry k+1 never overtakes the
+                # UVDAR frame k the world sent before it (bus.in_order)
+                session.declare_subscriber(keys.agent(aid, channel), bus.in_order(
+                    lambda s, box=box, cls=cls: self._store(box, cls, s)))
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.events, self._on_event)
             # last: a hello heard on it means the inputs above are routed too (emulator/hello.py)

@@ -142,3 +142,53 @@ def test_every_session_has_room_for_a_frames_burst() -> None:
     for conf in (bus.client_config("tcp/127.0.0.1:7447"), bus.router_config("tcp/127.0.0.1:7447")):
         assert conf.get_json("transport/link/tx/queue/size/data") == "16"
         assert conf.get_json("transport/link/tx/queue/size/data_high") == "2"  # the rest: Zenoh's
+
+
+def _arrival_order(endpoint: str, ordered: bool) -> list[str]:
+    """Six samples on two keys, sent alternately over one session, to two subscribers of
+    another; the first sample's callback is slow (a busy agent). The order the callbacks
+    ran in."""
+    import threading
+    import time
+
+    import zenoh
+
+    from emulator import bus
+
+    got: list[str] = []
+    done = threading.Event()
+
+    def on(sample: zenoh.Sample) -> None:
+        name = sample.payload.to_bytes().decode()
+        if name == "odom0":
+            time.sleep(0.3)
+        got.append(name)
+        if len(got) == 6:
+            done.set()
+
+    wrap = bus.in_order if ordered else (lambda fn: fn)
+    with zenoh.open(bus.client_config(endpoint)) as sub_s, \
+            zenoh.open(bus.client_config(endpoint)) as pub_s:
+        for channel in ("odom", "uvdar"):
+            sub_s.declare_subscriber(f"t/order/{channel}", wrap(on))
+        pubs = {c: pub_s.declare_publisher(f"t/order/{c}", reliability=zenoh.Reliability.RELIABLE,
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+                for c in ("odom", "uvdar")}
+        deadline = time.monotonic() + 10
+        while not all(p.matching_status.matching for p in pubs.values()):
+            assert time.monotonic() < deadline, "the subscribers were never routed"
+            time.sleep(0.05)
+        for k in range(3):
+            for c in ("odom", "uvdar"):
+                pubs[c].put(f"{c}{k}".encode())
+        assert done.wait(10), got
+    return got
+
+
+def test_in_order_callbacks_run_in_arrival_order_across_subscribers(router_endpoint: str) -> None:
+    sent = ["odom0", "uvdar0", "odom1", "uvdar1", "odom2", "uvdar2"]
+    assert _arrival_order(router_endpoint, ordered=True) == sent
+    # the control: zenoh-python's default thread per subscriber lets the UVDAR frames
+    # overtake the odometry whose callback is busy (what made a realtime agent step late)
+    assert _arrival_order(router_endpoint, ordered=False) == [
+        "uvdar0", "uvdar1", "uvdar2", "odom0", "odom1", "odom2"]
