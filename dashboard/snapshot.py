@@ -253,6 +253,7 @@ class SnapshotBuilder:
         self._truth_alive: set[int] = set()
         self._seen_uvdar = False
         self._messages = 0
+        self._answers = 0  # refs heard: the denominator of the world's late answers
         self.invalid_dashboard = 0
 
     # -- ingestion -------------------------------------------------------------------
@@ -304,6 +305,7 @@ class SnapshotBuilder:
         return self._order.needs_previous(t, phase)
 
     def ingest_ref(self, msg: Ref) -> None:
+        self._answers += 1
         a = self._agent(msg.id)
         if a.ref is None or msg.t >= a.ref.t:
             a.ref = msg
@@ -522,7 +524,8 @@ class SnapshotBuilder:
         return tuple(live_reasons(c.mode, c.k, c.overruns, c.rtf,
                                   sum(r.late_steps for r in refs),
                                   sum(r.skipped_steps for r in refs),
-                                  float(late) if _is_number(late) else None))
+                                  float(late) if _is_number(late) else None,
+                                  late_answers=c.late_answers, answers=self._answers))
 
 
 def _parse_link(name: str) -> tuple[int, int] | None:

@@ -35,6 +35,9 @@ RATE_MEDIAN_MIN = 0.95
 RELAY_LATE_P99_MAX_S = 0.020
 #: realtime: overruns above this fraction of the frames is degraded
 OVERRUN_FRACTION_MAX = 0.01
+#: realtime: answers the world began the next frame's physics without, above this
+#: fraction of the answers in the log, is degraded
+LATE_ANSWER_FRACTION_MAX = 0.01
 #: realtime: real-time factor below this is degraded (a 1x run that fell behind)
 RTF_MIN = 0.98
 #: jitter's largest offset in units of jitter_s, per distribution (netem's tables clip
@@ -107,6 +110,7 @@ class World:
     overruns: int = 0
     rtf: float | None = None
     nice: int | None = None  # the world's scheduling nice (None: not in the log)
+    late_answers: int = 0  # realtime: answers that came after the next frame's physics began
 
 
 @dataclass(frozen=True)
@@ -160,6 +164,7 @@ class FidelityAccumulator:
     _skipped: dict[int, int] = field(default_factory=dict)
     _sources: set[int] = field(default_factory=set)
     _receivers: set[int] = field(default_factory=set)
+    _answers: int = 0  # refs seen: one per answer
     deliveries: int = 0
 
     def add_delivery(self, d: Delivery) -> None:
@@ -216,6 +221,7 @@ class FidelityAccumulator:
         self._late[s.agent] = max(self._late.get(s.agent, 0), s.late_steps)
         self._skipped[s.agent] = max(self._skipped.get(s.agent, 0), s.skipped_steps)
         self._receivers.add(s.agent)
+        self._answers += 1
 
     def result(self, world: World = World(), relay: Relay | None = None,
                link_ratio: Mapping[tuple[int, int], float | None] | None = None
@@ -234,10 +240,14 @@ class FidelityAccumulator:
         if late or skipped:
             reasons.append(f"control steps: {late} late, {skipped} skipped")
         out["world"] = {"frames": world.frames, "overruns": world.overruns, "rtf": world.rtf,
-                        "nice": world.nice}
+                        "nice": world.nice, "late_answers": world.late_answers,
+                        "answers": self._answers}
         if p.clock == "realtime":
             if world.frames and world.overruns > OVERRUN_FRACTION_MAX * world.frames:
                 reasons.append(f"world overran {world.overruns} of {world.frames} frames")
+            if world.late_answers > LATE_ANSWER_FRACTION_MAX * self._answers:
+                reasons.append(f"{world.late_answers} of {self._answers} answers came after the "
+                               "next frame's physics began")
             if world.rtf is not None and world.rtf < RTF_MIN:
                 reasons.append(f"world RTF {world.rtf:.3f} < {RTF_MIN}")
         elif world.overruns:
@@ -336,7 +346,8 @@ def mark_incomplete(fidelity: dict[str, Any], sim_s: float, planned_s: float) ->
 
 
 def live_reasons(clock: str, frames: int, overruns: int, rtf: float | None, late_steps: int,
-                 skipped_steps: int, relay_late_p99_s: float | None) -> list[str]:
+                 skipped_steps: int, relay_late_p99_s: float | None, late_answers: int = 0,
+                 answers: int = 0) -> list[str]:
     """The part of the verdict a live view can tell from the newest clock, refs and
     netem statistics (the dashboard header); the report's section has the rest."""
     reasons = []
@@ -345,6 +356,8 @@ def live_reasons(clock: str, frames: int, overruns: int, rtf: float | None, late
     if clock == "realtime":
         if frames and overruns > OVERRUN_FRACTION_MAX * frames:
             reasons.append(f"{overruns} overruns")
+        if late_answers > LATE_ANSWER_FRACTION_MAX * answers:
+            reasons.append(f"{late_answers} late answers")
         if rtf is not None and frames > 10 and rtf < RTF_MIN:
             reasons.append(f"RTF {rtf:.2f}")
         if relay_late_p99_s is not None and relay_late_p99_s > RELAY_LATE_P99_MAX_S:

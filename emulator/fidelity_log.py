@@ -50,7 +50,8 @@ class FidelityLog:
             p, window_s=(t0, max(t0, min(t1, last_t + p.frame_s))), excluded=lost)
         frames = summary.frames if summary else (clock.k + 1 if clock else 0)
         world = World(frames=frames, overruns=clock.overruns if clock else 0, rtf=rtf,
-                      nice=summary.nice if summary else None)
+                      nice=summary.nice if summary else None,
+                      late_answers=clock.late_answers if clock else 0)
         relay = None
         ratios = None
         if netem is not None:

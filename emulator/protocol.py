@@ -617,6 +617,9 @@ class Clock(Message):
     expected: int = _f("int", "agents expected", lo=0)
     alive: int = _f("int", "agents alive", lo=0)
     duration_s: float = _f("float", "total sim time of the run (s)", lo=0)
+    late_answers: int = _f("int", "realtime, so far: answers to a frame that the world did not "
+                           "have when it began the next frame's physics (it held that agent's "
+                           "previous reference a frame longer)", lo=0, default=0)
 
 
 @_frozen

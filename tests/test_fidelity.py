@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 
@@ -113,6 +114,19 @@ def test_late_latency_late_steps_overruns_and_relay_lateness_degrade():
                             "relay late by 250.0 ms at p99 (> 20 ms)"]
 
 
+def test_realtime_answers_the_world_began_a_frame_without_are_judged_against_one_percent():
+    rt = promise(clock="realtime")
+    n = len(steps())  # 1 600 answers (refs)
+    f = assess(rt, exchange(), steps(), World(frames=400, rtf=1.0, late_answers=16))
+    assert f["verdict"] == "ok"  # 1% allowed (a start's first frame at 60 UAVs: 55 of 24 000)
+    assert f["world"]["late_answers"] == 16 and f["world"]["answers"] == n
+    f = assess(rt, exchange(), steps(), World(frames=400, rtf=1.0, late_answers=17))
+    assert f["reasons"] == [f"17 of {n} answers came after the next frame's physics began"]
+    # lockstep waits for every answer: a count there is not judged (the world sends 0)
+    f = assess(promise(), exchange(), steps(), World(frames=400, late_answers=17))
+    assert f["verdict"] == "ok"
+
+
 def test_uvdar_has_no_exchange_and_percentiles_are_nearest_rank():
     f = assess(promise(sensing="uvdar"), [], steps(age=0.1))
     assert f["exchange"] is None and f["verdict"] == "ok"
@@ -143,6 +157,19 @@ def test_dashboard_header_says_whether_timing_promises_hold():
                    overruns=48, expected=4, alive=4, duration_s=20.0))
     text = shown(b)
     assert "DEGRADED 48 overruns, RTF 0.91, relay late 250 ms p99" in text
+    # answers the world began a frame without: over 1% of the refs heard (here 200)
+    from emulator.protocol import Ref
+    c = Clock(k=300, t=30.0, mode="realtime", frame_s=0.1, wall_s=30.0, rtf=1.0, overruns=0,
+              expected=4, alive=4, duration_s=40.0, late_answers=2)
+    live = SnapshotBuilder("r2")
+    for k in range(50):
+        for i in range(4):
+            live.ingest(Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                            neighbours=3, input_age_s=0.1, invalid=0))
+    live.ingest(c)
+    assert "timing ok" in shown(live)  # 2 of 200
+    live.ingest(dataclasses.replace(c, k=301, late_answers=3))
+    assert "DEGRADED 3 late answers" in shown(live)
 
 
 def test_a_log_whose_refs_do_not_list_receptions_is_unknown_not_degraded():

@@ -191,6 +191,13 @@ def test_row5_realtime_agent_that_stops_answering_is_reported(tmp_path: Path) ->
     assert report is not None and report["completed"] is True
     assert report["lost_agents"] == [1] and report["lost_why"]["1"] == "frozen"
     assert any(e["kind"] == "lost" and e["id"] == 1 for e in report["events"])
+    # until it was dropped (2 s: ~20 frames of 0.1 s) the world began each frame's physics
+    # without agent 1's answer to the frame before, and the fidelity says so
+    f = report["fidelity"]
+    late = f["world"]["late_answers"]
+    assert 17 <= late <= 30, f["world"]
+    assert f"{late} of {f['world']['answers']} answers came after the next frame's physics " \
+        "began" in f["reasons"]
 
 
 # --- row 3: an infrastructure stall in lockstep is invisible --------------------------------

@@ -84,6 +84,19 @@ class WorldServer:
         self.faults = WorldFaults(scenario, self.model, self._event, stop,
                                   on_reject=lambda e: self.drops.drop(self.keys.fault_request, e))
         self._silent_before: set[int] = set()
+        # realtime: who was asked for an answer at the frame before, the newest frame each
+        # agent answered, and the answers the world began a frame's physics without
+        self._asked: set[int] = set()
+        self._asked_before: set[int] = set()
+        self._answered: dict[int, int] = {}
+        self.late_answers = 0
+
+    def _count_late_answers(self, k: int) -> int:
+        """Realtime, at frame k's physics: the agents asked at frame k-1 (alive still)
+        whose answer to it, or to a newer frame, had not come. The world then holds their
+        previous reference a frame longer. Lockstep waits for every answer instead."""
+        alive, answered = self.model.alive, self._answered
+        return sum(1 for a in self._asked_before if alive[a] and answered.get(a, -1) < k - 1)
 
     def _timing(self, frames: int) -> dict[str, float]:
         """Mean wall seconds per frame spent publishing inputs (incl. sensing), waiting
@@ -260,7 +273,8 @@ class WorldServer:
                     k=k, t=t, mode=sc.run.clock, frame_s=frame_s, wall_s=elapsed,
                     rtf=(t / elapsed) if elapsed > 0 else 0.0, overruns=overruns,
                     expected=sc.swarm.n, alive=len(alive),
-                    duration_s=sc.run.hover_s + sc.run.duration_s).encode())
+                    duration_s=sc.run.hover_s + sc.run.duration_s,
+                    late_answers=self.late_answers).encode())
             if k >= last_k or self.stop.is_set():
                 break
             t0 = wall.elapsed()
@@ -273,6 +287,12 @@ class WorldServer:
                     model.remove(agent)
                     self._event(t, "lost", agent, f"agent {agent} lost ({why}); dropped from "
                                 "the barrier, the run goes on")
+            answered = self._answered
+            for agent, r in refs.items():
+                if r.k > answered.get(agent, -1):
+                    answered[agent] = r.k
+            if not pacer.blocking and k > 0:
+                self.late_answers += self._count_late_answers(k)
             for agent in sorted(refs):
                 r = refs[agent]
                 if model.alive[agent] and agent not in silent:
@@ -349,6 +369,7 @@ class WorldServer:
                 self.uvdar_pub[i].put(packed[i] if packed is not None else Uvdar(
                     k=k, t=t, id=i, detections=tuple(detections.get(i, ()))).encode())
         self._silent_before = set(silent)
+        self._asked_before, self._asked = self._asked, set(answering) if inputs else set()
 
 
 def main(scenario: Scenario, run_id: str, connect: str, wait_roles: tuple[str, ...],
