@@ -24,7 +24,7 @@ from emulator.config import Scenario
 from emulator.errors import ProcessError, ProtocolError
 from emulator.keys import Keys
 from emulator.hello import Greetings
-from emulator.protocol import DropCounter, Event, Hello, Join, Odom, Rx, Summary, Uvdar
+from emulator.protocol import DropCounter, Event, Hello, Join, Odom, Pose, Rx, Summary, Uvdar
 from sensing import sensing_mode
 
 _LOG = logging.getLogger("swarmemu.agent")
@@ -225,6 +225,10 @@ class AgentNode:
             keys = self.keys
             self._ref_pub = bus.declare_publisher(session, keys.agent(aid, "ref"),
                                                   self.sc.run.clock == "lockstep")
+            # decoders built now, not by 60 agents at once on the first frame (0-3 of
+            # a realtime start then came without their answers: docs/decisions.md)
+            for cls in (Odom, Rx, Uvdar, Pose, Summary, Event, Hello):
+                cls.prepare()
             for channel, box, cls in (("odom", self._odom, Odom), ("rx", self._rx, Rx),
                                       ("uvdar", self._uvdar, Uvdar)):
                 # in arrival order across the three: odometry k+1 never overtakes the

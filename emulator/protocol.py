@@ -367,13 +367,10 @@ class Message:
         return cls.from_body(body)
 
     @classmethod
-    def from_body(cls, body: Any) -> Any:
-        if not isinstance(body, dict):
-            raise ProtocolError(f"{cls.TYPE}: expected a map, got {type(body).__name__}")
-        version = body.get("v")
-        if type(version) is not int or version != PROTOCOL_VERSION:  # True == 1, 1.0 == 1
-            raise ProtocolError(f"{cls.TYPE}: protocol version {version!r}, "
-                                f"expected {PROTOCOL_VERSION}")
+    def prepare(cls) -> tuple[tuple, Any]:
+        """Build this class's decoder now, not at the first decode (which does it once per
+        class: ~1 ms of CPU). An agent prepares its inputs' classes before it joins, so
+        the first frame does not find 60 agents compiling decoders at once."""
         spec = cls.__dict__.get("_spec")
         if spec is None:  # per class, once: (name, kind, path, lo, hi, optional)
             spec = tuple((f.name, f.metadata["kind"], f"{cls.TYPE}.{f.name}", f.metadata["lo"],
@@ -386,6 +383,17 @@ class Message:
         if fast is None:
             fast = _compile_fast(cls, spec)
             cls._fast = fast  # type: ignore[attr-defined]
+        return spec, fast
+
+    @classmethod
+    def from_body(cls, body: Any) -> Any:
+        if not isinstance(body, dict):
+            raise ProtocolError(f"{cls.TYPE}: expected a map, got {type(body).__name__}")
+        version = body.get("v")
+        if type(version) is not int or version != PROTOCOL_VERSION:  # True == 1, 1.0 == 1
+            raise ProtocolError(f"{cls.TYPE}: protocol version {version!r}, "
+                                f"expected {PROTOCOL_VERSION}")
+        spec, fast = cls.prepare()
         msg = fast(body)
         if msg is not None:
             return msg

@@ -305,6 +305,28 @@ def test_fast_decoder_agrees_with_the_full_checks(name: str, data, value: Any,
         assert isinstance(fast, cls)
 
 
+@pytest.mark.parametrize("name", TYPES)
+def test_prepare_builds_the_decoder_the_first_decode_would(name: str) -> None:
+    # an agent prepares its inputs' classes before it joins (agent/node.py): the decoder
+    # is then in place, the one a first decode would have built, decoding the same
+    import dataclasses
+
+    cls = MESSAGE_TYPES[name]
+    saved = {a: cls.__dict__[a] for a in ("_spec", "_names", "_fast") if a in cls.__dict__}
+    for a in saved:
+        delattr(cls, a)
+    try:
+        spec, fast = cls.prepare()
+        assert cls.__dict__["_fast"] is fast and cls.__dict__["_spec"] is spec
+        assert [s[0] for s in spec] == [f.name for f in dataclasses.fields(cls)]
+        assert cls.prepare() == (spec, fast)  # once per class
+        data = msgpack.packb(body_of(name), use_bin_type=True)
+        assert cls.decode(data) == fast(msgpack.unpackb(data)) is not None
+    finally:
+        for a, v in saved.items():
+            setattr(cls, a, v)
+
+
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(msg=messages())
 def test_fast_decoder_agrees_on_generated_messages(msg: Message) -> None:
