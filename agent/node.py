@@ -88,6 +88,14 @@ class AgentNode:
         self._stack: AgentStack | None = None
         self._ref_pub: Any = None
 
+    def _on_input(self, inputs: dict[str, tuple[dict[int, Any], Any]],
+                  sample: zenoh.Sample) -> None:
+        """A sample on ``agent/<id>/*``: odometry, rx or UVDAR; the key's other samples
+        (``hello``, which has its own subscriber) are not inputs."""
+        which = inputs.get(str(sample.key_expr))
+        if which is not None:
+            self._store(which[0], which[1], sample)
+
     def _store(self, box: dict[int, Any], cls: Any, sample: zenoh.Sample) -> None:
         msg = bus.decode_sample(sample, cls, self.drops, owner_in_key=True)
         if msg is not None:
@@ -229,12 +237,14 @@ class AgentNode:
             # a realtime start then came without their answers: docs/decisions.md)
             for cls in (Odom, Rx, Uvdar, Pose, Summary, Event, Hello):
                 cls.prepare()
-            for channel, box, cls in (("odom", self._odom, Odom), ("rx", self._rx, Rx),
-                                      ("uvdar", self._uvdar, Uvdar)):
-                # in arrival order across the three: odometry k+1 never overtakes the
-                # UVDAR frame k the world sent before it (bus.in_order)
-                session.declare_subscriber(keys.agent(aid, channel), bus.in_order(
-                    lambda s, box=box, cls=cls: self._store(box, cls, s)))
+            # one subscriber for the three inputs: one Python thread takes them in the
+            # order they arrived, so odometry k+1 never overtakes the UVDAR frame k the
+            # world sent before it (a subscriber each gets a thread each, in any order)
+            inputs = {keys.agent(aid, "odom"): (self._odom, Odom),
+                      keys.agent(aid, "rx"): (self._rx, Rx),
+                      keys.agent(aid, "uvdar"): (self._uvdar, Uvdar)}
+            session.declare_subscriber(keys.agent_keys(aid), lambda s: self._on_input(inputs, s),
+                                       allowed_origin=zenoh.Locality.REMOTE)
             session.declare_subscriber(keys.summary, self._on_summary)
             session.declare_subscriber(keys.events, self._on_event)
             # last: a hello heard on it means the inputs above are routed too (emulator/hello.py)

@@ -297,17 +297,6 @@ class Unsigned(ProtocolError):
     """A sample on a run's key without that run's signature (an outside client)."""
 
 
-def in_order(fn: Any) -> zenoh.handlers.Callback:
-    """A subscriber callback that runs on the Zenoh thread that read the sample, not on a
-    Python thread of the subscriber's own (zenoh-python's default, ``indirect=True``).
-    Samples that came over one link (from one publisher's session, through the router)
-    then reach their callbacks in the order they arrived, across subscribers. With a
-    thread per subscriber, a busy process could run one subscriber's later sample before
-    another's earlier one. The callback holds up that link's reading while it runs: keep
-    it short (an agent's store and step is ~0.1-0.5 ms)."""
-    return zenoh.handlers.Callback(fn, indirect=False)
-
-
 def decode_sample(sample: zenoh.Sample, cls: type[Message], drops: DropCounter,
                   owner_in_key: bool = False) -> Any:
     """The message in a sample, or None after counting the drop (``try_decode``): not

@@ -51,6 +51,11 @@ class Keys:
             raise ValueError(f"unknown agent channel {channel!r}")
         return f"{self.prefix}/agent/{agent_id}/{channel}"
 
+    def agent_keys(self, agent_id: int | str) -> str:
+        """Every key of one agent (its inputs, its ``ref``, its ``hello``): what the agent
+        subscribes to for its inputs, so that one thread takes them in arrival order."""
+        return f"{self.prefix}/agent/{agent_id}/*"
+
     def agents(self, channel: str) -> str:
         return self.agent("*", channel)
 

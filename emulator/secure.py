@@ -69,8 +69,8 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
     for k in range(n_agents):
         uses[agent_role(k)] = {
             _PUB: [keys.agent(k, "ref")],
-            _SUB: [keys.agent(k, "odom"), keys.agent(k, "rx"), keys.agent(k, "uvdar"),
-                   keys.summary, keys.events, keys.hello(k)],
+            # its inputs (odom, rx, uvdar) through one subscriber on its own keys
+            _SUB: [keys.agent_keys(k), keys.summary, keys.events, keys.hello(k)],
             _TOKEN: [keys.alive("agent", k)],
             _QUERY: [keys.join],
         }

@@ -51,8 +51,7 @@ def test_secret_files_are_private_and_loadable(tmp_path: Path) -> None:
 def test_agent_policy_is_its_own_keys_only() -> None:
     uses = secure.role_uses(Keys("r1"), N)
     assert uses["agent1"]["pub"] == ["swarm/r1/agent/1/ref"]
-    assert uses["agent1"]["sub"] == ["swarm/r1/agent/1/odom", "swarm/r1/agent/1/rx",
-                                     "swarm/r1/agent/1/uvdar", "swarm/r1/summary",
+    assert uses["agent1"]["sub"] == ["swarm/r1/agent/1/*", "swarm/r1/summary",
                                      "swarm/r1/event", "swarm/r1/agent/1/hello"]
     assert uses["agent1"]["token"] == ["swarm/r1/alive/agent/1"]
     assert "pub" not in uses["dashboard"] and "token" not in uses["dashboard"]
