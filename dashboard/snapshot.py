@@ -253,7 +253,10 @@ class SnapshotBuilder:
         self._truth_alive: set[int] = set()
         self._seen_uvdar = False
         self._messages = 0
-        self._answers = 0  # refs heard: the denominator of the world's late answers
+        # refs heard, and the world's late answers when the first clock came: a view
+        # attached mid-run judges the late answers since against the refs since
+        self._answers = 0
+        self._late_answers_before: int | None = None
         self.invalid_dashboard = 0
 
     # -- ingestion -------------------------------------------------------------------
@@ -267,6 +270,8 @@ class SnapshotBuilder:
 
     def ingest_clock(self, msg: Clock) -> None:
         self._clock = msg
+        if self._late_answers_before is None:
+            self._late_answers_before = msg.late_answers
         if not self._duration_known and self._order.start_t is not None:
             self._order.duration_s = max(0.0, msg.duration_s - self._order.start_t)
 
@@ -525,7 +530,8 @@ class SnapshotBuilder:
                                   sum(r.late_steps for r in refs),
                                   sum(r.skipped_steps for r in refs),
                                   float(late) if _is_number(late) else None,
-                                  late_answers=c.late_answers, answers=self._answers))
+                                  late_answers=c.late_answers - (self._late_answers_before or 0),
+                                  answers=self._answers))
 
 
 def _parse_link(name: str) -> tuple[int, int] | None:

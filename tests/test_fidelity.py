@@ -162,6 +162,7 @@ def test_dashboard_header_says_whether_timing_promises_hold():
     c = Clock(k=300, t=30.0, mode="realtime", frame_s=0.1, wall_s=30.0, rtf=1.0, overruns=0,
               expected=4, alive=4, duration_s=40.0, late_answers=2)
     live = SnapshotBuilder("r2")
+    live.ingest(dataclasses.replace(c, k=0, t=0.0, late_answers=0))  # attached from the start
     for k in range(50):
         for i in range(4):
             live.ingest(Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
@@ -170,6 +171,18 @@ def test_dashboard_header_says_whether_timing_promises_hold():
     assert "timing ok" in shown(live)  # 2 of 200
     live.ingest(dataclasses.replace(c, k=301, late_answers=3))
     assert "DEGRADED 3 late answers" in shown(live)
+    # attached mid-run: the late answers before its first clock are not set against the
+    # refs it heard since
+    late = SnapshotBuilder("r3")
+    late.ingest(dataclasses.replace(c, late_answers=40))
+    for k in range(50):
+        for i in range(4):
+            late.ingest(Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                            neighbours=3, input_age_s=0.1, invalid=0))
+    late.ingest(dataclasses.replace(c, k=301, late_answers=42))
+    assert "timing ok" in shown(late)
+    late.ingest(dataclasses.replace(c, k=302, late_answers=43))
+    assert "DEGRADED 3 late answers" in shown(late)
 
 
 def test_a_log_whose_refs_do_not_list_receptions_is_unknown_not_degraded():
