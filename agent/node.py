@@ -233,8 +233,8 @@ class AgentNode:
             keys = self.keys
             self._ref_pub = bus.declare_publisher(session, keys.agent(aid, "ref"),
                                                   self.sc.run.clock == "lockstep")
-            # decoders built now, not by 60 agents at once on the first frame (0-3 of
-            # a realtime start then came without their answers: docs/decisions.md)
+            # decoders built now, not by 60 agents at once on the first frame (frames 1-3
+            # of a realtime start then went without their answers: docs/decisions.md)
             for cls in (Odom, Rx, Uvdar, Pose, Summary, Event, Hello):
                 cls.prepare()
             # one subscriber for the three inputs: one Python thread takes them in the

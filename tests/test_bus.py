@@ -142,4 +142,3 @@ def test_every_session_has_room_for_a_frames_burst() -> None:
     for conf in (bus.client_config("tcp/127.0.0.1:7447"), bus.router_config("tcp/127.0.0.1:7447")):
         assert conf.get_json("transport/link/tx/queue/size/data") == "16"
         assert conf.get_json("transport/link/tx/queue/size/data_high") == "2"  # the rest: Zenoh's
-
