@@ -110,7 +110,9 @@ class World:
     overruns: int = 0
     rtf: float | None = None
     nice: int | None = None  # the world's scheduling nice (None: not in the log)
-    late_answers: int = 0  # realtime: answers that came after the next frame's physics began
+    #: realtime: answers that came after the next frame's physics began (None: the log
+    #: predates the count)
+    late_answers: int | None = 0
 
 
 @dataclass(frozen=True)
@@ -245,7 +247,8 @@ class FidelityAccumulator:
         if p.clock == "realtime":
             if world.frames and world.overruns > OVERRUN_FRACTION_MAX * world.frames:
                 reasons.append(f"world overran {world.overruns} of {world.frames} frames")
-            if world.late_answers > LATE_ANSWER_FRACTION_MAX * self._answers:
+            if (world.late_answers is not None
+                    and world.late_answers > LATE_ANSWER_FRACTION_MAX * self._answers):
                 reasons.append(f"{world.late_answers} of {self._answers} answers came after the "
                                "next frame's physics began")
             if world.rtf is not None and world.rtf < RTF_MIN:

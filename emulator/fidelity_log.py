@@ -42,7 +42,10 @@ class FidelityLog:
                           late_steps=ref.late_steps, skipped_steps=ref.skipped_steps))
 
     def result(self, last_t: float, clock: Clock | None, summary: Summary | None,
-               netem: NetemStats | None, rtf: float | None) -> dict[str, Any]:
+               netem: NetemStats | None, rtf: float | None,
+               late_answers_logged: bool = True) -> dict[str, Any]:
+        """``late_answers_logged``: False for a log whose clocks predate the world's count
+        of late answers (then null in the report, and not judged)."""
         p = self.acc.promise
         t0, t1 = p.window_s
         lost = frozenset(summary.lost) if summary else frozenset()
@@ -51,7 +54,8 @@ class FidelityLog:
         frames = summary.frames if summary else (clock.k + 1 if clock else 0)
         world = World(frames=frames, overruns=clock.overruns if clock else 0, rtf=rtf,
                       nice=summary.nice if summary else None,
-                      late_answers=clock.late_answers if clock else 0)
+                      late_answers=(clock.late_answers if clock else 0)
+                      if late_answers_logged else None)
         relay = None
         ratios = None
         if netem is not None:

@@ -45,6 +45,9 @@ class ReportBuilder:
     invalid_logged: int | None = None
     summary: Summary | None = None
     last_clock: Clock | None = None
+    #: False once a logged clock lacks ``late_answers`` (a log from before the world
+    #: counted them, 24 Dec): the report then says null, not 0
+    late_answers_logged: bool = True
     last_netem: NetemStats | None = None
     agent_invalid: dict[int, int] = field(default_factory=dict)
     events: list[dict[str, Any]] = field(default_factory=list)
@@ -117,7 +120,8 @@ class ReportBuilder:
             network = {"totals": self.last_netem.totals, "links": self.last_netem.links}
         lost = list(s.lost) if s else []
         rtf = (sim / wall) if wall > 0 else None
-        fidelity = self.fidelity.result(sim, self.last_clock, s, self.last_netem, rtf)
+        fidelity = self.fidelity.result(sim, self.last_clock, s, self.last_netem, rtf,
+                                        late_answers_logged=self.late_answers_logged)
         gaps = self.metrics.gaps
         if gaps:  # frames that ran but are not here: nothing computed from them is whole
             missing = sum(b - a + 1 for a, b in gaps)
@@ -219,6 +223,8 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
         builder.count(rtype.counts_as)
         if type_name not in NEEDED:
             continue
+        if type_name == "clock" and "late_answers" not in obj:
+            builder.late_answers_logged = False
         try:
             builder.ingest(type_name, message_from_record(type_name, obj, scenario.uvdar))
         except ProtocolError:

@@ -160,3 +160,37 @@ def test_the_live_report_reaches_back_to_netems_last_statistics_with_links() -> 
                                               links_omitted=omitted).encode()))
     view.on_sample(Sample(key, b"\x93garbage"))  # an invalid last one is passed over
     assert view.report()["network"] == {"totals": {"sent": 3}, "links": links}
+
+
+def test_a_log_from_before_late_answers_were_counted_says_null_not_zero(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # a realtime run's clocks carry the world's late answers since 24 Dec; a log written
+    # before has clocks without the field, and its report must not claim 0 of them
+    from emulator import logformat
+    from emulator.protocol import Clock
+
+    def write(path: Path, late: int) -> None:
+        sc = config.load(None, ["swarm.n=2", 'run.clock="realtime"'])
+        rec = McapRecorder(path, sc, "r1")
+        for k in range(FRAMES):
+            t = k / 10
+            rec.write(Keys("r1").truth, Truth(
+                k=k, t=t, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0), z=(2.5, 2.5), yaw=(0.0, 0.0),
+                vx=(0.0, 0.0), vy=(0.0, 0.0), phase="swarming" if t >= 10.0 else "hover",
+                alive=(0, 1)).encode(), wall_ns=k)
+            rec.write(Keys("r1").clock, Clock(
+                k=k, t=t, mode="realtime", frame_s=0.1, wall_s=t, rtf=1.0, overruns=0,
+                expected=2, alive=2, duration_s=30.0, late_answers=late).encode(), wall_ns=k)
+        rec.finish()
+
+    write(tmp_path / "new.mcap", late=7)
+    new, _ = report_from_mcap(tmp_path / "new.mcap")
+    assert new["fidelity"]["world"]["late_answers"] == 7
+    # 7 late of 0 refs in this log: judged
+    assert "7 of 0 answers came after the next frame's physics began" in new["fidelity"]["reasons"]
+    old_fields = tuple(f for f in logformat._FIELDS["clock"] if f != "late_answers")
+    monkeypatch.setitem(logformat._FIELDS, "clock", old_fields)  # the recorder before
+    write(tmp_path / "old.mcap", late=0)
+    old, _ = report_from_mcap(tmp_path / "old.mcap")
+    assert old["fidelity"]["world"]["late_answers"] is None
+    assert not any("answers came after" in r for r in old["fidelity"]["reasons"])
