@@ -92,14 +92,15 @@ class AgentNode:
                   sample: zenoh.Sample) -> None:
         """A sample on ``agent/<id>/*``: odometry, rx or UVDAR; the key's other samples
         (``hello``, which has its own subscriber) are not inputs."""
-        which = inputs.get(str(sample.key_expr))
+        key = str(sample.key_expr)
+        which = inputs.get(key)
         if which is not None:
-            self._store(which[0], which[1], sample)
+            self._store(which[0], which[1], sample, key)
 
-    def _store(self, box: dict[int, Any], cls: Any, sample: zenoh.Sample) -> None:
+    def _store(self, box: dict[int, Any], cls: Any, sample: zenoh.Sample, key: str) -> None:
         msg = bus.decode_sample(sample, cls, self.drops, owner_in_key=True)
         if msg is not None:
-            self.store(box, msg, str(sample.key_expr))
+            self.store(box, msg, key)
 
     def store(self, box: dict[int, Any], msg: Any, key: str) -> None:
         """Buffer one decoded input heard on ``key`` and step what it completes."""

@@ -35,11 +35,11 @@ def test_a_busy_agent_takes_its_inputs_in_the_order_they_came(router_endpoint: s
     node = AgentNode(sc, "order1", router_endpoint, 0, stop)
     store, busy = node._store, []
 
-    def slow_store(box, cls, sample):  # the agent is busy as the first UVDAR frame comes
+    def slow_store(box, cls, sample, key):  # the agent is busy as the first UVDAR frame comes
         if cls is Uvdar and not busy:
             busy.append(1)
             time.sleep(0.5)
-        store(box, cls, sample)
+        store(box, cls, sample, key)
 
     node._store = slow_store
     runner = threading.Thread(target=node.run, daemon=True)

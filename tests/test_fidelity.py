@@ -159,14 +159,18 @@ def test_dashboard_header_says_whether_timing_promises_hold():
     assert "DEGRADED 48 overruns, RTF 0.91, relay late 250 ms p99" in text
     # answers the world began a frame without: over 1% of the refs heard (here 200)
     from emulator.protocol import Ref
+
+    def hear_200_refs(builder) -> None:  # 50 frames of 4 agents' answers
+        for k in range(50):
+            for i in range(4):
+                builder.ingest(Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0,
+                                   state="swarming", neighbours=3, input_age_s=0.1, invalid=0))
+
     c = Clock(k=300, t=30.0, mode="realtime", frame_s=0.1, wall_s=30.0, rtf=1.0, overruns=0,
               expected=4, alive=4, duration_s=40.0, late_answers=2)
     live = SnapshotBuilder("r2")
     live.ingest(dataclasses.replace(c, k=0, t=0.0, late_answers=0))  # attached from the start
-    for k in range(50):
-        for i in range(4):
-            live.ingest(Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
-                            neighbours=3, input_age_s=0.1, invalid=0))
+    hear_200_refs(live)
     live.ingest(c)
     assert "timing ok" in shown(live)  # 2 of 200
     live.ingest(dataclasses.replace(c, k=301, late_answers=3))
@@ -175,10 +179,7 @@ def test_dashboard_header_says_whether_timing_promises_hold():
     # refs it heard since
     late = SnapshotBuilder("r3")
     late.ingest(dataclasses.replace(c, late_answers=40))
-    for k in range(50):
-        for i in range(4):
-            late.ingest(Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
-                            neighbours=3, input_age_s=0.1, invalid=0))
+    hear_200_refs(late)
     late.ingest(dataclasses.replace(c, k=301, late_answers=42))
     assert "timing ok" in shown(late)
     late.ingest(dataclasses.replace(c, k=302, late_answers=43))
