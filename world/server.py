@@ -42,9 +42,10 @@ _LOG = logging.getLogger("swarmemu.world")
 RELIABLE = frozenset({"event", "mission", "summary"})
 #: wall seconds, at most, the world waits after its summary for the recorder to leave
 #: (then the log holds the summary and every frame) before it closes its session: the
-#: recorder leaves 0.004-0.16 s after the summary here; the bound only matters when it is
-#: stopped or hung, and a loaded machine must not have the world leave first
-DRAIN_S = 2.0
+#: recorder leaves 0.004-0.16 s after the summary here, but once (a fresh-clone test suite)
+#: past 2 s; the bound only matters when it is stopped or hung, and a loaded machine must
+#: not have the world leave first. The recorder's own wait for the producers is as long
+DRAIN_S = 5.0
 
 
 @dataclass
