@@ -49,6 +49,9 @@ def wire_messages(path: Path) -> tuple[dict[str, str], list[tuple[str, bytes]]]:
             w = obj["within"]
             inside.setdefault((obj["key"], w["k"], w["id"]), []).append(
                 (w["index"], base64.b64decode(obj["payload_b64"])))
+        elif kind == "ref":  # every transmission first: a frame's rx batch can come before
+            for pose in obj["tx"]:  # the refs that sent what it delivered
+                tx[(pose["src"], pose["seq"])] = Pose.from_json({"v": obj["v"], **pose}).encode()
 
     def rebuilt(key: str, obj: dict[str, Any]) -> bytes:
         parts = inside.pop((key, obj["k"], obj["id"]), [])
