@@ -195,7 +195,9 @@ class Netem:
         self._released: list[_Packet] = []  # out of the throttle, not yet through a step
         self._backlogged: set[int] = set()  # sources with packets waiting to transmit
         self._medium_busy_until_s = -math.inf
-        self._heap: list[tuple[float, int, Delivery, Link]] = []  # (due, order, copy, link)
+        # (due, order, copies, their links): a transmission's copies due at the same time
+        # are one entry, its orders order, .. order + len - 1 (so ties pop as if one each)
+        self._heap: list[tuple[float, int, list[Delivery], list[Link]]] = []
         self._order = 0
         self._now_s = -math.inf
         for agent_id in agent_ids:
@@ -291,11 +293,17 @@ class Netem:
         source.queue.clear()
         self._backlogged.discard(agent_id)
         kept = []
-        for entry in self._heap:
-            if entry[2].dst == agent_id:
-                self._discard(entry[3])
-            else:
-                kept.append(entry)
+        for due_s, order, copies, links in self._heap:
+            if not any(d.dst == agent_id for d in copies):
+                kept.append((due_s, order, copies, links))
+                continue
+            for d, link in zip(copies, links, strict=True):
+                if d.dst == agent_id:
+                    self._discard(link)
+            pairs = [(d, link) for d, link in zip(copies, links, strict=True)
+                     if d.dst != agent_id]
+            if pairs:  # the rest keep their order (and the first order stays theirs)
+                kept.append((due_s, order, [d for d, _ in pairs], [lk for _, lk in pairs]))
         heapq.heapify(kept)
         self._heap = kept
 
@@ -387,14 +395,16 @@ class Netem:
                 break
         self._released = releases[i:]  # stamped after t: a later step takes them
         out: list[Delivery] = []
-        while self._heap and self._heap[0][0] <= horizon:
-            _, _, d, link = heapq.heappop(self._heap)
-            stats = link.stats
-            stats.in_flight -= 1
-            stats.delivered += 1
-            stats.delivered_unique += not d.duplicate
-            stats.latency.add(d.latency_s)
-            out.append(d)
+        heap = self._heap
+        while heap and heap[0][0] <= horizon:
+            _, _, copies, links = heapq.heappop(heap)
+            for d, link in zip(copies, links):
+                stats = link.stats
+                stats.in_flight -= 1
+                stats.delivered += 1
+                stats.delivered_unique += not d.duplicate
+                stats.latency.add(d.due_s - d.release_s)  # Delivery.latency_s
+            out += copies
         return out
 
     def next_event_s(self) -> float | None:
@@ -547,6 +557,11 @@ class Netem:
         src, seq, payload, sent_s, release_s = p.src, p.seq, p.payload, p.sent_s, p.release_s
         due = done_s + delay_s
         push = heapq.heappush
+        # runs of copies due at the same time are one heap entry (nearly always all of them:
+        # a link's FIFO tail is past ``due`` only after a delay was lowered)
+        copies: list[Delivery] = []
+        links: list[Link] = []
+        first, group_due = order, due
         for link in p.receivers:
             dst = link.dst
             if dst not in agents:
@@ -556,9 +571,16 @@ class Netem:
             tail = link.fifo_tail_s
             due_s = due if due >= tail else tail  # max(due, tail), as schedule()
             link.fifo_tail_s = due_s
-            push(heap, (due_s, order, Delivery(src, dst, seq, payload, sent_s, release_s, due_s,
-                                               False, False, False), link))
+            if due_s != group_due and copies:
+                push(heap, (group_due, first, copies, links))
+                copies, links, first = [], [], order
+            group_due = due_s
+            copies.append(Delivery(src, dst, seq, payload, sent_s, release_s, due_s,
+                                   False, False, False))
+            links.append(link)
             order += 1
+        if copies:
+            push(heap, (group_due, first, copies, links))
         self._order = order
 
     def _transmit(self, start_s: float, src: int) -> None:
@@ -600,5 +622,5 @@ class Netem:
                 stats.reordered += reordered
                 d = Delivery(src, dst, p.seq, payload, p.sent_s, p.release_s, due_s,
                              copy == 1, flipped is not None, reordered)
-                heapq.heappush(heap, (due_s, self._order, d, link))
+                heapq.heappush(heap, (due_s, self._order, [d], [link]))
                 self._order += 1

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from emulator.config import NetworkConfig
@@ -590,12 +590,17 @@ def test_links_every() -> None:
 @given(n=st.integers(2, 5), seed=st.integers(0, 2**31), delay=st.sampled_from([0.0, 0.02, 0.15]),
        bandwidth=st.sampled_from([0.0, 400.0, 4000.0]), medium=st.sampled_from([0.0, 2000.0]),
        queue=st.integers(1, 4), rate=st.sampled_from([0.0, 2.0]), loss=st.sampled_from([0.0, 0.3]))
+@example(n=4, seed=3, delay=0.6, bandwidth=0.0, medium=0.0, queue=4, rate=0.0, loss=0.3)
 def test_the_plain_links_path_gives_what_the_general_one_does(n, seed, delay, bandwidth,
                                                                medium, queue, rate, loss):
     """With no duplicate, corrupt, reorder or jitter, _transmit schedules each copy in one
-    loop of its own (no draws, none to make). The same run through the general loop (reorder
-    on, with a gap it never reaches, which draws nothing either) gives the same deliveries,
-    in the same order, and the same statistics."""
+    loop of its own (no draws, none to make), and the copies due at the same time as one
+    heap entry. The same run through the general loop (reorder on, with a gap it never
+    reaches, which draws nothing either: an entry per copy) gives the same deliveries, in
+    the same order, and the same statistics. Halfway the delay drops to 0 (copies still in
+    flight hold their links' FIFO tails, so a transmission's copies fall due at different
+    times) and an agent leaves with copies to it in flight. The example: a 0.6 s delay
+    and loss make a transmission's copies fall due at different times seven times."""
     def run(**extra) -> tuple[list[Delivery], dict]:
         net = make(agents=range(n), seed=seed, delay_s=delay, bandwidth_Bps=bandwidth,
                    medium_bandwidth_Bps=medium, queue_limit=queue, rate_hz=rate, loss=loss,
@@ -604,7 +609,11 @@ def test_the_plain_links_path_gives_what_the_general_one_does(n, seed, delay, ba
         out: list[Delivery] = []
         for k in range(1, 61):
             t = k * 0.1
-            for src in range(n):
+            if k == 30:
+                net.update(delay_s=0.0)
+            if k == 40:
+                net.remove_agent(n - 1)
+            for src in net.agents:
                 if rng.random() < 0.7:
                     net.send(t - rng.random() * 0.1, src, rng.bytes(int(rng.integers(1, 60))))
             out += net.step_deliveries(t, FAR)
