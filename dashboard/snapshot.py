@@ -253,10 +253,10 @@ class SnapshotBuilder:
         self._truth_alive: set[int] = set()
         self._seen_uvdar = False
         self._messages = 0
-        # refs heard, and the world's late answers when the first clock came: a view
-        # attached mid-run judges the late answers since against the refs since
-        self._answers = 0
-        self._late_answers_before: int | None = None
+        # the world's late answers and the answers they were among when the first clock
+        # came: a view attached mid-run judges the ones since (the world counts both; the
+        # refs a view hears are fewer, newest-wins between its polls)
+        self._late_answers_before: tuple[int, int] | None = None
         self.invalid_dashboard = 0
 
     # -- ingestion -------------------------------------------------------------------
@@ -271,7 +271,7 @@ class SnapshotBuilder:
     def ingest_clock(self, msg: Clock) -> None:
         self._clock = msg
         if self._late_answers_before is None:
-            self._late_answers_before = msg.late_answers
+            self._late_answers_before = (msg.late_answers, msg.answers_due)
         if not self._duration_known and self._order.start_t is not None:
             self._order.duration_s = max(0.0, msg.duration_s - self._order.start_t)
 
@@ -310,7 +310,6 @@ class SnapshotBuilder:
         return self._order.needs_previous(t, phase)
 
     def ingest_ref(self, msg: Ref) -> None:
-        self._answers += 1
         a = self._agent(msg.id)
         if a.ref is None or msg.t >= a.ref.t:
             a.ref = msg
@@ -524,14 +523,15 @@ class SnapshotBuilder:
         if c is None:
             return None
         refs = [a.ref for a in self._agents.values() if a.ref is not None]
+        before = self._late_answers_before or (0, 0)
         totals = self._netem.totals if self._netem is not None else {}
         late = totals.get("relay_late_p99_s")
         return tuple(live_reasons(c.mode, c.k, c.overruns, c.rtf,
                                   sum(r.late_steps for r in refs),
                                   sum(r.skipped_steps for r in refs),
                                   float(late) if _is_number(late) else None,
-                                  late_answers=c.late_answers - (self._late_answers_before or 0),
-                                  answers=self._answers))
+                                  late_answers=c.late_answers - before[0],
+                                  answers=c.answers_due - before[1]))
 
 
 def _parse_link(name: str) -> tuple[int, int] | None:

@@ -36,7 +36,7 @@ RELAY_LATE_P99_MAX_S = 0.020
 #: realtime: overruns above this fraction of the frames is degraded
 OVERRUN_FRACTION_MAX = 0.01
 #: realtime: answers the world began the next frame's physics without, above this
-#: fraction of the answers in the log, is degraded
+#: fraction of the answers it needed then (the clock's ``answers_due``), is degraded
 LATE_ANSWER_FRACTION_MAX = 0.01
 #: realtime: real-time factor below this is degraded (a 1x run that fell behind)
 RTF_MIN = 0.98
@@ -111,8 +111,12 @@ class World:
     rtf: float | None = None
     nice: int | None = None  # the world's scheduling nice (None: not in the log)
     #: realtime: answers that came after the next frame's physics began (None: the log
-    #: predates the count)
+    #: predates the count, or has no clock)
     late_answers: int | None = 0
+    #: realtime: the answers the world needed when it began a frame's physics, the late
+    #: ones among them (None: a log from before the world counted them, 24 Dec: then the
+    #: refs in the log stand for them, as they did)
+    answers_due: int | None = None
 
 
 @dataclass(frozen=True)
@@ -241,15 +245,16 @@ class FidelityAccumulator:
                           "input_age_max_s": percentiles(self._ages) or None}
         if late or skipped:
             reasons.append(f"control steps: {late} late, {skipped} skipped")
+        answers = world.answers_due if world.answers_due is not None else self._answers
         out["world"] = {"frames": world.frames, "overruns": world.overruns, "rtf": world.rtf,
                         "nice": world.nice, "late_answers": world.late_answers,
-                        "answers": self._answers}
+                        "answers": answers if world.late_answers is not None else None}
         if p.clock == "realtime":
             if world.frames and world.overruns > OVERRUN_FRACTION_MAX * world.frames:
                 reasons.append(f"world overran {world.overruns} of {world.frames} frames")
             if (world.late_answers is not None
-                    and world.late_answers > LATE_ANSWER_FRACTION_MAX * self._answers):
-                reasons.append(f"{world.late_answers} of {self._answers} answers came after the "
+                    and world.late_answers > LATE_ANSWER_FRACTION_MAX * answers):
+                reasons.append(f"{world.late_answers} of {answers} answers came after the "
                                "next frame's physics began")
             if world.rtf is not None and world.rtf < RTF_MIN:
                 reasons.append(f"world RTF {world.rtf:.3f} < {RTF_MIN}")
@@ -359,7 +364,8 @@ def live_reasons(clock: str, frames: int, overruns: int, rtf: float | None, late
     if clock == "realtime":
         if frames and overruns > OVERRUN_FRACTION_MAX * frames:
             reasons.append(f"{overruns} overruns")
-        if late_answers > LATE_ANSWER_FRACTION_MAX * answers:
+        # (as RTF, after 10 frames: one late answer among a frame's first few is no verdict)
+        if frames > 10 and late_answers > LATE_ANSWER_FRACTION_MAX * answers:
             reasons.append(f"{late_answers} late answers")
         if rtf is not None and frames > 10 and rtf < RTF_MIN:
             reasons.append(f"RTF {rtf:.2f}")

@@ -43,9 +43,12 @@ class FidelityLog:
 
     def result(self, last_t: float, clock: Clock | None, summary: Summary | None,
                netem: NetemStats | None, rtf: float | None,
-               late_answers_logged: bool = True) -> dict[str, Any]:
+               late_answers_logged: bool = True, answers_due_logged: bool = True
+               ) -> dict[str, Any]:
         """``late_answers_logged``: False for a log whose clocks predate the world's count
-        of late answers (then null in the report, and not judged)."""
+        of late answers (then null in the report, and not judged); no clock at all counts
+        nothing either. ``answers_due_logged``: False for one whose clocks count them but
+        not the answers they were among (then the refs in the log stand for those)."""
         p = self.acc.promise
         t0, t1 = p.window_s
         lost = frozenset(summary.lost) if summary else frozenset()
@@ -54,8 +57,11 @@ class FidelityLog:
         frames = summary.frames if summary else (clock.k + 1 if clock else 0)
         world = World(frames=frames, overruns=clock.overruns if clock else 0, rtf=rtf,
                       nice=summary.nice if summary else None,
-                      late_answers=(clock.late_answers if clock else 0)
-                      if late_answers_logged else None)
+                      late_answers=clock.late_answers
+                      if clock is not None and late_answers_logged else None,
+                      answers_due=clock.answers_due
+                      if clock is not None and late_answers_logged and answers_due_logged
+                      else None)
         relay = None
         ratios = None
         if netem is not None:

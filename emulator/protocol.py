@@ -377,8 +377,9 @@ class Message:
                           f.metadata["hi"], f.default is not dataclasses.MISSING
                           or f.default_factory is not dataclasses.MISSING)
                          for f in dataclasses.fields(cls))  # type: ignore[arg-type]
-            cls._spec = spec  # type: ignore[attr-defined]
+            # the names first: a thread that finds _spec set may read _names next
             cls._names = frozenset(s[0] for s in spec) | {"v"}  # type: ignore[attr-defined]
+            cls._spec = spec  # type: ignore[attr-defined]
         fast = cls.__dict__.get("_fast")
         if fast is None:
             fast = _compile_fast(cls, spec)
@@ -628,6 +629,9 @@ class Clock(Message):
     late_answers: int = _f("int", "realtime, so far: answers to a frame that the world did not "
                            "have when it began the next frame's physics (it held that agent's "
                            "previous reference a frame longer)", lo=0, default=0)
+    answers_due: int = _f("int", "realtime, so far: answers the world needed when it began a "
+                          "frame's physics, one per agent asked at the frame before and alive "
+                          "still (late_answers counts the ones missing)", lo=0, default=0)
 
 
 @_frozen

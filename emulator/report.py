@@ -48,6 +48,9 @@ class ReportBuilder:
     #: False once a logged clock lacks ``late_answers`` (a log from before the world
     #: counted them, 24 Dec): the report then says null, not 0
     late_answers_logged: bool = True
+    #: False once a logged clock lacks ``answers_due`` (24 Dec, before the world counted
+    #: the answers the late ones were among): the refs in the log stand for them
+    answers_due_logged: bool = True
     last_netem: NetemStats | None = None
     agent_invalid: dict[int, int] = field(default_factory=dict)
     events: list[dict[str, Any]] = field(default_factory=list)
@@ -121,7 +124,8 @@ class ReportBuilder:
         lost = list(s.lost) if s else []
         rtf = (sim / wall) if wall > 0 else None
         fidelity = self.fidelity.result(sim, self.last_clock, s, self.last_netem, rtf,
-                                        late_answers_logged=self.late_answers_logged)
+                                        late_answers_logged=self.late_answers_logged,
+                                        answers_due_logged=self.answers_due_logged)
         gaps = self.metrics.gaps
         if gaps:  # frames that ran but are not here: nothing computed from them is whole
             missing = sum(b - a + 1 for a, b in gaps)
@@ -225,6 +229,8 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
             continue
         if type_name == "clock" and "late_answers" not in obj:
             builder.late_answers_logged = False
+        if type_name == "clock" and "answers_due" not in obj:
+            builder.answers_due_logged = False
         try:
             builder.ingest(type_name, message_from_record(type_name, obj, scenario.uvdar))
         except ProtocolError:

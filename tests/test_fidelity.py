@@ -116,14 +116,28 @@ def test_late_latency_late_steps_overruns_and_relay_lateness_degrade():
 
 def test_realtime_answers_the_world_began_a_frame_without_are_judged_against_one_percent():
     rt = promise(clock="realtime")
-    n = len(steps())  # 1 600 answers (refs)
-    f = assess(rt, exchange(), steps(), World(frames=400, rtf=1.0, late_answers=16))
+    n = len(steps())  # 1 600 refs heard
+    # judged against the answers the world needed (its clock's answers_due), not the refs
+    # an observer heard: those can be fewer (dropped on congestion) or more
+    f = assess(rt, exchange(), steps(), World(frames=400, rtf=1.0, late_answers=20,
+                                               answers_due=2000))
     assert f["verdict"] == "ok"  # 1% allowed (a start's first frame at 60 UAVs: 55 of 24 000)
-    assert f["world"]["late_answers"] == 16 and f["world"]["answers"] == n
+    assert f["world"]["late_answers"] == 20 and f["world"]["answers"] == 2000
+    f = assess(rt, exchange(), steps(), World(frames=400, rtf=1.0, late_answers=21,
+                                               answers_due=2000))
+    assert f["reasons"] == ["21 of 2000 answers came after the next frame's physics began"]
+    # a log of 24 Dec, before the world counted answers_due: the refs stand for them
+    f = assess(rt, exchange(), steps(), World(frames=400, rtf=1.0, late_answers=16))
+    assert f["verdict"] == "ok" and f["world"]["answers"] == n
     f = assess(rt, exchange(), steps(), World(frames=400, rtf=1.0, late_answers=17))
     assert f["reasons"] == [f"17 of {n} answers came after the next frame's physics began"]
+    # not counted at all (an older log, or none of its clocks): null, not judged
+    f = assess(rt, exchange(), steps(), World(frames=400, rtf=1.0, late_answers=None))
+    assert f["verdict"] == "ok"
+    assert f["world"]["late_answers"] is None and f["world"]["answers"] is None
     # lockstep waits for every answer: a count there is not judged (the world sends 0)
-    f = assess(promise(), exchange(), steps(), World(frames=400, late_answers=17))
+    f = assess(promise(), exchange(), steps(), World(frames=400, late_answers=17,
+                                                     answers_due=100))
     assert f["verdict"] == "ok"
 
 
@@ -157,32 +171,34 @@ def test_dashboard_header_says_whether_timing_promises_hold():
                    overruns=48, expected=4, alive=4, duration_s=20.0))
     text = shown(b)
     assert "DEGRADED 48 overruns, RTF 0.91, relay late 250 ms p99" in text
-    # answers the world began a frame without: over 1% of the refs heard (here 200)
+    # answers the world began a frame without: over 1% of those it needed (its clock's
+    # answers_due), whatever refs the view heard (newest-wins between its polls)
     from emulator.protocol import Ref
 
-    def hear_200_refs(builder) -> None:  # 50 frames of 4 agents' answers
-        for k in range(50):
-            for i in range(4):
-                builder.ingest(Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0,
-                                   state="swarming", neighbours=3, input_age_s=0.1, invalid=0))
-
     c = Clock(k=300, t=30.0, mode="realtime", frame_s=0.1, wall_s=30.0, rtf=1.0, overruns=0,
-              expected=4, alive=4, duration_s=40.0, late_answers=2)
+              expected=4, alive=4, duration_s=40.0, late_answers=2, answers_due=200)
     live = SnapshotBuilder("r2")
-    live.ingest(dataclasses.replace(c, k=0, t=0.0, late_answers=0))  # attached from the start
-    hear_200_refs(live)
+    live.ingest(dataclasses.replace(c, k=0, t=0.0, late_answers=0, answers_due=0))  # from the start
+    for i in range(4):  # one ref each: what a view that polls slowly keeps
+        live.ingest(Ref(k=299, t=29.9, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                        neighbours=3, input_age_s=0.1, invalid=0))
     live.ingest(c)
     assert "timing ok" in shown(live)  # 2 of 200
-    live.ingest(dataclasses.replace(c, k=301, late_answers=3))
-    assert "DEGRADED 3 late answers" in shown(live)
-    # attached mid-run: the late answers before its first clock are not set against the
-    # refs it heard since
+    live.ingest(dataclasses.replace(c, k=301, late_answers=3, answers_due=204))
+    assert "DEGRADED 3 late answers" in shown(live)  # 3 of 204
+    # the first 10 frames are no verdict: 1 late of a first frame's 4 answers is 25%
+    start = SnapshotBuilder("r4")
+    start.ingest(dataclasses.replace(c, k=0, t=0.0, late_answers=0, answers_due=0))
+    start.ingest(dataclasses.replace(c, k=2, t=0.2, late_answers=1, answers_due=4))
+    assert "timing ok" in shown(start)
+    start.ingest(dataclasses.replace(c, k=11, t=1.1, late_answers=1, answers_due=40))
+    assert "DEGRADED 1 late answers" in shown(start)
+    # attached mid-run: what came before its first clock is not judged, on either side
     late = SnapshotBuilder("r3")
-    late.ingest(dataclasses.replace(c, late_answers=40))
-    hear_200_refs(late)
-    late.ingest(dataclasses.replace(c, k=301, late_answers=42))
-    assert "timing ok" in shown(late)
-    late.ingest(dataclasses.replace(c, k=302, late_answers=43))
+    late.ingest(dataclasses.replace(c, late_answers=40, answers_due=1000))
+    late.ingest(dataclasses.replace(c, k=301, late_answers=42, answers_due=1200))
+    assert "timing ok" in shown(late)  # 2 of 200
+    late.ingest(dataclasses.replace(c, k=302, late_answers=43, answers_due=1200))
     assert "DEGRADED 3 late answers" in shown(late)
 
 

@@ -196,6 +196,10 @@ def test_row5_realtime_agent_that_stops_answering_is_reported(tmp_path: Path) ->
     f = report["fidelity"]
     late = f["world"]["late_answers"]
     assert 17 <= late <= 30, f["world"]
+    # among the answers the world needed: one per agent per frame after the first (the
+    # last frame asks nobody), three agents once agent 1 was dropped
+    frames = f["world"]["frames"]
+    assert 3 * (frames - 1) <= f["world"]["answers"] <= 4 * (frames - 1), f["world"]
     assert f"{late} of {f['world']['answers']} answers came after the next frame's physics " \
         "began" in f["reasons"]
 

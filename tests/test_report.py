@@ -180,17 +180,29 @@ def test_a_log_from_before_late_answers_were_counted_says_null_not_zero(
                 alive=(0, 1)).encode(), wall_ns=k)
             rec.write(Keys("r1").clock, Clock(
                 k=k, t=t, mode="realtime", frame_s=0.1, wall_s=t, rtf=1.0, overruns=0,
-                expected=2, alive=2, duration_s=30.0, late_answers=late).encode(), wall_ns=k)
+                expected=2, alive=2, duration_s=30.0, late_answers=late,
+                answers_due=2 * k).encode(), wall_ns=k)
         rec.finish()
 
     write(tmp_path / "new.mcap", late=7)
     new, _ = report_from_mcap(tmp_path / "new.mcap")
+    due = 2 * (FRAMES - 1)  # the last clock's count (this log has no refs)
     assert new["fidelity"]["world"]["late_answers"] == 7
-    # 7 late of 0 refs in this log: judged
-    assert "7 of 0 answers came after the next frame's physics began" in new["fidelity"]["reasons"]
-    old_fields = tuple(f for f in logformat._FIELDS["clock"] if f != "late_answers")
-    monkeypatch.setitem(logformat._FIELDS, "clock", old_fields)  # the recorder before
+    assert new["fidelity"]["world"]["answers"] == due
+    assert f"7 of {due} answers came after the next frame's physics began" \
+        in new["fidelity"]["reasons"]
+    # 24 Dec, before answers_due: the refs in the log stand for the answers (none here)
+    fields = logformat._FIELDS["clock"]
+    monkeypatch.setitem(logformat._FIELDS, "clock",
+                        tuple(f for f in fields if f != "answers_due"))
+    write(tmp_path / "mid.mcap", late=7)
+    mid, _ = report_from_mcap(tmp_path / "mid.mcap")
+    assert mid["fidelity"]["world"]["answers"] == 0
+    assert "7 of 0 answers came after the next frame's physics began" in mid["fidelity"]["reasons"]
+    monkeypatch.setitem(logformat._FIELDS, "clock",  # the recorder before either
+                        tuple(f for f in fields if f not in ("late_answers", "answers_due")))
     write(tmp_path / "old.mcap", late=0)
     old, _ = report_from_mcap(tmp_path / "old.mcap")
     assert old["fidelity"]["world"]["late_answers"] is None
+    assert old["fidelity"]["world"]["answers"] is None
     assert not any("answers came after" in r for r in old["fidelity"]["reasons"])

@@ -91,13 +91,16 @@ class WorldServer:
         self._asked_before: set[int] = set()
         self._answered: dict[int, int] = {}
         self.late_answers = 0
+        self.answers_due = 0  # the answers those were judged among (agent-frames)
 
-    def _count_late_answers(self, k: int) -> int:
-        """Realtime, at frame k's physics: the agents asked at frame k-1 (alive still)
-        whose answer to it, or to a newer frame, had not come. The world then holds their
-        previous reference a frame longer. Lockstep waits for every answer instead."""
+    def _count_late_answers(self, k: int) -> tuple[int, int]:
+        """Realtime, at frame k's physics: (late, due). ``due``: the agents asked at frame
+        k-1 and alive still; ``late``: those of them whose answer to it, or to a newer
+        frame, had not come. The world then holds their previous reference a frame
+        longer. Lockstep waits for every answer instead."""
         alive, answered = self.model.alive, self._answered
-        return sum(1 for a in self._asked_before if alive[a] and answered.get(a, -1) < k - 1)
+        due = [a for a in self._asked_before if alive[a]]
+        return sum(1 for a in due if answered.get(a, -1) < k - 1), len(due)
 
     def _timing(self, frames: int) -> dict[str, float]:
         """Mean wall seconds per frame spent publishing inputs (incl. sensing), waiting
@@ -275,7 +278,7 @@ class WorldServer:
                     rtf=(t / elapsed) if elapsed > 0 else 0.0, overruns=overruns,
                     expected=sc.swarm.n, alive=len(alive),
                     duration_s=sc.run.hover_s + sc.run.duration_s,
-                    late_answers=self.late_answers).encode())
+                    late_answers=self.late_answers, answers_due=self.answers_due).encode())
             if k >= last_k or self.stop.is_set():
                 break
             t0 = wall.elapsed()
@@ -293,7 +296,9 @@ class WorldServer:
                 if r.k > answered.get(agent, -1):
                     answered[agent] = r.k
             if not pacer.blocking and k > 0:
-                self.late_answers += self._count_late_answers(k)
+                late, due = self._count_late_answers(k)
+                self.late_answers += late
+                self.answers_due += due
             for agent in sorted(refs):
                 r = refs[agent]
                 if model.alive[agent] and agent not in silent:
