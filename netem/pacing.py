@@ -9,12 +9,15 @@ when those steps run and at which sim time; it also receives the relay's inputs:
   its ref k-1 (which carries its radio transmissions), feed them to the models at their
   send time, advance the models to t_k with the positions of frame k-1, and publish one
   rx bundle stamped k to every live agent (empty when nothing is due). Deterministic.
-- ``realtime``: packets enter the models when they arrive and leave at their wall-clock
-  due time (a timer on ``Netem.next_event_s``); rx messages carry only deliveries.
+- ``realtime``: packets enter the models when they arrive and leave by their deadline
+  (:func:`deadline_s`: a frame's deliveries together, ``FLUSH_LEAD_S`` before the next
+  frame begins, those due later than that at their due time; a timer on
+  ``Netem.next_event_s``); rx messages carry only deliveries.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 from collections import deque
 from typing import TYPE_CHECKING, Any, Protocol
@@ -27,6 +30,21 @@ if TYPE_CHECKING:
     from netem.relay import NetemRelay
 
 COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
+#: realtime: a frame's deliveries go out together this long (s) before the next frame
+#: begins (at most a quarter of a frame): an agent uses an rx only at its next step, at
+#: the next frame's odometry, so one rx then gives it what one per due time did
+FLUSH_LEAD_S = 0.025
+
+
+def deadline_s(due_s: float, frame_s: float) -> float:
+    """Realtime: when a delivery due at ``due_s`` must be out. An agent takes its rx at
+    its next step, when frame k+1's odometry comes at ``(k + 1) * frame_s``: a delivery
+    due before the flush (``FLUSH_LEAD_S`` before that) goes out at the flush, with the
+    frame's others; one due later, at its due time (it may then miss that step, as
+    before)."""
+    lead = min(FLUSH_LEAD_S, frame_s / 4)
+    flush = (math.floor(due_s / frame_s + 1e-9) + 1) * frame_s - lead
+    return flush if due_s < flush else due_s
 #: realtime: the relay's sim clock takes the best of the truths heard over this many
 #: frames of wall time (TruthClock)
 TRUTH_CLOCK_FRAMES = 10
@@ -218,12 +236,19 @@ class RealtimeRelayPacer:
             self._last_sim = max(self._last_sim, clock.at(wall))  # steps need monotonic time
             return self._last_sim
 
+        frame_s = relay.sc.run.frame_s
+
+        def deadline(due_s: float) -> float:
+            return deadline_s(due_s, frame_s)
+
         while not relay.stop.is_set():
             due = relay.model.next_event_s()
             now = sim_at(self.clock.elapsed())
-            # wake at the due time plus a little slack, so packets due within the same
-            # millisecond go out in one rx per receiver instead of one each
-            wait_s = 0.05 if due is None else min(0.05, max(0.0, due + COALESCE_S - now))
+            # wake at the next deadline (a frame's flush, or a late-due packet's due time)
+            # plus a little slack, so packets due within the same millisecond go out in
+            # one rx per receiver instead of one each
+            wait_s = 0.05 if due is None else min(0.05, max(0.0, deadline(due) + COALESCE_S
+                                                            - now))
             try:
                 item = relay.frames.get(timeout=wait_s) if wait_s > 0 else relay.frames.get_nowait()
             except queue.Empty:
@@ -254,8 +279,11 @@ class RealtimeRelayPacer:
             if truth is None:
                 continue
             now = sim_at(self.clock.elapsed())
-            relay.publish_rx(truth.k, now, relay.deliver(now, positions, truth.k, truth), live,
-                             empty_too=False)
+            due = relay.model.next_event_s()
+            if due is not None and deadline(due) <= now:  # else nothing is due out yet
+                relay.publish_rx(truth.k, now, relay.deliver(now, positions, truth.k, truth,
+                                                             deadline=deadline),
+                                 live, empty_too=False)
             if now + 1e-9 >= next_stats:
                 relay.publish_stats(now)
                 next_stats = now + 1.0

@@ -41,14 +41,19 @@ def lockstep_path(net: Netem, sends, frames: int) -> list[tuple[int, float, byte
     return sorted((d.src, d.release_s, d.payload) for d in out if d.dst == (d.src + 1) % 4)
 
 
-def realtime_path(net: Netem, sends, frames: int, late_s: np.ndarray
+def realtime_path(net: Netem, sends, frames: int, late_s: np.ndarray, by_deadline: bool = False
                   ) -> list[tuple[int, float, bytes]]:
     """As the realtime relay: each send when it comes, a step at every due time
-    (``Netem.next_event_s``) but late by a random amount, and at the end."""
+    (``Netem.next_event_s``; ``by_deadline``: at its deadline, netem.pacing.deadline_s)
+    but late by a random amount, and at the end."""
+    from netem.pacing import deadline_s
+
     out, i, end = [], 0, frames * FRAME_S
     queue = list(sends)
     while True:
         due = net.next_event_s()
+        if due is not None and by_deadline:
+            due = deadline_s(due, FRAME_S)
         wake = None if due is None else due + late_s[i % len(late_s)]
         i += 1
         if queue and (wake is None or queue[0][0] <= wake):
@@ -69,6 +74,8 @@ def test_lockstep_and_realtime_release_the_same_sequence(phase):
     late = np.random.default_rng(7).uniform(0.0, 0.03, 97)
     real = realtime_path(_net(phase), sends, frames, late)
     assert lock == real
+    # stepped at the deadlines instead (a frame's deliveries together): the same releases
+    assert realtime_path(_net(phase), sends, frames, late, by_deadline=True) == lock
     for src in IDS:
         ticks = [t for s, t, _ in lock if s == src]
         assert len(ticks) == 40  # 2 Hz x 20 s, not 3 Hz
@@ -139,3 +146,26 @@ def test_agent_reports_what_it_received_and_its_input_age():
     assert ref.rx_src == () and ref.input_age_max_s == -1.0  # no control step at k = 5
     legacy = stack.step(odom(6), poses[:1])  # netem gave no tx_s: the pose's own time
     assert legacy.rx_tx_s == (0.3,)
+
+
+def test_realtime_deliveries_go_out_together_before_the_next_frame():
+    """An agent takes its rx at its next step, when the next frame's odometry comes: a
+    delivery due before the flush (FLUSH_LEAD_S, at most a quarter frame, before the
+    next frame) is out by the flush; one due after it, at its due time. Never before its
+    due time."""
+    from netem.pacing import FLUSH_LEAD_S, deadline_s
+
+    assert FLUSH_LEAD_S == 0.025
+    frame = 0.1
+    flush = 0.1 - 0.025
+    for due in (0.0, 0.01, 0.05, 0.0749):
+        assert deadline_s(due, frame) == pytest.approx(flush)
+    for due in (0.075, 0.08, 0.0999):
+        assert deadline_s(due, frame) == pytest.approx(due)  # the last 25 ms: at its due time
+    assert deadline_s(0.1, frame) == pytest.approx(0.2 - 0.025)  # the next frame's
+    assert deadline_s(1.23, frame) == pytest.approx(1.3 - 0.025)
+    assert deadline_s(0.001, 0.02) == pytest.approx(0.02 - 0.005)  # a quarter of a frame
+    rng = np.random.default_rng(3)
+    for due in rng.uniform(0.0, 50.0, 2000):
+        out = deadline_s(float(due), frame)
+        assert due <= out < (np.floor(due / frame + 1e-9) + 1) * frame

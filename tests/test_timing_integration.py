@@ -85,3 +85,33 @@ def test_realtime_world_and_netem_run_ahead_of_the_agents_as_the_os_allows(
     assert f["world"]["nice"] == expected and f["relay"]["nice"] == expected, f
     world_log = (tmp_path / "logs" / "world.log").read_text()
     assert ("could not raise" in world_log) == (expected != -10 and inherited > -10)
+
+
+def test_realtime_netem_hands_a_frames_deliveries_over_together_never_early(
+        tmp_path: Path, run_id: str) -> None:
+    """An agent takes its rx at its next step, so netem sends what falls due in a frame in
+    one rx per receiver shortly before the next frame (netem.pacing.deadline_s), not one
+    per due time (20 UAVs at 2 Hz with their own tick phases: ~4 due times a frame); and
+    never a delivery before its due time (no delay here: its tick, ``tx_s``)."""
+    report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime",
+                       "--duration", "4", "--set", "run.hover_s=1", "--set", "swarm.n=20",
+                       run_id=run_id)
+    rx = 0
+    due_times: set[tuple[int, float]] = set()
+    early = []
+    for _, kind, obj in read_mcap(tmp_path / "run.mcap")[1]:
+        if kind != "rx":
+            continue
+        rx += 1
+        for src, tx in zip(obj["src"], obj["tx_s"], strict=True):
+            due_times.add((obj["id"], round(tx, 3)))
+            if obj["t"] < tx - 1e-9:
+                early.append((src, obj["id"], tx, obj["t"]))
+    assert not early, early[:5]
+    assert len(due_times) > 2000  # (3 601 in a run here)
+    # one rx per due time (and receiver) before: 3 583 of 3 601; now 1 913
+    assert rx <= 0.7 * len(due_times), (rx, len(due_times))
+    # lateness is measured against the deadline: against the due time, a frame's early
+    # deliveries would be ~40 ms "late" at the median
+    relay = report["fidelity"]["relay"]
+    assert relay["deliveries"] > 2000 and relay["late_p50_s"] < 0.02, relay
