@@ -527,7 +527,9 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
     """Realtime netem relay under load: ``n`` agents (played by this process) each
     broadcast one pose at ``rate_hz``; a real router and a real `swarmemu netem` relay
     deliver them with a constant ``delay_s``. Measures, per delivered payload, the wall
-    latency beyond ``delay_s`` (Zenoh hops + relay), and the relay's CPU."""
+    latency beyond its deadline (``delay_s``, then the hold until its frame's flush:
+    netem.pacing.deadline_s), that is the Zenoh hops and the relay's lag, and the
+    relay's CPU."""
     import numpy as np
     import zenoh
 
@@ -535,12 +537,14 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
     from emulator.keys import Keys
     from emulator.launcher import Supervisor, free_port
     from emulator.protocol import Pose, Ref, Rx, Truth
+    from netem.pacing import deadline_s
 
     run_id = new_run_id("benchrelay")
     keys = Keys(run_id)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     latencies: list[float] = []
-    sent_at: dict[bytes, float] = {}  # payload bytes are unique per (src, seq)
+    # payload bytes (unique per (src, seq)) -> wall time of the put, + its deadline's wait
+    sent_at: dict[bytes, float] = {}
     lock = threading.Lock()
     with tempfile.TemporaryDirectory() as tmp:
         sup = Supervisor(Path(tmp))
@@ -563,7 +567,7 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
                         for p in rx.payloads:
                             t0 = sent_at.get(p)
                             if t0 is not None:
-                                latencies.append(now - t0 - delay_s)
+                                latencies.append(now - t0)
 
                 s.declare_subscriber(keys.agents("rx"), on_rx)
                 tx_pub = {i: s.declare_publisher(keys.agent(i, "ref")) for i in range(n)}
@@ -581,10 +585,11 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
                     t = k * frame
                     truth_pub.put(Truth(k=k, t=t, ids=ids, x=xs, y=ys, z=zeros, yaw=zeros,
                                         vx=zeros, vy=zeros, phase="swarming", alive=ids).encode())
+                    wait = deadline_s(t + delay_s, sc.run.frame_s) - t  # delay, then the flush
                     for i in ids:
                         payload = Pose(src=i, seq=k, t=t, x=xs[i], y=ys[i], z=0.0, yaw=0.0).encode()
                         with lock:
-                            sent_at[payload] = time.perf_counter()
+                            sent_at[payload] = time.perf_counter() + wait
                         tx_pub[i].put(Ref(k=k, t=t, id=i, x=0, y=0, z=0, yaw=0,
                                           state="swarming", neighbours=0, input_age_s=-1,
                                           invalid=0, payloads=(payload,)).encode())
@@ -618,7 +623,8 @@ def main_relay() -> int:
     print(f"| payloads delivered / expected | {res['deliveries']} / {res['expected']} |")
     for q in ("p50", "p99", "max"):
         v = res[f"extra_latency_{q}_ms"]
-        print(f"| latency beyond the configured delay, {q} | {v:.2f} ms |" if v is not None else "")
+        print(f"| latency beyond the deadline (delay, then the frame's flush), {q} | {v:.2f} ms |"
+              if v is not None else "")
     print(f"| relay CPU | {100 * res['relay_cpu_fraction']:.0f}% of one core |")
     return 0
 
