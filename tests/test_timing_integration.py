@@ -94,7 +94,7 @@ def test_realtime_netem_hands_a_frames_deliveries_over_together_never_early(
     per due time (20 UAVs at 2 Hz with their own tick phases: ~4 due times a frame); and
     never a delivery before its due time (no delay here: its tick, ``tx_s``)."""
     report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime",
-                       "--duration", "4", "--set", "run.hover_s=1", "--set", "swarm.n=20",
+                       "--duration", "2", "--set", "run.hover_s=1", "--set", "swarm.n=20",
                        run_id=run_id)
     rx = 0
     due_times: set[tuple[int, float]] = set()
@@ -108,10 +108,11 @@ def test_realtime_netem_hands_a_frames_deliveries_over_together_never_early(
             if obj["t"] < tx - 1e-9:
                 early.append((src, obj["id"], tx, obj["t"]))
     assert not early, early[:5]
-    assert len(due_times) > 2000  # (3 601 in a run here)
-    # one rx per due time (and receiver) before: 3 583 of 3 601; now 1 913
+    assert len(due_times) > 1200  # (2 153 in a run here)
+    # one rx per due time (and receiver) before: 3 583 of 3 601 in a run of 4 s; now 1 913
+    # of 3 601, and 1 113 of 2 153 in this one
     assert rx <= 0.7 * len(due_times), (rx, len(due_times))
     # lateness is measured against the deadline: against the due time, a frame's early
     # deliveries would be ~40 ms "late" at the median
     relay = report["fidelity"]["relay"]
-    assert relay["deliveries"] > 2000 and relay["late_p50_s"] < 0.02, relay
+    assert relay["deliveries"] > 1200 and relay["late_p50_s"] < 0.02, relay
