@@ -254,7 +254,8 @@ def test_a_batch_api_that_disagrees_is_not_used(monkeypatch) -> None:
 def test_a_small_swarm_is_stepped_on_floats_to_the_same_bits(n: int, monkeypatch) -> None:
     """Up to vehicle.SCALAR_MAX_N UAVs the tracker steps on Python floats: the same run,
     to the bit, as its numpy path, through take-off (grounded rows), contacts, an
-    obstacle, odometry noise and a removal."""
+    obstacle, odometry noise and a removal (before it, WorldModel._step_all, which steps
+    the whole arrays; after it, the live rows)."""
     from world import vehicle
 
     calls = []

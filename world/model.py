@@ -235,8 +235,11 @@ class WorldModel:
     # --- dynamics ------------------------------------------------------------------------
     def step(self, dt: float) -> None:
         """Advance physics by ``dt`` seconds (one tracker + pymunk step)."""
-        idx = np.nonzero(self.alive)[0]
         self._fresh = False  # a step reads the bodies as they are (a body set from outside)
+        if (len(self.z) <= vehicle.SCALAR_MAX_N and type(self.vehicle) is vehicle.TrackerModel
+                and self.alive.all()):
+            return self._step_all(dt)
+        idx = np.nonzero(self.alive)[0]
         if idx.size:
             state = self._refresh()[idx]
             pos = state[:, :2]
@@ -256,6 +259,25 @@ class WorldModel:
                 bodies = self.bodies
                 for i, v in zip(idx.tolist(), new_vel.tolist(), strict=True):
                     bodies[i].velocity = v
+        self.space.step(dt)
+        self._fresh = False
+
+    def _step_all(self, dt: float) -> None:
+        """:meth:`step` of a small swarm with every UAV alive, the tracker on floats: the
+        same operations on the whole arrays instead of their live rows (the float path
+        reads its inputs into lists first, so it is given the arrays themselves). At 4
+        UAVs a step's gathers and scatters of the rows were ~a quarter of it."""
+        state = self._refresh()
+        new = self.vehicle.step(state[:, :2], state[:, 2:], self.acc, self.yaw, self.z,
+                                self.ref_xy, self.ref_yaw, self.ref_z, self.wind + self.gust, dt)
+        self.acc[:] = new.acc
+        self.yaw[:] = new.yaw
+        self.z[:] = new.z
+        if self._batch is not None:
+            self._batch.set_velocities(new.vel[self._rows])
+        else:
+            for body, v in zip(self.bodies, new.vel.tolist(), strict=True):
+                body.velocity = v
         self.space.step(dt)
         self._fresh = False
 
