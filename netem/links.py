@@ -294,16 +294,15 @@ class Netem:
         self._backlogged.discard(agent_id)
         kept = []
         for due_s, order, copies, links in self._heap:
-            if not any(d.dst == agent_id for d in copies):
-                kept.append((due_s, order, copies, links))
-                continue
+            rest: tuple[list[Delivery], list[Link]] = ([], [])
             for d, link in zip(copies, links, strict=True):
                 if d.dst == agent_id:
                     self._discard(link)
-            pairs = [(d, link) for d, link in zip(copies, links, strict=True)
-                     if d.dst != agent_id]
-            if pairs:  # the rest keep their order (and the first order stays theirs)
-                kept.append((due_s, order, [d for d, _ in pairs], [lk for _, lk in pairs]))
+                else:
+                    rest[0].append(d)
+                    rest[1].append(link)
+            if rest[0]:  # the others keep their order (and the first order stays theirs)
+                kept.append((due_s, order, *rest))
         heapq.heapify(kept)
         self._heap = kept
 
