@@ -36,6 +36,15 @@ COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
 FLUSH_LEAD_S = 0.025
 
 
+def stats_after(t: float, frame_s: float) -> float:
+    """Realtime: when the 1 Hz statistics after those at ``t`` are due: at the start of
+    the frame 1 s later (``t`` is just after a frame's start, where they are taken).
+    Nothing falls due out from a frame's start until its flush (:func:`deadline_s`), so
+    the statistics, ~8 ms at 60 UAVs and ~40 ms with every link, hold up no delivery
+    there; at any time of a frame they could fall on its flush."""
+    return math.ceil((t + 1.0 - frame_s / 2) / frame_s) * frame_s
+
+
 def deadline_s(due_s: float, frame_s: float) -> float:
     """Realtime: when a delivery due at ``due_s`` must be out. An agent takes its rx at
     its next step, when frame k+1's odometry comes at ``(k + 1) * frame_s``: a delivery
@@ -286,7 +295,7 @@ class RealtimeRelayPacer:
                                  live, empty_too=False)
             if now + 1e-9 >= next_stats:
                 relay.publish_stats(now)
-                next_stats = now + 1.0
+                next_stats = stats_after(now, frame_s)
         relay.publish_stats(next_stats, final=True)
 
 

@@ -169,3 +169,25 @@ def test_realtime_deliveries_go_out_together_before_the_next_frame():
     for due in rng.uniform(0.0, 50.0, 2000):
         out = deadline_s(float(due), frame)
         assert due <= out < (np.floor(due / frame + 1e-9) + 1) * frame
+
+
+def test_realtime_statistics_come_at_a_frames_start_once_a_second():
+    """netem's 1 Hz statistics (~8 ms at 60 UAVs, ~40 ms with every link) are taken just
+    after a frame starts, when nothing falls due out until the frame's flush, so they
+    hold up no delivery: the next ones at the start of the frame 1 s later."""
+    from netem.pacing import deadline_s, stats_after
+
+    frame = 0.1
+    assert stats_after(0.0, frame) == pytest.approx(1.0)
+    assert stats_after(0.003, frame) == pytest.approx(1.0)  # taken a little late
+    assert stats_after(2.049, frame) == pytest.approx(3.0)
+    assert stats_after(2.051, frame) == pytest.approx(3.1)  # half a frame late: the next
+    assert stats_after(0.0, 0.03) == pytest.approx(0.99)  # a frame that does not divide 1 s
+    t = 0.0
+    for _ in range(50):  # 1 Hz on average, each at a frame start
+        t = stats_after(t + 0.004, frame)
+        assert abs(t / frame - round(t / frame)) < 1e-6
+    assert t == pytest.approx(50.0)
+    # from a frame's start to its flush nothing is due out: every deadline is the flush
+    for due in np.linspace(0.0, 0.0749, 50):
+        assert deadline_s(float(due), frame) == pytest.approx(0.075)
