@@ -34,6 +34,9 @@ COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
 #: begins (at most a quarter of a frame): an agent uses an rx only at its next step, at
 #: the next frame's odometry, so one rx then gives it what one per due time did
 FLUSH_LEAD_S = 0.025
+#: realtime: the relay's sim clock takes the best of the truths heard over this many
+#: frames of wall time (TruthClock)
+TRUTH_CLOCK_FRAMES = 10
 
 
 def stats_after(t: float, frame_s: float) -> float:
@@ -54,9 +57,6 @@ def deadline_s(due_s: float, frame_s: float) -> float:
     lead = min(FLUSH_LEAD_S, frame_s / 4)
     flush = (math.floor(due_s / frame_s + 1e-9) + 1) * frame_s - lead
     return flush if due_s < flush else due_s
-#: realtime: the relay's sim clock takes the best of the truths heard over this many
-#: frames of wall time (TruthClock)
-TRUTH_CLOCK_FRAMES = 10
 
 
 class RelayPacer(Protocol):
