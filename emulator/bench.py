@@ -527,9 +527,9 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
     """Realtime netem relay under load: ``n`` agents (played by this process) each
     broadcast one pose at ``rate_hz``; a real router and a real `swarmemu netem` relay
     deliver them with a constant ``delay_s``. Measures, per delivered payload, the wall
-    latency beyond its deadline (``delay_s``, then the hold until its frame's flush:
-    netem.pacing.deadline_s), that is the Zenoh hops and the relay's lag, and the
-    relay's CPU."""
+    latency beyond its deadline (``delay_s``, then the hold until the next frame's start,
+    where its bundle goes: netem.pacing.deadline_s), that is the Zenoh hops and the
+    relay's lag, and the relay's CPU."""
     import numpy as np
     import zenoh
 
@@ -585,7 +585,7 @@ def bench_relay(n: int = 100, rate_hz: float = 10.0, seconds: float = 10.0,
                     t = k * frame
                     truth_pub.put(Truth(k=k, t=t, ids=ids, x=xs, y=ys, z=zeros, yaw=zeros,
                                         vx=zeros, vy=zeros, phase="swarming", alive=ids).encode())
-                    wait = deadline_s(t + delay_s, sc.run.frame_s) - t  # delay, then the flush
+                    wait = deadline_s(t + delay_s, sc.run.frame_s) - t  # delay, then the frame's bundle
                     for i in ids:
                         payload = Pose(src=i, seq=k, t=t, x=xs[i], y=ys[i], z=0.0, yaw=0.0).encode()
                         with lock:
@@ -623,7 +623,7 @@ def main_relay() -> int:
     print(f"| payloads delivered / expected | {res['deliveries']} / {res['expected']} |")
     for q in ("p50", "p99", "max"):
         v = res[f"extra_latency_{q}_ms"]
-        print(f"| latency beyond the deadline (delay, then the frame's flush), {q} | {v:.2f} ms |"
+        print(f"| latency beyond the deadline (delay, then the next frame's bundle), {q} | {v:.2f} ms |"
               if v is not None else "")
     print(f"| relay CPU | {100 * res['relay_cpu_fraction']:.0f}% of one core |")
     return 0

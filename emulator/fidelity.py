@@ -121,8 +121,8 @@ class World:
 
 @dataclass(frozen=True)
 class Relay:
-    """Realtime relay lateness: how long after its deadline (netem.pacing.deadline_s: its
-    frame's flush, or its due time when later) a delivery went out (s)."""
+    """Realtime relay lateness: how long after its deadline (netem.pacing.deadline_s: the
+    start of the frame whose bundle carries it) a delivery went out (s)."""
 
     late_p50_s: float | None = None
     late_p99_s: float | None = None

@@ -9,10 +9,12 @@ when those steps run and at which sim time; it also receives the relay's inputs:
   its ref k-1 (which carries its radio transmissions), feed them to the models at their
   send time, advance the models to t_k with the positions of frame k-1, and publish one
   rx bundle stamped k to every live agent (empty when nothing is due). Deterministic.
-- ``realtime``: packets enter the models when they arrive and leave by their deadline
-  (:func:`deadline_s`: a frame's deliveries together, ``FLUSH_LEAD_S`` before the next
-  frame begins, those due later than that at their due time; a timer on
-  ``Netem.next_event_s``); rx messages carry only deliveries.
+- ``realtime``: packets enter the models when they arrive (stamped with the sim time
+  then); at each frame's start t_k (by the relay's clock, :class:`TruthClock`) the models
+  step to t_k and one rx bundle stamped k, with every delivery due in (t_{k-1}, t_k],
+  goes to every live agent (empty when nothing is due), as in lockstep: the world's
+  odometry k announces it, and the agent steps frame k with both (:func:`deadline_s`).
+  The 1 Hz statistics come mid-frame (:func:`stats_after`).
 """
 
 from __future__ import annotations
@@ -29,34 +31,28 @@ from emulator.registry import Registry
 if TYPE_CHECKING:
     from netem.relay import NetemRelay
 
-COALESCE_S = 0.001  # realtime: deliveries due within 1 ms share one rx message
-#: realtime: a frame's deliveries go out together this long (s) before the next frame
-#: begins (at most a quarter of a frame): an agent uses an rx only at its next step, at
-#: the next frame's odometry, so one rx then gives it what one per due time did
-FLUSH_LEAD_S = 0.025
 #: realtime: the relay's sim clock takes the best of the truths heard over this many
 #: frames of wall time (TruthClock)
 TRUTH_CLOCK_FRAMES = 10
+#: realtime: the 1 Hz statistics are taken this far (a fraction of a frame) into a frame:
+#: away from its start, where the bundles go out and every agent steps
+STATS_PHASE = 0.5
 
 
 def stats_after(t: float, frame_s: float) -> float:
-    """Realtime: when the 1 Hz statistics after those at ``t`` are due: at the start of
-    the frame 1 s later (``t`` is just after a frame's start, where they are taken).
-    Nothing falls due out from a frame's start until its flush (:func:`deadline_s`), so
-    the statistics, ~8 ms at 60 UAVs and ~40 ms with every link, hold up no delivery
-    there; at any time of a frame they could fall on its flush."""
-    return math.ceil((t + 1.0 - frame_s / 2) / frame_s) * frame_s
+    """Realtime: when the 1 Hz statistics after those at ``t`` are due: ``STATS_PHASE``
+    into the frame 1 s later. They hold netem's loop ~8 ms at 60 UAVs (~40 ms in a message
+    with every link); taken at a frame's start, with its bundles, they made the agents'
+    answers late there (docs/decisions.md, "Network")."""
+    return (math.floor((t + 1.0) / frame_s + 1e-9) + STATS_PHASE) * frame_s
 
 
 def deadline_s(due_s: float, frame_s: float) -> float:
-    """Realtime: when a delivery due at ``due_s`` must be out. An agent takes its rx at
-    its next step, when frame k+1's odometry comes at ``(k + 1) * frame_s``: a delivery
-    due before the flush (``FLUSH_LEAD_S`` before that) goes out at the flush, with the
-    frame's others; one due later, at its due time (it may then miss that step, as
-    before)."""
-    lead = min(FLUSH_LEAD_S, frame_s / 4)
-    flush = (math.floor(due_s / frame_s + 1e-9) + 1) * frame_s - lead
-    return flush if due_s < flush else due_s
+    """Realtime: when a delivery due at ``due_s`` goes out: at the start of the first
+    frame at or after it, in that frame's bundle. An agent takes its rx only at its step,
+    when the frame's odometry comes, so the bundle gives it what a message per due time
+    would; it is never early."""
+    return math.ceil(due_s / frame_s - 1e-9) * frame_s
 
 
 class RelayPacer(Protocol):
@@ -230,14 +226,17 @@ class RealtimeRelayPacer:
         self.relay.barrier.abort()
 
     def run(self) -> None:
-        """Packets go on the air when they arrive and are delivered at their wall-clock
-        due time (a timer on ``Netem.next_event_s``), not on frame ticks. Sim time is the
-        world's as the truths tell it (:class:`TruthClock`: the soonest-arrived of the last
-        frames' truths, plus the wall time since it arrived; realtime runs at 1x)."""
+        """Packets go on the air when they arrive; at each frame's start the frame's
+        bundle goes out (:func:`deadline_s`; a relay that fell behind sends the bundle of
+        each frame it missed, in order). Sim time is the world's as the truths tell it
+        (:class:`TruthClock`: the soonest-arrived of the last frames' truths, plus the
+        wall time since it arrived; realtime runs at 1x)."""
         relay = self.relay
         truth: Truth | None = None
         clock = self.truth_clock
-        next_stats = 0.0
+        frame_s = relay.sc.run.frame_s
+        next_stats = STATS_PHASE * frame_s
+        next_k: int | None = None  # the next bundle's frame (from the first truth heard)
         live: set[int] = set()
         positions: dict[int, tuple[float, float]] = {}
 
@@ -245,19 +244,11 @@ class RealtimeRelayPacer:
             self._last_sim = max(self._last_sim, clock.at(wall))  # steps need monotonic time
             return self._last_sim
 
-        frame_s = relay.sc.run.frame_s
-
-        def deadline(due_s: float) -> float:
-            return deadline_s(due_s, frame_s)
-
         while not relay.stop.is_set():
-            due = relay.model.next_event_s()
             now = sim_at(self.clock.elapsed())
-            # wake at the next deadline (a frame's flush, or a late-due packet's due time)
-            # plus a little slack, so packets due within the same millisecond go out in
-            # one rx per receiver instead of one each
-            wait_s = 0.05 if due is None else min(0.05, max(0.0, deadline(due) + COALESCE_S
-                                                            - now))
+            # wake at the next frame's start or the statistics, whichever comes first
+            wait_s = 0.05 if next_k is None else min(
+                0.05, max(0.0, min(next_k * frame_s, next_stats) - now))
             try:
                 item = relay.frames.get(timeout=wait_s) if wait_s > 0 else relay.frames.get_nowait()
             except queue.Empty:
@@ -273,6 +264,8 @@ class RealtimeRelayPacer:
                     positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
                     relay.apply_changes(truth.t)
                     relay.faults.frame(truth)
+                    if next_k is None:
+                        next_k = truth.k
                 elif (truth is not None and msg.id in live
                       and relay.faults.may_send(msg.id, msg.k)):
                     # stamped with its arrival even when the loop is behind (a backlog must
@@ -285,14 +278,15 @@ class RealtimeRelayPacer:
                     item = relay.frames.get_nowait()
                 except queue.Empty:
                     item = False
-            if truth is None:
+            if truth is None or next_k is None:
                 continue
             now = sim_at(self.clock.elapsed())
-            due = relay.model.next_event_s()
-            if due is not None and deadline(due) <= now:  # else nothing is due out yet
-                relay.publish_rx(truth.k, now, relay.deliver(now, positions, truth.k, truth,
-                                                             deadline=deadline),
-                                 live, empty_too=False)
+            while next_k * frame_s <= now + 1e-9:  # every frame started since the last
+                t_k = next_k * frame_s
+                relay.publish_rx(next_k, now, relay.deliver(t_k, positions, next_k, truth,
+                                                            out_s=now),
+                                 live - relay.faults.silent(next_k), empty_too=True)
+                next_k += 1
             if now + 1e-9 >= next_stats:
                 relay.publish_stats(now)
                 next_stats = stats_after(now, frame_s)

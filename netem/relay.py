@@ -17,7 +17,6 @@ import os
 import queue
 import threading
 from collections import Counter
-from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -183,20 +182,19 @@ class NetemRelay:
         return live
 
     def deliver(self, t: float, positions: dict[int, tuple[float, float]], k: int = 0,
-                truth: Truth | None = None, deadline: Callable[[float], float] | None = None
+                truth: Truth | None = None, out_s: float | None = None
                 ) -> dict[int, tuple[list[bytes], list[float]]]:
-        """Step the models to t: per receiver, the payloads due and when each went on the
-        air, after the radio faults of frame k (netem/faults.py; ``truth`` places the
-        spoofers). With a pacer that reports lateness (realtime): also how late (s) each
-        went out after its deadline (``deadline(due_s)``; default its due time)."""
+        """Step the models to t: per receiver, the payloads due by t and when each went on
+        the air, after the radio faults of frame k (netem/faults.py; ``truth`` places the
+        spoofers). With a pacer that reports lateness (realtime): ``out_s``, the sim time
+        they go out, and each counts ``out_s - t`` late (t is their deadline: the start
+        of the frame whose bundle carries them, netem.pacing.deadline_s)."""
         late = self.late_hist if self.pacer.reports_lateness else None
         if truth is not None:
             positions = self.faults.positions(truth, positions)
         due = self.model.step_deliveries(t, positions)
-        if late is not None:
-            for d in due:
-                out_by = d.due_s if deadline is None else deadline(d.due_s)
-                late[max(0, round((t - out_by) * 1e4))] += 1  # 0.1 ms bins
+        if late is not None and due:
+            late[max(0, round(((t if out_s is None else out_s) - t) * 1e4))] += len(due)  # 0.1 ms
         return self.faults.deliver(due, t, k)
 
     def publish_rx(self, k: int, t: float,

@@ -32,7 +32,7 @@ def test_every_clock_mode_has_a_pacer_in_each_process() -> None:
 
 def test_lockstep_never_sleeps_and_waits_for_every_answer() -> None:
     pacer = world_pacer(RunConfig(clock="lockstep", barrier_timeout_s=5.0))
-    assert (pacer.blocking, pacer.rx_bundles, pacer.clock_period_s) == (True, True, 0.5)
+    assert (pacer.blocking, pacer.rx_in_barrier, pacer.clock_period_s) == (True, True, 0.5)
     wall = WallClock()
     assert pacer.start_frame(1000.0, wall) is True  # sim time is not wall time
     assert wall.elapsed() < 0.5
@@ -46,7 +46,7 @@ def test_lockstep_never_sleeps_and_waits_for_every_answer() -> None:
 
 def test_realtime_keeps_the_wall_pace_and_takes_what_has_arrived() -> None:
     pacer = world_pacer(RunConfig(clock="realtime"))
-    assert (pacer.blocking, pacer.rx_bundles, pacer.clock_period_s) == (False, False, 0.0)
+    assert (pacer.blocking, pacer.rx_in_barrier, pacer.clock_period_s) == (False, False, 0.0)
     wall = WallClock()
     assert pacer.start_frame(0.2, wall) is True
     assert wall.elapsed() >= 0.2  # slept to frame time

@@ -41,27 +41,33 @@ def lockstep_path(net: Netem, sends, frames: int) -> list[tuple[int, float, byte
     return sorted((d.src, d.release_s, d.payload) for d in out if d.dst == (d.src + 1) % 4)
 
 
-def realtime_path(net: Netem, sends, frames: int, late_s: np.ndarray, by_deadline: bool = False
-                  ) -> list[tuple[int, float, bytes]]:
+def realtime_path(net: Netem, sends, frames: int, late_s: np.ndarray, bundles: bool = False,
+                  buckets: list | None = None) -> list[tuple[int, float, bytes]]:
     """As the realtime relay: each send when it comes, a step at every due time
-    (``Netem.next_event_s``; ``by_deadline``: at its deadline, netem.pacing.deadline_s)
-    but late by a random amount, and at the end."""
+    (``Netem.next_event_s``) but late by a random amount, and at the end. ``bundles``: as
+    the relay does (netem.pacing): a step to each frame's start t_k (deadline_s), taken
+    late by a random amount, the sends that came by then first; ``buckets`` gets each
+    bundle's (t_k, due times)."""
     from netem.pacing import deadline_s
 
     out, i, end = [], 0, frames * FRAME_S
     queue = list(sends)
     while True:
         due = net.next_event_s()
-        if due is not None and by_deadline:
-            due = deadline_s(due, FRAME_S)
-        wake = None if due is None else due + late_s[i % len(late_s)]
+        step_to = due
+        if due is not None and bundles:
+            step_to = deadline_s(due, FRAME_S)
+        wake = None if step_to is None else step_to + late_s[i % len(late_s)]
         i += 1
         if queue and (wake is None or queue[0][0] <= wake):
             net.send(*queue.pop(0))
             continue
         if wake is None or wake > end:
             break
-        out += net.step_deliveries(wake, POS)
+        got = net.step_deliveries(step_to if bundles else wake, POS)
+        if buckets is not None:
+            buckets.append((step_to, [d.due_s for d in got]))
+        out += got
     out += net.step_deliveries(end, POS)
     return sorted((d.src, d.release_s, d.payload) for d in out if d.dst == (d.src + 1) % 4)
 
@@ -74,8 +80,15 @@ def test_lockstep_and_realtime_release_the_same_sequence(phase):
     late = np.random.default_rng(7).uniform(0.0, 0.03, 97)
     real = realtime_path(_net(phase), sends, frames, late)
     assert lock == real
-    # stepped at the deadlines instead (a frame's deliveries together): the same releases
-    assert realtime_path(_net(phase), sends, frames, late, by_deadline=True) == lock
+    # a bundle per frame, at its start (as the relay): the same releases, and each bundle
+    # holds exactly what fell due in its frame, (t_{k-1}, t_k]
+    buckets: list = []
+    assert realtime_path(_net(phase), sends, frames, late, bundles=True,
+                         buckets=buckets) == lock
+    assert sum(len(d) for _, d in buckets) > 300
+    for t_k, dues in buckets:
+        assert abs(t_k / FRAME_S - round(t_k / FRAME_S)) < 1e-9
+        assert all(t_k - FRAME_S - 1e-9 < d <= t_k + 1e-9 for d in dues), (t_k, dues)
     for src in IDS:
         ticks = [t for s, t, _ in lock if s == src]
         assert len(ticks) == 40  # 2 Hz x 20 s, not 3 Hz
@@ -148,46 +161,43 @@ def test_agent_reports_what_it_received_and_its_input_age():
     assert legacy.rx_tx_s == (0.3,)
 
 
-def test_realtime_deliveries_go_out_together_before_the_next_frame():
-    """An agent takes its rx at its next step, when the next frame's odometry comes: a
-    delivery due before the flush (FLUSH_LEAD_S, at most a quarter frame, before the
-    next frame) is out by the flush; one due after it, at its due time. Never before its
-    due time."""
-    from netem.pacing import FLUSH_LEAD_S, deadline_s
+def test_realtime_deliveries_go_out_in_their_frames_bundle_never_early():
+    """An agent takes its rx at its step, when the frame's odometry comes: a delivery due
+    in (t_{k-1}, t_k] goes out at t_k, in bundle k; never before its due time, never a
+    frame after it."""
+    from netem.pacing import deadline_s
 
-    assert FLUSH_LEAD_S == 0.025
     frame = 0.1
-    flush = 0.1 - 0.025
-    for due in (0.0, 0.01, 0.05, 0.0749):
-        assert deadline_s(due, frame) == pytest.approx(flush)
-    for due in (0.075, 0.08, 0.0999):
-        assert deadline_s(due, frame) == pytest.approx(due)  # the last 25 ms: at its due time
-    assert deadline_s(0.1, frame) == pytest.approx(0.2 - 0.025)  # the next frame's
-    assert deadline_s(1.23, frame) == pytest.approx(1.3 - 0.025)
-    assert deadline_s(0.001, 0.02) == pytest.approx(0.02 - 0.005)  # a quarter of a frame
+    for due in (0.0001, 0.01, 0.05, 0.0749, 0.0999, 0.1):
+        assert deadline_s(due, frame) == pytest.approx(0.1)
+    assert deadline_s(0.0, frame) == 0.0  # frame 0's bundle: what is due at t = 0
+    assert deadline_s(0.1000001, frame) == pytest.approx(0.2)
+    assert deadline_s(1.23, frame) == pytest.approx(1.3)
+    assert deadline_s(0.3, frame) == pytest.approx(0.3)  # a float k * frame: its own frame
+    assert deadline_s(0.001, 0.02) == pytest.approx(0.02)
     rng = np.random.default_rng(3)
     for due in rng.uniform(0.0, 50.0, 2000):
         out = deadline_s(float(due), frame)
-        assert due <= out < (np.floor(due / frame + 1e-9) + 1) * frame
+        assert due <= out + 1e-9 and out < due + frame
+        assert abs(out / frame - round(out / frame)) < 1e-9  # a frame's start
 
 
-def test_realtime_statistics_come_at_a_frames_start_once_a_second():
-    """netem's 1 Hz statistics (~8 ms at 60 UAVs, ~40 ms with every link) are taken just
-    after a frame starts, when nothing falls due out until the frame's flush, so they
-    hold up no delivery: the next ones at the start of the frame 1 s later."""
-    from netem.pacing import deadline_s, stats_after
+def test_realtime_statistics_come_mid_frame_once_a_second():
+    """netem's 1 Hz statistics (~8 ms at 60 UAVs, ~40 ms with every link) are taken half a
+    frame in, away from the frames' starts, where the bundles go out and every agent
+    steps: the next ones half a frame into the frame 1 s later."""
+    from netem.pacing import STATS_PHASE, stats_after
 
     frame = 0.1
-    assert stats_after(0.0, frame) == pytest.approx(1.0)
-    assert stats_after(0.003, frame) == pytest.approx(1.0)  # taken a little late
-    assert stats_after(2.049, frame) == pytest.approx(3.0)
-    assert stats_after(2.051, frame) == pytest.approx(3.1)  # half a frame late: the next
-    assert stats_after(0.0, 0.03) == pytest.approx(0.99)  # a frame that does not divide 1 s
-    t = 0.0
-    for _ in range(50):  # 1 Hz on average, each at a frame start
+    assert STATS_PHASE == 0.5
+    assert stats_after(0.05, frame) == pytest.approx(1.05)
+    assert stats_after(0.053, frame) == pytest.approx(1.05)  # taken a little late
+    assert stats_after(2.049, frame) == pytest.approx(3.05)
+    assert stats_after(2.1, frame) == pytest.approx(3.15)  # half a frame late: the next
+    assert stats_after(0.015, 0.03) == pytest.approx(1.005)  # a frame that does not divide 1 s
+    t = STATS_PHASE * frame
+    for _ in range(50):  # 1 Hz on average, each half a frame in
         t = stats_after(t + 0.004, frame)
-        assert abs(t / frame - round(t / frame)) < 1e-6
-    assert t == pytest.approx(50.0)
-    # from a frame's start to its flush nothing is due out: every deadline is the flush
-    for due in np.linspace(0.0, 0.0749, 50):
-        assert deadline_s(float(due), frame) == pytest.approx(0.075)
+        assert abs(t / frame - round(t / frame) - 0.5) < 1e-6 or \
+            abs(t / frame - round(t / frame) + 0.5) < 1e-6
+    assert t == pytest.approx(50.05)

@@ -87,32 +87,40 @@ def test_realtime_world_and_netem_run_ahead_of_the_agents_as_the_os_allows(
     assert ("could not raise" in world_log) == (expected != -10 and inherited > -10)
 
 
-def test_realtime_netem_hands_a_frames_deliveries_over_together_never_early(
+def test_realtime_netem_sends_one_bundle_per_frame_never_early(
         tmp_path: Path, run_id: str) -> None:
-    """An agent takes its rx at its next step, so netem sends what falls due in a frame in
-    one rx per receiver shortly before the next frame (netem.pacing.deadline_s), not one
-    per due time (20 UAVs at 2 Hz with their own tick phases: ~4 due times a frame); and
-    never a delivery before its due time (no delay here: its tick, ``tx_s``)."""
+    """Realtime netem sends each live agent one rx per frame, at the frame's start, with
+    what fell due in that frame (netem.pacing.deadline_s), as lockstep does; the odometry
+    announces it and the agent steps with both. Before, it sent one rx per due time (20
+    UAVs at 2 Hz with their own tick phases: ~4 a frame) and later one at a flush plus one
+    per due time in a frame's last 25 ms. Never a delivery before its due time (no delay
+    here: its tick, ``tx_s``)."""
     report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime",
                        "--duration", "2", "--set", "run.hover_s=1", "--set", "swarm.n=20",
                        run_id=run_id)
-    rx = 0
-    due_times: set[tuple[int, float]] = set()
-    early = []
+    frame_s = 0.1
+    per_frame: Counter[tuple[int, int]] = Counter()
+    deliveries = 0
+    early, outside = [], []
     for _, kind, obj in read_mcap(tmp_path / "run.mcap")[1]:
         if kind != "rx":
             continue
-        rx += 1
+        per_frame[(obj["id"], obj["k"])] += 1
+        t_k = obj["k"] * frame_s
         for src, tx in zip(obj["src"], obj["tx_s"], strict=True):
-            due_times.add((obj["id"], round(tx, 3)))
+            deliveries += 1
             if obj["t"] < tx - 1e-9:
                 early.append((src, obj["id"], tx, obj["t"]))
+            if not t_k - frame_s - 1e-9 < tx <= t_k + 1e-9:
+                outside.append((src, obj["id"], obj["k"], tx))
     assert not early, early[:5]
-    assert len(due_times) > 1200  # (2 153 in a run here)
-    # one rx per due time (and receiver) before: 3 583 of 3 601 in a run of 4 s; now 1 913
-    # of 3 601, and 1 113 of 2 153 in this one
-    assert rx <= 0.7 * len(due_times), (rx, len(due_times))
-    # lateness is measured against the deadline: against the due time, a frame's early
-    # deliveries would be ~40 ms "late" at the median
-    relay = report["fidelity"]["relay"]
-    assert relay["deliveries"] > 1200 and relay["late_p50_s"] < 0.02, relay
+    assert not outside, outside[:5]  # bundle k: what fell due in (t_{k-1}, t_k]
+    assert deliveries > 1200  # 20 x 19 links at 2 Hz over ~3 s (2 153 in a run here)
+    frames = report["fidelity"]["world"]["frames"]
+    assert max(per_frame.values()) == 1  # one per receiver and frame, not one per due time
+    assert len(per_frame) >= 0.98 * 20 * frames, (len(per_frame), frames)
+    f = report["fidelity"]
+    steps = 20 * frames
+    assert f["control"]["late_steps"] <= 0.02 * steps, f["control"]  # the bundle came in time
+    relay = f["relay"]
+    assert relay["deliveries"] == deliveries and relay["late_p50_s"] < 0.02, relay

@@ -29,9 +29,11 @@ Answers = tuple[dict[int, Any], list[tuple[int, str]]]
 class WorldPacer(Protocol):
     #: Publishers block rather than drop under congestion (every message must arrive).
     blocking: bool
-    #: netem sends one rx bundle per frame (agents wait for it) instead of deliveries
-    #: at their due times.
-    rx_bundles: bool
+    #: An agent's frozen timeout starts only once netem's rx bundle of the frame is out
+    #: too (the world hears the bundles). In both modes netem sends one bundle per frame
+    #: and the odometry announces it; in realtime the world does not wait for answers,
+    #: so it need not hear the bundles either.
+    rx_in_barrier: bool
     #: Sim seconds between clock messages (they feed progress displays).
     clock_period_s: float
 
@@ -51,7 +53,7 @@ class WorldPacer(Protocol):
 
 class LockstepPacer:
     blocking = True
-    rx_bundles = True
+    rx_in_barrier = True
     clock_period_s = 0.5  # truth carries every frame's time; the clock only shows progress
 
     def __init__(self, run: RunConfig) -> None:
@@ -68,7 +70,7 @@ class LockstepPacer:
 
 class RealtimePacer:
     blocking = False
-    rx_bundles = False
+    rx_in_barrier = False
     clock_period_s = 0.0  # every frame
 
     def __init__(self, run: RunConfig) -> None:

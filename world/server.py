@@ -69,9 +69,9 @@ class WorldServer:
             scenario, self.model.ids, np.random.default_rng(streams["sensor"]))
         self.pacer = world_pacer(scenario.run)
         # an agent's frozen timeout runs only once all its inputs of the frame are out:
-        # the world's odometry and, with rx bundles (lockstep radio), netem's bundle
-        rx_bundle = self.sensing.uses_radio and self.pacer.rx_bundles
-        self.barrier = FrameBarrier(parts=frozenset({"odom", "rx"} if rx_bundle else {"odom"}))
+        # the world's odometry and, in lockstep with the radio, netem's bundle
+        rx_part = self.sensing.uses_radio and self.pacer.rx_in_barrier
+        self.barrier = FrameBarrier(parts=frozenset({"odom", "rx"} if rx_part else {"odom"}))
         self.drops = DropCounter(_LOG)
         self.roles_alive: set[str] = set()
         self.recorder_gone = threading.Event()
@@ -327,9 +327,10 @@ class WorldServer:
         model = self.model
         alive = model.alive_ids()
         answering = [i for i in alive if i not in silent]
-        # with rx bundles (lockstep) the agent waits for netem's one bundle per frame; else
-        # (realtime) netem delivers packets at their due times and the agent must not wait
-        rx_bundle = self.sensing.uses_radio and self.pacer.rx_bundles
+        # with the radio, netem sends one rx bundle per frame (both clock modes): the
+        # odometry announces it and the agent steps with both
+        rx_bundle = self.sensing.uses_radio
+        rx_part = rx_bundle and self.pacer.rx_in_barrier
         uvdar_due = inputs and uvdar_every > 0 and k % uvdar_every == 0
         pos = model.positions()
         vel = model.velocities()
@@ -369,7 +370,7 @@ class WorldServer:
                                       rx=rx_bundle and i not in self._silent_before,
                                       uvdar=uvdar_due).encode())
             self.barrier.input(k, i, "odom")
-            if rx_bundle and i in self._silent_before:
+            if rx_part and i in self._silent_before:
                 self.barrier.input(k, i, "rx")  # none is coming: its inputs are all out
             if uvdar_due:
                 self.uvdar_pub[i].put(packed[i] if packed is not None else Uvdar(
