@@ -241,9 +241,10 @@ class SnapshotBuilder:
         self._clock: Clock | None = None
         self._truth: Truth | None = None
         self._netem: NetemStats | None = None  # the latest, its links carried when omitted
-        # the last two messages with their links (a large swarm's come every few seconds)
-        self._netem_full: NetemStats | None = None
-        self._netem_full_prev: NetemStats | None = None
+        # per link, its delivered count at its last two reports (t, delivered) each: a
+        # large swarm's messages carry a share of the links each (docs/netem.md)
+        self._delivered: dict[str, tuple[tuple[float, int] | None, tuple[float, int]]] = {}
+        self._link_reports = 0  # messages with links so far
         self._summary: Summary | None = None
         self._agents: dict[int, _AgentState] = {}
         self._events: deque[EventView] = deque(maxlen=max_events)
@@ -341,12 +342,20 @@ class SnapshotBuilder:
     def ingest_netem_stats(self, msg: NetemStats) -> None:
         if self._netem is None or msg.t >= self._netem.t:
             self._netem = carry_links(msg, self._netem)
-        if not msg.links_omitted:
-            full = self._netem_full
-            if full is not None and msg.t == full.t:
-                self._netem_full = msg
-            elif full is None or msg.t > full.t:
-                self._netem_full_prev, self._netem_full = full, msg
+        if msg.links:
+            self._link_reports += 1
+        seen = self._delivered
+        for name, counters in msg.links.items():
+            if not isinstance(counters, Mapping):
+                continue
+            now = (msg.t, _int(counters.get("delivered")))
+            old = seen.get(name)
+            if old is None:
+                seen[name] = (None, now)
+            elif msg.t == old[1][0]:  # the same time again (the final message): the newer
+                seen[name] = (old[0], now)
+            elif msg.t > old[1][0]:
+                seen[name] = (old[1], now)
 
     def ingest_summary(self, msg: Summary) -> None:
         self._summary = msg
@@ -427,18 +436,14 @@ class SnapshotBuilder:
 
     def _heard(self) -> set[tuple[int, int]] | None:
         """(receiver, sender) of every netem link that delivered between its last two
-        stats messages with links; None before two have arrived."""
-        cur, prev = self._netem_full, self._netem_full_prev
-        if cur is None or prev is None:
+        reports (a link first reported counts from 0); None before two stats messages
+        with links have arrived."""
+        if self._link_reports < 2:
             return None
         out = set()
-        for name, counters in cur.links.items():
+        for name, (before, now) in self._delivered.items():
             link = _parse_link(name)
-            before = prev.links.get(name)
-            if link is None or not isinstance(counters, Mapping):
-                continue
-            delivered_before = _int(before.get("delivered")) if isinstance(before, Mapping) else 0
-            if _int(counters.get("delivered")) > delivered_before:
+            if link is not None and now[1] > (before[1] if before is not None else 0):
                 out.add((link[1], link[0]))
         return out
 

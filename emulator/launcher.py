@@ -230,14 +230,14 @@ class LiveView:
         self.figures = figures  # the run draws its figures (else nothing to prewarm)
         # netem's statistics (1 Hz; ~1 MB of JSON a second at N = 100) are read only for the
         # report, which keeps the last valid one: kept as bytes, decoded at the end. Enough
-        # are kept to reach back to the last with links (a large swarm's every few seconds)
+        # are kept to hold every link (a large swarm's messages carry a share each)
         n = scenario.swarm.n
         self._netem_raw: collections.deque[bytes] = collections.deque(
             maxlen=links_every(n * (n - 1)) + 3)
 
     def report(self) -> dict[str, Any]:
         """The live report (call with the lock held, once the run is over)."""
-        last: list[Any] = []  # the last valid message, back to the last with links
+        last: list[Any] = []  # the last valid message, back to one with every link (or as kept)
         for raw in reversed(self._netem_raw):
             try:
                 msg = MESSAGE_TYPES["netem_stats"].decode(raw)

@@ -688,19 +688,19 @@ class NetemStats(Message):
     t: float = _f("float", "sim time (s)", lo=0)
     totals: dict = _f("json", "sent, delivered, lost_* by cause, duplicated, corrupted, latency")
     links: dict = _f("json", "'src->dst' -> the same counters")
-    links_omitted: bool = _f("bool", "links left out of this message (a large swarm: see "
-                             "docs/netem.md); the last message without it holds them",
-                             default=False)
+    links_omitted: bool = _f("bool", "not every link is in this message (a large swarm: "
+                             "see docs/netem.md): links holds its share of them, the others "
+                             "are as the messages before gave them", default=False)
     final: bool = _f("bool", "netem's last message of the run (it follows the world's "
                      "summary): the recorder's log is complete once both are in",
                      default=False)
 
 
 def carry_links(msg: NetemStats, last: NetemStats | None) -> NetemStats:
-    """``msg``, with the links of ``last`` (the previous message, itself carried) when it
-    left them out: the latest totals beside the latest per-link counters."""
+    """``msg``, with the links of ``last`` (the previous message, itself carried) that it
+    left out: the latest totals beside each link's latest counters."""
     if msg.links_omitted and last is not None:
-        return dataclasses.replace(msg, links=last.links)
+        return dataclasses.replace(msg, links={**last.links, **msg.links})
     return msg
 
 

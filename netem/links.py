@@ -423,9 +423,11 @@ class Netem:
         """Links between the agents now in the swarm (n (n - 1))."""
         return len(self._links)
 
-    def stats(self, with_links: bool = True) -> dict[str, Any]:
+    def stats(self, with_links: bool = True, part: tuple[int, int] | None = None
+              ) -> dict[str, Any]:
         """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``
-        (``links`` empty without ``with_links``).
+        (``links`` empty without ``with_links``; with ``part`` = (i, n), every n-th link
+        in key order from i % n: netem.stats.link_part).
 
         Per link (and summed in totals): sent, delivered, lost_partition, lost_range,
         lost_los, lost_loss, lost_queue, duplicated, corrupted, reordered, discarded,
@@ -435,7 +437,8 @@ class Netem:
         Invariants: see :mod:`netem.stats`.
         """
         return summarise({k: link.stats for k, link in self._links.items()},
-                         {s: source.stats for s, source in self._sources.items()}, with_links)
+                         {s: source.stats for s, source in self._sources.items()}, with_links,
+                         part)
 
     # -- internals --------------------------------------------------------------------------
 

@@ -71,7 +71,7 @@ class NetemRelay:
         self.frames: queue.Queue[Any] = queue.Queue()
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
         self.late_hist: Counter[int] = Counter()  # realtime: lateness behind due, 0.1 ms bins
-        self._stats_sent = 0  # statistics messages so far (every links_every-th has links)
+        self._stats_sent = 0  # statistics messages so far (each carries its share of the links)
         self.pacer = relay_pacer(self)
 
     # --- callbacks ---------------------------------------------------------------------------
@@ -207,12 +207,14 @@ class NetemRelay:
                                           tx_s=tuple(tx_s)).encode())
 
     def publish_stats(self, t: float, final: bool = False) -> None:
-        """Statistics at sim time ``t``: the totals every time; the per-link entries in
-        the first message, then in one of every ``links_every`` (1 up to 32 agents), and
-        always in the final one (docs/netem.md, "Statistics")."""
-        with_links = final or self._stats_sent % links_every(self.model.link_count) == 0
+        """Statistics at sim time ``t``: the totals every time; the per-link entries of
+        every link in the final one and while ``links_every`` is 1 (up to 16 agents), else
+        each message its share, every ``links_every``-th link in key order (docs/netem.md,
+        "Statistics")."""
+        every = links_every(self.model.link_count)
+        with_links = final or every == 1
+        st = self.model.stats(part=None if with_links else (self._stats_sent, every))
         self._stats_sent += 1
-        st = self.model.stats(with_links=with_links)
         totals = dict(st["totals"], invalid_dropped=self.drops.total, **self.faults.counts)
         if self.pacer.reports_lateness:
             totals.update(relay_lateness(self.late_hist), nice=self.nice)

@@ -23,7 +23,7 @@ import math
 import operator
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -226,22 +226,32 @@ def link_key(src: int, dst: int) -> str:
 
 
 def links_every(n_links: int) -> int:
-    """How many statistics messages in a row carry one with every link's entries: 1 up
-    to LINK_ENTRIES_PER_MESSAGE links (a swarm of 16), then enough that no more than
-    that many entries are published per message on average (8 at 45 UAVs, 40 at 100:
-    9 900 links, 2.6 MB of entries, ~0.06 s of netem's CPU to make and as much to read).
-    In realtime a message with every link holds netem's loop: at 45 UAVs, 1 in 2 of them
-    (1 000 entries a message) made the relay's p99 lateness 19-39 ms, 1 in 8 15-16 ms."""
+    """Over how many statistics messages in a row every link's entry is published once:
+    1 up to LINK_ENTRIES_PER_MESSAGE links (a swarm of 16), then enough that no message
+    carries more than about that many (8 at 45 UAVs, 40 at 100: 9 900 links, 2.6 MB of
+    entries, ~0.06 s of netem's CPU to make and as much to read). Each message carries
+    its share (:func:`link_part`), not every link now and then: in realtime a message
+    with every link at 65-70 UAVs held netem's loop ~65 ms and the recorder ~60 ms, and
+    the agents' answers were late in the frames after it (docs/performance.md)."""
     return max(1, -(-n_links // LINK_ENTRIES_PER_MESSAGE))
+
+
+def link_part(items: Sequence[Any], index: int, every: int) -> list[Any]:
+    """The share of ``items`` (the links in key order) that statistics message ``index``
+    carries: every ``every``-th from ``index % every``; ``every`` messages in a row carry
+    each once."""
+    return list(items[index % every::every])
 
 
 LINK_ENTRIES_PER_MESSAGE = 250
 
 
 def summarise(links: Mapping[tuple[int, int], LinkStats],
-              sources: Mapping[int, SourceStats], with_links: bool = True) -> dict[str, object]:
+              sources: Mapping[int, SourceStats], with_links: bool = True,
+              part: tuple[int, int] | None = None) -> dict[str, object]:
     """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``
-    (``links`` empty without ``with_links``: the totals are the same).
+    (``links`` empty without ``with_links``: the totals are the same; with ``part`` =
+    (i, n), only every n-th link in key order from i % n: :func:`link_part`).
 
     Totals sum every link counter (latency percentiles over all delivered copies)
     and every source counter. Plain ints, floats and None only: ``json.dumps(...,
@@ -269,6 +279,8 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
     th.min_s = min(itertools.chain((th.min_s,), map(_MIN_S, hists)))
     th.max_s = max(itertools.chain((th.max_s,), map(_MAX_S, hists)))
     if with_links:
+        if part is not None:  # the message's share of the links only
+            keys, stats_of, hists = (link_part(x, *part) for x in (keys, stats_of, hists))
         p50, p95 = _link_percentiles(hists, (0.50, 0.95))
         for (src, dst), stats, h, lat50, lat95 in zip(keys, stats_of, hists, p50, p95,
                                                       strict=True):

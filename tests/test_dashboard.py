@@ -789,6 +789,31 @@ def test_radio_links_from_netem_deliveries() -> None:
     assert "1 links: radio ≤ 10.8 m" in screen(s)
 
 
+def test_a_large_swarms_links_come_in_shares_and_are_put_together() -> None:
+    """netem's messages carry a share of a large swarm's links each (docs/netem.md): the
+    worst links are every link's latest entry, and who heard whom compares each link's
+    last two reports, whichever messages carried them."""
+    b = SnapshotBuilder("r1", d_p_m=10.8)
+    b.ingest(truth(1.0, [(0.0, 0.0), (5.0, 0.0), (0.0, 5.0)], [0.0] * 3))
+
+    def stats(t: float, links: dict[str, int]) -> NetemStats:
+        return NetemStats(t=t, totals={"sent": 10 * t, "delivered": 10 * t},
+                          links={k: {"sent": 10, "delivered": v} for k, v in links.items()},
+                          links_omitted=True)
+
+    b.ingest(stats(1.0, {"0->1": 2, "1->0": 2}))
+    b.ingest(stats(2.0, {"0->2": 5}))
+    s = b.snapshot()
+    assert s.network is not None and s.network.links == 3  # the two shares together
+    b.ingest(stats(3.0, {"0->1": 2, "1->0": 4}))  # 0 -> 1 nothing new; 1 -> 0 delivered
+    s = b.snapshot()
+    assert s.links_source == "radio" and s.links == ((0, 1), (2, 0)), s.links  # 2 heard 0
+    assert [(k.src, k.dst, k.delivered) for k in s.network.worst_links] == \
+        [(0, 1, 2), (1, 0, 4), (0, 2, 5)]
+    b.ingest(stats(4.0, {"0->2": 5}))  # 0 -> 2 delivered nothing since its last report
+    assert b.snapshot().links == ((0, 1),)
+
+
 def test_a_large_swarms_links_come_from_its_last_messages_that_have_them() -> None:
     """netem leaves a large swarm's links out of most statistics messages (docs/netem.md):
     the totals are the latest message's, the worst links and who-heard-whom come from the

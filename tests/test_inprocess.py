@@ -255,12 +255,13 @@ def test_sigint_stops_an_inprocess_run_cleanly_with_its_outputs(tmp_path: Path) 
     assert logged["log_complete"] is True and logged["truth_frames"] == report["truth_frames"]
 
 
-def test_a_large_swarms_statistics_carry_links_every_few_seconds(tmp_path: Path,
-                                                                monkeypatch) -> None:
-    """Past LINK_ENTRIES_PER_MESSAGE links netem leaves the per-link entries out of most
-    statistics messages (here 12 links at 5 per message: one in 3 has them, and the final
-    one). The log shows it; the run is the same, and its report has every link, as the
-    same run's with links in every message."""
+def test_a_large_swarms_statistics_carry_a_share_of_the_links_each(tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    """Past LINK_ENTRIES_PER_MESSAGE links each netem statistics message carries its share
+    of the per-link entries (here 12 links at 5 per message: every third link in key
+    order, from the message's index mod 3), the final one every link. The log shows it;
+    each share is what the same run with every link in every message gave then, the run
+    is the same, and its report has every link."""
     from emulator import inprocess
     from netem import stats as netem_stats
 
@@ -283,8 +284,13 @@ def test_a_large_swarms_statistics_carry_links_every_few_seconds(tmp_path: Path,
     assert len(before) == len(after) >= 8
     assert [m.get("links_omitted", False) for m in before] == [False] * len(before)
     omitted = [m["links_omitted"] for m in after]
-    assert omitted[:-1] == [i % 3 != 0 for i in range(len(after) - 1)] and not omitted[-1]
-    assert all(m["links"] == {} for m in after if m["links_omitted"])
+    # the first, at t = 0, before any link carried a packet, has all (none); the final all
+    assert omitted == [False] + [True] * (len(after) - 2) + [False]
+    assert after[0]["links"] == before[0]["links"] == {}
+    for i, (a, b) in enumerate(zip(after[1:-1], before[1:-1], strict=True), start=1):
+        share = sorted(b["links"], key=lambda k: tuple(map(int, k.split("->"))))[i % 3::3]
+        assert list(a["links"]) == share and len(share) == 4
+        assert all(a["links"][k] == b["links"][k] for k in share)
     assert [m["totals"] for m in after] == [m["totals"] for m in before]
     assert after[-1]["links"] == before[-1]["links"] and len(after[-1]["links"]) == 12
     assert got["truth_digest"] == want["truth_digest"]

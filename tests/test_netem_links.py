@@ -578,12 +578,54 @@ def test_summarise_totals_are_the_merge_of_every_link_with_or_without_links(rows
 
 
 def test_links_every() -> None:
-    """Every statistics message has its links up to 250 (a 16-UAV swarm); past that,
-    one in every ceil(links / 250)."""
+    """Every statistics message has every link up to 250 (a 16-UAV swarm); past that,
+    its share, 1 in ceil(links / 250)."""
     from netem.stats import links_every
 
     assert [links_every(n * (n - 1)) for n in (1, 2, 4, 16, 17, 32, 45, 100, 200)] == \
         [1, 1, 1, 1, 2, 4, 8, 40, 160]
+
+
+def test_each_run_of_messages_carries_every_link_once() -> None:
+    """link_part: any ``every`` messages in a row carry each link once, none more than
+    its ceil(links / every); and Netem.stats(part=...) gives those links' entries, the
+    same as in the full statistics, with the same totals."""
+    from netem.stats import link_part
+
+    keys = list(range(23))
+    for every in (1, 2, 3, 5, 23, 40):
+        for start in range(9):
+            parts = [link_part(keys, start + j, every) for j in range(every)]
+            assert sorted(x for p in parts for x in p) == keys
+            assert max(len(p) for p in parts) <= -(-len(keys) // every)
+    net = Netem(NetworkConfig(loss=0.2), range(5), np.random.SeedSequence(4))
+    for k in range(30):
+        for src in range(5):
+            net.send(k * 0.1, src, b"p%d" % k)
+        net.step(k * 0.1 + 0.05, {})
+    full = net.stats()
+    assert len(full["links"]) == 20
+    names = list(full["links"])  # key order
+    for i in range(4):
+        part = net.stats(part=(i, 3))
+        assert list(part["links"]) == names[i % 3::3]
+        assert all(part["links"][n] == full["links"][n] for n in part["links"])
+        assert part["totals"] == full["totals"] and part["sources"] == full["sources"]
+
+
+def test_a_message_with_a_share_of_the_links_keeps_the_others() -> None:
+    """carry_links: the latest totals with each link's latest entry."""
+    from emulator.protocol import NetemStats, carry_links
+
+    last = NetemStats(t=1.0, totals={"sent": 1}, links={"0->1": {"sent": 1}, "1->0": {"sent": 1}})
+    share = NetemStats(t=2.0, totals={"sent": 2}, links={"1->0": {"sent": 2}},
+                       links_omitted=True)
+    got = carry_links(share, last)
+    assert got.totals == {"sent": 2}
+    assert got.links == {"0->1": {"sent": 1}, "1->0": {"sent": 2}}
+    full = NetemStats(t=3.0, totals={"sent": 3}, links={"2->0": {"sent": 3}})
+    assert carry_links(full, got).links == {"2->0": {"sent": 3}}  # all links: as it is
+    assert carry_links(share, None).links == {"1->0": {"sent": 2}}
 
 
 @settings(max_examples=60, deadline=None)
