@@ -70,7 +70,7 @@ class NetemRelay:
         # None when the run is over
         self.frames: queue.Queue[Any] = queue.Queue()
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
-        self.late_hist: Counter[int] = Counter()  # realtime: lateness behind due, 0.1 ms bins
+        self.late_hist: Counter[int] = Counter()  # realtime: lateness behind t_k, 0.1 ms bins
         self._stats_sent = 0  # statistics messages so far (each carries its share of the links)
         self.pacer = relay_pacer(self)
 
