@@ -173,8 +173,8 @@ class Netem:
 
     Call :meth:`send` for every broadcast with its sim time, then :meth:`step` with
     the current sim time and ground-truth positions; times never go backwards for
-    ``step`` (sends may be late: they are handled at the next step). In realtime,
-    :meth:`next_event_s` tells when the next step has something to do.
+    ``step`` (sends may be late: they are handled at the next step);
+    :meth:`next_event_s` tells when the next step would have something to do.
     """
 
     def __init__(self, cfg: NetworkConfig, agent_ids: Sequence[int], seed: np.random.SeedSequence,
@@ -408,7 +408,9 @@ class Netem:
 
     def next_event_s(self) -> float | None:
         """Earliest sim time (s) at which a :meth:`step` would release, transmit or
-        deliver something; None when nothing is waiting. For the realtime relay's timer."""
+        deliver something; None when nothing is waiting. (The realtime relay stepped at
+        these times until 24 Dec; it now steps at frame starts. The tests step at them to
+        show that any step times release the same sequence.)"""
         times = [p.tick_s for s in self._sources.values() if (p := s.pending) is not None]
         times += [p.release_s for p in self._released]
         tx = self._next_transmission()
