@@ -145,7 +145,7 @@ class LockstepRelayPacer:
         """rx 0, empty, once truth 0 is out."""
         relay = self.relay
         live = relay.sync_alive(truth)
-        relay.publish_rx(0, 0.0, relay.deliver(0.0, {}), live, empty_too=True)
+        relay.publish_rx(0, 0.0, relay.deliver(0.0, {}), live)
 
     def frame(self, k: int, prev: Truth) -> bool:
         """rx k from the refs k-1 (waited for) and truth k-1 (``prev``); False when the
@@ -165,7 +165,7 @@ class LockstepRelayPacer:
         t = k * relay.sc.run.frame_s
         positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
         relay.publish_rx(k, t, relay.deliver(t, positions, k, prev),
-                         live - relay.faults.silent(k), empty_too=True)
+                         live - relay.faults.silent(k))
         if prev.t + 1e-9 >= self.next_stats:
             relay.publish_stats(prev.t)
             self.next_stats = prev.t + 1.0
@@ -285,7 +285,7 @@ class RealtimeRelayPacer:
                 t_k = next_k * frame_s
                 relay.publish_rx(next_k, now, relay.deliver(t_k, positions, next_k, truth,
                                                             out_s=now),
-                                 live - relay.faults.silent(next_k), empty_too=True)
+                                 live - relay.faults.silent(next_k))
                 next_k += 1
             if now + 1e-9 >= next_stats:
                 relay.publish_stats(now)

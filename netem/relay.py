@@ -193,18 +193,19 @@ class NetemRelay:
         if truth is not None:
             positions = self.faults.positions(truth, positions)
         due = self.model.step_deliveries(t, positions)
-        if late is not None and due:
-            late[max(0, round(((t if out_s is None else out_s) - t) * 1e4))] += len(due)  # 0.1 ms
+        if late is not None and due and out_s is not None:
+            late[max(0, round((out_s - t) * 1e4))] += len(due)  # 0.1 ms bins
         return self.faults.deliver(due, t, k)
 
     def publish_rx(self, k: int, t: float,
-                   deliveries: dict[int, tuple[list[bytes], list[float]]], live: set[int],
-                   empty_too: bool) -> None:
+                   deliveries: dict[int, tuple[list[bytes], list[float]]], live: set[int]
+                   ) -> None:
+        """Frame k's bundle to every agent of ``live``, empty when nothing is due for it
+        (both clock modes: the agent waits for the bundle its odometry announces)."""
         for agent in sorted(live):
             payloads, tx_s = deliveries.get(agent, ((), ()))
-            if payloads or empty_too:
-                self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=tuple(payloads),
-                                          tx_s=tuple(tx_s)).encode())
+            self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=tuple(payloads),
+                                      tx_s=tuple(tx_s)).encode())
 
     def publish_stats(self, t: float, final: bool = False) -> None:
         """Statistics at sim time ``t``: the totals every time; the per-link entries of

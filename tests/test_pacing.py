@@ -72,7 +72,7 @@ def test_lockstep_relay_ends_at_the_scenarios_last_frame_whenever_the_summary_co
     relay = NetemRelay(sc, "t", "tcp/127.0.0.1:1", threading.Event())
     rx: list[tuple[int, int]] = []
     stats: list[tuple[float, bool]] = []
-    relay.publish_rx = lambda k, t, d, live, empty_too: rx.extend((k, a) for a in sorted(live))
+    relay.publish_rx = lambda k, t, d, live: rx.extend((k, a) for a in sorted(live))
     relay.publish_stats = lambda t, final=False: stats.append((t, final))
     zeros = (0.0, 0.0)
     for k in range(sc.run.last_frame + 1):  # the world's truths, up to its last frame
