@@ -22,6 +22,7 @@ from agent.stack import AgentStack
 from emulator import bus
 from emulator.config import Scenario
 from emulator.errors import ProcessError, ProtocolError
+from emulator.proc import settle_heap
 from emulator.keys import Keys
 from emulator.hello import Greetings
 from emulator.protocol import DropCounter, Event, Hello, Join, Odom, Pose, Rx, Summary, Uvdar
@@ -252,6 +253,7 @@ class AgentNode:
             greetings = Greetings(aid, {"world", "netem"} if sensing_mode(self.sc).uses_radio
                                   else {"world"})
             session.declare_subscriber(keys.hello(aid), lambda s: self._on_hello(greetings, s))
+            settle_heap()  # before its first input: the start-up heap is never scanned again
             with self._cond:
                 self._ready = True
                 self._step_ready()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -49,6 +50,18 @@ def raise_priority(nice: int, log: logging.Logger | None = None) -> int:
                     "%d (needs root, CAP_SYS_NICE or RLIMIT_NICE); running at nice %d "
                     "(run.realtime_nice, docs/performance.md)", nice, now)
     return now
+
+
+def settle_heap() -> int:
+    """Collect once and move every object alive now to the collector's permanent generation
+    (``gc.freeze``): what a process built to start (modules, sessions, link models, the
+    agent's stack) is then never scanned again. Without it each collection of the older
+    generations walks that whole start-up heap, and every agent of a swarm does it in the
+    same frame, since they all allocate alike (docs/decisions.md "Scale"). Returns how many
+    objects were frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def stop_event() -> threading.Event:

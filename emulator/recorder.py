@@ -31,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 from emulator import __version__, bus, foxglove_scene
 from emulator.config import Scenario
 from emulator.keys import Keys
+from emulator.proc import settle_heap
 from emulator.logformat import (
     LOG_FORMAT,
     RECORD_TYPES,
@@ -322,6 +323,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             alive = session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", on_alive,
                                                             history=True)
             token = session.liveliness().declare_token(keys.alive("recorder"))
+            settle_heap()
             try:
                 while not stop.is_set() and not done.wait(0.2):
                     with lock:  # a quiet second still flushes what came in

@@ -27,7 +27,7 @@ from emulator.config import NetworkConfig, Scenario
 from emulator.errors import ConfigError
 from emulator.hello import Greeter
 from emulator.keys import Keys
-from emulator.proc import raise_priority, seed_streams
+from emulator.proc import raise_priority, seed_streams, settle_heap
 from emulator.protocol import DropCounter, Event, NetemStats, Odom, Ref, Rx, Summary, Truth
 from netem.faults import NetemFaults
 from netem.geometry import obstacle_blocker
@@ -72,6 +72,9 @@ class NetemRelay:
         self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
         self.late_hist: Counter[int] = Counter()  # realtime: lateness behind t_k, 0.1 ms bins
         self._stats_sent = 0  # statistics messages so far (each carries its share of the links)
+        # links frozen with the heap (emulator.proc.settle_heap); None: not this process's to
+        # freeze (the in-process engine drives this relay inside a process of its own)
+        self._settled_links: int | None = None
         self.pacer = relay_pacer(self)
 
     # --- callbacks ---------------------------------------------------------------------------
@@ -149,6 +152,8 @@ class NetemRelay:
             self.final_stats_pub = bus.declare_publisher(session, keys.netem_stats, True)
             self.event_pub = bus.declare_publisher(session, keys.events, True)
             token = session.liveliness().declare_token(keys.alive("netem"))
+            settle_heap()
+            self._settled_links = self.model.link_count
             try:
                 with self.greeter:
                     self.pacer.run()
@@ -222,6 +227,12 @@ class NetemRelay:
         pub = self.final_stats_pub if final else self.stats_pub
         pub.put(NetemStats(t=t, totals=totals, links=st["links"],
                            links_omitted=not with_links, final=final).encode())
+        if (self._settled_links is not None and not final
+                and self.model.link_count != self._settled_links):
+            # a link is made when its source first sends (in a run's first half second, and
+            # for a joiner): frozen too, the N^2 links are not walked by each collection
+            self._settled_links = self.model.link_count
+            settle_heap()
 
 
 def relay_lateness(hist: Counter[int]) -> dict[str, Any]:

@@ -203,3 +203,38 @@ def test_raise_priority_takes_what_the_os_allows_and_says_when_it_cannot() -> No
     got, err = _priority_child(-10, "user", start_new_session=True)
     assert got == [inherited, inherited, fresh]
     assert "could not raise this process's scheduling priority to nice -10" in err
+
+
+_HEAP_CHILD = """
+import gc, weakref
+from emulator.proc import settle_heap
+class A: pass
+kept = A()
+a, b = A(), A(); a.o, b.o = b, a; before = weakref.ref(a); del a, b
+frozen = settle_heap()
+start = [o is kept for o in gc.get_objects()].count(True)
+c, d = A(), A(); c.o, d.o = d, c; after = weakref.ref(c); del c, d
+young = A()
+tracked = [o is young for o in gc.get_objects()].count(True)
+collected = gc.collect()
+print(frozen, gc.get_freeze_count(), before() is None, start, tracked, after() is None, collected)
+"""
+
+
+def test_settle_heap_collects_the_start_up_garbage_then_freezes_the_rest() -> None:
+    """emulator.proc.settle_heap, which every role calls once it is set up (so that a
+    swarm's agents do not each walk their whole start-up heap in the same frames): a
+    garbage cycle from before is collected, not frozen; what is alive is frozen, out of the
+    collector's view; what comes after is collected as usual."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+    out = subprocess.run([sys.executable, "-c", _HEAP_CHILD], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    frozen, count, before_gone, start, tracked, after_gone, collected = out.stdout.split()
+    assert int(frozen) == int(count) > 1000  # the interpreter's and the modules' objects
+    assert before_gone == "True"  # collected before the freeze: nothing leaks into it
+    assert int(start) == 0 and int(tracked) == 1  # frozen objects are not scanned; new ones are
+    assert after_gone == "True" and int(collected) >= 2  # the collector still runs after

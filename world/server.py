@@ -27,7 +27,7 @@ from emulator.config import Scenario
 from emulator.errors import ProcessError
 from emulator.hello import Greeter
 from emulator.keys import Keys
-from emulator.proc import raise_priority, seed_streams
+from emulator.proc import raise_priority, seed_streams, settle_heap
 from emulator.protocol import (Clock, DropCounter, Event, Join, Mission, Odom, Ref, Rx, Summary,
                                Truth, Uvdar)
 from sensing import WorldSensor, sensing_mode
@@ -192,6 +192,7 @@ class WorldServer:
                               for i in self.model.ids}
             try:
                 self.greeter.start()
+                settle_heap()
                 self._wait_for_swarm()
                 if self.stop.is_set():
                     return 130
