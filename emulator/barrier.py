@@ -89,6 +89,11 @@ class FrameBarrier:
                 self.members.add(member)
             self._cond.notify_all()
 
+    def joined(self) -> set[int]:
+        """The members now (a copy, safe to read while others join)."""
+        with self._cond:
+            return set(self.members)
+
     def remove(self, member: int, why: str) -> None:
         with self._cond:
             if member in self.members:

@@ -309,3 +309,44 @@ def test_the_tracker_float_path_is_its_numpy_path_on_any_state(monkeypatch) -> N
         for a, b in zip(got, want, strict=True):
             assert a.dtype == b.dtype and a.shape == b.shape, trial
             assert a.tobytes() == b.tobytes(), trial
+
+
+def test_the_world_tells_each_join_as_the_agent_joins_once_the_recorder_is_up() -> None:
+    """world/server.py: an agent's "join" event goes out while the swarm gathers, once the
+    roles that log it are up, not all N at frame 0 (where N events to N agents made the
+    answers to frames 1-3 late). Each agent's is told once, at t = 0."""
+    import threading
+    import time
+
+    from emulator.protocol import Event
+    from world.server import WorldOptions, WorldServer
+
+    sc = config.load(None, ["swarm.n=4"])
+    stop = threading.Event()
+    world = WorldServer(sc, WorldOptions(run_id="t", wait_roles=("recorder",)), stop)
+    told: list[tuple[float, Event]] = []
+
+    class Pub:
+        def put(self, data: bytes) -> None:
+            told.append((time.monotonic(), Event.decode(data)))
+
+    world.pub = {"event": Pub()}
+    waiter = threading.Thread(target=world._wait_for_swarm, daemon=True)
+    waiter.start()
+    world.barrier.add(2)
+    time.sleep(0.3)
+    assert told == []  # no recorder yet: a join told now would be missing from the log
+    with world._lock:
+        world.roles_alive.add("recorder")
+    deadline = time.monotonic() + 5.0
+    while not told and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert [(e.kind, e.id, e.t) for _, e in told] == [("join", 2, 0.0)]  # 3 still to come
+    for agent in (0, 3, 1):
+        world.barrier.add(agent)
+        time.sleep(0.2)
+    waiter.join(5.0)
+    assert not waiter.is_alive()
+    assert [(e.kind, e.id, e.t) for _, e in told] == [("join", a, 0.0) for a in (2, 0, 3, 1)]
+    world._tell_joins(world.model.ids)  # what the loop does at frame 0: none twice
+    assert len(told) == 4

@@ -13,7 +13,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -76,6 +76,7 @@ class WorldServer:
         self.roles_alive: set[str] = set()
         self.recorder_gone = threading.Event()
         self._assigned: set[int] = set()
+        self._joins_told: set[int] = set()  # agents whose "join" event is out
         self._lock = threading.Lock()
         self.lost: dict[int, str] = {}
         self.timeline = mission.plan(scenario.run)
@@ -214,14 +215,28 @@ class WorldServer:
         if recording:
             self.recorder_gone.wait(DRAIN_S)
 
+    def _tell_joins(self, ids: Iterable[int]) -> None:
+        """The "join" event (t = 0) of each of ``ids`` not told yet, in id order."""
+        for i in sorted(set(ids) - self._joins_told):
+            self._event(0.0, "join", i, f"agent {i} joined")
+            self._joins_told.add(i)
+
     def _wait_for_swarm(self) -> None:
         clock = WallClock()
         need_roles = set(self.opts.wait_roles)
         while not self.stop.is_set():
             with self._lock:
                 roles_ok = need_roles <= self.roles_alive
-            if roles_ok and self.barrier.wait_members(self.sc.swarm.n, 0.05):
-                return
+            if roles_ok:
+                # each agent's join is told as it joins (the recorder is up: it is logged).
+                # Told at frame 0, they were N events to N agents at once, and the answers
+                # to frames 1-3 came late (docs/decisions.md, "Scale")
+                self._tell_joins(self.barrier.joined())
+                if self.barrier.wait_members(self.sc.swarm.n, 0.05):
+                    self._tell_joins(self.barrier.joined())
+                    return
+            else:
+                self.stop.wait(0.05)
             if clock.elapsed() > self.sc.run.join_timeout_s:
                 with self._lock:
                     missing = sorted(need_roles - self.roles_alive)
@@ -246,8 +261,7 @@ class WorldServer:
                        if self.sensor is not None else 0)
         wall = WallClock()
         overruns, last_cmd, contacts_seen, k, t = 0, "none", 0, 0, 0.0
-        for i in model.ids:
-            self._event(0.0, "join", i, f"agent {i} joined")
+        self._tell_joins(model.ids)  # those not told while the swarm gathered
         first_wall = 0.0
         while True:
             t = k * frame_s
