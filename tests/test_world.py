@@ -333,7 +333,7 @@ def test_the_world_tells_each_join_as_the_agent_joins_once_the_recorder_is_up() 
     world.pub = {"event": Pub()}
     waiter = threading.Thread(target=world._wait_for_swarm, daemon=True)
     waiter.start()
-    world.barrier.add(2)
+    world.barrier.add(0)
     time.sleep(0.3)
     assert told == []  # no recorder yet: a join told now would be missing from the log
     with world._lock:
@@ -341,12 +341,14 @@ def test_the_world_tells_each_join_as_the_agent_joins_once_the_recorder_is_up() 
     deadline = time.monotonic() + 5.0
     while not told and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert [(e.kind, e.id, e.t) for _, e in told] == [("join", 2, 0.0)]  # 3 still to come
-    for agent in (0, 3, 1):
+    world.barrier.add(2)
+    time.sleep(0.3)
+    assert [(e.kind, e.id, e.t) for _, e in told] == [("join", 0, 0.0)]  # 2 waits for 1
+    for agent in (3, 1):
         world.barrier.add(agent)
         time.sleep(0.2)
     waiter.join(5.0)
     assert not waiter.is_alive()
-    assert [(e.kind, e.id, e.t) for _, e in told] == [("join", a, 0.0) for a in (2, 0, 3, 1)]
+    assert [(e.kind, e.id, e.t) for _, e in told] == [("join", a, 0.0) for a in range(4)]
     world._tell_joins(world.model.ids)  # what the loop does at frame 0: none twice
     assert len(told) == 4

@@ -215,9 +215,16 @@ class WorldServer:
         if recording:
             self.recorder_gone.wait(DRAIN_S)
 
-    def _tell_joins(self, ids: Iterable[int]) -> None:
-        """The "join" event (t = 0) of each of ``ids`` not told yet, in id order."""
-        for i in sorted(set(ids) - self._joins_told):
+    def _tell_joins(self, joined: Iterable[int]) -> None:
+        """The "join" event (t = 0) of each agent not told yet, in id order, as far as
+        every agent before it is among ``joined``: the log has them in id order, as the
+        in-process engine writes them, wherever the agents joined."""
+        joined = set(joined)
+        for i in self.model.ids:
+            if i in self._joins_told:
+                continue
+            if i not in joined:
+                return
             self._event(0.0, "join", i, f"agent {i} joined")
             self._joins_told.add(i)
 
