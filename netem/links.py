@@ -53,7 +53,7 @@ from netem.loss import (
     RandomLoss,
     enabled_loss_models,
 )
-from netem.stats import SourceStats, summarise
+from netem.stats import LatencyHistogram, SourceStats, summarise
 from netem.streams import (
     PHASE_STREAM,
     SEED_TAG,
@@ -192,6 +192,8 @@ class Netem:
         self._loss_names = enabled_loss_models(cfg)
         self._sources: dict[int, _Source] = {}  # kept after an agent leaves (its stats)
         self._links: dict[tuple[int, int], Link] = {}
+        # every latency a link's histogram gets, for the totals (netem.stats.summarise)
+        self._all_latency = LatencyHistogram()
         self._released: list[_Packet] = []  # out of the throttle, not yet through a step
         self._backlogged: set[int] = set()  # sources with packets waiting to transmit
         self._medium_busy_until_s = -math.inf
@@ -395,6 +397,7 @@ class Netem:
         self._released = releases[i:]  # stamped after t: a later step takes them
         out: list[Delivery] = []
         heap = self._heap
+        all_latency = self._all_latency
         while heap and heap[0][0] <= horizon:
             _, _, copies, links = heapq.heappop(heap)
             for d, link in zip(copies, links):
@@ -402,7 +405,9 @@ class Netem:
                 stats.in_flight -= 1
                 stats.delivered += 1
                 stats.delivered_unique += not d.duplicate
-                stats.latency.add(d.due_s - d.release_s)  # Delivery.latency_s
+                latency_s = d.due_s - d.release_s  # Delivery.latency_s
+                stats.latency.add(latency_s)
+                all_latency.add(latency_s)
             out += copies
         return out
 
@@ -440,7 +445,7 @@ class Netem:
         """
         return summarise({k: link.stats for k, link in self._links.items()},
                          {s: source.stats for s, source in self._sources.items()}, with_links,
-                         part)
+                         part, self._all_latency)
 
     # -- internals --------------------------------------------------------------------------
 

@@ -134,17 +134,30 @@ def fold_all(hists: Iterable[LatencyHistogram]) -> None:
     if not todo:
         return
     lens = [len(h._buffer) for h in todo]
-    lat = np.fromiter((x for h in todo for x in h._buffer), dtype=float, count=sum(lens))
-    keys = _bins(lat).tolist()
+    lat = np.fromiter(itertools.chain.from_iterable(h._buffer for h in todo), dtype=float,
+                      count=sum(lens))
+    # each histogram's samples per bin, in one pass: (histogram, bin) pairs as one int64
+    # (a bin of any finite latency is < 2**17), counted by np.unique; a histogram's bins
+    # are few, its samples many (every delivery goes to the totals' histogram too)
+    bins = _bins(lat)
     starts = np.cumsum([0, *lens[:-1]])
+    if bins.size and 0 <= int(bins.min()) and int(bins.max()) < 2 ** 32:
+        owner = np.repeat(np.arange(len(todo), dtype=np.int64), lens)
+        pairs, per_pair = np.unique((owner << 32) | bins, return_counts=True)
+        for pair, c in zip(pairs.tolist(), per_pair.tolist(), strict=True):
+            counts = todo[pair >> 32].counts
+            key = pair & 0xFFFFFFFF
+            counts[key] = counts.get(key, 0) + c
+    else:  # a bin out of the pairs' range (no latency netem makes): sample by sample
+        keys = bins.tolist()
+        for h, a, n in zip(todo, starts.tolist(), lens, strict=True):
+            counts = h.counts
+            for key in keys[a:a + n]:
+                counts[key] = counts.get(key, 0) + 1
     sums = np.add.reduceat(lat, starts).tolist()
     mins = np.minimum.reduceat(lat, starts).tolist()
     maxs = np.maximum.reduceat(lat, starts).tolist()
-    for h, a, n, total, lo, hi in zip(todo, starts.tolist(), lens, sums, mins, maxs,
-                                      strict=True):
-        counts = h.counts
-        for key in keys[a:a + n]:
-            counts[key] = counts.get(key, 0) + 1
+    for h, n, total, lo, hi in zip(todo, lens, sums, mins, maxs, strict=True):
         h.n += n
         h.total_s += total
         h.min_s = min(h.min_s, lo)
@@ -248,10 +261,19 @@ LINK_ENTRIES_PER_MESSAGE = 250
 
 def summarise(links: Mapping[tuple[int, int], LinkStats],
               sources: Mapping[int, SourceStats], with_links: bool = True,
-              part: tuple[int, int] | None = None) -> dict[str, object]:
+              part: tuple[int, int] | None = None,
+              all_latency: LatencyHistogram | None = None) -> dict[str, object]:
     """``{"totals": {...}, "links": {"src->dst": {...}}, "sources": {"id": {...}}}``
     (``links`` empty without ``with_links``: the totals are the same; with ``part`` =
     (i, n), only every n-th link in key order from i % n: :func:`link_part`).
+
+    ``all_latency``: a histogram that got every latency the links' histograms got (as
+    ``Netem`` keeps one); the totals' latency is then its own, and only the links whose
+    entries are made are folded, instead of merging every link's bins each time (at 80
+    UAVs, 6 320 links, that merge was most of a statistics message's 19-21 ms). The
+    counts, n, min, max and so the percentiles are the same either way; the total of the
+    latencies is the same sum added in another order, so the mean may differ in its
+    last bits.
 
     Totals sum every link counter (latency percentiles over all delivered copies)
     and every source counter. Plain ints, floats and None only: ``json.dumps(...,
@@ -263,24 +285,30 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
     keys = sorted(links)
     stats_of = [links[key] for key in keys]
     hists = [stats.latency for stats in stats_of]
-    fold_all(hists)
+    if all_latency is None:
+        fold_all(hists)
     # the totals, as LinkStats.merge of every link in key order (the same sums, the float
     # ones added left to right), a few passes over the links instead of one per link
     for name in LINK_COUNTERS:
         setattr(total, name, sum(map(operator.attrgetter(name), stats_of)))
     total.delivered_unique = sum(map(_UNIQUE, stats_of))
-    th = total.latency
-    tcounts = th.counts
-    for h in hists:
-        for key, c in h.counts.items():
-            tcounts[key] = tcounts.get(key, 0) + c
-    th.n = sum(map(_N, hists))
-    th.total_s = functools.reduce(operator.add, map(_TOTAL_S, hists), th.total_s)
-    th.min_s = min(itertools.chain((th.min_s,), map(_MIN_S, hists)))
-    th.max_s = max(itertools.chain((th.max_s,), map(_MAX_S, hists)))
+    if all_latency is not None:
+        total.latency = all_latency
+    else:
+        th = total.latency
+        tcounts = th.counts
+        for h in hists:
+            for key, c in h.counts.items():
+                tcounts[key] = tcounts.get(key, 0) + c
+        th.n = sum(map(_N, hists))
+        th.total_s = functools.reduce(operator.add, map(_TOTAL_S, hists), th.total_s)
+        th.min_s = min(itertools.chain((th.min_s,), map(_MIN_S, hists)))
+        th.max_s = max(itertools.chain((th.max_s,), map(_MAX_S, hists)))
     if with_links:
         if part is not None:  # the message's share of the links only
             keys, stats_of, hists = (link_part(x, *part) for x in (keys, stats_of, hists))
+        if all_latency is not None:
+            fold_all(hists)
         p50, p95 = _link_percentiles(hists, (0.50, 0.95))
         for (src, dst), stats, h, lat50, lat95 in zip(keys, stats_of, hists, p50, p95,
                                                       strict=True):

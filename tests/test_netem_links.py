@@ -667,3 +667,58 @@ def test_the_plain_links_path_gives_what_the_general_one_does(n, seed, delay, ba
     general, general_stats = run(reorder=0.5, reorder_gap=1000)
     assert plain == general and plain_stats == general_stats
     assert len(plain) > 0 or loss > 0 or n * 60 * 0.7 < 1
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.lists(st.one_of(st.just(0.0), st.floats(1e-9, 50.0)), max_size=30),
+                min_size=1, max_size=40))
+def test_fold_all_counts_each_histograms_bins_as_one_sample_at_a_time_would(buffers):
+    """netem.stats.fold_all counts (histogram, bin) pairs in one np.unique: each
+    histogram gets exactly the bins its own samples fall in, whatever the others hold."""
+    from collections import Counter
+
+    from netem.stats import LatencyHistogram, _bins, fold_all
+
+    hists = [LatencyHistogram() for _ in buffers]
+    for h, buf in zip(hists, buffers, strict=True):
+        h._buffer = list(buf)
+    fold_all(hists)
+    for h, buf in zip(hists, buffers, strict=True):
+        want = Counter(_bins(np.array(buf, dtype=float)).tolist()) if buf else Counter()
+        assert h.counts == dict(want) and h.n == len(buf) and h._buffer == []
+        if buf:
+            assert h.min_s == min(buf) and h.max_s == max(buf)
+            assert math.isclose(h.total_s, math.fsum(buf), rel_tol=1e-12, abs_tol=1e-300)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(2, 6), seed=st.integers(0, 2**31), delay=st.sampled_from([0.0, 0.03]),
+       jitter=st.sampled_from([0.0, 0.01]), loss=st.sampled_from([0.0, 0.3]),
+       dup=st.sampled_from([0.0, 0.2]), every=st.integers(1, 7))
+def test_netems_totals_from_its_running_histogram_are_the_merge_of_its_links(
+        n, seed, delay, jitter, loss, dup, every):
+    """Netem keeps one histogram of every latency for the totals, so a statistics message
+    folds only the links it carries. Its totals are those of summing every link (the
+    same counts, percentiles, min and max; the mean the same sum in another order), for
+    a share or for every link, at every second."""
+    from netem.stats import summarise
+
+    net = make(range(n), seed, rate_hz=2.0, rate_phase="random", delay_s=delay,
+               jitter_s=jitter, loss=loss, duplicate=dup)
+    for k in range(60):
+        t = k * 0.1
+        for src in range(n):
+            net.send(t, src, b"pose %d %d" % (src, k))
+        net.step(t, {})
+        if k % 10 == 5:
+            got = net.stats(part=None if k % 20 == 5 else (k // 10, every))["totals"]
+            want = summarise({key: link.stats for key, link in net._links.items()},
+                             {s: src.stats for s, src in net._sources.items()})["totals"]
+            assert got.keys() == want.keys()
+            mean = "latency_mean_s"
+            assert {k2: v for k2, v in got.items() if k2 != mean} == \
+                {k2: v for k2, v in want.items() if k2 != mean}
+            assert (got[mean] is None) == (want[mean] is None)
+            if got[mean] is not None:
+                assert math.isclose(got[mean], want[mean], rel_tol=1e-12)
+            assert got["delivered"] > 0 or k < 10
