@@ -136,9 +136,9 @@ def fold_all(hists: Iterable[LatencyHistogram]) -> None:
     lens = [len(h._buffer) for h in todo]
     lat = np.fromiter(itertools.chain.from_iterable(h._buffer for h in todo), dtype=float,
                       count=sum(lens))
-    # each histogram's samples per bin, in one pass: (histogram, bin) pairs as one int64
-    # (a bin of any finite latency is < 2**17), counted by np.unique; a histogram's bins
-    # are few, its samples many (every delivery goes to the totals' histogram too)
+    # each histogram's samples per bin, in one pass: (histogram, bin) pairs as one int64,
+    # counted by np.unique; a histogram's bins are few, its samples many (every delivery
+    # goes to the totals' histogram too). netem's latencies bin far below 2**32
     bins = _bins(lat)
     starts = np.cumsum([0, *lens[:-1]])
     if bins.size and 0 <= int(bins.min()) and int(bins.max()) < 2 ** 32:
@@ -258,6 +258,10 @@ def link_part(items: Sequence[Any], index: int, every: int) -> list[Any]:
 
 LINK_ENTRIES_PER_MESSAGE = 250
 
+#: latencies a link's histogram may buffer before a statistics message folds it, whether
+#: or not the message carries the link (:func:`summarise` with ``all_latency``)
+LINK_BUFFER_MAX = 16
+
 
 def summarise(links: Mapping[tuple[int, int], LinkStats],
               sources: Mapping[int, SourceStats], with_links: bool = True,
@@ -268,12 +272,14 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
     (i, n), only every n-th link in key order from i % n: :func:`link_part`).
 
     ``all_latency``: a histogram that got every latency the links' histograms got (as
-    ``Netem`` keeps one); the totals' latency is then its own, and only the links whose
-    entries are made are folded, instead of merging every link's bins each time (at 80
-    UAVs, 6 320 links, that merge was most of a statistics message's 19-21 ms). The
-    counts, n, min, max and so the percentiles are the same either way; the total of the
-    latencies is the same sum added in another order, so the mean may differ in its
-    last bits.
+    ``Netem`` keeps one); the totals' latency is then its own, instead of merging every
+    link's bins each time (at 80 UAVs, 6 320 links, that merge was a third of a
+    statistics message's cost). The counts, n, min, max and so the percentiles are the
+    same either way; the total of the latencies is the same sum added in another order,
+    so the mean may differ in its last bits. Then only the links whose entries are made
+    are folded, and any other whose buffer holds LINK_BUFFER_MAX latencies: a link
+    folded only when its share comes would buffer m seconds of them (m = 160 at 200
+    UAVs: ~400 MB of floats; 16 a link are ~0.5 KB).
 
     Totals sum every link counter (latency percentiles over all delivered copies)
     and every source counter. Plain ints, floats and None only: ``json.dumps(...,
@@ -287,6 +293,8 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
     hists = [stats.latency for stats in stats_of]
     if all_latency is None:
         fold_all(hists)
+    else:  # the links whose entries are made (below), and those whose buffer has grown
+        fold_all([h for h in hists if len(h._buffer) >= LINK_BUFFER_MAX])
     # the totals, as LinkStats.merge of every link in key order (the same sums, the float
     # ones added left to right), a few passes over the links instead of one per link
     for name in LINK_COUNTERS:

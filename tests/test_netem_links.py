@@ -694,25 +694,31 @@ def test_fold_all_counts_each_histograms_bins_as_one_sample_at_a_time_would(buff
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(n=st.integers(2, 6), seed=st.integers(0, 2**31), delay=st.sampled_from([0.0, 0.03]),
        jitter=st.sampled_from([0.0, 0.01]), loss=st.sampled_from([0.0, 0.3]),
-       dup=st.sampled_from([0.0, 0.2]), every=st.integers(1, 7))
+       dup=st.sampled_from([0.0, 0.2]), every=st.integers(1, 12))
 def test_netems_totals_from_its_running_histogram_are_the_merge_of_its_links(
         n, seed, delay, jitter, loss, dup, every):
-    """Netem keeps one histogram of every latency for the totals, so a statistics message
-    folds only the links it carries. Its totals are those of summing every link (the
-    same counts, percentiles, min and max; the mean the same sum in another order), for
-    a share or for every link, at every second."""
-    from netem.stats import summarise
+    """Netem keeps one histogram of every latency for the totals, instead of merging
+    every link's bins each second. Its totals are those of summing every link (the same
+    counts, percentiles, min and max; the mean the same sum in another order), for a
+    share or for every link, at every second."""
+    import copy
+
+    from netem.stats import LINK_BUFFER_MAX, summarise
 
     net = make(range(n), seed, rate_hz=2.0, rate_phase="random", delay_s=delay,
                jitter_s=jitter, loss=loss, duplicate=dup)
-    for k in range(60):
+    for k in range(150):
         t = k * 0.1
         for src in range(n):
             net.send(t, src, b"pose %d %d" % (src, k))
         net.step(t, {})
-        if k % 10 == 5:
-            got = net.stats(part=None if k % 20 == 5 else (k // 10, every))["totals"]
-            want = summarise({key: link.stats for key, link in net._links.items()},
+        if k % 10 == 5 or k == 149:  # a share each second, every link at the end
+            got = net.stats(part=None if k == 149 else (k // 10, every))["totals"]
+            # a link the message did not carry is folded once its buffer has grown
+            assert max(len(link.stats.latency._buffer) for link in net._links.values()) \
+                < LINK_BUFFER_MAX <= 64
+            # the reference folds what it sums: on copies, the live links keep their buffers
+            want = summarise({key: copy.deepcopy(link.stats) for key, link in net._links.items()},
                              {s: src.stats for s, src in net._sources.items()})["totals"]
             assert got.keys() == want.keys()
             mean = "latency_mean_s"
