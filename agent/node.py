@@ -22,9 +22,9 @@ from agent.stack import AgentStack
 from emulator import bus
 from emulator.config import Scenario
 from emulator.errors import ProcessError, ProtocolError
-from emulator.proc import settle_heap
 from emulator.keys import Keys
 from emulator.hello import Greetings
+from emulator.proc import settle_heap
 from emulator.protocol import DropCounter, Event, Hello, Join, Odom, Pose, Rx, Summary, Uvdar
 from sensing import sensing_mode
 

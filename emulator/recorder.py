@@ -31,7 +31,6 @@ from mcap.writer import CompressionType, Writer
 from emulator import __version__, bus, foxglove_scene
 from emulator.config import Scenario
 from emulator.keys import Keys
-from emulator.proc import settle_heap
 from emulator.logformat import (
     LOG_FORMAT,
     RECORD_TYPES,
@@ -41,6 +40,7 @@ from emulator.logformat import (
     batchable,
     settle_uvdar_cov,
 )
+from emulator.proc import settle_heap
 
 _LOG = logging.getLogger("swarmemu.record")
 #: a chunk closes at least this often (wall s): what a SIGKILLed recorder can lose. Each
