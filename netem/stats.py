@@ -279,7 +279,7 @@ def summarise(links: Mapping[tuple[int, int], LinkStats],
     so the mean may differ in its last bits. Then only the links whose entries are made
     are folded, and any other whose buffer holds LINK_BUFFER_MAX latencies: a link
     folded only when its share comes would buffer m seconds of them (m = 160 at 200
-    UAVs: ~400 MB of floats; 16 a link are ~0.5 KB).
+    UAVs: ~400 MB of floats; 16 latencies a link are ~0.5 KB).
 
     Totals sum every link counter (latency percentiles over all delivered copies)
     and every source counter. Plain ints, floats and None only: ``json.dumps(...,

@@ -235,9 +235,9 @@ class WorldServer:
             with self._lock:
                 roles_ok = need_roles <= self.roles_alive
             if roles_ok:
-                # each agent's join is told as it joins (the recorder is up: it is logged).
-                # Told at frame 0, they were N events to N agents at once, and the answers
-                # to frames 1-3 came late (docs/decisions.md, "Scale")
+                # the joins are told while the swarm gathers, in id order, once the roles
+                # that log them are up. Told at frame 0, they were N events to N agents at
+                # once, and the answers to frames 1-3 came late (docs/decisions.md, "Scale")
                 self._tell_joins(self.barrier.joined())
                 if self.barrier.wait_members(self.sc.swarm.n, 0.05):
                     self._tell_joins(self.barrier.joined())
