@@ -271,16 +271,20 @@ _TYPE_SETS = {"floats": frozenset({float}), "ints": frozenset({int}),
               "strs": frozenset({str}), "blobs": frozenset({bytes})}
 
 
-def _compile_fast(cls: type, spec: tuple) -> Any:
-    """A decoder of ``cls`` for bodies that hold exactly what a valid message holds (exact
-    types, finite, in range), written once per class as straight-line code: it returns
-    the message, or None for anything else, which then takes :meth:`Message.from_body`'s
-    checks that name what is wrong (so results and errors are the same either way). A
-    field it cannot check cheaply ("detections", "json") goes through ``_check``, which
-    raises the same error the slow path would, every earlier field having passed."""
+def _compile_fast(cls: type, spec: tuple) -> tuple[Any, Any]:
+    """Two decoders of ``cls``, written once per class as straight-line code: ``fast(body)``
+    for bodies that hold exactly what a valid message holds (exact types, finite, in
+    range), and ``fast_raw(data)``, the same from the bytes (MessagePack, the protocol
+    version checked first, as :meth:`Message.decode` and :meth:`Message.from_body` do).
+    Each returns the message, or None for anything else, which then takes
+    :meth:`Message.from_body`'s checks that name what is wrong (so results and errors are
+    the same either way). A field it cannot check cheaply ("detections", "json") goes
+    through ``_check``, which raises the same error the slow path would, every earlier
+    field having passed."""
     env: dict[str, Any] = {"cls": cls, "names": cls._names, "_M": _MISSING,  # type: ignore[attr-defined]
-                           "isfinite": math.isfinite, "_check": _check, "MAXL": _MAX_LIST}
-    lines = ["def fast(body):", "    if not names.issuperset(body):", "        return None"]
+                           "isfinite": math.isfinite, "_check": _check, "MAXL": _MAX_LIST,
+                           "unpackb": msgpack.unpackb, "VERSION": PROTOCOL_VERSION}
+    lines = ["    if not names.issuperset(body):", "        return None"]
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     for j, (name, kind, path, lo, hi, optional) in enumerate(spec):
         env[f"lo{j}"], env[f"hi{j}"], env[f"path{j}"] = lo, hi, path
@@ -328,16 +332,24 @@ def _compile_fast(cls: type, spec: tuple) -> Any:
         kw = ", ".join(f"{s[0]}=v{j}" for j, s in enumerate(spec))  # no slots: its __init__
         lines += ["    try:", f"        return cls({kw})", "    except (TypeError, ValueError):",
                   "        return None"]
-        exec("\n".join(lines), env)  # noqa: S102 - code built above from the class's own spec
-        return env["fast"]
-    lines += ["    msg = new(cls)"]
-    lines += [f"    set{j}(msg, v{j})" for j in range(len(spec))]
-    if hasattr(cls, "__post_init__"):
-        lines += ["    try:", "        msg.__post_init__()", "    except (TypeError, ValueError):",
-                  "        return None"]
-    lines += ["    return msg"]
-    exec("\n".join(lines), env)  # noqa: S102 - code built above from the class's own spec
-    return env["fast"]
+    else:
+        lines += ["    msg = new(cls)"]
+        lines += [f"    set{j}(msg, v{j})" for j in range(len(spec))]
+        if hasattr(cls, "__post_init__"):
+            lines += ["    try:", "        msg.__post_init__()",
+                      "    except (TypeError, ValueError):", "        return None"]
+        lines += ["    return msg"]
+    # from the bytes: what Message.decode and from_body check before the fields (anything
+    # msgpack refuses, a body that is not a map, another protocol version: None)
+    raw = ["def fast_raw(data):", "    try:",
+           "        body = unpackb(data, raw=False, strict_map_key=True)",
+           "    except Exception:", "        return None",
+           "    if type(body) is not dict:", "        return None",
+           "    version = body.get('v')",
+           "    if type(version) is not int or version != VERSION:", "        return None"]
+    code = "\n".join(["def fast(body):", *lines, *raw, *lines])
+    exec(code, env)  # noqa: S102 - code built above from the class's own spec
+    return env["fast"], env["fast_raw"]
 
 
 class Message:
@@ -360,6 +372,13 @@ class Message:
 
     @classmethod
     def decode(cls, data: bytes | bytearray | memoryview) -> Any:
+        fast_raw = cls.__dict__.get("_fast_raw")
+        if fast_raw is None:
+            cls.prepare()
+            fast_raw = cls._fast_raw  # type: ignore[attr-defined]
+        msg = fast_raw(data)  # a valid message in one call; anything else is checked below
+        if msg is not None:
+            return msg
         try:
             body = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
         except Exception as e:  # msgpack raises several unrelated types on garbage
@@ -381,8 +400,9 @@ class Message:
             cls._names = frozenset(s[0] for s in spec) | {"v"}  # type: ignore[attr-defined]
             cls._spec = spec  # type: ignore[attr-defined]
         fast = cls.__dict__.get("_fast")
-        if fast is None:
-            fast = _compile_fast(cls, spec)
+        if fast is None or "_fast_raw" not in cls.__dict__:
+            fast, fast_raw = _compile_fast(cls, spec)
+            cls._fast_raw = fast_raw  # type: ignore[attr-defined]
             cls._fast = fast  # type: ignore[attr-defined]
         return spec, fast
 

@@ -33,11 +33,11 @@ def main() -> None:
     for name, cls, data, number in (("pose", Pose, pose, 20000),
                                     ("truth, 100 UAVs", Truth, truth, 3000)):
         cls.decode(data)
-        fast = cls.__dict__["_fast"]
+        fast, fast_raw = cls.__dict__["_fast"], cls.__dict__["_fast_raw"]
         t_fast = best_us(lambda c=cls, d=data: c.decode(d), number)
-        cls._fast = lambda body: None
+        cls._fast, cls._fast_raw = (lambda body: None), (lambda data: None)
         t_slow = best_us(lambda c=cls, d=data: c.decode(d), number)
-        cls._fast = fast
+        cls._fast, cls._fast_raw = fast, fast_raw
         print(f"{name:16s} decode: {t_fast:8.1f} us straight-line, {t_slow:8.1f} us field checks")
     links = {f"{i}->{j}": {"sent": 10, "delivered": 9, "delivery_ratio": 0.9,
                            "latency_p50_s": 0.01, "latency_p99_s": None, "dropped": 1}

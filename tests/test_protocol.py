@@ -279,12 +279,15 @@ def _decode_both(cls: type, data: bytes) -> tuple[Any, Any]:
         except ProtocolError as e:
             return f"error: {e}"
     fast = one()
-    saved = cls.__dict__.get("_fast")
+    cls.prepare()
+    saved = {a: cls.__dict__[a] for a in ("_fast", "_fast_raw")}
     cls._fast = lambda body: None
+    cls._fast_raw = lambda data: None
     try:
         slow = one()
     finally:
-        cls._fast = saved
+        for a, v in saved.items():
+            setattr(cls, a, v)
     return fast, slow
 
 
@@ -312,16 +315,18 @@ def test_prepare_builds_the_decoder_the_first_decode_would(name: str) -> None:
     import dataclasses
 
     cls = MESSAGE_TYPES[name]
-    saved = {a: cls.__dict__[a] for a in ("_spec", "_names", "_fast") if a in cls.__dict__}
+    saved = {a: cls.__dict__[a] for a in ("_spec", "_names", "_fast", "_fast_raw")
+             if a in cls.__dict__}
     for a in saved:
         delattr(cls, a)
     try:
         spec, fast = cls.prepare()
         assert cls.__dict__["_fast"] is fast and cls.__dict__["_spec"] is spec
+        raw = cls.__dict__["_fast_raw"]
         assert [s[0] for s in spec] == [f.name for f in dataclasses.fields(cls)]
-        assert cls.prepare() == (spec, fast)  # once per class
+        assert cls.prepare() == (spec, fast) and cls.__dict__["_fast_raw"] is raw  # once
         data = msgpack.packb(body_of(name), use_bin_type=True)
-        assert cls.decode(data) == fast(msgpack.unpackb(data)) is not None
+        assert cls.decode(data) == fast(msgpack.unpackb(data)) == raw(data) is not None
     finally:
         for a, v in saved.items():
             setattr(cls, a, v)
@@ -332,6 +337,36 @@ def test_prepare_builds_the_decoder_the_first_decode_would(name: str) -> None:
 def test_fast_decoder_agrees_on_generated_messages(msg: Message) -> None:
     fast, slow = _decode_both(type(msg), msg.encode())
     assert fast == slow == msg
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(name=st.sampled_from(TYPES), data=st.data())
+def test_fast_decoder_from_bytes_agrees_on_damaged_bytes(name: str, data) -> None:
+    # what the radio and a broken client make of the bytes: a byte changed, some cut off
+    # or added, another protocol version, not a map, not MessagePack at all. The decoder
+    # from the bytes gives the same message, or the same error, as the full checks.
+    body = body_of(name)
+    good = msgpack.packb(body, use_bin_type=True)
+    how = data.draw(st.sampled_from(["flip", "cut", "extra", "version", "list", "noise"]))
+    if how == "flip":
+        i = data.draw(st.integers(0, len(good) - 1))
+        bad = good[:i] + bytes([good[i] ^ data.draw(st.integers(1, 255))]) + good[i + 1:]
+    elif how == "cut":
+        bad = good[:data.draw(st.integers(0, len(good) - 1))]
+    elif how == "extra":
+        bad = good + data.draw(st.binary(min_size=1, max_size=8))
+    elif how == "version":
+        bad = msgpack.packb({**body, "v": data.draw(st.sampled_from(
+            [0, 2, True, 1.0, "1", None]))}, use_bin_type=True)
+    elif how == "list":
+        bad = msgpack.packb(list(body.values()), use_bin_type=True)
+    else:
+        bad = data.draw(st.binary(max_size=64))
+    cls = MESSAGE_TYPES[name]
+    fast, slow = _decode_both(cls, bad)
+    assert fast == slow
+    if how in ("cut", "extra", "version", "list"):
+        assert isinstance(fast, str) and fast.startswith("error: ")
 
 
 @pytest.mark.parametrize(("value", "ok"), [
