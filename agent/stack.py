@@ -13,11 +13,12 @@ from dataclasses import dataclass, field
 from agent import flocking
 from emulator.config import Scenario
 from emulator.mission import PHASE_OF
-from emulator.protocol import DropCounter, Odom, Pose, Ref, Uvdar, try_decode
+from emulator.errors import ProtocolError
+from emulator.protocol import DropCounter, Odom, Pose, Ref, Uvdar
 from sensing import sensing_mode
 
 
-@dataclass
+@dataclass(slots=True)
 class Neighbour:
     pose: Pose
     received_t: float  # sim time of the frame it arrived in
@@ -63,20 +64,29 @@ class AgentStack:
                 ) -> None:
         """Pose broadcasts delivered by netem (``tx_s``: when each went on the air);
         invalid ones are dropped and counted."""
+        decode, table, me, n_tx = Pose.decode, self.neighbours, self.agent_id, len(tx_s)
+        used = self._rx_used.append
+        first = True  # the first entry this call makes: later ones follow it at the same t
         for i, raw in enumerate(payloads):
-            pose = try_decode(Pose, raw, "rx", self.drops)
-            if pose is None or pose.src == self.agent_id:
+            try:
+                pose = decode(raw)
+            except ProtocolError as e:
+                self.drops.drop("rx", e)
                 continue
-            on_air = tx_s[i] if i < len(tx_s) and tx_s[i] >= 0.0 else pose.t
-            self._rx_used.append((pose.src, pose.seq, on_air))
-            table = self.neighbours
-            old = table.get(pose.src)
+            src = pose.src
+            if src == me:
+                continue
+            on_air = tx_s[i] if i < n_tx and tx_s[i] >= 0.0 else pose.t
+            used((src, pose.seq, on_air))
+            old = table.get(src)
             if old is None or pose.t >= old.pose.t:  # never go back in time on reordering
                 if old is not None:  # moved to the end: the table stays in arrival order
-                    del table[pose.src]
-                if table and t < self.newest_received_t():
-                    self._arrival_order = False  # stepped back in time: scan from now on
-                table[pose.src] = Neighbour(pose, t)
+                    del table[src]
+                if first:
+                    first = False  # after it, the newest received_t is t: none is later
+                    if table and t < self.newest_received_t():
+                        self._arrival_order = False  # stepped back in time: scan from now on
+                table[src] = Neighbour(pose, t)
 
     def newest_received_t(self) -> float:
         """The latest ``received_t`` in the (non-empty) neighbour table."""
