@@ -215,14 +215,23 @@ class RealtimeRelayPacer:
         self.clock = WallClock()
         self._last_sim = 0.0
         self.truth_clock = TruthClock(TRUTH_CLOCK_FRAMES * relay.sc.run.frame_s)
+        self.summary: Summary | None = None  # the world's, once heard
 
     def on_tx(self, msg: Ref) -> None:  # straight to the loop, stamped with its arrival
         self.relay.frames.put(("tx", msg, self.clock.elapsed()))
+
+    def _next_queued(self) -> Any:
+        """The next item already queued, or False."""
+        try:
+            return self.relay.frames.get_nowait()
+        except queue.Empty:
+            return False
 
     def on_truth(self, truth: Truth) -> None:
         self.relay.frames.put(("truth", truth, self.clock.elapsed()))
 
     def on_summary(self, summary: Summary) -> None:
+        self.summary = summary  # before the end is queued (netem.relay)
         self.relay.barrier.abort()
 
     def run(self) -> None:
@@ -230,7 +239,10 @@ class RealtimeRelayPacer:
         bundle goes out (:func:`deadline_s`; a relay that fell behind sends the bundle of
         each frame it missed, in order). Sim time is the world's as the truths tell it
         (:class:`TruthClock`: the soonest-arrived of the last frames' truths, plus the
-        wall time since it arrived; realtime runs at 1x)."""
+        wall time since it arrived; realtime runs at 1x). At the end, every frame the
+        world ran has had its bundle: the world's summary follows its last frame's start
+        by milliseconds, so it can overtake the relay's clock (or reach the loop with
+        that frame's truth), and the last frame's odometry announced the bundle too."""
         relay = self.relay
         truth: Truth | None = None
         clock = self.truth_clock
@@ -253,9 +265,12 @@ class RealtimeRelayPacer:
                 item = relay.frames.get(timeout=wait_s) if wait_s > 0 else relay.frames.get_nowait()
             except queue.Empty:
                 item = False
+            ended = False
             while item is not False:  # drain everything that arrived, in order
-                if item is None:  # the run is over
-                    return relay.publish_stats(next_stats, final=True)
+                if item is None:  # the run is over: what arrived before it still counts
+                    ended = True
+                    item = self._next_queued()
+                    continue
                 kind, msg, wall = item
                 if kind == "truth":
                     truth = msg
@@ -274,10 +289,21 @@ class RealtimeRelayPacer:
                     t_air = clock.at(wall)
                     for payload in msg.payloads:
                         relay.model.send(t_air, msg.id, payload)
-                try:
-                    item = relay.frames.get_nowait()
-                except queue.Empty:
-                    item = False
+                item = self._next_queued()
+            if ended:
+                last_k = -1 if self.summary is None or truth is None else min(
+                    self.summary.frames - 1,  # the world's last frame ...
+                    truth.k + 1,  # ... whose truth may come after its summary, no later
+                    relay.sc.run.last_frame)
+                if next_k is not None and next_k <= last_k:
+                    # the world started frame last_k: sim time has reached it
+                    now = max(sim_at(self.clock.elapsed()), last_k * frame_s)
+                    while next_k <= last_k:
+                        relay.publish_rx(next_k, now, relay.deliver(
+                            next_k * frame_s, positions, next_k, truth, out_s=now),
+                            live - relay.faults.silent(next_k))
+                        next_k += 1
+                return relay.publish_stats(next_stats, final=True)
             if truth is None or next_k is None:
                 continue
             now = sim_at(self.clock.elapsed())

@@ -97,6 +97,45 @@ def test_lockstep_relay_ends_at_the_scenarios_last_frame_whenever_the_summary_co
     assert stats == [(0.0, False), (1.0, True)]
 
 
+@pytest.mark.parametrize(("frames", "bundles"), [(6, 6), (1000, 7)])
+def test_realtime_relay_sends_every_frames_bundle_even_when_the_summary_comes_with_it(
+        frames: int, bundles: int) -> None:
+    """CI found it: the world publishes its summary milliseconds after its last frame's
+    truth, so a busy relay drained both at once and ended before that frame's bundle went
+    out (the odometry had announced it; 600 of the 620 bundles of a 20-UAV run were in the
+    log). Now every frame the world ran gets its bundle, stamped no earlier than its start;
+    a summary claiming more frames than that gets at most one past the last truth heard."""
+    from emulator.config import from_dict
+    from emulator.protocol import Summary, Truth
+    from netem.relay import NetemRelay
+
+    sc = from_dict({"run": {"duration_s": 10.0, "hover_s": 0.1, "clock": "realtime"},
+                    "swarm": {"n": 2}})  # stopped at frame 5 when the summary says 6
+    relay = NetemRelay(sc, "t", "tcp/127.0.0.1:1", threading.Event())
+    assert isinstance(relay.pacer, RealtimeRelayPacer) and sc.run.last_frame > 7
+    rx: list[tuple[int, int, float]] = []
+    stats: list[bool] = []
+    relay.publish_rx = lambda k, t, d, live: rx.extend((k, a, t) for a in sorted(live))
+    relay.publish_stats = lambda t, final=False: stats.append(final)
+    zeros = (0.0, 0.0)
+    wall = relay.pacer.clock.elapsed()
+    for k in range(6):  # all queued at once: the relay is behind, the summary right after
+        relay.frames.put(("truth", Truth(k=k, t=k * 0.1, ids=(0, 1), x=zeros, y=(0.0, 6.0),
+                                         z=zeros, yaw=zeros, vx=zeros, vy=zeros,
+                                         phase="swarming", alive=(0, 1)), wall))
+    relay.pacer.on_summary(Summary(t=0.5, wall_s=0.5, frames=frames, lost=(), lost_why=(),
+                                   invalid=0, contacts=0, completed=False))
+    relay.frames.put(None)
+    done = threading.Thread(target=relay.pacer.run)
+    done.start()
+    done.join(5.0)
+    assert not done.is_alive()
+    assert [k for k, a, _ in rx if a == 0] == list(range(bundles))
+    assert len(rx) == 2 * bundles
+    assert all(t >= k * 0.1 - 1e-9 for k, _, t in rx)  # never stamped before its frame
+    assert stats == [True]  # the final statistics, after the bundles
+
+
 def test_the_realtime_relays_clock_keeps_the_truth_that_came_soonest() -> None:
     """The relay's sim clock (realtime) from truths as they arrive. Before, the latest
     truth set it, so a truth that came 15 ms late (the world still publishing, the relay's
