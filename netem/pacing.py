@@ -162,10 +162,8 @@ class LockstepRelayPacer:
             if agent in live and relay.faults.may_send(agent, txs[agent].k):
                 for payload in txs[agent].payloads:
                     relay.model.send(txs[agent].t, agent, payload)
-        t = k * relay.sc.run.frame_s
         positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
-        relay.publish_rx(k, t, relay.deliver(t, positions, k, prev),
-                         live - relay.faults.silent(k))
+        relay.send_bundle(k, positions, prev, live)
         if prev.t + 1e-9 >= self.next_stats:
             relay.publish_stats(prev.t)
             self.next_stats = prev.t + 1.0
@@ -299,19 +297,14 @@ class RealtimeRelayPacer:
                     # the world started frame last_k: sim time has reached it
                     now = max(sim_at(self.clock.elapsed()), last_k * frame_s)
                     while next_k <= last_k:
-                        relay.publish_rx(next_k, now, relay.deliver(
-                            next_k * frame_s, positions, next_k, truth, out_s=now),
-                            live - relay.faults.silent(next_k))
+                        relay.send_bundle(next_k, positions, truth, live, out_s=now)
                         next_k += 1
                 return relay.publish_stats(next_stats, final=True)
             if truth is None or next_k is None:
                 continue
             now = sim_at(self.clock.elapsed())
             while next_k * frame_s <= now + 1e-9:  # every frame started since the last
-                t_k = next_k * frame_s
-                relay.publish_rx(next_k, now, relay.deliver(t_k, positions, next_k, truth,
-                                                            out_s=now),
-                                 live - relay.faults.silent(next_k))
+                relay.send_bundle(next_k, positions, truth, live, out_s=now)
                 next_k += 1
             if now + 1e-9 >= next_stats:
                 relay.publish_stats(now)

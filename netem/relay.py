@@ -202,6 +202,16 @@ class NetemRelay:
             late[max(0, round((out_s - t) * 1e4))] += len(due)  # 0.1 ms bins
         return self.faults.deliver(due, t, k)
 
+    def send_bundle(self, k: int, positions: dict[int, tuple[float, float]], truth: Truth,
+                    live: set[int], out_s: float | None = None) -> None:
+        """Frame k's bundle (what fell due by its start, t_k) to the live agents the radio
+        faults do not silence, stamped ``out_s`` when it goes out later (realtime: its
+        lateness counts) or t_k (lockstep)."""
+        t_k = k * self.sc.run.frame_s
+        self.publish_rx(k, t_k if out_s is None else out_s,
+                        self.deliver(t_k, positions, k, truth, out_s=out_s),
+                        live - self.faults.silent(k))
+
     def publish_rx(self, k: int, t: float,
                    deliveries: dict[int, tuple[list[bytes], list[float]]], live: set[int]
                    ) -> None:
