@@ -227,6 +227,13 @@ class RunMetrics:
     def __post_init__(self) -> None:
         self.order = OrderSampler(self.duration_s)
 
+    def ran(self, frames: int) -> None:
+        """The world says it ran ``frames`` frames (0 .. frames - 1, its summary): those
+        after the last one seen are missing too (a log that lost its tail, or every frame)."""
+        seen = -1 if self._last_k is None else self._last_k
+        if frames - 1 > seen and not (self.gaps and self.gaps[-1][1] >= frames - 1):
+            self.gaps.append([seen + 1, frames - 1])
+
     @property
     def order_series(self) -> list[list[float]]:
         """[[t since the start of swarming (s), psi], ...] at 1 Hz."""
@@ -234,7 +241,9 @@ class RunMetrics:
 
     def add(self, f: TruthFrame) -> None:
         self.frames += 1
-        if self._last_k is not None and f.k > self._last_k + 1:
+        if self._last_k is None and f.k > 0:  # a run's frames start at 0
+            self.gaps.append([0, f.k - 1])
+        elif self._last_k is not None and f.k > self._last_k + 1:
             self.gaps.append([self._last_k + 1, f.k - 1])
         self._last_k = f.k if self._last_k is None else max(self._last_k, f.k)
         self.digest.update(f)

@@ -112,8 +112,10 @@ class ReportBuilder:
 
     def result(self, source: str) -> dict[str, Any]:
         sc = self.scenario
-        m = self.metrics.result()
         s = self.summary
+        if s is not None:
+            self.metrics.ran(s.frames)
+        m = self.metrics.result()
         wall = s.wall_s if s else (self.last_clock.wall_s if self.last_clock else 0.0)
         sim = self.metrics.last_t
         netem_invalid = 0

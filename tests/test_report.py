@@ -12,7 +12,7 @@ from conftest import ROOT, swarmemu_cmd
 from emulator import config
 from emulator.errors import EmulatorError
 from emulator.keys import Keys
-from emulator.protocol import Truth
+from emulator.protocol import Summary, Truth
 from emulator.recorder import McapRecorder
 from emulator.report import report_from_mcap
 
@@ -100,6 +100,41 @@ def test_frames_the_recorder_never_heard_make_the_report_degraded(tmp_path: Path
     assert report["log_complete"] is True and report["truth_frames"] == 70
     assert report["truth_gaps"] == [[40, 69]]
     assert report["fidelity"]["verdict"] == "degraded"
+
+
+@pytest.mark.parametrize("kept, ran, gaps", [
+    (range(30, 100), 100, [[0, 29]]),  # the log lost its start
+    (range(0, 60), 100, [[60, 99]]),  # ... its end, before the world's summary
+    ([*range(10, 40), *range(70, 90)], 100, [[0, 9], [40, 69], [90, 99]]),
+    (range(0, 100), 100, []),  # a whole log
+])
+def test_frames_missing_at_a_logs_start_or_end_are_gaps_too(
+        tmp_path: Path, kept: range | list[int], ran: int, gaps: list[list[int]]) -> None:
+    """The world's frames run from 0 to its summary's frames - 1: what the log lacks
+    before its first truth or after its last is as missing as a hole between two."""
+    sc = config.load(None, ["swarm.n=2", "run.duration_s=8", "run.hover_s=2"])
+    keys = Keys("r1")
+    rec = McapRecorder(tmp_path / "run.mcap", sc, "r1")
+    for k in kept:
+        msg = Truth(k=k, t=k / 10, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0), z=(2.5, 2.5),
+                    yaw=(0.0, 0.0), vx=(0.0, 0.0), vy=(0.0, 0.0), phase="hover", alive=(0, 1))
+        rec.write(keys.truth, msg.encode(), wall_ns=k)
+    rec.write(keys.summary, Summary(t=(ran - 1) / 10, wall_s=1.0, frames=ran, lost=(),
+                                    lost_why=(), invalid=0, contacts=0,
+                                    completed=True).encode(), wall_ns=ran)
+    rec.finish()
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["truth_frames"] == len(kept)
+    assert report["truth_gaps"] == gaps
+    missing = sum(b - a + 1 for a, b in gaps)
+    assert missing + len(kept) == ran
+    reasons = report["fidelity"].get("reasons", [])
+    if gaps:
+        assert report["fidelity"]["verdict"] == "degraded"
+        assert f"{missing} frames missing in {len(gaps)} gap(s), first {gaps[0][0]}-{gaps[0][1]}" \
+            in reasons
+    else:
+        assert not any("missing" in r for r in reasons)
 
 
 def test_not_an_mcap_file_is_a_clear_error_on_the_command_line(tmp_path: Path) -> None:
