@@ -38,7 +38,7 @@ class FoxgloveServer:
                                                 context=self.context)
         except Exception as e:  # the sdk raises its own error types for a busy port
             raise EmulatorError(f"--port: cannot serve on {host}:{port} ({e}); "
-                                "choose a free port in 1..65535") from e
+                                "choose a free port (0..65535, 0 = any free one)") from e
         self.port = self.server.port
         self.channels = {
             topic: foxglove.Channel(topic, schema=foxglove.Schema(

@@ -293,7 +293,7 @@ class RunMetrics:
             "truth_gaps": [list(g) for g in self.gaps],
             "blind_spot_frames": self.blind_frames,
             "blind_spot_fraction": self.blind_frames / self.swarm_frames if self.swarm_frames else 0.0,
-            "truth_digest": self.digest.hexdigest(),
+            "truth_digest": self.digest.hexdigest() if self.frames else None,  # none: no claim
             "flock_speed_mps": (float(np.mean(np.hypot(last.vx, last.vy)))
                                 if last is not None and last.ids else 0.0),
         }

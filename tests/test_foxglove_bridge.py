@@ -157,3 +157,23 @@ def test_bridge_serves_scene_poses_that_match_the_truth(tmp_path: Path) -> None:
                 except subprocess.TimeoutExpired:
                     os.killpg(run.pid, signal.SIGKILL)
                     run.wait(timeout=10)
+
+
+def test_a_busy_port_is_one_clear_error_that_offers_any_free_port() -> None:
+    """Two servers on one port: the second says which port and what --port accepts (0
+    too, as the CLI's own range check says), and the first keeps serving."""
+    from emulator.errors import EmulatorError
+    from emulator.foxglove_bridge import FoxgloveServer
+
+    first = FoxgloveServer("127.0.0.1", 0)
+    try:
+        assert first.port > 0
+        with pytest.raises(EmulatorError) as err:
+            FoxgloveServer("127.0.0.1", first.port)
+        text = str(err.value)
+        assert text.startswith(f"--port: cannot serve on 127.0.0.1:{first.port} (")
+        assert text.endswith("choose a free port (0..65535, 0 = any free one)")
+        with socket.create_connection(("127.0.0.1", first.port), timeout=5):
+            pass  # still listening
+    finally:
+        first.stop()

@@ -294,7 +294,7 @@ def test_empty_run() -> None:
     assert r["order_series"] == [] and r["order_steady_state"] == 0.0
     assert r["settling_time_s"] == 0.0 and r["groups_final"] == 0
     assert r["truth_frames"] == 0 and r["swarming_start_s"] is None
-    assert r["truth_digest"] == TruthDigest().hexdigest()
+    assert r["truth_digest"] is None  # no frame: no claim (not sha256 of nothing)
 
 
 # ---------------------------------------------------------------- truth digest
@@ -387,3 +387,14 @@ def test_collisions_and_min_distance_equal_a_loop_over_every_pair() -> None:
     assert onsets > 20  # the case exercises many contacts
     assert m.collisions == onsets
     assert m.result()["min_distance_m"] == pytest.approx(dmin, abs=1e-12)
+
+
+def test_no_truth_frame_gives_no_digest() -> None:
+    """A run stopped before its first frame claims no ground truth: the digest of no
+    frames (sha256 of nothing, e3b0c442...) would look like a run's."""
+    m = RunMetrics(link_range_m=10.0, collision_distance_m=0.5)
+    out = m.result()
+    assert out["truth_frames"] == 0 and out["truth_digest"] is None
+    m.add(frame(0, (0.0, 0.1)))
+    digest = m.result()["truth_digest"]
+    assert isinstance(digest, str) and len(digest) == 64 and not digest.startswith("e3b0c442")
