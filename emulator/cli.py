@@ -321,6 +321,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # stdout's reader left (``| head``)
+        from emulator.progress import quiet_stdout
+
+        quiet_stdout()
+        return 1
 
 
 def _dispatch(args: argparse.Namespace) -> int:
@@ -374,10 +379,15 @@ def _dispatch(args: argparse.Namespace) -> int:
             report = launcher.run(scenario, out, run_id, connect=args.connect, show=show,
                                   stop=stop, dashboard=dashboard, secure=args.secure,
                                   figures=not args.no_figures)
-        if args.json:
-            print(json.dumps(report, indent=2))
-        else:
-            _print_summary(report)
+        try:
+            if args.json:
+                print(json.dumps(report, indent=2))
+            else:
+                _print_summary(report)
+        except BrokenPipeError:  # the reader left (``| head``): the outputs are written
+            from emulator.progress import quiet_stdout
+
+            quiet_stdout()
         if report.get("failure"):
             failure = report["failure"]
             print(f"swarmemu run: error: {failure['text']}; the report and figures "
@@ -422,7 +432,8 @@ def _dispatch(args: argparse.Namespace) -> int:
                     print(f"swarmemu router: run {args.until_done} is over", flush=True)
             else:
                 stop.wait()
-        return 0
+        # a router has no end of its own: stopped by a signal, unless --until-done saw it
+        return 0 if args.until_done and not stop.is_set() else 130
     if cmd == "report":
         from emulator.report import report_from_mcap, write_outputs
 

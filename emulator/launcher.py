@@ -382,12 +382,16 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     failure: Failure | None = None
     endpoint = connect or ""
 
-    def fail(name: str, status: int | None, detail: str = "") -> Failure:
+    def now() -> tuple[float, float | None]:
+        """(wall seconds since the start, the view's sim time): when a failure was seen."""
         with view.lock:
-            t = view.clock.t if view.clock is not None else None
+            return time.monotonic() - t_start, view.clock.t if view.clock is not None else None
+
+    def fail(name: str, status: int | None, detail: str = "",
+             at: tuple[float, float | None] | None = None) -> Failure:
+        wall_s, t = at if at is not None else now()
         c = sup.get(name)
-        return Failure(name, status, time.monotonic() - t_start, t,
-                       c.log if c is not None else log_dir, detail)
+        return Failure(name, status, wall_s, t, c.log if c is not None else log_dir, detail)
 
     def spawn_swarm(endpoint: str, early: bool, agents: dict[int, Child]) -> bool:
         """Recorder, netem and world (unless already started), then the agents not yet in
@@ -490,11 +494,14 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     last_line = time.monotonic()
                     progress.startup(len(sup.children), total, joined, scenario.swarm.n)
                 dead = _dead_essential(sup, view.summary_seen.is_set())
+                seen_at = now()  # not after the wait below: the failure says when it was
+                # status 0: it heard the world's summary (a role a signal stopped before the
+                # run's end says 130), which our view may not have read yet
                 if (dead is not None and dead.popen.returncode == 0
                         and view.summary_seen.wait(SUMMARY_GRACE_S)):
-                    dead = None  # it ended on the summary that our view had not read yet
+                    dead = None
                 if dead is not None:  # before the world's end: it may end because of it
-                    failure = fail(dead.name, dead.popen.returncode)
+                    failure = fail(dead.name, dead.popen.returncode, at=seen_at)
                     break
                 if world.popen.poll() is not None:
                     if world.popen.returncode != 0 or not view.summary_seen.is_set():
@@ -504,10 +511,11 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                         failure = fail(dead.name, dead.popen.returncode)
                     break
                 if clock is None:  # not started yet: an agent that died will never join
-                    # (one a crash/restart fault killed is expected: not a failure)
+                    # (one a crash/restart fault killed is expected: not a failure), even
+                    # with status 0 (a SIGTERM it took cleanly)
                     dead = next((c for c in sup.children if c.name.startswith("agent")
                                  and not c.expected_exit
-                                 and c.popen.poll() not in (None, 0)), None)
+                                 and c.popen.poll() is not None), None)
                     if dead is not None:
                         failure = fail(dead.name, dead.popen.returncode)
                         break

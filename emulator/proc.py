@@ -65,7 +65,8 @@ def settle_heap() -> int:
 
 
 def stop_event() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (the process then finishes cleanly)."""
+    """An event set by SIGINT, SIGTERM or SIGHUP (the process then finishes cleanly: a
+    closed terminal stops `swarmemu run` as Ctrl-C does, with its report written)."""
     ev = threading.Event()
 
     def handler(signum: int, frame: object) -> None:
@@ -73,6 +74,7 @@ def stop_event() -> threading.Event:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGHUP, handler)
     return ev
 
 

@@ -3,6 +3,7 @@ a one-line status every few seconds otherwise (logs, CI), nothing when quiet."""
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -40,7 +41,7 @@ class Progress:
 
     def start(self) -> None:
         if self.show in ("bar", "lines"):
-            print(self._attach_hint(), flush=True)
+            self._say(self._attach_hint())
         if self.show == "bar":
             self._bar = RichProgress(
                 TextColumn("[bold]{task.description}"), BarColumn(),
@@ -51,14 +52,14 @@ class Progress:
             self._task = self._bar.add_task(f"{self.sc.run.name} ({self.sc.run.clock})",
                                             total=self.total, rtf=0.0, alive="joining")
         elif self.show == "lines":
-            print(f"swarmemu: {self.sc.swarm.n} UAVs, {self.sc.sensing.mode}, "
-                  f"{self.sc.run.clock}, {self.total:.0f} s sim", flush=True)
+            self._say(f"swarmemu: {self.sc.swarm.n} UAVs, {self.sc.sensing.mode}, "
+                      f"{self.sc.run.clock}, {self.total:.0f} s sim")
 
     def startup(self, started: int, total: int, joined: int, n: int) -> None:
         """Start-up progress (before frame 0): processes started, agents joined."""
         if self.show in ("bar", "lines"):
-            print(f"swarmemu: starting: {started}/{total} processes started, {joined}/{n} "
-                  "agents joined", flush=True)
+            self._say(f"swarmemu: starting: {started}/{total} processes started, {joined}/{n} "
+                      "agents joined")
 
     def update(self, clock: Clock | None, events: list[str]) -> None:
         for e in events:
@@ -73,16 +74,36 @@ class Progress:
             now = time.monotonic()
             if now - self._last_line >= STATUS_EVERY_S:
                 self._last_line = now
-                print(f"swarmemu: t={clock.t:7.1f}/{self.total:.0f} s  RTF {clock.rtf:5.1f}x  "
-                      f"{alive}", flush=True)
+                self._say(f"swarmemu: t={clock.t:7.1f}/{self.total:.0f} s  RTF {clock.rtf:5.1f}x  "
+                          f"{alive}")
 
     def _print(self, text: str) -> None:
         if self._bar is not None:
             self._bar.console.print(text)
         elif self.show == "lines":
+            self._say(text)
+
+    def _say(self, text: str) -> None:
+        """One status line on stdout; a reader that went away (``| head``, a closed
+        terminal) ends the status lines, not the run: its outputs are still written."""
+        try:
             print(text, flush=True)
+        except (BrokenPipeError, OSError):
+            self.show = "quiet"
+            quiet_stdout()
 
     def stop(self) -> None:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
+
+
+def quiet_stdout() -> None:
+    """Point stdout's descriptor at /dev/null: later writes, and the interpreter's own
+    flush at exit, go nowhere instead of raising BrokenPipeError."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass

@@ -339,4 +339,6 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
     finally:
         with lock:
             rec.finish()
-    return 0
+    # stopped (SIGINT, SIGTERM) before the world's summary: not the run's end (the launcher
+    # counts a recorder that leaves early as a death, whatever its status)
+    return 0 if done.is_set() else 130

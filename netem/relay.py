@@ -57,6 +57,7 @@ class NetemRelay:
         self.keys = Keys(run_id)
         self.connect = connect
         self.stop = stop
+        self.summary_heard = False  # the world's summary came: its end is the run's
         self.nice = os.getpriority(os.PRIO_PROCESS, 0)  # what the OS schedules us at
         ids = list(range(scenario.swarm.n))
         self.model = Netem(scenario.network, ids, seed_streams(scenario.run.seed)["netem"],
@@ -96,6 +97,7 @@ class NetemRelay:
     def _on_summary(self, sample: zenoh.Sample) -> None:
         summary = bus.decode_sample(sample, Summary, self.drops)
         if summary is not None:
+            self.summary_heard = True
             self.pacer.on_summary(summary)
             self.frames.put(None)
 
@@ -159,7 +161,8 @@ class NetemRelay:
                     self.pacer.run()
             finally:
                 token.undeclare()
-        return 0
+        # stopped (SIGINT, SIGTERM) before the world's summary: not the run's end
+        return 0 if self.summary_heard or not self.stop.is_set() else 130
 
     def apply_changes(self, t: float) -> None:
         while True:

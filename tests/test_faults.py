@@ -386,7 +386,9 @@ def test_dead_camera_blind_sensor_and_gnss_dropout(tmp_path: Path, run_id: str) 
 
 @pytest.mark.integration
 def test_live_faults_on_a_realtime_run(tmp_path: Path, run_id: str, router_endpoint: str) -> None:
-    cmd = swarmemu_cmd("run", str(_write(tmp_path, "[run]\nhover_s = 2.0\nduration_s = 14.0\n"
+    # 20 s: on a loaded machine the log reaches 50 kB late, and the 3 s gnss fault sent
+    # then must still end inside the run (at 14 s it once began at 13.2 s)
+    cmd = swarmemu_cmd("run", str(_write(tmp_path, "[run]\nhover_s = 2.0\nduration_s = 20.0\n"
                                          "clock = \"realtime\"\n[swarm]\nn = 3\n")),
                        "--out", str(tmp_path / "o"), "--run-id", run_id, "--quiet", "--json",
                        "--connect", router_endpoint)

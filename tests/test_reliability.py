@@ -270,6 +270,111 @@ def test_row4_every_role_killed_at_a_random_frame(tmp_path: Path, role: str) -> 
     check_truthful(report, tmp_path / "run.mcap")
 
 
+@pytest.mark.parametrize("role", ["router", "netem", "recorder"])
+def test_row4_a_role_that_takes_sigterm_mid_run_is_a_death_said_when_it_was(
+        tmp_path: Path, role: str) -> None:
+    """A SIGTERM is a clean exit, not the run's end: a role stopped before the world's
+    summary says status 130, and the launcher names it at once (it used to wait 15 s for
+    a summary and, when the run ended within them, reported `completed: true`)."""
+    run_id = _id(f"term-{role}")
+    live = LiveRun(tmp_path, run_id, "--duration", "8", "--set", "run.hover_s=2",
+                   "--seed", "7")
+    try:
+        live.watch()
+        live.wait_frame(30)
+        t_start = time.monotonic()
+        live.signal(role, signal.SIGTERM)
+        t_kill = time.monotonic()
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert wait_gone(run_id, 5.0) == [], "processes left behind"
+    assert report is not None, live.stderr[-2000:]
+    assert code == 2, (code, live.stderr[-2000:])
+    assert report["completed"] is False
+    failure = report["failure"]
+    assert failure["process"] == role and failure["status"] == 130, failure
+    assert f"{role} exited with status 130" in live.stderr
+    # seen when it happened: the frame 30 we waited for, not 15 s of grace later
+    assert failure["sim_t_s"] is not None and 3.0 <= failure["sim_t_s"] <= 3.0 + 5.0, failure
+    assert report["fidelity"]["verdict"] in ("incomplete", "degraded")
+    assert t_kill - t_start < 5.0
+
+
+def test_row4_an_agent_that_exits_cleanly_before_frame_0_is_named(tmp_path: Path) -> None:
+    """An agent SIGTERMed after it started (its handler installed: it exits 0) but before
+    the first frame will never join: the run stops at once and names it, not the world
+    60 s later for a join that could not come."""
+    run_id = _id("term-agent-early")
+    live = LiveRun(tmp_path, run_id, "--duration", "8", "--set", "run.hover_s=2",
+                   "--set", "run.join_timeout_s=120")
+    try:
+        pid = None
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:  # agent 1 with its Zenoh threads: past start-up
+            try:
+                pid = live.pid("agent", agent=1)
+                if len(os.listdir(f"/proc/{pid}/task")) >= 4:
+                    break
+            except (AssertionError, FileNotFoundError):
+                pass
+            time.sleep(0.02)
+        assert pid is not None and live.frame < 0
+        os.kill(pid, signal.SIGTERM)
+        t_kill = time.monotonic()
+        code, report = live.finish()
+        waited = time.monotonic() - t_kill
+    finally:
+        live.close()
+    assert wait_gone(run_id, 5.0) == [], "processes left behind"
+    assert report is not None, live.stderr[-2000:]
+    assert code == 2 and report["completed"] is False
+    assert report["failure"]["process"] == "agent1", report["failure"]
+    assert waited < 60.0  # the join timeout is 120 s
+
+
+def test_a_closed_terminal_stops_a_run_as_ctrl_c_does(tmp_path: Path) -> None:
+    """SIGHUP (the terminal went away) is a stop like SIGINT: exit 130, the report and
+    the log written, nothing left behind."""
+    run_id = _id("hup")
+    live = LiveRun(tmp_path, run_id, "--duration", "60", "--set", "run.hover_s=2",
+                   "--no-figures")
+    try:
+        live.watch()
+        live.wait_frame(20)
+        live.proc.send_signal(signal.SIGHUP)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert wait_gone(run_id, 5.0) == [], "processes left behind"
+    assert code == 130, live.stderr[-2000:]
+    written = json.loads((tmp_path / "report.json").read_text())
+    assert written["interrupted"] is True and written["completed"] is False
+    assert 20 <= written["truth_frames"] < 621
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert logged["truth_frames"] == written["truth_frames"]
+
+
+def test_status_lines_into_a_pipe_that_closes_do_not_stop_the_run(tmp_path: Path) -> None:
+    """`swarmemu run ... | head -1`: the reader leaves after the first line; the run goes
+    on to its end and writes its outputs (it used to die of BrokenPipeError)."""
+    out = tmp_path / "run"
+    cmd = swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(out),
+                       "--duration", "4", "--set", "run.hover_s=1", "--no-figures",
+                       "--no-dashboard")
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    first = proc.stdout.readline()
+    proc.stdout.close()  # as `head -1` does
+    err = proc.stderr.read().decode()
+    code = proc.wait(timeout=120)
+    assert first.startswith(b"swarmemu: ")
+    assert "Traceback" not in err and "BrokenPipe" not in err, err[-2000:]
+    assert code == 0, err[-2000:]
+    report = json.loads((out / "report.json").read_text())
+    assert report["completed"] is True and report["truth_frames"] == 51
+
+
 # --- row 7: never mix runs -------------------------------------------------------------------
 def _run_args(out: Path) -> list[str]:
     return ["run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(out), "--quiet",
