@@ -277,3 +277,85 @@ def test_a_random_fault_target_is_drawn_for_each_seed_as_swarmemu_run_draws_it(
             "faults": [{"at_s": 100.0, "kind": "crash", "target": "random"}]})
         assert targets == run.faults[0].targets, seed
         assert cell.scenario_for(seed).run.seed == seed
+
+
+# --- grid keys whose values are lists or tables ---------------------------------------------------
+LIST_GRID = ('seeds = [1, 2]\n[grid]\n'
+             'faults = [[], [{at_s = 3.0, kind = "crash", target = 1}]]\n'
+             '"network.partitions" = [[[0, 1], [2, 3]], [[0, 1, 2], [3]], []]\n')
+
+
+def _fake_runs(exp: spec.Experiment, out: Path) -> None:
+    """A completed report per (cell, seed): mu = 0.5 + 0.1 x cell index + 0.01 x seed."""
+    for cell in exp.cells:
+        for seed in exp.seeds:
+            rd = runner.run_dir(out, cell.name, seed)
+            rd.mkdir(parents=True)
+            (rd / "scenario.json").write_text(json.dumps(cell.scenario_for(seed).to_dict()))
+            report = {"completed": True, "interrupted": False,
+                      "order_steady_state": 0.5 + 0.1 * cell.index + 0.01 * seed,
+                      "groups_final": 1 + cell.index % 2}
+            (rd / "report.json").write_text(json.dumps(report))
+            runner._record(rd, executors.RunOutcome(cell.name, seed, "ok", "", 1.0))
+
+
+def test_list_valued_grid_values_name_cells_apart(tmp_path: Path) -> None:
+    exp = spec.load(write(tmp_path, LIST_GRID))
+    assert [c.name for c in exp.cells] == [
+        "c00_faults=none_partitions=0-1+2-3", "c01_faults=none_partitions=0-1-2+3",
+        "c02_faults=none_partitions=none",
+        "c03_faults=crash-3-0-1-3cf4b0_partitions=0-1+2-3",
+        "c04_faults=crash-3-0-1-3cf4b0_partitions=0-1-2+3",
+        "c05_faults=crash-3-0-1-3cf4b0_partitions=none"]
+    assert dict(exp.cells[4].grid) == {
+        "faults": [{"kind": "crash", "at_s": 3.0, "duration_s": 0.0, "target": [1]}],
+        "network.partitions": [[0, 1, 2], [3]]}
+    # exact where the text can tell values apart; else shortened, with a hash of the value
+    assert spec.name_value([[0, 1], [2, 3]]) == "0-1+2-3"
+    assert spec.name_value([0.5, 2]) == "0.5-2"
+    assert spec.name_value([]) == spec.name_value({}) == "none"
+    assert spec.name_value([12]) == "12"
+    # "-2" and a "none" that is not the empty list, an empty group, a text over 40
+    # characters, a table: hashed
+    assert [spec.name_value(v) for v in ([1, -2], ["none"], [[0, 1], []], list(range(30)),
+                                         {"a": 1})] == [
+        "1-2-3d1f2e", "none-c3c880", "0-1-431177", "0-1-2-3-4-5-6-7-8-9-10-1-66aa65", "1-9f89c7"]
+    # the header of a list-valued grid is JSON
+    assert json.loads(json.dumps(exp.header()))["grid"]["network.partitions"][2] == []
+
+
+def test_list_valued_grid_keys_give_tables_and_categorical_plots(tmp_path: Path) -> None:
+    """Found with `[grid] "network.partitions" = [...]`: every run completed, then the plots
+    raised (a list is not hashable), so there was no summary.md, no plot, and the header
+    never said finished; --resume met the same."""
+    exp = spec.load(write(tmp_path, LIST_GRID))
+    out = tmp_path / "out"
+    _fake_runs(exp, out)
+    rows = runner.collect_rows(exp, out)
+    assert [r.status for r in rows] == ["ok"] * 12
+    runner.write_outputs(exp, out, rows, {"name": exp.name, "seeds_text": "1-2 (2)"})
+    table = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert [(t["faults"], t["network.partitions"], t["seed"]) for t in table[2:4]] == [
+        ("[]", "[[0,1,2],[3]]", "1"), ("[]", "[[0,1,2],[3]]", "2")]
+    assert table[9]["faults"] == '[{"kind":"crash","at_s":3.0,"duration_s":0.0,"target":[1]}]'
+    assert float(table[9]["order_steady_state"]) == pytest.approx(0.5 + 0.4 + 0.02)
+    summary = json.loads((out / "summary.json").read_text())["cells"]
+    assert summary[1]["grid"] == {"faults": [], "network.partitions": [[0, 1, 2], [3]]}
+    assert summary[1]["metrics"]["order_steady_state"]["median"] == pytest.approx(0.615)
+    md = (out / "summary.md").read_text()
+    assert "| c01_faults=none_partitions=0-1-2+3 | [] | [[0,1,2],[3]] | 2/2 | 0/2 (0%) |" in md
+    names = [p.name for p in sorted((out / "plots").iterdir())]
+    assert "heatmap.png" in names and len(names) == 2 * len(exp.metrics) + 1
+    for name in ("order_steady_state_vs_network.partitions.png", "order_steady_state_vs_faults.png",
+                 "heatmap.png"):
+        assert (out / "plots" / name).stat().st_size > 5000
+    assert "![plots/heatmap.png](plots/heatmap.png)" in md
+    # a key that is not all numbers is categorical: one tick per distinct value, in cell
+    # order, labelled by its compact text
+    from emulator.experiment import plots
+
+    values = [dict(r.grid)["network.partitions"] for r in rows]
+    assert plots.axis(values) == (False, [0.0, 1.0, 2.0], ["[[0,1],[2,3]]", "[[0,1,2],[3]]", "[]"])
+    assert plots.axis([0.3, 0.0, 0.3]) == (True, [0.3, 0.0], ["0.3", "0.0"])
+    assert plots.tick_label(dict(rows[-1].grid)["faults"]) == (
+        '[{"kind":"crash",\n"at_s":3.0,\n"duration_s":0.0,\n"target":[1]}]')

@@ -225,3 +225,37 @@ def test_runs_without_their_own_figures_give_the_same_results(straight: Path,
     assert later.returncode == 0, later.stderr[-2000:]
     assert (tmp_path / "later" / "order.png").stat().st_size > 5000
     assert (tmp_path / "later" / "trajectories.png").stat().st_size > 5000
+
+
+def test_a_list_valued_grid_key_finishes_and_resumes(tmp_path: Path) -> None:
+    """`[grid] "network.partitions" = [...]`: both runs completed, then the plots raised
+    (a list is not hashable): no summary.md, no plot, "finished" null, and --resume met the
+    same. Now the experiment ends with its tables and plots, and --resume finds it done."""
+    exp_file = tmp_path / "partitions.toml"
+    exp_file.write_text(f"""
+[experiment]
+scenario = "{ROOT / 'scenarios' / 'thesis_exchange.toml'}"
+seeds = [1]
+[experiment.set]
+"run.duration_s" = 5
+"run.hover_s" = 2
+[grid]
+"network.partitions" = [[[0, 1], [2, 3]], [[0, 1, 2], [3]]]
+""")
+    out = tmp_path / "out"
+    proc = experiment(out, exp_file, "--engine", "inprocess", "--jobs", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "c00_partitions=0-1+2-3", "c01_partitions=0-1-2+3"]
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert [(r["network.partitions"], r["status"]) for r in rows] == [
+        ("[[0,1],[2,3]]", "ok"), ("[[0,1,2],[3]]", "ok")]
+    header = json.loads((out / "experiment.json").read_text())
+    assert header["finished"] and header["status"]["ok"] == 2
+    assert "| c01_partitions=0-1-2+3 | [[0,1,2],[3]] | 1/1 |" in (out / "summary.md").read_text()
+    assert (out / "plots" / "order_steady_state_vs_network.partitions.png").stat().st_size > 5000
+    again = experiment(out, exp_file, "--engine", "inprocess", "--resume")
+    assert again.returncode == 0, again.stderr[-3000:]
+    header = json.loads((out / "experiment.json").read_text())
+    assert [(s["to_run"], s["resumed"]) for s in header["sessions"]] == [(2, 0), (0, 2)]
+    assert header["finished"] and header["status"]["ok"] == 2

@@ -1,11 +1,16 @@
 """Experiment figures: each metric against each grid key (median line, IQR band, one line
 per value of the other keys), and for a two-key grid a heatmap of the success rate and the
-median order (one per variant)."""
+median order (one per variant).
+
+A key whose values are all numbers is a numeric axis; any other (text, true/false, a list
+such as a partition, a fault table) is categorical: one tick per distinct value, in cell
+order, labelled by its compact text (:func:`~emulator.experiment.spec.value_text`).
+"""
 
 from __future__ import annotations
 
-import json
 import re
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -16,12 +21,50 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from emulator.experiment.spec import Experiment  # noqa: E402
+from emulator.experiment.spec import Experiment, value_key, value_text  # noqa: E402
 from emulator.experiment.tables import MU, Row  # noqa: E402
 
+_label = value_text
+LABEL_WIDTH = 24  # a longer tick label wraps onto more lines ...
+LABEL_MAX = 72  # ... and past this it is cut (the tables hold every value in full)
 
-def _label(v: Any) -> str:
-    return json.dumps(v, separators=(",", ":")) if isinstance(v, (list, dict)) else str(v)
+
+def distinct(values: Sequence[Any]) -> list[Any]:
+    """The distinct values in first-seen order (lists and tables are not hashable)."""
+    seen: dict[str, Any] = {}
+    for v in values:
+        seen.setdefault(value_key(v), v)
+    return list(seen.values())
+
+
+def _wrap(text: str) -> str:
+    """Lines of at most LABEL_WIDTH characters, broken after a comma where one is."""
+    lines = [""]
+    for piece in re.split(r"(?<=,)", _short(text, LABEL_MAX)):
+        for chunk in textwrap.wrap(piece, LABEL_WIDTH, break_long_words=True) or [piece]:
+            if lines[-1] and len(lines[-1]) + len(chunk) > LABEL_WIDTH:
+                lines.append("")
+            lines[-1] += chunk
+    return "\n".join(lines)
+
+
+def tick_label(v: Any) -> str:
+    """A category's tick: its compact text, wrapped past 24 characters (after a comma
+    where it can), cut past 72."""
+    return _wrap(value_text(v))
+
+
+def axis(values: Sequence[Any]) -> tuple[bool, list[float], list[str]]:
+    """Where each distinct value sits on a plot's axis: (numeric?, positions, tick labels).
+    Numbers at their value; anything else a category at 0, 1, 2, ... in first-seen order."""
+    xs = distinct(values)
+    numeric = _numeric(xs)
+    return numeric, [float(x) if numeric else float(i) for i, x in enumerate(xs)], \
+        [tick_label(x) for x in xs]
+
+
+def _short(text: str, width: int = 40) -> str:
+    return text if len(text) <= width else text[:width - 3] + "..."
 
 
 def _numeric(values: Sequence[Any]) -> bool:
@@ -48,30 +91,32 @@ def write_all(exp: Experiment, rows: Sequence[Row], summary: Sequence[Mapping[st
 
     for metric in exp.metrics:
         for key in keys:
-            xs = list(dict.fromkeys(value(c, key) for c in rows))
+            xs = distinct([value(c, key) for c in rows])
             others = [k for k in keys if k != key]
             groups: dict[tuple[str, ...], list[Row]] = {}
             for r in ok:
                 groups.setdefault(tuple(_label(value(r, k)) for k in others), []).append(r)
-            numeric = _numeric(xs)
-            pos = {_label(x): (float(x) if numeric else float(i)) for i, x in enumerate(xs)}
+            numeric, positions, ticks = axis(xs)
+            pos = {value_key(x): p for x, p in zip(xs, positions, strict=True)}
             fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
             for gi, (gkey, grs) in enumerate(groups.items()):  # in cell order
                 px, med, q1, q3 = [], [], [], []
                 for x in xs:
-                    vals = [r.metrics.get(metric) for r in grs if _label(value(r, key)) == _label(x)]
+                    vals = [r.metrics.get(metric) for r in grs
+                            if value_key(value(r, key)) == value_key(x)]
                     vals = [float(v) for v in vals if v is not None]
                     if vals:
-                        px.append(pos[_label(x)])
+                        px.append(pos[value_key(x)])
                         a, m, b = np.percentile(vals, [25, 50, 75])
                         med.append(m), q1.append(a), q3.append(b)
                 color = plt.get_cmap("tab10")(gi % 10)
-                lab = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(others, gkey, strict=True))
+                lab = ", ".join(f"{k.split('.')[-1]}={_short(v)}"
+                                for k, v in zip(others, gkey, strict=True))
                 ax.plot(px, med, "o-", color=color, lw=1.4, ms=4, label=lab or "median")
                 ax.fill_between(px, q1, q3, color=color, alpha=0.2, lw=0)
             if not numeric:
-                ax.set_xticks([pos[_label(x)] for x in xs], [_label(x) for x in xs],
-                              rotation=20 if len(xs) > 4 else 0)
+                ax.set_xticks(positions, ticks, rotation=20 if len(xs) > 4 else 0,
+                              fontsize=8 if any("\n" in t for t in ticks) else None)
             ax.set_xlabel(key)
             ax.set_ylabel(metric)
             ax.set_title(f"{exp.name}: {metric} vs {key} (median, IQR band)", fontsize=9)
@@ -112,8 +157,8 @@ def _heatmap(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str |
                 if np.isfinite(m[i, j]):
                     ax.text(j, i, f"{m[i, j]:.2f}", ha="center", va="center", fontsize=7,
                             color="white" if m[i, j] < 0.6 else "black")
-        ax.set_xticks(range(len(resolved_x)), resolved_x, fontsize=8)
-        ax.set_yticks(range(len(resolved_y)), resolved_y, fontsize=8)
+        ax.set_xticks(range(len(resolved_x)), [_wrap(t) for t in resolved_x], fontsize=8)
+        ax.set_yticks(range(len(resolved_y)), [_wrap(t) for t in resolved_y], fontsize=8)
         ax.set_xlabel(kx)
         ax.set_ylabel(ky)
         ax.set_title(title, fontsize=10)

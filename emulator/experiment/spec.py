@@ -9,6 +9,7 @@ key fastest); every cell runs once per seed.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import math
@@ -234,17 +235,84 @@ def _fmt(value: Any) -> str:
         text = repr(value)
         return text[:-2] if text.endswith(".0") else text
     if isinstance(value, (list, dict)):
-        return json.dumps(value, separators=(",", ""), sort_keys=True)
+        return value_text(value)
     return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def value_text(value: Any) -> str:
+    """A grid value as the tables and plots show it: compact JSON for a list or a table
+    (``[[0,1],[2,3]]``), else as results.csv writes it (``0.3``, ``true``, ``two_sided``).
+    Equal values give equal texts."""
+    if isinstance(value, (list, dict)):
+        return json.dumps(value, separators=(",", ":"))
+    if isinstance(value, bool):
+        return str(value).lower()
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def value_key(value: Any) -> str:
+    """A hashable, canonical stand-in for a grid value (lists and tables are not hashable)."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+
+
+_TOKEN = re.compile(r"^[A-Za-z0-9_.]+$")
+_EXACT_MAX = 40  # a longer exact text is shortened (and hashed) like an inexact one
+_HINT_MAX = 24
+
+
+def _tokens(value: Any) -> list[str]:
+    """Every scalar of a nested value, in order, as name-safe text (a table's values only)."""
+    if isinstance(value, dict):
+        return [t for v in value.values() for t in _tokens(v)]
+    if isinstance(value, list):
+        return [t for v in value for t in _tokens(v)]
+    return [t for t in [re.sub(r"[^A-Za-z0-9_.]", "", _fmt(value))] if t]
+
+
+def _exact(value: Any) -> str | None:
+    """A list of scalars as ``a-b-c``, a list of such lists as ``a-b+c-d``; None when the
+    value has another shape or a scalar whose text holds ``-``, ``+`` or other characters
+    (the text would not tell two values apart)."""
+    def scalars(items: list[Any]) -> str | None:
+        if not items or any(isinstance(v, (list, dict)) for v in items):
+            return None
+        texts = [_fmt(v) for v in items]
+        return "-".join(texts) if all(_TOKEN.match(t) for t in texts) else None
+
+    if not isinstance(value, list):
+        return None
+    if all(isinstance(v, list) for v in value):
+        parts = [scalars(v) for v in value]
+        return None if any(p is None for p in parts) else "+".join(p for p in parts if p)
+    return scalars(value)
+
+
+def name_value(value: Any) -> str:
+    """A grid value as a cell's folder name holds it: a scalar as in ``loss=0.3``; an empty
+    list or table as ``none``; a list of scalars as ``0-1-2``, a list of such lists (a
+    partition) as ``0-1+2-3``; anything else (a fault table, a negative number in a list,
+    a text over 40 characters) as its scalars shortened to 24 characters and 6 hex digits
+    of a hash of the value (``crash-3-0-1-3cf4b0``), so distinct values never read alike."""
+    if not isinstance(value, (list, dict)):
+        return _fmt(value)
+    if not value:
+        return "none"
+    exact = _exact(value)
+    if exact is not None and exact != "none" and len(exact) <= _EXACT_MAX:
+        return exact
+    digest = hashlib.sha1(value_key(value).encode()).hexdigest()[:6]
+    hint = "-".join(_tokens(value))[:_HINT_MAX].rstrip("-+.")
+    return f"{hint}-{digest}" if hint else digest
 
 
 def cell_name(index: int, variant: str | None, grid: Sequence[tuple[str, Any]],
               grid_keys: Sequence[str]) -> str:
-    """``c03_crash_loss=0.3_bias_speed=0.2``: index first (unique, ordered), then readable."""
+    """``c03_crash_loss=0.3_bias_speed=0.2``: index first (unique, ordered), then readable
+    (:func:`name_value`: ``c01_partitions=0-1-2+3``)."""
     last = [k.split(".")[-1] for k in grid_keys]
     short = {k: (s if last.count(s) == 1 else k) for k, s in zip(grid_keys, last, strict=True)}
     parts = [f"c{index:02d}"] + ([variant] if variant else [])
-    parts += [f"{short[k]}={_fmt(v)}" for k, v in grid]
+    parts += [f"{short[k]}={name_value(v)}" for k, v in grid]
     name = re.sub(r"[^A-Za-z0-9_.=+-]", "", "_".join(parts))
     return name[:120]
 
