@@ -5,6 +5,9 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
+import subprocess
+import sys
 from math import comb
 from pathlib import Path
 
@@ -359,3 +362,52 @@ def test_list_valued_grid_keys_give_tables_and_categorical_plots(tmp_path: Path)
     assert plots.axis([0.3, 0.0, 0.3]) == (True, [0.3, 0.0], ["0.3", "0.0"])
     assert plots.tick_label(dict(rows[-1].grid)["faults"]) == (
         '[{"kind":"crash",\n"at_s":3.0,\n"duration_s":0.0,\n"target":[1]}]')
+
+
+# --- one experiment at a time on an OUT -----------------------------------------------------------
+def _snapshot(folder: Path) -> dict[str, tuple[int, int, bytes]]:
+    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_an_out_that_another_experiment_holds_is_refused_untouched(tmp_path: Path) -> None:
+    """Found running a second experiment (one with --resume) on a running one's OUT: each
+    deleted the other's run folders and both crashed. The lock is taken before OUT is read,
+    so the second is refused, with or without --resume, and OUT stays as it was."""
+    exp_file = write(tmp_path, 'seeds = [1]\n[experiment.set]\n"run.duration_s" = 1.0\n')
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "experiment.json").write_text('{"sessions": []}\n')
+    (out / "runs" / "c00" / "1").mkdir(parents=True)
+    (out / "runs" / "c00" / "1" / "outcome.json").write_text('{"status": "ok"}\n')
+    with runner.lock_out(out):
+        assert (out / ".lock").read_text() == f"{os.getpid()}\n"
+        before = _snapshot(out)
+        for resume in (True, False):
+            with pytest.raises(ConfigError) as e:
+                runner.run(runner.Options(exp_file, out=out, resume=resume, engine="inprocess",
+                                          show="quiet"))
+            assert str(e.value) == (f"--out {out}: another experiment is running on it "
+                                    f"(PID {os.getpid()}); wait for it to end, or choose another --out")
+            assert _snapshot(out) == before
+    with runner.lock_out(out):  # released at the end of the with
+        pass
+
+
+def test_the_lock_of_a_killed_experiment_is_not_stale(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from pathlib import Path; "
+         "from emulator.experiment.runner import lock_out\n"
+         f"with lock_out(Path({str(out)!r})):\n print('locked', flush=True); time.sleep(600)"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == "locked\n"
+        with pytest.raises(ConfigError, match=rf"another experiment is running on it \(PID {holder.pid}\)"):
+            with runner.lock_out(out):
+                pass
+    finally:
+        holder.kill()  # SIGKILL: no finally of its own runs
+        holder.wait(timeout=30)
+    with runner.lock_out(out):
+        assert (out / ".lock").read_text() == f"{os.getpid()}\n"

@@ -259,3 +259,44 @@ seeds = [1]
     header = json.loads((out / "experiment.json").read_text())
     assert [(s["to_run"], s["resumed"]) for s in header["sessions"]] == [(2, 0), (0, 2)]
     assert header["finished"] and header["status"]["ok"] == 2
+
+
+def test_a_second_experiment_on_a_running_ones_out_is_refused(tmp_path: Path) -> None:
+    """Two experiments on one OUT (the second with --resume) each deleted the other's run
+    folders and both crashed with no tables. Now OUT is locked for the whole experiment:
+    the second is refused at once, with or without --resume, and the first ends as if alone."""
+    exp_file = tmp_path / "tiny.toml"
+    exp_file.write_text(TINY)
+    out = tmp_path / "out"
+    first = subprocess.Popen(swarmemu_cmd("experiment", str(exp_file), "--out", str(out), "--jobs", "1",
+                                          "--engine", "inprocess"),
+                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "runs").is_dir():  # planned, header written, the first run started
+            assert first.poll() is None and time.monotonic() < deadline, first.communicate()[1][-2000:]
+            time.sleep(0.1)
+        for extra in (["--resume"], []):
+            t0 = time.monotonic()
+            second = subprocess.run(swarmemu_cmd("experiment", str(exp_file), "--out", str(out),
+                                                 "--engine", "inprocess", *extra),
+                                    cwd=ROOT, capture_output=True, text=True, timeout=120)
+            assert second.returncode == 2, second.stderr[-3000:]
+            assert second.stderr == (f"swarmemu experiment: error: --out {out}: another experiment "
+                                     f"is running on it (PID {first.pid}); wait for it to end, or "
+                                     "choose another --out\n")
+            assert second.stdout == "" and time.monotonic() - t0 < 60
+            assert first.poll() is None  # refused while the first still runs
+        stdout, stderr = first.communicate(timeout=600)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 0, stderr[-3000:]
+    assert wait_gone(str(out), 30.0) == []
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert [(r["cell"], r["seed"], r["status"]) for r in rows] == [
+        ("c00_loss=0", "1", "ok"), ("c00_loss=0", "2", "ok"),
+        ("c01_loss=0.5", "1", "ok"), ("c01_loss=0.5", "2", "ok")]
+    header = json.loads((out / "experiment.json").read_text())
+    assert len(header["sessions"]) == 1 and header["status"]["ok"] == 4
+    assert "4/4 runs ok, 0 failed" in stdout

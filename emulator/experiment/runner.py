@@ -1,6 +1,7 @@
 """`swarmemu experiment FILE`: run every (cell x seed), then write the tables and plots.
 
 OUT/
+  .lock                    flock'ed by the experiment running on OUT (holds its PID)
   experiment.json          the header: file, resolved cells, seeds, version, sessions
   runs/<cell>/<seed>/      each run's own outputs (report.json, run.mcap, logs, ...)
                            + outcome.json (status, error, wall time); error.txt if it failed
@@ -9,11 +10,15 @@ OUT/
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import secrets
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,8 +44,42 @@ class Options:
     show: str = "auto"  # auto | bar | lines | quiet
 
 
+LOCK_FILE = ".lock"
+
+
 def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+@contextmanager
+def lock_out(out: Path) -> Iterator[None]:
+    """Hold OUT for one experiment: an exclusive flock on ``OUT/.lock``, taken without
+    waiting before anything in OUT is read or written, held until the experiment ends.
+    Another experiment on OUT (with --resume or not) is refused at once, naming the PID
+    written in the file. The kernel drops the lock when its process ends however it ends
+    (SIGKILL, a crash), so it is never stale; the file stays (unlinking it would let two
+    experiments lock two different files)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited by runs
+    except OSError as e:
+        raise ConfigError(f"--out {out}: cannot open {out / LOCK_FILE}: {e.strerror}") from e
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as e:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        os.close(fd)
+        if not isinstance(e, BlockingIOError):
+            raise ConfigError(f"--out {out}: cannot lock {out / LOCK_FILE}: {e.strerror}") from e
+        pid = f" (PID {holder})" if holder.isdigit() else ""
+        raise ConfigError(f"--out {out}: another experiment is running on it{pid}; wait for "
+                          "it to end, or choose another --out") from None
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def run_dir(out: Path, cell: str, seed: int) -> Path:
@@ -136,6 +175,17 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
                           f"use run.clock = {_clocks(exp)}: pass --clock lockstep, or "
                           "--engine processes")
     out = opts.out or Path("runs") / exp.name
+    jobs = opts.jobs if opts.jobs is not None else (exp.jobs or spec.default_jobs())
+    if not 1 <= jobs <= 1024:
+        raise ConfigError(f"--jobs: expected an integer in [1, 1024], got {jobs}")
+    executor = executors.make_executor(opts.executor, jobs, opts.scheduler,
+                                       jobs_given=opts.jobs is not None or exp.jobs is not None)
+    with lock_out(out):  # before OUT is read: the check below is not raced by another
+        return _run_locked(opts, exp, out, jobs, executor, stop)
+
+
+def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
+                executor: executors.Executor, stop: threading.Event) -> int:
     header_file = out / "experiment.json"
     previous: dict[str, Any] = {}
     if header_file.exists():
@@ -143,12 +193,6 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
             raise ConfigError(f"--out {out}: already holds an experiment; pass --resume to go on "
                               "with it, or choose another --out")
         previous = json.loads(header_file.read_text())
-    jobs = opts.jobs if opts.jobs is not None else (exp.jobs or spec.default_jobs())
-    if not 1 <= jobs <= 1024:
-        raise ConfigError(f"--jobs: expected an integer in [1, 1024], got {jobs}")
-    executor = executors.make_executor(opts.executor, jobs, opts.scheduler,
-                                       jobs_given=opts.jobs is not None or exp.jobs is not None)
-    out.mkdir(parents=True, exist_ok=True)
     token = secrets.token_hex(3)
     tasks: list[RunTask] = []
     skipped = 0
