@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from math import comb
 from pathlib import Path
 
@@ -411,3 +412,104 @@ def test_the_lock_of_a_killed_experiment_is_not_stale(tmp_path: Path) -> None:
         holder.wait(timeout=30)
     with runner.lock_out(out):
         assert (out / ".lock").read_text() == f"{os.getpid()}\n"
+
+
+# --- the bound on runs, and a stop while planning -------------------------------------------------
+def _cli(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
+    """`swarmemu ...` in a subprocess held to 2 GiB of address space (so an unbounded
+    planning fails instead of filling the machine)."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
+
+    return subprocess.run([sys.executable, "-m", "emulator.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout_s, preexec_fn=limit)
+
+
+def test_more_seeds_or_runs_than_the_bound_are_refused_at_once(tmp_path: Path) -> None:
+    """Found with `--seeds 1-100000000`: no output, 13.4 GB after 10 min, still planning
+    (and deaf to SIGTERM). Seeds are counted before a range is expanded, and cells x seeds
+    before a cell is resolved."""
+    exp_file = write(tmp_path, 'seeds = [1, 2]\n[grid]\n"network.loss" = [0.0, 0.3]\n')
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    proc = _cli("experiment", str(exp_file), "--out", str(out), "--seeds", "1-100000000")
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert proc.stderr == ("swarmemu experiment: error: --seeds: expected 1 to 100000 seeds (an "
+                           "experiment has at most 100000 runs, cells x seeds), got 100000000\n")
+    assert time.monotonic() - t0 < 60 and not out.exists()
+    proc = _cli("experiment", str(exp_file), "--out", str(out), "--seeds", "1-50000,50002-50002")
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert proc.stderr == ("swarmemu experiment: error: experiment: expected at most 100000 runs "
+                           "(cells x seeds), got 100002: 2 cells (2 values of [grid] network.loss) "
+                           "x 50001 seeds (--seeds)\n")
+    assert not out.exists()
+    # the same in the file, in-process
+    with pytest.raises(ConfigError) as e:
+        spec.load(write(tmp_path, 'seeds = "1-5,10-100005"\n', "f.toml"))
+    assert str(e.value) == ("experiment.seeds: expected 1 to 100000 seeds (an experiment has at "
+                            "most 100000 runs, cells x seeds), got 100001")
+    with pytest.raises(ConfigError, match=r"got 100001$"):
+        spec.parse_seeds(list(range(100_001)))
+    with pytest.raises(ConfigError) as e:
+        spec.load(write(tmp_path, 'seeds = "1-20000"\n[grid]\n"flocking.k2" = [0.1, 0.2, 0.3]\n'
+                                  '"network.loss" = [0.0, 0.5]\n[[variants]]\nname = "a"\n'
+                                  '[[variants]]\nname = "b"\n"network.delay_s" = 1.0\n', "g.toml"))
+    assert str(e.value) == ("experiment: expected at most 100000 runs (cells x seeds), got 240000: "
+                            "12 cells (2 [[variants]] x 3 values of [grid] flocking.k2 x 2 values of "
+                            "[grid] network.loss) x 20000 seeds (experiment.seeds)")
+    # at the bound: accepted (and no quadratic check for repeated seeds)
+    assert len(spec.parse_seeds("1-100000")) == 100_000
+    with pytest.raises(ConfigError, match=r"seeds repeated: \[7\]"):
+        spec.parse_seeds("1-99999,7")
+
+
+def _planning(tmp_path: Path, body: str, wait_for: str) -> tuple[int, str, float, Path]:
+    """Start an experiment whose planning is long, SIGTERM it once it shows ``wait_for``;
+    its exit status, its stdout, how long it took to exit after the signal, its OUT."""
+    import selectors
+    import signal
+
+    exp_file = write(tmp_path, body)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "emulator.cli", "experiment", str(exp_file),
+                             "--out", str(out), "--engine", "inprocess"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        seen, deadline = "", time.monotonic() + 60
+        while wait_for not in seen:
+            assert time.monotonic() < deadline and proc.poll() is None, (seen, proc.poll())
+            if sel.select(timeout=0.5):
+                seen += proc.stdout.readline()
+        proc.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        rest, stderr = proc.communicate(timeout=30)
+        return proc.returncode, seen + rest, time.monotonic() - t0, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_a_stop_while_resolving_many_cells_exits_130_at_once(tmp_path: Path) -> None:
+    k2 = [round(0.01 * i, 2) for i in range(1, 1001)]
+    code, stdout, took, out = _planning(
+        tmp_path, f'seeds = [1, 2]\n[grid]\n"network.loss" = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, '
+        f'0.6, 0.7, 0.8, 0.9]\n"flocking.k2" = {k2}\n', "cells resolved")
+    assert code == 130, stdout
+    assert "swarmemu experiment: planning: " in stdout and "/10000 cells resolved" in stdout
+    assert "exp: stopped while planning (" in stdout and "nothing was run" in stdout
+    assert took < 10 and not out.exists()
+
+
+def test_a_stop_while_planning_many_runs_exits_130_at_once(tmp_path: Path) -> None:
+    code, stdout, took, out = _planning(
+        tmp_path, 'seeds = "1-50000"\n[grid]\n"network.loss" = [0.0, 0.5]\n', "runs planned")
+    assert code == 130, stdout
+    assert "/100000 runs planned" in stdout and "nothing was run" in stdout
+    assert took < 10
+    assert [p.name for p in out.iterdir()] == [".lock"]  # no header, no run

@@ -45,6 +45,8 @@ class Options:
 
 
 LOCK_FILE = ".lock"
+PLAN_QUIET_S = 1.0  # planning shorter than this shows nothing
+STATUS_EVERY_S = 5.0  # without a terminal: a planning line this often
 
 
 def _now() -> str:
@@ -162,6 +164,63 @@ class ProgressView:
             self._bar = None
 
 
+class PlanningStopped(Exception):
+    """A stop (SIGINT, SIGTERM) came while the experiment was planning: nothing ran."""
+
+
+class PlanView:
+    """The planning before the first run starts (each cell resolved, then each run's
+    scenario: about 1 ms a run), shown once it has lasted PLAN_QUIET_S: a transient bar on
+    a terminal, else a line every STATUS_EVERY_S; nothing when quiet. Every step checks the
+    stop, so a SIGINT or SIGTERM ends a long planning at once."""
+
+    def __init__(self, show: str, stop: threading.Event) -> None:
+        if show == "auto":
+            show = "bar" if sys.stderr.isatty() else "lines"
+        self.show, self.stop = show, stop
+        self.what, self.done, self.total = "", 0, 0
+        self._next = time.monotonic() + PLAN_QUIET_S
+        self._bar: Any = None
+        self._task: Any = None
+
+    def step(self, what: str, done: int, total: int) -> None:
+        self.what, self.done, self.total = what, done, total
+        if self.stop.is_set():
+            raise PlanningStopped()
+        now = time.monotonic()
+        if self.show == "quiet" or now < self._next:
+            return
+        if self.show == "lines":
+            self._next = now + STATUS_EVERY_S
+            print(f"swarmemu experiment: planning: {done}/{total} {what}", flush=True)
+            return
+        self._next = now + 0.1
+        if self._bar is None:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._bar = Progress(TextColumn("[bold]planning"), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("{task.description}"), TimeElapsedColumn(),
+                                 console=Console(stderr=True), transient=True)
+            self._bar.start()
+        if self._task is None or self._bar.tasks[-1].description != what:
+            self._task = self._bar.add_task(what, total=total)
+        self._bar.update(self._task, completed=done, total=total)
+
+    def stop_showing(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+            self._bar = None
+
+    def stopped(self, name: str) -> int:
+        """The line of an experiment stopped while planning; 130."""
+        self.stop_showing()
+        if self.show != "quiet":
+            print(f"swarmemu experiment: {name}: stopped while planning ({self.done}/{self.total} "
+                  f"{self.what}); nothing was run", flush=True)
+        return 130
+
+
 def run(opts: Options, stop: threading.Event | None = None) -> int:
     """Run the experiment; 0 when every run succeeded, 1 when some failed, 130 if stopped."""
     stop = stop or threading.Event()
@@ -169,7 +228,14 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
     if opts.executor not in executors.EXECUTORS:
         raise ConfigError(f"--executor: unknown executor {opts.executor!r}; accepted: "
                           + ", ".join(executors.EXECUTORS))
-    exp = spec.load(opts.file, clock=opts.clock, seeds=opts.seeds)
+    plan = PlanView(opts.show, stop)
+    try:
+        exp = spec.load(opts.file, clock=opts.clock, seeds=opts.seeds,
+                        progress=lambda done, total: plan.step("cells resolved", done, total))
+    except PlanningStopped:
+        return plan.stopped(opts.file.stem)
+    finally:
+        plan.stop_showing()
     if opts.engine == "inprocess" and _clocks(exp) != "lockstep":
         raise ConfigError(f"--engine inprocess runs lockstep only, and this experiment's runs "
                           f"use run.clock = {_clocks(exp)}: pass --clock lockstep, or "
@@ -181,11 +247,16 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
     executor = executors.make_executor(opts.executor, jobs, opts.scheduler,
                                        jobs_given=opts.jobs is not None or exp.jobs is not None)
     with lock_out(out):  # before OUT is read: the check below is not raced by another
-        return _run_locked(opts, exp, out, jobs, executor, stop)
+        try:
+            return _run_locked(opts, exp, out, jobs, executor, stop, plan)
+        except PlanningStopped:
+            return plan.stopped(exp.name)
+        finally:
+            plan.stop_showing()
 
 
 def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
-                executor: executors.Executor, stop: threading.Event) -> int:
+                executor: executors.Executor, stop: threading.Event, plan: PlanView) -> int:
     header_file = out / "experiment.json"
     previous: dict[str, Any] = {}
     if header_file.exists():
@@ -199,6 +270,7 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
     # seed-major: an experiment stopped half-way has the first seeds of every cell
     for seed in exp.seeds:
         for cell in exp.cells:
+            plan.step("runs planned", len(tasks) + skipped, exp.n_runs)
             scenario = cell.scenario_for(seed)
             d = scenario.to_dict()
             rd = run_dir(out, cell.name, seed)
@@ -207,6 +279,8 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
                 continue
             tasks.append(RunTask(cell.name, seed, f"x{token}-c{cell.index}-s{seed}", d,
                                  exp.timeout_for(scenario), opts.engine, opts.run_figures))
+    plan.step("runs planned", len(tasks) + skipped, exp.n_runs)  # a stop at the very end
+    plan.stop_showing()
     sessions = list(previous.get("sessions", []))
     session: dict[str, Any] = {"started": _now(), "finished": None, "to_run": len(tasks),
                                "resumed": skipped, "executor": opts.executor, "jobs": jobs,

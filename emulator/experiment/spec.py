@@ -16,7 +16,8 @@ import math
 import os
 import re
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,9 @@ DEFAULT_METRICS = ("order_steady_state", "settling_time_s", "groups_final", "col
 #: a run is a success (it flocked) when its steady-state order reaches this
 SUCCESS_MU = 0.9
 SEED_MAX = 2**63 - 1
+#: an experiment's bound on cells x seeds: it plans every run before it starts one (about
+#: 1 ms and 5 kB each), and even at a run a second 100 000 runs are more than a day
+MAX_RUNS = 100_000
 TOP_LEVEL_KEYS = ("faults",)  # scenario keys that are not section.key
 RESERVED = {"run.seed": "seeds go in [experiment] seeds"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,39}$")
@@ -110,14 +114,21 @@ def _jsonable(obj: Any) -> Any:
 
 
 # --- parsing --------------------------------------------------------------------------------------
+def _too_many_seeds(where: str, n: int) -> ConfigError:
+    return ConfigError(f"{where}: expected 1 to {MAX_RUNS} seeds (an experiment has at most "
+                       f"{MAX_RUNS} runs, cells x seeds), got {n}")
+
+
 def parse_seeds(value: Any, where: str = "experiment.seeds") -> tuple[int, ...]:
-    """``"1-20"``, ``"1-5,9,12-14"``, a list of integers or one integer."""
+    """``"1-20"``, ``"1-5,9,12-14"``, a list of integers or one integer; at most
+    :data:`MAX_RUNS` seeds (counted before a range is expanded)."""
     seeds: list[int] = []
     if isinstance(value, bool):
         raise ConfigError(f"{where}: expected \"A-B\", a list of integers or an integer, got {value!r}")
     if isinstance(value, int):
         seeds = [value]
     elif isinstance(value, str):
+        parts: list[tuple[int, int]] = []
         for part in value.split(","):
             part = part.strip()
             m = re.fullmatch(r"(\d+)\s*-\s*(\d+)", part)
@@ -125,13 +136,20 @@ def parse_seeds(value: Any, where: str = "experiment.seeds") -> tuple[int, ...]:
                 a, b = int(m.group(1)), int(m.group(2))
                 if b < a:
                     raise ConfigError(f"{where}: range {part!r} is empty (end before start)")
-                seeds.extend(range(a, b + 1))
+                parts.append((a, b))
             elif part.isdigit():
-                seeds.append(int(part))
+                parts.append((int(part), int(part)))
             else:
                 raise ConfigError(f"{where}: {part!r} is not a seed or a range A-B "
                                   "(expected e.g. \"1-20\" or \"1-5,9\")")
+        n = sum(b - a + 1 for a, b in parts)
+        if n > MAX_RUNS:
+            raise _too_many_seeds(where, n)
+        for a, b in parts:
+            seeds.extend(range(a, b + 1))
     elif isinstance(value, list):
+        if len(value) > MAX_RUNS:
+            raise _too_many_seeds(where, len(value))
         for s in value:
             if isinstance(s, bool) or not isinstance(s, int):
                 raise ConfigError(f"{where}: expected integers in [0, {SEED_MAX}], got {s!r}")
@@ -144,7 +162,7 @@ def parse_seeds(value: Any, where: str = "experiment.seeds") -> tuple[int, ...]:
         if not 0 <= s <= SEED_MAX:
             raise ConfigError(f"{where}: seed {s} out of range; accepted [0, {SEED_MAX}]")
     if len(set(seeds)) != len(seeds):
-        dup = sorted({s for s in seeds if seeds.count(s) > 1})
+        dup = sorted(s for s, k in Counter(seeds).items() if k > 1)
         raise ConfigError(f"{where}: seeds repeated: {dup}")
     return tuple(seeds)
 
@@ -317,9 +335,11 @@ def cell_name(index: int, variant: str | None, grid: Sequence[tuple[str, Any]],
     return name[:120]
 
 
-def load(path: str | Path, clock: str | None = None, seeds: str | None = None) -> Experiment:
+def load(path: str | Path, clock: str | None = None, seeds: str | None = None,
+         progress: Callable[[int, int], None] | None = None) -> Experiment:
     """Read and validate an experiment file; ``clock`` overrides run.clock of every cell,
-    ``seeds`` (same syntax as the file's) its seeds."""
+    ``seeds`` (same syntax as the file's) its seeds; ``progress(done, n_cells)`` is called
+    as each cell is resolved (it may raise to stop)."""
     exp_file = Path(path)
     try:
         doc = tomllib.loads(exp_file.read_text())
@@ -327,11 +347,12 @@ def load(path: str | Path, clock: str | None = None, seeds: str | None = None) -
         raise ConfigError(f"experiment file not found: {exp_file}") from e
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{exp_file}: not valid TOML: {e}") from e
-    return from_document(doc, exp_file, clock, seeds)
+    return from_document(doc, exp_file, clock, seeds, progress)
 
 
 def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = None,
-                  seeds_override: str | None = None) -> Experiment:
+                  seeds_override: str | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> Experiment:
     for key in doc:
         if key not in ("experiment", "grid", "variants"):
             raise ConfigError(f"{key}: unknown table; accepted: [experiment], [experiment.set], "
@@ -409,6 +430,15 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
             _validate(base_fixed, [(key, value)], f"[[variants]] {vname!r} \"{key}\"")
         variants.append((vname, tuple(ov)))
 
+    n_cells = max(1, len(variants)) * math.prod(len(vals) for _, vals in grid)
+    if n_cells * len(seeds) > MAX_RUNS:  # before a cell is resolved
+        what = " x ".join([f"{len(variants)} [[variants]]"] * bool(variants)
+                          + [f"{len(vals)} values of [grid] {k}" for k, vals in grid])
+        seeds_key = "--seeds" if seeds_override is not None else "experiment.seeds"
+        raise ConfigError(
+            f"experiment: expected at most {MAX_RUNS} runs (cells x seeds), got "
+            f"{n_cells * len(seeds)}: {n_cells} cells" + (f" ({what})" if what else "")
+            + f" x {len(seeds)} seeds ({seeds_key})")
     keys = [k for k, _ in grid]
     cells: list[Cell] = []
     for vname, vov in variants or [(None, ())]:  # type: ignore[list-item]
@@ -422,6 +452,8 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
             resolved = tuple((k, _lookup(typed, k)) for k in keys)
             cells.append(Cell(idx, cell_name(idx, vname, resolved, keys), vname, resolved,
                               tuple(overrides), scenario, base))
+            if progress is not None:
+                progress(len(cells), n_cells)
     return Experiment(
         file=exp_file.resolve(), name=name, scenario_file=scenario_file, seeds=seeds, jobs=jobs,
         metrics=metrics, success_mu=success_mu, run_timeout_s=timeout,
