@@ -8,9 +8,10 @@ keys through :class:`LocalBus`, a first-in first-out queue instead of Zenoh. A p
 queued; the world's pacer delivers the queue, in order, before it takes the agents' answers
 of a frame, so every part sees its inputs in the order a quiet network gives them. Lockstep
 only (the distributed lockstep run is deterministic, so the two give the same
-``truth_digest``: tests/test_inprocess.py). Process faults are emulated: ``crash`` drops
-the agent's node (its state is gone), ``restart`` gives it a new one at once, ``freeze``
-needs nothing (the world sends a silent agent no inputs).
+``truth_digest``: tests/test_inprocess.py). Process faults are emulated from the
+launcher's plan (emulator.procfaults.ProcessPlan, overlapping faults included): ``crash``
+drops the agent's node (its state is gone), ``restart`` gives it a new one at once,
+``freeze`` needs nothing (the world sends a silent agent no inputs).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from emulator.config import Scenario
 from emulator.errors import ConfigError, ProtocolError
 from emulator.faults import PROCESS_KINDS
 from emulator.keys import Keys
+from emulator.procfaults import KILL, SPAWN, STOP, ProcessPlan
 from emulator.progress import Progress
 from emulator.protocol import (
     MESSAGE_TYPES,
@@ -191,6 +193,7 @@ class InProcessEngine:
         bus.subscribe(keys.events, self._event)
         bus.subscribe(keys.summary, self._summary)
         self.agents: dict[int, AgentNode] = {}
+        self.plan = ProcessPlan()  # what the launcher would signal (emulator/procfaults.py)
         for i in range(scenario.swarm.n):
             self._start_agent(i)
             bus.subscribe(keys.agent(i, "odom"), self._agent_input(i, "_odom", Odom))
@@ -247,6 +250,8 @@ class InProcessEngine:
 
     def _event(self, key: str, payload: bytes) -> None:
         event = self.bus.decode(Event, payload)
+        if event.kind == "lost" and event.id >= 0:
+            self.plan.lost(event.id)
         if event.kind != "fault":
             return
         if self.relay is not None:
@@ -284,20 +289,23 @@ class InProcessEngine:
         self.world.barrier.add(i)
 
     def _process_fault(self, event: Event) -> None:
-        """What the launcher's signals do to a process (emulator/procfaults.py), here."""
-        kind, phase, agent = event.data["kind"], event.data.get("phase"), event.id
-        if kind in ("crash", "restart") and phase == "start":
-            self.agents.pop(agent, None)
-            self.process_log.append(f"t={event.t:.1f}s agent {agent} gone ({kind})")
-            if not self.world.faults.liveliness(agent, put=False):
-                self.world.barrier.remove(agent, "liveliness lost")
-            if self.relay is not None and not self.relay.faults.process_target(agent):
-                self.relay.barrier.remove(agent, "liveliness lost")
-            if kind == "restart":
+        """What the launcher's signals do to a process (emulator/procfaults.py), here:
+        the same plan of actions, from the same events."""
+        kind, phase, agent = event.data["kind"], event.data.get("phase", ""), event.id
+        for action in self.plan.fault(kind, phase, agent, int(event.data.get("fault", -1))):
+            if action == KILL:
+                self.agents.pop(agent, None)
+                self.process_log.append(f"t={event.t:.1f}s agent {agent} gone ({kind})")
+                if not self.world.faults.liveliness(agent, put=False):
+                    self.world.barrier.remove(agent, "liveliness lost")
+                if self.relay is not None and not self.relay.faults.process_target(agent):
+                    self.relay.barrier.remove(agent, "liveliness lost")
+            elif action == SPAWN:
                 self._start_agent(agent)
                 self.process_log.append(f"t={event.t:.1f}s agent {agent} started again")
-        elif kind == "freeze":  # the world gives a silent agent no inputs: nothing to stop
-            self.process_log.append(f"t={event.t:.1f}s agent {agent} frozen ({phase})")
+            else:  # the world gives a silent agent no inputs: nothing to stop or continue
+                self.process_log.append(f"t={event.t:.1f}s agent {agent} "
+                                        f"{'frozen' if action == STOP else 'continued'}")
 
     # --- the frame -----------------------------------------------------------------------------
     def before_frame(self, k: int) -> None:

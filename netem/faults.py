@@ -86,9 +86,10 @@ class NetemFaults:
 
     def silent(self, k: int) -> set[int]:
         """Agents that get no inputs in frame ``k`` (the world's rule, world/faults.py):
-        crashed, restarting, frozen, without odometry. Their rx k is not sent (a hung or
-        dead process hears nothing), so nothing from before the silence waits in an
-        agent's inbox for its first frame back."""
+        crashed, restarting, frozen, without odometry, by any active fault (overlapping
+        ones: their union, as the world's). Their rx k is not sent (a hung or dead
+        process hears nothing), so nothing from before the silence waits in an agent's
+        inbox for its first frame back."""
         out: set[int] = set()
         for f in self.schedule.faults:
             start, end = f.start_k(self.frame_s), f.end_k(self.frame_s)

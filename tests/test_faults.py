@@ -485,3 +485,374 @@ def test_freeze_longer_than_the_plausibility_window_rejoins(tmp_path: Path,
     recs = _records(tmp_path / "a" / "run.mcap")
     answered = {r["k"] for r in recs["ref"] if r["id"] == 1}
     assert answered == set(range(100)) - set(range(20, 85))
+
+
+# ---------------------------------------------------------------- overlapping faults (unit)
+class _Swarm:
+    """The world's and netem's fault schedules frame by frame, without processes: every
+    world event goes to netem (live faults) and to the launcher's plan, as in a run; a
+    new process's liveliness token comes at every restart start the world announces
+    (a launcher that started one there: the world must rejoin only at the last end)."""
+
+    def __init__(self, *faults: dict, n: int = 4, **sections: Any) -> None:
+        import numpy as np
+
+        from emulator.procfaults import ProcessPlan
+        from netem.faults import NetemFaults
+        from netem.links import Netem
+        from world.faults import WorldFaults
+        from world.model import WorldModel
+
+        self.sc = _load(*faults, n=n, run={"duration_s": 20.0, "hover_s": 3.0,
+                                           "join_timeout_s": 2.0}, **sections)
+        self.n = n
+        self.events: list[tuple[str, int, dict]] = []
+        self.actions: list[tuple[int, int, str]] = []  # (frame, agent, launcher action)
+        self.plan = ProcessPlan()
+        self.netem = NetemFaults(self.sc, Netem(self.sc.network, list(range(n)),
+                                                np.random.SeedSequence(1)))
+        self.world = WorldFaults(self.sc, WorldModel(self.sc, np.random.SeedSequence(0)),
+                                 self._emit)
+        for i in range(n):
+            self.world.liveliness(i, put=True)
+
+    def _emit(self, t: float, kind: str, agent: int, text: str, data: dict) -> None:
+        self.events.append((kind, agent, data))
+        if kind == "lost":
+            self.plan.lost(agent)
+        if kind != "fault":
+            return
+        self.netem.on_event(data)
+        if agent >= 0 and data["kind"] in ("crash", "restart", "freeze"):
+            for action in self.plan.fault(data["kind"], data["phase"], agent, data["fault"]):
+                self.actions.append((data["k"], agent, action))
+        if data["kind"] == "restart" and data["phase"] == "start":
+            self.world.liveliness(agent, put=True)
+
+    def run(self, frames: int, requests: dict[int, dict] | None = None
+            ) -> tuple[dict[int, set[int]], dict[int, set[int]]]:
+        """Frames [0, frames): per agent, the frames the world silences it and those
+        netem sends it no rx. ``requests``: live fault tables sent before frame k."""
+        from emulator.protocol import Truth
+
+        world: dict[int, set[int]] = {i: set() for i in range(self.n)}
+        netem: dict[int, set[int]] = {i: set() for i in range(self.n)}
+        zeros = (0.0,) * self.n
+        for k in range(frames):
+            if requests and k in requests:
+                self.world.request(json.dumps(requests[k]))
+            t = k * self.sc.run.frame_s
+            for i in self.world.begin_frame(k, t):
+                world[i].add(k)
+            self.netem.frame(Truth(k=k, t=t, ids=tuple(range(self.n)), x=zeros, y=zeros,
+                                   z=zeros, yaw=zeros, vx=zeros, vy=zeros, phase="hover"))
+            for i in self.netem.silent(k):
+                netem[i].add(k)
+        return world, netem
+
+
+def _on1(kind: str, at_s: float, duration_s: float = 0.0, **keys: Any) -> dict:
+    """A fault table on agent 1."""
+    return {"kind": kind, "at_s": at_s, "duration_s": duration_s, "target": 1, **keys}
+
+
+@pytest.mark.parametrize("faults, frozen, signals", [
+    pytest.param([(5.0, 1.0), (5.5, 2.0)], range(50, 75), [(50, "stop"), (75, "cont")],
+                 id="overlapping"),
+    pytest.param([(5.0, 5.0), (6.0, 1.0)], range(50, 100), [(50, "stop"), (100, "cont")],
+                 id="nested"),
+    pytest.param([(6.0, 1.0), (5.0, 5.0)], range(50, 100), [(50, "stop"), (100, "cont")],
+                 id="nested-listed-first"),
+    pytest.param([(5.0, 1.0), (5.0, 1.0)], range(50, 60), [(50, "stop"), (60, "cont")],
+                 id="the-same-twice"),
+    pytest.param([(5.0, 1.0), (5.5, 0.0)], range(50, 200), [(50, "stop")],
+                 id="one-to-the-end"),
+    # one ends at the frame the next starts: two freezes in a row, not an overlap
+    pytest.param([(5.0, 1.0), (6.0, 1.0)], range(50, 70),
+                 [(50, "stop"), (60, "cont"), (60, "stop"), (70, "cont")], id="back-to-back"),
+])
+def test_overlapping_freezes_silence_the_union_of_their_frames(faults: list, frozen: range,
+                                                               signals: list) -> None:
+    swarm = _Swarm(*(_on1("freeze", a, d) for a, d in faults))
+    world, netem = swarm.run(200)
+    assert world[1] == set(frozen)     # the world neither sends inputs nor waits ...
+    assert netem[1] == set(frozen)     # ... and netem withholds rx exactly then
+    assert all(not world[i] and not netem[i] for i in (0, 2, 3))
+    # the launcher stops the process once, at the first start, and continues it once,
+    # at the end of the last freeze (never while another one lasts)
+    assert [(k, a) for k, _, a in swarm.actions] == signals
+
+
+@pytest.mark.parametrize("faults, down, actions", [
+    pytest.param([_on1("restart", 5.0, 3.0), _on1("restart", 6.0, 1.0)],
+                 range(50, 80), [(50, "kill"), (50, "spawn")], id="restart-nested"),
+    pytest.param([_on1("restart", 5.0, 1.0), _on1("restart", 5.5, 2.0)],
+                 range(50, 75), [(50, "kill"), (50, "spawn")], id="restart-overlapping"),
+    pytest.param([_on1("restart", 5.0, 1.0), _on1("restart", 6.0, 1.0)],
+                 range(50, 70), [(50, "kill"), (50, "spawn"), (60, "kill"), (60, "spawn")],
+                 id="restart-back-to-back"),
+    pytest.param([_on1("freeze", 5.0, 3.0), _on1("restart", 6.0, 1.0)],
+                 range(50, 80), [(50, "stop"), (60, "kill"), (60, "spawn")],
+                 id="restart-within-a-freeze"),
+    pytest.param([_on1("restart", 5.0, 3.0), _on1("freeze", 6.0, 3.0)],
+                 range(50, 90), [(50, "kill"), (50, "spawn")], id="freeze-within-a-restart"),
+    pytest.param([_on1("freeze", 5.0, 2.0), _on1("gnss", 6.0, 2.0, dropout=True)],
+                 range(50, 80), [(50, "stop"), (70, "cont")], id="freeze-and-gnss-dropout"),
+    pytest.param([_on1("restart", 5.0, 3.0), _on1("crash", 6.0)],
+                 range(50, 200), [(50, "kill"), (50, "spawn"), (60, "kill")],
+                 id="crash-while-restarting"),
+    pytest.param([_on1("crash", 5.0), _on1("restart", 6.0, 1.0),
+                  _on1("freeze", 6.0, 1.0), _on1("crash", 7.0)],
+                 range(50, 200), [(50, "kill")], id="faults-after-a-crash"),
+])
+def test_overlapping_process_faults_are_their_union(faults: list, down: range,
+                                                    actions: list) -> None:
+    """A restart that begins while the agent is down for another one extends the
+    downtime to the later end (one new process, one rejoin); a crash is final: no rejoin
+    and no new process after it, nor a second loss."""
+    swarm = _Swarm(*faults, vehicle={"on_crash": "hover"})  # a crashed body stays alive
+    world, netem = swarm.run(200)
+    assert world[1] == set(down) and netem[1] == set(down)
+    assert [(k, a) for k, _, a in swarm.actions] == actions
+    crashes = sum(f["kind"] == "crash" for f in faults)
+    assert [e[1] for e in swarm.events if e[0] == "lost"] == ([1] if crashes else [])
+    assert swarm.world.lost == ({1: "crash fault"} if crashes else {})
+
+
+def test_a_live_freeze_or_restart_overlapping_a_scripted_one_is_their_union() -> None:
+    swarm = _Swarm(_on1("freeze", 5.0, 2.0), {**_on1("restart", 5.0, 1.0), "target": 2})
+    world, netem = swarm.run(120, requests={
+        60: {"kind": "freeze", "target": 1, "duration_s": 2.0},     # 6.0-8.0 s, live
+        55: {"kind": "restart", "target": 2, "duration_s": 2.0}})   # 5.5-7.5 s, live
+    assert world[1] == netem[1] == set(range(50, 80))
+    assert world[2] == netem[2] == set(range(50, 75))
+    assert sorted(swarm.actions) == [(50, 1, "stop"), (50, 2, "kill"), (50, 2, "spawn"),
+                                     (80, 1, "cont")]
+    live = [e[2] for e in swarm.events if e[0] == "fault" and e[2]["live"]]
+    assert {(d["kind"], d["phase"], d["k"]) for d in live} == {
+        ("restart", "start", 55), ("freeze", "start", 60), ("restart", "end", 75),
+        ("freeze", "end", 80)}
+
+
+def _state(pid: int) -> str:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+
+
+def _until(pred: Any, timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+class _Launcher:
+    """emulator.procfaults.ProcessFaults on real (sleeping) processes, one per agent id,
+    with every signal it sends recorded."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch, n: int = 3) -> None:
+        import os
+
+        from emulator import procfaults
+        from emulator.launcher import Child
+
+        self.started: list[subprocess.Popen] = []
+        self.signals: list[tuple[int, int]] = []  # (agent, signal)
+
+        def child(name: str) -> Child:
+            popen = subprocess.Popen(["sleep", "60"], start_new_session=True)
+            self.started.append(popen)
+            return Child(name, popen, Path(os.devnull))
+
+        self.children = {i: child(f"agent{i}") for i in range(n)}
+        self.spawned: list[tuple[int, int]] = []
+
+        def spawn(i: int, incarnation: int) -> Child:
+            self.spawned.append((i, incarnation))
+            return child(f"agent{i}.r{incarnation}")
+
+        real = os.killpg
+
+        def killpg(pid: int, sig: int) -> None:
+            agent = next(i for i, c in self.children.items() if c.popen.pid == pid)
+            self.signals.append((agent, sig))
+            real(pid, sig)
+
+        monkeypatch.setattr(procfaults.os, "killpg", killpg)
+        self.pf = procfaults.ProcessFaults(self.children, spawn)
+
+    def event(self, spec: Any, phase: str, agent: int = 1) -> None:
+        from emulator.faults import event_data
+        from emulator.protocol import Event
+
+        k = spec.start_k(0.1) if phase == "start" else spec.end_k(0.1)
+        self.pf.on_event(Event(t=k * 0.1, kind="fault", id=agent, text="",
+                               data=event_data(spec, phase, k, k * 0.1)))
+
+    def close(self) -> None:
+        for p in self.started:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+
+
+def test_launcher_continues_a_frozen_process_only_at_the_last_freeze_end(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import signal
+
+    from emulator.faults import Freeze
+
+    launcher = _Launcher(monkeypatch)
+    pid = launcher.children[1].popen.pid
+    try:
+        f0 = Freeze(at_s=5.0, duration_s=1.0, targets=(1,), fault_id=0)
+        f1 = Freeze(at_s=5.5, duration_s=2.0, targets=(1,), fault_id=1)
+        launcher.event(f0, "start")
+        assert _until(lambda: _state(pid) == "T")
+        launcher.event(f1, "start")
+        launcher.event(f0, "end")   # fault 1 still holds it: stays stopped
+        time.sleep(0.2)
+        assert _state(pid) == "T"
+        assert launcher.signals == [(1, signal.SIGSTOP)]
+        launcher.event(f1, "end")   # the last one: continued, once
+        assert _until(lambda: _state(pid) in ("S", "R"))
+        assert launcher.signals == [(1, signal.SIGSTOP), (1, signal.SIGCONT)]
+        assert launcher.pf.frozen == set()
+        launcher.pf.release()       # nothing stopped: nothing more to send
+        assert launcher.signals == [(1, signal.SIGSTOP), (1, signal.SIGCONT)]
+    finally:
+        launcher.close()
+
+
+def test_launcher_keeps_one_process_per_id_through_overlapping_restarts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two restarts overlap before the launcher's loop polls (a fast lockstep run): one
+    SIGKILL, one new process; a crash then kills it and no restart brings it back."""
+    import signal
+
+    from emulator.faults import Crash, Restart
+
+    launcher = _Launcher(monkeypatch)
+    first = launcher.children[1].popen
+    try:
+        r0 = Restart(at_s=5.0, duration_s=3.0, targets=(1,), fault_id=0)
+        r1 = Restart(at_s=6.0, duration_s=1.0, targets=(1,), fault_id=1)
+        launcher.event(r0, "start")
+        launcher.event(r1, "start")
+        t0 = time.monotonic()
+        launcher.pf.poll()
+        assert time.monotonic() - t0 < 4.0  # nothing waited on a live process
+        assert launcher.spawned == [(1, 1)]
+        assert first.poll() is not None
+        alive = [p for p in launcher.started if p.poll() is None]
+        assert len(alive) == 3 and launcher.children[1].popen in alive  # one per id
+        launcher.event(r1, "end")
+        launcher.event(r0, "end")
+        launcher.pf.poll()
+        assert launcher.spawned == [(1, 1)]
+        second = launcher.children[1].popen
+        launcher.event(Crash(at_s=9.0, targets=(1,), fault_id=2), "start")
+        assert _until(lambda: second.poll() is not None)
+        launcher.event(Restart(at_s=10.0, duration_s=1.0, targets=(1,), fault_id=3), "start")
+        launcher.pf.poll()
+        assert launcher.spawned == [(1, 1)]  # a crash is final
+        assert launcher.signals == [(1, signal.SIGKILL), (1, signal.SIGKILL)]
+        # a restart whose new process is not started yet when a crash comes: none is
+        r4 = Restart(at_s=5.0, duration_s=3.0, targets=(2,), fault_id=4)
+        launcher.event(r4, "start", agent=2)
+        launcher.event(Crash(at_s=6.0, targets=(2,), fault_id=5), "start", agent=2)
+        launcher.pf.poll()
+        assert launcher.spawned == [(1, 1)]
+        assert [p for p in launcher.started if p.poll() is None] == [launcher.children[0].popen]
+    finally:
+        launcher.close()
+
+
+OVERLAPPING = """
+[run]
+name = "overlapping_faults"
+duration_s = 6.0
+hover_s = 3.0
+seed = 6
+[swarm]
+n = 6
+[[faults]]   # agent 1: two overlapping freezes, 5.0-6.0 s and 5.5-7.5 s
+at_s = 5.0
+kind = "freeze"
+target = 1
+duration_s = 1.0
+[[faults]]
+at_s = 5.5
+kind = "freeze"
+target = 1
+duration_s = 2.0
+[[faults]]   # agent 2: a freeze within a freeze, 4.0-8.0 s and 5.0-6.0 s
+at_s = 4.0
+kind = "freeze"
+target = 2
+duration_s = 4.0
+[[faults]]
+at_s = 5.0
+kind = "freeze"
+target = 2
+duration_s = 1.0
+[[faults]]   # agent 3: a restart within a restart, 4.0-7.0 s and 5.0-6.0 s
+at_s = 4.0
+kind = "restart"
+target = 3
+duration_s = 3.0
+[[faults]]
+at_s = 5.0
+kind = "restart"
+target = 3
+duration_s = 1.0
+[[faults]]   # agent 4: a restart 4.0-6.0 s, a freeze 5.0-7.0 s from within it
+at_s = 4.0
+kind = "restart"
+target = 4
+duration_s = 2.0
+[[faults]]
+at_s = 5.0
+kind = "freeze"
+target = 4
+duration_s = 2.0
+[[faults]]   # agent 5: a freeze 4.0-7.0 s, a restart 5.0-6.0 s within it
+at_s = 4.0
+kind = "freeze"
+target = 5
+duration_s = 3.0
+[[faults]]
+at_s = 5.0
+kind = "restart"
+target = 5
+duration_s = 1.0
+"""
+
+
+@pytest.mark.integration
+def test_overlapping_freezes_and_restarts_run_to_the_end_as_their_union(tmp_path: Path,
+                                                                        run_id: str) -> None:
+    """They hung the lockstep run at the first fault's end (the world waited for an
+    answer netem's silence kept from coming; a second process for agent 3)."""
+    scenario = _write(tmp_path, OVERLAPPING)
+    a = run_swarm(tmp_path / "a", str(scenario), run_id=run_id + "a", timeout_s=150.0)
+    assert a["completed"] and a["lost_agents"] == [] and a["truth_frames"] == 91
+    recs = _records(tmp_path / "a" / "run.mcap")
+    answered = {i: {r["k"] for r in recs["ref"] if r["id"] == i} for i in range(6)}
+    frames = set(range(90))
+    assert answered[0] == frames
+    assert answered[1] == frames - set(range(50, 75))   # the union: 5.0-7.5 s
+    assert answered[2] == frames - set(range(40, 80))   # the outer one: 4.0-8.0 s
+    assert answered[3] == frames - set(range(40, 70))   # the outer one: 4.0-7.0 s
+    assert answered[4] == frames - set(range(40, 70))   # restart, then frozen: 4.0-7.0 s
+    assert answered[5] == frames - set(range(40, 70))   # the freeze: 4.0-7.0 s
+    logs = sorted(p.name for p in (tmp_path / "a" / "logs").glob("agent*.log"))
+    assert logs == ["agent0.log", "agent1.log", "agent2.log", "agent3.log", "agent3.r1.log",
+                    "agent4.log", "agent4.r1.log", "agent5.log", "agent5.r1.log"]
+    for i in (3, 4, 5):  # one new process each, with a fresh stack (not two)
+        seqs = [tx["seq"] for r in recs["ref"] if r["id"] == i for tx in r["tx"]]
+        assert seqs.count(0) == 2, i
+    b = run_swarm(tmp_path / "b", str(scenario), "--engine", "inprocess",
+                  run_id=run_id + "b", timeout_s=150.0)
+    assert b["completed"] and b["truth_digest"] == a["truth_digest"]

@@ -8,6 +8,10 @@ deterministic with process faults. It also executes its own kinds: ``gnss``
 (odometry), ``uvdar`` (detections), ``wind`` (gusts) and what a crashed body does
 (``vehicle.on_crash``), and it announces every fault's start and end as an ``event``
 of kind ``fault`` (live ones included: it is where live requests are scheduled).
+Faults that overlap act as their union (docs/faults.md, "Overlapping faults"): an agent
+is frozen, down or without odometry while any such fault on it is active; a restart
+that starts while it is down for another one lets it rejoin at the last one's end; a
+crash is final.
 
 No Zenoh here: the server calls :meth:`WorldFaults.begin_frame` once per frame and
 passes odometry and detections through it.
@@ -63,6 +67,10 @@ class WorldFaults:
         self.lost: dict[int, str] = {}  # crashed (or failed to rejoin): read by the server
         self._incarnation: dict[int, int] = {}  # liveliness PUTs seen per agent
         self._rejoin_after: dict[int, int] = {}
+        # (kind, agent) -> ids of the active faults of that kind holding the agent (freeze,
+        # restart, gnss dropout): overlapping ones act as their union, it is free once
+        # the last one ends
+        self._holds: dict[tuple[str, int], set[int]] = {}
         self.gust = model.gust  # per-UAV wind added to [world] wind_mps
         self._cams = None
         self._cam_names = camera_names(scenario.uvdar.cameras)
@@ -129,28 +137,39 @@ class WorldFaults:
 
     def _start(self, spec: Fault, k: int, t: float) -> None:
         model = self.model
-        live = [i for i in spec.targets if model.alive[i]]
-        if isinstance(spec, (Crash, Restart)):
+        # a crash is final: no process fault acts on a lost agent again (nor is it lost twice)
+        live = [i for i in spec.targets if model.alive[i] and i not in self.lost]
+        if isinstance(spec, Crash):
             with self._lock:
                 self.down.update(live)
-                if isinstance(spec, Restart):
-                    for i in live:
-                        self._rejoin_after[i] = self._incarnation.get(i, 0)
-            if isinstance(spec, Crash):
+                for i in live:  # no rejoin: a restart it was down for ends without one
+                    self._rejoin_after.pop(i, None)
+                    self._holds.pop((Restart.KIND, i), None)
+            for i in live:
+                self.lost[i] = "crash fault"
+                if self.sc.vehicle.on_crash == "fall":
+                    # motors off: the body sinks to the ground (at the vehicle's climb
+                    # rate) and leaves the world at touch-down
+                    pos = model.positions()[i]
+                    model.set_reference(i, float(pos[0]), float(pos[1]), 0.0,
+                                        float(model.yaw[i]), world_frame=True)
+                    self.falling.add(i)
+        elif isinstance(spec, Restart):
+            with self._lock:
                 for i in live:
-                    self.lost[i] = "crash fault"
-                    if self.sc.vehicle.on_crash == "fall":
-                        # motors off: the body sinks to the ground (at the vehicle's climb
-                        # rate) and leaves the world at touch-down
-                        pos = model.positions()[i]
-                        model.set_reference(i, float(pos[0]), float(pos[1]), 0.0,
-                                            float(model.yaw[i]), world_frame=True)
-                        self.falling.add(i)
+                    if not self._hold(spec, i):  # down already: the downtime is the union
+                        continue
+                    self.down.add(i)
+                    self._rejoin_after[i] = self._incarnation.get(i, 0)
         elif isinstance(spec, Freeze):
             with self._lock:
+                for i in live:
+                    self._hold(spec, i)
                 self.frozen.update(live)
         elif isinstance(spec, Gnss) and spec.dropout:
             with self._lock:
+                for i in live:
+                    self._hold(spec, i)
                 self.dropout.update(live)
         elif isinstance(spec, Wind):
             for i in spec.targets:
@@ -160,19 +179,40 @@ class WorldFaults:
             for i in live:
                 self.emit(t, "lost", i, f"agent {i} lost (crash fault {spec.fault_id})", {})
 
+    def _hold(self, spec: Fault, agent: int) -> bool:
+        """Count ``spec`` among the active faults of its kind on ``agent``; True when it
+        is the only one (call with the lock held)."""
+        held = self._holds.setdefault((spec.KIND, agent), set())
+        held.add(spec.fault_id)
+        return len(held) == 1
+
+    def _release(self, spec: Fault, agents: list[int]) -> list[int]:
+        """Uncount ``spec`` on ``agents``; those that no other active fault of its kind
+        holds (call with the lock held)."""
+        out = []
+        for i in agents:
+            held = self._holds.get((spec.KIND, i))
+            if held is None or spec.fault_id not in held:
+                continue
+            held.discard(spec.fault_id)
+            if not held:
+                del self._holds[(spec.KIND, i)]
+                out.append(i)
+        return out
+
     def _end(self, spec: Fault, k: int, t: float) -> None:
         if isinstance(spec, Restart):
-            for i in spec.targets:
+            with self._lock:
+                free = self._release(spec, list(spec.targets))
+            for i in free:  # the last restart on it: the new process rejoins now
                 if i in self._rejoin_after:
                     self._rejoin(i, spec, t)
         elif isinstance(spec, Freeze):
             with self._lock:
-                self.frozen.difference_update(spec.targets)
+                self.frozen.difference_update(self._release(spec, list(spec.targets)))
         elif isinstance(spec, Gnss) and spec.dropout:
-            still = {i for f in self.schedule.active(k, ("gnss",)) if f is not spec
-                     and getattr(f, "dropout", False) for i in f.targets}
             with self._lock:
-                self.dropout.difference_update(set(spec.targets) - still)
+                self.dropout.difference_update(self._release(spec, list(spec.targets)))
         elif isinstance(spec, Wind):
             for i in spec.targets:
                 self.gust[i] -= spec.velocity_mps
