@@ -115,7 +115,9 @@ class NetemFaults:
                 break
             if all(f.fault_id != spec.fault_id for f in self.schedule.faults):
                 self.schedule.add(spec)
-        parts = [f for f in self.schedule.active(k, ("partition",))]
+        # overlapping partitions: the one started last is in force (a tie: the later one)
+        parts = sorted(self.schedule.active(k, ("partition",)),
+                       key=lambda f: (f.start_k(self.frame_s), f.fault_id))
         want = parts[-1].fault_id if parts else None
         if want != self._partition:
             groups = ([list(g) for g in parts[-1].groups] if parts and isinstance(

@@ -856,3 +856,48 @@ def test_overlapping_freezes_and_restarts_run_to_the_end_as_their_union(tmp_path
     b = run_swarm(tmp_path / "b", str(scenario), "--engine", "inprocess",
                   run_id=run_id + "b", timeout_s=150.0)
     assert b["completed"] and b["truth_digest"] == a["truth_digest"]
+
+
+def test_overlapping_camera_faults_kill_the_union_of_their_cameras() -> None:
+    """Straight ahead lies in the left and the right camera's fields, not the back one's:
+    one of them dead still sees it; both dead (two faults at once), nothing does."""
+    swarm = _Swarm({"kind": "uvdar", "at_s": 5.0, "duration_s": 3.0, "target": 1,
+                    "cameras": ["left"]},
+                   {"kind": "uvdar", "at_s": 6.0, "duration_s": 1.0, "target": 1,
+                    "cameras": ["right"]},
+                   sensing={"mode": "uvdar"}, uvdar={"cameras": "three_sided"})
+    ahead = {"x": 5.0, "y": 0.0, "z": 0.0, "id": 0}
+    behind = {"x": -5.0, "y": 0.0, "z": 0.0, "id": 2}
+    seen = {}
+    for k in (40, 55, 65, 75, 85):
+        swarm.world.begin_frame(k, k * 0.1)
+        seen[k] = [d["id"] for d in swarm.world.detections(k, {1: [ahead, behind],
+                                                               3: [ahead]})[1]]
+    assert seen == {40: [0, 2], 55: [0, 2], 65: [2], 75: [0, 2], 85: [0, 2]}
+
+
+def test_overlapping_partitions_the_one_started_last_is_in_force() -> None:
+    from emulator.protocol import Truth
+    from netem.faults import NetemFaults
+
+    class Model:
+        def __init__(self) -> None:
+            self.partitions: list = []
+
+        def update(self, partitions: list) -> None:
+            self.partitions = partitions
+
+    sc = _load({"kind": "partition", "at_s": 10.0, "duration_s": 10.0,
+                "groups": [[0, 1], [2, 3]]},
+               {"kind": "partition", "at_s": 5.0, "duration_s": 25.0,
+                "groups": [[0, 2], [1, 3]]})
+    model = Model()
+    faults = NetemFaults(sc, model)  # type: ignore[arg-type]
+    zeros = (0.0,) * 4
+    got = {}
+    for k in (0, 50, 100, 150, 200, 250, 300):
+        faults.frame(Truth(k=k, t=k * 0.1, ids=(0, 1, 2, 3), x=zeros, y=zeros, z=zeros,
+                           yaw=zeros, vx=zeros, vy=zeros, phase="swarming"))
+        got[k] = model.partitions
+    outer, inner = [[0, 2], [1, 3]], [[0, 1], [2, 3]]
+    assert got == {0: [], 50: outer, 100: inner, 150: inner, 200: outer, 250: outer, 300: []}

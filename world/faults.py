@@ -268,20 +268,24 @@ class WorldFaults:
         from world.uvdar import in_fov_xyz
 
         out = dict(detections)
+        # overlapping camera faults on one UAV: the union of their dead cameras
+        dead_of: dict[int, np.ndarray] = {}
         for f in specs:
             assert isinstance(f, UvdarFault)
             dead = (np.ones(len(self._cams), dtype=bool) if f.blind or not f.cameras else
                     np.array([name in f.cameras for name in self._cam_names]))
             for i in f.targets:
-                dets = out.get(i)
-                if not dets:
-                    continue
-                if dead.all():
-                    out[i] = []
-                    continue
-                xyz = np.array([[d["x"], d["y"], d["z"]] for d in dets], dtype=float)
-                in_dead = in_fov_xyz(xyz[:, 0], xyz[:, 1], xyz[:, 2], self._cams[dead])
-                in_live = in_fov_xyz(xyz[:, 0], xyz[:, 1], xyz[:, 2], self._cams[~dead])
-                out[i] = [d for d, gone in zip(dets, in_dead & ~in_live, strict=True)
-                          if not gone]
+                dead_of[i] = dead_of[i] | dead if i in dead_of else dead
+        for i, dead in sorted(dead_of.items()):
+            dets = out.get(i)
+            if not dets:
+                continue
+            if dead.all():
+                out[i] = []
+                continue
+            xyz = np.array([[d["x"], d["y"], d["z"]] for d in dets], dtype=float)
+            in_dead = in_fov_xyz(xyz[:, 0], xyz[:, 1], xyz[:, 2], self._cams[dead])
+            in_live = in_fov_xyz(xyz[:, 0], xyz[:, 1], xyz[:, 2], self._cams[~dead])
+            out[i] = [d for d, gone in zip(dets, in_dead & ~in_live, strict=True)
+                      if not gone]
         return out
