@@ -282,6 +282,19 @@ class SignedPublisher:
         self._pub.undeclare()
 
 
+def require_alive(session: zenoh.Session, run_id: str, role: str, connect: str,
+                  timeout_s: float = 3.0) -> None:
+    """A ProcessError unless run ``run_id``'s ``role`` holds its liveliness token on this
+    router: an operator's request to a run that is not there (a typo in ``--run``, a run
+    that ended) would otherwise go out to nobody and say it was sent."""
+    key = Keys(run_id).alive(role)
+    for reply in session.liveliness().get(key, timeout=timeout_s):
+        if reply.ok is not None:
+            return
+    raise ProcessError(f"--run {run_id}: no such run on {connect} (no {role} of that run "
+                       f"is alive there within {timeout_s:g} s); nothing was sent")
+
+
 def declare_publisher(session: zenoh.Session, key: str, lockstep: bool) -> SignedPublisher:
     """Lockstep publishers block when a queue is full (Zenoh's default for puts is to
     drop): a lost frame input would stall the barrier or leave a hole in the log.

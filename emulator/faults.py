@@ -447,6 +447,7 @@ def send_live(connect: str, run_id: str, table: Mapping[str, Any]) -> None:
     except zenoh.ZError as e:
         raise ProcessError(f"--connect {connect}: no Zenoh router answered ({e})") from e
     with session:
+        bus.require_alive(session, run_id, "world", connect)  # the world takes requests
         session.put(key, json.dumps(dict(table)))
 
 

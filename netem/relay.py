@@ -281,5 +281,6 @@ def send_set(connect: str, run_id: str, assignments: list[str]) -> dict[str, Any
         raise ConfigError("netem set: expected at least one KEY=VALUE, e.g. loss=0.3")
     validate_network(NetworkConfig(), changes)
     with bus.open_client(connect, timeout_s=5.0) as session:
+        bus.require_alive(session, run_id, "netem", connect)  # netem applies them
         session.put(Keys(run_id).netem_set, json.dumps(changes))
     return changes

@@ -107,3 +107,31 @@ def test_impaired_lockstep_runs_are_deterministic(tmp_path: Path, run_id: str) -
     # corrupted payloads reach the agents, whose validation drops and counts them
     assert a["invalid_by"]["netem"] == 0
     assert sum(a["invalid_by"]["agents"].values()) > 0
+
+
+@pytest.mark.parametrize("command", [
+    ("netem", "set", "loss=0.3"),
+    ("fault", "freeze", "--target", "1", "--for", "2"),
+])
+def test_a_request_to_a_run_that_is_not_there_is_refused(router_endpoint: str,
+                                                          command: tuple[str, ...]) -> None:
+    """`--run` with a typo (or a run that ended): no netem / world of that run is alive on
+    the router, so nothing is sent and the command says so (it used to print "sent")."""
+    import zenoh
+
+    from emulator import bus
+
+    heard: list[str] = []
+    with zenoh.open(bus.client_config(router_endpoint)) as spy:
+        spy.declare_subscriber("swarm/no-such-run/**", lambda s: heard.append(str(s.key_expr)))
+        cli = subprocess.run(swarmemu_cmd(*command, "--run", "no-such-run", "--connect",
+                                          router_endpoint),
+                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+        time.sleep(0.5)
+    assert cli.returncode == 2 and cli.stdout == "", (cli.stdout, cli.stderr)
+    lines = cli.stderr.strip().splitlines()
+    role = "netem" if command[0] == "netem" else "world"
+    assert lines == [f"swarmemu {command[0]}: error: --run no-such-run: no such run on "
+                     f"{router_endpoint} (no {role} of that run is alive there within 3 s); "
+                     "nothing was sent"]
+    assert heard == []
