@@ -19,9 +19,12 @@ Sources of each field (docs/dashboard.md repeats this for users):
   delivered a pose on it between its last two stats messages, and only if the two are
   within D_p of each other when the builder is given ``d_p_m`` (the flocking law ignores
   farther ones); with ``d_p_m`` but no netem stats yet, every pair within D_p;
-- dead agents: a liveliness DELETE of ``alive/agent/<id>``, a world ``lost`` event,
-  or an id that the truth lists but its ``alive`` field no longer does (unless a fault
-  of its own is active: a frozen or restarting agent is silent, not dead);
+- dead agents: a liveliness DELETE of ``alive/agent/<id>`` while the run goes on, a
+  world ``lost`` event, or an id that the truth lists but its ``alive`` field no longer
+  does (unless a fault of its own is active: a frozen or restarting agent is silent, not
+  dead). The agents leave when the run is over: a token that goes once the world's last
+  frame (phase ``stopped``) or its summary is in is an agent leaving, not a death, and
+  the summary's ``lost`` list has the last word on a death known only from a token;
 - network totals and the worst links (lowest delivery ratio): netem's ``netem_stats``;
 - active faults: ``fault`` events naming an agent (an event whose text starts with
   ``end``, ``clear`` or ``restore`` clears that agent's faults).
@@ -39,7 +42,7 @@ import numpy as np
 
 from emulator.fidelity import live_reasons
 from emulator.metrics import OrderSampler, order_parameter
-from emulator.mission import SWARMING_PHASE
+from emulator.mission import PHASE_OF, SWARMING_PHASE
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar, carry_links
 from emulator.scene import Obstacle  # noqa: F401  (re-exported: the dashboard API names it)
 
@@ -56,6 +59,10 @@ STALE_REF_S = 1.0
 """An agent whose latest ref is this much older than the clock is shown as stale."""
 
 _CLEARS_FAULT = ("end", "clear", "restore")
+
+_ENDED_PHASES = (PHASE_OF["stop"], PHASE_OF["land"])
+"""Mission phases of the world's last frame and after: it asks no agent for an answer
+any more (emulator/mission.py: ``stop`` takes effect on the last frame)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,6 +224,12 @@ class _AgentState:
     uvdar: Uvdar | None = None
     alive: bool = True
     lost_reported: bool = False
+    own_lost: EventView | None = None
+    """The dashboard's own ``lost`` event of its death, while the world has not reported
+    it (a ``lost`` event of the world's replaces it)."""
+    token_only: bool = False
+    """Dead only because its liveliness token went: the summary may yet call it an agent
+    leaving."""
     faults: list[str] = field(default_factory=list)
 
 
@@ -291,8 +304,7 @@ class SnapshotBuilder:
                     if not self._agents[i].faults:  # else silent by a fault (frozen, ...)
                         self._mark_dead(i, msg.t, "no longer alive in the world's truth")
                 elif i not in self._truth_alive and self._truth_alive:
-                    a = self._agents[i]  # back in the barrier: restarted
-                    a.alive, a.lost_reported = True, False
+                    self._revive(self._agents[i])  # back in the barrier: restarted
             self._truth_alive = now_alive
         self._sample_order(msg)
 
@@ -327,11 +339,11 @@ class SnapshotBuilder:
             return
         if msg.kind == "lost":
             a = self._agent(msg.id)
-            a.alive = False
-            a.lost_reported = True
+            if a.own_lost is not None:  # the world's word replaces the dashboard's own
+                self._forget_event(a.own_lost)
+            a.alive, a.lost_reported, a.own_lost, a.token_only = False, True, None, False
         elif msg.kind == "join":
-            a = self._agent(msg.id)
-            a.alive, a.lost_reported = True, False
+            self._revive(self._agent(msg.id))
         elif msg.kind == "fault":
             a = self._agent(msg.id)
             if msg.text.strip().lower().startswith(_CLEARS_FAULT):
@@ -359,14 +371,31 @@ class SnapshotBuilder:
 
     def ingest_summary(self, msg: Summary) -> None:
         self._summary = msg
+        # the world's word on who was lost (it drops an agent whose token goes mid-run):
+        # an agent whose token went as the run ended (its DELETE came before the summary,
+        # or was taken first from the same poll) left, it did not die
+        lost = set(msg.lost)
+        for i, a in self._agents.items():
+            if a.token_only and i not in lost:
+                if a.own_lost is not None:
+                    self._forget_event(a.own_lost)
+                self._revive(a)
 
     def ingest_liveliness(self, agent_id: int, alive: bool) -> None:
-        """A liveliness token ``alive/agent/<id>`` appeared (True) or vanished (False)."""
+        """A liveliness token ``alive/agent/<id>`` appeared (True) or vanished (False).
+
+        A token that vanishes once the run is over (:meth:`run_over`) is the agent leaving,
+        not a death: the world asks nobody for an answer any more."""
         a = self._agent(agent_id)
         if alive:
-            a.alive, a.lost_reported = True, False
-        else:
-            self._mark_dead(agent_id, self._now(), "liveliness token gone")
+            self._revive(a)
+        elif not self.run_over():
+            self._mark_dead(agent_id, self._now(), "liveliness token gone", world=False)
+
+    def run_over(self) -> bool:
+        """The world ended the run: its summary, or its last frame (phase ``stopped``), is in."""
+        return self._summary is not None or (self._truth is not None
+                                             and self._truth.phase in _ENDED_PHASES)
 
     def count_invalid(self, n: int = 1) -> None:
         """The app dropped ``n`` messages it could not decode."""
@@ -389,12 +418,27 @@ class SnapshotBuilder:
         t = self._clock.t if self._clock is not None else 0.0
         return max(t, self._truth.t) if self._truth is not None else t
 
-    def _mark_dead(self, agent_id: int, t: float, why: str) -> None:
+    def _mark_dead(self, agent_id: int, t: float, why: str, world: bool = True) -> None:
+        """Mark it dead, with a ``lost`` event of the dashboard's own unless one was
+        reported. ``world``: the world said so (its truth), not only a vanished token."""
         a = self._agent(agent_id)
+        if world:
+            a.token_only = False
+        elif a.alive:
+            a.token_only = True
         a.alive = False
         if not a.lost_reported:
             a.lost_reported = True
-            self._events.appendleft(EventView(t, "lost", agent_id, why, local=True))
+            a.own_lost = EventView(t, "lost", agent_id, why, local=True)
+            self._events.appendleft(a.own_lost)
+
+    @staticmethod
+    def _revive(a: _AgentState) -> None:
+        a.alive, a.lost_reported, a.own_lost, a.token_only = True, False, None, False
+
+    def _forget_event(self, ev: EventView) -> None:
+        kept = [e for e in self._events if e is not ev]
+        self._events = deque(kept, maxlen=self._events.maxlen)
 
     def _sample_order(self, f: Truth) -> None:
         self._order.add(f.t, f.phase, f.yaw)

@@ -120,7 +120,8 @@ class ReplayFeed:
             self.builder.ingest(msg)
         if self.pacer.done and not self._ended:
             # the end of the log: the run's processes have exited, as a live dashboard sees
-            # them leave (their liveliness tokens go) once the run is over
+            # them leave (their liveliness tokens go) once the run is over; after the
+            # summary that is no death (SnapshotBuilder.ingest_liveliness)
             self._ended = True
             for i in self._agents:
                 self.builder.ingest_liveliness(i, False)

@@ -33,7 +33,7 @@ from dashboard.render import (
 )
 from dashboard.snapshot import EVENTS_KEPT, Obstacle, Snapshot, SnapshotBuilder
 from emulator.metrics import settling_time, steady_state
-from emulator.protocol import Clock, Event, NetemStats, Ref, Truth, Uvdar
+from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar
 
 ROOT = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT = 120, 40
@@ -266,6 +266,103 @@ def test_truth_alive_marks_dead_once_and_world_event_is_not_duplicated() -> None
         ("lost", "frozen (barrier timeout)")]
     b2.ingest_liveliness(0, alive=True)  # restarted
     assert b2.snapshot().agents[0].alive
+
+
+def _end_of_run(b: SnapshotBuilder, n: int, t: float = 30.1,
+                lost: tuple[int, ...] = ()) -> None:
+    """The world's last frame (phase stopped, the world asks no answer) and its summary."""
+    b.ingest(clock(t, n, alive=n - len(lost)))
+    b.ingest(truth(t, grid_xy(n), [0.5] * n, phase="stopped",
+                   alive=tuple(i for i in range(n) if i not in lost)))
+    b.ingest(Summary(t=t, wall_s=t / 4, frames=round(t * 10) + 1, lost=lost,
+                     lost_why=("crash fault",) * len(lost), invalid=0, contacts=0,
+                     completed=True))
+
+
+def test_agents_leaving_after_the_summary_are_not_lost() -> None:
+    # a normal run: the agents' processes exit once the summary is in, their tokens go
+    b = flock(4)
+    _end_of_run(b, 4)
+    for i in range(4):
+        b.ingest_liveliness(i, alive=False)
+    s = b.snapshot()
+    assert s.finished and s.dead == () and s.alive == 4
+    assert [a.alive for a in s.agents] == [True] * 4
+    assert not any(e.kind == "lost" for e in s.events)
+    assert status_line(s) == ("run r1 lockstep t=30.1/250.0s rtf=4.00 agents=4/4 "
+                              "phase=stopped mu=1.00 t*=0s invalid=0 finished")
+
+
+def test_agents_leaving_in_the_last_frame_before_the_summary_are_not_lost() -> None:
+    # the world's last frame is in (phase stopped): it asks nobody for an answer any more
+    b = flock(3)
+    b.ingest(truth(30.1, grid_xy(3), [0.5] * 3, phase="stopped"))
+    b.ingest_liveliness(1, alive=False)
+    s = b.snapshot()
+    assert not s.finished and s.dead == () and s.events == ()
+
+
+def test_tokens_taken_before_the_summary_of_the_same_poll_are_not_lost() -> None:
+    # the live feed takes liveliness changes (ordered) before the summary (newest per key)
+    # of one poll, and a token can overtake the summary: the summary has the last word
+    b = flock(4)
+    b.ingest(clock(30.0, 4))
+    for i in (2, 0):
+        b.ingest_liveliness(i, alive=False)
+    assert [a.id for a in b.snapshot().dead] == [0, 2]  # what it knew then
+    _end_of_run(b, 4)
+    s = b.snapshot()
+    assert s.dead == () and s.alive == 4
+    assert not any(e.kind == "lost" for e in s.events)
+
+
+def test_a_death_mid_run_stays_lost_at_the_end() -> None:
+    # agent 1 killed mid-run: its token goes, the world reports it lost and drops it from
+    # the barrier; the others leave after the summary, which lists 1 as lost
+    b = flock(4, t_end_s=10.0)
+    b.ingest(Event(t=10.0, kind="lost", id=1, text="agent 1 lost (crash fault 0)"))
+    b.ingest_liveliness(1, alive=False)
+    xy = grid_xy(4)
+    b.ingest(clock(10.1, 4, alive=3))
+    b.ingest(truth(10.1, xy, [0.5] * 4, alive=(0, 2, 3)))
+    _end_of_run(b, 4, t=20.0, lost=(1,))
+    for i in (0, 2, 3):
+        b.ingest_liveliness(i, alive=False)
+    s = b.snapshot()
+    assert [a.id for a in s.dead] == [1] and s.alive == 3
+    assert [(e.kind, e.id, e.local) for e in s.events if e.kind == "lost"] == [
+        ("lost", 1, False)]
+    assert "agents=3/4 lost=1 phase=stopped" in status_line(s)
+    # its token went before the world's event came (the launcher kills a crashed agent
+    # as the world announces the fault): the world's event replaces the dashboard's own
+    b3 = flock(4, t_end_s=10.0)
+    b3.ingest_liveliness(1, alive=False)
+    b3.ingest(Event(t=10.0, kind="lost", id=1, text="agent 1 lost (crash fault 0)"))
+    _end_of_run(b3, 4, t=20.0, lost=(1,))
+    s3 = b3.snapshot()
+    assert [a.id for a in s3.dead] == [1]
+    assert [(e.kind, e.id, e.local) for e in s3.events] == [("lost", 1, False)]
+    # the truth that no longer lists it as alive taken before the world's fault and lost
+    # events (the live feed's subscribers are threads of their own): the same
+    b4 = flock(4, t_end_s=10.0)
+    b4.ingest(truth(10.1, grid_xy(4), [0.5] * 4, alive=(0, 2, 3)))
+    assert [(e.id, e.text) for e in b4.snapshot().events] == [
+        (1, "no longer alive in the world's truth")]
+    b4.ingest(Event(t=10.1, kind="fault", id=1, text="fault 0: crash"))
+    b4.ingest(Event(t=10.1, kind="lost", id=1, text="agent 1 lost (crash fault 0)"))
+    assert [(e.kind, e.id, e.local) for e in b4.snapshot().events if e.kind == "lost"] == [
+        ("lost", 1, False)]
+    # known only from its token (the world's event not heard, e.g. attached late):
+    # the summary lists it lost, so it stays lost with the dashboard's own event
+    b2 = flock(4, t_end_s=10.0)
+    b2.ingest_liveliness(3, alive=False)
+    _end_of_run(b2, 4, t=20.0, lost=(3,))
+    for i in (0, 1, 2):
+        b2.ingest_liveliness(i, alive=False)
+    s2 = b2.snapshot()
+    assert [a.id for a in s2.dead] == [3]
+    assert [(e.kind, e.id, e.text) for e in s2.events if e.kind == "lost"] == [
+        ("lost", 3, "liveliness token gone")]
 
 
 def test_events_newest_first_and_bounded() -> None:

@@ -51,7 +51,10 @@ def test_replay_of_a_finished_run_reproduces_the_live_dashboards_final_snapshot(
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_id = f"rep{uuid.uuid4().hex[:8]}"
-    scenario_path = ROOT / "scenarios/thesis_exchange.toml"
+    # agent 1 dies mid-run (SIGKILL at 8 s): a death; the others leave at the end
+    scenario_path = tmp_path / "crash.toml"
+    scenario_path.write_text((ROOT / "scenarios/thesis_exchange.toml").read_text()
+                             + '\n[[faults]]\nat_s = 8.0\nkind = "crash"\ntarget = 1\n')
     args = ["--set", "run.hover_s=2", "--duration", "15"]
     with zenoh.open(router_config(endpoint)), open_client(endpoint) as session, \
             Feed.for_scenario(session, run_id, load(scenario_path, ["run.hover_s=2",
@@ -59,7 +62,7 @@ def test_replay_of_a_finished_run_reproduces_the_live_dashboards_final_snapshot(
         run = subprocess.Popen(
             [sys.executable, "-m", "emulator", "run", str(scenario_path), *args,
              "--no-dashboard", "--quiet", "--connect", endpoint, "--run-id", run_id,
-             "--out", str(tmp_path)],
+             "--out", str(tmp_path / "out")],
             cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE, start_new_session=True)
         try:
@@ -76,8 +79,12 @@ def test_replay_of_a_finished_run_reproduces_the_live_dashboards_final_snapshot(
             if run.poll() is None:
                 os.killpg(run.pid, signal.SIGKILL)
                 run.wait(timeout=10)
-    assert live.finished and live.psi_series and live.alive == 0
-    log = load_log(tmp_path / "run.mcap")
+    # the agents that left after the summary are not lost; the one killed mid-run is
+    assert live.finished and live.psi_series
+    assert [a.id for a in live.dead] == [1] and live.alive == 3 and live.expected == 4
+    assert [(e.kind, e.id, e.local) for e in live.events if e.kind == "lost"] == [
+        ("lost", 1, False)]
+    log = load_log(tmp_path / "out" / "run.mcap")
     assert log.run_id == run_id
     now = [0.0]
     replayed = ReplayFeed(log, speed=1e6, clock=lambda: now[0])
@@ -89,13 +96,10 @@ def test_replay_of_a_finished_run_reproduces_the_live_dashboards_final_snapshot(
     a, b = dataclasses.asdict(live), dataclasses.asdict(snap)
     for key in _NOT_COMPARED:
         a.pop(key, None), b.pop(key, None)
-    # agents leave at the end in no particular order: their liveliness events as a set,
-    # and without their times: the live view stamps a vanished token with the sim time it
-    # has read so far, which on a loaded machine can be a frame or two behind the end
+    # events of one sim time from different publishers (world, netem) in either order; the
+    # agents leaving at the end add none of the dashboard's own in either view
     def _events(evs: list) -> list:
-        evs = [dict(e, t_s=None) if e["local"] and e["text"] == "liveliness token gone" else e
-               for e in evs]
-        return sorted(evs, key=lambda v: (v["t_s"] is None, v["t_s"] or 0.0, v["kind"], v["id"]))
+        return sorted(evs, key=lambda v: (v["t_s"], v["kind"], v["id"], v["text"]))
 
     a["events"], b["events"] = _events(a["events"]), _events(b["events"])
     differing = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
