@@ -400,8 +400,20 @@ def order_message(t_s: float, truth: Truth, neighbours: Mapping[int, int]) -> di
             "neighbours_min": min(vals) if vals else 0}
 
 
+#: refs kept per agent for frames to come (answers to the newest truth's frame or later):
+#: one or two in a run; a bound for a truth stream that stopped while refs go on
+PENDING_REFS_KEPT = 16
+
+
 class FoxgloveFeed:
-    """Messages of a run in, Foxglove messages out (10 Hz of sim time for the scene)."""
+    """Messages of a run in, Foxglove messages out (10 Hz of sim time for the scene).
+
+    The frame of truth k draws each agent as of its newest ref fed so far that answers an
+    earlier frame (``ref.k < truth.k``: ref k-1 in lockstep, whose reference brought it to
+    frame k's pose): its state, links and neighbour count. A ref of frame k or later is
+    kept for the frames after it, so the scene does not depend on whether a ref came before
+    or after the truth (the recorder feeds its log order, the live bridge its arrival order
+    across subscriber threads)."""
 
     def __init__(self, setup: SceneSetup, period_s: float = SCENE_PERIOD_S) -> None:
         self.setup = setup
@@ -413,12 +425,15 @@ class FoxgloveFeed:
         self.drawn: set[int] = set()
         self.next_t: float | None = None
         self._encoder: SceneEncoder | None = None
+        self._pending: dict[int, list[Ref]] = {}  # per agent, refs not usable yet
+        self._used_k: dict[int, int] = {}  # per agent, k of the ref drawn
 
     def feed(self, msg: Message) -> list[tuple[str, dict[str, Any]]]:
         if isinstance(msg, Ref):
-            self.states[msg.id] = msg.state
-            self.links[msg.id] = tuple(sorted(set(msg.rx_src)))
-            self.neighbours[msg.id] = msg.neighbours
+            pending = self._pending.setdefault(msg.id, [])
+            pending.append(msg)
+            if len(pending) > PENDING_REFS_KEPT:
+                del pending[0]
             return []
         if isinstance(msg, Event):
             if msg.kind == "fault" and msg.id >= 0:
@@ -441,7 +456,28 @@ class FoxgloveFeed:
     def frame(self, truth: Truth) -> list[tuple[str, dict[str, Any]]]:
         return self._frame(truth, encoded=False)
 
+    def _use_refs_before(self, k: int) -> None:
+        """Each agent's newest pending ref answering a frame before ``k`` becomes the one
+        drawn (unless an older frame's); the refs of frame ``k`` on stay pending."""
+        for i, pending in self._pending.items():
+            if not pending:
+                continue
+            newest: Ref | None = None
+            later: list[Ref] = []
+            for r in pending:
+                if r.k >= k:
+                    later.append(r)
+                elif newest is None or r.k >= newest.k:
+                    newest = r
+            if newest is not None and newest.k >= self._used_k.get(i, -1):
+                self._used_k[i] = newest.k
+                self.states[i] = newest.state
+                self.links[i] = tuple(sorted(set(newest.rx_src)))
+                self.neighbours[i] = newest.neighbours
+            self._pending[i] = later
+
     def _frame(self, truth: Truth, encoded: bool) -> list[tuple[str, Any]]:
+        self._use_refs_before(truth.k)
         live = set(truth.ids)
         gone = sorted(self.drawn - live)
         due = self.next_t is None or truth.t >= self.next_t - 1e-9

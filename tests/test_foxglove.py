@@ -33,10 +33,13 @@ def _truth(k: int, ids: tuple[int, ...], yaw: float = 0.3) -> Truth:
                  alive=ids)
 
 
-def _ref(i: int, rx_src: tuple[int, ...]) -> Ref:
-    return Ref(k=1, t=0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+def _ref(i: int, rx_src: tuple[int, ...], k: int = 0, state: str = "swarming") -> Ref:
+    return Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state=state,
                neighbours=len(rx_src), input_age_s=0.1, invalid=0, rx_src=rx_src,
                rx_seq=(0,) * len(rx_src), rx_tx_s=(0.0,) * len(rx_src))
+
+
+SETUP = SceneSetup(d_p_m=10.8, obstacles=(), cameras_rad=())
 
 
 def _validate(topic: str, obj: dict) -> None:
@@ -65,8 +68,8 @@ def test_feed_scene_validates_one_entity_per_live_uav_and_deletes_the_lost() -> 
                                               {"polygon": [[0, 0], [1, 0], [1, 1]]}),
                        cameras_rad=((math.radians(70), math.pi), (math.radians(-70), math.pi)))
     feed = FoxgloveFeed(setup)
-    assert feed.feed(_ref(0, (1, 2, 3))) == []
-    out = dict(feed.feed(_truth(0, (0, 1, 2, 3))))
+    assert feed.feed(_ref(0, (1, 2, 3))) == []  # agent 0's answer to frame 0
+    out = dict(feed.feed(_truth(1, (0, 1, 2, 3))))
     assert set(out) == {SCENE_TOPIC, TF_TOPIC, ORDER_TOPIC}
     for topic, obj in out.items():
         _validate(topic, obj)
@@ -98,15 +101,85 @@ def test_feed_scene_validates_one_entity_per_live_uav_and_deletes_the_lost() -> 
     assert out[ORDER_TOPIC]["psi"] == pytest.approx(1.0)
     assert out[ORDER_TOPIC]["neighbours"] == {"0": 3, "1": 0, "2": 0, "3": 0}
     # the next truth frame is inside the 10 Hz period only when it is 0.1 s later
-    assert feed.feed(_truth(0, (0, 1, 2, 3))) == []
+    assert feed.feed(_truth(1, (0, 1, 2, 3))) == []
     # agent 2 lost: its entities go away in the next update, even between periods
-    out = dict(feed.feed(_truth(1, (0, 1, 3))))
+    out = dict(feed.feed(_truth(2, (0, 1, 3))))
     _validate(SCENE_TOPIC, out[SCENE_TOPIC])
     dels = {d["id"] for d in out[SCENE_TOPIC]["deletions"]}
     assert {"uav/2", "state/2", "dp/2", "links/2", "fov/2"} <= dels
     assert "uav/2" not in {e["id"] for e in out[SCENE_TOPIC]["entities"]}
-    out = dict(feed.feed(_truth(2, (0, 1, 3))))
+    out = dict(feed.feed(_truth(3, (0, 1, 3))))
     assert out[SCENE_TOPIC]["deletions"] == []
+
+
+def _links(out: dict, i: int) -> list[float]:
+    """The x of each neighbour UAV ``i``'s links reach in a scene (x = 4 id)."""
+    [ent] = [e for e in out[SCENE_TOPIC]["entities"] if e["id"] == f"links/{i}"]
+    if not ent["lines"]:
+        return []
+    line = ent["lines"][0]
+    return [line["points"][v]["x"] for v in line["indices"][1::2]]
+
+
+def _state(out: dict, i: int) -> str:
+    [ent] = [e for e in out[SCENE_TOPIC]["entities"] if e["id"] == f"state/{i}"]
+    return {m["key"]: m["value"] for m in ent["metadata"]}["state"]
+
+
+@pytest.mark.parametrize("encoded", [False, True])
+def test_frame_k_draws_the_refs_of_frame_k_minus_1_whichever_came_first(encoded: bool) -> None:
+    """Truth k is drawn with each agent's newest ref of an earlier frame: in the log ref
+    k-1 is its last (truth k comes before the refs of frame k); the live bridge can get a
+    ref of frame k first, which is kept for frame k+1, not drawn with truth k."""
+    import json
+
+    def feed(f: FoxgloveFeed, msg: object) -> dict:
+        if encoded:
+            return {t: json.loads(d) for t, d in f.feed_encoded(msg)}  # type: ignore[arg-type]
+        return dict(f.feed(msg))  # type: ignore[arg-type]
+
+    ids = (0, 1, 2, 3)
+    log_order, ahead = FoxgloveFeed(SETUP), FoxgloveFeed(SETUP)
+    # the log's order: ref 0 (agent 0 hears 1 and 2), truth 1, ref 1 (hears 3), truth 2
+    for f in (log_order, ahead):
+        f.feed(_ref(0, (1, 2), k=0, state="hover"))
+        f.feed(_ref(1, (0,), k=0, state="hover"))
+    out_log = feed(log_order, _truth(1, ids))
+    log_order.feed(_ref(0, (3,), k=1))
+    # the bridge's: ref 1 of agent 0 and agent 1 overtake truth 1
+    ahead.feed(_ref(0, (3,), k=1))
+    ahead.feed(_ref(1, (), k=1))
+    out_ahead = feed(ahead, _truth(1, ids))
+    for out in (out_log, out_ahead):
+        assert _links(out, 0) == [4.0, 8.0]  # ref 0's: to 1 and 2, not ref 1's to 3
+        assert _links(out, 1) == [0.0]
+        assert _state(out, 0) == "hover" and _state(out, 1) == "hover"
+        assert out[ORDER_TOPIC]["neighbours"] == {"0": 2, "1": 1, "2": 0, "3": 0}
+    assert out_ahead == out_log
+    # frame 2 draws the refs of frame 1, from the log order and from the kept one
+    log_order.feed(_ref(1, (), k=1))
+    out_log, out_ahead = feed(log_order, _truth(2, ids)), feed(ahead, _truth(2, ids))
+    for out in (out_log, out_ahead):
+        assert _links(out, 0) == [12.0] and _links(out, 1) == []
+        assert _state(out, 0) == "swarming"
+        assert out[ORDER_TOPIC]["neighbours"] == {"0": 1, "1": 0, "2": 0, "3": 0}
+    assert out_ahead == out_log
+
+
+def test_a_late_ref_is_drawn_from_the_next_frame_and_never_replaces_a_newer_one() -> None:
+    feed = FoxgloveFeed(SETUP)
+    ids = (0, 1, 2)
+    feed.feed(_ref(0, (1,), k=0))
+    assert _links(dict(feed.feed(_truth(1, ids))), 0) == [4.0]
+    # ref 1 comes after truth 2 (a late answer): truth 2 still has ref 0's, truth 3 ref 1's
+    assert _links(dict(feed.feed(_truth(2, ids))), 0) == [4.0]
+    feed.feed(_ref(0, (2,), k=1))
+    feed.feed(_ref(0, (1, 2), k=3))  # an answer to frame 3: for truth 4
+    assert _links(dict(feed.feed(_truth(3, ids))), 0) == [8.0]
+    feed.feed(_ref(0, (), k=2))  # older than the one kept for truth 4
+    assert _links(dict(feed.feed(_truth(4, ids))), 0) == [4.0, 8.0]
+    feed.feed(_ref(0, (), k=2))  # older than the one drawn: ignored
+    assert _links(dict(feed.feed(_truth(5, ids))), 0) == [4.0, 8.0]
 
 
 def test_events_become_foxglove_logs_with_levels() -> None:
