@@ -1,8 +1,9 @@
 """`swarmemu foxglove`: a running swarm's scene served live over the Foxglove WebSocket protocol.
 
-Attaches read-only to a run (it subscribes to the truth, the agents' refs and the events
-and declares nothing else on the swarm's keys), turns them into the same /scene, /tf,
-/events and /order channels the recorder writes (emulator.foxglove_scene), and serves
+Attaches read-only to a run (it subscribes to the truth and the events, the run's one-level
+keys, and to the agents' refs, and declares nothing else on the swarm's keys), turns them
+into the same /scene, /tf, /events and /order channels the recorder writes
+(emulator.foxglove_scene), frame for frame (:class:`LiveScene`), and serves
 them with the foxglove-sdk WebSocket server. Open Foxglove, "Open connection", Foxglove
 WebSocket, ``ws://HOST:PORT``.
 """
@@ -12,6 +13,9 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
+from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -20,10 +24,14 @@ from emulator import bus, foxglove_scene
 from emulator.config import Scenario
 from emulator.errors import EmulatorError
 from emulator.keys import Keys, check_run_id
-from emulator.protocol import MESSAGE_TYPES, DropCounter
+from emulator.protocol import MESSAGE_TYPES, DropCounter, Message, Ref, Truth
 
 _LOG = logging.getLogger("swarmemu.foxglove")
 DEFAULT_PORT = 8765
+HOLD_MAX_S = 0.5
+"""Wall seconds, at most, a truth frame waits for the answers to the frame before."""
+HELD_MAX = 100
+"""Truth frames waiting at most (beyond, the oldest is drawn as it is)."""
 
 
 class FoxgloveServer:
@@ -55,15 +63,37 @@ class FoxgloveServer:
 
 
 class LiveScene:
-    """Zenoh samples of one run in, Foxglove messages out to ``server``."""
+    """Zenoh samples of one run in, Foxglove messages out to ``server``.
 
-    def __init__(self, scenario: Scenario, server: FoxgloveServer) -> None:
+    Each subscriber's callbacks run in a thread of their own, in the order its session
+    received them. The world's truth and events come through one subscriber (``main``),
+    so they keep the world's order (a frame's fault events before its truth, as in the
+    log); the refs come through another, so a ref can be taken before the truth of its
+    frame (the feed keeps it for the next frame) or after the next truth: the refs'
+    thread can lag by more than a frame when a lockstep run goes many times faster than
+    real time. The log has ref k-1 of every agent the world heard before truth k (the
+    recorder takes all in one subscriber), so a truth frame waits here, in a queue, until
+    every agent that answered the frame before (in the previous truth's ``alive`` and
+    still in this one) has a ref of that frame or later, or for :data:`HOLD_MAX_S`; then
+    it is drawn, after the frames before it, as the log draws it. An event taken while
+    frames wait is drawn after them, as it came."""
+
+    def __init__(self, scenario: Scenario, server: FoxgloveServer,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.feed = foxglove_scene.FoxgloveFeed(foxglove_scene.SceneSetup.from_scenario(scenario))
         self.server = server
         self.drops = DropCounter(_LOG)
         self.lock = threading.Lock()
         self.keys: Keys | None = None
         self.sent = 0
+        self.clock = clock
+        self._newest_ref: dict[int, int] = {}  # per agent, the newest frame it answered
+        self._answering: set[int] | None = None  # the last truth's alive
+        # truths waiting for answers, oldest first: (truth, the agents it waits for, since);
+        # events taken meanwhile among them, waiting for nobody but the frames before
+        self._held: deque[tuple[Message, set[int], float]] = deque()
+        self.held = 0
+        """Truth frames that waited for an answer."""
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         keys = self.keys
@@ -71,19 +101,68 @@ class LiveScene:
             return
         key = str(sample.key_expr)
         kind = keys.message_type(key)
-        cls = MESSAGE_TYPES.get(kind or "")
-        if cls is None:
+        if kind not in foxglove_scene.INPUT_TYPES:  # the clock, the summary, ...
             return
+        cls = MESSAGE_TYPES[kind]
         # not signed by this run (when it is signed), malformed, or a ref of another agent
         # than its key names: dropped and counted
         msg = bus.decode_sample(sample, cls, self.drops, owner_in_key=kind == "ref")
         if msg is None:
             return
         with self.lock:
-            for topic, obj in self.feed.feed(msg):
-                t = getattr(msg, "t", 0.0)
-                self.server.publish(topic, obj, int(round(t * 1e9)))
-                self.sent += 1
+            self.take(msg)
+
+    def take(self, msg: Message) -> None:
+        """One decoded message (the caller holds :attr:`lock`)."""
+        if isinstance(msg, Truth):
+            answered_before = self._answering
+            self._answering = set(msg.alive or msg.ids)
+            waiting: set[int] = set()
+            if answered_before is not None:
+                waiting = {i for i in answered_before & set(msg.ids)
+                           if self._newest_ref.get(i, -1) < msg.k - 1}
+            if waiting or self._held:
+                self.held += bool(waiting)
+                self._held.append((msg, waiting, self.clock()))
+                if len(self._held) > HELD_MAX:
+                    self._held[0][1].clear()  # (the oldest is always a truth that waits)
+                self._release(self.clock())
+                return
+            self._publish(msg)
+            return
+        if isinstance(msg, Ref):
+            if msg.k > self._newest_ref.get(msg.id, -1):
+                self._newest_ref[msg.id] = msg.k
+            self._publish(msg)  # kept by the feed for the frames after msg.k
+            if self._held:
+                for held, waiting, _ in self._held:
+                    if isinstance(held, Truth) and msg.k >= held.k - 1:
+                        waiting.discard(msg.id)
+                self._release(self.clock())
+            return
+        if self._held:  # an event: after the frames that came before it
+            self._held.append((msg, set(), self.clock()))
+        else:
+            self._publish(msg)
+
+    def tick(self) -> None:
+        """Draw the truth frames that waited :data:`HOLD_MAX_S` for their answers (the
+        last frame of a run has no later message to draw it)."""
+        with self.lock:
+            self._release(self.clock())
+
+    def _release(self, now: float) -> None:
+        """Draw the held truths, oldest first, while the oldest has its answers or has
+        waited long enough."""
+        held = self._held
+        while held and (not held[0][1] or now - held[0][2] >= HOLD_MAX_S):
+            self._publish(held.popleft()[0])
+
+    def _publish(self, msg: Message) -> None:
+        t_ns = int(round(getattr(msg, "t", 0.0) * 1e9))
+        for topic, obj in self.feed.feed(msg):
+            self.server.publish(topic, obj, t_ns)
+            self.sent += 1
 
 
 def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: int,
@@ -117,10 +196,13 @@ def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: 
                 run_id = found_run[0]
             keys = Keys(run_id)
             live.keys = keys
+            # the world's truth and events in one subscriber: in the world's order (with
+            # the run's other one-level keys, clock, mission, summary: few, dropped)
             subs = [session.declare_subscriber(k, live.on_sample)
-                    for k in (keys.truth, keys.agents("ref"), keys.events)]
+                    for k in (f"{keys.prefix}/*", keys.agents("ref"))]
             print(f"swarmemu foxglove: run {run_id} on ws://{host}:{server.port}", flush=True)
-            stop.wait()
+            while not stop.wait(0.1):
+                live.tick()
             for s in subs:
                 s.undeclare()
     finally:

@@ -13,12 +13,13 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 from conftest import ROOT
 
-from emulator.protocol import Truth
+from emulator.protocol import Event, Ref, Truth
 
 pytestmark = pytest.mark.integration
 
@@ -177,3 +178,203 @@ def test_a_busy_port_is_one_clear_error_that_offers_any_free_port() -> None:
             pass  # still listening
     finally:
         first.stop()
+
+
+class _Server:
+    """Stands in for FoxgloveServer: what LiveScene publishes, in order."""
+
+    def __init__(self) -> None:
+        self.out: list[tuple[str, dict, int]] = []
+
+    def publish(self, topic: str, obj: dict, log_ns: int) -> None:
+        self.out.append((topic, obj, log_ns))
+
+    def take(self) -> list[tuple[str, dict, int]]:
+        out, self.out = self.out, []
+        return out
+
+
+def _truth(k: int, alive: tuple[int, ...] = (0, 1, 2, 3)) -> Truth:
+    ids = (0, 1, 2, 3)
+    return Truth(k=k, t=k * 0.1, ids=ids, x=tuple(4.0 * i for i in ids), y=(0.0,) * 4,
+                 z=(2.5,) * 4, yaw=(0.0,) * 4, vx=(0.0,) * 4, vy=(0.0,) * 4,
+                 phase="swarming", alive=alive)
+
+
+def _ref(k: int, i: int, rx_src: tuple[int, ...] = ()) -> Ref:
+    return Ref(k=k, t=k * 0.1, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+               neighbours=len(rx_src), input_age_s=0.1, invalid=0, rx_src=rx_src,
+               rx_seq=(0,) * len(rx_src), rx_tx_s=(0.0,) * len(rx_src))
+
+
+def _links_to(out: list[tuple[str, dict, int]], i: int) -> list[float]:
+    """x of each neighbour UAV ``i``'s links reach in the one scene of ``out`` (x = 4 id)."""
+    [scene] = [obj for topic, obj, _ in out if topic == "/scene"]
+    [ent] = [e for e in scene["entities"] if e["id"] == f"links/{i}"]
+    line = ent["lines"][0] if ent["lines"] else None
+    return [line["points"][v]["x"] for v in line["indices"][1::2]] if line else []
+
+
+def _faulty(out: list[tuple[str, dict, int]], i: int) -> bool:
+    [scene] = [obj for topic, obj, _ in out if topic == "/scene"]
+    [ent] = [e for e in scene["entities"] if e["id"] == f"uav/{i}"]
+    return "FAULT" in ent["texts"][0]["text"]
+
+
+def test_live_scene_waits_for_the_answers_to_the_frame_before() -> None:
+    """Each subscriber's callbacks run in a thread of their own, so the bridge can take
+    truth k before an agent's ref k-1, even after truth k+1: the frames wait for them, in
+    order (the log has them), and are drawn with ref k-1, not with a ref k that came
+    meanwhile; an event (it comes with the truth, in the world's order) waits with them."""
+    from emulator.config import load
+    from emulator.foxglove_bridge import HOLD_MAX_S, LiveScene
+
+    server, now = _Server(), [0.0]
+    live = LiveScene(load(ROOT / "scenarios/thesis_exchange.toml"), server,  # type: ignore[arg-type]
+                     clock=lambda: now[0])
+    live.take(_truth(1))  # the first truth heard: nothing to wait for
+    assert sorted((t, ns) for t, _, ns in server.take()) == [
+        ("/order", 100_000_000), ("/scene", 100_000_000), ("/tf", 100_000_000)]
+    for i in (0, 1, 2):
+        live.take(_ref(1, i, (1, 2) if i == 0 else ()))
+    live.take(_truth(2))  # before agent 3's ref 1
+    live.take(_ref(2, 0, (3,)))  # agent 0's answer to frame 2 overtakes it too
+    live.take(Event(t=0.3, kind="fault", id=2, text="fault 0: gnss dropout"))  # frame 3's
+    live.take(_truth(3))  # and so does the next frame
+    assert server.take() == [] and live.held == 2
+    live.take(_ref(1, 3))  # truth 2 has its answers; truth 3 waits for refs 2 of 1, 2, 3
+    out = server.take()
+    assert [(t, ns) for t, _, ns in out] == [
+        ("/scene", 200_000_000), ("/tf", 200_000_000), ("/order", 200_000_000),
+        ("/events", 300_000_000)]
+    assert _links_to(out, 0) == [4.0, 8.0]  # ref 1's links, not ref 2's
+    assert not _faulty(out, 2)  # the fault starts at frame 3
+    [order] = [obj for t, obj, _ in out if t == "/order"]
+    assert order["neighbours"] == {"0": 2, "1": 0, "2": 0, "3": 0}
+    for i in (1, 2, 3):
+        live.take(_ref(2, i))
+    out = server.take()
+    assert [ns for t, _, ns in out if t == "/scene"] == [300_000_000]
+    assert _links_to(out, 0) == [12.0] and _faulty(out, 2)  # ref 2's links, the fault on
+    # agents 0 and 1 never answer frame 3: truth 4 waits HOLD_MAX_S (wall) at most
+    live.take(_truth(4, alive=(0, 2, 3)))
+    for i in (2, 3):
+        live.take(_ref(3, i))
+    now[0] += HOLD_MAX_S / 2
+    live.tick()
+    assert server.take() == [] and live.held == 3
+    now[0] += HOLD_MAX_S
+    live.tick()
+    assert [ns for t, _, ns in server.take() if t == "/scene"] == [400_000_000]
+    # every answer already in (1 is not in truth 4's alive: none asked of it): at once
+    for i in (0, 2, 3):
+        live.take(_ref(4, i))
+    live.take(_truth(5, alive=(0, 2, 3)))
+    assert [ns for t, _, ns in server.take() if t == "/scene"] == [500_000_000]
+    assert live.held == 3
+
+
+async def _serve_and_collect(url: str, start_run: Callable[[], None], ended: Callable[[], bool],
+                             topics: tuple[str, ...], quiet_s: float, timeout_s: float
+                             ) -> dict[str, dict[int, dict]]:
+    """Subscribe to ``topics``, then ``start_run()``; every message heard (topic -> log
+    time (ns) -> message) until ``ended()`` and ``quiet_s`` without one."""
+    import websockets
+
+    got: dict[str, dict[int, dict]] = {t: {} for t in topics}
+    async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+        channels: dict[str, int] = {}
+        subs: dict[int, str] = {}
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                raw = await asyncio.wait_for(ws.recv(), timeout=quiet_s)
+            except TimeoutError:
+                if ended():
+                    return got
+                continue
+            if isinstance(raw, str):
+                msg = json.loads(raw)
+                if msg["op"] == "advertise":
+                    channels.update({ch["topic"]: ch["id"] for ch in msg["channels"]})
+                    if not subs and all(t in channels for t in topics):
+                        subs = dict(enumerate(topics))
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": n, "channelId": channels[t]} for n, t in subs.items()]}))
+                        start_run()
+            else:
+                _op, sub_id, log_ns = struct.unpack_from("<BIQ", raw)
+                assert log_ns not in got[subs[sub_id]], (subs[sub_id], log_ns)  # one per frame
+                got[subs[sub_id]][log_ns] = json.loads(raw[13:])
+        raise AssertionError("the run did not end")
+
+
+def test_bridge_serves_what_the_log_holds_frame_for_frame(tmp_path: Path) -> None:
+    """A lockstep run with a crash and a GNSS fault, the bridge attached from its start:
+    every /scene, /tf and /order message it serves is the log's of the same sim time
+    (links, states and neighbour counts included, whatever order its subscribers' threads
+    took the truth, the refs and the events in)."""
+    import zenoh
+    from mcap.reader import make_reader
+
+    from emulator.bus import router_config
+
+    scenario = tmp_path / "faults.toml"
+    scenario.write_text((ROOT / "scenarios/thesis_exchange.toml").read_text()
+                        + '\n[[faults]]\nat_s = 6.0\nkind = "crash"\ntarget = 2\n'
+                        + '\n[[faults]]\nat_s = 8.0\nkind = "gnss"\nduration_s = 2.0\n'
+                        + 'target = 1\nnoise_m = 0.5\n')
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    port = _free_port()
+    run_id = f"fxl{uuid.uuid4().hex[:8]}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    topics = ("/scene", "/tf", "/order")
+    runs: list[subprocess.Popen] = []
+
+    def start_run() -> None:
+        runs.append(subprocess.Popen(
+            [sys.executable, "-m", "emulator", "run", str(scenario), "--set", "run.hover_s=2",
+             "--duration", "12", "--no-dashboard", "--quiet", "--connect", endpoint,
+             "--run-id", run_id, "--out", str(tmp_path / "out")],
+            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            start_new_session=True))
+
+    with zenoh.open(router_config(endpoint)):
+        bridge = subprocess.Popen(
+            [sys.executable, "-m", "emulator", "foxglove", "--connect", endpoint, "--run", run_id,
+             "--port", str(port), "--scenario", str(scenario)],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert bridge.stdout is not None  # its subscribers are declared once it says so
+            line = bridge.stdout.readline()
+            assert line.startswith(f"swarmemu foxglove: run {run_id} on ws://"), (
+                line + (bridge.stderr.read() if bridge.stderr else ""))
+            served = asyncio.run(_serve_and_collect(
+                f"ws://127.0.0.1:{port}", start_run, lambda: runs[0].poll() is not None,
+                topics, quiet_s=1.5, timeout_s=180))
+            assert runs[0].returncode == 0, runs[0].stderr.read() if runs[0].stderr else ""
+            bridge.send_signal(signal.SIGINT)
+            assert bridge.wait(timeout=15) == 0
+        finally:
+            for p in [bridge, *runs]:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait(timeout=10)
+    logged: dict[str, dict[int, dict]] = {t: {} for t in topics}
+    with open(tmp_path / "out" / "run.mcap", "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic in logged:
+                logged[channel.topic][message.log_time] = json.loads(message.data)
+    frames = 141  # 14 s of sim time at 10 Hz, frames 0 .. 140
+    for topic in topics:
+        assert len(logged[topic]) == frames and sorted(served[topic]) == sorted(logged[topic])
+        differing = [ns / 1e9 for ns in sorted(logged[topic])
+                     if served[topic][ns] != logged[topic][ns]]
+        assert differing == [], f"{topic}: the bridge differs from the log at t = {differing}"
+    # the run drew what is compared: links, the faults, the crashed UAV's deletion
+    scenes = list(logged["/scene"].values())
+    assert sum(bool(e["lines"]) for s in scenes for e in s["entities"]
+               if e["id"].startswith("links/")) > 50
+    assert any("FAULT" in e["texts"][0]["text"] for s in scenes for e in s["entities"]
+               if e["id"] == "uav/1")
+    assert any(d["id"] == "uav/2" for s in scenes for d in s["deletions"])
