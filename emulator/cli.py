@@ -208,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="recompute a run's report and figures from its MCAP log")
     p.add_argument("mcap", type=Path, help="run.mcap")
     p.add_argument("--out", type=Path, help="folder for report.json/order.png/trajectories.png "
-                   "(default: beside the log)")
+                   "(default: beside the log; a report.json that `swarmemu run` wrote there "
+                   "is kept, and only the figures are drawn)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
 
     p = sub.add_parser("dashboard", help="live terminal dashboard, attached read-only")
@@ -358,7 +359,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         from emulator.keys import check_run_id
 
         scenario = load_scenario(args)
-        run_id = (check_run_id(args.run_id, "--run-id") if args.run_id
+        run_id = (check_run_id(args.run_id, "--run-id") if args.run_id is not None
                   else launcher.new_run_id(scenario.run.name))
         out = args.out or Path("runs") / run_id
         if args.engine == "inprocess":
@@ -390,8 +391,16 @@ def _dispatch(args: argparse.Namespace) -> int:
             quiet_stdout()
         if report.get("failure"):
             failure = report["failure"]
-            print(f"swarmemu run: error: {failure['text']}; the report and figures "
-                  f"in {out} are from what was logged (completed: false)", file=sys.stderr)
+            what = "the report" if args.no_figures else "the report and figures"
+            if str(report.get("report_source", "")).startswith("mcap"):
+                source = "what was logged"
+            elif "log_truth_frames" in report:
+                source = (f"what the launcher saw live (the log kept "
+                          f"{report['log_truth_frames']} frames)")
+            else:
+                source = "what the launcher saw live"
+            print(f"swarmemu run: error: {failure['text']}; {what} in {out} are from "
+                  f"{source} (completed: false)", file=sys.stderr)
             if failure.get("log_tail"):
                 print(failure["log_tail"], file=sys.stderr)
             return 2
@@ -435,11 +444,18 @@ def _dispatch(args: argparse.Namespace) -> int:
         # a router has no end of its own: stopped by a signal, unless --until-done saw it
         return 0 if args.until_done and not stop.is_set() else 130
     if cmd == "report":
-        from emulator.report import report_from_mcap, write_outputs
+        from emulator.report import report_from_mcap, write_outputs, written_by_a_run
 
         report, builder = report_from_mcap(args.mcap)
         out = args.out or args.mcap.parent
-        write_outputs(report, builder, out)
+        # the run's own report.json holds what the log cannot (a failure, an interrupt, the
+        # live view of a recorder that died): draw the figures beside it, keep it
+        keep = written_by_a_run(out / "report.json", report.get("run_id"))
+        write_outputs(report, builder, out, report_json=not keep)
+        if keep:
+            print(f"swarmemu report: kept {out / 'report.json'} (the run's own: it holds "
+                  "what the log cannot, such as a failure); figures drawn from the log; "
+                  "--out DIR writes the log's report there", file=sys.stderr)
         if args.json:
             print(json.dumps(report, indent=2))
         else:

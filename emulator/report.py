@@ -261,17 +261,29 @@ def builder_keys_type(key: str, run_id: str) -> str | None:
 
 
 def write_outputs(report: dict[str, Any], builder: ReportBuilder, out_dir: Path,
-                  figures: bool = True) -> None:
-    """report.json and, with ``figures``, order.png and trajectories.png (drawn later from
-    the log by ``swarmemu report RUN.mcap`` when skipped)."""
+                  figures: bool = True, report_json: bool = True) -> None:
+    """report.json (unless ``report_json`` is False) and, with ``figures``, order.png and
+    trajectories.png (drawn later from the log by ``swarmemu report RUN.mcap`` when
+    skipped)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    if report_json:
+        (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     if not figures or not report.get("truth_frames"):
         return  # none asked for, or stopped before frame 0: nothing to draw
     from emulator import plots
 
     plots.order_plot(report, out_dir / "order.png")
     plots.trajectories_plot(builder.trajectories, report, out_dir / "trajectories.png")
+
+
+def written_by_a_run(path: Path, run_id: str | None) -> bool:
+    """``path`` is the report.json `swarmemu run` wrote for run ``run_id`` (it says whether
+    the run was interrupted, which a report from the log alone cannot know)."""
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(old, dict) and "interrupted" in old and old.get("run_id") == run_id
 
 
 def comparable(report: dict[str, Any]) -> dict[str, Any]:

@@ -241,3 +241,36 @@ def test_a_log_from_before_late_answers_were_counted_says_null_not_zero(
     assert old["fidelity"]["world"]["late_answers"] is None
     assert old["fidelity"]["world"]["answers"] is None
     assert not any("answers came after" in r for r in old["fidelity"]["reasons"])
+
+
+def test_report_beside_a_run_keeps_the_runs_report_and_draws_the_figures(
+        tmp_path: Path) -> None:
+    """`swarmemu report OUT/run.mcap` after `swarmemu run --no-figures`: the run's own
+    report.json (which holds what the log cannot: a failure, an interrupt) stays byte for
+    byte, the figures are drawn; with --out the log's report is written there."""
+    import json
+
+    out = tmp_path / "run"
+    run = subprocess.run(swarmemu_cmd("run", "scenarios/thesis_exchange.toml", "--out", str(out),
+                                      "--duration", "3", "--set", "run.hover_s=1",
+                                      "--no-figures", "--quiet"),
+                         cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert run.returncode == 0, run.stderr
+    written = (out / "report.json").read_bytes()
+    assert not (out / "order.png").exists()
+    cli = subprocess.run(swarmemu_cmd("report", str(out / "run.mcap"), "--json"), cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert cli.returncode == 0, cli.stderr
+    assert (out / "report.json").read_bytes() == written
+    assert f"kept {out / 'report.json'} (the run's own" in cli.stderr
+    for name in ("order.png", "trajectories.png"):
+        assert (out / name).stat().st_size > 1000
+    printed = json.loads(cli.stdout)
+    assert printed["truth_frames"] == json.loads(written)["truth_frames"] == 41
+    elsewhere = tmp_path / "from_log"
+    cli = subprocess.run(swarmemu_cmd("report", str(out / "run.mcap"), "--out", str(elsewhere)),
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert cli.returncode == 0, cli.stderr
+    from_log = json.loads((elsewhere / "report.json").read_text())
+    assert from_log["truth_frames"] == 41 and "interrupted" not in from_log
+    assert "kept" not in cli.stderr
