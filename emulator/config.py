@@ -26,6 +26,8 @@ from emulator.scene import (
 )
 
 INF = math.inf
+#: a wind (world.wind_mps, per axis) beyond a storm's is a typo, not weather
+WIND_MAX_MPS = 50.0
 
 
 def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
@@ -269,7 +271,8 @@ class UvdarConfig(_Typed):
 class WorldConfig(_Typed):
     obstacles: tuple[Obstacle, ...] = _f([], "list of {circle=[x, y, r]} or "
                                          "{polygon=[[x, y], ...]}", parse=parse_obstacles)
-    wind_mps: list = _f([0.0, 0.0], "constant wind velocity [x, y]", unit="m/s")
+    wind_mps: list = _f([0.0, 0.0], "constant wind velocity [x, y] (the range is each "
+                        "component's)", unit="m/s", lo=-WIND_MAX_MPS, hi=WIND_MAX_MPS)
 
 
 @dataclass(frozen=True)
@@ -411,6 +414,9 @@ def _validate_cross(s: Scenario) -> None:
     wind = s.world.wind_mps
     if not (len(wind) == 2 and all(_number(v) for v in wind)):
         raise ConfigError(f"world.wind_mps: expected [x, y] in m/s, got {wind!r}")
+    if not all(-WIND_MAX_MPS <= v <= WIND_MAX_MPS for v in wind):
+        raise ConfigError(f"world.wind_mps: {list(wind)!r} is out of range; accepted [x, y] "
+                          f"with each in [{-WIND_MAX_MPS}, {WIND_MAX_MPS}] m/s")
 
 
 def from_dict(raw: Mapping[str, Any]) -> Scenario:

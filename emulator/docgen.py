@@ -95,6 +95,8 @@ def fault_tables() -> str:
             shown = str(shown).lower() if isinstance(shown, bool) else repr(shown)
             m = f.metadata
             acc = ("one of " + ", ".join(repr(c) for c in m["choices"]) if m.get("choices")
+                   else f"[x, y], each in [{m['lo']}, {m['hi']}]"
+                   if m.get("lo") is not None and m.get("shape") == "xy"
                    else f"[{m['lo']}, {m['hi']}]" if m.get("lo") is not None else
                    {"xy": "[x, y]", "names": "list of camera names",
                     "groups": "list of lists of agent ids"}.get(m.get("shape", ""), ""))

@@ -169,9 +169,9 @@ class Gnss(Fault):
     noise_m: float = _k("extra white position noise (std per axis)", lo=0.0, hi=100.0,
                         unit="m", default=0.0)
     bias_m: tuple = _k("constant position offset [x, y]", unit="m", default=(0.0, 0.0),
-                       shape="xy")
+                       shape="xy", lo=-1000.0, hi=1000.0)
     drift_mps: tuple = _k("offset growing from the fault's start, [vx, vy]", unit="m/s",
-                          default=(0.0, 0.0), shape="xy")
+                          default=(0.0, 0.0), shape="xy", lo=-100.0, hi=100.0)
     dropout: bool = _k("no odometry at all: the agent gets no input and its vehicle holds "
                        "its last reference", default=False)
 
@@ -229,7 +229,7 @@ class Wind(Fault):
     OWNER: ClassVar[str] = WORLD
     SUMMARY: ClassVar[str] = "a gust on the targets, added to [world] wind_mps"
     velocity_mps: tuple = _k("gust velocity [vx, vy]", unit="m/s", default=(0.0, 0.0),
-                             shape="xy")
+                             shape="xy", lo=-50.0, hi=50.0)
 
     def check(self, path: str) -> None:
         if not any(self.velocity_mps):
@@ -244,7 +244,7 @@ class Spoof(Fault):
     SUMMARY: ClassVar[str] = ("a rogue transmitter broadcasts well-formed poses claiming to be "
                               "the target, offset by offset_m, through netem")
     offset_m: tuple = _k("offset of the claimed position from the target's true one [dx, dy]",
-                         unit="m", default=(5.0, 0.0), shape="xy")
+                         unit="m", default=(5.0, 0.0), shape="xy", lo=-1000.0, hi=1000.0)
     rate_hz: float = _k("broadcast rate of the spoofer", lo=0.1, hi=100.0, unit="Hz",
                         default=5.0)
 
@@ -262,6 +262,10 @@ def _check_key(path: str, f: dataclasses.Field, value: Any) -> Any:
                 and all(_number(v) for v in value)):
             raise ConfigError(f"{path}: expected [x, y] (two numbers, {meta.get('unit')}), "
                               f"got {value!r}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if lo is not None and hi is not None and not all(lo <= v <= hi for v in value):
+            raise ConfigError(f"{path}: {list(value)!r} is out of range; accepted [x, y] with "
+                              f"each in [{lo}, {hi}] {meta.get('unit')}")
         return (float(value[0]), float(value[1]))
     if shape == "names":
         if not (isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)):

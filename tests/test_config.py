@@ -143,6 +143,9 @@ BAD_SCENARIOS = [
     # NaN / inf / bool inside lists of numbers
     ({"world": {"wind_mps": [math.nan, 0.0]}}, "world.wind_mps"),
     ({"world": {"wind_mps": [True, 0.0]}}, "world.wind_mps"),
+    # a wind beyond a storm's is a typo (1e300 flew a UAV to x = 6e299 m, "ok")
+    ({"world": {"wind_mps": [60.0, 0.0]}}, "world.wind_mps: [60.0, 0.0] is out of range"),
+    ({"world": {"wind_mps": [0.0, -1e300]}}, "world.wind_mps"),
     ({"world": {"obstacles": [{"circle": [math.nan, 0, 1]}]}}, "world.obstacles[0].circle"),
     ({"world": {"obstacles": [{"circle": [0, 0, math.inf]}]}}, "world.obstacles[0].circle"),
     ({"world": {"obstacles": [{"polygon": [[0, math.nan], [1, 0], [0, 1]]}]}},

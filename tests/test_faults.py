@@ -85,6 +85,17 @@ def test_random_target_comes_from_the_run_seed() -> None:
     ({"kind": "gnss", "at_s": 1, "target": 1}, r"faults\[0\]: a gnss fault needs"),
     ({"kind": "radio", "at_s": 1, "target": 1}, r"faults\[0\]: a radio fault needs"),
     ({"kind": "wind", "at_s": 1, "target": 1}, r"faults\[0\]\.velocity_mps: expected a non-zero"),
+    # absurd magnitudes (a gust of 1e300 m/s flew a UAV to x = 6e299 m and said "ok")
+    ({"kind": "wind", "at_s": 1, "target": 1, "velocity_mps": [1e300, 0.0]},
+     r"faults\[0\]\.velocity_mps: \[1e\+300, 0\.0\] is out of range; accepted \[x, y\] with "
+     r"each in \[-50\.0, 50\.0\] m/s"),
+    ({"kind": "gnss", "at_s": 1, "target": 1, "duration_s": 1, "bias_m": [1e308, 1e308]},
+     r"faults\[0\]\.bias_m: .* is out of range; accepted \[x, y\] with each in "
+     r"\[-1000\.0, 1000\.0\] m"),
+    ({"kind": "gnss", "at_s": 1, "target": 1, "duration_s": 1, "drift_mps": [0.0, 101.0]},
+     r"faults\[0\]\.drift_mps: .* out of range"),
+    ({"kind": "spoof", "at_s": 1, "target": 1, "duration_s": 1, "offset_m": [2000.0, 0.0]},
+     r"faults\[0\]\.offset_m: .* out of range"),
     ({"kind": "partition", "at_s": 1, "groups": [[0, 1], [1, 2]]},
      r"faults\[0\]\.groups\[1\]: agent 1 is in two groups"),
     ({"kind": "partition", "at_s": 1, "groups": [[0, 9]]},
