@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -478,6 +478,27 @@ class Schedule:
 
     def next_id(self) -> int:
         return max((f.fault_id for f in self.faults), default=-1) + 1
+
+
+#: kinds that silence their targets on purpose (what they send, hear or step)
+SILENCING = ("freeze", "restart", "crash", "radio", "spoof")
+
+
+def silenced_agents(fault_events: Iterable[Mapping[str, Any]], n: int) -> frozenset[int]:
+    """Agents a fault of the run silenced on purpose (the fidelity verdict judges the
+    emulator, not the experiment): the targets of freeze, restart, crash, radio and spoof
+    faults and of gnss dropouts; every agent once a partition started."""
+    out: set[int] = set()
+    for data in fault_events:
+        if data.get("phase") != "start":
+            continue
+        kind = data.get("kind")
+        targets = [int(a) for a in data.get("targets", ()) if isinstance(a, int)]
+        if kind in SILENCING or (kind == "gnss" and data.get("params", {}).get("dropout")):
+            out.update(targets)
+        elif kind == "partition":
+            out.update(range(n))
+    return frozenset(out)
 
 
 def event_data(spec: Fault, phase: str, k: int, t: float) -> dict[str, Any]:

@@ -65,6 +65,9 @@ class Promise:
     bandwidth_limited: bool = False  # bandwidth or shared medium on: queueing adds latency
     window_s: tuple[float, float] = (0.0, math.inf)  # [t0, t1): where rates are counted
     excluded: frozenset[int] = frozenset()  # agents lost during the run
+    #: agents a fault silenced on purpose (freeze, restart, crash, radio, spoof, gnss
+    #: dropout, a partition: every agent): their links' rate and their steps are not judged
+    faulted: frozenset[int] = frozenset()
 
     @property
     def exchange_hz(self) -> float:
@@ -240,10 +243,12 @@ class FidelityAccumulator:
         out: dict[str, Any] = {"clock": p.clock}
         out["exchange"] = (self._exchange(link_ratio, reasons) if p.sensing == "exchange"
                            else None)
-        late = sum(self._late.values())
-        skipped = sum(self._skipped.values())
+        judged = [a for a in self._late.keys() | self._skipped.keys() if a not in p.faulted]
+        late = sum(self._late.get(a, 0) for a in judged)
+        skipped = sum(self._skipped.get(a, 0) for a in judged)
         out["control"] = {"late_steps": late, "skipped_steps": skipped,
                           "input_age_max_s": percentiles(self._ages) or None}
+        out["not_judged"] = sorted(p.faulted)
         if late or skipped:
             reasons.append(f"control steps: {late} late, {skipped} skipped")
         answers = world.answers_due if world.answers_due is not None else self._answers
@@ -280,7 +285,8 @@ class FidelityAccumulator:
         p = self.promise
         t0, t1 = p.window_s
         span = t1 - t0
-        ids = sorted((self._receivers | {s for s, _ in self._pair_counts}) - p.excluded)
+        ids = sorted((self._receivers | {s for s, _ in self._pair_counts}) - p.excluded
+                     - p.faulted)
         rates: list[float] = []
         ratios: list[float] = []
         for src in ids:

@@ -43,8 +43,8 @@ class FidelityLog:
 
     def result(self, last_t: float, clock: Clock | None, summary: Summary | None,
                netem: NetemStats | None, rtf: float | None,
-               late_answers_logged: bool = True, answers_due_logged: bool = True
-               ) -> dict[str, Any]:
+               late_answers_logged: bool = True, answers_due_logged: bool = True,
+               faulted: frozenset[int] = frozenset()) -> dict[str, Any]:
         """``late_answers_logged``: False for a log whose clocks predate the world's count
         of late answers (then null in the report, and not judged); no clock at all counts
         nothing either. ``answers_due_logged``: False for one whose clocks count them but
@@ -52,8 +52,11 @@ class FidelityLog:
         p = self.acc.promise
         t0, t1 = p.window_s
         lost = frozenset(summary.lost) if summary else frozenset()
+        # ``faulted``: agents a fault silenced on purpose (emulator.faults.silenced_agents):
+        # what they did not send or step is the experiment, not the emulator failing it
         self.acc.promise = dataclasses.replace(
-            p, window_s=(t0, max(t0, min(t1, last_t + p.frame_s))), excluded=lost)
+            p, window_s=(t0, max(t0, min(t1, last_t + p.frame_s))), excluded=lost,
+            faulted=frozenset(faulted))
         frames = summary.frames if summary else (clock.k + 1 if clock else 0)
         world = World(frames=frames, overruns=clock.overruns if clock else 0, rtf=rtf,
                       nice=summary.nice if summary else None,

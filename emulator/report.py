@@ -18,6 +18,7 @@ from emulator import __version__, mcapread
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.faultreport import fault_entries
+from emulator.faults import silenced_agents
 from emulator.fidelity import mark_incomplete
 from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
@@ -127,7 +128,9 @@ class ReportBuilder:
         rtf = (sim / wall) if wall > 0 else None
         fidelity = self.fidelity.result(sim, self.last_clock, s, self.last_netem, rtf,
                                         late_answers_logged=self.late_answers_logged,
-                                        answers_due_logged=self.answers_due_logged)
+                                        answers_due_logged=self.answers_due_logged,
+                                        faulted=silenced_agents(self.fault_events,
+                                                                sc.swarm.n))
         gaps = self.metrics.gaps
         if gaps:  # frames that ran but are not here: nothing computed from them is whole
             missing = sum(b - a + 1 for a, b in gaps)

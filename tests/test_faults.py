@@ -912,3 +912,27 @@ def test_overlapping_partitions_the_one_started_last_is_in_force() -> None:
         got[k] = model.partitions
     outer, inner = [[0, 2], [1, 3]], [[0, 1], [2, 3]]
     assert got == {0: [], 50: outer, 100: inner, 150: inner, 200: outer, 250: outer, 300: []}
+
+
+@pytest.mark.integration
+def test_a_fault_that_silences_an_agent_on_purpose_leaves_lockstep_fidelity_ok(
+        tmp_path: Path, run_id: str) -> None:
+    """A gnss dropout on agent 1 (no odometry, so no steps and no poses for 3 s) is the
+    experiment, not the emulator failing it: in lockstep the verdict stays `ok`, agent 1 is
+    listed as not judged, and the others' links and steps are judged in full (it used to
+    say `degraded`: 1.70 Hz against 2 Hz, 15 skipped steps)."""
+    scenario = _write(tmp_path, "[run]\nhover_s = 3.0\nduration_s = 9.0\n[swarm]\nn = 4\n"
+                      "[[faults]]\nat_s = 8.0\nkind = \"gnss\"\ntarget = 1\nduration_s = 3.0\n"
+                      "dropout = true\n")
+    report = run_swarm(tmp_path / "o", str(scenario), run_id=run_id)
+    fid = report["fidelity"]
+    assert fid["verdict"] == "ok", fid["reasons"]
+    assert fid["not_judged"] == [1]
+    assert fid["control"]["skipped_steps"] == 0 and fid["control"]["late_steps"] == 0
+    # the three others: 3 x 2 links, each at the promised 2 Hz
+    assert fid["exchange"]["links"] == 6
+    assert fid["exchange"]["rate_vs_promised"]["p5"] >= 0.95
+    [entry] = report["faults"]
+    assert entry["kind"] == "gnss" and entry["targets"] == [1]
+    logged, _ = report_from_mcap(tmp_path / "o" / "run.mcap")
+    assert logged["fidelity"] == fid  # the log alone says the same
