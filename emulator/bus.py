@@ -167,7 +167,12 @@ def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONN
             return zenoh.open(client_config(connect, config_file))
         except zenoh.ZError as e:
             left = deadline - time.monotonic()
-            if left <= 0 or (stop is not None and stop.is_set()):
+            if stop is not None and stop.is_set():  # SIGINT/SIGTERM while it waited
+                tried = timeout_s - max(0.0, left)
+                raise ProcessError(f"stopped while waiting for the Zenoh router at {connect} "
+                                   f"({tried:.1f} s of run.connect_timeout_s={timeout_s:g} s)"
+                                   ) from e
+            if left <= 0:
                 raise ProcessError(
                     f"no Zenoh router accepted a connection at {connect} within "
                     f"run.connect_timeout_s={timeout_s:g} s (accepted range [0, 3600]); start "

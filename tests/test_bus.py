@@ -142,3 +142,31 @@ def test_every_session_has_room_for_a_frames_burst() -> None:
     for conf in (bus.client_config("tcp/127.0.0.1:7447"), bus.router_config("tcp/127.0.0.1:7447")):
         assert conf.get_json("transport/link/tx/queue/size/data") == "16"
         assert conf.get_json("transport/link/tx/queue/size/data_high") == "2"  # the rest: Zenoh's
+
+
+def test_a_stop_while_waiting_for_the_router_says_so_not_the_timeout() -> None:
+    """SIGTERM while a process retries the router: its error says it was stopped after
+    the time it really waited, not that no router answered within the whole timeout."""
+    import threading
+    import time
+
+    import pytest
+
+    from emulator import bus
+    from emulator.errors import ProcessError
+    from emulator.launcher import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    threading.Timer(0.6, stop.set).start()
+    t0 = time.monotonic()
+    with pytest.raises(ProcessError) as err:
+        bus.open_client(endpoint, timeout_s=30.0, stop=stop)
+    waited = time.monotonic() - t0
+    assert waited < 5.0
+    text = str(err.value)
+    assert text.startswith(f"stopped while waiting for the Zenoh router at {endpoint} (")
+    assert text.endswith("s of run.connect_timeout_s=30 s)")
+    shown = float(text.split("(")[1].split(" s of")[0])
+    assert 0.5 <= shown <= waited + 0.1
+    assert "no Zenoh router accepted" not in text
