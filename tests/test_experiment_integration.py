@@ -300,3 +300,16 @@ def test_a_second_experiment_on_a_running_ones_out_is_refused(tmp_path: Path) ->
     header = json.loads((out / "experiment.json").read_text())
     assert len(header["sessions"]) == 1 and header["status"]["ok"] == 4
     assert "4/4 runs ok, 0 failed" in stdout
+
+
+def test_quiet_prints_only_the_final_line(tmp_path: Path) -> None:
+    """`--quiet`: no progress, and the one final line its help promises."""
+    exp_file = tmp_path / "tiny.toml"
+    exp_file.write_text(TINY)
+    out = tmp_path / "out"
+    done = experiment(out, exp_file, "--quiet", "--engine", "inprocess", "--seeds", "1-1")
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = done.stdout.splitlines()
+    assert len(lines) == 1, done.stdout
+    assert lines[0].startswith("swarmemu experiment: ") and "2/2 runs ok, 0 failed" in lines[0]
+    assert lines[0].endswith(str(out / "summary.md"))

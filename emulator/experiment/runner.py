@@ -312,10 +312,10 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
                   status={s: sum(r.status == s for r in rows) for s in tables.STATUSES})
     _write_json(header_file, header)
     n_failed = sum(r.status == "failed" for r in rows)
-    if opts.show != "quiet":
-        print(f"swarmemu experiment: {exp.name}: {sum(r.status == 'ok' for r in rows)}/{len(rows)} "
-              f"runs ok, {n_failed} failed" + (", interrupted (go on with --resume)" if interrupted else "")
-              + f"; {out / 'summary.md'}", flush=True)
+    # the final line, with --quiet too (its help: "no progress bar, only the final line")
+    print(f"swarmemu experiment: {exp.name}: {sum(r.status == 'ok' for r in rows)}/{len(rows)} "
+          f"runs ok, {n_failed} failed" + (", interrupted (go on with --resume)" if interrupted else "")
+          + f"; {out / 'summary.md'}", flush=True)
     if interrupted:
         return 130
     return 1 if n_failed else 0
