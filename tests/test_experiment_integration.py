@@ -243,8 +243,11 @@ seeds = [1]
 "network.partitions" = [[[0, 1], [2, 3]], [[0, 1, 2], [3]]]
 """)
     out = tmp_path / "out"
-    proc = experiment(out, exp_file, "--engine", "inprocess", "--jobs", "1")
+    proc = experiment(out, exp_file, "--engine", "inprocess", "--jobs", "1", "--quiet")
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # --quiet: no progress, the one final line its help promises (it printed nothing)
+    assert proc.stdout.splitlines() == [
+        f"swarmemu experiment: {exp_file.stem}: 2/2 runs ok, 0 failed; {out / 'summary.md'}"]
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
         "c00_partitions=0-1+2-3", "c01_partitions=0-1-2+3"]
     rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
@@ -269,7 +272,7 @@ def test_a_second_experiment_on_a_running_ones_out_is_refused(tmp_path: Path) ->
     exp_file.write_text(TINY)
     out = tmp_path / "out"
     first = subprocess.Popen(swarmemu_cmd("experiment", str(exp_file), "--out", str(out), "--jobs", "1",
-                                          "--engine", "inprocess"),
+                                          "--engine", "inprocess", "--seeds", "1-1"),
                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
@@ -295,21 +298,7 @@ def test_a_second_experiment_on_a_running_ones_out_is_refused(tmp_path: Path) ->
     assert wait_gone(str(out), 30.0) == []
     rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
     assert [(r["cell"], r["seed"], r["status"]) for r in rows] == [
-        ("c00_loss=0", "1", "ok"), ("c00_loss=0", "2", "ok"),
-        ("c01_loss=0.5", "1", "ok"), ("c01_loss=0.5", "2", "ok")]
+        ("c00_loss=0", "1", "ok"), ("c01_loss=0.5", "1", "ok")]
     header = json.loads((out / "experiment.json").read_text())
-    assert len(header["sessions"]) == 1 and header["status"]["ok"] == 4
-    assert "4/4 runs ok, 0 failed" in stdout
-
-
-def test_quiet_prints_only_the_final_line(tmp_path: Path) -> None:
-    """`--quiet`: no progress, and the one final line its help promises."""
-    exp_file = tmp_path / "tiny.toml"
-    exp_file.write_text(TINY)
-    out = tmp_path / "out"
-    done = experiment(out, exp_file, "--quiet", "--engine", "inprocess", "--seeds", "1-1")
-    assert done.returncode == 0, done.stderr[-2000:]
-    lines = done.stdout.splitlines()
-    assert len(lines) == 1, done.stdout
-    assert lines[0].startswith("swarmemu experiment: ") and "2/2 runs ok, 0 failed" in lines[0]
-    assert lines[0].endswith(str(out / "summary.md"))
+    assert len(header["sessions"]) == 1 and header["status"]["ok"] == 2
+    assert "2/2 runs ok, 0 failed" in stdout
