@@ -494,7 +494,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     last_line = time.monotonic()
                     progress.startup(len(sup.children), total, joined, scenario.swarm.n)
                 dead = _dead_essential(sup, view.summary_seen.is_set())
-                seen_at = now()  # not after the wait below: the failure says when it was
+                # the failure says when the exit was seen, not when the wait below ended
+                seen_at = now() if dead is not None else None
                 # status 0: it heard the world's summary (a role a signal stopped before the
                 # run's end says 130), which our view may not have read yet
                 if (dead is not None and dead.popen.returncode == 0
