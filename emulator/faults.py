@@ -63,6 +63,14 @@ class Fault:
     #: None: duration_s may be 0 (until the end) or more; True: must be > 0; False: must be 0
     NEEDS_DURATION: ClassVar[bool | None] = None
     TARGETED: ClassVar[bool] = True
+    #: it silences its targets on purpose (what they send, hear or step), so the fidelity
+    #: verdict leaves them out (:func:`silenced_agents`); an untargeted kind: every agent
+    SILENCES: ClassVar[bool] = False
+
+    @classmethod
+    def silences(cls, params: Mapping[str, Any]) -> bool:
+        """Whether a fault of this kind with these ``params`` silences its targets."""
+        return cls.SILENCES
 
     at_s: float = 0.0
     duration_s: float = 0.0
@@ -136,6 +144,7 @@ def register(cls: type[Fault]) -> type[Fault]:
 class Crash(Fault):
     KIND: ClassVar[str] = "crash"
     OWNER: ClassVar[str] = LAUNCHER
+    SILENCES: ClassVar[bool] = True
     SUMMARY: ClassVar[str] = ("SIGKILL the agent process; its body falls or hovers per "
                               "vehicle.on_crash")
     NEEDS_DURATION: ClassVar[bool | None] = False
@@ -146,6 +155,7 @@ class Crash(Fault):
 class Restart(Fault):
     KIND: ClassVar[str] = "restart"
     OWNER: ClassVar[str] = LAUNCHER
+    SILENCES: ClassVar[bool] = True
     SUMMARY: ClassVar[str] = ("crash, then after duration_s a new process with the same id "
                               "and a fresh stack rejoins")
     NEEDS_DURATION: ClassVar[bool | None] = True
@@ -156,6 +166,7 @@ class Restart(Fault):
 class Freeze(Fault):
     KIND: ClassVar[str] = "freeze"
     OWNER: ClassVar[str] = LAUNCHER
+    SILENCES: ClassVar[bool] = True
     SUMMARY: ClassVar[str] = ("SIGSTOP the agent process, SIGCONT after duration_s; the vehicle "
                               "keeps its last reference")
 
@@ -174,6 +185,10 @@ class Gnss(Fault):
                           default=(0.0, 0.0), shape="xy", lo=-100.0, hi=100.0)
     dropout: bool = _k("no odometry at all: the agent gets no input and its vehicle holds "
                        "its last reference", default=False)
+
+    @classmethod
+    def silences(cls, params: Mapping[str, Any]) -> bool:
+        return bool(params.get("dropout"))  # bias, noise, drift bend it, silence nothing
 
     def check(self, path: str) -> None:
         if not (self.noise_m > 0 or any(self.bias_m) or any(self.drift_mps) or self.dropout):
@@ -197,6 +212,7 @@ class UvdarFault(Fault):
 class Radio(Fault):
     KIND: ClassVar[str] = "radio"
     OWNER: ClassVar[str] = NETEM
+    SILENCES: ClassVar[bool] = True
     SUMMARY: ClassVar[str] = "the agent's radio: muted, or loss/delay on its links only"
     mute: str = _k("mute the transmitter, the receiver or both; '' = not muted",
                    choices=("", "tx", "rx", "both"), default="")
@@ -216,6 +232,7 @@ class Radio(Fault):
 class Partition(Fault):
     KIND: ClassVar[str] = "partition"
     OWNER: ClassVar[str] = NETEM
+    SILENCES: ClassVar[bool] = True
     SUMMARY: ClassVar[str] = "the swarm splits into groups that hear only each other"
     TARGETED: ClassVar[bool] = False
     groups: tuple = _k("disjoint groups of agent ids, e.g. [[0, 1], [2, 3]]", default=(),
@@ -241,6 +258,7 @@ class Wind(Fault):
 class Spoof(Fault):
     KIND: ClassVar[str] = "spoof"
     OWNER: ClassVar[str] = NETEM
+    SILENCES: ClassVar[bool] = True
     SUMMARY: ClassVar[str] = ("a rogue transmitter broadcasts well-formed poses claiming to be "
                               "the target, offset by offset_m, through netem")
     offset_m: tuple = _k("offset of the claimed position from the target's true one [dx, dy]",
@@ -480,23 +498,20 @@ class Schedule:
         return max((f.fault_id for f in self.faults), default=-1) + 1
 
 
-#: kinds that silence their targets on purpose (what they send, hear or step)
-SILENCING = ("freeze", "restart", "crash", "radio", "spoof")
-
-
 def silenced_agents(fault_events: Iterable[Mapping[str, Any]], n: int) -> frozenset[int]:
     """Agents a fault of the run silenced on purpose (the fidelity verdict judges the
-    emulator, not the experiment): the targets of freeze, restart, crash, radio and spoof
-    faults and of gnss dropouts; every agent once a partition started."""
+    emulator, not the experiment): the targets of every started fault whose kind
+    :meth:`Fault.silences` (freeze, restart, crash, radio, spoof, a gnss dropout); every
+    agent for an untargeted one (a partition)."""
     out: set[int] = set()
     for data in fault_events:
-        if data.get("phase") != "start":
+        cls = FAULT_KINDS.get(data.get("kind", ""))
+        if data.get("phase") != "start" or cls is None or not cls.silences(
+                data.get("params", {})):
             continue
-        kind = data.get("kind")
-        targets = [int(a) for a in data.get("targets", ()) if isinstance(a, int)]
-        if kind in SILENCING or (kind == "gnss" and data.get("params", {}).get("dropout")):
-            out.update(targets)
-        elif kind == "partition":
+        if cls.TARGETED:
+            out.update(int(a) for a in data.get("targets", ()) if isinstance(a, int))
+        else:
             out.update(range(n))
     return frozenset(out)
 

@@ -936,3 +936,25 @@ def test_a_fault_that_silences_an_agent_on_purpose_leaves_lockstep_fidelity_ok(
     assert entry["kind"] == "gnss" and entry["targets"] == [1]
     logged, _ = report_from_mcap(tmp_path / "o" / "run.mcap")
     assert logged["fidelity"] == fid  # the log alone says the same
+
+
+def test_which_faults_leave_their_targets_out_of_the_verdict() -> None:
+    """Each kind says whether it silences its targets: the process faults, radio and spoof
+    do, gnss only with a dropout, an untargeted partition silences every agent, and a fault
+    that only bends measurements (wind, uvdar, gnss bias) or was rejected silences nobody."""
+    from emulator.faults import silenced_agents
+
+    def start(kind: str, targets: list[int], **params: object) -> dict:
+        return {"phase": "start", "kind": kind, "targets": targets, "params": params}
+
+    assert silenced_agents([start("freeze", [1]), start("restart", [2]), start("crash", [3]),
+                            start("radio", [4], mute="tx"), start("spoof", [5])], 8) \
+        == frozenset({1, 2, 3, 4, 5})
+    assert silenced_agents([start("gnss", [1], dropout=True), start("gnss", [2], bias_m=[3, 0]),
+                            start("wind", [3]), start("uvdar", [4], blind=True)], 8) \
+        == frozenset({1})
+    assert silenced_agents([start("partition", [], groups=[[0, 1], [2]])], 3) \
+        == frozenset({0, 1, 2})
+    assert silenced_agents([{**start("freeze", [1]), "phase": "rejected"},
+                            {**start("freeze", [2]), "phase": "end"},
+                            start("no_such_kind", [3])], 8) == frozenset()
