@@ -277,6 +277,7 @@ def test_row4_a_role_that_takes_sigterm_mid_run_is_a_death_said_when_it_was(
     summary says status 130, and the launcher names it at once (it used to wait 15 s for
     a summary and, when the run ended within them, reported `completed: true`)."""
     run_id = _id(f"term-{role}")
+    t_launch = time.monotonic()
     live = LiveRun(tmp_path, run_id, "--duration", "8", "--set", "run.hover_s=2",
                    "--seed", "7")
     try:
@@ -295,8 +296,9 @@ def test_row4_a_role_that_takes_sigterm_mid_run_is_a_death_said_when_it_was(
     failure = report["failure"]
     assert failure["process"] == role and failure["status"] == 130, failure
     assert f"{role} exited with status 130" in live.stderr
-    # seen when it happened: the frame 30 we waited for, not 15 s of grace later
-    assert failure["sim_t_s"] is not None and 3.0 <= failure["sim_t_s"] <= 3.0 + 5.0, failure
+    # seen when it happened (wall time: lockstep runs on meanwhile), not 15 s of grace later
+    assert failure["sim_t_s"] is not None and failure["sim_t_s"] >= 3.0, failure
+    assert failure["wall_s"] <= (t_kill - t_launch) + 10.0, failure
     assert report["fidelity"]["verdict"] in ("incomplete", "degraded")
     assert t_kill - t_start < 5.0
 
