@@ -2,17 +2,23 @@
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import shlex
-import sys
-import threading
-from pathlib import Path
-from typing import Any
+try:  # Ctrl-C while the modules load (Zenoh's takes ~0.3 s) ends as one later does: 130
+    import os
+    import argparse
+    import json
+    import shlex
+    import sys
+    import threading
+    from pathlib import Path
+    from typing import Any
 
-from emulator import __version__, bus, config
-from emulator.errors import ConfigError, EmulatorError
+    from emulator import __version__, bus, config
+    from emulator.errors import ConfigError, EmulatorError
+except KeyboardInterrupt:
+    # not SystemExit(130): an interrupt that passed through the interpreter's own
+    # PyRun_* (Zenoh's native module runs code so while it loads) makes the interpreter
+    # kill itself with SIGINT at exit, whatever was caught. Nothing is open or written yet.
+    os._exit(130)
 
 ENV_CONNECT = "SWARMEMU_CONNECT"
 ENV_RUN = "SWARMEMU_RUN"
@@ -309,6 +315,13 @@ def _print_summary(report: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # before the command's own handling, e.g. while parsing
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     if args.command == "fault":  # KEY=VALUE may follow --target/--for (argparse keeps one run)

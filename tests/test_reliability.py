@@ -9,12 +9,14 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ROOT, SCENARIOS, kill_all, run_swarm, swarmemu_cmd, wait_gone
+from conftest import (ROOT, SCENARIOS, kill_all, processes_with, run_swarm, swarmemu_cmd,
+                      wait_gone)
 from harness import Fuzzer, LiveRun, check_truthful, kill_frame
 
 from emulator.protocol import Event, Odom, Rx, Summary
@@ -375,6 +377,59 @@ def test_status_lines_into_a_pipe_that_closes_do_not_stop_the_run(tmp_path: Path
     assert code == 0, err[-2000:]
     report = json.loads((out / "report.json").read_text())
     assert report["completed"] is True and report["truth_frames"] == 51
+
+
+_INTERRUPT_ON_ZENOH_IMPORT = """
+import runpy, sys
+class Interrupt:  # Ctrl-C exactly while Zenoh's module loads
+    def find_spec(self, name, path=None, target=None):
+        if name == "zenoh":
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, Interrupt())
+if sys.argv[1] == "module":  # how the launcher starts its roles: python -m emulator.cli
+    sys.argv = ["emulator.cli", "--version"]
+    runpy.run_module("emulator.cli", run_name="__main__", alter_sys=True)
+else:  # the console script: from emulator.cli import main; sys.exit(main())
+    from emulator.cli import main
+    sys.exit(main(["--version"]))
+"""
+
+
+@pytest.mark.parametrize("entry", ["module", "script"])
+def test_ctrl_c_while_the_modules_load_exits_130_without_a_traceback(entry: str) -> None:
+    done = subprocess.run([sys.executable, "-c", _INTERRUPT_ON_ZENOH_IMPORT, entry], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 130, done.stderr[-2000:]  # was -2: died of the re-raised SIGINT
+    assert "Traceback" not in done.stderr and done.stdout == "", done.stderr[-2000:]
+
+
+def _loading_zenoh(pid: int) -> bool:
+    """Zenoh's native module is mapped: the process is in its own imports, past the
+    interpreter's start-up (a Ctrl-C before that is the interpreter's to handle)."""
+    with open(f"/proc/{pid}/maps") as maps:
+        return "zenoh.abi3.so" in maps.read()
+
+
+@pytest.mark.parametrize("after_s", [0.0, 0.15])
+def test_ctrl_c_early_in_a_run_exits_130_without_a_traceback(tmp_path: Path,
+                                                             after_s: float) -> None:
+    """A real SIGINT in the first moments of `swarmemu run` (its imports, its parsing or
+    the run's set-up, wherever it lands): 130 and no traceback, nothing left behind. The
+    user's command: the console script the README runs."""
+    script = Path(sys.executable).parent / "swarmemu"
+    proc = subprocess.Popen([str(script), "run", str(SCENARIOS / "thesis_exchange.toml"),
+                             "--out", str(tmp_path / "run"), "--duration", "3", "--no-figures",
+                             "--no-dashboard"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30.0
+    while not _loading_zenoh(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.001)
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "Traceback" not in err, err[-2000:]
+    assert processes_with(str(tmp_path / "run")) == []
 
 
 # --- row 7: never mix runs -------------------------------------------------------------------
