@@ -171,18 +171,23 @@ def flocking_step(params: FlockingParams, x: float, y: float, eta_p: float, eta_
 
 
 def virtual_heading_step(params: FlockingParams, x: float, y: float, eta_p: float,
-                         h_v_prev: float, eta_hold: float, d: ArrayLike,
+                         h_v_prev: float, eta_s_prev: float, eta_hold: float, d: ArrayLike,
                          phi: ArrayLike) -> tuple[FlockingOutput, float]:
     """The "virtual heading" variant of the original UVDAR runs (docs/reference.md 1.7):
     the heading reference is held at ``eta_hold`` and the UAV moves along a virtual
-    heading ``h_v <- interp(h_v, eta_p, gamma) + v`` (the code's interp). Bearings are
-    measured in the body frame, so they are rotated into the virtual frame first.
-    Returns (output, new h_v)."""
+    heading ``h_v`` instead of turning its body. The virtual heading is the law's heading
+    as if it were a body that reaches its reference at once: it is smoothed as the
+    physical one is (``eta_s <- smooth(h_v, eta_s, gamma)``, the scenario's form) and
+    turned by ``v`` (``h_v <- eta_s + v``), so turns add up as the body's do in the
+    plain law. Bearings are measured in the body frame, so they are rotated into the
+    virtual frame first. Returns (output, new h_v); ``output.eta_s`` is the new smoothed
+    virtual heading."""
     phi_v = np.asarray(wrap(np.asarray(phi, dtype=float) + (eta_p - h_v_prev)), dtype=float)
     f_x, f_y, used, force = proximal_vector(d, phi_v, params)
     u, v = mdmc(f_x, f_y, params)
-    h_v = float(wrap(h_v_prev + params.gamma * float(wrap(eta_p - h_v_prev)) + v))
+    eta_s = smooth_heading(h_v_prev, eta_s_prev, params.gamma, params.smoothing)
+    h_v = float(wrap(eta_s + v))
     x_d, y_d = x + u * math.cos(h_v), y + u * math.sin(h_v)
-    out = FlockingOutput(f_x, f_y, u, v, h_v, x_d, y_d, params.height_m, float(wrap(eta_hold)),
+    out = FlockingOutput(f_x, f_y, u, v, eta_s, x_d, y_d, params.height_m, float(wrap(eta_hold)),
                          used, force)
     return out, h_v

@@ -132,7 +132,9 @@ class AgentStack:
             input_age_max_s = self.sensing.input_age_max(self, t)
             if self.scenario.flocking.virtual_heading:
                 out, self.h_v = flocking.virtual_heading_step(
-                    self.params, odom.x, odom.y, odom.yaw, self.h_v, self.eta_hold, d, phi)
+                    self.params, odom.x, odom.y, odom.yaw, self.h_v, self.eta_s,
+                    self.eta_hold, d, phi)
+                self.eta_s = out.eta_s
             else:
                 out = flocking.flocking_step(self.params, odom.x, odom.y, odom.yaw, self.eta_s,
                                              d, phi)

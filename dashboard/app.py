@@ -128,10 +128,11 @@ class Feed:
     def __init__(self, session: zenoh.Session, run_id: str | None = None, *,
                  sensing: str | None = None, d_p_m: float | None = None,
                  obstacles: tuple[Obstacle, ...] = (), duration_s: float | None = None,
-                 drops: DropCounter | None = None) -> None:
+                 drops: DropCounter | None = None, order_of_motion: bool = False) -> None:
         self._session = session
         self._builder_args: dict[str, Any] = {"sensing": sensing, "d_p_m": d_p_m,
-                                              "obstacles": obstacles, "duration_s": duration_s}
+                                              "obstacles": obstacles, "duration_s": duration_s,
+                                              "order_of_motion": order_of_motion}
         self._drops = drops or DropCounter(_LOG)
         self._buffer = MessageBuffer()
         self._subscribers: list[Any] = []
@@ -152,7 +153,8 @@ class Feed:
             return cls(session, run_id)
         return cls(session, run_id, sensing=scenario.sensing.mode,
                    d_p_m=scenario.flocking.d_p_m, duration_s=scenario.run.duration_s,
-                   obstacles=scenario.world.obstacles)
+                   obstacles=scenario.world.obstacles,
+                   order_of_motion=scenario.flocking.virtual_heading)
 
     # Zenoh callbacks: decode, store, return. Never block, never raise.
 

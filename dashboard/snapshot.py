@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from emulator.fidelity import live_reasons
-from emulator.metrics import OrderSampler, order_parameter
+from emulator.metrics import OrderSampler, headings, order_parameter
 from emulator.mission import PHASE_OF, SWARMING_PHASE
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar, carry_links
 from emulator.scene import Obstacle  # noqa: F401  (re-exported: the dashboard API names it)
@@ -242,12 +242,16 @@ class SnapshotBuilder:
     once refs arrive); without ``d_p_m`` there are no range links in exchange mode.
     ``duration_s`` is the scenario's swarming time (``run.duration_s``); without it, it is
     read from the world's ``clock`` (the run's end minus the start of swarming).
+    ``order_of_motion``: psi over the directions of motion, as the report's with
+    ``flocking.virtual_heading`` (emulator.metrics.headings).
     """
 
     def __init__(self, run: str | None = None, *, sensing: str | None = None,
                  d_p_m: float | None = None, obstacles: Iterable[Obstacle] = (),
-                 duration_s: float | None = None, max_events: int = EVENTS_KEPT) -> None:
+                 duration_s: float | None = None, max_events: int = EVENTS_KEPT,
+                 order_of_motion: bool = False) -> None:
         self.run = run
+        self._order_of_motion = order_of_motion
         self._sensing = sensing
         self._d_p_m = d_p_m
         self._obstacles = tuple(obstacles)
@@ -441,7 +445,7 @@ class SnapshotBuilder:
         self._events = deque(kept, maxlen=self._events.maxlen)
 
     def _sample_order(self, f: Truth) -> None:
-        self._order.add(f.t, f.phase, f.yaw)
+        self._order.add(f.t, f.phase, headings(f, self._order_of_motion))
 
     def _links(self, now: float,
                views: dict[int, AgentView]) -> tuple[tuple[tuple[int, int], ...], str]:
@@ -561,7 +565,8 @@ class SnapshotBuilder:
             phase=truth.phase if truth else None, finished=self._summary is not None,
             agents=tuple(views.values()), links=links, links_source=links_source,
             d_p_m=self._d_p_m, obstacles=self._obstacles, psi_series=psi,
-            psi_now=order_parameter(truth.yaw) if swarming and truth else None,
+            psi_now=(order_parameter(headings(truth, self._order_of_motion))
+                     if swarming and truth else None),
             mu=mu, t_star_s=t_star, network=self._network(), events=tuple(self._events),
             invalid_agents=sum(v.invalid for v in views.values()),
             invalid_world=self._summary.invalid if self._summary else 0,

@@ -117,7 +117,9 @@ class FlockingConfig:
                            hi=100.0, unit="Hz")
     smoothing: str = _f("thesis", "heading smoothing form (docs/reference.md 1.4)",
                         choices=("thesis", "code"))
-    virtual_heading: bool = _f(False, "UVDAR 'virtual heading' variant (heading reference held)")
+    virtual_heading: bool = _f(False, "UVDAR 'virtual heading' variant: the body's heading "
+                               "held, motion along a virtual heading; order over directions "
+                               "of travel (docs/reference.md 1.7)")
 
     @property
     def d_p_m(self) -> float:

@@ -31,7 +31,7 @@ from importlib import resources
 from typing import Any
 
 from emulator.config import Scenario
-from emulator.metrics import order_parameter
+from emulator.metrics import headings, order_parameter
 from emulator.protocol import Event, Message, Ref, Truth
 
 SCENE_TOPIC, TF_TOPIC, EVENTS_TOPIC, ORDER_TOPIC = "/scene", "/tf", "/events", "/order"
@@ -157,6 +157,7 @@ class SceneSetup:
     obstacles: tuple  # ({"circle": [x, y, r]} | {"polygon": [[x, y], ...]}, ...)
     cameras_rad: tuple[tuple[float, float], ...]  # (yaw, horizontal FOV); empty: no UVDAR
     body_m: float = 0.5  # arrow length of a UAV
+    order_of_motion: bool = False  # psi over directions of motion (flocking.virtual_heading)
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> SceneSetup:
@@ -165,7 +166,8 @@ class SceneSetup:
             cams = tuple((math.radians(c.yaw_deg), math.radians(c.hfov_deg))
                          for c in sc.uvdar.cameras.cameras)
         return cls(d_p_m=sc.flocking.d_p_m, cameras_rad=cams,
-                   obstacles=tuple(o.to_config() for o in sc.world.obstacles))
+                   obstacles=tuple(o.to_config() for o in sc.world.obstacles),
+                   order_of_motion=sc.flocking.virtual_heading)
 
 
 def blind_sectors(cameras_rad: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -391,10 +393,12 @@ def log_message(ev: Event) -> dict[str, Any]:
             "file": "", "line": 0}
 
 
-def order_message(t_s: float, truth: Truth, neighbours: Mapping[int, int]) -> dict[str, Any]:
+def order_message(t_s: float, truth: Truth, neighbours: Mapping[int, int],
+                  of_motion: bool = False) -> dict[str, Any]:
     counts = {str(i): int(neighbours.get(i, 0)) for i in truth.ids}
     vals = list(counts.values())
-    return {"t": t_s, "psi": round(order_parameter(truth.yaw), 6) if truth.ids else 0.0,
+    psi = order_parameter(headings(truth, of_motion)) if truth.ids else 0.0
+    return {"t": t_s, "psi": round(psi, 6),
             "alive": len(truth.ids), "neighbours": counts,
             "neighbours_mean": sum(vals) / len(vals) if vals else 0.0,
             "neighbours_min": min(vals) if vals else 0}
@@ -488,7 +492,7 @@ class FoxgloveFeed:
                 max(self.next_t + self.period_s, truth.t + self.period_s / 2)
         self.drawn = live
         tf = frame_transforms(truth.t, truth)
-        order = order_message(truth.t, truth, self.neighbours)
+        order = order_message(truth.t, truth, self.neighbours, self.setup.order_of_motion)
         if encoded:
             if self._encoder is None:
                 self._encoder = SceneEncoder(self.setup)

@@ -12,6 +12,7 @@ import math
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -28,6 +29,16 @@ def order_parameter(headings: ArrayLike) -> float:
     if h.size == 0:
         return 0.0
     return float(np.hypot(np.sum(np.cos(h)), np.sum(np.sin(h))) / h.size)
+
+
+def headings(f: Any, of_motion: bool = False) -> Sequence[float]:
+    """The headings whose order is the run's: each UAV's yaw, or with ``of_motion`` the
+    direction of its velocity (``flocking.virtual_heading``, where the body is held at one
+    heading and the UAV moves along a virtual one; a UAV at rest counts as heading 0).
+    ``f``: a truth frame or message (``yaw``, ``vx``, ``vy``)."""
+    if not of_motion:
+        return f.yaw
+    return np.arctan2(np.asarray(f.vy, dtype=float), np.asarray(f.vx, dtype=float)).tolist()
 
 
 def steady_state(psi: Sequence[float], window: int = 100) -> float:
@@ -208,6 +219,8 @@ class RunMetrics:
     #: swarming time of the run: the frame at exactly t_start + duration_s (where ``stop``
     #: takes effect) still closes the series, so 240 s give 241 samples (k = 0..240)
     duration_s: float | None = None
+    #: order over the directions of motion instead of the yaws (``headings``)
+    order_of_motion: bool = False
     digest: TruthDigest = field(default_factory=TruthDigest)
     order: OrderSampler = field(init=False)
     min_distance_m: float = math.inf
@@ -261,7 +274,7 @@ class RunMetrics:
                        zip(iu[0][close].tolist(), iu[1][close].tolist(), strict=True)}
         self.collisions += len(now_contact - self._contact)
         self._contact = now_contact
-        if self.order.add(f.t, f.phase, f.yaw):
+        if self.order.add(f.t, f.phase, headings(f, self.order_of_motion)):
             self.swarm_frames += 1
             self.blind_frames += f.blind_pairs > 0
             if len(pair_d):
@@ -282,6 +295,7 @@ class RunMetrics:
             "order_steady_state_thesis_formula": thesis_steady_state(psi),
             "settling_time_s": settling_time(psi, mu),
             "order_series": self.order_series,
+            "order_heading": "motion" if self.order_of_motion else "yaw",
             "order_final": psi[-1] if psi else 0.0,
             "min_distance_m": None if math.isinf(self.min_distance_m) else self.min_distance_m,
             "collisions": self.collisions,

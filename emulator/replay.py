@@ -110,7 +110,8 @@ class ReplayFeed:
         self.builder = SnapshotBuilder(
             log.run_id, sensing=sc.sensing.mode, d_p_m=sc.flocking.d_p_m,
             duration_s=sc.run.duration_s,
-            obstacles=tuple(Obstacle.from_config(o) for o in sc.world.obstacles))
+            obstacles=tuple(Obstacle.from_config(o) for o in sc.world.obstacles),
+            order_of_motion=sc.flocking.virtual_heading)
 
         self._ended = False
         self._agents = sorted({i for _, m in log.messages if isinstance(m, Truth) for i in m.ids})

@@ -67,7 +67,8 @@ class ReportBuilder:
         sc = self.scenario
         self.metrics = RunMetrics(link_range_m=sc.flocking.d_p_m,
                                   collision_distance_m=2.0 * sc.vehicle.radius_m,
-                                  duration_s=sc.run.duration_s)
+                                  duration_s=sc.run.duration_s,
+                                  order_of_motion=sc.flocking.virtual_heading)
         self.fidelity = FidelityLog(sc)
 
     def count(self, type_name: str) -> None:

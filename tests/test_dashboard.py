@@ -122,6 +122,24 @@ def test_ordered_flock_screen() -> None:
     assert s.psi_now == pytest.approx(1.0) and len(s.psi_series) == 31
 
 
+def test_virtual_heading_psi_is_over_the_directions_of_travel() -> None:
+    """With ``order_of_motion`` (flocking.virtual_heading) the dashboard's psi is the
+    report's: over where the UAVs move, not their held yaws."""
+    xy = grid_xy(2)
+    held = [0.0, math.pi]  # bodies facing apart
+    for of_motion, expected in ((False, 0.0), (True, 1.0)):
+        b = SnapshotBuilder("r1", order_of_motion=of_motion)
+        for k in range(21):
+            t = k / 10
+            f = truth(t, xy, held)
+            b.ingest(clock(t, 2))
+            b.ingest(Truth(k=f.k, t=t, ids=f.ids, x=f.x, y=f.y, z=f.z, yaw=f.yaw,
+                           vx=(0.3, 0.3), vy=(0.1, 0.1), phase="swarming", alive=f.ids))
+        s = b.snapshot()
+        assert s.psi_now == pytest.approx(expected, abs=1e-12)
+        assert s.psi_series == pytest.approx([expected] * 3, abs=1e-12)
+
+
 def test_dead_agent_marked_in_table_map_and_events() -> None:
     b = flock(4)
     b.ingest_liveliness(2, alive=False)

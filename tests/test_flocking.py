@@ -348,18 +348,19 @@ def test_range_bearing_exchange_table(own_xy, yaw, nb, d, phi) -> None:
 # ---------------------------------------------------------------- virtual heading
 
 
-@pytest.mark.parametrize(("eta_p", "h_v_prev", "eta_hold"), [
-    (0.0, 0.0, 0.0), (0.5, -0.5, 1.2), (3.0, -3.0, 7.0), (-1.0, 2.0, -0.3),
+@pytest.mark.parametrize(("eta_p", "h_v_prev", "eta_s_prev", "eta_hold"), [
+    (0.0, 0.0, 0.0, 0.0), (0.5, -0.5, -0.4, 1.2), (3.0, -3.0, 3.1, 7.0), (-1.0, 2.0, 1.0, -0.3),
 ])
-def test_virtual_heading_no_neighbours(eta_p, h_v_prev, eta_hold) -> None:
-    out, h_v = virtual_heading_step(TABLE2, 4.0, -1.0, eta_p, h_v_prev, eta_hold,
+def test_virtual_heading_no_neighbours(eta_p, h_v_prev, eta_s_prev, eta_hold) -> None:
+    out, h_v = virtual_heading_step(TABLE2, 4.0, -1.0, eta_p, h_v_prev, eta_s_prev, eta_hold,
                                     np.zeros(0), np.zeros(0))
     assert angle_diff(out.eta_d, eta_hold) <= 1e-12       # heading reference held
     assert -math.pi <= out.eta_d < math.pi
     assert out.u == TABLE2.bias_speed and out.v == 0.0
-    expected_h_v = h_v_prev + TABLE2.gamma * math.remainder(eta_p - h_v_prev, 2 * math.pi)
-    assert angle_diff(h_v, expected_h_v) <= 1e-12
-    assert out.eta_s == h_v
+    # the virtual heading is smoothed as the body's is, with itself as the "physical" one
+    # (the scenario's form: the thesis's by default), and the body's own yaw plays no part
+    assert out.eta_s == smooth_heading(h_v_prev, eta_s_prev, TABLE2.gamma, TABLE2.smoothing)
+    assert h_v == out.eta_s  # v = 0
     step = np.array([out.x_d - 4.0, out.y_d + 1.0])
     assert float(np.hypot(*step)) == pytest.approx(TABLE2.bias_speed, abs=1e-12)
     assert angle_diff(math.atan2(step[1], step[0]), h_v) <= 1e-9
@@ -370,14 +371,38 @@ def test_virtual_heading_rotates_bearings_into_virtual_frame() -> None:
     # neighbour straight ahead along the virtual heading, 3 m: pure braking, no turn
     eta_p, h_v_prev = 0.4, -0.6
     phi_body = h_v_prev - eta_p
-    out, h_v = virtual_heading_step(TABLE2, 0.0, 0.0, eta_p, h_v_prev, 0.0,
+    out, h_v = virtual_heading_step(TABLE2, 0.0, 0.0, eta_p, h_v_prev, h_v_prev, 0.0,
                                     np.array([3.0]), np.array([phi_body]))
     assert out.f_x == pytest.approx(-96.0, abs=1e-9)
     assert out.f_y == pytest.approx(0.0, abs=1e-9)
     assert out.v == pytest.approx(0.0, abs=1e-9)
     assert out.u == pytest.approx(0.5 * -96.0 + 0.3, abs=1e-9)
+    assert angle_diff(h_v, h_v_prev) <= 1e-12  # smoothed onto itself, not turned
     # a neighbour 8 m to the left of the virtual heading turns the virtual heading left
-    out2, h_v2 = virtual_heading_step(TABLE2, 0.0, 0.0, eta_p, h_v_prev, 0.0,
+    out2, h_v2 = virtual_heading_step(TABLE2, 0.0, 0.0, eta_p, h_v_prev, h_v_prev, 0.0,
                                       np.array([8.0]), np.array([phi_body + math.pi / 2]))
     assert out2.v == pytest.approx(0.2 * float(lj_magnitude(8.0, 6.0, 6.0, 2.0)), abs=1e-12)
     assert angle_diff(h_v2, h_v + out2.v) <= 1e-12
+
+
+def test_virtual_heading_turns_add_up_while_the_body_is_held() -> None:
+    """The body's yaw never moves (it tracks the held reference), yet the virtual heading
+    turns toward an attracting neighbour until it is straight ahead, as the body does in
+    the plain law. (It used to be pulled back to the body's yaw every step: 0.18 rad after
+    200 steps, never a turn.)"""
+    params = FlockingParams(d_des_m=5.0)
+    eta_p, neighbour = 0.0, math.pi / 2  # fixed in the body frame, at 7 m: attraction
+    h_v = eta_s = eta_p
+    trace = []
+    for _ in range(800):  # the thesis's smoothing: eta_s gains (1 - gamma) v a step
+        out, h_v = virtual_heading_step(params, 0.0, 0.0, eta_p, h_v, eta_s, eta_p,
+                                        np.array([7.0]), np.array([neighbour]))
+        eta_s = out.eta_s
+        trace.append(h_v)
+        assert out.eta_d == eta_p
+    assert all(b > a for a, b in zip(trace, trace[1:], strict=False))  # a turn that adds up
+    assert trace[199] > 1.0  # the old step: 0.18 rad, where it stayed
+    assert angle_diff(h_v, neighbour) < 0.01
+    assert out.f_y == pytest.approx(0.0, abs=0.05) and out.u > params.bias_speed
+    ref_dir = math.atan2(out.y_d, out.x_d)
+    assert angle_diff(ref_dir, neighbour) < 0.01  # and the UAV moves toward it

@@ -18,6 +18,7 @@ from emulator.metrics import (
     TruthDigest,
     TruthFrame,
     groups,
+    headings,
     metrics_from_frames,
     order_parameter,
     pairwise_distances,
@@ -398,3 +399,31 @@ def test_no_truth_frame_gives_no_digest() -> None:
     m.add(frame(0, (0.0, 0.1)))
     digest = m.result()["truth_digest"]
     assert isinstance(digest, str) and len(digest) == 64 and not digest.startswith("e3b0c442")
+
+
+def test_order_of_motion_is_over_the_directions_of_travel() -> None:
+    """flocking.virtual_heading holds the body's yaw: the run's order is over where the
+    UAVs move (their velocities), and says so (``order_heading``)."""
+    def two(k: int, yaw: tuple[float, float], vel: tuple[tuple[float, float], ...]
+            ) -> TruthFrame:
+        f = frame(k, yaw)
+        return TruthFrame(k=f.k, t=f.t, ids=f.ids, x=f.x, y=f.y, z=f.z, yaw=f.yaw,
+                          vx=tuple(v[0] for v in vel), vy=tuple(v[1] for v in vel),
+                          phase=f.phase)
+
+    yaw_apart = (0.0, math.pi)  # bodies held facing away from each other
+    parallel = ((0.3, 0.3), (0.2, 0.2))  # both moving at 45 degrees
+    crossing = ((0.3, 0.0), (0.0, -0.3))  # 90 degrees apart
+    for of_motion, expected in ((False, (0.0, 0.0)),
+                                (True, (1.0, psi_of_spread(math.pi / 2)))):
+        m = RunMetrics(link_range_m=9.0, collision_distance_m=1.0, duration_s=1.0,
+                       order_of_motion=of_motion)
+        for k in range(11):
+            m.add(two(k, yaw_apart, parallel if k < 10 else crossing))
+        r = m.result()
+        assert r["order_heading"] == ("motion" if of_motion else "yaw")
+        assert [p for _, p in r["order_series"]] == pytest.approx(list(expected), abs=1e-12)
+    assert headings(two(0, yaw_apart, parallel), of_motion=True) == pytest.approx(
+        [math.pi / 4, math.pi / 4])
+    assert headings(two(0, yaw_apart, ((0.0, 0.0), (-1.0, 0.0))), of_motion=True) == \
+        pytest.approx([0.0, math.pi])  # at rest: heading 0
