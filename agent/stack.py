@@ -33,6 +33,9 @@ class AgentStack:
     neighbours: dict[int, Neighbour] = field(default_factory=dict)
     detections: tuple = ()
     detections_t: float = -1.0
+    #: UVDAR: identity -> (time of the message that last saw it, its detections there);
+    #: a neighbour not seen for ``flocking.stale_s`` is dropped (docs/reference.md 1.8)
+    held_detections: dict[int, tuple[float, list[dict]]] = field(default_factory=dict)
     eta_s: float = 0.0
     h_v: float = 0.0
     eta_hold: float = 0.0
@@ -116,6 +119,7 @@ class AgentStack:
         input_age_max_s = -1.0
         if uvdar is not None:
             self.detections, self.detections_t = uvdar.detections, t
+            self.sensing.detected(self, t)
         self._expire(t)
         self._mission(odom)
         control_due = odom.k % self._control_every == 0

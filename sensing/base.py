@@ -71,6 +71,10 @@ class SensingMode(ABC):
         """(range m, bearing rad counter-clockwise from the body x axis) of each
         neighbour the agent senses at ``odom.t``; empty arrays when none."""
 
+    def detected(self, stack: AgentStack, t: float) -> None:
+        """A detection message (``stack.detections``) arrived at ``t``; a mode that
+        senses by detections keeps what it needs of them here."""
+
     def input_ages(self, stack: AgentStack, t: float) -> list[float]:
         """Ages (s) of the inputs the agent holds; the smallest is reported."""
         return [t - nb.received_t for nb in stack.neighbours.values()]

@@ -122,3 +122,35 @@ def test_the_table_in_arrival_order_expires_and_ages_as_a_full_scan(
         assert stack._arrival_order
         received = [nb.received_t for nb in stack.neighbours.values()]
         assert received == sorted(received)
+
+
+def test_uvdar_neighbour_out_of_sight_is_held_for_stale_s_then_dropped() -> None:
+    """docs/reference.md 1.8: a UVDAR neighbour not detected again is kept at its last
+    detection until ``flocking.stale_s`` (2 s) has passed, then dropped; one that is seen
+    again is replaced. (It used to vanish at the next 10 Hz message.)"""
+    from emulator.protocol import Uvdar
+
+    sc = config.load(None, ["sensing.mode=uvdar", "flocking.d_des_m=5.0"])
+    stack = AgentStack(0, sc)
+
+    def det(ident: int, x: float) -> dict:
+        return {"id": ident, "x": x, "y": 0.0, "z": 0.0,
+                "cov": (0.1, 0, 0, 0, 0.1, 0, 0, 0, 0.1), "n": 3, "age": 0.0}
+
+    used, age_max = [], []
+    for k in range(40):
+        t = round(k * 0.1, 6)
+        # UAV 1 seen until t = 0.3 s, then in the blind spot; UAV 2 always seen
+        dets = (det(1, 7.0), det(2, -6.0 - 0.01 * k)) if k < 4 else (det(2, -6.0 - 0.01 * k),)
+        odom = Odom(k=k, t=t, id=0, x=0.0, y=0.0, z=2.5, yaw=0.0, vx=0.0, vy=0.0,
+                    mission="start", rx=False, uvdar=True)
+        ref = stack.step(odom, (), Uvdar(k=k, t=t, id=0, detections=dets))
+        if k % 2 == 0:  # control steps at 5 Hz
+            used.append((t, ref.neighbours))
+            age_max.append((t, ref.input_age_max_s))
+    assert [n for t, n in used if t <= 2.3] == [2] * 12  # 0.3 s + 2 s: still held
+    assert [n for t, n in used if t >= 2.4] == [1] * 8  # then dropped
+    assert dict(age_max)[2.2] == pytest.approx(1.9)  # the held one is the oldest input
+    assert dict(age_max)[2.4] == 0.0
+    assert set(stack.held_detections) == {2}
+    assert stack.held_detections[2][1][0]["x"] == pytest.approx(-6.39)  # replaced each time
