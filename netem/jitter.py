@@ -24,7 +24,15 @@ _U_MIN = 2.0**-53
 
 
 def _normal(u: float) -> float:
-    return _NORMAL.inv_cdf(min(max(u, _U_MIN), 1.0 - _U_MIN))
+    # netem's normal table holds s16 values too: clipped at +-TABLE_MAX (4.0) sigma
+    q = _NORMAL.inv_cdf(min(max(u, _U_MIN), 1.0 - _U_MIN))
+    return max(-TABLE_MAX, min(q, TABLE_MAX))
+
+
+def _clipped_normal_std(c: float) -> float:
+    """std of a standard normal clipped at +-c: E = 1 - 2 (c phi(c) + Q(c)) + 2 c^2 Q(c)."""
+    tail = 1.0 - _NORMAL.cdf(c)
+    return math.sqrt(1.0 - 2.0 * (c * _NORMAL.pdf(c) + tail) + 2.0 * c * c * tail)
 
 
 def _pareto(u: float) -> float:
@@ -71,7 +79,7 @@ class NormalDelay:
         return _normal(u)
 
     def moments(self) -> tuple[float, float]:
-        return 0.0, 1.0
+        return 0.0, _clipped_normal_std(TABLE_MAX)  # 0.99994: the clip at 4 sigma
 
 
 @dataclass(frozen=True)

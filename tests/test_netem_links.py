@@ -23,6 +23,7 @@ from netem.links import (
     NetemError,
     jitter_moments,
 )
+from netem.jitter import DELAY_DISTRIBUTIONS
 from netem.stats import LINK_COUNTERS
 
 N = 20_000
@@ -128,7 +129,8 @@ def test_loss_models_combine_independently():
 
 def test_jitter_moments_closed_forms():
     assert jitter_moments("uniform") == pytest.approx((0.0, 1 / math.sqrt(3)))
-    assert jitter_moments("normal") == (0.0, 1.0)
+    # netem's normal table is s16 too: clipped at +-TABLE_MAX sigma (4.0), std 0.99994
+    assert jitter_moments("normal") == pytest.approx((0.0, 0.99993971), abs=1e-8)
     # Pareto(a=3, x_m=1) capped at c, minus 1.5, times 4/3 (iproute2 netem/pareto.c)
     c = 1.5 + 0.75 * TABLE_MAX
     m = 1.5 - 0.5 / c**2
@@ -152,6 +154,9 @@ def test_delay_mean_and_std(dist):
     assert abs(lat.std() - want_std) <= 0.05 * want_std
     if dist == "uniform":
         assert lat.min() >= delay - jitter - 1e-9 and lat.max() < delay + jitter + 1e-9
+    if dist == "normal":  # clipped at the table's ~4 sigma, either side
+        assert DELAY_DISTRIBUTIONS.get("normal").offset(1.0 - 1e-9) == TABLE_MAX
+        assert DELAY_DISTRIBUTIONS.get("normal").offset(1e-12) == -TABLE_MAX
     if dist == "pareto":  # netem's table: from -2/3 sigma, clipped at ~4 sigma
         assert lat.min() >= delay - jitter * 2 / 3 - 1e-9
         assert lat.max() <= delay + jitter * TABLE_MAX + 1e-9
