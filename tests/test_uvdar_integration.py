@@ -16,14 +16,15 @@ pytestmark = pytest.mark.integration
 
 
 def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
-    report = run_swarm(tmp_path, "thesis_uvdar_3cam.toml", run_id=run_id)
+    # 120 s of swarming (the scenario's 240 s would only add steady state: t* is ~20 s)
+    report = run_swarm(tmp_path, "thesis_uvdar_3cam.toml", "--duration", "120", run_id=run_id)
     assert report["sensing"] == "uvdar" and report["n_agents"] == 3
     assert report["completed"] is True
     assert report["order_steady_state"] >= 0.9
     assert report["collisions"] == 0
     assert report["blind_spot_frames"] == 0  # the back camera closes the blind sector
     assert "rx" not in report["messages"] and "netem_stats" not in report["messages"]
-    assert report["messages"]["uvdar"] == 3 * 2500  # 10 Hz per observer
+    assert report["messages"]["uvdar"] == 3 * 1300  # 10 Hz per observer, 10 s + 120 s
     meta, records, _ = read_mcap(tmp_path / "run.mcap")
     scenario = from_dict(json.loads(meta["scenario"]))
     objs = [obj for _, kind, obj in records if kind == "uvdar"]
@@ -31,7 +32,7 @@ def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
     assert sum("cov" in obj for obj in objs) == 0
     uvdar = [uvdar_from_record(obj, scenario.uvdar) for obj in objs]
     detections = [d for msg in uvdar for d in msg.detections]
-    assert len(detections) > 2 * 3 * 2000  # each UAV sees its 2 neighbours nearly always
+    assert len(detections) > 2 * 3 * 1200  # each UAV sees its 2 neighbours nearly always
     assert all(len(d["cov"]) == 9 and d["cov"][0] > 0 and d["n"] >= 1 for d in detections)
     # positions on the 1 mm grid: the shortest decimal form has at most 3 decimals
     assert all(round(d["x"] * 1000) / 1000 == d["x"] for d in detections)
@@ -42,7 +43,7 @@ def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
 
 def test_two_cameras_run_to_the_end_and_count_blind_spot_frames(tmp_path: Path,
                                                                  run_id: str) -> None:
-    # 90 s of swarming (the three-camera test above flies the whole 240 s)
+    # 90 s of swarming
     report = run_swarm(tmp_path, "thesis_uvdar.toml", "--duration", "90", run_id=run_id)
     assert report["completed"] is True and report["sim_duration_s"] == pytest.approx(100.0)
     assert report["lost_agents"] == []
