@@ -384,6 +384,13 @@ class SnapshotBuilder:
                 if a.own_lost is not None:
                     self._forget_event(a.own_lost)
                 self._revive(a)
+        # and those it lost that this view never saw die (attached late, or a death it
+        # did not hear): lost, with the world's reason
+        why = dict(zip(msg.lost, msg.lost_why, strict=False))
+        for i in msg.lost:
+            a = self._agents.get(i)
+            if a is None or a.alive:
+                self._mark_dead(i, msg.t, why.get(i) or "lost", world=True)
 
     def ingest_liveliness(self, agent_id: int, alive: bool) -> None:
         """A liveliness token ``alive/agent/<id>`` appeared (True) or vanished (False).

@@ -297,6 +297,25 @@ def _end_of_run(b: SnapshotBuilder, n: int, t: float = 30.1,
                      completed=True))
 
 
+def test_agents_the_summary_calls_lost_are_lost_even_unseen_dying() -> None:
+    """A dashboard attached late never saw agent 3's death (nor agent 3): the summary's
+    ``lost`` list still marks it, with the world's reason; the others stay alive."""
+    b = SnapshotBuilder("r1")
+    for k in range(11):  # attached after agent 3 was dropped: the truth lists 0..2
+        t = 20.0 + k / 10
+        b.ingest(clock(t, 3))
+        b.ingest(truth(t, grid_xy(3), [0.5] * 3))
+        for i in range(3):
+            b.ingest(ref(t, i))
+    assert [a.id for a in b.snapshot().agents if not a.alive] == []
+    b.ingest(Summary(t=21.0, wall_s=5.0, frames=211, lost=(3,), lost_why=("frozen",),
+                     invalid=0, contacts=0, completed=True))
+    s = b.snapshot()
+    assert {a.id: a.alive for a in s.agents} == {0: True, 1: True, 2: True, 3: False}
+    lost_events = [e for e in s.events if e.kind == "lost"]
+    assert [(e.id, e.text, e.local) for e in lost_events] == [(3, "frozen", True)]
+
+
 def test_agents_leaving_after_the_summary_are_not_lost() -> None:
     # a normal run: the agents' processes exit once the summary is in, their tokens go
     b = flock(4)
