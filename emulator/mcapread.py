@@ -113,6 +113,26 @@ def _resync(data: bytes, start: int) -> int | None:
     return None
 
 
+_FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, crc
+_DATA_END_BYTES = 1 + 8 + 4  # opcode, length, data section crc
+
+
+def _data_end(data: bytes, pos: int) -> int | None:
+    """Where the data section ends after ``pos`` (its DataEnd record, or the summary's
+    start) when the file's footer is intact, None otherwise: damage that reaches no
+    further chunk is then a damaged last chunk, not a cut file."""
+    at = len(data) - len(MAGIC) - _FOOTER_BYTES
+    if at <= pos or not data.endswith(MAGIC) or data[at] != Opcode.FOOTER \
+            or _parse(data, at) is None:
+        return None
+    (summary_start,) = struct.unpack_from("<Q", data, at + 9)
+    end = summary_start if pos < summary_start <= at else at
+    data_end = end - _DATA_END_BYTES
+    if data_end > pos and data[data_end] == Opcode.DATA_END and _parse(data, data_end):
+        return data_end
+    return end
+
+
 def read(path: Path) -> McapContent:
     try:
         data = Path(path).read_bytes()
@@ -140,6 +160,8 @@ def read(path: Path) -> McapContent:
         if parsed is None:
             nxt = _resync(data, pos + 1)
             chunkish = data[pos] == Opcode.CHUNK
+            if nxt is None:
+                nxt = _data_end(data, pos + 1)
             if nxt is None:
                 d = Damage(pos, len(data) - pos, "truncated tail", after_s=last_t)
                 out.damage.append(d)

@@ -86,6 +86,22 @@ def test_a_corrupt_chunk_is_skipped_and_the_rest_kept(log: Path) -> None:
     assert "50 frames missing in 1 gap(s), first 150-199" in report["fidelity"]["reasons"]
 
 
+def test_a_damaged_last_chunk_before_an_intact_footer_is_a_damaged_chunk(log: Path) -> None:
+    """The last chunk damaged, the summary and footer after it intact: a damaged chunk
+    skipped (the file was not cut), its frames missing to the end."""
+    data = log.read_bytes()
+    frame = f'"k":{FRAMES - 1},'.encode()
+    at = data.index(frame)
+    bad = log.with_name("bad_last.mcap")
+    bad.write_bytes(data[:at] + f'"k"#{FRAMES - 1},'.encode() + data[at + len(frame):])
+    report, _ = report_from_mcap(bad)
+    assert report["report_source"] == "mcap (1 damaged chunk(s) skipped)"
+    damage = report["log_damage"]
+    assert damage["truncated_tail"] is False and damage["chunks_skipped"] == 1
+    assert report["truth_frames"] == FRAMES - 50  # the last chunk: frames 250..299
+    assert (damage["gaps"][0]["sim_from_s"], damage["gaps"][0]["sim_to_s"]) == (24.9, None)
+
+
 def test_frames_the_recorder_never_heard_make_the_report_degraded(tmp_path: Path) -> None:
     """A recorder whose link was closed misses frames without any damage in the file:
     the report lists them and says degraded (docs/reliability.md)."""
