@@ -314,11 +314,26 @@ def _print_summary(report: dict[str, Any]) -> None:
     Console().print(t)
 
 
+def _handled_interrupt() -> int:
+    """130, for a Ctrl-C that was caught. CPython 3.11 marks a KeyboardInterrupt that
+    passes through ``exec`` of a string (every dataclass and namedtuple is made so, while
+    modules load) as unhandled, and at exit kills itself with SIGINT whatever caught it:
+    the mark is cleared here when the interpreter has it (a private flag: nothing is done
+    where it is not found)."""
+    try:
+        import ctypes
+
+        ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt").value = 0
+    except (ImportError, ValueError, AttributeError, OSError):
+        pass
+    return 130
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         return _main(argv)
     except KeyboardInterrupt:  # before the command's own handling, e.g. while parsing
-        return 130
+        return _handled_interrupt()
 
 
 def _main(argv: list[str] | None) -> int:
@@ -334,7 +349,7 @@ def _main(argv: list[str] | None) -> int:
         print(f"swarmemu {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        return 130
+        return _handled_interrupt()
     except BrokenPipeError:  # stdout's reader left (``| head``)
         from emulator.progress import quiet_stdout
 

@@ -403,6 +403,23 @@ def test_ctrl_c_while_the_modules_load_exits_130_without_a_traceback(entry: str)
     assert "Traceback" not in done.stderr and done.stdout == "", done.stderr[-2000:]
 
 
+def test_a_caught_interrupt_that_went_through_exec_still_exits_130(tmp_path: Path) -> None:
+    """CPython 3.11 marks an interrupt raised inside ``exec`` of a string (how dataclasses
+    make their methods while modules load) as unhandled; run with ``-m`` (as the launcher
+    starts its roles) it then kills itself with SIGINT at exit even though the CLI caught
+    it. The CLI clears the mark. Here the interrupt comes from argument parsing."""
+    (tmp_path / "sitecustomize.py").write_text(
+        "import argparse\n"
+        "def interrupted(self, args=None, namespace=None):\n"
+        "    exec('raise KeyboardInterrupt')\n"
+        "argparse.ArgumentParser.parse_known_args = interrupted\n")
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"}
+    done = subprocess.run(swarmemu_cmd("--version"), cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 130, done.stderr[-2000:]  # was -2
+    assert "Traceback" not in done.stderr and done.stdout == ""
+
+
 def _loading_zenoh(pid: int) -> bool:
     """Zenoh's native module is mapped: the process is in its own imports, past the
     interpreter's start-up (a Ctrl-C before that is the interpreter's to handle)."""
@@ -410,17 +427,21 @@ def _loading_zenoh(pid: int) -> bool:
         return "zenoh.abi3.so" in maps.read()
 
 
-@pytest.mark.parametrize("after_s", [0.0, 0.15])
-def test_ctrl_c_early_in_a_run_exits_130_without_a_traceback(tmp_path: Path,
+@pytest.mark.parametrize("after_s", [0.0, 0.1, 0.2])
+@pytest.mark.parametrize("entry", ["script", "module"])
+def test_ctrl_c_early_in_a_run_exits_130_without_a_traceback(tmp_path: Path, entry: str,
                                                              after_s: float) -> None:
     """A real SIGINT in the first moments of `swarmemu run` (its imports, its parsing or
     the run's set-up, wherever it lands): 130 and no traceback, nothing left behind. The
-    user's command: the console script the README runs."""
-    script = Path(sys.executable).parent / "swarmemu"
-    proc = subprocess.Popen([str(script), "run", str(SCENARIOS / "thesis_exchange.toml"),
-                             "--out", str(tmp_path / "run"), "--duration", "3", "--no-figures",
-                             "--no-dashboard"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    console script the README runs, and ``python -m emulator.cli`` as the launcher starts
+    its roles (there CPython 3.11 killed itself with SIGINT at exit when the interrupt
+    had passed through a dataclass's ``exec``: -2 in 3 to 4 of 30 tries)."""
+    args = ["run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(tmp_path / "run"),
+            "--duration", "3", "--no-figures", "--no-dashboard"]
+    cmd = ([str(Path(sys.executable).parent / "swarmemu"), *args] if entry == "script"
+           else swarmemu_cmd(*args))
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     deadline = time.monotonic() + 30.0
     while not _loading_zenoh(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.001)
