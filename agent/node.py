@@ -12,6 +12,7 @@ stepped frame.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from typing import Any
@@ -82,6 +83,7 @@ class AgentNode:
         self._rx: dict[int, Rx] = {}
         self._uvdar: dict[int, Uvdar] = {}
         self._finished = False
+        self._world_left = False  # its world died without a summary (bus.watch_world_left)
         self._ready = False  # publishers declared: callbacks may step
         self._k = 0  # next frame to step
         self._stepped = False
@@ -248,6 +250,7 @@ class AgentNode:
             session.declare_subscriber(keys.agent_keys(aid), lambda s: self._on_input(inputs, s),
                                        allowed_origin=zenoh.Locality.REMOTE)
             session.declare_subscriber(keys.summary, self._on_summary)
+            watcher = bus.watch_world_left(session, keys, self._on_world_left)
             session.declare_subscriber(keys.events, self._on_event)
             # last: a hello heard on it means the inputs above are routed too (emulator/hello.py)
             greetings = Greetings(aid, {"world", "netem"} if sensing_mode(self.sc).uses_radio
@@ -258,7 +261,7 @@ class AgentNode:
                 self._ready = True
                 self._step_ready()
             if not greetings.wait(self.stop, ended=lambda: self._finished):
-                return 0
+                return self._end_status(aid)
             token = session.liveliness().declare_token(keys.alive("agent", aid))
             try:
                 with self._cond:
@@ -266,7 +269,22 @@ class AgentNode:
                         self._cond.wait(0.5)
             finally:
                 token.undeclare()
+                watcher.undeclare()
+        return self._end_status(aid)
+
+    def _end_status(self, aid: int) -> int:
+        if self._world_left:
+            print(f"swarmemu agent {aid}: the world of run {self.keys.run} left without its "
+                  "summary", file=sys.stderr, flush=True)
+            return 2
         return 0
+
+    def _on_world_left(self) -> None:
+        """Its world died (no launcher to stop this process: compose, several hosts)."""
+        with self._cond:
+            if not self._finished:
+                self._world_left = self._finished = True
+                self._cond.notify_all()
 
 
 def main(scenario: Scenario, run_id: str, connect: str, agent_id: int | None,

@@ -334,23 +334,61 @@ def decode_sample(sample: zenoh.Sample, cls: type[Message], drops: DropCounter,
 RUN_END_GRACE_S = 30.0
 
 
+#: how long the world's liveliness token may be gone before the run counts as ended
+#: without its summary (a native launcher has stopped everyone well before)
+WORLD_LEFT_GRACE_S = 3.0
+
+
+def watch_world_left(session: zenoh.Session, keys: Keys, on_left: Any,
+                     grace_s: float = WORLD_LEFT_GRACE_S) -> Any:
+    """Call ``on_left()`` once, ``grace_s`` after the world's liveliness token went, if it
+    had been seen and did not come back: the world is gone, with or without its summary
+    (the caller knows whether it heard one). Without a launcher (compose, several hosts)
+    this is how the other roles learn that a run's world died. Returns the subscriber."""
+    lock = threading.Lock()
+    state: dict[str, Any] = {"seen": False, "timer": None, "called": False}
+
+    def fire() -> None:
+        with lock:
+            if state["called"] or state["timer"] is None:
+                return
+            state["called"] = True
+        on_left()
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                state["seen"] = True
+                if state["timer"] is not None:
+                    state["timer"].cancel()
+                    state["timer"] = None
+            elif state["seen"] and state["timer"] is None and not state["called"]:
+                state["timer"] = threading.Timer(grace_s, fire)
+                state["timer"].daemon = True
+                state["timer"].start()
+
+    return session.liveliness().declare_subscriber(keys.alive("world"), on_alive, history=True)
+
+
 def watch_run_end(session: zenoh.Session, run_id: str,
-                  grace_s: float = RUN_END_GRACE_S) -> threading.Event:
-    """An event set once run ``run_id``'s summary has been published and its recorder's
-    liveliness token is gone (the recorder has written the log); if no recorder is alive,
-    ``grace_s`` after the summary. The subscribers live as long as ``session``."""
+                  grace_s: float = RUN_END_GRACE_S) -> tuple[threading.Event, dict[str, bool]]:
+    """An event set once run ``run_id``'s summary has been published, or its world has
+    left without one (``watch_world_left``), and its recorder's liveliness token is gone
+    (the recorder has written the log); if no recorder is alive, ``grace_s`` after that.
+    Also the state: ``summary`` (heard) and ``world_left``. The subscribers live as long
+    as ``session``."""
     keys = Keys(run_id)
     done = threading.Event()
     lock = threading.Lock()
-    state = {"summary": False, "recorder": False}
+    state = {"summary": False, "world_left": False, "recorder": False}
 
     def settle() -> None:
-        if state["summary"] and not state["recorder"]:
+        if (state["summary"] or state["world_left"]) and not state["recorder"]:
             done.set()
 
-    def on_summary(sample: zenoh.Sample) -> None:
+    def ended(what: str) -> None:
         with lock:
-            state["summary"] = True
+            state[what] = True
             settle()
         timer = threading.Timer(grace_s, done.set)
         timer.daemon = True
@@ -361,6 +399,7 @@ def watch_run_end(session: zenoh.Session, run_id: str,
             state["recorder"] = sample.kind == zenoh.SampleKind.PUT
             settle()
 
-    session.declare_subscriber(keys.summary, on_summary)
+    session.declare_subscriber(keys.summary, lambda sample: ended("summary"))
     session.liveliness().declare_subscriber(keys.alive("recorder"), on_alive, history=True)
-    return done
+    watch_world_left(session, keys, lambda: ended("world_left"))
+    return done, state

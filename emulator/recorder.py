@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 import time
 from pathlib import Path
@@ -317,15 +318,17 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
         elif last_stats and key == keys.netem_stats:
             final.set()
 
+    world_left = threading.Event()  # without a launcher: its world died
     try:
         with bus.open_client(connect, scenario.run.connect_timeout_s, stop) as session:
             sub = session.declare_subscriber(keys.all(), on_sample)
             alive = session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", on_alive,
                                                             history=True)
+            watcher = bus.watch_world_left(session, keys, world_left.set)
             token = session.liveliness().declare_token(keys.alive("recorder"))
             settle_heap()
             try:
-                while not stop.is_set() and not done.wait(0.2):
+                while not stop.is_set() and not done.wait(0.2) and not world_left.is_set():
                     with lock:  # a quiet second still flushes what came in
                         if not rec.finished:
                             rec.flush_if_due()
@@ -333,6 +336,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
                     wait_for_the_last(final, producers_gone, stop, PRODUCERS_GRACE_S,
                                       linger_s)
                 alive.undeclare()
+                watcher.undeclare()
             finally:
                 token.undeclare()
                 sub.undeclare()
@@ -341,4 +345,10 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             rec.finish()
     # stopped (SIGINT, SIGTERM) before the world's summary: not the run's end (the launcher
     # counts a recorder that leaves early as a death, whatever its status)
-    return 0 if done.is_set() else 130
+    if done.is_set():
+        return 0
+    if world_left.is_set() and not stop.is_set():
+        print(f"swarmemu record: the world of run {run_id} left without its summary; the "
+              f"log {out} is closed with what came before", file=sys.stderr, flush=True)
+        return 2
+    return 130

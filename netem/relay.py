@@ -15,6 +15,7 @@ import logging
 import math
 import os
 import queue
+import sys
 import threading
 from collections import Counter
 from typing import Any
@@ -58,6 +59,8 @@ class NetemRelay:
         self.connect = connect
         self.stop = stop
         self.summary_heard = False  # the world's summary came: its end is the run's
+        self.world_left = False  # its world died without one (bus.watch_world_left)
+        self.run_id = run_id
         self.nice = os.getpriority(os.PRIO_PROCESS, 0)  # what the OS schedules us at
         ids = list(range(scenario.swarm.n))
         self.model = Netem(scenario.network, ids, seed_streams(scenario.run.seed)["netem"],
@@ -153,6 +156,7 @@ class NetemRelay:
             self.stats_pub = bus.declare_publisher(session, keys.netem_stats, lock)
             self.final_stats_pub = bus.declare_publisher(session, keys.netem_stats, True)
             self.event_pub = bus.declare_publisher(session, keys.events, True)
+            watcher = bus.watch_world_left(session, keys, self._on_world_left)
             token = session.liveliness().declare_token(keys.alive("netem"))
             settle_heap()
             self._settled_links = self.model.link_count
@@ -161,8 +165,19 @@ class NetemRelay:
                     self.pacer.run()
             finally:
                 token.undeclare()
+                watcher.undeclare()
+        if self.world_left and not self.summary_heard and not self.stop.is_set():
+            print(f"swarmemu netem: the world of run {self.run_id} left without its summary",
+                  file=sys.stderr, flush=True)
+            return 2
         # stopped (SIGINT, SIGTERM) before the world's summary: not the run's end
         return 0 if self.summary_heard or not self.stop.is_set() else 130
+
+    def _on_world_left(self) -> None:
+        """Its world died (no launcher to stop this process: compose, several hosts)."""
+        if not self.summary_heard:
+            self.world_left = True
+            self.frames.put(None)
 
     def apply_changes(self, t: float) -> None:
         while True:
