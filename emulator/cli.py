@@ -210,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", action="store_true",
                    help="at the end, also write report.json and the figures beside the MCAP "
                    "(as `swarmemu report` would; compose uses it)")
+    p.add_argument("--force", action="store_true",
+                   help="replace a log already at --out (and, with --report, the report and "
+                   "figures beside it); without it that is refused, so runs are never mixed")
 
     p = sub.add_parser("report", help="recompute a run's report and figures from its MCAP log")
     p.add_argument("mcap", type=Path, help="run.mcap")
@@ -312,6 +315,33 @@ def _print_summary(report: dict[str, Any]) -> None:
         t.add_row("completed", "false")
         t.add_row("failure", report["failure"]["text"])
     Console().print(t)
+
+
+#: what ``record --report`` writes beside the log
+REPORT_FILES = ("report.json", "order.png", "trajectories.png")
+
+
+def _prepare_record_out(out: Path, report: bool, force: bool) -> None:
+    """``record --out FILE``: a log (or, with --report, a report) already there is refused
+    unless ``force`` (which removes them first), and the folder is made."""
+    if out.is_dir():
+        raise EmulatorError(f"--out {out}: is a folder; give the log's file, e.g. "
+                            f"{out / 'run.mcap'}")
+    beside = [out.parent / name for name in REPORT_FILES] if report else []
+    there = [p for p in (out, *beside) if p.exists() and (p != out or p.stat().st_size > 0)]
+    if there and not force:
+        raise EmulatorError(f"--out {out}: {', '.join(p.name for p in there)} already there "
+                            "(a previous run?); runs are never mixed: choose another path "
+                            "(with compose, another SWARMEMU_RUN) or add --force to replace it")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        for p in there:
+            p.unlink()
+        probe = out.parent / ".swarmemu-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise EmulatorError(f"--out {out}: cannot write there ({e.strerror})") from e
 
 
 def _handled_interrupt() -> int:
@@ -457,16 +487,19 @@ def _dispatch(args: argparse.Namespace) -> int:
         listen = args.listen or [bus.DEFAULT_ENDPOINT]
         conf = bus.router_config(listen, peers=args.peer, config_file=args.zenoh_config)
         with zenoh.open(conf) as session:
-            peers = f", linked to {', '.join(args.peer)}" if args.peer else ""
+            peers = (f", linking to {', '.join(args.peer)} (retried until they are up)"
+                     if args.peer else "")
             print(f"swarmemu router listening on {', '.join(listen)}{peers}", flush=True)
             if args.until_done:
                 from emulator.keys import check_run_id
 
-                done = bus.watch_run_end(session, check_run_id(args.until_done))
+                done, state = bus.watch_run_end(session, check_run_id(args.until_done))
                 while not stop.is_set() and not done.wait(0.5):
                     pass
                 if done.is_set():
-                    print(f"swarmemu router: run {args.until_done} is over", flush=True)
+                    how = ("" if state["summary"] else
+                           " (without its summary: the world left; see the world's output)")
+                    print(f"swarmemu router: run {args.until_done} is over{how}", flush=True)
             else:
                 stop.wait()
         # a router has no end of its own: stopped by a signal, unless --until-done saw it
@@ -586,6 +619,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "record":
         from emulator import recorder
 
+        _prepare_record_out(args.out, args.report, args.force)
         code = recorder.main(scenario, args.run, args.connect, args.out, stop)
         if args.report and args.out.is_file():
             from emulator.report import report_from_mcap, write_outputs

@@ -404,8 +404,10 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
         common = _process_args(scenario_file, run_id, endpoint)
         if sup.get("world") is None:
             wait_roles = ["recorder", "launcher"]
+            # --force: OUT is this run's (prepare_out), and a start again on another port
+            # (a router that lost its port) finds the first try's log header there
             sup.spawn("recorder", ["record", *common, *creds("recorder"), "--out",
-                                   str(out_dir / "run.mcap")], env=env)
+                                   str(out_dir / "run.mcap"), "--force"], env=env)
             if sensing_mode(scenario).uses_radio:
                 sup.spawn("netem", ["netem", *common, *creds("netem")], env=env)
                 wait_roles.append("netem")
@@ -449,6 +451,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     interrupted = True
                     raise _Interrupted()
         progress.endpoint = endpoint
+        if secret_files is not None:  # a secure router lets a dashboard in with its own
+            progress.attach_config = str(secret_files.client("dashboard"))
         if secret_files is not None:
             sec.set_endpoint(secret_files, endpoint)
         session = _open_when_ready(endpoint, sup, stop, timeout_s=20.0,

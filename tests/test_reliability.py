@@ -471,6 +471,35 @@ def test_row7_out_onto_an_existing_run_is_refused(tmp_path: Path) -> None:
     assert sorted(p.name for p in old.iterdir()) == ["logs", "run.mcap"]  # nothing started
 
 
+def test_row7_record_onto_an_existing_log_is_refused(tmp_path: Path) -> None:
+    """`swarmemu record --out FILE` used to truncate a log already there at once, before
+    it even reached a router; compose re-runs with one SWARMEMU_RUN mixed two runs."""
+    old = tmp_path / "keep" / "run.mcap"
+    old.parent.mkdir()
+    old.write_bytes(b"a whole run" * 1000)
+    (old.parent / "order.png").write_bytes(b"old figure")
+    args = ("record", "--run", "rec7", "--connect", "tcp/127.0.0.1:9",
+            "--set", "run.connect_timeout_s=1")
+    refused = _cli(*args, "--out", str(old))
+    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
+    assert "--force" in refused.stderr and "run.mcap" in refused.stderr
+    assert old.read_bytes() == b"a whole run" * 1000  # untouched
+    with_report = _cli(*args, "--out", str(tmp_path / "keep" / "new.mcap"), "--report")
+    assert with_report.returncode == 2 and "order.png" in with_report.stderr  # beside it
+    assert not (tmp_path / "keep" / "new.mcap").exists()
+    # a folder that does not exist yet is made (the connection then fails: no router)
+    deep = tmp_path / "a" / "b" / "run.mcap"
+    made = _cli(*args, "--out", str(deep))
+    assert made.returncode == 2 and "Traceback" not in made.stderr, made.stderr[-2000:]
+    assert deep.parent.is_dir()
+    folder = _cli(*args, "--out", str(tmp_path / "keep"))
+    assert folder.returncode == 2 and "is a folder" in folder.stderr
+    forced = _cli(*args, "--out", str(old), "--report", "--force")
+    assert forced.returncode == 2 and "Traceback" not in forced.stderr  # no router
+    assert not (old.parent / "order.png").exists()  # the old run's figure is gone
+    assert not old.exists() or old.read_bytes() != b"a whole run" * 1000
+
+
 # --- rows 8, 9 (and 7 with --force): each run gets a working router --------------------------
 def _port_env(port: int) -> dict[str, str]:
     return {**os.environ, "SWARMEMU_FRESH_PORT": "0", "SWARMEMU_PORT": str(port)}
@@ -763,3 +792,67 @@ def test_row3_lockstep_stall_of_the_recorder_loses_nothing_from_the_log(tmp_path
     assert logged["messages"] == report["messages"]
     assert logged["messages"]["netem_stats"] >= 33  # one a second of 33 s, and the last
     assert logged["network"] == report["network"]
+
+
+# --- without a launcher (compose, several hosts): a world that dies ends everyone ---------
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Path) -> None:
+    """The roles started one by one, as compose and the hosts recipe do, with nobody to
+    stop them: the world SIGKILLed mid-run. Recorder, netem and agents end by themselves
+    (status 2, naming the world) and the router with --until-done after them, instead of
+    waiting forever; the log is closed and readable up to the death."""
+    run_id = _id("world-gone")
+    port = _free_port()
+    local = f"tcp/127.0.0.1:{port}"
+    common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
+              "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
+              "--set", "swarm.n=3"]
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(name: str, *args: str) -> None:
+        with open(tmp_path / f"{name}.log", "wb") as fh:
+            procs[name] = subprocess.Popen(swarmemu_cmd(*args), cwd=ROOT, stdout=fh,
+                                           stderr=subprocess.STDOUT, start_new_session=True)
+
+    def log(name: str) -> str:
+        return (tmp_path / f"{name}.log").read_text()
+
+    try:
+        start("router", "router", "--listen", local, "--until-done", run_id)
+        start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
+        start("netem", "netem", *common)
+        start("world", "world", *common, "--wait", "recorder,netem")
+        for k in range(3):
+            start(f"agent{k}", "agent", *common, "--id", str(k))
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and (not (tmp_path / "run.mcap").exists()
+                                               or (tmp_path / "run.mcap").stat().st_size
+                                               < 60_000):
+            assert procs["world"].poll() is None, log("world")[-2000:]
+            time.sleep(0.2)
+        os.killpg(procs["world"].pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "world"}
+        waited = time.monotonic() - t_kill
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=10)
+        kill_all(run_id)
+    assert codes == {"router": 0, "recorder": 2, "netem": 2, "agent0": 2, "agent1": 2,
+                     "agent2": 2}, {n: log(n)[-600:] for n in codes}
+    assert waited < 40.0  # the world's grace (3 s), then the router's after the recorder
+    assert "left without its summary" in log("recorder") and "left without" in log("netem")
+    assert "without its summary" in log("router")
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["log_complete"] is True  # closed, not cut
+    assert report["completed"] is False and 20 < report["truth_frames"] < 621
+    assert wait_gone(run_id, 5.0) == []
