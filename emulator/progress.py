@@ -23,6 +23,7 @@ class Progress:
         self.sc = scenario
         self.run_id = run_id
         self.endpoint = endpoint
+        self.attach_config = ""  # a secure run: the dashboard's credentials file
         if show == "auto":
             show = "bar" if sys.stdout.isatty() else "lines"
         self.show = show
@@ -36,8 +37,9 @@ class Progress:
         if not self.endpoint:
             return (f"swarmemu: run {self.run_id} in one process (--engine inprocess: no "
                     "router, nothing to attach to)")
+        config = f" --zenoh-config {self.attach_config}" if self.attach_config else ""
         return (f"swarmemu: run {self.run_id} on router {self.endpoint}; attach with "
-                f"`swarmemu dashboard --connect {self.endpoint} --run {self.run_id}`")
+                f"`swarmemu dashboard --connect {self.endpoint} --run {self.run_id}{config}`")
 
     def start(self) -> None:
         if self.show in ("bar", "lines"):

@@ -227,3 +227,32 @@ def test_secure_run_flocks_exactly_as_a_normal_one(tmp_path: Path, run_id: str) 
     seen += (out / "report.json").read_text()
     for pw in passwords:
         assert pw not in seen
+
+
+def test_the_attach_hint_of_a_secure_run_attaches(tmp_path: Path, run_id: str) -> None:
+    """The `swarmemu dashboard ...` line a secure run prints works as printed: it names
+    the dashboard's credentials (without them the router refuses the dashboard)."""
+    out = tmp_path / "run"
+    cmd = swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(out),
+                       "--run-id", run_id, "--secure", "--clock", "realtime", "--duration",
+                       "14", "--set", "run.hover_s=1", "--set", f"swarm.n={N}",
+                       "--no-dashboard", "--no-figures")
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout is not None
+        hint = proc.stdout.readline()
+        printed = hint.split("`")[1].split()
+        assert printed[0] == "swarmemu" and "--zenoh-config" in printed, hint
+        assert printed[printed.index("--zenoh-config") + 1] == str(out / "secrets" /
+                                                                   "dashboard.json5")
+        attached = subprocess.run(swarmemu_cmd(*printed[1:], "--max-wall", "5"), cwd=ROOT,
+                                  capture_output=True, text=True, timeout=60)
+        proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        kill_all(run_id)
+    assert attached.returncode == 0, attached.stderr[-2000:]
+    assert f"agents={N}/{N}" in attached.stdout, attached.stdout[-2000:]
+    assert proc.returncode == 0
