@@ -43,6 +43,7 @@ from rich.live import Live
 
 from dashboard.render import render
 from dashboard.snapshot import Obstacle, Snapshot, SnapshotBuilder
+from emulator import bus
 from emulator.bus import DEFAULT_ENDPOINT, open_client
 from emulator.config import Scenario
 from emulator.errors import ConfigError, EmulatorError
@@ -134,6 +135,10 @@ class Feed:
                                               "obstacles": obstacles, "duration_s": duration_s,
                                               "order_of_motion": order_of_motion}
         self._drops = drops or DropCounter(_LOG)
+        # the run's secret, when this process has it (the dashboard `swarmemu run` starts,
+        # or SWARMEMU_RUN_SECRET given by hand): then a message not signed with it is
+        # dropped and counted, as every other process of the run does
+        self._signer = bus.signer()
         self._buffer = MessageBuffer()
         self._subscribers: list[Any] = []
         self._discovered: str | None = None
@@ -172,6 +177,9 @@ class Feed:
         kind = keys.message_type(key)
         cls = MESSAGE_TYPES.get(kind or "")
         if cls is None:
+            return
+        if not self._signer.check_sample(sample):  # with the run's secret: only its own
+            self._drops.drop(key, bus.Unsigned(f"{kind} on {key} is not signed by this run"))
             return
         raw = sample.payload.to_bytes()
         if kind in _ORDERED_TYPES:

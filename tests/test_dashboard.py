@@ -739,6 +739,47 @@ def test_feed_ignores_other_runs(fake_swarm: FakeSwarm) -> None:
         assert s.run == "someone_else" and s.agents == () and s.messages == 0
 
 
+@pytest.mark.integration
+def test_feed_with_the_runs_secret_drops_forged_messages(monkeypatch: pytest.MonkeyPatch
+                                                         ) -> None:
+    """The dashboard `swarmemu run` starts holds the run's secret: a forged truth from the
+    far future and a forged event (well formed, unsigned) are dropped and counted, not
+    shown (the forged truth used to freeze the header at t 9999 for the rest of the run)."""
+    import zenoh
+
+    from emulator import bus
+    from emulator.bus import open_client, router_config
+    from emulator.keys import Keys
+
+    signer = bus.RunSigner("the run's own secret")
+    monkeypatch.setattr(bus, "_SIGNER", signer)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys(f"t{uuid.uuid4().hex[:8]}")
+    with zenoh.open(router_config(endpoint)), open_client(endpoint) as world, \
+            open_client(endpoint) as outsider, open_client(endpoint) as session, \
+            Feed(session, keys.run) as feed:
+        time.sleep(0.3)
+
+        def signed(key: str, payload: bytes) -> None:
+            world.put(key, payload, attachment=signer.mac(key, payload))
+
+        xy = grid_xy(2)
+        for k in range(30):
+            t = k / 10
+            signed(keys.clock, clock(t, 2, k=k).encode())
+            signed(keys.truth, truth(t, xy, [0.2, 0.2]).encode())
+            if k == 10:
+                outsider.put(keys.truth, truth(9999.0, xy, [0.0, 3.0]).encode())
+                outsider.put(keys.events, Event(t=1.0, kind="collision", id=0,
+                                                text="FORGED collision 0-1").encode())
+            time.sleep(0.02)
+        s = poll_until(feed, lambda s: s.t_s >= 2.9, timeout_s=10.0)
+    assert 2.9 <= s.t_s < 100.0, s.t_s  # the real frames, not the forged one
+    assert s.invalid_dashboard == 2
+    assert not any("FORGED" in e.text for e in s.events)
+    assert s.psi_now == pytest.approx(1.0)
+
+
 # -- end to end in a real pseudo-terminal -------------------------------------------------
 
 
