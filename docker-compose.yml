@@ -5,6 +5,9 @@
 #   SWARMEMU_SET="run.duration_s=30 run.hover_s=5" docker compose up   # overrides, every service
 #   BASE_IMAGE=swarmemu-base:local ...          # no Docker Hub here: scripts/docker-base
 #   SWARMEMU_SECURE=1 docker compose up         # per-process credentials + router ACL
+#   SWARMEMU_CLOCK=lockstep docker compose up   # lockstep (default realtime); the services'
+#                                               # --clock wins over SWARMEMU_SET's run.clock
+#   docker compose run --rm --no-deps dashboard dashboard --run compose   # a dashboard
 # The world takes swarm.n = SWARM_N agents (default 4); agents ask its join queryable for
 # their id. Outputs: ./runs/<SWARMEMU_RUN>/ (run.mcap, report.json, order.png,
 # trajectories.png), written by the recorder at the end. docs/deploy.md has the rest.
@@ -65,7 +68,7 @@ services:
     environment:
       <<: *env
       SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/recorder.json5}"
-    command: ["record", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}",
+    command: ["record", "--clock", "${SWARMEMU_CLOCK:-realtime}", "--set", "swarm.n=${SWARM_N:-4}",
               "--out", "/out/run.mcap", "--report"]
     volumes: ["${SWARMEMU_OUT:-./runs}/${SWARMEMU_RUN:-compose}:/out", "secrets:/secrets:ro"]
 
@@ -74,14 +77,14 @@ services:
     environment:
       <<: *env
       SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/netem.json5}"
-    command: ["netem", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}"]
+    command: ["netem", "--clock", "${SWARMEMU_CLOCK:-realtime}", "--set", "swarm.n=${SWARM_N:-4}"]
 
   world:
     <<: *swarmemu
     environment:
       <<: *env
       SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/world.json5}"
-    command: ["world", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}",
+    command: ["world", "--clock", "${SWARMEMU_CLOCK:-realtime}", "--set", "swarm.n=${SWARM_N:-4}",
               "--wait", "recorder,netem"]
 
   agent:
@@ -92,7 +95,7 @@ services:
       # with its own agentK credentials
       SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/joiner.json5}"
       SWARMEMU_SECRETS: "${SWARMEMU_SECURE:+/secrets}"
-    command: ["agent", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}"]
+    command: ["agent", "--clock", "${SWARMEMU_CLOCK:-realtime}", "--set", "swarm.n=${SWARM_N:-4}"]
     deploy:
       replicas: ${SWARM_N:-4}
 
@@ -113,7 +116,7 @@ services:
     environment:
       <<: *env
       SWARMEMU_ZENOH_CONFIG: "${SWARMEMU_SECURE:+/secrets/dashboard.json5}"
-    command: ["foxglove", "--clock", "realtime", "--set", "swarm.n=${SWARM_N:-4}",
+    command: ["foxglove", "--clock", "${SWARMEMU_CLOCK:-realtime}", "--set", "swarm.n=${SWARM_N:-4}",
               "--host", "0.0.0.0", "--port", "8765"]
     profiles: ["foxglove"]
     ports: ["127.0.0.1:${SWARMEMU_FOXGLOVE_PORT:-8765}:8765"]
