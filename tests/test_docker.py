@@ -94,10 +94,12 @@ def test_compose_up_five_agents_in_containers(engine: str, tmp_path: Path, run_i
             ["secrets", "router", "recorder", "netem", "world"] + ["agent"] * 5)
         assert {r["ExitCode"] for r in rows} == {0}, rows
     finally:
-        down = _sh("docker", "compose", "down", "--remove-orphans", "-t", "5", timeout=120, env=env,
-                   check=False)
+        down = _sh("docker", "compose", "down", "-v", "--remove-orphans", "-t", "5", timeout=120,
+                   env=env, check=False)
     assert down.returncode == 0, down.stderr
     assert _project_containers(project) == []
+    volumes = _sh("docker", "volume", "ls", "-q", "--filter", f"name={project}_", timeout=30).stdout
+    assert volumes.split() == []  # the secrets volume too (it leaked one a run)
     nets = _sh("docker", "network", "ls", "-q", "--filter", f"name={project}_default",
                timeout=30).stdout
     assert nets.split() == []

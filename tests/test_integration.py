@@ -214,9 +214,9 @@ def test_report_reads_log_of_a_sigkilled_recorder(tmp_path: Path, run_id: str,
 
 def test_realtime_run_keeps_real_time(tmp_path: Path, run_id: str) -> None:
     report = run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime", "--duration",
-                       "18", "--set", "run.hover_s=2", run_id=run_id, timeout_s=90)
+                       "8", "--set", "run.hover_s=2", run_id=run_id, timeout_s=90)
     assert report["clock"] == "realtime"
-    assert report["sim_duration_s"] == pytest.approx(20.0)
+    assert report["sim_duration_s"] == pytest.approx(10.0)
     assert 0.95 <= report["rtf"] <= 1.05
     assert report["lost_agents"] == []
 

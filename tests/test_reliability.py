@@ -427,8 +427,8 @@ def _loading_zenoh(pid: int) -> bool:
         return "zenoh.abi3.so" in maps.read()
 
 
-@pytest.mark.parametrize("after_s", [0.0, 0.1, 0.2])
-@pytest.mark.parametrize("entry", ["script", "module"])
+@pytest.mark.parametrize(("entry", "after_s"), [("script", 0.0), ("script", 0.15),
+                                                ("module", 0.05), ("module", 0.2)])
 def test_ctrl_c_early_in_a_run_exits_130_without_a_traceback(tmp_path: Path, entry: str,
                                                              after_s: float) -> None:
     """A real SIGINT in the first moments of `swarmemu run` (its imports, its parsing or

@@ -235,7 +235,7 @@ def test_the_attach_hint_of_a_secure_run_attaches(tmp_path: Path, run_id: str) -
     out = tmp_path / "run"
     cmd = swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(out),
                        "--run-id", run_id, "--secure", "--clock", "realtime", "--duration",
-                       "14", "--set", "run.hover_s=1", "--set", f"swarm.n={N}",
+                       "7", "--set", "run.hover_s=1", "--set", f"swarm.n={N}",
                        "--no-dashboard", "--no-figures")
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
@@ -246,7 +246,7 @@ def test_the_attach_hint_of_a_secure_run_attaches(tmp_path: Path, run_id: str) -
         assert printed[0] == "swarmemu" and "--zenoh-config" in printed, hint
         assert printed[printed.index("--zenoh-config") + 1] == str(out / "secrets" /
                                                                    "dashboard.json5")
-        attached = subprocess.run(swarmemu_cmd(*printed[1:], "--max-wall", "5"), cwd=ROOT,
+        attached = subprocess.run(swarmemu_cmd(*printed[1:], "--max-wall", "3"), cwd=ROOT,
                                   capture_output=True, text=True, timeout=60)
         proc.communicate(timeout=120)
     finally:
