@@ -271,6 +271,8 @@ def status_line(s: Snapshot) -> str:
     t*=9s net=92.1% invalid=0``."""
     if s.run is None:
         return "dashboard: waiting for a run to publish swarm/*/clock"
+    if s.messages == 0:
+        return f"run {s.run}: nothing heard yet (waiting for its world's clock and truth)"
     parts = [f"run {s.run}", s.mode or "?"]
     parts.append(f"t={s.t_s:.1f}/{s.duration_s:.1f}s" if s.duration_s else f"t={s.t_s:.1f}s")
     parts.append(f"rtf={s.rtf:.2f}")
@@ -285,6 +287,8 @@ def status_line(s: Snapshot) -> str:
         parts.append(f"mu={s.mu:.2f}")
     if s.t_star_s is not None:
         parts.append(f"t*={s.t_star_s:.0f}s")
+    if s.order_since_s is not None and (s.mu is not None or s.psi_now is not None):
+        parts.append(f"order_since={s.order_since_s:.1f}s")  # attached late: partial
     if s.network is not None:
         parts.append(f"net={100 * s.network.delivery_ratio:.1f}%")
     parts.append(f"invalid={s.invalid_total}")

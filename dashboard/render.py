@@ -489,7 +489,9 @@ def render(snapshot: Snapshot, size: tuple[int, int] = (120, 40),
         root["middle"].split_column(Layout(map_panel, name="map"),
                                     Layout(agents_panel, name="agents"))
     if bottom_h:
-        order = Panel(OrderChart(s), title="order", title_align="left")
+        # attached while the UAVs swarmed: psi, mu and t* are of what it saw, not the report's
+        since = (f" (since t {s.order_since_s:.1f} s)" if s.order_since_s is not None else "")
+        order = Panel(OrderChart(s), title=f"order{since}", title_align="left")
         network = Panel(network_panel_body(s, max_links=max(bottom_h - 7, 1)),
                         title="network", title_align="left")
         events = Panel(events_panel_body(s), title="events (newest first)", title_align="left")

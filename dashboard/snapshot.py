@@ -208,6 +208,10 @@ class Snapshot:
     """Why the run is not keeping its timing promises, as far as the newest clock, refs
     and netem statistics tell (emulator.fidelity.live_reasons); () = keeping them,
     None = no clock yet."""
+    order_since_s: float | None = None
+    """None: psi, mu and t* are the run's from the start of swarming, as its report's.
+    Else the sim time of the first swarming frame this view took (it attached while the
+    UAVs swarmed): they are of what it saw from then on, and differ from the report's."""
 
     @property
     def dead(self) -> tuple[AgentView, ...]:
@@ -231,6 +235,9 @@ class _AgentState:
     """Dead only because its liveliness token went: the summary may yet call it an agent
     leaving."""
     faults: list[str] = field(default_factory=list)
+    last_pos: tuple[float, float, float, float, float] | None = None
+    """(x, y, z, yaw, speed) in the newest truth that listed it: where a dead UAV is drawn
+    once the world's truth no longer lists it."""
 
 
 class SnapshotBuilder:
@@ -267,6 +274,8 @@ class SnapshotBuilder:
         self._events: deque[EventView] = deque(maxlen=max_events)
         # the report's order series, sampled by the report's code
         self._order = OrderSampler(duration_s, keep=PSI_KEPT)
+        self._saw_before_swarming = False  # a frame before swarming: the series is whole
+        self._order_since_s: float | None = None
         self._duration_known = duration_s is not None
         self._truth_alive: set[int] = set()
         self._seen_uvdar = False
@@ -296,9 +305,15 @@ class SnapshotBuilder:
     def ingest_truth(self, msg: Truth) -> None:
         if self._truth is not None and msg.t < self._truth.t:
             return  # a late frame never overrides a newer one
+        # a frame every reader takes (wants_truth: a psi sample or a phase change) keeps
+        # where each listed UAV was: a live view and its replay take different other frames
+        kept = self.wants_truth(msg.t, msg.phase)
         self._truth = msg
-        for i in msg.ids:
-            self._agent(i)
+        for n, i in enumerate(msg.ids):
+            a = self._agent(i)
+            if kept:
+                a.last_pos = (msg.x[n], msg.y[n], msg.z[n], msg.yaw[n],
+                              math.hypot(msg.vx[n], msg.vy[n]))
         if msg.alive:
             # "alive" lists who is still in the world's barrier; an id in the truth but
             # not in it was dropped (an empty list means the world does not say).
@@ -452,7 +467,12 @@ class SnapshotBuilder:
         self._events = deque(kept, maxlen=self._events.maxlen)
 
     def _sample_order(self, f: Truth) -> None:
+        if self._order.start_t is None and (f.phase != SWARMING_PHASE or f.k == 0):
+            self._saw_before_swarming = True  # the run's first frames: the series is whole
         self._order.add(f.t, f.phase, headings(f, self._order_of_motion))
+        if (self._order_since_s is None and self._order.start_t is not None
+                and not self._saw_before_swarming):
+            self._order_since_s = self._order.start_t
 
     def _links(self, now: float,
                views: dict[int, AgentView]) -> tuple[tuple[tuple[int, int], ...], str]:
@@ -538,6 +558,8 @@ class SnapshotBuilder:
         views: dict[int, AgentView] = {}
         for i, a in sorted(self._agents.items()):
             p = pos.get(i)
+            if p is None and not a.alive:  # dropped from the truth: drawn where it was last
+                p = a.last_pos
             ref = a.ref
             age = None
             if ref is not None and ref.input_age_s >= 0:
@@ -578,7 +600,7 @@ class SnapshotBuilder:
             invalid_agents=sum(v.invalid for v in views.values()),
             invalid_world=self._summary.invalid if self._summary else 0,
             invalid_dashboard=self.invalid_dashboard, messages=self._messages,
-            fidelity_reasons=self._fidelity(c))
+            fidelity_reasons=self._fidelity(c), order_since_s=self._order_since_s)
 
     def _fidelity(self, c: Clock | None) -> tuple[str, ...] | None:
         if c is None:

@@ -316,6 +316,54 @@ def test_agents_the_summary_calls_lost_are_lost_even_unseen_dying() -> None:
     assert [(e.id, e.text, e.local) for e in lost_events] == [(3, "frozen", True)]
 
 
+def test_a_uav_the_truth_no_longer_lists_is_drawn_dead_where_it_was_last() -> None:
+    """A crashed or killed UAV leaves the world's truth: its red cross stays at the last
+    position a frame every reader takes (a psi sample) gave, not nowhere."""
+    b = SnapshotBuilder("r1")
+    xy = [(0.0, 0.0), (6.0, 0.0), (0.0, 6.0)]
+    for k in range(31):
+        t = k / 10
+        b.ingest(clock(t, 3))
+        xy[1] = (6.0 + 0.1 * k, 0.0)  # UAV 1 moves along x
+        b.ingest(truth(t, xy, [0.0] * 3))
+    for k in range(31, 41):  # UAV 1 is gone from the truth and from the barrier
+        t = k / 10
+        b.ingest(clock(t, 3, alive=2))
+        f = truth(t, [xy[0], xy[2]], [0.0, 0.0], alive=(0, 1))
+        b.ingest(Truth(k=f.k, t=t, ids=(0, 2), x=f.x, y=f.y, z=f.z, yaw=f.yaw, vx=f.vx,
+                       vy=f.vy, phase="swarming", alive=(0, 2)))
+    b.ingest_liveliness(1, alive=False)
+    s = b.snapshot()
+    dead = {a.id: a for a in s.agents if not a.alive}
+    assert list(dead) == [1]
+    assert (dead[1].x_m, dead[1].y_m) == pytest.approx((9.0, 0.0))  # the sample at t = 3 s
+    text = screen(s)
+    assert text.count(DEAD_GLYPH) == 1 and glyphs(text) == 2
+
+
+def test_a_view_attached_while_the_uavs_swarm_says_its_order_is_partial() -> None:
+    """Attached at t = 20 s of swarming, the view's psi series, mu and t* are of what it
+    saw, not the report's: the screen and the status line say since when."""
+    late = SnapshotBuilder("r1")
+    for k in range(200, 231):
+        t = k / 10
+        late.ingest(clock(t, 4))
+        late.ingest(truth(t, grid_xy(4), [0.5] * 4))
+    s = late.snapshot()
+    assert s.order_since_s == 20.0 and s.mu == pytest.approx(1.0)
+    assert "(since t 20.0 s)" in screen(s)
+    assert "order_since=20.0s" in status_line(s)
+    whole = flock(4, t_end_s=3.0).snapshot()  # from the run's first frame
+    assert whole.order_since_s is None and "order_since" not in status_line(whole)
+    hover_first = SnapshotBuilder("r1")
+    for k in range(50, 71):  # attached during hover: it sees swarming start
+        t = k / 10
+        hover_first.ingest(clock(t, 4))
+        hover_first.ingest(truth(t, grid_xy(4), [0.5] * 4,
+                                 phase="hover" if t < 6.0 else "swarming"))
+    assert hover_first.snapshot().order_since_s is None
+
+
 def test_agents_leaving_after_the_summary_are_not_lost() -> None:
     # a normal run: the agents' processes exit once the summary is in, their tokens go
     b = flock(4)
@@ -487,6 +535,8 @@ def test_status_line() -> None:
     assert line == ("run r1 lockstep t=30.0/250.0s rtf=4.00 agents=3/4 lost=3 "
                     "phase=swarming psi=1.00 mu=1.00 t*=0s invalid=0")
     assert status_line(SnapshotBuilder(None).snapshot()).startswith("dashboard: waiting")
+    assert status_line(SnapshotBuilder("r2").snapshot()) == (  # was "agents=0/0 phase=?"
+        "run r2: nothing heard yet (waiting for its world's clock and truth)")
 
 
 def test_message_buffer_newest_wins_and_bounded() -> None:
