@@ -254,7 +254,7 @@ class AgentNode:
             session.declare_subscriber(keys.events, self._on_event)
             # last: a hello heard on it means the inputs above are routed too (emulator/hello.py)
             greetings = Greetings(aid, {"world", "netem"} if sensing_mode(self.sc).uses_radio
-                                  else {"world"})
+                                  else {"world"}, scenario=self.sc.digest())
             session.declare_subscriber(keys.hello(aid), lambda s: self._on_hello(greetings, s))
             settle_heap()  # before its first input: the start-up heap is never scanned again
             with self._cond:

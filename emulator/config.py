@@ -8,6 +8,7 @@ accepted range or choices live in its metadata, so validation, error messages an
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import tomllib
@@ -296,6 +297,12 @@ class Scenario:
     world: WorldConfig = field(default_factory=WorldConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     faults: tuple = ()
+
+    def digest(self) -> str:
+        """16 hex digits naming this resolved scenario: processes that disagree on any key
+        (another file on one host, another --set) have different digests."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (TOML/JSON-able) of every section, for logs and the MCAP header."""

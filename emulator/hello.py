@@ -19,6 +19,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from emulator.errors import ProcessError
 from emulator.keys import Keys
 from emulator.protocol import Hello
 
@@ -33,7 +34,8 @@ class Greeter:
     ``alive(agent, put)`` feeds it the liveliness samples the process already watches."""
 
     def __init__(self, role: str, keys: Keys, n: int, declare: Callable[[str], Any],
-                 stop: threading.Event, period_s: float = PERIOD_S) -> None:
+                 stop: threading.Event, period_s: float = PERIOD_S,
+                 scenario: str = "") -> None:
         self.role = role
         self.n = n
         self.period_s = period_s
@@ -42,7 +44,7 @@ class Greeter:
         self._lock = threading.Lock()
         self._up: set[int] = set()
         self._pubs = {i: declare(keys.hello(i)) for i in range(n)}
-        self._msgs = {i: Hello(role=role, id=i).encode() for i in range(n)}
+        self._msgs = {i: Hello(role=role, id=i, scenario=scenario).encode() for i in range(n)}
         self._thread = threading.Thread(target=self._run, name=f"{role}-greeter", daemon=True)
 
     def alive(self, agent: int, put: bool) -> None:
@@ -84,16 +86,24 @@ class Greeter:
 class Greetings:
     """An agent's side: which of the ``needed`` roles have greeted it."""
 
-    def __init__(self, agent: int, needed: set[str]) -> None:
+    def __init__(self, agent: int, needed: set[str], scenario: str = "") -> None:
         self.agent = agent
         self.needed = frozenset(needed)
+        self.scenario = scenario
         self.heard: set[str] = set()
+        #: role -> its scenario digest, when it is not this agent's (a host that read
+        #: another scenario file, or other --set): the agent refuses the run
+        self.mismatch: dict[str, str] = {}
         self._cond = threading.Condition()
 
     def heard_from(self, msg: Hello) -> None:
         if msg.id != self.agent:
             return
         with self._cond:
+            if self.scenario and msg.scenario and msg.scenario != self.scenario:
+                self.mismatch[msg.role] = msg.scenario
+                self._cond.notify_all()
+                return
             self.heard.add(msg.role)
             if self.needed <= self.heard:
                 self._cond.notify_all()
@@ -110,6 +120,13 @@ class Greetings:
         waited = 0.0
         with self._cond:
             while not self.needed <= self.heard:
+                if self.mismatch:
+                    role, theirs = sorted(self.mismatch.items())[0]
+                    raise ProcessError(
+                        f"agent {self.agent}: its scenario (digest {self.scenario}) is not the "
+                        f"{role}'s ({theirs}): every process of a run must read the same "
+                        "scenario file with the same --set and SWARMEMU_SET; this agent "
+                        "does not join")
                 if stop.is_set() or ended():
                     return False
                 self._cond.wait(0.1)

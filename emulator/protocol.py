@@ -684,6 +684,8 @@ class Hello(Message):
     TYPE: ClassVar[str] = "hello"
     role: str = _f("str", "who greets: world or netem")
     id: int = _f("int", "agent greeted", lo=0)
+    scenario: str = _f("str", "digest of the greeter's resolved scenario (config.digest); "
+                       "an agent whose own differs refuses the run", default="")
 
 
 @_frozen

@@ -137,7 +137,7 @@ class NetemRelay:
             # greets every agent whose token is not up (emulator/hello.py): its rx is routed
             self.greeter = Greeter("netem", keys, self.sc.swarm.n,
                                    lambda key: bus.declare_publisher(session, key, False),
-                                   self.stop)
+                                   self.stop, scenario=self.sc.digest())
             session.declare_subscriber(keys.agents("ref"), self._on_tx)
             session.declare_subscriber(keys.truth, self._on_truth)
             if self.pacer.blocking:  # lockstep: the agents' odometry starts their timeouts

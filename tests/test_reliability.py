@@ -856,3 +856,44 @@ def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Pa
     assert report["log_complete"] is True  # closed, not cut
     assert report["completed"] is False and 20 < report["truth_frames"] < 621
     assert wait_gone(run_id, 5.0) == []
+
+
+def test_an_agent_that_read_another_scenario_does_not_join(tmp_path: Path) -> None:
+    """Hosts that read different scenario files (here agent 1 with another d_des) used to
+    fly one mixed run without a word: the world's greeting carries its scenario's digest,
+    and an agent whose own differs exits 2 naming both, before it joins the barrier."""
+    run_id = _id("mixed-scenario")
+    port = _free_port()
+    local = f"tcp/127.0.0.1:{port}"
+    common = ["--scenario", str(SCENARIOS / "thesis_uvdar.toml"), "--run", run_id,
+              "--connect", local, "--set", "swarm.n=2", "--set", "run.join_timeout_s=60"]
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(name: str, *args: str) -> None:
+        with open(tmp_path / f"{name}.log", "wb") as fh:
+            procs[name] = subprocess.Popen(swarmemu_cmd(*args), cwd=ROOT, stdout=fh,
+                                           stderr=subprocess.STDOUT, start_new_session=True)
+
+    try:
+        start("router", "router", "--listen", local)
+        start("world", "world", *common)
+        start("agent0", "agent", *common, "--id", "0")
+        start("agent1", "agent", *common, "--id", "1", "--set", "flocking.d_des_m=12.0")
+        code = procs["agent1"].wait(timeout=60)
+        time.sleep(1.0)
+        same_alive = procs["agent0"].poll() is None and procs["world"].poll() is None
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+        kill_all(run_id)
+    text = (tmp_path / "agent1.log").read_text()
+    assert code == 2, text[-2000:]
+    assert "is not the world's" in text and "same scenario" in text, text[-2000:]
+    assert same_alive  # the agent that agrees waits on for its swarm
+    assert wait_gone(run_id, 5.0) == []

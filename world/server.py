@@ -170,7 +170,7 @@ class WorldServer:
             # a restarted agent needs it too
             self.greeter = Greeter("world", keys, self.sc.swarm.n,
                                    lambda key: bus.declare_publisher(session, key, False),
-                                   self.stop)
+                                   self.stop, scenario=self.sc.digest())
             session.declare_subscriber(keys.agents("ref"), self._on_ref)
             if self.barrier.parts and "rx" in self.barrier.parts:
                 session.declare_subscriber(keys.agents("rx"), self._on_rx)
