@@ -428,10 +428,11 @@ def main(endpoint: str = DEFAULT_ENDPOINT, run_id: str | None = None, *,
     console = console or Console()
     interactive = console.is_terminal and not console.is_dumb_terminal
     try:
-        session = open_client(endpoint, timeout_s=0.0)
+        session = open_client(endpoint, timeout_s=0.0, timeout_name="", attempt_s=5.0)
     except (zenoh.ZError, EmulatorError) as e:
         console.print(f"dashboard: cannot reach a Zenoh router at {endpoint} ({e}); "
-                      "start a swarm with `swarmemu run` or pass --connect", markup=False)
+                      "is the run up, is --connect its router, and (a --secure run) is "
+                      "--zenoh-config the dashboard's credentials file?", markup=False)
         return 1
     # Drop warnings would tear the full-screen display; their count is in the header.
     propagate = _LOG.propagate

@@ -118,12 +118,18 @@ def _base_config(mode: str, config_file: Path | None = None) -> zenoh.Config:
     return conf
 
 
-def client_config(connect: str = DEFAULT_ENDPOINT, config_file: Path | None = None) -> zenoh.Config:
+def client_config(connect: str = DEFAULT_ENDPOINT, config_file: Path | None = None,
+                  open_timeout_s: float | None = None) -> zenoh.Config:
     """A client that talks only to the router at ``connect`` (credentials, if any, from
-    ``config_file`` or the process's --zenoh-config)."""
+    ``config_file`` or the process's --zenoh-config). ``open_timeout_s``: how long one
+    attempt may take (Zenoh's default is 10 s: an address that takes the TCP connection
+    but speaks no Zenoh held a 2 s readiness check for 10 s)."""
     conf = _base_config("client", config_file or _config_file)
     conf.insert_json5("connect/endpoints", json.dumps([connect]))
     conf.insert_json5("listen/endpoints", "[]")
+    if open_timeout_s is not None:
+        conf.insert_json5("transport/unicast/open_timeout",
+                          str(max(100, round(open_timeout_s * 1000))))
     return conf
 
 
@@ -149,7 +155,9 @@ def router_config(listen: str | list[str] = DEFAULT_ENDPOINT, extra: dict[str, A
 
 def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
                 stop: threading.Event | None = None, config_file: Path | None = None,
-                retry_s: float = 0.5, warn: bool = True) -> zenoh.Session:
+                retry_s: float = 0.5, warn: bool = True,
+                timeout_name: str = "run.connect_timeout_s",
+                attempt_s: float | None = None) -> zenoh.Session:
     """A client session to the router at ``connect``, retrying for ``timeout_s``
     (run.connect_timeout_s) while the router is not up yet (compose starts containers in
     any order); then a ProcessError that says where and how long it tried. A process that
@@ -164,18 +172,20 @@ def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONN
         quiet_until, wait_s, retry_s = now + ROUTER_STARTING_QUIET_S, 0.02, min(0.2, retry_s)
     while True:
         try:
-            return zenoh.open(client_config(connect, config_file))
+            return zenoh.open(client_config(connect, config_file, attempt_s))
         except zenoh.ZError as e:
             left = deadline - time.monotonic()
             if stop is not None and stop.is_set():  # SIGINT/SIGTERM while it waited
                 tried = timeout_s - max(0.0, left)
                 raise ProcessError(f"stopped while waiting for the Zenoh router at {connect} "
-                                   f"({tried:.1f} s of run.connect_timeout_s={timeout_s:g} s)"
+                                   f"({tried:.1f} s of {timeout_name}={timeout_s:g} s)"
                                    ) from e
             if left <= 0:
+                within = (f"within {timeout_name}={timeout_s:g} s"
+                          + (" (accepted range [0, 3600])" if timeout_name.startswith("run.")
+                             else "") if timeout_name else "on its one try")
                 raise ProcessError(
-                    f"no Zenoh router accepted a connection at {connect} within "
-                    f"run.connect_timeout_s={timeout_s:g} s (accepted range [0, 3600]); start "
+                    f"no Zenoh router accepted a connection at {connect} {within}; start "
                     "`swarmemu router` there, check the address, or (with --secure) this "
                     f"process's credentials. Last error: {str(e).split(' at ')[0]}") from e
             if not warned and time.monotonic() >= quiet_until:
@@ -193,7 +203,8 @@ def check_router(connect: str, timeout_s: float = 2.0, config_file: Path | None 
     """Readiness probe: open a client session to ``connect`` and see a router there.
     Returns the router's id; ProcessError when none answers within ``timeout_s``."""
     with open_client(connect, timeout_s=timeout_s, config_file=config_file, retry_s=0.2,
-                     warn=False) as session:
+                     warn=False, timeout_name="--timeout",
+                     attempt_s=max(0.1, timeout_s)) as session:
         routers = [str(z) for z in session.info.routers_zid()]
     if not routers:
         raise ProcessError(f"{connect} answered but no Zenoh router is behind it")

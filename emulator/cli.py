@@ -29,6 +29,17 @@ ENV_SET = "SWARMEMU_SET"
 ENV_SECRETS = "SWARMEMU_SECRETS"
 
 
+def _seconds(text: str) -> float:
+    """argparse type: a finite number of seconds, >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (value >= 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text} s: expected a finite number >= 0")
+    return value
+
+
 def _zenoh_config_arg(p: argparse.ArgumentParser, what: str = "this process's") -> None:
     p.add_argument("--zenoh-config", type=Path, default=os.environ.get(ENV_ZENOH_CONFIG) or None,
                    metavar="FILE", help=f"{what} base Zenoh config (JSON5), e.g. the credentials "
@@ -149,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", metavar="ENDPOINT",
                    help="do not serve: exit 0 when a Zenoh router accepts a session at ENDPOINT "
                    "within --timeout, else 1 (a compose healthcheck)")
-    p.add_argument("--timeout", type=float, default=2.0, metavar="S",
+    p.add_argument("--timeout", type=_seconds, default=2.0, metavar="S",
                    help="with --check: how long to try (default %(default)s s)")
     p.add_argument("--until-done", metavar="RUN",
                    help="exit once run RUN's summary is out and its recorder has left "
@@ -229,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=os.environ.get(ENV_SCENARIO),
                    help="scenario of the run: sensing mode, D_p for links, obstacles")
     p.add_argument("--no-links", action="store_true", help="start with neighbour links hidden")
-    p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
+    p.add_argument("--max-wall", type=_seconds, metavar="S", help="quit after S wall seconds")
     _zenoh_config_arg(p, "the dashboard's")
 
     p = sub.add_parser("foxglove", help="serve a running swarm's scene to Foxglove (WebSocket), "
@@ -254,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="with --foxglove (default %(default)s)")
     p.add_argument("--port", type=int, default=8765,
                    help="with --foxglove: WebSocket port (default %(default)s)")
-    p.add_argument("--max-wall", type=float, metavar="S", help="quit after S wall seconds")
+    p.add_argument("--max-wall", type=_seconds, metavar="S", help="quit after S wall seconds")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
     p.add_argument("what", nargs="?", default="lockstep",
                    choices=("lockstep", "log", "relay", "netem", "scale", "startup", "uvdar"),

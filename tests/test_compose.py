@@ -173,10 +173,17 @@ def test_router_check_is_a_real_readiness_probe(router_endpoint: str) -> None:
         srv.bind(("127.0.0.1", 0))
         srv.listen()
         fake = f"tcp/127.0.0.1:{srv.getsockname()[1]}"
+        t0 = time.monotonic()
         bad = subprocess.run([sys.executable, "-m", "emulator.cli", "router", "--check", fake,
                               "--timeout", "1"], cwd=ROOT, capture_output=True, text=True,
                              timeout=60)
-    assert bad.returncode == 1
+        took = time.monotonic() - t0
+    assert bad.returncode == 1 and "within --timeout=1 s" in bad.stderr, bad.stderr
+    assert took < 8.0  # one attempt is cut at the timeout (Zenoh's own default: 10 s)
+    negative = subprocess.run([sys.executable, "-m", "emulator.cli", "router", "--check", fake,
+                               "--timeout", "-1"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=60)
+    assert negative.returncode == 2 and "--timeout" in negative.stderr
     none = subprocess.run([sys.executable, "-m", "emulator.cli", "router", "--check",
                            f"tcp/127.0.0.1:{free_port()}", "--timeout", "1"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
