@@ -236,8 +236,9 @@ class _AgentState:
     leaving."""
     faults: list[str] = field(default_factory=list)
     last_pos: tuple[float, float, float, float, float] | None = None
-    """(x, y, z, yaw, speed) in the newest truth that listed it: where a dead UAV is drawn
-    once the world's truth no longer lists it."""
+    """(x, y, z, yaw, speed) in the newest truth that listed it among those every reader
+    takes (a psi sample or a phase change: a replay takes the same): where a dead UAV is
+    drawn once the world's truth no longer lists it."""
 
 
 class SnapshotBuilder:

@@ -163,7 +163,8 @@ def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONN
     any order); then a ProcessError that says where and how long it tried. A process that
     `swarmemu run` starts beside its router (ENV_ROUTER_STARTING) retries after 20 ms,
     then twice as long each time up to 0.2 s, and warns only after
-    ROUTER_STARTING_QUIET_S."""
+    ROUTER_STARTING_QUIET_S. ``timeout_name`` is what the messages call the timeout (""
+    for a single try); ``attempt_s`` caps one attempt (``client_config``)."""
     now = time.monotonic()
     deadline = now + timeout_s
     warned = not warn

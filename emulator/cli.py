@@ -15,9 +15,10 @@ try:  # Ctrl-C while the modules load (Zenoh's takes ~0.3 s) ends as one later d
     from emulator import __version__, bus, config
     from emulator.errors import ConfigError, EmulatorError
 except KeyboardInterrupt:
-    # not SystemExit(130): an interrupt that passed through the interpreter's own
-    # PyRun_* (Zenoh's native module runs code so while it loads) makes the interpreter
-    # kill itself with SIGINT at exit, whatever was caught. Nothing is open or written yet.
+    # not SystemExit(130): under `python -m` an interrupt that passed through `exec` of a
+    # string (dataclasses make their methods so while modules load) makes CPython 3.11
+    # kill itself with SIGINT at exit, whatever caught it (_handled_interrupt below).
+    # Nothing is open or written yet.
     os._exit(130)
 
 ENV_CONNECT = "SWARMEMU_CONNECT"
