@@ -684,7 +684,7 @@ class Hello(Message):
     TYPE: ClassVar[str] = "hello"
     role: str = _f("str", "who greets: world or netem")
     id: int = _f("int", "agent greeted", lo=0)
-    scenario: str = _f("str", "digest of the greeter's resolved scenario (config.digest); "
+    scenario: str = _f("str", "digest of the greeter's resolved scenario (Scenario.digest); "
                        "an agent whose own differs refuses the run", default="")
 
 
