@@ -235,6 +235,11 @@ class _AgentState:
     """Dead only because its liveliness token went: the summary may yet call it an agent
     leaving."""
     faults: list[str] = field(default_factory=list)
+    join_reported: bool = False
+    """The world's ``join`` event for it is in."""
+    own_join: EventView | None = None
+    """The dashboard's own ``join`` event (its liveliness token appeared), while the
+    world's has not come: a view started after the joins were told still shows them."""
     last_pos: tuple[float, float, float, float, float] | None = None
     """(x, y, z, yaw, speed) in the newest truth that listed it among those every reader
     takes (a psi sample or a phase change: a replay takes the same): where a dead UAV is
@@ -363,7 +368,12 @@ class SnapshotBuilder:
                 self._forget_event(a.own_lost)
             a.alive, a.lost_reported, a.own_lost, a.token_only = False, True, None, False
         elif msg.kind == "join":
-            self._revive(self._agent(msg.id))
+            a = self._agent(msg.id)
+            if a.own_join is not None:  # the world's word replaces the dashboard's own
+                self._forget_event(a.own_join)
+                a.own_join = None
+            a.join_reported = True
+            self._revive(a)
         elif msg.kind == "fault":
             a = self._agent(msg.id)
             if msg.text.strip().lower().startswith(_CLEARS_FAULT):
@@ -415,6 +425,10 @@ class SnapshotBuilder:
         not a death: the world asks nobody for an answer any more."""
         a = self._agent(agent_id)
         if alive:
+            if not a.join_reported and a.own_join is None:
+                a.own_join = EventView(self._now(), "join", agent_id,
+                                       f"agent {agent_id} up (its liveliness token)", local=True)
+                self._events.appendleft(a.own_join)
             self._revive(a)
         elif not self.run_over():
             self._mark_dead(agent_id, self._now(), "liveliness token gone", world=False)

@@ -364,6 +364,25 @@ def test_a_view_attached_while_the_uavs_swarm_says_its_order_is_partial() -> Non
     assert hover_first.snapshot().order_since_s is None
 
 
+def test_joins_show_even_when_the_worlds_came_before_the_view() -> None:
+    """The dashboard `swarmemu run` starts may subscribe after the world told the joins:
+    an agent's token appearing is a join of the dashboard's own until the world's comes
+    (which replaces it); a restarted agent's token coming back is no second join."""
+    b = SnapshotBuilder("r1")
+    b.ingest(clock(0.0, 2))
+    b.ingest_liveliness(0, alive=True)
+    b.ingest_liveliness(1, alive=True)
+    joins = [(e.id, e.local) for e in b.snapshot().events if e.kind == "join"]
+    assert sorted(joins) == [(0, True), (1, True)]
+    b.ingest(Event(t=0.0, kind="join", id=0, text="agent 0 joined"))
+    joins = [(e.id, e.local) for e in b.snapshot().events if e.kind == "join"]
+    assert sorted(joins) == [(0, False), (1, True)]
+    b.ingest_liveliness(1, alive=False)  # restarted
+    b.ingest_liveliness(1, alive=True)
+    assert sorted((e.id, e.local) for e in b.snapshot().events if e.kind == "join") == [
+        (0, False), (1, True)]
+
+
 def test_agents_leaving_after_the_summary_are_not_lost() -> None:
     # a normal run: the agents' processes exit once the summary is in, their tokens go
     b = flock(4)
