@@ -155,7 +155,10 @@ class AgentNode:
         while not self.stop.is_set() and time.monotonic() < deadline:
             # a generous query timeout: a world busy starting up (or a loaded machine) may
             # answer late, and an answer that comes after the timeout assigns an id nobody takes
-            for reply in session.get(self.keys.join, timeout=JOIN_QUERY_TIMEOUT_S):
+            # the query carries our scenario's digest: the world refuses, and assigns no
+            # id, when it is not its own (emulator/hello.py checks agents given --id)
+            for reply in session.get(self.keys.join, payload=self.sc.digest(),
+                                     timeout=JOIN_QUERY_TIMEOUT_S):
                 if reply.ok is not None:
                     try:
                         return Join.decode(reply.ok.payload.to_bytes()).id
@@ -165,6 +168,10 @@ class AgentNode:
                     why = reply.err.payload.to_string()
                     if why.strip().lower() == "timeout":  # Zenoh's own: ask again
                         continue
+                    if why.startswith("scenario differs"):
+                        raise ProcessError(f"agent: join refused: {why}: every process of a run "
+                                           "must read the same scenario file with the same "
+                                           "--set and SWARMEMU_SET")
                     raise ProcessError(f"agent: join refused: {why} (the world takes swarm.n="
                                        f"{self.sc.swarm.n} agents; with compose --scale, set "
                                        "SWARM_N to the same count)")

@@ -897,3 +897,42 @@ def test_an_agent_that_read_another_scenario_does_not_join(tmp_path: Path) -> No
     assert "is not the world's" in text and "same scenario" in text, text[-2000:]
     assert same_alive  # the agent that agrees waits on for its swarm
     assert wait_gone(run_id, 5.0) == []
+
+
+def test_an_agent_refused_at_join_for_another_scenario_takes_no_id(tmp_path: Path) -> None:
+    """Without --id an agent asks the world for one: its query carries its scenario's
+    digest, and the world refuses one that differs without assigning an id, so the
+    corrected agent started after it still gets a place and the run completes. (The
+    refused agent used to take the id, and the corrected one heard "swarm full".)"""
+    run_id = _id("join-digest")
+    port = _free_port()
+    local = f"tcp/127.0.0.1:{port}"
+    common = ["--scenario", str(SCENARIOS / "thesis_uvdar.toml"), "--run", run_id,
+              "--connect", local, "--set", "swarm.n=2", "--set", "run.duration_s=3",
+              "--set", "run.hover_s=1"]
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(name: str, *args: str) -> None:
+        with open(tmp_path / f"{name}.log", "wb") as fh:
+            procs[name] = subprocess.Popen(swarmemu_cmd(*args), cwd=ROOT, stdout=fh,
+                                           stderr=subprocess.STDOUT, start_new_session=True)
+
+    try:
+        start("router", "router", "--listen", local, "--until-done", run_id)
+        start("world", "world", *common)
+        start("agent_a", "agent", *common)
+        start("wrong", "agent", *common, "--set", "network.loss=0.1")
+        wrong = procs["wrong"].wait(timeout=60)
+        start("agent_b", "agent", *common)
+        codes = {name: procs[name].wait(timeout=90)
+                 for name in ("world", "agent_a", "agent_b", "router")}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=10)
+        kill_all(run_id)
+    text = (tmp_path / "wrong.log").read_text()
+    assert wrong == 2 and "scenario differs" in text and "same scenario" in text, text[-2000:]
+    assert codes == {"world": 0, "agent_a": 0, "agent_b": 0, "router": 0}, {
+        n: (tmp_path / f"{n}.log").read_text()[-800:] for n in codes}

@@ -58,6 +58,7 @@ class WorldOptions:
 class WorldServer:
     def __init__(self, scenario: Scenario, opts: WorldOptions, stop: threading.Event) -> None:
         self.sc = scenario
+        self._digest = scenario.digest()  # agents asking to join must have the same
         self.opts = opts
         self.keys = Keys(opts.run_id)
         self.stop = stop
@@ -153,6 +154,11 @@ class WorldServer:
             self.barrier.remove(agent, "liveliness lost")
 
     def _on_join(self, query: zenoh.Query) -> None:
+        theirs = query.payload.to_string() if query.payload is not None else ""
+        if theirs and theirs != self._digest:  # no id for an agent that flies another run
+            query.reply_err(f"scenario differs: the agent's digest {theirs}, the world's "
+                            f"{self._digest}".encode())
+            return
         with self._lock:
             free = [i for i in range(self.sc.swarm.n) if i not in self._assigned]
             if not free:
@@ -170,7 +176,7 @@ class WorldServer:
             # a restarted agent needs it too
             self.greeter = Greeter("world", keys, self.sc.swarm.n,
                                    lambda key: bus.declare_publisher(session, key, False),
-                                   self.stop, scenario=self.sc.digest())
+                                   self.stop, scenario=self._digest)
             session.declare_subscriber(keys.agents("ref"), self._on_ref)
             if self.barrier.parts and "rx" in self.barrier.parts:
                 session.declare_subscriber(keys.agents("rx"), self._on_rx)
