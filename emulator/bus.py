@@ -20,7 +20,7 @@ from typing import Any
 
 import zenoh
 
-from emulator.errors import ConfigError, ProcessError, ProtocolError
+from emulator.errors import ConfigError, ProcessError, ProtocolError, Stopped
 from emulator.keys import Keys
 from emulator.protocol import DropCounter, Message, try_decode
 
@@ -178,7 +178,7 @@ def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONN
             left = deadline - time.monotonic()
             if stop is not None and stop.is_set():  # SIGINT/SIGTERM while it waited
                 tried = timeout_s - max(0.0, left)
-                raise ProcessError(f"stopped while waiting for the Zenoh router at {connect} "
+                raise Stopped(f"stopped while waiting for the Zenoh router at {connect} "
                                    f"({tried:.1f} s of {timeout_name}={timeout_s:g} s)"
                                    ) from e
             if left <= 0:

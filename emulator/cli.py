@@ -13,7 +13,7 @@ try:  # Ctrl-C while the modules load (Zenoh's takes ~0.3 s) ends as one later d
     from typing import Any
 
     from emulator import __version__, bus, config
-    from emulator.errors import ConfigError, EmulatorError
+    from emulator.errors import ConfigError, EmulatorError, Stopped
 except KeyboardInterrupt:
     # not SystemExit(130): under `python -m` an interrupt that passed through `exec` of a
     # string (dataclasses make their methods so while modules load) makes CPython 3.11
@@ -223,8 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="at the end, also write report.json and the figures beside the MCAP "
                    "(as `swarmemu report` would; compose uses it)")
     p.add_argument("--force", action="store_true",
-                   help="replace a log already at --out (and, with --report, the report and "
-                   "figures beside it); without it that is refused, so runs are never mixed")
+                   help="replace a log already at --out and remove a report and figures "
+                   "beside it; without it either is refused, so runs are never mixed")
 
     p = sub.add_parser("report", help="recompute a run's report and figures from its MCAP log")
     p.add_argument("mcap", type=Path, help="run.mcap")
@@ -333,13 +333,14 @@ def _print_summary(report: dict[str, Any]) -> None:
 REPORT_FILES = ("report.json", "order.png", "trajectories.png")
 
 
-def _prepare_record_out(out: Path, report: bool, force: bool) -> None:
-    """``record --out FILE``: a log (or, with --report, a report) already there is refused
-    unless ``force`` (which removes them first), and the folder is made."""
+def _prepare_record_out(out: Path, force: bool) -> None:
+    """``record --out FILE``: a log, or a report or figure beside it (an earlier run's,
+    which would sit beside this log as if it were its own), is refused unless ``force``
+    (which removes them first), and the folder is made."""
     if out.is_dir():
         raise EmulatorError(f"--out {out}: is a folder; give the log's file, e.g. "
                             f"{out / 'run.mcap'}")
-    beside = [out.parent / name for name in REPORT_FILES] if report else []
+    beside = [out.parent / name for name in REPORT_FILES]
     there = [p for p in (out, *beside) if p.exists() and (p != out or p.stat().st_size > 0)]
     if there and not force:
         raise EmulatorError(f"--out {out}: {', '.join(p.name for p in there)} already there "
@@ -387,6 +388,9 @@ def _main(argv: list[str] | None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return _dispatch(args)
+    except Stopped as e:  # a signal while it waited to start: a stop, not a failure
+        print(f"swarmemu {args.command}: {e}", file=sys.stderr)
+        return _handled_interrupt()
     except EmulatorError as e:
         print(f"swarmemu {args.command}: error: {e}", file=sys.stderr)
         return 2
@@ -631,7 +635,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "record":
         from emulator import recorder
 
-        _prepare_record_out(args.out, args.report, args.force)
+        _prepare_record_out(args.out, args.force)
         code = recorder.main(scenario, args.run, args.connect, args.out, stop)
         if args.report and args.out.is_file():
             from emulator.report import report_from_mcap, write_outputs

@@ -17,3 +17,8 @@ class ProtocolError(EmulatorError):
 
 class ProcessError(EmulatorError):
     """A swarm process failed to start, join or answer in time."""
+
+
+class Stopped(ProcessError):
+    """SIGINT/SIGTERM came while a process waited to start (for its router): it exits 130,
+    as a stop later does."""

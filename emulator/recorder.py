@@ -276,7 +276,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
     Each sample is written in the Zenoh callback that delivers it, under a lock (no
     hand-off to another thread per message); the main thread only waits for the end."""
     keys = Keys(run_id)
-    rec = McapRecorder(out, scenario, run_id)
+    rec: McapRecorder | None = None  # made once connected: no router, no log file
     lock = threading.Lock()
     done = threading.Event()
     final = threading.Event()  # netem's last statistics are in
@@ -303,7 +303,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             return
         signed = run_signer.check_sample(sample)
         with lock:
-            if rec.finished:
+            if rec is None or rec.finished:
                 return
             try:
                 valid = rec.write(key, sample.payload.to_bytes(), time.time_ns(), signed)
@@ -321,6 +321,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
     world_left = threading.Event()  # without a launcher: its world died
     try:
         with bus.open_client(connect, scenario.run.connect_timeout_s, stop) as session:
+            rec = McapRecorder(out, scenario, run_id)
             sub = session.declare_subscriber(keys.all(), on_sample)
             alive = session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", on_alive,
                                                             history=True)
@@ -330,7 +331,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             try:
                 while not stop.is_set() and not done.wait(0.2) and not world_left.is_set():
                     with lock:  # a quiet second still flushes what came in
-                        if not rec.finished:
+                        if rec is not None and not rec.finished:
                             rec.flush_if_due()
                 if done.is_set():
                     wait_for_the_last(final, producers_gone, stop, PRODUCERS_GRACE_S,
@@ -341,8 +342,9 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
                 token.undeclare()
                 sub.undeclare()
     finally:
-        with lock:
-            rec.finish()
+        if rec is not None:
+            with lock:
+                rec.finish()
     # stopped (SIGINT, SIGTERM) before the world's summary: not the run's end (the launcher
     # counts a recorder that leaves early as a death, whatever its status)
     if done.is_set():

@@ -484,17 +484,20 @@ def test_row7_record_onto_an_existing_log_is_refused(tmp_path: Path) -> None:
     assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
     assert "--force" in refused.stderr and "run.mcap" in refused.stderr
     assert old.read_bytes() == b"a whole run" * 1000  # untouched
-    with_report = _cli(*args, "--out", str(tmp_path / "keep" / "new.mcap"), "--report")
-    assert with_report.returncode == 2 and "order.png" in with_report.stderr  # beside it
+    beside = _cli(*args, "--out", str(tmp_path / "keep" / "new.mcap"))
+    assert beside.returncode == 2 and "order.png" in beside.stderr  # an old run's, beside it
     assert not (tmp_path / "keep" / "new.mcap").exists()
     # a folder that does not exist yet is made (the connection then fails: no router)
     deep = tmp_path / "a" / "b" / "run.mcap"
     made = _cli(*args, "--out", str(deep))
     assert made.returncode == 2 and "Traceback" not in made.stderr, made.stderr[-2000:]
     assert deep.parent.is_dir()
+    assert not deep.exists()  # no router, no log: a retry is not refused
+    again = _cli(*args, "--out", str(deep))
+    assert again.returncode == 2 and "already there" not in again.stderr
     folder = _cli(*args, "--out", str(tmp_path / "keep"))
     assert folder.returncode == 2 and "is a folder" in folder.stderr
-    forced = _cli(*args, "--out", str(old), "--report", "--force")
+    forced = _cli(*args, "--out", str(old), "--force")
     assert forced.returncode == 2 and "Traceback" not in forced.stderr  # no router
     assert not (old.parent / "order.png").exists()  # the old run's figure is gone
     assert not old.exists() or old.read_bytes() != b"a whole run" * 1000
@@ -936,3 +939,24 @@ def test_an_agent_refused_at_join_for_another_scenario_takes_no_id(tmp_path: Pat
     assert wrong == 2 and "scenario differs" in text and "same scenario" in text, text[-2000:]
     assert codes == {"world": 0, "agent_a": 0, "agent_b": 0, "router": 0}, {
         n: (tmp_path / f"{n}.log").read_text()[-800:] for n in codes}
+
+
+@pytest.mark.parametrize("role", ["record", "agent"])
+def test_ctrl_c_while_waiting_for_the_router_is_a_stop(tmp_path: Path, role: str) -> None:
+    """SIGINT while a role waits for its router: exit 130 (a stop), not 2 (a failure),
+    saying how long it waited; a recorder leaves no log behind."""
+    out = tmp_path / "run.mcap"
+    extra = ["--out", str(out)] if role == "record" else ["--id", "0"]
+    proc = subprocess.Popen(swarmemu_cmd(role, "--run", "wait-stop", "--connect",
+                                         f"tcp/127.0.0.1:{_free_port()}", "--set",
+                                         "run.connect_timeout_s=60", *extra),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline and not _loading_zenoh(proc.pid):
+        time.sleep(0.05)
+    time.sleep(1.5)  # past its imports, waiting for the router
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    assert "stopped while waiting for the Zenoh router" in err and "Traceback" not in err
+    assert not out.exists()
