@@ -271,6 +271,9 @@ def status_line(s: Snapshot) -> str:
     t*=9s net=92.1% invalid=0``."""
     if s.run is None:
         return "dashboard: waiting for a run to publish swarm/*/clock"
+    if s.messages == 0 and s.invalid_dashboard:
+        return (f"run {s.run}: nothing valid heard yet; {s.invalid_dashboard} messages dropped "
+                "as invalid or not signed by this run (is SWARMEMU_RUN_SECRET the run's?)")
     if s.messages == 0:
         return f"run {s.run}: nothing heard yet (waiting for its world's clock and truth)"
     parts = [f"run {s.run}", s.mode or "?"]

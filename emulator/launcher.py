@@ -451,8 +451,11 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     interrupted = True
                     raise _Interrupted()
         progress.endpoint = endpoint
+        # absolute: the hint works from any folder; the scenario gives the dashboard what
+        # the truth does not carry (links, obstacles, the order's headings)
+        progress.attach_scenario = str(scenario_file.resolve())
         if secret_files is not None:  # a secure router lets a dashboard in with its own
-            progress.attach_config = str(secret_files.client("dashboard"))
+            progress.attach_config = str(secret_files.client("dashboard").resolve())
         if secret_files is not None:
             sec.set_endpoint(secret_files, endpoint)
         session = _open_when_ready(endpoint, sup, stop, timeout_s=20.0,

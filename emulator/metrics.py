@@ -31,14 +31,21 @@ def order_parameter(headings: ArrayLike) -> float:
     return float(np.hypot(np.sum(np.cos(h)), np.sum(np.sin(h))) / h.size)
 
 
+#: below this speed a UAV's direction of travel is noise: its order counts its yaw
+AT_REST_MPS = 0.05
+
+
 def headings(f: Any, of_motion: bool = False) -> Sequence[float]:
     """The headings whose order is the run's: each UAV's yaw, or with ``of_motion`` the
     direction of its velocity (``flocking.virtual_heading``, where the body is held at one
-    heading and the UAV moves along a virtual one; a UAV at rest counts as heading 0).
-    ``f``: a truth frame or message (``yaw``, ``vx``, ``vy``)."""
+    heading and the UAV moves along a virtual one); a UAV slower than ``AT_REST_MPS``
+    counts with its yaw (at hover, before it moves). ``f``: a truth frame or message
+    (``yaw``, ``vx``, ``vy``)."""
     if not of_motion:
         return f.yaw
-    return np.arctan2(np.asarray(f.vy, dtype=float), np.asarray(f.vx, dtype=float)).tolist()
+    vx, vy = np.asarray(f.vx, dtype=float), np.asarray(f.vy, dtype=float)
+    moving = np.hypot(vx, vy) >= AT_REST_MPS
+    return np.where(moving, np.arctan2(vy, vx), np.asarray(f.yaw, dtype=float)).tolist()
 
 
 def steady_state(psi: Sequence[float], window: int = 100) -> float:

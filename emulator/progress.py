@@ -24,6 +24,7 @@ class Progress:
         self.run_id = run_id
         self.endpoint = endpoint
         self.attach_config = ""  # a secure run: the dashboard's credentials file
+        self.attach_scenario = ""  # the run's scenario.json: links, obstacles, order heading
         if show == "auto":
             show = "bar" if sys.stdout.isatty() else "lines"
         self.show = show
@@ -38,8 +39,10 @@ class Progress:
             return (f"swarmemu: run {self.run_id} in one process (--engine inprocess: no "
                     "router, nothing to attach to)")
         config = f" --zenoh-config {self.attach_config}" if self.attach_config else ""
+        scenario = f" --scenario {self.attach_scenario}" if self.attach_scenario else ""
         return (f"swarmemu: run {self.run_id} on router {self.endpoint}; attach with "
-                f"`swarmemu dashboard --connect {self.endpoint} --run {self.run_id}{config}`")
+                f"`swarmemu dashboard --connect {self.endpoint} --run {self.run_id}{scenario}"
+                f"{config}`")
 
     def start(self) -> None:
         if self.show in ("bar", "lines"):

@@ -556,6 +556,10 @@ def test_status_line() -> None:
     assert status_line(SnapshotBuilder(None).snapshot()).startswith("dashboard: waiting")
     assert status_line(SnapshotBuilder("r2").snapshot()) == (  # was "agents=0/0 phase=?"
         "run r2: nothing heard yet (waiting for its world's clock and truth)")
+    refused = SnapshotBuilder("r3")
+    refused.invalid_dashboard = 7  # e.g. another secret than the run's: every one dropped
+    assert status_line(refused.snapshot()).startswith(
+        "run r3: nothing valid heard yet; 7 messages dropped")
 
 
 def test_message_buffer_newest_wins_and_bounded() -> None:

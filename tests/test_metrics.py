@@ -426,4 +426,6 @@ def test_order_of_motion_is_over_the_directions_of_travel() -> None:
     assert headings(two(0, yaw_apart, parallel), of_motion=True) == pytest.approx(
         [math.pi / 4, math.pi / 4])
     assert headings(two(0, yaw_apart, ((0.0, 0.0), (-1.0, 0.0))), of_motion=True) == \
-        pytest.approx([0.0, math.pi])  # at rest: heading 0
+        pytest.approx([0.0, math.pi])  # at rest: its yaw (0)
+    assert headings(two(0, (0.5, 2.0), ((0.0, 0.04), (0.0, 0.05))), of_motion=True) == \
+        pytest.approx([0.5, math.pi / 2])  # under AT_REST_MPS: the yaw; at it: the motion

@@ -244,8 +244,9 @@ def test_the_attach_hint_of_a_secure_run_attaches(tmp_path: Path, run_id: str) -
         hint = proc.stdout.readline()
         printed = hint.split("`")[1].split()
         assert printed[0] == "swarmemu" and "--zenoh-config" in printed, hint
-        assert printed[printed.index("--zenoh-config") + 1] == str(out / "secrets" /
-                                                                   "dashboard.json5")
+        assert printed[printed.index("--zenoh-config") + 1] == str(
+            (out / "secrets" / "dashboard.json5").resolve())  # absolute: from any folder
+        assert printed[printed.index("--scenario") + 1] == str((out / "scenario.json").resolve())
         attached = subprocess.run(swarmemu_cmd(*printed[1:], "--max-wall", "3"), cwd=ROOT,
                                   capture_output=True, text=True, timeout=60)
         proc.communicate(timeout=120)

@@ -20,6 +20,8 @@ def test_virtual_heading_swarm_aligns_its_motion_and_the_report_says_over_what(
                        "--duration", "60", "--set", "run.hover_s=2",
                        "--set", "flocking.virtual_heading=true", "--no-figures", run_id=run_id)
     assert report["completed"] is True and report["order_heading"] == "motion"
+    # at the start of swarming the UAVs are at rest: their held yaws, not a false 1.0
+    assert report["order_series"][0][1] < 0.9
     _, records, _ = read_mcap(tmp_path / "run.mcap")
     truths = sorted((obj for _, kind, obj in records if kind == "truth"), key=lambda o: o["k"])
     swarming = [o for o in truths if o["phase"] == "swarming"]
@@ -33,7 +35,8 @@ def test_virtual_heading_swarm_aligns_its_motion_and_the_report_says_over_what(
     assert len(series) == 61
     for t, psi in series:
         o = by_second[round(t, 6)]
-        motion = [math.atan2(vy, vx) for vx, vy in zip(o["vx"], o["vy"], strict=True)]
+        motion = [math.atan2(vy, vx) if math.hypot(vx, vy) >= 0.05 else yaw  # at rest: yaw
+                  for vx, vy, yaw in zip(o["vx"], o["vy"], o["yaw"], strict=True)]
         assert psi == order_parameter(motion)
     tail = [psi for _, psi in series[-30:]]
     assert float(np.median(tail)) >= 0.95  # the motion aligns
