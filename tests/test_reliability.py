@@ -806,6 +806,36 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+class _Roles:
+    """Roles started one by one as compose and the hosts recipe do (no launcher), each
+    logging to ``folder/<name>.log``; ``close`` stops what is left (SIGTERM, then KILL)."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(self, name: str, *args: str) -> None:
+        with open(self.folder / f"{name}.log", "wb") as fh:
+            self.procs[name] = subprocess.Popen(swarmemu_cmd(*args), cwd=ROOT, stdout=fh,
+                                                stderr=subprocess.STDOUT,
+                                                start_new_session=True)
+
+    def log(self, name: str) -> str:
+        return (self.folder / f"{name}.log").read_text()
+
+    def close(self, run_id: str) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=10)
+        kill_all(run_id)
+
+
 def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Path) -> None:
     """The roles started one by one, as compose and the hosts recipe do, with nobody to
     stop them: the world SIGKILLed mid-run. Recorder, netem and agents end by themselves
@@ -817,15 +847,10 @@ def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Pa
     common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
               "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
               "--set", "swarm.n=3"]
-    procs: dict[str, subprocess.Popen[bytes]] = {}
+    roles = _Roles(tmp_path)
+    procs, start = roles.procs, roles.start
 
-    def start(name: str, *args: str) -> None:
-        with open(tmp_path / f"{name}.log", "wb") as fh:
-            procs[name] = subprocess.Popen(swarmemu_cmd(*args), cwd=ROOT, stdout=fh,
-                                           stderr=subprocess.STDOUT, start_new_session=True)
-
-    def log(name: str) -> str:
-        return (tmp_path / f"{name}.log").read_text()
+    log = roles.log
 
     try:
         start("router", "router", "--listen", local, "--until-done", run_id)
@@ -845,11 +870,7 @@ def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Pa
         codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "world"}
         waited = time.monotonic() - t_kill
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(timeout=10)
-        kill_all(run_id)
+        roles.close(run_id)
     assert codes == {"router": 0, "recorder": 2, "netem": 2, "agent0": 2, "agent1": 2,
                      "agent2": 2}, {n: log(n)[-600:] for n in codes}
     assert waited < 40.0  # the world's grace (3 s), then the router's after the recorder
@@ -870,12 +891,8 @@ def test_an_agent_that_read_another_scenario_does_not_join(tmp_path: Path) -> No
     local = f"tcp/127.0.0.1:{port}"
     common = ["--scenario", str(SCENARIOS / "thesis_uvdar.toml"), "--run", run_id,
               "--connect", local, "--set", "swarm.n=2", "--set", "run.join_timeout_s=60"]
-    procs: dict[str, subprocess.Popen[bytes]] = {}
-
-    def start(name: str, *args: str) -> None:
-        with open(tmp_path / f"{name}.log", "wb") as fh:
-            procs[name] = subprocess.Popen(swarmemu_cmd(*args), cwd=ROOT, stdout=fh,
-                                           stderr=subprocess.STDOUT, start_new_session=True)
+    roles = _Roles(tmp_path)
+    procs, start = roles.procs, roles.start
 
     try:
         start("router", "router", "--listen", local)
@@ -886,15 +903,7 @@ def test_an_agent_that_read_another_scenario_does_not_join(tmp_path: Path) -> No
         time.sleep(1.0)
         same_alive = procs["agent0"].poll() is None and procs["world"].poll() is None
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-        kill_all(run_id)
+        roles.close(run_id)
     text = (tmp_path / "agent1.log").read_text()
     assert code == 2, text[-2000:]
     assert "is not the world's" in text and "same scenario" in text, text[-2000:]
@@ -913,12 +922,8 @@ def test_an_agent_refused_at_join_for_another_scenario_takes_no_id(tmp_path: Pat
     common = ["--scenario", str(SCENARIOS / "thesis_uvdar.toml"), "--run", run_id,
               "--connect", local, "--set", "swarm.n=2", "--set", "run.duration_s=3",
               "--set", "run.hover_s=1"]
-    procs: dict[str, subprocess.Popen[bytes]] = {}
-
-    def start(name: str, *args: str) -> None:
-        with open(tmp_path / f"{name}.log", "wb") as fh:
-            procs[name] = subprocess.Popen(swarmemu_cmd(*args), cwd=ROOT, stdout=fh,
-                                           stderr=subprocess.STDOUT, start_new_session=True)
+    roles = _Roles(tmp_path)
+    procs, start = roles.procs, roles.start
 
     try:
         start("router", "router", "--listen", local, "--until-done", run_id)
@@ -930,11 +935,7 @@ def test_an_agent_refused_at_join_for_another_scenario_takes_no_id(tmp_path: Pat
         codes = {name: procs[name].wait(timeout=90)
                  for name in ("world", "agent_a", "agent_b", "router")}
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(timeout=10)
-        kill_all(run_id)
+        roles.close(run_id)
     text = (tmp_path / "wrong.log").read_text()
     assert wrong == 2 and "scenario differs" in text and "same scenario" in text, text[-2000:]
     assert codes == {"world": 0, "agent_a": 0, "agent_b": 0, "router": 0}, {
