@@ -440,8 +440,11 @@ def test_ctrl_c_early_in_a_run_exits_130_without_a_traceback(tmp_path: Path, ent
             "--duration", "3", "--no-figures", "--no-dashboard"]
     cmd = ([str(Path(sys.executable).parent / "swarmemu"), *args] if entry == "script"
            else swarmemu_cmd(*args))
+    # as from a terminal: SIGINT at its default (a suite started in the background by a
+    # non-interactive shell inherits it ignored, and Python then installs no handler)
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 30.0
     while not _loading_zenoh(proc.pid) and time.monotonic() < deadline:
         time.sleep(0.001)
