@@ -58,9 +58,9 @@ class _Typed:
 
 @dataclass(frozen=True)
 class RunConfig:
-    duration_s: float = _f(240.0, "swarming time after the hover (thesis T)", lo=0.0, hi=1e6,
+    duration_s: float = _f(240.0, "swarming time after the hover (thesis T); a whole number of frames", lo=0.0, hi=1e6,
                            unit="s", lo_open=True)
-    hover_s: float = _f(10.0, "hover after take-off before swarming starts", lo=0.0, hi=1e4, unit="s")
+    hover_s: float = _f(10.0, "hover after take-off before swarming starts; a whole number of frames", lo=0.0, hi=1e4, unit="s")
     clock: str = _f("lockstep", "clock mode", choices=("lockstep", "realtime"))
     seed: int = _f(1, "run seed; every random stream is spawned from it", lo=0, hi=2**63 - 1)
     frame_s: float = _f(0.1, "world frame: odometry/truth period and lockstep step", lo=0.01,
@@ -114,7 +114,7 @@ class FlockingConfig:
     height_m: float = _f(2.5, "flight height z_coeff", lo=0.0, hi=500.0, unit="m")
     stale_s: float = _f(2.0, "drop a neighbour not refreshed for this long", lo=0.0, hi=600.0,
                         unit="s", lo_open=True)
-    control_hz: float = _f(5.0, "flocking control rate (also the pose broadcast rate)", lo=0.1,
+    control_hz: float = _f(5.0, "flocking control rate (also the pose broadcast rate); 1 / (k * run.frame_s) for a whole k", lo=0.1,
                            hi=100.0, unit="Hz")
     smoothing: str = _f("thesis", "heading smoothing form (docs/reference.md 1.4)",
                         choices=("thesis", "code"))
@@ -253,7 +253,7 @@ class NetworkConfig(_Typed):
 class UvdarConfig(_Typed):
     cameras: CameraSet = _f("two_sided", "preset name or list of [yaw_deg, hfov_deg, vfov_deg]",
                             parse=CameraSet.parse)
-    rate_hz: float = _f(10.0, "detection rate (filteredPoses)", lo=0.1, hi=100.0, unit="Hz")
+    rate_hz: float = _f(10.0, "detection rate (filteredPoses); 1 / (k * run.frame_s) for a whole k", lo=0.1, hi=100.0, unit="Hz")
     pixel_noise_px: float = _f(1.0, "marker pixel noise (std)", lo=0.0, hi=100.0, unit="px")
     rad_per_px: float = _f(math.radians(0.22), "angular size of one pixel near the centre",
                            lo=1e-6, hi=0.1, unit="rad")
@@ -400,6 +400,46 @@ def _number(v: Any) -> bool:
 RUN_NAME_MAX = 100
 
 
+#: how near a whole number of frames a time or period must be (relative): 1e-6 takes the
+#: decimal forms a user types (0.3 s, 3.3333333 Hz) and refuses a frame's fraction
+FRAME_FIT = 1e-6
+
+
+def _whole_frames(value: float) -> int | None:
+    """``value`` (in frames) as a whole number, or None when it is not one."""
+    k = round(value)
+    return k if abs(value - k) <= FRAME_FIT * max(1.0, abs(value)) else None
+
+
+def _rates_that_fit(frame_s: float, count: int = 5) -> str:
+    return ", ".join(f"{1.0 / (k * frame_s):.10g}" for k in range(1, count + 1))
+
+
+def _frame_fit(s: Scenario) -> None:
+    """Everything the frames count must be a whole number of them: the world steps, the
+    agents control and the cameras detect on frames, so a rate or a time between two
+    frames cannot be kept; refused here rather than rounded in silence."""
+    frame = s.run.frame_s
+    hover, duration = s.run.hover_s, s.run.duration_s
+    if _whole_frames(hover / frame) is None:
+        raise ConfigError(f"run.hover_s: {hover} s is not a whole number of frames "
+                          f"(run.frame_s = {frame} s); accepted: a multiple of {frame} s")
+    if _whole_frames(duration / frame) is None or _whole_frames(duration / frame) == 0:
+        raise ConfigError(f"run.duration_s: {duration} s is not a whole number of frames "
+                          f"(run.frame_s = {frame} s); accepted: a multiple of {frame} s, "
+                          f"at least {frame} s")
+    checks = [("flocking.control_hz", s.flocking.control_hz, "the agents control")]
+    if s.sensing.mode == "uvdar":
+        checks.append(("uvdar.rate_hz", s.uvdar.rate_hz, "the cameras detect"))
+    for key, hz, what in checks:
+        every = _whole_frames(1.0 / (hz * frame))
+        if every is None or every < 1:
+            raise ConfigError(
+                f"{key}: {hz:g} Hz is not a whole number of frames apart ({what} on frames of "
+                f"run.frame_s = {frame} s); accepted: 1 / (k * {frame}) Hz for a whole k >= 1, "
+                f"i.e. {_rates_that_fit(frame)}, ... Hz")
+
+
 def _validate_cross(s: Scenario) -> None:
     name = s.run.name
     if not (0 < len(name.strip()) and len(name) <= RUN_NAME_MAX and name.isprintable()):
@@ -409,6 +449,7 @@ def _validate_cross(s: Scenario) -> None:
     if abs(ratio - round(ratio)) > 1e-6:
         raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
                           f"run.physics_dt_s ({s.run.physics_dt_s})")
+    _frame_fit(s)
     s.vehicle.limits()  # 'custom' needs its four limits
     for i, pair in enumerate(s.uvdar.frequencies_hz):
         if not (isinstance(pair, list) and len(pair) == 2

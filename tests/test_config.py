@@ -478,3 +478,41 @@ def test_structured_keys_are_parsed_once_into_typed_values() -> None:
     assert len(Scenario().uvdar.cameras.cameras) == 2
     assert s.network.partitions == ((0, 1), (3,))
     assert from_dict(s.to_dict()) == s
+
+
+# --- what the frames count must be a whole number of frames (a review: rounded in silence,
+# control_hz = 4 stepped at 5 Hz and said "ok"; duration 20.05 s ended at 20.0 s, no stop)
+@pytest.mark.parametrize("raw, key", [
+    ({"run": {"duration_s": 20.05}}, "run.duration_s"),
+    ({"run": {"duration_s": 20.15}}, "run.duration_s"),    # 301.4999... frames
+    ({"run": {"duration_s": 0.04}}, "run.duration_s"),     # under one frame
+    ({"run": {"hover_s": 0.03}}, "run.hover_s"),
+    ({"run": {"frame_s": 0.03, "physics_dt_s": 0.01}}, "run.hover_s"),  # 10 s: 333.3 frames
+    ({"flocking": {"control_hz": 4.0}}, "flocking.control_hz"),
+    ({"flocking": {"control_hz": 3.0}}, "flocking.control_hz"),
+    ({"flocking": {"control_hz": 20.0}}, "flocking.control_hz"),  # faster than the frames
+    ({"sensing": {"mode": "uvdar"}, "uvdar": {"rate_hz": 4.0}}, "uvdar.rate_hz"),
+])
+def test_what_the_frames_count_must_fit_them(raw: dict, key: str) -> None:
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)}: .*accepted: "):
+        from_dict(raw)
+
+
+def test_the_refusal_lists_rates_that_fit() -> None:
+    with pytest.raises(ConfigError) as e:
+        from_dict({"flocking": {"control_hz": 4.0}})
+    assert "10, 5, 3.333333333, 2.5, 2, ... Hz" in str(e.value)
+    # and those load: k frames apart, for k = 1 .. 5 (3.333333333 Hz: 3 frames, to 1e-6)
+    for hz in (10.0, 5.0, 3.333333333, 2.5, 2.0):
+        assert from_dict({"flocking": {"control_hz": hz}}).flocking.control_hz == hz
+
+
+@pytest.mark.parametrize("raw", [
+    {"run": {"duration_s": 20.1, "hover_s": 0.0}},
+    {"run": {"frame_s": 0.05, "physics_dt_s": 0.01, "duration_s": 0.15, "hover_s": 0.35}},
+    {"run": {"frame_s": 0.2, "physics_dt_s": 0.01}, "flocking": {"control_hz": 2.5}},
+    {"uvdar": {"rate_hz": 4.0}},  # not a UVDAR run: the cameras' rate is not used
+    {"sensing": {"mode": "uvdar"}, "uvdar": {"rate_hz": 5.0}},
+])
+def test_times_and_rates_on_whole_frames_load(raw: dict) -> None:
+    from_dict(raw)
