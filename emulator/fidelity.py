@@ -176,6 +176,23 @@ class FidelityAccumulator:
     _receivers: set[int] = field(default_factory=set)
     _answers: int = 0  # refs seen: one per answer
     deliveries: int = 0
+    #: agents a fault has silenced (or delayed) -> the sim time it started: the latency of
+    #: a delivery from or to one of them sent since is the experiment's, not the emulator's
+    _silenced: dict[int, float] = field(default_factory=dict)
+    _latency_not_judged: Counter[int] = field(default_factory=Counter)
+
+    def silence(self, agents: Iterable[int], since_s: float = 0.0) -> None:
+        """Deliveries from or to ``agents`` sent at or after ``since_s`` (a fault's start:
+        emulator.faults.silenced_agents) count apart from the judged latency. By when each
+        went on the air, not by when this is called: the live view and the log hear the
+        fault's event and the refs around it in their own orders."""
+        for a in agents:
+            self._silenced[a] = min(since_s, self._silenced.get(a, since_s))
+
+    def _judged(self, src: int, receiver: int, t_sent: float) -> bool:
+        silenced = self._silenced
+        return not ((src in silenced and t_sent >= silenced[src] - 1e-9)
+                    or (receiver in silenced and t_sent >= silenced[receiver] - 1e-9))
 
     def add_delivery(self, d: Delivery) -> None:
         seen = self._seen.setdefault(d.receiver, {}).setdefault(d.src, set())
@@ -186,7 +203,8 @@ class FidelityAccumulator:
             newest = max(seen)
             seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
         self.deliveries += 1
-        self._latency[_key(d.t_used - d.t_sent)] += 1
+        judged = not self._silenced or self._judged(d.src, d.receiver, d.t_sent)
+        (self._latency if judged else self._latency_not_judged)[_key(d.t_used - d.t_sent)] += 1
         t = d.t_delivered if d.t_delivered is not None else d.t_used
         t0, t1 = self.promise.window_s
         if t0 <= t < t1:
@@ -201,7 +219,8 @@ class FidelityAccumulator:
         fresh = seen_of is None
         if seen_of is None:
             seen_of = {}  # kept once it holds something (as add_delivery would)
-        latency = self._latency
+        silenced = self._silenced  # usually empty: one dict test per delivery then
+        latency, apart = self._latency, self._latency_not_judged
         pairs = self._pair_counts
         t0, t1 = self.promise.window_s
         in_window = t0 <= t_used < t1
@@ -218,7 +237,9 @@ class FidelityAccumulator:
                     newest = max(seen)
                     seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
             new += 1
-            latency[round((t_used - tx) / RESOLUTION_S)] += 1  # round() of a float: an int
+            # round() of a float: an int
+            (latency if not silenced or self._judged(src, receiver, tx) else apart)[
+                round((t_used - tx) / RESOLUTION_S)] += 1
             if in_window:
                 pairs[(src, receiver)] += 1
         self.deliveries += new
@@ -312,6 +333,8 @@ class FidelityAccumulator:
             "rate_hz": rate_pct or None,
             "rate_vs_promised": ratio_pct or None,
             "latency_s": latency or None,
+            # the deliveries from or to an agent a fault silenced or delayed, from its start
+            "latency_s_not_judged": percentiles(self._latency_not_judged) or None,
             "delay_s_promised": p.delay_s,
             "latency_bound_s": bound,
             "poses_used": self.deliveries,

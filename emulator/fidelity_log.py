@@ -34,6 +34,10 @@ class FidelityLog:
         self.acc = FidelityAccumulator(promise_of(scenario))
         self.lists_rx = False  # some ref listed its receptions (logs before issue 8 do not)
 
+    def silence(self, agents: Any, since_s: float) -> None:
+        """A fault that silences or delays ``agents`` started at sim time ``since_s``."""
+        self.acc.silence(agents, since_s)
+
     def add_ref(self, ref: Ref) -> None:
         acc = self.acc
         self.lists_rx = self.lists_rx or bool(ref.rx_src)

@@ -103,6 +103,10 @@ class ReportBuilder:
             self.events.append({"t": msg.t, "kind": msg.kind, "id": msg.id, "text": msg.text})
             if msg.kind == "fault" and msg.data:
                 self.fault_events.append(dict(msg.data))
+                # the latency of its agents' links, for what is sent from its start, is the
+                # fault's
+                self.fidelity.silence(silenced_agents([msg.data], self.scenario.swarm.n),
+                                      float(msg.data.get("t", msg.t)))
             elif msg.kind == "lost":
                 self.lost_times.append((msg.t, msg.id))
 

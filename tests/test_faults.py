@@ -958,3 +958,24 @@ def test_which_faults_leave_their_targets_out_of_the_verdict() -> None:
     assert silenced_agents([{**start("freeze", [1]), "phase": "rejected"},
                             {**start("freeze", [2]), "phase": "end"},
                             start("no_such_kind", [3])], 8) == frozenset()
+
+
+@pytest.mark.integration
+def test_a_radio_delay_fault_is_the_experiment_not_a_degraded_run(tmp_path: Path,
+                                                                  run_id: str) -> None:
+    """A 0.5 s radio delay on agent 2 for 4 s (a review: lockstep said `degraded`, latency
+    0.561 s at p99 > 0.100 s): the delayed links' latency is reported apart, not judged;
+    the others' stays within a frame; the log says the same."""
+    scenario = _write(tmp_path, "[run]\nhover_s = 3.0\nduration_s = 10.0\n[swarm]\nn = 4\n"
+                      "[[faults]]\nat_s = 7.0\nkind = \"radio\"\ntarget = 2\nduration_s = 4.0\n"
+                      "delay_s = 0.5\n")
+    report = run_swarm(tmp_path / "o", str(scenario), "--engine", "inprocess", "--no-figures",
+                       run_id=run_id)
+    fid = report["fidelity"]
+    assert fid["verdict"] == "ok", fid["reasons"]
+    assert fid["not_judged"] == [2]
+    ex = fid["exchange"]
+    assert ex["latency_s"]["max"] <= 0.1 + 1e-9
+    assert 0.5 <= ex["latency_s_not_judged"]["max"] <= 0.6 + 1e-9
+    logged, _ = report_from_mcap(tmp_path / "o" / "run.mcap")
+    assert logged["fidelity"] == fid

@@ -305,3 +305,35 @@ def test_the_rate_thresholds_allow_one_pose_a_link_for_the_windows_ends():
     # 15% short over 30 s: degraded (p5 0.85 < 0.9 - 1/60)
     lossy = [d for d in full if d.seq % 20 not in (0, 7, 14)]
     assert assess(promise(), lossy, steps(), World(frames=400))["verdict"] == "degraded"
+
+
+def test_a_silenced_agents_links_latency_counts_apart_from_the_verdict():
+    """A radio delay fault on agent 2 from 20 s (a review: a 0.5 s delay fault made a
+    lockstep run `degraded`, latency 0.561 s at p99 > 0.100 s): from the fault's start the
+    deliveries from or to agent 2 are the experiment's, reported apart."""
+    from emulator.fidelity import FidelityAccumulator
+    delayed = [dataclasses.replace(d, t_used=d.t_used + 0.5) if d.t_sent >= 20.0 and 2 in
+               (d.src, d.receiver) else d for d in sorted(exchange(), key=lambda d: d.t_sent)]
+    judged_all = assess(promise(), delayed, steps())
+    assert judged_all["verdict"] == "degraded"  # without the fault's start: the check bites
+    assert judged_all["exchange"]["latency_s"]["p99"] > 0.5
+    acc = FidelityAccumulator(promise(faulted=frozenset({2})))
+    # told at the first delivery after 20 s; the ones sent before 20 s that come after it
+    # (the log and the live view hear the event and refs in their own orders) are judged
+    told = False
+    for d in sorted(delayed, key=lambda d: d.t_used):
+        if d.t_used >= 20.0 and not told:
+            acc.silence([2], 20.0)
+            told = True
+        acc.add_delivery(d)
+    for s in steps():
+        acc.add_step(s)
+    f = acc.result(World(frames=400))
+    assert f["verdict"] == "ok", f["reasons"]
+    ex = f["exchange"]
+    assert ex["latency_s"]["max"] <= FRAME_S  # the judged links: within a frame
+    assert 0.5 < ex["latency_s_not_judged"]["p50"] <= 0.6  # agent 2's, after 20 s
+    # every delivery is in one of the two
+    n_judged = sum(1 for d in delayed if not (d.t_sent >= 20.0 and 2 in (d.src, d.receiver)))
+    assert n_judged < len(delayed) and acc.deliveries == len(delayed)
+    assert sum(acc._latency.values()) == n_judged
