@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 from conftest import run_swarm
 
 from emulator.metrics import order_parameter
@@ -37,7 +38,9 @@ def test_virtual_heading_swarm_aligns_its_motion_and_the_report_says_over_what(
         o = by_second[round(t, 6)]
         motion = [math.atan2(vy, vx) if math.hypot(vx, vy) >= 0.05 else yaw  # at rest: yaw
                   for vx, vy, yaw in zip(o["vx"], o["vy"], o["yaw"], strict=True)]
-        assert psi == order_parameter(motion)
+        # to 1e-12: numpy's vectorised arctan2 (SIMD on AVX-512 CPUs) and math.atan2 can
+        # differ in the last bit (docs/decisions.md, "Reproducibility")
+        assert psi == pytest.approx(order_parameter(motion), rel=1e-12, abs=1e-12)
     tail = [psi for _, psi in series[-30:]]
     assert float(np.median(tail)) >= 0.95  # the motion aligns
     assert order_parameter(yaws[-1]) < 0.7  # the held bodies do not: yaw's psi is not the run's
