@@ -482,11 +482,14 @@ def from_dict(raw: Mapping[str, Any]) -> Scenario:
     scenario = Scenario(**sections)
     _validate_cross(scenario)
     from emulator.faults import camera_names, parse_faults
+    from sensing import sensing_mode
 
     run = scenario.run
     faults = parse_faults(raw.get("faults", []), scenario.swarm.n, run.seed,
                           run_end_s=run.hover_s + run.duration_s,
-                          cameras=camera_names(scenario.uvdar.cameras))
+                          cameras=camera_names(scenario.uvdar.cameras),
+                          radio=sensing_mode(scenario).uses_radio,
+                          uvdar=scenario.sensing.mode == "uvdar")
     return dataclasses.replace(scenario, faults=faults)
 
 

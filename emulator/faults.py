@@ -238,6 +238,11 @@ class Partition(Fault):
     groups: tuple = _k("disjoint groups of agent ids, e.g. [[0, 1], [2, 3]]", default=(),
                        shape="groups")
 
+    def check(self, path: str) -> None:
+        if not self.groups:
+            raise ConfigError(f"{path}.groups: missing; a partition needs its groups, a "
+                              "non-empty list of groups of agent ids, e.g. [[0, 1], [2, 3]]")
+
 
 @register
 @dataclass(frozen=True)
@@ -343,8 +348,12 @@ def target_rng(seed: int, index: int) -> np.random.Generator:
 
 def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
                 run_end_s: float = math.inf, cameras: Sequence[str] = (),
-                live: bool = False) -> Fault:
-    """One ``[[faults]]`` table -> its spec. Raises ConfigError naming ``path.key``."""
+                live: bool = False, radio: bool | None = None,
+                uvdar: bool | None = None) -> Fault:
+    """One ``[[faults]]`` table -> its spec. Raises ConfigError naming ``path.key``.
+    ``radio`` / ``uvdar``: whether the run's sensing mode has a radio / the UVDAR cameras
+    (None: not known here); a fault on what the run has not is refused, as it would do
+    nothing and still be reported."""
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{path}: expected a table, got {raw!r}")
     kind = raw.get("kind")
@@ -352,6 +361,13 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
         raise ConfigError(f"{path}.kind: {kind!r} is not a fault kind; accepted: "
                           + ", ".join(FAULT_KINDS))
     cls = FAULT_KINDS[kind]
+    if radio is False and cls.OWNER == NETEM:
+        raise ConfigError(f"{path}.kind: a {kind} fault acts on the radio, and this run's "
+                          "sensing mode has none; accepted here: "
+                          + ", ".join(k for k, c in FAULT_KINDS.items() if c.OWNER != NETEM))
+    if uvdar is False and cls is UvdarFault:
+        raise ConfigError(f"{path}.kind: a uvdar fault acts on the UVDAR cameras, and this "
+                          "run does not sense with them (sensing.mode = \"uvdar\" does)")
     fields = {f.name: f for f in kind_fields(cls)}
     for key in raw:
         if key not in fields and key not in COMMON_KEYS:
@@ -402,12 +418,14 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
 
 
 def parse_faults(raw: Any, n: int, seed: int, *, run_end_s: float = math.inf,
-                 cameras: Sequence[str] = ()) -> tuple[Fault, ...]:
+                 cameras: Sequence[str] = (), radio: bool | None = None,
+                 uvdar: bool | None = None) -> tuple[Fault, ...]:
     """The ``[[faults]]`` array -> specs, numbered by their place in the table."""
     if not isinstance(raw, list):
         raise ConfigError("faults: expected an array of tables ([[faults]])")
     return tuple(parse_fault(item, f"faults[{i}]", n, seed, i, run_end_s=run_end_s,
-                             cameras=cameras) for i, item in enumerate(raw))
+                             cameras=cameras, radio=radio, uvdar=uvdar)
+                 for i, item in enumerate(raw))
 
 
 def camera_names(cameras: Any) -> tuple[str, ...]:
@@ -435,6 +453,10 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
             return text.strip()
 
     table: dict[str, Any] = {"kind": kind}
+    cls = FAULT_KINDS.get(kind)
+    if target is not None and cls is not None and not cls.TARGETED:
+        raise ConfigError(f"--target: a {kind} fault has no target (it acts on the whole "
+                          "swarm); drop --target")
     if target is not None:
         table["target"] = value(target)
     if for_s is not None:

@@ -100,14 +100,44 @@ def test_random_target_comes_from_the_run_seed() -> None:
      r"faults\[0\]\.groups\[1\]: agent 1 is in two groups"),
     ({"kind": "partition", "at_s": 1, "groups": [[0, 9]]},
      r"faults\[0\]\.groups\[0\]: agent id 9 out of range"),
-    ({"kind": "uvdar", "at_s": 1, "target": 0, "cameras": ["top"]},
-     r"faults\[0\]\.cameras: 'top' is not a camera of \[uvdar\]; accepted: left, right"),
     ({"kind": "spoof", "at_s": 1, "target": 0, "rate_hz": 0},
      r"faults\[0\]\.rate_hz: 0\.0 is out of range"),
 ])
 def test_bad_fault_tables_fail_at_load_naming_the_key(fault: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         _load(fault)
+
+
+@pytest.mark.parametrize("fault, sections, message", [
+    ({"kind": "uvdar", "at_s": 1, "target": 0, "cameras": ["top"]}, {"sensing": {"mode": "uvdar"}},
+     r"faults\[0\]\.cameras: 'top' is not a camera of \[uvdar\]; accepted: left, right"),
+    # a review: accepted, then the launcher's scenario.json made its children refuse (or,
+    # in-process, a partition of nobody that left every agent out of the verdict)
+    ({"kind": "partition", "at_s": 12.0, "duration_s": 2}, {},
+     r"^faults\[0\]\.groups: missing; a partition needs its groups"),
+    # faults on what the run has not: they did nothing and were reported with figures
+    ({"kind": "uvdar", "at_s": 1, "target": 0, "blind": True}, {},
+     r"^faults\[0\]\.kind: a uvdar fault acts on the UVDAR cameras, and this run does not"),
+    ({"kind": "radio", "at_s": 1, "target": 0, "duration_s": 1, "mute": "tx"},
+     {"sensing": {"mode": "uvdar"}},
+     r"^faults\[0\]\.kind: a radio fault acts on the radio, .*; accepted here: crash, "
+     r"restart, freeze, gnss, uvdar, wind$"),
+    ({"kind": "partition", "at_s": 1, "duration_s": 1, "groups": [[0], [1]]},
+     {"sensing": {"mode": "uvdar"}}, r"^faults\[0\]\.kind: a partition fault acts on the radio"),
+    ({"kind": "spoof", "at_s": 1, "target": 0, "duration_s": 1}, {"sensing": {"mode": "uvdar"}},
+     r"^faults\[0\]\.kind: a spoof fault acts on the radio"),
+])
+def test_faults_the_run_cannot_carry_fail_at_load(fault: dict, sections: dict,
+                                                  message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        _load(fault, **sections)
+
+
+def test_a_live_partition_takes_no_target() -> None:
+    with pytest.raises(ConfigError, match=r"^--target: a partition fault has no target"):
+        parse_live_args("partition", "2", 5.0, ["groups=[[0, 1], [2, 3]]"])
+    assert parse_live_args("partition", None, 5.0, ["groups=[[0, 1], [2, 3]]"]) == {
+        "kind": "partition", "duration_s": 5.0, "groups": [[0, 1], [2, 3]]}
 
 
 def test_faults_must_be_an_array_of_tables() -> None:

@@ -34,6 +34,7 @@ from emulator.errors import ConfigError
 from emulator.faults import (Crash, Fault, Freeze, Gnss, Restart, Schedule, UvdarFault, Wind,
                              camera_names, event_data, parse_fault)
 from world.model import OdomSample, WorldModel
+from sensing import sensing_mode
 
 _LOG = logging.getLogger("swarmemu.world")
 #: a falling body leaves the world when it is this low (m)
@@ -121,7 +122,9 @@ class WorldFaults:
                     raise ConfigError("fault: expected a JSON object (a fault table)")
                 table["at_s"] = t  # effective at this frame, the next one published
                 spec = parse_fault(table, "fault", self.sc.swarm.n, self.sc.run.seed,
-                                   self.schedule.next_id(), cameras=self._cam_names, live=True)
+                                   self.schedule.next_id(), cameras=self._cam_names, live=True,
+                                   radio=sensing_mode(self.sc).uses_radio,
+                                   uvdar=self.sc.sensing.mode == "uvdar")
             except (ValueError, ConfigError) as e:
                 if self.on_reject is not None:
                     self.on_reject(e)
