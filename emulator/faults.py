@@ -489,7 +489,9 @@ def send_live(connect: str, run_id: str, table: Mapping[str, Any]) -> None:
     try:
         session = zenoh.open(bus.client_config(connect))
     except zenoh.ZError as e:
-        raise ProcessError(f"--connect {connect}: no Zenoh router answered ({e})") from e
+        raise ProcessError(f"--connect {connect}: no Zenoh router answered (a run's router "
+                           f"leaves at its end: is run {run_id} still going?). Last error: "
+                           f"{str(e).split(' at ')[0]}") from e
     with session:
         bus.require_alive(session, run_id, "world", connect)  # the world takes requests
         session.put(key, json.dumps(dict(table)))

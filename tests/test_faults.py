@@ -1009,3 +1009,16 @@ def test_a_radio_delay_fault_is_the_experiment_not_a_degraded_run(tmp_path: Path
     assert 0.5 <= ex["latency_s_not_judged"]["max"] <= 0.6 + 1e-9
     logged, _ = report_from_mcap(tmp_path / "o" / "run.mcap")
     assert logged["fidelity"] == fid
+
+
+def test_a_live_fault_with_no_router_says_so_without_zenohs_source_paths() -> None:
+    """A review: after the run had ended, `swarmemu fault` printed Zenoh's raw error, a
+    Rust source path in it."""
+    from emulator.launcher import free_port
+    connect = f"tcp/127.0.0.1:{free_port()}"
+    out = subprocess.run(swarmemu_cmd("fault", "freeze", "--target", "1", "--for", "2",
+                                      "--run", "gone", "--connect", connect),
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert f"--connect {connect}: no Zenoh router answered" in out.stderr
+    assert "is run gone still going?" in out.stderr and ".rs:" not in out.stderr
