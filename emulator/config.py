@@ -505,6 +505,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {value_text.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = value_text.strip()
+    except RecursionError:
+        raise ConfigError(f"--set {path.strip()}=...: the value is nested too deeply") from None
     return parts, value
 
 
@@ -539,6 +541,8 @@ def load(path: str | Path | None, overrides: Sequence[str] = ()) -> Scenario:
             raw = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
         except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
             raise ConfigError(f"{p}: not valid {'JSON' if p.suffix == '.json' else 'TOML'}: {e}") from e
+        except RecursionError:
+            raise ConfigError(f"{p}: nested too deeply to be a scenario") from None
     return from_dict(apply_overrides(raw, overrides))
 
 

@@ -451,6 +451,8 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
             return tomllib.loads(f"v = {text.strip()}")["v"]
         except tomllib.TOMLDecodeError:
             return text.strip()
+        except RecursionError:
+            raise ConfigError(f"fault {text[:40]!r}...: nested too deeply") from None
 
     table: dict[str, Any] = {"kind": kind}
     cls = FAULT_KINDS.get(kind)

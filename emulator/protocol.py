@@ -750,6 +750,10 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 }
 
 
+#: how much of a dropped message's error a log line keeps
+LOGGED_ERROR_MAX = 300
+
+
 class DropCounter:
     """Counts messages dropped as invalid, per source and reason; logs once per source per 10 s."""
 
@@ -766,8 +770,11 @@ class DropCounter:
         now = time.monotonic()  # rate limiting only; never feeds the simulation
         if now - self._last_log.get(source, -1e9) >= self._every:
             self._last_log[source] = now
+            text = str(err)  # an error may quote what came: a line, not the whole payload
+            if len(text) > LOGGED_ERROR_MAX:
+                text = f"{text[:LOGGED_ERROR_MAX]}... ({len(text)} characters)"
             self._log.warning("dropped invalid message from %s (%d so far): %s", source,
-                              self.by_source[source], err)
+                              self.by_source[source], text)
 
 
 def try_decode(cls: type[Message], data: bytes | bytearray | memoryview, source: str,

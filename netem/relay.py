@@ -125,7 +125,7 @@ class NetemRelay:
                        else parse_assignments(text.split()))
             if not isinstance(changes, dict):
                 raise ConfigError("netem set: expected an object of key: value")
-        except (ValueError, ConfigError) as e:
+        except (ValueError, ConfigError, RecursionError) as e:  # nested past the stack too
             self.drops.drop(str(sample.key_expr), e)
             return
         self.changes.put((changes, text))

@@ -564,10 +564,10 @@ class _Swarm:
         if kind != "fault":
             return
         self.netem.on_event(data)
-        if agent >= 0 and data["kind"] in ("crash", "restart", "freeze"):
+        if agent >= 0 and data.get("kind") in ("crash", "restart", "freeze"):
             for action in self.plan.fault(data["kind"], data["phase"], agent, data["fault"]):
                 self.actions.append((data["k"], agent, action))
-        if data["kind"] == "restart" and data["phase"] == "start":
+        if data.get("kind") == "restart" and data["phase"] == "start":
             self.world.liveliness(agent, put=True)
 
     def run(self, frames: int, requests: dict[int, dict] | None = None
@@ -1022,3 +1022,45 @@ def test_a_live_fault_with_no_router_says_so_without_zenohs_source_paths() -> No
     assert out.returncode == 2
     assert f"--connect {connect}: no Zenoh router answered" in out.stderr
     assert "is run gone still going?" in out.stderr and ".rs:" not in out.stderr
+
+
+def test_a_live_request_nested_past_the_stack_is_rejected_not_a_crash() -> None:
+    """A review: 1 000 '[' on fault/request (an operator key: nobody signs it) raised
+    RecursionError in the world's frame loop and ended the run."""
+    swarm = _Swarm()
+    for text in ("[" * 1000, '{"kind": "freeze", "target": ' + "[" * 100_000 + "]"):
+        swarm.world.request(text)
+    swarm.world.begin_frame(5, 0.5)
+    rejected = [d for kind, _, d in swarm.events if kind == "fault" and d.get("phase") == "rejected"]
+    assert len(rejected) == 2
+    assert all(len(d["request"]) == 500 for d in rejected)  # the request, cut, is kept
+    swarm.world.request(json.dumps({"kind": "freeze", "target": 1, "duration_s": 1.0}))
+    swarm.world.begin_frame(6, 0.6)  # and the next good one still starts
+    assert [d["phase"] for kind, _, d in swarm.events if kind == "fault"][-1] == "start"
+
+
+@pytest.mark.parametrize("args", [
+    ["run", "scenarios/thesis_exchange.toml", "--set", "network.loss=" + "[" * 1000],
+    ["fault", "gnss", "--target", "1", "--for", "5", "bias_m=" + "[" * 1000, "--run", "x",
+     "--connect", "tcp/127.0.0.1:9"],
+    ["netem", "set", "loss=" + "[" * 1000, "--run", "x", "--connect", "tcp/127.0.0.1:9"],
+])
+def test_a_cli_value_nested_past_the_stack_is_a_one_line_error(args: list[str]) -> None:
+    out = subprocess.run(swarmemu_cmd(*args), cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2, out.stderr[-500:]
+    assert "nested too deeply" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_netem_set_nested_past_the_stack_is_dropped_and_counted() -> None:
+    import threading
+    from types import SimpleNamespace
+
+    from netem.relay import NetemRelay
+    relay = NetemRelay(_load(), "t-nest", "", threading.Event())
+    for text in ("{" + '"loss": ' + "[" * 1000, "loss=" + "[" * 1000):
+        relay._on_set(SimpleNamespace(key_expr="swarm/t-nest/netem/set",
+                                      payload=SimpleNamespace(to_string=lambda t=text: t)))
+    assert relay.drops.by_source == {"swarm/t-nest/netem/set": 2}
+    assert relay.changes.empty()

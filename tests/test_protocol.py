@@ -824,3 +824,17 @@ def test_the_fast_decoder_builds_what_init_builds_with_slots_or_without() -> Non
             cls.decode(msgpack.packb({"v": PROTOCOL_VERSION, "a": 13}))
         with pytest.raises(dataclasses.FrozenInstanceError):
             first.a = 2  # type: ignore[misc]
+
+
+def test_a_dropped_messages_log_line_is_cut_not_the_whole_payload(caplog) -> None:
+    """A review: a rejected 100 KB netem/set went whole into one warning line."""
+    import logging
+
+    from emulator.protocol import LOGGED_ERROR_MAX, DropCounter
+    drops = DropCounter(logging.getLogger("t-drops"))
+    with caplog.at_level(logging.WARNING, logger="t-drops"):
+        drops.drop("k", ValueError("[" * 100_000))
+    [rec] = caplog.records
+    line = rec.getMessage()
+    assert len(line) < LOGGED_ERROR_MAX + 100 and line.endswith("... (100000 characters)")
+    assert drops.total == 1

@@ -125,7 +125,9 @@ class WorldFaults:
                                    self.schedule.next_id(), cameras=self._cam_names, live=True,
                                    radio=sensing_mode(self.sc).uses_radio,
                                    uvdar=self.sc.sensing.mode == "uvdar")
-            except (ValueError, ConfigError) as e:
+            except (ValueError, ConfigError, RecursionError) as e:  # nested past the stack
+                if isinstance(e, RecursionError):
+                    e = ConfigError("fault: nested too deeply to be a fault table")
                 if self.on_reject is not None:
                     self.on_reject(e)
                 self.emit(t, "fault", -1, f"live fault rejected: {e}",

@@ -233,6 +233,8 @@ def _read_scenario(path: Path) -> dict[str, Any]:
         return dict(json.loads(text) if path.suffix == ".json" else tomllib.loads(text))
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
         raise ConfigError(f"{path}: not a valid scenario file: {e}") from e
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply to be a scenario file") from None
 
 
 def _resolve_scenario_path(text: Any, exp_file: Path) -> Path:
@@ -347,6 +349,8 @@ def load(path: str | Path, clock: str | None = None, seeds: str | None = None,
         raise ConfigError(f"experiment file not found: {exp_file}") from e
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{exp_file}: not valid TOML: {e}") from e
+    except RecursionError:
+        raise ConfigError(f"{exp_file}: nested too deeply to be an experiment") from None
     return from_document(doc, exp_file, clock, seeds, progress)
 
 
