@@ -19,7 +19,7 @@ from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.faultreport import fault_entries
 from emulator.faults import silenced_agents
-from emulator.fidelity import mark_incomplete
+from emulator.fidelity import INCOMPLETE_REASON, mark_incomplete
 from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
 from emulator.logformat import LOG_FORMAT, READ_FORMATS, RECORD_TYPES, message_from_record
@@ -256,7 +256,31 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
     report = builder.result(source)
     report["log_complete"] = complete
     report["log_damage"] = damage
+    if damage is not None:
+        _judge_damage(report, source[len("mcap ("):-1])
     return report, builder
+
+
+DAMAGE_REASON = "the log is damaged"
+
+
+def _judge_damage(report: dict[str, Any], what: str) -> None:
+    """A damaged log cannot vouch for the run: what it lost may hold frames, refs, the
+    summary. The verdict is ``unknown``, the first reason says so; a run that the log does
+    not show ending is "not in the log", not "did not complete" (a review: a lost last
+    chunk read as a failed run, a lost middle one as a slow network)."""
+    fid = report.get("fidelity")
+    if not isinstance(fid, dict):
+        return
+    reasons = fid.setdefault("reasons", [])
+    reasons[:] = [
+        r.replace(INCOMPLETE_REASON, "the log holds no end of the run (its summary may be "
+                  "in what was lost): whether it completed is not in it", 1)
+        if r.startswith(INCOMPLETE_REASON) else r for r in reasons]
+    reasons.insert(0, f"{DAMAGE_REASON} ({what}): the verdict cannot vouch for what it lost; "
+                      "the counts and rates below are from what is left, and a shortfall in "
+                      "them may be the damage's, not the run's")
+    fid["verdict"] = "unknown"
 
 
 def builder_keys_type(key: str, run_id: str) -> str | None:

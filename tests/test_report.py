@@ -82,8 +82,13 @@ def test_a_corrupt_chunk_is_skipped_and_the_rest_kept(log: Path) -> None:
 
 
     assert report["truth_gaps"] == [[150, 199]]
-    assert report["fidelity"]["verdict"] == "degraded"
-    assert "50 frames missing in 1 gap(s), first 150-199" in report["fidelity"]["reasons"]
+    # the log cannot vouch for what it lost: not "degraded" (a review: the lost chunk's
+    # refs read as the network's exchange-rate shortfall)
+    reasons = report["fidelity"]["reasons"]
+    assert report["fidelity"]["verdict"] == "unknown"
+    assert reasons[0].startswith("the log is damaged (1 damaged chunk(s) skipped): the "
+                                 "verdict cannot vouch for what it lost")
+    assert "50 frames missing in 1 gap(s), first 150-199" in reasons
 
 
 def test_a_damaged_last_chunk_before_an_intact_footer_is_a_damaged_chunk(log: Path) -> None:
@@ -100,6 +105,13 @@ def test_a_damaged_last_chunk_before_an_intact_footer_is_a_damaged_chunk(log: Pa
     assert damage["truncated_tail"] is False and damage["chunks_skipped"] == 1
     assert report["truth_frames"] == FRAMES - 50  # the last chunk: frames 250..299
     assert (damage["gaps"][0]["sim_from_s"], damage["gaps"][0]["sim_to_s"]) == (24.9, None)
+    # its summary went with the chunk: the log does not say the run failed, it says it
+    # cannot tell (a review: "the run did not complete" of a run that had)
+    reasons = report["fidelity"]["reasons"]
+    assert report["completed"] is False and report["fidelity"]["verdict"] == "unknown"
+    assert not any(r.startswith("the run did not complete") for r in reasons)
+    assert any(r.startswith("the log holds no end of the run") and "whether it completed is "
+               "not in it" in r for r in reasons)
 
 
 def test_frames_the_recorder_never_heard_make_the_report_degraded(tmp_path: Path) -> None:
