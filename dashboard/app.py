@@ -295,6 +295,8 @@ def status_line(s: Snapshot) -> str:
     if s.network is not None:
         parts.append(f"net={100 * s.network.delivery_ratio:.1f}%")
     parts.append(f"invalid={s.invalid_total}")
+    if s.log_flags:
+        parts.append("log=" + ",".join(s.log_flags))
     if s.finished:
         parts.append("finished")
     return " ".join(parts)

@@ -208,6 +208,9 @@ class Snapshot:
     """Why the run is not keeping its timing promises, as far as the newest clock, refs
     and netem statistics tell (emulator.fidelity.live_reasons); () = keeping them,
     None = no clock yet."""
+    log_flags: tuple[str, ...] = ()
+    """A replay's word on its log: ``damaged`` (chunks lost or cut), ``ends_early`` (it
+    ends before the run did). Empty live and for an intact log."""
     order_since_s: float | None = None
     """None: psi, mu and t* are the run's from the start of swarming, as its report's.
     Else the sim time of the first swarming frame this view took (it attached while the
@@ -278,6 +281,7 @@ class SnapshotBuilder:
         self._summary: Summary | None = None
         self._agents: dict[int, _AgentState] = {}
         self._events: deque[EventView] = deque(maxlen=max_events)
+        self._log_flags: list[str] = []
         # the report's order series, sampled by the report's code
         self._order = OrderSampler(duration_s, keep=PSI_KEPT)
         self._saw_before_swarming = False  # a frame before swarming: the series is whole
@@ -432,6 +436,14 @@ class SnapshotBuilder:
             self._revive(a)
         elif not self.run_over():
             self._mark_dead(agent_id, self._now(), "liveliness token gone", world=False)
+
+    def note(self, t: float | None, text: str, flag: str = "") -> None:
+        """An event of the view's own (``log``), e.g. a replay's word on its damaged log;
+        ``t`` None: now. ``flag``: added to the snapshot's ``log_flags``."""
+        self._events.appendleft(EventView(self._now() if t is None else t, "log", -1, text,
+                                          local=True))
+        if flag and flag not in self._log_flags:
+            self._log_flags.append(flag)
 
     def run_over(self) -> bool:
         """The world ended the run: its summary, or its last frame (phase ``stopped``), is in."""
@@ -612,6 +624,7 @@ class SnapshotBuilder:
             psi_now=(order_parameter(headings(truth, self._order_of_motion))
                      if swarming and truth else None),
             mu=mu, t_star_s=t_star, network=self._network(), events=tuple(self._events),
+            log_flags=tuple(self._log_flags),
             invalid_agents=sum(v.invalid for v in views.values()),
             invalid_world=self._summary.invalid if self._summary else 0,
             invalid_dashboard=self.invalid_dashboard, messages=self._messages,

@@ -38,12 +38,26 @@ class Log:
     scenario: Scenario
     run_id: str
     messages: tuple[tuple[float, Message], ...]
+    #: what the log lost (emulator.mcapread ``damage_report``), None when intact
+    damage: dict[str, Any] | None = None
+
+
+def damage_text(damage: dict[str, Any]) -> str:
+    """One line of what a damaged log lost, with the sim times around each gap."""
+    parts = []
+    for gap in damage.get("gaps", []):
+        after, before = gap.get("sim_from_s"), gap.get("sim_to_s")
+        where = (f"after t={after:.1f} s" if after is not None else "at the start") + (
+            f", before t={before:.1f} s" if before is not None else ", to the end")
+        parts.append(f"{gap.get('what', 'damage')} ({gap.get('bytes', 0)} bytes) {where}")
+    return "; ".join(parts) or "damaged"
 
 
 def load_log(path: Path) -> Log:
-    from emulator.report import read_mcap
+    from emulator import mcapread
 
-    meta, records, _complete = read_mcap(path)
+    content = mcapread.read(path)
+    meta, records = content.meta, content.records
     if "scenario" not in meta:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
     scenario = from_dict(json.loads(meta["scenario"]))
@@ -60,7 +74,7 @@ def load_log(path: Path) -> Log:
         if isinstance(stamp, (int, float)):
             t = max(t, float(stamp))
         out.append((t, msg))
-    return Log(scenario, meta.get("run_id", ""), tuple(out))
+    return Log(scenario, meta.get("run_id", ""), tuple(out), content.damage_report())
 
 
 def check_speed(speed: float) -> float:
@@ -115,17 +129,27 @@ class ReplayFeed:
 
         self._ended = False
         self._agents = sorted({i for _, m in log.messages if isinstance(m, Truth) for i in m.ids})
+        if log.damage is not None:  # said first, and kept in the event list
+            self.builder.note(0.0, f"the log is damaged: {damage_text(log.damage)}; what "
+                                   "it lost is not shown", flag="damaged")
 
     def poll(self) -> Any:
         for msg in self.pacer.due():
             self.builder.ingest(msg)
         if self.pacer.done and not self._ended:
-            # the end of the log: the run's processes have exited, as a live dashboard sees
-            # them leave (their liveliness tokens go) once the run is over; after the
-            # summary that is no death (SnapshotBuilder.ingest_liveliness)
             self._ended = True
-            for i in self._agents:
-                self.builder.ingest_liveliness(i, False)
+            if not self.builder.run_over():
+                # a log that ends before the run did (cut, or its last chunk lost): the
+                # agents did not die, the log stops knowing about them (a review: every
+                # agent shown lost)
+                self.builder.note(None, "the log ends here, before the run's end: what "
+                                        "came after is not in it", flag="ends_early")
+            else:
+                # the end of the log: the run's processes have exited, as a live dashboard
+                # sees them leave (their liveliness tokens go) once the run is over; after
+                # the summary that is no death (SnapshotBuilder.ingest_liveliness)
+                for i in self._agents:
+                    self.builder.ingest_liveliness(i, False)
         return self.builder.snapshot()
 
     def close(self) -> None:

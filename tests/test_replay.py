@@ -104,3 +104,45 @@ def test_replay_of_a_finished_run_reproduces_the_live_dashboards_final_snapshot(
     a["events"], b["events"] = _events(a["events"]), _events(b["events"])
     differing = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
     assert differing == {}, "\n".join(f"{k}: live {v[0]!r}\n   replay {v[1]!r}" for k, v in differing.items())
+
+
+def _replay_to_the_end(path: Path):
+    now = [0.0]
+    feed = ReplayFeed(load_log(path), speed=1e6, clock=lambda: now[0])
+    feed.poll()
+    now[0] = 10.0
+    return feed.poll()
+
+
+def test_a_cut_or_damaged_log_replays_with_its_damage_said_and_no_agent_lost(
+        tmp_path: Path) -> None:
+    """A review: a log cut mid-run replayed with every agent lost (its end was read as the
+    agents leaving) and nothing said of the cut; a damaged middle chunk went unsaid."""
+    from dashboard.app import status_line
+    out = tmp_path / "run"
+    subprocess.run([sys.executable, "-m", "emulator.cli", "run",
+                    str(ROOT / "scenarios" / "thesis_exchange.toml"), "--engine", "inprocess",
+                    "--duration", "40", "--out", str(out), "--quiet", "--no-figures",
+                    "--set", 'record.compression="none"'],  # JSON to damage by hand
+                   cwd=ROOT, check=True, capture_output=True, timeout=120)
+    data = (out / "run.mcap").read_bytes()
+    intact = _replay_to_the_end(out / "run.mcap")
+    assert intact.finished and intact.log_flags == () and "log=" not in status_line(intact)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:len(data) // 3])
+    snap = _replay_to_the_end(cut)
+    assert not snap.finished and snap.t_s < 40.0
+    assert snap.dead == () and snap.alive == snap.expected == 4
+    assert snap.log_flags == ("damaged", "ends_early")
+    assert status_line(snap).endswith("log=damaged,ends_early")
+    notes = [e.text for e in snap.events if e.kind == "log"]
+    assert len(notes) == 2 and notes[0].startswith("the log ends here, before the run's end")
+    assert notes[1].startswith("the log is damaged: truncated tail (") and "to the end" in notes[1]
+    # a damaged chunk in the middle: said, and the run's end still there
+    at = data.index(b'"k":150,')
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(data[:at] + b'"k"#150,' + data[at + 8:])
+    snap = _replay_to_the_end(bad)
+    assert snap.finished and snap.log_flags == ("damaged",)
+    [note] = [e.text for e in snap.events if e.kind == "log"]
+    assert note.startswith("the log is damaged: damaged chunk (") and ", before t=" in note
