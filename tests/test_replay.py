@@ -130,6 +130,14 @@ def test_a_cut_or_damaged_log_replays_with_its_damage_said_and_no_agent_lost(
     assert intact.finished and intact.log_flags == () and "log=" not in status_line(intact)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[:len(data) // 3])
+    # docs/logs.md: the mcap package's streaming reader reads the cut file to the cut
+    from mcap.exceptions import EndOfFile
+    from mcap.reader import NonSeekingReader
+    read = 0
+    with cut.open("rb") as f, pytest.raises(EndOfFile):
+        for _ in NonSeekingReader(f).iter_messages(log_time_order=False):
+            read += 1
+    assert read > 500  # the closed chunks of the first third
     snap = _replay_to_the_end(cut)
     assert not snap.finished and snap.t_s < 40.0
     assert snap.dead == () and snap.alive == snap.expected == 4
