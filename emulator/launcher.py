@@ -632,15 +632,28 @@ def _spawn_router(sup: Supervisor, attempt: int, creds_router: list[str]) -> tup
     return child, endpoint
 
 
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return f"signal {number}"
+
+
 def _wait_listening(sup: Supervisor, child: Child, endpoint: str, stop: threading.Event
                     ) -> bool | None:
-    """True once the router says it listens, False when it ended (its port was taken
-    meanwhile: another run started at the same instant), None when interrupted."""
+    """True once the router says it listens, False when it exited (its port was taken
+    meanwhile: another run started at the same instant), None when interrupted. A router
+    killed by a signal before it listened is a failure, not a taken port (a review: one
+    SIGKILLed at start-up was replaced without a word)."""
     deadline = time.monotonic() + 20.0
     while time.monotonic() < deadline:
         if stop.is_set():
             return None
-        if child.popen.poll() is not None:
+        code = child.popen.poll()
+        if code is not None and code < 0 and not stop.is_set():
+            raise ProcessError(f"the router was killed by {_signal_name(-code)} during "
+                               f"start-up, before it listened on {endpoint}; see {child.log}")
+        if code is not None:
             return False
         try:
             if "listening on" in child.log.read_text(errors="replace"):

@@ -964,3 +964,47 @@ def test_ctrl_c_while_waiting_for_the_router_is_a_stop(tmp_path: Path, role: str
     assert proc.returncode == 130, err[-2000:]
     assert "stopped while waiting for the Zenoh router" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def _children(pid: int) -> list[tuple[int, str]]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == pid:
+            out.append((int(entry.name), cmd))
+    return out
+
+
+@pytest.mark.integration
+def test_a_router_killed_during_start_up_is_a_failure_not_a_taken_port(
+        tmp_path: Path, run_id: str) -> None:
+    """A review: a router SIGKILLed 0.2 s after it appeared was taken for one whose port
+    was taken, replaced on another port without a word, and the run said nothing."""
+    proc = subprocess.Popen(swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"),
+                                         "--out", str(tmp_path / "o"), "--run-id", run_id,
+                                         "--no-dashboard", "--quiet", "--duration", "5"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        router = None
+        while router is None and time.monotonic() < deadline and proc.poll() is None:
+            router = next((p for p, cmd in _children(proc.pid) if " router --listen" in cmd),
+                          None)
+            time.sleep(0.005)
+        assert router is not None, "no router child seen"
+        os.kill(router, signal.SIGKILL)  # its Python has not even imported Zenoh yet
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        kill_all(run_id)
+    assert proc.returncode == 2, stderr[-2000:]
+    assert "the router was killed by SIGKILL during start-up, before it listened on" in stderr
+    assert not (tmp_path / "o" / "logs" / "router1.log").exists()  # no second router
