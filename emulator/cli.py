@@ -465,7 +465,9 @@ def _dispatch(args: argparse.Namespace) -> int:
             quiet_stdout()
         if report.get("failure"):
             failure = report["failure"]
-            what = "the report" if args.no_figures else "the report and figures"
+            # figures only of a run that reached frame 0 (report.write_outputs)
+            what = ("the report" if args.no_figures or not report.get("truth_frames")
+                    else "the report and figures")
             if str(report.get("report_source", "")).startswith("mcap"):
                 source = "what was logged"
             elif "log_truth_frames" in report:
@@ -473,7 +475,8 @@ def _dispatch(args: argparse.Namespace) -> int:
                           f"{report['log_truth_frames']} frames)")
             else:
                 source = "what the launcher saw live"
-            print(f"swarmemu run: error: {failure['text']}; {what} in {out} are from "
+            verb = "is" if what == "the report" else "are"
+            print(f"swarmemu run: error: {failure['text']}; {what} in {out} {verb} from "
                   f"{source} (completed: false)", file=sys.stderr)
             if failure.get("log_tail"):
                 print(failure["log_tail"], file=sys.stderr)

@@ -31,7 +31,8 @@ def order_plot(report: dict[str, Any], path: Path) -> None:
     ax.set_title(f"{report.get('scenario', '')}: {report.get('n_agents')} UAVs, "
                  f"{report.get('sensing')}, seed {report.get('seed')}")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    if ax.get_legend_handles_labels()[1]:  # none for a run stopped before swarming
+        ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -86,6 +86,11 @@ def test_variants_cross_the_grid_and_the_header_resolves_every_cell(tmp_path: Pa
     ('metrics = ["mu"]\n', "experiment.metrics: unknown metric 'mu'; accepted: order_steady_state"),
     ('jobs = 0\n', "experiment.jobs: expected an integer in [1, 1024]"),
     ('jbos = 2\n', "experiment.jbos: unknown key; accepted keys of [experiment]"),
+    # a review: two identical cells, twice the runs, without a word
+    ('[grid]\n"network.loss" = [0.0, 0.1, 0]\n',
+     '[grid] "network.loss"[2] = 0: the same value as [0]; accepted: each value once'),
+    ('[grid]\n"network.partitions" = [[[0, 1], [2, 3]], [[0, 1], [2, 3]]]\n',
+     '[grid] "network.partitions"[1] = [[0, 1], [2, 3]]: the same value as [0]'),
 ])
 def test_bad_experiment_files_name_the_key(tmp_path: Path, body: str, message: str) -> None:
     with pytest.raises(ConfigError) as e:

@@ -1008,3 +1008,19 @@ def test_a_router_killed_during_start_up_is_a_failure_not_a_taken_port(
     assert proc.returncode == 2, stderr[-2000:]
     assert "the router was killed by SIGKILL during start-up, before it listened on" in stderr
     assert not (tmp_path / "o" / "logs" / "router1.log").exists()  # no second router
+
+
+@pytest.mark.integration
+def test_a_run_that_fails_before_frame_0_promises_no_figures(tmp_path: Path, run_id: str) -> None:
+    """A review: stderr said "the report and figures in X" of a run that failed before
+    frame 0, and there are none (nothing to draw)."""
+    r = subprocess.run(swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out",
+                                    str(tmp_path / "o"), "--run-id", run_id, "--no-dashboard",
+                                    "--quiet", "--set", "swarm.spacing_m=1.0"),
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    kill_all(run_id)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert f"; the report in {tmp_path / 'o'} is from what" in r.stderr
+    assert "the report and figures" not in r.stderr
+    assert (tmp_path / "o" / "report.json").exists()
+    assert not (tmp_path / "o" / "order.png").exists()

@@ -302,3 +302,15 @@ def test_report_beside_a_run_keeps_the_runs_report_and_draws_the_figures(
     from_log = json.loads((elsewhere / "report.json").read_text())
     assert from_log["truth_frames"] == 41 and "interrupted" not in from_log
     assert "kept" not in cli.stderr
+
+
+def test_the_order_plot_of_a_run_stopped_before_swarming_warns_nothing(tmp_path: Path) -> None:
+    """A review: a short interrupted run printed matplotlib's 'No artists with labels
+    found to put in legend' on stderr."""
+    import warnings
+
+    from emulator import plots
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        plots.order_plot({"order_series": [], "scenario": "s", "n_agents": 4}, tmp_path / "o.png")
+    assert (tmp_path / "o.png").stat().st_size > 1000

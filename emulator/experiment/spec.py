@@ -409,8 +409,14 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
             raise ConfigError(f"[grid] \"{key}\": expected a non-empty list of values, got {values!r}")
         if clock is not None and key == "run.clock":
             raise ConfigError("[grid] \"run.clock\": conflicts with --clock")
+        seen: dict[str, int] = {}
         for i, v in enumerate(values):
             _validate(base_fixed, [(key, v)], f"[grid] \"{key}\"[{i}] = {v!r}")
+            same = value_key(float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
+            if same in seen:  # two identical cells, twice the runs, and no word of it
+                raise ConfigError(f"[grid] \"{key}\"[{i}] = {v!r}: the same value as "
+                                  f"[{seen[same]}]; accepted: each value once")
+            seen[same] = i
         grid.append((key, tuple(values)))
     if len({k for k, _ in grid}) != len(grid):
         raise ConfigError("[grid]: a key is given twice (as \"a.b\" and as a.b?)")
