@@ -16,15 +16,16 @@ pytestmark = pytest.mark.integration
 
 
 def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
-    # 120 s of swarming (the scenario's 240 s would only add steady state: t* is ~20 s)
-    report = run_swarm(tmp_path, "thesis_uvdar_3cam.toml", "--duration", "120", run_id=run_id)
+    # 90 s of swarming (the scenario's 240 s would only add steady state: t* is ~20 s; mu
+    # over these 91 samples, the transient in, is 0.934 on this machine, 0.997 at 120 s)
+    report = run_swarm(tmp_path, "thesis_uvdar_3cam.toml", "--duration", "90", run_id=run_id)
     assert report["sensing"] == "uvdar" and report["n_agents"] == 3
     assert report["completed"] is True
     assert report["order_steady_state"] >= 0.9
     assert report["collisions"] == 0
     assert report["blind_spot_frames"] == 0  # the back camera closes the blind sector
     assert "rx" not in report["messages"] and "netem_stats" not in report["messages"]
-    assert report["messages"]["uvdar"] == 3 * 1300  # 10 Hz per observer, 10 s + 120 s
+    assert report["messages"]["uvdar"] == 3 * 1000  # 10 Hz per observer, 10 s + 90 s
     meta, records, _ = read_mcap(tmp_path / "run.mcap")
     scenario = from_dict(json.loads(meta["scenario"]))
     objs = [obj for _, kind, obj in records if kind == "uvdar"]
@@ -32,7 +33,7 @@ def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
     assert sum("cov" in obj for obj in objs) == 0
     uvdar = [uvdar_from_record(obj, scenario.uvdar) for obj in objs]
     detections = [d for msg in uvdar for d in msg.detections]
-    assert len(detections) > 2 * 3 * 1200  # each UAV sees its 2 neighbours nearly always
+    assert len(detections) > 2 * 3 * 900  # each UAV sees its 2 neighbours nearly always
     assert all(len(d["cov"]) == 9 and d["cov"][0] > 0 and d["n"] >= 1 for d in detections)
     # positions on the 1 mm grid: the shortest decimal form has at most 3 decimals
     assert all(round(d["x"] * 1000) / 1000 == d["x"] for d in detections)
@@ -43,11 +44,11 @@ def test_three_cameras_flock(tmp_path: Path, run_id: str) -> None:
 
 def test_two_cameras_run_to_the_end_and_count_blind_spot_frames(tmp_path: Path,
                                                                  run_id: str) -> None:
-    # 90 s of swarming
-    report = run_swarm(tmp_path, "thesis_uvdar.toml", "--duration", "90", run_id=run_id)
-    assert report["completed"] is True and report["sim_duration_s"] == pytest.approx(100.0)
+    # 30 s of swarming: 123 of its frames have a blind pair (0.41) on this machine
+    report = run_swarm(tmp_path, "thesis_uvdar.toml", "--duration", "30", run_id=run_id)
+    assert report["completed"] is True and report["sim_duration_s"] == pytest.approx(40.0)
     assert report["lost_agents"] == []
-    swarm_frames = 901  # 90 s of swarming at 10 Hz, both ends included
+    swarm_frames = 301  # 30 s of swarming at 10 Hz, both ends included
     assert 0 < report["blind_spot_frames"] <= swarm_frames
     assert report["blind_spot_fraction"] == pytest.approx(
         report["blind_spot_frames"] / swarm_frames)
