@@ -76,6 +76,8 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tup
             "fault": fid, "kind": d["kind"], "targets": list(d.get("targets", [])),
             "live": bool(d.get("live", False)), "params": dict(d.get("params", {})),
             "start_s": start, "end_s": end,
+            # 0: until the end by design; end_s null with duration_s > 0: it outlasted the run
+            "duration_s": d.get("duration_s"),
             "order_before": before,
             "order_min": min(during) if during else None,
             "order_after": _mean([p for t, p in order

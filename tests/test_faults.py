@@ -183,6 +183,18 @@ def test_fault_entry_numbers() -> None:
     assert e1["lost_agents"] == [2]
 
 
+def test_a_fault_that_outlasts_the_run_is_told_from_one_until_the_end() -> None:
+    """A review: a freeze at 35 s for 100 s in a 40 s run read `end_s: null`, as one
+    asked to last until the end does; `duration_s` tells them apart."""
+    events = [{"fault": 0, "phase": "start", "kind": "freeze", "targets": [1], "t": 35.0,
+               "duration_s": 100.0},
+              {"fault": 1, "phase": "start", "kind": "freeze", "targets": [2], "t": 35.0,
+               "duration_s": 0.0}]
+    outlasting, endless = fault_entries(events, [], [], [], [], last_t=40.0)
+    assert (outlasting["end_s"], outlasting["duration_s"]) == (None, 100.0)
+    assert (endless["end_s"], endless["duration_s"]) == (None, 0.0)
+
+
 # ---------------------------------------------------------------- real runs
 def _write(tmp_path: Path, text: str) -> Path:
     path = tmp_path / "scenario.toml"
