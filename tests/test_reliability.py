@@ -1024,3 +1024,43 @@ def test_a_run_that_fails_before_frame_0_promises_no_figures(tmp_path: Path, run
     assert "the report and figures" not in r.stderr
     assert (tmp_path / "o" / "report.json").exists()
     assert not (tmp_path / "o" / "order.png").exists()
+
+
+def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
+        tmp_path: Path) -> None:
+    """A lockstep run waits for netem's bundles: with netem SIGKILLed and no launcher, it
+    used to wait for ever, naming nobody. The world (which waited for netem at start, --wait)
+    stops the run WORLD_LEFT_GRACE_S after netem's token went: status 2 naming netem, its
+    summary "not completed", an event in the log saying why; the others end by themselves."""
+    run_id = _id("netem-gone")
+    local = f"tcp/127.0.0.1:{_free_port()}"
+    common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
+              "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
+              "--set", "swarm.n=3"]
+    roles = _Roles(tmp_path)
+    procs, start, log = roles.procs, roles.start, roles.log
+    try:
+        start("router", "router", "--listen", local, "--until-done", run_id)
+        start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
+        start("netem", "netem", *common)
+        start("world", "world", *common, "--wait", "recorder,netem")
+        for k in range(3):
+            start(f"agent{k}", "agent", *common, "--id", str(k))
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and (not (tmp_path / "run.mcap").exists()
+                                               or (tmp_path / "run.mcap").stat().st_size
+                                               < 60_000):
+            assert procs["netem"].poll() is None, log("netem")[-2000:]
+            time.sleep(0.2)
+        os.killpg(procs["netem"].pid, signal.SIGKILL)
+        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "netem"}
+    finally:
+        roles.close(run_id)
+    assert codes == {"router": 0, "recorder": 0, "world": 2, "agent0": 0, "agent1": 0,
+                     "agent2": 0}, {n: log(n)[-600:] for n in codes}
+    assert f"netem left run {run_id} at t=" in log("world")
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["completed"] is False and 20 < report["truth_frames"] < 621
+    [why] = [e for e in report["events"] if e["kind"] == "info" and "netem left the run" in e["text"]]
+    assert why["t"] < report["sim_duration_s"] + 0.1
+    assert wait_gone(run_id, 5.0) == []

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -76,6 +77,12 @@ class WorldServer:
         self.drops = DropCounter(_LOG)
         self.roles_alive: set[str] = set()
         self.recorder_gone = threading.Event()
+        #: a role the run waited for (--wait) that left while the frames ran, and when
+        #: (sim s): the run stops, not completed (without a launcher nobody else would)
+        self.role_left: tuple[str, float] | None = None
+        self._role_timers: dict[str, threading.Timer] = {}
+        self._looping = False
+        self._t = 0.0
         self._assigned: set[int] = set()
         self._joins_told: set[int] = set()  # agents whose "join" event is out
         self._lock = threading.Lock()
@@ -137,10 +144,19 @@ class WorldServer:
             with self._lock:
                 if sample.kind == zenoh.SampleKind.PUT:
                     self.roles_alive.add(role)
+                    timer = self._role_timers.pop(role, None)
+                    if timer is not None:
+                        timer.cancel()
                 else:
                     self.roles_alive.discard(role)
                     if role == "recorder":
                         self.recorder_gone.set()
+                    if (self._looping and role in self.opts.wait_roles
+                            and role not in self._role_timers):
+                        timer = threading.Timer(bus.WORLD_LEFT_GRACE_S, self._left, (role,))
+                        timer.daemon = True
+                        self._role_timers[role] = timer
+                        timer.start()
             return
         if not 0 <= agent < self.sc.swarm.n:
             return
@@ -152,6 +168,22 @@ class WorldServer:
             self.barrier.add(agent)
         elif not self.faults.liveliness(agent, put=False):  # a fault's victim: ours to judge
             self.barrier.remove(agent, "liveliness lost")
+
+    def _left(self, role: str) -> None:
+        """``role``'s token has been gone WORLD_LEFT_GRACE_S while the frames ran: it
+        died (a lockstep run would wait for it for ever; a realtime one would go on
+        without its radio or its log). The run stops, not completed, and says why."""
+        with self._lock:
+            if not self._looping or role in self.roles_alive or self.role_left is not None:
+                return
+            self.role_left = (role, self._t)
+        _LOG.error("%s left the run at t=%.1f s sim (its liveliness token went %g s ago); "
+                   "the run stops, not completed", role, self._t, bus.WORLD_LEFT_GRACE_S)
+        # in the log, before the summary that says "not completed": why
+        self._event(self._t, "info", -1, f"{role} left the run (its liveliness token went "
+                    f"{bus.WORLD_LEFT_GRACE_S:g} s before); the run stops here, not completed",
+                    {"role_left": role})
+        self.stop.set()
 
     def _on_join(self, query: zenoh.Query) -> None:
         theirs = query.payload.to_string() if query.payload is not None else ""
@@ -203,11 +235,24 @@ class WorldServer:
                 self._wait_for_swarm()
                 if self.stop.is_set():
                     return 130
+                with self._lock:
+                    self._looping = True
                 code = self._loop()
+                with self._lock:
+                    self._looping = False
+                    for timer in self._role_timers.values():
+                        timer.cancel()
                 self._drain()
             finally:
                 self.greeter.close()
                 token.undeclare()
+        if self.role_left is not None:
+            role, t = self.role_left
+            print(f"swarmemu world: {role} left run {self.opts.run_id} at t={t:.1f} s sim (its "
+                  f"liveliness token went and did not come back within "
+                  f"{bus.WORLD_LEFT_GRACE_S:g} s); the run stopped there, not completed",
+                  file=sys.stderr, flush=True)
+            return 2
         return code
 
     def _drain(self) -> None:
@@ -277,7 +322,7 @@ class WorldServer:
         self._tell_joins(model.ids)  # those not told while the swarm gathered
         first_wall = 0.0
         while True:
-            t = k * frame_s
+            t = self._t = k * frame_s
             if not pacer.start_frame(t, wall) and k > 0:
                 overruns += 1
             if k == 0:
