@@ -400,15 +400,16 @@ def _number(v: Any) -> bool:
 RUN_NAME_MAX = 100
 
 
-#: how near a whole number of frames a time or period must be (relative): 1e-6 takes the
+#: how near a whole number of frames a time or period must be (in frames): 1e-6 takes the
 #: decimal forms a user types (0.3 s, 3.3333333 Hz) and refuses a frame's fraction
 FRAME_FIT = 1e-6
 
 
 def _whole_frames(value: float) -> int | None:
-    """``value`` (in frames) as a whole number, or None when it is not one."""
+    """``value`` (in frames) as a whole number, or None when it is not one (within
+    FRAME_FIT of a frame, however many: half a frame of a long run is half a frame)."""
     k = round(value)
-    return k if abs(value - k) <= FRAME_FIT * max(1.0, abs(value)) else None
+    return k if abs(value - k) <= FRAME_FIT else None
 
 
 def _rates_that_fit(frame_s: float, count: int = 5) -> str:
@@ -440,7 +441,7 @@ def _frame_fit(s: Scenario) -> None:
                 f"i.e. {_rates_that_fit(frame)}, ... Hz")
 
 
-def _validate_cross(s: Scenario) -> None:
+def _validate_cross(s: Scenario, frame_fit: bool = True) -> None:
     name = s.run.name
     if not (0 < len(name.strip()) and len(name) <= RUN_NAME_MAX and name.isprintable()):
         raise ConfigError(f"run.name: {name!r} is not accepted; expected 1-{RUN_NAME_MAX} "
@@ -449,7 +450,8 @@ def _validate_cross(s: Scenario) -> None:
     if abs(ratio - round(ratio)) > 1e-6:
         raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
                           f"run.physics_dt_s ({s.run.physics_dt_s})")
-    _frame_fit(s)
+    if frame_fit:
+        _frame_fit(s)
     s.vehicle.limits()  # 'custom' needs its four limits
     for i, pair in enumerate(s.uvdar.frequencies_hz):
         if not (isinstance(pair, list) and len(pair) == 2
@@ -469,8 +471,10 @@ def _validate_cross(s: Scenario) -> None:
                           f"with each in [{-WIND_MAX_MPS}, {WIND_MAX_MPS}] m/s")
 
 
-def from_dict(raw: Mapping[str, Any]) -> Scenario:
-    """Validate a parsed TOML document into a :class:`Scenario`."""
+def from_dict(raw: Mapping[str, Any], frame_fit: bool = True) -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario`. ``frame_fit``: check
+    that times and rates fit the frames (False: an experiment's check of one key alone,
+    before the keys that must change with it are in; its cells are checked in full)."""
     sections = {}
     for name, value in raw.items():
         if name == "faults":
@@ -480,7 +484,7 @@ def from_dict(raw: Mapping[str, Any]) -> Scenario:
                               + ", ".join(sorted([*SECTIONS, "faults"])))
         sections[name] = _build_section(name, SECTIONS[name], value)
     scenario = Scenario(**sections)
-    _validate_cross(scenario)
+    _validate_cross(scenario, frame_fit)
     from emulator.faults import camera_names, parse_faults
     from sensing import sensing_mode
 

@@ -487,6 +487,11 @@ def test_structured_keys_are_parsed_once_into_typed_values() -> None:
     ({"run": {"duration_s": 20.15}}, "run.duration_s"),    # 301.4999... frames
     ({"run": {"duration_s": 0.04}}, "run.duration_s"),     # under one frame
     ({"run": {"hover_s": 0.03}}, "run.hover_s"),
+    # half a frame of a long run is half a frame (a review: a tolerance relative to the
+    # number of frames took 100000.05 s, 1 000 000.5 frames)
+    ({"run": {"duration_s": 100000.05}}, "run.duration_s"),
+    ({"run": {"duration_s": 999999.95}}, "run.duration_s"),
+    ({"run": {"frame_s": 0.01, "physics_dt_s": 0.001, "hover_s": 9999.995}}, "run.hover_s"),
     ({"run": {"frame_s": 0.03, "physics_dt_s": 0.01}}, "run.hover_s"),  # 10 s: 333.3 frames
     ({"flocking": {"control_hz": 4.0}}, "flocking.control_hz"),
     ({"flocking": {"control_hz": 3.0}}, "flocking.control_hz"),
@@ -509,6 +514,8 @@ def test_the_refusal_lists_rates_that_fit() -> None:
 
 @pytest.mark.parametrize("raw", [
     {"run": {"duration_s": 20.1, "hover_s": 0.0}},
+    {"run": {"duration_s": 999999.9}},
+    {"run": {"frame_s": 0.01, "physics_dt_s": 0.001, "hover_s": 9999.99}},
     {"run": {"frame_s": 0.05, "physics_dt_s": 0.01, "duration_s": 0.15, "hover_s": 0.35}},
     {"run": {"frame_s": 0.2, "physics_dt_s": 0.01}, "flocking": {"control_hz": 2.5}},
     {"uvdar": {"rate_hz": 4.0}},  # not a UVDAR run: the cameras' rate is not used

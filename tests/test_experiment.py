@@ -518,3 +518,27 @@ def test_a_stop_while_planning_many_runs_exits_130_at_once(tmp_path: Path) -> No
     assert "/100000 runs planned" in stdout and "nothing was run" in stdout
     assert took < 10
     assert [p.name for p in out.iterdir()] == [".lock"]  # no header, no run
+
+
+@pytest.mark.parametrize("grid", [
+    '"world.wind_mps" = [[1, 0], [1.0, 0.0]]',
+    '"network.loss" = [0.0, -0.0]',
+])
+def test_grid_values_the_scenario_holds_alike_are_one_value(tmp_path: Path, grid: str) -> None:
+    with pytest.raises(ConfigError, match=r"\[1\] = .*: the same value as \[0\]"):
+        spec.load(write(tmp_path, f"[grid]\n{grid}\n"))
+
+
+def test_keys_that_must_change_together_with_the_frame_are_checked_together(
+        tmp_path: Path) -> None:
+    """A review: with the frame checks, [experiment.set] frame_s = 0.2 with the 5 Hz rates
+    it needs was refused key by key (10 Hz does not fit 0.2 s frames), though `swarmemu run
+    --set` takes the pair. Each key alone is checked for type and range, each cell whole."""
+    exp = spec.load(write(tmp_path, '[experiment.set]\n"run.frame_s" = 0.2\n'
+                                    '"flocking.control_hz" = 2.5\n'))
+    assert exp.cells[0].scenario.run.frame_s == 0.2
+    exp = spec.load(write(tmp_path, '[grid]\n"run.frame_s" = [0.05]\n'
+                                    '"flocking.control_hz" = [20.0, 10.0]\n'))
+    assert [c.scenario.flocking.control_hz for c in exp.cells] == [20.0, 10.0]
+    with pytest.raises(ConfigError, match=r"^cell flocking.control_hz=4: flocking.control_hz: 4 Hz"):
+        spec.load(write(tmp_path, '[grid]\n"flocking.control_hz" = [5.0, 4.0]\n'))

@@ -217,9 +217,13 @@ def with_overrides(raw: Mapping[str, Any], overrides: Sequence[tuple[str, Any]])
     return out
 
 
-def _validate(base: Mapping[str, Any], overrides: Sequence[tuple[str, Any]], where: str) -> Scenario:
+def _validate(base: Mapping[str, Any], overrides: Sequence[tuple[str, Any]], where: str,
+              alone: bool = False) -> Scenario:
+    """``alone``: one key's value, checked before the others it may need (a frame_s with
+    its rates): its type and range, not whether times and rates fit the frames, which
+    its cells are checked for."""
     try:
-        return config.from_dict(with_overrides(base, overrides))
+        return config.from_dict(with_overrides(base, overrides), frame_fit=not alone)
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from e
 
@@ -397,7 +401,7 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
     if clock is not None:
         fixed.append(("run.clock", clock))
     for key, value in fixed:
-        _validate(base, [(key, value)], f"[experiment.set] \"{key}\"")
+        _validate(base, [(key, value)], f"[experiment.set] \"{key}\"", alone=True)
     base_fixed = with_overrides(base, fixed)
 
     grid_raw = doc.get("grid", {})
@@ -411,8 +415,10 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
             raise ConfigError("[grid] \"run.clock\": conflicts with --clock")
         seen: dict[str, int] = {}
         for i, v in enumerate(values):
-            _validate(base_fixed, [(key, v)], f"[grid] \"{key}\"[{i}] = {v!r}")
-            same = value_key(float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
+            typed = _validate(base_fixed, [(key, v)], f"[grid] \"{key}\"[{i}] = {v!r}",
+                              alone=True).to_dict()
+            # as the scenario holds it (1 and 1.0, [1, 0] and [1.0, 0.0], -0.0 and 0.0 alike)
+            same = value_key(_same_value(_lookup(typed, key)))
             if same in seen:  # two identical cells, twice the runs, and no word of it
                 raise ConfigError(f"[grid] \"{key}\"[{i}] = {v!r}: the same value as "
                                   f"[{seen[same]}]; accepted: each value once")
@@ -437,7 +443,8 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
         for key, value in ov:
             if key in dict(grid):
                 raise ConfigError(f"[[variants]] {vname!r} \"{key}\": also a [grid] key")
-            _validate(base_fixed, [(key, value)], f"[[variants]] {vname!r} \"{key}\"")
+            _validate(base_fixed, [(key, value)], f"[[variants]] {vname!r} \"{key}\"",
+                      alone=True)
         variants.append((vname, tuple(ov)))
 
     n_cells = max(1, len(variants)) * math.prod(len(vals) for _, vals in grid)
@@ -469,6 +476,18 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
         metrics=metrics, success_mu=success_mu, run_timeout_s=timeout,
         bootstrap_resamples=resamples, bootstrap_seed=boot_seed, fixed=tuple(fixed),
         grid=tuple(grid), variants=tuple(variants), cells=tuple(cells), raw=doc)
+
+
+def _same_value(v: Any) -> Any:
+    """``v`` with every number as a float, its sign of zero dropped (the same value for
+    a grid: 1 and 1.0, -0.0 and 0.0)."""
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return float(v) + 0.0
+    if isinstance(v, (list, tuple)):
+        return [_same_value(x) for x in v]
+    if isinstance(v, Mapping):
+        return {k: _same_value(x) for k, x in v.items()}
+    return v
 
 
 def _lookup(typed: Mapping[str, Any], key: str) -> Any:
