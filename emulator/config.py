@@ -493,7 +493,7 @@ def from_dict(raw: Mapping[str, Any], frame_fit: bool = True) -> Scenario:
                           run_end_s=run.hover_s + run.duration_s,
                           cameras=camera_names(scenario.uvdar.cameras),
                           radio=sensing_mode(scenario).uses_radio,
-                          uvdar=scenario.sensing.mode == "uvdar")
+                          uvdar=scenario.sensing.mode == "uvdar", frame_s=run.frame_s)
     return dataclasses.replace(scenario, faults=faults)
 
 

@@ -349,11 +349,12 @@ def target_rng(seed: int, index: int) -> np.random.Generator:
 def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
                 run_end_s: float = math.inf, cameras: Sequence[str] = (),
                 live: bool = False, radio: bool | None = None,
-                uvdar: bool | None = None) -> Fault:
+                uvdar: bool | None = None, frame_s: float | None = None) -> Fault:
     """One ``[[faults]]`` table -> its spec. Raises ConfigError naming ``path.key``.
     ``radio`` / ``uvdar``: whether the run's sensing mode has a radio / the UVDAR cameras
     (None: not known here); a fault on what the run has not is refused, as it would do
-    nothing and still be reported."""
+    nothing and still be reported. ``frame_s``: the run's frame (None: not known here);
+    a spoofer faster than the frames is refused (it sends at most one pose a frame)."""
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{path}: expected a table, got {raw!r}")
     kind = raw.get("kind")
@@ -401,6 +402,9 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
     if isinstance(spec, Partition):
         seen: set[int] = set()
         for gi, group in enumerate(spec.groups):
+            if not group:
+                raise ConfigError(f"{path}.groups[{gi}]: an empty group; accepted: each group "
+                                  "one or more agent ids")
             for a in group:
                 if not 0 <= a < n:
                     raise ConfigError(f"{path}.groups[{gi}]: agent id {a} out of range "
@@ -408,7 +412,16 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
                 if a in seen:
                     raise ConfigError(f"{path}.groups[{gi}]: agent {a} is in two groups")
                 seen.add(a)
+        # agents in no group share one implicit group (as in [network] partitions)
+        if len(spec.groups) + (len(seen) < n) < 2:
+            raise ConfigError(f"{path}.groups: {[list(g) for g in spec.groups]!r} keeps every "
+                              "agent in one group: it would split nothing; accepted: two or "
+                              "more groups (agents in none make one more)")
         spec = dataclasses.replace(spec, targets=tuple(sorted(seen)))
+    if isinstance(spec, Spoof) and frame_s is not None and spec.rate_hz > 1.0 / frame_s + 1e-9:
+        raise ConfigError(f"{path}.rate_hz: {spec.rate_hz:g} Hz is faster than the frames; "
+                          f"accepted: at most 1 / run.frame_s = {1.0 / frame_s:g} Hz (a spoofer "
+                          "sends at most one pose a frame)")
     if isinstance(spec, UvdarFault) and cameras:
         for name in spec.cameras:
             if name not in cameras:
@@ -419,12 +432,12 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
 
 def parse_faults(raw: Any, n: int, seed: int, *, run_end_s: float = math.inf,
                  cameras: Sequence[str] = (), radio: bool | None = None,
-                 uvdar: bool | None = None) -> tuple[Fault, ...]:
+                 uvdar: bool | None = None, frame_s: float | None = None) -> tuple[Fault, ...]:
     """The ``[[faults]]`` array -> specs, numbered by their place in the table."""
     if not isinstance(raw, list):
         raise ConfigError("faults: expected an array of tables ([[faults]])")
     return tuple(parse_fault(item, f"faults[{i}]", n, seed, i, run_end_s=run_end_s,
-                             cameras=cameras, radio=radio, uvdar=uvdar)
+                             cameras=cameras, radio=radio, uvdar=uvdar, frame_s=frame_s)
                  for i, item in enumerate(raw))
 
 

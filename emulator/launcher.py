@@ -650,8 +650,14 @@ def _wait_listening(sup: Supervisor, child: Child, endpoint: str, stop: threadin
         if stop.is_set():
             return None
         code = child.popen.poll()
-        if code is not None and code < 0 and not stop.is_set():
-            raise ProcessError(f"the router was killed by {_signal_name(-code)} during "
+        # killed (< 0), or stopped by a signal it handled (128 + n: SIGINT gives 130); a
+        # taken port is an error of its own (status 1 or 2)
+        sig = -code if code is not None and code < 0 else (
+            code - 128 if code is not None and code > 128 else None)
+        if sig is not None:
+            if stop.wait(0.2):  # a Ctrl-C of the whole group: a stop, not a failure
+                return None
+            raise ProcessError(f"the router was killed by {_signal_name(sig)} during "
                                f"start-up, before it listened on {endpoint}; see {child.log}")
         if code is not None:
             return False

@@ -115,6 +115,14 @@ def test_bad_fault_tables_fail_at_load_naming_the_key(fault: dict, message: str)
     # in-process, a partition of nobody that left every agent out of the verdict)
     ({"kind": "partition", "at_s": 12.0, "duration_s": 2}, {},
      r"^faults\[0\]\.groups: missing; a partition needs its groups"),
+    # a review of the fix: these did nothing too, and left every agent unjudged
+    ({"kind": "partition", "at_s": 12.0, "duration_s": 2, "groups": [[]]}, {},
+     r"^faults\[0\]\.groups\[0\]: an empty group"),
+    ({"kind": "partition", "at_s": 12.0, "duration_s": 2, "groups": [[0, 1, 2, 3]]}, {},
+     r"^faults\[0\]\.groups: \[\[0, 1, 2, 3\]\] keeps every agent in one group"),
+    ({"kind": "spoof", "at_s": 1, "target": 0, "duration_s": 2, "rate_hz": 100.0}, {},
+     r"^faults\[0\]\.rate_hz: 100 Hz is faster than the frames; accepted: at most "
+     r"1 / run.frame_s = 10 Hz"),
     # faults on what the run has not: they did nothing and were reported with figures
     ({"kind": "uvdar", "at_s": 1, "target": 0, "blind": True}, {},
      r"^faults\[0\]\.kind: a uvdar fault acts on the UVDAR cameras, and this run does not"),

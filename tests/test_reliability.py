@@ -983,10 +983,12 @@ def _children(pid: int) -> list[tuple[int, str]]:
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_a_router_killed_during_start_up_is_a_failure_not_a_taken_port(
-        tmp_path: Path, run_id: str) -> None:
+        tmp_path: Path, run_id: str, sig: signal.Signals) -> None:
     """A review: a router SIGKILLed 0.2 s after it appeared was taken for one whose port
-    was taken, replaced on another port without a word, and the run said nothing."""
+    was taken, replaced on another port without a word, and the run said nothing (and
+    after the fix, one stopped by SIGINT, which Python turns into an exit status)."""
     proc = subprocess.Popen(swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"),
                                          "--out", str(tmp_path / "o"), "--run-id", run_id,
                                          "--no-dashboard", "--quiet", "--duration", "5"),
@@ -999,14 +1001,15 @@ def test_a_router_killed_during_start_up_is_a_failure_not_a_taken_port(
                           None)
             time.sleep(0.005)
         assert router is not None, "no router child seen"
-        os.kill(router, signal.SIGKILL)  # its Python has not even imported Zenoh yet
+        time.sleep(0.1 if sig == signal.SIGINT else 0.0)  # past Python's start: a handler
+        os.kill(router, sig)  # before it listens: it has not even imported Zenoh yet
         _, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
         kill_all(run_id)
     assert proc.returncode == 2, stderr[-2000:]
-    assert "the router was killed by SIGKILL during start-up, before it listened on" in stderr
+    assert f"the router was killed by {sig.name} during start-up, before it listened on" in stderr
     assert not (tmp_path / "o" / "logs" / "router1.log").exists()  # no second router
 
 

@@ -124,7 +124,8 @@ class WorldFaults:
                 spec = parse_fault(table, "fault", self.sc.swarm.n, self.sc.run.seed,
                                    self.schedule.next_id(), cameras=self._cam_names, live=True,
                                    radio=sensing_mode(self.sc).uses_radio,
-                                   uvdar=self.sc.sensing.mode == "uvdar")
+                                   uvdar=self.sc.sensing.mode == "uvdar",
+                                   frame_s=self.sc.run.frame_s)
             except (ValueError, ConfigError, RecursionError) as e:  # nested past the stack
                 if isinstance(e, RecursionError):
                     e = ConfigError("fault: nested too deeply to be a fault table")
