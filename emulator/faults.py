@@ -399,6 +399,18 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
     spec = cls(at_s=at_s, duration_s=duration, targets=targets, fault_id=index, live=live,
                **kwargs)
     spec.check(path)
+    if frame_s is not None:  # on the frames it acts in
+        start_k, end_k = spec.start_k(frame_s), spec.end_k(frame_s)
+        if math.isfinite(run_end_s) and start_k >= round(run_end_s / frame_s):
+            raise ConfigError(
+                f"{path}.at_s: {at_s:g} starts at the run's last frame ({start_k}), which asks "
+                f"nobody for an answer; accepted: at most {(round(run_end_s / frame_s) - 1) * frame_s:g}"
+                f" (a fault starts at the first frame at or after at_s)")
+        if end_k is not None and end_k <= start_k:
+            raise ConfigError(
+                f"{path}.duration_s: {duration:g} s is active in no frame (it starts and ends at "
+                f"frame {start_k}); accepted: long enough to reach the next frame, e.g. "
+                f"{frame_s:g} s")
     if isinstance(spec, Partition):
         seen: set[int] = set()
         for gi, group in enumerate(spec.groups):

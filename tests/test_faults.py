@@ -120,6 +120,16 @@ def test_bad_fault_tables_fail_at_load_naming_the_key(fault: dict, message: str)
      r"^faults\[0\]\.groups\[0\]: an empty group"),
     ({"kind": "partition", "at_s": 12.0, "duration_s": 2, "groups": [[0, 1, 2, 3]]}, {},
      r"^faults\[0\]\.groups: \[\[0, 1, 2, 3\]\] keeps every agent in one group"),
+    # a review of the fix: faults reported as acting in no frame, or at the last one only
+    # (_load: hover 10 s + 60 s, frames of 0.1 s: the last is 700)
+    ({"kind": "gnss", "at_s": 69.95, "target": 0, "duration_s": 0.01, "noise_m": 1.0}, {},
+     r"^faults\[0\]\.at_s: 69.95 starts at the run's last frame \(700\)"),
+    ({"kind": "crash", "at_s": 69.99, "target": 3}, {},
+     r"^faults\[0\]\.at_s: 69.99 starts at the run's last frame \(700\), which asks "
+     r"nobody for an answer; accepted: at most 69.9"),
+    ({"kind": "gnss", "at_s": 30.01, "target": 0, "duration_s": 0.05, "noise_m": 1.0}, {},
+     r"^faults\[0\]\.duration_s: 0.05 s is active in no frame \(it starts and ends at "
+     r"frame 301\)"),
     ({"kind": "spoof", "at_s": 1, "target": 0, "duration_s": 2, "rate_hz": 100.0}, {},
      r"^faults\[0\]\.rate_hz: 100 Hz is faster than the frames; accepted: at most "
      r"1 / run.frame_s = 10 Hz"),
