@@ -276,10 +276,12 @@ def _judge_damage(report: dict[str, Any], what: str) -> None:
     reasons[:] = [
         r.replace(INCOMPLETE_REASON, "the log holds no end of the run (its summary may be "
                   "in what was lost): whether it completed is not in it", 1)
+        .replace("(sim time", "(the log ends at sim time", 1)
+        .replace(": the verdict covers only the frames that ran", "", 1)
         if r.startswith(INCOMPLETE_REASON) else r for r in reasons]
     reasons.insert(0, f"{DAMAGE_REASON} ({what}): the verdict cannot vouch for what it lost; "
-                      "the counts and rates below are from what is left, and a shortfall in "
-                      "them may be the damage's, not the run's")
+                      "this report's counts and rates are from what is left, and a shortfall "
+                      "in them may be the damage's, not the run's")
     fid["verdict"] = "unknown"
 
 

@@ -110,8 +110,9 @@ def test_a_damaged_last_chunk_before_an_intact_footer_is_a_damaged_chunk(log: Pa
     reasons = report["fidelity"]["reasons"]
     assert report["completed"] is False and report["fidelity"]["verdict"] == "unknown"
     assert not any(r.startswith("the run did not complete") for r in reasons)
-    assert any(r.startswith("the log holds no end of the run") and "whether it completed is "
-               "not in it" in r for r in reasons)
+    [end] = [r for r in reasons if r.startswith("the log holds no end of the run")]
+    assert "whether it completed is not in it (the log ends at sim time" in end
+    assert "the frames that ran" not in end  # they ran; the log lost them
 
 
 def test_frames_the_recorder_never_heard_make_the_report_degraded(tmp_path: Path) -> None:
