@@ -357,6 +357,15 @@ def _prepare_record_out(out: Path, force: bool) -> None:
         raise EmulatorError(f"--out {out}: cannot write there ({e.strerror})") from e
 
 
+#: an error line keeps this much of a message that quotes a long value
+ERROR_LINE_MAX = 500
+
+
+def _cut(text: str) -> str:
+    return text if len(text) <= ERROR_LINE_MAX else (
+        f"{text[:ERROR_LINE_MAX]}... ({len(text)} characters)")
+
+
 def _handled_interrupt() -> int:
     """130, for a Ctrl-C that was caught. CPython 3.11 marks a KeyboardInterrupt that
     passes through ``exec`` of a string (every dataclass and namedtuple is made so, while
@@ -392,7 +401,7 @@ def _main(argv: list[str] | None) -> int:
         print(f"swarmemu {args.command}: {e}", file=sys.stderr)
         return _handled_interrupt()
     except EmulatorError as e:
-        print(f"swarmemu {args.command}: error: {e}", file=sys.stderr)
+        print(f"swarmemu {args.command}: error: {_cut(str(e))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return _handled_interrupt()

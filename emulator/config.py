@@ -497,8 +497,9 @@ def from_dict(raw: Mapping[str, Any], frame_fit: bool = True) -> Scenario:
     return dataclasses.replace(scenario, faults=faults)
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """Parse ``section.key=value``; the value is read as TOML, else taken as a string."""
+def parse_override(text: str, what: str = "--set") -> tuple[list[str], Any]:
+    """Parse ``section.key=value``; the value is read as TOML, else taken as a string.
+    ``what``: how the errors name where it came from."""
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected section.key=value")
     path, value_text = text.split("=", 1)
@@ -510,7 +511,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     except tomllib.TOMLDecodeError:
         value = value_text.strip()
     except RecursionError:
-        raise ConfigError(f"--set {path.strip()}=...: the value is nested too deeply") from None
+        raise ConfigError(f"{what} {path.strip()}=...: the value is nested too deeply") from None
     return parts, value
 
 

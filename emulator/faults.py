@@ -471,13 +471,13 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
     (without ``at_s``: the world sets it to its next frame). Values are read as TOML."""
     import tomllib
 
-    def value(text: str) -> Any:
+    def value(text: str, name: str) -> Any:
         try:
             return tomllib.loads(f"v = {text.strip()}")["v"]
         except tomllib.TOMLDecodeError:
             return text.strip()
         except RecursionError:
-            raise ConfigError(f"fault {text[:40]!r}...: nested too deeply") from None
+            raise ConfigError(f"{name}: the value is nested too deeply") from None
 
     table: dict[str, Any] = {"kind": kind}
     cls = FAULT_KINDS.get(kind)
@@ -485,14 +485,14 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
         raise ConfigError(f"--target: a {kind} fault has no target (it acts on the whole "
                           "swarm); drop --target")
     if target is not None:
-        table["target"] = value(target)
+        table["target"] = value(target, "--target")
     if for_s is not None:
         table["duration_s"] = for_s
     for item in assignments:
         if "=" not in item:
             raise ConfigError(f"fault {item!r}: expected KEY=VALUE")
         key, text = item.split("=", 1)
-        table[key.strip()] = value(text)
+        table[key.strip()] = value(text, f"fault {key.strip()}=...")
     return table
 
 

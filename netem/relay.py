@@ -46,7 +46,7 @@ def parse_assignments(items: list[str]) -> dict[str, Any]:
     changes: dict[str, Any] = {}
     for item in items:
         (_, key), value = parse_override(f"network.{item}" if not item.startswith("network.")
-                                         else item)
+                                         else item, what="netem set")
         changes[key] = value
     return changes
 

@@ -1069,18 +1069,26 @@ def test_a_live_request_nested_past_the_stack_is_rejected_not_a_crash() -> None:
     assert [d["phase"] for kind, _, d in swarm.events if kind == "fault"][-1] == "start"
 
 
-@pytest.mark.parametrize("args", [
-    ["run", "scenarios/thesis_exchange.toml", "--set", "network.loss=" + "[" * 1000],
-    ["fault", "gnss", "--target", "1", "--for", "5", "bias_m=" + "[" * 1000, "--run", "x",
-     "--connect", "tcp/127.0.0.1:9"],
-    ["netem", "set", "loss=" + "[" * 1000, "--run", "x", "--connect", "tcp/127.0.0.1:9"],
+@pytest.mark.parametrize("args, names", [
+    (["run", "scenarios/thesis_exchange.toml", "--set", "network.loss=" + "[" * 1000],
+     "--set network.loss=...: the value is nested too deeply"),
+    (["fault", "gnss", "--target", "1", "--for", "5", "bias_m=" + "[" * 1000, "--run", "x",
+      "--connect", "tcp/127.0.0.1:9"], "fault bias_m=...: the value is nested too deeply"),
+    (["fault", "gnss", "--target", "[" * 1000, "--for", "5", "bias_m=[1, 0]", "--run", "x",
+      "--connect", "tcp/127.0.0.1:9"], "--target: the value is nested too deeply"),
+    (["netem", "set", "loss=" + "[" * 1000, "--run", "x", "--connect", "tcp/127.0.0.1:9"],
+     "netem set network.loss=...: the value is nested too deeply"),
+    # 400 levels parse, and the error that quotes them is cut (a review: an 800-character line)
+    (["run", "scenarios/thesis_exchange.toml", "--set", "network.loss=" + "[" * 400 + "]" * 400],
+     "network.loss"),
 ])
-def test_a_cli_value_nested_past_the_stack_is_a_one_line_error(args: list[str]) -> None:
+def test_a_cli_value_nested_past_the_stack_is_a_one_line_error(args: list[str],
+                                                               names: str) -> None:
     out = subprocess.run(swarmemu_cmd(*args), cwd=ROOT, capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 2, out.stderr[-500:]
-    assert "nested too deeply" in out.stderr and "Traceback" not in out.stderr
-    assert len(out.stderr.strip().splitlines()) == 1
+    assert names in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and len(out.stderr) < 620
 
 
 def test_netem_set_nested_past_the_stack_is_dropped_and_counted() -> None:
