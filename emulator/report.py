@@ -62,6 +62,9 @@ class ReportBuilder:
     collision_times: list[tuple[float, int]] = field(default_factory=list)
     groups_1hz: list[tuple[float, int]] = field(default_factory=list)
     lost_times: list[tuple[float, int]] = field(default_factory=list)
+    #: a role the world waited for left mid-run, and the world stopped the run (no
+    #: launcher: world/server.py): {"role", "t"} from its ``info`` event
+    role_left: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         sc = self.scenario
@@ -109,6 +112,9 @@ class ReportBuilder:
                                       float(msg.data.get("t", msg.t)))
             elif msg.kind == "lost":
                 self.lost_times.append((msg.t, msg.id))
+            elif (msg.kind == "info" and isinstance(msg.data.get("role_left"), str)
+                  and self.role_left is None):
+                self.role_left = {"role": msg.data["role_left"], "t": msg.t}
 
     def _faults(self) -> list[dict[str, Any]]:
         t0 = self.metrics.result_start_s()
@@ -142,6 +148,12 @@ class ReportBuilder:
             fidelity["verdict"] = "degraded"
             fidelity.setdefault("reasons", []).append(
                 f"{missing} frames missing in {len(gaps)} gap(s), first {gaps[0][0]}-{gaps[0][1]}")
+        if self.role_left is not None:  # the run's own failure: say it first
+            fidelity["verdict"] = "degraded"
+            fidelity.setdefault("reasons", []).insert(
+                0, f"{self.role_left['role']} left the run at t={self.role_left['t']:.1f} s "
+                   "sim and the world stopped it there: what the run measured after is its "
+                   "death's")
         completed = bool(s and s.completed)
         if not completed:
             mark_incomplete(fidelity, sim, sc.run.hover_s + sc.run.duration_s)
@@ -161,6 +173,7 @@ class ReportBuilder:
             "realtime_overruns": self.last_clock.overruns if self.last_clock else 0,
             **m,
             "lost_agents": lost,
+            "role_left": self.role_left,
             "lost_why": dict(zip((str(i) for i in lost), s.lost_why, strict=False)) if s else {},
             "body_contacts": s.contacts if s else None,
             "frame_timing": dict(s.timing) if s else {},

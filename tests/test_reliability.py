@@ -1066,4 +1066,10 @@ def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
     assert report["completed"] is False and 20 < report["truth_frames"] < 621
     [why] = [e for e in report["events"] if e["kind"] == "info" and "netem left the run" in e["text"]]
     assert why["t"] < report["sim_duration_s"] + 0.1
+    # the report says it first (a review: only the event named netem, the verdict read as
+    # the network's shortfall)
+    assert report["role_left"] == {"role": "netem", "t": why["t"]}
+    assert report["fidelity"]["verdict"] == "degraded"
+    assert report["fidelity"]["reasons"][0].startswith(
+        f"netem left the run at t={why['t']:.1f} s sim and the world stopped it there")
     assert wait_gone(run_id, 5.0) == []
