@@ -86,7 +86,10 @@ class ReportBuilder:
                                         msg.vx, msg.vy, msg.phase, msg.blind_pairs))
             if self.metrics.collisions > before:
                 self.collision_times.append((msg.t, self.metrics.collisions - before))
-            if self.scenario.faults and msg.k % max(1, round(1.0 / self.scenario.run.frame_s)) == 0:
+            # the groups at 1 Hz, for the faults' groups_after: from the start with scripted
+            # faults, from the first live one's event on (a review: null for live faults)
+            if ((self.scenario.faults or self.fault_events)
+                    and msg.k % max(1, round(1.0 / self.scenario.run.frame_s)) == 0):
                 self.groups_1hz.append((msg.t, groups(list(zip(msg.x, msg.y, strict=True)),
                                                       self.metrics.link_range_m)))
             if msg.k % self._traj_every == 0:

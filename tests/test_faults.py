@@ -495,6 +495,8 @@ def test_live_faults_on_a_realtime_run(tmp_path: Path, run_id: str, router_endpo
     entries = {f["kind"]: f for f in report["faults"]}
     assert set(entries) == {"crash", "gnss"} and all(f["live"] for f in entries.values())
     assert entries["gnss"]["end_s"] == pytest.approx(entries["gnss"]["start_s"] + 3.0, abs=0.11)
+    # the groups after a live fault are counted too (a review: null for every live fault)
+    assert all(f["groups_after"] in (1, 2) for f in entries.values()), entries
     recs = _records(tmp_path / "o" / "run.mcap")
     assert [e for e in recs["event"] if e["text"].startswith("live fault rejected")
             and "agent id 9 out of range [0, 2]" in e["text"]]
