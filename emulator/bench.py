@@ -7,6 +7,7 @@ log: the size of ``run.mcap`` per UAV-second of sim time and the recorder's CPU 
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import statistics
@@ -823,7 +824,9 @@ def bench_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: floa
     process's peak RSS / N); per N
     the middleware floor (:func:`bench_floor`)."""
     rows: list[dict[str, Any]] = []
-    hover = min(5.0, sim_s / 4)
+    # on whole frames (the scenario refuses a hover between two): 5 s, or a quarter of the
+    # run to the frame below
+    hover = min(5.0, math.floor(sim_s / 4 / 0.1 + 1e-9) * 0.1)
     for mode in modes:
         for n in ns:
             sc = config.load(SCALE_SCENARIOS[mode], [

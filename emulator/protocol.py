@@ -694,7 +694,7 @@ class Event(Message):
 
     TYPE: ClassVar[str] = "event"
     t: float = _f("float", "sim time (s)", lo=0)
-    kind: str = _f("str", "join, lost, collision, invalid, fault, info")
+    kind: str = _f("str", "join, lost, collision, invalid, fault, info, netem")
     id: int = _f("int", "agent concerned, -1 = none", lo=-1)
     text: str = _f("str", "human-readable detail")
     data: dict = _f("json", "machine-readable detail; for kind fault: fault id, phase "

@@ -378,7 +378,8 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
     base = _read_scenario(scenario_file)
     name = ex.get("name", exp_file.stem)
     if not isinstance(name, str) or not _NAME.match(name):
-        raise ConfigError(f"experiment.name: expected 1-40 characters of A-Z a-z 0-9 _ . -, got {name!r}")
+        raise ConfigError("experiment.name: expected 1-40 characters of A-Z a-z 0-9 _ . -, the "
+                          f"first a letter or digit, got {name!r}")
     seeds = (parse_seeds(seeds_override, "--seeds") if seeds_override is not None
              else parse_seeds(ex.get("seeds", "1-10")))
     jobs = ex.get("jobs")
@@ -435,7 +436,7 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
         vname = v.get("name")
         if not isinstance(vname, str) or not _NAME.match(vname):
             raise ConfigError(f"variants[{i}].name: expected 1-40 characters of A-Z a-z 0-9 _ . -, "
-                              f"got {vname!r}")
+                              f"the first a letter or digit, got {vname!r}")
         if any(vname == n for n, _ in variants):
             raise ConfigError(f"variants[{i}].name: {vname!r} is used twice")
         body = {k: val for k, val in v.items() if k != "name"}
