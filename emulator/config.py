@@ -436,12 +436,12 @@ def _frame_fit(s: Scenario) -> None:
         every = _whole_frames(1.0 / (hz * frame))
         if every is None or every < 1:
             raise ConfigError(
-                f"{key}: {hz:g} Hz is not a whole number of frames apart ({what} on frames of "
+                f"{key}: {hz:.10g} Hz is not a whole number of frames apart ({what} on frames of "
                 f"run.frame_s = {frame} s); accepted: 1 / (k * {frame}) Hz for a whole k >= 1, "
                 f"i.e. {_rates_that_fit(frame)}, ... Hz")
 
 
-def _validate_cross(s: Scenario, frame_fit: bool = True) -> None:
+def _validate_cross(s: Scenario) -> None:
     name = s.run.name
     if not (0 < len(name.strip()) and len(name) <= RUN_NAME_MAX and name.isprintable()):
         raise ConfigError(f"run.name: {name!r} is not accepted; expected 1-{RUN_NAME_MAX} "
@@ -450,8 +450,7 @@ def _validate_cross(s: Scenario, frame_fit: bool = True) -> None:
     if abs(ratio - round(ratio)) > 1e-6:
         raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
                           f"run.physics_dt_s ({s.run.physics_dt_s})")
-    if frame_fit:
-        _frame_fit(s)
+    _frame_fit(s)
     s.vehicle.limits()  # 'custom' needs its four limits
     for i, pair in enumerate(s.uvdar.frequencies_hz):
         if not (isinstance(pair, list) and len(pair) == 2
@@ -471,10 +470,11 @@ def _validate_cross(s: Scenario, frame_fit: bool = True) -> None:
                           f"with each in [{-WIND_MAX_MPS}, {WIND_MAX_MPS}] m/s")
 
 
-def from_dict(raw: Mapping[str, Any], frame_fit: bool = True) -> Scenario:
-    """Validate a parsed TOML document into a :class:`Scenario`. ``frame_fit``: check
-    that times and rates fit the frames (False: an experiment's check of one key alone,
-    before the keys that must change with it are in; its cells are checked in full)."""
+def from_dict(raw: Mapping[str, Any], cross: bool = True) -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario`. ``cross``: also what
+    spans keys (times and rates on the frames, agent ids against swarm.n, the faults);
+    False: an experiment's check of one key alone, before the keys that must change with
+    it are in (its cells are checked in full)."""
     sections = {}
     for name, value in raw.items():
         if name == "faults":
@@ -484,7 +484,9 @@ def from_dict(raw: Mapping[str, Any], frame_fit: bool = True) -> Scenario:
                               + ", ".join(sorted([*SECTIONS, "faults"])))
         sections[name] = _build_section(name, SECTIONS[name], value)
     scenario = Scenario(**sections)
-    _validate_cross(scenario, frame_fit)
+    if not cross:
+        return scenario
+    _validate_cross(scenario)
     from emulator.faults import camera_names, parse_faults
     from sensing import sensing_mode
 

@@ -403,12 +403,13 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
         start_k, end_k = spec.start_k(frame_s), spec.end_k(frame_s)
         if math.isfinite(run_end_s) and start_k >= round(run_end_s / frame_s):
             raise ConfigError(
-                f"{path}.at_s: {at_s:g} starts at the run's last frame ({start_k}), which asks "
-                f"nobody for an answer; accepted: at most {(round(run_end_s / frame_s) - 1) * frame_s:g}"
-                f" (a fault starts at the first frame at or after at_s)")
+                f"{path}.at_s: {at_s:.10g} starts at the run's last frame ({start_k}), which asks "
+                "nobody for an answer; accepted: at most "
+                f"{(round(run_end_s / frame_s) - 1) * frame_s:.10g} (a fault starts at the first "
+                "frame at or after at_s)")
         if end_k is not None and end_k <= start_k:
             raise ConfigError(
-                f"{path}.duration_s: {duration:g} s is active in no frame (it starts and ends at "
+                f"{path}.duration_s: {duration:.10g} s is active in no frame (it starts and ends at "
                 f"frame {start_k}); accepted: long enough to reach the next frame, e.g. "
                 f"{frame_s:g} s")
     if isinstance(spec, Partition):
@@ -430,10 +431,11 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
                               "agent in one group: it would split nothing; accepted: two or "
                               "more groups (agents in none make one more)")
         spec = dataclasses.replace(spec, targets=tuple(sorted(seen)))
-    if isinstance(spec, Spoof) and frame_s is not None and spec.rate_hz > 1.0 / frame_s + 1e-9:
-        raise ConfigError(f"{path}.rate_hz: {spec.rate_hz:g} Hz is faster than the frames; "
-                          f"accepted: at most 1 / run.frame_s = {1.0 / frame_s:g} Hz (a spoofer "
-                          "sends at most one pose a frame)")
+    # at most one pose a frame, to a millionth of a frame (as config's frame fit)
+    if isinstance(spec, Spoof) and frame_s is not None and spec.rate_hz * frame_s > 1.0 + 1e-6:
+        raise ConfigError(f"{path}.rate_hz: {spec.rate_hz:.10g} Hz is faster than the frames; "
+                          f"accepted: at most 1 / run.frame_s = {1.0 / frame_s:.10g} Hz (a "
+                          "spoofer sends at most one pose a frame)")
     if isinstance(spec, UvdarFault) and cameras:
         for name in spec.cameras:
             if name not in cameras:

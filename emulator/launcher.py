@@ -652,13 +652,16 @@ def _wait_listening(sup: Supervisor, child: Child, endpoint: str, stop: threadin
         code = child.popen.poll()
         # killed (< 0), or stopped by a signal it handled (128 + n: SIGINT gives 130); a
         # taken port is an error of its own (status 1 or 2)
-        sig = -code if code is not None and code < 0 else (
-            code - 128 if code is not None and code > 128 else None)
-        if sig is not None:
+        signalled = code is not None and (code < 0 or code > 128)
+        if signalled:
             if stop.wait(0.2):  # a Ctrl-C of the whole group: a stop, not a failure
                 return None
-            raise ProcessError(f"the router was killed by {_signal_name(sig)} during "
-                               f"start-up, before it listened on {endpoint}; see {child.log}")
+            # killed (< 0): the signal is known; handled (130: SIGINT, SIGTERM or SIGHUP,
+            # which the router's handler turns into one status) it is not
+            how = (f"killed by {_signal_name(-code)}" if code < 0
+                   else f"stopped by a signal (status {code})")
+            raise ProcessError(f"the router was {how} during start-up, before it listened "
+                               f"on {endpoint}; see {child.log}")
         if code is not None:
             return False
         try:

@@ -117,7 +117,11 @@ class ReportBuilder:
                 self.lost_times.append((msg.t, msg.id))
             elif (msg.kind == "info" and isinstance(msg.data.get("role_left"), str)
                   and self.role_left is None):
-                self.role_left = {"role": msg.data["role_left"], "t": msg.t}
+                t_left = msg.data.get("t_left")
+                self.role_left = {"role": msg.data["role_left"],
+                                  "t": float(t_left) if isinstance(t_left, (int, float))
+                                  and not isinstance(t_left, bool) else msg.t,
+                                  "stopped_t": msg.t}
 
     def _faults(self) -> list[dict[str, Any]]:
         t0 = self.metrics.result_start_s()
@@ -155,8 +159,8 @@ class ReportBuilder:
             fidelity["verdict"] = "degraded"
             fidelity.setdefault("reasons", []).insert(
                 0, f"{self.role_left['role']} left the run at t={self.role_left['t']:.1f} s "
-                   "sim and the world stopped it there: what the run measured after is its "
-                   "death's")
+                   f"sim and the world stopped it at t={self.role_left['stopped_t']:.1f} s: "
+                   "what the run measured after it left is its death's")
         completed = bool(s and s.completed)
         if not completed:
             mark_incomplete(fidelity, sim, sc.run.hover_s + sc.run.duration_s)

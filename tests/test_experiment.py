@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
+from emulator import config
 from emulator.errors import ConfigError
 from emulator.experiment import executors, runner, spec, tables
 from emulator.experiment.stats import bootstrap_median_ci, describe, rng_for
@@ -542,3 +543,31 @@ def test_keys_that_must_change_together_with_the_frame_are_checked_together(
     assert [c.scenario.flocking.control_hz for c in exp.cells] == [20.0, 10.0]
     with pytest.raises(ConfigError, match=r"^cell flocking.control_hz=4: flocking.control_hz: 4 Hz"):
         spec.load(write(tmp_path, '[grid]\n"flocking.control_hz" = [5.0, 4.0]\n'))
+
+
+def test_keys_that_only_make_sense_together_and_random_targets(tmp_path: Path) -> None:
+    """A review of the fix: [experiment.set] keys that must change together beyond the
+    frame (a shorter run with its faults, fewer UAVs with theirs) were still refused key by
+    key, and grid faults differing only by target = "random" were called duplicates (the
+    random target was drawn with the scenario's seed; runs draw it per seed)."""
+    base = tmp_path / "base6.toml"
+    base.write_text((ROOT / "scenarios" / "thesis_exchange.toml").read_text()
+                    .replace("n = 4", "n = 6")
+                    + '\n[[faults]]\nkind = "crash"\nat_s = 200.0\ntarget = 5\n')
+    assert config.load(base).swarm.n == 6 and len(config.load(base).faults) == 1
+
+    def load(body: str) -> spec.Experiment:
+        p = tmp_path / "e.toml"
+        p.write_text(f'[experiment]\nscenario = "{base}"\n' + body)
+        return spec.load(p)
+
+    exp = load('[experiment.set]\n"run.duration_s" = 100.0\nfaults = []\n')
+    assert exp.cells[0].scenario.run.duration_s == 100.0 and exp.cells[0].scenario.faults == ()
+    exp = load('[experiment.set]\n"swarm.n" = 4\n'
+               'faults = [{kind = "crash", at_s = 50.0, target = 3}]\n')
+    assert exp.cells[0].scenario.swarm.n == 4
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.target: agent id 5 out of range"):
+        load('[experiment.set]\n"swarm.n" = 4\n')  # the base's fault on agent 5: refused
+    exp = load('[grid]\nfaults = [[{at_s = 160.0, kind = "crash", target = "random"}], '
+               '[{at_s = 160.0, kind = "crash", target = 2}]]\n')
+    assert len(exp.cells) == 2

@@ -1104,3 +1104,16 @@ def test_netem_set_nested_past_the_stack_is_dropped_and_counted() -> None:
                                       payload=SimpleNamespace(to_string=lambda t=text: t)))
     assert relay.drops.by_source == {"swarm/t-nest/netem/set": 2}
     assert relay.changes.empty()
+
+
+def test_a_live_fault_that_would_start_at_the_last_frame_is_rejected() -> None:
+    """A review of the fix: the world parsed live faults without the run's end, so one
+    landing on the last frame (which asks nobody for an answer) started and was reported."""
+    swarm = _Swarm()  # hover 3 s + 20 s: frames 0..230
+    swarm.world.request(json.dumps({"kind": "freeze", "target": 1, "duration_s": 1.0}))
+    swarm.world.begin_frame(230, 23.0)
+    [(kind, _, data)] = [e for e in swarm.events if e[0] == "fault"]
+    assert data["phase"] == "rejected"
+    swarm.world.request(json.dumps({"kind": "freeze", "target": 1, "duration_s": 0.1}))
+    swarm.world.begin_frame(229, 22.9)  # the second-last: it acts
+    assert [d["phase"] for k, _, d in swarm.events if k == "fault"][-1] == "start"

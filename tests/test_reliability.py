@@ -1009,7 +1009,8 @@ def test_a_router_killed_during_start_up_is_a_failure_not_a_taken_port(
             proc.kill()
         kill_all(run_id)
     assert proc.returncode == 2, stderr[-2000:]
-    assert f"the router was killed by {sig.name} during start-up, before it listened on" in stderr
+    how = "killed by SIGKILL" if sig == signal.SIGKILL else "stopped by a signal (status 130)"
+    assert f"the router was {how} during start-up, before it listened on" in stderr
     assert not (tmp_path / "o" / "logs" / "router1.log").exists()  # no second router
 
 
@@ -1068,8 +1069,12 @@ def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
     assert why["t"] < report["sim_duration_s"] + 0.1
     # the report says it first (a review: only the event named netem, the verdict read as
     # the network's shortfall)
-    assert report["role_left"] == {"role": "netem", "t": why["t"]}
+    left = report["role_left"]
+    # when its token went: the stop is a grace later (in lockstep the frames wait for it)
+    assert left["role"] == "netem" and left["stopped_t"] == why["t"]
+    assert left["t"] <= left["stopped_t"] and f"left the run at t={left['t']:.1f} s" in why["text"]
     assert report["fidelity"]["verdict"] == "degraded"
     assert report["fidelity"]["reasons"][0].startswith(
-        f"netem left the run at t={why['t']:.1f} s sim and the world stopped it there")
+        f"netem left the run at t={left['t']:.1f} s sim and the world stopped it at "
+        f"t={left['stopped_t']:.1f} s")
     assert wait_gone(run_id, 5.0) == []

@@ -125,7 +125,8 @@ class WorldFaults:
                                    self.schedule.next_id(), cameras=self._cam_names, live=True,
                                    radio=sensing_mode(self.sc).uses_radio,
                                    uvdar=self.sc.sensing.mode == "uvdar",
-                                   frame_s=self.sc.run.frame_s)
+                                   frame_s=self.sc.run.frame_s,
+                                   run_end_s=self.sc.run.hover_s + self.sc.run.duration_s)
             except (ValueError, ConfigError, RecursionError) as e:  # nested past the stack
                 if isinstance(e, RecursionError):
                     e = ConfigError("fault: nested too deeply to be a fault table")

@@ -153,7 +153,9 @@ class WorldServer:
                         self.recorder_gone.set()
                     if (self._looping and role in self.opts.wait_roles
                             and role not in self._role_timers):
-                        timer = threading.Timer(bus.WORLD_LEFT_GRACE_S, self._left, (role,))
+                        # when it went, not when the grace ran out (frames go on meanwhile)
+                        timer = threading.Timer(bus.WORLD_LEFT_GRACE_S, self._left,
+                                                (role, self._t))
                         timer.daemon = True
                         self._role_timers[role] = timer
                         timer.start()
@@ -169,20 +171,20 @@ class WorldServer:
         elif not self.faults.liveliness(agent, put=False):  # a fault's victim: ours to judge
             self.barrier.remove(agent, "liveliness lost")
 
-    def _left(self, role: str) -> None:
+    def _left(self, role: str, t_left: float) -> None:
         """``role``'s token has been gone WORLD_LEFT_GRACE_S while the frames ran: it
         died (a lockstep run would wait for it for ever; a realtime one would go on
         without its radio or its log). The run stops, not completed, and says why."""
         with self._lock:
             if not self._looping or role in self.roles_alive or self.role_left is not None:
                 return
-            self.role_left = (role, self._t)
+            self.role_left = (role, t_left)
         _LOG.error("%s left the run at t=%.1f s sim (its liveliness token went %g s ago); "
-                   "the run stops, not completed", role, self._t, bus.WORLD_LEFT_GRACE_S)
-        # in the log, before the summary that says "not completed": why
-        self._event(self._t, "info", -1, f"{role} left the run (its liveliness token went "
-                    f"{bus.WORLD_LEFT_GRACE_S:g} s before); the run stops here, not completed",
-                    {"role_left": role})
+                   "the run stops, not completed", role, t_left, bus.WORLD_LEFT_GRACE_S)
+        # in the log, before the summary that says "not completed": why, and when it went
+        self._event(self._t, "info", -1, f"{role} left the run at t={t_left:.1f} s sim (its "
+                    f"liveliness token went); the run stops here, at t={self._t:.1f} s, not "
+                    "completed", {"role_left": role, "t_left": t_left})
         self.stop.set()
 
     def _on_join(self, query: zenoh.Query) -> None:

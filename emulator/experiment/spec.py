@@ -220,10 +220,10 @@ def with_overrides(raw: Mapping[str, Any], overrides: Sequence[tuple[str, Any]])
 def _validate(base: Mapping[str, Any], overrides: Sequence[tuple[str, Any]], where: str,
               alone: bool = False) -> Scenario:
     """``alone``: one key's value, checked before the others it may need (a frame_s with
-    its rates): its type and range, not whether times and rates fit the frames, which
-    its cells are checked for."""
+    its rates, a swarm.n with the faults' targets, a duration with their times): its type
+    and range only; what spans keys is checked in each cell, whole."""
     try:
-        return config.from_dict(with_overrides(base, overrides), frame_fit=not alone)
+        return config.from_dict(with_overrides(base, overrides), cross=not alone)
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from e
 
@@ -416,10 +416,10 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
             raise ConfigError("[grid] \"run.clock\": conflicts with --clock")
         seen: dict[str, int] = {}
         for i, v in enumerate(values):
-            typed = _validate(base_fixed, [(key, v)], f"[grid] \"{key}\"[{i}] = {v!r}",
-                              alone=True).to_dict()
-            # as the scenario holds it (1 and 1.0, [1, 0] and [1.0, 0.0], -0.0 and 0.0 alike)
-            same = value_key(_same_value(_lookup(typed, key)))
+            _validate(base_fixed, [(key, v)], f"[grid] \"{key}\"[{i}] = {v!r}", alone=True)
+            # as written, numbers as floats (1 and 1.0, [1, 0] and [1.0, 0.0], -0.0 and 0.0
+            # alike); not resolved: a fault's target "random" is drawn per run seed
+            same = value_key(_same_value(v))
             if same in seen:  # two identical cells, twice the runs, and no word of it
                 raise ConfigError(f"[grid] \"{key}\"[{i}] = {v!r}: the same value as "
                                   f"[{seen[same]}]; accepted: each value once")
