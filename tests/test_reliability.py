@@ -826,6 +826,22 @@ class _Roles:
     def log(self, name: str) -> str:
         return (self.folder / f"{name}.log").read_text()
 
+    def start_swarm(self, local: str, run_id: str, common: list[str], n: int) -> None:
+        """Router (--until-done), recorder, netem, world (--wait recorder,netem) and n
+        agents, as docs/deploy.md starts them; returns once the log holds 60 kB."""
+        self.start("router", "router", "--listen", local, "--until-done", run_id)
+        self.start("recorder", "record", *common, "--out", str(self.folder / "run.mcap"))
+        self.start("netem", "netem", *common)
+        self.start("world", "world", *common, "--wait", "recorder,netem")
+        for k in range(n):
+            self.start(f"agent{k}", "agent", *common, "--id", str(k))
+        log = self.folder / "run.mcap"
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 60_000):
+            for name in ("world", "netem"):
+                assert self.procs[name].poll() is None, self.log(name)[-2000:]
+            time.sleep(0.2)
+
     def close(self, run_id: str) -> None:
         for p in self.procs.values():
             if p.poll() is None:
@@ -851,23 +867,9 @@ def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Pa
               "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
               "--set", "swarm.n=3"]
     roles = _Roles(tmp_path)
-    procs, start = roles.procs, roles.start
-
-    log = roles.log
-
+    procs, log = roles.procs, roles.log
     try:
-        start("router", "router", "--listen", local, "--until-done", run_id)
-        start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
-        start("netem", "netem", *common)
-        start("world", "world", *common, "--wait", "recorder,netem")
-        for k in range(3):
-            start(f"agent{k}", "agent", *common, "--id", str(k))
-        deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline and (not (tmp_path / "run.mcap").exists()
-                                               or (tmp_path / "run.mcap").stat().st_size
-                                               < 60_000):
-            assert procs["world"].poll() is None, log("world")[-2000:]
-            time.sleep(0.2)
+        roles.start_swarm(local, run_id, common, 3)
         os.killpg(procs["world"].pid, signal.SIGKILL)
         t_kill = time.monotonic()
         codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "world"}
@@ -1042,20 +1044,9 @@ def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
               "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
               "--set", "swarm.n=3"]
     roles = _Roles(tmp_path)
-    procs, start, log = roles.procs, roles.start, roles.log
+    procs, log = roles.procs, roles.log
     try:
-        start("router", "router", "--listen", local, "--until-done", run_id)
-        start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
-        start("netem", "netem", *common)
-        start("world", "world", *common, "--wait", "recorder,netem")
-        for k in range(3):
-            start(f"agent{k}", "agent", *common, "--id", str(k))
-        deadline = time.monotonic() + 120.0
-        while time.monotonic() < deadline and (not (tmp_path / "run.mcap").exists()
-                                               or (tmp_path / "run.mcap").stat().st_size
-                                               < 60_000):
-            assert procs["netem"].poll() is None, log("netem")[-2000:]
-            time.sleep(0.2)
+        roles.start_swarm(local, run_id, common, 3)
         os.killpg(procs["netem"].pid, signal.SIGKILL)
         codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "netem"}
     finally:
