@@ -826,9 +826,14 @@ class _Roles:
     def log(self, name: str) -> str:
         return (self.folder / f"{name}.log").read_text()
 
-    def start_swarm(self, local: str, run_id: str, common: list[str], n: int) -> None:
-        """Router (--until-done), recorder, netem, world (--wait recorder,netem) and n
-        agents, as docs/deploy.md starts them; returns once the log holds 60 kB."""
+    def start_swarm(self, run_id: str, n: int) -> None:
+        """Router (--until-done) on a fresh port, recorder, netem, world (--wait
+        recorder,netem) and n agents of a 60 s pose-exchange run, as docs/deploy.md starts
+        them; returns once the log holds 60 kB."""
+        local = f"tcp/127.0.0.1:{_free_port()}"
+        common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
+                  "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
+                  "--set", f"swarm.n={n}"]
         self.start("router", "router", "--listen", local, "--until-done", run_id)
         self.start("recorder", "record", *common, "--out", str(self.folder / "run.mcap"))
         self.start("netem", "netem", *common)
@@ -861,15 +866,10 @@ def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Pa
     (status 2, naming the world) and the router with --until-done after them, instead of
     waiting forever; the log is closed and readable up to the death."""
     run_id = _id("world-gone")
-    port = _free_port()
-    local = f"tcp/127.0.0.1:{port}"
-    common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
-              "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
-              "--set", "swarm.n=3"]
     roles = _Roles(tmp_path)
     procs, log = roles.procs, roles.log
     try:
-        roles.start_swarm(local, run_id, common, 3)
+        roles.start_swarm(run_id, 3)
         os.killpg(procs["world"].pid, signal.SIGKILL)
         t_kill = time.monotonic()
         codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "world"}
@@ -1039,14 +1039,10 @@ def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
     stops the run WORLD_LEFT_GRACE_S after netem's token went: status 2 naming netem, its
     summary "not completed", an event in the log saying why; the others end by themselves."""
     run_id = _id("netem-gone")
-    local = f"tcp/127.0.0.1:{_free_port()}"
-    common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
-              "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
-              "--set", "swarm.n=3"]
     roles = _Roles(tmp_path)
     procs, log = roles.procs, roles.log
     try:
-        roles.start_swarm(local, run_id, common, 3)
+        roles.start_swarm(run_id, 3)
         os.killpg(procs["netem"].pid, signal.SIGKILL)
         codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "netem"}
     finally:
