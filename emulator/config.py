@@ -58,9 +58,10 @@ class _Typed:
 
 @dataclass(frozen=True)
 class RunConfig:
-    duration_s: float = _f(240.0, "swarming time after the hover (thesis T); a whole number of frames", lo=0.0, hi=1e6,
-                           unit="s", lo_open=True)
-    hover_s: float = _f(10.0, "hover after take-off before swarming starts; a whole number of frames", lo=0.0, hi=1e4, unit="s")
+    duration_s: float = _f(240.0, "swarming time after the hover (thesis T); a whole number "
+                           "of frames", lo=0.0, hi=1e6, unit="s", lo_open=True)
+    hover_s: float = _f(10.0, "hover after take-off before swarming starts; a whole number of "
+                        "frames", lo=0.0, hi=1e4, unit="s")
     clock: str = _f("lockstep", "clock mode", choices=("lockstep", "realtime"))
     seed: int = _f(1, "run seed; every random stream is spawned from it", lo=0, hi=2**63 - 1)
     frame_s: float = _f(0.1, "world frame: odometry/truth period and lockstep step", lo=0.01,
@@ -114,8 +115,8 @@ class FlockingConfig:
     height_m: float = _f(2.5, "flight height z_coeff", lo=0.0, hi=500.0, unit="m")
     stale_s: float = _f(2.0, "drop a neighbour not refreshed for this long", lo=0.0, hi=600.0,
                         unit="s", lo_open=True)
-    control_hz: float = _f(5.0, "flocking control rate (also the pose broadcast rate); 1 / (k * run.frame_s) for a whole k", lo=0.1,
-                           hi=100.0, unit="Hz")
+    control_hz: float = _f(5.0, "flocking control rate (also the pose broadcast rate); "
+                           "1 / (k * run.frame_s) for a whole k", lo=0.1, hi=100.0, unit="Hz")
     smoothing: str = _f("thesis", "heading smoothing form (docs/reference.md 1.4)",
                         choices=("thesis", "code"))
     virtual_heading: bool = _f(False, "UVDAR 'virtual heading' variant: the body's heading "
@@ -253,7 +254,8 @@ class NetworkConfig(_Typed):
 class UvdarConfig(_Typed):
     cameras: CameraSet = _f("two_sided", "preset name or list of [yaw_deg, hfov_deg, vfov_deg]",
                             parse=CameraSet.parse)
-    rate_hz: float = _f(10.0, "detection rate (filteredPoses); 1 / (k * run.frame_s) for a whole k", lo=0.1, hi=100.0, unit="Hz")
+    rate_hz: float = _f(10.0, "detection rate (filteredPoses); 1 / (k * run.frame_s) for a "
+                        "whole k", lo=0.1, hi=100.0, unit="Hz")
     pixel_noise_px: float = _f(1.0, "marker pixel noise (std)", lo=0.0, hi=100.0, unit="px")
     rad_per_px: float = _f(math.radians(0.22), "angular size of one pixel near the centre",
                            lo=1e-6, hi=0.1, unit="rad")
