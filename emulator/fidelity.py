@@ -273,6 +273,8 @@ class FidelityAccumulator:
         if late or skipped:
             reasons.append(f"control steps: {late} late, {skipped} skipped")
         answers = world.answers_due if world.answers_due is not None else self._answers
+        if p.clock == "lockstep":  # the world counts no answers_due there (it waits for
+            answers = self._answers  # every answer): the refs heard, not a false 0
         out["world"] = {"frames": world.frames, "overruns": world.overruns, "rtf": world.rtf,
                         "nice": world.nice, "late_answers": world.late_answers,
                         "answers": answers if world.late_answers is not None else None}

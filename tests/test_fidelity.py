@@ -139,6 +139,10 @@ def test_realtime_answers_the_world_began_a_frame_without_are_judged_against_one
     f = assess(promise(), exchange(), steps(), World(frames=400, late_answers=17,
                                                      answers_due=100))
     assert f["verdict"] == "ok"
+    # and the answers are the refs heard, not the world's 0 (a review: 0 of ~480)
+    f = assess(promise(), exchange(), steps(), World(frames=400, late_answers=0,
+                                                     answers_due=0))
+    assert f["world"]["answers"] == n
 
 
 def test_uvdar_has_no_exchange_and_percentiles_are_nearest_rank():
