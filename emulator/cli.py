@@ -82,7 +82,13 @@ def check_endpoints(args: argparse.Namespace) -> None:
 def load_scenario(args: argparse.Namespace) -> config.Scenario:
     # SWARMEMU_SET="run.duration_s=30 run.hover_s=5": overrides for every process (compose);
     # --set on the command line comes later, so it wins
-    overrides = shlex.split(os.environ.get(ENV_SET, "")) + list(args.overrides)
+    try:
+        from_env = shlex.split(os.environ.get(ENV_SET, ""))
+    except ValueError as e:  # an unclosed quote
+        raise config.ConfigError(f"{ENV_SET}: {e}") from None
+    for item in from_env:  # named as where they came from
+        config.parse_override(item, what=ENV_SET)
+    overrides = from_env + list(args.overrides)
     if args.seed is not None:
         overrides.append(f"run.seed={args.seed}")
     if args.clock is not None:

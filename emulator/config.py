@@ -505,11 +505,11 @@ def parse_override(text: str, what: str = "--set") -> tuple[list[str], Any]:
     """Parse ``section.key=value``; the value is read as TOML, else taken as a string.
     ``what``: how the errors name where it came from."""
     if "=" not in text:
-        raise ConfigError(f"--set {text!r}: expected section.key=value")
+        raise ConfigError(f"{what} {text!r}: expected section.key=value")
     path, value_text = text.split("=", 1)
     parts = path.strip().split(".")
     if len(parts) != 2 or not all(parts):
-        raise ConfigError(f"--set {text!r}: expected section.key=value (e.g. run.seed=3)")
+        raise ConfigError(f"{what} {text!r}: expected section.key=value (e.g. run.seed=3)")
     try:
         value = tomllib.loads(f"v = {value_text.strip()}")["v"]
     except tomllib.TOMLDecodeError:

@@ -45,6 +45,8 @@ def parse_assignments(items: list[str]) -> dict[str, Any]:
 
     changes: dict[str, Any] = {}
     for item in items:
+        if "=" not in item:
+            raise ConfigError(f"netem set {item!r}: expected KEY=VALUE, e.g. loss=0.3")
         (_, key), value = parse_override(f"network.{item}" if not item.startswith("network.")
                                          else item, what="netem set")
         changes[key] = value

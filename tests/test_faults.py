@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -1117,3 +1118,18 @@ def test_a_live_fault_that_would_start_at_the_last_frame_is_rejected() -> None:
     swarm.world.request(json.dumps({"kind": "freeze", "target": 1, "duration_s": 0.1}))
     swarm.world.begin_frame(229, 22.9)  # the second-last: it acts
     assert [d["phase"] for k, _, d in swarm.events if k == "fault"][-1] == "start"
+
+
+@pytest.mark.parametrize("env, says", [
+    ('"run.seed=3', "swarmemu run: error: SWARMEMU_SET: No closing quotation"),
+    ("oops", "swarmemu run: error: SWARMEMU_SET 'oops': expected section.key=value"),
+    ("network.loss=" + "[" * 1000, "SWARMEMU_SET network.loss=...: the value is nested too deeply"),
+])
+def test_swarmemu_set_errors_name_it(tmp_path: Path, env: str, says: str) -> None:
+    """A review: SWARMEMU_SET's bad values were named "--set"; an unclosed quote in it
+    was a traceback."""
+    out = subprocess.run(swarmemu_cmd("run", "scenarios/thesis_exchange.toml", "--out",
+                                      str(tmp_path / "o")), cwd=ROOT, capture_output=True,
+                         text=True, timeout=60, env={**os.environ, "SWARMEMU_SET": env})
+    assert out.returncode == 2 and out.stderr.strip() == out.stderr.strip().splitlines()[0]
+    assert says in out.stderr and "Traceback" not in out.stderr
