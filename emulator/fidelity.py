@@ -369,20 +369,27 @@ def assess(promise: Promise, deliveries: Iterable[Delivery], steps: Iterable[Ste
 
 
 INCOMPLETE_REASON = "the run did not complete"
+#: instead, for a damaged log without the run's end: the run may have completed
+NO_END_REASON = "the log holds no end of the run"
 
 
-def mark_incomplete(fidelity: dict[str, Any], sim_s: float, planned_s: float) -> None:
+def mark_incomplete(fidelity: dict[str, Any], sim_s: float, planned_s: float,
+                    log_damaged: bool = False) -> None:
     """A run that did not complete: its timing verdict can speak only for the frames that
     ran, so an ``ok`` becomes ``incomplete`` (``degraded`` and ``unknown`` stay) and the
-    reasons say how far it got (once per section)."""
+    reasons say how far it got (once per section). ``log_damaged``: a damaged log that
+    shows no end, which says the log cannot tell, not that the run stopped."""
     reasons = fidelity.setdefault("reasons", [])
-    if any(r.startswith(INCOMPLETE_REASON) for r in reasons):
+    head = NO_END_REASON if log_damaged else INCOMPLETE_REASON
+    if any(r.startswith(head) for r in reasons):
         return
     if fidelity.get("verdict") == "ok":
         fidelity["verdict"] = "incomplete"
     reasons.append(
-        f"{INCOMPLETE_REASON} (sim time {sim_s:.1f} of {planned_s:.1f} s): the "
-        "verdict covers only the frames that ran")
+        f"{NO_END_REASON} (its summary may be in what was lost): whether it completed is "
+        f"not in it (the log ends at sim time {sim_s:.1f} of {planned_s:.1f} s)" if log_damaged
+        else f"{INCOMPLETE_REASON} (sim time {sim_s:.1f} of {planned_s:.1f} s): the verdict "
+        "covers only the frames that ran")
 
 
 def live_reasons(clock: str, frames: int, overruns: int, rtf: float | None, late_steps: int,

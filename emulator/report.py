@@ -19,7 +19,7 @@ from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.faultreport import fault_entries
 from emulator.faults import silenced_agents
-from emulator.fidelity import INCOMPLETE_REASON, mark_incomplete
+from emulator.fidelity import mark_incomplete
 from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
 from emulator.logformat import LOG_FORMAT, READ_FORMATS, RECORD_TYPES, message_from_record
@@ -129,7 +129,8 @@ class ReportBuilder:
         return fault_entries(self.fault_events, order, self.collision_times, self.groups_1hz,
                              self.lost_times, self.metrics.last_t)
 
-    def result(self, source: str) -> dict[str, Any]:
+    def result(self, source: str, log_damaged: bool = False) -> dict[str, Any]:
+        """``log_damaged``: built from a damaged log (a missing end is the log's, then)."""
         sc = self.scenario
         s = self.summary
         if s is not None:
@@ -163,7 +164,7 @@ class ReportBuilder:
                    "what the run measured after it left is its death's")
         completed = bool(s and s.completed)
         if not completed:
-            mark_incomplete(fidelity, sim, sc.run.hover_s + sc.run.duration_s)
+            mark_incomplete(fidelity, sim, sc.run.hover_s + sc.run.duration_s, log_damaged)
         report: dict[str, Any] = {
             "swarmemu_version": __version__,
             "run_id": self.run_id,
@@ -273,7 +274,7 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
         if damage["truncated_tail"]:
             lost.append("truncated log")
         source = f"mcap ({', '.join(lost) or 'damaged'})"
-    report = builder.result(source)
+    report = builder.result(source, log_damaged=damage is not None)
     report["log_complete"] = complete
     report["log_damage"] = damage
     if damage is not None:
@@ -286,19 +287,13 @@ DAMAGE_REASON = "the log is damaged"
 
 def _judge_damage(report: dict[str, Any], what: str) -> None:
     """A damaged log cannot vouch for the run: what it lost may hold frames, refs, the
-    summary. The verdict is ``unknown``, the first reason says so; a run that the log does
-    not show ending is "not in the log", not "did not complete" (a review: a lost last
-    chunk read as a failed run, a lost middle one as a slow network)."""
+    summary. The verdict is ``unknown`` and the first reason says so (a review: a lost
+    middle chunk read as a slow network); a missing end was said as the log's own
+    (``mark_incomplete(log_damaged=True)``), not "did not complete"."""
     fid = report.get("fidelity")
     if not isinstance(fid, dict):
         return
     reasons = fid.setdefault("reasons", [])
-    reasons[:] = [
-        r.replace(INCOMPLETE_REASON, "the log holds no end of the run (its summary may be "
-                  "in what was lost): whether it completed is not in it", 1)
-        .replace("(sim time", "(the log ends at sim time", 1)
-        .replace(": the verdict covers only the frames that ran", "", 1)
-        if r.startswith(INCOMPLETE_REASON) else r for r in reasons]
     reasons.insert(0, f"{DAMAGE_REASON} ({what}): the verdict cannot vouch for what it lost; "
                       "this report's counts and rates are from what is left, and a shortfall "
                       "in them may be the damage's, not the run's")
