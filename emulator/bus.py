@@ -191,7 +191,7 @@ def open_client(connect: str = DEFAULT_ENDPOINT, timeout_s: float = DEFAULT_CONN
                     f"process's credentials. Last error: {str(e).split(' at ')[0]}") from e
             if not warned and time.monotonic() >= quiet_until:
                 _LOG.warning("waiting for the Zenoh router at %s (retrying for up to %g s, "
-                             "run.connect_timeout_s)", connect, timeout_s)
+                             "%s)", connect, timeout_s, timeout_name or "one try")
                 warned = True
             if stop is not None:
                 stop.wait(min(wait_s, left))

@@ -399,8 +399,13 @@ def _main(argv: list[str] | None) -> int:
     args, extra = parser.parse_known_args(argv)
     if args.command == "fault":  # KEY=VALUE may follow --target/--for (argparse keeps one run)
         args.assignments = [*args.assignments, *extra]
+    elif args.command == "netem" and extra and not any(x.startswith("-") for x in extra):
+        args.assignments = [*args.assignments, *extra]  # `netem set --run R loss=0.3`
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if args.command == "netem" and args.action == "relay" and args.assignments:
+        parser.error(f"netem relay takes no KEY=VALUE (got {' '.join(args.assignments)}); "
+                     "change a running swarm's network with `swarmemu netem set KEY=VALUE ...`")
     try:
         return _dispatch(args)
     except Stopped as e:  # a signal while it waited to start: a stop, not a failure

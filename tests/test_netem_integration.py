@@ -91,6 +91,26 @@ def test_netem_set_is_validated_against_the_schema_before_sending(assignment: st
     assert len(lines) == 1 and lines[0].startswith(f"swarmemu netem: error: {message}")
 
 
+def test_netem_set_takes_its_values_after_the_options_too() -> None:
+    """`netem set --run R loss=2` parses as `netem set loss=2 --run R` (it was "unrecognized
+    arguments"), so it reaches the schema check; `netem relay` refuses KEY=VALUE, which it
+    used to ignore."""
+    from emulator.launcher import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    after = subprocess.run(swarmemu_cmd("netem", "set", "--run", "r1", "--connect", endpoint,
+                                        "loss=2"),
+                           cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert after.returncode == 2
+    assert after.stderr.strip().splitlines() == [
+        "swarmemu netem: error: network.loss: 2.0 is out of range; accepted [0.0, 1.0]"]
+    relay = subprocess.run(swarmemu_cmd("netem", "relay", "--run", "r1", "--connect", endpoint,
+                                        "loss=0.3"),
+                           cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert relay.returncode == 2
+    assert "netem relay takes no KEY=VALUE (got loss=0.3)" in relay.stderr
+
+
 def test_impaired_lockstep_runs_are_deterministic(tmp_path: Path, run_id: str) -> None:
     """Every impairment on, lockstep: same seed, same deliveries, same truth."""
     impaired = ("--duration", "20", "--set", "run.hover_s=3", "--set", "network.loss=0.2",
