@@ -117,6 +117,15 @@ def test_interrupted_experiment_resumes_to_the_same_results(straight: Path, tmp_
     assert header["interrupted"] is True
     assert header["status"]["ok"] == 1 and header["status"]["failed"] == 0
     assert "go on with --resume" in stdout
+    # results.csv says of each run what its outcome.json says (a run the stop came before
+    # was `pending` in the table and `interrupted` in its outcome)
+    with (out / "results.csv").open() as f:
+        table = {(r["cell"], r["seed"]): r["status"] for r in csv.DictReader(f)}
+    outcomes = {(rd.parent.name, rd.name): json.loads((rd / "outcome.json").read_text())["status"]
+                for rd in (out / "runs").glob("*/*") if (rd / "outcome.json").exists()}
+    assert len(table) == 4 and set(outcomes) <= set(table)
+    assert all(table[k] == v for k, v in outcomes.items()), (table, outcomes)
+    assert list(table.values()).count("ok") == 1 and "interrupted" in table.values()
     done_mtime = (first / "report.json").stat().st_mtime_ns
 
     again = experiment(out, exp_file, "--jobs", "2")  # without --resume: refused

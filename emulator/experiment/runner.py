@@ -357,7 +357,9 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
                 o = {"status": "pending", "error": "", "wall_s": None}
             status = o.get("status", "pending")
             metrics: dict[str, Any] = {}
-            if status != "pending" and not _same_scenario(rd, cell.scenario_for(seed).to_dict()):
+            never_started = status == "interrupted" and not (rd / "scenario.json").exists()
+            if (status != "pending" and not never_started
+                    and not _same_scenario(rd, cell.scenario_for(seed).to_dict())):
                 # a run of an earlier version of the file (not yet re-run): not this cell's
                 status, o = "pending", {"status": "pending", "error": "", "wall_s": None}
             if status == "interrupted" and executors.is_complete(rd):
