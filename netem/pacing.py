@@ -246,6 +246,9 @@ class RealtimeRelayPacer:
         clock = self.truth_clock
         frame_s = relay.sc.run.frame_s
         next_stats = STATS_PHASE * frame_s
+        # statistics are of the run's sim time: none stamped after its last frame (netem's
+        # clock runs on until the summary comes)
+        end_t = relay.sc.run.last_frame * frame_s
         next_k: int | None = None  # the next bundle's frame (from the first truth heard)
         live: set[int] = set()
         positions: dict[int, tuple[float, float]] = {}
@@ -299,17 +302,17 @@ class RealtimeRelayPacer:
                     while next_k <= last_k:
                         relay.send_bundle(next_k, positions, truth, live, out_s=now)
                         next_k += 1
-                return relay.publish_stats(next_stats, final=True)
+                return relay.publish_stats(min(next_stats, end_t), final=True)
             if truth is None or next_k is None:
                 continue
             now = sim_at(self.clock.elapsed())
             while next_k * frame_s <= now + 1e-9:  # every frame started since the last
                 relay.send_bundle(next_k, positions, truth, live, out_s=now)
                 next_k += 1
-            if now + 1e-9 >= next_stats:
-                relay.publish_stats(now)
+            if now + 1e-9 >= next_stats and next_stats <= end_t + 1e-9:
+                relay.publish_stats(min(now, end_t))
                 next_stats = stats_after(now, frame_s)
-        relay.publish_stats(next_stats, final=True)
+        relay.publish_stats(min(next_stats, end_t), final=True)
 
 
 #: The relay's pacer of each clock mode.

@@ -124,3 +124,10 @@ def test_realtime_netem_sends_one_bundle_per_frame_never_early(
     assert f["control"]["late_steps"] <= 0.02 * steps, f["control"]  # the bundle came in time
     relay = f["relay"]
     assert relay["deliveries"] == deliveries and relay["late_p50_s"] < 0.02, relay
+    # netem's statistics are of the run's sim time: the last (final) one at the run's end
+    # at the latest, none after it (it was stamped 3.95 s here: netem's clock ran on)
+    stats = [(obj["t"], obj["final"]) for _, kind, obj in read_mcap(tmp_path / "run.mcap")[1]
+             if kind == "netem_stats"]
+    assert stats[-1][1] and not any(final for _, final in stats[:-1]), stats
+    times = [t for t, _ in stats]
+    assert times == sorted(times) and 2.0 <= times[-1] <= 3.0 + 1e-9, stats
