@@ -860,6 +860,48 @@ class _Roles:
         kill_all(run_id)
 
 
+def test_without_a_launcher_a_netem_that_dies_before_frame_0_is_named_at_once(
+        tmp_path: Path) -> None:
+    """The world waits for netem (--wait) and its agents before frame 0: a netem that came
+    and died there was waited for until run.join_timeout_s (60 s), then called one that
+    never joined. Now the world ends WORLD_LEFT_GRACE_S after its token went, naming it."""
+    from emulator import bus
+    from emulator.bus import WORLD_LEFT_GRACE_S
+    from emulator.errors import ProcessError
+
+    run_id = _id("netem-gone-early")
+    roles = _Roles(tmp_path)
+    local = f"tcp/127.0.0.1:{_free_port()}"
+    common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
+              "--connect", local, "--set", "swarm.n=3"]  # no agent comes: frame 0 never does
+    try:
+        roles.start("router", "router", "--listen", local, "--until-done", run_id)
+        roles.start("netem", "netem", *common)
+        roles.start("world", "world", *common, "--wait", "netem")
+        with bus.open_client(local, timeout_s=30.0) as spy:  # both tokens up
+            deadline = time.monotonic() + 60
+            for role in ("netem", "world"):
+                while True:
+                    try:
+                        bus.require_alive(spy, run_id, role, local, timeout_s=1.0)
+                        break
+                    except ProcessError:
+                        assert time.monotonic() < deadline, roles.log(role)[-2000:]
+        time.sleep(1.0)  # the world's liveliness subscriber has told it of netem's
+        assert roles.procs["world"].poll() is None, roles.log("world")[-2000:]
+        os.killpg(roles.procs["netem"].pid, signal.SIGKILL)
+        killed = time.monotonic()
+        code = roles.procs["world"].wait(timeout=40)
+        took = time.monotonic() - killed
+    finally:
+        roles.close(run_id)
+    world = roles.log("world")
+    assert code == 2, world[-2000:]
+    assert f"netem left run {run_id} before frame 0" in world, world[-2000:]
+    assert "joined within run.join_timeout_s" not in world
+    assert WORLD_LEFT_GRACE_S - 0.5 <= took < WORLD_LEFT_GRACE_S + 10, took
+
+
 def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Path) -> None:
     """The roles started one by one, as compose and the hosts recipe do, with nobody to
     stop them: the world SIGKILLed mid-run. Recorder, netem and agents end by themselves

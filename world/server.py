@@ -81,6 +81,8 @@ class WorldServer:
         #: (sim s): the run stops, not completed (without a launcher nobody else would)
         self.role_left: tuple[str, float] | None = None
         self._role_timers: dict[str, threading.Timer] = {}
+        #: before frame 0: when each awaited role that had come went (monotonic)
+        self._gone_before_start: dict[str, float] = {}
         self._looping = False
         self._t = 0.0
         self._assigned: set[int] = set()
@@ -144,6 +146,7 @@ class WorldServer:
             with self._lock:
                 if sample.kind == zenoh.SampleKind.PUT:
                     self.roles_alive.add(role)
+                    self._gone_before_start.pop(role, None)
                     timer = self._role_timers.pop(role, None)
                     if timer is not None:
                         timer.cancel()
@@ -151,6 +154,8 @@ class WorldServer:
                     self.roles_alive.discard(role)
                     if role == "recorder":
                         self.recorder_gone.set()
+                    if not self._looping and role in self.opts.wait_roles:
+                        self._gone_before_start.setdefault(role, time.monotonic())
                     if (self._looping and role in self.opts.wait_roles
                             and role not in self._role_timers):
                         # when it went, not when the grace ran out (frames go on meanwhile)
@@ -297,6 +302,15 @@ class WorldServer:
                     return
             else:
                 self.stop.wait(0.05)
+            with self._lock:
+                gone = sorted((t, r) for r, t in self._gone_before_start.items()
+                              if r not in self.roles_alive)
+            if gone and time.monotonic() - gone[0][0] >= bus.WORLD_LEFT_GRACE_S:
+                # it came and went: waiting out run.join_timeout_s for it is no use
+                raise ProcessError(
+                    f"world: {gone[0][1]} left run {self.opts.run_id} before frame 0 (its "
+                    "liveliness token went and did not come back within "
+                    f"{bus.WORLD_LEFT_GRACE_S:g} s); the run did not start")
             if clock.elapsed() > self.sc.run.join_timeout_s:
                 with self._lock:
                     missing = sorted(need_roles - self.roles_alive)
