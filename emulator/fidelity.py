@@ -312,6 +312,7 @@ class FidelityAccumulator:
                      - p.faulted)
         rates: list[float] = []
         ratios: list[float] = []
+        promised_ratios: list[float] = []
         for src in ids:
             for dst in ids:
                 if src == dst:
@@ -321,6 +322,7 @@ class FidelityAccumulator:
                     ratio = 1.0
                 rate = self._pair_counts.get((src, dst), 0) / span if span > 0 else 0.0
                 rates.append(rate)
+                promised_ratios.append(ratio)
                 expected = p.exchange_hz * ratio
                 if expected > 0.0:
                     ratios.append(rate / expected)
@@ -330,6 +332,8 @@ class FidelityAccumulator:
         bound = p.latency_bound_s
         out = {
             "rate_hz_promised": p.exchange_hz,
+            # netem's delivery ratio per link in the window, which the promise is times
+            "delivery_ratio": _values_percentiles(promised_ratios) or None,
             "window_s": [t0, t1],
             "links": len(rates),
             "rate_hz": rate_pct or None,
@@ -346,9 +350,12 @@ class FidelityAccumulator:
         out["rate_edge_allowance"] = edge
         if ratio_pct:
             if ratio_pct["p5"] < RATE_P5_MIN - edge or ratio_pct["p50"] < RATE_MEDIAN_MIN - edge:
+                dr = _values_percentiles(promised_ratios)
                 reasons.append(
                     f"exchange rate {rate_pct['p50']:.2f} Hz median, {rate_pct['p5']:.2f} Hz "
-                    f"p5 per link, promised {p.exchange_hz:g} Hz")
+                    f"p5 per link, {100 * ratio_pct['p50']:.0f}% (median), "
+                    f"{100 * ratio_pct['p5']:.0f}% (p5) of the promise: {p.exchange_hz:g} Hz "
+                    f"times each link's netem delivery ratio (median {dr['p50']:.2f})")
         if bound is not None and latency and latency["p99"] > bound + 1e-9:
             reasons.append(f"latency to use {latency['p99']:.3f} s at p99 > "
                            f"{bound:.3f} s (delay {p.delay_s:g} s + jitter + one frame"

@@ -82,7 +82,9 @@ class FidelityLog:
             ratios = {}
             for key, link in netem.links.items():
                 src, _, dst = key.partition("->")
-                ratios[(int(src), int(dst))] = link.get("delivery_ratio")
+                # the swarming window's own (a log from before it: the whole run's)
+                ratios[(int(src), int(dst))] = link.get("window_delivery_ratio",
+                                                        link.get("delivery_ratio"))
         try:
             out = self.acc.result(world, relay, ratios)
         finally:

@@ -447,6 +447,26 @@ class Netem:
                          {s: source.stats for s, source in self._sources.items()}, with_links,
                          part, self._all_latency)
 
+    def mark_window_start(self) -> None:
+        """Remember every link's sent and unique delivered counts now (the swarming
+        window's start), for :meth:`window_ratios`."""
+        self._window0 = {key: (link.stats.sent, link.stats.delivered_unique)
+                         for key, link in self._links.items()}
+
+    def window_ratios(self) -> dict[tuple[int, int], float | None]:
+        """Per link, the unique copies delivered since :meth:`mark_window_start` over the
+        broadcasts offered to it since then (None when none were; every link's whole-run
+        ratio before the mark). The fidelity verdict's promise: a loss set mid-run, or a
+        hover without loss, must not move the swarming window's promise
+        (docs/decisions.md, "Fidelity")."""
+        base = getattr(self, "_window0", None)
+        out: dict[tuple[int, int], float | None] = {}
+        for key, link in self._links.items():
+            sent0, got0 = (0, 0) if base is None else base.get(key, (0, 0))
+            sent = link.stats.sent - sent0
+            out[key] = (link.stats.delivered_unique - got0) / sent if sent else None
+        return out
+
     # -- internals --------------------------------------------------------------------------
 
     @staticmethod

@@ -57,6 +57,7 @@ class NetemRelay:
     def __init__(self, scenario: Scenario, run_id: str, connect: str,
                  stop: threading.Event) -> None:
         self.sc = scenario
+        self._window_marked = False
         self.keys = Keys(run_id)
         self.connect = connect
         self.stop = stop
@@ -247,9 +248,17 @@ class NetemRelay:
         every link in the final one and while ``links_every`` is 1 (up to 16 agents), else
         each message its share, every ``links_every``-th link in key order (docs/netem.md,
         "Statistics")."""
+        if not self._window_marked and t >= self.sc.run.hover_s - 1e-9:
+            self.model.mark_window_start()  # the fidelity window's start (swarming)
+            self._window_marked = True
         every = links_every(self.model.link_count)
         with_links = final or every == 1
         st = self.model.stats(part=None if with_links else (self._stats_sent, every))
+        if final:
+            for (src, dst), ratio in self.model.window_ratios().items():
+                entry = st["links"].get(f"{src}->{dst}")
+                if entry is not None:
+                    entry["window_delivery_ratio"] = ratio
         self._stats_sent += 1
         totals = dict(st["totals"], invalid_dropped=self.drops.total, **self.faults.counts)
         if self.pacer.reports_lateness:

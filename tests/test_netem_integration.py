@@ -66,6 +66,18 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
         assert links[cut]["lost_partition"] > 0, cut
     for kept in ("0->1", "1->0", "2->3", "3->2"):
         assert links[kept]["lost_partition"] == 0, kept
+        assert links[kept]["window_delivery_ratio"] == 1.0, kept
+    # the verdict's promise is each link's delivery ratio in the swarming window: the
+    # partition came ~2 s into the 12 s window, so a cut link kept a smaller share of the
+    # window's poses than of the run's (whose 2 s hover had none cut). Taken over the run,
+    # the promise exceeded what the window could hold, and the run read `degraded`
+    # (a review: "exchange rate ... promised 2 Hz") although netem did what it was asked.
+    for cut in ("0->2", "2->0"):
+        assert links[cut]["window_delivery_ratio"] < links[cut]["delivery_ratio"] - 0.05, cut
+    ex = report["fidelity"]["exchange"]
+    assert ex["delivery_ratio"]["p5"] < 0.5 and ex["delivery_ratio"]["max"] == 1.0, ex
+    assert not any(r.startswith("exchange rate") for r in report["fidelity"]["reasons"]), \
+        report["fidelity"]
     assert any(e["kind"] == "netem" and "partitions" in e["text"] for e in report["events"])
     _, records, _ = read_mcap(tmp_path / "run.mcap")
     sets = [obj for topic, kind, obj in records if kind == "netem_set"]
