@@ -43,6 +43,7 @@ class AgentStack:
     ref: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     seq: int = 0
     last_used: int = 0
+    last_used_ids: tuple[int, ...] = ()  # who the last control step used (ref.used)
     late_steps: int = 0  # set by the node: frames stepped without an announced input
     skipped_steps: int = 0  # set by the node: control frames never stepped
     _control_every: int = 0
@@ -144,6 +145,9 @@ class AgentStack:
                                              d, phi)
                 self.eta_s = out.eta_s
             self.last_used = int(out.used.sum())
+            ids = self.sensing.neighbour_ids(self, odom)
+            self.last_used_ids = (tuple(i for i, u in zip(ids, out.used.tolist()) if u)
+                                  if len(ids) == len(out.used) else ())
             self.ref = (out.x_d, out.y_d, out.z_d, out.eta_d)
         airborne = self.state in ("hover", "swarming", "stopped")
         if airborne and control_due and self.sensing.uses_radio:
@@ -155,6 +159,7 @@ class AgentStack:
         used, self._rx_used = self._rx_used, []
         return Ref(k=odom.k, t=t, id=self.agent_id, x=self.ref[0], y=self.ref[1], z=self.ref[2],
                   yaw=self.ref[3], state=self.state, neighbours=self.last_used,
+                  used=self.last_used_ids,
                   input_age_s=input_age_s, invalid=self.drops.total,
                   payloads=payloads, rx_src=tuple(u[0] for u in used),
                   rx_seq=tuple(u[1] for u in used), rx_tx_s=tuple(u[2] for u in used),

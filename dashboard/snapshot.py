@@ -26,8 +26,9 @@ Sources of each field (docs/dashboard.md repeats this for users):
   frame (phase ``stopped``) or its summary is in is an agent leaving, not a death, and
   the summary's ``lost`` list has the last word on a death known only from a token;
 - network totals and the worst links (lowest delivery ratio): netem's ``netem_stats``;
-- active faults: ``fault`` events naming an agent (an event whose text starts with
-  ``end``, ``clear`` or ``restore`` clears that agent's faults).
+- active faults: ``fault`` events naming an agent, each by its fault id (``data.fault``,
+  ``data.phase`` start or end: the end of one leaves the others); an event without an
+  id whose text starts with ``end``, ``clear`` or ``restore`` clears that agent's faults.
 """
 
 from __future__ import annotations
@@ -238,6 +239,7 @@ class _AgentState:
     """Dead only because its liveliness token went: the summary may yet call it an agent
     leaving."""
     faults: list[str] = field(default_factory=list)
+    fault_texts: dict[int, str] = field(default_factory=dict)  # active, by fault id
     join_reported: bool = False
     """The world's ``join`` event for it is in."""
     own_join: EventView | None = None
@@ -380,8 +382,19 @@ class SnapshotBuilder:
             self._revive(a)
         elif msg.kind == "fault":
             a = self._agent(msg.id)
-            if msg.text.strip().lower().startswith(_CLEARS_FAULT):
-                a.faults.clear()
+            data = msg.data if isinstance(msg.data, dict) else {}
+            fid, phase = data.get("fault"), data.get("phase")
+            if isinstance(fid, int) and phase in ("start", "end"):
+                # each fault by its id: the end of one leaves the agent's others active
+                # (overlapping faults; a review: any end cleared them all)
+                if phase == "end":
+                    a.fault_texts.pop(fid, None)
+                else:
+                    a.fault_texts.setdefault(fid, msg.text)
+                a.faults[:] = list(a.fault_texts.values())
+            elif msg.text.strip().lower().startswith(_CLEARS_FAULT):
+                a.faults.clear()  # an event without a fault id: by its text, as before
+                a.fault_texts.clear()
             elif msg.text not in a.faults:
                 a.faults.append(msg.text)
 

@@ -8,8 +8,8 @@ scene then comes from :class:`SceneEncoder`'s kept fragments, the same bytes):
 - ``/scene`` ``foxglove.SceneUpdate`` at 10 Hz of sim time: one entity ``uav/<K>`` per live
   UAV (arrow at its pose and heading, id label, coloured by mission state), ``dp/<K>`` its
   D_p disc (a flat transparent cylinder; a separate entity, so the 3D panel toggles it),
-  ``links/<K>`` the neighbour links its last control step used (senders of the poses it received;
-  pose exchange only), ``fov/<K>`` the UVDAR cameras' fields of view and the blind sector (UVDAR only),
+  ``links/<K>`` the neighbour links its last control step used (``ref.used``: the
+  senders of the held poses in pose exchange, the detections' ids in UVDAR), ``fov/<K>`` the UVDAR cameras' fields of view and the blind sector (UVDAR only),
   ``obstacles`` once per frame; entities of a UAV that left the truth are deleted;
 - ``/tf`` ``foxglove.FrameTransforms``: ``world -> uav_<K>`` with the same timing;
 - ``/events`` ``foxglove.Log``: every event;
@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, Sequence, Set
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
@@ -66,7 +66,7 @@ STATE_COLOURS: dict[str, tuple[float, float, float, float]] = {
     "idle": (0.6, 0.6, 0.6, 1.0), "takeoff": (0.2, 0.6, 1.0, 1.0),
     "hover": (0.2, 0.8, 0.8, 1.0), "swarming": (0.1, 0.8, 0.2, 1.0),
     "stopped": (1.0, 0.8, 0.1, 1.0), "landing": (0.8, 0.5, 0.1, 1.0),
-    "landed": (0.4, 0.4, 0.4, 1.0),
+    "landed": (0.4, 0.4, 0.4, 1.0), "lost": (0.25, 0.25, 0.25, 1.0),
 }
 FAULT_COLOUR = (1.0, 0.1, 0.1, 1.0)
 UNKNOWN_COLOUR = (0.9, 0.9, 0.9, 1.0)
@@ -394,12 +394,15 @@ def log_message(ev: Event) -> dict[str, Any]:
 
 
 def order_message(t_s: float, truth: Truth, neighbours: Mapping[int, int],
-                  of_motion: bool = False) -> dict[str, Any]:
-    counts = {str(i): int(neighbours.get(i, 0)) for i in truth.ids}
+                  of_motion: bool = False, lost: Set[int] = frozenset()) -> dict[str, Any]:
+    """psi over every UAV in the truth (the report's); ``alive`` and the neighbour counts
+    of those no ``lost`` event named (a crashed UAV's body stays in the truth until it
+    lands)."""
+    counts = {str(i): int(neighbours.get(i, 0)) for i in truth.ids if i not in lost}
     vals = list(counts.values())
     psi = order_parameter(headings(truth, of_motion)) if truth.ids else 0.0
     return {"t": t_s, "psi": round(psi, 6),
-            "alive": len(truth.ids), "neighbours": counts,
+            "alive": len(counts), "neighbours": counts,
             "neighbours_mean": sum(vals) / len(vals) if vals else 0.0,
             "neighbours_min": min(vals) if vals else 0}
 
@@ -426,6 +429,8 @@ class FoxgloveFeed:
         self.links: dict[int, tuple[int, ...]] = {}
         self.neighbours: dict[int, int] = {}
         self.faulty: dict[int, str] = {}
+        self._faults: dict[int, dict[int, str]] = {}  # per UAV, its active faults by id
+        self.lost: set[int] = set()  # named by a `lost` event (a crashed body still falls)
         self.drawn: set[int] = set()
         self.next_t: float | None = None
         self._encoder: SceneEncoder | None = None
@@ -441,10 +446,28 @@ class FoxgloveFeed:
             return []
         if isinstance(msg, Event):
             if msg.kind == "fault" and msg.id >= 0:
-                if msg.text.startswith(("cleared", "end")):
-                    self.faulty.pop(msg.id, None)
+                data = msg.data if isinstance(msg.data, dict) else {}
+                fid, phase = data.get("fault"), data.get("phase")
+                active = self._faults.setdefault(msg.id, {})
+                if isinstance(fid, int) and phase in ("start", "end"):
+                    # each fault by its id, named by its kind: the end of one leaves the
+                    # UAV's others (a review: any end cleared them all)
+                    if phase == "end":
+                        active.pop(fid, None)
+                    else:
+                        active.setdefault(fid, str(data.get("kind", "fault"))[:20])
+                elif msg.text.startswith(("cleared", "end")):
+                    active.clear()
                 else:
-                    self.faulty[msg.id] = msg.text.split(":")[0][:40]
+                    active[-1 - len(active)] = msg.text.split(":")[0][:40]
+                if active:
+                    self.faulty[msg.id] = "+".join(active.values())[:40]
+                else:
+                    self.faulty.pop(msg.id, None)
+            if msg.id >= 0 and msg.kind == "lost":
+                self.lost.add(msg.id)  # drawn as lost while its body is in the truth
+            elif msg.id >= 0 and msg.kind == "join":
+                self.lost.discard(msg.id)
             return [(EVENTS_TOPIC, log_message(msg))]
         if isinstance(msg, Truth):
             return self.frame(msg)
@@ -463,6 +486,10 @@ class FoxgloveFeed:
     def _use_refs_before(self, k: int) -> None:
         """Each agent's newest pending ref answering a frame before ``k`` becomes the one
         drawn (unless an older frame's); the refs of frame ``k`` on stay pending."""
+        for i in self.lost:  # its last answers are not what it does now (a body falls)
+            self._pending.pop(i, None)
+            self.states[i], self.links[i] = "lost", ()
+            self.neighbours.pop(i, None)
         for i, pending in self._pending.items():
             if not pending:
                 continue
@@ -476,7 +503,10 @@ class FoxgloveFeed:
             if newest is not None and newest.k >= self._used_k.get(i, -1):
                 self._used_k[i] = newest.k
                 self.states[i] = newest.state
-                self.links[i] = tuple(sorted(set(newest.rx_src)))
+                # who its last control step used (ref.used); a log from before refs
+                # listed them: the senders of the poses it received
+                used = newest.used if newest.used or not newest.neighbours else newest.rx_src
+                self.links[i] = tuple(sorted(set(used)))
                 self.neighbours[i] = newest.neighbours
             self._pending[i] = later
 
@@ -492,7 +522,8 @@ class FoxgloveFeed:
                 max(self.next_t + self.period_s, truth.t + self.period_s / 2)
         self.drawn = live
         tf = frame_transforms(truth.t, truth)
-        order = order_message(truth.t, truth, self.neighbours, self.setup.order_of_motion)
+        order = order_message(truth.t, truth, self.neighbours, self.setup.order_of_motion,
+                              self.lost)
         if encoded:
             if self._encoder is None:
                 self._encoder = SceneEncoder(self.setup)

@@ -534,6 +534,9 @@ class Ref(Message):
     invalid: int = _f("int", "invalid messages this agent dropped so far", lo=0)
     payloads: tuple = _f("blobs", "radio transmissions of this frame: encoded pose messages "
                          "(possibly none)", default=())
+    used: tuple = _f("ints", "ids of the neighbours the last control step used (within "
+                     "D_p; for UVDAR the ids the detections gave); empty when none or when "
+                     "the sensing mode cannot tell", lo=-1, default=())
     rx_src: tuple = _f("ints", "poses this step received: sender of each", lo=0, default=())
     rx_seq: tuple = _f("ints", "... its sequence number", lo=0, default=())
     rx_tx_s: tuple = _f("floats", "... the sim time it went on the air (rx tx_s; the pose's "

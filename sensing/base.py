@@ -71,6 +71,12 @@ class SensingMode(ABC):
         """(range m, bearing rad counter-clockwise from the body x axis) of each
         neighbour the agent senses at ``odom.t``; empty arrays when none."""
 
+    def neighbour_ids(self, stack: AgentStack, odom: Odom) -> tuple[int, ...]:
+        """The id of each neighbour :meth:`relative` returns, in its order (what the ref's
+        ``used`` lists of those the law used); () when the mode cannot tell (then ``used``
+        stays empty)."""
+        return ()
+
     def detected(self, stack: AgentStack, t: float) -> None:
         """A detection message (``stack.detections``) arrived at ``t``; a mode that
         senses by detections keeps what it needs of them here."""

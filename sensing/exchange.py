@@ -36,5 +36,8 @@ class ExchangeSensing(SensingMode):
         xy[:, 1] = [p.y for p in poses]
         return flocking.range_bearing_exchange((odom.x, odom.y), odom.yaw, xy)
 
+    def neighbour_ids(self, stack: AgentStack, odom: Odom) -> tuple[int, ...]:
+        return tuple(sorted(stack.neighbours))
+
 
 SENSING_MODES.register("exchange", ExchangeSensing())

@@ -56,6 +56,9 @@ class UvdarSensing(SensingMode):
         body = np.array([[d["x"], d["y"]] for _, d in held], dtype=float)
         return flocking.range_bearing_body(body)
 
+    def neighbour_ids(self, stack: AgentStack, odom: Odom) -> tuple[int, ...]:
+        return tuple(int(d["id"]) for _, d in self._held(stack, odom.t))
+
     def input_ages(self, stack: AgentStack, t: float) -> list[float]:
         if stack.detections_t >= 0:
             return [t - stack.detections_t]

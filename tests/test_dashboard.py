@@ -488,6 +488,25 @@ def test_faults_set_and_cleared_by_events() -> None:
     assert b.snapshot().agents[1].faults == ()
 
 
+def test_overlapping_faults_end_one_by_one() -> None:
+    """A review: the end of one fault (gnss 6-10 s) cleared the agent's others (wind
+    7-17 s): the faults column said none while the wind blew. Events with a fault id end
+    that fault only."""
+    def fault(t: float, fid: int, phase: str, kind: str) -> Event:
+        text = f"fault {fid}: {kind} on agent 1" if phase == "start" else f"end of fault {fid} ({kind})"
+        return Event(t=t, kind="fault", id=1, text=text,
+                     data={"fault": fid, "phase": phase, "kind": kind, "targets": [1]})
+
+    b = flock(2, t_end_s=1.0)
+    b.ingest(fault(6.0, 0, "start", "gnss"))
+    b.ingest(fault(7.0, 1, "start", "wind"))
+    assert b.snapshot().agents[1].faults == ("fault 0: gnss on agent 1", "fault 1: wind on agent 1")
+    b.ingest(fault(10.0, 0, "end", "gnss"))
+    assert b.snapshot().agents[1].faults == ("fault 1: wind on agent 1",)
+    b.ingest(fault(17.0, 1, "end", "wind"))
+    assert b.snapshot().agents[1].faults == ()
+
+
 def test_stale_agent_and_input_age() -> None:
     b = flock(2, t_end_s=1.0)
     b.ingest(ref(1.0, 0, input_age_s=0.5))

@@ -279,3 +279,65 @@ def test_encoded_feed_is_the_json_of_the_dict_feed_byte_for_byte(uvdar: bool) ->
     assert len(scenes) >= 25  # every due frame's scene differs (positions move)
     assert any(b'"deletions":[{' in s for s in scenes)  # departures were drawn
     assert any(b"FAULT" in s for s in scenes)
+
+
+@pytest.mark.parametrize("encoded", [False, True])
+def test_links_are_the_neighbours_the_step_used_not_the_poses_it_just_received(
+        encoded: bool) -> None:
+    """A review: links/K drew the senders of the poses received in that one step (none in
+    4 of 5 steps at 2 Hz exchange and 10 Hz control) while /order said 3 were used. A ref
+    lists who its step used (``used``); links/K draws those."""
+    import json
+
+    feed = FoxgloveFeed(SETUP)
+    ref = Ref(k=0, t=0.0, id=0, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming", neighbours=3,
+              input_age_s=0.3, invalid=0, used=(1, 2, 3))  # heard nothing new this step
+    feed.feed(ref)
+    truth = _truth(1, (0, 1, 2, 3))
+    out = ({t: json.loads(d) for t, d in feed.feed_encoded(truth)} if encoded
+           else dict(feed.feed(truth)))
+    assert _links(out, 0) == [4.0, 8.0, 12.0]
+    assert out[ORDER_TOPIC]["neighbours"]["0"] == 3
+
+
+@pytest.mark.parametrize("encoded", [False, True])
+def test_overlapping_faults_end_one_by_one_and_a_lost_uav_is_drawn_lost(encoded: bool) -> None:
+    """A review: the end of any fault cleared all of the UAV's faults (gnss 6-10 s and wind
+    7-17 s on UAV 1: green, 'swarming', from 10 s while the wind blew), the label named the
+    fault's id, not its kind; and a crashed UAV, whose body falls for a while in the truth,
+    was drawn 'swarming' with its last neighbours and counted alive in /order."""
+    import json
+
+    def frame(f: FoxgloveFeed, k: int, ids: tuple[int, ...]) -> dict:
+        truth = _truth(k, ids)
+        return ({t: json.loads(d) for t, d in f.feed_encoded(truth)} if encoded
+                else dict(f.feed(truth)))
+
+    def label(out: dict, i: int) -> str:
+        [ent] = [e for e in out[SCENE_TOPIC]["entities"] if e["id"] == f"uav/{i}"]
+        return ent["texts"][0]["text"]
+
+    def fault(t: float, fid: int, phase: str, kind: str, target: int) -> Event:
+        text = (f"fault {fid}: {kind} on agent {target}" if phase == "start"
+                else f"end of fault {fid} ({kind})")
+        return Event(t=t, kind="fault", id=target, text=text,
+                     data={"fault": fid, "phase": phase, "kind": kind, "targets": [target]})
+
+    feed = FoxgloveFeed(SETUP)
+    ids = (0, 1, 2)
+    feed.feed(fault(0.0, 0, "start", "gnss", 1))
+    feed.feed(fault(0.0, 1, "start", "wind", 1))
+    assert "FAULT gnss+wind" in label(frame(feed, 1, ids), 1)
+    feed.feed(fault(0.1, 0, "end", "gnss", 1))
+    out = frame(feed, 2, ids)
+    assert label(out, 1) == "1 FAULT wind"  # the wind still blows (no ref: no state)
+    feed.feed(fault(0.2, 1, "end", "wind", 1))
+    assert label(frame(feed, 3, ids), 1) == "1"
+    # agent 2 lost (a crash): still in the truth while it falls
+    feed.feed(Ref(k=3, t=0.3, id=2, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                  neighbours=2, input_age_s=0.1, invalid=0, used=(0, 1)))
+    feed.feed(Event(t=0.35, kind="lost", id=2, text="agent 2 lost (crash fault 3)"))
+    out = frame(feed, 4, ids)
+    assert label(out, 2) == "2 lost" and _links(out, 2) == []
+    assert out[ORDER_TOPIC]["alive"] == 2 and "2" not in out[ORDER_TOPIC]["neighbours"]
+    assert {"uav/2"} <= {e["id"] for e in out[SCENE_TOPIC]["entities"]}  # the body is there

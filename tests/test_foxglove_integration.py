@@ -63,6 +63,22 @@ def test_run_mcap_carries_the_scene_and_a_sigkilled_uav_is_deleted(tmp_path: Pat
             assert deleted_at is None
             deleted_at = t
     assert deleted_at is not None, "the SIGKILLed UAV's entity was never deleted"
+    # links/K are the neighbours K's last control step used: as many as /order counts
+    # (a review: the senders of the poses that one step received, none in half the frames)
+    order_at = {round(o["t"], 6): o for o in by_topic[ORDER_TOPIC]}
+    compared = with_links = 0
+    for scene in scenes:
+        t = _t(scene["entities"][0]["timestamp"])
+        if deleted_at - 1.0 <= t <= deleted_at + 3.0 or t not in order_at:
+            continue  # the SIGKILLed UAV's pose is held by the others for stale_s (2 s)
+        for e in scene["entities"]:
+            if e["id"].startswith("links/"):
+                k = e["id"].split("/")[1]
+                drawn = len(e["lines"][0]["points"]) - 1 if e["lines"] else 0
+                assert drawn == order_at[t]["neighbours"][k], (t, k, e["lines"])
+                compared += 1
+                with_links += drawn > 0
+    assert compared > 300 and with_links > 100, (compared, with_links)
     assert 2 in truth_ids[round(deleted_at - 0.1, 6)] and 2 not in truth_ids[deleted_at]
     # the transform of each UAV is its truth pose
     last_truth = [o for _topic, ty, o in records if ty == "truth"][-1]
