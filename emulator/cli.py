@@ -505,6 +505,15 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "experiment":
         from emulator.experiment import runner
 
+        if os.environ.get(ENV_SET, "").strip():
+            # each run's scenario is its cell's, resolved from the file and recorded in
+            # experiment.json; applied again by every run, the variable made the runs fly
+            # other scenarios than the ones the results name (a review)
+            raise config.ConfigError(
+                f"{ENV_SET} is set ({os.environ[ENV_SET][:120]!r}): an experiment's runs "
+                "are its file's cells; put those values in the file's [experiment.set] "
+                f"table (or its grid), or unset {ENV_SET}")
+
         return runner.run(runner.Options(
             file=args.file, out=args.out, jobs=args.jobs, resume=args.resume, clock=args.clock,
             seeds=args.seeds, executor=args.executor, scheduler=args.scheduler, engine=args.engine,

@@ -218,6 +218,35 @@ def test_results_csv_and_summary_from_synthetic_reports(tmp_path: Path) -> None:
     stale = runner.run_dir(out, exp.cells[0].name, 1) / "scenario.json"
     stale.write_text(json.dumps(exp.cells[1].scenario_for(1).to_dict()))
     assert [r.status for r in runner.collect_rows(exp, out)][:2] == ["pending", "ok"]
+    # a run that failed at its start, before it wrote its scenario.json (refused), is
+    # failed with its error, not pending (a review: "0 failed", exit 0)
+    refused = runner.run_dir(out, exp.cells[0].name, 2)
+    (refused / "scenario.json").unlink()
+    (refused / "report.json").unlink()
+    runner._record(refused, executors.RunOutcome(exp.cells[0].name, 2, "failed",
+                                                 "swarmemu run exited with status 2", 0.4))
+    row = runner.collect_rows(exp, out)[1]
+    assert (row.status, row.error) == ("failed", "swarmemu run exited with status 2")
+
+
+def test_an_experiment_refuses_what_every_run_would_refuse_or_redo(tmp_path: Path) -> None:
+    """A review: SWARMEMU_SET was applied again by every run, on top of its cell (5 UAVs
+    flew where experiment.json said 3), and SWARMEMU_SECURE with --engine inprocess failed
+    every run one by one. Both are refused before anything is written."""
+    exp = write(tmp_path, 'seeds = "1-2"\n[experiment.set]\n"swarm.n" = 3\n')
+    for env, args, message in (
+            ({"SWARMEMU_SET": "swarm.n=5"}, (), "SWARMEMU_SET is set ('swarm.n=5'): an "
+             "experiment's runs are its file's cells"),
+            ({"SWARMEMU_SECURE": "1"}, ("--engine", "inprocess"),
+             "--engine inprocess has no bus to secure, and SWARMEMU_SECURE is set")):
+        r = subprocess.run([sys.executable, "-m", "emulator.cli", "experiment", str(exp),
+                            "--out", str(tmp_path / "out"), *args], cwd=ROOT,
+                           capture_output=True, text=True, timeout=120,
+                           env={**os.environ, **env})
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().splitlines()[-1].startswith(
+            f"swarmemu experiment: error: {message}"), r.stderr
+        assert not (tmp_path / "out").exists()
 
 
 def test_two_key_grid_gets_heatmaps_and_per_key_plots(tmp_path: Path) -> None:

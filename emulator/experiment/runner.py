@@ -240,6 +240,10 @@ def run(opts: Options, stop: threading.Event | None = None) -> int:
         raise ConfigError(f"--engine inprocess runs lockstep only, and this experiment's runs "
                           f"use run.clock = {_clocks(exp)}: pass --clock lockstep, or "
                           "--engine processes")
+    if opts.engine == "inprocess" and os.environ.get("SWARMEMU_SECURE", "") not in ("", "0"):
+        # every run would refuse it: say so once, before any run (a review)
+        raise ConfigError("--engine inprocess has no bus to secure, and SWARMEMU_SECURE is set "
+                          "(every run would refuse it): unset it, or use --engine processes")
     out = opts.out or Path("runs") / exp.name
     jobs = opts.jobs if opts.jobs is not None else (exp.jobs or spec.default_jobs())
     if not 1 <= jobs <= 1024:
@@ -357,7 +361,10 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
                 o = {"status": "pending", "error": "", "wall_s": None}
             status = o.get("status", "pending")
             metrics: dict[str, Any] = {}
-            never_started = status == "interrupted" and not (rd / "scenario.json").exists()
+            # a run that never got as far as its scenario.json (stopped before it started,
+            # or failed at its start: refused) is what its outcome says, not pending
+            never_started = (status in ("interrupted", "failed")
+                             and not (rd / "scenario.json").exists())
             if (status != "pending" and not never_started
                     and not _same_scenario(rd, cell.scenario_for(seed).to_dict())):
                 # a run of an earlier version of the file (not yet re-run): not this cell's
