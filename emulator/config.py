@@ -453,6 +453,15 @@ def _validate_cross(s: Scenario) -> None:
         raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
                           f"run.physics_dt_s ({s.run.physics_dt_s})")
     _frame_fit(s)
+    if s.swarm.placement == "grid" and s.swarm.spacing_m:
+        # found at load, not when the world places the swarm (a review: a run started,
+        # and the in-process engine left a half-written log behind)
+        d_des, d_p = s.flocking.d_des_m, s.flocking.d_p_m
+        if not d_des < s.swarm.spacing_m <= d_p:
+            raise ConfigError(f"swarm.spacing_m: {s.swarm.spacing_m:g} m is out of range; "
+                              f"accepted (d_des, D_p] = ({d_des:g}, {d_p:g}] m "
+                              "(flocking.d_des_m, flocking.lambda_ x d_des_m), or 0 for "
+                              "the default")
     s.vehicle.limits()  # 'custom' needs its four limits
     for i, pair in enumerate(s.uvdar.frequencies_hz):
         if not (isinstance(pair, list) and len(pair) == 2

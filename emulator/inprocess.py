@@ -167,6 +167,14 @@ class InProcessEngine:
         (out_dir / "scenario.json").write_text(json.dumps(scenario.to_dict(), indent=2) + "\n")
         # the log and the report first: they hear each sample before what it causes
         self.recorder = McapRecorder(out_dir / "run.mcap", scenario, run_id)
+        try:
+            self._build(scenario, run_id, show)
+        except BaseException:
+            self.recorder.finish()  # a readable (empty) log, not a half-written file
+            raise
+
+    def _build(self, scenario: Scenario, run_id: str, show: str) -> None:
+        keys, bus, stop = self.keys, self.bus, self.stop
         bus.subscribe(keys.all(), self._record)
         self.builder = ReportBuilder(scenario, run_id=run_id)
         self.truths: dict[int, Truth] = {}

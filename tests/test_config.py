@@ -194,6 +194,10 @@ def test_bad_scenario_names_the_key_path(raw: dict, path: str) -> None:
     ({"run": {"bogus": 1}}, "duration_s"),                 # lists the accepted keys
     ({"bogus": {}}, "flocking"),                            # lists the accepted sections
     ({"uvdar": {"cameras": "x"}}, "'two_sided'"),
+    # across sections, at load (a review: found only when the world placed the swarm)
+    ({"flocking": {"d_des_m": 1.0}, "swarm": {"spacing_m": 1.0}},
+     "swarm.spacing_m: 1 m is out of range; accepted (d_des, D_p] = (1, 1.8] m"),
+    ({"swarm": {"spacing_m": 11.0}}, "accepted (d_des, D_p] = (6, 10.8] m"),
 ])
 def test_error_says_what_is_accepted(raw: dict, accepted: str) -> None:
     with pytest.raises(ConfigError, match=re.escape(accepted)):
