@@ -42,6 +42,7 @@ from emulator.logformat import (
     settle_uvdar_cov,
 )
 from emulator.proc import settle_heap
+from sensing import sensing_mode
 
 _LOG = logging.getLogger("swarmemu.record")
 #: a chunk closes at least this often (wall s): what a SIGKILLed recorder can lose. Each
@@ -333,7 +334,10 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
                     with lock:  # a quiet second still flushes what came in
                         if rec is not None and not rec.finished:
                             rec.flush_if_due()
-                if done.is_set():
+                if done.is_set() and sensing_mode(scenario).uses_radio:
+                    # without a radio there is no netem, and the summary is the last
+                    # message: waiting for netem's final statistics (or the world's
+                    # departure, which waits for ours) held every UVDAR run 5 s (a review)
                     wait_for_the_last(final, producers_gone, stop, PRODUCERS_GRACE_S,
                                       linger_s)
                 alive.undeclare()

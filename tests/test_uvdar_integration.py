@@ -52,3 +52,7 @@ def test_two_cameras_run_to_the_end_and_count_blind_spot_frames(tmp_path: Path,
     assert 0 < report["blind_spot_frames"] <= swarm_frames
     assert report["blind_spot_fraction"] == pytest.approx(
         report["blind_spot_frames"] / swarm_frames)
+    # a run without a radio has no netem: the recorder ends on the summary, and the world,
+    # which waits for it to leave, ends at once (a review: each waited 5 s for the other)
+    world_log = (tmp_path / "logs" / "world.log").read_text()
+    assert "the recorder did not leave" not in world_log, world_log[-1000:]

@@ -270,8 +270,9 @@ class WorldServer:
         without a recorder in the run there is nothing to wait for."""
         with self._lock:
             recording = "recorder" in self.roles_alive
-        if recording:
-            self.recorder_gone.wait(DRAIN_S)
+        if recording and not self.recorder_gone.wait(DRAIN_S):
+            _LOG.warning("the recorder did not leave within %g s of the summary (it waits "
+                         "for netem's final statistics); ending without it", DRAIN_S)
 
     def _tell_joins(self, joined: Iterable[int]) -> None:
         """The "join" event (t = 0) of each agent not told yet, in id order, as far as
