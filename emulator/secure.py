@@ -6,7 +6,7 @@ lets each role do exactly what its process does and nothing else:
 - ``agentK`` puts only its ``ref`` (under ``swarm/<run>/agent/K/``), subscribes only to its
   own inputs (``odom``, ``rx``, ``uvdar``, ``hello``) and the run's ``summary``, holds only the
   liveliness token ``alive/agent/K`` and may ask the world's ``join`` queryable;
-- ``world``, ``netem`` and ``recorder`` get their roles (DESIGN.md "Key expressions");
+- ``world``, ``netem`` and ``recorder`` get their roles (docs/protocol.md "Key expressions");
 - ``dashboard`` and ``launcher`` (the supervising `swarmemu run`) only subscribe; the
   launcher may also put ``netem/set`` (`swarmemu netem set` with its credentials);
 - ``joiner`` may only ask ``join`` (compose: an agent replica before it has an id).

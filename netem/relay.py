@@ -47,6 +47,11 @@ def parse_assignments(items: list[str]) -> dict[str, Any]:
     for item in items:
         if "=" not in item:
             raise ConfigError(f"netem set {item!r}: expected KEY=VALUE, e.g. loss=0.3")
+        name = item.split("=", 1)[0].strip()
+        if "." in name and not name.startswith("network."):
+            raise ConfigError(f"netem set {item!r}: only [network] keys change live (e.g. "
+                              "loss=0.3 or network.loss=0.3); other sections are the "
+                              "scenario's, set before the run (--set)")
         (_, key), value = parse_override(f"network.{item}" if not item.startswith("network.")
                                          else item, what="netem set")
         changes[key] = value
@@ -189,6 +194,12 @@ class NetemRelay:
             except queue.Empty:
                 return
             try:
+                n = self.sc.swarm.n  # the relay knows the swarm, `netem set` does not
+                for i, group in enumerate(changes.get("partitions") or ()):
+                    for a in group if isinstance(group, list) else ():
+                        if isinstance(a, int) and not 0 <= a < n:
+                            raise ConfigError(f"network.partitions[{i}]: agent id {a} out of "
+                                              f"range [0, {n - 1}]")
                 self.model.update(**changes)
                 msg = f"netem set {text.strip()}"
             except ConfigError as e:

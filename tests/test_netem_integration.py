@@ -56,6 +56,12 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
                              cwd=ROOT, capture_output=True, text=True, timeout=30)
         assert cli.returncode == 0, cli.stderr
         assert "partitions" in cli.stdout
+        # an id the swarm does not have passes the CLI's check (it knows no swarm.n) and is
+        # rejected by the relay (a review: it was applied)
+        bad = subprocess.run(swarmemu_cmd("netem", "set", "partitions=[[0,99],[1]]",
+                                          "--run", run_id, "--connect", endpoint),
+                             cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert bad.returncode == 0, bad.stderr
         out, err = run.communicate(timeout=60)
         assert run.returncode == 0, err[-2000:]
     finally:
@@ -81,7 +87,10 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
     assert any(e["kind"] == "netem" and "partitions" in e["text"] for e in report["events"])
     _, records, _ = read_mcap(tmp_path / "run.mcap")
     sets = [obj for topic, kind, obj in records if kind == "netem_set"]
-    assert len(sets) == 1 and json.loads(sets[0]["text"]) == {"partitions": [[0, 1], [2, 3]]}
+    assert [json.loads(x["text"]) for x in sets] == [{"partitions": [[0, 1], [2, 3]]},
+                                                     {"partitions": [[0, 99], [1]]}]
+    assert [e["text"] for e in report["events"] if "rejected" in e["text"]] == [
+        "netem set rejected: network.partitions[0]: agent id 99 out of range [0, 3]"]
 
 
 @pytest.mark.parametrize(("assignment", "message"), [
@@ -89,6 +98,7 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
     ("loss=2", "network.loss: 2.0 is out of range; accepted [0.0, 1.0]"),
     ("jitter_dist=\"cauchy\"", "network.jitter_dist: 'cauchy' is not accepted; expected one of"),
     ("partitions=[[0,1],[1,2]]", "network.partitions[1]: agent 1 is in two groups"),
+    ("run.seed=3", "netem set 'run.seed=3': only [network] keys change live"),
 ])
 def test_netem_set_is_validated_against_the_schema_before_sending(assignment: str,
                                                                   message: str) -> None:
