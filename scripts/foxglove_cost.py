@@ -1,10 +1,17 @@
-"""The recorder's added cost of the Foxglove channels, measured on a finished run's log.
+"""The recorder's added cost of the Foxglove channels, measured on the wire messages of a run.
 
-    .venv/bin/python scripts/foxglove_cost.py runs/<id>/run.mcap
+    .venv/bin/python scripts/foxglove_cost.py [SCENARIO] [KEY=VALUE ...]
 
-Bytes: what the four channels add to the MCAP's message data, per sim second. CPU: the
-recorder's own writing of every raw message of the log into a new MCAP, with and without
-the Foxglove channels (best of 3, process CPU time), per sim second of the run.
+SCENARIO defaults to scenarios/thesis_exchange.toml; KEY=VALUE are `--set` overrides
+(e.g. run.duration_s=60). The script runs the scenario once with the in-process engine
+(the same messages a distributed lockstep run's recorder gets, in the same order) and
+keeps every message on the bus. Bytes: what the Foxglove channels (/scene, /tf, /order,
+/events) add to the log's message data, per sim second. CPU: the recorder's own writing
+of those wire messages into a new MCAP, with and without the Foxglove channels (best of
+3, process CPU time), per sim second of the run.
+
+A log cannot be measured this way after the fact: its `rx` records hold deliveries
+(sender, sequence), not the bytes netem delivered (docs/logs.md).
 """
 
 from __future__ import annotations
@@ -15,35 +22,42 @@ import tempfile
 import time
 from pathlib import Path
 
-from emulator.config import from_dict
+from mcap.reader import make_reader
+
+from emulator import config, inprocess
 from emulator.foxglove_scene import CHANNELS
-from emulator.keys import Keys
-from emulator.protocol import MESSAGE_TYPES
 from emulator.recorder import McapRecorder
-from emulator.report import read_mcap
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def main(path: Path) -> None:
-    meta, records, _ = read_mcap(path)
-    scenario = from_dict(json.loads(meta["scenario"]))
-    run_id = meta["run_id"]
-    keys = Keys(run_id)
-    raw: list[tuple[str, bytes]] = []
-    fox_bytes = other_bytes = 0
-    sim_s = 0.0
-    for topic, type_name, obj in records:
-        size = len(json.dumps(obj, separators=(",", ":")))
-        if topic in CHANNELS:
-            fox_bytes += size
-            continue
-        other_bytes += size
-        cls = MESSAGE_TYPES.get(type_name)
-        if cls is None or type_name == "netem_set":
-            continue
-        raw.append((topic, cls.from_json(obj).encode()))
-        if type_name == "truth":
-            sim_s = max(sim_s, obj["t"])
-    assert all(keys.message_type(k) for k, _ in raw[:10])
+def main(argv: list[str]) -> int:
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    path = Path(argv[0]) if argv and "=" not in argv[0] else ROOT / "scenarios/thesis_exchange.toml"
+    overrides = [a for a in argv if "=" in a]
+    scenario = config.load(path, overrides)
+    wire: list[tuple[str, bytes]] = []
+    put = inprocess.LocalBus.put
+
+    def tap(self: inprocess.LocalBus, key: str, payload: bytes) -> None:
+        wire.append((key, payload))
+        put(self, key, payload)
+
+    inprocess.LocalBus.put = tap  # type: ignore[method-assign]
+    with tempfile.TemporaryDirectory() as d:
+        run_id = "fgcost"
+        report = inprocess.run(scenario, Path(d), run_id, figures=False)
+        fox_bytes = other_bytes = 0
+        with open(Path(d) / "run.mcap", "rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages():
+                if channel.topic in CHANNELS:
+                    fox_bytes += len(message.data)
+                else:
+                    other_bytes += len(message.data)
+    inprocess.LocalBus.put = put  # type: ignore[method-assign]
+    sim_s = report["sim_duration_s"]
 
     def cpu(with_foxglove: bool) -> float:
         best = float("inf")
@@ -53,7 +67,7 @@ def main(path: Path) -> None:
                 if not with_foxglove:
                     rec.write_foxglove = lambda msg, wall_ns: None  # type: ignore[method-assign]
                 t0 = time.process_time()
-                for key, payload in raw:
+                for key, payload in wire:
                     rec.write(key, payload, 0)
                 rec.finish()
                 best = min(best, time.process_time() - t0)
@@ -61,14 +75,15 @@ def main(path: Path) -> None:
 
     with_fox, without = cpu(True), cpu(False)
     print(json.dumps({
-        "sim_s": sim_s, "messages": len(raw),
+        "sim_s": sim_s, "messages": len(wire),
         "foxglove_bytes_per_sim_s": round(fox_bytes / sim_s),
         "other_bytes_per_sim_s": round(other_bytes / sim_s),
         "foxglove_share_of_bytes": round(fox_bytes / (fox_bytes + other_bytes), 3),
         "recorder_cpu_s_without": round(without, 2), "recorder_cpu_s_with": round(with_fox, 2),
         "added_cpu_ms_per_sim_s": round((with_fox - without) / sim_s * 1e3, 2),
     }, indent=2))
+    return 0
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    sys.exit(main(sys.argv[1:]))
