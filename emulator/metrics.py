@@ -54,9 +54,13 @@ def steady_state(psi: Sequence[float], window: int = 100) -> float:
     return float(tail.mean()) if tail.size else 0.0
 
 
-def thesis_steady_state(psi: Sequence[float], window: int = 100) -> float:
+def thesis_steady_state(psi: Sequence[float], window: int = 100) -> float | None:
     """The thesis's own formula: the sum of the last ``window + 1`` samples divided by
-    ``window`` (why it reports 1.0097). Reported beside the true mean, never instead."""
+    ``window`` (why it reports 1.0097). Reported beside the true mean, never instead.
+    None for fewer than ``window + 1`` samples (a run under 100 s of swarming), where the
+    formula is not defined (a review: 60 s gave 0.47 beside mu 0.77)."""
+    if len(psi) < window + 1:
+        return None
     return float(np.sum(np.asarray(psi[-(window + 1):], dtype=float)) / window)
 
 

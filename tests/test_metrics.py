@@ -85,6 +85,8 @@ def test_step_series_hand_computed() -> None:
     assert mu == 1.0
     assert settling_time(psi, mu) == 50.0
     assert thesis_steady_state(psi) == pytest.approx(101.0 / 100.0, abs=1e-12)
+    # under 101 samples (100 s of swarming) the thesis's formula is not defined
+    assert thesis_steady_state(psi[:100]) is None and steady_state(psi[:100]) > 0.5
 
 
 def test_late_single_dip() -> None:
