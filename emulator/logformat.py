@@ -177,6 +177,24 @@ def _record_types() -> dict[str, RecordType]:
     return types
 
 
+def batch_schema(of: str) -> dict[str, Any]:
+    """The ``batch`` schema of a channel of ``of`` records: ``cols`` typed field by field
+    (each an array of the field's values, one per row), so a reader such as Foxglove
+    knows every column's type (a review: ``cols`` was an untyped object)."""
+    import copy
+
+    schema = copy.deepcopy(RECORD_TYPES["batch"].schema)
+    props = RECORD_TYPES[of].schema["properties"]
+    schema["properties"]["of"] = {**schema["properties"]["of"], "const": of}
+    schema["properties"]["cols"] = {
+        "type": "object", "description": f"per field of the {of} records (in their order), "
+        "its value in each row; a column listed in `mm` holds whole millimetres",
+        "properties": {name: {"type": "array", "description": p.get("description", ""),
+                              "items": {k: v for k, v in p.items() if k != "description"}}
+                       for name, p in props.items()}}
+    return schema
+
+
 #: per-agent record types written a frame at a time as ``batch`` records
 BATCHED = ("odom", "uvdar", "ref", "rx")
 #: columns whose values are arrays on the 1 mm grid (the world rounds detections to it)

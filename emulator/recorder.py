@@ -37,6 +37,7 @@ from emulator.logformat import (
     RECORD_TYPES,
     LogTransform,
     batch_record,
+    batch_schema,
     batch_topic,
     batchable,
     settle_uvdar_cov,
@@ -130,17 +131,21 @@ class McapRecorder:
     def invalid(self) -> int:
         return self.transform.invalid
 
-    def _schema(self, type_name: str) -> int:
-        if type_name not in self._schemas:
-            self._schemas[type_name] = self.writer.register_schema(
-                name=f"swarmemu.{type_name}", encoding="jsonschema",
-                data=_compact(RECORD_TYPES[type_name].schema))
-        return self._schemas[type_name]
+    def _schema(self, type_name: str, of: str | None = None) -> int:
+        """The schema of ``type_name``'s records; a ``batch`` of ``of`` records has its
+        own, with its columns typed (logformat.batch_schema)."""
+        key = type_name if of is None else f"{type_name}/{of}"
+        if key not in self._schemas:
+            schema = RECORD_TYPES[type_name].schema if of is None else batch_schema(of)
+            self._schemas[key] = self.writer.register_schema(
+                name=f"swarmemu.{type_name}", encoding="jsonschema", data=_compact(schema))
+        return self._schemas[key]
 
     def _channel(self, topic: str, type_name: str) -> int:
         if topic not in self._channels:
+            of = topic.rsplit("/", 1)[-1] if type_name == "batch" else None
             self._channels[topic] = self.writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=self._schema(type_name),
+                topic=topic, message_encoding="json", schema_id=self._schema(type_name, of),
                 metadata={"type": type_name})
         return self._channels[topic]
 

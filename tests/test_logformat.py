@@ -11,6 +11,7 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
+import jsonschema
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -338,8 +339,16 @@ def test_standard_reader_opens_each_compression(tmp_path: Path, compression: str
             topics[channel.topic] = topics.get(channel.topic, 0) + 1
             obj = json.loads(message.data)
             assert schema is not None and schema.encoding == "jsonschema"
+            # every message validates against its channel's schema; a batch's columns are
+            # typed field by field (a review: `cols` was an untyped object for Foxglove)
+            jsonschema.Draft7Validator(json.loads(schema.data)).validate(obj)
             if channel.metadata.get("type") == "batch":  # a frame of both agents' records
                 assert obj["of"] == channel.topic.rsplit("/", 1)[1]
+                cols = json.loads(schema.data)["properties"]["cols"]["properties"]
+                assert set(obj["cols"]) <= set(cols) and cols["id"]["items"]["type"] == "integer"
+                if obj["of"] == "ref":
+                    pose = cols["tx"]["items"]["items"]["properties"]  # decoded broadcasts
+                    assert pose["x"]["type"] == "number" and pose["src"]["type"] == "integer"
                 rows[obj["of"]] = rows.get(obj["of"], 0) + obj["rows"]
                 assert sorted(obj["cols"]["id"]) == [0, 1]
     assert topics[f"{KEY}/truth"] == 50 and topics[f"{KEY}/batch/ref"] == 50
