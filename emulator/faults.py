@@ -21,6 +21,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from emulator.errors import ConfigError
+from emulator.registry import Registry
 
 #: owners of fault kinds
 LAUNCHER, WORLD, NETEM = "launcher", "world", "netem"
@@ -119,8 +120,48 @@ class Fault:
     def check(self, path: str) -> None:
         """Cross-key rules of the kind (overridden)."""
 
+    # --- what a kind does: hooks for a kind added as a plugin ---------------------------
+    # The built-in kinds act through their owners' own code (world/faults.py,
+    # netem/faults.py, emulator/procfaults.py); a kind added in its own module acts
+    # through these, which its owner calls (docs/extending.md, "A fault kind"). Each is
+    # called only when a registered kind overrides it.
+    def world_start(self, faults: Any, live: list[int], k: int, t: float) -> None:
+        """The world, at the fault's first frame k (sim time t): ``live`` are its targets
+        still flying; ``faults`` is the world's :class:`world.faults.WorldFaults` (its
+        ``gust`` per agent, its ``model``, its ``emit`` of events)."""
+
+    def world_end(self, faults: Any, k: int, t: float) -> None:
+        """The world, at the fault's end frame (never for one that lasts to the end)."""
+
+    def world_odometry(self, agent: int, since_s: float, sample: Any,
+                       rng: np.random.Generator) -> Any:
+        """The world, each frame the fault is active, for each target: the odometry the
+        agent gets instead of ``sample`` (a :class:`world.model.OdomSample`);
+        ``since_s``: sim time since the fault's start; ``rng``: the world's fault stream
+        (draws from it keep lockstep runs deterministic)."""
+        return sample
+
+    def netem_delivery(self, src: int, dst: int, rng: np.random.Generator) -> float | None:
+        """netem, each frame the fault is active, for each delivery from or to one of its
+        targets (every delivery for an untargeted kind): None drops it, else an extra
+        delay in s (0: delivered as it is). ``rng``: netem's fault stream."""
+        return 0.0
+
+
+def overrides(cls: type[Fault], hook: str) -> bool:
+    """Whether kind ``cls`` defines its own ``hook`` (a plugin kind's effect)."""
+    return getattr(cls, hook) is not getattr(Fault, hook)
+
+
+def kinds_with(hook: str) -> tuple[str, ...]:
+    """The registered kinds that define their own ``hook``."""
+    return tuple(name for name, cls in FAULT_KINDS.items() if overrides(cls, hook))
+
 
 _COMMON = {f.name for f in dataclasses.fields(Fault)}
+#: a kind-specific key of a fault kind's spec (its doc, unit, accepted range, default):
+#: what a kind added in its own module declares its keys with
+fault_key = _k
 #: table keys every kind accepts
 COMMON_KEYS = ("at_s", "kind", "target", "duration_s")
 
@@ -131,11 +172,13 @@ def _plain(v: Any) -> Any:
     return v
 
 
-FAULT_KINDS: dict[str, type[Fault]] = {}
+#: fault kind -> its spec class, in registration order (docs/faults.md lists them)
+FAULT_KINDS: Registry[type[Fault]] = Registry("faults[].kind")
 
 
 def register(cls: type[Fault]) -> type[Fault]:
-    FAULT_KINDS[cls.KIND] = cls
+    """Class decorator: register a fault kind under its ``KIND``."""
+    FAULT_KINDS.register(cls.KIND, cls)
     return cls
 
 
@@ -482,7 +525,7 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
             raise ConfigError(f"{name}: the value is nested too deeply") from None
 
     table: dict[str, Any] = {"kind": kind}
-    cls = FAULT_KINDS.get(kind)
+    cls = FAULT_KINDS.get(kind) if kind in FAULT_KINDS else None
     if target is not None and cls is not None and not cls.TARGETED:
         raise ConfigError(f"--target: a {kind} fault has no target (it acts on the whole "
                           "swarm); drop --target")
@@ -558,7 +601,8 @@ def silenced_agents(fault_events: Iterable[Mapping[str, Any]], n: int) -> frozen
     agent for an untargeted one (a partition)."""
     out: set[int] = set()
     for data in fault_events:
-        cls = FAULT_KINDS.get(data.get("kind", ""))
+        kind = data.get("kind", "")
+        cls = FAULT_KINDS.get(kind) if kind in FAULT_KINDS else None
         if data.get("phase") != "start" or cls is None or not cls.silences(
                 data.get("params", {})):
             continue

@@ -2,7 +2,8 @@
 
 Each pluggable concept has one :class:`Registry`, defined next to its built-in parts
 (sensing modes in ``sensing/``, loss models in ``netem/loss.py``, delay distributions
-in ``netem/jitter.py``, vehicle models in ``world/vehicle.py``). The scenario schema
+in ``netem/jitter.py``, vehicle models in ``world/vehicle.py``, fault kinds in
+``emulator/faults.py``). The scenario schema
 reads its accepted names from the registry (:class:`RegisteredNames`), so a part
 registered before the scenario is validated is a valid configuration value, and
 ``docs/configuration.md`` lists what is registered. ``docs/extending.md`` walks through

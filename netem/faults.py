@@ -31,7 +31,7 @@ import numpy as np
 
 from emulator.config import Scenario
 from emulator.faults import (PROCESS_KINDS, Fault, Partition, Radio, Schedule, Spoof,
-                             spec_from_event)
+                             kinds_with, spec_from_event)
 from emulator.protocol import Pose, Truth
 from netem.links import Delivery, Netem
 
@@ -46,6 +46,8 @@ class NetemFaults:
         self.rng = np.random.default_rng(np.random.SeedSequence([scenario.run.seed, 0xFA17,
                                                                  0x4E7]))
         self.live: queue.Queue[Fault] = queue.Queue()
+        # kinds added as plugins that act on deliveries (emulator.faults.Fault hooks)
+        self._delivery_kinds = kinds_with("netem_delivery")
         self._base_partitions = [list(g) for g in scenario.network.partitions]
         self._partition: int | None = None  # fault id of the partition in force
         self._spoofers: dict[tuple[int, int], int] = {}  # (fault id, target) -> radio id
@@ -179,6 +181,36 @@ class NetemFaults:
             mine = self._radio_of[agent] = [f for f in now if agent in f.targets]
         return mine
 
+    def _plugin_deliveries(self, deliveries: Sequence[Delivery], t: float, k: int
+                           ) -> list[Delivery]:
+        """What the active faults of plugin kinds (:meth:`Fault.netem_delivery`) leave of
+        ``deliveries``: dropped ones counted as ``fault_lost``, delayed ones held (counted
+        as ``fault_delayed``) and delivered when due, as a radio fault's."""
+        active = self.schedule.active(k, self._delivery_kinds)
+        if not active:
+            return list(deliveries)
+        kept = []
+        for d in deliveries:
+            extra: float | None = 0.0
+            for f in active:
+                if f.TARGETED and d.src not in f.targets and d.dst not in f.targets:
+                    continue
+                more = f.netem_delivery(d.src, d.dst, self.rng)
+                if more is None:
+                    extra = None
+                    break
+                extra += max(0.0, float(more))
+            if extra is None:
+                self.counts["fault_lost"] += 1
+            elif extra > 0:
+                self.counts["fault_delayed"] += 1
+                heapq.heappush(self._held, (t + extra, self._order, d.dst, d.payload,
+                                            d.release_s))
+                self._order += 1
+            else:
+                kept.append(d)
+        return kept
+
     def may_send(self, agent: int, k: int) -> bool:
         """False when the agent's transmitter is muted in frame ``k`` (the frame its ref
         answers)."""
@@ -194,6 +226,8 @@ class NetemFaults:
         time each went on the air)."""
         spoofers = self.spoofer_ids()
         out: dict[int, tuple[list[bytes], list[float]]] = {}
+        if self._delivery_kinds:
+            deliveries = self._plugin_deliveries(deliveries, t, k)
 
         def put(dst: int, payload: bytes, tx_s: float) -> None:
             payloads, times = out.setdefault(dst, ([], []))

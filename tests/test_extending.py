@@ -1,6 +1,6 @@
 """docs/extending.md works: each of its examples, run as written, registers a toy part
-(sensing mode, loss model, delay distribution, vehicle model) that the configuration
-accepts and the emulator then uses."""
+(sensing mode, loss model, delay distribution, vehicle model, fault kinds) that the
+configuration accepts and the emulator then uses."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import dataclasses
 import math
 import re
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -144,3 +145,61 @@ def test_registry_errors_list_the_valid_names() -> None:
         reg.get("c")
     with pytest.raises(ConfigError, match="already registered"):
         reg.register("a", 3)
+
+
+def test_new_fault_kinds_act_through_their_hooks(tmp_path: Path) -> None:
+    """docs/extending.md's fault kinds, run as written: a world-owned kind that bends the
+    odometry and a netem-owned one that drops deliveries, scripted in a scenario and run
+    (in-process: the same parts as the distributed engine)."""
+    from emulator import inprocess
+    from emulator.angles import wrap
+    from emulator.faults import FAULT_KINDS
+    from emulator.report import read_mcap
+
+    namespace: dict[str, Any] = {}
+    # as a module of its own (not under this file's `from __future__ import annotations`)
+    exec(compile(_example("A fault kind"), "docs/extending.md: A fault kind", "exec",
+                 dont_inherit=True), namespace)
+    try:
+        assert "compass" in FAULT_KINDS and "jammer" in FAULT_KINDS
+        with pytest.raises(ConfigError, match=r"faults\[0\]\.offset_rad: .*\[-3.14, 3.14\]"):
+            from_dict({"faults": [{"kind": "compass", "at_s": 1, "target": 0,
+                                   "offset_rad": 9}]})
+        path = tmp_path / "s.toml"
+        path.write_text((ROOT / "scenarios/thesis_exchange.toml").read_text() + """
+[[faults]]
+kind = "compass"
+at_s = 4.0
+duration_s = 3.0
+target = 1
+offset_rad = 0.5
+
+[[faults]]
+kind = "jammer"
+at_s = 4.0
+duration_s = 3.0
+target = 2
+p = 1.0
+""")
+        sc = load(path, ["run.duration_s=10", "run.hover_s=2"])
+        report = inprocess.run(sc, tmp_path, "ext", figures=False)
+    finally:
+        for name in ("compass", "jammer"):
+            if name in FAULT_KINDS:
+                FAULT_KINDS.unregister(name)
+    _, records, complete = read_mcap(tmp_path / "run.mcap")
+    assert complete
+    truth_yaw = {o["k"]: dict(zip(o["ids"], o["yaw"])) for _, ty, o in records if ty == "truth"}
+    off = {o["k"]: wrap(o["yaw"] - truth_yaw[o["k"]][1])
+           for _, ty, o in records if ty == "odom" and o["id"] == 1}
+    assert all(off[k] == pytest.approx(0.5, abs=1e-9) for k in range(40, 70)), off
+    assert all(abs(off[k]) < 1e-9 for k in (*range(0, 40), *range(70, 120)))
+    # the jammer: every delivery from or to agent 2 lost while it jams, counted by netem
+    heard = [(o["k"], src) for _, ty, o in records if ty == "rx"
+             for src in o["src"] if o["id"] == 2 or src == 2]
+    assert heard and not [k for k, _ in heard if 41 <= k <= 70]
+    assert report["network"]["totals"]["fault_lost"] > 0
+    entries = {e["kind"]: e for e in report["faults"]}
+    assert entries["compass"]["params"] == {"offset_rad": 0.5}
+    assert entries["jammer"]["targets"] == [2]
+    assert 2 in report["fidelity"]["not_judged"]  # SILENCES: its links are the experiment

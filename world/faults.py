@@ -32,7 +32,7 @@ from emulator import clock as _clock
 from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.faults import (Crash, Fault, Freeze, Gnss, Restart, Schedule, UvdarFault, Wind,
-                             camera_names, event_data, parse_fault)
+                             camera_names, event_data, kinds_with, parse_fault)
 from world.model import OdomSample, WorldModel
 from sensing import sensing_mode
 
@@ -73,6 +73,8 @@ class WorldFaults:
         # the last one ends
         self._holds: dict[tuple[str, int], set[int]] = {}
         self.gust = model.gust  # per-UAV wind added to [world] wind_mps
+        # kinds added as plugins that bend the odometry (emulator.faults.Fault hooks)
+        self._odometry_kinds = kinds_with("world_odometry")
         self._cams = None
         self._cam_names = camera_names(scenario.uvdar.cameras)
         if scenario.sensing.mode == "uvdar":
@@ -181,6 +183,7 @@ class WorldFaults:
         elif isinstance(spec, Wind):
             for i in spec.targets:
                 self.gust[i] += spec.velocity_mps
+        spec.world_start(self, live, k, t)  # a plugin kind's own start (else nothing)
         self._announce(spec, "start", k, t, f"fault {spec.fault_id}: {spec.describe()}")
         if isinstance(spec, Crash):
             for i in live:
@@ -223,6 +226,7 @@ class WorldFaults:
         elif isinstance(spec, Wind):
             for i in spec.targets:
                 self.gust[i] -= spec.velocity_mps
+        spec.world_end(self, k, t)  # a plugin kind's own end (else nothing)
         self._announce(spec, "end", k, t, f"end of fault {spec.fault_id} ({spec.KIND})")
 
     def _rejoin(self, agent: int, spec: Fault, t: float) -> None:
@@ -249,6 +253,15 @@ class WorldFaults:
 
     # --- sensing -------------------------------------------------------------------------
     def odometry(self, agent: int, k: int, sample: OdomSample) -> OdomSample:
+        sample = self._gnss(agent, k, sample)
+        if self._odometry_kinds:  # a plugin kind's, after the built-in gnss faults
+            for f in self.schedule.active(k, self._odometry_kinds):
+                if agent in f.targets:
+                    since = (k - f.start_k(self.frame_s)) * self.frame_s
+                    sample = f.world_odometry(agent, since, sample, self.rng)
+        return sample
+
+    def _gnss(self, agent: int, k: int, sample: OdomSample) -> OdomSample:
         specs = [f for f in self.schedule.active(k, ("gnss",)) if agent in f.targets]
         if not specs:
             return sample
