@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -123,6 +124,7 @@ class McapRecorder:
         self._batch: dict[str, list[dict[str, Any]]] = {}
         self._batch_wall_ns = 0
         self._max_t = scenario.run.hover_s + scenario.run.duration_s + scenario.run.frame_s
+        self._frame_ns = int(round(scenario.run.frame_s * 1e9))
         self._last_flush = time.monotonic()
         self.finished = False
         self.foxglove = foxglove_scene.FoxgloveFeed(foxglove_scene.SceneSetup.from_scenario(scenario))
@@ -161,7 +163,9 @@ class McapRecorder:
             records += self.transform.release(self.sim_ns / 1e9)
         self._write_records(records, wall_ns)
         if valid in foxglove_scene.INPUT_TYPES and decoded is not None:
-            self.write_foxglove(decoded, wall_ns)  # the scene channels follow the raw record
+            # the scene channels follow the raw record (an event at its own time)
+            self.write_foxglove(decoded, wall_ns,
+                                self._event_log_ns({"t": decoded.t}) if valid == "event" else None)
         self.flush_if_due()
         return valid
 
@@ -184,13 +188,26 @@ class McapRecorder:
                 continue
             if rec.type_name == "uvdar":
                 settle_uvdar_cov([rec.obj], self.transform.cov_model)
-            self._add(rec.topic, rec.type_name, _JSON.encode(rec.obj).encode(), wall_ns)
+            self._add(rec.topic, rec.type_name, _JSON.encode(rec.obj).encode(), wall_ns,
+                      self._event_log_ns(rec.obj) if rec.type_name == "event" else None)
 
-    def _add(self, topic: str, type_name: str, data: bytes, wall_ns: int) -> None:
+    def _event_log_ns(self, obj: dict[str, Any]) -> int:
+        """An event's log time: its own sim time, within the frame the log clock is at
+        (the world announces a frame's faults before that frame's truth moves the
+        clock: they were logged a frame early), never before the clock nor more than a
+        frame past it (a lie cannot move it)."""
+        t = obj.get("t")
+        if not isinstance(t, (int, float)) or not math.isfinite(t):
+            return self.sim_ns
+        return min(max(self.sim_ns, int(round(t * 1e9))), self.sim_ns + self._frame_ns)
+
+    def _add(self, topic: str, type_name: str, data: bytes, wall_ns: int,
+             log_ns: int | None = None) -> None:
         channel = self._channel(topic, type_name)
         seq = self._seq.get(channel, 0)
         self._seq[channel] = seq + 1
-        self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
+        self.writer.add_message(channel_id=channel,
+                                log_time=self.sim_ns if log_ns is None else log_ns,
                                 publish_time=_publish_ns(wall_ns), data=data, sequence=seq)
 
     def _write_batch(self, type_name: str) -> None:
@@ -222,7 +239,7 @@ class McapRecorder:
                 self._write_batches()
                 self.sim_ns = new
 
-    def write_foxglove(self, msg: Any, wall_ns: int) -> None:
+    def write_foxglove(self, msg: Any, wall_ns: int, log_ns: int | None = None) -> None:
         """The Foxglove channels (/scene, /tf, /events, /order) derived from ``msg``
         (emulator.foxglove_scene), logged at the sim time of the message that made them."""
         for topic, data in self.foxglove.feed_encoded(msg):
@@ -237,7 +254,8 @@ class McapRecorder:
             channel = self._channels[topic]
             seq = self._seq.get(channel, 0)
             self._seq[channel] = seq + 1
-            self.writer.add_message(channel_id=channel, log_time=self.sim_ns,
+            self.writer.add_message(channel_id=channel,
+                                    log_time=self.sim_ns if log_ns is None else log_ns,
                                     publish_time=_publish_ns(wall_ns),
                                     data=data, sequence=seq)
 

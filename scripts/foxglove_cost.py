@@ -65,7 +65,7 @@ def main(argv: list[str]) -> int:
             with tempfile.TemporaryDirectory() as d:
                 rec = McapRecorder(Path(d) / "x.mcap", scenario, run_id)
                 if not with_foxglove:
-                    rec.write_foxglove = lambda msg, wall_ns: None  # type: ignore[method-assign]
+                    rec.write_foxglove = lambda *_: None  # type: ignore[method-assign]
                 t0 = time.process_time()
                 for key, payload in wire:
                     rec.write(key, payload, 0)

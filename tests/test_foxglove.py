@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import subprocess
@@ -341,3 +342,27 @@ def test_overlapping_faults_end_one_by_one_and_a_lost_uav_is_drawn_lost(encoded:
     assert label(out, 2) == "2 lost" and _links(out, 2) == []
     assert out[ORDER_TOPIC]["alive"] == 2 and "2" not in out[ORDER_TOPIC]["neighbours"]
     assert {"uav/2"} <= {e["id"] for e in out[SCENE_TOPIC]["entities"]}  # the body is there
+
+
+def test_an_event_is_logged_at_its_own_frame_not_the_one_before(tmp_path) -> None:
+    """A review: a fault at 6.0 s (frame 60) was logged at 5.9 s on the event channel and
+    /events, as the world announces a frame's faults before that frame's truth moves the
+    log's clock; replay put it at 6.0."""
+    from mcap.reader import make_reader
+
+    from emulator import inprocess
+
+    path = tmp_path / "s.toml"
+    path.write_text((ROOT / "scenarios/thesis_exchange.toml").read_text()
+                    + '\n[[faults]]\nkind = "wind"\nat_s = 6.0\nduration_s = 2.0\ntarget = 1\n'
+                    'velocity_mps = [1.0, 0.0]\n')
+    inprocess.run(load(path, ["run.duration_s=5", "run.hover_s=5"]), tmp_path / "o", "ev",
+                  figures=False)
+    times: dict[str, list[float]] = {}
+    with open(tmp_path / "o" / "run.mcap", "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic.endswith("/event") or channel.topic == EVENTS_TOPIC:
+                obj = json.loads(message.data)
+                if "fault" in (obj.get("kind"), obj.get("name", "").split("/")[0]):
+                    times.setdefault(channel.topic, []).append(message.log_time / 1e9)
+    assert sorted(times.values()) == [[6.0, 8.0], [6.0, 8.0]], times
