@@ -269,9 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--dashboard", action="store_true", help="terminal dashboard (default)")
     view.add_argument("--foxglove", action="store_true",
                       help="serve the scene over the Foxglove WebSocket protocol")
-    p.add_argument("--host", default="127.0.0.1", help="with --foxglove (default %(default)s)")
-    p.add_argument("--port", type=int, default=8765,
-                   help="with --foxglove: WebSocket port (default %(default)s)")
+    p.add_argument("--host", default=None, help="with --foxglove (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None,
+                   help="with --foxglove: WebSocket port (default 8765)")
     p.add_argument("--max-wall", type=_seconds, metavar="S", help="quit after S wall seconds")
     p = sub.add_parser("bench", help="benchmarks; results go to docs/performance.md by hand")
     p.add_argument("what", nargs="?", default="lockstep",
@@ -587,9 +587,13 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "replay":
         from emulator import replay
         replay.check_speed(args.speed)
+        if not args.foxglove and (args.host is not None or args.port is not None):
+            raise config.ConfigError("--host and --port are the Foxglove bridge's: add "
+                                     "--foxglove (the dashboard replays in this terminal)")
         log = replay.load_log(args.mcap)
         if args.foxglove:
-            return replay.replay_foxglove(log, args.speed, args.host, args.port, stop_event(),
+            return replay.replay_foxglove(log, args.speed, args.host or "127.0.0.1",
+                                          8765 if args.port is None else args.port, stop_event(),
                                           max_wall_s=args.max_wall)
         return replay.replay_dashboard(log, args.speed, max_wall_s=args.max_wall)
     if cmd == "fault":

@@ -577,6 +577,13 @@ def field_docs() -> list[tuple[str, str, Any, str, str]]:
     for name, cls in SECTIONS.items():
         for f in dataclasses.fields(cls):
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            accepted = _accepted(f.metadata)
+            if accepted == "any value":  # say what the type takes (a review)
+                accepted = ("a preset name or a list (see meaning)" if f.name == "cameras"
+                            else "true or false" if isinstance(default, bool)
+                            else "text" if isinstance(default, str)
+                            else "a list (see meaning)" if isinstance(default, (list, tuple))
+                            else accepted)
             rows.append((f"{name}.{f.name}", f.metadata.get("unit", ""), default,
-                         _accepted(f.metadata), f.metadata.get("doc", "")))
+                         accepted, f.metadata.get("doc", "")))
     return rows

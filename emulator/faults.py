@@ -645,6 +645,10 @@ def table_docs() -> list[tuple[str, str, str, str, str, str]]:
         rows.append((kind, cls.OWNER, "", "", "", cls.SUMMARY))
         for f in kind_fields(cls):
             d = _plain(f.default)
+            accepted = _accepted(f.metadata)
+            if accepted == "any value":  # say what the type takes
+                accepted = ("true or false" if isinstance(d, bool) else
+                            "a list (see meaning)" if isinstance(d, list) else accepted)
             rows.append((kind, cls.OWNER, f.name, f.metadata.get("unit", ""),
-                         f"{d!r}; {_accepted(f.metadata)}", f.metadata.get("doc", "")))
+                         f"{d!r}; {accepted}", f.metadata.get("doc", "")))
     return rows

@@ -29,6 +29,18 @@ def test_speed_out_of_range_is_a_clear_error() -> None:
         check_speed(0.0)
 
 
+def test_bridge_options_without_the_bridge_are_refused(tmp_path: Path) -> None:
+    """A review: `replay RUN.mcap --port 9000` ignored the port and replayed in the
+    terminal; the bridge's options now need --foxglove, checked before the log is read."""
+    r = subprocess.run([sys.executable, "-m", "emulator.cli", "replay",
+                        str(tmp_path / "absent.mcap"), "--port", "9000"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.strip() == ("swarmemu replay: error: --host and --port are the Foxglove "
+                                "bridge's: add --foxglove (the dashboard replays in this "
+                                "terminal)")
+
+
 def test_pacer_releases_sim_time_at_speed_times_the_wall_clock() -> None:
     now = [100.0]
     msgs = [(t / 10, object()) for t in range(100)]  # 0.0 .. 9.9 s
