@@ -141,8 +141,9 @@ def check(scenario: Scenario, connect: str | None = None, secure: bool = False) 
     """A ConfigError when ``scenario`` (or an option) asks for what this engine has not."""
     if scenario.run.clock != "lockstep":
         raise ConfigError(f"run.clock = {scenario.run.clock!r}: --engine inprocess runs lockstep "
-                          "only (a wall-clock pace is what the processes engine is for); set "
-                          "--set run.clock=\"lockstep\" or use --engine processes")
+                          "only (a wall-clock pace is what the processes engine is for); "
+                          "pass --clock lockstep (it comes last, over the file, SWARMEMU_SET "
+                          "and --set) or use --engine processes")
     if connect:
         raise ConfigError("--connect: --engine inprocess uses no router; drop --connect or use "
                           "--engine processes")

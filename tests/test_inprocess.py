@@ -203,6 +203,15 @@ def test_cli_refuses_realtime_inprocess_with_one_line(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert "--engine inprocess runs lockstep only" in proc.stderr
     assert not (tmp_path / "o").exists()  # nothing written for a run that cannot start
+    # the hint works where realtime came from (a review: it said --set run.clock, which
+    # --clock overrides); following it, the run goes
+    assert "pass --clock lockstep" in proc.stderr
+    again = subprocess.run(swarmemu_cmd("run", "scenarios/thesis_exchange.toml", "--clock",
+                                        "realtime", "--engine", "inprocess", "--clock",
+                                        "lockstep", "--duration", "1", "--set", "run.hover_s=1",
+                                        "--out", str(tmp_path / "o"), "--quiet", "--no-figures"),
+                           cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 0, again.stderr
 
 
 def test_inprocess_run_writes_a_log_the_report_reads(tmp_path: Path) -> None:
