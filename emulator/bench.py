@@ -873,6 +873,8 @@ def _scale_line(row: dict[str, Any]) -> str:
     mem = f"{row['agent_mb']:.1f} MB" if row.get("agent_mb") is not None else "-"
     if row.get("agent_private_mb") is not None:
         mem += f" ({row['agent_private_mb']:.1f} private)"
+    elif row["engine"] == "inprocess":  # not an agent process: the one process's share
+        mem += f" (the process's {row['rss_mb']:.0f} MB RSS / N)"
     lost = f" ({row['lost']} agents lost)" if row.get("lost") else ""
     return (f"| {row['mode']} | {row['n']} | {row['engine']} | {row['rtf']:.2f}x{lost} | "
             f"{row['wall_s']:.0f} s | {parts} | {mem} |")
@@ -910,8 +912,8 @@ def main_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: float
                overrides: list[str], plot: Path | None, floor: bool = True) -> int:
     print(f"## swarmemu bench scale: lockstep, {sim_s:.0f} s sim per run, N = "
           f"{', '.join(map(str, ns))}\n")
-    print("| mode | N | engine | RTF | wall of the run | CPU s (per role) | memory per agent "
-          "(RSS (private)) |")
+    print("| mode | N | engine | RTF | wall of the run | CPU s (per role) | memory per agent: "
+          "peak RSS (private) of an agent process; in-process, the process's RSS / N |")
     print("|---|---|---|---|---|---|---|", flush=True)
     rows = bench_scale(ns, engines, modes, sim_s, floor=floor, overrides=overrides,
                        progress=lambda line: print(line, flush=True))

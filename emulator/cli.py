@@ -287,7 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "frame (model, messages, blind pairs) against N (--ns, default 10,100,1000)")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
     p.add_argument("--repeat", type=int, default=1)
-    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE",
+                   help="override one scenario key of every run (repeatable), e.g. --set "
+                   "network.loss=0.2")
     p.add_argument("--dashboard", action="store_true",
                    help="lockstep: attach a live dashboard (rendering to /dev/null) during the runs")
     p.add_argument("--keep", type=Path, default=None, metavar="DIR",
@@ -637,6 +640,11 @@ def _dispatch(args: argparse.Namespace) -> int:
                     raise ConfigError(f"{name}: {', '.join(bad) or 'none given'}; accepted: "
                                       + ", ".join(known))
             ns = _sizes("4,10,30,50,100,200")
+            frames = args.sim / 0.1
+            if not (args.sim > 0 and abs(frames - round(frames)) < 1e-6):
+                # said here, not as the run.duration_s the runs would get (a review)
+                raise ConfigError(f"--sim: {args.sim:g} s is not a whole number of 0.1 s "
+                                  "frames; accepted: a positive multiple of 0.1, e.g. 20")
             print(f"CPU reference: sum(range(3e7)) takes {bench.cpu_reference_s():.3f} s "
                   "(best of 3)\n")
             return bench.main_scale(ns, engines, modes, args.sim, args.overrides, args.plot,

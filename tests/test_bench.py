@@ -52,6 +52,17 @@ def test_profile_is_for_lockstep_and_log_benches() -> None:
     assert "--profile: bench lockstep and bench log only, not scale" in proc.stderr
 
 
+def test_scale_sim_between_frames_is_refused_as_given() -> None:
+    """A review: `--sim 5.03` printed the table's header, then named run.duration_s =
+    3.83 s, a value nobody gave."""
+    proc = subprocess.run(swarmemu_cmd("bench", "scale", "--sim", "5.03", "--ns", "4"),
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.strip() == ("swarmemu bench: error: --sim: 5.03 s is not a whole "
+                                   "number of 0.1 s frames; accepted: a positive multiple of "
+                                   "0.1, e.g. 20")
+
+
 #: per role, code that only that role's process runs (not merely imports)
 _MAIN_CODE = {"world": "WorldServer.", "netem": "NetemRelay.", "record": "McapRecorder.",
               "launcher": "LiveView.", "agent": "AgentNode."}
