@@ -357,10 +357,14 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
                     with lock:  # a quiet second still flushes what came in
                         if rec is not None and not rec.finished:
                             rec.flush_if_due()
-                if done.is_set() and sensing_mode(scenario).uses_radio:
-                    # without a radio there is no netem, and the summary is the last
-                    # message: waiting for netem's final statistics (or the world's
-                    # departure, which waits for ours) held every UVDAR run 5 s (a review)
+                with lock:
+                    netem_up = "netem" in producers
+                if done.is_set() and (sensing_mode(scenario).uses_radio or netem_up):
+                    # without a radio the launcher starts no netem, and the summary is the
+                    # last message: waiting for netem's final statistics (or the world's
+                    # departure, which waits for ours) held every UVDAR run 5 s (a
+                    # review). A netem started anyway (compose starts one) still has its
+                    # final statistics logged.
                     wait_for_the_last(final, producers_gone, stop, PRODUCERS_GRACE_S,
                                       linger_s)
                 alive.undeclare()

@@ -902,6 +902,36 @@ def test_without_a_launcher_a_netem_that_dies_before_frame_0_is_named_at_once(
     assert WORLD_LEFT_GRACE_S - 0.5 <= took < WORLD_LEFT_GRACE_S + 10, took
 
 
+def test_a_uvdar_run_with_a_netem_started_anyway_logs_its_final_statistics(
+        tmp_path: Path) -> None:
+    """A UVDAR run has no radio: the launcher starts no netem and the recorder ends on the
+    summary. Compose starts a netem anyway (the world waits for it): its final statistics
+    still reach the log, which is complete, and nobody waits out a timeout."""
+    from emulator.report import read_mcap
+
+    run_id = _id("uvdar-netem")
+    roles = _Roles(tmp_path)
+    local = f"tcp/127.0.0.1:{_free_port()}"
+    common = ["--scenario", str(SCENARIOS / "thesis_uvdar.toml"), "--run", run_id,
+              "--connect", local, "--set", "run.duration_s=3", "--set", "run.hover_s=1",
+              "--set", "swarm.n=2"]
+    try:
+        roles.start("router", "router", "--listen", local, "--until-done", run_id)
+        roles.start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
+        roles.start("netem", "netem", *common)
+        roles.start("world", "world", *common, "--wait", "recorder,netem")
+        for k in range(2):
+            roles.start(f"agent{k}", "agent", *common, "--id", str(k))
+        codes = {name: p.wait(timeout=90) for name, p in roles.procs.items()}
+    finally:
+        roles.close(run_id)
+    assert set(codes.values()) == {0}, {n: roles.log(n)[-600:] for n in codes}
+    _, records, complete = read_mcap(tmp_path / "run.mcap")
+    assert complete
+    assert [o["final"] for _, ty, o in records if ty == "netem_stats"][-1] is True
+    assert "the recorder did not leave" not in roles.log("world")
+
+
 def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Path) -> None:
     """The roles started one by one, as compose and the hosts recipe do, with nobody to
     stop them: the world SIGKILLed mid-run. Recorder, netem and agents end by themselves
