@@ -462,6 +462,18 @@ def _validate_cross(s: Scenario) -> None:
                               f"accepted (d_des, D_p] = ({d_des:g}, {d_p:g}] m "
                               "(flocking.d_des_m, flocking.lambda_ x d_des_m), or 0 for "
                               "the default")
+    if s.swarm.placement == "random" and 0.95 * s.flocking.d_p_m <= 1.05 * s.flocking.d_des_m:
+        # the world draws each UAV 1.05 d_des .. 0.95 D_p from another (world/placement.py):
+        # an empty range was a traceback in the world at start (a review)
+        raise ConfigError(
+            f"swarm.placement: 'random' places each UAV between 1.05 d_des and 0.95 D_p of "
+            f"another, an empty range at flocking.lambda_ = {s.flocking.lambda_:g}; accepted: "
+            f"lambda_ > {1.05 / 0.95:.4f}, or placement 'grid'")
+    if (s.sensing.mode == "uvdar" and s.uvdar.frequencies_hz
+            and len(s.uvdar.frequencies_hz) < s.swarm.n):
+        raise ConfigError(f"uvdar.frequencies_hz: {len(s.uvdar.frequencies_hz)} pairs for "
+                          f"{s.swarm.n} UAVs (swarm.n); give one [left_hz, right_hz] per UAV "
+                          "or none")
     s.vehicle.limits()  # 'custom' needs its four limits
     for i, pair in enumerate(s.uvdar.frequencies_hz):
         if not (isinstance(pair, list) and len(pair) == 2

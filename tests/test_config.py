@@ -198,6 +198,11 @@ def test_bad_scenario_names_the_key_path(raw: dict, path: str) -> None:
     ({"flocking": {"d_des_m": 1.0}, "swarm": {"spacing_m": 1.0}},
      "swarm.spacing_m: 1 m is out of range; accepted (d_des, D_p] = (1, 1.8] m"),
     ({"swarm": {"spacing_m": 11.0}}, "accepted (d_des, D_p] = (6, 10.8] m"),
+    ({"swarm": {"placement": "random"}, "flocking": {"lambda_": 1.1}},
+     "an empty range at flocking.lambda_ = 1.1; accepted: lambda_ > 1.1053"),
+    ({"swarm": {"n": 3}, "sensing": {"mode": "uvdar"},
+      "uvdar": {"frequencies_hz": [[5, 6], [8, 10]]}},
+     "uvdar.frequencies_hz: 2 pairs for 3 UAVs (swarm.n)"),
 ])
 def test_error_says_what_is_accepted(raw: dict, accepted: str) -> None:
     with pytest.raises(ConfigError, match=re.escape(accepted)):

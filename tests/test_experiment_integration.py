@@ -142,20 +142,24 @@ def test_interrupted_experiment_resumes_to_the_same_results(straight: Path, tmp_
 
 
 def test_a_failed_run_is_recorded_and_the_rest_go_on(tmp_path: Path) -> None:
-    """The first cell's world refuses its placement at start-up (a grid spacing below
-    d_des is checked by the world, not at load): that run is recorded as failed with its
-    error; the next cell still runs."""
+    """The first cell's run outlasts experiment.run_timeout_s (a realtime run of 60 s
+    under a 20 s limit): it is stopped, recorded as failed with its error; the next cell
+    still runs. (A grid spacing outside (d_des, D_p], this test's first failure, is
+    refused at load now, with the whole experiment: tests/test_config.py.)"""
     exp_file = tmp_path / "fail.toml"
-    exp_file.write_text(TINY.replace('seeds = "1-2"', "seeds = [3]")
-                        .replace('"network.loss" = [0.0, 0.5]', '"swarm.spacing_m" = [1.0, 0.0]'))
+    exp_file.write_text(TINY.replace('seeds = "1-2"', 'seeds = [3]\nrun_timeout_s = 20')
+                        .replace('"network.loss" = [0.0, 0.5]',
+                                 '"run.clock" = ["realtime", "lockstep"]')
+                        .replace('"run.duration_s" = 20.0', '"run.duration_s" = 60.0'))
     out = tmp_path / "out"
     proc = experiment(out, exp_file, "--jobs", "1")
     assert proc.returncode == 1, proc.stderr[-3000:]
     rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
-    assert [(r["swarm.spacing_m"], r["status"]) for r in rows] == [("1.0", "failed"), ("0.0", "ok")]
-    assert "swarmemu run exited with status" in rows[0]["error"] and "spacing_m" in rows[0]["error"]
+    assert [(r["run.clock"], r["status"]) for r in rows] == [("realtime", "failed"),
+                                                              ("lockstep", "ok")]
+    assert rows[0]["error"] == "timed out after 20 s (experiment.run_timeout_s)"
     assert rows[0]["order_steady_state"] == ""
-    assert "spacing_m" in (out / "runs" / rows[0]["cell"] / "3" / "error.txt").read_text()
+    assert "timed out" in (out / "runs" / rows[0]["cell"] / "3" / "error.txt").read_text()
     assert float(rows[1]["order_steady_state"]) > 0
     summary = json.loads((out / "summary.json").read_text())["cells"]
     assert [(c["failed"], c["ok"]) for c in summary] == [(1, 0), (0, 1)]
