@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -168,7 +169,9 @@ def test_a_failed_run_is_recorded_and_the_rest_go_on(tmp_path: Path) -> None:
 
 def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) -> None:
     """A real scheduler and two single-thread workers on loopback (one run each at a
-    time); each run's files come back from its worker into OUT."""
+    time); each run's files come back from its worker into OUT. The workers have a
+    SWARMEMU_SET of their own, which their runs do not apply (a review: their runs flew
+    it over the cell's scenario)."""
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     py = sys.executable
@@ -180,7 +183,8 @@ def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) ->
             procs.append(subprocess.Popen(
                 [py, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
                  "--no-dashboard", "--host", "127.0.0.1", "--no-nanny"], cwd=tmp_path,
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                env={**os.environ, "SWARMEMU_SET": "swarm.n=5"}))
         from distributed import Client
 
         with Client(address, timeout=60) as client:
@@ -201,7 +205,8 @@ def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) ->
     assert metric_columns(out) == [r for r in metric_columns(straight) if r["seed"] == "1"]
     for cell, seed in (("c00_loss=0", 1), ("c01_loss=0.5", 1)):
         rd = out / "runs" / cell / str(seed)
-        assert json.loads((rd / "report.json").read_text())["completed"] is True
+        report = json.loads((rd / "report.json").read_text())
+        assert report["completed"] is True and report["n_agents"] == 3
         assert (rd / "run.mcap").stat().st_size > 100_000 and (rd / "logs" / "world.log").exists()
     assert json.loads((out / "experiment.json").read_text())["sessions"][0]["executor"] == "dask"
 

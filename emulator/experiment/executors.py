@@ -102,6 +102,10 @@ def execute(task: RunTask, out_dir: Path, should_stop: Callable[[], bool]) -> Ru
         cmd.append("--no-figures")
     # a fresh router port per run: parallel runs never share a router
     env = {**os.environ, "SWARMEMU_FRESH_PORT": "1"}
+    # the cell's resolved scenario is the whole run: a worker's SWARMEMU_SET (a dask
+    # worker's environment, not the client's, where the experiment refuses it) must not
+    # change it (a review: 6 UAVs flew where experiment.json said 4)
+    env.pop("SWARMEMU_SET", None)
     with open(log, "wb") as fh:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                                 start_new_session=True, preexec_fn=_pdeathsig, env=env)
