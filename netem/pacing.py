@@ -88,6 +88,7 @@ class LockstepRelayPacer:
         # agents may leave, emptying the barrier, before the summary is heard)
         self.final_k: int = relay.sc.run.last_frame
         self.next_stats = 0.0  # sim time of the next 1 Hz statistics
+        self.last_rx_t = 0.0  # sim time of the last rx bundle: what the statistics cover
 
     def on_tx(self, msg: Ref) -> None:
         self.relay.barrier.put(msg.k, msg.id, msg)
@@ -164,14 +165,16 @@ class LockstepRelayPacer:
                     relay.model.send(txs[agent].t, agent, payload)
         positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
         relay.send_bundle(k, positions, prev, live)
+        self.last_rx_t = k * relay.sc.run.frame_s
         if prev.t + 1e-9 >= self.next_stats:
             relay.publish_stats(prev.t)
             self.next_stats = prev.t + 1.0
         return True
 
     def finish(self) -> None:
-        """The last statistics, after the run."""
-        self.relay.publish_stats(self.next_stats, final=True)
+        """The last statistics, after the run: stamped at its last rx bundle at the latest
+        (a run ending between two seconds read a second past its end)."""
+        self.relay.publish_stats(min(self.next_stats, self.last_rx_t), final=True)
 
 
 class TruthClock:
@@ -253,6 +256,14 @@ class RealtimeRelayPacer:
         live: set[int] = set()
         positions: dict[int, tuple[float, float]] = {}
 
+        last_stats_t = 0.0
+
+        def final_t() -> float:
+            """The final statistics' time: the next due, but not past the run's end nor
+            the last truth heard (a run stopped early ends there), nor before the last."""
+            heard = truth.t if truth is not None else 0.0
+            return max(last_stats_t, min(next_stats, end_t, heard))
+
         def sim_at(wall: float) -> float:
             self._last_sim = max(self._last_sim, clock.at(wall))  # steps need monotonic time
             return self._last_sim
@@ -302,7 +313,7 @@ class RealtimeRelayPacer:
                     while next_k <= last_k:
                         relay.send_bundle(next_k, positions, truth, live, out_s=now)
                         next_k += 1
-                return relay.publish_stats(min(next_stats, end_t), final=True)
+                return relay.publish_stats(final_t(), final=True)
             if truth is None or next_k is None:
                 continue
             now = sim_at(self.clock.elapsed())
@@ -310,9 +321,10 @@ class RealtimeRelayPacer:
                 relay.send_bundle(next_k, positions, truth, live, out_s=now)
                 next_k += 1
             if now + 1e-9 >= next_stats and next_stats <= end_t + 1e-9:
-                relay.publish_stats(min(now, end_t))
+                last_stats_t = min(now, end_t)
+                relay.publish_stats(last_stats_t)
                 next_stats = stats_after(now, frame_s)
-        relay.publish_stats(min(next_stats, end_t), final=True)
+        relay.publish_stats(final_t(), final=True)
 
 
 #: The relay's pacer of each clock mode.

@@ -308,3 +308,19 @@ def test_a_large_swarms_statistics_carry_a_share_of_the_links_each(tmp_path: Pat
     assert recomputed["network"] == want["network"]
     same = {k: v for k, v in want["fidelity"].items() if k != "world"}  # world: its RTF
     assert {k: v for k, v in recomputed["fidelity"].items() if k in same} == same
+
+
+def test_netems_final_statistics_are_stamped_within_the_run(tmp_path: Path) -> None:
+    """A review: a lockstep run ending between two whole seconds (9.5 s) had netem's
+    final statistics at 10.0 s, after its last frame. They are at its last rx bundle."""
+    from emulator.inprocess import run
+    from emulator.report import read_mcap
+
+    sc = config.load(ROOT / "scenarios/thesis_exchange.toml",
+                     ["run.duration_s=7.5", "run.hover_s=2"])
+    run(sc, tmp_path, "st", figures=False)
+    _, records, _ = read_mcap(tmp_path / "run.mcap")
+    stats = [(o["t"], o["final"]) for _, ty, o in records if ty == "netem_stats"]
+    last_truth = max(o["t"] for _, ty, o in records if ty == "truth")
+    assert stats[-1] == (9.5, True) and last_truth == pytest.approx(9.5), stats[-3:]
+    assert [t for t, _ in stats] == sorted(t for t, _ in stats)
