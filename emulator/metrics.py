@@ -299,19 +299,21 @@ class RunMetrics:
 
     def result(self) -> dict[str, object]:
         psi = [p for _, p in self.order_series]
-        mu = steady_state(psi)
+        # no swarming sample (a run stopped in its hover, or before frame 0): no order,
+        # no settling, no final groups or speed, rather than zeros it never had (a review)
+        mu = steady_state(psi) if psi else None
         last = self._last_swarm
         return {
             "order_steady_state": mu,
             "order_steady_state_thesis_formula": thesis_steady_state(psi),
-            "settling_time_s": settling_time(psi, mu),
+            "settling_time_s": settling_time(psi, mu) if mu is not None else None,
             "order_series": self.order_series,
             "order_heading": "motion" if self.order_of_motion else "yaw",
-            "order_final": psi[-1] if psi else 0.0,
+            "order_final": psi[-1] if psi else None,
             "min_distance_m": None if math.isinf(self.min_distance_m) else self.min_distance_m,
             "collisions": self.collisions,
             "groups_final": (groups(np.column_stack([last.x, last.y]), self.link_range_m)
-                             if last is not None and last.ids else 0),
+                             if last is not None and last.ids else None),
             "swarming_start_s": self.order.start_t,
             "swarming_end_s": self._t_end,
             "truth_frames": self.frames,
@@ -320,7 +322,7 @@ class RunMetrics:
             "blind_spot_fraction": self.blind_frames / self.swarm_frames if self.swarm_frames else 0.0,
             "truth_digest": self.digest.hexdigest() if self.frames else None,  # none: no claim
             "flock_speed_mps": (float(np.mean(np.hypot(last.vx, last.vy)))
-                                if last is not None and last.ids else 0.0),
+                                if last is not None and last.ids else None),
         }
 
 

@@ -294,8 +294,10 @@ def test_result_groups_and_speed_from_last_swarming_frame() -> None:
 
 def test_empty_run() -> None:
     r = metrics_from_frames([], 10.8, 0.5)
-    assert r["order_series"] == [] and r["order_steady_state"] == 0.0
-    assert r["settling_time_s"] == 0.0 and r["groups_final"] == 0
+    # nothing flew: no order, settling, groups or speed (they read 0.0, 0.0, 0 and 0.0)
+    assert r["order_series"] == [] and r["order_steady_state"] is None
+    assert r["settling_time_s"] is None and r["groups_final"] is None
+    assert r["order_final"] is None and r["flock_speed_mps"] is None
     assert r["truth_frames"] == 0 and r["swarming_start_s"] is None
     assert r["truth_digest"] is None  # no frame: no claim (not sha256 of nothing)
 

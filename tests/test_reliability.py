@@ -876,11 +876,12 @@ def test_without_a_launcher_a_netem_that_dies_before_frame_0_is_named_at_once(
               "--connect", local, "--set", "swarm.n=3"]  # no agent comes: frame 0 never does
     try:
         roles.start("router", "router", "--listen", local, "--until-done", run_id)
+        roles.start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
         roles.start("netem", "netem", *common)
-        roles.start("world", "world", *common, "--wait", "netem")
-        with bus.open_client(local, timeout_s=30.0) as spy:  # both tokens up
+        roles.start("world", "world", *common, "--wait", "recorder,netem")
+        with bus.open_client(local, timeout_s=30.0) as spy:  # the tokens up
             deadline = time.monotonic() + 60
-            for role in ("netem", "world"):
+            for role in ("recorder", "netem", "world"):
                 while True:
                     try:
                         bus.require_alive(spy, run_id, role, local, timeout_s=1.0)
@@ -893,13 +894,22 @@ def test_without_a_launcher_a_netem_that_dies_before_frame_0_is_named_at_once(
         killed = time.monotonic()
         code = roles.procs["world"].wait(timeout=40)
         took = time.monotonic() - killed
+        recorder_code = roles.procs["recorder"].wait(timeout=30)
     finally:
         roles.close(run_id)
     world = roles.log("world")
     assert code == 2, world[-2000:]
-    assert f"netem left run {run_id} before frame 0" in world, world[-2000:]
+    assert f"swarmemu world: error: netem left run {run_id} before frame 0" in world, world
     assert "joined within run.join_timeout_s" not in world
     assert WORLD_LEFT_GRACE_S - 0.5 <= took < WORLD_LEFT_GRACE_S + 10, took
+    # the log says it too, and its report has no numbers of a flight that never was (a
+    # review: nothing in the log; mu 0.0 and t* 0.0)
+    assert recorder_code == 2
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["role_left"]["role"] == "netem" and report["completed"] is False
+    assert [e["text"] for e in report["events"]] == [
+        "netem left the run before frame 0 (its liveliness token went); the run does not start"]
+    assert report["order_steady_state"] is None and report["settling_time_s"] is None
 
 
 def test_a_uvdar_run_with_a_netem_started_anyway_logs_its_final_statistics(

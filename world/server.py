@@ -307,10 +307,15 @@ class WorldServer:
                 gone = sorted((t, r) for r, t in self._gone_before_start.items()
                               if r not in self.roles_alive)
             if gone and time.monotonic() - gone[0][0] >= bus.WORLD_LEFT_GRACE_S:
-                # it came and went: waiting out run.join_timeout_s for it is no use
+                # it came and went: waiting out run.join_timeout_s for it is no use. The
+                # log says so too (the recorder may be up: the event is its last word)
+                role = gone[0][1]
+                self._event(0.0, "info", -1, f"{role} left the run before frame 0 (its "
+                            "liveliness token went); the run does not start",
+                            {"role_left": role, "t_left": 0.0})
                 raise ProcessError(
-                    f"world: {gone[0][1]} left run {self.opts.run_id} before frame 0 (its "
-                    "liveliness token went and did not come back within "
+                    f"{role} left run {self.opts.run_id} before frame 0 (its liveliness "
+                    "token went and did not come back within "
                     f"{bus.WORLD_LEFT_GRACE_S:g} s); the run did not start")
             if clock.elapsed() > self.sc.run.join_timeout_s:
                 with self._lock:
