@@ -232,8 +232,13 @@ def _uav_entities(t_s: float, i: int, state: str, faulty: Mapping[int, str],
                   setup: SceneSetup) -> list[dict[str, Any]]:
     """UAV ``i``'s arrow and label (``uav/<i>``), its state row (``state/<i>``) and its
     D_p disc (``dp/<i>``): they change only with its state or fault."""
-    rgba = FAULT_COLOUR if i in faulty else STATE_COLOURS.get(state, UNKNOWN_COLOUR)
-    label = f"{i}" + (f" {state}" if state else "") + (f" FAULT {faulty[i]}" if i in faulty else "")
+    if state == "lost":  # lost wins over its faults (a crash never ends): grey, and why
+        rgba = STATE_COLOURS["lost"]
+        label = f"{i} lost" + (f" ({faulty[i]})" if i in faulty else "")
+    else:
+        rgba = FAULT_COLOUR if i in faulty else STATE_COLOURS.get(state, UNKNOWN_COLOUR)
+        label = (f"{i}" + (f" {state}" if state else "")
+                 + (f" FAULT {faulty[i]}" if i in faulty else ""))
     # drawn in the UAV's own frame (placed by /tf): the scene does not repeat the pose
     arrow = {"pose": _pose(), "shaft_length": setup.body_m * 0.6,
              "shaft_diameter": 0.08, "head_length": setup.body_m * 0.4,
@@ -524,13 +529,17 @@ class FoxgloveFeed:
         tf = frame_transforms(truth.t, truth)
         order = order_message(truth.t, truth, self.neighbours, self.setup.order_of_motion,
                               self.lost)
+        # a UAV the world asks nothing of this frame (frozen, restarting, without
+        # odometry: not in truth.alive) uses nobody: its last answer's links are stale
+        asked = set(truth.alive) if truth.alive else live
+        links = {i: (used if i in asked else ()) for i, used in self.links.items()}
         if encoded:
             if self._encoder is None:
                 self._encoder = SceneEncoder(self.setup)
-            scene = self._encoder.encode(truth.t, truth, self.states, self.links, self.faulty,
+            scene = self._encoder.encode(truth.t, truth, self.states, links, self.faulty,
                                          gone)
             return [(SCENE_TOPIC, scene.encode()), (TF_TOPIC, JSON.encode(tf).encode()),
                     (ORDER_TOPIC, JSON.encode(order).encode())]
-        return [(SCENE_TOPIC, scene_update(truth.t, truth, self.setup, self.states, self.links,
+        return [(SCENE_TOPIC, scene_update(truth.t, truth, self.setup, self.states, links,
                                            self.faulty, gone)),
                 (TF_TOPIC, tf), (ORDER_TOPIC, order)]

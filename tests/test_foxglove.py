@@ -334,14 +334,29 @@ def test_overlapping_faults_end_one_by_one_and_a_lost_uav_is_drawn_lost(encoded:
     assert label(out, 1) == "1 FAULT wind"  # the wind still blows (no ref: no state)
     feed.feed(fault(0.2, 1, "end", "wind", 1))
     assert label(frame(feed, 3, ids), 1) == "1"
-    # agent 2 lost (a crash): still in the truth while it falls
+    # agent 2 lost (a crash, which never ends): still in the truth while it falls, grey
+    # (a review: red "lost FAULT crash", as the fault's colour won)
     feed.feed(Ref(k=3, t=0.3, id=2, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
                   neighbours=2, input_age_s=0.1, invalid=0, used=(0, 1)))
+    feed.feed(fault(0.35, 3, "start", "crash", 2))
     feed.feed(Event(t=0.35, kind="lost", id=2, text="agent 2 lost (crash fault 3)"))
     out = frame(feed, 4, ids)
-    assert label(out, 2) == "2 lost" and _links(out, 2) == []
+    assert label(out, 2) == "2 lost (crash)" and _links(out, 2) == []
+    [uav2] = [e for e in out[SCENE_TOPIC]["entities"] if e["id"] == "uav/2"]
+    assert uav2["arrows"][0]["color"]["r"] == 0.25  # grey
     assert out[ORDER_TOPIC]["alive"] == 2 and "2" not in out[ORDER_TOPIC]["neighbours"]
     assert {"uav/2"} <= {e["id"] for e in out[SCENE_TOPIC]["entities"]}  # the body is there
+    # a UAV the world asks nothing of (frozen: not in truth.alive) draws no stale links
+    feed.feed(Ref(k=4, t=0.4, id=0, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                  neighbours=1, input_age_s=0.1, invalid=0, used=(1,)))
+    asked = frame(feed, 5, ids)
+    assert _links(asked, 0) == [4.0]
+    frozen = _truth(6, ids)
+    frozen = Truth(**{**{f: getattr(frozen, f) for f in ("k", "t", "ids", "x", "y", "z", "yaw",
+                                                          "vx", "vy", "phase")}, "alive": (1, 2)})
+    out = ({t: json.loads(d) for t, d in feed.feed_encoded(frozen)} if encoded
+           else dict(feed.feed(frozen)))
+    assert _links(out, 0) == []
 
 
 def test_an_event_is_logged_at_its_own_frame_not_the_one_before(tmp_path) -> None:
