@@ -453,15 +453,21 @@ def _validate_cross(s: Scenario) -> None:
         raise ConfigError(f"run.frame_s: {s.run.frame_s} must be a whole multiple of "
                           f"run.physics_dt_s ({s.run.physics_dt_s})")
     _frame_fit(s)
-    if s.swarm.placement == "grid" and s.swarm.spacing_m:
+    if s.swarm.placement == "grid":
         # found at load, not when the world places the swarm (a review: a run started,
         # and the in-process engine left a half-written log behind)
         d_des, d_p = s.flocking.d_des_m, s.flocking.d_p_m
-        if not d_des < s.swarm.spacing_m <= d_p:
+        if s.swarm.spacing_m and not d_des < s.swarm.spacing_m <= d_p:
             raise ConfigError(f"swarm.spacing_m: {s.swarm.spacing_m:g} m is out of range; "
                               f"accepted (d_des, D_p] = ({d_des:g}, {d_p:g}] m "
                               "(flocking.d_des_m, flocking.lambda_ x d_des_m), or 0 for "
                               "the default")
+        default = 0.5 * (d_des + d_p / math.sqrt(2.0))  # world/placement.default_spacing
+        if not s.swarm.spacing_m and not d_des < default <= d_p:
+            raise ConfigError(f"swarm.spacing_m: the default spacing (midway between d_des "
+                              f"and D_p / sqrt(2)) is {default:.3g} m, not in (d_des, D_p] = "
+                              f"({d_des:g}, {d_p:g}] m at flocking.lambda_ = "
+                              f"{s.flocking.lambda_:g}; set swarm.spacing_m in that range")
     if s.swarm.placement == "random" and 0.95 * s.flocking.d_p_m <= 1.05 * s.flocking.d_des_m:
         # the world draws each UAV 1.05 d_des .. 0.95 D_p from another (world/placement.py):
         # an empty range was a traceback in the world at start (a review)

@@ -198,6 +198,8 @@ def test_bad_scenario_names_the_key_path(raw: dict, path: str) -> None:
     ({"flocking": {"d_des_m": 1.0}, "swarm": {"spacing_m": 1.0}},
      "swarm.spacing_m: 1 m is out of range; accepted (d_des, D_p] = (1, 1.8] m"),
     ({"swarm": {"spacing_m": 11.0}}, "accepted (d_des, D_p] = (6, 10.8] m"),
+    ({"flocking": {"lambda_": 1.3}}, "swarm.spacing_m: the default spacing (midway between "
+     "d_des and D_p / sqrt(2)) is 5.76 m, not in (d_des, D_p] = (6, 7.8] m"),
     ({"swarm": {"placement": "random"}, "flocking": {"lambda_": 1.1}},
      "an empty range at flocking.lambda_ = 1.1; accepted: lambda_ > 1.1053"),
     ({"swarm": {"n": 3}, "sensing": {"mode": "uvdar"},

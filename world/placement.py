@@ -62,5 +62,8 @@ def place(n: int, kind: str, d_des_m: float, d_p_m: float, rng: np.random.Genera
         raise ConfigError(f"swarm.placement: {kind!r}; expected 'grid' or 'random'")
     headings = rng.uniform(-math.pi, math.pi, size=n)
     if not _valid(xy, d_des_m, d_p_m):
-        raise ConfigError("swarm.placement: produced an invalid layout; widen swarm.spacing_m")
+        raise ConfigError("swarm.placement: the jittered layout left a UAV closer than d_des "
+                          "to another or farther than D_p from every other; set "
+                          "swarm.spacing_m further inside (d_des, D_p] or swarm.jitter_m "
+                          "smaller")
     return xy, headings
