@@ -11,6 +11,7 @@ them like `swarmemu foxglove`.
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -63,6 +64,13 @@ def load_log(path: Path) -> Log:
     scenario = from_dict(json.loads(meta["scenario"]))
     out: list[tuple[float, Message]] = []
     t = 0.0
+    # the replay's clock is the world's, as the recorder's is: its truth and clock
+    # messages move it (never back, never past the run's end by more than a frame); an
+    # event plays at its own t within the frame after it; any other message plays when it
+    # came. A message's own claim cannot hold the replay back (a review: an event at
+    # t=500 s stamped every later message 500 s, and the replay waited for it)
+    frame_s = scenario.run.frame_s
+    end_t = scenario.run.hover_s + scenario.run.duration_s + frame_s
     for topic, type_name, obj in records:
         if topic in FOXGLOVE_TOPICS or type_name not in REPLAYED:
             continue
@@ -70,10 +78,14 @@ def load_log(path: Path) -> Log:
             msg = message_from_record(type_name, obj, scenario.uvdar)
         except ProtocolError:
             continue  # the report counts it; a replay shows what can be shown
-        stamp = obj.get("t", obj.get("at_s"))
-        if isinstance(stamp, (int, float)):
-            t = max(t, float(stamp))
-        out.append((t, msg))
+        stamp = obj.get("t")
+        at = t
+        if isinstance(stamp, (int, float)) and math.isfinite(stamp):
+            if type_name in ("truth", "clock") and 0.0 <= stamp <= end_t:
+                t = at = max(t, float(stamp))
+            elif type_name == "event":
+                at = min(max(t, float(stamp)), t + frame_s)
+        out.append((at, msg))
     return Log(scenario, meta.get("run_id", ""), tuple(out), content.damage_report())
 
 

@@ -41,6 +41,34 @@ def test_bridge_options_without_the_bridge_are_refused(tmp_path: Path) -> None:
                                 "terminal)")
 
 
+def test_a_message_claiming_a_later_time_cannot_hold_the_replay_back(tmp_path: Path) -> None:
+    """A review: an event at t=500 s (anyone without the run's secret can publish one)
+    stamped every later message 500 s, and the replay stopped until wall 500 s. The
+    replay's clock is the world's truth; an event plays within the frame after it."""
+    from emulator import config
+    from emulator.protocol import Event, Summary, Truth
+    from emulator.recorder import McapRecorder
+
+    key = "swarm/r1"
+    sc = config.load(None, ["swarm.n=1", "run.duration_s=1", "run.hover_s=0"])
+    rec = McapRecorder(tmp_path / "run.mcap", sc, "r1")
+    for k in range(10):
+        rec.write(f"{key}/truth", Truth(k=k, t=k / 10, ids=(0,), x=(0.0,), y=(0.0,), z=(2.5,),
+                                        yaw=(0.0,), vx=(0.0,), vy=(0.0,), phase="swarming",
+                                        alive=(0,)).encode(), 0)
+        if k == 3:
+            rec.write(f"{key}/event", Event(t=500.0, kind="info", id=-1, text="a lie").encode(),
+                      0)
+    rec.write(f"{key}/summary", Summary(t=0.9, wall_s=1.0, frames=10, lost=(), lost_why=(),
+                                        invalid=0, contacts=0, completed=True).encode(), 0)
+    rec.finish()
+    log = load_log(tmp_path / "run.mcap")
+    times = [round(at, 6) for at, _ in log.messages]
+    assert max(times) <= 0.9 + 1e-9, times
+    lie = [at for at, m in log.messages if getattr(m, "text", "") == "a lie"]
+    assert lie == [pytest.approx(0.4)]  # held to the frame after the clock (0.3)
+
+
 def test_pacer_releases_sim_time_at_speed_times_the_wall_clock() -> None:
     now = [100.0]
     msgs = [(t / 10, object()) for t in range(100)]  # 0.0 .. 9.9 s
