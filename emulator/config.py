@@ -368,7 +368,10 @@ def _check_value(path: str, f: dataclasses.Field, value: Any) -> Any:
             raise ConfigError(f"{path}: expected a finite number in {_accepted(meta)}, got {value!r}")
     elif kind is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{path}: expected a string, {_accepted(meta)}; got {value!r}")
+            what = _accepted(meta)
+            raise ConfigError(f"{path}: expected a string"
+                              + (f", {what}" if what != "any value" else " (text)")
+                              + f"; got {value!r}")
     elif kind is list and not isinstance(value, list):
         raise ConfigError(f"{path}: expected a list, got {value!r}")
     if meta.get("choices") is not None and value not in meta["choices"]:

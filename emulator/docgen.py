@@ -99,7 +99,8 @@ def fault_tables() -> str:
                    if m.get("lo") is not None and m.get("shape") == "xy"
                    else f"[{m['lo']}, {m['hi']}]" if m.get("lo") is not None else
                    {"xy": "[x, y]", "names": "list of camera names",
-                    "groups": "list of lists of agent ids"}.get(m.get("shape", ""), ""))
+                    "groups": "list of lists of agent ids"}.get(m.get("shape", ""), "")
+                   or ("true or false" if isinstance(default, bool) else ""))
             lines.append(f"| | | `{f.name}` | {m.get('unit', '')} | `{shown}`; {acc} | "
                          f"{m['doc']} |")
     lines += ["", "Every kind also takes " + ", ".join(f"`{k}`" for k in COMMON_KEYS) + "."]

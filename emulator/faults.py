@@ -636,19 +636,3 @@ def spec_from_event(data: Mapping[str, Any]) -> Fault:
     return cls(at_s=float(data["at_s"]), duration_s=float(data["duration_s"]),
                targets=tuple(int(a) for a in data["targets"]), fault_id=int(data["fault"]),
                live=bool(data.get("live", False)), **params)
-
-
-def table_docs() -> list[tuple[str, str, str, str, str, str]]:
-    """(kind, owner, key, unit, default/accepted, doc) rows: the source of docs/faults.md."""
-    rows = []
-    for kind, cls in FAULT_KINDS.items():
-        rows.append((kind, cls.OWNER, "", "", "", cls.SUMMARY))
-        for f in kind_fields(cls):
-            d = _plain(f.default)
-            accepted = _accepted(f.metadata)
-            if accepted == "any value":  # say what the type takes
-                accepted = ("true or false" if isinstance(d, bool) else
-                            "a list (see meaning)" if isinstance(d, list) else accepted)
-            rows.append((kind, cls.OWNER, f.name, f.metadata.get("unit", ""),
-                         f"{d!r}; {accepted}", f.metadata.get("doc", "")))
-    return rows
