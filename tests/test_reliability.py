@@ -1104,7 +1104,9 @@ def test_a_run_that_fails_before_frame_0_promises_no_figures(tmp_path: Path, run
     frame 0, and there are none (nothing to draw)."""
     r = subprocess.run(swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out",
                                     str(tmp_path / "o"), "--run-id", run_id, "--no-dashboard",
-                                    "--quiet", "--set", "swarm.spacing_m=1.0"),
+                                    # the world finds the layout invalid (a spacing of
+                                    # D_p whose jitter puts a UAV out of every range)
+                                    "--quiet", "--set", "swarm.spacing_m=10.8", "--seed", "4"),
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     kill_all(run_id)
     assert r.returncode == 2, r.stderr[-2000:]
