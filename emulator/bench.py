@@ -826,7 +826,8 @@ def bench_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: floa
     rows: list[dict[str, Any]] = []
     # on whole frames (the scenario refuses a hover between two): 5 s, or a quarter of the
     # run to the frame below
-    hover = min(5.0, math.floor(sim_s / 4 / 0.1 + 1e-9) * 0.1)
+    frame_s = config.load(SCALE_SCENARIOS[modes[0]], list(overrides or [])).run.frame_s
+    hover = round(min(5.0, math.floor(sim_s / 4 / frame_s + 1e-9) * frame_s), 9)
     for mode in modes:
         for n in ns:
             sc = config.load(SCALE_SCENARIOS[mode], [

@@ -640,11 +640,13 @@ def _dispatch(args: argparse.Namespace) -> int:
                     raise ConfigError(f"{name}: {', '.join(bad) or 'none given'}; accepted: "
                                       + ", ".join(known))
             ns = _sizes("4,10,30,50,100,200")
-            frames = args.sim / 0.1
-            if not (args.sim > 0 and abs(frames - round(frames)) < 1e-6):
+            frame_s = config.load(bench.SCALE_SCENARIOS[modes[0]], args.overrides).run.frame_s
+            frames = args.sim / frame_s
+            if not (round(frames) >= 2 and abs(frames - round(frames)) < 1e-6):
                 # said here, not as the run.duration_s the runs would get (a review)
-                raise ConfigError(f"--sim: {args.sim:g} s is not a whole number of 0.1 s "
-                                  "frames; accepted: a positive multiple of 0.1, e.g. 20")
+                raise ConfigError(f"--sim: {args.sim:g} s is not a whole number of "
+                                  f"{frame_s:g} s frames (run.frame_s), two or more; accepted: "
+                                  f"a multiple of {frame_s:g} from {2 * frame_s:g}, e.g. 20")
             print(f"CPU reference: sum(range(3e7)) takes {bench.cpu_reference_s():.3f} s "
                   "(best of 3)\n")
             return bench.main_scale(ns, engines, modes, args.sim, args.overrides, args.plot,

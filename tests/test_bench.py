@@ -59,8 +59,16 @@ def test_scale_sim_between_frames_is_refused_as_given() -> None:
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.strip() == ("swarmemu bench: error: --sim: 5.03 s is not a whole "
-                                   "number of 0.1 s frames; accepted: a positive multiple of "
-                                   "0.1, e.g. 20")
+                                   "number of 0.1 s frames (run.frame_s), two or more; "
+                                   "accepted: a multiple of 0.1 from 0.2, e.g. 20")
+    # the frame is the scenario's: 0.05 s frames take 0.05 s steps
+    ok = subprocess.run(swarmemu_cmd("bench", "scale", "--sim", "2.05", "--ns", "2",
+                                     "--engines", "inprocess", "--modes", "exchange",
+                                     "--no-floor", "--set", "run.frame_s=0.05",
+                                     "--set", "flocking.control_hz=10"),
+                        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    assert "| exchange | 2 | inprocess |" in ok.stdout
 
 
 #: per role, code that only that role's process runs (not merely imports)
