@@ -1,9 +1,9 @@
 """The recorder's added cost of the Foxglove channels, measured on the wire messages of a run.
 
-    .venv/bin/python scripts/foxglove_cost.py [SCENARIO] [KEY=VALUE ...]
+    .venv/bin/python scripts/foxglove_cost.py [SCENARIO] [[--set] SECTION.KEY=VALUE ...]
 
-SCENARIO defaults to scenarios/thesis_exchange.toml; KEY=VALUE are `--set` overrides
-(e.g. run.duration_s=60). The script runs the scenario once with the in-process engine
+SCENARIO defaults to scenarios/thesis_exchange.toml; each SECTION.KEY=VALUE overrides a
+scenario key as `swarmemu run --set` does (e.g. run.duration_s=60). Lockstep only. The script runs the scenario once with the in-process engine
 (the same messages a distributed lockstep run's recorder gets, in the same order) and
 keeps every message on the bus. Bytes: what the Foxglove channels (/scene, /tf, /order,
 /events) add to the log's message data, per sim second. CPU: the recorder's own writing
@@ -25,6 +25,7 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from emulator import config, inprocess
+from emulator.errors import EmulatorError
 from emulator.foxglove_scene import CHANNELS
 from emulator.recorder import McapRecorder
 
@@ -35,9 +36,23 @@ def main(argv: list[str]) -> int:
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__)
         return 0
-    path = Path(argv[0]) if argv and "=" not in argv[0] else ROOT / "scenarios/thesis_exchange.toml"
-    overrides = [a for a in argv if "=" in a]
-    scenario = config.load(path, overrides)
+    args = [a for a in argv if a != "--set"]
+    bad = [a for a in args if a.startswith("-")]
+    path = (Path(args[0]) if args and "=" not in args[0]
+            else ROOT / "scenarios/thesis_exchange.toml")
+    overrides = [a for a in args if "=" in a]
+    extra = [a for a in args[1:] if "=" not in a] + bad
+    try:
+        if extra:
+            raise EmulatorError(f"unexpected arguments {' '.join(extra)}; usage: "
+                                "foxglove_cost.py [SCENARIO] [[--set] SECTION.KEY=VALUE ...]")
+        scenario = config.load(path, overrides)
+        if scenario.run.clock != "lockstep":
+            raise EmulatorError(f"run.clock = {scenario.run.clock!r}: this script runs the "
+                                "in-process engine, lockstep only; set run.clock=\"lockstep\"")
+    except EmulatorError as e:
+        print(f"foxglove_cost: error: {e}", file=sys.stderr)
+        return 2
     wire: list[tuple[str, bytes]] = []
     put = inprocess.LocalBus.put
 
