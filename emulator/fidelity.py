@@ -68,6 +68,10 @@ class Promise:
     #: agents a fault silenced on purpose (freeze, restart, crash, radio, spoof, gnss
     #: dropout, a partition: every agent): their links' rate and their steps are not judged
     faulted: frozenset[int] = frozenset()
+    #: [network] keys a live `netem set` changed during the run: the promise they make
+    #: changed mid-run, so what they promise (rate_hz: the rate; delay, jitter and
+    #: bandwidth: the latency) is reported, not judged
+    changed_live: frozenset[str] = frozenset()
 
     @property
     def exchange_hz(self) -> float:
@@ -156,6 +160,12 @@ def percentiles(hist: Mapping[int, int], qs: Iterable[int] = PERCENTILES) -> dic
                 break
     out["max"] = round(keys[-1] * RESOLUTION_S, 6)
     return out
+
+
+#: [network] keys whose live change changes the promised exchange rate / latency bound
+RATE_KEYS = frozenset({"rate_hz"})
+LATENCY_KEYS = frozenset({"delay_s", "jitter_s", "jitter_dist", "bandwidth_Bps",
+                          "medium_bandwidth_Bps", "queue_limit", "rate_hz"})
 
 
 def _values_percentiles(values: list[float]) -> dict[str, float]:
@@ -348,7 +358,10 @@ class FidelityAccumulator:
         promised = span * p.exchange_hz
         edge = 1.0 / promised if promised > 0 else 1.0
         out["rate_edge_allowance"] = edge
-        if ratio_pct:
+        out["changed_live"] = sorted(p.changed_live) or None
+        rate_judged = not p.changed_live & RATE_KEYS
+        latency_judged = not p.changed_live & LATENCY_KEYS
+        if ratio_pct and rate_judged:
             if ratio_pct["p5"] < RATE_P5_MIN - edge or ratio_pct["p50"] < RATE_MEDIAN_MIN - edge:
                 dr = _values_percentiles(promised_ratios)
                 reasons.append(
@@ -356,7 +369,7 @@ class FidelityAccumulator:
                     f"p5 per link, {100 * ratio_pct['p50']:.0f}% (median), "
                     f"{100 * ratio_pct['p5']:.0f}% (p5) of the promise: {p.exchange_hz:g} Hz "
                     f"times each link's netem delivery ratio (median {dr['p50']:.2f})")
-        if bound is not None and latency and latency["p99"] > bound + 1e-9:
+        if latency_judged and bound is not None and latency and latency["p99"] > bound + 1e-9:
             reasons.append(f"latency to use {latency['p99']:.3f} s at p99 > "
                            f"{bound:.3f} s (delay {p.delay_s:g} s + jitter + one frame"
                            f"{' + relay allowance' if p.clock == 'realtime' else ''})")

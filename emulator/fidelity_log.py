@@ -33,6 +33,11 @@ class FidelityLog:
     def __init__(self, scenario: Scenario) -> None:
         self.acc = FidelityAccumulator(promise_of(scenario))
         self.lists_rx = False  # some ref listed its receptions (logs before issue 8 do not)
+        self.changed_live: set[str] = set()  # [network] keys a live `netem set` changed
+
+    def netem_changed(self, keys: Any) -> None:
+        """A live `netem set` changed these [network] keys (netem's ``netem`` event)."""
+        self.changed_live.update(str(k).removeprefix("network.") for k in keys)
 
     def silence(self, agents: Any, since_s: float) -> None:
         """A fault that silences or delays ``agents`` started at sim time ``since_s``."""
@@ -60,7 +65,7 @@ class FidelityLog:
         # what they did not send or step is the experiment, not the emulator failing it
         self.acc.promise = dataclasses.replace(
             p, window_s=(t0, max(t0, min(t1, last_t + p.frame_s))), excluded=lost,
-            faulted=frozenset(faulted))
+            faulted=frozenset(faulted), changed_live=frozenset(self.changed_live))
         frames = summary.frames if summary else (clock.k + 1 if clock else 0)
         world = World(frames=frames, overruns=clock.overruns if clock else 0, rtf=rtf,
                       nice=summary.nice if summary else None,

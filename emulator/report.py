@@ -36,6 +36,18 @@ OFFLINE_ONLY = ("invalid_logged", "log_complete", "log_damage")
 NEEDED = frozenset({"truth", "clock", "summary", "event", "netem_stats", "ref"})
 
 
+def _set_keys(text: str) -> list[str]:
+    """The keys of a `netem set` change as netem's event quotes it: a JSON object, or
+    ``key=value`` words."""
+    try:
+        obj = json.loads(text)
+        if isinstance(obj, dict):
+            return list(obj)
+    except ValueError:
+        pass
+    return [w.split("=", 1)[0] for w in text.split() if "=" in w]
+
+
 @dataclass
 class ReportBuilder:
     scenario: Scenario
@@ -115,6 +127,9 @@ class ReportBuilder:
                                       float(msg.data.get("t", msg.t)))
             elif msg.kind == "lost":
                 self.lost_times.append((msg.t, msg.id))
+            elif msg.kind == "netem" and msg.text.startswith("netem set ") and \
+                    not msg.text.startswith("netem set rejected"):
+                self.fidelity.netem_changed(_set_keys(msg.text.removeprefix("netem set ")))
             elif (msg.kind == "info" and isinstance(msg.data.get("role_left"), str)
                   and self.role_left is None):
                 t_left = msg.data.get("t_left")

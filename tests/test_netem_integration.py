@@ -62,6 +62,12 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
                                           "--run", run_id, "--connect", endpoint),
                              cwd=ROOT, capture_output=True, text=True, timeout=30)
         assert bad.returncode == 0, bad.stderr
+        # the rate and the delay change live: their promise changed mid-run, reported but
+        # not judged (a review: "degraded", quoting the scenario's "delay 0 s")
+        slow = subprocess.run(swarmemu_cmd("netem", "set", "rate_hz=1", "delay_s=0.5",
+                                           "--run", run_id, "--connect", endpoint),
+                              cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert slow.returncode == 0, slow.stderr
         out, err = run.communicate(timeout=60)
         assert run.returncode == 0, err[-2000:]
     finally:
@@ -72,7 +78,8 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
         assert links[cut]["lost_partition"] > 0, cut
     for kept in ("0->1", "1->0", "2->3", "3->2"):
         assert links[kept]["lost_partition"] == 0, kept
-        assert links[kept]["window_delivery_ratio"] == 1.0, kept
+        # all but those still in flight at the end (the live delay_s = 0.5 below)
+        assert links[kept]["window_delivery_ratio"] >= 0.85, kept
     # the verdict's promise is each link's delivery ratio in the swarming window: the
     # partition came ~2 s into the 12 s window, so a cut link kept a smaller share of the
     # window's poses than of the run's (whose 2 s hover had none cut). Taken over the run,
@@ -88,7 +95,11 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
     _, records, _ = read_mcap(tmp_path / "run.mcap")
     sets = [obj for topic, kind, obj in records if kind == "netem_set"]
     assert [json.loads(x["text"]) for x in sets] == [{"partitions": [[0, 1], [2, 3]]},
-                                                     {"partitions": [[0, 99], [1]]}]
+                                                     {"partitions": [[0, 99], [1]]},
+                                                     {"rate_hz": 1.0, "delay_s": 0.5}]
+    assert report["fidelity"]["exchange"]["changed_live"] == ["delay_s", "partitions", "rate_hz"]
+    assert not any(r.startswith(("exchange rate", "latency"))
+                   for r in report["fidelity"]["reasons"]), report["fidelity"]
     assert [e["text"] for e in report["events"] if "rejected" in e["text"]] == [
         "netem set rejected: network.partitions[0]: agent id 99 out of range [0, 3]"]
 
