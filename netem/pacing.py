@@ -146,6 +146,7 @@ class LockstepRelayPacer:
         """rx 0, empty, once truth 0 is out."""
         relay = self.relay
         live = relay.sync_alive(truth)
+        relay.mark_window(truth.t)
         relay.publish_rx(0, 0.0, relay.deliver(0.0, {}), live)
 
     def frame(self, k: int, prev: Truth) -> bool:
@@ -159,6 +160,7 @@ class LockstepRelayPacer:
                                     expect=live)
         if relay.barrier.aborted:
             return False
+        relay.mark_window(prev.t)  # before the sends of that frame, when it starts the window
         for agent in sorted(txs):
             if agent in live and relay.faults.may_send(agent, txs[agent].k):
                 for payload in txs[agent].payloads:
@@ -287,6 +289,7 @@ class RealtimeRelayPacer:
                 if kind == "truth":
                     truth = msg
                     clock.heard(truth.t, wall)
+                    relay.mark_window(truth.t)
                     live = relay.sync_alive(truth)
                     positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
                     relay.apply_changes(truth.t)

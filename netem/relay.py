@@ -254,14 +254,20 @@ class NetemRelay:
             self.rx_pub[agent].put(Rx(k=k, t=t, id=agent, payloads=tuple(payloads),
                                       tx_s=tuple(tx_s)).encode())
 
+    def mark_window(self, t: float) -> None:
+        """At the first sim time ``t`` >= run.hover_s (the swarming window's start, where
+        the fidelity verdict counts the exchange), before what is sent then: remember each
+        link's counts, for netem's ``window_delivery_ratio``."""
+        if not self._window_marked and t >= self.sc.run.hover_s - 1e-9:
+            self.model.mark_window_start()
+            self._window_marked = True
+
     def publish_stats(self, t: float, final: bool = False) -> None:
         """Statistics at sim time ``t``: the totals every time; the per-link entries of
         every link in the final one and while ``links_every`` is 1 (up to 16 agents), else
         each message its share, every ``links_every``-th link in key order (docs/netem.md,
         "Statistics")."""
-        if not self._window_marked and t >= self.sc.run.hover_s - 1e-9:
-            self.model.mark_window_start()  # the fidelity window's start (swarming)
-            self._window_marked = True
+        self.mark_window(t)  # (already done at the frame, by the pacers)
         every = links_every(self.model.link_count)
         with_links = final or every == 1
         st = self.model.stats(part=None if with_links else (self._stats_sent, every))

@@ -324,3 +324,18 @@ def test_netems_final_statistics_are_stamped_within_the_run(tmp_path: Path) -> N
     last_truth = max(o["t"] for _, ty, o in records if ty == "truth")
     assert stats[-1] == (9.5, True) and last_truth == pytest.approx(9.5), stats[-3:]
     assert [t for t, _ in stats] == sorted(t for t, _ in stats)
+
+
+def test_the_window_ratio_starts_at_the_window_not_at_a_statistics_tick(tmp_path: Path) -> None:
+    """A review: with run.hover_s = 2.5 netem's window ratio counted from its 3.0 s
+    statistics, and a loss of 0.5 read 97.5-103.6% of its promise. Counted from the
+    window's first frame, each link's rate is its promise exactly."""
+    from emulator.inprocess import run
+
+    sc = config.load(ROOT / "scenarios/thesis_exchange.toml",
+                     ["network.loss=0.5", "run.hover_s=2.5", "run.duration_s=20"])
+    report = run(sc, tmp_path, "win", figures=False)
+    ex = report["fidelity"]["exchange"]
+    assert ex["rate_vs_promised"]["p5"] == pytest.approx(1.0, abs=1e-6), ex
+    assert ex["rate_vs_promised"]["max"] == pytest.approx(1.0, abs=1e-6), ex
+    assert 0.3 < ex["delivery_ratio"]["p50"] < 0.7

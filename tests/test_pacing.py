@@ -94,7 +94,7 @@ def test_lockstep_relay_ends_at_the_scenarios_last_frame_whenever_the_summary_co
     assert [k for k, a in rx if a == 0] == list(range(sc.run.last_frame + 1))  # rx 0..5
     assert len(rx) == 2 * (sc.run.last_frame + 1)
     # one per sim second begun; the last one closes the run, published as the final one
-    assert stats == [(0.0, False), (1.0, True)]
+    assert stats == [(0.0, False), (0.5, True)]  # the final at the last rx, not past the end
 
 
 @pytest.mark.parametrize(("frames", "bundles"), [(6, 6), (1000, 7)])
