@@ -402,8 +402,11 @@ def _main(argv: list[str] | None) -> int:
     args, extra = parser.parse_known_args(argv)
     if args.command == "fault":  # KEY=VALUE may follow --target/--for (argparse keeps one run)
         args.assignments = [*args.assignments, *extra]
-    elif args.command == "netem" and extra and not any(x.startswith("-") for x in extra):
-        args.assignments = [*args.assignments, *extra]  # `netem set --run R loss=0.3`
+    elif args.command == "netem" and extra:
+        args.assignments = [*args.assignments, *(x for x in extra if not x.startswith("-"))]
+        extra = [x for x in extra if x.startswith("-")]  # `netem set --run R loss=0.3`
+        if extra:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if args.command == "netem" and args.action == "relay" and args.assignments:

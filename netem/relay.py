@@ -324,7 +324,7 @@ def send_set(connect: str, run_id: str, assignments: list[str]) -> dict[str, Any
         raise ConfigError("netem set: expected at least one KEY=VALUE, e.g. loss=0.3")
     validate_network(NetworkConfig(), changes)
     # a run's router is up already: 5 s of retries, named as what they are
-    with bus.open_client(connect, timeout_s=5.0, timeout_name="netem set's own timeout") as session:
+    with bus.open_client(connect, timeout_s=5.0, timeout_name="netem set's timeout") as session:
         bus.require_alive(session, run_id, "netem", connect)  # netem applies them
         session.put(Keys(run_id).netem_set, json.dumps(changes))
     return changes
