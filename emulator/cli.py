@@ -13,7 +13,7 @@ try:  # Ctrl-C while the modules load (Zenoh's takes ~0.3 s) ends as one later d
     from typing import Any
 
     from emulator import __version__, bus, config
-    from emulator.errors import ConfigError, EmulatorError, Stopped
+    from emulator.errors import ConfigError, EmulatorError, ProcessError, Stopped
 except KeyboardInterrupt:
     # not SystemExit(130): under `python -m` an interrupt that passed through `exec` of a
     # string (dataclasses make their methods so while modules load) makes CPython 3.11
@@ -540,7 +540,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         setup_logging("router")
         listen = args.listen or [bus.DEFAULT_ENDPOINT]
         conf = bus.router_config(listen, peers=args.peer, config_file=args.zenoh_config)
-        with zenoh.open(conf) as session:
+        try:
+            session_cm = zenoh.open(conf)
+        except zenoh.ZError as e:  # a taken port, a bad address: one line, not a traceback
+            raise ProcessError(f"could not listen on {', '.join(listen)}: "
+                               f"{str(e).split(' at /')[0]}") from None
+        with session_cm as session:
             peers = (f", linking to {', '.join(args.peer)} (retried until they are up)"
                      if args.peer else "")
             print(f"swarmemu router listening on {', '.join(listen)}{peers}", flush=True)

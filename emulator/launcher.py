@@ -663,7 +663,17 @@ def _wait_listening(sup: Supervisor, child: Child, endpoint: str, stop: threadin
             raise ProcessError(f"the router was {how} during start-up, before it listened "
                                f"on {endpoint}; see {child.log}")
         if code is not None:
-            return False
+            # a taken port (another run took it meanwhile) is retried; any other exit
+            # before it listened is a failure (a review: a SIGINT during Python's start-up
+            # is a KeyboardInterrupt and status 1, and was taken for a taken port)
+            try:
+                said = child.log.read_text(errors="replace")
+            except OSError:
+                said = ""
+            if "Address already in use" in said:
+                return False
+            raise ProcessError(f"the router exited with status {code} during start-up, "
+                               f"before it listened on {endpoint}; see {child.log}")
         try:
             if "listening on" in child.log.read_text(errors="replace"):
                 child.name = "router"

@@ -1098,6 +1098,29 @@ def test_a_router_killed_during_start_up_is_a_failure_not_a_taken_port(
     assert not (tmp_path / "o" / "logs" / "router1.log").exists()  # no second router
 
 
+def test_a_router_on_a_taken_port_says_so_in_one_line(tmp_path: Path) -> None:
+    """`swarmemu router` on a port another router holds: one line naming the address and
+    "Address already in use" (the launcher retries another port on those words; any other
+    exit before listening, such as a SIGINT during Python's start-up, which is status 1,
+    is a failure). It was a Zenoh traceback."""
+    port = _free_port()
+    first = subprocess.Popen(swarmemu_cmd("router", "--listen", f"tcp/127.0.0.1:{port}"),
+                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True)
+    try:
+        assert "listening on" in first.stdout.readline()
+        second = subprocess.run(swarmemu_cmd("router", "--listen", f"tcp/127.0.0.1:{port}"),
+                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+    finally:
+        first.terminate()
+        first.wait(timeout=20)
+    assert second.returncode == 2
+    lines = second.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"swarmemu router: error: could not listen on tcp/127.0.0.1:{port}: "), lines
+    assert "Address already in use" in lines[0] and "Traceback" not in second.stderr
+
+
 @pytest.mark.integration
 def test_a_run_that_fails_before_frame_0_promises_no_figures(tmp_path: Path, run_id: str) -> None:
     """A review: stderr said "the report and figures in X" of a run that failed before
