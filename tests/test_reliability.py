@@ -1093,8 +1093,12 @@ def test_a_router_killed_during_start_up_is_a_failure_not_a_taken_port(
             proc.kill()
         kill_all(run_id)
     assert proc.returncode == 2, stderr[-2000:]
-    how = "killed by SIGKILL" if sig == signal.SIGKILL else "stopped by a signal (status 130)"
-    assert f"the router was {how} during start-up, before it listened on" in stderr
+    if sig == signal.SIGKILL:
+        assert "the router was killed by SIGKILL during start-up, before it listened on" in stderr
+    else:  # handled (130), or a KeyboardInterrupt while Python still loads (status 1)
+        assert ("the router was stopped by a signal (status 130) during start-up, before it "
+                "listened on" in stderr or "the router exited with status 1 during start-up, "
+                "before it listened on" in stderr), stderr[-2000:]
     assert not (tmp_path / "o" / "logs" / "router1.log").exists()  # no second router
 
 
