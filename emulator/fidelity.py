@@ -323,6 +323,8 @@ class FidelityAccumulator:
         rates: list[float] = []
         ratios: list[float] = []
         promised_ratios: list[float] = []
+        if span <= 0:  # a run stopped before swarming: no window, no rate (not 0 Hz)
+            ids = []
         for src in ids:
             for dst in ids:
                 if src == dst:
@@ -441,11 +443,16 @@ def summary_line(f: Mapping[str, Any] | None) -> str:
         return "fidelity: n/a"
     parts = [f"fidelity {f['verdict']}"]
     ex = f.get("exchange")
+    changed = set((ex or {}).get("changed_live") or ())
     if ex and ex.get("rate_hz"):
+        promise = (f"of {ex['rate_hz_promised']:g} Hz" if not changed & RATE_KEYS else
+                   "not judged: rate_hz changed live")
         parts.append(f"exchange {ex['rate_hz']['p50']:.2f} Hz p50 "
-                     f"({ex['rate_hz']['p5']:.2f} p5) of {ex['rate_hz_promised']:g} Hz")
+                     f"({ex['rate_hz']['p5']:.2f} p5) {promise}")
     if ex and ex.get("latency_s"):
-        parts.append(f"latency p99 {ex['latency_s']['p99']:.3f} s (delay {ex['delay_s_promised']:g} s)")
+        bound = (f"delay {ex['delay_s_promised']:g} s" if not changed & LATENCY_KEYS else
+                 "not judged: " + ", ".join(sorted(changed & LATENCY_KEYS)) + " changed live")
+        parts.append(f"latency p99 {ex['latency_s']['p99']:.3f} s ({bound})")
     ctl = f.get("control") or {}
     if ctl.get("late_steps") or ctl.get("skipped_steps"):
         parts.append(f"late/skipped steps {ctl['late_steps']}/{ctl['skipped_steps']}")

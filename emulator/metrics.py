@@ -191,7 +191,9 @@ class OrderSampler:
         if self._newest_t is not None and t < self._newest_t:
             return in_series  # a late frame never rewrites the series
         self._newest_t = t
-        if not in_series:
+        if not in_series or len(yaw) == 0:
+            # a frame without a UAV has no order (psi of nobody is not 0): no sample (a
+            # review: a swarm lost before swarming read mu 0, settled at 0 s)
             return False
         if self.start_t is None:
             self.start_t = t

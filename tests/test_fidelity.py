@@ -341,3 +341,25 @@ def test_a_silenced_agents_links_latency_counts_apart_from_the_verdict():
     n_judged = sum(1 for d in delayed if not (d.t_sent >= 20.0 and 2 in (d.src, d.receiver)))
     assert n_judged < len(delayed) and acc.deliveries == len(delayed)
     assert sum(acc._latency.values()) == n_judged
+
+
+def test_a_run_stopped_before_swarming_has_no_exchange_rate() -> None:
+    """A review: a realtime run stopped in its hover (window [10, 10]) reported "exchange
+    0.00 Hz p50 of 2 Hz" over 6 links. An empty window has no rate."""
+    f = assess(promise(window_s=(10.0, 10.0)), exchange(end_s=9.0), steps())
+    assert f["exchange"]["links"] == 0 and f["exchange"]["rate_hz"] is None
+    assert "exchange" not in summary_line(f) and not any(
+        r.startswith("exchange") for r in f["reasons"])
+
+
+def test_a_promise_changed_live_is_said_in_the_summary_line() -> None:
+    """A review: after a live `netem set delay_s=0.5` the line read "latency p99 0.561 s
+    (delay 0 s)", and after rate_hz=1 "exchange 1.10 Hz of 2 Hz", both unjudged."""
+    slow = exchange(delay_s=0.5, rate_of=lambda src: 1.0)
+    f = assess(promise(changed_live=frozenset({"delay_s", "rate_hz"})), slow, steps())
+    assert f["verdict"] == "ok" and f["exchange"]["changed_live"] == ["delay_s", "rate_hz"]
+    line = summary_line(f)
+    assert "p5) not judged: rate_hz changed live" in line
+    assert "(not judged: delay_s, rate_hz changed live)" in line and "delay 0 s" not in line
+    judged = assess(promise(), slow, steps())  # the same run against the scenario's promise
+    assert judged["verdict"] == "degraded"

@@ -292,6 +292,18 @@ def test_result_groups_and_speed_from_last_swarming_frame() -> None:
     assert r["flock_speed_mps"] == pytest.approx(1.0, abs=1e-12)
 
 
+def test_a_swarm_with_nobody_left_has_no_order() -> None:
+    """A review: every UAV lost before swarming, the swarming frames without a UAV made
+    samples of psi 0: mu 0.0, "settled at 0 s". Frames without a UAV make no sample."""
+    r = metrics_from_frames([frame(k, []) for k in range(50)], 10.8, 0.5)
+    assert r["order_series"] == [] and r["order_steady_state"] is None
+    assert r["settling_time_s"] is None and r["order_final"] is None
+    # and the UAVs lost halfway: the series ends at the last frame with one
+    frames = [frame(k, [0.0, 0.1]) for k in range(25)] + [frame(k, []) for k in range(25, 50)]
+    r = metrics_from_frames(frames, 10.8, 0.5)
+    assert len(r["order_series"]) == 3 and r["order_steady_state"] > 0.99
+
+
 def test_empty_run() -> None:
     r = metrics_from_frames([], 10.8, 0.5)
     # nothing flew: no order, settling, groups or speed (they read 0.0, 0.0, 0 and 0.0)
