@@ -322,7 +322,7 @@ def _print_summary(report: dict[str, Any]) -> None:
 
     t = Table(title=f"swarmemu run {report.get('run_id')}", show_header=False)
     def fmt(v: Any) -> str:
-        return f"{v:.4g}" if isinstance(v, float) else str(v)
+        return f"{v:.4g}" if isinstance(v, float) else "-" if v is None else str(v)
     for key in ("n_agents", "sensing", "clock", "seed", "sim_duration_s", "wall_duration_s", "rtf",
                 "order_steady_state", "settling_time_s", "min_distance_m", "collisions",
                 "groups_final", "lost_agents", "invalid_dropped", "truth_digest", "out_dir"):
@@ -696,7 +696,9 @@ def _dispatch(args: argparse.Namespace) -> int:
 
             report, builder = report_from_mcap(args.out)
             write_outputs(report, builder, args.out.parent)
-            print(f"swarmemu record: report and figures in {args.out.parent}", flush=True)
+            drew = (args.out.parent / "order.png").exists()
+            print(f"swarmemu record: {'report and figures' if drew else 'report'} in "
+                  f"{args.out.parent}", flush=True)
         return code
     raise EmulatorError(f"unknown command {cmd}")  # pragma: no cover - argparse prevents it
 

@@ -171,7 +171,12 @@ class ReportBuilder:
             fidelity["verdict"] = "degraded"
             fidelity.setdefault("reasons", []).append(
                 f"{missing} frames missing in {len(gaps)} gap(s), first {gaps[0][0]}-{gaps[0][1]}")
-        if self.role_left is not None:  # the run's own failure: say it first
+        if self.role_left is not None and not self.metrics.frames:
+            # it left before frame 0: nothing ran to be degraded (a review); incomplete
+            fidelity.setdefault("reasons", []).insert(
+                0, f"{self.role_left['role']} left the run before frame 0: the run did not "
+                   "start")
+        elif self.role_left is not None:  # the run's own failure: say it first
             fidelity["verdict"] = "degraded"
             fidelity.setdefault("reasons", []).insert(
                 0, f"{self.role_left['role']} left the run at t={self.role_left['t']:.1f} s "

@@ -910,6 +910,8 @@ def test_without_a_launcher_a_netem_that_dies_before_frame_0_is_named_at_once(
     assert [e["text"] for e in report["events"]] == [
         "netem left the run before frame 0 (its liveliness token went); the run does not start"]
     assert report["order_steady_state"] is None and report["settling_time_s"] is None
+    assert report["fidelity"]["verdict"] == "incomplete"  # not "degraded": nothing ran
+    assert report["fidelity"]["reasons"][0] == "netem left the run before frame 0: the run did not start"
 
 
 def test_a_uvdar_run_with_a_netem_started_anyway_logs_its_final_statistics(
