@@ -405,7 +405,7 @@ def run_status(feed: Feed, console: Console, *, every_s: float = 5.0,
         while True:
             snap = feed.poll()
             now = time.monotonic()
-            done = (snap.finished or quit_event.is_set()
+            done = (snap.finished or quit_event.is_set() or getattr(feed, "exhausted", False)
                     or (max_wall_s is not None and now - start >= max_wall_s))
             if now >= next_line or done:
                 console.print(status_line(snap), markup=False, highlight=False, soft_wrap=True)

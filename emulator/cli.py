@@ -6,6 +6,7 @@ try:  # Ctrl-C while the modules load (Zenoh's takes ~0.3 s) ends as one later d
     import os
     import argparse
     import json
+    import math
     import shlex
     import sys
     import threading
@@ -650,7 +651,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             ns = _sizes("4,10,30,50,100,200")
             frame_s = config.load(bench.SCALE_SCENARIOS[modes[0]], args.overrides).run.frame_s
             frames = args.sim / frame_s
-            if not (round(frames) >= 2 and abs(frames - round(frames)) < 1e-6):
+            if not (math.isfinite(frames) and round(frames) >= 2
+                    and abs(frames - round(frames)) < 1e-6):
                 # said here, not as the run.duration_s the runs would get (a review)
                 raise ConfigError(f"--sim: {args.sim:g} s is not a whole number of "
                                   f"{frame_s:g} s frames (run.frame_s), two or more; accepted: "

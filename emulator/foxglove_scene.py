@@ -531,7 +531,7 @@ class FoxgloveFeed:
                               self.lost)
         # a UAV the world asks nothing of this frame (frozen, restarting, without
         # odometry: not in truth.alive) uses nobody: its last answer's links are stale
-        asked = set(truth.alive) if truth.alive else live
+        asked = set(truth.alive)  # empty: nobody (every UAV frozen), not everybody
         links = {i: (used if i in asked else ()) for i, used in self.links.items()}
         if encoded:
             if self._encoder is None:

@@ -164,6 +164,12 @@ class ReplayFeed:
                     self.builder.ingest_liveliness(i, False)
         return self.builder.snapshot()
 
+    @property
+    def exhausted(self) -> bool:
+        """Every message of the log has been played (a cut log has no summary to end on:
+        a non-terminal replay ends here; a review: it printed status lines for ever)."""
+        return self._ended
+
     def close(self) -> None:
         pass
 

@@ -61,6 +61,11 @@ def test_scale_sim_between_frames_is_refused_as_given() -> None:
     assert proc.stderr.strip() == ("swarmemu bench: error: --sim: 5.03 s is not a whole "
                                    "number of 0.1 s frames (run.frame_s), two or more; "
                                    "accepted: a multiple of 0.1 from 0.2, e.g. 20")
+    for bad in ("nan", "inf", "0.1"):  # a traceback for nan and inf; one frame is no run
+        proc = subprocess.run(swarmemu_cmd("bench", "scale", "--sim", bad, "--ns", "4"),
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and proc.stderr.startswith(
+            f"swarmemu bench: error: --sim: {bad} s is not a whole number"), proc.stderr
     # the frame is the scenario's: 0.05 s frames take 0.05 s steps
     ok = subprocess.run(swarmemu_cmd("bench", "scale", "--sim", "2.05", "--ns", "2",
                                      "--engines", "inprocess", "--modes", "exchange",

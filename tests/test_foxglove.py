@@ -357,6 +357,14 @@ def test_overlapping_faults_end_one_by_one_and_a_lost_uav_is_drawn_lost(encoded:
     out = ({t: json.loads(d) for t, d in feed.feed_encoded(frozen)} if encoded
            else dict(feed.feed(frozen)))
     assert _links(out, 0) == []
+    # every UAV frozen: truth.alive is empty, and nobody draws links (it read as everybody)
+    feed.feed(Ref(k=6, t=0.6, id=0, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                  neighbours=1, input_age_s=0.1, invalid=0, used=(1,)))
+    none = Truth(**{**{f: getattr(frozen, f) for f in ("ids", "x", "y", "z", "yaw", "vx", "vy",
+                                                        "phase")}, "k": 7, "t": 0.7, "alive": ()})
+    out = ({t: json.loads(d) for t, d in feed.feed_encoded(none)} if encoded
+           else dict(feed.feed(none)))
+    assert _links(out, 0) == []
 
 
 def test_an_event_is_logged_at_its_own_frame_not_the_one_before(tmp_path) -> None:

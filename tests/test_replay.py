@@ -185,6 +185,12 @@ def test_a_cut_or_damaged_log_replays_with_its_damage_said_and_no_agent_lost(
     assert status_line(snap).endswith("log=damaged,ends_early")
     notes = [e.text for e in snap.events if e.kind == "log"]
     assert len(notes) == 2 and notes[0].startswith("the log ends here, before the run's end")
+    # replayed without a terminal, it ends at the log's end (a review: its status lines
+    # went on for ever, with no summary to end on)
+    cli = subprocess.run([sys.executable, "-m", "emulator.cli", "replay", str(cut), "--speed",
+                          "1000"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert cli.returncode == 0, cli.stderr
+    assert cli.stdout.strip().splitlines()[-1].endswith("log=damaged,ends_early")
     assert notes[1].startswith("the log is damaged: truncated tail (") and "to the end" in notes[1]
     # a damaged chunk in the middle: said, and the run's end still there
     at = data.index(b'"k":150,')
