@@ -95,8 +95,10 @@ class RunConfig:
 class SwarmConfig:
     n: int = _f(4, "number of UAVs", lo=1, hi=1000)
     placement: str = _f("grid", "initial placement", choices=("grid", "random"))
-    spacing_m: float = _f(0.0, "grid spacing; 0 = midway between d_des and D_p/sqrt(2)",
-                          lo=0.0, hi=1000.0, unit="m")
+    spacing_m: float = _f(0.0, "grid spacing, in (d_des, D_p] (checked at load); 0 = "
+                          "midway between d_des and D_p/sqrt(2). Near D_p the jitter can put "
+                          "a UAV out of every other's range: the world refuses that layout "
+                          "at start, for that seed", lo=0.0, hi=1000.0, unit="m")
     jitter_m: float = _f(0.4, "grid: uniform jitter of each position (+-)", lo=0.0, hi=100.0,
                          unit="m")
 
