@@ -194,6 +194,8 @@ class Netem:
         self._links: dict[tuple[int, int], Link] = {}
         # every latency a link's histogram gets, for the totals (netem.stats.summarise)
         self._all_latency = LatencyHistogram()
+        #: each link's (sent, unique delivered) at the swarming window's start
+        self._window0: dict[tuple[int, int], tuple[int, int]] | None = None
         self._released: list[_Packet] = []  # out of the throttle, not yet through a step
         self._backlogged: set[int] = set()  # sources with packets waiting to transmit
         self._medium_busy_until_s = -math.inf
@@ -459,7 +461,7 @@ class Netem:
         ratio before the mark). The fidelity verdict's promise: a loss set mid-run, or a
         hover without loss, must not move the swarming window's promise
         (docs/decisions.md, "Fidelity")."""
-        base = getattr(self, "_window0", None)
+        base = self._window0
         out: dict[tuple[int, int], float | None] = {}
         for key, link in self._links.items():
             sent0, got0 = (0, 0) if base is None else base.get(key, (0, 0))
