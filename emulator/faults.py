@@ -525,7 +525,7 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
             raise ConfigError(f"{name}: the value is nested too deeply") from None
 
     table: dict[str, Any] = {"kind": kind}
-    cls = FAULT_KINDS.get(kind) if kind in FAULT_KINDS else None
+    cls = FAULT_KINDS.find(kind)
     if target is not None and cls is not None and not cls.TARGETED:
         raise ConfigError(f"--target: a {kind} fault has no target (it acts on the whole "
                           "swarm); drop --target")
@@ -601,8 +601,7 @@ def silenced_agents(fault_events: Iterable[Mapping[str, Any]], n: int) -> frozen
     agent for an untargeted one (a partition)."""
     out: set[int] = set()
     for data in fault_events:
-        kind = data.get("kind", "")
-        cls = FAULT_KINDS.get(kind) if kind in FAULT_KINDS else None
+        cls = FAULT_KINDS.find(data.get("kind"))
         if data.get("phase") != "start" or cls is None or not cls.silences(
                 data.get("params", {})):
             continue

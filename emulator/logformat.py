@@ -177,6 +177,38 @@ def _record_types() -> dict[str, RecordType]:
     return types
 
 
+class LogClock:
+    """A log's sim time, in ns: the one rule of the recorder's ``log_time`` and of the
+    replay's clock. The world's truth and clock messages move it (never back, never past
+    the run's end by more than a frame: a lie cannot push it out of the run); an event
+    is placed at its own ``t`` within the frame after it (the world announces a frame's
+    faults just before that frame's truth), never before the clock."""
+
+    def __init__(self, frame_s: float, end_s: float) -> None:
+        self.ns = 0
+        self._frame_ns = int(round(frame_s * 1e9))
+        self._max_t = end_s + frame_s
+
+    def moved(self, t: Any) -> int | None:
+        """The clock a truth or clock message stamped ``t`` would set, when it moves it
+        (None: it does not); the caller sets ``ns`` (the recorder writes the frame's
+        batches first, at the frame's time)."""
+        if not _finite_number(t) or not 0.0 <= t <= self._max_t:
+            return None
+        new = max(self.ns, int(round(t * 1e9)))
+        return new if new != self.ns else None
+
+    def event_ns(self, t: Any) -> int:
+        """Where an event stamped ``t`` is placed."""
+        if not _finite_number(t):
+            return self.ns
+        return min(max(self.ns, int(round(t * 1e9))), self.ns + self._frame_ns)
+
+
+def _finite_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def batch_schema(of: str) -> dict[str, Any]:
     """The ``batch`` schema of a channel of ``of`` records: ``cols`` typed field by field
     (each an array of the field's values, one per row), so a reader such as Foxglove

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import sys
 import threading
 import time
@@ -36,6 +35,7 @@ from emulator.keys import Keys
 from emulator.logformat import (
     LOG_FORMAT,
     RECORD_TYPES,
+    LogClock,
     LogTransform,
     batch_record,
     batch_schema,
@@ -118,13 +118,13 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
-        self.sim_ns = 0
+        # the log's sim time (log_time): the world's truth and clock move it
+        self.clock = LogClock(scenario.run.frame_s,
+                              scenario.run.hover_s + scenario.run.duration_s)
         #: per batched type, the rows of the current frame (written as one ``batch`` record
         #: when the world's clock moves on, a quiet second flushes, or the log ends)
         self._batch: dict[str, list[dict[str, Any]]] = {}
         self._batch_wall_ns = 0
-        self._max_t = scenario.run.hover_s + scenario.run.duration_s + scenario.run.frame_s
-        self._frame_ns = int(round(scenario.run.frame_s * 1e9))
         self._last_flush = time.monotonic()
         self.finished = False
         self.foxglove = foxglove_scene.FoxgloveFeed(foxglove_scene.SceneSetup.from_scenario(scenario))
@@ -160,12 +160,12 @@ class McapRecorder:
         decoded = self.transform.last
         valid = None if records[0].type_name == "invalid" else records[0].type_name
         if self.transform.held and not records[0].held:
-            records += self.transform.release(self.sim_ns / 1e9)
+            records += self.transform.release(self.clock.ns / 1e9)
         self._write_records(records, wall_ns)
         if valid in foxglove_scene.INPUT_TYPES and decoded is not None:
             # the scene channels follow the raw record (an event at its own time)
             self.write_foxglove(decoded, wall_ns,
-                                self._event_log_ns({"t": decoded.t}) if valid == "event" else None)
+                                self.clock.event_ns(decoded.t) if valid == "event" else None)
         self.flush_if_due()
         return valid
 
@@ -189,17 +189,8 @@ class McapRecorder:
             if rec.type_name == "uvdar":
                 settle_uvdar_cov([rec.obj], self.transform.cov_model)
             self._add(rec.topic, rec.type_name, _JSON.encode(rec.obj).encode(), wall_ns,
-                      self._event_log_ns(rec.obj) if rec.type_name == "event" else None)
-
-    def _event_log_ns(self, obj: dict[str, Any]) -> int:
-        """An event's log time: its own sim time, within the frame the log clock is at
-        (the world announces a frame's faults before that frame's truth moves the
-        clock: they were logged a frame early), never before the clock nor more than a
-        frame past it (a lie cannot move it)."""
-        t = obj.get("t")
-        if not isinstance(t, (int, float)) or not math.isfinite(t):
-            return self.sim_ns
-        return min(max(self.sim_ns, int(round(t * 1e9))), self.sim_ns + self._frame_ns)
+                      self.clock.event_ns(rec.obj.get("t")) if rec.type_name == "event"
+                      else None)
 
     def _add(self, topic: str, type_name: str, data: bytes, wall_ns: int,
              log_ns: int | None = None) -> None:
@@ -207,7 +198,7 @@ class McapRecorder:
         seq = self._seq.get(channel, 0)
         self._seq[channel] = seq + 1
         self.writer.add_message(channel_id=channel,
-                                log_time=self.sim_ns if log_ns is None else log_ns,
+                                log_time=self.clock.ns if log_ns is None else log_ns,
                                 publish_time=_publish_ns(wall_ns), data=data, sequence=seq)
 
     def _write_batch(self, type_name: str) -> None:
@@ -230,14 +221,12 @@ class McapRecorder:
             self._write_batch(type_name)
 
     def _advance(self, t: float) -> None:
-        """Move the log clock to the world's sim time ``t`` (never back, never past the
-        run's end by more than a frame: a lie cannot push it out of the run); the frame's
-        batches are written first, at the frame's time."""
-        if 0.0 <= t <= self._max_t:
-            new = max(self.sim_ns, int(round(t * 1e9)))
-            if new != self.sim_ns:
-                self._write_batches()
-                self.sim_ns = new
+        """Move the log clock to the world's sim time ``t`` (:class:`LogClock`); the
+        frame's batches are written first, at the frame's time."""
+        new = self.clock.moved(t)
+        if new is not None:
+            self._write_batches()
+            self.clock.ns = new
 
     def write_foxglove(self, msg: Any, wall_ns: int, log_ns: int | None = None) -> None:
         """The Foxglove channels (/scene, /tf, /events, /order) derived from ``msg``
@@ -255,7 +244,7 @@ class McapRecorder:
             seq = self._seq.get(channel, 0)
             self._seq[channel] = seq + 1
             self.writer.add_message(channel_id=channel,
-                                    log_time=self.sim_ns if log_ns is None else log_ns,
+                                    log_time=self.clock.ns if log_ns is None else log_ns,
                                     publish_time=_publish_ns(wall_ns),
                                     data=data, sequence=seq)
 

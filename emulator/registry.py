@@ -56,6 +56,10 @@ class Registry(Generic[T]):
 
     __getitem__ = get
 
+    def find(self, name: object) -> T | None:
+        """The part registered as ``name``, or None (where a missing name is no error)."""
+        return self._items.get(name) if isinstance(name, str) else None
+
     def names(self) -> tuple[str, ...]:
         return tuple(self._items)
 

@@ -11,7 +11,6 @@ them like `swarmemu foxglove`.
 from __future__ import annotations
 
 import json
-import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -22,7 +21,7 @@ from typing import Any
 from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
-from emulator.logformat import message_from_record
+from emulator.logformat import LogClock, message_from_record
 from emulator.protocol import Message, Truth
 
 SPEED_MAX = 1e6
@@ -63,14 +62,11 @@ def load_log(path: Path) -> Log:
         raise EmulatorError(f"{path}: not a swarmemu log (no 'swarmemu' metadata record)")
     scenario = from_dict(json.loads(meta["scenario"]))
     out: list[tuple[float, Message]] = []
-    t = 0.0
-    # the replay's clock is the world's, as the recorder's is: its truth and clock
-    # messages move it (never back, never past the run's end by more than a frame); an
-    # event plays at its own t within the frame after it; any other message plays when it
-    # came. A message's own claim cannot hold the replay back (a review: an event at
-    # t=500 s stamped every later message 500 s, and the replay waited for it)
-    frame_s = scenario.run.frame_s
-    end_t = scenario.run.hover_s + scenario.run.duration_s + frame_s
+    # the replay's clock is the recorder's (logformat.LogClock): the world's truth and
+    # clock move it; an event plays at its own t within the frame after it; any other
+    # message plays when it came. A message's own claim cannot hold the replay back (a
+    # review: an event at t=500 s stamped every later message 500 s)
+    clock = LogClock(scenario.run.frame_s, scenario.run.hover_s + scenario.run.duration_s)
     for topic, type_name, obj in records:
         if topic in FOXGLOVE_TOPICS or type_name not in REPLAYED:
             continue
@@ -78,14 +74,14 @@ def load_log(path: Path) -> Log:
             msg = message_from_record(type_name, obj, scenario.uvdar)
         except ProtocolError:
             continue  # the report counts it; a replay shows what can be shown
-        stamp = obj.get("t")
-        at = t
-        if isinstance(stamp, (int, float)) and math.isfinite(stamp):
-            if type_name in ("truth", "clock") and 0.0 <= stamp <= end_t:
-                t = at = max(t, float(stamp))
-            elif type_name == "event":
-                at = min(max(t, float(stamp)), t + frame_s)
-        out.append((at, msg))
+        at_ns = clock.ns
+        if type_name in ("truth", "clock"):
+            new = clock.moved(obj.get("t"))
+            if new is not None:
+                clock.ns = at_ns = new
+        elif type_name == "event":
+            at_ns = clock.event_ns(obj.get("t"))
+        out.append((at_ns / 1e9, msg))
     return Log(scenario, meta.get("run_id", ""), tuple(out), content.damage_report())
 
 
