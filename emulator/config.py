@@ -467,7 +467,9 @@ def _validate_cross(s: Scenario) -> None:
                               f"accepted (d_des, D_p] = ({d_des:g}, {d_p:g}] m "
                               "(flocking.d_des_m, flocking.lambda_ x d_des_m), or 0 for "
                               "the default")
-        default = 0.5 * (d_des + d_p / math.sqrt(2.0))  # world/placement.default_spacing
+        from world.placement import default_spacing  # the world's own rule, once
+
+        default = default_spacing(d_des, d_p)
         if not s.swarm.spacing_m and not d_des < default <= d_p:
             raise ConfigError(f"swarm.spacing_m: the default spacing (midway between d_des "
                               f"and D_p / sqrt(2)) is {default:.3g} m, not in (d_des, D_p] = "
