@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from emulator import config
-from emulator.errors import EmulatorError
+from emulator.errors import ConfigError, EmulatorError
 from emulator.launcher import new_run_id, run
 from emulator.protocol import Pose
 
@@ -815,6 +815,20 @@ SCALE_SCENARIOS = {"exchange": "scenarios/thesis_exchange.toml",
                    "uvdar": "scenarios/thesis_uvdar.toml"}
 
 
+def scale_hover(sim_s: float, modes: list[str], overrides: list[str] | None) -> float:
+    """The hover of a scale run of ``sim_s`` (on whole frames of the scenario's
+    run.frame_s: 5 s, or a quarter of the run to the frame below); ConfigError naming
+    ``--sim`` when it is not two or more whole frames (a review: the error named a
+    run.duration_s nobody gave)."""
+    frame_s = config.load(SCALE_SCENARIOS[modes[0]], list(overrides or [])).run.frame_s
+    frames = sim_s / frame_s
+    if not (math.isfinite(frames) and round(frames) >= 2 and abs(frames - round(frames)) < 1e-6):
+        raise ConfigError(f"--sim: {sim_s:g} s is not a whole number of {frame_s:g} s frames "
+                          f"(run.frame_s), two or more; accepted: a multiple of {frame_s:g} "
+                          f"from {2 * frame_s:g}, e.g. 20")
+    return round(min(5.0, math.floor(sim_s / 4 / frame_s + 1e-9) * frame_s), 9)
+
+
 def bench_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: float,
                 floor: bool = True, overrides: list[str] | None = None,
                 progress: Any = print) -> list[dict[str, Any]]:
@@ -824,10 +838,7 @@ def bench_scale(ns: list[int], engines: list[str], modes: list[str], sim_s: floa
     process's peak RSS / N); per N
     the middleware floor (:func:`bench_floor`)."""
     rows: list[dict[str, Any]] = []
-    # on whole frames (the scenario refuses a hover between two): 5 s, or a quarter of the
-    # run to the frame below
-    frame_s = config.load(SCALE_SCENARIOS[modes[0]], list(overrides or [])).run.frame_s
-    hover = round(min(5.0, math.floor(sim_s / 4 / frame_s + 1e-9) * frame_s), 9)
+    hover = scale_hover(sim_s, modes, overrides)
     for mode in modes:
         for n in ns:
             sc = config.load(SCALE_SCENARIOS[mode], [

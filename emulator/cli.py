@@ -6,7 +6,6 @@ try:  # Ctrl-C while the modules load (Zenoh's takes ~0.3 s) ends as one later d
     import os
     import argparse
     import json
-    import math
     import shlex
     import sys
     import threading
@@ -649,14 +648,7 @@ def _dispatch(args: argparse.Namespace) -> int:
                     raise ConfigError(f"{name}: {', '.join(bad) or 'none given'}; accepted: "
                                       + ", ".join(known))
             ns = _sizes("4,10,30,50,100,200")
-            frame_s = config.load(bench.SCALE_SCENARIOS[modes[0]], args.overrides).run.frame_s
-            frames = args.sim / frame_s
-            if not (math.isfinite(frames) and round(frames) >= 2
-                    and abs(frames - round(frames)) < 1e-6):
-                # said here, not as the run.duration_s the runs would get (a review)
-                raise ConfigError(f"--sim: {args.sim:g} s is not a whole number of "
-                                  f"{frame_s:g} s frames (run.frame_s), two or more; accepted: "
-                                  f"a multiple of {frame_s:g} from {2 * frame_s:g}, e.g. 20")
+            bench.scale_hover(args.sim, modes, args.overrides)  # --sim checked before any output
             print(f"CPU reference: sum(range(3e7)) takes {bench.cpu_reference_s():.3f} s "
                   "(best of 3)\n")
             return bench.main_scale(ns, engines, modes, args.sim, args.overrides, args.plot,
