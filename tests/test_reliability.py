@@ -1097,10 +1097,11 @@ def test_a_router_killed_during_start_up_is_a_failure_not_a_taken_port(
     assert proc.returncode == 2, stderr[-2000:]
     if sig == signal.SIGKILL:
         assert "the router was killed by SIGKILL during start-up, before it listened on" in stderr
-    else:  # handled (130), or a KeyboardInterrupt while Python still loads (status 1)
-        assert ("the router was stopped by a signal (status 130) during start-up, before it "
-                "listened on" in stderr or "the router exited with status 1 during start-up, "
-                "before it listened on" in stderr), stderr[-2000:]
+    else:  # handled (130); a KeyboardInterrupt while Python still loads (status 1); or,
+        # before Python's handler is in, the default action (killed by SIGINT): a failure
+        assert any(f"the router {how} during start-up, before it listened on" in stderr
+                   for how in ("was stopped by a signal (status 130)", "exited with status 1",
+                               "was killed by SIGINT")), stderr[-2000:]
     assert not (tmp_path / "o" / "logs" / "router1.log").exists()  # no second router
 
 
