@@ -21,6 +21,8 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -125,6 +127,10 @@ class McapRecorder:
         #: when the world's clock moves on, a quiet second flushes, or the log ends)
         self._batch: dict[str, list[dict[str, Any]]] = {}
         self._batch_wall_ns = 0
+        #: events placed ahead of the clock (a frame's faults come just before its truth),
+        #: with their scene messages: written once the clock reaches them, after the
+        #: frame before's batches, so log times never go back in file order
+        self._ahead: list[tuple[int, Callable[[], None]]] = []
         self._last_flush = time.monotonic()
         self.finished = False
         self.foxglove = foxglove_scene.FoxgloveFeed(foxglove_scene.SceneSetup.from_scenario(scenario))
@@ -164,8 +170,11 @@ class McapRecorder:
         self._write_records(records, wall_ns)
         if valid in foxglove_scene.INPUT_TYPES and decoded is not None:
             # the scene channels follow the raw record (an event at its own time)
-            self.write_foxglove(decoded, wall_ns,
-                                self.clock.event_ns(decoded.t) if valid == "event" else None)
+            if valid != "event":
+                self.write_foxglove(decoded, wall_ns)
+            else:
+                self._at(self.clock.event_ns(decoded.t),
+                         partial(self.write_foxglove, decoded, wall_ns))
         self.flush_if_due()
         return valid
 
@@ -188,9 +197,23 @@ class McapRecorder:
                 continue
             if rec.type_name == "uvdar":
                 settle_uvdar_cov([rec.obj], self.transform.cov_model)
-            self._add(rec.topic, rec.type_name, _JSON.encode(rec.obj).encode(), wall_ns,
-                      self.clock.event_ns(rec.obj.get("t")) if rec.type_name == "event"
-                      else None)
+            data = _JSON.encode(rec.obj).encode()
+            if rec.type_name == "event":
+                self._at(self.clock.event_ns(rec.obj.get("t")),
+                         partial(self._add, rec.topic, rec.type_name, data, wall_ns))
+            else:
+                self._add(rec.topic, rec.type_name, data, wall_ns)
+
+    def _at(self, log_ns: int, write: Callable[..., None]) -> None:
+        """``write(log_ns=log_ns)`` now, or once the clock reaches ``log_ns``."""
+        self._ahead.append((log_ns, partial(write, log_ns=log_ns)))
+        self._release_ahead()
+
+    def _release_ahead(self, final: bool = False) -> None:
+        """Write the held events the clock has reached (all of them at the end), in the
+        order they came."""
+        while self._ahead and (final or self._ahead[0][0] <= self.clock.ns):
+            self._ahead.pop(0)[1]()
 
     def _add(self, topic: str, type_name: str, data: bytes, wall_ns: int,
              log_ns: int | None = None) -> None:
@@ -227,6 +250,7 @@ class McapRecorder:
         if new is not None:
             self._write_batches()
             self.clock.ns = new
+            self._release_ahead()
 
     def write_foxglove(self, msg: Any, wall_ns: int, log_ns: int | None = None) -> None:
         """The Foxglove channels (/scene, /tf, /events, /order) derived from ``msg``
@@ -259,6 +283,7 @@ class McapRecorder:
         if not self.finished:
             self._write_records(self.transform.release(None), time.time_ns())
             self._write_batches()
+            self._release_ahead(final=True)
             self.finished = True
             self.writer.finish()
             self._file.close()

@@ -395,6 +395,20 @@ def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) ->
     assert kinds == ["wind", "gnss", "radio", "spoof", "partition"]
     recomputed, _ = report_from_mcap(tmp_path / "o" / "run.mcap")
     assert recomputed["faults"] == report["faults"]
+    # in file order, log times never go back: a fault's event (announced before its
+    # frame's truth) follows the frame before's batches (a review: it preceded them)
+    times = _file_order_log_times(tmp_path / "o" / "run.mcap")
+    back = [(i, a / 1e9, b / 1e9) for i, (a, b) in enumerate(zip(times, times[1:]))
+            if b < a]
+    assert len(times) > 1000 and back == []
+
+
+def _file_order_log_times(mcap: Path) -> list[int]:
+    from mcap.reader import NonSeekingReader
+
+    with open(mcap, "rb") as f:
+        return [m.log_time for _, _, m in NonSeekingReader(f).iter_messages(
+            log_time_order=False)]
 
 
 UVDAR_FAULTS = """

@@ -389,3 +389,8 @@ def test_an_event_is_logged_at_its_own_frame_not_the_one_before(tmp_path) -> Non
                 if "fault" in (obj.get("kind"), obj.get("name", "").split("/")[0]):
                     times.setdefault(channel.topic, []).append(message.log_time / 1e9)
     assert sorted(times.values()) == [[6.0, 8.0], [6.0, 8.0]], times
+    # and in file order: after frame 59's batches, so log times never go back
+    with open(tmp_path / "o" / "run.mcap", "rb") as f:
+        order = [m.log_time for _, _, m in make_reader(f).iter_messages(
+            log_time_order=False)]
+    assert len(order) > 500 and all(b >= a for a, b in zip(order, order[1:]))
