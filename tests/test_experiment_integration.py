@@ -320,3 +320,36 @@ def test_a_second_experiment_on_a_running_ones_out_is_refused(tmp_path: Path) ->
     header = json.loads((out / "experiment.json").read_text())
     assert len(header["sessions"]) == 1 and header["status"]["ok"] == 2
     assert "2/2 runs ok, 0 failed" in stdout
+
+
+def test_a_random_fault_target_in_the_grid_is_each_runs_own_in_results(tmp_path: Path) -> None:
+    """A review: with `[grid] faults = [[{..., target = "random"}]]` every row of
+    results.csv, the cell's name and summary.md showed the base seed's draw (agent 2),
+    while seed 4's run froze agent 0. Now the cell shows "random" and each row the target
+    its run drew (its scenario.json)."""
+    exp_file = tmp_path / "random.toml"
+    exp_file.write_text(f"""
+[experiment]
+scenario = "{ROOT / 'scenarios' / 'thesis_exchange.toml'}"
+seeds = [1, 4, 5]
+[experiment.set]
+"run.duration_s" = 4
+"run.hover_s" = 2
+[grid]
+faults = [[], [{{at_s = 3.0, kind = "freeze", target = "random", duration_s = 1.0}}]]
+""")
+    out = tmp_path / "out"
+    proc = experiment(out, exp_file, "--engine", "inprocess", "--jobs", "1", "--quiet")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cells = sorted(p.name for p in (out / "runs").iterdir())
+    assert cells[0] == "c00_faults=none" and cells[1].startswith("c01_faults=freeze-3-1-random-")
+    rows = [r for r in csv.DictReader(io.StringIO((out / "results.csv").read_text()))
+            if r["cell"] == cells[1]]
+    drawn = {}
+    for r in rows:
+        ran = json.loads((out / "runs" / cells[1] / r["seed"] / "scenario.json").read_text())
+        assert json.loads(r["faults"]) == ran["faults"], r["seed"]
+        drawn[r["seed"]] = ran["faults"][0]["target"]
+    assert len(drawn) == 3 and len({tuple(t) for t in drawn.values()}) > 1, drawn
+    summary = json.loads((out / "summary.json").read_text())["cells"][1]
+    assert summary["grid"]["faults"][0]["target"] == "random"

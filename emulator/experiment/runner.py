@@ -377,8 +377,10 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
                     status, o["error"] = "failed", "report.json missing or incomplete"
                 else:
                     metrics = tables.metric_values(report, exp.metrics)
+            run_grid = cell.grid_for(seed)
             rows.append(tables.Row(cell.name, cell.index, cell.variant, cell.grid, seed, status,
-                                   metrics, o.get("wall_s"), o.get("error") or ""))
+                                   metrics, o.get("wall_s"), o.get("error") or "",
+                                   None if run_grid is cell.grid else run_grid))
     return rows
 
 

@@ -60,6 +60,16 @@ class Cell:
         not inherited from the base seed's resolution."""
         return config.from_dict(with_overrides(self.base, [*self.overrides, ("run.seed", seed)]))
 
+    def grid_for(self, seed: int) -> tuple[tuple[str, Any], ...]:
+        """The grid values one seed's run had: :attr:`grid`, with a fault target the cell
+        shows as ``"random"`` resolved as that seed draws it."""
+        if not any(k == "faults" and isinstance(v, list)
+                   and any(isinstance(f, Mapping) and f.get("target") == "random" for f in v)
+                   for k, v in self.grid):
+            return self.grid
+        typed = self.scenario_for(seed).to_dict()
+        return tuple((k, _lookup(typed, k) if k == "faults" else v) for k, v in self.grid)
+
 
 @dataclass(frozen=True)
 class Experiment:
@@ -467,7 +477,8 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
                                         + [f"{k}={_fmt(v)}" for k, v in zip(keys, combo, strict=True)])
             scenario = _validate(base, overrides, where if keys or vname else "[experiment.set]")
             typed = scenario.to_dict()
-            resolved = tuple((k, _lookup(typed, k)) for k in keys)
+            resolved = tuple((k, _as_cell_shows(k, _lookup(typed, k), v))
+                             for k, v in zip(keys, combo, strict=True))
             cells.append(Cell(idx, cell_name(idx, vname, resolved, keys), vname, resolved,
                               tuple(overrides), scenario, base))
             if progress is not None:
@@ -489,6 +500,20 @@ def _same_value(v: Any) -> Any:
     if isinstance(v, Mapping):
         return {k: _same_value(x) for k, x in v.items()}
     return v
+
+
+def _as_cell_shows(key: str, resolved: Any, written: Any) -> Any:
+    """A grid value as its cell shows it: resolved, except that a fault target written
+    ``"random"`` stays ``"random"``: each seed draws its own (a review: every row and the
+    cell's name showed the base seed's draw), and each run's row says which
+    (:meth:`Cell.grid_for`)."""
+    if key != "faults" or not isinstance(written, list) or not isinstance(resolved, list):
+        return resolved
+    out = [dict(f) for f in resolved]
+    for f, w in zip(out, written, strict=False):
+        if isinstance(w, Mapping) and w.get("target") == "random":
+            f["target"] = "random"
+    return out
 
 
 def _lookup(typed: Mapping[str, Any], key: str) -> Any:

@@ -101,6 +101,9 @@ class Row:
     metrics: Mapping[str, Any]
     wall_s: float | None
     error: str = ""
+    #: the grid values this run had, where they differ from the cell's (a fault target
+    #: the cell shows as "random", drawn from the run's seed): results.csv's columns
+    run_grid: tuple[tuple[str, Any], ...] | None = None
 
 
 def _csv_value(v: Any) -> str:
@@ -122,7 +125,7 @@ def results_csv(rows: Sequence[Row], grid_keys: Sequence[str], metrics: Sequence
     w.writerow(["cell", *(["variant"] if with_variant else []), *grid_keys, "seed", *metrics,
                 "status", "wall_s", "error"])
     for r in rows:
-        g = dict(r.grid)
+        g = dict(r.grid if r.run_grid is None else r.run_grid)
         w.writerow([r.cell, *([r.variant or ""] if with_variant else []),
                     *(_csv_value(g[k]) for k in grid_keys), r.seed,
                     *(_csv_value(r.metrics.get(m)) for m in metrics), r.status,
