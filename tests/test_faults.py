@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import ROOT, kill_all, processes_with, run_swarm, swarmemu_cmd, wait_gone
+from conftest import ROOT, SCENARIOS, kill_all, processes_with, run_swarm, swarmemu_cmd, wait_gone
 
 from emulator.config import from_dict
 from emulator.errors import ConfigError
@@ -272,6 +272,28 @@ at_s = 7.0
 duration_s = 3.0
 target = 3
 """
+
+
+@pytest.mark.integration
+def test_a_restart_ending_on_the_last_frame_completes_the_same_on_both_engines(
+        tmp_path: Path, run_id: str) -> None:
+    """A review: a restart ending on the run's last frame (accepted at load) made the world
+    hold that frame for the new process, which nobody could greet (netem had stopped): the
+    run failed, rc 2, with agent 3 "did not restart", while in process it completed. Now the
+    last frame holds for nobody: the UAV ends the run down on both engines, same digest."""
+    scenario = _write(tmp_path, (SCENARIOS / "thesis_exchange.toml").read_text()
+                      + '[[faults]]\nat_s = 9.0\nkind = "restart"\ntarget = 3\n'
+                        'duration_s = 1.0\n')
+    extra = ["--set", "run.duration_s=8", "--set", "run.hover_s=2"]
+    a = run_swarm(tmp_path / "a", str(scenario), *extra, run_id=run_id + "a")
+    b = run_swarm(tmp_path / "b", str(scenario), *extra, "--engine", "inprocess",
+                  run_id=run_id + "b")
+    for r in (a, b):
+        assert r["completed"] and r["lost_agents"] == [] and r["lost_why"] == {}
+        assert r["fidelity"]["verdict"] == "ok"
+    assert a["truth_digest"] == b["truth_digest"]
+    truth = {t["k"]: t for t in _records(tmp_path / "a" / "run.mcap")["truth"]}
+    assert max(truth) == 100 and 3 not in truth[100]["alive"] and 3 in truth[89]["alive"]
 
 
 @pytest.mark.integration

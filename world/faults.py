@@ -215,7 +215,16 @@ class WorldFaults:
             with self._lock:
                 free = self._release(spec, list(spec.targets))
             for i in free:  # the last restart on it: the new process rejoins now
-                if i in self._rejoin_after:
+                if i not in self._rejoin_after:
+                    continue
+                if k >= self.sc.run.last_frame:
+                    # the last frame asks nobody for an answer (and netem has stopped, so
+                    # no new process could be greeted): it ends the run down, as a
+                    # restart ending after the run does (a review: the world waited for
+                    # it, then called it lost and the run failed)
+                    with self._lock:
+                        self._rejoin_after.pop(i, None)
+                else:
                     self._rejoin(i, spec, t)
         elif isinstance(spec, Freeze):
             with self._lock:
