@@ -46,7 +46,7 @@ from dashboard.snapshot import Obstacle, Snapshot, SnapshotBuilder
 from emulator import bus
 from emulator.bus import DEFAULT_ENDPOINT, open_client
 from emulator.config import Scenario
-from emulator.errors import ConfigError, EmulatorError
+from emulator.errors import ConfigError, EmulatorError, ProtocolError
 from emulator.keys import Keys, check_run_id
 from emulator.protocol import MESSAGE_TYPES, DropCounter, Truth, try_decode
 
@@ -240,15 +240,25 @@ class Feed:
                     if held is not None:
                         b.ingest(held)
                 pending = None
-            msg = try_decode(cls, raw, key, self._drops)
+            msg = self._decode(cls, raw, key)
             if msg is not None:
                 b.ingest(msg)
         for key, (cls, raw) in latest.items():
-            msg = try_decode(cls, raw, key, self._drops)
+            msg = self._decode(cls, raw, key)
             if msg is not None:
                 b.ingest(msg)
         b.invalid_dashboard = self._drops.total
         return b.snapshot()
+
+    def _decode(self, cls: type, raw: bytes, key: str) -> Any:
+        """The message, or None after counting the drop: not decodable, or one agent's
+        key speaking for another (as the world and netem drop it)."""
+        msg = try_decode(cls, raw, key, self._drops)
+        why = Keys.foreign(key, msg) if msg is not None else None
+        if why is not None:
+            self._drops.drop(key, ProtocolError(why))
+            return None
+        return msg
 
     def close(self) -> None:
         subs = self._subscribers + ([self._discovery] if self._discovery is not None else [])

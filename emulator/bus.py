@@ -337,8 +337,9 @@ def decode_sample(sample: zenoh.Sample, cls: type[Message], drops: DropCounter,
         drops.drop(key, Unsigned(f"{cls.TYPE} on {key} is not signed by this run"))
         return None
     msg = try_decode(cls, sample.payload.to_bytes(), key, drops)
-    if msg is not None and owner_in_key and Keys.agent_id(key) != msg.id:
-        drops.drop(key, ProtocolError(f"{cls.TYPE} of agent {msg.id} published on {key}"))
+    why = Keys.foreign(key, msg) if msg is not None and owner_in_key else None
+    if why is not None:
+        drops.drop(key, ProtocolError(why))
         return None
     return msg
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import Any
 
 from emulator.errors import ConfigError
 
@@ -124,6 +125,16 @@ class Keys:
             ("event",): "event", ("summary",): "summary", ("netem", "stats"): "netem_stats",
             ("netem", "set"): "netem_set", ("fault", "request"): "fault_request",
         }.get(tuple(rest))
+
+    @staticmethod
+    def foreign(key: str, msg: Any) -> str | None:
+        """Why ``msg`` cannot stand on ``key``: it names an agent (its ``id``) other than
+        the one in ``.../agent/<id>/...`` (one UAV's credentials speaking for another);
+        None when it can. Every reader of agent keys drops such a message."""
+        aid = Keys.agent_id(key)
+        if aid is None or getattr(msg, "id", aid) == aid:
+            return None
+        return f"{getattr(msg, 'TYPE', type(msg).__name__)} of agent {msg.id} published on {key}"
 
     @staticmethod
     def agent_id(key: str) -> int | None:

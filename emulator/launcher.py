@@ -268,6 +268,8 @@ class LiveView:
                 msg = MESSAGE_TYPES[type_name].decode(sample.payload.to_bytes())
             except ProtocolError:
                 return  # the receivers count it; the recorder keeps it on _invalid
+            if Keys.foreign(str(sample.key_expr), msg) is not None:
+                return  # one agent's key speaking for another: dropped by all, as above
             self.builder.ingest(type_name, msg)
             if type_name == "clock":
                 self.clock = msg

@@ -315,6 +315,9 @@ class LogTransform:
                                                 "text": payload.decode("utf-8")})]
             if msg is None or type(msg) is not MESSAGE_TYPES[type_name]:
                 msg = MESSAGE_TYPES[type_name].decode(payload)
+            why = Keys.foreign(key, msg)
+            if why is not None:  # valid, but not where it stands (a review: logged as valid)
+                raise ProtocolError(why)
             self.last = msg
         except (ProtocolError, UnicodeDecodeError, ValueError, OverflowError) as e:
             self.invalid += 1

@@ -285,7 +285,7 @@ def test_plain_records_are_the_messages_json_form() -> None:
     from test_protocol import example
 
     lt = LogTransform(RUN)
-    keys = {"odom": f"{KEY}/agent/1/odom", "truth": f"{KEY}/truth", "clock": f"{KEY}/clock",
+    keys = {"odom": f"{KEY}/agent/{example('odom').id}/odom", "truth": f"{KEY}/truth", "clock": f"{KEY}/clock",
             "mission": f"{KEY}/mission", "event": f"{KEY}/event",
             "netem_stats": f"{KEY}/netem/stats", "summary": f"{KEY}/summary"}
     for name, key in keys.items():
@@ -448,18 +448,22 @@ def test_batched_log_reads_back_every_record_exactly(tmp_path: Path) -> None:
         return out
 
     got = per_topic(records)
-    assert got == per_topic(expected) and len(got) == 15  # truth, _invalid, 13 per agent
+    assert got == per_topic(expected) and len(got) == 14  # truth, _invalid, 12 per agent
     got = {k[:2]: v for k, v in got.items()}
     odom = got[(f"{KEY}/agent/0/odom", "odom")][0]
     assert str(odom["vy"]) == "-0.0" and odom["x"] == 1 / 3  # doubles as they were
     uv = got[(f"{KEY}/agent/0/uvdar", "uvdar")][0]
     assert uv["x"] == [6.001, -3.25] and str(uv["y"][0]) == "-0.0"
     assert got[(f"{KEY}/agent/2/uvdar", "uvdar")][0]["x"] == [6.0001]
-    assert [o["k"] for o in got[(f"{KEY}/agent/1/ref", "ref")]] == [0, 1]
+    # agent 2's ref on agent 1's key is not a valid ref (every reader drops it): kept on
+    # _invalid, saying why (it was logged as agent 2's ref, and reports took it)
+    foreign = [o for (topic, kind), rows in got.items() if kind == "invalid" for o in rows
+               if o["key"] == f"{KEY}/agent/1/ref"]
+    assert [o["error"] for o in foreign] == [f"ref of agent 2 published on {KEY}/agent/1/ref"] * 2
     with open(tmp_path / "run.mcap", "rb") as f:
         topics = {c.topic for _, c, _ in make_reader(f).iter_messages()}
-    # the foreign-key ref stays a message of its own; the rest are batches
-    assert {t for t in topics if "/agent/" in t} == {f"{KEY}/agent/1/ref"}
+    # every valid per-agent record is in a batch
+    assert {t for t in topics if "/agent/" in t} == set()
     assert {f"{KEY}/batch/{t}" for t in ("odom", "uvdar", "ref", "rx")} <= topics
 
 

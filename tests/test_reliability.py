@@ -19,7 +19,7 @@ from conftest import (ROOT, SCENARIOS, kill_all, processes_with, run_swarm, swar
                       wait_gone)
 from harness import Fuzzer, LiveRun, check_truthful, kill_frame
 
-from emulator.protocol import Event, Odom, Rx, Summary
+from emulator.protocol import Event, Odom, Ref, Rx, Summary
 from emulator.report import report_from_mcap
 
 pytestmark = pytest.mark.integration
@@ -74,6 +74,14 @@ def hostile(tmp_path_factory: pytest.TempPathFactory, reference: dict[str, Any]
                                               uvdar=False).encode())  # row 5
             s.put(f"{pre}/event", Event(t=1e9, kind="info", id=-1, text="from afar").encode())
             s.put(f"{pre}/agent/1/rx", Rx(k=85, t=1e308, id=1, payloads=()).encode())  # row 6
+            # agent 1's own key speaking for agent 2, signed with the run's secret as a
+            # compromised agent 1 could (its environment holds it): a review found it
+            # logged as valid, and the report took agent 2's invalid count and late steps
+            forged = Ref(k=81, t=8.1, id=2, x=0, y=0, z=2.5, yaw=0, state="swarming",
+                         neighbours=0, input_age_s=-1, invalid=777, payloads=(),
+                         late_steps=500, skipped_steps=400).encode()
+            key = f"{pre}/agent/1/ref"
+            s.put(key, forged, attachment=bus.RunSigner(_run_secret(run_id)).mac(key, forged))
             time.sleep(0.3)
         code, report = live.finish()
     finally:
@@ -81,6 +89,24 @@ def hostile(tmp_path_factory: pytest.TempPathFactory, reference: dict[str, Any]
     assert code == 0, live.stderr[-3000:]
     assert report is not None
     return {"report": report, "mcap": out / "run.mcap", "reference": reference}
+
+
+def _run_secret(run_id: str) -> str:
+    """The run secret, from the environment of one of the run's processes."""
+    from emulator import bus
+
+    for proc in Path("/proc").iterdir():
+        try:
+            if run_id.encode() not in (proc / "cmdline").read_bytes():
+                continue
+            env = dict(kv.split(b"=", 1) for kv in (proc / "environ").read_bytes().split(b"\0")
+                       if b"=" in kv)
+        except OSError:
+            continue
+        secret = env.get(bus.ENV_RUN_SECRET.encode())
+        if secret:
+            return secret.decode()
+    raise AssertionError(f"no process of run {run_id} holds a run secret")
 
 
 def test_row1_garbage_summary_does_not_end_the_log(hostile: dict[str, Any]) -> None:
@@ -122,20 +148,22 @@ def test_row1_realtime_garbage_summary_does_not_stop_the_recorder(tmp_path: Path
 def test_row2_well_formed_outside_summary_ends_nothing(hostile: dict[str, Any]) -> None:
     report = hostile["report"]
     assert report["lost_agents"] == []
-    assert report["messages"]["ref"] == 4 * LAST_K  # every agent answered to the end
+    # every agent answered to the end (and one forgery was on a ref key)
+    assert report["messages"]["ref"] == 4 * LAST_K + 1
     assert report["truth_digest"] == hostile["reference"]["truth_digest"]
     # each receiver of the summary key dropped both outside summaries and counted them
     agents = report["invalid_by"]["agents"]
     assert agents["2"] == agents["3"] == 2
-    # 2 summaries + the odom lie + the event (netem reads the world's fault events)
-    assert report["invalid_by"]["netem"] == 4
+    # 2 summaries + the odom lie + the event (netem reads the world's fault events) + the
+    # ref on another agent's key
+    assert report["invalid_by"]["netem"] == 5
 
 
 def test_row5_implausible_input_is_dropped_and_counted(hostile: dict[str, Any]) -> None:
     report = hostile["report"]
     assert report["invalid_by"]["agents"]["0"] == 3  # 2 summaries + odom k=10^9
     logged, _ = report_from_mcap(hostile["mcap"])
-    assert logged["messages"]["ref"] == 4 * LAST_K
+    assert logged["messages"]["ref"] == 4 * LAST_K + 1
 
 
 def test_row6_log_time_is_the_worlds_and_nothing_is_lost(hostile: dict[str, Any]) -> None:
@@ -150,12 +178,31 @@ def test_row6_log_time_is_the_worlds_and_nothing_is_lost(hostile: dict[str, Any]
             if channel.topic == "_invalid":
                 invalid.append(json.loads(message.data))
     assert max(times) <= int(33.0e9)  # never a sender's claim (t = 1e9, 1e308)
-    assert len(invalid) == 5  # garbage, summary, odom, event, rx: all kept
+    assert len(invalid) == 6  # garbage, summary, odom, event, rx, ref: all kept
     assert sorted(r["key"].rsplit("/", 1)[-1] for r in invalid) == sorted(
-        ["summary", "summary", "odom", "event", "rx"])
+        ["summary", "summary", "odom", "event", "rx", "ref"])
     logged, _ = report_from_mcap(hostile["mcap"])
-    assert logged["invalid_logged"] == 5
+    assert logged["invalid_logged"] == 6
     assert logged["truth_frames"] == FRAMES
+
+
+def test_a_ref_on_another_agents_key_changes_no_report(hostile: dict[str, Any]) -> None:
+    """A review: agent 1's credentials may put on agent/1/ref; a ref there saying id 2
+    (invalid 777, 500 late steps) was dropped by world and netem but logged as a valid ref,
+    and both reports took agent 2's numbers from it (verdict degraded). Now every reader
+    drops it, and the log keeps it on _invalid."""
+    logged, _ = report_from_mcap(hostile["mcap"])
+    for report in (hostile["report"], logged):
+        assert report["invalid_by"]["agents"].get("2", 0) < 10, report["invalid_by"]
+        assert report["fidelity"]["control"]["late_steps"] == 0
+        assert report["fidelity"]["control"]["skipped_steps"] == 0
+        assert report["fidelity"]["verdict"] == "ok", report["fidelity"]["reasons"]
+    from mcap.reader import make_reader
+
+    with open(hostile["mcap"], "rb") as f:
+        why = [json.loads(m.data)["error"] for _, ch, m in make_reader(f).iter_messages()
+               if ch.topic == "_invalid" and json.loads(m.data)["key"].endswith("/agent/1/ref")]
+    assert len(why) == 1 and "ref of agent 2 published on" in why[0], why
 
 
 def test_row5_plausibility_window_of_agent_inputs() -> None:
