@@ -320,7 +320,9 @@ class RealtimeRelayPacer:
             if truth is None or next_k is None:
                 continue
             now = sim_at(self.clock.elapsed())
-            while next_k * frame_s <= now + 1e-9:  # every frame started since the last
+            # every frame started since the last, none past the run's last frame (a late
+            # summary must not make netem deliver frames that never ran)
+            while next_k * frame_s <= now + 1e-9 and next_k <= relay.sc.run.last_frame:
                 relay.send_bundle(next_k, positions, truth, live, out_s=now)
                 next_k += 1
             if now + 1e-9 >= next_stats and next_stats <= end_t + 1e-9:

@@ -136,6 +136,42 @@ def test_realtime_relay_sends_every_frames_bundle_even_when_the_summary_comes_wi
     assert stats == [True]  # the final statistics, after the bundles
 
 
+def test_the_realtime_relay_sends_no_bundle_past_the_runs_last_frame() -> None:
+    """A review (compose, realtime, a loaded machine): the world's summary came late and
+    netem went on sending a bundle for every frame its clock passed: rx for frames
+    151..156 of a run whose last frame was 150, logged as valid and dropped by every agent
+    as "outside the run". Now its last bundle is the run's last frame's."""
+    import time
+
+    from emulator.config import from_dict
+    from emulator.protocol import Summary, Truth
+    from netem.relay import NetemRelay
+
+    sc = from_dict({"run": {"duration_s": 0.4, "hover_s": 0.1, "clock": "realtime"},
+                    "swarm": {"n": 2}})
+    relay = NetemRelay(sc, "t", "tcp/127.0.0.1:1", threading.Event())
+    assert sc.run.last_frame == 5
+    rx: list[int] = []
+    relay.publish_rx = lambda k, t, d, live: rx.append(k)
+    relay.publish_stats = lambda t, final=False: None
+    zeros = (0.0, 0.0)
+    done = threading.Thread(target=relay.pacer.run)
+    done.start()
+    for k in range(6):
+        relay.frames.put(("truth", Truth(k=k, t=k * 0.1, ids=(0, 1), x=zeros, y=(0.0, 6.0),
+                                         z=zeros, yaw=zeros, vx=zeros, vy=zeros,
+                                         phase="swarming", alive=(0, 1)),
+                          relay.pacer.clock.elapsed()))
+        time.sleep(0.1)
+    time.sleep(0.8)  # the summary is late: netem's clock runs 8 frames past the end
+    relay.pacer.on_summary(Summary(t=0.5, wall_s=0.6, frames=6, lost=(), lost_why=(),
+                                   invalid=0, contacts=0, completed=True))
+    relay.frames.put(None)
+    done.join(5.0)
+    assert not done.is_alive()
+    assert rx == list(range(6))
+
+
 def test_the_realtime_relays_clock_keeps_the_truth_that_came_soonest() -> None:
     """The relay's sim clock (realtime) from truths as they arrive. Before, the latest
     truth set it, so a truth that came 15 ms late (the world still publishing, the relay's
