@@ -560,7 +560,11 @@ def _dispatch(args: argparse.Namespace) -> int:
                            " (without its summary: the world left; see the world's output)")
                     print(f"swarmemu router: run {args.until_done} is over{how}", flush=True)
             else:
-                stop.wait()
+                # in slices: a signal handled while Zenoh's threads run is seen only when
+                # the main thread wakes (a review: a SIGTERM delivered to one of them left
+                # the router waiting for ever, orphaned when its launcher was SIGKILLed)
+                while not stop.wait(0.5):
+                    pass
         # a router has no end of its own: stopped by a signal, unless --until-done saw it
         return 0 if args.until_done and not stop.is_set() else 130
     if cmd == "report":

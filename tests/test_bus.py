@@ -170,3 +170,42 @@ def test_a_stop_while_waiting_for_the_router_says_so_not_the_timeout() -> None:
     shown = float(text.split("(")[1].split(" s of")[0])
     assert 0.5 <= shown <= waited + 0.1
     assert "no Zenoh router accepted" not in text
+
+
+def test_a_router_stops_on_a_sigterm_that_one_of_zenohs_threads_took() -> None:
+    """A review: a process-directed SIGTERM that the kernel hands to one of Zenoh's threads
+    never woke the router's main thread (an Event.wait() with no timeout), so it ran on;
+    orphaned when its launcher was SIGKILLed (PR_SET_PDEATHSIG sends that SIGTERM)."""
+    import ctypes
+    import signal
+    import socket
+    import time
+    from pathlib import Path
+
+    from conftest import swarmemu_cmd
+
+    from emulator.launcher import free_port
+
+    port = free_port()
+    proc = subprocess.Popen(swarmemu_cmd("router", "--listen", f"tcp/127.0.0.1:{port}"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30
+        while True:  # up: its port answers
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        others = [int(t.name) for t in Path(f"/proc/{proc.pid}/task").iterdir()
+                  if int(t.name) != proc.pid]
+        assert others  # Zenoh's runtime threads
+        assert ctypes.CDLL(None, use_errno=True).tgkill(proc.pid, others[-1],
+                                                         signal.SIGTERM) == 0
+        proc.wait(timeout=5)  # it waited for ever
+        assert proc.returncode == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
