@@ -190,6 +190,7 @@ class FidelityAccumulator:
     #: a delivery from or to one of them sent since is the experiment's, not the emulator's
     _silenced: dict[int, float] = field(default_factory=dict)
     _latency_not_judged: Counter[int] = field(default_factory=Counter)
+    _nothing_judged: str | None = None  # why no link was left to judge (result's reasons)
 
     def silence(self, agents: Iterable[int], since_s: float = 0.0) -> None:
         """Deliveries from or to ``agents`` sent at or after ``since_s`` (a fault's start:
@@ -311,6 +312,12 @@ class FidelityAccumulator:
             out["relay"] = None
         out["verdict"] = "degraded" if reasons else "ok"
         out["reasons"] = reasons
+        why = self._nothing_judged if out["exchange"] is not None else None
+        if why is not None:
+            # a review: every UAV lost at 13 s of 40, no link judged, and the verdict `ok`
+            if out["verdict"] == "ok":
+                out["verdict"] = "unknown"
+            reasons.append(why)
         return out
 
     def _exchange(self, link_ratio: Mapping[tuple[int, int], float | None] | None,
@@ -325,6 +332,13 @@ class FidelityAccumulator:
         promised_ratios: list[float] = []
         if span <= 0:  # a run stopped before swarming: no window, no rate (not 0 Hz)
             ids = []
+        had = self._receivers | {s for s, _ in self._pair_counts}
+        nothing_judged = None
+        if span > 0 and len(had) >= 2 and len(had - p.excluded) < 2:
+            # (a fault's silence leaves its agents out on purpose: the run did what it was
+            # asked; a swarm lost leaves nothing whose timing could vouch for the run)
+            nothing_judged = (f"no link left to judge: {len(had & p.excluded)} of "
+                              f"{len(had)} UAVs were lost")
         for src in ids:
             for dst in ids:
                 if src == dst:
@@ -357,6 +371,7 @@ class FidelityAccumulator:
             "latency_bound_s": bound,
             "poses_used": self.deliveries,
         }
+        self._nothing_judged = nothing_judged
         promised = span * p.exchange_hz
         edge = 1.0 / promised if promised > 0 else 1.0
         out["rate_edge_allowance"] = edge

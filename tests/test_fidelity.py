@@ -363,3 +363,29 @@ def test_a_promise_changed_live_is_said_in_the_summary_line() -> None:
     assert "(not judged: delay_s, rate_hz changed live)" in line and "delay 0 s" not in line
     judged = assess(promise(), slow, steps())  # the same run against the scenario's promise
     assert judged["verdict"] == "degraded"
+
+
+def test_a_swarm_lost_leaves_no_ok_verdict() -> None:
+    """A review: all 4 agents SIGKILLed at 13 s of a 40 s run; their links left out as
+    lost agents' are, no link was judged, and the verdict was `ok` with no reason. Now it
+    is `unknown`, saying why; one survivor fewer than two is the same; a fault's silence
+    (the run did what it was asked) and a swarm with two left are still judged."""
+    from emulator.fidelity import FidelityAccumulator
+
+    p = promise(window_s=(10.0, 40.0))
+    acc = FidelityAccumulator(p)
+    for k in range(100, 400):
+        for dst in range(4):
+            if k % 5 == 0:  # 2 Hz from each of the others
+                acc.add_deliveries(dst, [s for s in range(4) if s != dst], [k] * 3,
+                                   [k / 10] * 3, k / 10)
+    assert acc.result()["verdict"] == "ok"
+    for lost, verdict in ((range(4), "unknown"), (range(3), "unknown"), (range(2), "ok")):
+        acc.promise = dataclasses.replace(p, excluded=frozenset(lost))
+        r = acc.result()
+        assert r["verdict"] == verdict, (lost, r["reasons"])
+        if verdict == "unknown":
+            assert r["reasons"] == [f"no link left to judge: {len(lost)} of 4 UAVs were lost"]
+            assert "no link left to judge" in summary_line(r)
+    acc.promise = dataclasses.replace(p, faulted=frozenset(range(4)))  # a partition
+    assert acc.result()["verdict"] == "ok"
