@@ -503,7 +503,8 @@ def _dispatch(args: argparse.Namespace) -> int:
                 source = "what the launcher saw live"
             verb = "is" if what == "the report" else "are"
             print(f"swarmemu run: error: {failure['text']}; {what} in {out} {verb} from "
-                  f"{source} (completed: false)", file=sys.stderr)
+                  f"{source} (completed: {str(bool(report.get('completed'))).lower()})",
+                  file=sys.stderr)
             if failure.get("log_tail"):
                 print(failure["log_tail"], file=sys.stderr)
             return 2

@@ -564,25 +564,70 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
         report = view.report()
         builder = view.builder
     mcap = out_dir / "run.mcap"
+    read: list[Any] = []
+
+    def read_log() -> tuple[dict[str, Any], Any] | EmulatorError | None:
+        """The report from what was logged (read once), the error reading it, or None."""
+        if not read:
+            try:
+                read.append(report_from_mcap(mcap) if mcap.exists() else None)
+            except EmulatorError as e:
+                read.append(e)
+        return read[0]
+
+    def whole(got: Any) -> bool:
+        """The log holds the world's completed summary and every frame of the run."""
+        return (isinstance(got, tuple) and bool(got[0].get("completed"))
+                and not got[0].get("truth_gaps")
+                and got[0].get("truth_frames") == scenario.run.last_frame + 1)
+
+    recorder = sup.get("recorder")
+    rec_code = recorder.popen.returncode if recorder is not None else None
+    log_unfinished = False
+    if failure is None and not interrupted and rec_code not in (0, None) \
+            and not whole(read_log()):
+        log_unfinished = True
+        # a review: a recorder SIGSTOPped past the run's end was stopped by the launcher
+        # with most of its log unwritten, and the run said completed, from the live view
+        failure = fail("recorder", rec_code, detail="stopped after the run's end, its log "
+                       "unfinished")
+    if (failure is not None and failure.status == 0 and failure.process in ("recorder", "netem")
+            and not view.summary_seen.is_set() and whole(read_log())):
+        # a clean exit taken for a death because the live view missed the summary (a
+        # launcher stopped past Zenoh's 60 s lease: its links were closed); the log holds
+        # the world's completed summary and every frame, so the run did complete
+        failure = None
+        report, builder = read_log()  # type: ignore[misc]
     if failure is not None and mcap.exists():
-        try:  # what was logged: the log outlives the processes (and the live view)
-            logged, logged_builder = report_from_mcap(mcap)
-        except EmulatorError as e:
-            report["log_error"] = str(e)
-        else:
+        got = read_log()  # what was logged: the log outlives the processes (and the view)
+        if isinstance(got, EmulatorError):
+            report["log_error"] = str(got)
+        elif got is not None:
+            logged, logged_builder = got
             # a recorder killed before its first flush leaves fewer frames on disk than
             # the launcher saw live: then the fuller record (the live one) is the report
-            if logged.get("truth_frames", 0) >= report.get("truth_frames", 0):
+            if (logged.get("truth_frames", 0) >= report.get("truth_frames", 0)
+                    and not log_unfinished):
                 report, builder = logged, logged_builder
             else:
                 report["log_truth_frames"] = logged.get("truth_frames", 0)
     if failure is not None:
-        report["completed"] = False
         report["failure"] = failure.to_dict()
-        if report.get("fidelity"):
-            run = scenario.run
-            mark_incomplete(report["fidelity"], report.get("sim_duration_s") or 0.0,
-                            run.hover_s + run.duration_s)
+        fid = report.get("fidelity")
+        if log_unfinished:  # the run completed (the live report has it all); its log did not
+            if fid:
+                if fid.get("verdict") == "ok":
+                    fid["verdict"] = "degraded"
+                fid.setdefault("reasons", []).append(
+                    f"the log is unfinished: it holds {report.get('log_truth_frames', 0)} of "
+                    f"{report.get('truth_frames', 0)} frames (the recorder was stopped after "
+                    "the run's end)")
+        else:
+            report["completed"] = False
+            if fid:
+                run = scenario.run
+                mark_incomplete(fid, report.get("sim_duration_s") or 0.0,
+                                run.hover_s + run.duration_s)
     report["interrupted"] = interrupted
     report["out_dir"] = str(out_dir)
     report["router"] = endpoint

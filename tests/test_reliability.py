@@ -1226,3 +1226,57 @@ def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
         f"netem left the run at t={left['t']:.1f} s sim and the world stopped it at "
         f"t={left['stopped_t']:.1f} s")
     assert wait_gone(run_id, 5.0) == []
+
+
+def test_a_recorder_stopped_past_the_runs_end_is_named_with_what_its_log_kept(
+        tmp_path: Path) -> None:
+    """A review: a recorder SIGSTOPped at frame 20 missed the run's end (lockstep does
+    not wait for it); the launcher stopped it 10 s later with most of its log unwritten
+    and said completed/ok, from its live view. Now the run (which did complete) names the
+    recorder, exits 2, and says how many frames the log kept."""
+    live = LiveRun(tmp_path, _id("recstop"), "--duration", "20", "--set", "run.hover_s=2",
+                   "--set", "swarm.n=8")  # more than the sockets' buffers hold
+    try:
+        live.watch()
+        live.wait_frame(20)
+        pid = live.pid("recorder")
+        os.kill(pid, signal.SIGSTOP)
+        live.wait_frame(220)  # the run's last frame, without its recorder
+        time.sleep(15)  # past the launcher's 10 s wait: its SIGTERM is pending
+        os.kill(pid, signal.SIGCONT)
+        code, report = live.finish(timeout_s=90)
+    finally:
+        live.close()
+    assert code == 2 and report is not None, live.stderr[-2000:]
+    assert report["completed"] is True and report["truth_frames"] == 221
+    assert report["failure"]["process"] == "recorder"
+    assert "its log unfinished" in report["failure"]["text"]
+    kept = report["log_truth_frames"]
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert kept < 221 and logged["truth_frames"] == kept
+    assert report["fidelity"]["verdict"] == "degraded"
+    assert f"the log is unfinished: it holds {kept} of 221 frames" in " ".join(
+        report["fidelity"]["reasons"])
+    assert f"the log kept {kept} frames) (completed: true)" in live.stderr
+
+
+@pytest.mark.nightly
+def test_a_launcher_stopped_past_zenohs_lease_reports_the_run_the_log_holds(
+        tmp_path: Path) -> None:
+    """A review: a launcher SIGSTOPped for 65 s (Ctrl-Z, then fg) had its links closed by
+    Zenoh, missed the world's summary, took the recorder's clean exit for a death and
+    reported a completed run as failed. The log holds the world's completed summary and
+    every frame: that is the report now (nightly: it waits out the 60 s lease)."""
+    live = LiveRun(tmp_path, _id("lstop"), "--duration", "60", "--set", "run.hover_s=5")
+    try:
+        live.watch()
+        live.wait_frame(50)
+        live.proc.send_signal(signal.SIGSTOP)
+        time.sleep(66)
+        live.proc.send_signal(signal.SIGCONT)
+        code, report = live.finish(timeout_s=120)
+    finally:
+        live.close()
+    assert code == 0 and report is not None, live.stderr[-2000:]
+    assert report["completed"] is True and report["truth_frames"] == 651
+    assert report.get("failure") is None and report["fidelity"]["verdict"] == "ok"
