@@ -152,7 +152,8 @@ class ReportBuilder:
             self.metrics.ran(s.frames)
         m = self.metrics.result()
         wall = s.wall_s if s else (self.last_clock.wall_s if self.last_clock else 0.0)
-        sim = self.metrics.last_t
+        # a frame's time as written (7.1), not k * frame_s's float (7.1000000000000005)
+        sim = round(self.metrics.last_t, 9)
         netem_invalid = 0
         network: dict[str, Any] | None = None
         if self.last_netem is not None:

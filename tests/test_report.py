@@ -315,3 +315,17 @@ def test_the_order_plot_of_a_run_stopped_before_swarming_warns_nothing(tmp_path:
         warnings.simplefilter("error")
         plots.order_plot({"order_series": [], "scenario": "s", "n_agents": 4}, tmp_path / "o.png")
     assert (tmp_path / "o.png").stat().st_size > 1000
+
+
+def test_sim_duration_is_the_frames_time_as_written(tmp_path: Path) -> None:
+    """A review: report.json said sim_duration_s 7.1000000000000005 (k * frame_s)."""
+    sc = config.load(None, ["swarm.n=2"])
+    rec = McapRecorder(tmp_path / "run.mcap", sc, "r1")
+    for k in range(72):
+        msg = Truth(k=k, t=k * 0.1, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0), z=(2.5, 2.5),
+                    yaw=(0.0, 0.0), vx=(0.0, 0.0), vy=(0.0, 0.0), phase="hover", alive=(0, 1))
+        rec.write(Keys("r1").truth, msg.encode(), wall_ns=k)
+    rec.finish()
+    assert 71 * 0.1 == 7.1000000000000005
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert repr(report["sim_duration_s"]) == "7.1"
