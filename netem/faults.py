@@ -139,7 +139,8 @@ class NetemFaults:
                 self._spoofers[key] = self.n + len(self._spoofers)
                 self._spoof_next[key] = t
                 self._spoof_seq[key] = 0
-            self.model.add_agent(self._spoofers[key])
+            # a sender only (what it would hear is nobody's), in its target's group
+            self.model.add_agent(self._spoofers[key], receives=False, group_as=target)
             if t + 1e-9 >= self._spoof_next[key]:
                 j = truth.ids.index(target)
                 pose = Pose(src=target, seq=self._spoof_seq[key], t=t,

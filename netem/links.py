@@ -189,6 +189,9 @@ class Netem:
         self._groups = self._group_map(check_partitions(cfg.partitions))
         self._agents: list[int] = []  # sorted
         self._agent_set: set[int] = set()
+        self._listeners: list[int] = []  # sorted: the agents that receive (not send-only)
+        self._send_only: set[int] = set()
+        self._group_as: dict[int, int] = {}  # a radio -> the agent whose partition group it is in
         self._loss_names = enabled_loss_models(cfg)
         self._sources: dict[int, _Source] = {}  # kept after an agent leaves (its stats)
         self._links: dict[tuple[int, int], Link] = {}
@@ -261,13 +264,22 @@ class Netem:
                     source.pending.tick_s = self._tick(source.pending.sent_s, source)
         return new
 
-    def add_agent(self, agent_id: int) -> None:
-        """Add an agent (sender and receiver); adding a present agent does nothing."""
+    def add_agent(self, agent_id: int, receives: bool = True,
+                  group_as: int | None = None) -> None:
+        """Add an agent (sender and receiver); adding a present agent does nothing.
+        ``receives=False``: a radio that only sends (a spoof fault's rogue one: no link to
+        it, nothing counted delivered to it); ``group_as``: under a partition it is in that
+        agent's group (it sits by its target), not alone in the unlisted one."""
         agent_id = _agent_id(agent_id, "add_agent")
         if agent_id in self._agent_set:
             return
         self._agent_set.add(agent_id)
         self._agents = sorted(self._agent_set)
+        if not receives:
+            self._send_only.add(agent_id)
+        if group_as is not None:
+            self._group_as[agent_id] = group_as
+        self._listeners = [a for a in self._agents if a not in self._send_only]
         self._sources.setdefault(agent_id, _Source(phase=self._phase(agent_id)))
 
     def remove_agent(self, agent_id: int) -> None:
@@ -283,6 +295,9 @@ class Netem:
             return
         self._agent_set.discard(agent_id)
         self._agents = sorted(self._agent_set)
+        self._send_only.discard(agent_id)
+        self._group_as.pop(agent_id, None)
+        self._listeners = [a for a in self._agents if a not in self._send_only]
         source = self._sources[agent_id]
         held = [p for p in self._released if p.src == agent_id]
         if source.pending is not None:
@@ -513,14 +528,14 @@ class Netem:
         source.stats.pending -= 1
         source.stats.released += 1
         groups = self._groups
-        group = groups.get(src, -1)
+        group = groups.get(self._group_as.get(src, src), -1)
         range_m = cfg.range_m
         loss_names = self._loss_names
         geometry = range_m > 0.0 or cfg.distance_loss_p > 0.0 or cfg.line_of_sight
         p_src = pos.get(src) if geometry else None
         links = self._links
         receivers = []
-        for dst in self._agents:
+        for dst in self._listeners:
             if dst == src:
                 continue
             link = links.get((src, dst)) or self._link(src, dst)

@@ -433,6 +433,32 @@ def _file_order_log_times(mcap: Path) -> list[int]:
             log_time_order=False)]
 
 
+def test_a_spoofer_is_heard_in_its_targets_partition_group_and_hears_nothing(
+        tmp_path: Path) -> None:
+    """A review: under any partition the rogue radio sat alone in the unlisted group, so a
+    spoof reached nobody (every link 4->k lost_partition) while the report counted it
+    sent; and netem counted poses "delivered" to the rogue radio, which hears nothing.
+    Now it is in its target's group, a sender only."""
+    from emulator import inprocess
+    from emulator.config import load
+
+    path = _write(tmp_path, (SCENARIOS / "thesis_exchange.toml").read_text()
+                  .replace("[network]", "[network]\npartitions = [[0, 1], [2, 3]]")
+                  + '[[faults]]\nat_s = 8.0\nkind = "spoof"\ntarget = 1\nduration_s = 5.0\n')
+    report = inprocess.run(load(path, ["run.duration_s=10", "run.hover_s=5"]),
+                           tmp_path / "o", "sp", figures=False)
+    recs = _records(tmp_path / "o" / "run.mcap")
+    truth = {t["k"]: t for t in recs["truth"]}
+    delivered = _delivered(recs)
+    spoofed = [dst for dst, _, p in delivered if p.src == 1
+               and abs(p.x - truth[round(p.t / 0.1)]["x"][1] - 5.0) < 1e-9]
+    assert spoofed and set(spoofed) == {0, 1}  # the target's group (1 ignores its own id)
+    links = report["network"]["links"]
+    assert not [key for key in links if key.endswith("->4")]  # nothing goes to the radio
+    assert links["4->0"]["delivered"] > 0 and links["4->2"]["lost_partition"] > 0
+    assert report["network"]["totals"]["delivered"] == len(delivered)
+
+
 UVDAR_FAULTS = """
 [run]
 name = "uvdar_faults"
