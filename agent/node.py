@@ -172,9 +172,10 @@ class AgentNode:
                         raise ProcessError(f"agent: join refused: {why}: every process of a run "
                                            "must read the same scenario file with the same "
                                            "--set and SWARMEMU_SET")
+                    hint = ("" if "token has not come" in why else
+                            "; with compose --scale, set SWARM_N to the same count")
                     raise ProcessError(f"agent: join refused: {why} (the world takes swarm.n="
-                                       f"{self.sc.swarm.n} agents; with compose --scale, set "
-                                       "SWARM_N to the same count)")
+                                       f"{self.sc.swarm.n} agents{hint})")
             self.stop.wait(0.2)
         raise ProcessError(f"agent: no world answered {self.keys.join} within "
                            f"{self.sc.run.join_timeout_s} s")

@@ -1078,6 +1078,57 @@ def test_an_agent_refused_at_join_for_another_scenario_takes_no_id(tmp_path: Pat
         n: (tmp_path / f"{n}.log").read_text()[-800:] for n in codes}
 
 
+def test_an_id_join_gave_to_a_client_that_never_came_is_named(tmp_path: Path) -> None:
+    """A review: one stray `join` query (a crashed container) took id 0 for good; the
+    second of two agents for swarm.n=2 heard "swarm full ... set SWARM_N to the same
+    count" though the count matched, and the world's timeout named nothing. The id stays
+    taken (a slow agent may still come with it: giving it out again would fly two agents
+    as one), and now both messages say which id went where."""
+    import zenoh
+
+    from emulator import bus
+
+    run_id = _id("join-stray")
+    port = _free_port()
+    local = f"tcp/127.0.0.1:{port}"
+    common = ["--scenario", str(SCENARIOS / "thesis_uvdar.toml"), "--run", run_id,
+              "--connect", local, "--set", "swarm.n=2", "--set", "run.duration_s=3",
+              "--set", "run.hover_s=1", "--set", "run.join_timeout_s=8"]
+    roles = _Roles(tmp_path)
+    procs, start = roles.procs, roles.start
+    try:
+        start("router", "router", "--listen", local)
+        start("world", "world", *common)
+        deadline = time.monotonic() + 30
+        while True:  # the router listens
+            try:
+                session = zenoh.open(bus.client_config(local))
+                break
+            except zenoh.ZError:
+                assert time.monotonic() < deadline, "the router never listened"
+                time.sleep(0.2)
+        with session as s:
+            got = []
+            while not got and time.monotonic() < deadline:  # until the world answers
+                got = [r for r in s.get(f"swarm/{run_id}/join", timeout=1.0) if r.ok]
+                time.sleep(0.2)
+        assert got, "the world never answered join"
+        start("agent_a", "agent", *common)
+        start("agent_b", "agent", *common)
+        codes = {name: procs[name].wait(timeout=60) for name in ("agent_a", "agent_b", "world")}
+    finally:
+        roles.close(run_id)
+    logs = {n: (tmp_path / f"{n}.log").read_text() for n in ("agent_a", "agent_b")}
+    refused = [n for n, text in logs.items() if "join refused" in text]
+    world = (tmp_path / "world.log").read_text()
+    assert len(refused) == 1 and codes[refused[0]] == 2 and codes["world"] == 2, (logs, world)
+    b = logs[refused[0]]  # the later of the two: the other got id 1
+    assert "swarm full: ids [0] went to clients whose token has not come" in b, b[-1500:]
+    assert "SWARM_N" not in b
+    assert "only 1/2 agents joined" in world and "ids [0] were given by join" in world, \
+        world[-1500:]
+
+
 @pytest.mark.parametrize("role", ["record", "agent"])
 def test_ctrl_c_while_waiting_for_the_router_is_a_stop(tmp_path: Path, role: str) -> None:
     """SIGINT while a role waits for its router: exit 130 (a stop), not 2 (a failure),

@@ -86,6 +86,9 @@ class WorldServer:
         self._looping = False
         self._t = 0.0
         self._assigned: set[int] = set()
+        #: ids ``join`` handed out whose token has not come yet (a client that asked and
+        #: never came keeps its id: the errors name them)
+        self._unclaimed: set[int] = set()
         self._joins_told: set[int] = set()  # agents whose "join" event is out
         self._lock = threading.Lock()
         self.lost: dict[int, str] = {}
@@ -171,6 +174,7 @@ class WorldServer:
         if sample.kind == zenoh.SampleKind.PUT:
             with self._lock:
                 self._assigned.add(agent)
+                self._unclaimed.discard(agent)
             self.faults.liveliness(agent, put=True)
             self.barrier.add(agent)
         elif not self.faults.liveliness(agent, put=False):  # a fault's victim: ours to judge
@@ -201,10 +205,15 @@ class WorldServer:
         with self._lock:
             free = [i for i in range(self.sc.swarm.n) if i not in self._assigned]
             if not free:
-                query.reply_err(b"swarm full")
+                waiting = sorted(self._unclaimed)
+                query.reply_err(("swarm full" + (
+                    f": ids {waiting} went to clients whose token has not come (a client "
+                    "that asks join and does not come keeps its id)" if waiting else ""))
+                    .encode())
                 return
             agent = free[0]
             self._assigned.add(agent)
+            self._unclaimed.add(agent)
         query.reply(self.keys.join, Join(id=agent, n=self.sc.swarm.n).encode())
 
     # --- main loop ---------------------------------------------------------------------------
@@ -320,10 +329,13 @@ class WorldServer:
             if clock.elapsed() > self.sc.run.join_timeout_s:
                 with self._lock:
                     missing = sorted(need_roles - self.roles_alive)
+                    waiting = sorted(self._unclaimed)
                 raise ProcessError(
                     f"world: only {len(self.barrier.members)}/{self.sc.swarm.n} agents"
                     + (f" and not {missing}" if missing else "")
-                    + f" joined within run.join_timeout_s={self.sc.run.join_timeout_s} s")
+                    + f" joined within run.join_timeout_s={self.sc.run.join_timeout_s} s"
+                    + (f" (ids {waiting} were given by join to clients that never declared "
+                       "their token)" if waiting else ""))
 
     def _event(self, t: float, kind: str, agent: int, text: str,
                data: dict[str, Any] | None = None) -> None:
