@@ -401,6 +401,9 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
     if not isinstance(raw, Mapping):
         raise ConfigError(f"{path}: expected a table, got {raw!r}")
     kind = raw.get("kind")
+    if "kind" not in raw:
+        raise ConfigError(f"{path}.kind: missing; every fault names its kind, one of "
+                          + ", ".join(FAULT_KINDS))
     if kind not in FAULT_KINDS:
         raise ConfigError(f"{path}.kind: {kind!r} is not a fault kind; accepted: "
                           + ", ".join(FAULT_KINDS))
@@ -537,6 +540,8 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
         if "=" not in item:
             raise ConfigError(f"fault {item!r}: expected KEY=VALUE")
         key, text = item.split("=", 1)
+        if key.strip() in table:  # mute=tx mute=rx: which one? (it took the last)
+            raise ConfigError(f"fault {key.strip()}: given twice")
         table[key.strip()] = value(text, f"fault {key.strip()}=...")
     return table
 

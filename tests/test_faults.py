@@ -171,6 +171,14 @@ def test_live_arguments_parse_like_the_table() -> None:
     assert table == {"kind": "gnss", "target": 2, "duration_s": 5.0, "bias_m": [1.5, 0],
                      "noise_m": 0.2}
     assert parse_live_args("radio", "[0, 1]", None, ["mute=tx"])["mute"] == "tx"  # bare word
+    # a review: a key given twice took the last; a table without kind said "None"
+    with pytest.raises(ConfigError, match=r"^fault mute: given twice$"):
+        parse_live_args("radio", "1", None, ["mute=tx", "mute=rx"])
+    with pytest.raises(ConfigError, match=r"^fault target: given twice$"):
+        parse_live_args("radio", "1", None, ["target=2"])
+    with pytest.raises(ConfigError, match=r"^faults\[0\]\.kind: missing; every fault names "
+                                          r"its kind, one of crash, restart, freeze"):
+        from_dict({"faults": [{}]})
 
 
 def test_bad_fault_table_stops_swarmemu_run_with_one_line(tmp_path: Path) -> None:
