@@ -5,7 +5,8 @@ the 1 Hz order series, new collisions by time, groups at 1 Hz, ``lost`` events a
 world's ``fault`` events (whose ``data`` carry fault id, phase, kind, targets, t).
 
 Definitions (docs/faults.md):
-- ``order_before``: mean psi over the samples in [start - 10 s, start);
+- ``order_before``: mean psi over the samples in [start - 10 s, start) (how many:
+  ``order_before_samples``);
 - ``order_min``: min psi over [start, end + 30 s] (end = the run's end for a fault
   that does not end);
 - ``recovered``: psi back to >= 0.9 x order_before and held for 10 s, counted from
@@ -15,7 +16,8 @@ Definitions (docs/faults.md):
   run's last sample);
 - ``groups_after``: connected groups (links within D_p) at ``t_after``;
 - ``collisions_during``: new UAV-UAV contacts between start and end;
-- ``lost_agents``: agents lost from start to end + 30 s.
+- ``lost_agents``: agents lost from start to end + 30 s, whatever the cause (a window,
+  not an attribution: with overlapping faults a loss may be another's).
 """
 
 from __future__ import annotations
@@ -56,7 +58,8 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tup
         stop = end if end is not None else last_t
         ref = start if (d["kind"] == "crash" or end is None) else end
         t_after = min(ref + AFTER_S, last_t)
-        before = _mean([p for t, p in order if start - BEFORE_S - 1e-9 <= t < start - 1e-9])
+        before_samples = [p for t, p in order if start - BEFORE_S - 1e-9 <= t < start - 1e-9]
+        before = _mean(before_samples)
         during = [p for t, p in order if start - 1e-9 <= t <= stop + AFTER_S + 1e-9]
         recovered: bool | None = None
         recovery_s: float | None = None
@@ -79,6 +82,8 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tup
             # 0: until the end by design; end_s null with duration_s > 0: it outlasted the run
             "duration_s": d.get("duration_s"),
             "order_before": before,
+            # fewer than 10 when swarming began less than 10 s before the fault (a review)
+            "order_before_samples": len(before_samples),
             "order_min": min(during) if during else None,
             "order_after": _mean([p for t, p in order
                                   if t_after - HOLD_S - 1e-9 <= t <= t_after + 1e-9]),

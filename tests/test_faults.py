@@ -208,6 +208,11 @@ def test_fault_entry_numbers() -> None:
     assert e0["groups_after"] == 1 and e0["collisions_during"] == 2 and e0["lost_agents"] == [2]
     assert e1["kind"] == "crash" and e1["end_s"] is None and e1["recovery_s"] == 0.0
     assert e1["lost_agents"] == [2]
+    assert (e0["order_before_samples"], e1["order_before_samples"]) == (10, 10)
+    # a fault 3 s into the series: its mean has 3 samples, and says so (a review)
+    (early,) = fault_entries([{"fault": 0, "phase": "start", "kind": "crash", "targets": [1],
+                               "t": 3.0}], order, [], [], [], last_t=59.0)
+    assert (early["order_before"], early["order_before_samples"]) == (1.0, 3)
 
 
 def test_a_fault_that_outlasts_the_run_is_told_from_one_until_the_end() -> None:
