@@ -203,6 +203,7 @@ class NetemFaults:
                 extra += max(0.0, float(more))
             if extra is None:
                 self.counts["fault_lost"] += 1
+                self.model.lost_after(d)
             elif extra > 0:
                 self.counts["fault_delayed"] += 1
                 heapq.heappush(self._held, (t + extra, self._order, d.dst, d.payload,
@@ -245,6 +246,7 @@ class NetemFaults:
             src_f, dst_f = self._radio(d.src, k), self._radio(d.dst, k)
             if any(f.mute in ("rx", "both") for f in dst_f):
                 self.counts["fault_muted_rx"] += 1
+                self.model.lost_after(d)
                 continue
             lost = False
             for f in src_f + dst_f:
@@ -252,6 +254,7 @@ class NetemFaults:
                     lost = True
             if lost:
                 self.counts["fault_lost"] += 1
+                self.model.lost_after(d)
                 continue
             extra = sum(f.delay_s for f in src_f + dst_f)
             if extra > 0:

@@ -428,6 +428,17 @@ class Netem:
             out += copies
         return out
 
+    def lost_after(self, d: Delivery) -> None:
+        """A copy :meth:`step_deliveries` handed out that a fault then dropped
+        (netem.faults: a radio fault's loss or muted receiver, a plugin kind's drop): a
+        loss on its link (``lost_loss``), not a delivery, so the invariants hold and no
+        count says it arrived (a review: a 50 % loss fault read 100 % delivered). Its
+        latency stays in the link's histogram."""
+        stats = self._link(d.src, d.dst).stats
+        stats.delivered -= 1
+        stats.delivered_unique -= not d.duplicate
+        stats.lost_loss += 1
+
     def next_event_s(self) -> float | None:
         """Earliest sim time (s) at which a :meth:`step` would release, transmit or
         deliver something; None when nothing is waiting. (The realtime relay stepped at

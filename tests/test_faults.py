@@ -472,6 +472,35 @@ def test_a_spoofer_is_heard_in_its_targets_partition_group_and_hears_nothing(
     assert report["network"]["totals"]["delivered"] == len(delivered)
 
 
+def test_copies_a_radio_fault_drops_are_lost_not_delivered(tmp_path: Path) -> None:
+    """A review: during a radio fault with loss 0.5 on agent 0, netem's links said every
+    copy delivered (the dashboard: 100 %), the dropped ones only in totals.fault_lost.
+    Now a dropped copy is a loss on its link, and netem's delivered counts are what the
+    receivers got (the log's rx), link by link."""
+    import collections
+
+    from emulator import inprocess
+    from emulator.config import load
+
+    path = _write(tmp_path, (SCENARIOS / "thesis_exchange.toml").read_text()
+                  + '[[faults]]\nat_s = 6.0\nkind = "radio"\ntarget = 0\nduration_s = 4.0\n'
+                    'loss = 0.5\n[[faults]]\nat_s = 11.0\nkind = "radio"\ntarget = 1\n'
+                    'duration_s = 2.0\nmute = "rx"\n')
+    report = inprocess.run(load(path, ["run.duration_s=10", "run.hover_s=5"]),
+                           tmp_path / "o", "rl", figures=False)
+    totals, links = report["network"]["totals"], report["network"]["links"]
+    assert totals["fault_lost"] > 10 and totals["fault_muted_rx"] > 5
+    got = collections.Counter((p.src, dst) for dst, _, p in _delivered(
+        _records(tmp_path / "o" / "run.mcap")))
+    assert {key: link["delivered"] for key, link in links.items()} == {
+        f"{src}->{dst}": n for (src, dst), n in got.items()}
+    assert totals["delivered"] == sum(got.values())
+    for link in links.values():  # the invariant, with nothing in flight at the end
+        assert link["sent"] + link["duplicated"] == link["delivered"] + sum(
+            link[c] for c in link if c.startswith("lost_")) + link["discarded"] + link[
+            "in_flight"]
+
+
 UVDAR_FAULTS = """
 [run]
 name = "uvdar_faults"
