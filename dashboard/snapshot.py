@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from emulator.faults import silenced_agents
 from emulator.fidelity import live_reasons
 from emulator.metrics import OrderSampler, headings, order_parameter
 from emulator.mission import PHASE_OF, SWARMING_PHASE
@@ -287,6 +288,8 @@ class SnapshotBuilder:
         # the report's order series, sampled by the report's code
         self._order = OrderSampler(duration_s, keep=PSI_KEPT)
         self._saw_before_swarming = False  # a frame before swarming: the series is whole
+        #: the data of every fault start heard: whose steps the timing line leaves out
+        self._fault_starts: list[dict[str, Any]] = []
         self._order_since_s: float | None = None
         self._duration_known = duration_s is not None
         self._truth_alive: set[int] = set()
@@ -384,6 +387,8 @@ class SnapshotBuilder:
             a = self._agent(msg.id)
             data = msg.data if isinstance(msg.data, dict) else {}
             fid, phase = data.get("fault"), data.get("phase")
+            if phase == "start":
+                self._fault_starts.append(data)
             if isinstance(fid, int) and phase in ("start", "end"):
                 # each fault by its id: the end of one leaves the agent's others active
                 # (overlapping faults; a review: any end cleared them all)
@@ -646,7 +651,11 @@ class SnapshotBuilder:
     def _fidelity(self, c: Clock | None) -> tuple[str, ...] | None:
         if c is None:
             return None
-        refs = [a.ref for a in self._agents.values() if a.ref is not None]
+        # the steps a fault skipped on purpose are not the emulator's (as in the report's
+        # verdict: a review saw "DEGRADED ... 20 skipped" of a 4 s freeze in an `ok` run)
+        silenced = silenced_agents(self._fault_starts, max(self._agents, default=-1) + 1)
+        refs = [a.ref for i, a in self._agents.items() if a.ref is not None
+                and i not in silenced]
         before = self._late_answers_before or (0, 0)
         totals = self._netem.totals if self._netem is not None else {}
         late = totals.get("relay_late_p99_s")

@@ -1106,3 +1106,20 @@ def test_a_large_swarms_links_come_from_its_last_messages_that_have_them() -> No
     assert s.links_source == "radio" and s.links == ((0, 1),)
     assert s.network is not None and s.network.sent == 40
     assert [(k.src, k.dst, k.delivered) for k in s.network.worst_links] == [(0, 1, 2), (1, 0, 9)]
+
+
+def test_the_timing_line_leaves_out_the_steps_a_fault_skipped_on_purpose() -> None:
+    """A review: after a 4 s freeze of agent 4 the header said `DEGRADED steps 0 late,
+    20 skipped` for the rest of the run, while the report's verdict (which leaves a
+    silenced agent's steps out) said ok. Now the header judges as the report does."""
+    import dataclasses
+
+    b = flock(5, t_end_s=2.0)
+    b.ingest(Event(t=2.0, kind="fault", id=4, text="freeze of agent 4 for 4 s",
+                   data={"fault": 0, "phase": "start", "kind": "freeze", "targets": [4],
+                         "t": 2.0, "params": {}}))
+    b.ingest(clock(6.1, 5))
+    b.ingest(dataclasses.replace(ref(6.1, 4), skipped_steps=20))
+    assert b.snapshot().fidelity_reasons == ()
+    b.ingest(dataclasses.replace(ref(6.1, 1), late_steps=3))  # a step no fault asked for
+    assert b.snapshot().fidelity_reasons == ("steps 3 late, 0 skipped",)
