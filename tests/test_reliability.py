@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -1123,7 +1124,9 @@ def test_an_id_join_gave_to_a_client_that_never_came_is_named(tmp_path: Path) ->
     world = (tmp_path / "world.log").read_text()
     assert len(refused) == 1 and codes[refused[0]] == 2 and codes["world"] == 2, (logs, world)
     b = logs[refused[0]]  # the later of the two: the other got id 1
-    assert "swarm full: ids [0] went to clients whose token has not come" in b, b[-1500:]
+    # (id 1 too, when the other agent had not declared its token yet)
+    assert re.search(r"swarm full: ids \[0(, 1)?\] went to clients whose token has not come",
+                     b), b[-1500:]
     assert "SWARM_N" not in b
     assert "only 1/2 agents joined" in world and "ids [0] were given by join" in world, \
         world[-1500:]
