@@ -260,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default %(default)s; 0.0.0.0 in a container)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default %(default)s)")
+    # a --secure run's read-only credentials (OUT/secrets/dashboard.json5), as compose's
+    # foxglove service passes them (a review: the bridge could not attach to such a run)
+    _zenoh_config_arg(p, "the bridge's")
     p = sub.add_parser("replay", help="play a finished run's MCAP back into the dashboard "
                        "or the Foxglove bridge")
     p.add_argument("mcap", type=Path, help="run.mcap")

@@ -257,3 +257,29 @@ def test_the_attach_hint_of_a_secure_run_attaches(tmp_path: Path, run_id: str) -
     assert attached.returncode == 0, attached.stderr[-2000:]
     assert f"agents={N}/{N}" in attached.stdout, attached.stdout[-2000:]
     assert proc.returncode == 0
+
+
+def test_the_foxglove_bridge_attaches_to_a_secure_run_with_the_dashboards_credentials(
+        secure_router) -> None:
+    """A review: `swarmemu foxglove` had no --zenoh-config (and ignored
+    SWARMEMU_ZENOH_CONFIG, which compose's foxglove service sets), so against a secure
+    router it said it could not reach one. With the dashboard's credentials it connects
+    and waits for the run; without them it is refused."""
+    import os
+    import time
+
+    endpoint, s = secure_router
+    base = ["foxglove", "--connect", endpoint, "--run", "sec", "--port", str(free_port())]
+    refused = subprocess.run(swarmemu_cmd(*base), cwd=ROOT, capture_output=True, text=True,
+                             timeout=60, env={**os.environ, "SWARMEMU_ZENOH_CONFIG": ""})
+    assert refused.returncode == 2 and "cannot reach" in refused.stderr, refused.stderr
+    bridge = subprocess.Popen(swarmemu_cmd(*base), cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True,
+                              env={**os.environ, "SWARMEMU_ZENOH_CONFIG": str(s.client("dashboard"))})
+    try:
+        time.sleep(4.0)  # it would have given up on the router by now
+        assert bridge.poll() is None, bridge.communicate()[1][-2000:]
+    finally:
+        bridge.terminate()
+        _, err = bridge.communicate(timeout=20)
+    assert "cannot reach" not in err, err[-2000:]
