@@ -312,7 +312,10 @@ def _agent_cells(a: AgentView) -> list[tuple[str, str]]:
     faults = list(a.faults)
     if a.stale and a.ref_age_s is not None:
         faults.insert(0, f"silent {a.ref_age_s:.1f} s")
-    fault_text = faults[0] + (f" +{len(faults) - 1}" if len(faults) > 1 else "") if faults else ""
+    # how many first: a cell cut to its width keeps the count (a review: " +2" after the
+    # first fault's whole text was the first thing cut)
+    fault_text = ((f"+{len(faults) - 1} " if len(faults) > 1 else "") + faults[0]
+                  if faults else "")
     slow_input = a.input_age_s is not None and a.input_age_s > 1.0
     return [(str(a.id), f"bold {agent_colour(a.id)}"), state,
             (_fmt(a.x_m, ".1f"), ""), (_fmt(a.y_m, ".1f"), ""), (_fmt(a.z_m, ".1f"), ""),

@@ -483,7 +483,14 @@ def test_faults_set_and_cleared_by_events() -> None:
     b.ingest(Event(t=1.0, kind="fault", id=1, text="gnss bias 2 m"))
     b.ingest(Event(t=1.0, kind="fault", id=1, text="uvdar blackout"))
     assert b.snapshot().agents[1].faults == ("gnss bias 2 m", "uvdar blackout")
-    assert "gnss bias 2 m +1" in screen(b.snapshot())  # the first, and how many more
+    assert "+1 gnss bias 2 m" in screen(b.snapshot())  # how many more, and the first
+    # a long first text is cut, the count is not (a review: it was cut first)
+    long = flock(2, t_end_s=1.0)
+    long.ingest(Event(t=1.0, kind="fault", id=1, text="fault 9: gnss on agent 1 for 10 s "
+                      "(noise_m=0.5 bias_m=[2.0, 0.0] drift_mps=[0.0, 0.0]) " * 3))
+    long.ingest(Event(t=1.0, kind="fault", id=1, text="wind on agent 1"))
+    assert any("+1 fault 9: gn" in line and line.rstrip().endswith("…│")
+               for line in screen(long.snapshot()).splitlines())
     b.ingest(Event(t=5.0, kind="fault", id=1, text="end of uvdar blackout"))
     assert b.snapshot().agents[1].faults == ()
 
