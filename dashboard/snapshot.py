@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from emulator.faults import silenced_agents
+from emulator.faults import FAULT_KINDS, silenced_agents
 from emulator.fidelity import live_reasons
 from emulator.metrics import OrderSampler, headings, order_parameter
 from emulator.mission import PHASE_OF, SWARMING_PHASE
@@ -389,6 +389,12 @@ class SnapshotBuilder:
             fid, phase = data.get("fault"), data.get("phase")
             if phase == "start":
                 self._fault_starts.append(data)
+                cls = FAULT_KINDS.find(data.get("kind"))
+                if (a.own_lost is not None and cls is not None
+                        and cls.silences(data.get("params", {}))):
+                    # the dashboard's own guess, from a truth it took before this event
+                    # (a fault silences on purpose: the UAV is not lost)
+                    self._revive(a)
             if isinstance(fid, int) and phase in ("start", "end"):
                 # each fault by its id: the end of one leaves the agent's others active
                 # (overlapping faults; a review: any end cleared them all)
@@ -503,8 +509,12 @@ class SnapshotBuilder:
             a.own_lost = EventView(t, "lost", agent_id, why, local=True)
             self._events.appendleft(a.own_lost)
 
-    @staticmethod
-    def _revive(a: _AgentState) -> None:
+    def _revive(self, a: _AgentState) -> None:
+        """Alive again: its ``lost`` event of the dashboard's own guess goes too (a
+        review: a restarted or unfrozen UAV's "lost" stayed in the list to the end, where
+        the report has no such loss); the world's own ``lost`` events stay."""
+        if a.own_lost is not None:
+            self._forget_event(a.own_lost)
         a.alive, a.lost_reported, a.own_lost, a.token_only = True, False, None, False
 
     def _forget_event(self, ev: EventView) -> None:

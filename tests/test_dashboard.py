@@ -1130,3 +1130,29 @@ def test_the_timing_line_leaves_out_the_steps_a_fault_skipped_on_purpose() -> No
     assert b.snapshot().fidelity_reasons == ()
     b.ingest(dataclasses.replace(ref(6.1, 1), late_steps=3))  # a step no fault asked for
     assert b.snapshot().fidelity_reasons == ("steps 3 late, 0 skipped",)
+
+
+def test_a_uav_a_fault_silences_is_not_called_lost_and_a_guess_goes_when_it_is_back() -> None:
+    """A review: a UAV a fault silenced (a freeze taken in lockstep, a gnss dropout) was
+    shown LOST with a "no longer alive in the world's truth" event when the truth without
+    it came before the fault's event; a restarted one kept its "liveliness token gone";
+    both events stayed after the UAV was back, though the report lost nobody."""
+    n = 4
+    b = flock(n, t_end_s=2.0)
+    xy = grid_xy(n)
+    b.ingest(truth(2.1, xy, [0.5] * n, alive=(0, 1, 2)))  # 3 silent, the event not yet in
+    assert not b.snapshot().agents[3].alive
+    b.ingest(Event(t=2.1, kind="fault", id=3, text="fault 0: freeze on agent 3 for 1 s",
+                   data={"fault": 0, "phase": "start", "kind": "freeze", "targets": [3],
+                         "t": 2.1, "params": {}}))
+    s = b.snapshot()
+    assert s.agents[3].alive and not [e for e in s.events if e.kind == "lost"]
+    b.ingest(truth(2.2, xy, [0.5] * n, alive=(0, 1, 2)))
+    assert b.snapshot().agents[3].alive  # silent by its fault, not lost
+    b.ingest_liveliness(2, False)  # a restart: the token goes ...
+    assert [e.id for e in b.snapshot().events if e.kind == "lost"] == [2]
+    b.ingest_liveliness(2, True)  # ... and comes back: the guess goes with it
+    assert not [e for e in b.snapshot().events if e.kind == "lost"]
+    b.ingest(Event(t=2.3, kind="lost", id=1, text="agent 1 lost (liveliness lost)"))
+    b.ingest_liveliness(1, True)
+    assert [e.id for e in b.snapshot().events if e.kind == "lost"] == [1]  # the world's stays
