@@ -37,13 +37,15 @@ HELD_MAX = 100
 class FoxgloveServer:
     """The foxglove-sdk WebSocket server with one channel per Foxglove topic."""
 
-    def __init__(self, host: str, port: int, name: str = "swarmemu") -> None:
+    def __init__(self, host: str, port: int, name: str = "swarmemu",
+                 listener: Any = None) -> None:
         import foxglove
 
         self.context = foxglove.Context()
         try:
             self.server = foxglove.start_server(name=name, host=host, port=port,
-                                                context=self.context)
+                                                context=self.context,
+                                                server_listener=listener)
         except Exception as e:  # the sdk raises its own error types for a busy port
             raise EmulatorError(f"--port: cannot serve on {host}:{port} ({e}); "
                                 "choose a free port (0..65535, 0 = any free one)") from e

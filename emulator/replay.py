@@ -188,26 +188,59 @@ def replay_dashboard(log: Log, speed: float, max_wall_s: float | None = None) ->
         return run_status(feed, console, max_wall_s=max_wall_s)
 
 
+#: after a new client's first subscription, the time its others take to come (Foxglove
+#: subscribes to every channel a layout shows at once)
+SUBSCRIBE_SETTLE_S = 0.3
+
+
 def replay_foxglove(log: Log, speed: float, host: str, port: int, stop: threading.Event,
                     max_wall_s: float | None = None) -> int:
+    """Serve the log to Foxglove: it plays from its start once a client subscribes (a
+    review: it played as the server bound, so a client that connected a few seconds
+    later got nothing), and again from the start for each new client after it ended."""
+    from foxglove.websocket import ServerListener
+
     from emulator.foxglove_bridge import FoxgloveServer
     from emulator.foxglove_scene import FoxgloveFeed, SceneSetup
 
-    server = FoxgloveServer(host, port, name=f"swarmemu replay {log.run_id}")
-    feed = FoxgloveFeed(SceneSetup.from_scenario(log.scenario))
-    pacer = Pacer(log.messages, speed)
+    class Clients(ServerListener):  # type: ignore[misc]
+        def __init__(self) -> None:
+            self.new = threading.Event()
+            self.seen: set[int] = set()
+
+        def on_subscribe(self, client: Any, channel: Any) -> None:
+            if client.id not in self.seen:
+                self.seen.add(client.id)
+                self.new.set()
+
+    clients = Clients()
+    server = FoxgloveServer(host, port, name=f"swarmemu replay {log.run_id}", listener=clients)
     start = time.monotonic()
-    print(f"swarmemu replay: run {log.run_id} on ws://{host}:{server.port} at {speed:g}x",
-          flush=True)
+    print(f"swarmemu replay: run {log.run_id} on ws://{host}:{server.port} at {speed:g}x; "
+          "it plays from the start when a Foxglove client subscribes", flush=True)
+    pacer: Pacer | None = None
+    feed = None
     try:
         while not stop.is_set():
+            if max_wall_s is not None and time.monotonic() - start >= max_wall_s:
+                break
+            if pacer is None:
+                if clients.new.wait(0.1) and not stop.wait(SUBSCRIBE_SETTLE_S):
+                    clients.new.clear()  # (its other channels' subscriptions came too)
+                    pacer = Pacer(log.messages, speed)
+                    feed = FoxgloveFeed(SceneSetup.from_scenario(log.scenario))
+                    print(f"swarmemu replay: playing run {log.run_id}", flush=True)
+                continue
+            assert feed is not None
             for msg in pacer.due():
                 t_ns = int(round(getattr(msg, "t", 0.0) * 1e9))
                 for topic, obj in feed.feed(msg):
                     server.publish(topic, obj, t_ns)
-            if max_wall_s is not None and time.monotonic() - start >= max_wall_s:
-                break
-            stop.wait(0.02 if not pacer.done else 0.5)  # at the end: serve until Ctrl-C
+            if pacer.done:  # served until Ctrl-C: a new client plays it again
+                pacer = None
+                print("swarmemu replay: the log's end; a new client plays it again "
+                      "(Ctrl-C stops)", flush=True)
+            stop.wait(0.02)
     finally:
         server.stop()
     return 0

@@ -200,3 +200,40 @@ def test_a_cut_or_damaged_log_replays_with_its_damage_said_and_no_agent_lost(
     assert snap.finished and snap.log_flags == ("damaged",)
     [note] = [e.text for e in snap.events if e.kind == "log"]
     assert note.startswith("the log is damaged: damaged chunk (") and ", before t=" in note
+
+
+def test_the_foxglove_replay_plays_from_the_start_for_each_client(tmp_path: Path) -> None:
+    """A review: `replay --foxglove` played the log as the server bound, so a client that
+    connected 6 s later got nothing, and one 0.5 s late missed the start. Now it plays from
+    the start when a client subscribes, and again for each new client after its end."""
+    import asyncio
+
+    from conftest import swarmemu_cmd
+    from test_foxglove_bridge import _free_port, _scene_messages
+
+    from emulator import inprocess
+    from emulator.config import load
+
+    inprocess.run(load(ROOT / "scenarios" / "thesis_exchange.toml",
+                       ["run.duration_s=4", "run.hover_s=1"]), tmp_path / "o", "fx",
+                  figures=False)
+    frames = 51  # 5 s of sim: a /scene message per truth frame
+    port = _free_port()
+    replay = subprocess.Popen(swarmemu_cmd("replay", str(tmp_path / "o" / "run.mcap"),
+                                           "--foxglove", "--port", str(port), "--speed", "20",
+                                           "--max-wall", "60"),
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True)
+    try:
+        time.sleep(4.0)  # the whole log is 0.25 s at 20x: it used to be over by now
+        for _ in range(2):  # a first client, then a second after the first's end
+            scenes, _, _ = asyncio.run(_scene_messages(f"ws://127.0.0.1:{port}", frames, 30.0))
+            stamps = [s["entities"][0]["timestamp"] for s in scenes if s.get("entities")]
+            assert len(scenes) == frames
+            assert stamps[0] == {"sec": 0, "nsec": 0}, stamps[:3]
+            time.sleep(1.0)
+    finally:
+        replay.send_signal(signal.SIGINT)
+        out, err = replay.communicate(timeout=30)
+    assert "plays from the start when a Foxglove client subscribes" in out, out + err
+    assert out.count("playing run fx") == 2, out
