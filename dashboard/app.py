@@ -185,6 +185,8 @@ class Feed:
         if kind in _ORDERED_TYPES:
             self._buffer.put_ordered((key, cls, raw))
         else:
+            if Keys.agent_id(key) is not None and self._decode(cls, raw, key) is None:
+                return  # a lie on an agent's key must not replace its own newest message
             self._buffer.put_latest(key, (cls, raw))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:

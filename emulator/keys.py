@@ -140,10 +140,12 @@ class Keys:
     def agent_id(key: str) -> int | None:
         """The agent id in ``.../agent/<id>/...`` or ``.../alive/agent/<id>``."""
         parts = key.split("/")
-        for i, p in enumerate(parts[:-1]):
-            if p == "agent":
+        # from the right: the run id may itself be "agent" (a review: swarm/agent/agent/1/ref
+        # read as no agent at all, and no agent could join)
+        for i in range(len(parts) - 2, -1, -1):
+            if parts[i] == "agent":
                 try:
                     return int(parts[i + 1])
                 except ValueError:
-                    return None
+                    continue
         return None

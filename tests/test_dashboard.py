@@ -1156,3 +1156,21 @@ def test_a_uav_a_fault_silences_is_not_called_lost_and_a_guess_goes_when_it_is_b
     b.ingest(Event(t=2.3, kind="lost", id=1, text="agent 1 lost (liveliness lost)"))
     b.ingest_liveliness(1, True)
     assert [e.id for e in b.snapshot().events if e.kind == "lost"] == [1]  # the world's stays
+
+
+def test_a_lie_on_an_agents_key_does_not_replace_its_own_newest_message() -> None:
+    """A review: the feed kept the newest message per key before any check, so a ref
+    saying agent 2 on agent 1's key replaced agent 1's own ref, and was dropped only at
+    the refresh: agent 1 looked silent. Now the lie is dropped as it comes."""
+    from emulator.keys import Keys
+
+    feed = Feed(_StubSession(), "r1")  # type: ignore[arg-type]
+    keys = Keys("r1")
+    feed._on_sample(_Sample(keys.truth, truth(5.0, grid_xy(4), [0.0] * 4).encode()))
+    feed._on_sample(_Sample(keys.agent(1, "ref"), ref(5.0, 1, neighbours=2).encode()))
+    feed._on_sample(_Sample(keys.agent(1, "ref"), ref(5.0, 2, neighbours=0).encode()))
+    s = feed.poll()
+    assert s.agents[1].neighbours == 2 and s.invalid_dashboard == 1
+    assert Keys.agent_id("swarm/agent/agent/1/ref") == 1  # a run id may be "agent" too
+    assert Keys.agent_id("swarm/agent/alive/agent/3") == 3
+    assert Keys.agent_id("swarm/agent/truth") is None
