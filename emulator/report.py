@@ -22,6 +22,7 @@ from emulator.faults import silenced_agents
 from emulator.fidelity import mark_incomplete
 from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
+from emulator.keys import Keys
 from emulator.logformat import LOG_FORMAT, READ_FORMATS, RECORD_TYPES, message_from_record
 from emulator.metrics import RunMetrics, TruthFrame, groups
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, carry_links
@@ -277,6 +278,12 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
         if rtype is None or rtype.counts_as is None:  # derived records (tx) or unknown
             continue
         builder.count(rtype.counts_as)
+        aid = Keys.agent_id(topic)
+        if aid is not None and obj.get("id", aid) != aid:
+            # one agent's key naming another (a log written before the recorder sent such
+            # a message to _invalid: a review found `swarmemu report` believed it)
+            builder.invalid_logged += 1
+            continue
         if type_name not in NEEDED:
             continue
         if type_name == "clock" and "late_answers" not in obj:

@@ -329,3 +329,38 @@ def test_sim_duration_is_the_frames_time_as_written(tmp_path: Path) -> None:
     assert 71 * 0.1 == 7.1000000000000005
     report, _ = report_from_mcap(tmp_path / "run.mcap")
     assert repr(report["sim_duration_s"]) == "7.1"
+
+
+def test_a_log_with_a_ref_on_another_agents_key_is_not_believed(tmp_path: Path) -> None:
+    """A review: a log written before the recorder sent such a ref to _invalid kept it
+    as agent 2's ref on agent/1/ref, and `swarmemu report` took its 500 late steps."""
+    import json
+
+    from mcap.writer import Writer
+
+    from emulator.recorder import McapRecorder
+
+    sc = config.load(None, ["swarm.n=2", "run.duration_s=2", "run.hover_s=1"])
+    path = tmp_path / "run.mcap"
+    rec = McapRecorder(path, sc, "r1")
+    keys = Keys("r1")
+    for k in range(31):
+        msg = Truth(k=k, t=k / 10, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0), z=(2.5, 2.5),
+                    yaw=(0.0, 0.0), vx=(0.0, 0.0), vy=(0.0, 0.0), phase="swarming",
+                    alive=(0, 1))
+        rec.write(keys.truth, msg.encode(), wall_ns=k)
+    # what the old recorder wrote: a plain ref record, alone on the key it came on
+    writer: Writer = rec.writer
+    schema = writer.register_schema(name="swarmemu.ref", encoding="jsonschema", data=b"{}")
+    channel = writer.register_channel(topic=keys.agent(1, "ref"), message_encoding="json",
+                                      schema_id=schema, metadata={"type": "ref"})
+    forged = {"v": 1, "k": 20, "t": 2.0, "id": 2, "x": 0.0, "y": 0.0, "z": 2.5, "yaw": 0.0,
+              "state": "swarming", "neighbours": 0, "input_age_s": -1.0, "invalid": 777,
+              "tx": [], "late_steps": 500, "skipped_steps": 400}
+    writer.add_message(channel_id=channel, log_time=int(2e9), publish_time=0,
+                       data=json.dumps(forged).encode())
+    rec.finish()
+    report, _ = report_from_mcap(path)
+    assert report["fidelity"]["control"]["late_steps"] == 0
+    assert report["invalid_by"]["agents"].get("2", 0) == 0
+    assert report["invalid_logged"] == 1
