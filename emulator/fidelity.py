@@ -313,6 +313,10 @@ class FidelityAccumulator:
         out["verdict"] = "degraded" if reasons else "ok"
         out["reasons"] = reasons
         why = self._nothing_judged if out["exchange"] is not None else None
+        seen = self._late.keys() | self._skipped.keys()
+        if out["exchange"] is None and seen and not seen - p.excluded:
+            # no radio (UVDAR): the same when no UAV that stepped is left (a review)
+            why = f"no UAV left to judge: {len(seen)} of {len(seen)} UAVs were lost"
         if why is not None:
             # a review: every UAV lost at 13 s of 40, no link judged, and the verdict `ok`
             if out["verdict"] == "ok":

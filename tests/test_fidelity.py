@@ -389,3 +389,22 @@ def test_a_swarm_lost_leaves_no_ok_verdict() -> None:
             assert "no link left to judge" in summary_line(r)
     acc.promise = dataclasses.replace(p, faulted=frozenset(range(4)))  # a partition
     assert acc.result()["verdict"] == "ok"
+
+
+def test_a_uvdar_swarm_lost_leaves_no_ok_verdict_either() -> None:
+    """A review of the fix: with no radio (UVDAR) a swarm crashed whole still read ok."""
+    from emulator.fidelity import FidelityAccumulator
+
+    p = promise(sensing="uvdar", window_s=(10.0, 40.0))
+    acc = FidelityAccumulator(p)
+    for k in range(100, 130):
+        for i in range(3):
+            acc.add_step(Step(agent=i, k=k, t=k / 10, input_age_max_s=0.1, late_steps=0,
+                              skipped_steps=0))
+    assert acc.result()["verdict"] == "ok"
+    acc.promise = dataclasses.replace(p, excluded=frozenset(range(3)))
+    r = acc.result()
+    assert (r["verdict"], r["reasons"]) == ("unknown", ["no UAV left to judge: 3 of 3 UAVs "
+                                                        "were lost"])
+    acc.promise = dataclasses.replace(p, excluded=frozenset(range(2)))
+    assert acc.result()["verdict"] == "ok"
