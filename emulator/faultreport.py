@@ -78,7 +78,8 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tup
         out.append({
             "fault": fid, "kind": d["kind"], "targets": list(d.get("targets", [])),
             "live": bool(d.get("live", False)), "params": dict(d.get("params", {})),
-            "start_s": start, "end_s": end,
+            # frame times to 1 ns: 8.2, not 8.200000000000001 (a review)
+            "start_s": round(start, 9), "end_s": None if end is None else round(end, 9),
             # 0: until the end by design; end_s null with duration_s > 0: it outlasted the run
             "duration_s": d.get("duration_s"),
             "order_before": before,

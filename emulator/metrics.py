@@ -316,8 +316,9 @@ class RunMetrics:
             "collisions": self.collisions,
             "groups_final": (groups(np.column_stack([last.x, last.y]), self.link_range_m)
                              if last is not None and last.ids else None),
-            "swarming_start_s": self.order.start_t,
-            "swarming_end_s": self._t_end,
+            # frame times as written (7.1), not k * frame_s's floats (7.1000000000000005)
+            "swarming_start_s": _as_written(self.order.start_t),
+            "swarming_end_s": _as_written(self._t_end),
             "truth_frames": self.frames,
             "truth_gaps": [list(g) for g in self.gaps],
             "blind_spot_frames": self.blind_frames,
@@ -334,3 +335,8 @@ def metrics_from_frames(frames: Iterable[TruthFrame], link_range_m: float,
     for f in frames:
         m.add(f)
     return m.result()
+
+
+def _as_written(t: float | None) -> float | None:
+    """A frame time to 1 ns: 7.1, not 7.1000000000000005."""
+    return None if t is None else round(t, 9)

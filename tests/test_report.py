@@ -323,12 +323,18 @@ def test_sim_duration_is_the_frames_time_as_written(tmp_path: Path) -> None:
     rec = McapRecorder(tmp_path / "run.mcap", sc, "r1")
     for k in range(72):
         msg = Truth(k=k, t=k * 0.1, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0), z=(2.5, 2.5),
-                    yaw=(0.0, 0.0), vx=(0.0, 0.0), vy=(0.0, 0.0), phase="hover", alive=(0, 1))
+                    yaw=(0.0, 0.0), vx=(0.0, 0.0), vy=(0.0, 0.0), phase="swarming", alive=(0, 1))
         rec.write(Keys("r1").truth, msg.encode(), wall_ns=k)
     rec.finish()
     assert 71 * 0.1 == 7.1000000000000005
     report, _ = report_from_mcap(tmp_path / "run.mcap")
     assert repr(report["sim_duration_s"]) == "7.1"
+    assert repr(report["swarming_end_s"]) == "7.1"
+    from emulator.faultreport import fault_entries
+
+    (entry,) = fault_entries([{"fault": 0, "phase": "start", "kind": "crash", "targets": [1],
+                               "t": 82 * 0.1}], [], [], [], [], last_t=9.0)
+    assert repr(entry["start_s"]) == "8.2"
 
 
 def test_a_log_with_a_ref_on_another_agents_key_is_not_believed(tmp_path: Path) -> None:
