@@ -541,10 +541,15 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 elif not view.summary_seen.wait(SUMMARY_GRACE_S):
                     failure = fail("world", code, detail="ended without a summary")
             if failure is None and not interrupted:
-                # agents, netem and the recorder end by themselves on the world's summary
+                # agents, netem and the recorder end by themselves on the world's summary,
+                # side by side: one 10 s for all but the recorder (a restart's new process
+                # that came too late to be greeted never ends on it: a review saw 10 s per
+                # such agent), then the recorder's own 10 s to finish its log
+                until = time.monotonic() + 10.0
                 for c in sup.children:
-                    if c.name != "router":
-                        sup.wait(c.name, 10.0)
+                    if c.name not in ("router", "recorder"):
+                        sup.wait(c.name, max(0.0, until - time.monotonic()))
+                sup.wait("recorder", 10.0)
             else:
                 # the world first: it ends the frame loop and publishes a summary that says
                 # the run did not complete (stopping agents first would let it race on alone)
