@@ -184,6 +184,11 @@ def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: 
         with session:
             discovery = None
             if run_id is None:
+                # where it serves, at once (a review: nothing was said until a run was
+                # heard, so with --port 0 the port could not be learned)
+                print(f"swarmemu foxglove: serving on ws://{host}:{server.port}; waiting "
+                      "for a run on swarm/*/clock", flush=True)
+
                 def on_clock(sample: zenoh.Sample) -> None:
                     parts = str(sample.key_expr).split("/")
                     if not found_run and len(parts) == 3:
