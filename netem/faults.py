@@ -54,7 +54,7 @@ class NetemFaults:
         self._spoof_next: dict[tuple[int, int], float] = {}
         self._spoof_seq: dict[tuple[int, int], int] = {}
         # delayed copies: (due, order, dst, payload, time it went on the air)
-        self._held: list[tuple[float, int, int, bytes, float]] = []
+        self._held: list[tuple[float, int, Delivery]] = []  # (due, order, copy)
         self._order = 0
         self.k = 0
         self._process_targets = {a for f in self.schedule.faults if f.KIND in PROCESS_KINDS
@@ -206,8 +206,8 @@ class NetemFaults:
                 self.model.lost_after(d)
             elif extra > 0:
                 self.counts["fault_delayed"] += 1
-                heapq.heappush(self._held, (t + extra, self._order, d.dst, d.payload,
-                                            d.release_s))
+                self.model.held_after(d)
+                heapq.heappush(self._held, (t + extra, self._order, d))
                 self._order += 1
             else:
                 kept.append(d)
@@ -221,25 +221,30 @@ class NetemFaults:
             return False
         return True
 
-    def deliver(self, deliveries: Sequence[Delivery], t: float, k: int
-                ) -> dict[int, tuple[list[bytes], list[float]]]:
+    def deliver(self, deliveries: Sequence[Delivery], t: float, k: int,
+                to: set[int] | None = None) -> dict[int, tuple[list[bytes], list[float]]]:
         """Deliveries due by ``t`` (for the rx of frame ``k``) after the radio faults,
         per receiver in delivery order (delayed copies join when due): (payloads, the
-        time each went on the air)."""
+        time each went on the air). ``to``: the receivers the bundle goes to (None: all);
+        a copy for another (silent in frame k: frozen, restarting) is lost on its link,
+        not counted delivered (a review)."""
         spoofers = self.spoofer_ids()
         out: dict[int, tuple[list[bytes], list[float]]] = {}
         if self._delivery_kinds:
             deliveries = self._plugin_deliveries(deliveries, t, k)
 
-        def put(dst: int, payload: bytes, tx_s: float) -> None:
-            payloads, times = out.setdefault(dst, ([], []))
-            payloads.append(payload)
-            times.append(tx_s)
+        def put(d: Delivery) -> None:
+            if to is not None and d.dst not in to:
+                self.model.lost_after(d)
+                return
+            payloads, times = out.setdefault(d.dst, ([], []))
+            payloads.append(d.payload)
+            times.append(d.release_s)
 
         if not self._radio_faults(k):  # no radio fault in this frame: every copy as it came
             for d in deliveries:
                 if d.dst not in spoofers:
-                    put(d.dst, d.payload, d.release_s)
+                    put(d)
         for d in deliveries if self._radio_faults(k) else ():
             if d.dst in spoofers:
                 continue
@@ -259,12 +264,13 @@ class NetemFaults:
             extra = sum(f.delay_s for f in src_f + dst_f)
             if extra > 0:
                 self.counts["fault_delayed"] += 1
-                heapq.heappush(self._held, (t + extra, self._order, d.dst, d.payload,
-                                            d.release_s))
+                self.model.held_after(d)
+                heapq.heappush(self._held, (t + extra, self._order, d))
                 self._order += 1
                 continue
-            put(d.dst, d.payload, d.release_s)
+            put(d)
         while self._held and self._held[0][0] <= t + 1e-9:
-            _, _, dst, payload, tx_s = heapq.heappop(self._held)
-            put(dst, payload, tx_s)
+            _, _, d = heapq.heappop(self._held)
+            self.model.released_after(d)
+            put(d)
         return dict(sorted(out.items()))

@@ -439,6 +439,25 @@ class Netem:
         stats.delivered_unique -= not d.duplicate
         stats.lost_loss += 1
 
+    def held_after(self, d: Delivery) -> None:
+        """A copy :meth:`step_deliveries` handed out that a fault holds back (a radio
+        ``delay_s``): on its way still (``in_flight``), not delivered, until
+        :meth:`released_after` (a review: copies still held at the run's end read
+        delivered)."""
+        stats = self._link(d.src, d.dst).stats
+        stats.delivered -= 1
+        stats.delivered_unique -= not d.duplicate
+        stats.in_flight += 1
+
+    def released_after(self, d: Delivery) -> None:
+        """The held copy ``d`` is delivered now. (The link's latency histogram has it at
+        the link models' due time, without the fault's delay: the fidelity section's
+        latency, from the agents' refs, has the delay.)"""
+        stats = self._link(d.src, d.dst).stats
+        stats.in_flight -= 1
+        stats.delivered += 1
+        stats.delivered_unique += not d.duplicate
+
     def next_event_s(self) -> float | None:
         """Earliest sim time (s) at which a :meth:`step` would release, transmit or
         deliver something; None when nothing is waiting. (The realtime relay stepped at

@@ -219,8 +219,8 @@ class NetemRelay:
         return live
 
     def deliver(self, t: float, positions: dict[int, tuple[float, float]], k: int = 0,
-                truth: Truth | None = None, out_s: float | None = None
-                ) -> dict[int, tuple[list[bytes], list[float]]]:
+                truth: Truth | None = None, out_s: float | None = None,
+                to: set[int] | None = None) -> dict[int, tuple[list[bytes], list[float]]]:
         """Step the models to t: per receiver, the payloads due by t and when each went on
         the air, after the radio faults of frame k (netem/faults.py; ``truth`` places the
         spoofers). With a pacer that reports lateness (realtime): ``out_s``, the sim time
@@ -232,7 +232,7 @@ class NetemRelay:
         due = self.model.step_deliveries(t, positions)
         if late is not None and due and out_s is not None:
             late[max(0, round((out_s - t) * 1e4))] += len(due)  # 0.1 ms bins
-        return self.faults.deliver(due, t, k)
+        return self.faults.deliver(due, t, k, to)
 
     def send_bundle(self, k: int, positions: dict[int, tuple[float, float]], truth: Truth,
                     live: set[int], out_s: float | None = None) -> None:
@@ -240,9 +240,9 @@ class NetemRelay:
         faults do not silence, stamped ``out_s`` when it goes out later (realtime: its
         lateness counts) or t_k (lockstep)."""
         t_k = k * self.sc.run.frame_s
+        to = live - self.faults.silent(k)
         self.publish_rx(k, t_k if out_s is None else out_s,
-                        self.deliver(t_k, positions, k, truth, out_s=out_s),
-                        live - self.faults.silent(k))
+                        self.deliver(t_k, positions, k, truth, out_s=out_s, to=to), to)
 
     def publish_rx(self, k: int, t: float,
                    deliveries: dict[int, tuple[list[bytes], list[float]]], live: set[int]

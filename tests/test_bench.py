@@ -120,7 +120,12 @@ def test_bench_profile_attaches_py_spy_to_every_process_of_a_real_run(tmp_path: 
     # own code shows in at least one (one agent's can all fall in Zenoh's native part)
     if samples["agent0"] + samples["agent1"] >= 5:
         assert any("agent/node.py" in (out / f"agent{k}.txt").read_text() for k in (0, 1))
-    assert "| router | 0 | none: no Python code running" in proc.stdout  # Zenoh's own threads
+    # Zenoh's own threads: no Python, but the main thread's stop wait, which wakes every
+    # 0.5 s (a signal a Zenoh thread took is seen only then), can fall in a sample or two
+    row = re.search(r"^\| router \| (\d+) \| (.*)$", proc.stdout, re.M)
+    assert row is not None, proc.stdout[-2000:]
+    assert row.group(1) == "0" and row.group(2).startswith("none: no Python code running") \
+        or int(row.group(1)) <= 5 and "threading.py" in row.group(2), row.group(0)
     assert not list(out.glob("agent2*"))  # two agents are profiled, not every one
     # the bench's own memory sampling is counted apart from the launcher's CPU
     rows = dict(line.split(" | ")[:2] for line in proc.stdout.splitlines()

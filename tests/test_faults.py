@@ -485,11 +485,16 @@ def test_copies_a_radio_fault_drops_are_lost_not_delivered(tmp_path: Path) -> No
     path = _write(tmp_path, (SCENARIOS / "thesis_exchange.toml").read_text()
                   + '[[faults]]\nat_s = 6.0\nkind = "radio"\ntarget = 0\nduration_s = 4.0\n'
                     'loss = 0.5\n[[faults]]\nat_s = 11.0\nkind = "radio"\ntarget = 1\n'
-                    'duration_s = 2.0\nmute = "rx"\n')
+                    'duration_s = 2.0\nmute = "rx"\n'
+                    # a delay to the end (copies still held then) and a freeze (copies due
+                    # in its first frame): a review found both counted delivered
+                    '[[faults]]\nat_s = 12.0\nkind = "radio"\ntarget = 2\ndelay_s = 0.7\n'
+                    '[[faults]]\nat_s = 8.0\nkind = "freeze"\ntarget = 3\nduration_s = 2.0\n')
     report = inprocess.run(load(path, ["run.duration_s=10", "run.hover_s=5"]),
                            tmp_path / "o", "rl", figures=False)
     totals, links = report["network"]["totals"], report["network"]["links"]
     assert totals["fault_lost"] > 10 and totals["fault_muted_rx"] > 5
+    assert sum(link["in_flight"] for link in links.values()) > 0  # held at the end
     got = collections.Counter((p.src, dst) for dst, _, p in _delivered(
         _records(tmp_path / "o" / "run.mcap")))
     assert {key: link["delivered"] for key, link in links.items()} == {
