@@ -458,7 +458,7 @@ class SnapshotBuilder:
                                        f"agent {agent_id} up (its liveliness token)", local=True)
                 self._events.appendleft(a.own_join)
             self._revive(a)
-        elif not self.run_over():
+        elif not self.run_over() and not a.faults:  # else a fault's (a restart's) doing
             self._mark_dead(agent_id, self._now(), "liveliness token gone", world=False)
 
     def note(self, t: float | None, text: str, flag: str = "") -> None:

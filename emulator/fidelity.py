@@ -72,6 +72,10 @@ class Promise:
     #: changed mid-run, so what they promise (rate_hz: the rate; delay, jitter and
     #: bandwidth: the latency) is reported, not judged
     changed_live: frozenset[str] = frozenset()
+    #: the swarm's size: a pose whose ``src`` is not an agent id (a corrupted copy that
+    #: still decoded) makes no link to judge (a review: a ghost UAV 66, "0.00 Hz"); 0 =
+    #: not known (every id seen)
+    n_agents: int = 0
 
     @property
     def exchange_hz(self) -> float:
@@ -331,12 +335,16 @@ class FidelityAccumulator:
         span = t1 - t0
         ids = sorted((self._receivers | {s for s, _ in self._pair_counts}) - p.excluded
                      - p.faulted)
+        if p.n_agents:
+            ids = [i for i in ids if 0 <= i < p.n_agents]
         rates: list[float] = []
         ratios: list[float] = []
         promised_ratios: list[float] = []
         if span <= 0:  # a run stopped before swarming: no window, no rate (not 0 Hz)
             ids = []
         had = self._receivers | {s for s, _ in self._pair_counts}
+        if p.n_agents:
+            had = {i for i in had if 0 <= i < p.n_agents}
         nothing_judged = None
         if span > 0 and len(had) >= 2 and len(had - p.excluded) < 2:
             # (a fault's silence leaves its agents out on purpose: the run did what it was

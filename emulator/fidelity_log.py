@@ -24,7 +24,7 @@ def promise_of(sc: Scenario) -> Promise:
                    control_hz=sc.flocking.control_hz, rate_hz=net.rate_hz,
                    delay_s=net.delay_s, jitter_s=net.jitter_s, jitter_dist=net.jitter_dist,
                    bandwidth_limited=net.bandwidth_Bps > 0 or net.medium_bandwidth_Bps > 0,
-                   window_s=(start, start + sc.run.duration_s))
+                   window_s=(start, start + sc.run.duration_s), n_agents=sc.swarm.n)
 
 
 class FidelityLog:

@@ -187,7 +187,8 @@ def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: 
                 # where it serves, at once (a review: nothing was said until a run was
                 # heard, so with --port 0 the port could not be learned)
                 print(f"swarmemu foxglove: serving on ws://{host}:{server.port}; waiting "
-                      "for a run on swarm/*/clock", flush=True)
+                      "for a run on swarm/*/clock (a --secure run's credentials cannot "
+                      "see it: give --run)", flush=True)
 
                 def on_clock(sample: zenoh.Sample) -> None:
                     parts = str(sample.key_expr).split("/")

@@ -238,6 +238,9 @@ def replay_foxglove(log: Log, speed: float, host: str, port: int, stop: threadin
                     server.publish(topic, obj, t_ns)
             if pacer.done:  # served until Ctrl-C: a new client plays it again
                 pacer = None
+                # (one that came during the play saw it from there: it does not restart
+                # the log for everyone; a review)
+                clients.new.clear()
                 print("swarmemu replay: the log's end; a new client plays it again "
                       "(Ctrl-C stops)", flush=True)
             stop.wait(0.02)

@@ -119,7 +119,8 @@ class ReportBuilder:
         elif isinstance(msg, Summary):
             self.summary = msg
         elif isinstance(msg, Event):
-            self.events.append({"t": msg.t, "kind": msg.kind, "id": msg.id, "text": msg.text})
+            self.events.append({"t": round(msg.t, 9), "kind": msg.kind, "id": msg.id,
+                                "text": msg.text})
             if msg.kind == "fault" and msg.data:
                 self.fault_events.append(dict(msg.data))
                 # the latency of its agents' links, for what is sent from its start, is the

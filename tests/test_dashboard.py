@@ -1156,6 +1156,13 @@ def test_a_uav_a_fault_silences_is_not_called_lost_and_a_guess_goes_when_it_is_b
     b.ingest(Event(t=2.3, kind="lost", id=1, text="agent 1 lost (liveliness lost)"))
     b.ingest_liveliness(1, True)
     assert [e.id for e in b.snapshot().events if e.kind == "lost"] == [1]  # the world's stays
+    # a restart's token going after its fault's event is the fault's doing: no lost at all
+    b.ingest(Event(t=2.4, kind="fault", id=0, text="fault 1: restart of agent 0",
+                   data={"fault": 1, "phase": "start", "kind": "restart", "targets": [0],
+                         "t": 2.4, "params": {}}))
+    b.ingest_liveliness(0, False)
+    assert b.snapshot().agents[0].alive
+    assert [e.id for e in b.snapshot().events if e.kind == "lost"] == [1]
 
 
 def test_a_lie_on_an_agents_key_does_not_replace_its_own_newest_message() -> None:

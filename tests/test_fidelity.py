@@ -408,3 +408,20 @@ def test_a_uvdar_swarm_lost_leaves_no_ok_verdict_either() -> None:
                                                         "were lost"])
     acc.promise = dataclasses.replace(p, excluded=frozenset(range(2)))
     assert acc.result()["verdict"] == "ok"
+
+
+def test_a_corrupted_src_makes_no_ghost_link_to_judge() -> None:
+    """A review: with network.corrupt, a bit flip in a pose's src (2 -> 66) still decoded;
+    the verdict judged links to and from a UAV 66 that does not exist: 0.00 Hz, degraded."""
+    from emulator.fidelity import FidelityAccumulator
+
+    p = promise(window_s=(10.0, 40.0), n_agents=4)
+    acc = FidelityAccumulator(p)
+    for k in range(100, 400):
+        for dst in range(4):
+            if k % 5 == 0:
+                acc.add_deliveries(dst, [s for s in range(4) if s != dst], [k] * 3,
+                                   [k / 10] * 3, k / 10)
+    acc.add_deliveries(3, [66], [0], [20.0], 20.0)  # the ghost, once
+    r = acc.result()
+    assert r["verdict"] == "ok" and r["exchange"]["links"] == 12, r["reasons"]
