@@ -333,18 +333,15 @@ class FidelityAccumulator:
         p = self.promise
         t0, t1 = p.window_s
         span = t1 - t0
-        ids = sorted((self._receivers | {s for s, _ in self._pair_counts}) - p.excluded
-                     - p.faulted)
+        had = self._receivers | {s for s, _ in self._pair_counts}  # the UAVs that exchanged
         if p.n_agents:
-            ids = [i for i in ids if 0 <= i < p.n_agents]
+            had = {i for i in had if 0 <= i < p.n_agents}
+        ids = sorted(had - p.excluded - p.faulted)
         rates: list[float] = []
         ratios: list[float] = []
         promised_ratios: list[float] = []
         if span <= 0:  # a run stopped before swarming: no window, no rate (not 0 Hz)
             ids = []
-        had = self._receivers | {s for s, _ in self._pair_counts}
-        if p.n_agents:
-            had = {i for i in had if 0 <= i < p.n_agents}
         nothing_judged = None
         if span > 0 and len(had) >= 2 and len(had - p.excluded) < 2:
             # (a fault's silence leaves its agents out on purpose: the run did what it was

@@ -128,13 +128,15 @@ class Keys:
 
     @staticmethod
     def foreign(key: str, msg: Any) -> str | None:
-        """Why ``msg`` cannot stand on ``key``: it names an agent (its ``id``) other than
-        the one in ``.../agent/<id>/...`` (one UAV's credentials speaking for another);
-        None when it can. Every reader of agent keys drops such a message."""
+        """Why ``msg`` (a message, or a log record's dict) cannot stand on ``key``: it
+        names an agent (its ``id``) other than the one in ``.../agent/<id>/...`` (one
+        UAV's credentials speaking for another); None when it can. Every reader of agent
+        keys drops such a message."""
         aid = Keys.agent_id(key)
-        if aid is None or getattr(msg, "id", aid) == aid:
+        ident = msg.get("id", aid) if isinstance(msg, dict) else getattr(msg, "id", aid)
+        if aid is None or ident == aid:
             return None
-        return f"{getattr(msg, 'TYPE', type(msg).__name__)} of agent {msg.id} published on {key}"
+        return f"{getattr(msg, 'TYPE', type(msg).__name__)} of agent {ident} published on {key}"
 
     @staticmethod
     def agent_id(key: str) -> int | None:

@@ -279,8 +279,7 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
         if rtype is None or rtype.counts_as is None:  # derived records (tx) or unknown
             continue
         builder.count(rtype.counts_as)
-        aid = Keys.agent_id(topic)
-        if aid is not None and obj.get("id", aid) != aid:
+        if Keys.foreign(topic, obj) is not None:
             # one agent's key naming another (a log written before the recorder sent such
             # a message to _invalid: a review found `swarmemu report` believed it)
             builder.invalid_logged += 1
