@@ -197,17 +197,20 @@ class FidelityAccumulator:
     _nothing_judged: str | None = None  # why no link was left to judge (result's reasons)
 
     def silence(self, agents: Iterable[int], since_s: float = 0.0) -> None:
-        """Deliveries from or to ``agents`` sent at or after ``since_s`` (a fault's start:
+        """Deliveries from or to ``agents`` used at or after ``since_s`` (a fault's start:
         emulator.faults.silenced_agents) count apart from the judged latency. By when each
-        went on the air, not by when this is called: the live view and the log hear the
-        fault's event and the refs around it in their own orders."""
+        was used, not by when this is called: the live view and the log hear the fault's
+        event and the refs around it in their own orders."""
         for a in agents:
             self._silenced[a] = min(since_s, self._silenced.get(a, since_s))
 
-    def _judged(self, src: int, receiver: int, t_sent: float) -> bool:
+    def _judged(self, src: int, receiver: int, t_used: float) -> bool:
+        """By when the copy was used, not sent: a radio fault acts on copies as they
+        arrive, so one in flight at a ``delay_s`` fault's start is delayed by it (a
+        review: its 0.5 s made a run `degraded` that only faulted an unjudged agent)."""
         silenced = self._silenced
-        return not ((src in silenced and t_sent >= silenced[src] - 1e-9)
-                    or (receiver in silenced and t_sent >= silenced[receiver] - 1e-9))
+        return not ((src in silenced and t_used >= silenced[src] - 1e-9)
+                    or (receiver in silenced and t_used >= silenced[receiver] - 1e-9))
 
     def add_delivery(self, d: Delivery) -> None:
         seen = self._seen.setdefault(d.receiver, {}).setdefault(d.src, set())
@@ -218,7 +221,7 @@ class FidelityAccumulator:
             newest = max(seen)
             seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
         self.deliveries += 1
-        judged = not self._silenced or self._judged(d.src, d.receiver, d.t_sent)
+        judged = not self._silenced or self._judged(d.src, d.receiver, d.t_used)
         (self._latency if judged else self._latency_not_judged)[_key(d.t_used - d.t_sent)] += 1
         t = d.t_delivered if d.t_delivered is not None else d.t_used
         t0, t1 = self.promise.window_s
@@ -253,7 +256,7 @@ class FidelityAccumulator:
                     seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
             new += 1
             # round() of a float: an int
-            (latency if not silenced or self._judged(src, receiver, tx) else apart)[
+            (latency if not silenced or self._judged(src, receiver, t_used) else apart)[
                 round((t_used - tx) / RESOLUTION_S)] += 1
             if in_window:
                 pairs[(src, receiver)] += 1

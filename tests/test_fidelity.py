@@ -425,3 +425,24 @@ def test_a_corrupted_src_makes_no_ghost_link_to_judge() -> None:
     acc.add_deliveries(3, [66], [0], [20.0], 20.0)  # the ghost, once
     r = acc.result()
     assert r["verdict"] == "ok" and r["exchange"]["links"] == 12, r["reasons"]
+
+
+def test_a_copy_in_flight_at_a_delay_faults_start_is_the_faults_latency() -> None:
+    """A review: a radio delay_s of 0.5 s on agent 2 (not judged) also delays the copies
+    already in flight at its start; judged by when they were sent, their 0.8 s latency
+    made the run `degraded`. They are judged by when they were used now."""
+    from emulator.fidelity import FidelityAccumulator
+
+    acc = FidelityAccumulator(promise(window_s=(2.0, 7.0), delay_s=0.3))
+    acc.silence([2], since_s=3.0)
+    for k in range(20, 70):  # 0 <-> 1 at the promised 0.3 s (plus the frame to the step)
+        t = k / 10
+        acc.add_deliveries(0, [1], [k], [t - 0.4], t)
+        acc.add_deliveries(1, [0], [k], [t - 0.4], t)
+    for k in range(20, 70):  # from agent 2: sent at t - 0.4 before its fault, t - 0.9 after
+        t = k / 10
+        acc.add_deliveries(0, [2], [k], [t - (0.9 if t >= 3.0 else 0.4)], t)
+    r = acc.result()
+    assert r["exchange"]["latency_s"]["max"] == pytest.approx(0.4, abs=0.01), r["exchange"]
+    assert r["exchange"]["latency_s_not_judged"]["max"] == pytest.approx(0.9, abs=0.01)
+    assert not any(x.startswith("latency") for x in r["reasons"]), r["reasons"]
