@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from emulator.faults import FAULT_KINDS, silenced_agents
+from emulator.faults import silenced_agents
 from emulator.fidelity import live_reasons
 from emulator.metrics import OrderSampler, headings, order_parameter
 from emulator.mission import PHASE_OF, SWARMING_PHASE
@@ -389,9 +389,8 @@ class SnapshotBuilder:
             fid, phase = data.get("fault"), data.get("phase")
             if phase == "start":
                 self._fault_starts.append(data)
-                cls = FAULT_KINDS.find(data.get("kind"))
-                if (a.own_lost is not None and cls is not None
-                        and cls.silences(data.get("params", {}))):
+                if a.own_lost is not None and msg.id in silenced_agents(
+                        [data], max(self._agents, default=-1) + 1):
                     # the dashboard's own guess, from a truth it took before this event
                     # (a fault silences on purpose: the UAV is not lost)
                     self._revive(a)

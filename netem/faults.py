@@ -53,7 +53,7 @@ class NetemFaults:
         self._spoofers: dict[tuple[int, int], int] = {}  # (fault id, target) -> radio id
         self._spoof_next: dict[tuple[int, int], float] = {}
         self._spoof_seq: dict[tuple[int, int], int] = {}
-        # delayed copies: (due, order, dst, payload, time it went on the air)
+        # copies a delay holds back
         self._held: list[tuple[float, int, Delivery]] = []  # (due, order, copy)
         self._order = 0
         self.k = 0
@@ -228,7 +228,6 @@ class NetemFaults:
         time each went on the air). ``to``: the receivers the bundle goes to (None: all);
         a copy for another (silent in frame k: frozen, restarting) is lost on its link,
         not counted delivered (a review)."""
-        spoofers = self.spoofer_ids()
         out: dict[int, tuple[list[bytes], list[float]]] = {}
         if self._delivery_kinds:
             deliveries = self._plugin_deliveries(deliveries, t, k)
@@ -242,12 +241,9 @@ class NetemFaults:
             times.append(d.release_s)
 
         if not self._radio_faults(k):  # no radio fault in this frame: every copy as it came
-            for d in deliveries:
-                if d.dst not in spoofers:
-                    put(d)
+            for d in deliveries:  # (none is to a spoofer: its radio only sends)
+                put(d)
         for d in deliveries if self._radio_faults(k) else ():
-            if d.dst in spoofers:
-                continue
             src_f, dst_f = self._radio(d.src, k), self._radio(d.dst, k)
             if any(f.mute in ("rx", "both") for f in dst_f):
                 self.counts["fault_muted_rx"] += 1

@@ -53,7 +53,7 @@ from netem.loss import (
     RandomLoss,
     enabled_loss_models,
 )
-from netem.stats import LatencyHistogram, SourceStats, summarise
+from netem.stats import LatencyHistogram, LinkStats, SourceStats, summarise
 from netem.streams import (
     PHASE_STREAM,
     SEED_TAG,
@@ -434,20 +434,14 @@ class Netem:
         loss on its link (``lost_loss``), not a delivery, so the invariants hold and no
         count says it arrived (a review: a 50 % loss fault read 100 % delivered). Its
         latency stays in the link's histogram."""
-        stats = self._link(d.src, d.dst).stats
-        stats.delivered -= 1
-        stats.delivered_unique -= not d.duplicate
-        stats.lost_loss += 1
+        self._undeliver(d).lost_loss += 1
 
     def held_after(self, d: Delivery) -> None:
         """A copy :meth:`step_deliveries` handed out that a fault holds back (a radio
         ``delay_s``): on its way still (``in_flight``), not delivered, until
         :meth:`released_after` (a review: copies still held at the run's end read
         delivered)."""
-        stats = self._link(d.src, d.dst).stats
-        stats.delivered -= 1
-        stats.delivered_unique -= not d.duplicate
-        stats.in_flight += 1
+        self._undeliver(d).in_flight += 1
 
     def released_after(self, d: Delivery) -> None:
         """The held copy ``d`` is delivered now. (The link's latency histogram has it at
@@ -457,6 +451,13 @@ class Netem:
         stats.in_flight -= 1
         stats.delivered += 1
         stats.delivered_unique += not d.duplicate
+
+    def _undeliver(self, d: Delivery) -> LinkStats:
+        """Take back the delivery :meth:`step_deliveries` counted for ``d``."""
+        stats = self._link(d.src, d.dst).stats
+        stats.delivered -= 1
+        stats.delivered_unique -= not d.duplicate
+        return stats
 
     def next_event_s(self) -> float | None:
         """Earliest sim time (s) at which a :meth:`step` would release, transmit or
