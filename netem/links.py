@@ -85,6 +85,11 @@ class NetemError(EmulatorError):
 # --- the emulator -----------------------------------------------------------------------
 
 
+def _intact(stats: LinkStats) -> int:
+    """A link's unique copies delivered with no bit flipped."""
+    return stats.delivered_unique - stats.corrupted_unique
+
+
 class Delivery(NamedTuple):
     """One copy handed to a receiver (times in sim seconds)."""
 
@@ -422,6 +427,7 @@ class Netem:
                 stats.in_flight -= 1
                 stats.delivered += 1
                 stats.delivered_unique += not d.duplicate
+                stats.corrupted_unique += d.corrupted and not d.duplicate
                 latency_s = d.due_s - d.release_s  # Delivery.latency_s
                 stats.latency.add(latency_s)
                 all_latency.add(latency_s)
@@ -451,12 +457,14 @@ class Netem:
         stats.in_flight -= 1
         stats.delivered += 1
         stats.delivered_unique += not d.duplicate
+        stats.corrupted_unique += d.corrupted and not d.duplicate
 
     def _undeliver(self, d: Delivery) -> LinkStats:
         """Take back the delivery :meth:`step_deliveries` counted for ``d``."""
         stats = self._link(d.src, d.dst).stats
         stats.delivered -= 1
         stats.delivered_unique -= not d.duplicate
+        stats.corrupted_unique -= d.corrupted and not d.duplicate
         return stats
 
     def next_event_s(self) -> float | None:
@@ -496,23 +504,24 @@ class Netem:
                          part, self._all_latency)
 
     def mark_window_start(self) -> None:
-        """Remember every link's sent and unique delivered counts now (the swarming
-        window's start), for :meth:`window_ratios`."""
-        self._window0 = {key: (link.stats.sent, link.stats.delivered_unique)
+        """Remember every link's sent and intact unique delivered counts now (the
+        swarming window's start), for :meth:`window_ratios`."""
+        self._window0 = {key: (link.stats.sent, _intact(link.stats))
                          for key, link in self._links.items()}
 
     def window_ratios(self) -> dict[tuple[int, int], float | None]:
-        """Per link, the unique copies delivered since :meth:`mark_window_start` over the
-        broadcasts offered to it since then (None when none were; every link's whole-run
-        ratio before the mark). The fidelity verdict's promise: a loss set mid-run, or a
-        hover without loss, must not move the swarming window's promise
-        (docs/decisions.md, "Fidelity")."""
+        """Per link, the unique copies delivered intact (no bit flipped by ``corrupt``)
+        since :meth:`mark_window_start` over the broadcasts offered to it since then (None
+        when none were; every link's whole-run ratio before the mark). The fidelity
+        verdict's promise: a loss set mid-run, or a hover without loss, must not move the
+        swarming window's promise; a corrupted copy is one the receiver may drop as
+        invalid, which is what ``corrupt`` asks for (docs/decisions.md, "Fidelity")."""
         base = self._window0
         out: dict[tuple[int, int], float | None] = {}
         for key, link in self._links.items():
             sent0, got0 = (0, 0) if base is None else base.get(key, (0, 0))
             sent = link.stats.sent - sent0
-            out[key] = (link.stats.delivered_unique - got0) / sent if sent else None
+            out[key] = (_intact(link.stats) - got0) / sent if sent else None
         return out
 
     # -- internals --------------------------------------------------------------------------

@@ -172,6 +172,8 @@ class LinkStats:
     ``sent``: broadcasts of the source offered to this link (after the throttle);
     ``delivered``: copies handed to the receiver (duplicates included);
     ``delivered_unique``: delivered copies that are not the extra copy of a duplicate;
+    ``corrupted_unique``: those of them with a bit flipped (the fidelity promise counts
+    the others: a receiver may drop a corrupted copy as invalid);
     ``lost_*``: dropped, by the first cause in :data:`LOSS_CAUSES`;
     ``duplicated``: extra copies made; ``corrupted``: copies with one bit flipped;
     ``reordered``: copies sent immediately by ``reorder`` (skipping the delay queue);
@@ -182,6 +184,7 @@ class LinkStats:
     sent: int = 0
     delivered: int = 0
     delivered_unique: int = 0
+    corrupted_unique: int = 0
     lost_partition: int = 0
     lost_range: int = 0
     lost_los: int = 0
@@ -196,7 +199,7 @@ class LinkStats:
 
     def merge(self, other: LinkStats) -> None:
         """Add ``other``'s counters and latencies into this one (for totals)."""
-        for name in (*LINK_COUNTERS, "delivered_unique"):
+        for name in (*LINK_COUNTERS, "delivered_unique", "corrupted_unique"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         self.latency.merge(other.latency)
 

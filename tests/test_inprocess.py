@@ -339,3 +339,20 @@ def test_the_window_ratio_starts_at_the_window_not_at_a_statistics_tick(tmp_path
     assert ex["rate_vs_promised"]["p5"] == pytest.approx(1.0, abs=1e-6), ex
     assert ex["rate_vs_promised"]["max"] == pytest.approx(1.0, abs=1e-6), ex
     assert 0.3 < ex["delivery_ratio"]["p50"] < 0.7
+
+
+def test_a_corrupting_network_is_part_of_the_promise(tmp_path: Path) -> None:
+    """A review: at network.corrupt = 0.3 the agents dropped the corrupted copies the flip
+    broke (invalid_dropped) while the promise counted them delivered: `degraded` at 85%
+    (median) of the promise. The promise counts the copies delivered intact."""
+    from emulator.inprocess import run
+
+    sc = config.load(ROOT / "scenarios/thesis_exchange.toml",
+                     ["network.corrupt=0.3", "run.duration_s=20"])
+    report = run(sc, tmp_path, "corrupt", figures=False)
+    fid = report["fidelity"]
+    ex = fid["exchange"]
+    assert report["invalid_dropped"] > 20, report["invalid_dropped"]
+    assert 0.55 < ex["delivery_ratio"]["p50"] < 0.85, ex["delivery_ratio"]
+    assert ex["rate_vs_promised"]["p5"] >= 1.0, ex["rate_vs_promised"]
+    assert fid["verdict"] == "ok", fid.get("reasons")

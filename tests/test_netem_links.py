@@ -239,6 +239,27 @@ def test_corrupt_flips_exactly_one_bit():
     assert abs(link(net)["corrupted"] / N - 0.2) <= 0.015
 
 
+def test_the_window_ratio_counts_only_copies_delivered_intact():
+    """A review: at corrupt 0.3 the fidelity promise counted a corrupted copy delivered,
+    which the receiving agent drops as invalid when the flip breaks it, and the run read
+    `degraded` at 85% of it. The window's ratio (the promise) now counts the originals
+    delivered with no bit flipped; netem's own delivery_ratio still counts every one."""
+    net = make(corrupt=0.3, duplicate=0.2, delay_s=0.01)
+    before = blast(net, n=1000)  # before the window: not counted
+    net.mark_window_start()
+    t0 = 2000.0
+    for i in range(N):
+        net.send(t0 + i * 0.01, 0, i.to_bytes(8, "big"))
+    got = net.step_deliveries(t0 + N * 0.01 + 1.0, FAR)
+    window = net.window_ratios()[(0, 1)]
+    intact = sum(1 for d in got if not d.duplicate and not d.corrupted)
+    assert window == pytest.approx(intact / N)
+    assert abs(window - 0.7) <= 0.015
+    assert link(net)["delivery_ratio"] == 1.0  # every original arrived
+    assert len(before) > 1000 and any(d.corrupted for d in before)
+    check_invariants(net)
+
+
 # --- throttle, geometry, partitions ----------------------------------------------------------
 
 
