@@ -48,7 +48,7 @@ from emulator.bus import DEFAULT_ENDPOINT, open_client
 from emulator.config import Scenario
 from emulator.errors import ConfigError, EmulatorError, ProtocolError
 from emulator.keys import Keys, check_run_id
-from emulator.protocol import MESSAGE_TYPES, DropCounter, Truth, try_decode
+from emulator.protocol import MESSAGE_TYPES, DropCounter, Event, Truth, try_decode
 
 _LOG = logging.getLogger("swarmemu.dashboard")
 _LOG.addHandler(logging.NullHandler())  # no stderr fallback when propagation is off
@@ -104,6 +104,16 @@ class _Liveliness:
 
     def __init__(self, agent_id: int, alive: bool) -> None:
         self.agent_id, self.alive = agent_id, alive
+
+
+class _Standing:
+    """An event the world answered the attach query with (a fault active, an agent lost
+    before the dashboard attached), as queued for the builder."""
+
+    __slots__ = ("key", "raw")
+
+    def __init__(self, key: str, raw: bytes) -> None:
+        self.key, self.raw = key, raw
 
 
 def _peek_truth(raw: bytes) -> tuple[float, str] | None:
@@ -189,6 +199,19 @@ class Feed:
                 return  # a lie on an agent's key must not replace its own newest message
             self._buffer.put_latest(key, (cls, raw))
 
+    def _on_standing(self, reply: zenoh.Reply) -> None:
+        sample = reply.ok
+        keys = self.keys
+        if sample is None or keys is None:
+            return
+        key = str(sample.key_expr)
+        if key != keys.events:
+            return
+        if not self._signer.check_sample(sample):
+            self._drops.drop(key, bus.Unsigned(f"event on {key} is not signed by this run"))
+            return
+        self._buffer.put_ordered(_Standing(key, sample.payload.to_bytes()))
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent_id = Keys.agent_id(str(sample.key_expr))
         if agent_id is not None:
@@ -204,6 +227,11 @@ class Feed:
             self._subscribers.append(self._session.declare_subscriber(key, self._on_sample))
         self._subscribers.append(self._session.liveliness().declare_subscriber(
             keys.alive_agents(), self._on_alive, history=True))
+        # what started before the attach and still holds: the world's standing events
+        # (active faults, lost agents; docs/protocol.md, "Standing events")
+        with contextlib.suppress(zenoh.ZError):
+            self._session.get(keys.events, self._on_standing,
+                              consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0)
 
     @property
     def run(self) -> str | None:
@@ -219,7 +247,7 @@ class Feed:
         b = self.builder
         ordered, latest = self._buffer.drain()
         newest_truth = max((n for n, item in enumerate(ordered)
-                            if not isinstance(item, _Liveliness) and item[1] is Truth),
+                            if isinstance(item, tuple) and item[1] is Truth),
                            default=-1)
         # the newest truth frame skipped since the last one taken: taken after all when
         # the psi series may hold it (a sample between it and the next frame taken), or
@@ -228,6 +256,11 @@ class Feed:
         for n, item in enumerate(ordered):
             if isinstance(item, _Liveliness):
                 b.ingest_liveliness(item.agent_id, item.alive)
+                continue
+            if isinstance(item, _Standing):
+                standing = self._decode(Event, item.raw, item.key)
+                if standing is not None:
+                    b.ingest_standing(standing)
                 continue
             key, cls, raw = item
             if cls is Truth:

@@ -50,6 +50,8 @@ from emulator.scene import Obstacle  # noqa: F401  (re-exported: the dashboard A
 
 EVENTS_KEPT = 200
 """Events kept (newest first); older ones fall off."""
+#: the world's events remembered to know a standing one heard live too (a run has few)
+SEEN_EVENTS_KEPT = 10_000
 
 PSI_KEPT = 86_400
 """psi samples kept (one per sim second, a day); t* stays right after trimming."""
@@ -290,6 +292,11 @@ class SnapshotBuilder:
         self._saw_before_swarming = False  # a frame before swarming: the series is whole
         #: the data of every fault start heard: whose steps the timing line leaves out
         self._fault_starts: list[dict[str, Any]] = []
+        #: the world's events taken so far, (t, kind, id, text), and the (fault id, agent)
+        #: pairs whose fault ended: a standing event (:meth:`ingest_standing`) heard live
+        #: too, or over by now, is not taken again
+        self._seen_events: dict[tuple[float, str, int, str], None] = {}
+        self._ended_faults: set[tuple[int, int]] = set()
         self._order_since_s: float | None = None
         self._duration_known = duration_s is not None
         self._truth_alive: set[int] = set()
@@ -369,6 +376,14 @@ class SnapshotBuilder:
 
     def ingest_event(self, msg: Event) -> None:
         self._events.appendleft(EventView(msg.t, msg.kind, msg.id, msg.text))
+        seen = self._seen_events
+        seen[(msg.t, msg.kind, msg.id, msg.text)] = None
+        if len(seen) > SEEN_EVENTS_KEPT:
+            del seen[next(iter(seen))]
+        data = msg.data if isinstance(msg.data, dict) else {}
+        if msg.kind == "fault" and data.get("phase") == "end" and isinstance(data.get("fault"),
+                                                                             int):
+            self._ended_faults.add((data["fault"], msg.id))
         if msg.id < 0:
             return
         if msg.kind == "lost":
@@ -407,6 +422,28 @@ class SnapshotBuilder:
                 a.fault_texts.clear()
             elif msg.text not in a.faults:
                 a.faults.append(msg.text)
+
+    def ingest_standing(self, msg: Event) -> None:
+        """An event the world gave a view attached mid-run (a fault still active, an
+        agent lost before; docs/protocol.md, "Standing events"): taken as the live one
+        would have been, unless it was heard live too or its fault has ended since, and
+        listed among the events at its own time."""
+        key = (msg.t, msg.kind, msg.id, msg.text)
+        data = msg.data if isinstance(msg.data, dict) else {}
+        if key in self._seen_events or (msg.kind == "fault"
+                                        and (data.get("fault"), msg.id) in self._ended_faults):
+            return
+        self.ingest_event(msg)
+        ev = next((e for e in self._events if not e.local and (e.t_s, e.kind, e.id, e.text)
+                   == key), None)
+        if ev is None:
+            return
+        rest = [e for e in self._events if e is not ev]
+        i = 0
+        while i < len(rest) and rest[i].t_s > ev.t_s:  # newest first
+            i += 1
+        rest.insert(i, ev)
+        self._events = deque(rest, maxlen=self._events.maxlen)
 
     def ingest_netem_stats(self, msg: NetemStats) -> None:
         if self._netem is None or msg.t >= self._netem.t:

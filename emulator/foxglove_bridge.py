@@ -10,6 +10,7 @@ WebSocket, ``ws://HOST:PORT``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -24,7 +25,7 @@ from emulator import bus, foxglove_scene
 from emulator.config import Scenario
 from emulator.errors import EmulatorError
 from emulator.keys import Keys, check_run_id
-from emulator.protocol import MESSAGE_TYPES, DropCounter, Message, Ref, Truth
+from emulator.protocol import MESSAGE_TYPES, DropCounter, Event, Message, Ref, Truth
 
 _LOG = logging.getLogger("swarmemu.foxglove")
 DEFAULT_PORT = 8765
@@ -32,6 +33,8 @@ HOLD_MAX_S = 0.5
 """Wall seconds, at most, a truth frame waits for the answers to the frame before."""
 HELD_MAX = 100
 """Truth frames waiting at most (beyond, the oldest is drawn as it is)."""
+#: the world's events remembered to know a standing one heard live too (a run has few)
+SEEN_EVENTS_KEPT = 10_000
 
 
 class FoxgloveServer:
@@ -96,6 +99,8 @@ class LiveScene:
         self._held: deque[tuple[Message, set[int], float]] = deque()
         self.held = 0
         """Truth frames that waited for an answer."""
+        self._seen_events: dict[tuple[float, str, int, str], None] = {}
+        self._ended_faults: set[tuple[Any, int]] = set()
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         keys = self.keys
@@ -113,6 +118,26 @@ class LiveScene:
             return
         with self.lock:
             self.take(msg)
+
+    def on_standing(self, reply: zenoh.Reply) -> None:
+        """A standing event the world answered the attach query with: drawn as the live
+        one would have been, unless it was heard live too or its fault has ended since."""
+        sample, keys = reply.ok, self.keys
+        if sample is None or keys is None or str(sample.key_expr) != keys.events:
+            return
+        msg = bus.decode_sample(sample, Event, self.drops)
+        if msg is None:
+            return
+        data = msg.data if isinstance(msg.data, dict) else {}
+        with self.lock:
+            if (self._event_key(msg) in self._seen_events
+                    or (data.get("fault"), msg.id) in self._ended_faults):
+                return
+            self.take(msg)
+
+    @staticmethod
+    def _event_key(msg: Event) -> tuple[float, str, int, str]:
+        return (msg.t, msg.kind, msg.id, msg.text)
 
     def take(self, msg: Message) -> None:
         """One decoded message (the caller holds :attr:`lock`)."""
@@ -142,6 +167,14 @@ class LiveScene:
                         waiting.discard(msg.id)
                 self._release(self.clock())
             return
+        if isinstance(msg, Event):  # remembered: a standing one heard live is not drawn twice
+            seen = self._seen_events
+            seen[self._event_key(msg)] = None
+            if len(seen) > SEEN_EVENTS_KEPT:
+                del seen[next(iter(seen))]
+            data = msg.data if isinstance(msg.data, dict) else {}
+            if msg.kind == "fault" and data.get("phase") == "end":
+                self._ended_faults.add((data.get("fault"), msg.id))
         if self._held:  # an event: after the frames that came before it
             self._held.append((msg, set(), self.clock()))
         else:
@@ -208,6 +241,11 @@ def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: 
             # the run's other one-level keys, clock, mission, summary: few, dropped)
             subs = [session.declare_subscriber(k, live.on_sample)
                     for k in (f"{keys.prefix}/*", keys.agents("ref"))]
+            # what started before the attach and still holds (active faults, lost UAVs):
+            # the world's standing events (docs/protocol.md, "Standing events")
+            with contextlib.suppress(zenoh.ZError):
+                session.get(keys.events, live.on_standing,
+                            consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0)
             print(f"swarmemu foxglove: run {run_id} on ws://{host}:{server.port}", flush=True)
             while not stop.wait(0.1):
                 live.tick()

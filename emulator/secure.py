@@ -84,7 +84,9 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
         _SUB: [keys.agents("ref"), keys.agents("rx"), keys.fault_request],
         _TOKEN: [keys.alive("world")],
         _WATCH: [f"{p}/alive/**"],
-        _SERVE: [keys.join],
+        # events: the standing ones (each active fault's start, each lost agent), for a
+        # view attached mid-run
+        _SERVE: [keys.join, keys.events],
     }
     uses["netem"] = {
         _PUB: [keys.agents("rx"), keys.netem_stats, keys.events, keys.hello("*")],
@@ -99,7 +101,8 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
         _TOKEN: [keys.alive("recorder")],
         _WATCH: [f"{p}/alive/**"],
     }
-    uses["dashboard"] = {_SUB: [keys.all()], _WATCH: [f"{p}/alive/**"]}
+    uses["dashboard"] = {_SUB: [keys.all()], _WATCH: [f"{p}/alive/**"],
+                         _QUERY: [keys.events]}
     uses["launcher"] = {_SUB: [keys.all()], _WATCH: [f"{p}/alive/**"],
                         _TOKEN: [keys.alive("launcher")],
                         _PUB: [keys.netem_set, keys.fault_request]}

@@ -612,6 +612,9 @@ class _StubSession:
     def liveliness(self) -> _StubSession:
         return self
 
+    def get(self, key: str, callback: object, **_: object) -> None:
+        return None  # no world to answer the standing-events query
+
 
 class _Sample:
     def __init__(self, key: str, data: bytes) -> None:
@@ -1044,6 +1047,108 @@ def test_dashboard_attached_to_a_real_run(tmp_path: Path) -> None:
                 except subprocess.TimeoutExpired:
                     os.killpg(run.pid, signal.SIGKILL)
                     run.wait(timeout=10)
+
+
+STANDING_FAULTS = """
+[[faults]]
+kind = "crash"
+at_s = 2.0
+target = 3
+[[faults]]
+kind = "freeze"
+at_s = 3.0
+duration_s = 100.0
+target = 1
+[[faults]]
+kind = "freeze"
+at_s = 3.5
+duration_s = 1.0
+target = 2
+"""
+
+
+@pytest.mark.integration
+def test_a_view_attached_mid_run_shows_the_faults_and_losses_from_before(tmp_path: Path) -> None:
+    """A review: a dashboard attached after a fault started showed no fault on its UAV,
+    and a UAV lost before it attached got a "lost" of the dashboard's own, stamped at the
+    attach. A real realtime run (a crash of agent 3 at 2 s, a freeze of agent 1 from 3 s
+    to past the end, one of agent 2 from 3.5 to 4.5 s), the view attached at 6 s: agent 1
+    shows its freeze, agent 2 none (ended), agent 3 the world's `lost` of 2.0 s."""
+    import signal
+
+    import zenoh
+
+    from emulator.bus import open_client, router_config
+    from emulator.keys import Keys
+    from emulator.protocol import Clock as ClockMsg
+
+    scenario = tmp_path / "faults.toml"
+    scenario.write_text((ROOT / "scenarios/thesis_exchange.toml").read_text() + STANDING_FAULTS)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_id = f"stand{uuid.uuid4().hex[:8]}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    with zenoh.open(router_config(endpoint)):
+        run = subprocess.Popen(
+            [sys.executable, "-m", "emulator", "run", str(scenario), "--set", "swarm.n=4",
+             "--clock", "realtime", "--set", "run.hover_s=2", "--duration", "60",
+             "--no-dashboard", "--connect", endpoint, "--run-id", run_id,
+             "--out", str(tmp_path / "out")],
+            cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            start_new_session=True)
+        try:
+            with open_client(endpoint) as session:
+                now: list[float] = []
+                sub = session.declare_subscriber(
+                    Keys(run_id).clock, lambda s: now.append(ClockMsg.decode(s.payload.to_bytes()).t))
+                deadline = time.monotonic() + 90
+                while (not now or now[-1] < 6.0) and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                sub.undeclare()
+                assert now and now[-1] >= 6.0, "the run did not reach 6 s"
+                with Feed(session, run_id) as feed:
+                    s = poll_until(feed, lambda s: len(s.agents) >= 4 and any(
+                        a.faults for a in s.agents) and any(
+                        e.kind == "lost" and not e.local for e in s.events), timeout_s=15)
+            by_id = {a.id: a for a in s.agents}
+            assert any("freeze" in f for f in by_id[1].faults), by_id[1]
+            assert by_id[2].faults == (), by_id[2]
+            lost = [e for e in s.events if e.kind == "lost" and e.id == 3]
+            assert [(e.t_s, e.local) for e in lost] == [(2.0, False)], lost
+            starts = [e for e in s.events if e.kind == "fault" and e.id == 1]
+            assert [e.t_s for e in starts] == [3.0], starts
+            assert not by_id[3].alive and by_id[1].alive
+            times = [e.t_s for e in s.events]
+            assert times == sorted(times, reverse=True), times  # newest first
+        finally:
+            if run.poll() is None:
+                os.killpg(run.pid, signal.SIGINT)
+                try:
+                    run.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    os.killpg(run.pid, signal.SIGKILL)
+                    run.wait(timeout=10)
+
+
+def test_a_standing_event_heard_live_too_or_ended_since_is_not_taken_twice() -> None:
+    b = SnapshotBuilder("r1", d_p_m=10.8)
+    b.ingest(truth(5.0, grid_xy(3), [0.0] * 3))
+    start = Event(t=3.0, kind="fault", id=1, text="freeze 1 s",
+                  data={"fault": 0, "phase": "start", "kind": "freeze"})
+    end = Event(t=4.0, kind="fault", id=1, text="end of freeze",
+                data={"fault": 0, "phase": "end", "kind": "freeze"})
+    b.ingest(start)
+    b.ingest_standing(start)  # heard live and in the world's answer
+    assert [e.t_s for e in b.snapshot().events] == [3.0]
+    other = SnapshotBuilder("r1", d_p_m=10.8)
+    other.ingest(end)
+    other.ingest_standing(start)  # answered before the end, taken after it
+    assert other.snapshot().events[0].t_s == 4.0 and len(other.snapshot().events) == 1
+    assert all(a.faults == () for a in other.snapshot().agents)
+    late = SnapshotBuilder("r1", d_p_m=10.8)
+    late.ingest(Event(t=6.0, kind="join", id=2, text="agent 2 joined"))
+    late.ingest_standing(start)
+    assert [e.t_s for e in late.snapshot().events] == [6.0, 3.0]
+    assert {a.id: a.faults for a in late.snapshot().agents}[1] == ("freeze 1 s",)
 
 
 def test_radio_links_from_netem_deliveries() -> None:

@@ -274,6 +274,50 @@ def test_live_scene_waits_for_the_answers_to_the_frame_before() -> None:
     assert live.held == 3
 
 
+class _Reply:
+    """A zenoh.Reply of the world's standing events (unsigned run)."""
+
+    def __init__(self, key: str, msg: Event) -> None:
+        class _Sample:
+            key_expr = key
+            attachment = None
+
+            class payload:  # noqa: N801
+                @staticmethod
+                def to_bytes() -> bytes:
+                    return msg.encode()
+
+        self.ok = _Sample()
+
+
+def test_a_bridge_attached_mid_run_draws_the_faults_from_before() -> None:
+    """A review: a bridge attached after a fault started drew its UAV without it. The
+    world's standing events (its answer to the attach query) draw it, unless the fault
+    was heard live too (not drawn twice) or ended since."""
+    from emulator.config import load
+    from emulator.foxglove_bridge import LiveScene
+    from emulator.keys import Keys
+
+    server = _Server()
+    live = LiveScene(load(ROOT / "scenarios/thesis_exchange.toml"), server)  # type: ignore[arg-type]
+    live.keys = keys = Keys("r1")
+    freeze = Event(t=0.1, kind="fault", id=2, text="fault 0: freeze",
+                   data={"fault": 0, "phase": "start", "kind": "freeze"})
+    gnss = Event(t=0.1, kind="fault", id=1, text="fault 1: gnss",
+                 data={"fault": 1, "phase": "start", "kind": "gnss"})
+    live.take(Event(t=0.2, kind="fault", id=1, text="fault 1: end",
+                    data={"fault": 1, "phase": "end", "kind": "gnss"}))
+    live.on_standing(_Reply(keys.events, freeze))  # type: ignore[arg-type]
+    live.on_standing(_Reply(keys.events, gnss))  # type: ignore[arg-type]  (ended since)
+    live.on_standing(_Reply(keys.events, freeze))  # type: ignore[arg-type]  (again)
+    live.on_standing(_Reply(keys.clock, freeze))  # type: ignore[arg-type]  (not the events)
+    events = [obj for topic, obj, _ in server.take() if topic == "/events"]
+    assert len(events) == 2, events  # the end heard live, the freeze once
+    live.take(_truth(1))
+    out = server.take()
+    assert _faulty(out, 2) and not _faulty(out, 1) and not _faulty(out, 0)
+
+
 async def _serve_and_collect(url: str, start_run: Callable[[], None], ended: Callable[[], bool],
                              topics: tuple[str, ...], quiet_s: float, timeout_s: float
                              ) -> dict[str, dict[int, dict]]:

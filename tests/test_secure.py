@@ -170,6 +170,34 @@ def test_dashboard_credentials_are_read_only(secure_router) -> None:
         recorder.close()
 
 
+def test_only_the_world_answers_the_standing_events_and_only_views_ask(secure_router) -> None:
+    """A view attached mid-run asks the world for its standing events (active faults,
+    lost agents: docs/protocol.md). With the run's ACL the dashboard's credentials may
+    ask, an agent's may not, and no one but the world may answer (a rogue queryable on
+    the events key with the dashboard's credentials is never heard)."""
+    endpoint, s = secure_router
+    keys = Keys("sec")
+    world = bus.open_client(endpoint, 10.0, config_file=s.client("world"))
+    rogue = bus.open_client(endpoint, 10.0, config_file=s.client("dashboard"))
+    dash = bus.open_client(endpoint, 10.0, config_file=s.client("dashboard"))
+    agent1 = bus.open_client(endpoint, 10.0, config_file=s.client("agent1"))
+    try:
+        world.declare_queryable(keys.events, lambda q: q.reply(keys.events, b"world"))
+        rogue.declare_queryable(keys.events, lambda q: q.reply(keys.events, b"rogue"))
+        time.sleep(1.0)
+
+        def ask(session: zenoh.Session) -> list[bytes]:
+            return [r.ok.payload.to_bytes() for r in session.get(
+                keys.events, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
+                if r.ok is not None]
+
+        assert ask(dash) == [b"world"]
+        assert ask(agent1) == []
+    finally:
+        for session in (agent1, dash, rogue, world):
+            session.close()
+
+
 def test_secure_run_flocks_exactly_as_a_normal_one(tmp_path: Path, run_id: str) -> None:
     """Lockstep: same digest and report with --secure; the secrets stay in OUT/secrets
     (nothing secret in the logs or on stdout); agent 1's credentials injected mid-run

@@ -91,6 +91,11 @@ class WorldServer:
         self._unclaimed: set[int] = set()
         self._joins_told: set[int] = set()  # agents whose "join" event is out
         self._lock = threading.Lock()
+        #: the events a view attached late needs (docs/protocol.md, "Standing events"):
+        #: each active fault's start, by (fault id, agent), and each agent's `lost`, as
+        #: published (payload, signature)
+        self._standing: dict[tuple[Any, int], tuple[bytes, bytes | None]] = {}
+        self._standing_lock = threading.Lock()  # its own: faults emit under theirs
         self.lost: dict[int, str] = {}
         self.timeline = mission.plan(scenario.run)
         self._acc = {"publish_s": 0.0, "wait_agents_s": 0.0, "physics_s": 0.0}
@@ -231,6 +236,7 @@ class WorldServer:
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/**", self._on_alive,
                                                     history=True)
             session.declare_queryable(keys.join, self._on_join)
+            session.declare_queryable(keys.events, self._on_standing)
             session.declare_subscriber(keys.fault_request, self._on_fault_request)
             token = session.liveliness().declare_token(keys.alive("world"))
             lock = self.pacer.blocking
@@ -339,8 +345,39 @@ class WorldServer:
 
     def _event(self, t: float, kind: str, agent: int, text: str,
                data: dict[str, Any] | None = None) -> None:
-        self.pub["event"].put(Event(t=t, kind=kind, id=agent, text=text,
-                                    data=data or {}).encode())
+        payload = Event(t=t, kind=kind, id=agent, text=text, data=data or {}).encode()
+        self.pub["event"].put(payload)
+        self._stand(kind, agent, data or {}, payload)
+
+    def _stand(self, kind: str, agent: int, data: dict[str, Any], payload: bytes) -> None:
+        """Keep (or forget) an event among the standing ones :meth:`_on_standing` gives."""
+        fid, phase = data.get("fault"), data.get("phase")
+        with self._standing_lock:
+            if kind == "fault" and isinstance(fid, int) and phase == "start":
+                self._standing[(fid, agent)] = (payload,
+                                                bus.signer().mac(self.keys.events, payload))
+            elif kind == "fault" and isinstance(fid, int) and phase == "end":
+                self._standing.pop((fid, agent), None)
+            elif kind == "lost" and agent >= 0:
+                self._standing[("lost", agent)] = (payload,
+                                                   bus.signer().mac(self.keys.events, payload))
+            elif kind == "join" and agent >= 0:
+                self._standing.pop(("lost", agent), None)
+
+    def _on_standing(self, query: zenoh.Query) -> None:
+        """A query on the events key (a dashboard or Foxglove bridge attached mid-run):
+        one reply per standing event, the bytes and signature it was published with, in
+        the order published."""
+        with self._standing_lock:
+            standing = list(self._standing.values())
+        try:
+            for payload, mac in standing:
+                if mac is None:
+                    query.reply(self.keys.events, payload)
+                else:
+                    query.reply(self.keys.events, payload, attachment=mac)
+        except zenoh.ZError as e:  # the querier left: nothing to answer
+            _LOG.debug("standing events not answered: %s", e)
 
     def _loop(self) -> int:
         sc, model = self.sc, self.model
