@@ -20,6 +20,12 @@ except KeyboardInterrupt:
     # kill itself with SIGINT at exit, whatever caught it (_handled_interrupt below).
     # Nothing is open or written yet.
     os._exit(130)
+except RuntimeError as _e:
+    # the same Ctrl-C landing in a class's making: CPython raises it from __set_name__ as
+    # "Error calling __set_name__" (the suite saw one traceback and exit 1)
+    if isinstance(_e.__cause__, KeyboardInterrupt):
+        os._exit(130)
+    raise
 
 ENV_CONNECT = "SWARMEMU_CONNECT"
 ENV_RUN = "SWARMEMU_RUN"
@@ -398,6 +404,10 @@ def main(argv: list[str] | None = None) -> int:
         return _main(argv)
     except KeyboardInterrupt:  # before the command's own handling, e.g. while parsing
         return _handled_interrupt()
+    except RuntimeError as e:  # a Ctrl-C in a class's making, while a module loads
+        if isinstance(e.__cause__, KeyboardInterrupt):
+            return _handled_interrupt()
+        raise
 
 
 def _main(argv: list[str] | None) -> int:

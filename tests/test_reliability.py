@@ -475,6 +475,24 @@ def _loading_zenoh(pid: int) -> bool:
         return "zenoh.abi3.so" in maps.read()
 
 
+def test_a_ctrl_c_in_a_class_s_making_while_the_cli_loads_exits_130() -> None:
+    """The suite once saw it: a SIGINT landing in a dataclass's __set_name__ while
+    emulator.config loaded; CPython 3.11 raises it as RuntimeError("Error calling
+    __set_name__") from the KeyboardInterrupt, and the CLI printed a traceback, exit 1.
+    The same import, made to fail that way: 130, no traceback."""
+    code = ("import sys\n"
+            "class Interrupted:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'emulator.config':\n"
+            "            raise RuntimeError('Error calling __set_name__') from KeyboardInterrupt()\n"
+            "sys.meta_path.insert(0, Interrupted())\n"
+            "import emulator.cli\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 130, out.stderr[-2000:]
+    assert "Traceback" not in out.stderr
+
+
 @pytest.mark.parametrize(("entry", "after_s"), [("script", 0.0), ("script", 0.15),
                                                 ("module", 0.05), ("module", 0.2)])
 def test_ctrl_c_early_in_a_run_exits_130_without_a_traceback(tmp_path: Path, entry: str,
