@@ -263,7 +263,9 @@ class UvdarConfig(_Typed):
                            lo=1e-6, hi=0.1, unit="rad")
     baseline_m: float = _f(0.35, "apparent marker baseline for ranging", lo=0.01, hi=5.0, unit="m")
     led_radius_m: float = _f(0.245, "LED (arm-tip) radius", lo=0.01, hi=5.0, unit="m")
-    min_range_m: float = _f(1.5, "estimates closer than this are discarded", lo=0.0, hi=100.0,
+    min_range_m: float = _f(1.5, "nothing closer is reported (a ranged estimate by its "
+                            "range, a one-point detection by the distance); below the "
+                            "cameras' range", lo=0.0, hi=100.0,
                             unit="m")
     intensity_threshold: float = _f(0.1, "a marker is visible if its intensity exceeds this",
                                     lo=0.0, hi=1e6)
@@ -448,6 +450,31 @@ def _frame_fit(s: Scenario) -> None:
                 f"i.e. {_rates_that_fit(frame)}, ... Hz")
 
 
+def _starts_clear(s: Scenario) -> None:
+    """No UAV starts inside an obstacle: the world's placement (the same seed stream),
+    checked at load."""
+    import numpy as np
+
+    from emulator.proc import seed_streams
+    from world.placement import place, starts_in_obstacles
+
+    fl = s.flocking
+    s_place, _ = seed_streams(s.run.seed)["world"].spawn(2)
+    try:
+        xy, _ = place(s.swarm.n, s.swarm.placement, fl.d_des_m, fl.d_p_m,
+                      np.random.default_rng(s_place), s.swarm.spacing_m, s.swarm.jitter_m)
+    except ConfigError:
+        return  # the world says why, as ever
+    hits = starts_in_obstacles(xy, s.world.obstacles, s.vehicle.radius_m)
+    if hits:
+        i, j = hits[0]
+        raise ConfigError(
+            f"world.obstacles[{j}]: UAV {i} would start inside it, at ({xy[i, 0]:.2f}, "
+            f"{xy[i, 1]:.2f}) m (the swarm is placed around (0, 0), with swarm.spacing_m and "
+            f"swarm.jitter_m{'' if len(hits) == 1 else f'; {len(hits)} such starts'}); "
+            "accepted: obstacles clear of every start by vehicle.radius_m")
+
+
 def _validate_cross(s: Scenario) -> None:
     name = s.run.name
     if not (0 < len(name.strip()) and len(name) <= RUN_NAME_MAX and name.isprintable()):
@@ -482,6 +509,21 @@ def _validate_cross(s: Scenario) -> None:
             f"swarm.placement: 'random' places each UAV between 1.05 d_des and 0.95 D_p of "
             f"another, an empty range at flocking.lambda_ = {s.flocking.lambda_:g}; accepted: "
             f"lambda_ > {1.05 / 0.95:.4f}, or placement 'grid'")
+    if s.world.obstacles:
+        _starts_clear(s)
+    if s.sensing.mode == "uvdar":
+        from emulator.uvdar_cov import MIN_BASELINE_PX, max_range_m
+
+        u = s.uvdar
+        reach = max_range_m(u)
+        if not u.min_range_m < reach:
+            # no detection could ever be made (a review: a run flew blind and read `ok`)
+            raise ConfigError(
+                f"uvdar.min_range_m: {u.min_range_m:g} m leaves the cameras nothing to "
+                f"detect: their range ends at uvdar.baseline_m / ({MIN_BASELINE_PX:g} px x "
+                f"uvdar.rad_per_px) = {u.baseline_m:g} / ({MIN_BASELINE_PX:g} x "
+                f"{u.rad_per_px:g}) = {reach:.3g} m; accepted: min_range_m < {reach:.3g} m "
+                "(or a longer baseline_m, a smaller rad_per_px)")
     if (s.sensing.mode == "uvdar" and s.uvdar.frequencies_hz
             and len(s.uvdar.frequencies_hz) < s.swarm.n):
         raise ConfigError(f"uvdar.frequencies_hz: {len(s.uvdar.frequencies_hz)} pairs for "

@@ -625,7 +625,8 @@ class Truth(Message):
     phase: str = _f("str", "mission phase: idle, takeoff, hover, swarming, stopped, landing")
     alive: tuple = _f("ints", "ids currently in the barrier / alive", lo=0, default=())
     blind_pairs: int = _f("int", "UVDAR: (observer, neighbour within D_p) pairs in no camera's "
-                          "field of view", lo=0, default=0)
+                          "field of view (no live camera's, under a `uvdar` fault)", lo=0,
+                          default=0)
 
     def __post_init__(self) -> None:
         n = len(self.ids)
@@ -745,6 +746,8 @@ class Summary(Message):
     timing: dict = _f("json", "world's wall-time budget per frame by phase (s)", default={})
     nice: int = _f("int", "the world's scheduling nice value (realtime asks for "
                    "run.realtime_nice)", lo=-20, hi=19, default=0)
+    obstacle_contacts: int = _f("int", "UAV-obstacle contacts the physics engine saw (100 Hz)",
+                                lo=0, default=0)
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

@@ -565,6 +565,47 @@ def test_dead_camera_blind_sensor_and_gnss_dropout(tmp_path: Path, run_id: str) 
     assert not {r["k"] for r in recs["ref"] if r["id"] == 2} & set(range(50, 60))
 
 
+def test_a_blind_fault_longer_than_coast_s_makes_the_tracker_confirm_again(tmp_path: Path) -> None:
+    """A review: with uvdar.filter the tracker kept measuring through a camera fault, so
+    at its end agent 2 had 11 confirmed detections at once, measured inside the blind
+    window. Now (in-process, 8 s blind > coast_s 5 s): nothing during the fault, no
+    detection after it measured before its end, and the first ones after it wait for
+    their 10 updates (docs/uvdar.md: 10 Hz, so 0.9 s)."""
+    from emulator.config import load
+    from emulator.inprocess import run
+
+    sc = load(_write(tmp_path, """
+[run]
+duration_s = 20.0
+hover_s = 5.0
+seed = 2
+[swarm]
+n = 5
+[sensing]
+mode = "uvdar"
+[uvdar]
+cameras = "three_sided"
+filter = true
+[[faults]]
+kind = "uvdar"
+at_s = 10.0
+duration_s = 8.0
+target = 2
+blind = true
+"""))
+    run(sc, tmp_path / "o", "blind", figures=False)
+    recs = _records(tmp_path / "o" / "run.mcap")
+    mine = sorted((u["t"], u) for u in recs["uvdar"] if u["id"] == 2)
+    assert [t for t, u in mine if 10.0 <= t < 18.0 - 1e-9 and u["ids"]] == []
+    after = [(t, u) for t, u in mine if t >= 18.0 - 1e-9]
+    first = next(t for t, u in after if u["ids"])
+    assert first == pytest.approx(18.9), [(t, len(u["ids"])) for t, u in after[:12]]
+    for t, u in after:
+        assert all(t - a >= 18.0 - 1e-9 for a in u["age"]), (t, u["age"])  # measured after
+    before = [u for t, u in mine if 5.0 <= t < 10.0]
+    assert sum(len(u["ids"]) for u in before) > 100  # it saw its neighbours before
+
+
 @pytest.mark.integration
 def test_live_faults_on_a_realtime_run(tmp_path: Path, run_id: str, router_endpoint: str) -> None:
     # 20 s: on a loaded machine the log reaches 50 kB late, and the 3 s gnss fault sent

@@ -105,6 +105,32 @@ def test_nothing_under_min_range() -> None:
     assert seen_by(make(pixel_noise_px=0.0).observe(0.0, ids, xyz, yaw), 0) == [1]
 
 
+def test_nothing_under_min_range_even_as_one_point() -> None:
+    """A review: a neighbour 1.07 m away seen as one point (no range to judge) was reported
+    on its ray at the bearing-only range, 10.9 m. A one-point detection is cut by the
+    UAV's distance; at 2 m it is made."""
+    sensor = make(cameras=[[0.0, 2.0, 110.0]])  # a 2-degree camera: one point
+    ids, xyz, yaw = scene((0, 0, 0), (1.07, 0, 45))
+    assert sensor.measure(ids, xyz, yaw).source.size == 0
+    ids, xyz, yaw = scene((0, 0, 0), (2.0, 0, 45))
+    det = sensor.measure(ids, xyz, yaw)
+    assert det.n_points.tolist() == [1] and det.source.tolist() == [1]
+
+
+@pytest.mark.parametrize("key, value", [("min_range_m", 30.0), ("min_range_m", 20.3),
+                                        ("rad_per_px", 0.1), ("baseline_m", 0.01)])
+def test_a_sensor_that_could_detect_nothing_is_refused_at_load(key: str, value: float) -> None:
+    """A review: `uvdar.min_range_m = 30` (the cameras resolve up to 20.3 m) flew a run
+    blind with 0 detections, `fidelity ok`. Refused at load, naming the key and the
+    bound."""
+    from emulator.config import from_dict
+
+    with pytest.raises(ConfigError, match=r"uvdar\.min_range_m: .* accepted: min_range_m < "):
+        from_dict({"sensing": {"mode": "uvdar"}, "uvdar": {key: value}})
+    from_dict({"sensing": {"mode": "uvdar"}, "uvdar": {"min_range_m": 20.2}})  # within
+    from_dict({"uvdar": {key: value}})  # an exchange run has no cameras to judge
+
+
 def test_output_frame_is_body_x_forward_y_left() -> None:
     # observer heading +y (90 deg); a neighbour 6 m north-west-ish is ahead-left
     ids, xyz, yaw = scene((0, 0, 90), (-3, 6, 0))
@@ -407,6 +433,57 @@ def test_filter_confirms_after_10_updates_and_coasts_5_s() -> None:
     assert traces[0] > np.trace(np.reshape(last["cov"], (3, 3)))
     assert np.all(np.diff(traces) > 0)
     assert sensor.observe(t, ids, xyz, yaw)[0] == []  # > 5 s: dropped
+
+
+def test_dead_cameras_measure_nothing_so_the_tracker_coasts_and_confirms_again() -> None:
+    """A review: a camera fault only hid the tracker's output, the tracker kept measuring
+    through it, and its tracks came back confirmed the frame the fault ended. The dead
+    cameras now see no point: the track coasts (reported with its age), is dropped past
+    coast_s, and a neighbour seen again is confirmed anew (10 updates)."""
+    sensor = make(filter=True)
+    ids, xyz, yaw = scene((0, 0, 0), (5, 0, 180))  # face to face
+    blind = {0: np.ones(len(sensor.cameras), dtype=bool)}
+    t = 0.0
+    for _ in range(10):
+        out = sensor.observe_arrays(t, ids, xyz, yaw)
+        t = round(t + 0.1, 10)
+    assert out.observer.tolist() == [0, 1]  # confirmed, both ways
+    ages = []
+    for _ in range(20):  # 2 s blind: observer 0's track coasts, 1's goes on
+        out = sensor.observe_arrays(t, ids, xyz, yaw, dead=blind)
+        ages.append(out.age[out.observer == 0].tolist())
+        assert out.age[out.observer == 1].tolist() == [0.0]
+        t = round(t + 0.1, 10)
+    assert ages[0] == [pytest.approx(0.1)] and ages[-1] == [pytest.approx(2.0)]
+    for _ in range(40):  # 4 s more: past coast_s (5 s), the track is dropped
+        out = sensor.observe_arrays(t, ids, xyz, yaw, dead=blind)
+        t = round(t + 0.1, 10)
+    assert 0 not in out.observer.tolist()
+    first = None
+    for k in range(12):  # seen again: confirmed at the 10th update, not at once
+        out = sensor.observe_arrays(t, ids, xyz, yaw)
+        if first is None and 0 in out.observer.tolist():
+            first = k
+            assert out.age[out.observer == 0].tolist() == [0.0]
+        t = round(t + 0.1, 10)
+    assert first == 9
+
+
+def test_a_dead_camera_sees_no_point_and_counts_its_pairs_blind() -> None:
+    """Straight ahead lies in the left and the right cameras' fields (two_sided): one dead,
+    the other still sees it; the neighbour on the left (90 deg) only in the left one's."""
+    sensor = make(3)
+    ids, xyz, yaw = scene((0, 0, 0), (5, 0, 0), (0, 5, 0))
+    left = {0: np.array([True, False])}  # two_sided: left, right
+    assert det_key(sensor.measure(ids, xyz, yaw))[:2] == [(0, 1, 2), (0, 2, 2)]
+    got = [(o, src) for o, src, _ in det_key(sensor.measure(ids, xyz, yaw, dead=left))]
+    assert (0, 1) in got and (0, 2) not in got
+    assert [(o, src) for o, src, _ in det_key(sensor.measure(ids, xyz, yaw))] != got
+    both = {0: np.array([True, True])}
+    assert [o for o, _, _ in det_key(sensor.measure(ids, xyz, yaw, dead=both))].count(0) == 0
+    base = sensor.blind_pairs(ids, xyz, yaw, 12.0)
+    assert sensor.blind_pairs(ids, xyz, yaw, 12.0, dead=left) == base + 1
+    assert sensor.blind_pairs(ids, xyz, yaw, 12.0, dead=both) == base + 2
 
 
 def test_filter_keeps_aliased_neighbours_as_two_tracks() -> None:

@@ -285,19 +285,15 @@ class WorldFaults:
                 x, y = x + float(n[0]), y + float(n[1])
         return OdomSample(x, y, sample.z, sample.yaw, sample.vx, sample.vy)
 
-    def changes_detections(self, k: int) -> bool:
-        """True when :meth:`detections` would change frame ``k``'s detections (a camera
-        fault is active): the caller then needs them as dicts."""
-        return bool(self.schedule.active(k, ("uvdar",))) and self._cams is not None
-
-    def detections(self, k: int, detections: dict[int, list[dict]]) -> dict[int, list[dict]]:
+    def dead_cameras(self, k: int) -> dict[int, np.ndarray]:
+        """Per UAV, the cameras the ``uvdar`` faults active in frame ``k`` killed ((C,)
+        bool, in ``uvdar.cameras`` order; overlapping faults: the union); {} when none.
+        The sensor takes them before it measures: a dead camera's image points do not
+        exist, for the measurements nor for the tracker (a review: the tracker kept
+        measuring through a blind fault, and its tracks came back confirmed)."""
         specs = self.schedule.active(k, ("uvdar",))
         if not specs or self._cams is None:
-            return detections
-        from world.uvdar import in_fov_xyz
-
-        out = dict(detections)
-        # overlapping camera faults on one UAV: the union of their dead cameras
+            return {}
         dead_of: dict[int, np.ndarray] = {}
         for f in specs:
             assert isinstance(f, UvdarFault)
@@ -305,6 +301,22 @@ class WorldFaults:
                     np.array([name in f.cameras for name in self._cam_names]))
             for i in f.targets:
                 dead_of[i] = dead_of[i] | dead if i in dead_of else dead
+        return dead_of
+
+    def detections(self, k: int, detections: dict[int, list[dict]],
+                   measured: bool = False) -> dict[int, list[dict]]:
+        """Frame ``k``'s detections without those a dead camera alone would hold: every
+        one lying in a dead camera's field and in no live one's (all, when blind).
+        ``measured``: the sensor already measured without the dead cameras
+        (:meth:`dead_cameras`), so only the tracker's coasting tracks (``age`` > 0) can
+        be there: those are removed, a fresh measurement (seen by a live camera, its noisy
+        centre maybe across the field's edge) is kept."""
+        dead_of = self.dead_cameras(k)
+        if not dead_of:
+            return detections
+        from world.uvdar import in_fov_xyz
+
+        out = dict(detections)
         for i, dead in sorted(dead_of.items()):
             dets = out.get(i)
             if not dets:
@@ -315,6 +327,8 @@ class WorldFaults:
             xyz = np.array([[d["x"], d["y"], d["z"]] for d in dets], dtype=float)
             in_dead = in_fov_xyz(xyz[:, 0], xyz[:, 1], xyz[:, 2], self._cams[dead])
             in_live = in_fov_xyz(xyz[:, 0], xyz[:, 1], xyz[:, 2], self._cams[~dead])
-            out[i] = [d for d, gone in zip(dets, in_dead & ~in_live, strict=True)
-                      if not gone]
+            gone = in_dead & ~in_live
+            if measured:
+                gone &= np.array([float(d.get("age", 0.0)) > 0.0 for d in dets], dtype=bool)
+            out[i] = [d for d, g in zip(dets, gone, strict=True) if not g]
         return out

@@ -488,15 +488,22 @@ class WorldServer:
             if uvdar_due and arrays is None:  # a sensor of the WorldSensor protocol only
                 detections = self.faults.detections(
                     k, self.sensor.observe(t, ids, xyz, model.yaw[ids]))
-            elif uvdar_due:
-                det = arrays(t, ids, xyz, model.yaw[ids])
-                if self.faults.changes_detections(k):
-                    detections = self.faults.detections(k, detections_by_observer(det, ids))
+            dead = self.faults.dead_cameras(k) if arrays is not None else {}
+            if uvdar_due and arrays is not None:
+                det = arrays(t, ids, xyz, model.yaw[ids], dead=dead or None)
+                if dead:  # (a coasting track in a dead camera's field only is not shown)
+                    detections = self.faults.detections(k, detections_by_observer(det, ids),
+                                                        measured=True)
                 else:  # the messages straight from the arrays: the same bytes, ~10x less CPU
                     packed = packed_messages(det, ids, k, t)
                     if packed is None:
                         detections = detections_by_observer(det, ids)
-            blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids], self.sc.flocking.d_p_m)
+            if dead:  # a UvdarSensor: its blind pairs count what the live cameras miss
+                blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids],
+                                                self.sc.flocking.d_p_m, dead=dead)
+            else:
+                blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids],
+                                                self.sc.flocking.d_p_m)
         # truth first: the realtime relay's clock follows it (netem/pacing.py, TruthClock)
         self.pub["truth"].put(Truth(
             k=k, t=t, ids=tuple(alive), x=tuple(float(pos[i, 0]) for i in alive),

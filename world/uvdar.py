@@ -80,6 +80,9 @@ VERLET_SKIN_M: float = 2.0
 
 N_ARMS = 4
 
+#: per observer id, the cameras a fault killed: (C,) bool in ``uvdar.cameras`` order
+DeadCameras = Mapping[int, NDArray[np.bool_]]
+
 
 class SensorInputError(EmulatorError):
     """observe() got inputs it cannot use (unknown ids, wrong shapes, NaN)."""
@@ -195,10 +198,11 @@ class UvdarSensor:
         return int(left), int(right)
 
     def blind_pairs(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike,
-                    max_range_m: float) -> int:
+                    max_range_m: float, dead: DeadCameras | None = None) -> int:
         """Number of ordered (observer, neighbour) pairs within ``max_range_m`` (3D)
         whose neighbour centre is in no camera's field of view (the blind spot), ignoring
-        occlusion and intensity."""
+        occlusion and intensity. ``dead``: per observer id, its cameras a fault killed
+        (C,) bool: its pairs count in no live camera's field."""
         cidx, pos, psi = self._check_inputs(ids, xyz, yaw)
         radius = float(max_range_m)
         reach = self.max_range_m + self.body_radius_m + self.cfg.led_radius_m
@@ -213,7 +217,25 @@ class UvdarSensor:
         if len(o) == 0:
             return 0
         u = rotate_z(pos[t] - pos[o], -psi[o])
-        return int(np.count_nonzero(~in_fov_xyz(u[:, 0], u[:, 1], u[:, 2], self.cameras)))
+        visible = in_fov_xyz(u[:, 0], u[:, 1], u[:, 2], self.cameras)
+        if dead:
+            self._kill_cameras(visible, self.agent_ids[cidx][o], dead, u[:, 0], u[:, 1], u[:, 2])
+        return int(np.count_nonzero(~visible))
+
+    def _kill_cameras(self, visible: NDArray[np.bool_], observer: NDArray[np.int64],
+                      dead: DeadCameras, x: NDArray[np.float64], y: NDArray[np.float64],
+                      z: NDArray[np.float64]) -> None:
+        """In place: ``visible`` rows (directions x, y, z in the observer's body frame,
+        any trailing shape) of an observer with dead cameras keep only what its live
+        cameras see."""
+        for i, mask in dead.items():
+            rows = np.flatnonzero(observer == i)
+            if len(rows) == 0 or not mask.any():
+                continue
+            if mask.all():
+                visible[rows] = False
+            else:
+                visible[rows] &= in_fov_xyz(x[rows], y[rows], z[rows], self.cameras[~mask])
 
     # -- the model --
 
@@ -228,19 +250,24 @@ class UvdarSensor:
         With ``cfg.filter`` the tracker emulation applies (confirmation, coasting)."""
         return detections_by_observer(self.observe_arrays(t, ids, xyz, yaw), ids)
 
-    def observe_arrays(self, t: float, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike
-                       ) -> UvdarDetections:
+    def observe_arrays(self, t: float, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike,
+                       dead: DeadCameras | None = None) -> UvdarDetections:
         """:meth:`observe` as arrays (rows grouped by observer, in ``ids`` order), for a
-        caller that encodes without building per-detection dicts."""
-        det = self.measure(ids, xyz, yaw)
+        caller that encodes without building per-detection dicts. ``dead``: per observer
+        id, its cameras a fault killed ((C,) bool, in ``cfg.cameras`` order): their
+        image points do not exist, so neither the measurements nor the tracker have them
+        (a track coasts, as with a target gone from view)."""
+        det = self.measure(ids, xyz, yaw, dead)
         if self.cfg.filter:
             _, pos, psi = self._check_inputs(ids, xyz, yaw)
             det = self._filter(float(t), ids, pos, psi, det)
         return det
 
-    def measure(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike) -> UvdarDetections:
+    def measure(self, ids: Sequence[int], xyz: ArrayLike, yaw: ArrayLike,
+                dead: DeadCameras | None = None) -> UvdarDetections:
         """Raw detections of one frame as arrays (no filter); see :class:`UvdarDetections`.
-        Draws from the sensor's generator, so it advances the random stream."""
+        Draws from the sensor's generator, so it advances the random stream. ``dead``:
+        as :meth:`observe_arrays`."""
         cidx, pos, psi = self._check_inputs(ids, xyz, yaw)
         ids_arr = self.agent_ids[cidx]
         cfg = self.cfg
@@ -289,7 +316,11 @@ class UvdarSensor:
         bx = co * wx + so * wy
         by = co * wy - so * wx
         ct = cidx[tt]  # the targets' rows in the sensor's tables
-        seen = lit & in_fov_xyz(bx, by, wz, self.cameras) & self._arm_valid[ct]
+        in_view = in_fov_xyz(bx, by, wz, self.cameras)
+        if dead:  # a fault's dead cameras see no point
+            self._kill_cameras(in_view, ids_arr[to], dead, bx, by,
+                               np.broadcast_to(wz, bx.shape))
+        seen = lit & in_view & self._arm_valid[ct]
         seen &= ~self._occluded_by_bodies(po, pt, (rx, ry, rz), tgt, (wx, wy, wz), seen)
         if len(self._obstacles.bound_r):
             rel_t = np.column_stack([tx, ty, tz])
@@ -541,7 +572,10 @@ class UvdarSensor:
         ranged = npts >= 2
         d_meas = np.where(ranged, d + d * d * sig / cfg.baseline_m * noise[:, 0],
                           self.bearing_only_range_m)
-        keep = (~ranged | (d_meas >= cfg.min_range_m)) & (d_meas > 0)
+        # nothing under min_range_m: a ranged estimate by its range, a one-point detection
+        # (no range) by the UAV's distance (a review: a neighbour 1.07 m away, seen as one
+        # point, was reported 10.88 m away)
+        keep = np.where(ranged, d_meas >= cfg.min_range_m, d >= cfg.min_range_m) & (d_meas > 0)
         if not keep.all():
             direction, d_meas, ranged, sig_b = (direction[keep], d_meas[keep], ranged[keep],
                                                 sig_b[keep])
