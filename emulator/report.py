@@ -207,6 +207,7 @@ class ReportBuilder:
             "role_left": self.role_left,
             "lost_why": dict(zip((str(i) for i in lost), s.lost_why, strict=False)) if s else {},
             "body_contacts": s.contacts if s else None,
+            "obstacle_contacts": s.obstacle_contacts if s else None,
             "frame_timing": dict(s.timing) if s else {},
             "messages": dict(sorted(self.messages.items())),
             # dropped by the processes that received them (world, netem, agents) ...

@@ -102,6 +102,33 @@ def test_bodies_collide_and_are_counted() -> None:
     assert 0.35 < d < 0.5
 
 
+def test_a_uav_touching_an_obstacle_is_counted_apart_and_the_physics_is_the_same(
+        monkeypatch) -> None:
+    """A review: a UAV that scraped an obstacle for 3.8 s read `body_contacts 0`. Contacts
+    with obstacles are counted apart (``obstacle_contacts``); counting them changes no
+    body's path (the same positions as a model whose callback is never called)."""
+    sets = {"swarm.n": "2", "world.obstacles": "[{circle=[0.0, 20.0, 1.0]}]"}
+    m = _model(**sets)
+    monkeypatch.setattr(WorldModel, "_on_obstacle_contact", lambda self, *a: None)
+    plain = _model(**sets)
+    for w in (m, plain):
+        w.z[:] = 2.5
+        _fly(w, 15.0, lambda w, i: (0.0, 20.0 if i == 0 else -20.0, 2.5, 0.0))
+    assert m.obstacle_contacts >= 1 and m.contacts == 0
+    assert plain.obstacle_contacts == 0
+    assert np.array_equal(m.positions(), plain.positions())
+    assert float(np.hypot(*(m.positions()[0] - (0.0, 20.0)))) >= 1.1  # held outside it (r 1 + 0.25)
+
+
+def test_a_uav_cannot_start_inside_an_obstacle() -> None:
+    from emulator.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"world\.obstacles\[1\]: UAV \d+ would start inside"):
+        _model(**{"swarm.n": "4", "swarm.jitter_m": "0",
+                  "world.obstacles": "[{circle=[50.0, 0.0, 1.0]}, "
+                                     "{polygon=[[-99.0, -99.0], [99.0, -99.0], [99.0, 99.0]]}]"})
+
+
 def test_grounded_uav_does_not_move_and_climbs_at_the_climb_rate() -> None:
     m = _model(**{"swarm.n": "1"})
     p0 = m.positions()[0].copy()
@@ -135,14 +162,16 @@ def test_removed_uav_leaves_the_world() -> None:
 
 def test_obstacles_collide() -> None:
     """A UAV driven through a circular obstacle stops at its surface."""
-    m = _model(**{"swarm.n": "1", "world.obstacles": "[{circle=[0.0, 0.0, 1.0]}]"})
-    m.bodies[0].position = (-5.0, 0.0)
+    # (clear of the UAV's start at the origin: a start inside an obstacle is refused)
+    m = _model(**{"swarm.n": "1", "world.obstacles": "[{circle=[10.0, 0.0, 1.0]}]"})
+    m.bodies[0].position = (5.0, 0.0)
     m.z[:] = 2.5
-    _fly(m, 15.0, lambda m, i: (5.0, 0.0, 2.5, 0.0))
+    _fly(m, 15.0, lambda m, i: (15.0, 0.0, 2.5, 0.0))
     x, y = m.positions()[0]
     # stopped at the surface (1 m + 0.25 m body), not through it; the tracker keeps
     # pushing at full speed, so the soft contact overlaps about 0.1 m
-    assert x < 0 and 1.25 - 0.15 <= math.hypot(x, y) <= 1.25 + 0.05
+    assert x < 10.0 and 1.25 - 0.15 <= math.hypot(x - 10.0, y) <= 1.25 + 0.05
+    assert m.obstacle_contacts == 1 and m.contacts == 0
     assert float(np.hypot(*m.velocities()[0])) < 0.2
 
 

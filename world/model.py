@@ -21,6 +21,7 @@ from world import vehicle
 from world.placement import place
 
 UAV_COLLISION_TYPE = 1
+OBSTACLE_COLLISION_TYPE = 2
 
 
 class _BatchIO:
@@ -145,6 +146,7 @@ class WorldModel:
         self.est_err = np.zeros((n, 2))
         self.alive = np.ones(n, dtype=bool)
         self.contacts = 0
+        self.obstacle_contacts = 0  # UAV-obstacle contacts begun (100 Hz)
 
         self.space = pymunk.Space()
         self.space.iterations = 10
@@ -161,6 +163,10 @@ class WorldModel:
         for obs in scenario.world.obstacles:
             self._add_obstacle(obs)
         self.space.on_collision(UAV_COLLISION_TYPE, UAV_COLLISION_TYPE, begin=self._on_contact)
+        # a UAV touching an obstacle: counted apart (a review: a run that scraped one for
+        # 3.8 s reported no contact); the callback only counts, the physics is the same
+        self.space.on_collision(UAV_COLLISION_TYPE, OBSTACLE_COLLISION_TYPE,
+                                begin=self._on_obstacle_contact)
         # every body's (x, y, vx, vy): read at each physics step, and once between steps
         # when first asked (positions, velocities, odometry)
         self._state = np.array([(*b.position, *b.velocity) for b in self.bodies],
@@ -172,6 +178,10 @@ class WorldModel:
     def _on_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: object) -> None:
         self.contacts += 1
 
+    def _on_obstacle_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space,
+                             data: object) -> None:
+        self.obstacle_contacts += 1
+
     def _add_obstacle(self, obs: Obstacle) -> None:
         static = self.space.static_body
         if obs.is_circle:
@@ -179,6 +189,7 @@ class WorldModel:
         else:
             shape = pymunk.Poly(static, list(obs.points))
         shape.elasticity = 0.2
+        shape.collision_type = OBSTACLE_COLLISION_TYPE
         self.space.add(shape)
 
     # --- state -------------------------------------------------------------------------

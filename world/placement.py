@@ -9,11 +9,13 @@ rejection sampling around the already placed UAVs.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from emulator.errors import ConfigError
+from emulator.scene import Obstacle
 
 
 def default_spacing(d_des_m: float, d_p_m: float) -> float:
@@ -67,3 +69,42 @@ def place(n: int, kind: str, d_des_m: float, d_p_m: float, rng: np.random.Genera
                           "swarm.spacing_m further inside (d_des, D_p] or swarm.jitter_m "
                           "smaller")
     return xy, headings
+
+
+def starts_in_obstacles(xy: NDArray[np.float64], obstacles: Sequence[Obstacle],
+                        radius_m: float) -> list[tuple[int, int]]:
+    """(UAV, obstacle) index pairs where a body of ``radius_m`` at its start ``xy`` overlaps
+    the obstacle: the physics would push it out at once (a review: a UAV placed at a
+    circle's centre was thrown 1.15 m in its first second, and nothing said so)."""
+    out: list[tuple[int, int]] = []
+    for j, obs in enumerate(obstacles):
+        pts = np.asarray(obs.points, dtype=float).reshape(-1, 2)
+        for i, (x, y) in enumerate(np.asarray(xy, dtype=float).tolist()):
+            if obs.is_circle:
+                cx, cy = pts[0]
+                hit = math.hypot(x - cx, y - cy) < obs.radius_m + radius_m
+            else:
+                hit = _in_polygon(x, y, pts) or _near_edges(x, y, pts) < radius_m
+            if hit:
+                out.append((i, j))
+    return out
+
+
+def _in_polygon(x: float, y: float, pts: NDArray[np.float64]) -> bool:
+    inside = False
+    for (x1, y1), (x2, y2) in zip(pts.tolist(), np.roll(pts, -1, axis=0).tolist(),
+                                  strict=True):
+        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+            inside = not inside
+    return inside
+
+
+def _near_edges(x: float, y: float, pts: NDArray[np.float64]) -> float:
+    best = math.inf
+    for (x1, y1), (x2, y2) in zip(pts.tolist(), np.roll(pts, -1, axis=0).tolist(),
+                                  strict=True):
+        dx, dy = x2 - x1, y2 - y1
+        L2 = dx * dx + dy * dy
+        u = 0.0 if L2 == 0 else min(1.0, max(0.0, ((x - x1) * dx + (y - y1) * dy) / L2))
+        best = min(best, math.hypot(x - (x1 + u * dx), y - (y1 + u * dy)))
+    return best

@@ -390,6 +390,7 @@ class WorldServer:
                        if self.sensor is not None else 0)
         wall = WallClock()
         overruns, last_cmd, contacts_seen, k, t = 0, "none", 0, 0, 0.0
+        obstacle_seen = 0
         self._tell_joins(model.ids)  # those not told while the swarm gathered
         first_wall = 0.0
         while True:
@@ -454,13 +455,19 @@ class WorldServer:
                 self._event(t + frame_s, "collision", -1,
                             f"{model.contacts - contacts_seen} new body contact(s)")
                 contacts_seen = model.contacts
+            if model.obstacle_contacts > obstacle_seen:
+                self._event(t + frame_s, "collision", -1,
+                            f"{model.obstacle_contacts - obstacle_seen} new obstacle "
+                            "contact(s)", {"obstacle": True})
+                obstacle_seen = model.obstacle_contacts
             k += 1
         wall_s = wall.elapsed() - first_wall
         lost = sorted(self.lost)
         self.pub["summary"].put(Summary(
             t=t, wall_s=wall_s, frames=k + 1, lost=tuple(lost),
             lost_why=tuple(self.lost[i] for i in lost), invalid=self.drops.total,
-            contacts=model.contacts, completed=k >= last_k, timing=self._timing(k),
+            contacts=model.contacts, obstacle_contacts=model.obstacle_contacts,
+            completed=k >= last_k, timing=self._timing(k),
             nice=self.nice).encode())
         return 130 if self.stop.is_set() and k < last_k else 0
 
