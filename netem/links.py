@@ -204,6 +204,9 @@ class Netem:
         self._all_latency = LatencyHistogram()
         #: each link's (sent, unique delivered) at the swarming window's start
         self._window0: dict[tuple[int, int], tuple[int, int]] | None = None
+        #: per source, the first broadcast (seq) offered to its links in the swarming
+        #: window: the window ratio counts the deliveries of those, not of earlier ones
+        self._window_seq: dict[int, int] | None = None
         self._released: list[_Packet] = []  # out of the throttle, not yet through a step
         self._backlogged: set[int] = set()  # sources with packets waiting to transmit
         self._medium_busy_until_s = -math.inf
@@ -420,6 +423,7 @@ class Netem:
         out: list[Delivery] = []
         heap = self._heap
         all_latency = self._all_latency
+        win = self._window_seq
         while heap and heap[0][0] <= horizon:
             _, _, copies, links = heapq.heappop(heap)
             for d, link in zip(copies, links):
@@ -428,6 +432,8 @@ class Netem:
                 stats.delivered += 1
                 stats.delivered_unique += not d.duplicate
                 stats.corrupted_unique += d.corrupted and not d.duplicate
+                if win is not None and d.seq >= win.get(d.src, 0):
+                    stats.window_intact += not (d.duplicate or d.corrupted)
                 latency_s = d.due_s - d.release_s  # Delivery.latency_s
                 stats.latency.add(latency_s)
                 all_latency.add(latency_s)
@@ -458,6 +464,7 @@ class Netem:
         stats.delivered += 1
         stats.delivered_unique += not d.duplicate
         stats.corrupted_unique += d.corrupted and not d.duplicate
+        stats.window_intact += self._in_window(d)
 
     def _undeliver(self, d: Delivery) -> LinkStats:
         """Take back the delivery :meth:`step_deliveries` counted for ``d``."""
@@ -465,7 +472,14 @@ class Netem:
         stats.delivered -= 1
         stats.delivered_unique -= not d.duplicate
         stats.corrupted_unique -= d.corrupted and not d.duplicate
+        stats.window_intact -= self._in_window(d)
         return stats
+
+    def _in_window(self, d: Delivery) -> bool:
+        """``d`` counts in its link's ``window_intact``."""
+        win = self._window_seq
+        return (win is not None and d.seq >= win.get(d.src, 0)
+                and not (d.duplicate or d.corrupted))
 
     def next_event_s(self) -> float | None:
         """Earliest sim time (s) at which a :meth:`step` would release, transmit or
@@ -504,24 +518,37 @@ class Netem:
                          part, self._all_latency)
 
     def mark_window_start(self) -> None:
-        """Remember every link's sent and intact unique delivered counts now (the
-        swarming window's start), for :meth:`window_ratios`."""
+        """Remember every link's sent count now (the swarming window's start) and each
+        source's first broadcast not offered to its links yet, for :meth:`window_ratios`:
+        a copy of a broadcast offered before (still in flight, delayed) is not the
+        window's (a review: with a 5 s delay, a link read 14 delivered of 4 sent, 3.5)."""
         self._window0 = {key: (link.stats.sent, _intact(link.stats))
                          for key, link in self._links.items()}
+        first: dict[int, int] = {}
+        for src, source in self._sources.items():
+            seqs = [p.seq for p in self._released if p.src == src]  # released, not offered
+            if source.pending is not None:
+                seqs.append(source.pending.seq)
+            first[src] = min(seqs, default=source.next_seq)
+        self._window_seq = first
 
     def window_ratios(self) -> dict[tuple[int, int], float | None]:
         """Per link, the unique copies delivered intact (no bit flipped by ``corrupt``)
         since :meth:`mark_window_start` over the broadcasts offered to it since then (None
-        when none were; every link's whole-run ratio before the mark). The fidelity
+        when none were; every link's whole-run ratio before the mark): deliveries of the
+        broadcasts offered since then only, so it is at most 1. The fidelity
         verdict's promise: a loss set mid-run, or a hover without loss, must not move the
         swarming window's promise; a corrupted copy is one the receiver may drop as
         invalid, which is what ``corrupt`` asks for (docs/decisions.md, "Fidelity")."""
         base = self._window0
         out: dict[tuple[int, int], float | None] = {}
         for key, link in self._links.items():
-            sent0, got0 = (0, 0) if base is None else base.get(key, (0, 0))
-            sent = link.stats.sent - sent0
-            out[key] = (_intact(link.stats) - got0) / sent if sent else None
+            if base is None:  # before the mark: the whole run's
+                sent = link.stats.sent
+                out[key] = _intact(link.stats) / sent if sent else None
+                continue
+            sent = link.stats.sent - base.get(key, (0, 0))[0]
+            out[key] = link.stats.window_intact / sent if sent else None
         return out
 
     # -- internals --------------------------------------------------------------------------

@@ -174,6 +174,8 @@ class LinkStats:
     ``delivered_unique``: delivered copies that are not the extra copy of a duplicate;
     ``corrupted_unique``: those of them with a bit flipped (the fidelity promise counts
     the others: a receiver may drop a corrupted copy as invalid);
+    ``window_intact``: those of them, intact, of broadcasts offered to the link since the
+    swarming window's start (``Netem.mark_window_start``), for its window ratio;
     ``lost_*``: dropped, by the first cause in :data:`LOSS_CAUSES`;
     ``duplicated``: extra copies made; ``corrupted``: copies with one bit flipped;
     ``reordered``: copies sent immediately by ``reorder`` (skipping the delay queue);
@@ -185,6 +187,7 @@ class LinkStats:
     delivered: int = 0
     delivered_unique: int = 0
     corrupted_unique: int = 0
+    window_intact: int = 0
     lost_partition: int = 0
     lost_range: int = 0
     lost_los: int = 0
@@ -199,7 +202,7 @@ class LinkStats:
 
     def merge(self, other: LinkStats) -> None:
         """Add ``other``'s counters and latencies into this one (for totals)."""
-        for name in (*LINK_COUNTERS, "delivered_unique", "corrupted_unique"):
+        for name in (*LINK_COUNTERS, "delivered_unique", "corrupted_unique", "window_intact"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         self.latency.merge(other.latency)
 

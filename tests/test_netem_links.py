@@ -260,6 +260,34 @@ def test_the_window_ratio_counts_only_copies_delivered_intact():
     check_invariants(net)
 
 
+def test_the_window_ratio_counts_the_windows_broadcasts_only() -> None:
+    """A review: with a 5 s delay, copies sent before the window's start and delivered in
+    it counted in the window's deliveries, not in its sends: 14 of 4, a ratio of 3.5. Now
+    only the broadcasts offered since the mark count, on both sides: at most 1."""
+    for rate_hz in (0.0, 2.0):
+        net = make(delay_s=5.0, loss=0.3, rate_hz=rate_hz)
+        got = []
+        sent0 = 0
+        for i in range(100):  # 10 s of 10 Hz sends; the window starts at 8 s
+            t = i * 0.1
+            if i == 80:
+                net.mark_window_start()
+                sent0 = link(net)["sent"]
+            net.send(t, 0, i.to_bytes(8, "big"))
+            got += net.step_deliveries(t, FAR)
+        got += net.step_deliveries(100.0, FAR)  # everything lands
+        window = net.window_ratios()[(0, 1)]
+        offered = link(net)["sent"] - sent0
+        # delivered, of the broadcasts the links were offered from the mark on (the
+        # throttle's at 8.0 s carries the pose of 7.9 s)
+        mine = sum(1 for d in got if d.release_s >= 8.0 - 1e-9)
+        assert offered == (20 if rate_hz == 0.0 else 5)
+        assert window == pytest.approx(mine / offered), (rate_hz, window, mine, offered)
+        assert 0.0 < window < 1.0
+        assert sum(1 for d in got if d.due_s >= 8.0) > mine  # earlier ones landed in it too
+        check_invariants(net)
+
+
 # --- throttle, geometry, partitions ----------------------------------------------------------
 
 
