@@ -167,10 +167,12 @@ class LockstepRelayPacer:
                     relay.model.send(txs[agent].t, agent, payload)
         positions = {i: (prev.x[j], prev.y[j]) for j, i in enumerate(prev.ids)}
         relay.send_bundle(k, positions, prev, live)
-        self.last_rx_t = k * relay.sc.run.frame_s
-        if prev.t + 1e-9 >= self.next_stats:
-            relay.publish_stats(prev.t)
-            self.next_stats = prev.t + 1.0
+        t_k = self.last_rx_t = k * relay.sc.run.frame_s
+        if t_k + 1e-9 >= self.next_stats:
+            # stamped with the bundle's time: what fell due by t_k is counted (a review:
+            # stamped t_{k-1}, the statistics held deliveries of the frame after)
+            relay.publish_stats(t_k)
+            self.next_stats = math.floor(t_k + 1e-9) + 1.0  # then on whole seconds
         return True
 
     def finish(self) -> None:
