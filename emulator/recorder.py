@@ -240,7 +240,15 @@ class McapRecorder:
                 start = end
 
     def _write_batches(self) -> None:
-        for type_name in list(self._batch):  # in the order the frame's first rows came
+        # in the order the frame's first rows came, but the refs before the rx: a bundle
+        # the hold released because its transmissions are in the ref batch comes after it
+        # (a review: rx k opened the frame's rx batch, rx k+1 joined it, and 152 deliveries
+        # preceded the ref that carried their transmission)
+        order = list(self._batch)
+        if "ref" in order and "rx" in order and order.index("ref") > order.index("rx"):
+            order.remove("ref")
+            order.insert(order.index("rx"), "ref")
+        for type_name in order:
             self._write_batch(type_name)
 
     def _advance(self, t: float) -> None:

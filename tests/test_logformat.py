@@ -212,6 +212,27 @@ def test_the_recorder_writes_a_held_rx_after_its_ref(tmp_path: Path) -> None:
     assert kinds == [("ref", None), ("rx", [FATE_OK])]
 
 
+def test_a_frames_ref_batch_is_written_before_its_rx_batch(tmp_path: Path) -> None:
+    """A review: a frame's rx batch was opened by rx k (before the refs k came), rx k+1
+    made from refs k joined it, and the file had 78 of 768 deliveries (a 30 s run) before
+    the ref that carried their transmission. The frame's refs are now written first."""
+    sc = config.from_dict({"swarm": {"n": 2}})
+    rec = McapRecorder(tmp_path / "run.mcap", sc, RUN)
+    p1 = _pose(0, 1, 0.1)
+    rec.write(f"{KEY}/agent/1/rx", Rx(k=1, t=0.1, id=1, payloads=(), tx_s=()).encode(), 1)
+    rec.write(f"{KEY}/agent/0/ref", _ref(0, 1, (p1,)), 2)
+    rec.write(f"{KEY}/agent/1/rx", Rx(k=2, t=0.2, id=1, payloads=(p1,),
+                                      tx_s=(0.1,)).encode(), 3)
+    rec.finish()
+    with open(tmp_path / "run.mcap", "rb") as f:
+        order = [c.topic.rsplit("/", 1)[-1] for _, c, _ in
+                 make_reader(f).iter_messages(log_time_order=False)
+                 if c.topic.startswith(f"{KEY}/batch/")]
+    assert order == ["ref", "rx"]
+    _, records, _ = read_mcap(tmp_path / "run.mcap")
+    assert [o["fate"] for _, kind, o in records if kind == "rx"] == [[], [FATE_OK]]
+
+
 def test_invalid_payloads_stay_raw_and_are_counted() -> None:
     lt = LogTransform(RUN)
     recs = lt.records(f"{KEY}/agent/1/odom", b"\xc1\xff garbage")
