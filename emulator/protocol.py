@@ -539,8 +539,8 @@ class Ref(Message):
                      "the sensing mode cannot tell", lo=-1, default=())
     rx_src: tuple = _f("ints", "poses this step received: sender of each", lo=0, default=())
     rx_seq: tuple = _f("ints", "... its sequence number", lo=0, default=())
-    rx_tx_s: tuple = _f("floats", "... the sim time it went on the air (rx tx_s; the pose's "
-                        "own t when netem gave none)", default=())
+    rx_tx_s: tuple = _f("floats", "... the sim time it was released to the links (rx tx_s; "
+                        "the pose's own t when netem gave none)", default=())
     input_age_max_s: float = _f("float", "control step: age of the oldest input it used (s; "
                                 "t - pose t, or t - detection time); -1 = no control step "
                                 "or no input", lo=-1, default=-1.0)
@@ -604,8 +604,8 @@ class Rx(Message):
     t: float = _f("float", "sim time (s)", lo=0)
     id: int = _f("int", "receiver id", lo=0)
     payloads: tuple = _f("blobs", "delivered payloads, in delivery order (may be corrupted)")
-    tx_s: tuple = _f("floats", "sim time each payload went on the air (the source's throttle "
-                     "tick)", lo=0, default=())
+    tx_s: tuple = _f("floats", "sim time each payload was released to the links (the "
+                     "source's throttle tick)", lo=0, default=())
 
 
 @_frozen
@@ -720,6 +720,9 @@ class NetemStats(Message):
     final: bool = _f("bool", "netem's last message of the run (it follows the world's "
                      "summary): the recorder's log is complete once both are in",
                      default=False)
+    sources: dict = _f("json", "'id' -> the sender's throttle and queue counters (offered, "
+                       "throttled, released, queue_dropped, pending, pending_discarded), "
+                       "every sender in every message", default={})
 
 
 def carry_links(msg: NetemStats, last: NetemStats | None) -> NetemStats:

@@ -160,7 +160,8 @@ class ReportBuilder:
         network: dict[str, Any] | None = None
         if self.last_netem is not None:
             netem_invalid = int(self.last_netem.totals.get("invalid_dropped", 0))
-            network = {"totals": self.last_netem.totals, "links": self.last_netem.links}
+            network = {"totals": self.last_netem.totals, "links": self.last_netem.links,
+                       "sources": self.last_netem.sources}
         lost = list(s.lost) if s else []
         rtf = (sim / wall) if wall > 0 else None
         fidelity = self.fidelity.result(sim, self.last_clock, s, self.last_netem, rtf,

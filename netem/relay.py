@@ -52,6 +52,11 @@ def parse_assignments(items: list[str]) -> dict[str, Any]:
             raise ConfigError(f"netem set {item!r}: only [network] keys change live (e.g. "
                               "loss=0.3 or network.loss=0.3); other sections are the "
                               "scenario's, set before the run (--set)")
+        key_text = name[len("network."):] if name.startswith("network.") else name
+        if not key_text or "." in key_text or not key_text.isidentifier():
+            # said of what was typed, not of the network.-prefixed form (a review)
+            raise ConfigError(f"netem set {item!r}: expected KEY=VALUE with a [network] key, "
+                              "e.g. loss=0.3 or network.loss=0.3")
         (_, key), value = parse_override(f"network.{item}" if not item.startswith("network.")
                                          else item, what="netem set")
         changes[key] = value
@@ -282,7 +287,8 @@ class NetemRelay:
             totals.update(relay_lateness(self.late_hist), nice=self.nice)
         pub = self.final_stats_pub if final else self.stats_pub
         pub.put(NetemStats(t=t, totals=totals, links=st["links"],
-                           links_omitted=not with_links, final=final).encode())
+                           links_omitted=not with_links, final=final,
+                           sources=st["sources"]).encode())
         if (self._settled_links is not None and not final
                 and self.model.link_count != self._settled_links):
             # a link is made when its source first sends (in a run's first half second, and
