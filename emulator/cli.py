@@ -36,6 +36,17 @@ ENV_SET = "SWARMEMU_SET"
 ENV_SECRETS = "SWARMEMU_SECRETS"
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: expected a whole number >= 1")
+    return value
+
+
 def _seconds(text: str) -> float:
     """argparse type: a finite number of seconds, >= 0."""
     try:
@@ -295,7 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "run.duration_s=1 --set run.hover_s=1); uvdar: CPU of the world's UVDAR "
                    "frame (model, messages, blind pairs) against N (--ns, default 10,100,1000)")
     p.add_argument("--scenario", default="scenarios/thesis_exchange.toml")
-    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--repeat", type=_positive_int, default=1,
+                   help="runs of each case, best kept (default %(default)s)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE",
                    help="override one scenario key of every run (repeatable), e.g. --set "

@@ -450,6 +450,26 @@ def _frame_fit(s: Scenario) -> None:
                 f"i.e. {_rates_that_fit(frame)}, ... Hz")
 
 
+def _network_used(s: Scenario) -> None:
+    """A ``[network]`` impairment in a run whose sensing mode uses no radio would do
+    nothing and still be recorded as the run's (a review: an experiment grid over
+    network.loss on a UVDAR scenario made identical cells under different labels), as
+    a radio fault there is refused (docs/faults.md)."""
+    from sensing import sensing_mode
+
+    if sensing_mode(s).uses_radio:
+        return
+    default = NetworkConfig()
+    for f in dataclasses.fields(NetworkConfig):
+        value = getattr(s.network, f.name)
+        if value != getattr(default, f.name):
+            raise ConfigError(
+                f"network.{f.name}: {value!r} would do nothing: sensing.mode = "
+                f"{s.sensing.mode!r} uses no radio (the agents broadcast no pose); accepted: "
+                f"the default {getattr(default, f.name)!r}, or a sensing mode with the radio "
+                "(exchange)")
+
+
 def _starts_clear(s: Scenario) -> None:
     """No UAV starts inside an obstacle: the world's placement (the same seed stream),
     checked at load."""
@@ -511,6 +531,7 @@ def _validate_cross(s: Scenario) -> None:
             f"lambda_ > {1.05 / 0.95:.4f}, or placement 'grid'")
     if s.world.obstacles:
         _starts_clear(s)
+    _network_used(s)
     if s.sensing.mode == "uvdar":
         from emulator.uvdar_cov import MIN_BASELINE_PX, max_range_m
 

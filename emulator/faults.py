@@ -464,6 +464,10 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
             if not group:
                 raise ConfigError(f"{path}.groups[{gi}]: an empty group; accepted: each group "
                                   "one or more agent ids")
+            if len(set(group)) != len(group):
+                twice = next(a for a in group if list(group).count(a) > 1)
+                raise ConfigError(f"{path}.groups[{gi}]: agent {twice} is listed twice in the "
+                                  "group; accepted: each agent once")
             for a in group:
                 if not 0 <= a < n:
                     raise ConfigError(f"{path}.groups[{gi}]: agent id {a} out of range "

@@ -168,6 +168,10 @@ def parse_partitions(raw: Any, path: str = "network.partitions") -> tuple[tuple[
         if not (isinstance(group, (list, tuple)) and all(
                 isinstance(a, int) and not isinstance(a, bool) and a >= 0 for a in group)):
             raise ConfigError(f"{path}[{i}]: expected a list of agent ids >= 0, got {group!r}")
+        if len(set(group)) != len(group):
+            twice = next(a for a in group if group.count(a) > 1)
+            raise ConfigError(f"{path}[{i}]: agent {twice} is listed twice in the group; "
+                              "accepted: each agent once")
         for a in group:
             if a in seen:
                 raise ConfigError(f"{path}[{i}]: agent {a} is in two groups")
