@@ -93,8 +93,9 @@ def test_lockstep_relay_ends_at_the_scenarios_last_frame_whenever_the_summary_co
     assert not done.is_alive()
     assert [k for k, a in rx if a == 0] == list(range(sc.run.last_frame + 1))  # rx 0..5
     assert len(rx) == 2 * (sc.run.last_frame + 1)
-    # one per sim second begun; the last one closes the run, published as the final one
-    assert stats == [(0.0, False), (0.5, True)]  # the final at the last rx, not past the end
+    # the first with rx 1 (t_1: what fell due by then), then one per whole second; the last
+    # one closes the run, published as the final one, at the last rx (not past the end)
+    assert stats == [(0.1, False), (0.5, True)]
 
 
 @pytest.mark.parametrize(("frames", "bundles"), [(6, 6), (1000, 7)])

@@ -1084,7 +1084,7 @@ def test_an_agent_refused_at_join_for_another_scenario_takes_no_id(tmp_path: Pat
         start("router", "router", "--listen", local, "--until-done", run_id)
         start("world", "world", *common)
         start("agent_a", "agent", *common)
-        start("wrong", "agent", *common, "--set", "network.loss=0.1")
+        start("wrong", "agent", *common, "--set", "run.seed=99")
         wrong = procs["wrong"].wait(timeout=60)
         start("agent_b", "agent", *common)
         codes = {name: procs[name].wait(timeout=90)
