@@ -53,14 +53,17 @@ class FidelityLog:
     def result(self, last_t: float, clock: Clock | None, summary: Summary | None,
                netem: NetemStats | None, rtf: float | None,
                late_answers_logged: bool = True, answers_due_logged: bool = True,
-               faulted: frozenset[int] = frozenset()) -> dict[str, Any]:
+               faulted: frozenset[int] = frozenset(),
+               lost: frozenset[int] | None = None) -> dict[str, Any]:
         """``late_answers_logged``: False for a log whose clocks predate the world's count
         of late answers (then null in the report, and not judged); no clock at all counts
         nothing either. ``answers_due_logged``: False for one whose clocks count them but
-        not the answers they were among (then the refs in the log stand for those)."""
+        not the answers they were among (then the refs in the log stand for those).
+        ``lost``: the agents lost (default: the summary's)."""
         p = self.acc.promise
         t0, t1 = p.window_s
-        lost = frozenset(summary.lost) if summary else frozenset()
+        if lost is None:  # the summary's word; without it, the caller's (its lost events)
+            lost = frozenset(summary.lost) if summary else frozenset()
         # ``faulted``: agents a fault silenced on purpose (emulator.faults.silenced_agents):
         # what they did not send or step is the experiment, not the emulator failing it
         self.acc.promise = dataclasses.replace(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,6 +76,7 @@ class ReportBuilder:
     collision_times: list[tuple[float, int]] = field(default_factory=list)
     groups_1hz: list[tuple[float, int]] = field(default_factory=list)
     lost_times: list[tuple[float, int]] = field(default_factory=list)
+    lost_said: dict[int, str] = field(default_factory=dict)  # per agent, its lost event's why
     #: a role the world waited for left mid-run, and the world stopped the run (no
     #: launcher: world/server.py): {"role", "t"} from its ``info`` event
     role_left: dict[str, Any] | None = None
@@ -129,6 +131,9 @@ class ReportBuilder:
                                       float(msg.data.get("t", msg.t)))
             elif msg.kind == "lost":
                 self.lost_times.append((msg.t, msg.id))
+                if msg.id >= 0:  # why, as the world said it: "agent 2 lost (why); ..."
+                    why = re.search(r"lost \((.*?)\)", msg.text)
+                    self.lost_said.setdefault(msg.id, why.group(1) if why else msg.text)
             elif msg.kind == "netem" and msg.text.startswith("netem set ") and \
                     not msg.text.startswith("netem set rejected"):
                 self.fidelity.netem_changed(_set_keys(msg.text.removeprefix("netem set ")))
@@ -136,9 +141,9 @@ class ReportBuilder:
                   and self.role_left is None):
                 t_left = msg.data.get("t_left")
                 self.role_left = {"role": msg.data["role_left"],
-                                  "t": float(t_left) if isinstance(t_left, (int, float))
-                                  and not isinstance(t_left, bool) else msg.t,
-                                  "stopped_t": msg.t}
+                                  "t": round(float(t_left), 9) if isinstance(t_left, (int, float))
+                                  and not isinstance(t_left, bool) else round(msg.t, 9),
+                                  "stopped_t": round(msg.t, 9)}  # frame times as written
 
     def _faults(self) -> list[dict[str, Any]]:
         t0 = self.metrics.result_start_s()
@@ -162,13 +167,19 @@ class ReportBuilder:
             netem_invalid = int(self.last_netem.totals.get("invalid_dropped", 0))
             network = {"totals": self.last_netem.totals, "links": self.last_netem.links,
                        "sources": self.last_netem.sources}
-        lost = list(s.lost) if s else []
+        # without the world's summary (the world or the recorder died): the world's own
+        # `lost` events say who (a review: lost_agents read [] while events held the loss,
+        # and the dead agent's links were judged as the radio's)
+        lost = list(s.lost) if s else sorted(self.lost_said)
+        lost_why = (dict(zip((str(i) for i in lost), s.lost_why, strict=False)) if s else
+                    {str(i): self.lost_said[i] for i in lost})
         rtf = (sim / wall) if wall > 0 else None
         fidelity = self.fidelity.result(sim, self.last_clock, s, self.last_netem, rtf,
                                         late_answers_logged=self.late_answers_logged,
                                         answers_due_logged=self.answers_due_logged,
                                         faulted=silenced_agents(self.fault_events,
-                                                                sc.swarm.n))
+                                                                sc.swarm.n),
+                                        lost=frozenset(lost))
         gaps = self.metrics.gaps
         if gaps:  # frames that ran but are not here: nothing computed from them is whole
             missing = sum(b - a + 1 for a, b in gaps)
@@ -206,7 +217,7 @@ class ReportBuilder:
             **m,
             "lost_agents": lost,
             "role_left": self.role_left,
-            "lost_why": dict(zip((str(i) for i in lost), s.lost_why, strict=False)) if s else {},
+            "lost_why": lost_why,
             "body_contacts": s.contacts if s else None,
             "obstacle_contacts": s.obstacle_contacts if s else None,
             "frame_timing": dict(s.timing) if s else {},

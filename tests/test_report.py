@@ -223,7 +223,7 @@ def test_the_live_report_reaches_back_to_netems_last_statistics_with_links() -> 
                                               links={} if omitted else links,
                                               links_omitted=omitted).encode()))
     view.on_sample(Sample(key, b"\x93garbage"))  # an invalid last one is passed over
-    assert view.report()["network"] == {"totals": {"sent": 3}, "links": links}
+    assert view.report()["network"] == {"totals": {"sent": 3}, "links": links, "sources": {}}
 
 
 def test_a_log_from_before_late_answers_were_counted_says_null_not_zero(
@@ -370,3 +370,44 @@ def test_a_log_with_a_ref_on_another_agents_key_is_not_believed(tmp_path: Path) 
     assert report["fidelity"]["control"]["late_steps"] == 0
     assert report["invalid_by"]["agents"].get("2", 0) == 0
     assert report["invalid_logged"] == 1
+
+
+def test_without_the_summary_the_worlds_lost_events_say_who_was_lost(tmp_path: Path) -> None:
+    """A review: with the world SIGKILLed (no summary), lost_agents read [] while the
+    report's own events held agent 2's loss, and its links were judged as live (verdict
+    `degraded`, "24% of the promise"). The world's `lost` events now say who and why."""
+    from emulator.protocol import Event, Ref
+
+    sc = config.load(None, ["swarm.n=3", "run.hover_s=2", "run.duration_s=18"])
+    rec = McapRecorder(tmp_path / "run.mcap", sc, "r1")
+    keys = Keys("r1")
+    for k in range(150):  # 15 s of 20: the world died, no summary
+        t = round(k * 0.1, 9)
+        ids = (0, 1, 2) if t < 6.0 else (0, 1)
+        if k == 60:
+            rec.write(keys.events, Event(t=t, kind="lost", id=2, text=(
+                "agent 2 lost (liveliness lost); dropped from the barrier, the run goes "
+                "on")).encode(), wall_ns=k)
+        rec.write(keys.truth, Truth(k=k, t=t, ids=ids, x=tuple(6.0 * i for i in ids),
+                                    y=(0.0,) * len(ids), z=(2.5,) * len(ids),
+                                    yaw=(0.0,) * len(ids), vx=(0.0,) * len(ids),
+                                    vy=(0.0,) * len(ids),
+                                    phase="swarming" if t >= 2.0 else "hover",
+                                    alive=ids).encode(), wall_ns=k)
+        for i in ids:
+            src = tuple(j for j in ids if j != i) if k % 5 == 0 else ()
+            rec.write(keys.agent(i, "ref"), Ref(
+                k=k, t=t, id=i, x=6.0 * i, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                neighbours=len(src), input_age_s=0.05, invalid=0, rx_src=src,
+                rx_seq=(k // 5,) * len(src), rx_tx_s=(t - 0.05,) * len(src)).encode(),
+                wall_ns=k)
+    rec.finish()
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["completed"] is False
+    assert report["lost_agents"] == [2]
+    assert report["lost_why"] == {"2": "liveliness lost"}
+    ex = report["fidelity"]["exchange"]
+    assert ex["links"] == 2, ex  # 0 <-> 1: the lost agent's links are not judged
+    assert ex["rate_hz"]["p5"] == pytest.approx(2.0, abs=0.15), ex
+    assert not any("exchange rate" in r for r in report["fidelity"].get("reasons", []))
+
