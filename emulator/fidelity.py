@@ -356,11 +356,12 @@ class FidelityAccumulator:
                 if src == dst:
                     continue
                 ratio = 1.0 if link_ratio is None else link_ratio.get((src, dst), 1.0)
-                if ratio is None:
+                if ratio is not None:  # (None: nothing offered, so no ratio to show)
+                    promised_ratios.append(ratio)
+                else:
                     ratio = 1.0
                 rate = self._pair_counts.get((src, dst), 0) / span if span > 0 else 0.0
                 rates.append(rate)
-                promised_ratios.append(ratio)
                 expected = p.exchange_hz * ratio
                 if expected > 0.0:
                     ratios.append(rate / expected)
@@ -383,8 +384,12 @@ class FidelityAccumulator:
             "latency_bound_s": bound,
             "poses_used": self.deliveries,
         }
-        self._nothing_judged = nothing_judged
         promised = span * p.exchange_hz
+        if nothing_judged is None and ids and 0 < promised < 1.0:
+            # a review: a 0.1 s window (no pose could be due on a link) read `ok` at 0 Hz
+            nothing_judged = (f"the swarming window ({span:g} s) is too short for a pose on "
+                              f"a link at {p.exchange_hz:g} Hz: the exchange is not judged")
+        self._nothing_judged = nothing_judged
         edge = 1.0 / promised if promised > 0 else 1.0
         out["rate_edge_allowance"] = edge
         out["changed_live"] = sorted(p.changed_live) or None
@@ -397,7 +402,8 @@ class FidelityAccumulator:
                     f"exchange rate {rate_pct['p50']:.2f} Hz median, {rate_pct['p5']:.2f} Hz "
                     f"p5 per link, {100 * ratio_pct['p50']:.0f}% (median), "
                     f"{100 * ratio_pct['p5']:.0f}% (p5) of the promise: {p.exchange_hz:g} Hz "
-                    f"times each link's netem delivery ratio (median {dr['p50']:.2f})")
+                    "times each link's netem delivery ratio ("
+                    + (f"median {dr['p50']:.2f})" if dr else "none: nothing offered)"))
         if latency_judged and bound is not None and latency and latency["p99"] > bound + 1e-9:
             reasons.append(f"latency to use {latency['p99']:.3f} s at p99 > "
                            f"{bound:.3f} s (delay {p.delay_s:g} s + jitter + one frame"

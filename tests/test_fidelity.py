@@ -446,3 +446,30 @@ def test_a_copy_in_flight_at_a_delay_faults_start_is_the_faults_latency() -> Non
     assert r["exchange"]["latency_s"]["max"] == pytest.approx(0.4, abs=0.01), r["exchange"]
     assert r["exchange"]["latency_s_not_judged"]["max"] == pytest.approx(0.9, abs=0.01)
     assert not any(x.startswith("latency") for x in r["reasons"]), r["reasons"]
+
+
+def test_links_netem_offered_nothing_show_no_delivery_ratio() -> None:
+    """A review: a link netem was offered nothing on (ratio None) entered the delivery
+    ratio's percentiles as a substituted 1.0: "median 1.00" for a ratio never measured."""
+    none_offered = {(s, r): None for s in IDS for r in IDS if s != r}
+    f = assess(promise(), [], steps(), link_ratio=none_offered)
+    assert f["exchange"]["delivery_ratio"] is None and f["exchange"]["links"] == 12
+    assert f["verdict"] == "degraded"  # 12 links at 0 Hz: nothing sent is a shortfall
+    assert any(r.endswith("delivery ratio (none: nothing offered)") for r in f["reasons"])
+    half = dict(none_offered)
+    half[(0, 1)] = 0.5  # one link measured: the percentiles are its alone
+    sent = [d for d in exchange() if (d.src, d.receiver) != (0, 1) or d.seq % 2 == 0]
+    f = assess(promise(), sent, steps(), link_ratio=half)
+    assert f["exchange"]["delivery_ratio"] == {k: 0.5 for k in ("p5", "p50", "p95", "p99",
+                                                                "max")}
+    assert f["exchange"]["links"] == 12 and f["verdict"] == "ok"
+
+
+def test_a_window_too_short_for_a_pose_is_not_judged_ok() -> None:
+    """A review: a 0.1 s swarming window (at 2 Hz no pose is due on any link) read `ok`
+    with every link at 0 Hz."""
+    f = assess(promise(window_s=(10.0, 10.1)), exchange(end_s=9.0), steps())
+    assert f["verdict"] == "unknown"
+    assert any("too short for a pose on a link at 2 Hz" in r for r in f["reasons"])
+    whole = assess(promise(window_s=(10.0, 10.5)), exchange(end_s=11.0), steps())
+    assert whole["verdict"] == "ok"  # half a second: one pose a link is due, and came
