@@ -553,7 +553,15 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
 def check_live_table(table: Mapping[str, Any]) -> None:
     """Validate a live table as far as possible without the run's scenario (any swarm
     size): kind, keys and values. The world checks the target ids again."""
+    if "at_s" in table:
+        raise ConfigError(LIVE_AT_S)
     parse_fault({"at_s": 0.0, **table}, "fault", 10**6, 0, 0)
+
+
+#: a live fault's at_s: refused (a review: `at_s=25` was sent, and the fault ran at once)
+LIVE_AT_S = ("fault at_s: a live fault starts at the world's next frame, it takes no at_s; "
+             "accepted: a fault table without at_s (schedule a later one in the "
+             "scenario's [[faults]])")
 
 
 def send_live(connect: str, run_id: str, table: Mapping[str, Any]) -> None:

@@ -134,10 +134,20 @@ class NetemRelay:
         """Live change: a JSON object {key: value} or 'key=value key=value' text."""
         try:
             text = sample.payload.to_string()
-            changes = (json.loads(text) if text.lstrip().startswith("{")
-                       else parse_assignments(text.split()))
-            if not isinstance(changes, dict):
-                raise ConfigError("netem set: expected an object of key: value")
+            head = text.lstrip()[:1]
+            if head and head in '{["':  # JSON: an object, nothing else
+                changes = json.loads(text)
+                if not isinstance(changes, dict):
+                    raise ConfigError("netem set: expected a JSON object {key: value} or "
+                                      f"key=value text, got JSON {type(changes).__name__}")
+                # network.loss as the command line takes it (a review: network.network.loss)
+                changes = {(k[len("network."):] if isinstance(k, str)
+                            and k.startswith("network.") else k): v
+                           for k, v in changes.items()}
+            else:
+                changes = parse_assignments(text.split())
+            if not changes:  # (a review: an empty payload was logged as a change)
+                raise ConfigError("netem set: no change given")
         except (ValueError, ConfigError, RecursionError) as e:  # nested past the stack too
             self.drops.drop(str(sample.key_expr), e)
             return

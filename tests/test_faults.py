@@ -1222,6 +1222,22 @@ def test_a_live_request_nested_past_the_stack_is_rejected_not_a_crash() -> None:
     assert [d["phase"] for kind, _, d in swarm.events if kind == "fault"][-1] == "start"
 
 
+def test_a_live_fault_with_its_own_at_s_is_refused_by_the_command_and_the_world() -> None:
+    """A review: `swarmemu fault freeze ... at_s=25` printed "sent", and the freeze ran at
+    once (the world replaced at_s by its next frame's time, silently)."""
+    out = subprocess.run(swarmemu_cmd("fault", "freeze", "--target", "1", "--for", "2",
+                                      "at_s=25", "--run", "x", "--connect", "tcp/127.0.0.1:9"),
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "a live fault starts at the world's next frame" in out.stderr
+    assert "sent" not in out.stdout
+    swarm = _Swarm()
+    swarm.world.request(json.dumps({"kind": "crash", "target": 0, "at_s": 1.0}))
+    swarm.world.begin_frame(5, 0.5)
+    (rejected,) = [d for kind, _, d in swarm.events if kind == "fault"]
+    assert rejected["phase"] == "rejected"
+    assert 0 not in swarm.world.lost and 0 not in swarm.world.down
+
+
 @pytest.mark.parametrize("args, names", [
     (["run", "scenarios/thesis_exchange.toml", "--set", "network.loss=" + "[" * 1000],
      "--set network.loss=...: the value is nested too deeply"),
@@ -1254,6 +1270,26 @@ def test_netem_set_nested_past_the_stack_is_dropped_and_counted() -> None:
         relay._on_set(SimpleNamespace(key_expr="swarm/t-nest/netem/set",
                                       payload=SimpleNamespace(to_string=lambda t=text: t)))
     assert relay.drops.by_source == {"swarm/t-nest/netem/set": 2}
+    assert relay.changes.empty()
+
+
+def test_netem_set_over_the_wire_takes_network_keys_and_drops_what_changes_nothing() -> None:
+    """A review: {"network.loss": 0.0} was rejected as network.network.loss, the JSON
+    string "loss=0.3" as the key `"loss`, and an empty payload was logged as a change."""
+    import threading
+    from types import SimpleNamespace
+
+    from netem.relay import NetemRelay
+    relay = NetemRelay(_load(), "t-set", "", threading.Event())
+
+    def put(text: str) -> None:
+        relay._on_set(SimpleNamespace(key_expr="swarm/t-set/netem/set",
+                                      payload=SimpleNamespace(to_string=lambda t=text: t)))
+    put('{"network.loss": 0.25}')
+    assert relay.changes.get_nowait()[0] == {"loss": 0.25}
+    for text in ('"loss=0.3"', "", "   ", "[1, 2]", "{}"):
+        put(text)
+    assert relay.drops.by_source == {"swarm/t-set/netem/set": 5}
     assert relay.changes.empty()
 
 

@@ -31,8 +31,9 @@ import numpy as np
 from emulator import clock as _clock
 from emulator.config import Scenario
 from emulator.errors import ConfigError
-from emulator.faults import (Crash, Fault, Freeze, Gnss, Restart, Schedule, UvdarFault, Wind,
-                             camera_names, event_data, kinds_with, parse_fault)
+from emulator.faults import (LIVE_AT_S, Crash, Fault, Freeze, Gnss, Restart, Schedule,
+                             UvdarFault, Wind, camera_names, event_data, kinds_with,
+                             parse_fault)
 from world.model import OdomSample, WorldModel
 from sensing import sensing_mode
 
@@ -122,6 +123,8 @@ class WorldFaults:
                 table = json.loads(text)
                 if not isinstance(table, dict):
                     raise ConfigError("fault: expected a JSON object (a fault table)")
+                if "at_s" in table:
+                    raise ConfigError(LIVE_AT_S)
                 table["at_s"] = t  # effective at this frame, the next one published
                 spec = parse_fault(table, "fault", self.sc.swarm.n, self.sc.run.seed,
                                    self.schedule.next_id(), cameras=self._cam_names, live=True,
