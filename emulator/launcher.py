@@ -460,7 +460,11 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             progress.attach_config = str(secret_files.client("dashboard").resolve())
         if secret_files is not None:
             sec.set_endpoint(secret_files, endpoint)
-        session = _open_when_ready(endpoint, sup, stop, timeout_s=20.0,
+        # an outside router (--connect): run.connect_timeout_s, as every process of the run
+        # retries it (a review: 20 s whatever it said); the embedded one: 20 s to start
+        wait_s = (max(20.0, scenario.run.connect_timeout_s) if sup.get("router") is not None
+                  else scenario.run.connect_timeout_s)
+        session = _open_when_ready(endpoint, sup, stop, timeout_s=wait_s,
                                    config_file=secret_files.client("launcher") if secret_files else None)
         with session:
             session.declare_subscriber(view.keys.all(), view.on_sample)

@@ -51,13 +51,39 @@ class Obstacle:
                     and all(_number(v) for v in val) and val[2] > 0):
                 raise ConfigError(f"{path}.circle: expected [x, y, r] with r > 0, got {val!r}")
             return Obstacle("circle", ((float(val[0]), float(val[1])),), float(val[2]))
-        if not (isinstance(val, (list, tuple)) and len(val) >= 3 and all(
-                isinstance(p, (list, tuple)) and len(p) == 2 and all(_number(v) for v in p)
-                for p in val)):
+        if not (isinstance(val, (list, tuple)) and len(val) >= 3):
             raise ConfigError(f"{path}.polygon: expected at least 3 [x, y] points, got {val!r}")
-        return Obstacle("polygon", tuple((float(x), float(y)) for x, y in val))
+        for j, p in enumerate(val):
+            if not (isinstance(p, (list, tuple)) and len(p) == 2 and all(_number(v) for v in p)):
+                raise ConfigError(f"{path}.polygon[{j}]: expected a point [x, y] of two finite "
+                                  f"numbers, got {p!r}")
+        pts = tuple((float(x), float(y)) for x, y in val)
+        crossing = _crossing_edges(pts)
+        if crossing is not None:
+            a, b = crossing
+            what = (f"edges {a} and {b} cross or touch (edge i joins point i to the next)"
+                    if a != b else f"edge {a} has no length" if pts[a] == pts[(a + 1) % len(pts)]
+                    else "it has no area (its points on one line)")
+            raise ConfigError(f"{path}.polygon: {what}; accepted: a simple polygon, its points "
+                              "in order around it (concave allowed), with an area")
+        return Obstacle("polygon", pts)
 
     from_config = parse
+
+    @property
+    def convex(self) -> bool:
+        """A polygon whose turns all go one way (a circle is convex)."""
+        if self.is_circle:
+            return True
+        pts = self.points
+        n = len(pts)
+        signs = set()
+        for i in range(n):
+            (ax, ay), (bx, by), (cx, cy) = pts[i], pts[(i + 1) % n], pts[(i + 2) % n]
+            cross = (bx - ax) * (cy - by) - (by - ay) * (cx - bx)
+            if cross != 0.0:
+                signs.add(cross > 0.0)
+        return len(signs) <= 1
 
     def to_config(self) -> dict[str, Any]:
         if self.kind == "circle":
@@ -182,3 +208,38 @@ def parse_partitions(raw: Any, path: str = "network.partitions") -> tuple[tuple[
 
 def partitions_to_config(groups: Sequence[Sequence[int]]) -> list[list[int]]:
     return [list(g) for g in groups]
+
+
+def _crossing_edges(pts: Sequence[Point]) -> tuple[int, int] | None:
+    """The first two edges of the closed polygon ``pts`` that cross or touch (other than
+    neighbours at their shared point); (i, i) for an edge of no length or, (0, 0), a
+    polygon of no area."""
+    n = len(pts)
+
+    def orient(p: Point, q: Point, r: Point) -> float:
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    def on(p: Point, q: Point, r: Point) -> bool:  # r on segment pq, given collinear
+        return (min(p[0], q[0]) <= r[0] <= max(p[0], q[0])
+                and min(p[1], q[1]) <= r[1] <= max(p[1], q[1]))
+
+    def meet(a: Point, b: Point, c: Point, d: Point) -> bool:
+        o1, o2, o3, o4 = orient(a, b, c), orient(a, b, d), orient(c, d, a), orient(c, d, b)
+        if ((o1 > 0) != (o2 > 0) and o1 != 0 and o2 != 0
+                and (o3 > 0) != (o4 > 0) and o3 != 0 and o4 != 0):
+            return True
+        return ((o1 == 0 and on(a, b, c)) or (o2 == 0 and on(a, b, d))
+                or (o3 == 0 and on(c, d, a)) or (o4 == 0 and on(c, d, b)))
+
+    for i in range(n):
+        a, b = pts[i], pts[(i + 1) % n]
+        if a == b:
+            return (i, i)
+        for j in range(i + 1, n):
+            if j == i + 1 or (i == 0 and j == n - 1):
+                continue  # neighbours share a point
+            if meet(a, b, pts[j], pts[(j + 1) % n]):
+                return (i, j)
+    area2 = sum(pts[i][0] * pts[(i + 1) % n][1] - pts[(i + 1) % n][0] * pts[i][1]
+                for i in range(n))
+    return (0, 0) if area2 == 0.0 else None

@@ -381,3 +381,84 @@ def test_the_world_tells_each_join_as_the_agent_joins_once_the_recorder_is_up() 
     assert [(e.kind, e.id, e.t) for _, e in told] == [("join", a, 0.0) for a in range(4)]
     world._tell_joins(world.model.ids)  # what the loop does at frame 0: none twice
     assert len(told) == 4
+
+
+def test_a_join_query_whose_payload_is_not_text_is_refused_and_counted() -> None:
+    """A review: b"\xff\xfe" on the join queryable raised in the world's callback (a
+    traceback in world.log), the client got no reply and waited its timeout, and nothing
+    counted it. Now: an error reply, one drop."""
+    import threading
+
+    from world.server import WorldOptions, WorldServer
+
+    sc = config.load(None, ["swarm.n=2"])
+    world = WorldServer(sc, WorldOptions(run_id="t"), threading.Event())
+
+    class Query:
+        replies: list[tuple[str, object]] = []
+
+        class payload:  # noqa: N801
+            @staticmethod
+            def to_string() -> str:
+                return b"\xff\xfe".decode("utf-8", errors="strict")
+
+        def reply_err(self, data: bytes) -> None:
+            self.replies.append(("err", data))
+
+        def reply(self, key: str, data: bytes) -> None:
+            self.replies.append(("ok", data))
+
+    q = Query()
+    world._on_join(q)  # type: ignore[arg-type]
+    assert [kind for kind, _ in q.replies] == ["err"]
+    assert world.drops.total == 1
+
+
+def test_run_connect_gives_up_on_an_outside_router_after_run_connect_timeout_s(
+        tmp_path) -> None:
+    """A review: `swarmemu run --connect` waited 20 s for a router that is not there,
+    whatever run.connect_timeout_s said (0, 1 or 10). It now waits that long: with 1 s it
+    has given up well before 20 s (the subprocess's own limit here)."""
+    import subprocess
+
+    from conftest import ROOT, swarmemu_cmd
+
+    out = subprocess.run(swarmemu_cmd("run", "scenarios/thesis_exchange.toml", "--connect",
+                                      "tcp/127.0.0.1:1", "--set", "run.connect_timeout_s=1",
+                                      "--out", str(tmp_path / "o"), "--no-dashboard"),
+                         cwd=ROOT, capture_output=True, text=True, timeout=15)
+    assert out.returncode == 2, out.stderr[-500:]
+    assert "no Zenoh router answered at tcp/127.0.0.1:1" in out.stderr
+
+
+def test_a_concave_obstacle_collides_as_drawn_not_as_its_hull() -> None:
+    """A review found concave polygons accepted (and the UVDAR model and netem's line of
+    sight take them as given), while pymunk.Poly collides as the points' convex hull: a
+    UAV could not fly into a U-shaped obstacle's notch its sensors saw as open. A concave
+    obstacle is now its edges: the UAV reaches the notch's end wall."""
+    # a U open to -x: arms y in [-3, -2] and [2, 3], the base x in [9, 10]; notch x < 9
+    u = "[[0.0, -3.0], [10.0, -3.0], [10.0, 3.0], [0.0, 3.0], [0.0, 2.0], [9.0, 2.0], " \
+        "[9.0, -2.0], [0.0, -2.0]]"
+    m = _model(**{"swarm.n": "1", "world.obstacles": f"[{{polygon={u}}}]"})
+    m.bodies[0].position = (-5.0, 0.0)
+    m.z[:] = 2.5
+    _fly(m, 25.0, lambda m, i: (12.0, 0.0, 2.5, 0.0))
+    x, y = m.positions()[0]
+    assert 8.5 < x < 9.0 and abs(y) < 0.2, (x, y)  # at the base, inside the notch
+    assert m.obstacle_contacts >= 1
+
+
+def test_a_polygon_whose_edges_cross_is_refused_and_a_bad_point_named() -> None:
+    from emulator.errors import ConfigError
+    from emulator.scene import Obstacle
+
+    with pytest.raises(ConfigError, match=r"world\.obstacles\[0\]\.polygon: edges 0 and 2 "
+                                          r"cross or touch"):
+        Obstacle.parse({"polygon": [[0, 0], [1, 1], [1, 0], [0, 1]]})
+    with pytest.raises(ConfigError, match=r"polygon\[2\]: expected a point \[x, y\] of two "
+                                          r"finite numbers, got \[1, 'a'\]"):
+        Obstacle.parse({"polygon": [[0, 0], [1, 0], [1, "a"]]})
+    with pytest.raises(ConfigError, match=r"it has no area"):
+        Obstacle.parse({"polygon": [[0, 0], [1, 0], [2, 0]]})
+    assert not Obstacle.parse({"polygon": [[0, 0], [2, 0], [2, 2], [1, 1], [0, 2]]}).convex
+    assert Obstacle.parse({"polygon": [[0, 0], [2, 0], [2, 2], [0, 2]]}).convex

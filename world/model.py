@@ -185,12 +185,17 @@ class WorldModel:
     def _add_obstacle(self, obs: Obstacle) -> None:
         static = self.space.static_body
         if obs.is_circle:
-            shape: pymunk.Shape = pymunk.Circle(static, obs.radius_m, obs.points[0])
+            shapes: list[pymunk.Shape] = [pymunk.Circle(static, obs.radius_m, obs.points[0])]
+        elif obs.convex:
+            shapes = [pymunk.Poly(static, list(obs.points))]
         else:
-            shape = pymunk.Poly(static, list(obs.points))
-        shape.elasticity = 0.2
-        shape.collision_type = OBSTACLE_COLLISION_TYPE
-        self.space.add(shape)
+            # pymunk.Poly takes the points' convex hull: a concave obstacle collided as its
+            # hull while it occludes as given (a review); its edges, as walls, are its shape
+            shapes = [pymunk.Segment(static, a, b, 0.0) for a, b in obs.edges()]
+        for shape in shapes:
+            shape.elasticity = 0.2
+            shape.collision_type = OBSTACLE_COLLISION_TYPE
+            self.space.add(shape)
 
     # --- state -------------------------------------------------------------------------
     def _refresh(self) -> np.ndarray:

@@ -78,33 +78,20 @@ def starts_in_obstacles(xy: NDArray[np.float64], obstacles: Sequence[Obstacle],
     circle's centre was thrown 1.15 m in its first second, and nothing said so)."""
     out: list[tuple[int, int]] = []
     for j, obs in enumerate(obstacles):
-        pts = np.asarray(obs.points, dtype=float).reshape(-1, 2)
         for i, (x, y) in enumerate(np.asarray(xy, dtype=float).tolist()):
-            if obs.is_circle:
-                cx, cy = pts[0]
-                hit = math.hypot(x - cx, y - cy) < obs.radius_m + radius_m
-            else:
-                hit = _in_polygon(x, y, pts) or _near_edges(x, y, pts) < radius_m
-            if hit:
+            if obs.contains(x, y, radius_m) or (not obs.is_circle and
+                                                _near_edges(x, y, obs) < radius_m):
                 out.append((i, j))
     return out
 
 
-def _in_polygon(x: float, y: float, pts: NDArray[np.float64]) -> bool:
-    inside = False
-    for (x1, y1), (x2, y2) in zip(pts.tolist(), np.roll(pts, -1, axis=0).tolist(),
-                                  strict=True):
-        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
-            inside = not inside
-    return inside
-
-
-def _near_edges(x: float, y: float, pts: NDArray[np.float64]) -> float:
+def _near_edges(x: float, y: float, obs: Obstacle) -> float:
+    """Distance (m) from (x, y) to the nearest edge of the polygon ``obs``."""
     best = math.inf
-    for (x1, y1), (x2, y2) in zip(pts.tolist(), np.roll(pts, -1, axis=0).tolist(),
-                                  strict=True):
+    for (x1, y1), (x2, y2) in obs.edges():
         dx, dy = x2 - x1, y2 - y1
-        L2 = dx * dx + dy * dy
-        u = 0.0 if L2 == 0 else min(1.0, max(0.0, ((x - x1) * dx + (y - y1) * dy) / L2))
+        length2 = dx * dx + dy * dy
+        u = 0.0 if length2 == 0 else min(1.0, max(0.0, ((x - x1) * dx + (y - y1) * dy)
+                                                  / length2))
         best = min(best, math.hypot(x - (x1 + u * dx), y - (y1 + u * dy)))
     return best

@@ -25,7 +25,7 @@ from emulator import bus, mission
 from emulator.barrier import FrameBarrier
 from emulator.clock import WallClock
 from emulator.config import Scenario
-from emulator.errors import ProcessError
+from emulator.errors import ProcessError, ProtocolError
 from emulator.hello import Greeter
 from emulator.keys import Keys
 from emulator.proc import raise_priority, seed_streams, settle_heap
@@ -202,7 +202,13 @@ class WorldServer:
         self.stop.set()
 
     def _on_join(self, query: zenoh.Query) -> None:
-        theirs = query.payload.to_string() if query.payload is not None else ""
+        try:
+            theirs = query.payload.to_string() if query.payload is not None else ""
+        except ValueError:  # not UTF-8: no digest (a review: a traceback, and no reply)
+            self.drops.drop(self.keys.join, ProtocolError(
+                "join: the query's payload is not UTF-8 text (a scenario digest)"))
+            query.reply_err(b"join: the payload must be the scenario's digest, as text")
+            return
         if theirs and theirs != self._digest:  # no id for an agent that flies another run
             query.reply_err(f"scenario differs: the agent's digest {theirs}, the world's "
                             f"{self._digest}".encode())
