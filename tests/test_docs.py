@@ -127,10 +127,9 @@ def test_readme_has_exactly_the_two_setup_commands_and_ci_calls_the_test_one() -
     ci = [line for line in (ROOT / ".ci/run").read_text().splitlines()
           if line.strip() and not line.startswith("#") and not line.startswith("set ")
           and not line.startswith("cd ")]
-    # the engine for the compose end-to-end test may be provisioned first; then the
-    # README's test command, exactly
-    assert ci[-1] == "exec ./scripts/test"
-    assert all(line.startswith("./scripts/docker-engine ") for line in ci[:-1]), ci
+    # the README's test command, exactly, and nothing else (a review: it provisioned the
+    # container engine first; the docker test does that itself)
+    assert ci == ["exec ./scripts/test"], ci
 
 
 def test_cli_help_lists_every_command_in_the_readme() -> None:
