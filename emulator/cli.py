@@ -134,7 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no live dashboard: a one-line progress bar of sim time on a terminal, "
                    "a status line every 5 s otherwise")
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
-    p.add_argument("--json", action="store_true", help="print the report as JSON at the end")
+    p.add_argument("--json", action="store_true",
+                   help="print the report as JSON at the end: stdout holds it alone (status "
+                   "lines go to stderr, no dashboard)")
     p.add_argument("--no-figures", action="store_true",
                    help="write no order.png and trajectories.png (report.json and the log as "
                    "always; `swarmemu report OUT/run.mcap` draws them later). Saves ~0.8 s "
@@ -495,9 +497,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         stop = stop_event()
         # on a terminal: the dashboard, or with --no-dashboard a one-line progress bar of
         # sim time; otherwise (pipes, CI) a status line every 5 s
-        show = "quiet" if args.quiet else "auto"
-        dashboard = (not args.quiet and not args.no_dashboard and sys.stdout.isatty()
-                     and sys.stdin.isatty())
+        # --json: stdout is the report's alone, the status lines go to stderr
+        show = "quiet" if args.quiet else "stderr" if args.json else "auto"
+        dashboard = (not args.quiet and not args.json and not args.no_dashboard
+                     and sys.stdout.isatty() and sys.stdin.isatty())
         if args.engine == "inprocess":  # no bus to watch: the progress bar, not the dashboard
             report = inprocess.run(scenario, out, run_id, stop=stop, show=show,
                                    figures=not args.no_figures)

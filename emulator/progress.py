@@ -25,10 +25,15 @@ class Progress:
         self.endpoint = endpoint
         self.attach_config = ""  # a secure run: the dashboard's credentials file
         self.attach_scenario = ""  # the run's scenario.json: links, obstacles, order heading
+        #: where the status goes: stdout, or stderr with ``show = "stderr"`` (`--json`:
+        #: stdout is the report's alone; a review found the status lines before it)
+        self.stream = sys.stdout
+        if show == "stderr":
+            show, self.stream = "lines", sys.stderr
         if show == "auto":
             show = "bar" if sys.stdout.isatty() else "lines"
         self.show = show
-        self.console = Console(stderr=False)
+        self.console = Console(stderr=self.stream is sys.stderr)
         self.total = scenario.run.hover_s + scenario.run.duration_s
         self._bar: RichProgress | None = None
         self._task = None
@@ -89,13 +94,15 @@ class Progress:
             self._say(text)
 
     def _say(self, text: str) -> None:
-        """One status line on stdout; a reader that went away (``| head``, a closed
-        terminal) ends the status lines, not the run: its outputs are still written."""
+        """One status line on stdout (stderr under `--json`); a reader that went away
+        (``| head``, a closed terminal) ends the status lines, not the run: its outputs
+        are still written."""
         try:
-            print(text, flush=True)
+            print(text, file=self.stream, flush=True)
         except (BrokenPipeError, OSError):
             self.show = "quiet"
-            quiet_stdout()
+            if self.stream is sys.stdout:  # stdout under --json is the report's: kept
+                quiet_stdout()
 
     def stop(self) -> None:
         if self._bar is not None:

@@ -214,6 +214,19 @@ def test_cli_refuses_realtime_inprocess_with_one_line(tmp_path: Path) -> None:
     assert again.returncode == 0, again.stderr
 
 
+def test_json_output_is_the_report_alone_with_the_status_on_stderr(tmp_path: Path) -> None:
+    # a review found the status lines ("swarmemu: run ... attach with") printed before
+    # the JSON on stdout, so `swarmemu run --json | jq` failed unless --quiet was given
+    proc = subprocess.run(swarmemu_cmd("run", "scenarios/thesis_exchange.toml", "--engine",
+                                       "inprocess", "--duration", "2", "--set", "run.hover_s=1",
+                                       "--out", str(tmp_path / "o"), "--no-figures", "--json"),
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    report = json.loads(proc.stdout)  # nothing but the report: parses whole
+    assert report["truth_frames"] == 31 and report["completed"] is True
+    assert "swarmemu: run " in proc.stderr and "4 UAVs, exchange, lockstep" in proc.stderr
+
+
 def test_inprocess_run_writes_a_log_the_report_reads(tmp_path: Path) -> None:
     """A short run through the Python API: the log's truth is every frame, the report's
     numbers come back from the log."""
