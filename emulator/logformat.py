@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import hashlib
 import itertools
+import json
 import math
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -662,3 +664,16 @@ def deliveries(records: Iterable[tuple[str, str, dict[str, Any]]]) -> Iterator[D
             continue
         for s, q, f in zip(obj["src"], obj["seq"], obj["fate"], strict=True):
             yield Delivery(s, q, obj["id"], obj["k"], obj["t"], FATES.get(f, str(f)))
+
+
+#: the key of the ``swarmemu`` metadata record's own digest: an MCAP metadata record has no
+#: CRC (chunks do), so a flipped bit in the scenario it carries went unseen (a review: a
+#: rate_hz read 3.0 for 2.0, and a clean run was judged against it) -- docs/logs.md
+META_DIGEST = "meta_digest"
+
+
+def meta_digest(meta: dict[str, str]) -> str:
+    """BLAKE2b-128 (hex) of the metadata's other entries, in key order."""
+    body = json.dumps({k: v for k, v in sorted(meta.items()) if k != META_DIGEST},
+                      separators=(",", ":"), ensure_ascii=False)
+    return hashlib.blake2b(body.encode(), digest_size=16).hexdigest()

@@ -24,7 +24,7 @@ from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from emulator.errors import EmulatorError, ProtocolError
-from emulator.logformat import unbatch
+from emulator.logformat import META_DIGEST, meta_digest, unbatch
 
 MAGIC = b"\x89MCAP0\r\n"
 _KNOWN = {int(op) for op in Opcode}
@@ -34,7 +34,7 @@ _KNOWN = {int(op) for op in Opcode}
 class Damage:
     offset: int  # byte offset of the first unreadable byte
     length: int  # bytes skipped
-    what: str  # "damaged chunk", "unreadable bytes", "truncated tail"
+    what: str  # "damaged chunk", "unreadable bytes", "truncated tail", "damaged metadata"
     after_s: float | None = None  # sim time of the last intact message before it
     before_s: float | None = None  # ... and of the first intact one after it
 
@@ -46,6 +46,9 @@ class McapContent:
     damage: list[Damage] = field(default_factory=list)
     unknown_channel: int = 0  # messages whose channel record was lost with a damaged chunk
     bad_batches: int = 0  # batch records that did not hold rows (not the recorder's)
+    #: the ``swarmemu`` metadata record does not match its digest: its scenario (the
+    #: promise, the metrics' parameters) is not the run's for sure
+    meta_damaged: bool = False
 
     @property
     def complete(self) -> bool:
@@ -56,9 +59,11 @@ class McapContent:
         if self.complete:
             return None
         return {
-            "bytes_skipped": sum(d.length for d in self.damage),
+            # (the damaged metadata was read, not skipped: its gap says where it is)
+            "bytes_skipped": sum(d.length for d in self.damage if d.what != "damaged metadata"),
             "chunks_skipped": sum(1 for d in self.damage if d.what == "damaged chunk"),
             "truncated_tail": any(d.what == "truncated tail" for d in self.damage),
+            "metadata_damaged": self.meta_damaged,
             "messages_without_channel": self.unknown_channel,
             "unreadable_batches": self.bad_batches,
             "gaps": [{"what": d.what, "offset": d.offset, "bytes": d.length,
@@ -176,6 +181,11 @@ def read(path: Path) -> McapContent:
         for rec in records:
             if isinstance(rec, Metadata) and rec.name == "swarmemu":
                 out.meta = dict(rec.metadata)
+                said = out.meta.get(META_DIGEST)  # (logs before 25 Dec carry none)
+                if said is not None and said != meta_digest(out.meta):
+                    out.meta_damaged = True
+                    out.damage.append(Damage(pos, end - pos, "damaged metadata",
+                                             after_s=last_t, before_s=last_t))
             elif isinstance(rec, Channel):
                 channels[rec.id] = (rec.topic, rec.metadata.get("type", ""))
             elif isinstance(rec, Message):

@@ -36,8 +36,10 @@ from emulator.config import Scenario
 from emulator.keys import Keys
 from emulator.logformat import (
     LOG_FORMAT,
+    META_DIGEST,
     RECORD_TYPES,
     LogClock,
+    meta_digest,
     LogTransform,
     batch_record,
     batch_schema,
@@ -108,11 +110,13 @@ class McapRecorder:
         self.writer = Writer(self._file, compression=COMPRESSION[scenario.record.compression],
                              chunk_size=CHUNK_BYTES)
         self.writer.start(profile="", library=f"swarmemu/{__version__}")
-        self.writer.add_metadata("swarmemu", {
+        meta = {
             "version": __version__, "run_id": run_id, "seed": str(scenario.run.seed),
             "scenario": json.dumps(scenario.to_dict()), "created_unix_s": f"{time.time():.3f}",
             "log_format": LOG_FORMAT,
-        })
+        }
+        meta[META_DIGEST] = meta_digest(meta)  # the record has no CRC of its own
+        self.writer.add_metadata("swarmemu", meta)
         # header and metadata on disk at once: a recorder killed in its first second still
         # leaves a readable (empty) log, not a file without its magic bytes
         self.writer.flush()

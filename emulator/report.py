@@ -314,6 +314,8 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
                                                          "chunk(s) skipped"]
         if damage["truncated_tail"]:
             lost.append("truncated log")
+        if damage["metadata_damaged"]:  # the scenario read may not be the run's
+            lost.append("its scenario metadata damaged")
         source = f"mcap ({', '.join(lost) or 'damaged'})"
     report = builder.result(source, log_damaged=damage is not None)
     report["log_complete"] = complete

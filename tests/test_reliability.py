@@ -767,6 +767,30 @@ def test_row12_damaged_mcap_chunk_is_skipped_and_the_loss_reported(
     assert report["sim_duration_s"] == pytest.approx(33.0)
 
 
+def test_row12_a_bit_flipped_in_the_scenario_metadata_is_damage_not_a_new_promise(
+        tmp_path: Path, reference: dict[str, Any]) -> None:
+    """A review: the ``swarmemu`` metadata record has no CRC (chunks do); one bit turned
+    ``"rate_hz": 2.0`` into 3.0, and the report said log_complete true and judged the
+    clean run degraded against a 3 Hz promise."""
+    data = bytearray(Path(reference["mcap"]).read_bytes())
+    at = data.find(b'"rate_hz": 2.0', 0, 20_000)
+    assert at > 0
+    data[at + len(b'"rate_hz": ')] ^= 1  # "2" -> "3"
+    damaged = tmp_path / "run.mcap"
+    damaged.write_bytes(bytes(data))
+    r = _cli("report", str(damaged), "--json")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["log_complete"] is False and report["log_damage"]["metadata_damaged"] is True
+    assert report["log_damage"]["bytes_skipped"] == 0  # read, not skipped: untrusted
+    assert [g["what"] for g in report["log_damage"]["gaps"]] == ["damaged metadata"]
+    assert "its scenario metadata damaged" in report["report_source"]
+    assert report["fidelity"]["verdict"] == "unknown"
+    assert report["truth_frames"] == FRAMES  # every frame is still there
+    intact = _cli("report", reference["mcap"], "--json")
+    assert json.loads(intact.stdout)["log_damage"] is None  # the digest holds on the original
+
+
 # --- row 13: errors name the key the user set ------------------------------------------------
 def test_row13_errors_name_the_key_the_user_set(tmp_path: Path) -> None:
     scen = str(SCENARIOS / "thesis_exchange.toml")
