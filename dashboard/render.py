@@ -393,7 +393,7 @@ class OrderChart:
             t.append(f"  (not swarming yet; phase {s.phase or '?'})", style="dim")
             return t
         psi = s.psi_now if s.psi_now is not None else s.psi_series[-1]
-        t.append(f"psi {psi:.2f}", style="bold")
+        t.append(f"psi {_fmt(psi, '.2f')}", style="bold")  # (None: frames missed)
         t.append(f"  mu {_fmt(s.mu, '.2f')}  t* {_fmt(s.t_star_s, '.0f')} s")
         return t
 
@@ -403,7 +403,9 @@ class OrderChart:
         chart_rows = max(height - 1, 1)
         label_w = 4
         series = self.snapshot.psi_series[-max(width - label_w, 1):]
-        levels = [max(0.0, min(1.0, v)) * chart_rows * 8 for v in series]
+        # a missing sample (None: its frames never came) is a blank column
+        levels = [0.0 if v is None else max(0.0, min(1.0, v)) * chart_rows * 8
+                  for v in series]
         for r in range(chart_rows):
             base = (chart_rows - 1 - r) * 8  # eighths below this row
             label = "1.0 " if r == 0 else ("0.0 " if r == chart_rows - 1 else "    ")

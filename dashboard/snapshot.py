@@ -189,7 +189,7 @@ class Snapshot:
     netem stats) or ``none``."""
     d_p_m: float | None
     obstacles: tuple[Obstacle, ...]
-    psi_series: tuple[float, ...]
+    psi_series: tuple[float | None, ...]  # None: a sample whose frames never came
     """Order psi sampled at 1 Hz of sim time since swarming started (the tail kept)."""
     psi_now: float | None
     """Order of the latest truth while swarming; None before."""

@@ -35,10 +35,11 @@ def _mean(values: Sequence[float]) -> float | None:
     return sum(values) / len(values) if values else None
 
 
-def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tuple[float, float]],
+def fault_entries(fault_events: Sequence[Mapping[str, Any]],
+                  order: Sequence[tuple[float, float | None]],
                   collisions: Sequence[tuple[float, int]], groups: Sequence[tuple[float, int]],
                   lost: Sequence[tuple[float, int]], last_t: float) -> list[dict[str, Any]]:
-    """``order``: (absolute sim time, psi) at 1 Hz; ``collisions``: (t, new contacts);
+    """``order``: (absolute sim time, psi or None: missing) at 1 Hz; ``collisions``: (t, new contacts);
     ``groups``: (t, groups); ``lost``: (t, agent id); ``last_t``: the run's last frame."""
     starts: dict[int, Mapping[str, Any]] = {}
     ends: dict[int, float] = {}
@@ -58,9 +59,11 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tup
         stop = end if end is not None else last_t
         ref = start if (d["kind"] == "crash" or end is None) else end
         t_after = min(ref + AFTER_S, last_t)
-        before_samples = [p for t, p in order if start - BEFORE_S - 1e-9 <= t < start - 1e-9]
+        before_samples = [p for t, p in order if start - BEFORE_S - 1e-9 <= t < start - 1e-9
+                          and p is not None]
         before = _mean(before_samples)
-        during = [p for t, p in order if start - 1e-9 <= t <= stop + AFTER_S + 1e-9]
+        during = [p for t, p in order if start - 1e-9 <= t <= stop + AFTER_S + 1e-9
+                  and p is not None]
         recovered: bool | None = None
         recovery_s: float | None = None
         if before is not None:
@@ -71,7 +74,8 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tup
                 held = [p for t, p in series[i:] if t <= t0 + HOLD_S + 1e-9]
                 if series[-1][0] < t0 + HOLD_S - 1e-9:
                     break  # not enough run left to hold
-                if all(p >= level for p in held):
+                # (a missing sample, None, holds nothing: the log lost its frames)
+                if all(p is not None and p >= level for p in held):
                     recovered, recovery_s = True, t0 - ref
                     break
         g_after = [g for t, g in groups if t <= t_after + 1e-9]
@@ -86,8 +90,8 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tup
             # fewer than 10 when swarming began less than 10 s before the fault (a review)
             "order_before_samples": len(before_samples),
             "order_min": min(during) if during else None,
-            "order_after": _mean([p for t, p in order
-                                  if t_after - HOLD_S - 1e-9 <= t <= t_after + 1e-9]),
+            "order_after": _mean([p for t, p in order if p is not None
+                                  and t_after - HOLD_S - 1e-9 <= t <= t_after + 1e-9]),
             "recovered": recovered, "recovery_s": recovery_s,
             "groups_after": g_after[-1] if g_after else None,
             "collisions_during": sum(c for t, c in collisions if start - 1e-9 <= t <= stop + 1e-9),

@@ -21,6 +21,10 @@ from emulator.mission import SWARMING_PHASE
 
 #: psi samples averaged into mu (thesis eq. 5.3: the last 100 s at 1 Hz)
 MU_WINDOW = 100
+#: how far before a 1 Hz sample time its frame may be, when the log misses the frames in
+#: between, for the sample to hold it: three sample periods (a frame or a few seconds
+#: lost are held, as the report always did); older, the sample is missing
+HOLD_MAX_S = 3.0
 
 
 def order_parameter(headings: ArrayLike) -> float:
@@ -48,28 +52,39 @@ def headings(f: Any, of_motion: bool = False) -> Sequence[float]:
     return np.where(moving, np.arctan2(vy, vx), np.asarray(f.yaw, dtype=float)).tolist()
 
 
-def steady_state(psi: Sequence[float], window: int = 100) -> float:
-    """True mean of the last ``window`` samples (mu, eq. 5.3 corrected)."""
-    tail = np.asarray(psi[-window:], dtype=float)
-    return float(tail.mean()) if tail.size else 0.0
+def steady_state(psi: Sequence[float | None], window: int = 100) -> float | None:
+    """True mean of the last ``window`` samples (mu, eq. 5.3 corrected). A missing sample
+    (None: the log lost the frames around it, :class:`OrderSampler`) is left out of the
+    mean; None when the window holds no sample at all."""
+    tail = np.asarray([p for p in psi[-window:] if p is not None], dtype=float)
+    if tail.size:
+        return float(tail.mean())
+    return None if psi else 0.0
 
 
-def thesis_steady_state(psi: Sequence[float], window: int = 100) -> float | None:
+def thesis_steady_state(psi: Sequence[float | None], window: int = 100) -> float | None:
     """The thesis's own formula: the sum of the last ``window + 1`` samples divided by
     ``window`` (why it reports 1.0097). Reported beside the true mean, never instead.
     None for fewer than ``window + 1`` samples (a run under 100 s of swarming), where the
-    formula is not defined (a review: 60 s gave 0.47 beside mu 0.77)."""
-    if len(psi) < window + 1:
+    formula is not defined (a review: 60 s gave 0.47 beside mu 0.77), and when one of
+    them is missing (a sum of what is not there)."""
+    if len(psi) < window + 1 or any(p is None for p in psi[-(window + 1):]):
         return None
     return float(np.sum(np.asarray(psi[-(window + 1):], dtype=float)) / window)
 
 
-def settling_time(psi: Sequence[float], mu: float, dt_s: float = 1.0,
-                  fraction: float = 0.95) -> float:
+def settling_time(psi: Sequence[float | None], mu: float, dt_s: float = 1.0,
+                  fraction: float = 0.95) -> float | None:
     """t*: the time from which psi stays >= fraction * mu to the end (sample k at k*dt_s);
-    0 if every sample is; else the time just after the last sample below."""
-    below = np.nonzero(np.asarray(psi, dtype=float) < fraction * mu)[0]
-    return 0.0 if below.size == 0 else float((below[-1] + 1) * dt_s)
+    0 if every sample is; else the time just after the last sample below. None when a
+    sample after the last one below is missing (None): the crossing may be in what the
+    log lost (a review: a 39 s gap held its last psi, and t* read 110 s for 96 s)."""
+    values = np.asarray([np.nan if p is None else p for p in psi], dtype=float)
+    below = np.nonzero(values < fraction * mu)[0]
+    last_below = int(below[-1]) if below.size else -1
+    if np.isnan(values[last_below + 1:]).any():
+        return None
+    return 0.0 if below.size == 0 else float((last_below + 1) * dt_s)
 
 
 def pairwise_distances(xy: ArrayLike) -> np.ndarray:
@@ -149,7 +164,9 @@ class OrderSampler:
 
     Sample k, at ``start_t + k`` s, is the order of the latest frame at or before that
     time: when frames are missing around a sample time, the sample holds the previous
-    frame, never a later one. A frame is in the series while its phase is swarming, and
+    frame, never a later one, if that frame is at most :data:`HOLD_MAX_S` older than the
+    sample time; past that the sample is missing (None: a log that lost seconds of frames
+    has no order for them, rather than its last one held). A frame is in the series while its phase is swarming, and
     also (with ``duration_s``) up to ``start_t + duration_s``, the frame where ``stop``
     takes effect, so 240 s of swarming give 241 samples. A frame older than the newest one
     taken (in any phase) changes nothing. ``keep`` bounds the samples kept (the oldest
@@ -159,7 +176,7 @@ class OrderSampler:
         self.duration_s = duration_s
         self.start_t: float | None = None
         self.trimmed = 0
-        self.samples: deque[float] = deque(maxlen=keep)
+        self.samples: deque[float | None] = deque(maxlen=keep)
         self._next = 0
         self._newest_t: float | None = None  # of any frame taken
         self._last_t: float | None = None  # of the last frame in the series
@@ -198,17 +215,22 @@ class OrderSampler:
         if self.start_t is None:
             self.start_t = t
         while self.start_t + self._next <= t + 1e-9:
-            held = self._last_t is not None and self.start_t + self._next < t - 1e-9
+            at = self.start_t + self._next
+            held = self._last_t is not None and at < t - 1e-9
             if self.samples.maxlen is not None and len(self.samples) == self.samples.maxlen:
                 self.trimmed += 1
-            self.samples.append(order_parameter(self._last_yaw if held else yaw))
+            if held and self._last_t is not None and at - self._last_t > HOLD_MAX_S + 1e-9:
+                self.samples.append(None)  # the frames around it are not in the log
+            else:
+                self.samples.append(order_parameter(self._last_yaw if held else yaw))
             self._next += 1
         self._last_t, self._last_yaw = t, yaw
         return True
 
     @property
-    def series(self) -> list[list[float]]:
-        """[[t since the start of swarming (s), psi], ...] of the samples kept."""
+    def series(self) -> list[list[float | None]]:
+        """[[t since the start of swarming (s), psi], ...] of the samples kept (psi None
+        where the frames around the sample time are missing)."""
         return [[float(self.trimmed + i), p] for i, p in enumerate(self.samples)]
 
     def steady_state(self) -> float | None:
@@ -216,11 +238,13 @@ class OrderSampler:
         return steady_state(list(self.samples), MU_WINDOW) if self.samples else None
 
     def settling_time_s(self) -> float | None:
-        """t* of the series so far (None before the first sample)."""
+        """t* of the series so far (None before the first sample, or when the crossing
+        may be among missing samples)."""
         mu = self.steady_state()
         if mu is None:
             return None
-        return settling_time(list(self.samples), mu) + self.trimmed
+        t_star = settling_time(list(self.samples), mu)
+        return None if t_star is None else t_star + self.trimmed
 
 
 @dataclass
@@ -261,8 +285,8 @@ class RunMetrics:
             self.gaps.append([seen + 1, frames - 1])
 
     @property
-    def order_series(self) -> list[list[float]]:
-        """[[t since the start of swarming (s), psi], ...] at 1 Hz."""
+    def order_series(self) -> list[list[float | None]]:
+        """[[t since the start of swarming (s), psi or None (missing)], ...] at 1 Hz."""
         return self.order.series
 
     def add(self, f: TruthFrame) -> None:

@@ -17,7 +17,8 @@ def order_plot(report: dict[str, Any], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
     if series:
         t = [s[0] for s in series]
-        psi = [s[1] for s in series]
+        # a missing sample (null: the log lost its frames) breaks the line, drawn as nothing
+        psi = [float("nan") if s[1] is None else s[1] for s in series]
         ax.plot(t, psi, color="tab:blue", lw=1.4, label=r"order $\psi$")
         mu = report.get("order_steady_state") or 0.0
         ax.axhline(mu, color="tab:green", ls="--", lw=1,

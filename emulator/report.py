@@ -148,6 +148,7 @@ class ReportBuilder:
     def _faults(self) -> list[dict[str, Any]]:
         t0 = self.metrics.result_start_s()
         order = [(t0 + t, p) for t, p in self.metrics.order_series] if t0 is not None else []
+        # (p None: a sample the log lost the frames of; faultreport leaves it unjudged)
         return fault_entries(self.fault_events, order, self.collision_times, self.groups_1hz,
                              self.lost_times, self.metrics.last_t)
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import struct
 
@@ -218,6 +219,33 @@ def test_order_series_zero_order_hold_over_missing_frames() -> None:
     assert psi[12] == pytest.approx(1.0, abs=1e-12)
     assert psi[13] == pytest.approx(1.0, abs=1e-12)
     assert psi[14] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_order_over_seconds_of_missing_frames_is_missing_not_held() -> None:
+    """A review: a log that lost 39 s of frames held the last psi through the gap, and
+    t* (inside the gap) read as the first sample after it. Samples more than HOLD_MAX_S
+    after the last frame are None; t* is None when the crossing may be among them."""
+    m = RunMetrics(link_range_m=10.8, collision_distance_m=0.5)
+    aligned, opposite = [0.0, 0.0], [0.0, math.pi]
+    for k in range(0, 601):  # swarming from 0 s: opposite until 30 s, aligned after
+        if 200 <= k <= 399:  # frames 20.0 .. 39.9 s lost
+            continue
+        m.add(frame(k, opposite if k < 300 else aligned))
+    psi = [p for _, p in m.order_series]
+    assert len(psi) == 61 and psi[19] == pytest.approx(0.0, abs=1e-12)
+    # 20 .. 22 s hold the frame at 19.9 s (0.1 .. 2.1 s older); 23 .. 39 s are missing
+    assert psi[20] == psi[21] == psi[22] == pytest.approx(0.0, abs=1e-12)
+    assert psi[23:40] == [None] * 17 and psi[40] == pytest.approx(1.0, abs=1e-12)
+    r = m.result()
+    assert r["settling_time_s"] is None  # it crossed at 30 s: in what the log lost
+    assert r["order_steady_state"] == pytest.approx(21 / 44)  # over the 44 samples there are
+    assert r["order_steady_state_thesis_formula"] is None
+    assert json.loads(json.dumps(r["order_series"]))[23] == [23.0, None]  # null in JSON
+    assert m.order.settling_time_s() is None
+    # with the crossing before the gap, t* stands: every sample after it is known
+    assert settling_time([0.0, 1.0, None, 1.0], 1.0) is None
+    assert settling_time([0.0, None, 0.0, 1.0, 1.0], 1.0) == 3.0
+    assert steady_state([None, None]) is None and steady_state([None, 0.5]) == 0.5
 
 
 def test_order_series_full_run_reproduces_golden_step() -> None:
@@ -445,3 +473,19 @@ def test_order_of_motion_is_over_the_directions_of_travel() -> None:
         pytest.approx([0.0, math.pi])  # at rest: its yaw (0)
     assert headings(two(0, (0.5, 2.0), ((0.0, 0.04), (0.0, 0.05))), of_motion=True) == \
         pytest.approx([0.5, math.pi / 2])  # under AT_REST_MPS: the yaw; at it: the motion
+
+
+def test_a_fault_entry_leaves_missing_order_samples_unjudged() -> None:
+    """Missing samples (None, frames the log lost) neither count in a fault's means nor
+    hold a recovery: psi 1.0 known at 33-35 s and 44-59 s, missing at 36-43 s."""
+    from emulator.faultreport import fault_entries
+
+    order = [(float(t), None if 36 <= t <= 43 else 1.0 if t < 20 or t >= 33 else 0.5)
+             for t in range(0, 60)]
+    events = [{"fault": 0, "phase": "start", "kind": "freeze", "targets": [1], "t": 20.0},
+              {"fault": 0, "phase": "end", "kind": "freeze", "targets": [1], "t": 30.0}]
+    (e,) = fault_entries(events, order, [], [], [], last_t=59.0)
+    assert (e["order_before"], e["order_min"]) == (1.0, 0.5)
+    # 10 s held from 33 s would cross the missing 36-43 s: the first hold is from 44 s
+    assert e["recovered"] is True and e["recovery_s"] == 14.0
+    assert e["order_after"] == 1.0  # over 50-60 s, all known
