@@ -37,6 +37,10 @@ class Damage:
     what: str  # "damaged chunk", "unreadable bytes", "truncated tail", "damaged metadata"
     after_s: float | None = None  # sim time of the last intact message before it
     before_s: float | None = None  # ... and of the first intact one after it
+    #: chunks that started in it: from the file's chunk index when its summary is intact,
+    #: else 1 for a gap that starts at a chunk's opcode (the chunks a span of garbage
+    #: swallowed cannot be told without the index)
+    chunks: int = 0
 
 
 @dataclass
@@ -61,13 +65,14 @@ class McapContent:
         return {
             # (the damaged metadata was read, not skipped: its gap says where it is)
             "bytes_skipped": sum(d.length for d in self.damage if d.what != "damaged metadata"),
-            "chunks_skipped": sum(1 for d in self.damage if d.what == "damaged chunk"),
+            "chunks_skipped": sum(d.chunks for d in self.damage),
             "truncated_tail": any(d.what == "truncated tail" for d in self.damage),
             "metadata_damaged": self.meta_damaged,
             "messages_without_channel": self.unknown_channel,
             "unreadable_batches": self.bad_batches,
             "gaps": [{"what": d.what, "offset": d.offset, "bytes": d.length,
-                      "sim_from_s": d.after_s, "sim_to_s": d.before_s} for d in self.damage],
+                      "chunks": d.chunks, "sim_from_s": d.after_s, "sim_to_s": d.before_s}
+                     for d in self.damage],
         }
 
 
@@ -138,6 +143,36 @@ def _data_end(data: bytes, pos: int) -> int | None:
     return end
 
 
+def _indexed_chunks(data: bytes) -> list[int] | None:
+    """The start offsets of every chunk, from the summary's chunk index records, when the
+    file's footer and summary are intact (None otherwise)."""
+    at = len(data) - len(MAGIC) - _FOOTER_BYTES
+    if at <= len(MAGIC) or not data.endswith(MAGIC) or data[at] != Opcode.FOOTER:
+        return None
+    (summary_start,) = struct.unpack_from("<Q", data, at + 9)
+    if not len(MAGIC) < summary_start < at:
+        return None
+    out, pos = [], summary_start
+    while pos < at:
+        if pos + 9 > at:
+            return None
+        op = data[pos]
+        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        end = pos + 9 + length
+        if op not in _KNOWN or end > at:
+            return None
+        if op == Opcode.CHUNK_INDEX:
+            if length < 24:
+                return None
+            # message_start_time u64, message_end_time u64, chunk_start_offset u64, ...
+            (start,) = struct.unpack_from("<Q", data, pos + 9 + 16)
+            if not len(MAGIC) <= start < summary_start:
+                return None
+            out.append(start)
+        pos = end
+    return out
+
+
 def read(path: Path) -> McapContent:
     try:
         data = Path(path).read_bytes()
@@ -197,6 +232,16 @@ def read(path: Path) -> McapContent:
         pos = end
     if not footer and not any(d.what == "truncated tail" for d in out.damage):
         out.damage.append(Damage(pos, len(data) - pos, "truncated tail", after_s=last_t))
+    # the chunks each gap swallowed (a review: 300 kB zeroed across 5 chunks read
+    # chunks_skipped 0, the damage not starting at a chunk's first byte)
+    starts = _indexed_chunks(data) if out.damage else None
+    for d in out.damage:
+        if d.what == "damaged metadata":
+            continue
+        if starts is not None:
+            d.chunks = sum(1 for c in starts if d.offset <= c < d.offset + d.length)
+        else:
+            d.chunks = int(d.what == "damaged chunk")
     # channels may be defined after their first use (the summary section repeats them)
     for cid, _t, raw in messages:
         if cid not in channels:

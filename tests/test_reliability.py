@@ -791,6 +791,47 @@ def test_row12_a_bit_flipped_in_the_scenario_metadata_is_damage_not_a_new_promis
     assert json.loads(intact.stdout)["log_damage"] is None  # the digest holds on the original
 
 
+def _chunk_starts(data: bytes) -> list[tuple[int, int]]:
+    chunks, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        if op == 0x06:
+            chunks.append((pos, length))
+        if op == 0x0F or length <= 0:  # footer
+            break
+        pos += 9 + length
+    return chunks
+
+
+def test_row12_chunks_swallowed_by_garbage_are_counted(tmp_path: Path,
+                                                      reference: dict[str, Any]) -> None:
+    """A review: damage that did not start on a chunk's opcode byte read chunks_skipped 0
+    (a chunk's opcode zeroed lost 13 frames; 300 kB zeroed lost 5 chunks)."""
+    data = bytearray(Path(reference["mcap"]).read_bytes())
+    chunks = _chunk_starts(bytes(data))
+    assert len(chunks) >= 4
+    one = bytearray(data)
+    one[chunks[1][0]] = 0  # the opcode of the second chunk
+    (tmp_path / "one.mcap").write_bytes(bytes(one))
+    # from the middle of chunk 0 to the middle of chunk 2: chunks 1 and 2 start in it
+    a = chunks[0][0] + chunks[0][1] // 2
+    b = chunks[2][0] + chunks[2][1] // 2
+    span = bytearray(data)
+    span[a:b] = bytes(b - a)
+    (tmp_path / "span.mcap").write_bytes(bytes(span))
+    got = {}
+    for name in ("one", "span"):
+        r = _cli("report", str(tmp_path / f"{name}.mcap"), "--json")
+        assert r.returncode == 0, r.stderr
+        got[name] = json.loads(r.stdout)
+    assert got["one"]["log_damage"]["chunks_skipped"] == 1
+    # chunk 0 is cut too: the gap opens at its start, and chunks 1 and 2 start inside it
+    assert got["span"]["log_damage"]["chunks_skipped"] == 3
+    assert "3 damaged chunk(s) skipped" in got["span"]["report_source"]
+    assert sum(g["chunks"] for g in got["span"]["log_damage"]["gaps"]) == 3
+    assert got["span"]["truth_frames"] < got["one"]["truth_frames"] < FRAMES
+
+
 # --- row 13: errors name the key the user set ------------------------------------------------
 def test_row13_errors_name_the_key_the_user_set(tmp_path: Path) -> None:
     scen = str(SCENARIOS / "thesis_exchange.toml")
