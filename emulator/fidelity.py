@@ -46,8 +46,17 @@ JITTER_SPAN = {"uniform": 1.0, "normal": 4.0, "pareto": 4.0, "paretonormal": 4.0
 #: time resolution of the latency and age histograms (s): 1 us
 RESOLUTION_S = 1e-6
 PERCENTILES = (5, 50, 95, 99)
-#: duplicate filter: sequence numbers remembered per (receiver, source)
+#: duplicate filter: transmissions (seq, on-air time) remembered per (receiver, source)
 SEEN_KEEP = 256
+
+
+def _prune(seen: set[tuple[int, float]]) -> None:
+    """Keep the :data:`SEEN_KEEP` latest transmissions (by on-air time): copies of one
+    pose arrive close together."""
+    if len(seen) > 2 * SEEN_KEEP:
+        keep = sorted(seen, key=lambda q: q[1])[-SEEN_KEEP:]
+        seen.clear()
+        seen.update(keep)
 
 
 @dataclass(frozen=True)
@@ -180,8 +189,10 @@ def _values_percentiles(values: list[float]) -> dict[str, float]:
 class FidelityAccumulator:
     promise: Promise
     _pair_counts: Counter[tuple[int, int]] = field(default_factory=Counter)
-    # receiver -> src -> the recent seqs it had
-    _seen: dict[int, dict[int, set[int]]] = field(default_factory=dict)
+    # receiver -> src -> the recent transmissions it had, as (seq, on-air time): a
+    # restarted sender numbers from 0 again, so a seq alone names a transmission only
+    # within one process (a review: the new process's poses were dropped as duplicates)
+    _seen: dict[int, dict[int, set[tuple[int, float]]]] = field(default_factory=dict)
     _latency: Counter[int] = field(default_factory=Counter)
     _ages: Counter[int] = field(default_factory=Counter)
     _late: dict[int, int] = field(default_factory=dict)
@@ -214,12 +225,11 @@ class FidelityAccumulator:
 
     def add_delivery(self, d: Delivery) -> None:
         seen = self._seen.setdefault(d.receiver, {}).setdefault(d.src, set())
-        if d.seq in seen:  # a duplicate copy: the pose was already had
+        key = (d.seq, d.t_sent)
+        if key in seen:  # a duplicate copy: the pose was already had
             return
-        seen.add(d.seq)
-        if len(seen) > 2 * SEEN_KEEP:  # copies of one pose arrive close together
-            newest = max(seen)
-            seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
+        seen.add(key)
+        _prune(seen)
         self.deliveries += 1
         judged = not self._silenced or self._judged(d.src, d.receiver, d.t_used)
         (self._latency if judged else self._latency_not_judged)[_key(d.t_used - d.t_sent)] += 1
@@ -245,15 +255,15 @@ class FidelityAccumulator:
         new = 0
         for src, seq, tx in zip(srcs, seqs, sent, strict=False):
             seen = seen_of.get(src)
+            key = (seq, tx)
             if seen is None:
-                seen = seen_of[src] = {seq}
-            elif seq in seen:  # a duplicate copy: the pose was already had
+                seen = seen_of[src] = {key}
+            elif key in seen:  # a duplicate copy: the pose was already had
                 continue
             else:
-                seen.add(seq)
+                seen.add(key)
                 if len(seen) > 2 * SEEN_KEEP:
-                    newest = max(seen)
-                    seen.difference_update([q for q in seen if q < newest - SEEN_KEEP])
+                    _prune(seen)
             new += 1
             # round() of a float: an int
             (latency if not silenced or self._judged(src, receiver, t_used) else apart)[

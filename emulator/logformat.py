@@ -658,7 +658,8 @@ class Delivery:
 
 def deliveries(records: Iterable[tuple[str, str, dict[str, Any]]]) -> Iterator[Delivery]:
     """Every delivery in the log's ``rx`` records, in log order (a repeated
-    ``(src, seq, receiver)`` is a duplicate netem made)."""
+    ``(src, seq, receiver)`` with the same on-air time ``tx_s`` is a duplicate netem
+    made; after a ``restart`` fault a sender's seqs start again at 0)."""
     for _topic, type_name, obj in records:
         if type_name != "rx":
             continue

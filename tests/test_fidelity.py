@@ -473,3 +473,20 @@ def test_a_window_too_short_for_a_pose_is_not_judged_ok() -> None:
     assert any("too short for a pose on a link at 2 Hz" in r for r in f["reasons"])
     whole = assess(promise(window_s=(10.0, 10.5)), exchange(end_s=11.0), steps())
     assert whole["verdict"] == "ok"  # half a second: one pose a link is due, and came
+
+
+def test_a_restarted_senders_poses_are_not_taken_for_duplicates() -> None:
+    """A review: after a `restart` fault the new process numbers its poses from 0 again,
+    and the receivers' duplicate filter (by seq) dropped them: no latency, no rate. A
+    transmission is its (seq, on-air time); a netem duplicate repeats both."""
+    first = [Delivery(1, 0, q, 0.5 * q, 0.5 * q + 0.1) for q in range(10)]
+    again = [Delivery(1, 0, q, 10.0 + 0.5 * q, 10.0 + 0.5 * q + 0.1) for q in range(10)]
+    dup = [Delivery(1, 0, 3, 11.5, 11.7)]  # a second copy of the new process's seq 3
+    f = assess(promise(window_s=(0.0, 20.0)), first + again + dup, [])
+    assert f["exchange"]["poses_used"] == 20
+    from emulator.fidelity import FidelityAccumulator
+
+    acc = FidelityAccumulator(promise(window_s=(0.0, 20.0)))
+    for d in first + again + dup:  # the per-step path the report takes from the refs
+        acc.add_deliveries(d.receiver, [d.src], [d.seq], [d.t_sent], d.t_used)
+    assert acc.deliveries == 20
