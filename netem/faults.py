@@ -110,13 +110,7 @@ class NetemFaults:
         """Start/stop what netem faults do at the frame of ``truth`` (its k and t)."""
         k, t = truth.k, truth.t
         self.k = k
-        while True:
-            try:
-                spec = self.live.get_nowait()
-            except queue.Empty:
-                break
-            if all(f.fault_id != spec.fault_id for f in self.schedule.faults):
-                self.schedule.add(spec)
+        self._take_live()
         # overlapping partitions: the one started last is in force (a tie: the later one)
         parts = sorted(self.schedule.active(k, ("partition",)),
                        key=lambda f: (f.start_k(self.frame_s), f.fault_id))
@@ -213,9 +207,24 @@ class NetemFaults:
                 kept.append(d)
         return kept
 
+    def _take_live(self) -> None:
+        """Live faults the world announced, into the schedule."""
+        while True:
+            try:
+                spec = self.live.get_nowait()
+            except queue.Empty:
+                break
+            if all(f.fault_id != spec.fault_id for f in self.schedule.faults):
+                self.schedule.add(spec)
+
     def may_send(self, agent: int, k: int) -> bool:
         """False when the agent's transmitter is muted in frame ``k`` (the frame its ref
         answers)."""
+        if not self.live.empty():
+            # the world's start event comes before the frame's odometry, so before the
+            # ref it answers; the truth of that frame may not (realtime drops a truth under
+            # load): a review saw a live mute=tx let frame k's pose through
+            self._take_live()
         if any(f.mute in ("tx", "both") for f in self._radio(agent, k)):
             self.counts["fault_muted_tx"] += 1
             return False
