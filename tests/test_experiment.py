@@ -229,6 +229,69 @@ def test_results_csv_and_summary_from_synthetic_reports(tmp_path: Path) -> None:
     assert (row.status, row.error) == ("failed", "swarmemu run exited with status 2")
 
 
+class _Fake(executors.Executor):
+    """Stands for the runs: records the tasks it is given, and ends each with ``ok`` after
+    writing a complete report, except the runs in ``die`` (as if the experiment had died
+    between their report and their outcome.json: nothing comes back)."""
+
+    def __init__(self, die: set[tuple[str, int]]) -> None:
+        self.die, self.tasks = die, []  # type: ignore[var-annotated]
+
+    def run(self, tasks, out_dir_of, stop):  # type: ignore[no-untyped-def]
+        for t in tasks:
+            self.tasks.append((t.cell, t.seed))
+            rd = out_dir_of(t)
+            rd.mkdir(parents=True, exist_ok=True)
+            (rd / "scenario.json").write_text(json.dumps(t.scenario))
+            (rd / "report.json").write_text(json.dumps(
+                {"completed": True, "interrupted": False, "order_steady_state": 0.5,
+                 "groups_final": 1, "network": {"totals": {"delivery_ratio": 0.5}}}))
+            if (t.cell, t.seed) not in self.die:
+                yield executors.RunOutcome(t.cell, t.seed, "ok", "", 1.0)
+
+
+def test_resume_skips_exactly_the_runs_the_tables_count_ok(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A review: --resume skipped every run whose report.json was complete, the tables read
+    outcome.json; a run that completed as the experiment died (no outcome.json) was skipped
+    by every --resume and `pending` forever, exit status 0; one stopped by run_timeout_s
+    after its report was written stayed `failed`. One rule now (runner.finished), and a
+    finished experiment with runs not in its tables exits 1."""
+    exp, out = _synthetic(tmp_path)
+    c0, c1 = (c.name for c in exp.cells)
+    (runner.run_dir(out, c0, 1) / "outcome.json").unlink()  # died before _record
+    runner._record(runner.run_dir(out, c0, 2), executors.RunOutcome(
+        c0, 2, "failed", "timed out after 20 s (experiment.run_timeout_s)", 20.0))
+    runner._record(runner.run_dir(out, c0, 3), executors.RunOutcome(
+        c0, 3, "interrupted", "not started"))
+    rows = {(r.cell, r.seed): r for r in runner.collect_rows(exp, out)}
+    assert [rows[c0, s].status for s in (1, 2, 3, 4)] == ["pending", "failed", "interrupted", "ok"]
+    assert "--resume runs it again" in rows[c0, 1].error
+    for (cell, seed), r in rows.items():  # the tables' ok is the skip's rule
+        d = exp.cells[cell == c1].scenario_for(seed).to_dict()
+        assert (r.status == "ok") == runner.finished(runner.run_dir(out, cell, seed), d)
+
+    # --resume re-runs the 4 runs that are not ok (c1 seed 4 failed); c0 seed 1 "dies" again
+    fake = _Fake({(c0, 1)})
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    code = runner.run(runner.Options(exp.file, out=out, resume=True, show="quiet"))
+    assert sorted(fake.tasks) == [(c0, 1), (c0, 2), (c0, 3), (c1, 4)]
+    statuses = [r.status for r in runner.collect_rows(exp, out)]
+    assert statuses == ["pending"] + ["ok"] * 7
+    assert code == 1  # not 0: a run is missing from the tables
+    assert "7/8 runs ok, 0 failed, 1 not run;" in capsys.readouterr().out
+    header = json.loads((out / "experiment.json").read_text())
+    assert header["sessions"][-1]["to_run"] == 4 and header["sessions"][-1]["resumed"] == 4
+    assert header["status"]["pending"] == 1 and header["interrupted"] is False
+
+    fake = _Fake(set())  # the next --resume runs it, and the experiment is whole
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    assert runner.run(runner.Options(exp.file, out=out, resume=True, show="quiet")) == 0
+    assert fake.tasks == [(c0, 1)]
+    assert [r.status for r in runner.collect_rows(exp, out)] == ["ok"] * 8
+
+
 def test_an_experiment_refuses_what_every_run_would_refuse_or_redo(tmp_path: Path) -> None:
     """A review: SWARMEMU_SET was applied again by every run, on top of its cell (5 UAVs
     flew where experiment.json said 3), and SWARMEMU_SECURE with --engine inprocess failed

@@ -95,6 +95,27 @@ def _same_scenario(run: Path, scenario: dict[str, Any]) -> bool:
         return False
 
 
+def _outcome(run: Path) -> dict[str, Any] | None:
+    try:
+        o = json.loads((run / "outcome.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return o if isinstance(o, dict) else None
+
+
+def finished(run: Path, scenario: dict[str, Any]) -> bool:
+    """The one rule of a run that is done, which ``--resume`` skips and the tables count
+    as ``ok``: its outcome.json says ok, its report.json says completed (not interrupted)
+    and its scenario.json is the cell's for that seed. Anything else is re-run by
+    ``--resume``. (A review: the skip read report.json alone and the tables outcome.json,
+    so a run that completed as the experiment died, before its outcome.json, was skipped
+    by every --resume and stayed `pending`, exit status 0; and a run stopped by
+    run_timeout_s after its report was written stayed `failed`.)"""
+    o = _outcome(run)
+    return (o is not None and o.get("status") == "ok" and executors.is_complete(run)
+            and _same_scenario(run, scenario))
+
+
 class ProgressView:
     """One rich bar (runs done / total, failures, ETA) on a terminal, else a line per run."""
 
@@ -278,7 +299,7 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
             scenario = cell.scenario_for(seed)
             d = scenario.to_dict()
             rd = run_dir(out, cell.name, seed)
-            if opts.resume and executors.is_complete(rd) and _same_scenario(rd, d):
+            if opts.resume and finished(rd, d):
                 skipped += 1
                 continue
             tasks.append(RunTask(cell.name, seed, f"x{token}-c{cell.index}-s{seed}", d,
@@ -316,13 +337,16 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
                   status={s: sum(r.status == s for r in rows) for s in tables.STATUSES})
     _write_json(header_file, header)
     n_failed = sum(r.status == "failed" for r in rows)
+    n_not_run = sum(r.status in ("interrupted", "pending") for r in rows)
     # the final line, with --quiet too (its help: "no progress bar, only the final line")
     print(f"swarmemu experiment: {exp.name}: {sum(r.status == 'ok' for r in rows)}/{len(rows)} "
-          f"runs ok, {n_failed} failed" + (", interrupted (go on with --resume)" if interrupted else "")
+          f"runs ok, {n_failed} failed" + (f", {n_not_run} not run" if n_not_run else "")
+          + (", interrupted (go on with --resume)" if interrupted else "")
           + f"; {out / 'summary.md'}", flush=True)
     if interrupted:
         return 130
-    return 1 if n_failed else 0
+    # a finished experiment with runs not in its tables did not succeed (a review: exit 0)
+    return 1 if n_failed or n_not_run else 0
 
 
 def _clocks(exp: spec.Experiment) -> str:
@@ -355,10 +379,9 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
     for cell in exp.cells:
         for seed in exp.seeds:
             rd = run_dir(out, cell.name, seed)
-            try:
-                o = json.loads((rd / "outcome.json").read_text())
-            except (OSError, json.JSONDecodeError):
-                o = {"status": "pending", "error": "", "wall_s": None}
+            o = _outcome(rd) or {"status": "pending", "wall_s": None, "error": (
+                "no outcome.json: the experiment ended before it recorded this run; "
+                "--resume runs it again" if (rd / "report.json").exists() else "")}
             status = o.get("status", "pending")
             metrics: dict[str, Any] = {}
             # a run that never got as far as its scenario.json (stopped before it started,
@@ -369,8 +392,8 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
                     and not _same_scenario(rd, cell.scenario_for(seed).to_dict())):
                 # a run of an earlier version of the file (not yet re-run): not this cell's
                 status, o = "pending", {"status": "pending", "error": "", "wall_s": None}
-            if status == "interrupted" and executors.is_complete(rd):
-                status = "ok"  # it finished as the stop came: its report is complete
+            # (a run that finished as the stop came is `ok` in its outcome.json: execute();
+            # an `interrupted` one is re-run by --resume, so it is not `ok` here either)
             if status == "ok":
                 report = executors.read_report(rd)
                 if report is None or not executors.is_complete(rd):
