@@ -92,11 +92,36 @@ def test_variants_cross_the_grid_and_the_header_resolves_every_cell(tmp_path: Pa
      '[grid] "network.loss"[2] = 0: the same value as [0]; accepted: each value once'),
     ('[grid]\n"network.partitions" = [[[0, 1], [2, 3]], [[0, 1], [2, 3]]]\n',
      '[grid] "network.partitions"[1] = [[0, 1], [2, 3]]: the same value as [0]'),
+    # a review: a key given twice was last-wins without a word, and experiment.json's
+    # `set` then named a value no run had
+    ('[experiment.set]\n"network.loss" = 0.5\nnetwork.loss = 0.3\n',
+     '[experiment.set] "network.loss": given twice (as "network.loss" and as network.loss); '
+     'accepted: each key once'),
+    ('[grid]\nnetwork.loss = [0.1]\n"network.loss" = [0.2]\n',
+     '[grid] "network.loss": given twice (as network.loss and as "network.loss")'),
+    ('[[variants]]\nname = "a"\n"network.loss" = 0.5\nnetwork.loss = 0.3\n',
+     '[[variants]] \'a\' "network.loss": given twice (as "network.loss" and as network.loss)'),
+    ('[experiment.set]\n"network.loss" = 0.5\n[grid]\n"network.loss" = [0.1, 0.2]\n',
+     '[grid] "network.loss": also an [experiment.set] key (every run would take the grid\'s '
+     'value); accepted: a key in one of them'),
+    ('[experiment.set]\nnetwork.loss = 0.5\n[[variants]]\nname = "a"\n"network.loss" = 0.3\n',
+     '[[variants]] \'a\' "network.loss": also an [experiment.set] key'),
 ])
 def test_bad_experiment_files_name_the_key(tmp_path: Path, body: str, message: str) -> None:
     with pytest.raises(ConfigError) as e:
         spec.load(write(tmp_path, body))
     assert message in str(e.value)
+
+
+def test_clock_replaces_the_sets_clock_and_conflicts_with_a_variants(tmp_path: Path) -> None:
+    exp = spec.load(write(tmp_path, '[experiment.set]\n"run.clock" = "realtime"\n"swarm.n" = 3\n'),
+                    clock="lockstep")
+    assert exp.fixed == (("swarm.n", 3), ("run.clock", "lockstep"))  # one run.clock, the command's
+    assert exp.header()["set"] == {"swarm.n": 3, "run.clock": "lockstep"}
+    assert exp.cells[0].scenario.run.clock == "lockstep"
+    with pytest.raises(ConfigError, match=r"\[\[variants\]\] 'a' \"run.clock\": conflicts with --clock"):
+        spec.load(write(tmp_path, '[[variants]]\nname = "a"\n"run.clock" = "realtime"\n'),
+                  clock="lockstep")
 
 
 def test_a_cell_that_fails_cross_validation_is_named(tmp_path: Path) -> None:

@@ -178,16 +178,24 @@ def parse_seeds(value: Any, where: str = "experiment.seeds") -> tuple[int, ...]:
 
 
 def flatten(table: Mapping[str, Any], where: str) -> list[tuple[str, Any]]:
-    """``{"network.loss": v}`` and ``{network = {loss = v}}`` both give ``("network.loss", v)``."""
+    """``{"network.loss": v}`` and ``{network = {loss = v}}`` both give ``("network.loss", v)``.
+    Both in one table is refused, naming the two spellings (a review: TOML holds them as
+    two keys, and the last one silently won)."""
     out: list[tuple[str, Any]] = []
+    spelled: dict[str, str] = {}
     for key, value in table.items():
         if key in TOP_LEVEL_KEYS:
-            out.append((key, value))
+            items = [(key, value, key)]
         elif isinstance(value, Mapping) and "." not in key:
-            for sub, v in value.items():
-                out.append((f"{key}.{sub}", v))
+            items = [(f"{key}.{sub}", v, f"{key}.{sub}") for sub, v in value.items()]
         else:
-            out.append((key, value))
+            items = [(key, value, f'"{key}"')]
+        for flat, v, spelling in items:
+            if flat in spelled:
+                raise ConfigError(f"{where} \"{flat}\": given twice (as {spelled[flat]} and as "
+                                  f"{spelling}); accepted: each key once")
+            spelled[flat] = spelling
+            out.append((flat, v))
     for key, _ in out:
         check_key(key, where)
     return out
@@ -409,8 +417,9 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
     if not isinstance(fixed_raw, Mapping):
         raise ConfigError(f"experiment.set: expected a table of scenario keys, got {fixed_raw!r}")
     fixed = flatten(fixed_raw, "[experiment.set]")
-    if clock is not None:
-        fixed.append(("run.clock", clock))
+    set_keys = {k for k, _ in fixed}  # as the file gives them (--clock is not one)
+    if clock is not None:  # the command's clock replaces the file's
+        fixed = [(k, v) for k, v in fixed if k != "run.clock"] + [("run.clock", clock)]
     for key, value in fixed:
         _validate(base, [(key, value)], f"[experiment.set] \"{key}\"", alone=True)
     base_fixed = with_overrides(base, fixed)
@@ -424,6 +433,9 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
             raise ConfigError(f"[grid] \"{key}\": expected a non-empty list of values, got {values!r}")
         if clock is not None and key == "run.clock":
             raise ConfigError("[grid] \"run.clock\": conflicts with --clock")
+        if key in set_keys:  # a review: experiment.json's `set` named a value no run had
+            raise ConfigError(f"[grid] \"{key}\": also an [experiment.set] key (every run "
+                              "would take the grid's value); accepted: a key in one of them")
         seen: dict[str, int] = {}
         for i, v in enumerate(values):
             _validate(base_fixed, [(key, v)], f"[grid] \"{key}\"[{i}] = {v!r}", alone=True)
@@ -435,8 +447,6 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
                                   f"[{seen[same]}]; accepted: each value once")
             seen[same] = i
         grid.append((key, tuple(values)))
-    if len({k for k, _ in grid}) != len(grid):
-        raise ConfigError("[grid]: a key is given twice (as \"a.b\" and as a.b?)")
 
     variants: list[tuple[str, tuple[tuple[str, Any], ...]]] = []
     vraw = doc.get("variants", [])
@@ -454,6 +464,12 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
         for key, value in ov:
             if key in dict(grid):
                 raise ConfigError(f"[[variants]] {vname!r} \"{key}\": also a [grid] key")
+            if key in set_keys:
+                raise ConfigError(f"[[variants]] {vname!r} \"{key}\": also an [experiment.set] "
+                                  "key (every run of the variant would take the variant's "
+                                  "value); accepted: a key in one of them")
+            if clock is not None and key == "run.clock":
+                raise ConfigError(f"[[variants]] {vname!r} \"run.clock\": conflicts with --clock")
             _validate(base_fixed, [(key, value)], f"[[variants]] {vname!r} \"{key}\"",
                       alone=True)
         variants.append((vname, tuple(ov)))
