@@ -352,6 +352,17 @@ def test_two_key_grid_gets_heatmaps_and_per_key_plots(tmp_path: Path) -> None:
     assert "order_steady_state_vs_flocking.k2.png" in names
     assert "order_steady_state_vs_flocking.bias_speed.png" in names
     assert len(names) == 2 * len(exp.metrics) + 1
+    assert plots.heatmap_title(exp, summary, None) == "exp: 2 seeds per cell"
+    # a review: the title said "6 seeds per cell" over cells of 1 and 2 runs (interrupted)
+    short = [r if (r.cell_index, r.seed) not in {(0, 2), (3, 2), (5, 1)}
+             else tables.Row(r.cell, r.cell_index, None, r.grid, r.seed, "pending", {}, None)
+             for r in rows]
+    summary = tables.summarize(short, exp.metrics, 0.9)
+    assert [c["ok"] for c in summary] == [1, 2, 2, 1, 2, 1]
+    assert plots.heatmap_title(exp, summary, None) == (
+        "exp: 1-2 of 2 seeds per cell completed (n in each square)")
+    assert plots.heatmap_title(exp, summary[:1], "v") == "exp [v]: 1 of 2 seeds per cell completed"
+    assert "heatmap.png" in plots.write_all(exp, short, summary, tmp_path / "plots2")
 
 
 def test_every_experiment_file_of_the_project_loads() -> None:

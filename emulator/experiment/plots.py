@@ -134,6 +134,20 @@ def write_all(exp: Experiment, rows: Sequence[Row], summary: Sequence[Mapping[st
     return names
 
 
+def heatmap_title(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str | None) -> str:
+    """What the squares are over: the runs that completed (``ok``) in each cell, out of
+    the seeds asked (a review: "6 seeds per cell" over cells of 1 and 2 runs)."""
+    n = len(exp.seeds)
+    oks = [int(c["ok"]) for c in cells] or [0]
+    lo, hi = min(oks), max(oks)
+    if lo == hi == n:
+        what = f"{n} seeds per cell"
+    else:
+        what = (f"{lo}" if lo == hi else f"{lo}-{hi}") + f" of {n} seeds per cell completed"
+        what += " (n in each square)" if lo != hi else ""
+    return f"{exp.name}" + (f" [{variant}]" if variant else "") + f": {what}"
+
+
 def _heatmap(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str | None,
              folder: Path) -> str:
     (kx, xs), (ky, ys) = exp.grid  # first key across, second key up
@@ -141,9 +155,11 @@ def _heatmap(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str |
              "median mu": np.full((len(ys), len(xs)), np.nan)}
     resolved_x = list(dict.fromkeys(_label(c["grid"][kx]) for c in cells))
     resolved_y = list(dict.fromkeys(_label(c["grid"][ky]) for c in cells))
+    n_ok = np.zeros((len(ys), len(xs)), dtype=int)
     for c in cells:
         i = resolved_y.index(_label(c["grid"][ky]))
         j = resolved_x.index(_label(c["grid"][kx]))
+        n_ok[i, j] = c["ok"]
         rate = c["success_rate"]
         med = c["metrics"][MU]["median"]
         g = list(grids.values())
@@ -155,7 +171,8 @@ def _heatmap(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str |
         for i in range(m.shape[0]):
             for j in range(m.shape[1]):
                 if np.isfinite(m[i, j]):
-                    ax.text(j, i, f"{m[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                    n = f"\nn={n_ok[i, j]}" if len({int(c["ok"]) for c in cells}) > 1 else ""
+                    ax.text(j, i, f"{m[i, j]:.2f}{n}", ha="center", va="center", fontsize=7,
                             color="white" if m[i, j] < 0.6 else "black")
         ax.set_xticks(range(len(resolved_x)), [_wrap(t) for t in resolved_x], fontsize=8)
         ax.set_yticks(range(len(resolved_y)), [_wrap(t) for t in resolved_y], fontsize=8)
@@ -163,8 +180,7 @@ def _heatmap(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str |
         ax.set_ylabel(ky)
         ax.set_title(title, fontsize=10)
         fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.suptitle(f"{exp.name}" + (f" [{variant}]" if variant else "")
-                 + f": {len(exp.seeds)} seeds per cell", fontsize=10)
+    fig.suptitle(heatmap_title(exp, cells, variant), fontsize=10)
     fig.tight_layout()
     name = "heatmap" + (f"_{_safe(variant)}" if variant else "") + ".png"
     fig.savefig(folder / name)
