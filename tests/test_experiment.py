@@ -317,6 +317,27 @@ def test_resume_skips_exactly_the_runs_the_tables_count_ok(
     assert [r.status for r in runner.collect_rows(exp, out)] == ["ok"] * 8
 
 
+def test_a_dask_runs_report_names_its_folder_in_out(tmp_path: Path) -> None:
+    """A review: with --executor dask every report.json's out_dir was the worker's
+    temporary folder, deleted when the task ended. It is the run's folder in OUT now, as
+    with the local executor; where the run ran is `worker` in its outcome.json."""
+    report = {"completed": True, "out_dir": "/tmp/swarmemu-task-bfr56uml/run", "seed": 3}
+    mcap = bytes(range(256)) * 4
+    o = executors.RunOutcome("c00", 3, "ok", "", 2.5, worker="node7:/tmp/swarmemu-task-bfr56uml/run",
+                             files={"report.json": (json.dumps(report, indent=2) + "\n").encode(),
+                                    "run.mcap": mcap, "logs/world.log": b"x\n"})
+    rd = runner.run_dir(tmp_path / "out", "c00", 3)
+    executors._write_files(rd, o)
+    runner._record(rd, o)
+    text = (rd / "report.json").read_text()
+    assert json.loads(text) == {**report, "out_dir": str(rd)}
+    assert text == json.dumps({**report, "out_dir": str(rd)}, indent=2) + "\n"
+    assert (rd / "run.mcap").read_bytes() == mcap and (rd / "logs" / "world.log").read_text() == "x\n"
+    assert json.loads((rd / "outcome.json").read_text()) == {
+        "status": "ok", "error": "", "wall_s": 2.5, "worker": "node7:/tmp/swarmemu-task-bfr56uml/run"}
+    assert executors._moved_report(b"{not json", rd) == b"{not json"  # kept as it came
+
+
 def test_an_experiment_refuses_what_every_run_would_refuse_or_redo(tmp_path: Path) -> None:
     """A review: SWARMEMU_SET was applied again by every run, on top of its cell (5 UAVs
     flew where experiment.json said 3), and SWARMEMU_SECURE with --engine inprocess failed

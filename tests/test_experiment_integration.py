@@ -184,7 +184,8 @@ def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) ->
                 [py, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
                  "--no-dashboard", "--host", "127.0.0.1", "--no-nanny"], cwd=tmp_path,
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                env={**os.environ, "SWARMEMU_SET": "swarm.n=5"}))
+                # this checkout's code on the workers (their cwd is not it), their runs too
+                env={**os.environ, "SWARMEMU_SET": "swarm.n=5", "PYTHONPATH": str(ROOT)}))
         from distributed import Client
 
         with Client(address, timeout=60) as client:
@@ -208,6 +209,10 @@ def test_dask_executor_gives_the_same_results(straight: Path, tmp_path: Path) ->
         report = json.loads((rd / "report.json").read_text())
         assert report["completed"] is True and report["n_agents"] == 3
         assert (rd / "run.mcap").stat().st_size > 100_000 and (rd / "logs" / "world.log").exists()
+        # the run's folder in OUT, not the worker's temporary one (a review)
+        assert report["out_dir"] == str(rd)
+        worker = json.loads((rd / "outcome.json").read_text())["worker"]
+        assert "/swarmemu-task-" in worker and not Path(worker.split(":", 1)[1]).exists()
     assert json.loads((out / "experiment.json").read_text())["sessions"][0]["executor"] == "dask"
 
 

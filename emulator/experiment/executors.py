@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -64,6 +65,7 @@ class RunOutcome:
     error: str = ""
     wall_s: float = 0.0
     files: dict[str, bytes] = field(default_factory=dict)  # dask: the run folder's files
+    worker: str = ""  # dask: HOST:FOLDER the run ran in on its worker (deleted since)
 
 
 def _pdeathsig() -> None:  # in the child between fork and exec
@@ -225,6 +227,7 @@ def remote_run(task: RunTask, stop_event_name: str) -> RunOutcome:
         outcome = execute(task, run_dir, should_stop)
         outcome.files = {str(p.relative_to(run_dir)): p.read_bytes()
                          for p in sorted(run_dir.rglob("*")) if p.is_file()}
+        outcome.worker = f"{socket.gethostname()}:{run_dir}"
     return outcome
 
 
@@ -284,14 +287,32 @@ class DaskExecutor(Executor):
 
 
 def _write_files(run_dir: Path, outcome: RunOutcome) -> None:
+    """A dask run's files into its folder in OUT. Its report.json's ``out_dir`` is this
+    folder, as a local run's is (a review: it named the worker's temporary folder, deleted
+    when the task ended); where it ran is ``worker`` in its outcome.json."""
     if run_dir.exists():
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
     for rel, data in outcome.files.items():
         p = run_dir / rel
         p.parent.mkdir(parents=True, exist_ok=True)
+        if rel == "report.json":
+            data = _moved_report(data, run_dir)
         p.write_bytes(data)
     outcome.files = {}
+
+
+def _moved_report(data: bytes, run_dir: Path) -> bytes:
+    """report.json's bytes with ``out_dir`` = ``run_dir``, written as the run writes it
+    (emulator/report.py: indent 2); anything unreadable is kept as it came."""
+    try:
+        report = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return data
+    if not isinstance(report, dict) or "out_dir" not in report:
+        return data
+    report["out_dir"] = str(run_dir)
+    return (json.dumps(report, indent=2) + "\n").encode()
 
 
 EXECUTORS = {"local": "a pool of --jobs runs on this machine",

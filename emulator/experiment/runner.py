@@ -367,7 +367,8 @@ def _write_json(path: Path, obj: Any) -> None:
 
 def _record(rd: Path, o: RunOutcome) -> None:
     rd.mkdir(parents=True, exist_ok=True)
-    _write_json(rd / "outcome.json", {"status": o.status, "error": o.error, "wall_s": o.wall_s})
+    _write_json(rd / "outcome.json", {"status": o.status, "error": o.error, "wall_s": o.wall_s,
+                                      **({"worker": o.worker} if o.worker else {})})
     if o.status == "failed":
         (rd / "error.txt").write_text(o.error + "\n")
 
