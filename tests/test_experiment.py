@@ -309,6 +309,14 @@ def test_resume_skips_exactly_the_runs_the_tables_count_ok(
     header = json.loads((out / "experiment.json").read_text())
     assert header["sessions"][-1]["to_run"] == 4 and header["sessions"][-1]["resumed"] == 4
     assert header["status"]["pending"] == 1 and header["interrupted"] is False
+    # the code's commit (a review: docs/data's rows could not be traced to their code)
+    git = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if git.returncode == 0:  # a checkout (not an installed package, not a bare copy)
+        assert header["code"]["commit"] == git.stdout.strip() and len(git.stdout.strip()) == 40
+        assert isinstance(header["code"]["dirty"], bool)
+    assert header["sessions"][-1]["code"] == header["code"]
+    monkeypatch.setattr(runner, "__file__", str(tmp_path / "emulator" / "experiment" / "runner.py"))
+    assert runner.code_version() is None  # not a git checkout
 
     fake = _Fake(set())  # the next --resume runs it, and the experiment is whole
     monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)

@@ -14,6 +14,7 @@ import fcntl
 import json
 import os
 import secrets
+import subprocess
 import sys
 import threading
 import time
@@ -51,6 +52,27 @@ STATUS_EVERY_S = 5.0  # without a terminal: a planning line this often
 
 def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def code_version() -> dict[str, Any] | None:
+    """The git commit of the code that runs the experiment (this package's own checkout),
+    and whether tracked files differ from it; None when it is not a git checkout (an
+    installed package) or git is missing. A review: experiment.json said only the version,
+    so rows that no longer reproduced to the digit could not be traced to their code."""
+    pkg = Path(__file__).resolve().parents[2]  # the folder that holds emulator/
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(pkg), *args], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+
+    try:
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != pkg:
+            return None  # some other repository around an installed package
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": dirty}
 
 
 @contextmanager
@@ -310,9 +332,12 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
     session: dict[str, Any] = {"started": _now(), "finished": None, "to_run": len(tasks),
                                "resumed": skipped, "executor": opts.executor, "jobs": jobs,
                                "scheduler": opts.scheduler, "engine": opts.engine,
-                               "run_figures": opts.run_figures, "argv": sys.argv[1:]}
+                               "run_figures": opts.run_figures, "argv": sys.argv[1:],
+                               "code": code_version()}
     sessions.append(session)
-    header = {"swarmemu_version": __version__, **exp.header(), "clock": _clocks(exp),
+    # `code`: this session's (each session's runs ran its own, in sessions[])
+    header = {"swarmemu_version": __version__, "code": session["code"], **exp.header(),
+              "clock": _clocks(exp),
               "seeds_text": _seeds_text(exp.seeds), "n_cells": len(exp.cells),
               "n_runs": exp.n_runs, "started": previous.get("started", session["started"]),
               "finished": None, "interrupted": None, "sessions": sessions}
