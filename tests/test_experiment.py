@@ -92,11 +92,36 @@ def test_variants_cross_the_grid_and_the_header_resolves_every_cell(tmp_path: Pa
      '[grid] "network.loss"[2] = 0: the same value as [0]; accepted: each value once'),
     ('[grid]\n"network.partitions" = [[[0, 1], [2, 3]], [[0, 1], [2, 3]]]\n',
      '[grid] "network.partitions"[1] = [[0, 1], [2, 3]]: the same value as [0]'),
+    # a review: a key given twice was last-wins without a word, and experiment.json's
+    # `set` then named a value no run had
+    ('[experiment.set]\n"network.loss" = 0.5\nnetwork.loss = 0.3\n',
+     '[experiment.set] "network.loss": given twice (as "network.loss" and as network.loss); '
+     'accepted: each key once'),
+    ('[grid]\nnetwork.loss = [0.1]\n"network.loss" = [0.2]\n',
+     '[grid] "network.loss": given twice (as network.loss and as "network.loss")'),
+    ('[[variants]]\nname = "a"\n"network.loss" = 0.5\nnetwork.loss = 0.3\n',
+     '[[variants]] \'a\' "network.loss": given twice (as "network.loss" and as network.loss)'),
+    ('[experiment.set]\n"network.loss" = 0.5\n[grid]\n"network.loss" = [0.1, 0.2]\n',
+     '[grid] "network.loss": also an [experiment.set] key (every run would take the grid\'s '
+     'value); accepted: a key in one of them'),
+    ('[experiment.set]\nnetwork.loss = 0.5\n[[variants]]\nname = "a"\n"network.loss" = 0.3\n',
+     '[[variants]] \'a\' "network.loss": also an [experiment.set] key'),
 ])
 def test_bad_experiment_files_name_the_key(tmp_path: Path, body: str, message: str) -> None:
     with pytest.raises(ConfigError) as e:
         spec.load(write(tmp_path, body))
     assert message in str(e.value)
+
+
+def test_clock_replaces_the_sets_clock_and_conflicts_with_a_variants(tmp_path: Path) -> None:
+    exp = spec.load(write(tmp_path, '[experiment.set]\n"run.clock" = "realtime"\n"swarm.n" = 3\n'),
+                    clock="lockstep")
+    assert exp.fixed == (("swarm.n", 3), ("run.clock", "lockstep"))  # one run.clock, the command's
+    assert exp.header()["set"] == {"swarm.n": 3, "run.clock": "lockstep"}
+    assert exp.cells[0].scenario.run.clock == "lockstep"
+    with pytest.raises(ConfigError, match=r"\[\[variants\]\] 'a' \"run.clock\": conflicts with --clock"):
+        spec.load(write(tmp_path, '[[variants]]\nname = "a"\n"run.clock" = "realtime"\n'),
+                  clock="lockstep")
 
 
 def test_a_cell_that_fails_cross_validation_is_named(tmp_path: Path) -> None:
@@ -229,6 +254,98 @@ def test_results_csv_and_summary_from_synthetic_reports(tmp_path: Path) -> None:
     assert (row.status, row.error) == ("failed", "swarmemu run exited with status 2")
 
 
+class _Fake(executors.Executor):
+    """Stands for the runs: records the tasks it is given, and ends each with ``ok`` after
+    writing a complete report, except the runs in ``die`` (as if the experiment had died
+    between their report and their outcome.json: nothing comes back)."""
+
+    def __init__(self, die: set[tuple[str, int]]) -> None:
+        self.die, self.tasks = die, []  # type: ignore[var-annotated]
+
+    def run(self, tasks, out_dir_of, stop):  # type: ignore[no-untyped-def]
+        for t in tasks:
+            self.tasks.append((t.cell, t.seed))
+            rd = out_dir_of(t)
+            rd.mkdir(parents=True, exist_ok=True)
+            (rd / "scenario.json").write_text(json.dumps(t.scenario))
+            (rd / "report.json").write_text(json.dumps(
+                {"completed": True, "interrupted": False, "order_steady_state": 0.5,
+                 "groups_final": 1, "network": {"totals": {"delivery_ratio": 0.5}}}))
+            if (t.cell, t.seed) not in self.die:
+                yield executors.RunOutcome(t.cell, t.seed, "ok", "", 1.0)
+
+
+def test_resume_skips_exactly_the_runs_the_tables_count_ok(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A review: --resume skipped every run whose report.json was complete, the tables read
+    outcome.json; a run that completed as the experiment died (no outcome.json) was skipped
+    by every --resume and `pending` forever, exit status 0; one stopped by run_timeout_s
+    after its report was written stayed `failed`. One rule now (runner.finished), and a
+    finished experiment with runs not in its tables exits 1."""
+    exp, out = _synthetic(tmp_path)
+    c0, c1 = (c.name for c in exp.cells)
+    (runner.run_dir(out, c0, 1) / "outcome.json").unlink()  # died before _record
+    runner._record(runner.run_dir(out, c0, 2), executors.RunOutcome(
+        c0, 2, "failed", "timed out after 20 s (experiment.run_timeout_s)", 20.0))
+    runner._record(runner.run_dir(out, c0, 3), executors.RunOutcome(
+        c0, 3, "interrupted", "not started"))
+    rows = {(r.cell, r.seed): r for r in runner.collect_rows(exp, out)}
+    assert [rows[c0, s].status for s in (1, 2, 3, 4)] == ["pending", "failed", "interrupted", "ok"]
+    assert "--resume runs it again" in rows[c0, 1].error
+    for (cell, seed), r in rows.items():  # the tables' ok is the skip's rule
+        d = exp.cells[cell == c1].scenario_for(seed).to_dict()
+        assert (r.status == "ok") == runner.finished(runner.run_dir(out, cell, seed), d)
+
+    # --resume re-runs the 4 runs that are not ok (c1 seed 4 failed); c0 seed 1 "dies" again
+    fake = _Fake({(c0, 1)})
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    code = runner.run(runner.Options(exp.file, out=out, resume=True, show="quiet"))
+    assert sorted(fake.tasks) == [(c0, 1), (c0, 2), (c0, 3), (c1, 4)]
+    statuses = [r.status for r in runner.collect_rows(exp, out)]
+    assert statuses == ["pending"] + ["ok"] * 7
+    assert code == 1  # not 0: a run is missing from the tables
+    assert "7/8 runs ok, 0 failed, 1 not run;" in capsys.readouterr().out
+    header = json.loads((out / "experiment.json").read_text())
+    assert header["sessions"][-1]["to_run"] == 4 and header["sessions"][-1]["resumed"] == 4
+    assert header["status"]["pending"] == 1 and header["interrupted"] is False
+    # the code's commit (a review: docs/data's rows could not be traced to their code)
+    git = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if git.returncode == 0:  # a checkout (not an installed package, not a bare copy)
+        assert header["code"]["commit"] == git.stdout.strip() and len(git.stdout.strip()) == 40
+        assert isinstance(header["code"]["dirty"], bool)
+    assert header["sessions"][-1]["code"] == header["code"]
+    monkeypatch.setattr(runner, "__file__", str(tmp_path / "emulator" / "experiment" / "runner.py"))
+    assert runner.code_version() is None  # not a git checkout
+
+    fake = _Fake(set())  # the next --resume runs it, and the experiment is whole
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    assert runner.run(runner.Options(exp.file, out=out, resume=True, show="quiet")) == 0
+    assert fake.tasks == [(c0, 1)]
+    assert [r.status for r in runner.collect_rows(exp, out)] == ["ok"] * 8
+
+
+def test_a_dask_runs_report_names_its_folder_in_out(tmp_path: Path) -> None:
+    """A review: with --executor dask every report.json's out_dir was the worker's
+    temporary folder, deleted when the task ended. It is the run's folder in OUT now, as
+    with the local executor; where the run ran is `worker` in its outcome.json."""
+    report = {"completed": True, "out_dir": "/tmp/swarmemu-task-bfr56uml/run", "seed": 3}
+    mcap = bytes(range(256)) * 4
+    o = executors.RunOutcome("c00", 3, "ok", "", 2.5, worker="node7:/tmp/swarmemu-task-bfr56uml/run",
+                             files={"report.json": (json.dumps(report, indent=2) + "\n").encode(),
+                                    "run.mcap": mcap, "logs/world.log": b"x\n"})
+    rd = runner.run_dir(tmp_path / "out", "c00", 3)
+    executors._write_files(rd, o)
+    runner._record(rd, o)
+    text = (rd / "report.json").read_text()
+    assert json.loads(text) == {**report, "out_dir": str(rd)}
+    assert text == json.dumps({**report, "out_dir": str(rd)}, indent=2) + "\n"
+    assert (rd / "run.mcap").read_bytes() == mcap and (rd / "logs" / "world.log").read_text() == "x\n"
+    assert json.loads((rd / "outcome.json").read_text()) == {
+        "status": "ok", "error": "", "wall_s": 2.5, "worker": "node7:/tmp/swarmemu-task-bfr56uml/run"}
+    assert executors._moved_report(b"{not json", rd) == b"{not json"  # kept as it came
+
+
 def test_an_experiment_refuses_what_every_run_would_refuse_or_redo(tmp_path: Path) -> None:
     """A review: SWARMEMU_SET was applied again by every run, on top of its cell (5 UAVs
     flew where experiment.json said 3), and SWARMEMU_SECURE with --engine inprocess failed
@@ -264,6 +381,17 @@ def test_two_key_grid_gets_heatmaps_and_per_key_plots(tmp_path: Path) -> None:
     assert "order_steady_state_vs_flocking.k2.png" in names
     assert "order_steady_state_vs_flocking.bias_speed.png" in names
     assert len(names) == 2 * len(exp.metrics) + 1
+    assert plots.heatmap_title(exp, summary, None) == "exp: 2 seeds per cell"
+    # a review: the title said "6 seeds per cell" over cells of 1 and 2 runs (interrupted)
+    short = [r if (r.cell_index, r.seed) not in {(0, 2), (3, 2), (5, 1)}
+             else tables.Row(r.cell, r.cell_index, None, r.grid, r.seed, "pending", {}, None)
+             for r in rows]
+    summary = tables.summarize(short, exp.metrics, 0.9)
+    assert [c["ok"] for c in summary] == [1, 2, 2, 1, 2, 1]
+    assert plots.heatmap_title(exp, summary, None) == (
+        "exp: 1-2 of 2 seeds per cell completed (n in each square)")
+    assert plots.heatmap_title(exp, summary[:1], "v") == "exp [v]: 1 of 2 seeds per cell completed"
+    assert "heatmap.png" in plots.write_all(exp, short, summary, tmp_path / "plots2")
 
 
 def test_every_experiment_file_of_the_project_loads() -> None:

@@ -14,6 +14,7 @@ import fcntl
 import json
 import os
 import secrets
+import subprocess
 import sys
 import threading
 import time
@@ -51,6 +52,27 @@ STATUS_EVERY_S = 5.0  # without a terminal: a planning line this often
 
 def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def code_version() -> dict[str, Any] | None:
+    """The git commit of the code that runs the experiment (this package's own checkout),
+    and whether tracked files differ from it; None when it is not a git checkout (an
+    installed package) or git is missing. A review: experiment.json said only the version,
+    so rows that no longer reproduced to the digit could not be traced to their code."""
+    pkg = Path(__file__).resolve().parents[2]  # the folder that holds emulator/
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(pkg), *args], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+
+    try:
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != pkg:
+            return None  # some other repository around an installed package
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": dirty}
 
 
 @contextmanager
@@ -93,6 +115,27 @@ def _same_scenario(run: Path, scenario: dict[str, Any]) -> bool:
         return json.loads((run / "scenario.json").read_text()) == json.loads(json.dumps(scenario))
     except (OSError, json.JSONDecodeError):
         return False
+
+
+def _outcome(run: Path) -> dict[str, Any] | None:
+    try:
+        o = json.loads((run / "outcome.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return o if isinstance(o, dict) else None
+
+
+def finished(run: Path, scenario: dict[str, Any]) -> bool:
+    """The one rule of a run that is done, which ``--resume`` skips and the tables count
+    as ``ok``: its outcome.json says ok, its report.json says completed (not interrupted)
+    and its scenario.json is the cell's for that seed. Anything else is re-run by
+    ``--resume``. (A review: the skip read report.json alone and the tables outcome.json,
+    so a run that completed as the experiment died, before its outcome.json, was skipped
+    by every --resume and stayed `pending`, exit status 0; and a run stopped by
+    run_timeout_s after its report was written stayed `failed`.)"""
+    o = _outcome(run)
+    return (o is not None and o.get("status") == "ok" and executors.is_complete(run)
+            and _same_scenario(run, scenario))
 
 
 class ProgressView:
@@ -278,7 +321,7 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
             scenario = cell.scenario_for(seed)
             d = scenario.to_dict()
             rd = run_dir(out, cell.name, seed)
-            if opts.resume and executors.is_complete(rd) and _same_scenario(rd, d):
+            if opts.resume and finished(rd, d):
                 skipped += 1
                 continue
             tasks.append(RunTask(cell.name, seed, f"x{token}-c{cell.index}-s{seed}", d,
@@ -289,9 +332,12 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
     session: dict[str, Any] = {"started": _now(), "finished": None, "to_run": len(tasks),
                                "resumed": skipped, "executor": opts.executor, "jobs": jobs,
                                "scheduler": opts.scheduler, "engine": opts.engine,
-                               "run_figures": opts.run_figures, "argv": sys.argv[1:]}
+                               "run_figures": opts.run_figures, "argv": sys.argv[1:],
+                               "code": code_version()}
     sessions.append(session)
-    header = {"swarmemu_version": __version__, **exp.header(), "clock": _clocks(exp),
+    # `code`: this session's (each session's runs ran its own, in sessions[])
+    header = {"swarmemu_version": __version__, "code": session["code"], **exp.header(),
+              "clock": _clocks(exp),
               "seeds_text": _seeds_text(exp.seeds), "n_cells": len(exp.cells),
               "n_runs": exp.n_runs, "started": previous.get("started", session["started"]),
               "finished": None, "interrupted": None, "sessions": sessions}
@@ -316,13 +362,16 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
                   status={s: sum(r.status == s for r in rows) for s in tables.STATUSES})
     _write_json(header_file, header)
     n_failed = sum(r.status == "failed" for r in rows)
+    n_not_run = sum(r.status in ("interrupted", "pending") for r in rows)
     # the final line, with --quiet too (its help: "no progress bar, only the final line")
     print(f"swarmemu experiment: {exp.name}: {sum(r.status == 'ok' for r in rows)}/{len(rows)} "
-          f"runs ok, {n_failed} failed" + (", interrupted (go on with --resume)" if interrupted else "")
+          f"runs ok, {n_failed} failed" + (f", {n_not_run} not run" if n_not_run else "")
+          + (", interrupted (go on with --resume)" if interrupted else "")
           + f"; {out / 'summary.md'}", flush=True)
     if interrupted:
         return 130
-    return 1 if n_failed else 0
+    # a finished experiment with runs not in its tables did not succeed (a review: exit 0)
+    return 1 if n_failed or n_not_run else 0
 
 
 def _clocks(exp: spec.Experiment) -> str:
@@ -343,7 +392,8 @@ def _write_json(path: Path, obj: Any) -> None:
 
 def _record(rd: Path, o: RunOutcome) -> None:
     rd.mkdir(parents=True, exist_ok=True)
-    _write_json(rd / "outcome.json", {"status": o.status, "error": o.error, "wall_s": o.wall_s})
+    _write_json(rd / "outcome.json", {"status": o.status, "error": o.error, "wall_s": o.wall_s,
+                                      **({"worker": o.worker} if o.worker else {})})
     if o.status == "failed":
         (rd / "error.txt").write_text(o.error + "\n")
 
@@ -355,10 +405,9 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
     for cell in exp.cells:
         for seed in exp.seeds:
             rd = run_dir(out, cell.name, seed)
-            try:
-                o = json.loads((rd / "outcome.json").read_text())
-            except (OSError, json.JSONDecodeError):
-                o = {"status": "pending", "error": "", "wall_s": None}
+            o = _outcome(rd) or {"status": "pending", "wall_s": None, "error": (
+                "no outcome.json: the experiment ended before it recorded this run; "
+                "--resume runs it again" if (rd / "report.json").exists() else "")}
             status = o.get("status", "pending")
             metrics: dict[str, Any] = {}
             # a run that never got as far as its scenario.json (stopped before it started,
@@ -369,8 +418,8 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
                     and not _same_scenario(rd, cell.scenario_for(seed).to_dict())):
                 # a run of an earlier version of the file (not yet re-run): not this cell's
                 status, o = "pending", {"status": "pending", "error": "", "wall_s": None}
-            if status == "interrupted" and executors.is_complete(rd):
-                status = "ok"  # it finished as the stop came: its report is complete
+            # (a run that finished as the stop came is `ok` in its outcome.json: execute();
+            # an `interrupted` one is re-run by --resume, so it is not `ok` here either)
             if status == "ok":
                 report = executors.read_report(rd)
                 if report is None or not executors.is_complete(rd):
