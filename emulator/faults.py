@@ -41,7 +41,12 @@ def _k(doc: str, *, lo: float | None = None, hi: float | None = None, unit: str 
 
 
 def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int past a float (a review: a live JSON 1e400-digit int)
+        return False
 
 
 def _accepted(meta: Mapping[str, Any]) -> str:
@@ -404,8 +409,15 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
     if "kind" not in raw:
         raise ConfigError(f"{path}.kind: missing; every fault names its kind, one of "
                           + ", ".join(FAULT_KINDS))
+    if not isinstance(kind, str):
+        # a review: kind = ["crash"] was a traceback at load (unhashable), and the same
+        # as a live request ended the world
+        text = repr(kind)
+        raise ConfigError(f"{path}.kind: expected the name of a fault kind (a string), got "
+                          f"{type(kind).__name__} {text if len(text) <= 60 else text[:57] + '...'}"
+                          "; accepted: " + ", ".join(FAULT_KINDS))
     if kind not in FAULT_KINDS:
-        raise ConfigError(f"{path}.kind: {kind!r} is not a fault kind; accepted: "
+        raise ConfigError(f"{path}.kind: {kind[:60]!r} is not a fault kind; accepted: "
                           + ", ".join(FAULT_KINDS))
     cls = FAULT_KINDS[kind]
     if radio is False and cls.OWNER == NETEM:

@@ -67,7 +67,8 @@ class Registry(Generic[T]):
         return iter(list(self._items.items()))
 
     def __contains__(self, name: object) -> bool:
-        return name in self._items
+        # only text names a part (a review: a list raised TypeError, unhashable)
+        return isinstance(name, str) and name in self._items
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.names())

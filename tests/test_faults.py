@@ -1319,3 +1319,106 @@ def test_swarmemu_set_errors_name_it(tmp_path: Path, env: str, says: str) -> Non
                          text=True, timeout=60, env={**os.environ, "SWARMEMU_SET": env})
     assert out.returncode == 2 and out.stderr.strip() == out.stderr.strip().splitlines()[0]
     assert says in out.stderr and "Traceback" not in out.stderr
+
+
+# ---------------------------------------------------------------- malformed tables (D1)
+@pytest.mark.parametrize("kind, says", [
+    (["crash"], r"^faults\[0\]\.kind: expected the name of a fault kind \(a string\), got list "
+                r"\['crash'\]; accepted: crash, restart, freeze"),
+    ({"a": 1}, r"^faults\[0\]\.kind: expected the name of a fault kind \(a string\), got dict "
+               r"\{'a': 1\}; accepted: crash"),
+    (3, r"^faults\[0\]\.kind: expected the name of a fault kind \(a string\), got int 3;"),
+])
+def test_a_kind_that_is_not_text_fails_at_load_naming_the_key(kind: Any, says: str) -> None:
+    """A review: kind = ["crash"] was a 37-line traceback (TypeError: unhashable type)."""
+    with pytest.raises(ConfigError, match=says):
+        _load({"kind": kind, "at_s": 5.0, "target": 1})
+
+
+def test_an_int_past_a_float_is_refused_not_an_overflow() -> None:
+    """A JSON request may carry an int of hundreds of digits: math.isfinite raised
+    OverflowError (not a ConfigError, so the world died on it)."""
+    with pytest.raises(ConfigError, match=r"^faults\[0\]\.at_s: expected a number of seconds"):
+        _load({"kind": "crash", "at_s": 10**400, "target": 1})
+    with pytest.raises(ConfigError, match=r"^faults\[0\]\.bias_m: expected \[x, y\]"):
+        _load({"kind": "gnss", "at_s": 5.0, "target": 1, "bias_m": [10**400, 0]})
+    with pytest.raises(ConfigError, match=r"^faults\[0\]\.noise_m: expected a number"):
+        _load({"kind": "gnss", "at_s": 5.0, "target": 1, "noise_m": 10**400})
+
+
+def test_a_kind_that_is_not_text_stops_swarmemu_run_with_one_line(tmp_path: Path) -> None:
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text('[[faults]]\nat_s = 5.0\nkind = ["crash"]\ntarget = 1\n')
+    proc = subprocess.run(swarmemu_cmd("run", str(scenario), "--out", str(tmp_path / "o"),
+                                       "--quiet"), cwd=ROOT, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2, proc.stderr[-800:]
+    assert proc.stderr.strip().splitlines() == [
+        "swarmemu run: error: faults[0].kind: expected the name of a fault kind (a string), "
+        "got list ['crash']; accepted: crash, restart, freeze, gnss, uvdar, radio, partition, "
+        "wind, spoof"]
+
+
+def test_a_live_request_whose_kind_is_a_list_is_rejected_not_a_crash() -> None:
+    """A review: {"kind": ["crash"], "target": 1} on fault/request ended the world
+    (TypeError in its frame loop); it is a `rejected` event and counted, and the next good
+    request still starts."""
+    rejects: list[Exception] = []
+    swarm = _Swarm()
+    swarm.world.on_reject = rejects.append
+    for table in ({"kind": ["crash"], "target": 1}, {"kind": {"a": 1}, "target": 1},
+                  {"kind": "gnss", "target": 1, "duration_s": 1.0, "noise_m": 10**400}):
+        swarm.world.request(json.dumps(table))
+    swarm.world.begin_frame(5, 0.5)
+    rejected = [d for kind, _, d in swarm.events if kind == "fault"]
+    assert [d["phase"] for d in rejected] == ["rejected"] * 3 and len(rejects) == 3
+    assert all(isinstance(e, ConfigError) for e in rejects)
+    assert "kind: expected the name of a fault kind (a string), got list" in str(rejects[0])
+    assert 1 not in swarm.world.lost
+    swarm.world.request(json.dumps({"kind": "freeze", "target": 1, "duration_s": 1.0}))
+    swarm.world.begin_frame(6, 0.6)
+    assert [d["phase"] for kind, _, d in swarm.events if kind == "fault"][-1] == "start"
+
+
+def _json_values() -> Any:
+    from hypothesis import strategies as st
+    leaves = (st.none() | st.booleans() | st.integers(min_value=-10**30, max_value=10**30)
+              | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8)
+              | st.sampled_from(["crash", "gnss", "partition", "spoof", "radio", "tx", "random"]))
+    return st.recursive(leaves, lambda inner: st.lists(inner, max_size=3)
+                        | st.dictionaries(st.text(max_size=6), inner, max_size=3), max_leaves=8)
+
+
+def _fault_tables() -> Any:
+    from hypothesis import strategies as st
+    keys = st.sampled_from(["kind", "target", "duration_s", "groups", "bias_m", "noise_m",
+                            "mute", "loss", "rate_hz", "offset_m", "cameras", "dropout",
+                            "velocity_mps", "x"])
+    kinds = st.sampled_from(list(FAULT_KINDS)) | _json_values()
+    return st.dictionaries(keys, _json_values(), max_size=5).flatmap(
+        lambda t: kinds.map(lambda k: {**t, "kind": k}))
+
+
+def test_any_live_request_is_scheduled_or_rejected_never_a_crash() -> None:
+    """Fuzz (a review found the unhashable kind): whatever JSON reaches fault/request, the
+    world's frame goes on; each request is one `rejected` event (counted) or one fault,
+    and a refusal is the table checks' own (a ConfigError naming the key)."""
+    from hypothesis import HealthCheck, given, settings
+
+    swarm = _Swarm()
+    rejects: list[Exception] = []
+    swarm.world.on_reject = rejects.append
+
+    @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(table=_fault_tables() | _json_values())
+    def one(table: Any) -> None:
+        before, scheduled = len(rejects), len(swarm.world.schedule.faults)
+        swarm.world.request(json.dumps(table))
+        swarm.world._take_requests(5, 0.5)
+        added = len(swarm.world.schedule.faults) - scheduled
+        assert (len(rejects) - before, added) in ((1, 0), (0, 1))
+        # and each refusal is a check's, naming the key (none fell to the catch-all)
+        assert not any(str(e).startswith("fault: not a fault table") for e in rejects[before:])
+        del swarm.world.schedule.faults[scheduled:]  # each example against the same swarm
+
+    one()

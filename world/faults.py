@@ -132,9 +132,16 @@ class WorldFaults:
                                    uvdar=self.sc.sensing.mode == "uvdar",
                                    frame_s=self.sc.run.frame_s,
                                    run_end_s=self.sc.run.hover_s + self.sc.run.duration_s)
-            except (ValueError, ConfigError, RecursionError) as e:  # nested past the stack
-                if isinstance(e, RecursionError):
+            except Exception as e:  # noqa: BLE001 - a request from outside never ends the run
+                # (a review: {"kind": ["crash"]} raised TypeError here and the world died).
+                # A ConfigError names the key; anything else is a table the checks did not
+                # foresee: rejected all the same, and logged with its traceback to be fixed
+                if isinstance(e, RecursionError):  # nested past the stack
                     e = ConfigError("fault: nested too deeply to be a fault table")
+                elif not isinstance(e, (ValueError, ConfigError)):  # JSON errors are ValueErrors
+                    _LOG.warning("live fault request %.200r rejected", text, exc_info=True)
+                    e = ConfigError(f"fault: not a fault table ({type(e).__name__}: "
+                                    f"{str(e)[:200]})")
                 if self.on_reject is not None:
                     self.on_reject(e)
                 self.emit(t, "fault", -1, f"live fault rejected: {e}",
