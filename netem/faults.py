@@ -12,7 +12,9 @@ each transmission enters the link models and passes every due delivery through
   that probability (its own random stream); ``delay_s``: each such copy arrives that
   much later.
 - ``partition``: ``network.partitions`` is replaced by the fault's groups while it is
-  active (the scenario's partitions come back at its end).
+  active; at its end the base partitions come back: the scenario's, or the last ones a
+  live ``netem set partitions=...`` gave (:meth:`NetemFaults.set_partitions`: one given
+  while a partition fault is in force waits for its end).
 - ``spoof``: a rogue radio (netem agent id ``n + j``, j = 0, 1, ... in order of first
   use) sits at the target's true position plus ``offset_m`` and broadcasts, at
   ``rate_hz``, well-formed poses that claim to come from the target (``src`` = the
@@ -24,7 +26,7 @@ from __future__ import annotations
 
 import heapq
 import queue
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -48,8 +50,14 @@ class NetemFaults:
         self.live: queue.Queue[Fault] = queue.Queue()
         # kinds added as plugins that act on deliveries (emulator.faults.Fault hooks)
         self._delivery_kinds = kinds_with("netem_delivery")
+        # the partitions in force when no partition fault is: the scenario's, until a live
+        # `netem set partitions=...` replaces them (set_partitions)
+        self._scenario_partitions = [list(g) for g in scenario.network.partitions]
         self._base_partitions = [list(g) for g in scenario.network.partitions]
+        self._base_set_s: float | None = None  # sim time of the live set that gave them
         self._partition: int | None = None  # fault id of the partition in force
+        #: (t, text, data) -> a netem event (the relay publishes it); None: not told
+        self.note: Callable[[float, str, dict[str, Any]], None] | None = None
         self._spoofers: dict[tuple[int, int], int] = {}  # (fault id, target) -> radio id
         self._spoof_next: dict[tuple[int, int], float] = {}
         self._spoof_seq: dict[tuple[int, int], int] = {}
@@ -102,6 +110,19 @@ class NetemFaults:
                 out.update(f.targets)
         return out
 
+    def set_partitions(self, groups: Sequence[Sequence[int]], t: float) -> Fault | None:
+        """A live ``netem set partitions=...`` (validated) at sim time ``t``: the new base
+        partitions. With no partition fault in force they apply at once; else the fault
+        keeps its groups to its end (a review: the set lifted a fault the report said held
+        to its end, and a set before a fault was undone at its end, silently) and the
+        base comes back then. Returns the partition fault that holds them back, or None."""
+        self._base_partitions = [list(g) for g in groups]
+        self._base_set_s = t
+        held = next((f for f in self.schedule.faults if f.fault_id == self._partition), None)
+        if held is None:
+            self.model.update(partitions=self._base_partitions)
+        return held
+
     def spoofer_ids(self) -> set[int]:
         return set(self._spoofers.values())
 
@@ -125,7 +146,16 @@ class NetemFaults:
             groups = ([list(g) for g in parts[-1].groups] if parts and isinstance(
                 parts[-1], Partition) else self._base_partitions)
             self.model.update(partitions=groups)
-            self._partition = want
+            ended, self._partition = self._partition, want
+            if (want is None and ended is not None and self.note is not None
+                    and self._base_partitions != self._scenario_partitions):
+                # the base a live set gave comes back, not the scenario's: say so (the
+                # world's end event says only that the fault ended)
+                self.note(t, f"netem partitions: partition fault {ended} ended; back to "
+                          f"{self._base_partitions} (set live at t={self._base_set_s:g} s), "
+                          f"not the scenario's {self._scenario_partitions}",
+                          {"partitions": self._base_partitions, "set_s": self._base_set_s,
+                           "after_fault": ended})
         active = {(f.fault_id, a): f for f in self.schedule.active(k, ("spoof",))
                   for a in f.targets}
         for key in [key for key in self._spoofers if key not in active]:

@@ -82,6 +82,7 @@ class NetemRelay:
         # own rx bundle went out before): a stalled world pauses netem, it drops nobody
         self.barrier = FrameBarrier(set(ids), parts=frozenset({"odom"}))
         self.faults = NetemFaults(scenario, self.model)
+        self.faults.note = self._note
         self.drops = DropCounter(_LOG)
         # lockstep: Truth frames; realtime: ("truth" | "tx", message, arrival wall s);
         # None when the run is over
@@ -215,11 +216,34 @@ class NetemRelay:
                         if isinstance(a, int) and not 0 <= a < n:
                             raise ConfigError(f"network.partitions[{i}]: agent id {a} out of "
                                               f"range [0, {n - 1}]")
-                self.model.update(**changes)
+                held = None
+                if "partitions" in changes:
+                    # the partitions are the fault schedule's to place (NetemFaults.
+                    # set_partitions): checked with the rest first, all or nothing
+                    new = validate_network(self.model.config, changes)
+                    rest = {key: v for key, v in changes.items() if key != "partitions"}
+                    if rest:
+                        self.model.update(**rest)
+                    held = self.faults.set_partitions(new.partitions, t)
+                else:
+                    self.model.update(**changes)
                 msg = f"netem set {text.strip()}"
             except ConfigError as e:
-                msg = f"netem set rejected: {e}"
+                msg, held = f"netem set rejected: {e}", None
             self.event_pub.put(Event(t=t, kind="netem", id=-1, text=msg).encode())
+            if held is not None:
+                end = held.end_k(self.sc.run.frame_s)
+                until = (round(end * self.sc.run.frame_s, 9) if end is not None else None)
+                parts = [list(g) for g in new.partitions]
+                self._note(t, f"netem partitions: {parts} held back, partition fault "
+                           f"{held.fault_id} is in force ("
+                           + (f"until t={until:g} s" if until is not None else "to the end")
+                           + "); they apply when no partition fault is",
+                           {"partitions": parts, "held_by": held.fault_id, "until_s": until})
+
+    def _note(self, t: float, text: str, data: dict[str, Any]) -> None:
+        """A netem event of its own (the fault schedule's, NetemFaults.note)."""
+        self.event_pub.put(Event(t=t, kind="netem", id=-1, text=text, data=data).encode())
 
     # --- the time-agnostic core the pacers drive ------------------------------------------
     def sync_alive(self, truth: Truth) -> set[int]:

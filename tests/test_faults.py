@@ -1422,3 +1422,88 @@ def test_any_live_request_is_scheduled_or_rejected_never_a_crash() -> None:
         del swarm.world.schedule.faults[scheduled:]  # each example against the same swarm
 
     one()
+
+
+# ---------------------------------------------------------------- partition vs netem set (D2)
+class _Relay:
+    """A netem relay without Zenoh: live `netem set` changes and frames, its events kept."""
+
+    def __init__(self, *faults: dict, **sections: Any) -> None:
+        import threading
+
+        from netem.relay import NetemRelay
+        self.relay = NetemRelay(_load(*faults, **sections), "t-part", "", threading.Event())
+        self.events: list[dict] = []
+
+        class Pub:
+            def put(pub, raw: bytes) -> None:
+                from emulator.protocol import Event
+                e = Event.decode(raw)
+                self.events.append({"t": e.t, "text": e.text, "data": e.data})
+        self.relay.event_pub = Pub()
+
+    def frames(self, ks: range, sets: dict[int, dict] | None = None) -> dict[int, list]:
+        """Per frame k of ``ks``: the partitions netem's model applies."""
+        from emulator.protocol import Truth
+        zeros = (0.0,) * 4
+        out = {}
+        for k in ks:
+            t = round(k * 0.1, 9)
+            if sets and k in sets:
+                self.relay.changes.put((sets[k], json.dumps(sets[k])))
+            self.relay.apply_changes(t)
+            self.relay.faults.frame(Truth(k=k, t=t, ids=(0, 1, 2, 3), x=zeros, y=zeros,
+                                          z=zeros, yaw=zeros, vx=zeros, vy=zeros,
+                                          phase="swarming"))
+            out[k] = [list(g) for g in self.relay.model.config.partitions]
+        return out
+
+
+def test_netem_set_partitions_during_a_partition_fault_applies_at_its_end() -> None:
+    """A review: a partition fault 5-17 s and `netem set partitions=[]` at 10.9 s: from
+    11 s every link delivered, while the report said the fault held to 17 s. Now the fault
+    holds its groups to its end; the set partitions are the base it restores then, and
+    both moments are netem events."""
+    fault = {"kind": "partition", "at_s": 5.0, "duration_s": 12.0, "groups": [[0, 2], [1, 3]]}
+    r = _Relay(fault, network={"partitions": [[0, 1]]})
+    got = r.frames(range(0, 200), sets={109: {"partitions": [], "loss": 0.1}})
+    split, base = [[0, 2], [1, 3]], [[0, 1]]
+    assert {k: got[k] for k in (0, 49, 50, 108, 109, 110, 169)} == {
+        0: base, 49: base, 50: split, 108: split, 109: split, 110: split, 169: split}
+    assert got[170] == [] and got[199] == []
+    assert r.relay.model.config.loss == 0.1  # the rest of the change applied at once
+    texts = [e["text"] for e in r.events]
+    assert texts[0] == 'netem set {"partitions": [], "loss": 0.1}'
+    assert texts[1] == ("netem partitions: [] held back, partition fault 0 is in force "
+                        "(until t=17 s); they apply when no partition fault is")
+    assert r.events[1]["data"] == {"partitions": [], "held_by": 0, "until_s": 17.0}
+    assert texts[2] == ("netem partitions: partition fault 0 ended; back to [] (set live "
+                        "at t=10.9 s), not the scenario's [[0, 1]]")
+    assert r.events[2]["t"] == pytest.approx(17.0)
+    assert r.events[2]["data"] == {"partitions": [], "set_s": 10.9, "after_fault": 0}
+    assert len(r.events) == 3
+
+
+def test_netem_set_partitions_before_a_partition_fault_is_what_its_end_restores() -> None:
+    """A review: `netem set partitions=[[0,1],[2,3]]` at 3.6 s, a partition fault 10-14 s:
+    from 14 s every link delivered again (the scenario's partitions came back, no event)."""
+    fault = {"kind": "partition", "at_s": 10.0, "duration_s": 4.0, "groups": [[0, 2], [1, 3]]}
+    r = _Relay(fault)
+    got = r.frames(range(0, 160), sets={36: {"partitions": [[0, 1], [2, 3]]}})
+    ops = [[0, 1], [2, 3]]
+    assert {k: got[k] for k in (35, 36, 99, 100, 139, 140, 159)} == {
+        35: [], 36: ops, 99: ops, 100: [[0, 2], [1, 3]], 139: [[0, 2], [1, 3]],
+        140: ops, 159: ops}
+    texts = [e["text"] for e in r.events]
+    assert texts == ['netem set {"partitions": [[0, 1], [2, 3]]}',
+                     "netem partitions: partition fault 0 ended; back to [[0, 1], [2, 3]] "
+                     "(set live at t=3.6 s), not the scenario's []"]
+    # a set that gives the scenario's partitions back: its end needs no word either
+    r = _Relay(fault)
+    got = r.frames(range(0, 160), sets={36: {"partitions": [[0, 1], [2, 3]]},
+                                        37: {"partitions": []}})
+    assert got[140] == [] and [e["text"] for e in r.events] == [
+        'netem set {"partitions": [[0, 1], [2, 3]]}', 'netem set {"partitions": []}']
+    # without a live set, a fault's end says nothing more than the world's end event
+    r = _Relay(fault)
+    assert r.frames(range(0, 160))[140] == [] and r.events == []
