@@ -316,8 +316,10 @@ class Spoof(Fault):
                               "the target, offset by offset_m, through netem")
     offset_m: tuple = _k("offset of the claimed position from the target's true one [dx, dy]",
                          unit="m", default=(5.0, 0.0), shape="xy", lo=-1000.0, hi=1000.0)
-    rate_hz: float = _k("broadcast rate of the spoofer", lo=0.1, hi=100.0, unit="Hz",
-                        default=5.0)
+    rate_hz: float = _k("rate of the poses the spoofer offers its radio, which is "
+                        "throttled like any: with network.rate_hz below it, network.rate_hz "
+                        "a second go on the air (the newest at each tick; spoofed_sent "
+                        "counts them)", lo=0.1, hi=100.0, unit="Hz", default=5.0)
 
 
 # --- parsing -------------------------------------------------------------------------------

@@ -19,7 +19,9 @@ each transmission enters the link models and passes every due delivery through
   use) sits at the target's true position plus ``offset_m`` and broadcasts, at
   ``rate_hz``, well-formed poses that claim to come from the target (``src`` = the
   target's id) at that position with the target's true heading. They go through every
-  link model (throttle, range, loss, delay) like any radio's; what it hears is dropped.
+  link model (throttle, range, loss, delay) like any radio's, so above
+  ``network.rate_hz`` only that many a second go on the air (``spoofed_offered`` counts
+  the poses, ``spoofed_sent`` those released); what it hears is dropped.
 """
 
 from __future__ import annotations
@@ -67,8 +69,10 @@ class NetemFaults:
         self.k = 0
         self._process_targets = {a for f in self.schedule.faults if f.KIND in PROCESS_KINDS
                                  for a in f.targets}
+        # spoofed_offered: the poses the spoofers handed their radios (rate_hz); what went
+        # on the air of them (spoofed_sent) is their radios' throttle's to say (totals)
         self.counts = {"fault_muted_tx": 0, "fault_muted_rx": 0, "fault_lost": 0,
-                       "fault_delayed": 0, "spoofed_sent": 0}
+                       "fault_delayed": 0, "spoofed_offered": 0}
         # the radio faults active in a frame, and per agent, kept for the frame (a frame
         # asks for each of its ~2 000 deliveries at 100 UAVs); keyed by the number of
         # faults too, as a live fault may join the schedule
@@ -126,6 +130,15 @@ class NetemFaults:
     def spoofer_ids(self) -> set[int]:
         return set(self._spoofers.values())
 
+    def totals(self, sources: Mapping[str, Mapping[str, Any]]) -> dict[str, int]:
+        """The fault counters for netem's totals; ``sources``: the model's per-source
+        statistics (``Netem.stats()["sources"]``). ``spoofed_sent`` is what the rogue
+        radios put on the air: their throttle's ``released`` (a review: it counted the
+        poses offered, 20 for 4 s at 5 Hz, when network.rate_hz = 2 let 8 out)."""
+        sent = sum(int(sources.get(str(radio), {}).get("released", 0))
+                   for radio in set(self._spoofers.values()))
+        return {**self.counts, "spoofed_sent": sent}
+
     # --- per frame -------------------------------------------------------------------------
     def frame(self, truth: Truth) -> None:
         """Start/stop what netem faults do at the frame of ``truth`` (its k and t)."""
@@ -179,7 +192,7 @@ class NetemFaults:
                 self._spoof_seq[key] += 1
                 self._spoof_next[key] += 1.0 / f.rate_hz
                 self.model.send(t, self._spoofers[key], pose.encode())
-                self.counts["spoofed_sent"] += 1
+                self.counts["spoofed_offered"] += 1
 
     def positions(self, truth: Truth, positions: dict[int, tuple[float, float]]
                   ) -> dict[int, tuple[float, float]]:

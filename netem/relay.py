@@ -316,7 +316,8 @@ class NetemRelay:
                 if entry is not None:
                     entry["window_delivery_ratio"] = ratio
         self._stats_sent += 1
-        totals = dict(st["totals"], invalid_dropped=self.drops.total, **self.faults.counts)
+        totals = dict(st["totals"], invalid_dropped=self.drops.total,
+                      **self.faults.totals(st["sources"]))
         if self.pacer.reports_lateness:
             totals.update(relay_lateness(self.late_hist), nice=self.nice)
         pub = self.final_stats_pub if final else self.stats_pub

@@ -420,7 +420,11 @@ def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) ->
                and abs(p.y - pos(round(p.t / 0.1), 3)[1]) < 1e-9]
     assert {dst for dst, _ in spoofed} >= {0, 1, 2}  # (3 hears it too, and ignores its own id)
     assert all(9.0 <= p.t < 13.0 for _, p in spoofed)
-    assert report["network"]["totals"]["spoofed_sent"] >= 10
+    # 4 s at the default 5 Hz over the default 2 Hz network: 20 offered, 8 on the air (a
+    # review: spoofed_sent said 20)
+    totals, radio = report["network"]["totals"], report["network"]["sources"]["4"]
+    assert (totals["spoofed_offered"], radio["offered"]) == (20, 20)
+    assert totals["spoofed_sent"] == radio["released"] == 8
     # partition: 13-16 s no pose crosses between {0, 1} and {2, 3}; after it, they do
     def crossing(t0: float, t1: float) -> int:
         return sum(1 for dst, t, p in delivered if t0 <= t < t1
@@ -1507,3 +1511,24 @@ def test_netem_set_partitions_before_a_partition_fault_is_what_its_end_restores(
     # without a live set, a fault's end says nothing more than the world's end event
     r = _Relay(fault)
     assert r.frames(range(0, 160))[140] == [] and r.events == []
+
+
+def test_spoofed_sent_counts_what_went_on_the_air() -> None:
+    """A review: spoofed_sent counted the poses offered (12 for 4 s at 3 Hz), while the
+    spoofer's radio, throttled to network.rate_hz = 2, released 8."""
+    from emulator.protocol import Truth
+    r = _Relay({"kind": "spoof", "at_s": 5.0, "duration_s": 4.0, "target": 3, "rate_hz": 3.0},
+               network={"rate_hz": 2.0})
+    relay = r.relay
+    zeros = (0.0,) * 4
+    for k in range(0, 120):
+        t = round(k * 0.1, 9)
+        truth = Truth(k=k, t=t, ids=(0, 1, 2, 3), x=zeros, y=zeros, z=zeros, yaw=zeros,
+                      vx=zeros, vy=zeros, phase="swarming")
+        relay.faults.frame(truth)  # as the lockstep pacer: truth k-1, then rx k's step
+        relay.deliver(round((k + 1) * 0.1, 9), {i: (0.0, 0.0) for i in range(4)}, k + 1,
+                      truth)
+    sources = relay.model.stats()["sources"]
+    totals = relay.faults.totals(sources)
+    assert sources["4"]["offered"] == 12 and sources["4"]["released"] == 8
+    assert (totals["spoofed_offered"], totals["spoofed_sent"]) == (12, 8)
