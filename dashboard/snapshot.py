@@ -29,6 +29,8 @@ Sources of each field (docs/dashboard.md repeats this for users):
 - active faults: ``fault`` events naming an agent, each by its fault id (``data.fault``,
   ``data.phase`` start or end: the end of one leaves the others); an event without an
   id whose text starts with ``end``, ``clear`` or ``restore`` clears that agent's faults.
+  A fault on the whole swarm (a partition: its events have id -1) is listed on every
+  agent's row while it is active.
 """
 
 from __future__ import annotations
@@ -297,6 +299,10 @@ class SnapshotBuilder:
         #: too, or over by now, is not taken again
         self._seen_events: dict[tuple[float, str, int, str], None] = {}
         self._ended_faults: set[tuple[int, int]] = set()
+        #: the active faults on the whole swarm (a partition: its events name no agent),
+        #: fault id -> text, shown on every agent's row (a review: never shown at all).
+        #: Kept apart from each agent's own: they do not make a silent agent look held
+        self._swarm_faults: dict[int, str] = {}
         self._order_since_s: float | None = None
         self._duration_known = duration_s is not None
         self._truth_alive: set[int] = set()
@@ -385,6 +391,11 @@ class SnapshotBuilder:
                                                                              int):
             self._ended_faults.add((data["fault"], msg.id))
         if msg.id < 0:
+            if msg.kind == "fault" and isinstance(data.get("fault"), int):
+                if data.get("phase") == "start":
+                    self._swarm_faults.setdefault(data["fault"], msg.text)
+                elif data.get("phase") == "end":
+                    self._swarm_faults.pop(data["fault"], None)
             return
         if msg.kind == "lost":
             a = self._agent(msg.id)
@@ -661,7 +672,8 @@ class SnapshotBuilder:
                 yaw_rad=p[3] if p else None, speed_mps=p[4] if p else None,
                 neighbours=ref.neighbours if ref is not None else None,
                 input_age_s=age, ref_age_s=max(0.0, now - ref.t) if ref is not None else None,
-                invalid=ref.invalid if ref is not None else 0, faults=tuple(a.faults))
+                invalid=ref.invalid if ref is not None else 0,
+                faults=(*a.faults, *self._swarm_faults.values()))
         links, links_source = self._links(now, views)
         psi = tuple(self._order.samples)
         mu = self._order.steady_state()

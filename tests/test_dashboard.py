@@ -514,6 +514,31 @@ def test_overlapping_faults_end_one_by_one() -> None:
     assert b.snapshot().agents[1].faults == ()
 
 
+def test_a_partition_is_shown_on_every_agents_row_while_it_lasts() -> None:
+    """A review: a partition's events name no agent (id -1), so no row ever showed it.
+    It is listed on every row (after the agent's own faults) from its start to its end,
+    and it does not make an agent that leaves the barrier look held by a fault."""
+    text = "fault 3: partition on swarm for 4 s (groups=[[0, 1], [2, 3]])"
+    data = {"fault": 3, "kind": "partition", "targets": [0, 1, 2, 3], "params": {}}
+    b = flock(4, t_end_s=1.0)
+    b.ingest(Event(t=12.5, kind="fault", id=0, text="fault 2: radio on agent 0 for 3 s",
+                   data={"fault": 2, "phase": "start", "kind": "radio", "targets": [0]}))
+    b.ingest(Event(t=12.5, kind="fault", id=-1, text=text, data={**data, "phase": "start"}))
+    rows = {a.id: a.faults for a in b.snapshot().agents}
+    assert rows == {0: ("fault 2: radio on agent 0 for 3 s", text), 1: (text,), 2: (text,),
+                    3: (text,)}
+    assert "+1 fault 2: rad" in screen(b.snapshot()) and "fault 3: partit" in screen(b.snapshot())
+    # agent 3 drops out of the world's barrier during the partition: it is dead, not held
+    zeros = (0.0,) * 4
+    b.ingest(Truth(k=130, t=13.0, ids=(0, 1, 2, 3), x=zeros, y=zeros, z=zeros, yaw=zeros,
+                   vx=zeros, vy=zeros, phase="swarming", alive=(0, 1, 2)))
+    assert [a.alive for a in b.snapshot().agents] == [True, True, True, False]
+    b.ingest(Event(t=16.5, kind="fault", id=-1, text="end of fault 3 (partition)",
+                   data={**data, "phase": "end"}))
+    rows = {a.id: a.faults for a in b.snapshot().agents}
+    assert rows == {0: ("fault 2: radio on agent 0 for 3 s",), 1: (), 2: (), 3: ()}
+
+
 def test_stale_agent_and_input_age() -> None:
     b = flock(2, t_end_s=1.0)
     b.ingest(ref(1.0, 0, input_age_s=0.5))
