@@ -72,7 +72,8 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]], order: Sequence[tup
                 if series[-1][0] < t0 + HOLD_S - 1e-9:
                     break  # not enough run left to hold
                 if all(p >= level for p in held):
-                    recovered, recovery_s = True, t0 - ref
+                    # to 1 ns as the frame times (a review: 2.0999999999999996)
+                    recovered, recovery_s = True, round(t0 - ref, 9)
                     break
         g_after = [g for t, g in groups if t <= t_after + 1e-9]
         out.append({

@@ -115,8 +115,13 @@ class Fault:
                 "target": list(self.targets), **self.params()}
 
     def describe(self) -> str:
+        # what the fault does: not its empty keys, nor a zero vector left at its default
+        # (a review: a gnss dropout read "bias_m=[0.0, 0.0] drift_mps=[0.0, 0.0] dropout=True")
+        defaults = {f.name: _plain(f.default) for f in dataclasses.fields(self)}
         extra = " ".join(f"{k}={v}" for k, v in self.params().items()
-                         if v not in ((), [], None, False, ""))
+                         if v not in ((), [], None, False, "")
+                         and not (isinstance(v, list) and v == defaults.get(k)
+                                  and not any(v)))
         who = (f"agent{'s' if len(self.targets) > 1 else ''} "
                + ",".join(str(t) for t in self.targets)) if self.TARGETED else "swarm"
         until = f"for {self.duration_s:g} s" if self.duration_s > 0 else "until the end"
@@ -534,7 +539,9 @@ def camera_names(cameras: Any) -> tuple[str, ...]:
 def parse_live_args(kind: str, target: str, for_s: float | None,
                     assignments: Sequence[str]) -> dict[str, Any]:
     """``swarmemu fault KIND --target K [--for S] [KEY=VALUE ...]`` -> a fault table
-    (without ``at_s``: the world sets it to its next frame). Values are read as TOML."""
+    (without ``at_s``: the world sets it to its next frame), checked as
+    :func:`check_live_table` does, its errors naming ``--target`` / ``--for`` where those
+    are the way to give the key. Values are read as TOML."""
     import tomllib
 
     def value(text: str, name: str) -> Any:
@@ -547,6 +554,7 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
 
     table: dict[str, Any] = {"kind": kind}
     cls = FAULT_KINDS.find(kind)
+    flags = {"target": "--target", "duration_s": "--for"}  # given, or to give, as flags
     if target is not None and cls is not None and not cls.TARGETED:
         raise ConfigError(f"--target: a {kind} fault has no target (it acts on the whole "
                           "swarm); drop --target")
@@ -560,7 +568,23 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
         key, text = item.split("=", 1)
         if key.strip() in table:  # mute=tx mute=rx: which one? (it took the last)
             raise ConfigError(f"fault {key.strip()}: given twice")
+        flags.pop(key.strip(), None)  # typed as KEY=VALUE: said so
         table[key.strip()] = value(text, f"fault {key.strip()}=...")
+    try:
+        check_live_table(table)
+    except ConfigError as e:
+        # said of what the user typed (a review: `--for -5` read "fault.duration_s: ...",
+        # `--target 1.5` "fault.target: ..."): the checks are the table's
+        text = str(e)
+        for key, flag in flags.items():
+            if text.startswith(f"fault.{key}: "):
+                rest = text[len(f"fault.{key}: "):]
+                if key == "duration_s":
+                    rest = rest.replace("duration_s > 0", "--for S > 0").replace(
+                        '(accepted: 0); use kind = "restart"', "(drop --for); use "
+                        "`swarmemu fault restart`")
+                raise ConfigError(f"{flag}: {rest}") from None
+        raise
     return table
 
 

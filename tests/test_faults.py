@@ -1532,3 +1532,48 @@ def test_spoofed_sent_counts_what_went_on_the_air() -> None:
     totals = relay.faults.totals(sources)
     assert sources["4"]["offered"] == 12 and sources["4"]["released"] == 8
     assert (totals["spoofed_offered"], totals["spoofed_sent"]) == (12, 8)
+
+
+# ---------------------------------------------------------------- polish (D8)
+def test_recovery_s_is_rounded_as_the_frame_times() -> None:
+    """A review: a live dropout ending at 5.9 s read recovery_s 2.0999999999999996."""
+    order = [(float(t), 0.5 if 4 <= t < 8 else 1.0) for t in range(0, 30)]
+    events = [{"fault": 0, "phase": "start", "kind": "gnss", "targets": [1], "t": 3.9},
+              {"fault": 0, "phase": "end", "kind": "gnss", "targets": [1], "t": 5.9}]
+    (entry,) = fault_entries(events, order, [], [], [], last_t=29.0)
+    assert 8.0 - 5.9 != 2.1 and entry["recovery_s"] == 2.1
+
+
+@pytest.mark.parametrize("args, says", [
+    (("freeze", "1", -5.0, []), "--for: expected a number of seconds in [0, 1000000.0], got -5.0"),
+    (("restart", "1", None, []), "--for: a restart fault needs --for S > 0 (seconds until it ends)"),
+    (("crash", "1", 3.0, []), "--for: a crash does not end (drop --for); use `swarmemu fault "
+                              "restart` for a process that comes back"),
+    (("freeze", "1.5", 2.0, []), '--target: expected an agent id, a list of ids or "random", '
+                                 "got 1.5"),
+    (("freeze", None, 2.0, []), '--target: missing; an agent id, a list of ids or "random"'),
+    # given as KEY=VALUE: named as typed
+    (("freeze", None, None, ["target=1", "duration_s=-3"]),
+     "fault.duration_s: expected a number of seconds in [0, 1000000.0], got -3"),
+])
+def test_live_errors_name_the_flags_the_user_typed(args: tuple, says: str) -> None:
+    """A review: `swarmemu fault freeze --target 1 --for -5` said "fault.duration_s: ...",
+    `--target 1.5` "fault.target: ...": keys the user never typed."""
+    with pytest.raises(ConfigError) as e:
+        parse_live_args(*args)
+    assert str(e.value) == says
+
+
+def test_a_gnss_dropouts_text_lists_only_what_it_does() -> None:
+    """A review: "gnss on agent 1 for 2 s (bias_m=[0.0, 0.0] drift_mps=[0.0, 0.0]
+    dropout=True)"."""
+    (drop, bias, spoof) = _load({"kind": "gnss", "at_s": 5, "duration_s": 2, "target": 1,
+                                 "dropout": True},
+                                {"kind": "gnss", "at_s": 5, "duration_s": 2, "target": 1,
+                                 "bias_m": [3, 0]},
+                                {"kind": "spoof", "at_s": 5, "duration_s": 2, "target": 1,
+                                 "offset_m": [0, 0]}).faults
+    assert drop.describe() == "gnss on agent 1 for 2 s (dropout=True)"
+    assert bias.describe() == "gnss on agent 1 for 2 s (bias_m=[3.0, 0.0])"
+    # a zero vector that is not the key's default is what the fault does: kept
+    assert spoof.describe() == "spoof on agent 1 for 2 s (offset_m=[0.0, 0.0] rate_hz=5.0)"
