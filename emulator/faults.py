@@ -41,7 +41,12 @@ def _k(doc: str, *, lo: float | None = None, hi: float | None = None, unit: str 
 
 
 def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int past a float (a review: a live JSON 1e400-digit int)
+        return False
 
 
 def _accepted(meta: Mapping[str, Any]) -> str:
@@ -110,8 +115,13 @@ class Fault:
                 "target": list(self.targets), **self.params()}
 
     def describe(self) -> str:
+        # what the fault does: not its empty keys, nor a zero vector left at its default
+        # (a review: a gnss dropout read "bias_m=[0.0, 0.0] drift_mps=[0.0, 0.0] dropout=True")
+        defaults = {f.name: _plain(f.default) for f in dataclasses.fields(self)}
         extra = " ".join(f"{k}={v}" for k, v in self.params().items()
-                         if v not in ((), [], None, False, ""))
+                         if v not in ((), [], None, False, "")
+                         and not (isinstance(v, list) and v == defaults.get(k)
+                                  and not any(v)))
         who = (f"agent{'s' if len(self.targets) > 1 else ''} "
                + ",".join(str(t) for t in self.targets)) if self.TARGETED else "swarm"
         until = f"for {self.duration_s:g} s" if self.duration_s > 0 else "until the end"
@@ -311,8 +321,10 @@ class Spoof(Fault):
                               "the target, offset by offset_m, through netem")
     offset_m: tuple = _k("offset of the claimed position from the target's true one [dx, dy]",
                          unit="m", default=(5.0, 0.0), shape="xy", lo=-1000.0, hi=1000.0)
-    rate_hz: float = _k("broadcast rate of the spoofer", lo=0.1, hi=100.0, unit="Hz",
-                        default=5.0)
+    rate_hz: float = _k("rate of the poses the spoofer offers its radio, which is "
+                        "throttled like any: with network.rate_hz below it, network.rate_hz "
+                        "a second go on the air (the newest at each tick; spoofed_sent "
+                        "counts them)", lo=0.1, hi=100.0, unit="Hz", default=5.0)
 
 
 # --- parsing -------------------------------------------------------------------------------
@@ -404,8 +416,15 @@ def parse_fault(raw: Any, path: str, n: int, seed: int, index: int, *,
     if "kind" not in raw:
         raise ConfigError(f"{path}.kind: missing; every fault names its kind, one of "
                           + ", ".join(FAULT_KINDS))
+    if not isinstance(kind, str):
+        # a review: kind = ["crash"] was a traceback at load (unhashable), and the same
+        # as a live request ended the world
+        text = repr(kind)
+        raise ConfigError(f"{path}.kind: expected the name of a fault kind (a string), got "
+                          f"{type(kind).__name__} {text if len(text) <= 60 else text[:57] + '...'}"
+                          "; accepted: " + ", ".join(FAULT_KINDS))
     if kind not in FAULT_KINDS:
-        raise ConfigError(f"{path}.kind: {kind!r} is not a fault kind; accepted: "
+        raise ConfigError(f"{path}.kind: {kind[:60]!r} is not a fault kind; accepted: "
                           + ", ".join(FAULT_KINDS))
     cls = FAULT_KINDS[kind]
     if radio is False and cls.OWNER == NETEM:
@@ -520,7 +539,9 @@ def camera_names(cameras: Any) -> tuple[str, ...]:
 def parse_live_args(kind: str, target: str, for_s: float | None,
                     assignments: Sequence[str]) -> dict[str, Any]:
     """``swarmemu fault KIND --target K [--for S] [KEY=VALUE ...]`` -> a fault table
-    (without ``at_s``: the world sets it to its next frame). Values are read as TOML."""
+    (without ``at_s``: the world sets it to its next frame), checked as
+    :func:`check_live_table` does, its errors naming ``--target`` / ``--for`` where those
+    are the way to give the key. Values are read as TOML."""
     import tomllib
 
     def value(text: str, name: str) -> Any:
@@ -533,6 +554,7 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
 
     table: dict[str, Any] = {"kind": kind}
     cls = FAULT_KINDS.find(kind)
+    flags = {"target": "--target", "duration_s": "--for"}  # given, or to give, as flags
     if target is not None and cls is not None and not cls.TARGETED:
         raise ConfigError(f"--target: a {kind} fault has no target (it acts on the whole "
                           "swarm); drop --target")
@@ -546,7 +568,23 @@ def parse_live_args(kind: str, target: str, for_s: float | None,
         key, text = item.split("=", 1)
         if key.strip() in table:  # mute=tx mute=rx: which one? (it took the last)
             raise ConfigError(f"fault {key.strip()}: given twice")
+        flags.pop(key.strip(), None)  # typed as KEY=VALUE: said so
         table[key.strip()] = value(text, f"fault {key.strip()}=...")
+    try:
+        check_live_table(table)
+    except ConfigError as e:
+        # said of what the user typed (a review: `--for -5` read "fault.duration_s: ...",
+        # `--target 1.5` "fault.target: ..."): the checks are the table's
+        text = str(e)
+        for key, flag in flags.items():
+            if text.startswith(f"fault.{key}: "):
+                rest = text[len(f"fault.{key}: "):]
+                if key == "duration_s":
+                    rest = rest.replace("duration_s > 0", "--for S > 0").replace(
+                        '(accepted: 0); use kind = "restart"', "(drop --for); use "
+                        "`swarmemu fault restart`")
+                raise ConfigError(f"{flag}: {rest}") from None
+        raise
     return table
 
 

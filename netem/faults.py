@@ -12,19 +12,23 @@ each transmission enters the link models and passes every due delivery through
   that probability (its own random stream); ``delay_s``: each such copy arrives that
   much later.
 - ``partition``: ``network.partitions`` is replaced by the fault's groups while it is
-  active (the scenario's partitions come back at its end).
+  active; at its end the base partitions come back: the scenario's, or the last ones a
+  live ``netem set partitions=...`` gave (:meth:`NetemFaults.set_partitions`: one given
+  while a partition fault is in force waits for its end).
 - ``spoof``: a rogue radio (netem agent id ``n + j``, j = 0, 1, ... in order of first
   use) sits at the target's true position plus ``offset_m`` and broadcasts, at
   ``rate_hz``, well-formed poses that claim to come from the target (``src`` = the
   target's id) at that position with the target's true heading. They go through every
-  link model (throttle, range, loss, delay) like any radio's; what it hears is dropped.
+  link model (throttle, range, loss, delay) like any radio's, so above
+  ``network.rate_hz`` only that many a second go on the air (``spoofed_offered`` counts
+  the poses, ``spoofed_sent`` those released); what it hears is dropped.
 """
 
 from __future__ import annotations
 
 import heapq
 import queue
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -48,8 +52,14 @@ class NetemFaults:
         self.live: queue.Queue[Fault] = queue.Queue()
         # kinds added as plugins that act on deliveries (emulator.faults.Fault hooks)
         self._delivery_kinds = kinds_with("netem_delivery")
+        # the partitions in force when no partition fault is: the scenario's, until a live
+        # `netem set partitions=...` replaces them (set_partitions)
+        self._scenario_partitions = [list(g) for g in scenario.network.partitions]
         self._base_partitions = [list(g) for g in scenario.network.partitions]
+        self._base_set_s: float | None = None  # sim time of the live set that gave them
         self._partition: int | None = None  # fault id of the partition in force
+        #: (t, text, data) -> a netem event (the relay publishes it); None: not told
+        self.note: Callable[[float, str, dict[str, Any]], None] | None = None
         self._spoofers: dict[tuple[int, int], int] = {}  # (fault id, target) -> radio id
         self._spoof_next: dict[tuple[int, int], float] = {}
         self._spoof_seq: dict[tuple[int, int], int] = {}
@@ -59,8 +69,10 @@ class NetemFaults:
         self.k = 0
         self._process_targets = {a for f in self.schedule.faults if f.KIND in PROCESS_KINDS
                                  for a in f.targets}
+        # spoofed_offered: the poses the spoofers handed their radios (rate_hz); what went
+        # on the air of them (spoofed_sent) is their radios' throttle's to say (totals)
         self.counts = {"fault_muted_tx": 0, "fault_muted_rx": 0, "fault_lost": 0,
-                       "fault_delayed": 0, "spoofed_sent": 0}
+                       "fault_delayed": 0, "spoofed_offered": 0}
         # the radio faults active in a frame, and per agent, kept for the frame (a frame
         # asks for each of its ~2 000 deliveries at 100 UAVs); keyed by the number of
         # faults too, as a live fault may join the schedule
@@ -102,8 +114,30 @@ class NetemFaults:
                 out.update(f.targets)
         return out
 
+    def set_partitions(self, groups: Sequence[Sequence[int]], t: float) -> Fault | None:
+        """A live ``netem set partitions=...`` (validated) at sim time ``t``: the new base
+        partitions. With no partition fault in force they apply at once; else the fault
+        keeps its groups to its end (a review: the set lifted a fault the report said held
+        to its end, and a set before a fault was undone at its end, silently) and the
+        base comes back then. Returns the partition fault that holds them back, or None."""
+        self._base_partitions = [list(g) for g in groups]
+        self._base_set_s = t
+        held = next((f for f in self.schedule.faults if f.fault_id == self._partition), None)
+        if held is None:
+            self.model.update(partitions=self._base_partitions)
+        return held
+
     def spoofer_ids(self) -> set[int]:
         return set(self._spoofers.values())
+
+    def totals(self, sources: Mapping[str, Mapping[str, Any]]) -> dict[str, int]:
+        """The fault counters for netem's totals; ``sources``: the model's per-source
+        statistics (``Netem.stats()["sources"]``). ``spoofed_sent`` is what the rogue
+        radios put on the air: their throttle's ``released`` (a review: it counted the
+        poses offered, 20 for 4 s at 5 Hz, when network.rate_hz = 2 let 8 out)."""
+        sent = sum(int(sources.get(str(radio), {}).get("released", 0))
+                   for radio in set(self._spoofers.values()))
+        return {**self.counts, "spoofed_sent": sent}
 
     # --- per frame -------------------------------------------------------------------------
     def frame(self, truth: Truth) -> None:
@@ -119,7 +153,16 @@ class NetemFaults:
             groups = ([list(g) for g in parts[-1].groups] if parts and isinstance(
                 parts[-1], Partition) else self._base_partitions)
             self.model.update(partitions=groups)
-            self._partition = want
+            ended, self._partition = self._partition, want
+            if (want is None and ended is not None and self.note is not None
+                    and self._base_partitions != self._scenario_partitions):
+                # the base a live set gave comes back, not the scenario's: say so (the
+                # world's end event says only that the fault ended)
+                self.note(t, f"netem partitions: partition fault {ended} ended; back to "
+                          f"{self._base_partitions} (set live at t={self._base_set_s:g} s), "
+                          f"not the scenario's {self._scenario_partitions}",
+                          {"partitions": self._base_partitions, "set_s": self._base_set_s,
+                           "after_fault": ended})
         active = {(f.fault_id, a): f for f in self.schedule.active(k, ("spoof",))
                   for a in f.targets}
         for key in [key for key in self._spoofers if key not in active]:
@@ -143,7 +186,7 @@ class NetemFaults:
                 self._spoof_seq[key] += 1
                 self._spoof_next[key] += 1.0 / f.rate_hz
                 self.model.send(t, self._spoofers[key], pose.encode())
-                self.counts["spoofed_sent"] += 1
+                self.counts["spoofed_offered"] += 1
 
     def positions(self, truth: Truth, positions: dict[int, tuple[float, float]]
                   ) -> dict[int, tuple[float, float]]:

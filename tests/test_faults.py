@@ -420,7 +420,11 @@ def test_gnss_wind_radio_spoof_partition_effects(tmp_path: Path, run_id: str) ->
                and abs(p.y - pos(round(p.t / 0.1), 3)[1]) < 1e-9]
     assert {dst for dst, _ in spoofed} >= {0, 1, 2}  # (3 hears it too, and ignores its own id)
     assert all(9.0 <= p.t < 13.0 for _, p in spoofed)
-    assert report["network"]["totals"]["spoofed_sent"] >= 10
+    # 4 s at the default 5 Hz over the default 2 Hz network: 20 offered, 8 on the air (a
+    # review: spoofed_sent said 20)
+    totals, radio = report["network"]["totals"], report["network"]["sources"]["4"]
+    assert (totals["spoofed_offered"], radio["offered"]) == (20, 20)
+    assert totals["spoofed_sent"] == radio["released"] == 8
     # partition: 13-16 s no pose crosses between {0, 1} and {2, 3}; after it, they do
     def crossing(t0: float, t1: float) -> int:
         return sum(1 for dst, t, p in delivered if t0 <= t < t1
@@ -1319,3 +1323,257 @@ def test_swarmemu_set_errors_name_it(tmp_path: Path, env: str, says: str) -> Non
                          text=True, timeout=60, env={**os.environ, "SWARMEMU_SET": env})
     assert out.returncode == 2 and out.stderr.strip() == out.stderr.strip().splitlines()[0]
     assert says in out.stderr and "Traceback" not in out.stderr
+
+
+# ---------------------------------------------------------------- malformed tables (D1)
+@pytest.mark.parametrize("kind, says", [
+    (["crash"], r"^faults\[0\]\.kind: expected the name of a fault kind \(a string\), got list "
+                r"\['crash'\]; accepted: crash, restart, freeze"),
+    ({"a": 1}, r"^faults\[0\]\.kind: expected the name of a fault kind \(a string\), got dict "
+               r"\{'a': 1\}; accepted: crash"),
+    (3, r"^faults\[0\]\.kind: expected the name of a fault kind \(a string\), got int 3;"),
+])
+def test_a_kind_that_is_not_text_fails_at_load_naming_the_key(kind: Any, says: str) -> None:
+    """A review: kind = ["crash"] was a 37-line traceback (TypeError: unhashable type)."""
+    with pytest.raises(ConfigError, match=says):
+        _load({"kind": kind, "at_s": 5.0, "target": 1})
+
+
+def test_an_int_past_a_float_is_refused_not_an_overflow() -> None:
+    """A JSON request may carry an int of hundreds of digits: math.isfinite raised
+    OverflowError (not a ConfigError, so the world died on it)."""
+    with pytest.raises(ConfigError, match=r"^faults\[0\]\.at_s: expected a number of seconds"):
+        _load({"kind": "crash", "at_s": 10**400, "target": 1})
+    with pytest.raises(ConfigError, match=r"^faults\[0\]\.bias_m: expected \[x, y\]"):
+        _load({"kind": "gnss", "at_s": 5.0, "target": 1, "bias_m": [10**400, 0]})
+    with pytest.raises(ConfigError, match=r"^faults\[0\]\.noise_m: expected a number"):
+        _load({"kind": "gnss", "at_s": 5.0, "target": 1, "noise_m": 10**400})
+
+
+def test_a_kind_that_is_not_text_stops_swarmemu_run_with_one_line(tmp_path: Path) -> None:
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text('[[faults]]\nat_s = 5.0\nkind = ["crash"]\ntarget = 1\n')
+    proc = subprocess.run(swarmemu_cmd("run", str(scenario), "--out", str(tmp_path / "o"),
+                                       "--quiet"), cwd=ROOT, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2, proc.stderr[-800:]
+    assert proc.stderr.strip().splitlines() == [
+        "swarmemu run: error: faults[0].kind: expected the name of a fault kind (a string), "
+        "got list ['crash']; accepted: crash, restart, freeze, gnss, uvdar, radio, partition, "
+        "wind, spoof"]
+
+
+def test_a_live_request_whose_kind_is_a_list_is_rejected_not_a_crash() -> None:
+    """A review: {"kind": ["crash"], "target": 1} on fault/request ended the world
+    (TypeError in its frame loop); it is a `rejected` event and counted, and the next good
+    request still starts."""
+    rejects: list[Exception] = []
+    swarm = _Swarm()
+    swarm.world.on_reject = rejects.append
+    for table in ({"kind": ["crash"], "target": 1}, {"kind": {"a": 1}, "target": 1},
+                  {"kind": "gnss", "target": 1, "duration_s": 1.0, "noise_m": 10**400}):
+        swarm.world.request(json.dumps(table))
+    swarm.world.begin_frame(5, 0.5)
+    rejected = [d for kind, _, d in swarm.events if kind == "fault"]
+    assert [d["phase"] for d in rejected] == ["rejected"] * 3 and len(rejects) == 3
+    assert all(isinstance(e, ConfigError) for e in rejects)
+    assert "kind: expected the name of a fault kind (a string), got list" in str(rejects[0])
+    assert 1 not in swarm.world.lost
+    swarm.world.request(json.dumps({"kind": "freeze", "target": 1, "duration_s": 1.0}))
+    swarm.world.begin_frame(6, 0.6)
+    assert [d["phase"] for kind, _, d in swarm.events if kind == "fault"][-1] == "start"
+
+
+def _json_values() -> Any:
+    from hypothesis import strategies as st
+    leaves = (st.none() | st.booleans() | st.integers(min_value=-10**30, max_value=10**30)
+              | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8)
+              | st.sampled_from(["crash", "gnss", "partition", "spoof", "radio", "tx", "random"]))
+    return st.recursive(leaves, lambda inner: st.lists(inner, max_size=3)
+                        | st.dictionaries(st.text(max_size=6), inner, max_size=3), max_leaves=8)
+
+
+def _fault_tables() -> Any:
+    from hypothesis import strategies as st
+    keys = st.sampled_from(["kind", "target", "duration_s", "groups", "bias_m", "noise_m",
+                            "mute", "loss", "rate_hz", "offset_m", "cameras", "dropout",
+                            "velocity_mps", "x"])
+    kinds = st.sampled_from(list(FAULT_KINDS)) | _json_values()
+    return st.dictionaries(keys, _json_values(), max_size=5).flatmap(
+        lambda t: kinds.map(lambda k: {**t, "kind": k}))
+
+
+def test_any_live_request_is_scheduled_or_rejected_never_a_crash() -> None:
+    """Fuzz (a review found the unhashable kind): whatever JSON reaches fault/request, the
+    world's frame goes on; each request is one `rejected` event (counted) or one fault,
+    and a refusal is the table checks' own (a ConfigError naming the key)."""
+    from hypothesis import HealthCheck, given, settings
+
+    swarm = _Swarm()
+    rejects: list[Exception] = []
+    swarm.world.on_reject = rejects.append
+
+    @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(table=_fault_tables() | _json_values())
+    def one(table: Any) -> None:
+        before, scheduled = len(rejects), len(swarm.world.schedule.faults)
+        swarm.world.request(json.dumps(table))
+        swarm.world._take_requests(5, 0.5)
+        added = len(swarm.world.schedule.faults) - scheduled
+        assert (len(rejects) - before, added) in ((1, 0), (0, 1))
+        # and each refusal is a check's, naming the key (none fell to the catch-all)
+        assert not any(str(e).startswith("fault: not a fault table") for e in rejects[before:])
+        del swarm.world.schedule.faults[scheduled:]  # each example against the same swarm
+
+    one()
+
+
+# ---------------------------------------------------------------- partition vs netem set (D2)
+class _Relay:
+    """A netem relay without Zenoh: live `netem set` changes and frames, its events kept."""
+
+    def __init__(self, *faults: dict, **sections: Any) -> None:
+        import threading
+
+        from netem.relay import NetemRelay
+        self.relay = NetemRelay(_load(*faults, **sections), "t-part", "", threading.Event())
+        self.events: list[dict] = []
+
+        class Pub:
+            def put(pub, raw: bytes) -> None:
+                from emulator.protocol import Event
+                e = Event.decode(raw)
+                self.events.append({"t": e.t, "text": e.text, "data": e.data})
+        self.relay.event_pub = Pub()
+
+    def frames(self, ks: range, sets: dict[int, dict] | None = None) -> dict[int, list]:
+        """Per frame k of ``ks``: the partitions netem's model applies."""
+        from emulator.protocol import Truth
+        zeros = (0.0,) * 4
+        out = {}
+        for k in ks:
+            t = round(k * 0.1, 9)
+            if sets and k in sets:
+                self.relay.changes.put((sets[k], json.dumps(sets[k])))
+            self.relay.apply_changes(t)
+            self.relay.faults.frame(Truth(k=k, t=t, ids=(0, 1, 2, 3), x=zeros, y=zeros,
+                                          z=zeros, yaw=zeros, vx=zeros, vy=zeros,
+                                          phase="swarming"))
+            out[k] = [list(g) for g in self.relay.model.config.partitions]
+        return out
+
+
+def test_netem_set_partitions_during_a_partition_fault_applies_at_its_end() -> None:
+    """A review: a partition fault 5-17 s and `netem set partitions=[]` at 10.9 s: from
+    11 s every link delivered, while the report said the fault held to 17 s. Now the fault
+    holds its groups to its end; the set partitions are the base it restores then, and
+    both moments are netem events."""
+    fault = {"kind": "partition", "at_s": 5.0, "duration_s": 12.0, "groups": [[0, 2], [1, 3]]}
+    r = _Relay(fault, network={"partitions": [[0, 1]]})
+    got = r.frames(range(0, 200), sets={109: {"partitions": [], "loss": 0.1}})
+    split, base = [[0, 2], [1, 3]], [[0, 1]]
+    assert {k: got[k] for k in (0, 49, 50, 108, 109, 110, 169)} == {
+        0: base, 49: base, 50: split, 108: split, 109: split, 110: split, 169: split}
+    assert got[170] == [] and got[199] == []
+    assert r.relay.model.config.loss == 0.1  # the rest of the change applied at once
+    texts = [e["text"] for e in r.events]
+    assert texts[0] == 'netem set {"partitions": [], "loss": 0.1}'
+    assert texts[1] == ("netem partitions: [] held back, partition fault 0 is in force "
+                        "(until t=17 s); they apply when no partition fault is")
+    assert r.events[1]["data"] == {"partitions": [], "held_by": 0, "until_s": 17.0}
+    assert texts[2] == ("netem partitions: partition fault 0 ended; back to [] (set live "
+                        "at t=10.9 s), not the scenario's [[0, 1]]")
+    assert r.events[2]["t"] == pytest.approx(17.0)
+    assert r.events[2]["data"] == {"partitions": [], "set_s": 10.9, "after_fault": 0}
+    assert len(r.events) == 3
+
+
+def test_netem_set_partitions_before_a_partition_fault_is_what_its_end_restores() -> None:
+    """A review: `netem set partitions=[[0,1],[2,3]]` at 3.6 s, a partition fault 10-14 s:
+    from 14 s every link delivered again (the scenario's partitions came back, no event)."""
+    fault = {"kind": "partition", "at_s": 10.0, "duration_s": 4.0, "groups": [[0, 2], [1, 3]]}
+    r = _Relay(fault)
+    got = r.frames(range(0, 160), sets={36: {"partitions": [[0, 1], [2, 3]]}})
+    ops = [[0, 1], [2, 3]]
+    assert {k: got[k] for k in (35, 36, 99, 100, 139, 140, 159)} == {
+        35: [], 36: ops, 99: ops, 100: [[0, 2], [1, 3]], 139: [[0, 2], [1, 3]],
+        140: ops, 159: ops}
+    texts = [e["text"] for e in r.events]
+    assert texts == ['netem set {"partitions": [[0, 1], [2, 3]]}',
+                     "netem partitions: partition fault 0 ended; back to [[0, 1], [2, 3]] "
+                     "(set live at t=3.6 s), not the scenario's []"]
+    # a set that gives the scenario's partitions back: its end needs no word either
+    r = _Relay(fault)
+    got = r.frames(range(0, 160), sets={36: {"partitions": [[0, 1], [2, 3]]},
+                                        37: {"partitions": []}})
+    assert got[140] == [] and [e["text"] for e in r.events] == [
+        'netem set {"partitions": [[0, 1], [2, 3]]}', 'netem set {"partitions": []}']
+    # without a live set, a fault's end says nothing more than the world's end event
+    r = _Relay(fault)
+    assert r.frames(range(0, 160))[140] == [] and r.events == []
+
+
+def test_spoofed_sent_counts_what_went_on_the_air() -> None:
+    """A review: spoofed_sent counted the poses offered (12 for 4 s at 3 Hz), while the
+    spoofer's radio, throttled to network.rate_hz = 2, released 8."""
+    from emulator.protocol import Truth
+    r = _Relay({"kind": "spoof", "at_s": 5.0, "duration_s": 4.0, "target": 3, "rate_hz": 3.0},
+               network={"rate_hz": 2.0})
+    relay = r.relay
+    zeros = (0.0,) * 4
+    for k in range(0, 120):
+        t = round(k * 0.1, 9)
+        truth = Truth(k=k, t=t, ids=(0, 1, 2, 3), x=zeros, y=zeros, z=zeros, yaw=zeros,
+                      vx=zeros, vy=zeros, phase="swarming")
+        relay.faults.frame(truth)  # as the lockstep pacer: truth k-1, then rx k's step
+        relay.deliver(round((k + 1) * 0.1, 9), {i: (0.0, 0.0) for i in range(4)}, k + 1,
+                      truth)
+    sources = relay.model.stats()["sources"]
+    totals = relay.faults.totals(sources)
+    assert sources["4"]["offered"] == 12 and sources["4"]["released"] == 8
+    assert (totals["spoofed_offered"], totals["spoofed_sent"]) == (12, 8)
+
+
+# ---------------------------------------------------------------- polish (D8)
+def test_recovery_s_is_rounded_as_the_frame_times() -> None:
+    """A review: a live dropout ending at 5.9 s read recovery_s 2.0999999999999996."""
+    order = [(float(t), 0.5 if 4 <= t < 8 else 1.0) for t in range(0, 30)]
+    events = [{"fault": 0, "phase": "start", "kind": "gnss", "targets": [1], "t": 3.9},
+              {"fault": 0, "phase": "end", "kind": "gnss", "targets": [1], "t": 5.9}]
+    (entry,) = fault_entries(events, order, [], [], [], last_t=29.0)
+    assert 8.0 - 5.9 != 2.1 and entry["recovery_s"] == 2.1
+
+
+@pytest.mark.parametrize("args, says", [
+    (("freeze", "1", -5.0, []), "--for: expected a number of seconds in [0, 1000000.0], got -5.0"),
+    (("restart", "1", None, []), "--for: a restart fault needs --for S > 0 (seconds until it ends)"),
+    (("crash", "1", 3.0, []), "--for: a crash does not end (drop --for); use `swarmemu fault "
+                              "restart` for a process that comes back"),
+    (("freeze", "1.5", 2.0, []), '--target: expected an agent id, a list of ids or "random", '
+                                 "got 1.5"),
+    (("freeze", None, 2.0, []), '--target: missing; an agent id, a list of ids or "random"'),
+    # given as KEY=VALUE: named as typed
+    (("freeze", None, None, ["target=1", "duration_s=-3"]),
+     "fault.duration_s: expected a number of seconds in [0, 1000000.0], got -3"),
+])
+def test_live_errors_name_the_flags_the_user_typed(args: tuple, says: str) -> None:
+    """A review: `swarmemu fault freeze --target 1 --for -5` said "fault.duration_s: ...",
+    `--target 1.5` "fault.target: ...": keys the user never typed."""
+    with pytest.raises(ConfigError) as e:
+        parse_live_args(*args)
+    assert str(e.value) == says
+
+
+def test_a_gnss_dropouts_text_lists_only_what_it_does() -> None:
+    """A review: "gnss on agent 1 for 2 s (bias_m=[0.0, 0.0] drift_mps=[0.0, 0.0]
+    dropout=True)"."""
+    (drop, bias, spoof) = _load({"kind": "gnss", "at_s": 5, "duration_s": 2, "target": 1,
+                                 "dropout": True},
+                                {"kind": "gnss", "at_s": 5, "duration_s": 2, "target": 1,
+                                 "bias_m": [3, 0]},
+                                {"kind": "spoof", "at_s": 5, "duration_s": 2, "target": 1,
+                                 "offset_m": [0, 0]}).faults
+    assert drop.describe() == "gnss on agent 1 for 2 s (dropout=True)"
+    assert bias.describe() == "gnss on agent 1 for 2 s (bias_m=[3.0, 0.0])"
+    # a zero vector that is not the key's default is what the fault does: kept
+    assert spoof.describe() == "spoof on agent 1 for 2 s (offset_m=[0.0, 0.0] rate_hz=5.0)"
