@@ -356,8 +356,11 @@ def _print_summary(report: dict[str, Any]) -> None:
 
         t.add_row("fidelity", summary_line(report["fidelity"]).removeprefix("fidelity "))
     if report.get("failure"):
-        t.add_row("completed", "false")
+        # a review: "false" also for a run that did complete (a recorder stopped past its end)
+        t.add_row("completed", str(bool(report.get("completed"))).lower())
         t.add_row("failure", report["failure"]["text"])
+    for late in report.get("failures_after_end") or ():
+        t.add_row("after the end", late["text"])
     Console().print(t)
 
 
@@ -517,6 +520,9 @@ def _dispatch(args: argparse.Namespace) -> int:
             from emulator.progress import quiet_stdout
 
             quiet_stdout()
+        for late in report.get("failures_after_end") or ():
+            # the run completed (its report says so); a process of it did not end well
+            print(f"swarmemu run: warning: {late['text']}", file=sys.stderr)
         if report.get("failure"):
             failure = report["failure"]
             # figures only of a run that reached frame 0 (report.write_outputs)

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -282,6 +283,12 @@ class LiveView:
                 self.summary_seen.set()
                 self.prewarm_figures()  # the processes shut down now
 
+    def completed(self) -> bool:
+        """The world's summary is in and says the run completed (its last frame ran)."""
+        with self.lock:
+            summary = self.builder.summary
+            return summary is not None and bool(summary.completed)
+
     def prewarm_figures(self) -> None:
         """Once frames run (figures will follow): import matplotlib in a thread
         (emulator.launcher.prewarm_figures). Call with the lock held."""
@@ -331,6 +338,11 @@ class Failure:
 #: wall seconds the launcher waits for the world's summary once a process ended cleanly
 #: (a loaded machine delivers it late: the view decodes every sample before it)
 SUMMARY_GRACE_S = 15.0
+#: wall seconds the world has to exit once the launcher heard its summary (it waits 0.5 s
+#: for what it queued last, then closes its session): then it is stopped, as the others are
+WORLD_END_S = 10.0
+#: the detail of a death the launcher saw after the world's summary said the run completed
+AFTER_END = "after the world's summary: the run had completed"
 #: processes the run cannot go on without (an agent that dies is dropped; the run goes on)
 ESSENTIAL = ("router", "recorder", "netem", "world")
 STARTUP_EVERY_S = 1.0
@@ -382,6 +394,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     interrupted = False
     procfaults: ProcessFaults | None = None
     failure: Failure | None = None
+    after_end: list[Failure] = []  # essential processes that died once the run had completed
+    world_stuck: Failure | None = None  # a world that did not exit after its summary
     endpoint = connect or ""
 
     def now() -> tuple[float, float | None]:
@@ -487,6 +501,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 progress.start()
             world = sup.get("world")
             assert world is not None
+            world_end_by: float | None = None  # set once the summary is in
             while not interrupted:
                 dash = sup.get("dashboard")
                 if dash is not None and dash.popen.poll() is not None and not dash.expected_exit:
@@ -506,7 +521,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 if clock is None and time.monotonic() - last_line >= STARTUP_EVERY_S:
                     last_line = time.monotonic()
                     progress.startup(len(sup.children), total, joined, scenario.swarm.n)
-                dead = _dead_essential(sup, view.summary_seen.is_set())
+                gone = {"world", *(f.process for f in after_end)}
+                dead = _dead_essential(sup, view.summary_seen.is_set(), skip=gone)
                 # the failure says when the exit was seen, not when the wait below ended
                 seen_at = now() if dead is not None else None
                 # status 0: it heard the world's summary (a role a signal stopped before the
@@ -514,16 +530,40 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 if (dead is not None and dead.popen.returncode == 0
                         and view.summary_seen.wait(SUMMARY_GRACE_S)):
                     dead = None
+                if dead is not None and view.completed():
+                    # a review: a router, netem or recorder that died after the world's
+                    # summary said the run completed (a crash in its own shutdown) made the
+                    # run `completed: false`, exit 2. The run is over: the death is said
+                    # (failures_after_end), the world is left to end
+                    after_end.append(fail(dead.name, dead.popen.returncode, AFTER_END,
+                                          at=seen_at))
+                    dead = None
                 if dead is not None:  # before the world's end: it may end because of it
                     failure = fail(dead.name, dead.popen.returncode, at=seen_at)
                     break
                 if world.popen.poll() is not None:
                     if world.popen.returncode != 0 or not view.summary_seen.is_set():
                         time.sleep(0.2)  # did it end because another one died just before?
-                    dead = _dead_essential(sup, view.summary_seen.is_set())
-                    if dead is not None:
+                    gone = {"world", *(f.process for f in after_end)}
+                    dead = _dead_essential(sup, view.summary_seen.is_set(), skip=gone)
+                    if dead is not None and view.completed():
+                        after_end.append(fail(dead.name, dead.popen.returncode, AFTER_END))
+                    elif dead is not None:
                         failure = fail(dead.name, dead.popen.returncode)
                     break
+                if view.summary_seen.is_set():
+                    # a review: a world that hung after its summary (a session close that
+                    # does not return) hung the launcher for ever, printing nothing. It
+                    # gets WORLD_END_S, as agents, netem and the recorder get theirs
+                    if world_end_by is None:
+                        world_end_by = time.monotonic() + WORLD_END_S
+                    elif time.monotonic() > world_end_by:
+                        at = now()
+                        sup.stop(["world"])
+                        world_stuck = fail("world", world.popen.returncode,
+                                           f"it did not exit within {WORLD_END_S:g} s of its "
+                                           "summary: stopped by the launcher", at=at)
+                        break
                 if clock is None:  # not started yet: an agent that died will never join
                     # (one a crash/restart fault killed is expected: not a failure), even
                     # with status 0 (a SIGTERM it took cleanly)
@@ -540,8 +580,14 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             sup.stop(["dashboard"])
             if failure is None and not interrupted:
                 code = world.popen.returncode
-                if code not in (0, None):
-                    failure = fail("world", code)
+                if world_stuck is not None or code not in (0, None):
+                    # one that ended (or was stopped) after its summary said the run
+                    # completed: the run did; a crash in its own shutdown is said, as above
+                    world_end = world_stuck or fail("world", code, AFTER_END)
+                    if view.completed():
+                        after_end.append(world_end)
+                    else:
+                        failure = world_end if world_stuck is not None else fail("world", code)
                 elif not view.summary_seen.wait(SUMMARY_GRACE_S):
                     failure = fail("world", code, detail="ended without a summary")
             if failure is None and not interrupted:
@@ -554,6 +600,12 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     if c.name not in ("router", "recorder"):
                         sup.wait(c.name, max(0.0, until - time.monotonic()))
                 sup.wait("recorder", 10.0)
+                if view.completed():  # one that died once the loop had left is said too
+                    gone = {"world", *(f.process for f in after_end)}
+                    for c in sup.children:
+                        if (c.name in ESSENTIAL and c.name not in gone
+                                and c.popen.poll() not in (None, 0)):
+                            after_end.append(fail(c.name, c.popen.returncode, AFTER_END))
             else:
                 # the world first: it ends the frame loop and publishes a summary that says
                 # the run did not complete (stopping agents first would let it race on alone)
@@ -590,6 +642,14 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 and not got[0].get("truth_gaps")
                 and got[0].get("truth_frames") == scenario.run.last_frame + 1)
 
+    if (failure is not None and not interrupted and failure.process in ESSENTIAL
+            and not failure.detail and (report.get("completed") or whole(read_log()))):
+        # a death the loop saw before the view had read the world's summary, in a run that
+        # did complete (the summary came a moment later, or only the log has it): the run
+        # is not made `completed: false` for it (a review), the death is said as above
+        failure.detail = "as the run ended: the world's summary says the run completed"
+        after_end.append(failure)
+        failure = None
     recorder = sup.get("recorder")
     rec_code = recorder.popen.returncode if recorder is not None else None
     log_unfinished = False
@@ -597,14 +657,23 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             and not whole(read_log()):
         log_unfinished = True
         # a review: a recorder SIGSTOPped past the run's end was stopped by the launcher
-        # with most of its log unwritten, and the run said completed, from the live view
-        failure = fail("recorder", rec_code, detail="stopped after the run's end, its log "
-                       "unfinished")
-    if (failure is not None and failure.status == 0 and failure.process in ("recorder", "netem")
+        # with most of its log unwritten, and the run said completed, from the live view.
+        # One that died after the run's end by itself is that failure too (said once)
+        died = next((f for f in after_end if f.process == "recorder"), None)
+        if died is not None:
+            after_end.remove(died)
+            died.detail = "it died after the world's summary, its log unfinished"
+            failure = died
+        else:
+            failure = fail("recorder", rec_code, detail="stopped after the run's end, its "
+                           "log unfinished")
+    if (failure is not None and failure.status == 0
+            and failure.process in ("recorder", "netem", "world")
             and not view.summary_seen.is_set() and whole(read_log())):
         # a clean exit taken for a death because the live view missed the summary (a
-        # launcher stopped past Zenoh's 60 s lease: its links were closed); the log holds
-        # the world's completed summary and every frame, so the run did complete
+        # launcher stopped past Zenoh's 60 s lease: its links were closed; or a router that
+        # died just after passing it on, for the world's "ended without a summary"); the
+        # log holds the world's completed summary and every frame, so the run did complete
         failure = None
         report, builder = read_log()  # type: ignore[misc]
     if failure is not None and mcap.exists():
@@ -620,17 +689,41 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 report, builder = logged, logged_builder
             else:
                 report["log_truth_frames"] = logged.get("truth_frames", 0)
+                _log_state(report, logged)
+    if failure is None and after_end:
+        # the run completed: the log is the report when it holds all of it (it then says
+        # itself whether it was finalised: log_complete, log_damage), else the live view
+        got = read_log()
+        if whole(got):
+            report, builder = got  # type: ignore[misc]
+        elif isinstance(got, EmulatorError):
+            report["log_error"] = str(got)
+        elif got is not None:
+            report["log_truth_frames"] = got[0].get("truth_frames", 0)
+            _log_state(report, got[0])
+    if after_end:
+        report["failures_after_end"] = [f.to_dict() for f in after_end]
+        fid = report.get("fidelity")
+        if fid:
+            if fid.get("verdict") == "ok":
+                fid["verdict"] = "degraded"
+            fid.setdefault("reasons", []).extend(
+                f"{f.process} exited with status {f.status} ({f.detail}): what it still had "
+                "to pass on after the run's end may be missing from this report"
+                for f in after_end)
     if failure is not None:
         report["failure"] = failure.to_dict()
         fid = report.get("fidelity")
         if log_unfinished:  # the run completed (the live report has it all); its log did not
+            how = ("was stopped" if "stopped" in failure.detail
+                   else f"exited with status {failure.status}")
             if fid:
                 if fid.get("verdict") == "ok":
                     fid["verdict"] = "degraded"
                 fid.setdefault("reasons", []).append(
                     f"the log is unfinished: it holds {report.get('log_truth_frames', 0)} of "
-                    f"{report.get('truth_frames', 0)} frames (the recorder was stopped after "
-                    "the run's end)")
+                    f"{report.get('truth_frames', 0)} frames (the recorder {how} after the "
+                    "run's end)")
         else:
             report["completed"] = False
             if fid:
@@ -644,6 +737,15 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     if view.warm is not None:  # never left importing while the interpreter exits
         view.warm.join(30.0)
     return report
+
+
+def _log_state(report: dict[str, Any], logged: dict[str, Any]) -> None:
+    """A live report written beside a log that holds less: whether that log was finalised,
+    and what it lost, as its own report says (a review: a recorder that died after the run's
+    end left an unfinished log, and the live report said nothing of it)."""
+    for key in ("log_complete", "log_damage"):
+        if key in logged:
+            report[key] = logged[key]
 
 
 class _Interrupted(Exception):
@@ -668,12 +770,14 @@ def prewarm_figures() -> threading.Thread:
     return t
 
 
-def _dead_essential(sup: Supervisor, summary_seen: bool, but: str = "world") -> Child | None:
+def _dead_essential(sup: Supervisor, summary_seen: bool,
+                    skip: Collection[str] = ("world",)) -> Child | None:
     """The first process the run needs (router first) that ended with an error, or at all
-    before the world's summary; the world is judged by its summary instead (``but``)."""
+    before the world's summary; not those in ``skip`` (the world, judged by its summary
+    instead, and those already said)."""
     for name in ESSENTIAL:
         c = sup.get(name)
-        if name == but or c is None:
+        if name in skip or c is None:
             continue
         code = c.popen.poll()
         if code is not None and (code != 0 or not summary_seen):

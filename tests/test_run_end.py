@@ -1,0 +1,156 @@
+"""The run's end never lies (a review of issue 15): a process of the run that dies or hangs
+once the world's summary said the run completed leaves the run completed, is said, and
+cannot hang `swarmemu run`; a signal while `swarmemu run` loads its modules ends it with
+130, as docs/reliability.md promises. Real processes, a real router, the real MCAP."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from conftest import wait_gone
+from harness import LiveRun
+
+from emulator.report import report_from_mcap
+
+pytestmark = pytest.mark.integration
+
+#: 1 s of hover + 20 s of swarming at 10 Hz: frames 0..210
+RUN = ("--duration", "20", "--set", "run.hover_s=1", "--no-figures")
+FRAMES = 211
+
+
+def _id(tag: str) -> str:
+    return f"t-end-{tag}-{os.getpid()}-{time.monotonic_ns() % 100000}"
+
+
+def _heard_summary(live: LiveRun) -> threading.Event:
+    """Set once the world's own (signed) summary is heard by an outside client."""
+    heard = threading.Event()
+    live._session.declare_subscriber(  # the client LiveRun.watch opened
+        f"swarm/{live.run_id}/summary",
+        lambda sample: sample.attachment is not None and heard.set())
+    return heard
+
+
+@pytest.mark.parametrize("role", ["router", "netem"])
+def test_a_role_killed_after_the_worlds_summary_leaves_the_run_completed(
+        tmp_path: Path, role: str) -> None:
+    """A review: SIGKILLed as soon as the world's completed summary was out, the router
+    (or netem) made the run `completed: false`, exit 2 ("the run did not complete (sim
+    time 21.0 of 21.0 s)"), while the log it was read from held the completed summary and
+    every frame. Now: completed, exit 0, the death said in `failures_after_end`, on
+    stderr and in the verdict."""
+    live = LiveRun(tmp_path, _id(f"kill-{role}"), *RUN)
+    try:
+        live.watch()
+        heard = _heard_summary(live)
+        live.wait_frame(100)
+        pid = live.pid(role)
+        assert heard.wait(60), "no summary"
+        os.kill(pid, signal.SIGKILL)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
+    assert report is not None, live.stderr[-2000:]
+    assert code == 0, (code, live.stderr[-2000:])  # was 2
+    written = json.loads((tmp_path / "report.json").read_text())
+    for r in (report, written):
+        assert r["completed"] is True and r["truth_frames"] == FRAMES  # was completed: false
+        assert r.get("failure") is None
+        late = r["failures_after_end"]
+        assert [(x["process"], x["status"]) for x in late] == [(role, -9)]
+        assert "the run had completed" in late[0]["text"] or (
+            "the world's summary says the run completed" in late[0]["text"])
+        assert r["report_source"] == "mcap" and r["log_complete"] is True
+        assert r["fidelity"]["verdict"] == "degraded"
+        assert not any(x.startswith("the run did not complete") for x in r["fidelity"]["reasons"])
+        assert any(x.startswith(f"{role} exited with status -9")
+                   for x in r["fidelity"]["reasons"])
+    assert f"swarmemu run: warning: {role} exited with status -9" in live.stderr
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert logged["completed"] is True and logged["truth_frames"] == FRAMES
+
+
+def test_a_recorder_killed_after_the_worlds_summary_says_its_log_is_unfinished(
+        tmp_path: Path) -> None:
+    """The recorder held back (SIGSTOP at frame 100: lockstep does not wait for it), then
+    SIGKILLed once the world's summary is out: the run completed (`completed: true`, the
+    live report), the recorder is the failure (exit 2), `log_truth_frames` and
+    `log_complete: false` say what the log kept. It was `completed: false`, verdict
+    `incomplete` ("the run did not complete (sim time 21.0 of 21.0 s)")."""
+    live = LiveRun(tmp_path, _id("kill-rec"), *RUN, "--set", "swarm.n=8")
+    try:
+        live.watch()
+        heard = _heard_summary(live)
+        live.wait_frame(100)
+        pid = live.pid("recorder")
+        os.kill(pid, signal.SIGSTOP)
+        assert heard.wait(60), "no summary"
+        os.kill(pid, signal.SIGKILL)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
+    assert report is not None, live.stderr[-2000:]
+    assert code == 2, (code, live.stderr[-2000:])
+    assert report["completed"] is True and report["truth_frames"] == FRAMES
+    assert report["report_source"] == "live"
+    failure = report["failure"]
+    assert failure["process"] == "recorder" and failure["status"] == -9, failure
+    assert "after the world's summary, its log unfinished" in failure["text"]
+    assert not report.get("failures_after_end")  # said once, as the failure
+    kept = report["log_truth_frames"]
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert 0 < kept < FRAMES and logged["truth_frames"] == kept
+    assert report["log_complete"] is False and logged["log_complete"] is False
+    assert report["fidelity"]["verdict"] == "degraded"
+    reasons = " ".join(report["fidelity"]["reasons"])
+    assert (f"the log is unfinished: it holds {kept} of {FRAMES} frames (the recorder exited "
+            "with status -9 after the run's end)") in reasons
+    assert "the run did not complete" not in reasons
+    assert f"the log kept {kept} frames) (completed: true)" in live.stderr
+
+
+def test_a_world_that_hangs_after_its_summary_is_stopped_and_said(tmp_path: Path) -> None:
+    """A review: a world SIGSTOPped as soon as its summary was out hung `swarmemu run` for
+    ever, printing nothing (45 s until the world was continued). The world now has 10 s
+    (WORLD_END_S) to exit once the summary is in; then it is stopped (SIGTERM,
+    SIGKILL 3 s later) and said; the run did complete."""
+    world_end_s, grace_s = 10.0, 3.0  # launcher.WORLD_END_S, launcher.GRACE_S
+    live = LiveRun(tmp_path, _id("stop-world"), *RUN)
+    pid = None
+    try:
+        live.watch()
+        heard = _heard_summary(live)
+        live.wait_frame(100)
+        pid = live.pid("world")
+        assert heard.wait(60), "no summary"
+        os.kill(pid, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        code, report = live.finish(timeout_s=60)  # was: for ever
+        took = time.monotonic() - t_stop
+    finally:
+        if pid is not None:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        live.close()
+    assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
+    assert report is not None, live.stderr[-2000:]
+    assert world_end_s - 1.0 <= took <= world_end_s + grace_s + 10.0, took
+    assert code == 0, (code, live.stderr[-2000:])
+    assert report["completed"] is True and report["truth_frames"] == FRAMES
+    assert report.get("failure") is None
+    late = report["failures_after_end"]
+    assert [(x["process"], x["status"]) for x in late] == [("world", -signal.SIGKILL)]
+    assert "did not exit within 10 s of its summary: stopped by the launcher" in late[0]["text"]
+    assert report["fidelity"]["verdict"] == "degraded"
+    assert "swarmemu run: warning: world exited with status -9" in live.stderr
