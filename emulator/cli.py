@@ -4,10 +4,31 @@ from __future__ import annotations
 
 try:  # Ctrl-C while the modules load (Zenoh's takes ~0.3 s) ends as one later does: 130
     import os
+    import signal
+    import sys
+
+    def _early_stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    def _as_program() -> bool:
+        """Run as swarmemu (the console script, ``python -m emulator[.cli]``), not imported
+        by a program of its own (the tests): only then are its signals ours to handle."""
+        argv0 = sys.argv[0] if sys.argv else ""
+        return (os.path.basename(argv0) == "swarmemu" or os.path.dirname(
+            os.path.abspath(argv0)) == os.path.dirname(os.path.abspath(__file__)))
+
+    # a review: SIGTERM or SIGHUP while the modules load killed `swarmemu run` (-15, -1)
+    # where the docs promise 130, as for Ctrl-C: until a command installs its own handler
+    # (proc.stop_event) they end the same way. Commands that never do get theirs back (_main)
+    _EARLY_SIGNALS: list[signal.Signals] = []
+    if _as_program():
+        for _sig in (signal.SIGTERM, signal.SIGHUP):
+            if signal.getsignal(_sig) is signal.SIG_DFL:
+                signal.signal(_sig, _early_stop)
+                _EARLY_SIGNALS.append(_sig)
     import argparse
     import json
     import shlex
-    import sys
     import threading
     from pathlib import Path
     from typing import Any
@@ -427,9 +448,18 @@ def main(argv: list[str] | None = None) -> int:
         raise
 
 
+#: commands whose SIGTERM and SIGHUP stop them as Ctrl-C does from the moment they load
+#: (they install proc.stop_event once their modules are in); the others get the default back
+EARLY_STOP_COMMANDS = ("run", "experiment")
+
+
 def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    if args.command not in EARLY_STOP_COMMANDS:
+        for sig in _EARLY_SIGNALS:
+            if signal.getsignal(sig) is _early_stop:
+                signal.signal(sig, signal.SIG_DFL)
     if args.command == "fault":  # KEY=VALUE may follow --target/--for (argparse keeps one run)
         args.assignments = [*args.assignments, *extra]
     elif args.command == "netem" and extra:

@@ -8,12 +8,14 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
-from conftest import wait_gone
+from conftest import ROOT, SCENARIOS, swarmemu_cmd, wait_gone
 from harness import LiveRun
 
 from emulator.report import report_from_mcap
@@ -154,3 +156,56 @@ def test_a_world_that_hangs_after_its_summary_is_stopped_and_said(tmp_path: Path
     assert "did not exit within 10 s of its summary: stopped by the launcher" in late[0]["text"]
     assert report["fidelity"]["verdict"] == "degraded"
     assert "swarmemu run: warning: world exited with status -9" in live.stderr
+
+
+# --- a signal while the modules load ------------------------------------------------------
+_SIGNAL_ON_IMPORT = """
+import os, signal, sys
+class SignalOnImport:  # SIGTERM/SIGHUP exactly while module {module!r} loads
+    def find_spec(self, name, path=None, target=None):
+        if name == {module!r}:
+            os.kill(os.getpid(), signal.{sig})
+sys.meta_path.insert(0, SignalOnImport())
+"""
+
+
+def _signalled_at_import(tmp_path: Path, module: str, sig: str, *args: str
+                         ) -> subprocess.CompletedProcess[str]:
+    (tmp_path / "sitecustomize.py").write_text(_SIGNAL_ON_IMPORT.format(module=module, sig=sig))
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"}
+    return subprocess.run(swarmemu_cmd(*args), cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=60)
+
+
+@pytest.mark.parametrize(("module", "sig"), [("zenoh", "SIGTERM"), ("zenoh", "SIGHUP"),
+                                             ("emulator.launcher", "SIGTERM")])
+def test_sigterm_or_sighup_while_run_loads_its_modules_exits_130(
+        tmp_path: Path, module: str, sig: str) -> None:
+    """A review: SIGTERM (or SIGHUP) while `swarmemu run` loaded its modules, before the
+    launcher's handler was in, killed it (status -15 / -1); docs/reliability.md says 130,
+    as for Ctrl-C. Zenoh loads with the CLI; emulator.launcher after the arguments."""
+    out = tmp_path / "run"
+    done = _signalled_at_import(tmp_path, module, sig, "run",
+                                str(SCENARIOS / "thesis_exchange.toml"), "--out", str(out),
+                                "--duration", "2", "--quiet", "--no-figures")
+    assert done.returncode == 130, (done.returncode, done.stderr[-2000:])  # was -15 / -1
+    assert "Traceback" not in done.stderr and done.stdout == "", done.stderr[-2000:]
+    assert not (out / "logs").exists()  # nothing was started
+
+
+def test_a_command_without_a_stop_of_its_own_keeps_the_default_sigterm(tmp_path: Path) -> None:
+    """The early handler is `swarmemu run`'s (and experiment's): `swarmemu report`, which
+    never installs one, is still ended by SIGTERM as any program is."""
+    done = _signalled_at_import(tmp_path, "emulator.report", "SIGTERM", "report",
+                                str(tmp_path / "none.mcap"))
+    assert done.returncode == -signal.SIGTERM, (done.returncode, done.stderr[-2000:])
+
+
+def test_the_early_handler_is_not_installed_by_an_import(tmp_path: Path) -> None:
+    """A program that imports the CLI (the tests) keeps its own signals."""
+    code = ("import signal, emulator.cli\n"
+            "print(signal.getsignal(signal.SIGTERM) is signal.SIG_DFL,"
+            " signal.getsignal(signal.SIGHUP) is signal.SIG_DFL)")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert done.stdout.split() == ["True", "True"], done.stderr[-2000:]
