@@ -31,7 +31,7 @@ from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, car
 #: report fields that depend on when a report was made, not on the run
 VOLATILE = ("report_source", "interrupted", "out_dir", "router")
 #: fields only the launcher can give (it saw the process die); absent from a log's report
-LAUNCHER_ONLY = ("failure", "log_error")
+LAUNCHER_ONLY = ("failure", "failures_after_end", "log_error")
 #: fields only the log can give (what the recorder kept on its _invalid channel)
 OFFLINE_ONLY = ("invalid_logged", "log_complete", "log_damage")
 #: message types the report reads; every other type is only counted (never decoded)
