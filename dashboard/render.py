@@ -93,12 +93,17 @@ def header(s: Snapshot) -> Panel:
         t.append(f" · phase {s.phase or '?'}")
         if s.invalid_total:
             t.append(f" · invalid {s.invalid_total}", style="magenta")
+        incomplete = s.finished and s.completed is False  # stopped before its end
         if s.fidelity_reasons is not None:  # timing promises kept? (docs/dashboard.md)
             if s.fidelity_reasons:
                 t.append(" · DEGRADED " + ", ".join(s.fidelity_reasons), style="bold red")
+            elif incomplete:  # the report's verdict: `incomplete`, never `ok` (a review)
+                t.append(" · timing incomplete", style="yellow")
             else:
                 t.append(" · timing ok", style="green")
-        if s.finished:
+        if incomplete:
+            t.append(" · INCOMPLETE (stopped before its end)", style="bold red")
+        elif s.finished:
             t.append(" · FINISHED", style="bold cyan")
     return Panel(t, title="swarmemu", title_align="left", subtitle=KEYS_HINT,
                  subtitle_align="right", box=box.ROUNDED, padding=(0, 1))

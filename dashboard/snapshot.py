@@ -221,6 +221,10 @@ class Snapshot:
     """None: psi, mu and t* are the run's from the start of swarming, as its report's.
     Else the sim time of the first swarming frame this view took (it attached while the
     UAVs swarmed): they are of what it saw from then on, and differ from the report's."""
+    completed: bool | None = None
+    """The world's summary: whether the run reached its end (None before the summary).
+    A finished run that did not complete is never "timing ok" (the report's verdict is
+    ``incomplete``)."""
 
     @property
     def dead(self) -> tuple[AgentView, ...]:
@@ -704,7 +708,8 @@ class SnapshotBuilder:
             invalid_agents=sum(v.invalid for v in views.values()),
             invalid_world=self._summary.invalid if self._summary else 0,
             invalid_dashboard=self.invalid_dashboard, messages=self._messages,
-            fidelity_reasons=self._fidelity(c), order_since_s=self._order_since_s)
+            fidelity_reasons=self._fidelity(c), order_since_s=self._order_since_s,
+            completed=self._summary.completed if self._summary is not None else None)
 
     def _fidelity(self, c: Clock | None) -> tuple[str, ...] | None:
         if c is None:

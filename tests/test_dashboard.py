@@ -1311,3 +1311,28 @@ def test_a_lie_on_an_agents_key_does_not_replace_its_own_newest_message() -> Non
     assert Keys.agent_id("swarm/agent/agent/1/ref") == 1  # a run id may be "agent" too
     assert Keys.agent_id("swarm/agent/alive/agent/3") == 3
     assert Keys.agent_id("swarm/agent/truth") is None
+
+
+def test_a_run_stopped_before_its_end_is_never_timing_ok_finished() -> None:
+    """A review: a realtime run stopped at 9.9 of 23 s (the report's verdict
+    `incomplete`) showed "timing ok · FINISHED"; the summary's `completed` was not read."""
+    b = flock(4, t_end_s=9.9)
+    b.ingest(Summary(t=9.9, wall_s=9.9, frames=100, lost=(), lost_why=(), invalid=0,
+                     contacts=0, completed=False))
+    s = b.snapshot()
+    assert s.finished and s.completed is False and s.fidelity_reasons == ()
+
+    def head(snap: Snapshot) -> str:
+        from dashboard.render import header
+
+        console = Console(record=True, width=400, color_system=None, file=io.StringIO())
+        console.print(header(snap))
+        return console.export_text()
+
+    text = head(s)
+    assert "timing incomplete" in text and "INCOMPLETE (stopped before its end)" in text
+    assert "timing ok" not in text and "FINISHED" not in text
+    done = flock(4, t_end_s=9.9)
+    _end_of_run(done, 4, t=10.0)
+    text = head(done.snapshot())
+    assert "timing ok" in text and "FINISHED" in text and "INCOMPLETE" not in text
