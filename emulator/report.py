@@ -136,7 +136,10 @@ class ReportBuilder:
                     self.lost_said.setdefault(msg.id, why.group(1) if why else msg.text)
             elif msg.kind == "netem" and msg.text.startswith("netem set ") and \
                     not msg.text.startswith("netem set rejected"):
-                self.fidelity.netem_changed(_set_keys(msg.text.removeprefix("netem set ")))
+                changed = msg.data.get("changed")  # what netem changed (logs of 25 Dec on)
+                self.fidelity.netem_changed(
+                    [k for k in changed if isinstance(k, str)] if isinstance(changed, list)
+                    else _set_keys(msg.text.removeprefix("netem set ")))
             elif (msg.kind == "info" and isinstance(msg.data.get("role_left"), str)
                   and self.role_left is None):
                 t_left = msg.data.get("t_left")

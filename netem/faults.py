@@ -114,6 +114,12 @@ class NetemFaults:
                 out.update(f.targets)
         return out
 
+    @property
+    def base_partitions(self) -> list[list[int]]:
+        """The partitions in force when no partition fault is (the scenario's, or the
+        last live set's)."""
+        return self._base_partitions
+
     def set_partitions(self, groups: Sequence[Sequence[int]], t: float) -> Fault | None:
         """A live ``netem set partitions=...`` (validated) at sim time ``t``: the new base
         partitions. With no partition fault in force they apply at once; else the fault

@@ -217,20 +217,31 @@ class NetemRelay:
                             raise ConfigError(f"network.partitions[{i}]: agent id {a} out of "
                                               f"range [0, {n - 1}]")
                 held = None
+                before = self.model.config
                 if "partitions" in changes:
                     # the partitions are the fault schedule's to place (NetemFaults.
                     # set_partitions): checked with the rest first, all or nothing
                     new = validate_network(self.model.config, changes)
                     rest = {key: v for key, v in changes.items() if key != "partitions"}
+                    was = [list(g) for g in self.faults.base_partitions]
                     if rest:
                         self.model.update(**rest)
                     held = self.faults.set_partitions(new.partitions, t)
+                    moved = [list(g) for g in new.partitions] != was
                 else:
                     self.model.update(**changes)
-                msg = f"netem set {text.strip()}"
+                    moved = False
+                after = self.model.config
+                # the keys whose value this set changed: one given its current value
+                # changes no promise (a review: rate_hz=2 on a 2 Hz run stopped the rate
+                # being judged)
+                changed = sorted({key for key in changes if key != "partitions"
+                                  and getattr(before, key, None) != getattr(after, key, None)}
+                                 | ({"partitions"} if moved else set()))
+                msg, data = f"netem set {text.strip()}", {"changed": changed}
             except ConfigError as e:
-                msg, held = f"netem set rejected: {e}", None
-            self.event_pub.put(Event(t=t, kind="netem", id=-1, text=msg).encode())
+                msg, held, data = f"netem set rejected: {e}", None, {}
+            self.event_pub.put(Event(t=t, kind="netem", id=-1, text=msg, data=data).encode())
             if held is not None:
                 end = held.end_k(self.sc.run.frame_s)
                 until = (round(end * self.sc.run.frame_s, 9) if end is not None else None)

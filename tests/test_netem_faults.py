@@ -47,3 +47,38 @@ def test_a_live_mute_holds_from_its_frame_when_that_frames_truth_never_came() ->
     assert [k for k in range(60) if not sent[k]] == list(range(40, 50))
     assert netem.counts["fault_muted_tx"] == 10
     assert all(netem.may_send(0, k) for k in range(60))  # agent 0 is not muted
+
+
+def test_a_netem_set_to_the_values_in_force_changes_no_promise() -> None:
+    """A review: `netem set rate_hz=2 delay_s=0` on a 2 Hz run without delay read as a
+    live change of both keys, and rate and latency were no longer judged. netem's event
+    says which keys it changed; the report reads those."""
+    import threading
+
+    from emulator.config import load
+    from emulator.protocol import Event
+    from emulator.report import ReportBuilder
+    from netem.relay import NetemRelay
+
+    sc = from_dict({"swarm": {"n": 4}, "run": {"duration_s": 20.0, "hover_s": 3.0}})
+    relay = NetemRelay(sc, "t", "tcp/127.0.0.1:1", threading.Event())
+    sent: list[Event] = []
+
+    class Pub:
+        def put(self, payload: bytes) -> None:
+            sent.append(Event.decode(payload))
+
+    relay.event_pub = Pub()
+    for changes, text in [({"rate_hz": 2.0, "delay_s": 0.0}, "rate_hz=2 delay_s=0"),
+                          ({"loss": 0.2, "rate_hz": 2.0}, "loss=0.2 rate_hz=2"),
+                          ({"partitions": []}, "partitions=[]"),
+                          ({"partitions": [[0, 1], [2, 3]]}, "partitions=[[0,1],[2,3]]")]:
+        relay.changes.put((changes, text))
+        relay.apply_changes(5.0)
+    assert [e.data["changed"] for e in sent] == [[], ["loss"], [], ["partitions"]]
+    report = ReportBuilder(load(None, ["swarm.n=4"]), run_id="t")
+    report.ingest("event", sent[0])
+    assert report.fidelity.changed_live == set()  # judged as promised
+    for e in sent[1:]:
+        report.ingest("event", e)
+    assert report.fidelity.changed_live == {"loss", "partitions"}
