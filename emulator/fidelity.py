@@ -394,6 +394,11 @@ class FidelityAccumulator:
             "latency_bound_s": bound,
             "poses_used": self.deliveries,
         }
+        if nothing_judged is None and span > 0 and len(ids) < 2 and not (had & p.faulted):
+            # one UAV (or none) exchanging: no link, nothing to vouch for (a review: a
+            # 1-UAV run read `ok` over 0 links); a fault's silence is the experiment's
+            nothing_judged = (f"no link to judge: {len(ids)} UAV(s) exchanged poses in the "
+                              "swarming window")
         promised = span * p.exchange_hz
         if nothing_judged is None and ids and 0 < promised < 1.0:
             # a review: a 0.1 s window (no pose could be due on a link) read `ok` at 0 Hz

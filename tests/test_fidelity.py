@@ -490,3 +490,11 @@ def test_a_restarted_senders_poses_are_not_taken_for_duplicates() -> None:
     for d in first + again + dup:  # the per-step path the report takes from the refs
         acc.add_deliveries(d.receiver, [d.src], [d.seq], [d.t_sent], d.t_used)
     assert acc.deliveries == 20
+
+
+def test_an_exchange_run_of_one_uav_is_not_judged_ok() -> None:
+    """A review: `swarm.n = 1` with the radio read `ok` with 0 links judged."""
+    one = [Step(0, k, k * FRAME_S, -1.0, 0, 0) for k in range(400)]
+    f = assess(promise(), [], one)
+    assert f["exchange"]["links"] == 0 and f["verdict"] == "unknown"
+    assert any(r.startswith("no link to judge: 1 UAV(s)") for r in f["reasons"])
