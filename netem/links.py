@@ -230,7 +230,7 @@ class Netem:
         """Current agent ids, ascending."""
         return tuple(self._agents)
 
-    def update(self, **changes: Any) -> NetworkConfig:
+    def update(self, at_s: float | None = None, **changes: Any) -> NetworkConfig:
         """Live change of ``[network]`` keys (e.g. ``loss=0.3, partitions=[[0, 1], [2, 3]]``).
 
         Validated as the scenario file is (a bad key or value raises ConfigError and
@@ -238,7 +238,9 @@ class Netem:
         queued or in flight keep their fate. As netem on a change: the GE state goes
         back to good when a ``ge_*`` key changes, and the reorder gap counter restarts
         when ``reorder`` or ``reorder_gap`` changes. A changed ``rate_hz`` re-times the
-        waiting packet on the new tick grid (``0`` releases it at its send time).
+        waiting packet on the new tick grid (``0`` releases it at its send time), never
+        before ``at_s``, the sim time of the change when given (a review: a pose re-timed
+        to a tick before the change was logged on the air when it was not).
         Returns the new configuration.
         """
         new = validate_network(self._cfg, changes)
@@ -262,14 +264,14 @@ class Netem:
                     continue
                 if new.rate_hz <= 0.0:
                     source.pending = None
-                    self._release(p, p.sent_s)
+                    self._release(p, p.sent_s if at_s is None else max(p.sent_s, at_s))
                 else:
-                    p.tick_s = self._tick(p.sent_s, source)
+                    p.tick_s = self._retick(p.sent_s, source, at_s)
         if "rate_phase" in changed:
             for src, source in self._sources.items():
                 source.phase = self._phase(src)
                 if source.pending is not None:
-                    source.pending.tick_s = self._tick(source.pending.sent_s, source)
+                    source.pending.tick_s = self._retick(source.pending.sent_s, source, at_s)
         return new
 
     def add_agent(self, agent_id: int, receives: bool = True,
@@ -567,6 +569,14 @@ class Netem:
         rate = self._cfg.rate_hz
         k = math.floor(t * rate - source.phase + TIME_EPS_S * rate) + 1
         return (k + source.phase) / rate
+
+    def _retick(self, sent_s: float, source: _Source, at_s: float | None) -> float:
+        """A waiting packet's tick on a changed grid: the first after its send, or, if
+        that is before the change (``at_s``), the first at or after the change."""
+        tick = self._tick(sent_s, source)
+        if at_s is not None and tick < at_s - TIME_EPS_S:
+            tick = self._tick(at_s - 2 * TIME_EPS_S, source)  # (a tick on at_s is on it)
+        return tick
 
     def _release(self, packet: _Packet, release_s: float) -> None:
         packet.release_s = release_s

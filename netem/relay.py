@@ -225,11 +225,11 @@ class NetemRelay:
                     rest = {key: v for key, v in changes.items() if key != "partitions"}
                     was = [list(g) for g in self.faults.base_partitions]
                     if rest:
-                        self.model.update(**rest)
+                        self.model.update(at_s=t, **rest)
                     held = self.faults.set_partitions(new.partitions, t)
                     moved = [list(g) for g in new.partitions] != was
                 else:
-                    self.model.update(**changes)
+                    self.model.update(at_s=t, **changes)
                     moved = False
                 after = self.model.config
                 # the keys whose value this set changed: one given its current value

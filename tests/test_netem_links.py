@@ -782,3 +782,25 @@ def test_netems_totals_from_its_running_histogram_are_the_merge_of_its_links(
             if got[mean] is not None:
                 assert math.isclose(got[mean], want[mean], rel_tol=1e-12)
             assert got["delivered"] > 0 or k < 10
+
+
+def test_a_live_rate_change_never_releases_a_waiting_packet_before_the_change():
+    """A review: a live rate_hz change re-timed a waiting pose to a tick of the new grid
+    before the change (9.3465 s for a change at 9.4 s), logged as its on-air time."""
+    for at_s, release in ((3.4, 3.4), (None, 3.2)):  # None: as before (no time given)
+        net = make(rate_hz=2.0)
+        net.send(3.05, 0, b"p")  # waits for the 3.5 s tick
+        assert net.step_deliveries(3.4, FAR) == []
+        net.update(at_s=at_s, rate_hz=5.0)  # ticks 3.2, 3.4, 3.6 ...
+        (d,) = net.step_deliveries(3.7, FAR)
+        assert d.release_s == pytest.approx(release, abs=1e-9)
+    net = make(rate_hz=2.0)
+    net.send(3.05, 0, b"q")
+    net.update(at_s=3.41, rate_hz=5.0)  # between ticks: the next one, 3.6 s
+    (d,) = net.step_deliveries(3.7, FAR)
+    assert d.release_s == pytest.approx(3.6, abs=1e-9)
+    net = make(rate_hz=2.0)
+    net.send(3.05, 0, b"r")
+    net.update(at_s=3.4, rate_hz=0.0)  # no throttle: out at the change, not at 3.05 s
+    (d,) = net.step_deliveries(3.7, FAR)
+    assert d.release_s == pytest.approx(3.4, abs=1e-9)
