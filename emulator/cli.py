@@ -159,8 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, metavar="K", help="runs at a time (default: experiment.jobs, "
                    "else the number of cores; with dask: a cap on runs in flight)")
     p.add_argument("--resume", action="store_true",
-                   help="go on with OUT: skip the runs its tables count ok (outcome ok, report "
-                   "complete, scenario unchanged), re-run the rest")
+                   help="go on with OUT (the same experiment name): skip the runs its tables "
+                   "count ok (outcome ok, report complete, scenario unchanged), move in a "
+                   "finished run of the same scenario from another cell's folder (cells "
+                   "renumbered by an inserted grid value), re-run the rest")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="clock mode of every run")
     p.add_argument("--seeds", metavar="A-B", help="run these seeds instead of experiment.seeds "
                    "(e.g. 1-5 for a first look; --resume later with more)")

@@ -188,12 +188,34 @@ def test_bootstrap_is_seeded_per_cell_and_metric() -> None:
     assert others != {a}
 
 
+def test_a_cells_bootstrap_does_not_depend_on_its_index() -> None:
+    """A review: each cell's bootstrap was seeded from its name, which starts with its index,
+    so a grid value inserted before a cell changed that cell's CI (stats.rng_for promises
+    "independent of which other cells exist"). Seeded from the cell's values now."""
+    mus = [0.31, 0.95, 0.42, 0.99, 0.57, 0.88, 0.12, 1.0]
+
+    def rows(name: str, index: int, loss: float) -> list[tables.Row]:
+        return [tables.Row(name, index, None, (("network.loss", loss),), s, "ok",
+                           {"order_steady_state": mu}, 1.0) for s, mu in enumerate(mus, 1)]
+
+    def ci(rs: list[tables.Row]) -> list[float]:
+        return tables.summarize(rs, ["order_steady_state"], 0.9, 0, 2000)[0]["metrics"][
+            "order_steady_state"]["ci95"]
+
+    at0, at1 = ci(rows("c00_loss=0", 0, 0.0)), ci(rows("c01_loss=0", 1, 0.0))
+    assert at0 == at1
+    assert ci(rows("c00_loss=0.2", 0, 0.2)) != at0  # another cell draws its own resamples
+
+
 # --- tables on synthetic reports ------------------------------------------------------------------
 def _synthetic(tmp_path: Path) -> tuple[spec.Experiment, Path]:
     exp = spec.load(write(tmp_path, 'seeds = "1-4"\nmetrics = ["groups_final", "delivery_ratio"]\n'
                                     '[grid]\n"network.loss" = [0.0, 0.5]\n'))
     out = tmp_path / "out"
     mus = {0: [1.0, 0.95, 0.3, 0.99], 1: [0.92, 0.5, 0.6, None]}
+    # the verdicts of the runs' reports (realtime on a loaded machine: docs/experiments.md)
+    fidelity = {(0, 2): {"verdict": "degraded", "reasons": ["relay late by 21.9 ms at p99 (> 20 ms)"]},
+                (1, 1): {"verdict": "unknown", "reasons": ["no link judged"]}}
     for cell in exp.cells:
         for i, seed in enumerate(exp.seeds):
             rd = runner.run_dir(out, cell.name, seed)
@@ -205,7 +227,8 @@ def _synthetic(tmp_path: Path) -> tuple[spec.Experiment, Path]:
                 continue
             report = {"completed": True, "interrupted": False, "order_steady_state": mu,
                       "groups_final": 1 if mu > 0.9 else 2,
-                      "network": {"totals": {"delivery_ratio": 1.0 - dict(cell.grid)["network.loss"]}}}
+                      "network": {"totals": {"delivery_ratio": 1.0 - dict(cell.grid)["network.loss"]}},
+                      "fidelity": fidelity.get((cell.index, seed), {"verdict": "ok", "reasons": []})}
             (rd / "report.json").write_text(json.dumps(report))
             runner._record(rd, executors.RunOutcome(cell.name, seed, "ok", "", 10.0 + seed))
     return exp, out
@@ -218,12 +241,17 @@ def test_results_csv_and_summary_from_synthetic_reports(tmp_path: Path) -> None:
     runner.write_outputs(exp, out, rows, header)
     table = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
     assert list(table[0]) == ["cell", "network.loss", "seed", "order_steady_state", "groups_final",
-                              "delivery_ratio", "status", "wall_s", "error"]
+                              "delivery_ratio", "status", "fidelity", "wall_s", "error"]
     assert len(table) == 8
     assert table[2] == {"cell": "c00_loss=0", "network.loss": "0.0", "seed": "3",
                         "order_steady_state": "0.3", "groups_final": "2", "delivery_ratio": "1.0",
-                        "status": "ok", "wall_s": "13.00", "error": ""}
+                        "status": "ok", "fidelity": "ok", "wall_s": "13.00", "error": ""}
     assert table[7]["status"] == "failed" and table[7]["error"] == "world exited 1"
+    # a review: a run whose report said `degraded` read plain `ok` everywhere; it ran (ok)
+    # and its verdict is beside it; a failed run has none
+    assert [(r["status"], r["fidelity"]) for r in table] == [
+        ("ok", "ok"), ("ok", "degraded"), ("ok", "ok"), ("ok", "ok"),
+        ("ok", "unknown"), ("ok", "ok"), ("ok", "ok"), ("failed", "")]
     assert table[7]["order_steady_state"] == ""
     summary = json.loads((out / "summary.json").read_text())["cells"]
     c0, c1 = summary
@@ -234,9 +262,21 @@ def test_results_csv_and_summary_from_synthetic_reports(tmp_path: Path) -> None:
     assert (c1["ok"], c1["failed"], c1["success"]) == (3, 1, 1)
     assert c1["success_rate"] == pytest.approx(1 / 3) and c1["seeds_failed"] == [4]
     assert c1["metrics"]["delivery_ratio"]["median"] == 0.5
+    assert c0["fidelity"] == {"ok": 3, "degraded": 1, "unknown": 0}
+    assert c1["fidelity"] == {"ok": 2, "degraded": 0, "unknown": 1}  # over its 3 ok runs
+    assert c0["fidelity_not_ok"] == [{"seed": 2, "verdict": "degraded",
+                                      "reasons": ["relay late by 21.9 ms at p99 (> 20 ms)"]}]
     md = (out / "summary.md").read_text()
-    assert "| c00_loss=0 | 0.0 | 4/4 | 3/4 (75%) | 0.97 [0.787, 0.992]" in md
-    assert "| c01_loss=0.5 | 0.5 | 3/4, 1 failed | 1/3 (33%) |" in md
+    assert "| c00_loss=0 | 0.0 | 4/4 | 3/4 (75%) | 1 degraded | 0.97 [0.787, 0.992]" in md
+    assert "| c01_loss=0.5 | 0.5 | 3/4, 1 failed | 1/3 (33%) | 1 unknown |" in md
+    assert "fidelity of the ok runs (each report's verdict): ok 5, degraded 1, unknown 1" in md
+    assert ("c00_loss=0 seed 2: degraded (relay late by 21.9 ms at p99 (> 20 ms)); "
+            "c01_loss=0.5 seed 1: unknown (no link judged)") in md
+    assert runner._fidelity_note(rows) == ", fidelity not ok in 2 of 7 ok runs (1 degraded, 1 unknown)"
+    assert runner._fidelity_note([r for r in rows if r.fidelity and r.fidelity.verdict == "ok"]) == ""
+    assert tables.metric_values({"fidelity": {"verdict": "degraded"}}, ["fidelity_ok"]) == {"fidelity_ok": 0}
+    assert tables.metric_values({"fidelity": {"verdict": "ok"}}, ["fidelity_ok"]) == {"fidelity_ok": 1}
+    assert tables.metric_values({}, ["fidelity_ok"]) == {"fidelity_ok": None}
     assert "c01_loss=0.5 seed 4" in md
     assert (out / "plots" / "order_steady_state_vs_network.loss.png").stat().st_size > 5000
     # a run made with an earlier version of the file is not counted as this cell's
@@ -270,7 +310,8 @@ class _Fake(executors.Executor):
             (rd / "scenario.json").write_text(json.dumps(t.scenario))
             (rd / "report.json").write_text(json.dumps(
                 {"completed": True, "interrupted": False, "order_steady_state": 0.5,
-                 "groups_final": 1, "network": {"totals": {"delivery_ratio": 0.5}}}))
+                 "groups_final": 1, "network": {"totals": {"delivery_ratio": 0.5}},
+                 "fidelity": {"verdict": "ok", "reasons": []}}))
             if (t.cell, t.seed) not in self.die:
                 yield executors.RunOutcome(t.cell, t.seed, "ok", "", 1.0)
 
@@ -305,7 +346,9 @@ def test_resume_skips_exactly_the_runs_the_tables_count_ok(
     statuses = [r.status for r in runner.collect_rows(exp, out)]
     assert statuses == ["pending"] + ["ok"] * 7
     assert code == 1  # not 0: a run is missing from the tables
-    assert "7/8 runs ok, 0 failed, 1 not run;" in capsys.readouterr().out
+    # (c1 seed 1's report says `unknown`: the line says so, and it is no failure)
+    assert ("7/8 runs ok, 0 failed, 1 not run, fidelity not ok in 1 of 7 ok runs (1 unknown);"
+            in capsys.readouterr().out)
     header = json.loads((out / "experiment.json").read_text())
     assert header["sessions"][-1]["to_run"] == 4 and header["sessions"][-1]["resumed"] == 4
     assert header["status"]["pending"] == 1 and header["interrupted"] is False
@@ -728,3 +771,167 @@ def test_keys_that_only_make_sense_together_and_random_targets(tmp_path: Path) -
     exp = load('[grid]\nfaults = [[{at_s = 160.0, kind = "crash", target = "random"}], '
                '[{at_s = 160.0, kind = "crash", target = 2}]]\n')
     assert len(exp.cells) == 2
+
+
+# a circle where seed 2's (and 4's) jittered UAV 0 starts, clear of the others' (1, 3, 5, 6)
+OBSTACLE = ('[experiment.set]\n"swarm.n" = 3\n"world.obstacles" = [{ circle = [-1.97, -2.52, 0.05] }]\n'
+            '[grid]\n"network.loss" = [0.0, 0.3]\n')
+
+
+def test_a_seed_whose_start_is_refused_is_that_runs_failure(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A review: an obstacle clear of the base seed's starts but not of seed 2's jittered
+    ones passed the file's check (cells are checked with the base seed) and then ended the
+    whole experiment at planning, exit 2 before any run, the error naming neither the cell
+    nor the seed. Each such run is now recorded as failed (outcome.json, error.txt, the
+    row's error, naming cell and seed) and the others run, as docs/experiments.md says."""
+    exp_file = write(tmp_path, 'seeds = "1-3"\n' + OBSTACLE)
+    exp = spec.load(exp_file)
+    out = tmp_path / "out"
+    fake = _Fake(set())
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    assert runner.run(runner.Options(exp_file, out=out, show="quiet")) == 1
+    c0, c1 = (c.name for c in exp.cells)
+    assert sorted(fake.tasks) == [(c0, 1), (c0, 3), (c1, 1), (c1, 3)]
+    for cell in (c0, c1):
+        rd = runner.run_dir(out, cell, 2)
+        error = (rd / "error.txt").read_text()
+        assert error.startswith(f"cell {cell} seed 2: refused at its start: world.obstacles[0]: "
+                                "UAV 0 would start inside it, at (-1.97, -2.52) m"), error
+        assert json.loads((rd / "outcome.json").read_text())["status"] == "failed"
+        assert sorted(p.name for p in rd.iterdir()) == ["error.txt", "outcome.json"]
+    rows = runner.collect_rows(exp, out)
+    assert [(r.seed, r.status) for r in rows] == [(1, "ok"), (2, "failed"), (3, "ok")] * 2
+    assert rows[1].error == (out / "runs" / c0 / "2" / "error.txt").read_text().strip()
+    assert "4/6 runs ok, 2 failed;" in capsys.readouterr().out
+    header = json.loads((out / "experiment.json").read_text())
+    assert (header["sessions"][0]["to_run"], header["sessions"][0]["refused"]) == (4, 2)
+    # --resume tries them again (refused again), and runs nothing else
+    fake = _Fake(set())
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    assert runner.run(runner.Options(exp_file, out=out, resume=True, show="quiet")) == 1
+    assert fake.tasks == []
+    summary = json.loads((out / "summary.json").read_text())["cells"]
+    assert [(c["ok"], c["failed"], c["seeds_failed"]) for c in summary] == [(2, 1, [2])] * 2
+
+    # the same where the scenario's own seed (1) is the one refused: the file's check takes
+    # the first seed that resolves (2), and seed 1 is that run's failure
+    on_seed1 = OBSTACLE.replace("-1.97, -2.52, 0.05", "-1.97, -1.96, 0.05")
+    exp = spec.load(write(tmp_path, 'seeds = "1-3"\n' + on_seed1, name="seed1.toml"))
+    assert [c.scenario.run.seed for c in exp.cells] == [2, 2]
+    fake = _Fake(set())
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    assert runner.run(runner.Options(exp.file, out=tmp_path / "out1", show="quiet")) == 1
+    assert sorted(fake.tasks) == [(c.name, s) for c in exp.cells for s in (2, 3)]
+    assert [r.status for r in runner.collect_rows(exp, tmp_path / "out1")] == ["failed", "ok", "ok"] * 2
+    # a cell no seed resolves is the file's error, as before, naming the seeds tried
+    with pytest.raises(ConfigError) as e:
+        spec.load(write(tmp_path, 'seeds = "1-3"\n' + on_seed1.replace("0.05]", "3.0]"), name="all.toml"))
+    assert str(e.value).startswith("cell network.loss=0: world.obstacles[0]: UAV 0 would start inside it")
+    assert str(e.value).endswith("(refused with the scenario's seed 1 and with each of seeds 2-3 "
+                                 "of the experiment too)")
+
+
+def test_resume_moves_a_run_whose_scenario_another_cell_now_has(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A review: a grid value inserted before others renumbers the cells (c00_loss=0 ->
+    c01_loss=0), and --resume re-ran every later cell though their scenarios were the same
+    (6 runs to do, not 2). A finished run whose scenario.json is a cell's now is moved into
+    that cell's folder; only the new cell runs. Each bootstrap CI is seeded from the cell's
+    values, not its name, so a cell's CI does not change with its index."""
+    exp, out = _synthetic(tmp_path)  # loss [0.0, 0.5], seeds 1-4; c01 seed 4 failed
+    rows = runner.collect_rows(exp, out)
+    runner.write_outputs(exp, out, rows, {"name": exp.name})
+    (out / "experiment.json").write_text(json.dumps({"name": exp.name, "sessions": []}))
+    before = {c["grid"]["network.loss"]: c for c in json.loads((out / "summary.json").read_text())["cells"]}
+    old = {(r.cell, r.seed): (runner.run_dir(out, r.cell, r.seed) / "report.json").read_text()
+           for r in rows if r.status == "ok"}
+    exp.file.write_text(exp.file.read_text().replace("[0.0, 0.5]", "[0.2, 0.0, 0.5]"))
+    fake = _Fake(set())
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    assert runner.run(runner.Options(exp.file, out=out, resume=True, show="quiet")) == 0
+    new = spec.load(exp.file)
+    assert [c.name for c in new.cells] == ["c00_loss=0.2", "c01_loss=0", "c02_loss=0.5"]
+    # the new cell's 4 runs and the failed one; the 7 finished runs moved, not re-run
+    assert sorted(fake.tasks) == [("c00_loss=0.2", s) for s in (1, 2, 3, 4)] + [("c02_loss=0.5", 4)]
+    # an old folder that still holds a run no cell has (c01_loss=0.5's failed seed 4, run
+    # again as c02_loss=0.5's) is left as it was; the emptied one is gone
+    assert sorted(p.name for p in (out / "runs").iterdir()) == sorted([c.name for c in new.cells] + ["c01_loss=0.5"])
+    assert [p.name for p in (out / "runs" / "c01_loss=0.5").iterdir()] == ["4"]
+    moved = runner.run_dir(out, "c01_loss=0", 3)
+    assert json.loads((moved / "report.json").read_text())["order_steady_state"] == 0.3
+    assert json.loads((moved / "outcome.json").read_text())["moved_from"] == "runs/c00_loss=0/3"
+    assert json.loads((moved / "outcome.json").read_text())["wall_s"] == 13.0  # its own
+    header = json.loads((out / "experiment.json").read_text())
+    assert (header["sessions"][-1]["to_run"], header["sessions"][-1]["resumed"],
+            header["sessions"][-1]["moved"]) == (5, 7, 7)
+    after = {c["grid"]["network.loss"]: c for c in json.loads((out / "summary.json").read_text())["cells"]}
+    # the loss=0 cell is the same runs at another index: the same distribution and CI
+    assert after[0.0]["index"] == 1 and before[0.0]["index"] == 0
+    assert after[0.0]["metrics"] == before[0.0]["metrics"]
+    assert after[0.0]["metrics"]["order_steady_state"]["ci95"] == before[0.0]["metrics"]["order_steady_state"]["ci95"]
+    table = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert [r["status"] for r in table] == ["ok"] * 12
+
+    # two cells that trade scenarios (a variant's value moved to the other): each run goes
+    # where its scenario now is, through runs/.moving/, none is lost
+    (out / "experiment.json").write_text(json.dumps({"name": "swap", "sessions": []}))
+    swap = write(tmp_path, 'seeds = "1-2"\nname = "swap"\n[[variants]]\nname = "a"\n'
+                 '"network.delay_s" = 0.0\n[[variants]]\nname = "b"\n"network.delay_s" = 1.0\n',
+                 name="swap.toml")
+    out2 = tmp_path / "out2"
+    fake = _Fake(set())
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    assert runner.run(runner.Options(swap, out=out2, show="quiet")) == 0
+    assert len(fake.tasks) == 4
+    delay = {(c, s): json.loads((runner.run_dir(out2, c, s) / "scenario.json").read_text())["network"]["delay_s"]
+             for c in ("c00_a", "c01_b") for s in (1, 2)}
+    swap.write_text(swap.read_text().replace("0.0", "X").replace("1.0", "0.0").replace("X", "1.0"))
+    fake = _Fake(set())
+    monkeypatch.setattr(executors, "make_executor", lambda *a, **k: fake)
+    assert runner.run(runner.Options(swap, out=out2, resume=True, show="quiet")) == 0
+    assert fake.tasks == []
+    assert {(c, s): json.loads((runner.run_dir(out2, c, s) / "scenario.json").read_text())["network"]["delay_s"]
+            for c in ("c00_a", "c01_b") for s in (1, 2)} == {k: 1.0 - v for k, v in delay.items()}
+    assert sorted(p.name for p in (out2 / "runs").iterdir()) == ["c00_a", "c01_b"]  # no .moving left
+    assert json.loads((runner.run_dir(out2, "c00_a", 1) / "report.json").read_text()).get("out_dir") is None
+
+
+def test_resume_refuses_another_experiments_out(tmp_path: Path) -> None:
+    """A review: --resume with another experiment file on an OUT was taken silently, its
+    header replaced and the old cells left beside the new. The name is the experiment's:
+    refused, naming both, before anything in OUT changes."""
+    exp, out = _synthetic(tmp_path)
+    (out / "experiment.json").write_text(json.dumps({"name": "tiny", "file": "/x/tiny.toml"}))
+    before = _snapshot(out)
+    with pytest.raises(ConfigError) as e:
+        runner.run(runner.Options(exp.file, out=out, resume=True, show="quiet"))
+    assert str(e.value) == (
+        f"--out {out}: holds the experiment 'tiny' (file /x/tiny.toml), not 'exp' (file "
+        f"{exp.file}); --resume goes on with the same experiment (its name; its grid may have "
+        'changed): choose another --out, or name = "tiny" in the file if it is that experiment edited')
+    after = _snapshot(out)
+    assert after.pop(".lock") and after == before  # (the lock is taken before OUT is read)
+
+
+def test_a_one_uav_cell_says_its_order_is_trivial(tmp_path: Path) -> None:
+    """A review: a grid over swarm.n with 1 put 100% success in the tables and the
+    heatmap without a word (one heading: psi = 1 by definition)."""
+    exp = spec.load(write(tmp_path, 'seeds = [1, 2]\n[grid]\n"swarm.n" = [1, 3]\n'
+                                    '"network.loss" = [0.0, 0.5]\n'))
+    out = tmp_path / "out"
+    _fake_runs(exp, out)
+    for cell in exp.cells[:2]:  # one heading: psi = 1
+        for seed in exp.seeds:
+            report = runner.run_dir(out, cell.name, seed) / "report.json"
+            report.write_text(json.dumps({**json.loads(report.read_text()), "order_steady_state": 1.0}))
+    rows = runner.collect_rows(exp, out)
+    runner.write_outputs(exp, out, rows, {"name": exp.name})
+    summary = json.loads((out / "summary.json").read_text())["cells"]
+    assert [c["n_uavs"] for c in summary] == [1, 1, 3, 3]
+    md = (out / "summary.md").read_text()
+    assert "| c00_n=1_loss=0 | 1 | 0.0 | 2/2 | 2/2 (100%) (1 UAV) |" in md
+    assert "| c02_n=3_loss=0 | 3 | 0.0 | 2/2 | 0/2 (0%) |" in md
+    assert ("One UAV: c00_n=1_loss=0, c01_n=1_loss=0.5 (its order is 1 by definition, one "
+            "heading, so mu >= success_mu there says nothing about flocking)") in md

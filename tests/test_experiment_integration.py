@@ -358,3 +358,64 @@ faults = [[], [{{at_s = 3.0, kind = "freeze", target = "random", duration_s = 1.
     assert len(drawn) == 3 and len({tuple(t) for t in drawn.values()}) > 1, drawn
     summary = json.loads((out / "summary.json").read_text())["cells"][1]
     assert summary["grid"]["faults"][0]["target"] == "random"
+
+
+def test_a_grid_value_inserted_first_runs_only_its_own_cell_on_resume(straight: Path,
+                                                                        tmp_path: Path) -> None:
+    """A review: a grid value put before the others renumbered every cell, and --resume ran
+    all 6 runs again (the 4 finished ones had the same scenarios under their old folders).
+    Now the 4 are moved to their new cells, only the new cell's 2 run, and the old cells'
+    rows and summaries (bootstrap CIs included) are the straight experiment's."""
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(straight, out)
+    exp_file = tmp_path / "tiny.toml"  # the same experiment (name), edited
+    exp_file.write_text(TINY.replace('[0.0, 0.5]', '[0.25, 0.0, 0.5]'))
+    proc = experiment(out, exp_file, "--resume", "--jobs", "2", "--engine", "inprocess")
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-2000:]
+    assert ("tiny (4 resumed, 4 moved from another cell's folder): 2 runs to do"
+            in proc.stdout), proc.stdout
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "c00_loss=0.25", "c01_loss=0", "c02_loss=0.5"]
+    header = json.loads((out / "experiment.json").read_text())
+    assert (header["sessions"][-1]["to_run"], header["sessions"][-1]["moved"]) == (2, 4)
+    moved = out / "runs" / "c01_loss=0" / "2"
+    assert json.loads((moved / "outcome.json").read_text())["moved_from"] == "runs/c00_loss=0/2"
+    assert json.loads((moved / "report.json").read_text())["out_dir"] == str(moved)
+
+    def by_loss(folder: Path) -> dict[str, list[dict[str, str]]]:
+        rows: dict[str, list[dict[str, str]]] = {}
+        for r in metric_columns(folder):
+            rows.setdefault(r.pop("network.loss"), []).append({k: v for k, v in r.items() if k != "cell"})
+        return rows
+
+    before, after = by_loss(straight), by_loss(out)
+    assert set(after) == {"0.25", "0.0", "0.5"}
+    assert {k: after[k] for k in before} == before
+    summ = {json.dumps(c["grid"]): c["metrics"] for c in
+            json.loads((straight / "summary.json").read_text())["cells"]}
+    summ2 = {json.dumps(c["grid"]): c["metrics"] for c in
+             json.loads((out / "summary.json").read_text())["cells"]}
+    assert {k: summ2[k] for k in summ} == summ
+
+
+def test_a_seed_refused_at_its_start_fails_alone(tmp_path: Path) -> None:
+    """A review: an obstacle clear of the scenario's own seed's starts but not of seed 2's
+    ended the whole experiment before any run (exit 2, the error naming no cell or seed).
+    That seed's runs are recorded failed, naming cell and seed; seeds 1 and 3 run."""
+    exp_file = tmp_path / "obst.toml"
+    exp_file.write_text(TINY.replace('seeds = "1-2"', 'seeds = "1-3"')
+                        .replace('"run.duration_s" = 20.0', '"run.duration_s" = 6.0\n'
+                                 '"world.obstacles" = [{ circle = [-1.97, -2.52, 0.05] }]'))
+    out = tmp_path / "out"
+    proc = experiment(out, exp_file, "--jobs", "2", "--engine", "inprocess")
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert [(r["seed"], r["status"]) for r in rows] == [("1", "ok"), ("2", "failed"), ("3", "ok")] * 2
+    for r in rows[1::3]:
+        assert r["error"].startswith(f"cell {r['cell']} seed 2: refused at its start: "
+                                     "world.obstacles[0]: UAV 0 would start inside it"), r["error"]
+        assert (out / "runs" / r["cell"] / "2" / "error.txt").read_text().strip() == r["error"]
+    assert all(r["fidelity"] == "ok" and float(r["order_steady_state"]) > 0 for r in rows[::3] + rows[2::3])
+    assert "4/6 runs ok, 2 failed;" in proc.stdout

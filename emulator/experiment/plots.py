@@ -156,10 +156,12 @@ def _heatmap(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str |
     resolved_x = list(dict.fromkeys(_label(c["grid"][kx]) for c in cells))
     resolved_y = list(dict.fromkeys(_label(c["grid"][ky]) for c in cells))
     n_ok = np.zeros((len(ys), len(xs)), dtype=int)
+    one_uav = np.zeros((len(ys), len(xs)), dtype=bool)  # order 1 by definition: said so
     for c in cells:
         i = resolved_y.index(_label(c["grid"][ky]))
         j = resolved_x.index(_label(c["grid"][kx]))
         n_ok[i, j] = c["ok"]
+        one_uav[i, j] = c.get("n_uavs") == 1
         rate = c["success_rate"]
         med = c["metrics"][MU]["median"]
         g = list(grids.values())
@@ -172,6 +174,7 @@ def _heatmap(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: str |
             for j in range(m.shape[1]):
                 if np.isfinite(m[i, j]):
                     n = f"\nn={n_ok[i, j]}" if len({int(c["ok"]) for c in cells}) > 1 else ""
+                    n += "\n1 UAV" if one_uav[i, j] else ""
                     ax.text(j, i, f"{m[i, j]:.2f}{n}", ha="center", va="center", fontsize=7,
                             color="white" if m[i, j] < 0.6 else "black")
         ax.set_xticks(range(len(resolved_x)), [_wrap(t) for t in resolved_x], fontsize=8)

@@ -5,15 +5,18 @@ OUT/
   experiment.json          the header: file, resolved cells, seeds, version, sessions
   runs/<cell>/<seed>/      each run's own outputs (report.json, run.mcap, logs, ...)
                            + outcome.json (status, error, wall time); error.txt if it failed
+  runs/.moving/            runs --resume is moving to the cell that now has their scenario
   results.csv, summary.json, summary.md, plots/*.png
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import secrets
+import shutil
 import subprocess
 import sys
 import threading
@@ -145,7 +148,7 @@ class ProgressView:
         if show == "auto":
             show = "bar" if sys.stderr.isatty() else "lines"
         self.show, self.total, self.label = show, total, label
-        self.done = self.failed = 0
+        self.done = self.failed = self.instant = 0
         self._bar: Any = None
         self._task: Any = None
         self._t0 = time.monotonic()
@@ -184,21 +187,26 @@ class ProgressView:
         self._bar.start()
         self._task = self._bar.add_task(self.label, total=self.total, failed=0, finish_at=None)
 
-    def update(self, o: RunOutcome) -> None:
+    def update(self, o: RunOutcome, instant: bool = False) -> None:
+        """One run's end; ``instant``: one that took no time (refused at its start), left
+        out of the time per run the ETA is from."""
         if o.status == "interrupted":
             return
         self.done += 1
+        self.instant += instant
         self.failed += o.status == "failed"
         el = time.monotonic() - self._t0
+        timed = self.done - self.instant
+        left = el / timed * (self.total - self.done) if timed else None
         if self._bar is not None:
             self._bar.update(self._task, advance=1, failed=self.failed,
-                             finish_at=self._t0 + el / self.done * self.total)
+                             finish_at=None if left is None else time.monotonic() + left)
             if o.status == "failed":
                 self._bar.console.print(f"  failed: {o.cell} seed {o.seed}: {o.error}")
         elif self.show == "lines":
-            eta = el / self.done * (self.total - self.done)
+            eta = "-" if left is None else f"{left:.0f} s"
             print(f"swarmemu experiment: {self.done}/{self.total} runs, {self.failed} failed, "
-                  f"ETA {eta:.0f} s; {o.cell} seed {o.seed}: {o.status}"
+                  f"ETA {eta}; {o.cell} seed {o.seed}: {o.status}"
                   + (f" ({o.error})" if o.error else ""), flush=True)
 
     def stop(self) -> None:
@@ -311,26 +319,70 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
             raise ConfigError(f"--out {out}: already holds an experiment; pass --resume to go on "
                               "with it, or choose another --out")
         previous = json.loads(header_file.read_text())
+        if "name" in previous and previous["name"] != exp.name:
+            # a review: another experiment's file was taken silently, its header replaced
+            # and the old cells' folders left beside the new ones
+            raise ConfigError(
+                f"--out {out}: holds the experiment {previous.get('name')!r} (file "
+                f"{previous.get('file')}), not {exp.name!r} (file {exp.file}); --resume goes "
+                "on with the same experiment (its name; its grid may have changed): choose "
+                f"another --out, or name = {json.dumps(previous.get('name'))} in the file "
+                "if it is that experiment edited")
     token = secrets.token_hex(3)
     tasks: list[RunTask] = []
+    refused: list[RunOutcome] = []
     skipped = 0
     # seed-major: an experiment stopped half-way has the first seeds of every cell
+    todo: list[tuple[spec.Cell, int, Any, dict[str, Any]]] = []
+    kept: set[Path] = set()  # run folders that stay where they are (finished in place)
     for seed in exp.seeds:
         for cell in exp.cells:
-            plan.step("runs planned", len(tasks) + skipped, exp.n_runs)
-            scenario = cell.scenario_for(seed)
-            d = scenario.to_dict()
+            plan.step("runs planned", len(todo) + skipped + len(refused), exp.n_runs)
             rd = run_dir(out, cell.name, seed)
+            try:
+                scenario = cell.scenario_for(seed)
+            except ConfigError as e:
+                # a start this seed's draw refuses (a jittered UAV inside an obstacle): that
+                # run's failure, the others go on (a review: the whole experiment exited 2
+                # before any run, the error naming neither the cell nor the seed)
+                refused.append(RunOutcome(cell.name, seed, "failed",
+                                          f"cell {cell.name} seed {seed}: refused at its "
+                                          f"start: {e}"))
+                continue
+            d = scenario.to_dict()
             if opts.resume and finished(rd, d):
                 skipped += 1
+                kept.add(rd)
                 continue
-            tasks.append(RunTask(cell.name, seed, f"x{token}-c{cell.index}-s{seed}", d,
-                                 exp.timeout_for(scenario), opts.engine, opts.run_figures))
-    plan.step("runs planned", len(tasks) + skipped, exp.n_runs)  # a stop at the very end
+            todo.append((cell, seed, scenario, d))
+    plan.step("runs planned", len(todo) + skipped + len(refused), exp.n_runs)  # a stop at the very end
+    moves: list[tuple[Path, Path]] = []
+    if opts.resume and todo:
+        # a run finished under another cell's folder with this very scenario (a grid value
+        # inserted before it renumbered the cells): moved here, not run again
+        donors = _finished_runs(out, kept, lambda: plan.step("runs planned", exp.n_runs, exp.n_runs))
+        left = []
+        for cell, seed, scenario, d in todo:
+            src = donors.pop(_scenario_key(d), None)
+            if src is not None and _same_scenario(src, d):
+                moves.append((src, run_dir(out, cell.name, seed)))
+            else:
+                left.append((cell, seed, scenario, d))
+        todo = left
+    for cell, seed, scenario, d in todo:
+        tasks.append(RunTask(cell.name, seed, f"x{token}-c{cell.index}-s{seed}", d,
+                             exp.timeout_for(scenario), opts.engine, opts.run_figures))
     plan.stop_showing()
+    _move_runs(out, moves)
+    for o in refused:  # no launcher: the folder holds its outcome and error only
+        rd = run_dir(out, o.cell, o.seed)
+        if rd.exists():
+            shutil.rmtree(rd)
+        _record(rd, o)
     sessions = list(previous.get("sessions", []))
     session: dict[str, Any] = {"started": _now(), "finished": None, "to_run": len(tasks),
-                               "resumed": skipped, "executor": opts.executor, "jobs": jobs,
+                               "resumed": skipped + len(moves), "moved": len(moves),
+                               "refused": len(refused), "executor": opts.executor, "jobs": jobs,
                                "scheduler": opts.scheduler, "engine": opts.engine,
                                "run_figures": opts.run_figures, "argv": sys.argv[1:],
                                "code": code_version()}
@@ -343,11 +395,15 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
               "finished": None, "interrupted": None, "sessions": sessions}
     _write_json(header_file, header)
 
-    label = f"{exp.name}" + (f" ({skipped} resumed)" if skipped else "")
-    progress = ProgressView(opts.show, len(tasks), label)
+    label = f"{exp.name}" + (f" ({skipped + len(moves)} resumed"
+                             + (f", {len(moves)} moved from another cell's folder" if moves else "")
+                             + ")" if skipped or moves else "")
+    progress = ProgressView(opts.show, len(tasks) + len(refused), label)
     outcomes: dict[tuple[str, int], RunOutcome] = {}
     progress.start()
     try:
+        for o in refused:  # each shown as the failure it is
+            progress.update(o, instant=True)
         for o in executor.run(tasks, lambda t: run_dir(out, t.cell, t.seed), stop):
             outcomes[(o.cell, o.seed)] = o
             _record(run_dir(out, o.cell, o.seed), o)
@@ -366,12 +422,91 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
     # the final line, with --quiet too (its help: "no progress bar, only the final line")
     print(f"swarmemu experiment: {exp.name}: {sum(r.status == 'ok' for r in rows)}/{len(rows)} "
           f"runs ok, {n_failed} failed" + (f", {n_not_run} not run" if n_not_run else "")
+          + _fidelity_note(rows)
           + (", interrupted (go on with --resume)" if interrupted else "")
           + f"; {out / 'summary.md'}", flush=True)
     if interrupted:
         return 130
     # a finished experiment with runs not in its tables did not succeed (a review: exit 0)
     return 1 if n_failed or n_not_run else 0
+
+
+def _fidelity_note(rows: list[tables.Row]) -> str:
+    """``, fidelity not ok in 2 of 4 ok runs (2 degraded)`` when a run that completed was
+    not at full fidelity: it ran and is in the tables, but its report says where the
+    emulation fell short of its promise (a review: 2 of 4 reports said `degraded`, and
+    every output said 4/4 ok)."""
+    ok = [r for r in rows if r.status == "ok"]
+    counts = tables.fidelity_counts(ok)
+    bad = [f"{n} {v}" for v, n in counts.items() if v != "ok" and n]
+    if not bad:
+        return ""
+    return f", fidelity not ok in {len(ok) - counts['ok']} of {len(ok)} ok runs (" + ", ".join(bad) + ")"
+
+
+def _scenario_key(scenario: Any) -> str:
+    """One resolved scenario (a run's scenario.json, or a cell's for a seed) as a key:
+    equal scenarios, equal keys."""
+    text = json.dumps(json.loads(json.dumps(scenario)), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha1(text.encode()).hexdigest()
+
+
+def _finished_runs(out: Path, kept: set[Path], step: Any) -> dict[str, Path]:
+    """Every finished run folder in OUT/runs (outcome ok, report complete) that no cell
+    keeps where it is, by the key of its scenario.json: the runs ``--resume`` may move to
+    the cell that now has their scenario. ``runs/.moving/`` is searched too (a move an
+    experiment died in)."""
+    found: dict[str, Path] = {}
+    root = out / "runs"
+    for rd in sorted(p for p in root.glob("*/*") if p.is_dir()):
+        step()
+        if rd in kept:
+            continue
+        o = _outcome(rd)
+        if o is None or o.get("status") != "ok" or not executors.is_complete(rd):
+            continue
+        try:
+            found.setdefault(_scenario_key(json.loads((rd / "scenario.json").read_text())), rd)
+        except (OSError, json.JSONDecodeError):
+            continue
+    return found
+
+
+MOVING = ".moving"  # OUT/runs/.moving/: runs on their way to their new cell's folder
+
+
+def _move_runs(out: Path, moves: list[tuple[Path, Path]]) -> None:
+    """Each (from, to) run folder moved (renamed, same file system): first all out of the
+    way into ``runs/.moving/``, then each to its folder, so a run may go where another
+    left. Its report.json's ``out_dir`` names its new folder, its outcome.json says where
+    it was (``moved_from``); an old cell's folder left empty is removed."""
+    if not moves:
+        return
+    staging = out / "runs" / MOVING
+    staging.mkdir(parents=True, exist_ok=True)
+    parked = []
+    for i, (src, dst) in enumerate(moves):
+        tmp = staging / f"{i}-{os.getpid()}"
+        src.rename(tmp)
+        parked.append((tmp, src, dst))
+    for tmp, src, dst in parked:
+        if dst.exists():  # not a finished run of its cell (kept), nor another's (moved
+            shutil.rmtree(dst)  # out above): what the cell's re-run would replace
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp.rename(dst)
+        report = dst / "report.json"
+        if report.exists():
+            report.write_bytes(executors._moved_report(report.read_bytes(), dst))
+        o = _outcome(dst) or {}
+        if src.parent.name != MOVING or "moved_from" not in o:  # (not a move resumed)
+            o["moved_from"] = str(src.relative_to(out))
+        _write_json(dst / "outcome.json", o)
+    for _tmp, src, _dst in parked:
+        for folder in (src.parent, staging):
+            try:
+                folder.rmdir()  # only when empty
+            except OSError:
+                pass
 
 
 def _clocks(exp: spec.Experiment) -> str:
@@ -410,12 +545,18 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
                 "--resume runs it again" if (rd / "report.json").exists() else "")}
             status = o.get("status", "pending")
             metrics: dict[str, Any] = {}
+            fidelity: tables.Fidelity | None = None
+            try:
+                scenario: dict[str, Any] | None = cell.scenario_for(seed).to_dict()
+                run_grid = cell.grid_for(seed)
+            except ConfigError:  # this seed's start is refused: its outcome says so
+                scenario, run_grid = None, cell.grid
             # a run that never got as far as its scenario.json (stopped before it started,
             # or failed at its start: refused) is what its outcome says, not pending
             never_started = (status in ("interrupted", "failed")
                              and not (rd / "scenario.json").exists())
             if (status != "pending" and not never_started
-                    and not _same_scenario(rd, cell.scenario_for(seed).to_dict())):
+                    and (scenario is None or not _same_scenario(rd, scenario))):
                 # a run of an earlier version of the file (not yet re-run): not this cell's
                 status, o = "pending", {"status": "pending", "error": "", "wall_s": None}
             # (a run that finished as the stop came is `ok` in its outcome.json: execute();
@@ -426,10 +567,11 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
                     status, o["error"] = "failed", "report.json missing or incomplete"
                 else:
                     metrics = tables.metric_values(report, exp.metrics)
-            run_grid = cell.grid_for(seed)
+                    fidelity = tables.fidelity_of(report)
             rows.append(tables.Row(cell.name, cell.index, cell.variant, cell.grid, seed, status,
                                    metrics, o.get("wall_s"), o.get("error") or "",
-                                   None if run_grid is cell.grid else run_grid))
+                                   None if run_grid is cell.grid else run_grid, fidelity,
+                                   cell.scenario.swarm.n))
     return rows
 
 

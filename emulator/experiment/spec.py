@@ -491,7 +491,8 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
             idx = len(cells)
             where = "cell " + ", ".join([f"variant {vname!r}"] * bool(vname)
                                         + [f"{k}={_fmt(v)}" for k, v in zip(keys, combo, strict=True)])
-            scenario = _validate(base, overrides, where if keys or vname else "[experiment.set]")
+            scenario = _validate_cell(base, overrides, where if keys or vname else "[experiment.set]",
+                                      seeds)
             typed = scenario.to_dict()
             resolved = tuple((k, _as_cell_shows(k, _lookup(typed, k), v))
                              for k, v in zip(keys, combo, strict=True))
@@ -504,6 +505,39 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
         metrics=metrics, success_mu=success_mu, run_timeout_s=timeout,
         bootstrap_resamples=resamples, bootstrap_seed=boot_seed, fixed=tuple(fixed),
         grid=tuple(grid), variants=tuple(variants), cells=tuple(cells), raw=doc)
+
+
+#: a cell the scenario's own seed refuses is tried with this many of the experiment's seeds
+SEEDS_TRIED_MAX = 20
+
+
+def _validate_cell(base: Mapping[str, Any], overrides: Sequence[tuple[str, Any]], where: str,
+                   seeds: Sequence[int]) -> Scenario:
+    """The whole cell, resolved with the scenario's own seed; when that seed's draw is
+    refused (a jittered start inside an obstacle), with the first of the experiment's
+    seeds (up to :data:`SEEDS_TRIED_MAX`) that is not: a start only some seeds refuse is
+    those runs' failure, found as each run is planned (runner), not the whole file's (a
+    review). A cell no seed tried resolves is refused with the scenario seed's error."""
+    try:
+        return _validate(base, overrides, where)
+    except ConfigError as first:
+        own = with_overrides(base, overrides).get("run", {}).get("seed")
+        for seed in [s for s in seeds if s != own][:SEEDS_TRIED_MAX]:
+            try:
+                return config.from_dict(with_overrides(base, [*overrides, ("run.seed", seed)]))
+            except ConfigError:
+                continue
+        tried = [s for s in seeds if s != own][:SEEDS_TRIED_MAX]
+        if not tried:
+            raise
+        raise ConfigError(f"{first} (refused with the scenario's seed {own} and with "
+                          + (f"each of seeds {_seed_span(tried)}" if len(tried) > 1 else f"seed {tried[0]}")
+                          + " of the experiment too)") from first
+
+
+def _seed_span(seeds: Sequence[int]) -> str:
+    return (f"{seeds[0]}-{seeds[-1]}" if list(seeds) == list(range(seeds[0], seeds[-1] + 1))
+            else ", ".join(map(str, seeds)))
 
 
 def _same_value(v: Any) -> Any:
