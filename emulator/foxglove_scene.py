@@ -49,15 +49,19 @@ CHANNELS: dict[str, tuple[str, str | None]] = {
 
 ORDER_SCHEMA: dict[str, Any] = {
     "title": "swarmemu.order", "type": "object",
-    "required": ["t", "psi", "alive", "neighbours", "neighbours_mean", "neighbours_min"],
+    "required": ["t", "psi", "alive", "neighbours"],
     "properties": {
         "t": {"type": "number", "description": "sim time (s)"},
         "psi": {"type": "number", "description": "order parameter of the live UAVs' headings"},
         "alive": {"type": "integer", "description": "live UAVs"},
         "neighbours": {"type": "object", "description": "'<K>' -> neighbours perceived in its "
-                       "last control step", "additionalProperties": {"type": "integer"}},
-        "neighbours_mean": {"type": "number"},
-        "neighbours_min": {"type": "integer"},
+                       "control step answering the frame before; a UAV the world asked "
+                       "nothing then (frozen, restarting, without odometry) or not heard "
+                       "yet is left out", "additionalProperties": {"type": "integer"}},
+        "neighbours_mean": {"type": "number", "description": "over `neighbours` (absent "
+                            "when it is empty)"},
+        "neighbours_min": {"type": "integer", "description": "over `neighbours` (absent "
+                           "when it is empty)"},
     },
 }
 
@@ -400,16 +404,24 @@ def log_message(ev: Event) -> dict[str, Any]:
 
 def order_message(t_s: float, truth: Truth, neighbours: Mapping[int, int],
                   of_motion: bool = False, lost: Set[int] = frozenset()) -> dict[str, Any]:
-    """psi over every UAV in the truth (the report's); ``alive`` and the neighbour counts
-    of those no ``lost`` event named (a crashed UAV's body stays in the truth until it
-    lands)."""
-    counts = {str(i): int(neighbours.get(i, 0)) for i in truth.ids if i not in lost}
+    """psi over every UAV in the truth (the report's); ``alive``: those no ``lost`` event
+    named (a crashed UAV's body stays in the truth until it lands); ``neighbours`` and its
+    mean and minimum: of those with a count in ``neighbours``, the answer drawn for this
+    frame. A review: a UAV whose answer was never heard (a bridge attached after it froze)
+    counted 0, and a frozen one its last count, in the mean and the minimum; now a UAV
+    without an answer this frame is left out, and with none at all the mean and the
+    minimum are left out too (a gap in the plot, not a swarm of 0 neighbours)."""
+    counts = {str(i): int(neighbours[i]) for i in truth.ids
+              if i not in lost and i in neighbours}
     vals = list(counts.values())
     psi = order_parameter(headings(truth, of_motion)) if truth.ids else 0.0
-    return {"t": t_s, "psi": round(psi, 6),
-            "alive": len(counts), "neighbours": counts,
-            "neighbours_mean": sum(vals) / len(vals) if vals else 0.0,
-            "neighbours_min": min(vals) if vals else 0}
+    out: dict[str, Any] = {"t": t_s, "psi": round(psi, 6),
+                           "alive": sum(1 for i in truth.ids if i not in lost),
+                           "neighbours": counts}
+    if vals:
+        out["neighbours_mean"] = sum(vals) / len(vals)
+        out["neighbours_min"] = min(vals)
+    return out
 
 
 #: refs kept per agent for frames to come (answers to the newest truth's frame or later):
@@ -488,13 +500,30 @@ class FoxgloveFeed:
     def frame(self, truth: Truth) -> list[tuple[str, dict[str, Any]]]:
         return self._frame(truth, encoded=False)
 
-    def _use_refs_before(self, k: int) -> None:
+    def _use_refs_before(self, k: int, asked: Set[int]) -> None:
         """Each agent's newest pending ref answering a frame before ``k`` becomes the one
-        drawn (unless an older frame's); the refs of frame ``k`` on stay pending."""
+        drawn (unless an older frame's); the refs of frame ``k`` on stay pending. An agent
+        not in ``asked`` (truth ``k``'s alive) has no answer drawn."""
         for i in self.lost:  # its last answers are not what it does now (a body falls)
             self._pending.pop(i, None)
             self.states[i], self.links[i] = "lost", ()
             self.neighbours.pop(i, None)
+        # a UAV the world asks nothing of this frame (frozen, restarting, without
+        # odometry) answers nothing: its last answer's state, links and count are stale,
+        # and a bridge attached after it went silent never heard them. A review: /order
+        # kept a frozen UAV's 39-s-old count in its mean and minimum while its links were
+        # blanked, and a late bridge counted it 0 where the log counted 2. Both now draw
+        # no answer for it (no state, links or count) until an answer to a frame it was
+        # asked in comes; its refs from before the silence are forgotten.
+        for i in set(self.states) | set(self._pending):
+            if i in asked or i in self.lost:
+                continue
+            self.states.pop(i, None)
+            self.links.pop(i, None)
+            self.neighbours.pop(i, None)
+            pending = self._pending.get(i)
+            if pending:
+                self._pending[i] = [r for r in pending if r.k >= k]
         for i, pending in self._pending.items():
             if not pending:
                 continue
@@ -516,30 +545,34 @@ class FoxgloveFeed:
             self._pending[i] = later
 
     def _frame(self, truth: Truth, encoded: bool) -> list[tuple[str, Any]]:
-        self._use_refs_before(truth.k)
+        # a UAV the world asks nothing of this frame (not in truth.alive) draws no answer;
+        # empty: nobody (every UAV frozen), not everybody
+        self._use_refs_before(truth.k, set(truth.alive))
         live = set(truth.ids)
         gone = sorted(self.drawn - live)
-        due = self.next_t is None or truth.t >= self.next_t - 1e-9
+        if self.next_t is None:
+            # the first frame due is the first on the grid of the period from t = 0, so
+            # a feed that starts mid-run (a bridge attached late) draws the frames the
+            # log draws (a review: it drew from its own first truth on, off the
+            # log's 10 Hz grid when run.frame_s < 0.1)
+            n = math.ceil(truth.t / self.period_s - 1e-6)
+            self.next_t = n * self.period_s
+        due = truth.t >= self.next_t - 1e-9
         if not due and not gone:
             return []
         if due:
-            self.next_t = truth.t + self.period_s if self.next_t is None else \
-                max(self.next_t + self.period_s, truth.t + self.period_s / 2)
+            self.next_t = max(self.next_t + self.period_s, truth.t + self.period_s / 2)
         self.drawn = live
         tf = frame_transforms(truth.t, truth)
         order = order_message(truth.t, truth, self.neighbours, self.setup.order_of_motion,
                               self.lost)
-        # a UAV the world asks nothing of this frame (frozen, restarting, without
-        # odometry: not in truth.alive) uses nobody: its last answer's links are stale
-        asked = set(truth.alive)  # empty: nobody (every UAV frozen), not everybody
-        links = {i: (used if i in asked else ()) for i, used in self.links.items()}
         if encoded:
             if self._encoder is None:
                 self._encoder = SceneEncoder(self.setup)
-            scene = self._encoder.encode(truth.t, truth, self.states, links, self.faulty,
-                                         gone)
+            scene = self._encoder.encode(truth.t, truth, self.states, self.links,
+                                         self.faulty, gone)
             return [(SCENE_TOPIC, scene.encode()), (TF_TOPIC, JSON.encode(tf).encode()),
                     (ORDER_TOPIC, JSON.encode(order).encode())]
-        return [(SCENE_TOPIC, scene_update(truth.t, truth, self.setup, self.states, links,
-                                           self.faulty, gone)),
+        return [(SCENE_TOPIC, scene_update(truth.t, truth, self.setup, self.states,
+                                           self.links, self.faulty, gone)),
                 (TF_TOPIC, tf), (ORDER_TOPIC, order)]

@@ -100,7 +100,9 @@ def test_feed_scene_validates_one_entity_per_live_uav_and_deletes_the_lost() -> 
     tf = out[TF_TOPIC]["transforms"]
     assert [t["child_frame_id"] for t in tf] == ["uav_0", "uav_1", "uav_2", "uav_3"]
     assert out[ORDER_TOPIC]["psi"] == pytest.approx(1.0)
-    assert out[ORDER_TOPIC]["neighbours"] == {"0": 3, "1": 0, "2": 0, "3": 0}
+    # only agent 0 answered: the others have no count (not 0) and are not in the mean
+    assert out[ORDER_TOPIC]["neighbours"] == {"0": 3}
+    assert out[ORDER_TOPIC]["neighbours_mean"] == 3.0 and out[ORDER_TOPIC]["neighbours_min"] == 3
     # the next truth frame is inside the 10 Hz period only when it is 0.1 s later
     assert feed.feed(_truth(1, (0, 1, 2, 3))) == []
     # agent 2 lost: its entities go away in the next update, even between periods
@@ -155,7 +157,7 @@ def test_frame_k_draws_the_refs_of_frame_k_minus_1_whichever_came_first(encoded:
         assert _links(out, 0) == [4.0, 8.0]  # ref 0's: to 1 and 2, not ref 1's to 3
         assert _links(out, 1) == [0.0]
         assert _state(out, 0) == "hover" and _state(out, 1) == "hover"
-        assert out[ORDER_TOPIC]["neighbours"] == {"0": 2, "1": 1, "2": 0, "3": 0}
+        assert out[ORDER_TOPIC]["neighbours"] == {"0": 2, "1": 1}
     assert out_ahead == out_log
     # frame 2 draws the refs of frame 1, from the log order and from the kept one
     log_order.feed(_ref(1, (), k=1))
@@ -163,7 +165,7 @@ def test_frame_k_draws_the_refs_of_frame_k_minus_1_whichever_came_first(encoded:
     for out in (out_log, out_ahead):
         assert _links(out, 0) == [12.0] and _links(out, 1) == []
         assert _state(out, 0) == "swarming"
-        assert out[ORDER_TOPIC]["neighbours"] == {"0": 1, "1": 0, "2": 0, "3": 0}
+        assert out[ORDER_TOPIC]["neighbours"] == {"0": 1, "1": 0}
     assert out_ahead == out_log
 
 
@@ -394,3 +396,94 @@ def test_an_event_is_logged_at_its_own_frame_not_the_one_before(tmp_path) -> Non
         order = [m.log_time for _, _, m in make_reader(f).iter_messages(
             log_time_order=False)]
     assert len(order) > 500 and all(b >= a for a, b in zip(order, order[1:]))
+
+
+def _frozen_run(frames: int, frame_s: float, freeze: range) -> list:
+    """A lockstep run's messages in log order: 4 UAVs, each answering frame k with ref k
+    (agent i hears everyone else but 3: counts 2, 2, 2, 3), agent 2 frozen over ``freeze``
+    (not in those frames' alive, no ref), its freeze's start and end events."""
+    msgs: list = []
+    ids = (0, 1, 2, 3)
+    for k in range(frames):
+        t = round(k * frame_s, 9)
+        if k == freeze.start:
+            msgs.append(Event(t=t, kind="fault", id=2, text="fault 0: freeze",
+                              data={"fault": 0, "phase": "start", "kind": "freeze"}))
+        if k == freeze.stop:
+            msgs.append(Event(t=t, kind="fault", id=2, text="end of fault 0 (freeze)",
+                              data={"fault": 0, "phase": "end", "kind": "freeze"}))
+        alive = tuple(i for i in ids if i != 2 or k not in freeze)
+        msgs.append(Truth(k=k, t=t, ids=ids, x=tuple(4.0 * i for i in ids), y=(1.0,) * 4,
+                          z=(2.5,) * 4, yaw=(0.1 * k,) * 4, vx=(0.0,) * 4, vy=(0.0,) * 4,
+                          phase="swarming", alive=alive))
+        for i in alive:
+            used = tuple(j for j in ids if j != i)
+            used = used if i == 3 else used[:2]
+            msgs.append(Ref(k=k, t=t, id=i, x=0.0, y=0.0, z=2.5, yaw=0.0, state="swarming",
+                            neighbours=len(used), input_age_s=frame_s, invalid=0, used=used))
+    return msgs
+
+
+def _label(out: dict, i: int) -> str:
+    [ent] = [e for e in out[SCENE_TOPIC]["entities"] if e["id"] == f"uav/{i}"]
+    return ent["texts"][0]["text"]
+
+
+@pytest.mark.parametrize("encoded", [False, True])
+def test_a_uav_asked_nothing_has_no_count_state_or_links_in_its_frames(encoded: bool) -> None:
+    """A review: a frozen UAV (not in truth.alive) kept its last count in /order, and in
+    its mean and minimum, for the 39 s of the freeze, while its links were blanked. Now
+    the frames it is asked nothing in draw no answer for it, and after the freeze it is
+    counted again from its first answer (frame k+1 draws its answer to frame k)."""
+    feed = FoxgloveFeed(SETUP)
+    orders: dict[int, dict] = {}
+    scenes: dict[int, dict] = {}
+    for msg in _frozen_run(40, 0.1, range(10, 25)):
+        out = ({t: json.loads(d) for t, d in feed.feed_encoded(msg)} if encoded
+               else dict(feed.feed(msg)))
+        if isinstance(msg, Truth):
+            orders[msg.k], scenes[msg.k] = out[ORDER_TOPIC], out
+            _validate(ORDER_TOPIC, out[ORDER_TOPIC])
+    assert orders[9]["neighbours"] == {"0": 2, "1": 2, "2": 2, "3": 3}
+    assert orders[9]["neighbours_mean"] == 2.25 and orders[9]["neighbours_min"] == 2
+    assert _label(scenes[9], 2) == "2 swarming"
+    for k in range(10, 26):  # frozen over frames 10 .. 24; frame 25 has no answer of 24
+        assert orders[k]["neighbours"] == {"0": 2, "1": 2, "3": 3}, k
+        assert orders[k]["neighbours_mean"] == pytest.approx(7 / 3), k
+        assert orders[k]["neighbours_min"] == 2 and orders[k]["alive"] == 4, k
+        assert _links(scenes[k], 2) == [], k
+        assert _label(scenes[k], 2) == ("2 FAULT freeze" if k < 25 else "2"), k
+    assert orders[26]["neighbours"]["2"] == 2 and _label(scenes[26], 2) == "2 swarming"
+    assert _links(scenes[26], 2) == [0.0, 4.0]
+
+
+def test_a_feed_started_mid_run_draws_the_logs_frames_and_values() -> None:
+    """A review: a bridge attached after a UAV froze never heard its answer and counted
+    it 0 (the log: its stale 2), pulling the minimum and mean down for the rest of the
+    run; and at frame_s = 0.05 it drew every other frame from its own first one, not the
+    log's 10 Hz grid. A feed given the log as a bridge attached at frame 52 hears it (the
+    standing freeze event, the answers to frame 52, then the run from frame 53, off the
+    grid) now gives the log's messages frame for frame."""
+    msgs = _frozen_run(120, 0.05, range(20, 200))
+    whole = FoxgloveFeed(SETUP)
+    logged: dict[float, list] = {}
+    for msg in msgs:
+        for topic, data in whole.feed_encoded(msg):
+            if topic != EVENTS_TOPIC:
+                logged.setdefault(msg.t, []).append((topic, data))
+    start = next(n for n, m in enumerate(msgs) if isinstance(m, Truth) and m.k == 52)
+    late = FoxgloveFeed(SETUP)
+    [freeze] = [m for m in msgs if isinstance(m, Event)]
+    late.feed(freeze)  # the world's standing event: frame 20's freeze
+    served: dict[float, list] = {}
+    # a bridge does not draw the first truth it hears (emulator.foxglove_bridge.LiveScene):
+    # it hears the answers to it, then the frames after
+    for msg in [m for m in msgs[start:] if not isinstance(m, Truth) or m.k > 52]:
+        for topic, data in late.feed_encoded(msg):
+            if topic != EVENTS_TOPIC:
+                served.setdefault(msg.t, []).append((topic, data))
+    # its first truth is frame 53 (2.65 s), off the 10 Hz grid: drawn from 2.7 s on
+    assert min(served) == pytest.approx(2.7) and len(served) == 33  # 2.7 .. 5.9 s
+    assert served == {t: v for t, v in logged.items() if t >= 2.7 - 1e-9}
+    order = json.loads(dict(served[min(served)])[ORDER_TOPIC])
+    assert order["neighbours"] == {"0": 2, "1": 2, "3": 3} and order["neighbours_min"] == 2

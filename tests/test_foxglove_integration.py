@@ -75,7 +75,8 @@ def test_run_mcap_carries_the_scene_and_a_sigkilled_uav_is_deleted(tmp_path: Pat
             if e["id"].startswith("links/"):
                 k = e["id"].split("/")[1]
                 drawn = len(e["lines"][0]["points"]) - 1 if e["lines"] else 0
-                assert drawn == order_at[t]["neighbours"][k], (t, k, e["lines"])
+                # no count (no answer drawn: frame 0, before its first ref): no links
+                assert drawn == order_at[t]["neighbours"].get(k, 0), (t, k, e["lines"])
                 compared += 1
                 with_links += drawn > 0
     assert compared > 300 and with_links > 100, (compared, with_links)
