@@ -628,7 +628,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             raise EmulatorError(f"--port: expected 0..65535 (0 = any free port), got {args.port}")
         setup_logging("foxglove")
         return foxglove_bridge.main(load_scenario(args), args.connect,
-                                    args.run, args.host, args.port, stop_event())
+                                    args.run, args.host, args.port, stop_event(),
+                                    scenario_given=args.scenario is not None)
     if cmd == "replay":
         from emulator import replay
         replay.check_speed(args.speed)

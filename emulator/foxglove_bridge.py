@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import socket
 import threading
 import time
 from collections import deque
@@ -37,6 +38,24 @@ HELD_MAX = 100
 SEEN_EVENTS_KEPT = 10_000
 
 
+def _host_problem(host: str) -> str | None:
+    """Why ``host`` cannot be served on (it does not resolve, or is no address of this
+    machine), or None when a socket binds to it (then the port is at fault)."""
+    try:
+        infos = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError) as e:
+        return f"{e.strerror if isinstance(e, OSError) and e.strerror else e}"
+    last: OSError | None = None
+    for family, kind, proto, _, addr in infos:
+        try:
+            with socket.socket(family, kind, proto) as sock:
+                sock.bind(addr)  # port 0: any free one, so only the address is tried
+            return None
+        except OSError as e:
+            last = e
+    return last.strerror if last is not None and last.strerror else str(last)
+
+
 class FoxgloveServer:
     """The foxglove-sdk WebSocket server with one channel per Foxglove topic."""
 
@@ -50,6 +69,11 @@ class FoxgloveServer:
                                                 context=self.context,
                                                 server_listener=listener)
         except Exception as e:  # the sdk raises its own error types for a busy port
+            why = _host_problem(host)
+            if why is not None:  # a review: a bad --host was reported as a busy --port
+                raise EmulatorError(f"--host: cannot serve on {host} ({why}); give an "
+                                    "address of this machine (127.0.0.1, 0.0.0.0 for "
+                                    "every interface)") from e
             raise EmulatorError(f"--port: cannot serve on {host}:{port} ({e}); "
                                 "choose a free port (0..65535, 0 = any free one)") from e
         self.port = self.server.port
@@ -81,7 +105,11 @@ class LiveScene:
     every agent that answered the frame before (in the previous truth's ``alive`` and
     still in this one) has a ref of that frame or later, or for :data:`HOLD_MAX_S`; then
     it is drawn, after the frames before it, as the log draws it. An event taken while
-    frames wait is drawn after them, as it came."""
+    frames wait is drawn after them, as it came. The first truth heard after frame 0 (a
+    bridge attached mid-run) is not drawn: the answers to the frame before it were put
+    before the bridge listened, so it would draw every UAV without its state, links and
+    count (a review: the first frame differed from the log); the frames after it wait for
+    their answers as above."""
 
     def __init__(self, scenario: Scenario, server: FoxgloveServer,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -101,11 +129,14 @@ class LiveScene:
         """Truth frames that waited for an answer."""
         self._seen_events: dict[tuple[float, str, int, str], None] = {}
         self._ended_faults: set[tuple[Any, int]] = set()
+        self.heard = 0
+        """Samples heard on the run's keys (any, valid or not)."""
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         keys = self.keys
         if keys is None:
             return
+        self.heard += 1  # (one writer per subscriber thread; read for "nothing heard" only)
         key = str(sample.key_expr)
         kind = keys.message_type(key)
         if kind not in foxglove_scene.INPUT_TYPES:  # the clock, the summary, ...
@@ -144,6 +175,8 @@ class LiveScene:
         if isinstance(msg, Truth):
             answered_before = self._answering
             self._answering = set(msg.alive or msg.ids)
+            if answered_before is None and msg.k > 0:
+                return  # attached mid-run: its answers came before (see the class)
             waiting: set[int] = set()
             if answered_before is not None:
                 waiting = {i for i in answered_before & set(msg.ids)
@@ -200,9 +233,37 @@ class LiveScene:
             self.sent += 1
 
 
+def signatures_note(run_signer: bus.RunSigner) -> str:
+    """What the start line says of the run's signatures (docs/foxglove.md)."""
+    if run_signer.enabled:
+        return f"checks the run's signatures ({bus.ENV_RUN_SECRET})"
+    return (f"cannot check the run's signatures (no {bus.ENV_RUN_SECRET}; `swarmemu run` "
+            "gives its secret to its own processes only): a message forged on the run's keys "
+            "is drawn as the run's, the log is not fooled")
+
+
+def defaults_warning(scenario: Scenario) -> str:
+    """The one line a bridge without --scenario says of what it assumes."""
+    setup = foxglove_scene.SceneSetup.from_scenario(scenario)
+    cams = (f"{len(setup.cameras_rad)} UVDAR cameras" if setup.cameras_rad
+            else "no UVDAR cameras")
+    psi = ("of the directions of motion" if setup.order_of_motion
+           else "of the headings, not of the motion")
+    return ("swarmemu foxglove: warning: no --scenario, so it assumes the built-in defaults "
+            f"(and any --set): psi {psi} (flocking.virtual_heading="
+            f"{str(setup.order_of_motion).lower()}), D_p {setup.d_p_m:g} m, "
+            f"{len(setup.obstacles) or 'no'} obstacles, {cams}; give the run's --scenario "
+            "(its OUT/scenario.json) if it differs")
+
+
+#: wall seconds of hearing nothing from the run before the bridge says so
+SILENT_RUN_S = 5.0
+
+
 def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: int,
-         stop: threading.Event) -> int:
-    """Serve until SIGINT/SIGTERM. ``run_id`` None: the first run heard on swarm/*/clock."""
+         stop: threading.Event, scenario_given: bool = True) -> int:
+    """Serve until SIGINT/SIGTERM. ``run_id`` None: the first run heard on swarm/*/clock.
+    ``scenario_given`` False: ``scenario`` is the built-in defaults (said once)."""
     if run_id is not None:
         check_run_id(run_id)
     server = FoxgloveServer(host, port)
@@ -246,9 +307,28 @@ def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: 
             with contextlib.suppress(zenoh.ZError):
                 session.get(keys.events, live.on_standing,
                             consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0)
-            print(f"swarmemu foxglove: run {run_id} on ws://{host}:{server.port}", flush=True)
+            # a review: a hand-started bridge trusted forged messages without a word (it
+            # checks signatures only with the run's secret, as `swarmemu dashboard` does)
+            print(f"swarmemu foxglove: run {run_id} on ws://{host}:{server.port}; "
+                  f"{signatures_note(bus.signer())}", flush=True)
+            if not scenario_given:  # a review: the defaults' psi, D_p, ... silently
+                print(defaults_warning(scenario), flush=True)
+            attached = time.monotonic()
+            silence = "not yet"  # -> "said" (nothing heard) -> "over"
             while not stop.wait(0.1):
                 live.tick()
+                # a review: a bridge attached after its run ended (or to a mistyped --run)
+                # served nothing and said nothing
+                if silence == "not yet" and live.heard == 0 \
+                        and time.monotonic() - attached >= SILENT_RUN_S:
+                    silence = "said"
+                    print(f"swarmemu foxglove: nothing heard from run {run_id} in "
+                          f"{SILENT_RUN_S:g} s: it has ended or not begun yet, or --run is "
+                          "mistyped (the id `swarmemu run` prints; without --run the "
+                          "first run heard); still waiting", flush=True)
+                elif silence == "said" and live.heard > 0:
+                    silence = "over"
+                    print(f"swarmemu foxglove: run {run_id} heard", flush=True)
             for s in subs:
                 s.undeclare()
     finally:

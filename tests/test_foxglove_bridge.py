@@ -232,7 +232,12 @@ def test_live_scene_waits_for_the_answers_to_the_frame_before() -> None:
     server, now = _Server(), [0.0]
     live = LiveScene(load(ROOT / "scenarios/thesis_exchange.toml"), server,  # type: ignore[arg-type]
                      clock=lambda: now[0])
-    live.take(_truth(1))  # the first truth heard: nothing to wait for
+    live.take(_truth(0))  # the run's first truth: nothing to wait for
+    assert sorted((t, ns) for t, _, ns in server.take()) == [
+        ("/order", 0), ("/scene", 0), ("/tf", 0)]
+    for i in range(4):
+        live.take(_ref(0, i))
+    live.take(_truth(1))  # every answer to frame 0 in: at once
     assert sorted((t, ns) for t, _, ns in server.take()) == [
         ("/order", 100_000_000), ("/scene", 100_000_000), ("/tf", 100_000_000)]
     for i in (0, 1, 2):
@@ -250,7 +255,7 @@ def test_live_scene_waits_for_the_answers_to_the_frame_before() -> None:
     assert _links_to(out, 0) == [4.0, 8.0]  # ref 1's links, not ref 2's
     assert not _faulty(out, 2)  # the fault starts at frame 3
     [order] = [obj for t, obj, _ in out if t == "/order"]
-    assert order["neighbours"] == {"0": 2, "1": 0, "2": 0, "3": 0}
+    assert order["neighbours"] == {"0": 2, "1": 0, "2": 0, "3": 0}  # every agent answered 1
     for i in (1, 2, 3):
         live.take(_ref(2, i))
     out = server.take()
@@ -313,9 +318,136 @@ def test_a_bridge_attached_mid_run_draws_the_faults_from_before() -> None:
     live.on_standing(_Reply(keys.clock, freeze))  # type: ignore[arg-type]  (not the events)
     events = [obj for topic, obj, _ in server.take() if topic == "/events"]
     assert len(events) == 2, events  # the end heard live, the freeze once
-    live.take(_truth(1))
+    live.take(_truth(0))
     out = server.take()
     assert _faulty(out, 2) and not _faulty(out, 1) and not _faulty(out, 0)
+
+
+def test_a_bridge_attached_mid_run_draws_from_the_frame_after_its_first() -> None:
+    """A review: the first frame a bridge attached mid-run drew had no answers (they were
+    put before it listened): every UAV without state, links or count. It now draws from
+    the frame after the first truth it hears, with the answers to that one."""
+    from emulator.config import load
+    from emulator.foxglove_bridge import LiveScene
+
+    server = _Server()
+    live = LiveScene(load(ROOT / "scenarios/thesis_exchange.toml"), server)  # type: ignore[arg-type]
+    live.take(_ref(4, 0, (1, 2)))  # an answer to a frame before the first truth heard
+    live.take(_truth(5))
+    assert server.take() == []
+    for i in range(4):
+        live.take(_ref(5, i, (1, 2, 3) if i == 0 else (0,)))
+    live.take(_truth(6))
+    out = server.take()
+    assert [ns for t, _, ns in out if t == "/scene"] == [600_000_000]
+    [order] = [obj for t, obj, _ in out if t == "/order"]
+    assert order["neighbours"] == {"0": 3, "1": 1, "2": 1, "3": 1}
+    assert order["neighbours_min"] == 1 and order["neighbours_mean"] == 1.5
+    assert _links_to(out, 0) == [4.0, 8.0, 12.0]
+
+
+class _Sample:
+    """A zenoh.Sample as the bridge's subscribers get it."""
+
+    def __init__(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        class _Bytes:
+            def __init__(self, data: bytes) -> None:
+                self.data = data
+
+            def to_bytes(self) -> bytes:
+                return self.data
+
+        self.key_expr = key
+        self.payload = _Bytes(payload)
+        self.attachment = _Bytes(attachment) if attachment is not None else None
+
+
+def test_with_the_runs_secret_the_bridge_drops_a_forged_event(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A review: a forged `lost` event drew UAV 0 lost for the rest of the run. Given the
+    run's secret (SWARMEMU_RUN_SECRET, as `swarmemu dashboard` takes it) the bridge drops
+    an unsigned sample and draws a signed one; its start line says which it does."""
+    from emulator import bus
+    from emulator.config import load
+    from emulator.foxglove_bridge import LiveScene, signatures_note
+    from emulator.keys import Keys
+
+    signer = bus.RunSigner("the run's secret")
+    monkeypatch.setattr(bus, "_SIGNER", signer)
+    server = _Server()
+    live = LiveScene(load(ROOT / "scenarios/thesis_exchange.toml"), server)  # type: ignore[arg-type]
+    live.keys = keys = Keys("r1")
+    forged = Event(t=3.0, kind="lost", id=0, text="agent 0 lost (forged)").encode()
+    live.on_sample(_Sample(keys.events, forged, None))  # type: ignore[arg-type]
+    live.on_sample(_Sample(keys.events, forged, b"\0" * 16))  # type: ignore[arg-type]
+    assert server.take() == [] and live.drops.total == 2
+    real = Event(t=3.0, kind="lost", id=1, text="agent 1 lost").encode()
+    live.on_sample(_Sample(keys.events, real, signer.mac(keys.events, real)))  # type: ignore[arg-type]
+    [(topic, log, _)] = server.take()
+    assert topic == "/events" and log["name"] == "lost/uav1" and live.heard == 3
+    assert signatures_note(signer) == "checks the run's signatures (SWARMEMU_RUN_SECRET)"
+    assert signatures_note(bus.RunSigner(None)).startswith(
+        "cannot check the run's signatures (no SWARMEMU_RUN_SECRET;")
+
+
+def test_a_bad_host_is_a_host_error_not_a_port_one() -> None:
+    """A review: `--host 999.1.1.1` said `--port: cannot serve ...; choose a free port`."""
+    from emulator.errors import EmulatorError
+    from emulator.foxglove_bridge import FoxgloveServer
+
+    for host, why in (("999.1.1.1", "("), ("192.0.2.1", "(Cannot assign requested address)")):
+        with pytest.raises(EmulatorError) as err:
+            FoxgloveServer(host, 0)
+        assert str(err.value).startswith(f"--host: cannot serve on {host} {why}"), err.value
+
+
+def test_a_bridge_without_scenario_or_run_to_hear_says_so(tmp_path: Path) -> None:
+    """A review: a bridge attached after its run ended, or to a mistyped --run, served
+    nothing and said nothing; without --scenario it drew the defaults' psi, D_p, ...
+    silently; and its start line did not say it cannot check the run's signatures."""
+    import zenoh
+
+    from emulator.bus import router_config
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    env = {k: v for k, v in os.environ.items() if k not in (
+        "SWARMEMU_RUN_SECRET", "SWARMEMU_SCENARIO", "SWARMEMU_SET")}
+    env["PYTHONPATH"] = str(ROOT)
+    with zenoh.open(router_config(endpoint)):
+        bridge = subprocess.Popen(
+            [sys.executable, "-m", "emulator", "foxglove", "--connect", endpoint,
+             "--run", "gone1234", "--port", "0"],
+            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        lines: list[tuple[float, str]] = []  # (when, line)
+
+        def read() -> None:
+            assert bridge.stdout is not None
+            for line in bridge.stdout:
+                lines.append((time.monotonic(), line))
+
+        threading.Thread(target=read, daemon=True).start()
+        try:
+            deadline = time.monotonic() + 20
+            while len(lines) < 3 and time.monotonic() < deadline and bridge.poll() is None:
+                time.sleep(0.1)
+            bridge.send_signal(signal.SIGINT)
+            assert bridge.wait(timeout=15) == 0
+        finally:
+            if bridge.poll() is None:
+                bridge.kill()
+                bridge.wait(timeout=10)
+    assert len(lines) == 3, lines
+    (t_attached, start), (_, warning), (t_silent, silent) = lines
+    waited = t_silent - t_attached
+    assert start.startswith("swarmemu foxglove: run gone1234 on ws://127.0.0.1:")
+    assert "; cannot check the run's signatures (no SWARMEMU_RUN_SECRET;" in start
+    assert warning.startswith("swarmemu foxglove: warning: no --scenario, so it assumes the "
+                              "built-in defaults (and any --set): psi of the headings, not "
+                              "of the motion (flocking.virtual_heading=false), D_p 10.8 m, "
+                              "no obstacles, no UVDAR cameras;"), warning
+    assert silent.startswith("swarmemu foxglove: nothing heard from run gone1234 in 5 s: "
+                             "it has ended or not begun yet, or --run is mistyped"), silent
+    assert 4.5 <= waited <= 8.0, waited  # after SILENT_RUN_S = 5 s of nothing
 
 
 async def _serve_and_collect(url: str, start_run: Callable[[], None], ended: Callable[[], bool],
@@ -422,3 +554,84 @@ def test_bridge_serves_what_the_log_holds_frame_for_frame(tmp_path: Path) -> Non
     assert any("FAULT" in e["texts"][0]["text"] for s in scenes for e in s["entities"]
                if e["id"] == "uav/1")
     assert any(d["id"] == "uav/2" for s in scenes for d in s["deletions"])
+
+
+def test_a_bridge_attached_mid_run_after_a_freeze_serves_the_logs_frames(
+        tmp_path: Path) -> None:
+    """A review: a bridge attached after UAV 2 froze counted it 0 neighbours (the log: its
+    stale 2), so /order's minimum and mean differed from the log at every later frame,
+    and its label lacked the state the log drew. Attached mid-run now, every /scene, /tf
+    and /order message it serves is the log's of the same sim time."""
+    import zenoh
+    from mcap.reader import make_reader
+
+    from emulator.bus import open_client, router_config
+
+    scenario = tmp_path / "freeze.toml"
+    scenario.write_text((ROOT / "scenarios/thesis_exchange.toml").read_text()
+                        + '\n[[faults]]\nat_s = 3.0\nkind = "freeze"\ntarget = 2\n'
+                        + 'duration_s = 0.0\n')
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    port = _free_port()
+    run_id = f"fxm{uuid.uuid4().hex[:8]}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    topics = ("/scene", "/tf", "/order")
+    newest = [0.0]
+
+    def on_truth(sample: zenoh.Sample) -> None:
+        newest[0] = max(newest[0], Truth.decode(sample.payload.to_bytes()).t)
+
+    with zenoh.open(router_config(endpoint)):
+        run = subprocess.Popen(
+            [sys.executable, "-m", "emulator", "run", str(scenario), "--set", "run.hover_s=2",
+             "--duration", "20", "--no-dashboard", "--quiet", "--connect", endpoint,
+             "--run-id", run_id, "--out", str(tmp_path / "out")],
+            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            start_new_session=True)
+        bridge = None
+        try:
+            with open_client(endpoint) as session:
+                sub = session.declare_subscriber(f"swarm/{run_id}/truth", on_truth)
+                deadline = time.monotonic() + 90
+                while newest[0] < 4.0:  # UAV 2 frozen since 3 s
+                    assert run.poll() is None and time.monotonic() < deadline, newest
+                    time.sleep(0.05)
+                sub.undeclare()
+            bridge = subprocess.Popen(
+                [sys.executable, "-m", "emulator", "foxglove", "--connect", endpoint,
+                 "--run", run_id, "--port", str(port), "--scenario", str(scenario)],
+                cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            assert bridge.stdout is not None  # it serves once it says so
+            line = bridge.stdout.readline()
+            assert line.startswith(f"swarmemu foxglove: run {run_id} on ws://"), (
+                line + (bridge.stderr.read() if bridge.stderr else ""))
+            served = asyncio.run(_serve_and_collect(
+                f"ws://127.0.0.1:{port}", lambda: None, lambda: run.poll() is not None,
+                topics, quiet_s=1.5, timeout_s=180))
+            assert run.returncode == 0, run.stderr.read() if run.stderr else ""
+            bridge.send_signal(signal.SIGINT)
+            assert bridge.wait(timeout=15) == 0
+        finally:
+            for p in [run, *([bridge] if bridge is not None else [])]:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait(timeout=10)
+    logged: dict[str, dict[int, dict]] = {t: {} for t in topics}
+    with open(tmp_path / "out" / "run.mcap", "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic in logged:
+                logged[channel.topic][message.log_time] = json.loads(message.data)
+    first = min(served["/order"])
+    assert first > 4_000_000_000 and len(served["/order"]) >= 50, (first, len(served["/order"]))
+    for topic in topics:
+        later = sorted(ns for ns in logged[topic] if ns >= first)
+        assert sorted(served[topic]) == later, topic
+        differing = [ns / 1e9 for ns in later if served[topic][ns] != logged[topic][ns]]
+        assert differing == [], f"{topic}: the bridge differs from the log at t = {differing}"
+    # what is compared: UAV 2 frozen, drawn with its fault and without a count
+    orders = [served["/order"][ns] for ns in sorted(served["/order"])]
+    assert all("2" not in o["neighbours"] and o["alive"] == 4 for o in orders)
+    assert all(set(o["neighbours"]) == {"0", "1", "3"} for o in orders[1:])
+    labels = {e["texts"][0]["text"] for s in served["/scene"].values() for e in s["entities"]
+              if e["id"] == "uav/2"}
+    assert labels == {"2 FAULT freeze"}, labels
