@@ -320,7 +320,14 @@ def status_line(s: Snapshot) -> str:
         return (f"run {s.run}: nothing valid heard yet; {s.invalid_dashboard} messages dropped "
                 "as invalid or not signed by this run (is SWARMEMU_RUN_SECRET the run's?)")
     if s.messages == 0:
-        return f"run {s.run}: nothing heard yet (waiting for its world's clock and truth)"
+        # a replay's word on its log holds here too (a review: a log cut inside its first
+        # chunk replays nothing, and the line said it waited for the world, not that the
+        # log is damaged)
+        flags = " log=" + ",".join(s.log_flags) if s.log_flags else ""
+        if "ends_early" in s.log_flags:
+            return f"run {s.run}: the log ends before anything of the run could be shown{flags}"
+        return (f"run {s.run}: nothing heard yet (waiting for its world's clock and truth)"
+                + flags)
     parts = [f"run {s.run}", s.mode or "?"]
     parts.append(f"t={s.t_s:.1f}/{s.duration_s:.1f}s" if s.duration_s else f"t={s.t_s:.1f}s")
     parts.append(f"rtf={s.rtf:.2f}")

@@ -201,6 +201,19 @@ def test_a_cut_or_damaged_log_replays_with_its_damage_said_and_no_agent_lost(
     assert cli.returncode == 0, cli.stderr
     assert cli.stdout.strip().splitlines()[-1].endswith("log=damaged,ends_early")
     assert notes[1].startswith("the log is damaged: truncated tail (") and "to the end" in notes[1]
+    # cut inside its first chunk: nothing to show, and the line says the log is damaged (a
+    # review: it said "nothing heard yet (waiting for its world's clock and truth)")
+    early = tmp_path / "early.mcap"
+    early.write_bytes(data[:data.index(b'"k":1,')])
+    snap = _replay_to_the_end(early)
+    assert snap.messages == 0 and snap.log_flags == ("damaged", "ends_early")
+    assert status_line(snap) == (f"run {snap.run}: the log ends before anything of the run "
+                                 "could be shown log=damaged,ends_early")
+    cli = subprocess.run([sys.executable, "-m", "emulator.cli", "replay", str(early),
+                          "--speed", "1000"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert cli.returncode == 0, cli.stderr
+    assert cli.stdout.strip().splitlines()[-1].endswith("log=damaged,ends_early")
     # a damaged chunk in the middle: said, and the run's end still there
     at = data.index(b'"k":150,')
     bad = tmp_path / "bad.mcap"
