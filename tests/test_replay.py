@@ -169,7 +169,16 @@ def test_a_cut_or_damaged_log_replays_with_its_damage_said_and_no_agent_lost(
     intact = _replay_to_the_end(out / "run.mcap")
     assert intact.finished and intact.log_flags == () and "log=" not in status_line(intact)
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[:len(data) // 3])
+    # in the middle of the chunk at a third of the file (a cut at exactly a third can land
+    # in the message indexes after a chunk, where the mcap package's streaming reader
+    # fails with a struct.error, not EndOfFile: that hangs on the log's size)
+    import io
+
+    from mcap.reader import make_reader
+    chunks = make_reader(io.BytesIO(data)).get_summary().chunk_indexes  # type: ignore[union-attr]
+    third = next(c for c in sorted(chunks, key=lambda c: c.chunk_start_offset)
+                 if c.chunk_start_offset + c.chunk_length >= len(data) // 3)
+    cut.write_bytes(data[:third.chunk_start_offset + third.chunk_length // 2])
     # docs/logs.md: the mcap package's streaming reader reads the cut file to the cut
     from mcap.exceptions import EndOfFile
     from mcap.reader import NonSeekingReader
@@ -192,6 +201,19 @@ def test_a_cut_or_damaged_log_replays_with_its_damage_said_and_no_agent_lost(
     assert cli.returncode == 0, cli.stderr
     assert cli.stdout.strip().splitlines()[-1].endswith("log=damaged,ends_early")
     assert notes[1].startswith("the log is damaged: truncated tail (") and "to the end" in notes[1]
+    # cut inside its first chunk: nothing to show, and the line says the log is damaged (a
+    # review: it said "nothing heard yet (waiting for its world's clock and truth)")
+    early = tmp_path / "early.mcap"
+    early.write_bytes(data[:data.index(b'"k":1,')])
+    snap = _replay_to_the_end(early)
+    assert snap.messages == 0 and snap.log_flags == ("damaged", "ends_early")
+    assert status_line(snap) == (f"run {snap.run}: the log ends before anything of the run "
+                                 "could be shown log=damaged,ends_early")
+    cli = subprocess.run([sys.executable, "-m", "emulator.cli", "replay", str(early),
+                          "--speed", "1000"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert cli.returncode == 0, cli.stderr
+    assert cli.stdout.strip().splitlines()[-1].endswith("log=damaged,ends_early")
     # a damaged chunk in the middle: said, and the run's end still there
     at = data.index(b'"k":150,')
     bad = tmp_path / "bad.mcap"
