@@ -337,6 +337,19 @@ class Netem:
 
     # -- traffic --------------------------------------------------------------------------
 
+    @property
+    def now_s(self) -> float:
+        """The sim time of the last step (-inf before the first)."""
+        return self._now_s
+
+    def tick_after(self, src: int, t: float) -> float | None:
+        """The throttle tick a send from ``src`` stamped ``t`` would wait for (None: no
+        throttle, or ``src`` unknown)."""
+        source = self._sources.get(src)
+        if self._cfg.rate_hz <= 0.0 or source is None:
+            return None
+        return self._tick(t, source)
+
     def send(self, t: float, src: int, payload: bytes) -> None:
         """A pose broadcast from ``src`` at sim time ``t`` (s) to every other agent.
 

@@ -304,6 +304,16 @@ class RealtimeRelayPacer:
                     # not collapse onto one throttle tick); late sends are handled by the
                     # next step, and their lateness shows in relay_late_*
                     t_air = clock.at(wall)
+                    tick = relay.model.tick_after(msg.id, msg.t)
+                    if (tick is not None and msg.t <= t_air <= msg.t + frame_s
+                            and tick > relay.model.now_s + 1e-9):
+                        # on the air at its step, as in lockstep, when it came within the
+                        # frame and the tick it waits for is still to come: the agent's
+                        # answer time is the emulator's, and a tick inside it released the
+                        # pose of the step before (a review: 21 of 49 releases 0.2 s
+                        # staler than lockstep for a source whose tick came 8 ms after
+                        # the steps)
+                        t_air = msg.t
                     for payload in msg.payloads:
                         relay.model.send(t_air, msg.id, payload)
                 item = self._next_queued()

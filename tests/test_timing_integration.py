@@ -131,3 +131,38 @@ def test_realtime_netem_sends_one_bundle_per_frame_never_early(
     assert stats[-1][1] and not any(final for _, final in stats[:-1]), stats
     times = [t for t, _ in stats]
     assert times == sorted(times) and 2.0 <= times[-1] <= 3.0 + 1e-9, stats
+
+
+def test_realtime_releases_the_pose_lockstep_would_on_each_tick(tmp_path: Path,
+                                                                 run_id: str) -> None:
+    """A review: in realtime netem stamped a transmission with its arrival (after the
+    agent's step and the transport), so a source whose throttle tick came a few ms after
+    the control steps released the pose of the step before: 19 of 49 and 7 of 50 releases
+    of two sources 0.2 s staler than lockstep's, which the latency (from the tick) cannot
+    show. Each release must carry the newest pose made strictly before its tick."""
+    import bisect
+
+    run_swarm(tmp_path, "thesis_exchange.toml", "--clock", "realtime", "--duration", "20",
+              "--set", "run.hover_s=5", "--set", "swarm.n=10", "--no-figures", run_id=run_id)
+    _, records, complete = read_mcap(tmp_path / "run.mcap")
+    assert complete
+    made: dict[int, list[tuple[float, int]]] = {}
+    released: dict[tuple[int, float], int] = {}
+    for _topic, kind, obj in records:
+        if kind == "ref":
+            for p in obj.get("tx") or ():
+                made.setdefault(p["src"], []).append((p["t"], p["seq"]))
+        elif kind == "rx":
+            for s, q, tx in zip(obj["src"], obj["seq"], obj["tx_s"], strict=True):
+                released[(s, round(tx, 9))] = q
+    stale: Counter[int] = Counter()
+    total: Counter[int] = Counter()
+    for (src, tick), seq in released.items():
+        poses = sorted(made[src])
+        i = bisect.bisect_left([t for t, _ in poses], tick - 1e-9) - 1
+        total[src] += 1
+        stale[src] += i >= 0 and poses[i][1] != seq
+    assert len(total) == 10 and min(total.values()) >= 45  # 2 Hz over ~25 s
+    # (a pose that came more than a frame late is stamped with its arrival still: a loaded
+    # machine may leave a few; the old stamping left 38% for one source)
+    assert max(stale[s] / total[s] for s in total) <= 0.1, dict(stale)
