@@ -735,11 +735,8 @@ def test_row11_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
 
 
 # --- row 12: a damaged chunk is skipped, the rest kept, the loss said ------------------------
-def test_row12_damaged_mcap_chunk_is_skipped_and_the_loss_reported(
-        tmp_path: Path, reference: dict[str, Any]) -> None:
-    data = bytearray(Path(reference["mcap"]).read_bytes())
-    # 4 bytes inside the chunk nearest to one third of the file (walking the records:
-    # opcode u8, length u64 le), so the damage hits chunk data, not an index record
+def _chunk_starts(data: bytes) -> list[tuple[int, int]]:
+    """(offset, length) of every chunk record, walking the top-level records."""
     chunks, pos = [], 8
     while pos + 9 <= len(data):
         op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
@@ -748,6 +745,15 @@ def test_row12_damaged_mcap_chunk_is_skipped_and_the_loss_reported(
         if op == 0x0F or length <= 0:  # footer
             break
         pos += 9 + length
+    return chunks
+
+
+def test_row12_damaged_mcap_chunk_is_skipped_and_the_loss_reported(
+        tmp_path: Path, reference: dict[str, Any]) -> None:
+    data = bytearray(Path(reference["mcap"]).read_bytes())
+    # 4 bytes inside the chunk nearest to one third of the file (walking the records:
+    # opcode u8, length u64 le), so the damage hits chunk data, not an index record
+    chunks = _chunk_starts(bytes(data))
     start, length = min(chunks, key=lambda c: abs(c[0] - len(data) // 3))
     at = start + 9 + length // 2
     data[at:at + 4] = b"\xde\xad\xbe\xef"
@@ -789,18 +795,6 @@ def test_row12_a_bit_flipped_in_the_scenario_metadata_is_damage_not_a_new_promis
     assert report["truth_frames"] == FRAMES  # every frame is still there
     intact = _cli("report", reference["mcap"], "--json")
     assert json.loads(intact.stdout)["log_damage"] is None  # the digest holds on the original
-
-
-def _chunk_starts(data: bytes) -> list[tuple[int, int]]:
-    chunks, pos = [], 8
-    while pos + 9 <= len(data):
-        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
-        if op == 0x06:
-            chunks.append((pos, length))
-        if op == 0x0F or length <= 0:  # footer
-            break
-        pos += 9 + length
-    return chunks
 
 
 def test_row12_chunks_swallowed_by_garbage_are_counted(tmp_path: Path,
