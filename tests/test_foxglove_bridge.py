@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, kill_all
 
 from emulator.protocol import Event, Ref, Truth
 
@@ -584,7 +584,9 @@ def test_a_bridge_attached_mid_run_after_a_freeze_serves_the_logs_frames(
     with zenoh.open(router_config(endpoint)):
         run = subprocess.Popen(
             [sys.executable, "-m", "emulator", "run", str(scenario), "--set", "run.hover_s=2",
-             "--duration", "20", "--no-dashboard", "--quiet", "--connect", endpoint,
+             # 120 s of sim, ~6 s of wall here: a bridge slow to start on a loaded machine
+             # still attaches mid-run (in CI the 20 s of an earlier version were over)
+             "--duration", "120", "--no-dashboard", "--quiet", "--connect", endpoint,
              "--run-id", run_id, "--out", str(tmp_path / "out")],
             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
             start_new_session=True)
@@ -616,6 +618,7 @@ def test_a_bridge_attached_mid_run_after_a_freeze_serves_the_logs_frames(
                 if p.poll() is None:
                     p.kill()
                     p.wait(timeout=10)
+            kill_all(run_id)  # the frozen agent too (stopped, it ignores its parent's end)
     logged: dict[str, dict[int, dict]] = {t: {} for t in topics}
     with open(tmp_path / "out" / "run.mcap", "rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages():
@@ -627,7 +630,10 @@ def test_a_bridge_attached_mid_run_after_a_freeze_serves_the_logs_frames(
         later = sorted(ns for ns in logged[topic] if ns >= first)
         assert sorted(served[topic]) == later, topic
         differing = [ns / 1e9 for ns in later if served[topic][ns] != logged[topic][ns]]
-        assert differing == [], f"{topic}: the bridge differs from the log at t = {differing}"
+        assert differing == [], (f"{topic}: the bridge differs from the log at t = "
+                                 f"{differing}: served "
+                                 f"{served[topic][round(differing[0] * 1e9)]}, logged "
+                                 f"{logged[topic][round(differing[0] * 1e9)]}")
     # what is compared: UAV 2 frozen, drawn with its fault and without a count
     orders = [served["/order"][ns] for ns in sorted(served["/order"])]
     assert all("2" not in o["neighbours"] and o["alive"] == 4 for o in orders)

@@ -311,8 +311,10 @@ def test_row4_every_role_killed_at_a_random_frame(tmp_path: Path, role: str) -> 
         # it died about when we killed it (the frame the launcher last heard of)
         assert r["failure"]["sim_t_s"] is not None
         assert r["failure"]["sim_t_s"] <= frame * 0.1 + 10.0
-        # never an "ok" for a run that died: incomplete (or degraded), said once
-        assert r["fidelity"]["verdict"] in ("incomplete", "degraded"), (where, r["fidelity"])
+        # never an "ok" for a run that died: incomplete (or degraded, or unknown when it
+        # died as swarming began: a window too short for a pose on a link), said once
+        assert r["fidelity"]["verdict"] in ("incomplete", "degraded", "unknown"), (
+            where, r["fidelity"])
         assert sum(x.startswith("the run did not complete")
                    for x in r["fidelity"]["reasons"]) == 1, where
     assert 0 < report["truth_frames"] < FRAMES, where  # what was logged, up to the death
