@@ -58,6 +58,19 @@ def kill_all(text: str) -> None:
             pass
 
 
+def stop_group(proc: subprocess.Popen[Any], timeout_s: float = 30.0) -> None:
+    """Stop a `swarmemu run` started in a session of its own (``start_new_session``) as
+    Ctrl-C would (the launcher stops its swarm), then kill the group if it lingers."""
+    if proc.poll() is not None:
+        return
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+
+
 def run_swarm(out: Path, scenario: str, *extra: str, run_id: str, timeout_s: float = 240.0
               ) -> dict[str, Any]:
     """`swarmemu run` to the end; returns the printed JSON report."""

@@ -21,6 +21,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from rich.console import Console
 
+from conftest import stop_group
+
 from dashboard.app import Feed, MessageBuffer, status_line
 from dashboard.render import (
     DEAD_GLYPH,
@@ -1026,8 +1028,6 @@ def test_dashboard_attached_to_a_real_run(tmp_path: Path) -> None:
     """The issue's end-to-end check: a real 4-UAV realtime `swarmemu run`, the dashboard
     attached in a pseudo-terminal: four agent rows, a psi value, sim time advancing
     between two captures; `q` exits with status 0 and the swarm keeps running."""
-    import signal
-
     import zenoh
 
     from emulator.bus import open_client, router_config
@@ -1065,13 +1065,7 @@ def test_dashboard_attached_to_a_real_run(tmp_path: Path) -> None:
             assert run.poll() is None
         finally:
             term.close()
-            if run.poll() is None:
-                os.killpg(run.pid, signal.SIGINT)  # the launcher stops its swarm on Ctrl-C
-                try:
-                    run.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    os.killpg(run.pid, signal.SIGKILL)
-                    run.wait(timeout=10)
+            stop_group(run)  # the launcher stops its swarm on Ctrl-C
 
 
 STANDING_FAULTS = """
@@ -1099,8 +1093,6 @@ def test_a_view_attached_mid_run_shows_the_faults_and_losses_from_before(tmp_pat
     attach. A real realtime run (a crash of agent 3 at 2 s, a freeze of agent 1 from 3 s
     to past the end, one of agent 2 from 3.5 to 4.5 s), the view attached at 6 s: agent 1
     shows its freeze, agent 2 none (ended), agent 3 the world's `lost` of 2.0 s."""
-    import signal
-
     import zenoh
 
     from emulator.bus import open_client, router_config
@@ -1145,13 +1137,7 @@ def test_a_view_attached_mid_run_shows_the_faults_and_losses_from_before(tmp_pat
             times = [e.t_s for e in s.events]
             assert times == sorted(times, reverse=True), times  # newest first
         finally:
-            if run.poll() is None:
-                os.killpg(run.pid, signal.SIGINT)
-                try:
-                    run.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    os.killpg(run.pid, signal.SIGKILL)
-                    run.wait(timeout=10)
+            stop_group(run)  # the launcher stops its swarm on Ctrl-C
 
 
 def test_a_standing_event_heard_live_too_or_ended_since_is_not_taken_twice() -> None:

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, kill_all
+from conftest import ROOT, kill_all, stop_group
 
 from emulator.protocol import Event, Ref, Truth
 
@@ -151,13 +151,7 @@ def test_bridge_serves_scene_poses_that_match_the_truth(tmp_path: Path) -> None:
             if bridge.poll() is None:
                 bridge.kill()
                 bridge.wait(timeout=10)
-            if run.poll() is None:
-                os.killpg(run.pid, signal.SIGINT)
-                try:
-                    run.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    os.killpg(run.pid, signal.SIGKILL)
-                    run.wait(timeout=10)
+            stop_group(run)  # the launcher stops its swarm on Ctrl-C
 
 
 def test_a_busy_port_is_one_clear_error_that_offers_any_free_port() -> None:
