@@ -314,14 +314,16 @@ class WorldFaults:
         return dead_of
 
     def detections(self, k: int, detections: dict[int, list[dict]],
-                   measured: bool = False) -> dict[int, list[dict]]:
+                   measured: bool = False, dead: dict[int, np.ndarray] | None = None
+                   ) -> dict[int, list[dict]]:
         """Frame ``k``'s detections without those a dead camera alone would hold: every
         one lying in a dead camera's field and in no live one's (all, when blind).
         ``measured``: the sensor already measured without the dead cameras
         (:meth:`dead_cameras`), so only the tracker's coasting tracks (``age`` > 0) can
         be there: those are removed, a fresh measurement (seen by a live camera, its noisy
-        centre maybe across the field's edge) is kept."""
-        dead_of = self.dead_cameras(k)
+        centre maybe across the field's edge) is kept. ``dead``: frame ``k``'s
+        :meth:`dead_cameras`, when the caller has them already."""
+        dead_of = self.dead_cameras(k) if dead is None else dead
         if not dead_of:
             return detections
         from world.uvdar import in_fov_xyz

@@ -506,7 +506,7 @@ class WorldServer:
                 det = arrays(t, ids, xyz, model.yaw[ids], dead=dead or None)
                 if dead:  # (a coasting track in a dead camera's field only is not shown)
                     detections = self.faults.detections(k, detections_by_observer(det, ids),
-                                                        measured=True)
+                                                        measured=True, dead=dead)
                 else:  # the messages straight from the arrays: the same bytes, ~10x less CPU
                     packed = packed_messages(det, ids, k, t)
                     if packed is None:
