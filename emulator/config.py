@@ -473,16 +473,12 @@ def _network_used(s: Scenario) -> None:
 def _starts_clear(s: Scenario) -> None:
     """No UAV starts inside an obstacle: the world's placement (the same seed stream),
     checked at load."""
-    import numpy as np
-
     from emulator.proc import seed_streams
-    from world.placement import place, starts_in_obstacles
+    from world.placement import scenario_starts, starts_in_obstacles
 
-    fl = s.flocking
-    s_place, _ = seed_streams(s.run.seed)["world"].spawn(2)
+    s_place, _ = seed_streams(s.run.seed)["world"].spawn(2)  # as WorldModel splits it
     try:
-        xy, _ = place(s.swarm.n, s.swarm.placement, fl.d_des_m, fl.d_p_m,
-                      np.random.default_rng(s_place), s.swarm.spacing_m, s.swarm.jitter_m)
+        xy, _ = scenario_starts(s, s_place)
     except ConfigError:
         return  # the world says why, as ever
     hits = starts_in_obstacles(xy, s.world.obstacles, s.vehicle.radius_m)

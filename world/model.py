@@ -18,7 +18,7 @@ from emulator.angles import wrap
 from emulator.config import Scenario
 from emulator.scene import Obstacle
 from world import vehicle
-from world.placement import place
+from world.placement import scenario_starts
 
 UAV_COLLISION_TYPE = 1
 OBSTACLE_COLLISION_TYPE = 2
@@ -124,10 +124,7 @@ class WorldModel:
         self.ids: list[int] = list(range(n))
         v = scenario.vehicle
         self.vehicle = vehicle.VEHICLE_MODELS.get(v.model).from_config(v)
-        fl = scenario.flocking
-        xy, yaw = place(n, scenario.swarm.placement, fl.d_des_m, fl.d_p_m,
-                        np.random.default_rng(s_place), scenario.swarm.spacing_m,
-                        scenario.swarm.jitter_m)
+        xy, yaw = scenario_starts(scenario, s_place)
         self.initial_xy = xy.copy()
         self.yaw = yaw.astype(float)
         self.z = np.zeros(n)

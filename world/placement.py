@@ -10,12 +10,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from emulator.errors import ConfigError
 from emulator.scene import Obstacle
+
+if TYPE_CHECKING:
+    from emulator.config import Scenario
 
 
 def default_spacing(d_des_m: float, d_p_m: float) -> float:
@@ -69,6 +73,15 @@ def place(n: int, kind: str, d_des_m: float, d_p_m: float, rng: np.random.Genera
                           "swarm.spacing_m further inside (d_des, D_p] or swarm.jitter_m "
                           "smaller")
     return xy, headings
+
+
+def scenario_starts(scenario: Scenario, s_place: np.random.SeedSequence
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The swarm's starts (xy, headings) as the world places them, from its placement
+    seed (the world model's, and the load-time obstacle check's: one derivation)."""
+    fl, sw = scenario.flocking, scenario.swarm
+    return place(sw.n, sw.placement, fl.d_des_m, fl.d_p_m, np.random.default_rng(s_place),
+                 sw.spacing_m, sw.jitter_m)
 
 
 def starts_in_obstacles(xy: NDArray[np.float64], obstacles: Sequence[Obstacle],
