@@ -202,8 +202,8 @@ class Netem:
         self._links: dict[tuple[int, int], Link] = {}
         # every latency a link's histogram gets, for the totals (netem.stats.summarise)
         self._all_latency = LatencyHistogram()
-        #: each link's (sent, unique delivered) at the swarming window's start
-        self._window0: dict[tuple[int, int], tuple[int, int]] | None = None
+        #: each link's sent count at the swarming window's start
+        self._window0: dict[tuple[int, int], int] | None = None
         #: per source, the first broadcast (seq) offered to its links in the swarming
         #: window: the window ratio counts the deliveries of those, not of earlier ones
         self._window_seq: dict[int, int] | None = None
@@ -537,8 +537,7 @@ class Netem:
         source's first broadcast not offered to its links yet, for :meth:`window_ratios`:
         a copy of a broadcast offered before (still in flight, delayed) is not the
         window's (a review: with a 5 s delay, a link read 14 delivered of 4 sent, 3.5)."""
-        self._window0 = {key: (link.stats.sent, _intact(link.stats))
-                         for key, link in self._links.items()}
+        self._window0 = {key: link.stats.sent for key, link in self._links.items()}
         first: dict[int, int] = {}
         for src, source in self._sources.items():
             seqs = [p.seq for p in self._released if p.src == src]  # released, not offered
@@ -562,7 +561,7 @@ class Netem:
                 sent = link.stats.sent
                 out[key] = _intact(link.stats) / sent if sent else None
                 continue
-            sent = link.stats.sent - base.get(key, (0, 0))[0]
+            sent = link.stats.sent - base.get(key, 0)
             out[key] = link.stats.window_intact / sent if sent else None
         return out
 
