@@ -395,6 +395,11 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
     procfaults: ProcessFaults | None = None
     failure: Failure | None = None
     after_end: list[Failure] = []  # essential processes that died once the run had completed
+
+    def gone() -> set[str]:
+        """The processes no longer watched for a death: the world, and those said dead."""
+        return {"world", *(f.process for f in after_end)}
+
     world_stuck: Failure | None = None  # a world that did not exit after its summary
     endpoint = connect or ""
 
@@ -521,8 +526,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 if clock is None and time.monotonic() - last_line >= STARTUP_EVERY_S:
                     last_line = time.monotonic()
                     progress.startup(len(sup.children), total, joined, scenario.swarm.n)
-                gone = {"world", *(f.process for f in after_end)}
-                dead = _dead_essential(sup, view.summary_seen.is_set(), skip=gone)
+                dead = _dead_essential(sup, view.summary_seen.is_set(), skip=gone())
                 # the failure says when the exit was seen, not when the wait below ended
                 seen_at = now() if dead is not None else None
                 # status 0: it heard the world's summary (a role a signal stopped before the
@@ -544,8 +548,7 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 if world.popen.poll() is not None:
                     if world.popen.returncode != 0 or not view.summary_seen.is_set():
                         time.sleep(0.2)  # did it end because another one died just before?
-                    gone = {"world", *(f.process for f in after_end)}
-                    dead = _dead_essential(sup, view.summary_seen.is_set(), skip=gone)
+                    dead = _dead_essential(sup, view.summary_seen.is_set(), skip=gone())
                     if dead is not None and view.completed():
                         after_end.append(fail(dead.name, dead.popen.returncode, AFTER_END))
                     elif dead is not None:
@@ -601,9 +604,9 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                         sup.wait(c.name, max(0.0, until - time.monotonic()))
                 sup.wait("recorder", 10.0)
                 if view.completed():  # one that died once the loop had left is said too
-                    gone = {"world", *(f.process for f in after_end)}
+                    said = gone()
                     for c in sup.children:
-                        if (c.name in ESSENTIAL and c.name not in gone
+                        if (c.name in ESSENTIAL and c.name not in said
                                 and c.popen.poll() not in (None, 0)):
                             after_end.append(fail(c.name, c.popen.returncode, AFTER_END))
             else:

@@ -241,7 +241,7 @@ class NetemRelay:
                 msg, data = f"netem set {text.strip()}", {"changed": changed}
             except ConfigError as e:
                 msg, held, data = f"netem set rejected: {e}", None, {}
-            self.event_pub.put(Event(t=t, kind="netem", id=-1, text=msg, data=data).encode())
+            self._note(t, msg, data)
             if held is not None:
                 end = held.end_k(self.sc.run.frame_s)
                 until = (round(end * self.sc.run.frame_s, 9) if end is not None else None)
@@ -253,7 +253,7 @@ class NetemRelay:
                            {"partitions": parts, "held_by": held.fault_id, "until_s": until})
 
     def _note(self, t: float, text: str, data: dict[str, Any]) -> None:
-        """A netem event of its own (the fault schedule's, NetemFaults.note)."""
+        """A netem event of its own (a live change's, the fault schedule's: NetemFaults.note)."""
         self.event_pub.put(Event(t=t, kind="netem", id=-1, text=text, data=data).encode())
 
     # --- the time-agnostic core the pacers drive ------------------------------------------
