@@ -235,6 +235,37 @@ class LiveView:
         n = scenario.swarm.n
         self._netem_raw: collections.deque[bytes] = collections.deque(
             maxlen=links_every(n * (n - 1)) + 3)
+        self._netem_heard = 0  # statistics messages heard (the raw kept are the last ones)
+
+    def netem_final(self) -> bool:
+        """The last netem statistics heard are netem's final ones (decoded: once a call)."""
+        with self.lock:
+            raw = self._netem_raw[-1] if self._netem_raw else None
+        if raw is None:
+            return False
+        try:
+            return bool(MESSAGE_TYPES["netem_stats"].decode(raw).final)
+        except ProtocolError:
+            return False
+
+    def wait_netem_final(self, timeout_s: float) -> bool:
+        """Until netem's final statistics are heard, at most ``timeout_s``: they follow the
+        world's summary and reach this view on its own path from the router, so a netem
+        and a recorder that are done say nothing of whether this view has them (CI, under
+        load: the report counted 1 520 relay deliveries of the 2 280 the log held, from the
+        statistics a second before the final ones). True when they are in."""
+        end_by = time.monotonic() + timeout_s
+        seen = -1
+        while True:
+            with self.lock:
+                heard = self._netem_heard
+            if heard != seen:  # decode only what is new
+                seen = heard
+                if self.netem_final():
+                    return True
+            if time.monotonic() >= end_by:
+                return False
+            time.sleep(0.02)
 
     def report(self) -> dict[str, Any]:
         """The live report (call with the lock held, once the run is over)."""
@@ -264,6 +295,7 @@ class LiveView:
                 return  # an outside client's: the log keeps it on _invalid
             if type_name == "netem_stats":
                 self._netem_raw.append(sample.payload.to_bytes())
+                self._netem_heard += 1
                 return
             try:
                 msg = MESSAGE_TYPES[type_name].decode(sample.payload.to_bytes())
@@ -341,6 +373,8 @@ SUMMARY_GRACE_S = 15.0
 #: wall seconds the world has to exit once the launcher heard its summary (it waits 0.5 s
 #: for what it queued last, then closes its session): then it is stopped, as the others are
 WORLD_END_S = 10.0
+#: wall seconds the launcher waits, once netem exited cleanly, to hear its final statistics
+NETEM_FINAL_S = 3.0
 #: the detail of a death the launcher saw after the world's summary said the run completed
 AFTER_END = "after the world's summary: the run had completed"
 #: processes the run cannot go on without (an agent that dies is dropped; the run goes on)
@@ -603,6 +637,11 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     if c.name not in ("router", "recorder"):
                         sup.wait(c.name, max(0.0, until - time.monotonic()))
                 sup.wait("recorder", 10.0)
+                netem = sup.get("netem")
+                if (netem is not None and netem.popen.returncode == 0
+                        and view.completed()):
+                    # it published its final statistics: have them in the report
+                    view.wait_netem_final(NETEM_FINAL_S)
                 if view.completed():  # one that died once the loop had left is said too
                     said = gone()
                     for c in sup.children:
@@ -693,6 +732,13 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             else:
                 report["log_truth_frames"] = logged.get("truth_frames", 0)
                 _log_state(report, logged)
+    if (failure is None and not interrupted and report.get("completed")
+            and (report.get("network") or {}).get("final") is False):
+        # the view never heard netem's final statistics (it did not publish them, or they
+        # came after the wait): the log has them when the recorder waited for them
+        got = read_log()
+        if whole(got) and (got[0].get("network") or {}).get("final"):  # type: ignore[index]
+            report, builder = got  # type: ignore[misc]
     if failure is None and after_end:
         # the run completed: the log is the report when it holds all of it (it then says
         # itself whether it was finalised: log_complete, log_damage), else the live view

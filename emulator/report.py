@@ -34,6 +34,8 @@ VOLATILE = ("report_source", "interrupted", "out_dir", "router")
 LAUNCHER_ONLY = ("failure", "failures_after_end", "log_error")
 #: fields only the log can give (what the recorder kept on its _invalid channel)
 OFFLINE_ONLY = ("invalid_logged", "log_complete", "log_damage")
+#: the reason a completed run's report gives when netem's final statistics are not in it
+NETEM_NOT_FINAL = "netem's final statistics are not in this report"
 #: message types the report reads; every other type is only counted (never decoded)
 NEEDED = frozenset({"truth", "clock", "summary", "event", "netem_stats", "ref"})
 
@@ -170,7 +172,8 @@ class ReportBuilder:
         if self.last_netem is not None:
             netem_invalid = int(self.last_netem.totals.get("invalid_dropped", 0))
             network = {"totals": self.last_netem.totals, "links": self.last_netem.links,
-                       "sources": self.last_netem.sources}
+                       "sources": self.last_netem.sources, "t": self.last_netem.t,
+                       "final": self.last_netem.final}
         # without the world's summary (the world or the recorder died): the world's own
         # `lost` events say who (a review: lost_agents read [] while events held the loss,
         # and the dead agent's links were judged as the radio's)
@@ -202,6 +205,15 @@ class ReportBuilder:
                    f"sim and the world stopped it at t={self.role_left['stopped_t']:.1f} s: "
                    "what the run measured after it left is its death's")
         completed = bool(s and s.completed)
+        if completed and self.last_netem is not None and not self.last_netem.final:
+            # netem's counts stop before the run's end (it died, or its last message was
+            # not heard): what the network did after them is not in this report
+            if fidelity.get("verdict") == "ok":
+                fidelity["verdict"] = "degraded"
+            fidelity.setdefault("reasons", []).append(
+                f"{NETEM_NOT_FINAL} (the counts stop at sim time {self.last_netem.t:.1f} of "
+                f"{sim:.1f} s): the network's numbers and the relay's lateness leave out "
+                "its last statistics")
         if not completed:
             mark_incomplete(fidelity, sim, sc.run.hover_s + sc.run.duration_s, log_damaged)
         report: dict[str, Any] = {

@@ -4,6 +4,8 @@ a damaged chunk is skipped and said, a file that is not MCAP is a clear error.""
 from __future__ import annotations
 
 import subprocess
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -223,7 +225,90 @@ def test_the_live_report_reaches_back_to_netems_last_statistics_with_links() -> 
                                               links={} if omitted else links,
                                               links_omitted=omitted).encode()))
     view.on_sample(Sample(key, b"\x93garbage"))  # an invalid last one is passed over
-    assert view.report()["network"] == {"totals": {"sent": 3}, "links": links, "sources": {}}
+    assert view.report()["network"] == {"totals": {"sent": 3}, "links": links, "sources": {},
+                                        "t": 3.0, "final": False}
+
+
+def test_the_live_view_waits_for_netems_final_statistics() -> None:
+    """CI, under load: the launcher made its report before netem's final statistics had
+    reached it (the recorder had them), and reported 1 520 relay deliveries of the 2 280
+    the log held. The view now waits for them (``wait_netem_final``), and says whether the
+    network's numbers are the final ones."""
+    from emulator import bus
+    from emulator.launcher import LiveView
+    from emulator.protocol import NetemStats
+
+    class Payload:
+        def __init__(self, data: bytes) -> None:
+            self.data = data
+
+        def to_bytes(self) -> bytes:
+            return self.data
+
+    class Sample:
+        def __init__(self, key: str, data: bytes) -> None:
+            self.key_expr, self.payload, self.attachment = key, Payload(data), None
+
+    view = LiveView(config.load(None, ["swarm.n=4"]), "lv", bus.RunSigner(None))
+    key = Keys("lv").netem_stats
+
+    def stats(t: float, final: bool) -> Sample:
+        return Sample(key, NetemStats(t=t, totals={"relay_deliveries": int(4 * t)}, links={},
+                                      final=final).encode())
+
+    view.on_sample(stats(2.0, False))
+    t0 = time.monotonic()
+    assert view.wait_netem_final(0.2) is False
+    assert 0.2 <= time.monotonic() - t0 < 2.0
+    late = threading.Timer(0.3, lambda: view.on_sample(stats(3.0, True)))
+    late.start()
+    try:
+        assert view.wait_netem_final(10.0) is True
+    finally:
+        late.join()
+    with view.lock:
+        network = view.report()["network"]
+    assert network["final"] is True and network["t"] == 3.0
+    assert network["totals"] == {"relay_deliveries": 12}
+
+
+@pytest.mark.parametrize("final", [True, False])
+def test_a_completed_run_without_netems_final_statistics_says_so(
+        tmp_path: Path, final: bool) -> None:
+    """A completed run whose last netem statistics are not the final ones (netem died, or
+    they never reached the report) counts the network short of the run's end: the report
+    says where its counts stop, and the verdict is not ``ok``."""
+    from emulator.protocol import NetemStats
+
+    sc = config.load(None, ["swarm.n=2", "run.duration_s=8", "run.hover_s=2"])
+    keys = Keys("r1")
+    rec = McapRecorder(tmp_path / "run.mcap", sc, "r1")
+    for k in range(100):
+        msg = Truth(k=k, t=k / 10, ids=(0, 1), x=(0.0, 6.0), y=(0.0, 0.0), z=(2.5, 2.5),
+                    yaw=(0.0, 0.0), vx=(0.0, 0.0), vy=(0.0, 0.0), phase="hover", alive=(0, 1))
+        rec.write(keys.truth, msg.encode(), wall_ns=k)
+        if k % 10 == 0 and k:
+            rec.write(keys.netem_stats, NetemStats(t=k / 10, totals={}, links={}).encode(),
+                      wall_ns=k)
+    rec.write(keys.summary, Summary(t=9.9, wall_s=1.0, frames=100, lost=(), lost_why=(),
+                                    invalid=0, contacts=0, completed=True).encode(), wall_ns=100)
+    if final:
+        rec.write(keys.netem_stats, NetemStats(t=9.9, totals={}, links={}, final=True).encode(),
+                  wall_ns=101)
+    rec.finish()
+    report, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["completed"] is True
+    assert report["network"]["final"] is final
+    assert report["network"]["t"] == (9.9 if final else 9.0)
+    said = [r for r in report["fidelity"].get("reasons", [])
+            if r.startswith("netem's final statistics are not in this report")]
+    if final:
+        assert said == []
+    else:
+        assert said == ["netem's final statistics are not in this report (the counts stop at "
+                        "sim time 9.0 of 9.9 s): the network's numbers and the relay's "
+                        "lateness leave out its last statistics"]
+        assert report["fidelity"]["verdict"] != "ok"
 
 
 def test_a_log_from_before_late_answers_were_counted_says_null_not_zero(
