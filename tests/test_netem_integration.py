@@ -85,8 +85,16 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
     # window's poses than of the run's (whose 2 s hover had none cut). Taken over the run,
     # the promise exceeded what the window could hold, and the run read `degraded`
     # (a review: "exchange rate ... promised 2 Hz") although netem did what it was asked.
+    # The later the partition lands (the CLIs start slowly on a loaded machine), the less
+    # the two differ: cut at sim time p, about p / 14 of the run's poses and (p - 2) / 12
+    # of the window's went through, (28 - 2p) / 168 apart (0.06 at p = 9 s, where a suite
+    # beside a busy helper saw 0.70 against 0.75: the poses are counted whole); half of it
+    [p] = [e["t"] for e in report["events"]
+           if e["kind"] == "netem" and e["text"].startswith('netem set {"partitions"')]
+    margin = max(0.0, (28 - 2 * p) / 168 / 2)
     for cut in ("0->2", "2->0"):
-        assert links[cut]["window_delivery_ratio"] < links[cut]["delivery_ratio"] - 0.05, cut
+        assert links[cut]["window_delivery_ratio"] < links[cut]["delivery_ratio"] - margin, \
+            (cut, p, links[cut])
     ex = report["fidelity"]["exchange"]
     # (the cut links' share depends on when the live partition landed in the window: on a
     # loaded machine the run starts later against the wall clock, so less of it is cut)
