@@ -31,6 +31,9 @@ from sensing import sensing_mode
 
 _LOG = logging.getLogger("swarmemu.agent")
 JOIN_QUERY_TIMEOUT_S = 5.0
+#: wall seconds, at most, an agent keeps its session after the summary, until the recorder
+#: has left (as the world and netem do)
+DRAIN_S = 5.0
 #: inputs further ahead of the next frame to step than this (sim s) are not plausible
 AHEAD_S = 5.0
 #: realtime rx bundles are stamped with netem's sim time, up to this much after frame k
@@ -259,6 +262,7 @@ class AgentNode:
                                        allowed_origin=zenoh.Locality.REMOTE)
             session.declare_subscriber(keys.summary, self._on_summary)
             watcher = bus.watch_world_left(session, keys, self._on_world_left)
+            recorder = bus.RecorderWatch(session, keys)
             session.declare_subscriber(keys.events, self._on_event)
             # last: a hello heard on it means the inputs above are routed too (emulator/hello.py)
             greetings = Greetings(aid, {"world", "netem"} if sensing_mode(self.sc).uses_radio
@@ -278,6 +282,12 @@ class AgentNode:
             finally:
                 token.undeclare()
                 watcher.undeclare()
+            if self._finished and not self.stop.is_set():
+                # its last ref may still be queued: a session closed at once can lose it
+                # (netem lost its final statistics so). The recorder leaves once every
+                # agent's token has gone and the log is quiet (emulator/recorder.py)
+                recorder.wait_gone(DRAIN_S, self.stop)
+            recorder.undeclare()
         return self._end_status(aid)
 
     def _end_status(self, aid: int) -> int:

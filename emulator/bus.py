@@ -383,6 +383,40 @@ def watch_world_left(session: zenoh.Session, keys: Keys, on_left: Any,
     return session.liveliness().declare_subscriber(keys.alive("world"), on_alive, history=True)
 
 
+class RecorderWatch:
+    """Whether run's recorder is up, from its liveliness token: ``present`` while it is,
+    ``gone`` set once a recorder that was seen has left (it leaves once its log holds the
+    world's summary and netem's final statistics)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.present = False
+        self.gone = threading.Event()
+        self._sub = session.liveliness().declare_subscriber(keys.alive("recorder"),
+                                                            self._on_alive, history=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.present = True
+            self.gone.clear()
+        elif self.present:
+            self.present = False
+            self.gone.set()
+
+    def wait_gone(self, timeout_s: float, stop: threading.Event) -> bool:
+        """Until the recorder has left (True; at once when none is up), at most
+        ``timeout_s``, or until ``stop``."""
+        end_by = time.monotonic() + timeout_s
+        while self.present and not stop.is_set():
+            left = end_by - time.monotonic()
+            if left <= 0:
+                return False
+            self.gone.wait(min(0.05, left))
+        return not self.present
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
 def watch_run_end(session: zenoh.Session, run_id: str,
                   grace_s: float = RUN_END_GRACE_S) -> tuple[threading.Event, dict[str, bool]]:
     """An event set once run ``run_id``'s summary has been published, or its world has

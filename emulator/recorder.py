@@ -56,6 +56,14 @@ _LOG = logging.getLogger("swarmemu.record")
 #: a realtime 4-UAV log 15% larger than 5 s does (docs/performance.md)
 FLUSH_EVERY_S = 5.0
 PRODUCERS_GRACE_S = 5.0
+#: wall seconds, at most, the recorder waits after the world's summary (and netem's final
+#: statistics) for the agents to leave: an agent's last ref may still be on its way (a
+#: review: an agent 0.35 s late with its last step put a ref the log never had and the
+#: launcher's report counted); agents leave as soon as they hear the summary
+AGENTS_GRACE_S = 2.0
+#: once they have: until nothing came for QUIET_S (a departure can overtake data), at most
+#: QUIET_MAX_S
+QUIET_S, QUIET_MAX_S = 0.05, 0.3
 
 
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
@@ -304,9 +312,11 @@ class McapRecorder:
 def wait_for_the_last(final: threading.Event, producers_gone: threading.Event,
                       stop: threading.Event, grace_s: float, linger_s: float) -> bool:
     """After the world's summary: until netem's final statistics are in (``final``: they
-    follow the summary, so the log is complete), or else until world and netem have left
-    (at most ``grace_s``) and ``linger_s`` more for their last samples (a departure can
-    overtake data). True when netem's final statistics ended the wait."""
+    follow the summary, so the log is complete), or else until netem has left (at most
+    ``grace_s``; ``producers_gone``) and ``linger_s`` more for its last samples (a
+    departure can overtake data). True when netem's final statistics ended the wait. (The
+    world publishes nothing after its summary, and waits for this recorder to leave: until
+    25 Dec this waited for the world too, 5 s whenever netem died.)"""
     end_by = time.monotonic() + grace_s
     while not (final.is_set() or producers_gone.is_set() or stop.is_set()):
         if time.monotonic() >= end_by:
@@ -317,11 +327,30 @@ def wait_for_the_last(final: threading.Event, producers_gone: threading.Event,
     return final.is_set()
 
 
+def wait_for_the_agents(agents_gone: threading.Event, last_heard: list[float],
+                        stop: threading.Event, grace_s: float = AGENTS_GRACE_S,
+                        quiet_s: float = QUIET_S, quiet_max_s: float = QUIET_MAX_S) -> bool:
+    """After the summary: until every agent's token is gone (at most ``grace_s``), then
+    until nothing was heard for ``quiet_s`` (``last_heard[0]``: the monotonic time of the
+    latest sample; at most ``quiet_max_s``). True when the agents had all left."""
+    end_by = time.monotonic() + grace_s
+    while not agents_gone.is_set() and not stop.is_set() and time.monotonic() < end_by:
+        agents_gone.wait(0.02)
+    quiet_by = time.monotonic() + quiet_max_s
+    while not stop.is_set():
+        now = time.monotonic()
+        if now - last_heard[0] >= quiet_s or now >= quiet_by:
+            break
+        time.sleep(min(quiet_s, max(0.001, quiet_by - now)))
+    return agents_gone.is_set()
+
+
 def main(scenario: Scenario, run_id: str, connect: str, out: Path,
          stop: threading.Event, linger_s: float = 0.5) -> int:
     """Record until the world's summary and netem's final statistics are in, or SIGINT/
-    SIGTERM; without netem's (it died, or the run has none), until world and netem have
-    left, plus ``linger_s``.
+    SIGTERM; without netem's (it died, or the run has none), until netem has left, plus
+    ``linger_s``; then until the agents have left (their last refs), at most
+    AGENTS_GRACE_S, and nothing came for QUIET_S.
 
     Each sample is written in the Zenoh callback that delivers it, under a lock (no
     hand-off to another thread per message); the main thread only waits for the end."""
@@ -330,8 +359,12 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
     lock = threading.Lock()
     done = threading.Event()
     final = threading.Event()  # netem's last statistics are in
-    producers: set[str] = set()  # world and netem while alive: they publish after the summary
-    producers_gone = threading.Event()
+    producers: set[str] = set()  # world and netem while alive (world: for the run's start)
+    netem_gone = threading.Event()  # netem, which publishes after the summary, has left
+    agents: set[str] = set()  # the agents' tokens up
+    agents_gone = threading.Event()
+    agents_gone.set()  # (none yet)
+    last_heard = [time.monotonic()]  # when the latest sample came (for the end's quiet)
 
     def on_alive(sample: zenoh.Sample) -> None:
         role = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -340,10 +373,22 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
         with lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 producers.add(role)
+                if role == "netem":
+                    netem_gone.clear()
             else:
                 producers.discard(role)
-            if not producers:
-                producers_gone.set()
+                if role == "netem":
+                    netem_gone.set()
+
+    def on_agent(sample: zenoh.Sample) -> None:
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                agents.add(str(sample.key_expr))
+                agents_gone.clear()
+            else:
+                agents.discard(str(sample.key_expr))
+                if not agents:
+                    agents_gone.set()
 
     run_signer = bus.signer()
 
@@ -353,6 +398,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             return
         signed = run_signer.check_sample(sample)
         with lock:
+            last_heard[0] = time.monotonic()
             if rec is None or rec.finished:
                 return
             try:
@@ -375,6 +421,8 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
             sub = session.declare_subscriber(keys.all(), on_sample)
             alive = session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", on_alive,
                                                             history=True)
+            agents_alive = session.liveliness().declare_subscriber(keys.alive_agents(),
+                                                                   on_agent, history=True)
             watcher = bus.watch_world_left(session, keys, world_left.set)
             token = session.liveliness().declare_token(keys.alive("recorder"))
             settle_heap()
@@ -385,14 +433,20 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
                             rec.flush_if_due()
                 with lock:
                     netem_up = "netem" in producers
+                    if not netem_up:
+                        netem_gone.set()  # (never came, or gone already)
                 if done.is_set() and (sensing_mode(scenario).uses_radio or netem_up):
                     # without a radio the launcher starts no netem, and the summary is the
                     # last message: waiting for netem's final statistics (or the world's
                     # departure, which waits for ours) held every UVDAR run 5 s (a
                     # review). A netem started anyway (compose starts one) still has its
                     # final statistics logged.
-                    wait_for_the_last(final, producers_gone, stop, PRODUCERS_GRACE_S,
-                                      linger_s)
+                    wait_for_the_last(final, netem_gone, stop, PRODUCERS_GRACE_S, linger_s)
+                if done.is_set():
+                    # the agents' last refs: each agent leaves once it heard the summary,
+                    # after its last step (the launcher's report counts what comes later)
+                    wait_for_the_agents(agents_gone, last_heard, stop)
+                agents_alive.undeclare()
                 alive.undeclare()
                 watcher.undeclare()
             finally:

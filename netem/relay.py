@@ -37,6 +37,11 @@ from netem.pacing import relay_pacer
 from netem.stats import links_every
 
 _LOG = logging.getLogger("swarmemu.netem")
+#: wall seconds, at most, netem keeps its session open after its final statistics, until
+#: the recorder (which leaves once it has logged them) has left: a session closed at once
+#: lost them from the log and the report, 1 realtime run in 8 here at 20 UAVs beside two
+#: busy cores (both are told the run is over by the same summary). As world.server.DRAIN_S
+DRAIN_S = 5.0
 
 
 def parse_assignments(items: list[str]) -> dict[str, Any]:
@@ -181,15 +186,23 @@ class NetemRelay:
             self.final_stats_pub = bus.declare_publisher(session, keys.netem_stats, True)
             self.event_pub = bus.declare_publisher(session, keys.events, True)
             watcher = bus.watch_world_left(session, keys, self._on_world_left)
+            recorder = bus.RecorderWatch(session, keys)
             token = session.liveliness().declare_token(keys.alive("netem"))
             settle_heap()
             self._settled_links = self.model.link_count
             try:
                 with self.greeter:
                     self.pacer.run()
+                # the run's end (in lockstep after the last frame's bundle, which may come
+                # before the summary), not a signal's nor a departed world's
+                if not (self.stop.is_set() or self.world_left) and \
+                        not recorder.wait_gone(DRAIN_S, self.stop):
+                    _LOG.warning("the recorder did not leave within %g s of netem's final "
+                                 "statistics; ending without it", DRAIN_S)
             finally:
                 token.undeclare()
                 watcher.undeclare()
+                recorder.undeclare()
         if self.world_left and not self.summary_heard and not self.stop.is_set():
             print(f"swarmemu netem: the world of run {self.run_id} left without its summary",
                   file=sys.stderr, flush=True)

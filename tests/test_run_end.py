@@ -18,7 +18,7 @@ import pytest
 from conftest import ROOT, SCENARIOS, swarmemu_cmd, wait_gone
 from harness import LiveRun
 
-from emulator.report import report_from_mcap
+from emulator.report import read_mcap, report_from_mcap
 
 pytestmark = pytest.mark.integration
 
@@ -80,6 +80,43 @@ def test_a_role_killed_after_the_worlds_summary_leaves_the_run_completed(
     assert logged["completed"] is True and logged["truth_frames"] == FRAMES
 
 
+def test_netem_killed_on_the_summary_leaves_the_report_without_its_final_statistics(
+        tmp_path: Path) -> None:
+    """A review: netem SIGKILLed as the world's summary came (before its final statistics):
+    the recorder waited for world and netem to leave, while the world waits for the
+    recorder to leave, so both waited 5 s for nothing (the run ended 6.0 s after the
+    summary, the world warning that the recorder did not leave). The recorder waits for
+    netem alone now. The report says the network's counts are not the final ones."""
+    live = LiveRun(tmp_path, _id("netem-summary"), "--clock", "realtime", "--duration", "3",
+                   "--set", "run.hover_s=1", "--no-figures")
+    try:
+        live.watch()
+        live.wait_frame(5)
+        netem = live.pid("netem")
+        killed = threading.Event()
+
+        def on_summary(sample: object) -> None:
+            if not killed.is_set():
+                os.kill(netem, signal.SIGKILL)
+                killed.set()
+
+        live._session.declare_subscriber(f"swarm/{live.run_id}/summary", on_summary)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
+    assert killed.is_set() and report is not None, live.stderr[-2000:]
+    assert code == 0, (code, live.stderr[-2000:])
+    assert report["completed"] is True
+    assert [f["process"] for f in report["failures_after_end"]] == ["netem"]
+    world_log = (tmp_path / "logs" / "world.log").read_text()
+    assert "did not leave within" not in world_log, world_log[-1000:]  # it waited 5 s
+    if report["network"]["final"] is False:  # (the final ones may have left before the kill)
+        assert any(x.startswith("netem's final statistics are not in this report")
+                   for x in report["fidelity"]["reasons"])
+    assert report["fidelity"]["verdict"] == "degraded"
+
+
 def test_a_recorder_killed_after_the_worlds_summary_says_its_log_is_unfinished(
         tmp_path: Path) -> None:
     """The recorder held back (SIGSTOP at frame 100: lockstep does not wait for it), then
@@ -118,6 +155,96 @@ def test_a_recorder_killed_after_the_worlds_summary_says_its_log_is_unfinished(
             "with status -9 after the run's end)") in reasons
     assert "the run did not complete" not in reasons
     assert f"the log kept {kept} frames) (completed: true)" in live.stderr
+
+
+def _running(pid: int) -> bool:
+    """The process is there and not a zombie (the launcher reaps its children late)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+
+
+def test_netem_keeps_its_session_until_the_recorder_has_its_final_statistics(
+        tmp_path: Path) -> None:
+    """CI, under load: netem closed its session at once after its final statistics, and
+    they were lost from the log and from the report (the relay's lateness counted 1 520 of
+    the 2 280 deliveries the log held; 1 realtime run in 8 at 20 UAVs beside two busy
+    cores). netem now stays until the recorder, which leaves once it has logged them, has
+    left (at most netem.relay.DRAIN_S): a recorder held back after the world's summary
+    keeps netem up; continued, it logs the final statistics and the report has them."""
+    held_s = 3.0
+    live = LiveRun(tmp_path, _id("drain"), *RUN)
+    rec = None
+    try:
+        live.watch()
+        heard = _heard_summary(live)
+        live.wait_frame(100)
+        rec, netem = live.pid("recorder"), live.pid("netem")
+        live.wait_frame(FRAMES - 11)
+        # held before the summary: heard after it, the recorder could already have had
+        # the final statistics and left (a suite beside a busy helper)
+        os.kill(rec, signal.SIGSTOP)
+        assert heard.wait(60), "no summary"
+        t_stop = time.monotonic()
+        while time.monotonic() - t_stop < held_s and _running(netem):
+            time.sleep(0.05)
+        netem_up_s = time.monotonic() - t_stop
+        os.kill(rec, signal.SIGCONT)
+        rec = None
+        gone_by = time.monotonic() + 20.0
+        while _running(netem) and time.monotonic() < gone_by:
+            time.sleep(0.05)
+        assert not _running(netem), "netem did not leave once the recorder had"
+        code, report = live.finish()
+    finally:
+        if rec is not None:
+            os.kill(rec, signal.SIGCONT)
+        live.close()
+    assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
+    assert netem_up_s >= held_s, netem_up_s  # it left at once (~0.1 s here) before
+    assert code == 0, (code, live.stderr[-2000:])
+    assert report is not None and report["completed"] is True
+    assert report["network"]["final"] is True
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert logged["network"]["final"] is True and logged["network"] == report["network"]
+    assert logged["fidelity"]["verdict"] == "ok", logged["fidelity"]
+
+
+@pytest.mark.parametrize("scenario", ["thesis_exchange.toml", "thesis_uvdar.toml"])
+def test_an_agents_late_last_step_is_in_the_log_as_in_the_report(
+        tmp_path: Path, scenario: str) -> None:
+    """A review: the recorder stopped on netem's final statistics (on the summary itself
+    in UVDAR), while an agent descheduled at the run's end (SIGSTOPped 0.35 s after frame
+    38 of 40) still had its last step's ref to put. The launcher's report counted it, the
+    log never had it: 160 refs live, 159 logged, poses_used 96 against 95. The recorder now
+    waits for the agents to leave (each does once it heard the summary), then for a quiet
+    moment; the log and the report are the same."""
+    from emulator.report import comparable
+
+    live = LiveRun(tmp_path, _id("lateref"), "--clock", "realtime", "--duration", "3",
+                   "--set", "run.hover_s=1", "--no-figures", scenario=scenario)
+    try:
+        live.watch()
+        live.wait_frame(38)  # of 0..40
+        pid = live.pid("agent", 0)
+        time.sleep(0.04)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.35)
+        os.kill(pid, signal.SIGCONT)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
+    assert code == 0 and report is not None, live.stderr[-2000:]
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert report["completed"] is True and logged["log_complete"] is True
+    assert logged["messages"]["ref"] == report["messages"]["ref"]  # was 159 and 160
+    assert comparable(logged) == comparable(report)
+    _, records, _ = read_mcap(tmp_path / "run.mcap")
+    last = max(obj["k"] for _, kind, obj in records if kind == "ref" and obj["id"] == 0)
+    assert last >= 38, last  # agent 0 stepped past its stop, and the log has it
 
 
 def test_a_world_that_hangs_after_its_summary_is_stopped_and_said(tmp_path: Path) -> None:

@@ -285,10 +285,11 @@ class WorldServer:
 
     def _drain(self) -> None:
         """After the summary: wait (at most DRAIN_S) for the recorder to leave, which it
-        does once it holds the summary and netem's final statistics. Closing the session
-        flushes what is still queued (Zenoh drains a link's queue when it closes it), so
-        this only keeps the world's token up for as long as the log is being completed;
-        without a recorder in the run there is nothing to wait for."""
+        does once it holds the summary and netem's final statistics. A session closed at
+        once can lose what it queued last (netem lost its final statistics so, 1 run in 8
+        under load: netem.relay.DRAIN_S), and the world's token stays up for as long as
+        the log is being completed; without a recorder in the run there is nothing to
+        wait for."""
         with self._lock:
             recording = "recorder" in self.roles_alive
         if recording and not self.recorder_gone.wait(DRAIN_S):
