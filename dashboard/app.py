@@ -43,6 +43,7 @@ from rich.live import Live
 
 from dashboard.render import render
 from dashboard.snapshot import Obstacle, Snapshot, SnapshotBuilder
+from emulator.standing import ask_standing
 from emulator import bus
 from emulator.bus import DEFAULT_ENDPOINT, open_client
 from emulator.config import Scenario
@@ -229,9 +230,7 @@ class Feed:
             keys.alive_agents(), self._on_alive, history=True))
         # what started before the attach and still holds: the world's standing events
         # (active faults, lost agents; docs/protocol.md, "Standing events")
-        with contextlib.suppress(zenoh.ZError):
-            self._session.get(keys.events, self._on_standing,
-                              consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0)
+        ask_standing(self._session, keys, self._on_standing)
 
     @property
     def run(self) -> str | None:

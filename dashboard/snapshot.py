@@ -49,12 +49,10 @@ from emulator.metrics import OrderSampler, headings, order_parameter
 from emulator.mission import PHASE_OF, SWARMING_PHASE
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar, carry_links
 from emulator.scene import Obstacle  # noqa: F401  (re-exported: the dashboard API names it)
+from emulator.standing import StandingFilter, event_key
 
 EVENTS_KEPT = 200
 """Events kept (newest first); older ones fall off."""
-#: the world's events remembered to know a standing one heard live too (a run has few)
-SEEN_EVENTS_KEPT = 10_000
-
 PSI_KEPT = 86_400
 """psi samples kept (one per sim second, a day); t* stays right after trimming."""
 
@@ -298,11 +296,9 @@ class SnapshotBuilder:
         self._saw_before_swarming = False  # a frame before swarming: the series is whole
         #: the data of every fault start heard: whose steps the timing line leaves out
         self._fault_starts: list[dict[str, Any]] = []
-        #: the world's events taken so far, (t, kind, id, text), and the (fault id, agent)
-        #: pairs whose fault ended: a standing event (:meth:`ingest_standing`) heard live
-        #: too, or over by now, is not taken again
-        self._seen_events: dict[tuple[float, str, int, str], None] = {}
-        self._ended_faults: set[tuple[int, int]] = set()
+        #: the world's events taken so far and the faults whose end was: a standing event
+        #: (:meth:`ingest_standing`) heard live too, or over by now, is not taken again
+        self._standing = StandingFilter()
         #: the active faults on the whole swarm (a partition: its events name no agent),
         #: fault id -> text, shown on every agent's row (a review: never shown at all).
         #: Kept apart from each agent's own: they do not make a silent agent look held
@@ -386,14 +382,8 @@ class SnapshotBuilder:
 
     def ingest_event(self, msg: Event) -> None:
         self._events.appendleft(EventView(msg.t, msg.kind, msg.id, msg.text))
-        seen = self._seen_events
-        seen[(msg.t, msg.kind, msg.id, msg.text)] = None
-        if len(seen) > SEEN_EVENTS_KEPT:
-            del seen[next(iter(seen))]
+        self._standing.heard(msg)
         data = msg.data if isinstance(msg.data, dict) else {}
-        if msg.kind == "fault" and data.get("phase") == "end" and isinstance(data.get("fault"),
-                                                                             int):
-            self._ended_faults.add((data["fault"], msg.id))
         if msg.id < 0:
             if msg.kind == "fault" and isinstance(data.get("fault"), int):
                 if data.get("phase") == "start":
@@ -443,11 +433,9 @@ class SnapshotBuilder:
         agent lost before; docs/protocol.md, "Standing events"): taken as the live one
         would have been, unless it was heard live too or its fault has ended since, and
         listed among the events at its own time."""
-        key = (msg.t, msg.kind, msg.id, msg.text)
-        data = msg.data if isinstance(msg.data, dict) else {}
-        if key in self._seen_events or (msg.kind == "fault"
-                                        and (data.get("fault"), msg.id) in self._ended_faults):
+        if not self._standing.news(msg):
             return
+        key = event_key(msg)
         self.ingest_event(msg)
         ev = next((e for e in self._events if not e.local and (e.t_s, e.kind, e.id, e.text)
                    == key), None)

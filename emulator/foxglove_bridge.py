@@ -10,7 +10,6 @@ WebSocket, ``ws://HOST:PORT``.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import socket
@@ -27,6 +26,7 @@ from emulator.config import Scenario
 from emulator.errors import EmulatorError
 from emulator.keys import Keys, check_run_id
 from emulator.protocol import MESSAGE_TYPES, DropCounter, Event, Message, Ref, Truth
+from emulator.standing import StandingFilter, ask_standing
 
 _LOG = logging.getLogger("swarmemu.foxglove")
 DEFAULT_PORT = 8765
@@ -34,8 +34,6 @@ HOLD_MAX_S = 0.5
 """Wall seconds, at most, a truth frame waits for the answers to the frame before."""
 HELD_MAX = 100
 """Truth frames waiting at most (beyond, the oldest is drawn as it is)."""
-#: the world's events remembered to know a standing one heard live too (a run has few)
-SEEN_EVENTS_KEPT = 10_000
 
 
 def _host_problem(host: str) -> str | None:
@@ -127,8 +125,7 @@ class LiveScene:
         self._held: deque[tuple[Message, set[int], float]] = deque()
         self.held = 0
         """Truth frames that waited for an answer."""
-        self._seen_events: dict[tuple[float, str, int, str], None] = {}
-        self._ended_faults: set[tuple[Any, int]] = set()
+        self._standing = StandingFilter()  # a standing event heard live is not drawn twice
         self.heard = 0
         """Samples heard on the run's keys (any, valid or not)."""
 
@@ -159,16 +156,9 @@ class LiveScene:
         msg = bus.decode_sample(sample, Event, self.drops)
         if msg is None:
             return
-        data = msg.data if isinstance(msg.data, dict) else {}
         with self.lock:
-            if (self._event_key(msg) in self._seen_events
-                    or (data.get("fault"), msg.id) in self._ended_faults):
-                return
-            self.take(msg)
-
-    @staticmethod
-    def _event_key(msg: Event) -> tuple[float, str, int, str]:
-        return (msg.t, msg.kind, msg.id, msg.text)
+            if self._standing.news(msg):
+                self.take(msg)
 
     def take(self, msg: Message) -> None:
         """One decoded message (the caller holds :attr:`lock`)."""
@@ -201,13 +191,7 @@ class LiveScene:
                 self._release(self.clock())
             return
         if isinstance(msg, Event):  # remembered: a standing one heard live is not drawn twice
-            seen = self._seen_events
-            seen[self._event_key(msg)] = None
-            if len(seen) > SEEN_EVENTS_KEPT:
-                del seen[next(iter(seen))]
-            data = msg.data if isinstance(msg.data, dict) else {}
-            if msg.kind == "fault" and data.get("phase") == "end":
-                self._ended_faults.add((data.get("fault"), msg.id))
+            self._standing.heard(msg)
         if self._held:  # an event: after the frames that came before it
             self._held.append((msg, set(), self.clock()))
         else:
@@ -304,9 +288,7 @@ def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: 
                     for k in (f"{keys.prefix}/*", keys.agents("ref"))]
             # what started before the attach and still holds (active faults, lost UAVs):
             # the world's standing events (docs/protocol.md, "Standing events")
-            with contextlib.suppress(zenoh.ZError):
-                session.get(keys.events, live.on_standing,
-                            consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0)
+            ask_standing(session, keys, live.on_standing)
             # a review: a hand-started bridge trusted forged messages without a word (it
             # checks signatures only with the run's secret, as `swarmemu dashboard` does)
             print(f"swarmemu foxglove: run {run_id} on ws://{host}:{server.port}; "

@@ -317,6 +317,27 @@ def test_a_bridge_attached_mid_run_draws_the_faults_from_before() -> None:
     assert _faulty(out, 2) and not _faulty(out, 1) and not _faulty(out, 0)
 
 
+def test_a_standing_lost_event_is_drawn_after_a_fault_end_without_an_id() -> None:
+    """The bridge kept its own copy of the standing-events filter, and it took a fault's
+    end with no fault id for (None, agent): the world's standing ``lost`` event of that
+    agent (whose data has no fault id either) was then dropped as a fault that ended.
+    One filter (emulator.standing) for the bridge and the dashboard now."""
+    from emulator.config import load
+    from emulator.foxglove_bridge import LiveScene
+    from emulator.keys import Keys
+
+    server = _Server()
+    live = LiveScene(load(ROOT / "scenarios/thesis_exchange.toml"), server)  # type: ignore[arg-type]
+    live.keys = keys = Keys("r1")
+    live.take(Event(t=0.5, kind="fault", id=3, text="fault: end", data={"phase": "end"}))
+    lost = Event(t=0.3, kind="lost", id=3, text="agent 3 lost (liveliness lost)")
+    live.on_standing(_Reply(keys.events, lost))  # type: ignore[arg-type]
+    live.on_standing(_Reply(keys.events, lost))  # type: ignore[arg-type]  (once)
+    events = [obj for topic, obj, _ in server.take() if topic == "/events"]
+    assert len(events) == 2, events  # the end heard live, the standing lost (was: 1)
+    assert "agent 3 lost" in json.dumps(events[1])
+
+
 def test_a_bridge_attached_mid_run_draws_from_the_frame_after_its_first() -> None:
     """A review: the first frame a bridge attached mid-run drew had no answers (they were
     put before it listened): every UAV without state, links or count. It now draws from
