@@ -162,16 +162,30 @@ class SceneSetup:
     cameras_rad: tuple[tuple[float, float], ...]  # (yaw, horizontal FOV); empty: no UVDAR
     body_m: float = 0.5  # arrow length of a UAV
     order_of_motion: bool = False  # psi over directions of motion (flocking.virtual_heading)
+    camera_names: tuple[str, ...] = ()  # of cameras_rad, as a uvdar fault names them
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> SceneSetup:
+        from emulator.faults import camera_names
+
         cams: tuple[tuple[float, float], ...] = ()
+        names: tuple[str, ...] = ()
         if sc.sensing.mode == "uvdar":
             cams = tuple((math.radians(c.yaw_deg), math.radians(c.hfov_deg))
                          for c in sc.uvdar.cameras.cameras)
+            names = camera_names(sc.uvdar.cameras)
         return cls(d_p_m=sc.flocking.d_p_m, cameras_rad=cams,
                    obstacles=tuple(o.to_config() for o in sc.world.obstacles),
-                   order_of_motion=sc.flocking.virtual_heading)
+                   order_of_motion=sc.flocking.virtual_heading, camera_names=names)
+
+    def dead_cameras(self, params: Mapping[str, Any]) -> frozenset[int]:
+        """The cameras (indices of cameras_rad) a uvdar fault with ``params`` kills: the
+        named ones; none named, or ``blind``: all (docs/faults.md)."""
+        named = params.get("cameras") or ()
+        if params.get("blind") or not named:
+            return frozenset(range(len(self.cameras_rad)))
+        return frozenset(self.camera_names.index(n) for n in named
+                         if isinstance(n, str) and n in self.camera_names)
 
 
 def blind_sectors(cameras_rad: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -211,9 +225,12 @@ def blind_sectors(cameras_rad: Sequence[tuple[float, float]]) -> list[tuple[floa
 
 def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[int, str],
                  links: Mapping[int, Sequence[int]], faulty: Mapping[int, str],
-                 gone: Sequence[int]) -> dict[str, Any]:
+                 gone: Sequence[int],
+                 dead: Mapping[int, frozenset[int]] | None = None) -> dict[str, Any]:
     """One ``foxglove.SceneUpdate``: every live UAV of ``truth`` and the static scene; the
-    entities of the UAVs in ``gone`` deleted."""
+    entities of the UAVs in ``gone`` deleted. ``dead``: per UAV, its cameras a uvdar
+    fault has killed (drawn grey; the blind sectors are the live cameras')."""
+    dead = dead or {}
     ents: list[dict[str, Any]] = []
     pos = {i: (truth.x[n], truth.y[n], truth.z[n]) for n, i in enumerate(truth.ids)}
     # each UAV's point, rounded once: it recurs in every neighbour's link lines (the same
@@ -227,7 +244,9 @@ def scene_update(t_s: float, truth: Truth, setup: SceneSetup, states: Mapping[in
         ents.append(_links_entity(t_s, i, _link_line(pts, _link_indices(len(pts)))
                                   if used else None))
         if setup.cameras_rad:
-            ents.append(_fov_entity(t_s, i, setup, blind))
+            off = dead.get(i, frozenset())
+            ents.append(_fov_entity(t_s, i, setup, _blind_of(setup, off) if off else blind,
+                                    off))
     ents.append(_obstacles_entity(t_s, setup))
     return {"deletions": _deletions(t_s, gone), "entities": ents}
 
@@ -275,12 +294,21 @@ def _links_entity(t_s: float, i: int, line: dict[str, Any] | None) -> dict[str, 
     return _entity(t_s, WORLD_FRAME, f"links/{i}", lines=[line] if line is not None else [])
 
 
-def _fov_entity(t_s: float, i: int, setup: SceneSetup, blind: Sequence[tuple[float, float]]
-                ) -> dict[str, Any]:
+#: a live camera's field of view, and a dead one's (a uvdar fault), in the scene
+FOV_COLOUR, DEAD_FOV_COLOUR = (0.6, 0.3, 1.0, 0.7), (0.5, 0.5, 0.5, 0.35)
+
+
+def _blind_of(setup: SceneSetup, dead: frozenset[int]) -> list[tuple[float, float]]:
+    """The blind sectors of a UAV whose cameras ``dead`` see nothing."""
+    return blind_sectors([c for n, c in enumerate(setup.cameras_rad) if n not in dead])
+
+
+def _fov_entity(t_s: float, i: int, setup: SceneSetup, blind: Sequence[tuple[float, float]],
+                dead: frozenset[int] = frozenset()) -> dict[str, Any]:
     r = min(setup.d_p_m, 3.0)
     lines = [_line(_arc(r, cy - hf / 2, cy + hf / 2, 0.0, 12, True),
-                   (0.6, 0.3, 1.0, 0.7), LINE_STRIP, 0.02)
-             for cy, hf in setup.cameras_rad]
+                   DEAD_FOV_COLOUR if n in dead else FOV_COLOUR, LINE_STRIP, 0.02)
+             for n, (cy, hf) in enumerate(setup.cameras_rad)]
     lines += [_line(_arc(setup.d_p_m, a0, a1, 0.0, 4, True), (1.0, 0.2, 0.2, 0.8),
                     LINE_STRIP, 0.03) for a0, a1 in blind]
     return _entity(t_s, f"uav_{i}", f"fov/{i}", lines=lines)
@@ -323,7 +351,7 @@ class SceneEncoder:
         self.blind = blind_sectors(setup.cameras_rad) if setup.cameras_rad else []
         self._uav: dict[tuple[int, str, bool, str], list[str]] = {}
         self._links: dict[int, tuple[str, str, str, str]] = {}
-        self._fov: dict[int, str] = {}
+        self._fov: dict[tuple[int, frozenset[int]], str] = {}
         self._indices: dict[int, str] = {}
         self._obstacles = self._after_stamp(_obstacles_entity(0.0, setup))
 
@@ -343,7 +371,8 @@ class SceneEncoder:
 
     def encode(self, t_s: float, truth: Truth, states: Mapping[int, str],
                links: Mapping[int, Sequence[int]], faulty: Mapping[int, str],
-               gone: Sequence[int]) -> str:
+               gone: Sequence[int], dead: Mapping[int, frozenset[int]] | None = None) -> str:
+        dead = dead or {}
         stamp_text = '{"timestamp":' + JSON.encode(stamp(t_s))
         pos = {i: (truth.x[n], truth.y[n], truth.z[n]) for n, i in enumerate(truth.ids)}
         points: dict[int, str] = {}
@@ -378,10 +407,12 @@ class SceneEncoder:
             else:
                 parts.append(stamp_text + template[3])
             if self.setup.cameras_rad:
-                fov = self._fov.get(i)
+                off = dead.get(i, frozenset())
+                fov = self._fov.get((i, off))
                 if fov is None:
-                    fov = self._fov[i] = self._after_stamp(
-                        _fov_entity(0.0, i, self.setup, self.blind))
+                    fov = self._fov[(i, off)] = self._after_stamp(_fov_entity(
+                        0.0, i, self.setup, _blind_of(self.setup, off) if off else self.blind,
+                        off))
                 parts.append(stamp_text + fov)
         parts.append(stamp_text + self._obstacles)
         return ('{"deletions":' + JSON.encode(_deletions(t_s, gone)) + ',"entities":['
@@ -447,6 +478,8 @@ class FoxgloveFeed:
         self.neighbours: dict[int, int] = {}
         self.faulty: dict[int, str] = {}
         self._faults: dict[int, dict[int, str]] = {}  # per UAV, its active faults by id
+        self._dead: dict[int, dict[int, frozenset[int]]] = {}  # per UAV, uvdar fault -> cams
+        self.dead: dict[int, frozenset[int]] = {}  # per UAV, the cameras its faults killed
         self.lost: set[int] = set()  # named by a `lost` event (a crashed body still falls)
         self.drawn: set[int] = set()
         self.next_t: float | None = None
@@ -462,25 +495,15 @@ class FoxgloveFeed:
                 del pending[0]
             return []
         if isinstance(msg, Event):
+            data = msg.data if isinstance(msg.data, dict) else {}
             if msg.kind == "fault" and msg.id >= 0:
-                data = msg.data if isinstance(msg.data, dict) else {}
-                fid, phase = data.get("fault"), data.get("phase")
-                active = self._faults.setdefault(msg.id, {})
-                if isinstance(fid, int) and phase in ("start", "end"):
-                    # each fault by its id, named by its kind: the end of one leaves the
-                    # UAV's others (a review: any end cleared them all)
-                    if phase == "end":
-                        active.pop(fid, None)
-                    else:
-                        active.setdefault(fid, str(data.get("kind", "fault"))[:20])
-                elif msg.text.startswith(("cleared", "end")):
-                    active.clear()
-                else:
-                    active[-1 - len(active)] = msg.text.split(":")[0][:40]
-                if active:
-                    self.faulty[msg.id] = "+".join(active.values())[:40]
-                else:
-                    self.faulty.pop(msg.id, None)
+                self._fault_event(msg.id, msg.text, data)
+            elif msg.kind == "fault" and data.get("kind") == "partition":
+                # a fault on the whole swarm (its event names no agent): every agent its
+                # groups list is drawn with it, as the dashboard lists it on every row
+                for a in data.get("targets") or ():
+                    if type(a) is int and a >= 0:
+                        self._fault_event(a, msg.text, data)
             if msg.id >= 0 and msg.kind == "lost":
                 self.lost.add(msg.id)  # drawn as lost while its body is in the truth
             elif msg.id >= 0 and msg.kind == "join":
@@ -489,6 +512,37 @@ class FoxgloveFeed:
         if isinstance(msg, Truth):
             return self.frame(msg)
         return []
+
+    def _fault_event(self, i: int, text: str, data: Mapping[str, Any]) -> None:
+        """A fault event of UAV ``i``: its label's faults, and its dead cameras."""
+        fid, phase = data.get("fault"), data.get("phase")
+        active = self._faults.setdefault(i, {})
+        cams = self._dead.setdefault(i, {})
+        if isinstance(fid, int) and phase in ("start", "end"):
+            # each fault by its id, named by its kind: the end of one leaves the
+            # UAV's others (a review: any end cleared them all)
+            if phase == "end":
+                active.pop(fid, None)
+                cams.pop(fid, None)
+            else:
+                active.setdefault(fid, str(data.get("kind", "fault"))[:20])
+                params = data.get("params")
+                if data.get("kind") == "uvdar" and isinstance(params, dict):
+                    cams[fid] = self.setup.dead_cameras(params)
+        elif text.startswith(("cleared", "end")):
+            active.clear()
+            cams.clear()
+        else:
+            active[-1 - len(active)] = text.split(":")[0][:40]
+        if active:
+            self.faulty[i] = "+".join(active.values())[:40]
+        else:
+            self.faulty.pop(i, None)
+        dead = frozenset().union(*cams.values())
+        if dead:
+            self.dead[i] = dead
+        else:
+            self.dead.pop(i, None)
 
     def feed_encoded(self, msg: Message) -> list[tuple[str, bytes]]:
         """:meth:`feed` with each message as its ``JSON`` bytes (what the log writes); the
@@ -570,9 +624,9 @@ class FoxgloveFeed:
             if self._encoder is None:
                 self._encoder = SceneEncoder(self.setup)
             scene = self._encoder.encode(truth.t, truth, self.states, self.links,
-                                         self.faulty, gone)
+                                         self.faulty, gone, self.dead)
             return [(SCENE_TOPIC, scene.encode()), (TF_TOPIC, JSON.encode(tf).encode()),
                     (ORDER_TOPIC, JSON.encode(order).encode())]
         return [(SCENE_TOPIC, scene_update(truth.t, truth, self.setup, self.states,
-                                           self.links, self.faulty, gone)),
+                                           self.links, self.faulty, gone, self.dead)),
                 (TF_TOPIC, tf), (ORDER_TOPIC, order)]

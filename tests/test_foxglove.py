@@ -487,3 +487,64 @@ def test_a_feed_started_mid_run_draws_the_logs_frames_and_values() -> None:
     assert served == {t: v for t, v in logged.items() if t >= 2.7 - 1e-9}
     order = json.loads(dict(served[min(served)])[ORDER_TOPIC])
     assert order["neighbours"] == {"0": 2, "1": 2, "3": 3} and order["neighbours_min"] == 2
+
+
+@pytest.mark.parametrize("encoded", [False, True])
+def test_dead_cameras_and_a_partition_are_drawn(encoded: bool) -> None:
+    """A review: a uvdar fault's dead cameras were drawn seeing (their fields of view as
+    any live one's, the blind sector the healthy one), and a partition, a fault on the
+    whole swarm whose event names no agent, was not drawn at all. A dead camera's field is
+    now grey and the blind sectors are the live cameras'; every agent a partition lists
+    carries it in its label, as the dashboard lists it on every row."""
+    sc = load(ROOT / "scenarios" / "thesis_uvdar.toml")
+    setup = SceneSetup.from_scenario(sc)
+    assert setup.camera_names == ("left", "right")
+    feed = FoxgloveFeed(setup)
+    ids = (0, 1, 2, 3)
+
+    def frame(k: int) -> dict:
+        truth = _truth(k, ids)
+        return ({t: json.loads(d) for t, d in feed.feed_encoded(truth)} if encoded
+                else dict(feed.feed(truth)))
+
+    def fov(out: dict, i: int) -> tuple[list[float], float]:
+        """Each camera's wedge alpha, and the blind sectors' total width (deg)."""
+        [ent] = [e for e in out[SCENE_TOPIC]["entities"] if e["id"] == f"fov/{i}"]
+        wedges = [ln["color"]["a"] for ln in ent["lines"] if ln["thickness"] == 0.02]
+        blind = [ln for ln in ent["lines"] if ln["thickness"] == 0.03]
+        # (an arc's points: its centre, the arc from start to end, its centre)
+        width = sum(sum((math.degrees(math.atan2(q["y"], q["x"]) - math.atan2(p["y"], p["x"]))
+                         % 360) for p, q in zip(b["points"][1:-2], b["points"][2:-1]))
+                    for b in blind)
+        return wedges, width
+
+    def event(fid: int, phase: str, kind: str, agent: int, **data: object) -> Event:
+        return Event(t=0.1, kind="fault", id=agent, text=f"fault {fid}: {kind} {phase}",
+                     data={"fault": fid, "phase": phase, "kind": kind, **data})
+
+    before = frame(0)
+    assert fov(before, 1) == fov(before, 0)
+    healthy_wedges, healthy_blind = fov(before, 0)
+    assert healthy_wedges == [0.7, 0.7] and 30 < healthy_blind < 50  # 40 deg behind
+    feed.feed(event(0, "start", "uvdar", 1, targets=[1], params={"cameras": ["left"],
+                                                                "blind": False}))
+    feed.feed(event(1, "start", "uvdar", 2, targets=[2], params={"cameras": [],
+                                                                "blind": False}))
+    out = frame(1)
+    assert fov(out, 0) == (healthy_wedges, healthy_blind)
+    wedges, blind = fov(out, 1)
+    assert wedges == [0.35, 0.7] and 170 < blind < 190  # the right camera's 180 deg alone
+    wedges, blind = fov(out, 2)
+    assert wedges == [0.35, 0.35] and blind == pytest.approx(360, abs=2)  # all: blind
+    assert "FAULT uvdar" in _label(out, 1)
+    feed.feed(event(0, "end", "uvdar", 1, targets=[1]))
+    # a partition: one event for the whole swarm (id -1), its agents in its targets
+    feed.feed(event(2, "start", "partition", -1, targets=[0, 1, 3],
+                    params={"groups": [[0, 1], [3]]}))
+    out = frame(2)
+    assert fov(out, 1) == (healthy_wedges, healthy_blind)  # its fault ended
+    assert [_label(out, i) for i in ids] == ["0 FAULT partition", "1 FAULT partition",
+                                             "2 FAULT uvdar", "3 FAULT partition"]
+    feed.feed(event(2, "end", "partition", -1, targets=[0, 1, 3]))
+    out = frame(3)
+    assert [_label(out, i) for i in ids] == ["0", "1", "2 FAULT uvdar", "3"]
