@@ -183,7 +183,8 @@ class InProcessEngine:
         world.pacer = _Pacer(self)
         world.pub = {name: bus.publisher(key) for name, key in (
             ("truth", keys.truth), ("clock", keys.clock), ("event", keys.events),
-            ("mission", keys.mission), ("summary", keys.summary))}
+            ("mission", keys.mission), ("summary", keys.summary),
+            ("truth_last", keys.truth), ("clock_last", keys.clock))}
         world.odom_pub = {i: bus.publisher(keys.agent(i, "odom")) for i in world.model.ids}
         world.uvdar_pub = {i: bus.publisher(keys.agent(i, "uvdar")) for i in world.model.ids}
         bus.subscribe(keys.agents("ref"), self._world_ref)

@@ -265,6 +265,17 @@ class NetemRelay:
                            + "); they apply when no partition fault is",
                            {"partitions": parts, "held_by": held.fault_id, "until_s": until})
 
+    def refuse_pending(self, t: float) -> None:
+        """The live changes no frame took (they came after netem's last truth): rejected,
+        each said in a netem event before the final statistics (a review: dropped without
+        a word, while the CLI had said "sent")."""
+        while True:
+            try:
+                _, text = self.changes.get_nowait()
+            except queue.Empty:
+                return
+            self._note(t, f"netem set rejected: the run had ended ({text.strip()})", {})
+
     def _note(self, t: float, text: str, data: dict[str, Any]) -> None:
         """A netem event of its own (a live change's, the fault schedule's: NetemFaults.note)."""
         self.event_pub.put(Event(t=t, kind="netem", id=-1, text=text, data=data).encode())
@@ -331,6 +342,8 @@ class NetemRelay:
         each message its share, every ``links_every``-th link in key order (docs/netem.md,
         "Statistics")."""
         self.mark_window(t)  # (already done at the frame, by the pacers)
+        if final:
+            self.refuse_pending(t)
         every = links_every(self.model.link_count)
         with_links = final or every == 1
         st = self.model.stats(part=None if with_links else (self._stats_sent, every))

@@ -1297,6 +1297,35 @@ def test_netem_set_over_the_wire_takes_network_keys_and_drops_what_changes_nothi
     assert relay.changes.empty()
 
 
+def test_live_requests_that_came_after_the_last_frame_began_are_rejected_and_said() -> None:
+    """A review: a `swarmemu fault` or `netem set` that reached the world or netem after
+    its last frame began was dropped without a word (the CLI had said "sent"): the world
+    now rejects each before its summary, netem before its final statistics, in an event."""
+    import threading
+    from types import SimpleNamespace
+
+    from netem.relay import NetemRelay
+
+    swarm = _Swarm()
+    table = {"kind": "freeze", "target": 1, "duration_s": 1.0}
+    swarm.world.request(json.dumps(table))
+    swarm.world.request("not json")
+    assert swarm.world.refuse_pending(23.0) == 2
+    said = [d for k, _, d in swarm.events if k == "fault"]
+    assert [d["phase"] for d in said] == ["rejected", "rejected"]
+    assert json.loads(said[0]["request"]) == table and said[1]["request"] == "not json"
+    assert swarm.world.refuse_pending(23.0) == 0 and swarm.world.requests.empty()
+
+    relay = NetemRelay(_load(), "t-late", "", threading.Event())
+    notes: list[tuple[float, str]] = []
+    relay._note = lambda t, text, data: notes.append((t, text))  # type: ignore[method-assign]
+    relay._on_set(SimpleNamespace(key_expr="swarm/t-late/netem/set",
+                                  payload=SimpleNamespace(to_string=lambda: '{"loss": 0.5}')))
+    relay.refuse_pending(22.9)
+    assert notes == [(22.9, 'netem set rejected: the run had ended ({"loss": 0.5})')]
+    assert relay.changes.empty() and relay.model.config.loss == 0.0
+
+
 def test_a_live_fault_that_would_start_at_the_last_frame_is_rejected() -> None:
     """A review of the fix: the world parsed live faults without the run's end, so one
     landing on the last frame (which asks nobody for an answer) started and was reported."""

@@ -149,6 +149,20 @@ class WorldFaults:
                 continue
             self.schedule.add(spec)
 
+    def refuse_pending(self, t: float) -> int:
+        """The live requests that came after the last frame began: rejected, each said in
+        an event (a review: they were dropped without a word, and the CLI had said
+        "sent"). Called before the summary. Returns how many."""
+        n = 0
+        while True:
+            try:
+                text = self.requests.get_nowait()
+            except queue.Empty:
+                return n
+            n += 1
+            self.emit(t, "fault", -1, "live fault rejected: the run had ended (its last "
+                      "frame had begun)", {"phase": "rejected", "request": text[:500]})
+
     def _announce(self, spec: Fault, phase: str, k: int, t: float, text: str) -> None:
         data = event_data(spec, phase, k, t)
         for agent in spec.targets if spec.TARGETED else (-1,):

@@ -40,13 +40,17 @@ from world.pacing import world_pacer
 
 _LOG = logging.getLogger("swarmemu.world")
 #: published with blocking congestion control in every clock mode
-RELIABLE = frozenset({"event", "mission", "summary"})
+RELIABLE = frozenset({"event", "mission", "summary", "truth_last", "clock_last"})
 #: wall seconds, at most, the world waits after its summary for the recorder to leave
 #: (then the log holds the summary and every frame) before it closes its session: the
 #: recorder leaves 0.004-0.16 s after the summary here, but once (a fresh-clone test suite)
 #: past 2 s; the bound only matters when it is stopped or hung, and a loaded machine must
 #: not have the world leave first. The recorder's own wait for the producers is as long
 DRAIN_S = 5.0
+#: wall seconds the world keeps its session after a must-arrive message that no recorder
+#: can acknowledge (no recorder up; the run refused before frame 0): a session closed at
+#: once can lose what it queued last
+LINGER_S = 0.5
 
 
 @dataclass
@@ -252,7 +256,10 @@ class WorldServer:
             self.pub = {name: bus.declare_publisher(session, key, lock or name in RELIABLE)
                         for name, key in (
                 ("truth", keys.truth), ("clock", keys.clock), ("event", keys.events),
-                ("mission", keys.mission), ("summary", keys.summary))}
+                ("mission", keys.mission), ("summary", keys.summary),
+                # the last frame's: its clock carries the run's totals (overruns, late
+                # answers), which a realtime drop would leave at the frame before's
+                ("truth_last", keys.truth), ("clock_last", keys.clock))}
             self.odom_pub = {i: bus.declare_publisher(session, keys.agent(i, "odom"), lock)
                              for i in self.model.ids}
             self.uvdar_pub = {i: bus.declare_publisher(session, keys.agent(i, "uvdar"), lock)
@@ -292,7 +299,9 @@ class WorldServer:
         wait for."""
         with self._lock:
             recording = "recorder" in self.roles_alive
-        if recording and not self.recorder_gone.wait(DRAIN_S):
+        if not recording:  # nobody to say the summary is in: let what is queued leave
+            self.stop.wait(LINGER_S)
+        elif not self.recorder_gone.wait(DRAIN_S):
             _LOG.warning("the recorder did not leave within %g s of the summary (it waits "
                          "for netem's final statistics); ending without it", DRAIN_S)
 
@@ -335,6 +344,7 @@ class WorldServer:
                 self._event(0.0, "info", -1, f"{role} left the run before frame 0 (its "
                             "liveliness token went); the run does not start",
                             {"role_left": role, "t_left": 0.0})
+                self.stop.wait(LINGER_S)  # no recorder can say it has it: let it leave
                 raise ProcessError(
                     f"{role} left run {self.opts.run_id} before frame 0 (its liveliness "
                     "token went and did not come back within "
@@ -425,7 +435,8 @@ class WorldServer:
             elapsed = wall.elapsed() - first_wall
             alive = [i for i in model.alive_ids() if i not in silent]
             if k % clock_every == 0 or k >= last_k or self.stop.is_set():
-                self.pub["clock"].put(Clock(
+                last = k >= last_k or self.stop.is_set()
+                self.pub["clock_last" if last else "clock"].put(Clock(
                     k=k, t=t, mode=sc.run.clock, frame_s=frame_s, wall_s=elapsed,
                     rtf=(t / elapsed) if elapsed > 0 else 0.0, overruns=overruns,
                     expected=sc.swarm.n, alive=len(alive),
@@ -469,6 +480,7 @@ class WorldServer:
                 obstacle_seen = model.obstacle_contacts
             k += 1
         wall_s = wall.elapsed() - first_wall
+        self.faults.refuse_pending(t)
         lost = sorted(self.lost)
         self.pub["summary"].put(Summary(
             t=t, wall_s=wall_s, frames=k + 1, lost=tuple(lost),
@@ -519,7 +531,7 @@ class WorldServer:
                 blind = self.sensor.blind_pairs(ids, xyz, model.yaw[ids],
                                                 self.sc.flocking.d_p_m)
         # truth first: the realtime relay's clock follows it (netem/pacing.py, TruthClock)
-        self.pub["truth"].put(Truth(
+        self.pub["truth" if inputs else "truth_last"].put(Truth(
             k=k, t=t, ids=tuple(alive), x=tuple(float(pos[i, 0]) for i in alive),
             y=tuple(float(pos[i, 1]) for i in alive), z=tuple(float(model.z[i]) for i in alive),
             yaw=tuple(float(model.yaw[i]) for i in alive),
