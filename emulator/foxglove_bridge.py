@@ -126,6 +126,11 @@ class LiveScene:
         self.held = 0
         """Truth frames that waited for an answer."""
         self._standing = StandingFilter()  # a standing event heard live is not drawn twice
+        #: the world has answered the attach query (or it timed out): until then no frame is
+        #: drawn, so a fault that started before the attach is in the first one drawn (a
+        #: fresh-clone suite: one frame drew a frozen UAV without its fault, the answer
+        #: came after it)
+        self.standing_done = True
         self.heard = 0
         """Samples heard on the run's keys (any, valid or not)."""
 
@@ -158,7 +163,14 @@ class LiveScene:
             return
         with self.lock:
             if self._standing.news(msg):
-                self.take(msg)
+                self._standing.heard(msg)
+                self._publish(msg)  # older than any frame held: before them
+
+    def standing_over(self) -> None:
+        """The attach query is over: the frames held for it are drawn."""
+        with self.lock:
+            self.standing_done = True
+            self._release(self.clock())
 
     def take(self, msg: Message) -> None:
         """One decoded message (the caller holds :attr:`lock`)."""
@@ -171,7 +183,7 @@ class LiveScene:
             if answered_before is not None:
                 waiting = {i for i in answered_before & set(msg.ids)
                            if self._newest_ref.get(i, -1) < msg.k - 1}
-            if waiting or self._held:
+            if waiting or self._held or not self.standing_done:
                 self.held += bool(waiting)
                 self._held.append((msg, waiting, self.clock()))
                 if len(self._held) > HELD_MAX:
@@ -207,7 +219,8 @@ class LiveScene:
         """Draw the held truths, oldest first, while the oldest has its answers or has
         waited long enough."""
         held = self._held
-        while held and (not held[0][1] or now - held[0][2] >= HOLD_MAX_S):
+        while held and self.standing_done and (not held[0][1]
+                                               or now - held[0][2] >= HOLD_MAX_S):
             self._publish(held.popleft()[0])
 
     def _publish(self, msg: Message) -> None:
@@ -282,13 +295,14 @@ def main(scenario: Scenario, connect: str, run_id: str | None, host: str, port: 
                 run_id = found_run[0]
             keys = Keys(run_id)
             live.keys = keys
+            live.standing_done = False  # before any truth can come (see LiveScene)
             # the world's truth and events in one subscriber: in the world's order (with
             # the run's other one-level keys, clock, mission, summary: few, dropped)
             subs = [session.declare_subscriber(k, live.on_sample)
                     for k in (f"{keys.prefix}/*", keys.agents("ref"))]
             # what started before the attach and still holds (active faults, lost UAVs):
             # the world's standing events (docs/protocol.md, "Standing events")
-            ask_standing(session, keys, live.on_standing)
+            ask_standing(session, keys, live.on_standing, live.standing_over)
             # a review: a hand-started bridge trusted forged messages without a word (it
             # checks signatures only with the run's secret, as `swarmemu dashboard` does)
             print(f"swarmemu foxglove: run {run_id} on ws://{host}:{server.port}; "

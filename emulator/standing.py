@@ -10,6 +10,7 @@ one of whose faults had ended without a fault id)."""
 
 from __future__ import annotations
 
+import threading
 from typing import TYPE_CHECKING, Any
 
 from emulator.protocol import Event
@@ -65,13 +66,21 @@ class StandingFilter:
 
 
 def ask_standing(session: zenoh.Session, keys: Keys, on_reply: Any,
-                 timeout_s: float = QUERY_TIMEOUT_S) -> None:
-    """The attach query: the world's standing events, each to ``on_reply(reply)`` (in
-    Zenoh's threads; a world that is not there answers nothing)."""
+                 on_done: Any = None, timeout_s: float = QUERY_TIMEOUT_S) -> None:
+    """The attach query: the world's standing events, each to ``on_reply(reply)``, then
+    ``on_done()`` once the query is over (every answer in, or ``timeout_s``; a world that
+    is not there answers nothing), in a thread of its own."""
     import zenoh
 
-    try:
-        session.get(keys.events, on_reply, consolidation=zenoh.ConsolidationMode.NONE,
-                    timeout=timeout_s)
-    except zenoh.ZError:
-        pass
+    def ask() -> None:
+        try:
+            for reply in session.get(keys.events, consolidation=zenoh.ConsolidationMode.NONE,
+                                     timeout=timeout_s):
+                on_reply(reply)
+        except zenoh.ZError:
+            pass
+        finally:
+            if on_done is not None:
+                on_done()
+
+    threading.Thread(target=ask, name="standing-events", daemon=True).start()

@@ -317,6 +317,36 @@ def test_a_bridge_attached_mid_run_draws_the_faults_from_before() -> None:
     assert _faulty(out, 2) and not _faulty(out, 1) and not _faulty(out, 0)
 
 
+def test_no_frame_is_drawn_before_the_worlds_standing_events_are_in() -> None:
+    """A fresh-clone suite: a bridge attached mid-run after a freeze drew one frame with the
+    frozen UAV without its fault (the log drew `2 FAULT freeze`): the world's answer to
+    the attach query came after that frame. Frames now wait for the query to be over."""
+    from emulator.config import load
+    from emulator.foxglove_bridge import LiveScene
+    from emulator.keys import Keys
+
+    server = _Server()
+    now = [0.0]
+    live = LiveScene(load(ROOT / "scenarios/thesis_exchange.toml"), server,  # type: ignore[arg-type]
+                     clock=lambda: now[0])
+    live.keys = keys = Keys("r1")
+    live.standing_done = False  # as main() sets it before it subscribes
+    live.take(_truth(40, alive=(0, 1, 3)))  # the first heard: not drawn (see the class)
+    for i in (0, 1, 3):
+        live.take(_ref(40, i))
+    live.take(_truth(41, alive=(0, 1, 3)))  # its answers are in: drawn, but for the query
+    now[0] = 10.0
+    live.tick()  # past HOLD_MAX_S: still held
+    assert [t for t, _, _ in server.take()] == []
+    freeze = Event(t=2.0, kind="fault", id=2, text="fault 0: freeze",
+                   data={"fault": 0, "phase": "start", "kind": "freeze"})
+    live.on_standing(_Reply(keys.events, freeze))  # type: ignore[arg-type]
+    live.standing_over()
+    out = server.take()
+    assert [t for t, _, _ in out] == ["/events", "/scene", "/tf", "/order"]
+    assert _faulty(out, 2) and not _faulty(out, 0)
+
+
 def test_a_standing_lost_event_is_drawn_after_a_fault_end_without_an_id() -> None:
     """The bridge kept its own copy of the standing-events filter, and it took a fault's
     end with no fault id for (None, agent): the world's standing ``lost`` event of that

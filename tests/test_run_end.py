@@ -61,6 +61,19 @@ def test_a_role_killed_after_the_worlds_summary_leaves_the_run_completed(
         live.close()
     assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
     assert report is not None, live.stderr[-2000:]
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    if role == "router" and not logged["completed"]:
+        # the router died before it had passed the summary to the recorder too (this
+        # client heard it first; a fresh-clone suite saw it once): the log lacks the run's
+        # end, and the run says so; the run itself did complete (the live report)
+        assert code == 2, (code, live.stderr[-2000:])
+        assert report["completed"] is True and report["report_source"] == "live"
+        assert report["failure"]["process"] == "recorder", report["failure"]
+        assert "its log unfinished" in report["failure"]["text"]
+        assert report["fidelity"]["verdict"] == "degraded"
+        assert [(x["process"], x["status"]) for x in report["failures_after_end"]] == [
+            ("router", -9)]
+        return
     assert code == 0, (code, live.stderr[-2000:])  # was 2
     written = json.loads((tmp_path / "report.json").read_text())
     for r in (report, written):
@@ -76,7 +89,6 @@ def test_a_role_killed_after_the_worlds_summary_leaves_the_run_completed(
         assert any(x.startswith(f"{role} exited with status -9")
                    for x in r["fidelity"]["reasons"])
     assert f"swarmemu run: warning: {role} exited with status -9" in live.stderr
-    logged, _ = report_from_mcap(tmp_path / "run.mcap")
     assert logged["completed"] is True and logged["truth_frames"] == FRAMES
 
 
