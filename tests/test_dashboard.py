@@ -639,8 +639,8 @@ class _StubSession:
     def liveliness(self) -> _StubSession:
         return self
 
-    def get(self, key: str, callback: object, **_: object) -> None:
-        return None  # no world to answer the standing-events query
+    def get(self, key: str, *_: object, **__: object) -> list[object]:
+        return []  # no world to answer the standing-events query
 
 
 class _Sample:
