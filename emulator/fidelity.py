@@ -443,6 +443,16 @@ INCOMPLETE_REASON = "the run did not complete"
 NO_END_REASON = "the log holds no end of the run"
 
 
+def degrade(fidelity: dict[str, Any] | None, *reasons: str) -> None:
+    """Something the run measured is not whole: an ``ok`` verdict becomes ``degraded``
+    (the others stay) and ``reasons`` are added to its reasons."""
+    if not fidelity:
+        return
+    if fidelity.get("verdict") == "ok":
+        fidelity["verdict"] = "degraded"
+    fidelity.setdefault("reasons", []).extend(reasons)
+
+
 def mark_incomplete(fidelity: dict[str, Any], sim_s: float, planned_s: float,
                     log_damaged: bool = False) -> None:
     """A run that did not complete: its timing verdict can speak only for the frames that

@@ -29,7 +29,7 @@ import zenoh
 from emulator import bus
 from emulator.config import Scenario
 from emulator.errors import ConfigError, EmulatorError, ProcessError
-from emulator.fidelity import mark_incomplete
+from emulator.fidelity import degrade, mark_incomplete
 from emulator.keys import Keys
 from emulator.procfaults import ProcessFaults
 from emulator.protocol import MESSAGE_TYPES, Clock, ProtocolError
@@ -752,26 +752,18 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
             _log_state(report, got[0])
     if after_end:
         report["failures_after_end"] = [f.to_dict() for f in after_end]
-        fid = report.get("fidelity")
-        if fid:
-            if fid.get("verdict") == "ok":
-                fid["verdict"] = "degraded"
-            fid.setdefault("reasons", []).extend(
-                f"{f.process} exited with status {f.status} ({f.detail}): what it still had "
-                "to pass on after the run's end may be missing from this report"
-                for f in after_end)
+        degrade(report.get("fidelity"), *(
+            f"{f.process} exited with status {f.status} ({f.detail}): what it still had "
+            "to pass on after the run's end may be missing from this report"
+            for f in after_end))
     if failure is not None:
         report["failure"] = failure.to_dict()
         fid = report.get("fidelity")
         if log_unfinished:  # the run completed (the live report has it all); its log did not
             how = ("was stopped" if "stopped" in failure.detail
                    else f"exited with status {failure.status}")
-            if fid:
-                if fid.get("verdict") == "ok":
-                    fid["verdict"] = "degraded"
-                fid.setdefault("reasons", []).append(
-                    f"the log is unfinished: it holds {report.get('log_truth_frames', 0)} of "
-                    f"{report.get('truth_frames', 0)} frames (the recorder {how} after the "
+            degrade(fid, f"the log is unfinished: it holds {report.get('log_truth_frames', 0)} "
+                    f"of {report.get('truth_frames', 0)} frames (the recorder {how} after the "
                     "run's end)")
         else:
             report["completed"] = False

@@ -20,7 +20,7 @@ from emulator.config import Scenario, from_dict
 from emulator.errors import EmulatorError, ProtocolError
 from emulator.faultreport import fault_entries
 from emulator.faults import silenced_agents
-from emulator.fidelity import mark_incomplete
+from emulator.fidelity import degrade, mark_incomplete
 from emulator.fidelity_log import FidelityLog
 from emulator.foxglove_scene import CHANNELS as FOXGLOVE_TOPICS
 from emulator.keys import Keys
@@ -208,12 +208,10 @@ class ReportBuilder:
         if completed and self.last_netem is not None and not self.last_netem.final:
             # netem's counts stop before the run's end (it died, or its last message was
             # not heard): what the network did after them is not in this report
-            if fidelity.get("verdict") == "ok":
-                fidelity["verdict"] = "degraded"
-            fidelity.setdefault("reasons", []).append(
-                f"{NETEM_NOT_FINAL} (the counts stop at sim time {self.last_netem.t:.1f} of "
-                f"{sim:.1f} s): the network's numbers and the relay's lateness leave out "
-                "its last statistics")
+            degrade(fidelity,
+                    f"{NETEM_NOT_FINAL} (the counts stop at sim time {self.last_netem.t:.1f} "
+                    f"of {sim:.1f} s): the network's numbers and the relay's lateness leave "
+                    "out its last statistics")
         if not completed:
             mark_incomplete(fidelity, sim, sc.run.hover_s + sc.run.duration_s, log_damaged)
         report: dict[str, Any] = {
