@@ -421,13 +421,19 @@ def watch_run_end(session: zenoh.Session, run_id: str,
                   grace_s: float = RUN_END_GRACE_S) -> tuple[threading.Event, dict[str, bool]]:
     """An event set once run ``run_id``'s summary has been published, or its world has
     left without one (``watch_world_left``), and its recorder's liveliness token is gone
-    (the recorder has written the log); if no recorder is alive, ``grace_s`` after that.
-    Also the state: ``summary`` (heard) and ``world_left``. The subscribers live as long
-    as ``session``."""
+    (the recorder has written the log); at most ``grace_s`` after that (a hung recorder).
+    Also the state: ``summary`` (heard) and ``world_left``. Only the world's summary
+    counts: a sample on its key that is not a valid Summary signed by the run (when the
+    run's secret is known) is dropped, counted in ``state["invalid"]`` (a review: one
+    unsigned byte put there ended a compose run's router, which said the run was over).
+    The subscribers live as long as ``session``."""
+    from emulator.protocol import Summary
+
     keys = Keys(run_id)
     done = threading.Event()
     lock = threading.Lock()
-    state = {"summary": False, "world_left": False, "recorder": False}
+    state: dict[str, Any] = {"summary": False, "world_left": False, "recorder": False}
+    drops = DropCounter(_LOG)
 
     def settle() -> None:
         if (state["summary"] or state["world_left"]) and not state["recorder"]:
@@ -446,7 +452,13 @@ def watch_run_end(session: zenoh.Session, run_id: str,
             state["recorder"] = sample.kind == zenoh.SampleKind.PUT
             settle()
 
-    session.declare_subscriber(keys.summary, lambda sample: ended("summary"))
+    def on_summary(sample: zenoh.Sample) -> None:
+        if decode_sample(sample, Summary, drops) is not None:
+            ended("summary")
+        state["invalid"] = drops.total
+
+    state["invalid"] = 0
+    session.declare_subscriber(keys.summary, on_summary)
     session.liveliness().declare_subscriber(keys.alive("recorder"), on_alive, history=True)
     watch_world_left(session, keys, lambda: ended("world_left"))
     return done, state

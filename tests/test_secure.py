@@ -311,3 +311,44 @@ def test_the_foxglove_bridge_attaches_to_a_secure_run_with_the_dashboards_creden
         bridge.terminate()
         _, err = bridge.communicate(timeout=20)
     assert "cannot reach" not in err, err[-2000:]
+
+
+def test_a_router_until_done_ends_only_on_the_worlds_own_summary(tmp_path: Path) -> None:
+    """A review: `router --until-done RUN` (compose's router) took any sample on the run's
+    summary key for the world's summary: one unsigned byte put there by any local client
+    ended a live compose run ("swarmemu router: run ... is over"), with the run's secret
+    set too. It now takes only a valid Summary, signed when the run has a secret."""
+    import os
+    import signal
+
+    from emulator.protocol import Summary
+
+    secret = "rvd-secret-xyz"
+    run_id = f"t-until-done-{os.getpid()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, bus.ENV_RUN_SECRET: secret}
+    router = subprocess.Popen(swarmemu_cmd("router", "--listen", endpoint, "--until-done", run_id),
+                              cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True, start_new_session=True)
+    summary = Summary(t=1.0, wall_s=1.0, frames=11, lost=(), lost_why=(), invalid=0,
+                      contacts=0, completed=True).encode()
+    try:
+        time.sleep(1.5)
+        with zenoh.open(bus.client_config(endpoint)) as session:
+            key = Keys(run_id).summary
+            session.put(key, b"x")  # garbage
+            session.put(key, summary)  # well formed, not signed by the run
+            bus.SignedPublisher(session.declare_publisher(key), key,
+                                bus.RunSigner("another run's secret")).put(summary)
+            time.sleep(3.0)
+            assert router.poll() is None, router.stdout.read() if router.stdout else ""
+            bus.SignedPublisher(session.declare_publisher(key), key,
+                                bus.RunSigner(secret)).put(summary)  # the world's own
+            out, _ = router.communicate(timeout=20)
+    finally:
+        if router.poll() is None:
+            os.killpg(router.pid, signal.SIGKILL)
+            router.wait(10)
+        kill_all(run_id)
+    assert router.returncode == 0, out
+    assert out.count("is over") == 1 and f"run {run_id} is over" in out, out
