@@ -292,8 +292,8 @@ class AgentNode:
 
     def _end_status(self, aid: int) -> int:
         if self._world_left:
-            print(f"swarmemu agent {aid}: the world of run {self.keys.run} left without its "
-                  "summary", file=sys.stderr, flush=True)
+            print(f"swarmemu agent {aid}: {bus.world_left_text(self.keys.run)}",
+                  file=sys.stderr, flush=True)
             return 2
         return 0
 

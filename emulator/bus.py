@@ -352,6 +352,41 @@ RUN_END_GRACE_S = 30.0
 WORLD_LEFT_GRACE_S = 3.0
 
 
+#: set once this process's session lost its router: every remote token went with it, so
+#: "the world left" (or "the recorder left") would blame a role that may be running still
+_ROUTER_LOST = threading.Event()
+
+
+def router_gone(session: zenoh.Session) -> bool:
+    """This client session has no router any more (it died, or the link to it broke)."""
+    try:
+        return not list(session.info.routers_zid())
+    except Exception:  # noqa: BLE001 - a closed session: it cannot tell, blame nobody
+        return False
+
+
+def note_router_lost(session: zenoh.Session) -> bool:
+    """Remember (for :func:`world_left_text`) whether ``session`` has lost its router."""
+    if router_gone(session):
+        _ROUTER_LOST.set()
+    return _ROUTER_LOST.is_set()
+
+
+def router_was_lost() -> bool:
+    """This process's session lost its router (:func:`note_router_lost`)."""
+    return _ROUTER_LOST.is_set()
+
+
+def world_left_text(run_id: str) -> str:
+    """Why this process ended without the world's summary, as it can tell (a review: when
+    the router died, every process said the world had left, and the world that the
+    recorder had)."""
+    if _ROUTER_LOST.is_set():
+        return (f"lost its Zenoh router during run {run_id} (every other process's token "
+                "went with it; the world may still be running)")
+    return f"the world of run {run_id} left without its summary"
+
+
 def watch_world_left(session: zenoh.Session, keys: Keys, on_left: Any,
                      grace_s: float = WORLD_LEFT_GRACE_S) -> Any:
     """Call ``on_left()`` once, ``grace_s`` after the world's liveliness token went, if it
@@ -366,6 +401,7 @@ def watch_world_left(session: zenoh.Session, keys: Keys, on_left: Any,
             if state["called"] or state["timer"] is None:
                 return
             state["called"] = True
+        note_router_lost(session)
         on_left()
 
     def on_alive(sample: zenoh.Sample) -> None:

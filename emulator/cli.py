@@ -762,6 +762,12 @@ def _dispatch(args: argparse.Namespace) -> int:
             from emulator.report import report_from_mcap, write_outputs
 
             report, builder = report_from_mcap(args.out)
+            if code == 2:  # it ended without the world's summary: why, as it can tell
+                # (a review: compose's report.json said completed: false, failure null)
+                report["failure"] = {
+                    "process": "router" if bus.router_was_lost() else "world",
+                    "status": None, "sim_t_s": report.get("sim_duration_s"),
+                    "text": f"the recorder ended: {bus.world_left_text(args.run)}"}
             write_outputs(report, builder, args.out.parent)
             drew = (args.out.parent / "order.png").exists()
             print(f"swarmemu record: {'report and figures' if drew else 'report'} in "

@@ -461,7 +461,7 @@ def main(scenario: Scenario, run_id: str, connect: str, out: Path,
     if done.is_set():
         return 0
     if world_left.is_set() and not stop.is_set():
-        print(f"swarmemu record: the world of run {run_id} left without its summary; the "
+        print(f"swarmemu record: {bus.world_left_text(run_id)}; the "
               f"log {out} is closed with what came before", file=sys.stderr, flush=True)
         return 2
     return 130

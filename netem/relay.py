@@ -204,7 +204,7 @@ class NetemRelay:
                 watcher.undeclare()
                 recorder.undeclare()
         if self.world_left and not self.summary_heard and not self.stop.is_set():
-            print(f"swarmemu netem: the world of run {self.run_id} left without its summary",
+            print(f"swarmemu netem: {bus.world_left_text(self.run_id)}",
                   file=sys.stderr, flush=True)
             return 2
         # stopped (SIGINT, SIGTERM) before the world's summary: not the run's end

@@ -81,7 +81,8 @@ def test_compose_up_five_agents_in_containers(engine: str, tmp_path: Path, run_i
            "SWARMEMU_SET": "run.duration_s=20 run.hover_s=2", "COMPOSE_PROJECT_NAME": project}
     try:
         # attached: `up` returns once every container has exited (the router leaves at the
-        # end of the run), with the exit code of the first one that failed
+        # end of the run); its status is 0 whatever theirs (docs/deploy.md, "Exit status"),
+        # so the containers' own are checked below
         t0 = time.monotonic()
         up = _sh("docker", "compose", "up", "--scale", "agent=5", "--no-build", timeout=300,
                  env=env, check=False)

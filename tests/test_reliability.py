@@ -953,7 +953,7 @@ class _Roles:
     def log(self, name: str) -> str:
         return (self.folder / f"{name}.log").read_text()
 
-    def start_swarm(self, run_id: str, n: int) -> None:
+    def start_swarm(self, run_id: str, n: int, report: bool = False) -> None:
         """Router (--until-done) on a fresh port, recorder, netem, world (--wait
         recorder,netem) and n agents of a 60 s pose-exchange run, as docs/deploy.md starts
         them; returns once the log holds 60 kB."""
@@ -962,7 +962,8 @@ class _Roles:
                   "--connect", local, "--set", "run.duration_s=60", "--set", "run.hover_s=2",
                   "--set", f"swarm.n={n}"]
         self.start("router", "router", "--listen", local, "--until-done", run_id)
-        self.start("recorder", "record", *common, "--out", str(self.folder / "run.mcap"))
+        self.start("recorder", "record", *common, "--out", str(self.folder / "run.mcap"),
+                   *(["--report"] if report else []))
         self.start("netem", "netem", *common)
         self.start("world", "world", *common, "--wait", "recorder,netem")
         for k in range(n):
@@ -1080,7 +1081,7 @@ def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Pa
     roles = _Roles(tmp_path)
     procs, log = roles.procs, roles.log
     try:
-        roles.start_swarm(run_id, 3)
+        roles.start_swarm(run_id, 3, report=True)
         os.killpg(procs["world"].pid, signal.SIGKILL)
         t_kill = time.monotonic()
         codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "world"}
@@ -1095,6 +1096,10 @@ def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Pa
     report, _ = report_from_mcap(tmp_path / "run.mcap")
     assert report["log_complete"] is True  # closed, not cut
     assert report["completed"] is False and 20 < report["truth_frames"] < 621
+    # the recorder's report.json (compose's) says why (a review: failure null)
+    written = json.loads((tmp_path / "report.json").read_text())
+    assert written["completed"] is False and written["failure"]["process"] == "world"
+    assert "left without its summary" in written["failure"]["text"]
     assert wait_gone(run_id, 5.0) == []
 
 
@@ -1358,6 +1363,35 @@ def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
     assert report["fidelity"]["reasons"][0].startswith(
         f"netem left the run at t={left['t']:.1f} s sim and the world stopped it at "
         f"t={left['stopped_t']:.1f} s")
+    assert wait_gone(run_id, 5.0) == []
+
+
+def test_without_a_launcher_a_router_that_dies_is_named_not_a_role(tmp_path: Path) -> None:
+    """A review (compose): a router SIGKILLed mid-run took every remote token with it, and
+    each process blamed another one that was running still: the world "recorder left the
+    run", netem, the agents and the recorder "the world ... left without its summary".
+    Each now says it lost its Zenoh router."""
+    run_id = _id("router-gone")
+    roles = _Roles(tmp_path)
+    procs, log = roles.procs, roles.log
+    try:
+        roles.start_swarm(run_id, 2, report=True)
+        os.killpg(procs["router"].pid, signal.SIGKILL)
+        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "router"}
+    finally:
+        roles.close(run_id)
+    logs = {name: log(name) for name in codes}
+    assert codes == {"recorder": 2, "netem": 2, "world": 2, "agent0": 2, "agent1": 2}, \
+        {n: t[-600:] for n, t in logs.items()}
+    assert f"lost its Zenoh router during run {run_id}" in logs["world"], logs["world"][-600:]
+    for name in ("recorder", "netem", "agent0", "agent1"):
+        assert f"lost its Zenoh router during run {run_id}" in logs[name], logs[name][-600:]
+    for name, text in logs.items():
+        assert "left without its summary" not in text and "recorder left" not in text, name
+    report = json.loads((tmp_path / "report.json").read_text())  # the recorder's (compose)
+    assert report["completed"] is False and report["truth_frames"] > 20
+    assert report["failure"]["process"] == "router", report["failure"]  # was null
+    assert f"lost its Zenoh router during run {run_id}" in report["failure"]["text"]
     assert wait_gone(run_id, 5.0) == []
 
 

@@ -84,6 +84,7 @@ class WorldServer:
         #: a role the run waited for (--wait) that left while the frames ran, and when
         #: (sim s): the run stops, not completed (without a launcher nobody else would)
         self.role_left: tuple[str, float] | None = None
+        self._session: zenoh.Session | None = None  # while it runs (bus.note_router_lost)
         self._role_timers: dict[str, threading.Timer] = {}
         #: before frame 0: when each awaited role that had come went (monotonic)
         self._gone_before_start: dict[str, float] = {}
@@ -153,6 +154,10 @@ class WorldServer:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         agent = Keys.agent_id(key)
+        if (sample.kind == zenoh.SampleKind.DELETE and self._looping
+                and self._session is not None and bus.note_router_lost(self._session)):
+            self._router_lost()  # every token goes with the router: nobody left by itself
+            return
         if agent is None:
             role = key.rsplit("/", 1)[-1]
             with self._lock:
@@ -189,10 +194,26 @@ class WorldServer:
         elif not self.faults.liveliness(agent, put=False):  # a fault's victim: ours to judge
             self.barrier.remove(agent, "liveliness lost")
 
+    def _router_lost(self) -> None:
+        """The session lost its router mid-run: every remote token went with it, so no role
+        and no agent left by itself (a review: the world blamed the recorder, and a lockstep
+        world ran on to the end with every agent dropped). The run stops, not completed;
+        nothing can reach the log now."""
+        with self._lock:
+            if self.role_left is not None and self.role_left[0] == "router":
+                return
+            self.role_left = ("router", self._t)
+        _LOG.error("lost the Zenoh router at t=%.1f s sim (every other process's token "
+                   "went with it); the run stops, not completed", self._t)
+        self.stop.set()
+
     def _left(self, role: str, t_left: float) -> None:
         """``role``'s token has been gone WORLD_LEFT_GRACE_S while the frames ran: it
         died (a lockstep run would wait for it for ever; a realtime one would go on
         without its radio or its log). The run stops, not completed, and says why."""
+        if self._session is not None and bus.note_router_lost(self._session):
+            self._router_lost()
+            return
         with self._lock:
             if not self._looping or role in self.roles_alive or self.role_left is not None:
                 return
@@ -235,6 +256,7 @@ class WorldServer:
     def run(self) -> int:
         keys = self.keys
         with bus.open_client(self.opts.connect, self.sc.run.connect_timeout_s, self.stop) as session:
+            self._session = session
             # greets every agent whose token is not up (emulator/hello.py), all run long:
             # a restarted agent needs it too
             self.greeter = Greeter("world", keys, self.sc.swarm.n,
@@ -281,6 +303,12 @@ class WorldServer:
             finally:
                 self.greeter.close()
                 token.undeclare()
+        self._session = None
+        if self.role_left is not None and self.role_left[0] == "router":
+            print(f"swarmemu world: lost its Zenoh router during run {self.opts.run_id} at "
+                  f"t={self.role_left[1]:.1f} s sim (every other process's token went with "
+                  "it); the run stopped there, not completed", file=sys.stderr, flush=True)
+            return 2
         if self.role_left is not None:
             role, t = self.role_left
             print(f"swarmemu world: {role} left run {self.opts.run_id} at t={t:.1f} s sim (its "
