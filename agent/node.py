@@ -233,6 +233,10 @@ class AgentNode:
             except BaseException:
                 session.close()
                 raise
+            # a replica's id comes from the join order: said, so a container's loss in the
+            # report ("agent 2 lost") can be tied to it (a review)
+            print(f"swarmemu agent: joined run {self.keys.run} as agent {self.agent_id}",
+                  file=sys.stderr, flush=True)
             own = bus.role_config_file(f"agent{self.agent_id}")
             if own is not None:
                 session.close()

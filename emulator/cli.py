@@ -238,8 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--endpoint", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
                    help="router endpoint written into the client configs (default %(default)s)")
     p.add_argument("--secure", default="1", metavar="FLAG",
-                   help="1 (default) writes; empty or 0 only empties DIR of a previous run's "
-                   "secrets (compose passes $SWARMEMU_SECURE)")
+                   help="1 (default) writes; empty only empties DIR of a previous run's "
+                   "secrets (compose passes $SWARMEMU_SECURE); 0 is refused (compose takes "
+                   "any value for on)")
 
     p = sub.add_parser("netem", help="network emulator relay, or `netem set KEY=VALUE ...`")
     _process_args(p)
@@ -492,6 +493,31 @@ def _main(argv: list[str] | None) -> int:
         return 1
 
 
+def _check_zenoh_config(path: Path, peers: list[str] | None = None) -> None:
+    """A --zenoh-config: a file Zenoh can read (a review: a missing or malformed one was a
+    router's traceback, and a client retried for run.connect_timeout_s, then blamed the
+    router), and for a router not the run's ACL with --peer: `--secure` is one router (a
+    review: two routers with router.json5 linked but passed nothing, silently)."""
+    import zenoh
+
+    if not path.is_file():
+        raise EmulatorError(f"--zenoh-config {path}: no such file")
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except zenoh.ZError as e:
+        raise EmulatorError(f"--zenoh-config {path}: not a Zenoh configuration "
+                            f"({' '.join(str(e).split(' at /')[0].split())[:200]})") from None
+    try:
+        acl = json.loads(conf.get_json("access_control/enabled"))
+    except (zenoh.ZError, ValueError):
+        acl = False
+    if acl and peers:
+        raise ConfigError(f"--zenoh-config {path} holds an access control list (--secure), "
+                          "and --peer links this router to others: a secure run is served by "
+                          "one router (the run's ACL does not let router links through); "
+                          "across hosts, run without --secure (docs/deploy.md)")
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     from emulator.proc import setup_logging, stop_event
 
@@ -499,8 +525,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     check_endpoints(args)
     zenoh_config = getattr(args, "zenoh_config", None)
     if zenoh_config is not None and cmd != "router":
-        if not Path(zenoh_config).is_file():
-            raise EmulatorError(f"--zenoh-config {zenoh_config}: no such file")
+        _check_zenoh_config(Path(zenoh_config))
         bus.use_config_file(zenoh_config)
     if getattr(args, "secrets", None) is not None:
         bus.use_secrets_dir(args.secrets)
@@ -509,7 +534,14 @@ def _dispatch(args: argparse.Namespace) -> int:
         from emulator.keys import check_run_id
 
         scenario = load_scenario(args)
-        if args.secure in ("", "0"):
+        if args.secure == "0":
+            # compose turns secure on for any value it is given (${SWARMEMU_SECURE:+...}):
+            # "0" would write no credentials for a router told to load them (a review:
+            # the router's traceback)
+            raise ConfigError("--secure=0 (SWARMEMU_SECURE=0): compose takes any value for "
+                              "on; leave SWARMEMU_SECURE unset (or empty) for a plain run, "
+                              "or set it to 1")
+        if args.secure == "":
             removed = secure.clear(args.out)
             print(f"swarmemu secrets: not secure; {removed} old files removed from {args.out}")
             return 0
@@ -604,6 +636,8 @@ def _dispatch(args: argparse.Namespace) -> int:
                 return 1
             print(f"swarmemu router --check: router {zid} answers at {args.check}", flush=True)
             return 0
+        if args.zenoh_config is not None:
+            _check_zenoh_config(Path(args.zenoh_config), args.peer)
         stop = stop_event()
         setup_logging("router")
         listen = args.listen or [bus.DEFAULT_ENDPOINT]

@@ -403,8 +403,8 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
 
     if secure and connect is not None:
         raise ConfigError("--secure starts its own router with the run's ACL, so it does not "
-                          "take --connect; across hosts, start each router with "
-                          "--zenoh-config OUT/secrets/router.json5 (docs/deploy.md)")
+                          "take --connect; a secure run is served by one router (docs/deploy.md, "
+                          "\"Access control\")")
 
     stop = stop or threading.Event()
     t_start = time.monotonic()

@@ -1161,6 +1161,13 @@ def test_an_agent_refused_at_join_for_another_scenario_takes_no_id(tmp_path: Pat
     assert wrong == 2 and "scenario differs" in text and "same scenario" in text, text[-2000:]
     assert codes == {"world": 0, "agent_a": 0, "agent_b": 0, "router": 0}, {
         n: (tmp_path / f"{n}.log").read_text()[-800:] for n in codes}
+    # each says the id it was given (a review: a compose replica's never appeared, so "agent
+    # 0 lost" could not be tied to its container)
+    said = sorted(int(m) for n in ("agent_a", "agent_b")
+                  for m in re.findall(rf"joined run {run_id} as agent (\d+)",
+                                      (tmp_path / f"{n}.log").read_text()))
+    assert said == [0, 1], said
+    assert "joined run" not in text  # the refused one was given none
 
 
 def test_an_id_join_gave_to_a_client_that_never_came_is_named(tmp_path: Path) -> None:

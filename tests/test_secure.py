@@ -352,3 +352,40 @@ def test_a_router_until_done_ends_only_on_the_worlds_own_summary(tmp_path: Path)
         kill_all(run_id)
     assert router.returncode == 0, out
     assert out.count("is over") == 1 and f"run {run_id} is over" in out, out
+
+
+def test_bad_zenoh_configs_and_a_secure_router_with_peers_are_one_line_errors(
+        tmp_path: Path) -> None:
+    """A review: a router given a missing or malformed --zenoh-config died with a
+    traceback, a client with a malformed one retried for run.connect_timeout_s and then
+    blamed the router, two routers started with a run's router.json5 and --peer linked and
+    passed nothing, and `secrets --secure=0` (SWARMEMU_SECURE=0 in compose, which takes any
+    value for on) wrote nothing for a router told to load it. Each is now refused at once,
+    in one line that says why."""
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ bad")
+    secrets = tmp_path / "secrets"
+    made = subprocess.run(swarmemu_cmd("secrets", "--out", str(secrets), "--run", "rvx"),
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr
+    port = free_port()
+    cases = [
+        (("router", "--listen", f"tcp/127.0.0.1:{port}", "--zenoh-config", str(tmp_path / "no")),
+         "swarmemu router: error: --zenoh-config", "no such file"),
+        (("router", "--listen", f"tcp/127.0.0.1:{port}", "--zenoh-config", str(bad)),
+         "swarmemu router: error: --zenoh-config", "not a Zenoh configuration (--> 1:1"),
+        (("world", "--run", "rvx", "--zenoh-config", str(bad)),
+         "swarmemu world: error: --zenoh-config", "not a Zenoh configuration"),
+        (("router", "--listen", f"tcp/127.0.0.1:{port}", "--peer", "tcp/127.0.0.1:1",
+          "--zenoh-config", str(secrets / "router.json5")),
+         "swarmemu router: error: --zenoh-config", "a secure run is served by one router"),
+        (("secrets", "--out", str(secrets), "--run", "rvx", "--secure=0"),
+         "swarmemu secrets: error: --secure=0", "leave SWARMEMU_SECURE unset"),
+    ]
+    for argv, head, why in cases:
+        got = subprocess.run(swarmemu_cmd(*argv), cwd=ROOT, capture_output=True, text=True,
+                             timeout=60)
+        assert got.returncode == 2, (argv, got.stdout, got.stderr)
+        [line] = got.stderr.strip().splitlines()  # one line, no traceback
+        assert line.startswith(head) and why in line, (argv, line)
+    assert (secrets / "router.json5").is_file()  # --secure=0 removed nothing either
