@@ -43,13 +43,13 @@ from rich.live import Live
 
 from dashboard.render import render
 from dashboard.snapshot import Obstacle, Snapshot, SnapshotBuilder
-from emulator.standing import ask_standing
 from emulator import bus
 from emulator.bus import DEFAULT_ENDPOINT, open_client
 from emulator.config import Scenario
 from emulator.errors import ConfigError, EmulatorError, ProtocolError
 from emulator.keys import Keys, check_run_id
 from emulator.protocol import MESSAGE_TYPES, DropCounter, Event, Truth, try_decode
+from emulator.standing import ask_standing
 
 _LOG = logging.getLogger("swarmemu.dashboard")
 _LOG.addHandler(logging.NullHandler())  # no stderr fallback when propagation is off

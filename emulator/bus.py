@@ -388,7 +388,7 @@ def world_left_text(run_id: str) -> str:
 
 
 def watch_world_left(session: zenoh.Session, keys: Keys, on_left: Any,
-                     grace_s: float = WORLD_LEFT_GRACE_S) -> Any:
+                     grace_s: float = WORLD_LEFT_GRACE_S, client: bool = True) -> Any:
     """Call ``on_left()`` once, ``grace_s`` after the world's liveliness token went, if it
     had been seen and did not come back: the world is gone, with or without its summary
     (the caller knows whether it heard one). Without a launcher (compose, several hosts)
@@ -401,7 +401,8 @@ def watch_world_left(session: zenoh.Session, keys: Keys, on_left: Any,
             if state["called"] or state["timer"] is None:
                 return
             state["called"] = True
-        note_router_lost(session)
+        if client:  # (a router's own session has no router above it)
+            note_router_lost(session)
         on_left()
 
     def on_alive(sample: zenoh.Sample) -> None:
@@ -496,5 +497,5 @@ def watch_run_end(session: zenoh.Session, run_id: str,
     state["invalid"] = 0
     session.declare_subscriber(keys.summary, on_summary)
     session.liveliness().declare_subscriber(keys.alive("recorder"), on_alive, history=True)
-    watch_world_left(session, keys, lambda: ended("world_left"))
+    watch_world_left(session, keys, lambda: ended("world_left"), client=False)
     return done, state

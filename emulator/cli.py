@@ -271,7 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="MCAP file to write")
     p.add_argument("--report", action="store_true",
                    help="at the end, also write report.json and the figures beside the MCAP "
-                   "(as `swarmemu report` would; compose uses it)")
+                   "(as `swarmemu report` would; compose uses it); the exit status is then "
+                   "2 when the run did not complete")
     p.add_argument("--force", action="store_true",
                    help="replace a log already at --out and remove a report and figures "
                    "beside it; without it either is refused, so runs are never mixed")
@@ -628,6 +629,9 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "router":
         import zenoh
 
+        if args.zenoh_config is not None:
+            # (the healthcheck's probe too: a review saw it retry, then blame the router)
+            _check_zenoh_config(Path(args.zenoh_config), None if args.check else args.peer)
         if args.check:
             try:
                 zid = bus.check_router(args.check, args.timeout, args.zenoh_config)
@@ -636,8 +640,6 @@ def _dispatch(args: argparse.Namespace) -> int:
                 return 1
             print(f"swarmemu router --check: router {zid} answers at {args.check}", flush=True)
             return 0
-        if args.zenoh_config is not None:
-            _check_zenoh_config(Path(args.zenoh_config), args.peer)
         stop = stop_event()
         setup_logging("router")
         listen = args.listen or [bus.DEFAULT_ENDPOINT]
@@ -806,6 +808,12 @@ def _dispatch(args: argparse.Namespace) -> int:
             drew = (args.out.parent / "order.png").exists()
             print(f"swarmemu record: {'report and figures' if drew else 'report'} in "
                   f"{args.out.parent}", flush=True)
+            if code == 0 and not report.get("completed"):
+                # with --report its status is the run's, for `docker compose up
+                # --exit-code-from recorder` (a review: 0 for a run that did not complete)
+                print("swarmemu record: the run did not complete (report.json: completed "
+                      "false)", file=sys.stderr, flush=True)
+                code = 2
         return code
     raise EmulatorError(f"unknown command {cmd}")  # pragma: no cover - argparse prevents it
 

@@ -72,6 +72,10 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
             # its inputs (odom, rx, uvdar) through one subscriber on its own keys
             _SUB: [keys.agent_keys(k), keys.summary, keys.events, keys.hello(k)],
             _TOKEN: [keys.alive("agent", k)],
+            # the world's token (it left without its summary: bus.watch_world_left) and
+            # the recorder's (its session stays open until the log is whole): a review
+            # found both invisible here, so a secure run's agents closed at once
+            _WATCH: [keys.alive("world"), keys.alive("recorder")],
             _QUERY: [keys.join],
         }
     # compose --secure: an agent replica has no id before it joins; it asks the world with
@@ -94,7 +98,8 @@ def role_uses(keys: Keys, n_agents: int) -> dict[str, dict[str, list[str]]]:
         _SUB: [keys.agents("ref"), keys.agents("odom"), keys.truth, keys.summary,
                keys.netem_set, keys.events],
         _TOKEN: [keys.alive("netem")],
-        _WATCH: [keys.alive_agents()],
+        # the agents' radios; the world's and the recorder's tokens (as the agents')
+        _WATCH: [keys.alive_agents(), keys.alive("world"), keys.alive("recorder")],
     }
     uses["recorder"] = {
         _SUB: [keys.all()],

@@ -10,10 +10,13 @@ one of whose faults had ended without a fault id)."""
 
 from __future__ import annotations
 
+import logging
 import threading
 from typing import TYPE_CHECKING, Any
 
 from emulator.protocol import Event
+
+_LOG = logging.getLogger("swarmemu.standing")
 
 if TYPE_CHECKING:
     import zenoh
@@ -76,7 +79,10 @@ def ask_standing(session: zenoh.Session, keys: Keys, on_reply: Any,
         try:
             for reply in session.get(keys.events, consolidation=zenoh.ConsolidationMode.NONE,
                                      timeout=timeout_s):
-                on_reply(reply)
+                try:
+                    on_reply(reply)
+                except Exception:  # one bad answer must not drop the others
+                    _LOG.exception("a standing event could not be taken")
         except zenoh.ZError:
             pass
         finally:

@@ -351,7 +351,10 @@ def test_row4_a_role_that_takes_sigterm_mid_run_is_a_death_said_when_it_was(
     # seen when it happened (wall time: lockstep runs on meanwhile), not 15 s of grace later
     assert failure["sim_t_s"] is not None and failure["sim_t_s"] >= 3.0, failure
     assert failure["wall_s"] <= (t_kill - t_launch) + 10.0, failure
-    assert report["fidelity"]["verdict"] in ("incomplete", "degraded")
+    # never ok; a loaded suite stopped one ~1 s into swarming, a window too short to judge
+    # the exchange: unknown (as the row-4 kills above)
+    assert report["fidelity"]["verdict"] in ("incomplete", "degraded", "unknown")
+    assert any(r.startswith("the run did not complete") for r in report["fidelity"]["reasons"])
     assert t_kill - t_start < 5.0
 
 
@@ -1348,13 +1351,16 @@ def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
     roles = _Roles(tmp_path)
     procs, log = roles.procs, roles.log
     try:
-        roles.start_swarm(run_id, 3)
+        roles.start_swarm(run_id, 3, report=True)
         os.killpg(procs["netem"].pid, signal.SIGKILL)
         codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "netem"}
     finally:
         roles.close(run_id)
-    assert codes == {"router": 0, "recorder": 0, "world": 2, "agent0": 0, "agent1": 0,
+    # the recorder (--report, as compose runs it) exits with the run's status: 2, it did not
+    # complete (a review: 0, so `docker compose up --exit-code-from recorder` passed it)
+    assert codes == {"router": 0, "recorder": 2, "world": 2, "agent0": 0, "agent1": 0,
                      "agent2": 0}, {n: log(n)[-600:] for n in codes}
+    assert "the run did not complete (report.json: completed false)" in log("recorder")
     assert f"netem left run {run_id} at t=" in log("world")
     report, _ = report_from_mcap(tmp_path / "run.mcap")
     assert report["completed"] is False and 20 < report["truth_frames"] < 621
@@ -1395,6 +1401,7 @@ def test_without_a_launcher_a_router_that_dies_is_named_not_a_role(tmp_path: Pat
         assert f"lost its Zenoh router during run {run_id}" in logs[name], logs[name][-600:]
     for name, text in logs.items():
         assert "left without its summary" not in text and "recorder left" not in text, name
+    assert "did not leave within" not in logs["world"]  # no drain for a router that is gone
     report = json.loads((tmp_path / "report.json").read_text())  # the recorder's (compose)
     assert report["completed"] is False and report["truth_frames"] > 20
     assert report["failure"]["process"] == "router", report["failure"]  # was null

@@ -170,6 +170,41 @@ def test_dashboard_credentials_are_read_only(secure_router) -> None:
         recorder.close()
 
 
+def test_agents_and_netem_see_the_world_and_the_recorder_come_and_go(secure_router) -> None:
+    """A review: the run's ACL let netem and the agents watch nothing but the agents'
+    tokens, so in a secure run they never saw the recorder's (they close their sessions
+    only once it has gone: netem.relay.DRAIN_S) nor the world's (a world that died without
+    its summary). They see both now, and still no other agent's but netem."""
+    endpoint, s = secure_router
+    keys = Keys("sec")
+    world = bus.open_client(endpoint, 10.0, config_file=s.client("world"))
+    recorder = bus.open_client(endpoint, 10.0, config_file=s.client("recorder"))
+    agent2 = bus.open_client(endpoint, 10.0, config_file=s.client("agent2"))
+    seen: dict[str, list[str]] = {"agent1": [], "netem": []}
+    watchers = {role: bus.open_client(endpoint, 10.0, config_file=s.client(role))
+                for role in seen}
+    try:
+        for role, session in watchers.items():  # as the processes watch them
+            for expr in (keys.alive("world"), keys.alive("recorder"), keys.alive_agents()):
+                session.liveliness().declare_subscriber(
+                    expr, lambda sample, role=role: seen[role].append(
+                        ("PUT " if sample.kind == zenoh.SampleKind.PUT else "DELETE ")
+                        + str(sample.key_expr).split("/alive/")[1]))
+        time.sleep(0.5)
+        tokens = [world.liveliness().declare_token(keys.alive("world")),
+                  recorder.liveliness().declare_token(keys.alive("recorder")),
+                  agent2.liveliness().declare_token(keys.alive("agent", 2))]
+        time.sleep(1.0)
+        tokens[1].undeclare()
+        time.sleep(1.0)
+        assert sorted(seen["agent1"]) == ["DELETE recorder", "PUT recorder", "PUT world"]
+        assert sorted(seen["netem"]) == ["DELETE recorder", "PUT agent/2", "PUT recorder",
+                                         "PUT world"]
+    finally:
+        for session in (*watchers.values(), agent2, recorder, world):
+            session.close()
+
+
 def test_only_the_world_answers_the_standing_events_and_only_views_ask(secure_router) -> None:
     """A view attached mid-run asks the world for its standing events (active faults,
     lost agents: docs/protocol.md). With the run's ACL the dashboard's credentials may

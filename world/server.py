@@ -327,6 +327,8 @@ class WorldServer:
         wait for."""
         with self._lock:
             recording = "recorder" in self.roles_alive
+            if self.role_left is not None and self.role_left[0] == "router":
+                return  # nothing reaches anyone now (a review: it waited 5 s, and warned)
         if not recording:  # nobody to say the summary is in: let what is queued leave
             self.stop.wait(LINGER_S)
         elif not self.recorder_gone.wait(DRAIN_S):
