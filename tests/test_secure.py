@@ -409,6 +409,8 @@ def test_bad_zenoh_configs_and_a_secure_router_with_peers_are_one_line_errors(
          "swarmemu router: error: --zenoh-config", "no such file"),
         (("router", "--listen", f"tcp/127.0.0.1:{port}", "--zenoh-config", str(bad)),
          "swarmemu router: error: --zenoh-config", "not a Zenoh configuration (--> 1:1"),
+        (("router", "--check", f"tcp/127.0.0.1:{port}", "--zenoh-config", str(bad)),
+         "swarmemu router: error: --zenoh-config", "not a Zenoh configuration"),
         (("world", "--run", "rvx", "--zenoh-config", str(bad)),
          "swarmemu world: error: --zenoh-config", "not a Zenoh configuration"),
         (("router", "--listen", f"tcp/127.0.0.1:{port}", "--peer", "tcp/127.0.0.1:1",
