@@ -978,6 +978,20 @@ class _Roles:
                 assert self.procs[name].poll() is None, self.log(name)[-2000:]
             time.sleep(0.2)
 
+    def kill_one(self, run_id: str, n: int, victim: str) -> tuple[dict[str, int], float]:
+        """start_swarm (with the recorder's --report, as compose runs it), SIGKILL
+        ``victim``, wait for the others to end by themselves: their exit statuses, and
+        the seconds they took after the kill. Closes the swarm whatever happens."""
+        try:
+            self.start_swarm(run_id, n, report=True)
+            os.killpg(self.procs[victim].pid, signal.SIGKILL)
+            t_kill = time.monotonic()
+            codes = {name: p.wait(timeout=60) for name, p in self.procs.items()
+                     if name != victim}
+            return codes, time.monotonic() - t_kill
+        finally:
+            self.close(run_id)
+
     def close(self, run_id: str) -> None:
         for p in self.procs.values():
             if p.poll() is None:
@@ -1082,15 +1096,8 @@ def test_without_a_launcher_a_world_that_dies_ends_every_other_role(tmp_path: Pa
     waiting forever; the log is closed and readable up to the death."""
     run_id = _id("world-gone")
     roles = _Roles(tmp_path)
-    procs, log = roles.procs, roles.log
-    try:
-        roles.start_swarm(run_id, 3, report=True)
-        os.killpg(procs["world"].pid, signal.SIGKILL)
-        t_kill = time.monotonic()
-        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "world"}
-        waited = time.monotonic() - t_kill
-    finally:
-        roles.close(run_id)
+    log = roles.log
+    codes, waited = roles.kill_one(run_id, 3, "world")
     assert codes == {"router": 0, "recorder": 2, "netem": 2, "agent0": 2, "agent1": 2,
                      "agent2": 2}, {n: log(n)[-600:] for n in codes}
     assert waited < 40.0  # the world's grace (3 s), then the router's after the recorder
@@ -1349,13 +1356,8 @@ def test_without_a_launcher_a_netem_that_dies_stops_the_run_and_is_named(
     summary "not completed", an event in the log saying why; the others end by themselves."""
     run_id = _id("netem-gone")
     roles = _Roles(tmp_path)
-    procs, log = roles.procs, roles.log
-    try:
-        roles.start_swarm(run_id, 3, report=True)
-        os.killpg(procs["netem"].pid, signal.SIGKILL)
-        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "netem"}
-    finally:
-        roles.close(run_id)
+    log = roles.log
+    codes, _ = roles.kill_one(run_id, 3, "netem")
     # the recorder (--report, as compose runs it) exits with the run's status: 2, it did not
     # complete (a review: 0, so `docker compose up --exit-code-from recorder` passed it)
     assert codes == {"router": 0, "recorder": 2, "world": 2, "agent0": 0, "agent1": 0,
@@ -1386,13 +1388,8 @@ def test_without_a_launcher_a_router_that_dies_is_named_not_a_role(tmp_path: Pat
     Each now says it lost its Zenoh router."""
     run_id = _id("router-gone")
     roles = _Roles(tmp_path)
-    procs, log = roles.procs, roles.log
-    try:
-        roles.start_swarm(run_id, 2, report=True)
-        os.killpg(procs["router"].pid, signal.SIGKILL)
-        codes = {name: p.wait(timeout=60) for name, p in procs.items() if name != "router"}
-    finally:
-        roles.close(run_id)
+    log = roles.log
+    codes, _ = roles.kill_one(run_id, 2, "router")
     logs = {name: log(name) for name in codes}
     assert codes == {"recorder": 2, "netem": 2, "world": 2, "agent0": 2, "agent1": 2}, \
         {n: t[-600:] for n, t in logs.items()}
