@@ -31,9 +31,6 @@ from sensing import sensing_mode
 
 _LOG = logging.getLogger("swarmemu.agent")
 JOIN_QUERY_TIMEOUT_S = 5.0
-#: wall seconds, at most, an agent keeps its session after the summary, until the recorder
-#: has left (as the world and netem do)
-DRAIN_S = 5.0
 #: inputs further ahead of the next frame to step than this (sim s) are not plausible
 AHEAD_S = 5.0
 #: realtime rx bundles are stamped with netem's sim time, up to this much after frame k
@@ -290,7 +287,7 @@ class AgentNode:
                 # its last ref may still be queued: a session closed at once can lose it
                 # (netem lost its final statistics so). The recorder leaves once every
                 # agent's token has gone and the log is quiet (emulator/recorder.py)
-                recorder.wait_gone(DRAIN_S, self.stop)
+                recorder.wait_gone(bus.DRAIN_S, self.stop)
             recorder.undeclare()
         return self._end_status(aid)
 

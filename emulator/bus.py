@@ -420,6 +420,14 @@ def watch_world_left(session: zenoh.Session, keys: Keys, on_left: Any,
     return session.liveliness().declare_subscriber(keys.alive("world"), on_alive, history=True)
 
 
+#: wall seconds, at most, a producer (world, netem, agent) keeps its session open after the
+#: run's end, until the recorder has left: a session closed right after its last put can
+#: lose it (netem's final statistics were lost so, 1 realtime run in 8 at 20 UAVs beside
+#: two busy cores). The recorder leaves 0.004-0.16 s after the summary here, once past 2 s
+#: in a fresh-clone suite; only a stopped or hung one reaches the bound
+DRAIN_S = 5.0
+
+
 class RecorderWatch:
     """Whether run's recorder is up, from its liveliness token: ``present`` while it is,
     ``gone`` set once a recorder that was seen has left (it leaves once its log holds the
@@ -461,15 +469,15 @@ def watch_run_end(session: zenoh.Session, run_id: str,
     (the recorder has written the log); at most ``grace_s`` after that (a hung recorder).
     Also the state: ``summary`` (heard) and ``world_left``. Only the world's summary
     counts: a sample on its key that is not a valid Summary signed by the run (when the
-    run's secret is known) is dropped, counted in ``state["invalid"]`` (a review: one
-    unsigned byte put there ended a compose run's router, which said the run was over).
+    run's secret is known) is dropped and counted (a review: one unsigned byte put there
+    ended a compose run's router, which said the run was over).
     The subscribers live as long as ``session``."""
     from emulator.protocol import Summary
 
     keys = Keys(run_id)
     done = threading.Event()
     lock = threading.Lock()
-    state: dict[str, Any] = {"summary": False, "world_left": False, "recorder": False}
+    state = {"summary": False, "world_left": False, "recorder": False}
     drops = DropCounter(_LOG)
 
     def settle() -> None:
@@ -492,9 +500,7 @@ def watch_run_end(session: zenoh.Session, run_id: str,
     def on_summary(sample: zenoh.Sample) -> None:
         if decode_sample(sample, Summary, drops) is not None:
             ended("summary")
-        state["invalid"] = drops.total
 
-    state["invalid"] = 0
     session.declare_subscriber(keys.summary, on_summary)
     session.liveliness().declare_subscriber(keys.alive("recorder"), on_alive, history=True)
     watch_world_left(session, keys, lambda: ended("world_left"), client=False)

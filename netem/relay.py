@@ -37,11 +37,6 @@ from netem.pacing import relay_pacer
 from netem.stats import links_every
 
 _LOG = logging.getLogger("swarmemu.netem")
-#: wall seconds, at most, netem keeps its session open after its final statistics, until
-#: the recorder (which leaves once it has logged them) has left: a session closed at once
-#: lost them from the log and the report, 1 realtime run in 8 here at 20 UAVs beside two
-#: busy cores (both are told the run is over by the same summary). As world.server.DRAIN_S
-DRAIN_S = 5.0
 
 
 def parse_assignments(items: list[str]) -> dict[str, Any]:
@@ -196,9 +191,9 @@ class NetemRelay:
                 # the run's end (in lockstep after the last frame's bundle, which may come
                 # before the summary), not a signal's nor a departed world's
                 if not (self.stop.is_set() or self.world_left) and \
-                        not recorder.wait_gone(DRAIN_S, self.stop):
+                        not recorder.wait_gone(bus.DRAIN_S, self.stop):
                     _LOG.warning("the recorder did not leave within %g s of netem's final "
-                                 "statistics; ending without it", DRAIN_S)
+                                 "statistics; ending without it", bus.DRAIN_S)
             finally:
                 token.undeclare()
                 watcher.undeclare()

@@ -184,7 +184,7 @@ def test_netem_keeps_its_session_until_the_recorder_has_its_final_statistics(
     they were lost from the log and from the report (the relay's lateness counted 1 520 of
     the 2 280 deliveries the log held; 1 realtime run in 8 at 20 UAVs beside two busy
     cores). netem now stays until the recorder, which leaves once it has logged them, has
-    left (at most netem.relay.DRAIN_S): a recorder held back after the world's summary
+    left (at most bus.DRAIN_S): a recorder held back after the world's summary
     keeps netem up; continued, it logs the final statistics and the report has them."""
     held_s = 3.0
     live = LiveRun(tmp_path, _id("drain"), *RUN)

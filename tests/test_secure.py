@@ -173,7 +173,7 @@ def test_dashboard_credentials_are_read_only(secure_router) -> None:
 def test_agents_and_netem_see_the_world_and_the_recorder_come_and_go(secure_router) -> None:
     """A review: the run's ACL let netem and the agents watch nothing but the agents'
     tokens, so in a secure run they never saw the recorder's (they close their sessions
-    only once it has gone: netem.relay.DRAIN_S) nor the world's (a world that died without
+    only once it has gone: bus.DRAIN_S) nor the world's (a world that died without
     its summary). They see both now, and still no other agent's but netem."""
     endpoint, s = secure_router
     keys = Keys("sec")

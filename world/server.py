@@ -42,11 +42,9 @@ _LOG = logging.getLogger("swarmemu.world")
 #: published with blocking congestion control in every clock mode
 RELIABLE = frozenset({"event", "mission", "summary", "truth_last", "clock_last"})
 #: wall seconds, at most, the world waits after its summary for the recorder to leave
-#: (then the log holds the summary and every frame) before it closes its session: the
-#: recorder leaves 0.004-0.16 s after the summary here, but once (a fresh-clone test suite)
-#: past 2 s; the bound only matters when it is stopped or hung, and a loaded machine must
-#: not have the world leave first. The recorder's own wait for the producers is as long
-DRAIN_S = 5.0
+#: (then the log holds the summary and every frame) before it closes its session, as netem
+#: and the agents do (bus.DRAIN_S)
+DRAIN_S = bus.DRAIN_S
 #: wall seconds the world keeps its session after a must-arrive message that no recorder
 #: can acknowledge (no recorder up; the run refused before frame 0): a session closed at
 #: once can lose what it queued last
@@ -322,7 +320,7 @@ class WorldServer:
         """After the summary: wait (at most DRAIN_S) for the recorder to leave, which it
         does once it holds the summary and netem's final statistics. A session closed at
         once can lose what it queued last (netem lost its final statistics so, 1 run in 8
-        under load: netem.relay.DRAIN_S), and the world's token stays up for as long as
+        under load: bus.DRAIN_S), and the world's token stays up for as long as
         the log is being completed; without a recorder in the run there is nothing to
         wait for."""
         with self._lock:
