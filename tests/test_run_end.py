@@ -40,6 +40,25 @@ def _heard_summary(live: LiveRun) -> threading.Event:
     return heard
 
 
+def _kill_after_summary(live: LiveRun, role: str, hold_from_frame_100: bool = False
+                        ) -> tuple[int, dict | None]:
+    """SIGKILL ``role`` once the world's summary is out (SIGSTOPped from frame 100 first,
+    with ``hold_from_frame_100``); the run's exit status and printed report. Closes the
+    run's client whatever happens."""
+    try:
+        live.watch()
+        heard = _heard_summary(live)
+        live.wait_frame(100)
+        pid = live.pid(role)
+        if hold_from_frame_100:
+            os.kill(pid, signal.SIGSTOP)
+        assert heard.wait(60), "no summary"
+        os.kill(pid, signal.SIGKILL)
+        return live.finish()
+    finally:
+        live.close()
+
+
 @pytest.mark.parametrize("role", ["router", "netem"])
 def test_a_role_killed_after_the_worlds_summary_leaves_the_run_completed(
         tmp_path: Path, role: str) -> None:
@@ -49,16 +68,7 @@ def test_a_role_killed_after_the_worlds_summary_leaves_the_run_completed(
     every frame. Now: completed, exit 0, the death said in `failures_after_end`, on
     stderr and in the verdict."""
     live = LiveRun(tmp_path, _id(f"kill-{role}"), *RUN)
-    try:
-        live.watch()
-        heard = _heard_summary(live)
-        live.wait_frame(100)
-        pid = live.pid(role)
-        assert heard.wait(60), "no summary"
-        os.kill(pid, signal.SIGKILL)
-        code, report = live.finish()
-    finally:
-        live.close()
+    code, report = _kill_after_summary(live, role)
     assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
     assert report is not None, live.stderr[-2000:]
     logged, _ = report_from_mcap(tmp_path / "run.mcap")
@@ -137,17 +147,7 @@ def test_a_recorder_killed_after_the_worlds_summary_says_its_log_is_unfinished(
     `log_complete: false` say what the log kept. It was `completed: false`, verdict
     `incomplete` ("the run did not complete (sim time 21.0 of 21.0 s)")."""
     live = LiveRun(tmp_path, _id("kill-rec"), *RUN, "--set", "swarm.n=8")
-    try:
-        live.watch()
-        heard = _heard_summary(live)
-        live.wait_frame(100)
-        pid = live.pid("recorder")
-        os.kill(pid, signal.SIGSTOP)
-        assert heard.wait(60), "no summary"
-        os.kill(pid, signal.SIGKILL)
-        code, report = live.finish()
-    finally:
-        live.close()
+    code, report = _kill_after_summary(live, "recorder", hold_from_frame_100=True)
     assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
     assert report is not None, live.stderr[-2000:]
     assert code == 2, (code, live.stderr[-2000:])
