@@ -49,7 +49,7 @@ from emulator.metrics import OrderSampler, headings, order_parameter
 from emulator.mission import PHASE_OF, SWARMING_PHASE
 from emulator.protocol import Clock, Event, NetemStats, Ref, Summary, Truth, Uvdar, carry_links
 from emulator.scene import Obstacle  # noqa: F401  (re-exported: the dashboard API names it)
-from emulator.standing import StandingFilter, event_key
+from emulator.standing import StandingFilter
 
 EVENTS_KEPT = 200
 """Events kept (newest first); older ones fall off."""
@@ -381,7 +381,7 @@ class SnapshotBuilder:
             a.uvdar = msg
 
     def ingest_event(self, msg: Event) -> None:
-        self._events.appendleft(EventView(msg.t, msg.kind, msg.id, msg.text))
+        self._push(EventView(msg.t, msg.kind, msg.id, msg.text))
         self._standing.heard(msg)
         data = msg.data if isinstance(msg.data, dict) else {}
         if msg.id < 0:
@@ -435,18 +435,7 @@ class SnapshotBuilder:
         listed among the events at its own time."""
         if not self._standing.news(msg):
             return
-        key = event_key(msg)
-        self.ingest_event(msg)
-        ev = next((e for e in self._events if not e.local and (e.t_s, e.kind, e.id, e.text)
-                   == key), None)
-        if ev is None:
-            return
-        rest = [e for e in self._events if e is not ev]
-        i = 0
-        while i < len(rest) and rest[i].t_s > ev.t_s:  # newest first
-            i += 1
-        rest.insert(i, ev)
-        self._events = deque(rest, maxlen=self._events.maxlen)
+        self.ingest_event(msg)  # listed at its own time, as every event (``_push``)
 
     def ingest_netem_stats(self, msg: NetemStats) -> None:
         if self._netem is None or msg.t >= self._netem.t:
@@ -495,7 +484,7 @@ class SnapshotBuilder:
             if not a.join_reported and a.own_join is None:
                 a.own_join = EventView(self._now(), "join", agent_id,
                                        f"agent {agent_id} up (its liveliness token)", local=True)
-                self._events.appendleft(a.own_join)
+                self._push(a.own_join)
             self._revive(a)
         elif not self.run_over() and not a.faults:  # else a fault's (a restart's) doing
             self._mark_dead(agent_id, self._now(), "liveliness token gone", world=False)
@@ -503,8 +492,7 @@ class SnapshotBuilder:
     def note(self, t: float | None, text: str, flag: str = "") -> None:
         """An event of the view's own (``log``), e.g. a replay's word on its damaged log;
         ``t`` None: now. ``flag``: added to the snapshot's ``log_flags``."""
-        self._events.appendleft(EventView(self._now() if t is None else t, "log", -1, text,
-                                          local=True))
+        self._push(EventView(self._now() if t is None else t, "log", -1, text, local=True))
         if flag and flag not in self._log_flags:
             self._log_flags.append(flag)
 
@@ -546,7 +534,7 @@ class SnapshotBuilder:
         if not a.lost_reported:
             a.lost_reported = True
             a.own_lost = EventView(t, "lost", agent_id, why, local=True)
-            self._events.appendleft(a.own_lost)
+            self._push(a.own_lost)
 
     def _revive(self, a: _AgentState) -> None:
         """Alive again: its ``lost`` event of the dashboard's own guess goes too (a
@@ -555,6 +543,21 @@ class SnapshotBuilder:
         if a.own_lost is not None:
             self._forget_event(a.own_lost)
         a.alive, a.lost_reported, a.own_lost, a.token_only = True, False, None, False
+
+    def _push(self, ev: EventView) -> None:
+        """List ``ev`` newest first by its sim time, before any of the same time. Mostly
+        the front; not always: a standing event the world answered with (its own, earlier
+        time), or a token's join heard before the view knew the time (0 s), can come after
+        newer ones (a fresh-clone run: three joins at 0 s above a fault at 3 s)."""
+        events = self._events
+        i = 0
+        while i < len(events) and events[i].t_s > ev.t_s:
+            i += 1
+        if events.maxlen is not None and len(events) >= events.maxlen:
+            if i >= len(events):
+                return  # older than every event kept: it would be the one dropped
+            events.pop()
+        events.insert(i, ev)
 
     def _forget_event(self, ev: EventView) -> None:
         kept = [e for e in self._events if e is not ev]

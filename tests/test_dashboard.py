@@ -1162,6 +1162,26 @@ def test_a_standing_event_heard_live_too_or_ended_since_is_not_taken_twice() -> 
     assert {a.id: a.faults for a in late.snapshot().agents}[1] == ("freeze 1 s",)
 
 
+def test_events_stay_newest_first_whatever_order_they_come_in() -> None:
+    """A fresh-clone run: a view attached mid-run had the world's standing answer (a fault
+    at 3 s, a loss at 2 s) before the agents' tokens, whose joins it stamps 0 s (no clock
+    yet), and listed those joins above the fault. Every event is listed at its own time,
+    before those of the same time; a full list drops the oldest."""
+    b = SnapshotBuilder("r1", d_p_m=10.8, max_events=4)
+    b.ingest_standing(Event(t=2.0, kind="lost", id=3, text="agent 3 lost (crash)"))
+    b.ingest_standing(Event(t=3.0, kind="fault", id=1, text="freeze 100 s",
+                            data={"fault": 1, "phase": "start", "kind": "freeze"}))
+    for i in range(2):
+        b.ingest_liveliness(i, True)  # no clock nor truth yet: stamped 0 s
+    assert [(e.t_s, e.kind) for e in b.snapshot().events] == [
+        (3.0, "fault"), (2.0, "lost"), (0.0, "join"), (0.0, "join")]
+    assert [e.id for e in b.snapshot().events][2:] == [1, 0]  # the later heard first
+    b.ingest_liveliness(2, True)  # older than all four kept: not listed
+    b.ingest(Event(t=2.5, kind="fault", id=2, text="a fault", data={}))
+    assert [e.t_s for e in b.snapshot().events] == [3.0, 2.5, 2.0, 0.0]
+    assert any("a fault" in f for f in {a.id: a for a in b.snapshot().agents}[2].faults)
+
+
 def test_radio_links_from_netem_deliveries() -> None:
     b = SnapshotBuilder("r1", d_p_m=10.8)
     b.ingest(truth(1.0, [(0.0, 0.0), (5.0, 0.0), (20.0, 0.0)], [0.0] * 3))
