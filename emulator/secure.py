@@ -203,11 +203,24 @@ def clear(folder: Path) -> int:
 
 
 def set_endpoint(secrets: Secrets, endpoint: str) -> None:
-    """Point every client config at ``endpoint`` (known once the router listens)."""
+    """Point every client config at ``endpoint`` (known once the router listens).
+
+    Each file is replaced whole (a new 0600 file renamed over it), never rewritten in
+    place: a process of the run may be reading it (a fresh-clone run: the world read an
+    emptied file, "Empty config file", as the launcher rewrote it with the same endpoint).
+    A file that already names ``endpoint`` is left as it is."""
     for role in secrets.roles:
         path = secrets.client(role)
         conf = json.loads(path.read_text())
+        if conf["connect"]["endpoints"] == [endpoint]:
+            continue
         conf["connect"]["endpoints"] = [endpoint]
-        fd = os.open(path, os.O_WRONLY | os.O_TRUNC)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(json.dumps(conf, indent=1) + "\n")
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            with os.fdopen(fd, "w") as fh:
+                fh.write(json.dumps(conf, indent=1) + "\n")
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise

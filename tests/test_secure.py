@@ -48,6 +48,48 @@ def test_secret_files_are_private_and_loadable(tmp_path: Path) -> None:
         s.client("agent7")
 
 
+def test_pointing_the_configs_at_the_router_never_shows_a_reader_half_a_file(
+        tmp_path: Path) -> None:
+    """A fresh-clone run: the world read its config as the launcher rewrote it in place
+    ("Empty config file", the run refused). Each file is replaced whole, stays 0600 with
+    its secret, and one that already names the endpoint is not touched."""
+    s = secure.write(tmp_path / "secrets", "r1", N, "tcp/127.0.0.1:7447")
+    before = {r: json.loads(s.client(r).read_text()) for r in s.roles}
+    bad: list[str] = []
+    reads = [0]
+    done = threading.Event()
+
+    def read() -> None:
+        while not done.is_set():
+            for role in s.roles:
+                text = s.client(role).read_text()
+                reads[0] += 1
+                try:
+                    json.loads(text)
+                except ValueError:
+                    bad.append(repr(text[:40]))
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        for k in range(300):
+            secure.set_endpoint(s, f"tcp/127.0.0.1:{7000 + k % 2}")
+    finally:
+        done.set()
+        reader.join()
+    assert reads[0] > 300 and bad == [], (reads[0], bad[:5])
+    inodes = {r: s.client(r).stat().st_ino for r in s.roles}
+    secure.set_endpoint(s, "tcp/127.0.0.1:7001")  # the endpoint they name already
+    assert {r: s.client(r).stat().st_ino for r in s.roles} == inodes
+    assert {p.name for p in s.folder.iterdir()} == {f"{r}.json5" for r in ROLES} | {
+        "router.json5", "credentials.txt"}  # no temporary left
+    for role in s.roles:
+        assert stat.S_IMODE(s.client(role).stat().st_mode) == 0o600
+        conf = json.loads(s.client(role).read_text())
+        assert conf["connect"]["endpoints"] == ["tcp/127.0.0.1:7001"]
+        assert conf["transport"] == before[role]["transport"]  # its secret kept
+
+
 def test_agent_policy_is_its_own_keys_only() -> None:
     uses = secure.role_uses(Keys("r1"), N)
     assert uses["agent1"]["pub"] == ["swarm/r1/agent/1/ref"]
