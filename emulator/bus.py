@@ -12,9 +12,11 @@ import hmac
 import json
 import logging
 import os
+import queue
 import re
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -297,6 +299,57 @@ class SignedPublisher:
 
     def undeclare(self) -> None:
         self._pub.undeclare()
+
+
+REQUEST_ID_MAX = 64
+
+
+def request_id(sample: zenoh.Sample) -> str | None:
+    """An operator request's id, carried as its sample's attachment (``swarmemu fault``,
+    ``netem set``; the payload, which the log keeps, is unchanged): the world and netem
+    echo it in the event that answers the request. None when absent or not a short text."""
+    att = sample.attachment
+    if att is None:
+        return None
+    try:
+        text = att.to_bytes().decode("ascii")
+    except UnicodeDecodeError:
+        return None
+    return text if 0 < len(text) <= REQUEST_ID_MAX and text.isprintable() else None
+
+
+def send_request(session: zenoh.Session, run_id: str, key: str, text: str,
+                 wait_s: float, answers: Callable[[Any], bool] = lambda ev: True) -> Any:
+    """Put an operator request ``text`` on ``key`` with a fresh id as its attachment, and
+    wait up to ``wait_s`` for the run's event that answers it (its data carries the id;
+    ``answers`` filters). Returns that Event, or None (no answer in time, or ``wait_s``
+    is 0: not waited for)."""
+    import secrets as _secrets
+
+    from emulator.protocol import Event
+
+    rid = _secrets.token_hex(8)
+    got: queue.Queue[Any] = queue.Queue()
+    drops = DropCounter()
+
+    def on_event(sample: zenoh.Sample) -> None:
+        ev = decode_sample(sample, Event, drops)
+        if (ev is not None and isinstance(ev.data, dict) and ev.data.get("request_id") == rid
+                and answers(ev)):
+            got.put(ev)
+
+    sub = session.declare_subscriber(Keys(run_id).events, on_event) if wait_s > 0 else None
+    try:
+        session.put(key, text, attachment=rid.encode("ascii"))
+        if sub is None:
+            return None
+        try:
+            return got.get(timeout=wait_s)
+        except queue.Empty:
+            return None
+    finally:
+        if sub is not None:
+            sub.undeclare()
 
 
 def require_alive(session: zenoh.Session, run_id: str, role: str, connect: str,

@@ -28,6 +28,7 @@ try:  # Ctrl-C while the modules load (Zenoh's takes ~0.3 s) ends as one later d
                 _EARLY_SIGNALS.append(_sig)
     import argparse
     import json
+    import math
     import shlex
     import threading
     from pathlib import Path
@@ -248,6 +249,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="relay (default) or set: change a running swarm's network live")
     p.add_argument("assignments", nargs="*", metavar="KEY=VALUE",
                    help="with set: [network] keys, e.g. loss=0.3 'partitions=[[0,1],[2,3]]'")
+    p.add_argument("--wait", type=float, default=ANSWER_WAIT_S, metavar="S",
+                   help="with set: seconds to wait for netem's word that it applied (exit 0) "
+                   "or rejected (exit 2) the change; no word: exit 1; 0: do not wait "
+                   "(default %(default)g)")
 
     from emulator.faults import FAULT_KINDS
 
@@ -265,6 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
                    metavar="ENDPOINT",
                    help=f"Zenoh router of the run (env {ENV_CONNECT}; default %(default)s)")
+    p.add_argument("--wait", type=float, default=ANSWER_WAIT_S, metavar="S",
+                   help="seconds to wait for the world's word that the fault started (exit 0) "
+                   "or was rejected (exit 2); no word: exit 1; 0: do not wait "
+                   "(default %(default)g)")
 
     p = sub.add_parser("record", help="record every message of a run to MCAP")
     _process_args(p)
@@ -494,6 +503,35 @@ def _main(argv: list[str] | None) -> int:
         return 1
 
 
+ANSWER_WAIT_S = 5.0
+
+
+def _check_wait(wait_s: float) -> None:
+    if not (math.isfinite(wait_s) and 0 <= wait_s <= 3600):
+        raise ConfigError(f"--wait: expected seconds in [0, 3600] (0 = do not wait), got {wait_s:g}")
+
+
+def _answered(what: str, sent: str, run: str, wait_s: float, answer: Any, who: str) -> int:
+    """Say what became of a live request (`swarmemu fault`, `netem set`), as the run's
+    event answering it said: 0 taken, 2 rejected, 1 no word within ``wait_s``."""
+    if wait_s <= 0:
+        print(f"swarmemu {what}: sent {sent} to run {run} (not waiting for the {who}'s word: "
+              "--wait 0; the run's events say what became of it)")
+        return 0
+    if answer is None:
+        print(f"swarmemu {what}: sent {sent} to run {run}, but its {who} said nothing of it "
+              f"within {wait_s:g} s (--wait): it may have ended, or be stalled; the run's "
+              "events say what became of it", file=sys.stderr)
+        return 1
+    data = answer.data if isinstance(answer.data, dict) else {}
+    if data.get("phase") == "rejected" or answer.text.startswith(f"{what} rejected"):
+        print(f"swarmemu {what}: error: run {run} rejected {sent} at t={answer.t:g} s: "
+              f"{answer.text}", file=sys.stderr)
+        return 2
+    print(f"swarmemu {what}: run {run} took {sent} at t={answer.t:g} s: {answer.text}")
+    return 0
+
+
 def _check_zenoh_config(path: Path, peers: list[str] | None = None) -> None:
     """A --zenoh-config: a file Zenoh can read (a review: a missing or malformed one was a
     router's traceback, and a client retried for run.connect_timeout_s, then blamed the
@@ -721,9 +759,9 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         table = faults.parse_live_args(args.kind, args.target, args.for_s, args.assignments)
         faults.check_live_table(table)
-        faults.send_live(args.connect, args.run, table)
-        print(f"swarmemu fault: sent {json.dumps(table)} to run {args.run}")
-        return 0
+        _check_wait(args.wait)
+        answer = faults.send_live(args.connect, args.run, table, args.wait)
+        return _answered("fault", f"{json.dumps(table)}", args.run, args.wait, answer, "world")
     if cmd == "bench":
         from emulator import bench
 
@@ -785,9 +823,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         from netem import relay
 
         if args.action == "set":
-            changes = relay.send_set(args.connect, args.run, args.assignments)
-            print(f"swarmemu netem set: sent {json.dumps(changes)} to run {args.run}")
-            return 0
+            _check_wait(args.wait)
+            changes, answer = relay.send_set(args.connect, args.run, args.assignments, args.wait)
+            return _answered("netem set", json.dumps(changes), args.run, args.wait, answer,
+                             "netem")
         return relay.main(scenario, args.run, args.connect, stop)
     if cmd == "record":
         from emulator import recorder

@@ -602,8 +602,12 @@ LIVE_AT_S = ("fault at_s: a live fault starts at the world's next frame, it take
              "scenario's [[faults]])")
 
 
-def send_live(connect: str, run_id: str, table: Mapping[str, Any]) -> None:
-    """Publish a live fault table to a running swarm's world (JSON)."""
+def send_live(connect: str, run_id: str, table: Mapping[str, Any],
+              wait_s: float = 5.0) -> Any:
+    """Publish a live fault table to a running swarm's world (JSON) and wait up to
+    ``wait_s`` for its answer: the Event of the fault's start, or of its rejection (the
+    world checks what the CLI cannot: the swarm's ids, its cameras, the run's end).
+    None when no answer came in time, or ``wait_s`` is 0."""
     import json
 
     import zenoh
@@ -621,7 +625,9 @@ def send_live(connect: str, run_id: str, table: Mapping[str, Any]) -> None:
                            f"{str(e).split(' at ')[0]}") from e
     with session:
         bus.require_alive(session, run_id, "world", connect)  # the world takes requests
-        session.put(key, json.dumps(dict(table)))
+        return bus.send_request(
+            session, run_id, key, json.dumps(dict(table)), wait_s,
+            lambda ev: ev.kind == "fault" and ev.data.get("phase") in ("start", "rejected"))
 
 
 # --- schedule --------------------------------------------------------------------------------

@@ -87,7 +87,8 @@ class NetemRelay:
         # lockstep: Truth frames; realtime: ("truth" | "tx", message, arrival wall s);
         # None when the run is over
         self.frames: queue.Queue[Any] = queue.Queue()
-        self.changes: queue.Queue[tuple[dict[str, Any], str]] = queue.Queue()
+        # live changes: (changes, their text, the sender's request id or None)
+        self.changes: queue.Queue[tuple[dict[str, Any], str, str | None]] = queue.Queue()
         self.late_hist: Counter[int] = Counter()  # realtime: lateness behind t_k, 0.1 ms bins
         self._stats_sent = 0  # statistics messages so far (each carries its share of the links)
         # links frozen with the heap (emulator.proc.settle_heap); None: not this process's to
@@ -152,7 +153,7 @@ class NetemRelay:
         except (ValueError, ConfigError, RecursionError) as e:  # nested past the stack too
             self.drops.drop(str(sample.key_expr), e)
             return
-        self.changes.put((changes, text))
+        self.changes.put((changes, text, bus.request_id(sample)))
 
     # --- loop --------------------------------------------------------------------------------
     def run(self) -> int:
@@ -214,7 +215,7 @@ class NetemRelay:
     def apply_changes(self, t: float) -> None:
         while True:
             try:
-                changes, text = self.changes.get_nowait()
+                changes, text, rid = self.changes.get_nowait()
             except queue.Empty:
                 return
             try:
@@ -249,7 +250,7 @@ class NetemRelay:
                 msg, data = f"netem set {text.strip()}", {"changed": changed}
             except ConfigError as e:
                 msg, held, data = f"netem set rejected: {e}", None, {}
-            self._note(t, msg, data)
+            self._note(t, msg, data if rid is None else {**data, "request_id": rid})
             if held is not None:
                 end = held.end_k(self.sc.run.frame_s)
                 until = (round(end * self.sc.run.frame_s, 9) if end is not None else None)
@@ -266,10 +267,11 @@ class NetemRelay:
         a word, while the CLI had said "sent")."""
         while True:
             try:
-                _, text = self.changes.get_nowait()
+                _, text, rid = self.changes.get_nowait()
             except queue.Empty:
                 return
-            self._note(t, f"netem set rejected: the run had ended ({text.strip()})", {})
+            self._note(t, f"netem set rejected: the run had ended ({text.strip()})",
+                       {} if rid is None else {"request_id": rid})
 
     def _note(self, t: float, text: str, data: dict[str, Any]) -> None:
         """A netem event of its own (a live change's, the fault schedule's: NetemFaults.note)."""
@@ -388,10 +390,13 @@ def main(scenario: Scenario, run_id: str, connect: str, stop: threading.Event) -
     return NetemRelay(scenario, run_id, connect, stop).run()
 
 
-def send_set(connect: str, run_id: str, assignments: list[str]) -> dict[str, Any]:
+def send_set(connect: str, run_id: str, assignments: list[str],
+             wait_s: float = 5.0) -> tuple[dict[str, Any], Any]:
     """`swarmemu netem set KEY=VALUE ...`: validate locally against the ``[network]``
     schema (as ``--set`` is: key names, types, ranges; ConfigError naming the key), then
-    publish to a running swarm. Nothing is sent when a change is invalid."""
+    publish to a running swarm and wait up to ``wait_s`` for netem's answer (the Event
+    saying it applied or rejected them; None when none came in time, or ``wait_s`` is 0).
+    Nothing is sent when a change is invalid."""
     changes = parse_assignments(assignments)
     if not changes:
         raise ConfigError("netem set: expected at least one KEY=VALUE, e.g. loss=0.3")
@@ -399,5 +404,7 @@ def send_set(connect: str, run_id: str, assignments: list[str]) -> dict[str, Any
     # a run's router is up already: 5 s of retries, named as what they are
     with bus.open_client(connect, timeout_s=5.0, timeout_name="netem set's timeout") as session:
         bus.require_alive(session, run_id, "netem", connect)  # netem applies them
-        session.put(Keys(run_id).netem_set, json.dumps(changes))
-    return changes
+        answer = bus.send_request(session, run_id, Keys(run_id).netem_set,
+                                  json.dumps(changes), wait_s,
+                                  lambda ev: ev.kind == "netem")
+    return changes, answer

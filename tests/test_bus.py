@@ -5,8 +5,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
+from typing import Any
 
 from conftest import ROOT
+
+from emulator import bus
 
 _CHILD = r"""
 import json, sys, threading, time
@@ -209,3 +213,49 @@ def test_a_router_stops_on_a_sigterm_that_one_of_zenohs_threads_took() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_an_operator_requests_id_is_a_short_printable_attachment_or_none() -> None:
+    from types import SimpleNamespace
+
+    def sample(att: bytes | None) -> Any:
+        return SimpleNamespace(attachment=None if att is None else SimpleNamespace(
+            to_bytes=lambda: att))
+
+    assert bus.request_id(sample(b"0123abcd")) == "0123abcd"
+    assert bus.request_id(sample(b"x" * bus.REQUEST_ID_MAX)) == "x" * 64
+    for bad in (None, b"", b"x" * 65, b"\xff\xfe", b"a\nb", "é".encode()):
+        assert bus.request_id(sample(bad)) is None, bad
+
+
+def test_an_operator_request_is_answered_by_the_event_that_carries_its_id(
+        router_endpoint: str) -> None:
+    """`send_request` puts the text with a fresh id as its attachment and takes the first
+    event whose data carries that id (and passes ``answers``); another request's answer,
+    or one without an id, is not it. Real sessions on a real router."""
+    from emulator.keys import Keys
+    from emulator.protocol import Event
+
+    keys = Keys("r-req")
+    with bus.open_client(router_endpoint) as answerer, bus.open_client(router_endpoint) as cli:
+        seen: list[tuple[bytes, str | None]] = []
+
+        def answer(sample: Any) -> None:
+            rid = bus.request_id(sample)
+            seen.append((sample.payload.to_bytes(), rid))
+            for data, text in (({"request_id": "other"}, "not yours"), ({}, "no id"),
+                               ({"request_id": rid, "phase": "x"}, "filtered out"),
+                               ({"request_id": rid, "phase": "start"}, "yours")):
+                answerer.put(keys.events, Event(t=1.5, kind="fault", id=-1, text=text,
+                                                data=data).encode())
+
+        sub = answerer.declare_subscriber(keys.fault_request, answer)
+        time.sleep(0.3)
+        got = bus.send_request(cli, "r-req", keys.fault_request, '{"kind": "crash"}', 10.0,
+                               lambda ev: ev.data.get("phase") == "start")
+        assert got is not None and got.text == "yours" and got.t == 1.5
+        assert seen[0][0] == b'{"kind": "crash"}' and len(seen[0][1] or "") == 16
+        assert bus.send_request(cli, "r-req", keys.fault_request, "{}", 0.0) is None  # not waited
+        sub.undeclare()
+        time.sleep(0.2)
+        assert bus.send_request(cli, "r-req", keys.fault_request, "{}", 0.5) is None  # no one

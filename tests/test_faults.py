@@ -7,6 +7,8 @@ import base64
 import json
 import math
 import os
+import re
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -629,14 +631,21 @@ def test_live_faults_on_a_realtime_run(tmp_path: Path, run_id: str, router_endpo
         victim = [p for p in processes_with(run_id) if p in processes_with("--id 1")]
         assert len(victim) == 1
 
-        def fault(*args: str) -> None:
+        def fault(*args: str, code: int = 0) -> str:
             out = subprocess.run(swarmemu_cmd("fault", *args, "--run", run_id, "--connect",
                                               router_endpoint),
                                  cwd=ROOT, capture_output=True, text=True, timeout=30)
-            assert out.returncode == 0, out.stderr
-        fault("crash", "--target", "1")
-        fault("gnss", "--target", "0", "--for", "3", "bias_m=[3.0, 0.0]")
-        fault("radio", "--target", "9", "mute=both")  # a swarm of 3: rejected by the world
+            assert out.returncode == code, out.stderr
+            return out.stdout + out.stderr
+        # each CLI says what the world made of it: the fault it started, or why not
+        said = fault("crash", "--target", "1")
+        assert re.match(rf"swarmemu fault: run {run_id} took .* at t=[\d.]+ s: fault 0: crash",
+                        said), said
+        said = fault("gnss", "--target", "0", "--for", "3", "bias_m=[3.0, 0.0]")
+        assert f"run {run_id} took" in said and ": fault 1: " in said, said
+        said = fault("radio", "--target", "9", "mute=both", code=2)  # a swarm of 3
+        assert said.startswith(f"swarmemu fault: error: run {run_id} rejected ") and \
+            said.rstrip().endswith("agent id 9 out of range [0, 2]"), said
         deadline = time.monotonic() + 20
         while victim[0] in processes_with(run_id):  # the launcher killed it
             assert time.monotonic() < deadline, "crashed agent's process still runs"
@@ -662,6 +671,67 @@ def test_live_faults_on_a_realtime_run(tmp_path: Path, run_id: str, router_endpo
     assert o["x"] - truth[start_k + 5]["x"][j] == pytest.approx(3.0, abs=1e-9)
     assert recs["fault_request"]  # the requests themselves are in the log
     assert wait_gone(run_id, 5.0) == []
+
+
+@pytest.mark.integration
+def test_a_live_fault_the_world_did_not_answer_is_not_said_to_have_taken(
+        tmp_path: Path, run_id: str, router_endpoint: str) -> None:
+    """`swarmemu fault` said "sent" whatever became of its request. It waits for the
+    world's word: a world stopped (SIGSTOP) past --wait gives none, and the CLI says so
+    (exit 1) rather than that it took; the request does take once the world goes on (the
+    CLI said it might), and a second one is answered as taken. Lockstep, 4 UAVs."""
+    clock: list[float] = []
+    cmd = swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out",
+                       str(tmp_path / "o"), "--run-id", run_id, "--quiet", "--json",
+                       "--connect", router_endpoint, "--set", "run.duration_s=60",
+                       "--set", "run.hover_s=2")
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    import zenoh  # noqa: F401 - the session below
+
+    from emulator import bus
+    from emulator.keys import Keys
+    from emulator.protocol import Clock as ClockMsg
+
+    def fault(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(swarmemu_cmd("fault", *args, "--run", run_id, "--connect",
+                                           router_endpoint),
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+    try:
+        with bus.open_client(router_endpoint) as session:
+            sub = session.declare_subscriber(Keys(run_id).clock, lambda s: clock.append(
+                ClockMsg.decode(s.payload.to_bytes()).t))
+            deadline = time.monotonic() + 90
+            while (not clock or clock[-1] < 5.0) and time.monotonic() < deadline:
+                assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+                time.sleep(0.05)
+            world = [p for p in processes_with(run_id) if p in processes_with(" world ")]
+            assert len(world) == 1, world
+            os.kill(world[0], signal.SIGSTOP)
+            try:
+                stopped_at = clock[-1]
+                silent = fault("freeze", "--target", "2", "--for", "1", "--wait", "1")
+            finally:
+                os.kill(world[0], signal.SIGCONT)
+            sub.undeclare()
+        assert silent.returncode == 1 and silent.stdout == "", silent
+        assert silent.stderr.startswith(
+            f'swarmemu fault: sent {{"kind": "freeze", "target": 2, "duration_s": 1.0}} '
+            f"to run {run_id}, but its world said nothing of it within 1 s"), silent.stderr
+        said = fault("wind", "--target", "0", "velocity_mps=[1.0, 0.0]", "--for", "2")
+        assert said.returncode == 0 and f"run {run_id} took" in said.stdout, said
+        out, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        kill_all(run_id)
+    assert proc.returncode == 0, err[-2000:]
+    report = json.loads(out)
+    kinds = [(f["kind"], f["live"]) for f in report["faults"]]
+    assert kinds == [("freeze", True), ("wind", True)], report["faults"]
+    freeze = report["faults"][0]
+    # not before the world went on: it was stopped at or after `stopped_at`
+    assert freeze["start_s"] >= stopped_at and freeze["targets"] == [2], freeze
 
 
 def test_dashboard_lists_active_faults_from_the_world_events() -> None:
@@ -1271,7 +1341,7 @@ def test_netem_set_nested_past_the_stack_is_dropped_and_counted() -> None:
     from netem.relay import NetemRelay
     relay = NetemRelay(_load(), "t-nest", "", threading.Event())
     for text in ("{" + '"loss": ' + "[" * 1000, "loss=" + "[" * 1000):
-        relay._on_set(SimpleNamespace(key_expr="swarm/t-nest/netem/set",
+        relay._on_set(SimpleNamespace(key_expr="swarm/t-nest/netem/set", attachment=None,
                                       payload=SimpleNamespace(to_string=lambda t=text: t)))
     assert relay.drops.by_source == {"swarm/t-nest/netem/set": 2}
     assert relay.changes.empty()
@@ -1287,7 +1357,7 @@ def test_netem_set_over_the_wire_takes_network_keys_and_drops_what_changes_nothi
     relay = NetemRelay(_load(), "t-set", "", threading.Event())
 
     def put(text: str) -> None:
-        relay._on_set(SimpleNamespace(key_expr="swarm/t-set/netem/set",
+        relay._on_set(SimpleNamespace(key_expr="swarm/t-set/netem/set", attachment=None,
                                       payload=SimpleNamespace(to_string=lambda t=text: t)))
     put('{"network.loss": 0.25}')
     assert relay.changes.get_nowait()[0] == {"loss": 0.25}
@@ -1308,21 +1378,24 @@ def test_live_requests_that_came_after_the_last_frame_began_are_rejected_and_sai
 
     swarm = _Swarm()
     table = {"kind": "freeze", "target": 1, "duration_s": 1.0}
-    swarm.world.request(json.dumps(table))
+    swarm.world.request(json.dumps(table), "r41")  # the CLI's request id: echoed
     swarm.world.request("not json")
     assert swarm.world.refuse_pending(23.0) == 2
     said = [d for k, _, d in swarm.events if k == "fault"]
     assert [d["phase"] for d in said] == ["rejected", "rejected"]
     assert json.loads(said[0]["request"]) == table and said[1]["request"] == "not json"
+    assert said[0]["request_id"] == "r41" and "request_id" not in said[1]
     assert swarm.world.refuse_pending(23.0) == 0 and swarm.world.requests.empty()
 
     relay = NetemRelay(_load(), "t-late", "", threading.Event())
-    notes: list[tuple[float, str]] = []
-    relay._note = lambda t, text, data: notes.append((t, text))  # type: ignore[method-assign]
+    notes: list[tuple[float, str, dict]] = []
+    relay._note = lambda t, text, data: notes.append((t, text, data))  # type: ignore[method-assign]
     relay._on_set(SimpleNamespace(key_expr="swarm/t-late/netem/set",
+                                  attachment=SimpleNamespace(to_bytes=lambda: b"r42"),
                                   payload=SimpleNamespace(to_string=lambda: '{"loss": 0.5}')))
     relay.refuse_pending(22.9)
-    assert notes == [(22.9, 'netem set rejected: the run had ended ({"loss": 0.5})')]
+    assert notes == [(22.9, 'netem set rejected: the run had ended ({"loss": 0.5})',
+                      {"request_id": "r42"})]
     assert relay.changes.empty() and relay.model.config.loss == 0.0
 
 
@@ -1483,7 +1556,7 @@ class _Relay:
         for k in ks:
             t = round(k * 0.1, 9)
             if sets and k in sets:
-                self.relay.changes.put((sets[k], json.dumps(sets[k])))
+                self.relay.changes.put((sets[k], json.dumps(sets[k]), None))
             self.relay.apply_changes(t)
             self.relay.faults.frame(Truth(k=k, t=t, ids=(0, 1, 2, 3), x=zeros, y=zeros,
                                           z=zeros, yaw=zeros, vx=zeros, vy=zeros,

@@ -73,7 +73,7 @@ def test_a_netem_set_to_the_values_in_force_changes_no_promise() -> None:
                           ({"loss": 0.2, "rate_hz": 2.0}, "loss=0.2 rate_hz=2"),
                           ({"partitions": []}, "partitions=[]"),
                           ({"partitions": [[0, 1], [2, 3]]}, "partitions=[[0,1],[2,3]]")]:
-        relay.changes.put((changes, text))
+        relay.changes.put((changes, text, None))
         relay.apply_changes(5.0)
     assert [e.data["changed"] for e in sent] == [[], ["loss"], [], ["partitions"]]
     report = ReportBuilder(load(None, ["swarm.n=4"]), run_id="t")

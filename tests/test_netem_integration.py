@@ -55,13 +55,16 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
                                           "--run", run_id, "--connect", endpoint),
                              cwd=ROOT, capture_output=True, text=True, timeout=30)
         assert cli.returncode == 0, cli.stderr
-        assert "partitions" in cli.stdout
+        assert cli.stdout.startswith(f"swarmemu netem set: run {run_id} took "
+                                     '{"partitions": [[0, 1], [2, 3]]} at t='), cli.stdout
         # an id the swarm does not have passes the CLI's check (it knows no swarm.n) and is
         # rejected by the relay (a review: it was applied)
         bad = subprocess.run(swarmemu_cmd("netem", "set", "partitions=[[0,99],[1]]",
                                           "--run", run_id, "--connect", endpoint),
                              cwd=ROOT, capture_output=True, text=True, timeout=30)
-        assert bad.returncode == 0, bad.stderr
+        assert bad.returncode == 2 and bad.stdout == "", bad
+        assert bad.stderr.rstrip().endswith(
+            "netem set rejected: network.partitions[0]: agent id 99 out of range [0, 3]"), bad
         # the rate and the delay change live: their promise changed mid-run, reported but
         # not judged (a review: "degraded", quoting the scenario's "delay 0 s")
         slow = subprocess.run(swarmemu_cmd("netem", "set", "rate_hz=1", "delay_s=0.5",

@@ -60,7 +60,9 @@ class WorldFaults:
         # gnss noise: its own stream, so faults never shift the run's other draws
         self.rng = np.random.default_rng(np.random.SeedSequence([scenario.run.seed, 0xFA17,
                                                                  0x6E55]))
-        self.requests: queue.Queue[str] = queue.Queue()
+        # live requests: (JSON text, the sender's request id or None)
+        self.requests: queue.Queue[tuple[str, str | None]] = queue.Queue()
+        self._request_ids: dict[int, str] = {}  # fault id -> its request's, until it starts
         self._lock = threading.Lock()
         self.down: set[int] = set()  # process gone (crash, restart until it rejoins)
         self.frozen: set[int] = set()
@@ -84,9 +86,11 @@ class WorldFaults:
             self._cams = camera_table(scenario.uvdar.cameras)
 
     # --- called from Zenoh callbacks -----------------------------------------------------
-    def request(self, text: str) -> None:
-        """A live ``swarmemu fault`` table (JSON); scheduled at the next frame."""
-        self.requests.put(text)
+    def request(self, text: str, request_id: str | None = None) -> None:
+        """A live ``swarmemu fault`` table (JSON); scheduled at the next frame.
+        ``request_id`` (the sample's attachment): echoed in the event that answers it, the
+        fault's start or its rejection, so the CLI can say which (docs/faults.md)."""
+        self.requests.put((text, request_id))
 
     def liveliness(self, agent: int, put: bool) -> bool:
         """Track an agent's tokens; True when the world owns what a DELETE means (the
@@ -116,7 +120,7 @@ class WorldFaults:
     def _take_requests(self, k: int, t: float) -> None:
         while True:
             try:
-                text = self.requests.get_nowait()
+                text, rid = self.requests.get_nowait()
             except queue.Empty:
                 return
             try:
@@ -145,8 +149,10 @@ class WorldFaults:
                 if self.on_reject is not None:
                     self.on_reject(e)
                 self.emit(t, "fault", -1, f"live fault rejected: {e}",
-                          {"phase": "rejected", "request": text[:500]})
+                          _answering(rid, {"phase": "rejected", "request": text[:500]}))
                 continue
+            if rid is not None:
+                self._request_ids[spec.fault_id] = rid
             self.schedule.add(spec)
 
     def refuse_pending(self, t: float) -> int:
@@ -156,15 +162,18 @@ class WorldFaults:
         n = 0
         while True:
             try:
-                text = self.requests.get_nowait()
+                text, rid = self.requests.get_nowait()
             except queue.Empty:
                 return n
             n += 1
             self.emit(t, "fault", -1, "live fault rejected: the run had ended (its last "
-                      "frame had begun)", {"phase": "rejected", "request": text[:500]})
+                      "frame had begun)", _answering(rid, {"phase": "rejected",
+                                                          "request": text[:500]}))
 
     def _announce(self, spec: Fault, phase: str, k: int, t: float, text: str) -> None:
         data = event_data(spec, phase, k, t)
+        if phase == "start":
+            data = _answering(self._request_ids.pop(spec.fault_id, None), data)
         for agent in spec.targets if spec.TARGETED else (-1,):
             self.emit(t, "fault", agent, text, data)
 
@@ -358,3 +367,8 @@ class WorldFaults:
                 gone &= np.array([float(d.get("age", 0.0)) > 0.0 for d in dets], dtype=bool)
             out[i] = [d for d, g in zip(dets, gone, strict=True) if not g]
         return out
+
+
+def _answering(request_id: str | None, data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with the live request's id, when it came with one (the CLI waits for it)."""
+    return data if request_id is None else {**data, "request_id": request_id}

@@ -147,7 +147,7 @@ class WorldServer:
         except UnicodeDecodeError as e:
             self.drops.drop(str(sample.key_expr), e)
             return
-        self.faults.request(text)
+        self.faults.request(text, bus.request_id(sample))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
