@@ -200,12 +200,20 @@ class SwarmMap:
         grid: list[list[tuple[str, Style | None]]] = [[(" ", None)] * cols for _ in range(rows)]
         if s.obstacles:
             shade = Style(color="grey50")
-            pad = proj.m_per_col / 2  # shade a cell the obstacle touches
-            for r in range(rows):
-                for c in range(cols):
-                    x, y = proj.world(c, r)
-                    if any(o.contains(x, y, pad) for o in s.obstacles):
-                        grid[r][c] = (OBSTACLE_GLYPH, shade)
+            # shade a cell the obstacle touches: a cell is a row tall, CELL_ASPECT columns
+            # wide, so three points down its middle with half a column's pad cover it
+            pad = proj.m_per_col / 2
+            offsets = [(i - 1) * proj.m_per_row / 3 for i in range(3)]
+            for o in s.obstacles:  # the cells of its bounding box only
+                x0, y0, x1, y1 = o.bounds()
+                c0, r0 = proj.cell(x0, y1)
+                c1, r1 = proj.cell(x1, y0)
+                for r in range(max(r0 - 1, 0), min(r1 + 2, rows)):
+                    for c in range(max(c0 - 1, 0), min(c1 + 2, cols)):
+                        x, y = proj.world(c, r)
+                        if grid[r][c][0] != OBSTACLE_GLYPH and any(
+                                o.contains(x, y + dy, pad) for dy in offsets):
+                            grid[r][c] = (OBSTACLE_GLYPH, shade)
         cells = {a.id: proj.cell(a.x_m, a.y_m) for a in placed}  # type: ignore[arg-type]
         if self.show_links:
             link_style = Style(color="grey62", dim=True)

@@ -103,8 +103,10 @@ class Obstacle:
         return list(zip(pts, pts[1:] + pts[:1], strict=True))
 
     def contains(self, x: float, y: float, pad_m: float = 0.0) -> bool:
-        """Point (x, y) inside: within ``radius_m + pad_m`` of a circle's centre, or inside
-        a polygon by the even-odd rule (``pad_m`` does not apply to polygons)."""
+        """Point (x, y) inside, or within ``pad_m`` of it: within ``radius_m + pad_m`` of a
+        circle's centre; inside a polygon by the even-odd rule, or within ``pad_m`` of one
+        of its edges (until 25 Dec the pad did not apply to polygons: the dashboard left a
+        wall thinner than a map cell undrawn)."""
         if self.is_circle:
             cx, cy = self.points[0]
             return math.hypot(x - cx, y - cy) <= self.radius_m + pad_m
@@ -112,7 +114,26 @@ class Obstacle:
         for (x1, y1), (x2, y2) in self.edges():
             if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
                 inside = not inside
-        return inside
+        return inside or (pad_m > 0 and self.edge_distance(x, y) <= pad_m)
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(x_min, y_min, x_max, y_max) of the obstacle, metres."""
+        if self.is_circle:
+            (cx, cy), r = self.points[0], self.radius_m
+            return cx - r, cy - r, cx + r, cy + r
+        xs, ys = [p[0] for p in self.points], [p[1] for p in self.points]
+        return min(xs), min(ys), max(xs), max(ys)
+
+    def edge_distance(self, x: float, y: float) -> float:
+        """Distance (m) from (x, y) to the nearest edge of a polygon (inf for a circle)."""
+        best = math.inf
+        for (x1, y1), (x2, y2) in self.edges():
+            dx, dy = x2 - x1, y2 - y1
+            length2 = dx * dx + dy * dy
+            u = 0.0 if length2 == 0 else min(1.0, max(0.0, ((x - x1) * dx + (y - y1) * dy)
+                                                      / length2))
+            best = min(best, math.hypot(x - (x1 + u * dx), y - (y1 + u * dy)))
+        return best
 
 
 def parse_obstacles(raw: Any, path: str = "world.obstacles") -> tuple[Obstacle, ...]:

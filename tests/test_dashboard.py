@@ -215,6 +215,21 @@ def test_obstacles_and_scale_bar() -> None:
     assert bar_cols * float(m.group(3)) == pytest.approx(float(m.group(2)), rel=0.15)
 
 
+def test_a_wall_thinner_than_a_map_cell_is_drawn() -> None:
+    """A polygon obstacle 0.1 m thick, far thinner than a map column: the pad by which
+    the map shades a cell an obstacle touches did not apply to polygons, and the wall was
+    not drawn at all; a circle of the same width was."""
+    wall = Obstacle.from_config({"polygon": [[-2.0, 3.0], [8.0, 3.0], [8.0, 3.1], [-2.0, 3.1]]})
+    assert wall.contains(0.0, 3.05) and not wall.contains(0.0, 3.3)
+    assert wall.contains(0.0, 3.3, pad_m=0.25) and not wall.contains(0.0, 3.4, pad_m=0.25)
+    assert wall.contains(8.2, 3.05, pad_m=0.25) and not wall.contains(8.3, 3.05, pad_m=0.25)
+    s = flock(4, obstacles=[wall]).snapshot()
+    text = screen(s)
+    rows = [line for line in text.splitlines() if "░" in line]
+    assert len(rows) in (1, 2), text  # the 0.1 m wall: a row of cells, or two it straddles
+    assert max(line.count("░") for line in rows) >= 10, text
+
+
 @pytest.mark.parametrize(("yaw", "glyph"), [
     (0.0, "→"), (math.pi / 4, "↗"), (math.pi / 2, "↑"), (3 * math.pi / 4, "↖"),
     (math.pi, "←"), (-3 * math.pi / 4, "↙"), (-math.pi / 2, "↓"), (-math.pi / 4, "↘"),

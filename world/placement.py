@@ -92,19 +92,8 @@ def starts_in_obstacles(xy: NDArray[np.float64], obstacles: Sequence[Obstacle],
     out: list[tuple[int, int]] = []
     for j, obs in enumerate(obstacles):
         for i, (x, y) in enumerate(np.asarray(xy, dtype=float).tolist()):
-            if obs.contains(x, y, radius_m) or (not obs.is_circle and
-                                                _near_edges(x, y, obs) < radius_m):
+            hit = (obs.contains(x, y, radius_m) if obs.is_circle
+                   else obs.contains(x, y) or obs.edge_distance(x, y) < radius_m)
+            if hit:
                 out.append((i, j))
     return out
-
-
-def _near_edges(x: float, y: float, obs: Obstacle) -> float:
-    """Distance (m) from (x, y) to the nearest edge of the polygon ``obs``."""
-    best = math.inf
-    for (x1, y1), (x2, y2) in obs.edges():
-        dx, dy = x2 - x1, y2 - y1
-        length2 = dx * dx + dy * dy
-        u = 0.0 if length2 == 0 else min(1.0, max(0.0, ((x - x1) * dx + (y - y1) * dy)
-                                                  / length2))
-        best = min(best, math.hypot(x - (x1 + u * dx), y - (y1 + u * dy)))
-    return best
