@@ -129,6 +129,18 @@ def test_a_uav_cannot_start_inside_an_obstacle() -> None:
                                      "{polygon=[[-99.0, -99.0], [99.0, -99.0], [99.0, 99.0]]}]"})
 
 
+def test_a_start_within_a_body_radius_of_an_obstacle_overlaps_it() -> None:
+    """Inside, or outside but nearer than the body's radius (a polygon's edge, a circle's
+    rim): an overlap; farther: clear."""
+    from emulator.scene import Obstacle
+    from world.placement import starts_in_obstacles
+
+    square = Obstacle.parse({"polygon": [[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]})
+    circle = Obstacle.parse({"circle": [10.0, 0.0, 1.0]})
+    xy = np.array([[1.0, 1.0], [2.2, 1.0], [2.3, 1.0], [10.0, 1.2], [10.0, 1.3], [5.0, 5.0]])
+    assert starts_in_obstacles(xy, [square, circle], 0.25) == [(0, 0), (1, 0), (3, 1)]
+
+
 def test_grounded_uav_does_not_move_and_climbs_at_the_climb_rate() -> None:
     m = _model(**{"swarm.n": "1"})
     p0 = m.positions()[0].copy()
