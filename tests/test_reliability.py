@@ -1007,6 +1007,52 @@ class _Roles:
         kill_all(run_id)
 
 
+def test_without_a_launcher_a_router_that_dies_before_frame_0_is_named_not_a_role(
+        tmp_path: Path) -> None:
+    """Left from a review: a router that died while the world waited for its swarm took
+    the recorder's and netem's tokens with it, and the world said "recorder left run R
+    before frame 0". It says it lost its router; the recorder and netem say so too."""
+    from emulator import bus
+    from emulator.errors import ProcessError
+
+    run_id = _id("router-gone-early")
+    roles = _Roles(tmp_path)
+    local = f"tcp/127.0.0.1:{_free_port()}"
+    common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
+              "--connect", local, "--set", "swarm.n=3"]  # no agent comes: frame 0 never does
+    try:
+        roles.start("router", "router", "--listen", local)
+        roles.start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
+        roles.start("netem", "netem", *common)
+        roles.start("world", "world", *common, "--wait", "recorder,netem")
+        with bus.open_client(local, timeout_s=30.0) as spy:  # the tokens up
+            deadline = time.monotonic() + 60
+            for role in ("recorder", "netem", "world"):
+                while True:
+                    try:
+                        bus.require_alive(spy, run_id, role, local, timeout_s=1.0)
+                        break
+                    except ProcessError:
+                        assert time.monotonic() < deadline, roles.log(role)[-2000:]
+        time.sleep(1.0)  # the world's liveliness subscriber has told it of both
+        assert roles.procs["world"].poll() is None, roles.log("world")[-2000:]
+        os.killpg(roles.procs["router"].pid, signal.SIGKILL)
+        codes = {name: roles.procs[name].wait(timeout=40)
+                 for name in ("world", "recorder", "netem")}
+    finally:
+        roles.close(run_id)
+    logs = {name: roles.log(name) for name in codes}
+    assert codes["world"] == 2, logs["world"][-2000:]
+    assert (f"swarmemu world: error: lost its Zenoh router before frame 0 of run {run_id}"
+            in logs["world"]), logs["world"][-2000:]
+    for name, text in logs.items():
+        assert "left run" not in text and "left without its summary" not in text, (name, text)
+    for name in ("recorder", "netem"):
+        assert codes[name] == 2 and f"lost its Zenoh router during run {run_id}" in logs[name], \
+            (name, codes[name], logs[name][-1000:])
+    assert wait_gone(run_id, 5.0) == []
+
+
 def test_without_a_launcher_a_netem_that_dies_before_frame_0_is_named_at_once(
         tmp_path: Path) -> None:
     """The world waits for netem (--wait) and its agents before frame 0: a netem that came

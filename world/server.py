@@ -366,6 +366,12 @@ class WorldServer:
                 gone = sorted((t, r) for r, t in self._gone_before_start.items()
                               if r not in self.roles_alive)
             if gone and time.monotonic() - gone[0][0] >= bus.WORLD_LEFT_GRACE_S:
+                if self._session is not None and bus.note_router_lost(self._session):
+                    # every token went with the router: no role left by itself, and
+                    # nothing can reach the log (a review: named as the role that went)
+                    raise ProcessError(
+                        f"lost its Zenoh router before frame 0 of run {self.opts.run_id} "
+                        "(every other process's token went with it); the run did not start")
                 # it came and went: waiting out run.join_timeout_s for it is no use. The
                 # log says so too (the recorder may be up: the event is its last word)
                 role = gone[0][1]
@@ -378,6 +384,10 @@ class WorldServer:
                     "token went and did not come back within "
                     f"{bus.WORLD_LEFT_GRACE_S:g} s); the run did not start")
             if clock.elapsed() > self.sc.run.join_timeout_s:
+                if self._session is not None and bus.note_router_lost(self._session):
+                    raise ProcessError(
+                        f"lost its Zenoh router before frame 0 of run {self.opts.run_id} "
+                        "(no agent could join); the run did not start")
                 with self._lock:
                     missing = sorted(need_roles - self.roles_alive)
                     waiting = sorted(self._unclaimed)
