@@ -15,7 +15,8 @@ SWARMING_PHASE = PHASE_OF["start"]
 
 def plan(run: RunConfig) -> list[tuple[float, str]]:
     """(sim time s, command) in order. Swarming lasts ``duration_s`` after ``hover_s``;
-    ``stop`` takes effect on the last frame, ``land`` when the world shuts down."""
+    ``stop`` takes effect on the last frame. No run sends ``land``: the run ends with its
+    stop frame (the agent stack takes it, for a mission that lands)."""
     end = run.hover_s + run.duration_s
     return [(0.0, "takeoff"), (run.hover_s, "start"), (end, "stop")]
 

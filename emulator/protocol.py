@@ -660,7 +660,8 @@ class Clock(Message):
 
 @_frozen
 class Mission(Message):
-    """launcher -> agents: a mission command effective at sim time ``at_s``."""
+    """world -> agents: a mission command effective at sim time ``at_s`` (a run sends
+    takeoff, start and stop; land is the agent stack's, for a mission that lands)."""
 
     TYPE: ClassVar[str] = "mission"
     seq: int = _f("int", "command sequence number", lo=0)
