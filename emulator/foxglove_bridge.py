@@ -188,6 +188,11 @@ class LiveScene:
                 self._held.append((msg, waiting, self.clock()))
                 if len(self._held) > HELD_MAX:
                     self._held[0][1].clear()  # (the oldest is always a truth that waits)
+                    if not self.standing_done:  # the world's answer is this late: draw
+                        # on (at most HELD_MAX frames wait; it draws when it comes)
+                        _LOG.warning("no answer to the standing-events query after %d "
+                                     "frames: drawing without it", HELD_MAX)
+                        self.standing_done = True
                 self._release(self.clock())
                 return
             self._publish(msg)

@@ -347,6 +347,34 @@ def test_no_frame_is_drawn_before_the_worlds_standing_events_are_in() -> None:
     assert _faulty(out, 2) and not _faulty(out, 0)
 
 
+def test_a_standing_answer_that_never_comes_holds_at_most_held_max_frames() -> None:
+    """Left from the last note: while the bridge waited for the world's standing events (at
+    most 5 s) its HELD_MAX cap did not apply; a fast lockstep run held every frame of those
+    seconds. Past the cap it draws on without the answer, in order, and a late answer is
+    still drawn."""
+    from emulator.config import load
+    from emulator.foxglove_bridge import HELD_MAX, LiveScene
+    from emulator.keys import Keys
+
+    server = _Server()
+    live = LiveScene(load(ROOT / "scenarios/thesis_exchange.toml"), server)  # type: ignore[arg-type]
+    live.keys = keys = Keys("r1")
+    live.standing_done = False
+    for k in range(10, 10 + HELD_MAX + 1):  # each answered: only the query holds them
+        live.take(_truth(k))
+        for i in range(4):
+            live.take(_ref(k, i))
+    assert [t for t, _, _ in server.take() if t == "/scene"] == []  # HELD_MAX held
+    live.take(_truth(10 + HELD_MAX + 1))
+    scenes = [obj for t, obj, _ in server.take() if t == "/scene"]
+    assert len(scenes) == HELD_MAX + 1 and live.standing_done  # the first heard: not drawn
+    assert len(live._held) <= 1
+    late = Event(t=2.0, kind="lost", id=3, text="agent 3 lost (crash)")
+    live.on_standing(_Reply(keys.events, late))  # type: ignore[arg-type]
+    live.standing_over()
+    assert [t for t, _, _ in server.take()] == ["/events"]
+
+
 def test_a_standing_lost_event_is_drawn_after_a_fault_end_without_an_id() -> None:
     """The bridge kept its own copy of the standing-events filter, and it took a fault's
     end with no fault id for (None, agent): the world's standing ``lost`` event of that
