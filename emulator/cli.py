@@ -249,10 +249,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="relay (default) or set: change a running swarm's network live")
     p.add_argument("assignments", nargs="*", metavar="KEY=VALUE",
                    help="with set: [network] keys, e.g. loss=0.3 'partitions=[[0,1],[2,3]]'")
-    p.add_argument("--wait", type=float, default=ANSWER_WAIT_S, metavar="S",
+    p.add_argument("--wait", type=float, default=None, metavar="S",
                    help="with set: seconds to wait for netem's word that it applied (exit 0) "
                    "or rejected (exit 2) the change; no word: exit 1; 0: do not wait "
-                   "(default %(default)g)")
+                   f"(default {ANSWER_WAIT_S:g})")
 
     from emulator.faults import FAULT_KINDS
 
@@ -270,6 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", default=os.environ.get(ENV_CONNECT, bus.DEFAULT_ENDPOINT),
                    metavar="ENDPOINT",
                    help=f"Zenoh router of the run (env {ENV_CONNECT}; default %(default)s)")
+    _zenoh_config_arg(p, "the command's (a --secure run: OUT/secrets/launcher.json5)")
     p.add_argument("--wait", type=float, default=ANSWER_WAIT_S, metavar="S",
                    help="seconds to wait for the world's word that the fault started (exit 0) "
                    "or was rejected (exit 2); no word: exit 1; 0: do not wait "
@@ -483,6 +484,8 @@ def _main(argv: list[str] | None) -> int:
             parser.error(f"unrecognized arguments: {' '.join(extra)}")
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if args.command == "netem" and args.action == "relay" and args.wait is not None:
+        parser.error("--wait is netem set's (how long to wait for the relay's word on a change)")
     if args.command == "netem" and args.action == "relay" and args.assignments:
         parser.error(f"netem relay takes no KEY=VALUE (got {' '.join(args.assignments)}); "
                      "change a running swarm's network with `swarmemu netem set KEY=VALUE ...`")
@@ -525,11 +528,22 @@ def _answered(what: str, sent: str, run: str, wait_s: float, answer: Any, who: s
         return 1
     data = answer.data if isinstance(answer.data, dict) else {}
     if data.get("phase") == "rejected" or answer.text.startswith(f"{what} rejected"):
-        print(f"swarmemu {what}: error: run {run} rejected {sent} at t={answer.t:g} s: "
+        print(f"swarmemu {what}: error: run {run} rejected {sent} at t={_t(answer.t)} s: "
               f"{answer.text}", file=sys.stderr)
         return 2
-    print(f"swarmemu {what}: run {run} took {sent} at t={answer.t:g} s: {answer.text}")
+    held = ""
+    if isinstance(data.get("held_by"), int):  # netem set partitions= during a partition fault
+        until = data.get("until_s")
+        held = (f"; the partitions are held back while partition fault {data['held_by']} is "
+                "in force (" + (f"until t={_t(until)} s" if isinstance(until, (int, float))
+                                else "to the end") + "), and apply then")
+    print(f"swarmemu {what}: run {run} took {sent} at t={_t(answer.t)} s: {answer.text}{held}")
     return 0
+
+
+def _t(t: float) -> str:
+    """A sim time as the messages give it: 0.1 s frames, without float noise."""
+    return f"{round(float(t), 3):.10g}"
 
 
 def _check_zenoh_config(path: Path, peers: list[str] | None = None) -> None:
@@ -823,10 +837,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         from netem import relay
 
         if args.action == "set":
-            _check_wait(args.wait)
-            changes, answer = relay.send_set(args.connect, args.run, args.assignments, args.wait)
-            return _answered("netem set", json.dumps(changes), args.run, args.wait, answer,
-                             "netem")
+            wait = ANSWER_WAIT_S if args.wait is None else args.wait
+            _check_wait(wait)
+            changes, answer = relay.send_set(args.connect, args.run, args.assignments, wait)
+            return _answered("netem set", json.dumps(changes), args.run, wait, answer, "netem")
         return relay.main(scenario, args.run, args.connect, stop)
     if cmd == "record":
         from emulator import recorder

@@ -367,7 +367,11 @@ def _check_value(path: str, f: dataclasses.Field, value: Any) -> Any:
     elif kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path}: expected a number in {_accepted(meta)}, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an int past a float (JSON has no bound: a live netem set)
+            raise ConfigError(f"{path}: expected a finite number in {_accepted(meta)}, got an "
+                              "integer too large for a float") from None
         if not math.isfinite(value):
             raise ConfigError(f"{path}: expected a finite number in {_accepted(meta)}, got {value!r}")
     elif kind is str:

@@ -82,6 +82,9 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]],
         g_after = [g for t, g in groups if t <= t_after + 1e-9]
         out.append({
             "fault": fid, "kind": d["kind"], "targets": list(d.get("targets", [])),
+            # the targets gone before it started (lost, or fallen out of the world): it
+            # acted on none of them (a review: a gust "on" a crashed UAV read as any fault)
+            "targets_gone": list(d.get("gone", [])),
             "live": bool(d.get("live", False)), "params": dict(d.get("params", {})),
             # frame times to 1 ns: 8.2, not 8.200000000000001 (a review)
             "start_s": round(start, 9), "end_s": None if end is None else round(end, 9),

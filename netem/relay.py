@@ -89,6 +89,8 @@ class NetemRelay:
         self.frames: queue.Queue[Any] = queue.Queue()
         # live changes: (changes, their text, the sender's request id or None)
         self.changes: queue.Queue[tuple[dict[str, Any], str, str | None]] = queue.Queue()
+        self._changes_lock = threading.Lock()
+        self._ended_t: float | None = None  # set by refuse_pending: later changes rejected
         self.late_hist: Counter[int] = Counter()  # realtime: lateness behind t_k, 0.1 ms bins
         self._stats_sent = 0  # statistics messages so far (each carries its share of the links)
         # links frozen with the heap (emulator.proc.settle_heap); None: not this process's to
@@ -153,7 +155,15 @@ class NetemRelay:
         except (ValueError, ConfigError, RecursionError) as e:  # nested past the stack too
             self.drops.drop(str(sample.key_expr), e)
             return
-        self.changes.put((changes, text, bus.request_id(sample)))
+        rid = bus.request_id(sample)
+        with self._changes_lock:
+            ended_t = self._ended_t
+            if ended_t is None:
+                self.changes.put((changes, text, rid))
+                return
+        # after netem's final statistics (its session up for the end's drain): said at once
+        # (a review: one after them had no answer at all)
+        self._reject_ended(ended_t, text, rid)
 
     # --- loop --------------------------------------------------------------------------------
     def run(self) -> int:
@@ -220,7 +230,11 @@ class NetemRelay:
                 return
             try:
                 n = self.sc.swarm.n  # the relay knows the swarm, `netem set` does not
-                for i, group in enumerate(changes.get("partitions") or ()):
+                groups = changes.get("partitions")
+                if groups is not None and not isinstance(groups, list):
+                    raise ConfigError("network.partitions: expected a list of groups of agent "
+                                      f"ids, e.g. [[0, 1], [2, 3]], got {type(groups).__name__}")
+                for i, group in enumerate(groups or ()):
                     for a in group if isinstance(group, list) else ():
                         if isinstance(a, int) and not 0 <= a < n:
                             raise ConfigError(f"network.partitions[{i}]: agent id {a} out of "
@@ -248,12 +262,23 @@ class NetemRelay:
                                   and getattr(before, key, None) != getattr(after, key, None)}
                                  | ({"partitions"} if moved else set()))
                 msg, data = f"netem set {text.strip()}", {"changed": changed}
-            except ConfigError as e:
+            except Exception as e:  # noqa: BLE001 - a change from outside never ends the run
+                # (a review: {"partitions": 5} was a TypeError, {"rate_hz": 10**400} an
+                # OverflowError, and netem died). A ConfigError names the key; anything else
+                # is a change the checks did not foresee: rejected all the same, and logged
+                if isinstance(e, RecursionError):
+                    e = ConfigError("netem set: nested too deeply to be a change")
+                elif not isinstance(e, ConfigError):
+                    _LOG.warning("live netem set %.200r rejected", text, exc_info=True)
+                    e = ConfigError(f"netem set: not a change of [network] "
+                                    f"({type(e).__name__}: {str(e)[:200]})")
                 msg, held, data = f"netem set rejected: {e}", None, {}
-            self._note(t, msg, data if rid is None else {**data, "request_id": rid})
-            if held is not None:
+            if held is not None:  # said in the answer too (a review: the CLI said "took")
                 end = held.end_k(self.sc.run.frame_s)
                 until = (round(end * self.sc.run.frame_s, 9) if end is not None else None)
+                data = {**data, "held_by": held.fault_id, "until_s": until}
+            self._note(t, msg, data if rid is None else {**data, "request_id": rid})
+            if held is not None:
                 parts = [list(g) for g in new.partitions]
                 self._note(t, f"netem partitions: {parts} held back, partition fault "
                            f"{held.fault_id} is in force ("
@@ -265,13 +290,18 @@ class NetemRelay:
         """The live changes no frame took (they came after netem's last truth): rejected,
         each said in a netem event before the final statistics (a review: dropped without
         a word, while the CLI had said "sent")."""
+        with self._changes_lock:
+            self._ended_t = t  # from now on _on_set rejects at once
         while True:
             try:
                 _, text, rid = self.changes.get_nowait()
             except queue.Empty:
                 return
-            self._note(t, f"netem set rejected: the run had ended ({text.strip()})",
-                       {} if rid is None else {"request_id": rid})
+            self._reject_ended(t, text, rid)
+
+    def _reject_ended(self, t: float, text: str, rid: str | None) -> None:
+        self._note(t, f"netem set rejected: the run had ended ({text.strip()})",
+                   {} if rid is None else {"request_id": rid})
 
     def _note(self, t: float, text: str, data: dict[str, Any]) -> None:
         """A netem event of its own (a live change's, the fault schedule's: NetemFaults.note)."""

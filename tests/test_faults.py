@@ -805,6 +805,7 @@ class _Swarm:
                                            "join_timeout_s": 2.0}, **sections)
         self.n = n
         self.events: list[tuple[str, int, dict]] = []
+        self.rejected_texts: list[str] = []
         self.actions: list[tuple[int, int, str]] = []  # (frame, agent, launcher action)
         self.plan = ProcessPlan()
         self.netem = NetemFaults(self.sc, Netem(self.sc.network, list(range(n)),
@@ -816,6 +817,8 @@ class _Swarm:
 
     def _emit(self, t: float, kind: str, agent: int, text: str, data: dict) -> None:
         self.events.append((kind, agent, data))
+        if data.get("phase") == "rejected":
+            self.rejected_texts.append(text)
         if kind == "lost":
             self.plan.lost(agent)
         if kind != "fault":
@@ -1679,3 +1682,116 @@ def test_a_gnss_dropouts_text_lists_only_what_it_does() -> None:
     assert bias.describe() == "gnss on agent 1 for 2 s (bias_m=[3.0, 0.0])"
     # a zero vector that is not the key's default is what the fault does: kept
     assert spoof.describe() == "spoof on agent 1 for 2 s (offset_m=[0.0, 0.0] rate_hz=5.0)"
+
+
+# ------------------------------------------------ the live commands' answers (review B)
+def test_a_held_back_partition_set_is_answered_as_held_back_until_the_faults_end(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Review B2: `netem set partitions=...` during a partition fault printed "took" (exit
+    0) while netem held them back until the fault's end. The answering event (it carries
+    the request id) says what holds them and until when, and so does the command."""
+    from emulator.cli import _answered
+    from emulator.protocol import Event
+
+    fault = {"kind": "partition", "at_s": 5.0, "duration_s": 12.0, "groups": [[0, 2], [1, 3]]}
+    r = _Relay(fault)
+    r.frames(range(0, 60))
+    r.relay.changes.put(({"partitions": [[0, 3]]}, '{"partitions": [[0, 3]]}', "rid7"))
+    r.frames(range(60, 62))
+    answer = r.events[0]
+    assert answer["data"] == {"changed": ["partitions"], "held_by": 0, "until_s": 17.0,
+                              "request_id": "rid7"}, answer
+    assert _answered("netem set", '{"partitions": [[0, 3]]}', "R", 5.0,
+                     Event(t=answer["t"], kind="netem", id=-1, text=answer["text"],
+                           data=answer["data"]), "netem") == 0
+    out = capsys.readouterr().out
+    assert out == ('swarmemu netem set: run R took {"partitions": [[0, 3]]} at t=6 s: netem set '
+                   '{"partitions": [[0, 3]]}; the partitions are held back while partition '
+                   "fault 0 is in force (until t=17 s), and apply then\n"), out
+
+
+def test_a_change_netem_cannot_take_is_rejected_never_the_end_of_netem() -> None:
+    """Review B5: one raw put of {"partitions": 5} on netem/set (unsigned, any client can)
+    was a TypeError in the relay's frame and netem died, the run failed; {"rate_hz":
+    10**400} an OverflowError. Each is rejected with the request id; the next change
+    still applies."""
+    r = _Relay()
+    for k, change in enumerate(({"partitions": 5}, {"rate_hz": 10**400},
+                                {"partitions": [[0, 1], 7]}, {"loss": 0.2})):
+        r.relay.changes.put((change, json.dumps(change), f"r{k}"))
+    r.frames(range(0, 2))
+    said = [(e["text"], e["data"].get("request_id")) for e in r.events]
+    assert [rid for _, rid in said] == ["r0", "r1", "r2", "r3"]
+    assert said[0][0] == ("netem set rejected: network.partitions: expected a list of groups "
+                          "of agent ids, e.g. [[0, 1], [2, 3]], got int")
+    assert said[1][0] == ("netem set rejected: network.rate_hz: expected a finite number in "
+                          "[0.0, 1000.0], got an integer too large for a float")
+    assert said[2][0].startswith("netem set rejected: network.partitions")
+    assert said[3][0] == 'netem set {"loss": 0.2}' and r.relay.model.config.loss == 0.2
+
+
+def test_requests_after_the_end_began_are_rejected_at_once_with_their_ids() -> None:
+    """Review B1: a request that reached the world after its summary (its session up for
+    the end's drain) or netem after its final statistics had no answer at all, and the
+    command said it "may still take". Each is now rejected as it comes. Review B4: one
+    the last frame takes is rejected as the run's end, not for an at_s never given."""
+    import threading
+    from types import SimpleNamespace
+
+    from netem.relay import NetemRelay
+
+    swarm = _Swarm()
+    last = round((swarm.sc.run.hover_s + swarm.sc.run.duration_s) / swarm.sc.run.frame_s)
+    swarm.world.request(json.dumps({"kind": "wind", "target": 0,
+                                    "velocity_mps": [1.0, 0.0]}), "at-last")
+    swarm.world.begin_frame(last, last * swarm.sc.run.frame_s)
+    assert swarm.world.refuse_pending(23.0) == 0
+    swarm.world.request(json.dumps({"kind": "freeze", "target": 1}), "after")
+    said = [(d["phase"], d.get("request_id")) for k, _, d in swarm.events if k == "fault"]
+    assert said == [("rejected", "at-last"), ("rejected", "after")]
+    assert swarm.world.requests.empty() and swarm.world.schedule.faults == []
+
+    relay = NetemRelay(_load(), "t-end", "", threading.Event())
+    notes: list[tuple[float, str, dict]] = []
+    relay._note = lambda t, text, data: notes.append((t, text, data))  # type: ignore[method-assign]
+    relay.refuse_pending(22.9)
+    relay._on_set(SimpleNamespace(key_expr="swarm/t-end/netem/set",
+                                  attachment=SimpleNamespace(to_bytes=lambda: b"r9"),
+                                  payload=SimpleNamespace(to_string=lambda: "loss=0.5")))
+    assert notes == [(22.9, "netem set rejected: the run had ended (loss=0.5)",
+                      {"request_id": "r9"})]
+    assert relay.changes.empty()
+
+
+def test_a_fault_on_agents_already_gone_is_said_so() -> None:
+    """Review B3: a live restart of a crashed agent printed "took" and had a report entry
+    like any restart; scripted faults whose random targets fell on a crashed UAV read "wind
+    on agent 1". A live one whose targets are all gone is rejected; a scripted one lists
+    them in its start's `gone`, and the report in `targets_gone`."""
+    swarm = _Swarm({"kind": "crash", "at_s": 4.0, "target": 1},
+                   {"kind": "wind", "at_s": 6.0, "target": [1, 2], "velocity_mps": [1.0, 0.0]})
+    swarm.run(70, requests={50: {"kind": "restart", "target": 1, "duration_s": 2.0},
+                            51: {"kind": "gnss", "target": [1, 3], "bias_m": [1.0, 0.0]}})
+    starts = {d["kind"]: d for k, _, d in swarm.events if k == "fault" and d["phase"] == "start"}
+    assert "gone" not in starts["crash"] and starts["wind"]["gone"] == [1]
+    assert starts["gnss"]["gone"] == [1] and "restart" not in starts  # agent 3 was there
+    [rejected] = [d for k, _, d in swarm.events if k == "fault" and d["phase"] == "rejected"]
+    assert json.loads(rejected["request"])["kind"] == "restart"
+    assert swarm.rejected_texts == ["live fault rejected: agent 1 is lost (crash fault); a "
+                                    "fault on it acts on no UAV"]
+    entries = {e["kind"]: e for e in fault_entries(
+        [d for k, _, d in swarm.events if k == "fault"], [], [], [], [], last_t=7.0)}
+    assert entries["wind"]["targets_gone"] == [1] and entries["crash"]["targets_gone"] == []
+    assert entries["gnss"]["targets_gone"] == [1]
+
+
+def test_a_stop_while_the_world_waits_for_a_restarted_agent_does_not_lose_it() -> None:
+    """Review B7: a SIGINT while the world waited for a restarted agent's new process
+    marked it lost, "no new process within run.join_timeout_s"."""
+    swarm = _Swarm({"kind": "restart", "at_s": 1.0, "duration_s": 1.0, "target": 2})
+    swarm._emit = lambda t, kind, agent, text, data: swarm.events.append(  # type: ignore[method-assign]
+        (kind, agent, data))  # no new process ever comes
+    swarm.world.stop.set()
+    swarm.run(25)
+    assert [e for e in swarm.events if e[0] == "lost"] == []
+    assert 2 not in swarm.world.lost

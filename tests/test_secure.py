@@ -340,7 +340,7 @@ def test_the_attach_hint_of_a_secure_run_attaches(tmp_path: Path, run_id: str) -
     out = tmp_path / "run"
     cmd = swarmemu_cmd("run", str(SCENARIOS / "thesis_exchange.toml"), "--out", str(out),
                        "--run-id", run_id, "--secure", "--clock", "realtime", "--duration",
-                       "7", "--set", "run.hover_s=1", "--set", f"swarm.n={N}",
+                       "12", "--set", "run.hover_s=1", "--set", f"swarm.n={N}",
                        "--no-dashboard", "--no-figures")
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
@@ -354,7 +354,17 @@ def test_the_attach_hint_of_a_secure_run_attaches(tmp_path: Path, run_id: str) -
         assert printed[printed.index("--scenario") + 1] == str((out / "scenario.json").resolve())
         attached = subprocess.run(swarmemu_cmd(*printed[1:], "--max-wall", "3"), cwd=ROOT,
                                   capture_output=True, text=True, timeout=60)
-        proc.communicate(timeout=120)
+        # a live fault with the launcher's credentials (review B6: `fault` had no
+        # --zenoh-config, so a secure run took none); without them the router refuses it
+        endpoint = printed[printed.index("--connect") + 1]
+        fault = ["fault", "gnss", "--target", "0", "--for", "1", "bias_m=[1.0, 0.0]",
+                 "--run", run_id, "--connect", endpoint]
+        refused = subprocess.run(swarmemu_cmd(*fault), cwd=ROOT, capture_output=True,
+                                 text=True, timeout=60)
+        took = subprocess.run(swarmemu_cmd(*fault, "--zenoh-config",
+                                           str(out / "secrets" / "launcher.json5")),
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+        stdout, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -362,6 +372,11 @@ def test_the_attach_hint_of_a_secure_run_attaches(tmp_path: Path, run_id: str) -
     assert attached.returncode == 0, attached.stderr[-2000:]
     assert f"agents={N}/{N}" in attached.stdout, attached.stdout[-2000:]
     assert proc.returncode == 0
+    assert refused.returncode == 2 and "no Zenoh router answered" in refused.stderr, refused
+    assert took.returncode == 0 and f"run {run_id} took" in took.stdout, took
+    report = json.loads((out / "report.json").read_text())
+    assert [(f["kind"], f["live"], f["targets"]) for f in report["faults"]] == [
+        ("gnss", True, [0])], report["faults"]
 
 
 def test_the_foxglove_bridge_attaches_to_a_secure_run_with_the_dashboards_credentials(

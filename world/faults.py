@@ -23,7 +23,7 @@ import json
 import logging
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -63,6 +63,7 @@ class WorldFaults:
         # live requests: (JSON text, the sender's request id or None)
         self.requests: queue.Queue[tuple[str, str | None]] = queue.Queue()
         self._request_ids: dict[int, str] = {}  # fault id -> its request's, until it starts
+        self._ended_t: float | None = None  # set by refuse_pending: later requests rejected
         self._lock = threading.Lock()
         self.down: set[int] = set()  # process gone (crash, restart until it rejoins)
         self.frozen: set[int] = set()
@@ -90,7 +91,14 @@ class WorldFaults:
         """A live ``swarmemu fault`` table (JSON); scheduled at the next frame.
         ``request_id`` (the sample's attachment): echoed in the event that answers it, the
         fault's start or its rejection, so the CLI can say which (docs/faults.md)."""
-        self.requests.put((text, request_id))
+        with self._lock:
+            ended_t = self._ended_t
+            if ended_t is None:
+                self.requests.put((text, request_id))
+                return
+        # after the last frame began (during the end's drain, the world still up): said at
+        # once (a review: one after the summary had no answer at all)
+        self._reject_ended(ended_t, text, request_id)
 
     def liveliness(self, agent: int, put: bool) -> bool:
         """Track an agent's tokens; True when the world owns what a DELETE means (the
@@ -123,6 +131,11 @@ class WorldFaults:
                 text, rid = self.requests.get_nowait()
             except queue.Empty:
                 return
+            if t >= self.sc.run.hover_s + self.sc.run.duration_s - 1e-9:
+                # the last frame: no fault can start and act (a review: rejected for an
+                # at_s the operator never gave)
+                self._reject_ended(t, text, rid)
+                continue
             try:
                 table = json.loads(text)
                 if not isinstance(table, dict):
@@ -151,6 +164,14 @@ class WorldFaults:
                 self.emit(t, "fault", -1, f"live fault rejected: {e}",
                           _answering(rid, {"phase": "rejected", "request": text[:500]}))
                 continue
+            gone = self._gone(spec)
+            if spec.TARGETED and spec.targets and len(gone) == len(spec.targets):
+                # it would act on no UAV (a review: "took", and a report entry like any)
+                self.emit(t, "fault", -1, "live fault rejected: "
+                          + ", ".join(f"agent {i} is {self._why_gone(i)}" for i in gone)
+                          + "; a fault on it acts on no UAV",
+                          _answering(rid, {"phase": "rejected", "request": text[:500]}))
+                continue
             if rid is not None:
                 self._request_ids[spec.fault_id] = rid
             self.schedule.add(spec)
@@ -159,6 +180,8 @@ class WorldFaults:
         """The live requests that came after the last frame began: rejected, each said in
         an event (a review: they were dropped without a word, and the CLI had said
         "sent"). Called before the summary. Returns how many."""
+        with self._lock:
+            self._ended_t = t  # from now on request() rejects at once
         n = 0
         while True:
             try:
@@ -166,14 +189,27 @@ class WorldFaults:
             except queue.Empty:
                 return n
             n += 1
-            self.emit(t, "fault", -1, "live fault rejected: the run had ended (its last "
-                      "frame had begun)", _answering(rid, {"phase": "rejected",
-                                                          "request": text[:500]}))
+            self._reject_ended(t, text, rid)
 
-    def _announce(self, spec: Fault, phase: str, k: int, t: float, text: str) -> None:
+    def _reject_ended(self, t: float, text: str, rid: str | None) -> None:
+        self.emit(t, "fault", -1, "live fault rejected: the run had ended (its last frame "
+                  "had begun)", _answering(rid, {"phase": "rejected", "request": text[:500]}))
+
+    def _gone(self, spec: Fault) -> list[int]:
+        """``spec``'s targets that are gone (lost, or their bodies out of the world)."""
+        return [i for i in spec.targets if i in self.lost or not self.model.alive[i]]
+
+    def _why_gone(self, agent: int) -> str:
+        return f"lost ({self.lost[agent]})" if agent in self.lost else "out of the world"
+
+    def _announce(self, spec: Fault, phase: str, k: int, t: float, text: str,
+                  gone: Sequence[int] = ()) -> None:
+        """``gone``: the start's targets that were gone before it (:meth:`_gone`)."""
         data = event_data(spec, phase, k, t)
         if phase == "start":
             data = _answering(self._request_ids.pop(spec.fault_id, None), data)
+            if gone and spec.TARGETED:  # the report says it acted on none of these (a
+                data = {**data, "gone": list(gone)}  # review: an entry as any other's)
         for agent in spec.targets if spec.TARGETED else (-1,):
             self.emit(t, "fault", agent, text, data)
 
@@ -217,7 +253,8 @@ class WorldFaults:
             for i in spec.targets:
                 self.gust[i] += spec.velocity_mps
         spec.world_start(self, live, k, t)  # a plugin kind's own start (else nothing)
-        self._announce(spec, "start", k, t, f"fault {spec.fault_id}: {spec.describe()}")
+        self._announce(spec, "start", k, t, f"fault {spec.fault_id}: {spec.describe()}",
+                       [i for i in spec.targets if i not in live])
         if isinstance(spec, Crash):
             for i in live:
                 self.emit(t, "lost", i, f"agent {i} lost (crash fault {spec.fault_id})", {})
@@ -285,6 +322,8 @@ class WorldFaults:
             if _clock.monotonic() > deadline:
                 break
             self.stop.wait(0.01)
+        if self.stop.is_set():  # stopped while it waited (SIGINT/SIGTERM): the run ends
+            return  # here, down, not lost (a review: "no new process within ...")
         with self._lock:
             self._rejoin_after.pop(agent, None)
         self.lost[agent] = "did not restart"
