@@ -45,7 +45,21 @@ def test_live_netem_set_partition_shows_in_stats_and_mcap(tmp_path: Path, run_id
                          "--run-id", run_id, "--connect", endpoint, "--quiet", "--json",
                          "--clock", "realtime", "--duration", "12", "--set", "run.hover_s=2"),
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(7.0)
+        # 4 s into the run by its clock (a fixed 7 s of wall was still its start-up on a
+        # loaded machine: "no netem of that run is alive")
+        from emulator import bus
+        from emulator.keys import Keys
+        from emulator.protocol import Clock
+        now: list[float] = []
+        with bus.open_client(endpoint) as session:
+            sub = session.declare_subscriber(Keys(run_id).clock, lambda s: now.append(
+                Clock.decode(s.payload.to_bytes()).t))
+            deadline = time.monotonic() + 90
+            while (not now or now[-1] < 4.0) and time.monotonic() < deadline:
+                assert run.poll() is None, run.communicate()[1][-2000:]
+                time.sleep(0.05)
+            sub.undeclare()
+        assert now and now[-1] >= 4.0, "the run did not reach 4 s"
         bogus = subprocess.run(swarmemu_cmd("netem", "set", "bogus_key=3", "--run", run_id,
                                             "--connect", endpoint),
                                cwd=ROOT, capture_output=True, text=True, timeout=30)

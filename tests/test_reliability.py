@@ -1287,16 +1287,21 @@ def test_ctrl_c_while_waiting_for_the_router_is_a_stop(tmp_path: Path, role: str
     saying how long it waited; a recorder leaves no log behind."""
     out = tmp_path / "run.mcap"
     extra = ["--out", str(out)] if role == "record" else ["--id", "0"]
-    proc = subprocess.Popen(swarmemu_cmd(role, "--run", "wait-stop", "--connect",
-                                         f"tcp/127.0.0.1:{_free_port()}", "--set",
-                                         "run.connect_timeout_s=60", *extra),
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = tmp_path / "stderr.log"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(swarmemu_cmd(role, "--run", "wait-stop", "--connect",
+                                             f"tcp/127.0.0.1:{_free_port()}", "--set",
+                                             "run.connect_timeout_s=60", *extra),
+                                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=fh, text=True)
+    # once it says it waits for the router (a fixed 1.5 s after Zenoh loaded was still its
+    # imports on a loaded machine: a stop then exits 130 with nothing to say)
     deadline = time.monotonic() + 60.0
-    while time.monotonic() < deadline and not _loading_zenoh(proc.pid):
+    while time.monotonic() < deadline and "waiting for the Zenoh router" not in log.read_text():
+        assert proc.poll() is None, log.read_text()[-2000:]
         time.sleep(0.05)
-    time.sleep(1.5)  # past its imports, waiting for the router
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    proc.wait(timeout=60)
+    err = log.read_text()
     assert proc.returncode == 130, err[-2000:]
     assert "stopped while waiting for the Zenoh router" in err and "Traceback" not in err
     assert not out.exists()

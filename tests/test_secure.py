@@ -425,8 +425,8 @@ def test_a_router_until_done_ends_only_on_the_worlds_own_summary(tmp_path: Path)
     summary = Summary(t=1.0, wall_s=1.0, frames=11, lost=(), lost_why=(), invalid=0,
                       contacts=0, completed=True).encode()
     try:
-        time.sleep(1.5)
-        with zenoh.open(bus.client_config(endpoint)) as session:
+        # retried until the router listens (a fixed 1.5 s was short on a loaded machine)
+        with bus.open_client(endpoint, timeout_s=30.0) as session:
             key = Keys(run_id).summary
             session.put(key, b"x")  # garbage
             session.put(key, summary)  # well formed, not signed by the run
