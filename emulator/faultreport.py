@@ -11,7 +11,8 @@ Definitions (docs/faults.md):
   that does not end);
 - ``recovered``: psi back to >= 0.9 x order_before and held for 10 s, counted from
   the fault's end (its start for a crash or a fault without end); ``recovery_s`` is
-  the time from that reference to the first sample of the held stretch;
+  the time from that reference to the first sample of the held stretch; None (not
+  judged) when the run ends before one hold fits after the reference;
 - ``order_after``: mean psi over the 10 s up to ``t_after`` = reference + 30 s (or the
   run's last sample);
 - ``groups_after``: connected groups (links within D_p) at ``t_after``;
@@ -66,10 +67,12 @@ def fault_entries(fault_events: Sequence[Mapping[str, Any]],
                   and p is not None]
         recovered: bool | None = None
         recovery_s: float | None = None
-        if before is not None:
+        series = [(t, p) for t, p in order if t >= ref - 1e-9]
+        # the run ends before one hold could fit after the reference time: not judged,
+        # null (a review: "did not recover" of a run that ended 5 s after the fault)
+        if before is not None and series and series[-1][0] >= ref + HOLD_S - 1e-9:
             recovered = False
             level = RECOVER_FRACTION * before
-            series = [(t, p) for t, p in order if t >= ref - 1e-9]
             for i, (t0, _) in enumerate(series):
                 held = [p for t, p in series[i:] if t <= t0 + HOLD_S + 1e-9]
                 if series[-1][0] < t0 + HOLD_S - 1e-9:

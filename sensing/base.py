@@ -59,6 +59,9 @@ class SensingMode(ABC):
 
     #: Agents broadcast their pose on the radio, relayed by netem.
     uses_radio: ClassVar[bool]
+    #: The world's UVDAR sensor model senses for it: the ``[uvdar]`` keys mean something
+    #: (an experiment refuses a [grid] or variant over them in a cell without UVDAR).
+    uses_uvdar: ClassVar[bool] = False
 
     @abstractmethod
     def world_sensor(self, scenario: Scenario, ids: Sequence[int],

@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 
 class UvdarSensing(SensingMode):
     uses_radio = False
+    uses_uvdar = True
 
     def world_sensor(self, scenario: Scenario, ids: Sequence[int],
                      rng: np.random.Generator) -> WorldSensor | None:

@@ -935,3 +935,125 @@ def test_a_one_uav_cell_says_its_order_is_trivial(tmp_path: Path) -> None:
     assert "| c02_n=3_loss=0 | 3 | 0.0 | 2/2 | 0/2 (0%) |" in md
     assert ("One UAV: c00_n=1_loss=0, c01_n=1_loss=0.5 (its order is 1 by definition, one "
             "heading, so mu >= success_mu there says nothing about flocking)") in md
+
+
+# --- review A (25 Dec): what an experiment file says, it does ------------------------------------
+@pytest.mark.parametrize(("body", "message"), [
+    # A1: the same scenario once resolved (a fault's defaults written out; 1 and [1])
+    ('[grid]\nfaults = [[{at_s=20.0, kind="crash", target=1}], '
+     '[{at_s=20, kind="crash", target=[1], duration_s=0.0}]]\n',
+     "cell c01_faults=crash-20-0-1-"),
+    ('[[variants]]\nname = "a"\n"network.loss" = 0.1\n[[variants]]\nname = "b"\n'
+     '"network.loss" = 0.1\n', "cell c01_b: the same scenario as cell c00_a once resolved"),
+    # A8: a [uvdar] key in a cell without UVDAR: the same run under two labels
+    ('[grid]\n"uvdar.pixel_noise_px" = [1.0, 5.0]\n',
+     "cell uvdar.pixel_noise_px=1: uvdar.pixel_noise_px would do nothing: sensing.mode = "
+     "'exchange' has no UVDAR"),
+])
+def test_cells_that_would_repeat_one_run_are_refused(tmp_path: Path, body: str,
+                                                     message: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        spec.load(write(tmp_path, body))
+    assert message in str(e.value), str(e.value)
+
+
+def test_distinct_cells_and_uvdar_keys_in_uvdar_cells_still_load(tmp_path: Path) -> None:
+    exp = spec.load(write(tmp_path, '[grid]\n"sensing.mode" = ["uvdar"]\n'
+                                    '"uvdar.pixel_noise_px" = [1.0, 5.0]\n'))
+    assert len(exp.cells) == 2
+    # a random target and a fixed one that the scenario's seed draws alike are not the
+    # same cell when another seed draws otherwise (seed 4: agent 0); with seeds 1-3 every
+    # run draws agent 2, and the two cells would be the same three runs
+    grid = ('[grid]\nfaults = [[{at_s=20.0, kind="crash", target="random"}], '
+            '[{at_s=20.0, kind="crash", target=2}]]\n')
+    assert len(spec.load(write(tmp_path, 'seeds = "1-4"\n' + grid)).cells) == 2
+    with pytest.raises(ConfigError, match=r"cell c01_faults=crash-20-0-2-.*: the same scenario"):
+        spec.load(write(tmp_path, 'seeds = "1-3"\n' + grid))
+
+
+def test_an_error_of_the_scenario_file_is_the_files_not_an_overrides(tmp_path: Path) -> None:
+    """A3: an out-of-range value in the scenario file was blamed on the first [grid] value
+    or [experiment.set] key (or "[experiment.set]" in a file without one)."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text(Path(SCENARIO).read_text().replace("rate_hz = 2.0", "rate_hz = 2.0\nloss = 1.5"))
+    for body in ('[grid]\n"network.delay_s" = [0.0, 1.0]\n', '[experiment.set]\n"swarm.n" = 3\n', ""):
+        (tmp_path / "e.toml").write_text(f'[experiment]\nscenario = "{bad}"\n' + body)
+        with pytest.raises(ConfigError) as e:
+            spec.load(tmp_path / "e.toml")
+        assert str(e.value) == (f"experiment.scenario {bad}: network.loss: 1.5 is out of range; "
+                                "accepted [0.0, 1.0]"), str(e.value)
+
+
+def test_files_that_cannot_be_read_are_one_line_errors(tmp_path: Path) -> None:
+    """A6: an experiment file that is a folder or not UTF-8, a scenario not UTF-8."""
+    with pytest.raises(ConfigError, match=r"experiment file .*: cannot read it: Is a directory"):
+        spec.load(tmp_path)
+    (tmp_path / "g.toml").write_bytes(b"\xff\xfe")
+    with pytest.raises(ConfigError, match=r"g.toml: not valid TOML: not UTF-8 text"):
+        spec.load(tmp_path / "g.toml")
+    (tmp_path / "sc.toml").write_bytes(b"\xff\xfe")
+    (tmp_path / "e.toml").write_text(f'[experiment]\nscenario = "{tmp_path / "sc.toml"}"\n')
+    with pytest.raises(ConfigError, match=r"sc.toml: not a valid scenario file: not UTF-8 text"):
+        spec.load(tmp_path / "e.toml")
+
+
+def test_texts_that_a_folder_name_would_make_alike_are_named_apart(tmp_path: Path) -> None:
+    """A7: "x y" and "xy" (and "a/b", "ab") named two cells `name=xy`."""
+    exp = spec.load(write(tmp_path, '[grid]\n"run.name" = ["x y", "xy", "a/b", "ab"]\n'))
+    names = [c.name for c in exp.cells]
+    assert names[1] == "c01_name=xy" and names[3] == "c03_name=ab", names
+    assert names[0].startswith("c00_name=xy-") and names[2].startswith("c02_name=ab-"), names
+    assert len({n.split("_", 1)[1] for n in names}) == 4
+
+
+def test_a_cross_key_error_is_not_said_to_depend_on_the_seed(tmp_path: Path) -> None:
+    """A9: a cell every seed refuses alike said "(refused with the scenario's seed 1 and
+    with each of seeds 2-10 of the experiment too)", sending the user to the seeds."""
+    with pytest.raises(ConfigError) as e:
+        spec.load(write(tmp_path, '[grid]\n"sensing.mode" = ["exchange", "uvdar"]\n'
+                                  '"network.loss" = [0.0, 0.5]\n'))
+    assert "network.loss: 0.5 would do nothing" in str(e.value)
+    assert "refused with the scenario's seed" not in str(e.value), str(e.value)
+
+
+def test_one_run_gives_no_ci_and_a_cell_with_no_run_names_no_seed() -> None:
+    """A4: one value gave the "CI" [x, x]; A5: a cell whose runs all failed said "seeds
+    without success: none"."""
+    d = describe([0.593], rng_for(0, "c", "m"))
+    assert (d.n, d.median, d.ci_low, d.ci_high) == (1, 0.593, None, None)
+    assert describe([0.5, 0.7], rng_for(0, "c", "m")).ci_low is not None
+    cell = {"cell": "c00", "variant": None, "grid": {}, "runs": 2, "ok": 0, "failed": 2, "not_run": 0,
+            "seeds_failed": [1, 2], "success_mu": 0.9,
+            "success": 0, "success_rate": None, "seeds_no_success": [], "fidelity": {},
+            "n_uavs": 4, "metrics": {"order_steady_state": describe([], rng_for(0, "c", "m"))
+                                     .to_dict()}}
+    one = {**cell, "cell": "c01", "ok": 1, "failed": 1, "success": 1, "success_rate": 1.0,
+           "metrics": {"order_steady_state": d.to_dict()}}
+    text = tables.summary_markdown([cell, one], {"name": "e"}, ["order_steady_state"], [], False)
+    rows = [line for line in text.splitlines() if line.startswith("| c0")]
+    assert rows[0].endswith("| - | - |"), rows[0]  # no metric, no seed to name
+    assert rows[1].endswith("| 0.593 [0.593, 0.593] (one run: no CI) | none |"), rows[1]
+
+
+def test_a_resume_on_a_damaged_header_is_a_one_line_error(tmp_path: Path) -> None:
+    """A2: --resume on an OUT whose experiment.json is broken or not an object was a
+    traceback."""
+    exp_file = write(tmp_path, 'seeds = [1]\n')
+    out = tmp_path / "out"
+    out.mkdir()
+    for text in ("{broken", "[1]"):
+        (out / "experiment.json").write_text(text)
+        with pytest.raises(ConfigError, match=r"--out .*: its experiment.json is not readable"):
+            runner.run(runner.Options(file=exp_file, out=out, resume=True, engine="inprocess",
+                                      show="quiet"))
+
+
+def test_a_scheduler_is_checked_and_only_taken_with_dask() -> None:
+    """A11 (a review: a local run recorded `--scheduler` as used; `--scheduler bogus` was a
+    24-frame traceback after experiment.json was written)."""
+    with pytest.raises(ConfigError, match=r"--scheduler: only with --executor dask"):
+        executors.make_executor("local", 2, "tcp://h:8786", False)
+    with pytest.raises(ConfigError, match=r"--scheduler: 'bogus' is not a Dask scheduler address"):
+        executors.make_executor("dask", 2, "bogus", False)
+    assert isinstance(executors.make_executor("dask", 2, "tcp://10.0.0.5:8786", False),
+                      executors.DaskExecutor)

@@ -217,6 +217,20 @@ def test_fault_entry_numbers() -> None:
     assert (early["order_before"], early["order_before_samples"]) == (1.0, 3)
 
 
+def test_recovery_is_not_judged_when_the_run_ends_before_one_hold_fits() -> None:
+    """Review A10: a freeze ending 5 s before the run's end read `recovered: false`, and
+    experiments tabulated it as a failure to recover. Too short to tell is null; long
+    enough and not back is false."""
+    order = [(float(t), 1.0 if t < 20 else 0.5) for t in range(0, 40)]
+    events = [{"fault": 0, "phase": "start", "kind": "freeze", "targets": [1], "t": 20.0},
+              {"fault": 0, "phase": "end", "kind": "freeze", "targets": [1], "t": 34.0},
+              {"fault": 1, "phase": "start", "kind": "freeze", "targets": [2], "t": 20.0},
+              {"fault": 1, "phase": "end", "kind": "freeze", "targets": [2], "t": 25.0}]
+    short, long = fault_entries(events, order, [], [], [], last_t=39.0)
+    assert (short["recovered"], short["recovery_s"]) == (None, None)  # 5 s left, hold 10 s
+    assert (long["recovered"], long["recovery_s"]) == (False, None)  # 14 s left, not back
+
+
 def test_a_fault_that_outlasts_the_run_is_told_from_one_until_the_end() -> None:
     """A review: a freeze at 35 s for 100 s in a 40 s run read `end_s: null`, as one
     asked to last until the end does; `duration_s` tells them apart."""

@@ -19,6 +19,7 @@ import concurrent.futures as cf
 import ctypes
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -235,6 +236,10 @@ class DaskExecutor(Executor):
     def __init__(self, scheduler: str, jobs: int | None) -> None:
         if not scheduler:
             raise ConfigError("--scheduler: required with --executor dask (e.g. tcp://HOST:8786)")
+        if not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://[^\s:/]+(:\d{1,5})?/?|[^\s:/]+:\d{1,5}",
+                            scheduler):  # before anything is written (a review: a traceback)
+            raise ConfigError(f"--scheduler: {scheduler!r} is not a Dask scheduler address; "
+                              "accepted: tcp://HOST:PORT (e.g. tcp://10.0.0.5:8786)")
         self.scheduler = scheduler
         self.jobs = jobs
 
@@ -247,7 +252,7 @@ class DaskExecutor(Executor):
                                 "pip install 'swarmemu[dask]'") from e
         try:
             client = Client(self.scheduler, timeout=20, set_as_default=False)
-        except OSError as e:
+        except (OSError, ValueError) as e:
             raise EmulatorError(f"--scheduler {self.scheduler}: no Dask scheduler answered ({e})") from e
         name = f"swarmemu-stop-{os.getpid()}-{time.monotonic_ns()}"
         event = Event(name, client=client)
@@ -321,6 +326,9 @@ EXECUTORS = {"local": "a pool of --jobs runs on this machine",
 
 def make_executor(name: str, jobs: int, scheduler: str | None, jobs_given: bool) -> Executor:
     if name == "local":
+        if scheduler:  # (a review: taken silently, and recorded in the sessions as used)
+            raise ConfigError("--scheduler: only with --executor dask (the local executor "
+                              "runs on this machine)")
         return LocalExecutor(jobs)
     if name == "dask":
         return DaskExecutor(scheduler or "", jobs if jobs_given else None)

@@ -140,10 +140,11 @@ def heatmap_title(exp: Experiment, cells: Sequence[Mapping[str, Any]], variant: 
     n = len(exp.seeds)
     oks = [int(c["ok"]) for c in cells] or [0]
     lo, hi = min(oks), max(oks)
+    seeds = f"{n} seed{'s' if n != 1 else ''} per cell"
     if lo == hi == n:
-        what = f"{n} seeds per cell"
+        what = seeds
     else:
-        what = (f"{lo}" if lo == hi else f"{lo}-{hi}") + f" of {n} seeds per cell completed"
+        what = (f"{lo}" if lo == hi else f"{lo}-{hi}") + f" of {seeds} completed"
         what += " (n in each square)" if lo != hi else ""
     return f"{exp.name}" + (f" [{variant}]" if variant else "") + f": {what}"
 

@@ -156,7 +156,8 @@ class ProgressView:
     def start(self) -> None:
         if self.show != "bar":
             if self.show == "lines":
-                print(f"swarmemu experiment: {self.label}: {self.total} runs to do", flush=True)
+                print(f"swarmemu experiment: {self.label}: {self.total} "
+                      f"run{'s' if self.total != 1 else ''} to do", flush=True)
             return
         from rich.console import Console
         from rich.progress import (
@@ -318,7 +319,17 @@ def _run_locked(opts: Options, exp: spec.Experiment, out: Path, jobs: int,
         if not opts.resume:
             raise ConfigError(f"--out {out}: already holds an experiment; pass --resume to go on "
                               "with it, or choose another --out")
-        previous = json.loads(header_file.read_text())
+        try:
+            previous = json.loads(header_file.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            previous = e  # type: ignore[assignment]
+        if not isinstance(previous, dict):  # (a review: a traceback)
+            why = (f"{type(previous).__name__}: {str(previous)[:200]}"
+                   if isinstance(previous, Exception) else f"a JSON {type(previous).__name__}, "
+                   "not an object")
+            raise ConfigError(f"--out {out}: its experiment.json is not readable ({why}); "
+                              "--resume needs the header a run of the experiment wrote: "
+                              "choose another --out")
         if "name" in previous and previous["name"] != exp.name:
             # a review: another experiment's file was taken silently, its header replaced
             # and the old cells' folders left beside the new ones
@@ -514,6 +525,8 @@ def _clocks(exp: spec.Experiment) -> str:
 
 
 def _seeds_text(seeds: tuple[int, ...]) -> str:
+    if len(seeds) == 1:
+        return f"{seeds[0]} (1)"
     if list(seeds) == list(range(seeds[0], seeds[0] + len(seeds))):
         return f"{seeds[0]}-{seeds[-1]} ({len(seeds)})"
     return ", ".join(map(str, seeds)) + f" ({len(seeds)})"

@@ -251,6 +251,9 @@ def _read_scenario(path: Path) -> dict[str, Any]:
         text = path.read_text()
     except OSError as e:
         raise ConfigError(f"experiment.scenario: cannot read {path}: {e.strerror}") from e
+    except UnicodeDecodeError as e:  # (a review: a traceback)
+        raise ConfigError(f"{path}: not a valid scenario file: not UTF-8 text ({e.reason} at "
+                          f"byte {e.start})") from e
     try:
         return dict(json.loads(text) if path.suffix == ".json" else tomllib.loads(text))
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
@@ -336,7 +339,15 @@ def name_value(value: Any) -> str:
     a text over 40 characters) as its scalars shortened to 24 characters and 6 hex digits
     of a hash of the value (``crash-3-0-1-3cf4b0``), so distinct values never read alike."""
     if not isinstance(value, (list, dict)):
-        return _fmt(value)
+        text = _fmt(value)
+        kept = _NAME_DROPS.sub("", text)
+        if isinstance(value, str) and (kept != text or len(text) > _EXACT_MAX):
+            # a text whose folder name would drop characters ("x y" and "xy" read alike: a
+            # review): shortened and hashed, as an inexact list is
+            digest = hashlib.sha1(value_key(value).encode()).hexdigest()[:6]
+            hint = kept[:_HINT_MAX].rstrip("-+.")
+            return f"{hint}-{digest}" if hint else digest
+        return text
     if not value:
         return "none"
     exact = _exact(value)
@@ -355,8 +366,12 @@ def cell_name(index: int, variant: str | None, grid: Sequence[tuple[str, Any]],
     short = {k: (s if last.count(s) == 1 else k) for k, s in zip(grid_keys, last, strict=True)}
     parts = [f"c{index:02d}"] + ([variant] if variant else [])
     parts += [f"{short[k]}={name_value(v)}" for k, v in grid]
-    name = re.sub(r"[^A-Za-z0-9_.=+-]", "", "_".join(parts))
+    name = _NAME_DROPS.sub("", "_".join(parts))
     return name[:120]
+
+
+#: what a cell's folder name cannot hold
+_NAME_DROPS = re.compile(r"[^A-Za-z0-9_.=+-]")
 
 
 def load(path: str | Path, clock: str | None = None, seeds: str | None = None,
@@ -369,6 +384,12 @@ def load(path: str | Path, clock: str | None = None, seeds: str | None = None,
         doc = tomllib.loads(exp_file.read_text())
     except FileNotFoundError as e:
         raise ConfigError(f"experiment file not found: {exp_file}") from e
+    except OSError as e:  # a directory, no permission (a review: a traceback)
+        raise ConfigError(f"experiment file {exp_file}: cannot read it: "
+                          f"{e.strerror or type(e).__name__}") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{exp_file}: not valid TOML: not UTF-8 text ({e.reason} at byte "
+                          f"{e.start})") from e
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{exp_file}: not valid TOML: {e}") from e
     except RecursionError:
@@ -394,6 +415,10 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
         raise ConfigError("experiment.scenario: missing; the scenario file every run starts from")
     scenario_file = _resolve_scenario_path(ex["scenario"], exp_file)
     base = _read_scenario(scenario_file)
+    try:  # each of its keys alone first: its own error is the file's, not an override's
+        config.from_dict(base, cross=False)  # (a review: blamed on [grid] "...")[0])
+    except ConfigError as e:
+        raise ConfigError(f"experiment.scenario {scenario_file}: {e}") from e
     name = ex.get("name", exp_file.stem)
     if not isinstance(name, str) or not _NAME.match(name):
         raise ConfigError("experiment.name: expected 1-40 characters of A-Z a-z 0-9 _ . -, the "
@@ -493,6 +518,7 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
                                         + [f"{k}={_fmt(v)}" for k, v in zip(keys, combo, strict=True)])
             scenario = _validate_cell(base, overrides, where if keys or vname else "[experiment.set]",
                                       seeds)
+            _cell_uses(scenario, [*keys, *(k for k, _ in vov)], where)
             typed = scenario.to_dict()
             resolved = tuple((k, _as_cell_shows(k, _lookup(typed, k), v))
                              for k, v in zip(keys, combo, strict=True))
@@ -500,11 +526,58 @@ def from_document(doc: Mapping[str, Any], exp_file: Path, clock: str | None = No
                               tuple(overrides), scenario, base))
             if progress is not None:
                 progress(len(cells), n_cells)
+    _distinct(cells, base, seeds)
     return Experiment(
         file=exp_file.resolve(), name=name, scenario_file=scenario_file, seeds=seeds, jobs=jobs,
         metrics=metrics, success_mu=success_mu, run_timeout_s=timeout,
         bootstrap_resamples=resamples, bootstrap_seed=boot_seed, fixed=tuple(fixed),
         grid=tuple(grid), variants=tuple(variants), cells=tuple(cells), raw=doc)
+
+
+def _cell_uses(scenario: Scenario, keys: Sequence[str], where: str) -> None:
+    """A [grid] or variant key of ``[uvdar]`` in a cell whose sensing has no UVDAR would
+    do nothing: cells under different labels, the same run (a review: uvdar.pixel_noise_px
+    x uvdar.cameras on the exchange scenario, four copies of one run). ``[network]`` keys
+    without the radio are refused by the scenario's own check."""
+    from sensing import sensing_mode
+
+    if sensing_mode(scenario).uses_uvdar:
+        return
+    for key in keys:
+        if key.startswith("uvdar."):
+            raise ConfigError(f"{where}: {key} would do nothing: sensing.mode = "
+                              f"{scenario.sensing.mode!r} has no UVDAR; accepted: a key this "
+                              "cell senses with, or sensing.mode = 'uvdar' in it")
+
+
+def _distinct(cells: Sequence[Cell], base: Mapping[str, Any], seeds: Sequence[int]) -> None:
+    """No two cells the same scenario once resolved (a fault's defaults written out,
+    ``target = 1`` and ``[1]``; two variants that set the same): twice the runs, two
+    labels for one result (a review). A pair equal with the scenario's seed is compared
+    with the experiment's other seeds too (a ``target = "random"`` is drawn per seed):
+    refused only when every run of one would repeat the other's."""
+    seen: dict[str, Cell] = {}
+    for cell in cells:
+        key = value_key(cell.scenario.to_dict())
+        other = seen.get(key)
+        if other is None:
+            seen[key] = cell
+            continue
+        if any(_differ_with_seed(base, other, cell, seed)
+               for seed in [s for s in seeds if s != cell.scenario.run.seed][:SEEDS_TRIED_MAX]):
+            continue
+        raise ConfigError(f"cell {cell.name}: the same scenario as cell {other.name} once "
+                          "resolved (defaults filled in, a target and [target] alike), so its "
+                          "runs would repeat that cell's; accepted: cells that differ")
+
+
+def _differ_with_seed(base: Mapping[str, Any], a: Cell, b: Cell, seed: int) -> bool:
+    try:
+        one, two = (value_key(config.from_dict(with_overrides(
+            base, [*c.overrides, ("run.seed", seed)])).to_dict()) for c in (a, b))
+    except ConfigError:
+        return True  # that seed refuses one of them: they are not the same run
+    return one != two
 
 
 #: a cell the scenario's own seed refuses is tried with this many of the experiment's seeds
@@ -522,12 +595,16 @@ def _validate_cell(base: Mapping[str, Any], overrides: Sequence[tuple[str, Any]]
         return _validate(base, overrides, where)
     except ConfigError as first:
         own = with_overrides(base, overrides).get("run", {}).get("seed")
-        for seed in [s for s in seeds if s != own][:SEEDS_TRIED_MAX]:
+        tried = [s for s in seeds if s != own][:SEEDS_TRIED_MAX]
+        for n, seed in enumerate(tried):
             try:
                 return config.from_dict(with_overrides(base, [*overrides, ("run.seed", seed)]))
-            except ConfigError:
+            except ConfigError as e:
+                # the same error with another seed: not the seed's draw, said plainly (a
+                # review: "refused with ... each of seeds 2-10 too" of a cross-key error)
+                if n == 0 and str(e) == str(first).removeprefix(f"{where}: "):
+                    raise first from None
                 continue
-        tried = [s for s in seeds if s != own][:SEEDS_TRIED_MAX]
         if not tried:
             raise
         raise ConfigError(f"{first} (refused with the scenario's seed {own} and with "

@@ -55,6 +55,8 @@ def describe(values: Sequence[float | int | None], rng: np.random.Generator,
     if not x:
         return Distribution(0, None, None, None, None, None)
     q1, med, q3 = (float(v) for v in np.percentile(x, [25, 50, 75]))
+    if len(x) == 1:  # one value gives no interval (a review: [0.593, 0.593] read as certainty)
+        return Distribution(1, med, q1, q3, None, None)
     lo, hi = bootstrap_median_ci(x, rng, resamples)
     return Distribution(len(x), med, q1, q3, lo, hi)
 

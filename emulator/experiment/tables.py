@@ -68,7 +68,7 @@ METRICS: dict[str, tuple[Callable[[Mapping[str, Any]], Any], str]] = {
     "fault_order_before": (_fault("order_before"), "first fault: mean psi over the 10 s before it"),
     "fault_order_min": (_fault("order_min"), "first fault: min psi from its start to 30 s after its end"),
     "fault_order_after": (_fault("order_after"), "first fault: mean psi over the 10 s up to 30 s after it"),
-    "fault_recovered": (_fault("recovered"), "first fault: psi back to 0.9 x before and held 10 s (1 yes, 0 no)"),
+    "fault_recovered": (_fault("recovered"), "first fault: psi back to 0.9 x before and held 10 s (1 yes, 0 no, empty: the run ended too soon to tell)"),
     "fault_recovery_s": (_fault("recovery_s"), "first fault: time to that recovery"),
     "fault_groups_after": (_fault("groups_after"), "first fault: groups 30 s after it"),
 }
@@ -277,9 +277,10 @@ def summary_markdown(summary: Sequence[Mapping[str, Any]], header: Mapping[str, 
                 cells.append("-")
             else:
                 lo, hi = d["ci95"]
-                cells.append(f"{_num(d['median'])} [{_num(d['q1'])}, {_num(d['q3'])}] "
-                             f"({_num(lo)}-{_num(hi)})")
-        cells.append(_seed_list(c["seeds_no_success"]))
+                ci = "(one run: no CI)" if lo is None or hi is None else f"({_num(lo)}-{_num(hi)})"
+                cells.append(f"{_num(d['median'])} [{_num(d['q1'])}, {_num(d['q3'])}] {ci}")
+        # no run completed: no seed to name (a review: "none" read as every seed flocked)
+        cells.append(_seed_list(c["seeds_no_success"]) if c["ok"] else "-")
         lines.append("| " + " | ".join(cells) + " |")
     failed = [(c["cell"], s) for c in summary for s in c["seeds_failed"]]
     if failed:
