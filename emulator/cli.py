@@ -112,7 +112,7 @@ def _process_args(p: argparse.ArgumentParser) -> None:
 
 
 def check_endpoints(args: argparse.Namespace) -> None:
-    for option in ("connect", "listen", "peer", "check"):
+    for option in ("connect", "listen", "peer", "check", "endpoint"):
         value = getattr(args, option, None)
         for one in ([value] if isinstance(value, str) else value or []):
             bus.check_endpoint(one, f"--{option}")
@@ -598,7 +598,11 @@ def _dispatch(args: argparse.Namespace) -> int:
             removed = secure.clear(args.out)
             print(f"swarmemu secrets: not secure; {removed} old files removed from {args.out}")
             return 0
-        written = secure.write(args.out, check_run_id(args.run), scenario.swarm.n, args.endpoint)
+        from emulator.launcher import writable_folder
+
+        run_id = check_run_id(args.run)
+        writable_folder(args.out)  # (a review: a file there was a traceback)
+        written = secure.write(args.out, run_id, scenario.swarm.n, args.endpoint)
         print(f"swarmemu secrets: credentials for {len(written.roles)} roles in {args.out} "
               "(files 0600)")
         return 0
@@ -692,6 +696,10 @@ def _dispatch(args: argparse.Namespace) -> int:
                 return 1
             print(f"swarmemu router --check: router {zid} answers at {args.check}", flush=True)
             return 0
+        if args.until_done:  # before it listens (a review: "listening", then the error)
+            from emulator.keys import check_run_id
+
+            check_run_id(args.until_done, "--until-done")
         stop = stop_event()
         setup_logging("router")
         listen = args.listen or [bus.DEFAULT_ENDPOINT]
@@ -724,8 +732,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         # a router has no end of its own: stopped by a signal, unless --until-done saw it
         return 0 if args.until_done and not stop.is_set() else 130
     if cmd == "report":
+        from emulator.launcher import writable_folder
         from emulator.report import report_from_mcap, write_outputs, written_by_a_run
 
+        if args.out is not None:  # before the log is read
+            writable_folder(args.out)
         report, builder = report_from_mcap(args.mcap)
         out = args.out or args.mcap.parent
         # the run's own report.json holds what the log cannot (a failure, an interrupt, the
@@ -831,6 +842,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         return server.main(scenario, args.run, args.connect, roles, stop)
     if cmd == "agent":
         from agent import node
+
+        if args.id is not None and not 0 <= args.id < scenario.swarm.n:
+            # the world takes ids below swarm.n only (a review: waited for ever, "is the
+            # run up?")
+            raise ConfigError(f"--id {args.id}: out of range; accepted [0, "
+                              f"{scenario.swarm.n - 1}] (swarm.n = {scenario.swarm.n})")
 
         return node.main(scenario, args.run, args.connect, args.id, stop)
     if cmd == "netem":

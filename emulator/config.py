@@ -279,7 +279,8 @@ class UvdarConfig(_Typed):
 @dataclass(frozen=True)
 class WorldConfig(_Typed):
     obstacles: tuple[Obstacle, ...] = _f([], "list of {circle=[x, y, r]} or "
-                                         "{polygon=[[x, y], ...]}", parse=parse_obstacles)
+                                         "{polygon=[[x, y], ...]} (3 to 500 points)",
+                                         parse=parse_obstacles)
     wind_mps: list = _f([0.0, 0.0], "constant wind velocity [x, y] (the range is each "
                         "component's)", unit="m/s", lo=-WIND_MAX_MPS, hi=WIND_MAX_MPS)
 
@@ -468,10 +469,18 @@ def _network_used(s: Scenario) -> None:
         value = getattr(s.network, f.name)
         if value != getattr(default, f.name):
             raise ConfigError(
-                f"network.{f.name}: {value!r} would do nothing: sensing.mode = "
+                f"network.{f.name}: {_as_written(value)!r} would do nothing: sensing.mode = "
                 f"{s.sensing.mode!r} uses no radio (the agents broadcast no pose); accepted: "
-                f"the default {getattr(default, f.name)!r}, or a sensing mode with the radio "
-                "(exchange)")
+                f"the default {_as_written(getattr(default, f.name))!r}, or a sensing mode "
+                "with the radio (exchange)")
+
+
+def _as_written(value: Any) -> Any:
+    """A value as the scenario file writes it: tuples as lists ([[0, 1], [2, 3]], not
+    ((0, 1), (2, 3)): a review)."""
+    if isinstance(value, (tuple, list)):
+        return [_as_written(v) for v in value]
+    return value
 
 
 def _starts_clear(s: Scenario) -> None:
@@ -649,6 +658,9 @@ def load(path: str | Path | None, overrides: Sequence[str] = ()) -> Scenario:
             raise ConfigError(f"{p}: not valid {'JSON' if p.suffix == '.json' else 'TOML'}: {e}") from e
         except RecursionError:
             raise ConfigError(f"{p}: nested too deeply to be a scenario") from None
+        if not isinstance(raw, dict):  # JSON may hold a list or a text (a review: a traceback)
+            raise ConfigError(f"{p}: expected a JSON object of sections (as scenario.json "
+                              f"holds), got a JSON {type(raw).__name__}")
     return from_dict(apply_overrides(raw, overrides))
 
 

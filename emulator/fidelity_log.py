@@ -33,6 +33,11 @@ class FidelityLog:
     def __init__(self, scenario: Scenario) -> None:
         self.acc = FidelityAccumulator(promise_of(scenario))
         self.lists_rx = False  # some ref listed its receptions (logs before issue 8 do not)
+        #: the log may predate refs that list their receptions (formats 2 and 3; format 4,
+        #: 17 Dec on, always has them): only then is "no ref lists any" taken for that (a
+        #: review: a 0.1 s window whose poses came after the last step read `degraded`
+        #: with that reason, or `unknown`, by the seed). A live run's own builder: False
+        self.refs_may_omit_rx = False
         self.changed_live: set[str] = set()  # [network] keys a live `netem set` changed
 
     def netem_changed(self, keys: Any) -> None:
@@ -98,7 +103,8 @@ class FidelityLog:
         finally:
             self.acc.promise = p
         delivered = int(netem.totals.get("delivered", 0)) if netem is not None else 0
-        if out["exchange"] is not None and not self.lists_rx and delivered > 0:
+        if (out["exchange"] is not None and self.refs_may_omit_rx and not self.lists_rx
+                and delivered > 0):
             # netem delivered poses but no ref lists any: a log from before refs did
             out["exchange"] = None
             out["reasons"] = [r for r in out["reasons"] if not r.startswith(("exchange", "latency"))]

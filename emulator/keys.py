@@ -11,7 +11,7 @@ from typing import Any
 
 from emulator.errors import ConfigError
 
-_RUN_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+_RUN_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_\-]{0,63}$")
 
 # key suffix pattern -> message type name; the recorder and report use it to decode.
 _AGENT_CHANNELS = ("odom", "uvdar", "ref", "rx")
@@ -20,7 +20,8 @@ _AGENT_CHANNELS = ("odom", "uvdar", "ref", "rx")
 def check_run_id(run: str, what: str = "run id") -> str:
     """``what``: how the user gave it (``--run-id``, ``--run``), named in the error."""
     if not _RUN_ID.fullmatch(run):
-        raise ConfigError(f"{what} {run!r}: expected 1-64 characters of A-Z a-z 0-9 _ -")
+        raise ConfigError(f"{what} {run!r}: expected 1-64 characters of A-Z a-z 0-9 _ -, "
+                          "not starting with - (each process takes it as an option's value)")
     return run
 
 

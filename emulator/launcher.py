@@ -90,7 +90,7 @@ def local_endpoint(first_try: bool = True) -> str:
 
 
 RUN_OUTPUTS = ("run.mcap", "report.json", "order.png", "trajectories.png", "scenario.json",
-               "logs")
+               "logs", "secrets")  # (a review: --force left a --secure run's credentials)
 
 
 def prepare_out(out: Path, force: bool = False) -> None:
@@ -110,13 +110,22 @@ def prepare_out(out: Path, force: bool = False) -> None:
                 shutil.rmtree(target)
             elif target.exists() or target.is_symlink():
                 target.unlink()
+    writable_folder(out)
+
+
+def writable_folder(out: Path, what: str = "--out") -> None:
+    """``out`` is (made) a folder this process can write in; a one-line ConfigError if not
+    (``swarmemu run``, ``swarmemu report``: a review found the latter's a traceback, after
+    it had read the whole log)."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{what} {out}: is a file, expected a folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".swarmemu-write-test"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise ConfigError(f"--out {out}: cannot write there ({e.strerror})") from e
+        raise ConfigError(f"{what} {out}: cannot write there ({e.strerror})") from e
 
 
 def _pdeathsig() -> None:  # runs in the child between fork and exec
@@ -183,14 +192,21 @@ class Supervisor:
         for names in order:
             self.stop(names)
 
-    def wait(self, name: str, timeout_s: float) -> int | None:
+    def wait(self, name: str, timeout_s: float,
+             stop: threading.Event | None = None) -> int | None:
+        """Its exit status once it exits within ``timeout_s``, else None; ``stop``: give up
+        as soon as it is set (a Ctrl-C during the run's end)."""
         c = self.get(name)
         if c is None:
             return None
-        try:
-            return c.popen.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            return None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                return c.popen.wait(timeout=max(0.0, min(0.05 if stop is not None else
+                                                         timeout_s, deadline - time.monotonic())))
+            except subprocess.TimeoutExpired:
+                if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+                    return None
 
 
 def _signal_group(p: subprocess.Popen[bytes], sig: int) -> None:
@@ -548,7 +564,11 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                     progress.show = "lines"
                 # once the summary is in, the world is about to end: look more often
                 if stop.wait(0.02 if view.summary_seen.is_set() else 0.2):
-                    interrupted = True
+                    if not view.completed():
+                        interrupted = True
+                    # else the run is over (the world's summary says it completed): the
+                    # signal cuts its end short and interrupts nothing (a review: exit 130
+                    # or 0 by the moment, and a report both completed and interrupted)
                     break
                 with view.lock:
                     clock = view.clock
@@ -632,14 +652,16 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 # side by side: one 10 s for all but the recorder (a restart's new process
                 # that came too late to be greeted never ends on it: a review saw 10 s per
                 # such agent), then the recorder's own 10 s to finish its log
+                # (a signal meanwhile cuts these waits short: each process then gets the
+                # SIGTERM below, and the recorder finalises what it has)
                 until = time.monotonic() + 10.0
                 for c in sup.children:
                     if c.name not in ("router", "recorder"):
-                        sup.wait(c.name, max(0.0, until - time.monotonic()))
-                sup.wait("recorder", 10.0)
+                        sup.wait(c.name, max(0.0, until - time.monotonic()), stop)
+                sup.wait("recorder", 10.0, stop)
                 netem = sup.get("netem")
                 if (netem is not None and netem.popen.returncode == 0
-                        and view.completed()):
+                        and view.completed() and not stop.is_set()):
                     # it published its final statistics: have them in the report
                     view.wait_netem_final(NETEM_FINAL_S)
                 if view.completed():  # one that died once the loop had left is said too
@@ -771,7 +793,10 @@ def run(scenario: Scenario, out_dir: Path, run_id: str, connect: str | None = No
                 run = scenario.run
                 mark_incomplete(fid, report.get("sim_duration_s") or 0.0,
                                 run.hover_s + run.duration_s)
-    report["interrupted"] = interrupted
+    # stopped before its last frame: a signal that came once every frame had run (the
+    # world's summary says completed, though this view may not have read it yet) interrupted
+    # nothing (a review: exit 130 or 0 by the moment, and "completed" and "interrupted" at once)
+    report["interrupted"] = interrupted and not report.get("completed")
     report["out_dir"] = str(out_dir)
     report["router"] = endpoint
     write_outputs(report, builder, out_dir, figures=figures)

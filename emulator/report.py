@@ -290,6 +290,7 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
     except EmulatorError as e:
         raise EmulatorError(f"{path}: the scenario in its metadata is not valid: {e}") from e
     builder = ReportBuilder(scenario, run_id=meta.get("run_id", ""))
+    builder.fidelity.refs_may_omit_rx = meta.get("log_format") in ("2", "3")
     builder.invalid_logged = 0
     for topic, type_name, obj in records:
         if topic in FOXGLOVE_TOPICS:  # derived from the truth, refs and events (scene views)

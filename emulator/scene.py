@@ -53,6 +53,10 @@ class Obstacle:
             return Obstacle("circle", ((float(val[0]), float(val[1])),), float(val[2]))
         if not (isinstance(val, (list, tuple)) and len(val) >= 3):
             raise ConfigError(f"{path}.polygon: expected at least 3 [x, y] points, got {val!r}")
+        if len(val) > POLYGON_POINTS_MAX:  # its check is quadratic, in every process (a
+            # review: 5 000 points took 8.6 s of CPU to load, past run.join_timeout_s)
+            raise ConfigError(f"{path}.polygon: {len(val)} points; accepted: 3 to "
+                              f"{POLYGON_POINTS_MAX} (a finer outline as several obstacles)")
         for j, p in enumerate(val):
             if not (isinstance(p, (list, tuple)) and len(p) == 2 and all(_number(v) for v in p)):
                 raise ConfigError(f"{path}.polygon[{j}]: expected a point [x, y] of two finite "
@@ -134,6 +138,10 @@ class Obstacle:
                                                       / length2))
             best = min(best, math.hypot(x - (x1 + u * dx), y - (y1 + u * dy)))
         return best
+
+
+#: vertices of one polygon obstacle at most (its simplicity check tests every pair of edges)
+POLYGON_POINTS_MAX = 500
 
 
 def parse_obstacles(raw: Any, path: str = "world.obstacles") -> tuple[Obstacle, ...]:

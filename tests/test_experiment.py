@@ -991,6 +991,12 @@ def test_files_that_cannot_be_read_are_one_line_errors(tmp_path: Path) -> None:
     (tmp_path / "g.toml").write_bytes(b"\xff\xfe")
     with pytest.raises(ConfigError, match=r"g.toml: not valid TOML: not UTF-8 text"):
         spec.load(tmp_path / "g.toml")
+    for text, kind in (("[1]", "list"), ('"x"', "str")):  # C9: TypeError, ValueError
+        (tmp_path / "sc.json").write_text(text)
+        (tmp_path / "e.toml").write_text(f'[experiment]\nscenario = "{tmp_path / "sc.json"}"\n')
+        with pytest.raises(ConfigError, match=rf"sc.json: not a valid scenario file: expected "
+                                              rf"a JSON object of sections, got a JSON {kind}"):
+            spec.load(tmp_path / "e.toml")
     (tmp_path / "sc.toml").write_bytes(b"\xff\xfe")
     (tmp_path / "e.toml").write_text(f'[experiment]\nscenario = "{tmp_path / "sc.toml"}"\n')
     with pytest.raises(ConfigError, match=r"sc.toml: not a valid scenario file: not UTF-8 text"):

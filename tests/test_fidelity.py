@@ -220,12 +220,19 @@ def test_a_log_whose_refs_do_not_list_receptions_is_unknown_not_degraded():
     sc = config.from_dict({"swarm": {"n": 2}, "run": {"hover_s": 0.0, "duration_s": 10.0}})
     stats = NetemStats(t=10.0, totals={"delivered": 40}, links={})
     old = FidelityLog(sc)
+    old.refs_may_omit_rx = True  # a log of format 2 or 3 (report_from_mcap sets it)
     for k in range(100):
         old.add_ref(ref(k, listed=False))
     f = old.result(9.9, None, None, stats, None)
     assert f["verdict"] == "unknown" and f["exchange"] is None
     assert f["reasons"] == ["exchange not measurable: the refs in this log do not list "
                             "their receptions"]
+    # a format-4 log's refs always list them: none listed is none received (review C11)
+    current = FidelityLog(sc)
+    for k in range(100):
+        current.add_ref(ref(k, listed=False))
+    f = current.result(9.9, None, None, stats, None)
+    assert not any("do not list their receptions" in r for r in f["reasons"]), f["reasons"]
     new = FidelityLog(sc)
     for k in range(100):
         new.add_ref(ref(k, listed=k % 10 < 2))  # 1 Hz per link of the 2 Hz promised

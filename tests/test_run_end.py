@@ -348,3 +348,26 @@ def test_the_early_handler_is_not_installed_by_an_import(tmp_path: Path) -> None
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=60)
     assert done.stdout.split() == ["True", "True"], done.stderr[-2000:]
+
+
+def test_a_ctrl_c_once_the_run_has_completed_cuts_its_end_short_and_interrupts_nothing(
+        tmp_path: Path) -> None:
+    """Review C4: SIGINT as the run ended was exit 130 or 0 by the moment, and a report
+    could say completed and interrupted at once. Once the world's summary says the run
+    completed, a Ctrl-C cuts short the wait for the processes to leave (each is stopped,
+    the recorder finalises its log) and the run stays completed: exit 0."""
+    live = LiveRun(tmp_path, _id("ctrl-c-end"), *RUN)
+    try:
+        live.watch()
+        heard = _heard_summary(live)
+        assert heard.wait(90), "no summary"
+        live.proc.send_signal(signal.SIGINT)
+        code, report = live.finish()
+    finally:
+        live.close()
+    assert wait_gone(live.run_id, 5.0) == [], "processes left behind"
+    assert code == 0, (code, live.stderr[-2000:])
+    assert report is not None and report["completed"] is True
+    assert report["interrupted"] is False, report["interrupted"]
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    assert logged["truth_frames"] == report["truth_frames"] == 211  # 21 s, every frame

@@ -255,7 +255,11 @@ def _read_scenario(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not a valid scenario file: not UTF-8 text ({e.reason} at "
                           f"byte {e.start})") from e
     try:
-        return dict(json.loads(text) if path.suffix == ".json" else tomllib.loads(text))
+        raw = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+        if not isinstance(raw, dict):  # (a review: a list or a text was a traceback)
+            raise ConfigError(f"{path}: not a valid scenario file: expected a JSON object of "
+                              f"sections, got a JSON {type(raw).__name__}")
+        return dict(raw)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
         raise ConfigError(f"{path}: not a valid scenario file: {e}") from e
     except RecursionError:
