@@ -189,9 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", metavar="A-B", help="run these seeds instead of experiment.seeds "
                    "(e.g. 1-5 for a first look; --resume later with more)")
     p.add_argument("--executor", default="local", metavar="local|dask",
-                   help="local: a process pool on this machine (default); dask: each run a task "
-                   "on a Dask distributed cluster (needs --scheduler)")
-    p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="Dask scheduler address")
+                   help="local: --jobs runs at a time on this machine, each its own swarm "
+                   "(default); dask: each run a task on a Dask distributed cluster (needs "
+                   "--scheduler)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                   help="Dask scheduler address (with --executor dask only)")
     p.add_argument("--engine", default="processes", choices=("processes", "inprocess"),
                    help="how each run simulates the swarm: processes (one OS process per UAV, "
                    "default) or inprocess (the same parts in one process, lockstep only)")
