@@ -154,8 +154,7 @@ class LockstepRelayPacer:
         run ended meanwhile."""
         relay = self.relay
         live = relay.sync_alive(prev)
-        relay.apply_changes(prev.t)
-        relay.faults.frame(prev)
+        relay.begin_frame(prev)
         txs, _ = relay.barrier.wait(k - 1, relay.sc.run.barrier_timeout_s, relay.stop,
                                     expect=live)
         if relay.barrier.aborted:
@@ -294,8 +293,7 @@ class RealtimeRelayPacer:
                     relay.mark_window(truth.t)
                     live = relay.sync_alive(truth)
                     positions = {i: (truth.x[j], truth.y[j]) for j, i in enumerate(truth.ids)}
-                    relay.apply_changes(truth.t)
-                    relay.faults.frame(truth)
+                    relay.begin_frame(truth)
                     if next_k is None:
                         next_k = truth.k
                 elif (truth is not None and msg.id in live

@@ -222,6 +222,13 @@ class NetemRelay:
             self.world_left = True
             self.frames.put(None)
 
+    def begin_frame(self, truth: Truth) -> None:
+        """A frame's netem faults, then the live changes that came meanwhile: a change sees
+        the partition fault that starts (or ends) at this frame (a review: applied before
+        a fault of the same frame, the CLI said "took" of partitions never in force)."""
+        self.faults.frame(truth)
+        self.apply_changes(truth.t)
+
     def apply_changes(self, t: float) -> None:
         while True:
             try:

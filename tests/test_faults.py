@@ -1574,10 +1574,9 @@ class _Relay:
             t = round(k * 0.1, 9)
             if sets and k in sets:
                 self.relay.changes.put((sets[k], json.dumps(sets[k]), None))
-            self.relay.apply_changes(t)
-            self.relay.faults.frame(Truth(k=k, t=t, ids=(0, 1, 2, 3), x=zeros, y=zeros,
-                                          z=zeros, yaw=zeros, vx=zeros, vy=zeros,
-                                          phase="swarming"))
+            self.relay.begin_frame(Truth(k=k, t=t, ids=(0, 1, 2, 3), x=zeros, y=zeros,
+                                         z=zeros, yaw=zeros, vx=zeros, vy=zeros,
+                                         phase="swarming"))  # as the pacers call it
             out[k] = [list(g) for g in self.relay.model.config.partitions]
         return out
 
@@ -1809,3 +1808,21 @@ def test_a_stop_while_the_world_waits_for_a_restarted_agent_does_not_lose_it() -
     swarm.run(25)
     assert [e for e in swarm.events if e[0] == "lost"] == []
     assert 2 not in swarm.world.lost
+
+
+def test_a_partition_set_in_the_frame_a_partition_fault_starts_or_ends_is_said_right() -> None:
+    """Review B2 (its edge): a set that reached netem in the very frame a partition fault
+    started was applied before the fault, no "held back", and the CLI said "took" of
+    partitions never in force; one in the fault's end frame was "held back ... until t=<that
+    very frame>". The frame's faults come first now."""
+    fault = {"kind": "partition", "at_s": 5.0, "duration_s": 5.0, "groups": [[0, 2], [1, 3]]}
+    r = _Relay(fault)
+    got = r.frames(range(0, 120), sets={50: {"partitions": [[0, 1]]}, 100: {"partitions": []}})
+    assert got[50] == [[0, 2], [1, 3]] and got[99] == [[0, 2], [1, 3]] and got[100] == []
+    first, held, back, second = r.events
+    assert first["data"].get("held_by") == 0 and first["data"]["until_s"] == 10.0, first
+    assert held["text"].startswith("netem partitions: [[0, 1]] held back, partition fault 0")
+    assert back["t"] == 10.0 and back["text"].startswith("netem partitions: partition fault "
+                                                          "0 ended; back to [[0, 1]]")
+    # the fault has ended when the second set comes: applied at once, not held
+    assert second["text"] == 'netem set {"partitions": []}' and "held_by" not in second["data"]
