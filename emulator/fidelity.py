@@ -29,8 +29,9 @@ from typing import Any
 RATE_P5_MIN = 0.9
 RATE_MEDIAN_MIN = 0.95
 # (a link's count in a window can be off by one pose from where the window's ends fall,
-# and a run stopped soon after hover has a short one: both thresholds are lowered by one
-# pose's share of the promised count, ``rate_edge_allowance`` = 1 / (window * rate))
+# and a run stopped soon after hover has a short one: each link is allowed one pose of
+# its own promised count, window * rate * its netem ratio; ``rate_edge_allowance`` is
+# that pose's share on a link netem delivers whole, 1 / (window * rate))
 #: realtime: the relay may hand a packet over this late (s) beyond its due time (p99)
 RELAY_LATE_P99_MAX_S = 0.020
 #: realtime: overruns above this fraction of the frames is degraded
@@ -353,6 +354,7 @@ class FidelityAccumulator:
         rates: list[float] = []
         ratios: list[float] = []
         promised_ratios: list[float] = []
+        credited: list[float] = []  # each link's ratio with one pose more (the edge allowance)
         if span <= 0:  # a run stopped before swarming: no window, no rate (not 0 Hz)
             ids = []
         nothing_judged = None
@@ -370,11 +372,17 @@ class FidelityAccumulator:
                     promised_ratios.append(ratio)
                 else:
                     ratio = 1.0
-                rate = self._pair_counts.get((src, dst), 0) / span if span > 0 else 0.0
+                count = self._pair_counts.get((src, dst), 0)
+                rate = count / span if span > 0 else 0.0
                 rates.append(rate)
                 expected = p.exchange_hz * ratio
                 if expected > 0.0:
                     ratios.append(rate / expected)
+                    # one pose of the link's own promised count allowed (a review: a link
+                    # promised 7 poses by its range whose 7th came in the last, unanswered
+                    # frame read 6/7 of the promise, under the threshold less one pose at
+                    # the full 2 Hz, and a run netem did exactly read `degraded`)
+                    credited.append((count + 1) / (span * expected))
         rate_pct = _values_percentiles(rates)
         ratio_pct = _values_percentiles(ratios)
         latency = percentiles(self._latency)
@@ -411,7 +419,8 @@ class FidelityAccumulator:
         rate_judged = not p.changed_live & RATE_KEYS
         latency_judged = not p.changed_live & LATENCY_KEYS
         if ratio_pct and rate_judged:
-            if ratio_pct["p5"] < RATE_P5_MIN - edge or ratio_pct["p50"] < RATE_MEDIAN_MIN - edge:
+            allowed = _values_percentiles(credited)
+            if allowed["p5"] < RATE_P5_MIN or allowed["p50"] < RATE_MEDIAN_MIN:
                 dr = _values_percentiles(promised_ratios)
                 reasons.append(
                     f"exchange rate {rate_pct['p50']:.2f} Hz median, {rate_pct['p5']:.2f} Hz "

@@ -372,7 +372,12 @@ class Netem:
         if self._cfg.rate_hz <= 0.0:
             self._release(packet, t)
             return
-        packet.tick_s = self._tick(t, source)
+        # a send stamped before the model's time (realtime behind on a loaded machine)
+        # waits for the first tick still to come: one at or before now was released
+        # already (a review: two poses on one tick, the second on the air in the past,
+        # overtaking the next one: reordered, and the statistics said 0)
+        packet.tick_s = self._tick(max(t, self._now_s) if t < self._now_s - TIME_EPS_S
+                                   else t, source)
         old = source.pending
         source.pending = packet
         if old is None:

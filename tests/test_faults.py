@@ -1826,3 +1826,23 @@ def test_a_partition_set_in_the_frame_a_partition_fault_starts_or_ends_is_said_r
                                                           "0 ended; back to [[0, 1]]")
     # the fault has ended when the second set comes: applied at once, not held
     assert second["text"] == 'netem set {"partitions": []}' and "held_by" not in second["data"]
+
+
+def test_a_live_random_target_is_drawn_among_the_agents_still_there() -> None:
+    """Review D1: after a crash, a live `--target random` whose draw fell on the crashed
+    agent was rejected, and every retry drew it again (a rejected request moves no fault
+    id). It is drawn among the agents not gone; with none left, rejected saying so."""
+    swarm = _Swarm({"kind": "crash", "at_s": 1.0, "target": [1, 2]})
+    swarm.run(60, requests={20 + k: {"kind": "wind", "target": "random",
+                                     "velocity_mps": [1.0, 0.0], "duration_s": 0.5}
+                            for k in range(0, 40, 2)})
+    starts = [d for k, _, d in swarm.events if k == "fault" and d["phase"] == "start"
+              and d["kind"] == "wind"]
+    assert len(starts) == 20 and swarm.rejected_texts == []
+    assert {t for d in starts for t in d["targets"]} == {0, 3}  # both drawn, never 1 or 2
+    assert all("gone" not in d for d in starts)
+    every = _Swarm({"kind": "crash", "at_s": 1.0, "target": [0, 1, 2, 3]})
+    every.run(30, requests={20: {"kind": "freeze", "target": "random", "duration_s": 1.0}})
+    assert every.rejected_texts == ['live fault rejected: fault.target: "random" has no agent '
+                                    "to draw from: every agent is gone (lost, or out of the "
+                                    "world)"]

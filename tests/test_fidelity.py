@@ -505,3 +505,25 @@ def test_an_exchange_run_of_one_uav_is_not_judged_ok() -> None:
     f = assess(promise(), [], one)
     assert f["exchange"]["links"] == 0 and f["verdict"] == "unknown"
     assert any(r.startswith("no link to judge: 1 UAV(s)") for r in f["reasons"])
+
+
+def test_a_link_that_range_leaves_few_poses_is_allowed_its_own_last_pose(tmp_path) -> None:
+    """Review F1: `network.range_m = 7` at 5 UAVs leaves some links 7 poses of the window's
+    40; the 7th of one reached the last frame, which no step answers: 6/7 of its promise,
+    under 0.9 less one pose at the full 2 Hz, and a run netem did exactly read `degraded`.
+    Each link is allowed one pose of its own promised count."""
+    import json
+    import subprocess
+
+    from conftest import ROOT, SCENARIOS, swarmemu_cmd
+
+    r = subprocess.run(swarmemu_cmd(
+        "run", str(SCENARIOS / "thesis_exchange.toml"), "--engine", "inprocess", "--json",
+        "--set", "run.duration_s=20", "--set", "run.hover_s=2", "--set", "network.range_m=7",
+        "--set", "swarm.n=5", "--no-figures", "--out", str(tmp_path / "o")),
+        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    fid = json.loads(r.stdout)["fidelity"]
+    # the raw ratio is under the old threshold: the case the old rule got wrong
+    assert fid["exchange"]["rate_vs_promised"]["p5"] < 0.9 - fid["exchange"]["rate_edge_allowance"]
+    assert fid["verdict"] == "ok" and fid["reasons"] == [], fid

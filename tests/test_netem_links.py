@@ -308,6 +308,22 @@ def test_throttle_2hz_keeps_exactly_the_newest(stamp, frame_s):
     assert (s["offered"], s["released"], s["throttled"], s["pending"]) == (500, 20, 480, 0)
 
 
+def test_a_send_stamped_before_the_models_time_waits_for_the_next_tick():
+    """Review F2: realtime behind on a loaded machine stamped sends up to 0.7 s in the past;
+    one before a tick that was already released took that tick again: two poses on one
+    tick, the second on the air in the past, overtaking the next (reordered; statistics:
+    0). A late send takes the first tick still to come: one pose per tick, in order."""
+    net = make(rate_hz=2.0)
+    net.send(0.4, 0, b"\x00")
+    got = net.step_deliveries(1.2, FAR)  # released at the 0.5 s tick; the 1.0 s one had none
+    net.send(0.9, 0, b"\x01")  # stamped before 1.0, which has passed: at 1.5, not 1.0
+    net.send(1.3, 0, b"\x02")  # the newer one for the same tick: it wins
+    got += net.step_deliveries(3.0, FAR)
+    assert [(d.payload, d.release_s) for d in got] == [(b"\x00", 0.5), (b"\x02", 1.5)]
+    s = net.stats()["sources"]["0"]
+    assert (s["offered"], s["released"], s["throttled"]) == (3, 2, 1)
+
+
 def test_range_cutoff_uses_positions_at_release():
     net = make(agents=(0, 1, 2), range_m=10.0)
     pos = {0: (0.0, 0.0), 1: (9.9, 0.0), 2: (10.1, 0.0)}
