@@ -24,6 +24,7 @@ from rich.style import Style
 from rich.text import Text
 
 from dashboard.snapshot import AgentView, Snapshot
+from emulator.scene import Obstacle
 
 HEADING_GLYPHS = "→↗↑↖←↙↓↘"
 """Glyph per 45-degree sector of the heading, counter-clockwise from east (+x)."""
@@ -163,6 +164,50 @@ class MapProjection:
                 self.cy - (row - (self.rows - 1) / 2) * self.m_per_row)
 
 
+def obstacle_cells(o: Obstacle, proj: MapProjection) -> set[tuple[int, int]]:
+    """The map cells (col, row) an obstacle touches: those whose centre it covers (a row
+    at a time: where the row's centre line crosses its outline) and those its outline
+    passes through (a wall thinner than a cell). Rows x edges, not cells x edges: a
+    500-point polygon on a large map cost a second a frame tested cell by cell (a review)."""
+    cells: set[tuple[int, int]] = set()
+    x0, y0, x1, y1 = o.bounds()
+    _, r_top = proj.cell(x0, y1)
+    _, r_bottom = proj.cell(x0, y0)
+    edges = o.edges()
+    for r in range(max(r_top, 0), min(r_bottom, proj.rows - 1) + 1):
+        _, y = proj.world(0, r)
+        if o.is_circle:
+            (cx, cy), rad = o.points[0], o.radius_m
+            if abs(y - cy) > rad:
+                continue
+            half = math.sqrt(rad * rad - (y - cy) ** 2)
+            spans = [(cx - half, cx + half)]
+        else:  # even-odd: the row's crossings of the outline, in pairs
+            xs = sorted(xa + (y - ya) * (xb - xa) / (yb - ya)
+                        for (xa, ya), (xb, yb) in edges if (ya > y) != (yb > y))
+            spans = list(zip(xs[::2], xs[1::2], strict=False))
+        for lo, hi in spans:
+            c_lo = math.ceil((lo - proj.cx) / proj.m_per_col + (proj.cols - 1) / 2 - 1e-9)
+            c_hi = math.floor((hi - proj.cx) / proj.m_per_col + (proj.cols - 1) / 2 + 1e-9)
+            cells.update((c, r) for c in range(max(c_lo, 0), min(c_hi, proj.cols - 1) + 1))
+    if o.is_circle:
+        (cx, cy), rad = o.points[0], o.radius_m
+        n = max(8, math.ceil(2 * math.pi * rad / (proj.m_per_col / 2)))
+        outline = [((cx + rad * math.cos(2 * math.pi * i / n), cy + rad * math.sin(2 * math.pi * i / n)),
+                    (cx + rad * math.cos(2 * math.pi * (i + 1) / n),
+                     cy + rad * math.sin(2 * math.pi * (i + 1) / n))) for i in range(n)]
+    else:
+        outline = edges
+    step = proj.m_per_col / 2
+    for (xa, ya), (xb, yb) in outline:
+        n = max(1, math.ceil(math.hypot(xb - xa, yb - ya) / step))
+        for i in range(n + 1):
+            c, r = proj.cell(xa + (xb - xa) * i / n, ya + (yb - ya) * i / n)
+            if proj.inside(c, r):
+                cells.add((c, r))
+    return cells
+
+
 def _line(c0: int, r0: int, c1: int, r1: int) -> Iterator[tuple[int, int]]:
     """Cells of a Bresenham line, endpoints excluded."""
     dc, dr = abs(c1 - c0), -abs(r1 - r0)
@@ -200,20 +245,9 @@ class SwarmMap:
         grid: list[list[tuple[str, Style | None]]] = [[(" ", None)] * cols for _ in range(rows)]
         if s.obstacles:
             shade = Style(color="grey50")
-            # shade a cell the obstacle touches: a cell is a row tall, CELL_ASPECT columns
-            # wide, so three points down its middle with half a column's pad cover it
-            pad = proj.m_per_col / 2
-            offsets = [(i - 1) * proj.m_per_row / 3 for i in range(3)]
-            for o in s.obstacles:  # the cells of its bounding box only
-                x0, y0, x1, y1 = o.bounds()
-                c0, r0 = proj.cell(x0, y1)
-                c1, r1 = proj.cell(x1, y0)
-                for r in range(max(r0 - 1, 0), min(r1 + 2, rows)):
-                    for c in range(max(c0 - 1, 0), min(c1 + 2, cols)):
-                        x, y = proj.world(c, r)
-                        if grid[r][c][0] != OBSTACLE_GLYPH and any(
-                                o.contains(x, y + dy, pad) for dy in offsets):
-                            grid[r][c] = (OBSTACLE_GLYPH, shade)
+            for o in s.obstacles:
+                for c, r in obstacle_cells(o, proj):
+                    grid[r][c] = (OBSTACLE_GLYPH, shade)
         cells = {a.id: proj.cell(a.x_m, a.y_m) for a in placed}  # type: ignore[arg-type]
         if self.show_links:
             link_style = Style(color="grey62", dim=True)

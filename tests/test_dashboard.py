@@ -230,6 +230,27 @@ def test_a_wall_thinner_than_a_map_cell_is_drawn() -> None:
     assert max(line.count("░") for line in rows) >= 10, text
 
 
+def test_the_cells_an_obstacle_touches_are_found_row_by_row() -> None:
+    """Review D4: shading tested every cell of an obstacle's box at three points against
+    every edge: a 500-point polygon on a large map cost 1-2 s of CPU a frame. Found by
+    rows now; the same cells a per-cell test gives: every cell whose centre the obstacle
+    covers, none farther than a cell from it."""
+    from dashboard.render import MapProjection, obstacle_cells
+
+    star = [[(40 if i % 2 == 0 else 25) * math.cos(2 * math.pi * i / 500),
+             (40 if i % 2 == 0 else 25) * math.sin(2 * math.pi * i / 500)] for i in range(500)]
+    for raw in ({"polygon": star}, {"circle": [3.0, -2.0, 7.5]},
+                {"polygon": [[0, 0], [20, 0], [20, 0.05], [0, 0.05]]}):
+        o = Obstacle.from_config(raw)
+        proj = MapProjection([(-45.0, -45.0), (45.0, 45.0)], 160, 45)
+        cells = obstacle_cells(o, proj)
+        inside = {(c, r) for r in range(45) for c in range(160) if o.contains(*proj.world(c, r))}
+        assert inside <= cells, len(inside - cells)
+        reach = proj.m_per_row  # a cell's centre is at most half a row, half a column away
+        assert all(o.contains(*proj.world(c, r), pad_m=reach) for c, r in cells)
+        assert cells, raw  # (the 5 cm wall too: its outline's cells)
+
+
 @pytest.mark.parametrize(("yaw", "glyph"), [
     (0.0, "→"), (math.pi / 4, "↗"), (math.pi / 2, "↑"), (3 * math.pi / 4, "↖"),
     (math.pi, "←"), (-3 * math.pi / 4, "↙"), (-math.pi / 2, "↓"), (-math.pi / 4, "↘"),
