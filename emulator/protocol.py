@@ -660,8 +660,10 @@ class Clock(Message):
 
 @_frozen
 class Mission(Message):
-    """world -> agents: a mission command effective at sim time ``at_s`` (a run sends
-    takeoff, start and stop; land is the agent stack's, for a mission that lands)."""
+    """world -> agents: a mission command effective at sim time ``at_s``.
+
+    A run sends takeoff, start and stop; land is the agent stack's, for a mission that
+    lands."""
 
     TYPE: ClassVar[str] = "mission"
     seq: int = _f("int", "command sequence number", lo=0)

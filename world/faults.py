@@ -32,8 +32,8 @@ from emulator import clock as _clock
 from emulator.config import Scenario
 from emulator.errors import ConfigError
 from emulator.faults import (LIVE_AT_S, Crash, Fault, Freeze, Gnss, Restart, Schedule,
-                             UvdarFault, Wind, camera_names, event_data, kinds_with,
-                             parse_fault)
+                             FAULT_KINDS, UvdarFault, Wind, camera_names, event_data,
+                             kinds_with, parse_fault, target_rng)
 from world.model import OdomSample, WorldModel
 from sensing import sensing_mode
 
@@ -143,6 +143,12 @@ class WorldFaults:
                 if "at_s" in table:
                     raise ConfigError(LIVE_AT_S)
                 table["at_s"] = t  # effective at this frame, the next one published
+                kind = table.get("kind")
+                if (table.get("target") == "random" and isinstance(kind, str)
+                        and getattr(FAULT_KINDS.get(kind), "TARGETED", False)):
+                    # among the agents still there (a review: a draw that fell on a lost
+                    # one was rejected, and every retry drew it again)
+                    table["target"] = self._draw_present(self.schedule.next_id())
                 spec = parse_fault(table, "fault", self.sc.swarm.n, self.sc.run.seed,
                                    self.schedule.next_id(), cameras=self._cam_names, live=True,
                                    radio=sensing_mode(self.sc).uses_radio,
@@ -194,6 +200,16 @@ class WorldFaults:
     def _reject_ended(self, t: float, text: str, rid: str | None) -> None:
         self.emit(t, "fault", -1, "live fault rejected: the run had ended (its last frame "
                   "had begun)", _answering(rid, {"phase": "rejected", "request": text[:500]}))
+
+    def _draw_present(self, fault_id: int) -> int:
+        """A live ``target = "random"``: one of the agents not gone, from the fault's own
+        stream (emulator.faults.target_rng)."""
+        present = [i for i in range(self.sc.swarm.n) if i not in self.lost and self.model.alive[i]]
+        if not present:
+            raise ConfigError("fault.target: \"random\" has no agent to draw from: every "
+                              "agent is gone (lost, or out of the world)")
+        rng = target_rng(self.sc.run.seed, fault_id)
+        return present[int(rng.integers(0, len(present)))]
 
     def _gone(self, spec: Fault) -> list[int]:
         """``spec``'s targets that are gone (lost, or their bodies out of the world)."""

@@ -551,7 +551,8 @@ def _cell_uses(scenario: Scenario, keys: Sequence[str], where: str) -> None:
         if key.startswith("uvdar."):
             raise ConfigError(f"{where}: {key} would do nothing: sensing.mode = "
                               f"{scenario.sensing.mode!r} has no UVDAR; accepted: a key this "
-                              "cell senses with, or sensing.mode = 'uvdar' in it")
+                              "cell senses with, or sensing.mode = 'uvdar' in it (to cross "
+                              "the modes with [uvdar] keys: a uvdar variant that holds them)")
 
 
 def _distinct(cells: Sequence[Cell], base: Mapping[str, Any], seeds: Sequence[int]) -> None:
