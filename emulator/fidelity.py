@@ -516,6 +516,10 @@ def summary_line(f: Mapping[str, Any] | None) -> str:
                    "not judged: rate_hz changed live")
         parts.append(f"exchange {ex['rate_hz']['p50']:.2f} Hz p50 "
                      f"({ex['rate_hz']['p5']:.2f} p5) {promise}")
+    elif ex is not None and not ex.get("links") and f.get("not_judged"):
+        # every agent silenced by a fault on purpose: `ok` vouches for the rest (a review:
+        # the line read plain `ok`, as if the exchange had been checked)
+        parts.append("exchange not judged: every agent's links silenced by a fault")
     if ex and ex.get("latency_s"):
         bound = (f"delay {ex['delay_s_promised']:g} s" if not changed & LATENCY_KEYS else
                  "not judged: " + ", ".join(sorted(changed & LATENCY_KEYS)) + " changed live")

@@ -64,7 +64,8 @@ class McapContent:
             return None
         return {
             # (the damaged metadata was read, not skipped: its gap says where it is)
-            "bytes_skipped": sum(d.length for d in self.damage if d.what != "damaged metadata"),
+            "bytes_skipped": sum(d.length for d in self.damage
+                                 if d.what not in ("damaged metadata", "damaged summary")),
             "chunks_skipped": sum(d.chunks for d in self.damage),
             "truncated_tail": any(d.what == "truncated tail" for d in self.damage),
             "metadata_damaged": self.meta_damaged,
@@ -193,8 +194,10 @@ def read(path: Path) -> McapContent:
     pos = len(MAGIC)
     footer = False
     while pos < len(data):
-        if data[pos] == Opcode.FOOTER and _parse(data, pos) is not None:
-            footer = True
+        if data[pos] == Opcode.FOOTER and (at_footer := _parse(data, pos)) is not None:
+            # whole only with the closing magic right after it (a review: a file cut by
+            # 1-8 bytes read `log_complete: true`, where MCAP readers refuse it)
+            footer = at_footer[0] == len(data) - len(MAGIC) and data.endswith(MAGIC)
             break
         parsed = _parse(data, pos)
         if parsed is None:
@@ -222,7 +225,14 @@ def read(path: Path) -> McapContent:
                     out.damage.append(Damage(pos, end - pos, "damaged metadata",
                                              after_s=last_t, before_s=last_t))
             elif isinstance(rec, Channel):
-                channels[rec.id] = (rec.topic, rec.metadata.get("type", ""))
+                seen = (rec.topic, rec.metadata.get("type", ""))
+                # the first definition stands: the data section's is in a chunk its CRC
+                # checked, the summary section's copy (read after it) has no CRC of its own
+                # (a review: one byte flipped there re-typed every truth, silently)
+                first = channels.setdefault(rec.id, seen)
+                if first != seen and not any(d.what == "damaged summary" for d in out.damage):
+                    out.damage.append(Damage(pos, end - pos, "damaged summary",
+                                             after_s=last_t, before_s=last_t))
             elif isinstance(rec, Message):
                 messages.append((rec.channel_id, rec.log_time, rec.data))
                 last_t = rec.log_time / 1e9
@@ -236,7 +246,7 @@ def read(path: Path) -> McapContent:
     # chunks_skipped 0, the damage not starting at a chunk's first byte)
     starts = _indexed_chunks(data) if out.damage else None
     for d in out.damage:
-        if d.what == "damaged metadata":
+        if d.what in ("damaged metadata", "damaged summary"):
             continue
         if starts is not None:
             d.chunks = sum(1 for c in starts if d.offset <= c < d.offset + d.length)

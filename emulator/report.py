@@ -133,9 +133,13 @@ class ReportBuilder:
                                       float(msg.data.get("t", msg.t)))
             elif msg.kind == "lost":
                 self.lost_times.append((msg.t, msg.id))
-                if msg.id >= 0:  # why, as the world said it: "agent 2 lost (why); ..."
+                if msg.id >= 0:  # why, as the summary's lost_why says it (the event's
+                    # data, 25 Dec on: a review saw "crash fault 3" here, "crash fault"
+                    # there); older logs: from its text, "agent 2 lost (why); ..."
+                    said = msg.data.get("why")
                     why = re.search(r"lost \((.*?)\)", msg.text)
-                    self.lost_said.setdefault(msg.id, why.group(1) if why else msg.text)
+                    self.lost_said.setdefault(msg.id, said if isinstance(said, str) else
+                                              why.group(1) if why else msg.text)
             elif msg.kind == "netem" and msg.text.startswith("netem set ") and \
                     not msg.text.startswith("netem set rejected"):
                 changed = msg.data.get("changed")  # what netem changed (logs of 25 Dec on)
@@ -331,6 +335,8 @@ def report_from_mcap(path: Path) -> tuple[dict[str, Any], ReportBuilder]:
             lost.append("truncated log")
         if damage["metadata_damaged"]:  # the scenario read may not be the run's
             lost.append("its scenario metadata damaged")
+        if any(g["what"] == "damaged summary" for g in damage["gaps"]):
+            lost.append("its summary section damaged")
         source = f"mcap ({', '.join(lost) or 'damaged'})"
     report = builder.result(source, log_damaged=damage is not None)
     report["log_complete"] = complete

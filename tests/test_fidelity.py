@@ -527,3 +527,15 @@ def test_a_link_that_range_leaves_few_poses_is_allowed_its_own_last_pose(tmp_pat
     # the raw ratio is under the old threshold: the case the old rule got wrong
     assert fid["exchange"]["rate_vs_promised"]["p5"] < 0.9 - fid["exchange"]["rate_edge_allowance"]
     assert fid["verdict"] == "ok" and fid["reasons"] == [], fid
+
+
+def test_the_summary_line_says_when_no_link_was_judged() -> None:
+    """Review E5: a partition that silences every agent leaves no link to judge, and the
+    line read plain "fidelity ok", as if the exchange had been checked."""
+    from emulator.fidelity import summary_line
+
+    f = {"verdict": "ok", "reasons": [], "not_judged": [0, 1, 2, 3],
+         "exchange": {"links": 0, "rate_hz": None, "latency_s": None}}
+    assert summary_line(f) == ("fidelity ok | exchange not judged: every agent's links "
+                               "silenced by a fault")
+    assert summary_line({**f, "not_judged": []}) == "fidelity ok"

@@ -117,6 +117,42 @@ def test_a_damaged_last_chunk_before_an_intact_footer_is_a_damaged_chunk(log: Pa
     assert "the frames that ran" not in end  # they ran; the log lost them
 
 
+@pytest.mark.parametrize("cut", [1, 4, 8])
+def test_a_log_cut_inside_its_closing_magic_is_a_truncated_tail(log: Path, cut: int) -> None:
+    """Review E1: a file cut by 1-8 bytes (the closing magic) read `log_complete: true`,
+    while MCAP readers refuse it."""
+    bad = log.with_name("cut.mcap")
+    bad.write_bytes(log.read_bytes()[:-cut])
+    report, _ = report_from_mcap(bad)
+    assert report["log_complete"] is False and report["log_damage"]["truncated_tail"] is True
+    assert report["truth_frames"] == FRAMES  # every record is still there, and kept
+    assert report["fidelity"]["verdict"] == "unknown"
+
+
+def test_a_flipped_byte_in_the_summarys_channel_copy_is_damage_not_a_new_channel(
+        log: Path) -> None:
+    """Review E2: the summary section repeats the channel records without a CRC of their
+    own; one byte flipped there (type "truth" -> "Truth") re-typed the channel, every
+    truth was dropped, and the report said the log was whole (truth_frames 0). The
+    chunk's (CRC-checked) definition stands; the disagreement is a `damaged summary`."""
+    import struct
+
+    data = bytearray(log.read_bytes())
+    (summary_start,) = struct.unpack_from("<Q", data, len(data) - 8 - 29 + 9)
+    topic = data.find(b"/truth", summary_start)
+    at = data.find(b"truth", topic + len(b"/truth"))
+    assert summary_start < topic < at, (summary_start, topic, at)
+    data[at] = ord("T")
+    bad = log.with_name("flip.mcap")
+    bad.write_bytes(bytes(data))
+    report, _ = report_from_mcap(bad)
+    assert report["truth_frames"] == FRAMES and report["truth_digest"] is not None
+    assert report["log_complete"] is False
+    assert [g["what"] for g in report["log_damage"]["gaps"]] == ["damaged summary"]
+    assert report["log_damage"]["bytes_skipped"] == 0
+    assert report["report_source"] == "mcap (its summary section damaged)"
+
+
 def test_frames_the_recorder_never_heard_make_the_report_degraded(tmp_path: Path) -> None:
     """A recorder whose link was closed misses frames without any damage in the file:
     the report lists them and says degraded (docs/reliability.md)."""
@@ -496,3 +532,23 @@ def test_without_the_summary_the_worlds_lost_events_say_who_was_lost(tmp_path: P
     assert ex["rate_hz"]["p5"] == pytest.approx(2.0, abs=0.15), ex
     assert not any("exchange rate" in r for r in report["fidelity"].get("reasons", []))
 
+
+
+def test_a_loss_has_one_wording_with_or_without_the_summary() -> None:
+    """Review E3: one run's lost_why read "crash fault" from the summary and "crash fault
+    3" from the lost event's text when the log had lost its summary. The event carries the
+    summary's wording in its data; a log from before falls back to its text."""
+    from emulator.protocol import Event, Truth
+    from emulator.report import ReportBuilder
+
+    sc = config.load(None, ["swarm.n=4"])
+    for data, said in (({"why": "crash fault"}, "crash fault"), ({}, "crash fault 0")):
+        b = ReportBuilder(sc, run_id="r")
+        for k in range(5):
+            b.ingest("truth", Truth(k=k, t=k / 10, ids=(0, 1, 2, 3), x=(0.0, 6.0, 0.0, 6.0),
+                                    y=(0.0, 0.0, 6.0, 6.0), z=(2.5,) * 4, yaw=(0.0,) * 4,
+                                    vx=(0.0,) * 4, vy=(0.0,) * 4, phase="hover",
+                                    alive=(0, 1, 2, 3)))
+        b.ingest("event", Event(t=0.3, kind="lost", id=3, text="agent 3 lost (crash fault 0)",
+                                data=data))
+        assert b.result("mcap")["lost_why"] == {"3": said}

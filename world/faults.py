@@ -273,7 +273,8 @@ class WorldFaults:
                        [i for i in spec.targets if i not in live])
         if isinstance(spec, Crash):
             for i in live:
-                self.emit(t, "lost", i, f"agent {i} lost (crash fault {spec.fault_id})", {})
+                self.emit(t, "lost", i, f"agent {i} lost (crash fault {spec.fault_id})",
+                          {"why": self.lost[i]})  # as the summary's lost_why says it
 
     def _hold(self, spec: Fault, agent: int) -> bool:
         """Count ``spec`` among the active faults of its kind on ``agent``; True when it
@@ -346,7 +347,7 @@ class WorldFaults:
         self.model.remove(agent)
         self.emit(t, "lost", agent, f"agent {agent} lost (no new process within "
                   f"run.join_timeout_s={self.sc.run.join_timeout_s} s of restart fault "
-                  f"{spec.fault_id}'s end)", {})
+                  f"{spec.fault_id}'s end)", {"why": self.lost[agent]})
 
     # --- sensing -------------------------------------------------------------------------
     def odometry(self, agent: int, k: int, sample: OdomSample) -> OdomSample:

@@ -491,7 +491,7 @@ class WorldServer:
                     self.lost[agent] = why
                     model.remove(agent)
                     self._event(t, "lost", agent, f"agent {agent} lost ({why}); dropped from "
-                                "the barrier, the run goes on")
+                                "the barrier, the run goes on", {"why": why})
             answered = self._answered
             for agent, r in refs.items():
                 if r.k > answered.get(agent, -1):
