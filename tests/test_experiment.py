@@ -1063,3 +1063,22 @@ def test_a_scheduler_is_checked_and_only_taken_with_dask() -> None:
         executors.make_executor("dask", 2, "bogus", False)
     assert isinstance(executors.make_executor("dask", 2, "tcp://10.0.0.5:8786", False),
                       executors.DaskExecutor)
+
+
+def test_the_tables_are_replaced_whole_or_not_at_all(tmp_path: Path, monkeypatch) -> None:
+    """A review: results.csv and summary.md were written in place, and a kill while they
+    were written left them cut until the next --resume."""
+    target = tmp_path / "results.csv"
+    target.write_text("the last whole table\n")
+    real = Path.write_text
+
+    def killed_half_way(self: Path, text: str, *a: object, **k: object) -> int:
+        real(self, text[: len(text) // 2])
+        raise KeyboardInterrupt  # as a kill there would leave it
+    monkeypatch.setattr(Path, "write_text", killed_half_way)
+    with pytest.raises(KeyboardInterrupt):
+        runner._write_text(target, "a,new,table\n" * 100)
+    monkeypatch.undo()
+    assert target.read_text() == "the last whole table\n"
+    runner._write_text(target, "a,new,table\n")
+    assert target.read_text() == "a,new,table\n"

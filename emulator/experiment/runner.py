@@ -533,8 +533,15 @@ def _seeds_text(seeds: tuple[int, ...]) -> str:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str) + "\n")
+    _write_text(path, json.dumps(obj, indent=1, default=str) + "\n")
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Whole or not at all: a kill while the tables are written leaves the last ones (a
+    review: results.csv and summary.md were written in place, and a kill there left them
+    cut until the next --resume)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
     tmp.replace(path)
 
 
@@ -591,7 +598,8 @@ def collect_rows(exp: spec.Experiment, out: Path) -> list[tables.Row]:
 def write_outputs(exp: spec.Experiment, out: Path, rows: list[tables.Row],
                   header: dict[str, Any]) -> None:
     with_variant = bool(exp.variants)
-    (out / "results.csv").write_text(tables.results_csv(rows, exp.grid_keys, exp.metrics, with_variant))
+    _write_text(out / "results.csv",
+                tables.results_csv(rows, exp.grid_keys, exp.metrics, with_variant))
     summary = tables.summarize(rows, exp.metrics, exp.success_mu, exp.bootstrap_seed,
                                exp.bootstrap_resamples)
     _write_json(out / "summary.json", {"experiment": exp.name, "metrics": list(exp.metrics),
@@ -599,6 +607,6 @@ def write_outputs(exp: spec.Experiment, out: Path, rows: list[tables.Row],
     from emulator.experiment import plots
 
     names = plots.write_all(exp, rows, summary, out / "plots")
-    (out / "summary.md").write_text(tables.summary_markdown(
+    _write_text(out / "summary.md", tables.summary_markdown(
         summary, header, exp.metrics, exp.grid_keys, with_variant,
         [f"plots/{n}" for n in names]))
