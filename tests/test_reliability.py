@@ -980,6 +980,33 @@ class _Roles:
                 assert self.procs[name].poll() is None, self.log(name)[-2000:]
             time.sleep(0.2)
 
+    def start_before_frame_0(self, run_id: str, until_done: bool) -> None:
+        """Router, recorder, netem and a world (--wait recorder,netem) of a 3-UAV run no
+        agent joins, so frame 0 never comes; returns once their tokens are up and the
+        world has heard of them."""
+        from emulator import bus
+        from emulator.errors import ProcessError
+
+        local = f"tcp/127.0.0.1:{_free_port()}"
+        common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
+                  "--connect", local, "--set", "swarm.n=3"]
+        self.start("router", "router", "--listen", local,
+                   *(["--until-done", run_id] if until_done else []))
+        self.start("recorder", "record", *common, "--out", str(self.folder / "run.mcap"))
+        self.start("netem", "netem", *common)
+        self.start("world", "world", *common, "--wait", "recorder,netem")
+        with bus.open_client(local, timeout_s=30.0) as spy:  # the tokens up
+            deadline = time.monotonic() + 60
+            for role in ("recorder", "netem", "world"):
+                while True:
+                    try:
+                        bus.require_alive(spy, run_id, role, local, timeout_s=1.0)
+                        break
+                    except ProcessError:
+                        assert time.monotonic() < deadline, self.log(role)[-2000:]
+        time.sleep(1.0)  # the world's liveliness subscriber has told it of both
+        assert self.procs["world"].poll() is None, self.log("world")[-2000:]
+
     def kill_one(self, run_id: str, n: int, victim: str) -> tuple[dict[str, int], float]:
         """start_swarm (with the recorder's --report, as compose runs it), SIGKILL
         ``victim``, wait for the others to end by themselves: their exit statuses, and
@@ -1012,30 +1039,10 @@ def test_without_a_launcher_a_router_that_dies_before_frame_0_is_named_not_a_rol
     """Left from a review: a router that died while the world waited for its swarm took
     the recorder's and netem's tokens with it, and the world said "recorder left run R
     before frame 0". It says it lost its router; the recorder and netem say so too."""
-    from emulator import bus
-    from emulator.errors import ProcessError
-
     run_id = _id("router-gone-early")
     roles = _Roles(tmp_path)
-    local = f"tcp/127.0.0.1:{_free_port()}"
-    common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
-              "--connect", local, "--set", "swarm.n=3"]  # no agent comes: frame 0 never does
     try:
-        roles.start("router", "router", "--listen", local)
-        roles.start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
-        roles.start("netem", "netem", *common)
-        roles.start("world", "world", *common, "--wait", "recorder,netem")
-        with bus.open_client(local, timeout_s=30.0) as spy:  # the tokens up
-            deadline = time.monotonic() + 60
-            for role in ("recorder", "netem", "world"):
-                while True:
-                    try:
-                        bus.require_alive(spy, run_id, role, local, timeout_s=1.0)
-                        break
-                    except ProcessError:
-                        assert time.monotonic() < deadline, roles.log(role)[-2000:]
-        time.sleep(1.0)  # the world's liveliness subscriber has told it of both
-        assert roles.procs["world"].poll() is None, roles.log("world")[-2000:]
+        roles.start_before_frame_0(run_id, until_done=False)
         os.killpg(roles.procs["router"].pid, signal.SIGKILL)
         codes = {name: roles.procs[name].wait(timeout=40)
                  for name in ("world", "recorder", "netem")}
@@ -1058,31 +1065,12 @@ def test_without_a_launcher_a_netem_that_dies_before_frame_0_is_named_at_once(
     """The world waits for netem (--wait) and its agents before frame 0: a netem that came
     and died there was waited for until run.join_timeout_s (60 s), then called one that
     never joined. Now the world ends WORLD_LEFT_GRACE_S after its token went, naming it."""
-    from emulator import bus
     from emulator.bus import WORLD_LEFT_GRACE_S
-    from emulator.errors import ProcessError
 
     run_id = _id("netem-gone-early")
     roles = _Roles(tmp_path)
-    local = f"tcp/127.0.0.1:{_free_port()}"
-    common = ["--scenario", str(SCENARIOS / "thesis_exchange.toml"), "--run", run_id,
-              "--connect", local, "--set", "swarm.n=3"]  # no agent comes: frame 0 never does
     try:
-        roles.start("router", "router", "--listen", local, "--until-done", run_id)
-        roles.start("recorder", "record", *common, "--out", str(tmp_path / "run.mcap"))
-        roles.start("netem", "netem", *common)
-        roles.start("world", "world", *common, "--wait", "recorder,netem")
-        with bus.open_client(local, timeout_s=30.0) as spy:  # the tokens up
-            deadline = time.monotonic() + 60
-            for role in ("recorder", "netem", "world"):
-                while True:
-                    try:
-                        bus.require_alive(spy, run_id, role, local, timeout_s=1.0)
-                        break
-                    except ProcessError:
-                        assert time.monotonic() < deadline, roles.log(role)[-2000:]
-        time.sleep(1.0)  # the world's liveliness subscriber has told it of netem's
-        assert roles.procs["world"].poll() is None, roles.log("world")[-2000:]
+        roles.start_before_frame_0(run_id, until_done=True)
         os.killpg(roles.procs["netem"].pid, signal.SIGKILL)
         killed = time.monotonic()
         code = roles.procs["world"].wait(timeout=40)
