@@ -788,7 +788,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         faults.check_live_table(table)
         _check_wait(args.wait)
         answer = faults.send_live(args.connect, args.run, table, args.wait)
-        return _answered("fault", f"{json.dumps(table)}", args.run, args.wait, answer, "world")
+        return _answered("fault", json.dumps(table), args.run, args.wait, answer, "world")
     if cmd == "bench":
         from emulator import bench
 
