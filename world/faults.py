@@ -204,7 +204,7 @@ class WorldFaults:
     def _draw_present(self, fault_id: int) -> int:
         """A live ``target = "random"``: one of the agents not gone, from the fault's own
         stream (emulator.faults.target_rng)."""
-        present = [i for i in range(self.sc.swarm.n) if i not in self.lost and self.model.alive[i]]
+        present = [i for i in range(self.sc.swarm.n) if self._present(i)]
         if not present:
             raise ConfigError("fault.target: \"random\" has no agent to draw from: every "
                               "agent is gone (lost, or out of the world)")
@@ -213,7 +213,11 @@ class WorldFaults:
 
     def _gone(self, spec: Fault) -> list[int]:
         """``spec``'s targets that are gone (lost, or their bodies out of the world)."""
-        return [i for i in spec.targets if i in self.lost or not self.model.alive[i]]
+        return [i for i in spec.targets if not self._present(i)]
+
+    def _present(self, agent: int) -> bool:
+        """Not lost, and its body still in the world: a fault can act on it."""
+        return agent not in self.lost and bool(self.model.alive[agent])
 
     def _why_gone(self, agent: int) -> str:
         return f"lost ({self.lost[agent]})" if agent in self.lost else "out of the world"
@@ -232,7 +236,7 @@ class WorldFaults:
     def _start(self, spec: Fault, k: int, t: float) -> None:
         model = self.model
         # a crash is final: no process fault acts on a lost agent again (nor is it lost twice)
-        live = [i for i in spec.targets if model.alive[i] and i not in self.lost]
+        live = [i for i in spec.targets if self._present(i)]
         if isinstance(spec, Crash):
             with self._lock:
                 self.down.update(live)
