@@ -1466,12 +1466,20 @@ def test_a_recorder_stopped_past_the_runs_end_is_named_with_what_its_log_kept(
         code, report = live.finish(timeout_s=90)
     finally:
         live.close()
-    assert code == 2 and report is not None, live.stderr[-2000:]
+    assert report is not None, live.stderr[-2000:]
     assert report["completed"] is True and report["truth_frames"] == 221
+    logged, _ = report_from_mcap(tmp_path / "run.mcap")
+    if code == 0:
+        # a fresh-clone suite once: the router's queue held what the recorder missed, and
+        # it wrote all of it once resumed, before it took the launcher's pending SIGTERM.
+        # Then the log is whole, and only then may the run say nothing of its recorder
+        assert logged["truth_frames"] == 221 and logged["log_complete"] is True, logged
+        assert report["failure"] is None and not report.get("log_truth_frames"), report
+        return
+    assert code == 2, (code, live.stderr[-2000:])
     assert report["failure"]["process"] == "recorder"
     assert "its log unfinished" in report["failure"]["text"]
     kept = report["log_truth_frames"]
-    logged, _ = report_from_mcap(tmp_path / "run.mcap")
     assert kept < 221 and logged["truth_frames"] == kept
     assert report["fidelity"]["verdict"] == "degraded"
     assert f"the log is unfinished: it holds {kept} of 221 frames" in " ".join(
